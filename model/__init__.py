@@ -1,0 +1,12 @@
+"""The paper's time-domain MEHA model (pure computation, no I/O beyond reading parameter files).
+
+Stages, one module each: `electromagnetic` (eqs 1-3), `magnetoelastic` (eqs 4-7), `hydraulic`
+(eqs 8-34), `mechanical` (eqs 35-36); `kernel` assembles and integrates them; `simulate` is the API.
+"""
+from .params import Params, ParameterError, ParameterSet, load_params
+from .simulate import (ABLATIONS, SIGNAL_UNITS, M3S_TO_LPM, Conditions, Model, ModelError,
+                       OperatingPoint, Result, SampledDrive, SineDrive, State)
+
+__all__ = ["Params", "ParameterError", "ParameterSet", "load_params", "ABLATIONS", "SIGNAL_UNITS",
+           "M3S_TO_LPM", "Conditions", "Model", "ModelError", "OperatingPoint", "Result",
+           "SampledDrive", "SineDrive", "State"]

@@ -1,0 +1,359 @@
+"""The hot loop: the MEHA state derivative (all four stages assembled) and its integrator.
+
+This is the only place that assembles the stage functions into a right-hand side and steps it.
+Everything here is numba-compiled (`model._jit.jit`), releases the GIL, and is cached on disk.
+
+State vector y (SI units, pressures gauge):
+  0 x_a   1 x_a'   amplifier second-order state (eq 1)      [A], [A/s]
+  2 H               applied field after the eddy lag (eq 2)  [A/m]
+  3 M               magnetisation (eq 3)                     [A/m]
+  4 x_p   5 v_p     pump piston (eq 7)                       [m], [m/s]
+  6 p_ch            pump chamber (eq 20)                     [Pa]
+  7 x_Ri  8 v_Ri    inlet reed (eq 23)                       [m], [m/s]
+  9 x_Ro 10 v_Ro    outlet reed (eq 24)                      [m], [m/s]
+ 11 p_tl            inlet node, between pipe and inlet reed  [Pa]
+ 12 p_th            outlet node, between outlet reed and pipe[Pa]
+ 13 q_tl            inlet pipe flow, accumulator -> node (eq 34)  [m^3/s]
+ 14 q_th            outlet pipe flow, node -> cylinder (eq 30)    [m^3/s]
+ 15 p_h             cylinder high side (eqs 25/31)           [Pa]
+ 16 p_acc           accumulator (eq 33 corrected)            [Pa]
+ 17 x_L  18 v_L     cylinder piston + load (eq 35)           [m], [m/s]
+
+Drive modes: 0 = sine voltage U = bias + Vpp/2 sin(2 pi f t) (dpar = f, Vpp, bias);
+1 = sampled voltage (ts, us), linear between samples; 2 = sampled coil current (ts, us) in A,
+which bypasses the amplifier (eq 1).
+"""
+import math
+
+import numpy as np
+
+from ._jit import jit, jit_inline
+from .electromagnetic import (amplifier_accel, amplifier_current, static_field, eddy_dHdt,
+                              ja_dMdH)
+from .magnetoelastic import prestress, magnetostriction, magnetostrictive_force, piston_accel
+from .hydraulic import (bulk_modulus, orifice_flow, reed_accel, pressure_rate, chamber_volume,
+                        pipe_drop, pipe_dqdt, pipe_flow_static, accumulator_rate)
+from .mechanical import load_accel
+
+N_STATES = 19
+(XA, XAD, HH, MM, XP, VP, PCH, XRI, VRI, XRO, VRO, PTL, PTH, QTL, QTH, PH, PACC, XL, VL) = range(19)
+STATE_NAMES = ("x_a", "x_a_dot", "H", "M", "x_p", "v_p", "p_ch", "x_Ri", "v_Ri", "x_Ro", "v_Ro",
+               "p_tl", "p_th", "q_tl", "q_th", "p_h", "p_acc", "x_L", "v_L")
+
+# Flags (bit mask): which physics is switched on. All on = the paper's full model.
+F_EDDY, F_INERTANCE, F_BULK, F_PRESTRESS = 1, 2, 4, 8
+F_ALL = F_EDDY | F_INERTANCE | F_BULK | F_PRESTRESS
+
+# Packed, derived parameter vector (built by model.simulate.pack_params).
+P_NAMES = (
+    "K", "wn", "zeta", "T_lead", "H_per_A", "tau",            # eqs 1-2
+    "Ms", "a", "alpha", "c", "k",                              # eq 3
+    "lam_s", "sig0", "sig_opt", "sig_max", "A_G", "E_G",       # eqs 5-6
+    "m_pe", "c_pt", "k_pt", "A_p", "L_p",                      # eq 7
+    "beta_f", "dV_air", "p_atm", "p_min", "beta_const",        # eq 18
+    "c_d", "w", "A_port", "rho", "p_tr",                       # eqs 21-22
+    "m_R", "c_R", "k_R", "A_R", "k_seat", "c_seat",            # eqs 23-24
+    "V_tl", "V_th",                                            # node volumes
+    "I_tl", "R_tl", "K_tl", "I_th", "R_th", "K_th",            # pipes (eqs 27-30, 34)
+    "I_r", "R_r", "K_r",                                       # return line (eq 32)
+    "A_L", "l_0", "m_L", "c_L", "F_s", "v_min", "g",           # eqs 31, 35-36
+    "V_g0", "p0_acc_abs", "n_poly",                            # eq 33
+)
+(P_K, P_WN, P_ZETA, P_T, P_HA, P_TAU, P_MS, P_A, P_ALPHA, P_C, P_KJA, P_LAMS, P_SIG0, P_SIGOPT,
+ P_SIGMAX, P_AG, P_EG, P_MPE, P_CPT, P_KPT, P_AP, P_LP, P_BETAF, P_DVAIR, P_PATM, P_PMIN,
+ P_BETAC, P_CD, P_W, P_APORT, P_RHO, P_PTR, P_MR, P_CR, P_KR, P_AR, P_KSEAT, P_CSEAT, P_VTL,
+ P_VTH, P_ITL, P_RTL, P_KTL, P_ITH, P_RTH, P_KTH, P_IR, P_RR, P_KR_, P_AL, P_L0, P_ML, P_CL,
+ P_FS, P_VMIN, P_G, P_VG0, P_P0ACC, P_NPOLY) = range(59)
+N_P = 59
+
+# Derived signals (observe): name, unit
+OBS_NAMES = ("U", "i", "H", "M", "lambda", "sigma", "x_p", "p_ch", "x_Ri", "x_Ro", "q_in", "q_out",
+             "p_tl", "p_th", "p_h", "p_l", "p_acc", "x_L", "v_L", "flow", "beta_ch")
+(O_U, O_I, O_H, O_M, O_LAM, O_SIG, O_XP, O_PCH, O_XRI, O_XRO, O_QIN, O_QOUT, O_PTL, O_PTH, O_PH,
+ O_PL, O_PACC, O_XL, O_VL, O_FLOW, O_BETA) = range(21)
+N_OBS = 21
+
+
+@jit_inline
+def _interp(ts, us, t):
+    """Linear interpolation of a sampled input and its slope; held constant outside the samples."""
+    n = ts.shape[0]
+    if n == 0:
+        return 0.0, 0.0
+    if t <= ts[0]:
+        return us[0], 0.0
+    if t >= ts[n - 1]:
+        return us[n - 1], 0.0
+    lo, hi = 0, n - 1
+    while hi - lo > 1:
+        mid = (lo + hi) >> 1
+        if ts[mid] <= t:
+            lo = mid
+        else:
+            hi = mid
+    dt = ts[hi] - ts[lo]
+    s = (us[hi] - us[lo]) / dt
+    return us[lo] + s * (t - ts[lo]), s
+
+
+@jit_inline
+def drive_voltage(t, dmode, dpar, ts, us):
+    """The applied voltage U(t) (modes 0 and 1)."""
+    if dmode == 0:
+        return dpar[2] + 0.5 * dpar[1] * math.sin(2.0 * math.pi * dpar[0] * t)
+    u, _ = _interp(ts, us, t)
+    return u
+
+
+@jit_inline
+def _beta(p_gauge, P, flags):
+    if flags & F_BULK:
+        return bulk_modulus(p_gauge + P[P_PATM], P[P_BETAF], P[P_DVAIR], P[P_PATM], P[P_PMIN])
+    return P[P_BETAC]
+
+
+@jit_inline
+def _series_flow(p_up, p_down, x_R, P, R_pipe, K_pipe, valve_first):
+    """Inertance off: a reed orifice and a resistive pipe in series carry one flow q.
+    Solves orifice(p_up - p_n) = pipe(p_n - p_down) (valve first) or pipe(p_up - p_n) =
+    orifice(p_n - p_down) for the node pressure p_n by bisection (both sides monotone)."""
+    if x_R <= 0.0:
+        return 0.0
+    lo, hi = (p_down, p_up) if p_up >= p_down else (p_up, p_down)
+    for _ in range(48):
+        pn = 0.5 * (lo + hi)
+        if valve_first:
+            r = (orifice_flow(x_R, p_up - pn, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR])
+                 - pipe_flow_static(pn - p_down, R_pipe, K_pipe))
+        else:
+            r = (pipe_flow_static(p_up - pn, R_pipe, K_pipe)
+                 - orifice_flow(x_R, pn - p_down, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR]))
+        if r > 0.0:
+            lo = pn
+        else:
+            hi = pn
+        if hi - lo < 1e-3:
+            break
+    pn = 0.5 * (lo + hi)
+    return pipe_flow_static(pn - p_down, R_pipe, K_pipe) if valve_first else \
+        pipe_flow_static(p_up - pn, R_pipe, K_pipe)
+
+
+@jit_inline
+def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
+    """dy = f(t, y). If obs has N_OBS entries, the derived signals are written there too."""
+    # ---- stage 1: electrical-magnetic (eqs 1-3) ----
+    if dmode == 2:
+        i, didt = _interp(ts, us, t)
+        U = 0.0
+        dy[XA] = 0.0
+        dy[XAD] = 0.0
+    else:
+        U = drive_voltage(t, dmode, dpar, ts, us)
+        xadd = amplifier_accel(y[XA], y[XAD], U, P[P_K], P[P_WN], P[P_ZETA])     # eq 1
+        dy[XA] = y[XAD]
+        dy[XAD] = xadd
+        i = amplifier_current(y[XA], y[XAD], P[P_T])                               # eq 1
+        didt = y[XAD] + P[P_T] * xadd
+    H0 = static_field(i, P[P_HA], 1.0, 1.0)                                        # eq 2, N/(k_f l_G) packed
+    if flags & F_EDDY:
+        H = y[HH]
+        dH = eddy_dHdt(H, H0, P[P_TAU])                                            # eq 2
+    else:
+        H = H0
+        dH = P[P_HA] * didt
+    dy[HH] = dH
+    delta = 1.0 if dH >= 0.0 else -1.0
+    dy[MM] = ja_dMdH(H, y[MM], delta, P[P_MS], P[P_A], P[P_ALPHA], P[P_C], P[P_KJA]) * dH   # eq 3
+
+    # ---- stage 2: magneto-elastic (eqs 4-7) ----
+    p_ch = y[PCH]
+    sigma = prestress(p_ch, P[P_SIG0], P[P_AP], P[P_AG], (flags & F_PRESTRESS) != 0)
+    lam = magnetostriction(y[MM], P[P_MS], P[P_LAMS], sigma, P[P_SIGOPT], P[P_SIGMAX])  # eq 5
+    F_b = magnetostrictive_force(lam, P[P_AG], P[P_EG])                           # eq 6
+    dy[XP] = y[VP]
+    dy[VP] = piston_accel(y[XP], y[VP], F_b, p_ch, P[P_MPE], P[P_CPT], P[P_KPT], P[P_AP])  # eq 7
+
+    # ---- stage 3: elastic-hydraulic (eqs 8-34) ----
+    p_tl, p_th, p_h, p_acc = y[PTL], y[PTH], y[PH], y[PACC]
+    x_Ri, x_Ro = y[XRI], y[XRO]
+    v_L = y[VL]
+    q_L = P[P_AL] * v_L                                  # cylinder flow (both sides, double rod)
+    inert = (flags & F_INERTANCE) != 0
+    if inert:
+        q_in = orifice_flow(x_Ri, p_tl - p_ch, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR])   # eq 21
+        q_out = orifice_flow(x_Ro, p_ch - p_th, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR])  # eq 22
+        q_tl, q_th = y[QTL], y[QTH]
+        dy[QTL] = pipe_dqdt(p_acc - p_tl, q_tl, P[P_ITL], P[P_RTL], P[P_KTL])     # eq 34 (q_in|q_in|)
+        dy[QTH] = pipe_dqdt(p_th - p_h, q_th, P[P_ITH], P[P_RTH], P[P_KTH])       # eq 30
+        dy[PTL] = pressure_rate(_beta(p_tl, P, flags), P[P_VTL], q_tl - q_in)      # inlet node
+        dy[PTH] = pressure_rate(_beta(p_th, P, flags), P[P_VTH], q_out - q_th)     # outlet node
+        V_h = P[P_AL] * (P[P_L0] + y[XL])
+        q_h = q_th
+    else:
+        # no inertance: pipe flow = valve flow (eqs 21/22 with 30/34 lacking the inertia term); the
+        # outlet-line compliance V_th joins the cylinder high side; node pressures are algebraic.
+        q_in = _series_flow(p_acc, p_ch, x_Ri, P, P[P_RTL], P[P_KTL], False)
+        q_out = _series_flow(p_ch, p_h, x_Ro, P, P[P_RTH], P[P_KTH], True)
+        q_tl, q_th = q_in, q_out
+        dy[QTL] = 0.0
+        dy[QTH] = 0.0
+        dy[PTL] = 0.0
+        dy[PTH] = 0.0
+        V_h = P[P_AL] * (P[P_L0] + y[XL]) + P[P_VTH]
+        q_h = q_out
+    dy[XRI] = y[VRI]
+    dy[VRI] = reed_accel(x_Ri, y[VRI], p_tl - p_ch, P[P_MR], P[P_CR], P[P_KR], P[P_AR],
+                         P[P_KSEAT], P[P_CSEAT])                                   # eq 23
+    dy[XRO] = y[VRO]
+    dy[VRO] = reed_accel(x_Ro, y[VRO], p_ch - p_th, P[P_MR], P[P_CR], P[P_KR], P[P_AR],
+                         P[P_KSEAT], P[P_CSEAT])                                   # eq 24
+    beta_ch = _beta(p_ch, P, flags)
+    V_ch = chamber_volume(P[P_AP], P[P_LP], y[XP])
+    dy[PCH] = pressure_rate(beta_ch, V_ch, q_in - q_out + P[P_AP] * y[VP])          # eq 20
+    dy[PH] = pressure_rate(_beta(p_h, P, flags), V_h, q_h - q_L)                    # eqs 25/31
+    dy[PACC] = accumulator_rate(p_acc + P[P_PATM], q_L - q_tl, P[P_VG0], P[P_P0ACC],
+                                P[P_NPOLY])                                        # eq 33 corrected
+    # ---- stage 4: hydraulic-mechanical (eqs 32, 35-36) ----
+    # eq 32 without its inertia term (that is in m_L through P_ML, ERRATA): p_l = p_acc + losses
+    p_l = p_acc + pipe_drop(q_L, P[P_RR], P[P_KR_])
+    m_eff = P[P_ML] + (P[P_IR] * P[P_AL] * P[P_AL] if inert else 0.0)
+    F_drive = (p_h - p_l) * P[P_AL] - P[P_ML] * P[P_G]
+    dy[XL] = v_L
+    dy[VL] = load_accel(v_L, F_drive, m_eff, P[P_CL], P[P_FS], P[P_VMIN])           # eqs 35-36
+
+    if obs.shape[0] == N_OBS:
+        obs[O_U] = U
+        obs[O_I] = i
+        obs[O_H] = H
+        obs[O_M] = y[MM]
+        obs[O_LAM] = lam
+        obs[O_SIG] = sigma
+        obs[O_XP] = y[XP]
+        obs[O_PCH] = p_ch
+        obs[O_XRI] = x_Ri if x_Ri > 0.0 else 0.0
+        obs[O_XRO] = x_Ro if x_Ro > 0.0 else 0.0
+        obs[O_QIN] = q_in
+        obs[O_QOUT] = q_out
+        obs[O_PTL] = p_tl if inert else p_acc - pipe_drop(q_in, P[P_RTL], P[P_KTL])
+        obs[O_PTH] = p_th if inert else p_h + pipe_drop(q_out, P[P_RTH], P[P_KTH])
+        obs[O_PH] = p_h
+        obs[O_PL] = p_l
+        obs[O_PACC] = p_acc
+        obs[O_XL] = y[XL]
+        obs[O_VL] = v_L
+        obs[O_FLOW] = q_L
+        obs[O_BETA] = beta_ch
+
+
+# ---------------------------------------------------------------------------------------------
+# The integrator.
+
+@jit
+def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0,
+                   max_steps):
+    """Advance y (in place) from t0 to t1; write y at each t_out[j] in [t0, t1] into Y_out[j].
+
+    Classic RK4 with an FSAL third-order embedded estimate, adaptive step, cubic Hermite output.
+
+    y4 = y + h (k1 + 2 k2 + 2 k3 + k4)/6; k5 = f(t + h, y4); y3 = y + h (k1 + 2 k2 + 2 k3 + k5)/6
+    satisfies the four third-order conditions, so err = h (k4 - k5)/6. Four new evaluations per
+    step; RK4's stability interval on the imaginary axis (2.83) suits the lightly damped
+    rod-piston mode on the oil spring, which sets the step size over most of a pump cycle
+    (measured: ~8 % fewer evaluations and less wall time than Dormand-Prince 5(4) here).
+    Error per state is measured against rtol (|y_i| + scale_i). Returns (h_next, steps, rejected,
+    status): status 0 ok, 1 too many steps, 2 step size underflow, 3 non-finite state.
+    """
+    n = y.shape[0]
+    k1 = np.empty(n); k2 = np.empty(n); k3 = np.empty(n); k4 = np.empty(n); k5 = np.empty(n)
+    yt = np.empty(n); y4 = np.empty(n)
+    no_obs = np.empty(0)
+    rhs(t0, y, P, flags, dmode, dpar, ts, us, k1, no_obs)
+    t = t0
+    h = h0 if h0 > 0.0 else 1e-7
+    j = 0
+    n_out = t_out.shape[0]
+    while j < n_out and t_out[j] < t0:
+        j += 1
+    while j < n_out and t_out[j] == t0:
+        for q in range(n):
+            Y_out[j, q] = y[q]
+        j += 1
+    steps = 0
+    rejected = 0
+    err_old = 1e-4
+    while t < t1:
+        if steps + rejected >= max_steps:
+            return h, steps, rejected, 1
+        if t + h > t1:
+            h = t1 - t
+        hh = 0.5 * h
+        for q in range(n):
+            yt[q] = y[q] + hh * k1[q]
+        rhs(t + hh, yt, P, flags, dmode, dpar, ts, us, k2, no_obs)
+        for q in range(n):
+            yt[q] = y[q] + hh * k2[q]
+        rhs(t + hh, yt, P, flags, dmode, dpar, ts, us, k3, no_obs)
+        for q in range(n):
+            yt[q] = y[q] + h * k3[q]
+        rhs(t + h, yt, P, flags, dmode, dpar, ts, us, k4, no_obs)
+        h6 = h / 6.0
+        for q in range(n):
+            y4[q] = y[q] + h6 * (k1[q] + 2.0 * (k2[q] + k3[q]) + k4[q])
+        rhs(t + h, y4, P, flags, dmode, dpar, ts, us, k5, no_obs)
+        err = 0.0
+        for q in range(n):
+            r = h6 * (k4[q] - k5[q]) / (rtol * (max(abs(y[q]), abs(y4[q])) + scale[q]))
+            err += r * r
+        err = math.sqrt(err / n)
+        if not math.isfinite(err):
+            h *= 0.1
+            rejected += 1
+            if h < 1e-14:
+                return h, steps, rejected, 3
+            continue
+        if err <= 1.0:
+            t_new = t + h
+            while j < n_out and t_out[j] <= t_new:
+                th = (t_out[j] - t) / h
+                h00 = (1.0 + 2.0 * th) * (1.0 - th) * (1.0 - th)
+                h10 = th * (1.0 - th) * (1.0 - th)
+                h01 = th * th * (3.0 - 2.0 * th)
+                h11 = th * th * (th - 1.0)
+                for q in range(n):
+                    Y_out[j, q] = h00 * y[q] + h10 * h * k1[q] + h01 * y4[q] + h11 * h * k5[q]
+                j += 1
+            for q in range(n):
+                y[q] = y4[q]
+                k1[q] = k5[q]
+            t = t_new
+            steps += 1
+            e = err if err > 1e-10 else 1e-10
+            fac = 0.9 * e ** (-0.7 / 4.0) * err_old ** (0.4 / 4.0)
+            if fac > 5.0:
+                fac = 5.0
+            if fac < 0.2:
+                fac = 0.2
+            err_old = e if e > 1e-4 else 1e-4
+            h *= fac
+        else:
+            fac = 0.9 * err ** (-0.25)
+            if fac < 0.1:
+                fac = 0.1
+            h *= fac
+            rejected += 1
+            if h < 1e-14:
+                return h, steps, rejected, 2
+    return h, steps, rejected, 0
+
+
+@jit
+def observe_all(T, Y, P, flags, dmode, dpar, ts, us, O):
+    """Derived signals O[j, :] at the states Y[j, :] (times T[j])."""
+    n = Y.shape[1]
+    dy = np.empty(n)
+    obs = np.empty(N_OBS)
+    for j in range(T.shape[0]):
+        rhs(T[j], Y[j], P, flags, dmode, dpar, ts, us, dy, obs)
+        for q in range(N_OBS):
+            O[j, q] = obs[q]
