@@ -19,7 +19,7 @@ State vector y (SI units, pressures gauge):
  16 p_acc           accumulator (eq 33 corrected)            [Pa]
  17 x_L  18 v_L     cylinder piston + load (eq 35)           [m], [m/s]
 
-Drive modes: 0 = sine voltage U = bias + Vpp/2 sin(2 pi f t) (dpar = f, Vpp, bias);
+Drive modes: 0 = sine voltage U = bias + Vpp/2 sin(2 pi f t + phase) (dpar = f, Vpp, bias, phase);
 1 = sampled voltage (ts, us), linear between samples; 2 = sampled coil current (ts, us) in A,
 which bypasses the amplifier (eq 1).
 """
@@ -100,7 +100,7 @@ def _interp(ts, us, t):
 def drive_voltage(t, dmode, dpar, ts, us):
     """The applied voltage U(t) (modes 0 and 1)."""
     if dmode == 0:
-        return dpar[2] + 0.5 * dpar[1] * math.sin(2.0 * math.pi * dpar[0] * t)
+        return dpar[2] + 0.5 * dpar[1] * math.sin(2.0 * math.pi * dpar[0] * t + dpar[3])
     u, _ = _interp(ts, us, t)
     return u
 

@@ -8,6 +8,7 @@ or from `NAME=VALUE` strings; every override is checked against the allowed rang
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 from dataclasses import dataclass, fields
 from importlib import resources
@@ -136,14 +137,15 @@ def _parse_nominal(path: Path) -> tuple[dict[str, ParamSpec], dict[str, float]]:
 
 
 def _check_value(spec: ParamSpec, raw: Any, where: str) -> float:
+    u = "" if spec.unit == "1" else f" {spec.unit}"
     try:
         v = float(raw)
     except (TypeError, ValueError):
         raise ParameterError(f"{where}: value {raw!r} is not a number "
-                             f"(allowed: {spec.lo:g} to {spec.hi:g} {spec.unit})") from None
+                             f"(allowed: {spec.lo:g} to {spec.hi:g}{u})") from None
     if not math.isfinite(v) or not (spec.lo <= v <= spec.hi):
-        raise ParameterError(f"{where}: value {v:g} {spec.unit} is outside the allowed range "
-                             f"{spec.lo:g} to {spec.hi:g} {spec.unit}")
+        raise ParameterError(f"{where}: value {v:g}{u} is outside the allowed range "
+                             f"{spec.lo:g} to {spec.hi:g}{u}")
     return spec.to_si(v)
 
 
@@ -159,7 +161,7 @@ class ParameterSet:
         """Apply overrides given in the nominal units of each parameter."""
         for name, raw in values.items():
             if name not in self.specs:
-                close = [n for n in self.specs if n.lower() == str(name).lower()]
+                close = difflib.get_close_matches(str(name), self.specs, n=1, cutoff=0.5)
                 hint = f" (did you mean '{close[0]}'?)" if close else ""
                 raise ParameterError(f"{origin}: unknown parameter '{name}'{hint}; "
                                      f"known parameters: {', '.join(sorted(self.specs))}")

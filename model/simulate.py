@@ -62,10 +62,12 @@ class Conditions:
 
 @dataclass(frozen=True)
 class SineDrive:
-    """U(t) = bias + Vpp/2 sin(2 pi f t) [V]."""
+    """U(t) = bias + Vpp/2 sin(2 pi f t + phase) [V]. A generator that changes frequency mid-run
+    keeps its phase continuous by choosing `phase_rad`."""
     frequency_hz: float
     vpp_v: float
     bias_v: float
+    phase_rad: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -88,9 +90,10 @@ Drive = SineDrive | SampledDrive
 
 def _drive_arrays(drive: Drive):
     if isinstance(drive, SineDrive):
-        return 0, np.array([drive.frequency_hz, drive.vpp_v, drive.bias_v]), np.empty(0), np.empty(0)
+        return (0, np.array([drive.frequency_hz, drive.vpp_v, drive.bias_v, drive.phase_rad]),
+                np.empty(0), np.empty(0))
     mode = 1 if drive.kind == "voltage" else 2
-    return (mode, np.zeros(3), np.ascontiguousarray(drive.t_s, dtype=float),
+    return (mode, np.zeros(4), np.ascontiguousarray(drive.t_s, dtype=float),
             np.ascontiguousarray(drive.values, dtype=float))
 
 
@@ -177,7 +180,7 @@ class OperatingPoint:
             "frequency_hz": c.frequency_hz, "vpp_v": c.vpp_v, "bias_v": c.bias_v,
             "accumulator_mpa": c.accumulator_pa / 1e6, "load_kg": c.load_kg,
             "flow_lpm": self.flow_lpm, "flow_drift_pct": self.flow_drift_pct,
-            "steady": abs(self.flow_drift_pct) < 2.0 or abs(self.flow_lpm) < 0.02,
+            "steady": bool(abs(self.flow_drift_pct) < 2.0 or abs(self.flow_lpm) < 0.02),
             "settle_s": self.settle_s, "window_s": self.window_s, "cycles": self.cycles,
             "p_ch_mean_mpa": self.p_ch_mean_pa / 1e6, "p_ch_peak_mpa": self.p_ch_peak_pa / 1e6,
             "p_h_mean_mpa": self.p_h_mean_pa / 1e6, "p_h_peak_mpa": self.p_h_peak_pa / 1e6,
@@ -325,7 +328,8 @@ class Model:
         f2 = A_L * (x_L[-1] - x_L[mid]) / (t_out[-1] - t_out[mid])
         drift = 100.0 * (f2 - f1) / abs(flow) if abs(flow) > 1e-12 else 0.0
         return OperatingPoint(
-            conditions=cond, flow_lpm=flow * M3S_TO_LPM, flow_drift_pct=drift, settle_s=settle,
+            conditions=cond, flow_lpm=float(flow * M3S_TO_LPM), flow_drift_pct=float(drift),
+            settle_s=settle,
             window_s=window, cycles=cycles,
             p_ch_mean_pa=float(np.mean(r["p_ch"])), p_ch_peak_pa=float(np.max(r["p_ch"])),
             p_h_mean_pa=float(np.mean(r["p_h"])), p_h_peak_pa=float(np.max(r["p_h"])),

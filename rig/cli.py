@@ -1,0 +1,31 @@
+"""The `rig` command. Each group of subcommands lives in its own module; this file only wires them.
+
+Heavy imports (numba, h5py, rerun, canopen) happen inside the commands, so `rig --help` is instant.
+"""
+from __future__ import annotations
+
+import click
+
+from . import __version__
+
+
+class RigUsageError(click.ClickException):
+    """Bad input (a parameter, a protocol, a rig file): message and exit code 2, no traceback."""
+    exit_code = 2
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="rig")
+def main() -> None:
+    """meha-rig: run the MEHA test rig and hold every measurement against the physics model.
+
+    Without a rig file every command uses the built-in simulated rig.
+    """
+
+
+def _register() -> None:
+    from .model_cli import model
+    main.add_command(model)
+
+
+_register()
