@@ -24,8 +24,12 @@ def main() -> None:
 
 
 def _register() -> None:
+    from .devices_cli import devices
     from .model_cli import model
-    main.add_command(model)
+    from .protocol_cli import check, protocols
+    from .session_cli import sessions
+    for cmd in (model, devices, check, protocols, sessions):
+        main.add_command(cmd)
 
 
 _register()

@@ -1,0 +1,384 @@
+"""The rig: every instrument of a rig file, connected, acquiring, and brought to a safe state.
+
+This is the one factory that builds a rig from a rig file; nothing else names a concrete simulated
+instrument. On the simulated rig (`simulated: true`, the built-in default) it also builds the plant
+and puts a simulated instrument at the far end of each real transport: a pseudo-terminal pair for
+the generator, the amplifier and the flow meter, python-can's virtual bus for the CANopen sensors.
+The drivers are the same either way.
+
+Acquisition (after `start()`), all in this process (the virtual CAN bus does not cross processes):
+- the CAN master's SYNC (the rig clock) and its PDO collector: p_ch, p_h, p_l, p_acc [Pa],
+  x_L [m], v_L [m/s] at the SYNC rate;
+- a thread reading the amplifier's monitor stream: i_coil [A], u_coil [V] at `monitor_hz`;
+- a thread polling the flow meter at `poll_hz`: flow [m^3/s], volume [m^3];
+- on the simulated rig, the plant's thread (real time) or on-demand computation (virtual clock).
+`read_blocks()` hands out everything that arrived since the last call.
+
+The amplifier refuses commands while its stream runs, so `drive_on`/`drive_off`/`safe_state`
+pause the stream (taking the port from the reader thread under a lock) and restart it: a gap of
+about 50 ms (the stream's clock calibration) in i_coil/u_coil, never a wrong value.
+"""
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from pathlib import Path
+from queue import Empty, SimpleQueue
+
+import numpy as np
+
+from .blocks import Block
+from .clock import VirtualClock, WallClock
+from .errors import InstrumentError, InstrumentFault
+from .rigfile import RigConfig, RigFileError, load_rig
+
+CAN_CHANNELS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s"}
+AMP_CHANNELS = {"i_coil": "A", "u_coil": "V"}
+FLOW_CHANNELS = {"flow": "m^3/s", "volume": "m^3"}
+
+
+class Rig:
+    """A connected rig. Use `Rig.open(...)` as a context manager."""
+
+    def __init__(self, config: RigConfig, rig_text: str, rig_path: Path, *, fast: bool = False):
+        if fast and not config.simulated:
+            raise RigFileError(f"{rig_path}: --fast (virtual time) needs a simulated rig; "
+                               f"this rig file describes real hardware (simulated: false)")
+        self.config, self.rig_text, self.rig_path = config, rig_text, rig_path
+        self.simulated = config.simulated
+        self.clock = VirtualClock() if fast else WallClock()
+        self.channels = {**CAN_CHANNELS, **AMP_CHANNELS, **FLOW_CHANNELS}
+        self.plant = None
+        self.sim: dict[str, object] = {}
+        self._stack = contextlib.ExitStack()
+        self._queue: SimpleQueue[Block] = SimpleQueue()
+        self._faults: list[InstrumentError] = []
+        self._amp_lock = threading.Lock()
+        self._streaming = threading.Event()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._started = False
+        self._closed = False
+        self.stats = {"amp_blocks": 0, "amp_lost": 0, "flow_polls": 0, "flow_errors": 0}
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def open(cls, rig_file: str | Path | None = None, *, fast: bool = False) -> "Rig":
+        config, text, path = load_rig(rig_file)
+        rig = cls(config, text, path, fast=fast)
+        try:
+            rig._build()
+            rig._connect()
+        except BaseException:
+            rig.close()
+            raise
+        return rig
+
+    def _build(self) -> None:
+        from .amplifier import Amplifier
+        from .canbus import CanMaster, SyncLog, open_network
+        from .canopen_sensors import rig_sensors
+        from .flowmeter import FlowMeter
+        from .siggen import SignalGenerator
+        c = self.config
+        ports = {"generator": c.generator.port, "amplifier": c.amplifier.port,
+                 "flowmeter": c.flowmeter.port}
+        log = SyncLog()
+        before_sync = None
+        if self.simulated:
+            ports, before_sync = self._build_simulation(log)
+        net = open_network(c.can.channel, interface=c.can.interface, bitrate=c.can.bitrate)
+        self._stack.callback(net.disconnect)
+        sensors = rig_sensors(net, pressure_nodes=dict(c.pressure.nodes),
+                              position_node=c.position.node_id, heartbeat_ms=c.can.heartbeat_ms)
+        self.can = CanMaster(net, self.clock, sensors, sync_rate_hz=c.can.sync_hz,
+                             bitrate=c.can.bitrate, log=log,
+                             connect_timeout_s=c.can.heartbeat_timeout_s, before_sync=before_sync)
+        self._stack.callback(self.can.close)
+        self.generator = SignalGenerator.open(ports["generator"], self.clock,
+                                              baudrate=c.generator.baudrate,
+                                              timeout_s=c.generator.timeout_s)
+        self._stack.callback(self.generator.transport.close)
+        self.amplifier = Amplifier.open(ports["amplifier"], self.clock,
+                                        baudrate=c.amplifier.baudrate,
+                                        timeout_s=c.amplifier.timeout_s)
+        self._stack.callback(self.amplifier.transport.close)
+        self.flowmeter = FlowMeter.open(ports["flowmeter"], self.clock,
+                                        baudrate=c.flowmeter.baudrate,
+                                        timeout_s=c.flowmeter.timeout_s,
+                                        device_id=c.flowmeter.device_id,
+                                        word_order=c.flowmeter.word_order)
+        self._stack.callback(self.flowmeter.close)
+
+    def _build_simulation(self, log):
+        from model import ParameterError, load_params
+        from .sim.amplifier_sim import SimAmplifier
+        from .sim.can_sim import CanSimulation, Sensing
+        from .sim.flowmeter_sim import SimFlowMeter
+        from .sim.plant import Plant
+        from .sim.pty import PtyPort
+        from .sim.siggen_sim import SimSignalGenerator
+        c, s = self.config, self.config.simulation
+        try:
+            params = load_params(s.params, tuple(s.set))
+        except ParameterError as e:
+            raise RigFileError(f"{self.rig_path}: simulation parameters: {e}") from None
+        self.plant = Plant(params, clock=self.clock, seed=s.seed, accumulator_pa=s.accumulator_mpa * 1e6,
+                           load_kg=s.load_kg)
+        self._stack.callback(self.plant.stop)
+        gen = SimSignalGenerator(self.plant)
+        amp = SimAmplifier(self.plant, self.clock, seed=s.seed + 1, current_noise_a=s.current_noise_a)
+        flow = SimFlowMeter(self.plant, self.clock, device_id=c.flowmeter.device_id,
+                            word_order=c.flowmeter.word_order, seed=s.seed + 2,
+                            noise_lpm=s.flow_noise_lpm)
+        gen_port = self._stack.enter_context(PtyPort(gen, name="siggen"))
+        amp_port = self._stack.enter_context(PtyPort(amp, name="amplifier"))
+        self._stack.enter_context(flow)
+        q = 100.0                                        # Pa: a 16-bit-class transducer's step
+        sensing = {ch: Sensing(sigma=s.pressure_noise_pa, quantum=q) for ch in ("p_ch", "p_h", "p_l", "p_acc")}
+        sensing["x_L"] = Sensing(sigma=s.position_noise_m)
+        cansim = CanSimulation(self.plant, log, self.clock, channel=c.can.channel,
+                               bitrate=c.can.bitrate, pressure_nodes=dict(c.pressure.nodes),
+                               position_node=c.position.node_id, sensing=sensing, seed=s.seed + 3,
+                               heartbeat_ms=c.can.heartbeat_ms)
+        self._stack.callback(cansim.close)
+        cansim.boot()
+        self.sim = {"generator": gen, "amplifier": amp, "flowmeter": flow, "can": cansim}
+        ports = {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path}
+        return ports, (cansim.plant_at if self.clock.virtual else None)
+
+    def _connect(self) -> None:
+        """NMT start, heartbeat check and bus load (CAN master), *IDN?, amplifier faults."""
+        self.can.connect()
+        self._identities = {"generator": self.generator.identify(),
+                            "amplifier": self.amplifier.identify(),
+                            "flowmeter": self.flowmeter.identify()}
+        for s in self.can.sensors:
+            self._identities[f"can node 0x{s.node_id:02X} ({s.name})"] = s.KIND
+        self.amplifier.check_faults()
+
+    def identities(self) -> dict[str, str]:
+        return dict(self._identities)
+
+    # --------------------------------------------------------------- acquisition
+    def start(self) -> None:
+        """Start acquiring: plant (real time), SYNC, amplifier monitor stream, flow polling."""
+        if self._started:
+            return
+        self._started = True
+        if self.plant is not None:
+            self.plant.start()
+        self.can.start()
+        self._start_stream()
+        for target, name in ((self._amp_reader, "amp-stream"), (self._flow_poller, "flow-poll")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def _start_stream(self) -> None:
+        with self._amp_lock:
+            self.amplifier.start_stream(self.config.amplifier.monitor_hz)
+            self._streaming.set()
+
+    def _stop_stream(self) -> None:
+        self._streaming.clear()
+        with self._amp_lock:
+            self.amplifier.stop_stream()
+
+    def _fault(self, e: InstrumentError) -> None:
+        self._faults.append(e)
+
+    def _amp_reader(self) -> None:
+        n = max(1, int(self.config.amplifier.monitor_hz * 0.02))        # 20 ms blocks
+        while not self._stop.is_set():
+            if not self._streaming.wait(0.05):
+                continue
+            with self._amp_lock:
+                if not self._streaming.is_set():
+                    continue
+                try:
+                    blk = self.amplifier.read_stream(n)
+                except InstrumentError as e:
+                    self._fault(e)
+                    self._streaming.clear()
+                    continue
+            self.stats["amp_blocks"] += 1
+            self.stats["amp_lost"] += blk.lost
+            for b in blk.as_blocks("i_coil", "u_coil"):
+                self._queue.put(b)
+
+    def _wait_rig_time(self, t: float) -> bool:
+        """Wait until rig time t (False if stopping). On a virtual clock, whoever owns the clock
+        moves it: wait for it in short wall-time naps rather than moving it ourselves."""
+        while self.clock.now() < t:
+            if self._stop.is_set():
+                return False
+            if self.clock.virtual:
+                time.sleep(5e-4)
+            else:
+                self._stop.wait(min(0.05, max(0.0, t - self.clock.now())))
+        return not self._stop.is_set()
+
+    def _flow_poller(self) -> None:
+        period = 1.0 / self.config.flowmeter.poll_hz
+        t_next = self.clock.now()
+        errors_in_row = 0
+        while self._wait_rig_time(t_next):
+            t_next += period
+            try:
+                r = self.flowmeter.read()
+                errors_in_row = 0
+                ok = bool(r.valid)
+                vals = (r.flow_m3s, r.volume_m3) if ok else (np.nan, np.nan)
+                t = r.t_s
+            except InstrumentError as e:
+                self.stats["flow_errors"] += 1
+                errors_in_row += 1
+                if errors_in_row >= 5:
+                    self._fault(e)
+                ok, vals, t = False, (np.nan, np.nan), self.clock.now()
+            self.stats["flow_polls"] += 1
+            for (ch, units), v in zip(FLOW_CHANNELS.items(), vals):
+                self._queue.put(Block(ch, [t], [v], [ok], units))
+
+    def read_blocks(self) -> list[Block]:
+        """Every block that arrived since the last call (CAN, amplifier stream, flow meter)."""
+        out = list(self.can.read_blocks()) if self._started else []
+        while True:
+            try:
+                out.append(self._queue.get_nowait())
+            except Empty:
+                break
+        return [b for b in out if len(b)]
+
+    def check(self) -> None:
+        """Raise the first fault seen: an instrument thread's error or a CAN sensor's."""
+        if self._faults:
+            raise self._faults[0]
+        self.can.check()
+        if self.plant is not None and self.plant.error is not None:
+            raise InstrumentFault("plant", "simulate", f"the simulated plant failed: {self.plant.error!r}")
+
+    # ------------------------------------------------------------------ drive
+    def apply_drive(self, frequency_hz: float, vpp_v: float, offset_v: float) -> dict:
+        """Set the generator's sine and read back what it applied."""
+        s = self.generator.apply_sine(frequency_hz, vpp_v, offset_v)
+        amp = self.sim.get("amplifier")
+        return {"frequency_hz": s.frequency_hz, "vpp_v": s.vpp_v, "offset_v": s.offset_v,
+                "output_on": s.output_on, "t_s": s.t_s,
+                "gain": amp.gain if amp is not None else self.config.amplifier.gain}
+
+    def drive_on(self) -> None:
+        """Amplifier enabled (at the rig file's gain), then the generator's output on."""
+        was = self._streaming.is_set()
+        if was:
+            self._stop_stream()
+        with self._amp_lock:
+            self.amplifier.check_faults()
+            self.amplifier.set_gain(self.config.amplifier.gain)
+            self.amplifier.enable()
+        if was:
+            self._start_stream()
+        self.generator.output(True)
+
+    def drive_off(self) -> None:
+        errors = self.safe_state()
+        if errors:
+            raise InstrumentFault("rig", "drive_off", "; ".join(errors))
+
+    def safe_state(self) -> list[str]:
+        """Generator output off, then amplifier standby. Each is tried even if another fails;
+        returns the errors as text and never raises."""
+        errors: list[str] = []
+        try:
+            self.generator.output(False)
+        except Exception as e:                      # noqa: BLE001 - report, carry on
+            errors.append(f"generator output off failed: {e}")
+            try:
+                self.generator.safe_off()
+            except Exception:                        # noqa: BLE001
+                pass
+        try:
+            was = self._streaming.is_set()
+            if was:
+                self._stop_stream()
+            with self._amp_lock:
+                self.amplifier.standby()
+            if was and not self._stop.is_set():
+                self._start_stream()
+        except Exception as e:                      # noqa: BLE001
+            errors.append(f"amplifier standby failed: {e}")
+        return errors
+
+    # ---------------------------------------------- what a person does on a real rig
+    def _sim_only(self, what: str):
+        if self.plant is None:
+            raise NotImplementedError(f"{what} is done by the operator on a real rig")
+        return self.plant
+
+    def set_load(self, kg: float) -> None:
+        self._sim_only("changing the load").set_load(kg)
+
+    def set_accumulator(self, pa: float) -> None:
+        self._sim_only("recharging the accumulator").set_accumulator(pa)
+
+    def recentre(self) -> None:
+        if self.plant is not None:
+            self.plant.recentre()
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict:
+        """Identity, state and a few live readings with units (for `rig devices`)."""
+        gen = self.generator.read_settings()
+        with self._amp_lock:
+            streaming = self._streaming.is_set()
+            if streaming:
+                self._streaming.clear()
+                self.amplifier.stop_stream()
+            st = self.amplifier.read_state()
+            mon = self.amplifier.read_monitors()
+            if streaming:
+                self.amplifier.start_stream(self.config.amplifier.monitor_hz)
+                self._streaming.set()
+        flow = self.flowmeter.read()
+        can = {s.name: s.read_now() for s in self.can.sensors}
+        return {"generator": {"identity": self._identities["generator"],
+                              "output_on": gen.output_on, "function": gen.function,
+                              "frequency_hz": gen.frequency_hz, "vpp_v": gen.vpp_v,
+                              "offset_v": gen.offset_v},
+                "amplifier": {"identity": self._identities["amplifier"], "enabled": st.enabled,
+                              "gain": st.gain, "faults": list(st.faults),
+                              "current_a": mon.current_a, "voltage_v": mon.voltage_v},
+                "flowmeter": {"identity": self._identities["flowmeter"], "flow_lpm": flow.flow_lpm,
+                              "total_l": flow.total_l, "status": flow.status},
+                "can": {"bus_load": self.can.check_bus_load(), "sync_hz": self.config.can.sync_hz,
+                        "nodes": {f"0x{s.node_id:02X}": {"channels": [c for c, _ in s.channels],
+                                                          "readings": can[s.name]}
+                                  for s in self.can.sensors}}}
+
+    # ------------------------------------------------------------------ closing
+    def close(self) -> None:
+        """Stop acquisition and close every transport (idempotent; never raises)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._streaming.clear()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        with contextlib.suppress(Exception):
+            if getattr(self, "amplifier", None) is not None:
+                with self._amp_lock:
+                    self.amplifier.stop_stream()
+        with contextlib.suppress(Exception):
+            if getattr(self, "can", None) is not None:
+                self.can.stop()
+        with contextlib.suppress(Exception):
+            self._stack.close()
+
+    def __enter__(self) -> "Rig":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,30 @@
+# The built-in simulated rig: the instruments of the real rig, simulated at the far end of real
+# transports (pseudo-terminals for the serial instruments, python-can's virtual bus for CANopen),
+# all driven by one simulated MEHA plant (drivers/sim/plant.py).
+name: simulated MEHA rig
+description: built-in simulation of the paper's test rig (Fig 2b)
+simulated: true
+can: {interface: virtual, channel: meha-sim, bitrate: 1000000, sync_hz: 1000, heartbeat_ms: 100}
+pressure:
+  nodes: {p_ch: 0x11, p_h: 0x12, p_l: 0x13, p_acc: 0x14}
+position: {node_id: 0x20}
+generator: {port: sim, baudrate: 115200, timeout_s: 0.5, max_output_v: 10}
+amplifier: {port: sim, baudrate: 460800, timeout_s: 0.2, gain: 1.0, monitor_hz: 1000}
+flowmeter: {port: sim, baudrate: 115200, timeout_s: 0.2, device_id: 1, word_order: big, poll_hz: 15}
+limits:
+  max_pressure_mpa: 6.0
+  max_coil_current_a: 8.0
+  max_vpp_v: 10.0
+  max_frequency_hz: 1000
+  max_load_kg: 25
+  sensor_timeout_s: 0.5
+simulation:
+  params: null          # the plant's true parameters: the nominal file unless given
+  set: []
+  seed: 0
+  pressure_noise_pa: 2000
+  position_noise_m: 1.0e-6
+  current_noise_a: 0.002
+  flow_noise_lpm: 0.005
+  accumulator_mpa: 0.4
+  load_kg: 0

@@ -1,0 +1,49 @@
+"""`rig devices`: connect to every instrument and show identity, state and live readings."""
+from __future__ import annotations
+
+import json
+
+import click
+
+
+@click.command()
+@click.option("--rig", "rig_file", type=click.Path(dir_okay=False),
+              help="Rig file (default: the built-in simulated rig).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def devices(rig_file, as_json):
+    """Connect to every instrument; print identity, state and a few live readings with units."""
+    from drivers.errors import InstrumentError
+    from drivers.rig import Rig
+    from drivers.rigfile import RigFileError
+    from .cli import RigUsageError
+    try:
+        rig = Rig.open(rig_file)
+    except RigFileError as e:
+        raise RigUsageError(str(e)) from None
+    except InstrumentError as e:
+        raise click.ClickException(f"cannot connect the rig: {e}") from None
+    with rig:
+        try:
+            st = rig.status()
+        except InstrumentError as e:
+            raise click.ClickException(f"reading the instruments failed: {e}") from None
+        st["rig"] = {"name": rig.config.name, "file": str(rig.rig_path), "simulated": rig.simulated}
+        if as_json:
+            click.echo(json.dumps(st, default=float))
+            return
+        g, a, f, c = st["generator"], st["amplifier"], st["flowmeter"], st["can"]
+        click.echo(f"rig: {rig.config.name} ({'simulated' if rig.simulated else 'hardware'}; {rig.rig_path})")
+        click.echo(f"signal generator  {g['identity']}")
+        click.echo(f"    output {'ON' if g['output_on'] else 'off'}, {g['function']} "
+                   f"{g['frequency_hz']:g} Hz, {g['vpp_v']:g} Vpp, offset {g['offset_v']:g} V")
+        click.echo(f"power amplifier   {a['identity']}")
+        click.echo(f"    {'ENABLED' if a['enabled'] else 'standby'}, gain {a['gain']:g}, faults: "
+                   f"{', '.join(a['faults']) or 'none'}; current monitor {a['current_a']:.4f} A, "
+                   f"voltage monitor {a['voltage_v']:.3f} V")
+        click.echo(f"flow meter        {f['identity']}")
+        click.echo(f"    flow {f['flow_lpm']:.4f} L/min, totaliser {f['total_l']:.4f} L")
+        click.echo(f"CAN bus           load {c['bus_load']:.1%} at {c['sync_hz']:g} Hz SYNC")
+        units = rig.channels
+        for nid, n in c["nodes"].items():
+            vals = ", ".join(f"{ch} {v:.6g} {units.get(ch, '')}" for ch, v in n["readings"].items())
+            click.echo(f"    node {nid}: {vals}")

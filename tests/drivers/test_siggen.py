@@ -1,0 +1,263 @@
+"""Signal generator: recorded SCPI exchanges, then the driver against its simulator over a pty."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from drivers.errors import InstrumentTimeout, ProtocolError, SCPIError
+from drivers.siggen import SignalGenerator
+from drivers.sim.pty import PtyPort
+from drivers.sim.siggen_sim import SimSignalGenerator
+
+from .conftest import FakeClock, ScriptedTransport
+
+OK = (b"SYST:ERR?\n", b'+0,"No error"\n')
+
+
+def gen(exchanges):
+    t = ScriptedTransport(exchanges)
+    return SignalGenerator(t, FakeClock(), name="siggen"), t
+
+
+# -- recorded exchanges ----------------------------------------------------------------------
+
+def test_siggen_identify_exchange():
+    g, t = gen([(b"*IDN?\n", b"Keysight Technologies,33511B,MY1,4.0\n")])
+    assert g.identify() == "Keysight Technologies,33511B,MY1,4.0"
+    t.done()
+
+
+def test_siggen_reset_reads_error_queue_after_each_setting():
+    g, t = gen([(b"*RST\n", b""), OK, (b"*CLS\n", b""), OK])
+    g.reset()
+    t.done()
+
+
+def test_siggen_apply_sine_exchange_growing_offset_sets_amplitude_first():
+    g, t = gen([
+        (b"SOUR1:FUNC SIN\n", b""), OK,
+        (b"SOUR1:VOLT:UNIT VPP\n", b""), OK,
+        (b"SOUR1:FREQ 225\n", b""), OK,
+        (b"SOUR1:VOLT:OFFS?\n", b"+0.000000000000000E+00\n"),
+        (b"SOUR1:VOLT 4\n", b""), OK,
+        (b"SOUR1:VOLT:OFFS 3\n", b""), OK,
+        (b"SOUR1:FUNC?\n", b"SIN\n"),
+        (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
+        (b"SOUR1:FREQ?\n", b"+2.250000000000000E+02\n"),
+        (b"SOUR1:VOLT?\n", b"+4.000000000000000E+00\n"),
+        (b"SOUR1:VOLT:OFFS?\n", b"+3.000000000000000E+00\n"),
+        (b"OUTP1?\n", b"0\n"),
+    ])
+    s = g.apply_sine(225.0, 4.0, 3.0)
+    t.done()
+    assert (s.function, s.frequency_hz, s.vpp_v, s.offset_v, s.output_on) == ("SIN", 225.0, 4.0, 3.0, False)
+
+
+def test_siggen_apply_sine_shrinking_offset_sets_offset_first():
+    g, t = gen([
+        (b"SOUR1:FUNC SIN\n", b""), OK,
+        (b"SOUR1:VOLT:UNIT VPP\n", b""), OK,
+        (b"SOUR1:FREQ 100.5\n", b""), OK,
+        (b"SOUR1:VOLT:OFFS?\n", b"+5.000000000000000E+00\n"),
+        (b"SOUR1:VOLT:OFFS 1\n", b""), OK,
+        (b"SOUR1:VOLT 10\n", b""), OK,
+        (b"SOUR1:FUNC?\n", b"SIN\n"),
+        (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
+        (b"SOUR1:FREQ?\n", b"+1.005000000000000E+02\n"),
+        (b"SOUR1:VOLT?\n", b"+1.000000000000000E+01\n"),
+        (b"SOUR1:VOLT:OFFS?\n", b"+1.000000000000000E+00\n"),
+        (b"OUTP1?\n", b"1\n"),
+    ])
+    s = g.apply_sine(100.5, 10.0, 1.0)
+    t.done()
+    assert s.output_on and s.offset_v == 1.0
+
+
+def test_siggen_read_settings_is_stamped_at_the_midpoint():
+    g, t = gen([
+        (b"SOUR1:FUNC?\n", b"SIN\n"), (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
+        (b"SOUR1:FREQ?\n", b"+1E+03\n"), (b"SOUR1:VOLT?\n", b"+1E-01\n"),
+        (b"SOUR1:VOLT:OFFS?\n", b"+0E+00\n"), (b"OUTP1?\n", b"0\n"),
+    ])
+    s = g.read_settings()
+    # FakeClock: first now() 0.0, second 0.001 -> midpoint 0.0005; abs=1e-12 only absorbs the
+    # float rounding of 0.001 / 2
+    assert s.t_s == pytest.approx(0.0005, abs=1e-12)
+
+
+def test_siggen_scpi_error_raises_with_code_and_message_and_drains_queue():
+    g, t = gen([
+        (b"SOUR1:FREQ 30000000\n", b""),
+        (b"SYST:ERR?\n", b'-222,"Data out of range"\n'),
+        (b"SYST:ERR?\n", b'-350,"Queue overflow"\n'),
+        (b"SYST:ERR?\n", b'+0,"No error"\n'),
+    ])
+    with pytest.raises(SCPIError) as e:
+        g.write("SOUR1:FREQ 30000000")
+    t.done()
+    assert (e.value.code, e.value.message) == (-222, "Data out of range")
+    assert "SOUR1:FREQ 30000000" in str(e.value) and "siggen" in str(e.value)
+
+
+def test_siggen_timeout_when_no_reply():
+    g, t = gen([(b"*IDN?\n", b"")])
+    with pytest.raises(InstrumentTimeout, match=r"\*IDN\?"):
+        g.identify()
+
+
+def test_siggen_timeout_on_partial_line():
+    g, t = gen([(b"OUTP1?\n", b"1")])   # terminator never arrives
+    with pytest.raises(InstrumentTimeout):
+        g.query("OUTP1?")
+
+
+def test_siggen_malformed_number_raises_protocol_error():
+    g, t = gen([(b"SOUR1:FUNC?\n", b"SIN\n"), (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
+                (b"SOUR1:FREQ?\n", b"+2.25E+0#\n")])
+    with pytest.raises(ProtocolError, match="not a number"):
+        g.read_settings()
+
+
+def test_siggen_malformed_error_queue_entry_raises_protocol_error():
+    g, t = gen([(b"OUTP1 ON\n", b""), (b"SYST:ERR?\n", b"garbage\n")])
+    with pytest.raises(ProtocolError, match="error-queue"):
+        g.output(True)
+
+
+def test_siggen_non_ascii_reply_raises_protocol_error():
+    g, t = gen([(b"*IDN?\n", b"\xff\xfe\n")])
+    with pytest.raises(ProtocolError):
+        g.identify()
+
+
+def test_siggen_wrong_unit_raises_protocol_error():
+    g, t = gen([(b"SOUR1:FUNC?\n", b"SIN\n"), (b"SOUR1:VOLT:UNIT?\n", b"VRMS\n")])
+    with pytest.raises(ProtocolError, match="VPP"):
+        g.read_settings()
+
+
+def test_siggen_safe_off_retries_once_then_confirms():
+    g, t = gen([(b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b""),       # first reply lost
+                (b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b"0\n")])
+    g.safe_off()
+    t.done()
+
+
+def test_siggen_safe_off_raises_when_output_cannot_be_confirmed_off():
+    g, t = gen([(b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b"1\n"),
+                (b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b"1\n")])
+    with pytest.raises(ProtocolError, match="still on"):
+        g.safe_off()
+
+
+# -- against the simulator over a pty --------------------------------------------------------
+
+@pytest.fixture
+def sim_gen(fake_plant, wall_clock):
+    sim = SimSignalGenerator(fake_plant)
+    with PtyPort(sim, name="siggen") as port:
+        g = SignalGenerator.open(port.path, wall_clock, timeout_s=0.2)
+        yield sim, g, fake_plant
+        g.transport.close()
+
+
+def test_siggen_sim_identify_reset_apply_and_output(sim_gen):
+    sim, g, plant = sim_gen
+    assert g.identify().startswith("Keysight Technologies,33511B")
+    g.reset()
+    s = g.apply_sine(225.0, 6.0, 2.5)
+    assert (s.frequency_hz, s.vpp_v, s.offset_v, s.output_on) == (225.0, 6.0, 2.5, False)
+    g.output(True)
+    assert g.read_settings().output_on
+    # the plant was told every change, and ends with what the instrument reads back
+    assert plant.gen == dict(frequency_hz=225.0, vpp_v=6.0, offset_v=2.5, output_on=True)
+    g.safe_off()
+    assert plant.gen["output_on"] is False
+
+
+def test_siggen_sim_settings_conflict_raises_and_leaves_state(sim_gen):
+    sim, g, plant = sim_gen
+    g.apply_sine(225.0, 4.0, 7.0)           # 7 + 2 = 9 V: inside the ±10 V window
+    with pytest.raises(SCPIError) as e:
+        g.apply_sine(225.0, 8.0, 7.0)       # 7 + 4 = 11 V: conflict
+    assert e.value.code == -221 and e.value.message == "Settings conflict"
+    s = g.read_settings()
+    assert (s.vpp_v, s.offset_v) == (4.0, 7.0)   # the refused setting was not applied
+
+
+def test_siggen_sim_data_out_of_range(sim_gen):
+    sim, g, plant = sim_gen
+    with pytest.raises(SCPIError) as e:
+        g.apply_sine(30e6, 1.0, 0.0)
+    assert e.value.code == -222
+
+
+def test_siggen_sim_queue_overflow_after_20_errors(sim_gen):
+    sim, g, plant = sim_gen
+    for _ in range(25):
+        g._write("SOUR1:FREQ -1")           # settings without reading the queue
+    entries = [g.query("SYST:ERR?") for _ in range(21)]
+    assert entries[:19] == ['-222,"Data out of range"'] * 19
+    assert entries[19] == '-350,"Queue overflow"'
+    assert entries[20] == '+0,"No error"'
+
+
+def test_siggen_sim_injected_scpi_error_is_raised_by_next_setting(sim_gen):
+    sim, g, plant = sim_gen
+    sim.inject_error(-310, "System error")
+    with pytest.raises(SCPIError) as e:
+        g.output(False)
+    assert e.value.code == -310
+    g.output(False)                         # the queue was drained: the next setting is clean
+
+
+def test_siggen_sim_dropped_reply_times_out_without_hanging(sim_gen):
+    sim, g, plant = sim_gen
+    sim.drop_replies(1)
+    t0 = time.monotonic()
+    with pytest.raises(InstrumentTimeout):
+        g.identify()
+    # 0.2 s transport timeout; 1 s bound leaves room for a loaded CI machine
+    assert time.monotonic() - t0 < 1.0
+    assert g.identify().startswith("Keysight")
+
+
+def test_siggen_sim_late_reply_is_not_taken_for_the_next_answer(sim_gen, wall_clock):
+    sim, g, plant = sim_gen
+    sim.delay_next_reply(0.3)               # after the 0.2 s timeout
+    with pytest.raises(InstrumentTimeout):
+        g.identify()
+    wall_clock.sleep_until(wall_clock.now() + 0.2)   # the late reply is in by now
+    assert g.query("OUTP1?") == "0"         # not the late "*IDN?" reply
+
+
+def test_siggen_sim_garbage_reply_raises_protocol_error(sim_gen):
+    sim, g, plant = sim_gen
+    sim.garbage_reply(b"\x00\x13zz\n")
+    with pytest.raises(ProtocolError):
+        g.output(True)
+
+
+def test_siggen_sim_unknown_command_gives_undefined_header(sim_gen):
+    sim, g, plant = sim_gen
+    with pytest.raises(SCPIError) as e:
+        g.write("SOUR1:BOGUS 1")
+    assert e.value.code == -113
+
+
+# -- integration with the real plant ---------------------------------------------------------
+
+def test_siggen_sim_drives_the_real_plant(real_plant, wall_clock):
+    sim = SimSignalGenerator(real_plant)
+    with PtyPort(sim, name="siggen") as port:
+        g = SignalGenerator.open(port.path, wall_clock, timeout_s=0.2)
+        g.reset()
+        applied = g.apply_sine(225.0, 6.0, 3.0)
+        g.output(True)
+        inp = real_plant.inputs
+        assert (inp.frequency_hz, inp.vpp_v, inp.offset_v, inp.output_on) == \
+            (applied.frequency_hz, applied.vpp_v, applied.offset_v, True)
+        g.safe_off()
+        assert real_plant.inputs.output_on is False
+        g.transport.close()
