@@ -1,0 +1,432 @@
+"""The live twin: the model running beside every step, predicting every measured channel at the
+measurement timestamps, and the residuals (measured - model).
+
+It runs in its own process (`TwinProcess`), so that acquisition never waits for it: the runner
+hands it what the rig applied at the start of each step and then every block it measures (through
+a queue; the call never blocks), and collects model and residual blocks, step results and the lag
+whenever it likes. If the twin falls behind, acquisition goes on; the lag is reported and a step
+whose model never caught up is marked incomplete.
+
+Per step the model starts at the bias equilibrium of the step's conditions (accumulator pressure,
+load) at the rig time the drive was applied, driven by the generator's read-back settings times
+the amplifier's gain. The generator's phase is not known to the host: it is found from the
+measured coil current's fundamental (least squares over the first few cycles) minus the model
+amplifier's own phase lag arg G(j 2 pi f) (eq 1). With `drive="current"` the model is driven by
+the measured coil current itself instead (then the coil current has no residual).
+
+`TwinCore` is the same thing without a process (used by the process, by `rig report` offline and
+by the tests).
+"""
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import queue
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# measured channel -> model signal
+CHANNEL_MAP = {"p_ch": "p_ch", "p_h": "p_h", "p_l": "p_l", "p_acc": "p_acc", "x_L": "x_L",
+               "v_L": "v_L", "i_coil": "i", "flow": "flow"}
+RELATIVE = {"x_L"}            # compared as displacement from the first sample of the step
+M3S_TO_LPM = 60_000.0
+
+
+@dataclass
+class StepInput:
+    """What the rig applied for one step (SI; accumulator gauge)."""
+    index: int
+    t_apply_s: float
+    frequency_hz: float
+    vpp_v: float
+    offset_v: float
+    gain: float
+    accumulator_pa: float
+    load_kg: float
+    amp_enabled: bool = True
+    output_on: bool = True
+
+
+def cycle_window(t0: float, t1: float, frequency_hz: float) -> tuple[float, float, int]:
+    """The longest stretch of whole pump cycles inside [t0, t1] (ending at t1)."""
+    if frequency_hz <= 0:
+        return t0, t1, 0
+    period = 1.0 / frequency_hz
+    n = int(math.floor((t1 - t0) / period + 1e-9))
+    return t1 - n * period, t1, n
+
+
+def mean_flow_lpm(t: np.ndarray, x_L: np.ndarray, A_L: float, t0: float, t1: float) -> float:
+    """Mean of A_L dx_L/dt over [t0, t1] from displacement samples: A_L (x(t1) - x(t0))/(t1 - t0),
+    x interpolated at the window's ends. NaN if the samples do not cover the window."""
+    ok = np.isfinite(x_L)
+    t, x = t[ok], x_L[ok]
+    if t.size < 2 or t[0] > t0 + 2e-3 or t[-1] < t1 - 2e-3 or t1 <= t0:
+        return float("nan")
+    x0, x1 = np.interp([t0, t1], t, x)
+    return float(A_L * (x1 - x0) / (t1 - t0) * M3S_TO_LPM)
+
+
+def fundamental_phase(t: np.ndarray, y: np.ndarray, f: float) -> tuple[float, float]:
+    """Least-squares fit y = a + b sin(wt) + c cos(wt): returns (phase, amplitude) of the
+    fundamental, y ~ a + A sin(wt + phase)."""
+    w = 2 * math.pi * f
+    M = np.column_stack([np.ones_like(t), np.sin(w * t), np.cos(w * t)])
+    (a, b, c), *_ = np.linalg.lstsq(M, y, rcond=None)
+    return math.atan2(c, b), math.hypot(b, c)
+
+
+def residual_stats(res: np.ndarray, measured: np.ndarray) -> dict[str, float]:
+    """bias, RMSE, normalised RMSE (by the measured range) and R^2 of one channel."""
+    ok = np.isfinite(res) & np.isfinite(measured)
+    if ok.sum() < 2:
+        return {"bias": float("nan"), "rmse": float("nan"), "nrmse": float("nan"), "r2": float("nan"), "n": int(ok.sum())}
+    r, m = res[ok], measured[ok]
+    rmse = float(np.sqrt(np.mean(r ** 2)))
+    rng = float(np.ptp(m))
+    var = float(np.var(m))
+    return {"bias": float(np.mean(r)), "rmse": rmse, "nrmse": rmse / rng if rng > 0 else float("nan"),
+            "r2": 1.0 - float(np.mean(r ** 2)) / var if var > 0 else float("nan"), "n": int(ok.sum())}
+
+
+@dataclass
+class _Step:
+    inp: StepInput
+    state: object | None = None
+    phase: float | None = None
+    t_done: float = 0.0
+    grid_t: list = field(default_factory=list)
+    grid_v: dict = field(default_factory=dict)
+    pending: list = field(default_factory=list)      # (channel, t, value, valid, units)
+    i_t: list = field(default_factory=list)
+    i_v: list = field(default_factory=list)
+    x_ref_meas: float | None = None
+    x_ref_model: float | None = None
+    measured: dict = field(default_factory=dict)      # channel -> list of (t, v)
+    model: dict = field(default_factory=dict)
+    measure: tuple[float, float] | None = None
+    result: dict | None = None
+
+
+class TwinCore:
+    """The twin's computation, in whatever process it is called."""
+
+    def __init__(self, params, *, drive: str = "voltage", rate_hz: float = 20_000.0,
+                 chunk_s: float = 0.02, phase_cycles: int = 5, phase_delay_s: float = 0.02,
+                 flow_meter_tau_s: float = 0.05):
+        from model import Model
+        self.params = params
+        self.model = Model(params)
+        self.drive_mode = drive
+        self.rate_hz, self.chunk_s = rate_hz, chunk_s
+        self.phase_cycles, self.phase_delay_s = phase_cycles, phase_delay_s
+        self.flow_meter_tau_s = flow_meter_tau_s
+        self.steps: dict[int, _Step] = {}
+        self.current: int | None = None
+        self.latest_measured_s = 0.0
+
+    # -- input --
+    def begin_step(self, inp: StepInput) -> None:
+        self.steps[inp.index] = _Step(inp=inp, t_done=inp.t_apply_s)
+        self.current = inp.index
+
+    def set_measure_window(self, index: int, t0: float, t1: float) -> None:
+        self.steps[index].measure = (t0, t1)
+
+    def feed(self, blocks) -> None:
+        st = self.steps.get(self.current) if self.current is not None else None
+        for b in blocks:
+            if len(b.t_s):
+                self.latest_measured_s = max(self.latest_measured_s, float(b.t_s[-1]))
+            if st is None or b.channel not in CHANNEL_MAP:
+                continue
+            keep = b.t_s >= st.inp.t_apply_s
+            if not keep.any():
+                continue
+            t, v, ok = b.t_s[keep], b.value[keep], b.valid[keep]
+            if b.channel == "i_coil":
+                st.i_t.append(t[ok])
+                st.i_v.append(v[ok])
+            st.pending.append((b.channel, t, v, ok, b.units))
+
+    # -- computing --
+    def _drive(self, st: _Step):
+        from model import SampledDrive, SineDrive
+        p = st.inp
+        if not (p.amp_enabled and p.output_on):
+            return SineDrive(0.0, 0.0, 0.0)
+        if self.drive_mode == "current":
+            t = np.concatenate(st.i_t) if st.i_t else np.array([p.t_apply_s])
+            v = np.concatenate(st.i_v) if st.i_v else np.array([0.0])
+            return SampledDrive(t, v, "current")
+        return SineDrive(p.frequency_hz, p.vpp_v * p.gain, p.offset_v * p.gain, st.phase or 0.0)
+
+    def _estimate_phase(self, st: _Step) -> bool:
+        """Phase of the generator from the measured coil current (see the module docstring)."""
+        from model.electromagnetic import amplifier_response
+        f = st.inp.frequency_hz
+        if f <= 0 or not (st.inp.amp_enabled and st.inp.output_on) or self.drive_mode == "current":
+            st.phase = 0.0
+            return True
+        t0 = st.inp.t_apply_s + self.phase_delay_s
+        t1 = t0 + self.phase_cycles / f
+        if not st.i_t or np.concatenate(st.i_t)[-1] < t1:
+            return False
+        t = np.concatenate(st.i_t)
+        v = np.concatenate(st.i_v)
+        sel = (t >= t0) & (t <= t1)
+        if sel.sum() < 8:
+            st.phase = 0.0
+            return True
+        phi_i, _ = fundamental_phase(t[sel], v[sel], f)
+        p = self.params
+        lag = float(np.angle(amplifier_response(f, p.K, 2 * math.pi * p.fn_amp, p.zeta, p.T_lead)))
+        st.phase = phi_i - lag
+        return True
+
+    def step_compute(self, budget_s: float = 0.05) -> bool:
+        """Advance the current step's model by at most one chunk; True if it did work."""
+        from model import Conditions
+        st = self.steps.get(self.current) if self.current is not None else None
+        if st is None:
+            return False
+        if st.phase is None and not self._estimate_phase(st):
+            return False
+        if self.drive_mode == "current" and st.state is not None:
+            st.state.drive = self._drive(st)          # extend with the current measured so far
+        if st.state is None:
+            p = st.inp
+            cond = Conditions(frequency_hz=max(p.frequency_hz, 0.0), vpp_v=p.vpp_v, bias_v=p.offset_v,
+                              accumulator_pa=p.accumulator_pa, load_kg=p.load_kg)
+            st.state = self.model.start(cond, self._drive(st), t0=p.t_apply_s)
+        want = max((float(b[1][-1]) for b in st.pending), default=st.t_done)
+        if self.drive_mode == "current" and st.i_t:
+            want = min(want, float(np.concatenate(st.i_t)[-1]))
+        if want <= st.t_done:
+            self._answer(st)
+            return False
+        t1 = min(want, st.t_done + self.chunk_s)
+        n = max(2, int(round((t1 - st.t_done) * self.rate_hz)) + 1)
+        grid = np.linspace(st.t_done, t1, n)
+        st.state, r = self.model.advance(st.state, t1, t_out=grid)
+        st.grid_t.append(grid)
+        for ch, sig in CHANNEL_MAP.items():
+            v = r[sig]
+            if ch == "flow":                # the meter's reading is damped: first-order lag
+                v = self._meter_filter(st, grid, v)
+            st.grid_v.setdefault(ch, []).append(v)
+        st.t_done = t1
+        self._answer(st)
+        return True
+
+    def _meter_filter(self, st: _Step, t: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The flow meter's damping (a first-order lag, tau = flow_meter_tau_s) applied to the
+        model's instantaneous flow, so model and meter are compared like for like."""
+        from scipy.signal import lfilter
+        tau = self.flow_meter_tau_s
+        if tau <= 0:
+            return q
+        dt = float(t[1] - t[0])
+        a = math.exp(-dt / tau)
+        y0 = getattr(st, "_q_filt", None)
+        y0 = q[0] if y0 is None else y0
+        y, _ = lfilter([1 - a], [1, -a], q, zi=[a * y0])
+        st._q_filt = float(y[-1])
+        return y
+
+    def _answer(self, st: _Step) -> None:
+        """Predict every pending sample the model has reached."""
+        if not st.grid_t:
+            return
+        self._out = getattr(self, "_out", [])
+        keep = []
+        from drivers.blocks import Block
+        for ch, t, v, ok, units in st.pending:
+            if t[0] > st.t_done:
+                keep.append((ch, t, v, ok, units))
+                continue
+            if t[-1] > st.t_done:                  # answer up to the horizon, keep the rest
+                j = int(np.searchsorted(t, st.t_done, side="right"))
+                keep.append((ch, t[j:], v[j:], ok[j:], units))
+                t, v, ok = t[:j], v[:j], ok[:j]
+            g_all_t = np.concatenate(st.grid_t)
+            gv = np.concatenate(st.grid_v[ch])
+            mv = np.interp(t, g_all_t, gv)
+            mv[t < g_all_t[0]] = np.nan
+            if ch in RELATIVE:
+                if st.x_ref_meas is None and ok.any():
+                    j = int(np.argmax(ok))
+                    st.x_ref_meas, st.x_ref_model = float(v[j]), float(mv[j])
+                if st.x_ref_meas is None:
+                    keep.append((ch, t, v, ok, units))
+                    continue
+                mv = mv - st.x_ref_model + st.x_ref_meas
+            res = np.where(ok, v - mv, np.nan)
+            self._out.append(("model", st.inp.index, Block(ch, t, mv, np.isfinite(mv), units)))
+            self._out.append(("residual", st.inp.index, Block(ch, t, res, ok & np.isfinite(mv), units)))
+            st.measured.setdefault(ch, []).append((t, np.where(ok, v, np.nan)))
+            st.model.setdefault(ch, []).append((t, mv))
+        st.pending = keep
+
+    def take_output(self) -> list:
+        out, self._out = getattr(self, "_out", []), []
+        return out
+
+    def finish_step(self, index: int) -> dict | None:
+        """The step's results, once the model has reached the end of its measure window."""
+        st = self.steps.get(index)
+        if st is None or st.measure is None:
+            return None
+        t0, t1 = st.measure
+        if st.t_done < t1 - 1e-9 or any(p[1][0] <= t1 for p in st.pending):
+            return None
+        f = st.inp.frequency_hz
+        w0, w1, n = cycle_window(t0, t1, f)
+        out = {"model_complete": True, "cycles": n, "window_s": w1 - w0}
+        A_L = self.params.A_L
+
+        def series(d, ch):
+            if ch not in d:
+                return np.array([]), np.array([])
+            return (np.concatenate([a for a, _ in d[ch]]), np.concatenate([b for _, b in d[ch]]))
+        tm, xm = series(st.measured, "x_L")
+        tp, xp = series(st.model, "x_L")
+        q_meas = mean_flow_lpm(tm, xm, A_L, w0, w1)
+        q_model = mean_flow_lpm(tp, xp, A_L, w0, w1)
+        out.update(flow_lpm_measured=q_meas, flow_lpm_model=q_model,
+                   flow_error_lpm=q_meas - q_model,
+                   flow_error_pct=100.0 * (q_meas - q_model) / abs(q_model) if q_model and math.isfinite(q_model) and abs(q_model) > 1e-9 else float("nan"))
+        for ch in CHANNEL_MAP:
+            t, m = series(st.measured, ch)
+            _, p = series(st.model, ch)
+            if not t.size:
+                continue
+            sel = (t >= w0) & (t <= w1)
+            s = residual_stats(m[sel] - p[sel], m[sel])
+            out.update({f"res_{ch}_{k}": v for k, v in s.items() if k != "n"})
+        st.result = out
+        # free the step's memory
+        st.grid_t.clear(); st.grid_v.clear(); st.measured.clear(); st.model.clear()
+        return out
+
+    def lag_s(self) -> float:
+        st = self.steps.get(self.current) if self.current is not None else None
+        if st is None:
+            return 0.0
+        return max(0.0, self.latest_measured_s - st.t_done)
+
+
+# ------------------------------------------------------------------------------------------
+def _worker(inq, outq, params_dict, drive):
+    from model import Params
+    core = TwinCore(Params(**params_dict), drive=drive)
+    outq.put(("ready", None, None))
+    finishing: set[int] = set()
+    last_lag = 0.0
+    while True:
+        try:
+            busy = core.step_compute()
+        except Exception as e:                              # noqa: BLE001 - report, keep serving
+            outq.put(("error", core.current, repr(e)))
+            busy = False
+            if core.current is not None:
+                core.steps[core.current].pending.clear()
+        for item in core.take_output():
+            outq.put(item)
+        for i in list(finishing):
+            r = core.finish_step(i)
+            if r is not None:
+                outq.put(("result", i, r))
+                finishing.discard(i)
+        now = time.monotonic()
+        if now - last_lag > 0.1:
+            outq.put(("lag", core.current, core.lag_s()))
+            last_lag = now
+        try:
+            msg = inq.get(timeout=0 if busy else 0.005)
+        except queue.Empty:
+            continue
+        while msg is not None:
+            kind, arg = msg
+            if kind == "stop":
+                outq.put(("stopped", None, None))
+                return
+            if kind == "step":
+                core.begin_step(arg)
+            elif kind == "blocks":
+                core.feed(arg)
+            elif kind == "measure":
+                core.set_measure_window(*arg)
+                finishing.add(arg[0])
+            try:
+                msg = inq.get_nowait()
+            except queue.Empty:
+                msg = None
+
+
+class TwinProcess:
+    """The twin in a separate process. Every call returns at once."""
+
+    def __init__(self, params, *, drive: str = "voltage"):
+        ctx = mp.get_context("spawn")
+        self._in, self._out = ctx.Queue(), ctx.Queue()
+        self._proc = ctx.Process(target=_worker, args=(self._in, self._out, params.as_dict(), drive),
+                                 name="meha-twin", daemon=True)
+        self._proc.start()
+        self.lag_s = 0.0
+        self.max_lag_s = 0.0
+        self.errors: list[str] = []
+        self.results: dict[int, dict] = {}
+        self.ready = False
+
+    def begin_step(self, inp: StepInput) -> None:
+        self._in.put(("step", inp))
+
+    def feed(self, blocks) -> None:
+        if blocks:
+            self._in.put(("blocks", blocks))
+
+    def end_measure(self, index: int, t0: float, t1: float) -> None:
+        self._in.put(("measure", (index, t0, t1)))
+
+    def poll(self) -> list:
+        """Model and residual blocks ready so far: [(kind, step, Block)]."""
+        out = []
+        while True:
+            try:
+                kind, i, x = self._out.get_nowait()
+            except queue.Empty:
+                return out
+            if kind in ("model", "residual"):
+                out.append((kind, i, x))
+            elif kind == "lag":
+                self.lag_s = float(x)
+                self.max_lag_s = max(self.max_lag_s, self.lag_s)
+            elif kind == "result":
+                self.results[i] = x
+            elif kind == "error":
+                self.errors.append(f"step {i}: {x}")
+            elif kind == "ready":
+                self.ready = True
+
+    def wait_result(self, index: int, timeout_s: float) -> tuple[dict | None, list]:
+        """Wait (wall time) for a step's result; returns it (None if it did not come) and the
+        blocks that arrived meanwhile."""
+        t_end = time.monotonic() + timeout_s
+        got = []
+        while index not in self.results and time.monotonic() < t_end:
+            got += self.poll()
+            time.sleep(0.005)
+        got += self.poll()
+        return self.results.get(index), got
+
+    def close(self) -> None:
+        try:
+            self._in.put(("stop", None))
+            self._proc.join(timeout=3.0)
+        finally:
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(timeout=1.0)
