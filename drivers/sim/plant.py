@@ -6,7 +6,7 @@ Load mass and accumulator pre-charge are set on it directly (on the real rig a p
 Its parameters are its own "true" ones (the nominal file by default), so the plant and the model
 that watches it can disagree, as a real actuator and its model do.
 
-Timing: the model is advanced in chunks (`chunk_s`, default 5 ms) on an output grid of `rate_hz`.
+Timing: the model is advanced in chunks (`chunk_s`, default 20 ms) on an output grid of `rate_hz`.
 In real time a background thread keeps the computed horizon `lead_s` ahead of the wall clock; on a
 virtual clock nothing runs ahead of demand: `sample(t)` computes up to t. A change of input at rig
 time t_c takes effect exactly at t_c: anything computed beyond t_c (never yet read in real time,
@@ -46,8 +46,8 @@ class PlantInputs:
 
 class Plant:
     def __init__(self, params: Params | None = None, *, clock, seed: int = 0,
-                 accumulator_pa: float = 0.4e6, load_kg: float = 0.0, chunk_s: float = 0.005,
-                 rate_hz: float = 10_000.0, lead_s: float = 0.02, keep_s: float = 5.0):
+                 accumulator_pa: float = 0.4e6, load_kg: float = 0.0, chunk_s: float = 0.02,
+                 rate_hz: float = 10_000.0, lead_s: float = 0.05, keep_s: float = 5.0):
         self.params = params or load_params()
         self.model = Model(self.params)
         self.clock = clock
@@ -197,7 +197,22 @@ class Plant:
         return out
 
     def sample(self, t: float) -> dict[str, float]:
-        return {k: float(v[0]) for k, v in self.samples(np.array([t])).items()}
+        """True values at one rig time (the per-SYNC path: one chunk, no concatenation)."""
+        if self.error:
+            raise RuntimeError("plant failed") from self.error
+        self._ensure(t)
+        with self._lock:
+            k = bisect.bisect_right(self._starts, t) - 1
+            if k < 0:
+                raise RuntimeError(f"plant has no data at t = {t:.6f} s any more")
+            _, _, tt, vals = self._chunks[k]
+            if t > tt[-1] and k + 1 < len(self._chunks):
+                k += 1
+                _, _, tt, vals = self._chunks[k]
+            j = min(max(int(np.searchsorted(tt, t)), 1), len(tt) - 1)
+            w = (t - tt[j - 1]) / (tt[j] - tt[j - 1])
+            return {key: float(vals[key][j - 1] + w * (vals[key][j] - vals[key][j - 1]))
+                    + self._offsets.get(key, 0.0) for key in CHANNELS}
 
     @property
     def conditions(self) -> Conditions:
