@@ -52,10 +52,12 @@ arrive before it was sampled). `start_stream` reads the first `calibrate_s` (50 
 takes the tightest upper bound (capped by the time the acknowledgement was read, and floored by
 the send time) and keeps those frames for `read_stream`. Host scheduling delays only make frames
 look late, so the minimum over 50 frames is robust to them; the stamps run late by the smallest
-transfer latency seen (measured here: 0.13–0.35 ms on a pty, unloaded; the 1 kHz test also
-passes with two CPU hogs on the 2 cores). `early_frames` counts later frames that arrive before
-their stamp (the stamps are that much late, e.g. from clock drift between amplifier and rig: a
-long stream should be restarted per step). A gap in the counter is a lost or corrupted frame:
+transfer latency seen (measured here: 0.13–0.35 ms on a pty, unloaded). The bound keeps being
+applied: whenever a frame of a block arrives before its stamp (proof that the stamps run late,
+e.g. when the host was overloaded during calibration, or from drift between the amplifier's and
+the rig's clocks), t_start moves back by that much, at most half a sample period per block so
+that stamps stay strictly increasing across blocks; `t_start_corrections_s` sums the moves.
+A gap in the counter is a lost or corrupted frame:
 the driver returns those samples as NaN with
 ``valid = False``, never interpolated. At 1 kHz the stream needs ~150 kbit/s: 230400 baud or more
 on a real line. A fault byte other than 0 in a stream frame raises `InstrumentFault`.
@@ -69,6 +71,7 @@ Errors raised: `InstrumentTimeout` (no complete frame within the transport timeo
 """
 from __future__ import annotations
 
+import math
 import struct
 from collections import deque
 from dataclasses import dataclass
@@ -184,12 +187,13 @@ class Amplifier:
         self.name = name
         self._stream_rate_hz: float | None = None
         self._stream_t0 = 0.0
+        self._t_send = 0.0
         self._next_k = 0
         self._rx = bytearray()
         self._rx_t = 0.0
         self._queue: deque[tuple[int, int, int, int, float]] = deque()
         self.corrupt_frames = 0
-        self.early_frames = 0
+        self.t_start_corrections_s = 0.0
 
     @classmethod
     def open(cls, port: str, clock: RigClock, *, baudrate: int = 460800, timeout_s: float = 0.2,
@@ -343,6 +347,7 @@ class Amplifier:
             upper = min(upper, frame[4] - frame[0] / rate)
             if frame[0] >= n_cal - 1:
                 break
+        self._t_send = t_send
         self._stream_t0 = max(t_send, upper)
         return self._stream_t0
 
@@ -355,6 +360,7 @@ class Amplifier:
         current = np.full(n, np.nan)
         voltage = np.full(n, np.nan)
         valid = np.zeros(n, dtype=bool)
+        upper = math.inf
         while self._next_k < first + n:
             frame = self._next_stream_frame()
             k, i_raw, u_raw, fault, t_rx = frame
@@ -362,8 +368,7 @@ class Amplifier:
                 raise ProtocolError(self.name, "stream", f"sample counter went back from "
                                     f"{self._next_k} to {k}")
             self._raise_if_fault(fault, "stream")
-            if t_rx < self._stream_t0 + k / rate - 1e-6:
-                self.early_frames += 1      # arrived before its stamp: the stamps run late
+            upper = min(upper, t_rx - k / rate)
             if k >= first + n:          # a gap spans the end of this block: keep the frame
                 self._queue.appendleft(frame)
                 self._next_k = first + n
@@ -373,6 +378,13 @@ class Amplifier:
             voltage[j] = u_raw * VOLTAGE_LSB_V
             valid[j] = True
             self._next_k = k + 1
+        upper = max(upper, self._t_send)    # t_start is never before START_STREAM was sent
+        if upper < self._stream_t0:
+            # a frame arrived before its stamp: the stamps run late. Move t_start back, by at
+            # most half a sample period per block so that stamps stay strictly increasing.
+            step = min(self._stream_t0 - upper, 0.5 / rate)
+            self._stream_t0 -= step
+            self.t_start_corrections_s += step
         counter = np.arange(first, first + n, dtype=np.int64)
         t = self._stream_t0 + counter / rate
         return MonitorBlock(counter=counter, t_s=t, current_a=current, voltage_v=voltage, valid=valid)

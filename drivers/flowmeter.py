@@ -34,7 +34,8 @@ not be taken as the answer to the next request (a reply later than that is still
 
 Errors: no reply within `timeout_s` -> `InstrumentTimeout` (or `ChecksumError` if a reply with a
 bad CRC-16 arrived and was discarded); a Modbus exception response -> `ModbusError` with the
-exception code; a reply of the wrong size -> `ProtocolError`; status bits -> `valid=False`.
+exception code; a reply of the wrong size -> `ProtocolError`; status bits -> `valid=False` with the
+values NaN. `poll(rate_hz, n)` turns failed requests into such invalid readings instead of raising.
 """
 from __future__ import annotations
 

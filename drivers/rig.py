@@ -21,6 +21,7 @@ about 50 ms (the stream's clock calibration) in i_coil/u_coil, never a wrong val
 from __future__ import annotations
 
 import contextlib
+import gc
 import threading
 import time
 from pathlib import Path
@@ -167,6 +168,11 @@ class Rig:
         if self._started:
             return
         self._started = True
+        # everything built so far lives as long as the rig: move it out of the cyclic garbage
+        # collector's reach, so that full collections (which hold the GIL while they walk every
+        # object) have less to walk while the SYNC thread keeps time
+        gc.collect()
+        gc.freeze()
         if self.plant is not None:
             self.plant.start()
         self.can.start()

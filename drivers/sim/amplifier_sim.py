@@ -37,6 +37,9 @@ MAX_FRAMES_PER_TICK = 200
 
 
 
+BURST_S = 0.004
+
+
 class SimAmplifier:
     identity = "HUBERT A1230-SIM s/n 0001 fw 1.0"
 
@@ -256,7 +259,9 @@ class SimAmplifier:
                     out += frame
                 self._stream_k += n
             next_t = self._stream_t0 + self._stream_k / rate
-            wait = max(next_t - self.clock.now(), 0.0)
+            # frames go out in bursts of at most BURST_S, as a USB-serial adapter's latency timer
+            # delivers them; the counter, not the arrival, dates each sample
+            wait = max(next_t - self.clock.now(), BURST_S)
             if getattr(self.clock, "virtual", False):
                 wait = 2e-4     # virtual time moves when its owner says so: look again soon
             return bytes(out), wait

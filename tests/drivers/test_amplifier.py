@@ -195,7 +195,7 @@ def test_amplifier_commands_refused_while_streaming():
 def sim_amp(fake_plant, wall_clock):
     sim = SimAmplifier(fake_plant, wall_clock, seed=1)
     with PtyPort(sim, name="amplifier") as port:
-        a = Amplifier.open(port.path, wall_clock, timeout_s=0.2)
+        a = Amplifier.open(port.path, wall_clock, timeout_s=0.3)   # ≫ the ~0.1 ms exchange
         yield sim, a, fake_plant
         a.transport.close()
 
@@ -275,16 +275,16 @@ def test_amplifier_sim_dropped_reply_times_out(sim_amp):
     t0 = time.monotonic()
     with pytest.raises(InstrumentTimeout):
         a.identify()
-    assert time.monotonic() - t0 < 1.0      # 0.2 s timeout; 1 s leaves room for a loaded machine
+    assert time.monotonic() - t0 < 1.5      # 0.3 s timeout + 0.3 s drain; room for load
 
 
 def test_amplifier_sim_late_reply_is_not_taken_for_the_next_answer(sim_amp, wall_clock):
     sim, a, plant = sim_amp
     a.set_gain(0.75)
-    sim.delay_next_reply(0.3)                # after the 0.2 s timeout
+    sim.delay_next_reply(0.45)               # after the 0.3 s timeout
     with pytest.raises(InstrumentTimeout):
         a.get_gain()
-    wall_clock.sleep_until(wall_clock.now() + 0.2)    # the late GET_GAIN reply is in by now
+    wall_clock.sleep_until(wall_clock.now() + 0.3)    # the late GET_GAIN reply is in by now
     assert a.read_faults() == ()             # a stale reply would be a ProtocolError here
     assert a.get_gain() == 0.75
 
@@ -342,6 +342,7 @@ def test_amplifier_sim_streams_the_real_plants_coil_current(real_plant, wall_clo
         assert real_plant.inputs.amp_enabled
         wall_clock.sleep_until(wall_clock.now() + 0.1)     # let the current build up
         a.start_stream(1000)
+        a.read_stream(200)        # the first block, while t_start may still be refined
         b = a.read_stream(200)
         a.safe_off()
         a.transport.close()
@@ -424,3 +425,22 @@ def test_amplifier_sim_stream_on_a_virtual_clock(fake_plant):
     truth = 2.0 * np.sin(2 * np.pi * 50.0 * b.t_s)
     bound = 0.5e-3 + 2 * 2 * np.pi * 50.0 * (t0 - sim._stream_t0) + 1e-9
     assert np.max(np.abs(b.current_a - truth)) <= bound
+
+
+def test_amplifier_stream_start_time_refined_when_a_later_frame_proves_it_late():
+    import struct
+
+    from drivers.amplifier import STREAM_FMT
+
+    t = ScriptedTransport([(START_1K, START_1K_OK + b"".join(STREAM))])
+    # t_send 0, ack 10 ms, frames 0..3 read at 10.5 ms (t_start 7.5 ms as above); frames 4..7
+    # then read at 11.0 ms: frame 7 sampled at t_start + 7 ms <= 11 ms, so t_start <= 4 ms
+    a = Amplifier(t, ScriptedClock([0.0, 0.010, 0.0105, 0.0110]))
+    assert a.start_stream(1000, calibrate_s=0.004) == pytest.approx(0.0075, abs=1e-12)
+    b1 = a.read_stream(4)
+    t._rx += b"".join(encode_frame(0x70, struct.pack(STREAM_FMT, k, 0, 0, 0)) for k in range(4, 8))
+    b2 = a.read_stream(4)
+    # moved back by at most half a period (0.5 ms) per block: 7.5 -> 7.0 ms; abs = float rounding
+    np.testing.assert_allclose(b2.t_s, 0.0070 + np.arange(4, 8) / 1000, rtol=0, atol=1e-12)
+    assert b2.t_s[0] - b1.t_s[-1] == pytest.approx(0.5e-3, abs=1e-12)   # still increasing
+    assert a.t_start_corrections_s == pytest.approx(0.5e-3, abs=1e-12)

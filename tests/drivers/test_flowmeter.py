@@ -102,7 +102,9 @@ def sim_meter(request, wall_clock):
     plant = FakePlant()
     sim = SimFlowMeter(plant, wall_clock, word_order=request.param, seed=3)
     with sim:
-        f = FlowMeter.open(sim.path, wall_clock, word_order=request.param, timeout_s=0.1)
+        # 0.3 s: well above the 2–4 ms exchange, and above the ~90 ms seen on this shared 2-core
+        # machine under load, so only injected faults time out
+        f = FlowMeter.open(sim.path, wall_clock, word_order=request.param, timeout_s=0.3)
         yield sim, f, plant
         f.close()
 
@@ -124,7 +126,7 @@ def test_flowmeter_sim_identify_and_poll_at_20hz(sim_meter, wall_clock):
         # the exchange); float32 keeps 2^-24 relative, 1e-6 L covers it at these totals
         tol_l = FakePlant.FLOW_M3S * 1e3 * r.uncertainty_s + 1e-6
         assert r.total_l == pytest.approx(FakePlant.FLOW_M3S * 1e3 * r.t_s, abs=tol_l)
-        assert 0 < r.uncertainty_s < 0.1
+        assert 0 < r.uncertainty_s < 0.3
     ts = [r.t_s for r in readings]
     assert all(b > a for a, b in zip(ts, ts[1:]))
 
@@ -144,22 +146,22 @@ def test_flowmeter_sim_dropped_reply_times_out(sim_meter):
     t0 = time.monotonic()
     with pytest.raises(InstrumentTimeout):
         f.read()
-    assert time.monotonic() - t0 < 1.0     # 0.1 s timeout; 1 s leaves room for a loaded machine
+    assert time.monotonic() - t0 < 1.5     # 0.3 s timeout + 0.3 s drain; room for a loaded machine
     assert f.read().valid
 
 
 def test_flowmeter_sim_late_reply_is_not_taken_for_the_next_answer(sim_meter):
     sim, f, plant = sim_meter
     first = f.read()
-    sim.delay_next_reply(0.15)              # after the 0.1 s timeout
+    sim.delay_next_reply(0.45)              # after the 0.3 s timeout
     with pytest.raises(InstrumentTimeout):
         f.read()
     r = f.read()
-    # a stale reply would carry a totaliser ≥ 150 ms old: 3e-3 L behind this reading's stamp,
+    # a stale reply would carry a totaliser ≥ 450 ms old: 9e-3 L behind this reading's stamp,
     # far outside the uncertainty bound used in the 20 Hz test
     tol_l = FakePlant.FLOW_M3S * 1e3 * r.uncertainty_s + 1e-6
     assert r.total_l == pytest.approx(FakePlant.FLOW_M3S * 1e3 * r.t_s, abs=tol_l)
-    assert r.t_s > first.t_s + 0.15
+    assert r.t_s > first.t_s + 0.45
 
 
 def test_flowmeter_sim_bad_crc_reply(sim_meter):
@@ -181,7 +183,7 @@ def test_flowmeter_sim_sensor_fault_flags_invalid(sim_meter):
 
 def test_flowmeter_sim_mismatched_word_order_is_caught(wall_clock):
     with SimFlowMeter(FakePlant(), wall_clock, word_order="little") as sim:
-        f = FlowMeter.open(sim.path, wall_clock, word_order="big", timeout_s=0.1)
+        f = FlowMeter.open(sim.path, wall_clock, word_order="big", timeout_s=0.3)
         with pytest.raises(ProtocolError, match="word order"):
             f.identify()
         f.close()
@@ -195,7 +197,7 @@ def test_flowmeter_sim_reads_the_real_plant(real_plant, wall_clock):
     real_plant.set_generator(frequency_hz=225.0, vpp_v=6.0, offset_v=3.0, output_on=True)
     wall_clock.sleep_until(wall_clock.now() + 0.1)
     with SimFlowMeter(real_plant, wall_clock, seed=4) as sim:
-        f = FlowMeter.open(sim.path, wall_clock, timeout_s=0.2)
+        f = FlowMeter.open(sim.path, wall_clock, timeout_s=0.3)
         assert f.identify() == "CORIOLIS-SIM 01"
         readings = [f.read() for _ in range(8)]
         f.close()

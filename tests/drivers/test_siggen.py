@@ -157,7 +157,7 @@ def test_siggen_safe_off_raises_when_output_cannot_be_confirmed_off():
 def sim_gen(fake_plant, wall_clock):
     sim = SimSignalGenerator(fake_plant)
     with PtyPort(sim, name="siggen") as port:
-        g = SignalGenerator.open(port.path, wall_clock, timeout_s=0.2)
+        g = SignalGenerator.open(port.path, wall_clock, timeout_s=0.3)   # ≫ the ~0.1 ms exchange
         yield sim, g, fake_plant
         g.transport.close()
 
@@ -218,17 +218,17 @@ def test_siggen_sim_dropped_reply_times_out_without_hanging(sim_gen):
     t0 = time.monotonic()
     with pytest.raises(InstrumentTimeout):
         g.identify()
-    # 0.2 s transport timeout; 1 s bound leaves room for a loaded CI machine
-    assert time.monotonic() - t0 < 1.0
+    # 0.3 s timeout + 0.3 s drain; 1.5 s leaves room for a loaded machine
+    assert time.monotonic() - t0 < 1.5
     assert g.identify().startswith("Keysight")
 
 
 def test_siggen_sim_late_reply_is_not_taken_for_the_next_answer(sim_gen, wall_clock):
     sim, g, plant = sim_gen
-    sim.delay_next_reply(0.3)               # after the 0.2 s timeout
+    sim.delay_next_reply(0.45)              # after the 0.3 s timeout
     with pytest.raises(InstrumentTimeout):
         g.identify()
-    wall_clock.sleep_until(wall_clock.now() + 0.2)   # the late reply is in by now
+    wall_clock.sleep_until(wall_clock.now() + 0.3)   # the late reply is in by now
     assert g.query("OUTP1?") == "0"         # not the late "*IDN?" reply
 
 
