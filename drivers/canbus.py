@@ -35,7 +35,9 @@ Modes
 * Virtual clock (``--fast``): the thread calls ``before_sync(t_k)`` (the simulated rig passes
   ``CanSimulation.plant_at``, the plant's cached ``sample``, so the plant has reached ``t_k``), advances the clock to ``t_k``, sends SYNC k, and
   waits until every node whose heartbeat is current has answered it (or ``reply_timeout_s`` of wall
-  time). A silent node is waited for only until its heartbeat consumer time runs out.
+  time, default 0.25 s: long enough that a simulated node starved by a loaded machine still
+  answers, so fast mode loses nothing). A silent node is waited for only until its heartbeat
+  consumer time runs out.
 
 Wiring (the rig factory does this; only it names the simulation)::
 
@@ -218,7 +220,7 @@ class SyncMaster:
     """Sends SYNC (COB-ID 0x80) at `rate_hz` on the rig clock from one scheduling thread."""
 
     def __init__(self, network: canopen.Network, clock, rate_hz: float = 1000.0, *,
-                 log: SyncLog | None = None, reply_timeout_s: float = 0.02,
+                 log: SyncLog | None = None, reply_timeout_s: float = 0.25,
                  start_delay_s: float = 0.002, max_late_s: float = 0.010,
                  min_gap: float = 0.5, hold: float = 4.0,
                  present: Callable[[], set] | None = None,
@@ -433,7 +435,7 @@ class CanMaster:
                  sync_rate_hz: float = 1000.0, bitrate: int = DEFAULT_BITRATE,
                  load_limit: float = LOAD_LIMIT, log: SyncLog | None = None,
                  consumer_factor: float = 3.0, grace_s: float = 0.05,
-                 connect_timeout_s: float = 1.0, reply_timeout_s: float = 0.05,
+                 connect_timeout_s: float = 1.0, reply_timeout_s: float = 0.25,
                  before_sync: Callable[[float], object] | None = None) -> None:
         names = [c for s in sensors for c, _ in s.channels]
         if len(set(names)) != len(names):

@@ -200,6 +200,14 @@ class Rig:
         while not self._stop.is_set():
             if not self._streaming.wait(0.05):
                 continue
+            if self.clock.virtual:
+                # virtual time moves only as fast as the SYNC master moves it (a silent CAN node
+                # holds it): ask only for samples whose rig time has passed, so a stalled clock
+                # is not mistaken for a silent amplifier
+                amp = self.amplifier
+                rate = getattr(amp, "_stream_rate_hz", None)
+                if rate and not self._wait_rig_time(amp._stream_t0 + (amp._next_k + n) / rate):
+                    break
             with self._amp_lock:
                 if not self._streaming.is_set():
                     continue

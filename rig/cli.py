@@ -27,8 +27,9 @@ def _register() -> None:
     from .devices_cli import devices
     from .model_cli import model
     from .protocol_cli import check, protocols
+    from .replay_cli import replay
     from .session_cli import sessions
-    for cmd in (model, devices, check, protocols, sessions):
+    for cmd in (model, devices, check, protocols, sessions, replay):
         main.add_command(cmd)
 
 
