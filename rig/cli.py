@@ -7,11 +7,7 @@ from __future__ import annotations
 import click
 
 from . import __version__
-
-
-class RigUsageError(click.ClickException):
-    """Bad input (a parameter, a protocol, a rig file): message and exit code 2, no traceback."""
-    exit_code = 2
+from .errors import RigUsageError  # noqa: F401  (re-exported: commands raise rig.cli.RigUsageError)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

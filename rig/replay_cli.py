@@ -13,7 +13,7 @@ from typing import Any
 
 import click
 
-from .cli import RigUsageError
+from .errors import RigUsageError
 
 #: summary columns tried, in order, for the measured and the model mean flow (SI, m^3/s)
 MEASURED_FLOW_COLUMNS = ("flow_mean_m3_s", "flow_mean", "q_mean")
