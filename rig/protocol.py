@@ -114,6 +114,24 @@ class Limits(_Strict):
         return self
 
 
+class ResidualBand(_Strict):
+    """Residual limits (measured - model). Absent entries are not checked."""
+    flow_error_pct: Pos | None = Field(default=None, description="|flow error| of a step, % of the model flow")
+    pressure_rms_mpa: Pos | None = Field(default=None, description="RMS pressure residual over a window, any pressure channel, MPa")
+    coil_current_rms_a: Pos | None = Field(default=None, description="RMS coil-current residual over a window, A")
+
+
+class Residuals(_Strict):
+    """The live twin's residual bands: leaving `warn` prints a warning; leaving `abort` trips the
+    rig like an over-pressure (a residual-driven interlock). Windows are whole pump cycles of the
+    measure phase."""
+    window_cycles: Annotated[int, Field(ge=1, le=10_000)] = 10
+    drive: Literal["voltage", "current"] = Field(
+        default="voltage", description="what drives the twin: the generator's settings or the measured coil current")
+    warn: ResidualBand = ResidualBand()
+    abort: ResidualBand = ResidualBand()
+
+
 class Defaults(_Strict):
     """Setpoints and durations used where no sweep sets them. `bias_v` left out means Vpp/2."""
     frequency_hz: NonNeg | None = None
@@ -254,6 +272,7 @@ class Protocol(_Strict):
     defaults: Defaults
     sweeps: Annotated[list[Sweep], Field(min_length=1)]
     repeats: Annotated[int, Field(ge=1, le=1000)] = 1
+    residuals: Residuals = Residuals()
 
     _source: Path | None = PrivateAttr(default=None)
     _text: str | None = PrivateAttr(default=None)

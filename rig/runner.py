@@ -1,0 +1,1107 @@
+"""The runner: walks a validated protocol plan on a rig and writes one session file.
+
+    from rig import protocol, runner
+    from drivers.rig import Rig
+    plan = protocol.load("smoke.yaml")
+    with Rig.open(None, fast=True) as rig:          # None: the built-in simulated rig
+        outcome = runner.Runner(plan, rig, out_dir="sessions").run()
+    outcome.status, outcome.reason, outcome.path
+
+What one run does (the runner owns safety):
+
+1. The protocol's limits and the rig's hard limits are combined, the stricter of each wins
+   (`effective_limits`); every step is checked against them (`check_plan`) before anything moves.
+2. The session file is opened (every step and channel pre-created), the rig is brought to its safe
+   state (generator output off, amplifier standby) and acquisition is started.
+3. Each step: the operator prompts (simulated rig: the plant is set directly and the prompt answers
+   itself; real rig: the drive is switched off and a person confirms, unless `yes`), the piston is
+   re-centred (simulated rig), the drive is ramped from the previous setpoints to the new ones in
+   a few generator settings over `ramp_s` (first step: the generator is set to 0.01 Vpp at the
+   step's frequency, `drive_on`, then the ramp; switching on counts towards `ramp_s`), then the
+   rig settles for `settle_s` and is measured for `measure_s`, all on the rig clock.
+4. Then the safe state again; the session is closed `completed`; the rig is closed.
+
+Time: the runner never sleeps on wall time to wait for rig time. It polls `rig.read_blocks()`
+(5 ms of wall sleep between polls in real time, 10 ms in virtual time) until the rig clock
+reaches the end of a ramp setting or of the settling, and until the data of every channel reach
+the end of the measurement, so the same code runs in real time and in `--fast` (virtual time, as
+fast as the plant computes). Ramp settings are spaced RAMP_DT_S (20 ms) apart, or 1.5x the time
+one generator setting takes if that is longer, 2 to 10 of them. A step's summary row, its
+remaining samples and its result line are written at the next step's first write after its ramp
+(before its prompts, if it has any): the next drive setting is not held up by the writing. A
+result line on the terminal therefore means: that step is in the file.
+
+Safety: every sample of every block is checked as it arrives: any pressure channel above
+`max_pressure`, the coil current's magnitude above `max_coil_current_a`, a channel with no valid
+sample for the rig's `sensor_timeout_s` (for the channels without a limit: no sample at all, valid
+or flagged), `rig.check()` raising (it is called every 0.1 s of rig or wall time), any
+`InstrumentError` from a rig call, a generator read-back above the limits. Any of these is a TRIP:
+`rig.safe_state()` at once, then the trip is recorded (`/events`, kind `trip`: what, the channel,
+the value, the limit, the rig time), the step and the session end `aborted` with that reason.
+SIGINT (Ctrl-C) and SIGTERM do the same ("interrupted by operator"); their handlers only set a
+flag, so a second Ctrl-C cannot skip the safe state or the cleanup. Any other exception: the safe
+state, the session `failed` with the reason. Cleanup always runs and is guarded call by call.
+
+Data: every block goes to the session (ramp, settle and measure alike) as it arrives; writes are
+batched for ~0.25 s so that HDF5 sees blocks, not single samples (the session flushes itself at
+least twice a second). Blocks are split at each step's end of measurement: later samples go to the
+next step. After the last step's measurement and after a trip, the samples up to the safe state
+are kept in the last step (they do not count towards its summary statistics).
+
+Per-step results (the summary's extra columns, `RESULTS`): `flow_lpm` is the mean of
+A_L·dx_L/dt over whole pump cycles of the measure window, computed from the displacement channel
+`x_L`: the window is cut to n = floor(measure_s·f) whole cycles, split into two halves of m =
+floor(n/2) cycles each, and flow = A_L·(mean x over the 2nd half − mean x over the 1st half)/(m/f)
+(the means are integrals of the linearly interpolated signal, so the pump ripple cancels over whole
+cycles and sensor noise averages out). A_L is the model's effective piston area,
+`model.load_params().A_L` (nominal parameter file), so the measured flow is only as right as that
+area. With fewer than two cycles the slope of a least-squares line is used. `flow_meter_lpm` is the
+mean of the flow meter's valid readings in the window. Peaks and means are over valid samples.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["Runner", "RunOutcome", "Limits", "LimitsError", "Trip", "Interrupted", "RigStalled",
+           "effective_limits", "check_plan", "step_results", "RESULTS", "format_step_line"]
+
+MPA = 1e6
+M3S_TO_LPM = 60_000.0
+
+#: the per-step results written to the session summary (name -> units)
+RESULTS: dict[str, str] = {
+    "flow_lpm": "L/min",            # A_L * dx_L/dt over whole pump cycles of the measure window
+    "flow_meter_lpm": "L/min",      # mean of the flow meter's readings in the measure window
+    "p_ch_peak_mpa": "MPa",
+    "p_h_peak_mpa": "MPa",
+    "p_h_mean_mpa": "MPa",
+    "p_acc_mean_mpa": "MPa",
+    "i_peak_a": "A",                # peak of |coil current|
+    "flow_cycles": "1",             # whole pump cycles used for flow_lpm
+    "measure_samples": "1",         # samples (all channels) in the measure window
+    "invalid_samples": "1",         # of them, flagged invalid
+}
+
+#: generator settings during a ramp: one every RAMP_DT_S at least, between 2 and RAMP_MAX_STEPS
+RAMP_DT_S = 0.02
+RAMP_MAX_STEPS = 10
+#: lowest amplitude the generator is set to when a ramp starts from zero (it refuses 0 Vpp)
+RAMP_MIN_VPP = 0.01
+
+
+# --------------------------------------------------------------------------------------------
+# limits
+
+class LimitsError(ValueError):
+    """The plan cannot run on this rig: a step is outside the limits in force."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The limits in force: the stricter of the protocol's and the rig's, in SI units.
+    `source[name]` says which one set it ('protocol', 'rig' or 'both')."""
+    max_pressure_pa: float
+    max_coil_current_a: float
+    max_vpp_v: float
+    min_frequency_hz: float
+    max_frequency_hz: float
+    max_load_kg: float
+    sensor_timeout_s: float
+    max_output_v: float = math.inf          # generator output window, |bias| + Vpp/2
+    source: dict[str, str] = field(default_factory=dict)
+
+    def describe(self) -> list[str]:
+        s = self.source
+        return [
+            f"  pressure      <= {self.max_pressure_pa / MPA:g} MPa ({s.get('max_pressure_pa', '?')})",
+            f"  coil current  <= {self.max_coil_current_a:g} A ({s.get('max_coil_current_a', '?')})",
+            f"  drive         <= {self.max_vpp_v:g} Vpp ({s.get('max_vpp_v', '?')})",
+            f"  frequency     {self.min_frequency_hz:g} .. {self.max_frequency_hz:g} Hz",
+            f"  load mass     <= {self.max_load_kg:g} kg ({s.get('max_load_kg', '?')})",
+            f"  sensor silent > {self.sensor_timeout_s:g} s trips (rig)",
+        ]
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: getattr(self, k) for k in (
+            "max_pressure_pa", "max_coil_current_a", "max_vpp_v", "min_frequency_hz",
+            "max_frequency_hz", "max_load_kg", "sensor_timeout_s", "max_output_v")}
+
+
+def _pick(proto: float, rig: float, stricter: Callable[[float, float], float]) -> tuple[float, str]:
+    v = stricter(proto, rig)
+    if proto == rig:
+        return v, "both"
+    return v, ("protocol" if v == proto else "rig")
+
+
+def effective_limits(plan: Any, config: Any) -> Limits:
+    """The stricter of the plan's limits (`plan.limits_si`) and the rig file's hard limits
+    (`config.limits`, MPa) for each quantity."""
+    p = plan.limits_si
+    r = config.limits
+    src: dict[str, str] = {}
+    vals: dict[str, float] = {}
+    for name, pv, rv, fn in (
+            ("max_pressure_pa", p["max_pressure_pa"], r.max_pressure_mpa * MPA, min),
+            ("max_coil_current_a", p["max_coil_current_a"], r.max_coil_current_a, min),
+            ("max_vpp_v", p["max_vpp_v"], r.max_vpp_v, min),
+            ("min_frequency_hz", p["min_frequency_hz"], r.min_frequency_hz, max),
+            ("max_frequency_hz", p["max_frequency_hz"], r.max_frequency_hz, min),
+            ("max_load_kg", p["max_load_kg"], r.max_load_kg, min)):
+        vals[name], src[name] = _pick(float(pv), float(rv), fn)
+    gen = getattr(config, "generator", None)
+    max_out = float(getattr(gen, "max_output_v", math.inf))
+    return Limits(sensor_timeout_s=float(r.sensor_timeout_s), max_output_v=max_out, source=src,
+                  **vals)
+
+
+def check_plan(plan: Any, lim: Limits) -> None:
+    """Raise LimitsError if any step's setpoints are outside the limits in force."""
+    problems: list[str] = []
+    for s in plan.steps:
+        sp = s.setpoints
+        what = []
+        if sp.vpp_v > lim.max_vpp_v:
+            what.append(f"vpp_v = {sp.vpp_v:g} V is above max_vpp_v = {lim.max_vpp_v:g} V "
+                        f"({lim.source.get('max_vpp_v')})")
+        if not lim.min_frequency_hz <= sp.frequency_hz <= lim.max_frequency_hz:
+            what.append(f"frequency_hz = {sp.frequency_hz:g} Hz is outside "
+                        f"{lim.min_frequency_hz:g}..{lim.max_frequency_hz:g} Hz")
+        if sp.load_kg > lim.max_load_kg:
+            what.append(f"load_kg = {sp.load_kg:g} kg is above max_load_kg = "
+                        f"{lim.max_load_kg:g} kg ({lim.source.get('max_load_kg')})")
+        peak = abs(sp.bias_v) + sp.vpp_v / 2
+        if peak > lim.max_output_v + 1e-12:
+            what.append(f"|bias| + Vpp/2 = {peak:g} V is beyond the generator's output window "
+                        f"±{lim.max_output_v:g} V (rig file)")
+        problems += [f"{s.describe()}: {w}" for w in what]
+    if problems:
+        more = f"\n... and {len(problems) - 10} more" if len(problems) > 10 else ""
+        raise LimitsError("the protocol exceeds the rig's hard limits:\n"
+                          + "\n".join(problems[:10]) + more)
+
+
+# --------------------------------------------------------------------------------------------
+# outcomes
+
+class Trip(Exception):
+    """A limit or a fault stopped the run (the rig was put in its safe state first)."""
+
+    def __init__(self, kind: str, message: str, *, channel: str = "", value: float = math.nan,
+                 limit: float = math.nan, units: str = "", t_s: float = math.nan,
+                 step: int | None = None) -> None:
+        self.kind, self.channel, self.value, self.limit = kind, channel, value, limit
+        self.units, self.t_s, self.step = units, t_s, step
+        self.safe_state_errors: list[str] = []
+        super().__init__(message)
+
+    @property
+    def reason(self) -> str:
+        return f"trip: {self}"
+
+
+class Interrupted(Exception):
+    """Ctrl-C (SIGINT) or SIGTERM."""
+
+
+class RigStalled(RuntimeError):
+    """The rig delivered no data for a long (wall) time: its clock or acquisition stopped."""
+
+
+@dataclass
+class RunOutcome:
+    status: str                       # completed / aborted / failed
+    reason: str
+    path: Path | None
+    steps_done: int
+    n_steps: int
+    trip: Trip | None = None
+    error: BaseException | None = None
+    traceback: str = ""
+    safe_state_errors: list[str] = field(default_factory=list)
+    cleanup_errors: list[str] = field(default_factory=list)
+    wall_setup_s: float = math.nan    # session created, safe state, acquisition started
+    wall_steps_s: float = math.nan    # first step begun .. last measurement done
+    wall_cleanup_s: float = math.nan  # safe state, drain, session and rig closed
+    wall_total_s: float = math.nan
+    rig_steps_s: float = math.nan     # rig time from the first step's start to the last measurement
+    results: list[dict[str, float]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "completed"
+
+
+# --------------------------------------------------------------------------------------------
+# results
+
+def _at(t: np.ndarray, x: np.ndarray, a: float) -> float:
+    """x at time a: linear interpolation, or the line through the two end samples beyond them."""
+    if a < t[0]:
+        return float(x[0] + (a - t[0]) * (x[1] - x[0]) / (t[1] - t[0]))
+    if a > t[-1]:
+        return float(x[-1] + (a - t[-1]) * (x[-1] - x[-2]) / (t[-1] - t[-2]))
+    return float(np.interp(a, t, x))
+
+
+def _interp_mean(t: np.ndarray, x: np.ndarray, a: float, b: float) -> float:
+    """Mean over [a, b] of the linear interpolation of (t, x) (t increasing)."""
+    if b <= a or t.size < 2:
+        return math.nan
+    inside = (t > a) & (t < b)
+    tt = np.concatenate(([a], t[inside], [b]))
+    xx = np.concatenate(([_at(t, x, a)], x[inside], [_at(t, x, b)]))
+    return float(np.sum(0.5 * (xx[1:] + xx[:-1]) * np.diff(tt)) / (b - a))
+
+
+def flow_from_displacement(t: np.ndarray, x: np.ndarray, t0: float, t1: float,
+                           frequency_hz: float, area_m2: float) -> tuple[float, int]:
+    """(mean flow m^3/s, whole cycles used) from displacement samples in [t0, t1). See the
+    module docstring: the difference of the means of two halves of whole pump cycles."""
+    t = np.asarray(t, float)
+    x = np.asarray(x, float)
+    ok = np.isfinite(x) & np.isfinite(t)
+    t, x = t[ok], x[ok]
+    if t.size < 2:
+        return math.nan, 0
+    # the window's ends, where the data reach them to within a sample interval (the samples are
+    # taken on the rig's grid, not at t0 and t1: the last one before t1 may be up to dt early)
+    dt = float(t[-1] - t[0]) / (t.size - 1)
+    lo = t0 if t[0] - t0 <= 1.01 * dt else float(t[0])
+    hi = t1 if t1 - t[-1] <= 1.01 * dt else float(t[-1])
+    if frequency_hz > 0:
+        T = 1.0 / frequency_hz
+        n = int(math.floor((hi - lo) / T + 1e-9))
+        m = n // 2
+        if m >= 1:
+            a = lo
+            mid = a + m * T
+            b = a + 2 * m * T
+            x1 = _interp_mean(t, x, a, mid)
+            x2 = _interp_mean(t, x, mid, b)
+            return area_m2 * (x2 - x1) / (m * T), 2 * m
+    sel = (t >= lo) & (t <= hi)
+    if np.count_nonzero(sel) < 2:
+        return math.nan, 0
+    slope = np.polyfit(t[sel] - t[sel][0], x[sel], 1)[0]
+    return area_m2 * float(slope), 0
+
+
+def step_results(window: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], t0: float,
+                 t1: float, frequency_hz: float, area_m2: float) -> dict[str, float]:
+    """The RESULTS of one step from its measure-window samples: channel -> (t, value, valid)."""
+    def valid(ch: str) -> tuple[np.ndarray, np.ndarray]:
+        if ch not in window:
+            return np.empty(0), np.empty(0)
+        t, v, ok = window[ch]
+        sel = ok.astype(bool) & np.isfinite(v)
+        return t[sel], v[sel]
+
+    def peak(ch: str, scale: float = 1.0, absolute: bool = False) -> float:
+        _, v = valid(ch)
+        if not v.size:
+            return math.nan
+        return float((np.abs(v) if absolute else v).max()) / scale
+
+    def mean(ch: str, scale: float = 1.0) -> float:
+        _, v = valid(ch)
+        return float(v.mean()) / scale if v.size else math.nan
+
+    tx, x = valid("x_L")
+    flow, cycles = flow_from_displacement(tx, x, t0, t1, frequency_hz, area_m2)
+    n = sum(int(w[0].size) for w in window.values())
+    bad = sum(int(w[2].size - np.count_nonzero(w[2])) for w in window.values())
+    return {
+        "flow_lpm": flow * M3S_TO_LPM,
+        "flow_meter_lpm": mean("flow", 1.0 / M3S_TO_LPM),
+        "p_ch_peak_mpa": peak("p_ch", MPA), "p_h_peak_mpa": peak("p_h", MPA),
+        "p_h_mean_mpa": mean("p_h", MPA), "p_acc_mean_mpa": mean("p_acc", MPA),
+        "i_peak_a": peak("i_coil", absolute=True),
+        "flow_cycles": float(cycles), "measure_samples": float(n), "invalid_samples": float(bad),
+    }
+
+
+def _f(x: float, fmt: str) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else format(x, fmt)
+
+
+def format_step_line(step: Any, n_steps: int, r: dict[str, float], status: str = "") -> str:
+    """One line per step: setpoints with units, mean flow, peak pressures, peak current."""
+    sp = step.setpoints
+    w = len(str(n_steps))
+    head = (f"[{step.index + 1:>{w}}/{n_steps}] {sp.frequency_hz:g} Hz  {sp.vpp_v:g} Vpp  "
+            f"bias {sp.bias_v:g} V  acc {sp.accumulator_mpa:g} MPa  load {sp.load_kg:g} kg")
+    tail = (f"flow {_f(r.get('flow_lpm'), '.3f')} L/min (meter {_f(r.get('flow_meter_lpm'), '.3f')})"
+            f"  peak p_ch {_f(r.get('p_ch_peak_mpa'), '.3f')} MPa"
+            f"  p_h {_f(r.get('p_h_peak_mpa'), '.3f')} MPa  i {_f(r.get('i_peak_a'), '.2f')} A")
+    line = f"{head}  ->  {tail}"
+    if status and status != "completed":
+        line += f"  [{status}]"
+    return line
+
+
+# --------------------------------------------------------------------------------------------
+# the runner
+
+class _Chan:
+    """What the runner knows about one channel while running."""
+    __slots__ = ("name", "units", "last_t", "last_valid_t", "dt", "buf", "kind", "limit",
+                 "absolute", "win")
+
+    def __init__(self, name: str, units: str, t_start: float) -> None:
+        self.name, self.units = name, units
+        self.last_t = -math.inf            # newest sample time
+        self.last_valid_t = t_start        # newest valid sample (silence is judged from here)
+        self.dt = math.nan                 # sample interval estimate
+        self.buf: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []   # not yet written
+        self.win: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []   # measure window
+        self.kind = ""                     # 'pressure' | 'current' | ''
+        self.limit = math.inf
+        self.absolute = False
+
+
+def _default_confirm(text: str) -> bool:
+    import click
+    return bool(click.confirm(text, default=True))
+
+
+class Runner:
+    """Runs one plan on one (opened, connected) rig. `run()` never raises for a trip, a Ctrl-C or
+    an instrument failure: it returns a RunOutcome (and the session says the same).
+
+    out_dir: where the session goes (created if missing). yes: answer operator prompts on a real
+    rig without asking. confirm(text) -> bool: how a person is asked (default click.confirm).
+    echo(line): result and status lines (default: stdout, above the progress bar). progress: a
+    tqdm bar on stderr (None: only if stderr is a terminal). close_rig: close the rig at the end.
+    """
+
+    def __init__(self, plan: Any, rig: Any, *, out_dir: str | os.PathLike = "sessions",
+                 yes: bool = False, confirm: Callable[[str], bool] | None = None,
+                 echo: Callable[[str], None] | None = None, progress: bool | None = None,
+                 params_text: str | None = None, area_m2: float | None = None,
+                 close_rig: bool = True, handle_signals: bool = True,
+                 write_interval_s: float = 0.25, check_interval_s: float = 0.1,
+                 stall_timeout_s: float = 10.0, poll_s: float | None = None,
+                 attrs: dict[str, Any] | None = None) -> None:
+        self.plan = plan
+        self.rig = rig
+        self.out_dir = Path(out_dir)
+        self.yes = yes
+        self.confirm = confirm or _default_confirm
+        self._echo = echo
+        self.progress = progress
+        self.close_rig = close_rig
+        self.handle_signals = handle_signals
+        self.write_interval_s = write_interval_s
+        self.check_interval_s = check_interval_s
+        self.stall_timeout_s = stall_timeout_s
+        self.virtual = bool(getattr(rig.clock, "virtual", False))
+        # wall nap between polls: 5 ms in real time (a sample is checked at most ~5 ms after it
+        # arrives); 10 ms in virtual time, where polling more often only slows the plant down
+        self.poll_s = poll_s if poll_s is not None else (0.01 if self.virtual else 0.005)
+        self.extra_attrs = dict(attrs or {})
+        self.limits = effective_limits(plan, rig.config)
+        check_plan(plan, self.limits)
+        self.simulated = bool(getattr(rig, "simulated", False))
+        if params_text is None or area_m2 is None:
+            from model import load_params
+            from model.params import ParameterSet
+            if params_text is None:
+                params_text = ParameterSet().to_yaml()
+            if area_m2 is None:
+                area_m2 = float(load_params().A_L)
+        self.params_text = params_text
+        self.area_m2 = float(area_m2)
+        # run state
+        self.session: Any = None
+        self._chans: dict[str, _Chan] = {}
+        self._open_step: int | None = None
+        self._open_results: dict[str, float] | None = None
+        self._t_end = math.inf             # current step's end of measurement (split point)
+        self._win: tuple[float, float] | None = None
+        self._drive_on = False
+        self._drive = (0.0, 0.0, 0.0)      # last applied (frequency, vpp, offset)
+        self._stop_signal = 0
+        self._stop_reason = ""
+        self._last_write = 0.0
+        self._last_check = -math.inf        # wall time of the last rig.check()
+        self._last_check_rig = -math.inf    # and its rig time: whichever is 0.1 s old first
+        self._last_data_wall = time.monotonic()
+        self._bar: Any = None
+        self._bar_last = -math.inf
+        self._bar_step = -1
+        self._done_s = 0.0                 # planned rig seconds of the steps done
+        self._step_t0 = 0.0
+        self._steps_done = 0
+        self.results: list[dict[str, float]] = []
+        self.timeline: list[tuple[str, int | None, float, float]] = []
+        self._apply_cost = 0.0              # rig seconds one generator setting takes (smoothed)
+        self._closing: tuple[int, float, dict[str, float], Any] | None = None
+        self._in_ramp = False
+        self._declared: dict[str, str] = dict(rig.channels)
+        self._t_start = 0.0
+
+    # ---------------------------------------------------------------- output
+    def echo(self, line: str) -> None:
+        if self._echo is not None:
+            self._echo(line)
+            return
+        try:
+            from tqdm import tqdm
+            tqdm.write(line, file=sys.stdout)
+        except Exception:  # noqa: BLE001
+            print(line)
+        sys.stdout.flush()
+
+    def _bar_open(self) -> None:
+        show = self.progress if self.progress is not None else sys.stderr.isatty()
+        if not show:
+            return
+        from tqdm import tqdm
+        self._bar = tqdm(total=round(self.plan.total_s, 3), unit="s", file=sys.stderr,
+                         leave=False, mininterval=0.25, dynamic_ncols=True,
+                         bar_format="{desc} |{bar}| {n:.1f}/{total:.1f} s")
+
+    def _bar_update(self, step: Any, t_now: float) -> None:
+        if self._bar is None:
+            return
+        wall = time.monotonic()
+        # a terminal is slow: 4 updates a second, and one at each new step
+        if wall - self._bar_last < 0.25 and step.index == self._bar_step:
+            return
+        self._bar_last, self._bar_step = wall, step.index
+        into = min(max(t_now - self._step_t0, 0.0), step.duration_s)
+        done = min(self._done_s + into, self.plan.total_s)
+        left = max(self.plan.total_s - done, 0.0)
+        self._bar.n = round(done, 3)
+        self._bar.set_description_str(f"step {step.index + 1}/{len(self.plan.steps)}, "
+                                      f"{left:.1f} s of rig time left", refresh=False)
+        self._bar.refresh()
+
+    # ---------------------------------------------------------------- signals
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self._stop_signal += 1
+        if self._stop_signal == 1:
+            self._stop_reason = ("interrupted by operator" if signum == signal.SIGINT
+                                 else f"terminated ({signal.Signals(signum).name})")
+            msg = ("\nstopping: putting the rig in its safe state and closing the session "
+                   "(Ctrl-C again will not skip it)\n")
+        else:
+            msg = "\nstill stopping: the safe state and the cleanup always run\n"
+        try:
+            os.write(2, msg.encode())
+        except OSError:
+            pass
+
+    def _install_signals(self) -> dict[int, Any]:
+        old: dict[int, Any] = {}
+        if not self.handle_signals or threading.current_thread() is not threading.main_thread():
+            return old
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                old[sig] = signal.signal(sig, self._on_signal)
+            except (ValueError, OSError):
+                pass
+        return old
+
+    # ---------------------------------------------------------------- data path
+    def _now(self) -> float:
+        return float(self.rig.clock.now())
+
+    def _chan(self, name: str, units: str) -> _Chan:
+        c = self._chans.get(name)
+        if c is None:              # a channel the rig did not announce: track it, don't write it
+            c = self._chans[name] = _Chan(name, units, self._t_start)
+            self._classify(c)
+        return c
+
+    def _classify(self, c: _Chan) -> None:
+        if c.units == "Pa" and c.name.startswith("p_"):
+            c.kind, c.limit = "pressure", self.limits.max_pressure_pa
+        elif c.name.startswith("i_coil") or (c.units == "A" and c.name.startswith("i")):
+            c.kind, c.limit, c.absolute = "current", self.limits.max_coil_current_a, True
+
+    def _trip_now(self, trip: Trip) -> Trip:
+        """Safe state first, record second (the caller raises the trip)."""
+        trip.safe_state_errors = self._safe_state()
+        if trip.step is None:
+            trip.step = self._open_step
+        return trip
+
+    def _poll(self) -> int:
+        """Read every block that arrived, check each sample, buffer it for the session.
+        Raises Trip (after the safe state) or Interrupted."""
+        rig = self.rig
+        try:
+            blocks = rig.read_blocks()
+        except Exception as e:
+            if _is_instrument_error(e):
+                raise self._trip_now(Trip("instrument fault", f"instrument fault: {e}",
+                                          t_s=self._now())) from e
+            raise
+        n_new = 0
+        worst: tuple[float, _Chan, float] | None = None     # earliest over-limit sample
+        for b in blocks:
+            m = len(b.t_s)
+            if not m:
+                continue
+            n_new += m
+            c = self._chan(b.channel, b.units)
+            if c.kind:
+                v = b.value
+                vv = np.abs(v) if c.absolute else v
+                over = b.valid & np.isfinite(v) & (vv > c.limit)
+                if over.any():
+                    k = int(np.argmax(over))
+                    if worst is None or b.t_s[k] < worst[0]:
+                        worst = (float(b.t_s[k]), c, float(v[k]))
+        if worst is not None:
+            t, c, v = worst
+            what = "over-pressure" if c.kind == "pressure" else "over-current"
+            lim_name = "max_pressure" if c.kind == "pressure" else "max_coil_current"
+            src = self.limits.source.get("max_pressure_pa" if c.kind == "pressure"
+                                         else "max_coil_current_a", "")
+            if c.kind == "pressure":
+                msg = (f"{what}: {c.name} = {v / MPA:.4g} MPa > {lim_name} {c.limit / MPA:g} MPa "
+                       f"({src}) at t = {t:.4f} s")
+                trip = Trip(what, msg, channel=c.name, value=v, limit=c.limit, units="Pa", t_s=t)
+            else:
+                msg = (f"{what}: {c.name} = {v:.4g} A (|i| > {lim_name} {c.limit:g} A, {src}) "
+                       f"at t = {t:.4f} s")
+                trip = Trip(what, msg, channel=c.name, value=v, limit=c.limit, units="A", t_s=t)
+            self._trip_now(trip)      # safe state AT ONCE, before anything is written
+            self._ingest(blocks)
+            raise trip
+        self._ingest(blocks)
+        wall = time.monotonic()
+        if n_new:
+            self._last_data_wall = wall
+        elif wall - self._last_data_wall > self.stall_timeout_s:
+            raise RigStalled(f"the rig delivered no data for {self.stall_timeout_s:g} s (wall "
+                             f"time); rig clock at {self._now():.3f} s")
+        self._check_silence()
+        t_rig = self._now()
+        if (wall - self._last_check >= self.check_interval_s
+                or t_rig - self._last_check_rig >= self.check_interval_s):
+            self._last_check, self._last_check_rig = wall, t_rig
+            try:
+                rig.check()
+            except Exception as e:
+                if _is_instrument_error(e):
+                    ch = getattr(e, "channel", "")
+                    kind = "sensor silent" if type(e).__name__ == "SensorSilent" else "instrument fault"
+                    raise self._trip_now(Trip(kind, f"{kind}: {e}", channel=ch,
+                                              t_s=self._now())) from e
+                raise
+        if self._stop_signal:
+            raise Interrupted(self._stop_reason or "interrupted by operator")
+        if wall - self._last_write >= self.write_interval_s:
+            self._write_pending(self._t_end)     # what is past this step's end waits for the next
+        return n_new
+
+    def _ingest(self, blocks: list[Any]) -> None:
+        win = self._win
+        for b in blocks:
+            m = len(b.t_s)
+            if not m:
+                continue
+            c = self._chan(b.channel, b.units)
+            t, v, ok = b.t_s, b.value, b.valid
+            c.buf.append((t, v, ok))
+            # sample interval: the mean over this block and the gap before it, smoothed
+            if math.isfinite(c.last_t) and t[-1] > c.last_t:
+                new = float(t[-1] - c.last_t) / m
+            elif m >= 2:
+                new = float(t[-1] - t[0]) / (m - 1)
+            else:
+                new = math.nan
+            if math.isfinite(new):
+                c.dt = new if not math.isfinite(c.dt) else 0.7 * c.dt + 0.3 * new
+            c.last_t = max(c.last_t, float(t[-1]))
+            good = ok & np.isfinite(v)
+            if good.any():
+                c.last_valid_t = max(c.last_valid_t, float(t[good][-1]))
+            if win is not None:
+                sel = (t >= win[0]) & (t < win[1])
+                if sel.any():
+                    c.win.append((t[sel], v[sel], ok[sel]))
+
+    def _check_silence(self) -> None:
+        # reference: rig time now (real time); in virtual time the data's own frontier, as the
+        # virtual clock may run ahead of what the runner has read (stalls: the wall watchdog)
+        if self.virtual:
+            ref = max((c.last_t for c in self._chans.values()), default=-math.inf)
+            if not math.isfinite(ref):
+                return
+        else:
+            ref = self._now()
+        timeout = self.limits.sensor_timeout_s
+        for c in self._chans.values():
+            # a channel the limits are checked on (pressures, coil current) must keep giving
+            # *valid* samples: flagged ones cannot be checked; the others must keep giving samples
+            # (a reading flagged invalid is a sample; a lost instrument shows in rig.check())
+            last = c.last_valid_t if c.kind else max(c.last_t, self._t_start)
+            silent = ref - last
+            if silent > timeout:
+                what = "no valid reading" if c.kind else "no reading"
+                raise self._trip_now(Trip(
+                    "sensor silent", f"sensor silent: {c.name}: {what} for {silent:.3f} s "
+                    f"(sensor_timeout_s {timeout:g} s) at t = {ref:.4f} s", channel=c.name,
+                    value=silent, limit=timeout, units="s", t_s=ref))
+
+    def _frontier(self, slow: bool) -> float:
+        """Rig time up to which the channels' data have arrived: each channel's newest sample
+        plus its sample interval (channels not heard yet are left out). slow=False: only the
+        channels sampled every 20 ms or faster (the flow meter, polled at ~15 Hz, is not)."""
+        f = math.inf
+        for c in self._chans.values():
+            if math.isfinite(c.last_t) and math.isfinite(c.dt) and (slow or c.dt <= 0.02):
+                f = min(f, c.last_t + c.dt)
+        return f
+
+    def _reached(self, T: float, slow: bool = False) -> bool:
+        f = self._frontier(slow)
+        if math.isfinite(f) and f >= T - 1e-9:
+            return True
+        # a slow channel (the flow meter) may be late: at the end of a measurement it is waited
+        # for, but not more than 0.1 s of rig time (a silent one trips on its own)
+        newest = max((c.last_t for c in self._chans.values()), default=-math.inf)
+        return slow and newest >= T and self._now() >= T + 0.1
+
+    def _wait_clock(self, T: float, step: Any) -> None:
+        """Poll until the rig clock reaches T (ramp and settle: time passing is all they need;
+        the data keep being checked and written meanwhile)."""
+        while True:
+            self._poll()
+            now = self._now()
+            self._bar_update(step, min(now, T))
+            if now >= T - 1e-9:
+                return
+            time.sleep(min(self.poll_s, max(T - now, 0.0)) if not self.virtual else self.poll_s)
+
+    def _wait_until(self, T: float, step: Any, slow: bool = False) -> None:
+        """Poll until the data reach rig time T (never a wall sleep to wait for rig time)."""
+        while True:
+            self._poll()
+            self._bar_update(step, min(self._now(), T))
+            if self._reached(T, slow):
+                return
+            # a short wall nap between polls (never to wait for rig time): polling flat out
+            # would take the GIL from the acquisition threads and slow the rig down
+            time.sleep(self.poll_s)
+
+    def _write_pending(self, until: float = math.inf) -> None:
+        """Write the buffered samples with t < until to the open step; keep the rest. The
+        step before it, if it is still being closed, gets its samples first."""
+        if self._in_ramp:                   # not while the generator is being stepped
+            return
+        self._last_write = time.monotonic()
+        self._finish_closing()
+        if self._open_step is not None:
+            self._write_to(self._open_step, until)
+
+    def _finish_closing(self) -> None:
+        """End the previous step: its samples (t < its end of measurement), its summary row
+        (flushed), its result line. Deferred from the end of its measurement to the next step's
+        first write after its ramp (or before its prompts), so that the drive change of the next
+        step is not held up by the writing: the settle has the time."""
+        if self._closing is None:
+            return
+        i, t_end, results, step = self._closing
+        self._closing = None
+        self._write_to(i, t_end)
+        self.session.end_step(i, "completed", results=results, t_s=t_end)
+        self._steps_done += 1
+        self.echo(format_step_line(step, len(self.plan.steps), results))
+
+    def _write_to(self, i: int, until: float) -> None:
+        if self.session is None:
+            return
+        for c in self._chans.values():
+            if not c.buf:
+                continue
+            if c.name not in self._declared:     # checked, but the session has no place for it
+                c.buf = []
+                continue
+            t = np.concatenate([x[0] for x in c.buf])
+            v = np.concatenate([x[1] for x in c.buf])
+            ok = np.concatenate([x[2] for x in c.buf])
+            if math.isfinite(until):
+                k = int(np.searchsorted(t, until, side="left"))
+                c.buf = [(t[k:], v[k:], ok[k:])] if k < t.size else []
+                t, v, ok = t[:k], v[:k], ok[:k]
+            else:
+                c.buf = []
+            if t.size:
+                self.session.write_block(i, "channels", c.name, t, v, ok)
+
+    # ---------------------------------------------------------------- rig actions
+    def _safe_state(self) -> list[str]:
+        try:
+            errs = list(self.rig.safe_state() or [])
+        except Exception as e:  # noqa: BLE001 - safe_state never raises, but be sure
+            errs = [f"safe_state raised {type(e).__name__}: {e}"]
+        self._drive_on = False
+        return errs
+
+    def _rig_call(self, what: str, fn: Callable[..., Any], *a: Any) -> Any:
+        try:
+            return fn(*a)
+        except Exception as e:
+            if _is_instrument_error(e):
+                raise self._trip_now(Trip("instrument fault", f"instrument fault ({what}): {e}",
+                                          t_s=self._now())) from e
+            raise
+
+    def _apply(self, f: float, vpp: float, off: float) -> float:
+        """Set the generator, check the read-back against the limits; -> the rig time applied."""
+        t_a = self._now()
+        got = self._rig_call("apply_drive", self.rig.apply_drive, f, vpp, off) or {}
+        cost = max(self._now() - t_a, 0.0)
+        self._apply_cost = cost if self._apply_cost == 0 else 0.7 * self._apply_cost + 0.3 * cost
+        t = float(got.get("t_s", self._now()))
+        g_vpp = float(got.get("vpp_v", vpp))
+        g_f = float(got.get("frequency_hz", f))
+        lim = self.limits
+        if g_vpp > lim.max_vpp_v * (1 + 1e-9) + 1e-9 or g_f > lim.max_frequency_hz * (1 + 1e-9):
+            raise self._trip_now(Trip(
+                "generator", f"generator read back {g_f:g} Hz, {g_vpp:g} Vpp: beyond the limits "
+                f"in force (max_vpp_v {lim.max_vpp_v:g} V, max_frequency_hz "
+                f"{lim.max_frequency_hz:g} Hz) at t = {t:.4f} s", channel="generator",
+                value=g_vpp, limit=lim.max_vpp_v, units="V", t_s=t))
+        self._drive = (f, vpp, off)
+        return t
+
+    def _ramp(self, step: Any, ramp_s: float) -> float:
+        """From the previous drive to this step's over ramp_s (switching the drive on, on the
+        first step, is part of it); -> the rig time the ramp ends."""
+        f1, v1, b1 = step.setpoints.drive()
+        t0 = self._now()
+        if not self._drive_on:
+            # from (almost) zero amplitude at the new frequency; output on once that is set
+            if ramp_s > 0:
+                self._apply(f1, min(RAMP_MIN_VPP, v1), 0.0)
+            else:
+                self._apply(f1, v1, b1)
+            self._rig_call("drive_on", self.rig.drive_on)
+            self._drive_on = True
+            self.session.event("drive", "drive on (amplifier enabled, generator output on)",
+                               t_s=self._now(), step=step.index)
+        f0, v0, b0 = self._drive
+        if (f0, v0, b0) == (f1, v1, b1):
+            return max(t0 + ramp_s, self._now()) if ramp_s > 0 else self._now()
+        if ramp_s <= 0:
+            self._apply(f1, v1, b1)
+            return self._now()
+        # one setting every RAMP_DT_S, but never closer than 1.5x what one setting takes (the
+        # generator's settings are serial round trips: ~10-40 ms each), 2..RAMP_MAX_STEPS of them
+        ta = self._now()
+        left = max(t0 + ramp_s - ta, 0.0)
+        dt = max(RAMP_DT_S, 1.5 * self._apply_cost)
+        n = int(min(RAMP_MAX_STEPS, max(2, math.floor(left / dt + 1e-9))))
+        for k in range(1, n + 1):
+            if k > 1:
+                self._wait_clock(ta + (k - 1) * left / n, step)
+            a = k / n
+            self._apply(f0 + (f1 - f0) * a, v0 + (v1 - v0) * a, b0 + (b1 - b0) * a)
+        return max(t0 + ramp_s, self._now())
+
+    def _prompts(self, step: Any) -> bool:
+        """Handle the operator prompts of a step; -> whether the drive was switched off."""
+        drive_was_off = False
+        for p in step.prompts:
+            if self.simulated:
+                fn = self.rig.set_load if p.quantity == "load_kg" else self.rig.set_accumulator
+                self._rig_call(f"set {p.quantity}", fn, p.value)
+                self.echo(f"  operator: {p.text} (simulated rig: set directly, answered automatically)")
+                self.session.event("prompt", f"{p.text}: set on the simulated plant",
+                                   t_s=self._now(), step=step.index)
+                continue
+            if self._drive_on:
+                self._rig_call("drive_off", self.rig.drive_off)
+                self._drive_on = False
+                drive_was_off = True
+                self.session.event("drive", "drive off for an operator action", t_s=self._now(),
+                                   step=step.index)
+            if self.yes:
+                self.echo(f"  operator: {p.text} (answered yes: --yes)")
+                self.session.event("prompt", f"{p.text}: answered by --yes", t_s=self._now(),
+                                   step=step.index)
+                continue
+            if self._bar is not None:
+                self._bar.clear()
+            answer = self._ask(step, f"  operator: {p.text}. Done?")
+            if not answer:
+                self.session.event("prompt", f"{p.text}: declined", t_s=self._now(), step=step.index)
+                raise Interrupted(f"operator declined: {p.text}")
+            self.session.event("prompt", f"{p.text}: confirmed by the operator", t_s=self._now(),
+                               step=step.index)
+        return drive_was_off
+
+    def _ask(self, step: Any, text: str) -> bool:
+        """Ask in a helper thread while acquisition keeps being checked here."""
+        box: dict[str, Any] = {}
+
+        def ask() -> None:
+            try:
+                box["answer"] = bool(self.confirm(text))
+            except BaseException as e:  # noqa: BLE001 - EOF / Abort: not confirmed
+                box["answer"] = False
+                box["error"] = e
+        th = threading.Thread(target=ask, name="operator-prompt", daemon=True)
+        th.start()
+        while th.is_alive():
+            self._poll()
+            time.sleep(0.01)
+        return bool(box.get("answer"))
+
+    # ---------------------------------------------------------------- one step
+    def _mark(self, what: str, step: int | None = None) -> None:
+        """The run's timeline (what, step, wall, rig time): where the time goes."""
+        self.timeline.append((what, step, time.monotonic(), self._now()))
+
+    def _run_step(self, step: Any, last: bool) -> None:
+        s = self.session
+        i = step.index
+        self._step_t0 = self._now()
+        self._mark("step", i)
+        s.begin_step(i, t_s=self._step_t0)
+        # the session's statistics: nothing counts until the measure start is known (from
+        # begin_measure(t_m0) on, samples with t >= t_m0 count; the split at t_m1 ends it)
+        s.begin_measure(i, t_s=math.inf)
+        self._open_step, self._open_results = i, None
+        self._t_end, self._win = math.inf, None
+        for c in self._chans.values():
+            c.win = []
+        if step.prompts:                        # the previous step's line before the prompts
+            self._finish_closing()
+        was_off = self._prompts(step)
+        if self.simulated:
+            self._rig_call("recentre", self.rig.recentre)
+        self._mark("ramp", i)
+        ramp_s = step.ramp_s
+        if was_off:
+            ramp_s = max(ramp_s, float(getattr(self.plan.protocol.defaults, "ramp_s", 0.0)))
+        self._in_ramp = True                    # writing waits: the settle has time for it
+        try:
+            t_ramp_end = self._ramp(step, ramp_s)
+        finally:
+            self._in_ramp = False
+        t_m0 = t_ramp_end + step.settle_s
+        t_m1 = t_m0 + step.measure_s
+        self._win, self._t_end = (t_m0, t_m1), t_m1
+        s.begin_measure(i, t_s=t_m0)
+        self._mark("settle", i)
+        self._wait_clock(t_m0, step)            # settle
+        self._mark("measure", i)
+        self._wait_until(t_m1, step, slow=True)  # measure: every channel, the flow meter too
+        self._mark("measured", i)
+        results = self._results(step)
+        self._done_s += step.duration_s
+        self.results.append(results)
+        if last:
+            # keep the step open: the samples up to the safe state go in it too, but no longer
+            # count towards its statistics (begin_measure(inf): "from t = inf on")
+            self._write_pending(until=t_m1)
+            s.begin_measure(i, t_s=math.inf)
+            self._open_results = results
+            self._t_end = math.inf
+        else:
+            # ended at the next step's first poll (or before its prompts): _finish_closing
+            self._closing = (i, t_m1, results, step)
+            self._open_step = None
+        self._win = None
+
+    def _results(self, step: Any) -> dict[str, float]:
+        if self._win is None:
+            return {}
+        t0, t1 = self._win
+        window = {}
+        for c in self._chans.values():
+            if c.win:
+                window[c.name] = (np.concatenate([w[0] for w in c.win]),
+                                  np.concatenate([w[1] for w in c.win]),
+                                  np.concatenate([w[2] for w in c.win]))
+        return step_results(window, t0, t1, step.frequency_hz, self.area_m2)
+
+    # ---------------------------------------------------------------- the run
+    def run(self) -> RunOutcome:
+        from rig.session import SessionWriter
+        wall0 = time.monotonic()
+        plan, rig = self.plan, self.rig
+        old_handlers = self._install_signals()
+        status, reason = "failed", "not started"
+        trip: Trip | None = None
+        error: BaseException | None = None
+        tb = ""
+        safe_errors: list[str] = []
+        cleanup_errors: list[str] = []
+        wall_setup = wall_steps = rig_steps = math.nan
+        self._declared = dict(rig.channels)
+        self._t_start = 0.0
+        try:
+            attrs = {"rig_name": str(rig.config.name), "rig_simulated": self.simulated,
+                     "fast": self.virtual, "limits_in_force": _json(self.limits.as_dict()),
+                     "limits_source": _json(self.limits.source),
+                     "flow_area_m2": self.area_m2}
+            try:
+                attrs["identities"] = _json(rig.identities())
+            except Exception as e:  # noqa: BLE001 - identities are informative only
+                attrs["identities"] = _json({"error": f"{type(e).__name__}: {e}"})
+            attrs.update(self.extra_attrs)
+            self.session = SessionWriter.from_plan(
+                plan, self._declared, self.out_dir, rig_text=rig.rig_text,
+                params_text=self.params_text, results=RESULTS, attrs=attrs)
+            errs = self._safe_state()
+            self.session.event("safe_state", "initial safe state: " + ("; ".join(errs) or "ok"),
+                               t_s=self._now())
+            if errs:
+                raise RuntimeError("could not bring the rig to its safe state before the run: "
+                                   + "; ".join(errs))
+            self._rig_call("start", rig.start)
+            self._t_start = self._now()
+            for name, units in self._declared.items():
+                self._classify(self._chans.setdefault(name, _Chan(name, units, self._t_start)))
+            self._last_data_wall = time.monotonic()
+            self._bar_open()
+            wall_setup = time.monotonic() - wall0
+            w1, r1 = time.monotonic(), self._now()
+            n = len(plan.steps)
+            for k, step in enumerate(plan.steps):
+                if self._stop_signal:
+                    raise Interrupted(self._stop_reason)
+                self._run_step(step, last=(k == n - 1))
+            wall_steps, rig_steps = time.monotonic() - w1, self._now() - r1
+            status, reason = "completed", ""
+        except Trip as e:
+            trip, status, reason = e, "aborted", e.reason
+        except Interrupted as e:
+            status, reason = "aborted", str(e)
+        except KeyboardInterrupt:          # signal handlers not installed (not the main thread)
+            status, reason = "aborted", "interrupted by operator"
+        except BaseException as e:  # noqa: BLE001 - any failure: safe state, session failed
+            if _is_instrument_error(e):        # an instrument fault from an unguarded call
+                trip = self._trip_now(Trip("instrument fault", f"instrument fault: {e}",
+                                           t_s=self._now()))
+                status, reason = "aborted", trip.reason
+                error = e
+            else:
+                error, status = e, "failed"
+                reason = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+            tb = traceback.format_exc()
+        finally:
+            wall_c = time.monotonic()
+            outcome = self._cleanup(status, reason, trip, safe_errors, cleanup_errors)
+            status, reason = outcome
+            if old_handlers:
+                for sig, h in old_handlers.items():
+                    try:
+                        signal.signal(sig, h)
+                    except (ValueError, OSError):
+                        pass
+        return RunOutcome(
+            status=status, reason=reason, path=getattr(self.session, "path", None),
+            steps_done=self._steps_done, n_steps=len(plan.steps), trip=trip, error=error,
+            traceback=tb, safe_state_errors=safe_errors, cleanup_errors=cleanup_errors,
+            wall_setup_s=wall_setup, wall_steps_s=wall_steps,
+            wall_cleanup_s=time.monotonic() - wall_c, wall_total_s=time.monotonic() - wall0,
+            rig_steps_s=rig_steps, results=list(self.results))
+
+    def _cleanup(self, status: str, reason: str, trip: Trip | None, safe_errors: list[str],
+                 cleanup_errors: list[str]) -> tuple[str, str]:
+        """Safe state, last samples, the open step, the session, the rig: each guarded."""
+        errs = self._safe_state()          # idempotent; after a trip it ran already, once more
+        safe_errors.extend(trip.safe_state_errors if trip else [])
+        safe_errors.extend(e for e in errs if e not in safe_errors)
+        s = self.session
+        t_now = math.nan
+        try:
+            t_now = self._now()
+        except Exception:  # noqa: BLE001
+            pass
+        if self._bar is not None:
+            try:
+                self._bar.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self._bar = None
+        if s is not None and not s.closed:
+            def guard(what: str, fn: Callable[[], Any]) -> None:
+                try:
+                    fn()
+                except Exception as e:  # noqa: BLE001
+                    cleanup_errors.append(f"{what}: {type(e).__name__}: {e}")
+            if trip is not None:
+                guard("trip event", lambda: s.event("trip", str(trip), t_s=trip.t_s,
+                                                    step=trip.step))
+            msg = "generator output off, amplifier standby"
+            guard("safe_state event", lambda: s.event(
+                "safe_state", msg + ("" if not safe_errors else " - FAILED: " + "; ".join(safe_errors)),
+                t_s=t_now, step=self._open_step))
+            if status != "completed":
+                guard("stop event", lambda: s.event(status, reason, t_s=t_now, step=self._open_step))
+            # a step measured completely but not yet ended is completed
+            guard("previous step", self._finish_closing)
+            # nothing measured is lost: what arrived up to the safe state goes to the open step
+            if self._open_step is not None:
+                if self._win is not None and status != "completed":
+                    # partial results of an interrupted measurement
+                    guard("results", lambda: setattr(self, "_open_results",
+                                                     self._results(self.plan.steps[self._open_step])))
+                guard("write", lambda: self._write_pending())
+                # what comes after the safe state is kept but not counted in the statistics
+                guard("stats", lambda: s.begin_measure(self._open_step, math.inf))
+                try:
+                    blocks = self.rig.read_blocks()
+                    self._ingest(blocks)
+                except Exception as e:  # noqa: BLE001
+                    cleanup_errors.append(f"read_blocks: {type(e).__name__}: {e}")
+                guard("write", lambda: self._write_pending())
+                i = self._open_step
+                st = "completed" if status == "completed" else status
+                res = {k: v for k, v in (self._open_results or {}).items() if k in RESULTS}
+                guard("end_step", lambda: s.end_step(i, st, results=res,
+                                                     reason="" if st == "completed" else reason,
+                                                     t_s=t_now))
+                if st == "completed":
+                    self._steps_done += 1
+                step = self.plan.steps[i]
+                if self._open_results:
+                    self.echo(format_step_line(step, len(self.plan.steps), self._open_results, st))
+                self._open_step = None
+            if safe_errors and status == "completed":
+                status, reason = "failed", "safe state failed: " + "; ".join(safe_errors)
+            try:
+                s.close(status, reason)
+            except Exception as e:  # noqa: BLE001
+                cleanup_errors.append(f"session close: {type(e).__name__}: {e}")
+        if self.close_rig:
+            try:
+                self.rig.close()
+            except Exception as e:  # noqa: BLE001
+                cleanup_errors.append(f"rig close: {type(e).__name__}: {e}")
+        return status, reason
+
+
+def _is_instrument_error(e: BaseException) -> bool:
+    try:
+        from drivers.errors import InstrumentError
+    except Exception:  # noqa: BLE001
+        return False
+    return isinstance(e, InstrumentError)
+
+
+def _json(x: Any) -> str:
+    import json
+    return json.dumps(x, default=str, sort_keys=True)
