@@ -44,9 +44,18 @@ def _fmt_s(s: float) -> str:
               help="Virtual time, as fast as the plant computes (simulated rig only).")
 @click.option("--yes", "-y", is_flag=True,
               help="Answer the operator prompts on a real rig without asking.")
+@click.option("--rerun", "rerun", type=click.Choice(["auto", "spawn", "save", "connect", "serve", "off"]),
+              default="auto", show_default=True,
+              help="Live view: spawn a viewer (needs a display), save an .rrd beside the session, "
+                   "connect to a viewer at --rerun-url, serve one (127.0.0.1), or off. "
+                   "auto: spawn with a display, else save.")
+@click.option("--rerun-url", "rerun_url", default=None, metavar="URL",
+              help="Viewer address for --rerun connect (e.g. rerun+http://127.0.0.1:9876/proxy).")
+@click.option("--twin/--no-twin", default=True, show_default=True,
+              help="Run the model beside the test and record model and residuals.")
 @click.option("--debug", is_flag=True, help="Show the traceback of an unexpected error.")
 def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes: bool,
-        debug: bool) -> None:
+        rerun: str, rerun_url: str | None, twin: bool, debug: bool) -> None:
     """Run PROTOCOL.yaml on the rig and write one HDF5 session file.
 
     The protocol is validated before any instrument is touched. The rig is brought to its safe
@@ -94,6 +103,14 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
     for line in limits.describe():
         click.echo(line)
 
+    if rerun == "connect" and not rerun_url:
+        _usage("--rerun connect needs --rerun-url URL (the viewer's address)")
+    # the twin's process starts now: it loads the model while the rig connects
+    live = None
+    if twin or rerun != "off":
+        from rig.live import make_live
+        live = make_live(plan, twin=twin, rerun=rerun, url=rerun_url)
+
     # 4. connect
     from drivers.errors import InstrumentError
     from drivers.rig import Rig
@@ -120,7 +137,7 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
 
     # 5. run (the runner owns safety and cleanup, and closes the rig)
     try:
-        outcome = R.Runner(plan, rig, out_dir=out_dir, yes=yes).run()
+        outcome = R.Runner(plan, rig, out_dir=out_dir, yes=yes, live=live).run()
     except Exception as e:  # noqa: BLE001 - the runner returns its failures; this is set-up
         try:
             rig.safe_state()

@@ -345,6 +345,12 @@ def format_step_line(step: Any, n_steps: int, r: dict[str, float], status: str =
     tail = (f"flow {_f(r.get('flow_lpm'), '.3f')} L/min (meter {_f(r.get('flow_meter_lpm'), '.3f')})"
             f"  peak p_ch {_f(r.get('p_ch_peak_mpa'), '.3f')} MPa"
             f"  p_h {_f(r.get('p_h_peak_mpa'), '.3f')} MPa  i {_f(r.get('i_peak_a'), '.2f')} A")
+    if r.get("flow_model_lpm") is not None and "flow_model_lpm" in r:
+        if r.get("model_complete", 1.0) >= 1.0:
+            tail += (f"  | model {_f(r.get('flow_model_lpm'), '.3f')} L/min, error "
+                     f"{_f(r.get('flow_error_pct'), '+.1f')} %")
+        else:
+            tail += "  | model incomplete (the twin did not catch up)"
     line = f"{head}  ->  {tail}"
     if status and status != "completed":
         line += f"  [{status}]"
@@ -393,8 +399,16 @@ class Runner:
                  close_rig: bool = True, handle_signals: bool = True,
                  write_interval_s: float = 0.25, check_interval_s: float = 0.1,
                  stall_timeout_s: float = 10.0, poll_s: float | None = None,
-                 attrs: dict[str, Any] | None = None) -> None:
+                 attrs: dict[str, Any] | None = None, live: Any = None) -> None:
         self.plan = plan
+        self.live = live                    # rig.live.Live: the twin and the rerun stream, or None
+        self._live_seen = 0                 # live events already acted on
+        self._ended: set[int] = set()       # steps whose summary row is written
+        self._live_buf: dict[tuple[int, str, str], list] = {}   # twin blocks not yet written
+        self._results_units = dict(RESULTS)
+        if live is not None:
+            from rig.live import RESULT_UNITS
+            self._results_units.update(RESULT_UNITS)
         self.rig = rig
         self.out_dir = Path(out_dir)
         self.yes = yes
@@ -584,6 +598,8 @@ class Runner:
             self._ingest(blocks)
             raise trip
         self._ingest(blocks)
+        if self.live is not None:
+            self._live_poll(blocks)
         wall = time.monotonic()
         if n_new:
             self._last_data_wall = wall
@@ -609,6 +625,66 @@ class Runner:
         if wall - self._last_write >= self.write_interval_s:
             self._write_pending(self._t_end)     # what is past this step's end waits for the next
         return n_new
+
+    # ---------------------------------------------------------------- the live twin
+    def _live_write(self, out: list) -> None:
+        """Buffer the twin's model and residual blocks for their step of the session; they are
+        written with the measured data (every write_interval_s), one append per channel: written
+        block by block (~3000 appends/s, each holding the GIL) they starved acquisition."""
+        for kind, i, b in out:
+            if len(b.t_s) and b.channel in self.live.channels:
+                if i in self._ended:                # past its step's end: the next step's ramp
+                    self.live.late_blocks += 1
+                    continue
+                self._live_buf.setdefault((i, kind, b.channel), []).append((b.t_s, b.value, b.valid))
+
+    def _live_flush(self, only_step: int | None = None) -> None:
+        if self.session is None:
+            return
+        for key in [k for k in self._live_buf if only_step is None or k[0] == only_step]:
+            i, kind, ch = key
+            parts = self._live_buf.pop(key)
+            try:
+                self.session.write_block(i, kind, ch, np.concatenate([p[0] for p in parts]),
+                                         np.concatenate([p[1] for p in parts]),
+                                         np.concatenate([p[2] for p in parts]))
+            except Exception as e:  # noqa: BLE001 - the model's data may be lost, never the measurement
+                self._live_write_errors = getattr(self, "_live_write_errors", 0) + 1
+                if self._live_write_errors == 1:
+                    self.echo(f"warning: model data not written: {type(e).__name__}: {e}")
+
+    def _live_events(self) -> None:
+        """Residual windows to the session; warnings printed; an abort band trips the rig."""
+        live = self.live
+        for e in live.events[self._live_seen:]:
+            self._live_seen += 1
+            if e.level == "abort":
+                raise self._trip_now(Trip("residual", f"residual interlock: {e.message} at t = "
+                                          f"{e.t_s:.4f} s", channel=e.channel, value=e.value,
+                                          limit=e.limit, units="", t_s=e.t_s))
+            self.session.event("residual_warning", e.message, t_s=e.t_s, step=e.step)
+            self.echo(f"  warning: {e.message}")
+
+    def _live_poll(self, blocks: list[Any]) -> None:
+        self.live.measured(self.plan.steps[self._open_step] if self._open_step is not None
+                           else None, blocks)
+        now = time.monotonic()
+        if now - getattr(self, "_live_polled", 0.0) >= 0.05:     # the twin's answers: 20 Hz
+            self._live_polled = now
+            self._live_write(self.live.poll())
+            self._live_events()
+
+    def _live_windows(self, i: int) -> None:
+        """The step's residual windows as one event (a JSON list of rows): one flush per step."""
+        rows = [r for r in self.live.windows if r["step"] == i]
+        if rows:
+            self.session.event("residual_windows", _json(rows), t_s=rows[-1]["t1_s"], step=i)
+
+    def _live_results(self, step: Any, wait_s: float) -> dict[str, float]:
+        r, out = self.live.step_result(step, wait_s)
+        self._live_write(out)
+        self._live_events()
+        return r
 
     def _ingest(self, blocks: list[Any]) -> None:
         win = self._win
@@ -710,8 +786,10 @@ class Runner:
         self._finish_closing()
         if self._open_step is not None:
             self._write_to(self._open_step, until)
+        if self.live is not None:
+            self._live_flush()
 
-    def _finish_closing(self) -> None:
+    def _finish_closing(self, force: bool = False) -> None:
         """End the previous step: its samples (t < its end of measurement), its summary row
         (flushed), its result line. Deferred from the end of its measurement to the next step's
         first write after its ramp (or before its prompts), so that the drive change of the next
@@ -719,11 +797,53 @@ class Runner:
         if self._closing is None:
             return
         i, t_end, results, step = self._closing
+        if self.live is not None and "flow_model_lpm" not in results:
+            # never hold acquisition back for the twin: if its result is not in yet, try again
+            # at the next poll, up to a deadline; then the step is marked model-incomplete
+            ready = self.live.result_ready(step)
+            self._live_write(self.live.take_pending())
+            deadline = getattr(self, "_closing_deadline", None)
+            if deadline is None:
+                deadline = self._closing_deadline = time.monotonic() + max(3.0, step.measure_s)
+            if not ready and not force and time.monotonic() < deadline:
+                return
+            results.update(self._live_results(step, wait_s=1.0 if force else 0.0))
         self._closing = None
+        self._closing_deadline = None
+        if self.live is not None:
+            self.live.sweep_point(self._sweep_axis(), getattr(step.setpoints, self._sweep_axis()),
+                                  results.get("flow_lpm", math.nan),
+                                  results.get("flow_model_lpm", math.nan))
         self._write_to(i, t_end)
+        if self.live is not None:
+            self._live_flush(i)
+            self._live_windows(i)
+        self._ended.add(i)
         self.session.end_step(i, "completed", results=results, t_s=t_end)
         self._steps_done += 1
         self.echo(format_step_line(step, len(self.plan.steps), results))
+
+    def _live_close(self, s: Any) -> None:
+        """The last step's sweep point, then stop the twin and the stream; their statistics
+        (the twin's largest lag, its errors, what the stream sent and dropped) go in /events."""
+        if self.results and self._open_results is not None:
+            step = self.plan.steps[-1] if self._steps_done == len(self.plan.steps) else None
+            if step is not None:
+                self.live.sweep_point(self._sweep_axis(), getattr(step.setpoints, self._sweep_axis()),
+                                      self._open_results.get("flow_lpm", math.nan),
+                                      self._open_results.get("flow_model_lpm", math.nan))
+        stats = self.live.close()
+        s.event("twin", _json(stats), t_s=self._now())
+        self.live_stats = stats
+
+    def _sweep_axis(self) -> str:
+        """The setpoint that varies most across the plan (the sweep curve's x)."""
+        ax = getattr(self, "_axis", None)
+        if ax is None:
+            names = ("frequency_hz", "load_kg", "vpp_v", "accumulator_pa", "bias_v")
+            ax = max(names, key=lambda n: len({getattr(st.setpoints, n) for st in self.plan.steps}))
+            self._axis = ax
+        return ax
 
     def _write_to(self, i: int, until: float) -> None:
         if self.session is None:
@@ -885,7 +1005,7 @@ class Runner:
         for c in self._chans.values():
             c.win = []
         if step.prompts:                        # the previous step's line before the prompts
-            self._finish_closing()
+            self._finish_closing(force=True)
         was_off = self._prompts(step)
         if self.simulated:
             self._rig_call("recentre", self.rig.recentre)
@@ -902,12 +1022,22 @@ class Runner:
         t_m1 = t_m0 + step.measure_s
         self._win, self._t_end = (t_m0, t_m1), t_m1
         s.begin_measure(i, t_s=t_m0)
+        if self.live is not None:
+            f, vpp, off = self._drive
+            self.live.begin_step(step, {"frequency_hz": f, "vpp_v": vpp, "offset_v": off,
+                                        "gain": float(self.rig.config.amplifier.gain)},
+                                 t_ramp_end)
+            self.live.begin_measure(step, t_m0)
         self._mark("settle", i)
         self._wait_clock(t_m0, step)            # settle
         self._mark("measure", i)
         self._wait_until(t_m1, step, slow=True)  # measure: every channel, the flow meter too
         self._mark("measured", i)
         results = self._results(step)
+        if self.live is not None:
+            self.live.end_measure(step, t_m0, t_m1)
+            if last:        # nothing follows: give the twin a moment to finish the last step
+                results.update(self._live_results(step, wait_s=5.0))
         self._done_s += step.duration_s
         self.results.append(results)
         if last:
@@ -919,6 +1049,8 @@ class Runner:
             self._t_end = math.inf
         else:
             # ended at the next step's first poll (or before its prompts): _finish_closing
+            if self._closing is not None:          # the one before still waits for the twin
+                self._finish_closing(force=True)
             self._closing = (i, t_m1, results, step)
             self._open_step = None
         self._win = None
@@ -960,9 +1092,18 @@ class Runner:
             except Exception as e:  # noqa: BLE001 - identities are informative only
                 attrs["identities"] = _json({"error": f"{type(e).__name__}: {e}"})
             attrs.update(self.extra_attrs)
+            if self.live is not None:
+                self.live.attach(rig.channels)
             self.session = SessionWriter.from_plan(
                 plan, self._declared, self.out_dir, rig_text=rig.rig_text,
-                params_text=self.params_text, results=RESULTS, attrs=attrs)
+                params_text=self.params_text, results=self._results_units, attrs=attrs,
+                **({"model": self.live.channels, "residual": self.live.channels}
+                   if self.live is not None else {}))
+            if self.live is not None:
+                self.live.on_session(self.session.path)
+                if not self.live.wait_ready(30.0):
+                    self.session.event("twin", "the twin did not start within 30 s: its steps "
+                                       "will be marked incomplete", t_s=self._now())
             errs = self._safe_state()
             self.session.event("safe_state", "initial safe state: " + ("; ".join(errs) or "ok"),
                                t_s=self._now())
@@ -1052,7 +1193,7 @@ class Runner:
             if status != "completed":
                 guard("stop event", lambda: s.event(status, reason, t_s=t_now, step=self._open_step))
             # a step measured completely but not yet ended is completed
-            guard("previous step", self._finish_closing)
+            guard("previous step", lambda: self._finish_closing(force=True))
             # nothing measured is lost: what arrived up to the safe state goes to the open step
             if self._open_step is not None:
                 if self._win is not None and status != "completed":
@@ -1070,7 +1211,8 @@ class Runner:
                 guard("write", lambda: self._write_pending())
                 i = self._open_step
                 st = "completed" if status == "completed" else status
-                res = {k: v for k, v in (self._open_results or {}).items() if k in RESULTS}
+                res = {k: v for k, v in (self._open_results or {}).items()
+                       if k in self._results_units}
                 guard("end_step", lambda: s.end_step(i, st, results=res,
                                                      reason="" if st == "completed" else reason,
                                                      t_s=t_now))
@@ -1082,6 +1224,8 @@ class Runner:
                 self._open_step = None
             if safe_errors and status == "completed":
                 status, reason = "failed", "safe state failed: " + "; ".join(safe_errors)
+            if self.live is not None:
+                guard("live", lambda: self._live_close(s))
             try:
                 s.close(status, reason)
             except Exception as e:  # noqa: BLE001

@@ -7,9 +7,10 @@ a queue; the call never blocks), and collects model and residual blocks, step re
 whenever it likes. If the twin falls behind, acquisition goes on; the lag is reported and a step
 whose model never caught up is marked incomplete.
 
-Per step the model starts at the bias equilibrium of the step's conditions (accumulator pressure,
-load) at the rig time the drive was applied, driven by the generator's read-back settings times
-the amplifier's gain. The generator's phase is not known to the host: it is found from the
+Per step the model carries on from the previous step's state (held under the previous drive up to
+the rig time this step's drive was applied, the piston re-centred as the rig does between steps),
+with the step's load, driven by the generator's read-back settings times the amplifier's gain; the
+first step, and any step after an accumulator recharge, start at the bias equilibrium. The generator's phase is not known to the host: it is found from the
 measured coil current's fundamental (least squares over the first few cycles) minus the model
 amplifier's own phase lag arg G(j 2 pi f) (eq 1). With `drive="current"` the model is driven by
 the measured coil current itself instead (then the coil current has no residual).
@@ -108,12 +109,13 @@ class _Step:
     model: dict = field(default_factory=dict)
     measure: tuple[float, float] | None = None
     result: dict | None = None
+    final: object | None = None                       # the model state when the step finished
 
 
 class TwinCore:
     """The twin's computation, in whatever process it is called."""
 
-    def __init__(self, params, *, drive: str = "voltage", rate_hz: float = 20_000.0,
+    def __init__(self, params, *, drive: str = "voltage", rate_hz: float = 10_000.0,
                  chunk_s: float = 0.02, phase_cycles: int = 5, phase_delay_s: float = 0.02,
                  flow_meter_tau_s: float = 0.05):
         from model import Model
@@ -124,32 +126,49 @@ class TwinCore:
         self.phase_cycles, self.phase_delay_s = phase_cycles, phase_delay_s
         self.flow_meter_tau_s = flow_meter_tau_s
         self.steps: dict[int, _Step] = {}
-        self.current: int | None = None
+        self.order: list[int] = []          # steps in the order they began
+        self.current: int | None = None     # the step being computed (the oldest unfinished)
         self.latest_measured_s = 0.0
 
     # -- input --
+    def warm_up(self) -> None:
+        """Load (or compile) the model's kernel before the first step needs it."""
+        from model import Conditions
+        s = self.model.start(Conditions())
+        self.model.advance(s, 1e-3)
+
     def begin_step(self, inp: StepInput) -> None:
         self.steps[inp.index] = _Step(inp=inp, t_done=inp.t_apply_s)
-        self.current = inp.index
+        self.order.append(inp.index)
+        if self.current is None:
+            self.current = inp.index
+
+    def _done(self, st: _Step) -> bool:
+        return st.result is not None
 
     def set_measure_window(self, index: int, t0: float, t1: float) -> None:
         self.steps[index].measure = (t0, t1)
 
     def feed(self, blocks) -> None:
-        st = self.steps.get(self.current) if self.current is not None else None
+        """Each sample goes to the step whose drive was in force: t_apply(i) <= t < t_apply(i+1)."""
+        live = [self.steps[i] for i in self.order if not self._done(self.steps[i])]
         for b in blocks:
             if len(b.t_s):
                 self.latest_measured_s = max(self.latest_measured_s, float(b.t_s[-1]))
-            if st is None or b.channel not in CHANNEL_MAP:
+            if not live or b.channel not in CHANNEL_MAP:
                 continue
-            keep = b.t_s >= st.inp.t_apply_s
-            if not keep.any():
-                continue
-            t, v, ok = b.t_s[keep], b.value[keep], b.valid[keep]
-            if b.channel == "i_coil":
-                st.i_t.append(t[ok])
-                st.i_v.append(v[ok])
-            st.pending.append((b.channel, t, v, ok, b.units))
+            for j, st in enumerate(live):
+                t_next = live[j + 1].inp.t_apply_s if j + 1 < len(live) else math.inf
+                keep = (b.t_s >= st.inp.t_apply_s) & (b.t_s < t_next)
+                if st.measure is not None and math.isfinite(st.measure[1]):
+                    keep &= b.t_s <= st.measure[1] + 2e-3     # nothing needed past the window
+                if not keep.any():
+                    continue
+                t, v, ok = b.t_s[keep], b.value[keep], b.valid[keep]
+                if b.channel == "i_coil":
+                    st.i_t.append(t[ok])
+                    st.i_v.append(v[ok])
+                st.pending.append((b.channel, t, v, ok, b.units))
 
     # -- computing --
     def _drive(self, st: _Step):
@@ -187,20 +206,22 @@ class TwinCore:
         return True
 
     def step_compute(self, budget_s: float = 0.05) -> bool:
-        """Advance the current step's model by at most one chunk; True if it did work."""
+        """Advance the oldest unfinished step's model by at most one chunk; True if it did work."""
         from model import Conditions
-        st = self.steps.get(self.current) if self.current is not None else None
+        st = None
+        for i in self.order:
+            if not self._done(self.steps[i]):
+                st = self.steps[i]
+                break
         if st is None:
             return False
+        self.current = st.inp.index
         if st.phase is None and not self._estimate_phase(st):
             return False
         if self.drive_mode == "current" and st.state is not None:
             st.state.drive = self._drive(st)          # extend with the current measured so far
         if st.state is None:
-            p = st.inp
-            cond = Conditions(frequency_hz=max(p.frequency_hz, 0.0), vpp_v=p.vpp_v, bias_v=p.offset_v,
-                              accumulator_pa=p.accumulator_pa, load_kg=p.load_kg)
-            st.state = self.model.start(cond, self._drive(st), t0=p.t_apply_s)
+            st.state = self._initial_state(st, Conditions)
         want = max((float(b[1][-1]) for b in st.pending), default=st.t_done)
         if self.drive_mode == "current" and st.i_t:
             want = min(want, float(np.concatenate(st.i_t)[-1]))
@@ -220,6 +241,28 @@ class TwinCore:
         st.t_done = t1
         self._answer(st)
         return True
+
+    def _initial_state(self, st: _Step, Conditions):
+        """Carry on from the previous step, as the actuator does: its final state, held under its
+        drive up to this step's t_apply, with this step's load and drive and the piston
+        re-centred (as the rig's operator, or the simulated rig, does between steps). After an
+        accumulator recharge (the hydraulics restart at rest on the rig too), or with no
+        previous step, start at the bias equilibrium."""
+        import dataclasses
+        p = st.inp
+        cond = Conditions(frequency_hz=max(p.frequency_hz, 0.0), vpp_v=p.vpp_v, bias_v=p.offset_v,
+                          accumulator_pa=p.accumulator_pa, load_kg=p.load_kg)
+        k = self.order.index(p.index)
+        prev = self.steps[self.order[k - 1]] if k > 0 else None
+        if (prev is None or prev.final is None or prev.inp.accumulator_pa != p.accumulator_pa
+                or prev.final.t > p.t_apply_s):
+            return self.model.start(cond, self._drive(st), t0=p.t_apply_s)
+        s0 = prev.final
+        if s0.t < p.t_apply_s:
+            s0, _ = self.model.advance(s0, p.t_apply_s, t_out=np.array([p.t_apply_s]), signals=False)
+        y = s0.y.copy()
+        y[17] = 0.0                                    # x_L: the piston re-centred
+        return dataclasses.replace(s0, y=y, conditions=cond, drive=self._drive(st))
 
     def _meter_filter(self, st: _Step, t: np.ndarray, q: np.ndarray) -> np.ndarray:
         """The flow meter's damping (a first-order lag, tau = flow_meter_tau_s) applied to the
@@ -243,6 +286,8 @@ class TwinCore:
         self._out = getattr(self, "_out", [])
         keep = []
         from drivers.blocks import Block
+        g_all_t = np.concatenate(st.grid_t)              # once per call, not per block
+        g_all_v = {ch: np.concatenate(vs) for ch, vs in st.grid_v.items()}
         for ch, t, v, ok, units in st.pending:
             if t[0] > st.t_done:
                 keep.append((ch, t, v, ok, units))
@@ -251,9 +296,7 @@ class TwinCore:
                 j = int(np.searchsorted(t, st.t_done, side="right"))
                 keep.append((ch, t[j:], v[j:], ok[j:], units))
                 t, v, ok = t[:j], v[:j], ok[:j]
-            g_all_t = np.concatenate(st.grid_t)
-            gv = np.concatenate(st.grid_v[ch])
-            mv = np.interp(t, g_all_t, gv)
+            mv = np.interp(t, g_all_t, g_all_v[ch])
             mv[t < g_all_t[0]] = np.nan
             if ch in RELATIVE:
                 if st.x_ref_meas is None and ok.any():
@@ -269,6 +312,12 @@ class TwinCore:
             st.measured.setdefault(ch, []).append((t, np.where(ok, v, np.nan)))
             st.model.setdefault(ch, []).append((t, mv))
         st.pending = keep
+        # the grid is only needed for samples still pending: keep it from the oldest of them on
+        t_keep = min((float(p[1][0]) for p in keep), default=st.t_done)
+        while len(st.grid_t) > 1 and st.grid_t[1][0] <= t_keep:
+            st.grid_t.pop(0)
+            for vs in st.grid_v.values():
+                vs.pop(0)
 
     def take_output(self) -> list:
         out, self._out = getattr(self, "_out", []), []
@@ -309,23 +358,39 @@ class TwinCore:
         st.result = out
         # free the step's memory
         st.grid_t.clear(); st.grid_v.clear(); st.measured.clear(); st.model.clear()
+        st.pending.clear(); st.i_t.clear(); st.i_v.clear()
+        st.final, st.state = st.state, None
         return out
 
     def lag_s(self) -> float:
+        """Rig time between the newest measured sample and what the model has reached."""
         st = self.steps.get(self.current) if self.current is not None else None
-        if st is None:
+        if st is None or self._done(st):
             return 0.0
         return max(0.0, self.latest_measured_s - st.t_done)
 
 
 # ------------------------------------------------------------------------------------------
 def _worker(inq, outq, params_dict, drive):
+    import os
+    try:
+        os.nice(10)            # acquisition first: the twin only gets the CPU acquisition leaves
+    except OSError:
+        pass
     from model import Params
     core = TwinCore(Params(**params_dict), drive=drive)
+    core.warm_up()
     outq.put(("ready", None, None))
     finishing: set[int] = set()
     last_lag = 0.0
+    ppid = os.getppid()
+    last_alive = time.monotonic()
     while True:
+        now = time.monotonic()
+        if now - last_alive > 0.5:               # the runner killed (kill -9): do not linger
+            last_alive = now
+            if os.getppid() != ppid:             # re-parented: the runner is gone
+                return
         try:
             busy = core.step_compute()
         except Exception as e:                              # noqa: BLE001 - report, keep serving
@@ -345,7 +410,7 @@ def _worker(inq, outq, params_dict, drive):
             outq.put(("lag", core.current, core.lag_s()))
             last_lag = now
         try:
-            msg = inq.get(timeout=0 if busy else 0.005)
+            msg = inq.get(timeout=0 if busy else 0.02)
         except queue.Empty:
             continue
         while msg is not None:
@@ -380,15 +445,29 @@ class TwinProcess:
         self.errors: list[str] = []
         self.results: dict[int, dict] = {}
         self.ready = False
+        self._batch: list = []
+        self._batch_t = time.monotonic()
+
+    def feed(self, blocks, batch_s: float = 0.05) -> None:
+        """Queue blocks for the twin; they go over in batches every batch_s (wall time), so the
+        pickling costs the acquisition process one call per batch, not per poll."""
+        self._batch.extend(blocks)
+        now = time.monotonic()
+        if self._batch and now - self._batch_t >= batch_s:
+            self._flush_batch(now)
+
+    def _flush_batch(self, now: float | None = None) -> None:
+        if self._batch:
+            self._in.put(("blocks", self._batch))
+            self._batch = []
+        self._batch_t = time.monotonic() if now is None else now
 
     def begin_step(self, inp: StepInput) -> None:
+        self._flush_batch()
         self._in.put(("step", inp))
 
-    def feed(self, blocks) -> None:
-        if blocks:
-            self._in.put(("blocks", blocks))
-
     def end_measure(self, index: int, t0: float, t1: float) -> None:
+        self._flush_batch()
         self._in.put(("measure", (index, t0, t1)))
 
     def poll(self) -> list:
@@ -414,6 +493,7 @@ class TwinProcess:
     def wait_result(self, index: int, timeout_s: float) -> tuple[dict | None, list]:
         """Wait (wall time) for a step's result; returns it (None if it did not come) and the
         blocks that arrived meanwhile."""
+        self._flush_batch()
         t_end = time.monotonic() + timeout_s
         got = []
         while index not in self.results and time.monotonic() < t_end:

@@ -281,7 +281,7 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
     path = only_session(tmp_path / "out")
     with S.open(path) as s:
         assert s.status == "crashed"
-        assert s.steps_done >= 2
+        assert s.steps_done >= 2, (s.summary[["status"]], "".join(proc.lines)[-600:])
         summ = s.summary
         for i in (0, 1):
             row = summ.loc[i]
@@ -295,7 +295,10 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
                 stored += c.time.size
                 assert c.time.size and c.time.max() < row["t_end_s"], ch
                 if ch not in ("flow", "volume"):
-                    assert c.time.max() > row["t_end_s"] - 0.05, ch
+                    # the runner waits for every channel up to the end of measurement, but for a
+                    # lagging one (the coil-current stream comes in 20 ms blocks) at most 0.1 s
+                    # of rig time; later samples go to the next step's group, not lost
+                    assert c.time.max() > row["t_end_s"] - 0.15, ch
             assert stored == row["n_samples"] > 0
             assert set(s.step(i).columns) == set(CHANNELS)
 
