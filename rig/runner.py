@@ -1213,6 +1213,8 @@ class Runner:
                 st = "completed" if status == "completed" else status
                 res = {k: v for k, v in (self._open_results or {}).items()
                        if k in self._results_units}
+                if self.live is not None:
+                    guard("model data", lambda: (self._live_flush(i), self._live_windows(i)))
                 guard("end_step", lambda: s.end_step(i, st, results=res,
                                                      reason="" if st == "completed" else reason,
                                                      t_s=t_now))

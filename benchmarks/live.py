@@ -1,0 +1,99 @@
+"""The live twin over a real-time run. Prints one JSON object.
+
+    python benchmarks/live.py [--protocol sweep_200Hz.yaml] [--rerun save|off]
+
+Runs the protocol in real time on the simulated rig with the twin and the rerun stream, and
+reports: the twin's lag (rig seconds between the newest measured sample and what the model has
+reached) at its largest and at the end of each step, whether it grows from step to step, CAN
+frames lost, and the CPU share (of one core, over the run) of the acquisition process (drivers,
+simulated instruments, plant, runner), of the rerun stream's worker thread within it, and of the
+twin's process.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import threading
+import time
+
+
+def _proc_cpu_s(pid: int | str = "self", tid: int | None = None) -> float:
+    path = f"/proc/{pid}/task/{tid}/stat" if tid else f"/proc/{pid}/stat"
+    try:
+        f = open(path).read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--protocol", default="sweep_200Hz.yaml")
+    ap.add_argument("--rerun", default="save", choices=["save", "off"])
+    a = ap.parse_args()
+    from drivers.rig import Rig
+    from rig.live import make_live
+    from rig.protocol import load
+    from rig.runner import Runner
+
+    plan = load(a.protocol)
+    live = make_live(plan, rerun=a.rerun)
+    out = tempfile.mkdtemp(prefix="live-bench-")
+    rig = Rig.open()
+    cpu0, wall0 = _proc_cpu_s(), time.perf_counter()
+    twin_pid = live.twin._proc.pid
+    twin0 = _proc_cpu_s(twin_pid)
+    stream_cpu = {}
+
+    def watch():                      # the stream worker's thread CPU, sampled until the end
+        while not done.is_set():
+            for t in threading.enumerate():
+                if "rerun" in t.name.lower() or "stream" in t.name.lower():
+                    v = _proc_cpu_s("self", t.native_id)
+                    if v == v:
+                        stream_cpu[t.native_id] = v
+            done.wait(0.5)
+    done = threading.Event()
+    w = threading.Thread(target=watch, daemon=True)
+    w.start()
+    twin_end = [float("nan")]
+    orig_close = live.close
+
+    def close_and_measure():
+        twin_end[0] = _proc_cpu_s(twin_pid)
+        return orig_close()
+    live.close = close_and_measure
+    runner = Runner(plan, rig, out_dir=out, live=live, progress=False, echo=lambda s: None)
+    outcome = runner.run()
+    wall = time.perf_counter() - wall0
+    cpu = _proc_cpu_s() - cpu0
+    done.set()
+    lags = [live.lag_at_step_end.get(i, float("nan")) for i in range(len(plan.steps))]
+    import rig.session as S
+    with S.open(outcome.path) as s:
+        summ = s.summary
+        complete = int((summ["model_complete"] == 1.0).sum())
+        err = summ["flow_error_pct"].abs()
+    stats = getattr(runner, "live_stats", {})
+    half = len(lags) // 2
+    print(json.dumps({
+        "protocol": plan.name, "status": outcome.status, "steps": len(plan.steps),
+        "rig_time_s": plan.total_s, "wall_s": wall,
+        "twin_max_lag_s": stats.get("twin_max_lag_s"),
+        "twin_lag_at_step_end_s": lags,
+        "twin_lag_grows": (sum(lags[half:]) / max(1, len(lags) - half)) > 1.5 * (sum(lags[:half]) / max(1, half)) + 0.05,
+        "steps_model_complete": complete,
+        "flow_error_pct_abs_median": float(err.median()), "flow_error_pct_abs_max": float(err.max()),
+        "cpu_share_acquisition_process": cpu / wall,
+        "cpu_share_stream_thread": sum(stream_cpu.values()) / wall if stream_cpu else None,
+        "cpu_share_twin_process": (twin_end[0] - twin0) / wall,
+        "stream": stats.get("stream"),
+        "session": str(outcome.path),
+        "targets": {"twin_max_lag_s": "< 1", "twin_lag_grows": False, "frames_lost": 0},
+    }, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()

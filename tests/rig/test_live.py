@@ -1,0 +1,93 @@
+"""rig run with the live twin and the rerun stream (issue 5), on the simulated rig in fast mode."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import rig.session as S
+
+PROTOCOL = """\
+name: live
+description: live twin test
+limits: {{max_pressure_mpa: 4.0, max_coil_current_a: 6.0, max_vpp_v: 8.0, min_frequency_hz: 1.0,
+          max_frequency_hz: 450.0, max_load_kg: 18.0}}
+defaults: {{frequency_hz: 225, vpp_v: 6, accumulator_mpa: 0.4, settle_s: 0.3, measure_s: 0.4, ramp_s: 0.0}}
+sweeps:
+  - axis: load_kg
+    values: [0, 4]
+{residuals}
+"""
+
+
+def rig_run(tmp_path, residuals="", *extra):
+    p = tmp_path / "live.yaml"
+    p.write_text(PROTOCOL.format(residuals=residuals))
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "rig", "run", str(p), "--fast", "--out", str(out),
+                        "--rerun", "save", *extra], capture_output=True, text=True, timeout=240)
+    files = sorted(out.glob("*.h5"))
+    return r, (files[-1] if files else None)
+
+
+def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
+    r, path = rig_run(tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "| model" in r.stdout and "error" in r.stdout          # the step lines carry the twin
+    with S.open(path) as s:
+        summ = s.summary
+        assert (summ["model_complete"] == 1.0).all()
+        # plant and twin share the nominal parameters: the flow from the displacement agrees to
+        # 1 % (sensor noise and the step-start history only)
+        assert (summ["flow_error_pct"].abs() < 1.0).all(), summ["flow_error_pct"]
+        assert summ.loc[1, "flow_model_lpm"] < summ.loc[0, "flow_model_lpm"]   # 4 kg pumps less
+        for i in (0, 1):
+            model = s.step(i, kind="model")
+            res = s.step(i, kind="residual")
+            meas = s.step(i)
+            assert {"p_ch", "p_h", "x_L", "i_coil", "flow"} <= set(model.columns)
+            # residual = measured - model, sample by sample, where both exist
+            j = res.index.intersection(meas.index)
+            d = (meas.loc[j, "p_h"] - model.loc[j, "p_h"] - res.loc[j, "p_h"]).dropna()
+            assert len(d) > 100 and np.max(np.abs(d)) < 1e-6
+        ev = s.events
+        assert (ev["kind"] == "residual_windows").sum() == 2
+        assert (ev["kind"] == "twin").sum() == 1
+    rrd = path.with_suffix(".rrd")
+    assert rrd.exists() and rrd.stat().st_size > 10_000
+    import rerun as rr
+    paths = set()
+    for chunk in rr.chunk.RrdReader(str(rrd)).stream():
+        paths.add(str(chunk.entity_path))
+    for e in ("/measured/pressure/p_h", "/model/pressure/p_h", "/residual/pressure/p_h"):
+        assert e in paths, sorted(paths)[:20]
+
+
+def test_tight_residual_band_trips_the_interlock(tmp_path):
+    bands = "residuals: {window_cycles: 10, abort: {pressure_rms_mpa: 0.0001}}"
+    r, path = rig_run(tmp_path, bands)
+    assert r.returncode == 3, r.stdout + r.stderr                   # aborted by a trip
+    assert "residual interlock" in r.stderr
+    with S.open(path) as s:
+        assert s.status == "aborted"
+        assert "residual interlock" in s.reason and "exceeds the abort band" in s.reason
+        ev = s.events
+        assert (ev["kind"] == "trip").sum() == 1
+        assert "safe_state" in set(ev["kind"])
+
+
+def test_warn_band_warns_and_the_run_completes(tmp_path):
+    bands = "residuals: {warn: {flow_error_pct: 0.00001}}"
+    r, path = rig_run(tmp_path, bands)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "warning: flow error" in r.stdout
+    with S.open(path) as s:
+        assert s.status == "completed"
+        assert (s.events["kind"] == "residual_warning").sum() >= 1
+
+
+def test_no_twin(tmp_path):
+    r, path = rig_run(tmp_path, "", "--no-twin")
+    assert r.returncode == 0, r.stdout + r.stderr
+    with S.open(path) as s:
+        assert s.summary["flow_model_lpm"].isna().all()
