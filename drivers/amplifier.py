@@ -72,6 +72,7 @@ Errors raised: `InstrumentTimeout` (no complete frame within the transport timeo
 from __future__ import annotations
 
 import math
+import binascii
 import struct
 from collections import deque
 from dataclasses import dataclass
@@ -125,14 +126,10 @@ CMD_NAMES = {getattr(CMD, f).code: f for f in Commands.__dataclass_fields__}
 
 
 def crc16_ccitt(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE."""
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-            crc &= 0xFFFF
-    return crc
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, not reflected, no final xor): the standard
+    library's binascii.crc_hqx with 0xFFFF as the start value, in C (a bit-by-bit Python loop
+    cost ~9 us a frame, 1000 frames/s on both ends of the monitor stream)."""
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def encode_frame(cmd: int, payload: bytes = b"") -> bytes:
