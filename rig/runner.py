@@ -404,6 +404,8 @@ class Runner:
         self.live = live                    # rig.live.Live: the twin and the rerun stream, or None
         self._live_seen = 0                 # live events already acted on
         self._ended: set[int] = set()       # steps whose summary row is written
+        self._closing_busy = False          # a forced close is waiting for the twin
+        self._closing_deadline: float | None = None
         self._live_buf: dict[tuple[int, str, str], list] = {}   # twin blocks not yet written
         self._results_units = dict(RESULTS)
         if live is not None:
@@ -789,25 +791,38 @@ class Runner:
         if self.live is not None:
             self._live_flush()
 
-    def _finish_closing(self, force: bool = False) -> None:
+    def _finish_closing(self, force: bool = False, poll: bool = True) -> None:
         """End the previous step: its samples (t < its end of measurement), its summary row
         (flushed), its result line. Deferred from the end of its measurement to the next step's
         first write after its ramp (or before its prompts), so that the drive change of the next
-        step is not held up by the writing: the settle has the time."""
-        if self._closing is None:
+        step is not held up by the writing: the settle has the time. With the twin, the step also
+        waits for the twin's result: at each poll (never holding acquisition back) up to a
+        deadline; force=True waits for it now, polling the rig meanwhile (poll=False: without,
+        after the safe state), and marks it model-incomplete if it does not come."""
+        if self._closing is None or self._closing_busy:
             return
         i, t_end, results, step = self._closing
         if self.live is not None and "flow_model_lpm" not in results:
-            # never hold acquisition back for the twin: if its result is not in yet, try again
-            # at the next poll, up to a deadline; then the step is marked model-incomplete
             ready = self.live.result_ready(step)
             self._live_write(self.live.take_pending())
-            deadline = getattr(self, "_closing_deadline", None)
+            deadline = self._closing_deadline
             if deadline is None:
                 deadline = self._closing_deadline = time.monotonic() + max(3.0, step.measure_s)
+            if not ready and force:
+                deadline = max(deadline, time.monotonic() + 5.0)
+                self._closing_busy = True
+                try:
+                    while not ready and time.monotonic() < deadline:
+                        if poll:
+                            self._poll()
+                        time.sleep(self.poll_s)
+                        ready = self.live.result_ready(step)
+                        self._live_write(self.live.take_pending())
+                finally:
+                    self._closing_busy = False
             if not ready and not force and time.monotonic() < deadline:
                 return
-            results.update(self._live_results(step, wait_s=1.0 if force else 0.0))
+            results.update(self._live_results(step, wait_s=0.0))
         self._closing = None
         self._closing_deadline = None
         if self.live is not None:
@@ -1193,7 +1208,7 @@ class Runner:
             if status != "completed":
                 guard("stop event", lambda: s.event(status, reason, t_s=t_now, step=self._open_step))
             # a step measured completely but not yet ended is completed
-            guard("previous step", lambda: self._finish_closing(force=True))
+            guard("previous step", lambda: self._finish_closing(force=True, poll=False))
             # nothing measured is lost: what arrived up to the safe state goes to the open step
             if self._open_step is not None:
                 if self._win is not None and status != "completed":
