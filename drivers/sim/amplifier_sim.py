@@ -116,7 +116,7 @@ class SimAmplifier:
         self.plant.set_amplifier(enabled=self.enabled, gain=self.gain)
 
     def _monitors(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        s = self.plant.samples(np.asarray(t, dtype=float))
+        s = self.plant.samples(np.asarray(t, dtype=float), keys=("i", "U"))
         i = np.asarray(s["i"], dtype=float) + self.rng.normal(0.0, self.current_noise_a, len(t))
         u = np.asarray(s["U"], dtype=float) + self.rng.normal(0.0, self.voltage_noise_v, len(t))
         if np.any(np.abs(i) > self.over_current_a):

@@ -177,8 +177,9 @@ class Plant:
                 self._compute_until(t)
 
     # --------------------------------------------------------------- reading
-    def samples(self, t: np.ndarray) -> dict[str, np.ndarray]:
-        """True values at rig times t (computed on demand; blocks until they are)."""
+    def samples(self, t: np.ndarray, keys=None) -> dict[str, np.ndarray]:
+        """True values at rig times t (computed on demand; blocks until they are); `keys`: only
+        these channels (default all)."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         if self.error:
             raise RuntimeError("plant failed") from self.error
@@ -191,7 +192,7 @@ class Plant:
                 raise RuntimeError(f"plant has no data at t = {t.min():.6f} s any more")
             tt = np.concatenate([c[2] for c in chunks])
             out = {}
-            for key in CHANNELS:
+            for key in (keys or CHANNELS):
                 v = np.concatenate([c[3][key] for c in chunks])
                 out[key] = np.interp(t, tt, v) + self._offsets.get(key, 0.0)
         return out

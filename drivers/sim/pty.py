@@ -98,7 +98,8 @@ class PtyPort:
                 self.dropped_bytes += len(data) - max(room, 0)
                 data = data[: max(room, 0)]
             self._out += data
-        self._wake()
+        if threading.current_thread() is not self._thread:    # its own thread flushes anyway
+            self._wake()
 
     def _wake(self) -> None:
         try:

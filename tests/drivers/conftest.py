@@ -112,7 +112,7 @@ class FakePlant:
         self.amp = dict(enabled=enabled, gain=gain)
         self.amplifier_calls.append(dict(self.amp))
 
-    def samples(self, t: np.ndarray) -> dict[str, np.ndarray]:
+    def samples(self, t: np.ndarray, keys=None) -> dict[str, np.ndarray]:
         t = np.asarray(t, dtype=float)
         on = self.amp["enabled"] and self.gen["output_on"]
         s = np.sin(2 * math.pi * self.gen["frequency_hz"] * t)
