@@ -229,7 +229,7 @@ class Rig:
             if self._stop.is_set():
                 return False
             if self.clock.virtual:
-                time.sleep(5e-4)
+                time.sleep(3e-3)        # a few ms: polling faster only takes the GIL from the SYNC thread
             else:
                 self._stop.wait(min(0.05, max(0.0, t - self.clock.now())))
         return not self._stop.is_set()
