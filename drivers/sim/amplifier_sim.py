@@ -263,6 +263,5 @@ class SimAmplifier:
             # delivers them; the counter, not the arrival, dates each sample
             wait = max(next_t - self.clock.now(), BURST_S)
             if getattr(self.clock, "virtual", False):
-                wait = 3e-3     # virtual time moves when its owner says so: look again in a few ms
-                #                 (sooner only takes the GIL from the SYNC thread that moves it)
+                wait = 2e-4     # virtual time moves when its owner says so: look again soon
             return bytes(out), wait
