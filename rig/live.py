@@ -141,14 +141,20 @@ class Live:
         """Model and residual blocks that came back from the twin (already streamed)."""
         if self.twin is None:
             return []
-        out = self.twin.poll()
+        return self._consume(self.twin.poll())
+
+    def _consume(self, out: list, step_index: int | None = None) -> list:
+        """Stream the twin's model/residual blocks and feed the residual windows of the step
+        being measured (default: the current step)."""
         if self.stream is not None:
             for kind in ("model", "residual"):
                 bl = [b for k, _, b in out if k == kind]
                 if bl:
                     self.stream.log_blocks(kind, bl)
+        if step_index is None and self._step is not None:
+            step_index = self._step.index
         for kind, i, b in out:
-            if kind == "residual" and self._step is not None and i == self._step.index:
+            if kind == "residual" and i == step_index:
                 self._window_feed(b)
         return out
 
@@ -216,14 +222,7 @@ class Live:
         res = None
         if self.twin is not None:
             res, blocks = self.twin.wait_result(step.index, wait_s)
-            if self.stream is not None:
-                for kind in ("model", "residual"):
-                    bl = [b for k, _, b in blocks if k == kind]
-                    if bl:
-                        self.stream.log_blocks(kind, bl)
-            for kind, i, b in blocks:
-                if kind == "residual" and i == step.index:
-                    self._window_feed(b)
+            self._consume(blocks, step.index)
         out = {k: float("nan") for k in RESULT_UNITS}
         out["model_complete"] = 0.0
         out["twin_lag_s"] = self.twin.lag_s if self.twin is not None else float("nan")
@@ -254,15 +253,7 @@ class Live:
     def take_pending(self) -> list:
         """Blocks result_ready() collected (model/residual), for the session."""
         out, self._pending_out = getattr(self, "_pending_out", []), []
-        if self.stream is not None:
-            for kind in ("model", "residual"):
-                bl = [b for k, _, b in out if k == kind]
-                if bl:
-                    self.stream.log_blocks(kind, bl)
-        for kind, i, b in out:
-            if kind == "residual" and self._step is not None and i == self._step.index:
-                self._window_feed(b)
-        return out
+        return self._consume(out)
 
     def sweep_point(self, axis: str, x: float, measured_lpm: float, model_lpm: float) -> None:
         if self.stream is not None:
