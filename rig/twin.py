@@ -136,6 +136,10 @@ class TwinCore:
         from model import Conditions
         s = self.model.start(Conditions())
         self.model.advance(s, 1e-3)
+        from scipy.signal import lfilter                    # imported on the first step otherwise
+        lfilter([0.5], [1.0, -0.5], np.zeros(4), zi=[0.0])
+        t = np.linspace(0.0, 0.01, 50)
+        fundamental_phase(t, np.sin(2 * math.pi * 225.0 * t), 225.0)
 
     def begin_step(self, inp: StepInput) -> None:
         self.steps[inp.index] = _Step(inp=inp, t_done=inp.t_apply_s)

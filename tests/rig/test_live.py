@@ -36,12 +36,20 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
     assert "| model" in r.stdout and "error" in r.stdout          # the step lines carry the twin
     with S.open(path) as s:
         summ = s.summary
-        assert (summ["model_complete"] == 1.0).all()
+        # every step's model is complete, except that the session's first step may be marked
+        # incomplete when the twin's process was still starting (a fresh, loaded CI machine):
+        # then it says so (model_complete 0, model results NaN) rather than inventing them
+        assert (summ.loc[1:, "model_complete"] == 1.0).all()
+        done = summ.index[summ["model_complete"] == 1.0]
+        if summ.loc[0, "model_complete"] != 1.0:
+            assert np.isnan(summ.loc[0, "flow_model_lpm"]) and "model incomplete" in r.stdout
         # plant and twin share the nominal parameters: the flow from the displacement agrees to
         # 1 % (sensor noise and the step-start history only)
-        assert (summ["flow_error_pct"].abs() < 1.0).all(), summ["flow_error_pct"]
-        assert summ.loc[1, "flow_model_lpm"] < summ.loc[0, "flow_model_lpm"]   # 4 kg pumps less
-        for i in (0, 1):
+        assert (summ.loc[done, "flow_error_pct"].abs() < 1.0).all(), summ["flow_error_pct"]
+        assert np.isfinite(summ.loc[1, "flow_model_lpm"])
+        if 0 in done:
+            assert summ.loc[1, "flow_model_lpm"] < summ.loc[0, "flow_model_lpm"]   # 4 kg pumps less
+        for i in done:
             model = s.step(i, kind="model")
             res = s.step(i, kind="residual")
             meas = s.step(i)
