@@ -23,15 +23,7 @@ def _usage(msg: str) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
     raise SystemExit(EXIT_USAGE)
 
 
-def _fmt_s(s: float) -> str:
-    s = float(s)
-    if s < 60:
-        return f"{s:.1f} s"
-    m, sec = divmod(s, 60)
-    if m < 60:
-        return f"{int(m)} min {sec:04.1f} s"
-    h, m = divmod(m, 60)
-    return f"{int(h)} h {int(m):02d} min"
+from .protocol_cli import _dur as _fmt_s  # one duration format for check and run
 
 
 @click.command("run")
