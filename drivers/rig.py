@@ -14,7 +14,7 @@ Acquisition (after `start()`), all in this process (the virtual CAN bus does not
 - on the simulated rig, the plant's thread (real time) or on-demand computation (virtual clock).
 `read_blocks()` hands out everything that arrived since the last call.
 
-The amplifier refuses commands while its stream runs, so `drive_on`/`drive_off`/`safe_state`
+The amplifier refuses commands while its stream runs, so `drive_on`/`safe_state`
 pause the stream (taking the port from the reader thread under a lock) and restart it: a gap of
 about 50 ms (the stream's clock calibration) in i_coil/u_coil, never a wrong value.
 """
@@ -295,11 +295,6 @@ class Rig:
         if was:
             self._start_stream()
         self.generator.output(True)
-
-    def drive_off(self) -> None:
-        errors = self.safe_state()
-        if errors:
-            raise InstrumentFault("rig", "drive_off", "; ".join(errors))
 
     def safe_state(self) -> list[str]:
         """Generator output off, then amplifier standby. Each is tried even if another fails;

@@ -142,7 +142,8 @@ def test_amplifier_fault_is_reported_and_safe_state_still_runs():
             time.sleep(0.02)
         assert err is not None and "over" in str(err).lower()
         errors = rig.safe_state()                       # generator off even with the fault
-        assert rig.sim["generator"].state.output_on is False if hasattr(rig.sim["generator"], "state") else True
+        assert rig.sim["generator"].state.output_on is False
+        assert rig.sim["amplifier"].enabled is False
         assert isinstance(errors, list)
 
 

@@ -1,4 +1,6 @@
 """Stage 2: magnetostriction with pre-stress (eqs 4-5), force (eq 6), piston (eq 7)."""
+import math
+
 import pytest
 
 from model import load_params
@@ -26,7 +28,7 @@ def test_prestress_factor_peaks_near_optimum_and_falls_above():
     assert prestress_factor(0.0, s_opt, P.sig_max) == 1.0
     assert prestress_factor(s_opt, s_opt, P.sig_max) == pytest.approx(1 + 0.5 * 0.964027580, rel=1e-8)
     above = prestress_factor(s_opt + 0.5 * P.sig_max, s_opt, P.sig_max)
-    assert above == pytest.approx(0.5 * (1 + 0.5 * __import__("math").tanh(2 * (s_opt + 0.5 * P.sig_max) / s_opt)))
+    assert above == pytest.approx(0.5 * (1 + 0.5 * math.tanh(2 * (s_opt + 0.5 * P.sig_max) / s_opt)))
     assert prestress_factor(s_opt + 2 * P.sig_max, s_opt, P.sig_max) == 0.0
 
 

@@ -102,7 +102,8 @@ def test_perturbed_cylinder_area_gives_a_flow_residual_of_the_expected_sign_and_
     """A plant whose cylinder area is 20 % smaller moves its piston faster for the same pumped
     volume: the flow from the displacement (nominal area x velocity) reads ~1/0.8 = 1.25 times the
     model's, less what the higher pressure per kg costs (free load: little)."""
-    text = Rig.__module__ and open(__import__("drivers.rigfile", fromlist=["x"]).builtin_path()).read()
+    from drivers.rigfile import builtin_path
+    text = builtin_path().read_text()
     A = load_params().A_L
     f = tmp_path / "rig.yaml"
     f.write_text(text.replace("  set: []", f"  set: [A_L={0.8 * A}]").replace("meha-sim", "meha-perturbed"))
