@@ -171,7 +171,17 @@ class ParameterSet:
         return self
 
     def override_file(self, path: Path) -> "ParameterSet":
-        doc = _read_yaml(Path(path))
+        return self._override_doc(_read_yaml(Path(path)), str(path))
+
+    def override_text(self, text: str, origin: str) -> "ParameterSet":
+        """Overrides from YAML text (e.g. the parameter file stored verbatim in a session)."""
+        try:
+            doc = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise ParameterError(f"{origin}: not valid YAML: {e}") from None
+        return self._override_doc(doc, origin)
+
+    def _override_doc(self, doc: Any, path: str) -> "ParameterSet":
         if not isinstance(doc, dict):
             raise ParameterError(f"{path}: expected a mapping 'name: value' or groups of parameters")
         flat: dict[str, Any] = {}
@@ -183,7 +193,7 @@ class ParameterSet:
                 flat[key] = val.get("value")
             else:
                 flat[key] = val
-        return self.override(flat, str(path))
+        return self.override(flat, path)
 
     def override_strings(self, items: list[str] | tuple[str, ...]) -> "ParameterSet":
         parsed: dict[str, Any] = {}
