@@ -46,6 +46,9 @@ def main() -> None:
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         rig.check()
         can = rig.can.stats()
+        log = rig.can.log
+        _, t_sync = log.sent(max(0, log.latest - 5000), log.latest + 1)
+        gaps = np.diff(t_sync)
         stats = dict(rig.stats)
         rig.safe_state()
     per_ch = {}
@@ -59,6 +62,10 @@ def main() -> None:
         "can_frames_lost": lost_can,
         "can_sync": can["sync"],
         "can_bus_load": can["bus_load"],
+        # honest about jitter: a stall is caught up at >= T/2 spacing, each sample stamped with
+        # the time its SYNC really went out (last 5000 SYNCs)
+        "sync_interval_s": {"median": float(np.median(gaps)), "p01": float(np.percentile(gaps, 1)),
+                            "p99": float(np.percentile(gaps, 99)), "max": float(gaps.max())},
         "amplifier_stream_lost": stats["amp_lost"],
         "flowmeter_errors": stats["flow_errors"],
         "cpu_share_of_one_core": cpu / wall,

@@ -26,11 +26,17 @@ Modes
 -----
 * Real time (WallClock): one scheduling thread sleeps until ``t0 + k*T`` and sends. After a late
   wake-up it catches up without a burst: consecutive SYNCs are at least ``min_gap`` x T apart
-  (default T/2, so every node has time to answer one SYNC before the next); if it is more than
-  ``max_late_s`` behind (a stall), the missed slots are skipped (counted in ``skipped``). A SYNC
-  whose predecessor is still unanswered by some node is held up to ``hold`` x T (default 4 T) for
-  the reply (real nodes answer within microseconds, so this only absorbs the simulation's thread
-  latency); a node that let a hold expire is not held for again until it answers. Every hold and
+  (default T/2, so every node has time to answer one SYNC before the next), so a stall of S
+  seconds is made up within about 2 S and no sample is lost; each SYNC is stamped with the time it
+  was really sent, so the stamps stay true while the spacing is uneven. Only a stall longer than
+  ``max_late_s`` (default 0.25 s) skips slots (counted in ``skipped``): the samples then are
+  missing, not crowded in. (Skipping after 10 ms instead was tried first: on this 2-core machine
+  a process that shares one GIL among the drivers, the simulated instruments and the plant stalls
+  that long a few times a second, and every stall lost 10+ samples per channel.) A SYNC
+  whose predecessor is still unanswered by some node is held up to ``hold_s`` (default 20 ms)
+  for the reply (real nodes answer within microseconds, so this only absorbs the simulation's
+  thread latency, which in one process reaches a few of Python's 5 ms GIL switch intervals; a
+  4 ms hold, tried first, expired several times a second and lost those samples); a node that let a hold expire is not held for again until it answers. Every hold and
   every late send is recorded in t_k, so the stamps stay true.
 * Virtual clock (``--fast``): the thread calls ``before_sync(t_k)`` (the simulated rig passes
   ``CanSimulation.plant_at``, the plant's cached ``sample``, so the plant has reached ``t_k``), advances the clock to ``t_k``, sends SYNC k, and
@@ -221,8 +227,8 @@ class SyncMaster:
 
     def __init__(self, network: canopen.Network, clock, rate_hz: float = 1000.0, *,
                  log: SyncLog | None = None, reply_timeout_s: float = 0.25,
-                 start_delay_s: float = 0.002, max_late_s: float = 0.010,
-                 min_gap: float = 0.5, hold: float = 4.0,
+                 start_delay_s: float = 0.002, max_late_s: float = 0.25,
+                 min_gap: float = 0.5, hold_s: float = 0.020,
                  present: Callable[[], set] | None = None,
                  before_sync: Callable[[float], object] | None = None) -> None:
         if rate_hz <= 0:
@@ -235,7 +241,7 @@ class SyncMaster:
         self.reply_timeout_s = reply_timeout_s
         self.start_delay_s = start_delay_s
         self.min_gap_s = min_gap * self.period_s
-        self.hold_s = hold * self.period_s
+        self.hold_s = float(hold_s)
         self.max_late_s = max(max_late_s, self.hold_s + self.period_s)
         self.present = present
         self.before_sync = before_sync
@@ -321,7 +327,7 @@ class SyncMaster:
             self._thread.join(timeout_s)
             self._thread = None
 
-    def _send(self, k: int, t: float | None) -> None:
+    def _send(self, k: int, t: float | None) -> float:
         log = self.log
         counter = log.counter(k)
         data = bytes([counter]) if counter is not None else b""
@@ -331,6 +337,7 @@ class SyncMaster:
             log.record(k, t, time.time())
             self.network.send_message(SYNC_COB_ID, data)
         self.sent += 1
+        return t
 
     def _run(self) -> None:
         try:
@@ -353,15 +360,14 @@ class SyncMaster:
                 self._wait_replies(self.hold_s)
             now = clock.now()
             late = now - t_k
-            if late > self.max_late_s:         # far behind (a stall): skip slots, do not burst
+            if late > self.max_late_s:         # a long stall: skip slots rather than crowd them
                 n = int(late / T)
                 k += n
                 self.skipped += n
                 continue
-            self.late_max_s = max(self.late_max_s, late)
+            self.late_max_s = max(self.late_max_s, late)   # (behind: caught up at min_gap spacing)
             self._arm(k)
-            self._send(k, None)
-            last = now
+            last = self._send(k, None)             # the time it really went out
             k += 1
         self._next_k = k
 

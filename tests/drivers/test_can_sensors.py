@@ -324,9 +324,9 @@ def test_sim_1khz_real_time_no_loss():
         truth = plant.truth(blocks["p_ch"].t_s)                     # sampled at the stamped time
         np.testing.assert_allclose(blocks["p_ch"].value, truth["p_ch"], rtol=F32_REL * 1.01)
         assert all(v["missing"] == 0 and v["late"] == 0 for v in st["nodes"].values())
-        # the rig clock: SYNC k at t0 + k T plus the scheduling lateness, never early. Slots
-        # skipped after a stall of the whole process (> max_late_s, possible when other processes
-        # load this 2-core machine) send no SYNC, so they expect no sample and lose none.
+        # the rig clock: SYNC k at t0 + k T plus the scheduling lateness, never early. A stall of
+        # the whole process is caught up; only one over max_late_s (0.25 s, possible when other
+        # processes load this 2-core machine) skips slots, which send no SYNC and lose no sample.
         late = t_sync - (m.sync.t0 + ks * 1e-3)
         assert late.min() >= 0 and np.median(late) < 1e-3
         assert st["sync"]["skipped"] < 0.2 * n, st["sync"]

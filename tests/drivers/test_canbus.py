@@ -117,6 +117,32 @@ def test_sync_master_virtual_clock_times_are_exact():
         tx.disconnect(), rx.disconnect()
 
 
+def test_sync_master_catches_up_after_a_stall_without_skipping_or_bursting():
+    """A 60 ms stall (here: the SyncLog lock held, as a GIL-starved process would) is made up at
+    T/2 spacing: no slot skipped, every SYNC stamped when it really went out."""
+    ch = channel()
+    tx = open_network(ch)
+    try:
+        sm = SyncMaster(tx, WallClock(), 1000.0)
+        sm.start()
+        time.sleep(0.1)
+        with sm.log.lock:
+            time.sleep(0.06)
+        time.sleep(0.3)
+        sm.stop()
+        ks, t = sm.log.sent(0, sm.log.latest + 1)
+        gaps = np.diff(t)
+        assert sm.skipped == 0
+        assert np.array_equal(ks, np.arange(ks.size))          # every slot sent, in order
+        assert gaps.max() > 0.05                                # the stall is in the stamps ...
+        # ... and made up: >= T/2 between SYNCs (0.05 ms slack for the clock read inside the send)
+        assert gaps.min() > 0.45e-3
+        late_end = t[-1] - (sm.t0 + ks[-1] * 1e-3)
+        assert late_end < 5e-3                                  # caught up well before the end
+    finally:
+        tx.disconnect()
+
+
 def test_sync_master_real_time_does_not_drift():
     ch = channel()
     tx, rx = open_network(ch), open_network(ch)
@@ -133,7 +159,7 @@ def test_sync_master_real_time_does_not_drift():
         assert lateness.min() >= 0.0
         # absolute scheduling: no accumulated drift (a relative sleep loop would drift by the
         # sleep overshoot, ~0.1 ms per SYNC, i.e. tens of ms here); the bound on the median holds
-        # even when other processes load the machine (stalls show as skipped slots instead)
+        # even when other processes load the machine (a stall is caught up at T/2 spacing)
         assert np.median(lateness) < 0.5e-3
         assert np.median(lateness[-100:]) < 0.5e-3
         assert np.median(np.diff(t)) == pytest.approx(1e-3, abs=0.2e-3)
