@@ -24,9 +24,10 @@ def _register() -> None:
     from .model_cli import model
     from .protocol_cli import check, protocols
     from .replay_cli import replay
+    from .report_cli import report
     from .run_cli import run
     from .session_cli import sessions
-    for cmd in (run, model, devices, check, protocols, sessions, replay):
+    for cmd in (run, model, devices, check, protocols, sessions, replay, report):
         main.add_command(cmd)
 
 

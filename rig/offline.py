@@ -192,3 +192,48 @@ class Executor:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+# -- waveform jobs (rig report: sessions recorded without the live twin) ----------------------------
+
+#: measured channel -> model signal, as the live twin compares them (rig.twin.CHANNEL_MAP)
+WAVE_SIGNALS = {"p_ch": "p_ch", "p_h": "p_h", "p_l": "p_l", "p_acc": "p_acc", "x_L": "x_L",
+                "v_L": "v_L", "i_coil": "i", "flow": "flow"}
+
+
+@dataclass(frozen=True)
+class WaveJob:
+    """A model time series for a recorded step: from the bias equilibrium at `t0_s` (rig clock) to
+    `t1_s` under a constant sine drive U = bias + Vpp/2 sin(2 pi f t + phase_rad), sampled at
+    `rate_hz`. `phase_rad` aligns the model's drive with the rig's generator (0: not aligned)."""
+    params: Params
+    conditions: Conditions
+    t0_s: float
+    t1_s: float
+    phase_rad: float = 0.0
+    rate_hz: float = 10_000.0
+    ablate: tuple[str, ...] = ()
+    rtol: float = 1e-3
+
+
+def run_waveform(job: WaveJob) -> dict[str, Any]:
+    """Evaluate a WaveJob (in a worker): {"t_s": grid, "signals": {channel: values (SI)}} with the
+    measured channels' names (WAVE_SIGNALS)."""
+    import numpy as np
+    from model import SineDrive
+    c = job.conditions
+    m = Model(job.params, ablate=job.ablate, rtol=job.rtol)
+    n = max(2, int(round((job.t1_s - job.t0_s) * job.rate_hz)) + 1)
+    grid = np.linspace(job.t0_s, job.t1_s, n)
+    drive = SineDrive(c.frequency_hz, c.vpp_v, c.bias_v, job.phase_rad)
+    s = m.start(c, drive, t0=job.t0_s)
+    _, r = m.advance(s, job.t1_s, t_out=grid)
+    return {"t_s": grid, "signals": {ch: np.asarray(r[sig]) for ch, sig in WAVE_SIGNALS.items()}}
+
+
+def run_task(task: Job | WaveJob) -> dict[str, Any]:
+    """One entry point for mixed batches (an operating point or a waveform), so a report's model
+    runs of every kind go through a single `Executor.map`."""
+    if isinstance(task, WaveJob):
+        return run_waveform(task)
+    return run_job(task)
