@@ -25,6 +25,11 @@ UNIT_TO_SI: dict[str, float] = {
 }
 
 
+#: top-level key of a parameter file that holds metadata, not parameters (`rig fit` writes how and
+#: from which sessions its values were identified there); overrides skip it
+FIT_METADATA_KEY = "fit"
+
+
 class ParameterError(ValueError):
     """A parameter file or override is wrong; the message names the file, the parameter and the range."""
 
@@ -186,6 +191,8 @@ class ParameterSet:
             raise ParameterError(f"{path}: expected a mapping 'name: value' or groups of parameters")
         flat: dict[str, Any] = {}
         for key, val in doc.items():
+            if key == FIT_METADATA_KEY and key not in self.specs:     # metadata of `rig fit`
+                continue
             if isinstance(val, dict) and key not in self.specs:        # grouped layout
                 for name, e in val.items():
                     flat[name] = e.get("value") if isinstance(e, dict) else e

@@ -21,13 +21,14 @@ def main() -> None:
 
 def _register() -> None:
     from .devices_cli import devices
+    from .fit_cli import fit
     from .model_cli import model
     from .protocol_cli import check, protocols
     from .replay_cli import replay
     from .report_cli import report
     from .run_cli import run
     from .session_cli import sessions
-    for cmd in (run, model, devices, check, protocols, sessions, replay, report):
+    for cmd in (run, model, devices, check, protocols, sessions, replay, report, fit):
         main.add_command(cmd)
 
 
