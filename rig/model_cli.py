@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 from pathlib import Path
 
 import click
@@ -165,14 +164,17 @@ def _run_point(args):
               help="Plot flow against the swept variable (PNG), styled like the paper's figures.")
 @click.option("--workers", type=click.IntRange(min=1), default=None,
               help="Worker processes (default: all cores).")
+@click.option("--scheduler", metavar="ADDRESS",
+              help="Run the points on a Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local "
+                   "processes; the results are the same (docs/offline.md).")
 def sweep(frequency, vpp, bias, accumulator, load, params_file, sets, ablate, duration, rtol,
-          csv_file, as_json, plot_file, workers):
-    """Sweep one axis, the other conditions fixed; points run in parallel over the cores.
+          csv_file, as_json, plot_file, workers, scheduler):
+    """Sweep one axis, the other conditions fixed; points run in parallel over the cores
+    (or on a Dask cluster with --scheduler).
 
     Example: rig model sweep --frequency 0:400:25
     """
-    from concurrent.futures import ProcessPoolExecutor
-    from tqdm import tqdm
+    from .offline import Executor, OfflineError
 
     p = _params(params_file, sets)
     axes = {"frequency": parse_axis(frequency, "frequency"), "vpp": parse_axis(vpp, "vpp"),
@@ -196,11 +198,11 @@ def sweep(frequency, vpp, bias, accumulator, load, params_file, sets, ablate, du
         settle, window = _timing(duration, c.frequency_hz)
         jobs.append((p, tuple(ablate), rtol, c, settle, window))
     workers = workers or os.cpu_count() or 1
-    rows = []
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-        for d in tqdm(pool.map(_run_point, jobs), total=len(jobs), unit="pt", file=sys.stderr,
-                      desc=f"sweep {axis}", disable=None):
-            rows.append(d)
+    try:
+        with Executor(scheduler=scheduler, workers=min(workers, len(jobs))) as ex:
+            rows = ex.map(_run_point, jobs, desc=f"sweep {axis}")
+    except OfflineError as e:
+        raise _error(str(e)) from None
     if csv_file:
         import csv
         with open(csv_file, "w", newline="") as fh:
