@@ -343,11 +343,26 @@ class _Reader:
         return Series(t[keep], v[keep])
 
 
-def measure_window(s: Any, reader: _Reader, p: StepPoint, last: bool,
-                   safe_state_t: Sequence[float]) -> Window:
-    """[t1 - measure_s, t1]: t1 is the step's end; the session's last step stays open until the
-    safe state, so its end is the end of its live-twin model series (the twin stops there) or,
-    without one, the safe state (then `estimated`)."""
+def _nominal_s(p: StepPoint) -> float:
+    ramp = float(p.measured.get("ramp_s", 0.0))
+    return sum(x for x in (ramp, p.settle_s, p.measure_s) if math.isfinite(x))
+
+
+def step_overhead_s(points: Sequence[StepPoint], last: int | None) -> float:
+    """The least time a step took beyond its ramp + settle + measure (t_end_s - t_start_s -
+    nominal) among the session's other steps: the steps without operator prompts take that."""
+    over = [float(p.measured.get("t_end_s", math.nan)) - float(p.measured.get("t_start_s", math.nan))
+            - _nominal_s(p) for p in points if p.index != last]
+    over = [x for x in over if math.isfinite(x) and x >= 0]
+    return min(over) if over else 0.0
+
+
+def measure_window(reader: _Reader, p: StepPoint, last: bool, safe_state_t: Sequence[float],
+                   overhead_s: float = 0.0) -> Window:
+    """[t1 - measure_s, t1]: t1 is the step's end (`t_end_s`). The session's last step stays open
+    until the safe state, so there t1 is the end of its live-twin model series (the twin stops at
+    the end of the measure window) or, without one, `estimated`: the step's start + ramp + settle
+    + measure + the least overhead of the other steps, at most the safe state."""
     t_end = float(p.measured.get("t_end_s", math.nan))
     t_start = float(p.measured.get("t_start_s", math.nan))
     measure = p.measure_s if math.isfinite(p.measure_s) else 0.0
@@ -357,11 +372,37 @@ def measure_window(s: Any, reader: _Reader, p: StepPoint, last: bool,
         if m is not None and np.isfinite(m.v).any():
             t_end = min(t_end, float(m.t[np.isfinite(m.v)][-1]))
         else:
-            later = [t for t in safe_state_t if t >= t_start]
-            if later:
-                t_end = min(t_end, later[0])
+            off = drive_off_s(reader, p, t_start, t_end)
+            if off is None:
+                later = [t for t in safe_state_t if t >= t_start]
+                off = min([t_start + _nominal_s(p) + overhead_s] + later[:1])
+            t_end = min(t_end, off)
             estimated = True
     return Window(max(t_end - measure, t_start), t_end, estimated)
+
+
+def drive_off_s(reader: _Reader, p: StepPoint, t0: float, t1: float) -> float | None:
+    """When the drive stopped in [t0, t1], from the measured coil current: the end of the last
+    pump period whose peak-to-peak current is at least half the step's median; None if it cannot
+    be told (no current, no drive, or it never stopped)."""
+    f = p.conditions.frequency_hz
+    ser = reader.window(p.index, "i_coil", "channels", t0, t1, around=0)
+    ok = np.isfinite(ser.v)
+    if f <= 0 or ok.sum() < 16:
+        return None
+    t, v = ser.t[ok], ser.v[ok]
+    period = 1.0 / f
+    k = np.floor((t - t[0]) / period).astype(int)
+    edges = np.flatnonzero(np.diff(k)) + 1
+    starts = np.concatenate([[0], edges])
+    ptp = np.maximum.reduceat(v, starts) - np.minimum.reduceat(v, starts)
+    if ptp.size < 4:
+        return None
+    on = ptp >= 0.5 * float(np.median(ptp))
+    if on[-1] or not on.any():
+        return None
+    j = int(np.flatnonzero(on)[-1])
+    return float(t[0] + (k[starts[j]] + 1) * period)
 
 
 def cycles_of(w: Window, frequency_hz: float) -> Window:
@@ -455,8 +496,9 @@ def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
                           f"session, no waveform"] if missing else [])
         plan.wave_steps[k] = [i for i in want if i in indices]
         twin = has_twin(s)
+        overhead = step_overhead_s(points, last_ran)
         for p in points:
-            w = measure_window(s, reader, p, p.index == last_ran, safe_t)
+            w = measure_window(reader, p, p.index == last_ran, safe_t, overhead)
             plan.windows[(k, p.index)] = w
             for v in plan.variants:
                 if v == PARAMS:
@@ -532,12 +574,17 @@ def offline_pairs(reader: _Reader, i: int, ch: str, w: Window,
     if ch == "flow":
         sig = _meter_lag(grid, sig)
     mv = np.interp(meas.t, grid, sig) if meas.t.size else np.empty(0)
-    if ch in RELATIVE and meas.t.size:
-        ok = np.isfinite(meas.v)
-        if ok.any():
-            j = int(np.argmax(ok))
-            mv = mv - mv[j] + meas.v[j]
     return meas, Series(meas.t, mv)
+
+
+def rereference(meas: Series, mod: Series) -> Series:
+    """The model shifted to equal the measurement at the first sample where both exist (x_L is
+    compared as displacement within the window: the rig re-centres the piston between steps)."""
+    ok = np.isfinite(meas.v) & np.isfinite(mod.v)
+    if not ok.any():
+        return mod
+    j = int(np.argmax(ok))
+    return Series(mod.t, mod.v - mod.v[j] + meas.v[j])
 
 
 # ================================================================================================
@@ -577,6 +624,8 @@ def build_report(sessions: Sequence[Any], plan: Plan, results: Sequence[dict[str
                     if wave is None or not reader.has("channels", ch):
                         continue
                     meas, mod = offline_pairs(reader, p.index, ch, w, wave)
+                if ch in RELATIVE:
+                    mod = rereference(meas, mod)
                 pairs[ch] = (meas, mod)
                 sel = (meas.t >= cw.t0_s) & (meas.t <= cw.t1_s)
                 res, m = meas.v[sel] - mod.v[sel], meas.v[sel]
@@ -605,8 +654,8 @@ def build_report(sessions: Sequence[Any], plan: Plan, results: Sequence[dict[str
                     "series: recorded with --no-twin)")
         notes = list(plan.notes.get(k, []))
         if any(sr.window.estimated for sr in steps):
-            notes.append("the last step's measure window ends at the safe state (estimated: the "
-                         "session has no live-twin series to mark its end)")
+            notes.append("the last step's measure window is estimated: it ends where the measured "
+                         "coil current stops (the session has no live-twin series to mark it)")
         out.append(SessionReport(provenance=prov, axis=axis, steps=steps, overall=overall,
                                  residual_source=src, waveforms=waves, notes=notes))
     return Report(sessions=out, variants=list(plan.variants), params_file=options.params_file,
