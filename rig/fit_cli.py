@@ -112,6 +112,13 @@ def fit(sessions, names, out_file, waveforms, scheduler, workers, rtol, max_eval
         raise RigUsageError(str(e)) from None
     for line in format_residuals(result) + [""] + format_parameters(result):
         click.echo(line)
+    names = [p.name for p in result.parameters]
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if abs(result.correlation[i][j]) > 0.99:
+                click.echo(f"warning: {names[i]} and {names[j]} are correlated "
+                           f"{result.correlation[i][j]:+.3f}: these steps hardly separate them "
+                           f"(their standard errors are large for that reason)", err=True)
     if not result.success:
         click.echo(f"warning: the fit stopped before converging ({result.message})", err=True)
     cmd = " ".join(["rig fit", *(shlex.quote(str(s)) for s in sessions), "--params",
