@@ -399,7 +399,7 @@ class _Problem:
                           f"(L/min)^2 at {self.describe(z)}")
         else:
             self.progress(f"  evaluation {self.residual_evaluations}: the model failed at "
-                          f"{self.describe(z)} (the step is shortened)")
+                          f"{self.describe(z)} (the optimiser takes a shorter step)")
         return r
 
     def steps_for(self, z: np.ndarray) -> np.ndarray:
