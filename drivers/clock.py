@@ -2,10 +2,19 @@
 
 Rig time is seconds since the clock started. `WallClock` follows time.monotonic(); `VirtualClock`
 is advanced explicitly (the `--fast` mode: the next SYNC goes out as soon as the plant has reached
-that instant). Both expose the same two calls, so nothing downstream knows which one it has.
+that instant). Both expose the same calls, so nothing downstream knows which one it has.
+
+Holds (virtual time only): an acquisition thread that must act at rig time t (poll the flow meter,
+read the amplifier's next block) calls ``hold(name, t)``: the clock may reach t but not pass it
+until that thread moves its hold on. So in --fast every instrument is read at the rig time it
+would be read in real time, however slowly the machine runs the threads, and a busy machine
+cannot make virtual time run away from an instrument and trip its silence check. A hold that is
+not moved on within ``hold_timeout_s`` of wall time is passed (counted in ``hold_timeouts``):
+a hung thread never freezes the rig; its own timeouts and the silence checks report it.
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -25,23 +34,85 @@ class WallClock:
         if dt > 0:
             time.sleep(dt)
 
+    def hold(self, name: str, t: float) -> None:
+        """Real time waits for nobody."""
+
+    def release(self, name: str) -> None:
+        pass
+
 
 class VirtualClock:
     """Virtual time, advanced by its owner with `advance_to`; `sleep_until` returns at once
     after moving time forward (nobody waits for wall time)."""
     virtual = True
 
-    def __init__(self) -> None:
+    def __init__(self, hold_timeout_s: float = 2.0) -> None:
         self._t = 0.0
-        self._lock = threading.Lock()
+        self._cv = threading.Condition()
+        self._holds: dict[str, float] = {}
+        self._waiters: list[tuple[float, threading.Event]] = []
+        self.hold_timeout_s = hold_timeout_s
+        self.hold_timeouts = 0
 
     def now(self) -> float:
         return self._t
 
+    def hold(self, name: str, t: float) -> None:
+        """The clock may reach t but not pass it until `name` holds a later time or releases."""
+        with self._cv:
+            self._holds[name] = float(t)
+            self._cv.notify_all()
+
+    def release(self, name: str) -> None:
+        with self._cv:
+            self._holds.pop(name, None)
+            self._cv.notify_all()
+
     def advance_to(self, t: float) -> None:
-        with self._lock:
+        """Move time to t, first only as far as the earliest hold while one is below t."""
+        with self._cv:
+            deadline = None
+            while True:
+                limit = min(self._holds.values(), default=math.inf)
+                if limit >= t:
+                    break
+                if limit > self._t:
+                    self._set(limit)              # holders waiting for `limit` may go on
+                if deadline is None:
+                    deadline = time.monotonic() + self.hold_timeout_s
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.hold_timeouts += 1
+                    break
+                self._cv.wait(left)
             if t > self._t:
-                self._t = t
+                self._set(t)
+
+    def _set(self, t: float) -> None:
+        self._t = t
+        if self._waiters:                         # wake only those whose time has come
+            keep = []
+            for tw, ev in self._waiters:
+                if tw <= t:
+                    ev.set()
+                else:
+                    keep.append((tw, ev))
+            self._waiters = keep
+
+    def wait_until(self, t: float, stop: threading.Event | None = None) -> bool:
+        """Block until the clock reaches t (False if `stop` is set first). Woken exactly when
+        time passes t, not by polling, so a holder releases its hold without delay."""
+        with self._cv:
+            if self._t >= t:
+                return True
+            ev = threading.Event()
+            self._waiters.append((t, ev))
+        while not ev.wait(0.05):
+            if stop is not None and stop.is_set():
+                with self._cv:
+                    self._waiters = [w for w in self._waiters if w[1] is not ev]
+                return False
+        return True
 
     def sleep_until(self, t: float) -> None:
         self.advance_to(t)

@@ -197,48 +197,81 @@ class Rig:
 
     def _amp_reader(self) -> None:
         n = max(1, int(self.config.amplifier.monitor_hz * 0.02))        # 20 ms blocks
-        while not self._stop.is_set():
-            if not self._streaming.wait(0.05):
-                continue
+        try:
+            while not self._stop.is_set():
+                if not self._streaming.wait(0.05):
+                    self.clock.release("amplifier")
+                    continue
+                if self.clock.virtual:
+                    # virtual time moves only as fast as the SYNC master moves it (a silent CAN
+                    # node holds it): ask only for samples whose rig time has passed, so a stalled
+                    # clock is not mistaken for a silent amplifier; and hold the clock there until
+                    # they are read, so a busy machine cannot leave the stream behind
+                    t_due = self._amp_due(n)
+                    if t_due is not None:
+                        self.clock.hold("amplifier", t_due)
+                        if not self._wait_rig_time(t_due):
+                            break
+                self._read_amp_block(n)
+        finally:
+            self.clock.release("amplifier")
+
+    def _amp_due(self, n: int) -> float | None:
+        """Rig time by which the stream's next n samples are all due (None: not streaming)."""
+        amp = self.amplifier
+        rate = getattr(amp, "_stream_rate_hz", None)
+        return amp._stream_t0 + (amp._next_k + n) / rate if rate else None
+
+    def _read_amp_block(self, n: int) -> None:
+        if not self._amp_lock.acquire(blocking=False):
+            # someone commands the amplifier (e.g. a stream restart, which itself waits for
+            # virtual time to pass): do not hold the clock while waiting for it
+            self.clock.release("amplifier")
+            self._amp_lock.acquire()
+        try:
+            if not self._streaming.is_set():
+                return
             if self.clock.virtual:
-                # virtual time moves only as fast as the SYNC master moves it (a silent CAN node
-                # holds it): ask only for samples whose rig time has passed, so a stalled clock
-                # is not mistaken for a silent amplifier
-                amp = self.amplifier
-                rate = getattr(amp, "_stream_rate_hz", None)
-                if rate and not self._wait_rig_time(amp._stream_t0 + (amp._next_k + n) / rate):
-                    break
-            with self._amp_lock:
-                if not self._streaming.is_set():
-                    continue
-                try:
-                    blk = self.amplifier.read_stream(n)
-                except InstrumentError as e:
-                    self._fault(e)
-                    self._streaming.clear()
-                    continue
-            self.stats["amp_blocks"] += 1
-            self.stats["amp_lost"] += blk.lost
-            for b in blk.as_blocks("i_coil", "u_coil"):
-                self._queue.put(b)
+                due = self._amp_due(n)
+                if due is not None and due > self.clock.now():
+                    return              # the stream was restarted meanwhile: wait for it again
+            try:
+                blk = self.amplifier.read_stream(n)
+            except InstrumentError as e:
+                self._fault(e)
+                self._streaming.clear()
+                return
+        finally:
+            self._amp_lock.release()
+        self.stats["amp_blocks"] += 1
+        self.stats["amp_lost"] += blk.lost
+        for b in blk.as_blocks("i_coil", "u_coil"):
+            self._queue.put(b)
 
     def _wait_rig_time(self, t: float) -> bool:
         """Wait until rig time t (False if stopping). On a virtual clock, whoever owns the clock
-        moves it: wait for it in short wall-time naps rather than moving it ourselves."""
+        moves it: wait to be woken when it passes t rather than moving it ourselves."""
+        if self.clock.virtual:
+            return self.clock.wait_until(t, self._stop) and not self._stop.is_set()
         while self.clock.now() < t:
-            if self._stop.is_set():
+            if self._stop.wait(min(0.05, max(0.0, t - self.clock.now()))):
                 return False
-            if self.clock.virtual:
-                time.sleep(3e-3)        # a few ms: polling faster only takes the GIL from the SYNC thread
-            else:
-                self._stop.wait(min(0.05, max(0.0, t - self.clock.now())))
         return not self._stop.is_set()
 
     def _flow_poller(self) -> None:
+        try:
+            self._poll_flow()
+        finally:
+            self.clock.release("flowmeter")
+
+    def _poll_flow(self) -> None:
         period = 1.0 / self.config.flowmeter.poll_hz
         t_next = self.clock.now()
         errors_in_row = 0
-        while self._wait_rig_time(t_next):
+        while True:
+            self.clock.hold("flowmeter", t_next)        # virtual time: not past t_next unpolled
+            if not self._wait_rig_time(t_next):
+                break
             t_next += period
             try:
                 r = self.flowmeter.read()
