@@ -4,6 +4,8 @@ Heavy imports (numba, h5py, rerun, canopen) happen inside the commands, so `rig 
 """
 from __future__ import annotations
 
+import logging
+
 import click
 
 from . import __version__
@@ -17,6 +19,9 @@ def main() -> None:
 
     Without a rig file every command uses the built-in simulated rig.
     """
+    # pymodbus logs each failed request with a dump of its last frames; the flow-meter driver
+    # turns the same failure into a typed error that the runner reports and records
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
 
 
 def _register() -> None:
