@@ -71,11 +71,18 @@ def main() -> None:
     cpu = _proc_cpu_s() - cpu0
     done.set()
     lags = [live.lag_at_step_end.get(i, float("nan")) for i in range(len(plan.steps))]
+    import numpy as np
     import rig.session as S
     with S.open(outcome.path) as s:
         summ = s.summary
         complete = int((summ["model_complete"] == 1.0).sum())
         err = summ["flow_error_pct"].abs()
+        invalid: dict[str, int] = {}            # samples flagged invalid in the session file
+        for st in s.steps:
+            for ch in s.channels.get("channels", {}):
+                c = s.channel(st.index, ch)
+                invalid[ch] = invalid.get(ch, 0) + int(np.count_nonzero(c.valid == 0))
+    can = rig.can.stats()
     stats = getattr(runner, "live_stats", {})
     half = len(lags) // 2
     print(json.dumps({
@@ -86,6 +93,11 @@ def main() -> None:
         "twin_lag_grows": (sum(lags[half:]) / max(1, len(lags) - half)) > 1.5 * (sum(lags[:half]) / max(1, half)) + 0.05,
         "steps_model_complete": complete,
         "flow_error_pct_abs_median": float(err.median()), "flow_error_pct_abs_max": float(err.max()),
+        "can_frames_lost": sum(v["missing"] + v["bad_frames"] for v in can["nodes"].values()),
+        "can_sync": can["sync"],
+        "amplifier_stream_lost": rig.stats.get("amp_lost"),
+        "flowmeter_errors": rig.stats.get("flow_errors"),
+        "invalid_samples_in_session": invalid,
         "cpu_share_acquisition_process": cpu / wall,
         "cpu_share_stream_thread": sum(stream_cpu.values()) / wall if stream_cpu else None,
         "cpu_share_twin_process": (twin_end[0] - twin0) / wall,

@@ -303,8 +303,13 @@ class TwinCore:
             mv = np.interp(t, g_all_t, g_all_v[ch])
             mv[t < g_all_t[0]] = np.nan
             if ch in RELATIVE:
-                if st.x_ref_meas is None and ok.any():
-                    j = int(np.argmax(ok))
+                # the reference: the first valid sample after the drive's application (the
+                # piston is re-centred just before it; an earlier sample of the step, or one
+                # stamped at the same instant in --fast, can still show it before re-centring)
+                mv[t <= st.inp.t_apply_s] = np.nan     # (not compared before it either)
+                both = ok & np.isfinite(mv)
+                if st.x_ref_meas is None and both.any():
+                    j = int(np.argmax(both))
                     st.x_ref_meas, st.x_ref_model = float(v[j]), float(mv[j])
                 if st.x_ref_meas is None:
                     keep.append((ch, t, v, ok, units))

@@ -58,6 +58,10 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
             j = res.index.intersection(meas.index)
             d = (meas.loc[j, "p_h"] - model.loc[j, "p_h"] - res.loc[j, "p_h"]).dropna()
             assert len(d) > 100 and np.max(np.abs(d)) < 1e-6
+            # the piston position is compared from the re-centred start of the drive: the
+            # residual stays within 2 mm (the piston travels tens of mm per step; a reference
+            # taken before the re-centring showed as a 50 mm offset)
+            assert np.nanmax(np.abs(res["x_L"])) < 2e-3, (i, np.nanmax(np.abs(res["x_L"])))
         ev = s.events
         assert (ev["kind"] == "residual_windows").sum() == 2
         assert (ev["kind"] == "twin").sum() == 1
