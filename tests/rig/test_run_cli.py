@@ -60,12 +60,11 @@ def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
             assert set(df.columns) == set(CHANNELS)
             n = df.count()
             # ramp + settle + measure >= 0.55 s at 1 kHz (CAN, amplifier stream) and 15 Hz
-            # (flow meter): the amplifier's stream pauses ~50 ms when the drive is switched.
-            # Known defect: in --fast mode with the twin and the stream running, a loaded 2-core
-            # machine loses up to ~25 % of a step's CAN samples (flagged invalid, never
-            # invented; seen: 425 of ~550); 400 catches anything worse, e.g. a silent node
-            assert (n[["p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L"]] >= 400).all(), n
-            assert (n[["i_coil", "u_coil"]] >= 400).all() and n["flow"] >= 5, n
+            # (flow meter): >= 550 samples; the amplifier's stream pauses ~50 ms when the drive
+            # is switched, hence 500. (Before virtual-time holds, a loaded machine lost up to
+            # 25 % of a step's CAN samples in --fast; seen since, with three CPU hogs: >= 564.)
+            assert (n[["p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L"]] >= 500).all(), n
+            assert (n[["i_coil", "u_coil"]] >= 500).all() and n["flow"] >= 7, n
         # sane values: the accumulator holds its 0.4 MPa charge (pumping moves it little), the
         # high side sits above it and below the 4 MPa limit; flow is positive at 150/200 Hz,
         # 4 Vpp and comes out the same from the piston's displacement and from the flow meter
