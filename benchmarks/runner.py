@@ -44,13 +44,13 @@ SMALL = textwrap.dedent("""\
     """)
 
 
-def real_time(repeats: int) -> dict:
+def real_time(repeats: int, protocol: str | None = None) -> dict:
     from drivers.rig import Rig
     from rig import protocol as P
     from rig import runner as R
     runs = []
     with tempfile.TemporaryDirectory() as d:
-        plan = P.parse(SMALL, Path(d) / "bench_rt.yaml")
+        plan = P.load(protocol) if protocol else P.parse(SMALL, Path(d) / "bench_rt.yaml")
         for _ in range(repeats):
             w0 = time.monotonic()
             rig = Rig.open(None, fast=False)
@@ -64,7 +64,10 @@ def real_time(repeats: int) -> dict:
     ok = [r for r in runs if r["status"] == "completed"]
     med = (lambda k: statistics.median(r[k] for r in ok)) if ok else (lambda k: float("nan"))
     res = {
-        "protocol": "4 steps x (0.1 s ramp + 0.5 s settle + 1 s measure)",
+        "protocol": protocol or "4 steps x (0.1 s ramp + 0.5 s settle + 1 s measure)",
+        "settle_measure_s": sum(st.settle_s + st.measure_s for st in plan.steps),
+        "run_ratio_to_settle_measure": med("run_s") / sum(st.settle_s + st.measure_s
+                                                          for st in plan.steps),
         "planned_s": total, "repeats": repeats, "completed": len(ok),
         "steps_ratio": med("steps_s") / total,
         "run_ratio": med("run_s") / total,
@@ -106,10 +109,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--skip-fast", action="store_true")
     ap.add_argument("--skip-real-time", action="store_true")
+    ap.add_argument("--protocol", default=None,
+                    help="real-time run of this protocol instead of the small built-in one "
+                         "(e.g. sweep_200Hz.yaml; no twin, no stream)")
     a = ap.parse_args()
     out: dict = {"load_average_before": os.getloadavg()}
     if not a.skip_real_time:
-        out["real_time"] = real_time(a.repeats)
+        out["real_time"] = real_time(a.repeats, a.protocol)
     if not a.skip_fast:
         out["fast_sweep_200Hz"] = fast_sweep()
     out["load_average_after"] = os.getloadavg()

@@ -57,6 +57,9 @@ applied: whenever a frame of a block arrives before its stamp (proof that the st
 e.g. when the host was overloaded during calibration, or from drift between the amplifier's and
 the rig's clocks), t_start moves back by that much, at most half a sample period per block so
 that stamps stay strictly increasing across blocks; `t_start_corrections_s` sums the moves.
+Requests may be sent while the stream runs (all but START_STREAM/STOP_STREAM): the reply comes
+between STREAM frames, and the frames read while waiting for it are kept for `read_stream`, so
+switching the drive or going to standby neither stops nor gaps the coil-current channel.
 A gap in the counter is a lost or corrupted frame:
 the driver returns those samples as NaN with
 ``valid = False``, never interpolated. At 1 kHz the stream needs ~150 kbit/s: 230400 baud or more
@@ -74,6 +77,7 @@ from __future__ import annotations
 import math
 import binascii
 import struct
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -236,11 +240,14 @@ class Amplifier:
 
     def _transact(self, command: Command, *args: float | int) -> tuple:
         name = CMD_NAMES[command.code]
-        if self._stream_rate_hz is not None and command is not CMD.stop_stream:
-            raise RuntimeError(f"{self.name}: {name}: the monitor stream is running; stop it first")
+        if self._stream_rate_hz is not None and command in (CMD.start_stream, CMD.stop_stream):
+            raise RuntimeError(f"{self.name}: {name}: the monitor stream is already running")
         payload = struct.pack(command.request, *args) if command.request else b""
         self.transport.write(encode_frame(command.code, payload))
-        cmd, reply = self._read_frame(name)
+        if self._stream_rate_hz is not None:
+            cmd, reply = self._read_reply_in_stream(name)
+        else:
+            cmd, reply = self._read_frame(name)
         if cmd == NAK:
             reason = reply[1] if len(reply) >= 2 else -1
             if reason == 5:
@@ -403,9 +410,43 @@ class Amplifier:
                 raise InstrumentTimeout(self.name, "stream", "no stream frame within the timeout")
             self._rx += chunk
 
+    def _read_reply_in_stream(self, what: str) -> tuple[int, bytes]:
+        """The reply to a request sent while the stream runs: STREAM frames read meanwhile are
+        kept for read_stream (nothing is lost, no restart needed), the reply is returned."""
+        deadline = time.monotonic() + float(getattr(self.transport, "timeout", None) or 0.2)
+        while True:
+            frame = self._parse_frame_buffer()
+            if frame is not None:
+                cmd, body = frame
+                if cmd == CMD.stream.code and len(body) == struct.calcsize(STREAM_FMT):
+                    self._queue.append((*struct.unpack(STREAM_FMT, body), self._rx_t))
+                    continue
+                return cmd, body
+            if time.monotonic() > deadline:
+                raise InstrumentTimeout(self.name, what, "no reply within the timeout "
+                                        "(while streaming)")
+            chunk = self._read_some()
+            self._rx_t = self.clock.now()
+            self._rx += chunk
+
     def _parse_stream_buffer(self) -> tuple[int, int, int, int] | None:
-        """Take one good STREAM frame off the receive buffer, resynchronising on STX past
-        garbage or corrupted frames (counted in `corrupt_frames`; they become counter gaps)."""
+        """Take one good STREAM frame off the receive buffer (see _parse_frame_buffer)."""
+        frame = self._parse_frame_buffer()
+        if frame is None:
+            return None
+        cmd, body = frame
+        if cmd == CMD.stream.code and len(body) == struct.calcsize(STREAM_FMT):
+            return struct.unpack(STREAM_FMT, body)
+        if cmd == CMD.stop_stream.code | REPLY_BIT:
+            raise ProtocolError(self.name, "stream", "stream stopped by the amplifier",
+                                encode_frame(cmd, body))
+        raise ProtocolError(self.name, "stream", f"unexpected frame CMD 0x{cmd:02X}",
+                            encode_frame(cmd, body))
+
+    def _parse_frame_buffer(self) -> tuple[int, bytes] | None:
+        """Take one good frame (cmd, payload) off the receive buffer, resynchronising on STX past
+        garbage or corrupted frames (counted in `corrupt_frames`; in the stream they become
+        counter gaps)."""
         buf = self._rx
         while True:
             start = buf.find(bytes((STX,)))
@@ -430,11 +471,7 @@ class Amplifier:
                 del buf[:1]
                 continue
             del buf[:length + 6]
-            if frame[1] == CMD.stream.code and length == struct.calcsize(STREAM_FMT):
-                return struct.unpack(STREAM_FMT, body[2:])
-            if frame[1] == CMD.stop_stream.code | REPLY_BIT:
-                raise ProtocolError(self.name, "stream", "stream stopped by the amplifier", frame)
-            raise ProtocolError(self.name, "stream", f"unexpected frame CMD 0x{frame[1]:02X}", frame)
+            return frame[1], bytes(body[2:])
 
     def stop_stream(self) -> None:
         """Stop the stream and discard the frames still in flight up to the acknowledgement."""

@@ -196,7 +196,11 @@ class Rig:
         self._faults.append(e)
 
     def _amp_reader(self) -> None:
-        n = max(1, int(self.config.amplifier.monitor_hz * 0.02))        # 20 ms blocks
+        # blocks of 5 ms in real time (how late the coil current may be behind the CAN channels,
+        # which the runner waits for at the end of every measurement); 20 ms in virtual time,
+        # where every block is a hold of the clock
+        block_s = 0.02 if self.clock.virtual else 0.005
+        n = max(1, int(self.config.amplifier.monitor_hz * block_s))
         try:
             while not self._stop.is_set():
                 if not self._streaming.wait(0.05):
@@ -317,16 +321,12 @@ class Rig:
                 "gain": amp.gain if amp is not None else self.config.amplifier.gain}
 
     def drive_on(self) -> None:
-        """Amplifier enabled (at the rig file's gain), then the generator's output on."""
-        was = self._streaming.is_set()
-        if was:
-            self._stop_stream()
+        """Amplifier enabled (at the rig file's gain), then the generator's output on. The
+        monitor stream keeps running (the amplifier answers between its frames)."""
         with self._amp_lock:
             self.amplifier.check_faults()
             self.amplifier.set_gain(self.config.amplifier.gain)
             self.amplifier.enable()
-        if was:
-            self._start_stream()
         self.generator.output(True)
 
     def safe_state(self) -> list[str]:
@@ -342,13 +342,8 @@ class Rig:
             except Exception:                        # noqa: BLE001
                 pass
         try:
-            was = self._streaming.is_set()
-            if was:
-                self._stop_stream()
-            with self._amp_lock:
+            with self._amp_lock:                    # (the monitor stream keeps running)
                 self.amplifier.standby()
-            if was and not self._stop.is_set():
-                self._start_stream()
         except Exception as e:                      # noqa: BLE001
             errors.append(f"amplifier standby failed: {e}")
         return errors

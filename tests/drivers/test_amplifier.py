@@ -182,11 +182,21 @@ def test_amplifier_stream_silent_during_calibration_raises_timeout():
         a.start_stream(1000, calibrate_s=0.004)
 
 
-def test_amplifier_commands_refused_while_streaming():
-    a, t = amp([(START_1K, START_1K_OK + STREAM[0])])
+def test_amplifier_commands_while_streaming_keep_the_stream_frames():
+    # the reply arrives between STREAM frames: those read while waiting for it are kept
+    a, t = amp([(START_1K, START_1K_OK + STREAM[0]),
+                (READ_MON, STREAM[1] + MON_OK + STREAM[2]), (STOP, STOP_OK)])
     a.start_stream(1000, calibrate_s=0.001)
-    with pytest.raises(RuntimeError, match="stream"):
-        a.read_monitors()
+    m = a.read_monitors()
+    assert m.current_a == 1.5 and m.voltage_v == -2.25
+    b = a.read_stream(3)
+    np.testing.assert_array_equal(b.counter, [0, 1, 2])
+    assert b.valid.all()
+    np.testing.assert_allclose(b.current_a, [-1.5, -0.5, 0.5], atol=1e-12)
+    with pytest.raises(RuntimeError, match="already running"):
+        a.start_stream(1000)
+    a.stop_stream()
+    t.done()
 
 
 # -- against the simulator over a pty --------------------------------------------------------
@@ -230,6 +240,20 @@ def test_amplifier_sim_stream_1khz_timestamps_follow_the_plant(sim_amp, wall_clo
     d = offsets[int(np.argmin(sse))]
     assert abs(d) < 0.5e-3, d
     assert a.read_state().enabled            # command mode works again after the stream
+
+
+def test_amplifier_sim_commands_while_streaming_leave_no_gap(sim_amp):
+    sim, a, plant = sim_amp
+    a.start_stream(1000)
+    blocks = [a.read_stream(50)]
+    for cmd in (lambda: a.set_gain(0.8), a.enable, a.read_state, a.standby, a.check_faults):
+        cmd()
+        blocks.append(a.read_stream(50))
+    a.stop_stream()
+    counters = np.concatenate([b.counter for b in blocks])
+    np.testing.assert_array_equal(counters, np.arange(counters.size))
+    assert all(b.valid.all() for b in blocks)         # not one sample lost to the commands
+    assert plant.amp["enabled"] is False and plant.amp["gain"] == pytest.approx(0.8)  # float32 on the wire
 
 
 def test_amplifier_sim_dropped_stream_frames_are_flagged(sim_amp):

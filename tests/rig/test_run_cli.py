@@ -60,9 +60,9 @@ def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
             assert set(df.columns) == set(CHANNELS)
             n = df.count()
             # ramp + settle + measure >= 0.55 s at 1 kHz (CAN, amplifier stream) and 15 Hz
-            # (flow meter): >= 550 samples; the amplifier's stream pauses ~50 ms when the drive
-            # is switched, hence 500. (Before virtual-time holds, a loaded machine lost up to
-            # 25 % of a step's CAN samples in --fast; seen since, with three CPU hogs: >= 564.)
+            # (flow meter): >= 550 samples; 500 leaves room for the first step's start. (Before
+            # virtual-time holds, a loaded machine lost up to 25 % of a step's CAN samples in
+            # --fast; seen since, with three CPU hogs: >= 564.)
             assert (n[["p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L"]] >= 500).all(), n
             assert (n[["i_coil", "u_coil"]] >= 500).all() and n["flow"] >= 7, n
         # sane values: the accumulator holds its 0.4 MPa charge (pumping moves it little), the
