@@ -14,9 +14,13 @@ Acquisition (after `start()`), all in this process (the virtual CAN bus does not
 - on the simulated rig, the plant's thread (real time) or on-demand computation (virtual clock).
 `read_blocks()` hands out everything that arrived since the last call.
 
-The amplifier refuses commands while its stream runs, so `drive_on`/`safe_state`
-pause the stream (taking the port from the reader thread under a lock) and restart it: a gap of
-about 50 ms (the stream's clock calibration) in i_coil/u_coil, never a wrong value.
+The amplifier answers requests between its stream's frames, so `drive_on`/`safe_state` command
+it while the stream runs (taking the port from the reader thread under a lock; the frames read
+meanwhile are kept): i_coil/u_coil have no gap when the drive is switched.
+
+On a virtual clock (`--fast`) the amplifier reader and the flow-meter poller hold the clock at the
+rig time they must act at (drivers/clock.py), so every instrument is read at the rig time it would
+be read in real time however slowly the machine runs the threads.
 """
 from __future__ import annotations
 
