@@ -67,15 +67,19 @@ class _Truth:
 
     def __init__(self, plant) -> None:
         self.plant = plant
-        self._t: float | None = None
+        self._key: tuple | None = None
         self._vals: dict[str, float] = {}
         self._lock = threading.Lock()
 
     def at(self, t: float) -> dict[str, float]:
         with self._lock:
-            if t != self._t:
+            # keyed by the plant's revision too: a value computed for SYNC k before an input
+            # changed at or before t_k (in --fast the SYNC thread computes t_k before the clock
+            # gets there, e.g. the piston re-centred meanwhile) is computed again
+            key = (t, getattr(self.plant, "revision", 0))
+            if key != self._key:
                 self._vals = self.plant.sample(t)
-                self._t = t
+                self._key = key
             return self._vals
 
 

@@ -67,6 +67,7 @@ class Plant:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.error: BaseException | None = None
+        self.revision = 0      # bumped by every change of input: readers' caches go stale
 
     # ---------------------------------------------------------------- inputs
     def _drive(self) -> SineDrive:
@@ -136,10 +137,13 @@ class Plant:
         if channel not in ("p_ch", "p_h", "p_l", "p_acc"):
             raise ValueError(f"not a pressure channel: {channel}")
         self._offsets[channel] = float(add_pa)
+        self.revision += 1
 
     # ------------------------------------------------------------- computing
     def _rollback(self, t_c: float) -> None:
-        """Discard everything computed beyond t_c and bring the state exactly to t_c."""
+        """Discard everything computed beyond t_c and bring the state exactly to t_c (every
+        change of input starts here; values read beyond t_c before it are stale: revision)."""
+        self.revision += 1
         if self._state.t <= t_c:
             self._compute_until(t_c, exact=True)
             return

@@ -97,3 +97,21 @@ def test_real_time_thread_keeps_ahead_of_the_wall_clock():
     assert ahead > 0                         # the horizon is ahead of now
     assert latency < 0.02                    # served from what was computed, not computed now
     assert np.isfinite(v["p_h"])
+
+
+def test_a_value_read_ahead_of_the_clock_is_not_reused_after_a_change():
+    """In --fast the SYNC thread has the plant compute t_k before the clock reaches it; the
+    piston re-centred at t_c < t_k meanwhile must show in SYNC k's sample (seen once in CI: a
+    stale pre-re-centring x_L became the twin's reference, a 90 mm offset for a whole step)."""
+    from drivers.sim.can_sim import _Truth
+    clock = VirtualClock()
+    plant = running(clock)
+    truth = _Truth(plant)
+    clock.advance_to(0.2)
+    t_k = 0.201
+    before = truth.at(t_k)["x_L"]               # computed ahead, cached for the five nodes
+    assert abs(before) > 1e-3                  # the piston has moved (0.2 s at 225 Hz, 6 Vpp)
+    plant.recentre()                           # at t_c = 0.2 < t_k
+    clock.advance_to(t_k)
+    after = truth.at(t_k)["x_L"]
+    assert abs(after) < 1e-4, (before, after)  # ~0.1 mm/ms of travel since t_c
