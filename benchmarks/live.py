@@ -28,6 +28,15 @@ def _proc_cpu_s(pid: int | str = "self", tid: int | None = None) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _by_thread(cpu: dict, wall: float) -> dict:
+    out: dict[str, float] = {}
+    for (name, _), v in cpu.items():
+        key = "CAN notifier" if name.startswith("Notifier") else (
+            "CAN heartbeats" if name.startswith("Cyclic") else name)
+        out[key] = out.get(key, 0.0) + v / wall
+    return {k: round(v, 3) for k, v in sorted(out.items(), key=lambda kv: -kv[1]) if v >= 0.005}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--protocol", default="sweep_200Hz.yaml")
@@ -47,12 +56,15 @@ def main() -> None:
     twin0 = _proc_cpu_s(twin_pid)
     stream_cpu = {}
 
-    def watch():                      # the stream worker's thread CPU, sampled until the end
+    thread_cpu: dict[tuple[str, int], float] = {}
+
+    def watch():                      # every thread's CPU (the stream worker's too), until the end
         while not done.is_set():
             for t in threading.enumerate():
-                if "rerun" in t.name.lower() or "stream" in t.name.lower():
-                    v = _proc_cpu_s("self", t.native_id)
-                    if v == v:
+                v = _proc_cpu_s("self", t.native_id)
+                if v == v:
+                    thread_cpu[(t.name, t.native_id)] = v
+                    if "rerun" in t.name.lower() or t.name.lower().startswith("stream"):
                         stream_cpu[t.native_id] = v
             done.wait(0.5)
     done = threading.Event()
@@ -83,6 +95,12 @@ def main() -> None:
                 c = s.channel(st.index, ch)
                 invalid[ch] = invalid.get(ch, 0) + int(np.count_nonzero(c.valid == 0))
     can = rig.can.stats()
+    log = rig.can.log                          # every SYNC of the run (the ring holds 65 s)
+    _, t_sync = log.sent(max(0, log.latest - log.capacity + 1), log.latest + 1)
+    gaps = np.diff(t_sync)
+    t0_run, t1_run = float(summ["t_start_s"].min()), float(summ["t_end_s"].max())
+    big = np.where(gaps > 0.02)[0]
+    in_run = [(float(t_sync[j]), float(gaps[j])) for j in big if t0_run <= t_sync[j] <= t1_run]
     stats = getattr(runner, "live_stats", {})
     half = len(lags) // 2
     print(json.dumps({
@@ -95,10 +113,18 @@ def main() -> None:
         "flow_error_pct_abs_median": float(err.median()), "flow_error_pct_abs_max": float(err.max()),
         "can_frames_lost": sum(v["missing"] + v["bad_frames"] for v in can["nodes"].values()),
         "can_sync": can["sync"],
+        # stalls of the SYNC (a gap over 20 ms), inside the steps and in all (set-up, clean-up)
+        "sync_gaps_over_20ms_in_steps": {"n": len(in_run),
+                                         "largest_s": max((g for _, g in in_run), default=0.0)},
+        "sync_gaps_over_20ms_in_all": {"n": int(big.size),
+                                       "largest_s": float(gaps.max()) if gaps.size else 0.0,
+                                       "first_at_s": [round(float(t_sync[j]), 3) for j in big[:8]]},
+        "run_span_s": [t0_run, t1_run],
         "amplifier_stream_lost": rig.stats.get("amp_lost"),
         "flowmeter_errors": rig.stats.get("flow_errors"),
         "invalid_samples_in_session": invalid,
         "cpu_share_acquisition_process": cpu / wall,
+        "cpu_share_by_thread": _by_thread(thread_cpu, wall),
         "cpu_share_stream_thread": sum(stream_cpu.values()) / wall if stream_cpu else None,
         "cpu_share_twin_process": (twin_end[0] - twin0) / wall,
         "stream": stats.get("stream"),

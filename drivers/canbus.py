@@ -248,6 +248,7 @@ class SyncMaster:
         self.t0: float | None = None
         self.sent = 0
         self.skipped = 0
+        self.skips: list[tuple[float, int]] = []   # (rig time, slots) of the first long stalls
         self.reply_timeouts = 0
         self.late_max_s = 0.0
         self.error: BaseException | None = None
@@ -364,6 +365,8 @@ class SyncMaster:
                 n = int(late / T)
                 k += n
                 self.skipped += n
+                if len(self.skips) < 20:
+                    self.skips.append((round(now, 4), n))
                 continue
             self.late_max_s = max(self.late_max_s, late)   # (behind: caught up at min_gap spacing)
             self._arm(k)
@@ -689,6 +692,7 @@ class CanMaster:
                                         conflicts=tr.conflicts, late=tr.late, stuck=tr.stuck)
                    for tr in self._tracks.values()}
         return dict(sync=dict(sent=self.sync.sent, skipped=self.sync.skipped,
+                              skips=list(self.sync.skips),
                               reply_timeouts=self.sync.reply_timeouts,
                               late_max_s=self.sync.late_max_s, rate_hz=self.sync.rate_hz),
                     bus_load=self.load, nodes=per)

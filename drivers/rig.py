@@ -369,6 +369,17 @@ class Rig:
             self.plant.recentre()
 
     # ------------------------------------------------------------------ status
+    def acquisition_stats(self) -> dict:
+        """What acquisition delivered and lost so far (for the session's record)."""
+        can = self.can.stats()
+        sync = can["sync"]
+        return {"can_sync_sent": sync["sent"], "can_sync_skipped": sync["skipped"],
+                "can_reply_timeouts": sync["reply_timeouts"], "can_late_max_s": sync["late_max_s"],
+                "can_missing": sum(v["missing"] for v in can["nodes"].values()),
+                "can_bad_frames": sum(v["bad_frames"] for v in can["nodes"].values()),
+                "amp_blocks": self.stats["amp_blocks"], "amp_lost": self.stats["amp_lost"],
+                "flow_polls": self.stats["flow_polls"], "flow_errors": self.stats["flow_errors"]}
+
     def status(self) -> dict:
         """Identity, state and a few live readings with units (for `rig devices`)."""
         gen = self.generator.read_settings()

@@ -838,6 +838,21 @@ class Runner:
         self._steps_done += 1
         self.echo(format_step_line(step, len(self.plan.steps), results))
 
+    def _acquisition_event(self, s: Any, t_now: float) -> None:
+        """What acquisition delivered and lost, into /events; a line on the terminal if the CAN
+        side fell behind or lost samples (the samples are flagged or absent, never invented)."""
+        stats_fn = getattr(self.rig, "acquisition_stats", None)
+        if stats_fn is None:
+            return
+        d = stats_fn()
+        s.event("acquisition", _json(d), t_s=t_now)
+        sent, skipped, missing = d["can_sync_sent"], d["can_sync_skipped"], d["can_missing"]
+        if skipped or missing:
+            total = sent + skipped
+            self.echo(f"warning: acquisition fell behind: {sent} of {total} CAN SYNC slots sent "
+                      f"({100.0 * sent / max(total, 1):.1f} %), {missing} sensor samples missing "
+                      f"(flagged invalid); this machine is short of CPU for the rig")
+
     def _live_close(self, s: Any) -> None:
         """The last step's sweep point, then stop the twin and the stream; their statistics
         (the twin's largest lag, its errors, what the stream sent and dropped) go in /events."""
@@ -1241,6 +1256,7 @@ class Runner:
                 self._open_step = None
             if safe_errors and status == "completed":
                 status, reason = "failed", "safe state failed: " + "; ".join(safe_errors)
+            guard("acquisition", lambda: self._acquisition_event(s, t_now))
             if self.live is not None:
                 guard("live", lambda: self._live_close(s))
             try:

@@ -72,6 +72,11 @@ def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
         assert np.allclose(summ["p_acc_mean_mpa"], 0.4, atol=0.05)
         assert ((summ["p_h_mean_mpa"] > 0.35) & (summ["p_h_peak_mpa"] < 4.0)).all()
         assert (summ["flow_lpm"] > 0.1).all()
+        # what acquisition delivered is on record; in --fast nothing is skipped or missing
+        import json
+        acq = json.loads(s.events.set_index("kind").loc["acquisition", "message"])
+        assert acq["can_sync_skipped"] == 0 and acq["can_missing"] == 0, acq
+        assert acq["can_sync_sent"] > 1500 and acq["amp_lost"] == 0, acq
         rel = (summ["flow_lpm"] - summ["flow_meter_lpm"]).abs() / summ["flow_meter_lpm"]
         assert (rel < 0.15).all(), summ[["flow_lpm", "flow_meter_lpm"]]
         # the 2 kg load of step 2 costs flow at the same drive (paper Fig 4: flow falls with load)
