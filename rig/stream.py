@@ -233,7 +233,9 @@ class Stream:
     max_queue_events : step/event/sweep items queued at most (only a stuck worker reaches it;
         then the oldest are dropped and counted).
     batch_interval_s : the worker sends at most this often (per entity, one send_columns call
-        per interval), so the rerun per-call cost stays small.
+        per interval), so the rerun per-call cost stays small. 0.25 s: in a real-time
+        sweep_200Hz the stream thread took 0.10 of a core at 0.1 s, 0.06 at 0.25 s and 0.04 at
+        0.5 s of the acquisition process's one GIL; the viewer lags by about this much.
     max_call_samples : a batch larger than this is sent in several send_columns calls (each
         call holds the GIL for about its length: ~2 ms per 10k samples).
     close_timeout_s : close() waits at most this long for the worker (a hung viewer cannot hold
@@ -245,7 +247,7 @@ class Stream:
                  channels: Mapping[str, str] | None = None, recording_name: str | None = None,
                  application_id: str = APPLICATION_ID, sweep: bool = True,
                  max_queue_blocks: int = 4096, max_queue_samples: int = 2_000_000,
-                 on_full: str = "drop_oldest", batch_interval_s: float = 0.1,
+                 on_full: str = "drop_oldest", batch_interval_s: float = 0.25,
                  close_timeout_s: float = 10.0, server_memory_limit: str = "1GiB",
                  max_call_samples: int = 10_000, max_queue_events: int = 10_000,
                  env: Mapping[str, str] | None = None) -> None:

@@ -125,7 +125,6 @@ class SimSensorNode:
         self.dropped_late = 0
         self.errors = 0
         self.last_error: Exception | None = None
-        network.subscribe(SYNC_COB_ID, self._on_sync)
 
     # -- profile-specific
     def set_defaults(self, od) -> None:
@@ -221,37 +220,32 @@ class SimSensorNode:
         self._packers = [((v.index, v.subindex), v.od.STRUCT_TYPES[v.od.data_type]) for v in pdo.map]
         self._dirty = False
 
-    # -- SYNC (simulation network's notifier thread)
-    def _on_sync(self, can_id, data, timestamp) -> None:
+    # -- SYNC (simulation network's notifier thread, through CanSimulation._on_sync)
+    def answers_sync(self) -> bool:
+        """OPERATIONAL, not silenced, TPDO1 valid and synchronous (transmission type 1)."""
         if self.silent or self.node.nmt.state != "OPERATIONAL":
-            return
+            return False
         if self._dirty:
             self._reload()
-        if not self._enabled or self._trans_type != 1 or not self._packers:
-            return
-        log = self.log
-        k = log.k_of_counter(data[0] if len(data) else None)
-        if k is None:
-            return
+        return bool(self._enabled and self._trans_type == 1 and self._packers)
+
+    def tpdo(self, truth: dict[str, float]) -> tuple[int, bytes] | None:
+        """(COB-ID, payload) of this node's TPDO1 for the plant's state `truth`, or None (the
+        plant failed or a value is out of range: no frame, the master flags it missing)."""
         try:
-            values = self.measure(self.truth.at(log.time_of(k)))
+            values = self.measure(truth)
             payload = b"".join(p.pack(values[key]) for key, p in self._packers)
-        except Exception as e:                           # plant failed or value out of range:
-            self.errors += 1                             # no frame (the master flags it missing)
+        except Exception as e:                           # noqa: BLE001
+            self.errors += 1
             self.last_error = e
-            return
+            return None
         if self._stick_next:
             self.stuck_payload, self._stick_next = payload, False
         if self.stuck_payload is not None:
             payload = self.stuck_payload
         if self.bad_dlc is not None:
             payload = (payload + bytes(8))[:self.bad_dlc]
-        with log.lock:
-            if log.latest != k:                          # synchronous window closed
-                self.dropped_late += 1
-                return
-            self.network.send_message(self._cob_id, payload)
-        self.sent += 1
+        return self._cob_id, payload
 
 
 class SimPressureTransducer(SimSensorNode):
@@ -314,6 +308,38 @@ class CanSimulation:
         self.nodes["x_L"] = SimPositionSensor(self.network, position_node, channels=("x_L", "v_L"),
                                               position_step_nm=position_step_nm,
                                               velocity_step=velocity_step, **common)
+        self.log = log
+        self.network.subscribe(SYNC_COB_ID, self._on_sync)
+
+    def _on_sync(self, can_id, data, timestamp) -> None:
+        """Every node's answer to one SYNC (the nodes share the bus and this notifier thread, as
+        the five LocalNodes would): SYNC k found once from its counter byte, the plant asked once
+        for t_k, each node's TPDO1 packed, then all sent while SYNC k is still the latest (a
+        late answer is dropped: its synchronous window has closed)."""
+        log = self.log
+        k = log.k_of_counter(data[0] if len(data) else None)
+        if k is None:
+            return
+        nodes = [n for n in self.nodes.values() if n.answers_sync()]
+        if not nodes:
+            return
+        try:
+            truth = self.truth.at(log.time_of(k))
+        except Exception as e:                           # noqa: BLE001 - the plant failed
+            for n in nodes:
+                n.errors += 1
+                n.last_error = e
+            return
+        frames = [(n, n.tpdo(truth)) for n in nodes]
+        with log.lock:
+            if log.latest != k:                          # synchronous window closed
+                for n, _ in frames:
+                    n.dropped_late += 1
+                return
+            for n, f in frames:
+                if f is not None:
+                    self.network.send_message(*f)
+                    n.sent += 1
 
     def boot(self) -> None:
         for n in self.nodes.values():
