@@ -812,27 +812,34 @@ def _x(s: StepReport, axis: str) -> float:
     return getattr(s.point.conditions, axis) * AXIS_SCALE.get(axis, 1.0)
 
 
+def _each_curve(plt, sessions: Sequence[SessionReport], axis: str, multi: bool):
+    """(session number, colour, label, steps, x) of every curve: one per session and group of
+    the other setpoints, colours cycling over all of them."""
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    n = 0
+    for si, sr in enumerate(sessions):
+        for label, ss in _curves(sr):
+            yield (si, colours[n % len(colours)], f"{sr.provenance.name}: {label}" if multi else label,
+                   ss, [_x(s, axis) for s in ss])
+            n += 1
+
+
 def fig_sweep(sessions: Sequence[SessionReport], axis: str, variants: Sequence[str],
               multi: bool) -> str:
     """Flow against the swept variable: measured (markers) and model (lines), one curve per
     session and group of the other setpoints (Figs 3-7)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     n = 0
-    for si, sr in enumerate(sessions):
-        for label, ss in _curves(sr):
-            c = colours[n % len(colours)]
-            n += 1
-            lab = f"{sr.provenance.name}: {label}" if multi else label
-            x = [_x(s, axis) for s in ss]
-            ax.plot(x, [_num(s.point.measured, "flow_lpm") for s in ss], MARKERS[si % len(MARKERS)],
-                    color=c, markersize=5, label=f"{lab} measured")
-            ax.plot(x, [s.flows_lpm.get(FULL, math.nan) for s in ss], "-", color=c, linewidth=1.2,
-                    label=f"{lab} model")
-            if PARAMS in variants:
-                ax.plot(x, [s.flows_lpm.get(PARAMS, math.nan) for s in ss], "--", color=c,
-                        linewidth=1.0, label=f"{lab} model (--params)")
+    for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
+        n += 1
+        ax.plot(x, [_num(s.point.measured, "flow_lpm") for s in ss], MARKERS[si % len(MARKERS)],
+                color=c, markersize=5, label=f"{lab} measured")
+        ax.plot(x, [s.flows_lpm.get(FULL, math.nan) for s in ss], "-", color=c, linewidth=1.2,
+                label=f"{lab} model")
+        if PARAMS in variants:
+            ax.plot(x, [s.flows_lpm.get(PARAMS, math.nan) for s in ss], "--", color=c,
+                    linewidth=1.0, label=f"{lab} model (--params)")
     _style(ax, AXIS_LABELS[axis], "Flow rate (L min$^{-1}$)")
     ax.set_ylim(bottom=0)
     ax.legend(frameon=False, fontsize=6.5, ncol=2 if n > 4 else 1)
@@ -845,19 +852,14 @@ def fig_error(sessions: Sequence[SessionReport], axis: str, variants: Sequence[s
     """Flow error (measured - model)/model against the swept variable (Fig 9)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     n = 0
-    for si, sr in enumerate(sessions):
-        for label, ss in _curves(sr):
-            c = colours[n % len(colours)]
-            n += 1
-            lab = f"{sr.provenance.name}: {label}" if multi else label
-            x = [_x(s, axis) for s in ss]
-            ax.plot(x, [s.error_pct(FULL) for s in ss], "-" + MARKERS[si % len(MARKERS)], color=c,
-                    markersize=4, label=lab)
-            if PARAMS in variants:
-                ax.plot(x, [s.error_pct(PARAMS) for s in ss], "--", color=c, linewidth=1.0,
-                        label=f"{lab} (--params)")
+    for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
+        n += 1
+        ax.plot(x, [s.error_pct(FULL) for s in ss], "-" + MARKERS[si % len(MARKERS)], color=c,
+                markersize=4, label=lab)
+        if PARAMS in variants:
+            ax.plot(x, [s.error_pct(PARAMS) for s in ss], "--", color=c, linewidth=1.0,
+                    label=f"{lab} (--params)")
     ax.axhline(0.0, color="0.5", linewidth=0.8)
     _style(ax, AXIS_LABELS[axis], "Flow rate error (%)")
     ax.legend(frameon=False, fontsize=6.5, ncol=2 if n > 4 else 1)
