@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .flow import flow_from_displacement
+
 # measured channel -> model signal
 CHANNEL_MAP = {"p_ch": "p_ch", "p_h": "p_h", "p_l": "p_l", "p_acc": "p_acc", "x_L": "x_L",
                "v_L": "v_L", "i_coil": "i", "flow": "flow"}
@@ -57,17 +59,6 @@ def cycle_window(t0: float, t1: float, frequency_hz: float) -> tuple[float, floa
     period = 1.0 / frequency_hz
     n = int(math.floor((t1 - t0) / period + 1e-9))
     return t1 - n * period, t1, n
-
-
-def mean_flow_lpm(t: np.ndarray, x_L: np.ndarray, A_L: float, t0: float, t1: float) -> float:
-    """Mean of A_L dx_L/dt over [t0, t1] from displacement samples: A_L (x(t1) - x(t0))/(t1 - t0),
-    x interpolated at the window's ends. NaN if the samples do not cover the window."""
-    ok = np.isfinite(x_L)
-    t, x = t[ok], x_L[ok]
-    if t.size < 2 or t[0] > t0 + 2e-3 or t[-1] < t1 - 2e-3 or t1 <= t0:
-        return float("nan")
-    x0, x1 = np.interp([t0, t1], t, x)
-    return float(A_L * (x1 - x0) / (t1 - t0) * M3S_TO_LPM)
 
 
 def fundamental_phase(t: np.ndarray, y: np.ndarray, f: float) -> tuple[float, float]:
@@ -348,11 +339,17 @@ class TwinCore:
         def series(d, ch):
             if ch not in d:
                 return np.array([]), np.array([])
-            return (np.concatenate([a for a, _ in d[ch]]), np.concatenate([b for _, b in d[ch]]))
+            t = np.concatenate([a for a, _ in d[ch]])
+            v = np.concatenate([b for _, b in d[ch]])
+            order = np.argsort(t, kind="stable")    # blocks held back for x_L's reference
+            return t[order], v[order]               # come in late: in time order again
         tm, xm = series(st.measured, "x_L")
         tp, xp = series(st.model, "x_L")
-        q_meas = mean_flow_lpm(tm, xm, A_L, w0, w1)
-        q_model = mean_flow_lpm(tp, xp, A_L, w0, w1)
+        # the runner's definition (rig/flow.py) on both series, on the samples of the same
+        # measure window [t0, t1) as the runner's
+        im, ip = (tm >= t0) & (tm < t1), (tp >= t0) & (tp < t1)
+        q_meas = flow_from_displacement(tm[im], xm[im], t0, t1, f, A_L)[0] * M3S_TO_LPM
+        q_model = flow_from_displacement(tp[ip], xp[ip], t0, t1, f, A_L)[0] * M3S_TO_LPM
         out.update(flow_lpm_measured=q_meas, flow_lpm_model=q_model,
                    flow_error_lpm=q_meas - q_model,
                    flow_error_pct=100.0 * (q_meas - q_model) / abs(q_model) if q_model and math.isfinite(q_model) and abs(q_model) > 1e-9 else float("nan"))

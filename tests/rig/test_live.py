@@ -46,6 +46,12 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
         # plant and twin share the nominal parameters: the flow from the displacement agrees to
         # 1 % (sensor noise and the step-start history only)
         assert (summ.loc[done, "flow_error_pct"].abs() < 1.0).all(), summ["flow_error_pct"]
+        # one definition of the measured flow (rig/flow.py): the error column is the measured
+        # flow against the model's, as the summary shows them (float rounding only)
+        d = summ.loc[done]
+        np.testing.assert_allclose(
+            d["flow_error_pct"], 100 * (d["flow_lpm"] - d["flow_model_lpm"]) / d["flow_model_lpm"].abs(),
+            rtol=1e-6, atol=1e-9)
         assert np.isfinite(summ.loc[1, "flow_model_lpm"])
         if 0 in done:
             assert summ.loc[1, "flow_model_lpm"] < summ.loc[0, "flow_model_lpm"]   # 4 kg pumps less

@@ -9,21 +9,13 @@ from drivers.blocks import Block
 from drivers.rig import Rig
 from model import load_params
 from rig.twin import (StepInput, TwinCore, TwinProcess, cycle_window, fundamental_phase,
-                      mean_flow_lpm, residual_stats)
+                      residual_stats)
 
 
 def test_cycle_window_whole_cycles_ending_at_t1():
     w0, w1, n = cycle_window(1.0, 1.5, 225.0)
     assert n == 112 and w1 == 1.5 and w0 == pytest.approx(1.5 - 112 / 225.0)
     assert cycle_window(0.0, 1.0, 0.0) == (0.0, 1.0, 0)
-
-
-def test_mean_flow_is_area_times_displacement_rate():
-    t = np.linspace(0, 1, 1001)
-    x = 0.1 * t + 1e-3 * np.sin(2 * math.pi * 200 * t)       # 0.1 m/s plus ripple of whole cycles
-    A = 2e-4
-    assert mean_flow_lpm(t, x, A, 0.2, 0.7) == pytest.approx(A * 0.1 * 60_000, rel=1e-9)
-    assert math.isnan(mean_flow_lpm(t, x, A, 0.5, 1.5))       # window not covered
 
 
 @pytest.mark.parametrize("phase", [-2.5, 0.0, 0.7, 3.0])
