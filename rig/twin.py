@@ -33,7 +33,8 @@ from .flow import flow_from_displacement
 # measured channel -> model signal
 CHANNEL_MAP = {"p_ch": "p_ch", "p_h": "p_h", "p_l": "p_l", "p_acc": "p_acc", "x_L": "x_L",
                "v_L": "v_L", "i_coil": "i", "flow": "flow"}
-RELATIVE = {"x_L"}            # compared as displacement from the first sample of the step
+RELATIVE = {"x_L"}            # compared as displacement from the start of the step's drive
+X_REF_GUARD_S = 2e-3          # x_L is referenced and compared from this long after the drive on
 M3S_TO_LPM = 60_000.0
 
 
@@ -94,8 +95,7 @@ class _Step:
     pending: list = field(default_factory=list)      # (channel, t, value, valid, units)
     i_t: list = field(default_factory=list)
     i_v: list = field(default_factory=list)
-    x_ref_meas: float | None = None
-    x_ref_model: float | None = None
+    x_offset: float | None = None          # measured - model x_L (the piston's reference)
     measured: dict = field(default_factory=dict)      # channel -> list of (t, v)
     model: dict = field(default_factory=dict)
     measure: tuple[float, float] | None = None
@@ -294,18 +294,20 @@ class TwinCore:
             mv = np.interp(t, g_all_t, g_all_v[ch])
             mv[t < g_all_t[0]] = np.nan
             if ch in RELATIVE:
-                # the reference: the first valid sample after the drive's application (the
-                # piston is re-centred just before it; an earlier sample of the step, or one
-                # stamped at the same instant in --fast, can still show it before re-centring)
-                mv[t <= st.inp.t_apply_s] = np.nan     # (not compared before it either)
+                # the reference: the median offset over the first (up to 10) valid samples from
+                # X_REF_GUARD_S after the drive's application on. The piston is re-centred just
+                # before it, and a sample at about that instant may still show it before the
+                # re-centring (seen in --fast on a loaded machine: one sample, 87 mm off), so
+                # x_L is not compared before the guard either.
+                mv[t <= st.inp.t_apply_s + X_REF_GUARD_S] = np.nan
                 both = ok & np.isfinite(mv)
-                if st.x_ref_meas is None and both.any():
-                    j = int(np.argmax(both))
-                    st.x_ref_meas, st.x_ref_model = float(v[j]), float(mv[j])
-                if st.x_ref_meas is None:
+                if st.x_offset is None and both.any():
+                    idx = np.flatnonzero(both)[:10]
+                    st.x_offset = float(np.median(v[idx] - mv[idx]))
+                if st.x_offset is None:
                     keep.append((ch, t, v, ok, units))
                     continue
-                mv = mv - st.x_ref_model + st.x_ref_meas
+                mv = mv + st.x_offset
             res = np.where(ok, v - mv, np.nan)
             self._out.append(("model", st.inp.index, Block(ch, t, mv, np.isfinite(mv), units)))
             self._out.append(("residual", st.inp.index, Block(ch, t, res, ok & np.isfinite(mv), units)))
