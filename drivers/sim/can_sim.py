@@ -88,14 +88,14 @@ class SimSensorNode:
     DRIVER = PressureTransducer
     FACTORY_MAPPING: tuple[int, ...] = ()
 
-    def __init__(self, network: canopen.Network, node_id: int, truth: _Truth, log: SyncLog, clock,
+    def __init__(self, network: canopen.Network, node_id: int, truth: _Truth, clock,
                  channels: tuple[str, ...], sensing: dict[str, Sensing], seed: int,
                  heartbeat_ms: int = 100, device_name: str = "") -> None:
         self.node_id = node_id
         self.channels = channels
         self.sensing = {c: sensing.get(c, Sensing()) for c in channels}
         self.rng = np.random.default_rng([seed, node_id])
-        self.truth, self.log, self.clock = truth, log, clock
+        self.truth, self.clock = truth, clock
         objects = self.DRIVER.objects(node_id)
         od = build_od(objects)
         od[0x1008].default = device_name or f"sim {self.DRIVER.KIND}"
@@ -299,7 +299,7 @@ class CanSimulation:
         self.network = open_network(channel, bitrate=bitrate)
         self.truth = _Truth(plant)
         sensing = {**DEFAULT_SENSING, **(sensing or {})}
-        common = dict(truth=self.truth, log=log, clock=clock, sensing=sensing, seed=seed,
+        common = dict(truth=self.truth, clock=clock, sensing=sensing, seed=seed,
                       heartbeat_ms=heartbeat_ms)
         self.nodes: dict[str, SimSensorNode] = {}
         for ch, nid in (pressure_nodes or DEFAULT_PRESSURE_NODES).items():
