@@ -16,7 +16,7 @@ defaults:
   vpp_v: 4
   accumulator_mpa: 0.4
   load_kg: 0
-  settle_s: 0.2
+  settle_s: 0.25               # from the set-point change: the 0.05 s ramp, then 0.2 s
   measure_s: 0.3
   ramp_s: 0.05
 

@@ -16,7 +16,7 @@ limits:
 
 defaults:
   frequency_hz: 200
-  settle_s: 0.3
+  settle_s: 0.4                # from the set-point change: the 0.1 s ramp, then 0.3 s of settling
   measure_s: 0.5
   ramp_s: 0.1
 

@@ -120,8 +120,7 @@ def _measured_waves(session: Any, point: StepPoint, channels: Sequence[str]) -> 
                            f"(needed by --waveforms)") from None
         t1 = t_end if math.isfinite(t_end) else (float(c.time[-1]) if c.time.size else math.nan)
         t0 = t1 - point.measure_s
-        ramp_s = point.measured.get("ramp_s", 0.0)
-        t_ramp = t0 - point.settle_s - (ramp_s if math.isfinite(ramp_s) else 0.0)
+        t_ramp = t0 - point.lead_s
         sel = c.valid & np.isfinite(c.value) & (c.time >= t0) & (c.time <= t1)
         t, v = c.time[sel] - t_ramp, c.value[sel]
         if t.size > MAX_WAVE_SAMPLES:

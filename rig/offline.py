@@ -63,6 +63,18 @@ class StepPoint:
     settle_s: float
     measure_s: float
     measured: dict[str, float] = field(default_factory=dict)   # the step's /summary row (numbers)
+    #: whether settle_s counts from the start of the drive ramp (sessions recorded since the ramp
+    #: became part of the settle: root attribute `settle_includes_ramp`); False: it followed it
+    settle_includes_ramp: bool = True
+
+    @property
+    def lead_s(self) -> float:
+        """Rig time from the start of the step's drive ramp to the start of its measurement."""
+        settle = self.settle_s if math.isfinite(self.settle_s) else 0.0
+        if self.settle_includes_ramp:
+            return settle
+        ramp = float(self.measured.get("ramp_s", 0.0))
+        return settle + (ramp if math.isfinite(ramp) else 0.0)
 
 
 def session_points(session: Any, completed_only: bool = True) -> list[StepPoint]:
@@ -71,6 +83,10 @@ def session_points(session: Any, completed_only: bool = True) -> list[StepPoint]
     if summ is None or len(summ) == 0:
         return []
     infos = {s.index: s for s in session.steps}
+    try:
+        in_settle = bool(session.file.attrs.get("settle_includes_ramp", False))
+    except Exception:  # noqa: BLE001 - not an h5py-backed session: the current timing
+        in_settle = True
     out: list[StepPoint] = []
     for i, row in summ.sort_index().iterrows():        # the summary is indexed by step
         i = int(i)
@@ -90,7 +106,8 @@ def session_points(session: Any, completed_only: bool = True) -> list[StepPoint]
         info = infos.get(i)
         out.append(StepPoint(index=i, label=str(getattr(info, "label", "") or ""), status=status,
                              conditions=cond, settle_s=float(row.get("settle_s", math.nan)),
-                             measure_s=float(row.get("measure_s", math.nan)), measured=measured))
+                             measure_s=float(row.get("measure_s", math.nan)), measured=measured,
+                             settle_includes_ramp=in_settle))
     return out
 
 

@@ -7,6 +7,10 @@ and then expanded into a `Plan`: a tuple of frozen `Step`s with setpoints in SI 
 (the accumulator pressure in Pa), the operator prompts each step needs and the durations.
 Every step is checked against the protocol's limits before anything is run.
 
+Timing of a step: `settle_s` counts from the moment the drive starts to change (the set-point
+change); the drive ramp (`ramp_s`) runs during the first `ramp_s` of it, so `ramp_s` may not be
+longer than `settle_s`, and a step takes `settle_s + measure_s` (operator prompts aside).
+
 Public API (for the runner and the CLI):
 
     resolve(name) -> Path                 # a file, or a protocol shipped with the package
@@ -314,7 +318,8 @@ class Prompt:
 
 @dataclass(frozen=True)
 class Step:
-    """One step of a plan: ramp the drive (ramp_s, only when the drive changes), settle, measure."""
+    """One step of a plan: settle (settle_s, counted from the start of the drive change; the
+    drive is ramped during its first ramp_s, only when the drive changes), then measure."""
     index: int
     setpoints: Setpoints
     settle_s: float
@@ -348,7 +353,8 @@ class Step:
 
     @property
     def duration_s(self) -> float:
-        return self.ramp_s + self.settle_s + self.measure_s
+        """Planned rig time: settle + measure (the ramp is part of the settle)."""
+        return self.settle_s + self.measure_s
 
     def as_dict(self) -> dict[str, Any]:
         """Flat attributes (units in names) as stored on the step's group in a session file."""
@@ -400,7 +406,8 @@ class Plan:
 
     @property
     def total_s(self) -> float:
-        """Estimated duration: every step's ramp + settle + measure (operator prompts not counted)."""
+        """Estimated duration: every step's settle + measure (the ramps run inside the settle
+        times; operator prompts not counted)."""
         return round(math.fsum(s.duration_s for s in self.steps), 9)
 
     @property
@@ -413,6 +420,7 @@ class Plan:
 
     @property
     def ramp_s(self) -> float:
+        """The steps' ramps (part of `settle_s`, not added to it)."""
         return round(math.fsum(s.ramp_s for s in self.steps), 9)
 
     @property
@@ -481,6 +489,12 @@ def _expand(protocol: Protocol) -> tuple[list[Step], list[tuple[str, tuple, str]
     steps: list[Step] = []
     problems: list[tuple[str, tuple, str]] = []
     prev: Setpoints | None = None
+    seen_timing: set[tuple[tuple, tuple]] = set()
+    d = protocol.defaults
+    if d.ramp_s > d.settle_s:           # used after a drive-off prompt even where sweeps override
+        problems.append(_ramp_problem("", ("defaults", "ramp_s"), ("defaults", "settle_s"),
+                                      d.ramp_s, d.settle_s))
+        seen_timing.add((("defaults", "ramp_s"), ("defaults", "settle_s")))
     for rep, si, vals, durs, label in _points(protocol):
         idx = len(steps)
         if idx >= MAX_STEPS:
@@ -527,6 +541,10 @@ def _expand(protocol: Protocol) -> tuple[list[Step], list[tuple[str, tuple, str]
         for bad, name, loc, msg in checks:
             if bad:
                 problems.append((_field(loc) or name, loc, f"{desc}: {name} = {msg}"))
+        (ramp, ramp_loc), (settle, settle_loc) = durs["ramp_s"], durs["settle_s"]
+        if ramp > settle and (ramp_loc, settle_loc) not in seen_timing:
+            seen_timing.add((ramp_loc, settle_loc))
+            problems.append(_ramp_problem(desc + ": ", ramp_loc, settle_loc, ramp, settle))
         if len(problems) > 20:
             break
         # prompts: whenever the load or the accumulator differs from the previous step
@@ -545,6 +563,19 @@ def _expand(protocol: Protocol) -> tuple[list[Step], list[tuple[str, tuple, str]
                           sweep=si, repeat=rep, label=label))
         prev = sp
     return steps, problems
+
+
+def _ramp_problem(where: str, ramp_loc: tuple, settle_loc: tuple, ramp: float,
+                  settle: float) -> tuple[str, tuple, str]:
+    """A ramp longer than the settle it runs in: (field, loc, message). The error points at
+    whichever of the two was set nearer the step (a sweep's over the defaults, an inner sweep's
+    over an outer one's); the message names both."""
+    loc = ramp_loc if len(ramp_loc) >= len(settle_loc) else settle_loc
+    return (_field(loc), loc,
+            f"{where}ramp_s = {_g(ramp)} s ({_field(ramp_loc)}) is longer than settle_s = "
+            f"{_g(settle)} s ({_field(settle_loc)}): the drive ramp runs inside the settle time "
+            f"(settle_s counts from the start of the drive change), so ramp_s must be between 0 "
+            f"and settle_s = {_g(settle)} s")
 
 
 def expand(protocol: Protocol) -> Plan:

@@ -88,8 +88,8 @@ def check(protocol_file: str, quiet: bool) -> None:
     click.echo(format_limits(plan))
     click.echo("")
     click.echo(f"{len(plan)} steps, {plan.prompt_count} operator prompts")
-    click.echo(f"estimated duration {_dur(plan.total_s)} (ramp {_dur(plan.ramp_s)}, settle "
-               f"{_dur(plan.settle_s)}, measure {_dur(plan.measure_s)}; waiting for the "
+    click.echo(f"estimated duration {_dur(plan.total_s)} (settle {_dur(plan.settle_s)}, of which "
+               f"drive ramps {_dur(plan.ramp_s)}; measure {_dur(plan.measure_s)}; waiting for the "
                f"operator not counted)")
     click.echo("OK")
 

@@ -344,12 +344,13 @@ class _Reader:
 
 
 def _nominal_s(p: StepPoint) -> float:
-    ramp = float(p.measured.get("ramp_s", 0.0))
-    return sum(x for x in (ramp, p.settle_s, p.measure_s) if math.isfinite(x))
+    """A step's planned rig time: settle + measure (+ the ramp, in sessions recorded before the
+    ramp became part of the settle)."""
+    return p.lead_s + (p.measure_s if math.isfinite(p.measure_s) else 0.0)
 
 
 def step_overhead_s(points: Sequence[StepPoint], last: int | None) -> float:
-    """The least time a step took beyond its ramp + settle + measure (t_end_s - t_start_s -
+    """The least time a step took beyond its planned time (t_end_s - t_start_s -
     nominal) among the session's other steps: the steps without operator prompts take that."""
     over = [float(p.measured.get("t_end_s", math.nan)) - float(p.measured.get("t_start_s", math.nan))
             - _nominal_s(p) for p in points if p.index != last]
@@ -361,8 +362,8 @@ def measure_window(reader: _Reader, p: StepPoint, last: bool, safe_state_t: Sequ
                    overhead_s: float = 0.0) -> Window:
     """[t1 - measure_s, t1]: t1 is the step's end (`t_end_s`). The session's last step stays open
     until the safe state, so there t1 is the end of its live-twin model series (the twin stops at
-    the end of the measure window) or, without one, `estimated`: the step's start + ramp + settle
-    + measure + the least overhead of the other steps, at most the safe state."""
+    the end of the measure window) or, without one, `estimated`: the step's start + its planned
+    time (settle + measure) + the least overhead of the other steps, at most the safe state."""
     t_end = float(p.measured.get("t_end_s", math.nan))
     t_start = float(p.measured.get("t_start_s", math.nan))
     measure = p.measure_s if math.isfinite(p.measure_s) else 0.0

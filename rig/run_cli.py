@@ -51,8 +51,8 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
     """Run PROTOCOL.yaml on the rig and write one HDF5 session file.
 
     The protocol is validated before any instrument is touched. The rig is brought to its safe
-    state (generator output off, amplifier standby), every step is run (operator prompts, drive
-    ramp, settle, measure) with the limits checked on every sample, and the rig is returned to
+    state (generator output off, amplifier standby), every step is run (operator prompts, settle
+    with the drive ramp at its start, measure) with the limits checked on every sample, and the rig is returned to
     its safe state. Ctrl-C stops safely (the session is kept, marked aborted).
 
     A protocol named without a path that is not a file here is looked up among the shipped

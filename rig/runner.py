@@ -15,10 +15,14 @@ What one run does (the runner owns safety):
    state (generator output off, amplifier standby) and acquisition is started.
 3. Each step: the operator prompts (simulated rig: the plant is set directly and the prompt answers
    itself; real rig: the drive is switched off and a person confirms, unless `yes`), the piston is
-   re-centred (simulated rig), the drive is ramped from the previous setpoints to the new ones in
-   a few generator settings over `ramp_s` (first step: the generator is set to 0.01 Vpp at the
-   step's frequency, `drive_on`, then the ramp; switching on counts towards `ramp_s`), then the
-   rig settles for `settle_s` and is measured for `measure_s`, all on the rig clock.
+   re-centred (simulated rig), then the rig settles for `settle_s` counted from the moment the
+   drive starts to change: during its first `ramp_s` the drive is ramped from the previous
+   setpoints to the new ones in a few generator settings (first step: the generator is set to
+   0.01 Vpp at the step's frequency, `drive_on`, then the ramp; switching on counts towards
+   `ramp_s`); then it is measured for `measure_s`, all on the rig clock. A step thus takes
+   `settle_s + measure_s` (the protocol refuses a `ramp_s` longer than `settle_s`); only if the
+   generator's settings take longer than the whole settle does the measurement start later, when
+   the ramp is done.
 4. Then the safe state again; the session is closed `completed`; the rig is closed.
 
 Time: the runner never sleeps on wall time to wait for rig time. It polls `rig.read_blocks()`
@@ -991,14 +995,16 @@ class Runner:
             self._rig_call("recentre", self.rig.recentre)
         self._mark("ramp", i)
         ramp_s = step.ramp_s
-        if was_off:
-            ramp_s = max(ramp_s, float(getattr(self.plan.protocol.defaults, "ramp_s", 0.0)))
+        if was_off:     # back on from zero after an operator action: ramp, inside the settle
+            ramp_s = max(ramp_s, min(float(getattr(self.plan.protocol.defaults, "ramp_s", 0.0)),
+                                     step.settle_s))
+        t_change = self._now()                  # the settle counts from the drive change on
         self._in_ramp = True                    # writing waits: the settle has time for it
         try:
             t_ramp_end = self._ramp(step, ramp_s)
         finally:
             self._in_ramp = False
-        t_m0 = t_ramp_end + step.settle_s
+        t_m0 = max(t_change + step.settle_s, t_ramp_end)
         t_m1 = t_m0 + step.measure_s
         self._win, self._t_end = (t_m0, t_m1), t_m1
         s.begin_measure(i, t_s=t_m0)
@@ -1066,7 +1072,10 @@ class Runner:
             attrs = {"rig_name": str(rig.config.name), "rig_simulated": self.simulated,
                      "fast": self.virtual, "limits_in_force": _json(self.limits.as_dict()),
                      "limits_source": _json(self.limits.source),
-                     "flow_area_m2": self.area_m2}
+                     "flow_area_m2": self.area_m2,
+                     # a step's settle_s counts from the start of its drive ramp (sessions
+                     # without this attribute: the settle followed the ramp)
+                     "settle_includes_ramp": True}
             try:
                 attrs["identities"] = _json(rig.identities())
             except Exception as e:  # noqa: BLE001 - identities are informative only

@@ -24,7 +24,7 @@ name: fit_test
 description: "fit test: free-load frequency sweep 100-275 Hz and 6 kg at 250 Hz, 6 Vpp"
 limits: {max_pressure_mpa: 4.0, max_coil_current_a: 5.0, max_vpp_v: 8.0,
          min_frequency_hz: 1.0, max_frequency_hz: 450.0, max_load_kg: 18.0}
-defaults: {vpp_v: 6, accumulator_mpa: 0.4, load_kg: 0, settle_s: 0.2, measure_s: 0.3, ramp_s: 0.05}
+defaults: {vpp_v: 6, accumulator_mpa: 0.4, load_kg: 0, settle_s: 0.25, measure_s: 0.3, ramp_s: 0.05}
 sweeps:
   - axis: frequency_hz
     values: [100, 175, 225, 275]

@@ -107,3 +107,23 @@ def test_session_points_and_params(tmp_path):
     # the measured flow is the summary's and what the model said at those parameters
     q = points[0].measured["flow_lpm"]
     assert q == run_job(Job(NOMINAL, CONDS[0], rtol=FitOptions().rtol))["flow_lpm"]
+
+
+def test_lead_time_reads_the_session_timing_rule(tmp_path):
+    """From the start of the drive ramp to the start of the measurement: settle_s in sessions
+    recorded with the ramp inside the settle (root attribute settle_includes_ramp), ramp_s +
+    settle_s in older ones (no attribute)."""
+    steps = [{"index": 0, "frequency_hz": 200.0, "vpp_v": 6.0, "bias_v": 3.0,
+              "accumulator_pa": 4e5, "load_kg": 0.0, "ramp_s": 0.1, "settle_s": 0.4,
+              "measure_s": 0.5}]
+    leads = {}
+    for name, attrs in (("old", {}), ("new", {"settle_includes_ramp": True})):
+        w = S.SessionWriter(tmp_path / name, name, steps, {"x_L": "m"},
+                            results={"flow_lpm": "L/min"}, attrs=attrs, autoflush=False)
+        w.begin_step(0, t_s=0.0)
+        w.end_step(0, "completed", results={"flow_lpm": 1.0}, t_s=0.9)
+        with S.open(w.close()) as sess:
+            (p,) = session_points(sess)
+            leads[name] = (p.settle_includes_ramp, p.lead_s)
+    assert leads["old"] == (False, pytest.approx(0.5))
+    assert leads["new"] == (True, pytest.approx(0.4))

@@ -76,7 +76,19 @@ def test_shipped_validates_and_expands(name):
         assert sp.bias_v == pytest.approx(sp.vpp_v / 2)        # bias Vpp/2 unless given
         assert sp.accumulator_pa in (4e5, 6e5)                   # SI inside
         assert s.measure_s > 0 and s.settle_s >= 0
+        assert s.ramp_s <= s.settle_s                            # the ramp is part of the settle
     assert plan.steps[0].prompts                                  # the first step sets up the rig
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED_STEPS))
+def test_shipped_keep_their_settling_after_the_ramp(name):
+    """Since the ramp became part of the settle, the shipped files give settle_s = ramp + the
+    settling they had after the ramp before (0.3 s; smoke 0.2 s): same physics, same duration."""
+    plan = P.load(name)
+    d = plan.protocol.defaults
+    after = 0.2 if name == "smoke.yaml" else 0.3
+    assert d.settle_s - d.ramp_s == pytest.approx(after)
+    assert all(s.settle_s == d.settle_s for s in plan.steps)
 
 
 def test_sweep_200hz_matches_fig4():
@@ -89,6 +101,7 @@ def test_sweep_200hz_matches_fig4():
     assert len({(sp.vpp_v, sp.accumulator_pa, sp.load_kg) for sp in sps}) == 36
     # measuring time is sensible for a < 60 s --fast run (the plant runs ~10x real time)
     assert plan.measure_s <= 30 and plan.total_s <= 60
+    assert plan.total_s == pytest.approx(36 * (0.4 + 0.5))      # 32.4 s, as before the ramp moved
     # load changes ask the operator, once per load per accumulator charge
     texts = [p.text for s in plan for p in s.prompts]
     assert "Set the load mass to 8 kg" in texts
@@ -141,7 +154,10 @@ def test_expansion_order_prompts_ramps(tmp_path):
     acc = [p for x in s for p in x.prompts if p.kind == "accumulator"]
     assert [p.value for p in acc] == [4e5, 6e5]
     assert all(x.ramp_s == 0.1 for x in s)          # the drive changes on every step
-    assert plan.total_s == pytest.approx(12 * 0.9)
+    # the ramp runs inside the settle: a step is settle + measure
+    assert all(x.duration_s == pytest.approx(0.3 + 0.5) for x in s)
+    assert plan.total_s == pytest.approx(12 * 0.8)
+    assert plan.settle_s == pytest.approx(12 * 0.3) and plan.ramp_s == pytest.approx(12 * 0.1)
     with pytest.raises(Exception):
         s[0].index = 5                               # frozen
 
@@ -332,6 +348,52 @@ def test_cli_subprocess_exit_code(tmp_path):
     assert r.returncode == 2
     assert "Traceback" not in r.stderr + r.stdout
     assert str(p) in r.stderr and "malformed YAML" in r.stderr
+
+
+def test_ramp_longer_than_settle_in_defaults(tmp_path):
+    text = GOOD.replace("ramp_s: 0.1", "ramp_s: 0.5")
+    e = bad(tmp_path, text)
+    assert e.field == "defaults.ramp_s" and e.line == line_of(text, "ramp_s: 0.5")
+    assert "ramp_s = 0.5 s (defaults.ramp_s) is longer than settle_s = 0.3 s (defaults.settle_s)" in str(e)
+    assert "between 0 and settle_s = 0.3 s" in str(e)
+    assert len(e.errors) == 1                       # once, not once per step
+
+
+def test_ramp_equal_to_settle_is_allowed(tmp_path):
+    plan = P.load(write(tmp_path, GOOD.replace("ramp_s: 0.1", "ramp_s: 0.3")))
+    assert plan.total_s == pytest.approx(12 * 0.8)
+
+
+def test_sweep_settle_shorter_than_the_default_ramp(tmp_path):
+    """The error points at the value set nearer the step (here the sweep's settle_s)."""
+    text = GOOD.replace("    inner:\n      axis: load_kg", "    settle_s: 0.05\n    inner:\n      axis: load_kg")
+    assert "settle_s: 0.05" in text
+    e = bad(tmp_path, text)
+    assert e.field == "sweeps[0].settle_s" and e.line == line_of(text, "settle_s: 0.05")
+    assert "step 0 " in str(e) and "(defaults.ramp_s)" in str(e) and "(sweeps[0].settle_s)" in str(e)
+    assert len(e.errors) == 1
+
+
+def test_inner_sweep_ramp_longer_than_settle(tmp_path):
+    text = GOOD.replace("        axis: vpp_v", "        axis: vpp_v\n        ramp_s: 0.4")
+    e = bad(tmp_path, text)
+    assert e.field == "sweeps[0].inner.inner.ramp_s" and e.line == line_of(text, "ramp_s: 0.4")
+    assert "longer than settle_s = 0.3 s" in str(e)
+
+
+def test_cli_ramp_longer_than_settle_exits_2(tmp_path):
+    p = write(tmp_path, GOOD.replace("ramp_s: 0.1", "ramp_s: 0.5"))
+    r = CliRunner().invoke(rig, ["check", str(p)])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert f"{p}:{line_of(p.read_text(), 'ramp_s: 0.5')}: defaults.ramp_s: " in r.output
+    assert "between 0 and settle_s" in r.output
+
+
+def test_cli_check_duration_is_settle_plus_measure():
+    r = CliRunner().invoke(rig, ["check", "-q", "sweep_200Hz.yaml"])
+    assert r.exit_code == 0, r.output
+    assert ("estimated duration 32.4 s (settle 14.4 s, of which drive ramps 3.6 s; measure "
+            "18.0 s;") in r.output
 
 
 def test_too_many_steps_in_total(tmp_path, monkeypatch):

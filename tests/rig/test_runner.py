@@ -316,6 +316,66 @@ def test_ramp_from_zero_then_between_steps(tmp_path):
     assert np.all(gaps >= 0.02 - 1e-9) and np.all(gaps <= 0.03 + 1e-9)
 
 
+def _marks(timeline, what):
+    return {i: t_rig for w, i, _wall, t_rig in timeline if w == what}
+
+
+def test_the_ramp_runs_inside_the_settle(tmp_path):
+    """settle_s counts from the start of the drive change: the measurement starts settle_s after
+    the ramp began (not ramp_s + settle_s), so a step takes settle_s + measure_s of rig time."""
+    text = protocol_text(steps="[4, 6, 6]", axis="vpp_v", settle=0.2, ramp=0.1)
+    plan = plan_of(text)
+    assert [s.ramp_s for s in plan.steps] == [0.1, 0.1, 0.0]
+    rig = FakeRig()
+    r = R.Runner(plan, rig, out_dir=tmp_path / "s", params_text="fake: 1\n", area_m2=A_L,
+                 poll_s=0.0, echo=lambda line: None, progress=False)
+    out = r.run()
+    assert out.status == "completed", out.reason
+    ramp, measure, measured = (_marks(r.timeline, w) for w in ("ramp", "measure", "measured"))
+    applies = [c[1] for c in rig.calls if c[0] == "apply_drive"]
+    for st in plan.steps:
+        i = st.index
+        # the fake's clock moves in 10 ms reads
+        assert measure[i] - ramp[i] == pytest.approx(0.2, abs=0.011)
+        assert measured[i] - measure[i] == pytest.approx(0.3, abs=0.011)
+        # every generator setting of the step's ramp is inside its settle
+        assert all(t < measure[i] for t in applies if ramp[i] <= t < measured[i])
+    assert measured[2] == pytest.approx(3 * 0.5, abs=0.04)      # 3 x (settle + measure)
+    assert out.rig_steps_s == pytest.approx(plan.total_s, abs=0.04)
+    with S.open(out.path) as s:
+        assert bool(s.meta["settle_includes_ramp"]) is True
+        summ = s.summary
+        d = summ["t_end_s"] - summ["t_start_s"]
+        assert np.allclose(d, 0.5, atol=0.011)
+
+
+class SlowGeneratorRig(FakeRig):
+    """Every generator setting takes 40 ms of rig time (a slow serial round trip)."""
+    def apply_drive(self, frequency_hz, vpp_v, offset_v):
+        out = super().apply_drive(frequency_hz, vpp_v, offset_v)
+        self._t += 0.04
+        self.clock.advance_to(self._t)
+        return out
+
+
+def test_a_ramp_longer_than_its_settle_delays_the_measurement(tmp_path):
+    """If the generator's settings take longer than the whole settle, the measurement starts
+    when the ramp is done, never while the drive is still changing."""
+    text = protocol_text(steps="[4, 6]", axis="vpp_v", settle=0.05, ramp=0.05)
+    rig = SlowGeneratorRig()
+    plan = plan_of(text)
+    r = R.Runner(plan, rig, out_dir=tmp_path / "s", params_text="fake: 1\n", area_m2=A_L,
+                 poll_s=0.0, echo=lambda line: None, progress=False)
+    out = r.run()
+    assert out.status == "completed", out.reason
+    ramp, measure = _marks(r.timeline, "ramp"), _marks(r.timeline, "measure")
+    applies = [c[1] for c in rig.calls if c[0] == "apply_drive"]
+    for i in range(2):
+        last = max(t for t in applies if t >= ramp[i] and (i == 1 or t < ramp[1]))
+        assert measure[i] >= last + 0.04 - 1e-9            # after the last setting completed
+        assert measure[i] - ramp[i] > 0.05                  # later than planned
+
+
 def test_prompts_on_the_simulated_rig_set_the_plant(tmp_path):
     sweeps = ("  - axis: load_kg\n    values: [0, 2]\n"
               "  - axis: accumulator_mpa\n    values: [0.6]\n")
@@ -631,13 +691,14 @@ def test_trip_on_the_simulated_rig_puts_it_in_the_safe_state(tmp_path):
 
 
 def test_trip_in_the_next_ramp_keeps_the_previous_step_completed(tmp_path):
-    """Step 0 ends at 0.55 s (ramp 0.05 + settle 0.2 + measure 0.3); its row is written after
-    step 1's ramp. A trip inside that ramp must still leave step 0 completed, with its results."""
+    """Step 0 ends at 0.5 s (settle 0.2, its first 0.05 s the ramp, + measure 0.3); its row is
+    written after step 1's ramp (0.50-0.55 s). A trip inside that ramp must still leave step 0
+    completed, with its results."""
     rig = FakeRig()
-    rig.spike = (0.57, "p_h", 5e6)
+    rig.spike = (0.52, "p_h", 5e6)
     lines = []
     plan, rig, out = run_fake(tmp_path, rig=rig, echo=lines.append)
-    assert out.status == "aborted" and out.trip.t_s == pytest.approx(0.57)
+    assert out.status == "aborted" and out.trip.t_s == pytest.approx(0.52)
     assert out.steps_done == 1
     with S.open(out.path) as s:
         summ = s.summary
