@@ -6,8 +6,9 @@ Runs the protocol in real time on the simulated rig with the twin and the rerun 
 reports: the twin's lag (rig seconds between the newest measured sample and what the model has
 reached) at its largest and at the end of each step, whether it grows from step to step, CAN
 frames lost, and the CPU share (of one core, over the run) of the acquisition process (drivers,
-simulated instruments, plant, runner), of the rerun stream's worker thread within it, and of the
-twin's process.
+runner, session writer, rerun stream; and the simulated instruments and plant when the rig file
+runs them inline), of the rerun stream's worker thread within it, of the simulated rig's own
+process (the default in real time) and of the twin's process.
 """
 from __future__ import annotations
 
@@ -54,12 +55,20 @@ def main() -> None:
     cpu0, wall0 = _proc_cpu_s(), time.perf_counter()
     twin_pid = live.twin._proc.pid
     twin0 = _proc_cpu_s(twin_pid)
+    sim_pid = rig._host.pid if rig._host is not None else None   # the simulated rig's process
+    sim0 = _proc_cpu_s(sim_pid) if sim_pid else float("nan")
     stream_cpu = {}
 
     thread_cpu: dict[tuple[str, int], float] = {}
 
+    sim_last = [float("nan")]
+
     def watch():                      # every thread's CPU (the stream worker's too), until the end
         while not done.is_set():
+            if sim_pid:                   # (the simulated rig's process ends with the rig)
+                v = _proc_cpu_s(sim_pid)
+                if v == v:
+                    sim_last[0] = v
             for t in threading.enumerate():
                 v = _proc_cpu_s("self", t.native_id)
                 if v == v:
@@ -81,6 +90,7 @@ def main() -> None:
     outcome = runner.run()
     wall = time.perf_counter() - wall0
     cpu = _proc_cpu_s() - cpu0
+    sim_cpu = (sim_last[0] - sim0) if sim_pid else float("nan")
     done.set()
     lags = [live.lag_at_step_end.get(i, float("nan")) for i in range(len(plan.steps))]
     import numpy as np
@@ -123,7 +133,9 @@ def main() -> None:
         "amplifier_stream_lost": rig.stats.get("amp_lost"),
         "flowmeter_errors": rig.stats.get("flow_errors"),
         "invalid_samples_in_session": invalid,
+        "simulation_process": "separate" if sim_pid else "inline",
         "cpu_share_acquisition_process": cpu / wall,
+        "cpu_share_simulation_process": sim_cpu / wall if sim_pid else None,
         "cpu_share_by_thread": _by_thread(thread_cpu, wall),
         "cpu_share_stream_thread": sum(stream_cpu.values()) / wall if stream_cpu else None,
         "cpu_share_twin_process": (twin_end[0] - twin0) / wall,

@@ -145,12 +145,20 @@ def check_bus_load(bitrate: float, sync_hz: float, pdo_bytes: Sequence[int],
 
 # ------------------------------------------------------------------------------------ network
 def open_network(channel: str = "meha", interface: str = "virtual",
-                 bitrate: int = DEFAULT_BITRATE, **kwargs) -> canopen.Network:
+                 bitrate: int = DEFAULT_BITRATE, *, bus=None, **kwargs) -> canopen.Network:
     """A connected canopen.Network. NOTIFIER_CYCLE is set to 0.1 s on the instance (not the
-    class) so that disconnect() takes ~0.1 s instead of ~1 s."""
-    net = canopen.Network()
+    class) so that disconnect() takes ~0.1 s instead of ~1 s. ``interface="pipe"``: the
+    two-process bus of drivers/canpipe.py (channel = its socket path); ``bus``: an open
+    python-can bus to use as it is."""
+    if bus is None and interface == "pipe":
+        from drivers.canpipe import PipeBus
+        bus = PipeBus(channel, **kwargs)
+    net = canopen.Network(bus)
     net.NOTIFIER_CYCLE = 0.1
-    net.connect(interface=interface, channel=channel, bitrate=bitrate, **kwargs)
+    if bus is None:
+        net.connect(interface=interface, channel=channel, bitrate=bitrate, **kwargs)
+    else:
+        net.connect()
     return net
 
 
@@ -158,11 +166,14 @@ def open_network(channel: str = "meha", interface: str = "virtual",
 class SyncLog:
     """Ring buffer of the SYNCs sent: k -> (rig time, wall time, counter byte).
 
-    Shared in-process by the master (writer) and, on the simulated rig, the simulated nodes.
+    Shared by the master (writer) and, on the simulated rig, the simulated nodes: in-process, or
+    across processes (`shared()` / `attach()`: the arrays in shared memory, the lock a
+    multiprocessing one) when the simulated rig runs in its own process.
     `lock` orders a SYNC's record+send against the simulated nodes' check+reply.
     """
 
-    def __init__(self, capacity: int = 1 << 16, counter_overflow: int = 240) -> None:
+    def __init__(self, capacity: int = 1 << 16, counter_overflow: int = 240, *,
+                 _buf=None, _lock=None) -> None:
         if capacity & (capacity - 1):
             raise ValueError("capacity must be a power of two")
         if counter_overflow and not 2 <= counter_overflow <= 240:
@@ -170,11 +181,69 @@ class SyncLog:
         self.capacity = capacity
         self.mask = capacity - 1
         self.counter_overflow = counter_overflow
-        self.t = np.zeros(capacity)
-        self.wall = np.zeros(capacity)
-        self.k = np.full(capacity, -1, np.int64)   # which SYNC occupies each slot (-1: none)
-        self.latest = -1                      # k of the latest SYNC recorded
-        self.lock = threading.Lock()
+        if _buf is None:
+            self.t = np.zeros(capacity)
+            self.wall = np.zeros(capacity)
+            self.k = np.full(capacity, -1, np.int64)   # which SYNC occupies each slot (-1: none)
+            self._latest = np.full(1, -1, np.int64)
+        else:                                 # views into one shared block: t, wall, k, latest
+            n = capacity
+            self.t = np.ndarray((n,), np.float64, _buf, 0)
+            self.wall = np.ndarray((n,), np.float64, _buf, 8 * n)
+            self.k = np.ndarray((n,), np.int64, _buf, 16 * n)
+            self._latest = np.ndarray((1,), np.int64, _buf, 24 * n)
+        self.lock = _lock if _lock is not None else threading.Lock()
+        self._shm = None
+
+    @classmethod
+    def shared(cls, ctx, capacity: int = 1 << 16, counter_overflow: int = 240) -> "SyncLog":
+        """A log in shared memory, to hand to another process with `handle()` / `attach()`
+        (ctx: the multiprocessing context whose processes share it)."""
+        from multiprocessing import shared_memory
+        shm = shared_memory.SharedMemory(create=True, size=(24 * capacity + 8))
+        log = cls(capacity, counter_overflow, _buf=shm.buf, _lock=ctx.Lock())
+        log.k[:] = -1
+        log._latest[0] = -1
+        log._shm = shm
+        return log
+
+    def handle(self) -> tuple:
+        """What `attach` needs in the other process (picklable by multiprocessing at spawn)."""
+        if self._shm is None:
+            raise ValueError("this SyncLog is not in shared memory (make it with SyncLog.shared)")
+        return (self._shm.name, self.capacity, self.counter_overflow, self.lock)
+
+    @classmethod
+    def attach(cls, handle: tuple) -> "SyncLog":
+        from multiprocessing import shared_memory
+        name, capacity, overflow, lock = handle
+        shm = shared_memory.SharedMemory(name=name)
+        log = cls(capacity, overflow, _buf=shm.buf, _lock=lock)
+        log._shm = shm
+        return log
+
+    def release(self, unlink: bool = False) -> None:
+        """Let go of the shared memory (the creator unlinks it); the log stays readable."""
+        if self._shm is None:
+            return
+        shm, self._shm = self._shm, None
+        # keep what was logged readable (stats after the run), in private memory
+        self.t, self.wall, self.k, self._latest = (a.copy() for a in (self.t, self.wall, self.k,
+                                                                        self._latest))
+        try:
+            shm.close()
+        except BufferError:                  # a view is still held somewhere: leave it mapped
+            pass
+        if unlink:
+            try:
+                shm.unlink()
+            except FileNotFoundError:
+                pass
+
+    @property
+    def latest(self) -> int:
+        """k of the latest SYNC recorded (-1: none yet)."""
+        return int(self._latest[0])
 
     def counter(self, k: int) -> int | None:
         return k % self.counter_overflow + 1 if self.counter_overflow else None
@@ -184,7 +253,7 @@ class SyncLog:
         self.t[s] = t
         self.wall[s] = wall
         self.k[s] = k
-        self.latest = k                       # published last
+        self._latest[0] = k                   # published last
 
     def time_of(self, k: int) -> float:
         if k < 0 or self.k[k & self.mask] != k:

@@ -23,8 +23,14 @@ class WallClock:
     """Real time. `sleep_until(t)` waits until rig time t (returns at once if it has passed)."""
     virtual = False
 
-    def __init__(self) -> None:
-        self._t0 = time.monotonic()
+    def __init__(self, origin: float | None = None) -> None:
+        # origin: the time.monotonic() reading that is rig time 0 (CLOCK_MONOTONIC is one clock
+        # for every process of the machine, so a child process given it keeps the same rig time)
+        self._t0 = time.monotonic() if origin is None else float(origin)
+
+    @property
+    def origin(self) -> float:
+        return self._t0
 
     def now(self) -> float:
         return time.monotonic() - self._t0

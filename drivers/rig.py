@@ -56,6 +56,11 @@ class Rig:
         self.channels = {**CAN_CHANNELS, **AMP_CHANNELS, **FLOW_CHANNELS}
         self.plant = None
         self.sim: dict[str, object] = {}
+        # the simulated rig in its own process (drivers/sim/host.py): in real time, unless the
+        # rig file says `simulation: {process: inline}`; on a virtual clock always in this one
+        self.separate_simulation = bool(
+            self.simulated and not fast and config.simulation.process == "separate")
+        self._host = None
         self._stack = contextlib.ExitStack()
         self._queue: SimpleQueue[Block] = SimpleQueue()
         self._faults: list[InstrumentError] = []
@@ -89,11 +94,17 @@ class Rig:
         c = self.config
         ports = {"generator": c.generator.port, "amplifier": c.amplifier.port,
                  "flowmeter": c.flowmeter.port}
-        log = SyncLog()
-        before_sync = None
+        before_sync = can_bus = None
+        if self.separate_simulation:
+            import multiprocessing as mp
+            log = SyncLog.shared(mp.get_context("spawn"))
+            self._stack.callback(log.release, unlink=True)
+        else:
+            log = SyncLog()
         if self.simulated:
-            ports, before_sync = self._build_simulation(log)
-        net = open_network(c.can.channel, interface=c.can.interface, bitrate=c.can.bitrate)
+            ports, before_sync, can_bus = self._build_simulation(log)
+        net = open_network(c.can.channel, interface=c.can.interface, bitrate=c.can.bitrate,
+                           bus=can_bus)
         self._stack.callback(net.disconnect)
         sensors = rig_sensors(net, pressure_nodes=dict(c.pressure.nodes),
                               position_node=c.position.node_id, heartbeat_ms=c.can.heartbeat_ms)
@@ -117,41 +128,26 @@ class Rig:
         self._stack.callback(self.flowmeter.close)
 
     def _build_simulation(self, log):
-        from model import ParameterError, load_params
-        from .sim.amplifier_sim import SimAmplifier
-        from .sim.can_sim import CanSimulation, Sensing
-        from .sim.flowmeter_sim import SimFlowMeter
-        from .sim.plant import Plant
-        from .sim.pty import PtyPort
-        from .sim.siggen_sim import SimSignalGenerator
-        c, s = self.config, self.config.simulation
+        """-> (pty paths, the CAN master's before_sync, the CAN bus to use or None)."""
+        if self.separate_simulation:
+            from .sim.host import SimHost
+            try:
+                host = SimHost(self.config, str(self.rig_path), self.clock, log)
+            except ValueError as e:                      # bad simulation parameters
+                raise RigFileError(str(e)) from None
+            self._stack.callback(host.close)
+            self._host = host
+            self.plant = host.proxy("plant")
+            self.sim = {n: host.proxy(n) for n in ("generator", "amplifier", "flowmeter", "can")}
+            return host.ports, None, host.can_bus
+        from .sim.build import build
         try:
-            params = load_params(s.params, tuple(s.set))
-        except ParameterError as e:
-            raise RigFileError(f"{self.rig_path}: simulation parameters: {e}") from None
-        self.plant = Plant(params, clock=self.clock, seed=s.seed, accumulator_pa=s.accumulator_mpa * 1e6,
-                           load_kg=s.load_kg)
-        self._stack.callback(self.plant.stop)
-        gen = SimSignalGenerator(self.plant)
-        amp = SimAmplifier(self.plant, self.clock, seed=s.seed + 1, current_noise_a=s.current_noise_a)
-        flow = SimFlowMeter(self.plant, self.clock, device_id=c.flowmeter.device_id,
-                            word_order=c.flowmeter.word_order, seed=s.seed + 2,
-                            noise_lpm=s.flow_noise_lpm)
-        gen_port = self._stack.enter_context(PtyPort(gen, name="siggen"))
-        amp_port = self._stack.enter_context(PtyPort(amp, name="amplifier"))
-        self._stack.enter_context(flow)
-        q = 100.0                                        # Pa: a 16-bit-class transducer's step
-        sensing = {ch: Sensing(sigma=s.pressure_noise_pa, quantum=q) for ch in ("p_ch", "p_h", "p_l", "p_acc")}
-        sensing["x_L"] = Sensing(sigma=s.position_noise_m)
-        cansim = CanSimulation(self.plant, log, self.clock, channel=c.can.channel,
-                               bitrate=c.can.bitrate, pressure_nodes=dict(c.pressure.nodes),
-                               position_node=c.position.node_id, sensing=sensing, seed=s.seed + 3,
-                               heartbeat_ms=c.can.heartbeat_ms)
-        self._stack.callback(cansim.close)
-        cansim.boot()
-        self.sim = {"generator": gen, "amplifier": amp, "flowmeter": flow, "can": cansim}
-        ports = {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path}
-        return ports, (cansim.plant_at if self.clock.virtual else None)
+            sim = build(self.config, self.clock, log, self._stack, rig_path=str(self.rig_path))
+        except ValueError as e:
+            raise RigFileError(str(e)) from None
+        self.plant = sim.plant
+        self.sim = dict(sim.instruments)
+        return sim.ports, (sim.plant_at if self.clock.virtual else None), None
 
     def _connect(self) -> None:
         """NMT start, heartbeat check and bus load (CAN master), *IDN?, amplifier faults."""
@@ -177,8 +173,8 @@ class Rig:
         # object) have less to walk while the SYNC thread keeps time
         gc.collect()
         gc.freeze()
-        if self.plant is not None:
-            self.plant.start()
+        if self.plant is not None and self._host is None:
+            self.plant.start()                  # (in its own process it runs from the start)
         self.can.start()
         self._start_stream()
         for target, name in ((self._amp_reader, "amp-stream"), (self._flow_poller, "flow-poll")):
@@ -312,7 +308,11 @@ class Rig:
         if self._faults:
             raise self._faults[0]
         self.can.check()
-        if self.plant is not None and self.plant.error is not None:
+        if self._host is not None:
+            err = self._host.check()
+            if err is not None:
+                raise InstrumentFault("plant", "simulate", err)
+        elif self.plant is not None and self.plant.error is not None:
             raise InstrumentFault("plant", "simulate", f"the simulated plant failed: {self.plant.error!r}")
 
     # ------------------------------------------------------------------ drive

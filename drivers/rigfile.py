@@ -100,6 +100,10 @@ class Simulation(_Strict):
     flow_noise_lpm: float = Field(0.005, ge=0)
     accumulator_mpa: float = Field(0.4, ge=0, le=50)
     load_kg: float = Field(0.0, ge=0, le=1000)
+    process: Literal["separate", "inline"] = Field(
+        "separate", description="real time: run the simulated instruments and the plant in their "
+        "own process (separate: as real instruments, off the rig's GIL) or in the rig's (inline); "
+        "--fast always runs them inline")
 
 
 class RigConfig(_Strict):

@@ -295,8 +295,10 @@ class CanSimulation:
                  position_node: int = DEFAULT_POSITION_NODE,
                  sensing: dict[str, Sensing] | None = None, seed: int = 0,
                  heartbeat_ms: int = 100, pressure_unit: int = 0x004E0000,
-                 position_step_nm: int = 100, velocity_step: int = 10) -> None:
-        self.network = open_network(channel, bitrate=bitrate)
+                 position_step_nm: int = 100, velocity_step: int = 10, bus=None) -> None:
+        # bus: an open python-can bus (the two-process pipe bus when the simulated rig runs in
+        # its own process); default: the virtual channel, in this process
+        self.network = open_network(channel, bitrate=bitrate, bus=bus)
         self.truth = _Truth(plant)
         sensing = {**DEFAULT_SENSING, **(sensing or {})}
         common = dict(truth=self.truth, clock=clock, sensing=sensing, seed=seed,

@@ -1,0 +1,250 @@
+"""The simulated rig in its own process (real time).
+
+Why: in one process the simulated instruments (five CAN nodes answering every SYNC, the plant's
+thread, the generator's, amplifier's and flow meter's pseudo-terminal servers) share one GIL with
+the rig's drivers, the runner, the session writer and the rerun stream. Measured on this 2-core
+machine (benchmarks/live.py, sweep_200Hz with twin and stream), that process used 0.94-0.97 of a
+core and the SYNC master, which waits for each SYNC's replies before the next, reached only
+75-92 % of its 1 kHz slots. Real instruments do not share the rig computer's interpreter either.
+
+What crosses the process boundary is what crosses it on a real rig: the serial instruments'
+pseudo-terminals (the driver opens the path, as it would open /dev/ttyUSB0), and CAN frames on
+the two-process pipe bus (drivers/canpipe.py). Two simulation-only links remain, as in one
+process: the SYNC log in shared memory (the simulated nodes read the rig time of the SYNC they
+answer, drivers/canbus.SyncLog), and a control pipe for what a person does to a real rig (change
+the load, recharge the accumulator) and for tests' fault injection (`SimProxy`).
+
+The child ignores Ctrl-C (the rig's process handles it and must still be able to put the
+simulated instruments in their safe state), and exits when its parent dies or closes the pipe.
+On a virtual clock (`--fast`) the simulation stays in the rig's process: the clock's holds tie
+every thread to one process (drivers/clock.py).
+"""
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import shutil
+import signal
+import tempfile
+import threading
+import time
+from typing import Any
+
+START_TIMEOUT_S = 120.0        # a first run compiles the model (numba, cached afterwards)
+
+
+class SimHostError(RuntimeError):
+    pass
+
+
+class SimHost:
+    """Starts the simulated rig's process and talks to it. `ports`: the pty paths to open;
+    `can_bus`: the rig's end of the pipe bus; `call(path, ...)` / `proxy(name)`: control."""
+
+    def __init__(self, config: Any, rig_path: str, clock: Any, log: Any) -> None:
+        from drivers.canpipe import PipeBus
+        ctx = mp.get_context("spawn")
+        self._dir = tempfile.mkdtemp(prefix="meha-sim-")
+        can_path = os.path.join(self._dir, "can.sock")
+        self._lock = threading.Lock()
+        self._closed = False
+        listener = PipeBus.listen(can_path)
+        try:
+            self._conn, child = ctx.Pipe()
+            self._proc = ctx.Process(target=_main, name="meha-sim", daemon=True,
+                                     args=(config, rig_path, clock.origin, log.handle(), can_path,
+                                           child, os.getpid()))
+            self._proc.start()
+            child.close()
+            reply = self._recv(START_TIMEOUT_S, "start")
+            if reply[0] == "error":
+                raise (ValueError if reply[1] == "ValueError" else SimHostError)(reply[2])
+            self.ports: dict[str, str] = reply[1]
+            self.can_bus = listener.accept(timeout_s=10.0)
+        except BaseException:
+            listener.shutdown()
+            self.close()
+            raise
+        self.pid = self._proc.pid
+        self._error_checked = 0.0
+
+    def _recv(self, timeout_s: float, what: str):
+        deadline = time.monotonic() + timeout_s
+        while not self._conn.poll(0.1):
+            if not self._proc.is_alive():
+                raise SimHostError(f"the simulated rig's process ended during {what} "
+                                   f"(exit code {self._proc.exitcode})")
+            if time.monotonic() > deadline:
+                raise SimHostError(f"the simulated rig's process did not answer {what} "
+                                   f"within {timeout_s:g} s")
+        try:
+            return self._conn.recv()
+        except EOFError:
+            raise SimHostError(f"the simulated rig's process closed its pipe during {what}") from None
+
+    def request(self, op: str, path: str, *args, **kwargs):
+        with self._lock:
+            if self._closed:
+                raise SimHostError("the simulated rig's process is closed")
+            try:
+                self._conn.send((op, path, args, kwargs))
+            except (OSError, EOFError) as e:
+                raise SimHostError(f"the simulated rig's process is gone ({e})") from None
+            reply = self._recv(30.0, f"{op} {path}")
+        if reply[0] == "error":
+            kind, text = reply[1], reply[2]
+            exc = {"ValueError": ValueError, "NotImplementedError": NotImplementedError,
+                   "KeyError": KeyError, "AttributeError": AttributeError}.get(kind, SimHostError)
+            raise exc(text)
+        return reply[1]
+
+    def call(self, path: str, *args, **kwargs):
+        """Call the simulated object at `path` (e.g. 'plant.set_load', 'can.nodes.p_h.silence')."""
+        return self.request("call", path, *args, **kwargs)
+
+    def proxy(self, path: str) -> "SimProxy":
+        return SimProxy(self, path)
+
+    def check(self, every_s: float = 0.5) -> str | None:
+        """None while the simulation is healthy; otherwise what failed (the plant's error, or the
+        process gone). Asks the process at most every `every_s`."""
+        if self._closed:
+            return None
+        if not self._proc.is_alive():
+            return f"the simulated rig's process ended (exit code {self._proc.exitcode})"
+        now = time.monotonic()
+        if now - self._error_checked < every_s:
+            return None
+        self._error_checked = now
+        err = self.request("get", "plant.error")
+        return None if err is None else f"the simulated plant failed: {err}"
+
+    def close(self) -> None:
+        """Stop the simulation (its instruments, ptys and CAN nodes) and the process."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            proc = getattr(self, "_proc", None)
+            conn = getattr(self, "_conn", None)
+            if conn is not None and proc is not None and proc.is_alive():
+                with contextlib.suppress(Exception):
+                    conn.send(("close", "", (), {}))
+            if proc is not None and proc.pid is not None:
+                proc.join(5.0)
+                if proc.is_alive():
+                    proc.terminate()
+                    proc.join(2.0)
+            if conn is not None:
+                conn.close()
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+
+class SimProxy:
+    """A simulated object in the other process, reached by attribute and item paths:
+    ``proxy.set_load(2.0)``, ``proxy.inputs`` (a value, copied), ``proxy.nodes["p_h"].silence()``."""
+
+    def __init__(self, host: SimHost, path: str) -> None:
+        object.__setattr__(self, "_host", host)
+        object.__setattr__(self, "_path", path)
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        path = f"{self._path}.{name}"
+        kind, value = self._host.request("describe", path)
+        if kind == "callable":
+            return lambda *a, **k: self._host.call(path, *a, **k)
+        if kind == "object":
+            return SimProxy(self._host, path)
+        return value
+
+    def __getitem__(self, key: str) -> "SimProxy":
+        return SimProxy(self._host, f"{self._path}.{key}")
+
+    def __setattr__(self, name: str, value) -> None:
+        self._host.request("set", f"{self._path}.{name}", value)
+
+    def __repr__(self) -> str:
+        return f"<simulated {self._path} in process {self._host.pid}>"
+
+
+# ----------------------------------------------------------------------------- the child
+def _resolve(root: dict, path: str):
+    head, *rest = path.split(".")
+    obj = root[head]
+    for part in rest:
+        obj = obj[part] if isinstance(obj, dict) else getattr(obj, part)
+    return obj
+
+
+def _plain(value):
+    """A value that pickles (exceptions and objects become their repr)."""
+    import pickle
+    if isinstance(value, BaseException):
+        return repr(value)
+    try:
+        pickle.dumps(value)
+        return value
+    except Exception:                          # noqa: BLE001
+        return repr(value)
+
+
+def _describe(obj) -> tuple[str, Any]:
+    import pickle
+    if isinstance(obj, BaseException):
+        return ("value", repr(obj))
+    try:
+        pickle.dumps(obj)
+    except Exception:                          # noqa: BLE001 - not a value: reach it by proxy
+        return ("object", None)
+    return ("value", obj)
+
+
+def _main(config, rig_path, origin, log_handle, can_path, conn, parent_pid) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the rig's process owns Ctrl-C
+    from drivers.canbus import SyncLog
+    from drivers.canpipe import PipeBus
+    from drivers.clock import WallClock
+    from drivers.sim.build import build
+    clock = WallClock(origin)
+    log = SyncLog.attach(log_handle)
+    with contextlib.ExitStack() as stack:
+        stack.callback(log.release)
+        try:
+            bus = PipeBus(can_path)
+            sim = build(config, clock, log, stack, rig_path=rig_path, can_bus=bus)
+            sim.plant.start()
+        except BaseException as e:                     # noqa: BLE001 - reported to the rig
+            conn.send(("error", type(e).__name__, str(e) if isinstance(e, ValueError) else repr(e)))
+            return
+        root = {"plant": sim.plant, **sim.instruments}
+        conn.send(("ready", sim.ports))
+        while True:
+            try:
+                if not conn.poll(0.5):
+                    if os.getppid() != parent_pid:     # the rig's process died
+                        return
+                    continue
+                op, path, args, kwargs = conn.recv()
+            except (EOFError, OSError):
+                return
+            if op == "close":
+                return
+            try:
+                if op == "set":
+                    obj_path, _, name = path.rpartition(".")
+                    setattr(_resolve(root, obj_path), name, args[0])
+                    out = None
+                else:
+                    obj = _resolve(root, path)
+                    if op == "call":
+                        out = _plain(obj(*args, **kwargs))
+                    elif op == "describe":
+                        out = ("callable", None) if callable(obj) else _describe(obj)
+                    else:                              # get
+                        out = _plain(obj)
+                conn.send(("ok", out))
+            except Exception as e:                     # noqa: BLE001 - the caller raises it
+                conn.send(("error", type(e).__name__, str(e)))
