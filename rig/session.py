@@ -10,8 +10,10 @@ Writer (used by the runner; one thread writes, an internal thread flushes):
     w.close("completed")                                      # or "aborted"/"failed", reason
 
 The file is written under SWMR (single writer, multiple readers): every group and dataset is
-created from the plan before SWMR is switched on, data are appended to chunked, resizable
-datasets, and the file is flushed at least once a second. A `kill -9` leaves a file that opens
+created from the plan before SWMR is switched on (through h5py's low-level API, with shared
+property lists: a few thousand objects in ~0.1 s, see benchmarks/session.py), data are appended
+to chunked, resizable datasets (each step's opened at its first write), and the file is flushed
+at least once a second. A `kill -9` leaves a file that opens
 (h5py needs swmr=True for it; `open()` does that) with every completed step and all data up to
 the last flush. Attributes cannot be changed under SWMR, so what changes while running (the
 session status, the current step, the step results) lives in small datasets: `/state`,
@@ -43,6 +45,7 @@ from typing import Any, Mapping, Sequence
 import h5py
 import numpy as np
 import pandas as pd
+from h5py import h5a, h5d, h5g, h5p, h5s, h5t
 
 __all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "open", "list_sessions",
            "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES",
@@ -177,11 +180,53 @@ def _step_dict(step: Any) -> dict[str, Any]:
 
 @dataclass
 class _Chan:
-    t: h5py.Dataset
-    v: h5py.Dataset
-    ok: h5py.Dataset
+    """One channel of one step: its group's path; its datasets are opened at its first write
+    (under SWMR) and let go when the step ends."""
+    path: str
     units: str
     n: int = 0
+    t: h5py.Dataset | None = None
+    v: h5py.Dataset | None = None
+    ok: h5py.Dataset | None = None
+
+
+class _Maker:
+    """Creates a session's many small objects through h5py's low-level API: one dataset-creation
+    property list, one dataspace and one attribute type shared by all, no per-object Python
+    wrappers. The objects are the same as h5py's high-level create_group / create_dataset(shape
+    (0,), maxshape (None,), chunks, track_times=False) / attrs[...] = str would make (checked in
+    tests/rig/test_session.py); the identifiers are closed at once, so that switching SWMR on does
+    not have to close and reopen thousands of open objects."""
+
+    def __init__(self, chunk: int) -> None:
+        self.dcpl = h5p.create(h5p.DATASET_CREATE)
+        self.dcpl.set_chunk((int(chunk),))
+        self.dcpl.set_obj_track_times(False)
+        self.gcpl = h5p.create(h5p.GROUP_CREATE)
+        self.gcpl.set_obj_track_times(False)
+        self.space = h5s.create_simple((0,), (h5s.UNLIMITED,))
+        self.scalar = h5s.create_simple(())
+        sdt = h5py.string_dtype("utf-8")
+        self.str_file = h5t.py_create(sdt, logical=True)   # variable-length UTF-8, as h5py's attrs
+        self.str_mem = h5t.py_create(sdt)
+        self.types = {"f8": h5t.py_create(np.dtype("<f8"), logical=True),
+                      "u1": h5t.py_create(np.dtype("u1"), logical=True)}
+        self._sdt = sdt
+        self._str: dict[str, np.ndarray] = {}
+
+    def group(self, parent: Any, name: str) -> Any:
+        return h5g.create(parent, name.encode("ascii"), gcpl=self.gcpl)
+
+    def dataset(self, parent: Any, name: str, dt: str, units: str | None = None) -> None:
+        d = h5d.create(parent, name.encode("ascii"), self.types[dt], self.space, dcpl=self.dcpl)
+        if units is not None:
+            a = h5a.create(d, b"units", self.str_file, self.scalar)
+            data = self._str.get(units)
+            if data is None:
+                data = self._str[units] = np.array(units, dtype=self._sdt)
+            a.write(data, mtype=self.str_mem)
+            a.close()
+        d.close()
 
 
 @dataclass
@@ -334,30 +379,35 @@ class SessionWriter:
             ev.attrs["doc"] = "trips, prompts, operator actions and other events, appended"
             self._events = ev
 
-            chunk = int(chunk_samples)
+            # the steps: thousands of small objects, made through the low-level API (_Maker)
+            mk = _Maker(int(chunk_samples))
             self._chans: dict[tuple[int, str, str], _Chan] = {}
-            steps_g = f.create_group("steps")
+            steps_g = mk.group(f.id, "steps")
             for i, sd in enumerate(self.steps):
-                g = steps_g.create_group(self._sname(i))
+                sname = self._sname(i)
+                gid = mk.group(steps_g, sname)
+                ga = h5py.AttributeManager(h5py.Group(gid))
                 for k, v in sd.items():
                     if v is None:
                         continue
                     if isinstance(v, (list, tuple, dict)):
-                        g.attrs[k] = json.dumps(list(v) if isinstance(v, tuple) else v)
+                        ga[k] = json.dumps(list(v) if isinstance(v, tuple) else v)
                     else:
-                        g.attrs[k] = v
-                g.attrs["index"] = i
+                        ga[k] = v
+                ga["index"] = i
                 for kind, chans in kinds.items():
-                    kg = g.create_group(kind)
+                    kg = mk.group(gid, kind)
                     for name, u in chans.items():
-                        cg = kg.create_group(name)
-                        mk = lambda n, dt: cg.create_dataset(  # noqa: E731
-                            n, shape=(0,), maxshape=(None,), chunks=(chunk,), dtype=dt,
-                            track_times=False)
-                        tds, vds, okds = mk("time", "f8"), mk("value", "f8"), mk("valid", "u1")
-                        tds.attrs["units"] = "s"
-                        vds.attrs["units"] = u
-                        self._chans[(i, kind, name)] = _Chan(tds, vds, okds, u)
+                        cg = mk.group(kg, name)
+                        mk.dataset(cg, "time", "f8", "s")
+                        mk.dataset(cg, "value", "f8", u)
+                        mk.dataset(cg, "valid", "u1")
+                        cg.close()
+                        self._chans[(i, kind, name)] = _Chan(f"/steps/{sname}/{kind}/{name}", u)
+                    kg.close()
+                del ga
+                gid.close()
+            steps_g.close()
             self._write_state()
             f.swmr_mode = True
             f.flush()
@@ -503,6 +553,10 @@ class SessionWriter:
                 raise ValueError(f"step {step} has already ended")
             n, m = ch.n, t.size
             if m:
+                if ch.t is None:                 # the step's first samples: open its datasets
+                    fid, base = self._f.id, ch.path.encode("ascii")
+                    ch.t, ch.v, ch.ok = (h5py.Dataset(h5d.open(fid, base + leaf))
+                                         for leaf in (b"/time", b"/value", b"/valid"))
                 for ds, arr in ((ch.t, t), (ch.v, v), (ch.ok, ok)):
                     ds.resize((n + m,))
                     ds[n:n + m] = arr
@@ -577,6 +631,9 @@ class SessionWriter:
             self._summary.resize((n + 1,))
             self._summary[n] = row
             self._step_ended.add(i)
+            for (s, _k, _n), c in self._chans.items():     # nothing more goes to this step
+                if s == i:
+                    c.t = c.v = c.ok = None
             if status == "completed":
                 self._state_row["steps_done"] += 1
             if self._current == i:

@@ -111,6 +111,57 @@ def test_round_trip(tmp_path):
     assert not list(tmp_path.glob(".*part"))          # the temporary name is gone
 
 
+def test_step_objects_are_those_h5py_high_level_would_make(tmp_path):
+    """The writer makes the step datasets through the low-level API (fast set-up); each must be
+    what h5py's create_group / create_dataset(shape (0,), maxshape (None,), chunks,
+    track_times=False) / attrs["units"] = str would make, which the readers rely on."""
+    plan = P.load("sweep_200Hz")
+    w = S.SessionWriter.from_plan(plan, CHANNELS, tmp_path / "w", model={"p_h": "Pa"},
+                                  residual={"p_h": "Pa"}, chunk_samples=4096, autoflush=False)
+    path = w.close("completed")
+    with h5py.File(tmp_path / "ref.h5", "w", libver="latest") as ref:
+        g = ref.create_group("g")
+        ds = g.create_dataset("d", shape=(0,), maxshape=(None,), chunks=(4096,), dtype="f8",
+                              track_times=False)
+        ds.attrs["units"] = "Pa"
+        ref_dcpl, ref_gcpl = ds.id.get_create_plist(), g.id.get_create_plist()
+        ref_atype = h5py.h5a.open(ds.id, b"units").get_type()
+        with h5py.File(path, "r") as f:
+            steps = f["steps"]
+            assert sorted(steps) == [f"{i:03d}" for i in range(36)]
+            n = 0
+            for sname, sg in steps.items():
+                assert sg.attrs["index"] == int(sname) and "frequency_hz" in sg.attrs
+                assert sorted(sg) == ["channels", "model", "residual"]
+                for kind, want in (("channels", CHANNELS), ("model", {"p_h": "Pa"}),
+                                   ("residual", {"p_h": "Pa"})):
+                    assert sorted(sg[kind]) == sorted(want)
+                    for name, units in want.items():
+                        cg = sg[kind][name]
+                        assert cg.id.get_create_plist().get_obj_track_times() == \
+                            ref_gcpl.get_obj_track_times()
+                        assert sorted(cg) == ["time", "valid", "value"]
+                        for dname, dt, u in (("time", "<f8", "s"), ("value", "<f8", units),
+                                             ("valid", "|u1", None)):
+                            d = cg[dname]
+                            n += 1
+                            assert (d.dtype.str, d.shape, d.maxshape, d.chunks) == \
+                                (dt, (0,), (None,), (4096,))
+                            pl = d.id.get_create_plist()
+                            assert pl.get_obj_track_times() == ref_dcpl.get_obj_track_times()
+                            assert pl.get_layout() == ref_dcpl.get_layout()
+                            assert pl.get_fill_time() == ref_dcpl.get_fill_time()
+                            assert pl.get_nfilters() == 0
+                            if u is None:
+                                assert list(d.attrs) == []
+                            else:
+                                assert list(d.attrs) == ["units"] and d.attrs["units"] == u
+                                at = h5py.h5a.open(d.id, b"units")
+                                assert at.get_type().equal(ref_atype)
+                                assert at.get_space().get_simple_extent_type() == h5py.h5s.SCALAR
+            assert n == 36 * (len(CHANNELS) + 2) * 3
+
+
 def test_never_overwrites(tmp_path):
     paths = []
     for _ in range(3):
