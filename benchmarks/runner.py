@@ -1,16 +1,21 @@
 """Runner speed on the built-in simulated rig. Prints one JSON object.
 
-    python benchmarks/runner.py [--repeats 2] [--skip-fast] [--skip-real-time]
+    python benchmarks/runner.py [--repeats 2] [--protocol sweep_200Hz.yaml] [--skip-fast] [--skip-real-time]
 
-- real_time: a REAL-TIME run of a small protocol (4 steps x (0.1 s ramp + 0.5 s settle + 1 s
-  measure) = 6.4 s of rig time) on the simulated rig, in this process, median of the repeats.
-  The overhead ratio is wall time / the protocol's total ramp + settle + measure time (target
-  <= 1.05), given three ways:
+- real_time: a REAL-TIME run of a small protocol (4 steps x (0.6 s settle, of which the first
+  0.1 s is the drive ramp, + 1 s measure) = 6.4 s of rig time), or of --protocol, on the
+  simulated rig (no twin, no stream), median of the repeats. A step's planned time is its
+  settle + measure (the ramp runs inside the settle), so the planned time is the protocol's total
+  settle + measure time, and the overhead ratio is wall time / that (target <= 1.05), given
+  three ways:
     steps_ratio        the steps alone (first step begun .. last measurement done)
     run_ratio          the whole Runner.run(): session set-up, initial safe state, start of
                        acquisition, the steps, final safe state, session and rig closed
     with_connect_ratio the same plus Rig.open (building the simulation, connecting)
-  and the set-up, cleanup and connect seconds on their own.
+  run_ratio_to_settle_measure is issue 4's target read literally (wall time of the whole run /
+  the protocol's total settle + measure time): the same as run_ratio now that the ramps are part
+  of the settle, printed on its own with its per-run values (runs[].run_ratio) so that it can be
+  checked directly. Also: the set-up, cleanup and connect seconds on their own.
 - fast_sweep_200Hz: `rig run protocols/sweep_200Hz.yaml --fast` in a subprocess
   (`python -m rig.run_cli`, the same command), wall seconds from start to exit (target < 60 s),
   with the session's status and the rig time it covered.
@@ -20,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -33,10 +39,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 SMALL = textwrap.dedent("""\
     name: bench_rt
-    description: "runner overhead: 4 steps x (0.1 s ramp + 0.5 s settle + 1 s measure)"
+    description: "runner overhead: 4 steps x (0.6 s settle with a 0.1 s ramp in it + 1 s measure)"
     limits: {max_pressure_mpa: 4.0, max_coil_current_a: 5.0, max_vpp_v: 8.0,
              min_frequency_hz: 1.0, max_frequency_hz: 450.0, max_load_kg: 18.0}
-    defaults: {frequency_hz: 200, accumulator_mpa: 0.4, settle_s: 0.5, measure_s: 1.0,
+    defaults: {frequency_hz: 200, accumulator_mpa: 0.4, settle_s: 0.6, measure_s: 1.0,
                ramp_s: 0.1}
     sweeps:
       - axis: vpp_v
@@ -61,13 +67,19 @@ def real_time(repeats: int, protocol: str | None = None) -> dict:
                          "cleanup_s": out.wall_cleanup_s, "run_s": out.wall_total_s,
                          "rig_steps_s": out.rig_steps_s})
     total = plan.total_s
+    settle_measure = math.fsum(st.settle_s + st.measure_s for st in plan.steps)
+    for r in runs:
+        r["run_ratio"] = r["run_s"] / settle_measure
+        r["steps_ratio"] = r["steps_s"] / settle_measure
     ok = [r for r in runs if r["status"] == "completed"]
     med = (lambda k: statistics.median(r[k] for r in ok)) if ok else (lambda k: float("nan"))
     res = {
-        "protocol": protocol or "4 steps x (0.1 s ramp + 0.5 s settle + 1 s measure)",
-        "settle_measure_s": sum(st.settle_s + st.measure_s for st in plan.steps),
-        "run_ratio_to_settle_measure": med("run_s") / sum(st.settle_s + st.measure_s
-                                                          for st in plan.steps),
+        "protocol": protocol or "4 steps x (0.6 s settle with a 0.1 s ramp in it + 1 s measure)",
+        "settle_measure_s": settle_measure,
+        "ramps_in_settle_s": plan.ramp_s,
+        "run_ratio_to_settle_measure": med("run_s") / settle_measure,
+        "run_ratio_to_settle_measure_range": ([min(r["run_ratio"] for r in ok),
+                                               max(r["run_ratio"] for r in ok)] if ok else []),
         "planned_s": total, "repeats": repeats, "completed": len(ok),
         "steps_ratio": med("steps_s") / total,
         "run_ratio": med("run_s") / total,
@@ -79,6 +91,7 @@ def real_time(repeats: int, protocol: str | None = None) -> dict:
     }
     res["steps_ratio_ok"] = res["steps_ratio"] <= 1.05
     res["run_ratio_ok"] = res["run_ratio"] <= 1.05
+    res["run_ratio_to_settle_measure_ok"] = res["run_ratio_to_settle_measure"] <= 1.05
     return res
 
 
