@@ -355,8 +355,10 @@ class Amplifier:
         self._stream_t0 = max(t_send, upper)
         return self._stream_t0
 
-    def read_stream(self, n: int) -> MonitorBlock:
-        """The next n sample slots of the stream (lost or corrupted frames as invalid NaN)."""
+    def read_stream(self, n: int, silence_s: float | None = None) -> MonitorBlock:
+        """The next n sample slots of the stream (lost or corrupted frames as invalid NaN).
+        silence_s: how long the stream may stay silent before InstrumentTimeout (default: the
+        port's timeout); the rig passes its limit for a lost sensor."""
         if self._stream_rate_hz is None:
             raise RuntimeError(f"{self.name}: read_stream: the stream is not running")
         rate = self._stream_rate_hz
@@ -366,7 +368,7 @@ class Amplifier:
         valid = np.zeros(n, dtype=bool)
         upper = math.inf
         while self._next_k < first + n:
-            frame = self._next_stream_frame()
+            frame = self._next_stream_frame(silence_s)
             k, i_raw, u_raw, fault, t_rx = frame
             if k < self._next_k:
                 raise ProtocolError(self.name, "stream", f"sample counter went back from "
@@ -393,13 +395,14 @@ class Amplifier:
         t = self._stream_t0 + counter / rate
         return MonitorBlock(counter=counter, t_s=t, current_a=current, voltage_v=voltage, valid=valid)
 
-    def _next_stream_frame(self) -> tuple[int, int, int, int, float]:
+    def _next_stream_frame(self, silence_s: float | None = None) -> tuple[int, int, int, int, float]:
         """(counter, current raw, voltage raw, fault byte, rig time just after it was read)."""
         if self._queue:
             return self._queue.popleft()
-        return self._read_stream_frame()
+        return self._read_stream_frame(silence_s)
 
-    def _read_stream_frame(self) -> tuple[int, int, int, int, float]:
+    def _read_stream_frame(self, silence_s: float | None = None) -> tuple[int, int, int, int, float]:
+        deadline = None if silence_s is None else time.monotonic() + silence_s
         while True:
             frame = self._parse_stream_buffer()
             if frame is not None:
@@ -407,7 +410,10 @@ class Amplifier:
             chunk = self._read_some()
             self._rx_t = self.clock.now()
             if not chunk:
-                raise InstrumentTimeout(self.name, "stream", "no stream frame within the timeout")
+                if deadline is not None and time.monotonic() < deadline:
+                    continue
+                waited = "the timeout" if silence_s is None else f"{silence_s:g} s"
+                raise InstrumentTimeout(self.name, "stream", f"no stream frame within {waited}")
             self._rx += chunk
 
     def _read_reply_in_stream(self, what: str) -> tuple[int, bytes]:

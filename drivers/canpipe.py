@@ -6,7 +6,8 @@ nodes and the rig's master need a bus that crosses processes. This is it: one en
 a socket path, the other connects, and every CAN frame travels as one datagram in SocketCAN's
 `struct can_frame` layout (16 bytes: 32-bit identifier with the EFF/RTR/ERR flags in its top bits,
 the DLC, three pad bytes, eight data bytes). SOCK_SEQPACKET keeps frames whole and in order and
-never drops one; a reader that falls behind shows as latency, as on the virtual bus.
+never drops one; a reader that falls behind shows as latency, as on the virtual bus (until the
+socket's buffer, ~4 MB asked, is full: then the sender waits).
 
 Receive timestamps are `time.time()` at reception (the time base python-can's interfaces use and
 the collector expects). Classic CAN only (no CAN FD). Like the virtual bus, a frame a bus sends
@@ -29,6 +30,19 @@ import can
 _FRAME = struct.Struct("=IB3x8s")           # SocketCAN struct can_frame
 _EFF, _RTR, _ERR = 0x80000000, 0x40000000, 0x20000000
 _EFF_MASK, _SFF_MASK = 0x1FFFFFFF, 0x7FF
+BUFFER_BYTES = 4 << 20        # asked per direction (the kernel may cap it at net.core.*mem_max)
+
+
+def _buffers(s: socket.socket) -> socket.socket:
+    # a datagram's cost in the socket buffer is ~1 kB whatever its size: the default ~200 kB
+    # holds only ~30 ms of the rig's 6,000 frames/s, after which a sender would wait for a
+    # stalled reader; ask for more so that a stall shows as latency, not as back-pressure
+    for opt in (socket.SO_SNDBUF, socket.SO_RCVBUF):
+        try:
+            s.setsockopt(socket.SOL_SOCKET, opt, BUFFER_BYTES)
+        except OSError:
+            pass
+    return s
 
 
 def pack(msg: can.Message) -> bytes:
@@ -79,7 +93,7 @@ class PipeBus(can.BusABC):
             s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
             try:
                 s.connect(path)
-                return s
+                return _buffers(s)
             except (FileNotFoundError, ConnectionRefusedError) as e:
                 s.close()
                 if time.monotonic() > deadline:
@@ -107,7 +121,8 @@ class PipeBus(can.BusABC):
             raise can.CanOperationError("accept() is for the listening end")
         self._listener.settimeout(timeout_s)
         try:
-            self._sock, _ = self._listener.accept()
+            sock, _ = self._listener.accept()
+            self._sock = _buffers(sock)
         except socket.timeout:
             raise can.CanInitializationError(
                 f"pipe bus: nobody connected to {self._path} within {timeout_s:g} s") from None

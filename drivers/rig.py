@@ -240,7 +240,9 @@ class Rig:
                 if due is not None and due > self.clock.now():
                     return              # the stream was restarted meanwhile: wait for it again
             try:
-                blk = self.amplifier.read_stream(n)
+                # silent as long as the rig's limit for a lost sensor allows, not just one
+                # read timeout: a busy machine may delay a frame by a few 100 ms
+                blk = self.amplifier.read_stream(n, silence_s=self.config.limits.sensor_timeout_s)
             except InstrumentError as e:
                 self._fault(e)
                 self._streaming.clear()

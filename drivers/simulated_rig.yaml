@@ -28,3 +28,5 @@ simulation:
   flow_noise_lpm: 0.005
   accumulator_mpa: 0.4
   load_kg: 0
+  process: separate     # real time: the simulated instruments and plant in their own process
+                        # (inline: in the rig's; --fast always inline)

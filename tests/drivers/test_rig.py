@@ -108,8 +108,11 @@ def test_simulated_rig_acquires_every_channel_on_one_clock():
         assert st["generator"]["output_on"] is False and st["amplifier"]["enabled"] is False
 
 
-def test_silent_sensor_is_reported_by_check():
-    with Rig.open(fast=True) as rig:
+@pytest.mark.parametrize("fast", [True, False], ids=["fast-inline", "real-time-separate"])
+def test_silent_sensor_is_reported_by_check(fast):
+    # real time: the simulated node is in the simulated rig's own process, reached by proxy
+    with Rig.open(fast=fast) as rig:
+        assert rig.separate_simulation is (not fast)
         rig.start()
         rig.sim["can"].nodes["p_h"].silence()
         deadline = time.monotonic() + 5.0
@@ -125,8 +128,9 @@ def test_silent_sensor_is_reported_by_check():
         assert isinstance(err, SensorSilent) and "p_h" in str(err)
 
 
-def test_amplifier_fault_is_reported_and_safe_state_still_runs():
-    with Rig.open(fast=True) as rig:
+@pytest.mark.parametrize("fast", [True, False], ids=["fast-inline", "real-time-separate"])
+def test_amplifier_fault_is_reported_and_safe_state_still_runs(fast):
+    with Rig.open(fast=fast) as rig:
         rig.start()
         rig.apply_drive(200.0, 4.0, 2.0)
         rig.drive_on()
@@ -145,6 +149,55 @@ def test_amplifier_fault_is_reported_and_safe_state_still_runs():
         assert rig.sim["generator"].state.output_on is False
         assert rig.sim["amplifier"].enabled is False
         assert isinstance(errors, list)
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_real_time_simulation_runs_in_its_own_process_and_ends_with_the_rig():
+    import os
+    with Rig.open() as rig:
+        host = rig._host
+        assert rig.separate_simulation and host.pid != os.getpid() and _alive(host.pid)
+        rig.start()
+        b = collect(rig, 0.6)
+        rig.check()
+        for ch in ("p_h", "x_L", "i_coil"):        # CAN over the pipe bus, the amplifier's pty
+            assert b[ch].valid.sum() > 300, ch
+        # what a person does, through the control pipe: the plant in the other process changes
+        rig.set_load(3.5)
+        assert rig.plant.conditions.load_kg == 3.5
+        assert rig.plant.inputs.output_on is False
+        with pytest.raises(ValueError, match="outside 0..1000 kg"):
+            rig.set_load(-1.0)                     # the plant's own error, raised here
+        pid = host.pid
+    deadline = time.monotonic() + 5
+    while _alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(pid)
+
+
+def test_inline_simulation_when_the_rig_file_asks(tmp_path):
+    f = tmp_path / "rig.yaml"
+    text = builtin_text()
+    assert "  process: separate" in text
+    f.write_text(text.replace("  process: separate", "  process: inline", 1))
+    with Rig.open(f) as rig:
+        assert not rig.separate_simulation and rig._host is None
+        assert type(rig.plant).__name__ == "Plant"
+
+
+def test_bad_plant_parameters_in_the_separate_process_name_the_rig_file(tmp_path):
+    f = tmp_path / "rig.yaml"
+    f.write_text(builtin_text().replace("  set: []", "  set: [no_such_param=1]", 1))
+    with pytest.raises(RigFileError) as e:
+        Rig.open(f)
+    assert str(f) in str(e.value) and "no_such_param" in str(e.value)
 
 
 def test_rig_devices_cli():
