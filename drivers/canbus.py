@@ -26,8 +26,10 @@ Modes
 -----
 * Real time (WallClock): one scheduling thread sleeps until ``t0 + k*T`` and sends. After a late
   wake-up it catches up without a burst: consecutive SYNCs are at least ``min_gap`` x T apart
-  (default T/2, so every node has time to answer one SYNC before the next), so a stall of S
-  seconds is made up within about 2 S and no sample is lost; each SYNC is stamped with the time it
+  (default 0.2 T; the hold below already gives every node time to answer one SYNC before the
+  next), so a stall of S seconds is made up within about 1.25 S and no sample is lost (T/2,
+  tried first, was too slow: with the 0.13 ms wake-up latency and a 0.3 ms mean reply time a
+  catching-up loop took 1.2 ms per SYNC, so it fell further behind until it skipped); each SYNC is stamped with the time it
   was really sent, so the stamps stay true while the spacing is uneven. Only a stall longer than
   ``max_late_s`` (default 0.25 s) skips slots (counted in ``skipped``): the samples then are
   missing, not crowded in. (Skipping after 10 ms instead was tried first: on this 2-core machine
@@ -297,7 +299,7 @@ class SyncMaster:
     def __init__(self, network: canopen.Network, clock, rate_hz: float = 1000.0, *,
                  log: SyncLog | None = None, reply_timeout_s: float = 0.25,
                  start_delay_s: float = 0.002, max_late_s: float = 0.25,
-                 min_gap: float = 0.5, hold_s: float = 0.020,
+                 min_gap: float = 0.2, hold_s: float = 0.020,
                  present: Callable[[], set] | None = None,
                  before_sync: Callable[[float], object] | None = None) -> None:
         if rate_hz <= 0:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import sys
 import threading
 import time
 from pathlib import Path
@@ -41,6 +42,7 @@ from .rigfile import RigConfig, RigFileError, load_rig
 CAN_CHANNELS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s"}
 AMP_CHANNELS = {"i_coil": "A", "u_coil": "V"}
 FLOW_CHANNELS = {"flow": "m^3/s", "volume": "m^3"}
+SWITCH_INTERVAL_S = 0.0005      # the GIL hand-over interval while acquiring in real time
 
 
 class Rig:
@@ -61,6 +63,7 @@ class Rig:
         self.separate_simulation = bool(
             self.simulated and not fast and config.simulation.process == "separate")
         self._host = None
+        self._switch_interval: float | None = None
         self._stack = contextlib.ExitStack()
         self._queue: SimpleQueue[Block] = SimpleQueue()
         self._faults: list[InstrumentError] = []
@@ -173,6 +176,12 @@ class Rig:
         # object) have less to walk while the SYNC thread keeps time
         gc.collect()
         gc.freeze()
+        if not self.clock.virtual:
+            # the SYNC master and the CAN notifier must get the GIL within a fraction of the
+            # 1 ms SYNC period while the runner writes HDF5 and the stream converts arrays:
+            # hand the GIL over every 0.5 ms instead of Python's 5 ms (restored by close())
+            self._switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         if self.plant is not None and self._host is None:
             self.plant.start()                  # (in its own process it runs from the start)
         self.can.start()
@@ -417,6 +426,9 @@ class Rig:
         if self._closed:
             return
         self._closed = True
+        if self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
         self._stop.set()
         self._streaming.clear()
         for t in self._threads:

@@ -26,12 +26,14 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
+import sys
 import tempfile
 import threading
 import time
 from typing import Any
 
-START_TIMEOUT_S = 120.0        # a first run compiles the model (numba, cached afterwards)
+START_TIMEOUT_S = 120.0
+SWITCH_INTERVAL_S = 0.0005        # a first run compiles the model (numba, cached afterwards)
 
 
 class SimHostError(RuntimeError):
@@ -204,6 +206,9 @@ def _describe(obj) -> tuple[str, Any]:
 
 def _main(config, rig_path, origin, log_handle, can_path, conn, parent_pid) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)       # the rig's process owns Ctrl-C
+    # the simulated instruments answer within a SYNC period only if the thread that answers
+    # gets the GIL soon: hand it over every 0.5 ms rather than Python's default 5 ms
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     from drivers.canbus import SyncLog
     from drivers.canpipe import PipeBus
     from drivers.clock import WallClock
@@ -231,7 +236,10 @@ def _main(config, rig_path, origin, log_handle, can_path, conn, parent_pid) -> N
             except (EOFError, OSError):
                 return
             if op == "close":
-                return
+                # switched off: the process ends now. Its ptys, sockets and threads end with it,
+                # and it only attached the shared SYNC log (the rig unlinks it); a tidy teardown
+                # (CAN nodes, Modbus server, plant thread) took ~0.3 s of every run's clean-up
+                os._exit(0)
             try:
                 if op == "set":
                     obj_path, _, name = path.rpartition(".")

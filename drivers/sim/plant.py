@@ -169,7 +169,10 @@ class Plant:
             vals["volume"] = self._volume_base + self.params.A_L * vals["x_L"]
             self._chunks.append((t0, start_state, t_out, vals))
             self._starts.append(t0)
-        # forget what nobody will ask for any more
+        self._forget()
+
+    def _forget(self) -> None:
+        """Drop what nobody will ask for any more (older than keep_s)."""
         horizon = self.clock.now() - self.keep_s
         while len(self._chunks) > 2 and self._chunks[1][2][-1] < horizon:
             self._chunks.pop(0)
@@ -236,9 +239,33 @@ class Plant:
     def _run(self) -> None:
         try:
             while not self._stop.wait(self.chunk_s / 2):
-                self._ensure(self.clock.now() + self.lead_s)
+                self._compute_ahead(self.clock.now() + self.lead_s)
         except BaseException as e:           # surfaced to readers by samples()
             self.error = e
+
+    def _compute_ahead(self, t_end: float) -> None:
+        """The background thread's way forward: each chunk is integrated *outside* the lock (the
+        model releases the GIL), so that a sensor asking for a time already computed never waits
+        for the next chunk (holding the lock for it made every SYNC's answer wait 1-10 ms at
+        times); a chunk computed while an input changed (the revision moved) is dropped."""
+        while not self._stop.is_set():
+            with self._lock:
+                start, rev, base = self._state, self.revision, self._volume_base
+            if start.t >= t_end - 1e-12:
+                return
+            t0 = start.t
+            t1 = t0 + self.chunk_s
+            t_out = np.linspace(t0, t1, max(2, int(round((t1 - t0) * self.rate_hz)) + 1))
+            state, r = self.model.advance(start, t1, t_out=t_out)
+            vals = {k: r[k] for k in _FROM_MODEL}
+            vals["volume"] = base + self.params.A_L * vals["x_L"]
+            with self._lock:
+                if self.revision != rev or self._state is not start:
+                    continue                 # an input changed meanwhile: start again from it
+                self._chunks.append((t0, start, t_out, vals))
+                self._starts.append(t0)
+                self._state = state
+                self._forget()
 
     def stop(self) -> None:
         self._stop.set()

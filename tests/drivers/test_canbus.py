@@ -119,7 +119,7 @@ def test_sync_master_virtual_clock_times_are_exact():
 
 def test_sync_master_catches_up_after_a_stall_without_skipping_or_bursting():
     """A 60 ms stall (here: the SyncLog lock held, as a GIL-starved process would) is made up at
-    T/2 spacing: no slot skipped, every SYNC stamped when it really went out."""
+    0.2 T spacing: no slot skipped, every SYNC stamped when it really went out."""
     ch = channel()
     tx = open_network(ch)
     try:
@@ -135,8 +135,8 @@ def test_sync_master_catches_up_after_a_stall_without_skipping_or_bursting():
         assert sm.skipped == 0
         assert np.array_equal(ks, np.arange(ks.size))          # every slot sent, in order
         assert gaps.max() > 0.05                                # the stall is in the stamps ...
-        # ... and made up: >= T/2 between SYNCs (0.05 ms slack for the clock read inside the send)
-        assert gaps.min() > 0.45e-3
+        # ... and made up: >= 0.2 T between SYNCs (0.05 ms slack for the clock read in the send)
+        assert gaps.min() > 0.15e-3
         late_end = t[-1] - (sm.t0 + ks[-1] * 1e-3)
         assert late_end < 5e-3                                  # caught up well before the end
     finally:

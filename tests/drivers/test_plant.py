@@ -1,4 +1,5 @@
 """The simulated plant: the model on the rig clock, inputs applied at exact rig times."""
+import threading
 import time
 
 import numpy as np
@@ -115,3 +116,30 @@ def test_a_value_read_ahead_of_the_clock_is_not_reused_after_a_change():
     clock.advance_to(t_k)
     after = truth.at(t_k)["x_L"]
     assert abs(after) < 1e-4, (before, after)  # ~0.1 mm/ms of travel since t_c
+
+
+def test_computing_ahead_holds_no_lock_and_drops_a_chunk_an_input_change_overtook():
+    c = VirtualClock()
+    p = running(c)
+    c.advance_to(0.05)
+    p.sample(0.05)
+    orig = p.model.advance
+    changed = []
+
+    def advance(*a, **k):
+        if not changed and threading.current_thread() is threading.main_thread():
+            changed.append(None)
+            # an instrument changes an input while the background thread integrates: it must
+            # not have to wait for the chunk (the lock is free), and the chunk must not be kept
+            th = threading.Thread(target=p.set_generator, kwargs=dict(
+                frequency_hz=225, vpp_v=6, offset_v=3, output_on=False))
+            th.start()
+            th.join(2.0)
+            changed[0] = not th.is_alive()
+        return orig(*a, **k)
+    p.model.advance = advance
+    p._compute_ahead(0.12)
+    assert changed == [True]                  # the change went through during the integration
+    assert p._state.t >= 0.12 - 1e-9
+    U = p.samples(np.array([0.049, 0.0505, 0.1, 0.119]))["U"]
+    assert U[0] != 0.0 and np.all(U[1:] == 0.0)  # the change holds from t = 0.05 on
