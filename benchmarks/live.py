@@ -7,8 +7,9 @@ reports: the twin's lag (rig seconds between the newest measured sample and what
 reached) at its largest and at the end of each step, whether it grows from step to step, CAN
 frames lost, and the CPU share (of one core, over the run) of the acquisition process (drivers,
 runner, session writer, rerun stream; and the simulated instruments and plant when the rig file
-runs them inline), of the rerun stream's worker thread within it, of the simulated rig's own
-process (the default in real time) and of the twin's process.
+runs them inline), of the rerun stream's own process (`rig run` puts it there; sampled every
+0.5 s, so its last half second is not counted), of the simulated rig's own process (the default
+in real time) and of the twin's process.
 """
 from __future__ import annotations
 
@@ -62,6 +63,7 @@ def main() -> None:
     thread_cpu: dict[tuple[str, int], float] = {}
 
     sim_last = [float("nan")]
+    stream_proc = {"pid": None, "cpu": float("nan")}   # the rerun stream's process (rig run's)
 
     def watch():                      # every thread's CPU (the stream worker's too), until the end
         while not done.is_set():
@@ -69,6 +71,11 @@ def main() -> None:
                 v = _proc_cpu_s(sim_pid)
                 if v == v:
                     sim_last[0] = v
+            spid = getattr(live.stream, "pid", None) if live.stream is not None else None
+            if spid:
+                v = _proc_cpu_s(spid)
+                if v == v:
+                    stream_proc["pid"], stream_proc["cpu"] = spid, v
             for t in threading.enumerate():
                 v = _proc_cpu_s("self", t.native_id)
                 if v == v:
@@ -138,6 +145,7 @@ def main() -> None:
         "cpu_share_simulation_process": sim_cpu / wall if sim_pid else None,
         "cpu_share_by_thread": _by_thread(thread_cpu, wall),
         "cpu_share_stream_thread": sum(stream_cpu.values()) / wall if stream_cpu else None,
+        "cpu_share_stream_process": stream_proc["cpu"] / wall if stream_proc["pid"] else None,
         "cpu_share_twin_process": (twin_end[0] - twin0) / wall,
         "stream": stats.get("stream"),
         "session": str(outcome.path),

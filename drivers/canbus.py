@@ -35,10 +35,11 @@ Modes
   missing, not crowded in. (Skipping after 10 ms instead was tried first: on this 2-core machine
   a process that shares one GIL among the drivers, the simulated instruments and the plant stalls
   that long a few times a second, and every stall lost 10+ samples per channel.) A SYNC
-  whose predecessor is still unanswered by some node is held up to ``hold_s`` (default 20 ms)
+  whose predecessor is still unanswered by some node is held up to ``hold_s`` (default 50 ms)
   for the reply (real nodes answer within microseconds, so this only absorbs the simulation's
-  thread latency, which in one process reaches a few of Python's 5 ms GIL switch intervals; a
-  4 ms hold, tried first, expired several times a second and lost those samples); a node that let a hold expire is not held for again until it answers. Every hold and
+  latency: a 4 ms hold, tried first, expired several times a second and lost those samples;
+  20 ms, with the simulated rig in its own process, still expired in some live runs, each time
+  losing ~6 SYNCs' replies); a node that let a hold expire is not held for again until it answers. Every hold and
   every late send is recorded in t_k, so the stamps stay true.
 * Virtual clock (``--fast``): the thread calls ``before_sync(t_k)`` (the simulated rig passes
   ``CanSimulation.plant_at``, the plant's cached ``sample``, so the plant has reached ``t_k``), advances the clock to ``t_k``, sends SYNC k, and
@@ -299,7 +300,7 @@ class SyncMaster:
     def __init__(self, network: canopen.Network, clock, rate_hz: float = 1000.0, *,
                  log: SyncLog | None = None, reply_timeout_s: float = 0.25,
                  start_delay_s: float = 0.002, max_late_s: float = 0.25,
-                 min_gap: float = 0.2, hold_s: float = 0.020,
+                 min_gap: float = 0.2, hold_s: float = 0.050,
                  present: Callable[[], set] | None = None,
                  before_sync: Callable[[float], object] | None = None) -> None:
         if rate_hz <= 0:

@@ -97,11 +97,13 @@ class Live:
         sink, url, bind = args
         if sink == "off":
             return
-        from .stream import Stream, default_sink, rrd_path_for
+        from .stream import StreamProcess, default_sink, rrd_path_for
         if sink == "auto":
             sink = default_sink()
-        self.stream = Stream(sink, path=rrd_path_for(h5_path), url=url, bind=bind,
-                             channels=dict(self.all_channels), recording_name=self.plan.name)
+        # in its own process: rerun's conversions hold the GIL, which the rig's SYNC master needs
+        self.stream = StreamProcess(sink, path=rrd_path_for(h5_path), url=url, bind=bind,
+                                    channels=dict(self.all_channels),
+                                    recording_name=self.plan.name)
 
     # ------------------------------------------------------------------ hooks
     def begin_step(self, step, applied: dict, t_apply: float, *, amp_enabled: bool = True) -> None:

@@ -692,3 +692,167 @@ class Stream:
                         static=True)
             rec.send_columns(p, indexes=idx, columns=rr.Scalars.columns(scalars=[val]))
         rec.send_columns(f"/sweep/x/{axis}", indexes=idx, columns=rr.Scalars.columns(scalars=[x]))
+
+
+# ------------------------------------------------------------------------ in its own process
+class StreamProcess:
+    """A `Stream` in a process of its own, with the same caller side (`log_*`, `close`,
+    `enabled`). Why: rerun's `send_columns` holds the GIL while it converts a batch (~2 ms per
+    10k samples); in the rig's process that showed, in live runs, as 12-130 ms stalls of the SYNC
+    master (5 of the 6 gaps over 12 ms in one timed run overlapped a batch being sent, none a
+    session write). Here the caller only pickles the blocks onto a bounded queue (a feeder
+    thread does it); the child runs an ordinary Stream (its own bounded queue, batching, the
+    sink). Never blocks: a full queue drops the newest item and counts it (the child's Stream
+    drops its oldest as before). The child ignores Ctrl-C (the rig closes it after the safe
+    state, so a saved .rrd gets its footer) and closes its Stream when the rig's process dies.
+
+    Arguments are Stream's; the sink is checked here, at once (a bad name or URL raises)."""
+
+    def __init__(self, sink: str = "save", *, max_pending: int = 4000, **kw: Any) -> None:
+        import multiprocessing as mp
+        if sink not in SINKS:
+            raise ValueError(f"rerun sink must be one of {', '.join(SINKS)}, not {sink!r}")
+        if sink == "save" and kw.get("path") is None:
+            raise ValueError("rerun sink 'save' needs a path for the .rrd file")
+        url = kw.get("url")
+        if sink == "connect" and url and not url.startswith(("rerun://", "rerun+http://",
+                                                                "rerun+https://")):
+            raise ValueError(f"rerun URL must start with rerun://, rerun+http:// or "
+                             f"rerun+https:// (e.g. rerun+http://127.0.0.1:9876/proxy), not {url!r}")
+        self.sink = sink
+        self.notes: list[str] = []
+        self._dropped = {"blocks": 0, "samples": 0, "events": 0}
+        self._closed = False
+        self._stats: StreamStats | None = None
+        self._proc = None
+        if sink == "off":
+            return
+        ctx = mp.get_context("spawn")
+        self._q = ctx.Queue(maxsize=max(1, int(max_pending)))
+        self._reply, w = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(target=_stream_main, name="rerun-stream", daemon=True,
+                                 args=(sink, kw, self._q, w, os.getpid()))
+        self._proc.start()
+        w.close()
+
+    @property
+    def enabled(self) -> bool:
+        return self.sink != "off"
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def _send(self, item: tuple, n_blocks: int = 0, n_samples: int = 0) -> None:
+        if self._proc is None or self._closed:
+            return
+        import queue
+        try:
+            self._q.put_nowait(item)
+        except queue.Full:
+            if n_blocks:
+                self._dropped["blocks"] += n_blocks
+                self._dropped["samples"] += n_samples
+            else:
+                self._dropped["events"] += 1
+
+    def log_blocks(self, kind: str, blocks: Iterable[Any]) -> None:
+        if _KIND_ALIASES.get(kind) is None:
+            raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
+        bl = [b for b in blocks if len(b.t_s)]
+        if bl:
+            self._send(("blocks", kind, bl), len(bl), sum(len(b.t_s) for b in bl))
+
+    def log_step(self, *a: Any, **kw: Any) -> None:
+        self._send(("call", "log_step", a, kw))
+
+    def log_step_end(self, *a: Any, **kw: Any) -> None:
+        self._send(("call", "log_step_end", a, kw))
+
+    def log_event(self, *a: Any, **kw: Any) -> None:
+        self._send(("call", "log_event", a, kw))
+
+    def log_sweep_point(self, *a: Any, **kw: Any) -> None:
+        self._send(("call", "log_sweep_point", a, kw))
+
+    def close(self, timeout: float | None = None) -> StreamStats:
+        """Send what is queued, let the child flush and close its sink, and return its stats
+        (with what this side dropped added). Waits at most `timeout` (default 15 s)."""
+        if self._stats is not None:
+            return self._stats
+        self._closed = True
+        got: dict[str, Any] = {}
+        if self._proc is not None:
+            wait = 15.0 if timeout is None else float(timeout)
+            try:
+                self._q.put(("close",), timeout=min(wait, 2.0))
+            except Exception:  # noqa: BLE001 - a full queue of a hung child: give up on it
+                self.notes.append("rerun stream process did not take the close request")
+            if self._reply.poll(wait):
+                try:
+                    got = self._reply.recv()
+                except EOFError:
+                    pass
+            self._proc.join(2.0)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self.notes.append("rerun stream process did not finish closing in time; stopped")
+            self._q.cancel_join_thread()
+        base = {"sink": self.sink, "target": "", "queued_blocks": 0, "sent_blocks": 0,
+                "sent_samples": 0, "invalid_samples": 0, "dropped_blocks": 0,
+                "dropped_samples": 0, "dropped_events": 0, "send_calls": 0, "errors": 0,
+                "first_error": "", "failed": self._proc is not None and not got, "notes": ()}
+        base.update(got)
+        base["queued_blocks"] += self._dropped["blocks"]
+        base["dropped_blocks"] += self._dropped["blocks"]
+        base["dropped_samples"] += self._dropped["samples"]
+        base["dropped_events"] += self._dropped["events"]
+        base["notes"] = tuple(base["notes"]) + tuple(self.notes)
+        self._stats = StreamStats(**base)
+        if self._stats.dropped_blocks or self._stats.errors:
+            log.warning("rerun stream: %d blocks (%d samples) dropped, %d errors",
+                        self._stats.dropped_blocks, self._stats.dropped_samples, self._stats.errors)
+        return self._stats
+
+    @property
+    def stats(self) -> StreamStats | None:
+        """The final statistics (after close); None while running."""
+        return self._stats
+
+    def __enter__(self) -> "StreamProcess":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _stream_main(sink: str, kw: dict, q: Any, reply: Any, parent_pid: int) -> None:
+    import queue
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the rig closes the stream after the safe state
+    try:
+        s = Stream(sink, **kw)
+    except Exception as e:  # noqa: BLE001 - reported as a failed stream, never raised
+        reply.send({"failed": True, "first_error": f"set-up: {type(e).__name__}: {e}",
+                    "errors": 1})
+        return
+    try:
+        while True:
+            try:
+                item = q.get(timeout=0.5)
+            except queue.Empty:
+                if os.getppid() != parent_pid:         # the rig's process died: close the sink
+                    break
+                continue
+            if item[0] == "close":
+                break
+            if item[0] == "blocks":
+                s.log_blocks(item[1], item[2])
+            else:
+                getattr(s, item[1])(*item[2], **item[3])
+    finally:
+        st = s.close()
+        try:
+            reply.send(dict(st.__dict__))
+        except Exception:  # noqa: BLE001 - nobody left to tell
+            pass

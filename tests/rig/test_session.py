@@ -351,7 +351,13 @@ def test_kill_9_leaves_a_readable_file(tmp_path, kill_after_step, extra_delay_s)
         assert len(r.step(cur)) >= flushed[cur]
         if cur > done:
             assert steps[cur].status == "incomplete"
-        for s in steps[cur + 1:]:
+        # the writer may have begun one more step and its 0.2 s autoflush put some of it on disk
+        # before the kill, with no FLUSHED line printed for it: that step may be incomplete; it
+        # can begin only after the previous one ended, so every step after it never ran
+        nxt = steps[cur + 1:cur + 2]
+        for s in nxt:
+            assert s.status in ("not run", "incomplete")
+        for s in steps[cur + 1 + (1 if nxt and nxt[0].status == "incomplete" else 0):]:
             assert s.status == "not run" and s.n_samples == 0
 
 

@@ -76,9 +76,11 @@ def make_blocks(channels: dict[str, str], t0: float, n: int, seed: int, bad_ever
 
 # ------------------------------------------------------------------ save mode round trip
 
-def test_save_round_trip(tmp_path):
+@pytest.mark.parametrize("cls", [R.Stream, R.StreamProcess], ids=["thread", "process"])
+def test_save_round_trip(tmp_path, cls):
+    # StreamProcess: the same Stream in a child process (what `rig run` uses): same file
     path = tmp_path / "live.rrd"
-    s = R.Stream("save", path=path, channels=RIG, batch_interval_s=0.02)
+    s = cls("save", path=path, channels=RIG, batch_interval_s=0.02)
     logged: dict[str, list[Block]] = {}
     for step in range(3):
         s.log_step(step, {"frequency_hz": 200.0, "vpp_v": 4.0 + step, "accumulator_pa": 4e5,
@@ -391,3 +393,25 @@ def test_replay_serve_and_aborted_session(tmp_path):
                                       "--serve-seconds", "0.2"])
     assert res.exit_code == 0, res.output
     assert "serving rerun+http://127.0.0.1:" in res.output and "0 errors" in res.output
+
+
+def test_stream_process_checks_its_sink_at_once_and_off_starts_nothing(tmp_path):
+    with pytest.raises(ValueError, match="sink must be one of"):
+        R.StreamProcess("nowhere")
+    with pytest.raises(ValueError, match="rerun URL must start with"):
+        R.StreamProcess("connect", url="http://example.org")
+    s = R.StreamProcess("off")
+    assert s.pid is None and not s.enabled
+    s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 10, seed=1))
+    st = s.close()
+    assert st.sink == "off" and st.sent_blocks == 0 and not st.failed
+
+
+def test_stream_process_that_cannot_set_up_is_reported_failed_not_raised(tmp_path):
+    # a save path under a regular file: the child's sink set-up fails; the caller just gets it
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    s = R.StreamProcess("save", path=blocker / "sub" / "x.rrd", batch_interval_s=0.01)
+    s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 100, seed=2))
+    st = s.close()
+    assert st.failed and st.errors >= 1 and st.sent_blocks == 0
