@@ -100,10 +100,12 @@ class Live:
         from .stream import StreamProcess, default_sink, rrd_path_for
         if sink == "auto":
             sink = default_sink()
-        # in its own process: rerun's conversions hold the GIL, which the rig's SYNC master needs
-        self.stream = StreamProcess(sink, path=rrd_path_for(h5_path), url=url, bind=bind,
-                                    channels=dict(self.all_channels),
-                                    recording_name=self.plan.name)
+        # in its own process (rerun's conversions hold the GIL, which the rig's SYNC master
+        # needs), started by make_live before the rig connects (its imports cost ~1 s of CPU)
+        proc = getattr(self, "_stream_proc", None) or StreamProcess()
+        self._stream_proc = None
+        self.stream = proc.open(sink, path=rrd_path_for(h5_path), url=url, bind=bind,
+                                channels=dict(self.all_channels), recording_name=self.plan.name)
 
     # ------------------------------------------------------------------ hooks
     def begin_step(self, step, applied: dict, t_apply: float, *, amp_enabled: bool = True) -> None:
@@ -272,6 +274,10 @@ class Live:
         if self.stream is not None:
             s = self.stream.close()
             stats["stream"] = getattr(s, "__dict__", s)
+        pending = getattr(self, "_stream_proc", None)     # started, never opened (no session)
+        if pending is not None:
+            self._stream_proc = None
+            pending.close()
         return stats
 
 
@@ -283,4 +289,7 @@ def make_live(plan, *, twin: bool = True, rerun: str = "auto", url: str | None =
     from model import load_params
     live = Live(plan, params=params or load_params(), twin=twin)
     live._stream_args = (rerun, url, bind)
+    if rerun != "off":
+        from .stream import StreamProcess
+        live._stream_proc = StreamProcess()     # warm now, opened with the session (on_session)
     return live

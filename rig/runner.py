@@ -703,7 +703,14 @@ class Runner:
         return f
 
     def _reached(self, T: float, slow: bool = False) -> bool:
-        f = self._frontier(slow)
+        # the fast channels (CAN, coil current) are always waited for until they reach T,
+        # however late (the SYNC master may run up to 0.25 s behind before it skips slots; a
+        # silent channel trips on its own). Before, any channel past T plus 0.1 s ended the
+        # wait, so CAN samples running 0.2 s late went to the next step's group
+        fast = self._frontier(False)
+        if math.isfinite(fast) and fast < T - 1e-9:
+            return False
+        f = fast if not slow else self._frontier(True)
         if math.isfinite(f) and f >= T - 1e-9:
             return True
         # a slow channel (the flow meter) may be late: at the end of a measurement it is waited

@@ -702,38 +702,51 @@ class StreamProcess:
     master (5 of the 6 gaps over 12 ms in one timed run overlapped a batch being sent, none a
     session write). Here the caller only pickles the blocks onto a bounded queue (a feeder
     thread does it); the child runs an ordinary Stream (its own bounded queue, batching, the
-    sink). Never blocks: a full queue drops the newest item and counts it (the child's Stream
-    drops its oldest as before). The child ignores Ctrl-C (the rig closes it after the safe
-    state, so a saved .rrd gets its footer) and closes its Stream when the rig's process dies.
+    sink) at low priority (nice 5: the viewer may lag and drop, acquisition may not). Never
+    blocks: a full queue drops the newest item and counts it (the child's Stream drops its
+    oldest as before). The child ignores Ctrl-C (the rig closes it after the safe state, so a
+    saved .rrd gets its footer) and closes its Stream when the rig's process dies.
 
-    Arguments are Stream's; the sink is checked here, at once (a bad name or URL raises)."""
+    `StreamProcess()` starts the process and imports rerun in it (about a second of CPU: do it
+    before the rig runs, so it does not compete with the first steps' acquisition); `open(sink,
+    **Stream arguments)` then makes the Stream (the sink is checked here, at once: a bad name or
+    URL raises). `StreamProcess(sink, ...)` does both."""
 
-    def __init__(self, sink: str = "save", *, max_pending: int = 4000, **kw: Any) -> None:
+    def __init__(self, sink: str | None = None, *, max_pending: int = 4000, **kw: Any) -> None:
         import multiprocessing as mp
-        if sink not in SINKS:
-            raise ValueError(f"rerun sink must be one of {', '.join(SINKS)}, not {sink!r}")
-        if sink == "save" and kw.get("path") is None:
-            raise ValueError("rerun sink 'save' needs a path for the .rrd file")
-        url = kw.get("url")
-        if sink == "connect" and url and not url.startswith(("rerun://", "rerun+http://",
-                                                                "rerun+https://")):
-            raise ValueError(f"rerun URL must start with rerun://, rerun+http:// or "
-                             f"rerun+https:// (e.g. rerun+http://127.0.0.1:9876/proxy), not {url!r}")
-        self.sink = sink
+        self.sink = "off"
         self.notes: list[str] = []
         self._dropped = {"blocks": 0, "samples": 0, "events": 0}
         self._closed = False
+        self._opened = False
         self._stats: StreamStats | None = None
         self._proc = None
+        if sink is not None:
+            _check_sink(sink, kw)
         if sink == "off":
+            self._opened = True
             return
         ctx = mp.get_context("spawn")
         self._q = ctx.Queue(maxsize=max(1, int(max_pending)))
         self._reply, w = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(target=_stream_main, name="rerun-stream", daemon=True,
-                                 args=(sink, kw, self._q, w, os.getpid()))
+                                 args=(self._q, w, os.getpid()))
         self._proc.start()
         w.close()
+        if sink is not None:
+            self.open(sink, **kw)
+
+    def open(self, sink: str, **kw: Any) -> "StreamProcess":
+        """Make the child's Stream: sink and arguments as `Stream(sink, **kw)`."""
+        if self._opened:
+            raise RuntimeError("this StreamProcess is already open")
+        _check_sink(sink, kw)
+        self._opened = True
+        self.sink = sink
+        if sink == "off":
+            return self
+        self._send(("open", sink, kw))
+        return self
 
     @property
     def enabled(self) -> bool:
@@ -801,7 +814,9 @@ class StreamProcess:
         base = {"sink": self.sink, "target": "", "queued_blocks": 0, "sent_blocks": 0,
                 "sent_samples": 0, "invalid_samples": 0, "dropped_blocks": 0,
                 "dropped_samples": 0, "dropped_events": 0, "send_calls": 0, "errors": 0,
-                "first_error": "", "failed": self._proc is not None and not got, "notes": ()}
+                "first_error": "", "notes": (),
+                # the child never answered: it died or hung (a stream never opened did not fail)
+                "failed": self._proc is not None and self.sink != "off" and not got}
         base.update(got)
         base["queued_blocks"] += self._dropped["blocks"]
         base["dropped_blocks"] += self._dropped["blocks"]
@@ -826,33 +841,64 @@ class StreamProcess:
         self.close()
 
 
-def _stream_main(sink: str, kw: dict, q: Any, reply: Any, parent_pid: int) -> None:
+def _check_sink(sink: str, kw: Mapping[str, Any]) -> None:
+    if sink not in SINKS:
+        raise ValueError(f"rerun sink must be one of {', '.join(SINKS)}, not {sink!r}")
+    if sink == "save" and kw.get("path") is None:
+        raise ValueError("rerun sink 'save' needs a path for the .rrd file")
+    url = kw.get("url")
+    if sink == "connect" and url and not url.startswith(("rerun://", "rerun+http://",
+                                                            "rerun+https://")):
+        raise ValueError(f"rerun URL must start with rerun://, rerun+http:// or "
+                         f"rerun+https:// (e.g. rerun+http://127.0.0.1:9876/proxy), not {url!r}")
+
+
+def _stream_main(q: Any, reply: Any, parent_pid: int) -> None:
     import queue
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # the rig closes the stream after the safe state
     try:
-        s = Stream(sink, **kw)
-    except Exception as e:  # noqa: BLE001 - reported as a failed stream, never raised
-        reply.send({"failed": True, "first_error": f"set-up: {type(e).__name__}: {e}",
-                    "errors": 1})
-        return
+        os.nice(5)           # acquisition first: the viewer may lag (and drop), the rig may not
+    except OSError:
+        pass
+    import rerun  # noqa: F401 - warm: the import costs about a second of CPU, spent now
+    s = None
+    orphan = False
     try:
         while True:
             try:
                 item = q.get(timeout=0.5)
             except queue.Empty:
                 if os.getppid() != parent_pid:         # the rig's process died: close the sink
+                    orphan = True
                     break
                 continue
+            except (EOFError, OSError):
+                orphan = True
+                break
             if item[0] == "close":
                 break
-            if item[0] == "blocks":
+            if item[0] == "open":
+                try:
+                    s = Stream(item[1], **item[2])
+                except Exception as e:  # noqa: BLE001 - reported as a failed stream, never raised
+                    reply.send({"failed": True, "errors": 1,
+                                "first_error": f"set-up: {type(e).__name__}: {e}"})
+                    return
+            elif s is None:
+                continue                               # (nothing is sent before open)
+            elif item[0] == "blocks":
                 s.log_blocks(item[1], item[2])
             else:
                 getattr(s, item[1])(*item[2], **item[3])
     finally:
-        st = s.close()
+        if s is None:
+            st = None
+        else:
+            st = s.close(timeout=3.0 if orphan else None)   # an orphan does not wait long
         try:
-            reply.send(dict(st.__dict__))
+            reply.send({} if st is None else dict(st.__dict__))
         except Exception:  # noqa: BLE001 - nobody left to tell
             pass
+    if orphan:
+        os._exit(0)     # (no waiting for the queue's feeder or the viewer's threads)

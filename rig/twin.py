@@ -397,8 +397,8 @@ def _worker(inq, outq, params_dict, drive):
         now = time.monotonic()
         if now - last_alive > 0.5:               # the runner killed (kill -9): do not linger
             last_alive = now
-            if os.getppid() != ppid:             # re-parented: the runner is gone
-                return
+            if os.getppid() != ppid:             # re-parented: the runner is gone; end now
+                os._exit(0)                      # (no joining queue feeders nobody reads)
         try:
             busy = core.step_compute()
         except Exception as e:                              # noqa: BLE001 - report, keep serving

@@ -227,18 +227,20 @@ def _main(config, rig_path, origin, log_handle, can_path, conn, parent_pid) -> N
         root = {"plant": sim.plant, **sim.instruments}
         conn.send(("ready", sim.ports))
         while True:
+            # switched off (close), or the rig's process gone (EOF, a new parent): the process
+            # ends at once. Its ptys, sockets and threads end with it, and it only attached the
+            # shared SYNC log (the rig, or after a crash the resource tracker, unlinks it); a
+            # tidy teardown (CAN nodes, Modbus server, plant thread) took ~0.3 s of every run's
+            # clean-up, and after a kill -9 of the rig could hang on the vanished far ends
             try:
                 if not conn.poll(0.5):
-                    if os.getppid() != parent_pid:     # the rig's process died
-                        return
+                    if os.getppid() != parent_pid:
+                        os._exit(0)
                     continue
                 op, path, args, kwargs = conn.recv()
             except (EOFError, OSError):
-                return
+                os._exit(0)
             if op == "close":
-                # switched off: the process ends now. Its ptys, sockets and threads end with it,
-                # and it only attached the shared SYNC log (the rig unlinks it); a tidy teardown
-                # (CAN nodes, Modbus server, plant thread) took ~0.3 s of every run's clean-up
                 os._exit(0)
             try:
                 if op == "set":

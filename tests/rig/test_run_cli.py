@@ -292,6 +292,14 @@ def _children(pid):
     return out
 
 
+def _cmdline(pid):
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace")[:200]
+    except OSError:
+        return "?"
+
+
 def _running(pid):
     try:
         with open(f"/proc/{pid}/stat") as f:
@@ -312,7 +320,8 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
     deadline = time.monotonic() + 10
     while any(_running(c) for c in children) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not [c for c in children if _running(c)], "orphans left running"
+    left = {c: _cmdline(c) for c in children if _running(c)}
+    assert not left, f"orphans left running: {left}"
     path = only_session(tmp_path / "out")
     with S.open(path) as s:
         assert s.status == "crashed"
@@ -330,9 +339,10 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
                 stored += c.time.size
                 assert c.time.size and c.time.max() < row["t_end_s"], ch
                 if ch not in ("flow", "volume"):
-                    # the runner waits for every channel up to the end of measurement, but for a
-                    # lagging one (the coil-current stream comes in 20 ms blocks) at most 0.1 s
-                    # of rig time; later samples go to the next step's group, not lost
+                    # the runner waits for every fast channel (CAN, coil current) up to the end
+                    # of measurement, however late it runs; a sample after the end goes to the
+                    # next step's group, not lost. 0.15 s: far more than a sample interval, far
+                    # less than the 0.2 s a lagging SYNC once left out when it was not waited for
                     assert c.time.max() > row["t_end_s"] - 0.15, ch
             assert stored == row["n_samples"] > 0
             assert set(s.step(i).columns) == set(CHANNELS)

@@ -402,6 +402,12 @@ def test_stream_process_checks_its_sink_at_once_and_off_starts_nothing(tmp_path)
         R.StreamProcess("connect", url="http://example.org")
     s = R.StreamProcess("off")
     assert s.pid is None and not s.enabled
+    s.close()
+    w = R.StreamProcess()                          # started early, never opened: closes quietly
+    assert w.pid is not None
+    st = w.close()
+    assert not st.failed and st.sent_blocks == 0
+    s = R.StreamProcess("off")
     s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 10, seed=1))
     st = s.close()
     assert st.sink == "off" and st.sent_blocks == 0 and not st.failed
