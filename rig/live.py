@@ -101,7 +101,9 @@ class Live:
         if sink == "auto":
             sink = default_sink()
         # in its own process (rerun's conversions hold the GIL, which the rig's SYNC master
-        # needs), started by make_live before the rig connects (its imports cost ~1 s of CPU)
+        # needs). Starting it earlier, in make_live before the rig connects, was tried: in A/B
+        # live runs that made the SYNC skip 4,000-5,000 slots and every process use ~30 % more
+        # CPU (cause not found), against 0 skipped started here
         proc = getattr(self, "_stream_proc", None) or StreamProcess()
         self._stream_proc = None
         self.stream = proc.open(sink, path=rrd_path_for(h5_path), url=url, bind=bind,
@@ -289,7 +291,4 @@ def make_live(plan, *, twin: bool = True, rerun: str = "auto", url: str | None =
     from model import load_params
     live = Live(plan, params=params or load_params(), twin=twin)
     live._stream_args = (rerun, url, bind)
-    if rerun != "off":
-        from .stream import StreamProcess
-        live._stream_proc = StreamProcess()     # warm now, opened with the session (on_session)
     return live

@@ -707,10 +707,9 @@ class StreamProcess:
     oldest as before). The child ignores Ctrl-C (the rig closes it after the safe state, so a
     saved .rrd gets its footer) and closes its Stream when the rig's process dies.
 
-    `StreamProcess()` starts the process and imports rerun in it (about a second of CPU: do it
-    before the rig runs, so it does not compete with the first steps' acquisition); `open(sink,
-    **Stream arguments)` then makes the Stream (the sink is checked here, at once: a bad name or
-    URL raises). `StreamProcess(sink, ...)` does both."""
+    `StreamProcess()` starts the process (it imports rerun at once); `open(sink, **Stream
+    arguments)` then makes the Stream (the sink is checked here, at once: a bad name or URL
+    raises). `StreamProcess(sink, ...)` does both."""
 
     def __init__(self, sink: str | None = None, *, max_pending: int = 4000, **kw: Any) -> None:
         import multiprocessing as mp
