@@ -12,6 +12,8 @@ from drivers.errors import InstrumentError, SensorSilent
 from drivers.rig import Rig
 from drivers.rigfile import RigFileError, builtin_path, load_rig
 
+from ..procs import running
+
 
 def builtin_text():
     return builtin_path().read_text()
@@ -151,19 +153,11 @@ def test_amplifier_fault_is_reported_and_safe_state_still_runs(fast):
         assert isinstance(errors, list)
 
 
-def _alive(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 def test_real_time_simulation_runs_in_its_own_process_and_ends_with_the_rig():
     import os
     with Rig.open() as rig:
         host = rig._host
-        assert rig.separate_simulation and host.pid != os.getpid() and _alive(host.pid)
+        assert rig.separate_simulation and host.pid != os.getpid() and running(host.pid)
         rig.start()
         b = collect(rig, 0.6)
         rig.check()
@@ -177,9 +171,9 @@ def test_real_time_simulation_runs_in_its_own_process_and_ends_with_the_rig():
             rig.set_load(-1.0)                     # the plant's own error, raised here
         pid = host.pid
     deadline = time.monotonic() + 5
-    while _alive(pid) and time.monotonic() < deadline:
+    while running(pid) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not _alive(pid)
+    assert not running(pid)
 
 
 def test_inline_simulation_when_the_rig_file_asks(tmp_path):

@@ -20,6 +20,7 @@ from click.testing import CliRunner
 from rig import session as S
 from rig.run_cli import run
 
+from ..procs import children, cmdline, running
 from .test_runner import CHANNELS, FakeRig, protocol_text
 
 REPO = Path(__file__).resolve().parents[2]
@@ -279,48 +280,19 @@ def test_ctrl_c_twice_aborts_after_the_safe_state(tmp_path):
         assert c.time.max() >= t_stop - 0.05 and c.time.max() - c.time.min() >= 0.5
 
 
-def _children(pid):
-    out = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/stat") as f:
-                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
-                        out.append(int(d))
-            except OSError:
-                pass
-    return out
-
-
-def _cmdline(pid):
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read().replace(b"\0", b" ").decode(errors="replace")[:200]
-    except OSError:
-        return "?"
-
-
-def _running(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 def test_kill_9_leaves_every_completed_step(tmp_path):
     p = real_time_protocol(tmp_path, "[4, 5, 6, 4]", settle=0.2, measure=0.6)
     proc = Proc([p, "--out", tmp_path / "out"], cwd=tmp_path)
     proc.wait_for(r"^\[2/4\] ", timeout=60)        # two steps completed
-    children = _children(proc.p.pid)                  # the simulated rig's process, the twin's
-    assert len(children) >= 2, children
+    kids = children(proc.p.pid)                      # the simulated rig's process, the twin's
+    assert len(kids) >= 2, kids
     proc.p.send_signal(signal.SIGKILL)
     proc.p.wait(timeout=10)
     # they notice their parent is gone and end (polled every 0.5 s; 10 s is plenty)
     deadline = time.monotonic() + 10
-    while any(_running(c) for c in children) and time.monotonic() < deadline:
+    while any(running(c) for c in kids) and time.monotonic() < deadline:
         time.sleep(0.1)
-    left = {c: _cmdline(c) for c in children if _running(c)}
+    left = {c: cmdline(c) for c in kids if running(c)}
     assert not left, f"orphans left running: {left}"
     path = only_session(tmp_path / "out")
     with S.open(path) as s:
