@@ -104,10 +104,9 @@ class Live:
         # needs). Starting it earlier, in make_live before the rig connects, was tried: in A/B
         # live runs that made the SYNC skip 4,000-5,000 slots and every process use ~30 % more
         # CPU (cause not found), against 0 skipped started here
-        proc = getattr(self, "_stream_proc", None) or StreamProcess()
-        self._stream_proc = None
-        self.stream = proc.open(sink, path=rrd_path_for(h5_path), url=url, bind=bind,
-                                channels=dict(self.all_channels), recording_name=self.plan.name)
+        self.stream = StreamProcess(sink, path=rrd_path_for(h5_path), url=url, bind=bind,
+                                    channels=dict(self.all_channels),
+                                    recording_name=self.plan.name)
 
     # ------------------------------------------------------------------ hooks
     def begin_step(self, step, applied: dict, t_apply: float, *, amp_enabled: bool = True) -> None:
@@ -276,10 +275,6 @@ class Live:
         if self.stream is not None:
             s = self.stream.close()
             stats["stream"] = getattr(s, "__dict__", s)
-        pending = getattr(self, "_stream_proc", None)     # started, never opened (no session)
-        if pending is not None:
-            self._stream_proc = None
-            pending.close()
         return stats
 
 

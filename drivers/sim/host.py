@@ -148,8 +148,8 @@ class SimProxy:
     ``proxy.set_load(2.0)``, ``proxy.inputs`` (a value, copied), ``proxy.nodes["p_h"].silence()``."""
 
     def __init__(self, host: SimHost, path: str) -> None:
-        object.__setattr__(self, "_host", host)
-        object.__setattr__(self, "_path", path)
+        self._host = host
+        self._path = path
 
     def __getattr__(self, name: str):
         if name.startswith("__"):
@@ -164,9 +164,6 @@ class SimProxy:
 
     def __getitem__(self, key: str) -> "SimProxy":
         return SimProxy(self._host, f"{self._path}.{key}")
-
-    def __setattr__(self, name: str, value) -> None:
-        self._host.request("set", f"{self._path}.{name}", value)
 
     def __repr__(self) -> str:
         return f"<simulated {self._path} in process {self._host.pid}>"
@@ -243,18 +240,13 @@ def _main(config, rig_path, origin, log_handle, can_path, conn, parent_pid) -> N
             if op == "close":
                 os._exit(0)
             try:
-                if op == "set":
-                    obj_path, _, name = path.rpartition(".")
-                    setattr(_resolve(root, obj_path), name, args[0])
-                    out = None
-                else:
-                    obj = _resolve(root, path)
-                    if op == "call":
-                        out = _plain(obj(*args, **kwargs))
-                    elif op == "describe":
-                        out = ("callable", None) if callable(obj) else _describe(obj)
-                    else:                              # get
-                        out = _plain(obj)
+                obj = _resolve(root, path)
+                if op == "call":
+                    out = _plain(obj(*args, **kwargs))
+                elif op == "describe":
+                    out = ("callable", None) if callable(obj) else _describe(obj)
+                else:                                  # get
+                    out = _plain(obj)
                 conn.send(("ok", out))
             except Exception as e:                     # noqa: BLE001 - the caller raises it
                 conn.send(("error", type(e).__name__, str(e)))
