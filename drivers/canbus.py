@@ -150,12 +150,8 @@ def check_bus_load(bitrate: float, sync_hz: float, pdo_bytes: Sequence[int],
 def open_network(channel: str = "meha", interface: str = "virtual",
                  bitrate: int = DEFAULT_BITRATE, *, bus=None, **kwargs) -> canopen.Network:
     """A connected canopen.Network. NOTIFIER_CYCLE is set to 0.1 s on the instance (not the
-    class) so that disconnect() takes ~0.1 s instead of ~1 s. ``interface="pipe"``: the
-    two-process bus of drivers/canpipe.py (channel = its socket path); ``bus``: an open
-    python-can bus to use as it is."""
-    if bus is None and interface == "pipe":
-        from drivers.canpipe import PipeBus
-        bus = PipeBus(channel, **kwargs)
+    class) so that disconnect() takes ~0.1 s instead of ~1 s. ``bus``: an open python-can bus
+    to use as it is (e.g. the two-process bus of drivers/canpipe.py)."""
     net = canopen.Network(bus)
     net.NOTIFIER_CYCLE = 0.1
     if bus is None:

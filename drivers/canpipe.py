@@ -75,15 +75,12 @@ class PipeBus(can.BusABC):
     """One end of a two-process CAN bus. `channel`: the socket path. Connects at once (the
     listening end must exist), unless made by `listen`."""
 
-    def __init__(self, channel: str, *, sock: socket.socket | None = None,
-                 connect_timeout_s: float = 5.0, **kwargs) -> None:
+    def __init__(self, channel: str, *, connect_timeout_s: float = 5.0, **kwargs) -> None:
         self.channel_info = f"pipe bus {channel}"
         self._path = str(channel)
         self._listener: socket.socket | None = None
         self._eof = False
-        self._sock = sock
-        if sock is None:
-            self._sock = self._connect(self._path, connect_timeout_s)
+        self._sock = self._connect(self._path, connect_timeout_s)
         super().__init__(channel=channel, **kwargs)
 
     @staticmethod

@@ -251,8 +251,7 @@ class Stream:
                  close_timeout_s: float = 10.0, server_memory_limit: str = "1GiB",
                  max_call_samples: int = 10_000, max_queue_events: int = 10_000,
                  env: Mapping[str, str] | None = None) -> None:
-        if sink not in SINKS:
-            raise ValueError(f"rerun sink must be one of {', '.join(SINKS)}, not {sink!r}")
+        _check_sink(sink, {"path": path, "url": url})
         if on_full not in ("drop_oldest", "wait"):
             raise ValueError("on_full must be 'drop_oldest' or 'wait'")
         self.requested_sink = sink
@@ -267,14 +266,8 @@ class Stream:
                 sink = "off"
             self.notes.append(msg)          # also in stats.notes, for the terminal
             warnings.warn(msg, RuntimeWarning, stacklevel=2)
-        if sink == "save" and path is None:
-            raise ValueError("rerun sink 'save' needs a path for the .rrd file")
         if sink == "connect":
             url = url or "rerun+http://127.0.0.1:9876/proxy"
-            if not url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-                raise ValueError(f"rerun URL must start with rerun://, rerun+http:// or "
-                                 f"rerun+https:// (e.g. rerun+http://127.0.0.1:9876/proxy), "
-                                 f"not {url!r}")
         self.sink = sink
         self.path = Path(path) if path is not None else None
         self.url = url
@@ -826,11 +819,6 @@ class StreamProcess:
         if self._stats.dropped_blocks or self._stats.errors:
             log.warning("rerun stream: %d blocks (%d samples) dropped, %d errors",
                         self._stats.dropped_blocks, self._stats.dropped_samples, self._stats.errors)
-        return self._stats
-
-    @property
-    def stats(self) -> StreamStats | None:
-        """The final statistics (after close); None while running."""
         return self._stats
 
     def __enter__(self) -> "StreamProcess":
