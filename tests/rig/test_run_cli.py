@@ -303,21 +303,24 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
             row = summ.loc[i]
             assert row["status"] == "completed" and row["flow_lpm"] > 0
             # every sample the step had when it ended (the summary row counts them) is in the
-            # file, for every channel, and they span the step up to its end of measurement
-            # (the last SYNC before it: 1 ms apart nominally, late under load; 50 ms is plenty)
+            # file, for every channel, and all of them are from before its end of measurement
             stored = 0
             for ch in CHANNELS:
                 c = s.channel(i, ch)
                 stored += c.time.size
                 assert c.time.size and c.time.max() < row["t_end_s"], ch
-                if ch not in ("flow", "volume"):
-                    # the runner waits for every fast channel (CAN, coil current) up to the end
-                    # of measurement, however late it runs; a sample after the end goes to the
-                    # next step's group, not lost. 0.15 s: far more than a sample interval, far
-                    # less than the 0.2 s a lagging SYNC once left out when it was not waited for
-                    assert c.time.max() > row["t_end_s"] - 0.15, ch
             assert stored == row["n_samples"] > 0
             assert set(s.step(i).columns) == set(CHANNELS)
+            # the runner waits for every fast channel (CAN, coil current) to reach the end of
+            # measurement, however late it runs, so none of a step's samples lands in the next
+            # step's group (when it did not wait, a lagging SYNC put a step's last 0.2 s there).
+            # Checked on whatever of the next step's data reached the file before the kill.
+            if i + 1 < s.n_steps:
+                for ch in CHANNELS:
+                    if ch in ("flow", "volume"):
+                        continue
+                    nxt = s.channel(i + 1, ch).time
+                    assert nxt.size == 0 or nxt.min() >= row["t_end_s"], (ch, nxt.min(), row["t_end_s"])
 
 
 def test_real_rig_prompts_ask_the_operator(tmp_path, monkeypatch):

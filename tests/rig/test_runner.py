@@ -23,6 +23,7 @@ from rig import runner as R
 from rig import session as S
 
 A_L = 1.9e-4            # the fake's "model" piston area (passed to the runner as area_m2)
+CAN_CHANNELS = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L")
 CHANNELS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s",
             "i_coil": "A", "u_coil": "V", "flow": "m^3/s", "volume": "m^3"}
 
@@ -92,6 +93,10 @@ class FakeRig:
         self.safe_state_errors: list[str] = []
         self.close_raises = False
         self.on_read = None                                     # callback(t) per read
+        # the CAN channels delivered this late (a SYNC master running behind: each sample is
+        # still stamped with its own time, it only reaches the runner later)
+        self.can_lag_s = 0.0
+        self._held: dict[str, list[Block]] = {}
 
     # -- the Rig API
     def identities(self):
@@ -138,7 +143,20 @@ class FakeRig:
             out.append(self._block(ch, t, np.asarray(val, float) + 0 * t))
         out.append(self._block("flow", tf, np.full(tf.shape, A_L * v)))
         out.append(self._block("volume", tf, np.full(tf.shape, A_L * self.x)))
+        if self.can_lag_s > 0:
+            out = [self._hold(b, t1 - self.can_lag_s) if b.channel in CAN_CHANNELS else b
+                   for b in out]
         return [b for b in out if b is not None and len(b)]
+
+    def _hold(self, b: Block, until: float) -> Block:
+        """Keep back the part of a CAN block stamped at or after `until`; hand out the rest."""
+        held = self._held.setdefault(b.channel, []) + [b]
+        t = np.concatenate([x.t_s for x in held])
+        v = np.concatenate([x.value for x in held])
+        ok = np.concatenate([x.valid for x in held])
+        k = int(np.searchsorted(t, until))
+        self._held[b.channel] = [Block(b.channel, t[k:], v[k:], ok[k:], b.units)]
+        return Block(b.channel, t[:k], v[:k], ok[:k], b.units)
 
     def _block(self, ch, t, v):
         v = v.copy()
@@ -291,6 +309,37 @@ def test_nothing_measured_is_lost_and_steps_split_at_the_end_of_measurement(tmp_
         for i in range(3):
             assert summ.loc[i, "p_h_max"] / 1e6 == pytest.approx(summ.loc[i, "p_h_peak_mpa"],
                                                                  rel=1e-12)
+
+
+def test_lagging_can_samples_stay_in_their_step(tmp_path):
+    """The SYNC master may run up to 0.25 s behind before it skips slots: the CAN samples then
+    reach the runner that late. The runner waits for them, so every sample still goes to the step
+    it was measured in. 0.3 s of lag is more than the 0.05 s ramp and the 0.1 s grace a slow
+    channel gets (when any channel 0.1 s past the end stopped the wait, the step's last 0.2 s of
+    CAN samples went to the next step's group)."""
+    rig = FakeRig(dt_read=0.007)
+    rig.can_lag_s = 0.3
+    plan, rig, out = run_fake(tmp_path, protocol_text(steps="[150, 200, 250]"), rig=rig,
+                              write_interval_s=0.0)
+    assert out.status == "completed", out.reason
+    with S.open(out.path) as s:
+        summ = s.summary
+        for ch in CHANNELS:
+            # every sample handed out, once, in order (the last 0.3 s of CAN samples were
+            # still held back when the run ended)
+            delivered = np.concatenate(rig.produced[ch])
+            if ch in CAN_CHANNELS:
+                delivered = delivered[delivered < rig.clock.now() - rig.can_lag_s]
+            stored = np.concatenate([s.channel(i, ch).time for i in range(3)])
+            np.testing.assert_array_equal(stored, delivered)
+        for i in range(2):      # (the last step stays open to the safe state: no split there)
+            t_end = summ.loc[i, "t_end_s"]
+            for ch in CAN_CHANNELS:
+                # the step has its samples up to its end of measurement (1 kHz: the last within
+                # 1 ms) and the next starts after it (t_end is a sum of floats, the samples
+                # k/1000: equal to within rounding)
+                assert t_end - 1.5e-3 < s.channel(i, ch).time.max() < t_end, ch
+                assert t_end <= s.channel(i + 1, ch).time.min() + 1e-12, ch
 
 
 def test_ramp_from_zero_then_between_steps(tmp_path):
