@@ -128,6 +128,10 @@ def main() -> None:
         "twin_lag_grows": (sum(lags[half:]) / max(1, len(lags) - half)) > 1.5 * (sum(lags[:half]) / max(1, half)) + 0.05,
         "steps_model_complete": complete,
         "flow_error_pct_abs_median": float(err.median()), "flow_error_pct_abs_max": float(err.max()),
+        # the pump-chamber pressure residual (real-time phase errors show here first)
+        "p_ch_residual_rmse_kpa_median": float(summ["res_p_ch_rmse"].median() / 1e3),
+        "p_ch_residual_rmse_kpa_max": float(summ["res_p_ch_rmse"].max() / 1e3),
+        "amp_stamp_uncertainty_ms": 1e3 * rig.acquisition_stats()["amp_stamp_uncertainty_s"],
         "can_frames_lost": sum(v["missing"] + v["bad_frames"] for v in can["nodes"].values()),
         "can_sync": can["sync"],
         # stalls of the SYNC (a gap over 20 ms), inside the steps and in all (set-up, clean-up)

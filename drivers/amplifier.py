@@ -45,18 +45,27 @@ Monitor stream (the rig's 1 kHz coil-current channel)
 -----------------------------------------------------
 START_STREAM makes the amplifier sample both monitors at ``rate`` (1 .. 10000 Hz) from the moment
 it receives the command, and send one 15-byte STREAM frame per sample as soon as it is taken;
-sample k (counter k, starting at 0) is taken at ``t_start + k / rate``. The driver finds
-``t_start`` on the rig clock from two bounds: it is after the rig time at which START_STREAM was
-sent, and no later than ``t_rx - k / rate`` for any frame k read at rig time t_rx (a frame cannot
-arrive before it was sampled). `start_stream` reads the first `calibrate_s` (50 ms) of frames,
-takes the tightest upper bound (capped by the time the acknowledgement was read, and floored by
-the send time) and keeps those frames for `read_stream`. Host scheduling delays only make frames
-look late, so the minimum over 50 frames is robust to them; the stamps run late by the smallest
-transfer latency seen (measured here: 0.13–0.35 ms on a pty, unloaded). The bound keeps being
-applied: whenever a frame of a block arrives before its stamp (proof that the stamps run late,
-e.g. when the host was overloaded during calibration, or from drift between the amplifier's and
-the rig's clocks), t_start moves back by that much, at most half a sample period per block so
-that stamps stay strictly increasing across blocks; `t_start_corrections_s` sums the moves.
+sample k (counter k, starting at 0) is taken at ``t_start + k / rate``. The driver dates the
+stream by bounding ``t_start`` on the rig clock from both sides, as NTP bounds a clock offset:
+
+* from above, by every frame: frame k cannot arrive before it was taken, so
+  ``t_start <= t_rx - k / rate`` (t_rx: the rig time just after it was read). The minimum over
+  many frames discards host scheduling delays, which only ever make frames look late; it still
+  exceeds t_start by the link's smallest transfer latency (0.2–0.3 ms on a pty here).
+* from below, by every request: START_STREAM's sample 0 is taken after the command was sent
+  (``t_start >= t_send``), and since the amplifier sends its frames in order, the first frame
+  after any reply read in the stream was taken after that request was sent:
+  ``t_start > t_send - k / rate``. This bound falls short of t_start by the request's latency.
+
+t_start is taken as the middle of the interval, the estimate with the smallest worst-case error:
+with similar latencies both ways it is off by their difference over two (measured on this
+machine's pty, simulated rig in its own process: 0.002–0.022 ms; the upper bound alone, used
+before, ran 0.17–0.30 ms late, which at 200 Hz put 55–85 kPa into the real-time p_ch residual).
+`start_stream` reads the first `calibrate_s` (50 ms) of frames (kept for `read_stream`); after
+that, every block and every request keeps tightening the bounds. When the estimate moves back,
+it moves by at most half a sample period per block, so that stamps stay strictly increasing
+(`t_start_corrections_s` sums these moves). Bounds that cross (the amplifier's and the rig's
+clocks drifting apart) are counted in `t_start_bounds_crossed`, and the lower one is used.
 Requests may be sent while the stream runs (all but START_STREAM/STOP_STREAM): the reply comes
 between STREAM frames, and the frames read while waiting for it are kept for `read_stream`, so
 switching the drive or going to standby neither stops nor gaps the coil-current channel.
@@ -188,13 +197,16 @@ class Amplifier:
         self.name = name
         self._stream_rate_hz: float | None = None
         self._stream_t0 = 0.0
-        self._t_send = 0.0
+        self._t_lower = -math.inf          # bounds on t_start (rig time of sample 0), see above
+        self._t_upper = math.inf
+        self._lower_from: float | None = None   # send time of a request answered in the stream
         self._next_k = 0
         self._rx = bytearray()
         self._rx_t = 0.0
         self._queue: deque[tuple[int, int, int, int, float]] = deque()
         self.corrupt_frames = 0
         self.t_start_corrections_s = 0.0
+        self.t_start_bounds_crossed = 0
 
     @classmethod
     def open(cls, port: str, clock: RigClock, *, baudrate: int = 460800, timeout_s: float = 0.2,
@@ -243,9 +255,11 @@ class Amplifier:
         if self._stream_rate_hz is not None and command in (CMD.start_stream, CMD.stop_stream):
             raise RuntimeError(f"{self.name}: {name}: the monitor stream is already running")
         payload = struct.pack(command.request, *args) if command.request else b""
+        t_send = self.clock.now() if self._stream_rate_hz is not None else 0.0
         self.transport.write(encode_frame(command.code, payload))
         if self._stream_rate_hz is not None:
             cmd, reply = self._read_reply_in_stream(name)
+            self._lower_from = t_send       # the next stream frame bounds t_start from below
         else:
             cmd, reply = self._read_frame(name)
         if cmd == NAK:
@@ -325,15 +339,15 @@ class Amplifier:
         return fault_names(self._transact(CMD.reset_interlock)[0])
 
     # -- monitor stream ---------------------------------------------------------------------
-    def start_stream(self, rate_hz: int, *, calibrate_s: float = 0.05) -> float:
+    def start_stream(self, rate_hz: int, *, calibrate_s: float = 0.05, requests: int = 0) -> float:
         """Start the monitor stream; return t_start, the rig time of sample 0.
 
-        t_start lies between sending START_STREAM (t_send) and the first rig-clock reading
-        after a frame's arrival minus its sample offset (frame k cannot arrive before it was
-        sampled at t_start + k/rate). The driver reads the first `calibrate_s` of frames (kept
-        for `read_stream`) and takes t_start = max(t_send, min(t_ack, min_k(t_rx_k - k/rate))):
-        the minimum over many frames discards host scheduling delays, which only ever make
-        frames look late."""
+        t_start lies between sending START_STREAM (t_send) and every frame's arrival minus its
+        sample offset (frame k cannot arrive before it was sampled at t_start + k/rate). The
+        driver reads the first `calibrate_s` of frames (kept for `read_stream`) and takes the
+        middle of [t_send, min(t_ack, min_k(t_rx_k - k/rate))] (see the module docstring).
+        requests: READ_FAULT requests spread over the calibration (each also checks for a
+        fault), so that one slow START_STREAM exchange does not leave the lower bound loose."""
         t_send = self.clock.now()
         (rate,) = self._transact(CMD.start_stream, int(rate_hz))
         t_ack = self.clock.now()
@@ -343,17 +357,40 @@ class Amplifier:
         self._stream_rate_hz = float(rate)
         self._next_k = 0
         self._queue.clear()
-        upper = t_ack
+        self._t_lower, self._t_upper = t_send, t_ack      # sample 0 is taken in between
+        self._lower_from = None
         n_cal = max(1, int(round(calibrate_s * rate)))
-        while True:
-            frame = self._read_stream_frame()
-            self._queue.append(frame)
-            upper = min(upper, frame[4] - frame[0] / rate)
-            if frame[0] >= n_cal - 1:
-                break
-        self._t_send = t_send
-        self._stream_t0 = max(t_send, upper)
+        asked = 0
+        while not self._queue or self._queue[-1][0] < n_cal - 1:
+            self._queue.append(self._read_stream_frame())
+            if asked < requests and self._queue[-1][0] >= (asked + 1) * n_cal / (requests + 1):
+                self.check_faults()         # its frames join the queue, its reply a bound
+                asked += 1
+        self._t_upper = min(self._t_upper, *(f[4] - f[0] / rate for f in self._queue))
+        self._stream_t0 = self._t_start_estimate()
         return self._stream_t0
+
+    def _t_start_estimate(self) -> float:
+        """The middle of [lower, upper], the interval t_start must lie in: the estimate with the
+        smallest worst-case error. Bounds that cross (the amplifier's and the rig's clocks
+        drifting apart; a fake clock) keep the lower one, t_start never before the earliest
+        moment proven: such estimates are counted in `t_start_bounds_crossed`."""
+        if self._t_lower > self._t_upper:
+            self.t_start_bounds_crossed += 1
+            return self._t_lower
+        return 0.5 * (self._t_lower + self._t_upper)
+
+    def _stream_frame_seen(self, k: int) -> None:
+        """Frame k is the first after a request's reply: it was taken after the request was
+        sent, so t_start + k / rate > t_send."""
+        if self._lower_from is not None:
+            self._t_lower = max(self._t_lower, self._lower_from - k / self._stream_rate_hz)
+            self._lower_from = None
+
+    @property
+    def t_start_bounds_s(self) -> tuple[float, float]:
+        """(lower, upper): the rig-time interval the stream's t_start is known to lie in."""
+        return self._t_lower, self._t_upper
 
     def read_stream(self, n: int, silence_s: float | None = None) -> MonitorBlock:
         """The next n sample slots of the stream (lost or corrupted frames as invalid NaN).
@@ -384,13 +421,16 @@ class Amplifier:
             voltage[j] = u_raw * VOLTAGE_LSB_V
             valid[j] = True
             self._next_k = k + 1
-        upper = max(upper, self._t_send)    # t_start is never before START_STREAM was sent
-        if upper < self._stream_t0:
-            # a frame arrived before its stamp: the stamps run late. Move t_start back, by at
-            # most half a sample period per block so that stamps stay strictly increasing.
-            step = min(self._stream_t0 - upper, 0.5 / rate)
+        self._t_upper = min(self._t_upper, upper)
+        t0 = self._t_start_estimate()
+        if t0 < self._stream_t0:
+            # a frame arrived earlier than the bounds allowed: move t_start back, by at most
+            # half a sample period per block so that stamps stay strictly increasing
+            step = min(self._stream_t0 - t0, 0.5 / rate)
             self._stream_t0 -= step
             self.t_start_corrections_s += step
+        else:
+            self._stream_t0 = t0        # a request's reply raised the lower bound
         counter = np.arange(first, first + n, dtype=np.int64)
         t = self._stream_t0 + counter / rate
         return MonitorBlock(counter=counter, t_s=t, current_a=current, voltage_v=voltage, valid=valid)
@@ -406,6 +446,7 @@ class Amplifier:
         while True:
             frame = self._parse_stream_buffer()
             if frame is not None:
+                self._stream_frame_seen(frame[0])
                 return (*frame, self._rx_t)
             chunk = self._read_some()
             self._rx_t = self.clock.now()
@@ -425,7 +466,9 @@ class Amplifier:
             if frame is not None:
                 cmd, body = frame
                 if cmd == CMD.stream.code and len(body) == struct.calcsize(STREAM_FMT):
-                    self._queue.append((*struct.unpack(STREAM_FMT, body), self._rx_t))
+                    frame = struct.unpack(STREAM_FMT, body)
+                    self._stream_frame_seen(frame[0])
+                    self._queue.append((*frame, self._rx_t))
                     continue
                 return cmd, body
             if time.monotonic() > deadline:

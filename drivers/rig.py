@@ -43,6 +43,9 @@ CAN_CHANNELS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m
 AMP_CHANNELS = {"i_coil": "A", "u_coil": "V"}
 FLOW_CHANNELS = {"flow": "m^3/s", "volume": "m^3"}
 SWITCH_INTERVAL_S = 0.0005      # the GIL hand-over interval while acquiring in real time
+# requests spread over the coil-current stream's 50 ms calibration: the lower bound on the
+# stream's start is the best of 9 (with START_STREAM's), so one exchange the host slowed is harmless
+STREAM_TIMING_REQUESTS = 8
 
 
 class Rig:
@@ -193,7 +196,8 @@ class Rig:
 
     def _start_stream(self) -> None:
         with self._amp_lock:
-            self.amplifier.start_stream(self.config.amplifier.monitor_hz)
+            self.amplifier.start_stream(self.config.amplifier.monitor_hz,
+                                        requests=STREAM_TIMING_REQUESTS)
             self._streaming.set()
 
     def _stop_stream(self) -> None:
@@ -384,11 +388,17 @@ class Rig:
         """What acquisition delivered and lost so far (for the session's record)."""
         can = self.can.stats()
         sync = can["sync"]
+        amp = self.amplifier
         return {"can_sync_sent": sync["sent"], "can_sync_skipped": sync["skipped"],
                 "can_reply_timeouts": sync["reply_timeouts"], "can_late_max_s": sync["late_max_s"],
                 "can_missing": sum(v["missing"] for v in can["nodes"].values()),
                 "can_bad_frames": sum(v["bad_frames"] for v in can["nodes"].values()),
                 "amp_blocks": self.stats["amp_blocks"], "amp_lost": self.stats["amp_lost"],
+                # the coil-current stamps are known to within this (half the interval the
+                # stream's start is bounded to; drivers/amplifier.py)
+                "amp_stamp_uncertainty_s": 0.5 * (amp.t_start_bounds_s[1] - amp.t_start_bounds_s[0]),
+                "amp_t_start_corrections_s": amp.t_start_corrections_s,
+                "amp_t_start_bounds_crossed": amp.t_start_bounds_crossed,
                 "flow_polls": self.stats["flow_polls"], "flow_errors": self.stats["flow_errors"]}
 
     def status(self) -> dict:
@@ -402,7 +412,8 @@ class Rig:
             st = self.amplifier.read_state()
             mon = self.amplifier.read_monitors()
             if streaming:
-                self.amplifier.start_stream(self.config.amplifier.monitor_hz)
+                self.amplifier.start_stream(self.config.amplifier.monitor_hz,
+                                            requests=STREAM_TIMING_REQUESTS)
                 self._streaming.set()
         flow = self.flowmeter.read()
         can = {s.name: s.read_now() for s in self.can.sensors}

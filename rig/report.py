@@ -62,7 +62,7 @@ FULL, PARAMS = "full", "params"
 VARIANT_LABELS = {FULL: "full model", "eddy": "no eddy current", "inertance": "no fluid inertance",
                   "bulk": "constant bulk modulus", "prestress": "constant pre-stress",
                   PARAMS: "model with --params"}
-HIDDEN_EVENTS = {"residual_windows"}   # bulky per-window rows, truncated in the file anyway
+HIDDEN_EVENTS = {"residual_windows"}   # bulky per-window rows (JSON, kept whole in the file)
 
 
 class ReportError(RuntimeError):

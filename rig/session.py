@@ -51,7 +51,7 @@ __all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "open", "list_sess
            "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES",
            "KINDS"]
 
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 2         # 2: /events rows point into /event_text for their full message
 #: final statuses a session can be closed with ("running" is the status while it is written)
 STATUSES = ("completed", "aborted", "failed")
 #: how a step can end
@@ -69,7 +69,8 @@ _STATE_DT = np.dtype([("status", f"S{_S_STATUS}"), ("reason", f"S{_S_REASON}"),
                       ("updated", f"S{_S_TIME}"), ("current_step", "i4"),
                       ("steps_done", "i4"), ("samples", "i8")])
 _EVENT_DT = np.dtype([("t_s", "f8"), ("time", f"S{_S_TIME}"), ("step", "i4"),
-                      ("kind", f"S{_S_KIND}"), ("message", f"S{_S_MSG}")])
+                      ("kind", f"S{_S_KIND}"), ("message", f"S{_S_MSG}"),
+                      ("text_offset", "i8"), ("text_bytes", "i8")])
 #: setpoint/duration keys of a step, in the order of the summary's columns
 _STEP_NUMERIC = ("frequency_hz", "vpp_v", "bias_v", "accumulator_pa", "load_kg",
                  "ramp_s", "settle_s", "measure_s")
@@ -376,8 +377,14 @@ class SessionWriter:
             sm.attrs["doc"] = "one row per ended step, appended as steps end"
             self._summary = sm
             ev = f.create_dataset("events", shape=(0,), maxshape=(None,), chunks=(64,), dtype=_EVENT_DT)
-            ev.attrs["doc"] = "trips, prompts, operator actions and other events, appended"
+            ev.attrs["doc"] = ("trips, prompts, operator actions and other events, appended; "
+                               "message holds the first 256 bytes, the whole message is "
+                               "event_text[text_offset:text_offset + text_bytes] (UTF-8)")
             self._events = ev
+            et = f.create_dataset("event_text", shape=(0,), maxshape=(None,), chunks=(4096,),
+                                  dtype="u1")
+            et.attrs["doc"] = "the events' messages in full, UTF-8 bytes, appended (see /events)"
+            self._event_text = et
 
             # the steps: thousands of small objects, made through the low-level API (_Maker)
             mk = _Maker(int(chunk_samples))
@@ -653,6 +660,14 @@ class SessionWriter:
             row["step"] = -1 if step is None else int(step)
             row["kind"] = _fixed(kind, _S_KIND)
             row["message"] = _fixed(message, _S_MSG)
+            text = str(message).encode("utf-8")
+            # the whole message (a JSON record is often longer than the row's 256 bytes) goes
+            # to /event_text, written before the row that points at it
+            k = self._event_text.shape[0]
+            self._event_text.resize((k + len(text),))
+            if text:
+                self._event_text[k:] = np.frombuffer(text, dtype="u1")
+            row["text_offset"], row["text_bytes"] = k, len(text)
             n = self._events.shape[0]
             self._events.resize((n + 1,))
             self._events[n] = row
@@ -950,11 +965,20 @@ class Session:
     @property
     def events(self) -> pd.DataFrame:
         arr = self._ds("events")[()]
-        df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(columns=list(_EVENT_DT.names))
+        names = list(arr.dtype.names or _EVENT_DT.names)
+        df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(columns=names)
         for c in ("time", "kind", "message"):
             if arr.size:
                 df[c] = [_text(x) for x in df[c]]
-        return df
+        if arr.size and "text_bytes" in names and "event_text" in self._f:
+            # layout 2: the whole message (layout 1 files keep their first 256 bytes only)
+            text = self._ds("event_text")[()].tobytes()
+            full = []
+            for m, o, nb in zip(df["message"], arr["text_offset"], arr["text_bytes"]):
+                chunk = text[int(o):int(o) + int(nb)]
+                full.append(chunk.decode("utf-8", "replace") if len(chunk) == nb else m)
+            df["message"] = full
+        return df.drop(columns=[c for c in ("text_offset", "text_bytes") if c in df.columns])
 
     def _step_group(self, i: int) -> h5py.Group:
         names = {int(n): n for n in self._f["steps"]}

@@ -143,6 +143,10 @@ class SimAmplifier:
                     del self._buf[:1]          # not a frame: resynchronise
                     continue
                 del self._buf[:n + 6]
+                if self._stream_rate is not None:
+                    # a device sends each sample's frame as it is taken: those taken before this
+                    # request is handled go out ahead of its reply (the host dates the stream by it)
+                    out += self._due_frames()
                 if crc16_ccitt(body) != int.from_bytes(frame[3 + n:5 + n], "big"):
                     reply = encode_frame(NAK, bytes((frame[1], 3)))
                 else:
@@ -237,31 +241,36 @@ class SimAmplifier:
         with self._lock:
             if self._stream_rate is None:
                 return b"", None
-            rate = self._stream_rate
-            now = self.clock.now()
-            k_due = int(np.floor((now - self._stream_t0) * rate)) + 1   # samples 0..k_due-1 due
-            n = min(max(k_due - self._stream_k, 0), MAX_FRAMES_PER_TICK)
-            out = bytearray()
-            if n:
-                ks = np.arange(self._stream_k, self._stream_k + n)
-                i, u = self._monitors(self._stream_t0 + ks / rate)
-                i_raw = np.clip(np.round(i / CURRENT_LSB_A), -32768, 32767).astype(int)
-                u_raw = np.clip(np.round(u / VOLTAGE_LSB_V), -32768, 32767).astype(int)
-                for j, k in enumerate(ks.tolist()):
-                    if k in self._garbage_k:
-                        out += self._garbage_k.pop(k)
-                    if k in self._drop_k:
-                        continue
-                    frame = encode_frame(CMD.stream.code, struct.pack(
-                        STREAM_FMT, k, int(i_raw[j]), int(u_raw[j]), self.faults))
-                    if k in self._corrupt_k:
-                        frame = frame[:4] + bytes((frame[4] ^ 0x5A,)) + frame[5:]
-                    out += frame
-                self._stream_k += n
-            next_t = self._stream_t0 + self._stream_k / rate
+            out = self._due_frames()
+            next_t = self._stream_t0 + self._stream_k / self._stream_rate
             # frames go out in bursts of at most BURST_S, as a USB-serial adapter's latency timer
             # delivers them; the counter, not the arrival, dates each sample
             wait = max(next_t - self.clock.now(), BURST_S)
             if getattr(self.clock, "virtual", False):
                 wait = 2e-4     # virtual time moves when its owner says so: look again soon
-            return bytes(out), wait
+            return out, wait
+
+    def _due_frames(self) -> bytes:
+        """The STREAM frames of every sample taken by now and not sent yet (lock held)."""
+        rate = self._stream_rate
+        now = self.clock.now()
+        k_due = int(np.floor((now - self._stream_t0) * rate)) + 1   # samples 0..k_due-1 due
+        n = min(max(k_due - self._stream_k, 0), MAX_FRAMES_PER_TICK)
+        out = bytearray()
+        if n:
+            ks = np.arange(self._stream_k, self._stream_k + n)
+            i, u = self._monitors(self._stream_t0 + ks / rate)
+            i_raw = np.clip(np.round(i / CURRENT_LSB_A), -32768, 32767).astype(int)
+            u_raw = np.clip(np.round(u / VOLTAGE_LSB_V), -32768, 32767).astype(int)
+            for j, k in enumerate(ks.tolist()):
+                if k in self._garbage_k:
+                    out += self._garbage_k.pop(k)
+                if k in self._drop_k:
+                    continue
+                frame = encode_frame(CMD.stream.code, struct.pack(
+                    STREAM_FMT, k, int(i_raw[j]), int(u_raw[j]), self.faults))
+                if k in self._corrupt_k:
+                    frame = frame[:4] + bytes((frame[4] ^ 0x5A,)) + frame[5:]
+                out += frame
+            self._stream_k += n
+        return bytes(out)

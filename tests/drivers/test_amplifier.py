@@ -129,9 +129,10 @@ def test_amplifier_stream_exchange_stamps_and_counter_gap():
     a, t = amp([(START_1K, START_1K_OK + b"".join(STREAM) + STREAM_K5), (STOP, STOP_OK)])
     t0 = a.start_stream(1000, calibrate_s=0.004)   # calibrate on frames 0..3
     # FakeClock ticks 1 ms per now(): t_send 0, t_ack 1 ms, frames read at 2 ms onwards; frame
-    # k read at (2 + j) ms gives the bound (2 + j - k) ms, and frames 0..3 arrive in one chunk:
-    # t_start = max(t_send, min(t_ack, 2 - 3 ms)) = t_send = 0
-    assert t0 == 0.0
+    # k read at (2 + j) ms gives the upper bound (2 + j - k) ms, and frames 0..3 arrive in one
+    # chunk: upper = min(t_ack, 2 - 3 ms) = -1 ms, below the lower bound t_send = 0. Bounds that
+    # cross are counted and the lower one is kept: t_start = t_send = 0
+    assert t0 == 0.0 and a.t_start_bounds_crossed == 1
     b = a.read_stream(6)
     np.testing.assert_array_equal(b.counter, np.arange(6))
     np.testing.assert_allclose(b.t_s, t0 + np.arange(6) / 1000, rtol=0, atol=1e-12)
@@ -234,7 +235,7 @@ def test_amplifier_sim_stream_1khz_timestamps_follow_the_plant(sim_amp, wall_clo
     assert b.valid.all() and b.lost == 0
     # Find the stamp offset d that best explains the samples as 2 A sin(2π 50 (t + d)). The
     # issue asks for sub-millisecond alignment: |d| < 0.5 ms, which a one-sample (1 ms) slip fails.
-    # (Measured here: the stamps run 0.13–0.35 ms late, the smallest pty transfer latency.)
+    # (Measured here: 0.002–0.022 ms off; the upper bound alone ran 0.17–0.30 ms late.)
     offsets = np.arange(-3e-3, 3e-3, 1e-5)
     sse = [np.sum((b.current_a - 2.0 * np.sin(2 * np.pi * 50.0 * (b.t_s + d))) ** 2) for d in offsets]
     d = offsets[int(np.argmin(sse))]
@@ -254,6 +255,26 @@ def test_amplifier_sim_commands_while_streaming_leave_no_gap(sim_amp):
     np.testing.assert_array_equal(counters, np.arange(counters.size))
     assert all(b.valid.all() for b in blocks)         # not one sample lost to the commands
     assert plant.amp["enabled"] is False and plant.amp["gain"] == pytest.approx(0.8)  # float32 on the wire
+
+
+def test_amplifier_sim_start_time_lies_within_its_bounds(sim_amp):
+    """The simulator, like a device, sends the frames of the samples it took before a request
+    ahead of the reply (it sends its frames in 4 ms bursts, so this is not automatic): every bound
+    the driver draws from a reply then holds, and the true start lies between them."""
+    sim, a, plant = sim_amp
+    a.start_stream(1000)
+    lower0 = a.t_start_bounds_s[0]
+    for _ in range(20):
+        a.read_stream(7)
+        a.check_faults()
+    a.read_stream(7)
+    lo, up = a.t_start_bounds_s
+    a.stop_stream()
+    assert lo <= sim._stream_t0 <= up, (lo - sim._stream_t0, up - sim._stream_t0)
+    assert a.t_start_bounds_crossed == 0
+    # the estimate is the middle: within half the interval (measured here ~0.4 ms wide)
+    assert abs(a._stream_t0 - sim._stream_t0) <= 0.5 * (up - lo) + 1e-12
+    assert lo >= lower0
 
 
 def test_amplifier_sim_dropped_stream_frames_are_flagged(sim_amp):
@@ -392,14 +413,15 @@ class ScriptedClock:
 
 
 def test_amplifier_stream_start_time_is_bounded_by_frame_arrivals():
-    # t_send 0, a slow acknowledgement at 10 ms (midpoint would be 5 ms), frames 0..3 all read
-    # at 10.5 ms: frame 3 was sampled at t_start + 3 ms <= 10.5 ms, so t_start = 7.5 ms
+    # t_send 0, a slow acknowledgement at 10 ms, frames 0..3 all read at 10.5 ms: frame 3 was
+    # sampled at t_start + 3 ms <= 10.5 ms, so t_start lies in [0, 7.5 ms]; its middle is taken
     t = ScriptedTransport([(START_1K, START_1K_OK + b"".join(STREAM))])
     a = Amplifier(t, ScriptedClock([0.0, 0.010, 0.0105]))
     t0 = a.start_stream(1000, calibrate_s=0.004)
-    assert t0 == pytest.approx(0.0075, abs=1e-12)    # abs: float rounding of 0.0105 - 0.003
+    assert a.t_start_bounds_s == pytest.approx((0.0, 0.0075), abs=1e-12)  # abs: float rounding
+    assert t0 == pytest.approx(0.00375, abs=1e-12)
     b = a.read_stream(4)
-    np.testing.assert_allclose(b.t_s, 0.0075 + np.arange(4) / 1000, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b.t_s, 0.00375 + np.arange(4) / 1000, rtol=0, atol=1e-12)
 
 
 def test_amplifier_monitor_block_as_acquisition_blocks():
@@ -457,14 +479,41 @@ def test_amplifier_stream_start_time_refined_when_a_later_frame_proves_it_late()
     from drivers.amplifier import STREAM_FMT
 
     t = ScriptedTransport([(START_1K, START_1K_OK + b"".join(STREAM))])
-    # t_send 0, ack 10 ms, frames 0..3 read at 10.5 ms (t_start 7.5 ms as above); frames 4..7
-    # then read at 11.0 ms: frame 7 sampled at t_start + 7 ms <= 11 ms, so t_start <= 4 ms
+    # t_send 0, ack 10 ms, frames 0..3 read at 10.5 ms (t_start in [0, 7.5 ms] as above); frames
+    # 4..7 then read at 11.0 ms: frame 7 sampled at t_start + 7 ms <= 11 ms, so t_start <= 4 ms
     a = Amplifier(t, ScriptedClock([0.0, 0.010, 0.0105, 0.0110]))
-    assert a.start_stream(1000, calibrate_s=0.004) == pytest.approx(0.0075, abs=1e-12)
+    assert a.start_stream(1000, calibrate_s=0.004) == pytest.approx(0.00375, abs=1e-12)
     b1 = a.read_stream(4)
     t._rx += b"".join(encode_frame(0x70, struct.pack(STREAM_FMT, k, 0, 0, 0)) for k in range(4, 8))
     b2 = a.read_stream(4)
-    # moved back by at most half a period (0.5 ms) per block: 7.5 -> 7.0 ms; abs = float rounding
-    np.testing.assert_allclose(b2.t_s, 0.0070 + np.arange(4, 8) / 1000, rtol=0, atol=1e-12)
+    # the middle moves to 2 ms, but by at most half a period (0.5 ms) per block: 3.75 -> 3.25 ms
+    # (abs = float rounding)
+    assert a.t_start_bounds_s == pytest.approx((0.0, 0.004), abs=1e-12)
+    np.testing.assert_allclose(b2.t_s, 0.00325 + np.arange(4, 8) / 1000, rtol=0, atol=1e-12)
     assert b2.t_s[0] - b1.t_s[-1] == pytest.approx(0.5e-3, abs=1e-12)   # still increasing
     assert a.t_start_corrections_s == pytest.approx(0.5e-3, abs=1e-12)
+
+
+def test_amplifier_reply_in_the_stream_bounds_the_start_time_from_below():
+    import struct
+
+    from drivers.amplifier import STREAM_FMT
+
+    def frame(k):
+        return encode_frame(0x70, struct.pack(STREAM_FMT, k, 0, 0, 0))
+
+    # t_start in [0, 7.5 ms] after the calibration (as above). READ_FAULT sent at 20 ms; its reply
+    # comes after frame 16 and before frame 17, all read at 20.4 ms. Frame 17 was taken after the
+    # request was sent: t_start + 17 ms > 20 ms, so t_start > 3 ms; its arrival: t_start <= 3.4 ms
+    t = ScriptedTransport([(START_1K, START_1K_OK + b"".join(STREAM)),
+                           (READ_FAULT, frame(16) + encode_frame(0xC0, b"\x00") + frame(17))])
+    a = Amplifier(t, ScriptedClock([0.0, 0.010, 0.0105, 0.020, 0.0204]))
+    a.start_stream(1000, calibrate_s=0.004)
+    a.check_faults()
+    assert a.t_start_bounds_s == pytest.approx((0.0, 0.0075), abs=1e-12)   # frame 17 not read yet
+    b = a.read_stream(18)
+    assert a.t_start_bounds_s == pytest.approx((0.003, 0.0034), abs=1e-12)
+    np.testing.assert_array_equal(b.valid, [True] * 4 + [False] * 12 + [True] * 2)   # 4..15 lost
+    # the middle is 3.2 ms: from 3.75 ms back by at most half a period per block, 3.25 ms
+    np.testing.assert_allclose(b.t_s, 0.00325 + np.arange(18) / 1000, rtol=0, atol=1e-12)
+    assert a.t_start_bounds_crossed == 0

@@ -111,6 +111,30 @@ def test_round_trip(tmp_path):
     assert not list(tmp_path.glob(".*part"))          # the temporary name is gone
 
 
+def test_long_event_messages_are_kept_whole(tmp_path):
+    """A JSON record (the acquisition's statistics, a step's residual windows) is often longer
+    than an event row's 256-byte message field: the whole message is kept, read back while the
+    file is being written and after, byte for byte (non-ASCII too)."""
+    import json
+    plan = P.load("smoke")
+    w = S.SessionWriter.from_plan(plan, CHANNELS, tmp_path, started=T0)
+    long = json.dumps([{"window": k, "p_ch_rms_Pa": 1234.5 + k, "note": "Δp über"} for k in range(40)])
+    assert len(long.encode()) > 2000
+    w.event("residual_windows", long, step=0)
+    w.event("prompt", "short")
+    w.event("empty", "")
+    with S.open(w.path) as r:                                  # while it is being written (SWMR)
+        assert list(r.events["message"]) == [long, "short", ""]
+    w.close("completed")
+    with S.open(w.path) as r:
+        ev = r.events
+        assert list(ev["message"]) == [long, "short", ""]
+        assert json.loads(ev.loc[0, "message"])[-1]["window"] == 39
+        assert list(ev.columns) == ["t_s", "time", "step", "kind", "message"]
+    with h5py.File(w.path, "r") as f:         # the row's own field: the first 256 bytes
+        assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 2
+
+
 def test_step_objects_are_those_h5py_high_level_would_make(tmp_path):
     """The writer makes the step datasets through the low-level API (fast set-up); each must be
     what h5py's create_group / create_dataset(shape (0,), maxshape (None,), chunks,
