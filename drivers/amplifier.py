@@ -57,7 +57,8 @@ stream by bounding ``t_start`` on the rig clock from both sides, as NTP bounds a
   after any reply read in the stream was taken after that request was sent:
   ``t_start > t_send - k / rate``. This bound falls short of t_start by the request's latency.
 
-t_start is taken as the middle of the interval, the estimate with the smallest worst-case error:
+t_start is taken as the middle of the interval, the estimate with the smallest worst-case error
+(on the virtual clock of --fast, the upper bound, which is exact there: see _t_start_estimate):
 with similar latencies both ways it is off by their difference over two (measured on this
 machine's pty, simulated rig in its own process: 0.002–0.022 ms; the upper bound alone, used
 before, ran 0.17–0.30 ms late, which at 200 Hz put 55–85 kPa into the real-time p_ch residual).
@@ -374,10 +375,15 @@ class Amplifier:
         """The middle of [lower, upper], the interval t_start must lie in: the estimate with the
         smallest worst-case error. Bounds that cross (the amplifier's and the rig's clocks
         drifting apart; a fake clock) keep the lower one, t_start never before the earliest
-        moment proven: such estimates are counted in `t_start_bounds_crossed`."""
+        moment proven: such estimates are counted in `t_start_bounds_crossed`. On a virtual
+        clock (--fast) the upper bound: that clock moves in whole SYNC steps and waits for the
+        instruments, so frames are read within the step they were taken (the arrival bound is
+        exact), while a request can straddle a step (the lower bound is then a step short)."""
         if self._t_lower > self._t_upper:
             self.t_start_bounds_crossed += 1
             return self._t_lower
+        if getattr(self.clock, "virtual", False):
+            return self._t_upper
         return 0.5 * (self._t_lower + self._t_upper)
 
     def _stream_frame_seen(self, k: int) -> None:

@@ -402,8 +402,8 @@ def test_amplifier_sim_streams_the_real_plants_coil_current(real_plant, wall_clo
 
 
 class ScriptedClock:
-    """Returns the given rig times from successive now() calls."""
-    virtual = True
+    """Returns the given rig times from successive now() calls (a real clock's readings)."""
+    virtual = False
 
     def __init__(self, times):
         self.times = list(times)
@@ -422,6 +422,18 @@ def test_amplifier_stream_start_time_is_bounded_by_frame_arrivals():
     assert t0 == pytest.approx(0.00375, abs=1e-12)
     b = a.read_stream(4)
     np.testing.assert_allclose(b.t_s, 0.00375 + np.arange(4) / 1000, rtol=0, atol=1e-12)
+
+
+def test_amplifier_stream_start_time_on_a_virtual_clock_is_the_arrival_bound():
+    # the same exchange on a virtual clock (--fast): it moves in whole steps and waits for the
+    # instruments, so the arrival bound is exact there and a request may straddle a step; the
+    # middle of [0, 7.5 ms] would be 3.75 ms off in the case the arrival bound is exact
+    class VirtualScriptedClock(ScriptedClock):
+        virtual = True
+
+    t = ScriptedTransport([(START_1K, START_1K_OK + b"".join(STREAM))])
+    a = Amplifier(t, VirtualScriptedClock([0.0, 0.010, 0.0105]))
+    assert a.start_stream(1000, calibrate_s=0.004) == pytest.approx(0.0075, abs=1e-12)
 
 
 def test_amplifier_monitor_block_as_acquisition_blocks():
