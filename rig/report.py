@@ -13,7 +13,8 @@ figures as base64 PNG from matplotlib's Agg backend, no external URL).
     write_report(rep, "report.html")            # and report.json beside it
 
 Definitions (also in docs/report.md):
-- measure window: [t1 - measure_s, t1], t1 the step's end on the rig clock (`t_end_s`), or for the
+- measure window: the runner's (`measure_start_s`, `measure_end_s` in the summary); in older
+  sessions [t1 - measure_s, t1], t1 the step's end on the rig clock (`t_end_s`), or for the
   session's last step the end of its live-twin model series (or the safe state) when earlier;
   statistics use the longest stretch of whole pump cycles in it (as the live twin does).
 - residual r = measured - model, on the measured samples; bias = mean(r); RMSE = sqrt(mean(r^2));
@@ -360,12 +361,17 @@ def step_overhead_s(points: Sequence[StepPoint], last: int | None) -> float:
 
 def measure_window(reader: _Reader, p: StepPoint, last: bool, safe_state_t: Sequence[float],
                    overhead_s: float = 0.0) -> Window:
-    """[t1 - measure_s, t1]: t1 is the step's end (`t_end_s`). The session's last step stays open
+    """The measure window the runner recorded (`measure_start_s`, `measure_end_s`); in older
+    sessions [t1 - measure_s, t1]: t1 is the step's end (`t_end_s`). The session's last step stays open
     until the safe state, so there t1 is the end of its live-twin model series (the twin stops at
     the end of the measure window) or, without one, `estimated`: the step's start + its planned
     time (settle + measure) + the least overhead of the other steps, at most the safe state."""
     t_end = float(p.measured.get("t_end_s", math.nan))
     t_start = float(p.measured.get("t_start_s", math.nan))
+    m0 = float(p.measured.get("measure_start_s", math.nan))
+    m1 = float(p.measured.get("measure_end_s", math.nan))
+    if math.isfinite(m0) and math.isfinite(m1) and m1 > m0:
+        return Window(m0, m1, False)            # recorded by the runner (sessions from 2026-12-15)
     measure = p.measure_s if math.isfinite(p.measure_s) else 0.0
     estimated = False
     if last:

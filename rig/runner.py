@@ -97,6 +97,8 @@ RESULTS: dict[str, str] = {
     "flow_cycles": "1",             # whole pump cycles used for flow_lpm
     "measure_samples": "1",         # samples (all channels) in the measure window
     "invalid_samples": "1",         # of them, flagged invalid
+    "measure_start_s": "s",         # the measure window on the rig clock (the last step's group
+    "measure_end_s": "s",           #   stays open to the safe state: its t_end_s is later)
 }
 
 #: generator settings during a ramp: one every RAMP_DT_S at least, between 2 and RAMP_MAX_STEPS
@@ -1058,7 +1060,8 @@ class Runner:
                 window[c.name] = (np.concatenate([w[0] for w in c.win]),
                                   np.concatenate([w[1] for w in c.win]),
                                   np.concatenate([w[2] for w in c.win]))
-        return step_results(window, t0, t1, step.frequency_hz, self.area_m2)
+        return {**step_results(window, t0, t1, step.frequency_hz, self.area_m2),
+                "measure_start_s": float(t0), "measure_end_s": float(t1)}
 
     # ---------------------------------------------------------------- the run
     def run(self) -> RunOutcome:

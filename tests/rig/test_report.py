@@ -102,12 +102,12 @@ def test_summary_holds_the_session(sessions, single):
             assert st["flow_error_pct"] == pytest.approx(
                 100 * (st["flow_lpm"] - st["flow_model_lpm"]) / st["flow_model_lpm"])
             # residuals: the same definitions and the same samples as the twin's own statistics
-            # (the whole pump cycles of the measure window), so they agree where the twin gave
-            # them: to 1 % where the window's end is the step's end (t_end_s), to 10 % for the
-            # last step, whose end is known only to the 2 ms the twin runs past it (up to two
-            # samples of a 5-sample pump cycle differ)
+            # (the whole pump cycles of the measure window the runner recorded, the last step's
+            # too), so they agree where the twin gave them: 1e-9 (float rounding; when the last
+            # step's window was estimated from the twin's series, 2 ms past its end, they
+            # differed by up to 12 %)
             if row.get("model_complete") == 1.0:
-                rel = 0.10 if i == summ.index.max() else 0.01
+                rel = 1e-9
                 for ch in ("p_ch", "p_h", "i_coil"):
                     unit = "Pa" if ch.startswith("p_") else "A"
                     assert st["residuals"][ch][f"rmse_{unit}"] == pytest.approx(
