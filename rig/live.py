@@ -89,6 +89,15 @@ class Live:
             time.sleep(0.01)
         return self.twin.ready
 
+    def wait_stream(self, timeout_s: float = 5.0) -> bool:
+        """Wait (wall time) until the rerun stream's process has imported rerun and opened its
+        sink, so that its start does not compete with the first steps' acquisition for the CPU
+        (in the first seconds of short real-time runs it shared two cores with the rig, the
+        simulated rig and the twin, and the SYNC master stalled). False: not ready (or failed);
+        the run goes on regardless."""
+        wait = getattr(self.stream, "wait_ready", None)
+        return True if wait is None else bool(wait(timeout_s))
+
     def on_session(self, h5_path) -> None:
         """The session file exists: open the rerun stream (an .rrd beside it when saving)."""
         args = getattr(self, "_stream_args", None)

@@ -1100,6 +1100,10 @@ class Runner:
                    if self.live is not None else {}))
             if self.live is not None:
                 self.live.on_session(self.session.path)
+                if not self.live.wait_stream(5.0):
+                    self.session.event("stream", "the rerun stream was not ready within 5 s "
+                                       "(or failed): the run starts without it",
+                                       t_s=self._now())
                 if not self.live.wait_ready(30.0):
                     self.session.event("twin", "the twin did not start within 30 s: its steps "
                                        "will be marked incomplete", t_s=self._now())

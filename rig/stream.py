@@ -712,6 +712,8 @@ class StreamProcess:
         self._closed = False
         self._opened = False
         self._stats: StreamStats | None = None
+        self._ready: bool | None = None             # the child's sink open (None: not heard)
+        self._final: dict[str, Any] | None = None   # the child's last word, if it came early
         self._proc = None
         if sink is not None:
             _check_sink(sink, kw)
@@ -743,6 +745,24 @@ class StreamProcess:
     @property
     def enabled(self) -> bool:
         return self.sink != "off"
+
+    def wait_ready(self, timeout_s: float = 5.0) -> bool:
+        """Wait (at most timeout_s) until the child has imported rerun and opened its sink: the
+        runner starts acquiring after that, so that the second or so of CPU the import takes does
+        not fall in the first steps. False if it failed or did not answer in time (the stream is
+        best effort: the run goes on either way)."""
+        if self._proc is None or not self._opened or self.sink == "off":
+            return True
+        if self._ready is None and self._final is None and self._reply.poll(timeout_s):
+            try:
+                got = self._reply.recv()
+            except EOFError:
+                got = {}
+            if got.get("ready"):
+                self._ready = True
+            else:
+                self._final = got
+        return bool(self._ready)
 
     @property
     def pid(self) -> int | None:
@@ -793,11 +813,18 @@ class StreamProcess:
                 self._q.put(("close",), timeout=min(wait, 2.0))
             except Exception:  # noqa: BLE001 - a full queue of a hung child: give up on it
                 self.notes.append("rerun stream process did not take the close request")
-            if self._reply.poll(wait):
-                try:
-                    got = self._reply.recv()
-                except EOFError:
-                    pass
+            if self._final is not None:
+                got = self._final
+            else:
+                t_end = time.monotonic() + wait
+                while self._reply.poll(max(0.0, t_end - time.monotonic())):
+                    try:
+                        got = self._reply.recv()
+                    except EOFError:
+                        break
+                    if not got.get("ready"):        # (the set-up's answer, if not waited for)
+                        break
+                    got = {}
             self._proc.join(2.0)
             if self._proc.is_alive():
                 self._proc.terminate()
@@ -872,6 +899,7 @@ def _stream_main(q: Any, reply: Any, parent_pid: int) -> None:
                     reply.send({"failed": True, "errors": 1,
                                 "first_error": f"set-up: {type(e).__name__}: {e}"})
                     return
+                reply.send({"ready": True})
             elif s is None:
                 continue                               # (nothing is sent before open)
             elif item[0] == "blocks":

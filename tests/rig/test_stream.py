@@ -421,3 +421,16 @@ def test_stream_process_that_cannot_set_up_is_reported_failed_not_raised(tmp_pat
     s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 100, seed=2))
     st = s.close()
     assert st.failed and st.errors >= 1 and st.sent_blocks == 0
+
+
+def test_stream_process_ready_once_its_sink_is_open(tmp_path):
+    # the runner waits for this before acquiring: the import of rerun (about a second of CPU)
+    # then does not fall in the first steps. The ready message is not taken for the stats
+    path = tmp_path / "r.rrd"
+    s = R.StreamProcess("save", path=path, channels={"p_h": "Pa"}, batch_interval_s=0.01)
+    assert s.wait_ready(30.0) is True and s.wait_ready(0.0) is True     # (asked twice: the same)
+    blocks = make_blocks({"p_h": "Pa"}, 0.0, 100, seed=3)
+    s.log_blocks("measured", blocks)
+    st = s.close()
+    assert not st.failed and st.errors == 0 and st.sent_blocks == len(blocks)
+    assert path.stat().st_size > 0
