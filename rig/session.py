@@ -980,6 +980,33 @@ class Session:
             df["message"] = full
         return df.drop(columns=[c for c in ("text_offset", "text_bytes") if c in df.columns])
 
+    @property
+    def residual_windows(self) -> pd.DataFrame:
+        """The live twin's residual windows (every `window_cycles` whole pump cycles of each
+        measure phase): one row per window, `step`, `t0_s`, `t1_s` and, per channel, the
+        residual's `<ch>_mean`, `<ch>_amp` (half the peak-to-peak) and `<ch>_rms`, in the
+        channel's SI units (`df.attrs['units']`). Empty without a twin. Read from the
+        `residual_windows` events (one JSON list per step; sessions of layout 1 kept only their
+        first 256 bytes, so their windows are not read)."""
+        rows: list[dict[str, Any]] = []
+        ev = self.events if "event_text" in self._f else pd.DataFrame(columns=["kind", "message"])
+        for msg in ev.loc[ev["kind"] == "residual_windows", "message"]:
+            try:
+                rows.extend(json.loads(msg))
+            except ValueError:
+                continue
+        df = pd.DataFrame(rows)
+        units = {}
+        chans = self.channels.get("residual", {})
+        for c in df.columns:
+            base = c.rsplit("_", 1)[0]
+            if c in ("t0_s", "t1_s"):
+                units[c] = "s"
+            elif base in chans:
+                units[c] = chans[base]
+        df.attrs["units"] = units
+        return df
+
     def _step_group(self, i: int) -> h5py.Group:
         names = {int(n): n for n in self._f["steps"]}
         if i not in names:

@@ -70,6 +70,18 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
             assert np.nanmax(np.abs(res["x_L"])) < 2e-3, (i, np.nanmax(np.abs(res["x_L"])))
         ev = s.events
         assert (ev["kind"] == "residual_windows").sum() == 2
+        # the windows read back whole: every window_cycles (default) pump cycles of each
+        # step's 0.4 s measure phase at 225 Hz, each channel's mean, amplitude and RMS
+        w = s.residual_windows
+        assert set(w["step"]) == {0, 1}
+        assert {"t0_s", "t1_s", "p_h_mean", "p_h_amp", "p_h_rms", "i_coil_rms"} <= set(w.columns)
+        assert w.attrs["units"]["p_h_rms"] == "Pa" and w.attrs["units"]["t0_s"] == "s"
+        for i, g in w.groupby("step"):
+            row = summ.loc[i]
+            assert (g["t0_s"] >= row["measure_start_s"] - 1e-9).all()
+            assert (g["t1_s"] <= row["measure_end_s"] + 1e-9).all()
+            assert len(g) >= 2 and (np.diff(g["t0_s"]) > 0).all()
+            assert (g["p_h_rms"] >= g["p_h_mean"].abs() - 1e-6).all()   # RMS >= |mean|
         assert (ev["kind"] == "twin").sum() == 1
     rrd = path.with_suffix(".rrd")
     assert rrd.exists() and rrd.stat().st_size > 10_000

@@ -133,6 +133,13 @@ def test_long_event_messages_are_kept_whole(tmp_path):
         assert list(ev.columns) == ["t_s", "time", "step", "kind", "message"]
     with h5py.File(w.path, "r") as f:         # the row's own field: the first 256 bytes
         assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 2
+    # a file without /event_text (layout 1) reads its rows' 256 bytes, and no windows from them
+    with h5py.File(w.path, "r+") as f:
+        del f["event_text"]
+    with S.open(w.path) as r:
+        assert r.events.loc[0, "message"] == long.encode()[:256].decode("utf-8", "ignore")
+        assert r.events.loc[1, "message"] == "short"
+        assert r.residual_windows.empty
 
 
 def test_step_objects_are_those_h5py_high_level_would_make(tmp_path):
