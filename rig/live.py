@@ -5,7 +5,7 @@ The runner calls these hooks; none of them blocks on the twin or the viewer:
     live = Live(plan, rig_channels, params=..., stream=Stream(...) or None)
     live.begin_step(step, applied, t_apply)      # what the rig applied
     live.measured(step, blocks)                  # every block as it arrives
-    live.begin_measure(step, t0) / live.end_measure(step, t0, t1)
+    live.begin_measure(step, t0, t1) / live.end_measure(step, t0, t1)
     for kind, i, block in live.poll(): ...       # model/residual blocks for the session
     live.events                                  # warnings and trips from the residual bands
     r = live.step_result(step, wait_s)           # model flow, flow error, residual statistics
@@ -140,10 +140,12 @@ class Live:
         if self.stream is not None:
             self.stream.log_blocks("measured", blocks)
 
-    def begin_measure(self, step, t0: float) -> None:
+    def begin_measure(self, step, t0: float, t1: float = math.inf) -> None:
+        """The measure phase [t0, t1] begins (t1: its planned end, so that no residual window
+        runs past it even when data beyond it come back before end_measure)."""
         f = step.setpoints.frequency_hz
-        self._measure = (t0, math.inf)
-        if f > 0:
+        self._measure = (t0, t1)
+        if f > 0 and t0 + self.cfg.window_cycles / f <= t1 + 1e-9:
             self._win = _Window(t0, t0 + self.cfg.window_cycles / f)
 
     def end_measure(self, step, t0: float, t1: float) -> None:

@@ -1022,7 +1022,7 @@ class Runner:
             self.live.begin_step(step, {"frequency_hz": f, "vpp_v": vpp, "offset_v": off,
                                         "gain": float(self.rig.config.amplifier.gain)},
                                  t_ramp_end)
-            self.live.begin_measure(step, t_m0)
+            self.live.begin_measure(step, t_m0, t_m1)
         self._mark("settle", i)
         self._wait_clock(t_m0, step)            # settle
         self._mark("measure", i)

@@ -121,3 +121,33 @@ def test_no_twin(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     with S.open(path) as s:
         assert s.summary["flow_model_lpm"].isna().all()
+
+
+def test_residual_windows_stay_inside_the_measure_phase():
+    """Residual data past the planned end of measurement can come back from the twin before the
+    runner calls end_measure (the runner waits there for lagging CAN samples while the coil
+    current runs on): no window may run past that end. (A CI run had one window 44 ms past it.)"""
+    from drivers.blocks import Block
+    from rig import protocol as P
+    from rig.live import Live
+
+    plan = P.parse(PROTOCOL.format(residuals=""), "live.yaml")
+    live = Live(plan, {"p_h": "Pa"}, params=None, twin=False)
+    step = plan.steps[0]                                   # 225 Hz, 10-cycle windows
+    live.begin_step(step, {"frequency_hz": 225.0, "vpp_v": 6.0, "offset_v": 3.0}, 0.0)
+    t0, t1 = 0.3, 0.7
+    live.begin_measure(step, t0, t1)
+    t = np.arange(0.3, 0.85, 1e-3)                          # 0.15 s past the end
+    live._consume([("residual", 0, Block("p_h", t, np.ones_like(t), np.ones(t.shape, bool), "Pa"))])
+    w = live.windows
+    period = 10 / 225.0
+    assert len(w) == int((t1 - t0) / period + 1e-9) == 9    # whole windows inside [t0, t1] only
+    assert w[-1]["t1_s"] <= t1 + 1e-9 and w[0]["t0_s"] == t0
+    np.testing.assert_allclose(np.diff([r["t0_s"] for r in w]), period)
+    assert all(r["p_h_rms"] == 1.0 for r in w)
+    # a measure phase shorter than one window has none
+    live.begin_step(step, {"frequency_hz": 225.0, "vpp_v": 6.0, "offset_v": 3.0}, 1.0)
+    live.begin_measure(step, 1.0, 1.03)
+    t = np.arange(1.0, 1.2, 1e-3)
+    live._consume([("residual", 0, Block("p_h", t, np.ones_like(t), np.ones(t.shape, bool), "Pa"))])
+    assert len(live.windows) == 9
