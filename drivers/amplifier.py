@@ -398,6 +398,13 @@ class Amplifier:
         """(lower, upper): the rig-time interval the stream's t_start is known to lie in."""
         return self._t_lower, self._t_upper
 
+    @property
+    def stamp_error_bound_s(self) -> float:
+        """How far the stream's stamps can be off at most: the distance from the t_start in use
+        to the farther bound (half the interval in real time)."""
+        t0, (lo, up) = self._stream_t0, self.t_start_bounds_s
+        return max(t0 - lo, up - t0, 0.0)
+
     def read_stream(self, n: int, silence_s: float | None = None) -> MonitorBlock:
         """The next n sample slots of the stream (lost or corrupted frames as invalid NaN).
         silence_s: how long the stream may stay silent before InstrumentTimeout (default: the

@@ -394,9 +394,8 @@ class Rig:
                 "can_missing": sum(v["missing"] for v in can["nodes"].values()),
                 "can_bad_frames": sum(v["bad_frames"] for v in can["nodes"].values()),
                 "amp_blocks": self.stats["amp_blocks"], "amp_lost": self.stats["amp_lost"],
-                # the coil-current stamps are known to within this (half the interval the
-                # stream's start is bounded to; drivers/amplifier.py)
-                "amp_stamp_uncertainty_s": 0.5 * (amp.t_start_bounds_s[1] - amp.t_start_bounds_s[0]),
+                # the coil-current stamps are off by at most this (drivers/amplifier.py)
+                "amp_stamp_uncertainty_s": amp.stamp_error_bound_s,
                 "amp_t_start_corrections_s": amp.t_start_corrections_s,
                 "amp_t_start_bounds_crossed": amp.t_start_bounds_crossed,
                 "flow_polls": self.stats["flow_polls"], "flow_errors": self.stats["flow_errors"]}

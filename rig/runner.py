@@ -815,6 +815,11 @@ class Runner:
             self.echo(f"warning: acquisition fell behind: {sent} of {total} CAN SYNC slots sent "
                       f"({100.0 * sent / max(total, 1):.1f} %), {missing} sensor samples missing "
                       f"(flagged invalid); this machine is short of CPU for the rig")
+        elif sent:
+            unc = d.get("amp_stamp_uncertainty_s", math.nan)
+            stamps = (f"; coil-current stamps within ±{1e3 * unc:.2f} ms" if math.isfinite(unc)
+                      else "")
+            self.echo(f"acquisition: {sent} CAN SYNCs, none skipped, no sample missing{stamps}")
 
     def _live_close(self, s: Any) -> None:
         """The last step's sweep point, then stop the twin and the stream; their statistics

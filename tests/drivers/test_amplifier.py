@@ -272,8 +272,10 @@ def test_amplifier_sim_start_time_lies_within_its_bounds(sim_amp):
     a.stop_stream()
     assert lo <= sim._stream_t0 <= up, (lo - sim._stream_t0, up - sim._stream_t0)
     assert a.t_start_bounds_crossed == 0
-    # the estimate is the middle: within half the interval (measured here ~0.4 ms wide)
+    # the estimate is the middle: within half the interval (measured here ~0.4 ms wide), which
+    # is the error bound the driver reports
     assert abs(a._stream_t0 - sim._stream_t0) <= 0.5 * (up - lo) + 1e-12
+    assert a.stamp_error_bound_s == pytest.approx(0.5 * (up - lo), abs=1e-12)
     assert lo >= lower0
 
 
@@ -434,6 +436,7 @@ def test_amplifier_stream_start_time_on_a_virtual_clock_is_the_arrival_bound():
     t = ScriptedTransport([(START_1K, START_1K_OK + b"".join(STREAM))])
     a = Amplifier(t, VirtualScriptedClock([0.0, 0.010, 0.0105]))
     assert a.start_stream(1000, calibrate_s=0.004) == pytest.approx(0.0075, abs=1e-12)
+    assert a.stamp_error_bound_s == pytest.approx(0.0075, abs=1e-12)     # all of [0, 7.5 ms]
 
 
 def test_amplifier_monitor_block_as_acquisition_blocks():

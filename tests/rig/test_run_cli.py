@@ -273,11 +273,16 @@ def test_ctrl_c_twice_aborts_after_the_safe_state(tmp_path):
         assert (ev["kind"] == "safe_state").sum() == 2          # before the run, and at the end
         assert "FAILED" not in " ".join(ev["message"])
         assert s.summary.iloc[-1]["status"] == "aborted"
-        # the data up to the stop are kept: the last samples are from the safe state's time
-        # (less 50 ms: SYNCs run late under load) and the step holds 0.5 s or more of them
+        # the data up to the stop are kept: the last samples are from the safe state's time,
+        # less 50 ms (a few SYNC periods) and however late the SYNC master ran at worst (a
+        # stall there delays the last samples, it does not lose buffered ones), and the step
+        # holds 0.5 s or more of them
+        import json
+        acq = json.loads(ev.loc[ev["kind"] == "acquisition", "message"].iloc[-1])
         t_stop = ev.loc[ev["kind"] == "aborted", "t_s"].iloc[0]
         c = s.channel(0, "p_h")
-        assert c.time.max() >= t_stop - 0.05 and c.time.max() - c.time.min() >= 0.5
+        assert c.time.max() >= t_stop - 0.05 - acq["can_late_max_s"], (c.time.max(), t_stop, acq)
+        assert c.time.max() - c.time.min() >= 0.5
 
 
 def test_kill_9_leaves_every_completed_step(tmp_path):
