@@ -60,7 +60,7 @@ stream by bounding ``t_start`` on the rig clock from both sides, as NTP bounds a
 t_start is taken as the middle of the interval, the estimate with the smallest worst-case error
 (on the virtual clock of --fast, the upper bound, which is exact there: see _t_start_estimate):
 with similar latencies both ways it is off by their difference over two (measured on this
-machine's pty, simulated rig in its own process: 0.002–0.022 ms; the upper bound alone, used
+machine's pty, simulated rig in its own process: 0.002–0.055 ms; the upper bound alone, used
 before, ran 0.17–0.30 ms late, which at 200 Hz put 55–85 kPa into the real-time p_ch residual).
 `start_stream` reads the first `calibrate_s` (50 ms) of frames (kept for `read_stream`); after
 that, every block and every request keeps tightening the bounds. When the estimate moves back,

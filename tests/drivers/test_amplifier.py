@@ -235,7 +235,8 @@ def test_amplifier_sim_stream_1khz_timestamps_follow_the_plant(sim_amp, wall_clo
     assert b.valid.all() and b.lost == 0
     # Find the stamp offset d that best explains the samples as 2 A sin(2π 50 (t + d)). The
     # issue asks for sub-millisecond alignment: |d| < 0.5 ms, which a one-sample (1 ms) slip fails.
-    # (Measured here: 0.002–0.022 ms off; the upper bound alone ran 0.17–0.30 ms late.)
+    # (Measured with the simulated rig in its own process: 0.002–0.055 ms off; the upper bound
+    # alone ran 0.17–0.30 ms late.)
     offsets = np.arange(-3e-3, 3e-3, 1e-5)
     sse = [np.sum((b.current_a - 2.0 * np.sin(2 * np.pi * 50.0 * (b.t_s + d))) ** 2) for d in offsets]
     d = offsets[int(np.argmin(sse))]
