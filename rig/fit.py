@@ -8,8 +8,8 @@ Method
 - Residuals: for every completed step, model flow minus measured flow [L/min]; the model flow is
   `rig.offline.run_job` at the step's setpoints (the report's operating point, default settle and
   window), the measured one the session summary's `flow_lpm`. Unweighted: every step counts alike.
-- Optionally (`waveforms=True`) the measured p_h series of each step's measure window against the
-  model's p_h on the step's own timeline: the model runs from its bias equilibrium at the start of
+- Optionally (`waveforms=True`) the measured p_h series (or those of `waveform_channels`: p_h,
+  p_ch, p_l) of each step's measure window against the model's on the step's own timeline: the model runs from its bias equilibrium at the start of
   the step's drive ramp (where the rig recentres the piston, so the high-side volume grows with
   x_L as on the rig) to the end of the measure window, and is shifted in time by the delta within
   one drive period that matches the samples best (the rig's drive phase against its clock is not
@@ -47,8 +47,10 @@ from model.params import ParameterSet
 
 from .offline import Executor, Job, OfflineError, StepPoint, run_job, session_params, session_points
 
-#: waveform channels compared with --waveforms (a channel of both the session and the model)
+#: waveform channels compared with --waveforms by default (a channel of both the session and the model)
 WAVEFORM_CHANNELS: tuple[str, ...] = ("p_h",)
+#: the channels --waveform-channels may name (pressures: the same name in the session and the model)
+WAVEFORM_CHOICES: tuple[str, ...] = ("p_h", "p_ch", "p_l")
 #: at most this many measured samples per step and channel (evenly thinned beyond)
 MAX_WAVE_SAMPLES = 400
 #: time shifts per drive period tried in the waveform alignment (refined by a parabola)
@@ -111,6 +113,10 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 def _measured_waves(session: Any, point: StepPoint, channels: Sequence[str]) -> tuple[MeasuredWave, ...]:
     t_end = point.measured.get("t_end_s", math.nan)
+    # the measure window the runner recorded (the last step's group runs on to the safe state,
+    # so its t_end_s is later); older sessions: the measure_s before the step's end
+    m0 = point.measured.get("measure_start_s", math.nan)
+    m1 = point.measured.get("measure_end_s", math.nan)
     out = []
     for ch in channels:
         try:
@@ -118,8 +124,11 @@ def _measured_waves(session: Any, point: StepPoint, channels: Sequence[str]) -> 
         except KeyError:
             raise FitError(f"{session.path}: step {point.index} has no '{ch}' channel "
                            f"(needed by --waveforms)") from None
-        t1 = t_end if math.isfinite(t_end) else (float(c.time[-1]) if c.time.size else math.nan)
-        t0 = t1 - point.measure_s
+        if math.isfinite(m0) and math.isfinite(m1):
+            t0, t1 = m0, m1
+        else:
+            t1 = t_end if math.isfinite(t_end) else (float(c.time[-1]) if c.time.size else math.nan)
+            t0 = t1 - point.measure_s
         t_ramp = t0 - point.lead_s
         sel = c.valid & np.isfinite(c.value) & (c.time >= t0) & (c.time <= t1)
         t, v = c.time[sel] - t_ramp, c.value[sel]
@@ -190,7 +199,9 @@ def waveform_residuals(job: Job, waves: Sequence[MeasuredWave]) -> list[np.ndarr
     step's timeline from its bias equilibrium at t = 0 (the start of the rig's drive ramp, where
     the piston is recentred: the high-side volume then grows with x_L as on the rig) and is shifted
     in time by the delta in [-T/2, T/2) (T: the drive period) that fits the samples best: the rig's
-    drive phase against its clock is not recorded."""
+    drive phase against its clock is not recorded. One delta for all the step's channels (one
+    drive, one clock), chosen on their summed squared residuals, each scaled by the channel's
+    measured peak-to-peak: the phases of the channels against each other are fitted too."""
     from model import Model
     f = job.conditions.frequency_hz
     if f <= 0 or not waves:
@@ -205,18 +216,17 @@ def waveform_residuals(job: Job, waves: Sequence[MeasuredWave]) -> list[np.ndarr
     if t_lo > 0:
         s, _ = m.advance(s, t_lo, t_out=np.array([t_lo]), signals=False)
     _, r = m.advance(s, float(t[-1]), t_out=t)
-    out = []
     shifts = (np.arange(PHASE_GRID) / PHASE_GRID - 0.5) * T
-    for w in waves:
-        y = r[w.channel]
-        sse = np.array([np.sum((np.interp(w.t_s + d, t, y) - w.value) ** 2) for d in shifts])
-        g = int(np.argmin(sse))
-        a, b, c = sse[max(g - 1, 0)], sse[g], sse[min(g + 1, PHASE_GRID - 1)]
-        den = a - 2 * b + c
-        frac = float(np.clip(0.5 * (a - c) / den, -1, 1)) if den > 0 and 0 < g < PHASE_GRID - 1 else 0.0
-        d = shifts[g] + frac * T / PHASE_GRID
-        out.append(np.interp(w.t_s + d, t, y) - w.value)
-    return out
+    ys = [r[w.channel] for w in waves]
+    scales = [1.0 / max(w.ptp, 1e-30) ** 2 for w in waves]
+    sse = np.array([sum(sc * np.sum((np.interp(w.t_s + d, t, y) - w.value) ** 2)
+                        for w, y, sc in zip(waves, ys, scales)) for d in shifts])
+    g = int(np.argmin(sse))
+    a, b, c = sse[max(g - 1, 0)], sse[g], sse[min(g + 1, PHASE_GRID - 1)]
+    den = a - 2 * b + c
+    frac = float(np.clip(0.5 * (a - c) / den, -1, 1)) if den > 0 and 0 < g < PHASE_GRID - 1 else 0.0
+    d = shifts[g] + frac * T / PHASE_GRID
+    return [np.interp(w.t_s + d, t, y) - w.value for w, y in zip(waves, ys)]
 
 
 def run_fit_job(fj: FitJob) -> dict[str, Any]:
@@ -519,7 +529,8 @@ def fitted_yaml(result: FitResult, base_text: str | None = None, command: str = 
         doc[group][fp.name]["start"] = float(f"{fp.start:.12g}")
     meta = {
         "method": ("scipy.optimize.least_squares (trf) on model - measured flow [L/min] per step"
-                   + (" and the phase-aligned p_h waveforms (flow-equivalent weight)"
+                   + (f" and the phase-aligned {', '.join(result.options.waveform_channels)}"
+                      " waveforms (flow-equivalent weight, one time shift per step)"
                       if result.options.waveforms else "")
                    + "; bounds: each parameter's range"),
         "std_error": "cov = s^2 (J^T J)^-1 at the solution, s^2 = SSR/(n - p); 1 standard error, "

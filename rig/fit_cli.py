@@ -70,7 +70,11 @@ def format_parameters(result) -> list[str]:
               default=Path("fitted.yaml"), show_default=True,
               help="The fitted parameter file (nominal layout; use it with --params elsewhere).")
 @click.option("--waveforms", is_flag=True,
-              help="Fit the measured p_h waveforms too (phase-aligned; see docs/offline.md).")
+              help="Fit the measured pressure waveforms too (phase-aligned; see docs/offline.md).")
+@click.option("--waveform-channels", "wave_channels", default="p_h", show_default=True,
+              metavar="CH[,CH...]",
+              help="With --waveforms: which pressures (p_h, p_ch, p_l); one time shift per step "
+                   "for all of them.")
 @click.option("--scheduler", metavar="ADDRESS",
               help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local "
                    "processes; the results are the same.")
@@ -80,11 +84,11 @@ def format_parameters(result) -> list[str]:
               help="Integrator relative tolerance of the fit's model runs.")
 @click.option("--max-evals", type=click.IntRange(min=1), default=40, show_default=True,
               help="Most residual evaluations (each runs every step once; Jacobians apart).")
-def fit(sessions, names, out_file, waveforms, scheduler, workers, rtol, max_evals):
+def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers, rtol, max_evals):
     """Identify model parameters from recorded sessions.
 
     Least squares (scipy) of the model's flow against each completed step's measured flow
-    (`flow_lpm` in the session summary), optionally with the p_h waveforms, in scaled variables
+    (`flow_lpm` in the session summary), optionally with the pressure waveforms, in scaled variables
     and within each parameter's range from the parameter file. The Jacobian is by finite
     differences, all its model runs in parallel (local processes or --scheduler). Standard errors:
     cov = s^2 (J^T J)^-1 at the solution, s^2 = SSR/(n - p).
@@ -95,14 +99,21 @@ def fit(sessions, names, out_file, waveforms, scheduler, workers, rtol, max_eval
 
     Example: rig fit sessions/x.h5 --params fn_amp,lam_s --out fitted.yaml
     """
-    from .fit import FitError, FitOptions, check_names, fit as run_fit, fitted_yaml, load_sessions
+    from .fit import (WAVEFORM_CHOICES, FitError, FitOptions, check_names, fit as run_fit,
+                      fitted_yaml, load_sessions)
     from .offline import Executor, OfflineError
+    channels = tuple(dict.fromkeys(c.strip() for c in wave_channels.split(",") if c.strip()))
+    bad = [c for c in channels if c not in WAVEFORM_CHOICES]
+    if bad or not channels:
+        raise RigUsageError(f"--waveform-channels: {', '.join(bad) or 'none given'}: "
+                            f"allowed are {', '.join(WAVEFORM_CHOICES)}")
     try:
         chosen = check_names(_names(names))
-        data = load_sessions(sessions, waveforms=waveforms)
+        data = load_sessions(sessions, waveforms=waveforms, channels=channels)
     except FitError as e:
         raise RigUsageError(str(e)) from None
-    opts = FitOptions(rtol=rtol, waveforms=waveforms, max_evaluations=max_evals)
+    opts = FitOptions(rtol=rtol, waveforms=waveforms, waveform_channels=channels,
+                      max_evaluations=max_evals)
     try:
         with Executor(scheduler=scheduler, workers=workers) as ex:
             _echo_err(f"fitting {', '.join(chosen)} to {len(data.steps)} steps of "
@@ -122,7 +133,8 @@ def fit(sessions, names, out_file, waveforms, scheduler, workers, rtol, max_eval
     if not result.success:
         click.echo(f"warning: the fit stopped before converging ({result.message})", err=True)
     cmd = " ".join(["rig fit", *(shlex.quote(str(s)) for s in sessions), "--params",
-                    ",".join(chosen), *(["--waveforms"] if waveforms else []),
+                    ",".join(chosen),
+                    *(["--waveforms", "--waveform-channels", ",".join(channels)] if waveforms else []),
                     "--rtol", f"{rtol:g}", "--max-evals", str(max_evals)])
     text = fitted_yaml(result, data.param_text, command=cmd)
     try:

@@ -152,21 +152,24 @@ def test_perturbed_rig_sessions_are_fitted_back(perturbed, tmp_path):
     assert "iteration 1: cost" in r.output                         # progress (stderr, mixed in)
 
 
-def test_waveform_fit_recovers_the_same_parameters(perturbed):
-    """The p_h waveforms on top of the flows: the free-load steps match at the sensor noise
+@pytest.mark.parametrize("channels", [("p_h",), ("p_h", "p_ch")], ids=["p_h", "p_h+p_ch"])
+def test_waveform_fit_recovers_the_same_parameters(perturbed, channels):
+    """The pressure waveforms on top of the flows: the free-load steps match at the sensor noise
     (2-4 kPa of a 320-520 kPa ripple) with the true parameters; the loaded step (after a load
     change the plant's piston keeps moving) does not, which widens the errors. Same tolerances as
-    the flow fit (measured: within 0.2 % and 0.1 %)."""
-    data = load_sessions([perturbed], waveforms=True)
+    the flow fit (measured: within 0.2 % and 0.1 %); p_ch with p_h, one time shift per step."""
+    data = load_sessions([perturbed], waveforms=True, channels=channels)
     with Executor(workers=2) as ex:
-        r = fit(data, ["fn_amp", "lam_s"], ex, FitOptions(waveforms=True))
-    assert r.n_residuals > 5 * 100
+        r = fit(data, ["fn_amp", "lam_s"], ex, FitOptions(waveforms=True, waveform_channels=channels))
+    assert r.n_residuals > 5 * 100 * len(channels)
     assert r.value("fn_amp").fitted == pytest.approx(TRUE["fn_amp"], rel=0.01)
     assert r.value("lam_s").fitted == pytest.approx(TRUE["lam_s"], rel=0.005)
 
 
 @pytest.mark.parametrize("args, words", [
     (["--params", "lam_z"], ["unknown parameter 'lam_z'", "lam_s"]),
+    (["--params", "lam_s", "--waveforms", "--waveform-channels", "p_h,x_L"],
+     ["--waveform-channels: x_L", "allowed are p_h, p_ch, p_l"]),
     (["--params", "fn_ampp,lam_s"], ["did you mean", "fn_amp"]),
     (["--params", "h_R"], ["h_R does not influence", "singular"]),
 ])
@@ -203,3 +206,34 @@ def test_help_says_what_it_does():
     for w in ("--params", "--out", "--waveforms", "--scheduler", "--workers", "Standard errors",
               "least squares"):
         assert w.lower() in r.output.lower(), w
+
+
+def test_waveforms_of_one_step_share_one_time_shift():
+    """Measured waveforms made from the model itself, p_h and p_ch shifted alike: both residuals
+    vanish. p_ch shifted 0.4 ms more than p_h: one shift cannot fit both (one drive, one clock),
+    so the residual shows it, while p_ch alone is fitted by its own shift."""
+    import numpy as np
+
+    from model import Model
+    from rig.fit import MeasuredWave, waveform_residuals
+    cond = Conditions(frequency_hz=200.0, vpp_v=6.0, bias_v=3.0, accumulator_pa=4e5, load_kg=0.0)
+    job = Job(NOMINAL, cond, rtol=1e-6)
+    t = np.linspace(0.30, 0.35, 200)
+    m = Model(NOMINAL, rtol=1e-6)
+    fine = np.linspace(0.0, 0.36, 72_001)
+    _, r = m.advance(m.start(cond), 0.36, t_out=fine)
+
+    def wave(ch, shift):
+        return MeasuredWave(ch, "Pa", t, np.interp(t + shift, fine, r[ch]))
+    ptp = {ch: np.ptp(r[ch][fine > 0.3]) for ch in ("p_h", "p_ch")}
+
+    def rms(x, ch):                      # of the residual, as a share of the channel's ripple
+        return float(np.sqrt(np.mean(x ** 2)) / ptp[ch])
+    # a shift both share is found: what is left is the two model runs' integration and grid
+    # differences (measured 0.04-0.12 % RMS; 0.5 % allowed); 0.4 ms apart, measured 8-15 %
+    res = waveform_residuals(job, [wave("p_h", 1e-3), wave("p_ch", 1e-3)])
+    assert rms(res[0], "p_h") < 5e-3 and rms(res[1], "p_ch") < 5e-3
+    res = waveform_residuals(job, [wave("p_h", 1e-3), wave("p_ch", 1.4e-3)])
+    assert max(rms(res[0], "p_h"), rms(res[1], "p_ch")) > 0.05
+    (alone,) = waveform_residuals(job, [wave("p_ch", 1.4e-3)])
+    assert rms(alone, "p_ch") < 5e-3
