@@ -132,6 +132,7 @@ def main() -> None:
         "p_ch_residual_rmse_kpa_median": float(summ["res_p_ch_rmse"].median() / 1e3),
         "p_ch_residual_rmse_kpa_max": float(summ["res_p_ch_rmse"].max() / 1e3),
         "amp_stamp_uncertainty_ms": 1e3 * rig.acquisition_stats()["amp_stamp_uncertainty_s"],
+        "amp_t_start_bounds_crossed": rig.acquisition_stats()["amp_t_start_bounds_crossed"],
         "can_frames_lost": sum(v["missing"] + v["bad_frames"] for v in can["nodes"].values()),
         "can_sync": can["sync"],
         # stalls of the SYNC (a gap over 20 ms), inside the steps and in all (set-up, clean-up)
