@@ -112,6 +112,7 @@ def main() -> None:
                 c = s.channel(st.index, ch)
                 invalid[ch] = invalid.get(ch, 0) + int(np.count_nonzero(c.valid == 0))
     can = rig.can.stats()
+    acq = rig.acquisition_stats()
     log = rig.can.log                          # every SYNC of the run (the ring holds 65 s)
     _, t_sync = log.sent(max(0, log.latest - log.capacity + 1), log.latest + 1)
     gaps = np.diff(t_sync)
@@ -131,8 +132,8 @@ def main() -> None:
         # the pump-chamber pressure residual (real-time phase errors show here first)
         "p_ch_residual_rmse_kpa_median": float(summ["res_p_ch_rmse"].median() / 1e3),
         "p_ch_residual_rmse_kpa_max": float(summ["res_p_ch_rmse"].max() / 1e3),
-        "amp_stamp_uncertainty_ms": 1e3 * rig.acquisition_stats()["amp_stamp_uncertainty_s"],
-        "amp_t_start_bounds_crossed": rig.acquisition_stats()["amp_t_start_bounds_crossed"],
+        "amp_stamp_uncertainty_ms": 1e3 * acq["amp_stamp_uncertainty_s"],
+        "amp_t_start_bounds_crossed": acq["amp_t_start_bounds_crossed"],
         "can_frames_lost": sum(v["missing"] + v["bad_frames"] for v in can["nodes"].values()),
         "can_sync": can["sync"],
         # stalls of the SYNC (a gap over 20 ms), inside the steps and in all (set-up, clean-up)
