@@ -114,7 +114,8 @@ def main() -> None:
     can = rig.can.stats()
     acq = rig.acquisition_stats()
     log = rig.can.log                          # every SYNC of the run (the ring holds 65 s)
-    _, t_sync = log.sent(max(0, log.latest - log.capacity + 1), log.latest + 1)
+    ks = max(0, log.latest - log.capacity + 1)
+    _, t_sync = log.sent(ks, log.latest + 1)
     gaps = np.diff(t_sync)
     t0_run, t1_run = float(summ["t_start_s"].min()), float(summ["t_end_s"].max())
     big = np.where(gaps > 0.02)[0]
@@ -132,10 +133,10 @@ def main() -> None:
         # the pump-chamber pressure residual (real-time phase errors show here first)
         "p_ch_residual_rmse_kpa_median": float(summ["res_p_ch_rmse"].median() / 1e3),
         "p_ch_residual_rmse_kpa_max": float(summ["res_p_ch_rmse"].max() / 1e3),
-        "amp_stamp_uncertainty_ms": 1e3 * acq["amp_stamp_uncertainty_s"],
-        "amp_t_start_bounds_crossed": acq["amp_t_start_bounds_crossed"],
         "can_frames_lost": sum(v["missing"] + v["bad_frames"] for v in can["nodes"].values()),
         "can_sync": can["sync"],
+        "sync_on_time_pct": 100.0 * can["sync"]["bus_on_time"] / max(1, can["sync"]["bus_slots"]),
+        "acquisition": acq,
         # stalls of the SYNC (a gap over 20 ms), inside the steps and in all (set-up, clean-up)
         "sync_gaps_over_20ms_in_steps": {"n": len(in_run),
                                          "largest_s": max((g for _, g in in_run), default=0.0)},
@@ -143,7 +144,6 @@ def main() -> None:
                                        "largest_s": float(gaps.max()) if gaps.size else 0.0,
                                        "first_at_s": [round(float(t_sync[j]), 3) for j in big[:8]]},
         "run_span_s": [t0_run, t1_run],
-        "amplifier_stream_lost": rig.stats.get("amp_lost"),
         "flowmeter_errors": rig.stats.get("flow_errors"),
         "invalid_samples_in_session": invalid,
         "simulation_process": "separate" if sim_pid else "inline",

@@ -1,63 +1,59 @@
-"""The CAN side of the rig: network setup, the SYNC master (the rig clock), bus load, and the
-collector that turns SYNC-driven TPDOs into sample blocks.
+"""The CAN side of the rig: network setup, the SYNC producer (the rig clock), bus load, EMCY,
+and the collector that turns SYNC-driven TPDOs into sample blocks.
 
-One clock (DESIGN.md)
----------------------
-The rig clock is defined by this module's SYNC master. SYNC k is scheduled at ``t0 + k*T``
-(T = 1/rate, absolute times, so there is no drift). Immediately before SYNC k goes on the bus the
-master records, under the lock of a shared :class:`SyncLog`, the triple
-``(k, t_k, wall_k)``: ``t_k`` is the rig-clock time of the SYNC (exactly ``t0 + k*T`` on a
-virtual clock; in real time the clock's reading at the send, i.e. ``t0 + k*T`` plus the scheduling
-lateness, reported as ``late_max_s``), ``wall_k`` is ``time.time()``, the time base of the CAN
-interface's receive timestamps. Sample k of every SYNC-driven sensor is stamped ``t_k``.
+One clock, as CiA 301 has it
+----------------------------
+The rig's SYNC goes out on its period whatever the nodes reply (a CANopen SYNC producer does not
+wait for anyone); the nodes answer within the synchronous window. Which SYNC does a TPDO answer?
+The one before it **on the bus**. The master therefore reads the SYNC frames in its own receive
+stream, in bus order with the TPDOs: a TPDO belongs to the latest SYNC received before it, and
+once SYNC k+1 has been received every answer to SYNC k is in (so SYNC k is final). This holds
+for any interface whose frames arrive in bus order — socketcan, pcan, kvaser, socketcand — and
+needs no shared clock with the nodes and no counter byte.
 
-*Which SYNC does a TPDO answer?* The TPDO carries no counter. A received TPDO is attributed to the
-latest SYNC whose ``wall_k`` precedes the frame's receive timestamp (CiA 301's synchronous window:
-a synchronous PDO belongs to the SYNC before it). On real hardware the nodes answer within
-microseconds and the interface time-stamps on reception, so this is exact. The simulated nodes
-(drivers/sim/can_sim.py) keep it exact too: they send under the same SyncLog lock and drop a
-reply whose SYNC is no longer the latest (its window has closed), so a late simulation shows up
-as a *missing* sample, never as a value stamped with the wrong SYNC.
+The master sees its own SYNC in the stream in one of two ways (rig file ``can.sync_echo``):
+``second_bus`` (default): the SYNC is sent on a second bus opened on the same channel, whose frames
+the network's bus receives like any other node's (socketcan, kvaser, socketcand, the simulated
+bus); ``own``: one bus with python-can's ``receive_own_messages=True`` (for an adapter that allows
+one handle per channel).
 
-The SYNC frame carries the CiA 301 SYNC counter (1..overflow, default 240) so that the simulated
-nodes can map the frame they receive back to k (and thus to ``t_k``) through the shared SyncLog.
+*Rig time of SYNC k.* Real time: the SYNC frame's receive timestamp on the interface's clock,
+mapped to the rig clock. The mapping is exact where the interface stamps on the host's wall clock
+(socketcan, socketcand, the simulated bus; pcan with the ``uptime`` package); where it does not
+(pcan without ``uptime`` stamps from boot, kvaser from its adapter clock plus an offset taken at
+bus-on) ``timebase: estimate`` takes the offset as the smallest (host receive time - frame stamp)
+seen over the last ``OFFSET_WINDOW_S``: a frame is never received before it is stamped, and the
+smallest delay is a few tens of microseconds; the window follows a drifting adapter clock.
+Virtual clock (``--fast``): the rig time at which the master sent SYNC k (the j-th SYNC echo is the
+j-th SYNC sent: one sender, one bus, in order).
 
 Modes
 -----
-* Real time (WallClock): one scheduling thread sleeps until ``t0 + k*T`` and sends. After a late
-  wake-up it catches up without a burst: consecutive SYNCs are at least ``min_gap`` x T apart
-  (default 0.2 T; the hold below already gives every node time to answer one SYNC before the
-  next), so a stall of S seconds is made up within about 1.25 S and no sample is lost (T/2,
-  tried first, was too slow: with the 0.13 ms wake-up latency and a 0.3 ms mean reply time a
-  catching-up loop took 1.2 ms per SYNC, so it fell further behind until it skipped); each SYNC is stamped with the time it
-  was really sent, so the stamps stay true while the spacing is uneven. Only a stall longer than
-  ``max_late_s`` (default 0.25 s) skips slots (counted in ``skipped``): the samples then are
-  missing, not crowded in. (Skipping after 10 ms instead was tried first: on this 2-core machine
-  a process that shares one GIL among the drivers, the simulated instruments and the plant stalls
-  that long a few times a second, and every stall lost 10+ samples per channel.) A SYNC
-  whose predecessor is still unanswered by some node is held up to ``hold_s`` (default 50 ms)
-  for the reply (real nodes answer within microseconds, so this only absorbs the simulation's
-  latency: a 4 ms hold, tried first, expired several times a second and lost those samples;
-  20 ms, with the simulated rig in its own process, still expired in some live runs, each time
-  losing ~6 SYNCs' replies); a node that let a hold expire is not held for again until it answers. Every hold and
-  every late send is recorded in t_k, so the stamps stay true.
-* Virtual clock (``--fast``): the thread calls ``before_sync(t_k)`` (the simulated rig passes
-  ``CanSimulation.plant_at``, the plant's cached ``sample``, so the plant has reached ``t_k``), advances the clock to ``t_k``, sends SYNC k, and
-  waits until every node whose heartbeat is current has answered it (or ``reply_timeout_s`` of wall
-  time, default 0.25 s: long enough that a simulated node starved by a loaded machine still
-  answers, so fast mode loses nothing). A silent node is waited for only until its heartbeat
-  consumer time runs out.
+* Real time: the SYNC is timed by python-can's ``send_periodic`` where the kernel times it
+  (socketcan's broadcast manager; ``sync_timer: periodic``), or by this module's thread
+  (``sync_timer: thread``, the default elsewhere; python-can's own periodic task on those
+  interfaces is a Python thread too). The thread sends SYNC k at ``t0 + k*T``; after a late wake-up
+  it catches up at ``min_gap`` x T spacing, and after a stall longer than ``max_late_s`` it skips the
+  missed slots (counted): samples are then missing, never crowded in. It never waits for replies.
+  A SYNC counts as *on time* if it left within ``ON_TIME_FRACTION`` x T of its slot.
+* Virtual clock (``--fast``): lock-step, the one place it belongs: the thread calls
+  ``before_sync(t_k)`` (the simulated plant computes up to t_k), advances the clock to t_k, sends
+  SYNC k and waits until every node whose heartbeat is current has answered it (or
+  ``reply_timeout_s`` of wall time).
 
-Wiring (the rig factory does this; only it names the simulation)::
+Commissioning (``connect``)
+---------------------------
+Bus-load check (with the worst case before the mappings are known, again with them) -> per node:
+NMT pre-operational, an SDO ping (0x1000: a node whose heartbeat is off at the factory still
+answers), the sensor's ``commission`` (heartbeat producer 0x1017 first, the SYNC counter 0x1019
+only if it differs, the TPDO switched to every-SYNC in canopen's safe order, mapping and scaling
+read back) -> NMT start -> every node's heartbeat says OPERATIONAL.
 
-    log = SyncLog()
-    sim = CanSimulation(plant, log, clock, channel="meha")          # simulated rig only
-    net = open_network("meha", "virtual", 1_000_000)
-    can = CanMaster(net, clock, rig_sensors(net), log=log,
-                    before_sync=sim.plant_at if clock.virtual else None)
-    sim.boot(); can.connect(); can.start()
-    ... blocks = can.read_blocks(); can.check() ...                 # every ~10-100 ms
-    can.close(); sim.close(); net.disconnect()
+EMCY
+----
+Every node's EMCY (COB-ID 0x80 + id) is consumed: each becomes an event (``take_events``) with
+the sensor's reading of it; by the rig file's per-channel policy it flags the sensor's samples
+invalid until the node's error reset (code 0x0000), only warns, or trips the run.
 
 Bus load
 --------
@@ -69,27 +65,33 @@ after the first: floor((34 + 8n - 1)/4). Hence (Davis et al., Real-Time Systems 
     bits(n) = 8n + 47 + floor((33 + 8n)/4) = 55 + 10n      (n = 0..8; 135 bits for 8 bytes)
 
 and the load is ``sum(rate_i * bits(n_i)) / bitrate``. The rig's frames per second: the SYNC
-(1 byte with the counter) at the SYNC rate, one TPDO1 per node per SYNC, one 1-byte heartbeat per
-node per producer period. Above 80 % :class:`BusLoadError` refuses to connect and says what to
-change (SDO traffic is only at configuration time and not counted).
+(0 bytes, or 1 with the counter) at the SYNC rate, one TPDO per node per SYNC, one 1-byte
+heartbeat per node per producer period. Above 80 % :class:`BusLoadError` refuses to connect and
+says what to change (SDO traffic is only at configuration time and not counted).
 """
+
 from __future__ import annotations
 
 import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Hashable, Iterable, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Protocol, Sequence
 
+import can
 import canopen
 import numpy as np
 
 from drivers.blocks import Block
 from drivers.errors import InstrumentError, InstrumentFault, ProtocolError, SensorSilent
 
+if TYPE_CHECKING:
+    from drivers.clock import RigClock
+
 SYNC_COB_ID = 0x80
 DEFAULT_BITRATE = 1_000_000
 LOAD_LIMIT = 0.80
+EMCY_COB_BASE = 0x80                # EMCY COB-ID = 0x80 + node id (CiA 301 default, 0x1014)
 
 
 # ------------------------------------------------------------------------------------ bus load
@@ -119,7 +121,7 @@ def bus_load(bitrate: float, frames: Iterable[tuple[float, int]]) -> float:
 
 
 def rig_frames(sync_hz: float, pdo_bytes: Sequence[int], heartbeat_s: Sequence[float],
-               sync_counter: bool = True) -> list[tuple[float, int]]:
+               sync_counter: bool = False) -> list[tuple[float, int]]:
     """The steady-state frames of a SYNC-driven CANopen network (see the module docstring)."""
     frames = [(sync_hz, 1 if sync_counter else 0)]
     frames += [(sync_hz, n) for n in pdo_bytes]
@@ -129,7 +131,7 @@ def rig_frames(sync_hz: float, pdo_bytes: Sequence[int], heartbeat_s: Sequence[f
 
 def check_bus_load(bitrate: float, sync_hz: float, pdo_bytes: Sequence[int],
                    heartbeat_s: Sequence[float], limit: float = LOAD_LIMIT,
-                   sync_counter: bool = True) -> float:
+                   sync_counter: bool = False) -> float:
     """Return the bus load of the rig's CAN traffic; raise BusLoadError above `limit`."""
     frames = rig_frames(sync_hz, pdo_bytes, heartbeat_s, sync_counter)
     load = bus_load(bitrate, frames)
@@ -146,12 +148,16 @@ def check_bus_load(bitrate: float, sync_hz: float, pdo_bytes: Sequence[int],
     return load
 
 
+
+
 # ------------------------------------------------------------------------------------ network
-def open_network(channel: str = "meha", interface: str = "virtual",
-                 bitrate: int = DEFAULT_BITRATE, *, bus=None, **kwargs) -> canopen.Network:
+def open_network(channel: str | int = "meha", interface: str = "virtual",
+                 bitrate: int = DEFAULT_BITRATE, *, bus: can.BusABC | None = None,
+                 **kwargs: object) -> canopen.Network:
     """A connected canopen.Network. NOTIFIER_CYCLE is set to 0.1 s on the instance (not the
     class) so that disconnect() takes ~0.1 s instead of ~1 s. ``bus``: an open python-can bus
-    to use as it is (e.g. the two-process bus of drivers/canpipe.py)."""
+    to use as it is (e.g. the simulated bus's in-process end); ``kwargs``: further python-can
+    options (host/port for socketcand, receive_own_messages, ...)."""
     net = canopen.Network(bus)
     net.NOTIFIER_CYCLE = 0.1
     if bus is None:
@@ -161,222 +167,221 @@ def open_network(channel: str = "meha", interface: str = "virtual",
     return net
 
 
-# ------------------------------------------------------------------------------------ SYNC log
-class SyncLog:
-    """Ring buffer of the SYNCs sent: k -> (rig time, wall time, counter byte).
+# ------------------------------------------------------------------------------------ SYNC record
+class SyncRecord:
+    """The SYNCs seen on the bus, k = 0, 1, ... in bus order: rig time and interface timestamp.
 
-    Shared by the master (writer) and, on the simulated rig, the simulated nodes: in-process, or
-    across processes (`shared()` / `attach()`: the arrays in shared memory, the lock a
-    multiprocessing one) when the simulated rig runs in its own process.
-    `lock` orders a SYNC's record+send against the simulated nodes' check+reply.
+    A ring of ``capacity`` entries (65 s at 1 kHz by default), written by the master's receive
+    thread only; readers take the arrays under the master's lock.
     """
 
-    def __init__(self, capacity: int = 1 << 16, counter_overflow: int = 240, *,
-                 _buf=None, _lock=None) -> None:
+    def __init__(self, capacity: int = 1 << 16) -> None:
         if capacity & (capacity - 1):
             raise ValueError("capacity must be a power of two")
-        if counter_overflow and not 2 <= counter_overflow <= 240:
-            raise ValueError("CiA 301 SYNC counter overflow is 0 (no counter) or 2..240")
         self.capacity = capacity
         self.mask = capacity - 1
-        self.counter_overflow = counter_overflow
-        if _buf is None:
-            self.t = np.zeros(capacity)
-            self.wall = np.zeros(capacity)
-            self.k = np.full(capacity, -1, np.int64)   # which SYNC occupies each slot (-1: none)
-            self._latest = np.full(1, -1, np.int64)
-        else:                                 # views into one shared block: t, wall, k, latest
-            n = capacity
-            self.t = np.ndarray((n,), np.float64, _buf, 0)
-            self.wall = np.ndarray((n,), np.float64, _buf, 8 * n)
-            self.k = np.ndarray((n,), np.int64, _buf, 16 * n)
-            self._latest = np.ndarray((1,), np.int64, _buf, 24 * n)
-        self.lock = _lock if _lock is not None else threading.Lock()
-        self._shm = None
+        self.t = np.zeros(capacity)                  # rig time of SYNC k [s]
+        self.stamp = np.zeros(capacity)              # the interface's receive timestamp [s]
+        self.k = np.full(capacity, -1, np.int64)     # which SYNC occupies each slot (-1: none)
+        self.latest = -1
 
-    @classmethod
-    def shared(cls, ctx, capacity: int = 1 << 16, counter_overflow: int = 240) -> "SyncLog":
-        """A log in shared memory, to hand to another process with `handle()` / `attach()`
-        (ctx: the multiprocessing context whose processes share it)."""
-        from multiprocessing import shared_memory
-        shm = shared_memory.SharedMemory(create=True, size=(24 * capacity + 8))
-        log = cls(capacity, counter_overflow, _buf=shm.buf, _lock=ctx.Lock())
-        log.k[:] = -1
-        log._latest[0] = -1
-        log._shm = shm
-        return log
-
-    def handle(self) -> tuple:
-        """What `attach` needs in the other process (picklable by multiprocessing at spawn)."""
-        if self._shm is None:
-            raise ValueError("this SyncLog is not in shared memory (make it with SyncLog.shared)")
-        return (self._shm.name, self.capacity, self.counter_overflow, self.lock)
-
-    @classmethod
-    def attach(cls, handle: tuple) -> "SyncLog":
-        from multiprocessing import shared_memory
-        name, capacity, overflow, lock = handle
-        shm = shared_memory.SharedMemory(name=name)
-        log = cls(capacity, overflow, _buf=shm.buf, _lock=lock)
-        log._shm = shm
-        return log
-
-    def release(self, unlink: bool = False) -> None:
-        """Let go of the shared memory (the creator unlinks it); the log stays readable."""
-        if self._shm is None:
-            return
-        shm, self._shm = self._shm, None
-        # keep what was logged readable (stats after the run), in private memory
-        self.t, self.wall, self.k, self._latest = (a.copy() for a in (self.t, self.wall, self.k,
-                                                                        self._latest))
-        try:
-            shm.close()
-        except BufferError:                  # a view is still held somewhere: leave it mapped
-            pass
-        if unlink:
-            try:
-                shm.unlink()
-            except FileNotFoundError:
-                pass
-
-    @property
-    def latest(self) -> int:
-        """k of the latest SYNC recorded (-1: none yet)."""
-        return int(self._latest[0])
-
-    def counter(self, k: int) -> int | None:
-        return k % self.counter_overflow + 1 if self.counter_overflow else None
-
-    def record(self, k: int, t: float, wall: float) -> None:
+    def record(self, k: int, t: float, stamp: float) -> None:
         s = k & self.mask
-        self.t[s] = t
-        self.wall[s] = wall
-        self.k[s] = k
-        self._latest[0] = k                   # published last
+        self.t[s], self.stamp[s], self.k[s] = t, stamp, k
+        self.latest = k
 
     def time_of(self, k: int) -> float:
         if k < 0 or self.k[k & self.mask] != k:
-            raise KeyError(f"SYNC {k} is not in the log (latest {self.latest})")
+            raise KeyError(f"SYNC {k} is not in the record (latest {self.latest})")
         return float(self.t[k & self.mask])
 
     def sent(self, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
-        """The SYNCs among k0..k1-1 that were sent (skipped slots are not) and their rig times."""
+        """The SYNCs among k0..k1-1 still in the ring, and their rig times."""
         ks = np.arange(k0, k1, dtype=np.int64)
         slots = ks & self.mask
         ok = self.k[slots] == ks
         return ks[ok], self.t[slots[ok]]
 
-    def k_at_wall(self, ts: float, depth: int = 64) -> int | None:
-        """The latest SYNC sent at or before wall time `ts` (None: before the first / too old)."""
-        k = self.latest
-        stop = max(-1, k - depth)
-        wall, mask, kk = self.wall, self.mask, self.k
-        while k > stop:
-            s = k & mask
-            if wall[s] <= ts and kk[s] == k:       # (a skipped slot holds no SYNC)
-                return k
-            k -= 1
-        return None
 
-    def k_of_counter(self, counter: int | None) -> int | None:
-        """The latest SYNC whose counter byte is `counter` (the latest SYNC if no counter)."""
-        k = self.latest
-        if k < 0:
-            return None
-        if counter is None or not self.counter_overflow:
-            return k
-        back = (k % self.counter_overflow + 1 - counter) % self.counter_overflow
-        return k - back if k - back >= 0 else None
+class TimeBase:
+    """Interface timestamp -> rig time (see the module docstring, 'Rig time of SYNC k').
+
+    ``host``: the interface stamps on the host's wall clock (``time.time()``); ``estimate``: its
+    offset to the host clock is the smallest observed (host receive time - stamp) over the last
+    ``window_s``.
+    """
+
+    def __init__(self, clock: "RigClock", mode: str = "host", window_s: float = 10.0) -> None:
+        if mode not in ("host", "estimate"):
+            raise ValueError(f"timebase must be 'host' or 'estimate', not {mode!r}")
+        self.clock, self.mode, self.window_s = clock, mode, window_s
+        self.wall_to_rig = clock.wall_offset() if hasattr(clock, "wall_offset") else 0.0
+        self._best = math.inf                        # min(host - stamp) in the current window
+        self._prev_best = math.inf
+        self._window_end = time.monotonic() + window_s
+        self.offset_s = 0.0                          # stamp + offset_s = host wall time
+
+    def observe(self, stamp: float) -> None:
+        """Called for every received frame (estimate mode only does anything)."""
+        if self.mode != "estimate":
+            return
+        d = time.time() - stamp
+        if d < self._best:
+            self._best = d
+        now = time.monotonic()
+        if now > self._window_end:
+            self._prev_best, self._best = self._best, math.inf
+            self._window_end = now + self.window_s
+        self.offset_s = min(self._best, self._prev_best)
+
+    def rig_time(self, stamp: float) -> float:
+        return stamp + self.offset_s + self.wall_to_rig
 
 
-# ------------------------------------------------------------------------------------ SYNC master
-class SyncMaster:
-    """Sends SYNC (COB-ID 0x80) at `rate_hz` on the rig clock from one scheduling thread."""
+# ------------------------------------------------------------------------------------ socketcand BCM
+class SocketcandBcm:
+    """A socketcand server's broadcast manager, for a SYNC timed off this process.
 
-    def __init__(self, network: canopen.Network, clock, rate_hz: float = 1000.0, *,
-                 log: SyncLog | None = None, reply_timeout_s: float = 0.25,
-                 start_delay_s: float = 0.002, max_late_s: float = 0.25,
-                 min_gap: float = 0.2, hold_s: float = 0.050,
-                 present: Callable[[], set] | None = None,
+    socketcand's BCM mode (linux-can/socketcand doc/protocol.md) takes cyclic send jobs:
+    ``< add secs usecs can_id can_dlc data... >`` starts one (the server's kernel broadcast
+    manager times it), ``< delete can_id >`` ends it, and closing the connection ends its jobs.
+    No reply on success. python-can's socketcand interface speaks raw mode only, so this is its own
+    small TCP client: greeting ``< hi >``, ``< open BUS >`` -> ``< ok >``, then the job commands.
+    """
+
+    def __init__(self, host: str, port: int, channel: str, timeout_s: float = 5.0) -> None:
+        import socket
+        self.where = f"socketcand {host}:{port} bus {channel!r}"
+        try:
+            self.sock = socket.create_connection((host, int(port)), timeout=timeout_s)
+            self._expect("< hi >")
+            self.sock.sendall(f"< open {channel} >".encode("ascii"))
+            self._expect("< ok >")
+        except OSError as e:
+            raise InstrumentError(f"CAN bus ({self.where})", "open BCM", f"cannot connect: {e}") from None
+        self._job: int | None = None
+
+    def _expect(self, text: str) -> None:
+        got = b""
+        while not got.rstrip().endswith(b">"):
+            chunk = self.sock.recv(256)
+            if not chunk:
+                break
+            got += chunk
+        if got.decode("ascii", "replace").strip() != text:
+            raise InstrumentError(f"CAN bus ({self.where})", "open BCM",
+                                  f"expected {text!r}, got {got!r}")
+
+    def add_cyclic(self, cob_id: int, data: bytes, period_s: float) -> None:
+        us = int(round(period_s * 1e6))
+        body = " ".join(f"{b:x}" for b in data)
+        cmd = f"< add {us // 1_000_000} {us % 1_000_000} {cob_id:03X} {len(data)}{' ' + body if body else ''} >"
+        self.sock.sendall(cmd.encode("ascii"))
+        self._job = cob_id
+
+    def stop(self) -> None:
+        """End the job and the connection (idempotent)."""
+        try:
+            if self._job is not None:
+                self.sock.sendall(f"< delete {self._job:03X} >".encode("ascii"))
+                self._job = None
+        except OSError:
+            pass
+        finally:
+            self.sock.close()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """A single frame through the BCM (``< send ... >``)."""
+        body = " ".join(f"{b:x}" for b in msg.data)
+        cmd = f"< send {msg.arbitration_id:03X} {len(msg.data)}{' ' + body if body else ''} >"
+        self.sock.sendall(cmd.encode("ascii"))
+
+    def shutdown(self) -> None:
+        self.stop()
+
+
+# ------------------------------------------------------------------------------------ SYNC producer
+ON_TIME_FRACTION = 0.5        # a SYNC left within this fraction of a period of its slot: on time
+_LATE_EDGES_S = np.array([0.0, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2])
+_LATE_LABELS = ("<0.1", "0.1-0.2", "0.2-0.5", "0.5-1", "1-2", "2-5", "5-10", ">=10")
+
+
+class SyncProducer:
+    """Sends SYNC (COB-ID 0x80, DLC 0, or 1 with the CiA 301 counter) at ``rate_hz`` on ``bus``.
+
+    Real time: on its period, never waiting for replies (see the module docstring, 'Modes');
+    ``timer='periodic'`` hands the timing to python-can's ``send_periodic`` (kernel-timed on
+    socketcan). Virtual clock: lock-step with the nodes' replies.
+    """
+
+    def __init__(self, bus: can.BusABC, clock: "RigClock", rate_hz: float = 1000.0, *,
+                 counter_overflow: int = 0, timer: str = "thread", start_delay_s: float = 0.002,
+                 max_late_s: float = 0.25, min_gap: float = 0.2, reply_timeout_s: float = 0.25,
+                 present: Callable[[], set[str]] | None = None,
                  before_sync: Callable[[float], object] | None = None) -> None:
         if rate_hz <= 0:
             raise ValueError("SYNC rate must be positive")
-        self.network = network
-        self.clock = clock
+        if counter_overflow and not 2 <= counter_overflow <= 240:
+            raise ValueError("CiA 301 SYNC counter overflow (0x1019) is 0 (no counter) or 2..240")
+        if timer not in ("thread", "periodic", "bcm"):
+            raise ValueError(f"sync timer must be 'thread', 'periodic' or 'bcm', not {timer!r}")
+        if timer != "thread" and (counter_overflow or clock.virtual):
+            raise ValueError(f"sync timer {timer!r} sends one fixed frame in real time: "
+                             "no SYNC counter, no virtual clock")
+        if timer == "bcm" and not isinstance(bus, SocketcandBcm):
+            raise ValueError("sync timer 'bcm' needs a socketcand server's BCM connection")
+        self.bus, self.clock = bus, clock
         self.rate_hz = float(rate_hz)
         self.period_s = 1.0 / self.rate_hz
-        self.log = log or SyncLog()
-        self.reply_timeout_s = reply_timeout_s
+        self.counter_overflow = counter_overflow
+        self.timer = timer
         self.start_delay_s = start_delay_s
+        self.max_late_s = max(max_late_s, 2 * self.period_s)
         self.min_gap_s = min_gap * self.period_s
-        self.hold_s = float(hold_s)
-        self.max_late_s = max(max_late_s, self.hold_s + self.period_s)
+        self.reply_timeout_s = reply_timeout_s
         self.present = present
         self.before_sync = before_sync
         self.t0: float | None = None
         self.sent = 0
+        self.on_time = 0
         self.skipped = 0
-        self.skips: list[tuple[float, int]] = []   # (rig time, slots) of the first long stalls
+        self.skips: list[tuple[float, int]] = []    # (rig time, slots) of the first long stalls
         self.reply_timeouts = 0
         self.late_max_s = 0.0
+        self._sent_t = np.zeros(1 << 16)            # virtual clock: rig time of SYNC j sent (ring)
         self.error: BaseException | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._task: can.broadcastmanager.CyclicSendTaskABC | None = None
         self._next_k = 0
-        # virtual-clock pacing: who must answer each SYNC
+        # virtual clock: who must answer the SYNC in flight
         self._cv = threading.Condition()
-        self._expected: set[Hashable] = set()
-        self._absent: set[Hashable] = set()
-        self._replied: set[Hashable] = set()
-        self._want: set[Hashable] = set()
+        self._expected: set[str] = set()
+        self._replied: set[str] = set()
         self._waiting_k = -1
 
-    # -- replies (called from the master network's notifier thread)
-    def expect(self, keys: Iterable[Hashable]) -> None:
+    def sent_time(self, j: int) -> float | None:
+        """Virtual clock: the rig time of the j-th SYNC sent (None if not sent or overwritten)."""
+        if 0 <= j < self.sent and self.sent - j <= self._sent_t.size:
+            return float(self._sent_t[j & (self._sent_t.size - 1)])
+        return None
+
+    # -- replies (virtual clock; called from the master's receive thread)
+    def expect(self, keys: Iterable[str]) -> None:
         with self._cv:
             self._expected = set(keys)
-            self._absent &= self._expected
 
-    def replied(self, k: int, key: Hashable) -> None:
+    def replied(self, k: int, key: str) -> None:
         with self._cv:
-            self._absent.discard(key)
             if k == self._waiting_k:
                 self._replied.add(key)
-                if self._replied >= self._want:
-                    self._cv.notify()
-
-    def _arm(self, k: int) -> None:
-        with self._cv:
-            self._waiting_k = k
-            self._replied = set()
-
-    def _wait_replies(self, timeout_s: float) -> None:
-        """Wait until every expected, not absent node has answered the armed SYNC."""
-        deadline = time.monotonic() + timeout_s
-        with self._cv:
-            expected = self._expected - self._absent
-            if self.present is not None:
-                expected &= self.present()
-            self._want = expected
-            while not self._stop.is_set():
-                missing = expected - self._replied
-                if not missing:
-                    return
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    self.reply_timeouts += 1
-                    # real time: do not hold for that node again until it answers once more
-                    # (a node alive but not sending PDOs must not slow the SYNC); fast mode:
-                    # keep waiting while its heartbeat is current (SYNCs there go back to back,
-                    # so a slow simulated node would otherwise never catch up)
-                    if self.present is None or not self.clock.virtual:
-                        self._absent |= missing
-                    return
-                self._cv.wait(left)
+                self._cv.notify()
 
     # -- thread
     @property
     def running(self) -> bool:
+        if self._task is not None:
+            return True
         return self._thread is not None and self._thread.is_alive()
 
     def start(self) -> None:
@@ -385,6 +390,15 @@ class SyncMaster:
         if self.t0 is None:
             self.t0 = self.clock.now() + self.start_delay_s
         self._stop.clear()
+        if self.timer == "periodic":
+            msg = can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
+            self._task = self.bus.send_periodic(msg, self.period_s)
+            return
+        if self.timer == "bcm":
+            assert isinstance(self.bus, SocketcandBcm)
+            self.bus.add_cyclic(SYNC_COB_ID, b"", self.period_s)
+            self._task = self.bus
+            return
         self._thread = threading.Thread(target=self._run, name="can-sync", daemon=True)
         self._thread.start()
 
@@ -392,21 +406,20 @@ class SyncMaster:
         self._stop.set()
         with self._cv:
             self._cv.notify_all()
+        if self._task is not None:
+            try:
+                self._task.stop()
+            except (can.CanError, OSError):
+                pass
+            self._task = None
         if self._thread is not None:
             self._thread.join(timeout_s)
             self._thread = None
 
-    def _send(self, k: int, t: float | None) -> float:
-        log = self.log
-        counter = log.counter(k)
-        data = bytes([counter]) if counter is not None else b""
-        with log.lock:
-            if t is None:
-                t = self.clock.now()
-            log.record(k, t, time.time())
-            self.network.send_message(SYNC_COB_ID, data)
+    def _send(self, k: int) -> None:
+        data = bytes([k % self.counter_overflow + 1]) if self.counter_overflow else b""
+        self.bus.send(can.Message(arbitration_id=SYNC_COB_ID, data=data, is_extended_id=False))
         self.sent += 1
-        return t
 
     def _run(self) -> None:
         try:
@@ -419,14 +432,14 @@ class SyncMaster:
 
     def _run_wall(self) -> None:
         T, t0, k, clock = self.period_s, self.t0, self._next_k, self.clock
+        assert t0 is not None
         last = -math.inf
+        on_time_s = ON_TIME_FRACTION * T
         while not self._stop.is_set():
             t_k = t0 + k * T
             dt = max(t_k, last + self.min_gap_s) - clock.now()
             if dt > 0 and self._stop.wait(dt):
                 break
-            if k:                              # hold briefly for late replies to the last SYNC
-                self._wait_replies(self.hold_s)
             now = clock.now()
             late = now - t_k
             if late > self.max_late_s:         # a long stall: skip slots rather than crowd them
@@ -436,45 +449,89 @@ class SyncMaster:
                 if len(self.skips) < 20:
                     self.skips.append((round(now, 4), n))
                 continue
-            self.late_max_s = max(self.late_max_s, late)   # (behind: caught up at min_gap spacing)
-            self._arm(k)
-            last = self._send(k, None)             # the time it really went out
+            self._send(k)
+            last = clock.now()
+            self.late_max_s = max(self.late_max_s, late)
+            if late <= on_time_s:
+                self.on_time += 1
             k += 1
         self._next_k = k
 
     def _run_virtual(self) -> None:
         T, t0, k, clock = self.period_s, self.t0, self._next_k, self.clock
+        assert t0 is not None
         while not self._stop.is_set():
             t_k = t0 + k * T
             if self.before_sync is not None:
                 self.before_sync(t_k)         # e.g. the plant computes up to t_k
             clock.advance_to(t_k)
-            self._arm(k)
-            self._send(k, t_k)
-            self._wait_replies(self.reply_timeout_s)
+            with self._cv:
+                self._waiting_k = self.sent
+                self._replied = set()
+            self._sent_t[self.sent & (self._sent_t.size - 1)] = t_k
+            self._send(k)
+            self.on_time += 1
+            self._wait_replies()
             k += 1
         self._next_k = k
+
+    def _wait_replies(self) -> None:
+        """Wait until every expected node with a current heartbeat has answered the SYNC in flight."""
+        deadline = time.monotonic() + self.reply_timeout_s
+        with self._cv:
+            want = set(self._expected)
+            if self.present is not None:
+                want &= self.present()
+            while not self._stop.is_set() and not want <= self._replied:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.reply_timeouts += 1
+                    return
+                self._cv.wait(left)
 
 
 # ------------------------------------------------------------------------------------ collector
 class SyncSensor(Protocol):
-    """What the collector needs from a SYNC-driven sensor driver (drivers/canopen_sensors.py)."""
+    """What the master needs from a SYNC-driven sensor driver (drivers/canopen_sensors.py)."""
     name: str
     node_id: int
-    cob_id: int
-    payload_bytes: int
-    channels: tuple[tuple[str, str], ...]        # (channel, units)
+    node: canopen.RemoteNode
+    channels: tuple[tuple[str, str], ...]        # (channel, SI units)
     heartbeat_ms: int
     stuck_limit: int | None
-    node: canopen.RemoteNode
+    cob_id: int                                  # after commission()
+    payload_bytes: int                           # after commission()
 
+    def ping(self, attempts: int = 3) -> int: ...
+    def commission(self, *, sync_counter: int = 0, sync_window_us: int = 0) -> None: ...
     def decode(self, data: bytes) -> tuple[float, ...]: ...
-    def configure(self) -> None: ...
+    def on_emcy(self, code: int, register: int, data: bytes) -> "EmcyEventLike": ...
 
 
-OK, MISSING, BAD_FRAME, CONFLICT, STUCK, NOT_FINITE = 0, 1, 2, 3, 4, 5
+class EmcyEventLike(Protocol):
+    node_id: int
+    code: int
+    register: int
+    data: bytes
+    meaning: str
+    effect: str
+
+
+@dataclass(frozen=True)
+class CanEvent:
+    """Something a node said that the session must keep (an EMCY, read by its sensor driver)."""
+    kind: str              # "emcy"
+    t_s: float             # rig time it was received
+    node_id: int
+    channel: str
+    message: str
+    effect: str            # flag | warn | trip | clear | ignore
+
+
+OK, MISSING, BAD_FRAME, CONFLICT, STUCK, NOT_FINITE, FLAGGED = 0, 1, 2, 3, 4, 5, 6
 FLAG_NAMES = {OK: "ok", MISSING: "missing", BAD_FRAME: "bad frame", CONFLICT: "two frames for one SYNC",
-              STUCK: "stuck value", NOT_FINITE: "not finite"}
+              STUCK: "stuck value", NOT_FINITE: "not valid", FLAGGED: "flagged by EMCY"}
+MAX_EVENTS = 10_000
 
 
 @dataclass
@@ -490,94 +547,139 @@ class _Track:
     received: int = 0
     bad_frames: int = 0
     conflicts: int = 0
-    late: int = 0
+    early: int = 0
     stuck: int = 0
     missing: int = 0
+    invalid: int = 0
+    emcy: int = 0
+    flagged_by: int | None = None              # EMCY code that flags the samples invalid
     hb_last: float | None = None               # time.monotonic() of the last heartbeat
     hb_state: int | None = None
-    faults: dict = field(default_factory=dict)
+    faults: dict[str, InstrumentError] = field(default_factory=dict)
 
 
 class CanMaster:
-    """The rig's CAN master: brings the SYNC-driven sensors up, runs the SYNC, hands out blocks.
+    """The rig's CAN master: commissions the SYNC-driven sensors, runs the SYNC, hands out blocks.
 
-    Lifecycle: ``connect()`` (bus-load check, heartbeat check, SDO configuration, NMT start)
-    -> ``start()`` (SYNC) -> ``read_blocks()`` repeatedly -> ``stop()``.
-
+    Lifecycle: ``connect()`` -> ``start()`` (SYNC) -> ``read_blocks()`` repeatedly -> ``close()``.
     Every SYNC k delivered by read_blocks() appears once in each channel's block, at t_k; a node
-    that did not answer it, or answered with a bad frame, gives ``valid=False`` and NaN there.
+    that did not answer it, answered with a bad frame, or is flagged by an EMCY gives
+    ``valid=False`` and NaN there.
+
+    ``sync_bus``: the bus the SYNC is sent on — a second bus on the same channel (its frames
+    reach ``network``'s bus as any node's do), or ``network.bus`` itself when that was opened with
+    ``receive_own_messages=True``.
     """
 
-    def __init__(self, network: canopen.Network, clock, sensors: Sequence[SyncSensor], *,
-                 sync_rate_hz: float = 1000.0, bitrate: int = DEFAULT_BITRATE,
-                 load_limit: float = LOAD_LIMIT, log: SyncLog | None = None,
-                 consumer_factor: float = 3.0, grace_s: float = 0.05,
-                 connect_timeout_s: float = 1.0, reply_timeout_s: float = 0.25,
-                 before_sync: Callable[[float], object] | None = None) -> None:
+    def __init__(self, network: canopen.Network, clock: "RigClock", sensors: Sequence[SyncSensor],
+                 *, sync_bus: can.BusABC, sync_rate_hz: float = 1000.0,
+                 bitrate: int = DEFAULT_BITRATE, load_limit: float = LOAD_LIMIT,
+                 sync_counter: int = 0, sync_window_us: int = 0, sync_timer: str = "thread",
+                 timebase: str = "host", consumer_factor: float = 3.0, grace_s: float = 0.05,
+                 connect_timeout_s: float = 2.0, reply_timeout_s: float = 0.25,
+                 before_sync: Callable[[float], object] | None = None,
+                 capacity: int = 1 << 16) -> None:
         names = [c for s in sensors for c, _ in s.channels]
         if len(set(names)) != len(names):
             raise ValueError(f"duplicate channel names: {names}")
+        ids = [s.node_id for s in sensors]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"two sensors with one node id: {ids}")
         self.network = network
         self.clock = clock
         self.sensors = list(sensors)
         self.bitrate = bitrate
         self.load_limit = load_limit
+        self.sync_counter = int(sync_counter)
+        self.sync_window_us = int(sync_window_us)
         self.consumer_factor = consumer_factor
         self.grace_s = grace_s
         self.connect_timeout_s = connect_timeout_s
-        self.sync = SyncMaster(network, clock, sync_rate_hz, log=log, reply_timeout_s=reply_timeout_s,
-                               present=self._present, before_sync=before_sync)
-        self.log = self.sync.log
-        cap = self.log.capacity
-        self._tracks = {s.name: _Track(s, np.full(cap, -1, np.int64),
-                                       np.full((cap, len(s.channels)), np.nan),
-                                       np.zeros(cap, np.int8)) for s in self.sensors}
+        self.sync = SyncProducer(sync_bus, clock, sync_rate_hz, counter_overflow=self.sync_counter,
+                                 timer=sync_timer, reply_timeout_s=reply_timeout_s,
+                                 present=self._present, before_sync=before_sync)
+        self.timebase = TimeBase(clock, timebase)
+        self.log = SyncRecord(capacity)
+        self._tracks = {s.name: _Track(s, np.full(capacity, -1, np.int64),
+                                       np.full((capacity, len(s.channels)), np.nan),
+                                       np.zeros(capacity, np.int8)) for s in self.sensors}
         self._lock = threading.Lock()
-        self._next_k = 0                           # first SYNC not yet delivered
+        self._k = -1                                # the latest SYNC received
+        self._k_wall = 0.0                          # time.monotonic() when it was received
+        # the SYNC as the bus carried it, whoever timed it (see _sync_cb): slots, and how late
+        self._prev_stamp: float | None = None
+        self._slot = -1                             # slot index of the latest SYNC
+        self._base = math.inf                       # min(stamp - slot T): the schedule's origin
+        self.bus_on_time = 0
+        self.slots_missed = 0
+        self.gap_max_s = 0.0
+        self.late_hist = np.zeros(8, np.int64)      # SYNCs late by [0, .1, .2, .5, 1, 2, 5, 10+) ms
+        self._next_k = 0                            # first SYNC not yet delivered
+        self._k_start = 0
         self._hb_cv = threading.Condition()
         self._subscribed = False
+        self._events: list[CanEvent] = []
+        self._events_dropped = 0
         self.load: float | None = None
-        self._k_start = 0
         for tr in self._tracks.values():
             tr.sensor.node.nmt.add_heartbeat_callback(self._heartbeat_cb(tr))
 
     # ------------------------------------------------------------ connect
-    def frames(self) -> list[tuple[float, int]]:
-        return rig_frames(self.sync.rate_hz, [s.payload_bytes for s in self.sensors],
-                          [s.heartbeat_ms / 1000.0 for s in self.sensors],
-                          sync_counter=bool(self.log.counter_overflow))
+    def _payloads(self, commissioned: bool) -> list[int]:
+        return [s.payload_bytes if commissioned else 1 for s in self.sensors]
 
-    def check_bus_load(self) -> float:
-        self.load = check_bus_load(self.bitrate, self.sync.rate_hz,
-                                   [s.payload_bytes for s in self.sensors],
+    def frames(self, commissioned: bool = True) -> list[tuple[float, int]]:
+        return rig_frames(self.sync.rate_hz, self._payloads(commissioned),
+                          [s.heartbeat_ms / 1000.0 for s in self.sensors],
+                          sync_counter=bool(self.sync_counter))
+
+    def check_bus_load(self, commissioned: bool = True) -> float:
+        self.load = check_bus_load(self.bitrate, self.sync.rate_hz, self._payloads(commissioned),
                                    [s.heartbeat_ms / 1000.0 for s in self.sensors],
-                                   self.load_limit, bool(self.log.counter_overflow))
+                                   self.load_limit, bool(self.sync_counter))
         return self.load
 
     def connect(self) -> None:
-        """Bus load check, heartbeat check (every node heard within connect_timeout_s, else
-        SensorSilent naming it), SDO configuration of each node (pre-operational), NMT start,
-        and a check that every node reports OPERATIONAL in its heartbeat."""
-        self.check_bus_load()
-        self._wait_heartbeats(lambda tr: tr.hb_last is not None, "no heartbeat")
+        """Commission every node (see the module docstring) and start them. Raises SensorSilent
+        naming a node that does not answer, ProtocolError for one that answers wrongly."""
+        self.check_bus_load(commissioned=False)     # the least it can be (1-byte TPDOs): refuse
+        #                                             the hopeless before touching the bus
+        self.subscribe()
         for s in self.sensors:
             s.node.nmt.state = "PRE-OPERATIONAL"
-            s.configure()
-        self.subscribe()
+        for s in self.sensors:
+            try:
+                s.ping()
+            except InstrumentError as e:
+                raise SensorSilent(s.node_id, s.channels[0][0],
+                                   f"no SDO answer to a ping ({e.detail})", command="SDO 0x1000") from None
+            s.commission(sync_counter=self.sync_counter, sync_window_us=self.sync_window_us)
+        self.check_bus_load()
+        self._subscribe_pdos()
         t_start = time.monotonic()
         for s in self.sensors:
             s.node.nmt.state = "OPERATIONAL"
-        self._wait_heartbeats(lambda tr: tr.hb_state == 5 and tr.hb_last > t_start,
-                              "did not report OPERATIONAL after NMT start")
+        self._wait_heartbeats(lambda tr: tr.hb_state == 5 and tr.hb_last is not None
+                              and tr.hb_last > t_start,
+                              "no heartbeat saying OPERATIONAL after NMT start")
         self.sync.expect(self._tracks)
 
     def subscribe(self) -> None:
-        """Listen for the sensors' TPDO1s (raw subscription: ~2 us per frame instead of ~14 us
-        through canopen's PDO callbacks). Done by connect(); idempotent."""
+        """Listen for SYNC and the nodes' EMCYs (idempotent; connect() does it)."""
         if not self._subscribed:
+            self.network.subscribe(SYNC_COB_ID, self._sync_cb)
             for tr in self._tracks.values():
-                self.network.subscribe(tr.sensor.cob_id, self._pdo_cb(tr))
+                self.network.subscribe(EMCY_COB_BASE + tr.sensor.node_id, self._emcy_cb(tr))
             self._subscribed = True
+
+    def _subscribe_pdos(self) -> None:
+        """The TPDOs as commissioned (raw subscription: ~2 us per frame instead of ~14 us through
+        canopen's PDO callbacks)."""
+        for tr in self._tracks.values():
+            s = tr.sensor
+            for cb in list(self.network.subscribers.get(s.cob_id, [])):
+                self.network.unsubscribe(s.cob_id, cb)
+            self.network.subscribe(s.cob_id, self._pdo_cb(tr))
 
     def _wait_heartbeats(self, ok: Callable[[_Track], bool], what: str) -> None:
         deadline = time.monotonic() + self.connect_timeout_s
@@ -592,17 +694,18 @@ class CanMaster:
             tr = bad[0]
             raise SensorSilent(tr.sensor.node_id, tr.sensor.channels[0][0],
                                f"{what} within {self.connect_timeout_s:g} s"
-                               + (f" (also nodes {[b.sensor.node_id for b in bad[1:]]})" if bad[1:] else ""))
+                               + (f" (also nodes {[hex(b.sensor.node_id) for b in bad[1:]]})"
+                                  if bad[1:] else ""))
 
-    def _present(self) -> set:
-        """Nodes whose heartbeat is current: the SYNC master waits for their replies only."""
+    def _present(self) -> set[str]:
+        """Nodes whose heartbeat is current (the virtual clock waits for their replies only)."""
         now = time.monotonic()
         return {name for name, tr in self._tracks.items() if tr.hb_last is not None
                 and now - tr.hb_last <= self.consumer_factor * tr.sensor.heartbeat_ms / 1000.0}
 
     # ------------------------------------------------------------ running
     def start(self) -> None:
-        self._k_start = self.log.latest + 1
+        self._k_start = self._k + 1
         self.sync.start()
 
     def stop(self) -> None:
@@ -614,11 +717,11 @@ class CanMaster:
         for s in self.sensors:
             try:
                 s.node.nmt.state = "PRE-OPERATIONAL"
-            except Exception:                     # bus already gone: nothing to tell the nodes
+            except Exception:                     # noqa: BLE001 - bus already gone
                 pass
 
-    # ------------------------------------------------------------ callbacks (notifier thread)
-    def _heartbeat_cb(self, tr: _Track):
+    # ------------------------------------------------------------ callbacks (receive thread)
+    def _heartbeat_cb(self, tr: _Track) -> Callable[[int], None]:
         def cb(state: int) -> None:
             with self._hb_cv:
                 tr.hb_last = time.monotonic()
@@ -626,17 +729,63 @@ class CanMaster:
                 self._hb_cv.notify_all()
         return cb
 
-    def _pdo_cb(self, tr: _Track):
-        log, mask, sync = self.log, self.log.mask, self.sync
+    def _sync_cb(self, can_id: int, data: bytearray, ts: float) -> None:
+        tb = self.timebase
+        tb.observe(ts)
+        if not self.clock.virtual:
+            self._schedule(ts)
+        with self._lock:
+            k = self._k + 1
+            if self.clock.virtual:
+                t_sent = self.sync.sent_time(k)
+                t = t_sent if t_sent is not None else self.clock.now()
+            else:
+                t = tb.rig_time(ts)
+            self.log.record(k, t, ts)
+            self._k = k
+            self._k_wall = time.monotonic()
+
+    def _schedule(self, ts: float) -> None:
+        """How late this SYNC is against the producer's schedule, as seen on the bus.
+
+        Each SYNC takes the earliest free slot it is less than a period late for (slots passed
+        over were missed); the schedule's origin is the smallest stamp - slot x T seen, i.e. the
+        earliest any SYNC came relative to its slot. A SYNC is on time within
+        ON_TIME_FRACTION of a period of its slot. (A producer whose period differs from ours by
+        a fraction f drifts by f x T per slot: the rig writes the period, so f is the oscillator's.)
+        """
+        T = self.sync.period_s
+        prev = self._prev_stamp
+        if prev is None:
+            self._slot = 0
+            self._base = ts
+        else:
+            self.gap_max_s = max(self.gap_max_s, ts - prev)
+            # the earliest slot it can be: a timer never fires early, so a SYNC less than a
+            # period behind a free slot is that slot's, late (1 % of T for the stamps' rounding)
+            slot = max(self._slot + 1, int(math.floor((ts - self._base) / T + 0.01)))
+            self.slots_missed += slot - self._slot - 1
+            self._slot = slot
+        self._prev_stamp = ts
+        rel = ts - self._slot * T
+        if rel < self._base:
+            self._base = rel
+        late = rel - self._base
+        if late <= ON_TIME_FRACTION * T:
+            self.bus_on_time += 1
+        self.late_hist[int(np.searchsorted(_LATE_EDGES_S, late, side="right")) - 1] += 1
+
+    def _pdo_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
+        mask, sync = self.log.mask, self.sync
         sensor = tr.sensor
         size, stuck_limit, name = sensor.payload_bytes, sensor.stuck_limit, sensor.name
         isfinite = math.isfinite
 
         def cb(can_id: int, data: bytearray, ts: float) -> None:
-            k = log.k_at_wall(ts)
             with self._lock:
-                if k is None or k < self._next_k:      # before the first SYNC, or already delivered
-                    tr.late += 1
+                k = self._k
+                if k < self._next_k:                   # before the first SYNC, or delivered
+                    tr.early += 1
                     return
                 s = k & mask
                 if tr.have[s] == k:                     # a second frame for the same SYNC
@@ -650,7 +799,7 @@ class CanMaster:
                     tr.bad_frames += 1
                     tr.flag[s] = BAD_FRAME
                     tr.faults["bad_frame"] = ProtocolError(
-                        f"node 0x{sensor.node_id:02X} ({name})", f"TPDO1 0x{can_id:03X}",
+                        f"node 0x{sensor.node_id:02X} ({name})", f"TPDO 0x{can_id:03X}",
                         f"DLC {len(data)}, expected {size}", bytes(data))
                     sync.replied(k, name)
                     return
@@ -662,34 +811,71 @@ class CanMaster:
                     tr.last_raw = raw
                 values = sensor.decode(raw)
                 tr.val[s] = values
-                if not all(isfinite(v) for v in values):
+                if tr.flagged_by is not None:
+                    tr.flag[s] = FLAGGED
+                elif not all(isfinite(v) for v in values):
                     tr.flag[s] = NOT_FINITE
+                    tr.invalid += 1
                 elif stuck_limit is not None and tr.run >= stuck_limit:
                     tr.flag[s] = STUCK
                     tr.stuck += 1
                     tr.faults["stuck"] = InstrumentFault(
-                        f"node 0x{sensor.node_id:02X} ({name})", f"TPDO1 0x{can_id:03X}",
+                        f"node 0x{sensor.node_id:02X} ({name})", f"TPDO 0x{can_id:03X}",
                         f"value stuck: {tr.run + 1} identical frames in a row", ("stuck",), raw)
                 else:
                     tr.flag[s] = OK
             sync.replied(k, name)
         return cb
 
+    def _emcy_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
+        sensor = tr.sensor
+
+        def cb(can_id: int, data: bytearray, ts: float) -> None:
+            if len(data) != 8:                         # CiA 301: an EMCY has 8 bytes
+                msg = f"EMCY with {len(data)} bytes (8 expected): {bytes(data).hex(' ')}"
+                self._event(CanEvent("emcy", self.clock.now(), sensor.node_id, sensor.name, msg, "warn"))
+                return
+            code = data[0] | data[1] << 8
+            ev = sensor.on_emcy(code, data[2], bytes(data[3:8]))
+            with self._lock:
+                tr.emcy += 1
+                if ev.effect == "flag":
+                    tr.flagged_by = code
+                elif ev.effect == "clear":
+                    tr.flagged_by = None
+                    tr.faults.pop("emcy", None)
+                elif ev.effect == "trip":
+                    tr.faults["emcy"] = InstrumentFault(
+                        f"node 0x{sensor.node_id:02X} ({sensor.name})", "EMCY",
+                        f"EMCY 0x{code:04X} ({ev.meaning}), error register 0x{data[2]:02X}",
+                        ("emcy",), bytes(data))
+            text = (f"node 0x{sensor.node_id:02X} ({sensor.name}): EMCY 0x{code:04X} {ev.meaning} "
+                    f"(error register 0x{data[2]:02X}, data {bytes(data[3:8]).hex(' ')}) -> {ev.effect}")
+            self._event(CanEvent("emcy", self.clock.now(), sensor.node_id, sensor.name, text, ev.effect))
+        return cb
+
+    def _event(self, ev: CanEvent) -> None:
+        with self._lock:
+            if len(self._events) < MAX_EVENTS:
+                self._events.append(ev)
+            else:
+                self._events_dropped += 1
+
+    def take_events(self) -> list[CanEvent]:
+        """The events received since the last call."""
+        with self._lock:
+            out, self._events = self._events, []
+        return out
+
     # ------------------------------------------------------------ blocks
     def _final_k(self) -> int:
-        """Latest SYNC whose samples can no longer change: every node has answered a later or
-        equal SYNC, or it is older than grace_s (a node that did not answer by then never will
-        be counted for it: a later frame is refused as late)."""
-        K = self.log.latest
-        if K < 0:
-            return -1
-        f = min(min(tr.last_k for tr in self._tracks.values()), K) if self._tracks else K
-        cutoff = time.time() - self.grace_s
-        k = K
-        wall, mask = self.log.wall, self.log.mask
-        while k > f and k >= self._next_k and wall[k & mask] > cutoff:
+        """Latest SYNC whose samples can no longer change: every SYNC before the latest one
+        received (its answers came before the next SYNC on the bus), and the latest one once
+        grace_s has passed since it was received."""
+        k = self._k
+        if k >= 0 and time.monotonic() - self._k_wall < self.grace_s:
             k -= 1
-        return max(f, k)
+        return k
 
     def read_blocks(self) -> list[Block]:
         """One block per channel with every SYNC that became final since the last call (blocks
@@ -714,14 +900,14 @@ class CanMaster:
 
     # ------------------------------------------------------------ health
     def faults(self) -> list[InstrumentError]:
-        """Current faults: SYNC thread failure, heartbeat lost (consumer time = consumer_factor x
+        """Current faults: SYNC producer failure, heartbeat lost (consumer time = consumer_factor x
         the producer time), a node no longer OPERATIONAL, no TPDO for a consumer time while SYNCs
-        go out, and (latched) bad frames and stuck values."""
+        go out, and (latched) bad frames, stuck values and EMCYs whose policy is to trip."""
         out: list[InstrumentError] = []
         if self.sync.error is not None:
-            out.append(InstrumentError("CAN bus", "SYNC", f"SYNC master stopped: {self.sync.error!r}"))
+            out.append(InstrumentError("CAN bus", "SYNC", f"SYNC producer stopped: {self.sync.error!r}"))
         now = time.monotonic()
-        K = self.log.latest
+        K = self._k
         for tr in self._tracks.values():
             s = tr.sensor
             consumer_s = self.consumer_factor * s.heartbeat_ms / 1000.0
@@ -737,7 +923,7 @@ class CanMaster:
             n_silent = int(math.ceil(consumer_s * self.sync.rate_hz))
             if self.sync.running and K - max(tr.last_k, self._k_start) > n_silent:
                 out.append(SensorSilent(s.node_id, ch, f"no TPDO for {K - tr.last_k} SYNCs",
-                                        command="TPDO1"))
+                                        command="TPDO"))
             out.extend(tr.faults.values())
         return out
 
@@ -753,14 +939,26 @@ class CanMaster:
             for tr in self._tracks.values():
                 tr.faults.clear()
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, object]:
         with self._lock:
             per = {tr.sensor.name: dict(node_id=tr.sensor.node_id, received=tr.received,
                                         missing=tr.missing, bad_frames=tr.bad_frames,
-                                        conflicts=tr.conflicts, late=tr.late, stuck=tr.stuck)
+                                        conflicts=tr.conflicts, early=tr.early, stuck=tr.stuck,
+                                        invalid=tr.invalid, emcy=tr.emcy)
                    for tr in self._tracks.values()}
-        return dict(sync=dict(sent=self.sync.sent, skipped=self.sync.skipped,
-                              skips=list(self.sync.skips),
-                              reply_timeouts=self.sync.reply_timeouts,
-                              late_max_s=self.sync.late_max_s, rate_hz=self.sync.rate_hz),
-                    bus_load=self.load, nodes=per)
+            received = self._k + 1 - self._k_start
+        sp = self.sync
+        slots = max(received - 1, 0) + self.slots_missed
+        return dict(sync=dict(sent=sp.sent, received=received, on_time=sp.on_time,
+                              skipped=sp.skipped, skips=list(sp.skips),
+                              # as seen on the bus, whoever timed the SYNC (a BCM job, the kernel)
+                              bus_slots=slots + 1 if received else 0,
+                              bus_on_time=self.bus_on_time, bus_slots_missed=self.slots_missed,
+                              bus_on_time_fraction=(self.bus_on_time / (slots + 1) if received else None),
+                              bus_late_ms_hist=dict(zip(_LATE_LABELS, self.late_hist.tolist())),
+                              bus_gap_max_s=self.gap_max_s,
+                              reply_timeouts=sp.reply_timeouts, late_max_s=sp.late_max_s,
+                              rate_hz=sp.rate_hz, timer=sp.timer,
+                              timebase=self.timebase.mode, timebase_offset_s=self.timebase.offset_s),
+                    bus_load=self.load, events_dropped=self._events_dropped, nodes=per)
+

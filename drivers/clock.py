@@ -35,6 +35,19 @@ class WallClock:
     def now(self) -> float:
         return time.monotonic() - self._t0
 
+    def wall_offset(self, tries: int = 7) -> float:
+        """Rig time minus host wall time (time.time(), the stamp base of most CAN interfaces),
+        from the tightest of a few back-to-back readings (a thread switch between two reads
+        would put its length into the offset)."""
+        best = (math.inf, 0.0)
+        for _ in range(tries):
+            w0 = time.time()
+            r = self.now()
+            w1 = time.time()
+            if w1 - w0 < best[0]:
+                best = (w1 - w0, r - 0.5 * (w0 + w1))
+        return best[1]
+
     def sleep_until(self, t: float) -> None:
         dt = t - self.now()
         if dt > 0:

@@ -3,20 +3,17 @@
 This is the one factory that builds a rig from a rig file; nothing else names a concrete simulated
 instrument. On the simulated rig (`simulated: true`, the built-in default) it also builds the plant
 and puts a simulated instrument at the far end of each real transport: a pseudo-terminal pair for
-the generator, the amplifier and the flow meter, python-can's virtual bus for the CANopen sensors.
-The drivers are the same either way.
+the generator, the amplifier and the flow meter, and the simulated CAN bench (drivers/sim/canhub.py:
+in its own process it is served as socketcand on 127.0.0.1, which the master joins as any
+python-can client would). The drivers are the same either way.
 
-Acquisition (after `start()`), all in this process (the virtual CAN bus does not cross processes):
+Acquisition (after `start()`):
 - the CAN master's SYNC (the rig clock) and its PDO collector: p_ch, p_h, p_l, p_acc [Pa],
-  x_L [m], v_L [m/s] at the SYNC rate;
-- a thread reading the amplifier's monitor stream: i_coil [A], u_coil [V] at `monitor_hz`;
+  x_L [m], v_L [m/s], and from the CiA 401 module sampling the amplifier's monitor outputs
+  i_coil [A], u_coil [V], all on the same SYNC;
 - a thread polling the flow meter at `poll_hz`: flow [m^3/s], volume [m^3];
 - on the simulated rig, the plant's thread (real time) or on-demand computation (virtual clock).
 `read_blocks()` hands out everything that arrived since the last call.
-
-The amplifier answers requests between its stream's frames, so `drive_on`/`safe_state` command
-it while the stream runs (taking the port from the reader thread under a lock; the frames read
-meanwhile are kept): i_coil/u_coil have no gap when the drive is switched.
 
 On a virtual clock (`--fast`) the amplifier reader and the flow-meter poller hold the clock at the
 rig time they must act at (drivers/clock.py), so every instrument is read at the rig time it would
@@ -28,7 +25,6 @@ import contextlib
 import gc
 import sys
 import threading
-import time
 from pathlib import Path
 from queue import Empty, SimpleQueue
 
@@ -37,15 +33,10 @@ import numpy as np
 from .blocks import Block
 from .clock import VirtualClock, WallClock
 from .errors import InstrumentError, InstrumentFault
-from .rigfile import RigConfig, RigFileError, load_rig
+from .rigfile import CAN_CHANNELS, FLOW_CHANNELS, RigConfig, RigFileError, load_rig
 
-CAN_CHANNELS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s"}
-AMP_CHANNELS = {"i_coil": "A", "u_coil": "V"}
-FLOW_CHANNELS = {"flow": "m^3/s", "volume": "m^3"}
 SWITCH_INTERVAL_S = 0.0005      # the GIL hand-over interval while acquiring in real time
-# requests spread over the coil-current stream's 50 ms calibration: the lower bound on the
-# stream's start is the best of 9 (with START_STREAM's), so one exchange the host slowed is harmless
-STREAM_TIMING_REQUESTS = 8
+AMP_POLL_S = 0.2                # how often (rig time) the amplifier's fault state is read
 
 
 class Rig:
@@ -58,7 +49,9 @@ class Rig:
         self.config, self.rig_text, self.rig_path = config, rig_text, rig_path
         self.simulated = config.simulated
         self.clock = VirtualClock() if fast else WallClock()
-        self.channels = {**CAN_CHANNELS, **AMP_CHANNELS, **FLOW_CHANNELS}
+        self.channels = {**{ch: u for ch, u in CAN_CHANNELS.items()
+                            if config.current_monitor is not None or not ch.endswith("_coil")},
+                         **FLOW_CHANNELS}
         self.plant = None
         self.sim: dict[str, object] = {}
         # the simulated rig in its own process (drivers/sim/host.py): in real time, unless the
@@ -71,12 +64,11 @@ class Rig:
         self._queue: SimpleQueue[Block] = SimpleQueue()
         self._faults: list[InstrumentError] = []
         self._amp_lock = threading.Lock()
-        self._streaming = threading.Event()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._started = False
         self._closed = False
-        self.stats = {"amp_blocks": 0, "amp_lost": 0, "flow_polls": 0, "flow_errors": 0}
+        self.stats = {"flow_polls": 0, "flow_errors": 0}
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -93,31 +85,19 @@ class Rig:
 
     def _build(self) -> None:
         from .amplifier import Amplifier
-        from .canbus import CanMaster, SyncLog, open_network
-        from .canopen_sensors import rig_sensors
         from .flowmeter import FlowMeter
         from .siggen import SignalGenerator
         c = self.config
         ports = {"generator": c.generator.port, "amplifier": c.amplifier.port,
                  "flowmeter": c.flowmeter.port}
-        before_sync = can_bus = None
-        if self.separate_simulation:
-            import multiprocessing as mp
-            log = SyncLog.shared(mp.get_context("spawn"))
-            self._stack.callback(log.release, unlink=True)
-        else:
-            log = SyncLog()
+        before_sync = None
+        can_kwargs = c.can.python_can_kwargs()
+        timebase = c.can.resolved_timebase()
+        buses: tuple[object, object] | None = None
         if self.simulated:
-            ports, before_sync, can_bus = self._build_simulation(log)
-        net = open_network(c.can.channel, interface=c.can.interface, bitrate=c.can.bitrate,
-                           bus=can_bus)
-        self._stack.callback(net.disconnect)
-        sensors = rig_sensors(net, pressure_nodes=dict(c.pressure.nodes),
-                              position_node=c.position.node_id, heartbeat_ms=c.can.heartbeat_ms)
-        self.can = CanMaster(net, self.clock, sensors, sync_rate_hz=c.can.sync_hz,
-                             bitrate=c.can.bitrate, log=log,
-                             connect_timeout_s=c.can.heartbeat_timeout_s, before_sync=before_sync)
-        self._stack.callback(self.can.close)
+            ports, before_sync, can_kwargs, buses = self._build_simulation()
+            timebase = "host"                            # the simulated bus stamps on time.time()
+        self._open_can(can_kwargs, buses, timebase, before_sync)
         self.generator = SignalGenerator.open(ports["generator"], self.clock,
                                               baudrate=c.generator.baudrate,
                                               timeout_s=c.generator.timeout_s)
@@ -133,30 +113,87 @@ class Rig:
                                         word_order=c.flowmeter.word_order)
         self._stack.callback(self.flowmeter.close)
 
-    def _build_simulation(self, log):
-        """-> (pty paths, the CAN master's before_sync, the CAN bus to use or None)."""
+    def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> None:
+        """The master's network and the bus its SYNC goes out on (drivers/canbus.py: the master
+        reads its SYNC back in bus order), then the sensors of the rig file and the master."""
+        import can
+
+        from .canbus import CanMaster, open_network
+        c = self.config.can
+        where = ", ".join(f"{k} {v}" for k, v in kwargs.items() if k in ("interface", "channel", "host", "port"))
+
+        def bus_error(e: Exception) -> InstrumentError:
+            return InstrumentError(f"CAN bus ({where})", "open", f"cannot open the bus: {e}")
+
+        if self.clock.virtual or buses is not None:
+            timer = "thread"                   # lock-step, or the simulated bus in this process
+        elif self.simulated and "sync_timer" not in c.model_fields_set:
+            timer = "bcm"                      # the simulated bench's socketcand server times it
+        else:
+            timer = c.resolved_timer()
+        try:
+            if buses is None and kwargs.get("interface") == "socketcand":
+                # python-can's client retries a refused connection for 10 s: ask once, at once
+                import socket
+                socket.create_connection((str(kwargs["host"]), int(kwargs["port"])), timeout=3.0).close()
+            if buses is not None:
+                net = open_network(bus=buses[0])
+                sync_bus = buses[1]
+            elif timer == "bcm":
+                from .canbus import SocketcandBcm
+                net = open_network(**kwargs)
+                self._stack.callback(net.disconnect)
+                sync_bus = SocketcandBcm(str(kwargs["host"]), int(kwargs["port"]), str(kwargs["channel"]))
+            elif c.sync_echo == "own":
+                net = open_network(**{**kwargs, "receive_own_messages": True})
+                sync_bus = net.bus
+            else:
+                net = open_network(**kwargs)
+                self._stack.callback(net.disconnect)
+                sync_bus = can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError, ImportError, TimeoutError) as e:
+            raise bus_error(e) from None
+        except InstrumentError as e:
+            raise bus_error(Exception(e.detail)) from None
+        if buses is not None or (timer != "bcm" and c.sync_echo == "own"):
+            self._stack.callback(net.disconnect)
+        if sync_bus is not net.bus:
+            self._stack.callback(sync_bus.shutdown)
+        self.can = CanMaster(net, self.clock, can_sensors(net, self.config), sync_bus=sync_bus,
+                             sync_rate_hz=c.sync_hz, bitrate=c.bitrate,
+                             sync_counter=c.sync_counter, sync_window_us=c.sync_window_us,
+                             sync_timer=timer,
+                             timebase=timebase, connect_timeout_s=c.heartbeat_timeout_s,
+                             before_sync=before_sync)
+        self._stack.callback(self.can.close)
+
+    def _build_simulation(self):
+        """-> (pty paths, the CAN master's before_sync, python-can kwargs of the simulated bus,
+        or the two in-process buses on it)."""
         if self.separate_simulation:
             from .sim.host import SimHost
             try:
-                host = SimHost(self.config, str(self.rig_path), self.clock, log)
+                host = SimHost(self.config, str(self.rig_path), self.clock)
             except ValueError as e:                      # bad simulation parameters
                 raise RigFileError(str(e)) from None
             self._stack.callback(host.close)
             self._host = host
             self.plant = host.proxy("plant")
             self.sim = {n: host.proxy(n) for n in ("generator", "amplifier", "flowmeter", "can")}
-            return host.ports, None, host.can_bus
+            return host.ports, None, host.can_kwargs, None
         from .sim.build import build
         try:
-            sim = build(self.config, self.clock, log, self._stack, rig_path=str(self.rig_path))
+            sim = build(self.config, self.clock, self._stack, rig_path=str(self.rig_path))
         except ValueError as e:
             raise RigFileError(str(e)) from None
         self.plant = sim.plant
         self.sim = dict(sim.instruments)
-        return sim.ports, (sim.plant_at if self.clock.virtual else None), None
+        buses = (sim.bus("rig master"), sim.bus("rig SYNC"))
+        before = sim.plant_at if self.clock.virtual else None
+        return sim.ports, before, {"interface": "simulated bus"}, buses
 
     def _connect(self) -> None:
-        """NMT start, heartbeat check and bus load (CAN master), *IDN?, amplifier faults."""
+        """CAN commissioning (drivers/canbus.py), *IDN?, amplifier faults."""
         self.can.connect()
         self._identities = {"generator": self.generator.identify(),
                             "amplifier": self.amplifier.identify(),
@@ -170,7 +207,7 @@ class Rig:
 
     # --------------------------------------------------------------- acquisition
     def start(self) -> None:
-        """Start acquiring: plant (real time), SYNC, amplifier monitor stream, flow polling."""
+        """Start acquiring: plant (real time), SYNC, flow polling."""
         if self._started:
             return
         self._started = True
@@ -180,7 +217,7 @@ class Rig:
         gc.collect()
         gc.freeze()
         if not self.clock.virtual:
-            # the SYNC master and the CAN notifier must get the GIL within a fraction of the
+            # the SYNC thread and the CAN receive thread must get the GIL within a fraction of the
             # 1 ms SYNC period while the runner writes HDF5 and the stream converts arrays:
             # hand the GIL over every 0.5 ms instead of Python's 5 ms (restored by close())
             self._switch_interval = sys.getswitchinterval()
@@ -188,84 +225,13 @@ class Rig:
         if self.plant is not None and self._host is None:
             self.plant.start()                  # (in its own process it runs from the start)
         self.can.start()
-        self._start_stream()
-        for target, name in ((self._amp_reader, "amp-stream"), (self._flow_poller, "flow-poll")):
+        for target, name in ((self._flow_poller, "flow-poll"), (self._amp_poller, "amp-poll")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
 
-    def _start_stream(self) -> None:
-        with self._amp_lock:
-            self.amplifier.start_stream(self.config.amplifier.monitor_hz,
-                                        requests=STREAM_TIMING_REQUESTS)
-            self._streaming.set()
-
-    def _stop_stream(self) -> None:
-        self._streaming.clear()
-        with self._amp_lock:
-            self.amplifier.stop_stream()
-
     def _fault(self, e: InstrumentError) -> None:
         self._faults.append(e)
-
-    def _amp_reader(self) -> None:
-        # blocks of 5 ms in real time (how late the coil current may be behind the CAN channels,
-        # which the runner waits for at the end of every measurement); 20 ms in virtual time,
-        # where every block is a hold of the clock
-        block_s = 0.02 if self.clock.virtual else 0.005
-        n = max(1, int(self.config.amplifier.monitor_hz * block_s))
-        try:
-            while not self._stop.is_set():
-                if not self._streaming.wait(0.05):
-                    self.clock.release("amplifier")
-                    continue
-                if self.clock.virtual:
-                    # virtual time moves only as fast as the SYNC master moves it (a silent CAN
-                    # node holds it): ask only for samples whose rig time has passed, so a stalled
-                    # clock is not mistaken for a silent amplifier; and hold the clock there until
-                    # they are read, so a busy machine cannot leave the stream behind
-                    t_due = self._amp_due(n)
-                    if t_due is not None:
-                        self.clock.hold("amplifier", t_due)
-                        if not self._wait_rig_time(t_due):
-                            break
-                self._read_amp_block(n)
-        finally:
-            self.clock.release("amplifier")
-
-    def _amp_due(self, n: int) -> float | None:
-        """Rig time by which the stream's next n samples are all due (None: not streaming)."""
-        amp = self.amplifier
-        rate = getattr(amp, "_stream_rate_hz", None)
-        return amp._stream_t0 + (amp._next_k + n) / rate if rate else None
-
-    def _read_amp_block(self, n: int) -> None:
-        if not self._amp_lock.acquire(blocking=False):
-            # someone commands the amplifier (e.g. a stream restart, which itself waits for
-            # virtual time to pass): do not hold the clock while waiting for it
-            self.clock.release("amplifier")
-            self._amp_lock.acquire()
-        try:
-            if not self._streaming.is_set():
-                return
-            if self.clock.virtual:
-                due = self._amp_due(n)
-                if due is not None and due > self.clock.now():
-                    return              # the stream was restarted meanwhile: wait for it again
-            try:
-                # silent as long as the rig's limit for a lost sensor allows, not just one
-                # read timeout: a busy machine may delay a frame by a few 100 ms
-                blk = self.amplifier.read_stream(n, silence_s=self.config.limits.sensor_timeout_s)
-            except InstrumentError as e:
-                self._fault(e)
-                self._streaming.clear()
-                return
-        finally:
-            self._amp_lock.release()
-        self.stats["amp_blocks"] += 1
-        self.stats["amp_lost"] += blk.lost
-        for b in blk.as_blocks("i_coil", "u_coil"):
-            self._queue.put(b)
 
     def _wait_rig_time(self, t: float) -> bool:
         """Wait until rig time t (False if stopping). On a virtual clock, whoever owns the clock
@@ -276,6 +242,24 @@ class Rig:
             if self._stop.wait(min(0.05, max(0.0, t - self.clock.now()))):
                 return False
         return not self._stop.is_set()
+
+    def _amp_poller(self) -> None:
+        """The amplifier's faults, read every AMP_POLL_S of rig time (it reports them only when
+        asked); a fault or a lost amplifier becomes a rig fault, which check() raises."""
+        t_next = self.clock.now()
+        while self._wait_rig_time(t_next):
+            t_next += AMP_POLL_S
+            try:
+                with self._amp_lock:
+                    self.amplifier.check_faults()
+            except InstrumentError as e:
+                self._fault(e)
+                return
+
+    def _calibrated(self, channel: str, value: float) -> float:
+        """The rig file's calibration of a channel read here (CAN sensors apply their own)."""
+        cal = self.config.calibration.get(channel)
+        return value if cal is None else cal.scale * value + cal.offset
 
     def _flow_poller(self) -> None:
         try:
@@ -296,7 +280,8 @@ class Rig:
                 r = self.flowmeter.read()
                 errors_in_row = 0
                 ok = bool(r.valid)
-                vals = (r.flow_m3s, r.volume_m3) if ok else (np.nan, np.nan)
+                vals = (self._calibrated("flow", r.flow_m3s), self._calibrated("volume", r.volume_m3)) \
+                    if ok else (np.nan, np.nan)
                 t = r.t_s
             except InstrumentError as e:
                 self.stats["flow_errors"] += 1
@@ -309,7 +294,7 @@ class Rig:
                 self._queue.put(Block(ch, [t], [v], [ok], units))
 
     def read_blocks(self) -> list[Block]:
-        """Every block that arrived since the last call (CAN, amplifier stream, flow meter)."""
+        """Every block that arrived since the last call (CAN, flow meter)."""
         out = list(self.can.read_blocks()) if self._started else []
         while True:
             try:
@@ -340,13 +325,19 @@ class Rig:
                 "gain": amp.gain if amp is not None else self.config.amplifier.gain}
 
     def drive_on(self) -> None:
-        """Amplifier enabled (at the rig file's gain), then the generator's output on. The
-        monitor stream keeps running (the amplifier answers between its frames)."""
+        """Amplifier enabled (at the rig file's gain), then the generator's output on."""
         with self._amp_lock:
             self.amplifier.check_faults()
             self.amplifier.set_gain(self.config.amplifier.gain)
             self.amplifier.enable()
         self.generator.output(True)
+
+    def drive_off(self) -> None:
+        """Generator output off, then amplifier standby: the drive stopped for an operator's
+        action in the middle of a run (raises if either fails; safe_state() never does)."""
+        self.generator.output(False)
+        with self._amp_lock:
+            self.amplifier.standby()
 
     def safe_state(self) -> list[str]:
         """Generator output off, then amplifier standby. Each is tried even if another fails;
@@ -361,7 +352,7 @@ class Rig:
             except Exception:                        # noqa: BLE001
                 pass
         try:
-            with self._amp_lock:                    # (the monitor stream keeps running)
+            with self._amp_lock:
                 self.amplifier.standby()
         except Exception as e:                      # noqa: BLE001
             errors.append(f"amplifier standby failed: {e}")
@@ -388,32 +379,33 @@ class Rig:
         """What acquisition delivered and lost so far (for the session's record)."""
         can = self.can.stats()
         sync = can["sync"]
-        amp = self.amplifier
-        return {"can_sync_sent": sync["sent"], "can_sync_skipped": sync["skipped"],
+        nodes = can["nodes"].values()
+        # the SYNC as the bus carried it (whoever timed it: a BCM job, the kernel, our thread)
+        return {"can_sync_sent": sync["received"],
+                "can_sync_skipped": sync["skipped"] + sync["bus_slots_missed"],
+                "can_sync_slots": sync["bus_slots"], "can_sync_on_time": sync["bus_on_time"],
+                "can_sync_late_ms_hist": sync["bus_late_ms_hist"],
+                "can_sync_producer_sent": sync["sent"],
                 "can_reply_timeouts": sync["reply_timeouts"], "can_late_max_s": sync["late_max_s"],
-                "can_missing": sum(v["missing"] for v in can["nodes"].values()),
-                "can_bad_frames": sum(v["bad_frames"] for v in can["nodes"].values()),
-                "amp_blocks": self.stats["amp_blocks"], "amp_lost": self.stats["amp_lost"],
-                # the coil-current stamps are off by at most this (drivers/amplifier.py)
-                "amp_stamp_uncertainty_s": amp.stamp_error_bound_s,
-                "amp_t_start_corrections_s": amp.t_start_corrections_s,
-                "amp_t_start_bounds_crossed": amp.t_start_bounds_crossed,
+                "can_sync_timer": sync["timer"], "can_timebase": sync["timebase"],
+                "can_missing": sum(v["missing"] for v in nodes),
+                "can_bad_frames": sum(v["bad_frames"] for v in nodes),
+                "can_invalid": sum(v["invalid"] for v in nodes),
+                "can_emcy": sum(v["emcy"] for v in nodes),
+                "can_bus_load": can["bus_load"],
                 "flow_polls": self.stats["flow_polls"], "flow_errors": self.stats["flow_errors"]}
+
+    def take_events(self) -> list[tuple[str, str, float]]:
+        """What the instruments said since the last call that the session keeps: (kind,
+        message, rig time), e.g. every EMCY of a CAN node."""
+        return [(e.kind, e.message, e.t_s) for e in self.can.take_events()]
 
     def status(self) -> dict:
         """Identity, state and a few live readings with units (for `rig devices`)."""
         gen = self.generator.read_settings()
         with self._amp_lock:
-            streaming = self._streaming.is_set()
-            if streaming:
-                self._streaming.clear()
-                self.amplifier.stop_stream()
             st = self.amplifier.read_state()
             mon = self.amplifier.read_monitors()
-            if streaming:
-                self.amplifier.start_stream(self.config.amplifier.monitor_hz,
-                                            requests=STREAM_TIMING_REQUESTS)
-                self._streaming.set()
         flow = self.flowmeter.read()
         can = {s.name: s.read_now() for s in self.can.sensors}
         return {"generator": {"identity": self._identities["generator"],
@@ -440,13 +432,8 @@ class Rig:
             sys.setswitchinterval(self._switch_interval)
             self._switch_interval = None
         self._stop.set()
-        self._streaming.clear()
         for t in self._threads:
             t.join(timeout=2.0)
-        with contextlib.suppress(Exception):
-            if getattr(self, "amplifier", None) is not None:
-                with self._amp_lock:
-                    self.amplifier.stop_stream()
         with contextlib.suppress(Exception):
             if getattr(self, "can", None) is not None:
                 self.can.stop()
@@ -458,3 +445,32 @@ class Rig:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def can_sensors(net, config: RigConfig) -> list:
+    """The rig file's CAN sensors on `net`, with their per-channel calibration and options."""
+    from .canopen_sensors import Calibration, CurrentMonitor, PositionSensor, PressureTransducer
+    c = config
+    cal = {ch: Calibration(scale=v.scale, offset=v.offset) for ch, v in c.calibration.items()}
+
+    def opts(channels: tuple[str, ...]) -> dict:
+        first = c.channels.get(channels[0])
+        stuck = [c.channels[ch].stuck_frames for ch in channels
+                 if ch in c.channels and c.channels[ch].stuck_frames is not None]
+        return dict(heartbeat_ms=c.can.heartbeat_ms, stuck_limit=min(stuck) if stuck else None,
+                    emcy_policy=first.emcy if first is not None else "flag",
+                    calibration={ch: cal[ch] for ch in channels if ch in cal},
+                    od=c.eds.get(channels[0]))
+
+    sensors: list = [PressureTransducer(net, nid, ch, remap=c.pressure.remap.get(ch, "none"),
+                                        **opts((ch,)))
+                     for ch, nid in c.pressure.nodes.items()]
+    sensors.append(PositionSensor(net, c.position.node_id, ("x_L", "v_L"), **opts(("x_L", "v_L"))))
+    m = c.current_monitor
+    if m is not None:
+        sensors.append(CurrentMonitor(net, m.node_id, ("i_coil", "u_coil"), inputs=m.inputs,
+                                      volts_per_count=m.volts_per_count,
+                                      amps_per_volt=m.amps_per_volt,
+                                      volts_per_volt=m.volts_per_volt,
+                                      **opts(("i_coil", "u_coil"))))
+    return sensors

@@ -16,6 +16,15 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 
+#: every channel a rig acquires, with its SI units (the one table: drivers/rig.py groups it by source)
+CAN_CHANNELS: dict[str, str] = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa",
+                                "x_L": "m", "v_L": "m/s", "i_coil": "A", "u_coil": "V"}
+FLOW_CHANNELS: dict[str, str] = {"flow": "m^3/s", "volume": "m^3"}
+CHANNEL_UNITS: dict[str, str] = {**CAN_CHANNELS, **FLOW_CHANNELS}
+#: the first channel of each CAN sensor (how `eds:` names a sensor)
+SENSOR_KEYS = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "i_coil")
+
+
 class RigFileError(ValueError):
     """A rig file is wrong: the message names the file, the line, the field and what is allowed."""
 
@@ -25,24 +34,88 @@ class _Strict(BaseModel):
 
 
 class Calibration(_Strict):
-    """value_SI = scale * raw + offset (raw in the unit the instrument reports)."""
+    """value = scale * reading + offset, the reading in SI units as the driver decodes it (so a
+    transducer's own zero and span error are corrected here); `units` must be the channel's."""
     scale: float = 1.0
     offset: float = 0.0
     units: str
 
 
 class CanBus(_Strict):
-    interface: str = Field("virtual", description="python-can interface (socketcan, pcan, virtual...)")
-    channel: str = "meha"
+    """The CAN bus and the rig's SYNC (drivers/canbus.py). On the simulated rig the bus is the
+    simulated bench's (interface, channel, host and port are filled in by it)."""
+    interface: str = Field("socketcan", description="python-can interface: socketcan, pcan, kvaser, "
+                           "socketcand, ... (any python-can interface name)")
+    channel: str | int = Field("can0", description="the interface's channel: can0, PCAN_USBBUS1, 0 (kvaser)")
     bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000)
+    host: str | None = Field(None, description="socketcand server host")
+    port: int | None = Field(None, ge=1, le=65535, description="socketcand server port (29536 by default)")
+    options: dict[str, str | int | float | bool] = Field(
+        default_factory=dict, description="further python-can keyword arguments, passed as they are")
     sync_hz: float = Field(1000.0, gt=0, le=10_000, description="SYNC rate = sample rate of CAN sensors")
-    heartbeat_ms: int = Field(100, ge=10, le=10_000, description="producer heartbeat time of every node")
+    sync_counter: int = Field(0, ge=0, le=240, description="CiA 301 0x1019: 0 = SYNC without counter "
+                              "(DLC 0), 2..240 = counter overflow, written to every node")
+    sync_window_us: int = Field(0, ge=0, le=1_000_000, description="0x1007 synchronous window written "
+                                "to every node (0: leave the node's)")
+    sync_timer: Literal["auto", "thread", "periodic", "bcm"] = Field(
+        "auto", description="periodic: python-can send_periodic (kernel-timed on socketcan); bcm: a "
+        "cyclic job of the socketcand server's broadcast manager; thread: the rig's own timing "
+        "thread; auto: periodic on socketcan, bcm on socketcand, thread elsewhere")
+    sync_echo: Literal["second_bus", "own"] = Field(
+        "second_bus", description="how the master sees its SYNC in bus order: sent on a second bus "
+        "on the same channel, or on one bus opened with receive_own_messages")
+    timebase: Literal["auto", "host", "estimate"] = Field(
+        "auto", description="receive timestamps on the host clock (socketcan, socketcand, pcan with "
+        "the uptime package) or an offset to estimate (pcan without uptime, kvaser); auto: by interface")
+    heartbeat_ms: int = Field(100, ge=10, le=10_000, description="producer heartbeat time written to every node")
     heartbeat_timeout_s: float = Field(2.0, gt=0, le=60)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.sync_counter == 1:
+            raise ValueError("sync_counter 1 is invalid in CiA 301 (0 = no counter, 2..240)")
+        if self.interface == "socketcand" and (self.host is None):
+            raise ValueError("interface socketcand needs host (and port, default 29536)")
+        return self
+
+    def python_can_kwargs(self) -> dict[str, str | int | float | bool]:
+        """What python-can's `can.Bus(...)` takes for this bus (bitrate only where it applies)."""
+        kw: dict[str, str | int | float | bool] = {"interface": self.interface, "channel": self.channel}
+        if self.interface not in ("socketcand", "virtual", "socketcan"):
+            kw["bitrate"] = self.bitrate
+        if self.interface == "socketcand":
+            kw["host"] = str(self.host)
+            kw["port"] = int(self.port or 29536)
+        kw.update(self.options)
+        return kw
+
+    def resolved_timebase(self) -> str:
+        if self.timebase != "auto":
+            return self.timebase
+        if self.interface in ("socketcan", "socketcand", "virtual"):
+            return "host"
+        if self.interface == "pcan":
+            try:
+                import uptime  # noqa: F401 - python-can makes pcan stamps epoch-based with it
+                return "host"
+            except ImportError:
+                return "estimate"
+        return "estimate"
+
+    def resolved_timer(self) -> str:
+        if self.sync_timer != "auto":
+            return self.sync_timer
+        if self.sync_counter:
+            return "thread"                      # the counter changes every frame: ours to send
+        return {"socketcan": "periodic", "socketcand": "bcm"}.get(self.interface, "thread")
 
 
 class PressureSensors(_Strict):
     nodes: dict[Literal["p_ch", "p_h", "p_l", "p_acc"], int] = {
         "p_ch": 0x11, "p_h": 0x12, "p_l": 0x13, "p_acc": 0x14}
+    remap: dict[Literal["p_ch", "p_h", "p_l", "p_acc"], Literal["none", "real32"]] = Field(
+        default_factory=dict, description="remap a transmitter's TPDO to 0x6130 REAL32 in "
+        "pre-operational (where the device allows it, e.g. WIKA D-20-9)")
 
     @model_validator(mode="after")
     def _ids(self):
@@ -54,6 +127,24 @@ class PressureSensors(_Strict):
 
 class PositionSensor(_Strict):
     node_id: int = Field(0x20, ge=1, le=127)
+
+
+class CurrentMonitor(_Strict):
+    """The CiA 401 analog-input module that samples the amplifier's current- and voltage-monitor
+    outputs on the rig's SYNC: channels i_coil [A] and u_coil [V]."""
+    node_id: int = Field(0x30, ge=1, le=127)
+    inputs: tuple[int, int] = Field((1, 2), description="module inputs of the current and the voltage monitor")
+    volts_per_count: float = Field(..., gt=0, description="the module's input scale, V per count")
+    amps_per_volt: float = Field(..., gt=0, description="the amplifier's current-monitor factor, A per V")
+    volts_per_volt: float = Field(..., gt=0, description="the amplifier's voltage-monitor factor, V per V")
+
+
+class ChannelOptions(_Strict):
+    """Per CAN channel: what an EMCY of its node does, and the stuck-value check."""
+    emcy: Literal["flag", "warn", "trip"] = Field("flag", description="flag: samples invalid until "
+                                                  "the node's error reset; warn: an event only; trip: abort")
+    stuck_frames: int | None = Field(None, ge=2, description="identical frames in a row that count "
+                                     "as a stuck sensor (null: no check)")
 
 
 class SerialPort(_Strict):
@@ -113,12 +204,44 @@ class RigConfig(_Strict):
     can: CanBus = CanBus()
     pressure: PressureSensors = PressureSensors()
     position: PositionSensor = PositionSensor()
+    current_monitor: CurrentMonitor | None = None
+    channels: dict[str, ChannelOptions] = Field(default_factory=dict)
+    eds: dict[str, str] = Field(default_factory=dict, description="an EDS/DCF file per CAN sensor "
+                                "(keyed by its first channel: p_ch, x_L, i_coil)")
     generator: Generator
     amplifier: Amplifier
     flowmeter: FlowMeter
     calibration: dict[str, Calibration] = Field(default_factory=dict)
     limits: Limits = Limits()
     simulation: Simulation | None = None
+
+    @model_validator(mode="after")
+    def _channels(self):
+        for what, names in (("channels", self.channels), ("calibration", self.calibration)):
+            for ch in names:
+                if ch not in CHANNEL_UNITS:
+                    raise ValueError(f"{what}: unknown channel {ch!r} (channels: "
+                                     f"{', '.join(CHANNEL_UNITS)})")
+        for ch in self.channels:
+            if ch not in CAN_CHANNELS:
+                raise ValueError(f"channels: {ch!r} is not a CAN channel ({', '.join(CAN_CHANNELS)})")
+        for ch, cal in self.calibration.items():
+            if cal.units != CHANNEL_UNITS[ch]:
+                raise ValueError(f"calibration.{ch}.units is {cal.units!r}; {ch} is in "
+                                 f"{CHANNEL_UNITS[ch]} (calibrate the SI reading)")
+        for key in self.eds:
+            if key not in SENSOR_KEYS:
+                raise ValueError(f"eds: {key!r} names no CAN sensor (use one of {', '.join(SENSOR_KEYS)})")
+        ids = {f"pressure {ch}": nid for ch, nid in self.pressure.nodes.items()}
+        ids["position"] = self.position.node_id
+        if self.current_monitor is not None:
+            ids["current monitor"] = self.current_monitor.node_id
+        seen: dict[int, str] = {}
+        for who, nid in ids.items():
+            if nid in seen:
+                raise ValueError(f"node id 0x{nid:02X} is given to both {seen[nid]} and {who}")
+            seen[nid] = who
+        return self
 
     @model_validator(mode="after")
     def _sim(self):

@@ -22,6 +22,9 @@ def main() -> None:
     # pymodbus logs each failed request with a dump of its last frames; the flow-meter driver
     # turns the same failure into a typed error that the runner reports and records
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+    # python-can's socketcand client warns each time a read ends mid-frame (it keeps the part
+    # and reads on): harmless, and frequent on a busy bus
+    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
 
 
 def _register() -> None:
@@ -33,7 +36,8 @@ def _register() -> None:
     from .report_cli import report
     from .run_cli import run
     from .session_cli import sessions
-    for cmd in (run, model, devices, check, protocols, sessions, replay, report, fit):
+    from .sim_cli import sim
+    for cmd in (run, model, devices, check, protocols, sessions, replay, report, fit, sim):
         main.add_command(cmd)
 
 

@@ -515,6 +515,10 @@ class Runner:
         """Read every block that arrived, check each sample, buffer it for the session.
         Raises Trip (after the safe state) or Interrupted."""
         rig = self.rig
+        take = getattr(rig, "take_events", None)
+        if take is not None:
+            for kind, message, t_s in take():      # e.g. a CAN node's EMCY, as its driver reads it
+                self.session.event(kind, message, t_s=t_s, step=self._open_step)
         try:
             blocks = rig.read_blocks()
         except Exception as e:
@@ -653,11 +657,13 @@ class Runner:
             c = self._chan(b.channel, b.units)
             t, v, ok = b.t_s, b.value, b.valid
             c.buf.append((t, v, ok))
-            # sample interval: the mean over this block and the gap before it, smoothed
-            if math.isfinite(c.last_t) and t[-1] > c.last_t:
-                new = float(t[-1] - c.last_t) / m
-            elif m >= 2:
+            # sample interval: the mean over this block, smoothed; the gap before it only for a
+            # block of one sample (a stall of the SYNC, one long gap, once made every CAN
+            # channel look 'slow' and the step end before its samples had come)
+            if m >= 2:
                 new = float(t[-1] - t[0]) / (m - 1)
+            elif math.isfinite(c.last_t) and t[-1] > c.last_t:
+                new = float(t[-1] - c.last_t)
             else:
                 new = math.nan
             if math.isfinite(new):
@@ -816,10 +822,9 @@ class Runner:
                       f"({100.0 * sent / max(total, 1):.1f} %), {missing} sensor samples missing "
                       f"(flagged invalid); this machine is short of CPU for the rig")
         elif sent:
-            unc = d.get("amp_stamp_uncertainty_s", math.nan)
-            stamps = (f"; coil-current stamps within ±{1e3 * unc:.2f} ms" if math.isfinite(unc)
-                      else "")
-            self.echo(f"acquisition: {sent} CAN SYNCs, none skipped, no sample missing{stamps}")
+            on_time, slots = d.get("can_sync_on_time", sent), d.get("can_sync_slots", sent)
+            self.echo(f"acquisition: {sent} CAN SYNCs ({100.0 * on_time / max(slots, 1):.2f} % "
+                      f"within half a period of their slot), none skipped, no sample missing")
 
     def _live_close(self, s: Any) -> None:
         """The last step's sweep point, then stop the twin and the stream; their statistics
@@ -1037,7 +1042,21 @@ class Runner:
         if self.live is not None:
             self.live.end_measure(step, t_m0, t_m1)
             if last:        # nothing follows: give the twin a moment to finish the last step
-                results.update(self._live_results(step, wait_s=5.0))
+                # on a virtual clock, hold it meanwhile: time running on for nothing took both
+                # cores from the (low-priority) twin, which then missed its 5 s (seen in 1 of 4
+                # --fast runs once the amplifier's stream no longer paced the clock)
+                hold = getattr(self.rig.clock, "hold", None) if self.virtual else None
+                if hold is not None:       # (past the window by a few samples: the twin
+                    hold("runner-twin", max(self._now(), t_m1 + 0.02))   # needs one after it)
+                try:
+                    # the twin's model must reach the window's end: it runs on the measured
+                    # samples, and the window ends between two of them (the last one read may be
+                    # up to a sample interval before it), so read on until a sample past it
+                    self._wait_until(t_m1 + 0.002, step)
+                    results.update(self._live_results(step, wait_s=5.0))
+                finally:
+                    if hold is not None:
+                        self.rig.clock.release("runner-twin")
         self._done_s += step.duration_s
         self.results.append(results)
         if last:

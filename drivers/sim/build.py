@@ -1,37 +1,65 @@
 """Builds the simulated rig's far side from a rig file: the plant and a simulated instrument at
 the end of each transport (signal generator and amplifier on pseudo-terminals, the flow meter's
-Modbus server on a pseudo-terminal, the five CAN sensors on a CANopen network).
+Modbus server on a pseudo-terminal, the CAN products on the simulated bus).
 
-One function, used in two places: in the rig's own process on a virtual clock (`--fast`, where
-the clock's holds tie everything to one process) and in the simulated rig's own process in real
-time (drivers/sim/host.py), so that the instruments' threads and the plant do not share the
-acquisition process's GIL — as real instruments do not.
+One function, used in three places: in the rig's own process on a virtual clock (`--fast`, where
+the clock's holds tie everything to one process), in the simulated rig's own process in real time
+(drivers/sim/host.py), and by `rig sim serve`.
+
+The CAN nodes sample the plant at the rig time of the SYNC frame they answer: in real time the
+frame's bus stamp (host wall clock) mapped to the rig clock, which every process of the machine
+shares; on a virtual clock the clock's reading when the frame arrives (the master holds the clock
+at the SYNC's time until every node has answered).
 """
 from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Callable
+
+import can
+
+if TYPE_CHECKING:
+    from drivers.clock import RigClock
+
+    from .canhub import CanHub, HubBus
+    from .plant import Plant
 
 
 @dataclass
 class Simulation:
-    plant: Any
-    instruments: dict[str, Any]        # generator, amplifier, flowmeter, can
+    plant: "Plant"
+    instruments: dict[str, object]     # generator, amplifier, flowmeter, can (the CAN node set)
     ports: dict[str, str]              # generator / amplifier / flowmeter -> the pty path to open
+    hub: "CanHub"                      # the simulated CAN bus
 
-    def plant_at(self, t: float):
-        return self.instruments["can"].plant_at(t)
+    def plant_at(self, t: float) -> dict[str, float]:
+        """The plant's true values at rig time t (the CAN master's before_sync in --fast: the
+        plant reaches t_k before SYNC k goes out)."""
+        return self.plant.sample(t)
+
+    def bus(self, name: str) -> "HubBus":
+        """An in-process python-can bus on the simulated CAN bus."""
+        from .canhub import HubBus
+        return HubBus(self.hub, name)
 
 
-def build(config, clock, log, stack: contextlib.ExitStack, *, rig_path: str = "<rig>",
-          can_bus=None) -> Simulation:
+def frame_rig_time(clock: "RigClock") -> Callable[[can.Message], float]:
+    """Rig time of a frame on the simulated bus (see the module docstring)."""
+    if clock.virtual:
+        return lambda msg: clock.now()
+    offset = clock.wall_offset()          # once: the master maps the same stamps the same way
+    return lambda msg: msg.timestamp + offset
+
+
+def build(config, clock: "RigClock", stack: contextlib.ExitStack, *,
+          rig_path: str = "<rig>") -> Simulation:
     """Build and start the simulation; everything it opens is closed by `stack`.
-    can_bus: the python-can bus for the simulated CAN nodes (default: the rig's virtual channel).
     Raises ValueError (with the rig file's name) for bad simulation parameters."""
     from model import ParameterError, load_params
     from .amplifier_sim import SimAmplifier
-    from .can_sim import CanSimulation, Sensing
+    from .can_products import Sensing, build_rig_nodes
+    from .canhub import CanHub
     from .flowmeter_sim import SimFlowMeter
     from .plant import Plant
     from .pty import PtyPort
@@ -41,8 +69,10 @@ def build(config, clock, log, stack: contextlib.ExitStack, *, rig_path: str = "<
         params = load_params(s.params, tuple(s.set))
     except ParameterError as e:
         raise ValueError(f"{rig_path}: simulation parameters: {e}") from None
+    # real time: 5 ms chunks, so that an input change (which recomputes from its chunk's start)
+    # holds the plant's readers, the CAN nodes among them, for well under a SYNC period
     plant = Plant(params, clock=clock, seed=s.seed, accumulator_pa=s.accumulator_mpa * 1e6,
-                  load_kg=s.load_kg)
+                  load_kg=s.load_kg, **({} if clock.virtual else {"chunk_s": 0.005}))
     stack.callback(plant.stop)
     gen = SimSignalGenerator(plant)
     amp = SimAmplifier(plant, clock, seed=s.seed + 1, current_noise_a=s.current_noise_a)
@@ -52,14 +82,19 @@ def build(config, clock, log, stack: contextlib.ExitStack, *, rig_path: str = "<
     gen_port = stack.enter_context(PtyPort(gen, name="siggen"))
     amp_port = stack.enter_context(PtyPort(amp, name="amplifier"))
     stack.enter_context(flow)
+    hub = CanHub(name=str(c.can.channel))
+    stack.callback(hub.close)
     q = 100.0                                        # Pa: a 16-bit-class transducer's step
     sensing = {ch: Sensing(sigma=s.pressure_noise_pa, quantum=q) for ch in ("p_ch", "p_h", "p_l", "p_acc")}
     sensing["x_L"] = Sensing(sigma=s.position_noise_m)
-    cansim = CanSimulation(plant, log, clock, channel=c.can.channel, bitrate=c.can.bitrate,
-                           pressure_nodes=dict(c.pressure.nodes), position_node=c.position.node_id,
-                           sensing=sensing, seed=s.seed + 3, heartbeat_ms=c.can.heartbeat_ms,
-                           bus=can_bus)
-    stack.callback(cansim.close)
-    cansim.boot()
-    return Simulation(plant, {"generator": gen, "amplifier": amp, "flowmeter": flow, "can": cansim},
-                      {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path})
+    sensing["i"] = Sensing(sigma=s.current_noise_a)
+    nodes = {**dict(c.pressure.nodes), "x_L": c.position.node_id}
+    if c.current_monitor is not None:
+        nodes["i_coil"] = c.current_monitor.node_id
+    cannodes = build_rig_nodes(hub, plant.sample, frame_rig_time(clock), nodes=nodes,
+                               seed=s.seed + 3, sensing=sensing)
+    stack.callback(cannodes.close)
+    cannodes.start()
+    return Simulation(plant, {"generator": gen, "amplifier": amp, "flowmeter": flow, "can": cannodes},
+                      {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path},
+                      hub)

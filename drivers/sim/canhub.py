@@ -30,9 +30,12 @@ socket, so a client does not receive its own frames; here each client has its ow
 Implemented: the greeting, ``open`` (only the bus name given to the server; otherwise
 ``< error could not open bus >`` and the connection closes, as socketcand does), ``rawmode``,
 ``bcmmode`` (back to BCM mode: frames stop), ``echo`` in BCM and raw mode, ``send`` in BCM and raw
-mode. Not implemented (answered ``< error unknown command >``): the BCM jobs and filters (``add``,
-``update``, ``delete``, ``filter``, ``muxfilter``, ``subscribe``, ``unsubscribe``), control and
-ISO-TP modes, bit-timing and control-mode configuration, the UDP discovery beacon, error frames.
+mode, and BCM mode's cyclic send jobs ``< add secs usecs id len data... >``, ``< update id len
+data... >``, ``< delete id >`` (timed by this server's thread, see ``_CyclicJob``; socketcand hands
+them to the kernel's broadcast manager: either way the rig's SYNC is timed off the rig's process).
+Not implemented (answered ``< error unknown command >``): the BCM receive filters (``filter``,
+``muxfilter``, ``subscribe``, ``unsubscribe``), control and ISO-TP modes, bit-timing and
+control-mode configuration, the UDP discovery beacon, error frames.
 
 Choices where the protocol document is silent (or where socketcand's source behaves oddly):
 
@@ -78,6 +81,8 @@ from typing import Self, TypedDict
 
 import can
 
+from .threads import name_this_thread
+
 log = logging.getLogger(__name__)
 
 Deliver = Callable[[can.Message, int], None]
@@ -88,10 +93,11 @@ _JOIN_S = 0.5                     # how long close() waits for each thread (s); 
 class Port:
     """One node's attachment to a :class:`CanHub`. Create with :meth:`CanHub.attach`."""
 
-    def __init__(self, hub: CanHub, name: str, deliver: Deliver | None) -> None:
+    def __init__(self, hub: CanHub, name: str, deliver: Deliver | None, inline: bool = False) -> None:
         self.name = name
         self._hub = hub
         self._deliver = deliver
+        self.inline = inline and deliver is not None
         self._cv = threading.Condition(threading.Lock())
         self._q: deque[tuple[can.Message, int]] = deque()
         self._closed = False
@@ -101,15 +107,19 @@ class Port:
         self.delivered = 0              # frames handed to the consumer (callback or recv)
         self.queued_max = 0             # high-water mark of the queue (frames)
         self._thread: threading.Thread | None = None
-        if deliver is not None:
+        if deliver is not None and not self.inline:
             self._thread = threading.Thread(target=self._run, name=f"canhub-{hub.name}-{name}",
                                             daemon=True)
 
     # -- sending
-    def send(self, msg: can.Message, *, unless_sync_after: int | None = None) -> bool:
+    def send(self, msg: can.Message, *, unless_sync_after: int | None = None,
+             at: float | None = None) -> bool:
         """Put ``msg`` on the wire (stamps ``msg.timestamp``, s). False if ``unless_sync_after``
-        is given and a later SYNC is already on the hub (the frame is then not sent)."""
-        return self._hub._carry(self, msg, unless_sync_after)
+        is given and a later SYNC is already on the hub (the frame is then not sent).
+        ``at``: the bus time (host wall clock, s) the frame went out, for a sender timed by a
+        clock of its own (a cyclic job: see ``_CyclicJob``); never earlier than the frame
+        before it on the bus."""
+        return self._hub._carry(self, msg, unless_sync_after, at)
 
     # -- receiving (ports without a callback)
     def recv(self, timeout: float | None) -> tuple[can.Message, int] | None:
@@ -186,6 +196,7 @@ class Port:
             t.join(max(0.0, deadline - time.monotonic()))
 
     def _run(self) -> None:
+        name_this_thread("canhub-deliver")
         deliver = self._deliver
         assert deliver is not None
         cv, q = self._cv, self._q
@@ -210,6 +221,9 @@ class CanHub:
     def __init__(self, *, sync_cob_id: int = 0x80, name: str = "meha") -> None:
         self.name = name
         self.sync_cob_id = sync_cob_id
+        # per thread: the bus time of the frame an inline port is reacting to (its answers are
+        # stamped a microsecond after it, whenever the simulation gets to carry them)
+        self._answering = threading.local()
         self._lock = threading.Lock()
         self._ports: list[Port] = []
         self._frames = 0
@@ -217,10 +231,19 @@ class CanHub:
         self._last_stamp = 0.0
         self._closed = False
 
-    def attach(self, name: str, deliver: Deliver | None = None) -> Port:
+    def attach(self, name: str, deliver: Deliver | None = None, *, inline: bool = False) -> Port:
         """A new port. With ``deliver(msg, sync_count)`` frames are handed to it in bus order from
-        the port's own daemon thread; without, they queue for :meth:`Port.recv`."""
-        port = Port(self, name, deliver)
+        the port's own daemon thread; without, they queue for :meth:`Port.recv`.
+
+        ``inline=True``: ``deliver`` is called in the sending thread, right after the frame is
+        carried (outside the hub's lock) — a node that reacts to a frame the moment it is on the
+        wire, as a CAN controller does, with no thread wake-up between; what it sends meanwhile
+        is stamped a microsecond after that frame (real nodes answer within microseconds; the
+        simulation's own delay in computing the answer is not the bus's). The simulated nodes
+        attach so: on a busy machine a delivery thread's wake-up alone took up to 3 ms, past the
+        next SYNC. Frames from different senders may then reach the port in another order than
+        the hub's; each still carries its own SYNC count."""
+        port = Port(self, name, deliver, inline)
         with self._lock:
             if self._closed:
                 raise can.CanOperationError(f"canhub {self.name!r} is closed")
@@ -268,7 +291,8 @@ class CanHub:
             if port in self._ports:
                 self._ports.remove(port)
 
-    def _carry(self, src: Port, msg: can.Message, unless_sync_after: int | None) -> bool:
+    def _carry(self, src: Port, msg: can.Message, unless_sync_after: int | None,
+               at: float | None = None) -> bool:
         ext = bool(msg.is_extended_id)
         arb = msg.arbitration_id
         rtr = bool(msg.is_remote_frame)
@@ -289,7 +313,14 @@ class CanHub:
             if unless_sync_after is not None and self._syncs > unless_sync_after:
                 src.dropped_by_window += 1
                 return False
-            stamp = max(time.time(), self._last_stamp)     # if the wall clock steps back: keep order
+            # bus order is carrying order: a stamp never goes back (a wall-clock step, or a timed
+            # sender's frame carried after a later one)
+            if at is None:
+                at = getattr(self._answering, "at", None)
+                if at is not None:                 # an inline node answering a frame: within
+                    at += 1e-6                     # microseconds of it, as a CAN controller does
+                    self._answering.at = at
+            stamp = max(time.time() if at is None else at, self._last_stamp)
             self._last_stamp = stamp
             msg.timestamp = stamp
             self._frames += 1
@@ -297,12 +328,35 @@ class CanHub:
                 self._syncs += 1
             count = self._syncs
             src.sent += 1
+            now: list[Port] = []
             for p in self._ports:
                 if p is not src and p._listening:
+                    if p.inline:
+                        now.append(p)
+                        continue
                     p._put((can.Message(timestamp=stamp, arbitration_id=arb, is_extended_id=ext,
                                         is_remote_frame=rtr, dlc=dlc, data=data, is_rx=True,
                                         channel=self.name, check=False), count))
+        if not now:
             return True
+        tls = self._answering
+        outer = getattr(tls, "at", None)
+        tls.at = stamp                 # what the inline nodes send meanwhile is their answer
+        try:
+            for p in now:
+                if p._closed:
+                    continue
+                p.delivered += 1
+                try:
+                    p._deliver(can.Message(timestamp=stamp, arbitration_id=arb,  # type: ignore[misc]
+                                           is_extended_id=ext, is_remote_frame=rtr, dlc=dlc,
+                                           data=data, is_rx=True, channel=self.name,
+                                           check=False), count)
+                except Exception:                      # a faulty consumer must not stop the bus
+                    log.exception("canhub %s: inline deliver of port %r failed", self.name, p.name)
+        finally:
+            tls.at = outer
+        return True
 
 
 # ---------------------------------------------------------------------------------- python-can
@@ -380,6 +434,82 @@ def parse_send(tokens: list[str]) -> can.Message | None:
                        check=False)
 
 
+class _CyclicJob:
+    """A BCM-mode send job (``< add secs usecs can_id can_dlc data... >``): the frame sent every
+    interval, as socketcand's kernel broadcast manager sends it.
+
+    The kernel's hrtimer puts the frame on the wire at t0 + k T within microseconds; this
+    simulation's timer is a Python thread in a busy process, whose wake-ups are measured 0.1 ms
+    late in the median and 1-3 ms late at worst on a 2-core machine (benchmarks/acquisition.py
+    prints the figures). So each frame is carried with its slot's time as its bus stamp (``at``),
+    as the kernel would have sent it, and a thread woken past later slots carries their frames
+    too, in order, each with its own slot's stamp (the simulated nodes answer each at once, see
+    CanHub.attach(inline=True), and sample at its stamp): the late thread is the simulation's own
+    latency, not the bus's. A stall of more than ``MAX_CATCH_UP_S`` skips the slots before it
+    (counted: a simulation that far behind is not a bus to be trusted). How late the thread
+    carried its frames is kept (``late_hist``) and reported by the server's ``stats()``.
+    ``update`` changes the frame, not the timer; ``delete`` or the client's disconnect ends it.
+    """
+
+    MAX_CATCH_UP_S = 0.25
+    EDGES_S = (0.0, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
+
+    def __init__(self, port: Port, msg: can.Message, interval_s: float, name: str) -> None:
+        self.port, self.msg, self.interval_s = port, msg, interval_s
+        self.sent = self.skipped = 0
+        self.late_hist = [0] * len(self.EDGES_S)      # carried late by [edge_i, edge_i+1) s
+        self.late_max_s = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _carry(self, k: int, mono0: float, wall0: float) -> bool:
+        T = self.interval_s
+        late = time.monotonic() - (mono0 + k * T)
+        self.late_max_s = max(self.late_max_s, late)
+        i = 0
+        while i + 1 < len(self.EDGES_S) and late >= self.EDGES_S[i + 1]:
+            i += 1
+        self.late_hist[i] += 1
+        try:
+            self.port.send(self.msg, at=wall0 + k * T)
+        except can.CanOperationError:                   # port detached: the client is gone
+            return False
+        self.sent += 1
+        return True
+
+    def _run(self) -> None:
+        name_this_thread("socketcand-job")
+        T = self.interval_s
+        mono0, wall0 = time.monotonic(), time.time()
+        k = 0
+        while True:
+            if not self._carry(k, mono0, wall0) or T <= 0:   # an interval of 0: sent once (BCM)
+                return
+            k += 1
+            now = time.monotonic()
+            if now - (mono0 + k * T) > self.MAX_CATCH_UP_S:  # a long stall: skip to now
+                n = int((now - mono0) / T)
+                self.skipped += n - k
+                k = n
+            while mono0 + k * T <= time.monotonic():        # slots passed meanwhile: carry them
+                if not self._carry(k, mono0, wall0):
+                    return
+                k += 1
+            if self._stop.wait(mono0 + k * T - time.monotonic()):
+                return
+
+    def stats(self) -> dict[str, object]:
+        labels = [f">={e * 1e3:g} ms" for e in self.EDGES_S]
+        return {"sent": self.sent, "skipped": self.skipped, "late_max_s": self.late_max_s,
+                "carried_late": dict(zip(labels, self.late_hist))}
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(_JOIN_S)
+
+
 class _Client:
     """One socketcand connection: a reader thread (commands) and, once a bus is open, a writer
     thread (frames from its hub port, batched)."""
@@ -394,6 +524,7 @@ class _Client:
         self.mode = self.NO_BUS
         self.port: Port | None = None
         self.malformed = 0
+        self.jobs: dict[tuple[int, bool], _CyclicJob] = {}   # BCM send jobs by (id, extended)
         self._send_lock = threading.Lock()
         self._down = threading.Event()
         self._frames_from = _HOLD           # time.monotonic() before which frames are held back
@@ -409,6 +540,8 @@ class _Client:
         if self._down.is_set():
             return
         self._down.set()
+        for job in list(self.jobs.values()):            # socketcand: jobs end with their socket
+            job.stop()
         if self.port is not None:
             self.port.close()
         try:
@@ -430,6 +563,7 @@ class _Client:
             return False
 
     def _write_loop(self) -> None:
+        name_this_thread("socketcand-tx")
         port = self.port
         assert port is not None
         try:
@@ -451,6 +585,7 @@ class _Client:
 
     # -- input
     def _read_loop(self) -> None:
+        name_this_thread("socketcand-rx")
         pending = ""
         try:
             if not self._reply("< hi >"):
@@ -524,6 +659,8 @@ class _Client:
             return True
         if cmd == "echo" and len(tokens) == 1:
             return self._reply("< echo >")
+        if cmd in ("add", "update", "delete") and self.mode == self.BCM:
+            return self._job(cmd, tokens, element)
         if cmd == "rawmode" and len(tokens) == 1 and self.mode == self.BCM:
             assert self.port is not None
             self._frames_from = _HOLD                   # queue from now on, send after the ack
@@ -539,6 +676,45 @@ class _Client:
             self.mode = self.BCM
             return self._reply("< ok >")
         return self._reply(_UNKNOWN)
+
+    def _job(self, cmd: str, tokens: list[str], element: str) -> bool:
+        """BCM send jobs: ``< add S US ID LEN B... >``, ``< update ID LEN B... >``,
+        ``< delete ID >``. No reply on success, as socketcand; a malformed one is logged and
+        ignored (socketcand prints a syntax error and carries on)."""
+        assert self.port is not None
+        try:
+            if cmd == "add":
+                secs, usecs = int(tokens[1]), int(tokens[2])
+                if secs < 0 or usecs < 0:
+                    raise ValueError("negative interval")
+                msg = parse_send(["send", *tokens[3:]])
+                if msg is None:
+                    raise ValueError("bad frame")
+                key = (msg.arbitration_id, msg.is_extended_id)
+                if key in self.jobs:
+                    self.jobs.pop(key).stop()
+                self.jobs[key] = _CyclicJob(self.port, msg, secs + usecs * 1e-6,
+                                            f"{self.name}-job-{msg.arbitration_id:X}")
+            elif cmd == "update":
+                msg = parse_send(["send", *tokens[1:]])
+                if msg is None:
+                    raise ValueError("bad frame")
+                job = self.jobs.get((msg.arbitration_id, msg.is_extended_id))
+                if job is None:
+                    raise ValueError("no such job")
+                job.msg = msg
+            else:
+                if len(tokens) != 2 or len(tokens[1]) not in (1, 2, 3, 8):
+                    raise ValueError("bad id")
+                key = (int(tokens[1], 16), len(tokens[1]) == 8)
+                job = self.jobs.pop(key, None)
+                if job is None:
+                    raise ValueError("no such job")
+                job.stop()
+        except (ValueError, IndexError) as e:
+            self.malformed += 1
+            log.warning("%s: %s command %r ignored (%s)", self.name, cmd, element, e)
+        return True
 
     def _open(self, bus: str) -> bool:
         if bus != self.server.bus_name:
@@ -605,6 +781,15 @@ class SocketcandServer:
         """(host, port) the server listens on."""
         return self._address
 
+    def stats(self) -> dict[str, object]:
+        """The BCM send jobs of every client (how late their thread carried each frame) and
+        the hub's own counters."""
+        with self._lock:
+            clients = list(self._clients)
+        jobs = {f"{c.name} {cid:03X}": job.stats() for c in clients
+                for (cid, _), job in list(c.jobs.items())}
+        return {"clients": len(clients), "jobs": jobs, "hub": self.hub.stats()}
+
     @property
     def client_count(self) -> int:
         """Connections open now."""
@@ -647,6 +832,7 @@ class SocketcandServer:
 
     # -- internals
     def _accept_loop(self) -> None:
+        name_this_thread("socketcand-acc")
         while True:
             try:
                 ready, _, _ = select.select([self._listener, self._wake_r], [], [])

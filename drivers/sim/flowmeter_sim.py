@@ -145,6 +145,9 @@ class SimFlowMeter:
         if address < REG.check:
             t = self.clock.now()
             grid = t - np.arange(0.0, max(self.damping_s, 1e-3), 1e-3)[::-1]
+            grid = grid[grid >= getattr(self.plant, "t_start", -np.inf)]   # (damped since power-on)
+            if not grid.size:
+                grid = np.array([t])
             flow = float(np.mean(self.plant.samples(grid)["flow"])) * LPM_PER_M3S
             flow += float(self.rng.normal(0.0, self.noise_lpm))
             total = float(self.plant.sample(t)["volume"]) * L_PER_M3

@@ -9,10 +9,11 @@ core and the SYNC master, which waits for each SYNC's replies before the next, r
 
 What crosses the process boundary is what crosses it on a real rig: the serial instruments'
 pseudo-terminals (the driver opens the path, as it would open /dev/ttyUSB0), and CAN frames on
-the two-process pipe bus (drivers/canpipe.py). Two simulation-only links remain, as in one
-process: the SYNC log in shared memory (the simulated nodes read the rig time of the SYNC they
-answer, drivers/canbus.SyncLog), and a control pipe for what a person does to a real rig (change
-the load, recharge the accumulator) and for tests' fault injection (`SimProxy`).
+the simulated bus, served as socketcand on 127.0.0.1 (drivers/sim/canhub.py): the rig's master
+joins it as any python-can client would, and so can anyone else. One simulation-only link
+remains: a control pipe for what a person does to a real rig (change the load, recharge the
+accumulator) and for tests' fault injection (`SimProxy`). Both processes read the same
+CLOCK_MONOTONIC, so the rig time of a frame's bus stamp is the same in both.
 
 The child ignores Ctrl-C (the rig's process handles it and must still be able to put the
 simulated instruments in their safe state), and exits when its parent dies or closes the pipe.
@@ -42,30 +43,26 @@ class SimHostError(RuntimeError):
 
 class SimHost:
     """Starts the simulated rig's process and talks to it. `ports`: the pty paths to open;
-    `can_bus`: the rig's end of the pipe bus; `call(path, ...)` / `proxy(name)`: control."""
+    `can_kwargs`: python-can's arguments for the simulated bus (socketcand on 127.0.0.1);
+    `call(path, ...)` / `proxy(name)`: control."""
 
-    def __init__(self, config: Any, rig_path: str, clock: Any, log: Any) -> None:
-        from drivers.canpipe import PipeBus
+    def __init__(self, config: Any, rig_path: str, clock: Any) -> None:
         ctx = mp.get_context("spawn")
         self._dir = tempfile.mkdtemp(prefix="meha-sim-")
-        can_path = os.path.join(self._dir, "can.sock")
         self._lock = threading.Lock()
         self._closed = False
-        listener = PipeBus.listen(can_path)
         try:
             self._conn, child = ctx.Pipe()
             self._proc = ctx.Process(target=_main, name="meha-sim", daemon=True,
-                                     args=(config, rig_path, clock.origin, log.handle(), can_path,
-                                           child, os.getpid()))
+                                     args=(config, rig_path, clock.origin, child, os.getpid()))
             self._proc.start()
             child.close()
             reply = self._recv(START_TIMEOUT_S, "start")
             if reply[0] == "error":
                 raise (ValueError if reply[1] == "ValueError" else SimHostError)(reply[2])
             self.ports: dict[str, str] = reply[1]
-            self.can_bus = listener.accept(timeout_s=10.0)
+            self.can_kwargs: dict[str, Any] = reply[2]
         except BaseException:
-            listener.shutdown()
             self.close()
             raise
         self.pid = self._proc.pid
@@ -174,7 +171,12 @@ def _resolve(root: dict, path: str):
     head, *rest = path.split(".")
     obj = root[head]
     for part in rest:
-        obj = obj[part] if isinstance(obj, dict) else getattr(obj, part)
+        if isinstance(obj, dict):
+            obj = obj[part]
+        elif hasattr(obj, part) or not hasattr(obj, "__getitem__"):
+            obj = getattr(obj, part)
+        else:
+            obj = obj[part]                    # e.g. the CAN node set by channel: can.p_h
     return obj
 
 
@@ -201,32 +203,33 @@ def _describe(obj) -> tuple[str, Any]:
     return ("value", obj)
 
 
-def _main(config, rig_path, origin, log_handle, can_path, conn, parent_pid) -> None:
+def _main(config, rig_path, origin, conn, parent_pid) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)       # the rig's process owns Ctrl-C
     # the simulated instruments answer within a SYNC period only if the thread that answers
     # gets the GIL soon: hand it over every 0.5 ms rather than Python's default 5 ms
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    from drivers.canbus import SyncLog
-    from drivers.canpipe import PipeBus
     from drivers.clock import WallClock
     from drivers.sim.build import build
+    from drivers.sim.canhub import SocketcandServer
     clock = WallClock(origin)
-    log = SyncLog.attach(log_handle)
     with contextlib.ExitStack() as stack:
-        stack.callback(log.release)
         try:
-            bus = PipeBus(can_path)
-            sim = build(config, clock, log, stack, rig_path=rig_path, can_bus=bus)
+            sim = build(config, clock, stack, rig_path=rig_path)
+            server = stack.enter_context(SocketcandServer(sim.hub, bus_name=sim.hub.name))
             sim.plant.start()
         except BaseException as e:                     # noqa: BLE001 - reported to the rig
             conn.send(("error", type(e).__name__, str(e) if isinstance(e, ValueError) else repr(e)))
             return
-        root = {"plant": sim.plant, **sim.instruments}
-        conn.send(("ready", sim.ports))
+        root = {"plant": sim.plant, **sim.instruments, "bus": server}
+        # what is built lives as long as the process: out of the cyclic collector's reach, so that
+        # a full collection (which holds the GIL while it walks every object) stays short
+        import gc
+        gc.collect()
+        gc.freeze()
+        conn.send(("ready", sim.ports, server.python_can_kwargs()))
         while True:
             # switched off (close), or the rig's process gone (EOF, a new parent): the process
-            # ends at once. Its ptys, sockets and threads end with it, and it only attached the
-            # shared SYNC log (the rig, or after a crash the resource tracker, unlinks it); a
+            # ends at once. Its ptys, sockets and threads end with it; a
             # tidy teardown (CAN nodes, Modbus server, plant thread) took ~0.3 s of every run's
             # clean-up, and after a kill -9 of the rig could hang on the vanished far ends
             try:

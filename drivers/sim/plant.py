@@ -17,6 +17,8 @@ Sensor noise, quantisation and bandwidth belong to each simulated instrument, no
 from __future__ import annotations
 
 import bisect
+import contextlib
+import os
 import math
 import threading
 from dataclasses import dataclass, replace
@@ -30,6 +32,7 @@ CHANNELS: dict[str, str] = {
     "p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s",
     "i": "A", "U": "V", "flow": "m^3/s", "volume": "m^3",
 }
+PLANT_NICE = 10                 # the compute-ahead thread's nice value (the instruments' is 0)
 _FROM_MODEL = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i", "U", "flow")
 
 
@@ -60,6 +63,7 @@ class Plant:
         self._cond = Conditions(frequency_hz=0.0, vpp_v=0.0, bias_v=0.0,
                                 accumulator_pa=accumulator_pa, load_kg=load_kg)
         t0 = clock.now()
+        self.t_start = t0                     # rig time the plant began at: nothing exists before
         self._volume_base = 0.0              # volume pumped before the last re-centring
         self._state = self.model.start(self._cond, self._drive(), t0=t0)
         self._chunks: list[tuple[float, object, np.ndarray, dict[str, np.ndarray]]] = []
@@ -181,7 +185,12 @@ class Plant:
     def _ensure(self, t: float) -> None:
         with self._lock:
             if self._state.t < t:
-                self._compute_until(t)
+                # only as far as asked (the background thread computes whole chunks ahead): a
+                # reader right after an input change (the CAN nodes at the next SYNC) waits for
+                # a millisecond of plant, not a whole chunk
+                self._compute_until(t, exact=not self.clock.virtual)
+            elif not self._chunks:             # nothing computed yet (t = the state's own time,
+                self._compute_until(self._state.t + self.chunk_s)   # e.g. at power-on): one chunk
 
     # --------------------------------------------------------------- reading
     def samples(self, t: np.ndarray, keys=None) -> dict[str, np.ndarray]:
@@ -237,6 +246,13 @@ class Plant:
         self._thread.start()
 
     def _run(self) -> None:
+        from .threads import name_this_thread
+        name_this_thread("plant")
+        # the integration runs in compiled code without the GIL, a core's worth in bursts: let
+        # the instruments' threads (which must answer within a SYNC period) go first when the
+        # machine is short of cores (raising a thread's nice value needs no privilege)
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), PLANT_NICE)
         try:
             while not self._stop.wait(self.chunk_s / 2):
                 self._compute_ahead(self.clock.now() + self.lead_s)

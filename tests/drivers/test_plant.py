@@ -104,17 +104,15 @@ def test_a_value_read_ahead_of_the_clock_is_not_reused_after_a_change():
     """In --fast the SYNC thread has the plant compute t_k before the clock reaches it; the
     piston re-centred at t_c < t_k meanwhile must show in SYNC k's sample (seen once in CI: a
     stale pre-re-centring x_L became the twin's reference, a 90 mm offset for a whole step)."""
-    from drivers.sim.can_sim import _Truth
     clock = VirtualClock()
     plant = running(clock)
-    truth = _Truth(plant)
     clock.advance_to(0.2)
     t_k = 0.201
-    before = truth.at(t_k)["x_L"]               # computed ahead, cached for the five nodes
+    before = plant.sample(t_k)["x_L"]          # computed ahead (the master's before_sync)
     assert abs(before) > 1e-3                  # the piston has moved (0.2 s at 225 Hz, 6 Vpp)
     plant.recentre()                           # at t_c = 0.2 < t_k
     clock.advance_to(t_k)
-    after = truth.at(t_k)["x_L"]
+    after = plant.sample(t_k)["x_L"]           # what the nodes read when SYNC k arrives
     assert abs(after) < 1e-4, (before, after)  # ~0.1 mm/ms of travel since t_c
 
 

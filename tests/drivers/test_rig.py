@@ -88,7 +88,7 @@ def test_simulated_rig_acquires_every_channel_on_one_clock():
         b = collect(rig, 0.5)
         rig.check()
         assert set(b) == set(rig.channels)
-        for ch in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L"):
+        for ch in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i_coil", "u_coil"):
             assert b[ch].units == rig.channels[ch]
             # the SYNC grid: one sample per ms on the virtual clock
             assert np.allclose(np.diff(b[ch].t_s), 1e-3, atol=1e-9), ch
@@ -116,7 +116,7 @@ def test_silent_sensor_is_reported_by_check(fast):
     with Rig.open(fast=fast) as rig:
         assert rig.separate_simulation is (not fast)
         rig.start()
-        rig.sim["can"].nodes["p_h"].silence()
+        rig.sim["can"]["p_h"].silence()
         deadline = time.monotonic() + 5.0
         err = None
         while time.monotonic() < deadline:
@@ -161,7 +161,7 @@ def test_real_time_simulation_runs_in_its_own_process_and_ends_with_the_rig():
         rig.start()
         b = collect(rig, 0.6)
         rig.check()
-        for ch in ("p_h", "x_L", "i_coil"):        # CAN over the pipe bus, the amplifier's pty
+        for ch in ("p_h", "x_L", "i_coil"):        # CAN through the simulated bench's socketcand
             assert b[ch].valid.sum() > 300, ch
         # what a person does, through the control pipe: the plant in the other process changes
         rig.set_load(3.5)
@@ -201,7 +201,7 @@ def test_rig_devices_cli():
     d = json.loads(r.stdout)
     assert d["rig"]["simulated"] and d["can"]["bus_load"] < 0.8
     assert "33511B" in d["generator"]["identity"]
-    assert set(d["can"]["nodes"]) == {"0x11", "0x12", "0x13", "0x14", "0x20"}
+    assert set(d["can"]["nodes"]) == {"0x11", "0x12", "0x13", "0x14", "0x20", "0x30"}
     r = subprocess.run([sys.executable, "-m", "rig", "devices"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "CAN bus" in r.stdout and "Pa" in r.stdout
 

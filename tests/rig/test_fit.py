@@ -40,10 +40,10 @@ def rig_session(tmp: Path, sets: dict[str, float], channel: str) -> Path:
     """Record PROTOCOL on the simulated rig whose plant has `sets` (NAME=VALUE, file units)."""
     from drivers.rigfile import builtin_path
     text = builtin_path().read_text()
-    assert "  set: []" in text and "meha-sim" in text
+    assert "  set: []" in text
     items = ", ".join(f"{k}={v}" for k, v in sets.items())
     rig_file = tmp / "rig.yaml"
-    rig_file.write_text(text.replace("  set: []", f"  set: [{items}]").replace("meha-sim", channel))
+    rig_file.write_text(text.replace("  set: []", f"  set: [{items}]"))
     proto = tmp / "fit_test.yaml"
     proto.write_text(PROTOCOL)
     out = subprocess.run([sys.executable, "-m", "rig", "run", str(proto), "--rig", str(rig_file),

@@ -60,7 +60,7 @@ def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
             df = s.step(st.index)
             assert set(df.columns) == set(CHANNELS)
             n = df.count()
-            # ramp + settle + measure >= 0.55 s at 1 kHz (CAN, amplifier stream) and 15 Hz
+            # ramp + settle + measure >= 0.55 s at 1 kHz (CAN, coil monitors too) and 15 Hz
             # (flow meter): >= 550 samples; 500 leaves room for the first step's start. (Before
             # virtual-time holds, a loaded machine lost up to 25 % of a step's CAN samples in
             # --fast; seen since, with three CPU hogs: >= 564.)
@@ -77,7 +77,7 @@ def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
         import json
         acq = json.loads(s.events.set_index("kind").loc["acquisition", "message"])
         assert acq["can_sync_skipped"] == 0 and acq["can_missing"] == 0, acq
-        assert acq["can_sync_sent"] > 1500 and acq["amp_lost"] == 0, acq
+        assert acq["can_sync_sent"] > 1500 and acq["can_bad_frames"] == 0, acq
         rel = (summ["flow_lpm"] - summ["flow_meter_lpm"]).abs() / summ["flow_meter_lpm"]
         assert (rel < 0.15).all(), summ[["flow_lpm", "flow_meter_lpm"]]
         # the 2 kg load of step 2 costs flow at the same drive (paper Fig 4: flow falls with load)

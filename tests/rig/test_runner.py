@@ -710,9 +710,11 @@ def test_trip_on_the_simulated_rig_puts_it_in_the_safe_state(tmp_path):
     injected = []
 
     def read_blocks():
-        # an over-pressure in the plant once the drive has run 0.3 s: +10 MPa on p_h
+        # an over-pressure in the plant once the drive has run 0.3 s: +5 MPa on p_h (within the
+        # simulated transmitter's 10 MPa range: beyond it the transmitter says 'overrange' and
+        # its value is invalid)
         if not injected and rig.clock.now() > 0.3 and rig.plant.inputs.output_on:
-            rig.plant.inject_pressure_offset("p_h", 10e6)
+            rig.plant.inject_pressure_offset("p_h", 5e6)
             injected.append(rig.clock.now())
         return real_read()
     rig.read_blocks = read_blocks

@@ -1,0 +1,126 @@
+"""`rig sim serve` / `rig sim set`: the simulated bench as standalone instruments that outside
+clients (canopen, plain python-can) join, and the rig reaches as real hardware."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import canopen
+import pytest
+import yaml
+
+RIG = [sys.executable, "-m", "rig"]
+
+
+@pytest.fixture
+def served(tmp_path):
+    state = tmp_path / "state.json"
+    p = subprocess.Popen(RIG + ["sim", "serve", "--json", "--state", str(state)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = p.stdout.readline()             # one JSON line once the bench is up
+        assert line, p.stderr.read()
+        info = json.loads(line)
+        info["state"] = str(state)
+        yield info
+    finally:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(10)                         # SIGTERM ends it promptly, the state file removed
+        finally:
+            if p.poll() is None:
+                p.kill()
+    assert p.returncode == 0, p.stderr.read()
+    assert not state.exists()
+
+
+def _od(device_type: int) -> canopen.ObjectDictionary:
+    """The little an outside client needs: written from CiA 301 (0x1000, 0x1017, 0x1018)."""
+    od = canopen.ObjectDictionary()
+    for idx, name, dt in ((0x1000, "device type", canopen.objectdictionary.UNSIGNED32),
+                          (0x1017, "producer heartbeat time", canopen.objectdictionary.UNSIGNED16)):
+        v = canopen.objectdictionary.ODVariable(name, idx, 0)
+        v.data_type, v.access_type = dt, "rw"
+        od.add_object(v)
+    return od
+
+
+def test_outside_clients_join_the_served_bus(served):
+    assert set(served) >= {"generator", "amplifier", "flowmeter", "can", "rig_file", "control"}
+    kw = served["can"]
+    assert kw["interface"] == "socketcand" and kw["host"] == "127.0.0.1"
+    # a canopen master nobody here wrote, over python-can's own socketcand interface
+    net = canopen.Network()
+    net.NOTIFIER_CYCLE = 0.1
+    net.connect(**kw)
+    watcher = can.Bus(**kw)                     # and a second, plain python-can client
+    try:
+        for nid, profile in ((0x11, 0x194), (0x13, 0x194), (0x20, 0x196), (0x30, 0x191)):
+            node = net.add_node(nid, _od(0))
+            node.sdo.RESPONSE_TIMEOUT = 1.0
+            assert node.sdo[0x1000].raw & 0xFFFF == profile, hex(nid)
+        pos = net[0x20]
+        pos.sdo[0x1017].raw = 50                # heartbeat on (off at the factory)
+        pos.nmt.wait_for_heartbeat(2.0)
+        # python-can's own command-line logger joins too (a third client, nobody's code here)
+        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcand",
+                                   "-c", kw["channel"], "--bus-kwargs", f"host={kw['host']}",
+                                   f"port={kw['port']}"], stdout=subprocess.PIPE,
+                                  stderr=subprocess.DEVNULL, text=True)
+        time.sleep(1.5)                         # its start-up (imports, connect) before traffic
+        pos.nmt.state = "OPERATIONAL"           # the Temposonics streams on its 1 ms timer
+        t_end = time.monotonic() + 1.0
+        n = 0
+        while time.monotonic() < t_end:
+            m = watcher.recv(0.1)
+            if m is not None and m.arbitration_id == 0x1A0:
+                assert m.dlc == 7
+                n += 1
+        assert n > 100                          # ~1000 in 1 s; a busy machine still gives >100
+        pos.nmt.state = "PRE-OPERATIONAL"
+        logger.send_signal(signal.SIGINT)
+        out, _ = logger.communicate(timeout=10)
+        assert sum(" 1a0 " in line.lower() or "id: 1a0" in line.lower() for line in out.splitlines()) > 100, out[-500:]
+    finally:
+        watcher.shutdown()
+        net.disconnect()
+
+
+def test_operator_settings_and_the_rig_as_real_hardware(served, tmp_path):
+    r = subprocess.run(RIG + ["sim", "set", "load_kg=2", "accumulator_mpa=0.4",
+                              "--state", served["state"]], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    assert "load_kg = 2 kg" in r.stdout
+    r = subprocess.run(RIG + ["sim", "set", "nozzle=3", "--state", served["state"]],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "load_kg" in r.stderr and "Traceback" not in r.stderr
+    rig_file = served["rig_file"]
+    doc = yaml.safe_load(open(rig_file))
+    assert doc["simulated"] is False and doc["can"]["interface"] == "socketcand"
+    r = subprocess.run(RIG + ["devices", "--rig", rig_file, "--json"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["rig"]["simulated"] is False
+    assert set(d["can"]["nodes"]) == {"0x11", "0x12", "0x13", "0x14", "0x20", "0x30"}
+    # the real-rig path end to end: commissioning from factory defaults, the operator's prompt
+    # (answered by --yes), a session on disk
+    out = tmp_path / "sessions"
+    r = subprocess.run(RIG + ["run", "protocols/smoke.yaml", "--rig", rig_file, "--yes",
+                              "--rerun", "off", "--no-twin", "--out", str(out)],
+                       capture_output=True, text=True, timeout=120,
+                       cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "[3/3]" in r.stdout and "answered yes" in r.stdout
+    assert list(out.glob("*.h5"))
+
+
+def test_no_bench_served_is_a_clear_error(tmp_path):
+    r = subprocess.run(RIG + ["sim", "set", "load_kg=1", "--state", str(tmp_path / "none.json")],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1 and "rig sim serve" in r.stderr and "Traceback" not in r.stderr
