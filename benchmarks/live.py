@@ -30,6 +30,14 @@ def _proc_cpu_s(pid: int | str = "self", tid: int | None = None) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _burn(stop) -> None:
+    """One CPU-bound process (a workstation's other work), until `stop` is set."""
+    x = 0
+    while not stop.is_set():
+        for _ in range(100_000):
+            x += 1
+
+
 def _by_thread(cpu: dict, wall: float) -> dict:
     out: dict[str, float] = {}
     for (name, _), v in cpu.items():
@@ -43,7 +51,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--protocol", default="sweep_200Hz.yaml")
     ap.add_argument("--rerun", default="save", choices=["save", "off"])
+    ap.add_argument("--busy", type=int, default=0, help="other CPU-bound processes meanwhile")
     a = ap.parse_args()
+    import multiprocessing as mp
+    stop_hogs = mp.Event()
+    hogs = [mp.Process(target=_burn, args=(stop_hogs,), daemon=True) for _ in range(a.busy)]
+    for h in hogs:
+        h.start()
     from drivers.rig import Rig
     from rig.live import make_live
     from rig.protocol import load
@@ -122,7 +136,11 @@ def main() -> None:
     in_run = [(float(t_sync[j]), float(gaps[j])) for j in big if t0_run <= t_sync[j] <= t1_run]
     stats = getattr(runner, "live_stats", {})
     half = len(lags) // 2
+    stop_hogs.set()
+    for h in hogs:
+        h.join(2)
     print(json.dumps({
+        "busy_processes": a.busy,
         "protocol": plan.name, "status": outcome.status, "steps": len(plan.steps),
         "rig_time_s": plan.total_s, "wall_s": wall,
         "twin_max_lag_s": stats.get("twin_max_lag_s"),

@@ -133,8 +133,12 @@ class Rig:
             timer = c.resolved_timer()
         try:
             if buses is None and kwargs.get("interface") == "socketcand":
-                # python-can's client retries a refused connection for 10 s: ask once, at once
+                # python-can's client warns each time a read ends mid-frame (it keeps the part and
+                # reads on: harmless, frequent on a busy bus), and retries a refused connection
+                # for 10 s: quiet the one, and ask once, at once, for the other
+                import logging
                 import socket
+                logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
                 socket.create_connection((str(kwargs["host"]), int(kwargs["port"])), timeout=3.0).close()
             if buses is not None:
                 net = open_network(bus=buses[0])
