@@ -96,6 +96,9 @@ def main() -> None:
             rig.check()
             can = rig.can.stats()
             stats = dict(rig.stats)
+            # the simulated bench's own account: how late its SYNC thread carried the frames it
+            # stamped at their slots (the simulation's latency, kept apart from the bus's)
+            bench = rig._host.call("bus.stats") if rig._host is not None else {}
             rig.safe_state()
     finally:
         stop.set()
@@ -123,6 +126,8 @@ def main() -> None:
         "sync_late_ms_hist": sync["bus_late_ms_hist"],
         "sync_gap_max_ms": 1e3 * sync["bus_gap_max_s"],
         "sync_timer": sync["timer"],
+        "simulated_sync_thread": {k: v for k, v in (bench.get("jobs") or {}).items()},
+        "simulated_frames_held_behind_sync": (bench.get("hub") or {}).get("held_frames"),
         "can_bus_load": can["bus_load"],
         "flowmeter_errors": stats["flow_errors"],
         "cpu_share_rig_process": cpu / wall,

@@ -87,6 +87,7 @@ log = logging.getLogger(__name__)
 
 Deliver = Callable[[can.Message, int], None]
 _JOIN_S = 0.5                     # how long close() waits for each thread (s); they stop in ~ms
+ARBITRATION_SLACK_S = 50e-6       # a timed frame this far past its slot counts as pending
 
 
 # ---------------------------------------------------------------------------------------- hub
@@ -229,6 +230,11 @@ class CanHub:
         self._frames = 0
         self._syncs = 0
         self._last_stamp = 0.0
+        # arbitration against timed senders (see _CyclicJob): the wall time each one's next frame
+        # is due, and the frames of other senders held back while one is overdue
+        self._due: dict[int, float] = {}
+        self._held: list[tuple[Port, can.Message, int | None]] = []
+        self.held_frames = 0
         self._closed = False
 
     def attach(self, name: str, deliver: Deliver | None = None, *, inline: bool = False) -> Port:
@@ -272,7 +278,7 @@ class CanHub:
                               "queued_max": p.queued_max, "dropped_by_window": p.dropped_by_window}
                      for p in self._ports}
             return {"name": self.name, "frames": self._frames, "sync_count": self._syncs,
-                    "ports": ports}
+                    "held_frames": self.held_frames, "ports": ports}
 
     def close(self) -> None:
         """Detach every port and stop their threads (within ~0.5 s; idempotent)."""
@@ -286,6 +292,24 @@ class CanHub:
             p._join(deadline)
 
     # -- internals
+    def _set_due(self, key: int, wall_t: float | None) -> None:
+        """A timed sender's next frame is due at wall_t (None: it has stopped); frames held
+        behind it go out once none is overdue."""
+        with self._lock:
+            if wall_t is None:
+                self._due.pop(key, None)
+            else:
+                self._due[key] = wall_t
+            now = time.time()
+            if not self._held or any(now > t + ARBITRATION_SLACK_S for t in self._due.values()):
+                return
+            held, self._held = self._held, []
+        for src, msg, usa in held:
+            try:
+                self._carry(src, msg, usa)
+            except can.CanOperationError:             # its port has gone meanwhile
+                pass
+
     def _detach(self, port: Port) -> None:
         with self._lock:
             if port in self._ports:
@@ -310,6 +334,14 @@ class CanHub:
             if src._closed or src not in self._ports:
                 raise can.CanOperationError(f"port {src.name!r} is not attached to canhub "
                                             f"{self.name!r}")
+            if (at is None and self._due and getattr(self._answering, "at", None) is None
+                    and time.time() > min(self._due.values()) + ARBITRATION_SLACK_S):
+                # a timed frame (the SYNC, id 0x080) has been pending since its slot: on a bus
+                # it wins arbitration over this one, which goes out after it (in the transmit
+                # buffer meanwhile: accepted now, carried when the timed sender has caught up)
+                self._held.append((src, msg, unless_sync_after))
+                self.held_frames += 1
+                return True
             if unless_sync_after is not None and self._syncs > unless_sync_after:
                 src.dropped_by_window += 1
                 return False
@@ -476,6 +508,8 @@ class _CyclicJob:
         except can.CanOperationError:                   # port detached: the client is gone
             return False
         self.sent += 1
+        if T > 0:
+            self.port._hub._set_due(id(self), wall0 + (k + 1) * T)
         return True
 
     def _run(self) -> None:
@@ -508,6 +542,7 @@ class _CyclicJob:
         self._stop.set()
         if self._thread is not threading.current_thread():
             self._thread.join(_JOIN_S)
+        self.port._hub._set_due(id(self), None)         # nothing pending any more: let go
 
 
 class _Client:
