@@ -98,19 +98,18 @@ class Rig:
             ports, before_sync, can_kwargs, buses = self._build_simulation()
             timebase = "host"                            # the simulated bus stamps on time.time()
         self._open_can(can_kwargs, buses, timebase, before_sync)
-        self.generator = SignalGenerator.open(ports["generator"], self.clock,
-                                              baudrate=c.generator.baudrate,
-                                              timeout_s=c.generator.timeout_s)
+        self.generator = _opened("signal generator", ports["generator"], lambda: SignalGenerator.open(
+            ports["generator"], self.clock, baudrate=c.generator.baudrate,
+            timeout_s=c.generator.timeout_s))
         self._stack.callback(self.generator.transport.close)
-        self.amplifier = Amplifier.open(ports["amplifier"], self.clock,
-                                        baudrate=c.amplifier.baudrate,
-                                        timeout_s=c.amplifier.timeout_s)
+        self.amplifier = _opened("power amplifier", ports["amplifier"], lambda: Amplifier.open(
+            ports["amplifier"], self.clock, baudrate=c.amplifier.baudrate,
+            timeout_s=c.amplifier.timeout_s))
         self._stack.callback(self.amplifier.transport.close)
-        self.flowmeter = FlowMeter.open(ports["flowmeter"], self.clock,
-                                        baudrate=c.flowmeter.baudrate,
-                                        timeout_s=c.flowmeter.timeout_s,
-                                        device_id=c.flowmeter.device_id,
-                                        word_order=c.flowmeter.word_order)
+        self.flowmeter = _opened("flow meter", ports["flowmeter"], lambda: FlowMeter.open(
+            ports["flowmeter"], self.clock, baudrate=c.flowmeter.baudrate,
+            timeout_s=c.flowmeter.timeout_s, device_id=c.flowmeter.device_id,
+            word_order=c.flowmeter.word_order))
         self._stack.callback(self.flowmeter.close)
 
     def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> None:
@@ -449,6 +448,16 @@ class Rig:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _opened(instrument: str, port: str, open_fn):
+    """Open an instrument's port; a port that is absent, busy or refused is one clear error
+    naming the instrument, the port and what the system said (no traceback)."""
+    import serial
+    try:
+        return open_fn()
+    except (serial.SerialException, OSError, ValueError) as e:
+        raise InstrumentError(instrument, f"open {port}", f"cannot open the port: {e}") from None
 
 
 def can_sensors(net, config: RigConfig) -> list:

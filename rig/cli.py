@@ -25,6 +25,8 @@ def main() -> None:
     # python-can's socketcand client warns each time a read ends mid-frame (it keeps the part
     # and reads on): harmless, and frequent on a busy bus
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+    # canopen logs every SDO it gives up on; the rig's own error names the node and the object
+    logging.getLogger("canopen.sdo.client").setLevel(logging.ERROR)
 
 
 def _register() -> None:

@@ -77,6 +77,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from drivers.riglike import RigLike
+
 from .flow import flow_from_displacement
 
 __all__ = ["Runner", "RunOutcome", "Limits", "LimitsError", "Trip", "Interrupted", "RigStalled",
@@ -348,7 +350,7 @@ class Runner:
     tqdm bar on stderr (None: only if stderr is a terminal). close_rig: close the rig at the end.
     """
 
-    def __init__(self, plan: Any, rig: Any, *, out_dir: str | os.PathLike = "sessions",
+    def __init__(self, plan: Any, rig: RigLike, *, out_dir: str | os.PathLike = "sessions",
                  yes: bool = False, confirm: Callable[[str], bool] | None = None,
                  echo: Callable[[str], None] | None = None, progress: bool | None = None,
                  params_text: str | None = None, area_m2: float | None = None,
@@ -515,10 +517,8 @@ class Runner:
         """Read every block that arrived, check each sample, buffer it for the session.
         Raises Trip (after the safe state) or Interrupted."""
         rig = self.rig
-        take = getattr(rig, "take_events", None)
-        if take is not None:
-            for kind, message, t_s in take():      # e.g. a CAN node's EMCY, as its driver reads it
-                self.session.event(kind, message, t_s=t_s, step=self._open_step)
+        for kind, message, t_s in rig.take_events():   # e.g. a CAN node's EMCY, as read
+            self.session.event(kind, message, t_s=t_s, step=self._open_step)
         try:
             blocks = rig.read_blocks()
         except Exception as e:
@@ -657,12 +657,15 @@ class Runner:
             c = self._chan(b.channel, b.units)
             t, v, ok = b.t_s, b.value, b.valid
             c.buf.append((t, v, ok))
-            # sample interval: the mean over this block, smoothed; the gap before it only for a
-            # block of one sample (a stall of the SYNC, one long gap, once made every CAN
-            # channel look 'slow' and the step end before its samples had come)
-            if m >= 2:
-                new = float(t[-1] - t[0]) / (m - 1)
-            elif math.isfinite(c.last_t) and t[-1] > c.last_t:
+            # sample interval: the mean over a block of several samples, smoothed; the gap
+            # before a one-sample block only while nothing better is known. A gap (a stall of
+            # the SYNC) must never enter it: a one-sample block after one once made every CAN
+            # channel look 'slow', and the step ended before its samples had come
+            if m >= 3:
+                new = float(np.median(np.diff(t)))       # (a gap inside the block: one diff)
+            elif m == 2 and not math.isfinite(c.dt):
+                new = float(t[1] - t[0])
+            elif m == 1 and not math.isfinite(c.dt) and math.isfinite(c.last_t) and t[-1] > c.last_t:
                 new = float(t[-1] - c.last_t)
             else:
                 new = math.nan
@@ -810,10 +813,7 @@ class Runner:
     def _acquisition_event(self, s: Any, t_now: float) -> None:
         """What acquisition delivered and lost, into /events; a line on the terminal if the CAN
         side fell behind or lost samples (the samples are flagged or absent, never invented)."""
-        stats_fn = getattr(self.rig, "acquisition_stats", None)
-        if stats_fn is None:
-            return
-        d = stats_fn()
+        d = self.rig.acquisition_stats()
         s.event("acquisition", _json(d), t_s=t_now)
         sent, skipped, missing = d["can_sync_sent"], d["can_sync_skipped"], d["can_missing"]
         if skipped or missing:

@@ -205,6 +205,13 @@ class FakeRig:
     def recentre(self):
         self.calls.append(("recentre", self.clock.now()))
 
+    def acquisition_stats(self):
+        return {"can_sync_sent": self._k, "can_sync_skipped": 0, "can_missing": 0,
+                "can_sync_slots": self._k, "can_sync_on_time": self._k}
+
+    def take_events(self):
+        return []
+
     def check(self):
         if self.check_fault_at is not None and self.clock.now() >= self.check_fault_at:
             raise InstrumentFault("amplifier", "monitor stream", "fault byte 0x04: over_temperature",
@@ -309,6 +316,24 @@ def test_nothing_measured_is_lost_and_steps_split_at_the_end_of_measurement(tmp_
         for i in range(3):
             assert summ.loc[i, "p_h_max"] / 1e6 == pytest.approx(summ.loc[i, "p_h_peak_mpa"],
                                                                  rel=1e-12)
+
+
+def test_a_sync_stall_does_not_make_the_can_channels_look_slow():
+    """After a stall of the SYNC the first CAN block may hold one sample, or a gap: the sample
+    interval must stay the channel's (seen: a one-sample block after an 80 ms stall made every CAN
+    channel look slow, and a step ended before 80 ms of its samples had come)."""
+    plan = plan_of(protocol_text())
+    r = R.Runner(plan, FakeRig(), out_dir="unused", progress=False, echo=lambda line: None)
+    t = 1.0 + 1e-3 * np.arange(10)
+    blocks = lambda tt: [Block(ch, tt, np.zeros(tt.size), np.ones(tt.size, bool), "Pa")
+                         for ch in ("p_ch", "p_h")]
+    r._ingest(blocks(t))                                  # 1 kHz
+    r._ingest(blocks(np.array([1.089])))                  # one sample after an 80 ms stall
+    r._ingest(blocks(np.array([1.090, 1.091, 1.170, 1.171])))    # a gap inside a block
+    for ch in ("p_ch", "p_h"):
+        assert r._chans[ch].dt == pytest.approx(1e-3, rel=0.01), r._chans[ch].dt
+    # so the data are waited for: not reached at a time past the newest sample (+ one interval)
+    assert not r._reached(1.1745) and r._reached(1.1715)
 
 
 def test_lagging_can_samples_stay_in_their_step(tmp_path):

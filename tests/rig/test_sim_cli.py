@@ -124,3 +124,26 @@ def test_no_bench_served_is_a_clear_error(tmp_path):
     r = subprocess.run(RIG + ["sim", "set", "load_kg=1", "--state", str(tmp_path / "none.json")],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 1 and "rig sim serve" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_absent_port_or_node_on_a_real_rig_is_one_clear_line(served, tmp_path):
+    doc = yaml.safe_load(open(served["rig_file"]))
+    cases = []
+    d = json.loads(json.dumps(doc))
+    d["generator"]["port"] = "/dev/ttyUSB9"
+    cases.append((d, "signal generator: open /dev/ttyUSB9: cannot open the port"))
+    d = json.loads(json.dumps(doc))
+    d["flowmeter"]["port"] = "socket://127.0.0.1:9"
+    cases.append((d, "flow meter: open socket://127.0.0.1:9: cannot open the port"))
+    d = json.loads(json.dumps(doc))
+    d["pressure"]["nodes"]["p_l"] = 0x33                    # no node answers there
+    cases.append((d, "CAN node 0x33 (p_l)"))
+    for i, (d, words) in enumerate(cases):
+        f = tmp_path / f"rig{i}.yaml"
+        f.write_text(yaml.safe_dump(d))
+        for cmd in (["devices", "--rig", str(f)],
+                    ["run", "smoke.yaml", "--rig", str(f), "--yes", "--rerun", "off",
+                     "--out", str(tmp_path / "s")]):
+            r = subprocess.run(RIG + cmd, capture_output=True, text=True, timeout=60)
+            assert r.returncode == 1, (cmd, r.stdout, r.stderr)
+            assert words in r.stderr and "Traceback" not in r.stderr, r.stderr
