@@ -1,576 +1,408 @@
-"""Power amplifier driver: constant-current amplifier, Hubert A1230-series style, framed binary.
+"""Power amplifier driver: HUBERT A1230-01 / A1230-02 on its USB virtual COM port.
 
-Framing
--------
-Every message, in both directions, is one frame::
+What the manual says (INSTRUMENTS.md §2, [HUB1], [HUB2], [HUB2b]; [C] confirmed, [I] inferred,
+[A] assumed — verify on the bench):
 
-    STX 0x02 | CMD u8 | LEN u8 | PAYLOAD (LEN bytes) | CRC16 (2 bytes, big-endian) | ETX 0x03
+* USB virtual COM port, 9600 baud, 8 data bits, no parity, 1 stop bit [C].
+* Binary frames ``[length][address][command][data...]``; ``length`` counts the whole frame, so a
+  frame without data is 3 bytes long and one with a byte of data is 4 [C].
+* The amplifier acts only on frames carrying its own address (1..99, default 1, set with 0x12);
+  address 100 is answered by every amplifier [C].
+* A frame not complete 500 ms after its first byte is dropped and answered 0xFD; an unknown
+  command is answered 0xFE [C]. Whether 0xFD/0xFE come as one bare byte or as the command byte of
+  a 3-byte frame ``03 <addr> FD`` is not documented [A]: this driver accepts both forms (the
+  simulator in drivers/sim/amplifier_sim.py sends the bare byte).
+* The reply is sent after the command has been executed and mirrors the request: length, address,
+  command, plus the data of a query [C]. Example: 50 Ω input on at address 1, ``04 01 02 01`` →
+  ``03 01 02``; heat-sink temperature query ``03 01 06`` [C] (reply ``04 01 06 <°C>``, one byte in
+  °C, is [A]).
+* Output current and voltage are NOT available over USB: they are analog monitor outputs,
+  sampled on this rig by the CiA 401 module (drivers/canopen_sensors.py). The gain is a front-panel
+  / rig-file fact, not a remote setting: there is no gain command.
 
-CRC16 is CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, not reflected, no final xor; check value
-0x29B1 for b"123456789") computed over CMD, LEN and PAYLOAD. Multi-byte payload fields are
-little-endian (struct ``<``). A reply carries ``CMD | 0x80``. A request the amplifier refuses gets
-a NAK frame, CMD 0x7F, payload ``[request CMD, reason]`` with reason 1 unknown command, 2 bad
-length, 3 bad checksum, 4 value out of range, 5 not allowed while a fault is active. A request
-with a bad checksum or framing is answered with NAK reason 3 when its CMD is readable, else
-ignored (the host times out).
+The command table is `COMMANDS` (code, request data bytes, reply data bytes, meaning). 0x16 (set
+hardware revision) is deliberately absent: a driver must never send it [I]. 0x07 is absent too
+(its body text was not found).
 
-Commands
---------
-====  ===============  ================  ==============================================
-CMD   name             request payload   reply payload (CMD | 0x80)
-====  ===============  ================  ==============================================
-0x01  IDENTIFY         -                 ASCII identity string
-0x10  ENABLE           -                 u8 state (1 = enabled)
-0x11  STANDBY          -                 u8 state (0 = standby)
-0x12  GET_STATE        -                 u8 state, f32 gain, u8 fault byte
-0x20  SET_GAIN         f32 gain          f32 gain applied (range 0 .. 2, 1.0 nominal)
-0x21  GET_GAIN         -                 f32 gain
-0x30  READ_MONITORS    -                 f32 current monitor [A], f32 voltage monitor [V],
-                                         u8 fault byte
-0x40  READ_FAULT       -                 u8 fault byte
-0x41  CLEAR_FAULT      -                 u8 fault byte after clearing (latched faults clear
-                                         when their cause is gone; interlock stays while set)
-0x50  SET_INTERLOCK    -                 u8 fault byte (interlock bit set, output to standby)
-0x51  RESET_INTERLOCK  -                 u8 fault byte
-0x60  START_STREAM     u16 rate [Hz]     u16 rate [Hz]; then STREAM frames follow
-0x61  STOP_STREAM      -                 - (STREAM frames already sent may precede it)
-0x70  STREAM (unsolicited)               u32 sample counter, i16 current [1 mA/LSB],
-                                         i16 voltage [10 mV/LSB], u8 fault byte
-====  ===============  ================  ==============================================
+Choices of this driver [A]:
 
-Fault byte: bit 0 short circuit, bit 1 over-current, bit 2 over-temperature, bit 3 interlock.
-Any fault forces the output to standby; ENABLE is refused (NAK 5) while one is active.
+* A reply to a request for address 100 is accepted with address 100 (mirrored) or any 1..99.
+* A reply frame with a foreign address (1..99, not ours) is skipped, not taken for ours: it is a
+  late answer of another amplifier on the same port. Only our own address's reply completes a
+  request; if none comes, `InstrumentTimeout`.
+* Every command of the table is idempotent (set a relay to a value, query), so a request answered
+  0xFD (the amplifier saw it split over >500 ms) or whose reply arrived truncated is sent once more;
+  a second failure raises. Silence (no byte at all) raises `InstrumentTimeout` at once.
+* Before each request the input buffer is discarded (nothing is unsolicited in this protocol, so
+  whatever is waiting is a late reply); after a timeout or a malformed reply the line is drained
+  until quiet for one read timeout (drivers/transport.py `drain`).
+* The read timeout should exceed the amplifier's 500 ms frame timer so that a 0xFD arrives within
+  it (default 0.6 s); with a shorter one a 0xFD found while draining still triggers the retry.
+* Set commands are checked by reading the status byte (0x01) back, never by trusting the mirror.
+* "Interlock open" means the interlock signal query (0x56) answers 1 [A: the manual's "on"].
 
-Monitor stream (the rig's 1 kHz coil-current channel)
------------------------------------------------------
-START_STREAM makes the amplifier sample both monitors at ``rate`` (1 .. 10000 Hz) from the moment
-it receives the command, and send one 15-byte STREAM frame per sample as soon as it is taken;
-sample k (counter k, starting at 0) is taken at ``t_start + k / rate``. The driver dates the
-stream by bounding ``t_start`` on the rig clock from both sides, as NTP bounds a clock offset:
-
-* from above, by every frame: frame k cannot arrive before it was taken, so
-  ``t_start <= t_rx - k / rate`` (t_rx: the rig time just after it was read). The minimum over
-  many frames discards host scheduling delays, which only ever make frames look late; it still
-  exceeds t_start by the link's smallest transfer latency (0.2–0.3 ms on a pty here).
-* from below, by every request: START_STREAM's sample 0 is taken after the command was sent
-  (``t_start >= t_send``), and since the amplifier sends its frames in order, the first frame
-  after any reply read in the stream was taken after that request was sent:
-  ``t_start > t_send - k / rate``. This bound falls short of t_start by the request's latency.
-
-t_start is taken as the middle of the interval, the estimate with the smallest worst-case error
-(on the virtual clock of --fast, the upper bound, which is exact there: see _t_start_estimate):
-with similar latencies both ways it is off by their difference over two (measured on this
-machine's pty, simulated rig in its own process: 0.002–0.055 ms; the upper bound alone, used
-before, ran 0.17–0.30 ms late, which at 200 Hz put 55–85 kPa into the real-time p_ch residual).
-`start_stream` reads the first `calibrate_s` (50 ms) of frames (kept for `read_stream`); after
-that, every block and every request keeps tightening the bounds. When the estimate moves back,
-it moves by at most half a sample period per block, so that stamps stay strictly increasing
-(`t_start_corrections_s` sums these moves). Bounds that cross (the amplifier's and the rig's
-clocks drifting apart) are counted in `t_start_bounds_crossed`, and the lower one is used.
-Requests may be sent while the stream runs (all but START_STREAM/STOP_STREAM): the reply comes
-between STREAM frames, and the frames read while waiting for it are kept for `read_stream`, so
-switching the drive or going to standby neither stops nor gaps the coil-current channel.
-A gap in the counter is a lost or corrupted frame:
-the driver returns those samples as NaN with
-``valid = False``, never interpolated. At 1 kHz the stream needs ~150 kbit/s: 230400 baud or more
-on a real line. A fault byte other than 0 in a stream frame raises `InstrumentFault`.
-
-After a timeout the driver drains the line until it has been quiet for one timeout (a late
-reply must not answer the next request); after a framing or CRC error it drops its input buffer.
-
-Errors raised: `InstrumentTimeout` (no complete frame within the transport timeout),
-`ProtocolError` (no STX/ETX where expected, wrong reply CMD or length, NAK), `ChecksumError`
-(bad CRC), `InstrumentFault` (fault byte non-zero, naming its bits).
+Errors: `InstrumentTimeout` (no or incomplete reply), `ProtocolError` (malformed or mismatched
+reply; subclasses `UnknownCommand` for 0xFE and `FrameDropped` for 0xFD), `InstrumentFault`
+(fault bits set, interlock open, a relay that did not follow; `.faults` names the bits).
 """
 from __future__ import annotations
 
-import math
-import binascii
-import struct
 import time
-from collections import deque
 from dataclasses import dataclass
+from typing import Literal
 
-import numpy as np
-
-from .blocks import Block
 from .clock import RigClock
-from .errors import ChecksumError, InstrumentFault, InstrumentTimeout, ProtocolError
+from .errors import InstrumentFault, InstrumentTimeout, ProtocolError
 from .transport import Transport, drain, open_serial
 
-STX, ETX = 0x02, 0x03
-REPLY_BIT = 0x80
-NAK = 0x7F
-NAK_REASONS = {1: "unknown command", 2: "bad length", 3: "bad checksum", 4: "value out of range",
-               5: "not allowed while a fault is active"}
-FAULT_BITS = {0: "short_circuit", 1: "over_current", 2: "over_temperature", 3: "interlock"}
-CURRENT_LSB_A = 1e-3
-VOLTAGE_LSB_V = 1e-2
-STREAM_FMT = "<IhhB"
-STREAM_FRAME_LEN = 3 + struct.calcsize(STREAM_FMT) + 3
+BAUDRATE = 9600
+DEFAULT_ADDRESS = 1
+BROADCAST_ADDRESS = 100            # answered by every amplifier [C]
+FRAME_TIMER_S = 0.5                # the amplifier drops a frame not complete after this [C]
+DEFAULT_TIMEOUT_S = 0.6            # > FRAME_TIMER_S, so that a 0xFD arrives within one read
+REPLY_FRAME_TIMEOUT = 0xFD         # "frame not complete within 500 ms" [C]
+REPLY_UNKNOWN = 0xFE               # "unknown command" [C]
+AMPLIFIER_TYPE = 0x10              # the answer of 0x14 for an A1230 [C]
+MAX_FOREIGN_FRAMES = 8             # foreign-address frames skipped while waiting for ours
 
 
 @dataclass(frozen=True)
 class Command:
+    """One entry of the command table: request data bytes, reply data bytes, meaning."""
     code: int
-    request: str   # struct format of the request payload ("" = none)
-    reply: str     # struct format of the reply payload ("s" = free ASCII, "" = none)
+    data_len: int
+    reply_len: int
+    meaning: str
+
+    @property
+    def request_length(self) -> int:
+        return 3 + self.data_len
+
+    @property
+    def reply_length(self) -> int:
+        return 3 + self.reply_len
 
 
-@dataclass(frozen=True)
-class Commands:
-    identify: Command = Command(0x01, "", "s")
-    enable: Command = Command(0x10, "", "<B")
-    standby: Command = Command(0x11, "", "<B")
-    get_state: Command = Command(0x12, "", "<BfB")
-    set_gain: Command = Command(0x20, "<f", "<f")
-    get_gain: Command = Command(0x21, "", "<f")
-    read_monitors: Command = Command(0x30, "", "<ffB")
-    read_fault: Command = Command(0x40, "", "<B")
-    clear_fault: Command = Command(0x41, "", "<B")
-    set_interlock: Command = Command(0x50, "", "<B")
-    reset_interlock: Command = Command(0x51, "", "<B")
-    start_stream: Command = Command(0x60, "<H", "<H")
-    stop_stream: Command = Command(0x61, "", "")
-    stream: Command = Command(0x70, "", STREAM_FMT)
+COMMANDS: dict[str, Command] = {
+    "status":             Command(0x01, 0, 1, "status byte (STATUS_BITS)"),
+    "input_50":           Command(0x02, 1, 0, "50 Ω input relay: 0 off, 1 on"),
+    "input_100k":         Command(0x03, 1, 0, "100 kΩ input relay: 0 off, 1 on"),
+    "output":             Command(0x04, 1, 0, "output relay (start/stop): 0 off, 1 on"),
+    "operating_voltage":  Command(0x05, 1, 0, "operating voltage: 0 low, 1 high, 2 only UB+ (rest not documented)"),
+    "temperature":        Command(0x06, 0, 1, "heat-sink temperature, 1 byte °C [A]"),
+    "power_loss":         Command(0x08, 0, 1, "average power loss, % of the threshold"),
+    "errors":             Command(0x09, 0, 1, "error byte (ERROR_BITS)"),
+    "set_start_config":   Command(0x10, 1, 0, "start configuration: b0 50 Ω, b1 100 kΩ, b2 +supply high, b3 −supply high"),
+    "start_config":       Command(0x11, 0, 1, "start configuration query (default 0x0C)"),
+    "set_address":        Command(0x12, 1, 0, "device address 1..99"),
+    "address":            Command(0x13, 0, 1, "device address query"),
+    "type":               Command(0x14, 0, 1, "amplifier type (0x10)"),
+    "firmware":           Command(0x15, 0, 1, "firmware revision"),
+    "hardware":           Command(0x17, 0, 1, "hardware revision query (0x21 = 2.1); 0x16 is never sent"),
+    "set_interlock_mode": Command(0x53, 1, 0, "interlock mode: 0 latching, 1 live"),
+    "interlock_reset":    Command(0x54, 1, 0, "interlock reset: 0 resets a latched trip"),
+    "interlock_mode":     Command(0x55, 0, 1, "interlock mode query: 0 latching, 1 live, 2 off"),
+    "interlock_signal":   Command(0x56, 0, 1, "interlock signal: 0 off, 1 on (open)"),
+}
+BY_CODE: dict[int, Command] = {c.code: c for c in COMMANDS.values()}
+
+STATUS_BITS = {0: "ready", 1: "overload_shutdown", 2: "over_temperature", 3: "output_relay",
+               4: "input_50_relay", 5: "input_100k_relay", 6: "supply_pos_high", 7: "supply_neg_high"}
+ERROR_BITS = {0: "short_circuit", 1: "overcurrent_pos", 2: "overcurrent_neg", 3: "power_loss_pos",
+              4: "power_loss_neg", 5: "heatsink_overtemp", 6: "transformer_overtemp",
+              7: "hardware_failure"}
+ST_READY, ST_OVERLOAD, ST_OVERTEMP, ST_OUTPUT, ST_IN50, ST_IN100K = (1 << b for b in range(6))
+INTERLOCK_MODES = {0: "latching", 1: "live", 2: "off"}
 
 
-CMD = Commands()
-CMD_NAMES = {getattr(CMD, f).code: f for f in Commands.__dataclass_fields__}
+class UnknownCommand(ProtocolError):
+    """The amplifier answered 0xFE: it did not know the command (or, [A], refused its data)."""
 
 
-def crc16_ccitt(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, not reflected, no final xor): the standard
-    library's binascii.crc_hqx with 0xFFFF as the start value, in C (a bit-by-bit Python loop
-    cost ~9 us a frame, 1000 frames/s on both ends of the monitor stream)."""
-    return binascii.crc_hqx(data, 0xFFFF)
+class FrameDropped(ProtocolError):
+    """The amplifier answered 0xFD: the request did not arrive complete within 500 ms."""
 
 
-def encode_frame(cmd: int, payload: bytes = b"") -> bytes:
-    body = bytes((cmd, len(payload))) + payload
-    return bytes((STX,)) + body + crc16_ccitt(body).to_bytes(2, "big") + bytes((ETX,))
+class _Retry(Exception):
+    """A failure worth one more try (0xFD, truncated reply); carries the error to raise."""
+
+    def __init__(self, error: Exception) -> None:
+        super().__init__(str(error))
+        self.error = error
 
 
-def fault_names(fault_byte: int) -> tuple[str, ...]:
-    return tuple(name for bit, name in FAULT_BITS.items() if fault_byte & (1 << bit))
+def error_names(error_byte: int) -> tuple[str, ...]:
+    """Names of the bits set in an 0x09 error byte."""
+    return tuple(n for b, n in ERROR_BITS.items() if error_byte >> b & 1)
 
 
-@dataclass(frozen=True)
-class MonitorReading:
-    t_s: float
-    current_a: float
-    voltage_v: float
+def status_fault_names(status: int) -> tuple[str, ...]:
+    """Fault names carried by a status byte (b1 overload shutdown/power loss, b2 overtemp)."""
+    return tuple(STATUS_BITS[b] for b in (1, 2) if status >> b & 1)
+
+
+def encode_request(address: int, command: Command, data: bytes = b"") -> bytes:
+    """``[length][address][command][data]`` with the length counting the whole frame."""
+    if len(data) != command.data_len:
+        raise ValueError(f"command 0x{command.code:02X} takes {command.data_len} data byte(s)")
+    return bytes((command.request_length, address, command.code)) + data
+
+
+def _revision(byte: int) -> str:
+    """0x21 -> "2.1" (the manual's hardware revision format; used for the firmware too [A])."""
+    return f"{byte >> 4}.{byte & 0x0F}"
 
 
 @dataclass(frozen=True)
 class AmplifierState:
+    """What the amplifier reports over USB (0x01, 0x09, 0x06, 0x56) at rig time t_s."""
     t_s: float
-    enabled: bool
-    gain: float
-    faults: tuple[str, ...]
-
-
-@dataclass
-class MonitorBlock:
-    """Streamed monitor samples: sample counters, rig times, values (NaN where lost), validity."""
-    counter: np.ndarray
-    t_s: np.ndarray
-    current_a: np.ndarray
-    voltage_v: np.ndarray
-    valid: np.ndarray
-
-    @property
-    def lost(self) -> int:
-        return int((~self.valid).sum())
-
-    def as_blocks(self, current_channel: str = "i", voltage_channel: str = "U") -> list[Block]:
-        """The block as acquisition `Block`s (drivers/blocks.py), SI units."""
-        return [Block(current_channel, self.t_s, self.current_a, self.valid, "A"),
-                Block(voltage_channel, self.t_s, self.voltage_v, self.valid, "V")]
+    enabled: bool                              # output relay closed (status b3)
+    input: Literal["100k", "50"] | None        # the input relay closed (None: neither; both → "50")
+    faults: tuple[str, ...]                    # 0x09 error bits + status b1/b2 names
+    status: int                                # the raw 0x01 byte
+    temperature_c: int                         # heat-sink temperature [°C]
+    interlock: bool                            # interlock signal on (open: output blocked)
 
 
 class Amplifier:
-    """Constant-current power amplifier on a serial transport."""
+    """A HUBERT A1230 at `address` on a pyserial-like transport (9600 8N1)."""
 
-    def __init__(self, transport: Transport, clock: RigClock, *, name: str = "amplifier") -> None:
+    def __init__(self, transport: Transport, clock: RigClock, *, name: str = "amplifier",
+                 address: int = DEFAULT_ADDRESS) -> None:
+        if not (1 <= address <= 99 or address == BROADCAST_ADDRESS):
+            raise ValueError(f"amplifier address {address} outside 1..99 (or 100 = every amplifier)")
         self.transport = transport
         self.clock = clock
         self.name = name
-        self._stream_rate_hz: float | None = None
-        self._stream_t0 = 0.0
-        self._t_lower = -math.inf          # bounds on t_start (rig time of sample 0), see above
-        self._t_upper = math.inf
-        self._lower_from: float | None = None   # send time of a request answered in the stream
-        self._next_k = 0
-        self._rx = bytearray()
-        self._rx_t = 0.0
-        self._queue: deque[tuple[int, int, int, int, float]] = deque()
-        self.corrupt_frames = 0
-        self.t_start_corrections_s = 0.0
-        self.t_start_bounds_crossed = 0
+        self.address = address
+        self.retries = 0                       # requests sent a second time (0xFD, truncated reply)
+        self.skipped_frames = 0                # foreign-address frames ignored
 
     @classmethod
-    def open(cls, port: str, clock: RigClock, *, baudrate: int = 460800, timeout_s: float = 0.2,
-             name: str = "amplifier") -> "Amplifier":
-        return cls(open_serial(port, baudrate=baudrate, timeout_s=timeout_s), clock, name=name)
+    def open(cls, port: str, clock: RigClock, *, baudrate: int = BAUDRATE,
+             timeout_s: float = DEFAULT_TIMEOUT_S, address: int = DEFAULT_ADDRESS,
+             name: str = "amplifier") -> Amplifier:
+        """Open the amplifier's virtual COM port (a device path, pty path or pyserial URL)."""
+        return cls(open_serial(port, baudrate=baudrate, timeout_s=timeout_s), clock,
+                   name=name, address=address)
 
-    # -- framing ----------------------------------------------------------------------------
-    def _read_exact(self, n: int, what: str, got: bytes = b"") -> bytes:
-        data = self.transport.read(n)
-        if len(data) < n:
-            drain(self.transport)       # a late reply must not answer the next request
-            raise InstrumentTimeout(self.name, what, f"frame incomplete after timeout "
-                                    f"({len(data)} of {n} bytes)", got + data)
-        return data
-
-    def _read_frame(self, what: str) -> tuple[int, bytes]:
-        """Read one frame strictly (first byte must be STX); return (cmd, payload)."""
-        head = self._read_exact(3, what)
-        if head[0] != STX:
-            self._resync()
-            raise ProtocolError(self.name, what, "reply does not start with STX", head)
-        length = head[2]
-        rest = self._read_exact(length + 3, what, head)
-        frame = head + rest
-        if frame[-1] != ETX:
-            self._resync()
-            raise ProtocolError(self.name, what, "frame does not end with ETX", frame)
-        body = frame[1:3 + length]
-        if crc16_ccitt(body) != int.from_bytes(frame[3 + length:5 + length], "big"):
-            self._resync()
-            raise ChecksumError(self.name, what, "CRC-16 mismatch", frame)
-        return head[1], bytes(body[2:])
-
-    def _read_some(self) -> bytes:
-        """What has arrived (at least one byte, or b"" after the timeout)."""
-        return self.transport.read(max(int(getattr(self.transport, "in_waiting", 0) or 0), 1))
-
-    def _resync(self) -> None:
-        try:
+    # ------------------------------------------------------------------ framing
+    def request(self, name: str, value: int | None = None) -> bytes:
+        """Send command `name` of COMMANDS (with one data byte `value` if it takes one) and
+        return the reply's data bytes. Retries once on 0xFD or a truncated reply."""
+        command = COMMANDS[name]
+        data = b"" if value is None else bytes((value,))
+        frame = encode_request(self.address, command, data)
+        what = f"{name} (0x{command.code:02X})"
+        for attempt in (0, 1):
             self.transport.reset_input_buffer()
-        except Exception:  # noqa: BLE001 - a fake transport may not have one
-            pass
-
-    def _transact(self, command: Command, *args: float | int) -> tuple:
-        name = CMD_NAMES[command.code]
-        if self._stream_rate_hz is not None and command in (CMD.start_stream, CMD.stop_stream):
-            raise RuntimeError(f"{self.name}: {name}: the monitor stream is already running")
-        payload = struct.pack(command.request, *args) if command.request else b""
-        t_send = self.clock.now() if self._stream_rate_hz is not None else 0.0
-        self.transport.write(encode_frame(command.code, payload))
-        if self._stream_rate_hz is not None:
-            cmd, reply = self._read_reply_in_stream(name)
-            self._lower_from = t_send       # the next stream frame bounds t_start from below
-        else:
-            cmd, reply = self._read_frame(name)
-        if cmd == NAK:
-            reason = reply[1] if len(reply) >= 2 else -1
-            if reason == 5:
-                faults = self.read_faults()
-                raise InstrumentFault(self.name, name, f"refused: fault active: {', '.join(faults)}",
-                                      faults)
-            raise ProtocolError(self.name, name, f"NAK: {NAK_REASONS.get(reason, reason)}", reply)
-        if cmd != command.code | REPLY_BIT:
-            raise ProtocolError(self.name, name, f"reply CMD 0x{cmd:02X}, expected "
-                                f"0x{command.code | REPLY_BIT:02X}", reply)
-        if command.reply == "s":
+            self.transport.write(frame)
             try:
-                return (reply.decode("ascii"),)
-            except UnicodeDecodeError:
-                raise ProtocolError(self.name, name, "identity is not ASCII", reply) from None
-        if len(reply) != struct.calcsize(command.reply):
-            raise ProtocolError(self.name, name, f"payload of {len(reply)} bytes, expected "
-                                f"{struct.calcsize(command.reply)}", reply)
-        return struct.unpack(command.reply, reply) if command.reply else ()
+                return self._read_reply(command, what)
+            except _Retry as r:
+                if attempt:
+                    raise r.error from None
+                self.retries += 1
+        raise AssertionError("unreachable")
 
-    def _raise_if_fault(self, fault_byte: int, what: str) -> None:
-        if fault_byte:
-            faults = fault_names(fault_byte)
-            raise InstrumentFault(self.name, what, f"fault byte 0x{fault_byte:02X}: "
-                                  f"{', '.join(faults)}", faults)
+    def _accepts(self, address: int) -> bool:
+        if self.address == BROADCAST_ADDRESS:
+            return address == BROADCAST_ADDRESS or 1 <= address <= 99
+        return address == self.address
 
-    # -- instrument API ---------------------------------------------------------------------
+    def _read(self, n: int) -> bytes:
+        got = bytearray()
+        while len(got) < n:
+            chunk = self.transport.read(n - len(got))
+            if not chunk:
+                break
+            got += chunk
+        return bytes(got)
+
+    def _read_reply(self, command: Command, what: str) -> bytes:
+        for _ in range(MAX_FOREIGN_FRAMES + 1):
+            first = self._read(1)
+            if not first:
+                late = drain(self.transport)
+                if late[:1] == bytes((REPLY_FRAME_TIMEOUT,)) or (
+                        len(late) >= 3 and late[0] == 3 and late[2] == REPLY_FRAME_TIMEOUT):
+                    raise _Retry(FrameDropped(self.name, what, "the amplifier dropped the split "
+                                              "request (0xFD, found while draining)", late))
+                raise InstrumentTimeout(self.name, what, "no reply within the timeout",
+                                        late or None)
+            length = first[0]
+            if length == REPLY_FRAME_TIMEOUT:
+                raise _Retry(FrameDropped(self.name, what, "request not complete within 500 ms "
+                                          "(0xFD)", first))
+            if length == REPLY_UNKNOWN:
+                raise UnknownCommand(self.name, what, "the amplifier does not know the command "
+                                     "(0xFE)", first)
+            if not 3 <= length <= 4:
+                late = drain(self.transport)
+                raise ProtocolError(self.name, what, f"bad length byte 0x{length:02X}", first + late)
+            rest = self._read(length - 1)
+            frame = first + rest
+            if len(rest) < length - 1:
+                late = drain(self.transport)
+                raise _Retry(InstrumentTimeout(self.name, what, "reply frame incomplete after "
+                                               "the timeout", frame + late))
+            address, code, data = frame[1], frame[2], frame[3:]
+            if not self._accepts(address):
+                self.skipped_frames += 1          # another amplifier's (late) answer
+                continue
+            if length == 3 and code == REPLY_FRAME_TIMEOUT:
+                raise _Retry(FrameDropped(self.name, what, "request not complete within 500 ms "
+                                          "(0xFD)", frame))
+            if length == 3 and code == REPLY_UNKNOWN:
+                raise UnknownCommand(self.name, what, "the amplifier does not know the command "
+                                     "(0xFE)", frame)
+            if code != command.code:
+                drain(self.transport)
+                raise ProtocolError(self.name, what, f"reply mirrors command 0x{code:02X}", frame)
+            if length != command.reply_length:
+                drain(self.transport)
+                raise ProtocolError(self.name, what, f"reply length {length}, expected "
+                                    f"{command.reply_length}", frame)
+            return data
+        raise InstrumentTimeout(self.name, what, f"only replies for other addresses "
+                                f"({MAX_FOREIGN_FRAMES + 1} frames)")
+
+    def _query(self, name: str) -> int:
+        return self.request(name)[0]
+
+    # ------------------------------------------------------------------ queries
+    def status(self) -> int:
+        """The status byte (0x01): see STATUS_BITS."""
+        return self._query("status")
+
+    def errors(self) -> int:
+        """The error byte (0x09): see ERROR_BITS."""
+        return self._query("errors")
+
+    def temperature_c(self) -> int:
+        """Heat-sink temperature (0x06) in °C [A: one unsigned byte]."""
+        return self._query("temperature")
+
+    def power_loss_pct(self) -> int:
+        """Average power loss (0x08) in % of the shutdown threshold."""
+        return self._query("power_loss")
+
+    def interlock_open(self) -> bool:
+        """Interlock signal (0x56) on: the output is blocked."""
+        return self._query("interlock_signal") != 0
+
+    def interlock_mode(self) -> str:
+        """0x55: "latching", "live" or "off"."""
+        code = self._query("interlock_mode")
+        try:
+            return INTERLOCK_MODES[code]
+        except KeyError:
+            raise ProtocolError(self.name, "interlock_mode (0x55)", f"unknown mode {code}") from None
+
+    def set_interlock_mode(self, mode: Literal["latching", "live"]) -> None:
+        """0x53: 0 latching, 1 live (off is not settable over USB)."""
+        self.request("set_interlock_mode", {"latching": 0, "live": 1}[mode])
+
+    def reset_interlock(self) -> None:
+        """0x54 0: reset a latched interlock trip (latching mode)."""
+        self.request("interlock_reset", 0)
+
+    def start_configuration(self) -> int:
+        """0x11: the power-on relay configuration (default 0x0C)."""
+        return self._query("start_config")
+
     def identify(self) -> str:
-        return self._transact(CMD.identify)[0]
+        """Type (0x14, must be 0x10), firmware (0x15) and hardware (0x17) revisions."""
+        kind = self._query("type")
+        if kind != AMPLIFIER_TYPE:
+            raise ProtocolError(self.name, "type (0x14)", f"amplifier type 0x{kind:02X}, "
+                                f"an A1230 answers 0x{AMPLIFIER_TYPE:02X}")
+        fw = self._query("firmware")
+        hw = self._query("hardware")
+        return (f"HUBERT A1230 (type 0x{kind:02X}) firmware {_revision(fw)} (0x{fw:02X}) "
+                f"hardware {_revision(hw)} (0x{hw:02X}) address {self.address}")
 
-    def enable(self) -> None:
-        (state,) = self._transact(CMD.enable)
-        if state != 1:
-            raise ProtocolError(self.name, "enable", "amplifier did not report enabled", bytes([state]))
-
-    def standby(self) -> None:
-        (state,) = self._transact(CMD.standby)
-        if state != 0:
-            raise ProtocolError(self.name, "standby", "amplifier did not report standby", bytes([state]))
-
-    def set_gain(self, gain: float) -> float:
-        (applied,) = self._transact(CMD.set_gain, gain)
-        return applied
-
-    def get_gain(self) -> float:
-        return self._transact(CMD.get_gain)[0]
-
-    def read_state(self) -> AmplifierState:
-        t0 = self.clock.now()
-        state, gain, fault = self._transact(CMD.get_state)
-        t = 0.5 * (t0 + self.clock.now())
-        return AmplifierState(t_s=t, enabled=state == 1, gain=gain, faults=fault_names(fault))
-
-    def read_monitors(self) -> MonitorReading:
-        """One current/voltage monitor reading, stamped at the midpoint of the exchange."""
-        t0 = self.clock.now()
-        current, voltage, fault = self._transact(CMD.read_monitors)
-        t = 0.5 * (t0 + self.clock.now())
-        self._raise_if_fault(fault, "read_monitors")
-        return MonitorReading(t_s=t, current_a=current, voltage_v=voltage)
-
-    def read_faults(self) -> tuple[str, ...]:
-        return fault_names(self._transact(CMD.read_fault)[0])
+    def faults(self) -> tuple[str, ...]:
+        """Named faults: the 0x09 error bits, status b1/b2, and "interlock_open"."""
+        names = list(error_names(self.errors()))
+        names += [n for n in status_fault_names(self.status()) if n not in names]
+        if self.interlock_open():
+            names.append("interlock_open")
+        return tuple(names)
 
     def check_faults(self) -> None:
-        self._raise_if_fault(self._transact(CMD.read_fault)[0], "read_fault")
+        """Raise InstrumentFault naming every fault (0x09 ≠ 0, status overload/overtemp,
+        interlock open)."""
+        found = self.faults()
+        if found:
+            raise InstrumentFault(self.name, "check_faults", "amplifier fault: " + ", ".join(found),
+                                  faults=found)
 
-    def clear_faults(self) -> tuple[str, ...]:
-        return fault_names(self._transact(CMD.clear_fault)[0])
+    def read_state(self) -> AmplifierState:
+        """Status, errors, heat-sink temperature and interlock, without raising on a fault."""
+        st = self.status()
+        err = self.errors()
+        temp = self.temperature_c()
+        interlock = self.interlock_open()
+        names = list(error_names(err)) + [n for n in status_fault_names(st)]
+        inp: Literal["100k", "50"] | None = "50" if st & ST_IN50 else "100k" if st & ST_IN100K else None
+        return AmplifierState(t_s=self.clock.now(), enabled=bool(st & ST_OUTPUT), input=inp,
+                              faults=tuple(names), status=st, temperature_c=temp,
+                              interlock=interlock)
 
-    def set_interlock(self) -> tuple[str, ...]:
-        return fault_names(self._transact(CMD.set_interlock)[0])
+    # ------------------------------------------------------------------ settings
+    def enable(self) -> None:
+        """Output relay on (0x04 1), refused while 0x09 ≠ 0 or the interlock is open; the status
+        is read back and b3 must be set."""
+        err = self.errors()
+        if err:
+            names = error_names(err)
+            raise InstrumentFault(self.name, "enable", "output refused: error bits " +
+                                  ", ".join(names), faults=names)
+        if self.interlock_open():
+            raise InstrumentFault(self.name, "enable", "output refused: interlock open",
+                                  faults=("interlock_open",))
+        self.request("output", 1)
+        st = self.status()
+        if not st & ST_OUTPUT:
+            names = status_fault_names(st) or ("output_relay_open",)
+            raise InstrumentFault(self.name, "enable", f"output relay did not close "
+                                  f"(status 0x{st:02X})", faults=names)
 
-    def reset_interlock(self) -> tuple[str, ...]:
-        return fault_names(self._transact(CMD.reset_interlock)[0])
+    def standby(self) -> None:
+        """Output relay off (0x04 0), read back."""
+        self.request("output", 0)
+        st = self.status()
+        if st & ST_OUTPUT:
+            raise InstrumentFault(self.name, "standby", f"output relay still closed "
+                                  f"(status 0x{st:02X})", faults=("output_relay_stuck",))
 
-    # -- monitor stream ---------------------------------------------------------------------
-    def start_stream(self, rate_hz: int, *, calibrate_s: float = 0.05, requests: int = 0) -> float:
-        """Start the monitor stream; return t_start, the rig time of sample 0.
-
-        t_start lies between sending START_STREAM (t_send) and every frame's arrival minus its
-        sample offset (frame k cannot arrive before it was sampled at t_start + k/rate). The
-        driver reads the first `calibrate_s` of frames (kept for `read_stream`) and takes the
-        middle of [t_send, min(t_ack, min_k(t_rx_k - k/rate))] (see the module docstring).
-        requests: READ_FAULT requests spread over the calibration (each also checks for a
-        fault), so that one slow START_STREAM exchange does not leave the lower bound loose."""
-        t_send = self.clock.now()
-        (rate,) = self._transact(CMD.start_stream, int(rate_hz))
-        t_ack = self.clock.now()
-        if rate != int(rate_hz):
-            raise ProtocolError(self.name, "start_stream", f"amplifier runs at {rate} Hz, "
-                                f"asked {rate_hz}")
-        self._stream_rate_hz = float(rate)
-        self._next_k = 0
-        self._queue.clear()
-        self._t_lower, self._t_upper = t_send, t_ack      # sample 0 is taken in between
-        self._lower_from = None
-        n_cal = max(1, int(round(calibrate_s * rate)))
-        asked = 0
-        while not self._queue or self._queue[-1][0] < n_cal - 1:
-            self._queue.append(self._read_stream_frame())
-            if asked < requests and self._queue[-1][0] >= (asked + 1) * n_cal / (requests + 1):
-                self.check_faults()         # its frames join the queue, its reply a bound
-                asked += 1
-        self._t_upper = min(self._t_upper, *(f[4] - f[0] / rate for f in self._queue))
-        self._stream_t0 = self._t_start_estimate()
-        return self._stream_t0
-
-    def _t_start_estimate(self) -> float:
-        """The middle of [lower, upper], the interval t_start must lie in: the estimate with the
-        smallest worst-case error. Bounds that cross (the amplifier's and the rig's clocks
-        drifting apart; a fake clock) keep the lower one, t_start never before the earliest
-        moment proven: such estimates are counted in `t_start_bounds_crossed`. On a virtual
-        clock (--fast) the upper bound: that clock moves in whole SYNC steps and waits for the
-        instruments, so frames are read within the step they were taken (the arrival bound is
-        exact), while a request can straddle a step (the lower bound is then a step short)."""
-        if self._t_lower > self._t_upper:
-            self.t_start_bounds_crossed += 1
-            return self._t_lower
-        if getattr(self.clock, "virtual", False):
-            return self._t_upper
-        return 0.5 * (self._t_lower + self._t_upper)
-
-    def _stream_frame_seen(self, k: int) -> None:
-        """Frame k is the first after a request's reply: it was taken after the request was
-        sent, so t_start + k / rate > t_send."""
-        if self._lower_from is not None:
-            self._t_lower = max(self._t_lower, self._lower_from - k / self._stream_rate_hz)
-            self._lower_from = None
-
-    @property
-    def t_start_bounds_s(self) -> tuple[float, float]:
-        """(lower, upper): the rig-time interval the stream's t_start is known to lie in."""
-        return self._t_lower, self._t_upper
-
-    @property
-    def stamp_error_bound_s(self) -> float:
-        """How far the stream's stamps can be off at most: the distance from the t_start in use
-        to the farther bound (half the interval in real time)."""
-        t0, (lo, up) = self._stream_t0, self.t_start_bounds_s
-        return max(t0 - lo, up - t0, 0.0)
-
-    def read_stream(self, n: int, silence_s: float | None = None) -> MonitorBlock:
-        """The next n sample slots of the stream (lost or corrupted frames as invalid NaN).
-        silence_s: how long the stream may stay silent before InstrumentTimeout (default: the
-        port's timeout); the rig passes its limit for a lost sensor."""
-        if self._stream_rate_hz is None:
-            raise RuntimeError(f"{self.name}: read_stream: the stream is not running")
-        rate = self._stream_rate_hz
-        first = self._next_k
-        current = np.full(n, np.nan)
-        voltage = np.full(n, np.nan)
-        valid = np.zeros(n, dtype=bool)
-        upper = math.inf
-        while self._next_k < first + n:
-            frame = self._next_stream_frame(silence_s)
-            k, i_raw, u_raw, fault, t_rx = frame
-            if k < self._next_k:
-                raise ProtocolError(self.name, "stream", f"sample counter went back from "
-                                    f"{self._next_k} to {k}")
-            self._raise_if_fault(fault, "stream")
-            upper = min(upper, t_rx - k / rate)
-            if k >= first + n:          # a gap spans the end of this block: keep the frame
-                self._queue.appendleft(frame)
-                self._next_k = first + n
-                break
-            j = k - first
-            current[j] = i_raw * CURRENT_LSB_A
-            voltage[j] = u_raw * VOLTAGE_LSB_V
-            valid[j] = True
-            self._next_k = k + 1
-        self._t_upper = min(self._t_upper, upper)
-        t0 = self._t_start_estimate()
-        if t0 < self._stream_t0:
-            # a frame arrived earlier than the bounds allowed: move t_start back, by at most
-            # half a sample period per block so that stamps stay strictly increasing
-            step = min(self._stream_t0 - t0, 0.5 / rate)
-            self._stream_t0 -= step
-            self.t_start_corrections_s += step
+    def select_input(self, which: Literal["100k", "50"]) -> None:
+        """Close the matching input relay (0x03 100 kΩ / 0x02 50 Ω) after opening the other,
+        then read the status back: exactly that relay must be closed."""
+        if which == "100k":
+            off, on, want, other = "input_50", "input_100k", ST_IN100K, ST_IN50
+        elif which == "50":
+            off, on, want, other = "input_100k", "input_50", ST_IN50, ST_IN100K
         else:
-            self._stream_t0 = t0        # a request's reply raised the lower bound
-        counter = np.arange(first, first + n, dtype=np.int64)
-        t = self._stream_t0 + counter / rate
-        return MonitorBlock(counter=counter, t_s=t, current_a=current, voltage_v=voltage, valid=valid)
-
-    def _next_stream_frame(self, silence_s: float | None = None) -> tuple[int, int, int, int, float]:
-        """(counter, current raw, voltage raw, fault byte, rig time just after it was read)."""
-        if self._queue:
-            return self._queue.popleft()
-        return self._read_stream_frame(silence_s)
-
-    def _read_stream_frame(self, silence_s: float | None = None) -> tuple[int, int, int, int, float]:
-        deadline = None if silence_s is None else time.monotonic() + silence_s
-        while True:
-            frame = self._parse_stream_buffer()
-            if frame is not None:
-                self._stream_frame_seen(frame[0])
-                return (*frame, self._rx_t)
-            chunk = self._read_some()
-            self._rx_t = self.clock.now()
-            if not chunk:
-                if deadline is not None and time.monotonic() < deadline:
-                    continue
-                waited = "the timeout" if silence_s is None else f"{silence_s:g} s"
-                raise InstrumentTimeout(self.name, "stream", f"no stream frame within {waited}")
-            self._rx += chunk
-
-    def _read_reply_in_stream(self, what: str) -> tuple[int, bytes]:
-        """The reply to a request sent while the stream runs: STREAM frames read meanwhile are
-        kept for read_stream (nothing is lost, no restart needed), the reply is returned."""
-        deadline = time.monotonic() + float(getattr(self.transport, "timeout", None) or 0.2)
-        while True:
-            frame = self._parse_frame_buffer()
-            if frame is not None:
-                cmd, body = frame
-                if cmd == CMD.stream.code and len(body) == struct.calcsize(STREAM_FMT):
-                    frame = struct.unpack(STREAM_FMT, body)
-                    self._stream_frame_seen(frame[0])
-                    self._queue.append((*frame, self._rx_t))
-                    continue
-                return cmd, body
-            if time.monotonic() > deadline:
-                raise InstrumentTimeout(self.name, what, "no reply within the timeout "
-                                        "(while streaming)")
-            chunk = self._read_some()
-            self._rx_t = self.clock.now()
-            self._rx += chunk
-
-    def _parse_stream_buffer(self) -> tuple[int, int, int, int] | None:
-        """Take one good STREAM frame off the receive buffer (see _parse_frame_buffer)."""
-        frame = self._parse_frame_buffer()
-        if frame is None:
-            return None
-        cmd, body = frame
-        if cmd == CMD.stream.code and len(body) == struct.calcsize(STREAM_FMT):
-            return struct.unpack(STREAM_FMT, body)
-        if cmd == CMD.stop_stream.code | REPLY_BIT:
-            raise ProtocolError(self.name, "stream", "stream stopped by the amplifier",
-                                encode_frame(cmd, body))
-        raise ProtocolError(self.name, "stream", f"unexpected frame CMD 0x{cmd:02X}",
-                            encode_frame(cmd, body))
-
-    def _parse_frame_buffer(self) -> tuple[int, bytes] | None:
-        """Take one good frame (cmd, payload) off the receive buffer, resynchronising on STX past
-        garbage or corrupted frames (counted in `corrupt_frames`; in the stream they become
-        counter gaps)."""
-        buf = self._rx
-        while True:
-            start = buf.find(bytes((STX,)))
-            if start < 0:
-                if buf:
-                    self.corrupt_frames += 1
-                buf.clear()
-                return None
-            if start:
-                self.corrupt_frames += 1
-                del buf[:start]
-            if len(buf) < 3:
-                return None
-            length = buf[2]
-            if len(buf) < length + 6:
-                return None
-            frame = bytes(buf[:length + 6])
-            body = frame[1:3 + length]
-            ok = (frame[-1] == ETX and crc16_ccitt(body) == int.from_bytes(frame[3 + length:5 + length], "big"))
-            if not ok:
-                self.corrupt_frames += 1
-                del buf[:1]
-                continue
-            del buf[:length + 6]
-            return frame[1], bytes(body[2:])
-
-    def stop_stream(self) -> None:
-        """Stop the stream and discard the frames still in flight up to the acknowledgement."""
-        if self._stream_rate_hz is None:
-            return
-        self.transport.write(encode_frame(CMD.stop_stream.code))
-        self._stream_rate_hz = None
-        self._queue.clear()
-        budget = 1 << 16        # bytes of in-flight stream we are prepared to discard
-        buf = self._rx
-        while budget > 0:
-            ack = bytes((STX, CMD.stop_stream.code | REPLY_BIT, 0))
-            idx = buf.find(ack)
-            if idx >= 0 and len(buf) >= idx + 6:
-                frame = bytes(buf[idx:idx + 6])
-                if frame == encode_frame(CMD.stop_stream.code | REPLY_BIT):
-                    del buf[:]
-                    return
-                del buf[:idx + 1]
-                continue
-            chunk = self._read_some()
-            if not chunk:
-                break
-            buf += chunk
-            budget -= len(chunk)
-        buf.clear()
-        raise InstrumentTimeout(self.name, "stop_stream", "no acknowledgement of STOP_STREAM")
+            raise ValueError(f"input {which!r}: '100k' or '50'")
+        self.request(off, 0)                    # break before make
+        self.request(on, 1)
+        st = self.status()
+        if not st & want or st & other:
+            raise InstrumentFault(self.name, "select_input", f"input relays did not follow "
+                                  f"(status 0x{st:02X}, wanted {which})", faults=("input_relay",))
 
     def safe_off(self) -> None:
-        """Stop streaming and put the output in standby; raise only if standby is not confirmed."""
-        try:
-            self.stop_stream()
-        except Exception:  # noqa: BLE001 - the stream is abandoned either way
-            self._stream_rate_hz = None
-            self._resync()
-        try:
-            self.standby()
-        except Exception:  # noqa: BLE001 - one retry after clearing the input
-            self._resync()
-            self.standby()
+        """Output relay off; never raises (one retry after a failure)."""
+        for _ in range(2):
+            try:
+                self.request("output", 0)
+                return
+            except Exception:  # noqa: BLE001 - best effort by contract
+                try:
+                    time.sleep(0.01)
+                    self.transport.reset_input_buffer()
+                except Exception:  # noqa: BLE001, S110 - nothing more to do
+                    pass

@@ -1,276 +1,358 @@
-"""Simulated constant-current power amplifier, the far end of drivers/amplifier.py.
+"""Simulated HUBERT A1230-01/-02 power amplifier: the far end of drivers/amplifier.py.
 
-Speaks the framed binary protocol documented in `drivers.amplifier` (CRC-16/CCITT-FALSE, NAKs,
-fault byte, the monitor stream). It drives the plant with `plant.set_amplifier(enabled, gain)`
-and reads the plant's "i" (coil current) and "U" (amplifier input voltage) for its monitors.
+Written from the manual (INSTRUMENTS.md §2), not from the driver: it shares no code or table with
+it, so a test of the driver against it is a second witness. Byte level, as the amplifier's USB
+virtual COM port sees the bytes (drivers/sim/pty.py calls `receive` with whatever arrives, and
+`tick` to let the frame timer fire).
 
-Sensor model (seeded): Gaussian noise `current_noise_a` / `voltage_noise_v` on the monitors, then
-the protocol's quantisation (stream: 1 mA and 10 mV per LSB; READ_MONITORS: `adc_lsb_a` /
-`adc_lsb_v`). The monitors are taken as flat in frequency well past 1 kHz (the plant's amplifier
-dynamics already shape "i"). |i| above `over_current_a` latches the over-current fault.
+Protocol facts [C]: frames ``[length][address][command][data...]``, length counting the whole
+frame; the amplifier acts only on its own address (1..99, default 1) and on address 100; a frame
+not complete 500 ms after its first byte is dropped and answered 0xFD; an unknown command is
+answered 0xFE; the reply is sent after execution and mirrors the request (length, address,
+command; a query adds its data byte). Example ``04 01 02 01`` → ``03 01 02``.
 
-Stream timing: sample k is taken at rig time t0 + k/rate, t0 being the rig time at which the
-START_STREAM frame arrived; frame k is sent once the rig clock has reached that time.
+Choices [A] (not in any source read):
 
-Fault injection (for tests): `inject_fault(name)` (e.g. "over_temperature"), `drop_replies(n)`,
-`delay_next_reply(s)`,
-`corrupt_next_reply("checksum" | "garbage" | "etx")`, `drop_stream_frames(counters)`,
-`corrupt_stream_frames(counters)`, `garbage_in_stream(before_counter, data)`.
+* 0xFD and 0xFE are sent as one bare byte. A frame with a foreign address is dropped silently,
+  also when it times out or carries an unknown command; a timed-out frame whose address byte has
+  not arrived yet (only its length byte) is answered 0xFD.
+* A wrong data length for a known command, or a value out of range (a relay set to 2, address
+  0 or > 99, interlock mode > 1) is answered 0xFE and changes nothing.
+* A length byte below 3 or above 4 (no command of the table is longer) is discarded silently.
+* The reply to a frame sent to address 100 carries 100 (it mirrors the request). 0x12 (set
+  address) replies with the old address, the mirrored one; the new one applies from the next frame.
+* 0x04 1 while an error bit is set or the interlock is on is executed as "nothing changes": the
+  mirrored reply is sent and the status shows b3 still 0 (the driver's read-back catches it).
+* Error bits (0x09) latch until `clear_faults()` (the cause gone and the fault acknowledged on the
+  front panel); any of them opens the output relay. Status b1 = error bits 0..4 (short circuit,
+  over-current, power loss), b2 = bits 5..6 (heat-sink / transformer over-temperature), b0
+  ready = no error bit and interlock off.
+* Interlock signal (0x56) "1 = on" means the interlock is active: the output is blocked. In
+  latching mode a trip stays on after the loop closes again, until ``0x54 0``; in live mode it
+  follows the loop; mode "off" (query 2, not settable over USB) ignores it.
+* 0x05 (operating voltage) 0 both supplies low, 1 both high, 2 only UB+ high, 3 only UB− high;
+  0x06 replies one byte °C; 0x08 one byte %; 0x16 is accepted and sets the hardware revision.
+* Power-on: start configuration 0x0C (input relays off, both supplies high), output relay off.
+
+Plant coupling: `plant.set_amplifier(enabled=<output relay on and an input relay on>, gain=gain)`
+whenever one of them changes; the gain is a constructor fact (the rig file's), not settable.
+`input_ohm` is the input impedance the generator sees (100e3, 50.0 or math.inf) and
+`on_input_change(ohm)` is called when it changes.
+
+Fault injection for tests: `inject_fault(name)` (ERROR_BITS names, or "over_temperature",
+"over_current", "interlock"), `clear_faults()`, `trip_interlock()` / `close_interlock()`,
+`drop_replies(n)`, `delay_next_reply(s)`, `corrupt_next_reply(kind)`.
 """
 from __future__ import annotations
 
-import struct
+import math
 import threading
+import time
+from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
-from drivers.amplifier import (CMD, CURRENT_LSB_A, NAK, REPLY_BIT, STREAM_FMT, STX, ETX,
-                               VOLTAGE_LSB_V, FAULT_BITS, crc16_ccitt, encode_frame)
 from drivers.sim.pty import call_later
 
-_BY_CODE = {getattr(CMD, f).code: getattr(CMD, f) for f in CMD.__dataclass_fields__}
-_BIT_OF = {name: bit for bit, name in FAULT_BITS.items()}
-GAIN_RANGE = (0.0, 2.0)
-RATE_RANGE_HZ = (1, 10000)
-MAX_FRAMES_PER_TICK = 200
+FRAME_TIMEOUT_S = 0.5
+BROADCAST = 100
+ANSWER_TIMEOUT = b"\xfd"
+ANSWER_UNKNOWN = b"\xfe"
+TYPE_A1230 = 0x10
+START_CONFIG_DEFAULT = 0x0C
 
+# error byte (0x09) bits, from the manual
+ERROR_BITS = {"short_circuit": 0, "overcurrent_pos": 1, "overcurrent_neg": 2, "power_loss_pos": 3,
+              "power_loss_neg": 4, "heatsink_overtemp": 5, "transformer_overtemp": 6,
+              "hardware_failure": 7}
+ALIASES = {"over_temperature": "heatsink_overtemp", "over_current": "overcurrent_pos"}
+OVERLOAD_MASK = 0b0001_1111         # -> status b1 [A]
+OVERTEMP_MASK = 0b0110_0000         # -> status b2 [A]
 
-
-BURST_S = 0.004
+# code -> data bytes a request carries (queries: 0)
+_SETS = {0x02: 1, 0x03: 1, 0x04: 1, 0x05: 1, 0x10: 1, 0x12: 1, 0x16: 1, 0x53: 1, 0x54: 1}
+_QUERIES = (0x01, 0x06, 0x08, 0x09, 0x11, 0x13, 0x14, 0x15, 0x17, 0x55, 0x56)
 
 
 class SimAmplifier:
-    identity = "HUBERT A1230-SIM s/n 0001 fw 1.0"
+    """One A1230 at `address`. Thread-safe: the pty thread and a test may call it at once."""
 
-    def __init__(self, plant: Any, clock: Any, *, seed: int = 0, current_noise_a: float = 2e-3,
-                 voltage_noise_v: float = 1e-2, adc_lsb_a: float = 1e-4, adc_lsb_v: float = 1e-3,
-                 over_current_a: float = 20.0) -> None:
+    def __init__(self, plant: Any, clock: Any = None, *, seed: int = 0,
+                 current_noise_a: float = 0.0, gain: float = 1.0, address: int = 1,
+                 firmware: int = 0x12, hardware: int = 0x21, temperature_c: float = 35.0,
+                 interlock_mode: str = "latching",
+                 monotonic: Callable[[], float] = time.monotonic,
+                 on_input_change: Callable[[float], None] | None = None) -> None:
+        # seed / current_noise_a: kept for drivers/sim/build.py; the monitors are on the CAN
+        # module now, so nothing here is noisy
         self.plant = plant
         self.clock = clock
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
         self.current_noise_a = current_noise_a
-        self.voltage_noise_v = voltage_noise_v
-        self.adc_lsb_a = adc_lsb_a
-        self.adc_lsb_v = adc_lsb_v
-        self.over_current_a = over_current_a
-        self.enabled = False
-        self.gain = 1.0
-        self.faults = 0
-        self.interlock = False
+        self.gain = float(gain)
+        self.address = address
+        self.firmware = firmware
+        self.hardware = hardware
+        self.temperature_c = temperature_c
+        self.power_loss_pct = 0
+        if interlock_mode not in ("latching", "live", "off"):
+            raise ValueError(f"interlock mode {interlock_mode!r}")
+        self.interlock_mode = interlock_mode
+        self.monotonic = monotonic
+        self.on_input_change = on_input_change
+        self._lock = threading.RLock()
         self._buf = bytearray()
-        self._lock = threading.Lock()
-        self._stream_rate: int | None = None
-        self._stream_t0 = 0.0
-        self._stream_k = 0
+        self._t_first = 0.0                 # monotonic time of the buffered frame's first byte
         self._drop = 0
-        self._corrupt: list[str] = []
         self._delay: list[float] = []
-        self._port = None
-        self._drop_k: set[int] = set()
-        self._corrupt_k: set[int] = set()
-        self._garbage_k: dict[int, bytes] = {}
+        self._corrupt: list[str] = []
+        self._port: Any = None
+        self.frames_timed_out = 0
+        # power-on [C]: start configuration 0x0C, output off [A]
+        self.start_config = START_CONFIG_DEFAULT
+        self.errors = 0
+        self.loop_open = False              # the external interlock loop
+        self.latched = False                # a latched interlock trip
+        self.enabled = False                # output relay
+        self.input_50 = bool(self.start_config & 1)
+        self.input_100k = bool(self.start_config & 2)
+        self.supply_pos_high = bool(self.start_config & 4)
+        self.supply_neg_high = bool(self.start_config & 8)
+        self._pushed: tuple[bool, float] | None = None
+        self._ohm = self.input_ohm
         self._push_plant()
+
+    # -- derived state ----------------------------------------------------------------------
+    @property
+    def input_ohm(self) -> float:
+        """Input impedance: 50 Ω relay wins if both are on [A], else 100 kΩ, else open."""
+        if self.input_50:
+            return 50.0
+        if self.input_100k:
+            return 100e3
+        return math.inf
+
+    @property
+    def interlock(self) -> bool:
+        """Interlock signal (0x56): active, the output blocked."""
+        if self.interlock_mode == "off":
+            return False
+        if self.interlock_mode == "latching":
+            return self.loop_open or self.latched
+        return self.loop_open
+
+    @property
+    def status(self) -> int:
+        b = 0
+        if not self.errors and not self.interlock:
+            b |= 1
+        if self.errors & OVERLOAD_MASK:
+            b |= 2
+        if self.errors & OVERTEMP_MASK:
+            b |= 4
+        b |= self.enabled << 3 | self.input_50 << 4 | self.input_100k << 5
+        b |= self.supply_pos_high << 6 | self.supply_neg_high << 7
+        return b
+
+    def _settle(self) -> None:
+        """Apply the safety rules, then tell the plant and the generator what changed."""
+        if (self.errors or self.interlock) and self.enabled:
+            self.enabled = False
+        self._push_plant()
+        ohm = self.input_ohm
+        if ohm != self._ohm:
+            self._ohm = ohm
+            if self.on_input_change is not None:
+                self.on_input_change(ohm)
+
+    def _push_plant(self) -> None:
+        drive = (self.enabled and (self.input_50 or self.input_100k), self.gain)
+        if drive != self._pushed:
+            self._pushed = drive
+            self.plant.set_amplifier(enabled=drive[0], gain=drive[1])
 
     # -- fault injection --------------------------------------------------------------------
     def inject_fault(self, name: str) -> None:
+        """Set an error bit (ERROR_BITS name or alias) — the output relay opens — or, for
+        "interlock", open the interlock loop."""
         with self._lock:
-            self._latch(1 << _BIT_OF[name])
+            if name == "interlock":
+                self._trip()
+            else:
+                self.errors |= 1 << ERROR_BITS[ALIASES.get(name, name)]
+                if name in ("over_temperature", "heatsink_overtemp"):
+                    self.temperature_c = max(self.temperature_c, 90.0)
+            self._settle()
+
+    def clear_faults(self) -> None:
+        """The causes are gone: error bits cleared (the output stays off)."""
+        with self._lock:
+            self.errors = 0
+            self.temperature_c = min(self.temperature_c, 35.0)
+            self._settle()
+
+    def _trip(self) -> None:
+        self.loop_open = True
+        if self.interlock_mode == "latching":
+            self.latched = True
+
+    def trip_interlock(self) -> None:
+        """Open the external interlock loop (in latching mode the trip latches)."""
+        with self._lock:
+            self._trip()
+            self._settle()
+
+    def close_interlock(self) -> None:
+        """Close the loop again (a latched trip still needs 0x54 0)."""
+        with self._lock:
+            self.loop_open = False
+            self._settle()
 
     def drop_replies(self, n: int = 1) -> None:
         with self._lock:
             self._drop += n
 
     def delay_next_reply(self, seconds: float) -> None:
+        """The next reply goes out `seconds` later (needs `attach`, i.e. a PtyPort)."""
         with self._lock:
             self._delay.append(seconds)
 
-    def attach(self, port) -> None:
-        self._port = port
-
-    def corrupt_next_reply(self, kind: str = "checksum") -> None:
-        assert kind in ("checksum", "garbage", "etx")
+    def corrupt_next_reply(self, kind: str = "command") -> None:
+        """"command": wrong command byte; "address": wrong address; "truncate": last byte lost."""
+        assert kind in ("command", "address", "truncate")
         with self._lock:
             self._corrupt.append(kind)
 
-    def drop_stream_frames(self, counters: set[int] | list[int]) -> None:
-        with self._lock:
-            self._drop_k |= set(counters)
-
-    def corrupt_stream_frames(self, counters: set[int] | list[int]) -> None:
-        with self._lock:
-            self._corrupt_k |= set(counters)
-
-    def garbage_in_stream(self, before_counter: int, data: bytes) -> None:
-        with self._lock:
-            self._garbage_k[before_counter] = data
-
-    # -- state ------------------------------------------------------------------------------
-    def _latch(self, bits: int) -> None:
-        self.faults |= bits
-        if self.faults and self.enabled:
-            self.enabled = False
-            self._push_plant()
-
-    def _push_plant(self) -> None:
-        self.plant.set_amplifier(enabled=self.enabled, gain=self.gain)
-
-    def _monitors(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        s = self.plant.samples(np.asarray(t, dtype=float), keys=("i", "U"))
-        i = np.asarray(s["i"], dtype=float) + self.rng.normal(0.0, self.current_noise_a, len(t))
-        u = np.asarray(s["U"], dtype=float) + self.rng.normal(0.0, self.voltage_noise_v, len(t))
-        if np.any(np.abs(i) > self.over_current_a):
-            self._latch(1 << _BIT_OF["over_current"])
-        return i, u
+    def attach(self, port: Any) -> None:
+        self._port = port
 
     # -- byte stream ------------------------------------------------------------------------
+    def _expire(self, now: float) -> bytes:
+        """Drop a buffered partial frame whose 500 ms ran out; the 0xFD it earns."""
+        if not self._buf or now - self._t_first < FRAME_TIMEOUT_S:
+            return b""
+        addr = self._buf[1] if len(self._buf) > 1 else None
+        self._buf.clear()
+        self.frames_timed_out += 1
+        if addr is None or addr == self.address or addr == BROADCAST:
+            return self._deliver(ANSWER_TIMEOUT)
+        return b""
+
+    def tick(self) -> tuple[bytes, float | None]:
+        """For pty.py: fire the frame timer; seconds until it next needs looking at."""
+        with self._lock:
+            now = self.monotonic()
+            out = self._expire(now)
+            if not self._buf:
+                return out, None
+            return out, max(self._t_first + FRAME_TIMEOUT_S - now, 0.0) + 1e-3
+
     def receive(self, data: bytes) -> bytes:
         out = bytearray()
         with self._lock:
-            self._buf += data
-            while True:
-                start = self._buf.find(bytes((STX,)))
-                if start < 0:
+            now = self.monotonic()
+            out += self._expire(now)
+            for byte in data:
+                if not self._buf:
+                    if not 3 <= byte <= 4:
+                        continue                      # not a frame start [A]
+                    self._t_first = now
+                self._buf.append(byte)
+                if len(self._buf) == self._buf[0]:
+                    frame = bytes(self._buf)
                     self._buf.clear()
-                    break
-                del self._buf[:start]
-                if len(self._buf) < 3 or len(self._buf) < self._buf[2] + 6:
-                    break
-                n = self._buf[2]
-                frame = bytes(self._buf[:n + 6])
-                body = frame[1:3 + n]
-                if frame[-1] != ETX:
-                    del self._buf[:1]          # not a frame: resynchronise
-                    continue
-                del self._buf[:n + 6]
-                if self._stream_rate is not None:
-                    # a device sends each sample's frame as it is taken: those taken before this
-                    # request is handled go out ahead of its reply (the host dates the stream by it)
-                    out += self._due_frames()
-                if crc16_ccitt(body) != int.from_bytes(frame[3 + n:5 + n], "big"):
-                    reply = encode_frame(NAK, bytes((frame[1], 3)))
-                else:
-                    reply = self._execute(frame[1], body[2:])
-                out += self._deliver(reply)
+                    out += self._handle(frame)
         return bytes(out)
+
+    def _handle(self, frame: bytes) -> bytes:
+        addr, code, data = frame[1], frame[2], frame[3:]
+        if addr != self.address and addr != BROADCAST:
+            return b""
+        reply = self._execute(addr, code, data)
+        return self._deliver(reply)
+
+    def _execute(self, addr: int, code: int, data: bytes) -> bytes:
+        """Apply the command, then build the mirrored reply (b'\\xfe' when refused)."""
+        head = bytes((addr, code))
+        if code in _QUERIES:
+            if data:
+                return ANSWER_UNKNOWN
+            value = self._query(code)
+            return bytes((4,)) + head + bytes((value & 0xFF,))
+        if code not in _SETS or len(data) != _SETS[code]:
+            return ANSWER_UNKNOWN
+        v = data[0]
+        if code in (0x02, 0x03, 0x04) and v > 1:
+            return ANSWER_UNKNOWN
+        if code == 0x02:
+            self.input_50 = bool(v)
+        elif code == 0x03:
+            self.input_100k = bool(v)
+        elif code == 0x04:
+            self.enabled = bool(v) and not self.errors and not self.interlock
+        elif code == 0x05:
+            if v > 3:
+                return ANSWER_UNKNOWN
+            self.supply_pos_high = v in (1, 2)
+            self.supply_neg_high = v in (1, 3)
+        elif code == 0x10:
+            if v > 0x0F:
+                return ANSWER_UNKNOWN
+            self.start_config = v
+        elif code == 0x12:
+            if not 1 <= v <= 99:
+                return ANSWER_UNKNOWN
+            self.address = v
+        elif code == 0x16:
+            self.hardware = v
+        elif code == 0x53:
+            if v > 1:
+                return ANSWER_UNKNOWN
+            self.interlock_mode = "latching" if v == 0 else "live"
+            if v == 1:
+                self.latched = False
+        elif code == 0x54 and v == 0 and self.interlock_mode == "latching":
+            self.latched = False
+        self._settle()
+        return bytes((3,)) + head
+
+    def _query(self, code: int) -> int:
+        if code == 0x01:
+            return self.status
+        if code == 0x06:
+            return round(min(max(self.temperature_c, 0.0), 255.0))
+        if code == 0x08:
+            return int(self.power_loss_pct)
+        if code == 0x09:
+            return self.errors
+        if code == 0x11:
+            return self.start_config
+        if code == 0x13:
+            return self.address
+        if code == 0x14:
+            return TYPE_A1230
+        if code == 0x15:
+            return self.firmware
+        if code == 0x17:
+            return self.hardware
+        if code == 0x55:
+            return {"latching": 0, "live": 1, "off": 2}[self.interlock_mode]
+        if code == 0x56:
+            return int(self.interlock)
+        raise AssertionError(code)
 
     def _deliver(self, reply: bytes) -> bytes:
         if self._drop:
             self._drop -= 1
             return b""
+        if self._corrupt:
+            kind = self._corrupt.pop(0)
+            if kind == "truncate":
+                reply = reply[:-1]
+            elif len(reply) >= 3 and kind == "command":
+                reply = reply[:2] + bytes((reply[2] ^ 0x40,)) + reply[3:]
+            elif len(reply) >= 3:
+                reply = reply[:1] + bytes(((reply[1] % 99) + 1,)) + reply[2:]
         if self._delay and self._port is not None:
             call_later(self._delay.pop(0), self._port.send, (reply,))
             return b""
-        if self._corrupt:
-            kind = self._corrupt.pop(0)
-            if kind == "checksum":
-                return reply[:-3] + bytes((reply[-3] ^ 0xFF,)) + reply[-2:]
-            if kind == "etx":
-                return reply[:-1] + b"\x55"
-            return b"\xAA\x55\x13" + reply
         return reply
-
-    def _execute(self, code: int, payload: bytes) -> bytes:
-        command = _BY_CODE.get(code)
-        if command is None or command is CMD.stream:
-            return encode_frame(NAK, bytes((code, 1)))
-        if len(payload) != (struct.calcsize(command.request) if command.request else 0):
-            return encode_frame(NAK, bytes((code, 2)))
-        args = struct.unpack(command.request, payload) if command.request else ()
-        r = code | REPLY_BIT
-
-        def reply(*values: Any) -> bytes:
-            return encode_frame(r, struct.pack(command.reply, *values) if command.reply else b"")
-
-        if command is CMD.identify:
-            return encode_frame(r, self.identity.encode("ascii"))
-        if command is CMD.enable:
-            if self.faults:
-                return encode_frame(NAK, bytes((code, 5)))
-            self.enabled = True
-            self._push_plant()
-            return reply(1)
-        if command is CMD.standby:
-            self.enabled = False
-            self._push_plant()
-            return reply(0)
-        if command is CMD.get_state:
-            return reply(int(self.enabled), self.gain, self.faults)
-        if command is CMD.set_gain:
-            (gain,) = args
-            if not GAIN_RANGE[0] <= gain <= GAIN_RANGE[1]:
-                return encode_frame(NAK, bytes((code, 4)))
-            self.gain = float(gain)
-            self._push_plant()
-            return reply(self.gain)
-        if command is CMD.get_gain:
-            return reply(self.gain)
-        if command is CMD.read_monitors:
-            i, u = self._monitors(np.array([self.clock.now()]))
-            i_q = round(i[0] / self.adc_lsb_a) * self.adc_lsb_a
-            u_q = round(u[0] / self.adc_lsb_v) * self.adc_lsb_v
-            return reply(i_q, u_q, self.faults)
-        if command is CMD.read_fault:
-            return reply(self.faults)
-        if command is CMD.clear_fault:
-            self.faults = (1 << _BIT_OF["interlock"]) if self.interlock else 0
-            return reply(self.faults)
-        if command is CMD.set_interlock:
-            self.interlock = True
-            self._latch(1 << _BIT_OF["interlock"])
-            return reply(self.faults)
-        if command is CMD.reset_interlock:
-            self.interlock = False
-            self.faults &= ~(1 << _BIT_OF["interlock"])
-            return reply(self.faults)
-        if command is CMD.start_stream:
-            (rate,) = args
-            if not RATE_RANGE_HZ[0] <= rate <= RATE_RANGE_HZ[1]:
-                return encode_frame(NAK, bytes((code, 4)))
-            self._stream_rate = rate
-            self._stream_t0 = self.clock.now()
-            self._stream_k = 0
-            return reply(rate)
-        if command is CMD.stop_stream:
-            self._stream_rate = None
-            return reply()
-        raise AssertionError(command)  # every command is handled above
-
-    # -- the monitor stream -----------------------------------------------------------------
-    def tick(self) -> tuple[bytes, float | None]:
-        with self._lock:
-            if self._stream_rate is None:
-                return b"", None
-            out = self._due_frames()
-            next_t = self._stream_t0 + self._stream_k / self._stream_rate
-            # frames go out in bursts of at most BURST_S, as a USB-serial adapter's latency timer
-            # delivers them; the counter, not the arrival, dates each sample
-            wait = max(next_t - self.clock.now(), BURST_S)
-            if getattr(self.clock, "virtual", False):
-                wait = 2e-4     # virtual time moves when its owner says so: look again soon
-            return out, wait
-
-    def _due_frames(self) -> bytes:
-        """The STREAM frames of every sample taken by now and not sent yet (lock held)."""
-        rate = self._stream_rate
-        now = self.clock.now()
-        k_due = int(np.floor((now - self._stream_t0) * rate)) + 1   # samples 0..k_due-1 due
-        n = min(max(k_due - self._stream_k, 0), MAX_FRAMES_PER_TICK)
-        out = bytearray()
-        if n:
-            ks = np.arange(self._stream_k, self._stream_k + n)
-            i, u = self._monitors(self._stream_t0 + ks / rate)
-            i_raw = np.clip(np.round(i / CURRENT_LSB_A), -32768, 32767).astype(int)
-            u_raw = np.clip(np.round(u / VOLTAGE_LSB_V), -32768, 32767).astype(int)
-            for j, k in enumerate(ks.tolist()):
-                if k in self._garbage_k:
-                    out += self._garbage_k.pop(k)
-                if k in self._drop_k:
-                    continue
-                frame = encode_frame(CMD.stream.code, struct.pack(
-                    STREAM_FMT, k, int(i_raw[j]), int(u_raw[j]), self.faults))
-                if k in self._corrupt_k:
-                    frame = frame[:4] + bytes((frame[4] ^ 0x5A,)) + frame[5:]
-                out += frame
-            self._stream_k += n
-        return bytes(out)
