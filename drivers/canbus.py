@@ -734,6 +734,9 @@ class CanMaster:
         tb.observe(ts)
         if not self.clock.virtual:
             self._schedule(ts)
+        else:                               # lock-step: each SYNC at its slot by construction
+            self._slot += 1
+            self.bus_on_time += 1
         with self._lock:
             k = self._k + 1
             if self.clock.virtual:

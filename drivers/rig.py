@@ -15,7 +15,7 @@ Acquisition (after `start()`):
 - on the simulated rig, the plant's thread (real time) or on-demand computation (virtual clock).
 `read_blocks()` hands out everything that arrived since the last call.
 
-On a virtual clock (`--fast`) the amplifier reader and the flow-meter poller hold the clock at the
+On a virtual clock (`--fast`) the flow-meter poller holds the clock at the
 rig time they must act at (drivers/clock.py), so every instrument is read at the rig time it would
 be read in real time however slowly the machine runs the threads.
 """
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import math
 import sys
 import threading
 from pathlib import Path
@@ -100,16 +101,18 @@ class Rig:
         self._open_can(can_kwargs, buses, timebase, before_sync)
         self.generator = _opened("signal generator", ports["generator"], lambda: SignalGenerator.open(
             ports["generator"], self.clock, baudrate=c.generator.baudrate,
-            timeout_s=c.generator.timeout_s))
+            timeout_s=c.generator.timeout_s, load_ohm=c.generator.load_ohm))
         self._stack.callback(self.generator.transport.close)
         self.amplifier = _opened("power amplifier", ports["amplifier"], lambda: Amplifier.open(
             ports["amplifier"], self.clock, baudrate=c.amplifier.baudrate,
-            timeout_s=c.amplifier.timeout_s))
+            timeout_s=c.amplifier.timeout_s, address=c.amplifier.address))
         self._stack.callback(self.amplifier.transport.close)
+        from .flowmeter import PRESETS
+        fm = c.flowmeter
         self.flowmeter = _opened("flow meter", ports["flowmeter"], lambda: FlowMeter.open(
-            ports["flowmeter"], self.clock, baudrate=c.flowmeter.baudrate,
-            timeout_s=c.flowmeter.timeout_s, device_id=c.flowmeter.device_id,
-            word_order=c.flowmeter.word_order))
+            ports["flowmeter"], self.clock, baudrate=fm.baudrate, timeout_s=fm.timeout_s,
+            device_id=fm.device_id, byte_order=fm.byte_order, parity=fm.parity,
+            stopbits=fm.stopbits, register_map=PRESETS[fm.preset]))
         self._stack.callback(self.flowmeter.close)
 
     def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> None:
@@ -328,10 +331,11 @@ class Rig:
                 "gain": amp.gain if amp is not None else self.config.amplifier.gain}
 
     def drive_on(self) -> None:
-        """Amplifier enabled (at the rig file's gain), then the generator's output on."""
+        """The amplifier's input relay (the rig file's), its output relay on (refused while it
+        reports a fault or an open interlock), then the generator's output on."""
         with self._amp_lock:
             self.amplifier.check_faults()
-            self.amplifier.set_gain(self.config.amplifier.gain)
+            self.amplifier.select_input(self.config.amplifier.input)
             self.amplifier.enable()
         self.generator.output(True)
 
@@ -408,16 +412,18 @@ class Rig:
         gen = self.generator.read_settings()
         with self._amp_lock:
             st = self.amplifier.read_state()
-            mon = self.amplifier.read_monitors()
         flow = self.flowmeter.read()
         can = {s.name: s.read_now() for s in self.can.sensors}
+        coil = can.get("i_coil", {})             # the monitor outputs, through the CiA 401 module
         return {"generator": {"identity": self._identities["generator"],
                               "output_on": gen.output_on, "function": gen.function,
                               "frequency_hz": gen.frequency_hz, "vpp_v": gen.vpp_v,
                               "offset_v": gen.offset_v},
                 "amplifier": {"identity": self._identities["amplifier"], "enabled": st.enabled,
-                              "gain": st.gain, "faults": list(st.faults),
-                              "current_a": mon.current_a, "voltage_v": mon.voltage_v},
+                              "input": st.input, "gain": self.config.amplifier.gain,
+                              "faults": list(st.faults), "temperature_c": st.temperature_c,
+                              "current_a": coil.get("i_coil", math.nan),
+                              "voltage_v": coil.get("u_coil", math.nan)},
                 "flowmeter": {"identity": self._identities["flowmeter"], "flow_lpm": flow.flow_lpm,
                               "total_l": flow.total_l, "status": flow.status},
                 "can": {"bus_load": self.can.check_bus_load(), "sync_hz": self.config.can.sync_hz,

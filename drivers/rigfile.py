@@ -8,6 +8,7 @@ far end).
 """
 from __future__ import annotations
 
+import math
 from importlib import resources
 from pathlib import Path
 from typing import Literal
@@ -155,17 +156,41 @@ class SerialPort(_Strict):
 
 class Generator(SerialPort):
     max_output_v: float = Field(10.0, gt=0, le=50, description="output range into high impedance, ±V")
+    load_ohm: float = Field(math.inf, ge=1, description="OUTP1:LOAD, the load the generator is told it "
+                            "drives: inf for the amplifier's 100 kOhm input (a 33500B ships at 50 Ohm "
+                            "and then delivers twice the programmed level into high impedance)")
+
+    @model_validator(mode="after")
+    def _load(self):
+        if not (1 <= self.load_ohm <= 10_000 or math.isinf(self.load_ohm)):
+            raise ValueError(f"load_ohm must be 1..10000 Ohm or inf, got {self.load_ohm:g}")
+        return self
 
 
 class Amplifier(SerialPort):
-    baudrate: int = Field(460800, ge=1200, le=10_000_000)
-    gain: float = Field(1.0, gt=0, le=10, description="relative gain, 1.0 nominal")
-    monitor_hz: int = Field(1000, ge=10, le=20_000, description="current/voltage monitor stream rate")
+    """HUBERT A1230 on its USB virtual COM port (9600 8N1, INSTRUMENTS.md §2)."""
+    baudrate: int = Field(9600, ge=1200, le=10_000_000)
+    timeout_s: float = Field(0.6, gt=0, le=10, description="longer than the amplifier's 500 ms "
+                             "frame timer, so its 0xFD answer to a split frame is read")
+    address: int = Field(1, ge=1, le=100, description="1..99, or 100 (answered by every amplifier)")
+    input: Literal["100k", "50"] = Field("100k", description="the input relay switched on before "
+                                         "the output (100 kOhm, or 50 Ohm)")
+    gain: float = Field(1.0, gt=0, le=10, description="relative voltage gain, as set on the "
+                        "amplifier (not remotely settable): recorded with the session, used by the twin")
 
 
 class FlowMeter(SerialPort):
-    device_id: int = Field(1, ge=1, le=247)
-    word_order: Literal["big", "little"] = "big"
+    """A Modbus RTU flow meter on RS-485 (INSTRUMENTS.md §6-§7); the defaults are an E+H Promass
+    83's factory settings."""
+    preset: Literal["PROMASS_83", "SITRANS_F_MASS_6000"] = Field(
+        "PROMASS_83", description="the register map (addresses, types, units, status) of the product")
+    baudrate: int = Field(19200, ge=1200, le=10_000_000)
+    timeout_s: float = Field(0.2, gt=0, le=10)
+    device_id: int = Field(247, ge=1, le=247, description="Modbus address (the Promass ships at 247)")
+    parity: Literal["E", "O", "N"] = Field("E", description="8E1 at the factory")
+    stopbits: Literal[1, 2] = 1
+    byte_order: Literal["0-1-2-3", "3-2-1-0", "2-3-0-1", "1-0-3-2"] = Field(
+        "1-0-3-2", description="of a float's bytes on the wire (E+H register 4915's coding)")
     poll_hz: float = Field(15.0, ge=1, le=50)
 
 

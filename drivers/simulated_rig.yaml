@@ -21,8 +21,8 @@ channels:
   p_ch: {emcy: flag, stuck_frames: 500}
   p_h: {emcy: flag, stuck_frames: 500}
 generator: {port: sim, baudrate: 115200, timeout_s: 0.5, max_output_v: 10}
-amplifier: {port: sim, baudrate: 460800, timeout_s: 0.2, gain: 1.0, monitor_hz: 1000}
-flowmeter: {port: sim, baudrate: 115200, timeout_s: 0.2, device_id: 1, word_order: big, poll_hz: 15}
+amplifier: {port: sim, baudrate: 9600, timeout_s: 0.6, address: 1, input: 100k, gain: 1.0}
+flowmeter: {port: sim, preset: PROMASS_83, baudrate: 19200, parity: E, timeout_s: 0.5, device_id: 247, byte_order: 1-0-3-2, poll_hz: 15}
 limits:
   max_pressure_mpa: 6.0
   max_coil_current_a: 8.0

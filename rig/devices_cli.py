@@ -37,9 +37,10 @@ def devices(rig_file, as_json):
         click.echo(f"    output {'ON' if g['output_on'] else 'off'}, {g['function']} "
                    f"{g['frequency_hz']:g} Hz, {g['vpp_v']:g} Vpp, offset {g['offset_v']:g} V")
         click.echo(f"power amplifier   {a['identity']}")
-        click.echo(f"    {'ENABLED' if a['enabled'] else 'standby'}, gain {a['gain']:g}, faults: "
-                   f"{', '.join(a['faults']) or 'none'}; current monitor {a['current_a']:.4f} A, "
-                   f"voltage monitor {a['voltage_v']:.3f} V")
+        click.echo(f"    output {'ON' if a['enabled'] else 'off'}, input {a['input'] or 'none'}, gain "
+                   f"{a['gain']:g} (rig file), faults: {', '.join(a['faults']) or 'none'}, heat sink "
+                   f"{a['temperature_c']:g} °C; coil current {a['current_a']:.4f} A, voltage "
+                   f"{a['voltage_v']:.3f} V (monitor outputs, CAN)")
         click.echo(f"flow meter        {f['identity']}")
         click.echo(f"    flow {f['flow_lpm']:.4f} L/min, totaliser {f['total_l']:.4f} L")
         click.echo(f"CAN bus           load {c['bus_load']:.1%} at {c['sync_hz']:g} Hz SYNC")

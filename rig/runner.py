@@ -670,7 +670,10 @@ class Runner:
             else:
                 new = math.nan
             if math.isfinite(new):
-                c.dt = new if not math.isfinite(c.dt) else 0.7 * c.dt + 0.3 * new
+                # a block's median spacing well below the estimate: the estimate came from a gap
+                # (a first one-sample block): take the block's
+                c.dt = new if not math.isfinite(c.dt) or (m >= 3 and new < 0.5 * c.dt) \
+                    else 0.7 * c.dt + 0.3 * new
             c.last_t = max(c.last_t, float(t[-1]))
             good = ok & np.isfinite(v)
             if good.any():

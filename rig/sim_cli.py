@@ -47,13 +47,15 @@ def hardware_rig_file(config, ports: dict[str, str], can_kwargs: dict) -> dict:
         "pressure": {"nodes": dict(c.pressure.nodes), "remap": dict(c.pressure.remap)},
         "position": {"node_id": c.position.node_id},
         "generator": {"port": ports["generator"], "baudrate": c.generator.baudrate,
-                      "timeout_s": c.generator.timeout_s, "max_output_v": c.generator.max_output_v},
+                      "timeout_s": c.generator.timeout_s, "max_output_v": c.generator.max_output_v,
+                      "load_ohm": c.generator.load_ohm},
         "amplifier": {"port": ports["amplifier"], "baudrate": c.amplifier.baudrate,
-                      "timeout_s": c.amplifier.timeout_s, "gain": c.amplifier.gain,
-                      "monitor_hz": c.amplifier.monitor_hz},
-        "flowmeter": {"port": ports["flowmeter"], "baudrate": c.flowmeter.baudrate,
-                      "timeout_s": c.flowmeter.timeout_s, "device_id": c.flowmeter.device_id,
-                      "word_order": c.flowmeter.word_order, "poll_hz": c.flowmeter.poll_hz},
+                      "timeout_s": c.amplifier.timeout_s, "address": c.amplifier.address,
+                      "input": c.amplifier.input, "gain": c.amplifier.gain},
+        # a pseudo-terminal carries no parity bit, and Linux refuses a second client's PARENB on
+        # it (EINVAL): the served meter is reached 8N1, whatever the simulated product's setting
+        "flowmeter": {"port": ports["flowmeter"], **{k: v for k, v in c.flowmeter.model_dump().items()
+                                                     if k not in ("port", "parity")}, "parity": "N"},
         "channels": {k: v.model_dump() for k, v in c.channels.items()},
         "calibration": {k: v.model_dump() for k, v in c.calibration.items()},
         "limits": c.limits.model_dump(),
@@ -167,12 +169,19 @@ def serve(rig_file, as_json, state_file):
         except ValueError as e:
             raise RigUsageError(str(e)) from None
         server = stack.enter_context(SocketcandServer(s.hub, bus_name=s.hub.name))
+        # the generator on its LAN port, as a 33500B is reached (raw SCPI over TCP; any VISA
+        # client joins with TCPIP0::HOST::PORT::SOCKET)
+        from drivers.sim.siggen_sim import ScpiTcpServer
+        scpi = ScpiTcpServer(s.instruments["generator"])
+        stack.callback(scpi.close)
+        s.ports["generator"] = "socket://{}:{}".format(*scpi.address)
         s.plant.start()
         control = _Control(s.plant)
         stack.callback(control.close)
         can_kwargs = server.python_can_kwargs()
         rig_out = workdir / "served_rig.yaml"
         rig_out.write_text("# written by `rig sim serve`: the served bench, reached as hardware\n"
+                           "# (the flow meter's pseudo-terminal carries no parity bit: 8N1 here)\n"
                            + yaml.safe_dump(hardware_rig_file(config, s.ports, can_kwargs),
                                             sort_keys=False))
         info = {"generator": s.ports["generator"], "amplifier": s.ports["amplifier"],

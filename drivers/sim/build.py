@@ -75,10 +75,16 @@ def build(config, clock: "RigClock", stack: contextlib.ExitStack, *,
                   load_kg=s.load_kg, **({} if clock.virtual else {"chunk_s": 0.005}))
     stack.callback(plant.stop)
     gen = SimSignalGenerator(plant)
-    amp = SimAmplifier(plant, clock, seed=s.seed + 1, current_noise_a=s.current_noise_a)
-    flow = SimFlowMeter(plant, clock, device_id=c.flowmeter.device_id,
-                        word_order=c.flowmeter.word_order, seed=s.seed + 2,
-                        noise_lpm=s.flow_noise_lpm)
+    # the amplifier's input relay loads the generator's 50 Ohm source (INSTRUMENTS.md §1-§2)
+    amp = SimAmplifier(plant, clock, seed=s.seed + 1, current_noise_a=s.current_noise_a,
+                       gain=c.amplifier.gain, address=min(c.amplifier.address, 99),
+                       on_input_change=gen.set_input_ohm)
+    gen.set_input_ohm(amp.input_ohm)
+    from drivers.flowmeter import PRESETS
+    fm = c.flowmeter
+    flow = SimFlowMeter(plant, clock, device_id=fm.device_id, byte_order=fm.byte_order,
+                        register_map=PRESETS[fm.preset], baudrate=fm.baudrate, parity=fm.parity,
+                        seed=s.seed + 2, noise_lpm=s.flow_noise_lpm)
     gen_port = stack.enter_context(PtyPort(gen, name="siggen"))
     amp_port = stack.enter_context(PtyPort(amp, name="amplifier"))
     stack.enter_context(flow)

@@ -199,8 +199,8 @@ class Plant:
         t = np.atleast_1d(np.asarray(t, dtype=float))
         if self.error:
             raise RuntimeError("plant failed") from self.error
-        self._ensure(float(t.max()))
-        with self._lock:
+        with self._lock:                # (one hold: an input change between computing and
+            self._ensure(float(t.max()))  # reading once took the data away: "no data")
             k0 = max(0, bisect.bisect_right(self._starts, float(t.min())) - 1)
             k1 = bisect.bisect_right(self._starts, float(t.max()))
             chunks = self._chunks[k0:k1]
@@ -217,8 +217,8 @@ class Plant:
         """True values at one rig time (the per-SYNC path: one chunk, no concatenation)."""
         if self.error:
             raise RuntimeError("plant failed") from self.error
-        self._ensure(t)
         with self._lock:
+            self._ensure(t)
             k = bisect.bisect_right(self._starts, t) - 1
             if k < 0:
                 raise RuntimeError(f"plant has no data at t = {t:.6f} s any more")

@@ -22,7 +22,12 @@ def builtin_text():
 def test_builtin_rig_is_valid_and_simulated():
     cfg, text, path = load_rig()
     assert cfg.simulated and cfg.simulation is not None
-    assert cfg.can.sync_hz == 1000 and cfg.amplifier.monitor_hz == 1000
+    assert cfg.can.sync_hz == 1000 and cfg.current_monitor is not None
+    # the products' factory settings: A1230 9600 baud at address 1, Promass 247 19200 8E1 1-0-3-2
+    assert (cfg.amplifier.baudrate, cfg.amplifier.address, cfg.amplifier.input) == (9600, 1, "100k")
+    assert (cfg.flowmeter.device_id, cfg.flowmeter.baudrate, cfg.flowmeter.parity,
+            cfg.flowmeter.byte_order) == (247, 19200, "E", "1-0-3-2")
+    assert cfg.generator.load_ohm == float("inf")
     assert 10 <= cfg.flowmeter.poll_hz <= 20
     assert text == builtin_text()
 

@@ -744,7 +744,7 @@ def test_trip_on_the_simulated_rig_puts_it_in_the_safe_state(tmp_path):
         return real_read()
     rig.read_blocks = read_blocks
     out = R.Runner(plan, rig, out_dir=tmp_path, progress=False, echo=lambda line: None).run()
-    assert injected
+    assert injected, (out.status, out.reason)
     assert out.status == "aborted", out.reason
     assert out.trip.kind == "over-pressure" and out.trip.channel == "p_h"
     assert "p_h" in out.reason and "max_pressure 4 MPa" in out.reason

@@ -52,6 +52,18 @@ def _od(device_type: int) -> canopen.ObjectDictionary:
 
 def test_outside_clients_join_the_served_bus(served):
     assert set(served) >= {"generator", "amplifier", "flowmeter", "can", "rig_file", "control"}
+    # the generator on its LAN socket, for a VISA client (pyvisa with the pure-Python backend)
+    import pyvisa
+    host, port = served["generator"].removeprefix("socket://").rsplit(":", 1)
+    rm = pyvisa.ResourceManager("@py")
+    gen = rm.open_resource(f"TCPIP0::{host}::{port}::SOCKET", read_termination="\n",
+                           write_termination="\n", timeout=5000)
+    try:
+        assert "33511B" in gen.query("*IDN?")
+        assert float(gen.query("OUTPut:LOAD?")) == 50.0          # the factory setting
+    finally:
+        gen.close()
+        rm.close()
     kw = served["can"]
     assert kw["interface"] == "socketcand" and kw["host"] == "127.0.0.1"
     # a canopen master nobody here wrote, over python-can's own socketcand interface
