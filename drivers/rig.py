@@ -34,7 +34,12 @@ import numpy as np
 from .blocks import Block
 from .clock import VirtualClock, WallClock
 from .errors import InstrumentError, InstrumentFault
+from typing import TYPE_CHECKING
+
 from .rigfile import CAN_CHANNELS, FLOW_CHANNELS, RigConfig, RigFileError, load_rig
+
+if TYPE_CHECKING:
+    from .riglike import AppliedDrive
 
 SWITCH_INTERVAL_S = 0.0005      # the GIL hand-over interval while acquiring in real time
 AMP_POLL_S = 0.2                # how often (rig time) the amplifier's fault state is read
@@ -322,13 +327,12 @@ class Rig:
             raise InstrumentFault("plant", "simulate", f"the simulated plant failed: {self.plant.error!r}")
 
     # ------------------------------------------------------------------ drive
-    def apply_drive(self, frequency_hz: float, vpp_v: float, offset_v: float) -> dict:
+    def apply_drive(self, frequency_hz: float, vpp_v: float, offset_v: float) -> "AppliedDrive":
         """Set the generator's sine and read back what it applied."""
+        from .riglike import AppliedDrive
         s = self.generator.apply_sine(frequency_hz, vpp_v, offset_v)
-        amp = self.sim.get("amplifier")
-        return {"frequency_hz": s.frequency_hz, "vpp_v": s.vpp_v, "offset_v": s.offset_v,
-                "output_on": s.output_on, "t_s": s.t_s,
-                "gain": amp.gain if amp is not None else self.config.amplifier.gain}
+        return AppliedDrive(frequency_hz=s.frequency_hz, vpp_v=s.vpp_v, offset_v=s.offset_v,
+                            output_on=s.output_on, t_s=s.t_s, gain=self.config.amplifier.gain)
 
     def drive_on(self) -> None:
         """The amplifier's input relay (the rig file's), its output relay on (refused while it

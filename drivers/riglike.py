@@ -7,12 +7,24 @@ and every operator prompt on a real rig ended the run).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 from .blocks import Block
 from .clock import RigClock
 from .rigfile import RigConfig
+
+
+@dataclass(frozen=True)
+class AppliedDrive:
+    """What the generator reports it applied (read back from the instrument), at rig time t_s."""
+    frequency_hz: float
+    vpp_v: float
+    offset_v: float
+    output_on: bool
+    t_s: float
+    gain: float                              # the amplifier's (a rig-file fact)
 
 
 @runtime_checkable
@@ -28,7 +40,7 @@ class RigLike(Protocol):
     def start(self) -> None: ...
     def read_blocks(self) -> list[Block]: ...
     def check(self) -> None: ...
-    def apply_drive(self, frequency_hz: float, vpp_v: float, offset_v: float) -> dict: ...
+    def apply_drive(self, frequency_hz: float, vpp_v: float, offset_v: float) -> AppliedDrive: ...
     def drive_on(self) -> None: ...
     def drive_off(self) -> None: ...
     def safe_state(self) -> list[str]: ...
@@ -40,4 +52,4 @@ class RigLike(Protocol):
     def close(self) -> None: ...
 
 
-__all__ = ["RigLike"]
+__all__ = ["RigLike", "AppliedDrive"]

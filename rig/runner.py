@@ -893,12 +893,12 @@ class Runner:
     def _apply(self, f: float, vpp: float, off: float) -> float:
         """Set the generator, check the read-back against the limits; -> the rig time applied."""
         t_a = self._now()
-        got = self._rig_call("apply_drive", self.rig.apply_drive, f, vpp, off) or {}
+        got = self._rig_call("apply_drive", self.rig.apply_drive, f, vpp, off)
         cost = max(self._now() - t_a, 0.0)
         self._apply_cost = cost if self._apply_cost == 0 else 0.7 * self._apply_cost + 0.3 * cost
-        t = float(got.get("t_s", self._now()))
-        g_vpp = float(got.get("vpp_v", vpp))
-        g_f = float(got.get("frequency_hz", f))
+        # the generator's read-back, never the command in its place (a read-back that is not
+        # there is the driver's error, raised there)
+        t, g_vpp, g_f = float(got.t_s), float(got.vpp_v), float(got.frequency_hz)
         lim = self.limits
         if g_vpp > lim.max_vpp_v * (1 + 1e-9) + 1e-9 or g_f > lim.max_frequency_hz * (1 + 1e-9):
             raise self._trip_now(Trip(

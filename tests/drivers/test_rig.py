@@ -88,7 +88,8 @@ def test_simulated_rig_acquires_every_channel_on_one_clock():
         assert set(rig.identities()) >= {"generator", "amplifier", "flowmeter"}
         rig.start()
         applied = rig.apply_drive(200.0, 4.0, 2.0)
-        assert (applied["frequency_hz"], applied["vpp_v"], applied["offset_v"]) == (200.0, 4.0, 2.0)
+        # the generator's read-back (the simulated 33500B reports what it was programmed with)
+        assert (applied.frequency_hz, applied.vpp_v, applied.offset_v) == (200.0, 4.0, 2.0)
         rig.drive_on()
         b = collect(rig, 0.5)
         rig.check()

@@ -46,3 +46,17 @@ def test_instances_conform():
         assert isinstance(rig, RigLike)
         for a in ATTRS:
             assert hasattr(rig, a), a
+
+
+def test_a_type_checker_agrees(tmp_path):
+    """mypy on tests/drivers/riglike_conformance.py: Rig and the fake are RigLike as typed (it
+    found the fake's clock typed narrower than the Protocol's when it was first run)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    r = subprocess.run([sys.executable, "-m", "mypy", "--follow-imports=silent",
+                        "--ignore-missing-imports", "--cache-dir", str(tmp_path / "cache"),
+                        "tests/drivers/riglike_conformance.py"], cwd=root, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from drivers.blocks import Block
-from drivers.clock import VirtualClock
+from drivers.riglike import AppliedDrive
+from drivers.clock import RigClock, VirtualClock
 from drivers.errors import InstrumentFault, SensorSilent
 from drivers.rigfile import load_rig
 from rig import protocol as P
@@ -69,7 +70,7 @@ class FakeRig:
 
     def __init__(self, *, simulated: bool = True, dt_read: float = 0.01, rig_file=None):
         self.config, self.rig_text, self.rig_path = load_rig(rig_file)
-        self.clock = VirtualClock()
+        self.clock: RigClock = VirtualClock()        # (RigLike's type: a type checker checks it)
         self.simulated = simulated
         self.channels = dict(CHANNELS)
         self.dt_read = dt_read
@@ -178,7 +179,8 @@ class FakeRig:
         t = self.clock.now()
         self.calls.append(("apply_drive", t, frequency_hz, vpp_v, offset_v))
         self.gen.update(f=frequency_hz, vpp=vpp_v, off=offset_v)
-        return {"frequency_hz": frequency_hz, "vpp_v": vpp_v, "offset_v": offset_v, "t_s": t}
+        return AppliedDrive(frequency_hz=frequency_hz, vpp_v=vpp_v, offset_v=offset_v,
+                            output_on=self.gen["on"], t_s=t, gain=1.0)
 
     def drive_on(self):
         self.calls.append(("drive_on", self.clock.now()))

@@ -41,7 +41,7 @@ def run_step(rig, twin, f=225.0, vpp=6.0, settle=0.3, measure=0.5, process=False
     rig.drive_on()
     t_apply = rig.clock.now()
     plant = rig.plant.conditions
-    inp = StepInput(0, t_apply, a["frequency_hz"], a["vpp_v"], a["offset_v"], a["gain"],
+    inp = StepInput(0, t_apply, a.frequency_hz, a.vpp_v, a.offset_v, a.gain,
                     plant.accumulator_pa, plant.load_kg)
     twin.begin_step(inp)
     t0, t1 = t_apply + settle, t_apply + settle + measure
