@@ -74,11 +74,11 @@ def main() -> None:
     ap.add_argument("--protocol", default="sweep_200Hz.yaml")
     ap.add_argument("--repeats", type=int, default=7)
     a = ap.parse_args()
-    from drivers.rig import AMP_CHANNELS, CAN_CHANNELS, FLOW_CHANNELS
+    from drivers.rigfile import CHANNEL_UNITS
     from rig import protocol as P
     from rig.live import CHANNEL_MAP
     plan = P.load(a.protocol)
-    channels = {**CAN_CHANNELS, **AMP_CHANNELS, **FLOW_CHANNELS}
+    channels = dict(CHANNEL_UNITS)
     model = {c: u for c, u in channels.items() if c in CHANNEL_MAP}
     out: dict = {"load_average_before": os.getloadavg(), "protocol": plan.name,
                  "steps": len(plan.steps), "channels": len(channels),

@@ -169,7 +169,7 @@ def open_network(channel: str | int = "meha", interface: str = "virtual",
 
 # ------------------------------------------------------------------------------------ SYNC record
 class SyncRecord:
-    """The SYNCs seen on the bus, k = 0, 1, ... in bus order: rig time and interface timestamp.
+    """The SYNCs seen on the bus, k = 0, 1, ... in bus order, and their rig times.
 
     A ring of ``capacity`` entries (65 s at 1 kHz by default), written by the master's receive
     thread only; readers take the arrays under the master's lock.
@@ -181,19 +181,13 @@ class SyncRecord:
         self.capacity = capacity
         self.mask = capacity - 1
         self.t = np.zeros(capacity)                  # rig time of SYNC k [s]
-        self.stamp = np.zeros(capacity)              # the interface's receive timestamp [s]
         self.k = np.full(capacity, -1, np.int64)     # which SYNC occupies each slot (-1: none)
         self.latest = -1
 
-    def record(self, k: int, t: float, stamp: float) -> None:
+    def record(self, k: int, t: float) -> None:
         s = k & self.mask
-        self.t[s], self.stamp[s], self.k[s] = t, stamp, k
+        self.t[s], self.k[s] = t, k
         self.latest = k
-
-    def time_of(self, k: int) -> float:
-        if k < 0 or self.k[k & self.mask] != k:
-            raise KeyError(f"SYNC {k} is not in the record (latest {self.latest})")
-        return float(self.t[k & self.mask])
 
     def sent(self, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
         """The SYNCs among k0..k1-1 still in the ring, and their rig times."""
@@ -289,12 +283,6 @@ class SocketcandBcm:
             pass
         finally:
             self.sock.close()
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """A single frame through the BCM (``< send ... >``)."""
-        body = " ".join(f"{b:x}" for b in msg.data)
-        cmd = f"< send {msg.arbitration_id:03X} {len(msg.data)}{' ' + body if body else ''} >"
-        self.sock.sendall(cmd.encode("ascii"))
 
     def shutdown(self) -> None:
         self.stop()
@@ -628,11 +616,6 @@ class CanMaster:
     def _payloads(self, commissioned: bool) -> list[int]:
         return [s.payload_bytes if commissioned else 1 for s in self.sensors]
 
-    def frames(self, commissioned: bool = True) -> list[tuple[float, int]]:
-        return rig_frames(self.sync.rate_hz, self._payloads(commissioned),
-                          [s.heartbeat_ms / 1000.0 for s in self.sensors],
-                          sync_counter=bool(self.sync_counter))
-
     def check_bus_load(self, commissioned: bool = True) -> float:
         self.load = check_bus_load(self.bitrate, self.sync.rate_hz, self._payloads(commissioned),
                                    [s.heartbeat_ms / 1000.0 for s in self.sensors],
@@ -744,7 +727,7 @@ class CanMaster:
                 t = t_sent if t_sent is not None else self.clock.now()
             else:
                 t = tb.rig_time(ts)
-            self.log.record(k, t, ts)
+            self.log.record(k, t)
             self._k = k
             self._k_wall = time.monotonic()
 
