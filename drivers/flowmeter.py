@@ -222,6 +222,61 @@ SITRANS_F_MASS_6000 = RegisterMap(
 
 PRESETS: dict[str, RegisterMap] = {m.name: m for m in (PROMASS_83, SITRANS_F_MASS_6000)}
 
+#: the units a register map may give each quantity, with their SI factor (SI = raw × factor;
+#: temperature stays in °C). "m3" is accepted for "m³".
+UNITS: dict[str, dict[str, float]] = {
+    "volume_flow": {"L/min": 1.0 / LPM_PER_M3S, "L/s": 1e-3, "L/h": 1e-3 / 3600.0,
+                    "mL/min": 1e-6 / 60.0, "m³/s": 1.0, "m³/min": 1.0 / 60.0, "m³/h": 1.0 / M3H_PER_M3S},
+    "totalizer": {"L": 1.0 / L_PER_M3, "mL": 1e-6, "m³": 1.0},
+    "mass_flow": {"kg/s": 1.0, "kg/min": 1.0 / 60.0, "kg/h": 1.0 / 3600.0, "g/s": 1e-3, "g/min": 1e-3 / 60.0},
+    "temperature": {"°C": 1.0},
+    "status": {"": 1.0},
+    "identity": {"": 1.0},
+}
+QUANTITY_NAMES: tuple[str, ...] = tuple(UNITS)
+REQUIRED_QUANTITIES = ("volume_flow", "totalizer")
+
+
+def quantity(name: str, address: int, type: RegType = "float32", unit: str = "",
+             n_registers: int = 0) -> Quantity:
+    """A map entry from the rig file's words: `unit` must be one of UNITS[name]; a status is an
+    integer and an identity a string (ValueError names what is allowed)."""
+    if name not in UNITS:
+        raise ValueError(f"unknown quantity {name!r} (quantities: {', '.join(QUANTITY_NAMES)})")
+    unit = unit.replace("m3", "m³").replace("degC", "°C")
+    if unit not in UNITS[name]:
+        allowed = ", ".join(repr(u) for u in UNITS[name]) if name not in ("status", "identity") else "none"
+        raise ValueError(f"{name}: unit {unit!r} is not allowed (allowed: {allowed})")
+    if name == "status" and type not in ("uint16", "int16"):
+        raise ValueError(f"status: type must be uint16 or int16, not {type}")
+    if name == "identity" and type != "string":
+        raise ValueError(f"identity: type must be string, not {type}")
+    if name not in ("status", "identity") and type not in ("float32", "float64"):
+        raise ValueError(f"{name}: type must be float32 or float64, not {type}")
+    if type == "string" and not 1 <= n_registers <= 125:
+        raise ValueError(f"{name}: a string needs registers: 1..125, not {n_registers}")
+    return Quantity(address, type, UNITS[name][unit], unit, n_registers)
+
+
+def custom_map(base: RegisterMap, entries: dict[str, Quantity | None], *,
+               function_code: Literal[3, 4] | None = None,
+               status_ok: frozenset[int] | None = None) -> RegisterMap:
+    """`base` (a preset) with the rig file's entries: a Quantity replaces the preset's, None
+    removes it (not allowed for the volume flow and the totaliser, which every reading needs)."""
+    for n in entries:
+        if n not in UNITS:
+            raise ValueError(f"unknown quantity {n!r} (quantities: {', '.join(QUANTITY_NAMES)})")
+        if entries[n] is None and n in REQUIRED_QUANTITIES:
+            raise ValueError(f"{n} cannot be removed: every reading needs it")
+    changed: dict[str, Any] = dict(entries)
+    if function_code is not None:
+        changed["function_code"] = function_code
+    if status_ok is not None:
+        changed["status_ok"] = frozenset(status_ok)
+    if not changed:
+        return base
+    return dataclasses.replace(base, name=f"{base.name} (rig file)", **changed)
+
 
 def resolve_byte_order(byte_order: str | None, word_order: str | None, default: str) -> str:
     """`byte_order` (one of BYTE_ORDERS) or the legacy `word_order` ("big"/"little")."""

@@ -112,12 +112,11 @@ class Rig:
             ports["amplifier"], self.clock, baudrate=c.amplifier.baudrate,
             timeout_s=c.amplifier.timeout_s, address=c.amplifier.address))
         self._stack.callback(self.amplifier.transport.close)
-        from .flowmeter import PRESETS
         fm = c.flowmeter
         self.flowmeter = _opened("flow meter", ports["flowmeter"], lambda: FlowMeter.open(
             ports["flowmeter"], self.clock, baudrate=fm.baudrate, timeout_s=fm.timeout_s,
             device_id=fm.device_id, byte_order=fm.byte_order, parity=fm.parity,
-            stopbits=fm.stopbits, register_map=PRESETS[fm.preset]))
+            stopbits=fm.stopbits, register_map=fm.register_map()))
         self._stack.callback(self.flowmeter.close)
 
     def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> None:

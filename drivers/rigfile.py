@@ -14,8 +14,12 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
+from typing import TYPE_CHECKING
+
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+if TYPE_CHECKING:
+    from .flowmeter import RegisterMap
 
 #: every channel a rig acquires, with its SI units (the one table: drivers/rig.py groups it by source)
 CAN_CHANNELS: dict[str, str] = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa",
@@ -192,6 +196,38 @@ class FlowMeter(SerialPort):
     byte_order: Literal["0-1-2-3", "3-2-1-0", "2-3-0-1", "1-0-3-2"] = Field(
         "1-0-3-2", description="of a float's bytes on the wire (E+H register 4915's coding)")
     poll_hz: float = Field(15.0, ge=1, le=50)
+    function_code: Literal[3, 4] | None = Field(None, description="03 holding or 04 input registers "
+                                                "(default: the preset's)")
+    registers: dict[str, Register | None] = Field(
+        default_factory=dict, description="the register map, quantity by quantity (volume_flow, "
+        "totalizer, status, mass_flow, temperature, identity): each replaces the preset's entry; "
+        "null removes an optional one")
+    status_ok: list[int] | None = Field(None, description="status values that mean 'measurement "
+                                        "valid' (default: the preset's; Promass 83: 1)")
+
+    def register_map(self) -> "RegisterMap":
+        """The preset with this file's entries (addresses, types, units) applied."""
+        from .flowmeter import PRESETS, custom_map, quantity
+        entries = {n: (None if r is None else
+                       quantity(n, r.address, r.type, r.unit, r.registers))
+                   for n, r in self.registers.items()}
+        return custom_map(PRESETS[self.preset], entries, function_code=self.function_code,
+                          status_ok=None if self.status_ok is None else frozenset(self.status_ok))
+
+    @model_validator(mode="after")
+    def _map(self):
+        self.register_map()              # a ValueError here names the quantity and what is allowed
+        return self
+
+
+class Register(_Strict):
+    """One quantity in the flow meter's map, as its manual gives it."""
+    address: int = Field(..., ge=0, le=65535, description="0-based PDU address as on the wire "
+                         "(E+H 'register 2009' is 2008)")
+    type: Literal["float32", "float64", "int16", "uint16", "string"] = "float32"
+    unit: str = Field("", description="the meter's unit: L/min, L/s, L/h, mL/min, m³/s, m³/h (flow); "
+                      "L, mL, m³ (totaliser); kg/s, kg/h (mass flow); °C; none for status/identity")
+    registers: int = Field(0, ge=0, le=125, description="a string's length in registers")
 
 
 class Limits(_Strict):

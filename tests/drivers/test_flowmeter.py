@@ -378,3 +378,72 @@ def test_sim_reads_the_real_plant(real_plant, wall_clock):
         # damped flow: within the plant's range over the last 50 ms plus noise
         w = real_plant.samples(np.linspace(r.t_s - 0.06, r.t_s + u, 61))["flow"] * 6e4
         assert w.min() - 0.03 <= r.flow_lpm <= w.max() + 0.03
+
+
+def rig_file_meter(**fields):
+    from drivers.rigfile import FlowMeter as FlowMeterConfig
+    return FlowMeterConfig(port="x", **fields).register_map()
+
+
+def test_register_map_from_the_rig_file_addresses_types_units():
+    # a meter configured in L/s (2.5e-2 L/s = 1.5 L/min) and its totaliser in m³, as a float64 at
+    # PDU 4000; status dropped (validity from NaN only); the requests go where the rig file says
+    m = rig_file_meter(registers={"volume_flow": {"address": 3000, "unit": "L/s"},
+                                  "totalizer": {"address": 4000, "type": "float64", "unit": "m3"},
+                                  "status": None}, function_code=4)
+    assert m.status is None and m.function_code == 4
+    ex = [(crc(H("F7 04 0B B8 00 02")), reply("CC 3C CD CC", fc=4)),      # 0.025 in 1-0-3-2
+          (crc(H("F7 04 0F A0 00 04")), reply("89 3F 55 48 27 DA 63 28", fc=4))]  # 0.012345
+    f, t = meter(ex, register_map=m)
+    r = f.read()
+    t.done()
+    # float32 0.025 is 0.0250000004: the tolerance is float32's rounding
+    assert r.valid and r.flow_lpm == pytest.approx(1.5, rel=1e-7)
+    assert r.volume_m3 == 0.012345                      # float64 on the wire: exact
+
+
+def test_rig_file_status_values_and_identity():
+    m = rig_file_meter(registers={"identity": {"address": 100, "type": "string", "registers": 4}},
+                       status_ok=[1, 2])
+    assert m.status_ok == frozenset({1, 2})
+    f, t = meter([(crc(H("F7 03 00 64 00 04")), reply("50 52 4F 4D 41 53 53 20"))], register_map=m)
+    assert f.identify() == "PROMASS"
+    t.done()
+
+
+@pytest.mark.parametrize("registers, words", [
+    ({"volume_flow": {"address": 1, "unit": "gal/min"}}, ["volume_flow", "gal/min", "L/min"]),
+    ({"totalizer": None}, ["totalizer cannot be removed"]),
+    ({"flux": {"address": 1}}, ["unknown quantity 'flux'", "volume_flow"]),
+    ({"status": {"address": 1, "type": "float32"}}, ["status: type must be uint16"]),
+    ({"identity": {"address": 1, "type": "string"}}, ["registers: 1..125"]),
+])
+def test_bad_register_map_in_a_rig_file_names_the_field(tmp_path, registers, words):
+    import yaml
+
+    from drivers.rigfile import RigFileError, builtin_path, load_rig
+    doc = yaml.safe_load(builtin_path().read_text())
+    doc["flowmeter"]["registers"] = registers
+    f = tmp_path / "rig.yaml"
+    f.write_text(yaml.safe_dump(doc))
+    with pytest.raises(RigFileError) as e:
+        load_rig(f)
+    msg = str(e.value)
+    assert str(f) in msg and "flowmeter" in msg
+    for w in words:
+        assert w in msg
+
+
+def test_rig_file_map_against_the_simulated_promass(wall_clock):
+    # the rig file spells out the Promass's own map (E+H numbers minus one) with the flow in L/min:
+    # the simulator, written from the E+H map, answers it like the preset
+    m = rig_file_meter(registers={"volume_flow": {"address": 2008, "unit": "L/min"},
+                                  "totalizer": {"address": 2609, "unit": "L"},
+                                  "status": {"address": 6858, "type": "uint16"}})
+    with SimFlowMeter(FakePlant(), wall_clock, seed=1) as sim:
+        f = FlowMeter.open(sim.path, wall_clock, register_map=m, timeout_s=0.3)
+        try:
+            r = f.read()
+        finally:
+            f.close()
+    assert r.valid and math.isfinite(r.flow_lpm)
