@@ -85,6 +85,9 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from drivers.errors import InstrumentTimeout, ProtocolError
 
 log = logging.getLogger(__name__)
+# canopen logs an error line for every SDO request it gives up on ("Transfer aborted by client"):
+# the driver raises a typed error for it that names the node and the object, so the line is noise
+logging.getLogger("canopen.sdo.client").setLevel(logging.CRITICAL)
 
 NAN = math.nan
 EMCY_COB_BASE = 0x80

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING
 from .rigfile import CAN_CHANNELS, FLOW_CHANNELS, RigConfig, RigFileError, load_rig
 
 if TYPE_CHECKING:
-    from .riglike import AppliedDrive
+    from .riglike import AcquisitionStats, AppliedDrive
 
 SWITCH_INTERVAL_S = 0.0005      # the GIL hand-over interval while acquiring in real time
 AMP_POLL_S = 0.2                # how often (rig time) the amplifier's fault state is read
@@ -137,6 +137,12 @@ class Rig:
             timer = "bcm"                      # the simulated bench's socketcand server times it
         else:
             timer = c.resolved_timer()
+        import logging
+        # python-can warns that, without the `uptime` package, pcan stamps are relative to the
+        # boot (the rig's time base already handles it: CanBus.resolved_timebase), and that
+        # kvaser's canlib is absent (the one-line error below says so): noise beside that line
+        for name in ("can.pcan", "can.kvaser"):
+            logging.getLogger(name).setLevel(logging.ERROR)
         try:
             if buses is None and kwargs.get("interface") == "socketcand":
                 # python-can's client warns each time a read ends mid-frame (it keeps the part and
@@ -165,6 +171,10 @@ class Rig:
             raise bus_error(e) from None
         except InstrumentError as e:
             raise bus_error(Exception(e.detail)) from None
+        except Exception as e:  # noqa: BLE001 - a vendor library absent or broken fails in its own way
+            # (python-can's kvaser interface without canlib raises NameError): say which, in one line
+            raise bus_error(Exception(f"the interface's library is missing or broken "
+                                      f"({type(e).__name__}: {e})")) from None
         if buses is not None or (timer != "bcm" and c.sync_echo == "own"):
             self._stack.callback(net.disconnect)
         if sync_bus is not net.bus:
@@ -385,7 +395,7 @@ class Rig:
             self.plant.recentre()
 
     # ------------------------------------------------------------------ status
-    def acquisition_stats(self) -> dict:
+    def acquisition_stats(self) -> AcquisitionStats:
         """What acquisition delivered and lost so far (for the session's record)."""
         can = self.can.stats()
         sync = can["sync"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Protocol, TypedDict, runtime_checkable
 
 from .blocks import Block
 from .clock import RigClock
@@ -25,6 +25,27 @@ class AppliedDrive:
     output_on: bool
     t_s: float
     gain: float                              # the amplifier's (a rig-file fact)
+
+
+class AcquisitionStats(TypedDict):
+    """What acquisition delivered and lost so far (counts since `start`), for the session's record."""
+    can_sync_sent: int              # SYNCs the bus carried
+    can_sync_skipped: int           # SYNC slots with no SYNC (producer skipped, or the bus missed)
+    can_sync_slots: int             # slots of the SYNC period since the start
+    can_sync_on_time: int           # SYNCs within half a period of their slot
+    can_sync_late_ms_hist: list[int]
+    can_sync_producer_sent: int
+    can_reply_timeouts: int
+    can_late_max_s: float
+    can_sync_timer: str             # thread | periodic | bcm
+    can_timebase: str               # host | estimate
+    can_missing: int                # sensor samples missing (TPDOs absent for a SYNC)
+    can_bad_frames: int
+    can_invalid: int
+    can_emcy: int
+    can_bus_load: float             # fraction of the bit rate
+    flow_polls: int
+    flow_errors: int
 
 
 @runtime_checkable
@@ -47,9 +68,9 @@ class RigLike(Protocol):
     def set_load(self, kg: float) -> None: ...
     def set_accumulator(self, pa: float) -> None: ...
     def recentre(self) -> None: ...
-    def acquisition_stats(self) -> dict: ...
+    def acquisition_stats(self) -> AcquisitionStats: ...
     def take_events(self) -> list[tuple[str, str, float]]: ...
     def close(self) -> None: ...
 
 
-__all__ = ["RigLike", "AppliedDrive"]
+__all__ = ["RigLike", "AppliedDrive", "AcquisitionStats"]

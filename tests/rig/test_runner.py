@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from drivers.blocks import Block
-from drivers.riglike import AppliedDrive
+from drivers.riglike import AcquisitionStats, AppliedDrive
 from drivers.clock import RigClock, VirtualClock
 from drivers.errors import InstrumentFault, SensorSilent
 from drivers.rigfile import load_rig
@@ -208,8 +208,11 @@ class FakeRig:
         self.calls.append(("recentre", self.clock.now()))
 
     def acquisition_stats(self):
-        return {"can_sync_sent": self._k, "can_sync_skipped": 0, "can_missing": 0,
-                "can_sync_slots": self._k, "can_sync_on_time": self._k}
+        return AcquisitionStats(
+            can_sync_sent=self._k, can_sync_skipped=0, can_sync_slots=self._k, can_sync_on_time=self._k,
+            can_sync_late_ms_hist=[self._k], can_sync_producer_sent=self._k, can_reply_timeouts=0,
+            can_late_max_s=0.0, can_sync_timer="thread", can_timebase="host", can_missing=0,
+            can_bad_frames=0, can_invalid=0, can_emcy=0, can_bus_load=0.0, flow_polls=0, flow_errors=0)
 
     def take_events(self):
         return []

@@ -150,6 +150,16 @@ def test_absent_port_or_node_on_a_real_rig_is_one_clear_line(served, tmp_path):
     d = json.loads(json.dumps(doc))
     d["pressure"]["nodes"]["p_l"] = 0x33                    # no node answers there
     cases.append((d, "CAN node 0x33 (p_l)"))
+    # an absent bus, or an interface whose vendor library is not installed (none is, here)
+    for can_section, words in (({"interface": "socketcan", "channel": "can9"},
+                                "CAN bus (interface socketcan, channel can9): open: cannot open"),
+                               ({"interface": "pcan", "channel": "PCAN_USBBUS1"},
+                                "CAN bus (interface pcan, channel PCAN_USBBUS1): open: cannot open"),
+                               ({"interface": "kvaser", "channel": 0},
+                                "CAN bus (interface kvaser, channel 0): open: cannot open")):
+        d = json.loads(json.dumps(doc))
+        d["can"].update(can_section)
+        cases.append((d, words))
     for i, (d, words) in enumerate(cases):
         f = tmp_path / f"rig{i}.yaml"
         f.write_text(yaml.safe_dump(d))
@@ -159,3 +169,4 @@ def test_absent_port_or_node_on_a_real_rig_is_one_clear_line(served, tmp_path):
             r = subprocess.run(RIG + cmd, capture_output=True, text=True, timeout=60)
             assert r.returncode == 1, (cmd, r.stdout, r.stderr)
             assert words in r.stderr and "Traceback" not in r.stderr, r.stderr
+            assert len(r.stderr.strip().splitlines()) == 1, r.stderr      # one line, no log noise
