@@ -39,7 +39,9 @@ Modes
 * Virtual clock (``--fast``): lock-step, the one place it belongs: the thread calls
   ``before_sync(t_k)`` (the simulated plant computes up to t_k), advances the clock to t_k, sends
   SYNC k and waits until every node whose heartbeat is current has answered it (or
-  ``reply_timeout_s`` of wall time).
+  ``reply_timeout_s`` of wall time, long enough for any stall of a busy machine: the replies of a
+  simulated node come late then, never lost). A node that let one SYNC go unanswered is not
+  waited for again until it answers one (a silent node costs one timeout, not one a SYNC).
 
 Commissioning (``connect``)
 ---------------------------
@@ -304,7 +306,7 @@ class SyncProducer:
 
     def __init__(self, bus: can.BusABC, clock: "RigClock", rate_hz: float = 1000.0, *,
                  counter_overflow: int = 0, timer: str = "thread", start_delay_s: float = 0.002,
-                 max_late_s: float = 0.25, min_gap: float = 0.2, reply_timeout_s: float = 0.25,
+                 max_late_s: float = 0.25, min_gap: float = 0.2, reply_timeout_s: float = 2.0,
                  present: Callable[[], set[str]] | None = None,
                  before_sync: Callable[[float], object] | None = None) -> None:
         if rate_hz <= 0:
@@ -346,7 +348,9 @@ class SyncProducer:
         self._cv = threading.Condition()
         self._expected: set[str] = set()
         self._replied: set[str] = set()
+        self._unanswered: set[str] = set()      # missed a SYNC: not waited for until they answer
         self._waiting_k = -1
+        self.answered_k = -1                      # the last SYNC whose replies are all in (or timed out)
 
     def sent_time(self, j: int) -> float | None:
         """Virtual clock: the rig time of the j-th SYNC sent (None if not sent or overwritten)."""
@@ -361,6 +365,7 @@ class SyncProducer:
 
     def replied(self, k: int, key: str) -> None:
         with self._cv:
+            self._unanswered.discard(key)
             if k == self._waiting_k:
                 self._replied.add(key)
                 self._cv.notify()
@@ -460,6 +465,7 @@ class SyncProducer:
             self._send(k)
             self.on_time += 1
             self._wait_replies()
+            self.answered_k = self._waiting_k
             k += 1
         self._next_k = k
 
@@ -467,13 +473,14 @@ class SyncProducer:
         """Wait until every expected node with a current heartbeat has answered the SYNC in flight."""
         deadline = time.monotonic() + self.reply_timeout_s
         with self._cv:
-            want = set(self._expected)
+            want = self._expected - self._unanswered
             if self.present is not None:
                 want &= self.present()
             while not self._stop.is_set() and not want <= self._replied:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self.reply_timeouts += 1
+                    self._unanswered |= want - self._replied
                     return
                 self._cv.wait(left)
 
@@ -516,6 +523,7 @@ class CanEvent:
     effect: str            # flag | warn | trip | clear | ignore
 
 
+VIRTUAL_HEARTBEAT_FLOOR_S = 2.0     # see CanMaster.heartbeat_floor_s
 OK, MISSING, BAD_FRAME, CONFLICT, STUCK, NOT_FINITE, FLAGGED = 0, 1, 2, 3, 4, 5, 6
 FLAG_NAMES = {OK: "ok", MISSING: "missing", BAD_FRAME: "bad frame", CONFLICT: "two frames for one SYNC",
               STUCK: "stuck value", NOT_FINITE: "not valid", FLAGGED: "flagged by EMCY"}
@@ -564,7 +572,7 @@ class CanMaster:
                  bitrate: int = DEFAULT_BITRATE, load_limit: float = LOAD_LIMIT,
                  sync_counter: int = 0, sync_window_us: int = 0, sync_timer: str = "thread",
                  timebase: str = "host", consumer_factor: float = 3.0, grace_s: float = 0.05,
-                 connect_timeout_s: float = 2.0, reply_timeout_s: float = 0.25,
+                 connect_timeout_s: float = 2.0, reply_timeout_s: float = 2.0,
                  before_sync: Callable[[float], object] | None = None,
                  capacity: int = 1 << 16) -> None:
         names = [c for s in sensors for c, _ in s.channels]
@@ -581,6 +589,10 @@ class CanMaster:
         self.sync_counter = int(sync_counter)
         self.sync_window_us = int(sync_window_us)
         self.consumer_factor = consumer_factor
+        # on a virtual clock the nodes are simulated in this busy process, their heartbeats timed
+        # by a wall-clock thread that a starved machine delays: a heartbeat counts as lost only
+        # after this much wall time (a silent node is caught by its TPDOs, counted in SYNCs)
+        self.heartbeat_floor_s = VIRTUAL_HEARTBEAT_FLOOR_S if clock.virtual else 0.0
         self.grace_s = grace_s
         self.connect_timeout_s = connect_timeout_s
         self.sync = SyncProducer(sync_bus, clock, sync_rate_hz, counter_overflow=self.sync_counter,
@@ -684,7 +696,10 @@ class CanMaster:
         """Nodes whose heartbeat is current (the virtual clock waits for their replies only)."""
         now = time.monotonic()
         return {name for name, tr in self._tracks.items() if tr.hb_last is not None
-                and now - tr.hb_last <= self.consumer_factor * tr.sensor.heartbeat_ms / 1000.0}
+                and now - tr.hb_last <= self._heartbeat_consumer_s(tr.sensor)}
+
+    def _heartbeat_consumer_s(self, s: SyncSensor) -> float:
+        return max(self.consumer_factor * s.heartbeat_ms / 1000.0, self.heartbeat_floor_s)
 
     # ------------------------------------------------------------ running
     def start(self) -> None:
@@ -857,9 +872,15 @@ class CanMaster:
     def _final_k(self) -> int:
         """Latest SYNC whose samples can no longer change: every SYNC before the latest one
         received (its answers came before the next SYNC on the bus), and the latest one once
-        grace_s has passed since it was received."""
+        grace_s has passed since it was received. On a virtual clock (lock-step) the latest
+        one once the producer has every reply to it: a busy machine may deliver them late, and a
+        wall-time grace would then count them missing and drop them when they came."""
         k = self._k
-        if k >= 0 and time.monotonic() - self._k_wall < self.grace_s:
+        if k < 0:
+            return k
+        if self.clock.virtual:
+            return k if self.sync.answered_k >= k else k - 1
+        if time.monotonic() - self._k_wall < self.grace_s:
             k -= 1
         return k
 
@@ -897,11 +918,12 @@ class CanMaster:
         for tr in self._tracks.values():
             s = tr.sensor
             consumer_s = self.consumer_factor * s.heartbeat_ms / 1000.0
+            hb_s = self._heartbeat_consumer_s(s)
             ch = s.channels[0][0]
-            if tr.hb_last is None or now - tr.hb_last > consumer_s:
+            if tr.hb_last is None or now - tr.hb_last > hb_s:
                 age = "never" if tr.hb_last is None else f"{now - tr.hb_last:.3f} s ago"
                 out.append(SensorSilent(s.node_id, ch, f"heartbeat lost (last {age}, consumer "
-                                                      f"time {consumer_s:.3f} s)"))
+                                                      f"time {hb_s:.3f} s)"))
             elif tr.hb_state != 5 and self.sync.running:
                 state = canopen.nmt.NMT_STATES.get(tr.hb_state, tr.hb_state)
                 out.append(InstrumentFault(f"node 0x{s.node_id:02X} ({s.name})", "heartbeat",

@@ -48,6 +48,10 @@ class WallClock:
                 best = (w1 - w0, r - 0.5 * (w0 + w1))
         return best[1]
 
+    def realtime_factor(self) -> float:
+        """Rig seconds per wall second: 1.0 by definition."""
+        return 1.0
+
     def sleep_until(self, t: float) -> None:
         dt = t - self.now()
         if dt > 0:
@@ -62,19 +66,51 @@ class WallClock:
 
 class VirtualClock:
     """Virtual time, advanced by its owner with `advance_to`; `sleep_until` returns at once
-    after moving time forward (nobody waits for wall time)."""
+    after moving time forward (nobody waits for wall time).
+
+    ``paced=True``: never ahead of wall time. `advance_to(t)` first waits until t seconds of wall
+    time have passed since the clock's anchor; when the machine cannot keep up, virtual time
+    falls behind, and once it is more than ``max_lag_s`` behind the anchor moves (the simulation
+    runs slower than real time rather than racing to catch up). `realtime_factor()` says how fast
+    it ran: rig seconds per wall second since the first advance (1.0 = real time)."""
     virtual = True
 
-    def __init__(self, hold_timeout_s: float = 2.0) -> None:
+    def __init__(self, hold_timeout_s: float = 2.0, *, paced: bool = False,
+                 max_lag_s: float = 0.25) -> None:
         self._t = 0.0
         self._cv = threading.Condition()
         self._holds: dict[str, float] = {}
         self._waiters: list[tuple[float, threading.Event]] = []
         self.hold_timeout_s = hold_timeout_s
         self.hold_timeouts = 0
+        self.paced = paced
+        self.max_lag_s = max_lag_s
+        self._anchor: float | None = None         # time.monotonic() at which rig time 0 is due
+        self._first: tuple[float, float] | None = None   # (wall, rig time) at the first advance
+        self.lag_s = 0.0                          # wall time lost to a machine that fell behind
 
     def now(self) -> float:
         return self._t
+
+    def realtime_factor(self) -> float:
+        """Rig seconds per wall second since the first advance (nan before the second)."""
+        if self._first is None:
+            return math.nan
+        wall = time.monotonic() - self._first[0]
+        return (self._t - self._first[1]) / wall if wall > 0 else math.nan
+
+    def _pace(self, t: float) -> None:
+        """Paced: wait until rig time t is due on the wall; re-anchor when far behind."""
+        now = time.monotonic()
+        if self._anchor is None:
+            self._anchor = now - self._t
+            self._first = (now, self._t)
+        due = self._anchor + t
+        if due > now:
+            time.sleep(due - now)
+        elif now - due > self.max_lag_s:
+            self.lag_s += now - due
+            self._anchor = now - t
 
     def hold(self, name: str, t: float) -> None:
         """The clock may reach t but not pass it until `name` holds a later time or releases."""
@@ -88,7 +124,10 @@ class VirtualClock:
             self._cv.notify_all()
 
     def advance_to(self, t: float) -> None:
-        """Move time to t, first only as far as the earliest hold while one is below t."""
+        """Move time to t, first only as far as the earliest hold while one is below t (paced:
+        not before t is due on the wall)."""
+        if self.paced and t > self._t:
+            self._pace(t)
         with self._cv:
             deadline = None
             while True:

@@ -34,13 +34,14 @@ import numpy as np
 from .blocks import Block
 from .clock import VirtualClock, WallClock
 from .errors import InstrumentError, InstrumentFault
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from .rigfile import CAN_CHANNELS, FLOW_CHANNELS, RigConfig, RigFileError, load_rig
 
 if TYPE_CHECKING:
     from .riglike import AcquisitionStats, AppliedDrive
 
+ClockMode = Literal["wall", "paced", "fast"]
 SWITCH_INTERVAL_S = 0.0005      # the GIL hand-over interval while acquiring in real time
 AMP_POLL_S = 0.2                # how often (rig time) the amplifier's fault state is read
 
@@ -48,13 +49,19 @@ AMP_POLL_S = 0.2                # how often (rig time) the amplifier's fault sta
 class Rig:
     """A connected rig. Use `Rig.open(...)` as a context manager."""
 
-    def __init__(self, config: RigConfig, rig_text: str, rig_path: Path, *, fast: bool = False):
-        if fast and not config.simulated:
-            raise RigFileError(f"{rig_path}: --fast (virtual time) needs a simulated rig; "
-                               f"this rig file describes real hardware (simulated: false)")
+    def __init__(self, config: RigConfig, rig_text: str, rig_path: Path, *, fast: bool = False,
+                 paced: bool = False):
+        if (fast or paced) and not config.simulated:
+            raise RigFileError(f"{rig_path}: {'--fast' if fast else 'a paced clock'} (virtual time) "
+                               f"needs a simulated rig; this rig file describes real hardware "
+                               f"(simulated: false)")
+        if fast and paced:
+            raise ValueError("fast and paced exclude each other")
         self.config, self.rig_text, self.rig_path = config, rig_text, rig_path
         self.simulated = config.simulated
-        self.clock = VirtualClock() if fast else WallClock()
+        # virtual time: as fast as the plant computes (fast), or never ahead of the wall (paced)
+        self.clock = VirtualClock(paced=paced) if fast or paced else WallClock()
+        self.mode: ClockMode = "fast" if fast else "paced" if paced else "wall"
         self.channels = {**{ch: u for ch, u in CAN_CHANNELS.items()
                             if config.current_monitor is not None or not ch.endswith("_coil")},
                          **FLOW_CHANNELS}
@@ -63,7 +70,7 @@ class Rig:
         # the simulated rig in its own process (drivers/sim/host.py): in real time, unless the
         # rig file says `simulation: {process: inline}`; on a virtual clock always in this one
         self.separate_simulation = bool(
-            self.simulated and not fast and config.simulation.process == "separate")
+            self.simulated and not self.clock.virtual and config.simulation.process == "separate")
         self._host = None
         self._switch_interval: float | None = None
         self._stack = contextlib.ExitStack()
@@ -78,9 +85,15 @@ class Rig:
 
     # ------------------------------------------------------------------ building
     @classmethod
-    def open(cls, rig_file: str | Path | None = None, *, fast: bool = False) -> "Rig":
+    def open(cls, rig_file: str | Path | None = None, *, fast: bool = False,
+             paced: bool = False) -> "Rig":
+        """Build and connect the rig of `rig_file` (None: the built-in simulated rig). A simulated
+        rig runs on the wall clock (real time, the simulation in its own process: what a real
+        rig's acquisition meets), or on a virtual clock: `paced` (never ahead of the wall; on a
+        machine too busy for real time it runs slower and says so: no sample can be lost) or
+        `fast` (as fast as the plant computes)."""
         config, text, path = load_rig(rig_file)
-        rig = cls(config, text, path, fast=fast)
+        rig = cls(config, text, path, fast=fast, paced=paced)
         try:
             rig._build()
             rig._connect()
@@ -296,6 +309,9 @@ class Rig:
             if not self._wait_rig_time(t_next):
                 break
             t_next += period
+            # polling now: the clock may go on while the requests travel (the reading is
+            # stamped at their midpoint), only not past the next poll
+            self.clock.hold("flowmeter", t_next)
             try:
                 r = self.flowmeter.read()
                 errors_in_row = 0

@@ -252,6 +252,11 @@ class Simulation(_Strict):
     flow_noise_lpm: float = Field(0.005, ge=0)
     accumulator_mpa: float = Field(0.4, ge=0, le=50)
     load_kg: float = Field(0.0, ge=0, le=1000)
+    clock: Literal["paced", "wall"] = Field(
+        "paced", description="`rig run`'s clock on this simulated rig: paced (virtual time never "
+        "ahead of the wall: on a machine too busy for real time the simulation runs slower and "
+        "says so, and no sample is lost) or wall (true real time, the simulated instruments in "
+        "their own process, as real ones: the benchmarks' mode); `rig run --clock` overrides it")
     process: Literal["separate", "inline"] = Field(
         "separate", description="real time: run the simulated instruments and the plant in their "
         "own process (separate: as real instruments, off the rig's GIL) or in the rig's (inline); "

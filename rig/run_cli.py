@@ -32,8 +32,12 @@ from .protocol_cli import _dur as _fmt_s  # one duration format for check and ru
               help="Rig file (default: the protocol's `rig`, else the built-in simulated rig).")
 @click.option("--out", "out_dir", metavar="DIR", default="sessions", show_default=True,
               help="Directory for the session file (created if missing).")
-@click.option("--fast", is_flag=True,
-              help="Virtual time, as fast as the plant computes (simulated rig only).")
+@click.option("--clock", "clock_mode", type=click.Choice(["paced", "wall", "fast"]), default=None,
+              help="Simulated rig only. paced: virtual time never ahead of real time (slower, and "
+                   "said so, on a busy machine; no sample lost); wall: true real time, the "
+                   "simulated instruments in their own process; fast: virtual time as fast as the "
+                   "plant computes. Default: the rig file's simulation.clock (paced).")
+@click.option("--fast", is_flag=True, help="Same as --clock fast.")
 @click.option("--yes", "-y", is_flag=True,
               help="Answer the operator prompts on a real rig without asking.")
 @click.option("--rerun", "rerun", type=click.Choice(["auto", "spawn", "save", "connect", "serve", "off"]),
@@ -46,7 +50,7 @@ from .protocol_cli import _dur as _fmt_s  # one duration format for check and ru
 @click.option("--twin/--no-twin", default=True, show_default=True,
               help="Run the model beside the test and record model and residuals.")
 @click.option("--debug", is_flag=True, help="Show the traceback of an unexpected error.")
-def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes: bool,
+def run(protocol_file: str, rig_file: str | None, out_dir: str, clock_mode: str | None, fast: bool, yes: bool,
         rerun: str, rerun_url: str | None, twin: bool, debug: bool) -> None:
     """Run PROTOCOL.yaml on the rig and write one HDF5 session file.
 
@@ -77,9 +81,17 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
         config, _text, path = load_rig(rig_path)
     except RigFileError as e:
         _usage(f"rig file rejected\n{e}")
-    if fast and not config.simulated:
-        _usage(f"--fast runs the rig on a virtual clock, which only the simulated rig has: "
-               f"{path} describes real hardware (simulated: false). Run without --fast.")
+    if fast:
+        if clock_mode not in (None, "fast"):
+            _usage(f"--fast and --clock {clock_mode} contradict each other")
+        clock_mode = "fast"
+    if clock_mode in ("fast", "paced") and not config.simulated:
+        opt = "--fast" if fast else f"--clock {clock_mode}"
+        _usage(f"{opt} runs the rig on a virtual clock, which only the simulated rig has: "
+               f"{path} describes real hardware (simulated: false). Run without {opt}.")
+    if clock_mode is None:
+        clock_mode = config.simulation.clock if config.simulated and config.simulation else "wall"
+    fast = clock_mode == "fast"
 
     # 3. the limits in force, and every step against them, still before touching anything
     limits = R.effective_limits(plan, config)
@@ -90,7 +102,13 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
 
     click.echo(f"protocol  {plan.name}  ({plan.source})  {len(plan.steps)} steps, "
                f"{_fmt_s(plan.total_s)} of rig time")
-    click.echo(f"rig       {config.name}  ({path}){'  --fast: virtual time' if fast else ''}")
+    click.echo(f"rig       {config.name}  ({path})")
+    if config.simulated:
+        click.echo("clock     " + {"paced": "paced: virtual time, never ahead of real time (slower, "
+                                             "and said so, when this machine cannot keep up)",
+                                   "wall": "wall: real time, the simulated instruments in their own "
+                                           "process",
+                                   "fast": "fast: virtual time, as fast as the plant computes"}[clock_mode])
     click.echo("limits in force (the stricter of protocol and rig):")
     for line in limits.describe():
         click.echo(line)
@@ -109,7 +127,7 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
     t0 = time.monotonic()
     rig = None
     try:
-        rig = Rig.open(rig_path, fast=fast)
+        rig = Rig.open(rig_path, fast=fast, paced=clock_mode == "paced")
     except RigFileError as e:
         _usage(f"rig file rejected\n{e}")
     except InstrumentError as e:
@@ -145,6 +163,13 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
         except Exception:  # noqa: BLE001 - close never raises; be sure
             pass
 
+    rtf = rig.clock.realtime_factor() if clock_mode == "paced" else None
+    if rtf is not None and rtf == rtf:
+        if rtf >= 0.97:
+            click.echo(f"clock     paced: the simulation kept real time ({rtf:.2f}x)")
+        else:
+            click.echo(f"clock     paced: this machine could not keep real time: the simulation ran "
+                       f"at {rtf:.2f}x real time (slower, no sample lost)")
     for e in outcome.safe_state_errors:
         click.echo(f"warning: safe state: {e}", err=True)
     for e in outcome.cleanup_errors:

@@ -777,6 +777,10 @@ class Runner:
         if self._closing is None or self._closing_busy:
             return
         i, t_end, results, step = self._closing
+        # its samples first, whether or not the twin's result has come: the caller writes what
+        # is left to the open step (a step waiting for the twin once lost its later samples to
+        # the next step's group)
+        self._write_to(i, t_end)
         if self.live is not None and "flow_model_lpm" not in results:
             ready = self.live.result_ready(step)
             self._live_write(self.live.take_pending())

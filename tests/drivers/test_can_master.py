@@ -191,11 +191,13 @@ def test_silent_node_is_reported_and_does_not_stall_the_virtual_clock(bench_of):
     b.collect(0.05)
     b.nodes["p_l"].silence()
     t0 = clock.now()
-    b.collect(0.6)
+    # the SYNC in flight waits for p_l once (the master's 2 s reply timeout: a busy machine's stall
+    # must not lose a sample), then no more: virtual time goes on while its heartbeat is lost
+    b.collect(2.0 + 0.6)
     with pytest.raises(SensorSilent, match="p_l"):
         b.master.check()
-    # virtual time goes on while the node's heartbeat is lost (0.3 s of rig time at least)
     assert clock.now() - t0 > 0.3
+    assert b.master.stats()["sync"]["reply_timeouts"] == 1       # one wait for it, not one a SYNC
 
 
 def test_stuck_value_and_bad_frames_are_flagged(bench_of):

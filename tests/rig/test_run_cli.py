@@ -87,14 +87,14 @@ def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
 
 def test_default_out_is_sessions_under_the_working_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr("drivers.rig.Rig.open", classmethod(lambda cls, f=None, fast=False: FakeRig()))
+    monkeypatch.setattr("drivers.rig.Rig.open", classmethod(lambda cls, f=None, **kw: FakeRig()))
     res = invoke(["smoke"])
     assert res.exit_code == 0, res.output
     assert only_session(tmp_path / "sessions").name.endswith("_smoke.h5")
 
 
 def test_trip_exits_3_with_the_reason(tmp_path, monkeypatch):
-    def fake(cls, f=None, fast=False):
+    def fake(cls, f=None, **kw):
         rig = FakeRig()
         rig.spike = (0.3, "p_ch", 9e6)
         return rig
@@ -107,7 +107,7 @@ def test_trip_exits_3_with_the_reason(tmp_path, monkeypatch):
 
 
 def test_unexpected_error_exits_1_in_one_line(tmp_path, monkeypatch):
-    def fake(cls, f=None, fast=False):
+    def fake(cls, f=None, **kw):
         rig = FakeRig()
         rig.raise_at = (0.3, KeyError("no such thing"))
         return rig
@@ -331,7 +331,7 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
 def test_real_rig_prompts_ask_the_operator(tmp_path, monkeypatch):
     """On a real rig (here the fake, simulated=False) each prompt asks; --yes answers them."""
     monkeypatch.setattr("drivers.rig.Rig.open",
-                        classmethod(lambda cls, f=None, fast=False: FakeRig(simulated=False)))
+                        classmethod(lambda cls, f=None, **kw: FakeRig(simulated=False)))
     res = CliRunner().invoke(run, ["smoke", "--out", str(tmp_path / "a")], input="y\ny\ny\n")
     assert res.exit_code == 0, res.output
     assert res.output.count("Done? [Y/n]") == 3               # smoke: 3 prompts
