@@ -26,6 +26,7 @@ import gc
 import math
 import sys
 import threading
+import time
 from pathlib import Path
 from queue import Empty, SimpleQueue
 
@@ -34,14 +35,16 @@ import numpy as np
 from .blocks import Block
 from .clock import VirtualClock, WallClock
 from .errors import InstrumentError, InstrumentFault
+from .transport import drain
 from typing import TYPE_CHECKING, Literal
 
 from .rigfile import CAN_CHANNELS, FLOW_CHANNELS, RigConfig, RigFileError, load_rig
 
 if TYPE_CHECKING:
-    from .riglike import AcquisitionStats, AppliedDrive
+    from .riglike import AcquisitionStats, AppliedDrive, SafeStateReport
 
 ClockMode = Literal["wall", "paced", "fast"]
+SAFE_ATTEMPTS = 3               # tries of each safe-state action (read-back confirmed)
 SWITCH_INTERVAL_S = 0.0005      # the GIL hand-over interval while acquiring in real time
 AMP_POLL_S = 0.2                # how often (rig time) the amplifier's fault state is read
 
@@ -77,6 +80,7 @@ class Rig:
         self._queue: SimpleQueue[Block] = SimpleQueue()
         self._faults: list[InstrumentError] = []
         self._amp_lock = threading.Lock()
+        self._safing = threading.Event()       # set during the safe state: the poller keeps off
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._started = False
@@ -282,6 +286,8 @@ class Rig:
         t_next = self.clock.now()
         while self._wait_rig_time(t_next):
             t_next += AMP_POLL_S
+            if self._safing.is_set():
+                continue
             try:
                 with self._amp_lock:
                     self.amplifier.check_faults()
@@ -375,24 +381,55 @@ class Rig:
         with self._amp_lock:
             self.amplifier.standby()
 
-    def safe_state(self) -> list[str]:
-        """Generator output off, then amplifier standby. Each is tried even if another fails;
-        returns the errors as text and never raises."""
+    def safe_state(self) -> "SafeStateReport":
+        """Generator output off, then amplifier standby, each confirmed by its read-back and
+        retried (SAFE_ATTEMPTS, the port drained between) over a corrupted reply or a timeout.
+        Each is tried even if the other fails; never raises. The amplifier poller is kept off
+        the amplifier's port meanwhile."""
+        from .riglike import SafeStateReport
+        t0 = time.monotonic()
         errors: list[str] = []
+        attempts = 0
+        self._safing.set()
         try:
-            self.generator.output(False)
-        except Exception as e:                      # noqa: BLE001 - report, carry on
-            errors.append(f"generator output off failed: {e}")
+            gen_s: float | None = None
+            last: Exception | None = None
+            gen_retries0 = self.generator.retries
+            for _ in range(SAFE_ATTEMPTS):
+                attempts += 1
+                try:
+                    self.generator.safe_off()            # OUTP OFF, read back (one retry inside)
+                    gen_s = time.monotonic() - t0
+                    break
+                except Exception as e:  # noqa: BLE001 - retried, then reported
+                    last = e
+            attempts += self.generator.retries - gen_retries0
+            if gen_s is None:
+                errors.append(f"generator output off failed after {SAFE_ATTEMPTS} attempts: {last}")
+            amp_s: float | None = None
+            retries0 = self.amplifier.retries                 # the driver's own retries count too
+            got = self._amp_lock.acquire(timeout=2.0 * self.config.amplifier.timeout_s)
             try:
-                self.generator.safe_off()
-            except Exception:                        # noqa: BLE001
-                pass
-        try:
-            with self._amp_lock:
-                self.amplifier.standby()
-        except Exception as e:                      # noqa: BLE001
-            errors.append(f"amplifier standby failed: {e}")
-        return errors
+                for _ in range(SAFE_ATTEMPTS):
+                    attempts += 1
+                    try:
+                        self.amplifier.standby()          # output relay off, status read back
+                        amp_s = time.monotonic() - t0
+                        break
+                    except Exception as e:  # noqa: BLE001 - retried, then reported
+                        last = e
+                        with contextlib.suppress(Exception):
+                            drain(self.amplifier.transport)
+            finally:
+                if got:
+                    self._amp_lock.release()
+            attempts += self.amplifier.retries - retries0
+            if amp_s is None:
+                errors.append(f"amplifier standby failed after {SAFE_ATTEMPTS} attempts: {last}")
+        finally:
+            self._safing.clear()
+        return SafeStateReport(errors=tuple(errors), generator_off_s=gen_s, standby_s=amp_s,
+                               attempts=attempts)
 
     # ---------------------------------------------- what a person does on a real rig
     def _sim_only(self, what: str):

@@ -27,6 +27,32 @@ class AppliedDrive:
     gain: float                              # the amplifier's (a rig-file fact)
 
 
+#: what the operator does by hand when the rig cannot put itself in its safe state
+BY_HAND = {"generator": "press the signal generator's Output key (its light goes off), or pull "
+                        "the BNC cable from the amplifier's input",
+           "amplifier": "press the amplifier's standby key or switch it off at its mains switch"}
+
+
+@dataclass(frozen=True)
+class SafeStateReport:
+    """Generator output off, then amplifier standby, each confirmed by a read-back and retried.
+    Times are wall seconds from the start of the safe state to each confirmation (None: not
+    confirmed); `errors` says what failed, `by_hand` what the operator must do about it."""
+    errors: tuple[str, ...] = ()
+    generator_off_s: float | None = 0.0
+    standby_s: float | None = 0.0
+    attempts: int = 2                        # requests tried, retries included
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors
+
+    @property
+    def by_hand(self) -> tuple[str, ...]:
+        return tuple(v for k, v in BY_HAND.items()
+                     if (self.generator_off_s if k == "generator" else self.standby_s) is None)
+
+
 class AcquisitionStats(TypedDict):
     """What acquisition delivered and lost so far (counts since `start`), for the session's record."""
     can_sync_sent: int              # SYNCs the bus carried
@@ -64,7 +90,7 @@ class RigLike(Protocol):
     def apply_drive(self, frequency_hz: float, vpp_v: float, offset_v: float) -> AppliedDrive: ...
     def drive_on(self) -> None: ...
     def drive_off(self) -> None: ...
-    def safe_state(self) -> list[str]: ...
+    def safe_state(self) -> SafeStateReport: ...
     def set_load(self, kg: float) -> None: ...
     def set_accumulator(self, pa: float) -> None: ...
     def recentre(self) -> None: ...
@@ -73,4 +99,4 @@ class RigLike(Protocol):
     def close(self) -> None: ...
 
 
-__all__ = ["RigLike", "AppliedDrive", "AcquisitionStats"]
+__all__ = ["RigLike", "AppliedDrive", "AcquisitionStats", "SafeStateReport", "BY_HAND"]

@@ -146,6 +146,7 @@ class SignalGenerator:
         self.name = name
         self.load_ohm = float(load_ohm)
         self._load_confirmed = False                # LOAD sent and read back on this connection
+        self.retries = 0                            # safe_off retries (each counted in the safe state)
 
     @classmethod
     def open(cls, port: str, clock: RigClock, *, baudrate: int = 115200, timeout_s: float = 0.5,
@@ -289,7 +290,9 @@ class SignalGenerator:
         Raises only if the output could not be confirmed off after the retry."""
         last: Exception | None = None
         off, q = CONTROLS["output"].check(self, "OFF"), CONTROLS["output"].get
-        for _ in range(2):
+        for attempt in range(2):
+            if attempt:
+                self.retries += 1
             try:
                 self._write(off)
                 if self.query(q) == "0":

@@ -174,8 +174,13 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, clock_mode: str 
         click.echo(f"warning: safe state: {e}", err=True)
     for e in outcome.cleanup_errors:
         click.echo(f"warning: cleanup: {e}", err=True)
-    click.echo("safe state: generator output off, amplifier standby"
-               + (" (with errors, see above)" if outcome.safe_state_errors else ""))
+    if outcome.by_hand:
+        click.echo("SAFE STATE NOT CONFIRMED. Do this by hand now:", err=True)
+        for action in outcome.by_hand:
+            click.echo(f"  - {action}", err=True)
+    else:
+        click.echo("safe state: generator output off, amplifier standby"
+                   + (" (with errors, see above)" if outcome.safe_state_errors else ""))
     if outcome.path is not None:
         click.echo(f"session   {outcome.path}  ({outcome.status}, {outcome.steps_done}/"
                    f"{outcome.n_steps} steps)")

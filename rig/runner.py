@@ -77,7 +77,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from drivers.riglike import RigLike
+from drivers.riglike import RigLike, SafeStateReport
 
 from .flow import flow_from_displacement
 
@@ -214,11 +214,20 @@ class Trip(Exception):
         self.kind, self.channel, self.value, self.limit = kind, channel, value, limit
         self.units, self.t_s, self.step = units, t_s, step
         self.safe_state_errors: list[str] = []
+        self.safe_state: SafeStateReport | None = None     # the safe state this trip ran
         super().__init__(message)
 
     @property
     def reason(self) -> str:
         return f"trip: {self}"
+
+
+def _safe_timing(rep: SafeStateReport) -> str:
+    """'generator output off in 12 ms, amplifier standby in 45 ms' (from the trip's detection)."""
+    def one(what: str, t: float | None) -> str:
+        return f"{what} in {1e3 * t:.0f} ms" if t is not None else f"{what} NOT CONFIRMED"
+    return (one("generator output off", rep.generator_off_s) + ", "
+            + one("amplifier standby", rep.standby_s) + f" ({rep.attempts} requests)")
 
 
 class Interrupted(Exception):
@@ -240,6 +249,7 @@ class RunOutcome:
     error: BaseException | None = None
     traceback: str = ""
     safe_state_errors: list[str] = field(default_factory=list)
+    by_hand: tuple[str, ...] = ()     # what the operator must do when the safe state failed
     cleanup_errors: list[str] = field(default_factory=list)
     wall_setup_s: float = math.nan    # session created, safe state, acquisition started
     wall_steps_s: float = math.nan    # first step begun .. last measurement done
@@ -405,6 +415,8 @@ class Runner:
         self._t_end = math.inf             # current step's end of measurement (split point)
         self._win: tuple[float, float] | None = None
         self._drive_on = False
+        self._last_safe: SafeStateReport | None = None
+        self._by_hand: dict[str, None] = {}  # what the operator must do (ordered, no repeats)
         self._drive = (0.0, 0.0, 0.0)      # last applied (frequency, vpp, offset)
         self._stop_signal = 0
         self._stop_reason = ""
@@ -509,6 +521,7 @@ class Runner:
     def _trip_now(self, trip: Trip) -> Trip:
         """Safe state first, record second (the caller raises the trip)."""
         trip.safe_state_errors = self._safe_state()
+        trip.safe_state = self._last_safe
         if trip.step is None:
             trip.step = self._open_step
         return trip
@@ -879,11 +892,14 @@ class Runner:
     # ---------------------------------------------------------------- rig actions
     def _safe_state(self) -> list[str]:
         try:
-            errs = list(self.rig.safe_state() or [])
+            rep = self.rig.safe_state()
         except Exception as e:  # noqa: BLE001 - safe_state never raises, but be sure
-            errs = [f"safe_state raised {type(e).__name__}: {e}"]
+            rep = SafeStateReport(errors=(f"safe_state raised {type(e).__name__}: {e}",),
+                                  generator_off_s=None, standby_s=None)
         self._drive_on = False
-        return errs
+        self._last_safe = rep
+        self._by_hand.update(dict.fromkeys(rep.by_hand))
+        return list(rep.errors)
 
     def _rig_call(self, what: str, fn: Callable[..., Any], *a: Any) -> Any:
         try:
@@ -1188,7 +1204,8 @@ class Runner:
         return RunOutcome(
             status=status, reason=reason, path=getattr(self.session, "path", None),
             steps_done=self._steps_done, n_steps=len(plan.steps), trip=trip, error=error,
-            traceback=tb, safe_state_errors=safe_errors, cleanup_errors=cleanup_errors,
+            traceback=tb, safe_state_errors=safe_errors, by_hand=tuple(self._by_hand),
+            cleanup_errors=cleanup_errors,
             wall_setup_s=wall_setup, wall_steps_s=wall_steps,
             wall_cleanup_s=time.monotonic() - wall_c, wall_total_s=time.monotonic() - wall0,
             rig_steps_s=rig_steps, results=list(self.results))
@@ -1220,6 +1237,10 @@ class Runner:
             if trip is not None:
                 guard("trip event", lambda: s.event("trip", str(trip), t_s=trip.t_s,
                                                     step=trip.step))
+                if trip.safe_state is not None:
+                    guard("safe_state event", lambda: s.event(
+                        "safe_state", "after the trip: " + _safe_timing(trip.safe_state),
+                        t_s=trip.t_s, step=trip.step))
             msg = "generator output off, amplifier standby"
             guard("safe_state event", lambda: s.event(
                 "safe_state", msg + ("" if not safe_errors else " - FAILED: " + "; ".join(safe_errors)),

@@ -111,7 +111,7 @@ def test_simulated_rig_acquires_every_channel_on_one_clock():
         # pressures near the accumulator pre-charge; the pump raises the high side
         assert 0.3e6 < np.nanmean(b["p_acc"].value) < 0.5e6
         assert np.nanmax(b["p_h"].value) > np.nanmean(b["p_acc"].value)
-        assert rig.safe_state() == []
+        assert rig.safe_state().ok
         st = rig.status()
         assert st["generator"]["output_on"] is False and st["amplifier"]["enabled"] is False
 
@@ -156,7 +156,7 @@ def test_amplifier_fault_is_reported_and_safe_state_still_runs(fast):
         errors = rig.safe_state()                       # generator off even with the fault
         assert rig.sim["generator"].state.output_on is False
         assert rig.sim["amplifier"].enabled is False
-        assert isinstance(errors, list)
+        assert errors.generator_off_s is not None and errors.standby_s is not None
 
 
 def test_real_time_simulation_runs_in_its_own_process_and_ends_with_the_rig():
@@ -218,3 +218,41 @@ def test_rig_devices_bad_rig_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "rig", "devices", "--rig", str(f)], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "r.yaml" in r.stderr
+
+
+@pytest.mark.parametrize("fault", ["corrupt", "truncate", "drop2", "generator_drop"])
+def test_safe_state_completes_over_a_bad_reply_and_is_timed(fault):
+    """Generator off, then standby, each confirmed and retried: one corrupted or truncated
+    amplifier reply, two lost ones, a generator that misses a reply — the safe state still
+    completes, and says how long each took."""
+    with Rig.open(paced=True) as rig:
+        rig.start()
+        rig.apply_drive(200.0, 4.0, 2.0)
+        rig.drive_on()
+        amp, gen = rig.sim["amplifier"], rig.sim["generator"]
+        if fault == "corrupt":
+            amp.corrupt_next_reply("command")
+        elif fault == "truncate":
+            amp.corrupt_next_reply("truncate")
+        elif fault == "drop2":
+            amp.drop_replies(2)
+        else:
+            gen.drop_replies(1)
+        rep = rig.safe_state()
+        assert rep.ok, rep.errors
+        assert gen.state.output_on is False and amp.enabled is False
+        assert rep.generator_off_s is not None and rep.standby_s is not None
+        assert 0 <= rep.generator_off_s <= rep.standby_s
+        assert rep.attempts > 2                       # a retry was needed and made
+        assert rep.by_hand == ()
+
+
+def test_safe_state_that_cannot_complete_says_what_to_do_by_hand():
+    with Rig.open(paced=True) as rig:
+        rig.start()
+        rig.sim["amplifier"].drop_replies(100)         # the amplifier stopped answering
+        rep = rig.safe_state()
+        assert not rep.ok and rep.standby_s is None and rep.generator_off_s is not None
+        assert "amplifier standby failed after 3 attempts" in rep.errors[0]
+        assert len(rep.by_hand) == 1 and "amplifier" in rep.by_hand[0]
+        rig.sim["amplifier"].drop_replies(-100)        # (the close below stays quick)

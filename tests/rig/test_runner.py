@@ -7,6 +7,7 @@ The last ones run the real built-in simulated rig in --fast mode.
 from __future__ import annotations
 
 import math
+import re
 import os
 import signal
 import textwrap
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 from drivers.blocks import Block
-from drivers.riglike import AcquisitionStats, AppliedDrive
+from drivers.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
 from drivers.clock import RigClock, VirtualClock
 from drivers.errors import InstrumentFault, SensorSilent
 from drivers.rigfile import load_rig
@@ -226,7 +227,10 @@ class FakeRig:
         self.calls.append(("safe_state", self.clock.now()))
         self.gen["on"] = False
         self.amp_on = False
-        return list(self.safe_state_errors)
+        failed = " ".join(self.safe_state_errors)
+        return SafeStateReport(errors=tuple(self.safe_state_errors),
+                               generator_off_s=None if "generator" in failed else 0.0,
+                               standby_s=None if "amplifier" in failed else 0.0)
 
     def close(self):
         self.calls.append(("close", self.clock.now()))
@@ -764,6 +768,10 @@ def test_trip_on_the_simulated_rig_puts_it_in_the_safe_state(tmp_path):
         assert s.status == "aborted" and "p_h" in s.reason
         ev = s.events
         assert set(ev["kind"]) >= {"trip", "safe_state", "drive"}
+        # how long the safe state took after the trip is on record (its speed is a benchmark's)
+        after = [m for m in ev.loc[ev["kind"] == "safe_state", "message"] if m.startswith("after the trip")]
+        assert len(after) == 1 and re.search(r"generator output off in \d+ ms, amplifier standby in "
+                                             r"\d+ ms", after[0]), after
         assert s.summary.iloc[0]["status"] == "aborted"
         # every channel was written up to the trip (and a little after: the safe state)
         df = s.step(0)
