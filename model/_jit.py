@@ -4,12 +4,129 @@ Every physics function is a small numba `njit` function, compiled once and cache
 (`cache=True`), so the CLI starts fast. With NUMBA_DISABLE_JIT=1 the same functions run as plain
 Python (used by the scipy baseline in benchmarks/model_speed.py).
 
-`jit_inline` is for the right-hand side: inlined at numba IR level into the integrator, so that the
-arrays it takes are not reference-counted (atomic increments) on each of its ~10^6 calls per
-simulated second — measured at 39 % of the run time before inlining.
+`jit_inline` is for the kernel's small helpers (drive, bulk modulus, series flow, interpolation):
+inlined at numba IR level into the right-hand side. The right-hand side itself is a plain `jit`
+function called from the integrator's five sites: inlining it at IR level as well (five copies of
+it, each with its own inlined helpers) made the first compile of the integrator take 18.8 s of a
+cold `rig model point`'s 24 s; as a call it takes 3.4 s (the whole cold point 5-6 s), the results
+are bit-identical and the run time is 1-2 % longer (benchmarks/compile.py, model_speed.py).
+
+The functions the Python side calls are `Entry`s, each with the one signature it is called with:
+`compile_entries` compiles them (or loads them from the disk cache) in a known order, reporting
+each one, and `entry_status` says without compiling whether an entry is in memory, on disk or
+neither. An `exclusive` entry accepts no other signature once compiled (a call with other types
+is converted or refused, never silently compiled again).
 """
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Literal
+
 from numba import njit
+from numba.core import config as _numba_config
+from numba.core.types import Type
 
 #: decorator for every physics function and the kernel
 jit = njit(cache=True, nogil=True)
 jit_inline = njit(cache=True, nogil=True, inline="always")
+
+Source = Literal["compiled", "cache", "memory", "python"]
+Status = Literal["memory", "cache", "missing", "python"]
+
+
+def jit_enabled() -> bool:
+    """False with NUMBA_DISABLE_JIT=1 (the functions are plain Python: nothing to compile)."""
+    return not _numba_config.DISABLE_JIT
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A compiled function the Python side calls, and the argument types it is called with."""
+    name: str
+    function: Callable[..., object]        # a numba dispatcher (plain Python with the JIT off)
+    signature: tuple[Type, ...]
+    exclusive: bool = False                # once compiled, refuse to compile any other signature
+
+
+@dataclass(frozen=True)
+class Progress:
+    """One report of `compile_entries`: an entry is starting (done False) or finished."""
+    name: str
+    index: int                  # 1-based position among `total`
+    total: int
+    done: bool
+    source: Source | None       # how it became ready (None while starting)
+    entry_s: float              # wall time spent on this entry (0 while starting)
+    elapsed_s: float            # wall time since compile_entries began
+
+
+def _dispatcher(e: Entry):
+    return e.function if hasattr(e.function, "overloads") else None
+
+
+def entry_status(e: Entry) -> Status:
+    """Where the entry's compiled code is: 'memory' (this process has it), 'cache' (a fresh
+    entry in the disk cache for this machine and this numba), 'missing' (it would be compiled)
+    or 'python' (JIT disabled). Reads the cache's index only; compiles nothing."""
+    d = _dispatcher(e)
+    if d is None:
+        return "python"
+    if e.signature in d.overloads:
+        return "memory"
+    try:
+        cache = d._cache                                     # numba's FunctionCache (private API)
+        index = cache._cache_file._load_index()              # {} if absent or for another source
+        data_name = index.get(cache._index_key(e.signature, d.targetctx.codegen()))
+        if data_name and os.path.exists(cache._cache_file._data_path(data_name)):
+            return "cache"
+    except Exception:              # noqa: BLE001 - an unreadable or unknown cache counts as absent
+        pass
+    return "missing"
+
+
+def cache_dir(e: Entry) -> str | None:
+    """The directory numba caches this entry in (None with the JIT disabled)."""
+    d = _dispatcher(e)
+    if d is None:
+        return None
+    try:
+        return str(d._cache.cache_path)
+    except AttributeError:
+        return None
+
+
+_lock = threading.Lock()
+
+
+def compile_entries(entries: tuple[Entry, ...],
+                    progress: Callable[[Progress], None] | None = None) -> tuple[Source, ...]:
+    """Make every entry ready, in order: compile it for its signature, or load it from the disk
+    cache (numba writes the cache as each compile ends, so a process that exits right after
+    leaves it behind). Returns how each became ready."""
+    t0 = time.perf_counter()
+    out: list[Source] = []
+    n = len(entries)
+    with _lock:
+        for k, e in enumerate(entries, 1):
+            if progress:
+                progress(Progress(e.name, k, n, False, None, 0.0, time.perf_counter() - t0))
+            t1 = time.perf_counter()
+            d = _dispatcher(e)
+            if d is None:
+                src: Source = "python"
+            elif e.signature in d.overloads:
+                src = "memory"
+            else:
+                hits = d.stats.cache_hits.get(e.signature, 0)
+                d.compile(e.signature)
+                src = "cache" if d.stats.cache_hits.get(e.signature, 0) > hits else "compiled"
+            if d is not None and e.exclusive:
+                d.disable_compile()
+            out.append(src)
+            if progress:
+                t2 = time.perf_counter()
+                progress(Progress(e.name, k, n, True, src, t2 - t1, t2 - t0))
+    return tuple(out)

@@ -2,6 +2,8 @@
 
 This is the only place that assembles the stage functions into a right-hand side and steps it.
 Everything here is numba-compiled (`model._jit.jit`), releases the GIL, and is cached on disk.
+`ENTRIES` are the kernel's functions the Python side calls, each with its one signature (the
+types `model.simulate` passes): `model.warm_up` compiles them, once per machine.
 
 State vector y (SI units, pressures gauge):
   0 x_a   1 x_a'   amplifier second-order state (eq 1)      [A], [A/s]
@@ -26,8 +28,9 @@ which bypasses the amplifier (eq 1).
 import math
 
 import numpy as np
+from numba import types as nt
 
-from ._jit import jit, jit_inline
+from ._jit import Entry, jit, jit_inline
 from .electromagnetic import (amplifier_accel, amplifier_current, static_field, eddy_dHdt,
                               ja_dMdH)
 from .magnetoelastic import prestress, magnetostriction, magnetostrictive_force, piston_accel
@@ -139,7 +142,7 @@ def _series_flow(p_up, p_down, x_R, P, R_pipe, K_pipe, valve_first):
         pipe_flow_static(p_up - pn, R_pipe, K_pipe)
 
 
-@jit_inline
+@jit
 def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
     """dy = f(t, y). If obs has N_OBS entries, the derived signals are written there too."""
     # ---- stage 1: electrical-magnetic (eqs 1-3) ----
@@ -357,3 +360,31 @@ def observe_all(T, Y, P, flags, dmode, dpar, ts, us, O):
         rhs(T[j], Y[j], P, flags, dmode, dpar, ts, us, dy, obs)
         for q in range(N_OBS):
             O[j, q] = obs[q]
+
+
+# ---------------------------------------------------------------------------------------------
+# The signatures the Python side calls the kernel with (model.simulate makes every array a
+# contiguous float64 one and passes Python floats and ints).
+
+_F = nt.float64
+_I = nt.int64
+_V = nt.float64[::1]              # 1-D contiguous float64
+_M = nt.float64[:, ::1]           # 2-D C-contiguous float64
+
+#: t, y, P, flags, dmode, dpar, ts, us, dy, obs
+RHS_SIG = (_F, _V, _V, _I, _I, _V, _V, _V, _V, _V)
+#: y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps
+INTEGRATE_SIG = (_V, _F, _F, _V, _M, _V, _I, _I, _V, _V, _V, _F, _V, _F, _I)
+#: T, Y, P, flags, dmode, dpar, ts, us, O
+OBSERVE_SIG = (_V, _M, _V, _I, _I, _V, _V, _V, _M)
+#: t, dmode, dpar, ts, us
+DRIVE_VOLTAGE_SIG = (_F, _I, _V, _V, _V)
+
+#: in the order they are best compiled: the right-hand side first (the integrator's and the
+#: observer's compiles then reuse it), the integrator, the observer, the initial drive value
+ENTRIES: tuple[Entry, ...] = (
+    Entry("rhs", rhs, RHS_SIG),
+    Entry("integrate", integrate, INTEGRATE_SIG, exclusive=True),
+    Entry("observe_all", observe_all, OBSERVE_SIG, exclusive=True),
+    Entry("drive_voltage", drive_voltage, DRIVE_VOLTAGE_SIG),
+)

@@ -7,16 +7,31 @@
 
 Everything the CLI, the simulated plant, the live twin, the report and the fitter need goes through
 `Model.start` / `Model.advance`.
+
+The compiled kernel: `warm_up(progress)` compiles it (first run on a machine, `COLD_COMPILE_S`) or
+loads it from numba's disk cache, reporting each function; `is_compiled()` says cheaply (no compile,
+no load) whether that would be quick. A caller that has a user waiting announces the compile
+before anything waits on it:
+
+    if not is_compiled():
+        print(f"compiling the model (first run on this machine, ~{COLD_COMPILE_S:.0f} s)...")
+    warm_up()
+
+`Model` calls `warm_up()` itself before its first integration, silently, so the kernel is always
+compiled for its one signature, in one go, whichever thread gets there first.
 """
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
-from typing import Iterable, Literal
+from typing import Callable, Iterable, Literal
 
 import numpy as np
+from numba import types as nt
 
 from . import kernel as kn
+from ._jit import Entry, Progress, Source, Status, cache_dir, compile_entries, entry_status, jit_enabled
 from .electromagnetic import anhysteretic_M
 from .hydraulic import bulk_modulus
 from .magnetoelastic import prestress, magnetostriction, magnetostrictive_force
@@ -36,6 +51,90 @@ SIGNAL_UNITS: dict[str, str] = {
     "flow": "m^3/s", "beta_ch": "Pa",
 }
 M3S_TO_LPM = 60_000.0
+
+# ---------------------------------------------------------------------------------------------
+# Compiling.
+
+_F = nt.float64
+#: every compiled function the model calls from Python, with the types it passes: the kernel's
+#: entries, then the stage functions `pack_params` and `initial_state` call (their compile is
+#: part of the kernel's; listed so that warm_up loads them too and is_compiled covers them)
+COMPILED: tuple[Entry, ...] = kn.ENTRIES + (
+    Entry("anhysteretic_M", anhysteretic_M, (_F, _F, _F, _F)),
+    Entry("prestress", prestress, (_F, _F, _F, _F, nt.boolean)),
+    Entry("magnetostriction", magnetostriction, (_F, _F, _F, _F, _F, _F)),
+    Entry("magnetostrictive_force", magnetostrictive_force, (_F, _F, _F)),
+    Entry("bulk_modulus", bulk_modulus, (_F, _F, _F, _F, _F)),
+)
+
+#: wall seconds of a first compile (empty cache) on a 2-core machine, rounded up for a busy core
+#: (benchmarks/compile.py measured 4.6 s quiet, ~7 s with another process compiling alongside)
+COLD_COMPILE_S = 10.0
+
+
+@dataclass(frozen=True)
+class CompileStatus:
+    """Where each compiled function of the model is (see `model._jit.entry_status`)."""
+    jit_enabled: bool
+    cache_dir: str | None
+    functions: dict[str, Status]
+
+    @property
+    def missing(self) -> tuple[str, ...]:
+        """The functions `warm_up` would have to compile."""
+        return tuple(k for k, v in self.functions.items() if v == "missing")
+
+    @property
+    def ready(self) -> bool:
+        """Nothing to compile: every function is in memory or in the disk cache."""
+        return not self.missing
+
+
+@dataclass(frozen=True)
+class WarmUp:
+    """What `warm_up` did: how each function became ready, and the wall time it took."""
+    sources: dict[str, Source]
+    elapsed_s: float
+
+    @property
+    def compiled(self) -> tuple[str, ...]:
+        return tuple(k for k, v in self.sources.items() if v == "compiled")
+
+
+def compile_status() -> CompileStatus:
+    """Where the compiled model is, without compiling or loading anything (reads numba's cache
+    index files: milliseconds)."""
+    return CompileStatus(jit_enabled=jit_enabled(), cache_dir=cache_dir(COMPILED[0]),
+                         functions={e.name: entry_status(e) for e in COMPILED})
+
+
+def is_compiled() -> bool:
+    """True if the model will run without compiling (in memory, or cached on disk for this
+    machine and this version of the source and of numba); False means a first compile of about
+    `COLD_COMPILE_S` is ahead."""
+    return compile_status().ready
+
+
+_warm = False
+
+
+def warm_up(progress: Callable[[Progress], None] | None = None) -> WarmUp:
+    """Compile the model's kernel (or load it from the disk cache) now, reporting each function
+    to `progress` as it starts and ends (`model._jit.Progress`: name, index of total, source,
+    elapsed seconds). Safe from any thread; a second call finds everything in memory. Numba
+    writes each function's cache as its compile ends, so a process that exits right after this
+    leaves the cache behind."""
+    global _warm
+    t0 = time.perf_counter()
+    sources = compile_entries(COMPILED, progress)
+    _warm = True
+    return WarmUp(sources=dict(zip((e.name for e in COMPILED), sources)),
+                  elapsed_s=time.perf_counter() - t0)
+
+
+def _ensure_warm() -> None:
+    if not _warm:
+        warm_up()
 
 
 class ModelError(RuntimeError):
@@ -222,6 +321,7 @@ class Model:
         """The bias equilibrium (ERRATA 'Bias offset'): current, field and magnetisation at the
         drive's value at t0 (anhysteretic), pressures at the accumulator pre-charge, the high side
         holding the load, the pump piston and the reeds in force balance, nothing moving."""
+        _ensure_warm()
         p = self.params
         P = self._P(cond)
         mode, dpar, ts, us = _drive_arrays(drive)
@@ -257,6 +357,7 @@ class Model:
         t_out: the output grid (default: 10 kHz from state.t to t_until); times outside
         [state.t, t_until] are not filled. Returns the new state and the samples.
         """
+        _ensure_warm()
         drive = drive or state.drive
         if t_out is None:
             n = max(2, int(round((t_until - state.t) * 10_000)) + 1)

@@ -1,13 +1,20 @@
 """`rig model point` and `rig model sweep`: the MEHA model on its own, no instruments.
 
 Units on the command line: Hz, V, MPa (gauge), kg, s. Output: L/min, MPa, µm, A.
+
+`ensure_model_compiled()` is for every command that is about to run the model (here, and the rig's
+commands before they start the simulated rig or the twin): on a machine where the model's kernel
+is not compiled yet it says so on stderr before anything waits on it, then compiles it once (the
+numba disk cache keeps it for later runs and for the rig's other processes).
 """
 from __future__ import annotations
 
 import json
 import math
 import os
+import sys
 from pathlib import Path
+from typing import Callable
 
 import click
 
@@ -21,6 +28,30 @@ AXES = {  # option name -> (Conditions field, unit, factor to SI)
 }
 COLUMNS = ("frequency_hz", "vpp_v", "bias_v", "accumulator_mpa", "load_kg", "flow_lpm",
            "flow_drift_pct", "p_ch_peak_mpa", "p_h_mean_mpa", "p_h_peak_mpa", "x_p_pp_um")
+
+
+def ensure_model_compiled(echo: Callable[[str], None] | None = None) -> float | None:
+    """Compile the model's kernel now if it is not compiled (or cached on disk) yet, announcing it
+    on stderr (`echo`: where the lines go instead). Returns the compile's wall seconds, or None if
+    there was nothing to compile (it was loaded, at most a fraction of a second)."""
+    import model
+    say = echo or (lambda line: click.echo(line, err=True))
+    if model.is_compiled():
+        model.warm_up()                        # load it now rather than at the first step
+        return None
+    say(f"compiling the model (first run on this machine, ~{model.COLD_COMPILE_S:.0f} s)...")
+    live = echo is None and sys.stderr.isatty()
+
+    def show(p: "model.Progress") -> None:
+        if live and p.done:
+            click.echo(f"\r  {p.index}/{p.total} {p.name:<24} {p.elapsed_s:5.1f} s", err=True,
+                       nl=False)
+    w = model.warm_up(show)
+    if live:
+        click.echo("\r\033[K", err=True, nl=False)
+    where = model.compile_status().cache_dir
+    say(f"model compiled in {w.elapsed_s:.1f} s" + (f" (cached in {where})" if where else ""))
+    return w.elapsed_s
 
 
 def _error(msg: str):
@@ -106,6 +137,7 @@ def point(frequency, vpp, bias, accumulator, load, params_file, sets, ablate, du
     cond = _conditions(frequency_hz=frequency, vpp_v=vpp, bias_v=bias,
                        accumulator_pa=accumulator * 1e6, load_kg=load)
     settle, window = _timing(duration, frequency)
+    ensure_model_compiled()
     try:
         op = _model(p, ablate, rtol).operating_point(cond, settle, window)
     except ModelError as e:
@@ -198,6 +230,8 @@ def sweep(frequency, vpp, bias, accumulator, load, params_file, sets, ablate, du
         settle, window = _timing(duration, c.frequency_hz)
         jobs.append((p, tuple(ablate), rtol, c, settle, window))
     workers = workers or os.cpu_count() or 1
+    if scheduler is None:
+        ensure_model_compiled()             # once, before the worker processes (they inherit it)
     try:
         with Executor(scheduler=scheduler, workers=min(workers, len(jobs))) as ex:
             rows = ex.map(_run_point, jobs, desc=f"sweep {axis}")
