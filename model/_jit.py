@@ -16,13 +16,21 @@ The functions the Python side calls are `Entry`s, each with the one signature it
 each one, and `entry_status` says without compiling whether an entry is in memory, on disk or
 neither. An `exclusive` entry accepts no other signature once compiled (a call with other types
 is converted or refused, never silently compiled again).
+
+Numba keys a function's disk cache on its own source file only: the integrator's cache holds the
+stage functions it calls, compiled from other files, and outlived an edit of them (halving the
+orifice coefficient in hydraulic.py left the flow unchanged). So the digest of every source file
+the entries are compiled from is kept beside the cache (`SOURCES_STAMP`); when it differs the
+entries' caches are dropped and compiled again, and until then they count as 'stale'.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Literal
 
 from numba import njit
@@ -34,7 +42,10 @@ jit = njit(cache=True, nogil=True)
 jit_inline = njit(cache=True, nogil=True, inline="always")
 
 Source = Literal["compiled", "cache", "memory", "python"]
-Status = Literal["memory", "cache", "missing", "python"]
+Status = Literal["memory", "cache", "stale", "missing", "python"]
+
+#: the file, in the cache directory, holding the digest of the sources the cache was compiled from
+SOURCES_STAMP = "meha-model-sources.sha256"
 
 
 def jit_enabled() -> bool:
@@ -67,10 +78,48 @@ def _dispatcher(e: Entry):
     return e.function if hasattr(e.function, "overloads") else None
 
 
-def entry_status(e: Entry) -> Status:
-    """Where the entry's compiled code is: 'memory' (this process has it), 'cache' (a fresh
-    entry in the disk cache for this machine and this numba), 'missing' (it would be compiled)
-    or 'python' (JIT disabled). Reads the cache's index only; compiles nothing."""
+def sources_digest(sources: tuple[str, ...]) -> str:
+    """SHA-256 over the contents of the source files, in a fixed order."""
+    h = hashlib.sha256()
+    for f in sorted(sources):
+        h.update(Path(f).read_bytes())
+    return h.hexdigest()
+
+
+def _stamp_path(entries: tuple[Entry, ...]) -> Path | None:
+    d = cache_dir(entries[0]) if entries else None
+    return Path(d) / SOURCES_STAMP if d else None
+
+
+def sources_fresh(entries: tuple[Entry, ...], sources: tuple[str, ...]) -> bool:
+    """True if the disk cache was written from these very sources (its stamp matches)."""
+    path = _stamp_path(entries)
+    if path is None:
+        return True
+    try:
+        return path.read_text().strip() == sources_digest(sources)
+    except OSError:
+        return False
+
+
+def _record_sources(entries: tuple[Entry, ...], sources: tuple[str, ...]) -> None:
+    path = _stamp_path(entries)
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(sources_digest(sources) + "\n")
+        os.replace(tmp, path)
+    except OSError:                   # an unwritable cache: numba compiles in memory only anyway
+        pass
+
+
+def entry_status(e: Entry, fresh: bool = True) -> Status:
+    """Where the entry's compiled code is: 'memory' (this process has it), 'cache' (in the disk
+    cache for this machine, this numba and, if `fresh`, these sources), 'stale' (cached from
+    other sources: it would be compiled again), 'missing' (it would be compiled) or 'python'
+    (JIT disabled). Reads the cache's index only; compiles nothing."""
     d = _dispatcher(e)
     if d is None:
         return "python"
@@ -81,7 +130,7 @@ def entry_status(e: Entry) -> Status:
         index = cache._cache_file._load_index()              # {} if absent or for another source
         data_name = index.get(cache._index_key(e.signature, d.targetctx.codegen()))
         if data_name and os.path.exists(cache._cache_file._data_path(data_name)):
-            return "cache"
+            return "cache" if fresh else "stale"
     except Exception:              # noqa: BLE001 - an unreadable or unknown cache counts as absent
         pass
     return "missing"
@@ -101,15 +150,22 @@ def cache_dir(e: Entry) -> str | None:
 _lock = threading.Lock()
 
 
-def compile_entries(entries: tuple[Entry, ...],
+def compile_entries(entries: tuple[Entry, ...], sources: tuple[str, ...],
                     progress: Callable[[Progress], None] | None = None) -> tuple[Source, ...]:
     """Make every entry ready, in order: compile it for its signature, or load it from the disk
-    cache (numba writes the cache as each compile ends, so a process that exits right after
-    leaves it behind). Returns how each became ready."""
+    cache if that was compiled from these `sources` (else drop it first). Numba writes the cache
+    as each compile ends, so a process that exits right after leaves it behind. Returns how each
+    entry became ready."""
     t0 = time.perf_counter()
     out: list[Source] = []
     n = len(entries)
     with _lock:
+        stale = jit_enabled() and not sources_fresh(entries, sources)
+        if stale:
+            for e in entries:
+                d = _dispatcher(e)
+                if d is not None and e.signature not in d.overloads:
+                    d._cache.flush()         # an empty index: the next compile writes afresh
         for k, e in enumerate(entries, 1):
             if progress:
                 progress(Progress(e.name, k, n, False, None, 0.0, time.perf_counter() - t0))
@@ -129,4 +185,6 @@ def compile_entries(entries: tuple[Entry, ...],
             if progress:
                 t2 = time.perf_counter()
                 progress(Progress(e.name, k, n, True, src, t2 - t1, t2 - t0))
+        if stale:
+            _record_sources(entries, sources)
     return tuple(out)

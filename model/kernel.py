@@ -30,6 +30,7 @@ import math
 import numpy as np
 from numba import types as nt
 
+from . import _jit, electromagnetic, hydraulic, magnetoelastic, mechanical
 from ._jit import Entry, jit, jit_inline
 from .electromagnetic import (amplifier_accel, amplifier_current, static_field, eddy_dHdt,
                               ja_dMdH)
@@ -379,6 +380,10 @@ INTEGRATE_SIG = (_V, _F, _F, _V, _M, _V, _I, _I, _V, _V, _V, _F, _V, _F, _I)
 OBSERVE_SIG = (_V, _M, _V, _I, _I, _V, _V, _V, _M)
 #: t, dmode, dpar, ts, us
 DRIVE_VOLTAGE_SIG = (_F, _I, _V, _V, _V)
+
+#: every source file the kernel's compiled code comes from (the cache's stamp: model/_jit.py)
+SOURCES: tuple[str, ...] = tuple(
+    m.__file__ for m in (_jit, electromagnetic, magnetoelastic, hydraulic, mechanical)) + (__file__,)
 
 #: in the order they are best compiled: the right-hand side first (the integrator's and the
 #: observer's compiles then reuse it), the integrator, the observer, the initial drive value

@@ -31,7 +31,8 @@ import numpy as np
 from numba import types as nt
 
 from . import kernel as kn
-from ._jit import Entry, Progress, Source, Status, cache_dir, compile_entries, entry_status, jit_enabled
+from ._jit import (Entry, Progress, Source, Status, cache_dir, compile_entries, entry_status,
+                   jit_enabled, sources_fresh)
 from .electromagnetic import anhysteretic_M
 from .hydraulic import bulk_modulus
 from .magnetoelastic import prestress, magnetostriction, magnetostrictive_force
@@ -58,7 +59,8 @@ M3S_TO_LPM = 60_000.0
 _F = nt.float64
 #: every compiled function the model calls from Python, with the types it passes: the kernel's
 #: entries, then the stage functions `pack_params` and `initial_state` call (their compile is
-#: part of the kernel's; listed so that warm_up loads them too and is_compiled covers them)
+#: part of the kernel's; listed so that warm_up loads them too and is_compiled covers them).
+#: All are compiled from kn.SOURCES (the cache's stamp).
 COMPILED: tuple[Entry, ...] = kn.ENTRIES + (
     Entry("anhysteretic_M", anhysteretic_M, (_F, _F, _F, _F)),
     Entry("prestress", prestress, (_F, _F, _F, _F, nt.boolean)),
@@ -81,8 +83,9 @@ class CompileStatus:
 
     @property
     def missing(self) -> tuple[str, ...]:
-        """The functions `warm_up` would have to compile."""
-        return tuple(k for k, v in self.functions.items() if v == "missing")
+        """The functions `warm_up` would have to compile (not cached, or cached from other
+        sources)."""
+        return tuple(k for k, v in self.functions.items() if v in ("missing", "stale"))
 
     @property
     def ready(self) -> bool:
@@ -104,8 +107,9 @@ class WarmUp:
 def compile_status() -> CompileStatus:
     """Where the compiled model is, without compiling or loading anything (reads numba's cache
     index files: milliseconds)."""
+    fresh = sources_fresh(COMPILED, kn.SOURCES)
     return CompileStatus(jit_enabled=jit_enabled(), cache_dir=cache_dir(COMPILED[0]),
-                         functions={e.name: entry_status(e) for e in COMPILED})
+                         functions={e.name: entry_status(e, fresh) for e in COMPILED})
 
 
 def is_compiled() -> bool:
@@ -126,7 +130,7 @@ def warm_up(progress: Callable[[Progress], None] | None = None) -> WarmUp:
     leaves the cache behind."""
     global _warm
     t0 = time.perf_counter()
-    sources = compile_entries(COMPILED, progress)
+    sources = compile_entries(COMPILED, kn.SOURCES, progress)
     _warm = True
     return WarmUp(sources=dict(zip((e.name for e in COMPILED), sources)),
                   elapsed_s=time.perf_counter() - t0)
