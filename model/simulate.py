@@ -69,8 +69,8 @@ COMPILED: tuple[Entry, ...] = kn.ENTRIES + (
     Entry("bulk_modulus", bulk_modulus, (_F, _F, _F, _F, _F)),
 )
 
-#: wall seconds of a first compile (empty cache) on a 2-core machine, rounded up for a busy core
-#: (benchmarks/compile.py measured 4.6 s quiet, ~7 s with another process compiling alongside)
+#: wall seconds of a first compile (empty cache) to announce: benchmarks/compile.py measured
+#: 4.6-6.5 s on a quiet 2-core machine, 7.9-12 s with both cores busy (load average 4.6)
 COLD_COMPILE_S = 10.0
 
 
