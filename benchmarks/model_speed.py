@@ -9,6 +9,7 @@
 - baseline_scipy_compiled_rhs: LSODA calling the compiled right-hand side (a stronger baseline).
 - flow at the default tolerance and at half of it, and their difference.
 - the CLI: a warm `rig model point` and `rig model sweep --frequency 0:400:25`.
+(The first compile, cold and warm: benchmarks/compile.py.)
 """
 from __future__ import annotations
 
@@ -75,8 +76,9 @@ def main() -> None:
     import numpy as np
     from model import Conditions, Model, load_params
     c = Conditions(frequency_hz=225, vpp_v=6, bias_v=3, accumulator_pa=0.4e6, load_kg=0)
+    import model
+    model.warm_up()                                       # compile / load the cache
     m = Model(load_params())
-    m.simulate(c, 0.01)                                   # compile / load the cache
     walls, steps = [], 0
     for _ in range(a.repeats):
         s = m.start(c)

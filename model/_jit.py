@@ -9,7 +9,8 @@ inlined at numba IR level into the right-hand side. The right-hand side itself i
 function called from the integrator's five sites: inlining it at IR level as well (five copies of
 it, each with its own inlined helpers) made the first compile of the integrator take 18.8 s of a
 cold `rig model point`'s 24 s; as a call it takes 3.4 s (the whole cold point 5-6 s), the results
-are bit-identical and the run time is 1-2 % longer (benchmarks/compile.py, model_speed.py).
+are bit-identical and a run takes a few per cent longer (0.5 s simulated: 0.028 s against 0.027 s
+on a quiet machine; benchmarks/compile.py, model_speed.py).
 
 The functions the Python side calls are `Entry`s, each with the one signature it is called with:
 `compile_entries` compiles them (or loads them from the disk cache) in a known order, reporting
