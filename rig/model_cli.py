@@ -42,10 +42,10 @@ def ensure_model_compiled(echo: Callable[[str], None] | None = None) -> float | 
     say(f"compiling the model (first run on this machine, ~{model.COLD_COMPILE_S:.0f} s)...")
     live = echo is None and sys.stderr.isatty()
 
-    def show(p: "model.Progress") -> None:
-        if live and p.done:
-            click.echo(f"\r  {p.index}/{p.total} {p.name:<24} {p.elapsed_s:5.1f} s", err=True,
-                       nl=False)
+    def show(p: "model.Progress") -> None:          # on a terminal: what it is compiling now
+        if live and not p.done:
+            click.echo(f"\r\033[K  {p.index}/{p.total} {p.name} (at {p.elapsed_s:.1f} s)",
+                       err=True, nl=False)
     w = model.warm_up(show)
     if live:
         click.echo("\r\033[K", err=True, nl=False)

@@ -74,7 +74,7 @@ def test_cache_written_by_a_process_that_exits_at_once_and_found_by_the_next(tmp
 
 
 @pytest.mark.skipif(not JIT_ON, reason="NUMBA_DISABLE_JIT: nothing is compiled")
-def test_cache_is_compiled_again_when_a_stage_source_changes(tmp_path):
+def test_cache_is_compiled_again_when_a_stage_source_changes_and_the_cli_says_so(tmp_path):
     root, cache = _copy_model(tmp_path), tmp_path / "cache"
     first = _probe(root, cache)
     hyd = root / "model" / "hydraulic.py"
@@ -86,11 +86,28 @@ def test_cache_is_compiled_again_when_a_stage_source_changes(tmp_path):
     query = _probe(root, cache, "query")
     assert query["before"]["ready"] is False
     assert query["before"]["functions"]["integrate"] == "stale"
-    again = _probe(root, cache)
-    assert again["sources"]["integrate"] == "compiled"
+    # the user's command says it compiles, on stderr, before it does; its JSON stays clean
+    again = _cli_point(root, cache)
+    assert "compiling the model (first run on this machine" in again.stderr
+    assert "model compiled in" in again.stderr
+    flow = json.loads(again.stdout)["flow_lpm"]
     # half the valves' orifice area passes visibly less flow (it was 1.27 L/min, became 1.07)
-    assert again["flow_lpm"] < 0.95 * first["flow_lpm"]
+    assert flow < 0.95 * first["flow_lpm"]
     assert _probe(root, cache, "query")["before"]["ready"] is True
+    quiet = _cli_point(root, cache)
+    assert "compiling" not in quiet.stderr
+    assert json.loads(quiet.stdout)["flow_lpm"] == flow
+
+
+def _cli_point(root: Path, cache: Path) -> subprocess.CompletedProcess:
+    """`rig model point --json` with the copied model package (rig itself from this tree)."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache),
+               PYTHONPATH=os.pathsep.join([str(root), str(MODEL_DIR.parent)]))
+    env.pop("NUMBA_DISABLE_JIT", None)
+    out = subprocess.run([sys.executable, "-m", "rig", "model", "point", "--json"], env=env,
+                         capture_output=True, text=True, timeout=240, cwd=root)
+    assert out.returncode == 0, out.stderr
+    return out
 
 
 @pytest.mark.skipif(not JIT_ON, reason="NUMBA_DISABLE_JIT: nothing is compiled")

@@ -19,7 +19,7 @@ def test_point_json_has_the_documented_keys():
     r = CliRunner().invoke(main, ["model", "point", "--frequency", "225", "--vpp", "6", "--bias",
                                   "3", "--accumulator", "0.4", "--load", "0", "--json"])
     assert r.exit_code == 0, r.output
-    d = json.loads(r.output)
+    d = json.loads(r.stdout)
     for k in ("flow_lpm", "frequency_hz", "vpp_v", "bias_v", "accumulator_mpa", "load_kg"):
         assert k in d
     assert 1.1 < d["flow_lpm"] < 1.4 and d["accumulator_mpa"] == 0.4
@@ -27,11 +27,11 @@ def test_point_json_has_the_documented_keys():
 
 def test_point_text_ablation_and_override():
     runner = CliRunner()
-    full = json.loads(runner.invoke(main, ["model", "point", "--json"]).output)["flow_lpm"]
+    full = json.loads(runner.invoke(main, ["model", "point", "--json"]).stdout)["flow_lpm"]
     r = runner.invoke(main, ["model", "point", "--json", "--ablate", "prestress"])
-    assert json.loads(r.output)["flow_lpm"] != pytest.approx(full, rel=1e-2)
+    assert json.loads(r.stdout)["flow_lpm"] != pytest.approx(full, rel=1e-2)
     r = runner.invoke(main, ["model", "point", "--json", "--set", "A_L=1.5e-4"])
-    assert json.loads(r.output)["flow_lpm"] != pytest.approx(full, rel=1e-2)
+    assert json.loads(r.stdout)["flow_lpm"] != pytest.approx(full, rel=1e-2)
     r = runner.invoke(main, ["model", "point", "--duration", "0.3"])
     assert r.exit_code == 0 and "L/min" in r.output
 
@@ -71,7 +71,7 @@ def test_sweep_table_csv_json_plot(tmp_path):
     assert q[0] > q[1] > q[2]
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
     r = CliRunner().invoke(main, ["model", "sweep", "--vpp", "3,6", "--json", "--workers", "1"])
-    rows = json.loads(r.output)
+    rows = json.loads(r.stdout)
     assert [x["bias_v"] for x in rows] == [1.5, 3.0]            # bias follows Vpp/2
 
 
