@@ -1,4 +1,4 @@
-"""The model's first compile: cold and warm, from the CLI and from model.warm_up. Prints one JSON object.
+"""The model's first compile, cold and warm (the CLI, model.warm_up). Prints one JSON object.
 
     python benchmarks/compile.py [--cold 2] [--warm 3]
 
@@ -36,7 +36,10 @@ t1 = time.perf_counter()
 ready = model.is_compiled()
 t2 = time.perf_counter()
 steps = []
-w = model.warm_up(lambda p: steps.append([p.name, p.source, round(p.entry_s, 3)]) if p.done else None)
+def note(p):
+    if p.done:
+        steps.append([p.name, p.source, round(p.entry_s, 3)])
+w = model.warm_up(note)
 print(json.dumps({"import_s": t1 - t0, "is_compiled": ready, "is_compiled_s": t2 - t1,
                   "warm_up_s": w.elapsed_s, "functions": steps}))
 """
@@ -78,7 +81,11 @@ def main() -> None:
     ap.add_argument("--cold", type=int, default=2, help="cold runs of each kind")
     ap.add_argument("--warm", type=int, default=3, help="warm runs of each kind")
     a = ap.parse_args()
-    cold_cli, warm_cli, cold_wu, warm_wu, pairs = [], [], [], [], []
+    cold_cli: list[float] = []
+    warm_cli: list[float] = []
+    cold_wu: list[dict] = []
+    warm_wu: list[dict] = []
+    pairs: list[float] = []
     with tempfile.TemporaryDirectory(prefix="meha-compile-bench-") as tmp:
         for k in range(a.cold):
             cache = str(Path(tmp) / f"cli{k}")

@@ -26,6 +26,7 @@ entries' caches are dropped and compiled again, and until then they count as 'st
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import threading
@@ -36,6 +37,7 @@ from typing import Callable, Literal
 
 from numba import njit
 from numba.core import config as _numba_config
+from numba.core.dispatcher import Dispatcher
 from numba.core.types import Type
 
 #: decorator for every physics function and the kernel
@@ -75,8 +77,8 @@ class Progress:
     elapsed_s: float            # wall time since compile_entries began
 
 
-def _dispatcher(e: Entry):
-    return e.function if hasattr(e.function, "overloads") else None
+def _dispatcher(e: Entry) -> Dispatcher | None:
+    return e.function if isinstance(e.function, Dispatcher) else None
 
 
 def sources_digest(sources: tuple[str, ...]) -> str:
@@ -166,7 +168,8 @@ def compile_entries(entries: tuple[Entry, ...], sources: tuple[str, ...],
             for e in entries:
                 d = _dispatcher(e)
                 if d is not None and e.signature not in d.overloads:
-                    d._cache.flush()         # an empty index: the next compile writes afresh
+                    with contextlib.suppress(OSError):   # (unwritable: numba will not save either)
+                        d._cache.flush()     # an empty index: the next compile writes afresh
         for k, e in enumerate(entries, 1):
             if progress:
                 progress(Progress(e.name, k, n, False, None, 0.0, time.perf_counter() - t0))

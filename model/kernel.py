@@ -383,7 +383,8 @@ DRIVE_VOLTAGE_SIG = (_F, _I, _V, _V, _V)
 
 #: every source file the kernel's compiled code comes from (the cache's stamp: model/_jit.py)
 SOURCES: tuple[str, ...] = tuple(
-    m.__file__ for m in (_jit, electromagnetic, magnetoelastic, hydraulic, mechanical)) + (__file__,)
+    str(m.__file__) for m in (_jit, electromagnetic, magnetoelastic, hydraulic, mechanical)
+) + (__file__,)
 
 #: in the order they are best compiled: the right-hand side first (the integrator's and the
 #: observer's compiles then reuse it), the integrator, the observer, the initial drive value
