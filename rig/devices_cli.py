@@ -17,6 +17,10 @@ def devices(rig_file, as_json):
     from drivers.rigfile import RigFileError
     from .cli import RigUsageError
     try:
+        from drivers.rigfile import load_rig
+        if load_rig(rig_file)[0].simulated:          # the simulated plant's model, announced
+            from .model_cli import ensure_model_compiled
+            ensure_model_compiled()
         rig = Rig.open(rig_file)
     except RigFileError as e:
         raise RigUsageError(str(e)) from None

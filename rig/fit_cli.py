@@ -114,6 +114,9 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
         raise RigUsageError(str(e)) from None
     opts = FitOptions(rtol=rtol, waveforms=waveforms, waveform_channels=channels,
                       max_evaluations=max_evals)
+    if scheduler is None:                 # local workers load the compiled model from the cache
+        from .model_cli import ensure_model_compiled
+        ensure_model_compiled()
     try:
         with Executor(scheduler=scheduler, workers=workers) as ex:
             _echo_err(f"fitting {', '.join(chosen)} to {len(data.steps)} steps of "

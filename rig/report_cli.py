@@ -67,6 +67,9 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
             plan = R.plan_tasks(opened, opts)
         except R.ReportError as e:
             raise RigUsageError(str(e)) from None
+        if scheduler is None:             # local workers load the compiled model from the cache
+            from .model_cli import ensure_model_compiled
+            ensure_model_compiled()
         try:
             with offline.Executor(scheduler=scheduler, workers=workers) as ex:
                 where = ex.describe()

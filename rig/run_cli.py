@@ -115,6 +115,11 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, clock_mode: str 
 
     if rerun == "connect" and not rerun_url:
         _usage("--rerun connect needs --rerun-url URL (the viewer's address)")
+    # the model's first compile on this machine, announced, before anything waits on it (the
+    # twin's process and the simulated plant then load it from the disk cache)
+    if twin or config.simulated:
+        from rig.model_cli import ensure_model_compiled
+        ensure_model_compiled()
     # the twin's process starts now: it loads the model while the rig connects
     live = None
     if twin or rerun != "off":
