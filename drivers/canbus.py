@@ -306,7 +306,7 @@ class SyncProducer:
 
     def __init__(self, bus: can.BusABC, clock: "RigClock", rate_hz: float = 1000.0, *,
                  counter_overflow: int = 0, timer: str = "thread", start_delay_s: float = 0.002,
-                 max_late_s: float = 0.25, min_gap: float = 0.2, reply_timeout_s: float = 2.0,
+                 max_late_s: float = 0.25, min_gap: float = 0.2, reply_timeout_s: float = 1.0,
                  present: Callable[[], set[str]] | None = None,
                  before_sync: Callable[[float], object] | None = None) -> None:
         if rate_hz <= 0:
@@ -572,7 +572,7 @@ class CanMaster:
                  bitrate: int = DEFAULT_BITRATE, load_limit: float = LOAD_LIMIT,
                  sync_counter: int = 0, sync_window_us: int = 0, sync_timer: str = "thread",
                  timebase: str = "host", consumer_factor: float = 3.0, grace_s: float = 0.05,
-                 connect_timeout_s: float = 2.0, reply_timeout_s: float = 2.0,
+                 connect_timeout_s: float = 2.0, reply_timeout_s: float = 1.0,
                  before_sync: Callable[[float], object] | None = None,
                  capacity: int = 1 << 16) -> None:
         names = [c for s in sensors for c, _ in s.channels]

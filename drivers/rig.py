@@ -216,7 +216,8 @@ class Rig:
             self._stack.callback(host.close)
             self._host = host
             self.plant = host.proxy("plant")
-            self.sim = {n: host.proxy(n) for n in ("generator", "amplifier", "flowmeter", "can")}
+            self.sim = {n: host.proxy(n) for n in ("generator", "amplifier", "flowmeter", "can",
+                                                   "faults")}
             return host.ports, None, host.can_kwargs, None
         from .sim.build import build
         try:
@@ -471,7 +472,14 @@ class Rig:
     def take_events(self) -> list[tuple[str, str, float]]:
         """What the instruments said since the last call that the session keeps: (kind,
         message, rig time), e.g. every EMCY of a CAN node."""
-        return [(e.kind, e.message, e.t_s) for e in self.can.take_events()]
+        out = [(e.kind, e.message, e.t_s) for e in self.can.take_events()]
+        sim = self.config.simulation
+        faults = self.sim.get("faults") if sim is not None and sim.faults else None
+        if faults is not None:                        # the simulated rig's fault schedule
+            for t, inst, fault, value in faults.take():  # type: ignore[attr-defined]
+                out.append(("fault_injected", f"simulation: {inst}: {fault}"
+                            + ("" if value is None else f" ({value:g})"), t))
+        return out
 
     def status(self) -> dict:
         """Identity, state and a few live readings with units (for `rig devices`)."""

@@ -241,6 +241,58 @@ class Limits(_Strict):
     sensor_timeout_s: float = Field(0.5, gt=0, le=60, description="a channel silent this long trips")
 
 
+#: the faults a simulated rig's schedule may inject, by instrument: fault -> what `value` is (or None)
+CAN_FAULTS: dict[str, str | None] = {
+    "silent": None,          # the node unplugged: no TPDO, heartbeat, SDO or EMCY
+    "resume": None,          # undo silent, stuck and bad_frames
+    "stuck": None,           # every TPDO repeats its last payload
+    "bad_frames": "DLC of every TPDO from now on (bytes, 0..8)",
+    "emcy": "EMCY error code (e.g. 0x5000 device hardware)",
+}
+SIM_FAULTS: dict[str, dict[str, str | None]] = {
+    **{ch: dict(CAN_FAULTS) for ch in SENSOR_KEYS},
+    "plant": {"pressure_offset_p_ch": "Pa added to the true p_ch",
+              "pressure_offset_p_h": "Pa added to the true p_h",
+              "pressure_offset_p_l": "Pa added to the true p_l",
+              "pressure_offset_p_acc": "Pa added to the true p_acc"},
+    "amplifier": {"over_temperature": None, "short_circuit": None, "overcurrent_pos": None,
+                  "overcurrent_neg": None, "hardware_failure": None, "interlock": None,
+                  "clear": None, "drop_replies": "replies to drop", "corrupt_reply": None},
+    "generator": {"error": "SCPI error code put in the error queue (e.g. -222)",
+                  "drop_replies": "replies to drop"},
+    "flowmeter": {"sensor_fault": None, "sensor_ok": None, "exception": "Modbus exception code "
+                  "(1..4) of the next reply", "drop_replies": "replies to drop",
+                  "corrupt_reply": None},
+}
+
+
+class Fault(_Strict):
+    """One entry of a simulated rig's fault schedule: at rig time `at_s` (the session's time
+    axis), `instrument` suffers `fault` (SIM_FAULTS lists them), with `value` where it takes one."""
+    at_s: float = Field(..., ge=0, le=86_400)
+    instrument: str
+    fault: str
+    value: float | None = None
+
+    @model_validator(mode="after")
+    def _known(self):
+        kinds = SIM_FAULTS.get(self.instrument)
+        if kinds is None:
+            raise ValueError(f"instrument {self.instrument!r} is not one the simulation can fault "
+                             f"(one of {', '.join(SIM_FAULTS)})")
+        if self.fault not in kinds:
+            raise ValueError(f"{self.instrument}: fault {self.fault!r} is not simulated (one of "
+                             f"{', '.join(kinds)})")
+        needs = kinds[self.fault]
+        if needs is not None and self.value is None:
+            raise ValueError(f"{self.instrument}.{self.fault} needs a value: {needs}")
+        if needs is None and self.value is not None:
+            raise ValueError(f"{self.instrument}.{self.fault} takes no value")
+        if self.value is not None and not math.isfinite(self.value):
+            raise ValueError(f"{self.instrument}.{self.fault}: value must be finite")
+        return self
+
+
 class Simulation(_Strict):
     """The simulated plant's own 'true' parameters and the sensors' imperfections."""
     params: str | None = Field(None, description="parameter file for the plant (default nominal)")
@@ -252,6 +304,9 @@ class Simulation(_Strict):
     flow_noise_lpm: float = Field(0.005, ge=0)
     accumulator_mpa: float = Field(0.4, ge=0, le=50)
     load_kg: float = Field(0.0, ge=0, le=1000)
+    faults: list[Fault] = Field(default_factory=list, description="a fault schedule: "
+                                "[{at_s: 3.0, instrument: p_h, fault: silent}, ...] (rehearse a "
+                                "trip or an interlock without Python; SIM_FAULTS lists them)")
     clock: Literal["paced", "wall"] = Field(
         "paced", description="`rig run`'s clock on this simulated rig: paced (virtual time never "
         "ahead of the wall: on a machine too busy for real time the simulation runs slower and "
@@ -261,6 +316,11 @@ class Simulation(_Strict):
         "separate", description="real time: run the simulated instruments and the plant in their "
         "own process (separate: as real instruments, off the rig's GIL) or in the rig's (inline); "
         "--fast always runs them inline")
+
+
+#: what a channel with no valid sample in a whole measurement does, unless the rig file says
+WHEN_INVALID_DEFAULT: dict[str, Literal["trip", "mark"]] = {
+    **{ch: "trip" for ch in CAN_CHANNELS}, **{ch: "mark" for ch in FLOW_CHANNELS}}
 
 
 class RigConfig(_Strict):
@@ -278,12 +338,17 @@ class RigConfig(_Strict):
     amplifier: Amplifier
     flowmeter: FlowMeter
     calibration: dict[str, Calibration] = Field(default_factory=dict)
+    when_invalid: dict[str, Literal["trip", "mark"]] = Field(
+        default_factory=dict, description="a channel with no valid sample in a whole measurement: "
+        "trip (the default for pressures, position and coil current), or mark the step "
+        "invalid_data and end the session completed_with_invalid_data (the flow meter's default)")
     limits: Limits = Limits()
     simulation: Simulation | None = None
 
     @model_validator(mode="after")
     def _channels(self):
-        for what, names in (("channels", self.channels), ("calibration", self.calibration)):
+        for what, names in (("channels", self.channels), ("calibration", self.calibration),
+                            ("when_invalid", self.when_invalid)):
             for ch in names:
                 if ch not in CHANNEL_UNITS:
                     raise ValueError(f"{what}: unknown channel {ch!r} (channels: "
@@ -308,6 +373,9 @@ class RigConfig(_Strict):
                 raise ValueError(f"node id 0x{nid:02X} is given to both {seen[nid]} and {who}")
             seen[nid] = who
         return self
+
+    def when_invalid_of(self, channel: str) -> Literal["trip", "mark"]:
+        return self.when_invalid.get(channel, WHEN_INVALID_DEFAULT.get(channel, "trip"))
 
     @model_validator(mode="after")
     def _sim(self):

@@ -5,7 +5,9 @@ The click command `run` is registered on the `rig` group by rig/cli.py; it also 
 
 Exit codes: 0 completed; 1 failed (an unexpected error, or the rig could not be connected);
 2 bad input (protocol, rig file, options, limits), nothing was touched; 3 aborted by a trip
-(over-pressure, over-current, a silent sensor, an instrument fault); 130 interrupted (Ctrl-C).
+(over-pressure, over-current, a silent sensor, an instrument fault); 4 completed with invalid data
+(a channel whose rig-file `when_invalid` is `mark`, the flow meter's default, had no valid sample
+in a step's measurement: the step is marked invalid_data); 130 interrupted (Ctrl-C).
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ from pathlib import Path
 
 import click
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_TRIP, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_TRIP, EXIT_INVALID_DATA, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
 
 
 def _usage(msg: str) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
@@ -62,7 +64,9 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, clock_mode: str 
     A protocol named without a path that is not a file here is looked up among the shipped
     protocols (`rig protocols`), so `rig run sweep_200Hz.yaml` works from any directory.
 
-    Exit codes: 0 completed, 1 failed, 2 bad input, 3 aborted by a trip, 130 interrupted.
+    Exit codes: 0 completed, 1 failed, 2 bad input, 3 aborted by a trip, 4 completed with
+    invalid data (a step's measurement had no valid sample of a channel marked, not tripped, by
+    the rig file's when_invalid: the flow meter by default), 130 interrupted.
     """
     from drivers.rigfile import RigFileError, load_rig
     from rig import protocol as P
@@ -193,6 +197,9 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, clock_mode: str 
                    f"rig.session.open({str(outcome.path)!r}).summary")
     if outcome.status == "completed":
         raise SystemExit(EXIT_OK)
+    if outcome.status == "completed_with_invalid_data":
+        click.echo(f"warning: completed with invalid data: {outcome.reason}", err=True)
+        raise SystemExit(EXIT_INVALID_DATA)
     if outcome.status == "failed":
         click.echo(f"error: run failed: {outcome.reason}", err=True)
         if debug and outcome.traceback:

@@ -416,6 +416,7 @@ class Runner:
         self._win: tuple[float, float] | None = None
         self._drive_on = False
         self._last_safe: SafeStateReport | None = None
+        self._invalid: dict[int, list[str]] = {}  # step -> channels with no valid sample
         self._by_hand: dict[str, None] = {}  # what the operator must do (ordered, no repeats)
         self._drive = (0.0, 0.0, 0.0)      # last applied (frequency, vpp, offset)
         self._stop_signal = 0
@@ -826,9 +827,12 @@ class Runner:
             self._live_flush(i)
             self._live_windows(i)
         self._ended.add(i)
-        self.session.end_step(i, "completed", results=results, t_s=t_end)
+        st = "invalid_data" if i in self._invalid else "completed"
+        self.session.end_step(i, st, results=results, t_s=t_end,
+                              reason="" if st == "completed" else
+                              f"no valid {', '.join(self._invalid[i])}")
         self._steps_done += 1
-        self.echo(format_step_line(step, len(self.plan.steps), results))
+        self.echo(format_step_line(step, len(self.plan.steps), results, st))
 
     def _acquisition_event(self, s: Any, t_now: float) -> None:
         """What acquisition delivered and lost, into /events; a line on the terminal if the CAN
@@ -1062,6 +1066,7 @@ class Runner:
         self._wait_until(t_m1, step, slow=True)  # measure: every channel, the flow meter too
         self._mark("measured", i)
         results = self._results(step)
+        self._check_invalid(i, t_m0, t_m1)
         if self.live is not None:
             self.live.end_measure(step, t_m0, t_m1)
             if last:        # nothing follows: give the twin a moment to finish the last step
@@ -1096,6 +1101,30 @@ class Runner:
             self._closing = (i, t_m1, results, step)
             self._open_step = None
         self._win = None
+
+    def _check_invalid(self, i: int, t0: float, t1: float) -> None:
+        """A channel with no valid sample in the whole measurement is never a silent success:
+        per the rig file it trips (pressures, position, coil current by default) or marks the
+        step invalid_data (the flow meter by default; the session then ends
+        completed_with_invalid_data)."""
+        bad = []
+        for name in self._declared:
+            c = self._chans.get(name)
+            if c is None or not any(bool(np.any(w[2] & np.isfinite(w[1]))) for w in c.win):
+                bad.append(name)
+        marked = []
+        for name in bad:
+            if self.rig.config.when_invalid_of(name) == "trip":
+                raise self._trip_now(Trip(
+                    "channel invalid", f"channel invalid: {name}: no valid sample in the whole "
+                    f"measurement of step {i + 1} ({t0:.3f} .. {t1:.3f} s)", channel=name,
+                    t_s=t1, step=i))
+            marked.append(name)
+        if marked:
+            self._invalid[i] = marked
+            self.session.event("invalid_data", f"step {i + 1}: no valid sample of "
+                               f"{', '.join(marked)} in its measurement ({t0:.3f} .. {t1:.3f} s)",
+                               t_s=t1, step=i)
 
     def _results(self, step: Any) -> dict[str, float]:
         if self._win is None:
@@ -1266,14 +1295,17 @@ class Runner:
                 guard("write", lambda: self._write_pending())
                 i = self._open_step
                 st = "completed" if status == "completed" else status
+                if st == "completed" and i in self._invalid:
+                    st = "invalid_data"
                 res = {k: v for k, v in (self._open_results or {}).items()
                        if k in self._results_units}
                 if self.live is not None:
                     guard("model data", lambda: (self._live_flush(i), self._live_windows(i)))
-                guard("end_step", lambda: s.end_step(i, st, results=res,
-                                                     reason="" if st == "completed" else reason,
-                                                     t_s=t_now))
-                if st == "completed":
+                guard("end_step", lambda: s.end_step(
+                    i, st, results=res, t_s=t_now,
+                    reason="" if st == "completed" else
+                    f"no valid {', '.join(self._invalid[i])}" if st == "invalid_data" else reason))
+                if st in ("completed", "invalid_data"):
                     self._steps_done += 1
                 step = self.plan.steps[i]
                 if self._open_results:
@@ -1281,6 +1313,10 @@ class Runner:
                 self._open_step = None
             if safe_errors and status == "completed":
                 status, reason = "failed", "safe state failed: " + "; ".join(safe_errors)
+            elif status == "completed" and self._invalid:
+                status = "completed_with_invalid_data"
+                reason = "; ".join(f"step {k + 1}: no valid {', '.join(v)}"
+                                   for k, v in sorted(self._invalid.items()))
             guard("acquisition", lambda: self._acquisition_event(s, t_now))
             if self.live is not None:
                 guard("live", lambda: self._live_close(s))

@@ -53,15 +53,15 @@ __all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "open", "list_sess
 
 LAYOUT_VERSION = 2         # 2: /events rows point into /event_text for their full message
 #: final statuses a session can be closed with ("running" is the status while it is written)
-STATUSES = ("completed", "aborted", "failed")
+STATUSES = ("completed", "completed_with_invalid_data", "aborted", "failed")
 #: how a step can end
-STEP_STATUSES = ("completed", "aborted", "failed", "incomplete")
+STEP_STATUSES = ("completed", "invalid_data", "aborted", "failed", "incomplete")
 #: kinds of per-step data: measured channels, the live twin's predictions, residuals
 KINDS = ("channels", "model", "residual")
 #: a session whose writer has not updated /state for this long is reported as crashed
 HEARTBEAT_STALE_S = 10.0
 
-_S_STATUS, _S_REASON, _S_TIME, _S_KIND, _S_MSG = 16, 256, 32, 32, 256
+_S_STATUS, _S_REASON, _S_TIME, _S_KIND, _S_MSG = 32, 256, 32, 32, 256
 _CHANNEL_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]{0,63}$")
 
 _STATE_DT = np.dtype([("status", f"S{_S_STATUS}"), ("reason", f"S{_S_REASON}"),
@@ -641,7 +641,7 @@ class SessionWriter:
             for (s, _k, _n), c in self._chans.items():     # nothing more goes to this step
                 if s == i:
                     c.t = c.v = c.ok = None
-            if status == "completed":
+            if status in ("completed", "invalid_data"):      # run through, its data on record
                 self._state_row["steps_done"] += 1
             if self._current == i:
                 self._current = None

@@ -101,6 +101,12 @@ def build(config, clock: "RigClock", stack: contextlib.ExitStack, *,
                                seed=s.seed + 3, sensing=sensing)
     stack.callback(cannodes.close)
     cannodes.start()
-    return Simulation(plant, {"generator": gen, "amplifier": amp, "flowmeter": flow, "can": cannodes},
+    from .faults import FaultSchedule
+    faults = FaultSchedule(s.faults, {"plant": plant, "generator": gen, "amplifier": amp,
+                                      "flowmeter": flow, **{k: cannodes[k] for k in nodes}}, clock)
+    stack.callback(faults.stop)
+    faults.start()
+    return Simulation(plant, {"generator": gen, "amplifier": amp, "flowmeter": flow, "can": cannodes,
+                              "faults": faults},
                       {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path},
                       hub)

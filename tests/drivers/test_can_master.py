@@ -191,9 +191,9 @@ def test_silent_node_is_reported_and_does_not_stall_the_virtual_clock(bench_of):
     b.collect(0.05)
     b.nodes["p_l"].silence()
     t0 = clock.now()
-    # the SYNC in flight waits for p_l once (the master's 2 s reply timeout: a busy machine's stall
+    # the SYNC in flight waits for p_l once (the master's 1 s reply timeout: a busy machine's stall
     # must not lose a sample), then no more: virtual time goes on while its heartbeat is lost
-    b.collect(2.0 + 0.6)
+    b.collect(1.0 + 0.6)
     with pytest.raises(SensorSilent, match="p_l"):
         b.master.check()
     assert clock.now() - t0 > 0.3

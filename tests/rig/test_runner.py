@@ -596,10 +596,13 @@ def test_flow_meter_flagging_readings_does_not_trip_but_is_counted(tmp_path):
     rig = FakeRig()
     rig.invalid = (0.0, "flow")
     plan, rig, out = run_fake(tmp_path, rig=rig)
-    assert out.status == "completed"
+    # every flow reading flagged: no trip (the flow meter's when_invalid default is 'mark'), but
+    # never a silent success either: each step invalid_data, the session says so
+    assert out.status == "completed_with_invalid_data" and "no valid flow" in out.reason
     with S.open(out.path) as s:
         assert (s.summary["invalid_samples"] >= 4).all()
         assert s.summary["flow_meter_lpm"].isna().all()
+        assert (s.summary["status"] == "invalid_data").all() and s.steps_done == len(plan.steps)
 
 
 def test_flow_meter_silent_trips(tmp_path):
