@@ -1,6 +1,8 @@
 """The rig file: which instruments, how they are reached, rates, calibration and hard limits.
 
-A rig file is YAML, read with a safe loader and validated (unknown keys are errors). With no rig
+A rig file is YAML, read by the strict reader (model/yamlsafe.py: no anchors or aliases, nesting
+bounded, UTF-8 text only, every number finite but `generator.load_ohm: .inf`) and validated
+(unknown keys are errors; bad input is one RigFileError naming the file, line and field). With no rig
 file the built-in simulated rig (`simulated_rig.yaml` beside this module) is used: every command
 works on it out of the box. A serial `port` is a device path or any pyserial URL; on the simulated
 rig it is `sim` (the factory opens a pseudo-terminal pair and puts the simulated instrument on the
@@ -13,8 +15,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from model import yamlsafe
 
 
 #: every channel a rig acquires, with its SI units (the one table: drivers/rig.py groups it by source)
@@ -31,7 +34,8 @@ class RigFileError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN and inf refused here too: lax floats would take the text "nan" or "1e400"
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Calibration(_Strict):
@@ -156,7 +160,7 @@ class SerialPort(_Strict):
 
 class Generator(SerialPort):
     max_output_v: float = Field(10.0, gt=0, le=50, description="output range into high impedance, ±V")
-    load_ohm: float = Field(math.inf, ge=1, description="OUTP1:LOAD, the load the generator is told it "
+    load_ohm: float = Field(math.inf, ge=1, allow_inf_nan=True, description="OUTP1:LOAD, the load the generator is told it "
                             "drives: inf for the amplifier's 100 kOhm input (a 33500B ships at 50 Ohm "
                             "and then delivers twice the programmed level into high impedance)")
 
@@ -284,49 +288,31 @@ def builtin_path() -> Path:
     return Path(str(resources.files("drivers").joinpath("simulated_rig.yaml")))
 
 
-def _line_of(text: str, loc: tuple) -> int | None:
-    """The YAML line (1-based) of a pydantic error location, as far as the document has it."""
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError:
-        return None
-    line = None
-    for key in loc:
-        if isinstance(node, yaml.MappingNode):
-            for k, v in node.value:
-                if k.value == str(key):
-                    line, node = k.start_mark.line + 1, v
-                    break
-            else:
-                return line
-        elif isinstance(node, yaml.SequenceNode) and isinstance(key, int) and key < len(node.value):
-            node = node.value[key]
-            line = node.start_mark.line + 1
-        else:
-            return line
-    return line
+#: the fields of a rig file where `.inf` is a value (as yamlsafe.field_name writes them)
+INFINITE_FIELDS = ("generator.load_ohm",)
 
 
 def load_rig(path: str | Path | None = None) -> tuple[RigConfig, str, Path]:
-    """(config, the file's text, its path). None: the built-in simulated rig."""
+    """(config, the file's text, its path). None: the built-in simulated rig. Raises
+    RigFileError: `file:line: field 'a.b': what is wrong and what is allowed`."""
     p = Path(path) if path else builtin_path()
     try:
-        text = p.read_text()
+        text = yamlsafe.read_text(p)
+        doc = yamlsafe.load_text(text, allow_inf=INFINITE_FIELDS)
     except OSError as e:
-        raise RigFileError(f"{p}: cannot read rig file ({e.strerror})") from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise RigFileError(f"{p}: not valid YAML: {e}") from None
-    if not isinstance(doc, dict):
+        raise RigFileError(f"{p}: cannot read rig file ({e.strerror or e})") from None
+    except yamlsafe.YamlInputError as e:
+        raise RigFileError(f"{p}{':' + str(e.line) if e.line else ''}: field "
+                           f"'{e.field or '(top level)'}': {e.message}") from None
+    if not isinstance(doc.data, dict):
         raise RigFileError(f"{p}: a rig file is a mapping (name, generator, amplifier, ...)")
     try:
-        return RigConfig.model_validate(doc), text, p
+        return RigConfig.model_validate(doc.data), text, p
     except ValidationError as e:
         msgs = []
         for err in e.errors():
             loc = tuple(err["loc"])
-            line = _line_of(text, loc)
+            line = yamlsafe.line_of(doc.root, loc)
             where = ".".join(str(x) for x in loc) or "(top level)"
             msgs.append(f"{p}{':' + str(line) if line else ''}: field '{where}': {err['msg']}")
         raise RigFileError("\n".join(msgs)) from None

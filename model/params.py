@@ -17,6 +17,8 @@ from typing import Any, Mapping
 
 import yaml
 
+from . import yamlsafe
+
 # unit as written in the parameter file -> factor to SI
 UNIT_TO_SI: dict[str, float] = {
     "1": 1.0, "mm": 1e-3, "m": 1.0, "GPa": 1e9, "MPa": 1e6, "Pa": 1.0, "kg": 1.0, "H/m": 1.0,
@@ -104,15 +106,23 @@ def nominal_path() -> Path:
     return Path(str(resources.files("model").joinpath("parameters.yaml")))
 
 
-def _read_yaml(path: Path) -> Any:
+def _read_yaml(path: Path) -> yamlsafe.YamlValue:
+    """A parameter file read by the strict reader (model/yamlsafe.py: no anchors or aliases,
+    nesting bounded, UTF-8 text only, every number finite)."""
     try:
-        text = Path(path).read_text()
+        text = yamlsafe.read_text(path)
     except OSError as e:
-        raise ParameterError(f"{path}: cannot read parameter file ({e.strerror})") from None
+        raise ParameterError(f"{path}: cannot read parameter file ({e.strerror or e})") from None
+    except yamlsafe.YamlInputError as e:
+        raise ParameterError(e.located(path)) from None
+    return _parse_yaml(text, str(path))
+
+
+def _parse_yaml(text: str, origin: str) -> yamlsafe.YamlValue:
     try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ParameterError(f"{path}: not valid YAML: {e}") from None
+        return yamlsafe.load_text(text).data
+    except yamlsafe.YamlInputError as e:
+        raise ParameterError(e.located(origin)) from None
 
 
 def _parse_nominal(path: Path) -> tuple[dict[str, ParamSpec], dict[str, float]]:
@@ -180,11 +190,7 @@ class ParameterSet:
 
     def override_text(self, text: str, origin: str) -> "ParameterSet":
         """Overrides from YAML text (e.g. the parameter file stored verbatim in a session)."""
-        try:
-            doc = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise ParameterError(f"{origin}: not valid YAML: {e}") from None
-        return self._override_doc(doc, origin)
+        return self._override_doc(_parse_yaml(text, origin), origin)
 
     def _override_doc(self, doc: Any, path: str) -> "ParameterSet":
         if not isinstance(doc, dict):

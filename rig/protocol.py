@@ -11,10 +11,17 @@ Timing of a step: `settle_s` counts from the moment the drive starts to change (
 change); the drive ramp (`ramp_s`) runs during the first `ramp_s` of it, so `ramp_s` may not be
 longer than `settle_s`, and a step takes `settle_s + measure_s` (operator prompts aside).
 
+Bad input never gets further than this module: the YAML is read by the strict reader
+(model/yamlsafe.py: no anchors or aliases, nesting bounded, UTF-8 text only, every number finite),
+durations are bounded (each at most MAX_DURATION_S; a plan longer than MAX_PLAN_S needs
+`allow_long`), the number of steps is counted before anything is expanded.
+
 Public API (for the runner and the CLI):
 
     resolve(name) -> Path                 # a file, or a protocol shipped with the package
-    load(path) -> Plan                    # read + validate + expand + check limits
+    load(path) -> Plan                    # read + validate + expand + check the protocol's limits
+    load_on_rig(path, rig_file) -> RigPlan   # the same, then the rig's limits: what check and run use
+    check_limits(plan, limits, rig_path)  # every step against the limits in force (file, line, field)
     parse(text, source=None) -> Plan      # the same from a string
     expand(protocol) -> Plan              # a validated Protocol model -> Plan
     shipped() -> list[Path]               # the shipped protocol files
@@ -28,15 +35,21 @@ import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Any, Iterator, Literal, Union
 
-import yaml
 from pydantic import (BaseModel, ConfigDict, Discriminator, Field, PrivateAttr, Tag,
                       ValidationError, model_validator)
 
+from model import yamlsafe
+
+if TYPE_CHECKING:
+    from drivers.rigfile import RigConfig
+    from rig.runner import Limits as LimitsInForce
+
 __all__ = [
     "ProtocolError", "Protocol", "Limits", "Defaults", "Sweep", "Setpoints", "Prompt", "Step",
-    "Plan", "load", "parse", "expand", "resolve", "shipped", "AXES", "MAX_STEPS",
+    "Plan", "RigPlan", "load", "load_on_rig", "check_limits", "parse", "expand", "resolve",
+    "shipped", "AXES", "MAX_STEPS", "MAX_DURATION_S", "MAX_PLAN_S",
 ]
 
 #: the quantities a sweep can vary (units in the names; the accumulator is in MPa in a protocol)
@@ -44,7 +57,11 @@ AXES = ("frequency_hz", "vpp_v", "bias_v", "accumulator_mpa", "load_kg")
 #: a protocol may expand to at most this many steps (a typo in a range must not make a huge plan)
 MAX_STEPS = 100_000
 #: protocol files larger than this are refused
-MAX_FILE_BYTES = 1_000_000
+MAX_FILE_BYTES = yamlsafe.MAX_BYTES
+#: a settle, measure or ramp time may be at most this long (one day)
+MAX_DURATION_S = 86_400.0
+#: a plan longer than this (rig time) is refused unless asked for (`allow_long`, --allow-long)
+MAX_PLAN_S = 86_400.0
 
 MPA = 1e6  # Pa per MPa
 
@@ -93,11 +110,13 @@ class ProtocolError(ValueError):
 # schema
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 
 
 NonNeg = Annotated[float, Field(ge=0)]
 Pos = Annotated[float, Field(gt=0)]
+Seconds = Annotated[float, Field(ge=0, le=MAX_DURATION_S)]
+PosSeconds = Annotated[float, Field(gt=0, le=MAX_DURATION_S)]
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
 
 
@@ -143,9 +162,9 @@ class Defaults(_Strict):
     bias_v: float | None = None
     accumulator_mpa: Pos | None = None
     load_kg: NonNeg = 0.0
-    settle_s: NonNeg
-    measure_s: Pos
-    ramp_s: NonNeg = 0.0
+    settle_s: Seconds
+    measure_s: PosSeconds
+    ramp_s: Seconds = 0.0
 
 
 class Fixed(_Strict):
@@ -169,8 +188,9 @@ class LinearStep(_Strict):
             raise ValueError("step must not be 0")
         if (self.stop - self.start) * self.step < 0:
             raise ValueError("step goes the wrong way: from start it never reaches stop")
-        if self._count() > MAX_STEPS:
-            raise ValueError(f"{self._count()} values: at most {MAX_STEPS} are allowed")
+        n = (self.stop - self.start) / self.step
+        if not math.isfinite(n) or n >= MAX_STEPS:
+            raise ValueError(f"{n + 1:.4g} values: at most {MAX_STEPS} are allowed")
         return self
 
     def _count(self) -> int:
@@ -194,6 +214,8 @@ class CountRange(_Strict):
             raise ValueError("log spacing needs start > 0 and stop > 0")
         if self.num == 1 and self.start != self.stop:
             raise ValueError("num: 1 needs start == stop")
+        if not math.isfinite(self.stop - self.start):
+            raise ValueError("stop - start overflows a float: give a range within +-1.0e+308")
         return self
 
     def values(self) -> list[float]:
@@ -240,11 +262,22 @@ class Sweep(_Strict):
     values: Values
     inner: "Sweep | None" = None
     fixed: Fixed | None = None
-    settle_s: NonNeg | None = None
-    measure_s: Pos | None = None
-    ramp_s: NonNeg | None = None
+    settle_s: Seconds | None = None
+    measure_s: PosSeconds | None = None
+    ramp_s: Seconds | None = None
     repeats: Annotated[int, Field(ge=1, le=1000)] = 1
     label: str | None = None
+
+    def value_count(self) -> int:
+        v = self.values
+        if isinstance(v, list):
+            return len(v)
+        return v._count() if isinstance(v, LinearStep) else v.num
+
+    def step_count(self) -> int:
+        """Steps this sweep makes with its inner sweeps (counted, not expanded)."""
+        inner = self.inner.step_count() if self.inner is not None else 1
+        return self.repeats * self.value_count() * inner
 
     def value_list(self) -> list[float]:
         v = self.values
@@ -374,6 +407,20 @@ class Step:
                 f"{_g(sp.load_kg)} kg)")
 
 
+Loc = tuple[Union[str, int], ...]   # a place in the protocol, as pydantic writes it
+
+
+@dataclass(frozen=True)
+class StepOrigin:
+    """Where in the protocol each setpoint of a step was given (for the file, line and field of
+    an error about the step)."""
+    frequency_hz: Loc
+    vpp_v: Loc
+    bias_v: Loc
+    accumulator_mpa: Loc
+    load_kg: Loc
+
+
 @dataclass(frozen=True)
 class Plan:
     """A validated, expanded protocol."""
@@ -381,6 +428,7 @@ class Plan:
     steps: tuple[Step, ...]
     source: Path | None = None
     text: str | None = None          # the protocol file verbatim (for the session's /meta)
+    origins: tuple[StepOrigin, ...] = field(default=(), repr=False, compare=False)
 
     @property
     def name(self) -> str:
@@ -483,10 +531,11 @@ def _points(protocol: Protocol):
                 yield rep, si, vals, durs, label
 
 
-def _expand(protocol: Protocol) -> tuple[list[Step], list[tuple[str, tuple, str]]]:
-    """-> steps, problems [(field, loc, message)]"""
+def _expand(protocol: Protocol) -> tuple[list[Step], list[StepOrigin], list[tuple[str, tuple, str]]]:
+    """-> steps, where their setpoints come from, problems [(field, loc, message)]"""
     lim = protocol.limits
     steps: list[Step] = []
+    origins: list[StepOrigin] = []
     problems: list[tuple[str, tuple, str]] = []
     prev: Setpoints | None = None
     seen_timing: set[tuple[tuple, tuple]] = set()
@@ -561,8 +610,9 @@ def _expand(protocol: Protocol) -> tuple[list[Step], list[tuple[str, tuple, str]
         steps.append(Step(index=idx, setpoints=sp, settle_s=durs["settle_s"][0],
                           measure_s=durs["measure_s"][0], ramp_s=ramp, prompts=tuple(prompts),
                           sweep=si, repeat=rep, label=label))
+        origins.append(StepOrigin(f_loc, vpp_loc, bias_loc, acc_loc, load_loc))
         prev = sp
-    return steps, problems
+    return steps, origins, problems
 
 
 def _ramp_problem(where: str, ramp_loc: tuple, settle_loc: tuple, ramp: float,
@@ -578,65 +628,155 @@ def _ramp_problem(where: str, ramp_loc: tuple, settle_loc: tuple, ramp: float,
             f"and settle_s = {_g(settle)} s")
 
 
-def expand(protocol: Protocol) -> Plan:
-    """Expand a validated protocol into a plan, checking every step against the limits.
-    Raises ProtocolError naming the step and the limit (and the file and line when known)."""
+def expand(protocol: Protocol, *, allow_long: bool = False) -> Plan:
+    """Expand a validated protocol into a plan, checking every step against the protocol's
+    limits. The steps are counted first (more than MAX_STEPS: refused before any is made); a
+    plan of more than MAX_PLAN_S of rig time is refused unless `allow_long`. Raises
+    ProtocolError naming the step and the limit (and the file and line when known)."""
     src = protocol._source
-    steps, problems = _expand(protocol)
+    fname = str(src) if src else None
+    n = protocol.repeats * sum(sw.step_count() for sw in protocol.sweeps)
+    if n > MAX_STEPS:
+        raise ProtocolError([ErrorItem(fname, _line_for(protocol._nodes, ("sweeps",)), "sweeps",
+                                       f"the protocol expands to {n} steps: more than "
+                                       f"{MAX_STEPS} steps are not allowed")])
+    steps, origins, problems = _expand(protocol)
     if problems:
-        raise ProtocolError([ErrorItem(str(src) if src else None,
-                                       _line_for(protocol._nodes, loc), fld, msg)
+        raise ProtocolError([ErrorItem(fname, _line_for(protocol._nodes, loc), fld, msg)
                              for fld, loc, msg in problems])
-    return Plan(protocol=protocol, steps=tuple(steps), source=src, text=protocol._text)
+    plan = Plan(protocol=protocol, steps=tuple(steps), source=src, text=protocol._text,
+                origins=tuple(origins))
+    if plan.total_s > MAX_PLAN_S and not allow_long:
+        raise ProtocolError([ErrorItem(
+            fname, _line_for(protocol._nodes, ("sweeps",)), "sweeps",
+            f"the plan takes {plan.total_s / 3600:.4g} h of rig time ({len(plan)} steps of settle "
+            f"+ measure): a protocol longer than {MAX_PLAN_S / 3600:g} h needs --allow-long "
+            f"(rig check --allow-long, rig run --allow-long)")])
+    return plan
 
 
 # --------------------------------------------------------------------------------------------
 # loading
 
-def parse(text: str, source: str | Path | None = None) -> Plan:
-    """Validate and expand protocol YAML text. Raises ProtocolError."""
+def _validate(text: str, source: str | Path | None) -> Protocol:
+    """The protocol model of YAML text: read strictly, then the schema. Raises ProtocolError."""
     fname = str(source) if source is not None else None
-    if len(text.encode("utf-8", "replace")) > MAX_FILE_BYTES:
-        raise ProtocolError([ErrorItem(fname, None, "", f"file is larger than {MAX_FILE_BYTES} bytes")])
     try:
-        data = yaml.load(text, Loader=yaml.SafeLoader)  # noqa: S506 - SafeLoader, explicitly
-    except yaml.YAMLError as e:
-        raise ProtocolError([_yaml_error(e, text, fname)]) from None
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError as e:  # pragma: no cover - load succeeded, so compose does too
-        raise ProtocolError([_yaml_error(e, text, fname)]) from None
-    if not isinstance(data, dict):
+        doc = yamlsafe.load_text(text, max_bytes=MAX_FILE_BYTES)
+    except yamlsafe.YamlInputError as e:
+        raise ProtocolError([ErrorItem(fname, e.line, e.field, e.message)]) from None
+    if not isinstance(doc.data, dict):
         raise ProtocolError([ErrorItem(fname, 1, "", "a protocol must be a mapping of keys "
                                        "(name, description, limits, defaults, sweeps, ...)")])
-    dups = _duplicate_keys(root)
-    if dups:
-        raise ProtocolError([ErrorItem(fname, line, fld, f"key '{key}' appears twice in one mapping")
-                             for fld, key, line in dups])
     try:
-        protocol = Protocol.model_validate(data)
+        protocol = Protocol.model_validate(doc.data)
     except ValidationError as e:
-        raise ProtocolError([_pydantic_item(err, root, fname) for err in e.errors()]) from None
+        raise ProtocolError([_pydantic_item(err, doc.root, fname) for err in e.errors()]) from None
     protocol._source = Path(source) if source is not None else None
     protocol._text = text
-    protocol._nodes = root
-    return expand(protocol)
+    protocol._nodes = doc.root
+    return protocol
 
 
-def load(path: str | Path) -> Plan:
-    """Read, validate and expand a protocol file (a path, or the name of a shipped protocol:
-    see resolve). Raises ProtocolError."""
-    p = resolve(path)
+def parse(text: str, source: str | Path | None = None, *, allow_long: bool = False) -> Plan:
+    """Validate and expand protocol YAML text. Raises ProtocolError."""
+    return expand(_validate(text, source), allow_long=allow_long)
+
+
+def _read(p: Path) -> str:
     try:
-        raw = p.read_bytes()
+        return yamlsafe.read_text(p, MAX_FILE_BYTES)
     except OSError as e:
         raise ProtocolError([ErrorItem(str(p), None, "", f"cannot read: {e.strerror or e}")]) from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise ProtocolError([ErrorItem(str(p), raw[:e.start].count(b"\n") + 1, "",
-                                       "not UTF-8 text")]) from None
-    return parse(text, p)
+    except yamlsafe.YamlInputError as e:
+        raise ProtocolError([ErrorItem(str(p), e.line, e.field, e.message)]) from None
+
+
+def load(path: str | Path, *, allow_long: bool = False) -> Plan:
+    """Read, validate and expand a protocol file (a path, or the name of a shipped protocol:
+    see resolve), checking it against its own limits. Raises ProtocolError."""
+    p = resolve(path)
+    return parse(_read(p), p, allow_long=allow_long)
+
+
+# --------------------------------------------------------------------------------------------
+# the rig's limits
+
+@dataclass(frozen=True)
+class RigPlan:
+    """A plan checked against the limits in force on a rig: the stricter of the protocol's and
+    the rig file's, each step inside them. What `rig check` prints and `rig run` runs."""
+    plan: Plan
+    config: "RigConfig"
+    rig_text: str
+    rig_path: Path
+    limits: "LimitsInForce"
+
+
+def load_on_rig(path: str | Path, rig_file: str | Path | None = None, *,
+                allow_long: bool = False) -> RigPlan:
+    """The one check of a protocol against a rig, for `rig check` and `rig run` alike: load the
+    protocol (as `load`), read the rig file (`rig_file`, else the protocol's `rig`, else the
+    built-in simulated rig), take the limits in force (rig.runner.effective_limits: the stricter
+    of each) and check every step against them. Raises ProtocolError (the protocol, or a step
+    outside the limits in force: the protocol's file, line and field) or
+    drivers.rigfile.RigFileError (the rig file)."""
+    from drivers.rigfile import load_rig
+    from rig.runner import effective_limits
+    plan = load(path, allow_long=allow_long)
+    config, rig_text, rig_path = load_rig(Path(rig_file) if rig_file else plan.rig_file)
+    limits = effective_limits(plan, config)
+    check_limits(plan, limits, rig_path)
+    return RigPlan(plan=plan, config=config, rig_text=rig_text, rig_path=rig_path, limits=limits)
+
+
+def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | None = None) -> None:
+    """Every step against the limits in force (SI, as rig.runner.Limits holds them): the drive
+    amplitude, the frequency range, the accumulator pressure, the load mass and the generator's
+    output window |bias| + Vpp/2. Raises ProtocolError, one line per problem (at most 20), each
+    at the protocol's file, line and field where the setpoint was given."""
+    rig = f"the rig file {rig_path}" if rig_path is not None else "the rig file"
+    src = limits.source
+
+    def who(name: str) -> str:
+        return {"protocol": "the protocol's limits", "rig": rig,
+                "both": f"the protocol and {rig}"}.get(src.get(name, ""), "the limits in force")
+
+    fname = str(plan.source) if plan.source is not None else None
+    nodes = plan.protocol._nodes
+    items: list[ErrorItem] = []
+    for step, org in zip(plan.steps, plan.origins):
+        sp = step.setpoints
+        peak = abs(sp.bias_v) + sp.vpp_v / 2
+        acc_mpa, max_mpa = sp.accumulator_pa / MPA, limits.max_pressure_pa / MPA
+        checks = (
+            (sp.vpp_v > limits.max_vpp_v, org.vpp_v,
+             f"vpp_v = {_g(sp.vpp_v)} V is above max_vpp_v = {_g(limits.max_vpp_v)} V of "
+             f"{who('max_vpp_v')}"),
+            (sp.frequency_hz > limits.max_frequency_hz, org.frequency_hz,
+             f"frequency_hz = {_g(sp.frequency_hz)} Hz is above max_frequency_hz = "
+             f"{_g(limits.max_frequency_hz)} Hz of {who('max_frequency_hz')}"),
+            (sp.frequency_hz < limits.min_frequency_hz, org.frequency_hz,
+             f"frequency_hz = {_g(sp.frequency_hz)} Hz is below min_frequency_hz = "
+             f"{_g(limits.min_frequency_hz)} Hz of {who('min_frequency_hz')}"),
+            (acc_mpa > max_mpa, org.accumulator_mpa,
+             f"accumulator_mpa = {_g(acc_mpa)} MPa is above max_pressure_mpa = {_g(max_mpa)} MPa "
+             f"of {who('max_pressure_pa')}"),
+            (sp.load_kg > limits.max_load_kg, org.load_kg,
+             f"load_kg = {_g(sp.load_kg)} kg is above max_load_kg = {_g(limits.max_load_kg)} kg "
+             f"of {who('max_load_kg')}"),
+            (peak > limits.max_output_v + 1e-12, org.bias_v,      # as rig.runner.check_plan
+             f"|bias| + Vpp/2 = {_g(peak)} V is beyond the generator's output window "
+             f"+-{_g(limits.max_output_v)} V (generator.max_output_v of {rig})"),
+        )
+        for bad, loc, msg in checks:
+            if bad:
+                items.append(ErrorItem(fname, _line_for(nodes, loc), _field(loc),
+                                       f"{step.describe()}: {msg}"))
+        if len(items) >= 20:
+            break
+    if items:
+        raise ProtocolError(items)
 
 
 def shipped_dir() -> Path:
@@ -703,22 +843,7 @@ def _field(loc: tuple) -> str:
 
 def _line_for(root: Any, loc: tuple) -> int | None:
     """The YAML line (1-based) of the deepest node a pydantic/our location reaches."""
-    if root is None:
-        return None
-    node = root
-    line = node.start_mark.line + 1
-    for item in loc:
-        if isinstance(node, yaml.MappingNode) and isinstance(item, str):
-            for k, v in node.value:
-                if isinstance(k, yaml.ScalarNode) and k.value == item:
-                    line = k.start_mark.line + 1
-                    node = v
-                    break
-        elif isinstance(node, yaml.SequenceNode) and isinstance(item, int):
-            if 0 <= item < len(node.value):
-                node = node.value[item]
-                line = node.start_mark.line + 1
-    return line
+    return yamlsafe.line_of(root, loc)
 
 
 def _model_at(loc: tuple) -> type[BaseModel] | None:
@@ -792,79 +917,3 @@ def _expected(kind: str) -> str:
     if kind.startswith("string"):
         return "text"
     return "another type"
-
-
-def _yaml_error(e: yaml.YAMLError, text: str, fname: str | None) -> ErrorItem:
-    mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
-    line = mark.line + 1 if mark is not None else None
-    problem = getattr(e, "problem", None) or str(e)
-    fld = ""
-    if isinstance(e, yaml.constructor.ConstructorError):
-        # a tag the safe loader refuses (e.g. !!python/object): find the field that holds it
-        try:
-            root = yaml.compose(text, Loader=yaml.SafeLoader)
-            hit = _find_tag(root, ())
-            if hit:
-                fld, node = hit
-                line = node.start_mark.line + 1
-                problem = (f"YAML tag {node.tag.replace('tag:yaml.org,2002:', '!!')} is not "
-                           f"allowed: protocols are read with a safe loader (plain mappings, "
-                           f"lists, text, numbers, true/false only)")
-        except yaml.YAMLError:
-            pass
-    cmark = getattr(e, "context_mark", None)
-    context = getattr(e, "context", None)
-    if context and cmark is not None and cmark is not mark:
-        problem += f" ({context} that starts on line {cmark.line + 1})"
-        if not fld:
-            fld = _key_near(text, cmark.line + 1)
-    if not fld and line is not None:
-        fld = _key_near(text, line)
-    return ErrorItem(fname, line, fld or "(YAML)", f"malformed YAML: {problem}" if not
-                     isinstance(e, yaml.constructor.ConstructorError) else problem)
-
-
-_STD_TAGS = {f"tag:yaml.org,2002:{t}" for t in
-             ("map", "seq", "str", "int", "float", "bool", "null", "timestamp", "merge")}
-
-
-def _find_tag(node: Any, path: tuple) -> tuple[str, Any] | None:
-    if node.tag not in _STD_TAGS:
-        return _field(path) or "(document)", node
-    if isinstance(node, yaml.MappingNode):
-        for k, v in node.value:
-            hit = _find_tag(v, path + (k.value if isinstance(k, yaml.ScalarNode) else "?",))
-            if hit:
-                return hit
-    elif isinstance(node, yaml.SequenceNode):
-        for i, v in enumerate(node.value):
-            hit = _find_tag(v, path + (i,))
-            if hit:
-                return hit
-    return None
-
-
-def _key_near(text: str, line: int) -> str:
-    """The YAML key on `line` or the nearest line above (for syntax errors)."""
-    lines = text.splitlines()
-    for i in range(min(line, len(lines)) - 1, -1, -1):
-        m = re.match(r"^\s*(?:-\s+)?([A-Za-z_][\w-]*)\s*:", lines[i])
-        if m:
-            return m.group(1)
-    return ""
-
-
-def _duplicate_keys(node: Any, path: tuple = ()) -> list[tuple[str, str, int]]:
-    out = []
-    if isinstance(node, yaml.MappingNode):
-        seen = set()
-        for k, v in node.value:
-            key = k.value if isinstance(k, yaml.ScalarNode) else None
-            if key is not None and key in seen:
-                out.append((_field(path + (key,)), key, k.start_mark.line + 1))
-            seen.add(key)
-            out += _duplicate_keys(v, path + (key,))
-    elif isinstance(node, yaml.SequenceNode):
-        for i, v in enumerate(node.value):
-            out += _duplicate_keys(v, path + (i,))
-    return out

@@ -29,6 +29,11 @@ def _fail(err: "P.ProtocolError") -> None:
     raise SystemExit(2)
 
 
+def _fail_rig(err: Exception) -> None:
+    click.echo(f"error: rig file rejected\n{err}", err=True)
+    raise SystemExit(2)
+
+
 _COLS = [("step", "", 4), ("frequency", "Hz", 9), ("Vpp", "V", 5), ("bias", "V", 5),
          ("accumulator", "MPa", 11), ("load", "kg", 5), ("ramp", "s", 5), ("settle", "s", 6),
          ("measure", "s", 7)]
@@ -50,42 +55,42 @@ def format_steps(plan: "P.Plan") -> str:
     return "\n".join(lines)
 
 
-def format_limits(plan: "P.Plan") -> str:
-    lim = plan.protocol.limits
-    return "\n".join([
-        f"  pressure      <= {lim.max_pressure_mpa:g} MPa",
-        f"  coil current  <= {lim.max_coil_current_a:g} A (checked on every sample while running)",
-        f"  drive         <= {lim.max_vpp_v:g} Vpp",
-        f"  frequency     {lim.min_frequency_hz:g} .. {lim.max_frequency_hz:g} Hz",
-        f"  load mass     <= {lim.max_load_kg:g} kg",
-    ])
-
-
 @click.command("check")
 @click.argument("protocol_file", metavar="PROTOCOL.yaml")
+@click.option("--rig", "rig_file", metavar="FILE", default=None,
+              help="Rig file whose limits apply, as for `rig run` (default: the protocol's "
+                   "`rig`, else the built-in simulated rig).")
+@click.option("--allow-long", is_flag=True,
+              help="Accept a protocol of more than 24 h of rig time.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only the summary, not every step.")
-def check(protocol_file: str, quiet: bool) -> None:
-    """Validate a protocol and print its expanded steps, the limits in force and the
-    estimated duration. Exits 2 if the protocol is rejected."""
+def check(protocol_file: str, rig_file: str | None, allow_long: bool, quiet: bool) -> None:
+    """Validate a protocol against its own limits and the rig's, exactly as `rig run` does, and
+    print its expanded steps, the limits in force and the estimated duration. Exits 2 if the
+    protocol (or the rig file) is rejected."""
+    from drivers.rigfile import RigFileError
     from rig import protocol as P
     try:
-        plan = P.load(protocol_file)
+        checked = P.load_on_rig(protocol_file, rig_file, allow_long=allow_long)
     except P.ProtocolError as e:
         _fail(e)
         return
+    except RigFileError as e:
+        _fail_rig(e)
+        return
+    plan = checked.plan
     pr = plan.protocol
     click.echo(f"protocol  {pr.name}  ({plan.source})")
     click.echo(f"          {pr.description}")
     if pr.operator:
         click.echo(f"operator  {pr.operator}")
-    if plan.rig_file is not None:
-        click.echo(f"rig file  {plan.rig_file}")
+    click.echo(f"rig       {checked.config.name}  ({checked.rig_path})")
     if not quiet:
         click.echo("")
         click.echo(format_steps(plan))
     click.echo("")
-    click.echo("limits in force:")
-    click.echo(format_limits(plan))
+    click.echo("limits in force (the stricter of protocol and rig):")
+    for line in checked.limits.describe():
+        click.echo(line)
     click.echo("")
     click.echo(f"{len(plan)} steps, {plan.prompt_count} operator prompts")
     click.echo(f"estimated duration {_dur(plan.total_s)} (settle {_dur(plan.settle_s)}, of which "
@@ -105,7 +110,7 @@ def protocols() -> None:
     rows = []
     for f in files:
         try:
-            plan = P.load(f)
+            plan = P.load(f, allow_long=True)      # a listing: long ones are shown
             rows.append((f.name, str(len(plan)), _dur(plan.total_s), plan.protocol.description))
         except P.ProtocolError as e:
             rows.append((f.name, "-", "-", f"INVALID: {e.errors[0]}"))

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import time
 import traceback
-from pathlib import Path
 
 import click
 
@@ -45,9 +44,10 @@ from .protocol_cli import _dur as _fmt_s  # one duration format for check and ru
               help="Viewer address for --rerun connect (e.g. rerun+http://127.0.0.1:9876/proxy).")
 @click.option("--twin/--no-twin", default=True, show_default=True,
               help="Run the model beside the test and record model and residuals.")
+@click.option("--allow-long", is_flag=True, help="Accept a protocol of more than 24 h of rig time.")
 @click.option("--debug", is_flag=True, help="Show the traceback of an unexpected error.")
 def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes: bool,
-        rerun: str, rerun_url: str | None, twin: bool, debug: bool) -> None:
+        rerun: str, rerun_url: str | None, twin: bool, allow_long: bool, debug: bool) -> None:
     """Run PROTOCOL.yaml on the rig and write one HDF5 session file.
 
     The protocol is validated before any instrument is touched. The rig is brought to its safe
@@ -60,33 +60,24 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
 
     Exit codes: 0 completed, 1 failed, 2 bad input, 3 aborted by a trip, 130 interrupted.
     """
-    from drivers.rigfile import RigFileError, load_rig
+    from drivers.rigfile import RigFileError
     from rig import protocol as P
     from rig import runner as R
 
-    # 1. the protocol, before anything else
+    # 1-3. the protocol, the rig file (--rig, else the protocol's, else the built-in simulated
+    # rig) and every step against the limits in force: one check, the one `rig check` makes
     try:
-        plan = P.load(protocol_file)
+        checked = P.load_on_rig(protocol_file, rig_file, allow_long=allow_long)
     except P.ProtocolError as e:
         click.echo(f"error: protocol rejected\n{e}", err=True)
         raise SystemExit(EXIT_USAGE) from None
-
-    # 2. the rig file: --rig, else the protocol's, else the built-in simulated rig
-    rig_path = Path(rig_file) if rig_file else plan.rig_file
-    try:
-        config, _text, path = load_rig(rig_path)
     except RigFileError as e:
         _usage(f"rig file rejected\n{e}")
+    plan, config, path, limits = checked.plan, checked.config, checked.rig_path, checked.limits
+    rig_path = path
     if fast and not config.simulated:
         _usage(f"--fast runs the rig on a virtual clock, which only the simulated rig has: "
                f"{path} describes real hardware (simulated: false). Run without --fast.")
-
-    # 3. the limits in force, and every step against them, still before touching anything
-    limits = R.effective_limits(plan, config)
-    try:
-        R.check_plan(plan, limits)
-    except R.LimitsError as e:
-        _usage(str(e))
 
     click.echo(f"protocol  {plan.name}  ({plan.source})  {len(plan.steps)} steps, "
                f"{_fmt_s(plan.total_s)} of rig time")

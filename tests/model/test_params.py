@@ -75,7 +75,7 @@ def test_bad_overrides_name_parameter_and_range(item, words):
 def test_malformed_file(tmp_path):
     f = tmp_path / "bad.yaml"
     f.write_text("K: [1,\n")
-    with pytest.raises(ParameterError, match="bad.yaml: not valid YAML"):
+    with pytest.raises(ParameterError, match=r"bad.yaml:\d+: .*not valid YAML"):
         load_params(f)
     with pytest.raises(ParameterError, match="cannot read"):
         load_params(tmp_path / "missing.yaml")

@@ -266,7 +266,7 @@ def test_bad_axis_and_values_form(tmp_path):
 def test_malformed_yaml(tmp_path):
     text = GOOD.replace("values: [0.4, 0.6]", "values: [0.4, 0.6")
     e = bad(tmp_path, text)
-    assert "malformed YAML" in str(e)
+    assert "not valid YAML" in str(e)
     assert abs(e.line - line_of(text, "[0.4, 0.6")) <= 1
 
 
@@ -347,7 +347,7 @@ def test_cli_subprocess_exit_code(tmp_path):
                        timeout=60)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr + r.stdout
-    assert str(p) in r.stderr and "malformed YAML" in r.stderr
+    assert str(p) in r.stderr and "not valid YAML" in r.stderr
 
 
 def test_ramp_longer_than_settle_in_defaults(tmp_path):
