@@ -307,6 +307,7 @@ def _syntax_error(e: yaml.YAMLError, text: str) -> YamlInputError:
     if "nesting depth" in problem:     # libyaml's own bound (1000), above ours
         problem = (f"nested too deep (mappings and lists inside one another): at most "
                    f"{MAX_DEPTH} levels are allowed")
+        context = None
     fld = ""
     if context and cmark is not None and cmark is not mark:
         problem += f" ({context} that starts on line {cmark.line + 1})"
