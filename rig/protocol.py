@@ -720,11 +720,18 @@ def load_on_rig(path: str | Path, rig_file: str | Path | None = None, *,
     built-in simulated rig), take the limits in force (rig.runner.effective_limits: the stricter
     of each) and check every step against them. Raises ProtocolError (the protocol, or a step
     outside the limits in force: the protocol's file, line and field) or
-    drivers.rigfile.RigFileError (the rig file)."""
-    from drivers.rigfile import load_rig
+    drivers.rigfile.RigFileError (the rig file, or the parameter file its simulation names)."""
+    from drivers.rigfile import RigFileError, load_rig
+    from model.params import ParameterError, load_params
     from rig.runner import effective_limits
     plan = load(path, allow_long=allow_long)
     config, rig_text, rig_path = load_rig(Path(rig_file) if rig_file else plan.rig_file)
+    sim = config.simulation
+    if config.simulated and sim is not None and (sim.params or sim.set):
+        try:       # the simulated plant's parameter file, read now as the rig will read it
+            load_params(sim.params, tuple(sim.set))
+        except ParameterError as e:
+            raise RigFileError(f"{rig_path}: simulation parameters: {e}") from None
     limits = effective_limits(plan, config)
     check_limits(plan, limits, rig_path)
     return RigPlan(plan=plan, config=config, rig_text=rig_text, rig_path=rig_path, limits=limits)
