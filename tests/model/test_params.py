@@ -82,3 +82,38 @@ def test_malformed_file(tmp_path):
     f.write_text("!!python/object/apply:os.system ['echo hi']\n")
     with pytest.raises(ParameterError):
         load_params(f)
+
+
+# ---------------------------------------------------------------- strict reading (model/yamlsafe.py)
+
+LAUGHS_PARAMS = ('K: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n'
+                 'c: [*b, *b, *b, *b, *b, *b, *b, *b, *b]\n')
+
+
+@pytest.mark.parametrize("text, where, word", [
+    (LAUGHS_PARAMS, ":1: K: ", "anchor &a"),
+    ("K: " + "[" * 5000 + "]" * 5000 + "\n", ":1: K: ", "nested too deep"),
+    ("K: 0.8\nzeta: .nan\n", ":2: zeta: ", "not a finite number"),
+    ("hydraulic:\n  V_th: {value: .inf}\n", ":2: hydraulic.V_th.value: ", "not a finite number"),
+    ("K: 0.8\nK: 0.9\n", ":2: K: ", "twice"),
+])
+def test_bad_parameter_file_names_line_and_field(tmp_path, text, where, word):
+    f = tmp_path / "p.yaml"
+    f.write_text(text)
+    with pytest.raises(ParameterError) as e:
+        load_params(f)
+    assert str(e.value).startswith(f"{f}{where}") and word in str(e.value)
+
+
+def test_random_bytes_parameter_file(tmp_path):
+    import os
+    f = tmp_path / "p.yaml"
+    f.write_bytes(b"\xff" + os.urandom(4096))
+    with pytest.raises(ParameterError, match=rf"^{f}:1: not UTF-8 text"):
+        load_params(f)
+
+
+def test_override_text_read_strictly():
+    with pytest.raises(ParameterError, match=r"^session:/meta/parameters.yaml:1: K: YAML anchor"):
+        ParameterSet().override_text("K: &a 0.9\n", "session:/meta/parameters.yaml")
+    assert ParameterSet().override_text("K: 0.9\n", "s").params().K == 0.9

@@ -400,3 +400,77 @@ def test_too_many_steps_in_total(tmp_path, monkeypatch):
     monkeypatch.setattr(P, "MAX_STEPS", 10)
     e = bad(tmp_path, GOOD)
     assert "more than 10 steps" in str(e)
+
+
+# ---------------------------------------------------------------- bounds (issue 13)
+
+@pytest.mark.parametrize("values", ["{start: -1.0e+308, stop: 1.0e+308, step: 1}",
+                                    "{start: -1.0e+308, stop: 1.0e+308, num: 3}",
+                                    "{start: 0, stop: 1.0e+300, step: 1.0e-300}"])
+def test_ranges_that_overflow_are_refused(tmp_path, values):
+    e = bad(tmp_path, GOOD.replace("{start: 0, stop: 16, step: 8}", values))
+    assert e.field == "sweeps[0].inner.values"
+
+
+def test_steps_counted_before_expansion(tmp_path):
+    """10^15 steps: refused by counting (expanding them would never end)."""
+    text = GOOD.replace("values: [0.4, 0.6]", "values: {start: 0.1, stop: 1, num: 100000}")
+    text = text.replace("{start: 0, stop: 16, step: 8}", "{start: 0, stop: 16, num: 100000}")
+    text = text.replace("values: [4, 6]", "values: {start: 1, stop: 8, num: 100000}")
+    e = bad(tmp_path, text)
+    assert e.field == "sweeps" and f"expands to {10 ** 15} steps" in str(e)
+
+
+@pytest.mark.parametrize("old, new", [("settle_s: 0.3", "settle_s: 86401"),
+                                      ("measure_s: 0.5", "measure_s: 86401"),
+                                      ("ramp_s: 0.1", "ramp_s: 86401")])
+def test_durations_bounded(tmp_path, old, new):
+    e = bad(tmp_path, GOOD.replace(old, new))
+    assert e.field == f"defaults.{old.split(':')[0]}" and "less than or equal to 86400" in str(e)
+
+
+def test_plan_over_24_h_needs_allow_long(tmp_path):
+    text = GOOD.replace("measure_s: 0.5", "measure_s: 7500")      # 12 steps of 7500.3 s: 25 h
+    e = bad(tmp_path, text)
+    assert e.field == "sweeps" and e.line == line_of(text, "sweeps:")
+    assert "25 h of rig time" in str(e) and "--allow-long" in str(e)
+    plan = P.load(write(tmp_path, text), allow_long=True)
+    assert plan.total_s == pytest.approx(12 * 7500.3)
+
+
+def test_nan_refused_from_python_too():
+    """The schema refuses NaN and inf itself (a Protocol built in Python, not from YAML)."""
+    with pytest.raises(Exception, match="finite"):
+        P.Defaults(settle_s=0.3, measure_s=float("nan"))
+    with pytest.raises(Exception, match="finite"):
+        P.Fixed(bias_v=float("inf"))
+
+
+def test_load_on_rig_checks_the_rig_limits(tmp_path):
+    """Inside the protocol's limits (450 Hz) but not the rig's: a rig file allowing 300 Hz."""
+    rig_file = tmp_path / "rig.yaml"
+    rig_file.write_text((Path(P.__file__).parents[1] / "drivers" / "simulated_rig.yaml")
+                        .read_text().replace("max_frequency_hz: 1000", "max_frequency_hz: 150"))
+    p = write(tmp_path, GOOD)
+    with pytest.raises(P.ProtocolError) as ei:
+        P.load_on_rig(p, rig_file)
+    e = ei.value
+    assert (e.file, e.line, e.field) == (str(p), line_of(GOOD, "frequency_hz: 200"),
+                                         "defaults.frequency_hz")
+    assert f"above max_frequency_hz = 150 Hz of the rig file {rig_file}" in str(e)
+    ok = P.load_on_rig(p)                                   # the built-in rig: 1000 Hz
+    assert ok.limits.max_frequency_hz == 450 and ok.limits.source["max_frequency_hz"] == "protocol"
+    assert len(ok.plan) == 12 and ok.config.simulated
+
+
+def test_load_on_rig_bad_rig_file(tmp_path):
+    from drivers.rigfile import RigFileError
+    f = tmp_path / "rig.yaml"
+    f.write_text("name: &n x\n")
+    with pytest.raises(RigFileError, match=rf"^{f}:1: field 'name': YAML anchor &n"):
+        P.load_on_rig(write(tmp_path, GOOD), f)
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED_STEPS))
+def test_shipped_run_on_the_builtin_rig(name):
+    assert len(P.load_on_rig(name).plan) == EXPECTED_STEPS[name]
