@@ -745,9 +745,11 @@ def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | Non
     rig = f"the rig file {rig_path}" if rig_path is not None else "the rig file"
     src = limits.source
 
-    def who(name: str) -> str:
-        return {"protocol": "the protocol's limits", "rig": rig,
-                "both": f"the protocol and {rig}"}.get(src.get(name, ""), "the limits in force")
+    def who(name: str) -> str:      # "(rig), set by the rig file ...", as Limits.describe tags it
+        tag = src.get(name, "")
+        by = {"protocol": "the protocol's limits", "rig": rig,
+              "both": f"the protocol and {rig}"}.get(tag, "the limits in force")
+        return f"({tag}), set by {by}" if tag else f"set by {by}"
 
     fname = str(plan.source) if plan.source is not None else None
     nodes = plan.protocol._nodes
@@ -758,20 +760,20 @@ def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | Non
         acc_mpa, max_mpa = sp.accumulator_pa / MPA, limits.max_pressure_pa / MPA
         checks = (
             (sp.vpp_v > limits.max_vpp_v, org.vpp_v,
-             f"vpp_v = {_g(sp.vpp_v)} V is above max_vpp_v = {_g(limits.max_vpp_v)} V of "
+             f"vpp_v = {_g(sp.vpp_v)} V is above max_vpp_v = {_g(limits.max_vpp_v)} V "
              f"{who('max_vpp_v')}"),
             (sp.frequency_hz > limits.max_frequency_hz, org.frequency_hz,
              f"frequency_hz = {_g(sp.frequency_hz)} Hz is above max_frequency_hz = "
-             f"{_g(limits.max_frequency_hz)} Hz of {who('max_frequency_hz')}"),
+             f"{_g(limits.max_frequency_hz)} Hz {who('max_frequency_hz')}"),
             (sp.frequency_hz < limits.min_frequency_hz, org.frequency_hz,
              f"frequency_hz = {_g(sp.frequency_hz)} Hz is below min_frequency_hz = "
-             f"{_g(limits.min_frequency_hz)} Hz of {who('min_frequency_hz')}"),
+             f"{_g(limits.min_frequency_hz)} Hz {who('min_frequency_hz')}"),
             (acc_mpa > max_mpa, org.accumulator_mpa,
              f"accumulator_mpa = {_g(acc_mpa)} MPa is above max_pressure_mpa = {_g(max_mpa)} MPa "
-             f"of {who('max_pressure_pa')}"),
+             f"{who('max_pressure_pa')}"),
             (sp.load_kg > limits.max_load_kg, org.load_kg,
              f"load_kg = {_g(sp.load_kg)} kg is above max_load_kg = {_g(limits.max_load_kg)} kg "
-             f"of {who('max_load_kg')}"),
+             f"{who('max_load_kg')}"),
             (peak > limits.max_output_v + 1e-12, org.bias_v,      # as rig.runner.check_plan
              f"|bias| + Vpp/2 = {_g(peak)} V is beyond the generator's output window "
              f"+-{_g(limits.max_output_v)} V (generator.max_output_v of {rig})"),

@@ -76,7 +76,7 @@ CASES = {
                      "bias_v: .nan", ("not a finite number",)),
     # inside the protocol's own limits, far outside the simulated rig's (1000 Hz, 10 Vpp, 6 MPa)
     "1e12_against_the_rig": Case(E12, "defaults.vpp_v", "  vpp_v: 1.0e+12",
-                                 ("above max_vpp_v = 10 V of the rig file",)),
+                                 ("above max_vpp_v = 10 V (rig), set by the rig file",)),
     "longer_than_24h": Case(edit(SMOKE, "measure_s: 0.3", "measure_s: 30000"), "sweeps", "sweeps:",
                             ("needs --allow-long",)),
 }
@@ -136,7 +136,7 @@ def test_check_and_run_name_the_same_limits(tmp_path):
     lines = []
     for r in msgs:
         assert_refused(r, f"{bad}:{line_of(bad.read_text(), 'values: [30]')}: sweeps[1].values[0]: ",
-                       ("load_kg = 30 kg is above max_load_kg = 25 kg of the rig file",))
+                       ("load_kg = 30 kg is above max_load_kg = 25 kg (rig), set by the rig file",))
         lines.append([ln for ln in r.stderr.splitlines() if "p.yaml" in ln or "bad.yaml" in ln])
     assert lines[0] == lines[1]                              # word for word the same refusal
     assert not (tmp_path / "s").exists()

@@ -457,7 +457,7 @@ def test_load_on_rig_checks_the_rig_limits(tmp_path):
     e = ei.value
     assert (e.file, e.line, e.field) == (str(p), line_of(GOOD, "frequency_hz: 200"),
                                          "defaults.frequency_hz")
-    assert f"above max_frequency_hz = 150 Hz of the rig file {rig_file}" in str(e)
+    assert f"above max_frequency_hz = 150 Hz (rig), set by the rig file {rig_file}" in str(e)
     ok = P.load_on_rig(p)                                   # the built-in rig: 1000 Hz
     assert ok.limits.max_frequency_hz == 450 and ok.limits.source["max_frequency_hz"] == "protocol"
     assert len(ok.plan) == 12 and ok.config.simulated
