@@ -11,7 +11,7 @@ What it refuses, each as one `YamlInputError` naming the line and the field:
   while the document is composed, at the first anchor, so an alias bomb (billion laughs) is never
   expanded;
 - nesting deeper than `max_depth` mappings and lists (checked before each level is entered: no
-  recursion error, however deep the input);
+  recursion error, however deep the input), more than `max_nodes` nodes;
 - tags other than YAML's plain ones (`!!python/object`, `!!binary`, `!!set`, ...);
 - the same key twice in one mapping;
 - numbers that are not finite: `.nan`, `.inf`, `1.0e+400` (which overflows to inf), and a plain
@@ -53,12 +53,16 @@ except ImportError:  # pragma: no cover - PyYAML built without libyaml: the pure
             _PyParser.__init__(self)
 
 __all__ = ["YamlInputError", "Document", "YamlValue", "read_text", "decode", "load_text",
-           "line_of", "field_name", "MAX_BYTES", "MAX_DEPTH", "MAX_INT"]
+           "line_of", "field_name", "MAX_BYTES", "MAX_DEPTH", "MAX_NODES", "MAX_INT"]
 
 #: files larger than this are refused (every file these readers take is a few kB)
 MAX_BYTES = 1_000_000
 #: mappings and lists nested deeper than this are refused (the protocol needs about 12)
 MAX_DEPTH = 32
+#: documents of more nodes (mappings, lists, keys and values) than this are refused: reading one
+#: costs some microseconds, and a protocol has about a hundred (its longest list of values is
+#: bounded lower, by rig.protocol.MAX_STEPS)
+MAX_NODES = 50_000
 #: integers beyond +-MAX_INT are refused (64 bits)
 MAX_INT = 2 ** 63 - 1
 
@@ -75,6 +79,9 @@ _STR_TAG = "tag:yaml.org,2002:str"
 _NOT_TEXT = re.compile("[^\x09\x0A\x0D\x20-\x7E\x85\xA0-\uD7FF\uE000-\uFFFD\U00010000-\U0010FFFF]")
 # text that a float() reader takes as a number with an exponent: 1e400 (YAML 1.1 keeps it text)
 _EXPONENT_TEXT = re.compile(r"[-+]?(\d[\d_]*\.?[\d_]*|\.\d[\d_]*)[eE][-+]?\d+")
+# a float of this form is finite without building it: no exponent, inf or nan, < 300 digits
+_SURELY_FINITE = re.compile(r"[-+]?[0-9_]{0,150}\.[0-9_]{0,150}")
+_SURELY_SMALL_INT = re.compile(r"[-+]?[0-9_]{1,18}")
 _INT_DIGITS = 20        # more digits than any 64-bit integer has (bases 8-16 have fewer)
 
 
@@ -155,12 +162,14 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
     """libyaml's (or PyYAML's) parser, PyYAML's composer with the checks of this module before
     every node, PyYAML's safe constructor."""
 
-    def __init__(self, text: str, max_depth: int, allow_inf: frozenset[str]) -> None:
+    def __init__(self, text: str, max_depth: int, max_nodes: int, allow_inf: frozenset[str]) -> None:
         _Parser.__init__(self, text)
         SafeConstructor.__init__(self)
         Resolver.__init__(self)
         Composer.__init__(self)
         self._max_depth = max_depth
+        self._max_nodes = max_nodes
+        self._nodes = 0
         self._allow_inf = allow_inf
         self._path: list[str | int] = []
         self._depth = 0
@@ -186,6 +195,10 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
             self._fail(f"YAML anchor &{event.anchor} is not allowed: write the value out where "
                        f"it is used (these files are read without anchors and aliases)",
                        event.start_mark, loc)
+        self._nodes += 1
+        if self._nodes > self._max_nodes:
+            self._fail(f"more than {self._max_nodes} values (keys, values and items of lists "
+                       f"together): at most {self._max_nodes} are allowed", event.start_mark, loc)
         collection = isinstance(event, (MappingStartEvent, SequenceStartEvent))
         if collection and self._depth >= self._max_depth:
             self._fail(f"nested more than {self._max_depth} levels deep (mappings and lists "
@@ -210,8 +223,9 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
         return node
 
     def _check_scalar(self, node: ScalarNode, loc: list[str | int]) -> None:
-        fld = field_name(loc)
         if node.tag == _INT_TAG:
+            if _SURELY_SMALL_INT.fullmatch(node.value):  # most integers: within 64 bits
+                return
             digits = node.value.lstrip("+-").replace("_", "")
             if len(digits) > _INT_DIGITS:
                 self._fail(f"integer {node.value[:24]}... is too large (at most {MAX_INT})",
@@ -221,8 +235,11 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
                 self._fail(f"integer {node.value} is too large (at most {MAX_INT})",
                            node.start_mark, loc)
         elif node.tag == _FLOAT_TAG:
+            if _SURELY_FINITE.fullmatch(node.value):   # most numbers: no need to build them here
+                return
             value = self._construct(node, loc)
             if isinstance(value, float) and not math.isfinite(value):
+                fld = field_name(loc)
                 if not (value == math.inf and fld in self._allow_inf):
                     self._fail(f"{node.value} is not a finite number: NaN and infinity are not "
                                f"allowed{' (only inf)' if fld in self._allow_inf else ''}; give a "
@@ -258,13 +275,13 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
 
 
 def load_text(text: str, *, max_depth: int = MAX_DEPTH, allow_inf: Sequence[str] = (),
-              max_bytes: int = MAX_BYTES) -> Document:
+              max_bytes: int = MAX_BYTES, max_nodes: int = MAX_NODES) -> Document:
     """Parse one YAML document with every check of this module. `allow_inf`: fields (as
     `field_name` writes them) where `.inf` is a legitimate value. YamlInputError otherwise."""
     if len(text) > max_bytes:
         raise YamlInputError(f"file is larger than {max_bytes} bytes (these files are a few kB)")
     check_text(text)
-    loader = _StrictLoader(text, max_depth, frozenset(allow_inf))
+    loader = _StrictLoader(text, max_depth, max_nodes, frozenset(allow_inf))
     try:
         root = loader.get_single_node()
         data: YamlValue = loader.construct_document(root) if root is not None else None

@@ -54,8 +54,10 @@ __all__ = [
 
 #: the quantities a sweep can vary (units in the names; the accumulator is in MPa in a protocol)
 AXES = ("frequency_hz", "vpp_v", "bias_v", "accumulator_mpa", "load_kg")
-#: a protocol may expand to at most this many steps (a typo in a range must not make a huge plan)
-MAX_STEPS = 100_000
+#: a protocol may expand to at most this many steps (a typo in a range must not make a huge plan;
+#: the longest shipped one has 128): expanding and checking 20,000 takes ~0.3 s of CPU, so a bad
+#: step at the end of the longest plan is still refused in well under 2 s
+MAX_STEPS = 20_000
 #: protocol files larger than this are refused
 MAX_FILE_BYTES = yamlsafe.MAX_BYTES
 #: a settle, measure or ramp time may be at most this long (one day)
@@ -568,34 +570,37 @@ def _expand(protocol: Protocol) -> tuple[list[Step], list[StepOrigin], list[tupl
         load, load_loc = vals.get("load_kg", (0.0, ("defaults", "load_kg")))
         sp = Setpoints(frequency_hz=f_hz, vpp_v=vpp, bias_v=_tidy(bias),
                        accumulator_pa=_tidy(acc_mpa * MPA), load_kg=load)
-        desc = (f"step {idx} ({_g(f_hz)} Hz, {_g(vpp)} Vpp, bias {_g(bias)} V, "
-                f"accumulator {_g(acc_mpa)} MPa, load {_g(load)} kg)")
-        # limits
-        checks = [
-            (vpp > lim.max_vpp_v, "vpp_v", vpp_loc,
-             f"{_g(vpp)} V is above limits.max_vpp_v = {_g(lim.max_vpp_v)} V"),
-            (f_hz > lim.max_frequency_hz, "frequency_hz", f_loc,
-             f"{_g(f_hz)} Hz is above limits.max_frequency_hz = {_g(lim.max_frequency_hz)} Hz"),
-            (f_hz < lim.min_frequency_hz, "frequency_hz", f_loc,
-             f"{_g(f_hz)} Hz is below limits.min_frequency_hz = {_g(lim.min_frequency_hz)} Hz"),
-            (acc_mpa > lim.max_pressure_mpa, "accumulator_mpa", acc_loc,
-             f"{_g(acc_mpa)} MPa is above limits.max_pressure_mpa = {_g(lim.max_pressure_mpa)} MPa"),
-            (load > lim.max_load_kg, "load_kg", load_loc,
-             f"{_g(load)} kg is above limits.max_load_kg = {_g(lim.max_load_kg)} kg"),
-            (load < 0, "load_kg", load_loc, "a load mass cannot be negative"),
-            (vpp < 0, "vpp_v", vpp_loc, "Vpp cannot be negative"),
-            (f_hz < 0, "frequency_hz", f_loc, "a frequency cannot be negative"),
-            (acc_mpa <= 0, "accumulator_mpa", acc_loc, "the accumulator pressure must be above 0 MPa"),
-        ]
-        for bad, name, loc, msg in checks:
-            if bad:
-                problems.append((_field(loc) or name, loc, f"{desc}: {name} = {msg}"))
         (ramp, ramp_loc), (settle, settle_loc) = durs["ramp_s"], durs["settle_s"]
-        if ramp > settle and (ramp_loc, settle_loc) not in seen_timing:
-            seen_timing.add((ramp_loc, settle_loc))
-            problems.append(_ramp_problem(desc + ": ", ramp_loc, settle_loc, ramp, settle))
-        if len(problems) > 20:
-            break
+        # limits (the messages are made only for a step that breaks one: plans are up to MAX_STEPS long)
+        if (vpp > lim.max_vpp_v or not lim.min_frequency_hz <= f_hz <= lim.max_frequency_hz
+                or not 0 < acc_mpa <= lim.max_pressure_mpa or not 0 <= load <= lim.max_load_kg
+                or vpp < 0 or f_hz < 0 or ramp > settle):
+            desc = (f"step {idx} ({_g(f_hz)} Hz, {_g(vpp)} Vpp, bias {_g(bias)} V, "
+                    f"accumulator {_g(acc_mpa)} MPa, load {_g(load)} kg)")
+            checks = [
+                (vpp > lim.max_vpp_v, "vpp_v", vpp_loc,
+                 f"{_g(vpp)} V is above limits.max_vpp_v = {_g(lim.max_vpp_v)} V"),
+                (f_hz > lim.max_frequency_hz, "frequency_hz", f_loc,
+                 f"{_g(f_hz)} Hz is above limits.max_frequency_hz = {_g(lim.max_frequency_hz)} Hz"),
+                (f_hz < lim.min_frequency_hz, "frequency_hz", f_loc,
+                 f"{_g(f_hz)} Hz is below limits.min_frequency_hz = {_g(lim.min_frequency_hz)} Hz"),
+                (acc_mpa > lim.max_pressure_mpa, "accumulator_mpa", acc_loc,
+                 f"{_g(acc_mpa)} MPa is above limits.max_pressure_mpa = {_g(lim.max_pressure_mpa)} MPa"),
+                (load > lim.max_load_kg, "load_kg", load_loc,
+                 f"{_g(load)} kg is above limits.max_load_kg = {_g(lim.max_load_kg)} kg"),
+                (load < 0, "load_kg", load_loc, "a load mass cannot be negative"),
+                (vpp < 0, "vpp_v", vpp_loc, "Vpp cannot be negative"),
+                (f_hz < 0, "frequency_hz", f_loc, "a frequency cannot be negative"),
+                (acc_mpa <= 0, "accumulator_mpa", acc_loc, "the accumulator pressure must be above 0 MPa"),
+            ]
+            for bad, name, loc, msg in checks:
+                if bad:
+                    problems.append((_field(loc) or name, loc, f"{desc}: {name} = {msg}"))
+            if ramp > settle and (ramp_loc, settle_loc) not in seen_timing:
+                seen_timing.add((ramp_loc, settle_loc))
+                problems.append(_ramp_problem(desc + ": ", ramp_loc, settle_loc, ramp, settle))
+            if len(problems) > 20:
+                break
         # prompts: whenever the load or the accumulator differs from the previous step
         prompts: list[Prompt] = []
         if prev is None or sp.accumulator_pa != prev.accumulator_pa:

@@ -150,3 +150,10 @@ def test_every_shipped_file_reads_as_pyyaml_reads_it(path):
     text = path.read_text()
     allow = ("generator.load_ohm",)
     assert Y.load_text(Y.read_text(path), allow_inf=allow).data == yaml.safe_load(text)
+
+
+def test_node_count_bounded():
+    ok = "x: [" + ", ".join(["1"] * (Y.MAX_NODES - 3)) + "]\n"   # the mapping, its key, the list
+    assert len(Y.load_text(ok).data["x"]) == Y.MAX_NODES - 3
+    e = refused("y: 0\nx: [" + ", ".join(["1"] * (Y.MAX_NODES - 3)) + "]\n")
+    assert e.field.startswith("x[") and f"at most {Y.MAX_NODES}" in e.message

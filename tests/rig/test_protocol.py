@@ -413,12 +413,13 @@ def test_ranges_that_overflow_are_refused(tmp_path, values):
 
 
 def test_steps_counted_before_expansion(tmp_path):
-    """10^15 steps: refused by counting (expanding them would never end)."""
-    text = GOOD.replace("values: [0.4, 0.6]", "values: {start: 0.1, stop: 1, num: 100000}")
-    text = text.replace("{start: 0, stop: 16, step: 8}", "{start: 0, stop: 16, num: 100000}")
-    text = text.replace("values: [4, 6]", "values: {start: 1, stop: 8, num: 100000}")
+    """8 x 10^12 steps: refused by counting (expanding them would never end)."""
+    n = P.MAX_STEPS
+    text = GOOD.replace("values: [0.4, 0.6]", f"values: {{start: 0.1, stop: 1, num: {n}}}")
+    text = text.replace("{start: 0, stop: 16, step: 8}", f"{{start: 0, stop: 16, num: {n}}}")
+    text = text.replace("values: [4, 6]", f"values: {{start: 1, stop: 8, num: {n}}}")
     e = bad(tmp_path, text)
-    assert e.field == "sweeps" and f"expands to {10 ** 15} steps" in str(e)
+    assert e.field == "sweeps" and f"expands to {n ** 3} steps" in str(e)
 
 
 @pytest.mark.parametrize("old, new", [("settle_s: 0.3", "settle_s: 86401"),
