@@ -138,11 +138,16 @@ def _parse_nominal(path: Path) -> tuple[dict[str, ParamSpec], dict[str, float]]:
             where = f"{path}: parameter '{group}.{name}'"
             if not isinstance(e, dict) or not {"value", "unit", "range", "source"} <= set(e):
                 raise ParameterError(f"{where}: needs value, unit, range and source")
-            if e["unit"] not in UNIT_TO_SI:
-                raise ParameterError(f"{where}: unknown unit '{e['unit']}' (known: {', '.join(UNIT_TO_SI)})")
-            lo, hi = (float(x) for x in e["range"])
-            specs[name] = ParamSpec(name, e["unit"], lo, hi, str(e["source"]), group)
-            values[name] = _check_value(specs[name], e["value"], where)
+            unit, rng = e["unit"], e["range"]
+            if not isinstance(unit, str) or unit not in UNIT_TO_SI:
+                raise ParameterError(f"{where}: unknown unit '{unit}' (known: {', '.join(UNIT_TO_SI)})")
+            lo, hi = rng if isinstance(rng, list) and len(rng) == 2 else (None, None)
+            if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float))
+                    and not isinstance(lo, bool) and not isinstance(hi, bool)):
+                raise ParameterError(f"{where}: range must be [min, max], two numbers (got {rng!r})")
+            key = str(name)
+            specs[key] = ParamSpec(key, unit, float(lo), float(hi), str(e["source"]), str(group))
+            values[key] = _check_value(specs[key], e["value"], where)
     missing = set(PARAM_NAMES) - set(specs)
     extra = set(specs) - set(PARAM_NAMES)
     if missing or extra:

@@ -117,3 +117,16 @@ def test_override_text_read_strictly():
     with pytest.raises(ParameterError, match=r"^session:/meta/parameters.yaml:1: K: YAML anchor"):
         ParameterSet().override_text("K: &a 0.9\n", "session:/meta/parameters.yaml")
     assert ParameterSet().override_text("K: 0.9\n", "s").params().K == 0.9
+
+
+@pytest.mark.parametrize("old, new, word", [("range: [0, 100],    source: \"calibrated: flow",
+                                             "range: 5,    source: \"calibrated: flow", "range must be"),
+                                            ("unit: A/V,", "unit: [A, V],", "unknown unit")])
+def test_bad_base_file_entry(tmp_path, old, new, word):
+    """A parameter set given as the base (load_params(base=...)): one message, no TypeError."""
+    text = nominal_path().read_text()
+    assert old in text
+    f = tmp_path / "base.yaml"
+    f.write_text(text.replace(old, new, 1))
+    with pytest.raises(ParameterError, match=rf"^{f}: parameter 'electromagnetic.K': {word}"):
+        load_params(base=f)
