@@ -525,7 +525,8 @@ def fitted_yaml(result: FitResult, base_text: str | None = None, command: str = 
     doc = yaml.safe_load(ps.to_yaml())
     for fp in result.parameters:
         group = ps.specs[fp.name].group
-        doc[group][fp.name]["std_error"] = float(f"{fp.std_error:.6g}")
+        doc[group][fp.name]["std_error"] = (float(f"{fp.std_error:.6g}") if math.isfinite(fp.std_error)
+                                            else None)   # the strict reader refuses .inf/.nan
         doc[group][fp.name]["start"] = float(f"{fp.start:.12g}")
     meta = {
         "method": ("scipy.optimize.least_squares (trf) on model - measured flow [L/min] per step"
