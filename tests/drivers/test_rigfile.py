@@ -52,7 +52,7 @@ def test_non_finite_numbers_refused(tmp_path, old, new, field):
 def test_numbers_as_text_refused_too(tmp_path, value):
     """A lax float field converts text: NaN, inf and an overflow are refused there as well."""
     msg, f = refused(tmp_path, edit("max_vpp_v: 10.0", f"max_vpp_v: {value}"))
-    assert f"field 'limits.max_vpp_v'" in msg and "finite" in msg
+    assert "field 'limits.max_vpp_v'" in msg and "finite" in msg
 
 
 def test_load_ohm_may_be_infinite(tmp_path):
