@@ -75,10 +75,58 @@ def test_bad_overrides_name_parameter_and_range(item, words):
 def test_malformed_file(tmp_path):
     f = tmp_path / "bad.yaml"
     f.write_text("K: [1,\n")
-    with pytest.raises(ParameterError, match="bad.yaml: not valid YAML"):
+    with pytest.raises(ParameterError, match=r"bad.yaml:\d+: .*not valid YAML"):
         load_params(f)
     with pytest.raises(ParameterError, match="cannot read"):
         load_params(tmp_path / "missing.yaml")
     f.write_text("!!python/object/apply:os.system ['echo hi']\n")
     with pytest.raises(ParameterError):
         load_params(f)
+
+
+# ---------------------------------------------------------------- strict reading (model/yamlsafe.py)
+
+LAUGHS_PARAMS = ('K: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n'
+                 'c: [*b, *b, *b, *b, *b, *b, *b, *b, *b]\n')
+
+
+@pytest.mark.parametrize("text, where, word", [
+    (LAUGHS_PARAMS, ":1: K: ", "anchor &a"),
+    ("K: " + "[" * 5000 + "]" * 5000 + "\n", ":1: K: ", "nested too deep"),
+    ("K: 0.8\nzeta: .nan\n", ":2: zeta: ", "not a finite number"),
+    ("hydraulic:\n  V_th: {value: .inf}\n", ":2: hydraulic.V_th.value: ", "not a finite number"),
+    ("K: 0.8\nK: 0.9\n", ":2: K: ", "twice"),
+])
+def test_bad_parameter_file_names_line_and_field(tmp_path, text, where, word):
+    f = tmp_path / "p.yaml"
+    f.write_text(text)
+    with pytest.raises(ParameterError) as e:
+        load_params(f)
+    assert str(e.value).startswith(f"{f}{where}") and word in str(e.value)
+
+
+def test_random_bytes_parameter_file(tmp_path):
+    import os
+    f = tmp_path / "p.yaml"
+    f.write_bytes(b"\xff" + os.urandom(4096))
+    with pytest.raises(ParameterError, match=rf"^{f}:1: not UTF-8 text"):
+        load_params(f)
+
+
+def test_override_text_read_strictly():
+    with pytest.raises(ParameterError, match=r"^session:/meta/parameters.yaml:1: K: YAML anchor"):
+        ParameterSet().override_text("K: &a 0.9\n", "session:/meta/parameters.yaml")
+    assert ParameterSet().override_text("K: 0.9\n", "s").params().K == 0.9
+
+
+@pytest.mark.parametrize("old, new, word", [("range: [0, 100],    source: \"calibrated: flow",
+                                             "range: 5,    source: \"calibrated: flow", "range must be"),
+                                            ("unit: A/V,", "unit: [A, V],", "unknown unit")])
+def test_bad_base_file_entry(tmp_path, old, new, word):
+    """A parameter set given as the base (load_params(base=...)): one message, no TypeError."""
+    text = nominal_path().read_text()
+    assert old in text
+    f = tmp_path / "base.yaml"
+    f.write_text(text.replace(old, new, 1))
+    with pytest.raises(ParameterError, match=rf"^{f}: parameter 'electromagnetic.K': {word}"):
+        load_params(base=f)
