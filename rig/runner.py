@@ -391,9 +391,10 @@ class Runner:
         self.check_interval_s = check_interval_s
         self.stall_timeout_s = stall_timeout_s
         self.virtual = bool(getattr(rig.clock, "virtual", False))
-        # wall nap between polls: 5 ms in real time (a sample is checked at most ~5 ms after it
-        # arrives); 10 ms in virtual time, where polling more often only slows the plant down
-        self.poll_s = poll_s if poll_s is not None else (0.01 if self.virtual else 0.005)
+        # wall nap between polls: 20 ms in real time (a sample is checked at most ~20 ms after it
+        # arrives; polling every 5 ms cost the rig's process 0.1 core for nothing); 10 ms in
+        # virtual time, where polling more often only slows the plant down
+        self.poll_s = poll_s if poll_s is not None else (0.01 if self.virtual else 0.02)
         self.extra_attrs = dict(attrs or {})
         self.limits = effective_limits(plan, rig.config)
         check_plan(plan, self.limits)
@@ -706,19 +707,29 @@ class Runner:
                 return
         else:
             ref = self._now()
-        timeout = self.limits.sensor_timeout_s
         for c in self._chans.values():
             # a channel the limits are checked on (pressures, coil current) must keep giving
             # *valid* samples: flagged ones cannot be checked; the others must keep giving samples
             # (a reading flagged invalid is a sample; a lost instrument shows in rig.check())
             last = c.last_valid_t if c.kind else max(c.last_t, self._t_start)
             silent = ref - last
+            timeout = self._silence_s(c.name)
             if silent > timeout:
                 what = "no valid reading" if c.kind else "no reading"
                 raise self._trip_now(Trip(
                     "sensor silent", f"sensor silent: {c.name}: {what} for {silent:.3f} s "
                     f"(sensor_timeout_s {timeout:g} s) at t = {ref:.4f} s", channel=c.name,
                     value=silent, limit=timeout, units="s", t_s=ref))
+
+    def _silence_s(self, channel: str) -> float:
+        """How long a channel may be silent: the rig's sensor_timeout_s; for a polled instrument
+        (the flow meter) at least one request timeout plus two poll periods, so that one missed
+        reply does not trip (five in a row are the poller's fault)."""
+        t = self.limits.sensor_timeout_s
+        fm = self.rig.config.flowmeter
+        if channel in ("flow", "volume"):
+            t = max(t, float(fm.timeout_s) + 2.0 / float(fm.poll_hz))
+        return t
 
     def _frontier(self, slow: bool) -> float:
         """Rig time up to which the channels' data have arrived: each channel's newest sample
