@@ -589,6 +589,7 @@ class CanMaster:
         self.sync_counter = int(sync_counter)
         self.sync_window_us = int(sync_window_us)
         self.consumer_factor = consumer_factor
+        self.commissioned: list[str] = []          # what connect() got done, for a failed connect's record
         # on a virtual clock the nodes are simulated in this busy process, their heartbeats timed
         # by a wall-clock thread that a starved machine delays: a heartbeat counts as lost only
         # after this much wall time (a silent node is caught by its TPDOs, counted in SYNCs)
@@ -649,6 +650,7 @@ class CanMaster:
                 raise SensorSilent(s.node_id, s.channels[0][0],
                                    f"no SDO answer to a ping ({e.detail})", command="SDO 0x1000") from None
             s.commission(sync_counter=self.sync_counter, sync_window_us=self.sync_window_us)
+            self.commissioned.append(f"CAN node 0x{s.node_id:02X} ({s.name}): {s.KIND}, commissioned")
         self.check_bus_load()
         self._subscribe_pdos()
         t_start = time.monotonic()

@@ -9,7 +9,12 @@ from __future__ import annotations
 
 
 class InstrumentError(Exception):
-    """Base class: something went wrong talking to (or inside) an instrument."""
+    """Base class: something went wrong talking to (or inside) an instrument.
+
+    `identified`: raised while a rig connected, what it had opened and identified before (the
+    session of a failed connect records it)."""
+
+    identified: tuple[str, ...] = ()
 
     def __init__(self, instrument: str, command: str, detail: str, reply: bytes | str | None = None) -> None:
         self.instrument = instrument

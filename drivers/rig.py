@@ -86,6 +86,7 @@ class Rig:
         self._started = False
         self._closed = False
         self.stats = {"flow_polls": 0, "flow_errors": 0}
+        self._progress: list[str] = []
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -101,10 +102,24 @@ class Rig:
         try:
             rig._build()
             rig._connect()
+        except InstrumentError as e:
+            e.identified = tuple(rig.progress())      # what the failed connect got done, on record
+            rig.close()
+            raise
         except BaseException:
             rig.close()
             raise
         return rig
+
+    def progress(self) -> list[str]:
+        """What connecting has opened and identified so far (for the record of a failed one)."""
+        out = list(self._progress)
+        can = getattr(self, "can", None)
+        if can is not None:
+            out += can.commissioned
+        out += [f"{k}: {v}" for k, v in getattr(self, "_identities", {}).items()
+                if not k.startswith("can node")]
+        return out
 
     def _build(self) -> None:
         from .amplifier import Amplifier
@@ -121,20 +136,24 @@ class Rig:
             ports, before_sync, can_kwargs, buses = self._build_simulation()
             timebase = "host"                            # the simulated bus stamps on time.time()
         self._open_can(can_kwargs, buses, timebase, before_sync)
+        self._progress.append(f"CAN bus ({can_kwargs.get('interface')}, {can_kwargs.get('channel')}): opened")
         self.generator = _opened("signal generator", ports["generator"], lambda: SignalGenerator.open(
             ports["generator"], self.clock, baudrate=c.generator.baudrate,
             timeout_s=c.generator.timeout_s, load_ohm=c.generator.load_ohm))
         self._stack.callback(self.generator.transport.close)
+        self._progress.append(f"signal generator: {ports['generator']} opened")
         self.amplifier = _opened("power amplifier", ports["amplifier"], lambda: Amplifier.open(
             ports["amplifier"], self.clock, baudrate=c.amplifier.baudrate,
             timeout_s=c.amplifier.timeout_s, address=c.amplifier.address))
         self._stack.callback(self.amplifier.transport.close)
+        self._progress.append(f"power amplifier: {ports['amplifier']} opened")
         fm = c.flowmeter
         self.flowmeter = _opened("flow meter", ports["flowmeter"], lambda: FlowMeter.open(
             ports["flowmeter"], self.clock, baudrate=fm.baudrate, timeout_s=fm.timeout_s,
             device_id=fm.device_id, byte_order=fm.byte_order, parity=fm.parity,
             stopbits=fm.stopbits, register_map=fm.register_map()))
         self._stack.callback(self.flowmeter.close)
+        self._progress.append(f"flow meter: {ports['flowmeter']} opened")
 
     def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> None:
         """The master's network and the bus its SYNC goes out on (drivers/canbus.py: the master
@@ -233,9 +252,10 @@ class Rig:
     def _connect(self) -> None:
         """CAN commissioning (drivers/canbus.py), *IDN?, amplifier faults."""
         self.can.connect()
-        self._identities = {"generator": self.generator.identify(),
-                            "amplifier": self.amplifier.identify(),
-                            "flowmeter": self.flowmeter.identify()}
+        self._identities = {}
+        for name, inst in (("generator", self.generator), ("amplifier", self.amplifier),
+                           ("flowmeter", self.flowmeter)):
+            self._identities[name] = inst.identify()
         for s in self.can.sensors:
             self._identities[f"can node 0x{s.node_id:02X} ({s.name})"] = s.KIND
         self.amplifier.check_faults()

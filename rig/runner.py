@@ -73,6 +73,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Mapping, Sequence
 from typing import Any, Callable
 
 import numpy as np
@@ -1341,6 +1342,22 @@ class Runner:
             except Exception as e:  # noqa: BLE001
                 cleanup_errors.append(f"rig close: {type(e).__name__}: {e}")
         return status, reason
+
+
+def record_failed_connect(plan: Any, rig_text: str, channels: Mapping[str, str],
+                          out_dir: str | os.PathLike, reason: str,
+                          identified: Sequence[str] = ()) -> Path:
+    """The session of a run whose rig did not connect: status failed, the reason, and what was
+    opened and identified before it failed (its `connect` event), like a run's start and stop
+    documents. No step was run."""
+    from rig.session import SessionWriter
+    w = SessionWriter.from_plan(plan, channels, out_dir, rig_text=rig_text,
+                                attrs={"connect_failed": True})
+    try:
+        w.event("connect", "before it failed: " + ("; ".join(identified) or "nothing opened"))
+    finally:
+        w.close("failed", f"cannot connect the rig: {reason}")
+    return w.path
 
 
 def _is_instrument_error(e: BaseException) -> bool:
