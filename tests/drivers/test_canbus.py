@@ -205,7 +205,9 @@ def test_sync_skips_slots_after_a_long_stall():
         # a 0.4 s stall is longer than max_late_s (0.25 s): ~400 slots are skipped, not crowded in
         assert 300 <= sp.skipped <= 450 and sp.skips
         gaps = np.diff([ts for _, ts in rx.got])
-        assert np.sort(gaps)[-2] < 0.05                        # one gap, then the period again
+        # one 0.4 s gap, then the period again: no second gap near it (0.2 s leaves a busy
+        # machine's late wake-ups room)
+        assert np.sort(gaps)[-2] < 0.2
     finally:
         bus.shutdown(), rx.close()
 

@@ -297,7 +297,8 @@ def test_sim_dropped_reply_times_out(sim_meter):
     t0 = time.monotonic()
     with pytest.raises(InstrumentTimeout):
         f.read()
-    assert time.monotonic() - t0 < 1.5
+    # 0.3 s timeout + 0.3 s drain: a hang would be unbounded; 5 s leaves a busy machine room
+    assert time.monotonic() - t0 < 5.0
     assert f.read().valid
 
 

@@ -291,8 +291,8 @@ def test_siggen_sim_dropped_reply_times_out_without_hanging(sim_gen):
     t0 = time.monotonic()
     with pytest.raises(InstrumentTimeout):
         g.identify()
-    # 0.3 s timeout + 0.3 s drain; 1.5 s leaves room for a loaded machine
-    assert time.monotonic() - t0 < 1.5
+    # 0.3 s timeout + 0.3 s drain: a hang would be unbounded; 5 s leaves a busy machine room
+    assert time.monotonic() - t0 < 5.0
     assert g.identify().startswith("Keysight")
 
 

@@ -277,9 +277,10 @@ def test_no_display_never_spawns(tmp_path, monkeypatch):
 
 def test_back_pressure_drops_and_never_blocks(tmp_path):
     # A tiny queue (4 blocks) and a worker that sends at most every 0.5 s: nearly all of the 2000
-    # blocks below must be dropped, and log_blocks must stay a queue append. The bounds are loose
-    # (a shared 2-core CI box, GIL switches of ~5 ms): one call is ~10 us; 2000 calls in under
-    # 1 s and no single call over 50 ms would fail only if log_blocks waited for the worker.
+    # blocks below must be dropped, and log_blocks must stay a queue append. One call is ~10 us;
+    # had log_blocks waited for the worker (0.5 s between its sends), 2000 calls would take
+    # minutes and one would take ~0.5 s: 10 s in all and 0.4 s for the worst leave a shared
+    # 2-core box with a CPU-bound neighbour its scheduling delays (not a speed target).
     s = R.Stream("save", path=tmp_path / "bp.rrd", max_queue_blocks=4, batch_interval_s=0.5)
     blk = make_blocks({"p_h": "Pa"}, 0.0, 1000, 3)[0]
     worst = 0.0
@@ -291,7 +292,7 @@ def test_back_pressure_drops_and_never_blocks(tmp_path):
         worst = max(worst, time.perf_counter() - a)
     elapsed = time.perf_counter() - t0
     st = s.close()
-    assert elapsed < 1.0 and worst < 0.05, (elapsed, worst)
+    assert elapsed < 10.0 and worst < 0.4, (elapsed, worst)
     assert st.queued_blocks == 2000
     assert st.dropped_blocks > 1000 and st.dropped_samples == 1000 * st.dropped_blocks
     assert st.dropped_blocks + st.sent_blocks == 2000

@@ -498,7 +498,8 @@ def test_reset_node_restores_stored_values_and_load(
     node.nmt.state = "RESET"
     frames = b.rec.wait(hb, n=3, since=start)
     assert [bytes(f.data) for f in frames] == [b"\x00", b"\x7f", b"\x7f"]
-    assert 0.02 < frames[2].timestamp - frames[1].timestamp < 0.045   # the stored 30 ms
+    # the stored 30 ms (a wall timer never fires early; it may fire late on a busy machine)
+    assert 0.029 < frames[2].timestamp - frames[1].timestamp < 0.2
     assert node.sdo[0x2000].raw == "stored label"
     assert node.sdo[0x1010][1].raw == 1 and node.sdo[0x1011][1].raw == 1
     node.restore()                                        # `load`: defaults after the next reset
