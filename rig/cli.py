@@ -31,6 +31,7 @@ def main() -> None:
 
 def _register() -> None:
     from .devices_cli import devices
+    from .export_cli import export
     from .fit_cli import fit
     from .model_cli import model
     from .protocol_cli import check, protocols
@@ -39,7 +40,8 @@ def _register() -> None:
     from .run_cli import run
     from .session_cli import sessions
     from .sim_cli import sim
-    for cmd in (run, model, devices, check, protocols, sessions, replay, report, fit, sim):
+    from .trend_cli import trend
+    for cmd in (run, model, devices, check, protocols, sessions, replay, report, fit, sim, export, trend):
         main.add_command(cmd)
 
 
