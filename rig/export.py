@@ -32,9 +32,12 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Iterable, Mapping, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .session import Session
 
 FORMATS = ("mdf4", "tdms", "csv", "parquet")
 SUFFIX = {"mdf4": ".mf4", "tdms": ".tdms", "csv": ".csv", "parquet": ".parquet"}
@@ -244,7 +247,7 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _provenance(session, data_path: Path) -> dict[str, str | int | float | bool]:
+def _provenance(session: "Session", data_path: Path) -> dict[str, str | int | float | bool]:
     from . import __version__
     meta = session.meta
     prov: dict[str, str | int | float | bool] = {}
@@ -274,7 +277,7 @@ def _provenance(session, data_path: Path) -> dict[str, str | int | float | bool]
     return prov
 
 
-def _step_bounds(session, wanted: Sequence[int]) -> list[StepBound]:
+def _step_bounds(session: "Session", wanted: Sequence[int]) -> list[StepBound]:
     summ = session.summary
     rows = {int(i): r for i, r in summ.iterrows()} if len(summ) else {}
     infos = {s.index: s for s in session.steps}
@@ -291,7 +294,14 @@ def _step_bounds(session, wanted: Sequence[int]) -> list[StepBound]:
     return out
 
 
-def collect(session, steps: Sequence[int] | None = None,
+@dataclass
+class _Bucket:
+    time_s: np.ndarray
+    step: np.ndarray
+    channels: list[ChannelData] = field(default_factory=list)
+
+
+def collect(session: "Session", steps: Sequence[int] | None = None,
             kinds: Sequence[str] = ("channels", "model", "residual")) -> ExportData:
     """Everything the writers need, read through the session reader. Steps without data (not
     run) are left out; a crashed session's incomplete step is kept."""
@@ -310,8 +320,8 @@ def collect(session, steps: Sequence[int] | None = None,
     for kind in kinds:
         names = list(declared.get(kind, {}))
         # acquisition -> list of (time arrays per step, channel data per step)
-        buckets: dict[tuple[str, int], dict] = {}
-        signatures: dict[str, list[tuple[bytes, ...]]] = {}
+        buckets: dict[tuple[str, int], _Bucket] = {}
+        signatures: dict[str, list[bytes]] = {}
         for name in names:
             src = _source_for(kind, name, sources)
             ts, vs, oks, st = [], [], [], []
@@ -337,16 +347,15 @@ def collect(session, steps: Sequence[int] | None = None,
             else:
                 keyset.append(sig)
                 k = len(keyset) - 1
-            b = buckets.setdefault((src.acquisition, k), {"t": t, "step": np.concatenate(st),
-                                                          "ch": []})
-            b["ch"].append(ChannelData(name, declared[kind][name], src,
+            b = buckets.setdefault((src.acquisition, k), _Bucket(t, np.concatenate(st)))
+            b.channels.append(ChannelData(name, declared[kind][name], src,
                                        np.ascontiguousarray(np.concatenate(vs), dtype=np.float64),
                                        np.concatenate(oks).astype(bool)))
         for (acq, k), b in buckets.items():
             label = KIND_LABEL.get(kind, kind)
-            gname = f"{label}_{acq}" + (f"_{'_'.join(c.name for c in b['ch'])}" if k else "")
-            groups.append(Group(kind, acq, gname, np.ascontiguousarray(b["t"], dtype=np.float64),
-                                b["step"], tuple(b["ch"])))
+            gname = f"{label}_{acq}" + (f"_{'_'.join(c.name for c in b.channels)}" if k else "")
+            groups.append(Group(kind, acq, gname, np.ascontiguousarray(b.time_s, dtype=np.float64),
+                                b.step, tuple(b.channels)))
     return ExportData(path=Path(session.path), status=str(session.status),
                       crashed=bool(session.crashed), reason=str(session.reason or ""),
                       started=session.started, provenance=_provenance(session, Path(session.path)),
@@ -483,7 +492,6 @@ def write_tdms(data: ExportData, out: Path) -> Path:
     root_props.update({k: _tdms_value(v) for k, v in data.provenance.items()})
     for name, text in data.files.items():
         root_props[f"file_{name}"] = text
-    bounds = {b.index: b for b in data.steps}
     with TdmsWriter(str(out)) as w:
         objs: list = [RootObject(root_props)]
         for b in data.steps:
@@ -534,7 +542,6 @@ def write_tdms(data: ExportData, out: Path) -> Path:
                 if chans:
                     objs.append(GroupObject(gname, properties=gprops))
                     objs.extend(chans)
-        del bounds
         w.write_segment(objs)
     return out
 
