@@ -32,7 +32,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Iterable, Literal, Mapping, Sequence
 
 import numpy as np
 
@@ -166,8 +166,9 @@ def channel_sources(rig_text: str | None) -> dict[str, ChannelSource]:
     except Exception:  # noqa: BLE001 - an old or foreign rig file: the sources stay unnamed
         return {}
     can = "CAN (CANopen)"
-    out = {ch: ChannelSource("can_sync", "pressure transmitter", can, f"node 0x{nid:02X}")
-           for ch, nid in cfg.pressure.nodes.items()}
+    out: dict[str, ChannelSource] = {
+        str(ch): ChannelSource("can_sync", "pressure transmitter", can, f"node 0x{nid:02X}")
+        for ch, nid in cfg.pressure.nodes.items()}
     pos = f"node 0x{cfg.position.node_id:02X}"
     out["x_L"] = ChannelSource("can_sync", "position sensor (position)", can, pos)
     out["v_L"] = ChannelSource("can_sync", "position sensor (velocity)", can, pos)
@@ -397,7 +398,9 @@ def step_span(b: StepBound, groups: Iterable[Group]) -> tuple[float, float]:
     return lo, hi
 
 
-def write_mdf4(data: ExportData, out: Path, compression: int = 2) -> Path:
+def write_mdf4(data: ExportData, out: Path, compression: Literal[0, 1, 2] = 2) -> Path:
+    """compression: asammdf's 0 none, 1 deflate, 2 transposed deflate (the default here: the
+    smallest file for slowly varying float64 signals)."""
     from asammdf import MDF, Signal
     from asammdf.blocks import v4_constants as v4c
     from asammdf.blocks.source_utils import Source
@@ -453,7 +456,7 @@ def write_mdf4(data: ExportData, out: Path, compression: int = 2) -> Path:
                              sync_base=int(round(hi * 1e9)), sync_factor=1e-9)
             end.name = f"step {b.index}"
             end.comment = _step_comment(b)
-            end.range_start = len(mdf.events) - 1
+            end.range_start = len(mdf.events) - 1      # type: ignore[assignment]  # asammdf: int | None
             mdf.events.append(end)
     # the protocol, rig file, parameters and provenance, embedded
     for name, text in data.files.items():

@@ -318,7 +318,9 @@ def sensitivities(steps: Sequence[StepFeatures], base: Params, candidates: Seque
 
 def attribute(k: int, record: SessionRecord, baseline: Baseline, f0: np.ndarray, J: np.ndarray,
               candidates: Sequence[str], parts: Mapping[str, str]) -> Attribution:
-    rows, sig_rows, labels = [], [], []
+    rows: list[np.ndarray] = []
+    sig_rows: list[np.ndarray] = []
+    labels: list[str] = []
     for si, st in enumerate(record.steps):
         band = baseline.features.get(_cond_key(st.conditions))
         if band is None:
@@ -444,16 +446,17 @@ def _num(x: float) -> float | None:
 def to_json(res: TrendResult) -> dict:
     rows = []
     for k, f in enumerate(res.fits):
-        row = {"session": Path(f.record.path).name, "path": f.record.path,
+        params: dict[str, dict[str, object]] = {}
+        row: dict[str, object] = {"session": Path(f.record.path).name, "path": f.record.path,
                "started": f.record.started.isoformat(), "protocol": f.record.protocol,
                "status": f.record.status, "converged": f.converged,
                "rms_flow_residual_lpm": _num(f.rms_after_lpm),
-               "model_evaluations": f.model_evaluations, "parameters": {}}
+               "model_evaluations": f.model_evaluations, "parameters": params}
         for p in (p for p in res.points if p.session == k):
-            row["parameters"][p.name] = {"value": p.value, "std_error": _num(p.std_error),
+            params[p.name] = {"value": p.value, "std_error": _num(p.std_error),
                                          "z": _num(p.z), "flagged": p.flagged,
                                          "unit": f.units[p.name]}
-        row["flagged"] = any(p["flagged"] for p in row["parameters"].values())
+        row["flagged"] = any(bool(v["flagged"]) for v in params.values())
         a = next((a for a in res.attributions if a.session == k), None)
         if a is not None:
             row["attribution"] = {
