@@ -61,17 +61,14 @@ def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> di
     with S.open(path) as s:
         steps = s.steps
         summary = s.summary
-        declared = s.channels
-        groups = {int(n): n for n in s.file["steps"]}
         for st in steps:
-            g = s.file["steps"][groups[st.index]] if st.index in groups else None
-            kinds = [k for k in ("channels", "model", "residual") if g is not None and k in g]
+            have = s.step_channels(st.index)      # kind -> channels, whatever the layout
+            kinds = [k for k in ("channels", "model", "residual") if k in have]
             t0 = _finite(summary.loc[st.index, "t_start_s"]) if st.index in summary.index \
                 else None
             blocks_by_kind = {}
             for k in kinds:
-                names = [n for n in declared.get(k, {}) if n in g[k]] + \
-                    sorted(set(g[k]) - set(declared.get(k, {})))
+                names = have[k]
                 blocks = []
                 for n in names:
                     ch = s.channel(st.index, n, kind=k)

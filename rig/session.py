@@ -19,14 +19,32 @@ the last flush. Attributes cannot be changed under SWMR, so what changes while r
 session status, the current step, the step results) lives in small datasets: `/state`,
 `/summary` and `/events`. The root attributes are brought up to date when the file is closed.
 
+Compact (docs/sessions.md, "Storage"): every series is chunked to its step's expected length
+(from the plan's durations and the channel's rate), shuffled and deflated, with a fletcher32
+checksum (a corrupted chunk is a read error, never a wrong value); values are stored in the
+width of their source (float32 for the rig's 32-bit sensors), and the channels stamped on one
+clock (the CAN SYNC, the flow meter's polls) share one float64 time dataset per step (each
+channel's `time` is a hard link to it). The file is written with the HDF5 1.10 format
+(`libver=("v110", "v110")`, the lowest SWMR allows), so HDF5 1.10 tools read it.
+
+A full disk: the writer checks the free space at every flush and keeps a small reserve file
+beside the session; when space runs out it closes the session (`failed`, valid up to that
+flush) and raises `SessionDiskFull`. `estimate_session_bytes` and `check_free_space` let a run
+check before it starts.
+
 Reader:
 
     s = rig.session.open(path)      # also opens files left by a crash
     s.meta, s.status, s.steps, s.step(3) -> DataFrame, s.summary -> DataFrame, s.events
+
+A file left by a crash keeps HDF5's "open for SWMR writing" flag, which plain HDF5 readers
+refuse: `recover(path)` clears it once the writer is gone (`rig recover`, `rig sessions`).
+Untrusted files (truncated, corrupted, foreign) give `SessionFileError`, one line naming the file.
 """
 from __future__ import annotations
 
 import datetime as _dt
+import errno as _errno
 import hashlib
 import json
 import math
@@ -47,11 +65,31 @@ import numpy as np
 import pandas as pd
 from h5py import h5a, h5d, h5g, h5p, h5s, h5t
 
-__all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "open", "list_sessions",
+__all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "Clock", "open", "list_sessions",
            "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES",
-           "KINDS"]
+           "KINDS", "SessionFileError", "SessionDiskFull", "default_clocks", "recover",
+           "RecoverResult", "estimate_session_bytes", "check_free_space", "FreeSpace",
+           "superblock", "Superblock"]
 
-LAYOUT_VERSION = 2         # 2: /events rows point into /event_text for their full message
+#: 2: /events rows point into /event_text for their full message; 3: compact storage (values in
+#: their source's width, one time dataset per clock, shuffle + deflate + fletcher32, HDF5 1.10)
+LAYOUT_VERSION = 3
+#: the HDF5 format bounds the writer uses: the lowest that SWMR allows (HDF5 1.10 reads it)
+LIBVER = ("v110", "v110")
+#: deflate level of every series (1-9): 4 compresses within a few % of 9 at about 3x its speed
+DEFLATE_LEVEL = 4
+#: no chunk longer than this (samples)
+MAX_CHUNK_SAMPLES = 16384
+#: nor longer than this much of its clock's time: a chunk is rewritten at every flush while it
+#: fills, and under SWMR HDF5 never reuses the space of the old copy (readers may still be
+#: reading it), so the file grows by each partial copy until `close` compacts it
+MAX_CHUNK_S = 2.0
+#: the chunk's length is the step's expected samples times this (a step runs a little over)
+CHUNK_MARGIN = 1.05
+#: a channel whose rate is not known (no clock declares one) is sized as if sampled at this
+DEFAULT_RATE_HZ = 1000.0
+#: bytes the writer keeps in reserve (a file beside the session) to close it on a full disk
+RESERVE_BYTES = 1 << 20
 #: final statuses a session can be closed with ("running" is the status while it is written)
 STATUSES = ("completed", "aborted", "failed")
 #: how a step can end
@@ -77,7 +115,368 @@ _STEP_NUMERIC = ("frequency_hz", "vpp_v", "bias_v", "accumulator_pa", "load_kg",
 
 
 # --------------------------------------------------------------------------------------------
+# errors, clocks, storage widths
+
+class SessionFileError(ValueError):
+    """A file that cannot be read as a session (not HDF5, truncated, corrupted, not ours): the
+    message is one line and names the file."""
+
+
+class SessionDiskFull(OSError):
+    """The disk filled while a session was written: the file was closed (status `failed`) and
+    holds everything up to its last flush; `path` is the session, `step` the last step in it."""
+
+    def __init__(self, directory: Path, path: Path, step: int) -> None:
+        kept = (f"session kept up to step {step}" if step >= 0 else
+                "session kept, before its first step" if path.exists() else "no session written")
+        super().__init__(_errno.ENOSPC, f"no space left on {directory}: {kept}")
+        self.directory, self.path, self.step = directory, path, step
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+@dataclass(frozen=True)
+class Clock:
+    """Channels stamped on one clock (every sample k of each at the same instant): they share one
+    time dataset per step. rate_hz sizes the chunks and the estimate of the file's size."""
+    rate_hz: float
+    channels: tuple[str, ...]
+
+
+#: the rig's channels and the width of their sources: every CAN sensor delivers 32 bits or less
+#: (CiA 404 REAL32, INT32 with decimals, WIKA INT32; CiA 406 INT32 position / velocity; CiA 401
+#: INT32 or INT16) and the flow meter's registers are REAL32. float32 holds each exactly (a
+#: REAL32, an INT16) or to 2^-24 of its value (an INT32 count above 2^24, a calibrated value),
+#: below every sensor's resolution; the model and residual series are float32 as well (the model's
+#: own tolerance, >= 1e-6 relative, is far above float32's 6e-8).
+def _rig_channels() -> tuple[dict[str, str], dict[str, str]]:
+    from drivers.rigfile import CAN_CHANNELS, FLOW_CHANNELS
+    return dict(CAN_CHANNELS), dict(FLOW_CHANNELS)
+
+
+def default_clocks(channels: Mapping[str, str] | Sequence[str], sync_hz: float = 1000.0,
+                   poll_hz: float = 15.0) -> dict[str, Clock]:
+    """The rig's clocks among `channels`: `can` (every CAN sensor, stamped with its SYNC,
+    sync_hz) and `flow` (the flow meter's polls, poll_hz); other channels have a clock each."""
+    can, flow = _rig_channels()
+    names = list(channels)
+    out = {}
+    for cname, table, rate in (("can", can, sync_hz), ("flow", flow, poll_hz)):
+        members = tuple(n for n in names if n in table)
+        if members:
+            out[cname] = Clock(float(rate), members)
+    return out
+
+
+def storage_dtype(name: str, dtypes: Mapping[str, str] | None = None) -> str:
+    """The stored width of channel `name`: `dtypes[name]` if given, float32 for the rig's own
+    channels (32-bit sources, see above), float64 for anything else."""
+    if dtypes and name in dtypes:
+        dt = np.dtype(dtypes[name])
+        if dt.kind != "f" or dt.itemsize not in (4, 8):
+            raise ValueError(f"channel {name!r}: dtype {dtypes[name]!r}: allowed are float32 "
+                             f"(f4) and float64 (f8)")
+        return f"f{dt.itemsize}"
+    can, flow = _rig_channels()
+    return "f4" if name in can or name in flow else "f8"
+
+
+def _step_seconds(step: Mapping[str, Any]) -> float:
+    """A step's expected length: settle + measure (its ramp runs within the settle)."""
+    total = 0.0
+    for k in ("settle_s", "measure_s"):
+        v = step.get(k)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0:
+            total += float(v)
+    return total
+
+
+def chunk_samples_for(seconds: float, rate_hz: float, max_samples: int = MAX_CHUNK_SAMPLES) -> int:
+    """A series' chunk: its step's expected samples (plus CHUNK_MARGIN), at most max_samples;
+    max_samples when the step's length is not known."""
+    cap = max(16, min(int(max_samples), int(math.ceil(MAX_CHUNK_S * rate_hz))))
+    if not seconds > 0:
+        return cap
+    n = int(math.ceil(seconds * rate_hz * CHUNK_MARGIN)) + 16
+    max_samples = cap
+    return max(16, min(int(max_samples), n))
+
+
+# --------------------------------------------------------------------------------------------
+# the file's superblock: checked before HDF5 sees a file, cleared after a crash
+
+_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_FLAG_WRITE, _FLAG_SWMR = 0x01, 0x04     # superblock v2/v3 status flags (file open for write, SWMR)
+
+
+@dataclass(frozen=True)
+class Superblock:
+    offset: int          # where the superblock starts (0, 512, 1024, ...)
+    version: int
+    flags: int           # status flags (versions 2/3; 0 for older superblocks)
+    base: int            # base address
+    eof: int             # the end-of-file address HDF5 recorded (relative to base)
+    size: int            # the file's size on disk
+    checksum_ok: bool    # versions 2/3: the superblock's checksum; True for older ones
+
+    @property
+    def swmr_writing(self) -> bool:
+        return bool(self.flags & _FLAG_SWMR)
+
+    @property
+    def truncated(self) -> bool:
+        return self.base + self.eof > self.size
+
+
+def _rot(x: int, k: int) -> int:
+    return ((x << k) | (x >> (32 - k))) & 0xFFFFFFFF
+
+
+def lookup3(data: bytes, initval: int = 0) -> int:
+    """Bob Jenkins' lookup3 hashlittle (the checksum of HDF5's metadata), written from its
+    published description: 12-byte blocks mixed into three 32-bit words, the tail zero-padded."""
+    m = 0xFFFFFFFF
+    n = len(data)
+    a = b = c = (0xDEADBEEF + n + initval) & m
+    i = 0
+    while n - i > 12:
+        a = (a + int.from_bytes(data[i:i + 4], "little")) & m
+        b = (b + int.from_bytes(data[i + 4:i + 8], "little")) & m
+        c = (c + int.from_bytes(data[i + 8:i + 12], "little")) & m
+        a = (a - c) & m; a ^= _rot(c, 4); c = (c + b) & m         # noqa: E702 - the mix, as written
+        b = (b - a) & m; b ^= _rot(a, 6); a = (a + c) & m         # noqa: E702
+        c = (c - b) & m; c ^= _rot(b, 8); b = (b + a) & m         # noqa: E702
+        a = (a - c) & m; a ^= _rot(c, 16); c = (c + b) & m        # noqa: E702
+        b = (b - a) & m; b ^= _rot(a, 19); a = (a + c) & m        # noqa: E702
+        c = (c - b) & m; c ^= _rot(b, 4); b = (b + a) & m         # noqa: E702
+        i += 12
+    if n - i == 0:
+        return c
+    tail = data[i:] + bytes(12 - (n - i))
+    a = (a + int.from_bytes(tail[0:4], "little")) & m
+    b = (b + int.from_bytes(tail[4:8], "little")) & m
+    c = (c + int.from_bytes(tail[8:12], "little")) & m
+    c ^= b; c = (c - _rot(b, 14)) & m       # noqa: E702 - the final mix
+    a ^= c; a = (a - _rot(c, 11)) & m       # noqa: E702
+    b ^= a; b = (b - _rot(a, 25)) & m       # noqa: E702
+    c ^= b; c = (c - _rot(b, 16)) & m       # noqa: E702
+    a ^= c; a = (a - _rot(c, 4)) & m        # noqa: E702
+    b ^= a; b = (b - _rot(a, 14)) & m       # noqa: E702
+    c ^= b; c = (c - _rot(b, 24)) & m       # noqa: E702
+    return c
+
+
+def _sb_v23_len(head: bytes, o: int) -> int:
+    return 12 + 4 * head[o + 9]          # up to the checksum: 12 bytes + 4 addresses
+
+
+def superblock(path: str | os.PathLike) -> Superblock:
+    """Read the HDF5 superblock of `path` (SessionFileError if it is not an HDF5 file)."""
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        with p.open("rb") as fh:
+            off = 0
+            while True:
+                fh.seek(off)
+                head = fh.read(96)
+                if head[:8] == _SIGNATURE:
+                    break
+                off = 512 if off == 0 else off * 2
+                if off >= size or off > (1 << 30):
+                    raise SessionFileError(f"{p}: not an HDF5 file (no HDF5 signature)")
+    except OSError as e:
+        raise SessionFileError(f"{p}: cannot be read ({e.strerror or e})") from None
+    ver = head[8] if len(head) > 8 else -1
+    try:
+        if ver in (2, 3):
+            so = head[9]
+            if so not in (2, 4, 8) or len(head) < 12 + 4 * so + 4:
+                raise ValueError
+            addr = [int.from_bytes(head[12 + k * so:12 + (k + 1) * so], "little")
+                    for k in range(4)]
+            n = _sb_v23_len(head, 0)
+            ok = lookup3(head[:n]) == int.from_bytes(head[n:n + 4], "little")
+            return Superblock(off, ver, head[11], addr[0], addr[2], size, ok)
+        if ver in (0, 1):
+            so = head[13]
+            base_at = 24 + (4 if ver == 1 else 0)
+            if so not in (2, 4, 8) or len(head) < base_at + 4 * so:
+                raise ValueError
+            addr = [int.from_bytes(head[base_at + k * so:base_at + (k + 1) * so], "little")
+                    for k in range(4)]
+            return Superblock(off, ver, 0, addr[0], addr[2], size, True)
+    except (ValueError, IndexError):
+        pass
+    raise SessionFileError(f"{p}: not a readable HDF5 file (superblock version {ver} unknown or "
+                           f"cut short)")
+
+
+def _check_superblock(p: Path) -> Superblock:
+    sb = superblock(p)
+    if not sb.checksum_ok:
+        raise SessionFileError(f"{p}: damaged (the HDF5 superblock's checksum does not match)")
+    if sb.truncated:
+        raise SessionFileError(f"{p}: truncated ({sb.size} bytes on disk, HDF5 recorded "
+                               f"{sb.base + sb.eof}): the file was cut short (copy interrupted?)")
+    return sb
+
+
+def _clear_swmr_flags(p: Path, sb: Superblock) -> None:
+    """Clear the "open for (SWMR) writing" status flags of a v2/v3 superblock in place (what
+    `h5clear -s` does), its checksum recomputed."""
+    with p.open("r+b") as fh:
+        fh.seek(sb.offset)
+        head = bytearray(fh.read(96))
+        n = _sb_v23_len(bytes(head), 0)
+        head[11] &= ~(_FLAG_WRITE | _FLAG_SWMR) & 0xFF
+        head[n:n + 4] = lookup3(bytes(head[:n])).to_bytes(4, "little")
+        fh.seek(sb.offset)
+        fh.write(bytes(head[:n + 4]))
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+@dataclass(frozen=True)
+class RecoverResult:
+    path: Path
+    cleared: bool        # True: the flags were set and are now cleared
+    message: str         # one line, for the operator
+
+
+def recover(path: str | os.PathLike) -> RecoverResult:
+    """Make a session left by a crash readable by plain HDF5 readers (h5py.File(path), h5dump):
+    clear its superblock's SWMR-writing flags, but only when its writer is gone (its pid no
+    longer runs on this host, or its heartbeat is older than HEARTBEAT_STALE_S). A live session,
+    a closed one and a foreign file are left as they are."""
+    p = Path(path)
+    sb = _check_superblock(p)
+    if not sb.flags & (_FLAG_WRITE | _FLAG_SWMR):
+        return RecoverResult(p, False, f"{p.name}: nothing to recover (closed cleanly)")
+    if sb.version not in (2, 3):
+        return RecoverResult(p, False, f"{p.name}: not a session file (superblock v{sb.version})")
+    with open(p) as s:
+        status = s.status
+    if status == "running":
+        return RecoverResult(p, False, f"{p.name}: its writer is still running: left as it is")
+    _clear_swmr_flags(p, sb)
+    return RecoverResult(p, True, f"{p.name}: writer gone (session {status}): SWMR flag cleared, "
+                                  f"plain HDF5 readers open it now")
+
+
+# --------------------------------------------------------------------------------------------
+# the file's size, and the space for it
+
+#: per step and channel group: object headers, chunk index, attributes (measured: ~1.1 kB)
+_OBJECT_BYTES = 1500
+#: the file's fixed part: superblock, root attributes, /state, /summary, /events (measured ~40 kB)
+_FIXED_BYTES = 64 << 10
+#: the last step's group stays open to the safe state: this much more of every series
+_TAIL_S = 5.0
+
+
+def estimate_session_bytes(steps: Sequence[Any], clocks: Mapping[str, Clock],
+                           model: Sequence[str] = (), residual: Sequence[str] = (),
+                           texts_bytes: int = 0) -> int:
+    """An upper bound of a session file's size [bytes] from the plan's steps (settle_s +
+    measure_s each), the clocks' rates and channels, and the twin's model / residual channels:
+    every sample at its stored width uncompressed (compression only shrinks it; a chunk
+    rewritten at each flush leaves at most that much again, reclaimed as the file grows) plus
+    each object's overhead and the stored texts."""
+    sd = [_step_dict(s) for s in steps]
+    total_s = sum(_step_seconds(s) for s in sd) + _TAIL_S
+    per_s = 0.0
+    n_groups = 0
+    for ck in clocks.values():
+        for kinds, names in ((1, ck.channels), (2, [c for c in ck.channels
+                                                   if c in model or c in residual])):
+            if not names:
+                continue
+            per_s += ck.rate_hz * 8                                  # one float64 time stamp
+            for c in names:
+                k = (c in model) + (c in residual) if kinds == 2 else 1
+                per_s += ck.rate_hz * k * (int(storage_dtype(c)[1]) + 1)   # value + valid
+                n_groups += k
+    n_groups = (n_groups + 2 * len(clocks)) * max(1, len(sd))
+    return int(_FIXED_BYTES + texts_bytes + n_groups * _OBJECT_BYTES + 2 * per_s * total_s)
+
+
+@dataclass(frozen=True)
+class FreeSpace:
+    directory: Path
+    free_bytes: int
+    needed_bytes: int
+
+    @property
+    def ok(self) -> bool:
+        return self.free_bytes >= self.needed_bytes
+
+    @property
+    def message(self) -> str:
+        mb = 1 << 20
+        return (f"{self.directory}: {self.free_bytes / mb:.1f} MB free, the session needs up to "
+                f"{self.needed_bytes / mb:.1f} MB" + ("" if self.ok else ": not enough space"))
+
+
+def check_free_space(directory: str | os.PathLike, needed_bytes: int) -> FreeSpace:
+    """Free space in `directory` (the nearest existing parent if it does not exist yet) against
+    needed_bytes plus the writer's reserve; `.ok` and `.message` say whether a run fits."""
+    d = Path(directory)
+    probe = d
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    st = os.statvfs(probe)
+    return FreeSpace(d, int(st.f_bavail * st.f_frsize), int(needed_bytes) + RESERVE_BYTES)
+
+
+def _compact(path: Path) -> bool:
+    """Rewrite a closed session without the dead space of its rewritten chunks (SWMR never
+    reuses it): every object copied as it is (HDF5's object copy: the compressed chunks move
+    unchanged) into a hidden file, which then replaces the session by an atomic rename. A crash
+    meanwhile leaves the session as it was (and a hidden .part file); so does too little free
+    space. Returns whether it compacted."""
+    tmp = path.parent / f".{path.name}.{os.getpid()}.compact.part"
+    try:
+        st = os.statvfs(path.parent)
+        if st.f_bavail * st.f_frsize < path.stat().st_size + (1 << 20):
+            return False
+        with h5py.File(path, "r") as src, h5py.File(tmp, "x", libver=LIBVER) as dst:
+            for k in src.attrs:
+                dst.attrs[k] = src.attrs[k]
+            for name in src:
+                src.copy(src[name], dst, name=name)
+        with tmp.open("rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        try:
+            fd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError:
+            pass
+        return True
+    except (OSError, RuntimeError, ValueError):
+        tmp.unlink(missing_ok=True)
+        return False
+
+
+def _is_enospc(e: BaseException) -> bool:
+    if isinstance(e, OSError) and e.errno == _errno.ENOSPC:
+        return True
+    text = str(e)
+    return "errno = 28" in text or "No space left" in text
+
+
+# --------------------------------------------------------------------------------------------
 # helpers
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0][:200] if text else type(e).__name__
+
 
 def _now() -> _dt.datetime:
     return _dt.datetime.now(_dt.timezone.utc)
@@ -179,55 +578,79 @@ def _step_dict(step: Any) -> dict[str, Any]:
     return d
 
 
+#: a validity byte never written (the table's fill value): that channel has no sample there yet
+NOT_WRITTEN = 255
+
+
+def _value_field(kind: str, name: str) -> str:
+    return name if kind == "channels" else f"{kind}.{name}"
+
+
+def _table_name(scope: str, clock: str) -> str:
+    return f"{scope}.{clock}"
+
+
+@dataclass
+class _Table:
+    """One step's table of one clock: a compound dataset, one row per instant (`time`, then a
+    value and a validity column per channel). Channels are written one by one; `buf` holds the
+    rows not yet complete (from the least advanced channel on), so that every write puts whole
+    rows, and checks that each channel brings the stamps its clock already has."""
+    path: str
+    dtype: np.dtype
+    fill: np.ndarray
+    members: list[tuple[str, str]]
+    rows: int = 0                    # the dataset's length: the most advanced channel
+    base: int = 0                    # the row buf[0] is
+    buf: np.ndarray | None = None
+    ds: h5py.Dataset | None = None
+    chans: list["_Chan"] = field(default_factory=list)
+
+    def rows_of(self, start: int, end: int) -> np.ndarray:
+        """buf for rows [start, end), grown and filled as needed."""
+        assert self.buf is not None and start >= self.base
+        need = end - self.base
+        if need > self.buf.size:
+            grown = np.empty(max(need, 2 * self.buf.size, 256), self.dtype)
+            grown[:] = self.fill
+            grown[:self.buf.size] = self.buf
+            self.buf = grown
+        return self.buf[start - self.base:end - self.base]
+
+    def trim(self, lowest: int) -> None:
+        """Let go of the rows every channel has written (they stay in the file)."""
+        assert self.buf is not None
+        k = lowest - self.base
+        if k >= 4096:
+            rest = self.buf[k:]
+            self.buf = np.empty(max(rest.size, 256), self.dtype)
+            self.buf[:] = self.fill
+            self.buf[:rest.size] = rest
+            self.base = lowest
+
+
 @dataclass
 class _Chan:
-    """One channel of one step: its group's path; its datasets are opened at its first write
-    (under SWMR) and let go when the step ends."""
-    path: str
+    """One channel of one step: its table, its columns there, how many samples it has."""
+    path: str                        # table path + "/" + kind + "/" + name (for messages)
     units: str
+    table: _Table
+    vfield: str
+    okfield: str
+    dtype: np.dtype
     n: int = 0
-    t: h5py.Dataset | None = None
-    v: h5py.Dataset | None = None
-    ok: h5py.Dataset | None = None
 
 
 class _Maker:
-    """Creates a session's many small objects through h5py's low-level API: one dataset-creation
-    property list, one dataspace and one attribute type shared by all, no per-object Python
-    wrappers. The objects are the same as h5py's high-level create_group / create_dataset(shape
-    (0,), maxshape (None,), chunks, track_times=False) / attrs[...] = str would make (checked in
-    tests/rig/test_session.py); the identifiers are closed at once, so that switching SWMR on does
-    not have to close and reopen thousands of open objects."""
+    """Creates the groups through h5py's low-level API (no modification times; one property
+    list shared by all)."""
 
-    def __init__(self, chunk: int) -> None:
-        self.dcpl = h5p.create(h5p.DATASET_CREATE)
-        self.dcpl.set_chunk((int(chunk),))
-        self.dcpl.set_obj_track_times(False)
+    def __init__(self) -> None:
         self.gcpl = h5p.create(h5p.GROUP_CREATE)
         self.gcpl.set_obj_track_times(False)
-        self.space = h5s.create_simple((0,), (h5s.UNLIMITED,))
-        self.scalar = h5s.create_simple(())
-        sdt = h5py.string_dtype("utf-8")
-        self.str_file = h5t.py_create(sdt, logical=True)   # variable-length UTF-8, as h5py's attrs
-        self.str_mem = h5t.py_create(sdt)
-        self.types = {"f8": h5t.py_create(np.dtype("<f8"), logical=True),
-                      "u1": h5t.py_create(np.dtype("u1"), logical=True)}
-        self._sdt = sdt
-        self._str: dict[str, np.ndarray] = {}
 
     def group(self, parent: Any, name: str) -> Any:
         return h5g.create(parent, name.encode("ascii"), gcpl=self.gcpl)
-
-    def dataset(self, parent: Any, name: str, dt: str, units: str | None = None) -> None:
-        d = h5d.create(parent, name.encode("ascii"), self.types[dt], self.space, dcpl=self.dcpl)
-        if units is not None:
-            a = h5a.create(d, b"units", self.str_file, self.scalar)
-            data = self._str.get(units)
-            if data is None:
-                data = self._str[units] = np.array(units, dtype=self._sdt)
-            a.write(data, mtype=self.str_mem)
-            a.close()
-        d.close()
 
 
 @dataclass
@@ -259,6 +682,14 @@ class SessionWriter:
         (text, bytes, or a path to read). `meta` adds more such files by name.
     operator, started : recorded as root attributes (started defaults to now, UTC).
     flush_interval_s : the file is flushed at least this often while open (default 0.5 s).
+    clocks : name -> Clock(rate_hz, channels): channels stamped on one clock share one time
+        dataset per step (model and residual series share theirs); default `default_clocks`
+        (the CAN SYNC at 1 kHz, the flow meter at 15 Hz). A channel in no clock has its own.
+    dtypes : channel -> "f4" | "f8", the stored width of its values (default `storage_dtype`).
+    chunk_samples : the longest chunk; each series' chunk is its step's expected samples.
+    reserve_bytes : kept free in a reserve file beside the session, given back to close the file
+        when the disk fills (0: none; the free-space check at every flush remains).
+    compact : at close, copy the file without the space its flushes left behind (`_compact`).
     """
 
     def __init__(self, directory: str | os.PathLike = "sessions", protocol_name: str = "session",
@@ -273,8 +704,11 @@ class SessionWriter:
                  operator: str = "", started: _dt.datetime | None = None,
                  attrs: Mapping[str, Any] | None = None,
                  git_commit: str | None = None,
-                 flush_interval_s: float = 0.5, chunk_samples: int = 8192,
-                 autoflush: bool = True) -> None:
+                 flush_interval_s: float = 0.5, chunk_samples: int = MAX_CHUNK_SAMPLES,
+                 autoflush: bool = True, clocks: Mapping[str, Clock] | None = None,
+                 dtypes: Mapping[str, str] | None = None,
+                 deflate_level: int = DEFLATE_LEVEL,
+                 reserve_bytes: int = RESERVE_BYTES, compact: bool = True) -> None:
         self._lock = threading.RLock()
         self._closed = True
         self.protocol_name = str(protocol_name)
@@ -293,6 +727,26 @@ class SessionWriter:
                 if not isinstance(units, str):
                     raise ValueError(f"{kind} channel {name!r}: units must be a string")
         self.kinds = kinds
+        all_names = list(dict.fromkeys(n for chans in kinds.values() for n in chans))
+        self.clocks = dict(default_clocks(all_names) if clocks is None else clocks)
+        clock_of: dict[str, str] = {}
+        for cname, ck in self.clocks.items():
+            if not re.match(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]{0,63}$", cname):
+                raise ValueError(f"clock name {cname!r}: use letters, digits, _ . + -")
+            if not (isinstance(ck.rate_hz, (int, float)) and math.isfinite(ck.rate_hz)
+                    and ck.rate_hz > 0):
+                raise ValueError(f"clock {cname!r}: rate_hz must be > 0, not {ck.rate_hz!r}")
+            for c in ck.channels:
+                if c in clock_of:
+                    raise ValueError(f"channel {c!r} is in two clocks ({clock_of[c]}, {cname})")
+                clock_of[c] = cname
+        for c in all_names:                  # a channel of its own: its own clock, named by it
+            if c not in clock_of:
+                if c in self.clocks:
+                    raise ValueError(f"channel {c!r} has no clock but a clock has its name")
+                clock_of[c] = c
+        self._clock_of = clock_of
+        self.dtypes = {c: storage_dtype(c, dtypes) for c in all_names}
         self.results = dict(results or {})
         self.steps = [_step_dict(s) for s in steps]
         self.n_steps = len(self.steps)
@@ -358,12 +812,19 @@ class SessionWriter:
             m = f.create_group("meta")
             for name, v in files.items():
                 text, src = _as_text(v)
-                ds = m.create_dataset(name, data=text, dtype=h5py.string_dtype("utf-8"))
+                raw = text.encode("utf-8")
+                # one fixed-length UTF-8 string, compressed (a variable-length string would sit
+                # uncompressed in HDF5's global heap); h5dump shows it as the text
+                ds = m.create_dataset(name, shape=(1,), chunks=(1,),
+                                      dtype=h5py.string_dtype("utf-8", max(1, len(raw))),
+                                      compression="gzip", compression_opts=9, fletcher32=True)
+                ds[0] = raw
                 ds.attrs["sha256"] = hashlib.sha256(text.encode("utf-8")).hexdigest()
                 ds.attrs["bytes"] = len(text.encode("utf-8"))
                 ds.attrs["source"] = src
 
-            st = f.create_dataset("state", shape=(1,), maxshape=(1,), chunks=(1,), dtype=_STATE_DT)
+            st = f.create_dataset("state", shape=(1,), maxshape=(1,), chunks=(1,), dtype=_STATE_DT,
+                                  fletcher32=True)
             st.attrs["doc"] = "mutable session state, overwritten in place (attributes can't be under SWMR)"
             self._state = st
             self._state_row = np.zeros((), _STATE_DT)
@@ -371,29 +832,53 @@ class SessionWriter:
             self._state_row["started"] = _fixed(_iso(self.started), _S_TIME)
             self._state_row["current_step"] = -1
 
+            filt = {"shuffle": True, "compression": "gzip", "compression_opts": int(deflate_level),
+                    "fletcher32": True}
             sm = f.create_dataset("summary", shape=(0,), maxshape=(None,),
-                                  chunks=(max(1, min(256, self.n_steps or 1)),), dtype=self._summary_dt)
+                                  chunks=(max(1, min(256, self.n_steps or 1)),), dtype=self._summary_dt,
+                                  **filt)
             sm.attrs["units"] = json.dumps(units)
             sm.attrs["doc"] = "one row per ended step, appended as steps end"
             self._summary = sm
-            ev = f.create_dataset("events", shape=(0,), maxshape=(None,), chunks=(64,), dtype=_EVENT_DT)
+            ev = f.create_dataset("events", shape=(0,), maxshape=(None,), chunks=(64,), dtype=_EVENT_DT,
+                                  **filt)
             ev.attrs["doc"] = ("trips, prompts, operator actions and other events, appended; "
                                "message holds the first 256 bytes, the whole message is "
                                "event_text[text_offset:text_offset + text_bytes] (UTF-8)")
             self._events = ev
             et = f.create_dataset("event_text", shape=(0,), maxshape=(None,), chunks=(4096,),
-                                  dtype="u1")
+                                  dtype="u1", **filt)
             et.attrs["doc"] = "the events' messages in full, UTF-8 bytes, appended (see /events)"
             self._event_text = et
 
-            # the steps: thousands of small objects, made through the low-level API (_Maker)
-            mk = _Maker(int(chunk_samples))
+            # the steps: one table per clock (measured) and one per clock for the twin's model
+            # and residual series (both are given at the same instants)
+            mk = _Maker()
             self._chans: dict[tuple[int, str, str], _Chan] = {}
+            self._tables: dict[tuple[int, str], _Table] = {}
+            tables: dict[str, list[tuple[str, str]]] = {}
+            for kind, chans in kinds.items():
+                scope = "channels" if kind == "channels" else "twin"
+                for name in chans:
+                    tables.setdefault(_table_name(scope, clock_of[name]), []).append((kind, name))
+            layouts = {}
+            for tname, members in tables.items():
+                fields: list[tuple[str, str]] = [("time", "<f8")]
+                fields += [(_value_field(k, n), "<" + self.dtypes[n]) for k, n in members]
+                fields += [(_value_field(k, n) + ":valid", "u1") for k, n in members]
+                dt = np.dtype(fields)
+                fill = np.zeros((), dt)
+                for fname in dt.names:
+                    fill[fname] = NOT_WRITTEN if fname.endswith(":valid") else np.nan
+                ck = self.clocks.get(tname.split(".", 1)[1])
+                layouts[tname] = (dt, fill, ck.rate_hz if ck else DEFAULT_RATE_HZ)
             steps_g = mk.group(f.id, "steps")
+            steps_h = f["steps"]
             for i, sd in enumerate(self.steps):
                 sname = self._sname(i)
-                gid = mk.group(steps_g, sname)
-                ga = h5py.AttributeManager(h5py.Group(gid))
+                mk.group(steps_g, sname).close()
+                g = steps_h[sname]
+                ga = g.attrs
                 for k, v in sd.items():
                     if v is None:
                         continue
@@ -402,30 +887,46 @@ class SessionWriter:
                     else:
                         ga[k] = v
                 ga["index"] = i
-                for kind, chans in kinds.items():
-                    kg = mk.group(gid, kind)
-                    for name, u in chans.items():
-                        cg = mk.group(kg, name)
-                        mk.dataset(cg, "time", "f8", "s")
-                        mk.dataset(cg, "value", "f8", u)
-                        mk.dataset(cg, "valid", "u1")
-                        cg.close()
-                        self._chans[(i, kind, name)] = _Chan(f"/steps/{sname}/{kind}/{name}", u)
-                    kg.close()
-                del ga
-                gid.close()
+                seconds = _step_seconds(sd)
+                for tname, members in tables.items():
+                    dt, fill, rate = layouts[tname]
+                    ds = g.create_dataset(tname, shape=(0,), maxshape=(None,), dtype=dt,
+                                          chunks=(chunk_samples_for(seconds, rate, chunk_samples),),
+                                          fillvalue=fill, track_times=False, **filt)
+                    tb = _Table(f"/steps/{sname}/{tname}", dt, fill, members)
+                    self._tables[(i, tname)] = tb
+                    for kind, name in members:
+                        vf = _value_field(kind, name)
+                        ch = _Chan(f"/steps/{sname}/{kind}/{name}", kinds[kind][name], tb, vf,
+                                   vf + ":valid", np.dtype(self.dtypes[name]))
+                        self._chans[(i, kind, name)] = ch
+                        tb.chans.append(ch)
+                    ds.id.close()
+                g.id.close()
             steps_g.close()
             self._write_state()
             f.swmr_mode = True
             f.flush()
             self.path = self._publish(self.path)
-        except BaseException:
-            f.close()
+        except BaseException as e:
+            try:
+                f.close()
+            except Exception:  # noqa: BLE001 - the error that got us here is the one to report
+                pass
             try:
                 self.path.unlink()
             except OSError:
                 pass
+            if isinstance(e, (OSError, RuntimeError)) and _is_enospc(e):
+                raise SessionDiskFull(d, self.path, -1) from None
             raise
+        self._dir = d
+        self.compact = bool(compact)
+        self.compacted = False
+        self._full: SessionDiskFull | None = None
+        self._reserve = self._make_reserve(int(reserve_bytes))
+        self._flush_growth = 0
+        self._size_at_flush = self._file_size()
         self._closed = False
         self._last_flush = time.monotonic()
         self._dirty = False
@@ -465,7 +966,7 @@ class SessionWriter:
             tmp = d / f".{session_filename(self.protocol_name, self.started)}.{os.getpid()}.{k}.part"
             try:
                 # "x": create, fail if it exists (O_EXCL)
-                self._f = h5py.File(tmp, "x", libver="latest")
+                self._f = h5py.File(tmp, "x", libver=LIBVER)
                 return tmp
             except FileExistsError:
                 continue
@@ -500,11 +1001,105 @@ class SessionWriter:
     # -- state
     def _write_state(self) -> None:
         self._state_row["updated"] = _fixed(_iso(_now()), _S_TIME)
-        self._state[0] = self._state_row
+        try:
+            self._state[0] = self._state_row
+        except (OSError, RuntimeError) as e:
+            self._raise_if_full(e)
+            raise
 
     def _check_open(self) -> None:
+        if self._full is not None:
+            raise self._full
         if self._closed:
             raise ValueError(f"session {self.path.name} is closed")
+
+    # -- a full disk
+    def _make_reserve(self, nbytes: int) -> Path | None:
+        """A hidden file of nbytes beside the session, given back when the disk fills so that
+        the session can still be closed (its last state and HDF5's metadata need some room)."""
+        if nbytes <= 0:
+            return None
+        r = self.path.parent / f".{self.path.name}.reserve"
+        try:
+            fd = os.open(r, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except OSError:
+            return None
+        try:
+            os.posix_fallocate(fd, 0, nbytes)
+        except OSError:
+            os.close(fd)
+            r.unlink(missing_ok=True)
+            return None
+        os.close(fd)
+        return r
+
+    def _drop_reserve(self) -> None:
+        if self._reserve is not None:
+            self._reserve.unlink(missing_ok=True)
+            self._reserve = None
+
+    def _file_size(self) -> int:
+        try:
+            return self.path.stat().st_size
+        except OSError:
+            return 0
+
+    def _space_needed(self) -> int:
+        """Free space below which the session stops: four flushes' worth of growth, and room for
+        the last state and HDF5's metadata (64 kB)."""
+        return 4 * self._flush_growth + (64 << 10)
+
+    def _guard_space(self) -> None:
+        try:
+            st = os.statvfs(self._dir)
+        except OSError:
+            return
+        if st.f_bavail * st.f_frsize < self._space_needed():
+            self._disk_full()
+
+    def _raise_if_full(self, e: BaseException) -> None:
+        if self._full is not None:
+            raise self._full from None
+        if _is_enospc(e):
+            self._disk_full()
+
+    def _disk_full(self) -> None:
+        """Close the file on a full disk (the reserve given back first): status `failed` with the
+        reason, everything up to this flush kept; then raise SessionDiskFull (and again on every
+        later call). The current step stays without a summary row: the reader calls it
+        `incomplete`."""
+        if self._current is not None:
+            step = self._current
+        else:
+            step = max(self._step_ended) if self._step_ended else -1
+        err = SessionDiskFull(self._dir, self.path, step)
+        self._full = err
+        self._drop_reserve()
+        self._state_row["status"] = _fixed("failed", _S_STATUS)
+        self._state_row["reason"] = _fixed(str(err), _S_REASON)
+        self._state_row["ended"] = _fixed(_iso(_now()), _S_TIME)
+        self._state_row["samples"] = self._samples
+        self._state_row["updated"] = _fixed(_iso(_now()), _S_TIME)
+        self._closed = True
+        self._stop.set()
+        try:
+            self._state[0] = self._state_row
+            self._f.flush()
+        except Exception:  # noqa: BLE001 - the file keeps its last good flush
+            pass
+        self._let_go()
+        raise err
+
+    def _let_go(self) -> None:
+        """Close every identifier of the file, then the file: nothing of it is left for h5py to
+        close at exit (a file whose flush failed, closed there, crashed the interpreter)."""
+        for tb in self._tables.values():
+            tb.ds = tb.buf = None
+        self._state = self._summary = self._events = self._event_text = None  # type: ignore[assignment]
+        try:
+            self._f.close()
+        except Exception:  # noqa: BLE001 - closing a file HDF5 could not flush
+            pass
 
     def _check_step(self, i: int) -> None:
         if not (0 <= i < self.n_steps):
@@ -558,21 +1153,45 @@ class SessionWriter:
                                  f"{ch.units!r}")
             if step in self._step_ended:
                 raise ValueError(f"step {step} has already ended")
-            n, m = ch.n, t.size
+            m = t.size
             if m:
-                if ch.t is None:                 # the step's first samples: open its datasets
-                    fid, base = self._f.id, ch.path.encode("ascii")
-                    ch.t, ch.v, ch.ok = (h5py.Dataset(h5d.open(fid, base + leaf))
-                                         for leaf in (b"/time", b"/value", b"/valid"))
-                for ds, arr in ((ch.t, t), (ch.v, v), (ch.ok, ok)):
-                    ds.resize((n + m,))
-                    ds[n:n + m] = arr
-                ch.n = n + m
+                self._append(ch, t, v, ok)
                 self._samples += m
                 self._dirty = True
                 if kind == "channels":
                     self._stat(step, channel, t, v, ok)
             self._maybe_flush()
+
+    def _append(self, ch: _Chan, t: np.ndarray, v: np.ndarray, ok: np.ndarray) -> None:
+        """Append to a channel: its rows of its clock's table get its values (in their stored
+        width) and validity, and the time stamps where it is the first channel there (another
+        channel of the clock may have brought them already: they must be the same). Whole rows
+        are written."""
+        tb, n, m = ch.table, ch.n, t.size
+        end = n + m
+        if tb.buf is None:
+            tb.buf = np.empty(0, tb.dtype)
+        rows = tb.rows_of(n, end)
+        have = max(0, min(tb.rows, end) - n)       # stamps of this block already in the table
+        if have and not np.array_equal(rows["time"][:have], t[:have]):
+            raise ValueError(f"{ch.path}: its time stamps differ from those its clock already "
+                             f"has ({tb.path}): each channel of a clock must be sampled at the "
+                             f"same instants")
+        rows["time"][have:] = t[have:]
+        rows[ch.vfield] = v
+        rows[ch.okfield] = ok
+        try:
+            if tb.ds is None:                     # the step's first samples: open its table
+                tb.ds = h5py.Dataset(h5d.open(self._f.id, tb.path.encode("ascii")))
+            if end > tb.rows:
+                tb.ds.resize((end,))
+            tb.ds[n:end] = rows
+        except (OSError, RuntimeError) as e:
+            self._raise_if_full(e)
+            raise
+        ch.n = end
+        tb.rows = max(tb.rows, end)
+        tb.trim(min(c.n for c in tb.chans))
 
     def write(self, step: int, block: Any, kind: str = "channels") -> None:
         """Append a block (anything with channel, t_s, value, valid, units: drivers.blocks.Block)."""
@@ -635,12 +1254,16 @@ class SessionWriter:
             for k, v in results.items():
                 row[k] = float(v)
             n = self._summary.shape[0]
-            self._summary.resize((n + 1,))
-            self._summary[n] = row
+            try:
+                self._summary.resize((n + 1,))
+                self._summary[n] = row
+            except (OSError, RuntimeError) as e:
+                self._raise_if_full(e)
+                raise
             self._step_ended.add(i)
-            for (s, _k, _n), c in self._chans.items():     # nothing more goes to this step
+            for (s, _n), tb in self._tables.items():     # nothing more goes to this step
                 if s == i:
-                    c.t = c.v = c.ok = None
+                    tb.ds, tb.buf = None, None
             if status == "completed":
                 self._state_row["steps_done"] += 1
             if self._current == i:
@@ -664,13 +1287,17 @@ class SessionWriter:
             # the whole message (a JSON record is often longer than the row's 256 bytes) goes
             # to /event_text, written before the row that points at it
             k = self._event_text.shape[0]
-            self._event_text.resize((k + len(text),))
-            if text:
-                self._event_text[k:] = np.frombuffer(text, dtype="u1")
-            row["text_offset"], row["text_bytes"] = k, len(text)
-            n = self._events.shape[0]
-            self._events.resize((n + 1,))
-            self._events[n] = row
+            try:
+                self._event_text.resize((k + len(text),))
+                if text:
+                    self._event_text[k:] = np.frombuffer(text, dtype="u1")
+                row["text_offset"], row["text_bytes"] = k, len(text)
+                n = self._events.shape[0]
+                self._events.resize((n + 1,))
+                self._events[n] = row
+            except (OSError, RuntimeError) as e:
+                self._raise_if_full(e)
+                raise
             self._flush_locked()
 
     # -- flushing
@@ -681,9 +1308,17 @@ class SessionWriter:
                 self._flush_locked()
 
     def _flush_locked(self) -> None:
+        self._guard_space()
         self._state_row["samples"] = self._samples
         self._write_state()
-        self._f.flush()
+        try:
+            self._f.flush()
+        except (OSError, RuntimeError) as e:
+            self._raise_if_full(e)
+            raise
+        size = self._file_size()
+        self._flush_growth = max(size - self._size_at_flush, self._flush_growth // 2)
+        self._size_at_flush = size
         self._last_flush = time.monotonic()
         self._dirty = False
 
@@ -711,7 +1346,7 @@ class SessionWriter:
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}, not {status!r}")
         with self._lock:
-            if self._closed:
+            if self._closed:             # also after a full disk: closed there, as `failed`
                 return self.path
             if self._current is not None:
                 self.end_step(self._current, "incomplete" if status == "completed" else status,
@@ -724,6 +1359,9 @@ class SessionWriter:
             self._closed = True
             self._stop.set()
             self._f.close()
+            self._drop_reserve()
+            if self.compact:
+                self.compacted = _compact(self.path)
         if self._flusher is not None and self._flusher is not threading.current_thread():
             self._flusher.join(timeout=5)
         return self.path
@@ -797,15 +1435,32 @@ class Session:
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
+        # the superblock first: a truncated file opened for SWMR reading makes HDF5 retry its
+        # reads (for minutes); SWMR only for a file whose writer is (or was) writing it
+        sb = _check_superblock(self.path)
+        self._swmr = sb.swmr_writing
         try:
-            self._f = h5py.File(self.path, "r", swmr=True)
-            self._swmr = True
-        except OSError:
-            self._f = h5py.File(self.path, "r")
-            self._swmr = False
-        if self._f.attrs.get("layout") not in ("meha-rig session", b"meha-rig session"):
+            self._f = h5py.File(self.path, "r", swmr=self._swmr)
+        except OSError as e:
+            raise SessionFileError(f"{self.path}: cannot be opened as HDF5 "
+                                   f"({_first_line(e)})") from None
+        try:
+            layout = self._f.attrs.get("layout")
+        except (OSError, RuntimeError, KeyError) as e:
             self._f.close()
-            raise ValueError(f"{self.path}: not a meha-rig session file")
+            raise SessionFileError(f"{self.path}: damaged ({_first_line(e)})") from None
+        if layout not in ("meha-rig session", b"meha-rig session"):
+            self._f.close()
+            raise SessionFileError(f"{self.path}: not a meha-rig session file (an HDF5 file "
+                                   f"without the session layout)")
+        try:
+            for name in ("state", "summary", "steps", "meta"):
+                self._f[name]
+            self.state
+            self.layout_version = int(self._f.attrs.get("layout_version", 1))
+        except (OSError, RuntimeError, KeyError, ValueError, IndexError) as e:
+            self._f.close()
+            raise SessionFileError(f"{self.path}: damaged: {_first_line(e)}") from None
 
     # -- basics
     def close(self) -> None:
@@ -830,12 +1485,21 @@ class Session:
             ds.refresh()
         return ds
 
+    def _read(self, ds: Any, sel: Any = (), name: str | None = None) -> np.ndarray:
+        """ds[sel] (a dataset or its fields), a damaged chunk (fletcher32, deflate) said as
+        SessionFileError."""
+        try:
+            return ds[sel]
+        except (OSError, RuntimeError, ValueError) as e:
+            raise SessionFileError(f"{self.path}: {name or ds.name} cannot be read, the file is "
+                                   f"damaged ({_first_line(e)})") from None
+
     def refresh(self) -> None:
         """Nothing to do: every read refreshes the datasets it touches (SWMR)."""
 
     @property
     def state(self) -> dict[str, Any]:
-        row = self._ds("state")[0]
+        row = self._read(self._ds("state"), 0)
         return {k: _text(row[k]) for k in row.dtype.names}
 
     @property
@@ -864,8 +1528,10 @@ class Session:
         """The files stored verbatim under /meta (protocol.yaml, rig.yaml, parameters.yaml, ...)."""
         out = {}
         for k, ds in self._f["meta"].items():
-            v = ds[()]
-            out[k] = v.decode("utf-8") if isinstance(v, bytes) else str(v)
+            v = self._read(ds)
+            if isinstance(v, np.ndarray):        # layout 3: shape (1,), fixed-length UTF-8
+                v = v[0] if v.size else b""
+            out[k] = _text(v) if isinstance(v, (bytes, np.bytes_)) else str(v)
         return out
 
     def verify(self) -> dict[str, bool]:
@@ -945,7 +1611,7 @@ class Session:
 
     # -- tables
     def _summary_records(self) -> np.ndarray:
-        return self._ds("summary")[()]
+        return self._read(self._ds("summary"))
 
     @property
     def summary(self) -> pd.DataFrame:
@@ -964,7 +1630,7 @@ class Session:
 
     @property
     def events(self) -> pd.DataFrame:
-        arr = self._ds("events")[()]
+        arr = self._read(self._ds("events"))
         names = list(arr.dtype.names or _EVENT_DT.names)
         df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(columns=names)
         for c in ("time", "kind", "message"):
@@ -972,7 +1638,7 @@ class Session:
                 df[c] = [_text(x) for x in df[c]]
         if arr.size and "text_bytes" in names and "event_text" in self._f:
             # layout 2: the whole message (layout 1 files keep their first 256 bytes only)
-            text = self._ds("event_text")[()].tobytes()
+            text = self._read(self._ds("event_text")).tobytes()
             full = []
             for m, o, nb in zip(df["message"], arr["text_offset"], arr["text_bytes"]):
                 chunk = text[int(o):int(o) + int(nb)]
@@ -1052,7 +1718,71 @@ class Session:
                                 status=status, n_samples=n, results=results, attrs=a))
         return out
 
+    def _tables(self, g: h5py.Group) -> list[tuple[h5py.Dataset, list[dict[str, str]]]]:
+        """Layout 3: a step's tables (`channels.<clock>`, `twin.<clock>`) and their columns
+        (kind, channel, value field, valid field, units), read from the field names: in a
+        `channels.` table a value field is the channel's name, in a `twin.` table it is
+        `model.<channel>` or `residual.<channel>`; `<value field>:valid` is its validity."""
+        units = self.channels
+        out = []
+        for name in g:
+            ds = g[name]
+            if not isinstance(ds, h5py.Dataset) or ds.dtype.names is None:
+                continue
+            scope = name.split(".", 1)[0]
+            if scope not in ("channels", "twin"):
+                continue
+            if self._swmr:
+                ds.refresh()
+            cols = []
+            for fname in ds.dtype.names:
+                if fname == "time" or fname.endswith(":valid"):
+                    continue
+                kind, ch = ("channels", fname) if scope == "channels" else fname.split(".", 1)
+                cols.append({"kind": kind, "channel": ch, "value": fname,
+                             "valid": fname + ":valid",
+                             "units": units.get(kind, {}).get(ch, "")})
+            out.append((ds, cols))
+        return out
+
+    def _written(self, ds: h5py.Dataset, okfield: str) -> int:
+        """How many rows of a table a channel has written: up to its last validity byte that is
+        not NOT_WRITTEN (channels are written one after another, so only a tail can be unwritten;
+        its tail is read, not the whole column)."""
+        rows = ds.shape[0]
+        k = min(rows, 1024)
+        while k:
+            ok = self._read(ds.fields(okfield), np.s_[rows - k:rows], ds.name)
+            idx = np.flatnonzero(ok != NOT_WRITTEN)
+            if idx.size:
+                return rows - k + int(idx[-1]) + 1
+            if k == rows:
+                return 0
+            k = min(rows, 4 * k)
+        return 0
+
+    def step_channels(self, i: int) -> dict[str, list[str]]:
+        """kind -> the channels step i has data places for (declared order first)."""
+        g = self._step_group(i)
+        found: dict[str, list[str]] = {}
+        if self.layout_version >= 3:
+            for _ds, cols in self._tables(g):
+                for c in cols:
+                    found.setdefault(c["kind"], []).append(c["channel"])
+        else:
+            for kind in KINDS:
+                if kind in g:
+                    found[kind] = list(g[kind])
+        out = {}
+        for kind, names in found.items():
+            declared = list(self.channels.get(kind, {}))
+            out[kind] = [n for n in declared if n in names] + sorted(set(names) - set(declared))
+        return out
+
     def _n_samples(self, g: h5py.Group, kind: str = "channels") -> int:
+        if self.layout_version >= 3:
+            return sum(self._written(ds, c["valid"]) for ds, cols in self._tables(g)
+                       for c in cols if c["kind"] == kind)
         if kind not in g:
             return 0
         total = 0
@@ -1065,26 +1795,39 @@ class Session:
 
     # -- data
     def channel(self, i: int, name: str, kind: str = "channels") -> Channel:
-        """One channel of step i as arrays (time s, value, valid bool)."""
-        g = self._step_group(i)[kind][name]
-        ds = [g[n] for n in ("time", "value", "valid")]
+        """One channel of step i as arrays (time s, value float64, valid bool)."""
+        g = self._step_group(i)
+        if self.layout_version >= 3:
+            for ds, cols in self._tables(g):
+                for c in cols:
+                    if c["kind"] == kind and c["channel"] == name:
+                        n = self._written(ds, c["valid"])
+                        rows = self._read(ds.fields(["time", c["value"], c["valid"]]), np.s_[:n],
+                                          ds.name)
+                        # values are stored in their source's width (float32 for the rig's
+                        # sensors) and given as float64, as before
+                        return Channel(name, c["units"], rows["time"].astype(np.float64),
+                                       rows[c["value"]].astype(np.float64),
+                                       rows[c["valid"]] == 1)
+            raise KeyError(f"step {i} has no {kind} channel {name!r}")
+        cg = g[kind][name]
+        ds = [cg[n] for n in ("time", "value", "valid")]
         if self._swmr:
             for d in ds:
                 d.refresh()
         n = min(d.shape[0] for d in ds)  # a crash can leave them a block apart
-        t, v, ok = (d[:n] for d in ds)
-        return Channel(name, _text(ds[1].attrs.get("units", "")), t, v, ok.astype(bool))
+        t, v, ok = (self._read(d, np.s_[:n]) for d in ds)
+        return Channel(name, _text(ds[1].attrs.get("units", "")), t.astype(np.float64, copy=False),
+                       v.astype(np.float64, copy=False), ok.astype(bool))
 
     def step(self, i: int, kind: str = "channels", mask_invalid: bool = True) -> pd.DataFrame:
         """Step i as a DataFrame: index `time_s` (rig clock), one column per channel (SI units,
         in `df.attrs['units']`); invalid samples are NaN unless mask_invalid=False. Channels on
         different time bases are joined on time (NaN where a channel has no sample)."""
-        g = self._step_group(i)
-        if kind not in g:
-            raise KeyError(f"step {i} has no {kind!r} data (has: {list(g)})")
-        declared = list(self.channels.get(kind, {}))
-        names = [n for n in declared if n in g[kind]] + sorted(set(g[kind]) - set(declared))
-        chans = [self.channel(i, name, kind) for name in names]
+        have = self.step_channels(i)
+        if kind not in have:
+            raise KeyError(f"step {i} has no {kind!r} data (has: {list(have)})")
+        chans = [self.channel(i, name, kind) for name in have[kind]]
         units = {c.name: c.units for c in chans}
         if not chans:
             df = pd.DataFrame(index=pd.Index([], name="time_s", dtype="f8"))

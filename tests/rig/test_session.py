@@ -1,7 +1,9 @@
-"""Session files: round trip, naming, crash safety with a real SIGKILL, speed, `rig sessions`."""
+"""Session files: round trip, layout, naming, crash safety with a real SIGKILL, `rig sessions`
+(the speed of appending is in benchmarks/session.py)."""
 from __future__ import annotations
 
 import datetime as dt
+import math
 import os
 import signal
 import subprocess
@@ -76,18 +78,25 @@ def test_round_trip(tmp_path):
             ok = np.concatenate([b[2] for b in blocks])
             assert list(df.columns) == list(CHANNELS)
             np.testing.assert_array_equal(df.index.to_numpy(), t)
-            np.testing.assert_array_equal(df["p_h"].to_numpy(), v * 4)
+            # p_h is one of the rig's 32-bit channels: stored (and read back) as float32, exactly
+            np.testing.assert_array_equal(df["p_h"].to_numpy(), (v * 4).astype(np.float32))
+            # q is not a rig channel: float64, bit for bit
+            np.testing.assert_array_equal(df["q"].to_numpy(), v * 2)
             assert df.attrs["units"] == CHANNELS
             masked = r.step(i)
             assert masked["q"].isna().to_numpy().tolist() == (~ok).tolist()
             ch = r.channel(i, "q")
             assert ch.units == "m^3/s" and ch.time.dtype == np.float64
             np.testing.assert_array_equal(ch.valid, ok)
-            np.testing.assert_array_equal(r.step(i, kind="model")["p_h"].to_numpy(), v * 2)
+            np.testing.assert_array_equal(r.step(i, kind="model")["p_h"].to_numpy(),
+                                          (v * 2).astype(np.float32))
         f = r.file
-        assert f["steps/000/channels/q/value"].attrs["units"] == "m^3/s"
-        assert f["steps/000/channels/q/time"].attrs["units"] == "s"
-        assert f["steps/000/channels/q/valid"].dtype == np.uint8
+        # one table per clock: the rig's CAN channels share theirs, q (no clock) has its own
+        can = f["steps/000/channels.can"]
+        assert can.dtype["time"] == np.float64 and can.dtype["p_h"] == np.float32
+        assert can.dtype["p_h:valid"] == np.uint8 and "q" not in can.dtype.names
+        assert f["steps/000/channels.q"].dtype["q"] == np.float64
+        assert f["steps/000/twin.can"].dtype.names == ("time", "model.p_h", "model.p_h:valid")
         assert f["steps/001"].attrs["frequency_hz"] == 200.0
         summ = r.summary
         assert isinstance(summ, pd.DataFrame) and list(summ.index) == [0, 1, 2]
@@ -132,7 +141,7 @@ def test_long_event_messages_are_kept_whole(tmp_path):
         assert json.loads(ev.loc[0, "message"])[-1]["window"] == 39
         assert list(ev.columns) == ["t_s", "time", "step", "kind", "message"]
     with h5py.File(w.path, "r") as f:         # the row's own field: the first 256 bytes
-        assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 2
+        assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 3
     # a file without /event_text (layout 1) reads its rows' 256 bytes, and no windows from them
     with h5py.File(w.path, "r+") as f:
         del f["event_text"]
@@ -142,55 +151,82 @@ def test_long_event_messages_are_kept_whole(tmp_path):
         assert r.residual_windows.empty
 
 
-def test_step_objects_are_those_h5py_high_level_would_make(tmp_path):
-    """The writer makes the step datasets through the low-level API (fast set-up); each must be
-    what h5py's create_group / create_dataset(shape (0,), maxshape (None,), chunks,
-    track_times=False) / attrs["units"] = str would make, which the readers rely on."""
+def test_tables_are_compact_checksummed_and_sized_to_their_step(tmp_path):
+    """Every step's tables: shuffle + deflate + fletcher32 (built-in filters, in h5py's order, as
+    its high-level create_dataset makes them), chunked to the step's expected samples (settle +
+    measure at the clock's rate, plus CHUNK_MARGIN), NaN / NOT_WRITTEN as fill; the file in the
+    HDF5 1.10 format."""
     plan = P.load("sweep_200Hz")
-    w = S.SessionWriter.from_plan(plan, CHANNELS, tmp_path / "w", model={"p_h": "Pa"},
-                                  residual={"p_h": "Pa"}, chunk_samples=4096, autoflush=False)
+    chans = {"p_ch": "Pa", "p_h": "Pa", "x_L": "m", "flow": "m^3/s"}
+    w = S.SessionWriter.from_plan(plan, chans, tmp_path / "w", model={"p_h": "Pa"},
+                                  residual={"p_h": "Pa"}, autoflush=False)
     path = w.close("completed")
-    with h5py.File(tmp_path / "ref.h5", "w", libver="latest") as ref:
-        g = ref.create_group("g")
-        ds = g.create_dataset("d", shape=(0,), maxshape=(None,), chunks=(4096,), dtype="f8",
-                              track_times=False)
-        ds.attrs["units"] = "Pa"
-        ref_dcpl, ref_gcpl = ds.id.get_create_plist(), g.id.get_create_plist()
-        ref_atype = h5py.h5a.open(ds.id, b"units").get_type()
-        with h5py.File(path, "r") as f:
-            steps = f["steps"]
-            assert sorted(steps) == [f"{i:03d}" for i in range(36)]
-            n = 0
-            for sname, sg in steps.items():
-                assert sg.attrs["index"] == int(sname) and "frequency_hz" in sg.attrs
-                assert sorted(sg) == ["channels", "model", "residual"]
-                for kind, want in (("channels", CHANNELS), ("model", {"p_h": "Pa"}),
-                                   ("residual", {"p_h": "Pa"})):
-                    assert sorted(sg[kind]) == sorted(want)
-                    for name, units in want.items():
-                        cg = sg[kind][name]
-                        assert cg.id.get_create_plist().get_obj_track_times() == \
-                            ref_gcpl.get_obj_track_times()
-                        assert sorted(cg) == ["time", "valid", "value"]
-                        for dname, dt, u in (("time", "<f8", "s"), ("value", "<f8", units),
-                                             ("valid", "|u1", None)):
-                            d = cg[dname]
-                            n += 1
-                            assert (d.dtype.str, d.shape, d.maxshape, d.chunks) == \
-                                (dt, (0,), (None,), (4096,))
-                            pl = d.id.get_create_plist()
-                            assert pl.get_obj_track_times() == ref_dcpl.get_obj_track_times()
-                            assert pl.get_layout() == ref_dcpl.get_layout()
-                            assert pl.get_fill_time() == ref_dcpl.get_fill_time()
-                            assert pl.get_nfilters() == 0
-                            if u is None:
-                                assert list(d.attrs) == []
-                            else:
-                                assert list(d.attrs) == ["units"] and d.attrs["units"] == u
-                                at = h5py.h5a.open(d.id, b"units")
-                                assert at.get_type().equal(ref_atype)
-                                assert at.get_space().get_simple_extent_type() == h5py.h5s.SCALAR
-            assert n == 36 * (len(CHANNELS) + 2) * 3
+    with h5py.File(tmp_path / "ref.h5", "w", libver=S.LIBVER) as ref:
+        d = ref.create_dataset("d", shape=(0,), maxshape=(None,), chunks=(100,), dtype="f4",
+                               shuffle=True, compression="gzip", compression_opts=S.DEFLATE_LEVEL,
+                               fletcher32=True)
+        rpl = d.id.get_create_plist()
+        want = [rpl.get_filter(k)[:2] for k in range(rpl.get_nfilters())]   # (filter, flags)
+    assert [f[0] for f in want] == [h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE,
+                                    h5py.h5z.FILTER_FLETCHER32]
+    with h5py.File(path, "r") as f:
+        # HDF5 1.10's format: superblock version 3 (SWMR's), not 2.0's newer object versions
+        assert S.superblock(path).version == 3 and not S.superblock(path).swmr_writing
+        steps = f["steps"]
+        assert sorted(steps) == [f"{i:03d}" for i in range(36)]
+        for sname, sg in steps.items():
+            st = plan.steps[int(sname)]
+            assert sorted(sg) == ["channels.can", "channels.flow", "twin.can"]
+            for tname, rate in (("channels.can", 1000.0), ("channels.flow", 15.0),
+                                ("twin.can", 1000.0)):
+                ds = sg[tname]
+                pl = ds.id.get_create_plist()
+                got = [pl.get_filter(k) for k in range(pl.get_nfilters())]
+                assert [g[:2] for g in got] == want
+                # shuffle by the row's size (bytes of one field sit together), deflate's level
+                assert got[0][2] == (ds.dtype.itemsize,) and got[1][2] == (S.DEFLATE_LEVEL,)
+                expect = S.chunk_samples_for(st.settle_s + st.measure_s, rate)
+                assert ds.chunks == (expect,) and ds.maxshape == (None,) and ds.shape == (0,)
+                # 0.9 s steps: at 1 kHz ~945 + 16 samples, at 15 Hz 15 + 16 (the margin)
+                assert expect == math.ceil((st.settle_s + st.measure_s) * rate * 1.05) + 16
+                fill = ds.fillvalue
+                assert np.isnan(fill["time"]) and all(
+                    fill[n] == S.NOT_WRITTEN for n in ds.dtype.names if n.endswith(":valid"))
+        # the texts: one compressed fixed-length UTF-8 string each
+        assert f["meta/protocol.yaml"][0].decode() == plan.text
+
+
+def test_a_clock_s_channels_must_share_their_stamps(tmp_path):
+    w = S.SessionWriter(tmp_path, "x", [{"vpp_v": 1.0}], {"p_h": "Pa", "p_l": "Pa"},
+                        autoflush=False)
+    t = np.arange(5) * 1e-3
+    w.write_block(0, "channels", "p_h", t, np.ones(5))
+    with pytest.raises(ValueError, match="time stamps differ"):
+        w.write_block(0, "channels", "p_l", t + 1e-4, np.ones(5))
+    w.write_block(0, "channels", "p_l", t[:3], np.full(3, 2.0))     # behind p_h: fine
+    w.write_block(0, "channels", "p_l", np.arange(3, 8) * 1e-3, np.full(5, 3.0))  # and ahead
+    w.close()
+    with S.open(w.path) as r:
+        np.testing.assert_array_equal(r.channel(0, "p_l").value, [2, 2, 2, 3, 3, 3, 3, 3])
+        assert r.channel(0, "p_h").time.size == 5           # p_h has written 5 of the 8 rows
+        assert r.steps[0].n_samples == 13
+
+
+def test_a_corrupted_chunk_is_an_error_not_a_value(tmp_path):
+    """fletcher32: flipping bytes inside a stored chunk makes its read fail, with the file named."""
+    w = S.SessionWriter(tmp_path, "x", [{"vpp_v": 1.0}], {"p_h": "Pa"}, autoflush=False)
+    w.write_block(0, "channels", "p_h", np.arange(4000) * 1e-3, np.sin(np.arange(4000.0)))
+    path = w.close()
+    with h5py.File(path, "r") as f:
+        info = f["steps/000/channels.can"].id.get_chunk_info(0)
+    with path.open("r+b") as fh:
+        fh.seek(info.byte_offset + info.size // 2)
+        b = fh.read(4)
+        fh.seek(info.byte_offset + info.size // 2)
+        fh.write(bytes(x ^ 0x5A for x in b))
+    with S.open(path) as r:
+        with pytest.raises(S.SessionFileError, match=f"{path.name}.*damaged"):
+            r.channel(0, "p_h")
 
 
 def test_never_overwrites(tmp_path):
@@ -256,21 +292,6 @@ def test_context_manager_marks_failure(tmp_path):
     with S.open(w.path) as r:
         assert r.status == "failed" and "amplifier fault" in r.reason
         assert r.steps[0].status == "failed" and r.steps[0].n_samples == 2
-
-
-def test_speed(tmp_path):
-    """8 channels in blocks of 1000: far above 10k samples/s per channel."""
-    w = S.SessionWriter(tmp_path, "speed", [{"vpp_v": 1.0}], CHANNELS, autoflush=False)
-    t, v = block(0, 0)
-    n_blocks = 100
-    t0 = time.perf_counter()
-    for b in range(n_blocks):
-        for c in CHANNELS:
-            w.write_block(0, "channels", c, t + b * 0.1, v)
-    w.flush()
-    rate = n_blocks * 1000 / (time.perf_counter() - t0)
-    w.close()
-    assert rate > 100_000, f"{rate:.0f} samples/s per channel"
 
 
 # ---------------------------------------------------------------- crash safety
