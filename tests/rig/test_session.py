@@ -187,8 +187,9 @@ def test_tables_are_compact_checksummed_and_sized_to_their_step(tmp_path):
                 assert got[0][2] == (ds.dtype.itemsize,) and got[1][2] == (S.DEFLATE_LEVEL,)
                 expect = S.chunk_samples_for(st.settle_s + st.measure_s, rate)
                 assert ds.chunks == (expect,) and ds.maxshape == (None,) and ds.shape == (0,)
-                # 0.9 s steps: at 1 kHz ~945 + 16 samples, at 15 Hz 15 + 16 (the margin)
-                assert expect == math.ceil((st.settle_s + st.measure_s) * rate * 1.05) + 16
+                # 0.9 s steps: at 1 kHz 945 + 16 samples (the margin); at 15 Hz the cap, 2 s
+                assert expect == (math.ceil((st.settle_s + st.measure_s) * rate * 1.05) + 16
+                                  if rate > 100 else math.ceil(S.MAX_CHUNK_S * rate))
                 fill = ds.fillvalue
                 assert np.isnan(fill["time"]) and all(
                     fill[n] == S.NOT_WRITTEN for n in ds.dtype.names if n.endswith(":valid"))
