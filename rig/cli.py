@@ -37,9 +37,10 @@ def _register() -> None:
     from .replay_cli import replay
     from .report_cli import report
     from .run_cli import run
-    from .session_cli import sessions
+    from .session_cli import recover, sessions
     from .sim_cli import sim
-    for cmd in (run, model, devices, check, protocols, sessions, replay, report, fit, sim):
+    for cmd in (run, model, devices, check, protocols, sessions, recover, replay, report, fit,
+                sim):
         main.add_command(cmd)
 
 

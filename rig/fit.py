@@ -157,8 +157,15 @@ def load_sessions(paths: Sequence[str | os.PathLike], waveforms: bool = False,
             raise FitError(f"{path}: no such session file")
         try:
             sess = S.open(path)
+        except S.SessionFileError as e:
+            raise FitError(str(e)) from None
         except (OSError, ValueError) as e:
             raise FitError(f"{path}: not a meha-rig session file ({e})") from None
+        try:
+            sess.check()          # a damaged file fails here, before any model runs
+        except S.SessionFileError as e:
+            sess.close()
+            raise FitError(str(e)) from None
         with sess:
             try:
                 points = session_points(sess)

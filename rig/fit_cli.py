@@ -102,6 +102,7 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
     from .fit import (WAVEFORM_CHOICES, FitError, FitOptions, check_names, fit as run_fit,
                       fitted_yaml, load_sessions)
     from .offline import Executor, OfflineError
+    from .session import SessionFileError
     channels = tuple(dict.fromkeys(c.strip() for c in wave_channels.split(",") if c.strip()))
     bad = [c for c in channels if c not in WAVEFORM_CHOICES]
     if bad or not channels:
@@ -110,7 +111,7 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
     try:
         chosen = check_names(_names(names))
         data = load_sessions(sessions, waveforms=waveforms, channels=channels)
-    except FitError as e:
+    except (FitError, SessionFileError) as e:     # a damaged session: one line, exit 2
         raise RigUsageError(str(e)) from None
     opts = FitOptions(rtol=rtol, waveforms=waveforms, waveform_channels=channels,
                       max_evaluations=max_evals)

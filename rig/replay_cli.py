@@ -135,12 +135,16 @@ def replay(session_file: str, sink: str | None, url: str | None, out: str | None
     p = Path(session_file)
     if not p.is_file():
         raise RigUsageError(f"no such session file: {p}")
+    from rig import session as S
     try:
-        from rig import session as S
         with S.open(p) as s:
+            s.check()            # a damaged file fails here, before anything is streamed
             channels = {**s.channels.get("channels", {})}
+    except S.SessionFileError as e:               # says the file and what is wrong, one line
+        raise RigUsageError(str(e)) from None
     except Exception as e:  # noqa: BLE001 - not HDF5, or not a session
-        raise RigUsageError(f"{p}: not a meha-rig session file ({type(e).__name__}: {e})") from None
+        raise RigUsageError(f"{p}: not a meha-rig session file ({type(e).__name__}: "
+                            f"{str(e).splitlines()[0] if str(e) else ''})") from None
     sink = sink or R.default_sink()
     if sink == "connect" and not url:
         raise RigUsageError("--rerun connect needs --url rerun+http://HOST:PORT/proxy")
@@ -180,7 +184,10 @@ def replay(session_file: str, sink: str | None, url: str | None, out: str | None
     finally:
         st = stream.close(timeout=60)
     if broken is not None:
-        raise RigUsageError(f"{p}: cannot read the session ({type(broken).__name__}: {broken})")
+        if isinstance(broken, S.SessionFileError):
+            raise RigUsageError(str(broken))
+        raise RigUsageError(f"{p}: cannot read the session ({type(broken).__name__}: "
+                            f"{str(broken).splitlines()[0] if str(broken) else ''})")
     if counts is not None:
         click.echo(f"{p.name}: {counts['steps']} steps, {counts['measured']} measured, "
                    f"{counts['model']} model, {counts['residual']} residual samples, "

@@ -201,6 +201,11 @@ def open_session(path: str | Path) -> Any:
         s = S.open(p)
     except ValueError as e:
         raise ReportError(str(e)) from None
+    try:
+        s.check()                 # a damaged file fails here, before any model runs
+    except S.SessionFileError as e:
+        s.close()
+        raise ReportError(str(e)) from None
     except OSError as e:
         raise ReportError(f"{p}: not a meha-rig session file (cannot be read as HDF5: "
                           f"{str(e).splitlines()[0] if str(e) else type(e).__name__})") from None

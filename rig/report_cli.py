@@ -55,6 +55,7 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
     """
     from . import offline
     from . import report as R
+    from .session import SessionFileError
 
     step_sel = _parse_steps(steps)
     opts = R.Options(steps=step_sel, params_file=params_file, ablations=not no_ablations)
@@ -65,7 +66,7 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
             for p in sessions:
                 opened.append(R.open_session(p))
             plan = R.plan_tasks(opened, opts)
-        except R.ReportError as e:
+        except (R.ReportError, SessionFileError) as e:
             raise RigUsageError(str(e)) from None
         try:
             with offline.Executor(scheduler=scheduler, workers=workers) as ex:
@@ -80,7 +81,10 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
                 model_s = time.monotonic() - t0
         except offline.OfflineError as e:
             raise RigUsageError(str(e)) from None
-        rep = R.build_report(opened, plan, results, opts)
+        try:
+            rep = R.build_report(opened, plan, results, opts)
+        except SessionFileError as e:          # damaged after all (check() read it whole)
+            raise RigUsageError(str(e)) from None
         rep.executor, rep.model_runs, rep.model_wall_s = where, len(plan.tasks), model_s
         html_path, json_path = R.write_report(rep, out)
     finally:

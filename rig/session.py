@@ -1463,6 +1463,20 @@ class Session:
             raise SessionFileError(f"{self.path}: damaged: {_first_line(e)}") from None
 
     # -- basics
+    def check(self) -> None:
+        """Read every dataset of the file once (each chunk's fletcher32 checksum and deflate
+        stream checked): SessionFileError names the first damaged one. Commands that read a
+        whole session (report, fit, replay) call it first, so a damaged file fails at once."""
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                if self._swmr:
+                    obj.refresh()
+                self._read(obj)
+        try:
+            self._f.visititems(visit)
+        except (OSError, RuntimeError, KeyError) as e:     # a damaged group or object header
+            raise SessionFileError(f"{self.path}: damaged ({_first_line(e)})") from None
+
     def close(self) -> None:
         self._f.close()
 

@@ -103,11 +103,12 @@ def test_summary_holds_the_session(sessions, single):
                 100 * (st["flow_lpm"] - st["flow_model_lpm"]) / st["flow_model_lpm"])
             # residuals: the same definitions and the same samples as the twin's own statistics
             # (the whole pump cycles of the measure window the runner recorded, the last step's
-            # too), so they agree where the twin gave them: 1e-9 (float rounding; when the last
-            # step's window was estimated from the twin's series, 2 ms past its end, they
-            # differed by up to 12 %)
+            # too), so they agree where the twin gave them: to 2^-24 + 1e-9 (the session stores
+            # the residuals as float32, each rounded by at most 2^-24 of itself, so their RMS
+            # by at most 2^-24 of it; then float64 rounding; when the last step's window was
+            # estimated from the twin's series, 2 ms past its end, they differed by up to 12 %)
             if row.get("model_complete") == 1.0:
-                rel = 1e-9
+                rel = 2.0 ** -24 + 1e-9
                 for ch in ("p_ch", "p_h", "i_coil"):
                     unit = "Pa" if ch.startswith("p_") else "A"
                     assert st["residuals"][ch][f"rmse_{unit}"] == pytest.approx(

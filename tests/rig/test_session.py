@@ -450,8 +450,9 @@ def test_rig_sessions_lists(tmp_path):
     w2.close()
     (tmp_path / "junk.h5").write_bytes(b"not hdf5")
     r = CliRunner().invoke(rig, ["sessions", str(tmp_path)])
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == 2, r.output               # every file listed, then: one is not a session
     out = r.output
+    assert out.strip().splitlines()[-1].startswith("Error: 1 of 3 files cannot be read")
     assert "sweep_200Hz" in out and "aborted" in out and "1/2" in out
     assert "smoke" in out and "completed" in out and "0/1" in out
     assert "junk.h5" in out and "unreadable" in out

@@ -388,7 +388,9 @@ def test_replay_serve_and_aborted_session(tmp_path):
     got = read_rrd(h5.with_suffix(".rrd"))
     assert got["/steps/setpoints/frequency_hz"]["v"].tolist() == [100.0]   # steps not run: skipped
     assert any("aborted" in x for x in got["/steps/log"]["text"])
-    np.testing.assert_array_equal(got["/measured/pressure/p_h"]["v"], blk.value[blk.valid] / 1e6)
+    # the session stores p_h in its source's width, float32 (docs/sessions.md)
+    np.testing.assert_array_equal(got["/measured/pressure/p_h"]["v"],
+                                  blk.value[blk.valid].astype(np.float32).astype(float) / 1e6)
     res = CliRunner().invoke(replay, [str(h5), "--rerun", "serve", "--port", "0",
                                       "--serve-seconds", "0.2"])
     assert res.exit_code == 0, res.output
