@@ -285,7 +285,8 @@ def superblock(path: str | os.PathLike) -> Superblock:
                     break
                 off = 512 if off == 0 else off * 2
                 if off >= size or off > (1 << 30):
-                    raise SessionFileError(f"{p}: not an HDF5 file (no HDF5 signature)")
+                    raise SessionFileError(f"{p}: not a meha-rig session file: not an HDF5 file "
+                                           f"(no HDF5 signature)")
     except OSError as e:
         raise SessionFileError(f"{p}: cannot be read ({e.strerror or e})") from None
     ver = head[8] if len(head) > 8 else -1
@@ -309,8 +310,8 @@ def superblock(path: str | os.PathLike) -> Superblock:
             return Superblock(off, ver, 0, addr[0], addr[2], size, True)
     except (ValueError, IndexError):
         pass
-    raise SessionFileError(f"{p}: not a readable HDF5 file (superblock version {ver} unknown or "
-                           f"cut short)")
+    raise SessionFileError(f"{p}: not a meha-rig session file: not a readable HDF5 file "
+                           f"(superblock version {ver} unknown or cut short)")
 
 
 def _check_superblock(p: Path) -> Superblock:
@@ -1092,14 +1093,44 @@ class SessionWriter:
 
     def _let_go(self) -> None:
         """Close every identifier of the file, then the file: nothing of it is left for h5py to
-        close at exit (a file whose flush failed, closed there, crashed the interpreter)."""
+        close at exit (a file whose flush failed, closed there, crashed the interpreter with
+        SIGSEGV). If HDF5 still cannot flush (the disk is full even after the reserve went),
+        its descriptor is first pointed at /dev/null, so that closing completes (what it writes
+        goes nowhere): the file on disk stays as its last flush left it (SWMR keeps a partly
+        flushed file readable), its SWMR flag set, as after a crash."""
+        try:
+            fd = int(self._f.id.get_vfd_handle())
+        except Exception:  # noqa: BLE001
+            fd = -1
+        try:
+            self._f.flush()
+            redirected = False
+        except Exception:  # noqa: BLE001 - no room even for that
+            redirected = self._to_devnull(fd)
         for tb in self._tables.values():
             tb.ds = tb.buf = None
         self._state = self._summary = self._events = self._event_text = None  # type: ignore[assignment]
         try:
             self._f.close()
-        except Exception:  # noqa: BLE001 - closing a file HDF5 could not flush
+            return
+        except Exception:  # noqa: BLE001
             pass
+        if not redirected and self._to_devnull(fd):
+            try:
+                self._f.close()
+            except Exception:  # noqa: BLE001 - nothing more can be done for it
+                pass
+
+    @staticmethod
+    def _to_devnull(fd: int) -> bool:
+        if fd < 0:
+            return False
+        null = os.open(os.devnull, os.O_RDWR)
+        try:
+            os.dup2(null, fd)
+        finally:
+            os.close(null)
+        return True
 
     def _check_step(self, i: int) -> None:
         if not (0 <= i < self.n_steps):
