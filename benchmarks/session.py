@@ -1,20 +1,24 @@
-"""Session-file set-up speed: SessionWriter creation for a protocol's plan. Prints one JSON object.
+"""Session files: their size per measured sample, the append rate, the set-up. Prints one JSON
+object.
 
-    python benchmarks/session.py [--protocol sweep_200Hz.yaml] [--repeats 7]
+    python benchmarks/session.py [--protocol sweep_200Hz.yaml] [--repeats 7] [--realtime]
+                                 [--repo DIR]
 
-The writer creates every step's groups and datasets (time / value / valid per channel per kind)
-before it switches SWMR on (SWMR forbids creating objects later), so this is the part of a run's
-set-up that grows with the plan. Timed for the runner's channels (the simulated rig's ten,
-drivers.rig), without the twin (kind `channels` only) and with it (`model` and `residual` for the
-channels the twin predicts, rig.live.CHANNEL_MAP), on a fresh file in a temporary directory:
+bytes_per_sample   `rig run protocols/smoke.yaml --fast` (twin on, and with --no-twin), and
+                   with --realtime the same in real time: the session file's size over its
+                   measured samples (every channel of kind `channels`, all steps). Model and
+                   residual series, time stamps, validity, texts and metadata are in the file's
+                   size. Target <= 12 bytes per measured sample.
+append             SessionWriter.write_block of the runner's CAN channels (8 at one clock, the
+                   SYNC), blocks of 1000 samples for 100 blocks, the flushes included (every
+                   0.5 s, as the writer does) and the last one timed too: samples per second in
+                   all channels. Target >= 1 M samples/s. Then close (with its compaction).
+create             SessionWriter.from_plan for `--protocol` without the twin and with it: the
+                   file set up (every step's tables made, SWMR on, flushed, published):
+                   min / median / max over --repeats, and a step's first writes.
 
-    create_s           SessionWriter.from_plan(...) returning (file created, all objects made,
-                       SWMR on, flushed, published under its final name): min / median / max
-    first_writes_s     then one 5 ms block to every channel of step 0 (what a step's first write
-                       costs: its datasets are opened there), and one more to every channel
-    close_s            close("completed")
-
-with the number of groups and datasets created. The machine's load average is reported too.
+--repo DIR measures another source tree (e.g. an export of an earlier commit) with the same
+script: "before" figures. The machine's load average is reported too.
 """
 from __future__ import annotations
 
@@ -22,6 +26,7 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -30,18 +35,31 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def _stats(xs: list[float]) -> dict[str, float]:
     return {"min": min(xs), "median": statistics.median(xs), "max": max(xs)}
 
 
-def bench(plan, channels: dict[str, str], model: dict[str, str] | None, repeats: int) -> dict:
+def _count_datasets(path: Path) -> int:
+    import h5py
+    n = 0
+
+    def visit(_name: str, obj: object) -> None:
+        nonlocal n
+        n += isinstance(obj, h5py.Dataset)
+    with h5py.File(path, "r") as f:
+        f.visititems(visit)
+    return n
+
+
+def bench_create(plan, channels: dict[str, str], model: dict[str, str] | None,
+                 repeats: int) -> dict:
     from rig import runner as R
     from rig import session as S
     kw = {"model": model, "residual": model} if model else {}
     create, first, close = [], [], []
+    datasets = 0
     t = np.arange(5) / 1000.0
     v = np.ones(5)
     for _ in range(repeats):
@@ -57,35 +75,101 @@ def bench(plan, channels: dict[str, str], model: dict[str, str] | None, repeats:
                     for name in chans:
                         w.write_block(0, kind, name, t + 0.005 * k, v)
             w2 = time.perf_counter()
-            w.close("completed")
+            path = w.close("completed")
             w3 = time.perf_counter()
             create.append(w1 - w0)
             first.append(w2 - w1)
             close.append(w3 - w2)
-    n_ch = len(channels) + (2 * len(model) if model else 0)
+            datasets = _count_datasets(path)
     return {"kinds": ["channels"] + (["model", "residual"] if model else []),
-            "channel_groups": len(plan.steps) * n_ch, "datasets": len(plan.steps) * n_ch * 3,
-            "create_s": _stats(create), "first_writes_s": _stats(first), "close_s": _stats(close),
-            "repeats": repeats}
+            "datasets_in_file": datasets, "create_s": _stats(create),
+            "first_writes_s": _stats(first), "close_s": _stats(close), "repeats": repeats}
+
+
+def bench_append(channels: dict[str, str], n_blocks: int = 100, n: int = 1000) -> dict:
+    """The CAN channels, each block to every channel (as the runner writes them)."""
+    from rig import session as S
+    rng = np.random.default_rng(0)
+    values = {c: np.round(rng.normal(size=n) * 1e4) * 10 for c in channels}
+    with tempfile.TemporaryDirectory() as d:
+        w = S.SessionWriter(d, "append", [{"vpp_v": 1.0}], channels, autoflush=False,
+                            flush_interval_s=0.5)
+        t0 = time.perf_counter()
+        for b in range(n_blocks):
+            t = (b * n + np.arange(n)) * 1e-3
+            for c in channels:
+                w.write_block(0, "channels", c, t, values[c])
+        w.flush()
+        dt = time.perf_counter() - t0
+        c0 = time.perf_counter()
+        path = w.close()
+        close_s = time.perf_counter() - c0
+        size = path.stat().st_size
+    total = n_blocks * n * len(channels)
+    return {"channels": len(channels), "block_samples": n, "blocks": n_blocks,
+            "samples": total, "seconds": dt, "samples_per_s": total / dt,
+            "per_channel_samples_per_s": n_blocks * n / dt, "close_s": close_s,
+            "file_bytes_per_sample": size / total}
+
+
+def bench_size(repo: Path, realtime: bool) -> list[dict]:
+    """`rig run protocols/smoke.yaml` into a temporary directory; the file's bytes per measured
+    sample, read with the measured tree's own reader."""
+    from rig import session as S
+    out = []
+    modes = [("fast, twin", ["--fast"]), ("fast, no twin", ["--fast", "--no-twin"])]
+    if realtime:
+        modes += [("real time, twin", []), ("real time, no twin", ["--no-twin"])]
+    for label, extra in modes:
+        with tempfile.TemporaryDirectory() as d:
+            cmd = [sys.executable, "-m", "rig", "run", "protocols/smoke.yaml", "--yes",
+                   "--rerun", "off", "--out", d, *extra]
+            t0 = time.perf_counter()
+            r = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=600,
+                               env={**os.environ, "PYTHONPATH": str(repo)})
+            wall = time.perf_counter() - t0
+            files = sorted(Path(d).glob("*.h5"))
+            if r.returncode != 0 or not files:
+                out.append({"run": label, "error": (r.stderr or r.stdout).strip()[-300:]})
+                continue
+            p = files[-1]
+            with S.open(p) as s:
+                measured = sum(st.n_samples for st in s.steps)
+                twin = sum(s._n_samples(s._step_group(st.index), k) for st in s.steps
+                           for k in ("model", "residual"))
+                status = s.status
+            size = p.stat().st_size
+            out.append({"run": label, "status": status, "file_bytes": size,
+                        "measured_samples": measured, "model_and_residual_samples": twin,
+                        "bytes_per_measured_sample": size / measured if measured else None,
+                        "run_wall_s": wall})
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--protocol", default="sweep_200Hz.yaml")
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--realtime", action="store_true", help="also run smoke in real time")
+    ap.add_argument("--repo", type=Path, default=REPO, help="the source tree to measure")
     a = ap.parse_args()
-    from drivers.rigfile import CHANNEL_UNITS
+    repo = a.repo.resolve()
+    sys.path.insert(0, str(repo))
+    from drivers.rigfile import CAN_CHANNELS, CHANNEL_UNITS
     from rig import protocol as P
     from rig.live import CHANNEL_MAP
     plan = P.load(a.protocol)
     channels = dict(CHANNEL_UNITS)
     model = {c: u for c, u in channels.items() if c in CHANNEL_MAP}
-    out: dict = {"load_average_before": os.getloadavg(), "protocol": plan.name,
-                 "steps": len(plan.steps), "channels": len(channels),
+    out: dict = {"repo": str(repo), "load_average_before": os.getloadavg(),
+                 "protocol": plan.name, "steps": len(plan.steps), "channels": len(channels),
                  "model_channels": len(model)}
-    bench(plan, channels, None, 1)          # warm-up: imports, h5py's first file
-    out["no_twin"] = bench(plan, channels, None, a.repeats)
-    out["twin"] = bench(plan, channels, model, a.repeats)
+    out["bytes_per_sample"] = bench_size(repo, a.realtime)
+    bench_append(dict(CAN_CHANNELS), n_blocks=5)       # warm-up: imports, h5py's first file
+    out["append"] = bench_append(dict(CAN_CHANNELS))
+    bench_create(plan, channels, None, 1)
+    out["create_no_twin"] = bench_create(plan, channels, None, a.repeats)
+    out["create_twin"] = bench_create(plan, channels, model, a.repeats)
     out["load_average_after"] = os.getloadavg()
     print(json.dumps(out, indent=2))
 

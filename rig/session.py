@@ -601,7 +601,9 @@ class _Table:
     dtype: np.dtype
     fill: np.ndarray
     members: list[tuple[str, str]]
-    rows: int = 0                    # the dataset's length: the most advanced channel
+    rows: int = 0                    # rows with data: the most advanced channel
+    done: int = 0                    # rows every channel has written, all in the file
+    extent: int = 0                  # the dataset's length
     base: int = 0                    # the row buf[0] is
     buf: np.ndarray | None = None
     ds: h5py.Dataset | None = None
@@ -643,15 +645,38 @@ class _Chan:
 
 
 class _Maker:
-    """Creates the groups through h5py's low-level API (no modification times; one property
-    list shared by all)."""
+    """Creates the steps' groups and tables through h5py's low-level API: one group and one
+    dataset-creation property list per table layout and chunk length (chunk, fill value,
+    shuffle, deflate, fletcher32 in h5py's order), shared, no per-object Python wrappers; the
+    same objects as h5py's high-level create_dataset(shape (0,), maxshape (None,), chunks,
+    fillvalue, shuffle=True, compression="gzip", compression_opts=level, fletcher32=True,
+    track_times=False) makes (tests/rig/test_session.py checks the filters and the fill)."""
 
-    def __init__(self) -> None:
+    def __init__(self, level: int) -> None:
+        self.level = int(level)
         self.gcpl = h5p.create(h5p.GROUP_CREATE)
         self.gcpl.set_obj_track_times(False)
+        self.space = h5s.create_simple((0,), (h5s.UNLIMITED,))
+        self._types: dict[str, Any] = {}
+        self._dcpl: dict[tuple[str, int], Any] = {}
 
     def group(self, parent: Any, name: str) -> Any:
         return h5g.create(parent, name.encode("ascii"), gcpl=self.gcpl)
+
+    def table(self, parent: Any, name: str, dt: np.dtype, fill: np.ndarray, chunk: int) -> None:
+        tid = self._types.get(name)
+        if tid is None:
+            tid = self._types[name] = h5t.py_create(dt, logical=True)
+        pl = self._dcpl.get((name, chunk))
+        if pl is None:
+            pl = self._dcpl[(name, chunk)] = h5p.create(h5p.DATASET_CREATE)
+            pl.set_chunk((int(chunk),))
+            pl.set_obj_track_times(False)
+            pl.set_fill_value(fill)
+            pl.set_shuffle()
+            pl.set_deflate(self.level)
+            pl.set_fletcher32()
+        h5d.create(parent, name.encode("ascii"), tid, self.space, dcpl=pl).close()
 
 
 @dataclass
@@ -854,7 +879,7 @@ class SessionWriter:
 
             # the steps: one table per clock (measured) and one per clock for the twin's model
             # and residual series (both are given at the same instants)
-            mk = _Maker()
+            mk = _Maker(deflate_level)
             self._chans: dict[tuple[int, str, str], _Chan] = {}
             self._tables: dict[tuple[int, str], _Table] = {}
             tables: dict[str, list[tuple[str, str]]] = {}
@@ -874,12 +899,10 @@ class SessionWriter:
                 ck = self.clocks.get(tname.split(".", 1)[1])
                 layouts[tname] = (dt, fill, ck.rate_hz if ck else DEFAULT_RATE_HZ)
             steps_g = mk.group(f.id, "steps")
-            steps_h = f["steps"]
             for i, sd in enumerate(self.steps):
                 sname = self._sname(i)
-                mk.group(steps_g, sname).close()
-                g = steps_h[sname]
-                ga = g.attrs
+                gid = mk.group(steps_g, sname)
+                ga = h5py.AttributeManager(h5py.Group(gid))
                 for k, v in sd.items():
                     if v is None:
                         continue
@@ -891,9 +914,7 @@ class SessionWriter:
                 seconds = _step_seconds(sd)
                 for tname, members in tables.items():
                     dt, fill, rate = layouts[tname]
-                    ds = g.create_dataset(tname, shape=(0,), maxshape=(None,), dtype=dt,
-                                          chunks=(chunk_samples_for(seconds, rate, chunk_samples),),
-                                          fillvalue=fill, track_times=False, **filt)
+                    mk.table(gid, tname, dt, fill, chunk_samples_for(seconds, rate, chunk_samples))
                     tb = _Table(f"/steps/{sname}/{tname}", dt, fill, members)
                     self._tables[(i, tname)] = tb
                     for kind, name in members:
@@ -902,8 +923,8 @@ class SessionWriter:
                                    vf + ":valid", np.dtype(self.dtypes[name]))
                         self._chans[(i, kind, name)] = ch
                         tb.chans.append(ch)
-                    ds.id.close()
-                g.id.close()
+                del ga
+                gid.close()
             steps_g.close()
             self._write_state()
             f.swmr_mode = True
@@ -1211,18 +1232,38 @@ class SessionWriter:
         rows["time"][have:] = t[have:]
         rows[ch.vfield] = v
         rows[ch.okfield] = ok
+        ch.n = end
+        tb.rows = max(tb.rows, end)
+        lowest = min(c.n for c in tb.chans)
+        if lowest > tb.done:                     # rows every channel has: to the file, once
+            self._put_rows(tb, lowest)
+            tb.trim(lowest)
+
+    def _put_rows(self, tb: _Table, end: int) -> None:
+        """Write rows [done, end) of a table from its buffer (whole rows; a row some channel has
+        not reached yet holds the fill there, NOT_WRITTEN, and is written again when it has)."""
+        start = tb.done
+        if end <= start:
+            return
         try:
             if tb.ds is None:                     # the step's first samples: open its table
                 tb.ds = h5py.Dataset(h5d.open(self._f.id, tb.path.encode("ascii")))
-            if end > tb.rows:
+            if end > tb.extent:
                 tb.ds.resize((end,))
-            tb.ds[n:end] = rows
+                tb.extent = end
+            tb.ds[start:end] = tb.rows_of(start, end)
         except (OSError, RuntimeError) as e:
             self._raise_if_full(e)
             raise
-        ch.n = end
-        tb.rows = max(tb.rows, end)
-        tb.trim(min(c.n for c in tb.chans))
+        if min(c.n for c in tb.chans) >= end:
+            tb.done = end
+
+    def _put_pending(self, step: int | None = None) -> None:
+        """Before a flush (and at a step's end): the rows not every channel has reached yet go
+        to the file as they are, so that the file holds every sample written so far."""
+        for (s, _n), tb in self._tables.items():
+            if tb.buf is not None and tb.rows > tb.done and (step is None or s == step):
+                self._put_rows(tb, tb.rows)
 
     def write(self, step: int, block: Any, kind: str = "channels") -> None:
         """Append a block (anything with channel, t_s, value, valid, units: drivers.blocks.Block)."""
@@ -1292,6 +1333,7 @@ class SessionWriter:
                 self._raise_if_full(e)
                 raise
             self._step_ended.add(i)
+            self._put_pending(i)
             for (s, _n), tb in self._tables.items():     # nothing more goes to this step
                 if s == i:
                     tb.ds, tb.buf = None, None
@@ -1340,6 +1382,7 @@ class SessionWriter:
 
     def _flush_locked(self) -> None:
         self._guard_space()
+        self._put_pending()
         self._state_row["samples"] = self._samples
         self._write_state()
         try:
