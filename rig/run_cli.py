@@ -88,6 +88,16 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
     except R.LimitsError as e:
         _usage(str(e))
 
+    # the session file's size at most (rig/session.py) against the free space in --out
+    from drivers.rigfile import CHANNEL_UNITS
+    from rig import session as S
+    from rig.live import CHANNEL_MAP
+    twin_chans = [c for c in CHANNEL_UNITS if c in CHANNEL_MAP] if twin else []
+    space = S.check_free_space(out_dir, S.estimate_session_bytes(
+        plan.steps, S.default_clocks(CHANNEL_UNITS, config.can.sync_hz, config.flowmeter.poll_hz),
+        model=twin_chans, residual=twin_chans, texts_bytes=64 << 10))
+    if not space.ok:
+        _usage(space.message)
     click.echo(f"protocol  {plan.name}  ({plan.source})  {len(plan.steps)} steps, "
                f"{_fmt_s(plan.total_s)} of rig time")
     click.echo(f"rig       {config.name}  ({path}){'  --fast: virtual time' if fast else ''}")
