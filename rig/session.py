@@ -362,6 +362,7 @@ def recover(path: str | os.PathLike) -> RecoverResult:
     if status == "running":
         return RecoverResult(p, False, f"{p.name}: its writer is still running: left as it is")
     _clear_swmr_flags(p, sb)
+    (p.parent / f".{p.name}.reserve").unlink(missing_ok=True)    # the writer's, left behind
     return RecoverResult(p, True, f"{p.name}: writer gone (session {status}): SWMR flag cleared, "
                                   f"plain HDF5 readers open it now")
 
@@ -737,6 +738,7 @@ class SessionWriter:
                  reserve_bytes: int = RESERVE_BYTES, compact: bool = True) -> None:
         self._lock = threading.RLock()
         self._closed = True
+        self._full: SessionDiskFull | None = None
         self.protocol_name = str(protocol_name)
         self.started = started or _now()
         self.flush_interval_s = float(flush_interval_s)
@@ -945,7 +947,6 @@ class SessionWriter:
         self._dir = d
         self.compact = bool(compact)
         self.compacted = False
-        self._full: SessionDiskFull | None = None
         self._reserve = self._make_reserve(int(reserve_bytes))
         self._flush_growth = 0
         self._size_at_flush = self._file_size()
@@ -1380,8 +1381,9 @@ class SessionWriter:
             if not self._closed:
                 self._flush_locked()
 
-    def _flush_locked(self) -> None:
-        self._guard_space()
+    def _flush_locked(self, guard: bool = True) -> None:
+        if guard:
+            self._guard_space()
         self._put_pending()
         self._state_row["samples"] = self._samples
         self._write_state()
@@ -1429,7 +1431,8 @@ class SessionWriter:
             self._state_row["status"] = _fixed(status, _S_STATUS)
             self._state_row["reason"] = _fixed(reason, _S_REASON)
             self._state_row["ended"] = _fixed(ended, _S_TIME)
-            self._flush_locked()
+            self._drop_reserve()             # the last flush may use the reserve's room
+            self._flush_locked(guard=False)
             self._closed = True
             self._stop.set()
             self._f.close()

@@ -76,9 +76,12 @@ def test_recover_clears_the_flag_of_a_session_killed_with_sigkill(tmp_path):
     assert S.superblock(path).swmr_writing
     with pytest.raises(OSError):                 # what a plain HDF5 reader says ...
         h5py.File(path, "r").close()
+    reserve = path.parent / f".{path.name}.reserve"      # the writer's room for a full disk
+    assert reserve.exists()
     res = CliRunner().invoke(rig_cli, ["recover", str(path)])
     assert res.exit_code == 0, res.output
     assert "SWMR flag cleared" in res.output and "crashed" in res.output
+    assert not reserve.exists()                            # given back
     assert not S.superblock(path).swmr_writing and S.superblock(path).checksum_ok
     with h5py.File(path, "r") as f:              # ... and after: it opens, with its data
         assert f.attrs["layout"] == "meha-rig session"
