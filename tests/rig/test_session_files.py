@@ -203,3 +203,36 @@ def test_estimate_is_an_upper_bound_and_free_space_is_checked(tmp_path):
     assert ok.ok and ok.needed_bytes == est + S.RESERVE_BYTES and "MB free" in ok.message
     huge = S.check_free_space(tmp_path / "not" / "yet", 1 << 60)
     assert not huge.ok and "not enough space" in huge.message
+
+
+# ---------------------------------------------------------------- earlier layouts
+
+def test_a_layout_2_session_reads_as_before(tmp_path):
+    """Sessions written before layout 3 (three float64 datasets per channel and step) keep
+    reading through the same API (here one made by hand in that layout)."""
+    path = tmp_path / "old.h5"
+    t = np.arange(5) * 1e-3
+    with h5py.File(path, "w") as f:
+        f.attrs.update({"layout": "meha-rig session", "layout_version": 2, "protocol": "old",
+                        "started": "2026-12-01T00:00:00.000Z", "n_steps": 1,
+                        "channels": '{"channels": {"p_h": "Pa"}}', "results": "{}"})
+        st = np.zeros(1, S._STATE_DT)
+        st["status"], st["steps_done"] = b"completed", 1
+        f["state"] = st
+        f["summary"] = np.zeros(0, [("index", "i4"), ("status", "S16")])
+        f["events"] = np.zeros(0, S._EVENT_DT)
+        f.create_group("meta")["protocol.yaml"] = "name: old\n"
+        g = f.create_group("steps/000")
+        g.attrs["frequency_hz"] = 200.0
+        c = g.create_group("channels/p_h")
+        c["time"], c["value"], c["valid"] = t, np.arange(5.0), np.array([1, 1, 0, 1, 1], "u1")
+        c["value"].attrs["units"] = "Pa"
+    with S.open(path) as s:
+        s.check()
+        assert s.layout_version == 2 and s.status == "completed"
+        assert s.step_channels(0) == {"channels": ["p_h"]} and s.steps[0].n_samples == 5
+        ch = s.channel(0, "p_h")
+        np.testing.assert_array_equal(ch.time, t)
+        assert ch.units == "Pa" and ch.valid.tolist() == [True, True, False, True, True]
+        assert s.step(0)["p_h"].isna().tolist() == [False, False, True, False, False]
+        assert s.files["protocol.yaml"] == "name: old\n"
