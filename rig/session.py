@@ -63,7 +63,7 @@ from typing import Any, Mapping, Sequence
 import h5py
 import numpy as np
 import pandas as pd
-from h5py import h5a, h5d, h5g, h5p, h5s, h5t
+from h5py import h5d, h5g, h5p, h5s, h5t
 
 __all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "Clock", "open", "list_sessions",
            "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES",
@@ -1531,9 +1531,10 @@ class Session:
             raise SessionFileError(f"{self.path}: not a meha-rig session file (an HDF5 file "
                                    f"without the session layout)")
         try:
-            for name in ("state", "summary", "steps", "meta"):
-                self._f[name]
-            self.state
+            missing = [n for n in ("state", "summary", "steps", "meta") if n not in self._f]
+            if missing:
+                raise KeyError(f"no /{', /'.join(missing)}")
+            self.state                    # noqa: B018 - reads /state: damaged or not
             self.layout_version = int(self._f.attrs.get("layout_version", 1))
         except (OSError, RuntimeError, KeyError, ValueError, IndexError) as e:
             self._f.close()

@@ -60,10 +60,14 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
             res = s.step(i, kind="residual")
             meas = s.step(i)
             assert {"p_ch", "p_h", "x_L", "i_coil", "flow"} <= set(model.columns)
-            # residual = measured - model, sample by sample, where both exist
+            # residual = measured - model, sample by sample, where both exist; the session
+            # stores all three as float32 (docs/sessions.md), each rounded by at most 2^-24 of
+            # itself, so they agree to 2^-24 of the sum of their magnitudes (float64: 1e-6)
             j = res.index.intersection(meas.index)
-            d = (meas.loc[j, "p_h"] - model.loc[j, "p_h"] - res.loc[j, "p_h"]).dropna()
-            assert len(d) > 100 and np.max(np.abs(d)) < 1e-6
+            m, mo, r = meas.loc[j, "p_h"], model.loc[j, "p_h"], res.loc[j, "p_h"]
+            d = (m - mo - r).dropna()
+            bound = (2.0 ** -24 * (m.abs() + mo.abs() + r.abs()) + 1e-6).loc[d.index]
+            assert len(d) > 100 and (np.abs(d) <= bound).all()
             # the piston position is compared from the re-centred start of the drive: the
             # residual stays within 2 mm (the piston travels tens of mm per step; a reference
             # taken before the re-centring showed as a 50 mm offset)
