@@ -69,6 +69,7 @@ __all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "Clock", "open", "
            "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES",
            "KINDS", "SessionFileError", "SessionDiskFull", "default_clocks", "recover",
            "RecoverResult", "estimate_session_bytes", "check_free_space", "FreeSpace",
+           "clean_stale_parts",
            "superblock", "Superblock"]
 
 #: 2: /events rows point into /event_text for their full message; 3: compact storage (values in
@@ -1947,6 +1948,28 @@ class Session:
 def open(path: str | os.PathLike) -> Session:  # noqa: A001 - rig.session.open, as in the issue
     """Open a session file for reading (also one still being written, or left by a crash)."""
     return Session(path)
+
+
+_PART_RE = re.compile(r"^\..+\.h5\.(\d+)\.(\d+|compact)\.part$")
+
+
+def clean_stale_parts(directory: str | os.PathLike = "sessions") -> list[Path]:
+    """Remove the hidden files a killed writer left in `directory`: a session being set up
+    (`.<name>.<pid>.<n>.part`) or being compacted (`.<name>.<pid>.compact.part`, the session
+    itself is whole beside it), when that pid no longer runs. Returns what it removed."""
+    d = Path(directory)
+    if not d.is_dir():
+        return []
+    gone = []
+    for q in d.glob(".*.part"):
+        m = _PART_RE.match(q.name)
+        if m and not _pid_alive(int(m.group(1))):
+            try:
+                q.unlink()
+                gone.append(q)
+            except OSError:
+                pass
+    return gone
 
 
 def list_sessions(directory: str | os.PathLike = "sessions") -> list[Path]:

@@ -80,6 +80,9 @@ def sessions(directory: str) -> None:
             msg = _recover_crashed(p)
             if msg:
                 click.echo(f"recovered {msg}")
+    for q in S.clean_stale_parts(d):
+        click.echo(f"removed {q.name}: left by a writer that was killed while setting up or "
+                   f"compacting a session")
     bad = [f"{r['file']}: {r['reason']}" for r in rows if r["status"] == "unreadable"]
     if bad:
         raise RigUsageError((f"{len(bad)} of {len(rows)} files cannot be read as sessions: "

@@ -145,3 +145,16 @@ def test_a_full_disk_is_one_typed_error_and_a_valid_file(small_disk, mode):
             assert s.status == "failed" and s.reason.startswith("no space left on")
             # incomplete; or completed, when the disk filled as its end was being flushed
             assert s.steps[step].status in ("incomplete", "completed")
+
+
+def test_rig_run_refuses_a_session_that_cannot_fit(small_disk):
+    """Before it connects anything: sweep_200Hz's session may need up to ~11 MB
+    (estimate_session_bytes, twin on), the 4 MB disk cannot hold it: bad input, exit 2."""
+    from click.testing import CliRunner
+
+    from rig.cli import main
+    res = CliRunner().invoke(main, ["run", "sweep_200Hz.yaml", "--fast", "--yes", "--rerun", "off",
+                                    "--out", str(small_disk)])
+    assert res.exit_code == 2, res.output
+    assert "not enough space" in res.output and str(small_disk) in res.output
+    assert "connected" not in res.output and not list(small_disk.iterdir())

@@ -104,6 +104,21 @@ def test_rig_sessions_recovers_crashed_sessions_and_says_so(tmp_path):
     assert "crashed" in res.output and "recovered" not in res.output      # once is enough
 
 
+def test_rig_sessions_removes_what_killed_writers_left(tmp_path):
+    path = write_session(tmp_path, steps=1, n=10)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    pid = int(dead.stdout)                                   # a pid that has ended
+    left = [tmp_path / f".{path.name}.{pid}.compact.part", tmp_path / f".{path.name}.{pid}.0.part"]
+    alive = tmp_path / f".{path.name}.{os.getpid()}.compact.part"     # this process: running
+    for q in (*left, alive):
+        q.write_bytes(b"x")
+    res = CliRunner().invoke(rig_cli, ["sessions", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    assert all(f"removed {q.name}" in res.output for q in left)
+    assert not any(q.exists() for q in left) and alive.exists() and path.exists()
+
+
 def test_recover_leaves_a_live_session_alone(tmp_path):
     w = S.SessionWriter(tmp_path, "live", [{"vpp_v": 1.0}], {"p_h": "Pa"})
     try:
