@@ -1843,7 +1843,7 @@ class Session:
         not NOT_WRITTEN (channels are written one after another, so only a tail can be unwritten;
         its tail is read, not the whole column)."""
         rows = ds.shape[0]
-        k = min(rows, 1024)
+        k = min(rows, 1)                  # mostly the last row is the channel's: one row read
         while k:
             ok = self._read(ds.fields(okfield), np.s_[rows - k:rows], ds.name)
             idx = np.flatnonzero(ok != NOT_WRITTEN)
@@ -1851,7 +1851,7 @@ class Session:
                 return rows - k + int(idx[-1]) + 1
             if k == rows:
                 return 0
-            k = min(rows, 4 * k)
+            k = min(rows, 64 * k)
         return 0
 
     def step_channels(self, i: int) -> dict[str, list[str]]:
