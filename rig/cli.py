@@ -38,10 +38,11 @@ def _register() -> None:
     from .replay_cli import replay
     from .report_cli import report
     from .run_cli import run
-    from .session_cli import sessions
+    from .session_cli import recover, sessions
     from .sim_cli import sim
     from .trend_cli import trend
-    for cmd in (run, model, devices, check, protocols, sessions, replay, report, fit, sim, export, trend):
+    for cmd in (run, model, devices, check, protocols, sessions, recover, replay, report, fit,
+                sim, export, trend):
         main.add_command(cmd)
 
 
