@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -79,24 +80,33 @@ class Live:
         self.channels = {ch: u for ch, u in rig_channels.items() if ch in CHANNEL_MAP}
         self.all_channels = dict(rig_channels)
 
-    def wait_ready(self, timeout_s: float = 30.0) -> bool:
-        """Wait (wall time) until the twin's process has loaded the model."""
+    def wait_ready(self, timeout_s: float = 30.0, stop: Callable[[], object] = lambda: False) -> bool:
+        """Wait (wall time) until the twin's process has loaded the model; no longer once
+        `stop()` is true (a Ctrl-C) or the twin's process has ended."""
         if self.twin is None:
             return True
         t_end = time.monotonic() + timeout_s
-        while not self.twin.ready and time.monotonic() < t_end:
+        while (not self.twin.ready and time.monotonic() < t_end and not stop()
+               and self.twin.alive):
             self.twin.poll()
             time.sleep(0.01)
         return self.twin.ready
 
-    def wait_stream(self, timeout_s: float = 5.0) -> bool:
+    def wait_stream(self, timeout_s: float = 5.0, stop: Callable[[], object] = lambda: False) -> bool:
         """Wait (wall time) until the rerun stream's process has imported rerun and opened its
         sink, so that its start does not compete with the first steps' acquisition for the CPU
         (in the first seconds of short real-time runs it shared two cores with the rig, the
         simulated rig and the twin, and the SYNC master stalled). False: not ready (or failed);
         the run goes on regardless."""
         wait = getattr(self.stream, "wait_ready", None)
-        return True if wait is None else bool(wait(timeout_s))
+        if wait is None:
+            return True
+        t_end = time.monotonic() + timeout_s
+        while True:                           # in slices, so that a Ctrl-C cuts it short
+            if wait(min(0.1, max(0.0, t_end - time.monotonic()))):
+                return True
+            if stop() or time.monotonic() >= t_end or getattr(self.stream, "answered", False):
+                return False
 
     def on_session(self, h5_path) -> None:
         """The session file exists: open the rerun stream (an .rrd beside it when saving)."""

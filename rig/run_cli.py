@@ -9,13 +9,112 @@ Exit codes: 0 completed; 1 failed (an unexpected error, or the rig could not be 
 """
 from __future__ import annotations
 
+import atexit
+import os
+import signal
+import sys
 import time
 import traceback
 from pathlib import Path
+from types import FrameType
+from typing import Callable
 
 import click
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_TRIP, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_GUARD_S = 4.0      # the interpreter's exit after the last line, at most (then os._exit)
+
+
+class SetupInterrupted(BaseException):
+    """Ctrl-C or SIGTERM while the command sets up (before the runner owns the signals): raised
+    in the main thread by `StopSignals`, whatever it was waiting on. A BaseException, so that
+    no `except Exception` on the way swallows it."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _note(text: str) -> None:
+    try:
+        os.write(2, text.encode())
+    except OSError:
+        pass
+
+
+class StopSignals:
+    """SIGINT and SIGTERM from the command's first line to its last, the same for both.
+
+    Until `hand_to(handler)`, the first signal raises SetupInterrupted (connecting, compiling
+    the model, starting the twin: every wait is cut short) and later ones are only noted, so
+    the clean-up after it cannot be cut short. After `hand_to`, every signal goes to the handler
+    (the runner's: it raises a flag the run acts on, and the cleanup always runs)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum = 0                      # the first signal, 0 if none came
+        self.count = 0
+        self._target: Callable[[int, FrameType | None], None] | None = None
+        self._old: dict[int, object] = {}
+
+    def install(self) -> "StopSignals":
+        for sig in self.SIGNALS:
+            try:
+                self._old[sig] = signal.signal(sig, self)
+            except (ValueError, OSError):   # not the main thread (an embedding caller)
+                pass
+        return self
+
+    def restore(self) -> None:
+        for sig, h in self._old.items():
+            try:
+                signal.signal(sig, h)       # type: ignore[arg-type]
+            except (ValueError, OSError, TypeError):
+                pass
+        self._old.clear()
+
+    def hand_to(self, target: Callable[[int, FrameType | None], None] | None) -> None:
+        self._target = target
+
+    @property
+    def reason(self) -> str:
+        return ("interrupted by operator" if self.signum in (0, signal.SIGINT)
+                else f"terminated ({signal.Signals(self.signum).name})")
+
+    def __call__(self, signum: int, frame: FrameType | None) -> None:
+        self.count += 1
+        if self._target is not None:
+            self._target(signum, frame)
+            return
+        if self.count == 1:
+            self.signum = signum
+            raise SetupInterrupted(signum)
+        _note("\nstill stopping: the safe state and the cleanup always run\n")
+
+
+_exit_code: int | None = None
+
+
+def _is_program() -> bool:
+    """This process is `rig` itself (not a test runner invoking the command)."""
+    argv0 = Path(sys.argv[0]) if sys.argv and sys.argv[0] else Path()
+    return argv0.name == "rig" or argv0.resolve().parent == Path(__file__).resolve().parent
+
+
+def _arm_exit_guard() -> None:
+    from drivers.children import exit_guard
+    exit_guard(_exit_code if _exit_code is not None else EXIT_FAILED, EXIT_GUARD_S)
+
+
+def _exit(code: int) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
+    """The command's end: the interpreter's exit (atexit hooks, joins) gets EXIT_GUARD_S, then
+    the process ends with this code regardless."""
+    global _exit_code
+    if _exit_code is None and _is_program():
+        atexit.register(_arm_exit_guard)     # runs first of the exit hooks (last registered)
+    _exit_code = code
+    raise SystemExit(code)
 
 
 def _usage(msg: str) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
@@ -60,6 +159,65 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
 
     Exit codes: 0 completed, 1 failed, 2 bad input, 3 aborted by a trip, 130 interrupted.
     """
+    # Ctrl-C and SIGTERM from here on: during set-up they cut it short (SetupInterrupted),
+    # during the run they go to the runner; either way the safe state, exit 130
+    stop = StopSignals().install()
+    try:
+        code = _run(stop, protocol_file, rig_file, out_dir, fast, yes, rerun, rerun_url, twin,
+                    debug)
+    finally:
+        stop.restore()
+    _exit(code)
+
+
+def _run(stop: StopSignals, protocol_file: str, rig_file: str | None, out_dir: str, fast: bool,
+         yes: bool, rerun: str, rerun_url: str | None, twin: bool, debug: bool) -> int:
+    hold: list = []                       # [live, rig] as they are made
+    try:
+        return _run_inner(stop, protocol_file, rig_file, out_dir, fast, yes, rerun, rerun_url,
+                          twin, debug, hold)
+    except SetupInterrupted:
+        # during set-up: what was made is stopped, the rig (if connected) put in its safe state
+        live, rig = (hold + [None, None])[:2]
+        where = ("while connecting the rig" if rig is None and live is not None
+                 else "before connecting the rig" if rig is None else "before the run began")
+        _note(f"\nstopping: {stop.reason} {where}; "
+              + ("putting the rig in its safe state\n" if rig is not None else "nothing was run\n"))
+        errors = _teardown(rig, live)
+        for e in errors:
+            click.echo(f"warning: {e}", err=True)
+        if rig is not None:
+            click.echo("safe state: generator output off, amplifier standby"
+                       + (" (with errors, see above)" if errors else ""))
+        click.echo(f"aborted: {stop.reason} {where}; no session was written", err=True)
+        return EXIT_INTERRUPTED
+
+
+def _teardown(rig, live) -> list[str]:
+    """After a set-up interrupt: the rig's safe state and close, the twin and stream stopped."""
+    errors = []
+    if rig is not None:
+        try:
+            errs = rig.safe_state()
+            errors += [f"safe state: {e}" for e in (errs or [])]
+        except Exception as e:  # noqa: BLE001
+            errors.append(f"safe state: {type(e).__name__}: {e}")
+        try:
+            rig.close()
+        except Exception as e:  # noqa: BLE001
+            errors.append(f"rig close: {type(e).__name__}: {e}")
+    if live is not None:
+        try:
+            live.close()
+        except Exception as e:  # noqa: BLE001
+            errors.append(f"live close: {type(e).__name__}: {e}")
+    return errors
+
+
+def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_dir: str,
+               fast: bool, yes: bool, rerun: str, rerun_url: str | None, twin: bool, debug: bool,
+               hold: list) -> int:
+    """The command; `hold` gets [live, rig] as they are made (for the set-up interrupt)."""
     from drivers.rigfile import RigFileError, load_rig
     from rig import protocol as P
     from rig import runner as R
@@ -69,7 +227,7 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
         plan = P.load(protocol_file)
     except P.ProtocolError as e:
         click.echo(f"error: protocol rejected\n{e}", err=True)
-        raise SystemExit(EXIT_USAGE) from None
+        return EXIT_USAGE
 
     # 2. the rig file: --rig, else the protocol's, else the built-in simulated rig
     rig_path = Path(rig_file) if rig_file else plan.rig_file
@@ -102,6 +260,7 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
     if twin or rerun != "off":
         from rig.live import make_live
         live = make_live(plan, twin=twin, rerun=rerun, url=rerun_url)
+    hold.append(live)
 
     # 4. connect
     from drivers.errors import InstrumentError
@@ -111,39 +270,53 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
     try:
         rig = Rig.open(rig_path, fast=fast)
     except RigFileError as e:
+        _teardown(None, live)
         _usage(f"rig file rejected\n{e}")
     except InstrumentError as e:
+        _teardown(None, live)
         click.echo(f"error: cannot connect the rig: {e}", err=True)
-        raise SystemExit(EXIT_FAILED) from None
-    except KeyboardInterrupt:
-        click.echo("interrupted while connecting; nothing was run", err=True)
-        raise SystemExit(EXIT_INTERRUPTED) from None
+        return EXIT_FAILED
     except Exception as e:  # noqa: BLE001
+        _teardown(None, live)
         click.echo(f"error: cannot connect the rig: {type(e).__name__}: {e}", err=True)
         if debug:
             traceback.print_exc()
-        raise SystemExit(EXIT_FAILED) from None
+        return EXIT_FAILED
+    hold.append(rig)
     connect_s = time.monotonic() - t0
     click.echo(f"connected in {connect_s:.1f} s: " + ", ".join(
         f"{k} {v}" for k, v in _safe_identities(rig).items()))
 
     # 5. run (the runner owns safety and cleanup, and closes the rig)
     try:
-        outcome = R.Runner(plan, rig, out_dir=out_dir, yes=yes, live=live).run()
-    except Exception as e:  # noqa: BLE001 - the runner returns its failures; this is set-up
-        try:
-            rig.safe_state()
-        except Exception:  # noqa: BLE001
-            pass
+        runner = R.Runner(plan, rig, out_dir=out_dir, yes=yes, live=live)
+    except Exception as e:  # noqa: BLE001 - set-up
+        errors = _teardown(rig, live)
+        click.echo(f"error: {type(e).__name__}: {e}", err=True)
+        for w in errors:
+            click.echo(f"warning: {w}", err=True)
+        if debug:
+            traceback.print_exc()
+        return EXIT_FAILED
+    # from here on a signal goes to the runner (it only raises a flag: the run stops at its
+    # next check, the safe state and the cleanup always run); so it does before run() has
+    # installed the runner's own handlers, and after it has put these back
+    stop.hand_to(runner._on_signal)
+    hold.clear()                          # the runner closes them
+    try:
+        outcome = runner.run()
+    except Exception as e:  # noqa: BLE001 - the runner returns its failures; be sure
+        errors = _teardown(rig, live)
         click.echo(f"error: {type(e).__name__}: {e}", err=True)
         if debug:
             traceback.print_exc()
-        raise SystemExit(EXIT_FAILED) from None
+        return EXIT_FAILED
     finally:
         try:
             rig.close()
         except Exception:  # noqa: BLE001 - close never raises; be sure
             pass
+    stop.hand_to(lambda signum, frame: None)      # the run is over: what is left is printing
 
     for e in outcome.safe_state_errors:
         click.echo(f"warning: safe state: {e}", err=True)
@@ -157,16 +330,16 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
         click.echo(f"look at it: rig sessions {outcome.path.parent}   or in Python: "
                    f"rig.session.open({str(outcome.path)!r}).summary")
     if outcome.status == "completed":
-        raise SystemExit(EXIT_OK)
+        return EXIT_OK
     if outcome.status == "failed":
         click.echo(f"error: run failed: {outcome.reason}", err=True)
         if debug and outcome.traceback:
             click.echo(outcome.traceback, err=True)
         elif outcome.traceback:
             click.echo("(run with --debug for the traceback)", err=True)
-        raise SystemExit(EXIT_FAILED)
+        return EXIT_FAILED
     click.echo(f"aborted: {outcome.reason}", err=True)
-    raise SystemExit(EXIT_TRIP if outcome.trip is not None else EXIT_INTERRUPTED)
+    return EXIT_TRIP if outcome.trip is not None else EXIT_INTERRUPTED
 
 
 def _safe_identities(rig) -> dict[str, str]:

@@ -1127,13 +1127,16 @@ class Runner:
                    if self.live is not None else {}))
             if self.live is not None:
                 self.live.on_session(self.session.path)
-                if not self.live.wait_stream(5.0):
+                stopping = lambda: self._stop_signal  # noqa: E731 - a Ctrl-C cuts the waits short
+                if not self.live.wait_stream(5.0, stop=stopping) and not self._stop_signal:
                     self.session.event("stream", "the rerun stream was not ready within 5 s "
                                        "(or failed): the run starts without it",
                                        t_s=self._now())
-                if not self.live.wait_ready(30.0):
+                if not self.live.wait_ready(30.0, stop=stopping) and not self._stop_signal:
                     self.session.event("twin", "the twin did not start within 30 s: its steps "
                                        "will be marked incomplete", t_s=self._now())
+            if self._stop_signal:          # a signal during the set-up: no step is begun
+                raise Interrupted(self._stop_reason)
             errs = self._safe_state()
             self.session.event("safe_state", "initial safe state: " + ("; ".join(errs) or "ok"),
                                t_s=self._now())

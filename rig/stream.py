@@ -688,6 +688,12 @@ class Stream:
 
 
 # ------------------------------------------------------------------------ in its own process
+#: how long StreamProcess.close waits for the child's answer before stopping it
+CLOSE_TIMEOUT_S = 5.0
+#: how long an orphaned stream process (the rig's process died) spends closing its sink
+ORPHAN_CLOSE_S = 3.0
+
+
 class StreamProcess:
     """A `Stream` in a process of its own, with the same caller side (`log_*`, `close`,
     `enabled`). Why: rerun's `send_columns` holds the GIL while it converts a batch (~2 ms per
@@ -720,12 +726,17 @@ class StreamProcess:
         if sink == "off":
             self._opened = True
             return
+        from drivers.children import spawning
         ctx = mp.get_context("spawn")
         self._q = ctx.Queue(maxsize=max(1, int(max_pending)))
+        # the end of this process never waits for the queue's feeder thread (blocked for ever
+        # on a full pipe when the child is gone or hung)
+        self._q.cancel_join_thread()
         self._reply, w = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_stream_main, name="rerun-stream", daemon=True,
-                                 args=(self._q, w, os.getpid()))
-        self._proc.start()
+        with spawning() as pdeath:
+            self._proc = ctx.Process(target=_stream_main, name="rerun-stream", daemon=True,
+                                     args=(self._q, w, os.getpid(), pdeath))
+            self._proc.start()
         w.close()
         if sink is not None:
             self.open(sink, **kw)
@@ -765,6 +776,11 @@ class StreamProcess:
         return bool(self._ready)
 
     @property
+    def answered(self) -> bool:
+        """The child has answered its set-up (ready, failed, or gone): no use waiting longer."""
+        return bool(self._ready) or self._final is not None
+
+    @property
     def pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
 
@@ -802,34 +818,44 @@ class StreamProcess:
 
     def close(self, timeout: float | None = None) -> StreamStats:
         """Send what is queued, let the child flush and close its sink, and return its stats
-        (with what this side dropped added). Waits at most `timeout` (default 15 s)."""
+        (with what this side dropped added). Waits at most `timeout` (default CLOSE_TIMEOUT_S)
+        for the child's answer, then stops it (SIGTERM, then SIGKILL: a hung child is ended).
+        A child that has died is not waited for."""
         if self._stats is not None:
             return self._stats
         self._closed = True
         got: dict[str, Any] = {}
         if self._proc is not None:
-            wait = 15.0 if timeout is None else float(timeout)
-            try:
-                self._q.put(("close",), timeout=min(wait, 2.0))
-            except Exception:  # noqa: BLE001 - a full queue of a hung child: give up on it
-                self.notes.append("rerun stream process did not take the close request")
+            from drivers.children import stop_process
+            wait = CLOSE_TIMEOUT_S if timeout is None else float(timeout)
+            t_end = time.monotonic() + wait
+            if self._proc.is_alive():
+                try:
+                    self._q.put(("close",), timeout=min(wait, 2.0))
+                except Exception:  # noqa: BLE001 - a full queue of a hung child: give up on it
+                    self.notes.append("rerun stream process did not take the close request")
             if self._final is not None:
                 got = self._final
             else:
-                t_end = time.monotonic() + wait
-                while self._reply.poll(max(0.0, t_end - time.monotonic())):
-                    try:
-                        got = self._reply.recv()
-                    except EOFError:
+                while True:
+                    left = t_end - time.monotonic()
+                    if self._reply.poll(max(0.0, min(0.2, left))):
+                        try:
+                            got = self._reply.recv()
+                        except EOFError:            # the child is gone
+                            got = {}
+                            break
+                        if not got.get("ready"):    # (the set-up's answer, if not waited for)
+                            break
+                        got = {}
+                    elif left <= 0 or not self._proc.is_alive():
                         break
-                    if not got.get("ready"):        # (the set-up's answer, if not waited for)
-                        break
-                    got = {}
-            self._proc.join(2.0)
-            if self._proc.is_alive():
-                self._proc.terminate()
-                self.notes.append("rerun stream process did not finish closing in time; stopped")
-            self._q.cancel_join_thread()
+            how = stop_process(self._proc, join_s=max(0.0, min(2.0, t_end - time.monotonic())))
+            if how in ("terminated", "killed"):
+                self.notes.append(f"rerun stream process did not finish closing in time; {how}")
+            elif self._proc.exitcode not in (0, None) and not got:
+                self.notes.append(f"rerun stream process ended early (exit code "
+                                  f"{self._proc.exitcode})")
         base = {"sink": self.sink, "target": "", "queued_blocks": 0, "sent_blocks": 0,
                 "sent_samples": 0, "invalid_samples": 0, "dropped_blocks": 0,
                 "dropped_samples": 0, "dropped_events": 0, "send_calls": 0, "errors": 0,
@@ -867,10 +893,26 @@ def _check_sink(sink: str, kw: Mapping[str, Any]) -> None:
                          f"rerun+https:// (e.g. rerun+http://127.0.0.1:9876/proxy), not {url!r}")
 
 
-def _stream_main(q: Any, reply: Any, parent_pid: int) -> None:
+def _stream_main(q: Any, reply: Any, parent_pid: int, pdeath: bool = False) -> None:
     import queue
     import signal
-    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the rig closes the stream after the safe state
+    # first: no Ctrl-C (the rig closes the stream after the safe state). When the rig's process
+    # dies the sink is closed (a saved .rrd gets its footer) within ORPHAN_CLOSE_S, then the
+    # process ends, finished or not: SIGTERM from the kernel (PR_SET_PDEATHSIG) or the watch
+    # thread only raise a flag the loop below reads; a timer makes sure of the end
+    from drivers.children import child_init
+    orphaned = threading.Event()
+
+    def on_orphan(*_: Any) -> None:
+        if not orphaned.is_set():
+            orphaned.set()
+            end = threading.Timer(ORPHAN_CLOSE_S + 0.5, os._exit, (0,))
+            end.daemon = True
+            end.start()
+
+    signal.signal(signal.SIGTERM, on_orphan)          # also the rig's terminate(): close, end
+    child_init(parent_pid, pdeath=pdeath, death_signal=signal.SIGTERM, on_orphan=on_orphan,
+               name="rerun-stream")
     try:
         os.nice(5)           # acquisition first: the viewer may lag (and drop), the rig may not
     except OSError:
@@ -880,12 +922,12 @@ def _stream_main(q: Any, reply: Any, parent_pid: int) -> None:
     orphan = False
     try:
         while True:
+            if orphaned.is_set():                      # the rig's process died: close the sink
+                orphan = True
+                break
             try:
-                item = q.get(timeout=0.5)
+                item = q.get(timeout=0.1)
             except queue.Empty:
-                if os.getppid() != parent_pid:         # the rig's process died: close the sink
-                    orphan = True
-                    break
                 continue
             except (EOFError, OSError):
                 orphan = True
@@ -910,7 +952,7 @@ def _stream_main(q: Any, reply: Any, parent_pid: int) -> None:
         if s is None:
             st = None
         else:
-            st = s.close(timeout=3.0 if orphan else None)   # an orphan does not wait long
+            st = s.close(timeout=ORPHAN_CLOSE_S if orphan else None)   # an orphan: briefly
         try:
             reply.send({} if st is None else dict(st.__dict__))
         except Exception:  # noqa: BLE001 - nobody left to tell

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import os
 import queue
 import time
 from dataclasses import dataclass, field
@@ -379,8 +380,13 @@ class TwinCore:
 
 
 # ------------------------------------------------------------------------------------------
-def _worker(inq, outq, params_dict, drive):
+def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
+    # first: no Ctrl-C (the rig's process owns it), and end with the rig's process, whatever
+    # this one is doing (the warm-up compiles the model for seconds)
+    from drivers.children import child_init
+    child_init(parent_pid, pdeath=pdeath, name="meha-twin")
     import os
+    outq.cancel_join_thread()  # the end never waits for a reader that stopped reading
     try:
         os.nice(10)            # acquisition first: the twin only gets the CPU acquisition leaves
     except OSError:
@@ -391,14 +397,7 @@ def _worker(inq, outq, params_dict, drive):
     outq.put(("ready", None, None))
     finishing: set[int] = set()
     last_lag = 0.0
-    ppid = os.getppid()
-    last_alive = time.monotonic()
     while True:
-        now = time.monotonic()
-        if now - last_alive > 0.5:               # the runner killed (kill -9): do not linger
-            last_alive = now
-            if os.getppid() != ppid:             # re-parented: the runner is gone; end now
-                os._exit(0)                      # (no joining queue feeders nobody reads)
         try:
             busy = core.step_compute()
         except Exception as e:                              # noqa: BLE001 - report, keep serving
@@ -443,11 +442,19 @@ class TwinProcess:
     """The twin in a separate process. Every call returns at once."""
 
     def __init__(self, params, *, drive: str = "voltage"):
+        from drivers.children import spawning
         ctx = mp.get_context("spawn")
         self._in, self._out = ctx.Queue(), ctx.Queue()
-        self._proc = ctx.Process(target=_worker, args=(self._in, self._out, params.as_dict(), drive),
-                                 name="meha-twin", daemon=True)
-        self._proc.start()
+        # the end of this process never waits for the feeder thread of `_in`: with the twin
+        # gone or hung it blocks for ever on a full pipe (seen: > 7 min in the exit handler)
+        self._in.cancel_join_thread()
+        self._gone: str | None = None           # why the twin's process ended early
+        self._closed: str | None = None         # how close() ended it
+        with spawning() as pdeath:
+            self._proc = ctx.Process(target=_worker, name="meha-twin", daemon=True,
+                                     args=(self._in, self._out, params.as_dict(), drive,
+                                           os.getpid(), pdeath))
+            self._proc.start()
         self.lag_s = 0.0
         self.max_lag_s = 0.0
         self.errors: list[str] = []
@@ -464,19 +471,32 @@ class TwinProcess:
         if self._batch and now - self._batch_t >= batch_s:
             self._flush_batch(now)
 
+    @property
+    def alive(self) -> bool:
+        """The twin's process is running. Once it has ended (killed, crashed) nothing more is
+        queued for it (a queue nobody reads only grows), and the reason is in `errors`."""
+        if self._gone is None and not self._proc.is_alive():
+            self._gone = f"the twin's process ended (exit code {self._proc.exitcode})"
+            self.errors.append(self._gone)
+        return self._gone is None
+
+    def _put(self, item: tuple) -> None:
+        if self._closed is None and self.alive:
+            self._in.put(item)
+
     def _flush_batch(self, now: float | None = None) -> None:
         if self._batch:
-            self._in.put(("blocks", self._batch))
+            self._put(("blocks", self._batch))
             self._batch = []
         self._batch_t = time.monotonic() if now is None else now
 
     def begin_step(self, inp: StepInput) -> None:
         self._flush_batch()
-        self._in.put(("step", inp))
+        self._put(("step", inp))
 
     def end_measure(self, index: int, t0: float, t1: float) -> None:
         self._flush_batch()
-        self._in.put(("measure", (index, t0, t1)))
+        self._put(("measure", (index, t0, t1)))
 
     def poll(self) -> list:
         """Model and residual blocks ready so far: [(kind, step, Block)]."""
@@ -504,17 +524,19 @@ class TwinProcess:
         self._flush_batch()
         t_end = time.monotonic() + timeout_s
         got = []
-        while index not in self.results and time.monotonic() < t_end:
+        while index not in self.results and time.monotonic() < t_end and self.alive:
             got += self.poll()
             time.sleep(0.005)
         got += self.poll()
         return self.results.get(index), got
 
-    def close(self) -> None:
-        try:
-            self._in.put(("stop", None))
-            self._proc.join(timeout=3.0)
-        finally:
-            if self._proc.is_alive():
-                self._proc.terminate()
-                self._proc.join(timeout=1.0)
+    def close(self, timeout_s: float = 3.0) -> str:
+        """Stop the twin's process: asked to stop, then (after `timeout_s`, at once if it never
+        got ready: it has nothing to give) SIGTERM, then SIGKILL. Returns how it ended."""
+        from drivers.children import stop_process
+        if self._closed is not None:
+            return self._closed
+        self._put(("stop", None))
+        self._closed = stop_process(self._proc, join_s=timeout_s if self.ready else 0.0)
+        self._in.close()
+        return self._closed

@@ -15,8 +15,10 @@ remains: a control pipe for what a person does to a real rig (change the load, r
 accumulator) and for tests' fault injection (`SimProxy`). Both processes read the same
 CLOCK_MONOTONIC, so the rig time of a frame's bus stamp is the same in both.
 
-The child ignores Ctrl-C (the rig's process handles it and must still be able to put the
-simulated instruments in their safe state), and exits when its parent dies or closes the pipe.
+The child ignores Ctrl-C from its first instant (the rig's process handles it and must still be
+able to put the simulated instruments in their safe state), and ends when its parent dies
+(drivers/children.py: PR_SET_PDEATHSIG and a watch of the parent) or closes the pipe; a hung one
+is killed by `close`.
 On a virtual clock (`--fast`) the simulation stays in the rig's process: the clock's holds tie
 every thread to one process (drivers/clock.py).
 """
@@ -26,14 +28,16 @@ import contextlib
 import multiprocessing as mp
 import os
 import shutil
-import signal
 import sys
 import tempfile
 import threading
 import time
 from typing import Any
 
+from drivers.children import child_init, spawning, stop_process
+
 START_TIMEOUT_S = 120.0
+REQUEST_TIMEOUT_S = 5.0           # a control request's answer (a hung simulation: it has failed)
 SWITCH_INTERVAL_S = 0.0005        # a first run compiles the model (numba, cached afterwards)
 
 
@@ -53,9 +57,11 @@ class SimHost:
         self._closed = False
         try:
             self._conn, child = ctx.Pipe()
-            self._proc = ctx.Process(target=_main, name="meha-sim", daemon=True,
-                                     args=(config, rig_path, clock.origin, child, os.getpid()))
-            self._proc.start()
+            with spawning() as pdeath:
+                self._proc = ctx.Process(target=_main, name="meha-sim", daemon=True,
+                                         args=(config, rig_path, clock.origin, child, os.getpid(),
+                                               pdeath))
+                self._proc.start()
             child.close()
             reply = self._recv(START_TIMEOUT_S, "start")
             if reply[0] == "error":
@@ -90,7 +96,7 @@ class SimHost:
                 self._conn.send((op, path, args, kwargs))
             except (OSError, EOFError) as e:
                 raise SimHostError(f"the simulated rig's process is gone ({e})") from None
-            reply = self._recv(30.0, f"{op} {path}")
+            reply = self._recv(REQUEST_TIMEOUT_S, f"{op} {path}")
         if reply[0] == "error":
             kind, text = reply[1], reply[2]
             exc = {"ValueError": ValueError, "NotImplementedError": NotImplementedError,
@@ -130,11 +136,9 @@ class SimHost:
             if conn is not None and proc is not None and proc.is_alive():
                 with contextlib.suppress(Exception):
                     conn.send(("close", "", (), {}))
-            if proc is not None and proc.pid is not None:
-                proc.join(5.0)
-                if proc.is_alive():
-                    proc.terminate()
-                    proc.join(2.0)
+            if proc is not None:
+                # it ends at once on "close"; a hung (SIGSTOPped) one is killed
+                stop_process(proc, join_s=2.0, term_s=1.0, kill_s=1.0)
             if conn is not None:
                 conn.close()
         shutil.rmtree(self._dir, ignore_errors=True)
@@ -203,8 +207,10 @@ def _describe(obj) -> tuple[str, Any]:
     return ("value", obj)
 
 
-def _main(config, rig_path, origin, conn, parent_pid) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)       # the rig's process owns Ctrl-C
+def _main(config, rig_path, origin, conn, parent_pid, pdeath: bool = False) -> None:
+    # first: no Ctrl-C (the rig's process owns it), and end with the rig's process whatever this
+    # one is doing (a first run compiles the plant for tens of seconds)
+    child_init(parent_pid, pdeath=pdeath, name="meha-sim")
     # the simulated instruments answer within a SYNC period only if the thread that answers
     # gets the GIL soon: hand it over every 0.5 ms rather than Python's default 5 ms
     sys.setswitchinterval(SWITCH_INTERVAL_S)
