@@ -20,6 +20,7 @@ caller. The HDF5 session is written elsewhere and never drops anything.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import logging
 import math
 import os
@@ -500,8 +501,19 @@ class Stream:
             rec = rr.RecordingStream(self.application_id)
             self.rec = rec
             if self.sink == "save":
+                from .outfiles import library_file
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-                rec.save(self.path)
+                # created new, never through a symlink planted at that name (rerun opens its
+                # file by name and would truncate whatever the name points to): rerun makes it
+                # in a private folder, then it is hard-linked to its name (refused if taken)
+                try:
+                    with library_file(self.path) as tmp:
+                        rec.save(tmp)          # creates the file at once (rerun 0.46)
+                except BaseException:
+                    with contextlib.suppress(Exception):
+                        rec.disconnect()       # (its file is nameless now: stop writing it)
+                    self.rec = None
+                    raise
             elif self.sink == "connect":
                 rec.connect_grpc(self.url)
             elif self.sink == "serve":
