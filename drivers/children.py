@@ -58,6 +58,11 @@ def spawning() -> Iterator[bool]:
     A Ctrl-C meanwhile is not lost here: the kernel hands it to another thread of this process,
     or keeps it pending until the block is lifted."""
     main = threading.current_thread() is threading.main_thread()
+    # the resource tracker first: its start (at a first spawn) ends with SIG_UNBLOCK of SIGINT,
+    # which would lift this block before the child is made
+    with contextlib.suppress(Exception):
+        from multiprocessing import resource_tracker
+        resource_tracker.ensure_running()
     try:
         old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     except (AttributeError, OSError, ValueError):      # not POSIX: nothing to inherit
