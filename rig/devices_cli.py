@@ -11,7 +11,22 @@ import click
               help="Rig file (default: the built-in simulated rig).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def devices(rig_file, as_json):
-    """Connect to every instrument; print identity, state and a few live readings with units."""
+    """Connect to every instrument; print identity, state and a few live readings with units.
+
+    Ctrl-C or SIGTERM at any moment: the rig (if connected) is closed, exit 130."""
+    from .run_cli import EXIT_INTERRUPTED, SetupInterrupted, StopSignals, _exit
+    stop = StopSignals().install()
+    try:
+        _devices(rig_file, as_json)
+    except SetupInterrupted:
+        click.echo(f"aborted: {stop.reason}; nothing was changed", err=True)
+        stop.restore()
+        _exit(EXIT_INTERRUPTED)
+    finally:
+        stop.restore()
+
+
+def _devices(rig_file, as_json):
     from drivers.errors import InstrumentError
     from drivers.rig import Rig
     from drivers.rigfile import RigFileError
