@@ -139,7 +139,8 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
     text = fitted_yaml(result, data.param_text, command=cmd)
     try:
         out_file.parent.mkdir(parents=True, exist_ok=True)
-        out_file.write_text(text)
+        from .outfiles import replace_file
+        replace_file(out_file, text)             # never written through a symlink
     except OSError as e:
         raise RigUsageError(f"{out_file}: cannot write ({e.strerror})") from None
     click.echo(f"{result.model_evaluations} model runs ({result.residual_evaluations} residual "

@@ -205,10 +205,13 @@ def sweep(frequency, vpp, bias, accumulator, load, params_file, sets, ablate, du
         raise _error(str(e)) from None
     if csv_file:
         import csv
-        with open(csv_file, "w", newline="") as fh:
+        import io
+        from .outfiles import replace_file
+        with io.StringIO(newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=COLUMNS + ("steady",), extrasaction="ignore")
             w.writeheader()
             w.writerows(rows)
+            replace_file(csv_file, fh.getvalue())     # never written through a symlink
     if as_json:
         click.echo(json.dumps(rows))
     else:
@@ -249,5 +252,9 @@ def _plot(rows, axis, path, ablate):
     ax.legend(frameon=False, fontsize=8)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    import io
+    from .outfiles import replace_file
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".").lower() or "png")
+    replace_file(path, buf.getvalue())               # never written through a symlink
     plt.close(fig)

@@ -1140,6 +1140,7 @@ def write_report(rep: Report, out: str | Path) -> tuple[Path, Path]:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     js = out.with_suffix(".json")
-    js.write_text(json.dumps(report_json(rep), indent=1, allow_nan=False) + "\n")
-    out.write_text(report_html(rep), encoding="utf-8")
+    from .outfiles import replace_file      # never written through a symlink at either name
+    replace_file(js, json.dumps(report_json(rep), indent=1, allow_nan=False) + "\n")
+    replace_file(out, report_html(rep))
     return out, js

@@ -187,7 +187,8 @@ def serve(rig_file, as_json, state_file):
         info = {"generator": s.ports["generator"], "amplifier": s.ports["amplifier"],
                 "flowmeter": s.ports["flowmeter"], "can": can_kwargs, "rig_file": str(rig_out),
                 "control": f"{control.address[0]}:{control.address[1]}", "pid": os.getpid()}
-        state.write_text(json.dumps(info))
+        from .outfiles import replace_file
+        replace_file(state, json.dumps(info))   # (in /tmp: never through a planted symlink)
         stack.callback(lambda: state.unlink(missing_ok=True))
         if as_json:
             click.echo(json.dumps(info), nl=True)
