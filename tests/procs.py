@@ -93,8 +93,8 @@ class RigRun:
     be found, and the terminal's Ctrl-C, sent to its process group, simulated), its stdout and
     stderr read line by line with their arrival times."""
 
-    def __init__(self, args: list, cwd: str | os.PathLike) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+    def __init__(self, args: list, cwd: str | os.PathLike, env: dict[str, str] | None = None) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
         self.t0 = time.monotonic()
         self.p = subprocess.Popen([sys.executable, "-m", "rig.run_cli", *map(str, args)],
                                   cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

@@ -68,6 +68,22 @@ def test_ctrl_c_to_the_group_while_connecting(tmp_path):
     ended_cleanly(run)
 
 
+def test_ctrl_c_while_the_model_compiles(tmp_path):
+    """A first run on a machine compiles the plant's and the twin's model (numba, tens of
+    seconds; an empty cache here makes it so): a Ctrl-C 2 s into it is honoured at once."""
+    run = RigRun([SMOKE, "--fast", "--out", tmp_path / "out"], cwd=tmp_path,
+                 env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")})
+    run.wait_line(r"sensor silent", 60)
+    run.wait_child("meha-twin", 60)
+    time.sleep(2.0)
+    assert not any("connected in" in line for _, line in run.out), run.stdout  # still compiling
+    run.signal(signal.SIGINT, group=True)
+    rc = run.wait(60)
+    assert rc == 130, (run.stdout, run.stderr)
+    assert "stopping: interrupted by operator" in run.stderr and not sessions(tmp_path / "out")
+    ended_cleanly(run)
+
+
 def test_ctrl_c_right_after_connected(tmp_path):
     """The moment a user saw ignored (the run carried on, exit 0) or exit 1: either set-up is
     cut short (no session) or the runner stops before its first step (session aborted)."""
