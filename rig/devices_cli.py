@@ -30,6 +30,7 @@ def _devices(rig_file, as_json):
     from drivers.errors import InstrumentError
     from drivers.rig import Rig
     from drivers.rigfile import RigFileError
+
     from .cli import RigUsageError
     try:
         rig = Rig.open(rig_file)

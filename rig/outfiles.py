@@ -42,11 +42,11 @@ def create_new(path: str | os.PathLike[str], mode: int = 0o644) -> int:
         return os.open(p, _NEW, mode)
     except FileExistsError:
         raise OutputExistsError(p) from None
-    except OSError as e:
+    except OSError:
         # ELOOP: O_NOFOLLOW met a symlink (some systems report it instead of EEXIST)
         if p.is_symlink():
             raise OutputExistsError(p) from None
-        raise e
+        raise
 
 
 def write_new(path: str | os.PathLike[str], data: str | bytes, encoding: str = "utf-8") -> Path:

@@ -15,9 +15,9 @@ import signal
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
-from typing import Callable
 
 import click
 
@@ -282,6 +282,7 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
         if debug:
             traceback.print_exc()
         return EXIT_FAILED
+    assert rig is not None                # (every failure above has returned or exited)
     hold.append(rig)
     connect_s = time.monotonic() - t0
     click.echo(f"connected in {connect_s:.1f} s: " + ", ".join(
@@ -318,10 +319,10 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
             pass
     stop.hand_to(lambda signum, frame: None)      # the run is over: what is left is printing
 
-    for e in outcome.safe_state_errors:
-        click.echo(f"warning: safe state: {e}", err=True)
-    for e in outcome.cleanup_errors:
-        click.echo(f"warning: cleanup: {e}", err=True)
+    for msg in outcome.safe_state_errors:
+        click.echo(f"warning: safe state: {msg}", err=True)
+    for msg in outcome.cleanup_errors:
+        click.echo(f"warning: cleanup: {msg}", err=True)
     click.echo("safe state: generator output off, amplifier standby"
                + (" (with errors, see above)" if outcome.safe_state_errors else ""))
     if outcome.path is not None:

@@ -94,7 +94,10 @@ class RigRun:
     stderr read line by line with their arrival times."""
 
     def __init__(self, args: list, cwd: str | os.PathLike, env: dict[str, str] | None = None) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+        # this checkout's code, whatever is installed
+        repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        path = os.pathsep.join(p for p in (repo, os.environ.get("PYTHONPATH", "")) if p)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=path, **(env or {}))
         self.t0 = time.monotonic()
         self.p = subprocess.Popen([sys.executable, "-m", "rig.run_cli", *map(str, args)],
                                   cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -131,9 +134,9 @@ class RigRun:
             while not any(rx.search(line) for _, line in self.out):
                 if self.p.poll() is not None and not any(t.is_alive() for t in self._readers):
                     break
-                if not self._new.wait(max(0.0, min(0.1, deadline - time.monotonic()))):
-                    if time.monotonic() >= deadline:
-                        break
+                if (not self._new.wait(max(0.0, min(0.1, deadline - time.monotonic())))
+                        and time.monotonic() >= deadline):
+                    break
             else:
                 return
         self.kill()

@@ -15,7 +15,13 @@ from pathlib import Path
 import pytest
 
 from drivers.children import spawning, stop_process
-from rig.outfiles import OutputExistsError, create_new, library_file, replace_file, write_new
+from rig.outfiles import (
+    OutputExistsError,
+    create_new,
+    library_file,
+    replace_file,
+    write_new,
+)
 
 from ..procs import comm, kill_session, running, session_members, sleeper, wait_gone
 

@@ -171,7 +171,7 @@ def test_a_planted_rrd_symlink_is_never_written_through(tmp_path):
     victim = tmp_path / "victim.txt"
     victim.write_text("precious")
     # the session's name is its start time to the second: plant every name of the next 2 min
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     planted = [out / ((now + dt.timedelta(seconds=k)).strftime("%Y%m%dT%H%M%SZ") + "_smoke.rrd")
                for k in range(-2, 120)]
     for p in planted:
