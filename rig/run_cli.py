@@ -166,7 +166,10 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, fast: bool, yes:
         code = _run(stop, protocol_file, rig_file, out_dir, fast, yes, rerun, rerun_url, twin,
                     debug)
     finally:
-        stop.restore()
+        if _is_program():                 # the process ends now: a late Ctrl-C is ignored,
+            stop.hand_to(lambda signum, frame: None)    # never a traceback from the exit
+        else:
+            stop.restore()                # (a caller invoking the command goes on)
     _exit(code)
 
 
