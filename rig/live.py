@@ -274,7 +274,8 @@ class Live:
             return True
         blocks = self.twin.poll()
         self._pending_out = getattr(self, "_pending_out", []) + blocks
-        return step.index in self.twin.results
+        # a twin that died or hung will not answer: not waited for (the step is model-incomplete)
+        return step.index in self.twin.results or not self.twin.alive
 
     def take_pending(self) -> list:
         """Blocks result_ready() collected (model/residual), for the session."""

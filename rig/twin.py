@@ -438,6 +438,11 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
                 msg = None
 
 
+#: a started twin that says nothing for this long is taken as hung (it reports every 0.1 s; at
+#: nice 10 on a loaded 2-core machine it may be starved for a while, hence the margin)
+SILENT_S = 10.0
+
+
 class TwinProcess:
     """The twin in a separate process. Every call returns at once."""
 
@@ -450,6 +455,7 @@ class TwinProcess:
         self._in.cancel_join_thread()
         self._gone: str | None = None           # why the twin's process ended early
         self._closed: str | None = None         # how close() ended it
+        self._heard = time.monotonic()          # when it last said anything
         with spawning() as pdeath:
             self._proc = ctx.Process(target=_worker, name="meha-twin", daemon=True,
                                      args=(self._in, self._out, params.as_dict(), drive,
@@ -473,11 +479,18 @@ class TwinProcess:
 
     @property
     def alive(self) -> bool:
-        """The twin's process is running. Once it has ended (killed, crashed) nothing more is
-        queued for it (a queue nobody reads only grows), and the reason is in `errors`."""
-        if self._gone is None and not self._proc.is_alive():
-            self._gone = f"the twin's process ended (exit code {self._proc.exitcode})"
-            self.errors.append(self._gone)
+        """The twin's process is running and answering. Once it has ended (killed, crashed) or
+        has said nothing for SILENT_S after its start (hung: it reports its lag every 0.1 s),
+        nothing more is queued for it (a queue nobody reads only grows), nobody waits for its
+        results, `close` ends it, and the reason is in `errors`."""
+        if self._gone is None:
+            if not self._proc.is_alive():
+                self._gone = f"the twin's process ended (exit code {self._proc.exitcode})"
+            elif (self.ready and time.monotonic() - self._heard > SILENT_S
+                  and self._out.empty()):
+                self._gone = f"the twin's process stopped answering (nothing for {SILENT_S:g} s)"
+            if self._gone is not None:
+                self.errors.append(self._gone)
         return self._gone is None
 
     def _put(self, item: tuple) -> None:
@@ -506,6 +519,7 @@ class TwinProcess:
                 kind, i, x = self._out.get_nowait()
             except queue.Empty:
                 return out
+            self._heard = time.monotonic()
             if kind in ("model", "residual"):
                 out.append((kind, i, x))
             elif kind == "lag":
