@@ -5,7 +5,9 @@ The click command `run` is registered on the `rig` group by rig/cli.py; it also 
 
 Exit codes: 0 completed; 1 failed (an unexpected error, or the rig could not be connected);
 2 bad input (protocol, rig file, options, limits), nothing was touched; 3 aborted by a trip
-(over-pressure, over-current, a silent sensor, an instrument fault); 130 interrupted (Ctrl-C).
+(over-pressure, over-current, a silent sensor, an instrument fault); 130 interrupted (Ctrl-C or
+SIGTERM, at any moment: during set-up it is cut short, during the run the runner stops at its
+next check; the safe state either way).
 """
 from __future__ import annotations
 

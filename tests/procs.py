@@ -89,17 +89,18 @@ def kill_session(sid: int) -> None:
 
 
 class RigRun:
-    """`python -m rig.run_cli ARGS` in a session of its own (so that every process it starts can
+    """`python -m rig.run_cli ARGS` (or another `command`) in a session of its own (so that every process it starts can
     be found, and the terminal's Ctrl-C, sent to its process group, simulated), its stdout and
     stderr read line by line with their arrival times."""
 
-    def __init__(self, args: list, cwd: str | os.PathLike, env: dict[str, str] | None = None) -> None:
+    def __init__(self, args: list, cwd: str | os.PathLike, env: dict[str, str] | None = None,
+                 command: tuple[str, ...] = ("-m", "rig.run_cli")) -> None:
         # this checkout's code, whatever is installed
         repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         path = os.pathsep.join(p for p in (repo, os.environ.get("PYTHONPATH", "")) if p)
         env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=path, **(env or {}))
         self.t0 = time.monotonic()
-        self.p = subprocess.Popen([sys.executable, "-m", "rig.run_cli", *map(str, args)],
+        self.p = subprocess.Popen([sys.executable, *command, *map(str, args)],
                                   cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                   text=True, env=env, start_new_session=True)
         self.pid = self.p.pid

@@ -185,3 +185,13 @@ def test_a_planted_rrd_symlink_is_never_written_through(tmp_path):
     assert path.with_suffix(".rrd") in planted         # the name was taken, and refused
     assert "a symlink of that name exists already" in run.stderr
     ended_cleanly(run)
+
+
+def test_rig_devices_ctrl_c_while_connecting(tmp_path):
+    run = RigRun(["devices"], cwd=tmp_path, command=("-m", "rig"))
+    run.wait_child("meha-sim", 60)
+    run.signal(signal.SIGINT, group=True)
+    rc = run.wait(60)
+    assert rc == 130, (run.stdout, run.stderr)
+    assert "aborted: interrupted by operator; nothing was changed" in run.stderr
+    ended_cleanly(run)
