@@ -404,7 +404,7 @@ def _record_failed_connect(plan, rig_text: str, out_dir: str, reason: str,
     from rig import runner as R
     try:
         p = R.record_failed_connect(plan, rig_text, CHANNEL_UNITS, out_dir, reason, identified)
-        click.echo(f"session   {p}  (failed: the rig did not connect)", err=True)
+        click.echo(f"session   {p}  (failed: the rig did not connect)")
     except Exception as e:  # noqa: BLE001 - the connect error is the message that matters
         click.echo(f"warning: the failed connect could not be recorded: {type(e).__name__}: {e}",
                    err=True)

@@ -127,12 +127,14 @@ class RigRun:
     def stderr(self) -> str:
         return "".join(line for _, line in self.err)
 
-    def wait_line(self, pattern: str, timeout_s: float) -> None:
-        """Until a stdout line matches `pattern` (AssertionError if not within timeout_s)."""
+    def wait_line(self, pattern: str, timeout_s: float, stream: str = "stdout") -> None:
+        """Until a line of `stream` (stdout or stderr) matches `pattern` (AssertionError if not
+        within timeout_s)."""
         rx = re.compile(pattern)
         deadline = time.monotonic() + timeout_s
+        lines = self.out if stream == "stdout" else self.err
         with self._new:
-            while not any(rx.search(line) for _, line in self.out):
+            while not any(rx.search(line) for _, line in lines):
                 if self.p.poll() is not None and not any(t.is_alive() for t in self._readers):
                     break
                 if (not self._new.wait(max(0.0, min(0.1, deadline - time.monotonic())))

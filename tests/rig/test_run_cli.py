@@ -341,3 +341,23 @@ def test_real_rig_prompts_ask_the_operator(tmp_path, monkeypatch):
     res = CliRunner().invoke(run, ["smoke", "--out", str(tmp_path / "c"), "--yes"])
     assert res.exit_code == 0 and "Done?" not in res.output
     assert res.output.count("(answered yes: --yes)") == 3
+
+
+def test_a_failed_connect_leaves_a_session_saying_so(tmp_path, monkeypatch):
+    """Like a run's start and stop documents: the run passed validation, so it is on record,
+    with the reason and what was opened and identified before the connect failed."""
+    from drivers.errors import SensorSilent
+
+    def fail(cls, f=None, **kw):
+        e = SensorSilent(0x13, "p_l", "no SDO answer to a ping", command="SDO 0x1000")
+        e.identified = ("CAN bus (socketcand, meha): opened",
+                        "CAN node 0x11 (p_ch): Danfoss DST P92C, commissioned")
+        raise e
+    monkeypatch.setattr("drivers.rig.Rig.open", classmethod(fail))
+    res = invoke(["smoke", "--out", tmp_path])
+    assert res.exit_code == 1 and "cannot connect the rig" in res.output
+    with S.open(only_session(tmp_path)) as s:
+        assert s.status == "failed" and "0x13" in s.reason and s.steps_done == 0
+        ev = s.events
+        msg = ev.loc[ev["kind"] == "connect", "message"].iloc[0]
+        assert "CAN node 0x11 (p_ch)" in msg and "socketcand" in msg

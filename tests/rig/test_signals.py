@@ -58,7 +58,7 @@ def test_sigterm_before_connecting_exits_130_with_nothing_written(tmp_path):
 def test_ctrl_c_to_the_group_while_connecting(tmp_path):
     """Real time: the simulated rig's process exists, the rig is connecting to it. The Ctrl-C
     reaches every process of the group: only the rig's acts on it."""
-    run = RigRun([SMOKE, "--out", tmp_path / "out"], cwd=tmp_path)
+    run = RigRun([SMOKE, "--clock", "wall", "--out", tmp_path / "out"], cwd=tmp_path)
     run.wait_child("meha-sim", 60)
     run.signal(signal.SIGINT, group=True)
     rc = run.wait(60)
@@ -73,8 +73,8 @@ def test_ctrl_c_while_the_model_compiles(tmp_path):
     seconds; an empty cache here makes it so): a Ctrl-C 2 s into it is honoured at once."""
     run = RigRun([SMOKE, "--fast", "--out", tmp_path / "out"], cwd=tmp_path,
                  env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")})
-    run.wait_line(r"sensor silent", 60)
-    run.wait_child("meha-twin", 60)
+    # the compile is announced (rig/model_cli.py ensure_model_compiled) before the twin starts
+    run.wait_line(r"compiling the model", 60, stream="stderr")
     time.sleep(2.0)
     assert not any("connected in" in line for _, line in run.out), run.stdout  # still compiling
     run.signal(signal.SIGINT, group=True)
@@ -101,7 +101,7 @@ def test_ctrl_c_right_after_connected(tmp_path):
 
 
 def test_ctrl_c_mid_step_then_sigterm_during_the_safe_state(tmp_path):
-    run = RigRun([SMOKE, "--out", tmp_path / "out"], cwd=tmp_path)
+    run = RigRun([SMOKE, "--clock", "wall", "--out", tmp_path / "out"], cwd=tmp_path)
     run.wait_line(r"^\[1/3\] ", 60)
     run.signal(signal.SIGINT, group=True)
     time.sleep(0.05)
@@ -121,7 +121,7 @@ def test_ctrl_c_mid_step_then_sigterm_during_the_safe_state(tmp_path):
 def test_kill_9_during_set_up_leaves_no_process(tmp_path):
     """The twin is warming up (it used to read its parent's pid only after that) and the
     simulated rig is starting: kill -9 of the rig."""
-    run = RigRun([SMOKE, "--out", tmp_path / "out"], cwd=tmp_path)
+    run = RigRun([SMOKE, "--clock", "wall", "--out", tmp_path / "out"], cwd=tmp_path)
     run.wait_child("meha-twin", 60)
     run.wait_child("meha-sim", 60)
     run.signal(signal.SIGKILL)
@@ -137,7 +137,7 @@ def test_a_child_that_dies_or_hangs_mid_run(tmp_path, child, sig):
     """The run goes on without the twin or the stream (the session says what happened to them)
     and stops on a trip or a failure without its simulated instruments; either way it exits
     promptly after its last line, and nothing is left running (a hung child is killed)."""
-    run = RigRun([SMOKE, "--rerun", "save", "--out", tmp_path / "out"], cwd=tmp_path)
+    run = RigRun([SMOKE, "--clock", "wall", "--rerun", "save", "--out", tmp_path / "out"], cwd=tmp_path)
     pid = run.wait_child(child, 60)
     run.wait_line(r"^\[1/3\] ", 60)
     os.kill(pid, sig)
