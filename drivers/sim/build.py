@@ -69,10 +69,11 @@ def build(config, clock: "RigClock", stack: contextlib.ExitStack, *,
         params = load_params(s.params, tuple(s.set))
     except ParameterError as e:
         raise ValueError(f"{rig_path}: simulation parameters: {e}") from None
-    # real time: 5 ms chunks, so that an input change (which recomputes from its chunk's start)
-    # holds the plant's readers, the CAN nodes among them, for well under a SYNC period
+    # real time: 10 ms chunks, so that an input change (which recomputes from its chunk's start,
+    # ~0.6 ms of model for 10 ms) holds the plant's readers, the CAN nodes among them, for less
+    # than a SYNC period; 5 ms chunks cost the simulated rig's process ~0.06 core more
     plant = Plant(params, clock=clock, seed=s.seed, accumulator_pa=s.accumulator_mpa * 1e6,
-                  load_kg=s.load_kg, **({} if clock.virtual else {"chunk_s": 0.005}))
+                  load_kg=s.load_kg, **({} if clock.virtual else {"chunk_s": 0.01}))
     stack.callback(plant.stop)
     gen = SimSignalGenerator(plant)
     # the amplifier's input relay loads the generator's 50 Ohm source (INSTRUMENTS.md §1-§2)

@@ -545,6 +545,9 @@ class _CyclicJob:
         self.port._hub._set_due(id(self), None)         # nothing pending any more: let go
 
 
+TX_COALESCE_S = 0.005      # socketcand server: frames gathered this long per write (see _write_loop)
+
+
 class _Client:
     """One socketcand connection: a reader thread (commands) and, once a bus is open, a writer
     thread (frames from its hub port, batched)."""
@@ -613,6 +616,11 @@ class _Client:
                 if text:
                     with self._send_lock:
                         self.sock.sendall(text.encode("ascii"))
+                # let a few SYNC periods' frames gather before the next write: one segment
+                # of ~5 ms of frames instead of one per SYNC cuts the wake-ups on both sides
+                # (a frame's stamp travels in its text, so it does not move)
+                if self._down.wait(TX_COALESCE_S):
+                    return
         except OSError:
             pass
         finally:
