@@ -660,13 +660,19 @@ def write(data: ExportData, fmt: str, out: Path) -> list[Path]:
     if fmt not in FORMATS:
         raise ExportError(f"--format {fmt!r}: allowed {', '.join(FORMATS)}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    if fmt == "mdf4":
-        return [write_mdf4(data, out)]
-    if fmt == "tdms":
-        return [write_tdms(data, out)]
-    if fmt == "csv":
-        return write_csv(data, out)
-    return write_parquet(data, out)
+    from .outfiles import replacing
+    # written in a private folder, then renamed over the names: never through a planted symlink
+    with replacing(out.parent) as tmp_dir:
+        tmp = tmp_dir / out.name
+        if fmt == "mdf4":
+            written = [write_mdf4(data, tmp)]
+        elif fmt == "tdms":
+            written = [write_tdms(data, tmp)]
+        elif fmt == "csv":
+            written = write_csv(data, tmp)
+        else:
+            written = write_parquet(data, tmp)
+    return [out.parent / p.name for p in written]
 
 
 def export_session(path: str | os.PathLike, fmt: str, out: str | os.PathLike | None = None,

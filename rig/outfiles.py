@@ -109,3 +109,24 @@ def library_file(path: str | os.PathLike[str]) -> Iterator[Path]:
             os.unlink(tmp)
         with contextlib.suppress(OSError):
             os.rmdir(d)
+
+
+@contextlib.contextmanager
+def replacing(paths_dir: str | os.PathLike[str]) -> Iterator[Path]:
+    """For outputs a user names and may make again (exports): yields a private temporary folder
+    (mode 0700) beside `paths_dir`'s files; the body writes its files there under their final
+    names, and each is then renamed into `paths_dir`, replacing what has that name (rename(2)
+    replaces a symlink itself, never the file it points to). Nothing is published if the body
+    fails."""
+    final_dir = Path(paths_dir)
+    d = Path(tempfile.mkdtemp(prefix=".export.", dir=final_dir))
+    try:
+        yield d
+        for f in sorted(d.iterdir()):
+            os.replace(f, final_dir / f.name)
+    finally:
+        for f in d.iterdir() if d.exists() else ():
+            with contextlib.suppress(OSError):
+                f.unlink()
+        with contextlib.suppress(OSError):
+            os.rmdir(d)

@@ -75,9 +75,10 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(T.to_html(res))
-        out.with_suffix(".json").write_text(json.dumps(T.to_json(res), indent=1))
-        out.with_suffix(".csv").write_text(T.to_csv(res))
+        from .outfiles import replace_file          # never written through a planted symlink
+        replace_file(out, T.to_html(res))
+        replace_file(out.with_suffix(".json"), json.dumps(T.to_json(res), indent=1))
+        replace_file(out.with_suffix(".csv"), T.to_csv(res))
     except OSError as e:
         raise RigUsageError(f"{out}: cannot write ({e.strerror})") from None
     for n in opts.names:

@@ -323,3 +323,15 @@ def test_bad_files_one_line(tmp_path):
         r = CliRunner().invoke(main, ["export", str(path), "--format", "mdf4"])
         assert r.exit_code == 2 and word in r.output and str(path) in r.output
         assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output
+
+
+def test_export_never_writes_through_a_planted_symlink(tmp_path, smoke):
+    """An output name planted as a symlink to a victim: the export replaces the name, the victim
+    is untouched (rig/outfiles.py)."""
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    out = tmp_path / "x.mf4"
+    out.symlink_to(victim)
+    r = CliRunner().invoke(main, ["export", str(smoke), "--format", "mdf4", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert victim.read_text() == "precious" and not out.is_symlink() and out.stat().st_size > 1000
