@@ -385,6 +385,10 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
     if outcome.status == "completed_with_invalid_data":
         click.echo(f"warning: completed with invalid data: {outcome.reason}", err=True)
         return EXIT_INVALID_DATA
+    from rig.session import SessionDiskFull
+    if outcome.status == "failed" and isinstance(outcome.error, SessionDiskFull):
+        click.echo(f"error: {outcome.error}", err=True)      # one line: the file is valid so far
+        return EXIT_FAILED
     if outcome.status == "failed":
         click.echo(f"error: run failed: {outcome.reason}", err=True)
         if debug and outcome.traceback:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import queue
+import contextlib
 import re
 import signal
 import subprocess
@@ -361,3 +362,34 @@ def test_a_failed_connect_leaves_a_session_saying_so(tmp_path, monkeypatch):
         ev = s.events
         msg = ev.loc[ev["kind"] == "connect", "message"].iloc[0]
         assert "CAN node 0x11 (p_ch)" in msg and "socketcand" in msg
+
+
+def test_a_disk_that_fills_mid_run_ends_in_one_line(tmp_path):
+    """The free-space check passes (8 MB for a session of at most ~5 MB), then another program
+    fills the disk during step 2: one line naming the folder and the step, exit 1, the file valid
+    up to its last flush (a tmpfs of our own: needs root, as CI is)."""
+    import subprocess
+
+    from tests.procs import RigRun
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mnt)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (not root)")
+    try:
+        run = RigRun(["sweep_200Hz.yaml", "--no-twin", "--rerun", "off", "--out", mnt], cwd=tmp_path)
+        run.wait_line(r"^\[\s*2/36\]", 60)
+        with open(mnt / "filler", "wb") as f:                 # the other program
+            with contextlib.suppress(OSError):
+                while True:
+                    f.write(b"\0" * (1 << 16))
+        rc = run.wait(60)
+        assert rc == 1, (run.stdout, run.stderr)
+        errors = [ln for ln in run.stderr.splitlines() if ln.strip()]
+        assert len(errors) == 1 and errors[0].startswith(f"error: no space left on {mnt}"), run.stderr
+        assert "session kept up to step" in errors[0] and "Traceback" not in run.stderr
+        (mnt / "filler").unlink()
+        with S.open(only_session(mnt)) as s:
+            assert s.status == "failed" and "no space left" in s.reason and s.steps_done >= 2
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
