@@ -64,6 +64,7 @@ mean of the flow meter's valid readings in the window. Peaks and means are over 
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -73,7 +74,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, Callable
 
 import numpy as np
@@ -926,10 +927,28 @@ class Runner:
                                           t_s=self._now())) from e
             raise
 
+    @contextlib.contextmanager
+    def _frozen(self) -> Iterator[float]:
+        """On a virtual clock: rig time stands still while the instruments are set (a drive
+        change is an instant in rig time, the one the twin is told). Otherwise a loaded
+        machine's stall between the setting and the runner's reading of the clock let virtual
+        time run on, and the twin took a drive change up to 0.7 s late (every x_L sample of the
+        step then fell before its reference). Yields the rig time now."""
+        if not self.virtual:
+            yield self._now()
+            return
+        t = self._now()
+        self.rig.clock.hold("runner-apply", t)
+        try:
+            yield t
+        finally:
+            self.rig.clock.release("runner-apply")
+
     def _apply(self, f: float, vpp: float, off: float) -> float:
         """Set the generator, check the read-back against the limits; -> the rig time applied."""
         t_a = self._now()
-        got = self._rig_call("apply_drive", self.rig.apply_drive, f, vpp, off)
+        with self._frozen():
+            got = self._rig_call("apply_drive", self.rig.apply_drive, f, vpp, off)
         cost = max(self._now() - t_a, 0.0)
         self._apply_cost = cost if self._apply_cost == 0 else 0.7 * self._apply_cost + 0.3 * cost
         # the generator's read-back, never the command in its place (a read-back that is not
@@ -956,7 +975,8 @@ class Runner:
                 self._apply(f1, min(RAMP_MIN_VPP, v1), 0.0)
             else:
                 self._apply(f1, v1, b1)
-            self._rig_call("drive_on", self.rig.drive_on)
+            with self._frozen():
+                self._rig_call("drive_on", self.rig.drive_on)
             self._drive_on = True
             self.session.event("drive", "drive on (amplifier enabled, generator output on)",
                                t_s=self._now(), step=step.index)
@@ -964,8 +984,7 @@ class Runner:
         if (f0, v0, b0) == (f1, v1, b1):
             return max(t0 + ramp_s, self._now()) if ramp_s > 0 else self._now()
         if ramp_s <= 0:
-            self._apply(f1, v1, b1)
-            return self._now()
+            return self._apply(f1, v1, b1)
         # one setting every RAMP_DT_S, but never closer than 1.5x what one setting takes (the
         # generator's settings are serial round trips: ~10-40 ms each), 2..RAMP_MAX_STEPS of them
         ta = self._now()
@@ -976,8 +995,8 @@ class Runner:
             if k > 1:
                 self._wait_clock(ta + (k - 1) * left / n, step)
             a = k / n
-            self._apply(f0 + (f1 - f0) * a, v0 + (v1 - v0) * a, b0 + (b1 - b0) * a)
-        return max(t0 + ramp_s, self._now())
+            t_last = self._apply(f0 + (f1 - f0) * a, v0 + (v1 - v0) * a, b0 + (b1 - b0) * a)
+        return max(t0 + ramp_s, t_last)
 
     def _prompts(self, step: Any) -> bool:
         """Handle the operator prompts of a step; -> whether the drive was switched off."""

@@ -305,10 +305,11 @@ class TwinCore:
                 if st.x_offset is None and both.any():
                     idx = np.flatnonzero(both)[:10]
                     st.x_offset = float(np.median(v[idx] - mv[idx]))
-                if st.x_offset is None:
-                    keep.append((ch, t, v, ok, units))
-                    continue
-                mv = mv + st.x_offset
+                # a block with nothing to take the reference from (all of it before the guard,
+                # or no valid measurement) goes out now, its model NaN: held back, it once went
+                # out after the next block and the session refused the channel's stamps as out
+                # of order (the step's model x_L was lost)
+                mv = mv + st.x_offset if st.x_offset is not None else np.full_like(mv, np.nan)
             res = np.where(ok, v - mv, np.nan)
             self._out.append(("model", st.inp.index, Block(ch, t, mv, np.isfinite(mv), units)))
             self._out.append(("residual", st.inp.index, Block(ch, t, res, ok & np.isfinite(mv), units)))
