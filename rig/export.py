@@ -680,12 +680,7 @@ def export_session(path: str | os.PathLike, fmt: str, out: str | os.PathLike | N
                    kinds: Sequence[str] = ("channels", "model", "residual")) -> tuple[ExportData, list[Path]]:
     from . import session as S
     p = Path(path)
-    if not p.is_file():
-        raise ExportError(f"{p}: no such session file")
-    try:
-        sess = S.open(p)
-    except (OSError, ValueError) as e:
-        raise ExportError(f"{p}: not a meha-rig session file ({e})") from None
+    sess = S.open_or_raise(p, ExportError)
     with sess:
         data = collect(sess, steps, kinds)
     if not data.groups:

@@ -69,7 +69,7 @@ __all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "Clock", "open", "
            "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES",
            "KINDS", "SessionFileError", "SessionDiskFull", "default_clocks", "recover",
            "RecoverResult", "estimate_session_bytes", "check_free_space", "FreeSpace",
-           "clean_stale_parts",
+           "clean_stale_parts", "open_or_raise",
            "superblock", "Superblock"]
 
 #: 2: /events rows point into /event_text for their full message; 3: compact storage (values in
@@ -1948,6 +1948,18 @@ class Session:
 def open(path: str | os.PathLike) -> Session:  # noqa: A001 - rig.session.open, as in the issue
     """Open a session file for reading (also one still being written, or left by a crash)."""
     return Session(path)
+
+
+def open_or_raise(path: str | os.PathLike, error: type[Exception]) -> Session:
+    """`open`, for a command given a file: an absent file or one that is not a session raises
+    `error` with one line naming the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{p}: no such session file")
+    try:
+        return Session(p)
+    except (OSError, ValueError) as e:
+        raise error(f"{p}: not a meha-rig session file ({e})") from None
 
 
 _PART_RE = re.compile(r"^\..+\.h5\.(\d+)\.(\d+|compact)\.part$")

@@ -113,12 +113,7 @@ def read_session(path: str | os.PathLike) -> SessionRecord:
     from . import session as S
     from .offline import session_points
     p = Path(path)
-    if not p.is_file():
-        raise TrendError(f"{p}: no such session file")
-    try:
-        s = S.open(p)
-    except (OSError, ValueError) as e:
-        raise TrendError(f"{p}: not a meha-rig session file ({e})") from None
+    s = S.open_or_raise(p, TrendError)
     with s:
         pts = session_points(s)
         steps = []

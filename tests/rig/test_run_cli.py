@@ -255,7 +255,7 @@ def test_ctrl_c_twice_aborts_after_the_safe_state(tmp_path):
     p = real_time_protocol(tmp_path, "[4, 5, 6]", settle=0.5, measure=2.0)     # 7.7 s rig time
     proc = Proc([p, "--out", tmp_path / "out"], cwd=tmp_path)
     proc.wait_for(r"operator: Remove the load mass", timeout=60)    # connected, step 1 running
-    time.sleep(0.5)
+    time.sleep(1.0)                               # (the paced clock may run at half speed here)
     proc.p.send_signal(signal.SIGINT)
     time.sleep(0.05)
     proc.p.send_signal(signal.SIGINT)             # a second Ctrl-C during the safe state
@@ -277,13 +277,14 @@ def test_ctrl_c_twice_aborts_after_the_safe_state(tmp_path):
         # the data up to the stop are kept: the last samples are from the safe state's time,
         # less 50 ms (a few SYNC periods) and however late the SYNC master ran at worst (a
         # stall there delays the last samples, it does not lose buffered ones), and the step
-        # holds 0.5 s or more of them
+        # holds 0.4 s or more of them (1 s of wall time after the step began, on a paced clock
+        # that a busy machine may slow to half speed, less its start)
         import json
         acq = json.loads(ev.loc[ev["kind"] == "acquisition", "message"].iloc[-1])
         t_stop = ev.loc[ev["kind"] == "aborted", "t_s"].iloc[0]
         c = s.channel(0, "p_h")
         assert c.time.max() >= t_stop - 0.05 - acq["can_late_max_s"], (c.time.max(), t_stop, acq)
-        assert c.time.max() - c.time.min() >= 0.5
+        assert c.time.max() - c.time.min() >= 0.4
 
 
 def test_kill_9_leaves_every_completed_step(tmp_path):

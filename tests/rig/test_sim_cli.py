@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import can
@@ -84,6 +85,9 @@ def test_outside_clients_join_the_served_bus(served):
                                    "-c", kw["channel"], "--bus-kwargs", f"host={kw['host']}",
                                    f"port={kw['port']}"], stdout=subprocess.PIPE,
                                   stderr=subprocess.DEVNULL, text=True)
+        lines: list[str] = []                   # read as it prints (a full pipe would stall it)
+        reader = threading.Thread(target=lambda: lines.extend(logger.stdout), daemon=True)
+        reader.start()
         time.sleep(1.5)                         # its start-up (imports, connect) before traffic
         pos.nmt.state = "OPERATIONAL"           # the Temposonics streams on its 1 ms timer
         t_end = time.monotonic() + 1.0
@@ -94,10 +98,22 @@ def test_outside_clients_join_the_served_bus(served):
                 assert m.dlc == 7
                 n += 1
         assert n > 100                          # ~1000 in 1 s; a busy machine still gives >100
+        def logged() -> int:
+            return sum(" 1a0 " in ln.lower() or "id: 1a0" in ln.lower() for ln in list(lines))
+        # on a busy machine its start-up may take longer than the 1.5 s: give it the stream's
+        # time to show up in its output before stopping it (the point is that it joined)
+        deadline = time.monotonic() + 20.0
+        while logged() <= 100 and time.monotonic() < deadline:
+            time.sleep(0.1)
         pos.nmt.state = "PRE-OPERATIONAL"
         logger.send_signal(signal.SIGINT)
-        out, _ = logger.communicate(timeout=10)
-        assert sum(" 1a0 " in line.lower() or "id: 1a0" in line.lower() for line in out.splitlines()) > 100, out[-500:]
+        try:
+            logger.wait(timeout=10)
+        except subprocess.TimeoutExpired:       # its own exit is python-can's business
+            logger.kill()
+            logger.wait()
+        reader.join(5)
+        assert logged() > 100, "".join(lines)[-500:]
     finally:
         watcher.shutdown()
         net.disconnect()

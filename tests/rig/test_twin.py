@@ -37,9 +37,15 @@ def test_residual_stats_closed_form():
 
 
 def run_step(rig, twin, f=225.0, vpp=6.0, settle=0.3, measure=0.5, process=False):
-    a = rig.apply_drive(f, vpp, vpp / 2)
-    rig.drive_on()
-    t_apply = rig.clock.now()
+    # rig time stands still while the instruments are set, as the runner has it (Runner._frozen):
+    # on a busy machine virtual time ran on meanwhile, and the twin was told a late drive change
+    rig.clock.hold("test-apply", rig.clock.now())
+    try:
+        a = rig.apply_drive(f, vpp, vpp / 2)
+        rig.drive_on()
+        t_apply = rig.clock.now()
+    finally:
+        rig.clock.release("test-apply")
     plant = rig.plant.conditions
     inp = StepInput(0, t_apply, a.frequency_hz, a.vpp_v, a.offset_v, a.gain,
                     plant.accumulator_pa, plant.load_kg)
