@@ -65,7 +65,9 @@ def run_step(rig, twin, f=225.0, vpp=6.0, settle=0.3, measure=0.5, process=False
     twin.feed(rig.read_blocks())
     if process:
         twin.end_measure(0, t0, t1)
-        r, more = twin.wait_result(0, 20.0)
+        # the twin's process runs at nice 10: beside a CPU-bound neighbour (nice 0) it gets a
+        # small share of a core, and took more than 20 s once; 90 s bounds a hang
+        r, more = twin.wait_result(0, 90.0)
         return r, out + more
     while twin.step_compute():
         pass

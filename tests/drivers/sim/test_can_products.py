@@ -232,9 +232,10 @@ def test_wika_save_load_and_reset(bench_factory: Callable[..., Bench]) -> None:
     node.nmt.state = "RESET"
     frames = b.rec.wait(hb, n=3, since=start)
     assert [bytes(f.data) for f in frames] == [b"\x00", b"\x7f", b"\x7f"]   # boot-up, PRE-OP
-    # the stored 40 ms, not the 0 written after the store (no heartbeat) nor a default: a wall
-    # timer never fires early (1 ms rounding) and may fire late on a busy machine
-    assert 0.039 < frames[2].timestamp - frames[1].timestamp < 0.2
+    # the stored 40 ms, not the 0 written after the store (no heartbeat) nor a default: the
+    # timer keeps its schedule, so on a busy machine one late beat shortens the next gap
+    # (seen: 37 ms) and lengthens its own: 20..200 ms tells 40 ms from anything else
+    assert 0.02 < frames[2].timestamp - frames[1].timestamp < 0.2
     node.tpdo.read()
     assert mapping(node.tpdo[1]) == [(0x6130, 1, 32)]
     node.restore()                                      # `load`: factory values after reset

@@ -498,8 +498,9 @@ def test_reset_node_restores_stored_values_and_load(
     node.nmt.state = "RESET"
     frames = b.rec.wait(hb, n=3, since=start)
     assert [bytes(f.data) for f in frames] == [b"\x00", b"\x7f", b"\x7f"]
-    # the stored 30 ms (a wall timer never fires early; it may fire late on a busy machine)
-    assert 0.029 < frames[2].timestamp - frames[1].timestamp < 0.2
+    # the stored 30 ms (the timer keeps its schedule: on a busy machine one late beat shortens
+    # the next gap and lengthens its own)
+    assert 0.015 < frames[2].timestamp - frames[1].timestamp < 0.2
     assert node.sdo[0x2000].raw == "stored label"
     assert node.sdo[0x1010][1].raw == 1 and node.sdo[0x1011][1].raw == 1
     node.restore()                                        # `load`: defaults after the next reset
