@@ -17,8 +17,7 @@ if TYPE_CHECKING:
     from drivers.rigfile import Fault
 
 
-def _can(node: object, fault: str, value: float | None) -> None:
-    n = node
+def _can(n: object, fault: str, value: float | None) -> None:
     if fault == "silent":
         n.silence()                      # type: ignore[attr-defined]
     elif fault == "resume":
