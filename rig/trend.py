@@ -32,6 +32,7 @@ import io
 import json
 import math
 import os
+from fractions import Fraction
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -69,17 +70,33 @@ class Feature:
     model_key: str                 # in OperatingPoint.as_dict()
     model_factor: float            # model value x this -> the summary's unit
     unit: str
+    phase_sensitive: bool = False  # a window's peak or mean of a waveform with strong harmonics
 
 
 FEATURES: tuple[Feature, ...] = (
     Feature("flow", "flow_lpm", "flow_lpm", 1.0, "L/min"),
-    Feature("p_ch mean", "p_ch_mean", "p_ch_mean_mpa", 1e6, "Pa"),
-    Feature("p_ch peak", "p_ch_max", "p_ch_peak_mpa", 1e6, "Pa"),
-    Feature("p_h mean", "p_h_mean", "p_h_mean_mpa", 1e6, "Pa"),
-    Feature("p_h peak", "p_h_max", "p_h_peak_mpa", 1e6, "Pa"),
+    Feature("p_ch mean", "p_ch_mean", "p_ch_mean_mpa", 1e6, "Pa", True),
+    Feature("p_ch peak", "p_ch_max", "p_ch_peak_mpa", 1e6, "Pa", True),
+    Feature("p_h mean", "p_h_mean", "p_h_mean_mpa", 1e6, "Pa", True),
+    Feature("p_h peak", "p_h_max", "p_h_peak_mpa", 1e6, "Pa", True),
     Feature("p_acc mean", "p_acc_mean", "p_acc_mean_mpa", 1e6, "Pa"),
-    Feature("i_coil peak", "i_coil_max", "i_peak_a", 1.0, "A"),
+    Feature("i_coil peak", "i_coil_max", "i_peak_a", 1.0, "A", True),
 )
+#: a step whose drive frequency is locked to the sample rate (f / f_s = p / q, q small: 200 Hz at
+#: 1 kHz is 1/5) samples the same q phases of every cycle, so a window's peak and mean depend on
+#: where the drive's phase happens to sit on the SYNC grid (measured: i_coil peak 2.81-3.05 A and
+#: p_h mean 476-635 kPa over five sessions of one 200 Hz step, against 3.149-3.152 A and
+#: 484.7-485.0 kPa at 150 Hz, q = 20). Below this many phases the attribution leaves those
+#: features out of the step (the band's scatter, from a few sessions, would be a poor weight).
+MIN_PHASES = 20
+
+
+def phases_per_cycle(frequency_hz: float, sample_rate_hz: float) -> int:
+    """How many distinct phases of the drive cycle a long record at `sample_rate_hz` takes
+    (q of f / f_s = p / q in lowest terms; capped at 10000 for an incommensurate pair)."""
+    if not (frequency_hz > 0 and sample_rate_hz > 0):
+        return 10_000
+    return Fraction(frequency_hz / sample_rate_hz).limit_denominator(10_000).denominator
 
 
 class TrendError(ValueError):
@@ -102,6 +119,7 @@ class SessionRecord:
     protocol: str
     status: str
     steps: tuple[StepFeatures, ...]
+    sample_rate_hz: float = 1000.0  # the CAN sensors' (the SYNC rate of the session's rig file)
 
 
 def _cond_key(c: Conditions) -> str:
@@ -121,7 +139,19 @@ def read_session(path: str | os.PathLike) -> SessionRecord:
             vals = tuple(float(pt.measured.get(f.summary_column, math.nan)) for f in FEATURES)
             steps.append(StepFeatures(pt.index, pt.conditions, vals))
         started = s.started or _dt.datetime.fromtimestamp(p.stat().st_mtime, _dt.timezone.utc)
-        return SessionRecord(str(p), started, s.protocol, s.status, tuple(steps))
+        return SessionRecord(str(p), started, s.protocol, s.status, tuple(steps),
+                             _sync_hz(s.files.get("rig.yaml", "")))
+
+
+def _sync_hz(rig_text: str) -> float:
+    """The SYNC rate the session's stored rig file gave (the rig file's default if it gives none)."""
+    import yaml
+    from drivers.rigfile import CanBus
+    try:
+        doc = yaml.safe_load(rig_text) or {}
+        return float(doc.get("can", {}).get("sync_hz", CanBus.model_fields["sync_hz"].default))
+    except (yaml.YAMLError, AttributeError, TypeError, ValueError):
+        return float(CanBus.model_fields["sync_hz"].default)
 
 
 # -- fits and the baseline band --------------------------------------------------------------------
@@ -323,6 +353,8 @@ def attribute(k: int, record: SessionRecord, baseline: Baseline, f0: np.ndarray,
         x = np.array(st.values)
         m, s = np.array(band.mean), np.array(band.sigma)
         ok = np.isfinite(x) & np.isfinite(m) & (s > 0)
+        if phases_per_cycle(st.conditions.frequency_hz, record.sample_rate_hz) < MIN_PHASES:
+            ok &= ~np.array([ft.phase_sensitive for ft in FEATURES])
         sig_rows.append(np.where(ok, (x - m) / s, 0.0))
         rows.append(np.where(ok[None, :], J[:, si, :] / s[None, :], 0.0))
         labels.extend(f"step {st.index} ({_cond_key(st.conditions)}) {ft.name}" for ft in FEATURES)

@@ -108,3 +108,47 @@ def test_baseline_file_and_bad_input(baseline_sessions, tmp_path):
                                       str(tmp_path / "x.html"), *args])
         msg = r.output.strip().splitlines()
         assert r.exit_code == 2 and len(msg) == 1 and all(w in msg[0] for w in words), r.output
+
+
+def test_phases_per_cycle_closed_forms():
+    from rig.trend import phases_per_cycle
+    # f / f_s in lowest terms: 200/1000 = 1/5, 150/1000 = 3/20, 225/1000 = 9/40
+    assert phases_per_cycle(200.0, 1000.0) == 5
+    assert phases_per_cycle(150.0, 1000.0) == 20
+    assert phases_per_cycle(225.0, 1000.0) == 40
+    assert phases_per_cycle(1000.0, 1000.0) == 1
+    assert phases_per_cycle(190.0, 1000.0) == 100
+    # no drive: as many phases as the cap
+    assert phases_per_cycle(0.0, 1000.0) == 10_000
+
+
+def test_a_phase_locked_step_leaves_its_peaks_and_means_out():
+    """At 200 Hz on a 1 kHz SYNC the window's peaks and means hang on the drive's phase: a huge
+    departure of those features there must not move the attribution; at 150 Hz it must."""
+    import numpy as np
+    from model import Conditions
+    from rig import trend as T
+    names = [f.name for f in T.FEATURES]
+    n = len(names)
+    cands = ["a", "b"]
+
+    def cond(f):
+        return Conditions(frequency_hz=f, vpp_v=4, bias_v=2, accumulator_pa=0.4e6, load_kg=0)
+
+    def attribution(f):
+        st = T.StepFeatures(0, cond(f), tuple([1.0] * n))
+        # flow departs by +2 sigma (what candidate a explains), i_coil peak by +50 (what b does)
+        x = [1.0] * n
+        x[names.index("flow")] = 1.0 + 2.0
+        x[names.index("i_coil peak")] = 1.0 + 50.0
+        rec = T.SessionRecord("s.h5", None, "p", "completed",
+                              (T.StepFeatures(0, cond(f), tuple(x)),), 1000.0)
+        band = T.FeatureBand(tuple([1.0] * n), tuple([1.0] * n))
+        base = T.Baseline("b", (), {}, {T._cond_key(st.conditions): band}, {})
+        J = np.zeros((2, 1, n))
+        J[0, 0, names.index("flow")] = 40.0          # a: +5 % moves flow by 2 sigma
+        J[1, 0, names.index("i_coil peak")] = 400.0   # b: +5 % moves the peak current by 20 sigma
+        return T.attribute(0, rec, base, np.zeros((1, n)), J, cands, {})
+
+    assert attribution(200.0).best.name == "a"
+    assert attribution(150.0).best.name == "b"
