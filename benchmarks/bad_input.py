@@ -1,5 +1,5 @@
 """How fast bad input is refused: `rig check` and `rig run --fast` on every bad protocol of
-tests/rig/test_bad_input.py (billion laughs, 5000 nested lists, random bytes, .inf, 1.0e+300,
+tests/rig/cli/test_bad_input.py (billion laughs, 5000 nested lists, random bytes, .inf, 1.0e+300,
 NaN values, NaN bias, a 1e12 protocol against the rig, 25 h) and the worst plan (MAX_STEPS
 steps, the last above the rig's load limit), and the strict reader alone on the largest
 documents it takes. Prints one JSON object.
@@ -29,8 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from model import yamlsafe  # noqa: E402
-from rig.protocol import MAX_STEPS  # noqa: E402
-from tests.rig.test_bad_input import CASES, SMOKE, Case, write_case  # noqa: E402
+from rig.run.protocol import MAX_STEPS  # noqa: E402
+from tests.rig.cli.test_bad_input import CASES, SMOKE, Case, write_case  # noqa: E402
 
 # MAX_STEPS steps (100 x MAX_STEPS/100); the load reaches 30 kg on the last ones: the built-in
 # rig allows 25 (the protocol 30), so the check expands every step before it refuses

@@ -4,7 +4,7 @@ residual) to MDF4, TDMS, CSV and parquet. Prints one JSON object.
     python benchmarks/export.py [--session FILE.h5] [--repeats 3]
 
 Without --session, sweep_200Hz is recorded first (`rig run sweep_200Hz.yaml --fast`, ~30-60 s).
-Per format: wall time of `rig.export.export_session` in this process (min / median / max over the
+Per format: wall time of `rig.offline.export.export_session` in this process (min / median / max over the
 repeats: reading the session through the reader, grouping, writing), the files' total size, the
 samples written, and, for MDF4 and TDMS, the time to read every channel back with asammdf /
 npTDMS. Target (issue 16): an export of a sweep_200Hz session under 10 s. The machine's load
@@ -60,7 +60,7 @@ def main() -> None:
     ap.add_argument("--session", type=Path, default=None)
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
-    from rig import export as E
+    from rig.offline import export as E
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         session = a.session or _record(tmp / "rec")

@@ -59,9 +59,9 @@ def main() -> None:
     for h in hogs:
         h.start()
     from drivers.rig import Rig
-    from rig.live import make_live
-    from rig.protocol import load
-    from rig.runner import Runner
+    from rig.live.residuals import make_live
+    from rig.run.protocol import load
+    from rig.run.runner import Runner
 
     plan = load(a.protocol)
     live = make_live(plan, rerun=a.rerun)

@@ -10,7 +10,7 @@ one JSON object.
 - fit: the same fit three times: `--params` (default lam_s,k_R) from a start 5 % off the
   session's values (lam_s x 1.05, k_R x 0.95; the session's own values are the plant's, so the
   fit has a known way back), all steps, flows only, rtol 1e-4 (rig fit's defaults). Wall seconds
-  of `rig.fit.fit` alone (sessions loaded before) and its model evaluations, on
+  of `rig.offline.fit.fit` alone (sessions loaded before) and its model evaluations, on
     one_in_process   Executor(workers=1): the model runs in this process (what `rig fit
                      --workers 1` does; no inter-process traffic at all),
     one_process_pool a pool of ONE worker process (the same traffic as two workers),
@@ -78,9 +78,9 @@ def time_report(session: Path, out_dir: Path) -> dict:
 
 
 def one_process_pool():
-    """An Executor whose map runs on a pool of ONE local process (rig.offline.Executor runs
+    """An Executor whose map runs on a pool of ONE local process (rig.offline.executor.Executor runs
     workers=1 in-process); only for this benchmark's apples-to-apples ratio."""
-    from rig.offline import Executor
+    from rig.offline.executor import Executor
     ex = Executor(workers=1)
     ex._pool = ProcessPoolExecutor(max_workers=1)            # noqa: SLF001 - benchmark only
     return ex
@@ -94,16 +94,16 @@ def _cpu_s() -> float:
 
 def warm_up(ex, n: int = 4) -> None:
     from model import Conditions, load_params
-    from rig.fit import FitJob, run_fit_job
-    from rig.offline import Job
+    from rig.offline.fit import FitJob, run_fit_job
+    from rig.offline.executor import Job
     p = load_params()
     ex.map(run_fit_job, [FitJob(Job(p, Conditions(frequency_hz=200 + k)))
                          for k in range(n)], desc="warm-up")
 
 
 def time_fit(session: Path, names: list[str]) -> dict:
-    from rig.fit import FitOptions, fit, load_sessions
-    from rig.offline import Executor
+    from rig.offline.fit import FitOptions, fit, load_sessions
+    from rig.offline.executor import Executor
     data = load_sessions([session])
     start = data.params.replace(**{n: getattr(data.params, n) * START_FACTORS.get(n, 1.05)
                                    for n in names})

@@ -2,7 +2,7 @@
 
     python benchmarks/procs.py [--repeat N]
 
-Runs protocols/smoke.yaml (a subprocess in a session of its own, as tests/rig/test_signals.py
+Runs protocols/smoke.yaml (a subprocess in a session of its own, as tests/rig/cli/test_signals.py
 does) and prints one JSON object: for each case, the exit code, wall seconds from the signal to
 the exit, from the last output line to the exit (the requirement: < 5 s), and until no process
 of the run was left (children, the resource tracker). Figures depend on the machine's load.

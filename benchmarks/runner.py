@@ -17,7 +17,7 @@
   of the settle, printed on its own with its per-run values (runs[].run_ratio) so that it can be
   checked directly. Also: the set-up, cleanup and connect seconds on their own.
 - fast_sweep_200Hz: `rig run protocols/sweep_200Hz.yaml --fast` in a subprocess
-  (`python -m rig.run_cli`, the same command), wall seconds from start to exit (target < 60 s),
+  (`python -m rig.cli.run`, the same command), wall seconds from start to exit (target < 60 s),
   with the session's status and the rig time it covered.
 The machine's load average is reported too: other processes share its two cores.
 """
@@ -52,8 +52,8 @@ SMALL = textwrap.dedent("""\
 
 def real_time(repeats: int, protocol: str | None = None) -> dict:
     from drivers.rig import Rig
-    from rig import protocol as P
-    from rig import runner as R
+    from rig.run import protocol as P
+    from rig.run import runner as R
     runs = []
     with tempfile.TemporaryDirectory() as d:
         plan = P.load(protocol) if protocol else P.parse(SMALL, Path(d) / "bench_rt.yaml")
@@ -99,7 +99,7 @@ def fast_sweep() -> dict:
     from rig import session as S
     with tempfile.TemporaryDirectory() as d:
         w0 = time.monotonic()
-        p = subprocess.run([sys.executable, "-m", "rig.run_cli",
+        p = subprocess.run([sys.executable, "-m", "rig.cli.run",
                             str(REPO / "protocols" / "sweep_200Hz.yaml"), "--fast", "--out", d],
                            capture_output=True, text=True, cwd=d, timeout=600)
         wall = time.monotonic() - w0

@@ -55,7 +55,7 @@ def _count_datasets(path: Path) -> int:
 
 def bench_create(plan, channels: dict[str, str], model: dict[str, str] | None,
                  repeats: int) -> dict:
-    from rig import runner as R
+    from rig.run import runner as R
     from rig import session as S
     kw = {"model": model, "residual": model} if model else {}
     create, first, close = [], [], []
@@ -156,8 +156,8 @@ def main() -> None:
     repo = a.repo.resolve()
     sys.path.insert(0, str(repo))
     from drivers.rigfile import CAN_CHANNELS, CHANNEL_UNITS
-    from rig import protocol as P
-    from rig.live import CHANNEL_MAP
+    from rig.run import protocol as P
+    from rig.live.residuals import CHANNEL_MAP
     plan = P.load(a.protocol)
     channels = dict(CHANNEL_UNITS)
     model = {c: u for c, u in channels.items() if c in CHANNEL_MAP}

@@ -1,4 +1,4 @@
-"""The runner's only view of a rig: what `rig.runner.Runner` calls, typed, in one place.
+"""The runner's only view of a rig: what `rig.run.runner.Runner` calls, typed, in one place.
 
 `drivers.rig.Rig` (every rig, simulated or real) and the tests' fake rig both conform; a test
 (tests/drivers/test_riglike.py) checks every member and its parameters on both, so a method the

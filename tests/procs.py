@@ -89,12 +89,12 @@ def kill_session(sid: int) -> None:
 
 
 class RigRun:
-    """`python -m rig.run_cli ARGS` (or another `command`) in a session of its own (so that every process it starts can
+    """`python -m rig.cli.run ARGS` (or another `command`) in a session of its own (so that every process it starts can
     be found, and the terminal's Ctrl-C, sent to its process group, simulated), its stdout and
     stderr read line by line with their arrival times."""
 
     def __init__(self, args: list, cwd: str | os.PathLike, env: dict[str, str] | None = None,
-                 command: tuple[str, ...] = ("-m", "rig.run_cli")) -> None:
+                 command: tuple[str, ...] = ("-m", "rig.cli.run")) -> None:
         # this checkout's code, whatever is installed
         repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         path = os.pathsep.join(p for p in (repo, os.environ.get("PYTHONPATH", "")) if p)
@@ -189,7 +189,7 @@ class RigRun:
 
 
 def sleeper(parent_pid: int, pdeath: bool) -> None:
-    """A child's entry for tests/rig/test_children.py: set up as the rig's children are, then
+    """A child's entry for tests/rig/cli/test_children.py: set up as the rig's children are, then
     wait for ever."""
     from drivers.children import child_init
     child_init(parent_pid, pdeath=pdeath, name="test-sleeper")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from drivers.rig import Rig
 from drivers.riglike import RigLike
-from tests.rig.test_runner import FakeRig
+from tests.rig.run.test_runner import FakeRig
 
 
 def real(rig: Rig) -> RigLike:

@@ -12,7 +12,7 @@ from drivers.errors import InstrumentError, SensorSilent
 from drivers.rig import Rig
 from drivers.rigfile import RigFileError, builtin_path, load_rig
 
-from ..procs import running
+from tests.procs import running
 
 
 def builtin_text():

@@ -9,7 +9,7 @@ import pytest
 
 from drivers.rig import Rig
 from drivers.riglike import RigLike
-from tests.rig.test_runner import FakeRig
+from tests.rig.run.test_runner import FakeRig
 
 METHODS = [n for n, v in vars(RigLike).items() if callable(v) and not n.startswith("_")]
 ATTRS = list(RigLike.__annotations__)
@@ -31,9 +31,9 @@ def test_the_protocol_names_what_the_runner_calls():
     import re
 
     import rig
-    from rig import runner
+    from rig.run import runner
     src = inspect.getsource(runner)
-    modules = {m.name for m in pkgutil.iter_modules(rig.__path__)}     # rig.session, rig.live, ...
+    modules = {m.name for m in pkgutil.iter_modules(rig.__path__)}     # rig.session, rig.live.residuals, ...
     called = set(re.findall(r"\brig\.([a-z_]+)\b", src)) - modules
     missing = {n for n in called if n not in METHODS and n not in ATTRS}
     assert not missing, f"the runner uses rig members outside RigLike: {sorted(missing)}"

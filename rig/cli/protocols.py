@@ -1,0 +1,122 @@
+"""`rig check PROTOCOL` and `rig protocols` (click commands; the `rig` group registers them).
+
+Bad input prints the ProtocolError (file:line: field: message) on stderr and exits with code 2,
+never a traceback.
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import click
+
+if TYPE_CHECKING:
+    from rig.run import protocol as P
+
+
+def _dur(s: float) -> str:
+    s = float(s)
+    if s < 60:
+        return f"{s:.1f} s"
+    m, sec = divmod(s, 60)
+    if m < 60:
+        return f"{int(m)} min {sec:04.1f} s"
+    h, m = divmod(m, 60)
+    return f"{int(h)} h {int(m):02d} min"
+
+
+def _fail(err: "P.ProtocolError") -> None:
+    click.echo(f"error: protocol rejected\n{err}", err=True)
+    raise SystemExit(2)
+
+
+def _fail_rig(err: Exception) -> None:
+    click.echo(f"error: rig file rejected\n{err}", err=True)
+    raise SystemExit(2)
+
+
+_COLS = [("step", "", 4), ("frequency", "Hz", 9), ("Vpp", "V", 5), ("bias", "V", 5),
+         ("accumulator", "MPa", 11), ("load", "kg", 5), ("ramp", "s", 5), ("settle", "s", 6),
+         ("measure", "s", 7)]
+
+
+def format_steps(plan: "P.Plan") -> str:
+    head1 = "  ".join(f"{n:>{w}}" for n, _u, w in _COLS) + "  operator prompts"
+    head2 = "  ".join(f"{('[' + u + ']') if u else '':>{w}}" for _n, u, w in _COLS)
+    lines = [head1, head2]
+    for s in plan.steps:
+        sp = s.setpoints
+        vals = [str(s.index), f"{sp.frequency_hz:g}", f"{sp.vpp_v:g}", f"{sp.bias_v:g}",
+                f"{sp.accumulator_mpa:g}", f"{sp.load_kg:g}", f"{s.ramp_s:g}", f"{s.settle_s:g}",
+                f"{s.measure_s:g}"]
+        row = "  ".join(f"{v:>{w}}" for v, (_n, _u, w) in zip(vals, _COLS))
+        if s.prompts:
+            row += "  " + "; ".join(p.text for p in s.prompts)
+        lines.append(row)
+    return "\n".join(lines)
+
+
+@click.command("check")
+@click.argument("protocol_file", metavar="PROTOCOL.yaml")
+@click.option("--rig", "rig_file", metavar="FILE", default=None,
+              help="Rig file whose limits apply, as for `rig run` (default: the protocol's "
+                   "`rig`, else the built-in simulated rig).")
+@click.option("--allow-long", is_flag=True,
+              help="Accept a protocol of more than 24 h of rig time.")
+@click.option("--quiet", "-q", is_flag=True, help="Print only the summary, not every step.")
+def check(protocol_file: str, rig_file: str | None, allow_long: bool, quiet: bool) -> None:
+    """Validate a protocol against its own limits and the rig's, exactly as `rig run` does, and
+    print its expanded steps, the limits in force and the estimated duration. Exits 2 if the
+    protocol (or the rig file) is rejected."""
+    from drivers.rigfile import RigFileError
+    from rig.run import protocol as P
+    try:
+        checked = P.load_on_rig(protocol_file, rig_file, allow_long=allow_long)
+    except P.ProtocolError as e:
+        _fail(e)
+        return
+    except RigFileError as e:
+        _fail_rig(e)
+        return
+    plan = checked.plan
+    pr = plan.protocol
+    click.echo(f"protocol  {pr.name}  ({plan.source})")
+    click.echo(f"          {pr.description}")
+    if pr.operator:
+        click.echo(f"operator  {pr.operator}")
+    click.echo(f"rig       {checked.config.name}  ({checked.rig_path})")
+    if not quiet:
+        click.echo("")
+        click.echo(format_steps(plan))
+    click.echo("")
+    click.echo("limits in force (the stricter of protocol and rig):")
+    for line in checked.limits.describe():
+        click.echo(line)
+    click.echo("")
+    click.echo(f"{len(plan)} steps, {plan.prompt_count} operator prompts")
+    click.echo(f"estimated duration {_dur(plan.total_s)} (settle {_dur(plan.settle_s)}, of which "
+               f"drive ramps {_dur(plan.ramp_s)}; measure {_dur(plan.measure_s)}; waiting for the "
+               f"operator not counted)")
+    click.echo("OK")
+
+
+@click.command("protocols")
+def protocols() -> None:
+    """List the protocols shipped with meha-rig."""
+    from rig.run import protocol as P
+    files = P.shipped()
+    if not files:
+        click.echo("no shipped protocols found", err=True)
+        raise SystemExit(1)
+    rows = []
+    for f in files:
+        try:
+            plan = P.load(f, allow_long=True)      # a listing: long ones are shown
+            rows.append((f.name, str(len(plan)), _dur(plan.total_s), plan.protocol.description))
+        except P.ProtocolError as e:
+            rows.append((f.name, "-", "-", f"INVALID: {e.errors[0]}"))
+    w = max(len(r[0]) for r in rows)
+    click.echo(f"{'file':<{w}}  {'steps':>5}  {'duration':>12}  description")
+    for name, n, d, desc in rows:
+        click.echo(f"{name:<{w}}  {n:>5}  {d:>12}  {desc}")
+    click.echo(f"\n({P.shipped_dir()}; run one by name from any directory, "
+               f"e.g. `rig check {rows[0][0]}`)")

@@ -1,0 +1,244 @@
+"""`rig sim`: the simulated bench as standalone instruments, and what the operator does to it.
+
+`rig sim serve` builds the simulated rig of a rig file (the built-in one by default) in this
+process and leaves it running until Ctrl-C or SIGTERM: the generator, amplifier and flow meter on
+pseudo-terminals, the CAN nodes on a simulated bus served as socketcand on 127.0.0.1. It writes a
+rig file with `simulated: false` naming only those addresses, so `rig run --rig THAT_FILE` takes
+the real-hardware path end to end, and any python-can or canopen client can join the bus.
+`rig sim set load_kg=4` (or `accumulator_mpa=0.6`) does what the operator does on the bench,
+through a control socket on 127.0.0.1 whose address `serve` records in a state file.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import tempfile
+import threading
+from pathlib import Path
+
+import click
+
+#: what `rig sim set` can change: name -> (plant method, factor from the given unit to SI, unit)
+SETTABLE: dict[str, tuple[str, float, str]] = {
+    "load_kg": ("set_load", 1.0, "kg"),
+    "accumulator_mpa": ("set_accumulator", 1e6, "MPa"),
+}
+
+
+def default_state_file() -> Path:
+    base = os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()
+    return Path(base) / f"meha-rig-sim-{os.getuid()}.json"
+
+
+def hardware_rig_file(config, ports: dict[str, str], can_kwargs: dict) -> dict:
+    """A rig file (as a mapping) for the served bench: `simulated: false`, only its addresses."""
+    c = config
+    doc: dict = {
+        "name": f"{c.name} (served by rig sim serve)",
+        "description": "instruments of a simulated bench reached as real hardware",
+        "simulated": False,
+        "can": {"interface": "socketcand", "channel": can_kwargs["channel"],
+                "host": can_kwargs["host"], "port": int(can_kwargs["port"]),
+                "bitrate": c.can.bitrate, "sync_hz": c.can.sync_hz,
+                "heartbeat_ms": c.can.heartbeat_ms,
+                "heartbeat_timeout_s": c.can.heartbeat_timeout_s},
+        "pressure": {"nodes": dict(c.pressure.nodes), "remap": dict(c.pressure.remap)},
+        "position": {"node_id": c.position.node_id},
+        "generator": {"port": ports["generator"], "baudrate": c.generator.baudrate,
+                      "timeout_s": c.generator.timeout_s, "max_output_v": c.generator.max_output_v,
+                      "load_ohm": c.generator.load_ohm},
+        "amplifier": {"port": ports["amplifier"], "baudrate": c.amplifier.baudrate,
+                      "timeout_s": c.amplifier.timeout_s, "address": c.amplifier.address,
+                      "input": c.amplifier.input, "gain": c.amplifier.gain},
+        # a pseudo-terminal carries no parity bit, and Linux refuses a second client's PARENB on
+        # it (EINVAL): the served meter is reached 8N1, whatever the simulated product's setting
+        "flowmeter": {"port": ports["flowmeter"], **{k: v for k, v in c.flowmeter.model_dump().items()
+                                                     if k not in ("port", "parity")}, "parity": "N"},
+        "channels": {k: v.model_dump() for k, v in c.channels.items()},
+        "calibration": {k: v.model_dump() for k, v in c.calibration.items()},
+        "limits": c.limits.model_dump(),
+    }
+    if c.current_monitor is not None:
+        doc["current_monitor"] = c.current_monitor.model_dump()
+        doc["current_monitor"]["inputs"] = list(c.current_monitor.inputs)
+    return doc
+
+
+class _Control:
+    """One JSON request per line on 127.0.0.1: {"set": {"load_kg": 4}} -> {"ok": true} or
+    {"error": "..."}."""
+
+    def __init__(self, plant) -> None:
+        self.plant = plant
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.address = self.sock.getsockname()[:2]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="sim-control", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except (TimeoutError, socket.timeout):
+                continue
+            except OSError:
+                return
+            with conn:
+                conn.settimeout(2.0)
+                try:
+                    line = conn.makefile("r").readline()
+                    reply = self.handle(json.loads(line))
+                except (OSError, ValueError) as e:
+                    reply = {"error": f"bad request: {e}"}
+                try:
+                    conn.sendall((json.dumps(reply) + "\n").encode())
+                except OSError:
+                    pass
+
+    def handle(self, req: dict) -> dict:
+        changes = req.get("set") if isinstance(req, dict) else None
+        if not isinstance(changes, dict) or not changes:
+            return {"error": "expected {\"set\": {NAME: VALUE, ...}}"}
+        done = {}
+        for name, value in changes.items():
+            if name not in SETTABLE:
+                return {"error": f"unknown setting {name!r} (settable: {', '.join(SETTABLE)})"}
+            method, factor, unit = SETTABLE[name]
+            try:
+                getattr(self.plant, method)(float(value) * factor)
+            except (TypeError, ValueError) as e:
+                return {"error": f"{name}={value}: {e}"}
+            done[name] = f"{float(value):g} {unit}"
+        return {"ok": True, "set": done}
+
+    def close(self) -> None:
+        self._stop.set()
+        self.sock.close()
+        self._thread.join(1.0)
+
+
+@click.group()
+def sim() -> None:
+    """The simulated bench as standalone instruments (serve), and the operator's hand on it (set)."""
+
+
+@sim.command()
+@click.option("--rig", "rig_file", type=click.Path(dir_okay=False),
+              help="A simulated rig file (default: the built-in simulated rig).")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print one JSON line: the instruments' addresses, python-can arguments of the "
+                   "CAN bus, and the rig file that names them.")
+@click.option("--state", "state_file", type=click.Path(dir_okay=False),
+              help=f"Where to record the control address for `rig sim set` (default: "
+                   f"{default_state_file()}).")
+def serve(rig_file, as_json, state_file):
+    """Run the simulated bench until Ctrl-C or SIGTERM: generator, amplifier and flow meter on
+    pseudo-terminals, the CAN nodes on a simulated bus served as socketcand on 127.0.0.1."""
+    import contextlib
+
+    import yaml
+
+    from drivers.clock import WallClock
+    from drivers.rigfile import RigFileError, load_rig
+    from drivers.sim.build import build
+    from drivers.sim.canhub import SocketcandServer
+    from rig.cli import RigUsageError
+    try:
+        config, _, path = load_rig(rig_file)
+    except RigFileError as e:
+        raise RigUsageError(str(e)) from None
+    if not config.simulated:
+        raise RigUsageError(f"{path}: describes real hardware (simulated: false); "
+                            f"rig sim serve needs a simulated rig file")
+    import sys as _sys
+
+    from drivers.sim.host import SWITCH_INTERVAL_S
+    _sys.setswitchinterval(SWITCH_INTERVAL_S)        # as the simulated rig's own process does
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    state = Path(state_file) if state_file else default_state_file()
+    workdir = Path(tempfile.mkdtemp(prefix="meha-sim-serve-"))
+    from rig.cli.model import ensure_model_compiled
+    ensure_model_compiled()                           # the plant's model, announced
+    with contextlib.ExitStack() as stack:
+        try:
+            s = build(config, WallClock(), stack, rig_path=str(path))
+        except ValueError as e:
+            raise RigUsageError(str(e)) from None
+        server = stack.enter_context(SocketcandServer(s.hub, bus_name=s.hub.name))
+        # the generator on its LAN port, as a 33500B is reached (raw SCPI over TCP; any VISA
+        # client joins with TCPIP0::HOST::PORT::SOCKET)
+        from drivers.sim.siggen_sim import ScpiTcpServer
+        scpi = ScpiTcpServer(s.instruments["generator"])
+        stack.callback(scpi.close)
+        s.ports["generator"] = "socket://{}:{}".format(*scpi.address)
+        s.plant.start()
+        control = _Control(s.plant)
+        stack.callback(control.close)
+        can_kwargs = server.python_can_kwargs()
+        rig_out = workdir / "served_rig.yaml"
+        rig_out.write_text("# written by `rig sim serve`: the served bench, reached as hardware\n"
+                           "# (the flow meter's pseudo-terminal carries no parity bit: 8N1 here)\n"
+                           + yaml.safe_dump(hardware_rig_file(config, s.ports, can_kwargs),
+                                            sort_keys=False))
+        info = {"generator": s.ports["generator"], "amplifier": s.ports["amplifier"],
+                "flowmeter": s.ports["flowmeter"], "can": can_kwargs, "rig_file": str(rig_out),
+                "control": f"{control.address[0]}:{control.address[1]}", "pid": os.getpid()}
+        from rig.session.outfiles import replace_file
+        replace_file(state, json.dumps(info))   # (in /tmp: never through a planted symlink)
+        stack.callback(lambda: state.unlink(missing_ok=True))
+        if as_json:
+            click.echo(json.dumps(info), nl=True)
+        else:
+            click.echo(f"simulated bench of {path} (Ctrl-C to stop)")
+            for k in ("generator", "amplifier", "flowmeter"):
+                click.echo(f"  {k:10s} {info[k]}")
+            click.echo(f"  CAN bus    socketcand {can_kwargs['host']}:{can_kwargs['port']}, "
+                       f"bus {can_kwargs['channel']!r}  (python-can: {can_kwargs})")
+            click.echo(f"  rig file   {rig_out}   (rig run PROTOCOL --rig {rig_out})")
+        import sys
+        sys.stdout.flush()
+        while not stop.wait(0.2):
+            if s.plant.error is not None:
+                click.echo(f"the simulated plant failed: {s.plant.error!r}", err=True)
+                break
+
+
+@sim.command("set")
+@click.argument("settings", nargs=-1, required=True, metavar="NAME=VALUE...")
+@click.option("--state", "state_file", type=click.Path(dir_okay=False),
+              help="The state file `rig sim serve` wrote (default: its default).")
+def set_(settings, state_file):
+    """Do what the operator does on the bench: load_kg=KG (the mass on the rod),
+    accumulator_mpa=MPA (the accumulator's pre-charge)."""
+    from rig.cli import RigUsageError
+    changes = {}
+    for item in settings:
+        name, eq, value = item.partition("=")
+        if not eq or name not in SETTABLE:
+            raise RigUsageError(f"{item!r}: expected NAME=VALUE with NAME one of {', '.join(SETTABLE)}")
+        try:
+            changes[name] = float(value)
+        except ValueError:
+            raise RigUsageError(f"{item!r}: {value!r} is not a number") from None
+    state = Path(state_file) if state_file else default_state_file()
+    try:
+        info = json.loads(state.read_text())
+        host, _, port = info["control"].rpartition(":")
+    except (OSError, ValueError, KeyError):
+        raise click.ClickException(f"no simulated bench is being served ({state} not found or "
+                                   f"unreadable): start one with `rig sim serve`") from None
+    try:
+        with socket.create_connection((host, int(port)), timeout=5.0) as conn:
+            conn.sendall((json.dumps({"set": changes}) + "\n").encode())
+            reply = json.loads(conn.makefile("r").readline() or "{}")
+    except (OSError, ValueError) as e:
+        raise click.ClickException(f"the simulated bench at {host}:{port} did not answer ({e})") from None
+    if "error" in reply or not reply.get("ok"):
+        raise click.ClickException(f"the simulated bench refused: {reply.get('error', reply)}")
+    click.echo("set " + ", ".join(f"{k} = {v}" for k, v in reply["set"].items()))

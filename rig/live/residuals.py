@@ -1,0 +1,311 @@
+"""Live: the twin and the rerun stream beside a run, and the residual-driven interlock.
+
+The runner calls these hooks; none of them blocks on the twin or the viewer:
+
+    live = Live(plan, rig_channels, params=..., stream=Stream(...) or None)
+    live.begin_step(step, applied, t_apply)      # what the rig applied
+    live.measured(step, blocks)                  # every block as it arrives
+    live.begin_measure(step, t0, t1) / live.end_measure(step, t0, t1)
+    for kind, i, block in live.poll(): ...       # model/residual blocks for the session
+    live.events                                  # warnings and trips from the residual bands
+    r = live.step_result(step, wait_s)           # model flow, flow error, residual statistics
+
+Residual windows: during the measure phase every `window_cycles` whole pump cycles, each
+channel's residual mean, amplitude (half the peak-to-peak) and RMS are computed; pressure and
+coil-current RMS are checked against the protocol's bands (`residuals.warn`, `residuals.abort`),
+and the step's flow error at its end. The windows are kept in `live.windows` (the runner stores
+them in the session).
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rig.live.twin import CHANNEL_MAP, StepInput, TwinProcess
+
+PRESSURES = ("p_ch", "p_h", "p_l", "p_acc")
+
+#: per-step results the live twin adds to the session's summary table (name -> units)
+RESULT_UNITS = {
+    "flow_model_lpm": "L/min", "flow_error_lpm": "L/min", "flow_error_pct": "%",
+    "model_complete": "1", "twin_lag_s": "s",
+    **{f"res_{ch}_rmse": u for ch, u in (("p_ch", "Pa"), ("p_h", "Pa"), ("p_l", "Pa"),
+                                         ("p_acc", "Pa"), ("i_coil", "A"), ("v_L", "m/s"))},
+    **{f"res_{ch}_bias": u for ch, u in (("p_h", "Pa"), ("i_coil", "A"))},
+}
+
+
+@dataclass
+class LiveEvent:
+    level: str            # "warn" or "abort"
+    step: int
+    t_s: float
+    channel: str
+    value: float
+    limit: float
+    message: str
+
+
+@dataclass
+class _Window:
+    t0: float
+    t1: float
+    data: dict = field(default_factory=dict)      # channel -> list of arrays
+
+
+class Live:
+    def __init__(self, plan, rig_channels: dict[str, str] | None = None, *, params, stream=None,
+                 twin: bool = True):
+        self.plan = plan
+        self.cfg = plan.protocol.residuals
+        self.params = params
+        self.stream = stream
+        self.attach(rig_channels or {})
+        # started first: the process imports numba and loads the model while the rig connects
+        self.twin = TwinProcess(params, drive=self.cfg.drive) if twin else None
+        self.late_blocks = 0          # model data for a step the session had already closed
+        self.events: list[LiveEvent] = []
+        self.windows: list[dict] = []
+        self._step = None
+        self._win: _Window | None = None
+        self._measure: tuple[float, float] | None = None
+        self.lag_at_step_end: dict[int, float] = {}
+
+    def attach(self, rig_channels: dict[str, str]) -> None:
+        """The rig's channels (name -> units): those the model predicts get model/residual."""
+        self.channels = {ch: u for ch, u in rig_channels.items() if ch in CHANNEL_MAP}
+        self.all_channels = dict(rig_channels)
+
+    def wait_ready(self, timeout_s: float = 30.0, stop: Callable[[], object] = lambda: False) -> bool:
+        """Wait (wall time) until the twin's process has loaded the model; no longer once
+        `stop()` is true (a Ctrl-C) or the twin's process has ended."""
+        if self.twin is None:
+            return True
+        t_end = time.monotonic() + timeout_s
+        while (not self.twin.ready and time.monotonic() < t_end and not stop()
+               and self.twin.alive):
+            self.twin.poll()
+            time.sleep(0.01)
+        return self.twin.ready
+
+    def wait_stream(self, timeout_s: float = 5.0, stop: Callable[[], object] = lambda: False) -> bool:
+        """Wait (wall time) until the rerun stream's process has imported rerun and opened its
+        sink, so that its start does not compete with the first steps' acquisition for the CPU
+        (in the first seconds of short real-time runs it shared two cores with the rig, the
+        simulated rig and the twin, and the SYNC master stalled). False: not ready (or failed);
+        the run goes on regardless."""
+        wait = getattr(self.stream, "wait_ready", None)
+        if wait is None:
+            return True
+        t_end = time.monotonic() + timeout_s
+        while True:                           # in slices, so that a Ctrl-C cuts it short
+            if wait(min(0.1, max(0.0, t_end - time.monotonic()))):
+                return True
+            if stop() or time.monotonic() >= t_end or getattr(self.stream, "answered", False):
+                return False
+
+    def on_session(self, h5_path) -> None:
+        """The session file exists: open the rerun stream (an .rrd beside it when saving)."""
+        args = getattr(self, "_stream_args", None)
+        if args is None or self.stream is not None:
+            return
+        sink, url, bind = args
+        if sink == "off":
+            return
+        from rig.live.stream import StreamProcess, default_sink, rrd_path_for
+        if sink == "auto":
+            sink = default_sink()
+        # in its own process (rerun's conversions hold the GIL, which the rig's SYNC master
+        # needs). Starting it earlier, in make_live before the rig connects, was tried: in A/B
+        # live runs that made the SYNC skip 4,000-5,000 slots and every process use ~30 % more
+        # CPU (cause not found), against 0 skipped started here
+        self.stream = StreamProcess(sink, path=rrd_path_for(h5_path), url=url, bind=bind,
+                                    channels=dict(self.all_channels),
+                                    recording_name=self.plan.name)
+
+    # ------------------------------------------------------------------ hooks
+    def begin_step(self, step, applied: dict, t_apply: float, *, amp_enabled: bool = True) -> None:
+        self._step = step
+        self._measure = None
+        self._win = None
+        if self.twin is not None:
+            sp = step.setpoints
+            self.twin.begin_step(StepInput(
+                index=step.index, t_apply_s=float(t_apply), frequency_hz=applied["frequency_hz"],
+                vpp_v=applied["vpp_v"], offset_v=applied["offset_v"], gain=applied.get("gain", 1.0),
+                accumulator_pa=sp.accumulator_pa, load_kg=sp.load_kg, amp_enabled=amp_enabled,
+                output_on=True))
+        if self.stream is not None:
+            self.stream.log_step(step.index, step.as_dict(), t_s=t_apply, label=step.describe())
+
+    def measured(self, step, blocks) -> None:
+        if not blocks:
+            return
+        if self.twin is not None:
+            self.twin.feed([b for b in blocks if b.channel in self.channels])
+        if self.stream is not None:
+            self.stream.log_blocks("measured", blocks)
+
+    def begin_measure(self, step, t0: float, t1: float = math.inf) -> None:
+        """The measure phase [t0, t1] begins (t1: its planned end, so that no residual window
+        runs past it even when data beyond it come back before end_measure)."""
+        f = step.setpoints.frequency_hz
+        self._measure = (t0, t1)
+        if f > 0 and t0 + self.cfg.window_cycles / f <= t1 + 1e-9:
+            self._win = _Window(t0, t0 + self.cfg.window_cycles / f)
+
+    def end_measure(self, step, t0: float, t1: float) -> None:
+        self._measure = (t0, t1)
+        if self.twin is not None:
+            self.twin.end_measure(step.index, t0, t1)
+
+    def poll(self) -> list:
+        """Model and residual blocks that came back from the twin (already streamed)."""
+        if self.twin is None:
+            return []
+        return self._consume(self.twin.poll())
+
+    def _consume(self, out: list, step_index: int | None = None) -> list:
+        """Stream the twin's model/residual blocks and feed the residual windows of the step
+        being measured (default: the current step)."""
+        if self.stream is not None:
+            for kind in ("model", "residual"):
+                bl = [b for k, _, b in out if k == kind]
+                if bl:
+                    self.stream.log_blocks(kind, bl)
+        if step_index is None and self._step is not None:
+            step_index = self._step.index
+        for kind, i, b in out:
+            if kind == "residual" and i == step_index:
+                self._window_feed(b)
+        return out
+
+    # -------------------------------------------------------- residual windows
+    def _window_feed(self, b) -> None:
+        w = self._win
+        if w is None:
+            return
+        ok = b.valid & (b.t_s >= w.t0)
+        w.data.setdefault(b.channel, []).append((b.t_s[ok], b.value[ok]))
+        while w is not None and b.t_s.size and b.t_s[-1] >= w.t1:
+            self._window_close(w)
+            period = w.t1 - w.t0
+            end = self._measure[1] if self._measure else math.inf
+            if w.t1 + period > end + 1e-9:
+                self._win = w = None
+                break
+            nxt = _Window(w.t1, w.t1 + period)
+            for ch, parts in w.data.items():          # carry what lies beyond this window
+                t = np.concatenate([p[0] for p in parts]) if parts else np.array([])
+                v = np.concatenate([p[1] for p in parts]) if parts else np.array([])
+                nxt.data[ch] = [(t[t >= nxt.t0], v[t >= nxt.t0])]
+            self._win = w = nxt
+
+    def _window_close(self, w: _Window) -> None:
+        step = self._step
+        row = {"step": step.index, "t0_s": w.t0, "t1_s": w.t1}
+        for ch, parts in w.data.items():
+            t = np.concatenate([p[0] for p in parts])
+            v = np.concatenate([p[1] for p in parts])
+            v = v[(t >= w.t0) & (t < w.t1)]
+            if v.size < 2:
+                continue
+            row[f"{ch}_mean"] = float(np.mean(v))
+            row[f"{ch}_amp"] = float(0.5 * np.ptp(v))
+            row[f"{ch}_rms"] = float(np.sqrt(np.mean(v * v)))
+        self.windows.append(row)
+        for level, band in (("abort", self.cfg.abort), ("warn", self.cfg.warn)):
+            if band.pressure_rms_mpa is not None:
+                for ch in PRESSURES:
+                    rms = row.get(f"{ch}_rms")
+                    if rms is not None and rms > band.pressure_rms_mpa * 1e6:
+                        self._event(level, w.t1, ch, rms / 1e6, band.pressure_rms_mpa,
+                                    f"residual RMS of {ch} {rms / 1e6:.4f} MPa over "
+                                    f"{self.cfg.window_cycles} cycles exceeds the {level} band "
+                                    f"{band.pressure_rms_mpa:g} MPa")
+                        break
+            if band.coil_current_rms_a is not None:
+                rms = row.get("i_coil_rms")
+                if rms is not None and rms > band.coil_current_rms_a:
+                    self._event(level, w.t1, "i_coil", rms, band.coil_current_rms_a,
+                                f"residual RMS of the coil current {rms:.4f} A exceeds the {level} "
+                                f"band {band.coil_current_rms_a:g} A")
+
+    def _event(self, level, t, channel, value, limit, message) -> None:
+        self.events.append(LiveEvent(level, self._step.index, float(t), channel, float(value),
+                                     float(limit), message))
+
+    # -------------------------------------------------------------- results
+    def step_result(self, step, wait_s: float) -> tuple[dict, list]:
+        """The twin's results for a step (waiting at most wait_s of wall time) and the
+        model/residual blocks that arrived meanwhile. A twin that did not catch up gives
+        model_complete = 0 and NaN model results."""
+        blocks: list = []
+        res = None
+        if self.twin is not None:
+            res, blocks = self.twin.wait_result(step.index, wait_s)
+            self._consume(blocks, step.index)
+        out = {k: float("nan") for k in RESULT_UNITS}
+        out["model_complete"] = 0.0
+        out["twin_lag_s"] = self.twin.lag_s if self.twin is not None else float("nan")
+        if res:
+            out.update(flow_model_lpm=res["flow_lpm_model"], flow_error_lpm=res["flow_error_lpm"],
+                       flow_error_pct=res["flow_error_pct"], model_complete=1.0)
+            for k in RESULT_UNITS:
+                if k.startswith("res_") and k in res:
+                    out[k] = res[k]
+        self.lag_at_step_end[step.index] = out["twin_lag_s"]
+        for level, band in (("abort", self.cfg.abort), ("warn", self.cfg.warn)):
+            e = out["flow_error_pct"]
+            if band.flow_error_pct is not None and math.isfinite(e) and abs(e) > band.flow_error_pct:
+                self._event(level, self._measure[1] if self._measure else 0.0, "flow", e,
+                            band.flow_error_pct, f"flow error {e:+.1f} % (measured against the "
+                            f"model) exceeds the {level} band ±{band.flow_error_pct:g} %")
+                break
+        return out, blocks
+
+    def result_ready(self, step) -> bool:
+        """Has the twin's result for this step arrived (polls the twin once, never waits)?"""
+        if self.twin is None:
+            return True
+        blocks = self.twin.poll()
+        self._pending_out = getattr(self, "_pending_out", []) + blocks
+        # a twin that died or hung will not answer: not waited for (the step is model-incomplete)
+        return step.index in self.twin.results or not self.twin.alive
+
+    def take_pending(self) -> list:
+        """Blocks result_ready() collected (model/residual), for the session."""
+        out, self._pending_out = getattr(self, "_pending_out", []), []
+        return self._consume(out)
+
+    def sweep_point(self, axis: str, x: float, measured_lpm: float, model_lpm: float) -> None:
+        if self.stream is not None:
+            self.stream.log_sweep_point(axis, x, measured_lpm,
+                                        model_lpm if math.isfinite(model_lpm) else None)
+
+    def close(self) -> dict:
+        """Stop the twin and the stream; returns their statistics."""
+        stats = {"late_model_blocks_dropped": self.late_blocks}
+        if self.twin is not None:
+            stats["twin_max_lag_s"] = self.twin.max_lag_s
+            stats["twin_errors"] = list(self.twin.errors)
+            self.twin.close()
+        if self.stream is not None:
+            s = self.stream.close()
+            stats["stream"] = getattr(s, "__dict__", s)
+        return stats
+
+
+def make_live(plan, *, twin: bool = True, rerun: str = "auto", url: str | None = None,
+              bind: str = "127.0.0.1", params=None) -> Live:
+    """The Live of a `rig run`: the twin (unless twin=False) and a rerun stream whose sink is
+    `rerun` (auto: spawn with a display, else save an .rrd beside the session). Make it before
+    connecting the rig, then `attach(rig.channels)`."""
+    from model import load_params
+    live = Live(plan, params=params or load_params(), twin=twin)
+    live._stream_args = (rerun, url, bind)
+    return live

@@ -1,0 +1,557 @@
+"""The live twin: the model running beside every step, predicting every measured channel at the
+measurement timestamps, and the residuals (measured - model).
+
+It runs in its own process (`TwinProcess`), so that acquisition never waits for it: the runner
+hands it what the rig applied at the start of each step and then every block it measures (through
+a queue; the call never blocks), and collects model and residual blocks, step results and the lag
+whenever it likes. If the twin falls behind, acquisition goes on; the lag is reported and a step
+whose model never caught up is marked incomplete.
+
+Per step the model carries on from the previous step's state (held under the previous drive up to
+the rig time this step's drive was applied, the piston re-centred as the rig does between steps),
+with the step's load, driven by the generator's read-back settings times the amplifier's gain; the
+first step, and any step after an accumulator recharge, start at the bias equilibrium. The generator's phase is not known to the host: it is found from the
+measured coil current's fundamental (least squares over the first few cycles) minus the model
+amplifier's own phase lag arg G(j 2 pi f) (eq 1). With `drive="current"` the model is driven by
+the measured coil current itself instead (then the coil current has no residual).
+
+`TwinCore` is the same thing without a process (used by the process, by `rig report` offline and
+by the tests).
+"""
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import queue
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rig.run.flow import flow_from_displacement
+
+# measured channel -> model signal
+CHANNEL_MAP = {"p_ch": "p_ch", "p_h": "p_h", "p_l": "p_l", "p_acc": "p_acc", "x_L": "x_L",
+               "v_L": "v_L", "i_coil": "i", "flow": "flow"}
+RELATIVE = {"x_L"}            # compared as displacement from the start of the step's drive
+X_REF_GUARD_S = 2e-3          # x_L is referenced and compared from this long after the drive on
+M3S_TO_LPM = 60_000.0
+
+
+@dataclass
+class StepInput:
+    """What the rig applied for one step (SI; accumulator gauge)."""
+    index: int
+    t_apply_s: float
+    frequency_hz: float
+    vpp_v: float
+    offset_v: float
+    gain: float
+    accumulator_pa: float
+    load_kg: float
+    amp_enabled: bool = True
+    output_on: bool = True
+
+
+def cycle_window(t0: float, t1: float, frequency_hz: float) -> tuple[float, float, int]:
+    """The longest stretch of whole pump cycles inside [t0, t1] (ending at t1)."""
+    if frequency_hz <= 0:
+        return t0, t1, 0
+    period = 1.0 / frequency_hz
+    n = int(math.floor((t1 - t0) / period + 1e-9))
+    return t1 - n * period, t1, n
+
+
+def fundamental_phase(t: np.ndarray, y: np.ndarray, f: float) -> tuple[float, float]:
+    """Least-squares fit y = a + b sin(wt) + c cos(wt): returns (phase, amplitude) of the
+    fundamental, y ~ a + A sin(wt + phase)."""
+    w = 2 * math.pi * f
+    M = np.column_stack([np.ones_like(t), np.sin(w * t), np.cos(w * t)])
+    (a, b, c), *_ = np.linalg.lstsq(M, y, rcond=None)
+    return math.atan2(c, b), math.hypot(b, c)
+
+
+def residual_stats(res: np.ndarray, measured: np.ndarray) -> dict[str, float]:
+    """bias, RMSE, normalised RMSE (by the measured range) and R^2 of one channel."""
+    ok = np.isfinite(res) & np.isfinite(measured)
+    if ok.sum() < 2:
+        return {"bias": float("nan"), "rmse": float("nan"), "nrmse": float("nan"), "r2": float("nan"), "n": int(ok.sum())}
+    r, m = res[ok], measured[ok]
+    rmse = float(np.sqrt(np.mean(r ** 2)))
+    rng = float(np.ptp(m))
+    var = float(np.var(m))
+    return {"bias": float(np.mean(r)), "rmse": rmse, "nrmse": rmse / rng if rng > 0 else float("nan"),
+            "r2": 1.0 - float(np.mean(r ** 2)) / var if var > 0 else float("nan"), "n": int(ok.sum())}
+
+
+@dataclass
+class _Step:
+    inp: StepInput
+    state: object | None = None
+    phase: float | None = None
+    t_done: float = 0.0
+    grid_t: list = field(default_factory=list)
+    grid_v: dict = field(default_factory=dict)
+    pending: list = field(default_factory=list)      # (channel, t, value, valid, units)
+    i_t: list = field(default_factory=list)
+    i_v: list = field(default_factory=list)
+    x_offset: float | None = None          # measured - model x_L (the piston's reference)
+    measured: dict = field(default_factory=dict)      # channel -> list of (t, v)
+    model: dict = field(default_factory=dict)
+    measure: tuple[float, float] | None = None
+    result: dict | None = None
+    final: object | None = None                       # the model state when the step finished
+
+
+class TwinCore:
+    """The twin's computation, in whatever process it is called."""
+
+    def __init__(self, params, *, drive: str = "voltage", rate_hz: float = 10_000.0,
+                 chunk_s: float = 0.02, phase_cycles: int = 5, phase_delay_s: float = 0.02,
+                 flow_meter_tau_s: float = 0.05):
+        from model import Model
+        self.params = params
+        self.model = Model(params)
+        self.drive_mode = drive
+        self.rate_hz, self.chunk_s = rate_hz, chunk_s
+        self.phase_cycles, self.phase_delay_s = phase_cycles, phase_delay_s
+        self.flow_meter_tau_s = flow_meter_tau_s
+        self.steps: dict[int, _Step] = {}
+        self.order: list[int] = []          # steps in the order they began
+        self.current: int | None = None     # the step being computed (the oldest unfinished)
+        self.latest_measured_s = 0.0
+
+    # -- input --
+    def warm_up(self) -> None:
+        """Load (or compile) the model's kernel before the first step needs it."""
+        from model import Conditions
+        s = self.model.start(Conditions())
+        self.model.advance(s, 1e-3)
+        from scipy.signal import lfilter                    # imported on the first step otherwise
+        lfilter([0.5], [1.0, -0.5], np.zeros(4), zi=[0.0])
+        t = np.linspace(0.0, 0.01, 50)
+        fundamental_phase(t, np.sin(2 * math.pi * 225.0 * t), 225.0)
+
+    def begin_step(self, inp: StepInput) -> None:
+        self.steps[inp.index] = _Step(inp=inp, t_done=inp.t_apply_s)
+        self.order.append(inp.index)
+        if self.current is None:
+            self.current = inp.index
+
+    def _done(self, st: _Step) -> bool:
+        return st.result is not None
+
+    def set_measure_window(self, index: int, t0: float, t1: float) -> None:
+        self.steps[index].measure = (t0, t1)
+
+    def feed(self, blocks) -> None:
+        """Each sample goes to the step whose drive was in force: t_apply(i) <= t < t_apply(i+1)."""
+        live = [self.steps[i] for i in self.order if not self._done(self.steps[i])]
+        for b in blocks:
+            if len(b.t_s):
+                self.latest_measured_s = max(self.latest_measured_s, float(b.t_s[-1]))
+            if not live or b.channel not in CHANNEL_MAP:
+                continue
+            for j, st in enumerate(live):
+                t_next = live[j + 1].inp.t_apply_s if j + 1 < len(live) else math.inf
+                keep = (b.t_s >= st.inp.t_apply_s) & (b.t_s < t_next)
+                if st.measure is not None and math.isfinite(st.measure[1]):
+                    keep &= b.t_s <= st.measure[1] + 2e-3     # nothing needed past the window
+                if not keep.any():
+                    continue
+                t, v, ok = b.t_s[keep], b.value[keep], b.valid[keep]
+                if b.channel == "i_coil":
+                    st.i_t.append(t[ok])
+                    st.i_v.append(v[ok])
+                st.pending.append((b.channel, t, v, ok, b.units))
+
+    # -- computing --
+    def _drive(self, st: _Step):
+        from model import SampledDrive, SineDrive
+        p = st.inp
+        if not (p.amp_enabled and p.output_on):
+            return SineDrive(0.0, 0.0, 0.0)
+        if self.drive_mode == "current":
+            t = np.concatenate(st.i_t) if st.i_t else np.array([p.t_apply_s])
+            v = np.concatenate(st.i_v) if st.i_v else np.array([0.0])
+            return SampledDrive(t, v, "current")
+        return SineDrive(p.frequency_hz, p.vpp_v * p.gain, p.offset_v * p.gain, st.phase or 0.0)
+
+    def _estimate_phase(self, st: _Step) -> bool:
+        """Phase of the generator from the measured coil current (see the module docstring)."""
+        from model.electromagnetic import amplifier_response
+        f = st.inp.frequency_hz
+        if f <= 0 or not (st.inp.amp_enabled and st.inp.output_on) or self.drive_mode == "current":
+            st.phase = 0.0
+            return True
+        t0 = st.inp.t_apply_s + self.phase_delay_s
+        t1 = t0 + self.phase_cycles / f
+        if not st.i_t or np.concatenate(st.i_t)[-1] < t1:
+            return False
+        t = np.concatenate(st.i_t)
+        v = np.concatenate(st.i_v)
+        sel = (t >= t0) & (t <= t1)
+        if sel.sum() < 8:
+            st.phase = 0.0
+            return True
+        phi_i, _ = fundamental_phase(t[sel], v[sel], f)
+        p = self.params
+        lag = float(np.angle(amplifier_response(f, p.K, 2 * math.pi * p.fn_amp, p.zeta, p.T_lead)))
+        st.phase = phi_i - lag
+        return True
+
+    def step_compute(self, budget_s: float = 0.05) -> bool:
+        """Advance the oldest unfinished step's model by at most one chunk; True if it did work."""
+        from model import Conditions
+        st = None
+        for i in self.order:
+            if not self._done(self.steps[i]):
+                st = self.steps[i]
+                break
+        if st is None:
+            return False
+        self.current = st.inp.index
+        if st.phase is None and not self._estimate_phase(st):
+            return False
+        if self.drive_mode == "current" and st.state is not None:
+            st.state.drive = self._drive(st)          # extend with the current measured so far
+        if st.state is None:
+            st.state = self._initial_state(st, Conditions)
+        want = max((float(b[1][-1]) for b in st.pending), default=st.t_done)
+        if self.drive_mode == "current" and st.i_t:
+            want = min(want, float(np.concatenate(st.i_t)[-1]))
+        if want <= st.t_done:
+            self._answer(st)
+            return False
+        t1 = min(want, st.t_done + self.chunk_s)
+        n = max(2, int(round((t1 - st.t_done) * self.rate_hz)) + 1)
+        grid = np.linspace(st.t_done, t1, n)
+        st.state, r = self.model.advance(st.state, t1, t_out=grid)
+        st.grid_t.append(grid)
+        for ch, sig in CHANNEL_MAP.items():
+            v = r[sig]
+            if ch == "flow":                # the meter's reading is damped: first-order lag
+                v = self._meter_filter(st, grid, v)
+            st.grid_v.setdefault(ch, []).append(v)
+        st.t_done = t1
+        self._answer(st)
+        return True
+
+    def _initial_state(self, st: _Step, Conditions):
+        """Carry on from the previous step, as the actuator does: its final state, held under its
+        drive up to this step's t_apply, with this step's load and drive and the piston
+        re-centred (as the rig's operator, or the simulated rig, does between steps). After an
+        accumulator recharge (the hydraulics restart at rest on the rig too), or with no
+        previous step, start at the bias equilibrium."""
+        import dataclasses
+        p = st.inp
+        cond = Conditions(frequency_hz=max(p.frequency_hz, 0.0), vpp_v=p.vpp_v, bias_v=p.offset_v,
+                          accumulator_pa=p.accumulator_pa, load_kg=p.load_kg)
+        k = self.order.index(p.index)
+        prev = self.steps[self.order[k - 1]] if k > 0 else None
+        if (prev is None or prev.final is None or prev.inp.accumulator_pa != p.accumulator_pa
+                or prev.final.t > p.t_apply_s):
+            return self.model.start(cond, self._drive(st), t0=p.t_apply_s)
+        s0 = prev.final
+        if s0.t < p.t_apply_s:
+            s0, _ = self.model.advance(s0, p.t_apply_s, t_out=np.array([p.t_apply_s]), signals=False)
+        y = s0.y.copy()
+        y[17] = 0.0                                    # x_L: the piston re-centred
+        return dataclasses.replace(s0, y=y, conditions=cond, drive=self._drive(st))
+
+    def _meter_filter(self, st: _Step, t: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The flow meter's damping (a first-order lag, tau = flow_meter_tau_s) applied to the
+        model's instantaneous flow, so model and meter are compared like for like."""
+        from scipy.signal import lfilter
+        tau = self.flow_meter_tau_s
+        if tau <= 0:
+            return q
+        dt = float(t[1] - t[0])
+        a = math.exp(-dt / tau)
+        y0 = getattr(st, "_q_filt", None)
+        y0 = q[0] if y0 is None else y0
+        y, _ = lfilter([1 - a], [1, -a], q, zi=[a * y0])
+        st._q_filt = float(y[-1])
+        return y
+
+    def _answer(self, st: _Step) -> None:
+        """Predict every pending sample the model has reached."""
+        if not st.grid_t:
+            return
+        self._out = getattr(self, "_out", [])
+        keep = []
+        from drivers.blocks import Block
+        g_all_t = np.concatenate(st.grid_t)              # once per call, not per block
+        g_all_v = {ch: np.concatenate(vs) for ch, vs in st.grid_v.items()}
+        for ch, t, v, ok, units in st.pending:
+            if t[0] > st.t_done:
+                keep.append((ch, t, v, ok, units))
+                continue
+            if t[-1] > st.t_done:                  # answer up to the horizon, keep the rest
+                j = int(np.searchsorted(t, st.t_done, side="right"))
+                keep.append((ch, t[j:], v[j:], ok[j:], units))
+                t, v, ok = t[:j], v[:j], ok[:j]
+            mv = np.interp(t, g_all_t, g_all_v[ch])
+            mv[t < g_all_t[0]] = np.nan
+            if ch in RELATIVE:
+                # the reference: the median offset over the first (up to 10) valid samples from
+                # X_REF_GUARD_S after the drive's application on. The piston is re-centred just
+                # before it, and a sample at about that instant may still show it before the
+                # re-centring (seen in --fast on a loaded machine: one sample, 87 mm off), so
+                # x_L is not compared before the guard either.
+                mv[t <= st.inp.t_apply_s + X_REF_GUARD_S] = np.nan
+                both = ok & np.isfinite(mv)
+                if st.x_offset is None and both.any():
+                    idx = np.flatnonzero(both)[:10]
+                    st.x_offset = float(np.median(v[idx] - mv[idx]))
+                # a block with nothing to take the reference from (all of it before the guard,
+                # or no valid measurement) goes out now, its model NaN: held back, it once went
+                # out after the next block and the session refused the channel's stamps as out
+                # of order (the step's model x_L was lost)
+                mv = mv + st.x_offset if st.x_offset is not None else np.full_like(mv, np.nan)
+            res = np.where(ok, v - mv, np.nan)
+            self._out.append(("model", st.inp.index, Block(ch, t, mv, np.isfinite(mv), units)))
+            self._out.append(("residual", st.inp.index, Block(ch, t, res, ok & np.isfinite(mv), units)))
+            st.measured.setdefault(ch, []).append((t, np.where(ok, v, np.nan)))
+            st.model.setdefault(ch, []).append((t, mv))
+        st.pending = keep
+        # the grid is only needed for samples still pending: keep it from the oldest of them on
+        t_keep = min((float(p[1][0]) for p in keep), default=st.t_done)
+        while len(st.grid_t) > 1 and st.grid_t[1][0] <= t_keep:
+            st.grid_t.pop(0)
+            for vs in st.grid_v.values():
+                vs.pop(0)
+
+    def take_output(self) -> list:
+        out, self._out = getattr(self, "_out", []), []
+        return out
+
+    def finish_step(self, index: int) -> dict | None:
+        """The step's results, once the model has reached the end of its measure window."""
+        st = self.steps.get(index)
+        if st is None or st.measure is None:
+            return None
+        t0, t1 = st.measure
+        if st.t_done < t1 - 1e-9 or any(p[1][0] <= t1 for p in st.pending):
+            return None
+        f = st.inp.frequency_hz
+        w0, w1, n = cycle_window(t0, t1, f)
+        out = {"model_complete": True, "cycles": n, "window_s": w1 - w0}
+        A_L = self.params.A_L
+
+        def series(d, ch):
+            if ch not in d:
+                return np.array([]), np.array([])
+            t = np.concatenate([a for a, _ in d[ch]])
+            v = np.concatenate([b for _, b in d[ch]])
+            order = np.argsort(t, kind="stable")    # blocks held back for x_L's reference
+            return t[order], v[order]               # come in late: in time order again
+        tm, xm = series(st.measured, "x_L")
+        tp, xp = series(st.model, "x_L")
+        # the runner's definition (rig/run/flow.py) on both series, on the samples of the same
+        # measure window [t0, t1) as the runner's
+        im, ip = (tm >= t0) & (tm < t1), (tp >= t0) & (tp < t1)
+        q_meas = flow_from_displacement(tm[im], xm[im], t0, t1, f, A_L)[0] * M3S_TO_LPM
+        q_model = flow_from_displacement(tp[ip], xp[ip], t0, t1, f, A_L)[0] * M3S_TO_LPM
+        out.update(flow_lpm_measured=q_meas, flow_lpm_model=q_model,
+                   flow_error_lpm=q_meas - q_model,
+                   flow_error_pct=100.0 * (q_meas - q_model) / abs(q_model) if q_model and math.isfinite(q_model) and abs(q_model) > 1e-9 else float("nan"))
+        for ch in CHANNEL_MAP:
+            t, m = series(st.measured, ch)
+            _, p = series(st.model, ch)
+            if not t.size:
+                continue
+            sel = (t >= w0) & (t <= w1)
+            s = residual_stats(m[sel] - p[sel], m[sel])
+            out.update({f"res_{ch}_{k}": v for k, v in s.items() if k != "n"})
+        st.result = out
+        # free the step's memory
+        st.grid_t.clear(); st.grid_v.clear(); st.measured.clear(); st.model.clear()
+        st.pending.clear(); st.i_t.clear(); st.i_v.clear()
+        st.final, st.state = st.state, None
+        return out
+
+    def lag_s(self) -> float:
+        """Rig time between the newest measured sample and what the model has reached."""
+        st = self.steps.get(self.current) if self.current is not None else None
+        if st is None or self._done(st):
+            return 0.0
+        return max(0.0, self.latest_measured_s - st.t_done)
+
+
+# ------------------------------------------------------------------------------------------
+def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
+    # first: no Ctrl-C (the rig's process owns it), and end with the rig's process, whatever
+    # this one is doing (the warm-up compiles the model for seconds)
+    from drivers.children import child_init
+    child_init(parent_pid, pdeath=pdeath, name="meha-twin")
+    import os
+    outq.cancel_join_thread()  # the end never waits for a reader that stopped reading
+    try:
+        os.nice(10)            # acquisition first: the twin only gets the CPU acquisition leaves
+    except OSError:
+        pass
+    from model import Params
+    core = TwinCore(Params(**params_dict), drive=drive)
+    core.warm_up()
+    outq.put(("ready", None, None))
+    finishing: set[int] = set()
+    last_lag = 0.0
+    while True:
+        try:
+            busy = core.step_compute()
+        except Exception as e:                              # noqa: BLE001 - report, keep serving
+            outq.put(("error", core.current, repr(e)))
+            busy = False
+            if core.current is not None:
+                core.steps[core.current].pending.clear()
+        for item in core.take_output():
+            outq.put(item)
+        for i in list(finishing):
+            r = core.finish_step(i)
+            if r is not None:
+                outq.put(("result", i, r))
+                finishing.discard(i)
+        now = time.monotonic()
+        if now - last_lag > 0.1:
+            outq.put(("lag", core.current, core.lag_s()))
+            last_lag = now
+        try:
+            msg = inq.get(timeout=0 if busy else 0.02)
+        except queue.Empty:
+            continue
+        while msg is not None:
+            kind, arg = msg
+            if kind == "stop":
+                outq.put(("stopped", None, None))
+                return
+            if kind == "step":
+                core.begin_step(arg)
+            elif kind == "blocks":
+                core.feed(arg)
+            elif kind == "measure":
+                core.set_measure_window(*arg)
+                finishing.add(arg[0])
+            try:
+                msg = inq.get_nowait()
+            except queue.Empty:
+                msg = None
+
+
+#: a started twin that says nothing for this long is taken as hung (it reports every 0.1 s; at
+#: nice 10 on a loaded 2-core machine it may be starved for a while, hence the margin)
+SILENT_S = 10.0
+
+
+class TwinProcess:
+    """The twin in a separate process. Every call returns at once."""
+
+    def __init__(self, params, *, drive: str = "voltage"):
+        from drivers.children import spawning
+        ctx = mp.get_context("spawn")
+        self._in, self._out = ctx.Queue(), ctx.Queue()
+        # the end of this process never waits for the feeder thread of `_in`: with the twin
+        # gone or hung it blocks for ever on a full pipe (seen: > 7 min in the exit handler)
+        self._in.cancel_join_thread()
+        self._gone: str | None = None           # why the twin's process ended early
+        self._closed: str | None = None         # how close() ended it
+        self._heard = time.monotonic()          # when it last said anything
+        with spawning() as pdeath:
+            self._proc = ctx.Process(target=_worker, name="meha-twin", daemon=True,
+                                     args=(self._in, self._out, params.as_dict(), drive,
+                                           os.getpid(), pdeath))
+            self._proc.start()
+        self.lag_s = 0.0
+        self.max_lag_s = 0.0
+        self.errors: list[str] = []
+        self.results: dict[int, dict] = {}
+        self.ready = False
+        self._batch: list = []
+        self._batch_t = time.monotonic()
+
+    def feed(self, blocks, batch_s: float = 0.05) -> None:
+        """Queue blocks for the twin; they go over in batches every batch_s (wall time), so the
+        pickling costs the acquisition process one call per batch, not per poll."""
+        self._batch.extend(blocks)
+        now = time.monotonic()
+        if self._batch and now - self._batch_t >= batch_s:
+            self._flush_batch(now)
+
+    @property
+    def alive(self) -> bool:
+        """The twin's process is running and answering. Once it has ended (killed, crashed) or
+        has said nothing for SILENT_S after its start (hung: it reports its lag every 0.1 s),
+        nothing more is queued for it (a queue nobody reads only grows), nobody waits for its
+        results, `close` ends it, and the reason is in `errors`."""
+        if self._gone is None:
+            if not self._proc.is_alive():
+                self._gone = f"the twin's process ended (exit code {self._proc.exitcode})"
+            elif (self.ready and time.monotonic() - self._heard > SILENT_S
+                  and self._out.empty()):
+                self._gone = f"the twin's process stopped answering (nothing for {SILENT_S:g} s)"
+            if self._gone is not None:
+                self.errors.append(self._gone)
+        return self._gone is None
+
+    def _put(self, item: tuple) -> None:
+        if self._closed is None and self.alive:
+            self._in.put(item)
+
+    def _flush_batch(self, now: float | None = None) -> None:
+        if self._batch:
+            self._put(("blocks", self._batch))
+            self._batch = []
+        self._batch_t = time.monotonic() if now is None else now
+
+    def begin_step(self, inp: StepInput) -> None:
+        self._flush_batch()
+        self._put(("step", inp))
+
+    def end_measure(self, index: int, t0: float, t1: float) -> None:
+        self._flush_batch()
+        self._put(("measure", (index, t0, t1)))
+
+    def poll(self) -> list:
+        """Model and residual blocks ready so far: [(kind, step, Block)]."""
+        out = []
+        while True:
+            try:
+                kind, i, x = self._out.get_nowait()
+            except queue.Empty:
+                return out
+            self._heard = time.monotonic()
+            if kind in ("model", "residual"):
+                out.append((kind, i, x))
+            elif kind == "lag":
+                self.lag_s = float(x)
+                self.max_lag_s = max(self.max_lag_s, self.lag_s)
+            elif kind == "result":
+                self.results[i] = x
+            elif kind == "error":
+                self.errors.append(f"step {i}: {x}")
+            elif kind == "ready":
+                self.ready = True
+
+    def wait_result(self, index: int, timeout_s: float) -> tuple[dict | None, list]:
+        """Wait (wall time) for a step's result; returns it (None if it did not come) and the
+        blocks that arrived meanwhile."""
+        self._flush_batch()
+        t_end = time.monotonic() + timeout_s
+        got = []
+        while index not in self.results and time.monotonic() < t_end and self.alive:
+            got += self.poll()
+            time.sleep(0.005)
+        got += self.poll()
+        return self.results.get(index), got
+
+    def close(self, timeout_s: float = 3.0) -> str:
+        """Stop the twin's process: asked to stop, then (after `timeout_s`, at once if it never
+        got ready: it has nothing to give) SIGTERM, then SIGKILL. Returns how it ended."""
+        from drivers.children import stop_process
+        if self._closed is not None:
+            return self._closed
+        self._put(("stop", None))
+        self._closed = stop_process(self._proc, join_s=timeout_s if self.ready else 0.0)
+        self._in.close()
+        return self._closed

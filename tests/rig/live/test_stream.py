@@ -1,0 +1,439 @@
+"""The rerun stream (rig/live/stream.py) and `rig replay`: read the .rrd back and compare it with what was
+logged / with the HDF5 session; no display -> no spawn; back-pressure drops and never blocks;
+a failing or hung viewer never reaches the caller; `serve` listens on 127.0.0.1 only."""
+from __future__ import annotations
+
+import datetime as dt
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+rr = pytest.importorskip("rerun")
+pytest.importorskip("rerun.chunk")
+
+from drivers.blocks import Block  # noqa: E402
+from rig import session as S  # noqa: E402
+from rig.live import stream as R  # noqa: E402
+from rig.cli.replay import replay  # noqa: E402
+
+T0 = dt.datetime(2026, 12, 14, 1, 30, 0, tzinfo=dt.timezone.utc)
+RIG = {"p_h": "Pa", "p_l": "Pa", "x_L": "m", "v_L": "m/s", "i_coil": "A", "u_coil": "V",
+       "flow": "m^3/s"}
+
+
+# ------------------------------------------------------------------ reading an .rrd back
+
+def read_rrd(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    """entity path -> {"t_ns": rig_time (int ns), "v": values, plus "step" / other sequence
+    timelines} from the non-static chunks of an .rrd (rerun 0.41: rr.chunk.RrdReader)."""
+    acc: dict[str, dict[str, list]] = {}
+    for ch in rr.chunk.RrdReader(str(path)).stream():
+        if ch.is_static or ch.num_rows == 0:
+            continue
+        rb = ch.to_record_batch()
+        names = rb.schema.names
+        d = acc.setdefault(ch.entity_path, {})
+        for n in names:
+            col = rb.column(n)
+            if n == "rig_time":
+                d.setdefault("t_ns", []).append(col.cast("int64").to_numpy(zero_copy_only=False))
+            elif n in ("step",) or n.startswith("sweep_"):
+                d.setdefault(n, []).append(col.cast("int64").to_numpy(zero_copy_only=False))
+            elif n == "Scalars:scalars":
+                d.setdefault("v", []).append(np.asarray([x[0] for x in col.to_pylist()]))
+            elif n == "TextLog:text":
+                d.setdefault("text", []).append(np.asarray([x[0] for x in col.to_pylist()]))
+    out = {}
+    for p, d in acc.items():
+        cat = {k: np.concatenate(v) for k, v in d.items()}
+        key = "t_ns" if "t_ns" in cat else ("step" if "step" in cat else None)
+        if key is not None:
+            order = np.argsort(cat[key], kind="stable")
+            cat = {k: v[order] for k, v in cat.items()}
+        out[p] = cat
+    return out
+
+
+def ns(t: np.ndarray) -> np.ndarray:
+    return np.rint(np.asarray(t) * 1e9).astype(np.int64)
+
+
+def make_blocks(channels: dict[str, str], t0: float, n: int, seed: int, bad_every: int = 37):
+    rng = np.random.default_rng(seed)
+    t = t0 + np.arange(n) * 1e-3
+    out = []
+    for c, u in channels.items():
+        v = rng.normal(size=n) * {"Pa": 1e6, "m": 1e-3, "m/s": 1e-2, "m^3/s": 1e-5}.get(u, 1.0)
+        ok = np.ones(n, bool)
+        ok[(seed % bad_every)::bad_every] = False
+        v[~ok] = np.nan
+        out.append(Block(c, t, v, ok, u))
+    return out
+
+
+# ------------------------------------------------------------------ save mode round trip
+
+@pytest.mark.parametrize("cls", [R.Stream, R.StreamProcess], ids=["thread", "process"])
+def test_save_round_trip(tmp_path, cls):
+    # StreamProcess: the same Stream in a child process (what `rig run` uses): same file
+    path = tmp_path / "live.rrd"
+    s = cls("save", path=path, channels=RIG, batch_interval_s=0.02)
+    logged: dict[str, list[Block]] = {}
+    for step in range(3):
+        s.log_step(step, {"frequency_hz": 200.0, "vpp_v": 4.0 + step, "accumulator_pa": 4e5,
+                          "load_kg": 2.0 * step, "index": step, "settle_s": 0.3,
+                          "prompts": ["mount 2 kg"], "label": ""}, t_s=step * 1.0)
+        for b in range(4):
+            for kind in ("measured", "model", "residual"):
+                chans = RIG if kind != "residual" else {"p_h": "Pa", "flow": "m^3/s"}
+                blocks = make_blocks(chans, step + b * 0.2, 200, seed=100 * step + 10 * b
+                                     + len(kind))
+                s.log_blocks(kind, blocks)
+                for blk in blocks:
+                    logged.setdefault(R.entity_path(kind, blk.channel, blk.units), []).append(blk)
+            time.sleep(0.005)
+        s.log_step_end(step, "completed", t_s=step + 0.9)
+        s.log_sweep_point("load_kg", 2.0 * step, measured_lpm=0.5 + step,
+                          model_lpm=0.55 + step, step=step, t_s=step + 0.9)
+    st = s.close()
+    assert st.errors == 0 and st.dropped_blocks == 0 and not st.failed, st
+    assert path.stat().st_size > 0
+
+    got = read_rrd(path)
+    data_paths = {p for p in got if p.startswith(("/measured/", "/model/", "/residual/"))}
+    assert data_paths == set(logged)
+    assert "/measured/pressure/p_h" in got and "/model/pressure/p_h" in got
+    assert "/residual/pressure/p_h" in got and "/measured/position/x_L" in got
+    assert "/measured/coil/i_coil" in got and "/measured/coil/u_coil" in got
+    assert "/measured/flow/flow" in got and "/measured/velocity/v_L" in got
+    total = 0
+    for p, blocks in logged.items():
+        b = Block.concat(blocks)
+        ok = b.valid
+        np.testing.assert_array_equal(got[p]["t_ns"], ns(b.t_s[ok]), err_msg=p)
+        np.testing.assert_array_equal(got[p]["v"], R.to_display(b.units, b.value[ok]), err_msg=p)
+        assert got[p]["v"].size == int(ok.sum()) < b.t_s.size     # invalid samples not sent
+        total += int(ok.sum())
+    assert st.sent_samples == total and st.invalid_samples == sum(
+        Block.concat(b).n_invalid for b in logged.values())
+    # display units: pressure in MPa, flow in L/min
+    assert R.display_units("Pa") == ("MPa", 1e-6) and R.display_units("m^3/s") == ("L/min", 6e4)
+    assert R.to_display("Pa", 4e5) == 0.4 and R.to_display("m^3/s", 1e-5) == pytest.approx(0.6)
+
+    # steps: text log entries and setpoints (accumulator in MPa)
+    logtext = got["/steps/log"]["text"]
+    assert sum("begins" in x for x in logtext) == 3 and sum("completed" in x for x in logtext) == 3
+    np.testing.assert_array_equal(got["/steps/setpoints/vpp_v"]["v"], [4.0, 5.0, 6.0])
+    np.testing.assert_array_equal(got["/steps/setpoints/vpp_v"]["t_ns"], ns([0.0, 1.0, 2.0]))
+    np.testing.assert_array_equal(got["/steps/setpoints/accumulator_mpa"]["v"], [0.4] * 3)
+    assert {p for p in got if p.startswith("/steps/setpoints/")} == {
+        f"/steps/setpoints/{k}" for k in ("frequency_hz", "vpp_v", "accumulator_mpa", "load_kg")}
+    # the sweep curve: on the step timeline and against the swept value (x1000)
+    sm = got["/sweep/flow/measured"]
+    np.testing.assert_array_equal(sm["step"], [0, 1, 2])
+    np.testing.assert_array_equal(sm["v"], [0.5, 1.5, 2.5])
+    np.testing.assert_array_equal(sm["sweep_load_kg_x1000"], [0, 2000, 4000])
+    np.testing.assert_allclose(got["/sweep/flow/model"]["v"], [0.55, 1.55, 2.55])
+    np.testing.assert_array_equal(got["/sweep/x/load_kg"]["v"], [0.0, 2.0, 4.0])
+
+    # a blueprint is in the file; the DataFusion reader sees the same rows
+    reader = rr.chunk.RrdReader(str(path))
+    assert any(e.kind == "blueprint" for e in reader.blueprints())
+    table = reader.stream().collect().reader(index="rig_time",
+                                             contents="/measured/pressure/p_h").to_arrow_table()
+    assert table.num_rows == got["/measured/pressure/p_h"]["v"].size
+
+
+# ------------------------------------------------------------------ rig replay
+
+def write_session(tmp_path: Path) -> Path:
+    chans = {"p_h": "Pa", "p_acc": "Pa", "x_L": "m", "i_coil": "A", "u_coil": "V",
+             "flow": "m^3/s"}
+    steps = [{"frequency_hz": 200.0, "vpp_v": 4.0, "bias_v": 2.0, "accumulator_pa": 4e5,
+              "load_kg": float(k), "settle_s": 0.1, "measure_s": 0.2, "ramp_s": 0.0}
+             for k in (0, 4, 8)]
+    w = S.SessionWriter(tmp_path, "replaytest", steps, chans, model={"p_h": "Pa", "flow": "m^3/s"},
+                        residual={"p_h": "Pa", "flow": "m^3/s"},
+                        results={"flow_mean_m3_s": "m^3/s", "model_flow_mean_m3_s": "m^3/s"},
+                        started=T0, autoflush=False)
+    for i in range(3):
+        w.begin_step(i, t_s=i * 1.0)
+        for b in range(3):
+            for blk in make_blocks(chans, i + b * 0.25, 250, seed=7 * i + b):
+                w.write(i, blk)
+            if i != 1:                        # step 1 has no model/residual data
+                for kind in ("model", "residual"):
+                    for blk in make_blocks({"p_h": "Pa", "flow": "m^3/s"}, i + b * 0.25, 250,
+                                           seed=100 + 7 * i + b):
+                        w.write(i, blk, kind=kind)
+        w.end_step(i, "completed", results={"flow_mean_m3_s": 1e-5 * (i + 1),
+                                            "model_flow_mean_m3_s": 1.1e-5 * (i + 1)},
+                   t_s=i + 0.9)
+    return w.close("completed")
+
+
+def test_replay_matches_session(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    h5 = write_session(tmp_path)
+    res = CliRunner().invoke(replay, [str(h5)])          # no display: save beside the .h5
+    assert res.exit_code == 0, res.output
+    rrd = h5.with_suffix(".rrd")
+    assert rrd.is_file() and "0 dropped" in res.output and "0 errors" in res.output
+    got = read_rrd(rrd)
+    expect = set()
+    with S.open(h5) as s:
+        for st in s.steps:
+            for kind, chans in s.channels.items():
+                for c, units in chans.items():
+                    ch = s.channel(st.index, c, kind=kind)
+                    if not ch.time.size:
+                        continue
+                    p = R.entity_path(kind, c, units)
+                    expect.add(p)
+            # per entity: all steps concatenated
+        for kind, chans in s.channels.items():
+            for c, units in chans.items():
+                p = R.entity_path(kind, c, units)
+                parts = [s.channel(st.index, c, kind=kind) for st in s.steps]
+                t = np.concatenate([x.time for x in parts])
+                v = np.concatenate([x.value for x in parts])
+                ok = np.concatenate([x.valid for x in parts])
+                np.testing.assert_array_equal(got[p]["t_ns"], ns(t[ok]), err_msg=p)
+                np.testing.assert_array_equal(got[p]["v"], R.to_display(units, v[ok]), err_msg=p)
+                assert got[p]["v"].size == int(ok.sum()) > 0
+        summary = s.summary
+    assert {p for p in got if p.startswith(("/measured", "/model", "/residual"))} == expect
+    assert "/model/pressure/p_h" in expect and "/residual/flow/flow" in expect
+    # step boundaries and the sweep curve (load_kg has the most distinct values)
+    np.testing.assert_array_equal(got["/steps/setpoints/load_kg"]["v"], [0.0, 4.0, 8.0])
+    np.testing.assert_array_equal(got["/steps/setpoints/load_kg"]["t_ns"], ns([0.0, 1.0, 2.0]))
+    np.testing.assert_allclose(got["/sweep/flow/measured"]["v"],
+                               summary["flow_mean_m3_s"].to_numpy() * 6e4)
+    np.testing.assert_allclose(got["/sweep/flow/model"]["v"],
+                               summary["model_flow_mean_m3_s"].to_numpy() * 6e4)
+    np.testing.assert_array_equal(got["/sweep/flow/measured"]["sweep_load_kg_x1000"],
+                                  [0, 4000, 8000])
+
+    # --out and --rerun off
+    out = tmp_path / "other.rrd"
+    assert CliRunner().invoke(replay, [str(h5), "--rerun", "save", "--out", str(out)]).exit_code == 0
+    assert read_rrd(out).keys() == got.keys()
+    res = CliRunner().invoke(replay, [str(h5), "--rerun", "off"])
+    assert res.exit_code == 0 and "rerun off" in res.output
+
+
+def test_replay_bad_input(tmp_path):
+    r = CliRunner().invoke(replay, [str(tmp_path / "missing.h5")])
+    assert r.exit_code == 2 and "no such session file" in r.output
+    junk = tmp_path / "junk.h5"
+    junk.write_text("not hdf5")
+    r = CliRunner().invoke(replay, [str(junk), "--rerun", "off"])
+    assert r.exit_code == 2 and "not a meha-rig session" in r.output
+    import h5py
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["x"] = 1
+    r = CliRunner().invoke(replay, [str(tmp_path / "other.h5"), "--rerun", "off"])
+    assert r.exit_code == 2 and "not a meha-rig session" in r.output
+    h5 = write_session(tmp_path)
+    r = CliRunner().invoke(replay, [str(h5), "--rerun", "connect"])
+    assert r.exit_code == 2 and "--url" in r.output
+
+
+# ------------------------------------------------------------------ no display
+
+def test_no_display_never_spawns(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert not R.has_display() and R.default_sink() == "save"
+    assert R.default_sink({"DISPLAY": ":0"}) == "spawn"
+    assert R.default_sink({"WAYLAND_DISPLAY": "wayland-0"}) == "spawn"
+    calls = []
+    monkeypatch.setattr(rr.RecordingStream, "spawn", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(rr, "spawn", lambda *a, **k: calls.append(a))
+    with pytest.warns(RuntimeWarning, match="no display"):
+        s = R.Stream("spawn", path=tmp_path / "x.rrd")
+    assert s.sink == "save" and s.requested_sink == "spawn" and "no display" in s.notes[0]
+    s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 100, 1))
+    st = s.close()
+    assert not calls and st.sent_samples > 0
+    assert "/measured/pressure/p_h" in read_rrd(tmp_path / "x.rrd")
+    h5 = write_session(tmp_path)                      # rig replay --rerun spawn: saves
+    res = CliRunner().invoke(replay, [str(h5), "--rerun", "spawn"])
+    assert res.exit_code == 0 and "no display" in res.output, res.output
+    assert not calls and h5.with_suffix(".rrd").is_file()
+    with pytest.warns(RuntimeWarning):
+        s = R.Stream("spawn")                         # nowhere to save: off, not spawn
+    assert s.sink == "off"
+    s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 10, 1))
+    s.close()
+    assert not calls
+
+
+# ------------------------------------------------------------------ back-pressure
+
+def test_back_pressure_drops_and_never_blocks(tmp_path):
+    # A tiny queue (4 blocks) and a worker that sends at most every 0.5 s: nearly all of the 2000
+    # blocks below must be dropped, and log_blocks must stay a queue append. One call is ~10 us;
+    # had log_blocks waited for the worker (0.5 s between its sends), 2000 calls would take
+    # minutes and one would take ~0.5 s: 10 s in all and 0.4 s for the worst leave a shared
+    # 2-core box with a CPU-bound neighbour its scheduling delays (not a speed target).
+    s = R.Stream("save", path=tmp_path / "bp.rrd", max_queue_blocks=4, batch_interval_s=0.5)
+    blk = make_blocks({"p_h": "Pa"}, 0.0, 1000, 3)[0]
+    worst = 0.0
+    t0 = time.perf_counter()
+    for k in range(2000):
+        b = Block("p_h", blk.t_s + k, blk.value, blk.valid, "Pa")
+        a = time.perf_counter()
+        s.log_blocks("measured", [b])
+        worst = max(worst, time.perf_counter() - a)
+    elapsed = time.perf_counter() - t0
+    st = s.close()
+    assert elapsed < 10.0 and worst < 0.4, (elapsed, worst)
+    assert st.queued_blocks == 2000
+    assert st.dropped_blocks > 1000 and st.dropped_samples == 1000 * st.dropped_blocks
+    assert st.dropped_blocks + st.sent_blocks == 2000
+    got = read_rrd(tmp_path / "bp.rrd")["/measured/pressure/p_h"]
+    assert got["v"].size == st.sent_samples
+    # the newest block survived: the oldest are dropped first
+    assert got["t_ns"][-1] == ns(blk.t_s[blk.valid][-1] + 1999)
+
+
+def test_hung_or_failing_viewer_never_reaches_the_caller(tmp_path, monkeypatch):
+    # a hung sink: the worker blocks in its first rerun call; the caller does not notice
+    gate = __import__("threading").Event()
+    monkeypatch.setattr(R.Stream, "_process", lambda self, items: gate.wait(30))
+    s = R.Stream("save", path=tmp_path / "hung.rrd", max_queue_blocks=16, batch_interval_s=0.01,
+                 max_queue_events=100)
+    blk = make_blocks({"p_h": "Pa"}, 0.0, 1000, 3)[0]
+    t0 = time.perf_counter()
+    for _ in range(500):
+        s.log_blocks("measured", [blk])
+        s.log_step(0, {"vpp_v": 1.0}, t_s=0.0)
+    assert time.perf_counter() - t0 < 1.0
+    t1 = time.perf_counter()
+    st = s.close(timeout=0.5)
+    assert time.perf_counter() - t1 < 2.0 and st.dropped_blocks > 400
+    assert st.dropped_events >= 390                  # the step items are bounded too
+    gate.set()
+    monkeypatch.undo()
+
+    # every rerun call failing: counted, reported once, never raised
+    def boom(*a, **k):
+        raise RuntimeError("viewer went away")
+    monkeypatch.setattr(rr.RecordingStream, "send_columns", boom)
+    monkeypatch.setattr(rr.RecordingStream, "log", boom)
+    s = R.Stream("save", path=tmp_path / "fail.rrd", batch_interval_s=0.01)
+    for k in range(20):
+        s.log_blocks("measured", [Block("p_h", blk.t_s + k, blk.value, blk.valid, "Pa")])
+        s.log_step(k, {"vpp_v": 1.0}, t_s=float(k))
+        time.sleep(0.002)
+    s.log_sweep_point("vpp_v", 1.0, 0.5)
+    st = s.close()
+    assert st.errors >= 20 and "viewer went away" in st.first_error and st.sent_samples == 0
+
+
+# ------------------------------------------------------------------ serve
+
+def _listening(port: int) -> list[str]:
+    """Local addresses (hex, as in /proc/net/tcp) listening on `port`."""
+    out = []
+    for f in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(f).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for ln in lines:
+            parts = ln.split()
+            addr, state = parts[1], parts[3]
+            if state == "0A" and int(addr.rsplit(":", 1)[1], 16) == port:   # 0A = LISTEN
+                out.append(addr.rsplit(":", 1)[0])
+    return out
+
+
+def test_serve_binds_localhost(tmp_path):
+    s = R.Stream("serve", port=0)
+    assert s.wait_ready(10)
+    port = s.port
+    st = s.stats
+    assert not st.failed and st.target == f"rerun+http://127.0.0.1:{port}/proxy"
+    if Path("/proc/net/tcp").exists():
+        deadline = time.monotonic() + 5
+        while not _listening(port) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        addrs = _listening(port)
+        assert addrs and all(a == "0100007F" for a in addrs), addrs    # 127.0.0.1 only
+    # a client can stream into it over loopback
+    s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 100, 1))
+    st = s.close()
+    assert st.errors == 0 and st.sent_samples > 0
+    with pytest.raises(ValueError, match="rerun sink"):
+        R.Stream("nowhere")
+    with pytest.raises(ValueError, match="rerun\\+http"):
+        R.Stream("connect", url="http://example.org")
+
+
+def test_replay_serve_and_aborted_session(tmp_path):
+    steps = [{"frequency_hz": float(f), "vpp_v": 4.0} for f in (100, 200, 300)]
+    w = S.SessionWriter(tmp_path, "aborted", steps, {"p_h": "Pa"}, started=T0, autoflush=False)
+    w.begin_step(0, t_s=0.0)
+    blk = make_blocks({"p_h": "Pa"}, 0.0, 300, 5)[0]
+    w.write(0, blk)
+    w.end_step(0, "aborted", t_s=0.5)
+    h5 = w.close("aborted", "trip: p_h")
+    res = CliRunner().invoke(replay, [str(h5), "--rerun", "save"])
+    assert res.exit_code == 0, res.output
+    got = read_rrd(h5.with_suffix(".rrd"))
+    assert got["/steps/setpoints/frequency_hz"]["v"].tolist() == [100.0]   # steps not run: skipped
+    assert any("aborted" in x for x in got["/steps/log"]["text"])
+    # the session stores p_h in its source's width, float32 (docs/sessions.md)
+    np.testing.assert_array_equal(got["/measured/pressure/p_h"]["v"],
+                                  blk.value[blk.valid].astype(np.float32).astype(float) / 1e6)
+    res = CliRunner().invoke(replay, [str(h5), "--rerun", "serve", "--port", "0",
+                                      "--serve-seconds", "0.2"])
+    assert res.exit_code == 0, res.output
+    assert "serving rerun+http://127.0.0.1:" in res.output and "0 errors" in res.output
+
+
+def test_stream_process_checks_its_sink_at_once_and_off_starts_nothing(tmp_path):
+    with pytest.raises(ValueError, match="sink must be one of"):
+        R.StreamProcess("nowhere")
+    with pytest.raises(ValueError, match="rerun URL must start with"):
+        R.StreamProcess("connect", url="http://example.org")
+    s = R.StreamProcess("off")
+    assert s.pid is None and not s.enabled
+    s.close()
+    w = R.StreamProcess()                          # started early, never opened: closes quietly
+    assert w.pid is not None
+    st = w.close()
+    assert not st.failed and st.sent_blocks == 0
+    s = R.StreamProcess("off")
+    s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 10, seed=1))
+    st = s.close()
+    assert st.sink == "off" and st.sent_blocks == 0 and not st.failed
+
+
+def test_stream_process_that_cannot_set_up_is_reported_failed_not_raised(tmp_path):
+    # a save path under a regular file: the child's sink set-up fails; the caller just gets it
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    s = R.StreamProcess("save", path=blocker / "sub" / "x.rrd", batch_interval_s=0.01)
+    s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 100, seed=2))
+    st = s.close()
+    assert st.failed and st.errors >= 1 and st.sent_blocks == 0
+
+
+def test_stream_process_ready_once_its_sink_is_open(tmp_path):
+    # the runner waits for this before acquiring: the import of rerun (about a second of CPU)
+    # then does not fall in the first steps. The ready message is not taken for the stats
+    path = tmp_path / "r.rrd"
+    s = R.StreamProcess("save", path=path, channels={"p_h": "Pa"}, batch_interval_s=0.01)
+    assert s.wait_ready(30.0) is True and s.wait_ready(0.0) is True     # (asked twice: the same)
+    blocks = make_blocks({"p_h": "Pa"}, 0.0, 100, seed=3)
+    s.log_blocks("measured", blocks)
+    st = s.close()
+    assert not st.failed and st.errors == 0 and st.sent_blocks == len(blocks)
+    assert path.stat().st_size > 0

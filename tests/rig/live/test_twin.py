@@ -1,0 +1,129 @@
+"""The live twin: its pure functions, and the twin against the simulated rig."""
+import math
+import time
+
+import numpy as np
+import pytest
+
+from drivers.blocks import Block
+from drivers.rig import Rig
+from model import load_params
+from rig.live.twin import (StepInput, TwinCore, TwinProcess, cycle_window, fundamental_phase,
+                      residual_stats)
+
+
+def test_cycle_window_whole_cycles_ending_at_t1():
+    w0, w1, n = cycle_window(1.0, 1.5, 225.0)
+    assert n == 112 and w1 == 1.5 and w0 == pytest.approx(1.5 - 112 / 225.0)
+    assert cycle_window(0.0, 1.0, 0.0) == (0.0, 1.0, 0)
+
+
+@pytest.mark.parametrize("phase", [-2.5, 0.0, 0.7, 3.0])
+def test_fundamental_phase_recovered(phase):
+    t = np.arange(0, 0.05, 1e-4)
+    y = 2.4 + 1.7 * np.sin(2 * math.pi * 225 * t + phase)
+    ph, amp = fundamental_phase(t, y, 225.0)
+    assert math.remainder(ph - phase, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+    assert amp == pytest.approx(1.7)
+
+
+def test_residual_stats_closed_form():
+    m = np.array([1.0, 2.0, 3.0, 4.0])
+    r = np.array([0.5, -0.5, 0.5, -0.5])
+    s = residual_stats(r, m)
+    assert s["bias"] == 0.0 and s["rmse"] == pytest.approx(0.5)
+    assert s["nrmse"] == pytest.approx(0.5 / 3.0)
+    assert s["r2"] == pytest.approx(1 - 0.25 / np.var(m))
+
+
+def run_step(rig, twin, f=225.0, vpp=6.0, settle=0.3, measure=0.5, process=False):
+    # rig time stands still while the instruments are set, as the runner has it (Runner._frozen):
+    # on a busy machine virtual time ran on meanwhile, and the twin was told a late drive change
+    rig.clock.hold("test-apply", rig.clock.now())
+    try:
+        a = rig.apply_drive(f, vpp, vpp / 2)
+        rig.drive_on()
+        t_apply = rig.clock.now()
+    finally:
+        rig.clock.release("test-apply")
+    plant = rig.plant.conditions
+    inp = StepInput(0, t_apply, a.frequency_hz, a.vpp_v, a.offset_v, a.gain,
+                    plant.accumulator_pa, plant.load_kg)
+    twin.begin_step(inp)
+    t0, t1 = t_apply + settle, t_apply + settle + measure
+    out = []
+    while rig.clock.now() < t1 + 0.05:
+        blocks = rig.read_blocks()
+        twin.feed(blocks)
+        if process:
+            out += twin.poll()
+        else:
+            while twin.step_compute():
+                pass
+            out += twin.take_output()
+        time.sleep(0.005)
+    twin.feed(rig.read_blocks())
+    if process:
+        twin.end_measure(0, t0, t1)
+        # the twin's process runs at nice 10: beside a CPU-bound neighbour (nice 0) it gets a
+        # small share of a core, and took more than 20 s once; 90 s bounds a hang
+        r, more = twin.wait_result(0, 90.0)
+        return r, out + more
+    while twin.step_compute():
+        pass
+    twin.set_measure_window(0, t0, t1)
+    return twin.finish_step(0), out + twin.take_output()
+
+
+def test_twin_matches_a_plant_with_the_same_parameters():
+    with Rig.open(fast=True) as rig:
+        rig.start()
+        r, out = run_step(rig, TwinCore(load_params()))
+    noise = rig.config.simulation.pressure_noise_pa
+    # the plant and the twin start the step from different histories (the plant was at rest with
+    # no current, the twin at the bias equilibrium); after a 0.3 s settle they agree to 1 %
+    assert abs(r["flow_error_pct"]) < 1.0
+    for ch in ("p_ch", "p_h"):
+        # the residual is the sensor noise (sigma 2 kPa, 0.4 % of the ~0.5 MPa swing) plus the
+        # alignment of the two clocks' stamps: p_h moves at up to ~300 MPa/s, so a few us of
+        # stamping error of the coil-current stream (which sets the twin's phase) add a few kPa.
+        # 1.5 % of the range bounds both; a wrong phase or level gives tens of percent
+        assert r[f"res_{ch}_rmse"] > 0.5 * noise, ch       # the noise is really there
+        assert r[f"res_{ch}_nrmse"] < 0.015, ch
+        assert r[f"res_{ch}_r2"] > 0.99
+    assert r["res_i_coil_rmse"] < 2 * rig.config.simulation.current_noise_a
+    kinds = {k for k, _, _ in out}
+    assert kinds == {"model", "residual"}
+    chans = {b.channel for _, _, b in out}
+    assert {"p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i_coil", "flow"} <= chans
+
+
+def test_perturbed_cylinder_area_gives_a_flow_residual_of_the_expected_sign_and_size(tmp_path):
+    """A plant whose cylinder area is 20 % smaller moves its piston faster for the same pumped
+    volume: the flow from the displacement (nominal area x velocity) reads ~1/0.8 = 1.25 times the
+    model's, less what the higher pressure per kg costs (free load: little)."""
+    from drivers.rigfile import builtin_path
+    text = builtin_path().read_text()
+    A = load_params().A_L
+    f = tmp_path / "rig.yaml"
+    f.write_text(text.replace("  set: []", f"  set: [A_L={0.8 * A}]").replace("meha-sim", "meha-perturbed"))
+    with Rig.open(f, fast=True) as rig:
+        rig.start()
+        r, _ = run_step(rig, TwinCore(load_params()))
+    assert 15.0 < r["flow_error_pct"] < 35.0, r["flow_error_pct"]
+
+
+def test_twin_process_keeps_up_and_reports_lag():
+    params = load_params()
+    twin = TwinProcess(params)
+    try:
+        with Rig.open(fast=True) as rig:
+            rig.start()
+            r, out = run_step(rig, twin, process=True)
+    finally:
+        twin.close()
+    assert r is not None and r["model_complete"]
+    assert abs(r["flow_error_pct"]) < 1.0
+    assert twin.max_lag_s < 1.0
+    assert not twin.errors
+    assert any(k == "residual" and b.channel == "p_h" for k, _, b in out)
