@@ -53,7 +53,7 @@ SOURCES_STAMP = "meha-model-sources.sha256"
 
 def jit_enabled() -> bool:
     """False with NUMBA_DISABLE_JIT=1 (the functions are plain Python: nothing to compile)."""
-    return not _numba_config.DISABLE_JIT
+    return not _numba_config.DISABLE_JIT  # type: ignore[attr-defined]  # set at numba's import
 
 
 @dataclass(frozen=True)
@@ -129,9 +129,9 @@ def entry_status(e: Entry, fresh: bool = True) -> Status:
     if e.signature in d.overloads:
         return "memory"
     try:
-        cache = d._cache                                     # numba's FunctionCache (private API)
+        cache = d._cache  # type: ignore[attr-defined]  # numba's FunctionCache (private API)
         index = cache._cache_file._load_index()              # {} if absent or for another source
-        data_name = index.get(cache._index_key(e.signature, d.targetctx.codegen()))
+        data_name = index.get(cache._index_key(e.signature, d.targetctx.codegen()))  # type: ignore[attr-defined]
         if data_name and os.path.exists(cache._cache_file._data_path(data_name)):
             return "cache" if fresh else "stale"
     except Exception:              # noqa: BLE001 - an unreadable or unknown cache counts as absent
@@ -145,7 +145,7 @@ def cache_dir(e: Entry) -> str | None:
     if d is None:
         return None
     try:
-        return str(d._cache.cache_path)
+        return str(d._cache.cache_path)  # type: ignore[attr-defined]  # private API
     except AttributeError:
         return None
 
@@ -169,7 +169,7 @@ def compile_entries(entries: tuple[Entry, ...], sources: tuple[str, ...],
                 d = _dispatcher(e)
                 if d is not None and e.signature not in d.overloads:
                     with contextlib.suppress(OSError):   # (unwritable: numba will not save either)
-                        d._cache.flush()     # an empty index: the next compile writes afresh
+                        d._cache.flush()  # type: ignore[attr-defined]  # an empty index: the next compile writes afresh
         for k, e in enumerate(entries, 1):
             if progress:
                 progress(Progress(e.name, k, n, False, None, 0.0, time.perf_counter() - t0))
@@ -180,9 +180,10 @@ def compile_entries(entries: tuple[Entry, ...], sources: tuple[str, ...],
             elif e.signature in d.overloads:
                 src = "memory"
             else:
-                hits = d.stats.cache_hits.get(e.signature, 0)
+                hits = d.stats.cache_hits.get(e.signature, 0)  # type: ignore[call-overload]  # keyed by signature
                 d.compile(e.signature)
-                src = "cache" if d.stats.cache_hits.get(e.signature, 0) > hits else "compiled"
+                now = d.stats.cache_hits.get(e.signature, 0)  # type: ignore[call-overload]
+                src = "cache" if now > hits else "compiled"
             if d is not None and e.exclusive:
                 d.disable_compile()
             out.append(src)
