@@ -1,45 +1,35 @@
 """session: one HDF5 file per session: its layout, the writer a run appends to, the reader.
 May import drivers' vocabulary and model only; rig.run, rig.live and rig.offline build on it.
+Modules: layout, superblock, space, naming, tables, create, records, writer, columns, series, reader, recover.
 """
-from rig.session.store import (  # noqa: F401  (the session API: `import rig.session as S; S.open(p)`)
-    SessionWriter,
-    Session,
-    StepInfo,
-    Channel,
-    Clock,
-    open,
-    list_sessions,
-    sanitize_name,
-    session_filename,
+# the session API: `import rig.session as S; S.open(p)`; the names below are re-exported
+from rig.session.create import _git_commit, _package_version  # noqa: F401
+from rig.session.layout import (  # noqa: F401
+    DEFLATE_LEVEL,
+    KINDS,
     LAYOUT_VERSION,
+    LIBVER,
+    MAX_CHUNK_S,
+    MAX_CHUNK_SAMPLES,
+    NOT_WRITTEN,
+    RESERVE_BYTES,
     STATUSES,
     STEP_STATUSES,
-    KINDS,
-    SessionFileError,
-    SessionDiskFull,
-    default_clocks,
-    recover,
-    RecoverResult,
-    estimate_session_bytes,
-    check_free_space,
-    FreeSpace,
-    clean_stale_parts,
-    open_or_raise,
-    superblock,
-    Superblock,
-    DEFLATE_LEVEL,
-    RESERVE_BYTES,
-    NOT_WRITTEN,
-    MAX_CHUNK_S,
-    LIBVER,
-    chunk_samples_for,
-    lookup3,
-    _package_version,
-    _iso,
-    _git_commit,
-    _STATE_DT,
     _EVENT_DT,
-    MAX_CHUNK_SAMPLES,
+    _STATE_DT,
+    Clock,
+    SessionDiskFull,
+    SessionFileError,
+    _iso,
+    chunk_samples_for,
+    default_clocks,
 )
+from rig.session.naming import list_sessions, sanitize_name, session_filename  # noqa: F401
+from rig.session.reader import Session, StepInfo, open, open_or_raise  # noqa: F401
+from rig.session.recover import RecoverResult, clean_stale_parts, recover  # noqa: F401
+from rig.session.series import Channel, MeasureWindow  # noqa: F401
+from rig.session.space import FreeSpace, check_free_space, estimate_session_bytes  # noqa: F401
+from rig.session.superblock import Superblock, lookup3, superblock  # noqa: F401
+from rig.session.writer import SessionWriter  # noqa: F401
 
-__all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "Clock", "open", "list_sessions", "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES", "KINDS", "SessionFileError", "SessionDiskFull", "default_clocks", "recover", "RecoverResult", "estimate_session_bytes", "check_free_space", "FreeSpace", "clean_stale_parts", "open_or_raise", "superblock", "Superblock"]
+__all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "Clock", "open", "list_sessions", "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES", "KINDS", "SessionFileError", "SessionDiskFull", "default_clocks", "recover", "RecoverResult", "estimate_session_bytes", "check_free_space", "FreeSpace", "clean_stale_parts", "open_or_raise", "superblock", "Superblock", "MeasureWindow"]

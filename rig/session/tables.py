@@ -1,0 +1,154 @@
+"""A step's tables as the writer holds them: `_Table` (one compound dataset per clock, its rows
+buffered until every channel has written them), `_Chan` (a channel's columns there), `_Stats`
+(a channel's running summary statistics) and `_Maker`, which creates the groups and tables
+through h5py's low-level API before SWMR is switched on.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import h5py
+import numpy as np
+from h5py import h5d, h5g, h5p, h5s, h5t
+
+
+@dataclass
+class _Table:
+    """One step's table of one clock: a compound dataset, one row per instant (`time`, then a
+    value and a validity column per channel). Channels are written one by one; `buf` holds the
+    rows not yet complete (from the least advanced channel on), so that every write puts whole
+    rows, and checks that each channel brings the stamps its clock already has."""
+    path: str
+    dtype: np.dtype
+    fill: np.ndarray
+    members: list[tuple[str, str]]
+    rows: int = 0                    # rows with data: the most advanced channel
+    done: int = 0                    # rows every channel has written, all in the file
+    extent: int = 0                  # the dataset's length
+    base: int = 0                    # the row buf[0] is
+    buf: np.ndarray | None = None
+    ds: h5py.Dataset | None = None
+    chans: list["_Chan"] = field(default_factory=list)
+
+    def rows_of(self, start: int, end: int) -> np.ndarray:
+        """buf for rows [start, end), grown and filled as needed."""
+        assert self.buf is not None and start >= self.base
+        need = end - self.base
+        if need > self.buf.size:
+            grown = np.empty(max(need, 2 * self.buf.size, 256), self.dtype)
+            grown[:] = self.fill
+            grown[:self.buf.size] = self.buf
+            self.buf = grown
+        return self.buf[start - self.base:end - self.base]
+
+    def take(self, ch: "_Chan", t: np.ndarray, v: np.ndarray, ok: np.ndarray) -> int:
+        """Append to channel ch (one of this table's): its rows get its values (in their stored
+        width) and validity, and the time stamps where it is the first channel there (another
+        channel of the clock may have brought them already: they must be the same). Returns the
+        rows every channel has now."""
+        n, m = ch.n, t.size
+        end = n + m
+        if self.buf is None:
+            self.buf = np.empty(0, self.dtype)
+        rows = self.rows_of(n, end)
+        have = max(0, min(self.rows, end) - n)     # stamps of this block already in the table
+        if have and not np.array_equal(rows["time"][:have], t[:have]):
+            raise ValueError(f"{ch.path}: its time stamps differ from those its clock already "
+                             f"has ({self.path}): each channel of a clock must be sampled at the "
+                             f"same instants")
+        rows["time"][have:] = t[have:]
+        rows[ch.vfield] = v
+        rows[ch.okfield] = ok
+        ch.n = end
+        self.rows = max(self.rows, end)
+        return min(c.n for c in self.chans)
+
+    def put_rows(self, f: h5py.File, end: int) -> None:
+        """Write rows [done, end) from the buffer to the file (whole rows; a row some channel has
+        not reached yet holds the fill there, NOT_WRITTEN, and is written again when it has)."""
+        start = self.done
+        if end <= start:
+            return
+        if self.ds is None:                       # the step's first samples: open its table
+            self.ds = h5py.Dataset(h5d.open(f.id, self.path.encode("ascii")))
+        if end > self.extent:
+            self.ds.resize((end,))
+            self.extent = end
+        self.ds[start:end] = self.rows_of(start, end)
+        if min(c.n for c in self.chans) >= end:
+            self.done = end
+
+    def trim(self, lowest: int) -> None:
+        """Let go of the rows every channel has written (they stay in the file)."""
+        assert self.buf is not None
+        k = lowest - self.base
+        if k >= 4096:
+            rest = self.buf[k:]
+            self.buf = np.empty(max(rest.size, 256), self.dtype)
+            self.buf[:] = self.fill
+            self.buf[:rest.size] = rest
+            self.base = lowest
+
+
+@dataclass
+class _Chan:
+    """One channel of one step: its table, its columns there, how many samples it has."""
+    path: str                        # table path + "/" + kind + "/" + name (for messages)
+    units: str
+    table: _Table
+    vfield: str
+    okfield: str
+    dtype: np.dtype
+    n: int = 0
+
+
+class _Maker:
+    """Creates the steps' groups and tables through h5py's low-level API: one group and one
+    dataset-creation property list per table layout and chunk length (chunk, fill value,
+    shuffle, deflate, fletcher32 in h5py's order), shared, no per-object Python wrappers; the
+    same objects as h5py's high-level create_dataset(shape (0,), maxshape (None,), chunks,
+    fillvalue, shuffle=True, compression="gzip", compression_opts=level, fletcher32=True,
+    track_times=False) makes (tests/rig/session/test_store.py checks the filters and the fill)."""
+
+    def __init__(self, level: int) -> None:
+        self.level = int(level)
+        self.gcpl = h5p.create(h5p.GROUP_CREATE)
+        self.gcpl.set_obj_track_times(False)
+        self.space = h5s.create_simple((0,), (h5s.UNLIMITED,))
+        self._types: dict[str, Any] = {}
+        self._dcpl: dict[tuple[str, int], Any] = {}
+
+    def group(self, parent: Any, name: str) -> Any:
+        return h5g.create(parent, name.encode("ascii"), gcpl=self.gcpl)
+
+    def table(self, parent: Any, name: str, dt: np.dtype, fill: np.ndarray, chunk: int) -> None:
+        tid = self._types.get(name)
+        if tid is None:
+            tid = self._types[name] = h5t.py_create(dt, logical=True)
+        pl = self._dcpl.get((name, chunk))
+        if pl is None:
+            pl = self._dcpl[(name, chunk)] = h5p.create(h5p.DATASET_CREATE)
+            pl.set_chunk((int(chunk),))
+            pl.set_obj_track_times(False)
+            pl.set_fill_value(fill)
+            pl.set_shuffle()
+            pl.set_deflate(self.level)
+            pl.set_fletcher32()
+        h5d.create(parent, name.encode("ascii"), tid, self.space, dcpl=pl).close()
+
+
+@dataclass
+class _Stats:
+    n: int = 0
+    s: float = 0.0
+    lo: float = math.inf
+    hi: float = -math.inf
+
+    def add(self, x: np.ndarray) -> None:
+        """Count the samples x (valid, finite, in the measure window)."""
+        self.n += x.size
+        self.s += float(x.sum())
+        self.lo = min(self.lo, float(x.min()))
+        self.hi = max(self.hi, float(x.max()))

@@ -1,0 +1,500 @@
+"""The session writer (used by the runner; one thread writes, an internal thread flushes):
+
+    w = SessionWriter.from_plan(plan, channels={"p_h": "Pa", ...}, directory="sessions",
+                                rig_text=..., params_text=..., results={"flow_mean_m3_s": "m^3/s"})
+    w.begin_step(0, t_s=rig_time)
+    w.write_block(0, "channels", "p_h", t, value, valid)      # or w.write(0, block)
+    w.end_step(0, "completed", results={"flow_mean_m3_s": 1.9e-5}, t_s=rig_time)
+    w.close("completed")                                      # or "aborted"/"failed", reason
+
+The file is written under SWMR (single writer, multiple readers): every group and dataset is
+created from the plan before SWMR is switched on (`rig.session.create`, see
+benchmarks/session.py), data are appended to chunked, resizable datasets (each step's opened at
+its first write), and the file is flushed at least once a second. A `kill -9` leaves a file
+that opens (h5py needs swmr=True for it; `open()` does that) with every completed step and all
+data up to the last flush. Attributes cannot be changed under SWMR, so what changes while
+running (the session status, the current step, the step results) lives in small datasets:
+`/state`, `/summary` and `/events`. The root attributes are brought up to date when the file is
+closed.
+
+A full disk (`rig.session.space`): the writer closes the session (`failed`, valid up to its
+last flush) and raises `SessionDiskFull`.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from rig.session.create import (Provenance, StepsPlan, create_steps, meta_files, write_meta,
+                                write_root_attrs)
+from rig.session.layout import (DEFLATE_LEVEL, MAX_CHUNK_SAMPLES, RESERVE_BYTES, STATUSES,
+                                STEP_STATUSES, _S_TIME, Clock, SessionDiskFull,
+                                _fixed, _iso, _now, _step_dict, check_channel_names,
+                                clock_of_channels, default_clocks, storage_dtype)
+from rig.session.records import (StepEnd, append_event, create_records, event_row, mark_ended, new_state_row,
+                                 summary_layout, summary_row)
+from rig.session.naming import create_part_file, publish
+from rig.session.space import _is_enospc, DiskRoom, compact_file, release_file
+from rig.session.tables import _Chan, _Stats, _Table
+
+
+class SessionWriter:
+    """Writes one session file. Create it with the whole plan (the steps and every channel name):
+    under SWMR nothing can be created once writing has begun.
+
+    Parameters
+    ----------
+    directory : where the file goes (created if missing); default `sessions`.
+    protocol_name : names the file: `<UTC start>_<name>.h5` (sanitised; never overwrites:
+        `_2`, `_3`, ... are added when a file of that name exists).
+    steps : the plan's steps (`rig.run.protocol.Step`, or Mappings with the same keys).
+    channels : measured channel name -> units (SI), e.g. {"p_h": "Pa", "q": "m^3/s"}.
+    model, residual : the same for the live twin's predictions and the residuals (optional;
+        their datasets are pre-created too, so they must be known now).
+    results : per-step result name -> units, the summary's extra columns, given at end_step.
+    protocol_text, rig_text, params_text : stored verbatim under /meta with their SHA-256
+        (text, bytes, or a path to read). `meta` adds more such files by name.
+    operator, started : recorded as root attributes (started defaults to now, UTC).
+    flush_interval_s : the file is flushed at least this often while open (default 0.5 s).
+    clocks : name -> Clock(rate_hz, channels): channels stamped on one clock share one time
+        dataset per step (model and residual series share theirs); default `default_clocks`
+        (the CAN SYNC at 1 kHz, the flow meter at 15 Hz). A channel in no clock has its own.
+    dtypes : channel -> "f4" | "f8", the stored width of its values (default `storage_dtype`).
+    chunk_samples : the longest chunk; each series' chunk is its step's expected samples.
+    reserve_bytes : kept free in a reserve file beside the session, given back to close the file
+        when the disk fills (0: none; the free-space check at every flush remains).
+    compact : at close, copy the file without the space its flushes left behind
+        (`space.compact_file`).
+    """
+
+    def __init__(self, directory: str | os.PathLike = "sessions", protocol_name: str = "session",
+                 steps: Sequence[Any] = (), channels: Mapping[str, str] | None = None, *,
+                 model: Mapping[str, str] | None = None,
+                 residual: Mapping[str, str] | None = None,
+                 results: Mapping[str, str] | None = None,
+                 protocol_text: str | bytes | os.PathLike | None = None,
+                 rig_text: str | bytes | os.PathLike | None = None,
+                 params_text: str | bytes | os.PathLike | None = None,
+                 meta: Mapping[str, str | bytes | os.PathLike] | None = None,
+                 operator: str = "", started: _dt.datetime | None = None,
+                 attrs: Mapping[str, Any] | None = None,
+                 git_commit: str | None = None,
+                 flush_interval_s: float = 0.5, chunk_samples: int = MAX_CHUNK_SAMPLES,
+                 autoflush: bool = True, clocks: Mapping[str, Clock] | None = None,
+                 dtypes: Mapping[str, str] | None = None,
+                 deflate_level: int = DEFLATE_LEVEL,
+                 reserve_bytes: int = RESERVE_BYTES, compact: bool = True) -> None:
+        self._lock = threading.RLock()
+        self._closed = True
+        self._full: SessionDiskFull | None = None
+        self.protocol_name = str(protocol_name)
+        self.started = started or _now()
+        self.flush_interval_s = float(flush_interval_s)
+        self._declare(channels, model, residual, results, steps, clocks, dtypes)
+        files = meta_files(protocol_text, rig_text, params_text, meta)
+        self._summary_dt, units = summary_layout(self.kinds["channels"], self.results)
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        self._f, self.path = create_part_file(d, self.protocol_name, self.started)
+        try:
+            write_root_attrs(self._f, Provenance(
+                self.protocol_name, self.started, operator, git_commit, self.n_steps, self.kinds,
+                self.results, dict(attrs or {})))
+            write_meta(self._f, files)
+            self._set_up_records(units, deflate_level)
+            self._tables, self._chans = create_steps(self._f, StepsPlan(
+                self.steps, self.kinds, self._clock_of, self.clocks, self.dtypes,
+                chunk_samples, deflate_level), self._sname)
+            self._write_state()
+            self._f.swmr_mode = True
+            self._f.flush()
+            self.path = publish(self.path, self.protocol_name, self.started)
+        except BaseException as e:
+            self._abandon(d, e)
+            raise
+        self.compact = bool(compact)
+        self.compacted = False
+        self._room = DiskRoom(d, self.path, int(reserve_bytes))
+        self._start_running(autoflush)
+
+    def _declare(self, channels: Mapping[str, str] | None, model: Mapping[str, str] | None,
+                 residual: Mapping[str, str] | None, results: Mapping[str, str] | None,
+                 steps: Sequence[Any], clocks: Mapping[str, Clock] | None,
+                 dtypes: Mapping[str, str] | None) -> None:
+        """The plan as the file will hold it: channels by kind (names checked), their clocks and
+        stored widths, the results' units, the steps."""
+        kinds = {"channels": dict(channels or {})}
+        if model:
+            kinds["model"] = dict(model)
+        if residual:
+            kinds["residual"] = dict(residual)
+        check_channel_names(kinds)
+        self.kinds = kinds
+        all_names = list(dict.fromkeys(n for chans in kinds.values() for n in chans))
+        self.clocks = dict(default_clocks(all_names) if clocks is None else clocks)
+        self._clock_of = clock_of_channels(self.clocks, all_names)
+        self.dtypes = {c: storage_dtype(c, dtypes) for c in all_names}
+        self.results = dict(results or {})
+        self.steps = [_step_dict(s) for s in steps]
+        self.n_steps = len(self.steps)
+        self._width = max(3, len(str(max(self.n_steps - 1, 0))))
+
+    def _set_up_records(self, units: Mapping[str, str], deflate_level: int) -> None:
+        rec = create_records(self._f, self._summary_dt, units, self.n_steps, deflate_level)
+        self._state, self._summary = rec.state, rec.summary
+        self._events, self._event_text = rec.events, rec.event_text
+        self._state_row = new_state_row(self.started)
+
+    def _abandon(self, d: Path, e: BaseException) -> None:
+        """Setting up failed: the half-made file closed and removed; a full disk said as
+        SessionDiskFull."""
+        try:
+            self._f.close()
+        except Exception:  # noqa: BLE001 - the error that got us here is the one to report
+            pass
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+        if isinstance(e, (OSError, RuntimeError)) and _is_enospc(e):
+            raise SessionDiskFull(d, self.path, -1) from None
+
+    def _start_running(self, autoflush: bool) -> None:
+        self._closed = False
+        self._last_flush = time.monotonic()
+        self._dirty = False
+        self._current: int | None = None
+        self._step_started: dict[int, tuple[str, float]] = {}
+        self._step_ended: set[int] = set()
+        self._measure_from: dict[int, float] = {}
+        self._stats: dict[int, dict[str, _Stats]] = {}
+        self._samples = 0
+        self._stop = threading.Event()
+        self._flusher: threading.Thread | None = None
+        if autoflush:
+            self._flusher = threading.Thread(target=self._autoflush, name="session-flush",
+                                             daemon=True)
+            self._flusher.start()
+
+    @classmethod
+    def from_plan(cls, plan: Any, channels: Mapping[str, str], directory: str | os.PathLike = "sessions",
+                  **kw: Any) -> "SessionWriter":
+        """A writer for a `rig.run.protocol.Plan`: its name, steps, protocol text and operator."""
+        kw.setdefault("protocol_text", plan.text)
+        kw.setdefault("operator", getattr(plan.protocol, "operator", ""))
+        return cls(directory, plan.name, plan.steps, channels, **kw)
+
+    def _sname(self, i: int) -> str:
+        return f"{i:0{self._width}d}"
+
+    # -- state
+    def _write_state(self) -> None:
+        self._state_row["updated"] = _fixed(_iso(_now()), _S_TIME)
+        try:
+            self._state[0] = self._state_row
+        except (OSError, RuntimeError) as e:
+            self._raise_if_full(e)
+            raise
+
+    def _check_open(self) -> None:
+        if self._full is not None:
+            raise self._full
+        if self._closed:
+            raise ValueError(f"session {self.path.name} is closed")
+
+    # -- a full disk
+    def _guard_space(self) -> None:
+        if not self._room.enough():
+            self._disk_full()
+
+    def _raise_if_full(self, e: BaseException) -> None:
+        if self._full is not None:
+            raise self._full from None
+        if _is_enospc(e):
+            self._disk_full()
+
+    def _disk_full(self) -> None:
+        """Close the file on a full disk (the reserve given back first): status `failed` with the
+        reason, everything up to this flush kept; then raise SessionDiskFull (and again on every
+        later call). The current step stays without a summary row: the reader calls it
+        `incomplete`."""
+        if self._current is not None:
+            step = self._current
+        else:
+            step = max(self._step_ended) if self._step_ended else -1
+        err = SessionDiskFull(self._room.directory, self.path, step)
+        self._full = err
+        self._room.give_back()
+        mark_ended(self._state_row, "failed", str(err))
+        self._state_row["samples"] = self._samples
+        self._state_row["updated"] = _fixed(_iso(_now()), _S_TIME)
+        self._closed = True
+        self._stop.set()
+        try:
+            self._state[0] = self._state_row
+            self._f.flush()
+        except Exception:  # noqa: BLE001 - the file keeps its last good flush
+            pass
+        release_file(self._f, self._drop_objects)     # every identifier let go, then the file
+        raise err
+
+    def _drop_objects(self) -> None:
+        for tb in self._tables.values():
+            tb.ds = tb.buf = None
+        self._state = self._summary = self._events = self._event_text = None  # type: ignore[assignment]
+
+    def _check_step(self, i: int) -> None:
+        if not (0 <= i < self.n_steps):
+            raise IndexError(f"step {i} is not in the plan (0..{self.n_steps - 1})")
+
+    def _check_running(self, i: int) -> None:
+        """Step i is in the plan and has not ended."""
+        self._check_step(i)
+        if i in self._step_ended:
+            raise ValueError(f"step {i} has already ended")
+
+    def begin_step(self, i: int, t_s: float | None = None) -> None:
+        """Mark step i as running (t_s: its start on the rig clock)."""
+        with self._lock:
+            self._check_open()
+            self._check_running(i)
+            self._current = i
+            self._step_started[i] = (_iso(_now()), math.nan if t_s is None else float(t_s))
+            self._stats.setdefault(i, {})
+            self._state_row["current_step"] = i
+            self._write_state()
+            self._maybe_flush()
+
+    def begin_measure(self, i: int, t_s: float) -> None:
+        """From rig time t_s on, samples of step i count towards its summary statistics
+        (without it, every sample of the step counts)."""
+        with self._lock:
+            self._check_step(i)
+            self._measure_from[i] = float(t_s)
+
+    def write_block(self, step: int, kind: str, channel: str, t: Any, value: Any,
+                    valid: Any = None, units: str | None = None) -> None:
+        """Append samples of one channel to a step. kind: 'channels' | 'model' | 'residual'.
+        t: rig-clock seconds; value: SI units; valid: bool mask (default all valid)."""
+        t = np.asarray(t, dtype=np.float64).reshape(-1)
+        v = np.asarray(value, dtype=np.float64).reshape(-1)
+        ok = (np.ones(t.shape, np.uint8) if valid is None
+              else np.asarray(valid).astype(np.uint8, copy=False).reshape(-1))
+        if not (t.shape == v.shape == ok.shape):
+            raise ValueError(f"{channel}: time, value and valid differ in length "
+                             f"({t.size}, {v.size}, {ok.size})")
+        with self._lock:
+            self._check_open()
+            try:
+                ch = self._chans[(step, kind, channel)]
+            except KeyError:
+                self._check_step(step)
+                if kind not in self.kinds:
+                    raise ValueError(f"kind {kind!r} was not declared (declared: "
+                                     f"{list(self.kinds)})") from None
+                raise ValueError(f"{kind} channel {channel!r} was not declared (declared: "
+                                 f"{list(self.kinds[kind])})") from None
+            if units is not None and units != ch.units:
+                raise ValueError(f"{channel}: units {units!r}, but the channel was declared in "
+                                 f"{ch.units!r}")
+            self._check_running(step)
+            m = t.size
+            if m:
+                self._append(ch, t, v, ok)
+                self._samples += m
+                self._dirty = True
+                if kind == "channels":
+                    self._stat(step, channel, t, v, ok)
+            self._maybe_flush()
+
+    def _append(self, ch: _Chan, t: np.ndarray, v: np.ndarray, ok: np.ndarray) -> None:
+        """Append to a channel (`_Table.take`); the rows every channel has go to the file."""
+        tb = ch.table
+        lowest = tb.take(ch, t, v, ok)
+        if lowest > tb.done:                     # rows every channel has: to the file, once
+            self._put_rows(tb, lowest)
+            tb.trim(lowest)
+
+    def _put_rows(self, tb: _Table, end: int) -> None:
+        try:
+            tb.put_rows(self._f, end)
+        except (OSError, RuntimeError) as e:
+            self._raise_if_full(e)
+            raise
+
+    def _put_pending(self, step: int | None = None) -> None:
+        """Before a flush (and at a step's end): the rows not every channel has reached yet go
+        to the file as they are, so that the file holds every sample written so far."""
+        for (s, _n), tb in self._tables.items():
+            if tb.buf is not None and tb.rows > tb.done and (step is None or s == step):
+                self._put_rows(tb, tb.rows)
+
+    def write(self, step: int, block: Any, kind: str = "channels") -> None:
+        """Append a block (anything with channel, t_s, value, valid, units: drivers.blocks.Block)."""
+        self.write_block(step, kind, block.channel, block.t_s, block.value, block.valid,
+                         getattr(block, "units", None))
+
+    def _stat(self, step: int, channel: str, t: np.ndarray, v: np.ndarray, ok: np.ndarray) -> None:
+        sel = ok.astype(bool) & np.isfinite(v)
+        t0 = self._measure_from.get(step)
+        if t0 is not None:
+            sel &= t >= t0
+        if not sel.any():
+            return
+        self._stats.setdefault(step, {}).setdefault(channel, _Stats()).add(v[sel])
+
+    def end_step(self, i: int, status: str = "completed", results: Mapping[str, float] | None = None,
+                 reason: str = "", t_s: float | None = None) -> None:
+        """End step i: append its row to /summary (setpoints, statistics, results) and flush.
+        status: 'completed', 'aborted', 'failed' or 'incomplete'. Unknown result names are errors."""
+        with self._lock:
+            self._check_open()
+            self._check_running(i)
+            if status not in STEP_STATUSES:
+                raise ValueError(f"step status must be one of {STEP_STATUSES}, not {status!r}")
+            results = dict(results or {})
+            unknown = set(results) - set(self.results)
+            if unknown:
+                raise ValueError(f"results not declared: {sorted(unknown)} (declared: "
+                                 f"{list(self.results)})")
+            row = self._summary_row(i, status, reason, t_s, results)
+            n = self._summary.shape[0]
+            try:
+                self._summary.resize((n + 1,))
+                self._summary[n] = row
+            except (OSError, RuntimeError) as e:
+                self._raise_if_full(e)
+                raise
+            self._close_step(i, status)
+
+    def _summary_row(self, i: int, status: str, reason: str, t_s: float | None,
+                     results: Mapping[str, float]) -> np.ndarray:
+        started, t0 = self._step_started.get(i, ("", math.nan))
+        n = sum(c.n for (s, k, _n), c in self._chans.items() if s == i and k == "channels")
+        return summary_row(self._summary_dt, StepEnd(
+            i, status, reason, started, t0, math.nan if t_s is None else float(t_s), n),
+            self.steps[i], self._stats.get(i, {}), results)
+
+    def _close_step(self, i: int, status: str) -> None:
+        """After step i's summary row: its pending rows to the file, its tables let go, /state
+        brought up to date, flushed."""
+        self._step_ended.add(i)
+        self._put_pending(i)
+        for (s, _n), tb in self._tables.items():     # nothing more goes to this step
+            if s == i:
+                tb.ds, tb.buf = None, None
+        if status in ("completed", "invalid_data"):      # run through, its data on record
+            self._state_row["steps_done"] += 1
+        if self._current == i:
+            self._current = None
+            self._state_row["current_step"] = -1
+        self._state_row["samples"] = self._samples
+        self._write_state()
+        self._flush_locked()
+
+    def event(self, kind: str, message: str, t_s: float | None = None, step: int | None = None) -> None:
+        """Record an event (a trip, a prompt answered, ...) in /events and flush at once."""
+        with self._lock:
+            self._check_open()
+            try:
+                append_event(self._events, self._event_text, event_row(kind, message, t_s, step),
+                             message)
+            except (OSError, RuntimeError) as e:
+                self._raise_if_full(e)
+                raise
+            self._flush_locked()
+
+    # -- flushing
+    def flush(self) -> None:
+        """Write everything to disk now (the file on disk then holds all data written so far)."""
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+
+    def _flush_locked(self, guard: bool = True) -> None:
+        if guard:
+            self._guard_space()
+        self._put_pending()
+        self._state_row["samples"] = self._samples
+        self._write_state()
+        try:
+            self._f.flush()
+        except (OSError, RuntimeError) as e:
+            self._raise_if_full(e)
+            raise
+        self._room.flushed()
+        self._last_flush = time.monotonic()
+        self._dirty = False
+
+    def _maybe_flush(self) -> None:
+        if time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self._flush_locked()
+
+    def _autoflush(self) -> None:
+        # also a heartbeat: /state.updated moves on while the writer lives, even when idle
+        while not self._stop.wait(self.flush_interval_s / 2):
+            with self._lock:
+                if self._closed:
+                    return
+                if time.monotonic() - self._last_flush >= self.flush_interval_s:
+                    try:
+                        self._flush_locked()
+                    except Exception:  # noqa: BLE001 - the writer thread will see the error
+                        return
+
+    # -- closing
+    def close(self, status: str = "completed", reason: str = "") -> Path:
+        """End the session: status 'completed', 'aborted' or 'failed' (with the reason). A step
+        still running is ended as 'incomplete' (completed session) or with the session's status.
+        Returns the file's path. Calling it again does nothing."""
+        if status not in STATUSES:
+            raise ValueError(f"status must be one of {STATUSES}, not {status!r}")
+        with self._lock:
+            if self._closed:             # also after a full disk: closed there, as `failed`
+                return self.path
+            if self._current is not None:
+                self.end_step(self._current, "incomplete" if status == "completed" else status,
+                              reason=reason)
+            mark_ended(self._state_row, status, reason)
+            self._room.give_back()             # the last flush may use the reserve's room
+            self._flush_locked(guard=False)
+            self._closed = True
+            self._stop.set()
+            self._f.close()
+            self._room.give_back()
+            if self.compact:
+                self.compacted = compact_file(self.path)
+        if self._flusher is not None and self._flusher is not threading.current_thread():
+            self._flusher.join(timeout=5)
+        return self.path
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> "SessionWriter":
+        return self
+
+    def __exit__(self, et: Any, ev: Any, tb: Any) -> None:
+        if self._closed:
+            return
+        if et is None:
+            self.close("completed")
+        elif issubclass(et, KeyboardInterrupt):
+            self.close("aborted", "interrupted (Ctrl-C)")
+        else:
+            self.close("failed", f"{et.__name__}: {ev}")
+
+    def __del__(self) -> None:  # pragma: no cover - a last resort; the runner closes explicitly
+        try:
+            if not self._closed:
+                self._stop.set()
+        except Exception:  # noqa: BLE001
+            pass
