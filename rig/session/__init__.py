@@ -1,6 +1,6 @@
 """session: one HDF5 file per session: its layout, the writer a run appends to, the reader.
 May import drivers' vocabulary and model only; rig.run, rig.live and rig.offline build on it.
-Modules: layout, superblock, space, naming, tables, create, records, writer, columns, series, reader, recover.
+Behind this facade: writer.py (SessionWriter), reader.py (Session, open), recover.py, layout.py.
 """
 # the session API: `import rig.session as S; S.open(p)`; the names below are re-exported
 from rig.session.create import _git_commit, _package_version  # noqa: F401

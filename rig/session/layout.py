@@ -179,6 +179,18 @@ def _table_name(scope: str, clock: str) -> str:
     return f"{scope}.{clock}"
 
 
+def declared_kinds(channels: Mapping[str, str] | None, model: Mapping[str, str] | None,
+                   residual: Mapping[str, str] | None) -> dict[str, dict[str, str]]:
+    """kind -> {channel: units} of a session (model and residual only if given), checked."""
+    kinds = {"channels": dict(channels or {})}
+    if model:
+        kinds["model"] = dict(model)
+    if residual:
+        kinds["residual"] = dict(residual)
+    check_channel_names(kinds)
+    return kinds
+
+
 def check_channel_names(kinds: Mapping[str, Mapping[str, str]]) -> None:
     """Every channel name a valid dataset field (no '/'), its units a string."""
     for kind, chans in kinds.items():

@@ -24,11 +24,13 @@ import h5py
 import numpy as np
 import pandas as pd
 
-from rig.session.layout import (HEARTBEAT_STALE_S, KINDS, _EVENT_DT, _STEP_NUMERIC,
+from rig.session.layout import (HEARTBEAT_STALE_S, KINDS, _STEP_NUMERIC,
                                 SessionFileError, _first_line, _now, _parse_iso, _text)
 from rig.session.columns import Column, legacy_channel, legacy_samples, rows_written, step_tables
+from rig.session.frames import events_frame, residual_windows_frame, summary_frame
 from rig.session.series import Channel, MeasureWindow, cut, window_of
 from rig.session.superblock import _check_superblock
+
 
 @dataclass
 class StepInfo:
@@ -259,34 +261,16 @@ class Session:
     def summary(self) -> pd.DataFrame:
         """One row per ended step (index: step), setpoints, statistics and results.
         Units in `df.attrs['units']`."""
-        arr = self._summary_records()
-        df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(
-            {n: pd.Series(dtype=arr.dtype[n].str if arr.dtype[n].kind != "S" else object)
-             for n in arr.dtype.names})
-        for c in df.columns:
-            if arr.dtype[c].kind == "S":
-                df[c] = [_text(x) for x in df[c]]
-        df = df.set_index("index")
-        df.attrs["units"] = json.loads(_text(self._f["summary"].attrs.get("units", "{}")))
-        return df
+        units = json.loads(_text(self._f["summary"].attrs.get("units", "{}")))
+        return summary_frame(self._summary_records(), units)
 
     @property
     def events(self) -> pd.DataFrame:
         arr = self._read(self._ds("events"))
-        names = list(arr.dtype.names or _EVENT_DT.names)
-        df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(columns=names)
-        for c in ("time", "kind", "message"):
-            if arr.size:
-                df[c] = [_text(x) for x in df[c]]
-        if arr.size and "text_bytes" in names and "event_text" in self._f:
-            # layout 2: the whole message (layout 1 files keep their first 256 bytes only)
+        text = None
+        if arr.size and "text_bytes" in (arr.dtype.names or ()) and "event_text" in self._f:
             text = self._read(self._ds("event_text")).tobytes()
-            full = []
-            for m, o, nb in zip(df["message"], arr["text_offset"], arr["text_bytes"]):
-                chunk = text[int(o):int(o) + int(nb)]
-                full.append(chunk.decode("utf-8", "replace") if len(chunk) == nb else m)
-            df["message"] = full
-        return df.drop(columns=[c for c in ("text_offset", "text_bytes") if c in df.columns])
+        return events_frame(arr, text)
 
     @property
     def residual_windows(self) -> pd.DataFrame:
@@ -296,24 +280,8 @@ class Session:
         channel's SI units (`df.attrs['units']`). Empty without a twin. Read from the
         `residual_windows` events (one JSON list per step; sessions of layout 1 kept only their
         first 256 bytes, so their windows are not read)."""
-        rows: list[dict[str, Any]] = []
         ev = self.events if "event_text" in self._f else pd.DataFrame(columns=["kind", "message"])
-        for msg in ev.loc[ev["kind"] == "residual_windows", "message"]:
-            try:
-                rows.extend(json.loads(msg))
-            except ValueError:
-                continue
-        df = pd.DataFrame(rows)
-        units = {}
-        chans = self.channels.get("residual", {})
-        for c in df.columns:
-            base = c.rsplit("_", 1)[0]
-            if c in ("t0_s", "t1_s"):
-                units[c] = "s"
-            elif base in chans:
-                units[c] = chans[base]
-        df.attrs["units"] = units
-        return df
+        return residual_windows_frame(ev, self.channels.get("residual", {}))
 
     def _step_group(self, i: int) -> h5py.Group:
         names = {int(n): n for n in self._f["steps"]}

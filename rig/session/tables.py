@@ -14,6 +14,20 @@ import numpy as np
 from h5py import h5d, h5g, h5p, h5s, h5t
 
 
+def as_samples(channel: str, t: Any, value: Any,
+               valid: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A block's time (float64), values (float64) and validity (uint8, default all valid) as
+    flat arrays of one length."""
+    t = np.asarray(t, dtype=np.float64).reshape(-1)
+    v = np.asarray(value, dtype=np.float64).reshape(-1)
+    ok = (np.ones(t.shape, np.uint8) if valid is None
+          else np.asarray(valid).astype(np.uint8, copy=False).reshape(-1))
+    if not (t.shape == v.shape == ok.shape):
+        raise ValueError(f"{channel}: time, value and valid differ in length "
+                         f"({t.size}, {v.size}, {ok.size})")
+    return t, v, ok
+
+
 @dataclass
 class _Table:
     """One step's table of one clock: a compound dataset, one row per instant (`time`, then a

@@ -36,13 +36,13 @@ from rig.session.create import (Provenance, StepsPlan, create_steps, meta_files,
                                 write_root_attrs)
 from rig.session.layout import (DEFLATE_LEVEL, MAX_CHUNK_SAMPLES, RESERVE_BYTES, STATUSES,
                                 STEP_STATUSES, _S_TIME, Clock, SessionDiskFull,
-                                _fixed, _iso, _now, _step_dict, check_channel_names,
+                                _fixed, _iso, _now, _step_dict, declared_kinds,
                                 clock_of_channels, default_clocks, storage_dtype)
-from rig.session.records import (StepEnd, append_event, create_records, event_row, mark_ended, new_state_row,
-                                 summary_layout, summary_row)
 from rig.session.naming import create_part_file, publish
-from rig.session.space import _is_enospc, DiskRoom, compact_file, release_file
-from rig.session.tables import _Chan, _Stats, _Table
+from rig.session.records import (StepEnd, append_event, create_records, event_row, mark_ended,
+                                 new_state_row, summary_layout, summary_row)
+from rig.session.space import DiskRoom, _is_enospc, compact_file, release_file
+from rig.session.tables import _Chan, _Stats, _Table, as_samples
 
 
 class SessionWriter:
@@ -130,13 +130,7 @@ class SessionWriter:
                  dtypes: Mapping[str, str] | None) -> None:
         """The plan as the file will hold it: channels by kind (names checked), their clocks and
         stored widths, the results' units, the steps."""
-        kinds = {"channels": dict(channels or {})}
-        if model:
-            kinds["model"] = dict(model)
-        if residual:
-            kinds["residual"] = dict(residual)
-        check_channel_names(kinds)
-        self.kinds = kinds
+        self.kinds = kinds = declared_kinds(channels, model, residual)
         all_names = list(dict.fromkeys(n for chans in kinds.values() for n in chans))
         self.clocks = dict(default_clocks(all_names) if clocks is None else clocks)
         self._clock_of = clock_of_channels(self.clocks, all_names)
@@ -283,13 +277,7 @@ class SessionWriter:
                     valid: Any = None, units: str | None = None) -> None:
         """Append samples of one channel to a step. kind: 'channels' | 'model' | 'residual'.
         t: rig-clock seconds; value: SI units; valid: bool mask (default all valid)."""
-        t = np.asarray(t, dtype=np.float64).reshape(-1)
-        v = np.asarray(value, dtype=np.float64).reshape(-1)
-        ok = (np.ones(t.shape, np.uint8) if valid is None
-              else np.asarray(valid).astype(np.uint8, copy=False).reshape(-1))
-        if not (t.shape == v.shape == ok.shape):
-            raise ValueError(f"{channel}: time, value and valid differ in length "
-                             f"({t.size}, {v.size}, {ok.size})")
+        t, v, ok = as_samples(channel, t, value, valid)
         with self._lock:
             self._check_open()
             try:

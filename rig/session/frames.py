@@ -1,0 +1,64 @@
+"""The session's records as pandas DataFrames, for the reader: /summary (a row per ended step),
+/events (their whole messages from /event_text) and the live twin's residual windows (parsed
+from their events).
+"""
+from __future__ import annotations
+
+import json
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+from rig.session.layout import _EVENT_DT, _text
+
+
+def summary_frame(arr: np.ndarray, units: Mapping[str, str]) -> pd.DataFrame:
+    """/summary's records, indexed by step, texts decoded, units in `df.attrs['units']`."""
+    df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(
+        {n: pd.Series(dtype=arr.dtype[n].str if arr.dtype[n].kind != "S" else object)
+         for n in arr.dtype.names})
+    for c in df.columns:
+        if arr.dtype[c].kind == "S":
+            df[c] = [_text(x) for x in df[c]]
+    df = df.set_index("index")
+    df.attrs["units"] = dict(units)
+    return df
+
+
+def events_frame(arr: np.ndarray, text: bytes | None) -> pd.DataFrame:
+    """/events' records, texts decoded; with /event_text's bytes (layout 2 on) each message in
+    full (layout 1 files keep their first 256 bytes only)."""
+    names = list(arr.dtype.names or _EVENT_DT.names)
+    df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(columns=names)
+    for c in ("time", "kind", "message"):
+        if arr.size:
+            df[c] = [_text(x) for x in df[c]]
+    if text is not None:
+        full = []
+        for m, o, nb in zip(df["message"], arr["text_offset"], arr["text_bytes"]):
+            chunk = text[int(o):int(o) + int(nb)]
+            full.append(chunk.decode("utf-8", "replace") if len(chunk) == nb else m)
+        df["message"] = full
+    return df.drop(columns=[c for c in ("text_offset", "text_bytes") if c in df.columns])
+
+
+def residual_windows_frame(events: pd.DataFrame, residual_units: Mapping[str, str]) -> pd.DataFrame:
+    """The rows of the `residual_windows` events (a JSON list each), units in
+    `df.attrs['units']` (s for t0_s, t1_s; the residual channel's for its columns)."""
+    rows: list[dict[str, Any]] = []
+    for msg in events.loc[events["kind"] == "residual_windows", "message"]:
+        try:
+            rows.extend(json.loads(msg))
+        except ValueError:
+            continue
+    df = pd.DataFrame(rows)
+    units = {}
+    for c in df.columns:
+        base = c.rsplit("_", 1)[0]
+        if c in ("t0_s", "t1_s"):
+            units[c] = "s"
+        elif base in residual_units:
+            units[c] = residual_units[base]
+    df.attrs["units"] = units
+    return df
