@@ -264,7 +264,7 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
         clock_mode = config.simulation.clock if config.simulated and config.simulation else "wall"
     fast = clock_mode == "fast"
 
-    # the session file's size at most (rig/session/store.py) against the free space in --out
+    # the session file's size at most (rig/session/space.py) against the free space in --out
     from drivers.rigfile import CHANNEL_UNITS
     from rig import session as S
     from rig.live.residuals import CHANNEL_MAP
