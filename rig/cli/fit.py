@@ -6,11 +6,16 @@ from __future__ import annotations
 
 import math
 import shlex
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from rig.cli.errors import RigUsageError
+
+if TYPE_CHECKING:
+    from rig.offline.fit import FitResult
 
 
 def _names(text: str) -> list[str]:
@@ -103,11 +108,7 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
                       fitted_yaml, load_sessions)
     from rig.offline.executor import Executor, OfflineError
     from rig.session import SessionFileError
-    channels = tuple(dict.fromkeys(c.strip() for c in wave_channels.split(",") if c.strip()))
-    bad = [c for c in channels if c not in WAVEFORM_CHOICES]
-    if bad or not channels:
-        raise RigUsageError(f"--waveform-channels: {', '.join(bad) or 'none given'}: "
-                            f"allowed are {', '.join(WAVEFORM_CHOICES)}")
+    channels = _waveform_channels(wave_channels, WAVEFORM_CHOICES)
     try:
         chosen = check_names(_names(names))
         data = load_sessions(sessions, waveforms=waveforms, channels=channels)
@@ -127,6 +128,28 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
         raise RigUsageError(str(e)) from None
     for line in format_residuals(result) + [""] + format_parameters(result):
         click.echo(line)
+    _warn_correlated(result)
+    if not result.success:
+        click.echo(f"warning: the fit stopped before converging ({result.message})", err=True)
+    cmd = _fit_command(sessions, chosen, channels if waveforms else None, rtol, max_evals)
+    _write_fitted(out_file, fitted_yaml(result, data.param_text, command=cmd))
+    click.echo(f"{result.model_evaluations} model runs ({result.residual_evaluations} residual "
+               f"evaluations, {result.jacobian_evaluations} Jacobians); fitted parameters "
+               f"written to {out_file}", err=True)
+
+
+def _waveform_channels(wave_channels: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
+    """The --waveform-channels list, deduplicated in order; a usage error for an unknown name."""
+    channels = tuple(dict.fromkeys(c.strip() for c in wave_channels.split(",") if c.strip()))
+    bad = [c for c in channels if c not in allowed]
+    if bad or not channels:
+        raise RigUsageError(f"--waveform-channels: {', '.join(bad) or 'none given'}: "
+                            f"allowed are {', '.join(allowed)}")
+    return channels
+
+
+def _warn_correlated(result: FitResult) -> None:
+    """A warning on stderr for each pair of fitted parameters correlated beyond 0.99."""
     names = [p.name for p in result.parameters]
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
@@ -134,19 +157,23 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
                 click.echo(f"warning: {names[i]} and {names[j]} are correlated "
                            f"{result.correlation[i][j]:+.3f}: these steps hardly separate them "
                            f"(their standard errors are large for that reason)", err=True)
-    if not result.success:
-        click.echo(f"warning: the fit stopped before converging ({result.message})", err=True)
-    cmd = " ".join(["rig fit", *(shlex.quote(str(s)) for s in sessions), "--params",
-                    ",".join(chosen),
-                    *(["--waveforms", "--waveform-channels", ",".join(channels)] if waveforms else []),
-                    "--rtol", f"{rtol:g}", "--max-evals", str(max_evals)])
-    text = fitted_yaml(result, data.param_text, command=cmd)
+
+
+def _fit_command(sessions: Sequence[Path], chosen: Sequence[str],
+                 channels: tuple[str, ...] | None, rtol: float, max_evals: int) -> str:
+    """The command line recorded in the fitted file (channels: None without --waveforms)."""
+    return " ".join(["rig fit", *(shlex.quote(str(s)) for s in sessions), "--params",
+                     ",".join(chosen),
+                     *(["--waveforms", "--waveform-channels", ",".join(channels)]
+                       if channels is not None else []),
+                     "--rtol", f"{rtol:g}", "--max-evals", str(max_evals)])
+
+
+def _write_fitted(out_file: Path, text: str) -> None:
+    """Write the fitted parameter file (never through a symlink); a usage error if it cannot."""
     try:
         out_file.parent.mkdir(parents=True, exist_ok=True)
         from rig.session.outfiles import replace_file
         replace_file(out_file, text)             # never written through a symlink
     except OSError as e:
         raise RigUsageError(f"{out_file}: cannot write ({e.strerror})") from None
-    click.echo(f"{result.model_evaluations} model runs ({result.residual_evaluations} residual "
-               f"evaluations, {result.jacobian_evaluations} Jacobians); fitted parameters "
-               f"written to {out_file}", err=True)

@@ -9,11 +9,14 @@ import re
 import time
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from rig.cli.errors import RigUsageError
+
+if TYPE_CHECKING:
+    from rig.live.stream import Stream, StreamStats
 
 #: summary columns tried, in order, for the measured and the model mean flow (SI, m^3/s)
 MEASURED_FLOW_COLUMNS = ("flow_mean_m3_s", "flow_mean", "q_mean")
@@ -97,11 +100,11 @@ def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> di
         if axis and meas:
             by_index = {st.index: st for st in steps}
             for i, row in summary.iterrows():
-                st = by_index.get(int(i))
+                step = by_index.get(int(i))
                 m = _finite(row[meas])
-                if st is None or axis not in st.setpoints or m is None:
+                if step is None or axis not in step.setpoints or m is None:
                     continue
-                x = float(st.setpoints[axis])
+                x = float(step.setpoints[axis])
                 mo = _finite(row[model]) if model else None
                 stream.log_sweep_point(axis, x, m * M3S_TO_LPM,
                                        None if mo is None else mo * M3S_TO_LPM, step=int(i),
@@ -133,19 +136,48 @@ def replay(session_file: str, sink: str | None, url: str | None, out: str | None
     the sweep curve from the summary."""
     from rig.live import stream as R
     p = Path(session_file)
+    channels = _session_channels(p)
+    stream = _open_stream(p, sink or R.default_sink(), url=url, out=out, bind=bind, port=port,
+                          channels=channels)
+    t0 = time.perf_counter()
+    try:
+        counts, broken = _replay_and_serve(p, stream, axis, serve_seconds)
+    finally:
+        st = stream.close(timeout=60)
+    if broken is not None:
+        from rig import session as S
+        if isinstance(broken, S.SessionFileError):
+            raise RigUsageError(str(broken))
+        raise RigUsageError(f"{p}: cannot read the session ({type(broken).__name__}: "
+                            f"{str(broken).splitlines()[0] if str(broken) else ''})")
+    if counts is not None:
+        click.echo(f"{p.name}: {counts['steps']} steps, {counts['measured']} measured, "
+                   f"{counts['model']} model, {counts['residual']} residual samples, "
+                   f"{counts['sweep_points']} sweep points in {time.perf_counter() - t0:.1f} s")
+    _report_stream(st)
+
+
+def _session_channels(p: Path) -> dict[str, Any]:
+    """The session's channel table, after checking the file; a usage error if it is not one."""
     if not p.is_file():
         raise RigUsageError(f"no such session file: {p}")
     from rig import session as S
     try:
         with S.open(p) as s:
             s.check()            # a damaged file fails here, before anything is streamed
-            channels = {**s.channels.get("channels", {})}
+            return {**s.channels.get("channels", {})}
     except S.SessionFileError as e:               # says the file and what is wrong, one line
         raise RigUsageError(str(e)) from None
     except Exception as e:  # noqa: BLE001 - not HDF5, or not a session
         raise RigUsageError(f"{p}: not a meha-rig session file ({type(e).__name__}: "
                             f"{str(e).splitlines()[0] if str(e) else ''})") from None
-    sink = sink or R.default_sink()
+
+
+def _open_stream(p: Path, sink: str, *, url: str | None, out: str | None, bind: str,
+                 port: int | None, channels: dict[str, Any]) -> Stream:
+    """The rerun stream for the replay of `p`, its notes printed as warnings, and, when serving,
+    the address once it listens."""
+    from rig.live import stream as R
     if sink == "connect" and not url:
         raise RigUsageError("--rerun connect needs --url rerun+http://HOST:PORT/proxy")
     rrd = Path(out) if out else R.rrd_path_for(p)
@@ -166,7 +198,14 @@ def replay(session_file: str, sink: str | None, url: str | None, out: str | None
         if not stream.stats.failed:
             click.echo(f"serving {stream.stats.target} (connect a viewer: rerun "
                        f"{stream.stats.target})")
-    t0 = time.perf_counter()
+    return stream
+
+
+def _replay_and_serve(p: Path, stream: Stream, axis: str | None, serve_seconds: float | None
+                      ) -> tuple[dict[str, int] | None, BaseException | None]:
+    """Replay `p` into `stream`, then keep serving if it serves. Returns (counts, the error that
+    broke the reading); counts is None after Ctrl-C or a damaged file. The caller closes the
+    stream."""
     broken = None
     try:
         try:
@@ -181,17 +220,11 @@ def replay(session_file: str, sink: str | None, url: str | None, out: str | None
                 time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
     except KeyboardInterrupt:
         counts = None
-    finally:
-        st = stream.close(timeout=60)
-    if broken is not None:
-        if isinstance(broken, S.SessionFileError):
-            raise RigUsageError(str(broken))
-        raise RigUsageError(f"{p}: cannot read the session ({type(broken).__name__}: "
-                            f"{str(broken).splitlines()[0] if str(broken) else ''})")
-    if counts is not None:
-        click.echo(f"{p.name}: {counts['steps']} steps, {counts['measured']} measured, "
-                   f"{counts['model']} model, {counts['residual']} residual samples, "
-                   f"{counts['sweep_points']} sweep points in {time.perf_counter() - t0:.1f} s")
+    return counts, broken
+
+
+def _report_stream(st: StreamStats) -> None:
+    """Print where the stream went and what it sent; exit 1 if it did not all reach rerun."""
     where = {"save": f"saved to {st.target}", "connect": f"sent to {st.target}",
              "serve": f"served at {st.target}", "spawn": "sent to the viewer",
              "off": "rerun off"}[st.sink]
@@ -201,4 +234,3 @@ def replay(session_file: str, sink: str | None, url: str | None, out: str | None
     if st.failed or st.errors:
         click.echo("error: the replay did not fully reach rerun (see above)", err=True)
         raise SystemExit(1)
-

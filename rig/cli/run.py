@@ -17,6 +17,7 @@ included (status failed, the reason, what was opened and identified before it fa
 from __future__ import annotations
 
 import atexit
+import contextlib
 import math
 import os
 import signal
@@ -26,8 +27,18 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING, NoReturn
 
 import click
+
+from rig.cli.protocols import _dur as _fmt_s  # one duration format for check and run
+
+if TYPE_CHECKING:
+    from drivers.rig import Rig
+    from drivers.rigfile import RigConfig
+    from rig.live.residuals import Live
+    from rig.run.protocol import RigPlan
+    from rig.run.runner import RunOutcome
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_TRIP, EXIT_INVALID_DATA, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
 EXIT_GUARD_S = 4.0      # the interpreter's exit after the last line, at most (then os._exit)
@@ -115,7 +126,7 @@ def _arm_exit_guard() -> None:
     exit_guard(_exit_code if _exit_code is not None else EXIT_FAILED, EXIT_GUARD_S)
 
 
-def _exit(code: int) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
+def _exit(code: int) -> NoReturn:
     """The command's end: the interpreter's exit (atexit hooks, joins) gets EXIT_GUARD_S, then
     the process ends with this code regardless."""
     global _exit_code
@@ -125,12 +136,9 @@ def _exit(code: int) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
     raise SystemExit(code)
 
 
-def _usage(msg: str) -> "NoReturn":  # type: ignore[name-defined]  # noqa: F821
+def _usage(msg: str) -> NoReturn:
     click.echo(f"error: {msg}", err=True)
     raise SystemExit(EXIT_USAGE)
-
-
-from rig.cli.protocols import _dur as _fmt_s  # one duration format for check and run
 
 
 @click.command("run")
@@ -239,7 +247,6 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
     """The command; `hold` gets [live, rig] as they are made (for the set-up interrupt)."""
     from drivers.rigfile import RigFileError
     from rig.run import protocol as P
-    from rig.run import runner as R
 
     # 1-3. the protocol, the rig file (--rig, else the protocol's, else the built-in simulated
     # rig) and every step against the limits in force: one check, the one `rig check` makes
@@ -250,8 +257,30 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
         return EXIT_USAGE
     except RigFileError as e:
         _usage(f"rig file rejected\n{e}")
-    plan, config, path, limits = checked.plan, checked.config, checked.rig_path, checked.limits
-    rig_path = path
+    mode = _clock_mode(checked.config, checked.rig_path, clock_mode, fast)
+    _check_free_space(checked, out_dir, twin)
+    _print_plan(checked, mode)
+    live = _start_live(checked, twin, rerun, rerun_url)
+    hold.append(live)
+
+    # 4. connect
+    rig = _connect(checked, mode, live, out_dir, debug)
+    if rig is None:
+        return EXIT_FAILED
+    hold.append(rig)
+
+    # 5. run (the runner owns safety and cleanup, and closes the rig)
+    outcome = _run_plan(stop, hold, checked, rig, live, out_dir, yes, debug)
+    if outcome is None:
+        return EXIT_FAILED
+    stop.hand_to(lambda signum, frame: None)      # the run is over: what is left is printing
+    _print_paced(rig, mode)
+    return _report_outcome(outcome, debug)
+
+
+def _clock_mode(config: RigConfig, path: Path, clock_mode: str | None, fast: bool) -> str:
+    """The clock the run takes (fast, paced or wall) from --clock, --fast and the rig file; a
+    usage error where they contradict each other or ask a virtual clock of real hardware."""
     if fast:
         if clock_mode not in (None, "fast"):
             _usage(f"--fast and --clock {clock_mode} contradict each other")
@@ -262,21 +291,30 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
                f"{path} describes real hardware (simulated: false). Run without {opt}.")
     if clock_mode is None:
         clock_mode = config.simulation.clock if config.simulated and config.simulation else "wall"
-    fast = clock_mode == "fast"
+    return clock_mode
 
-    # the session file's size at most (rig/session/store.py) against the free space in --out
+
+def _check_free_space(checked: RigPlan, out_dir: str, twin: bool) -> None:
+    """The session file's size at most (rig/session/store.py) against the free space in --out:
+    a usage error if it may not fit."""
     from drivers.rigfile import CHANNEL_UNITS
     from rig import session as S
     from rig.live.residuals import CHANNEL_MAP
+    plan, config = checked.plan, checked.config
     twin_chans = [c for c in CHANNEL_UNITS if c in CHANNEL_MAP] if twin else []
     space = S.check_free_space(out_dir, S.estimate_session_bytes(
         plan.steps, S.default_clocks(CHANNEL_UNITS, config.can.sync_hz, config.flowmeter.poll_hz),
         model=twin_chans, residual=twin_chans, texts_bytes=64 << 10))
     if not space.ok:
         _usage(space.message)
+
+
+def _print_plan(checked: RigPlan, clock_mode: str) -> None:
+    """The protocol, the rig, the clock and the limits in force, before anything is touched."""
+    plan, config = checked.plan, checked.config
     click.echo(f"protocol  {plan.name}  ({plan.source})  {len(plan.steps)} steps, "
                f"{_fmt_s(plan.total_s)} of rig time")
-    click.echo(f"rig       {config.name}  ({path})")
+    click.echo(f"rig       {config.name}  ({checked.rig_path})")
     if config.simulated:
         click.echo("clock     " + {"paced": "paced: virtual time, never ahead of real time (slower, "
                                              "and said so, when this machine cannot keep up)",
@@ -284,30 +322,36 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
                                            "process",
                                    "fast": "fast: virtual time, as fast as the plant computes"}[clock_mode])
     click.echo("limits in force (the stricter of protocol and rig):")
-    for line in limits.describe():
+    for line in checked.limits.describe():
         click.echo(line)
 
+
+def _start_live(checked: RigPlan, twin: bool, rerun: str, rerun_url: str | None) -> Live | None:
+    """The twin's process and the rerun stream (None with neither), started now: the twin loads
+    the model while the rig connects."""
     if rerun == "connect" and not rerun_url:
         _usage("--rerun connect needs --rerun-url URL (the viewer's address)")
     # the model's first compile on this machine, announced, before anything waits on it (the
     # twin's process and the simulated plant then load it from the disk cache)
-    if twin or config.simulated:
+    if twin or checked.config.simulated:
         from rig.cli.model import ensure_model_compiled
         ensure_model_compiled()
-    # the twin's process starts now: it loads the model while the rig connects
-    live = None
     if twin or rerun != "off":
         from rig.live.residuals import make_live
-        live = make_live(plan, twin=twin, rerun=rerun, url=rerun_url)
-    hold.append(live)
+        return make_live(checked.plan, twin=twin, rerun=rerun, url=rerun_url)
+    return None
 
-    # 4. connect
+
+def _connect(checked: RigPlan, clock_mode: str, live: Live | None, out_dir: str,
+             debug: bool) -> Rig | None:
+    """The connected rig, its identities printed; None if it did not connect (said on stderr,
+    recorded as a failed session, what was made stopped)."""
     from drivers.errors import InstrumentError
     from drivers.rig import Rig
+    from drivers.rigfile import RigFileError
     t0 = time.monotonic()
-    rig = None
     try:
-        rig = Rig.open(rig_path, fast=fast, paced=clock_mode == "paced")
+        rig = Rig.open(checked.rig_path, fast=clock_mode == "fast", paced=clock_mode == "paced")
     except RigFileError as e:
         _teardown(None, live)
         _usage(f"rig file rejected\n{e}")
@@ -315,20 +359,24 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
         _teardown(None, live)
         text = str(e) if isinstance(e, InstrumentError) else f"{type(e).__name__}: {e}"
         click.echo(f"error: cannot connect the rig: {text}", err=True)
-        _record_failed_connect(plan, checked.rig_text, out_dir, text,
+        _record_failed_connect(checked.plan, checked.rig_text, out_dir, text,
                                e.identified if isinstance(e, InstrumentError) else ())
         if debug and not isinstance(e, InstrumentError):
             traceback.print_exc()
-        return EXIT_FAILED
-    assert rig is not None                # (every failure above has returned or exited)
-    hold.append(rig)
+        return None
     connect_s = time.monotonic() - t0
     click.echo(f"connected in {connect_s:.1f} s: " + ", ".join(
         f"{k} {v}" for k, v in _safe_identities(rig).items()))
+    return rig
 
-    # 5. run (the runner owns safety and cleanup, and closes the rig)
+
+def _run_plan(stop: StopSignals, hold: list, checked: RigPlan, rig: Rig, live: Live | None,
+              out_dir: str, yes: bool, debug: bool) -> RunOutcome | None:
+    """The runner's run of the plan on the connected rig (the signals handed to it, the rig
+    closed after it); None if the runner could not be made or raised (said on stderr)."""
+    from rig.run import runner as R
     try:
-        runner = R.Runner(plan, rig, out_dir=out_dir, yes=yes, live=live)
+        runner = R.Runner(checked.plan, rig, out_dir=out_dir, yes=yes, live=live)
     except Exception as e:  # noqa: BLE001 - set-up
         errors = _teardown(rig, live)
         click.echo(f"error: {type(e).__name__}: {e}", err=True)
@@ -336,27 +384,27 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
             click.echo(f"warning: {w}", err=True)
         if debug:
             traceback.print_exc()
-        return EXIT_FAILED
+        return None
     # from here on a signal goes to the runner (it only raises a flag: the run stops at its
     # next check, the safe state and the cleanup always run); so it does before run() has
     # installed the runner's own handlers, and after it has put these back
-    stop.hand_to(runner._on_signal)
+    stop.hand_to(runner._on_signal)  # noqa: SLF001 - the runner's handler (no public name yet)
     hold.clear()                          # the runner closes them
     try:
-        outcome = runner.run()
+        return runner.run()
     except Exception as e:  # noqa: BLE001 - the runner returns its failures; be sure
-        errors = _teardown(rig, live)
+        _teardown(rig, live)
         click.echo(f"error: {type(e).__name__}: {e}", err=True)
         if debug:
             traceback.print_exc()
-        return EXIT_FAILED
+        return None
     finally:
-        try:
+        with contextlib.suppress(Exception):      # close never raises; be sure
             rig.close()
-        except Exception:  # noqa: BLE001 - close never raises; be sure
-            pass
-    stop.hand_to(lambda signum, frame: None)      # the run is over: what is left is printing
 
+
+def _print_paced(rig: Rig, clock_mode: str) -> None:
+    """On the paced clock: whether the simulation kept real time."""
     rtf = rig.clock.realtime_factor() if clock_mode == "paced" else None
     if rtf is not None and math.isfinite(rtf):
         if rtf >= 0.97:
@@ -364,6 +412,10 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
         else:
             click.echo(f"clock     paced: this machine could not keep real time: the simulation ran "
                        f"at {rtf:.2f}x real time (slower, no sample lost)")
+
+
+def _report_outcome(outcome: RunOutcome, debug: bool) -> int:
+    """The safe state, the session and the end of the run, printed; the exit code."""
     for msg in outcome.safe_state_errors:
         click.echo(f"warning: safe state: {msg}", err=True)
     for msg in outcome.cleanup_errors:
@@ -380,6 +432,11 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
                    f"{outcome.n_steps} steps)")
         click.echo(f"look at it: rig sessions {outcome.path.parent}   or in Python: "
                    f"rig.session.open({str(outcome.path)!r}).summary")
+    return _exit_code_of(outcome, debug)
+
+
+def _exit_code_of(outcome: RunOutcome, debug: bool) -> int:
+    """The exit code of the run's outcome, with its one line on stderr when it did not complete."""
     if outcome.status == "completed":
         return EXIT_OK
     if outcome.status == "completed_with_invalid_data":

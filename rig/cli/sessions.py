@@ -38,7 +38,8 @@ def describe(path: Path) -> dict[str, str]:
             reason = s.reason
             return {"file": path.name, "protocol": s.protocol, "status": s.status,
                     "steps": f"{s.steps_done}/{s.n_steps}", "duration": _dur(s.duration_s),
-                    "started": S._iso(s.started) if s.started else "-", "reason": reason}
+                    "started": S._iso(s.started) if s.started else "-",  # noqa: SLF001
+                    "reason": reason}
     except Exception as e:  # noqa: BLE001 - a listing must show every file
         return {"file": path.name, "protocol": "-", "status": "unreadable", "steps": "-",
                 "duration": "-", "started": "-", "reason": _one_line(e, path)}

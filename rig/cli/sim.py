@@ -16,9 +16,17 @@ import signal
 import socket
 import tempfile
 import threading
+from collections.abc import Mapping
+from contextlib import ExitStack
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 import click
+
+if TYPE_CHECKING:
+    from drivers.rigfile import RigConfig
+    from drivers.sim.plant import Plant
+    from drivers.sim.siggen_sim import SimSignalGenerator
 
 #: what `rig sim set` can change: name -> (plant method, factor from the given unit to SI, unit)
 SETTABLE: dict[str, tuple[str, float, str]] = {
@@ -32,7 +40,7 @@ def default_state_file() -> Path:
     return Path(base) / f"meha-rig-sim-{os.getuid()}.json"
 
 
-def hardware_rig_file(config, ports: dict[str, str], can_kwargs: dict) -> dict:
+def hardware_rig_file(config, ports: dict[str, str], can_kwargs: Mapping[str, Any]) -> dict:
     """A rig file (as a mapping) for the served bench: `simulated: false`, only its addresses."""
     c = config
     doc: dict = {
@@ -139,25 +147,11 @@ def serve(rig_file, as_json, state_file):
     """Run the simulated bench until Ctrl-C or SIGTERM: generator, amplifier and flow meter on
     pseudo-terminals, the CAN nodes on a simulated bus served as socketcand on 127.0.0.1."""
     import contextlib
+    import sys
 
-    import yaml
-
-    from drivers.clock import WallClock
-    from drivers.rigfile import RigFileError, load_rig
-    from drivers.sim.build import build
-    from drivers.sim.canhub import SocketcandServer
-    from rig.cli import RigUsageError
-    try:
-        config, _, path = load_rig(rig_file)
-    except RigFileError as e:
-        raise RigUsageError(str(e)) from None
-    if not config.simulated:
-        raise RigUsageError(f"{path}: describes real hardware (simulated: false); "
-                            f"rig sim serve needs a simulated rig file")
-    import sys as _sys
-
+    config, path = _simulated_rig(rig_file)
     from drivers.sim.host import SWITCH_INTERVAL_S
-    _sys.setswitchinterval(SWITCH_INTERVAL_S)        # as the simulated rig's own process does
+    sys.setswitchinterval(SWITCH_INTERVAL_S)         # as the simulated rig's own process does
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -166,47 +160,81 @@ def serve(rig_file, as_json, state_file):
     from rig.cli.model import ensure_model_compiled
     ensure_model_compiled()                           # the plant's model, announced
     with contextlib.ExitStack() as stack:
-        try:
-            s = build(config, WallClock(), stack, rig_path=str(path))
-        except ValueError as e:
-            raise RigUsageError(str(e)) from None
-        server = stack.enter_context(SocketcandServer(s.hub, bus_name=s.hub.name))
-        # the generator on its LAN port, as a 33500B is reached (raw SCPI over TCP; any VISA
-        # client joins with TCPIP0::HOST::PORT::SOCKET)
-        from drivers.sim.siggen_sim import ScpiTcpServer
-        scpi = ScpiTcpServer(s.instruments["generator"])
-        stack.callback(scpi.close)
-        s.ports["generator"] = "socket://{}:{}".format(*scpi.address)
-        s.plant.start()
-        control = _Control(s.plant)
-        stack.callback(control.close)
-        can_kwargs = server.python_can_kwargs()
-        rig_out = workdir / "served_rig.yaml"
-        rig_out.write_text("# written by `rig sim serve`: the served bench, reached as hardware\n"
-                           "# (the flow meter's pseudo-terminal carries no parity bit: 8N1 here)\n"
-                           + yaml.safe_dump(hardware_rig_file(config, s.ports, can_kwargs),
-                                            sort_keys=False))
-        info = {"generator": s.ports["generator"], "amplifier": s.ports["amplifier"],
-                "flowmeter": s.ports["flowmeter"], "can": can_kwargs, "rig_file": str(rig_out),
-                "control": f"{control.address[0]}:{control.address[1]}", "pid": os.getpid()}
+        plant, info = _serve_bench(config, path, stack, workdir)
         from rig.session.outfiles import replace_file
         replace_file(state, json.dumps(info))   # (in /tmp: never through a planted symlink)
         stack.callback(lambda: state.unlink(missing_ok=True))
-        if as_json:
-            click.echo(json.dumps(info), nl=True)
-        else:
-            click.echo(f"simulated bench of {path} (Ctrl-C to stop)")
-            for k in ("generator", "amplifier", "flowmeter"):
-                click.echo(f"  {k:10s} {info[k]}")
-            click.echo(f"  CAN bus    socketcand {can_kwargs['host']}:{can_kwargs['port']}, "
-                       f"bus {can_kwargs['channel']!r}  (python-can: {can_kwargs})")
-            click.echo(f"  rig file   {rig_out}   (rig run PROTOCOL --rig {rig_out})")
-        import sys
+        _announce(info, path, as_json)
         sys.stdout.flush()
         while not stop.wait(0.2):
-            if s.plant.error is not None:
-                click.echo(f"the simulated plant failed: {s.plant.error!r}", err=True)
+            if plant.error is not None:
+                click.echo(f"the simulated plant failed: {plant.error!r}", err=True)
                 break
+
+
+def _simulated_rig(rig_file: str | None) -> tuple[RigConfig, Path]:
+    """(config, path) of a simulated rig file; a usage error for an unreadable or real one."""
+    from drivers.rigfile import RigFileError, load_rig
+    from rig.cli import RigUsageError
+    try:
+        config, _, path = load_rig(rig_file)
+    except RigFileError as e:
+        raise RigUsageError(str(e)) from None
+    if not config.simulated:
+        raise RigUsageError(f"{path}: describes real hardware (simulated: false); "
+                            f"rig sim serve needs a simulated rig file")
+    return config, path
+
+
+def _serve_bench(config: RigConfig, path: Path, stack: ExitStack, workdir: Path
+                 ) -> tuple[Plant, dict[str, Any]]:
+    """Build the simulated bench on `stack` and serve it: CAN as socketcand, the generator on its
+    LAN port, the operator's control socket; write the hardware rig file naming them into
+    `workdir`. Returns (the running plant, the addresses as `serve --json` prints them)."""
+    import yaml
+
+    from drivers.clock import WallClock
+    from drivers.sim.build import build
+    from drivers.sim.canhub import SocketcandServer
+    from rig.cli import RigUsageError
+    try:
+        s = build(config, WallClock(), stack, rig_path=str(path))
+    except ValueError as e:
+        raise RigUsageError(str(e)) from None
+    server = stack.enter_context(SocketcandServer(s.hub, bus_name=s.hub.name))
+    # the generator on its LAN port, as a 33500B is reached (raw SCPI over TCP; any VISA
+    # client joins with TCPIP0::HOST::PORT::SOCKET)
+    from drivers.sim.siggen_sim import ScpiTcpServer
+    scpi = ScpiTcpServer(cast("SimSignalGenerator", s.instruments["generator"]))
+    stack.callback(scpi.close)
+    s.ports["generator"] = "socket://{}:{}".format(*scpi.address)
+    s.plant.start()
+    control = _Control(s.plant)
+    stack.callback(control.close)
+    can_kwargs = server.python_can_kwargs()
+    rig_out = workdir / "served_rig.yaml"
+    rig_out.write_text("# written by `rig sim serve`: the served bench, reached as hardware\n"
+                       "# (the flow meter's pseudo-terminal carries no parity bit: 8N1 here)\n"
+                       + yaml.safe_dump(hardware_rig_file(config, s.ports, can_kwargs),
+                                        sort_keys=False))
+    info = {"generator": s.ports["generator"], "amplifier": s.ports["amplifier"],
+            "flowmeter": s.ports["flowmeter"], "can": can_kwargs, "rig_file": str(rig_out),
+            "control": f"{control.address[0]}:{control.address[1]}", "pid": os.getpid()}
+    return s.plant, info
+
+
+def _announce(info: dict[str, Any], path: Path, as_json: bool) -> None:
+    """Print the served addresses: one JSON line, or a table for the operator."""
+    if as_json:
+        click.echo(json.dumps(info), nl=True)
+        return
+    can_kwargs, rig_out = info["can"], info["rig_file"]
+    click.echo(f"simulated bench of {path} (Ctrl-C to stop)")
+    for k in ("generator", "amplifier", "flowmeter"):
+        click.echo(f"  {k:10s} {info[k]}")
+    click.echo(f"  CAN bus    socketcand {can_kwargs['host']}:{can_kwargs['port']}, "
+               f"bus {can_kwargs['channel']!r}  (python-can: {can_kwargs})")
+    click.echo(f"  rig file   {rig_out}   (rig run PROTOCOL --rig {rig_out})")
 
 
 @sim.command("set")
