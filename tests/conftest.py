@@ -1,0 +1,125 @@
+"""The two lanes of the suite: `system` marks the tests that run the simulated rig.
+
+A test is `system` when it runs a real or simulated bus, socket or pseudo-terminal, a `rig`
+subprocess, the Runner on the simulated Rig, the model twin's process, or renders a report; the
+rest is the fast lane (`pytest -m "not system"`, under a minute): every physics function, the
+protocol parser, the session writer and reader on the fake rig, the drivers' codecs against
+recorded exchanges. The marker is set here from the tables below (by what each test does, and its
+measured duration), never by hand in the test files, so a test moved between files keeps its lane
+by a one-line change here. `pytest -q` runs both lanes.
+"""
+from __future__ import annotations
+
+import ast
+from functools import cache
+from pathlib import Path
+
+import pytest
+
+TESTS = Path(__file__).resolve().parent
+
+#: Whole folders and modules (paths relative to tests/) in the system lane.
+SYSTEM_MODULES: frozenset[str] = frozenset({
+    "rig/cli/",                          # `rig` subprocesses and full runs on the simulated rig
+    "drivers/test_rig.py",               # the assembled simulated Rig, its process and ptys
+    "drivers/sim/test_canhub.py",        # the simulated bus served as socketcand on 127.0.0.1
+    "drivers/sim/test_flowmeter_sim.py",  # the simulated meter on a pty (raw frames, pymodbus)
+    "drivers/sim/test_siggen_sim.py",    # the simulated generator over TCP, a VISA client
+    "model/test_compile.py",             # compiles the model in fresh interpreters
+    "rig/live/test_stream.py",           # the rerun stream and its process
+    "rig/live/test_twin.py",             # the model twin's process beside the simulated rig
+    "rig/live/test_residuals.py",        # runs with the twin, residual trips
+    "rig/offline/test_report.py",        # renders the report (headless Chromium)
+    "rig/offline/test_export.py",        # runs a session, then `rig export` (and readers)
+    "rig/offline/test_fit.py",           # sessions recorded on the simulated rig, fitted
+    "rig/offline/test_trend.py",         # several sessions run by the Runner
+    "rig/offline/test_executor.py",      # local worker processes and a dask cluster
+    "rig/run/test_fault_schedule.py",    # `rig run` with scheduled faults
+    "rig/session/test_disk.py",          # a run that fills a small file system
+})
+
+#: Single tests (tests/-relative module path :: function name) in the system lane, from modules
+#: that are otherwise fast.
+SYSTEM_TESTS: frozenset[str] = frozenset({
+    "drivers/test_can_master.py::test_real_bus_kwargs_and_a_bus_that_cannot_open",
+    "drivers/test_can_master.py::test_sync_timer_and_timebase_by_interface",
+    "drivers/test_can_master.py::test_listener_sees_sync_from_another_bus_only",
+    "drivers/test_riglike.py::test_instances_conform",            # opens the simulated Rig
+    # the SYNC producer against the wall clock (real-time timing)
+    "drivers/test_canbus.py::test_sync_real_time_never_waits_and_does_not_drift",
+    "drivers/test_canbus.py::test_sync_catches_up_after_a_stall_without_skipping_or_bursting",
+    "drivers/test_canbus.py::test_sync_skips_slots_after_a_long_stall",
+    "drivers/test_canbus.py::test_sync_periodic_timer_uses_python_can_send_periodic",
+    "drivers/test_can_master.py::test_real_time_on_the_bus_order_every_sample_at_its_sync_time",
+    "drivers/test_can_master.py::test_adapter_clock_stamps_mapped_by_the_estimated_offset",
+    # the driver against the simulated meter or generator on a pty or a socket
+    "drivers/test_flowmeter.py::test_sim_sitrans_preset_end_to_end",
+    "drivers/test_flowmeter.py::test_legacy_rig_settings_agree_between_driver_and_sim",
+    "drivers/test_flowmeter.py::test_rig_file_map_against_the_simulated_promass",
+    "drivers/test_siggen.py::test_siggen_sim_settings_conflict_raises_and_leaves_state",
+    "drivers/test_siggen.py::test_siggen_over_tcp_socket_url",
+    "drivers/test_plant.py::test_real_time_thread_keeps_ahead_of_the_wall_clock",
+    "drivers/test_riglike.py::test_a_type_checker_agrees",        # mypy in a subprocess
+    "rig/run/test_protocol.py::test_cli_subprocess_exit_code",
+    "rig/run/test_runner.py::test_trip_on_the_simulated_rig_puts_it_in_the_safe_state",
+    "rig/run/test_runner.py::test_prompts_on_the_simulated_rig_set_the_plant",
+    "rig/run/test_runner.py::test_a_ramp_longer_than_its_settle_delays_the_measurement",  # 10 s
+    "rig/session/test_store.py::test_kill_9_leaves_a_readable_file",
+    "rig/session/test_store.py::test_kill_9_while_creating_leaves_no_broken_session",
+    "rig/session/test_files.py::test_h5dump_and_h5ls_read_a_real_session",
+    "rig/session/test_files.py::test_recover_clears_the_flag_of_a_session_killed_with_sigkill",
+    "rig/session/test_files.py::test_rig_sessions_recovers_crashed_sessions_and_says_so",
+    "rig/session/test_files.py::test_rig_sessions_removes_what_killed_writers_left",
+    "rig/session/test_files.py::test_untrusted_files_give_one_line_and_exit_2",
+})
+
+
+#: Fixtures that put the simulated instrument on a pty against its driver, or run the real plant:
+#: every test that requests one is in the system lane (tests/drivers/test_*.py, "-- against the
+#: simulator over a pty" halves).
+SYSTEM_FIXTURES: frozenset[str] = frozenset({"sim_amp", "sim_meter", "sim_gen", "real_plant"})
+
+
+@cache
+def _test_names(module: Path) -> frozenset[str]:
+    """The test functions and methods defined in a test module."""
+    tree = ast.parse(module.read_text(encoding="utf-8"))
+    return frozenset(n.name for n in ast.walk(tree)
+                     if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef))
+
+
+def _check_tables() -> None:
+    """Every entry names a file (or folder) and a test that exist: a test renamed or moved must
+    not fall silently into the fast lane's other side."""
+    stale = [m for m in SYSTEM_MODULES if not (TESTS / m).exists()]
+    for entry in SYSTEM_TESTS:
+        module, name = entry.split("::")
+        if not (TESTS / module).is_file() or name not in _test_names(TESTS / module):
+            stale.append(entry)
+    if stale:
+        raise pytest.UsageError("tests/conftest.py names tests that do not exist: "
+                                + ", ".join(sorted(stale)))
+
+
+def is_system(module: str, name: str, fixtures: frozenset[str] = frozenset()) -> bool:
+    """module: the test file relative to tests/ (posix); name: the test function's name;
+    fixtures: the fixtures it requests."""
+    return (f"{module}::{name}" in SYSTEM_TESTS
+            or bool(fixtures & SYSTEM_FIXTURES)
+            or any(module == m or (m.endswith("/") and module.startswith(m))
+                   for m in SYSTEM_MODULES))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    _check_tables()
+    for item in items:
+        try:
+            module = item.path.resolve().relative_to(TESTS).as_posix()
+        except ValueError:               # not under tests/
+            continue
+        if isinstance(item, pytest.Function):
+            name, fixtures = item.originalname, frozenset(item.fixturenames)
+        else:
+            name, fixtures = item.name, frozenset()
+        if is_system(module, name, fixtures):
+            item.add_marker(pytest.mark.system)
