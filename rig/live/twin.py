@@ -15,28 +15,29 @@ measured coil current's fundamental (least squares over the first few cycles) mi
 amplifier's own phase lag arg G(j 2 pi f) (eq 1). With `drive="current"` the model is driven by
 the measured coil current itself instead (then the coil current has no residual).
 
-`TwinCore` is the same thing without a process (used by the process, by `rig report` offline and
-by the tests).
+`TwinCore` (here) is the same thing without a process (used by the process, by `rig report`
+offline and by the tests); `TwinProcess` (rig.live.twin_process, importable from here too) runs it
+in its own process.
 """
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
-import os
-import queue
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from model import M3S_TO_LPM
+from rig.live.twin_process import SILENT_S, TwinProcess
 from rig.run.flow import flow_from_displacement
+
+__all__ = ["CHANNEL_MAP", "RELATIVE", "X_REF_GUARD_S", "StepInput", "TwinCore", "TwinProcess",
+           "SILENT_S", "cycle_window", "fundamental_phase", "residual_stats"]
 
 # measured channel -> model signal
 CHANNEL_MAP = {"p_ch": "p_ch", "p_h": "p_h", "p_l": "p_l", "p_acc": "p_acc", "x_L": "x_L",
                "v_L": "v_L", "i_coil": "i", "flow": "flow"}
 RELATIVE = {"x_L"}            # compared as displacement from the start of the step's drive
 X_REF_GUARD_S = 2e-3          # x_L is referenced and compared from this long after the drive on
-M3S_TO_LPM = 60_000.0
 
 
 @dataclass
@@ -378,180 +379,3 @@ class TwinCore:
         if st is None or self._done(st):
             return 0.0
         return max(0.0, self.latest_measured_s - st.t_done)
-
-
-# ------------------------------------------------------------------------------------------
-def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
-    # first: no Ctrl-C (the rig's process owns it), and end with the rig's process, whatever
-    # this one is doing (the warm-up compiles the model for seconds)
-    from drivers.children import child_init
-    child_init(parent_pid, pdeath=pdeath, name="meha-twin")
-    import os
-    outq.cancel_join_thread()  # the end never waits for a reader that stopped reading
-    try:
-        os.nice(10)            # acquisition first: the twin only gets the CPU acquisition leaves
-    except OSError:
-        pass
-    from model import Params
-    core = TwinCore(Params(**params_dict), drive=drive)
-    core.warm_up()
-    outq.put(("ready", None, None))
-    finishing: set[int] = set()
-    last_lag = 0.0
-    while True:
-        try:
-            busy = core.step_compute()
-        except Exception as e:                              # noqa: BLE001 - report, keep serving
-            outq.put(("error", core.current, repr(e)))
-            busy = False
-            if core.current is not None:
-                core.steps[core.current].pending.clear()
-        for item in core.take_output():
-            outq.put(item)
-        for i in list(finishing):
-            r = core.finish_step(i)
-            if r is not None:
-                outq.put(("result", i, r))
-                finishing.discard(i)
-        now = time.monotonic()
-        if now - last_lag > 0.1:
-            outq.put(("lag", core.current, core.lag_s()))
-            last_lag = now
-        try:
-            msg = inq.get(timeout=0 if busy else 0.02)
-        except queue.Empty:
-            continue
-        while msg is not None:
-            kind, arg = msg
-            if kind == "stop":
-                outq.put(("stopped", None, None))
-                return
-            if kind == "step":
-                core.begin_step(arg)
-            elif kind == "blocks":
-                core.feed(arg)
-            elif kind == "measure":
-                core.set_measure_window(*arg)
-                finishing.add(arg[0])
-            try:
-                msg = inq.get_nowait()
-            except queue.Empty:
-                msg = None
-
-
-#: a started twin that says nothing for this long is taken as hung (it reports every 0.1 s; at
-#: nice 10 on a loaded 2-core machine it may be starved for a while, hence the margin)
-SILENT_S = 10.0
-
-
-class TwinProcess:
-    """The twin in a separate process. Every call returns at once."""
-
-    def __init__(self, params, *, drive: str = "voltage"):
-        from drivers.children import spawning
-        ctx = mp.get_context("spawn")
-        self._in, self._out = ctx.Queue(), ctx.Queue()
-        # the end of this process never waits for the feeder thread of `_in`: with the twin
-        # gone or hung it blocks for ever on a full pipe (seen: > 7 min in the exit handler)
-        self._in.cancel_join_thread()
-        self._gone: str | None = None           # why the twin's process ended early
-        self._closed: str | None = None         # how close() ended it
-        self._heard = time.monotonic()          # when it last said anything
-        with spawning() as pdeath:
-            self._proc = ctx.Process(target=_worker, name="meha-twin", daemon=True,
-                                     args=(self._in, self._out, params.as_dict(), drive,
-                                           os.getpid(), pdeath))
-            self._proc.start()
-        self.lag_s = 0.0
-        self.max_lag_s = 0.0
-        self.errors: list[str] = []
-        self.results: dict[int, dict] = {}
-        self.ready = False
-        self._batch: list = []
-        self._batch_t = time.monotonic()
-
-    def feed(self, blocks, batch_s: float = 0.05) -> None:
-        """Queue blocks for the twin; they go over in batches every batch_s (wall time), so the
-        pickling costs the acquisition process one call per batch, not per poll."""
-        self._batch.extend(blocks)
-        now = time.monotonic()
-        if self._batch and now - self._batch_t >= batch_s:
-            self._flush_batch(now)
-
-    @property
-    def alive(self) -> bool:
-        """The twin's process is running and answering. Once it has ended (killed, crashed) or
-        has said nothing for SILENT_S after its start (hung: it reports its lag every 0.1 s),
-        nothing more is queued for it (a queue nobody reads only grows), nobody waits for its
-        results, `close` ends it, and the reason is in `errors`."""
-        if self._gone is None:
-            if not self._proc.is_alive():
-                self._gone = f"the twin's process ended (exit code {self._proc.exitcode})"
-            elif (self.ready and time.monotonic() - self._heard > SILENT_S
-                  and self._out.empty()):
-                self._gone = f"the twin's process stopped answering (nothing for {SILENT_S:g} s)"
-            if self._gone is not None:
-                self.errors.append(self._gone)
-        return self._gone is None
-
-    def _put(self, item: tuple) -> None:
-        if self._closed is None and self.alive:
-            self._in.put(item)
-
-    def _flush_batch(self, now: float | None = None) -> None:
-        if self._batch:
-            self._put(("blocks", self._batch))
-            self._batch = []
-        self._batch_t = time.monotonic() if now is None else now
-
-    def begin_step(self, inp: StepInput) -> None:
-        self._flush_batch()
-        self._put(("step", inp))
-
-    def end_measure(self, index: int, t0: float, t1: float) -> None:
-        self._flush_batch()
-        self._put(("measure", (index, t0, t1)))
-
-    def poll(self) -> list:
-        """Model and residual blocks ready so far: [(kind, step, Block)]."""
-        out = []
-        while True:
-            try:
-                kind, i, x = self._out.get_nowait()
-            except queue.Empty:
-                return out
-            self._heard = time.monotonic()
-            if kind in ("model", "residual"):
-                out.append((kind, i, x))
-            elif kind == "lag":
-                self.lag_s = float(x)
-                self.max_lag_s = max(self.max_lag_s, self.lag_s)
-            elif kind == "result":
-                self.results[i] = x
-            elif kind == "error":
-                self.errors.append(f"step {i}: {x}")
-            elif kind == "ready":
-                self.ready = True
-
-    def wait_result(self, index: int, timeout_s: float) -> tuple[dict | None, list]:
-        """Wait (wall time) for a step's result; returns it (None if it did not come) and the
-        blocks that arrived meanwhile."""
-        self._flush_batch()
-        t_end = time.monotonic() + timeout_s
-        got = []
-        while index not in self.results and time.monotonic() < t_end and self.alive:
-            got += self.poll()
-            time.sleep(0.005)
-        got += self.poll()
-        return self.results.get(index), got
-
-    def close(self, timeout_s: float = 3.0) -> str:
-        """Stop the twin's process: asked to stop, then (after `timeout_s`, at once if it never
-        got ready: it has nothing to give) SIGTERM, then SIGKILL. Returns how it ended."""
-        from drivers.children import stop_process
-        if self._closed is not None:
-            return self._closed
-        self._put(("stop", None))
-        self._closed = stop_process(self._proc, join_s=timeout_s if self.ready else 0.0)
-        self._in.close()
-        return self._closed

@@ -1,0 +1,306 @@
+"""The rerun stream in a process of its own (`StreamProcess`), and that process's main loop.
+The caller side pickles onto a bounded queue and never blocks; the child runs an ordinary
+`rig.live.stream.Stream` at low priority and answers once it is ready and once it has closed.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+from rig.live.stream_sink import StreamStats, check_sink, kind_of
+
+log = logging.getLogger("rig.live.stream")
+
+#: how long StreamProcess.close waits for the child's answer before stopping it
+CLOSE_TIMEOUT_S = 5.0
+#: how long an orphaned stream process (the rig's process died) spends closing its sink
+ORPHAN_CLOSE_S = 3.0
+
+
+class StreamProcess:
+    """A `Stream` in a process of its own, with the same caller side (`log_*`, `close`,
+    `enabled`). Why: rerun's `send_columns` holds the GIL while it converts a batch (~2 ms per
+    10k samples); in the rig's process that showed, in live runs, as 12-130 ms stalls of the SYNC
+    master (5 of the 6 gaps over 12 ms in one timed run overlapped a batch being sent, none a
+    session write). Here the caller only pickles the blocks onto a bounded queue (a feeder
+    thread does it); the child runs an ordinary Stream (its own bounded queue, batching, the
+    sink) at low priority (nice 5: the viewer may lag and drop, acquisition may not). Never
+    blocks: a full queue drops the newest item and counts it (the child's Stream drops its
+    oldest as before). The child ignores Ctrl-C (the rig closes it after the safe state, so a
+    saved .rrd gets its footer) and closes its Stream when the rig's process dies.
+
+    `StreamProcess()` starts the process (it imports rerun at once); `open(sink, **Stream
+    arguments)` then makes the Stream (the sink is checked here, at once: a bad name or URL
+    raises). `StreamProcess(sink, ...)` does both."""
+
+    def __init__(self, sink: str | None = None, *, max_pending: int = 4000, **kw: Any) -> None:
+        import multiprocessing as mp
+        self.sink = "off"
+        self.notes: list[str] = []
+        self._dropped = {"blocks": 0, "samples": 0, "events": 0}
+        self._closed = False
+        self._opened = False
+        self._stats: StreamStats | None = None
+        self._ready: bool | None = None             # the child's sink open (None: not heard)
+        self._final: dict[str, Any] | None = None   # the child's last word, if it came early
+        self._proc = None
+        if sink is not None:
+            check_sink(sink, kw)
+        if sink == "off":
+            self._opened = True
+            return
+        from drivers.children import spawning
+        ctx = mp.get_context("spawn")
+        self._q = ctx.Queue(maxsize=max(1, int(max_pending)))
+        # the end of this process never waits for the queue's feeder thread (blocked for ever
+        # on a full pipe when the child is gone or hung)
+        self._q.cancel_join_thread()
+        self._reply, w = ctx.Pipe(duplex=False)
+        with spawning() as pdeath:
+            self._proc = ctx.Process(target=_stream_main, name="rerun-stream", daemon=True,
+                                     args=(self._q, w, os.getpid(), pdeath))
+            self._proc.start()
+        w.close()
+        if sink is not None:
+            self.open(sink, **kw)
+
+    def open(self, sink: str, **kw: Any) -> "StreamProcess":
+        """Make the child's Stream: sink and arguments as `Stream(sink, **kw)`."""
+        if self._opened:
+            raise RuntimeError("this StreamProcess is already open")
+        check_sink(sink, kw)
+        self._opened = True
+        self.sink = sink
+        if sink == "off":
+            return self
+        self._send(("open", sink, kw))
+        return self
+
+    @property
+    def enabled(self) -> bool:
+        return self.sink != "off"
+
+    def wait_ready(self, timeout_s: float = 5.0) -> bool:
+        """Wait (at most timeout_s) until the child has imported rerun and opened its sink: the
+        runner starts acquiring after that, so that the second or so of CPU the import takes does
+        not fall in the first steps. False if it failed or did not answer in time (the stream is
+        best effort: the run goes on either way)."""
+        if self._proc is None or not self._opened or self.sink == "off":
+            return True
+        if self._ready is None and self._final is None and self._reply.poll(timeout_s):
+            try:
+                got = self._reply.recv()
+            except EOFError:
+                got = {}
+            if got.get("ready"):
+                self._ready = True
+            else:
+                self._final = got
+        return bool(self._ready)
+
+    @property
+    def answered(self) -> bool:
+        """The child has answered its set-up (ready, failed, or gone): no use waiting longer."""
+        return bool(self._ready) or self._final is not None
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def _send(self, item: tuple, n_blocks: int = 0, n_samples: int = 0) -> None:
+        if self._proc is None or self._closed:
+            return
+        import queue
+        try:
+            self._q.put_nowait(item)
+        except queue.Full:
+            if n_blocks:
+                self._dropped["blocks"] += n_blocks
+                self._dropped["samples"] += n_samples
+            else:
+                self._dropped["events"] += 1
+
+    def log_blocks(self, kind: str, blocks: Iterable[Any]) -> None:
+        kind_of(kind)                     # (a bad kind raises here, in the caller)
+        bl = [b for b in blocks if len(b.t_s)]
+        if bl:
+            self._send(("blocks", kind, bl), len(bl), sum(len(b.t_s) for b in bl))
+
+    def log_step(self, *a: Any, **kw: Any) -> None:
+        self._send(("call", "log_step", a, kw))
+
+    def log_step_end(self, *a: Any, **kw: Any) -> None:
+        self._send(("call", "log_step_end", a, kw))
+
+    def log_event(self, *a: Any, **kw: Any) -> None:
+        self._send(("call", "log_event", a, kw))
+
+    def log_sweep_point(self, *a: Any, **kw: Any) -> None:
+        self._send(("call", "log_sweep_point", a, kw))
+
+    def close(self, timeout: float | None = None) -> StreamStats:
+        """Send what is queued, let the child flush and close its sink, and return its stats
+        (with what this side dropped added). Waits at most `timeout` (default CLOSE_TIMEOUT_S)
+        for the child's answer, then stops it (SIGTERM, then SIGKILL: a hung child is ended).
+        A child that has died is not waited for."""
+        if self._stats is not None:
+            return self._stats
+        self._closed = True
+        got: dict[str, Any] = {}
+        if self._proc is not None:
+            from drivers.children import stop_process
+            wait = CLOSE_TIMEOUT_S if timeout is None else float(timeout)
+            t_end = time.monotonic() + wait
+            if self._proc.is_alive():
+                try:
+                    self._q.put(("close",), timeout=min(wait, 2.0))
+                except Exception:  # noqa: BLE001 - a full queue of a hung child: give up on it
+                    self.notes.append("rerun stream process did not take the close request")
+            if self._final is not None:
+                got = self._final
+            else:
+                while True:
+                    left = t_end - time.monotonic()
+                    if self._reply.poll(max(0.0, min(0.2, left))):
+                        try:
+                            got = self._reply.recv()
+                        except EOFError:            # the child is gone
+                            got = {}
+                            break
+                        if not got.get("ready"):    # (the set-up's answer, if not waited for)
+                            break
+                        got = {}
+                    elif left <= 0 or not self._proc.is_alive():
+                        break
+            how = stop_process(self._proc, join_s=max(0.0, min(2.0, t_end - time.monotonic())))
+            if how in ("terminated", "killed"):
+                self.notes.append(f"rerun stream process did not finish closing in time; {how}")
+            elif self._proc.exitcode not in (0, None) and not got:
+                self.notes.append(f"rerun stream process ended early (exit code "
+                                  f"{self._proc.exitcode})")
+        base = {"sink": self.sink, "target": "", "queued_blocks": 0, "sent_blocks": 0,
+                "sent_samples": 0, "invalid_samples": 0, "dropped_blocks": 0,
+                "dropped_samples": 0, "dropped_events": 0, "send_calls": 0, "errors": 0,
+                "first_error": "", "notes": (),
+                # the child never answered: it died or hung (a stream never opened did not fail)
+                "failed": self._proc is not None and self.sink != "off" and not got}
+        base.update(got)
+        base["queued_blocks"] += self._dropped["blocks"]
+        base["dropped_blocks"] += self._dropped["blocks"]
+        base["dropped_samples"] += self._dropped["samples"]
+        base["dropped_events"] += self._dropped["events"]
+        base["notes"] = tuple(base["notes"]) + tuple(self.notes)
+        self._stats = StreamStats(**base)
+        if self._stats.dropped_blocks or self._stats.errors:
+            log.warning("rerun stream: %d blocks (%d samples) dropped, %d errors",
+                        self._stats.dropped_blocks, self._stats.dropped_samples, self._stats.errors)
+        return self._stats
+
+    def __enter__(self) -> "StreamProcess":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _on_orphan_handler(orphaned: threading.Event) -> Any:
+    """A handler that raises `orphaned` (once) and makes sure the process ends ORPHAN_CLOSE_S
+    later, finished or not."""
+    def on_orphan(*_: Any) -> None:
+        if not orphaned.is_set():
+            orphaned.set()
+            end = threading.Timer(ORPHAN_CLOSE_S + 0.5, os._exit, (0,))
+            end.daemon = True
+            end.start()
+    return on_orphan
+
+
+def _child_setup(parent_pid: int, pdeath: bool) -> threading.Event:
+    """First: no Ctrl-C (the rig closes the stream after the safe state). When the rig's process
+    dies the sink is closed (a saved .rrd gets its footer) within ORPHAN_CLOSE_S, then the
+    process ends: SIGTERM from the kernel (PR_SET_PDEATHSIG) or the watch thread only raise the
+    flag returned, which the main loop reads; a timer makes sure of the end. Then nice 5, and
+    rerun (and the Stream) imported."""
+    import signal
+
+    from drivers.children import child_init
+    orphaned = threading.Event()
+    on_orphan = _on_orphan_handler(orphaned)
+    signal.signal(signal.SIGTERM, on_orphan)          # also the rig's terminate(): close, end
+    child_init(parent_pid, pdeath=pdeath, death_signal=signal.SIGTERM, on_orphan=on_orphan,
+               name="rerun-stream")
+    try:
+        os.nice(5)           # acquisition first: the viewer may lag (and drop), the rig may not
+    except OSError:
+        pass
+    import rerun  # noqa: F401 - warm: the import costs about a second of CPU, spent now
+
+    import rig.live.stream  # noqa: F401 - (and the model's constants it uses), at nice 5 too
+    return orphaned
+
+
+@dataclass
+class _Child:
+    """The child's state, read by its final answer whatever ended the loop."""
+    stream: Any = None             # the Stream, once opened
+    orphan: bool = False           # the rig's process is gone
+
+
+def _serve(q: Any, reply: Any, orphaned: threading.Event, child: _Child) -> None:
+    """Take items off the queue until "close" (or the rig's process is gone): open the Stream,
+    hand it blocks and calls. After a failed set-up (answered here) it returns at once."""
+    import queue
+
+    from rig.live.stream import Stream
+    while True:
+        if orphaned.is_set():                      # the rig's process died: close the sink
+            child.orphan = True
+            return
+        try:
+            item = q.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        except (EOFError, OSError):
+            child.orphan = True
+            return
+        if item[0] == "close":
+            return
+        if item[0] == "open":
+            try:
+                child.stream = Stream(item[1], **item[2])
+            except Exception as e:  # noqa: BLE001 - reported as a failed stream, never raised
+                reply.send({"failed": True, "errors": 1,
+                            "first_error": f"set-up: {type(e).__name__}: {e}"})
+                return
+            reply.send({"ready": True})
+        elif child.stream is None:
+            continue                               # (nothing is sent before open)
+        elif item[0] == "blocks":
+            child.stream.log_blocks(item[1], item[2])
+        else:
+            getattr(child.stream, item[1])(*item[2], **item[3])   # one of its log_* methods
+
+
+def _finish(child: _Child, reply: Any) -> None:
+    """Close the Stream (an orphan's briefly) and send its stats ({} if it never opened)."""
+    s = child.stream
+    st = None if s is None else s.close(timeout=ORPHAN_CLOSE_S if child.orphan else None)
+    try:
+        reply.send({} if st is None else dict(st.__dict__))
+    except Exception:  # noqa: BLE001 - nobody left to tell
+        pass
+
+
+def _stream_main(q: Any, reply: Any, parent_pid: int, pdeath: bool = False) -> None:
+    orphaned = _child_setup(parent_pid, pdeath)
+    child = _Child()
+    try:
+        _serve(q, reply, orphaned, child)
+    finally:
+        _finish(child, reply)
+    if child.orphan:
+        os._exit(0)     # (no waiting for the queue's feeder or the viewer's threads)

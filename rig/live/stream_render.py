@@ -1,0 +1,131 @@
+"""The rerun stream's worker side: how the queued items become rerun calls on one
+`RecordingStream` (series sent column-wise, step boundaries, setpoints, events and the sweep
+curve). Used by `Stream`'s worker thread only; every call here may raise (the Stream counts it).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+from rig.live.stream_layout import (KIND_COLOR, NOT_SETPOINTS, RIG_TIME, SETPOINT_DISPLAY,
+                                    STEP_TIMELINE, display_units, to_display)
+
+
+def _g(x: float) -> str:
+    return f"{x:g}"
+
+
+class Renderer:
+    """Items in, rerun calls out, on `rec` (a rerun.RecordingStream; `rr` is the rerun module).
+    `call(what, fn, *a, **kw)` makes a rerun call that must not raise (False if it failed);
+    `count(**n)` adds to the stream's counters."""
+
+    def __init__(self, rr: Any, rec: Any, call: Callable[..., bool],
+                 count: Callable[..., None], max_call_samples: int) -> None:
+        self.rr, self.rec = rr, rec
+        self.call, self.count = call, count
+        self.max_call_samples = max_call_samples
+        self._static_sent: set[str] = set()
+
+    def _static_series(self, p: str, kind: str, name: str) -> None:
+        if p in self._static_sent:
+            return
+        self._static_sent.add(p)
+        rr = self.rr
+        self.call("series style", self.rec.log, p,
+                   rr.SeriesLines(names=[name], colors=[KIND_COLOR.get(kind, (128, 128, 128))],
+                                  widths=[1.5]), static=True)
+
+    def series(self, p: str, kind: str, channel: str, units: str, blocks: list[Any]) -> None:
+        rr = self.rr
+        du, _ = display_units(units)
+        t = np.concatenate([np.asarray(b.t_s, dtype=np.float64) for b in blocks])
+        v = np.concatenate([np.asarray(b.value, dtype=np.float64) for b in blocks])
+        ok = np.concatenate([np.asarray(b.valid, dtype=bool) for b in blocks])
+        ok &= np.isfinite(v) & np.isfinite(t)
+        n_bad = int(ok.size - np.count_nonzero(ok))
+        self.count(invalid_samples=n_bad, sent_blocks=len(blocks))
+        if not ok.any():
+            return
+        t, v = t[ok], v[ok]
+        self._static_series(p, kind, f"{channel} {kind} [{du}]")
+        ns = np.rint(t * 1e9).astype(np.int64).view("timedelta64[ns]")
+        v = to_display(units, v)
+        # at most max_call_samples per call: a send_columns call holds the GIL for about its
+        # length (~2 ms per 10k samples), and acquisition threads must not wait behind it
+        for a in range(0, v.size, self.max_call_samples):
+            z = slice(a, a + self.max_call_samples)
+            if self.call("send_columns", self.rec.send_columns, p,
+                          indexes=[rr.TimeColumn(RIG_TIME, duration=ns[z])],
+                          columns=rr.Scalars.columns(scalars=v[z])):
+                self.count(send_calls=1, sent_samples=int(v[z].size))
+
+    def _set_times(self, t_s: float | None, step: int | None) -> None:
+        rec = self.rec
+        rec.reset_time()
+        if t_s is not None and math.isfinite(t_s):
+            rec.set_time(RIG_TIME, duration=np.timedelta64(int(round(t_s * 1e9)), "ns"))
+        if step is not None:
+            rec.set_time(STEP_TIMELINE, sequence=int(step))
+
+    def step(self, index: int, setpoints: dict[str, Any], t_s: float | None,
+                 label: str) -> None:
+        rr, rec = self.rr, self.rec
+        self._set_times(t_s, index)
+        parts = []
+        for k, v in setpoints.items():
+            if k in NOT_SETPOINTS:
+                continue
+            try:
+                x = float(v)
+            except (TypeError, ValueError):
+                continue
+            name, u = SETPOINT_DISPLAY.get(k, (k, ""))
+            x = to_display(u, x)
+            parts.append(f"{name}={_g(x)}")
+            p = f"/steps/setpoints/{name}"
+            if p not in self._static_sent:
+                self._static_sent.add(p)
+                rec.log(p, rr.SeriesPoints(names=[name], marker_sizes=[3.0]), static=True)
+            rec.log(p, rr.Scalars(x))
+        text = f"step {index} begins" + (f" ({label})" if label else "") + ": " + ", ".join(parts)
+        rec.log("/steps/log", rr.TextLog(text, level="INFO"))
+        rec.reset_time()
+
+    def step_end(self, index: int, status: str, t_s: float | None, reason: str) -> None:
+        rr, rec = self.rr, self.rec
+        self._set_times(t_s, index)
+        level = "INFO" if status == "completed" else "WARN"
+        rec.log("/steps/log", rr.TextLog(f"step {index} {status}" + (f": {reason}" if reason
+                                                                      else ""), level=level))
+        rec.reset_time()
+
+    def event(self, text: str, t_s: float | None, level: str, step: int | None) -> None:
+        self._set_times(t_s, step)
+        self.rec.log("/steps/log", self.rr.TextLog(text, level=level))
+        self.rec.reset_time()
+
+    def sweep(self, axis: str, x: float, measured: float, model: float | None, step: int,
+                  t_s: float | None) -> None:
+        rr, rec = self.rr, self.rec
+        idx = [rr.TimeColumn(STEP_TIMELINE, sequence=[step]),
+               rr.TimeColumn(f"sweep_{axis}_x1000", sequence=[int(round(x * 1000))])]
+        if t_s is not None and math.isfinite(t_s):
+            idx.append(rr.TimeColumn(RIG_TIME, duration=np.array([int(round(t_s * 1e9))],
+                                                                  dtype="timedelta64[ns]")))
+        series = [("/sweep/flow/measured", measured, "measured"), ("/sweep/flow/model", model,
+                                                                    "model")]
+        for p, val, kind in series:
+            if val is None or not math.isfinite(val):
+                continue
+            if p not in self._static_sent:
+                self._static_sent.add(p)
+                rec.log(p, rr.SeriesPoints(names=[f"flow {kind} [L/min]"],
+                                           colors=[KIND_COLOR[kind]], marker_sizes=[4.0]),
+                        static=True)
+            rec.send_columns(p, indexes=idx, columns=rr.Scalars.columns(scalars=[val]))
+        rec.send_columns(f"/sweep/x/{axis}", indexes=idx, columns=rr.Scalars.columns(scalars=[x]))
+
+
