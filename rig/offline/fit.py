@@ -1,7 +1,8 @@
 """Parameter identification: least squares of the model against recorded sessions (`rig fit`).
 
 Pure: recorded steps in, a `FitResult` out; model evaluations go through `rig.offline.executor.Executor`
-(this process, local worker processes or a Dask cluster: the same numbers, jobs are pure).
+(this process, local worker processes or a Dask cluster: the same numbers, jobs are pure). The
+sessions are read by `rig.offline.fit_data.load_sessions` (its names are importable from here).
 
 Method
 ------
@@ -33,9 +34,7 @@ Method
 from __future__ import annotations
 
 import difflib
-import hashlib
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -45,152 +44,19 @@ import numpy as np
 from model import Conditions, ModelError, Params
 from model.params import ParameterSet
 
-from rig.offline.executor import Executor, Job, OfflineError, StepPoint, run_job, session_params, session_points
+from rig.offline.executor import Executor, Job, run_job
+from rig.offline.fit_data import (MAX_WAVE_SAMPLES, WAVEFORM_CHANNELS, FitData, FitError, FitStep,
+                                  MeasuredWave, SessionRef, load_sessions, sha256_file)
 
-#: waveform channels compared with --waveforms by default (a channel of both the session and the model)
-WAVEFORM_CHANNELS: tuple[str, ...] = ("p_h",)
+__all__ = ["WAVEFORM_CHANNELS", "WAVEFORM_CHOICES", "MAX_WAVE_SAMPLES", "PHASE_GRID", "FitError",
+           "SessionRef", "MeasuredWave", "FitStep", "FitData", "sha256_file", "load_sessions",
+           "FitJob", "waveform_residuals", "run_fit_job", "FitOptions", "FitParameter",
+           "StepResidual", "FitResult", "check_names", "fit", "fitted_yaml"]
+
 #: the channels --waveform-channels may name (pressures: the same name in the session and the model)
 WAVEFORM_CHOICES: tuple[str, ...] = ("p_h", "p_ch", "p_l")
-#: at most this many measured samples per step and channel (evenly thinned beyond)
-MAX_WAVE_SAMPLES = 400
 #: time shifts per drive period tried in the waveform alignment (refined by a parabola)
 PHASE_GRID = 256
-
-
-class FitError(ValueError):
-    """The fit cannot be made as asked (unknown or non-identifiable parameter, no usable steps)."""
-
-
-# -- inputs -----------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class SessionRef:
-    path: str
-    sha256: str
-    protocol: str
-    steps_used: int
-
-
-@dataclass(frozen=True)
-class MeasuredWave:
-    """One channel's samples over a step's measure window; time from the start of the step's
-    drive ramp (the piston is recentred then), which is t = 0 of the model's run."""
-    channel: str
-    units: str
-    t_s: np.ndarray
-    value: np.ndarray
-
-    @property
-    def ptp(self) -> float:
-        return float(np.ptp(self.value)) if self.value.size else math.nan
-
-
-@dataclass(frozen=True)
-class FitStep:
-    """A recorded step as the fit sees it."""
-    session: int                   # index into the sessions
-    index: int                     # step index in its session
-    conditions: Conditions
-    measured_flow_lpm: float
-    waves: tuple[MeasuredWave, ...] = ()
-
-
-@dataclass(frozen=True)
-class FitData:
-    steps: tuple[FitStep, ...]
-    params: Params                 # what the sessions ran with (their stored parameter file)
-    param_text: str | None         # that file's text (the base of the fitted file)
-    sessions: tuple[SessionRef, ...]
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _measured_waves(session: Any, point: StepPoint, channels: Sequence[str]) -> tuple[MeasuredWave, ...]:
-    t_end = point.measured.get("t_end_s", math.nan)
-    # the measure window the runner recorded (the last step's group runs on to the safe state,
-    # so its t_end_s is later); older sessions: the measure_s before the step's end
-    m0 = point.measured.get("measure_start_s", math.nan)
-    m1 = point.measured.get("measure_end_s", math.nan)
-    out = []
-    for ch in channels:
-        try:
-            c = session.channel(point.index, ch)
-        except KeyError:
-            raise FitError(f"{session.path}: step {point.index} has no '{ch}' channel "
-                           f"(needed by --waveforms)") from None
-        if math.isfinite(m0) and math.isfinite(m1):
-            t0, t1 = m0, m1
-        else:
-            t1 = t_end if math.isfinite(t_end) else (float(c.time[-1]) if c.time.size else math.nan)
-            t0 = t1 - point.measure_s
-        t_ramp = t0 - point.lead_s
-        sel = c.valid & np.isfinite(c.value) & (c.time >= t0) & (c.time <= t1)
-        t, v = c.time[sel] - t_ramp, c.value[sel]
-        if t.size > MAX_WAVE_SAMPLES:
-            k = np.linspace(0, t.size - 1, MAX_WAVE_SAMPLES).round().astype(int)
-            t, v = t[k], v[k]
-        if t.size < 8:
-            raise FitError(f"{session.path}: step {point.index}: only {t.size} valid '{ch}' "
-                           f"samples in the measure window (--waveforms needs some)")
-        out.append(MeasuredWave(ch, c.units, np.ascontiguousarray(t), np.ascontiguousarray(v)))
-    return tuple(out)
-
-
-def load_sessions(paths: Sequence[str | os.PathLike], waveforms: bool = False,
-                  channels: Sequence[str] = WAVEFORM_CHANNELS) -> FitData:
-    """The completed steps of every session with a finite measured flow, the sessions' model
-    parameters (they must agree) and each file's SHA-256."""
-    from rig import session as S
-    steps: list[FitStep] = []
-    refs: list[SessionRef] = []
-    params: Params | None = None
-    text: str | None = None
-    for k, path in enumerate(paths):
-        path = Path(path)
-        if not path.is_file():
-            raise FitError(f"{path}: no such session file")
-        try:
-            sess = S.open(path)
-        except S.SessionFileError as e:
-            raise FitError(str(e)) from None
-        except (OSError, ValueError) as e:
-            raise FitError(f"{path}: not a meha-rig session file ({e})") from None
-        try:
-            sess.check()          # a damaged file fails here, before any model runs
-        except S.SessionFileError as e:
-            sess.close()
-            raise FitError(str(e)) from None
-        with sess:
-            try:
-                points = session_points(sess)
-                p = session_params(sess)
-            except OfflineError as e:
-                raise FitError(str(e)) from None
-            if params is None:
-                params, text = p, sess.files.get("parameters.yaml")
-            elif p != params:
-                diff = sorted(n for n, v in p.as_dict().items() if getattr(params, n) != v)
-                raise FitError(f"{path}: ran with other model parameters than {paths[0]} "
-                               f"(differ: {', '.join(diff)}); fit such sessions separately")
-            used = 0
-            for pt in points:
-                q = pt.measured.get("flow_lpm", math.nan)
-                if not math.isfinite(q):
-                    continue
-                waves = _measured_waves(sess, pt, channels) if waveforms else ()
-                steps.append(FitStep(k, pt.index, pt.conditions, q, waves))
-                used += 1
-            refs.append(SessionRef(str(path), sha256_file(path), sess.protocol, used))
-    if not steps:
-        raise FitError(f"no completed step with a measured flow in {', '.join(map(str, paths))}")
-    assert params is not None
-    return FitData(tuple(steps), params, text, tuple(refs))
 
 
 # -- model jobs (run in workers: importable, pure) --------------------------------------------------

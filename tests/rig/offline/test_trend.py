@@ -144,7 +144,7 @@ def test_a_phase_locked_step_leaves_its_peaks_and_means_out():
         rec = T.SessionRecord("s.h5", None, "p", "completed",
                               (T.StepFeatures(0, cond(f), tuple(x)),), 1000.0)
         band = T.FeatureBand(tuple([1.0] * n), tuple([1.0] * n))
-        base = T.Baseline("b", (), {}, {T._cond_key(st.conditions): band}, {})
+        base = T.Baseline("b", (), {}, {T.cond_key(st.conditions): band}, {})
         J = np.zeros((2, 1, n))
         J[0, 0, names.index("flow")] = 40.0          # a: +5 % moves flow by 2 sigma
         J[1, 0, names.index("i_coil peak")] = 400.0   # b: +5 % moves the peak current by 20 sigma
