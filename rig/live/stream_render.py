@@ -35,10 +35,11 @@ class Renderer:
         self._static_sent.add(p)
         rr = self.rr
         self.call("series style", self.rec.log, p,
-                   rr.SeriesLines(names=[name], colors=[KIND_COLOR.get(kind, (128, 128, 128))],
-                                  widths=[1.5]), static=True)
+                  rr.SeriesLines(names=[name], colors=[KIND_COLOR.get(kind, (128, 128, 128))],
+                                 widths=[1.5]), static=True)
 
     def series(self, p: str, kind: str, channel: str, units: str, blocks: list[Any]) -> None:
+        """One entity's queued blocks in send_columns calls (invalid samples left out)."""
         rr = self.rr
         du, _ = display_units(units)
         t = np.concatenate([np.asarray(b.t_s, dtype=np.float64) for b in blocks])
@@ -58,8 +59,8 @@ class Renderer:
         for a in range(0, v.size, self.max_call_samples):
             z = slice(a, a + self.max_call_samples)
             if self.call("send_columns", self.rec.send_columns, p,
-                          indexes=[rr.TimeColumn(RIG_TIME, duration=ns[z])],
-                          columns=rr.Scalars.columns(scalars=v[z])):
+                         indexes=[rr.TimeColumn(RIG_TIME, duration=ns[z])],
+                         columns=rr.Scalars.columns(scalars=v[z])):
                 self.count(send_calls=1, sent_samples=int(v[z].size))
 
     def _set_times(self, t_s: float | None, step: int | None) -> None:

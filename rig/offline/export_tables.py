@@ -1,0 +1,110 @@
+"""The CSV and parquet writers (pandas, pyarrow): the groups merged into one table per kind and
+time base (`tables`), one file per table beside the named one; each column's unit and source in
+the CSV's comment header or the parquet schema's field metadata.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rig.offline.export_data import KIND_LABEL, ChannelData, ExportData, rate_text, step_comment
+
+@dataclass(frozen=True)
+class Table:
+    """One table per kind and time base (rate): step, time and each channel."""
+    name: str
+    kind: str
+    time_s: np.ndarray
+    step: np.ndarray
+    channels: tuple[ChannelData, ...]
+    acquisitions: tuple[str, ...] = field(default_factory=tuple)
+
+
+def tables(data: ExportData) -> list[Table]:
+    """The groups merged per kind where their stamps are the same (the CAN sensors and the
+    analog-input node share the SYNC): one table per rate."""
+    out: list[Table] = []
+    for g in data.groups:
+        for k, t in enumerate(out):
+            if t.kind == g.kind and t.time_s.shape == g.time_s.shape and np.array_equal(
+                    t.time_s, g.time_s) and np.array_equal(t.step, g.step):
+                out[k] = Table(t.name, t.kind, t.time_s, t.step, t.channels + g.channels,
+                               t.acquisitions + (g.acquisition,))
+                break
+        else:
+            out.append(Table(g.name, g.kind, g.time_s, g.step, g.channels, (g.acquisition,)))
+    return out
+
+
+def csv_column(name: str, units: str) -> str:
+    return f"{name} [{units}]" if units else name
+
+
+def table_frame(t: Table):
+    import pandas as pd
+    cols: dict[str, np.ndarray] = {"step": t.step, csv_column("time", "s"): t.time_s}
+    for c in t.channels:
+        cols[csv_column(c.name, c.units)] = c.value
+        if not c.valid.all():
+            cols[f"{c.name} valid"] = c.valid.astype(np.uint8)
+    return pd.DataFrame(cols)
+
+
+def table_path(out: Path, t: Table) -> Path:
+    return out.with_name(f"{out.stem}_{t.name}{out.suffix}")
+
+
+def _header_lines(data: ExportData, t: Table) -> list[str]:
+    lines = [f"# meha-rig session {data.path.name}: {KIND_LABEL.get(t.kind, t.kind)} samples, "
+             f"{rate_text(t.time_s)} ({', '.join(t.acquisitions)})"]
+    if data.crashed:
+        lines.append(f"# CRASHED session: {data.reason}")
+    for c in t.channels:
+        lines.append(f"# {c.name} [{c.units}]: {c.source.describe()}")
+    for k, v in data.provenance.items():
+        lines.append(f"# {k}: {str(v).replace(chr(10), ' ')}")
+    return lines
+
+
+def write_csv(data: ExportData, out: Path) -> list[Path]:
+    paths = []
+    for t in tables(data):
+        p = table_path(out, t)
+        df = table_frame(t)
+        with p.open("w", encoding="utf-8", newline="") as fh:
+            fh.write("\n".join(_header_lines(data, t)) + "\n")
+            # float_format None: pandas writes repr(), the shortest text that reads back to the
+            # same float64
+            df.to_csv(fh, index=False)
+        paths.append(p)
+    return paths
+
+
+def write_parquet(data: ExportData, out: Path) -> list[Path]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    paths = []
+    for t in tables(data):
+        p = table_path(out, t)
+        df = table_frame(t)
+        tab = pa.Table.from_pandas(df, preserve_index=False)
+        units = {"step": "", csv_column("time", "s"): "s"}
+        desc = {csv_column("time", "s"): "rig clock"}
+        for c in t.channels:
+            units[csv_column(c.name, c.units)] = c.units
+            desc[csv_column(c.name, c.units)] = c.source.describe()
+        fields = [f.with_metadata({b"unit": units.get(f.name, "").encode(),
+                                   b"description": desc.get(f.name, "").encode()})
+                  for f in tab.schema]
+        meta = dict(tab.schema.metadata or {})
+        meta[b"meha_rig"] = json.dumps({"session": data.path.name, "kind": KIND_LABEL.get(
+            t.kind, t.kind), "acquisitions": list(t.acquisitions), "status": data.status,
+            "crashed": data.crashed, "reason": data.reason, "provenance": data.provenance,
+            "steps": [json.loads(step_comment(b)) for b in data.steps]}).encode()
+        tab = tab.cast(pa.schema(fields, metadata=meta))
+        pq.write_table(tab, p)
+        paths.append(p)
+    return paths

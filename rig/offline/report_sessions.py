@@ -1,0 +1,250 @@
+"""The offline report's reading of a session: opening it with errors that name the file, its
+provenance, the swept axis and curve groups, its series by time (`SeriesReader`), and each step's
+measure window (recorded, or for older sessions estimated: `measure_window`).
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from rig.offline.executor import StepPoint, session_points
+from rig.offline.report_data import HIDDEN_EVENTS, SETPOINTS, Provenance, ReportError, Series, Window
+from rig.offline.windows import measure_window_s, recorded_window
+
+def open_session(path: str | Path) -> Any:
+    """rig.session.open with errors that name the file (missing, not HDF5, not a session, no
+    completed steps)."""
+    from rig import session as S
+    p = Path(path)
+    if not p.exists():
+        raise ReportError(f"{p}: no such file")
+    if not p.is_file():
+        raise ReportError(f"{p}: not a file")
+    try:
+        s = S.open(p)
+    except ValueError as e:
+        raise ReportError(str(e)) from None
+    try:
+        s.check()                 # a damaged file fails here, before any model runs
+    except S.SessionFileError as e:
+        s.close()
+        raise ReportError(str(e)) from None
+    except OSError as e:
+        raise ReportError(f"{p}: not a meha-rig session file (cannot be read as HDF5: "
+                          f"{str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    try:
+        points = session_points(s)
+    except Exception as e:                       # noqa: BLE001 - a broken table, said plainly
+        s.close()
+        raise ReportError(f"{p}: its step summary cannot be read: {e}") from None
+    if not points:
+        status = s.status
+        s.close()
+        raise ReportError(f"{p}: no completed steps (session {status}): nothing to report")
+    return s
+
+
+def iso_utc(t: _dt.datetime | None) -> str:
+    return "" if t is None else t.astimezone(_dt.timezone.utc).isoformat(
+        timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _description(protocol_text: str) -> str:
+    try:
+        import yaml
+        doc = yaml.safe_load(protocol_text)
+        return str(doc.get("description", "")) if isinstance(doc, dict) else ""
+    except Exception:                            # noqa: BLE001 - a description is optional
+        return ""
+
+
+def provenance(s: Any) -> Provenance:
+    """Who, what and how of a session; for one that did not complete, where it stopped and why."""
+    meta = s.meta
+    files_text = s.files
+    verified = s.verify()
+    sha = meta.get("sha256") or {}
+    files = {k: {"sha256": sha.get(k, ""), "bytes": len(v.encode("utf-8")),
+                 "verified": bool(verified.get(k, False))} for k, v in files_text.items()}
+    steps = s.steps
+    done = [st for st in steps if st.status == "completed"]
+    ev = s.events
+    events = []
+    for _, e in ev.iterrows():
+        if str(e["kind"]) in HIDDEN_EVENTS:
+            continue
+        events.append({"t_s": float(e["t_s"]), "time_utc": str(e["time"]),
+                       "step": int(e["step"]), "kind": str(e["kind"]),
+                       "message": str(e["message"])})
+    status = s.status
+    stopped = None
+    if status != "completed":
+        bad = [st for st in steps if st.status not in ("completed", "not run")]
+        st = bad[0] if bad else None
+        kinds = {"trip", "aborted", "failed", "error", "interrupted", "residual_abort"}
+        stopped = {"step": st.index if st else None, "step_status": st.status if st else None,
+                   "step_label": (st.attrs.get("label") or "") if st else None,
+                   "reason": s.reason or (st.results.get("reason", "") if st else ""),
+                   "events": [e for e in events if e["kind"] in kinds]}
+        if status == "crashed" and not stopped["reason"]:
+            stopped["reason"] = "the writer stopped without closing the file (killed or lost power)"
+    ptext = files_text.get("protocol.yaml", "")
+    return Provenance(
+        path=str(s.path), name=Path(s.path).stem, protocol=str(meta.get("protocol", "")),
+        description=_description(ptext), status=status, reason=s.reason,
+        started_utc=iso_utc(s.started), ended_utc=iso_utc(s.ended), duration_s=s.duration_s,
+        n_steps=int(s.n_steps), steps_completed=len(done),
+        package_version=str(meta.get("package_version", "")),
+        git_commit=str(meta.get("git_commit", "")), host=str(meta.get("host", "")),
+        rig=str(meta.get("rig_name", "")),
+        simulated=bool(meta["rig_simulated"]) if "rig_simulated" in meta else None,
+        fast=bool(meta["fast"]) if "fast" in meta else None,
+        files=files, stopped_at=stopped, events=events)
+
+
+def swept_axis(points: Sequence[StepPoint]) -> str:
+    """The setpoint with the most distinct values (ties: frequency, load, Vpp, accumulator)."""
+    def n(name: str) -> int:
+        return len({round(getattr(p.conditions, name), 9) for p in points})
+    return max(SETPOINTS, key=lambda a: (n(a), -SETPOINTS.index(a)))
+
+
+def group_key(p: StepPoint, axis: str) -> tuple[float, ...]:
+    """The other setpoints: one curve per value of them, as in the paper's figures."""
+    c = p.conditions
+    return tuple(round(getattr(c, a), 9) for a in SETPOINTS if a != axis)
+
+
+def group_label(key: tuple[float, ...], axis: str) -> str:
+    d = dict(zip([a for a in SETPOINTS if a != axis], key))
+    parts = []
+    if "vpp_v" in d:
+        parts.append(f"{d['vpp_v']:g} Vpp" + (f" / {d['bias_v']:g} V" if "bias_v" in d else ""))
+    elif "bias_v" in d:
+        parts.append(f"bias {d['bias_v']:g} V")
+    if "accumulator_pa" in d:
+        parts.append(f"{d['accumulator_pa'] / 1e6:g} MPa")
+    if "load_kg" in d:
+        parts.append(f"{d['load_kg']:g} kg")
+    if "frequency_hz" in d:
+        parts.append(f"{d['frequency_hz']:g} Hz")
+    return ", ".join(parts)
+
+
+class SeriesReader:
+    """Cached reads of a session's per-step series, selected by time across neighbouring steps
+    (a step's samples near its ends can be stored in the next or the previous step's group)."""
+
+    def __init__(self, s: Any) -> None:
+        self.s = s
+        self.kinds = s.channels
+        self.indices = {st.index for st in s.steps if st.n_samples > 0}
+        self._cache: dict[tuple[int, str, str], Series | None] = {}
+
+    def raw(self, i: int, name: str, kind: str) -> Series | None:
+        """Step i's whole series `name` of `kind` as stored (None if it has none)."""
+        key = (i, name, kind)
+        if key not in self._cache:
+            try:
+                c = self.s.channel(i, name, kind)
+                v = np.where(c.valid, c.value, np.nan).astype(float)
+                self._cache[key] = Series(np.asarray(c.time, float), v)
+            except (KeyError, IndexError):
+                self._cache[key] = None
+        return self._cache[key]
+
+    def has(self, kind: str, name: str) -> bool:
+        return name in self.kinds.get(kind, {})
+
+    def window(self, i: int, name: str, kind: str, t0: float, t1: float,
+               around: int = 1) -> Series:
+        parts = [self.raw(j, name, kind) for j in range(i - around, i + around + 1)
+                 if j in self.indices]
+        parts = [p for p in parts if p is not None and p.t.size]
+        if not parts:
+            return Series(np.empty(0), np.empty(0))
+        t = np.concatenate([p.t for p in parts])
+        v = np.concatenate([p.v for p in parts])
+        sel = (t >= t0) & (t <= t1)
+        t, v = t[sel], v[sel]
+        order = np.argsort(t, kind="stable")
+        t, v = t[order], v[order]
+        keep = np.concatenate([[True], np.diff(t) > 0]) if t.size else np.empty(0, bool)
+        return Series(t[keep], v[keep])
+
+
+def _nominal_s(p: StepPoint) -> float:
+    """A step's planned rig time: settle + measure (+ the ramp, in sessions recorded before the
+    ramp became part of the settle)."""
+    return p.lead_s + (p.measure_s if math.isfinite(p.measure_s) else 0.0)
+
+
+def step_overhead_s(points: Sequence[StepPoint], last: int | None) -> float:
+    """The least time a step took beyond its planned time (t_end_s - t_start_s -
+    nominal) among the session's other steps: the steps without operator prompts take that."""
+    over = [float(p.measured.get("t_end_s", math.nan)) - float(p.measured.get("t_start_s", math.nan))
+            - _nominal_s(p) for p in points if p.index != last]
+    over = [x for x in over if math.isfinite(x) and x >= 0]
+    return min(over) if over else 0.0
+
+
+def measure_window(reader: SeriesReader, p: StepPoint, last: bool, safe_state_t: Sequence[float],
+                   overhead_s: float = 0.0) -> Window:
+    """The measure window the runner recorded (`measure_start_s`, `measure_end_s`); in older
+    sessions [t1 - measure_s, t1]: t1 is the step's end (`t_end_s`). The session's last step stays open
+    until the safe state, so there t1 is the end of its live-twin model series (the twin stops at
+    the end of the measure window) or, without one, `estimated`: the step's start + its planned
+    time (settle + measure) + the least overhead of the other steps, at most the safe state."""
+    t_end = float(p.measured.get("t_end_s", math.nan))
+    estimated = False
+    if last and recorded_window(p) is None:
+        t_start = float(p.measured.get("t_start_s", math.nan))
+        m = reader.raw(p.index, "x_L", "model") if reader.has("model", "x_L") else None
+        if m is not None and np.isfinite(m.v).any():
+            t_end = min(t_end, float(m.t[np.isfinite(m.v)][-1]))
+        else:
+            off = drive_off_s(reader, p, t_start, t_end)
+            if off is None:
+                later = [t for t in safe_state_t if t >= t_start]
+                off = min([t_start + _nominal_s(p) + overhead_s] + later[:1])
+            t_end = min(t_end, off)
+            estimated = True
+    t0, t1 = measure_window_s(p, t_end)
+    return Window(t0, t1, estimated)
+
+
+def drive_off_s(reader: SeriesReader, p: StepPoint, t0: float, t1: float) -> float | None:
+    """When the drive stopped in [t0, t1], from the measured coil current: the end of the last
+    pump period whose peak-to-peak current is at least half the step's median; None if it cannot
+    be told (no current, no drive, or it never stopped)."""
+    f = p.conditions.frequency_hz
+    ser = reader.window(p.index, "i_coil", "channels", t0, t1, around=0)
+    ok = np.isfinite(ser.v)
+    if f <= 0 or ok.sum() < 16:
+        return None
+    t, v = ser.t[ok], ser.v[ok]
+    period = 1.0 / f
+    k = np.floor((t - t[0]) / period).astype(int)
+    edges = np.flatnonzero(np.diff(k)) + 1
+    starts = np.concatenate([[0], edges])
+    ptp = np.maximum.reduceat(v, starts) - np.minimum.reduceat(v, starts)
+    if ptp.size < 4:
+        return None
+    on = ptp >= 0.5 * float(np.median(ptp))
+    if on[-1] or not on.any():
+        return None
+    j = int(np.flatnonzero(on)[-1])
+    return float(t[0] + (k[starts[j]] + 1) * period)
+
+
+def cycles_of(w: Window, frequency_hz: float) -> Window:
+    """The longest stretch of whole pump cycles in the window, ending at its end."""
+    if frequency_hz <= 0:
+        return w
+    period = 1.0 / frequency_hz
+    n = int(math.floor((w.t1_s - w.t0_s) / period + 1e-9))
+    return Window(w.t1_s - n * period, w.t1_s, w.estimated) if n > 0 else w
