@@ -437,3 +437,9 @@ def test_stream_process_ready_once_its_sink_is_open(tmp_path):
     st = s.close()
     assert not st.failed and st.errors == 0 and st.sent_blocks == len(blocks)
     assert path.stat().st_size > 0
+
+
+def test_the_stream_s_flow_unit_is_the_model_s():
+    from model.units import M3S_TO_LPM
+    from rig.live import stream_layout
+    assert stream_layout.M3S_TO_LPM == M3S_TO_LPM
