@@ -191,7 +191,7 @@ class RigRun:
 def sleeper(parent_pid: int, pdeath: bool) -> None:
     """A child's entry for tests/rig/cli/test_children.py: set up as the rig's children are, then
     wait for ever."""
-    from drivers.children import child_init
+    from drivers.core.children import child_init
     child_init(parent_pid, pdeath=pdeath, name="test-sleeper")
     while True:
         time.sleep(1.0)

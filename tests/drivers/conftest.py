@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.clock import WallClock
+from drivers.core.clock import WallClock
 
 
 class ScriptedTransport:
@@ -86,7 +86,7 @@ class FakeClock:
 
 
 class FakePlant:
-    """Deterministic stand-in for drivers.sim.plant.Plant: i = gain·2 A·sin(2π·f·t) when the
+    """Deterministic stand-in for drivers.simkit.plant.Plant: i = gain·2 A·sin(2π·f·t) when the
     amplifier is enabled and the generator on; U = 1.5 V·sin(...) likewise; flow 2e-5 m³/s
     constant (1.2 L/min) and volume = 2e-5·t."""
 
@@ -140,7 +140,7 @@ def wall_clock() -> WallClock:
 @pytest.fixture
 def real_plant(wall_clock):
     """The real simulated plant (drivers/sim/plant.py) in real time on a wall clock, drive on."""
-    from drivers.sim.plant import Plant
+    from drivers.simkit.plant import Plant
     plant = Plant(clock=wall_clock, seed=0)
     plant.start()
     yield plant

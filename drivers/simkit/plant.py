@@ -1,0 +1,290 @@
+"""The simulated MEHA plant: the model (model/) advanced on the rig clock, the thing the simulated
+instruments drive and read.
+
+The generator and the amplifier set its inputs; the sensors ask for its true state at rig times.
+Load mass and accumulator pre-charge are set on it directly (on the real rig a person changes them).
+Its parameters are its own "true" ones (the nominal file by default), so the plant and the model
+that watches it can disagree, as a real actuator and its model do.
+
+Timing: the model is advanced in chunks (`chunk_s`, default 20 ms) on an output grid of `rate_hz`.
+In real time a background thread keeps the computed horizon `lead_s` ahead of the wall clock; on a
+virtual clock nothing runs ahead of demand: `sample(t)` computes up to t. A change of input at rig
+time t_c takes effect exactly at t_c: anything computed beyond t_c (never yet read in real time,
+since readers only ask for t <= now) is discarded and recomputed from the saved chunk state.
+
+Sensor noise, quantisation and bandwidth belong to each simulated instrument, not to the plant.
+"""
+from __future__ import annotations
+
+import bisect
+import contextlib
+import os
+import math
+import threading
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from model import Conditions, Model, Params, SineDrive, load_params
+
+#: channels the plant serves (SI units, pressures gauge)
+CHANNELS: dict[str, str] = {
+    "p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s",
+    "i": "A", "U": "V", "flow": "m^3/s", "volume": "m^3",
+}
+PLANT_NICE = 10                 # the compute-ahead thread's nice value (the instruments' is 0)
+_FROM_MODEL = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i", "U", "flow")
+
+
+@dataclass(frozen=True)
+class PlantInputs:
+    """What the instruments apply: generator settings and output, amplifier state."""
+    frequency_hz: float = 0.0
+    vpp_v: float = 0.0
+    offset_v: float = 0.0
+    output_on: bool = False
+    amp_enabled: bool = False
+    gain: float = 1.0
+
+
+class Plant:
+    def __init__(self, params: Params | None = None, *, clock, seed: int = 0,
+                 accumulator_pa: float = 0.4e6, load_kg: float = 0.0, chunk_s: float = 0.02,
+                 rate_hz: float = 10_000.0, lead_s: float = 0.05, keep_s: float = 5.0):
+        self.params = params or load_params()
+        self.model = Model(self.params)
+        self.clock = clock
+        self.seed = seed
+        self.chunk_s, self.rate_hz, self.lead_s, self.keep_s = chunk_s, rate_hz, lead_s, keep_s
+        self._inputs = PlantInputs()
+        self._phase0 = 0.0                    # generator phase = 2 pi f t + phase0 (continuous)
+        self._offsets: dict[str, float] = {}
+        self._lock = threading.RLock()
+        self._cond = Conditions(frequency_hz=0.0, vpp_v=0.0, bias_v=0.0,
+                                accumulator_pa=accumulator_pa, load_kg=load_kg)
+        t0 = clock.now()
+        self.t_start = t0                     # rig time the plant began at: nothing exists before
+        self._volume_base = 0.0              # volume pumped before the last re-centring
+        self._state = self.model.start(self._cond, self._drive(), t0=t0)
+        self._chunks: list[tuple[float, object, np.ndarray, dict[str, np.ndarray]]] = []
+        self._starts: list[float] = []        # chunk start times, for bisect
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self.revision = 0      # bumped by every change of input: readers' caches go stale
+
+    # ---------------------------------------------------------------- inputs
+    def _drive(self) -> SineDrive:
+        s = self._inputs
+        if not (s.output_on and s.amp_enabled):
+            return SineDrive(0.0, 0.0, 0.0)
+        return SineDrive(s.frequency_hz, s.vpp_v * s.gain, s.offset_v * s.gain, self._phase0)
+
+    def _apply(self, t_c: float, **changes) -> None:
+        with self._lock:
+            self._rollback(t_c)
+            old = self._inputs
+            new = replace(old, **changes)
+            if new.frequency_hz != old.frequency_hz:           # keep the generator's phase continuous
+                phase = 2.0 * math.pi * old.frequency_hz * t_c + self._phase0
+                self._phase0 = math.fmod(phase - 2.0 * math.pi * new.frequency_hz * t_c, 2.0 * math.pi)
+            self._inputs = new
+            self._state = replace(self._state, drive=self._drive())
+
+    def set_generator(self, *, frequency_hz: float, vpp_v: float, offset_v: float,
+                      output_on: bool) -> None:
+        self._apply(self.clock.now(), frequency_hz=float(frequency_hz), vpp_v=float(vpp_v),
+                    offset_v=float(offset_v), output_on=bool(output_on))
+
+    def set_amplifier(self, *, enabled: bool, gain: float) -> None:
+        self._apply(self.clock.now(), amp_enabled=bool(enabled), gain=float(gain))
+
+    @property
+    def inputs(self) -> PlantInputs:
+        return self._inputs
+
+    # ----------------------------------------------------- person-set conditions
+    def set_load(self, kg: float) -> None:
+        """Change the load mass (the piston keeps its motion; a person adds or removes weights)."""
+        if not (0.0 <= kg <= 1000.0):
+            raise ValueError(f"load {kg} kg outside 0..1000 kg")
+        with self._lock:
+            t_c = self.clock.now()
+            self._rollback(t_c)
+            self._cond = replace(self._cond, load_kg=float(kg))
+            self._state = replace(self._state, conditions=self._cond)
+
+    def set_accumulator(self, pa_gauge: float) -> None:
+        """Recharge the accumulator: the hydraulics restart from rest at the new pre-charge."""
+        if not (0.0 <= pa_gauge <= 50e6):
+            raise ValueError(f"accumulator pressure {pa_gauge} Pa outside 0..50 MPa")
+        with self._lock:
+            t_c = self.clock.now()
+            self._rollback(t_c)
+            self._volume_base += self.params.A_L * float(self._state.y[17])
+            self._cond = replace(self._cond, accumulator_pa=float(pa_gauge))
+            self._state = self.model.start(self._cond, self._drive(), t0=t_c)
+
+    def recentre(self) -> None:
+        """Bring the cylinder piston back to mid-stroke (x_L = 0), as the rig's operator does
+        between steps; the pumped volume keeps counting."""
+        with self._lock:
+            t_c = self.clock.now()
+            self._rollback(t_c)
+            y = self._state.y.copy()
+            self._volume_base += self.params.A_L * y[17]
+            y[17] = 0.0
+            self._state = replace(self._state, y=y)
+
+    def inject_pressure_offset(self, channel: str, add_pa: float) -> None:
+        """Fault injection: add a pressure to one channel's true value (an over-pressure)."""
+        if channel not in ("p_ch", "p_h", "p_l", "p_acc"):
+            raise ValueError(f"not a pressure channel: {channel}")
+        self._offsets[channel] = float(add_pa)
+        self.revision += 1
+
+    # ------------------------------------------------------------- computing
+    def _rollback(self, t_c: float) -> None:
+        """Discard everything computed beyond t_c and bring the state exactly to t_c (every
+        change of input starts here; values read beyond t_c before it are stale: revision)."""
+        self.revision += 1
+        if self._state.t <= t_c:
+            self._compute_until(t_c, exact=True)
+            return
+        k = bisect.bisect_right(self._starts, t_c) - 1
+        if k < 0:
+            raise RuntimeError(f"plant cannot go back to t = {t_c:.6f} s: not kept any more")
+        t_k, state_k, _, _ = self._chunks[k]
+        del self._chunks[k:]
+        del self._starts[k:]
+        self._state = state_k          # with the inputs that held then; recompute up to t_c
+        self._compute_until(t_c, exact=True)
+
+    def _compute_until(self, t_end: float, exact: bool = False) -> None:
+        while self._state.t < t_end - 1e-12:
+            t0 = self._state.t
+            t1 = t_end if exact else t0 + self.chunk_s
+            t1 = min(t1, t0 + self.chunk_s)
+            n = max(2, int(round((t1 - t0) * self.rate_hz)) + 1)
+            t_out = np.linspace(t0, t1, n)
+            start_state = self._state
+            self._state, r = self.model.advance(start_state, t1, t_out=t_out)
+            vals = {k: r[k] for k in _FROM_MODEL}
+            vals["volume"] = self._volume_base + self.params.A_L * vals["x_L"]
+            self._chunks.append((t0, start_state, t_out, vals))
+            self._starts.append(t0)
+        self._forget()
+
+    def _forget(self) -> None:
+        """Drop what nobody will ask for any more (older than keep_s)."""
+        horizon = self.clock.now() - self.keep_s
+        while len(self._chunks) > 2 and self._chunks[1][2][-1] < horizon:
+            self._chunks.pop(0)
+            self._starts.pop(0)
+
+    def _ensure(self, t: float) -> None:
+        with self._lock:
+            if self._state.t < t:
+                # only as far as asked (the background thread computes whole chunks ahead): a
+                # reader right after an input change (the CAN nodes at the next SYNC) waits for
+                # a millisecond of plant, not a whole chunk
+                self._compute_until(t, exact=not self.clock.virtual)
+            elif not self._chunks:             # nothing computed yet (t = the state's own time,
+                self._compute_until(self._state.t + self.chunk_s)   # e.g. at power-on): one chunk
+
+    # --------------------------------------------------------------- reading
+    def samples(self, t: np.ndarray, keys=None) -> dict[str, np.ndarray]:
+        """True values at rig times t (computed on demand; blocks until they are); `keys`: only
+        these channels (default all)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if self.error:
+            raise RuntimeError("plant failed") from self.error
+        with self._lock:                # (one hold: an input change between computing and
+            self._ensure(float(t.max()))  # reading once took the data away: "no data")
+            k0 = max(0, bisect.bisect_right(self._starts, float(t.min())) - 1)
+            k1 = bisect.bisect_right(self._starts, float(t.max()))
+            chunks = self._chunks[k0:k1]
+            if not chunks or chunks[0][2][0] > t.min() + 1e-12:
+                raise RuntimeError(f"plant has no data at t = {t.min():.6f} s any more")
+            tt = np.concatenate([c[2] for c in chunks])
+            out = {}
+            for key in (keys or CHANNELS):
+                v = np.concatenate([c[3][key] for c in chunks])
+                out[key] = np.interp(t, tt, v) + self._offsets.get(key, 0.0)
+        return out
+
+    def sample(self, t: float) -> dict[str, float]:
+        """True values at one rig time (the per-SYNC path: one chunk, no concatenation)."""
+        if self.error:
+            raise RuntimeError("plant failed") from self.error
+        with self._lock:
+            self._ensure(t)
+            k = bisect.bisect_right(self._starts, t) - 1
+            if k < 0:
+                raise RuntimeError(f"plant has no data at t = {t:.6f} s any more")
+            _, _, tt, vals = self._chunks[k]
+            if t > tt[-1] and k + 1 < len(self._chunks):
+                k += 1
+                _, _, tt, vals = self._chunks[k]
+            j = min(max(int(np.searchsorted(tt, t)), 1), len(tt) - 1)
+            w = (t - tt[j - 1]) / (tt[j] - tt[j - 1])
+            return {key: float(vals[key][j - 1] + w * (vals[key][j] - vals[key][j - 1]))
+                    + self._offsets.get(key, 0.0) for key in CHANNELS}
+
+    @property
+    def conditions(self) -> Conditions:
+        return self._cond
+
+    # ------------------------------------------------------------ real time
+    def start(self) -> None:
+        """In real time, keep the horizon lead_s ahead of the clock in a background thread
+        (the model releases the GIL while it integrates). On a virtual clock: nothing to start."""
+        if self.clock.virtual or self._thread:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="plant", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from drivers.core.threads import name_this_thread
+        name_this_thread("plant")
+        # the integration runs in compiled code without the GIL, a core's worth in bursts: let
+        # the instruments' threads (which must answer within a SYNC period) go first when the
+        # machine is short of cores (raising a thread's nice value needs no privilege)
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), PLANT_NICE)
+        try:
+            while not self._stop.wait(self.chunk_s / 2):
+                self._compute_ahead(self.clock.now() + self.lead_s)
+        except BaseException as e:           # surfaced to readers by samples()
+            self.error = e
+
+    def _compute_ahead(self, t_end: float) -> None:
+        """The background thread's way forward: each chunk is integrated *outside* the lock (the
+        model releases the GIL), so that a sensor asking for a time already computed never waits
+        for the next chunk (holding the lock for it made every SYNC's answer wait 1-10 ms at
+        times); a chunk computed while an input changed (the revision moved) is dropped."""
+        while not self._stop.is_set():
+            with self._lock:
+                start, rev, base = self._state, self.revision, self._volume_base
+            if start.t >= t_end - 1e-12:
+                return
+            t0 = start.t
+            t1 = t0 + self.chunk_s
+            t_out = np.linspace(t0, t1, max(2, int(round((t1 - t0) * self.rate_hz)) + 1))
+            state, r = self.model.advance(start, t1, t_out=t_out)
+            vals = {k: r[k] for k in _FROM_MODEL}
+            vals["volume"] = base + self.params.A_L * vals["x_L"]
+            with self._lock:
+                if self.revision != rev or self._state is not start:
+                    continue                 # an input changed meanwhile: start again from it
+                self._chunks.append((t0, start, t_out, vals))
+                self._starts.append(t0)
+                self._state = state
+                self._forget()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread:
+            self._thread.join(timeout=2.0)
+            self._thread = None

@@ -1,0 +1,99 @@
+"""The rig file's reading (drivers/rigfile.py, through model/yamlsafe.py): bad input is one
+RigFileError naming the file, the line and the field; NaN and inf are refused wherever a number
+goes, except `generator.load_ohm: .inf`, which the product's documentation uses."""
+from __future__ import annotations
+
+import math
+import os
+
+import pytest
+
+from drivers.bench.rigfile import RigFileError, builtin_path, load_rig
+
+BUILTIN = builtin_path().read_text()
+
+
+def refused(tmp_path, text: str | bytes) -> tuple[str, str]:
+    f = tmp_path / "rig.yaml"
+    if isinstance(text, bytes):
+        f.write_bytes(text)
+    else:
+        f.write_text(text)
+    with pytest.raises(RigFileError) as e:
+        load_rig(f)
+    return str(e.value), str(f)
+
+
+def edit(old: str, new: str) -> str:
+    assert old in BUILTIN, old
+    return BUILTIN.replace(old, new, 1)
+
+
+def line(text: str, needle: str) -> int:
+    return next(i for i, ln in enumerate(text.splitlines(), 1) if needle in ln)
+
+
+@pytest.mark.parametrize("old, new, field", [
+    ("max_vpp_v: 10.0", "max_vpp_v: .nan", "limits.max_vpp_v"),
+    ("max_load_kg: 25", "max_load_kg: .inf", "limits.max_load_kg"),
+    ("seed: 0", "seed: 1.0e+400", "simulation.seed"),
+    ("flow_noise_lpm: 0.005", "flow_noise_lpm: -.inf", "simulation.flow_noise_lpm"),
+    ("max_output_v: 10}", "max_output_v: .inf}", "generator.max_output_v"),
+    ("max_output_v: 10}", "max_output_v: 10, load_ohm: .nan}", "generator.load_ohm"),  # inf only
+])
+def test_non_finite_numbers_refused(tmp_path, old, new, field):
+    text = edit(old, new)
+    msg, f = refused(tmp_path, text)
+    assert msg.startswith(f"{f}:{line(text, new)}: field '{field}': ")
+    assert "not a finite number" in msg
+
+
+@pytest.mark.parametrize("value", ['"nan"', '"inf"', '"1e400"', "1e400"])
+def test_numbers_as_text_refused_too(tmp_path, value):
+    """A lax float field converts text: NaN, inf and an overflow are refused there as well."""
+    msg, f = refused(tmp_path, edit("max_vpp_v: 10.0", f"max_vpp_v: {value}"))
+    assert "field 'limits.max_vpp_v'" in msg and "finite" in msg
+
+
+def test_load_ohm_may_be_infinite(tmp_path):
+    f = tmp_path / "rig.yaml"
+    f.write_text(edit("max_output_v: 10}", "max_output_v: 10, load_ohm: .inf}"))
+    assert math.isinf(load_rig(f)[0].generator.load_ohm)
+    f.write_text(edit("max_output_v: 10}", "max_output_v: 10, load_ohm: 50}"))
+    assert load_rig(f)[0].generator.load_ohm == 50
+
+
+def test_billion_laughs_refused_at_its_anchor(tmp_path):
+    text = BUILTIN + '\nbomb: &a ["lol", "lol"]\nmore: [*a, *a, *a]\n'
+    msg, f = refused(tmp_path, text)
+    assert msg.startswith(f"{f}:{line(text, 'bomb: &a')}: field 'bomb': YAML anchor &a")
+
+
+@pytest.mark.parametrize("depth", [33, 5000])
+def test_deep_nesting_refused(tmp_path, depth):
+    text = BUILTIN + "\nextra: " + "[" * depth + "]" * depth + "\n"
+    msg, f = refused(tmp_path, text)
+    assert msg.startswith(f"{f}:{line(text, 'extra:')}: field 'extra") and "at most 32" in msg
+
+
+def test_random_bytes_refused(tmp_path):
+    msg, f = refused(tmp_path, b"\xfe" + os.urandom(8192))
+    assert msg.startswith(f"{f}:1: ") and "not UTF-8" in msg
+
+
+def test_binary_content_refused(tmp_path):
+    text = edit("name: simulated MEHA rig", "name: simulated\x00MEHA rig")
+    msg, f = refused(tmp_path, text)
+    assert msg.startswith(f"{f}:{line(text, 'name: simulated')}: ") and "binary content" in msg
+
+
+def test_duplicate_key_refused(tmp_path):
+    text = edit("  max_vpp_v: 10.0\n", "  max_vpp_v: 10.0\n  max_vpp_v: 40.0\n")
+    msg, f = refused(tmp_path, text)
+    assert msg.startswith(f"{f}:{line(text, 'max_vpp_v: 40.0')}: field 'limits.max_vpp_v': ")
+    assert "twice" in msg
+
+
+def test_the_builtin_rig_reads(tmp_path):
+    config, text, path = load_rig(None)
+    assert config.simulated and text == BUILTIN and path == builtin_path()
