@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from drivers.bench.rig import Rig
 from drivers.bench.riglike import RigLike
-from tests.rig.run.test_runner import FakeRig
+from drivers.bench.fake import FakeRig
 
 
 def real(rig: Rig) -> RigLike:

@@ -9,7 +9,7 @@ import pytest
 
 from drivers.bench.rig import Rig
 from drivers.bench.riglike import RigLike
-from tests.rig.run.test_runner import FakeRig
+from drivers.bench.fake import FakeRig
 
 METHODS = [n for n, v in vars(RigLike).items() if callable(v) and not n.startswith("_")]
 ATTRS = list(RigLike.__annotations__)

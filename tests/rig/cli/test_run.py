@@ -22,7 +22,8 @@ from rig import session as S
 from rig.cli.run import run
 
 from tests.procs import children, cmdline, running
-from tests.rig.run.test_runner import CHANNELS, FakeRig, protocol_text
+from drivers.bench.fake import CHANNELS, FakeRig
+from tests.rig.run.test_runner import protocol_text
 
 REPO = Path(__file__).resolve().parents[3]
 

@@ -1,0 +1,211 @@
+"""`FakeRig`: the rig's interface (drivers.bench.riglike.RigLike) over synthetic signals, shipped
+beside the real `Rig` so every test of the runner and the CLI drives the same fake (and a type
+checker holds both to the Protocol: tests/drivers/bench/riglike_conformance.py).
+
+No instruments, no threads: a virtual clock that moves `dt_read` seconds per `read_blocks` call,
+1 kHz CAN channels and a 15 Hz flow meter computed in closed form, and fault hooks (spikes,
+silent or flagged channels, faults raised by `check`, failing safe states and closes).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from drivers.bench.rigfile import load_rig
+from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
+from drivers.core.blocks import Block
+from drivers.core.clock import RigClock, VirtualClock
+from drivers.core.errors import InstrumentFault
+
+A_L = 1.9e-4            # the fake's "model" piston area (passed to the runner as area_m2)
+CAN_CHANNELS = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L")
+CHANNELS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s",
+            "i_coil": "A", "u_coil": "V", "flow": "m^3/s", "volume": "m^3"}
+
+
+class FakeRig:
+    """The Rig's interface over synthetic signals. 1 kHz channels, a 15 Hz flow meter.
+
+    With the drive on (generator output on and amplifier enabled) at f, Vpp, bias: the piston
+    moves at V_PER_VPP * Vpp m/s with a ripple of RIPPLE m at f; p_h = accumulator + 1e5 * Vpp
+    + 2e4 sin; i_coil = 0.7 * Vpp sin. Every sample handed out is remembered in `produced`.
+    """
+    V_PER_VPP = 0.02
+    RIPPLE = 5e-5
+
+    def __init__(self, *, simulated: bool = True, dt_read: float = 0.01, rig_file=None):
+        self.config, self.rig_text, self.rig_path = load_rig(rig_file)
+        self.clock: RigClock = VirtualClock()        # (RigLike's type: a type checker checks it)
+        self.simulated = simulated
+        self.channels = dict(CHANNELS)
+        self.dt_read = dt_read
+        self.calls: list[tuple] = []
+        self.gen = {"f": 1000.0, "vpp": 0.1, "off": 0.0, "on": False}
+        self.amp_on = False
+        self.acc_pa, self.load_kg = 3e5, 0.0
+        self.x = 0.0
+        self.started = False
+        self.closed = False
+        self._t = 0.0
+        self._k = 0          # 1 kHz sample counter
+        self._kf = 0         # 15 Hz flow sample counter
+        self.produced: dict[str, list[np.ndarray]] = {c: [] for c in CHANNELS}
+        # fault injection
+        self.spike: tuple[float, str, float] | None = None      # (from t, channel, added value)
+        self.silent: tuple[float, str] | None = None            # (from t, channel): no samples
+        self.invalid: tuple[float, str] | None = None           # (from t, channel): flagged
+        self.check_fault_at: float | None = None
+        self.raise_at: tuple[float, BaseException] | None = None
+        self.safe_state_errors: list[str] = []
+        self.close_raises = False
+        self.on_read = None                                     # callback(t) per read
+        # the CAN channels delivered this late (a SYNC master running behind: each sample is
+        # still stamped with its own time, it only reaches the runner later)
+        self.can_lag_s = 0.0
+        self._held: dict[str, list[Block]] = {}
+
+    # -- the Rig API
+    def identities(self):
+        return {"generator": "FAKE,GEN", "amplifier": "FAKE AMP", "flowmeter": "FAKE FLOW"}
+
+    def start(self):
+        self.calls.append(("start", self.clock.now()))
+        self.started = True
+
+    def _driving(self) -> bool:
+        return self.gen["on"] and self.amp_on
+
+    def read_blocks(self):
+        t0, t1 = self._t, self._t + self.dt_read
+        self._t = t1
+        self.clock.advance_to(t1)
+        if self.on_read is not None:
+            self.on_read(t1)
+        if self.raise_at and t1 >= self.raise_at[0]:
+            raise self.raise_at[1]
+        if not self.started:
+            return []
+        k1 = int(math.ceil(t1 * 1000 - 1e-9))         # every sample taken before t1
+        t = np.arange(self._k, k1) / 1000.0
+        self._k = k1
+        kf1 = int(math.ceil(t1 * 15 - 1e-9))
+        tf = np.arange(self._kf, kf1) / 15.0
+        self._kf = kf1
+        f, vpp, off = self.gen["f"], self.gen["vpp"], self.gen["off"]
+        drive = self._driving()
+        v = self.V_PER_VPP * vpp if drive else 0.0
+        ph = 2 * np.pi * f * t
+        s = np.sin(ph) if drive else np.zeros_like(t)
+        # x grows at v (exactly, sample by sample) plus a ripple at f
+        x = self.x + v * (t - t0) + self.RIPPLE * s
+        self.x += v * (t1 - t0)
+        vals = {"p_ch": self.acc_pa + 1.2e5 * vpp * drive + 3e4 * s,
+                "p_h": self.acc_pa + 1e5 * vpp * drive + 2e4 * s,
+                "p_l": self.acc_pa - 1e4 * s, "p_acc": np.full_like(t, self.acc_pa),
+                "x_L": x, "v_L": v + 0 * t, "i_coil": 0.7 * vpp * s * drive,
+                "u_coil": (off + vpp / 2 * s) * drive}
+        out = []
+        for ch, val in vals.items():
+            out.append(self._block(ch, t, np.asarray(val, float) + 0 * t))
+        out.append(self._block("flow", tf, np.full(tf.shape, A_L * v)))
+        out.append(self._block("volume", tf, np.full(tf.shape, A_L * self.x)))
+        if self.can_lag_s > 0:
+            out = [self._hold(b, t1 - self.can_lag_s) if b.channel in CAN_CHANNELS else b
+                   for b in out]
+        return [b for b in out if b is not None and len(b)]
+
+    def _hold(self, b: Block, until: float) -> Block:
+        """Keep back the part of a CAN block stamped at or after `until`; hand out the rest."""
+        held = self._held.setdefault(b.channel, []) + [b]
+        t = np.concatenate([x.t_s for x in held])
+        v = np.concatenate([x.value for x in held])
+        ok = np.concatenate([x.valid for x in held])
+        k = int(np.searchsorted(t, until))
+        self._held[b.channel] = [Block(b.channel, t[k:], v[k:], ok[k:], b.units)]
+        return Block(b.channel, t[:k], v[:k], ok[:k], b.units)
+
+    def _block(self, ch, t, v):
+        v = v.copy()
+        ok = np.ones(t.shape, bool)
+        if self.spike and ch == self.spike[1]:
+            v[t >= self.spike[0]] += self.spike[2]
+        if self.silent and ch == self.silent[1]:
+            keep = t < self.silent[0]
+            t, v, ok = t[keep], v[keep], ok[keep]
+        if self.invalid and ch == self.invalid[1]:
+            bad = t >= self.invalid[0]
+            v[bad] = np.nan
+            ok[bad] = False
+        if t.size:
+            self.produced[ch].append(t.copy())
+        return Block(ch, t, v, ok, CHANNELS[ch])
+
+    def apply_drive(self, frequency_hz, vpp_v, offset_v):
+        t = self.clock.now()
+        self.calls.append(("apply_drive", t, frequency_hz, vpp_v, offset_v))
+        self.gen.update(f=frequency_hz, vpp=vpp_v, off=offset_v)
+        return AppliedDrive(frequency_hz=frequency_hz, vpp_v=vpp_v, offset_v=offset_v,
+                            output_on=self.gen["on"], t_s=t, gain=1.0)
+
+    def drive_on(self):
+        self.calls.append(("drive_on", self.clock.now()))
+        self.amp_on = True
+        self.gen["on"] = True
+
+    def drive_off(self):
+        self.calls.append(("drive_off", self.clock.now()))
+        self.gen["on"] = False
+        self.amp_on = False
+
+    def set_load(self, kg):
+        if not self.simulated:
+            raise NotImplementedError("changing the load is done by the operator")
+        self.calls.append(("set_load", self.clock.now(), kg))
+        self.load_kg = kg
+
+    def set_accumulator(self, pa):
+        if not self.simulated:
+            raise NotImplementedError("recharging the accumulator is done by the operator")
+        self.calls.append(("set_accumulator", self.clock.now(), pa))
+        self.acc_pa = pa
+
+    def recentre(self):
+        self.calls.append(("recentre", self.clock.now()))
+
+    def acquisition_stats(self):
+        return AcquisitionStats(
+            can_sync_sent=self._k, can_sync_skipped=0, can_sync_slots=self._k, can_sync_on_time=self._k,
+            can_sync_late_ms_hist=[self._k], can_sync_producer_sent=self._k, can_reply_timeouts=0,
+            can_late_max_s=0.0, can_sync_timer="thread", can_timebase="host", can_missing=0,
+            can_bad_frames=0, can_invalid=0, can_emcy=0, can_bus_load=0.0, flow_polls=0, flow_errors=0)
+
+    def take_events(self):
+        return []
+
+    def check(self):
+        if self.check_fault_at is not None and self.clock.now() >= self.check_fault_at:
+            raise InstrumentFault("amplifier", "monitor stream", "fault byte 0x04: over_temperature",
+                                  ("over_temperature",))
+
+    def safe_state(self):
+        self.calls.append(("safe_state", self.clock.now()))
+        self.gen["on"] = False
+        self.amp_on = False
+        failed = " ".join(self.safe_state_errors)
+        return SafeStateReport(errors=tuple(self.safe_state_errors),
+                               generator_off_s=None if "generator" in failed else 0.0,
+                               standby_s=None if "amplifier" in failed else 0.0)
+
+    def close(self):
+        self.calls.append(("close", self.clock.now()))
+        self.closed = True
+        if self.close_raises:
+            raise RuntimeError("transport would not close")
+
+    # helpers for the tests
+    def names(self):
+        return [c[0] for c in self.calls]
+
+    def first(self, name):
+        return next(c for c in self.calls if c[0] == name)
