@@ -53,6 +53,7 @@ from typing import Literal
 
 from drivers.core.clock import RigClock
 from drivers.core.errors import InstrumentFault, InstrumentTimeout, ProtocolError
+from drivers.core.instrument import Row
 from drivers.core.transport import Transport, drain, open_serial
 
 BAUDRATE = 9600
@@ -351,6 +352,13 @@ class Amplifier:
                               faults=tuple(names), status=st, temperature_c=temp,
                               interlock=interlock)
 
+    def describe(self) -> list[Row]:
+        """The state read over USB (`read_state`), as rows."""
+        s = self.read_state()
+        return [Row("enabled", s.enabled), Row("input", s.input or "none"),
+                Row("faults", ", ".join(s.faults) or "none"), Row("temperature_c", s.temperature_c, "°C"),
+                Row("interlock", s.interlock), Row("status", f"0x{s.status:02X}")]
+
     # ------------------------------------------------------------------ settings
     def enable(self) -> None:
         """Output relay on (0x04 1), refused while 0x09 ≠ 0 or the interlock is open; the status
@@ -406,3 +414,10 @@ class Amplifier:
                     self.transport.reset_input_buffer()
                 except Exception:  # noqa: BLE001, S110 - nothing more to do
                     pass
+
+    def drain(self) -> bytes:
+        """Discard what is waiting on the line (a late or corrupted reply); what was discarded."""
+        return drain(self.transport)
+
+    def close(self) -> None:
+        self.transport.close()

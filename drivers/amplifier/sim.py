@@ -51,6 +51,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from drivers.simkit.injection import FaultInjection
 from drivers.simkit.pty import call_later
 
 FRAME_TIMEOUT_S = 0.5
@@ -73,7 +74,7 @@ _SETS = {0x02: 1, 0x03: 1, 0x04: 1, 0x05: 1, 0x10: 1, 0x12: 1, 0x16: 1, 0x53: 1,
 _QUERIES = (0x01, 0x06, 0x08, 0x09, 0x11, 0x13, 0x14, 0x15, 0x17, 0x55, 0x56)
 
 
-class SimAmplifier:
+class SimAmplifier(FaultInjection[str]):
     """One A1230 at `address`. Thread-safe: the pty thread and a test may call it at once."""
 
     def __init__(self, plant: Any, clock: Any = None, *, seed: int = 0,
@@ -102,9 +103,7 @@ class SimAmplifier:
         self._lock = threading.RLock()
         self._buf = bytearray()
         self._t_first = 0.0                 # monotonic time of the buffered frame's first byte
-        self._drop = 0
-        self._delay: list[float] = []
-        self._corrupt: list[str] = []
+        self._init_fault_injection()     # delay_next_reply needs `attach` (a PtyPort)
         self._port: Any = None
         self.frames_timed_out = 0
         # power-on [C]: start configuration 0x0C, output off [A]
@@ -207,20 +206,10 @@ class SimAmplifier:
             self.loop_open = False
             self._settle()
 
-    def drop_replies(self, n: int = 1) -> None:
-        with self._lock:
-            self._drop += n
-
-    def delay_next_reply(self, seconds: float) -> None:
-        """The next reply goes out `seconds` later (needs `attach`, i.e. a PtyPort)."""
-        with self._lock:
-            self._delay.append(seconds)
-
     def corrupt_next_reply(self, kind: str = "command") -> None:
         """"command": wrong command byte; "address": wrong address; "truncate": last byte lost."""
         assert kind in ("command", "address", "truncate")
-        with self._lock:
-            self._corrupt.append(kind)
+        self._queue_corruption(kind)
 
     def attach(self, port: Any) -> None:
         self._port = port
@@ -341,18 +330,17 @@ class SimAmplifier:
         raise AssertionError(code)
 
     def _deliver(self, reply: bytes) -> bytes:
-        if self._drop:
-            self._drop -= 1
+        if self._take_drop():
             return b""
-        if self._corrupt:
-            kind = self._corrupt.pop(0)
+        kind = self._take_corruption()
+        if kind is not None:
             if kind == "truncate":
                 reply = reply[:-1]
             elif len(reply) >= 3 and kind == "command":
                 reply = reply[:2] + bytes((reply[2] ^ 0x40,)) + reply[3:]
             elif len(reply) >= 3:
                 reply = reply[:1] + bytes(((reply[1] % 99) + 1,)) + reply[2:]
-        if self._delay and self._port is not None:
-            call_later(self._delay.pop(0), self._port.send, (reply,))
+        if self._port is not None and (delay := self._take_delay()) is not None:
+            call_later(delay, self._port.send, (reply,))
             return b""
         return reply

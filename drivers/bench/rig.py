@@ -35,7 +35,7 @@ import numpy as np
 from drivers.core.blocks import Block
 from drivers.core.clock import VirtualClock, WallClock
 from drivers.core.errors import InstrumentError, InstrumentFault
-from drivers.core.transport import drain
+from drivers.core.instrument import Instrument, Row
 from typing import TYPE_CHECKING, Literal
 
 from drivers.bench.rigfile import CAN_CHANNELS, FLOW_CHANNELS, RigConfig, RigFileError, load_rig
@@ -140,12 +140,12 @@ class Rig:
         self.generator = _opened("signal generator", ports["generator"], lambda: SignalGenerator.open(
             ports["generator"], self.clock, baudrate=c.generator.baudrate,
             timeout_s=c.generator.timeout_s, load_ohm=c.generator.load_ohm))
-        self._stack.callback(self.generator.transport.close)
+        self._stack.callback(self.generator.close)
         self._progress.append(f"signal generator: {ports['generator']} opened")
         self.amplifier = _opened("power amplifier", ports["amplifier"], lambda: Amplifier.open(
             ports["amplifier"], self.clock, baudrate=c.amplifier.baudrate,
             timeout_s=c.amplifier.timeout_s, address=c.amplifier.address))
-        self._stack.callback(self.amplifier.transport.close)
+        self._stack.callback(self.amplifier.close)
         self._progress.append(f"power amplifier: {ports['amplifier']} opened")
         fm = c.flowmeter
         self.flowmeter = _opened("flow meter", ports["flowmeter"], lambda: FlowMeter.open(
@@ -440,7 +440,7 @@ class Rig:
                     except Exception as e:  # noqa: BLE001 - retried, then reported
                         last = e
                         with contextlib.suppress(Exception):
-                            drain(self.amplifier.transport)
+                            self.amplifier.drain()
             finally:
                 if got:
                     self._amp_lock.release()
@@ -499,6 +499,20 @@ class Rig:
             for t, inst, fault, value in faults.take():  # type: ignore[attr-defined]
                 out.append(("fault_injected", f"simulation: {inst}: {fault}"
                             + ("" if value is None else f" ({value:g})"), t))
+        return out
+
+    def instruments(self) -> dict[str, Instrument]:
+        """Every instrument by name: generator, amplifier, flow meter, then the CAN sensors."""
+        return {"generator": self.generator, "amplifier": self.amplifier, "flowmeter": self.flowmeter,
+                **{s.name: s for s in self.can.sensors}}
+
+    def describe(self) -> dict[str, list[Row]]:
+        """Each instrument's rows (name, value, units), by name: a loop over `instruments`
+        (the amplifier's poller kept off its port meanwhile)."""
+        out: dict[str, list[Row]] = {}
+        for name, inst in self.instruments().items():
+            with self._amp_lock if inst is self.amplifier else contextlib.nullcontext():
+                out[name] = inst.describe()
         return out
 
     def status(self) -> dict:

@@ -83,6 +83,7 @@ from canopen.pdo.base import PdoMap
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.core.errors import InstrumentTimeout, ProtocolError
+from drivers.core.instrument import Row
 
 log = logging.getLogger(__name__)
 # canopen logs an error line for every SDO request it gives up on ("Transfer aborted by client"):
@@ -719,6 +720,29 @@ class CanopenSensor:
     def read_now(self) -> dict[str, float]:
         """One SDO reading of each channel in SI (display only, not on the rig clock)."""
         raise NotImplementedError
+
+    # ------------------------------------------------------------------ Instrument
+    def identify(self) -> str:
+        """The label and the 0x1018 identity (vendor, product code, revision, serial number)."""
+        i = self.identity()
+        hexed = {k: f"0x{v:08X}" for k in ("vendor", "product", "revision")
+                 if isinstance(v := i.get(k), int)}
+        hexed["vendor"] = str(i.get("vendor_name", hexed.get("vendor", "")))
+        parts = [f"{k} {hexed.get(k, i[k])}" for k in ("vendor", "product", "revision", "serial")
+                 if k in i]
+        name = i.get("device_name")
+        return ", ".join([self.label + (f" {name}" if name else ""), *parts])
+
+    def describe(self) -> list[Row]:
+        """One SDO reading of each channel (`read_now`), with the channel's SI units."""
+        units = dict(self.channels)
+        return [Row(ch, v, units[ch]) for ch, v in self.read_now().items()]
+
+    def safe_off(self) -> None:
+        """Nothing to do: a sensor drives nothing."""
+
+    def close(self) -> None:
+        """Nothing of its own: the network is its master's (`CanMaster.close`)."""
 
     def _require_commissioned(self) -> None:
         if not self._commissioned:

@@ -89,6 +89,7 @@ from drivers.core.errors import (
     ModbusError,
     ProtocolError,
 )
+from drivers.core.instrument import Row
 from drivers.core.transport import Transport, drain, open_serial
 
 from drivers.flowmeter.registers import (
@@ -168,6 +169,9 @@ class FlowMeter:
     def close(self) -> None:
         self.client.close()
 
+    def safe_off(self) -> None:
+        """Nothing to do: the meter drives nothing (and the driver never writes to it)."""
+
     # -- Modbus -----------------------------------------------------------------------------
     def _trace(self, sending: bool, data: bytes) -> bytes:
         """Remember a received frame whose CRC fails (pymodbus drops it silently and times out)."""
@@ -244,6 +248,12 @@ class FlowMeter:
         v = self.read_quantity(probe)
         return (f"Modbus flow meter at address {self.device_id} (preset {self.map.name}, "
                 f"{probe} {v!r})")
+
+    def describe(self) -> list[Row]:
+        """One reading (`read`), as rows."""
+        r = self.read()
+        return [Row("flow_lpm", r.flow_lpm, "L/min"), Row("total_l", r.total_l, "L"),
+                Row("status", r.status), Row("valid", r.valid)]
 
     def read(self) -> FlowReading:
         """One poll: volume flow, totaliser and status, stamped at the midpoint of the requests."""

@@ -53,6 +53,7 @@ from typing import Any, Self
 import numpy as np
 
 from drivers.flowmeter.registers import LPM_PER_M3S, PROMASS_83, Quantity, RegisterMap, crc16_modbus
+from drivers.simkit.injection import FaultInjection
 from drivers.simkit.pty import PtyPort
 
 FAULT_STATUS = 2            # "not OK" system condition ([A]: the real code depends on the fault)
@@ -87,7 +88,7 @@ def encode_value(value: float, nbytes: int, code: str) -> list[int]:
     return [wire[i] << 8 | wire[i + 1] for i in range(0, nbytes, 2)]
 
 
-class SimFlowMeter:
+class SimFlowMeter(FaultInjection[bool]):
     """A Modbus RTU flow meter on a pty (`path`). Use as a context manager."""
 
     identity = "SIM MODBUS FLOW METER"
@@ -126,9 +127,7 @@ class SimFlowMeter:
         self.replies = 0
         self.write_protect = 0
         self._exc: list[int] = []
-        self._drop = 0
-        self._corrupt = 0
-        self._delay: list[float] = []
+        self._init_fault_injection()     # drop_replies, delay_next_reply, corrupt_next_reply
         self._lock = threading.Lock()
         self._rx = bytearray()
         self._rx_last = 0.0
@@ -149,17 +148,9 @@ class SimFlowMeter:
         with self._lock:
             self._exc += [code] * n
 
-    def drop_replies(self, n: int = 1) -> None:
-        with self._lock:
-            self._drop += n
-
-    def delay_next_reply(self, seconds: float) -> None:
-        with self._lock:
-            self._delay.append(seconds)
-
     def corrupt_next_reply(self) -> None:
-        with self._lock:
-            self._corrupt += 1
+        """The next reply's CRC is wrong (its last bit flipped)."""
+        self._queue_corruption(True)
 
     def set_sensor_fault(self, on: bool) -> None:
         with self._lock:
@@ -207,13 +198,11 @@ class SimFlowMeter:
         if reply is None:
             return
         with self._lock:
-            if self._drop:
-                self._drop -= 1
+            if self._take_drop():
                 return
-            if self._corrupt:
-                self._corrupt -= 1
+            if self._take_corruption():
                 reply = reply[:-1] + bytes((reply[-1] ^ 0x01,))
-            extra = self._delay.pop(0) if self._delay else 0.0
+            extra = self._take_delay() or 0.0
             self._out.append((self._rx_last + self.reply_delay_s + extra, reply))
             self.replies += 1
 

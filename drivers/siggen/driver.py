@@ -49,6 +49,7 @@ from dataclasses import dataclass
 
 from drivers.core.clock import RigClock
 from drivers.core.errors import InstrumentTimeout, ProtocolError, SCPIError
+from drivers.core.instrument import Row
 from drivers.core.transport import Transport, drain, open_serial
 
 TERMINATOR = b"\n"
@@ -306,3 +307,13 @@ class SignalGenerator:
                 pass
         assert last is not None
         raise last
+
+    def describe(self) -> list[Row]:
+        """The settings read back (`read_settings`), as rows."""
+        s = self.read_settings()
+        return [Row("output_on", s.output_on), Row("function", s.function),
+                Row("frequency_hz", s.frequency_hz, "Hz"), Row("vpp_v", s.vpp_v, "Vpp"),
+                Row("offset_v", s.offset_v, "V"), Row("load_ohm", s.load_ohm, "Ω")]
+
+    def close(self) -> None:
+        self.transport.close()

@@ -105,6 +105,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
+from drivers.simkit.injection import FaultInjection
 from drivers.simkit.pty import call_later
 
 VOLTAGE_WINDOW_V = 10.0        # EMF window: |offset| + Vpp/2 <= 10 V (into high Z) [C]
@@ -218,7 +219,7 @@ class _State:
 Handler = Callable[[list[str], bool], "str | None"]
 
 
-class SimSignalGenerator:
+class SimSignalGenerator(FaultInjection[bytes]):
     """The simulated 33511B. `plant.set_generator(...)` gets every change, as delivered into
     `input_ohm`. `conflict` chooses the amplitude/offset window behaviour (module docstring)."""
 
@@ -239,9 +240,7 @@ class SimSignalGenerator:
         self.ese = 0
         self.sre = 0
         self._buf = b""
-        self._drop = 0
-        self._garbage: list[bytes] = []
-        self._delay: list[float] = []
+        self._init_fault_injection()     # drop_replies, delay_next_reply, garbage_reply
         self._port: Any = None
         self._lock = threading.RLock()
         self.received: list[str] = []    # every command line, for tests
@@ -273,17 +272,9 @@ class SimSignalGenerator:
         with self._lock:
             self._error(code, message)
 
-    def drop_replies(self, n: int = 1) -> None:
-        with self._lock:
-            self._drop += n
-
-    def delay_next_reply(self, seconds: float) -> None:
-        with self._lock:
-            self._delay.append(seconds)
-
     def garbage_reply(self, data: bytes) -> None:
-        with self._lock:
-            self._garbage.append(data)
+        """The next reply is `data` instead."""
+        self._queue_corruption(data)
 
     def attach(self, port: Any) -> None:
         """`port.send(data)` carries late replies (the pty port, or the TCP server)."""
@@ -311,14 +302,14 @@ class SimSignalGenerator:
                 reply = self._execute(line.decode("ascii", "replace").strip())
                 if reply is None:
                     continue
-                if self._drop:
-                    self._drop -= 1
+                if self._take_drop():
                     continue
-                if self._garbage:
-                    out += self._garbage.pop(0)
+                garbage = self._take_corruption()
+                if garbage is not None:
+                    out += garbage
                     continue
-                if self._delay and self._port is not None:
-                    call_later(self._delay.pop(0), self._port.send,
+                if self._port is not None and (delay := self._take_delay()) is not None:
+                    call_later(delay, self._port.send,
                                (reply.encode("ascii") + b"\n",))
                     continue
                 out += reply.encode("ascii") + b"\n"

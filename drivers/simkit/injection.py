@@ -1,0 +1,57 @@
+"""`FaultInjection`: the reply faults every serial simulator offers its tests and the fault
+schedule, written once: drop the next n replies, delay the next reply, corrupt the next reply.
+
+What a corruption does is the simulator's own (a wrong command byte, a flipped CRC bit, a line of
+garbage): the mixin only queues what was asked for, in order, and hands it back one reply at a
+time. The simulator provides `_lock` (held by the `_take_*` callers, taken by the public methods)
+and calls `_init_fault_injection()` in its `__init__`.
+"""
+from __future__ import annotations
+
+import threading
+from typing import Generic, TypeVar
+
+#: what the simulator queues to describe one corruption (a kind name, the bytes to send ...)
+C = TypeVar("C")
+
+
+class FaultInjection(Generic[C]):
+    """Queued reply faults for a simulator whose lock is `_lock` (see the module docstring)."""
+
+    _lock: threading.Lock | threading.RLock
+
+    def _init_fault_injection(self) -> None:
+        self._drop = 0
+        self._delay: list[float] = []
+        self._corrupt: list[C] = []
+
+    # -- for tests and the fault schedule ----------------------------------------------------
+    def drop_replies(self, n: int = 1) -> None:
+        """Swallow the next `n` replies (the host times out)."""
+        with self._lock:
+            self._drop += n
+
+    def delay_next_reply(self, seconds: float) -> None:
+        """The next reply goes out `seconds` later than it would."""
+        with self._lock:
+            self._delay.append(seconds)
+
+    def _queue_corruption(self, how: C) -> None:
+        with self._lock:
+            self._corrupt.append(how)
+
+    # -- for the simulator, with `_lock` held --------------------------------------------------
+    def _take_drop(self) -> bool:
+        """Whether this reply is to be dropped (counts it)."""
+        if self._drop:
+            self._drop -= 1
+            return True
+        return False
+
+    def _take_corruption(self) -> C | None:
+        """The corruption queued for this reply, if any."""
+        return self._corrupt.pop(0) if self._corrupt else None
+
+    def _take_delay(self) -> float | None:
+        """The extra delay queued for this reply, if any."""
+        return self._delay.pop(0) if self._delay else None
