@@ -1,8 +1,8 @@
 # The built-in simulated rig: the instruments of the real rig, simulated at the far end of real
 # transports (pseudo-terminals for the serial instruments, a simulated CAN bus served as
 # socketcand on 127.0.0.1 for CANopen), all driven by one simulated MEHA plant
-# (drivers/sim/plant.py). The CAN nodes are products at their factory defaults
-# (drivers/sim/can_products.py): Danfoss DST P92C for p_ch and p_h, WIKA D-20-9 for p_l and p_acc,
+# (drivers/simkit/plant.py). The CAN nodes are products at their factory defaults
+# (drivers/canopen/sim/products.py): Danfoss DST P92C for p_ch and p_h, WIKA D-20-9 for p_l and p_acc,
 # a Temposonics E-series for the position, an esd CAN-CBX-AI420 sampling the amplifier's monitor
 # outputs; the master commissions them at connect.
 name: simulated MEHA rig
@@ -15,7 +15,7 @@ pressure:
 position: {node_id: 0x20}
 # esd CAN-CBX-AI420 input 1 = the amplifier's current monitor, input 2 = its voltage monitor.
 # Scale factors: chosen for the simulated module and amplifier (no manual gives them, see
-# drivers/sim/can_products.py); on a real rig take them from the module's EDS and the A1230 data sheet.
+# drivers/canopen/sim/products.py); on a real rig take them from the module's EDS and the A1230 data sheet.
 current_monitor: {node_id: 0x30, inputs: [1, 2], volts_per_count: 1.9073486328125e-05, amps_per_volt: 1.0, volts_per_volt: 10.0}
 channels:
   p_ch: {emcy: flag, stuck_frames: 500}

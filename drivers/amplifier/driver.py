@@ -11,13 +11,13 @@ What the manual says (INSTRUMENTS.md §2, [HUB1], [HUB2], [HUB2b]; [C] confirmed
 * A frame not complete 500 ms after its first byte is dropped and answered 0xFD; an unknown
   command is answered 0xFE [C]. Whether 0xFD/0xFE come as one bare byte or as the command byte of
   a 3-byte frame ``03 <addr> FD`` is not documented [A]: this driver accepts both forms (the
-  simulator in drivers/sim/amplifier_sim.py sends the bare byte).
+  simulator in drivers/amplifier/sim.py sends the bare byte).
 * The reply is sent after the command has been executed and mirrors the request: length, address,
   command, plus the data of a query [C]. Example: 50 Ω input on at address 1, ``04 01 02 01`` →
   ``03 01 02``; heat-sink temperature query ``03 01 06`` [C] (reply ``04 01 06 <°C>``, one byte in
   °C, is [A]).
 * Output current and voltage are NOT available over USB: they are analog monitor outputs,
-  sampled on this rig by the CiA 401 module (drivers/canopen_sensors.py). The gain is a front-panel
+  sampled on this rig by the CiA 401 module (drivers/canopen/sensors.py). The gain is a front-panel
   / rig-file fact, not a remote setting: there is no gain command.
 
 The command table is `COMMANDS` (code, request data bytes, reply data bytes, meaning). 0x16 (set
@@ -35,7 +35,7 @@ Choices of this driver [A]:
   a second failure raises. Silence (no byte at all) raises `InstrumentTimeout` at once.
 * Before each request the input buffer is discarded (nothing is unsolicited in this protocol, so
   whatever is waiting is a late reply); after a timeout or a malformed reply the line is drained
-  until quiet for one read timeout (drivers/transport.py `drain`).
+  until quiet for one read timeout (drivers/core/transport.py `drain`).
 * The read timeout should exceed the amplifier's 500 ms frame timer so that a 0xFD arrives within
   it (default 0.6 s); with a shorter one a 0xFD found while draining still triggers the retry.
 * Set commands are checked by reading the status byte (0x01) back, never by trusting the mirror.

@@ -1,8 +1,8 @@
-"""Simulated HUBERT A1230-01/-02 power amplifier: the far end of drivers/amplifier.py.
+"""Simulated HUBERT A1230-01/-02 power amplifier: the far end of drivers/amplifier/driver.py.
 
 Written from the manual (INSTRUMENTS.md §2), not from the driver: it shares no code or table with
 it, so a test of the driver against it is a second witness. Byte level, as the amplifier's USB
-virtual COM port sees the bytes (drivers/sim/pty.py calls `receive` with whatever arrives, and
+virtual COM port sees the bytes (drivers/simkit/pty.py calls `receive` with whatever arrives, and
 `tick` to let the frame timer fire).
 
 Protocol facts [C]: frames ``[length][address][command][data...]``, length counting the whole
@@ -83,7 +83,7 @@ class SimAmplifier(FaultInjection[str]):
                  interlock_mode: str = "latching",
                  monotonic: Callable[[], float] = time.monotonic,
                  on_input_change: Callable[[float], None] | None = None) -> None:
-        # seed / current_noise_a: kept for drivers/sim/build.py; the monitors are on the CAN
+        # seed / current_noise_a: kept for drivers/bench/simulated.py; the monitors are on the CAN
         # module now, so nothing here is noisy
         self.plant = plant
         self.clock = clock

@@ -3,7 +3,7 @@
 This is the one factory that builds a rig from a rig file; nothing else names a concrete simulated
 instrument. On the simulated rig (`simulated: true`, the built-in default) it also builds the plant
 and puts a simulated instrument at the far end of each real transport: a pseudo-terminal pair for
-the generator, the amplifier and the flow meter, and the simulated CAN bench (drivers/sim/canhub.py:
+the generator, the amplifier and the flow meter, and the simulated CAN bench (drivers/canopen/sim/hub.py:
 in its own process it is served as socketcand on 127.0.0.1, which the master joins as any
 python-can client would). The drivers are the same either way.
 
@@ -16,7 +16,7 @@ Acquisition (after `start()`):
 `read_blocks()` hands out everything that arrived since the last call.
 
 On a virtual clock (`--fast`) the flow-meter poller holds the clock at the
-rig time they must act at (drivers/clock.py), so every instrument is read at the rig time it would
+rig time they must act at (drivers/core/clock.py), so every instrument is read at the rig time it would
 be read in real time however slowly the machine runs the threads.
 """
 from __future__ import annotations
@@ -70,7 +70,7 @@ class Rig:
                          **FLOW_CHANNELS}
         self.plant = None
         self.sim: dict[str, object] = {}
-        # the simulated rig in its own process (drivers/sim/host.py): in real time, unless the
+        # the simulated rig in its own process (drivers/bench/simhost.py): in real time, unless the
         # rig file says `simulation: {process: inline}`; on a virtual clock always in this one
         self.separate_simulation = bool(
             self.simulated and not self.clock.virtual and config.simulation.process == "separate")
@@ -156,7 +156,7 @@ class Rig:
         self._progress.append(f"flow meter: {ports['flowmeter']} opened")
 
     def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> None:
-        """The master's network and the bus its SYNC goes out on (drivers/canbus.py: the master
+        """The master's network and the bus its SYNC goes out on (drivers/canopen/master.py: the master
         reads its SYNC back in bus order), then the sensors of the rig file and the master."""
         import can
 
@@ -250,7 +250,7 @@ class Rig:
         return sim.ports, before, {"interface": "simulated bus"}, buses
 
     def _connect(self) -> None:
-        """CAN commissioning (drivers/canbus.py), *IDN?, amplifier faults."""
+        """CAN commissioning (drivers/canopen/master.py), *IDN?, amplifier faults."""
         self.can.connect()
         self._identities = {}
         for name, inst in (("generator", self.generator), ("amplifier", self.amplifier),

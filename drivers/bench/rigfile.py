@@ -24,7 +24,7 @@ from model import yamlsafe
 if TYPE_CHECKING:
     from drivers.flowmeter.registers import RegisterMap
 
-#: every channel a rig acquires, with its SI units (the one table: drivers/rig.py groups it by source)
+#: every channel a rig acquires, with its SI units (the one table: drivers/bench/rig.py groups it by source)
 CAN_CHANNELS: dict[str, str] = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa",
                                 "x_L": "m", "v_L": "m/s", "i_coil": "A", "u_coil": "V"}
 FLOW_CHANNELS: dict[str, str] = {"flow": "m^3/s", "volume": "m^3"}
@@ -51,7 +51,7 @@ class Calibration(_Strict):
 
 
 class CanBus(_Strict):
-    """The CAN bus and the rig's SYNC (drivers/canbus.py). On the simulated rig the bus is the
+    """The CAN bus and the rig's SYNC (drivers/canopen/master.py). On the simulated rig the bus is the
     simulated bench's (interface, channel, host and port are filled in by it)."""
     interface: str = Field("socketcan", description="python-can interface: socketcan, pcan, kvaser, "
                            "socketcand, ... (any python-can interface name)")

@@ -9,7 +9,7 @@ core and the SYNC master, which waits for each SYNC's replies before the next, r
 
 What crosses the process boundary is what crosses it on a real rig: the serial instruments'
 pseudo-terminals (the driver opens the path, as it would open /dev/ttyUSB0), and CAN frames on
-the simulated bus, served as socketcand on 127.0.0.1 (drivers/sim/canhub.py): the rig's master
+the simulated bus, served as socketcand on 127.0.0.1 (drivers/canopen/sim/hub.py): the rig's master
 joins it as any python-can client would, and so can anyone else. One simulation-only link
 remains: a control pipe for what a person does to a real rig (change the load, recharge the
 accumulator) and for tests' fault injection (`SimProxy`). Both processes read the same
@@ -17,10 +17,10 @@ CLOCK_MONOTONIC, so the rig time of a frame's bus stamp is the same in both.
 
 The child ignores Ctrl-C from its first instant (the rig's process handles it and must still be
 able to put the simulated instruments in their safe state), and ends when its parent dies
-(drivers/children.py: PR_SET_PDEATHSIG and a watch of the parent) or closes the pipe; a hung one
+(drivers/core/children.py: PR_SET_PDEATHSIG and a watch of the parent) or closes the pipe; a hung one
 is killed by `close`.
 On a virtual clock (`--fast`) the simulation stays in the rig's process: the clock's holds tie
-every thread to one process (drivers/clock.py).
+every thread to one process (drivers/core/clock.py).
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ Modbus server on a pseudo-terminal, the CAN products on the simulated bus).
 
 One function, used in three places: in the rig's own process on a virtual clock (`--fast`, where
 the clock's holds tie everything to one process), in the simulated rig's own process in real time
-(drivers/sim/host.py), and by `rig sim serve`.
+(drivers/bench/simhost.py), and by `rig sim serve`.
 
 The CAN nodes sample the plant at the rig time of the SYNC frame they answer: in real time the
 frame's bus stamp (host wall clock) mapped to the rig clock, which every process of the machine

@@ -487,7 +487,7 @@ class SyncProducer:
 
 # ------------------------------------------------------------------------------------ collector
 class SyncSensor(Protocol):
-    """What the master needs from a SYNC-driven sensor driver (drivers/canopen_sensors.py)."""
+    """What the master needs from a SYNC-driven sensor driver (drivers/canopen/sensors.py)."""
     name: str
     node_id: int
     node: canopen.RemoteNode

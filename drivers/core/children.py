@@ -1,7 +1,7 @@
 """Child processes that never outlive the rig's process, never take its Ctrl-C, never hold up its exit.
 
 The rig's process starts three kinds of child (multiprocessing, spawn): the simulated rig
-(drivers/sim/host.py), the twin (rig/live/twin.py) and the rerun stream (rig/live/stream.py). Each must
+(drivers/bench/simhost.py), the twin (rig/live/twin.py) and the rerun stream (rig/live/stream.py). Each must
 
 - ignore Ctrl-C from its first instant: the terminal sends SIGINT to the whole process group,
   and the rig's process owns it (it still needs the simulated instruments for the safe state, and

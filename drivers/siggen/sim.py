@@ -1,6 +1,6 @@
 """Simulated Keysight 33500B-series function generator: a SCPI parser written from the manual.
 
-This is the second witness for drivers/siggen.py. It was written from the instrument facts in
+This is the second witness for drivers/siggen/driver.py. It was written from the instrument facts in
 ../shared/INSTRUMENTS.md §1 (Keysight 33500 Operating and Service Guide, IEEE 488.2, SCPI 1999),
 not from the driver: it accepts whatever a real 33500B accepts (short and long forms, optional
 nodes, compound commands, units, MIN/MAX/DEF) so a test through an independent client (pyvisa)
@@ -86,7 +86,7 @@ error (-4xx), 8 device-dependent error (-3xx and positive codes), 16 execution e
 
 Transport and fault injection
 -----------------------------
-`receive(data) -> bytes` is the byte stream of drivers/sim/pty.py; `ScpiTcpServer` serves the
+`receive(data) -> bytes` is the byte stream of drivers/simkit/pty.py; `ScpiTcpServer` serves the
 same object on a raw TCP socket (the 33500B's port 5025 [C]; here an ephemeral port).
 Fault injection (for tests): `inject_error(code, message)` queues an error as if the last
 command had failed; `drop_replies(n)` swallows the next n reply lines (the host times out);

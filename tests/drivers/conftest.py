@@ -1,5 +1,5 @@
 """Shared test helpers: a scripted serial transport (PyMeasure `expected_protocol` style) and a
-tiny fake plant with the interface of drivers/sim/plant.py."""
+tiny fake plant with the interface of drivers/simkit/plant.py."""
 from __future__ import annotations
 
 import math
@@ -139,7 +139,7 @@ def wall_clock() -> WallClock:
 
 @pytest.fixture
 def real_plant(wall_clock):
-    """The real simulated plant (drivers/sim/plant.py) in real time on a wall clock, drive on."""
+    """The real simulated plant (drivers/simkit/plant.py) in real time on a wall clock, drive on."""
     from drivers.simkit.plant import Plant
     plant = Plant(clock=wall_clock, seed=0)
     plant.start()

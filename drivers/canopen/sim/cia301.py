@@ -71,7 +71,7 @@ TPDO repeats the payload it had when stuck), `bad_frames(dlc)` (TPDOs cut/padded
 `emcy(code, register, data)` (one EMCY frame; 0x1001 takes `register`).
 
 Transport: a :class:`Wire` carries frames out; frames come in through `NodeSet.on_frame(msg,
-sync_count)`. A :class:`Hub` (drivers/sim/canhub.py's CanHub) gives the set a port of its own;
+sync_count)`. A :class:`Hub` (drivers/canopen/sim/hub.py's CanHub) gives the set a port of its own;
 :class:`BusWire` adapts any python-can bus (e.g. the virtual one) to the same seam.
 
 Threads and cost: frames are handled in the thread that delivers them (the hub port's or the
@@ -504,7 +504,7 @@ FrameSink = Callable[[can.Message, int], None]
 
 @runtime_checkable
 class Hub(Protocol):
-    """A simulated bus that gives each attached party a port (drivers/sim/canhub.py's CanHub):
+    """A simulated bus that gives each attached party a port (drivers/canopen/sim/hub.py's CanHub):
     `attach(name, deliver, inline=True)` returns a :class:`Wire` and calls
     `deliver(msg, sync_count)` for every frame the other ports send, in the sender's thread (a
     node reacts to a frame as it is on the wire)."""
@@ -1479,7 +1479,7 @@ class NodeSet:
     (`on_frame`) and returns the wire (e.g. ``lambda sink: hub.attach("sim", sink)``); a wire with
     `connect` / `disconnect` (:class:`BusWire`) is connected in `start` and disconnected in
     `close`. A plain Wire must get its received frames to `on_frame` by the caller's means.
-    `sampler(t)`: the plant's values at rig time t [s] (keys as in drivers/sim/plant.py, SI);
+    `sampler(t)`: the plant's values at rig time t [s] (keys as in drivers/simkit/plant.py, SI);
     `rig_time(msg)`: rig time [s] of a frame's bus timestamp. Event-driven TPDOs sample at
     ``rig_time(can.Message(timestamp=time.time()))``; an SDO read of a process object at the
     request's rig time.

@@ -2,7 +2,7 @@
 
 This is a *recording*, not a simulation: each node is a dictionary of object values (the factory
 defaults a product's manual gives, INSTRUMENTS.md §3–§5) answered over SDO, with no physics and no
-SYNC logic. The master under test (drivers/canopen_sensors.py) talks to it through a real
+SYNC logic. The master under test (drivers/canopen/sensors.py) talks to it through a real
 ``canopen.Network`` on the same virtual channel, so every request crosses python-can exactly as it
 would cross a CAN interface (NOTES.md "CAN": the virtual bus works between threads of one process).
 

@@ -1,4 +1,4 @@
-"""The rig file's reading (drivers/rigfile.py, through model/yamlsafe.py): bad input is one
+"""The rig file's reading (drivers/bench/rigfile.py, through model/yamlsafe.py): bad input is one
 RigFileError naming the file, the line and the field; NaN and inf are refused wherever a number
 goes, except `generator.load_ohm: .inf`, which the product's documentation uses."""
 from __future__ import annotations

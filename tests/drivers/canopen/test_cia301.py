@@ -1,4 +1,4 @@
-"""The CiA 301 node engine (drivers/sim/cia301.py), tested from outside: a canopen `RemoteNode`
+"""The CiA 301 node engine (drivers/canopen/sim/cia301.py), tested from outside: a canopen `RemoteNode`
 (a client nobody here wrote) and python-can on the virtual bus, against a small generic probe
 node whose object dictionary is built from CiA 301 facts in this file.
 
@@ -688,7 +688,7 @@ def test_from_canopen_od() -> None:
 
 @pytest.mark.parametrize("given", ["hub", "factory"])
 def test_canhub_if_present(given: str) -> None:
-    """Over the hub (drivers/sim/canhub.py), which counts SYNCs when it carries them: replies to
+    """Over the hub (drivers/canopen/sim/hub.py), which counts SYNCs when it carries them: replies to
     SYNCs overtaken by a newer one are refused and counted, never delivered late. The node set
     is given the hub itself, or a function attaching its port."""
     canhub = pytest.importorskip("drivers.canopen.sim.hub")

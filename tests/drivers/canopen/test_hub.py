@@ -1,4 +1,4 @@
-"""The simulated CAN wire (drivers/sim/canhub.py): hub order, SYNC windows, python-can and canopen
+"""The simulated CAN wire (drivers/canopen/sim/hub.py): hub order, SYNC windows, python-can and canopen
 clients over the socketcand server, the exact wire text, disconnects and shutdown."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Bus load, the SYNC producer and the time base (drivers/canbus.py). The master against the
+"""Bus load, the SYNC producer and the time base (drivers/canopen/master.py). The master against the
 simulated products: tests/drivers/canopen/test_master_on_hub.py."""
 from __future__ import annotations
 

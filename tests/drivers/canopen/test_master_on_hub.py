@@ -1,5 +1,5 @@
-"""The CAN master (drivers/canbus.py) with the rig's sensor drivers against the simulated products
-at their factory defaults (drivers/sim/can_products.py) on the simulated bus: commissioning,
+"""The CAN master (drivers/canopen/master.py) with the rig's sensor drivers against the simulated products
+at their factory defaults (drivers/canopen/sim/products.py) on the simulated bus: commissioning,
 every channel on the SYNC, EMCY policies, faults, SYNC counter, and interface time bases.
 
 The sampler is a closed form of t, so each sample can be checked against the value at its

@@ -1,4 +1,4 @@
-"""The simulated CANopen products (drivers/sim/can_products.py) at their factory defaults, tested
+"""The simulated CANopen products (drivers/canopen/sim/products.py) at their factory defaults, tested
 from outside with canopen's RemoteNode and python-can on the virtual bus. Each tester object
 dictionary is written here from the products' manual facts (../shared/INSTRUMENTS.md §3-§5), and
 factory TPDO frames are decoded by hand from the manuals' layouts, not through the simulator's

@@ -1,4 +1,4 @@
-"""drivers/canopen_sensors.py against recorded exchanges: the scripted peer of drivers/canopen_mock.py
+"""drivers/canopen/sensors.py against recorded exchanges: the scripted peer of drivers/canopen/sim/scripted.py
 holds each product's factory defaults as its manual gives them (INSTRUMENTS.md §3–§5) and answers a
 real canopen master over python-can's virtual bus. Values the manuals do not give are [A] in the
 presets' docstrings."""

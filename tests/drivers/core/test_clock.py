@@ -1,4 +1,4 @@
-"""The rig clock: virtual time and its holds (drivers/clock.py)."""
+"""The rig clock: virtual time and its holds (drivers/core/clock.py)."""
 from __future__ import annotations
 
 import threading

@@ -352,7 +352,7 @@ def test_sim_sitrans_preset_end_to_end(wall_clock):
 
 
 def test_legacy_rig_settings_agree_between_driver_and_sim(wall_clock):
-    # what drivers/rig.py and drivers/sim/build.py pass today: device 1, word order "big", 115200
+    # what drivers/bench/rig.py and drivers/bench/simulated.py pass today: device 1, word order "big", 115200
     with SimFlowMeter(FakePlant(), wall_clock, device_id=1, word_order="big", seed=2) as sim:
         f = FlowMeter.open(sim.path, wall_clock, baudrate=115200, timeout_s=0.3, device_id=1,
                            word_order="big")
