@@ -78,10 +78,12 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.canopen.sim.cia301 import (ERR_MANUFACTURER, INF, PDO_NOT_VALID, RTR_NOT_ALLOWED, Abort,
-                                Access, BusWire, DataType, FrameSink, Hub, Identity, Node, NodeSet,
-                                NodeStats, NmtState, ObjectDictionary, OdEntry, SdoAbort, Tpdo,
-                                TpdoDefault, Value, Wire, add_communication_profile)
+from drivers.canopen.sim.cia301 import (INF, BusWire, FrameSink, Hub, Node, NodeSet, NodeStats,
+                                        Tpdo, Wire)
+from drivers.canopen.sim.od import (ERR_MANUFACTURER, PDO_NOT_VALID, RTR_NOT_ALLOWED, Abort,
+                                    Access, DataType, Identity, NmtState, ObjectDictionary,
+                                    OdEntry, SdoAbort, TpdoDefault, Value,
+                                    add_communication_profile)
 
 __all__ = ["Sensing", "PRESSURE_UNITS", "DanfossDSTP92C", "WikaD209", "JumoCANtransP",
            "TemposonicsE", "EsdCbxAi420", "NodeSet", "BusWire", "RIG_NODE_IDS", "DEFAULT_SENSING",

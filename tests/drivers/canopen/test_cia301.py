@@ -22,9 +22,10 @@ import canopen.objectdictionary as cod
 import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.canopen.sim.cia301 import (PDO_NOT_VALID, Abort, Access, BusWire, DataType, Identity, Node,
-                                NodeSet, ObjectDictionary, OdEntry, TpdoDefault,
-                                add_communication_profile)
+from drivers.canopen.sim.cia301 import (BusWire, Node, NodeSet)
+from drivers.canopen.sim.od import (PDO_NOT_VALID, Abort, Access, DataType, Identity,
+                                    ObjectDictionary, OdEntry, TpdoDefault,
+                                    add_communication_profile)
 
 U8, U16, U32, I32 = cod.UNSIGNED8, cod.UNSIGNED16, cod.UNSIGNED32, cod.INTEGER32
 STR = cod.VISIBLE_STRING
