@@ -62,7 +62,7 @@ def main() -> None:
     a = ap.parse_args()
     import logging
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
-    from drivers.rig import Rig
+    from drivers.bench.rig import Rig
 
     stop = mp.Event()
     hogs = [mp.Process(target=_burn, args=(stop,), daemon=True) for _ in range(a.busy)]

@@ -27,7 +27,7 @@ import time
 import can
 import numpy as np
 
-from drivers.sim.canhub import CanHub, SocketcandServer
+from drivers.canopen.sim.hub import CanHub, SocketcandServer
 
 REPLY = struct.Struct("<IB3x")                  # SYNC count, reply index, pad to 8 bytes
 

@@ -58,7 +58,7 @@ def main() -> None:
     hogs = [mp.Process(target=_burn, args=(stop_hogs,), daemon=True) for _ in range(a.busy)]
     for h in hogs:
         h.start()
-    from drivers.rig import Rig
+    from drivers.bench.rig import Rig
     from rig.live.residuals import make_live
     from rig.run.protocol import load
     from rig.run.runner import Runner

@@ -12,7 +12,7 @@ import json
 import statistics
 import time
 
-from drivers.rig import Rig
+from drivers.bench.rig import Rig
 
 
 def main() -> None:

@@ -155,7 +155,7 @@ def main() -> None:
     a = ap.parse_args()
     repo = a.repo.resolve()
     sys.path.insert(0, str(repo))
-    from drivers.rigfile import CAN_CHANNELS, CHANNEL_UNITS
+    from drivers.bench.rigfile import CAN_CHANNELS, CHANNEL_UNITS
     from rig.run import protocol as P
     from rig.live.residuals import CHANNEL_MAP
     plan = P.load(a.protocol)

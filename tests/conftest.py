@@ -21,10 +21,10 @@ TESTS = Path(__file__).resolve().parent
 #: Whole folders and modules (paths relative to tests/) in the system lane.
 SYSTEM_MODULES: frozenset[str] = frozenset({
     "rig/cli/",                          # `rig` subprocesses and full runs on the simulated rig
-    "drivers/test_rig.py",               # the assembled simulated Rig, its process and ptys
-    "drivers/sim/test_canhub.py",        # the simulated bus served as socketcand on 127.0.0.1
-    "drivers/sim/test_flowmeter_sim.py",  # the simulated meter on a pty (raw frames, pymodbus)
-    "drivers/sim/test_siggen_sim.py",    # the simulated generator over TCP, a VISA client
+    "drivers/bench/test_rig.py",               # the assembled simulated Rig, its process and ptys
+    "drivers/canopen/test_hub.py",        # the simulated bus served as socketcand on 127.0.0.1
+    "drivers/flowmeter/test_sim.py",  # the simulated meter on a pty (raw frames, pymodbus)
+    "drivers/siggen/test_sim.py",    # the simulated generator over TCP, a VISA client
     "model/test_compile.py",             # compiles the model in fresh interpreters
     "rig/live/test_stream.py",           # the rerun stream and its process
     "rig/live/test_twin.py",             # the model twin's process beside the simulated rig
@@ -41,29 +41,31 @@ SYSTEM_MODULES: frozenset[str] = frozenset({
 #: Single tests (tests/-relative module path :: function name) in the system lane, from modules
 #: that are otherwise fast.
 SYSTEM_TESTS: frozenset[str] = frozenset({
-    "drivers/test_can_master.py::test_real_bus_kwargs_and_a_bus_that_cannot_open",
-    "drivers/test_can_master.py::test_sync_timer_and_timebase_by_interface",
-    "drivers/test_can_master.py::test_listener_sees_sync_from_another_bus_only",
-    "drivers/test_riglike.py::test_instances_conform",            # opens the simulated Rig
+    "drivers/canopen/test_master_on_hub.py::test_real_bus_kwargs_and_a_bus_that_cannot_open",
+    "drivers/canopen/test_master_on_hub.py::test_sync_timer_and_timebase_by_interface",
+    "drivers/canopen/test_master_on_hub.py::test_listener_sees_sync_from_another_bus_only",
+    "drivers/bench/test_riglike.py::test_instances_conform",            # opens the simulated Rig
     # the SYNC producer against the wall clock (real-time timing)
-    "drivers/test_canbus.py::test_sync_real_time_never_waits_and_does_not_drift",
-    "drivers/test_canbus.py::test_sync_catches_up_after_a_stall_without_skipping_or_bursting",
-    "drivers/test_canbus.py::test_sync_skips_slots_after_a_long_stall",
-    "drivers/test_canbus.py::test_sync_periodic_timer_uses_python_can_send_periodic",
-    "drivers/test_can_master.py::test_real_time_on_the_bus_order_every_sample_at_its_sync_time",
-    "drivers/test_can_master.py::test_adapter_clock_stamps_mapped_by_the_estimated_offset",
+    "drivers/canopen/test_master.py::test_sync_real_time_never_waits_and_does_not_drift",
+    "drivers/canopen/test_master.py::test_sync_catches_up_after_a_stall_without_skipping_or_bursting",
+    "drivers/canopen/test_master.py::test_sync_skips_slots_after_a_long_stall",
+    "drivers/canopen/test_master.py::test_sync_periodic_timer_uses_python_can_send_periodic",
+    "drivers/canopen/test_master_on_hub.py::test_real_time_on_the_bus_order_every_sample_at_its_sync_time",
+    "drivers/canopen/test_master_on_hub.py::test_adapter_clock_stamps_mapped_by_the_estimated_offset",
     # the driver against the simulated meter or generator on a pty or a socket
-    "drivers/test_flowmeter.py::test_sim_sitrans_preset_end_to_end",
-    "drivers/test_flowmeter.py::test_legacy_rig_settings_agree_between_driver_and_sim",
-    "drivers/test_flowmeter.py::test_rig_file_map_against_the_simulated_promass",
-    "drivers/test_siggen.py::test_siggen_sim_settings_conflict_raises_and_leaves_state",
-    "drivers/test_siggen.py::test_siggen_over_tcp_socket_url",
-    "drivers/test_plant.py::test_real_time_thread_keeps_ahead_of_the_wall_clock",
-    "drivers/test_riglike.py::test_a_type_checker_agrees",        # mypy in a subprocess
+    "drivers/flowmeter/test_driver.py::test_sim_sitrans_preset_end_to_end",
+    "drivers/flowmeter/test_driver.py::test_legacy_rig_settings_agree_between_driver_and_sim",
+    "drivers/flowmeter/test_driver.py::test_rig_file_map_against_the_simulated_promass",
+    "drivers/siggen/test_driver.py::test_siggen_sim_settings_conflict_raises_and_leaves_state",
+    "drivers/siggen/test_driver.py::test_siggen_over_tcp_socket_url",
+    "drivers/simkit/test_plant.py::test_real_time_thread_keeps_ahead_of_the_wall_clock",
+    "drivers/bench/test_riglike.py::test_a_type_checker_agrees",        # mypy in a subprocess
     "rig/run/test_protocol.py::test_cli_subprocess_exit_code",
     "rig/run/test_runner.py::test_trip_on_the_simulated_rig_puts_it_in_the_safe_state",
     "rig/run/test_runner.py::test_prompts_on_the_simulated_rig_set_the_plant",
     "rig/run/test_runner.py::test_a_ramp_longer_than_its_settle_delays_the_measurement",  # 10 s
+    "rig/run/test_shipped_sweeps.py::test_bias_sweep_follows_the_model_and_peaks_at_2_25_to_2_5_V",
+    "rig/run/test_shipped_sweeps.py::test_accumulator_sweep_follows_the_model_and_falls_with_the_pre_charge",
     "rig/session/test_store.py::test_kill_9_leaves_a_readable_file",
     "rig/session/test_store.py::test_kill_9_while_creating_leaves_no_broken_session",
     "rig/session/test_files.py::test_h5dump_and_h5ls_read_a_real_session",

@@ -27,13 +27,13 @@ def devices(rig_file, as_json):
 
 
 def _devices(rig_file, as_json):
-    from drivers.errors import InstrumentError
-    from drivers.rig import Rig
-    from drivers.rigfile import RigFileError
+    from drivers.core.errors import InstrumentError
+    from drivers.bench.rig import Rig
+    from drivers.bench.rigfile import RigFileError
 
     from rig.cli import RigUsageError
     try:
-        from drivers.rigfile import load_rig
+        from drivers.bench.rigfile import load_rig
         if load_rig(rig_file)[0].simulated:          # the simulated plant's model, announced
             from rig.cli.model import ensure_model_compiled
             ensure_model_compiled()

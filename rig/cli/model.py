@@ -72,7 +72,7 @@ def _child_preexec() -> None:
     parent (Linux PR_SET_PDEATHSIG)."""
     import signal
 
-    from drivers.children import set_parent_death_signal
+    from drivers.core.children import set_parent_death_signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     set_parent_death_signal(signal.SIGKILL)
 

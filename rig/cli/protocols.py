@@ -67,7 +67,7 @@ def check(protocol_file: str, rig_file: str | None, allow_long: bool, quiet: boo
     """Validate a protocol against its own limits and the rig's, exactly as `rig run` does, and
     print its expanded steps, the limits in force and the estimated duration. Exits 2 if the
     protocol (or the rig file) is rejected."""
-    from drivers.rigfile import RigFileError
+    from drivers.bench.rigfile import RigFileError
     from rig.run import protocol as P
     try:
         checked = P.load_on_rig(protocol_file, rig_file, allow_long=allow_long)

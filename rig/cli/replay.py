@@ -57,7 +57,7 @@ def _finite(x: Any) -> float | None:
 
 def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> dict[str, int]:
     """Stream session `path` into `stream` (a rig.live.stream.Stream). Returns counts per kind."""
-    from drivers.blocks import Block
+    from drivers.core.blocks import Block
     from rig import session as S
 
     counts = {"measured": 0, "model": 0, "residual": 0, "steps": 0, "sweep_points": 0}

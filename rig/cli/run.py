@@ -34,8 +34,8 @@ import click
 from rig.cli.protocols import _dur as _fmt_s  # one duration format for check and run
 
 if TYPE_CHECKING:
-    from drivers.rig import Rig
-    from drivers.rigfile import RigConfig
+    from drivers.bench.rig import Rig
+    from drivers.bench.rigfile import RigConfig
     from rig.live.residuals import Live
     from rig.run.protocol import RigPlan
     from rig.run.runner import RunOutcome
@@ -122,7 +122,7 @@ def _is_program() -> bool:
 
 
 def _arm_exit_guard() -> None:
-    from drivers.children import exit_guard
+    from drivers.core.children import exit_guard
     exit_guard(_exit_code if _exit_code is not None else EXIT_FAILED, EXIT_GUARD_S)
 
 
@@ -245,7 +245,7 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
                clock_mode: str | None, fast: bool, yes: bool, rerun: str, rerun_url: str | None,
                twin: bool, allow_long: bool, debug: bool, hold: list) -> int:
     """The command; `hold` gets [live, rig] as they are made (for the set-up interrupt)."""
-    from drivers.rigfile import RigFileError
+    from drivers.bench.rigfile import RigFileError
     from rig.run import protocol as P
 
     # 1-3. the protocol, the rig file (--rig, else the protocol's, else the built-in simulated
@@ -297,7 +297,7 @@ def _clock_mode(config: RigConfig, path: Path, clock_mode: str | None, fast: boo
 def _check_free_space(checked: RigPlan, out_dir: str, twin: bool) -> None:
     """The session file's size at most (rig/session/space.py) against the free space in --out:
     a usage error if it may not fit."""
-    from drivers.rigfile import CHANNEL_UNITS
+    from drivers.bench.rigfile import CHANNEL_UNITS
     from rig import session as S
     from rig.live.residuals import CHANNEL_MAP
     plan, config = checked.plan, checked.config
@@ -346,9 +346,9 @@ def _connect(checked: RigPlan, clock_mode: str, live: Live | None, out_dir: str,
              debug: bool) -> Rig | None:
     """The connected rig, its identities printed; None if it did not connect (said on stderr,
     recorded as a failed session, what was made stopped)."""
-    from drivers.errors import InstrumentError
-    from drivers.rig import Rig
-    from drivers.rigfile import RigFileError
+    from drivers.core.errors import InstrumentError
+    from drivers.bench.rig import Rig
+    from drivers.bench.rigfile import RigFileError
     t0 = time.monotonic()
     try:
         rig = Rig.open(checked.rig_path, fast=clock_mode == "fast", paced=clock_mode == "paced")
@@ -461,7 +461,7 @@ def _record_failed_connect(plan, rig_text: str, out_dir: str, reason: str,
                            identified) -> None:
     """The session of a run whose rig did not connect (status failed, the reason, what was
     opened and identified); a session that cannot be written is only a warning here."""
-    from drivers.rigfile import CHANNEL_UNITS
+    from drivers.bench.rigfile import CHANNEL_UNITS
     from rig.run import runner as R
     try:
         p = R.record_failed_connect(plan, rig_text, CHANNEL_UNITS, out_dir, reason, identified)

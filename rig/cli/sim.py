@@ -24,9 +24,9 @@ from typing import TYPE_CHECKING, Any, cast
 import click
 
 if TYPE_CHECKING:
-    from drivers.rigfile import RigConfig
-    from drivers.sim.plant import Plant
-    from drivers.sim.siggen_sim import SimSignalGenerator
+    from drivers.bench.rigfile import RigConfig
+    from drivers.simkit.plant import Plant
+    from drivers.siggen.sim import SimSignalGenerator
 
 #: what `rig sim set` can change: name -> (plant method, factor from the given unit to SI, unit)
 SETTABLE: dict[str, tuple[str, float, str]] = {
@@ -150,7 +150,7 @@ def serve(rig_file, as_json, state_file):
     import sys
 
     config, path = _simulated_rig(rig_file)
-    from drivers.sim.host import SWITCH_INTERVAL_S
+    from drivers.bench.simhost import SWITCH_INTERVAL_S
     sys.setswitchinterval(SWITCH_INTERVAL_S)         # as the simulated rig's own process does
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -174,7 +174,7 @@ def serve(rig_file, as_json, state_file):
 
 def _simulated_rig(rig_file: str | None) -> tuple[RigConfig, Path]:
     """(config, path) of a simulated rig file; a usage error for an unreadable or real one."""
-    from drivers.rigfile import RigFileError, load_rig
+    from drivers.bench.rigfile import RigFileError, load_rig
     from rig.cli import RigUsageError
     try:
         config, _, path = load_rig(rig_file)
@@ -193,9 +193,9 @@ def _serve_bench(config: RigConfig, path: Path, stack: ExitStack, workdir: Path
     `workdir`. Returns (the running plant, the addresses as `serve --json` prints them)."""
     import yaml
 
-    from drivers.clock import WallClock
-    from drivers.sim.build import build
-    from drivers.sim.canhub import SocketcandServer
+    from drivers.core.clock import WallClock
+    from drivers.bench.simulated import build
+    from drivers.canopen.sim.hub import SocketcandServer
     from rig.cli import RigUsageError
     try:
         s = build(config, WallClock(), stack, rig_path=str(path))
@@ -204,7 +204,7 @@ def _serve_bench(config: RigConfig, path: Path, stack: ExitStack, workdir: Path
     server = stack.enter_context(SocketcandServer(s.hub, bus_name=s.hub.name))
     # the generator on its LAN port, as a 33500B is reached (raw SCPI over TCP; any VISA
     # client joins with TCPIP0::HOST::PORT::SOCKET)
-    from drivers.sim.siggen_sim import ScpiTcpServer
+    from drivers.siggen.sim import ScpiTcpServer
     scpi = ScpiTcpServer(cast("SimSignalGenerator", s.instruments["generator"]))
     stack.callback(scpi.close)
     s.ports["generator"] = "socket://{}:{}".format(*scpi.address)

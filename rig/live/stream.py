@@ -3,7 +3,7 @@ boundaries and setpoints, and the sweep curve. The entity tree and the sinks are
 
     s = Stream("save", path=session_path.with_suffix(".rrd"))   # or Stream(default_sink(), ...)
     s.log_step(0, {"frequency_hz": 200, "vpp_v": 4, ...}, t_s=clock.now())
-    s.log_blocks("measured", blocks)          # drivers.blocks.Block list; never blocks
+    s.log_blocks("measured", blocks)          # drivers.core.blocks.Block list; never blocks
     s.log_blocks("model", model_blocks); s.log_blocks("residual", residual_blocks)
     s.log_step_end(0, "completed", t_s=clock.now())
     s.log_sweep_point("load_kg", 4.0, measured_lpm=0.52, model_lpm=0.55, step=0)
@@ -172,7 +172,7 @@ class Stream:
         return self.sink != "off"
 
     def log_blocks(self, kind: str, blocks: Iterable[Any]) -> None:
-        """Queue blocks (`drivers.blocks.Block`: channel, t_s, value, valid, units) of one kind:
+        """Queue blocks (`drivers.core.blocks.Block`: channel, t_s, value, valid, units) of one kind:
         measured (or "channels"), model or residual. Returns at once. The arrays are referenced,
         not copied: do not change them afterwards. Invalid samples are not sent (the viewer draws
         its line across them; the session keeps the mask)."""

@@ -29,11 +29,11 @@ _UNITS: dict[str, tuple[str, str, float, float]] = {
     "m^3": ("volume", "mL", 1e6, 1.0),
     "K": ("temperature", "K", 1.0, 1.0),
 }
-# the rig's own channel names (drivers/rig.py) and their groups, whatever units they come in
+# the rig's own channel names (drivers/bench/rig.py) and their groups, whatever units they come in
 _NAME_GROUP = {"p_ch": "pressure", "p_h": "pressure", "p_l": "pressure", "p_acc": "pressure",
                "x_L": "position", "v_L": "velocity", "i_coil": "coil", "u_coil": "coil",
                "flow": "flow", "q": "flow", "volume": "volume"}
-#: the channels of the built-in rig (drivers/rig.py), used for the blueprint when none are given
+#: the channels of the built-in rig (drivers/bench/rig.py), used for the blueprint when none are given
 RIG_CHANNELS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s",
                 "i_coil": "A", "u_coil": "V", "flow": "m^3/s", "volume": "m^3"}
 _GROUP_ORDER = ("pressure", "flow", "position", "velocity", "coil", "volume", "temperature",

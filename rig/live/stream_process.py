@@ -53,7 +53,7 @@ class StreamProcess:
         if sink == "off":
             self._opened = True
             return
-        from drivers.children import spawning
+        from drivers.core.children import spawning
         ctx = mp.get_context("spawn")
         self._q = ctx.Queue(maxsize=max(1, int(max_pending)))
         # the end of this process never waits for the queue's feeder thread (blocked for ever
@@ -152,7 +152,7 @@ class StreamProcess:
         self._closed = True
         got: dict[str, Any] = {}
         if self._proc is not None:
-            from drivers.children import stop_process
+            from drivers.core.children import stop_process
             wait = CLOSE_TIMEOUT_S if timeout is None else float(timeout)
             t_end = time.monotonic() + wait
             if self._proc.is_alive():
@@ -227,7 +227,7 @@ def _child_setup(parent_pid: int, pdeath: bool) -> threading.Event:
     rerun (and the Stream) imported."""
     import signal
 
-    from drivers.children import child_init
+    from drivers.core.children import child_init
     orphaned = threading.Event()
     on_orphan = _on_orphan_handler(orphaned)
     signal.signal(signal.SIGTERM, on_orphan)          # also the rig's terminate(): close, end

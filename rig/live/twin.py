@@ -282,7 +282,7 @@ class TwinCore:
             return
         self._out = getattr(self, "_out", [])
         keep = []
-        from drivers.blocks import Block
+        from drivers.core.blocks import Block
         g_all_t = np.concatenate(st.grid_t)              # once per call, not per block
         g_all_v = {ch: np.concatenate(vs) for ch, vs in st.grid_v.items()}
         for ch, t, v, ok, units in st.pending:

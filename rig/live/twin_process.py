@@ -17,7 +17,7 @@ if TYPE_CHECKING:                       # (the core is imported in the child, af
 def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
     # first: no Ctrl-C (the rig's process owns it), and end with the rig's process, whatever
     # this one is doing (the warm-up compiles the model for seconds)
-    from drivers.children import child_init
+    from drivers.core.children import child_init
     child_init(parent_pid, pdeath=pdeath, name="meha-twin")
     outq.cancel_join_thread()  # the end never waits for a reader that stopped reading
     try:
@@ -81,7 +81,7 @@ class TwinProcess:
     """The twin in a separate process. Every call returns at once."""
 
     def __init__(self, params, *, drive: str = "voltage"):
-        from drivers.children import spawning
+        from drivers.core.children import spawning
         ctx = mp.get_context("spawn")
         self._in, self._out = ctx.Queue(), ctx.Queue()
         # the end of this process never waits for the feeder thread of `_in`: with the twin
@@ -181,7 +181,7 @@ class TwinProcess:
     def close(self, timeout_s: float = 3.0) -> str:
         """Stop the twin's process: asked to stop, then (after `timeout_s`, at once if it never
         got ready: it has nothing to give) SIGTERM, then SIGKILL. Returns how it ended."""
-        from drivers.children import stop_process
+        from drivers.core.children import stop_process
         if self._closed is not None:
             return self._closed
         self._put(("stop", None))

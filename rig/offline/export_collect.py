@@ -28,7 +28,7 @@ def channel_sources(rig_text: str | None) -> dict[str, ChannelSource]:
     (the built-in simulated rig's when the session has none)."""
     import yaml
 
-    from drivers.rigfile import RigConfig, builtin_path
+    from drivers.bench.rigfile import RigConfig, builtin_path
     text = rig_text if rig_text else builtin_path().read_text()
     try:
         cfg = RigConfig.model_validate(yaml.safe_load(text))

@@ -325,7 +325,7 @@ class SessionWriter:
                 self._put_rows(tb, tb.rows)
 
     def write(self, step: int, block: Any, kind: str = "channels") -> None:
-        """Append a block (anything with channel, t_s, value, valid, units: drivers.blocks.Block)."""
+        """Append a block (anything with channel, t_s, value, valid, units: drivers.core.blocks.Block)."""
         self.write_block(step, kind, block.channel, block.t_s, block.value, block.valid,
                          getattr(block, "units", None))
 

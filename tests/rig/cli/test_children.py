@@ -1,4 +1,4 @@
-"""drivers/children.py: children that ignore Ctrl-C from their first instant, end with their
+"""drivers/core/children.py: children that ignore Ctrl-C from their first instant, end with their
 parent however it ends, and are ended even when hung; rig/session/outfiles.py: outputs never written
 through a symlink."""
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers.children import spawning, stop_process
+from drivers.core.children import spawning, stop_process
 from rig.session.outfiles import (
     OutputExistsError,
     create_new,
@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[3]
 
 PARENT = textwrap.dedent("""
     import multiprocessing as mp, os, signal, sys, threading, time
-    from drivers.children import spawning
+    from drivers.core.children import spawning
     from tests.procs import sleeper
     signal.signal(signal.SIGINT, lambda *a: None)   # a handler (exec resets it in the child)
     print("ready", flush=True)

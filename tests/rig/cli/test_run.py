@@ -89,7 +89,7 @@ def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
 
 def test_default_out_is_sessions_under_the_working_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr("drivers.rig.Rig.open", classmethod(lambda cls, f=None, **kw: FakeRig()))
+    monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(lambda cls, f=None, **kw: FakeRig()))
     res = invoke(["smoke"])
     assert res.exit_code == 0, res.output
     assert only_session(tmp_path / "sessions").name.endswith("_smoke.h5")
@@ -100,7 +100,7 @@ def test_trip_exits_3_with_the_reason(tmp_path, monkeypatch):
         rig = FakeRig()
         rig.spike = (0.3, "p_ch", 9e6)
         return rig
-    monkeypatch.setattr("drivers.rig.Rig.open", classmethod(fake))
+    monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(fake))
     res = invoke(["smoke", "--out", tmp_path])
     assert res.exit_code == 3, res.output
     assert "aborted: trip: over-pressure: p_ch" in res.output and "max_pressure 4 MPa" in res.output
@@ -113,7 +113,7 @@ def test_unexpected_error_exits_1_in_one_line(tmp_path, monkeypatch):
         rig = FakeRig()
         rig.raise_at = (0.3, KeyError("no such thing"))
         return rig
-    monkeypatch.setattr("drivers.rig.Rig.open", classmethod(fake))
+    monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(fake))
     res = invoke(["smoke", "--out", tmp_path])
     assert res.exit_code == 1
     assert "error: run failed: KeyError: 'no such thing'" in res.output
@@ -129,7 +129,7 @@ def test_unexpected_error_exits_1_in_one_line(tmp_path, monkeypatch):
 def no_rig(monkeypatch):
     def refuse(*a, **k):
         raise AssertionError("the rig was opened for bad input")
-    monkeypatch.setattr("drivers.rig.Rig.open", classmethod(refuse))
+    monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(refuse))
 
 
 def test_unknown_key_in_protocol(tmp_path, no_rig):
@@ -333,7 +333,7 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
 
 def test_real_rig_prompts_ask_the_operator(tmp_path, monkeypatch):
     """On a real rig (here the fake, simulated=False) each prompt asks; --yes answers them."""
-    monkeypatch.setattr("drivers.rig.Rig.open",
+    monkeypatch.setattr("drivers.bench.rig.Rig.open",
                         classmethod(lambda cls, f=None, **kw: FakeRig(simulated=False)))
     res = CliRunner().invoke(run, ["smoke", "--out", str(tmp_path / "a")], input="y\ny\ny\n")
     assert res.exit_code == 0, res.output
@@ -349,14 +349,14 @@ def test_real_rig_prompts_ask_the_operator(tmp_path, monkeypatch):
 def test_a_failed_connect_leaves_a_session_saying_so(tmp_path, monkeypatch):
     """Like a run's start and stop documents: the run passed validation, so it is on record,
     with the reason and what was opened and identified before the connect failed."""
-    from drivers.errors import SensorSilent
+    from drivers.core.errors import SensorSilent
 
     def fail(cls, f=None, **kw):
         e = SensorSilent(0x13, "p_l", "no SDO answer to a ping", command="SDO 0x1000")
         e.identified = ("CAN bus (socketcand, meha): opened",
                         "CAN node 0x11 (p_ch): Danfoss DST P92C, commissioned")
         raise e
-    monkeypatch.setattr("drivers.rig.Rig.open", classmethod(fail))
+    monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(fail))
     res = invoke(["smoke", "--out", tmp_path])
     assert res.exit_code == 1 and "cannot connect the rig" in res.output
     with S.open(only_session(tmp_path)) as s:

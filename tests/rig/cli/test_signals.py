@@ -161,7 +161,7 @@ def test_a_child_that_dies_or_hangs_mid_run(tmp_path, child, sig):
         if child == "rerun-stream":
             assert twin[-1]["stream"]["failed"] or twin[-1]["stream"]["notes"], twin
     # the drivers' threads print tracebacks when the simulated instruments vanish under them
-    # (drivers/rig.py pollers, outside this test's subject): allowed for that child only
+    # (drivers/bench/rig.py pollers, outside this test's subject): allowed for that child only
     ended_cleanly(run, tracebacks_allowed=(child == "meha-sim"))
 
 

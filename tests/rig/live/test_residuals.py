@@ -131,7 +131,7 @@ def test_residual_windows_stay_inside_the_measure_phase():
     """Residual data past the planned end of measurement can come back from the twin before the
     runner calls end_measure (the runner waits there for lagging CAN samples while the coil
     current runs on): no window may run past that end. (A CI run had one window 44 ms past it.)"""
-    from drivers.blocks import Block
+    from drivers.core.blocks import Block
     from rig.run import protocol as P
     from rig.live.residuals import Live
 

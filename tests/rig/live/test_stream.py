@@ -14,7 +14,7 @@ from click.testing import CliRunner
 rr = pytest.importorskip("rerun")
 pytest.importorskip("rerun.chunk")
 
-from drivers.blocks import Block  # noqa: E402
+from drivers.core.blocks import Block  # noqa: E402
 from rig import session as S  # noqa: E402
 from rig.live import stream as R  # noqa: E402
 from rig.cli.replay import replay  # noqa: E402

@@ -5,8 +5,8 @@ import time
 import numpy as np
 import pytest
 
-from drivers.blocks import Block
-from drivers.rig import Rig
+from drivers.core.blocks import Block
+from drivers.bench.rig import Rig
 from model import load_params
 from rig.live.twin import (StepInput, TwinCore, TwinProcess, cycle_window, fundamental_phase,
                       residual_stats)
@@ -102,7 +102,7 @@ def test_perturbed_cylinder_area_gives_a_flow_residual_of_the_expected_sign_and_
     """A plant whose cylinder area is 20 % smaller moves its piston faster for the same pumped
     volume: the flow from the displacement (nominal area x velocity) reads ~1/0.8 = 1.25 times the
     model's, less what the higher pressure per kg costs (free load: little)."""
-    from drivers.rigfile import builtin_path
+    from drivers.bench.rigfile import builtin_path
     text = builtin_path().read_text()
     A = load_params().A_L
     f = tmp_path / "rig.yaml"

@@ -38,7 +38,7 @@ TRUE = {"fn_amp": 294.0, "lam_s": 0.00111}        # +5 % and -7.5 % (file units:
 
 def rig_session(tmp: Path, sets: dict[str, float], channel: str) -> Path:
     """Record PROTOCOL on the simulated rig whose plant has `sets` (NAME=VALUE, file units)."""
-    from drivers.rigfile import builtin_path
+    from drivers.bench.rigfile import builtin_path
     text = builtin_path().read_text()
     assert "  set: []" in text
     items = ", ".join(f"{k}={v}" for k, v in sets.items())

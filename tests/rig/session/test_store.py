@@ -461,7 +461,7 @@ def test_rig_sessions_lists(tmp_path):
 
 
 def test_write_accepts_blocks(tmp_path):
-    """The runner hands over blocks (drivers.blocks.Block: channel, t_s, value, valid, units)."""
+    """The runner hands over blocks (drivers.core.blocks.Block: channel, t_s, value, valid, units)."""
     from types import SimpleNamespace
     w = S.SessionWriter(tmp_path, "b", [{"vpp_v": 1.0}], {"p_h": "Pa", "q": "m^3/s"})
     w.begin_step(0)
