@@ -1,4 +1,4 @@
-"""Sample blocks: what acquisition hands downstream (DESIGN.md, "One way through").
+"""Sample blocks: what acquisition hands downstream (docs/design.md, "One way through").
 
 A block is one channel's samples over a stretch of rig time: sample times on the rig clock
 (float64 seconds), values in SI units, and a validity mask. A reading that is not real (a sensor

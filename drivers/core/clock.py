@@ -1,4 +1,4 @@
-"""The rig clock: one time base for every sample (DESIGN.md 'One clock').
+"""The rig clock: one time base for every sample (docs/design.md, 'One clock').
 
 Rig time is seconds since the clock started. `WallClock` follows time.monotonic(); `VirtualClock`
 is advanced explicitly (the `--fast` mode: the next SYNC goes out as soon as the plant has reached

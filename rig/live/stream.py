@@ -9,7 +9,7 @@ boundaries and setpoints, and the sweep curve. The entity tree and the sinks are
     s.log_sweep_point("load_kg", 4.0, measured_lpm=0.52, model_lpm=0.55, step=0)
     s.close()                                 # flushes; a saved .rrd gets its footer
 
-The viewer may skip, the test never waits for it (DESIGN.md): every `log_*` call only puts an
+The viewer may skip, the test never waits for it (docs/design.md): every `log_*` call only puts an
 item on a bounded queue and returns; one worker thread owns the rerun `RecordingStream`, batches
 the queued blocks per entity and sends each batch with one `send_columns` call (a rerun call
 costs ~50 us whatever its size). When the queue is full the *oldest* data blocks are dropped and
