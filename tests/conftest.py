@@ -59,6 +59,9 @@ SYSTEM_TESTS: frozenset[str] = frozenset({
     "drivers/siggen/test_driver.py::test_siggen_sim_settings_conflict_raises_and_leaves_state",
     "drivers/siggen/test_driver.py::test_siggen_over_tcp_socket_url",
     "drivers/simkit/test_plant.py::test_real_time_thread_keeps_ahead_of_the_wall_clock",
+    # real-time gaps of a threaded simulated node (40 ms EMCY repeats within 30-70 ms): flaked under load
+    "drivers/canopen/test_products.py::test_jumo_status_and_emcy_repeat",
+    "drivers/canopen/test_master_on_hub.py::test_emcy_flags_a_channel_until_the_error_reset",
     "drivers/bench/test_riglike.py::test_a_type_checker_agrees",        # mypy in a subprocess
     "rig/run/test_protocol.py::test_cli_subprocess_exit_code",
     "rig/run/test_runner.py::test_trip_on_the_simulated_rig_puts_it_in_the_safe_state",
