@@ -26,17 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rig.live.twin import CHANNEL_MAP, StepInput, TwinProcess
+from rig.run.results import RESULT_UNITS  # the per-step results the twin adds (name -> units)
 
 PRESSURES = ("p_ch", "p_h", "p_l", "p_acc")
-
-#: per-step results the live twin adds to the session's summary table (name -> units)
-RESULT_UNITS = {
-    "flow_model_lpm": "L/min", "flow_error_lpm": "L/min", "flow_error_pct": "%",
-    "model_complete": "1", "twin_lag_s": "s",
-    **{f"res_{ch}_rmse": u for ch, u in (("p_ch", "Pa"), ("p_h", "Pa"), ("p_l", "Pa"),
-                                         ("p_acc", "Pa"), ("i_coil", "A"), ("v_L", "m/s"))},
-    **{f"res_{ch}_bias": u for ch, u in (("p_h", "Pa"), ("i_coil", "A"))},
-}
 
 
 @dataclass

@@ -6,6 +6,7 @@ The last ones run the real built-in simulated rig in --fast mode.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import os
@@ -336,13 +337,14 @@ def test_a_sync_stall_does_not_make_the_can_channels_look_slow():
     t = 1.0 + 1e-3 * np.arange(10)
     blocks = lambda tt: [Block(ch, tt, np.zeros(tt.size), np.ones(tt.size, bool), "Pa")
                          for ch in ("p_ch", "p_h")]
-    r._ingest(blocks(t))                                  # 1 kHz
-    r._ingest(blocks(np.array([1.089])))                  # one sample after an 80 ms stall
-    r._ingest(blocks(np.array([1.090, 1.091, 1.170, 1.171])))    # a gap inside a block
+    r.acq.ingest(blocks(t))                                  # 1 kHz
+    r.acq.ingest(blocks(np.array([1.089])))                  # one sample after an 80 ms stall
+    r.acq.ingest(blocks(np.array([1.090, 1.091, 1.170, 1.171])))    # a gap inside a block
     for ch in ("p_ch", "p_h"):
-        assert r._chans[ch].dt == pytest.approx(1e-3, rel=0.01), r._chans[ch].dt
+        assert r.acq.channels[ch].dt == pytest.approx(1e-3, rel=0.01), r.acq.channels[ch].dt
     # so the data are waited for: not reached at a time past the newest sample (+ one interval)
-    assert not r._reached(1.1745) and r._reached(1.1715)
+    now = r.rig.clock.now()
+    assert not r.acq.reached(1.1745, now) and r.acq.reached(1.1715, now)
 
 
 def test_lagging_can_samples_stay_in_their_step(tmp_path):
@@ -626,6 +628,47 @@ def test_sensor_silent_error_from_the_rig_trips(tmp_path):
     rig.raise_at = (0.35, SensorSilent(0x12, "p_h", "heartbeat lost"))
     plan, rig, out = run_fake(tmp_path, rig=rig)
     assert out.status == "aborted" and "heartbeat lost" in out.reason
+
+
+class ReadBackRig(FakeRig):
+    """A generator whose read-back of the amplitude is missing (NaN) or beyond what was asked."""
+    read_back_vpp = math.nan
+
+    def apply_drive(self, frequency_hz, vpp_v, offset_v):
+        got = super().apply_drive(frequency_hz, vpp_v, offset_v)
+        return dataclasses.replace(got, vpp_v=self.read_back_vpp)
+
+
+def test_a_missing_generator_read_back_trips_and_is_said_missing(tmp_path):
+    """A read-back that is not there is reported as missing, never taken for the command."""
+    rig = ReadBackRig()
+    plan, rig, out = run_fake(tmp_path, rig=rig)
+    assert out.status == "aborted" and out.trip.kind == "generator", out.reason
+    assert "read-back missing (amplitude" in out.reason
+    assert out.steps_done == 0 and not rig.gen["on"] and not rig.amp_on
+    ev, summ, status, reason = _events(out.path)
+    assert "trip" in list(ev["kind"])
+
+
+def test_a_generator_read_back_beyond_the_limits_trips(tmp_path):
+    rig = ReadBackRig()
+    rig.read_back_vpp = 9.5                  # the protocol's max_vpp_v is 8
+    plan, rig, out = run_fake(tmp_path, rig=rig)
+    assert out.status == "aborted" and out.trip.kind == "generator", out.reason
+    assert "generator read back" in out.reason and "9.5 Vpp" in out.reason
+
+
+def test_the_runner_takes_the_limits_in_force_it_is_given(tmp_path):
+    """The limits checked once (rig.run.protocol.load_on_rig) are the runner's: not computed
+    again. Stricter ones given: a trip the plan's own limits would not make."""
+    plan = plan_of(protocol_text())
+    rig = FakeRig()
+    lim = dataclasses.replace(R.effective_limits(plan, rig.config), max_pressure_pa=0.7e6)
+    r = R.Runner(plan, rig, out_dir=tmp_path / "s", params_text="fake: 1\n", area_m2=A_L,
+                 poll_s=0.0, echo=lambda line: None, progress=False, limits=lim)
+    assert r.limits is lim
+    out = r.run()
+    assert out.status == "aborted" and out.trip.kind == "over-pressure", out.reason
 
 
 def test_unexpected_exception_fails_safely(tmp_path):

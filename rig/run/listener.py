@@ -1,0 +1,201 @@
+"""The runner's listener: what beside a run is told of it (the live twin and its rerun stream,
+`rig.live.residuals.Live`, is one), as a Protocol, and the runner's side of the conversation.
+
+Like bluesky's `RunEngine.subscribe`, the runner does not know what listens: it calls the hooks
+(`begin_step`, `measured` for every block, `begin_measure`/`end_measure`, `step_result`,
+`sweep_point`, `close`), takes back the listener's model and residual blocks for the session
+(`poll`, `take_pending`), and acts on its events (an `abort` event is a trip; a warning is
+recorded and printed). rig.run never imports rig.live.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+from drivers.blocks import Block
+from rig.run.acquisition import SessionBuffer
+from rig.run.results import Trip
+
+if TYPE_CHECKING:
+    from rig.run.protocol import Plan, Step
+    from rig.session import SessionWriter
+
+__all__ = ["RunListener", "ListenerEvent", "ListenerLink", "ModelBlocks", "sweep_axis"]
+
+#: the listener's blocks for the session: (kind 'model' | 'residual', step index, block)
+ModelBlocks = Sequence[tuple[str, int, Block]]
+
+
+class ListenerEvent(Protocol):
+    """A listener's verdict at rig time t_s: level 'warn' (recorded) or 'abort' (a trip)."""
+    @property
+    def level(self) -> str: ...
+    @property
+    def step(self) -> int: ...
+    @property
+    def t_s(self) -> float: ...
+    @property
+    def channel(self) -> str: ...
+    @property
+    def value(self) -> float: ...
+    @property
+    def limit(self) -> float: ...
+    @property
+    def message(self) -> str: ...
+
+
+@runtime_checkable
+class RunListener(Protocol):
+    """What the runner calls on what listens to a run. `channels`: the channels it writes
+    model/residual data for (name -> units, once attached); `late_blocks`: its blocks that came
+    after their step was closed (counted by the runner, reported by the listener's close)."""
+    late_blocks: int
+
+    @property
+    def channels(self) -> Mapping[str, str]: ...
+    @property
+    def events(self) -> Sequence[ListenerEvent]: ...
+    @property
+    def windows(self) -> Sequence[Mapping[str, float]]: ...
+
+    def attach(self, rig_channels: dict[str, str]) -> None: ...
+    def on_session(self, h5_path: Path) -> None: ...
+    def wait_stream(self, timeout_s: float = 5.0, stop: Callable[[], object] = ...) -> bool: ...
+    def wait_ready(self, timeout_s: float = 30.0, stop: Callable[[], object] = ...) -> bool: ...
+    def begin_step(self, step: Step, applied: dict, t_apply: float) -> None: ...
+    def measured(self, step: Step | None, blocks: list[Block]) -> None: ...
+    def begin_measure(self, step: Step, t0: float, t1: float = math.inf) -> None: ...
+    def end_measure(self, step: Step, t0: float, t1: float) -> None: ...
+    def poll(self) -> list: ...
+    def step_result(self, step: Step, wait_s: float) -> tuple[dict, list]: ...
+    def result_ready(self, step: Step) -> bool: ...
+    def take_pending(self) -> list: ...
+    def sweep_point(self, axis: str, x: float, measured_lpm: float, model_lpm: float) -> None: ...
+    def close(self) -> dict: ...
+
+
+def sweep_axis(plan: Plan) -> str:
+    """The setpoint that varies most across the plan (the sweep curve's x)."""
+    names = ("frequency_hz", "load_kg", "vpp_v", "accumulator_pa", "bias_v")
+    return max(names, key=lambda n: len({getattr(st.setpoints, n) for st in plan.steps}))
+
+
+def _json(x: object) -> str:
+    return json.dumps(x, default=str, sort_keys=True)
+
+
+class ListenerLink:
+    """The runner's side of one listener: its blocks into the session buffer (none for a step
+    already ended), its events acted on, its per-step windows and sweep points.
+    trip_now(trip) -> trip: the runner's (safe state first)."""
+
+    def __init__(self, listener: RunListener, plan: Plan, buffer: SessionBuffer,
+                 echo: Callable[[str], None], trip_now: Callable[[Trip], Trip]) -> None:
+        self.listener = listener
+        self.plan = plan
+        self.buffer = buffer
+        self.echo = echo
+        self.trip_now = trip_now
+        self.ended: set[int] = set()       # steps whose summary row is written
+        self.axis = sweep_axis(plan)
+        self.stats: dict = {}              # the listener's statistics, from its close()
+        self.busy = False                  # a forced wait for a step's result is under way
+        self.deadline: float | None = None # until when a closing step's result is waited for
+        self._seen = 0                     # events already acted on
+        self._polled = 0.0                 # wall time of the last poll
+
+    def write(self, out: list) -> None:
+        """Buffer the listener's model and residual blocks for their step of the session; they
+        are written with the measured data (every write_interval_s)."""
+        chans = self.listener.channels
+        for kind, i, b in out:
+            if len(b.t_s) and b.channel in chans:
+                if i in self.ended:                # past its step's end: the next step's ramp
+                    self.listener.late_blocks += 1
+                    continue
+                self.buffer.add_model(i, kind, b)
+
+    def flush(self, session: SessionWriter | None, only_step: int | None = None) -> None:
+        if session is None:
+            return
+        err = self.buffer.write_model(session, only_step)
+        if err is not None:
+            self.echo(f"warning: model data not written: {err}")
+
+    def act_on_events(self, session: SessionWriter) -> None:
+        """Warnings recorded and printed; an abort band trips the rig."""
+        for e in self.listener.events[self._seen:]:
+            self._seen += 1
+            if e.level == "abort":
+                raise self.trip_now(Trip("residual", f"residual interlock: {e.message} at t = "
+                                         f"{e.t_s:.4f} s", channel=e.channel, value=e.value,
+                                         limit=e.limit, units="", t_s=e.t_s))
+            session.event("residual_warning", e.message, t_s=e.t_s, step=e.step)
+            self.echo(f"  warning: {e.message}")
+
+    def blocks(self, session: SessionWriter, step: Step | None, blocks: list[Block],
+               wall: float) -> None:
+        """Every block to the listener; its answers taken at 20 Hz (wall time)."""
+        self.listener.measured(step, blocks)
+        if wall - self._polled >= 0.05:
+            self._polled = wall
+            self.write(self.listener.poll())
+            self.act_on_events(session)
+
+    def windows(self, session: SessionWriter, i: int) -> None:
+        """The step's residual windows as one event (a JSON list of rows): one flush per step."""
+        rows = [r for r in self.listener.windows if r["step"] == i]
+        if rows:
+            session.event("residual_windows", _json(rows), t_s=rows[-1]["t1_s"], step=i)
+
+    def results(self, session: SessionWriter, step: Step, wait_s: float) -> dict[str, float]:
+        r, out = self.listener.step_result(step, wait_s)
+        self.write(out)
+        self.act_on_events(session)
+        return r
+
+    def ready(self, step: Step) -> bool:
+        """Has the listener's result for the step come (its blocks meanwhile buffered)?"""
+        ready = self.listener.result_ready(step)
+        self.write(self.listener.take_pending())
+        return ready
+
+    def await_result(self, step: Step, force: bool, poll: Callable[[], object] | None,
+                     poll_s: float) -> bool:
+        """Close the step now? Yes once its result has come, or its deadline (3 s, or its
+        measure_s if longer, from the first ask) has passed; force=True: waits for it now (5 s
+        more at least), polling the rig meanwhile (poll=None: without). Never blocks otherwise."""
+        ready = self.ready(step)
+        if self.deadline is None:
+            self.deadline = time.monotonic() + max(3.0, step.measure_s)
+        deadline = self.deadline
+        if not ready and force:
+            deadline = max(deadline, time.monotonic() + 5.0)
+            self.busy = True
+            try:
+                while not ready and time.monotonic() < deadline:
+                    if poll is not None:
+                        poll()
+                    time.sleep(poll_s)
+                    ready = self.ready(step)
+            finally:
+                self.busy = False
+        return ready or force or time.monotonic() >= deadline
+
+    def sweep_point(self, step: Step, results: Mapping[str, float]) -> None:
+        self.listener.sweep_point(self.axis, getattr(step.setpoints, self.axis),
+                                  results.get("flow_lpm", math.nan),
+                                  results.get("flow_model_lpm", math.nan))
+
+    def close(self, session: SessionWriter, last: Step | None,
+              results: Mapping[str, float] | None, t_s: float) -> None:
+        """The last step's sweep point, then stop the listener; its statistics (the twin's
+        largest lag, its errors, what the stream sent and dropped) go in /events."""
+        if last is not None and results is not None:
+            self.sweep_point(last, results)
+        self.stats = self.listener.close()
+        session.event("twin", _json(self.stats), t_s=t_s)

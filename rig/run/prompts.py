@@ -1,0 +1,75 @@
+"""Operator prompts of a step: on the simulated rig the plant is set directly and the prompt
+answers itself; on a real rig the drive is switched off and a person confirms (unless `yes`),
+asked in a helper thread while acquisition keeps being checked."""
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from rig.run.results import Interrupted
+
+if TYPE_CHECKING:
+    from rig.run.drive import Drive
+    from rig.run.protocol import Step
+    from rig.run.terminal import Terminal
+
+__all__ = ["Prompts", "ask_in_thread", "default_confirm"]
+
+
+def default_confirm(text: str) -> bool:
+    import click
+    return bool(click.confirm(text, default=True))
+
+
+def ask_in_thread(confirm: Callable[[str], bool], text: str, poll: Callable[[], object]) -> bool:
+    """Ask in a helper thread while `poll()` keeps acquisition checked here; EOF or an abort
+    of the question is 'not confirmed'."""
+    box: dict[str, bool] = {}
+
+    def ask() -> None:
+        try:
+            box["answer"] = bool(confirm(text))
+        except BaseException:  # noqa: BLE001 - EOF / Abort: not confirmed
+            box["answer"] = False
+    th = threading.Thread(target=ask, name="operator-prompt", daemon=True)
+    th.start()
+    while th.is_alive():
+        poll()
+        time.sleep(0.01)
+    return bool(box.get("answer"))
+
+
+class Prompts:
+    def __init__(self, drive: Drive, terminal: Terminal, *, simulated: bool, yes: bool,
+                 confirm: Callable[[str], bool]) -> None:
+        self.drive, self.terminal = drive, terminal
+        self.simulated, self.yes, self.confirm = simulated, yes, confirm
+
+    def handle(self, step: Step, event: Callable[[str, str], None],
+               poll: Callable[[], object]) -> bool:
+        """The step's prompts; event(kind, message) records them; -> whether the drive was
+        switched off. Raises Interrupted if the operator declines."""
+        rig = self.drive.rig
+        drive_was_off = False
+        for p in step.prompts:
+            if self.simulated:
+                fn = rig.set_load if p.quantity == "load_kg" else rig.set_accumulator
+                self.drive.call(f"set {p.quantity}", fn, p.value)
+                self.terminal.echo(f"  operator: {p.text} (simulated rig: set directly, answered "
+                                   "automatically)")
+                event("prompt", f"{p.text}: set on the simulated plant")
+                continue
+            if self.drive.switch_off(lambda msg: event("drive", msg)):
+                drive_was_off = True
+            if self.yes:
+                self.terminal.echo(f"  operator: {p.text} (answered yes: --yes)")
+                event("prompt", f"{p.text}: answered by --yes")
+                continue
+            self.terminal.clear()
+            if not ask_in_thread(self.confirm, f"  operator: {p.text}. Done?", poll):
+                event("prompt", f"{p.text}: declined")
+                raise Interrupted(f"operator declined: {p.text}")
+            event("prompt", f"{p.text}: confirmed by the operator")
+        return drive_was_off

@@ -1,0 +1,80 @@
+"""The run on the terminal: result and status lines (stdout, above the progress bar) and a tqdm
+progress bar of rig time on stderr (only if stderr is a terminal, unless told)."""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
+
+    from rig.run.protocol import Plan, Step
+
+__all__ = ["Terminal"]
+
+
+class Terminal:
+    """echo(line): where lines go (default: stdout, above the bar). progress: show the bar
+    (None: only if stderr is a terminal)."""
+
+    def __init__(self, plan: Plan, echo: Callable[[str], None] | None = None,
+                 progress: bool | None = None) -> None:
+        self.plan = plan
+        self._echo = echo
+        self.progress = progress
+        self.bar: tqdm | None = None
+        self._bar_last = -math.inf
+        self._bar_step = -1
+
+    def echo(self, line: str) -> None:
+        if self._echo is not None:
+            self._echo(line)
+            return
+        try:
+            from tqdm import tqdm
+            tqdm.write(line, file=sys.stdout)
+        except Exception:  # noqa: BLE001
+            print(line)
+        sys.stdout.flush()
+
+    def open(self) -> None:
+        show = self.progress if self.progress is not None else sys.stderr.isatty()
+        if not show:
+            return
+        from tqdm import tqdm
+        self.bar = tqdm(total=round(self.plan.total_s, 3), unit="s", file=sys.stderr,
+                        leave=False, mininterval=0.25, dynamic_ncols=True,
+                        bar_format="{desc} |{bar}| {n:.1f}/{total:.1f} s")
+
+    def update(self, step: Step, into_s: float, done_s: float) -> None:
+        """into_s: rig seconds into this step; done_s: planned rig seconds of the steps done."""
+        if self.bar is None:
+            return
+        wall = time.monotonic()
+        # a terminal is slow: 4 updates a second, and one at each new step
+        if wall - self._bar_last < 0.25 and step.index == self._bar_step:
+            return
+        self._bar_last, self._bar_step = wall, step.index
+        into = min(max(into_s, 0.0), step.duration_s)
+        total = self.plan.total_s
+        done = min(done_s + into, total)
+        left = max(total - done, 0.0)
+        self.bar.n = round(done, 3)
+        self.bar.set_description_str(f"step {step.index + 1}/{len(self.plan.steps)}, "
+                                     f"{left:.1f} s of rig time left", refresh=False)
+        self.bar.refresh()
+
+    def clear(self) -> None:
+        if self.bar is not None:
+            self.bar.clear()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            try:
+                self.bar.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self.bar = None
