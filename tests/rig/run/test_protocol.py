@@ -397,7 +397,8 @@ def test_cli_check_duration_is_settle_plus_measure():
 
 
 def test_too_many_steps_in_total(tmp_path, monkeypatch):
-    monkeypatch.setattr(P, "MAX_STEPS", 10)
+    from rig.run import expand as E              # the expansion counts against its MAX_STEPS
+    monkeypatch.setattr(E, "MAX_STEPS", 10)
     e = bad(tmp_path, GOOD)
     assert "more than 10 steps" in str(e)
 
