@@ -108,6 +108,19 @@ class ListenerLink:
         self._seen = 0                     # events already acted on
         self._polled = 0.0                 # wall time of the last poll
 
+    def start(self, s: SessionWriter, stopping: Callable[[], object],
+              now: Callable[[], float]) -> None:
+        """The session exists: the listener told, its stream and its twin waited for (not
+        longer once stopping() is true); what did not start is said in /events."""
+        live = self.listener
+        live.on_session(s.path)
+        if not live.wait_stream(5.0, stop=stopping) and not stopping():
+            s.event("stream", "the rerun stream was not ready within 5 s (or failed): the run "
+                    "starts without it", t_s=now())
+        if not live.wait_ready(30.0, stop=stopping) and not stopping():
+            s.event("twin", "the twin did not start within 30 s: its steps will be marked "
+                    "incomplete", t_s=now())
+
     def write(self, out: list) -> None:
         """Buffer the listener's model and residual blocks for their step of the session; they
         are written with the measured data (every write_interval_s)."""

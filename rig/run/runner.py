@@ -10,49 +10,37 @@
 
 What one run does (the runner owns safety):
 
-1. The protocol's limits and the rig's hard limits are combined, the stricter of each wins
-   (`effective_limits`); every step is checked against them (`check_plan`) before anything moves.
-2. The session file is opened (every step and channel pre-created), the rig is brought to its safe
-   state (generator output off, amplifier standby) and acquisition is started.
-3. Each step: the operator prompts (simulated rig: the plant is set directly and the prompt answers
-   itself; real rig: the drive is switched off and a person confirms, unless `yes`), the piston is
-   re-centred (simulated rig), then the rig settles for `settle_s` counted from the moment the
-   drive starts to change: during its first `ramp_s` the drive is ramped from the previous
-   setpoints to the new ones in a few generator settings (first step: the generator is set to
-   0.01 Vpp at the step's frequency, `drive_on`, then the ramp; switching on counts towards
-   `ramp_s`); then it is measured for `measure_s`, all on the rig clock. A step thus takes
-   `settle_s + measure_s` (the protocol refuses a `ramp_s` longer than `settle_s`); only if the
-   generator's settings take longer than the whole settle does the measurement start later, when
-   the ramp is done.
+1. The limits in force (rig/run/limits.py: the stricter of the protocol's and the rig's, given
+   as checked by `rig.run.protocol.load_on_rig`, else computed here); every step is checked
+   against them before anything moves.
+2. The session file is opened (every step and channel pre-created), the rig is brought to its
+   safe state (generator output off, amplifier standby) and acquisition is started.
+3. Each step: the operator prompts (prompts.py), the piston re-centred (simulated rig), then the
+   rig settles for `settle_s` counted from the moment the drive starts to change: during its
+   first `ramp_s` the drive is ramped (drive.py; the first step switches it on from 0.01 Vpp);
+   then it is measured for `measure_s`, all on the rig clock. A step thus takes
+   `settle_s + measure_s`; only if the generator's settings take longer than the whole settle
+   does the measurement start later, when the ramp is done.
 4. Then the safe state again; the session is closed `completed`; the rig is closed.
 
 Time: the runner never sleeps on wall time to wait for rig time. It polls `rig.read_blocks()`
 (20 ms of wall sleep between polls in real time, 10 ms in virtual time) until the rig clock
 reaches the end of a ramp setting or of the settling, and until the data of every channel reach
-the end of the measurement, so the same code runs in real time and in `--fast` (virtual time, as
-fast as the plant computes). Ramp settings are spaced RAMP_DT_S (20 ms) apart, or 1.5x the time
-one generator setting takes if that is longer, 2 to 10 of them. A step's summary row, its
-remaining samples and its result line are written at the next step's first write after its ramp
-(before its prompts, if it has any): the next drive setting is not held up by the writing. A
-result line on the terminal therefore means: that step is in the file.
+the end of the measurement, so the same code runs in real time and in `--fast`. A step's end is
+written at the next step's first write after its ramp (steps.py).
 
-Safety (rig/run/safety.py): every sample is checked as it arrives, against the limits in force
-(rig/run/limits.py). A TRIP: `rig.safe_state()` at once, then the trip is recorded (`/events`,
-kind `trip`: what, the channel, the value, the limit, the rig time), the step and the session end
-`aborted` with that reason. SIGINT (Ctrl-C) and SIGTERM do the same ("interrupted by operator");
-their handlers only set a flag, so a second Ctrl-C cannot skip the safe state or the cleanup. Any
-other exception: the safe state, the session `failed` with the reason. Cleanup always runs and is
-guarded call by call.
+Safety (safety.py): every sample is checked as it arrives. A TRIP: `rig.safe_state()` at once,
+then the trip is recorded (`/events`, kind `trip`), the step and the session end `aborted` with
+that reason. SIGINT and SIGTERM do the same (signals.py: a second Ctrl-C cannot skip the safe
+state or the cleanup). Any other exception: the safe state, the session `failed` with the reason.
+Cleanup always runs and is guarded call by call.
 
-Data (rig/run/acquisition.py): every block goes to the session (ramp, settle and measure alike),
-batched for ~0.25 s, split at each step's end of measurement (later samples go to the next step).
-After the last step's measurement and after a trip, the samples up to the safe state are kept in
-the last step (they do not count towards its summary statistics). A listener (rig/run/listener.py,
-the live twin) hears every block and step, and its model blocks take the same buffer.
-
-The rest of the run: the drive and its ramp (drive.py), operator prompts (prompts.py), the
-terminal (terminal.py), what the session records besides the data (records.py), the per-step
-results and the outcome (results.py).
+Data (acquisition.py): every block goes to the session as it arrives, batched for ~0.25 s, split
+at each step's end of measurement. After the last step's measurement and after a trip, the
+samples up to the safe state are kept in the last step (not counted in its statistics). A
+listener (listener.py, e.g. the live twin) hears every block and step; its model blocks take the
+same buffer. Per-step results and the outcome: results.py; the session's other records:
+records.py; the terminal: terminal.py.
 """
 from __future__ import annotations
 
@@ -61,7 +49,6 @@ import os
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -78,6 +65,7 @@ from rig.run.results import (M3S_TO_LPM, MPA, RESULT_UNITS, RESULTS, Interrupted
                              RunOutcome, Trip, format_step_line, step_results)
 from rig.run.safety import Monitor, classify, is_instrument_error
 from rig.run.signals import StopSignals
+from rig.run.steps import StepBook
 from rig.run.terminal import Terminal
 
 if TYPE_CHECKING:
@@ -92,15 +80,6 @@ __all__ = ["Runner", "RunOutcome", "Limits", "LimitsInForce", "LimitsError", "Tr
            "RESULTS", "RESULT_UNITS", "format_step_line", "record_failed_connect", "RunListener",
            "RAMP_DT_S", "RAMP_MAX_STEPS", "RAMP_MIN_VPP", "flow_from_displacement",
            "SafeStateReport", "M3S_TO_LPM", "MPA"]
-
-
-@dataclass
-class _Closing:
-    """A step measured, its summary row not yet written (deferred to the next step's writes)."""
-    index: int
-    t_end: float
-    results: dict[str, float]
-    step: Step
 
 
 class Runner:
@@ -152,19 +131,14 @@ class Runner:
         self._init_run_state()
 
     def _init_run_state(self) -> None:
-        self.session: SessionWriter | None = None
-        self._open_step: int | None = None
-        self._open_results: dict[str, float] | None = None
+        self.book = StepBook(self.plan, self.acq, self.link, self.echo, self._poll, self.poll_s)
         self._t_end = math.inf             # current step's end of measurement (split point)
-        self._closing: _Closing | None = None
         self._in_ramp = False
-        self._invalid: dict[int, list[str]] = {}  # step -> channels with no valid sample
         self.stop = StopSignals()
         self._on_signal = self.stop.on_signal   # what a caller hands its signals to (rig run)
         self._last_write = 0.0
         self._done_s = 0.0                 # planned rig seconds of the steps done
         self._step_t0 = 0.0
-        self._steps_done = 0
         self.results: list[dict[str, float]] = []
         self.timeline: list[tuple[str, int | None, float, float]] = []
         self.live_stats: dict = {}          # the listener's statistics, once closed
@@ -175,6 +149,10 @@ class Runner:
 
 
     # ---------------------------------------------------------------- the data path
+    @property
+    def session(self) -> SessionWriter | None:
+        return self.book.session
+
     def _now(self) -> float:
         return float(self.rig.clock.now())
 
@@ -187,15 +165,15 @@ class Runner:
         trip.safe_state_errors = self.drive.safe_state()
         trip.safe_state = self.drive.last_safe
         if trip.step is None:
-            trip.step = self._open_step
+            trip.step = self.book.open
         return trip
 
     def _poll(self) -> int:
         """Read every block that arrived, check each sample, buffer it for the session, tell
         the listener. Raises Trip (after the safe state) or Interrupted."""
-        blocks = self.monitor.read(self._s(), self._open_step)
+        blocks = self.monitor.read(self._s(), self.book.open)
         if self.link is not None:
-            step = self.plan.steps[self._open_step] if self._open_step is not None else None
+            step = self.plan.steps[self.book.open] if self.book.open is not None else None
             self.link.blocks(self._s(), step, blocks, time.monotonic())
         n_new = sum(len(b.t_s) for b in blocks)
         self.monitor.watch(n_new)
@@ -236,57 +214,11 @@ class Runner:
         if self._in_ramp:                   # not while the generator is being stepped
             return
         self._last_write = time.monotonic()
-        self._finish_closing()
-        if self._open_step is not None:
-            self._write_to(self._open_step, until)
+        self.book.finish_closing()
+        if self.book.open is not None:
+            self.book.write_to(self.book.open, until)
         if self.link is not None:
             self.link.flush(self.session)
-
-    def _write_to(self, i: int, until: float) -> None:
-        if self.session is not None:
-            self.acq.buffer.write_measured(self.session, i, until, self.acq.declared)
-
-    # ---------------------------------------------------------------- ending a step
-    def _finish_closing(self, force: bool = False, poll: bool = True) -> None:
-        """End the previous step: its samples (t < its end of measurement), its summary row
-        (flushed), its result line. Deferred from the end of its measurement to the next step's
-        first write after its ramp (or before its prompts), so that the drive change of the next
-        step is not held up by the writing: the settle has the time. With a listener, the step
-        also waits for the listener's result: at each poll (never holding acquisition back) up
-        to a deadline; force=True waits for it now, polling the rig meanwhile (poll=False:
-        without, after the safe state), and marks it model-incomplete if it does not come."""
-        c = self._closing
-        if c is None or (self.link is not None and self.link.busy):
-            return
-        # its samples first, whether or not the listener's result has come: the caller writes
-        # what is left to the open step (a step waiting for the twin once lost its later samples
-        # to the next step's group)
-        self._write_to(c.index, c.t_end)
-        if self.link is not None and "flow_model_lpm" not in c.results:
-            if not self.link.await_result(c.step, force, self._poll if poll else None,
-                                          self.poll_s):
-                return
-            c.results.update(self.link.results(self._s(), c.step, wait_s=0.0))
-        self._closing = None
-        if self.link is not None:
-            self.link.deadline = None
-            self.link.sweep_point(c.step, c.results)
-        self._write_to(c.index, c.t_end)
-        if self.link is not None:
-            self.link.flush(self.session, c.index)
-            self.link.windows(self._s(), c.index)
-        self._end_step(c)
-
-    def _end_step(self, c: _Closing) -> None:
-        i = c.index
-        if self.link is not None:
-            self.link.ended.add(i)
-        st = "invalid_data" if i in self._invalid else "completed"
-        self._s().end_step(i, st, results=c.results, t_s=c.t_end,
-                           reason="" if st == "completed" else
-                           f"no valid {', '.join(self._invalid[i])}")
-        self._steps_done += 1
-        self.echo(format_step_line(c.step, len(self.plan.steps), c.results, st))
 
     # ---------------------------------------------------------------- one step
     def _mark(self, what: str, step: int | None = None) -> None:
@@ -306,11 +238,11 @@ class Runner:
         # the session's statistics: nothing counts until the measure start is known (from
         # begin_measure(t_m0) on, samples with t >= t_m0 count; the split at t_m1 ends it)
         s.begin_measure(i, t_s=math.inf)
-        self._open_step, self._open_results = i, None
+        self.book.open_step(i)
         self._t_end = math.inf
         self.acq.clear_window()
         if step.prompts:                        # the previous step's line before the prompts
-            self._finish_closing(force=True)
+            self.book.finish_closing(force=True)
         t_change, t_ramp_end = self._change_drive(step)
         t_m0 = max(t_change + step.settle_s, t_ramp_end)
         t_m1 = t_m0 + step.measure_s
@@ -385,14 +317,11 @@ class Runner:
             # count towards its statistics (begin_measure(inf): "from t = inf on")
             self._write_pending(until=t_m1)
             self._s().begin_measure(i, t_s=math.inf)
-            self._open_results = results
+            self.book.open_results = results
             self._t_end = math.inf
         else:
-            # ended at the next step's first poll (or before its prompts): _finish_closing
-            if self._closing is not None:          # the one before still waits for the twin
-                self._finish_closing(force=True)
-            self._closing = _Closing(i, t_m1, results, step)
-            self._open_step = None
+            # ended at the next step's first poll (or before its prompts)
+            self.book.measured(step, t_m1, results)
 
     def _check_invalid(self, i: int, t0: float, t1: float) -> None:
         """A channel with no valid sample in the whole measurement is never a silent success:
@@ -408,10 +337,7 @@ class Runner:
                     t_s=t1, step=i))
             marked.append(name)
         if marked:
-            self._invalid[i] = marked
-            self._s().event("invalid_data", f"step {i + 1}: no valid sample of "
-                            f"{', '.join(marked)} in its measurement ({t0:.3f} .. {t1:.3f} s)",
-                            t_s=t1, step=i)
+            self.book.mark_invalid(i, marked, t0, t1)
 
     def _results(self, step: Step) -> dict[str, float]:
         if self.acq.window is None:
@@ -457,7 +383,7 @@ class Runner:
         return RunOutcome(
             status=status, reason=reason,
             path=self.session.path if self.session is not None else None,
-            steps_done=self._steps_done, n_steps=len(self.plan.steps), trip=trip, error=error,
+            steps_done=self.book.done, n_steps=len(self.plan.steps), trip=trip, error=error,
             traceback=tb, safe_state_errors=safe_errors, by_hand=tuple(self.drive.by_hand),
             cleanup_errors=cleanup_errors,
             wall_setup_s=wall_setup, wall_steps_s=wall_steps,
@@ -484,17 +410,16 @@ class Runner:
         if self.live is not None:
             self.live.attach(rig.channels)
         model = dict(self.live.channels) if self.live is not None else None
-        self.session = SessionWriter.from_plan(
+        s = self.book.session = SessionWriter.from_plan(
             self.plan, self.acq.declared, self.out_dir, rig_text=rig.rig_text,
             params_text=self.params_text, results=self._results_units, attrs=attrs,
             **({"model": model, "residual": model} if model is not None else {}))
-        if self.live is not None:
-            self._start_listener(self.live, self.session)
+        if self.link is not None:
+            self.link.start(s, lambda: self.stop.count, self._now)   # a Ctrl-C cuts the waits short
         if self.stop.count:          # a signal during the set-up: no step is begun
             raise Interrupted(self.stop.reason)
         errs = self.drive.safe_state()
-        self.session.event("safe_state", "initial safe state: " + ("; ".join(errs) or "ok"),
-                           t_s=self._now())
+        s.event("safe_state", "initial safe state: " + ("; ".join(errs) or "ok"), t_s=self._now())
         if errs:
             raise RuntimeError("could not bring the rig to its safe state before the run: "
                                + "; ".join(errs))
@@ -502,16 +427,6 @@ class Runner:
         self.acq.start(self._now())
         self.monitor.last_data_wall = time.monotonic()
         self.terminal.open()
-
-    def _start_listener(self, live: RunListener, s: SessionWriter) -> None:
-        live.on_session(s.path)
-        stopping = lambda: self.stop.count  # noqa: E731 - a Ctrl-C cuts the waits short
-        if not live.wait_stream(5.0, stop=stopping) and not self.stop.count:
-            s.event("stream", "the rerun stream was not ready within 5 s (or failed): the run "
-                    "starts without it", t_s=self._now())
-        if not live.wait_ready(30.0, stop=stopping) and not self.stop.count:
-            s.event("twin", "the twin did not start within 30 s: its steps will be marked "
-                    "incomplete", t_s=self._now())
 
     # ---------------------------------------------------------------- cleanup
     def _cleanup(self, status: str, reason: str, trip: Trip | None, safe_errors: list[str],
@@ -529,21 +444,25 @@ class Runner:
         self.terminal.close()
         if s is not None and not s.closed:
             guard = Guard(cleanup_errors)
-            record_stop(s, guard, status, reason, trip, safe_errors, t_now, self._open_step)
+            record_stop(s, guard, status, reason, trip, safe_errors, t_now, self.book.open)
             # a step measured completely but not yet ended is completed
-            guard("previous step", lambda: self._finish_closing(force=True, poll=False))
+            guard("previous step", lambda: self.book.finish_closing(force=True, poll=False))
             # nothing measured is lost: what arrived up to the safe state goes to the open step
-            if self._open_step is not None:
+            if self.book.open is not None:
                 self._close_open_step(s, guard, status, reason, t_now)
             if safe_errors and status == "completed":
                 status, reason = "failed", "safe state failed: " + "; ".join(safe_errors)
-            elif status == "completed" and self._invalid:
+            elif status == "completed" and self.book.invalid:
                 status = "completed_with_invalid_data"
                 reason = "; ".join(f"step {k + 1}: no valid {', '.join(v)}"
-                                   for k, v in sorted(self._invalid.items()))
+                                   for k, v in sorted(self.book.invalid.items()))
             guard("acquisition", lambda: acquisition_event(self.rig, s, t_now, self.echo))
-            if self.link is not None:
-                guard("live", lambda: self._close_listener(s))
+            link = self.link
+            if link is not None:       # the last step's sweep point only if it was completed
+                last = (self.plan.steps[-1] if self.results and self.book.open_results is not None
+                        and self.book.done == len(self.plan.steps) else None)
+                guard("live", lambda: link.close(s, last, self.book.open_results, self._now()))
+                self.live_stats = link.stats
             try:
                 s.close(status, reason)
             except Exception as e:  # noqa: BLE001
@@ -558,12 +477,12 @@ class Runner:
     def _close_open_step(self, s: SessionWriter, guard: Guard, status: str, reason: str,
                          t_now: float) -> None:
         """The open step gets what arrived up to the safe state, its results and its end."""
-        i = self._open_step
+        i = self.book.open
         assert i is not None
         step = self.plan.steps[i]
         if self.acq.window is not None and status != "completed":
             # partial results of an interrupted measurement
-            guard("results", lambda: setattr(self, "_open_results", self._results(step)))
+            guard("results", lambda: setattr(self.book, "open_results", self._results(step)))
         guard("write", lambda: self._write_pending())
         # what comes after the safe state is kept but not counted in the statistics
         guard("stats", lambda: s.begin_measure(i, math.inf))
@@ -573,27 +492,20 @@ class Runner:
             guard.errors.append(f"read_blocks: {type(e).__name__}: {e}")
         guard("write", lambda: self._write_pending())
         st = "completed" if status == "completed" else status
-        if st == "completed" and i in self._invalid:
+        if st == "completed" and i in self.book.invalid:
             st = "invalid_data"
-        res = {k: v for k, v in (self._open_results or {}).items() if k in self._results_units}
+        res = {k: v for k, v in (self.book.open_results or {}).items() if k in self._results_units}
         link = self.link
         if link is not None:
-            guard("model data", lambda: (link.flush(s, i), link.windows(s, i)))
-        why = ("" if st == "completed" else f"no valid {', '.join(self._invalid[i])}"
-               if st == "invalid_data" else reason)
+            def model_data() -> None:
+                link.flush(s, i)
+                link.windows(s, i)
+            guard("model data", model_data)
+        why = ("" if st == "completed" else self.book.why_invalid(i) if st == "invalid_data"
+               else reason)
         guard("end_step", lambda: s.end_step(i, st, results=res, t_s=t_now, reason=why))
         if st in ("completed", "invalid_data"):
-            self._steps_done += 1
-        if self._open_results:
-            self.echo(format_step_line(step, len(self.plan.steps), self._open_results, st))
-        self._open_step = None
-
-    def _close_listener(self, s: SessionWriter) -> None:
-        """The last step's sweep point, then the listener stopped; its statistics in /events."""
-        assert self.link is not None
-        last = None
-        if self.results and self._open_results is not None \
-                and self._steps_done == len(self.plan.steps):
-            last = self.plan.steps[-1]
-        self.link.close(s, last, self._open_results, self._now())
-        self.live_stats = self.link.stats
+            self.book.done += 1
+        if self.book.open_results:
+            self.echo(format_step_line(step, len(self.plan.steps), self.book.open_results, st))
+        self.book.open = None

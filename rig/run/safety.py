@@ -68,18 +68,18 @@ def over_limit(blocks: Iterable[Block], channel: Callable[[str, str], Channel],
                 worst = (float(b.t_s[k]), c, float(v[k]))
     if worst is None:
         return None
-    t, c, v = worst
+    t, c, x = worst
     what = "over-pressure" if c.kind == "pressure" else "over-current"
     lim_name = "max_pressure" if c.kind == "pressure" else "max_coil_current"
     src = limits.source.get("max_pressure_pa" if c.kind == "pressure"
                             else "max_coil_current_a", "")
     if c.kind == "pressure":
-        msg = (f"{what}: {c.name} = {v / MPA:.4g} MPa > {lim_name} {c.limit / MPA:g} MPa "
+        msg = (f"{what}: {c.name} = {x / MPA:.4g} MPa > {lim_name} {c.limit / MPA:g} MPa "
                f"({src}) at t = {t:.4f} s")
-        return Trip(what, msg, channel=c.name, value=v, limit=c.limit, units="Pa", t_s=t)
-    msg = (f"{what}: {c.name} = {v:.4g} A (|i| > {lim_name} {c.limit:g} A, {src}) "
+        return Trip(what, msg, channel=c.name, value=x, limit=c.limit, units="Pa", t_s=t)
+    msg = (f"{what}: {c.name} = {x:.4g} A (|i| > {lim_name} {c.limit:g} A, {src}) "
            f"at t = {t:.4f} s")
-    return Trip(what, msg, channel=c.name, value=v, limit=c.limit, units="A", t_s=t)
+    return Trip(what, msg, channel=c.name, value=x, limit=c.limit, units="A", t_s=t)
 
 
 def silence_s(channel: str, limits: LimitsInForce, config: RigConfig) -> float:
@@ -137,8 +137,9 @@ def rig_error_trip(e: BaseException, t_s: float, what: str = "",
     if not is_instrument_error(e):
         return None
     if from_check:
-        kind = "sensor silent" if isinstance(e, SensorSilent) else "instrument fault"
-        return Trip(kind, f"{kind}: {e}", channel=str(getattr(e, "channel", "")), t_s=t_s)
+        if isinstance(e, SensorSilent):
+            return Trip("sensor silent", f"sensor silent: {e}", channel=e.channel, t_s=t_s)
+        return Trip("instrument fault", f"instrument fault: {e}", t_s=t_s)
     where = f" ({what})" if what else ""
     return Trip("instrument fault", f"instrument fault{where}: {e}", t_s=t_s)
 
