@@ -58,3 +58,19 @@ def test_rig_run_imports_nothing_above_it(path):
     bad = [n for n in names if n.split(".")[:2] in (["rig", "live"], ["rig", "offline"],
                                                     ["rig", "cli"])]
     assert not bad, f"{path.name} imports {bad}"
+
+
+def test_every_rig_member_rig_run_uses_is_in_riglike():
+    """What tests/drivers/test_riglike.py checks of runner.py, over every module of rig/run (the
+    rig's calls moved into drive, safety, prompts, records with the runner's split)."""
+    import pkgutil
+    import re
+
+    import rig
+    from drivers.riglike import RigLike
+    modules = {m.name for m in pkgutil.iter_modules(rig.__path__)}
+    members = set(dir(RigLike)) | set(RigLike.__annotations__)
+    for path in sorted((ROOT / "rig" / "run").glob("*.py")):
+        called = set(re.findall(r"\brig\.([a-z_]+)\b", path.read_text())) - modules
+        missing = {n for n in called if n not in members}
+        assert not missing, f"{path.name} uses rig members outside RigLike: {sorted(missing)}"
