@@ -63,7 +63,7 @@ from rig.run.records import (Guard, acquisition_event, model_facts, record_faile
                              record_stop, session_attrs)
 from rig.run.results import (M3S_TO_LPM, MPA, RESULT_UNITS, RESULTS, Interrupted, RigStalled,
                              RunOutcome, Trip, format_step_line, step_results)
-from rig.run.safety import Monitor, classify, is_instrument_error
+from rig.run.safety import Monitor, classify, invalid_data, is_instrument_error
 from rig.run.signals import StopSignals
 from rig.run.steps import StepBook
 from rig.run.terminal import Terminal
@@ -72,8 +72,7 @@ if TYPE_CHECKING:
     from rig.run.protocol import Plan, Step
     from rig.session import SessionWriter
 
-#: the limits in force (rig.run.limits.LimitsInForce), by the name it has always had here
-Limits = LimitsInForce
+Limits = LimitsInForce    #: the limits in force, by the name it has always had here
 
 __all__ = ["Runner", "RunOutcome", "Limits", "LimitsInForce", "LimitsError", "Trip",
            "Interrupted", "RigStalled", "effective_limits", "check_plan", "step_results",
@@ -143,10 +142,8 @@ class Runner:
         self.timeline: list[tuple[str, int | None, float, float]] = []
         self.live_stats: dict = {}          # the listener's statistics, once closed
 
-    # ---------------------------------------------------------------- output, signals
     def echo(self, line: str) -> None:
         self.terminal.echo(line)
-
 
     # ---------------------------------------------------------------- the data path
     @property
@@ -157,8 +154,7 @@ class Runner:
         return float(self.rig.clock.now())
 
     def _s(self) -> SessionWriter:
-        assert self.session is not None, "the session is not open"
-        return self.session
+        return self.book.s()
 
     def _trip_now(self, trip: Trip) -> Trip:
         """Safe state first, record second (the caller raises the trip)."""
@@ -324,18 +320,11 @@ class Runner:
             self.book.measured(step, t_m1, results)
 
     def _check_invalid(self, i: int, t0: float, t1: float) -> None:
-        """A channel with no valid sample in the whole measurement is never a silent success:
-        per the rig file it trips (pressures, position, coil current by default) or marks the
-        step invalid_data (the flow meter by default; the session then ends
-        completed_with_invalid_data)."""
-        marked = []
-        for name in self.acq.no_valid_in_window():
-            if self.rig.config.when_invalid_of(name) == "trip":
-                raise self._trip_now(Trip(
-                    "channel invalid", f"channel invalid: {name}: no valid sample in the whole "
-                    f"measurement of step {i + 1} ({t0:.3f} .. {t1:.3f} s)", channel=name,
-                    t_s=t1, step=i))
-            marked.append(name)
+        """No valid sample of a channel in the whole measurement: a trip or an invalid_data mark
+        (rig.run.safety.invalid_data)."""
+        trip, marked = invalid_data(self.acq.no_valid_in_window(), self.rig.config, i, t0, t1)
+        if trip is not None:
+            raise self._trip_now(trip)
         if marked:
             self.book.mark_invalid(i, marked, t0, t1)
 

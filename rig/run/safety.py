@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from rig.session import SessionWriter
 
 __all__ = ["Monitor", "classify", "over_limit", "silent", "silence_s", "readback_trip",
-           "rig_error_trip", "is_instrument_error"]
+           "rig_error_trip", "is_instrument_error", "invalid_data"]
 
 
 def is_instrument_error(e: BaseException) -> bool:
@@ -109,6 +109,22 @@ def silent(channels: Mapping[str, Channel], ref: float, t_start: float, limits: 
                         f"(sensor_timeout_s {timeout:g} s) at t = {ref:.4f} s", channel=c.name,
                         value=quiet, limit=timeout, units="s", t_s=ref)
     return None
+
+
+def invalid_data(names: Iterable[str], config: RigConfig, i: int, t0: float,
+                 t1: float) -> tuple[Trip | None, list[str]]:
+    """Channels with no valid sample in the whole measurement of step i: never a silent success.
+    Per the rig file each trips (pressures, position, coil current by default: the first one is
+    the Trip) or marks the step invalid_data (the flow meter by default; the session then ends
+    completed_with_invalid_data). -> (the trip or None, the channels marked)."""
+    marked = []
+    for name in names:
+        if config.when_invalid_of(name) == "trip":
+            return Trip("channel invalid", f"channel invalid: {name}: no valid sample in the "
+                        f"whole measurement of step {i + 1} ({t0:.3f} .. {t1:.3f} s)",
+                        channel=name, t_s=t1, step=i), []
+        marked.append(name)
+    return None, marked
 
 
 def readback_trip(got: AppliedDrive, limits: LimitsInForce) -> Trip | None:
