@@ -376,7 +376,8 @@ def _run_plan(stop: StopSignals, hold: list, checked: RigPlan, rig: Rig, live: L
     closed after it); None if the runner could not be made or raised (said on stderr)."""
     from rig.run import runner as R
     try:
-        runner = R.Runner(checked.plan, rig, out_dir=out_dir, yes=yes, live=live)
+        runner = R.Runner(checked.plan, rig, out_dir=out_dir, yes=yes, live=live,
+                          limits=checked.limits)    # the limits checked once, above
     except Exception as e:  # noqa: BLE001 - set-up
         errors = _teardown(rig, live)
         click.echo(f"error: {type(e).__name__}: {e}", err=True)

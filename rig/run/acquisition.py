@@ -1,7 +1,7 @@
 """Acquisition: what the runner knows of each channel as its blocks arrive, and the one buffer
 between the rig and the session, for measured and model blocks alike.
 
-Blocks stay whole on their way (`drivers.blocks.Block`): a block is buffered as it came, joined
+Blocks stay whole on their way (`drivers.core.blocks.Block`): a block is buffered as it came, joined
 per channel when it is written and cut at a step's end of measurement (the later samples wait
 for the next step). Writes are batched by the runner (every ~0.25 s) so that HDF5 sees blocks,
 not single samples. Per channel it tracks the newest sample, the newest valid one (for the
@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.blocks import Block
+from drivers.core.blocks import Block
 
 if TYPE_CHECKING:
     from rig.session import SessionWriter

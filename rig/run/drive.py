@@ -12,7 +12,7 @@ import math
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, TypeVar
 
-from drivers.riglike import RigLike, SafeStateReport
+from drivers.bench.riglike import RigLike, SafeStateReport
 from rig.run.limits import LimitsInForce
 from rig.run.results import Trip
 from rig.run.safety import readback_trip, rig_error_trip

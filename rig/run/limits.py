@@ -3,7 +3,7 @@ checked against them before anything moves.
 
 Three things are called limits, each in its own place: the protocol's `limits:` block
 (`rig.run.protocol.Limits`, the YAML schema), the rig file's hard limits
-(`drivers.rigfile.Limits`) and, here, what a run obeys: `LimitsInForce` (also importable as
+(`drivers.bench.rigfile.Limits`) and, here, what a run obeys: `LimitsInForce` (also importable as
 `rig.run.runner.Limits`), made once by `effective_limits` (`rig.run.protocol.load_on_rig` does it
 for `rig check` and `rig run`) and handed to the runner.
 """
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from drivers.rigfile import RigConfig
+    from drivers.bench.rigfile import RigConfig
     from rig.run.protocol import Plan
 
 __all__ = ["LimitsInForce", "LimitsError", "effective_limits", "check_plan", "MPA"]

@@ -16,7 +16,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
-from drivers.blocks import Block
+from drivers.core.blocks import Block
 from rig.run.acquisition import SessionBuffer
 from rig.run.results import Trip
 

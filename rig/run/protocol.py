@@ -45,7 +45,7 @@ from rig.run.schema import (AXES, MAX_DURATION_S, MAX_FILE_BYTES, MAX_PLAN_S, MA
                             _field, _g, _line_for, _pydantic_item)
 
 if TYPE_CHECKING:
-    from drivers.rigfile import RigConfig
+    from drivers.bench.rigfile import RigConfig
 
 __all__ = [
     "ProtocolError", "Protocol", "Limits", "Defaults", "Sweep", "Setpoints", "Prompt", "Step",
@@ -121,8 +121,8 @@ def load_on_rig(path: str | Path, rig_file: str | Path | None = None, *,
     built-in simulated rig), take the limits in force (rig.run.limits.effective_limits: the
     stricter of each) and check every step against them. Raises ProtocolError (the protocol, or a step
     outside the limits in force: the protocol's file, line and field) or
-    drivers.rigfile.RigFileError (the rig file, or the parameter file its simulation names)."""
-    from drivers.rigfile import RigFileError, load_rig
+    drivers.bench.rigfile.RigFileError (the rig file, or the parameter file its simulation names)."""
+    from drivers.bench.rigfile import RigFileError, load_rig
     from model.params import ParameterError, load_params
     plan = load(path, allow_long=allow_long)
     config, rig_text, rig_path = load_rig(Path(rig_file) if rig_file else plan.rig_file)

@@ -9,7 +9,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from drivers.riglike import RigLike
+from drivers.bench.riglike import RigLike
 from rig.run.limits import LimitsInForce
 from rig.run.results import Trip, safe_timing
 

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.riglike import SafeStateReport
+from drivers.bench.riglike import SafeStateReport
 from rig.run.flow import flow_from_displacement
 
 if TYPE_CHECKING:

@@ -2,7 +2,7 @@
 
     from rig.run import protocol
     from rig.run import runner
-    from drivers.rig import Rig
+    from drivers.bench.rig import Rig
     plan = protocol.load("smoke.yaml")
     with Rig.open(None, fast=True) as rig:          # None: the built-in simulated rig
         outcome = runner.Runner(plan, rig, out_dir="sessions").run()
@@ -52,7 +52,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from drivers.riglike import RigLike, SafeStateReport
+from drivers.bench.riglike import RigLike, SafeStateReport
 from rig.run.acquisition import Acquisition
 from rig.run.drive import RAMP_DT_S, RAMP_MAX_STEPS, RAMP_MIN_VPP, Drive
 from rig.run.flow import flow_from_displacement

@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.blocks import Block
-from drivers.errors import InstrumentError, SensorSilent
-from drivers.rigfile import RigConfig
-from drivers.riglike import AppliedDrive, RigLike
+from drivers.core.blocks import Block
+from drivers.core.errors import InstrumentError, SensorSilent
+from drivers.bench.rigfile import RigConfig
+from drivers.bench.riglike import AppliedDrive, RigLike
 from rig.run.acquisition import Acquisition, Channel
 from rig.run.limits import MPA, LimitsInForce
 from rig.run.results import RigStalled, Trip

@@ -9,7 +9,7 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
-from drivers.rigfile import SIM_FAULTS, RigFileError, builtin_path, load_rig
+from drivers.bench.rigfile import SIM_FAULTS, RigFileError, builtin_path, load_rig
 from rig import session as S
 from rig.cli.run import run
 
@@ -87,9 +87,9 @@ def test_bad_fault_entries_are_refused_naming_the_field(tmp_path, entry, words):
 
 def test_every_fault_of_the_vocabulary_is_carried_out():
     """Each instrument/fault pair of SIM_FAULTS on a built simulation: none is unimplemented."""
-    from drivers.clock import VirtualClock
-    from drivers.sim.build import build
-    from drivers.sim.faults import apply
+    from drivers.core.clock import VirtualClock
+    from drivers.bench.simulated import build
+    from drivers.bench.faults import apply
     cfg, _t, _p = load_rig()
     with contextlib.ExitStack() as stack:
         sim = build(cfg, VirtualClock(), stack)

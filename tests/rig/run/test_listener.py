@@ -67,7 +67,7 @@ def test_every_rig_member_rig_run_uses_is_in_riglike():
     import re
 
     import rig
-    from drivers.riglike import RigLike
+    from drivers.bench.riglike import RigLike
     modules = {m.name for m in pkgutil.iter_modules(rig.__path__)}
     members = set(dir(RigLike)) | set(RigLike.__annotations__)
     for path in sorted((ROOT / "rig" / "run").glob("*.py")):

@@ -57,7 +57,8 @@ def line_of(text: str, needle: str) -> int:
 # ---------------------------------------------------------------- shipped protocols
 
 EXPECTED_STEPS = {"sweep_200Hz.yaml": 36, "sweep_250Hz.yaml": 36, "freq_sweep_free.yaml": 128,
-                  "freq_sweep_2kg.yaml": 32, "freq_sweep_4kg.yaml": 32, "smoke.yaml": 3}
+                  "freq_sweep_2kg.yaml": 32, "freq_sweep_4kg.yaml": 32, "smoke.yaml": 3,
+                  "bias_sweep.yaml": 16, "accumulator_sweep.yaml": 7}
 
 
 def test_shipped_set():
@@ -73,8 +74,11 @@ def test_shipped_validates_and_expands(name):
     for i, s in enumerate(plan.steps):
         assert s.index == i
         sp = s.setpoints
-        assert sp.bias_v == pytest.approx(sp.vpp_v / 2)        # bias Vpp/2 unless given
-        assert sp.accumulator_pa in (4e5, 6e5)                   # SI inside
+        if name != "bias_sweep.yaml":                            # (its axis is the bias)
+            assert sp.bias_v == pytest.approx(sp.vpp_v / 2)    # bias Vpp/2 unless given
+        if name != "accumulator_sweep.yaml":                     # (its axis is the pre-charge)
+            assert sp.accumulator_pa in (4e5, 6e5)               # SI inside
+        assert 1e5 <= sp.accumulator_pa <= 1e6                   # SI inside: Pa, not MPa
         assert s.measure_s > 0 and s.settle_s >= 0
         assert s.ramp_s <= s.settle_s                            # the ramp is part of the settle
     assert plan.steps[0].prompts                                  # the first step sets up the rig
@@ -466,7 +470,7 @@ def test_load_on_rig_checks_the_rig_limits(tmp_path):
 
 
 def test_load_on_rig_bad_rig_file(tmp_path):
-    from drivers.rigfile import RigFileError
+    from drivers.bench.rigfile import RigFileError
     f = tmp_path / "rig.yaml"
     f.write_text("name: &n x\n")
     with pytest.raises(RigFileError, match=rf"^{f}:1: field 'name': YAML anchor &n"):

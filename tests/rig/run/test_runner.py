@@ -1,6 +1,6 @@
 """The runner (rig/run/runner.py): walking a plan, the session it writes, trips, Ctrl-C, cleanup.
 
-Most tests drive a small fake rig (same methods as drivers.rig.Rig, synthetic signals on a
+Most tests drive a small fake rig (same methods as drivers.bench.rig.Rig, synthetic signals on a
 virtual clock that moves 10 ms per read_blocks call), so the logic is checked exactly and fast.
 The last ones run the real built-in simulated rig in --fast mode.
 """
@@ -16,11 +16,11 @@ import textwrap
 import numpy as np
 import pytest
 
-from drivers.blocks import Block
-from drivers.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
-from drivers.clock import RigClock, VirtualClock
-from drivers.errors import InstrumentFault, SensorSilent
-from drivers.rigfile import load_rig
+from drivers.core.blocks import Block
+from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
+from drivers.core.clock import RigClock, VirtualClock
+from drivers.core.errors import InstrumentFault, SensorSilent
+from drivers.bench.rigfile import load_rig
 from rig.run import protocol as P
 from rig.run import runner as R
 from rig import session as S
@@ -592,7 +592,7 @@ def test_flow_from_displacement():
 # the real (built-in simulated) rig, --fast
 
 def test_trip_on_the_simulated_rig_puts_it_in_the_safe_state(tmp_path):
-    from drivers.rig import Rig
+    from drivers.bench.rig import Rig
     plan = plan_of(protocol_text(steps="[200]", settle=0.3, measure=0.5))
     rig = Rig.open(None, fast=True)
     real_read = rig.read_blocks

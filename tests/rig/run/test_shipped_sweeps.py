@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.rig import Rig
+from drivers.bench.rig import Rig
 from rig import session as S
 from rig.run import protocol as P
 from rig.run import runner as R
