@@ -82,7 +82,7 @@ def one_process_pool():
     workers=1 in-process); only for this benchmark's apples-to-apples ratio."""
     from rig.offline.executor import Executor
     ex = Executor(workers=1)
-    ex._pool = ProcessPoolExecutor(max_workers=1)            # noqa: SLF001 - benchmark only
+    ex._pool = ProcessPoolExecutor(max_workers=1)
     return ex
 
 

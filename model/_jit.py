@@ -128,14 +128,12 @@ def entry_status(e: Entry, fresh: bool = True) -> Status:
         return "python"
     if e.signature in d.overloads:
         return "memory"
-    try:
+    with contextlib.suppress(Exception):  # an unreadable or unknown cache counts as absent
         cache = d._cache  # type: ignore[attr-defined]  # numba's FunctionCache (private API)
         index = cache._cache_file._load_index()              # {} if absent or for another source
         data_name = index.get(cache._index_key(e.signature, d.targetctx.codegen()))  # type: ignore[attr-defined]
         if data_name and os.path.exists(cache._cache_file._data_path(data_name)):
             return "cache" if fresh else "stale"
-    except Exception:              # noqa: BLE001 - an unreadable or unknown cache counts as absent
-        pass
     return "missing"
 
 

@@ -269,8 +269,13 @@ def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scal
     status): status 0 ok, 1 too many steps, 2 step size underflow, 3 non-finite state.
     """
     n = y.shape[0]
-    k1 = np.empty(n); k2 = np.empty(n); k3 = np.empty(n); k4 = np.empty(n); k5 = np.empty(n)
-    yt = np.empty(n); y4 = np.empty(n)
+    k1 = np.empty(n)
+    k2 = np.empty(n)
+    k3 = np.empty(n)
+    k4 = np.empty(n)
+    k5 = np.empty(n)
+    yt = np.empty(n)
+    y4 = np.empty(n)
     no_obs = np.empty(0)
     rhs(t0, y, P, flags, dmode, dpar, ts, us, k1, no_obs)
     t = t0
@@ -352,15 +357,15 @@ def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scal
 
 
 @jit
-def observe_all(T, Y, P, flags, dmode, dpar, ts, us, O):
-    """Derived signals O[j, :] at the states Y[j, :] (times T[j])."""
+def observe_all(T, Y, P, flags, dmode, dpar, ts, us, Obs):
+    """Derived signals Obs[j, :] at the states Y[j, :] (times T[j])."""
     n = Y.shape[1]
     dy = np.empty(n)
     obs = np.empty(N_OBS)
     for j in range(T.shape[0]):
         rhs(T[j], Y[j], P, flags, dmode, dpar, ts, us, dy, obs)
         for q in range(N_OBS):
-            O[j, q] = obs[q]
+            Obs[j, q] = obs[q]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -376,7 +381,7 @@ _M = nt.float64[:, ::1]           # 2-D C-contiguous float64
 RHS_SIG = (_F, _V, _V, _I, _I, _V, _V, _V, _V, _V)
 #: y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps
 INTEGRATE_SIG = (_V, _F, _F, _V, _M, _V, _I, _I, _V, _V, _V, _F, _V, _F, _I)
-#: T, Y, P, flags, dmode, dpar, ts, us, O
+#: T, Y, P, flags, dmode, dpar, ts, us, Obs
 OBSERVE_SIG = (_V, _M, _V, _I, _I, _V, _V, _V, _M)
 #: t, dmode, dpar, ts, us
 DRIVE_VOLTAGE_SIG = (_F, _I, _V, _V, _V)

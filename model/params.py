@@ -40,20 +40,75 @@ class ParameterError(ValueError):
 class Params:
     """All model parameters, SI units. Field names follow the paper's symbols (see parameters.yaml)."""
     # Table 1
-    r_G: float; l_G: float; mu_G: float; mu0: float; N: float; E_G: float; c_G: float; m_G: float
-    m_p: float; L_p: float; r_ch: float; beta_f: float; w: float; rho: float; h_R: float
+    r_G: float
+    l_G: float
+    mu_G: float
+    mu0: float
+    N: float
+    E_G: float
+    c_G: float
+    m_G: float
+    m_p: float
+    L_p: float
+    r_ch: float
+    beta_f: float
+    w: float
+    rho: float
+    h_R: float
     # electrical-magnetic
-    K: float; fn_amp: float; zeta: float; T_lead: float; k_f: float; rho_G: float; k_L: float
-    Ms: float; a_JA: float; k_JA: float; alpha: float; c_JA: float
+    K: float
+    fn_amp: float
+    zeta: float
+    T_lead: float
+    k_f: float
+    rho_G: float
+    k_L: float
+    Ms: float
+    a_JA: float
+    k_JA: float
+    alpha: float
+    c_JA: float
     # magneto-elastic
-    lam_s: float; sig0: float; sig_opt: float; sig_max: float; c_p: float; k_d: float; k_s: float
+    lam_s: float
+    sig0: float
+    sig_opt: float
+    sig_max: float
+    c_p: float
+    k_d: float
+    k_s: float
     # elastic-hydraulic
-    mu_f: float; dV_air: float; p_atm: float; p_min: float; c_d: float; A_port: float; A_R: float
-    m_R: float; k_R: float; c_R: float; k_seat: float; c_seat: float; p_tr: float
-    l_th: float; D_th: float; l_r: float; D_r: float; l_tl: float; D_tl: float; xi_sum: float
-    V_th: float; V_tl: float; V_g0: float; n_poly: float
+    mu_f: float
+    dV_air: float
+    p_atm: float
+    p_min: float
+    c_d: float
+    A_port: float
+    A_R: float
+    m_R: float
+    k_R: float
+    c_R: float
+    k_seat: float
+    c_seat: float
+    p_tr: float
+    l_th: float
+    D_th: float
+    l_r: float
+    D_r: float
+    l_tl: float
+    D_tl: float
+    xi_sum: float
+    V_th: float
+    V_tl: float
+    V_g0: float
+    n_poly: float
     # hydraulic-mechanical
-    A_L: float; l_0: float; m_pist: float; c_L: float; F_s: float; v_min: float; g: float
+    A_L: float
+    l_0: float
+    m_pist: float
+    c_L: float
+    F_s: float
+    v_min: float
+    g: float
 
     # -- derived quantities (SI) --
     @property

@@ -203,9 +203,16 @@ def _drive_arrays(drive: Drive):
 def pack_params(p: Params, cond: Conditions) -> np.ndarray:
     """The kernel's parameter vector: SI values and the derived constants of each equation."""
     A_th, A_r, A_tl = (math.pi * d * d / 4.0 for d in (p.D_th, p.D_r, p.D_tl))
-    inertance = lambda l, A: p.rho * l / A                         # eq 27
-    laminar = lambda l, A: 8.0 * math.pi * p.mu_f * l / (A * A)    # eq 28
-    minor = lambda A: 0.5 * p.rho * p.xi_sum / (A * A)             # eq 29 (sum of xi_i)
+
+    def inertance(length: float, A: float) -> float:               # eq 27
+        return p.rho * length / A
+
+    def laminar(length: float, A: float) -> float:                 # eq 28
+        return 8.0 * math.pi * p.mu_f * length / (A * A)
+
+    def minor(A: float) -> float:                                  # eq 29 (sum of xi_i)
+        return 0.5 * p.rho * p.xi_sum / (A * A)
+
     p0_abs = cond.accumulator_pa + p.p_atm
     v = dict(
         K=p.K, wn=2.0 * math.pi * p.fn_amp, zeta=p.zeta, T_lead=p.T_lead,
@@ -383,14 +390,14 @@ class Model:
                     h=h, steps=state.steps + steps)
         sig: dict[str, np.ndarray] = {}
         if signals:
-            O = np.full((t_out.size, kn.N_OBS), np.nan)
+            obs = np.full((t_out.size, kn.N_OBS), np.nan)
             ok = ~np.isnan(Y[:, 0])
             if ok.any():
-                Oo = np.empty((int(ok.sum()), kn.N_OBS))
+                obs_ok = np.empty((int(ok.sum()), kn.N_OBS))
                 kn.observe_all(t_out[ok], np.ascontiguousarray(Y[ok]), P, self.flags, mode, dpar,
-                               ts, us, Oo)
-                O[ok] = Oo
-            sig = {name: O[:, q] for q, name in enumerate(kn.OBS_NAMES)}
+                               ts, us, obs_ok)
+                obs[ok] = obs_ok
+            sig = {name: obs[:, q] for q, name in enumerate(kn.OBS_NAMES)}
         return new, Result(t=t_out, signals=sig, states=Y, steps=steps)
 
     # -- operating point --

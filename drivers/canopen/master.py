@@ -74,6 +74,7 @@ says what to change (SDO traffic is only at configuration time and not counted).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -420,7 +421,7 @@ class SyncProducer:
                 self._run_virtual()
             else:
                 self._run_wall()
-        except BaseException as e:            # surfaced by CanMaster.check()
+        except BaseException as e:  # noqa: BLE001 - surfaced by CanMaster.check()
             self.error = e
 
     def _run_wall(self) -> None:
@@ -715,10 +716,8 @@ class CanMaster:
         """Stop the SYNC and put the nodes back to pre-operational (they stop sending PDOs)."""
         self.stop()
         for s in self.sensors:
-            try:
+            with contextlib.suppress(Exception):  # bus already gone
                 s.node.nmt.state = "PRE-OPERATIONAL"
-            except Exception:                     # noqa: BLE001 - bus already gone
-                pass
 
     # ------------------------------------------------------------ callbacks (receive thread)
     def _heartbeat_cb(self, tr: _Track) -> Callable[[int], None]:

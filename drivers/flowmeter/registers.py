@@ -156,7 +156,7 @@ QUANTITY_NAMES: tuple[str, ...] = tuple(UNITS)
 REQUIRED_QUANTITIES = ("volume_flow", "totalizer")
 
 
-def quantity(name: str, address: int, type: RegType = "float32", unit: str = "",
+def quantity(name: str, address: int, reg_type: RegType = "float32", unit: str = "",
              n_registers: int = 0) -> Quantity:
     """A map entry from the rig file's words: `unit` must be one of UNITS[name]; a status is an
     integer and an identity a string (ValueError names what is allowed)."""
@@ -166,15 +166,15 @@ def quantity(name: str, address: int, type: RegType = "float32", unit: str = "",
     if unit not in UNITS[name]:
         allowed = ", ".join(repr(u) for u in UNITS[name]) if name not in ("status", "identity") else "none"
         raise ValueError(f"{name}: unit {unit!r} is not allowed (allowed: {allowed})")
-    if name == "status" and type not in ("uint16", "int16"):
-        raise ValueError(f"status: type must be uint16 or int16, not {type}")
-    if name == "identity" and type != "string":
-        raise ValueError(f"identity: type must be string, not {type}")
-    if name not in ("status", "identity") and type not in ("float32", "float64"):
-        raise ValueError(f"{name}: type must be float32 or float64, not {type}")
-    if type == "string" and not 1 <= n_registers <= 125:
+    if name == "status" and reg_type not in ("uint16", "int16"):
+        raise ValueError(f"status: type must be uint16 or int16, not {reg_type}")
+    if name == "identity" and reg_type != "string":
+        raise ValueError(f"identity: type must be string, not {reg_type}")
+    if name not in ("status", "identity") and reg_type not in ("float32", "float64"):
+        raise ValueError(f"{name}: type must be float32 or float64, not {reg_type}")
+    if reg_type == "string" and not 1 <= n_registers <= 125:
         raise ValueError(f"{name}: a string needs registers: 1..125, not {n_registers}")
-    return Quantity(address, type, UNITS[name][unit], unit, n_registers)
+    return Quantity(address, reg_type, UNITS[name][unit], unit, n_registers)
 
 
 def custom_map(base: RegisterMap, entries: dict[str, Quantity | None], *,

@@ -42,6 +42,7 @@ amplitude and offset commands so that no intermediate state conflicts (see there
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 from collections.abc import Callable
@@ -301,10 +302,8 @@ class SignalGenerator:
                 last = ProtocolError(self.name, q, "output still on after OUTP1 OFF")
             except Exception as exc:  # noqa: BLE001 - any failure gets the one retry
                 last = exc
-            try:
+            with contextlib.suppress(Exception):  # a failed buffer reset still gets the retry
                 self.transport.reset_input_buffer()
-            except Exception:  # noqa: BLE001
-                pass
         assert last is not None
         raise last
 

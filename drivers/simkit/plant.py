@@ -256,7 +256,7 @@ class Plant:
         try:
             while not self._stop.wait(self.chunk_s / 2):
                 self._compute_ahead(self.clock.now() + self.lead_s)
-        except BaseException as e:           # surfaced to readers by samples()
+        except BaseException as e:  # noqa: BLE001 - surfaced to readers by samples()
             self.error = e
 
     def _compute_ahead(self, t_end: float) -> None:

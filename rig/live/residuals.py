@@ -22,10 +22,15 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from rig.live.twin import CHANNEL_MAP, StepInput, TwinProcess
+
+if TYPE_CHECKING:
+    from drivers.core.blocks import Block
+    from rig.run.protocol import Step
 
 PRESSURES = ("p_ch", "p_h", "p_l", "p_acc")
 
@@ -70,7 +75,10 @@ class Live:
         self.late_blocks = 0          # model data for a step the session had already closed
         self.events: list[LiveEvent] = []
         self.windows: list[dict] = []
-        self._step = None
+        self._step: Step | None = None
+        self._pending_out: list[tuple[str, int, Block]] = []     # collected by result_ready()
+        #: (sink, url, bind) of the rerun stream on_session opens; None: no stream (make_live sets it)
+        self.stream_args: tuple[str, str | None, str] | None = None
         self._win: _Window | None = None
         self._measure: tuple[float, float] | None = None
         self.lag_at_step_end: dict[int, float] = {}
@@ -110,7 +118,7 @@ class Live:
 
     def on_session(self, h5_path) -> None:
         """The session file exists: open the rerun stream (an .rrd beside it when saving)."""
-        args = getattr(self, "_stream_args", None)
+        args = self.stream_args
         if args is None or self.stream is not None:
             return
         sink, url, bind = args
@@ -205,9 +213,13 @@ class Live:
                 nxt.data[ch] = [(t[t >= nxt.t0], v[t >= nxt.t0])]
             self._win = w = nxt
 
+    def _current_step(self) -> Step:
+        if self._step is None:
+            raise RuntimeError("Live: no step has begun (begin_step comes first)")
+        return self._step
+
     def _window_close(self, w: _Window) -> None:
-        step = self._step
-        row = {"step": step.index, "t0_s": w.t0, "t1_s": w.t1}
+        row: dict[str, float] = {"step": self._current_step().index, "t0_s": w.t0, "t1_s": w.t1}
         for ch, parts in w.data.items():
             t = np.concatenate([p[0] for p in parts])
             v = np.concatenate([p[1] for p in parts])
@@ -236,7 +248,7 @@ class Live:
                                 f"band {band.coil_current_rms_a:g} A")
 
     def _event(self, level, t, channel, value, limit, message) -> None:
-        self.events.append(LiveEvent(level, self._step.index, float(t), channel, float(value),
+        self.events.append(LiveEvent(level, self._current_step().index, float(t), channel, float(value),
                                      float(limit), message))
 
     # -------------------------------------------------------------- results
@@ -273,13 +285,13 @@ class Live:
         if self.twin is None:
             return True
         blocks = self.twin.poll()
-        self._pending_out = getattr(self, "_pending_out", []) + blocks
+        self._pending_out = self._pending_out + blocks
         # a twin that died or hung will not answer: not waited for (the step is model-incomplete)
         return step.index in self.twin.results or not self.twin.alive
 
     def take_pending(self) -> list:
         """Blocks result_ready() collected (model/residual), for the session."""
-        out, self._pending_out = getattr(self, "_pending_out", []), []
+        out, self._pending_out = self._pending_out, []
         return self._consume(out)
 
     def sweep_point(self, axis: str, x: float, measured_lpm: float, model_lpm: float) -> None:
@@ -289,7 +301,7 @@ class Live:
 
     def close(self) -> dict:
         """Stop the twin and the stream; returns their statistics."""
-        stats = {"late_model_blocks_dropped": self.late_blocks}
+        stats: dict[str, object] = {"late_model_blocks_dropped": self.late_blocks}
         if self.twin is not None:
             stats["twin_max_lag_s"] = self.twin.max_lag_s
             stats["twin_errors"] = list(self.twin.errors)
@@ -307,5 +319,5 @@ def make_live(plan, *, twin: bool = True, rerun: str = "auto", url: str | None =
     connecting the rig, then `attach(rig.channels)`."""
     from model import load_params
     live = Live(plan, params=params or load_params(), twin=twin)
-    live._stream_args = (rerun, url, bind)
+    live.stream_args = (rerun, url, bind)
     return live

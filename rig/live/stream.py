@@ -56,10 +56,8 @@ _ATEXIT = False
 def _close_all() -> None:
     """Streams left open at exit are closed (briefly), so a saved .rrd still gets its footer."""
     for st in list(_LIVE):
-        try:
+        with contextlib.suppress(Exception):  # at exit: the rest still get closed
             st.close(timeout=3.0)
-        except Exception:  # noqa: BLE001
-            pass
 
 
 class Stream:
@@ -151,7 +149,7 @@ class Stream:
         self._sweep_n = 0
 
     def _start(self) -> None:
-        import rerun  # noqa: F401  - ~0.6 s: here, before the test, not in the worker
+        import rerun  # ~0.6 s: here, before the test, not in the worker
         self.rr = rerun
         try:        # < 1 ms; here rather than in the worker (it may run during shutdown)
             self._blueprint = build_blueprint(self.channels, sweep=self.sweep)

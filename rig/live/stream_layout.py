@@ -6,11 +6,12 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+from rig.live.stream_sink import kind_of
+
 #: m^3/s -> L/min: model.units.M3S_TO_LPM, not imported (`model` loads numba, +63 MB in the
 #: stream's child process); tests/rig/live/test_stream.py checks the two are equal
 M3S_TO_LPM = 60_000.0
 
-from rig.live.stream_sink import kind_of
 #: the timeline of every series: rig-clock time as a duration (integer nanoseconds)
 RIG_TIME = "rig_time"
 #: the timeline of step boundaries, setpoints and the sweep curve: the step index

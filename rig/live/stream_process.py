@@ -4,6 +4,7 @@ The caller side pickles onto a bounded queue and never blocks; the child runs an
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
@@ -289,10 +290,8 @@ def _finish(child: _Child, reply: Any) -> None:
     """Close the Stream (an orphan's briefly) and send its stats ({} if it never opened)."""
     s = child.stream
     st = None if s is None else s.close(timeout=ORPHAN_CLOSE_S if child.orphan else None)
-    try:
+    with contextlib.suppress(Exception):  # nobody left to tell
         reply.send({} if st is None else dict(st.__dict__))
-    except Exception:  # noqa: BLE001 - nobody left to tell
-        pass
 
 
 def _stream_main(q: Any, reply: Any, parent_pid: int, pdeath: bool = False) -> None:

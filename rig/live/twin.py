@@ -23,12 +23,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from model import M3S_TO_LPM
+from model import M3S_TO_LPM, State
 from rig.live.twin_process import SILENT_S, TwinProcess
 from rig.run.flow import flow_from_displacement
+
+if TYPE_CHECKING:
+    from drivers.core.blocks import Block
 
 __all__ = ["CHANNEL_MAP", "RELATIVE", "X_REF_GUARD_S", "StepInput", "TwinCore", "TwinProcess",
            "SILENT_S", "cycle_window", "fundamental_phase", "residual_stats"]
@@ -89,7 +93,7 @@ def residual_stats(res: np.ndarray, measured: np.ndarray) -> dict[str, float]:
 @dataclass
 class _Step:
     inp: StepInput
-    state: object | None = None
+    state: State | None = None
     phase: float | None = None
     t_done: float = 0.0
     grid_t: list = field(default_factory=list)
@@ -102,7 +106,8 @@ class _Step:
     model: dict = field(default_factory=dict)
     measure: tuple[float, float] | None = None
     result: dict | None = None
-    final: object | None = None                       # the model state when the step finished
+    final: State | None = None                        # the model state when the step finished
+    q_filt: float | None = None                       # the flow meter filter's last output
 
 
 class TwinCore:
@@ -122,6 +127,7 @@ class TwinCore:
         self.order: list[int] = []          # steps in the order they began
         self.current: int | None = None     # the step being computed (the oldest unfinished)
         self.latest_measured_s = 0.0
+        self._out: list[tuple[str, int, Block]] = []    # model and residual blocks not yet taken
 
     # -- input --
     def warm_up(self) -> None:
@@ -270,17 +276,15 @@ class TwinCore:
             return q
         dt = float(t[1] - t[0])
         a = math.exp(-dt / tau)
-        y0 = getattr(st, "_q_filt", None)
-        y0 = q[0] if y0 is None else y0
+        y0 = q[0] if st.q_filt is None else st.q_filt
         y, _ = lfilter([1 - a], [1, -a], q, zi=[a * y0])
-        st._q_filt = float(y[-1])
+        st.q_filt = float(y[-1])
         return y
 
     def _answer(self, st: _Step) -> None:
         """Predict every pending sample the model has reached."""
         if not st.grid_t:
             return
-        self._out = getattr(self, "_out", [])
         keep = []
         from drivers.core.blocks import Block
         g_all_t = np.concatenate(st.grid_t)              # once per call, not per block
@@ -324,8 +328,8 @@ class TwinCore:
             for vs in st.grid_v.values():
                 vs.pop(0)
 
-    def take_output(self) -> list:
-        out, self._out = getattr(self, "_out", []), []
+    def take_output(self) -> list[tuple[str, int, Block]]:
+        out, self._out = self._out, []
         return out
 
     def finish_step(self, index: int) -> dict | None:
@@ -368,8 +372,13 @@ class TwinCore:
             out.update({f"res_{ch}_{k}": v for k, v in s.items() if k != "n"})
         st.result = out
         # free the step's memory
-        st.grid_t.clear(); st.grid_v.clear(); st.measured.clear(); st.model.clear()
-        st.pending.clear(); st.i_t.clear(); st.i_v.clear()
+        st.grid_t.clear()
+        st.grid_v.clear()
+        st.measured.clear()
+        st.model.clear()
+        st.pending.clear()
+        st.i_t.clear()
+        st.i_v.clear()
         st.final, st.state = st.state, None
         return out
 

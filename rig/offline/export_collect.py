@@ -155,7 +155,7 @@ def _step_bounds(session: "Session", wanted: Sequence[int]) -> list[StepBound]:
     for i in wanted:
         info = infos[i]
         r = rows.get(i)
-        get = (lambda k: _num(r[k]) if r is not None and k in r.index else math.nan)  # noqa: E731
+        get = (lambda k, r=r: _num(r[k]) if r is not None and k in r.index else math.nan)  # noqa: E731
         out.append(StepBound(index=i, status=info.status, t_start_s=get("t_start_s"),
                              t_end_s=get("t_end_s"), measure_start_s=get("measure_start_s"),
                              measure_end_s=get("measure_end_s"),

@@ -276,4 +276,4 @@ def build_report(sessions: Sequence[Any], plan: Plan, results: Sequence[dict[str
     return Report(sessions=out, variants=list(plan.variants), params_file=options.params_file,
                   params_sha256=plan.params_sha256,
                   generated_utc=iso_utc(_dt.datetime.now(_dt.timezone.utc)),
-                  package_version=S._package_version(), git_commit=S._git_commit())
+                  package_version=S.package_version(), git_commit=S.git_commit())

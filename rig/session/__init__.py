@@ -3,7 +3,7 @@ May import drivers' vocabulary and model only; rig.run, rig.live and rig.offline
 Behind this facade: writer.py (SessionWriter), reader.py (Session, open), recover.py, layout.py.
 """
 # the session API: `import rig.session as S; S.open(p)`; the names below are re-exported
-from rig.session.create import _git_commit, _package_version  # noqa: F401
+from rig.session.create import git_commit, package_version  # noqa: F401
 from rig.session.layout import (  # noqa: F401
     DEFLATE_LEVEL,
     KINDS,
@@ -24,12 +24,12 @@ from rig.session.layout import (  # noqa: F401
     chunk_samples_for,
     default_clocks,
 )
-from rig.session.naming import list_sessions, sanitize_name, session_filename  # noqa: F401
-from rig.session.reader import Session, StepInfo, open, open_or_raise  # noqa: F401
-from rig.session.recover import RecoverResult, clean_stale_parts, recover  # noqa: F401
-from rig.session.series import Channel, MeasureWindow  # noqa: F401
-from rig.session.space import FreeSpace, check_free_space, estimate_session_bytes  # noqa: F401
+from rig.session.naming import list_sessions, sanitize_name, session_filename
+from rig.session.reader import Session, StepInfo, open, open_or_raise  # noqa: A004 - S.open(p) is the API
+from rig.session.recover import RecoverResult, clean_stale_parts, recover
+from rig.session.series import Channel, MeasureWindow
+from rig.session.space import FreeSpace, check_free_space, estimate_session_bytes
 from rig.session.superblock import Superblock, lookup3, superblock  # noqa: F401
-from rig.session.writer import SessionWriter  # noqa: F401
+from rig.session.writer import SessionWriter
 
 __all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "Clock", "open", "list_sessions", "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES", "KINDS", "SessionFileError", "SessionDiskFull", "default_clocks", "recover", "RecoverResult", "estimate_session_bytes", "check_free_space", "FreeSpace", "clean_stale_parts", "open_or_raise", "superblock", "Superblock", "MeasureWindow"]

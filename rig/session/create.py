@@ -26,7 +26,7 @@ from rig.session.naming import sanitize_name
 from rig.session.tables import _Chan, _Maker, _Table
 
 
-def _package_version() -> str:
+def package_version() -> str:
     try:
         from importlib.metadata import version
         return version("meha-rig")
@@ -38,7 +38,7 @@ def _package_version() -> str:
             return ""
 
 
-def _git_commit() -> str:
+def git_commit() -> str:
     """The commit of the source tree this package runs from, if it is a git checkout."""
     here = Path(__file__).resolve().parent
     try:
@@ -98,8 +98,8 @@ def write_root_attrs(f: h5py.File, p: Provenance) -> None:
     a["started"] = _iso(p.started)
     a["status_dataset"] = "/state"   # status, reason, ended live there (see docs)
     a["operator"] = str(p.operator)
-    a["package_version"] = _package_version()
-    a["git_commit"] = _git_commit() if p.git_commit is None else p.git_commit
+    a["package_version"] = package_version()
+    a["git_commit"] = git_commit() if p.git_commit is None else p.git_commit
     a["host"] = socket.gethostname()
     a["pid"] = os.getpid()
     a["python"] = sys.version.split()[0]

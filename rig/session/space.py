@@ -10,6 +10,7 @@ check before it starts.
 """
 from __future__ import annotations
 
+import contextlib
 import errno as _errno
 import os
 from dataclasses import dataclass
@@ -218,13 +219,9 @@ def release_file(f: h5py.File, drop_objects: Any) -> None:
     except Exception:  # noqa: BLE001 - no room even for that
         redirected = _to_devnull(fd)
     drop_objects()
-    try:
+    with contextlib.suppress(Exception):  # still no room: redirected, closed again below
         f.close()
         return
-    except Exception:  # noqa: BLE001
-        pass
     if not redirected and _to_devnull(fd):
-        try:
+        with contextlib.suppress(Exception):  # nothing more can be done for it
             f.close()
-        except Exception:  # noqa: BLE001 - nothing more can be done for it
-            pass

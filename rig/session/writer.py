@@ -22,6 +22,7 @@ last flush) and raises `SessionDiskFull`.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import math
 import os
@@ -149,10 +150,8 @@ class SessionWriter:
     def _abandon(self, d: Path, e: BaseException) -> None:
         """Setting up failed: the half-made file closed and removed; a full disk said as
         SessionDiskFull."""
-        try:
+        with contextlib.suppress(Exception):  # the error that got us here is the one to report
             self._f.close()
-        except Exception:  # noqa: BLE001 - the error that got us here is the one to report
-            pass
         try:
             self.path.unlink()
         except OSError:
@@ -231,11 +230,9 @@ class SessionWriter:
         self._state_row["updated"] = _fixed(_iso(_now()), _S_TIME)
         self._closed = True
         self._stop.set()
-        try:
+        with contextlib.suppress(Exception):  # the file keeps its last good flush
             self._state[0] = self._state_row
             self._f.flush()
-        except Exception:  # noqa: BLE001 - the file keeps its last good flush
-            pass
         release_file(self._f, self._drop_objects)     # every identifier let go, then the file
         raise err
 
@@ -481,8 +478,6 @@ class SessionWriter:
             self.close("failed", f"{et.__name__}: {ev}")
 
     def __del__(self) -> None:  # pragma: no cover - a last resort; the runner closes explicitly
-        try:
+        with contextlib.suppress(Exception):  # at interpreter exit nothing can be reported
             if not self._closed:
                 self._stop.set()
-        except Exception:  # noqa: BLE001
-            pass

@@ -1,4 +1,5 @@
 """The parameter file: Table 1 verbatim, every omitted parameter sourced, overrides validated."""
+import dataclasses
 import math
 
 import pytest
@@ -44,7 +45,7 @@ def test_every_parameter_has_value_unit_range_and_source():
 
 def test_params_are_immutable():
     p = load_params()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         p.K = 2.0
 
 

@@ -149,7 +149,7 @@ class MockNode:
     on_write: WriteHook | None = None
     ignored: set[tuple[int, int]] = field(default_factory=set)
     state: int = PRE_OPERATIONAL
-    _upload: tuple[bytes, int, int] | None = field(default=None, repr=False)   # data, position, toggle
+    segmented_upload: tuple[bytes, int, int] | None = field(default=None, repr=False)   # data, position, toggle
 
     # -- typed access for tests
     def get(self, index: int, sub: int = 0) -> Value:
@@ -328,7 +328,7 @@ class CanopenMock:
         index, sub = req[1] | req[2] << 8, req[3]
         ccs = cs >> 5
         if ccs == 4:                                               # abort from the client
-            node._upload = None
+            node.segmented_upload = None
             return None
         if ccs == 2:                                               # initiate upload
             with self._lock:
@@ -341,18 +341,18 @@ class CanopenMock:
             data = obj.encode()
             if len(data) <= 4:
                 return bytes([0x43 | (4 - len(data)) << 2]) + head + data.ljust(4, b"\0")
-            node._upload = (data, 0, 0)
+            node.segmented_upload = (data, 0, 0)
             return bytes([0x41]) + head + struct.pack("<I", len(data))
         if ccs == 3:                                               # upload segment
-            if node._upload is None:
+            if node.segmented_upload is None:
                 return self._abort(head, ABORT_UNKNOWN_COMMAND)
-            data, pos, toggle = node._upload
+            data, pos, toggle = node.segmented_upload
             if (cs & 0x10) != toggle:
-                node._upload = None
+                node.segmented_upload = None
                 return self._abort(head, ABORT_TOGGLE)
             chunk = data[pos:pos + 7]
             last = pos + 7 >= len(data)
-            node._upload = None if last else (data, pos + 7, toggle ^ 0x10)
+            node.segmented_upload = None if last else (data, pos + 7, toggle ^ 0x10)
             return bytes([toggle | (7 - len(chunk)) << 1 | int(last)]) + chunk.ljust(7, b"\0")
         if ccs == 1:                                               # initiate download
             if not cs & 0x02:                                      # segmented: not supported here

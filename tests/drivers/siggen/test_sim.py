@@ -8,7 +8,7 @@ import pytest
 
 pyvisa = pytest.importorskip("pyvisa")
 
-from drivers.siggen.sim import ScpiTcpServer, SimSignalGenerator
+from drivers.siggen.sim import ScpiTcpServer, SimSignalGenerator  # noqa: E402 - after the skip
 
 
 class RecordingPlant:

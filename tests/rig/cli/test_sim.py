@@ -3,7 +3,6 @@ clients (canopen, plain python-can) join, and the rig reaches as real hardware."
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 import signal
 import subprocess

@@ -5,7 +5,6 @@ import time
 import numpy as np
 import pytest
 
-from drivers.core.blocks import Block
 from drivers.bench.rig import Rig
 from model import load_params
 from rig.live.twin import (StepInput, TwinCore, TwinProcess, cycle_window, fundamental_phase,
