@@ -74,7 +74,7 @@ class FakeRig:
         self.started = True
 
     def _driving(self) -> bool:
-        return self.gen["on"] and self.amp_on
+        return bool(self.gen["on"]) and self.amp_on
 
     def read_blocks(self):
         t0, t1 = self._t, self._t + self.dt_read

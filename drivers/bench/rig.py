@@ -73,7 +73,8 @@ class Rig:
         # the simulated rig in its own process (drivers/bench/simhost.py): in real time, unless the
         # rig file says `simulation: {process: inline}`; on a virtual clock always in this one
         self.separate_simulation = bool(
-            self.simulated and not self.clock.virtual and config.simulation.process == "separate")
+            self.simulated and not self.clock.virtual and config.simulation is not None
+            and config.simulation.process == "separate")
         self._host = None
         self._switch_interval: float | None = None
         self._stack = contextlib.ExitStack()
@@ -354,7 +355,7 @@ class Rig:
                 ok, vals, t = False, (np.nan, np.nan), self.clock.now()
             self.stats["flow_polls"] += 1
             for (ch, units), v in zip(FLOW_CHANNELS.items(), vals):
-                self._queue.put(Block(ch, [t], [v], [ok], units))
+                self._queue.put(Block(ch, np.array([t]), np.array([v]), np.array([ok]), units))
 
     def read_blocks(self) -> list[Block]:
         """Every block that arrived since the last call (CAN, flow meter)."""
@@ -582,8 +583,8 @@ def can_sensors(net, config: RigConfig) -> list:
 
     def opts(channels: tuple[str, ...]) -> dict:
         first = c.channels.get(channels[0])
-        stuck = [c.channels[ch].stuck_frames for ch in channels
-                 if ch in c.channels and c.channels[ch].stuck_frames is not None]
+        stuck = [n for ch in channels
+                 if ch in c.channels and (n := c.channels[ch].stuck_frames) is not None]
         return dict(heartbeat_ms=c.can.heartbeat_ms, stuck_limit=min(stuck) if stuck else None,
                     emcy_policy=first.emcy if first is not None else "flag",
                     calibration={ch: cal[ch] for ch in channels if ch in cal},

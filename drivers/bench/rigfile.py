@@ -350,7 +350,7 @@ class RigConfig(_Strict):
     simulation: Simulation | None = None
 
     @model_validator(mode="after")
-    def _channels(self):
+    def _channels(self) -> "RigConfig":
         for what, names in (("channels", self.channels), ("calibration", self.calibration),
                             ("when_invalid", self.when_invalid)):
             for ch in names:

@@ -59,7 +59,7 @@ class AcquisitionStats(TypedDict):
     can_sync_skipped: int           # SYNC slots with no SYNC (producer skipped, or the bus missed)
     can_sync_slots: int             # slots of the SYNC period since the start
     can_sync_on_time: int           # SYNCs within half a period of their slot
-    can_sync_late_ms_hist: list[int]
+    can_sync_late_ms_hist: dict[str, int]   # SYNCs by how late they were: ms band -> count
     can_sync_producer_sent: int
     can_reply_timeouts: int
     can_late_max_s: float
@@ -69,7 +69,7 @@ class AcquisitionStats(TypedDict):
     can_bad_frames: int
     can_invalid: int
     can_emcy: int
-    can_bus_load: float             # fraction of the bit rate
+    can_bus_load: float | None      # fraction of the bit rate (None: not checked yet)
     flow_polls: int
     flow_errors: int
 

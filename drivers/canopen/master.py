@@ -79,7 +79,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable, Iterable, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, ClassVar, Iterable, Protocol, Sequence, TypedDict
 
 import can
 import canopen
@@ -236,6 +236,11 @@ class TimeBase:
 
 
 # ------------------------------------------------------------------------------------ socketcand BCM
+class _CyclicTask(Protocol):
+    """A SYNC sent by someone else's timer: python-can's periodic task or a socketcand BCM."""
+    def stop(self) -> None: ...
+
+
 class SocketcandBcm:
     """A socketcand server's broadcast manager, for a SYNC timed off this process.
 
@@ -343,7 +348,7 @@ class SyncProducer:
         self.error: BaseException | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._task: can.broadcastmanager.CyclicSendTaskABC | None = None
+        self._task: _CyclicTask | None = None
         self._next_k = 0
         # virtual clock: who must answer the SYNC in flight
         self._cv = threading.Condition()
@@ -454,6 +459,8 @@ class SyncProducer:
     def _run_virtual(self) -> None:
         T, t0, k, clock = self.period_s, self.t0, self._next_k, self.clock
         assert t0 is not None
+        if not clock.virtual:
+            raise TypeError("the SYNC's virtual-time loop needs a VirtualClock")
         while not self._stop.is_set():
             t_k = t0 + k * T
             if self.before_sync is not None:
@@ -489,6 +496,7 @@ class SyncProducer:
 # ------------------------------------------------------------------------------------ collector
 class SyncSensor(Protocol):
     """What the master needs from a SYNC-driven sensor driver (drivers/canopen/sensors.py)."""
+    KIND: ClassVar[str]                          # what it is, for the commissioning log
     name: str
     node_id: int
     node: canopen.RemoteNode
@@ -502,6 +510,7 @@ class SyncSensor(Protocol):
     def commission(self, *, sync_counter: int = 0, sync_window_us: int = 0) -> None: ...
     def decode(self, data: bytes) -> tuple[float, ...]: ...
     def on_emcy(self, code: int, register: int, data: bytes) -> "EmcyEventLike": ...
+    def read_now(self) -> dict[str, float]: ...
 
 
 class EmcyEventLike(Protocol):
@@ -553,6 +562,48 @@ class _Track:
     hb_last: float | None = None               # time.monotonic() of the last heartbeat
     hb_state: int | None = None
     faults: dict[str, InstrumentError] = field(default_factory=dict)
+
+
+class NodeCounts(TypedDict):
+    """One node's counts in `CanMaster.stats()`."""
+    node_id: int
+    received: int
+    missing: int
+    bad_frames: int
+    conflicts: int
+    early: int
+    stuck: int
+    invalid: int
+    emcy: int
+
+
+class SyncCounts(TypedDict):
+    """The SYNC's counts in `CanMaster.stats()`: the producer's, and as the bus carried it."""
+    sent: int
+    received: int
+    on_time: int
+    skipped: int
+    skips: list[tuple[float, int]]
+    bus_slots: int
+    bus_on_time: int
+    bus_slots_missed: int
+    bus_on_time_fraction: float | None
+    bus_late_ms_hist: dict[str, int]
+    bus_gap_max_s: float
+    reply_timeouts: int
+    late_max_s: float
+    rate_hz: float
+    timer: str
+    timebase: str
+    timebase_offset_s: float
+
+
+class CanStats(TypedDict):
+    """`CanMaster.stats()`."""
+    sync: SyncCounts
+    bus_load: float | None                     # None before the load was checked (connect)
+    events_dropped: int
+    nodes: dict[str, NodeCounts]
 
 
 class CanMaster:
@@ -926,7 +977,8 @@ class CanMaster:
                 out.append(SensorSilent(s.node_id, ch, f"heartbeat lost (last {age}, consumer "
                                                       f"time {hb_s:.3f} s)"))
             elif tr.hb_state != 5 and self.sync.running:
-                state = canopen.nmt.NMT_STATES.get(tr.hb_state, tr.hb_state)
+                state = (None if tr.hb_state is None
+                         else canopen.nmt.NMT_STATES.get(tr.hb_state, tr.hb_state))
                 out.append(InstrumentFault(f"node 0x{s.node_id:02X} ({s.name})", "heartbeat",
                                            f"not OPERATIONAL (state {state})", ("nmt",)))
             n_silent = int(math.ceil(consumer_s * self.sync.rate_hz))
@@ -948,9 +1000,9 @@ class CanMaster:
             for tr in self._tracks.values():
                 tr.faults.clear()
 
-    def stats(self) -> dict[str, object]:
+    def stats(self) -> CanStats:
         with self._lock:
-            per = {tr.sensor.name: dict(node_id=tr.sensor.node_id, received=tr.received,
+            per = {tr.sensor.name: NodeCounts(node_id=tr.sensor.node_id, received=tr.received,
                                         missing=tr.missing, bad_frames=tr.bad_frames,
                                         conflicts=tr.conflicts, early=tr.early, stuck=tr.stuck,
                                         invalid=tr.invalid, emcy=tr.emcy)
@@ -958,7 +1010,7 @@ class CanMaster:
             received = self._k + 1 - self._k_start
         sp = self.sync
         slots = max(received - 1, 0) + self.slots_missed
-        return dict(sync=dict(sent=sp.sent, received=received, on_time=sp.on_time,
+        return CanStats(sync=SyncCounts(sent=sp.sent, received=received, on_time=sp.on_time,
                               skipped=sp.skipped, skips=list(sp.skips),
                               # as seen on the bus, whoever timed the SYNC (a BCM job, the kernel)
                               bus_slots=slots + 1 if received else 0,

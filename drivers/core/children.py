@@ -41,7 +41,8 @@ WATCH_INTERVAL_S = 0.25         # the watch thread's fallback check of the paren
 
 class _Proc(Protocol):
     """What `stop_process` needs of a multiprocessing.Process."""
-    pid: int | None
+    @property
+    def pid(self) -> int | None: ...
 
     def join(self, timeout: float | None = None) -> None: ...
     def is_alive(self) -> bool: ...

@@ -17,11 +17,12 @@ from __future__ import annotations
 import math
 import threading
 import time
+from typing import Literal
 
 
 class WallClock:
     """Real time. `sleep_until(t)` waits until rig time t (returns at once if it has passed)."""
-    virtual = False
+    virtual: Literal[False] = False
 
     def __init__(self, origin: float | None = None) -> None:
         # origin: the time.monotonic() reading that is rig time 0 (CLOCK_MONOTONIC is one clock
@@ -73,7 +74,7 @@ class VirtualClock:
     falls behind, and once it is more than ``max_lag_s`` behind the anchor moves (the simulation
     runs slower than real time rather than racing to catch up). `realtime_factor()` says how fast
     it ran: rig seconds per wall second since the first advance (1.0 = real time)."""
-    virtual = True
+    virtual: Literal[True] = True
 
     def __init__(self, hold_timeout_s: float = 2.0, *, paced: bool = False,
                  max_lag_s: float = 0.25) -> None:

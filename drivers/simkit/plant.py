@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from model import Conditions, Model, Params, SineDrive, load_params
+from model import Conditions, Model, Params, SineDrive, State, load_params
 
 #: channels the plant serves (SI units, pressures gauge)
 CHANNELS: dict[str, str] = {
@@ -66,7 +66,7 @@ class Plant:
         self.t_start = t0                     # rig time the plant began at: nothing exists before
         self._volume_base = 0.0              # volume pumped before the last re-centring
         self._state = self.model.start(self._cond, self._drive(), t0=t0)
-        self._chunks: list[tuple[float, object, np.ndarray, dict[str, np.ndarray]]] = []
+        self._chunks: list[tuple[float, State, np.ndarray, dict[str, np.ndarray]]] = []
         self._starts: list[float] = []        # chunk start times, for bisect
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()

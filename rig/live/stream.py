@@ -32,6 +32,7 @@ import threading
 import time
 import weakref
 from collections import deque
+from collections.abc import Callable
 from typing import Any, Iterable, Mapping
 
 from rig.live.stream_layout import (RIG_CHANNELS, RIG_TIME, STEP_TIMELINE, build_blueprint,
@@ -326,6 +327,8 @@ class Stream:
             self.rec = rec
             if self.sink == "save":
                 from rig.session.outfiles import library_file
+                if self.path is None:
+                    raise ValueError("the 'save' sink has no .rrd path")
                 self.path.parent.mkdir(parents=True, exist_ok=True)
                 # created new, never through a symlink planted at that name (rerun opens its
                 # file by name and would truncate whatever the name points to): rerun makes it
@@ -341,6 +344,8 @@ class Stream:
             elif self.sink == "connect":
                 rec.connect_grpc(self.url)
             elif self.sink == "serve":
+                if self.port is None:
+                    raise ValueError("the 'serve' sink has no port")
                 srv = rr.GrpcServerSink(bind_ip=self.bind, port=int(self.port),
                                         server_memory_limit=self.server_memory_limit)
                 rec.set_sinks(srv)
@@ -422,8 +427,10 @@ class Stream:
         for p, blocks in data.items():
             render.series(p, *units[p], blocks)
         for what, payload in ctl:
+            handlers: dict[str, Callable[..., None]] = {
+                "step": render.step, "step_end": render.step_end, "event": render.event,
+                "sweep": render.sweep}
             try:
-                {"step": render.step, "step_end": render.step_end, "event": render.event,
-                 "sweep": render.sweep}[what](*payload)
+                handlers[what](*payload)
             except Exception as e:  # noqa: BLE001
                 self._error(what, e)

@@ -106,7 +106,7 @@ def build_blueprint(channels: Mapping[str, str] | None = None, sweep: bool = Tru
     the setpoints and the step log."""
     import rerun.blueprint as rrb
     live, resid = _series_views(dict(RIG_CHANNELS if channels is None else channels))
-    side = [rrb.TimeSeriesView(origin="/sweep", contents=["+ /sweep/flow/**"], name="sweep: flow [L/min] (timeline 'step')")] \
+    side: list[rrb.View] = [rrb.TimeSeriesView(origin="/sweep", contents=["+ /sweep/flow/**"], name="sweep: flow [L/min] (timeline 'step')")] \
         if sweep else []
     side += [rrb.TimeSeriesView(origin="/steps/setpoints", name="setpoints"),
              rrb.TextLogView(origin="/steps/log", name="steps")]

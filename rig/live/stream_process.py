@@ -9,7 +9,7 @@ import logging
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Iterable
 
 from rig.live.stream_sink import StreamStats, check_sink, kind_of
@@ -183,19 +183,19 @@ class StreamProcess:
             elif self._proc.exitcode not in (0, None) and not got:
                 self.notes.append(f"rerun stream process ended early (exit code "
                                   f"{self._proc.exitcode})")
-        base = {"sink": self.sink, "target": "", "queued_blocks": 0, "sent_blocks": 0,
-                "sent_samples": 0, "invalid_samples": 0, "dropped_blocks": 0,
-                "dropped_samples": 0, "dropped_events": 0, "send_calls": 0, "errors": 0,
-                "first_error": "", "notes": (),
-                # the child never answered: it died or hung (a stream never opened did not fail)
-                "failed": self._proc is not None and self.sink != "off" and not got}
-        base.update(got)
-        base["queued_blocks"] += self._dropped["blocks"]
-        base["dropped_blocks"] += self._dropped["blocks"]
-        base["dropped_samples"] += self._dropped["samples"]
-        base["dropped_events"] += self._dropped["events"]
-        base["notes"] = tuple(base["notes"]) + tuple(self.notes)
-        self._stats = StreamStats(**base)
+        base = StreamStats(
+            sink=self.sink, target="", queued_blocks=0, sent_blocks=0, sent_samples=0,
+            invalid_samples=0, dropped_blocks=0, dropped_samples=0, dropped_events=0,
+            send_calls=0, errors=0, first_error="", notes=(),
+            # the child never answered: it died or hung (a stream never opened did not fail)
+            failed=self._proc is not None and self.sink != "off" and not got)
+        base = replace(base, **got)
+        self._stats = replace(
+            base, queued_blocks=base.queued_blocks + self._dropped["blocks"],
+            dropped_blocks=base.dropped_blocks + self._dropped["blocks"],
+            dropped_samples=base.dropped_samples + self._dropped["samples"],
+            dropped_events=base.dropped_events + self._dropped["events"],
+            notes=tuple(base.notes) + tuple(self.notes))
         if self._stats.dropped_blocks or self._stats.errors:
             log.warning("rerun stream: %d blocks (%d samples) dropped, %d errors",
                         self._stats.dropped_blocks, self._stats.dropped_samples, self._stats.errors)

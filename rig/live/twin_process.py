@@ -11,6 +11,7 @@ import time
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:                       # (the core is imported in the child, after its nice 10)
+    from drivers.core.blocks import Block
     from rig.live.twin import StepInput
 
 
@@ -145,9 +146,9 @@ class TwinProcess:
         self._flush_batch()
         self._put(("measure", (index, t0, t1)))
 
-    def poll(self) -> list:
+    def poll(self) -> list[tuple[str, int, Block]]:
         """Model and residual blocks ready so far: [(kind, step, Block)]."""
-        out = []
+        out: list[tuple[str, int, Block]] = []
         while True:
             try:
                 kind, i, x = self._out.get_nowait()

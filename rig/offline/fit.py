@@ -253,7 +253,7 @@ class _Problem:
         """Residual vectors at each z; all missing model runs in one executor call."""
         keys = [np.asarray(z, dtype=float).tobytes() for z in zs]
         todo = [k for i, k in enumerate(keys) if k not in self.cache and k not in keys[:i]]
-        jobs = []
+        jobs: list[FitJob] = []
         for k in todo:
             p = self.params_at(np.frombuffer(k))
             jobs.extend(FitJob(Job(p, s.conditions, rtol=self.opts.rtol),

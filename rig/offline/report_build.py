@@ -108,6 +108,8 @@ def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
             plan.windows[(k, p.index)] = w
             for v in plan.variants:
                 if v == PARAMS:
+                    if alt is None:
+                        raise ReportError("the --params variant without parameters (a bug)")
                     job = job_for(p, alt)
                 else:
                     job = job_for(p, params, () if v == FULL else (v,))

@@ -162,9 +162,9 @@ class SeriesReader:
 
     def window(self, i: int, name: str, kind: str, t0: float, t1: float,
                around: int = 1) -> Series:
-        parts = [self.raw(j, name, kind) for j in range(i - around, i + around + 1)
-                 if j in self.indices]
-        parts = [p for p in parts if p is not None and p.t.size]
+        raws = [self.raw(j, name, kind) for j in range(i - around, i + around + 1)
+                if j in self.indices]
+        parts = [p for p in raws if p is not None and p.t.size]
         if not parts:
             return Series(np.empty(0), np.empty(0))
         t = np.concatenate([p.t for p in parts])

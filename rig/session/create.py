@@ -21,7 +21,7 @@ import numpy as np
 
 from rig.session.layout import (DEFAULT_RATE_HZ, LAYOUT_VERSION, NOT_WRITTEN, Clock,
                                 _iso, _step_seconds, _table_name, _value_field,
-                                chunk_samples_for)
+                                chunk_samples_for, field_names)
 from rig.session.naming import sanitize_name
 from rig.session.tables import _Chan, _Maker, _Table
 
@@ -160,7 +160,7 @@ def _table_layout(sp: StepsPlan, tname: str,
     fields += [(_value_field(k, n) + ":valid", "u1") for k, n in members]
     dt = np.dtype(fields)
     fill = np.zeros((), dt)
-    for fname in dt.names:
+    for fname in field_names(dt):
         fill[fname] = NOT_WRITTEN if fname.endswith(":valid") else np.nan
     ck = sp.clocks.get(tname.split(".", 1)[1])
     return dt, fill, ck.rate_hz if ck else DEFAULT_RATE_HZ

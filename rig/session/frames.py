@@ -10,14 +10,14 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
-from rig.session.layout import _EVENT_DT, _text
+from rig.session.layout import _EVENT_DT, _text, field_names
 
 
 def summary_frame(arr: np.ndarray, units: Mapping[str, str]) -> pd.DataFrame:
     """/summary's records, indexed by step, texts decoded, units in `df.attrs['units']`."""
     df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(
         {n: pd.Series(dtype=arr.dtype[n].str if arr.dtype[n].kind != "S" else object)
-         for n in arr.dtype.names})
+         for n in field_names(arr.dtype)})
     for c in df.columns:
         if arr.dtype[c].kind == "S":
             df[c] = [_text(x) for x in df[c]]
@@ -29,7 +29,7 @@ def summary_frame(arr: np.ndarray, units: Mapping[str, str]) -> pd.DataFrame:
 def events_frame(arr: np.ndarray, text: bytes | None) -> pd.DataFrame:
     """/events' records, texts decoded; with /event_text's bytes (layout 2 on) each message in
     full (layout 1 files keep their first 256 bytes only)."""
-    names = list(arr.dtype.names or _EVENT_DT.names)
+    names = list(arr.dtype.names or field_names(_EVENT_DT))
     df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(columns=names)
     for c in ("time", "kind", "message"):
         if arr.size:

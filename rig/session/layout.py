@@ -131,6 +131,13 @@ def storage_dtype(name: str, dtypes: Mapping[str, str] | None = None) -> str:
     return "f4" if name in can or name in flow else "f8"
 
 
+def field_names(dt: np.dtype) -> tuple[str, ...]:
+    """The fields of a structured dtype (an HDF5 compound type); TypeError for a plain one."""
+    if dt.names is None:
+        raise TypeError(f"dtype {dt} is not a structured (compound) type")
+    return dt.names
+
+
 def _step_seconds(step: Mapping[str, Any]) -> float:
     """A step's expected length: settle + measure (its ramp runs within the settle)."""
     total = 0.0

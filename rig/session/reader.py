@@ -25,7 +25,8 @@ import numpy as np
 import pandas as pd
 
 from rig.session.layout import (HEARTBEAT_STALE_S, KINDS, _STEP_NUMERIC,
-                                SessionFileError, _first_line, _now, _parse_iso, _text)
+                                SessionFileError, _first_line, _now, _parse_iso, _text,
+                                field_names)
 from rig.session.columns import Column, legacy_channel, legacy_samples, rows_written, step_tables
 from rig.session.frames import events_frame, residual_windows_frame, summary_frame
 from rig.session.series import Channel, MeasureWindow, cut, window_of
@@ -144,7 +145,7 @@ class Session:
     @property
     def state(self) -> dict[str, Any]:
         row = self._read(self._ds("state"), 0)
-        return {k: _text(row[k]) for k in row.dtype.names}
+        return {k: _text(row[k]) for k in field_names(row.dtype)}
 
     @property
     def meta(self) -> dict[str, Any]:
@@ -172,9 +173,9 @@ class Session:
         """The files stored verbatim under /meta (protocol.yaml, rig.yaml, parameters.yaml, ...)."""
         out = {}
         for k, ds in self._f["meta"].items():
-            v = self._read(ds)
-            if isinstance(v, np.ndarray):        # layout 3: shape (1,), fixed-length UTF-8
-                v = v[0] if v.size else b""
+            raw = self._read(ds)
+            # layout 3: shape (1,), fixed-length UTF-8
+            v = (raw[0] if raw.size else b"") if isinstance(raw, np.ndarray) else raw
             out[k] = _text(v) if isinstance(v, (bytes, np.bytes_)) else str(v)
         return out
 
@@ -417,7 +418,7 @@ class Session:
         g = self._step_group(i)
         rows = self._summary_records()
         mine = rows[rows["index"] == i] if rows.size else rows
-        row = ({n: float(mine[n][0]) for n in mine.dtype.names if mine.dtype[n].kind == "f"}
+        row = ({n: float(mine[n][0]) for n in field_names(mine.dtype) if mine.dtype[n].kind == "f"}
                if mine.size else {})
         measure_s = row.get("measure_s", float(_text(g.attrs.get("measure_s", math.nan))))
         last = math.nan

@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 
 from rig.session.layout import (_EVENT_DT, _S_KIND, _S_MSG, _S_REASON, _S_STATUS, _S_TIME,
-                                _STATE_DT, _STEP_NUMERIC, _fixed, _iso, _now)
+                                _STATE_DT, _STEP_NUMERIC, _fixed, _iso, _now, field_names)
 from rig.session.tables import _Stats
 
 
@@ -108,7 +108,7 @@ def summary_row(dt: np.dtype, end: StepEnd, step: Mapping[str, Any],
                 stats: Mapping[str, _Stats], results: Mapping[str, float]) -> np.ndarray:
     """A step's /summary row: its times, setpoints, statistics and results (NaN if none)."""
     row = np.zeros((), dt)
-    for name in dt.names:
+    for name in field_names(dt):
         if dt[name].kind == "f":
             row[name] = np.nan
     row["index"] = end.index
