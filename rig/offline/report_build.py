@@ -108,6 +108,8 @@ def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
             plan.windows[(k, p.index)] = w
             for v in plan.variants:
                 if v == PARAMS:
+                    if alt is None:
+                        raise ReportError("the --params variant without parameters (a bug)")
                     job = job_for(p, alt)
                 else:
                     job = job_for(p, params, () if v == FULL else (v,))
@@ -276,4 +278,4 @@ def build_report(sessions: Sequence[Any], plan: Plan, results: Sequence[dict[str
     return Report(sessions=out, variants=list(plan.variants), params_file=options.params_file,
                   params_sha256=plan.params_sha256,
                   generated_utc=iso_utc(_dt.datetime.now(_dt.timezone.utc)),
-                  package_version=S._package_version(), git_commit=S._git_commit())
+                  package_version=S.package_version(), git_commit=S.git_commit())

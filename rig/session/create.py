@@ -21,12 +21,12 @@ import numpy as np
 
 from rig.session.layout import (DEFAULT_RATE_HZ, LAYOUT_VERSION, NOT_WRITTEN, Clock,
                                 _iso, _step_seconds, _table_name, _value_field,
-                                chunk_samples_for)
+                                chunk_samples_for, field_names)
 from rig.session.naming import sanitize_name
 from rig.session.tables import _Chan, _Maker, _Table
 
 
-def _package_version() -> str:
+def package_version() -> str:
     try:
         from importlib.metadata import version
         return version("meha-rig")
@@ -38,7 +38,7 @@ def _package_version() -> str:
             return ""
 
 
-def _git_commit() -> str:
+def git_commit() -> str:
     """The commit of the source tree this package runs from, if it is a git checkout."""
     here = Path(__file__).resolve().parent
     try:
@@ -98,8 +98,8 @@ def write_root_attrs(f: h5py.File, p: Provenance) -> None:
     a["started"] = _iso(p.started)
     a["status_dataset"] = "/state"   # status, reason, ended live there (see docs)
     a["operator"] = str(p.operator)
-    a["package_version"] = _package_version()
-    a["git_commit"] = _git_commit() if p.git_commit is None else p.git_commit
+    a["package_version"] = package_version()
+    a["git_commit"] = git_commit() if p.git_commit is None else p.git_commit
     a["host"] = socket.gethostname()
     a["pid"] = os.getpid()
     a["python"] = sys.version.split()[0]
@@ -160,7 +160,7 @@ def _table_layout(sp: StepsPlan, tname: str,
     fields += [(_value_field(k, n) + ":valid", "u1") for k, n in members]
     dt = np.dtype(fields)
     fill = np.zeros((), dt)
-    for fname in dt.names:
+    for fname in field_names(dt):
         fill[fname] = NOT_WRITTEN if fname.endswith(":valid") else np.nan
     ck = sp.clocks.get(tname.split(".", 1)[1])
     return dt, fill, ck.rate_hz if ck else DEFAULT_RATE_HZ
