@@ -53,7 +53,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.procs import RigRun, cmdline, comm, session_members
+from tests.procs import RigRun, cmdline, comm, session_members  # noqa: E402
 
 STEP_LINE = re.compile(r"^\[\s*(\d+)/(\d+)\] ")
 

@@ -35,6 +35,7 @@ SYSTEM_MODULES: frozenset[str] = frozenset({
     "rig/offline/test_trend.py",         # several sessions run by the Runner
     "rig/offline/test_executor.py",      # local worker processes and a dask cluster
     "rig/run/test_fault_schedule.py",    # `rig run` with scheduled faults
+    "rig/run/test_soak.py",              # 310 steps on the simulated rig (--fast), RSS sampled
     "rig/session/test_disk.py",          # a run that fills a small file system
 })
 

@@ -29,6 +29,8 @@ Public API (for the runner and the CLI):
 """
 from __future__ import annotations
 
+import contextlib
+
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -190,13 +192,12 @@ def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | Non
 
 def shipped_dir() -> Path:
     """The directory of the protocols shipped with the package."""
-    try:
+    # not installed as a package: fall back to the source tree
+    with contextlib.suppress(Exception):
         from importlib.resources import files
         d = Path(str(files("protocols")))
         if d.is_dir() and any(d.glob("*.yaml")):
             return d
-    except Exception:  # noqa: BLE001 - not installed as a package: fall back to the source tree
-        pass
     return Path(__file__).resolve().parents[2] / "protocols"
 
 

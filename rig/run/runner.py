@@ -44,6 +44,8 @@ records.py; the terminal: terminal.py.
 """
 from __future__ import annotations
 
+import contextlib
+
 import math
 import os
 import time
@@ -426,10 +428,8 @@ class Runner:
         safe_errors.extend(e for e in errs if e not in safe_errors)
         s = self.session
         t_now = math.nan
-        try:
+        with contextlib.suppress(Exception):
             t_now = self._now()
-        except Exception:  # noqa: BLE001
-            pass
         self.terminal.close()
         if s is not None and not s.closed:
             guard = Guard(cleanup_errors)

@@ -5,6 +5,8 @@ steps is rig.run.expand's.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import difflib
 import math
 import re
@@ -253,7 +255,8 @@ class Sweep(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> "Sweep":
-        axes, s = [], self
+        axes: list[str] = []
+        s: Sweep | None = self
         while s is not None:
             if s.axis in axes:
                 raise ValueError(f"axis {s.axis} is swept twice in one nest")
@@ -343,7 +346,7 @@ def _inner_model(ann: Any) -> Any:
     return None
 
 
-def _pydantic_item(err: dict, root: Any, fname: str | None) -> ErrorItem:
+def _pydantic_item(err: Mapping[str, Any], root: Any, fname: str | None) -> ErrorItem:
     loc = tuple(err.get("loc", ()))
     kind = err.get("type", "")
     fld = _field(loc)

@@ -2,6 +2,8 @@
 progress bar of rig time on stderr (only if stderr is a terminal, unless told)."""
 from __future__ import annotations
 
+import contextlib
+
 import math
 import sys
 import time
@@ -73,8 +75,6 @@ class Terminal:
 
     def close(self) -> None:
         if self.bar is not None:
-            try:
+            with contextlib.suppress(Exception):
                 self.bar.close()
-            except Exception:  # noqa: BLE001
-                pass
             self.bar = None

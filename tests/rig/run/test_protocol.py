@@ -1,6 +1,8 @@
 """Protocols: schema, validation errors (file, line, field), expansion, shipped files, CLI."""
 from __future__ import annotations
 
+import dataclasses
+
 import subprocess
 import sys
 import textwrap
@@ -162,7 +164,7 @@ def test_expansion_order_prompts_ramps(tmp_path):
     assert all(x.duration_s == pytest.approx(0.3 + 0.5) for x in s)
     assert plan.total_s == pytest.approx(12 * 0.8)
     assert plan.settle_s == pytest.approx(12 * 0.3) and plan.ramp_s == pytest.approx(12 * 0.1)
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         s[0].index = 5                               # frozen
 
 
@@ -329,7 +331,7 @@ def test_cli_check_ok():
 def test_cli_protocols_lists_all():
     r = CliRunner().invoke(rig, ["protocols"])
     assert r.exit_code == 0, r.output
-    for name, n in EXPECTED_STEPS.items():
+    for name in EXPECTED_STEPS:
         assert name in r.output
     assert "Fig 4" in r.output
 

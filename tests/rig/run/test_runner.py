@@ -17,9 +17,7 @@ import numpy as np
 import pytest
 
 from drivers.core.blocks import Block
-from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
-from drivers.core.clock import RigClock, VirtualClock
-from drivers.core.errors import InstrumentFault, SensorSilent
+from drivers.core.errors import SensorSilent
 from drivers.bench.rigfile import load_rig
 from rig.run import protocol as P
 from rig.run import runner as R
@@ -144,8 +142,8 @@ def test_a_sync_stall_does_not_make_the_can_channels_look_slow():
     plan = plan_of(protocol_text())
     r = R.Runner(plan, FakeRig(), out_dir="unused", progress=False, echo=lambda line: None)
     t = 1.0 + 1e-3 * np.arange(10)
-    blocks = lambda tt: [Block(ch, tt, np.zeros(tt.size), np.ones(tt.size, bool), "Pa")
-                         for ch in ("p_ch", "p_h")]
+    def blocks(tt):
+        return [Block(ch, tt, np.zeros(tt.size), np.ones(tt.size, bool), "Pa") for ch in ("p_ch", "p_h")]
     r.acq.ingest(blocks(t))                                  # 1 kHz
     r.acq.ingest(blocks(np.array([1.089])))                  # one sample after an 80 ms stall
     r.acq.ingest(blocks(np.array([1.090, 1.091, 1.170, 1.171])))    # a gap inside a block

@@ -11,14 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from drivers.rig import Rig
+from drivers.bench.rig import Rig
 from rig import session as S
 from rig.run import protocol as P
 from rig.run import runner as R
 
 #: 5 frequencies x 62 repeats = 310 steps of 0.02 s settle (the 0.01 s ramp in it) + 0.15 s
 #: measure, 53 s of rig time. 0.15 s: the 15 Hz flow meter's readings are stamped anywhere in
-#: their poll period (drivers/rig.py), so two may be up to 2/15 s apart; with 0.1 s a step
+#: their poll period (drivers/bench/rig.py), so two may be up to 2/15 s apart; with 0.1 s a step
 #: sometimes had no flow reading (completed with invalid data)
 SOAK = textwrap.dedent("""\
     name: ci_soak
@@ -91,8 +91,8 @@ def test_310_short_steps_complete_the_file(soak):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "drivers/rig.py opens the in-process simulated bus's 'rig SYNC' HubBus (the SYNC producer's "
-    "port) listening: drivers/sim/canhub.py queues every frame on the bus for it and nothing "
+    "drivers/bench/rig.py opens the in-process simulated bus's 'rig SYNC' HubBus (the SYNC producer's "
+    "port) listening: drivers/canopen/sim/hub.py queues every frame on the bus for it and nothing "
     "reads them (~0.42 MB a step here, ~110 MB a minute of real-time rig run)"))
 def test_rss_does_not_grow_over_310_steps(soak):
     rss = soak.rss_kb
