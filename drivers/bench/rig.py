@@ -49,6 +49,9 @@ SWITCH_INTERVAL_S = 0.0005      # the GIL hand-over interval while acquiring in 
 AMP_POLL_S = 0.2                # how often (rig time) the amplifier's fault state is read
 
 
+#: python-can filters that pass no frame of a CANopen (11-bit) network: extended frames only
+NOTHING_FILTER: list[dict] = [{"can_id": 0, "can_mask": 0, "extended": True}]
+
 class Rig:
     """A connected rig. Use `Rig.open(...)` as a context manager."""
 
@@ -203,7 +206,9 @@ class Rig:
             else:
                 net = open_network(**kwargs)
                 self._stack.callback(net.disconnect)
-                sync_bus = can.Bus(**kwargs)
+                # the SYNC bus only sends: a filter no frame of an 11-bit CANopen network matches
+                # keeps its receive queue empty (socketcan filters in the kernel)
+                sync_bus = can.Bus(**kwargs, can_filters=NOTHING_FILTER)
         except (can.CanError, OSError, ValueError, ImportError, TimeoutError) as e:
             raise bus_error(e) from None
         except InstrumentError as e:
@@ -246,7 +251,8 @@ class Rig:
             raise RigFileError(str(e)) from None
         self.plant = sim.plant
         self.sim = dict(sim.instruments)
-        buses = (sim.bus("rig master"), sim.bus("rig SYNC"))
+        # the SYNC bus only sends: a listening port nobody reads would hold every frame of the bus
+        buses = (sim.bus("rig master"), sim.bus("rig SYNC", listen=False))
         before = sim.plant_at if self.clock.virtual else None
         return sim.ports, before, {"interface": "simulated bus"}, buses
 

@@ -38,10 +38,10 @@ class Simulation:
         plant reaches t_k before SYNC k goes out)."""
         return self.plant.sample(t)
 
-    def bus(self, name: str) -> "HubBus":
-        """An in-process python-can bus on the simulated CAN bus."""
+    def bus(self, name: str, *, listen: bool = True) -> "HubBus":
+        """An in-process python-can bus on the simulated CAN bus (listen=False: it only sends)."""
         from drivers.canopen.sim.hub import HubBus
-        return HubBus(self.hub, name)
+        return HubBus(self.hub, name, listen=listen)
 
 
 def frame_rig_time(clock: "RigClock") -> Callable[[can.Message], float]:

@@ -399,8 +399,13 @@ class HubBus(can.BusABC):
     """A python-can bus on a :class:`CanHub` port (no echo of its own frames)."""
 
     def __init__(self, hub: CanHub, name: str | None = None, *,
-                 can_filters: can.typechecking.CanFilters | None = None, **kwargs: object) -> None:
+                 can_filters: can.typechecking.CanFilters | None = None, listen: bool = True,
+                 **kwargs: object) -> None:
+        """listen=False: a bus that only sends (the rig's SYNC bus): the hub queues nothing for
+        it (a listening port nobody reads holds every frame of the bus: ~110 MB a minute)."""
         self._port = hub.attach(name or f"hubbus-{next(_hubbus_ids)}")
+        if not listen:
+            self._port._set_listening(False)
         self.channel = hub.name
         self.channel_info = f"CanHub {hub.name!r}, in-process port {self._port.name!r}"
         super().__init__(channel=hub.name, can_filters=can_filters, **kwargs)

@@ -440,3 +440,20 @@ def test_6000_frames_through_the_server_arrive_complete_and_in_order(hub_server,
     assert [struct.unpack_from("<I", m.data)[0] for m in got] == list(range(n))
     assert [m.arbitration_id for m in got] == [0x180 + (i % 8) for i in range(n)]
     assert client.recv(QUIET_S) is None
+
+
+def test_a_bus_that_only_sends_queues_nothing():
+    """The rig's SYNC bus only sends: its port must not hold the bus's frames (it held every one,
+    ~110 MB a minute, found by the soak)."""
+    from drivers.canopen.sim.hub import CanHub, HubBus
+    hub = CanHub()
+    sender, listener, quiet = HubBus(hub, "a"), HubBus(hub, "b"), HubBus(hub, "sync", listen=False)
+    try:
+        for k in range(100):
+            sender.send(can.Message(arbitration_id=0x181, data=bytes([k % 256]), is_extended_id=False))
+        quiet.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+        assert quiet.port.queued == 0
+        assert listener.port.queued == 101              # the others still see every frame
+    finally:
+        for b in (sender, listener, quiet):
+            b.shutdown()

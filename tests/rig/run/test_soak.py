@@ -90,10 +90,7 @@ def test_310_short_steps_complete_the_file(soak):
         assert (t["n_samples"] > 0).all()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "drivers/bench/rig.py opens the in-process simulated bus's 'rig SYNC' HubBus (the SYNC producer's "
-    "port) listening: drivers/canopen/sim/hub.py queues every frame on the bus for it and nothing "
-    "reads them (~0.42 MB a step here, ~110 MB a minute of real-time rig run)"))
+# (found leaking, 103.5 MB over these steps: the SYNC bus's hub port queued every frame of the bus)
 def test_rss_does_not_grow_over_310_steps(soak):
     rss = soak.rss_kb
     assert sorted(rss) == list(range(EVERY, N_STEPS + 1, EVERY))
