@@ -14,6 +14,7 @@ histogram), and the CPU share of the rig's process, the simulated rig's process,
 itself (the simulated bench's socketcand threads and hub, from /proc per-thread times).
 `--busy N`: N other CPU-bound processes run meanwhile (a workstation's other work).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,7 +44,7 @@ def _threads_cpu_s(pid: int) -> dict[str, float]:
                     name = f.read().strip()
             except OSError:
                 continue
-            fields = raw[raw.rindex(")") + 2:].split()
+            fields = raw[raw.rindex(")") + 2 :].split()
             out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
     except OSError:
         pass
@@ -61,6 +62,7 @@ def main() -> None:
     ap.add_argument("--busy", type=int, default=0, help="other CPU-bound processes meanwhile")
     a = ap.parse_args()
     import logging
+
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
     from drivers.bench.rig import Rig
 
@@ -107,39 +109,55 @@ def main() -> None:
     per_ch = {}
     for ch, (n, bad) in counts.items():
         span = t_last[ch] - t_first[ch]
-        per_ch[ch] = {"samples": n, "invalid": bad, "samples_per_s": (n - 1) / span if span > 0 else 0.0}
+        per_ch[ch] = {
+            "samples": n,
+            "invalid": bad,
+            "samples_per_s": (n - 1) / span if span > 0 else 0.0,
+        }
     sync = can["sync"]
     slots = sync["bus_slots"] - sync0["bus_slots"]
     on_time = sync["bus_on_time"] - sync0["bus_on_time"]
     by_thread = {k: (sim1.get(k, 0.0) - sim0.get(k, 0.0)) / wall for k in sim1}
     # the bus itself: the socketcand server's client threads and the hub (its thread names)
     bus_cpu = sum(v for k, v in by_thread.items() if k.startswith(("socketcand", "canhub")))
-    print(json.dumps({
-        "seconds": a.seconds,
-        "busy_processes": a.busy,
-        "channels": per_ch,
-        "can_samples_missing": sum(v["missing"] for v in can["nodes"].values()),
-        "can_frames_bad": sum(v["bad_frames"] for v in can["nodes"].values()),
-        "sync_slots": slots, "sync_on_time": on_time,
-        "sync_on_time_pct": 100.0 * on_time / slots if slots else None,
-        "sync_slots_missed": sync["bus_slots_missed"] - sync0["bus_slots_missed"],
-        "sync_late_ms_hist": sync["bus_late_ms_hist"],
-        "sync_gap_max_ms": 1e3 * sync["bus_gap_max_s"],
-        "sync_timer": sync["timer"],
-        "simulated_sync_thread": {k: v for k, v in (bench.get("jobs") or {}).items()},
-        "simulated_frames_held_behind_sync": (bench.get("hub") or {}).get("held_frames"),
-        "can_bus_load": can["bus_load"],
-        "flowmeter_errors": stats["flow_errors"],
-        "cpu_share_rig_process": cpu / wall,
-        "cpu_share_simulation_process": ((sum(sim1.values()) - sum(sim0.values())) / wall
-                                         if sim_pid else None),
-        "cpu_share_bus": bus_cpu if sim_pid else None,
-        "cpu_share_simulation_by_thread": {k: round(v, 4) for k, v in sorted(by_thread.items(),
-                                                                         key=lambda kv: -kv[1])[:8]},
-        "cores": os.cpu_count(),
-        "targets": {"sync_on_time_pct": ">= 99.9", "can_samples_per_s": 1000,
-                    "flow_samples_per_s": "10-20", "can_samples_missing": 0},
-    }, indent=1))
+    print(
+        json.dumps(
+            {
+                "seconds": a.seconds,
+                "busy_processes": a.busy,
+                "channels": per_ch,
+                "can_samples_missing": sum(v["missing"] for v in can["nodes"].values()),
+                "can_frames_bad": sum(v["bad_frames"] for v in can["nodes"].values()),
+                "sync_slots": slots,
+                "sync_on_time": on_time,
+                "sync_on_time_pct": 100.0 * on_time / slots if slots else None,
+                "sync_slots_missed": sync["bus_slots_missed"] - sync0["bus_slots_missed"],
+                "sync_late_ms_hist": sync["bus_late_ms_hist"],
+                "sync_gap_max_ms": 1e3 * sync["bus_gap_max_s"],
+                "sync_timer": sync["timer"],
+                "simulated_sync_thread": {k: v for k, v in (bench.get("jobs") or {}).items()},
+                "simulated_frames_held_behind_sync": (bench.get("hub") or {}).get("held_frames"),
+                "can_bus_load": can["bus_load"],
+                "flowmeter_errors": stats["flow_errors"],
+                "cpu_share_rig_process": cpu / wall,
+                "cpu_share_simulation_process": (
+                    (sum(sim1.values()) - sum(sim0.values())) / wall if sim_pid else None
+                ),
+                "cpu_share_bus": bus_cpu if sim_pid else None,
+                "cpu_share_simulation_by_thread": {
+                    k: round(v, 4) for k, v in sorted(by_thread.items(), key=lambda kv: -kv[1])[:8]
+                },
+                "cores": os.cpu_count(),
+                "targets": {
+                    "sync_on_time_pct": ">= 99.9",
+                    "can_samples_per_s": 1000,
+                    "flow_samples_per_s": "10-20",
+                    "can_samples_missing": 0,
+                },
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

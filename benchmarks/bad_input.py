@@ -14,6 +14,7 @@ documents it takes. Prints one JSON object.
   long text lines; best of --repeat.
 The machine's load average is reported too: other processes share its cores.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,7 +38,8 @@ from tests.rig.cli.test_bad_input import CASES, SMOKE, Case, write_case  # noqa:
 WORST = SMOKE.replace("max_load_kg: 18.0", "max_load_kg: 30").replace(
     "  - axis: frequency_hz\n    values: [150, 200]\n  - axis: load_kg\n    values: [2]\n",
     f"  - axis: load_kg\n    values: {{start: 0, stop: 30, num: {MAX_STEPS // 100}}}\n"
-    f"    inner: {{axis: frequency_hz, values: {{start: 100, stop: 200, num: 100}}}}\n")
+    f"    inner: {{axis: frequency_hz, values: {{start: 100, stop: 200, num: 100}}}}\n",
+)
 
 
 def wall(args: list[str], cwd: Path, repeat: int) -> tuple[float, int]:
@@ -45,8 +47,14 @@ def wall(args: list[str], cwd: Path, repeat: int) -> tuple[float, int]:
     best, code = float("inf"), -1
     for _ in range(repeat):
         t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "rig", *args], cwd=cwd, env=env,
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [sys.executable, "-m", "rig", *args],
+            cwd=cwd,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         best, code = min(best, time.perf_counter() - t0), r.returncode
     return round(best, 3), code
 
@@ -70,10 +78,16 @@ def main() -> None:
             sub.mkdir()
             p = write_case(sub, case)
             cs, cc = wall(["check", "-q", str(p)], sub, a.repeat)
-            rs, rc = wall(["run", str(p), "--fast", "--rerun", "off", "--out", str(sub / "s")], sub,
-                          a.repeat)
-            cli[name] = {"check_s": cs, "check_exit": cc, "run_s": rs, "run_exit": rc,
-                         "session_written": (sub / "s").exists()}
+            rs, rc = wall(
+                ["run", str(p), "--fast", "--rerun", "off", "--out", str(sub / "s")], sub, a.repeat
+            )
+            cli[name] = {
+                "check_s": cs,
+                "check_exit": cc,
+                "run_s": rs,
+                "run_exit": rc,
+                "session_written": (sub / "s").exists(),
+            }
     out["cli"] = cli
     dense = "x: [" + ", ".join(["1234.567"] * (yamlsafe.MAX_NODES - 3)) + "]\n"
     lines = "".join(f"k{i}: {'x' * 990}\n" for i in range(yamlsafe.MAX_BYTES // 1000 - 1))

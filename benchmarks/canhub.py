@@ -15,6 +15,7 @@ client's timestamps (the hub stamps carried in ``< frame >``) and on its arrival
 the sender's lateness, the receiver port's deepest queue, and CPU seconds of this process per
 wall second (``time.process_time``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,7 +30,7 @@ import numpy as np
 
 from drivers.canopen.sim.hub import CanHub, SocketcandServer
 
-REPLY = struct.Struct("<IB3x")                  # SYNC count, reply index, pad to 8 bytes
+REPLY = struct.Struct("<IB3x")  # SYNC count, reply index, pad to 8 bytes
 
 
 def pct(a: list[float]) -> dict[str, float | None]:
@@ -37,8 +38,11 @@ def pct(a: list[float]) -> dict[str, float | None]:
     if not a:
         return {"median": None, "p99": None, "max": None}
     x = np.asarray(a)
-    return {"median": round(float(np.median(x)), 3), "p99": round(float(np.percentile(x, 99)), 3),
-            "max": round(float(x.max()), 3)}
+    return {
+        "median": round(float(np.median(x)), 3),
+        "p99": round(float(np.percentile(x, 99)), 3),
+        "max": round(float(x.max()), 3),
+    }
 
 
 def main() -> None:
@@ -61,8 +65,10 @@ def main() -> None:
         if msg.arbitration_id != 0x80 or msg.is_extended_id:
             return
         for j in range(a.replies):
-            ok = responder.send(can.Message(arbitration_id=0x181 + j, is_extended_id=False,
-                                            data=REPLY.pack(k, j)), unless_sync_after=k)
+            ok = responder.send(
+                can.Message(arbitration_id=0x181 + j, is_extended_id=False, data=REPLY.pack(k, j)),
+                unless_sync_after=k,
+            )
             if ok:
                 accepted[0] += 1
             else:
@@ -75,8 +81,8 @@ def main() -> None:
     # what the receiver got, in preallocated arrays: a growing list of tuples would make the
     # garbage collector's full passes (~16 ms stalls here) part of the figures
     cap = n_sync * (a.replies + 1) + 1000
-    rx_arrival, rx_stamp = np.zeros(cap), np.zeros(cap)      # time.time() at recv, hub stamp (s)
-    rx_k = np.zeros(cap, dtype=np.int64)                      # SYNC count a reply answers; 0: SYNC
+    rx_arrival, rx_stamp = np.zeros(cap), np.zeros(cap)  # time.time() at recv, hub stamp (s)
+    rx_k = np.zeros(cap, dtype=np.int64)  # SYNC count a reply answers; 0: SYNC
     n_rx = [0]
     stop = threading.Event()
 
@@ -93,7 +99,7 @@ def main() -> None:
 
     rt = threading.Thread(target=receive, name="bench-receiver", daemon=True)
     rt.start()
-    time.sleep(2 * server.handshake_gap)    # both clients past the server's post-handshake hold
+    time.sleep(2 * server.handshake_gap)  # both clients past the server's post-handshake hold
     period = 1.0 / a.rate
     late: list[float] = []
     sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
@@ -124,12 +130,12 @@ def main() -> None:
     n = min(n_rx[0], cap)
     arrival, stamp, k_of = rx_arrival[:n], rx_stamp[:n], rx_k[:n]
     is_sync = k_of == 0
-    stamps = stamp[is_sync]                                   # the receiver's k-th SYNC is SYNC k
+    stamps = stamp[is_sync]  # the receiver's k-th SYNC is SYNC k
     # SYNCs closer than half a period to the previous one (a late sender catching up): the
     # replies to the first of such a pair are refused once the second is on the hub
     bunched = int(np.count_nonzero(np.diff(stamps) < 0.5 * period)) if len(stamps) > 1 else 0
     ks = k_of[~is_sync]
-    n_rep = np.bincount(ks, minlength=len(stamps) + 1)[1:len(stamps) + 1]
+    n_rep = np.bincount(ks, minlength=len(stamps) + 1)[1 : len(stamps) + 1]
     last_arr = np.zeros(len(stamps) + 1)
     last_ts = np.zeros(len(stamps) + 1)
     np.maximum.at(last_arr, ks, arrival[~is_sync])
@@ -141,20 +147,28 @@ def main() -> None:
     ports = stats["ports"]
     assert isinstance(ports, dict)
     rx_port = next(v for name, v in ports.items() if name != "responder" and v["sent"] == 0)
-    print(json.dumps({
-        "seconds": a.seconds, "sync_hz": a.rate, "replies_per_sync": a.replies,
-        "syncs_sent": n_sync, "replies_accepted": accepted[0],
-        "replies_refused_by_window": refused[0],
-        "frames_expected": n_sync + accepted[0], "frames_received": n_rx[0],
-        "frames_lost": n_sync + accepted[0] - n_rx[0],
-        "syncs_with_missing_replies": incomplete,
-        "syncs_under_half_period_after_previous": bunched,
-        "sync_to_last_reply_ms_hub_stamps": pct(lat_stamp),
-        "sync_to_last_reply_ms_arrival": pct(lat_arrival),
-        "sync_send_late_ms": pct(late),
-        "receiver_queue_max_frames": rx_port["queued_max"],
-        "cpu_s_per_wall_s": round(cpu / wall, 3),
-    }))
+    print(
+        json.dumps(
+            {
+                "seconds": a.seconds,
+                "sync_hz": a.rate,
+                "replies_per_sync": a.replies,
+                "syncs_sent": n_sync,
+                "replies_accepted": accepted[0],
+                "replies_refused_by_window": refused[0],
+                "frames_expected": n_sync + accepted[0],
+                "frames_received": n_rx[0],
+                "frames_lost": n_sync + accepted[0] - n_rx[0],
+                "syncs_with_missing_replies": incomplete,
+                "syncs_under_half_period_after_previous": bunched,
+                "sync_to_last_reply_ms_hub_stamps": pct(lat_stamp),
+                "sync_to_last_reply_ms_arrival": pct(lat_arrival),
+                "sync_send_late_ms": pct(late),
+                "receiver_queue_max_frames": rx_port["queued_max"],
+                "cpu_s_per_wall_s": round(cpu / wall, 3),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

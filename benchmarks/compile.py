@@ -14,6 +14,7 @@ machine that never ran the model; warm = the same cache on the next run.
 - two_cold_processes_s: two processes warming up at once on one empty cache (the rig's simulated
   bench and its twin on a fresh machine, if nothing compiled before them): the later one's wall.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,21 +55,42 @@ def _env(cache: str) -> dict[str, str]:
 
 def cli_point(cache: str) -> float:
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "rig", "model", "point", "--json"], env=_env(cache),
-                   check=True, capture_output=True, timeout=900, cwd=ROOT)
+    subprocess.run(
+        [sys.executable, "-m", "rig", "model", "point", "--json"],
+        env=_env(cache),
+        check=True,
+        capture_output=True,
+        timeout=900,
+        cwd=ROOT,
+    )
     return time.perf_counter() - t0
 
 
 def warm_up(cache: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", WARM_UP], env=_env(cache), check=True,
-                         capture_output=True, text=True, timeout=900, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, "-c", WARM_UP],
+        env=_env(cache),
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=ROOT,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def two_at_once(cache: str) -> float:
     t0 = time.perf_counter()
-    procs = [subprocess.Popen([sys.executable, "-c", WARM_UP], env=_env(cache), cwd=ROOT,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for _ in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", WARM_UP],
+            env=_env(cache),
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        for _ in range(2)
+    ]
     for p in procs:
         _, err = p.communicate(timeout=900)
         if p.returncode:
@@ -96,20 +118,28 @@ def main() -> None:
             warm_wu.extend(warm_up(cache) for _ in range(a.warm))
             pairs.append(two_at_once(str(Path(tmp) / f"pair{k}")))
     import numba
-    print(json.dumps({
-        "cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0], "numba": numba.__version__,
-        "cli_model_point_cold_s": cold_cli,
-        "cli_model_point_warm_s": warm_cli,
-        "cli_model_point_warm_median_s": statistics.median(warm_cli),
-        "warm_up_cold": cold_wu,
-        "warm_up_warm_s": [w["warm_up_s"] for w in warm_wu],
-        "warm_up_warm_sources": sorted({f[1] for w in warm_wu for f in w["functions"]}),
-        "is_compiled_cold": [w["is_compiled"] for w in cold_wu],
-        "is_compiled_warm": [w["is_compiled"] for w in warm_wu],
-        "is_compiled_s": [w["is_compiled_s"] for w in cold_wu + warm_wu],
-        "two_cold_processes_s": pairs,
-        "targets": {"cli_model_point_cold_s": 30.0, "cli_model_point_warm_s": 3.0},
-    }, indent=1))
+
+    print(
+        json.dumps(
+            {
+                "cpus": os.cpu_count(),
+                "load_avg_1min": os.getloadavg()[0],
+                "numba": numba.__version__,
+                "cli_model_point_cold_s": cold_cli,
+                "cli_model_point_warm_s": warm_cli,
+                "cli_model_point_warm_median_s": statistics.median(warm_cli),
+                "warm_up_cold": cold_wu,
+                "warm_up_warm_s": [w["warm_up_s"] for w in warm_wu],
+                "warm_up_warm_sources": sorted({f[1] for w in warm_wu for f in w["functions"]}),
+                "is_compiled_cold": [w["is_compiled"] for w in cold_wu],
+                "is_compiled_warm": [w["is_compiled"] for w in warm_wu],
+                "is_compiled_s": [w["is_compiled_s"] for w in cold_wu + warm_wu],
+                "two_cold_processes_s": pairs,
+                "targets": {"cli_model_point_cold_s": 30.0, "cli_model_point_warm_s": 3.0},
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

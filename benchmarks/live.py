@@ -11,6 +11,7 @@ runs them inline), of the rerun stream's own process (`rig run` puts it there; s
 0.5 s, so its last half second is not counted), of the simulated rig's own process (the default
 in real time) and of the twin's process.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,8 +42,11 @@ def _burn(stop) -> None:
 def _by_thread(cpu: dict, wall: float) -> dict:
     out: dict[str, float] = {}
     for (name, _), v in cpu.items():
-        key = "CAN notifier" if name.startswith("Notifier") else (
-            "CAN heartbeats" if name.startswith("Cyclic") else name)
+        key = (
+            "CAN notifier"
+            if name.startswith("Notifier")
+            else ("CAN heartbeats" if name.startswith("Cyclic") else name)
+        )
         out[key] = out.get(key, 0.0) + v / wall
     return {k: round(v, 3) for k, v in sorted(out.items(), key=lambda kv: -kv[1]) if v >= 0.005}
 
@@ -54,6 +58,7 @@ def main() -> None:
     ap.add_argument("--busy", type=int, default=0, help="other CPU-bound processes meanwhile")
     a = ap.parse_args()
     import multiprocessing as mp
+
     stop_hogs = mp.Event()
     hogs = [mp.Process(target=_burn, args=(stop_hogs,), daemon=True) for _ in range(a.busy)]
     for h in hogs:
@@ -70,18 +75,18 @@ def main() -> None:
     cpu0, wall0 = _proc_cpu_s(), time.perf_counter()
     twin_pid = live.twin._proc.pid
     twin0 = _proc_cpu_s(twin_pid)
-    sim_pid = rig._host.pid if rig._host is not None else None   # the simulated rig's process
+    sim_pid = rig._host.pid if rig._host is not None else None  # the simulated rig's process
     sim0 = _proc_cpu_s(sim_pid) if sim_pid else float("nan")
     stream_cpu = {}
 
     thread_cpu: dict[tuple[str, int], float] = {}
 
     sim_last = [float("nan")]
-    stream_proc = {"pid": None, "cpu": float("nan")}   # the rerun stream's process (rig run's)
+    stream_proc = {"pid": None, "cpu": float("nan")}  # the rerun stream's process (rig run's)
 
-    def watch():                      # every thread's CPU (the stream worker's too), until the end
+    def watch():  # every thread's CPU (the stream worker's too), until the end
         while not done.is_set():
-            if sim_pid:                   # (the simulated rig's process ends with the rig)
+            if sim_pid:  # (the simulated rig's process ends with the rig)
                 v = _proc_cpu_s(sim_pid)
                 if v == v:
                     sim_last[0] = v
@@ -97,6 +102,7 @@ def main() -> None:
                     if "rerun" in t.name.lower() or t.name.lower().startswith("stream"):
                         stream_cpu[t.native_id] = v
             done.wait(0.5)
+
     done = threading.Event()
     w = threading.Thread(target=watch, daemon=True)
     w.start()
@@ -106,6 +112,7 @@ def main() -> None:
     def close_and_measure():
         twin_end[0] = _proc_cpu_s(twin_pid)
         return orig_close()
+
     live.close = close_and_measure
     runner = Runner(plan, rig, out_dir=out, live=live, progress=False, echo=lambda s: None)
     outcome = runner.run()
@@ -116,18 +123,19 @@ def main() -> None:
     lags = [live.lag_at_step_end.get(i, float("nan")) for i in range(len(plan.steps))]
     import numpy as np
     import rig.session as S
+
     with S.open(outcome.path) as s:
         summ = s.summary
         complete = int((summ["model_complete"] == 1.0).sum())
         err = summ["flow_error_pct"].abs()
-        invalid: dict[str, int] = {}            # samples flagged invalid in the session file
+        invalid: dict[str, int] = {}  # samples flagged invalid in the session file
         for st in s.steps:
             for ch in s.channels.get("channels", {}):
                 c = s.channel(st.index, ch)
                 invalid[ch] = invalid.get(ch, 0) + int(np.count_nonzero(c.valid == 0))
     can = rig.can.stats()
     acq = rig.acquisition_stats()
-    log = rig.can.log                          # every SYNC of the run (the ring holds 65 s)
+    log = rig.can.log  # every SYNC of the run (the ring holds 65 s)
     ks = max(0, log.latest - log.capacity + 1)
     _, t_sync = log.sent(ks, log.latest + 1)
     gaps = np.diff(t_sync)
@@ -139,42 +147,63 @@ def main() -> None:
     stop_hogs.set()
     for h in hogs:
         h.join(2)
-    print(json.dumps({
-        "busy_processes": a.busy,
-        "protocol": plan.name, "status": outcome.status, "steps": len(plan.steps),
-        "rig_time_s": plan.total_s, "wall_s": wall,
-        "twin_max_lag_s": stats.get("twin_max_lag_s"),
-        "twin_lag_at_step_end_s": lags,
-        "twin_lag_grows": (sum(lags[half:]) / max(1, len(lags) - half)) > 1.5 * (sum(lags[:half]) / max(1, half)) + 0.05,
-        "steps_model_complete": complete,
-        "flow_error_pct_abs_median": float(err.median()), "flow_error_pct_abs_max": float(err.max()),
-        # the pump-chamber pressure residual (real-time phase errors show here first)
-        "p_ch_residual_rmse_kpa_median": float(summ["res_p_ch_rmse"].median() / 1e3),
-        "p_ch_residual_rmse_kpa_max": float(summ["res_p_ch_rmse"].max() / 1e3),
-        "can_frames_lost": sum(v["missing"] + v["bad_frames"] for v in can["nodes"].values()),
-        "can_sync": can["sync"],
-        "sync_on_time_pct": 100.0 * can["sync"]["bus_on_time"] / max(1, can["sync"]["bus_slots"]),
-        "acquisition": acq,
-        # stalls of the SYNC (a gap over 20 ms), inside the steps and in all (set-up, clean-up)
-        "sync_gaps_over_20ms_in_steps": {"n": len(in_run),
-                                         "largest_s": max((g for _, g in in_run), default=0.0)},
-        "sync_gaps_over_20ms_in_all": {"n": int(big.size),
-                                       "largest_s": float(gaps.max()) if gaps.size else 0.0,
-                                       "first_at_s": [round(float(t_sync[j]), 3) for j in big[:8]]},
-        "run_span_s": [t0_run, t1_run],
-        "flowmeter_errors": rig.stats.get("flow_errors"),
-        "invalid_samples_in_session": invalid,
-        "simulation_process": "separate" if sim_pid else "inline",
-        "cpu_share_acquisition_process": cpu / wall,
-        "cpu_share_simulation_process": sim_cpu / wall if sim_pid else None,
-        "cpu_share_by_thread": _by_thread(thread_cpu, wall),
-        "cpu_share_stream_thread": sum(stream_cpu.values()) / wall if stream_cpu else None,
-        "cpu_share_stream_process": stream_proc["cpu"] / wall if stream_proc["pid"] else None,
-        "cpu_share_twin_process": (twin_end[0] - twin0) / wall,
-        "stream": stats.get("stream"),
-        "session": str(outcome.path),
-        "targets": {"twin_max_lag_s": "< 1", "twin_lag_grows": False, "frames_lost": 0},
-    }, indent=1, default=str))
+    print(
+        json.dumps(
+            {
+                "busy_processes": a.busy,
+                "protocol": plan.name,
+                "status": outcome.status,
+                "steps": len(plan.steps),
+                "rig_time_s": plan.total_s,
+                "wall_s": wall,
+                "twin_max_lag_s": stats.get("twin_max_lag_s"),
+                "twin_lag_at_step_end_s": lags,
+                "twin_lag_grows": (sum(lags[half:]) / max(1, len(lags) - half))
+                > 1.5 * (sum(lags[:half]) / max(1, half)) + 0.05,
+                "steps_model_complete": complete,
+                "flow_error_pct_abs_median": float(err.median()),
+                "flow_error_pct_abs_max": float(err.max()),
+                # the pump-chamber pressure residual (real-time phase errors show here first)
+                "p_ch_residual_rmse_kpa_median": float(summ["res_p_ch_rmse"].median() / 1e3),
+                "p_ch_residual_rmse_kpa_max": float(summ["res_p_ch_rmse"].max() / 1e3),
+                "can_frames_lost": sum(
+                    v["missing"] + v["bad_frames"] for v in can["nodes"].values()
+                ),
+                "can_sync": can["sync"],
+                "sync_on_time_pct": 100.0
+                * can["sync"]["bus_on_time"]
+                / max(1, can["sync"]["bus_slots"]),
+                "acquisition": acq,
+                # stalls of the SYNC (a gap over 20 ms), inside the steps and in all (set-up, clean-up)
+                "sync_gaps_over_20ms_in_steps": {
+                    "n": len(in_run),
+                    "largest_s": max((g for _, g in in_run), default=0.0),
+                },
+                "sync_gaps_over_20ms_in_all": {
+                    "n": int(big.size),
+                    "largest_s": float(gaps.max()) if gaps.size else 0.0,
+                    "first_at_s": [round(float(t_sync[j]), 3) for j in big[:8]],
+                },
+                "run_span_s": [t0_run, t1_run],
+                "flowmeter_errors": rig.stats.get("flow_errors"),
+                "invalid_samples_in_session": invalid,
+                "simulation_process": "separate" if sim_pid else "inline",
+                "cpu_share_acquisition_process": cpu / wall,
+                "cpu_share_simulation_process": sim_cpu / wall if sim_pid else None,
+                "cpu_share_by_thread": _by_thread(thread_cpu, wall),
+                "cpu_share_stream_thread": sum(stream_cpu.values()) / wall if stream_cpu else None,
+                "cpu_share_stream_process": stream_proc["cpu"] / wall
+                if stream_proc["pid"]
+                else None,
+                "cpu_share_twin_process": (twin_end[0] - twin0) / wall,
+                "stream": stats.get("stream"),
+                "session": str(outcome.path),
+                "targets": {"twin_max_lag_s": "< 1", "twin_lag_grows": False, "frames_lost": 0},
+            },
+            indent=1,
+            default=str,
+        )
+    )
 
 
 if __name__ == "__main__":

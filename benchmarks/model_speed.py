@@ -11,6 +11,7 @@
 - the CLI: a warm `rig model point` and `rig model sweep --frequency 0:400:25`.
 (The first compile, cold and warm: benchmarks/compile.py.)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,8 +52,13 @@ def run_baseline(span: float, rtol: float, compiled: bool) -> dict:
     env = dict(os.environ)
     if not compiled:
         env["NUMBA_DISABLE_JIT"] = "1"
-    out = subprocess.run([sys.executable, "-c", BASELINE, str(span), str(rtol)], env=env,
-                         capture_output=True, text=True, timeout=3600)
+    out = subprocess.run(
+        [sys.executable, "-c", BASELINE, str(span), str(rtol)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
     if out.returncode:
         raise RuntimeError(out.stderr)
     d = json.loads(out.stdout.strip().splitlines()[-1])
@@ -70,14 +76,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sim-s", type=float, default=0.5, help="simulated seconds per model run")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--baseline-s", type=float, default=0.05, help="simulated span of the baselines")
+    ap.add_argument(
+        "--baseline-s", type=float, default=0.05, help="simulated span of the baselines"
+    )
     a = ap.parse_args()
 
     import numpy as np
     from model import Conditions, Model, load_params
+
     c = Conditions(frequency_hz=225, vpp_v=6, bias_v=3, accumulator_pa=0.4e6, load_kg=0)
     import model
-    model.warm_up()                                       # compile / load the cache
+
+    model.warm_up()  # compile / load the cache
     m = Model(load_params())
     walls, steps = [], 0
     for _ in range(a.repeats):
@@ -97,30 +107,47 @@ def main() -> None:
     flow = m.operating_point(c).flow_lpm
     flow_half = Model(load_params(), rtol=m.rtol / 2).operating_point(c).flow_lpm
 
-    point_s = min(timed([sys.executable, "-m", "rig", "model", "point", "--json"]) for _ in range(3))
+    point_s = min(
+        timed([sys.executable, "-m", "rig", "model", "point", "--json"]) for _ in range(3)
+    )
     sweep_s = timed([sys.executable, "-m", "rig", "model", "sweep", "--frequency", "0:400:25"])
 
-    print(json.dumps({
-        "conditions": {"frequency_hz": 225, "vpp_v": 6, "bias_v": 3, "accumulator_mpa": 0.4, "load_kg": 0},
-        "rtol": m.rtol,
-        "wall_s_per_sim_s": model_rate,
-        "model_runs_wall_s": walls,
-        "model_steps_per_sim_s": steps / a.sim_s,
-        "realtime_factor": 1.0 / model_rate,
-        "baseline_scipy_python": base_py,
-        "baseline_scipy_compiled_rhs": base_c,
-        "speedup_vs_scipy_python": base_py["wall_s_per_sim_s"] / model_rate,
-        "speedup_vs_scipy_compiled_rhs": base_c["wall_s_per_sim_s"] / model_rate,
-        "x_p_end_model_vs_scipy_um": (x_p_model - base_py["x_p_end_m"]) * 1e6,
-        "flow_lpm": flow,
-        "flow_lpm_half_rtol": flow_half,
-        "flow_converged_pct": 100 * abs(flow - flow_half) / abs(flow_half),
-        "cli_model_point_warm_s": point_s,
-        "cli_sweep_0_400_25_s": sweep_s,
-        "targets": {"wall_s_per_sim_s": 0.10, "speedup_vs_scipy_python": 100,
-                    "flow_converged_pct": 0.5, "cli_model_point_warm_s": 3.0,
-                    "cli_sweep_0_400_25_s": 30.0},
-    }, indent=1))
+    print(
+        json.dumps(
+            {
+                "conditions": {
+                    "frequency_hz": 225,
+                    "vpp_v": 6,
+                    "bias_v": 3,
+                    "accumulator_mpa": 0.4,
+                    "load_kg": 0,
+                },
+                "rtol": m.rtol,
+                "wall_s_per_sim_s": model_rate,
+                "model_runs_wall_s": walls,
+                "model_steps_per_sim_s": steps / a.sim_s,
+                "realtime_factor": 1.0 / model_rate,
+                "baseline_scipy_python": base_py,
+                "baseline_scipy_compiled_rhs": base_c,
+                "speedup_vs_scipy_python": base_py["wall_s_per_sim_s"] / model_rate,
+                "speedup_vs_scipy_compiled_rhs": base_c["wall_s_per_sim_s"] / model_rate,
+                "x_p_end_model_vs_scipy_um": (x_p_model - base_py["x_p_end_m"]) * 1e6,
+                "flow_lpm": flow,
+                "flow_lpm_half_rtol": flow_half,
+                "flow_converged_pct": 100 * abs(flow - flow_half) / abs(flow_half),
+                "cli_model_point_warm_s": point_s,
+                "cli_sweep_0_400_25_s": sweep_s,
+                "targets": {
+                    "wall_s_per_sim_s": 0.10,
+                    "speedup_vs_scipy_python": 100,
+                    "flow_converged_pct": 0.5,
+                    "cli_model_point_warm_s": 3.0,
+                    "cli_sweep_0_400_25_s": 30.0,
+                },
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ one JSON object.
   compiled kernel is inherited), and each pool runs 4 warm-up jobs before its timed fit.
 The machine's load average is reported too: other processes share its two cores.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,9 +48,24 @@ START_FACTORS = {"lam_s": 1.05, "k_R": 0.95}
 
 def record(out_dir: Path) -> tuple[Path, float]:
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "rig", "run", "sweep_200Hz.yaml", "--fast",
-                        "--rerun", "off", "--out", str(out_dir)], capture_output=True, text=True,
-                       timeout=1800, cwd=REPO)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "run",
+            "sweep_200Hz.yaml",
+            "--fast",
+            "--rerun",
+            "off",
+            "--out",
+            str(out_dir),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        cwd=REPO,
+    )
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         raise SystemExit(f"recording sweep_200Hz failed ({r.returncode}):\n{r.stderr[-2000:]}")
@@ -70,17 +86,24 @@ def time_report(session: Path, out_dir: Path) -> dict:
         msg = (r.stderr or r.stdout).strip().splitlines()
         if "No such command 'report'" in r.stderr:
             return {"error": "rig report not available"}
-        return {"error": f"rig report exited {r.returncode}: {msg[-1] if msg else ''}",
-                "wall_s": wall}
-    return {"wall_s": wall, "target_s": 60.0, "met": wall < 60.0,
-            "html_bytes": out.stat().st_size if out.exists() else None,
-            "command": "rig report SESSION --out report.html"}
+        return {
+            "error": f"rig report exited {r.returncode}: {msg[-1] if msg else ''}",
+            "wall_s": wall,
+        }
+    return {
+        "wall_s": wall,
+        "target_s": 60.0,
+        "met": wall < 60.0,
+        "html_bytes": out.stat().st_size if out.exists() else None,
+        "command": "rig report SESSION --out report.html",
+    }
 
 
 def one_process_pool():
     """An Executor whose map runs on a pool of ONE local process (rig.offline.executor.Executor runs
     workers=1 in-process); only for this benchmark's apples-to-apples ratio."""
     from rig.offline.executor import Executor
+
     ex = Executor(workers=1)
     ex._pool = ProcessPoolExecutor(max_workers=1)
     return ex
@@ -96,24 +119,32 @@ def warm_up(ex, n: int = 4) -> None:
     from model import Conditions, load_params
     from rig.offline.fit import FitJob, run_fit_job
     from rig.offline.executor import Job
+
     p = load_params()
-    ex.map(run_fit_job, [FitJob(Job(p, Conditions(frequency_hz=200 + k)))
-                         for k in range(n)], desc="warm-up")
+    ex.map(
+        run_fit_job,
+        [FitJob(Job(p, Conditions(frequency_hz=200 + k))) for k in range(n)],
+        desc="warm-up",
+    )
 
 
 def time_fit(session: Path, names: list[str]) -> dict:
     from rig.offline.fit import FitOptions, fit, load_sessions
     from rig.offline.executor import Executor
+
     data = load_sessions([session])
-    start = data.params.replace(**{n: getattr(data.params, n) * START_FACTORS.get(n, 1.05)
-                                   for n in names})
+    start = data.params.replace(
+        **{n: getattr(data.params, n) * START_FACTORS.get(n, 1.05) for n in names}
+    )
     data = dataclasses.replace(data, params=start)
-    with Executor(workers=1) as ex:                        # compile / load the numba cache here
+    with Executor(workers=1) as ex:  # compile / load the numba cache here
         warm_up(ex)
     runs, results = {}, {}
-    makers = {"one_in_process": lambda: Executor(workers=1),
-              "one_process_pool": one_process_pool,
-              "two_processes": lambda: Executor(workers=2)}
+    makers = {
+        "one_in_process": lambda: Executor(workers=1),
+        "one_process_pool": one_process_pool,
+        "two_processes": lambda: Executor(workers=2),
+    }
     for key, make in makers.items():
         with make() as ex:
             warm_up(ex)
@@ -121,24 +152,30 @@ def time_fit(session: Path, names: list[str]) -> dict:
             t0 = time.perf_counter()
             r = fit(data, names, ex, FitOptions())
             wall = time.perf_counter() - t0
-        cpu = _cpu_s() - c0        # children's CPU counts once they are reaped (pool closed)
+        cpu = _cpu_s() - c0  # children's CPU counts once they are reaped (pool closed)
         results[key] = r
-        runs[key] = {"wall_s": wall, "cpu_s": cpu, "load_average_1min_after": os.getloadavg()[0],
-                     "model_evaluations": r.model_evaluations,
-                     "residual_evaluations": r.residual_evaluations,
-                     "jacobian_evaluations": r.jacobian_evaluations,
-                     "ms_per_model_evaluation": 1e3 * wall / r.model_evaluations}
+        runs[key] = {
+            "wall_s": wall,
+            "cpu_s": cpu,
+            "load_average_1min_after": os.getloadavg()[0],
+            "model_evaluations": r.model_evaluations,
+            "residual_evaluations": r.residual_evaluations,
+            "jacobian_evaluations": r.jacobian_evaluations,
+            "ms_per_model_evaluation": 1e3 * wall / r.model_evaluations,
+        }
     r = results["two_processes"]
     same = all(x == r for x in results.values())
     return {
-        "session_steps": len(data.steps), "params": names,
+        "session_steps": len(data.steps),
+        "params": names,
         "start": {p.name: p.start for p in r.parameters},
         "fitted": {p.name: p.fitted for p in r.parameters},
         "std_error": {p.name: p.std_error for p in r.parameters},
         "units": {p.name: p.unit for p in r.parameters},
         "session_values": {n: getattr(start, n) / START_FACTORS.get(n, 1.05) for n in names},
         "rms_flow_residual_lpm": {"before": r.rms_before_lpm, "after": r.rms_after_lpm},
-        "converged": r.success, "identical_results_on_all_three": same,
+        "converged": r.success,
+        "identical_results_on_all_three": same,
         "runs": runs,
         "speedup": runs["one_in_process"]["wall_s"] / runs["two_processes"]["wall_s"],
         "speedup_pool": runs["one_process_pool"]["wall_s"] / runs["two_processes"]["wall_s"],
@@ -160,8 +197,10 @@ def main() -> None:
             out["session"] = {"path": str(session), "recorded": False}
         else:
             session, wall = record(d / "s")
-            out["session"] = {"path": "recorded here (sweep_200Hz, --fast, twin on)",
-                              "record_wall_s": wall}
+            out["session"] = {
+                "path": "recorded here (sweep_200Hz, --fast, twin on)",
+                "record_wall_s": wall,
+            }
         if not a.skip_report:
             out["report"] = time_report(session, d)
         out["fit"] = time_fit(session, [n.strip() for n in a.params.split(",") if n.strip()])

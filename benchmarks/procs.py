@@ -7,6 +7,7 @@ does) and prints one JSON object: for each case, the exit code, wall seconds fro
 the exit, from the last output line to the exit (the requirement: < 5 s), and until no process
 of the run was left (children, the resource tracker). Figures depend on the machine's load.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,8 +44,14 @@ def _until_gone(sid: int, limit_s: float = 30.0) -> float:
     return time.monotonic() - t0
 
 
-def run_case(name: str, args: list, moment: tuple[str, str], sig: int, target: str = "rig",
-             group: bool = False) -> Case:
+def run_case(
+    name: str,
+    args: list,
+    moment: tuple[str, str],
+    sig: int,
+    target: str = "rig",
+    group: bool = False,
+) -> Case:
     """moment: ("line", regex) or ("child", process name); target: "rig" or a child's name."""
     with tempfile.TemporaryDirectory() as d:
         run = RigRun([SMOKE, *args, "--out", Path(d) / "out"], cwd=d)
@@ -62,21 +69,41 @@ def run_case(name: str, args: list, moment: tuple[str, str], sig: int, target: s
                 os.kill(pid, sig)
             rc = run.wait(180)
             left = _until_gone(run.pid)
-            return Case(name, rc, round(run.exit_t - t_sig, 3), round(run.last_line_to_exit_s(), 3),
-                        round(left, 3))
+            return Case(
+                name,
+                rc,
+                round(run.exit_t - t_sig, 3),
+                round(run.last_line_to_exit_s(), 3),
+                round(left, 3),
+            )
         finally:
             run.kill()
 
 
 CASES = [
-    ("sigterm_before_connect_fast", ["--fast"], ("line", "sensor silent"), signal.SIGTERM, "rig", False),
+    (
+        "sigterm_before_connect_fast",
+        ["--fast"],
+        ("line", "sensor silent"),
+        signal.SIGTERM,
+        "rig",
+        False,
+    ),
     ("ctrl_c_group_while_connecting", [], ("child", "meha-sim"), signal.SIGINT, "rig", True),
     ("ctrl_c_group_mid_step", [], ("line", r"^\[1/3\] "), signal.SIGINT, "rig", True),
     ("kill_9_during_set_up", [], ("child", "meha-sim"), signal.SIGKILL, "rig", False),
-    *[(f"{child}_{'killed' if sig == signal.SIGKILL else 'hung'}_mid_run", ["--rerun", "save"],
-       ("line", r"^\[1/3\] "), sig, child, False)
-      for child in ("meha-sim", "meha-twin", "rerun-stream")
-      for sig in (signal.SIGKILL, signal.SIGSTOP)],
+    *[
+        (
+            f"{child}_{'killed' if sig == signal.SIGKILL else 'hung'}_mid_run",
+            ["--rerun", "save"],
+            ("line", r"^\[1/3\] "),
+            sig,
+            child,
+            False,
+        )
+        for child in ("meha-sim", "meha-twin", "rerun-stream")
+        for sig in (signal.SIGKILL, signal.SIGSTOP)
+    ],
 ]
 
 
@@ -85,8 +112,17 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1)
     a = ap.parse_args()
     results = [asdict(run_case(*c)) for _ in range(a.repeat) for c in CASES]
-    print(json.dumps({"benchmark": "procs", "protocol": "smoke.yaml",
-                      "load_average_1min": os.getloadavg()[0], "cases": results}, indent=1))
+    print(
+        json.dumps(
+            {
+                "benchmark": "procs",
+                "protocol": "smoke.yaml",
+                "load_average_1min": os.getloadavg()[0],
+                "cases": results,
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

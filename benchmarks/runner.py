@@ -21,6 +21,7 @@
   with the session's status and the rig time it covered.
 The machine's load average is reported too: other processes share its two cores.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,6 +55,7 @@ def real_time(repeats: int, protocol: str | None = None) -> dict:
     from drivers.bench.rig import Rig
     from rig.run import protocol as P
     from rig.run import runner as R
+
     runs = []
     with tempfile.TemporaryDirectory() as d:
         plan = P.load(protocol) if protocol else P.parse(SMALL, Path(d) / "bench_rt.yaml")
@@ -62,10 +64,18 @@ def real_time(repeats: int, protocol: str | None = None) -> dict:
             rig = Rig.open(None, fast=False)
             connect = time.monotonic() - w0
             out = R.Runner(plan, rig, out_dir=d, progress=False, echo=lambda s: None).run()
-            runs.append({"status": out.status, "reason": out.reason, "connect_s": connect,
-                         "setup_s": out.wall_setup_s, "steps_s": out.wall_steps_s,
-                         "cleanup_s": out.wall_cleanup_s, "run_s": out.wall_total_s,
-                         "rig_steps_s": out.rig_steps_s})
+            runs.append(
+                {
+                    "status": out.status,
+                    "reason": out.reason,
+                    "connect_s": connect,
+                    "setup_s": out.wall_setup_s,
+                    "steps_s": out.wall_steps_s,
+                    "cleanup_s": out.wall_cleanup_s,
+                    "run_s": out.wall_total_s,
+                    "rig_steps_s": out.rig_steps_s,
+                }
+            )
     total = plan.total_s
     settle_measure = math.fsum(st.settle_s + st.measure_s for st in plan.steps)
     for r in runs:
@@ -78,14 +88,19 @@ def real_time(repeats: int, protocol: str | None = None) -> dict:
         "settle_measure_s": settle_measure,
         "ramps_in_settle_s": plan.ramp_s,
         "run_ratio_to_settle_measure": med("run_s") / settle_measure,
-        "run_ratio_to_settle_measure_range": ([min(r["run_ratio"] for r in ok),
-                                               max(r["run_ratio"] for r in ok)] if ok else []),
-        "planned_s": total, "repeats": repeats, "completed": len(ok),
+        "run_ratio_to_settle_measure_range": (
+            [min(r["run_ratio"] for r in ok), max(r["run_ratio"] for r in ok)] if ok else []
+        ),
+        "planned_s": total,
+        "repeats": repeats,
+        "completed": len(ok),
         "steps_ratio": med("steps_s") / total,
         "run_ratio": med("run_s") / total,
         "with_connect_ratio": (med("connect_s") + med("run_s")) / total,
         "rig_time_ratio": med("rig_steps_s") / total,
-        "setup_s": med("setup_s"), "cleanup_s": med("cleanup_s"), "connect_s": med("connect_s"),
+        "setup_s": med("setup_s"),
+        "cleanup_s": med("cleanup_s"),
+        "connect_s": med("connect_s"),
         "target_ratio": 1.05,
         "runs": runs,
     }
@@ -97,11 +112,24 @@ def real_time(repeats: int, protocol: str | None = None) -> dict:
 
 def fast_sweep() -> dict:
     from rig import session as S
+
     with tempfile.TemporaryDirectory() as d:
         w0 = time.monotonic()
-        p = subprocess.run([sys.executable, "-m", "rig.cli.run",
-                            str(REPO / "protocols" / "sweep_200Hz.yaml"), "--fast", "--out", d],
-                           capture_output=True, text=True, cwd=d, timeout=600)
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "rig.cli.run",
+                str(REPO / "protocols" / "sweep_200Hz.yaml"),
+                "--fast",
+                "--out",
+                d,
+            ],
+            capture_output=True,
+            text=True,
+            cwd=d,
+            timeout=600,
+        )
         wall = time.monotonic() - w0
         files = sorted(Path(d).glob("*.h5"))
         status, steps, rig_s = "no session", 0, float("nan")
@@ -111,10 +139,17 @@ def fast_sweep() -> dict:
                 summ = s.summary
                 if len(summ):
                     rig_s = float(summ["t_end_s"].max() - summ["t_start_s"].min())
-    return {"command": "rig run protocols/sweep_200Hz.yaml --fast", "wall_s": wall,
-            "exit_code": p.returncode, "status": status, "steps_done": steps,
-            "rig_time_s": rig_s, "target_s": 60.0, "ok": p.returncode == 0 and wall < 60.0,
-            "stderr_tail": p.stderr.strip().splitlines()[-3:] if p.returncode else []}
+    return {
+        "command": "rig run protocols/sweep_200Hz.yaml --fast",
+        "wall_s": wall,
+        "exit_code": p.returncode,
+        "status": status,
+        "steps_done": steps,
+        "rig_time_s": rig_s,
+        "target_s": 60.0,
+        "ok": p.returncode == 0 and wall < 60.0,
+        "stderr_tail": p.stderr.strip().splitlines()[-3:] if p.returncode else [],
+    }
 
 
 def main() -> None:
@@ -122,9 +157,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--skip-fast", action="store_true")
     ap.add_argument("--skip-real-time", action="store_true")
-    ap.add_argument("--protocol", default=None,
-                    help="real-time run of this protocol instead of the small built-in one "
-                         "(e.g. sweep_200Hz.yaml; no twin, no stream)")
+    ap.add_argument(
+        "--protocol",
+        default=None,
+        help="real-time run of this protocol instead of the small built-in one "
+        "(e.g. sweep_200Hz.yaml; no twin, no stream)",
+    )
     a = ap.parse_args()
     out: dict = {"load_average_before": os.getloadavg()}
     if not a.skip_real_time:

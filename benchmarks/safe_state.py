@@ -5,6 +5,7 @@ standby <= 200 ms. Prints JSON.
 
     python benchmarks/safe_state.py [--n 20] [--clock paced|wall]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,11 +33,15 @@ def main() -> None:
             gen.append(1e3 * rep.generator_off_s)
             amp.append(1e3 * rep.standby_s)
             attempts.append(rep.attempts)
-    out = {"clock": a.clock, "n": a.n,
-           "generator_off_ms": {"median": round(statistics.median(gen), 1), "max": round(max(gen), 1)},
-           "standby_ms": {"median": round(statistics.median(amp), 1), "max": round(max(amp), 1)},
-           "targets_ms": {"generator_off": 50, "standby": 200},
-           "met": max(gen) <= 50 and max(amp) <= 200, "requests_max": max(attempts)}
+    out = {
+        "clock": a.clock,
+        "n": a.n,
+        "generator_off_ms": {"median": round(statistics.median(gen), 1), "max": round(max(gen), 1)},
+        "standby_ms": {"median": round(statistics.median(amp), 1), "max": round(max(amp), 1)},
+        "targets_ms": {"generator_off": 50, "standby": 200},
+        "met": max(gen) <= 50 and max(amp) <= 200,
+        "requests_max": max(attempts),
+    }
     print(json.dumps(out))
 
 

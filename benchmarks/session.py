@@ -20,6 +20,7 @@ create             SessionWriter.from_plan for `--protocol` without the twin and
 --repo DIR measures another source tree (e.g. an export of an earlier commit) with the same
 script: "before" figures. The machine's load average is reported too.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,20 +44,24 @@ def _stats(xs: list[float]) -> dict[str, float]:
 
 def _count_datasets(path: Path) -> int:
     import h5py
+
     n = 0
 
     def visit(_name: str, obj: object) -> None:
         nonlocal n
         n += isinstance(obj, h5py.Dataset)
+
     with h5py.File(path, "r") as f:
         f.visititems(visit)
     return n
 
 
-def bench_create(plan, channels: dict[str, str], model: dict[str, str] | None,
-                 repeats: int) -> dict:
+def bench_create(
+    plan, channels: dict[str, str], model: dict[str, str] | None, repeats: int
+) -> dict:
     from rig.run import runner as R
     from rig import session as S
+
     kw = {"model": model, "residual": model} if model else {}
     create, first, close = [], [], []
     datasets = 0
@@ -65,9 +70,15 @@ def bench_create(plan, channels: dict[str, str], model: dict[str, str] | None,
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as d:
             w0 = time.perf_counter()
-            w = S.SessionWriter.from_plan(plan, channels, d, results=R.RESULTS,
-                                          rig_text="rig: bench\n", params_text="params: bench\n",
-                                          **kw)
+            w = S.SessionWriter.from_plan(
+                plan,
+                channels,
+                d,
+                results=R.RESULTS,
+                rig_text="rig: bench\n",
+                params_text="params: bench\n",
+                **kw,
+            )
             w1 = time.perf_counter()
             w.begin_step(0, t_s=0.0)
             for k in range(2):
@@ -81,19 +92,26 @@ def bench_create(plan, channels: dict[str, str], model: dict[str, str] | None,
             first.append(w2 - w1)
             close.append(w3 - w2)
             datasets = _count_datasets(path)
-    return {"kinds": ["channels"] + (["model", "residual"] if model else []),
-            "datasets_in_file": datasets, "create_s": _stats(create),
-            "first_writes_s": _stats(first), "close_s": _stats(close), "repeats": repeats}
+    return {
+        "kinds": ["channels"] + (["model", "residual"] if model else []),
+        "datasets_in_file": datasets,
+        "create_s": _stats(create),
+        "first_writes_s": _stats(first),
+        "close_s": _stats(close),
+        "repeats": repeats,
+    }
 
 
 def bench_append(channels: dict[str, str], n_blocks: int = 100, n: int = 1000) -> dict:
     """The CAN channels, each block to every channel (as the runner writes them)."""
     from rig import session as S
+
     rng = np.random.default_rng(0)
     values = {c: np.round(rng.normal(size=n) * 1e4) * 10 for c in channels}
     with tempfile.TemporaryDirectory() as d:
-        w = S.SessionWriter(d, "append", [{"vpp_v": 1.0}], channels, autoflush=False,
-                            flush_interval_s=0.5)
+        w = S.SessionWriter(
+            d, "append", [{"vpp_v": 1.0}], channels, autoflush=False, flush_interval_s=0.5
+        )
         t0 = time.perf_counter()
         for b in range(n_blocks):
             t = (b * n + np.arange(n)) * 1e-3
@@ -106,27 +124,52 @@ def bench_append(channels: dict[str, str], n_blocks: int = 100, n: int = 1000) -
         close_s = time.perf_counter() - c0
         size = path.stat().st_size
     total = n_blocks * n * len(channels)
-    return {"channels": len(channels), "block_samples": n, "blocks": n_blocks,
-            "samples": total, "seconds": dt, "samples_per_s": total / dt,
-            "per_channel_samples_per_s": n_blocks * n / dt, "close_s": close_s,
-            "file_bytes_per_sample": size / total}
+    return {
+        "channels": len(channels),
+        "block_samples": n,
+        "blocks": n_blocks,
+        "samples": total,
+        "seconds": dt,
+        "samples_per_s": total / dt,
+        "per_channel_samples_per_s": n_blocks * n / dt,
+        "close_s": close_s,
+        "file_bytes_per_sample": size / total,
+    }
 
 
 def bench_size(repo: Path, realtime: bool) -> list[dict]:
     """`rig run protocols/smoke.yaml` into a temporary directory; the file's bytes per measured
     sample, read with the measured tree's own reader."""
     from rig import session as S
+
     out = []
     modes = [("fast, twin", ["--fast"]), ("fast, no twin", ["--fast", "--no-twin"])]
     if realtime:
         modes += [("real time, twin", []), ("real time, no twin", ["--no-twin"])]
     for label, extra in modes:
         with tempfile.TemporaryDirectory() as d:
-            cmd = [sys.executable, "-m", "rig", "run", "protocols/smoke.yaml", "--yes",
-                   "--rerun", "off", "--out", d, *extra]
+            cmd = [
+                sys.executable,
+                "-m",
+                "rig",
+                "run",
+                "protocols/smoke.yaml",
+                "--yes",
+                "--rerun",
+                "off",
+                "--out",
+                d,
+                *extra,
+            ]
             t0 = time.perf_counter()
-            r = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=600,
-                               env={**os.environ, "PYTHONPATH": str(repo)})
+            r = subprocess.run(
+                cmd,
+                cwd=repo,
+                capture_output=True,
+                text=True,
+                timeout=600,
+                env={**os.environ, "PYTHONPATH": str(repo)},
+            )
             wall = time.perf_counter() - t0
             files = sorted(Path(d).glob("*.h5"))
             if r.returncode != 0 or not files:
@@ -135,14 +178,24 @@ def bench_size(repo: Path, realtime: bool) -> list[dict]:
             p = files[-1]
             with S.open(p) as s:
                 measured = sum(st.n_samples for st in s.steps)
-                twin = sum(s._n_samples(s._step_group(st.index), k) for st in s.steps
-                           for k in ("model", "residual"))
+                twin = sum(
+                    s._n_samples(s._step_group(st.index), k)
+                    for st in s.steps
+                    for k in ("model", "residual")
+                )
                 status = s.status
             size = p.stat().st_size
-            out.append({"run": label, "status": status, "file_bytes": size,
-                        "measured_samples": measured, "model_and_residual_samples": twin,
-                        "bytes_per_measured_sample": size / measured if measured else None,
-                        "run_wall_s": wall})
+            out.append(
+                {
+                    "run": label,
+                    "status": status,
+                    "file_bytes": size,
+                    "measured_samples": measured,
+                    "model_and_residual_samples": twin,
+                    "bytes_per_measured_sample": size / measured if measured else None,
+                    "run_wall_s": wall,
+                }
+            )
     return out
 
 
@@ -158,14 +211,20 @@ def main() -> None:
     from drivers.bench.rigfile import CAN_CHANNELS, CHANNEL_UNITS
     from rig.run import protocol as P
     from rig.live.residuals import CHANNEL_MAP
+
     plan = P.load(a.protocol)
     channels = dict(CHANNEL_UNITS)
     model = {c: u for c, u in channels.items() if c in CHANNEL_MAP}
-    out: dict = {"repo": str(repo), "load_average_before": os.getloadavg(),
-                 "protocol": plan.name, "steps": len(plan.steps), "channels": len(channels),
-                 "model_channels": len(model)}
+    out: dict = {
+        "repo": str(repo),
+        "load_average_before": os.getloadavg(),
+        "protocol": plan.name,
+        "steps": len(plan.steps),
+        "channels": len(channels),
+        "model_channels": len(model),
+    }
     out["bytes_per_sample"] = bench_size(repo, a.realtime)
-    bench_append(dict(CAN_CHANNELS), n_blocks=5)       # warm-up: imports, h5py's first file
+    bench_append(dict(CAN_CHANNELS), n_blocks=5)  # warm-up: imports, h5py's first file
     out["append"] = bench_append(dict(CAN_CHANNELS))
     bench_create(plan, channels, None, 1)
     out["create_no_twin"] = bench_create(plan, channels, None, a.repeats)

@@ -37,6 +37,7 @@ and once at the end, prints one JSON line:
   errors); before the end, nothing is reported: the .rrd's growth since the last line.
 Figures depend on the machine's load (reported: os.getloadavg()).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,6 +63,7 @@ def soak_protocol(src: Path, minutes: float, dest: Path) -> tuple[Path, int, flo
     """`src` renamed soak_<name> with a top-level `repeats:` so that its plan covers at least
     `minutes` of rig time; (the file, the repeats, the plan's rig seconds)."""
     from rig.run import protocol as P
+
     once = P.load(src)
     repeats = max(1, math.ceil(minutes * 60.0 / once.total_s))
     text = re.sub(r"(?m)^name:\s*(\S+)", r"name: soak_\1", src.read_text())
@@ -89,8 +91,13 @@ def rss_by_name(rig_pid: int) -> dict[str, int]:
         kb = vm_rss_kb(pid)
         if kb is None:
             continue
-        name = ("rig" if pid == rig_pid else "resource_tracker"
-                if "resource_tracker" in cmdline(pid) else comm(pid))
+        name = (
+            "rig"
+            if pid == rig_pid
+            else "resource_tracker"
+            if "resource_tracker" in cmdline(pid)
+            else comm(pid)
+        )
         out[name if name not in out else f"{name}[{pid}]"] = kb
     out["total"] = sum(out.values())
     return out
@@ -102,11 +109,18 @@ def _stats(xs: list[float]) -> dict[str, float | None]:
 
     def mean(v: list[float]) -> float | None:
         return round(statistics.fmean(v), 4) if v else None
+
     first, last = xs[:10], xs[-10:]
     mf, ml = med(first), med(last)
-    change = (round(100.0 * (ml - mf) / mf, 2) if mf and ml is not None else None)
-    return {"first10_median": mf, "last10_median": ml, "first10_mean": mean(first),
-            "last10_mean": mean(last), "median_change_pct": change, "n": len(xs)}
+    change = round(100.0 * (ml - mf) / mf, 2) if mf and ml is not None else None
+    return {
+        "first10_median": mf,
+        "last10_median": ml,
+        "first10_mean": mean(first),
+        "last10_mean": mean(last),
+        "median_change_pct": change,
+        "n": len(xs),
+    }
 
 
 def _line_overheads(run: RigRun, planned: list[float]) -> list[float]:
@@ -121,6 +135,7 @@ def _line_overheads(run: RigRun, planned: list[float]) -> list[float]:
 
 def _session_figures(h5: Path) -> dict:
     import rig.session as S
+
     with S.open(h5) as s:
         summary = s.summary
         state = s.state
@@ -128,63 +143,113 @@ def _session_figures(h5: Path) -> dict:
     done = summary[summary["status"] == "completed"]
     dur = (done["t_end_s"] - done["t_start_s"] - done["settle_s"] - done["measure_s"]).tolist()
     nxt = summary["t_start_s"].shift(-1)
-    gaps = (nxt - summary["t_end_s"]).iloc[:len(done)].dropna().tolist()
-    cycles = (nxt - summary["t_start_s"]).iloc[:len(done)].dropna().tolist()
+    gaps = (nxt - summary["t_end_s"]).iloc[: len(done)].dropna().tolist()
+    cycles = (nxt - summary["t_start_s"]).iloc[: len(done)].dropna().tolist()
     lag = done["twin_lag_s"].dropna().tolist()
-    ev = {k: json.loads(m) for k, m in zip(events["kind"], events["message"])
-          if k in ("acquisition", "twin")}
-    return {"steps_done": int(state["steps_done"]), "samples": int(state["samples"]),
-            "status": str(state["status"]), "overhead": dur, "gaps": gaps, "cycles": cycles, "lag": lag,
-            "invalid_samples": int(done["invalid_samples"].sum()), "events": ev}
+    ev = {
+        k: json.loads(m)
+        for k, m in zip(events["kind"], events["message"])
+        if k in ("acquisition", "twin")
+    }
+    return {
+        "steps_done": int(state["steps_done"]),
+        "samples": int(state["samples"]),
+        "status": str(state["status"]),
+        "overhead": dur,
+        "gaps": gaps,
+        "cycles": cycles,
+        "lag": lag,
+        "invalid_samples": int(done["invalid_samples"].sum()),
+        "events": ev,
+    }
 
 
-def report(run: RigRun, out: Path, planned: list[float], t0: float, base: dict[str, int] | None,
-           rrd_before: int, final: bool, last_rss: tuple[float, dict[str, int]] | None) -> dict:
+def report(
+    run: RigRun,
+    out: Path,
+    planned: list[float],
+    t0: float,
+    base: dict[str, int] | None,
+    rrd_before: int,
+    final: bool,
+    last_rss: tuple[float, dict[str, int]] | None,
+) -> dict:
     """One JSON line's figures. At the end the processes are gone: RSS is the last sample taken
     while the run was whole (every 5 s), with its time."""
     rss = rss_by_name(run.pid) if not final else (last_rss[1] if last_rss else {})
     h5s, rrds = sorted(out.glob("*.h5")), sorted(out.glob("*.rrd"))
-    doc: dict = {"t_min": round((time.monotonic() - t0) / 60.0, 2), "final": final,
-                 "loadavg": [round(x, 2) for x in os.getloadavg()]}
+    doc: dict = {
+        "t_min": round((time.monotonic() - t0) / 60.0, 2),
+        "final": final,
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
+    }
     if rss:
         doc["rss_kb"] = rss
         if final and last_rss:
             doc["rss_sampled_at_t_min"] = round((last_rss[0] - t0) / 60.0, 2)
         if base:
-            doc["rss_growth_pct"] = {k: round(100.0 * (v - base[k]) / base[k], 2)
-                                     for k, v in rss.items() if base.get(k)}
+            doc["rss_growth_pct"] = {
+                k: round(100.0 * (v - base[k]) / base[k], 2) for k, v in rss.items() if base.get(k)
+            }
     if not h5s:
         return doc
     sf = _session_figures(h5s[-1])
     size = h5s[-1].stat().st_size
     rrd = rrds[-1].stat().st_size if rrds else 0
     doc["steps_done"], doc["status"] = sf["steps_done"], sf["status"]
-    doc["step_overhead"] = {"summary_step_minus_settle_measure_s": _stats(sf["overhead"]),
-                            "summary_gap_to_next_step_s": _stats(sf["gaps"]),
-                            "summary_step_cycle_s": _stats(sf["cycles"]),
-                            "outside_line_interval_overhead_s":
-                                _stats(_line_overheads(run, planned))}
+    doc["step_overhead"] = {
+        "summary_step_minus_settle_measure_s": _stats(sf["overhead"]),
+        "summary_gap_to_next_step_s": _stats(sf["gaps"]),
+        "summary_step_cycle_s": _stats(sf["cycles"]),
+        "outside_line_interval_overhead_s": _stats(_line_overheads(run, planned)),
+    }
     doc["twin_lag_s"] = {**_stats(sf["lag"]), "max": max(sf["lag"], default=None)}
-    doc["session"] = {"h5_bytes": size, "samples": sf["samples"],
-                      "bytes_per_sample": round(size / max(sf["samples"], 1), 2),
-                      "outside_rrd_bytes": rrd, "outside_rrd_growth_bytes": rrd - rrd_before}
+    doc["session"] = {
+        "h5_bytes": size,
+        "samples": sf["samples"],
+        "bytes_per_sample": round(size / max(sf["samples"], 1), 2),
+        "outside_rrd_bytes": rrd,
+        "outside_rrd_growth_bytes": rrd - rrd_before,
+    }
     warnings = sum("warning:" in line for _, line in run.out + run.err)
-    doc["frames_lost"] = {"outside_warning_lines": warnings,
-                          "invalid_samples": sf["invalid_samples"]}
+    doc["frames_lost"] = {
+        "outside_warning_lines": warnings,
+        "invalid_samples": sf["invalid_samples"],
+    }
     acq, twin = sf["events"].get("acquisition"), sf["events"].get("twin")
     if acq is not None:
-        doc["frames_lost"].update({k: acq.get(k) for k in (
-            "can_missing", "can_sync_skipped", "can_bad_frames", "can_invalid", "flow_errors",
-            "can_sync_sent", "can_sync_slots")})
+        doc["frames_lost"].update(
+            {
+                k: acq.get(k)
+                for k in (
+                    "can_missing",
+                    "can_sync_skipped",
+                    "can_bad_frames",
+                    "can_invalid",
+                    "flow_errors",
+                    "can_sync_sent",
+                    "can_sync_slots",
+                )
+            }
+        )
         doc["frames_lost"]["acquisition_line"] = next(
-            (line.strip() for _, line in run.out if line.startswith("acquisition:")), None)
+            (line.strip() for _, line in run.out if line.startswith("acquisition:")), None
+        )
     if twin is not None:
         doc["twin_lag_s"]["twin_max_lag_s"] = twin.get("twin_max_lag_s")
         doc["twin_lag_s"]["late_model_blocks_dropped"] = twin.get("late_model_blocks_dropped")
         st = twin.get("stream") or {}
-        doc["rerun"] = {k: st.get(k) for k in ("dropped_blocks", "dropped_samples",
-                                                "dropped_events", "errors", "failed",
-                                                "sent_blocks")}
+        doc["rerun"] = {
+            k: st.get(k)
+            for k in (
+                "dropped_blocks",
+                "dropped_samples",
+                "dropped_events",
+                "errors",
+                "failed",
+                "sent_blocks",
+            )
+        }
     if final:
         clock = [line.strip() for _, line in run.out if line.startswith("clock")]
         doc["clock_line"] = clock[-1] if len(clock) > 1 else None
@@ -200,13 +265,23 @@ def main() -> int:
     ap.add_argument("--out", default=None, help="keep the session here (default: a temp dir)")
     a = ap.parse_args()
     from rig.run import protocol as P
+
     with tempfile.TemporaryDirectory() as d:
         work = Path(d)
         out = Path(a.out) if a.out else work / "out"
         proto, repeats, rig_s = soak_protocol(P.resolve(a.protocol), a.minutes, work)
         planned = [s.settle_s + s.measure_s for s in P.load(proto, allow_long=True).steps]
-        print(json.dumps({"protocol": str(proto.name), "repeats": repeats, "steps": len(planned),
-                          "plan_rig_s": round(rig_s, 1)}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "protocol": str(proto.name),
+                    "repeats": repeats,
+                    "steps": len(planned),
+                    "plan_rig_s": round(rig_s, 1),
+                }
+            ),
+            flush=True,
+        )
         args = [proto, "--twin", "--rerun", "save", "--allow-long", "--out", out]
         if a.clock:
             args += ["--clock", a.clock]

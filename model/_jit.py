@@ -24,6 +24,7 @@ orifice coefficient in hydraulic.py left the flow unchanged). So the digest of e
 the entries are compiled from is kept beside the cache (`SOURCES_STAMP`); when it differs the
 entries' caches are dropped and compiled again, and until then they count as 'stale'.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -59,22 +60,24 @@ def jit_enabled() -> bool:
 @dataclass(frozen=True)
 class Entry:
     """A compiled function the Python side calls, and the argument types it is called with."""
+
     name: str
-    function: Callable[..., object]        # a numba dispatcher (plain Python with the JIT off)
+    function: Callable[..., object]  # a numba dispatcher (plain Python with the JIT off)
     signature: tuple[Type, ...]
-    exclusive: bool = False                # once compiled, refuse to compile any other signature
+    exclusive: bool = False  # once compiled, refuse to compile any other signature
 
 
 @dataclass(frozen=True)
 class Progress:
     """One report of `compile_entries`: an entry is starting (done False) or finished."""
+
     name: str
-    index: int                  # 1-based position among `total`
+    index: int  # 1-based position among `total`
     total: int
     done: bool
-    source: Source | None       # how it became ready (None while starting)
-    entry_s: float              # wall time spent on this entry (0 while starting)
-    elapsed_s: float            # wall time since compile_entries began
+    source: Source | None  # how it became ready (None while starting)
+    entry_s: float  # wall time spent on this entry (0 while starting)
+    elapsed_s: float  # wall time since compile_entries began
 
 
 def _dispatcher(e: Entry) -> Dispatcher | None:
@@ -114,7 +117,7 @@ def _record_sources(entries: tuple[Entry, ...], sources: tuple[str, ...]) -> Non
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(sources_digest(sources) + "\n")
         os.replace(tmp, path)
-    except OSError:                   # an unwritable cache: numba compiles in memory only anyway
+    except OSError:  # an unwritable cache: numba compiles in memory only anyway
         pass
 
 
@@ -130,7 +133,7 @@ def entry_status(e: Entry, fresh: bool = True) -> Status:
         return "memory"
     with contextlib.suppress(Exception):  # an unreadable or unknown cache counts as absent
         cache = d._cache  # type: ignore[attr-defined]  # numba's FunctionCache (private API)
-        index = cache._cache_file._load_index()              # {} if absent or for another source
+        index = cache._cache_file._load_index()  # {} if absent or for another source
         data_name = index.get(cache._index_key(e.signature, d.targetctx.codegen()))  # type: ignore[attr-defined]
         if data_name and os.path.exists(cache._cache_file._data_path(data_name)):
             return "cache" if fresh else "stale"
@@ -151,8 +154,11 @@ def cache_dir(e: Entry) -> str | None:
 _lock = threading.Lock()
 
 
-def compile_entries(entries: tuple[Entry, ...], sources: tuple[str, ...],
-                    progress: Callable[[Progress], None] | None = None) -> tuple[Source, ...]:
+def compile_entries(
+    entries: tuple[Entry, ...],
+    sources: tuple[str, ...],
+    progress: Callable[[Progress], None] | None = None,
+) -> tuple[Source, ...]:
     """Make every entry ready, in order: compile it for its signature, or load it from the disk
     cache if that was compiled from these `sources` (else drop it first). Numba writes the cache
     as each compile ends, so a process that exits right after leaves it behind. Returns how each
@@ -166,7 +172,7 @@ def compile_entries(entries: tuple[Entry, ...], sources: tuple[str, ...],
             for e in entries:
                 d = _dispatcher(e)
                 if d is not None and e.signature not in d.overloads:
-                    with contextlib.suppress(OSError):   # (unwritable: numba will not save either)
+                    with contextlib.suppress(OSError):  # (unwritable: numba will not save either)
                         d._cache.flush()  # type: ignore[attr-defined]  # an empty index: the next compile writes afresh
         for k, e in enumerate(entries, 1):
             if progress:

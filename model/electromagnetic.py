@@ -3,6 +3,7 @@
 Voltage U -> coil current i (amplifier + coil, eq 1) -> applied field H (eddy current, eq 2)
 -> magnetisation M (Jiles-Atherton, eq 3).
 """
+
 import math
 
 from ._jit import jit
@@ -75,7 +76,7 @@ def langevin_both(x):
         return x / 3.0 - x * x * x / 45.0, 1.0 / 3.0 - x * x / 15.0
     if ax > 30.0:
         return math.copysign(1.0, x) - 1.0 / x, 1.0 / (x * x)
-    e = math.exp(-2.0 * ax)                  # coth|x| = (1 + e)/(1 - e), 1/sinh^2|x| = 4e/(1 - e)^2
+    e = math.exp(-2.0 * ax)  # coth|x| = (1 + e)/(1 - e), 1/sinh^2|x| = 4e/(1 - e)^2
     d = 1.0 - e
     L = (1.0 + e) / d - 1.0 / ax
     dL = 1.0 / (x * x) - 4.0 * e / (d * d)

@@ -7,6 +7,7 @@ the cylinder high side (eqs 25/31), the return line (eq 32) and the accumulator 
 
 Pressures named p_* are gauge unless a name ends in _abs. Gas laws use absolute pressure.
 """
+
 import math
 
 from ._jit import jit
@@ -21,7 +22,7 @@ def bulk_modulus(p_abs, beta_f, dV_air, p_atm, p_min):
     With delta = 0 this is beta_f.
     """
     p = p_abs if p_abs > p_min else p_min
-    x = dV_air * p_atm / p          # air volume fraction at pressure p (Boyle)
+    x = dV_air * p_atm / p  # air volume fraction at pressure p (Boyle)
     if x > 1.0:
         x = 1.0
     return 1.0 / (x / p + (1.0 - x) / beta_f)
@@ -102,7 +103,7 @@ def accumulator_rate(p_abs, q_in_net, V_g0, p0_abs, n_poly):
     """Eq 33, corrected (ERRATA): the gas of the accumulator, p V^n = const, gives
     p' = n p q / V_gas, V_gas = V_g0 (p0/p)^(1/n); q_in_net is the oil flowing into the accumulator."""
     if n_poly == 1.0:
-        V = V_g0 * p0_abs / p_abs                       # isothermal: no pow on the hot path
+        V = V_g0 * p0_abs / p_abs  # isothermal: no pow on the hot path
     else:
         V = V_g0 * (p0_abs / p_abs) ** (1.0 / n_poly)
     return n_poly * p_abs * q_in_net / V

@@ -25,6 +25,7 @@ Drive modes: 0 = sine voltage U = bias + Vpp/2 sin(2 pi f t + phase) (dpar = f, 
 1 = sampled voltage (ts, us), linear between samples; 2 = sampled coil current (ts, us) in A,
 which bypasses the amplifier (eq 1).
 """
+
 import math
 
 import numpy as np
@@ -32,17 +33,44 @@ from numba import types as nt
 
 from . import _jit, electromagnetic, hydraulic, magnetoelastic, mechanical
 from ._jit import Entry, jit, jit_inline
-from .electromagnetic import (amplifier_accel, amplifier_current, static_field, eddy_dHdt,
-                              ja_dMdH)
+from .electromagnetic import amplifier_accel, amplifier_current, static_field, eddy_dHdt, ja_dMdH
 from .magnetoelastic import prestress, magnetostriction, magnetostrictive_force, piston_accel
-from .hydraulic import (bulk_modulus, orifice_flow, reed_accel, pressure_rate, chamber_volume,
-                        pipe_drop, pipe_dqdt, pipe_flow_static, accumulator_rate)
+from .hydraulic import (
+    bulk_modulus,
+    orifice_flow,
+    reed_accel,
+    pressure_rate,
+    chamber_volume,
+    pipe_drop,
+    pipe_dqdt,
+    pipe_flow_static,
+    accumulator_rate,
+)
 from .mechanical import load_accel
 
 N_STATES = 19
 (XA, XAD, HH, MM, XP, VP, PCH, XRI, VRI, XRO, VRO, PTL, PTH, QTL, QTH, PH, PACC, XL, VL) = range(19)
-STATE_NAMES = ("x_a", "x_a_dot", "H", "M", "x_p", "v_p", "p_ch", "x_Ri", "v_Ri", "x_Ro", "v_Ro",
-               "p_tl", "p_th", "q_tl", "q_th", "p_h", "p_acc", "x_L", "v_L")
+STATE_NAMES = (
+    "x_a",
+    "x_a_dot",
+    "H",
+    "M",
+    "x_p",
+    "v_p",
+    "p_ch",
+    "x_Ri",
+    "v_Ri",
+    "x_Ro",
+    "v_Ro",
+    "p_tl",
+    "p_th",
+    "q_tl",
+    "q_th",
+    "p_h",
+    "p_acc",
+    "x_L",
+    "v_L",
+)
 
 # Flags (bit mask): which physics is switched on. All on = the paper's full model.
 F_EDDY, F_INERTANCE, F_BULK, F_PRESTRESS = 1, 2, 4, 8
@@ -50,31 +78,176 @@ F_ALL = F_EDDY | F_INERTANCE | F_BULK | F_PRESTRESS
 
 # Packed, derived parameter vector (built by model.simulate.pack_params).
 P_NAMES = (
-    "K", "wn", "zeta", "T_lead", "H_per_A", "tau",            # eqs 1-2
-    "Ms", "a", "alpha", "c", "k",                              # eq 3
-    "lam_s", "sig0", "sig_opt", "sig_max", "A_G", "E_G",       # eqs 5-6
-    "m_pe", "c_pt", "k_pt", "A_p", "L_p",                      # eq 7
-    "beta_f", "dV_air", "p_atm", "p_min", "beta_const",        # eq 18
-    "c_d", "w", "A_port", "rho", "p_tr",                       # eqs 21-22
-    "m_R", "c_R", "k_R", "A_R", "k_seat", "c_seat",            # eqs 23-24
-    "V_tl", "V_th",                                            # node volumes
-    "I_tl", "R_tl", "K_tl", "I_th", "R_th", "K_th",            # pipes (eqs 27-30, 34)
-    "I_r", "R_r", "K_r",                                       # return line (eq 32)
-    "A_L", "l_0", "m_L", "c_L", "F_s", "v_min", "g",           # eqs 31, 35-36
-    "V_g0", "p0_acc_abs", "n_poly",                            # eq 33
+    "K",
+    "wn",
+    "zeta",
+    "T_lead",
+    "H_per_A",
+    "tau",  # eqs 1-2
+    "Ms",
+    "a",
+    "alpha",
+    "c",
+    "k",  # eq 3
+    "lam_s",
+    "sig0",
+    "sig_opt",
+    "sig_max",
+    "A_G",
+    "E_G",  # eqs 5-6
+    "m_pe",
+    "c_pt",
+    "k_pt",
+    "A_p",
+    "L_p",  # eq 7
+    "beta_f",
+    "dV_air",
+    "p_atm",
+    "p_min",
+    "beta_const",  # eq 18
+    "c_d",
+    "w",
+    "A_port",
+    "rho",
+    "p_tr",  # eqs 21-22
+    "m_R",
+    "c_R",
+    "k_R",
+    "A_R",
+    "k_seat",
+    "c_seat",  # eqs 23-24
+    "V_tl",
+    "V_th",  # node volumes
+    "I_tl",
+    "R_tl",
+    "K_tl",
+    "I_th",
+    "R_th",
+    "K_th",  # pipes (eqs 27-30, 34)
+    "I_r",
+    "R_r",
+    "K_r",  # return line (eq 32)
+    "A_L",
+    "l_0",
+    "m_L",
+    "c_L",
+    "F_s",
+    "v_min",
+    "g",  # eqs 31, 35-36
+    "V_g0",
+    "p0_acc_abs",
+    "n_poly",  # eq 33
 )
-(P_K, P_WN, P_ZETA, P_T, P_HA, P_TAU, P_MS, P_A, P_ALPHA, P_C, P_KJA, P_LAMS, P_SIG0, P_SIGOPT,
- P_SIGMAX, P_AG, P_EG, P_MPE, P_CPT, P_KPT, P_AP, P_LP, P_BETAF, P_DVAIR, P_PATM, P_PMIN,
- P_BETAC, P_CD, P_W, P_APORT, P_RHO, P_PTR, P_MR, P_CR, P_KR, P_AR, P_KSEAT, P_CSEAT, P_VTL,
- P_VTH, P_ITL, P_RTL, P_KTL, P_ITH, P_RTH, P_KTH, P_IR, P_RR, P_KR_, P_AL, P_L0, P_ML, P_CL,
- P_FS, P_VMIN, P_G, P_VG0, P_P0ACC, P_NPOLY) = range(59)
+(
+    P_K,
+    P_WN,
+    P_ZETA,
+    P_T,
+    P_HA,
+    P_TAU,
+    P_MS,
+    P_A,
+    P_ALPHA,
+    P_C,
+    P_KJA,
+    P_LAMS,
+    P_SIG0,
+    P_SIGOPT,
+    P_SIGMAX,
+    P_AG,
+    P_EG,
+    P_MPE,
+    P_CPT,
+    P_KPT,
+    P_AP,
+    P_LP,
+    P_BETAF,
+    P_DVAIR,
+    P_PATM,
+    P_PMIN,
+    P_BETAC,
+    P_CD,
+    P_W,
+    P_APORT,
+    P_RHO,
+    P_PTR,
+    P_MR,
+    P_CR,
+    P_KR,
+    P_AR,
+    P_KSEAT,
+    P_CSEAT,
+    P_VTL,
+    P_VTH,
+    P_ITL,
+    P_RTL,
+    P_KTL,
+    P_ITH,
+    P_RTH,
+    P_KTH,
+    P_IR,
+    P_RR,
+    P_KR_,
+    P_AL,
+    P_L0,
+    P_ML,
+    P_CL,
+    P_FS,
+    P_VMIN,
+    P_G,
+    P_VG0,
+    P_P0ACC,
+    P_NPOLY,
+) = range(59)
 N_P = 59
 
 # Derived signals (observe): name, unit
-OBS_NAMES = ("U", "i", "H", "M", "lambda", "sigma", "x_p", "p_ch", "x_Ri", "x_Ro", "q_in", "q_out",
-             "p_tl", "p_th", "p_h", "p_l", "p_acc", "x_L", "v_L", "flow", "beta_ch")
-(O_U, O_I, O_H, O_M, O_LAM, O_SIG, O_XP, O_PCH, O_XRI, O_XRO, O_QIN, O_QOUT, O_PTL, O_PTH, O_PH,
- O_PL, O_PACC, O_XL, O_VL, O_FLOW, O_BETA) = range(21)
+OBS_NAMES = (
+    "U",
+    "i",
+    "H",
+    "M",
+    "lambda",
+    "sigma",
+    "x_p",
+    "p_ch",
+    "x_Ri",
+    "x_Ro",
+    "q_in",
+    "q_out",
+    "p_tl",
+    "p_th",
+    "p_h",
+    "p_l",
+    "p_acc",
+    "x_L",
+    "v_L",
+    "flow",
+    "beta_ch",
+)
+(
+    O_U,
+    O_I,
+    O_H,
+    O_M,
+    O_LAM,
+    O_SIG,
+    O_XP,
+    O_PCH,
+    O_XRI,
+    O_XRO,
+    O_QIN,
+    O_QOUT,
+    O_PTL,
+    O_PTH,
+    O_PH,
+    O_PL,
+    O_PACC,
+    O_XL,
+    O_VL,
+    O_FLOW,
+    O_BETA,
+) = range(21)
 N_OBS = 21
 
 
@@ -127,11 +300,13 @@ def _series_flow(p_up, p_down, x_R, P, R_pipe, K_pipe, valve_first):
     for _ in range(48):
         pn = 0.5 * (lo + hi)
         if valve_first:
-            r = (orifice_flow(x_R, p_up - pn, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR])
-                 - pipe_flow_static(pn - p_down, R_pipe, K_pipe))
+            r = orifice_flow(
+                x_R, p_up - pn, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR]
+            ) - pipe_flow_static(pn - p_down, R_pipe, K_pipe)
         else:
-            r = (pipe_flow_static(p_up - pn, R_pipe, K_pipe)
-                 - orifice_flow(x_R, pn - p_down, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR]))
+            r = pipe_flow_static(p_up - pn, R_pipe, K_pipe) - orifice_flow(
+                x_R, pn - p_down, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR]
+            )
         if r > 0.0:
             lo = pn
         else:
@@ -139,8 +314,11 @@ def _series_flow(p_up, p_down, x_R, P, R_pipe, K_pipe, valve_first):
         if hi - lo < 1e-3:
             break
     pn = 0.5 * (lo + hi)
-    return pipe_flow_static(pn - p_down, R_pipe, K_pipe) if valve_first else \
-        pipe_flow_static(p_up - pn, R_pipe, K_pipe)
+    return (
+        pipe_flow_static(pn - p_down, R_pipe, K_pipe)
+        if valve_first
+        else pipe_flow_static(p_up - pn, R_pipe, K_pipe)
+    )
 
 
 @jit
@@ -154,27 +332,27 @@ def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
         dy[XAD] = 0.0
     else:
         U = drive_voltage(t, dmode, dpar, ts, us)
-        xadd = amplifier_accel(y[XA], y[XAD], U, P[P_K], P[P_WN], P[P_ZETA])     # eq 1
+        xadd = amplifier_accel(y[XA], y[XAD], U, P[P_K], P[P_WN], P[P_ZETA])  # eq 1
         dy[XA] = y[XAD]
         dy[XAD] = xadd
-        i = amplifier_current(y[XA], y[XAD], P[P_T])                               # eq 1
+        i = amplifier_current(y[XA], y[XAD], P[P_T])  # eq 1
         didt = y[XAD] + P[P_T] * xadd
-    H0 = static_field(i, P[P_HA], 1.0, 1.0)                                        # eq 2, N/(k_f l_G) packed
+    H0 = static_field(i, P[P_HA], 1.0, 1.0)  # eq 2, N/(k_f l_G) packed
     if flags & F_EDDY:
         H = y[HH]
-        dH = eddy_dHdt(H, H0, P[P_TAU])                                            # eq 2
+        dH = eddy_dHdt(H, H0, P[P_TAU])  # eq 2
     else:
         H = H0
         dH = P[P_HA] * didt
     dy[HH] = dH
     delta = 1.0 if dH >= 0.0 else -1.0
-    dy[MM] = ja_dMdH(H, y[MM], delta, P[P_MS], P[P_A], P[P_ALPHA], P[P_C], P[P_KJA]) * dH   # eq 3
+    dy[MM] = ja_dMdH(H, y[MM], delta, P[P_MS], P[P_A], P[P_ALPHA], P[P_C], P[P_KJA]) * dH  # eq 3
 
     # ---- stage 2: magneto-elastic (eqs 4-7) ----
     p_ch = y[PCH]
     sigma = prestress(p_ch, P[P_SIG0], P[P_AP], P[P_AG], (flags & F_PRESTRESS) != 0)
     lam = magnetostriction(y[MM], P[P_MS], P[P_LAMS], sigma, P[P_SIGOPT], P[P_SIGMAX])  # eq 5
-    F_b = magnetostrictive_force(lam, P[P_AG], P[P_EG])                           # eq 6
+    F_b = magnetostrictive_force(lam, P[P_AG], P[P_EG])  # eq 6
     dy[XP] = y[VP]
     dy[VP] = piston_accel(y[XP], y[VP], F_b, p_ch, P[P_MPE], P[P_CPT], P[P_KPT], P[P_AP])  # eq 7
 
@@ -182,16 +360,20 @@ def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
     p_tl, p_th, p_h, p_acc = y[PTL], y[PTH], y[PH], y[PACC]
     x_Ri, x_Ro = y[XRI], y[XRO]
     v_L = y[VL]
-    q_L = P[P_AL] * v_L                                  # cylinder flow (both sides, double rod)
+    q_L = P[P_AL] * v_L  # cylinder flow (both sides, double rod)
     inert = (flags & F_INERTANCE) != 0
     if inert:
-        q_in = orifice_flow(x_Ri, p_tl - p_ch, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR])   # eq 21
-        q_out = orifice_flow(x_Ro, p_ch - p_th, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR])  # eq 22
+        q_in = orifice_flow(
+            x_Ri, p_tl - p_ch, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR]
+        )  # eq 21
+        q_out = orifice_flow(
+            x_Ro, p_ch - p_th, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR]
+        )  # eq 22
         q_tl, q_th = y[QTL], y[QTH]
-        dy[QTL] = pipe_dqdt(p_acc - p_tl, q_tl, P[P_ITL], P[P_RTL], P[P_KTL])     # eq 34 (q_in|q_in|)
-        dy[QTH] = pipe_dqdt(p_th - p_h, q_th, P[P_ITH], P[P_RTH], P[P_KTH])       # eq 30
-        dy[PTL] = pressure_rate(_beta(p_tl, P, flags), P[P_VTL], q_tl - q_in)      # inlet node
-        dy[PTH] = pressure_rate(_beta(p_th, P, flags), P[P_VTH], q_out - q_th)     # outlet node
+        dy[QTL] = pipe_dqdt(p_acc - p_tl, q_tl, P[P_ITL], P[P_RTL], P[P_KTL])  # eq 34 (q_in|q_in|)
+        dy[QTH] = pipe_dqdt(p_th - p_h, q_th, P[P_ITH], P[P_RTH], P[P_KTH])  # eq 30
+        dy[PTL] = pressure_rate(_beta(p_tl, P, flags), P[P_VTL], q_tl - q_in)  # inlet node
+        dy[PTH] = pressure_rate(_beta(p_th, P, flags), P[P_VTH], q_out - q_th)  # outlet node
         V_h = P[P_AL] * (P[P_L0] + y[XL])
         q_h = q_th
     else:
@@ -207,24 +389,27 @@ def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
         V_h = P[P_AL] * (P[P_L0] + y[XL]) + P[P_VTH]
         q_h = q_out
     dy[XRI] = y[VRI]
-    dy[VRI] = reed_accel(x_Ri, y[VRI], p_tl - p_ch, P[P_MR], P[P_CR], P[P_KR], P[P_AR],
-                         P[P_KSEAT], P[P_CSEAT])                                   # eq 23
+    dy[VRI] = reed_accel(
+        x_Ri, y[VRI], p_tl - p_ch, P[P_MR], P[P_CR], P[P_KR], P[P_AR], P[P_KSEAT], P[P_CSEAT]
+    )  # eq 23
     dy[XRO] = y[VRO]
-    dy[VRO] = reed_accel(x_Ro, y[VRO], p_ch - p_th, P[P_MR], P[P_CR], P[P_KR], P[P_AR],
-                         P[P_KSEAT], P[P_CSEAT])                                   # eq 24
+    dy[VRO] = reed_accel(
+        x_Ro, y[VRO], p_ch - p_th, P[P_MR], P[P_CR], P[P_KR], P[P_AR], P[P_KSEAT], P[P_CSEAT]
+    )  # eq 24
     beta_ch = _beta(p_ch, P, flags)
     V_ch = chamber_volume(P[P_AP], P[P_LP], y[XP])
-    dy[PCH] = pressure_rate(beta_ch, V_ch, q_in - q_out + P[P_AP] * y[VP])          # eq 20
-    dy[PH] = pressure_rate(_beta(p_h, P, flags), V_h, q_h - q_L)                    # eqs 25/31
-    dy[PACC] = accumulator_rate(p_acc + P[P_PATM], q_L - q_tl, P[P_VG0], P[P_P0ACC],
-                                P[P_NPOLY])                                        # eq 33 corrected
+    dy[PCH] = pressure_rate(beta_ch, V_ch, q_in - q_out + P[P_AP] * y[VP])  # eq 20
+    dy[PH] = pressure_rate(_beta(p_h, P, flags), V_h, q_h - q_L)  # eqs 25/31
+    dy[PACC] = accumulator_rate(
+        p_acc + P[P_PATM], q_L - q_tl, P[P_VG0], P[P_P0ACC], P[P_NPOLY]
+    )  # eq 33 corrected
     # ---- stage 4: hydraulic-mechanical (eqs 32, 35-36) ----
     # eq 32 without its inertia term (that is in m_L through P_ML, ERRATA): p_l = p_acc + losses
     p_l = p_acc + pipe_drop(q_L, P[P_RR], P[P_KR_])
     m_eff = P[P_ML] + (P[P_IR] * P[P_AL] * P[P_AL] if inert else 0.0)
     F_drive = (p_h - p_l) * P[P_AL] - P[P_ML] * P[P_G]
     dy[XL] = v_L
-    dy[VL] = load_accel(v_L, F_drive, m_eff, P[P_CL], P[P_FS], P[P_VMIN])           # eqs 35-36
+    dy[VL] = load_accel(v_L, F_drive, m_eff, P[P_CL], P[P_FS], P[P_VMIN])  # eqs 35-36
 
     if obs.shape[0] == N_OBS:
         obs[O_U] = U
@@ -253,9 +438,9 @@ def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
 # ---------------------------------------------------------------------------------------------
 # The integrator.
 
+
 @jit
-def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0,
-                   max_steps):
+def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps):
     """Advance y (in place) from t0 to t1; write y at each t_out[j] in [t0, t1] into Y_out[j].
 
     Classic RK4 with an FSAL third-order embedded estimate, adaptive step, cubic Hermite output.
@@ -374,8 +559,8 @@ def observe_all(T, Y, P, flags, dmode, dpar, ts, us, Obs):
 
 _F = nt.float64
 _I = nt.int64
-_V = nt.float64[::1]              # 1-D contiguous float64
-_M = nt.float64[:, ::1]           # 2-D C-contiguous float64
+_V = nt.float64[::1]  # 1-D contiguous float64
+_M = nt.float64[:, ::1]  # 2-D C-contiguous float64
 
 #: t, y, P, flags, dmode, dpar, ts, us, dy, obs
 RHS_SIG = (_F, _V, _V, _I, _I, _V, _V, _V, _V, _V)

@@ -3,6 +3,7 @@
 Magnetisation M -> magnetostriction lambda (quadratic domain rotation with the pre-stress factor,
 eqs 4-5) -> magnetostrictive force F_b (eq 6) -> pump piston motion x_p (eq 7).
 """
+
 import math
 
 from ._jit import jit

@@ -3,6 +3,7 @@
 The cylinder piston and the load as one mass m_L, driven by p_h - p_l, against gravity, seal damping
 and Karnopp friction.
 """
+
 from ._jit import jit
 
 

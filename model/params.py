@@ -5,6 +5,7 @@ source and allowed range. Values are converted to SI on loading; the `Params` ob
 Overrides come from a file (the same layout, or a flat `name: value` mapping in the nominal units)
 or from `NAME=VALUE` strings; every override is checked against the allowed range.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -21,9 +22,28 @@ from . import yamlsafe
 
 # unit as written in the parameter file -> factor to SI
 UNIT_TO_SI: dict[str, float] = {
-    "1": 1.0, "mm": 1e-3, "m": 1.0, "GPa": 1e9, "MPa": 1e6, "Pa": 1.0, "kg": 1.0, "H/m": 1.0,
-    "N s/m": 1.0, "N/m": 1.0, "N": 1.0, "kg/m^3": 1.0, "A/V": 1.0, "Hz": 1.0, "s": 1.0,
-    "Ohm m": 1.0, "A/m": 1.0, "Pa s": 1.0, "m^2": 1.0, "m^3": 1.0, "m/s": 1.0, "m/s^2": 1.0,
+    "1": 1.0,
+    "mm": 1e-3,
+    "m": 1.0,
+    "GPa": 1e9,
+    "MPa": 1e6,
+    "Pa": 1.0,
+    "kg": 1.0,
+    "H/m": 1.0,
+    "N s/m": 1.0,
+    "N/m": 1.0,
+    "N": 1.0,
+    "kg/m^3": 1.0,
+    "A/V": 1.0,
+    "Hz": 1.0,
+    "s": 1.0,
+    "Ohm m": 1.0,
+    "A/m": 1.0,
+    "Pa s": 1.0,
+    "m^2": 1.0,
+    "m^3": 1.0,
+    "m/s": 1.0,
+    "m/s^2": 1.0,
 }
 
 
@@ -39,6 +59,7 @@ class ParameterError(ValueError):
 @dataclass(frozen=True, slots=True)
 class Params:
     """All model parameters, SI units. Field names follow the paper's symbols (see parameters.yaml)."""
+
     # Table 1
     r_G: float
     l_G: float
@@ -114,12 +135,12 @@ class Params:
     @property
     def A_G(self) -> float:
         """GMM rod cross-section (eq 6)."""
-        return math.pi * self.r_G ** 2
+        return math.pi * self.r_G**2
 
     @property
     def A_p(self) -> float:
         """Pump piston / chamber cross-section (eqs 7, 19, 20)."""
-        return math.pi * self.r_ch ** 2
+        return math.pi * self.r_ch**2
 
     @property
     def k_G(self) -> float:
@@ -129,7 +150,7 @@ class Params:
     @property
     def tau_eddy(self) -> float:
         """Eddy-current time constant of eq 2: mu0 mu_G R_G^2 / (4 k_L rho_G)."""
-        return self.mu0 * self.mu_G * self.r_G ** 2 / (4.0 * self.k_L * self.rho_G)
+        return self.mu0 * self.mu_G * self.r_G**2 / (4.0 * self.k_L * self.rho_G)
 
     def replace(self, **changes: float) -> "Params":
         return dataclasses.replace(self, **changes)
@@ -195,19 +216,29 @@ def _parse_nominal(path: Path) -> tuple[dict[str, ParamSpec], dict[str, float]]:
                 raise ParameterError(f"{where}: needs value, unit, range and source")
             unit, rng = e["unit"], e["range"]
             if not isinstance(unit, str) or unit not in UNIT_TO_SI:
-                raise ParameterError(f"{where}: unknown unit '{unit}' (known: {', '.join(UNIT_TO_SI)})")
+                raise ParameterError(
+                    f"{where}: unknown unit '{unit}' (known: {', '.join(UNIT_TO_SI)})"
+                )
             lo, hi = rng if isinstance(rng, list) and len(rng) == 2 else (None, None)
-            if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float))
-                    and not isinstance(lo, bool) and not isinstance(hi, bool)):
-                raise ParameterError(f"{where}: range must be [min, max], two numbers (got {rng!r})")
+            if not (
+                isinstance(lo, (int, float))
+                and isinstance(hi, (int, float))
+                and not isinstance(lo, bool)
+                and not isinstance(hi, bool)
+            ):
+                raise ParameterError(
+                    f"{where}: range must be [min, max], two numbers (got {rng!r})"
+                )
             key = str(name)
             specs[key] = ParamSpec(key, unit, float(lo), float(hi), str(e["source"]), str(group))
             values[key] = _check_value(specs[key], e["value"], where)
     missing = set(PARAM_NAMES) - set(specs)
     extra = set(specs) - set(PARAM_NAMES)
     if missing or extra:
-        raise ParameterError(f"{path}: parameter set does not match the model "
-                             f"(missing: {sorted(missing)}, unknown: {sorted(extra)})")
+        raise ParameterError(
+            f"{path}: parameter set does not match the model "
+            f"(missing: {sorted(missing)}, unknown: {sorted(extra)})"
+        )
     return specs, values
 
 
@@ -216,11 +247,13 @@ def _check_value(spec: ParamSpec, raw: Any, where: str) -> float:
     try:
         v = float(raw)
     except (TypeError, ValueError):
-        raise ParameterError(f"{where}: value {raw!r} is not a number "
-                             f"(allowed: {spec.lo:g} to {spec.hi:g}{u})") from None
+        raise ParameterError(
+            f"{where}: value {raw!r} is not a number (allowed: {spec.lo:g} to {spec.hi:g}{u})"
+        ) from None
     if not math.isfinite(v) or not (spec.lo <= v <= spec.hi):
-        raise ParameterError(f"{where}: value {v:g}{u} is outside the allowed range "
-                             f"{spec.lo:g} to {spec.hi:g}{u}")
+        raise ParameterError(
+            f"{where}: value {v:g}{u} is outside the allowed range {spec.lo:g} to {spec.hi:g}{u}"
+        )
     return spec.to_si(v)
 
 
@@ -238,8 +271,10 @@ class ParameterSet:
             if name not in self.specs:
                 close = difflib.get_close_matches(str(name), self.specs, n=1, cutoff=0.5)
                 hint = f" (did you mean '{close[0]}'?)" if close else ""
-                raise ParameterError(f"{origin}: unknown parameter '{name}'{hint}; "
-                                     f"known parameters: {', '.join(sorted(self.specs))}")
+                raise ParameterError(
+                    f"{origin}: unknown parameter '{name}'{hint}; "
+                    f"known parameters: {', '.join(sorted(self.specs))}"
+                )
             spec = self.specs[name]
             self._si[name] = _check_value(spec, raw, f"{origin}: parameter '{name}'")
             self.sources[name] = origin
@@ -254,12 +289,14 @@ class ParameterSet:
 
     def _override_doc(self, doc: Any, path: str) -> "ParameterSet":
         if not isinstance(doc, dict):
-            raise ParameterError(f"{path}: expected a mapping 'name: value' or groups of parameters")
+            raise ParameterError(
+                f"{path}: expected a mapping 'name: value' or groups of parameters"
+            )
         flat: dict[str, Any] = {}
         for key, val in doc.items():
-            if key == FIT_METADATA_KEY and key not in self.specs:     # metadata of `rig fit`
+            if key == FIT_METADATA_KEY and key not in self.specs:  # metadata of `rig fit`
                 continue
-            if isinstance(val, dict) and key not in self.specs:        # grouped layout
+            if isinstance(val, dict) and key not in self.specs:  # grouped layout
                 for name, e in val.items():
                     flat[name] = e.get("value") if isinstance(e, dict) else e
             elif isinstance(val, dict):
@@ -285,14 +322,21 @@ class ParameterSet:
         doc: dict[str, dict[str, Any]] = {}
         for name, spec in self.specs.items():
             doc.setdefault(spec.group, {})[name] = {
-                "value": float(f"{spec.from_si(self._si[name]):.12g}"), "unit": spec.unit,
-                "range": [spec.lo, spec.hi], "source": spec.source if self.sources[name] == self.path.name
-                else f"{spec.source}; overridden by {self.sources[name]}"}
+                "value": float(f"{spec.from_si(self._si[name]):.12g}"),
+                "unit": spec.unit,
+                "range": [spec.lo, spec.hi],
+                "source": spec.source
+                if self.sources[name] == self.path.name
+                else f"{spec.source}; overridden by {self.sources[name]}",
+            }
         return yaml.safe_dump(doc, sort_keys=False, width=200)
 
 
-def load_params(path: Path | str | None = None, overrides: list[str] | tuple[str, ...] = (),
-                base: Path | str | None = None) -> Params:
+def load_params(
+    path: Path | str | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    base: Path | str | None = None,
+) -> Params:
     """Nominal parameters, then the override file `path`, then `NAME=VALUE` strings."""
     ps = ParameterSet(Path(base) if base else None)
     if path:

@@ -1,4 +1,5 @@
 """Unit conversions, defined once (SI inside; these only where a value leaves in another unit)."""
+
 from __future__ import annotations
 
 #: volume flow: m^3/s -> L/min

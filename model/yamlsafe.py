@@ -23,6 +23,7 @@ What it refuses, each as one `YamlInputError` naming the line and the field:
     doc.data                                # dicts, lists, str, int, float, bool, None, dates
     line_of(doc.root, ("sweeps", 0, "values"))
 """
+
 from __future__ import annotations
 
 import datetime
@@ -52,8 +53,21 @@ except ImportError:  # pragma: no cover - PyYAML built without libyaml: the pure
             Scanner.__init__(self)
             _PyParser.__init__(self)
 
-__all__ = ["YamlInputError", "Document", "YamlValue", "read_text", "decode", "load_text",
-           "line_of", "field_name", "MAX_BYTES", "MAX_DEPTH", "MAX_NODES", "MAX_INT"]
+
+__all__ = [
+    "YamlInputError",
+    "Document",
+    "YamlValue",
+    "read_text",
+    "decode",
+    "load_text",
+    "line_of",
+    "field_name",
+    "MAX_BYTES",
+    "MAX_DEPTH",
+    "MAX_NODES",
+    "MAX_INT",
+]
 
 #: files larger than this are refused (every file these readers take is a few kB)
 MAX_BYTES = 1_000_000
@@ -64,25 +78,36 @@ MAX_DEPTH = 32
 #: bounded lower, by rig.run.protocol.MAX_STEPS)
 MAX_NODES = 50_000
 #: integers beyond +-MAX_INT are refused (64 bits)
-MAX_INT = 2 ** 63 - 1
+MAX_INT = 2**63 - 1
 
 #: what a document may hold once read
-YamlValue = Union[None, bool, int, float, str, datetime.date, datetime.datetime,
-                  list["YamlValue"], dict["YamlValue", "YamlValue"]]
+YamlValue = Union[
+    None,
+    bool,
+    int,
+    float,
+    str,
+    datetime.date,
+    datetime.datetime,
+    list["YamlValue"],
+    dict["YamlValue", "YamlValue"],
+]
 
-_PLAIN_TAGS = frozenset(f"tag:yaml.org,2002:{t}" for t in
-                        ("map", "seq", "str", "int", "float", "bool", "null", "timestamp", "merge"))
+_PLAIN_TAGS = frozenset(
+    f"tag:yaml.org,2002:{t}"
+    for t in ("map", "seq", "str", "int", "float", "bool", "null", "timestamp", "merge")
+)
 _FLOAT_TAG = "tag:yaml.org,2002:float"
 _INT_TAG = "tag:yaml.org,2002:int"
 _STR_TAG = "tag:yaml.org,2002:str"
 # what YAML 1.0-1.1 allows in a stream (PyYAML's reader refuses the rest as well)
-_NOT_TEXT = re.compile("[^\x09\x0A\x0D\x20-\x7E\x85\xA0-\uD7FF\uE000-\uFFFD\U00010000-\U0010FFFF]")
+_NOT_TEXT = re.compile("[^\x09\x0a\x0d\x20-\x7e\x85\xa0-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
 # text that a float() reader takes as a number with an exponent: 1e400 (YAML 1.1 keeps it text)
 _EXPONENT_TEXT = re.compile(r"[-+]?(\d[\d_]*\.?[\d_]*|\.\d[\d_]*)[eE][-+]?\d+")
 # a float of this form is finite without building it: no exponent, inf or nan, < 300 digits
 _SURELY_FINITE = re.compile(r"[-+]?[0-9_]{0,150}\.[0-9_]{0,150}")
 _SURELY_SMALL_INT = re.compile(r"[-+]?[0-9_]{1,18}")
-_INT_DIGITS = 20        # more digits than any 64-bit integer has (bases 8-16 have fewer)
+_INT_DIGITS = 20  # more digits than any 64-bit integer has (bases 8-16 have fewer)
 
 
 class YamlInputError(ValueError):
@@ -98,18 +123,22 @@ class YamlInputError(ValueError):
         where = str(file) if file is not None else "<yaml>"
         if self.line is not None:
             where += f":{self.line}"
-        return f"{where}: {self.field}: {self.message}" if self.field else f"{where}: {self.message}"
+        return (
+            f"{where}: {self.field}: {self.message}" if self.field else f"{where}: {self.message}"
+        )
 
 
 @dataclass(frozen=True)
 class Document:
     """A document read: the data, and the composed node tree (for the lines of fields)."""
+
     data: YamlValue
     root: Node | None
 
 
 # --------------------------------------------------------------------------------------------
 # bytes -> text
+
 
 def decode(raw: bytes, max_bytes: int = MAX_BYTES) -> str:
     """UTF-8 text of a file's bytes, or YamlInputError (too large, not UTF-8, binary)."""
@@ -118,8 +147,11 @@ def decode(raw: bytes, max_bytes: int = MAX_BYTES) -> str:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise YamlInputError(f"not UTF-8 text (byte 0x{raw[e.start]:02X} at offset {e.start}): "
-                             f"a YAML file is UTF-8 text", raw[:e.start].count(b"\n") + 1) from None
+        raise YamlInputError(
+            f"not UTF-8 text (byte 0x{raw[e.start]:02X} at offset {e.start}): "
+            f"a YAML file is UTF-8 text",
+            raw[: e.start].count(b"\n") + 1,
+        ) from None
     check_text(text)
     return text
 
@@ -130,9 +162,11 @@ def check_text(text: str) -> None:
     if m is not None:
         line = text.count("\n", 0, m.start()) + 1
         col = m.start() - (text.rfind("\n", 0, m.start()) + 1) + 1
-        raise YamlInputError(f"binary content: character U+{ord(m.group()):04X} at column {col} "
-                             f"is not text (only UTF-8 text, tabs and line breaks are allowed)",
-                             line)
+        raise YamlInputError(
+            f"binary content: character U+{ord(m.group()):04X} at column {col} "
+            f"is not text (only UTF-8 text, tabs and line breaks are allowed)",
+            line,
+        )
 
 
 def read_text(path: str | Path, max_bytes: int = MAX_BYTES) -> str:
@@ -146,6 +180,7 @@ def read_text(path: str | Path, max_bytes: int = MAX_BYTES) -> str:
 
 # --------------------------------------------------------------------------------------------
 # text -> document
+
 
 def field_name(loc: Sequence[str | int]) -> str:
     """("sweeps", 0, "values") -> "sweeps[0].values"."""
@@ -162,7 +197,9 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
     """libyaml's (or PyYAML's) parser, PyYAML's composer with the checks of this module before
     every node, PyYAML's safe constructor."""
 
-    def __init__(self, text: str, max_depth: int, max_nodes: int, allow_inf: frozenset[str]) -> None:
+    def __init__(
+        self, text: str, max_depth: int, max_nodes: int, allow_inf: frozenset[str]
+    ) -> None:
         _Parser.__init__(self, text)
         SafeConstructor.__init__(self)
         Resolver.__init__(self)
@@ -175,35 +212,50 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
         self._depth = 0
 
     def _fail(self, message: str, mark: yaml.Mark | None, loc: Sequence[str | int]) -> NoReturn:
-        raise YamlInputError(message, mark.line + 1 if mark is not None else None,
-                             field_name(loc) or "(document)")
+        raise YamlInputError(
+            message, mark.line + 1 if mark is not None else None, field_name(loc) or "(document)"
+        )
 
     def compose_node(self, parent: Node | None, index: Node | int | None) -> Node:
         event = self.peek_event()
-        if isinstance(index, int):                  # an item of a list
+        if isinstance(index, int):  # an item of a list
             loc = [*self._path, index]
-        elif isinstance(index, ScalarNode):         # the value of a key
+        elif isinstance(index, ScalarNode):  # the value of a key
             loc = [*self._path, index.value]
-        elif isinstance(index, Node):               # the value of a complex key
+        elif isinstance(index, Node):  # the value of a complex key
             loc = [*self._path, "?"]
-        else:                                       # the document, or a key
+        else:  # the document, or a key
             loc = list(self._path)
         if isinstance(event, AliasEvent):
-            self._fail(f"YAML alias *{event.anchor} is not allowed: write the value out (these "
-                       f"files are read without anchors and aliases)", event.start_mark, loc)
+            self._fail(
+                f"YAML alias *{event.anchor} is not allowed: write the value out (these "
+                f"files are read without anchors and aliases)",
+                event.start_mark,
+                loc,
+            )
         if event.anchor is not None:
-            self._fail(f"YAML anchor &{event.anchor} is not allowed: write the value out where "
-                       f"it is used (these files are read without anchors and aliases)",
-                       event.start_mark, loc)
+            self._fail(
+                f"YAML anchor &{event.anchor} is not allowed: write the value out where "
+                f"it is used (these files are read without anchors and aliases)",
+                event.start_mark,
+                loc,
+            )
         self._nodes += 1
         if self._nodes > self._max_nodes:
-            self._fail(f"more than {self._max_nodes} values (keys, values and items of lists "
-                       f"together): at most {self._max_nodes} are allowed", event.start_mark, loc)
+            self._fail(
+                f"more than {self._max_nodes} values (keys, values and items of lists "
+                f"together): at most {self._max_nodes} are allowed",
+                event.start_mark,
+                loc,
+            )
         collection = isinstance(event, (MappingStartEvent, SequenceStartEvent))
         if collection and self._depth >= self._max_depth:
-            self._fail(f"nested more than {self._max_depth} levels deep (mappings and lists "
-                       f"inside one another): at most {self._max_depth} are allowed",
-                       event.start_mark, loc)
+            self._fail(
+                f"nested more than {self._max_depth} levels deep (mappings and lists "
+                f"inside one another): at most {self._max_depth} are allowed",
+                event.start_mark,
+                loc,
+            )
         outer = self._path
         self._path = loc
         self._depth += collection
@@ -213,9 +265,13 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
             self._depth -= collection
             self._path = outer
         if node.tag not in _PLAIN_TAGS:
-            self._fail(f"YAML tag {node.tag.replace('tag:yaml.org,2002:', '!!')} is not allowed: "
-                       f"these files are read with a safe loader (plain mappings, lists, text, "
-                       f"numbers, true/false only)", node.start_mark, loc)
+            self._fail(
+                f"YAML tag {node.tag.replace('tag:yaml.org,2002:', '!!')} is not allowed: "
+                f"these files are read with a safe loader (plain mappings, lists, text, "
+                f"numbers, true/false only)",
+                node.start_mark,
+                loc,
+            )
         if isinstance(node, ScalarNode):
             self._check_scalar(node, loc)
         elif isinstance(node, MappingNode):
@@ -228,40 +284,55 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
                 return
             digits = node.value.lstrip("+-").replace("_", "")
             if len(digits) > _INT_DIGITS:
-                self._fail(f"integer {node.value[:24]}... is too large (at most {MAX_INT})",
-                           node.start_mark, loc)
+                self._fail(
+                    f"integer {node.value[:24]}... is too large (at most {MAX_INT})",
+                    node.start_mark,
+                    loc,
+                )
             value = self._construct(node, loc)
             if isinstance(value, int) and abs(value) > MAX_INT:
-                self._fail(f"integer {node.value} is too large (at most {MAX_INT})",
-                           node.start_mark, loc)
+                self._fail(
+                    f"integer {node.value} is too large (at most {MAX_INT})", node.start_mark, loc
+                )
         elif node.tag == _FLOAT_TAG:
-            if _SURELY_FINITE.fullmatch(node.value):   # most numbers: no need to build them here
+            if _SURELY_FINITE.fullmatch(node.value):  # most numbers: no need to build them here
                 return
             value = self._construct(node, loc)
             if isinstance(value, float) and not math.isfinite(value):
                 fld = field_name(loc)
                 if not (value == math.inf and fld in self._allow_inf):
-                    self._fail(f"{node.value} is not a finite number: NaN and infinity are not "
-                               f"allowed{' (only inf)' if fld in self._allow_inf else ''}; give a "
-                               f"number between -1.0e+308 and 1.0e+308", node.start_mark, loc)
-        elif node.tag != _STR_TAG:                  # bool, null, timestamp: readable here
+                    self._fail(
+                        f"{node.value} is not a finite number: NaN and infinity are not "
+                        f"allowed{' (only inf)' if fld in self._allow_inf else ''}; give a "
+                        f"number between -1.0e+308 and 1.0e+308",
+                        node.start_mark,
+                        loc,
+                    )
+        elif node.tag != _STR_TAG:  # bool, null, timestamp: readable here
             self._construct(node, loc)
-        elif (node.style in (None, "")                # plain, not quoted (libyaml says "")
-              and _EXPONENT_TEXT.fullmatch(node.value.strip())):
+        elif (
+            node.style in (None, "")  # plain, not quoted (libyaml says "")
+            and _EXPONENT_TEXT.fullmatch(node.value.strip())
+        ):
             try:
                 big = not math.isfinite(float(node.value.replace("_", "")))
             except ValueError:
                 big = False
             if big:
-                self._fail(f"{node.value} is not a finite number (it overflows a float): give a "
-                           f"number between -1.0e+308 and 1.0e+308", node.start_mark, loc)
+                self._fail(
+                    f"{node.value} is not a finite number (it overflows a float): give a "
+                    f"number between -1.0e+308 and 1.0e+308",
+                    node.start_mark,
+                    loc,
+                )
 
     def _construct(self, node: ScalarNode, loc: list[str | int]) -> YamlValue:
         try:
             return self.construct_object(node)
         except (ValueError, OverflowError, yaml.YAMLError):
-            self._fail(f"{node.value!r} is not a valid {node.tag.rsplit(':', 1)[-1]}",
-                       node.start_mark, loc)
+            self._fail(
+                f"{node.value!r} is not a valid {node.tag.rsplit(':', 1)[-1]}", node.start_mark, loc
+            )
 
     def _check_keys(self, node: MappingNode, loc: list[str | int]) -> None:
         seen: set[str] = set()
@@ -269,13 +340,20 @@ class _StrictLoader(Composer, _Parser, SafeConstructor, Resolver):
             if not isinstance(k, ScalarNode):
                 continue
             if k.value in seen:
-                self._fail(f"key '{k.value}' appears twice in one mapping", k.start_mark,
-                           [*loc, k.value])
+                self._fail(
+                    f"key '{k.value}' appears twice in one mapping", k.start_mark, [*loc, k.value]
+                )
             seen.add(k.value)
 
 
-def load_text(text: str, *, max_depth: int = MAX_DEPTH, allow_inf: Sequence[str] = (),
-              max_bytes: int = MAX_BYTES, max_nodes: int = MAX_NODES) -> Document:
+def load_text(
+    text: str,
+    *,
+    max_depth: int = MAX_DEPTH,
+    allow_inf: Sequence[str] = (),
+    max_bytes: int = MAX_BYTES,
+    max_nodes: int = MAX_NODES,
+) -> Document:
     """Parse one YAML document with every check of this module. `allow_inf`: fields (as
     `field_name` writes them) where `.inf` is a legitimate value. YamlInputError otherwise."""
     if len(text) > max_bytes:
@@ -321,9 +399,11 @@ def _syntax_error(e: yaml.YAMLError, text: str) -> YamlInputError:
     line = mark.line + 1 if mark is not None else None
     problem = getattr(e, "problem", None) or str(e)
     context, cmark = getattr(e, "context", None), getattr(e, "context_mark", None)
-    if "nesting depth" in problem:     # libyaml's own bound (1000), above ours
-        problem = (f"nested too deep (mappings and lists inside one another): at most "
-                   f"{MAX_DEPTH} levels are allowed")
+    if "nesting depth" in problem:  # libyaml's own bound (1000), above ours
+        problem = (
+            f"nested too deep (mappings and lists inside one another): at most "
+            f"{MAX_DEPTH} levels are allowed"
+        )
         context = None
     fld = ""
     if context and cmark is not None and cmark is not mark:

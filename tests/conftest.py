@@ -8,6 +8,7 @@ recorded exchanges. The marker is set here from the tables below (by what each t
 measured duration), never by hand in the test files, so a test moved between files keeps its lane
 by a one-line change here. `pytest -q` runs both lanes.
 """
+
 from __future__ import annotations
 
 import ast
@@ -19,65 +20,69 @@ import pytest
 TESTS = Path(__file__).resolve().parent
 
 #: Whole folders and modules (paths relative to tests/) in the system lane.
-SYSTEM_MODULES: frozenset[str] = frozenset({
-    "rig/cli/",                          # `rig` subprocesses and full runs on the simulated rig
-    "drivers/bench/test_rig.py",               # the assembled simulated Rig, its process and ptys
-    "drivers/canopen/test_hub.py",        # the simulated bus served as socketcand on 127.0.0.1
-    "drivers/flowmeter/test_sim.py",  # the simulated meter on a pty (raw frames, pymodbus)
-    "drivers/siggen/test_sim.py",    # the simulated generator over TCP, a VISA client
-    "model/test_compile.py",             # compiles the model in fresh interpreters
-    "rig/live/test_stream.py",           # the rerun stream and its process
-    "rig/live/test_twin.py",             # the model twin's process beside the simulated rig
-    "rig/live/test_residuals.py",        # runs with the twin, residual trips
-    "rig/offline/test_report.py",        # renders the report (headless Chromium)
-    "rig/offline/test_export.py",        # runs a session, then `rig export` (and readers)
-    "rig/offline/test_fit.py",           # sessions recorded on the simulated rig, fitted
-    "rig/offline/test_trend.py",         # several sessions run by the Runner
-    "rig/offline/test_executor.py",      # local worker processes and a dask cluster
-    "rig/run/test_fault_schedule.py",    # `rig run` with scheduled faults
-    "rig/run/test_soak.py",              # 310 steps on the simulated rig (--fast), RSS sampled
-    "rig/session/test_disk.py",          # a run that fills a small file system
-})
+SYSTEM_MODULES: frozenset[str] = frozenset(
+    {
+        "rig/cli/",  # `rig` subprocesses and full runs on the simulated rig
+        "drivers/bench/test_rig.py",  # the assembled simulated Rig, its process and ptys
+        "drivers/canopen/test_hub.py",  # the simulated bus served as socketcand on 127.0.0.1
+        "drivers/flowmeter/test_sim.py",  # the simulated meter on a pty (raw frames, pymodbus)
+        "drivers/siggen/test_sim.py",  # the simulated generator over TCP, a VISA client
+        "model/test_compile.py",  # compiles the model in fresh interpreters
+        "rig/live/test_stream.py",  # the rerun stream and its process
+        "rig/live/test_twin.py",  # the model twin's process beside the simulated rig
+        "rig/live/test_residuals.py",  # runs with the twin, residual trips
+        "rig/offline/test_report.py",  # renders the report (headless Chromium)
+        "rig/offline/test_export.py",  # runs a session, then `rig export` (and readers)
+        "rig/offline/test_fit.py",  # sessions recorded on the simulated rig, fitted
+        "rig/offline/test_trend.py",  # several sessions run by the Runner
+        "rig/offline/test_executor.py",  # local worker processes and a dask cluster
+        "rig/run/test_fault_schedule.py",  # `rig run` with scheduled faults
+        "rig/run/test_soak.py",  # 310 steps on the simulated rig (--fast), RSS sampled
+        "rig/session/test_disk.py",  # a run that fills a small file system
+    }
+)
 
 #: Single tests (tests/-relative module path :: function name) in the system lane, from modules
 #: that are otherwise fast.
-SYSTEM_TESTS: frozenset[str] = frozenset({
-    "drivers/canopen/test_master_on_hub.py::test_real_bus_kwargs_and_a_bus_that_cannot_open",
-    "drivers/canopen/test_master_on_hub.py::test_sync_timer_and_timebase_by_interface",
-    "drivers/canopen/test_master_on_hub.py::test_listener_sees_sync_from_another_bus_only",
-    "drivers/bench/test_riglike.py::test_instances_conform",            # opens the simulated Rig
-    # the SYNC producer against the wall clock (real-time timing)
-    "drivers/canopen/test_master.py::test_sync_real_time_never_waits_and_does_not_drift",
-    "drivers/canopen/test_master.py::test_sync_catches_up_after_a_stall_without_skipping_or_bursting",
-    "drivers/canopen/test_master.py::test_sync_skips_slots_after_a_long_stall",
-    "drivers/canopen/test_master.py::test_sync_periodic_timer_uses_python_can_send_periodic",
-    "drivers/canopen/test_master_on_hub.py::test_real_time_on_the_bus_order_every_sample_at_its_sync_time",
-    "drivers/canopen/test_master_on_hub.py::test_adapter_clock_stamps_mapped_by_the_estimated_offset",
-    # the driver against the simulated meter or generator on a pty or a socket
-    "drivers/flowmeter/test_driver.py::test_sim_sitrans_preset_end_to_end",
-    "drivers/flowmeter/test_driver.py::test_legacy_rig_settings_agree_between_driver_and_sim",
-    "drivers/flowmeter/test_driver.py::test_rig_file_map_against_the_simulated_promass",
-    "drivers/siggen/test_driver.py::test_siggen_sim_settings_conflict_raises_and_leaves_state",
-    "drivers/siggen/test_driver.py::test_siggen_over_tcp_socket_url",
-    "drivers/simkit/test_plant.py::test_real_time_thread_keeps_ahead_of_the_wall_clock",
-    # real-time gaps of a threaded simulated node (40 ms EMCY repeats within 30-70 ms): flaked under load
-    "drivers/canopen/test_products.py::test_jumo_status_and_emcy_repeat",
-    "drivers/canopen/test_master_on_hub.py::test_emcy_flags_a_channel_until_the_error_reset",
-    "drivers/bench/test_riglike.py::test_a_type_checker_agrees",        # mypy in a subprocess
-    "rig/run/test_protocol.py::test_cli_subprocess_exit_code",
-    "rig/run/test_runner.py::test_trip_on_the_simulated_rig_puts_it_in_the_safe_state",
-    "rig/run/test_runner.py::test_prompts_on_the_simulated_rig_set_the_plant",
-    "rig/run/test_runner.py::test_a_ramp_longer_than_its_settle_delays_the_measurement",  # 10 s
-    "rig/run/test_shipped_sweeps.py::test_bias_sweep_follows_the_model_and_peaks_at_2_25_to_2_5_V",
-    "rig/run/test_shipped_sweeps.py::test_accumulator_sweep_follows_the_model_and_falls_with_the_pre_charge",
-    "rig/session/test_store.py::test_kill_9_leaves_a_readable_file",
-    "rig/session/test_store.py::test_kill_9_while_creating_leaves_no_broken_session",
-    "rig/session/test_files.py::test_h5dump_and_h5ls_read_a_real_session",
-    "rig/session/test_files.py::test_recover_clears_the_flag_of_a_session_killed_with_sigkill",
-    "rig/session/test_files.py::test_rig_sessions_recovers_crashed_sessions_and_says_so",
-    "rig/session/test_files.py::test_rig_sessions_removes_what_killed_writers_left",
-    "rig/session/test_files.py::test_untrusted_files_give_one_line_and_exit_2",
-})
+SYSTEM_TESTS: frozenset[str] = frozenset(
+    {
+        "drivers/canopen/test_master_on_hub.py::test_real_bus_kwargs_and_a_bus_that_cannot_open",
+        "drivers/canopen/test_master_on_hub.py::test_sync_timer_and_timebase_by_interface",
+        "drivers/canopen/test_master_on_hub.py::test_listener_sees_sync_from_another_bus_only",
+        "drivers/bench/test_riglike.py::test_instances_conform",  # opens the simulated Rig
+        # the SYNC producer against the wall clock (real-time timing)
+        "drivers/canopen/test_master.py::test_sync_real_time_never_waits_and_does_not_drift",
+        "drivers/canopen/test_master.py::test_sync_catches_up_after_a_stall_without_skipping_or_bursting",
+        "drivers/canopen/test_master.py::test_sync_skips_slots_after_a_long_stall",
+        "drivers/canopen/test_master.py::test_sync_periodic_timer_uses_python_can_send_periodic",
+        "drivers/canopen/test_master_on_hub.py::test_real_time_on_the_bus_order_every_sample_at_its_sync_time",
+        "drivers/canopen/test_master_on_hub.py::test_adapter_clock_stamps_mapped_by_the_estimated_offset",
+        # the driver against the simulated meter or generator on a pty or a socket
+        "drivers/flowmeter/test_driver.py::test_sim_sitrans_preset_end_to_end",
+        "drivers/flowmeter/test_driver.py::test_legacy_rig_settings_agree_between_driver_and_sim",
+        "drivers/flowmeter/test_driver.py::test_rig_file_map_against_the_simulated_promass",
+        "drivers/siggen/test_driver.py::test_siggen_sim_settings_conflict_raises_and_leaves_state",
+        "drivers/siggen/test_driver.py::test_siggen_over_tcp_socket_url",
+        "drivers/simkit/test_plant.py::test_real_time_thread_keeps_ahead_of_the_wall_clock",
+        # real-time gaps of a threaded simulated node (40 ms EMCY repeats within 30-70 ms): flaked under load
+        "drivers/canopen/test_products.py::test_jumo_status_and_emcy_repeat",
+        "drivers/canopen/test_master_on_hub.py::test_emcy_flags_a_channel_until_the_error_reset",
+        "drivers/bench/test_riglike.py::test_a_type_checker_agrees",  # mypy in a subprocess
+        "rig/run/test_protocol.py::test_cli_subprocess_exit_code",
+        "rig/run/test_runner.py::test_trip_on_the_simulated_rig_puts_it_in_the_safe_state",
+        "rig/run/test_runner.py::test_prompts_on_the_simulated_rig_set_the_plant",
+        "rig/run/test_runner.py::test_a_ramp_longer_than_its_settle_delays_the_measurement",  # 10 s
+        "rig/run/test_shipped_sweeps.py::test_bias_sweep_follows_the_model_and_peaks_at_2_25_to_2_5_V",
+        "rig/run/test_shipped_sweeps.py::test_accumulator_sweep_follows_the_model_and_falls_with_the_pre_charge",
+        "rig/session/test_store.py::test_kill_9_leaves_a_readable_file",
+        "rig/session/test_store.py::test_kill_9_while_creating_leaves_no_broken_session",
+        "rig/session/test_files.py::test_h5dump_and_h5ls_read_a_real_session",
+        "rig/session/test_files.py::test_recover_clears_the_flag_of_a_session_killed_with_sigkill",
+        "rig/session/test_files.py::test_rig_sessions_recovers_crashed_sessions_and_says_so",
+        "rig/session/test_files.py::test_rig_sessions_removes_what_killed_writers_left",
+        "rig/session/test_files.py::test_untrusted_files_give_one_line_and_exit_2",
+    }
+)
 
 
 #: Fixtures that put the simulated instrument on a pty against its driver, or run the real plant:
@@ -90,8 +95,9 @@ SYSTEM_FIXTURES: frozenset[str] = frozenset({"sim_amp", "sim_meter", "sim_gen", 
 def _test_names(module: Path) -> frozenset[str]:
     """The test functions and methods defined in a test module."""
     tree = ast.parse(module.read_text(encoding="utf-8"))
-    return frozenset(n.name for n in ast.walk(tree)
-                     if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef))
+    return frozenset(
+        n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)
+    )
 
 
 def _check_tables() -> None:
@@ -103,17 +109,19 @@ def _check_tables() -> None:
         if not (TESTS / module).is_file() or name not in _test_names(TESTS / module):
             stale.append(entry)
     if stale:
-        raise pytest.UsageError("tests/conftest.py names tests that do not exist: "
-                                + ", ".join(sorted(stale)))
+        raise pytest.UsageError(
+            "tests/conftest.py names tests that do not exist: " + ", ".join(sorted(stale))
+        )
 
 
 def is_system(module: str, name: str, fixtures: frozenset[str] = frozenset()) -> bool:
     """module: the test file relative to tests/ (posix); name: the test function's name;
     fixtures: the fixtures it requests."""
-    return (f"{module}::{name}" in SYSTEM_TESTS
-            or bool(fixtures & SYSTEM_FIXTURES)
-            or any(module == m or (m.endswith("/") and module.startswith(m))
-                   for m in SYSTEM_MODULES))
+    return (
+        f"{module}::{name}" in SYSTEM_TESTS
+        or bool(fixtures & SYSTEM_FIXTURES)
+        or any(module == m or (m.endswith("/") and module.startswith(m)) for m in SYSTEM_MODULES)
+    )
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -121,7 +129,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         try:
             module = item.path.resolve().relative_to(TESTS).as_posix()
-        except ValueError:               # not under tests/
+        except ValueError:  # not under tests/
             continue
         if isinstance(item, pytest.Function):
             name, fixtures = item.originalname, frozenset(item.fixturenames)

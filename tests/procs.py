@@ -1,5 +1,6 @@
 """Process helpers for tests that check what a rig leaves running (Linux /proc), and a rig run
 in a subprocess with its output lines timed."""
+
 from __future__ import annotations
 
 import os
@@ -93,22 +94,35 @@ class RigRun:
     be found, and the terminal's Ctrl-C, sent to its process group, simulated), its stdout and
     stderr read line by line with their arrival times."""
 
-    def __init__(self, args: list, cwd: str | os.PathLike, env: dict[str, str] | None = None,
-                 command: tuple[str, ...] = ("-m", "rig.cli.run")) -> None:
+    def __init__(
+        self,
+        args: list,
+        cwd: str | os.PathLike,
+        env: dict[str, str] | None = None,
+        command: tuple[str, ...] = ("-m", "rig.cli.run"),
+    ) -> None:
         # this checkout's code, whatever is installed
         repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         path = os.pathsep.join(p for p in (repo, os.environ.get("PYTHONPATH", "")) if p)
         env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=path, **(env or {}))
         self.t0 = time.monotonic()
-        self.p = subprocess.Popen([sys.executable, *command, *map(str, args)],
-                                  cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                  text=True, env=env, start_new_session=True)
+        self.p = subprocess.Popen(
+            [sys.executable, *command, *map(str, args)],
+            cwd=cwd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            start_new_session=True,
+        )
         self.pid = self.p.pid
         self.out: list[tuple[float, str]] = []
         self.err: list[tuple[float, str]] = []
         self._new = threading.Condition()
-        self._readers = [threading.Thread(target=self._read, args=(s, d), daemon=True)
-                         for s, d in ((self.p.stdout, self.out), (self.p.stderr, self.err))]
+        self._readers = [
+            threading.Thread(target=self._read, args=(s, d), daemon=True)
+            for s, d in ((self.p.stdout, self.out), (self.p.stderr, self.err))
+        ]
         for t in self._readers:
             t.start()
         self.exit_t: float | None = None
@@ -137,13 +151,17 @@ class RigRun:
             while not any(rx.search(line) for _, line in lines):
                 if self.p.poll() is not None and not any(t.is_alive() for t in self._readers):
                     break
-                if (not self._new.wait(max(0.0, min(0.1, deadline - time.monotonic())))
-                        and time.monotonic() >= deadline):
+                if (
+                    not self._new.wait(max(0.0, min(0.1, deadline - time.monotonic())))
+                    and time.monotonic() >= deadline
+                ):
                     break
             else:
                 return
         self.kill()
-        raise AssertionError(f"{pattern!r} not seen; stdout:\n{self.stdout}\nstderr:\n{self.stderr}")
+        raise AssertionError(
+            f"{pattern!r} not seen; stdout:\n{self.stdout}\nstderr:\n{self.stderr}"
+        )
 
     def wait_child(self, name: str, timeout_s: float) -> int:
         """Until a process named `name` runs in the run's session; its pid."""
@@ -156,7 +174,9 @@ class RigRun:
                 break
             time.sleep(0.01)
         self.kill()
-        raise AssertionError(f"no process {name!r} seen; stdout:\n{self.stdout}\nstderr:\n{self.stderr}")
+        raise AssertionError(
+            f"no process {name!r} seen; stdout:\n{self.stdout}\nstderr:\n{self.stderr}"
+        )
 
     def signal(self, sig: int, group: bool = False) -> None:
         """To the rig's process, or (group) to its process group, as the terminal's Ctrl-C."""
@@ -171,8 +191,9 @@ class RigRun:
             rc = self.p.wait(timeout_s)
         except subprocess.TimeoutExpired:
             self.kill()
-            raise AssertionError(f"no exit within {timeout_s} s; stdout:\n{self.stdout}\n"
-                                 f"stderr:\n{self.stderr}") from None
+            raise AssertionError(
+                f"no exit within {timeout_s} s; stdout:\n{self.stdout}\nstderr:\n{self.stderr}"
+            ) from None
         self.exit_t = time.monotonic()
         for t in self._readers:
             t.join(2.0)
@@ -192,6 +213,7 @@ def sleeper(parent_pid: int, pdeath: bool) -> None:
     """A child's entry for tests/rig/cli/test_children.py: set up as the rig's children are, then
     wait for ever."""
     from drivers.core.children import child_init
+
     child_init(parent_pid, pdeath=pdeath, name="test-sleeper")
     while True:
         time.sleep(1.0)

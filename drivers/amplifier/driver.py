@@ -45,6 +45,7 @@ Errors: `InstrumentTimeout` (no or incomplete reply), `ProtocolError` (malformed
 reply; subclasses `UnknownCommand` for 0xFE and `FrameDropped` for 0xFD), `InstrumentFault`
 (fault bits set, interlock open, a relay that did not follow; `.faults` names the bits).
 """
+
 from __future__ import annotations
 
 import time
@@ -58,18 +59,19 @@ from drivers.core.transport import Transport, drain, open_serial
 
 BAUDRATE = 9600
 DEFAULT_ADDRESS = 1
-BROADCAST_ADDRESS = 100            # answered by every amplifier [C]
-FRAME_TIMER_S = 0.5                # the amplifier drops a frame not complete after this [C]
-DEFAULT_TIMEOUT_S = 0.6            # > FRAME_TIMER_S, so that a 0xFD arrives within one read
-REPLY_FRAME_TIMEOUT = 0xFD         # "frame not complete within 500 ms" [C]
-REPLY_UNKNOWN = 0xFE               # "unknown command" [C]
-AMPLIFIER_TYPE = 0x10              # the answer of 0x14 for an A1230 [C]
-MAX_FOREIGN_FRAMES = 8             # foreign-address frames skipped while waiting for ours
+BROADCAST_ADDRESS = 100  # answered by every amplifier [C]
+FRAME_TIMER_S = 0.5  # the amplifier drops a frame not complete after this [C]
+DEFAULT_TIMEOUT_S = 0.6  # > FRAME_TIMER_S, so that a 0xFD arrives within one read
+REPLY_FRAME_TIMEOUT = 0xFD  # "frame not complete within 500 ms" [C]
+REPLY_UNKNOWN = 0xFE  # "unknown command" [C]
+AMPLIFIER_TYPE = 0x10  # the answer of 0x14 for an A1230 [C]
+MAX_FOREIGN_FRAMES = 8  # foreign-address frames skipped while waiting for ours
 
 
 @dataclass(frozen=True)
 class Command:
     """One entry of the command table: request data bytes, reply data bytes, meaning."""
+
     code: int
     data_len: int
     reply_len: int
@@ -85,33 +87,52 @@ class Command:
 
 
 COMMANDS: dict[str, Command] = {
-    "status":             Command(0x01, 0, 1, "status byte (STATUS_BITS)"),
-    "input_50":           Command(0x02, 1, 0, "50 Ω input relay: 0 off, 1 on"),
-    "input_100k":         Command(0x03, 1, 0, "100 kΩ input relay: 0 off, 1 on"),
-    "output":             Command(0x04, 1, 0, "output relay (start/stop): 0 off, 1 on"),
-    "operating_voltage":  Command(0x05, 1, 0, "operating voltage: 0 low, 1 high, 2 only UB+ (rest not documented)"),
-    "temperature":        Command(0x06, 0, 1, "heat-sink temperature, 1 byte °C [A]"),
-    "power_loss":         Command(0x08, 0, 1, "average power loss, % of the threshold"),
-    "errors":             Command(0x09, 0, 1, "error byte (ERROR_BITS)"),
-    "set_start_config":   Command(0x10, 1, 0, "start configuration: b0 50 Ω, b1 100 kΩ, b2 +supply high, b3 −supply high"),
-    "start_config":       Command(0x11, 0, 1, "start configuration query (default 0x0C)"),
-    "set_address":        Command(0x12, 1, 0, "device address 1..99"),
-    "address":            Command(0x13, 0, 1, "device address query"),
-    "type":               Command(0x14, 0, 1, "amplifier type (0x10)"),
-    "firmware":           Command(0x15, 0, 1, "firmware revision"),
-    "hardware":           Command(0x17, 0, 1, "hardware revision query (0x21 = 2.1); 0x16 is never sent"),
+    "status": Command(0x01, 0, 1, "status byte (STATUS_BITS)"),
+    "input_50": Command(0x02, 1, 0, "50 Ω input relay: 0 off, 1 on"),
+    "input_100k": Command(0x03, 1, 0, "100 kΩ input relay: 0 off, 1 on"),
+    "output": Command(0x04, 1, 0, "output relay (start/stop): 0 off, 1 on"),
+    "operating_voltage": Command(
+        0x05, 1, 0, "operating voltage: 0 low, 1 high, 2 only UB+ (rest not documented)"
+    ),
+    "temperature": Command(0x06, 0, 1, "heat-sink temperature, 1 byte °C [A]"),
+    "power_loss": Command(0x08, 0, 1, "average power loss, % of the threshold"),
+    "errors": Command(0x09, 0, 1, "error byte (ERROR_BITS)"),
+    "set_start_config": Command(
+        0x10, 1, 0, "start configuration: b0 50 Ω, b1 100 kΩ, b2 +supply high, b3 −supply high"
+    ),
+    "start_config": Command(0x11, 0, 1, "start configuration query (default 0x0C)"),
+    "set_address": Command(0x12, 1, 0, "device address 1..99"),
+    "address": Command(0x13, 0, 1, "device address query"),
+    "type": Command(0x14, 0, 1, "amplifier type (0x10)"),
+    "firmware": Command(0x15, 0, 1, "firmware revision"),
+    "hardware": Command(0x17, 0, 1, "hardware revision query (0x21 = 2.1); 0x16 is never sent"),
     "set_interlock_mode": Command(0x53, 1, 0, "interlock mode: 0 latching, 1 live"),
-    "interlock_reset":    Command(0x54, 1, 0, "interlock reset: 0 resets a latched trip"),
-    "interlock_mode":     Command(0x55, 0, 1, "interlock mode query: 0 latching, 1 live, 2 off"),
-    "interlock_signal":   Command(0x56, 0, 1, "interlock signal: 0 off, 1 on (open)"),
+    "interlock_reset": Command(0x54, 1, 0, "interlock reset: 0 resets a latched trip"),
+    "interlock_mode": Command(0x55, 0, 1, "interlock mode query: 0 latching, 1 live, 2 off"),
+    "interlock_signal": Command(0x56, 0, 1, "interlock signal: 0 off, 1 on (open)"),
 }
 BY_CODE: dict[int, Command] = {c.code: c for c in COMMANDS.values()}
 
-STATUS_BITS = {0: "ready", 1: "overload_shutdown", 2: "over_temperature", 3: "output_relay",
-               4: "input_50_relay", 5: "input_100k_relay", 6: "supply_pos_high", 7: "supply_neg_high"}
-ERROR_BITS = {0: "short_circuit", 1: "overcurrent_pos", 2: "overcurrent_neg", 3: "power_loss_pos",
-              4: "power_loss_neg", 5: "heatsink_overtemp", 6: "transformer_overtemp",
-              7: "hardware_failure"}
+STATUS_BITS = {
+    0: "ready",
+    1: "overload_shutdown",
+    2: "over_temperature",
+    3: "output_relay",
+    4: "input_50_relay",
+    5: "input_100k_relay",
+    6: "supply_pos_high",
+    7: "supply_neg_high",
+}
+ERROR_BITS = {
+    0: "short_circuit",
+    1: "overcurrent_pos",
+    2: "overcurrent_neg",
+    3: "power_loss_pos",
+    4: "power_loss_neg",
+    5: "heatsink_overtemp",
+    6: "transformer_overtemp",
+    7: "hardware_failure",
+}
 ST_READY, ST_OVERLOAD, ST_OVERTEMP, ST_OUTPUT, ST_IN50, ST_IN100K = (1 << b for b in range(6))
 INTERLOCK_MODES = {0: "latching", 1: "live", 2: "off"}
 
@@ -157,36 +178,56 @@ def _revision(byte: int) -> str:
 @dataclass(frozen=True)
 class AmplifierState:
     """What the amplifier reports over USB (0x01, 0x09, 0x06, 0x56) at rig time t_s."""
+
     t_s: float
-    enabled: bool                              # output relay closed (status b3)
-    input: Literal["100k", "50"] | None        # the input relay closed (None: neither; both → "50")
-    faults: tuple[str, ...]                    # 0x09 error bits + status b1/b2 names
-    status: int                                # the raw 0x01 byte
-    temperature_c: int                         # heat-sink temperature [°C]
-    interlock: bool                            # interlock signal on (open: output blocked)
+    enabled: bool  # output relay closed (status b3)
+    input: Literal["100k", "50"] | None  # the input relay closed (None: neither; both → "50")
+    faults: tuple[str, ...]  # 0x09 error bits + status b1/b2 names
+    status: int  # the raw 0x01 byte
+    temperature_c: int  # heat-sink temperature [°C]
+    interlock: bool  # interlock signal on (open: output blocked)
 
 
 class Amplifier:
     """A HUBERT A1230 at `address` on a pyserial-like transport (9600 8N1)."""
 
-    def __init__(self, transport: Transport, clock: RigClock, *, name: str = "amplifier",
-                 address: int = DEFAULT_ADDRESS) -> None:
+    def __init__(
+        self,
+        transport: Transport,
+        clock: RigClock,
+        *,
+        name: str = "amplifier",
+        address: int = DEFAULT_ADDRESS,
+    ) -> None:
         if not (1 <= address <= 99 or address == BROADCAST_ADDRESS):
-            raise ValueError(f"amplifier address {address} outside 1..99 (or 100 = every amplifier)")
+            raise ValueError(
+                f"amplifier address {address} outside 1..99 (or 100 = every amplifier)"
+            )
         self.transport = transport
         self.clock = clock
         self.name = name
         self.address = address
-        self.retries = 0                       # requests sent a second time (0xFD, truncated reply)
-        self.skipped_frames = 0                # foreign-address frames ignored
+        self.retries = 0  # requests sent a second time (0xFD, truncated reply)
+        self.skipped_frames = 0  # foreign-address frames ignored
 
     @classmethod
-    def open(cls, port: str, clock: RigClock, *, baudrate: int = BAUDRATE,
-             timeout_s: float = DEFAULT_TIMEOUT_S, address: int = DEFAULT_ADDRESS,
-             name: str = "amplifier") -> Amplifier:
+    def open(
+        cls,
+        port: str,
+        clock: RigClock,
+        *,
+        baudrate: int = BAUDRATE,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        address: int = DEFAULT_ADDRESS,
+        name: str = "amplifier",
+    ) -> Amplifier:
         """Open the amplifier's virtual COM port (a device path, pty path or pyserial URL)."""
-        return cls(open_serial(port, baudrate=baudrate, timeout_s=timeout_s), clock,
-                   name=name, address=address)
+        return cls(
+            open_serial(port, baudrate=baudrate, timeout_s=timeout_s),
+            clock,
+            name=name,
+            address=address,
+        )
 
     # ------------------------------------------------------------------ framing
     def request(self, name: str, value: int | None = None) -> bytes:
@@ -227,47 +268,73 @@ class Amplifier:
             if not first:
                 late = drain(self.transport)
                 if late[:1] == bytes((REPLY_FRAME_TIMEOUT,)) or (
-                        len(late) >= 3 and late[0] == 3 and late[2] == REPLY_FRAME_TIMEOUT):
-                    raise _Retry(FrameDropped(self.name, what, "the amplifier dropped the split "
-                                              "request (0xFD, found while draining)", late))
-                raise InstrumentTimeout(self.name, what, "no reply within the timeout",
-                                        late or None)
+                    len(late) >= 3 and late[0] == 3 and late[2] == REPLY_FRAME_TIMEOUT
+                ):
+                    raise _Retry(
+                        FrameDropped(
+                            self.name,
+                            what,
+                            "the amplifier dropped the split request (0xFD, found while draining)",
+                            late,
+                        )
+                    )
+                raise InstrumentTimeout(
+                    self.name, what, "no reply within the timeout", late or None
+                )
             length = first[0]
             if length == REPLY_FRAME_TIMEOUT:
-                raise _Retry(FrameDropped(self.name, what, "request not complete within 500 ms "
-                                          "(0xFD)", first))
+                raise _Retry(
+                    FrameDropped(
+                        self.name, what, "request not complete within 500 ms (0xFD)", first
+                    )
+                )
             if length == REPLY_UNKNOWN:
-                raise UnknownCommand(self.name, what, "the amplifier does not know the command "
-                                     "(0xFE)", first)
+                raise UnknownCommand(
+                    self.name, what, "the amplifier does not know the command (0xFE)", first
+                )
             if not 3 <= length <= 4:
                 late = drain(self.transport)
-                raise ProtocolError(self.name, what, f"bad length byte 0x{length:02X}", first + late)
+                raise ProtocolError(
+                    self.name, what, f"bad length byte 0x{length:02X}", first + late
+                )
             rest = self._read(length - 1)
             frame = first + rest
             if len(rest) < length - 1:
                 late = drain(self.transport)
-                raise _Retry(InstrumentTimeout(self.name, what, "reply frame incomplete after "
-                                               "the timeout", frame + late))
+                raise _Retry(
+                    InstrumentTimeout(
+                        self.name, what, "reply frame incomplete after the timeout", frame + late
+                    )
+                )
             address, code, data = frame[1], frame[2], frame[3:]
             if not self._accepts(address):
-                self.skipped_frames += 1          # another amplifier's (late) answer
+                self.skipped_frames += 1  # another amplifier's (late) answer
                 continue
             if length == 3 and code == REPLY_FRAME_TIMEOUT:
-                raise _Retry(FrameDropped(self.name, what, "request not complete within 500 ms "
-                                          "(0xFD)", frame))
+                raise _Retry(
+                    FrameDropped(
+                        self.name, what, "request not complete within 500 ms (0xFD)", frame
+                    )
+                )
             if length == 3 and code == REPLY_UNKNOWN:
-                raise UnknownCommand(self.name, what, "the amplifier does not know the command "
-                                     "(0xFE)", frame)
+                raise UnknownCommand(
+                    self.name, what, "the amplifier does not know the command (0xFE)", frame
+                )
             if code != command.code:
                 drain(self.transport)
                 raise ProtocolError(self.name, what, f"reply mirrors command 0x{code:02X}", frame)
             if length != command.reply_length:
                 drain(self.transport)
-                raise ProtocolError(self.name, what, f"reply length {length}, expected "
-                                    f"{command.reply_length}", frame)
+                raise ProtocolError(
+                    self.name,
+                    what,
+                    f"reply length {length}, expected {command.reply_length}",
+                    frame,
+                )
             return data
-        raise InstrumentTimeout(self.name, what, f"only replies for other addresses "
-                                f"({MAX_FOREIGN_FRAMES + 1} frames)")
+        raise InstrumentTimeout(
+            self.name, what, f"only replies for other addresses ({MAX_FOREIGN_FRAMES + 1} frames)"
+        )
 
     def _query(self, name: str) -> int:
         return self.request(name)[0]
@@ -299,7 +366,9 @@ class Amplifier:
         try:
             return INTERLOCK_MODES[code]
         except KeyError:
-            raise ProtocolError(self.name, "interlock_mode (0x55)", f"unknown mode {code}") from None
+            raise ProtocolError(
+                self.name, "interlock_mode (0x55)", f"unknown mode {code}"
+            ) from None
 
     def set_interlock_mode(self, mode: Literal["latching", "live"]) -> None:
         """0x53: 0 latching, 1 live (off is not settable over USB)."""
@@ -317,12 +386,17 @@ class Amplifier:
         """Type (0x14, must be 0x10), firmware (0x15) and hardware (0x17) revisions."""
         kind = self._query("type")
         if kind != AMPLIFIER_TYPE:
-            raise ProtocolError(self.name, "type (0x14)", f"amplifier type 0x{kind:02X}, "
-                                f"an A1230 answers 0x{AMPLIFIER_TYPE:02X}")
+            raise ProtocolError(
+                self.name,
+                "type (0x14)",
+                f"amplifier type 0x{kind:02X}, an A1230 answers 0x{AMPLIFIER_TYPE:02X}",
+            )
         fw = self._query("firmware")
         hw = self._query("hardware")
-        return (f"HUBERT A1230 (type 0x{kind:02X}) firmware {_revision(fw)} (0x{fw:02X}) "
-                f"hardware {_revision(hw)} (0x{hw:02X}) address {self.address}")
+        return (
+            f"HUBERT A1230 (type 0x{kind:02X}) firmware {_revision(fw)} (0x{fw:02X}) "
+            f"hardware {_revision(hw)} (0x{hw:02X}) address {self.address}"
+        )
 
     def faults(self) -> tuple[str, ...]:
         """Named faults: the 0x09 error bits, status b1/b2, and "interlock_open"."""
@@ -337,8 +411,9 @@ class Amplifier:
         interlock open)."""
         found = self.faults()
         if found:
-            raise InstrumentFault(self.name, "check_faults", "amplifier fault: " + ", ".join(found),
-                                  faults=found)
+            raise InstrumentFault(
+                self.name, "check_faults", "amplifier fault: " + ", ".join(found), faults=found
+            )
 
     def read_state(self) -> AmplifierState:
         """Status, errors, heat-sink temperature and interlock, without raising on a fault."""
@@ -347,17 +422,30 @@ class Amplifier:
         temp = self.temperature_c()
         interlock = self.interlock_open()
         names = list(error_names(err)) + [n for n in status_fault_names(st)]
-        inp: Literal["100k", "50"] | None = "50" if st & ST_IN50 else "100k" if st & ST_IN100K else None
-        return AmplifierState(t_s=self.clock.now(), enabled=bool(st & ST_OUTPUT), input=inp,
-                              faults=tuple(names), status=st, temperature_c=temp,
-                              interlock=interlock)
+        inp: Literal["100k", "50"] | None = (
+            "50" if st & ST_IN50 else "100k" if st & ST_IN100K else None
+        )
+        return AmplifierState(
+            t_s=self.clock.now(),
+            enabled=bool(st & ST_OUTPUT),
+            input=inp,
+            faults=tuple(names),
+            status=st,
+            temperature_c=temp,
+            interlock=interlock,
+        )
 
     def describe(self) -> list[Row]:
         """The state read over USB (`read_state`), as rows."""
         s = self.read_state()
-        return [Row("enabled", s.enabled), Row("input", s.input or "none"),
-                Row("faults", ", ".join(s.faults) or "none"), Row("temperature_c", s.temperature_c, "°C"),
-                Row("interlock", s.interlock), Row("status", f"0x{s.status:02X}")]
+        return [
+            Row("enabled", s.enabled),
+            Row("input", s.input or "none"),
+            Row("faults", ", ".join(s.faults) or "none"),
+            Row("temperature_c", s.temperature_c, "°C"),
+            Row("interlock", s.interlock),
+            Row("status", f"0x{s.status:02X}"),
+        ]
 
     # ------------------------------------------------------------------ settings
     def enable(self) -> None:
@@ -366,25 +454,32 @@ class Amplifier:
         err = self.errors()
         if err:
             names = error_names(err)
-            raise InstrumentFault(self.name, "enable", "output refused: error bits " +
-                                  ", ".join(names), faults=names)
+            raise InstrumentFault(
+                self.name, "enable", "output refused: error bits " + ", ".join(names), faults=names
+            )
         if self.interlock_open():
-            raise InstrumentFault(self.name, "enable", "output refused: interlock open",
-                                  faults=("interlock_open",))
+            raise InstrumentFault(
+                self.name, "enable", "output refused: interlock open", faults=("interlock_open",)
+            )
         self.request("output", 1)
         st = self.status()
         if not st & ST_OUTPUT:
             names = status_fault_names(st) or ("output_relay_open",)
-            raise InstrumentFault(self.name, "enable", f"output relay did not close "
-                                  f"(status 0x{st:02X})", faults=names)
+            raise InstrumentFault(
+                self.name, "enable", f"output relay did not close (status 0x{st:02X})", faults=names
+            )
 
     def standby(self) -> None:
         """Output relay off (0x04 0), read back."""
         self.request("output", 0)
         st = self.status()
         if st & ST_OUTPUT:
-            raise InstrumentFault(self.name, "standby", f"output relay still closed "
-                                  f"(status 0x{st:02X})", faults=("output_relay_stuck",))
+            raise InstrumentFault(
+                self.name,
+                "standby",
+                f"output relay still closed (status 0x{st:02X})",
+                faults=("output_relay_stuck",),
+            )
 
     def select_input(self, which: Literal["100k", "50"]) -> None:
         """Close the matching input relay (0x03 100 kΩ / 0x02 50 Ω) after opening the other,
@@ -395,12 +490,16 @@ class Amplifier:
             off, on, want, other = "input_100k", "input_50", ST_IN50, ST_IN100K
         else:
             raise ValueError(f"input {which!r}: '100k' or '50'")
-        self.request(off, 0)                    # break before make
+        self.request(off, 0)  # break before make
         self.request(on, 1)
         st = self.status()
         if not st & want or st & other:
-            raise InstrumentFault(self.name, "select_input", f"input relays did not follow "
-                                  f"(status 0x{st:02X}, wanted {which})", faults=("input_relay",))
+            raise InstrumentFault(
+                self.name,
+                "select_input",
+                f"input relays did not follow (status 0x{st:02X}, wanted {which})",
+                faults=("input_relay",),
+            )
 
     def safe_off(self) -> None:
         """Output relay off; never raises (one retry after a failure)."""

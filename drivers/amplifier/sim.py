@@ -43,6 +43,7 @@ Fault injection for tests: `inject_fault(name)` (ERROR_BITS names, or "over_temp
 "over_current", "interlock"), `clear_faults()`, `trip_interlock()` / `close_interlock()`,
 `drop_replies(n)`, `delay_next_reply(s)`, `corrupt_next_reply(kind)`.
 """
+
 from __future__ import annotations
 
 import math
@@ -62,12 +63,19 @@ TYPE_A1230 = 0x10
 START_CONFIG_DEFAULT = 0x0C
 
 # error byte (0x09) bits, from the manual
-ERROR_BITS = {"short_circuit": 0, "overcurrent_pos": 1, "overcurrent_neg": 2, "power_loss_pos": 3,
-              "power_loss_neg": 4, "heatsink_overtemp": 5, "transformer_overtemp": 6,
-              "hardware_failure": 7}
+ERROR_BITS = {
+    "short_circuit": 0,
+    "overcurrent_pos": 1,
+    "overcurrent_neg": 2,
+    "power_loss_pos": 3,
+    "power_loss_neg": 4,
+    "heatsink_overtemp": 5,
+    "transformer_overtemp": 6,
+    "hardware_failure": 7,
+}
 ALIASES = {"over_temperature": "heatsink_overtemp", "over_current": "overcurrent_pos"}
-OVERLOAD_MASK = 0b0001_1111         # -> status b1 [A]
-OVERTEMP_MASK = 0b0110_0000         # -> status b2 [A]
+OVERLOAD_MASK = 0b0001_1111  # -> status b1 [A]
+OVERTEMP_MASK = 0b0110_0000  # -> status b2 [A]
 
 # code -> data bytes a request carries (queries: 0)
 _SETS = {0x02: 1, 0x03: 1, 0x04: 1, 0x05: 1, 0x10: 1, 0x12: 1, 0x16: 1, 0x53: 1, 0x54: 1}
@@ -77,12 +85,22 @@ _QUERIES = (0x01, 0x06, 0x08, 0x09, 0x11, 0x13, 0x14, 0x15, 0x17, 0x55, 0x56)
 class SimAmplifier(FaultInjection[str]):
     """One A1230 at `address`. Thread-safe: the pty thread and a test may call it at once."""
 
-    def __init__(self, plant: Any, clock: Any = None, *, seed: int = 0,
-                 current_noise_a: float = 0.0, gain: float = 1.0, address: int = 1,
-                 firmware: int = 0x12, hardware: int = 0x21, temperature_c: float = 35.0,
-                 interlock_mode: str = "latching",
-                 monotonic: Callable[[], float] = time.monotonic,
-                 on_input_change: Callable[[float], None] | None = None) -> None:
+    def __init__(
+        self,
+        plant: Any,
+        clock: Any = None,
+        *,
+        seed: int = 0,
+        current_noise_a: float = 0.0,
+        gain: float = 1.0,
+        address: int = 1,
+        firmware: int = 0x12,
+        hardware: int = 0x21,
+        temperature_c: float = 35.0,
+        interlock_mode: str = "latching",
+        monotonic: Callable[[], float] = time.monotonic,
+        on_input_change: Callable[[float], None] | None = None,
+    ) -> None:
         # seed / current_noise_a: kept for drivers/bench/simulated.py; the monitors are on the CAN
         # module now, so nothing here is noisy
         self.plant = plant
@@ -102,16 +120,16 @@ class SimAmplifier(FaultInjection[str]):
         self.on_input_change = on_input_change
         self._lock = threading.RLock()
         self._buf = bytearray()
-        self._t_first = 0.0                 # monotonic time of the buffered frame's first byte
-        self._init_fault_injection()     # delay_next_reply needs `attach` (a PtyPort)
+        self._t_first = 0.0  # monotonic time of the buffered frame's first byte
+        self._init_fault_injection()  # delay_next_reply needs `attach` (a PtyPort)
         self._port: Any = None
         self.frames_timed_out = 0
         # power-on [C]: start configuration 0x0C, output off [A]
         self.start_config = START_CONFIG_DEFAULT
         self.errors = 0
-        self.loop_open = False              # the external interlock loop
-        self.latched = False                # a latched interlock trip
-        self.enabled = False                # output relay
+        self.loop_open = False  # the external interlock loop
+        self.latched = False  # a latched interlock trip
+        self.enabled = False  # output relay
         self.input_50 = bool(self.start_config & 1)
         self.input_100k = bool(self.start_config & 2)
         self.supply_pos_high = bool(self.start_config & 4)
@@ -207,7 +225,7 @@ class SimAmplifier(FaultInjection[str]):
             self._settle()
 
     def corrupt_next_reply(self, kind: str = "command") -> None:
-        """"command": wrong command byte; "address": wrong address; "truncate": last byte lost."""
+        """ "command": wrong command byte; "address": wrong address; "truncate": last byte lost."""
         assert kind in ("command", "address", "truncate")
         self._queue_corruption(kind)
 
@@ -243,7 +261,7 @@ class SimAmplifier(FaultInjection[str]):
             for byte in data:
                 if not self._buf:
                     if not 3 <= byte <= 4:
-                        continue                      # not a frame start [A]
+                        continue  # not a frame start [A]
                     self._t_first = now
                 self._buf.append(byte)
                 if len(self._buf) == self._buf[0]:

@@ -6,6 +6,7 @@ No instruments, no threads: a virtual clock that moves `dt_read` seconds per `re
 1 kHz CAN channels and a 15 Hz flow meter computed in closed form, and fault hooks (spikes,
 silent or flagged channels, faults raised by `check`, failing safe states and closes).
 """
+
 from __future__ import annotations
 
 import math
@@ -18,10 +19,20 @@ from drivers.core.blocks import Block
 from drivers.core.clock import RigClock, VirtualClock
 from drivers.core.errors import InstrumentFault
 
-A_L = 1.9e-4            # the fake's "model" piston area (passed to the runner as area_m2)
+A_L = 1.9e-4  # the fake's "model" piston area (passed to the runner as area_m2)
 CAN_CHANNELS = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L")
-CHANNELS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s",
-            "i_coil": "A", "u_coil": "V", "flow": "m^3/s", "volume": "m^3"}
+CHANNELS = {
+    "p_ch": "Pa",
+    "p_h": "Pa",
+    "p_l": "Pa",
+    "p_acc": "Pa",
+    "x_L": "m",
+    "v_L": "m/s",
+    "i_coil": "A",
+    "u_coil": "V",
+    "flow": "m^3/s",
+    "volume": "m^3",
+}
 
 
 class FakeRig:
@@ -31,12 +42,13 @@ class FakeRig:
     moves at V_PER_VPP * Vpp m/s with a ripple of RIPPLE m at f; p_h = accumulator + 1e5 * Vpp
     + 2e4 sin; i_coil = 0.7 * Vpp sin. Every sample handed out is remembered in `produced`.
     """
+
     V_PER_VPP = 0.02
     RIPPLE = 5e-5
 
     def __init__(self, *, simulated: bool = True, dt_read: float = 0.01, rig_file=None):
         self.config, self.rig_text, self.rig_path = load_rig(rig_file)
-        self.clock: RigClock = VirtualClock()        # (RigLike's type: a type checker checks it)
+        self.clock: RigClock = VirtualClock()  # (RigLike's type: a type checker checks it)
         self.simulated = simulated
         self.channels = dict(CHANNELS)
         self.dt_read = dt_read
@@ -48,18 +60,18 @@ class FakeRig:
         self.started = False
         self.closed = False
         self._t = 0.0
-        self._k = 0          # 1 kHz sample counter
-        self._kf = 0         # 15 Hz flow sample counter
+        self._k = 0  # 1 kHz sample counter
+        self._kf = 0  # 15 Hz flow sample counter
         self.produced: dict[str, list[np.ndarray]] = {c: [] for c in CHANNELS}
         # fault injection
-        self.spike: tuple[float, str, float] | None = None      # (from t, channel, added value)
-        self.silent: tuple[float, str] | None = None            # (from t, channel): no samples
-        self.invalid: tuple[float, str] | None = None           # (from t, channel): flagged
+        self.spike: tuple[float, str, float] | None = None  # (from t, channel, added value)
+        self.silent: tuple[float, str] | None = None  # (from t, channel): no samples
+        self.invalid: tuple[float, str] | None = None  # (from t, channel): flagged
         self.check_fault_at: float | None = None
         self.raise_at: tuple[float, BaseException] | None = None
         self.safe_state_errors: list[str] = []
         self.close_raises = False
-        self.on_read = None                                     # callback(t) per read
+        self.on_read = None  # callback(t) per read
         # the CAN channels delivered this late (a SYNC master running behind: each sample is
         # still stamped with its own time, it only reaches the runner later)
         self.can_lag_s = 0.0
@@ -86,7 +98,7 @@ class FakeRig:
             raise self.raise_at[1]
         if not self.started:
             return []
-        k1 = int(math.ceil(t1 * 1000 - 1e-9))         # every sample taken before t1
+        k1 = int(math.ceil(t1 * 1000 - 1e-9))  # every sample taken before t1
         t = np.arange(self._k, k1) / 1000.0
         self._k = k1
         kf1 = int(math.ceil(t1 * 15 - 1e-9))
@@ -100,19 +112,25 @@ class FakeRig:
         # x grows at v (exactly, sample by sample) plus a ripple at f
         x = self.x + v * (t - t0) + self.RIPPLE * s
         self.x += v * (t1 - t0)
-        vals = {"p_ch": self.acc_pa + 1.2e5 * vpp * drive + 3e4 * s,
-                "p_h": self.acc_pa + 1e5 * vpp * drive + 2e4 * s,
-                "p_l": self.acc_pa - 1e4 * s, "p_acc": np.full_like(t, self.acc_pa),
-                "x_L": x, "v_L": v + 0 * t, "i_coil": 0.7 * vpp * s * drive,
-                "u_coil": (off + vpp / 2 * s) * drive}
+        vals = {
+            "p_ch": self.acc_pa + 1.2e5 * vpp * drive + 3e4 * s,
+            "p_h": self.acc_pa + 1e5 * vpp * drive + 2e4 * s,
+            "p_l": self.acc_pa - 1e4 * s,
+            "p_acc": np.full_like(t, self.acc_pa),
+            "x_L": x,
+            "v_L": v + 0 * t,
+            "i_coil": 0.7 * vpp * s * drive,
+            "u_coil": (off + vpp / 2 * s) * drive,
+        }
         out = []
         for ch, val in vals.items():
             out.append(self._block(ch, t, np.asarray(val, float) + 0 * t))
         out.append(self._block("flow", tf, np.full(tf.shape, A_L * v)))
         out.append(self._block("volume", tf, np.full(tf.shape, A_L * self.x)))
         if self.can_lag_s > 0:
-            out = [self._hold(b, t1 - self.can_lag_s) if b.channel in CAN_CHANNELS else b
-                   for b in out]
+            out = [
+                self._hold(b, t1 - self.can_lag_s) if b.channel in CAN_CHANNELS else b for b in out
+            ]
         return [b for b in out if b is not None and len(b)]
 
     def _hold(self, b: Block, until: float) -> Block:
@@ -145,8 +163,14 @@ class FakeRig:
         t = self.clock.now()
         self.calls.append(("apply_drive", t, frequency_hz, vpp_v, offset_v))
         self.gen.update(f=frequency_hz, vpp=vpp_v, off=offset_v)
-        return AppliedDrive(frequency_hz=frequency_hz, vpp_v=vpp_v, offset_v=offset_v,
-                            output_on=self.gen["on"], t_s=t, gain=1.0)
+        return AppliedDrive(
+            frequency_hz=frequency_hz,
+            vpp_v=vpp_v,
+            offset_v=offset_v,
+            output_on=self.gen["on"],
+            t_s=t,
+            gain=1.0,
+        )
 
     def drive_on(self):
         self.calls.append(("drive_on", self.clock.now()))
@@ -175,27 +199,47 @@ class FakeRig:
 
     def acquisition_stats(self):
         return AcquisitionStats(
-            can_sync_sent=self._k, can_sync_skipped=0, can_sync_slots=self._k, can_sync_on_time=self._k,
-            can_sync_late_ms_hist=[self._k], can_sync_producer_sent=self._k, can_reply_timeouts=0,
-            can_late_max_s=0.0, can_sync_timer="thread", can_timebase="host", can_missing=0,
-            can_bad_frames=0, can_invalid=0, can_emcy=0, can_bus_load=0.0, flow_polls=0, flow_errors=0)
+            can_sync_sent=self._k,
+            can_sync_skipped=0,
+            can_sync_slots=self._k,
+            can_sync_on_time=self._k,
+            can_sync_late_ms_hist=[self._k],
+            can_sync_producer_sent=self._k,
+            can_reply_timeouts=0,
+            can_late_max_s=0.0,
+            can_sync_timer="thread",
+            can_timebase="host",
+            can_missing=0,
+            can_bad_frames=0,
+            can_invalid=0,
+            can_emcy=0,
+            can_bus_load=0.0,
+            flow_polls=0,
+            flow_errors=0,
+        )
 
     def take_events(self):
         return []
 
     def check(self):
         if self.check_fault_at is not None and self.clock.now() >= self.check_fault_at:
-            raise InstrumentFault("amplifier", "monitor stream", "fault byte 0x04: over_temperature",
-                                  ("over_temperature",))
+            raise InstrumentFault(
+                "amplifier",
+                "monitor stream",
+                "fault byte 0x04: over_temperature",
+                ("over_temperature",),
+            )
 
     def safe_state(self):
         self.calls.append(("safe_state", self.clock.now()))
         self.gen["on"] = False
         self.amp_on = False
         failed = " ".join(self.safe_state_errors)
-        return SafeStateReport(errors=tuple(self.safe_state_errors),
-                               generator_off_s=None if "generator" in failed else 0.0,
-                               standby_s=None if "amplifier" in failed else 0.0)
+        return SafeStateReport(
+            errors=tuple(self.safe_state_errors),
+            generator_off_s=None if "generator" in failed else 0.0,
+            standby_s=None if "amplifier" in failed else 0.0,
+        )
 
     def close(self):
         self.calls.append(("close", self.clock.now()))

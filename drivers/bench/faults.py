@@ -6,6 +6,7 @@ rig file is read; `FaultSchedule` carries it out. On a virtual clock it waits fo
 reach each time (woken by the clock, never polling ahead of it); in real time it sleeps until then.
 What fired is kept in `fired` (rig time, instrument, fault, value), for the session's events.
 """
+
 from __future__ import annotations
 
 import threading
@@ -19,13 +20,13 @@ if TYPE_CHECKING:
 
 def _can(n: object, fault: str, value: float | None) -> None:
     if fault == "silent":
-        n.silence()                      # type: ignore[attr-defined]
+        n.silence()  # type: ignore[attr-defined]
     elif fault == "resume":
-        n.resume()                       # type: ignore[attr-defined]
+        n.resume()  # type: ignore[attr-defined]
     elif fault == "stuck":
-        n.stick()                        # type: ignore[attr-defined]
+        n.stick()  # type: ignore[attr-defined]
     elif fault == "bad_frames":
-        n.bad_frames(int(value))         # type: ignore[attr-defined,arg-type]
+        n.bad_frames(int(value))  # type: ignore[attr-defined,arg-type]
     elif fault == "emcy":
         n.set_error(f"scheduled 0x{int(value):04X}", int(value), 0x01)  # type: ignore[attr-defined,arg-type]
     else:
@@ -39,36 +40,42 @@ def apply(targets: Mapping[str, object], instrument: str, fault: str, value: flo
         t.inject_pressure_offset(fault.removeprefix("pressure_offset_"), float(value))  # type: ignore[attr-defined,arg-type]
     elif instrument == "amplifier":
         if fault == "clear":
-            t.clear_faults()                                     # type: ignore[attr-defined]
+            t.clear_faults()  # type: ignore[attr-defined]
         elif fault == "drop_replies":
-            t.drop_replies(int(value))                           # type: ignore[attr-defined,arg-type]
+            t.drop_replies(int(value))  # type: ignore[attr-defined,arg-type]
         elif fault == "corrupt_reply":
-            t.corrupt_next_reply("command")                      # type: ignore[attr-defined]
+            t.corrupt_next_reply("command")  # type: ignore[attr-defined]
         else:
-            t.inject_fault(fault)                                # type: ignore[attr-defined]
+            t.inject_fault(fault)  # type: ignore[attr-defined]
     elif instrument == "generator":
         if fault == "error":
-            t.inject_error(int(value), "Scheduled fault")        # type: ignore[attr-defined,arg-type]
+            t.inject_error(int(value), "Scheduled fault")  # type: ignore[attr-defined,arg-type]
         else:
-            t.drop_replies(int(value))                           # type: ignore[attr-defined,arg-type]
+            t.drop_replies(int(value))  # type: ignore[attr-defined,arg-type]
     elif instrument == "flowmeter":
         if fault in ("sensor_fault", "sensor_ok"):
-            t.set_sensor_fault(fault == "sensor_fault")          # type: ignore[attr-defined]
+            t.set_sensor_fault(fault == "sensor_fault")  # type: ignore[attr-defined]
         elif fault == "exception":
-            t.inject_exception(int(value), 1)                    # type: ignore[attr-defined,arg-type]
+            t.inject_exception(int(value), 1)  # type: ignore[attr-defined,arg-type]
         elif fault == "drop_replies":
-            t.drop_replies(int(value))                           # type: ignore[attr-defined,arg-type]
+            t.drop_replies(int(value))  # type: ignore[attr-defined,arg-type]
         else:
-            t.corrupt_next_reply()                               # type: ignore[attr-defined]
-    else:                                                        # a CAN sensor, by its first channel
+            t.corrupt_next_reply()  # type: ignore[attr-defined]
+    else:  # a CAN sensor, by its first channel
         _can(t, fault, value)
 
 
 class FaultSchedule:
     """Fires `faults` (sorted by time) on `targets` as the rig clock reaches each."""
 
-    def __init__(self, faults: Sequence["Fault"], targets: Mapping[str, object], clock: "RigClock",
-                 *, on_fire: Callable[[float, str, str, float | None], None] | None = None) -> None:
+    def __init__(
+        self,
+        faults: Sequence["Fault"],
+        targets: Mapping[str, object],
+        clock: "RigClock",
+        *,
+        on_fire: Callable[[float, str, str, float | None], None] | None = None,
+    ) -> None:
         self.faults = sorted(faults, key=lambda f: f.at_s)
         self.targets = targets
         self.clock = clock

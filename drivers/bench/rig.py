@@ -19,6 +19,7 @@ On a virtual clock (`--fast`) the flow-meter poller holds the clock at the
 rig time they must act at (drivers/core/clock.py), so every instrument is read at the rig time it would
 be read in real time however slowly the machine runs the threads.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -44,23 +45,33 @@ if TYPE_CHECKING:
     from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
 
 ClockMode = Literal["wall", "paced", "fast"]
-SAFE_ATTEMPTS = 3               # tries of each safe-state action (read-back confirmed)
-SWITCH_INTERVAL_S = 0.0005      # the GIL hand-over interval while acquiring in real time
-AMP_POLL_S = 0.2                # how often (rig time) the amplifier's fault state is read
+SAFE_ATTEMPTS = 3  # tries of each safe-state action (read-back confirmed)
+SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval while acquiring in real time
+AMP_POLL_S = 0.2  # how often (rig time) the amplifier's fault state is read
 
 
 #: python-can filters that pass no frame of a CANopen (11-bit) network: extended frames only
 NOTHING_FILTER: list[dict] = [{"can_id": 0, "can_mask": 0, "extended": True}]
 
+
 class Rig:
     """A connected rig. Use `Rig.open(...)` as a context manager."""
 
-    def __init__(self, config: RigConfig, rig_text: str, rig_path: Path, *, fast: bool = False,
-                 paced: bool = False):
+    def __init__(
+        self,
+        config: RigConfig,
+        rig_text: str,
+        rig_path: Path,
+        *,
+        fast: bool = False,
+        paced: bool = False,
+    ):
         if (fast or paced) and not config.simulated:
-            raise RigFileError(f"{rig_path}: {'--fast' if fast else 'a paced clock'} (virtual time) "
-                               f"needs a simulated rig; this rig file describes real hardware "
-                               f"(simulated: false)")
+            raise RigFileError(
+                f"{rig_path}: {'--fast' if fast else 'a paced clock'} (virtual time) "
+                f"needs a simulated rig; this rig file describes real hardware "
+                f"(simulated: false)"
+            )
         if fast and paced:
             raise ValueError("fast and paced exclude each other")
         self.config, self.rig_text, self.rig_path = config, rig_text, rig_path
@@ -68,23 +79,31 @@ class Rig:
         # virtual time: as fast as the plant computes (fast), or never ahead of the wall (paced)
         self.clock = VirtualClock(paced=paced) if fast or paced else WallClock()
         self.mode: ClockMode = "fast" if fast else "paced" if paced else "wall"
-        self.channels = {**{ch: u for ch, u in CAN_CHANNELS.items()
-                            if config.current_monitor is not None or not ch.endswith("_coil")},
-                         **FLOW_CHANNELS}
+        self.channels = {
+            **{
+                ch: u
+                for ch, u in CAN_CHANNELS.items()
+                if config.current_monitor is not None or not ch.endswith("_coil")
+            },
+            **FLOW_CHANNELS,
+        }
         self.plant = None
         self.sim: dict[str, object] = {}
         # the simulated rig in its own process (drivers/bench/simhost.py): in real time, unless the
         # rig file says `simulation: {process: inline}`; on a virtual clock always in this one
         self.separate_simulation = bool(
-            self.simulated and not self.clock.virtual and config.simulation is not None
-            and config.simulation.process == "separate")
+            self.simulated
+            and not self.clock.virtual
+            and config.simulation is not None
+            and config.simulation.process == "separate"
+        )
         self._host = None
         self._switch_interval: float | None = None
         self._stack = contextlib.ExitStack()
         self._queue: SimpleQueue[Block] = SimpleQueue()
         self._faults: list[InstrumentError] = []
         self._amp_lock = threading.Lock()
-        self._safing = threading.Event()       # set during the safe state: the poller keeps off
+        self._safing = threading.Event()  # set during the safe state: the poller keeps off
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._started = False
@@ -94,8 +113,9 @@ class Rig:
 
     # ------------------------------------------------------------------ building
     @classmethod
-    def open(cls, rig_file: str | Path | None = None, *, fast: bool = False,
-             paced: bool = False) -> "Rig":
+    def open(
+        cls, rig_file: str | Path | None = None, *, fast: bool = False, paced: bool = False
+    ) -> "Rig":
         """Build and connect the rig of `rig_file` (None: the built-in simulated rig). A simulated
         rig runs on the wall clock (real time, the simulation in its own process: what a real
         rig's acquisition meets), or on a virtual clock: `paced` (never ahead of the wall; on a
@@ -107,7 +127,7 @@ class Rig:
             rig._build()
             rig._connect()
         except InstrumentError as e:
-            e.identified = tuple(rig.progress())      # what the failed connect got done, on record
+            e.identified = tuple(rig.progress())  # what the failed connect got done, on record
             rig.close()
             raise
         except BaseException:
@@ -121,41 +141,77 @@ class Rig:
         can = getattr(self, "can", None)
         if can is not None:
             out += can.commissioned
-        out += [f"{k}: {v}" for k, v in getattr(self, "_identities", {}).items()
-                if not k.startswith("can node")]
+        out += [
+            f"{k}: {v}"
+            for k, v in getattr(self, "_identities", {}).items()
+            if not k.startswith("can node")
+        ]
         return out
 
     def _build(self) -> None:
         from drivers.amplifier.driver import Amplifier
         from drivers.flowmeter.driver import FlowMeter
         from drivers.siggen.driver import SignalGenerator
+
         c = self.config
-        ports = {"generator": c.generator.port, "amplifier": c.amplifier.port,
-                 "flowmeter": c.flowmeter.port}
+        ports = {
+            "generator": c.generator.port,
+            "amplifier": c.amplifier.port,
+            "flowmeter": c.flowmeter.port,
+        }
         before_sync = None
         can_kwargs = c.can.python_can_kwargs()
         timebase = c.can.resolved_timebase()
         buses: tuple[object, object] | None = None
         if self.simulated:
             ports, before_sync, can_kwargs, buses = self._build_simulation()
-            timebase = "host"                            # the simulated bus stamps on time.time()
+            timebase = "host"  # the simulated bus stamps on time.time()
         self._open_can(can_kwargs, buses, timebase, before_sync)
-        self._progress.append(f"CAN bus ({can_kwargs.get('interface')}, {can_kwargs.get('channel')}): opened")
-        self.generator = _opened("signal generator", ports["generator"], lambda: SignalGenerator.open(
-            ports["generator"], self.clock, baudrate=c.generator.baudrate,
-            timeout_s=c.generator.timeout_s, load_ohm=c.generator.load_ohm))
+        self._progress.append(
+            f"CAN bus ({can_kwargs.get('interface')}, {can_kwargs.get('channel')}): opened"
+        )
+        self.generator = _opened(
+            "signal generator",
+            ports["generator"],
+            lambda: SignalGenerator.open(
+                ports["generator"],
+                self.clock,
+                baudrate=c.generator.baudrate,
+                timeout_s=c.generator.timeout_s,
+                load_ohm=c.generator.load_ohm,
+            ),
+        )
         self._stack.callback(self.generator.close)
         self._progress.append(f"signal generator: {ports['generator']} opened")
-        self.amplifier = _opened("power amplifier", ports["amplifier"], lambda: Amplifier.open(
-            ports["amplifier"], self.clock, baudrate=c.amplifier.baudrate,
-            timeout_s=c.amplifier.timeout_s, address=c.amplifier.address))
+        self.amplifier = _opened(
+            "power amplifier",
+            ports["amplifier"],
+            lambda: Amplifier.open(
+                ports["amplifier"],
+                self.clock,
+                baudrate=c.amplifier.baudrate,
+                timeout_s=c.amplifier.timeout_s,
+                address=c.amplifier.address,
+            ),
+        )
         self._stack.callback(self.amplifier.close)
         self._progress.append(f"power amplifier: {ports['amplifier']} opened")
         fm = c.flowmeter
-        self.flowmeter = _opened("flow meter", ports["flowmeter"], lambda: FlowMeter.open(
-            ports["flowmeter"], self.clock, baudrate=fm.baudrate, timeout_s=fm.timeout_s,
-            device_id=fm.device_id, byte_order=fm.byte_order, parity=fm.parity,
-            stopbits=fm.stopbits, register_map=fm.register_map()))
+        self.flowmeter = _opened(
+            "flow meter",
+            ports["flowmeter"],
+            lambda: FlowMeter.open(
+                ports["flowmeter"],
+                self.clock,
+                baudrate=fm.baudrate,
+                timeout_s=fm.timeout_s,
+                device_id=fm.device_id,
+                byte_order=fm.byte_order,
+                parity=fm.parity,
+                stopbits=fm.stopbits,
+                register_map=fm.register_map(),
+            ),
+        )
         self._stack.callback(self.flowmeter.close)
         self._progress.append(f"flow meter: {ports['flowmeter']} opened")
 
@@ -165,19 +221,23 @@ class Rig:
         import can
 
         from drivers.canopen.master import CanMaster, open_network
+
         c = self.config.can
-        where = ", ".join(f"{k} {v}" for k, v in kwargs.items() if k in ("interface", "channel", "host", "port"))
+        where = ", ".join(
+            f"{k} {v}" for k, v in kwargs.items() if k in ("interface", "channel", "host", "port")
+        )
 
         def bus_error(e: Exception) -> InstrumentError:
             return InstrumentError(f"CAN bus ({where})", "open", f"cannot open the bus: {e}")
 
         if self.clock.virtual or buses is not None:
-            timer = "thread"                   # lock-step, or the simulated bus in this process
+            timer = "thread"  # lock-step, or the simulated bus in this process
         elif self.simulated and "sync_timer" not in c.model_fields_set:
-            timer = "bcm"                      # the simulated bench's socketcand server times it
+            timer = "bcm"  # the simulated bench's socketcand server times it
         else:
             timer = c.resolved_timer()
         import logging
+
         # python-can warns that, without the `uptime` package, pcan stamps are relative to the
         # boot (the rig's time base already handles it: CanBus.resolved_timebase), and that
         # kvaser's canlib is absent (the one-line error below says so): noise beside that line
@@ -190,16 +250,22 @@ class Rig:
                 # for 10 s: quiet the one, and ask once, at once, for the other
                 import logging
                 import socket
+
                 logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
-                socket.create_connection((str(kwargs["host"]), int(kwargs["port"])), timeout=3.0).close()
+                socket.create_connection(
+                    (str(kwargs["host"]), int(kwargs["port"])), timeout=3.0
+                ).close()
             if buses is not None:
                 net = open_network(bus=buses[0])
                 sync_bus = buses[1]
             elif timer == "bcm":
                 from drivers.canopen.master import SocketcandBcm
+
                 net = open_network(**kwargs)
                 self._stack.callback(net.disconnect)
-                sync_bus = SocketcandBcm(str(kwargs["host"]), int(kwargs["port"]), str(kwargs["channel"]))
+                sync_bus = SocketcandBcm(
+                    str(kwargs["host"]), int(kwargs["port"]), str(kwargs["channel"])
+                )
             elif c.sync_echo == "own":
                 net = open_network(**{**kwargs, "receive_own_messages": True})
                 sync_bus = net.bus
@@ -215,18 +281,27 @@ class Rig:
             raise bus_error(Exception(e.detail)) from None
         except Exception as e:  # noqa: BLE001 - a vendor library absent or broken fails in its own way
             # (python-can's kvaser interface without canlib raises NameError): say which, in one line
-            raise bus_error(Exception(f"the interface's library is missing or broken "
-                                      f"({type(e).__name__}: {e})")) from None
+            raise bus_error(
+                Exception(f"the interface's library is missing or broken ({type(e).__name__}: {e})")
+            ) from None
         if buses is not None or (timer != "bcm" and c.sync_echo == "own"):
             self._stack.callback(net.disconnect)
         if sync_bus is not net.bus:
             self._stack.callback(sync_bus.shutdown)
-        self.can = CanMaster(net, self.clock, can_sensors(net, self.config), sync_bus=sync_bus,
-                             sync_rate_hz=c.sync_hz, bitrate=c.bitrate,
-                             sync_counter=c.sync_counter, sync_window_us=c.sync_window_us,
-                             sync_timer=timer,
-                             timebase=timebase, connect_timeout_s=c.heartbeat_timeout_s,
-                             before_sync=before_sync)
+        self.can = CanMaster(
+            net,
+            self.clock,
+            can_sensors(net, self.config),
+            sync_bus=sync_bus,
+            sync_rate_hz=c.sync_hz,
+            bitrate=c.bitrate,
+            sync_counter=c.sync_counter,
+            sync_window_us=c.sync_window_us,
+            sync_timer=timer,
+            timebase=timebase,
+            connect_timeout_s=c.heartbeat_timeout_s,
+            before_sync=before_sync,
+        )
         self._stack.callback(self.can.close)
 
     def _build_simulation(self):
@@ -234,17 +309,20 @@ class Rig:
         or the two in-process buses on it)."""
         if self.separate_simulation:
             from drivers.bench.simhost import SimHost
+
             try:
                 host = SimHost(self.config, str(self.rig_path), self.clock)
-            except ValueError as e:                      # bad simulation parameters
+            except ValueError as e:  # bad simulation parameters
                 raise RigFileError(str(e)) from None
             self._stack.callback(host.close)
             self._host = host
             self.plant = host.proxy("plant")
-            self.sim = {n: host.proxy(n) for n in ("generator", "amplifier", "flowmeter", "can",
-                                                   "faults")}
+            self.sim = {
+                n: host.proxy(n) for n in ("generator", "amplifier", "flowmeter", "can", "faults")
+            }
             return host.ports, None, host.can_kwargs, None
         from drivers.bench.simulated import build
+
         try:
             sim = build(self.config, self.clock, self._stack, rig_path=str(self.rig_path))
         except ValueError as e:
@@ -260,8 +338,11 @@ class Rig:
         """CAN commissioning (drivers/canopen/master.py), *IDN?, amplifier faults."""
         self.can.connect()
         self._identities = {}
-        for name, inst in (("generator", self.generator), ("amplifier", self.amplifier),
-                           ("flowmeter", self.flowmeter)):
+        for name, inst in (
+            ("generator", self.generator),
+            ("amplifier", self.amplifier),
+            ("flowmeter", self.flowmeter),
+        ):
             self._identities[name] = inst.identify()
         for s in self.can.sensors:
             self._identities[f"can node 0x{s.node_id:02X} ({s.name})"] = s.KIND
@@ -288,7 +369,7 @@ class Rig:
             self._switch_interval = sys.getswitchinterval()
             sys.setswitchinterval(SWITCH_INTERVAL_S)
         if self.plant is not None and self._host is None:
-            self.plant.start()                  # (in its own process it runs from the start)
+            self.plant.start()  # (in its own process it runs from the start)
         self.can.start()
         for target, name in ((self._flow_poller, "flow-poll"), (self._amp_poller, "amp-poll")):
             t = threading.Thread(target=target, name=name, daemon=True)
@@ -339,7 +420,7 @@ class Rig:
         t_next = self.clock.now()
         errors_in_row = 0
         while True:
-            self.clock.hold("flowmeter", t_next)        # virtual time: not past t_next unpolled
+            self.clock.hold("flowmeter", t_next)  # virtual time: not past t_next unpolled
             if not self._wait_rig_time(t_next):
                 break
             t_next += period
@@ -350,8 +431,11 @@ class Rig:
                 r = self.flowmeter.read()
                 errors_in_row = 0
                 ok = bool(r.valid)
-                vals = (self._calibrated("flow", r.flow_m3s), self._calibrated("volume", r.volume_m3)) \
-                    if ok else (np.nan, np.nan)
+                vals = (
+                    (self._calibrated("flow", r.flow_m3s), self._calibrated("volume", r.volume_m3))
+                    if ok
+                    else (np.nan, np.nan)
+                )
                 t = r.t_s
             except InstrumentError as e:
                 self.stats["flow_errors"] += 1
@@ -383,15 +467,24 @@ class Rig:
             if err is not None:
                 raise InstrumentFault("plant", "simulate", err)
         elif self.plant is not None and self.plant.error is not None:
-            raise InstrumentFault("plant", "simulate", f"the simulated plant failed: {self.plant.error!r}")
+            raise InstrumentFault(
+                "plant", "simulate", f"the simulated plant failed: {self.plant.error!r}"
+            )
 
     # ------------------------------------------------------------------ drive
     def apply_drive(self, frequency_hz: float, vpp_v: float, offset_v: float) -> "AppliedDrive":
         """Set the generator's sine and read back what it applied."""
         from drivers.bench.riglike import AppliedDrive
+
         s = self.generator.apply_sine(frequency_hz, vpp_v, offset_v)
-        return AppliedDrive(frequency_hz=s.frequency_hz, vpp_v=s.vpp_v, offset_v=s.offset_v,
-                            output_on=s.output_on, t_s=s.t_s, gain=self.config.amplifier.gain)
+        return AppliedDrive(
+            frequency_hz=s.frequency_hz,
+            vpp_v=s.vpp_v,
+            offset_v=s.offset_v,
+            output_on=s.output_on,
+            t_s=s.t_s,
+            gain=self.config.amplifier.gain,
+        )
 
     def drive_on(self) -> None:
         """The amplifier's input relay (the rig file's), its output relay on (refused while it
@@ -415,6 +508,7 @@ class Rig:
         Each is tried even if the other fails; never raises. The amplifier poller is kept off
         the amplifier's port meanwhile."""
         from drivers.bench.riglike import SafeStateReport
+
         t0 = time.monotonic()
         errors: list[str] = []
         attempts = 0
@@ -426,7 +520,7 @@ class Rig:
             for _ in range(SAFE_ATTEMPTS):
                 attempts += 1
                 try:
-                    self.generator.safe_off()            # OUTP OFF, read back (one retry inside)
+                    self.generator.safe_off()  # OUTP OFF, read back (one retry inside)
                     gen_s = time.monotonic() - t0
                     break
                 except Exception as e:  # noqa: BLE001 - retried, then reported
@@ -435,13 +529,13 @@ class Rig:
             if gen_s is None:
                 errors.append(f"generator output off failed after {SAFE_ATTEMPTS} attempts: {last}")
             amp_s: float | None = None
-            retries0 = self.amplifier.retries                 # the driver's own retries count too
+            retries0 = self.amplifier.retries  # the driver's own retries count too
             got = self._amp_lock.acquire(timeout=2.0 * self.config.amplifier.timeout_s)
             try:
                 for _ in range(SAFE_ATTEMPTS):
                     attempts += 1
                     try:
-                        self.amplifier.standby()          # output relay off, status read back
+                        self.amplifier.standby()  # output relay off, status read back
                         amp_s = time.monotonic() - t0
                         break
                     except Exception as e:  # noqa: BLE001 - retried, then reported
@@ -456,8 +550,9 @@ class Rig:
                 errors.append(f"amplifier standby failed after {SAFE_ATTEMPTS} attempts: {last}")
         finally:
             self._safing.clear()
-        return SafeStateReport(errors=tuple(errors), generator_off_s=gen_s, standby_s=amp_s,
-                               attempts=attempts)
+        return SafeStateReport(
+            errors=tuple(errors), generator_off_s=gen_s, standby_s=amp_s, attempts=attempts
+        )
 
     # ---------------------------------------------- what a person does on a real rig
     def _sim_only(self, what: str):
@@ -482,19 +577,25 @@ class Rig:
         sync = can["sync"]
         nodes = can["nodes"].values()
         # the SYNC as the bus carried it (whoever timed it: a BCM job, the kernel, our thread)
-        return {"can_sync_sent": sync["received"],
-                "can_sync_skipped": sync["skipped"] + sync["bus_slots_missed"],
-                "can_sync_slots": sync["bus_slots"], "can_sync_on_time": sync["bus_on_time"],
-                "can_sync_late_ms_hist": sync["bus_late_ms_hist"],
-                "can_sync_producer_sent": sync["sent"],
-                "can_reply_timeouts": sync["reply_timeouts"], "can_late_max_s": sync["late_max_s"],
-                "can_sync_timer": sync["timer"], "can_timebase": sync["timebase"],
-                "can_missing": sum(v["missing"] for v in nodes),
-                "can_bad_frames": sum(v["bad_frames"] for v in nodes),
-                "can_invalid": sum(v["invalid"] for v in nodes),
-                "can_emcy": sum(v["emcy"] for v in nodes),
-                "can_bus_load": can["bus_load"],
-                "flow_polls": self.stats["flow_polls"], "flow_errors": self.stats["flow_errors"]}
+        return {
+            "can_sync_sent": sync["received"],
+            "can_sync_skipped": sync["skipped"] + sync["bus_slots_missed"],
+            "can_sync_slots": sync["bus_slots"],
+            "can_sync_on_time": sync["bus_on_time"],
+            "can_sync_late_ms_hist": sync["bus_late_ms_hist"],
+            "can_sync_producer_sent": sync["sent"],
+            "can_reply_timeouts": sync["reply_timeouts"],
+            "can_late_max_s": sync["late_max_s"],
+            "can_sync_timer": sync["timer"],
+            "can_timebase": sync["timebase"],
+            "can_missing": sum(v["missing"] for v in nodes),
+            "can_bad_frames": sum(v["bad_frames"] for v in nodes),
+            "can_invalid": sum(v["invalid"] for v in nodes),
+            "can_emcy": sum(v["emcy"] for v in nodes),
+            "can_bus_load": can["bus_load"],
+            "flow_polls": self.stats["flow_polls"],
+            "flow_errors": self.stats["flow_errors"],
+        }
 
     def take_events(self) -> list[tuple[str, str, float]]:
         """What the instruments said since the last call that the session keeps: (kind,
@@ -502,16 +603,25 @@ class Rig:
         out = [(e.kind, e.message, e.t_s) for e in self.can.take_events()]
         sim = self.config.simulation
         faults = self.sim.get("faults") if sim is not None and sim.faults else None
-        if faults is not None:                        # the simulated rig's fault schedule
+        if faults is not None:  # the simulated rig's fault schedule
             for t, inst, fault, value in faults.take():  # type: ignore[attr-defined]
-                out.append(("fault_injected", f"simulation: {inst}: {fault}"
-                            + ("" if value is None else f" ({value:g})"), t))
+                out.append(
+                    (
+                        "fault_injected",
+                        f"simulation: {inst}: {fault}" + ("" if value is None else f" ({value:g})"),
+                        t,
+                    )
+                )
         return out
 
     def instruments(self) -> dict[str, Instrument]:
         """Every instrument by name: generator, amplifier, flow meter, then the CAN sensors."""
-        return {"generator": self.generator, "amplifier": self.amplifier, "flowmeter": self.flowmeter,
-                **{s.name: s for s in self.can.sensors}}
+        return {
+            "generator": self.generator,
+            "amplifier": self.amplifier,
+            "flowmeter": self.flowmeter,
+            **{s.name: s for s in self.can.sensors},
+        }
 
     def describe(self) -> dict[str, list[Row]]:
         """Each instrument's rows (name, value, units), by name: a loop over `instruments`
@@ -529,22 +639,44 @@ class Rig:
             st = self.amplifier.read_state()
         flow = self.flowmeter.read()
         can = {s.name: s.read_now() for s in self.can.sensors}
-        coil = can.get("i_coil", {})             # the monitor outputs, through the CiA 401 module
-        return {"generator": {"identity": self._identities["generator"],
-                              "output_on": gen.output_on, "function": gen.function,
-                              "frequency_hz": gen.frequency_hz, "vpp_v": gen.vpp_v,
-                              "offset_v": gen.offset_v},
-                "amplifier": {"identity": self._identities["amplifier"], "enabled": st.enabled,
-                              "input": st.input, "gain": self.config.amplifier.gain,
-                              "faults": list(st.faults), "temperature_c": st.temperature_c,
-                              "current_a": coil.get("i_coil", math.nan),
-                              "voltage_v": coil.get("u_coil", math.nan)},
-                "flowmeter": {"identity": self._identities["flowmeter"], "flow_lpm": flow.flow_lpm,
-                              "total_l": flow.total_l, "status": flow.status},
-                "can": {"bus_load": self.can.check_bus_load(), "sync_hz": self.config.can.sync_hz,
-                        "nodes": {f"0x{s.node_id:02X}": {"channels": [c for c, _ in s.channels],
-                                                          "readings": can[s.name]}
-                                  for s in self.can.sensors}}}
+        coil = can.get("i_coil", {})  # the monitor outputs, through the CiA 401 module
+        return {
+            "generator": {
+                "identity": self._identities["generator"],
+                "output_on": gen.output_on,
+                "function": gen.function,
+                "frequency_hz": gen.frequency_hz,
+                "vpp_v": gen.vpp_v,
+                "offset_v": gen.offset_v,
+            },
+            "amplifier": {
+                "identity": self._identities["amplifier"],
+                "enabled": st.enabled,
+                "input": st.input,
+                "gain": self.config.amplifier.gain,
+                "faults": list(st.faults),
+                "temperature_c": st.temperature_c,
+                "current_a": coil.get("i_coil", math.nan),
+                "voltage_v": coil.get("u_coil", math.nan),
+            },
+            "flowmeter": {
+                "identity": self._identities["flowmeter"],
+                "flow_lpm": flow.flow_lpm,
+                "total_l": flow.total_l,
+                "status": flow.status,
+            },
+            "can": {
+                "bus_load": self.can.check_bus_load(),
+                "sync_hz": self.config.can.sync_hz,
+                "nodes": {
+                    f"0x{s.node_id:02X}": {
+                        "channels": [c for c, _ in s.channels],
+                        "readings": can[s.name],
+                    }
+                    for s in self.can.sensors
+                },
+            },
+        }
 
     # ------------------------------------------------------------------ closing
     def close(self) -> None:
@@ -575,6 +707,7 @@ def _opened(instrument: str, port: str, open_fn):
     """Open an instrument's port; a port that is absent, busy or refused is one clear error
     naming the instrument, the port and what the system said (no traceback)."""
     import serial
+
     try:
         return open_fn()
     except (serial.SerialException, OSError, ValueError) as e:
@@ -583,28 +716,48 @@ def _opened(instrument: str, port: str, open_fn):
 
 def can_sensors(net, config: RigConfig) -> list:
     """The rig file's CAN sensors on `net`, with their per-channel calibration and options."""
-    from drivers.canopen.sensors import Calibration, CurrentMonitor, PositionSensor, PressureTransducer
+    from drivers.canopen.sensors import (
+        Calibration,
+        CurrentMonitor,
+        PositionSensor,
+        PressureTransducer,
+    )
+
     c = config
     cal = {ch: Calibration(scale=v.scale, offset=v.offset) for ch, v in c.calibration.items()}
 
     def opts(channels: tuple[str, ...]) -> dict:
         first = c.channels.get(channels[0])
-        stuck = [n for ch in channels
-                 if ch in c.channels and (n := c.channels[ch].stuck_frames) is not None]
-        return dict(heartbeat_ms=c.can.heartbeat_ms, stuck_limit=min(stuck) if stuck else None,
-                    emcy_policy=first.emcy if first is not None else "flag",
-                    calibration={ch: cal[ch] for ch in channels if ch in cal},
-                    od=c.eds.get(channels[0]))
+        stuck = [
+            n
+            for ch in channels
+            if ch in c.channels and (n := c.channels[ch].stuck_frames) is not None
+        ]
+        return dict(
+            heartbeat_ms=c.can.heartbeat_ms,
+            stuck_limit=min(stuck) if stuck else None,
+            emcy_policy=first.emcy if first is not None else "flag",
+            calibration={ch: cal[ch] for ch in channels if ch in cal},
+            od=c.eds.get(channels[0]),
+        )
 
-    sensors: list = [PressureTransducer(net, nid, ch, remap=c.pressure.remap.get(ch, "none"),
-                                        **opts((ch,)))
-                     for ch, nid in c.pressure.nodes.items()]
+    sensors: list = [
+        PressureTransducer(net, nid, ch, remap=c.pressure.remap.get(ch, "none"), **opts((ch,)))
+        for ch, nid in c.pressure.nodes.items()
+    ]
     sensors.append(PositionSensor(net, c.position.node_id, ("x_L", "v_L"), **opts(("x_L", "v_L"))))
     m = c.current_monitor
     if m is not None:
-        sensors.append(CurrentMonitor(net, m.node_id, ("i_coil", "u_coil"), inputs=m.inputs,
-                                      volts_per_count=m.volts_per_count,
-                                      amps_per_volt=m.amps_per_volt,
-                                      volts_per_volt=m.volts_per_volt,
-                                      **opts(("i_coil", "u_coil"))))
+        sensors.append(
+            CurrentMonitor(
+                net,
+                m.node_id,
+                ("i_coil", "u_coil"),
+                inputs=m.inputs,
+                volts_per_count=m.volts_per_count,
+                amps_per_volt=m.amps_per_volt,
+                volts_per_volt=m.volts_per_volt,
+                **opts(("i_coil", "u_coil")),
+            )
+        )
     return sensors

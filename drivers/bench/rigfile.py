@@ -8,6 +8,7 @@ works on it out of the box. A serial `port` is a device path or any pyserial URL
 rig it is `sim` (the factory opens a pseudo-terminal pair and puts the simulated instrument on the
 far end).
 """
+
 from __future__ import annotations
 
 import math
@@ -25,8 +26,16 @@ if TYPE_CHECKING:
     from drivers.flowmeter.registers import RegisterMap
 
 #: every channel a rig acquires, with its SI units (the one table: drivers/bench/rig.py groups it by source)
-CAN_CHANNELS: dict[str, str] = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa",
-                                "x_L": "m", "v_L": "m/s", "i_coil": "A", "u_coil": "V"}
+CAN_CHANNELS: dict[str, str] = {
+    "p_ch": "Pa",
+    "p_h": "Pa",
+    "p_l": "Pa",
+    "p_acc": "Pa",
+    "x_L": "m",
+    "v_L": "m/s",
+    "i_coil": "A",
+    "u_coil": "V",
+}
 FLOW_CHANNELS: dict[str, str] = {"flow": "m^3/s", "volume": "m^3"}
 CHANNEL_UNITS: dict[str, str] = {**CAN_CHANNELS, **FLOW_CHANNELS}
 #: the first channel of each CAN sensor (how `eds:` names a sensor)
@@ -45,6 +54,7 @@ class _Strict(BaseModel):
 class Calibration(_Strict):
     """value = scale * reading + offset, the reading in SI units as the driver decodes it (so a
     transducer's own zero and span error are corrected here); `units` must be the channel's."""
+
     scale: float = 1.0
     offset: float = 0.0
     units: str
@@ -53,30 +63,58 @@ class Calibration(_Strict):
 class CanBus(_Strict):
     """The CAN bus and the rig's SYNC (drivers/canopen/master.py). On the simulated rig the bus is the
     simulated bench's (interface, channel, host and port are filled in by it)."""
-    interface: str = Field("socketcan", description="python-can interface: socketcan, pcan, kvaser, "
-                           "socketcand, ... (any python-can interface name)")
-    channel: str | int = Field("can0", description="the interface's channel: can0, PCAN_USBBUS1, 0 (kvaser)")
+
+    interface: str = Field(
+        "socketcan",
+        description="python-can interface: socketcan, pcan, kvaser, "
+        "socketcand, ... (any python-can interface name)",
+    )
+    channel: str | int = Field(
+        "can0", description="the interface's channel: can0, PCAN_USBBUS1, 0 (kvaser)"
+    )
     bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000)
     host: str | None = Field(None, description="socketcand server host")
-    port: int | None = Field(None, ge=1, le=65535, description="socketcand server port (29536 by default)")
+    port: int | None = Field(
+        None, ge=1, le=65535, description="socketcand server port (29536 by default)"
+    )
     options: dict[str, str | int | float | bool] = Field(
-        default_factory=dict, description="further python-can keyword arguments, passed as they are")
-    sync_hz: float = Field(1000.0, gt=0, le=10_000, description="SYNC rate = sample rate of CAN sensors")
-    sync_counter: int = Field(0, ge=0, le=240, description="CiA 301 0x1019: 0 = SYNC without counter "
-                              "(DLC 0), 2..240 = counter overflow, written to every node")
-    sync_window_us: int = Field(0, ge=0, le=1_000_000, description="0x1007 synchronous window written "
-                                "to every node (0: leave the node's)")
+        default_factory=dict, description="further python-can keyword arguments, passed as they are"
+    )
+    sync_hz: float = Field(
+        1000.0, gt=0, le=10_000, description="SYNC rate = sample rate of CAN sensors"
+    )
+    sync_counter: int = Field(
+        0,
+        ge=0,
+        le=240,
+        description="CiA 301 0x1019: 0 = SYNC without counter "
+        "(DLC 0), 2..240 = counter overflow, written to every node",
+    )
+    sync_window_us: int = Field(
+        0,
+        ge=0,
+        le=1_000_000,
+        description="0x1007 synchronous window written to every node (0: leave the node's)",
+    )
     sync_timer: Literal["auto", "thread", "periodic", "bcm"] = Field(
-        "auto", description="periodic: python-can send_periodic (kernel-timed on socketcan); bcm: a "
+        "auto",
+        description="periodic: python-can send_periodic (kernel-timed on socketcan); bcm: a "
         "cyclic job of the socketcand server's broadcast manager; thread: the rig's own timing "
-        "thread; auto: periodic on socketcan, bcm on socketcand, thread elsewhere")
+        "thread; auto: periodic on socketcan, bcm on socketcand, thread elsewhere",
+    )
     sync_echo: Literal["second_bus", "own"] = Field(
-        "second_bus", description="how the master sees its SYNC in bus order: sent on a second bus "
-        "on the same channel, or on one bus opened with receive_own_messages")
+        "second_bus",
+        description="how the master sees its SYNC in bus order: sent on a second bus "
+        "on the same channel, or on one bus opened with receive_own_messages",
+    )
     timebase: Literal["auto", "host", "estimate"] = Field(
-        "auto", description="receive timestamps on the host clock (socketcan, socketcand, pcan with "
-        "the uptime package) or an offset to estimate (pcan without uptime, kvaser); auto: by interface")
-    heartbeat_ms: int = Field(100, ge=10, le=10_000, description="producer heartbeat time written to every node")
+        "auto",
+        description="receive timestamps on the host clock (socketcan, socketcand, pcan with "
+        "the uptime package) or an offset to estimate (pcan without uptime, kvaser); auto: by interface",
+    )
+    heartbeat_ms: int = Field(
+        100, ge=10, le=10_000, description="producer heartbeat time written to every node"
+    )
     heartbeat_timeout_s: float = Field(2.0, gt=0, le=60)
 
     @model_validator(mode="after")
@@ -89,7 +127,10 @@ class CanBus(_Strict):
 
     def python_can_kwargs(self) -> dict[str, str | int | float | bool]:
         """What python-can's `can.Bus(...)` takes for this bus (bitrate only where it applies)."""
-        kw: dict[str, str | int | float | bool] = {"interface": self.interface, "channel": self.channel}
+        kw: dict[str, str | int | float | bool] = {
+            "interface": self.interface,
+            "channel": self.channel,
+        }
         if self.interface not in ("socketcand", "virtual", "socketcan"):
             kw["bitrate"] = self.bitrate
         if self.interface == "socketcand":
@@ -106,6 +147,7 @@ class CanBus(_Strict):
         if self.interface == "pcan":
             try:
                 import uptime  # noqa: F401 - python-can makes pcan stamps epoch-based with it
+
                 return "host"
             except ImportError:
                 return "estimate"
@@ -115,16 +157,22 @@ class CanBus(_Strict):
         if self.sync_timer != "auto":
             return self.sync_timer
         if self.sync_counter:
-            return "thread"                      # the counter changes every frame: ours to send
+            return "thread"  # the counter changes every frame: ours to send
         return {"socketcan": "periodic", "socketcand": "bcm"}.get(self.interface, "thread")
 
 
 class PressureSensors(_Strict):
     nodes: dict[Literal["p_ch", "p_h", "p_l", "p_acc"], int] = {
-        "p_ch": 0x11, "p_h": 0x12, "p_l": 0x13, "p_acc": 0x14}
+        "p_ch": 0x11,
+        "p_h": 0x12,
+        "p_l": 0x13,
+        "p_acc": 0x14,
+    }
     remap: dict[Literal["p_ch", "p_h", "p_l", "p_acc"], Literal["none", "real32"]] = Field(
-        default_factory=dict, description="remap a transmitter's TPDO to 0x6130 REAL32 in "
-        "pre-operational (where the device allows it, e.g. WIKA D-20-9)")
+        default_factory=dict,
+        description="remap a transmitter's TPDO to 0x6130 REAL32 in "
+        "pre-operational (where the device allows it, e.g. WIKA D-20-9)",
+    )
 
     @model_validator(mode="after")
     def _ids(self):
@@ -141,19 +189,33 @@ class PositionSensor(_Strict):
 class CurrentMonitor(_Strict):
     """The CiA 401 analog-input module that samples the amplifier's current- and voltage-monitor
     outputs on the rig's SYNC: channels i_coil [A] and u_coil [V]."""
+
     node_id: int = Field(0x30, ge=1, le=127)
-    inputs: tuple[int, int] = Field((1, 2), description="module inputs of the current and the voltage monitor")
+    inputs: tuple[int, int] = Field(
+        (1, 2), description="module inputs of the current and the voltage monitor"
+    )
     volts_per_count: float = Field(..., gt=0, description="the module's input scale, V per count")
-    amps_per_volt: float = Field(..., gt=0, description="the amplifier's current-monitor factor, A per V")
-    volts_per_volt: float = Field(..., gt=0, description="the amplifier's voltage-monitor factor, V per V")
+    amps_per_volt: float = Field(
+        ..., gt=0, description="the amplifier's current-monitor factor, A per V"
+    )
+    volts_per_volt: float = Field(
+        ..., gt=0, description="the amplifier's voltage-monitor factor, V per V"
+    )
 
 
 class ChannelOptions(_Strict):
     """Per CAN channel: what an EMCY of its node does, and the stuck-value check."""
-    emcy: Literal["flag", "warn", "trip"] = Field("flag", description="flag: samples invalid until "
-                                                  "the node's error reset; warn: an event only; trip: abort")
-    stuck_frames: int | None = Field(None, ge=2, description="identical frames in a row that count "
-                                     "as a stuck sensor (null: no check)")
+
+    emcy: Literal["flag", "warn", "trip"] = Field(
+        "flag",
+        description="flag: samples invalid until "
+        "the node's error reset; warn: an event only; trip: abort",
+    )
+    stuck_frames: int | None = Field(
+        None,
+        ge=2,
+        description="identical frames in a row that count as a stuck sensor (null: no check)",
+    )
 
 
 class SerialPort(_Strict):
@@ -163,10 +225,17 @@ class SerialPort(_Strict):
 
 
 class Generator(SerialPort):
-    max_output_v: float = Field(10.0, gt=0, le=50, description="output range into high impedance, ±V")
-    load_ohm: float = Field(math.inf, ge=1, allow_inf_nan=True, description="OUTP1:LOAD, the load the generator is told it "
-                            "drives: inf for the amplifier's 100 kOhm input (a 33500B ships at 50 Ohm "
-                            "and then delivers twice the programmed level into high impedance)")
+    max_output_v: float = Field(
+        10.0, gt=0, le=50, description="output range into high impedance, ±V"
+    )
+    load_ohm: float = Field(
+        math.inf,
+        ge=1,
+        allow_inf_nan=True,
+        description="OUTP1:LOAD, the load the generator is told it "
+        "drives: inf for the amplifier's 100 kOhm input (a 33500B ships at 50 Ohm "
+        "and then delivers twice the programmed level into high impedance)",
+    )
 
     @model_validator(mode="after")
     def _load(self):
@@ -177,102 +246,160 @@ class Generator(SerialPort):
 
 class Amplifier(SerialPort):
     """HUBERT A1230 on its USB virtual COM port (9600 8N1, INSTRUMENTS.md §2)."""
+
     baudrate: int = Field(9600, ge=1200, le=10_000_000)
-    timeout_s: float = Field(0.6, gt=0, le=10, description="longer than the amplifier's 500 ms "
-                             "frame timer, so its 0xFD answer to a split frame is read")
+    timeout_s: float = Field(
+        0.6,
+        gt=0,
+        le=10,
+        description="longer than the amplifier's 500 ms "
+        "frame timer, so its 0xFD answer to a split frame is read",
+    )
     address: int = Field(1, ge=1, le=100, description="1..99, or 100 (answered by every amplifier)")
-    input: Literal["100k", "50"] = Field("100k", description="the input relay switched on before "
-                                         "the output (100 kOhm, or 50 Ohm)")
-    gain: float = Field(1.0, gt=0, le=10, description="relative voltage gain, as set on the "
-                        "amplifier (not remotely settable): recorded with the session, used by the twin")
+    input: Literal["100k", "50"] = Field(
+        "100k", description="the input relay switched on before the output (100 kOhm, or 50 Ohm)"
+    )
+    gain: float = Field(
+        1.0,
+        gt=0,
+        le=10,
+        description="relative voltage gain, as set on the "
+        "amplifier (not remotely settable): recorded with the session, used by the twin",
+    )
 
 
 class FlowMeter(SerialPort):
     """A Modbus RTU flow meter on RS-485 (INSTRUMENTS.md §6-§7); the defaults are an E+H Promass
     83's factory settings."""
+
     preset: Literal["PROMASS_83", "SITRANS_F_MASS_6000"] = Field(
-        "PROMASS_83", description="the register map (addresses, types, units, status) of the product")
+        "PROMASS_83",
+        description="the register map (addresses, types, units, status) of the product",
+    )
     baudrate: int = Field(19200, ge=1200, le=10_000_000)
     timeout_s: float = Field(0.2, gt=0, le=10)
-    device_id: int = Field(247, ge=1, le=247, description="Modbus address (the Promass ships at 247)")
+    device_id: int = Field(
+        247, ge=1, le=247, description="Modbus address (the Promass ships at 247)"
+    )
     parity: Literal["E", "O", "N"] = Field("E", description="8E1 at the factory")
     stopbits: Literal[1, 2] = 1
     byte_order: Literal["0-1-2-3", "3-2-1-0", "2-3-0-1", "1-0-3-2"] = Field(
-        "1-0-3-2", description="of a float's bytes on the wire (E+H register 4915's coding)")
+        "1-0-3-2", description="of a float's bytes on the wire (E+H register 4915's coding)"
+    )
     poll_hz: float = Field(15.0, ge=1, le=50)
-    function_code: Literal[3, 4] | None = Field(None, description="03 holding or 04 input registers "
-                                                "(default: the preset's)")
+    function_code: Literal[3, 4] | None = Field(
+        None, description="03 holding or 04 input registers (default: the preset's)"
+    )
     registers: dict[str, Register | None] = Field(
-        default_factory=dict, description="the register map, quantity by quantity (volume_flow, "
+        default_factory=dict,
+        description="the register map, quantity by quantity (volume_flow, "
         "totalizer, status, mass_flow, temperature, identity): each replaces the preset's entry; "
-        "null removes an optional one")
-    status_ok: list[int] | None = Field(None, description="status values that mean 'measurement "
-                                        "valid' (default: the preset's; Promass 83: 1)")
+        "null removes an optional one",
+    )
+    status_ok: list[int] | None = Field(
+        None,
+        description="status values that mean 'measurement "
+        "valid' (default: the preset's; Promass 83: 1)",
+    )
 
     def register_map(self) -> "RegisterMap":
         """The preset with this file's entries (addresses, types, units) applied."""
         from drivers.flowmeter.registers import PRESETS, custom_map, quantity
-        entries = {n: (None if r is None else
-                       quantity(n, r.address, r.type, r.unit, r.registers))
-                   for n, r in self.registers.items()}
-        return custom_map(PRESETS[self.preset], entries, function_code=self.function_code,
-                          status_ok=None if self.status_ok is None else frozenset(self.status_ok))
+
+        entries = {
+            n: (None if r is None else quantity(n, r.address, r.type, r.unit, r.registers))
+            for n, r in self.registers.items()
+        }
+        return custom_map(
+            PRESETS[self.preset],
+            entries,
+            function_code=self.function_code,
+            status_ok=None if self.status_ok is None else frozenset(self.status_ok),
+        )
 
     @model_validator(mode="after")
     def _map(self):
-        self.register_map()              # a ValueError here names the quantity and what is allowed
+        self.register_map()  # a ValueError here names the quantity and what is allowed
         return self
 
 
 class Register(_Strict):
     """One quantity in the flow meter's map, as its manual gives it."""
-    address: int = Field(..., ge=0, le=65535, description="0-based PDU address as on the wire "
-                         "(E+H 'register 2009' is 2008)")
+
+    address: int = Field(
+        ...,
+        ge=0,
+        le=65535,
+        description="0-based PDU address as on the wire (E+H 'register 2009' is 2008)",
+    )
     type: Literal["float32", "float64", "int16", "uint16", "string"] = "float32"
-    unit: str = Field("", description="the meter's unit: L/min, L/s, L/h, mL/min, m³/s, m³/h (flow); "
-                      "L, mL, m³ (totaliser); kg/s, kg/h (mass flow); °C; none for status/identity")
+    unit: str = Field(
+        "",
+        description="the meter's unit: L/min, L/s, L/h, mL/min, m³/s, m³/h (flow); "
+        "L, mL, m³ (totaliser); kg/s, kg/h (mass flow); °C; none for status/identity",
+    )
     registers: int = Field(0, ge=0, le=125, description="a string's length in registers")
 
 
 class Limits(_Strict):
     """The rig's hard limits; a protocol may only tighten them."""
+
     max_pressure_mpa: float = Field(6.0, gt=0, le=100)
     max_coil_current_a: float = Field(8.0, gt=0, le=100)
     max_vpp_v: float = Field(10.0, gt=0, le=50)
     min_frequency_hz: float = Field(0.0, ge=0)
     max_frequency_hz: float = Field(1000.0, gt=0, le=20_000)
     max_load_kg: float = Field(25.0, ge=0, le=1000)
-    sensor_timeout_s: float = Field(0.5, gt=0, le=60, description="a channel silent this long trips")
+    sensor_timeout_s: float = Field(
+        0.5, gt=0, le=60, description="a channel silent this long trips"
+    )
 
 
 #: the faults a simulated rig's schedule may inject, by instrument: fault -> what `value` is (or None)
 CAN_FAULTS: dict[str, str | None] = {
-    "silent": None,          # the node unplugged: no TPDO, heartbeat, SDO or EMCY
-    "resume": None,          # undo silent, stuck and bad_frames
-    "stuck": None,           # every TPDO repeats its last payload
+    "silent": None,  # the node unplugged: no TPDO, heartbeat, SDO or EMCY
+    "resume": None,  # undo silent, stuck and bad_frames
+    "stuck": None,  # every TPDO repeats its last payload
     "bad_frames": "DLC of every TPDO from now on (bytes, 0..8)",
     "emcy": "EMCY error code (e.g. 0x5000 device hardware)",
 }
 SIM_FAULTS: dict[str, dict[str, str | None]] = {
     **{ch: dict(CAN_FAULTS) for ch in SENSOR_KEYS},
-    "plant": {"pressure_offset_p_ch": "Pa added to the true p_ch",
-              "pressure_offset_p_h": "Pa added to the true p_h",
-              "pressure_offset_p_l": "Pa added to the true p_l",
-              "pressure_offset_p_acc": "Pa added to the true p_acc"},
-    "amplifier": {"over_temperature": None, "short_circuit": None, "overcurrent_pos": None,
-                  "overcurrent_neg": None, "hardware_failure": None, "interlock": None,
-                  "clear": None, "drop_replies": "replies to drop", "corrupt_reply": None},
-    "generator": {"error": "SCPI error code put in the error queue (e.g. -222)",
-                  "drop_replies": "replies to drop"},
-    "flowmeter": {"sensor_fault": None, "sensor_ok": None, "exception": "Modbus exception code "
-                  "(1..4) of the next reply", "drop_replies": "replies to drop",
-                  "corrupt_reply": None},
+    "plant": {
+        "pressure_offset_p_ch": "Pa added to the true p_ch",
+        "pressure_offset_p_h": "Pa added to the true p_h",
+        "pressure_offset_p_l": "Pa added to the true p_l",
+        "pressure_offset_p_acc": "Pa added to the true p_acc",
+    },
+    "amplifier": {
+        "over_temperature": None,
+        "short_circuit": None,
+        "overcurrent_pos": None,
+        "overcurrent_neg": None,
+        "hardware_failure": None,
+        "interlock": None,
+        "clear": None,
+        "drop_replies": "replies to drop",
+        "corrupt_reply": None,
+    },
+    "generator": {
+        "error": "SCPI error code put in the error queue (e.g. -222)",
+        "drop_replies": "replies to drop",
+    },
+    "flowmeter": {
+        "sensor_fault": None,
+        "sensor_ok": None,
+        "exception": "Modbus exception code (1..4) of the next reply",
+        "drop_replies": "replies to drop",
+        "corrupt_reply": None,
+    },
 }
 
 
 class Fault(_Strict):
     """One entry of a simulated rig's fault schedule: at rig time `at_s` (the session's time
     axis), `instrument` suffers `fault` (SIM_FAULTS lists them), with `value` where it takes one."""
+
     at_s: float = Field(..., ge=0, le=86_400)
     instrument: str
     fault: str
@@ -282,11 +409,15 @@ class Fault(_Strict):
     def _known(self):
         kinds = SIM_FAULTS.get(self.instrument)
         if kinds is None:
-            raise ValueError(f"instrument {self.instrument!r} is not one the simulation can fault "
-                             f"(one of {', '.join(SIM_FAULTS)})")
+            raise ValueError(
+                f"instrument {self.instrument!r} is not one the simulation can fault "
+                f"(one of {', '.join(SIM_FAULTS)})"
+            )
         if self.fault not in kinds:
-            raise ValueError(f"{self.instrument}: fault {self.fault!r} is not simulated (one of "
-                             f"{', '.join(kinds)})")
+            raise ValueError(
+                f"{self.instrument}: fault {self.fault!r} is not simulated (one of "
+                f"{', '.join(kinds)})"
+            )
         needs = kinds[self.fault]
         if needs is not None and self.value is None:
             raise ValueError(f"{self.instrument}.{self.fault} needs a value: {needs}")
@@ -299,6 +430,7 @@ class Fault(_Strict):
 
 class Simulation(_Strict):
     """The simulated plant's own 'true' parameters and the sensors' imperfections."""
+
     params: str | None = Field(None, description="parameter file for the plant (default nominal)")
     set: list[str] = Field(default_factory=list, description="NAME=VALUE overrides for the plant")
     seed: int = 0
@@ -308,23 +440,32 @@ class Simulation(_Strict):
     flow_noise_lpm: float = Field(0.005, ge=0)
     accumulator_mpa: float = Field(0.4, ge=0, le=50)
     load_kg: float = Field(0.0, ge=0, le=1000)
-    faults: list[Fault] = Field(default_factory=list, description="a fault schedule: "
-                                "[{at_s: 3.0, instrument: p_h, fault: silent}, ...] (rehearse a "
-                                "trip or an interlock without Python; SIM_FAULTS lists them)")
+    faults: list[Fault] = Field(
+        default_factory=list,
+        description="a fault schedule: "
+        "[{at_s: 3.0, instrument: p_h, fault: silent}, ...] (rehearse a "
+        "trip or an interlock without Python; SIM_FAULTS lists them)",
+    )
     clock: Literal["paced", "wall"] = Field(
-        "paced", description="`rig run`'s clock on this simulated rig: paced (virtual time never "
+        "paced",
+        description="`rig run`'s clock on this simulated rig: paced (virtual time never "
         "ahead of the wall: on a machine too busy for real time the simulation runs slower and "
         "says so, and no sample is lost) or wall (true real time, the simulated instruments in "
-        "their own process, as real ones: the benchmarks' mode); `rig run --clock` overrides it")
+        "their own process, as real ones: the benchmarks' mode); `rig run --clock` overrides it",
+    )
     process: Literal["separate", "inline"] = Field(
-        "separate", description="real time: run the simulated instruments and the plant in their "
+        "separate",
+        description="real time: run the simulated instruments and the plant in their "
         "own process (separate: as real instruments, off the rig's GIL) or in the rig's (inline); "
-        "--fast always runs them inline")
+        "--fast always runs them inline",
+    )
 
 
 #: what a channel with no valid sample in a whole measurement does, unless the rig file says
 WHEN_INVALID_DEFAULT: dict[str, Literal["trip", "mark"]] = {
-    **{ch: "trip" for ch in CAN_CHANNELS}, **{ch: "mark" for ch in FLOW_CHANNELS}}
+    **{ch: "trip" for ch in CAN_CHANNELS},
+    **{ch: "mark" for ch in FLOW_CHANNELS},
+}
 
 
 class RigConfig(_Strict):
@@ -336,37 +477,52 @@ class RigConfig(_Strict):
     position: PositionSensor = PositionSensor()
     current_monitor: CurrentMonitor | None = None
     channels: dict[str, ChannelOptions] = Field(default_factory=dict)
-    eds: dict[str, str] = Field(default_factory=dict, description="an EDS/DCF file per CAN sensor "
-                                "(keyed by its first channel: p_ch, x_L, i_coil)")
+    eds: dict[str, str] = Field(
+        default_factory=dict,
+        description="an EDS/DCF file per CAN sensor "
+        "(keyed by its first channel: p_ch, x_L, i_coil)",
+    )
     generator: Generator
     amplifier: Amplifier
     flowmeter: FlowMeter
     calibration: dict[str, Calibration] = Field(default_factory=dict)
     when_invalid: dict[str, Literal["trip", "mark"]] = Field(
-        default_factory=dict, description="a channel with no valid sample in a whole measurement: "
+        default_factory=dict,
+        description="a channel with no valid sample in a whole measurement: "
         "trip (the default for pressures, position and coil current), or mark the step "
-        "invalid_data and end the session completed_with_invalid_data (the flow meter's default)")
+        "invalid_data and end the session completed_with_invalid_data (the flow meter's default)",
+    )
     limits: Limits = Limits()
     simulation: Simulation | None = None
 
     @model_validator(mode="after")
     def _channels(self) -> "RigConfig":
-        for what, names in (("channels", self.channels), ("calibration", self.calibration),
-                            ("when_invalid", self.when_invalid)):
+        for what, names in (
+            ("channels", self.channels),
+            ("calibration", self.calibration),
+            ("when_invalid", self.when_invalid),
+        ):
             for ch in names:
                 if ch not in CHANNEL_UNITS:
-                    raise ValueError(f"{what}: unknown channel {ch!r} (channels: "
-                                     f"{', '.join(CHANNEL_UNITS)})")
+                    raise ValueError(
+                        f"{what}: unknown channel {ch!r} (channels: {', '.join(CHANNEL_UNITS)})"
+                    )
         for ch in self.channels:
             if ch not in CAN_CHANNELS:
-                raise ValueError(f"channels: {ch!r} is not a CAN channel ({', '.join(CAN_CHANNELS)})")
+                raise ValueError(
+                    f"channels: {ch!r} is not a CAN channel ({', '.join(CAN_CHANNELS)})"
+                )
         for ch, cal in self.calibration.items():
             if cal.units != CHANNEL_UNITS[ch]:
-                raise ValueError(f"calibration.{ch}.units is {cal.units!r}; {ch} is in "
-                                 f"{CHANNEL_UNITS[ch]} (calibrate the SI reading)")
+                raise ValueError(
+                    f"calibration.{ch}.units is {cal.units!r}; {ch} is in "
+                    f"{CHANNEL_UNITS[ch]} (calibrate the SI reading)"
+                )
         for key in self.eds:
             if key not in SENSOR_KEYS:
-                raise ValueError(f"eds: {key!r} names no CAN sensor (use one of {', '.join(SENSOR_KEYS)})")
+                raise ValueError(
+                    f"eds: {key!r} names no CAN sensor (use one of {', '.join(SENSOR_KEYS)})"
+                )
         ids = {f"pressure {ch}": nid for ch, nid in self.pressure.nodes.items()}
         ids["position"] = self.position.node_id
         if self.current_monitor is not None:
@@ -388,8 +544,10 @@ class RigConfig(_Strict):
         if not self.simulated:
             for name in ("generator", "amplifier", "flowmeter"):
                 if getattr(self, name).port == "sim":
-                    raise ValueError(f"{name}.port is 'sim' but the rig is not simulated "
-                                     f"(set simulated: true, or give a serial port)")
+                    raise ValueError(
+                        f"{name}.port is 'sim' but the rig is not simulated "
+                        f"(set simulated: true, or give a serial port)"
+                    )
         return self
 
 
@@ -411,8 +569,10 @@ def load_rig(path: str | Path | None = None) -> tuple[RigConfig, str, Path]:
     except OSError as e:
         raise RigFileError(f"{p}: cannot read rig file ({e.strerror or e})") from None
     except yamlsafe.YamlInputError as e:
-        raise RigFileError(f"{p}{':' + str(e.line) if e.line else ''}: field "
-                           f"'{e.field or '(top level)'}': {e.message}") from None
+        raise RigFileError(
+            f"{p}{':' + str(e.line) if e.line else ''}: field "
+            f"'{e.field or '(top level)'}': {e.message}"
+        ) from None
     if not isinstance(doc.data, dict):
         raise RigFileError(f"{p}: a rig file is a mapping (name, generator, amplifier, ...)")
     try:

@@ -5,6 +5,7 @@
 runner calls cannot exist on one side only (the way `drive_off` once existed on the fake only,
 and every operator prompt on a real rig ended the run).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,18 +20,21 @@ from drivers.bench.rigfile import RigConfig
 @dataclass(frozen=True)
 class AppliedDrive:
     """What the generator reports it applied (read back from the instrument), at rig time t_s."""
+
     frequency_hz: float
     vpp_v: float
     offset_v: float
     output_on: bool
     t_s: float
-    gain: float                              # the amplifier's (a rig-file fact)
+    gain: float  # the amplifier's (a rig-file fact)
 
 
 #: what the operator does by hand when the rig cannot put itself in its safe state
-BY_HAND = {"generator": "press the signal generator's Output key (its light goes off), or pull "
-                        "the BNC cable from the amplifier's input",
-           "amplifier": "press the amplifier's standby key or switch it off at its mains switch"}
+BY_HAND = {
+    "generator": "press the signal generator's Output key (its light goes off), or pull "
+    "the BNC cable from the amplifier's input",
+    "amplifier": "press the amplifier's standby key or switch it off at its mains switch",
+}
 
 
 @dataclass(frozen=True)
@@ -38,10 +42,11 @@ class SafeStateReport:
     """Generator output off, then amplifier standby, each confirmed by a read-back and retried.
     Times are wall seconds from the start of the safe state to each confirmation (None: not
     confirmed); `errors` says what failed, `by_hand` what the operator must do about it."""
+
     errors: tuple[str, ...] = ()
     generator_off_s: float | None = 0.0
     standby_s: float | None = 0.0
-    attempts: int = 2                        # requests tried, retries included
+    attempts: int = 2  # requests tried, retries included
 
     @property
     def ok(self) -> bool:
@@ -49,27 +54,31 @@ class SafeStateReport:
 
     @property
     def by_hand(self) -> tuple[str, ...]:
-        return tuple(v for k, v in BY_HAND.items()
-                     if (self.generator_off_s if k == "generator" else self.standby_s) is None)
+        return tuple(
+            v
+            for k, v in BY_HAND.items()
+            if (self.generator_off_s if k == "generator" else self.standby_s) is None
+        )
 
 
 class AcquisitionStats(TypedDict):
     """What acquisition delivered and lost so far (counts since `start`), for the session's record."""
-    can_sync_sent: int              # SYNCs the bus carried
-    can_sync_skipped: int           # SYNC slots with no SYNC (producer skipped, or the bus missed)
-    can_sync_slots: int             # slots of the SYNC period since the start
-    can_sync_on_time: int           # SYNCs within half a period of their slot
-    can_sync_late_ms_hist: dict[str, int]   # SYNCs by how late they were: ms band -> count
+
+    can_sync_sent: int  # SYNCs the bus carried
+    can_sync_skipped: int  # SYNC slots with no SYNC (producer skipped, or the bus missed)
+    can_sync_slots: int  # slots of the SYNC period since the start
+    can_sync_on_time: int  # SYNCs within half a period of their slot
+    can_sync_late_ms_hist: dict[str, int]  # SYNCs by how late they were: ms band -> count
     can_sync_producer_sent: int
     can_reply_timeouts: int
     can_late_max_s: float
-    can_sync_timer: str             # thread | periodic | bcm
-    can_timebase: str               # host | estimate
-    can_missing: int                # sensor samples missing (TPDOs absent for a SYNC)
+    can_sync_timer: str  # thread | periodic | bcm
+    can_timebase: str  # host | estimate
+    can_missing: int  # sensor samples missing (TPDOs absent for a SYNC)
     can_bad_frames: int
     can_invalid: int
     can_emcy: int
-    can_bus_load: float | None      # fraction of the bit rate (None: not checked yet)
+    can_bus_load: float | None  # fraction of the bit rate (None: not checked yet)
     flow_polls: int
     flow_errors: int
 
@@ -81,7 +90,7 @@ class RigLike(Protocol):
     rig_path: Path
     clock: RigClock
     simulated: bool
-    channels: dict[str, str]                 # channel -> SI units
+    channels: dict[str, str]  # channel -> SI units
 
     def identities(self) -> dict[str, str]: ...
     def start(self) -> None: ...

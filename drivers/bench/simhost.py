@@ -22,6 +22,7 @@ is killed by `close`.
 On a virtual clock (`--fast`) the simulation stays in the rig's process: the clock's holds tie
 every thread to one process (drivers/core/clock.py).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -37,8 +38,8 @@ from typing import Any
 from drivers.core.children import child_init, spawning, stop_process
 
 START_TIMEOUT_S = 120.0
-REQUEST_TIMEOUT_S = 5.0           # a control request's answer (a hung simulation: it has failed)
-SWITCH_INTERVAL_S = 0.0005        # a first run compiles the model (numba, cached afterwards)
+REQUEST_TIMEOUT_S = 5.0  # a control request's answer (a hung simulation: it has failed)
+SWITCH_INTERVAL_S = 0.0005  # a first run compiles the model (numba, cached afterwards)
 
 
 class SimHostError(RuntimeError):
@@ -58,9 +59,12 @@ class SimHost:
         try:
             self._conn, child = ctx.Pipe()
             with spawning() as pdeath:
-                self._proc = ctx.Process(target=_main, name="meha-sim", daemon=True,
-                                         args=(config, rig_path, clock.origin, child, os.getpid(),
-                                               pdeath))
+                self._proc = ctx.Process(
+                    target=_main,
+                    name="meha-sim",
+                    daemon=True,
+                    args=(config, rig_path, clock.origin, child, os.getpid(), pdeath),
+                )
                 self._proc.start()
             child.close()
             reply = self._recv(START_TIMEOUT_S, "start")
@@ -78,15 +82,20 @@ class SimHost:
         deadline = time.monotonic() + timeout_s
         while not self._conn.poll(0.1):
             if not self._proc.is_alive():
-                raise SimHostError(f"the simulated rig's process ended during {what} "
-                                   f"(exit code {self._proc.exitcode})")
+                raise SimHostError(
+                    f"the simulated rig's process ended during {what} "
+                    f"(exit code {self._proc.exitcode})"
+                )
             if time.monotonic() > deadline:
-                raise SimHostError(f"the simulated rig's process did not answer {what} "
-                                   f"within {timeout_s:g} s")
+                raise SimHostError(
+                    f"the simulated rig's process did not answer {what} within {timeout_s:g} s"
+                )
         try:
             return self._conn.recv()
         except EOFError:
-            raise SimHostError(f"the simulated rig's process closed its pipe during {what}") from None
+            raise SimHostError(
+                f"the simulated rig's process closed its pipe during {what}"
+            ) from None
 
     def request(self, op: str, path: str, *args, **kwargs):
         with self._lock:
@@ -99,8 +108,12 @@ class SimHost:
             reply = self._recv(REQUEST_TIMEOUT_S, f"{op} {path}")
         if reply[0] == "error":
             kind, text = reply[1], reply[2]
-            exc = {"ValueError": ValueError, "NotImplementedError": NotImplementedError,
-                   "KeyError": KeyError, "AttributeError": AttributeError}.get(kind, SimHostError)
+            exc = {
+                "ValueError": ValueError,
+                "NotImplementedError": NotImplementedError,
+                "KeyError": KeyError,
+                "AttributeError": AttributeError,
+            }.get(kind, SimHostError)
             raise exc(text)
         return reply[1]
 
@@ -180,29 +193,31 @@ def _resolve(root: dict, path: str):
         elif hasattr(obj, part) or not hasattr(obj, "__getitem__"):
             obj = getattr(obj, part)
         else:
-            obj = obj[part]                    # e.g. the CAN node set by channel: can.p_h
+            obj = obj[part]  # e.g. the CAN node set by channel: can.p_h
     return obj
 
 
 def _plain(value):
     """A value that pickles (exceptions and objects become their repr)."""
     import pickle
+
     if isinstance(value, BaseException):
         return repr(value)
     try:
         pickle.dumps(value)
         return value
-    except Exception:                          # noqa: BLE001
+    except Exception:  # noqa: BLE001
         return repr(value)
 
 
 def _describe(obj) -> tuple[str, Any]:
     import pickle
+
     if isinstance(obj, BaseException):
         return ("value", repr(obj))
     try:
         pickle.dumps(obj)
-    except Exception:                          # noqa: BLE001 - not a value: reach it by proxy
+    except Exception:  # noqa: BLE001 - not a value: reach it by proxy
         return ("object", None)
     return ("value", obj)
 
@@ -217,19 +232,21 @@ def _main(config, rig_path, origin, conn, parent_pid, pdeath: bool = False) -> N
     from drivers.core.clock import WallClock
     from drivers.bench.simulated import build
     from drivers.canopen.sim.hub import SocketcandServer
+
     clock = WallClock(origin)
     with contextlib.ExitStack() as stack:
         try:
             sim = build(config, clock, stack, rig_path=rig_path)
             server = stack.enter_context(SocketcandServer(sim.hub, bus_name=sim.hub.name))
             sim.plant.start()
-        except BaseException as e:                     # noqa: BLE001 - reported to the rig
+        except BaseException as e:  # noqa: BLE001 - reported to the rig
             conn.send(("error", type(e).__name__, str(e) if isinstance(e, ValueError) else repr(e)))
             return
         root = {"plant": sim.plant, **sim.instruments, "bus": server}
         # what is built lives as long as the process: out of the cyclic collector's reach, so that
         # a full collection (which holds the GIL while it walks every object) stays short
         import gc
+
         gc.collect()
         gc.freeze()
         conn.send(("ready", sim.ports, server.python_can_kwargs()))
@@ -254,8 +271,8 @@ def _main(config, rig_path, origin, conn, parent_pid, pdeath: bool = False) -> N
                     out = _plain(obj(*args, **kwargs))
                 elif op == "describe":
                     out = ("callable", None) if callable(obj) else _describe(obj)
-                else:                                  # get
+                else:  # get
                     out = _plain(obj)
                 conn.send(("ok", out))
-            except Exception as e:                     # noqa: BLE001 - the caller raises it
+            except Exception as e:  # noqa: BLE001 - the caller raises it
                 conn.send(("error", type(e).__name__, str(e)))

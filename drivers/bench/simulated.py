@@ -11,6 +11,7 @@ frame's bus stamp (host wall clock) mapped to the rig clock, which every process
 shares; on a virtual clock the clock's reading when the frame arrives (the master holds the clock
 at the SYNC's time until every node has answered).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -29,9 +30,9 @@ if TYPE_CHECKING:
 @dataclass
 class Simulation:
     plant: "Plant"
-    instruments: dict[str, object]     # generator, amplifier, flowmeter, can (the CAN node set)
-    ports: dict[str, str]              # generator / amplifier / flowmeter -> the pty path to open
-    hub: "CanHub"                      # the simulated CAN bus
+    instruments: dict[str, object]  # generator, amplifier, flowmeter, can (the CAN node set)
+    ports: dict[str, str]  # generator / amplifier / flowmeter -> the pty path to open
+    hub: "CanHub"  # the simulated CAN bus
 
     def plant_at(self, t: float) -> dict[str, float]:
         """The plant's true values at rig time t (the CAN master's before_sync in --fast: the
@@ -41,6 +42,7 @@ class Simulation:
     def bus(self, name: str, *, listen: bool = True) -> "HubBus":
         """An in-process python-can bus on the simulated CAN bus (listen=False: it only sends)."""
         from drivers.canopen.sim.hub import HubBus
+
         return HubBus(self.hub, name, listen=listen)
 
 
@@ -48,12 +50,13 @@ def frame_rig_time(clock: "RigClock") -> Callable[[can.Message], float]:
     """Rig time of a frame on the simulated bus (see the module docstring)."""
     if clock.virtual:
         return lambda msg: clock.now()
-    offset = clock.wall_offset()          # once: the master maps the same stamps the same way
+    offset = clock.wall_offset()  # once: the master maps the same stamps the same way
     return lambda msg: msg.timestamp + offset
 
 
-def build(config, clock: "RigClock", stack: contextlib.ExitStack, *,
-          rig_path: str = "<rig>") -> Simulation:
+def build(
+    config, clock: "RigClock", stack: contextlib.ExitStack, *, rig_path: str = "<rig>"
+) -> Simulation:
     """Build and start the simulation; everything it opens is closed by `stack`.
     Raises ValueError (with the rig file's name) for bad simulation parameters."""
     from model import ParameterError, load_params
@@ -64,6 +67,7 @@ def build(config, clock: "RigClock", stack: contextlib.ExitStack, *,
     from drivers.simkit.plant import Plant
     from drivers.simkit.pty import PtyPort
     from drivers.siggen.sim import SimSignalGenerator
+
     c, s = config, config.simulation
     try:
         params = load_params(s.params, tuple(s.set))
@@ -72,42 +76,78 @@ def build(config, clock: "RigClock", stack: contextlib.ExitStack, *,
     # real time: 10 ms chunks, so that an input change (which recomputes from its chunk's start,
     # ~0.6 ms of model for 10 ms) holds the plant's readers, the CAN nodes among them, for less
     # than a SYNC period; 5 ms chunks cost the simulated rig's process ~0.06 core more
-    plant = Plant(params, clock=clock, seed=s.seed, accumulator_pa=s.accumulator_mpa * 1e6,
-                  load_kg=s.load_kg, **({} if clock.virtual else {"chunk_s": 0.01}))
+    plant = Plant(
+        params,
+        clock=clock,
+        seed=s.seed,
+        accumulator_pa=s.accumulator_mpa * 1e6,
+        load_kg=s.load_kg,
+        **({} if clock.virtual else {"chunk_s": 0.01}),
+    )
     stack.callback(plant.stop)
     gen = SimSignalGenerator(plant)
     # the amplifier's input relay loads the generator's 50 Ohm source (INSTRUMENTS.md §1-§2)
-    amp = SimAmplifier(plant, clock, seed=s.seed + 1, current_noise_a=s.current_noise_a,
-                       gain=c.amplifier.gain, address=min(c.amplifier.address, 99),
-                       on_input_change=gen.set_input_ohm)
+    amp = SimAmplifier(
+        plant,
+        clock,
+        seed=s.seed + 1,
+        current_noise_a=s.current_noise_a,
+        gain=c.amplifier.gain,
+        address=min(c.amplifier.address, 99),
+        on_input_change=gen.set_input_ohm,
+    )
     gen.set_input_ohm(amp.input_ohm)
     from drivers.flowmeter.registers import PRESETS
+
     fm = c.flowmeter
-    flow = SimFlowMeter(plant, clock, device_id=fm.device_id, byte_order=fm.byte_order,
-                        register_map=PRESETS[fm.preset], baudrate=fm.baudrate, parity=fm.parity,
-                        seed=s.seed + 2, noise_lpm=s.flow_noise_lpm)
+    flow = SimFlowMeter(
+        plant,
+        clock,
+        device_id=fm.device_id,
+        byte_order=fm.byte_order,
+        register_map=PRESETS[fm.preset],
+        baudrate=fm.baudrate,
+        parity=fm.parity,
+        seed=s.seed + 2,
+        noise_lpm=s.flow_noise_lpm,
+    )
     gen_port = stack.enter_context(PtyPort(gen, name="siggen"))
     amp_port = stack.enter_context(PtyPort(amp, name="amplifier"))
     stack.enter_context(flow)
     hub = CanHub(name=str(c.can.channel))
     stack.callback(hub.close)
-    q = 100.0                                        # Pa: a 16-bit-class transducer's step
-    sensing = {ch: Sensing(sigma=s.pressure_noise_pa, quantum=q) for ch in ("p_ch", "p_h", "p_l", "p_acc")}
+    q = 100.0  # Pa: a 16-bit-class transducer's step
+    sensing = {
+        ch: Sensing(sigma=s.pressure_noise_pa, quantum=q) for ch in ("p_ch", "p_h", "p_l", "p_acc")
+    }
     sensing["x_L"] = Sensing(sigma=s.position_noise_m)
     sensing["i"] = Sensing(sigma=s.current_noise_a)
     nodes = {**dict(c.pressure.nodes), "x_L": c.position.node_id}
     if c.current_monitor is not None:
         nodes["i_coil"] = c.current_monitor.node_id
-    cannodes = build_rig_nodes(hub, plant.sample, frame_rig_time(clock), nodes=nodes,
-                               seed=s.seed + 3, sensing=sensing)
+    cannodes = build_rig_nodes(
+        hub, plant.sample, frame_rig_time(clock), nodes=nodes, seed=s.seed + 3, sensing=sensing
+    )
     stack.callback(cannodes.close)
     cannodes.start()
     from drivers.bench.faults import FaultSchedule
-    faults = FaultSchedule(s.faults, {"plant": plant, "generator": gen, "amplifier": amp,
-                                      "flowmeter": flow, **{k: cannodes[k] for k in nodes}}, clock)
+
+    faults = FaultSchedule(
+        s.faults,
+        {
+            "plant": plant,
+            "generator": gen,
+            "amplifier": amp,
+            "flowmeter": flow,
+            **{k: cannodes[k] for k in nodes},
+        },
+        clock,
+    )
     stack.callback(faults.stop)
     faults.start()
-    return Simulation(plant, {"generator": gen, "amplifier": amp, "flowmeter": flow, "can": cannodes,
-                              "faults": faults},
-                      {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path},
-                      hub)
+    return Simulation(
+        plant,
+        {"generator": gen, "amplifier": amp, "flowmeter": flow, "can": cannodes, "faults": faults},
+        {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path},
+        hub,
+    )

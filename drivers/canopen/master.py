@@ -94,7 +94,7 @@ if TYPE_CHECKING:
 SYNC_COB_ID = 0x80
 DEFAULT_BITRATE = 1_000_000
 LOAD_LIMIT = 0.80
-EMCY_COB_BASE = 0x80                # EMCY COB-ID = 0x80 + node id (CiA 301 default, 0x1014)
+EMCY_COB_BASE = 0x80  # EMCY COB-ID = 0x80 + node id (CiA 301 default, 0x1014)
 
 
 # ------------------------------------------------------------------------------------ bus load
@@ -123,8 +123,12 @@ def bus_load(bitrate: float, frames: Iterable[tuple[float, int]]) -> float:
     return sum(rate * frame_bits(n) for rate, n in frames) / float(bitrate)
 
 
-def rig_frames(sync_hz: float, pdo_bytes: Sequence[int], heartbeat_s: Sequence[float],
-               sync_counter: bool = False) -> list[tuple[float, int]]:
+def rig_frames(
+    sync_hz: float,
+    pdo_bytes: Sequence[int],
+    heartbeat_s: Sequence[float],
+    sync_counter: bool = False,
+) -> list[tuple[float, int]]:
     """The steady-state frames of a SYNC-driven CANopen network (see the module docstring)."""
     frames = [(sync_hz, 1 if sync_counter else 0)]
     frames += [(sync_hz, n) for n in pdo_bytes]
@@ -132,31 +136,44 @@ def rig_frames(sync_hz: float, pdo_bytes: Sequence[int], heartbeat_s: Sequence[f
     return frames
 
 
-def check_bus_load(bitrate: float, sync_hz: float, pdo_bytes: Sequence[int],
-                   heartbeat_s: Sequence[float], limit: float = LOAD_LIMIT,
-                   sync_counter: bool = False) -> float:
+def check_bus_load(
+    bitrate: float,
+    sync_hz: float,
+    pdo_bytes: Sequence[int],
+    heartbeat_s: Sequence[float],
+    limit: float = LOAD_LIMIT,
+    sync_counter: bool = False,
+) -> float:
     """Return the bus load of the rig's CAN traffic; raise BusLoadError above `limit`."""
     frames = rig_frames(sync_hz, pdo_bytes, heartbeat_s, sync_counter)
     load = bus_load(bitrate, frames)
     if load > limit:
         per_sync = frame_bits(1 if sync_counter else 0) + sum(frame_bits(n) for n in pdo_bytes)
-        fixed = sum(r * frame_bits(n) for r, n in frames[1 + len(pdo_bytes):])
+        fixed = sum(r * frame_bits(n) for r, n in frames[1 + len(pdo_bytes) :])
         max_sync = max(0.0, (limit * bitrate - fixed) / per_sync)
         min_bitrate = sum(r * frame_bits(n) for r, n in frames) / limit
-        raise BusLoadError(load, limit, (
-            f"bus load {load:.1%} exceeds the {limit:.0%} limit: {len(pdo_bytes)} nodes at "
-            f"{sync_hz:g} Hz SYNC on {bitrate / 1e3:g} kbit/s ({per_sync} bits per SYNC cycle, "
-            f"worst-case stuffing). Lower the SYNC rate to at most {math.floor(max_sync):d} Hz, "
-            f"use fewer nodes, or raise the bitrate to at least {min_bitrate / 1e3:.0f} kbit/s"))
+        raise BusLoadError(
+            load,
+            limit,
+            (
+                f"bus load {load:.1%} exceeds the {limit:.0%} limit: {len(pdo_bytes)} nodes at "
+                f"{sync_hz:g} Hz SYNC on {bitrate / 1e3:g} kbit/s ({per_sync} bits per SYNC cycle, "
+                f"worst-case stuffing). Lower the SYNC rate to at most {math.floor(max_sync):d} Hz, "
+                f"use fewer nodes, or raise the bitrate to at least {min_bitrate / 1e3:.0f} kbit/s"
+            ),
+        )
     return load
 
 
-
-
 # ------------------------------------------------------------------------------------ network
-def open_network(channel: str | int = "meha", interface: str = "virtual",
-                 bitrate: int = DEFAULT_BITRATE, *, bus: can.BusABC | None = None,
-                 **kwargs: object) -> canopen.Network:
+def open_network(
+    channel: str | int = "meha",
+    interface: str = "virtual",
+    bitrate: int = DEFAULT_BITRATE,
+    *,
+    bus: can.BusABC | None = None,
+    **kwargs: object,
+) -> canopen.Network:
     """A connected canopen.Network. NOTIFIER_CYCLE is set to 0.1 s on the instance (not the
     class) so that disconnect() takes ~0.1 s instead of ~1 s. ``bus``: an open python-can bus
     to use as it is (e.g. the simulated bus's in-process end); ``kwargs``: further python-can
@@ -183,8 +200,8 @@ class SyncRecord:
             raise ValueError("capacity must be a power of two")
         self.capacity = capacity
         self.mask = capacity - 1
-        self.t = np.zeros(capacity)                  # rig time of SYNC k [s]
-        self.k = np.full(capacity, -1, np.int64)     # which SYNC occupies each slot (-1: none)
+        self.t = np.zeros(capacity)  # rig time of SYNC k [s]
+        self.k = np.full(capacity, -1, np.int64)  # which SYNC occupies each slot (-1: none)
         self.latest = -1
 
     def record(self, k: int, t: float) -> None:
@@ -213,10 +230,10 @@ class TimeBase:
             raise ValueError(f"timebase must be 'host' or 'estimate', not {mode!r}")
         self.clock, self.mode, self.window_s = clock, mode, window_s
         self.wall_to_rig = clock.wall_offset() if hasattr(clock, "wall_offset") else 0.0
-        self._best = math.inf                        # min(host - stamp) in the current window
+        self._best = math.inf  # min(host - stamp) in the current window
         self._prev_best = math.inf
         self._window_end = time.monotonic() + window_s
-        self.offset_s = 0.0                          # stamp + offset_s = host wall time
+        self.offset_s = 0.0  # stamp + offset_s = host wall time
 
     def observe(self, stamp: float) -> None:
         """Called for every received frame (estimate mode only does anything)."""
@@ -238,6 +255,7 @@ class TimeBase:
 # ------------------------------------------------------------------------------------ socketcand BCM
 class _CyclicTask(Protocol):
     """A SYNC sent by someone else's timer: python-can's periodic task or a socketcand BCM."""
+
     def stop(self) -> None: ...
 
 
@@ -253,6 +271,7 @@ class SocketcandBcm:
 
     def __init__(self, host: str, port: int, channel: str, timeout_s: float = 5.0) -> None:
         import socket
+
         self.where = f"socketcand {host}:{port} bus {channel!r}"
         try:
             self.sock = socket.create_connection((host, int(port)), timeout=timeout_s)
@@ -260,7 +279,9 @@ class SocketcandBcm:
             self.sock.sendall(f"< open {channel} >".encode("ascii"))
             self._expect("< ok >")
         except OSError as e:
-            raise InstrumentError(f"CAN bus ({self.where})", "open BCM", f"cannot connect: {e}") from None
+            raise InstrumentError(
+                f"CAN bus ({self.where})", "open BCM", f"cannot connect: {e}"
+            ) from None
         self._job: int | None = None
 
     def _expect(self, text: str) -> None:
@@ -271,8 +292,9 @@ class SocketcandBcm:
                 break
             got += chunk
         if got.decode("ascii", "replace").strip() != text:
-            raise InstrumentError(f"CAN bus ({self.where})", "open BCM",
-                                  f"expected {text!r}, got {got!r}")
+            raise InstrumentError(
+                f"CAN bus ({self.where})", "open BCM", f"expected {text!r}, got {got!r}"
+            )
 
     def add_cyclic(self, cob_id: int, data: bytes, period_s: float) -> None:
         us = int(round(period_s * 1e6))
@@ -297,7 +319,7 @@ class SocketcandBcm:
 
 
 # ------------------------------------------------------------------------------------ SYNC producer
-ON_TIME_FRACTION = 0.5        # a SYNC left within this fraction of a period of its slot: on time
+ON_TIME_FRACTION = 0.5  # a SYNC left within this fraction of a period of its slot: on time
 _LATE_EDGES_S = np.array([0.0, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2])
 _LATE_LABELS = ("<0.1", "0.1-0.2", "0.2-0.5", "0.5-1", "1-2", "2-5", "5-10", ">=10")
 
@@ -310,11 +332,21 @@ class SyncProducer:
     socketcan). Virtual clock: lock-step with the nodes' replies.
     """
 
-    def __init__(self, bus: can.BusABC, clock: "RigClock", rate_hz: float = 1000.0, *,
-                 counter_overflow: int = 0, timer: str = "thread", start_delay_s: float = 0.002,
-                 max_late_s: float = 0.25, min_gap: float = 0.2, reply_timeout_s: float = 1.0,
-                 present: Callable[[], set[str]] | None = None,
-                 before_sync: Callable[[float], object] | None = None) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        clock: "RigClock",
+        rate_hz: float = 1000.0,
+        *,
+        counter_overflow: int = 0,
+        timer: str = "thread",
+        start_delay_s: float = 0.002,
+        max_late_s: float = 0.25,
+        min_gap: float = 0.2,
+        reply_timeout_s: float = 1.0,
+        present: Callable[[], set[str]] | None = None,
+        before_sync: Callable[[float], object] | None = None,
+    ) -> None:
         if rate_hz <= 0:
             raise ValueError("SYNC rate must be positive")
         if counter_overflow and not 2 <= counter_overflow <= 240:
@@ -322,8 +354,10 @@ class SyncProducer:
         if timer not in ("thread", "periodic", "bcm"):
             raise ValueError(f"sync timer must be 'thread', 'periodic' or 'bcm', not {timer!r}")
         if timer != "thread" and (counter_overflow or clock.virtual):
-            raise ValueError(f"sync timer {timer!r} sends one fixed frame in real time: "
-                             "no SYNC counter, no virtual clock")
+            raise ValueError(
+                f"sync timer {timer!r} sends one fixed frame in real time: "
+                "no SYNC counter, no virtual clock"
+            )
         if timer == "bcm" and not isinstance(bus, SocketcandBcm):
             raise ValueError("sync timer 'bcm' needs a socketcand server's BCM connection")
         self.bus, self.clock = bus, clock
@@ -341,10 +375,10 @@ class SyncProducer:
         self.sent = 0
         self.on_time = 0
         self.skipped = 0
-        self.skips: list[tuple[float, int]] = []    # (rig time, slots) of the first long stalls
+        self.skips: list[tuple[float, int]] = []  # (rig time, slots) of the first long stalls
         self.reply_timeouts = 0
         self.late_max_s = 0.0
-        self._sent_t = np.zeros(1 << 16)            # virtual clock: rig time of SYNC j sent (ring)
+        self._sent_t = np.zeros(1 << 16)  # virtual clock: rig time of SYNC j sent (ring)
         self.error: BaseException | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -354,9 +388,9 @@ class SyncProducer:
         self._cv = threading.Condition()
         self._expected: set[str] = set()
         self._replied: set[str] = set()
-        self._unanswered: set[str] = set()      # missed a SYNC: not waited for until they answer
+        self._unanswered: set[str] = set()  # missed a SYNC: not waited for until they answer
         self._waiting_k = -1
-        self.answered_k = -1                      # the last SYNC whose replies are all in (or timed out)
+        self.answered_k = -1  # the last SYNC whose replies are all in (or timed out)
 
     def sent_time(self, j: int) -> float | None:
         """Virtual clock: the rig time of the j-th SYNC sent (None if not sent or overwritten)."""
@@ -441,7 +475,7 @@ class SyncProducer:
                 break
             now = clock.now()
             late = now - t_k
-            if late > self.max_late_s:         # a long stall: skip slots rather than crowd them
+            if late > self.max_late_s:  # a long stall: skip slots rather than crowd them
                 n = int(late / T)
                 k += n
                 self.skipped += n
@@ -464,7 +498,7 @@ class SyncProducer:
         while not self._stop.is_set():
             t_k = t0 + k * T
             if self.before_sync is not None:
-                self.before_sync(t_k)         # e.g. the plant computes up to t_k
+                self.before_sync(t_k)  # e.g. the plant computes up to t_k
             clock.advance_to(t_k)
             with self._cv:
                 self._waiting_k = self.sent
@@ -496,15 +530,16 @@ class SyncProducer:
 # ------------------------------------------------------------------------------------ collector
 class SyncSensor(Protocol):
     """What the master needs from a SYNC-driven sensor driver (drivers/canopen/sensors.py)."""
-    KIND: ClassVar[str]                          # what it is, for the commissioning log
+
+    KIND: ClassVar[str]  # what it is, for the commissioning log
     name: str
     node_id: int
     node: canopen.RemoteNode
-    channels: tuple[tuple[str, str], ...]        # (channel, SI units)
+    channels: tuple[tuple[str, str], ...]  # (channel, SI units)
     heartbeat_ms: int
     stuck_limit: int | None
-    cob_id: int                                  # after commission()
-    payload_bytes: int                           # after commission()
+    cob_id: int  # after commission()
+    payload_bytes: int  # after commission()
 
     def ping(self, attempts: int = 3) -> int: ...
     def commission(self, *, sync_counter: int = 0, sync_window_us: int = 0) -> None: ...
@@ -525,24 +560,33 @@ class EmcyEventLike(Protocol):
 @dataclass(frozen=True)
 class CanEvent:
     """Something a node said that the session must keep (an EMCY, read by its sensor driver)."""
-    kind: str              # "emcy"
-    t_s: float             # rig time it was received
+
+    kind: str  # "emcy"
+    t_s: float  # rig time it was received
     node_id: int
     channel: str
     message: str
-    effect: str            # flag | warn | trip | clear | ignore
+    effect: str  # flag | warn | trip | clear | ignore
 
 
-VIRTUAL_HEARTBEAT_FLOOR_S = 2.0     # see CanMaster.heartbeat_floor_s
+VIRTUAL_HEARTBEAT_FLOOR_S = 2.0  # see CanMaster.heartbeat_floor_s
 OK, MISSING, BAD_FRAME, CONFLICT, STUCK, NOT_FINITE, FLAGGED = 0, 1, 2, 3, 4, 5, 6
-FLAG_NAMES = {OK: "ok", MISSING: "missing", BAD_FRAME: "bad frame", CONFLICT: "two frames for one SYNC",
-              STUCK: "stuck value", NOT_FINITE: "not valid", FLAGGED: "flagged by EMCY"}
+FLAG_NAMES = {
+    OK: "ok",
+    MISSING: "missing",
+    BAD_FRAME: "bad frame",
+    CONFLICT: "two frames for one SYNC",
+    STUCK: "stuck value",
+    NOT_FINITE: "not valid",
+    FLAGGED: "flagged by EMCY",
+}
 MAX_EVENTS = 10_000
 
 
 @dataclass
 class _Track:
     """Per-sensor reception state (ring indexed by SYNC k)."""
+
     sensor: SyncSensor
     have: np.ndarray
     val: np.ndarray
@@ -558,14 +602,15 @@ class _Track:
     missing: int = 0
     invalid: int = 0
     emcy: int = 0
-    flagged_by: int | None = None              # EMCY code that flags the samples invalid
-    hb_last: float | None = None               # time.monotonic() of the last heartbeat
+    flagged_by: int | None = None  # EMCY code that flags the samples invalid
+    hb_last: float | None = None  # time.monotonic() of the last heartbeat
     hb_state: int | None = None
     faults: dict[str, InstrumentError] = field(default_factory=dict)
 
 
 class NodeCounts(TypedDict):
     """One node's counts in `CanMaster.stats()`."""
+
     node_id: int
     received: int
     missing: int
@@ -579,6 +624,7 @@ class NodeCounts(TypedDict):
 
 class SyncCounts(TypedDict):
     """The SYNC's counts in `CanMaster.stats()`: the producer's, and as the bus carried it."""
+
     sent: int
     received: int
     on_time: int
@@ -600,8 +646,9 @@ class SyncCounts(TypedDict):
 
 class CanStats(TypedDict):
     """`CanMaster.stats()`."""
+
     sync: SyncCounts
-    bus_load: float | None                     # None before the load was checked (connect)
+    bus_load: float | None  # None before the load was checked (connect)
     events_dropped: int
     nodes: dict[str, NodeCounts]
 
@@ -619,14 +666,27 @@ class CanMaster:
     ``receive_own_messages=True``.
     """
 
-    def __init__(self, network: canopen.Network, clock: "RigClock", sensors: Sequence[SyncSensor],
-                 *, sync_bus: can.BusABC, sync_rate_hz: float = 1000.0,
-                 bitrate: int = DEFAULT_BITRATE, load_limit: float = LOAD_LIMIT,
-                 sync_counter: int = 0, sync_window_us: int = 0, sync_timer: str = "thread",
-                 timebase: str = "host", consumer_factor: float = 3.0, grace_s: float = 0.05,
-                 connect_timeout_s: float = 2.0, reply_timeout_s: float = 1.0,
-                 before_sync: Callable[[float], object] | None = None,
-                 capacity: int = 1 << 16) -> None:
+    def __init__(
+        self,
+        network: canopen.Network,
+        clock: "RigClock",
+        sensors: Sequence[SyncSensor],
+        *,
+        sync_bus: can.BusABC,
+        sync_rate_hz: float = 1000.0,
+        bitrate: int = DEFAULT_BITRATE,
+        load_limit: float = LOAD_LIMIT,
+        sync_counter: int = 0,
+        sync_window_us: int = 0,
+        sync_timer: str = "thread",
+        timebase: str = "host",
+        consumer_factor: float = 3.0,
+        grace_s: float = 0.05,
+        connect_timeout_s: float = 2.0,
+        reply_timeout_s: float = 1.0,
+        before_sync: Callable[[float], object] | None = None,
+        capacity: int = 1 << 16,
+    ) -> None:
         names = [c for s in sensors for c, _ in s.channels]
         if len(set(names)) != len(names):
             raise ValueError(f"duplicate channel names: {names}")
@@ -641,33 +701,46 @@ class CanMaster:
         self.sync_counter = int(sync_counter)
         self.sync_window_us = int(sync_window_us)
         self.consumer_factor = consumer_factor
-        self.commissioned: list[str] = []          # what connect() got done, for a failed connect's record
+        self.commissioned: list[str] = []  # what connect() got done, for a failed connect's record
         # on a virtual clock the nodes are simulated in this busy process, their heartbeats timed
         # by a wall-clock thread that a starved machine delays: a heartbeat counts as lost only
         # after this much wall time (a silent node is caught by its TPDOs, counted in SYNCs)
         self.heartbeat_floor_s = VIRTUAL_HEARTBEAT_FLOOR_S if clock.virtual else 0.0
         self.grace_s = grace_s
         self.connect_timeout_s = connect_timeout_s
-        self.sync = SyncProducer(sync_bus, clock, sync_rate_hz, counter_overflow=self.sync_counter,
-                                 timer=sync_timer, reply_timeout_s=reply_timeout_s,
-                                 present=self._present, before_sync=before_sync)
+        self.sync = SyncProducer(
+            sync_bus,
+            clock,
+            sync_rate_hz,
+            counter_overflow=self.sync_counter,
+            timer=sync_timer,
+            reply_timeout_s=reply_timeout_s,
+            present=self._present,
+            before_sync=before_sync,
+        )
         self.timebase = TimeBase(clock, timebase)
         self.log = SyncRecord(capacity)
-        self._tracks = {s.name: _Track(s, np.full(capacity, -1, np.int64),
-                                       np.full((capacity, len(s.channels)), np.nan),
-                                       np.zeros(capacity, np.int8)) for s in self.sensors}
+        self._tracks = {
+            s.name: _Track(
+                s,
+                np.full(capacity, -1, np.int64),
+                np.full((capacity, len(s.channels)), np.nan),
+                np.zeros(capacity, np.int8),
+            )
+            for s in self.sensors
+        }
         self._lock = threading.Lock()
-        self._k = -1                                # the latest SYNC received
-        self._k_wall = 0.0                          # time.monotonic() when it was received
+        self._k = -1  # the latest SYNC received
+        self._k_wall = 0.0  # time.monotonic() when it was received
         # the SYNC as the bus carried it, whoever timed it (see _sync_cb): slots, and how late
         self._prev_stamp: float | None = None
-        self._slot = -1                             # slot index of the latest SYNC
-        self._base = math.inf                       # min(stamp - slot T): the schedule's origin
+        self._slot = -1  # slot index of the latest SYNC
+        self._base = math.inf  # min(stamp - slot T): the schedule's origin
         self.bus_on_time = 0
         self.slots_missed = 0
         self.gap_max_s = 0.0
-        self.late_hist = np.zeros(8, np.int64)      # SYNCs late by [0, .1, .2, .5, 1, 2, 5, 10+) ms
-        self._next_k = 0                            # first SYNC not yet delivered
+        self.late_hist = np.zeros(8, np.int64)  # SYNCs late by [0, .1, .2, .5, 1, 2, 5, 10+) ms
+        self._next_k = 0  # first SYNC not yet delivered
         self._k_start = 0
         self._hb_cv = threading.Condition()
         self._subscribed = False
@@ -682,15 +755,20 @@ class CanMaster:
         return [s.payload_bytes if commissioned else 1 for s in self.sensors]
 
     def check_bus_load(self, commissioned: bool = True) -> float:
-        self.load = check_bus_load(self.bitrate, self.sync.rate_hz, self._payloads(commissioned),
-                                   [s.heartbeat_ms / 1000.0 for s in self.sensors],
-                                   self.load_limit, bool(self.sync_counter))
+        self.load = check_bus_load(
+            self.bitrate,
+            self.sync.rate_hz,
+            self._payloads(commissioned),
+            [s.heartbeat_ms / 1000.0 for s in self.sensors],
+            self.load_limit,
+            bool(self.sync_counter),
+        )
         return self.load
 
     def connect(self) -> None:
         """Commission every node (see the module docstring) and start them. Raises SensorSilent
         naming a node that does not answer, ProtocolError for one that answers wrongly."""
-        self.check_bus_load(commissioned=False)     # the least it can be (1-byte TPDOs): refuse
+        self.check_bus_load(commissioned=False)  # the least it can be (1-byte TPDOs): refuse
         #                                             the hopeless before touching the bus
         self.subscribe()
         for s in self.sensors:
@@ -699,18 +777,25 @@ class CanMaster:
             try:
                 s.ping()
             except InstrumentError as e:
-                raise SensorSilent(s.node_id, s.channels[0][0],
-                                   f"no SDO answer to a ping ({e.detail})", command="SDO 0x1000") from None
+                raise SensorSilent(
+                    s.node_id,
+                    s.channels[0][0],
+                    f"no SDO answer to a ping ({e.detail})",
+                    command="SDO 0x1000",
+                ) from None
             s.commission(sync_counter=self.sync_counter, sync_window_us=self.sync_window_us)
-            self.commissioned.append(f"CAN node 0x{s.node_id:02X} ({s.name}): {s.KIND}, commissioned")
+            self.commissioned.append(
+                f"CAN node 0x{s.node_id:02X} ({s.name}): {s.KIND}, commissioned"
+            )
         self.check_bus_load()
         self._subscribe_pdos()
         t_start = time.monotonic()
         for s in self.sensors:
             s.node.nmt.state = "OPERATIONAL"
-        self._wait_heartbeats(lambda tr: tr.hb_state == 5 and tr.hb_last is not None
-                              and tr.hb_last > t_start,
-                              "no heartbeat saying OPERATIONAL after NMT start")
+        self._wait_heartbeats(
+            lambda tr: tr.hb_state == 5 and tr.hb_last is not None and tr.hb_last > t_start,
+            "no heartbeat saying OPERATIONAL after NMT start",
+        )
         self.sync.expect(self._tracks)
 
     def subscribe(self) -> None:
@@ -741,16 +826,21 @@ class CanMaster:
                 self._hb_cv.wait(min(left, 0.05))
         if bad:
             tr = bad[0]
-            raise SensorSilent(tr.sensor.node_id, tr.sensor.channels[0][0],
-                               f"{what} within {self.connect_timeout_s:g} s"
-                               + (f" (also nodes {[hex(b.sensor.node_id) for b in bad[1:]]})"
-                                  if bad[1:] else ""))
+            raise SensorSilent(
+                tr.sensor.node_id,
+                tr.sensor.channels[0][0],
+                f"{what} within {self.connect_timeout_s:g} s"
+                + (f" (also nodes {[hex(b.sensor.node_id) for b in bad[1:]]})" if bad[1:] else ""),
+            )
 
     def _present(self) -> set[str]:
         """Nodes whose heartbeat is current (the virtual clock waits for their replies only)."""
         now = time.monotonic()
-        return {name for name, tr in self._tracks.items() if tr.hb_last is not None
-                and now - tr.hb_last <= self._heartbeat_consumer_s(tr.sensor)}
+        return {
+            name
+            for name, tr in self._tracks.items()
+            if tr.hb_last is not None and now - tr.hb_last <= self._heartbeat_consumer_s(tr.sensor)
+        }
 
     def _heartbeat_consumer_s(self, s: SyncSensor) -> float:
         return max(self.consumer_factor * s.heartbeat_ms / 1000.0, self.heartbeat_floor_s)
@@ -777,6 +867,7 @@ class CanMaster:
                 tr.hb_last = time.monotonic()
                 tr.hb_state = state
                 self._hb_cv.notify_all()
+
         return cb
 
     def _sync_cb(self, can_id: int, data: bytearray, ts: float) -> None:
@@ -784,7 +875,7 @@ class CanMaster:
         tb.observe(ts)
         if not self.clock.virtual:
             self._schedule(ts)
-        else:                               # lock-step: each SYNC at its slot by construction
+        else:  # lock-step: each SYNC at its slot by construction
             self._slot += 1
             self.bus_on_time += 1
         with self._lock:
@@ -837,11 +928,11 @@ class CanMaster:
         def cb(can_id: int, data: bytearray, ts: float) -> None:
             with self._lock:
                 k = self._k
-                if k < self._next_k:                   # before the first SYNC, or delivered
+                if k < self._next_k:  # before the first SYNC, or delivered
                     tr.early += 1
                     return
                 s = k & mask
-                if tr.have[s] == k:                     # a second frame for the same SYNC
+                if tr.have[s] == k:  # a second frame for the same SYNC
                     tr.conflicts += 1
                     tr.flag[s] = CONFLICT
                     return
@@ -852,8 +943,11 @@ class CanMaster:
                     tr.bad_frames += 1
                     tr.flag[s] = BAD_FRAME
                     tr.faults["bad_frame"] = ProtocolError(
-                        f"node 0x{sensor.node_id:02X} ({name})", f"TPDO 0x{can_id:03X}",
-                        f"DLC {len(data)}, expected {size}", bytes(data))
+                        f"node 0x{sensor.node_id:02X} ({name})",
+                        f"TPDO 0x{can_id:03X}",
+                        f"DLC {len(data)}, expected {size}",
+                        bytes(data),
+                    )
                     sync.replied(k, name)
                     return
                 raw = bytes(data)
@@ -873,20 +967,27 @@ class CanMaster:
                     tr.flag[s] = STUCK
                     tr.stuck += 1
                     tr.faults["stuck"] = InstrumentFault(
-                        f"node 0x{sensor.node_id:02X} ({name})", f"TPDO 0x{can_id:03X}",
-                        f"value stuck: {tr.run + 1} identical frames in a row", ("stuck",), raw)
+                        f"node 0x{sensor.node_id:02X} ({name})",
+                        f"TPDO 0x{can_id:03X}",
+                        f"value stuck: {tr.run + 1} identical frames in a row",
+                        ("stuck",),
+                        raw,
+                    )
                 else:
                     tr.flag[s] = OK
             sync.replied(k, name)
+
         return cb
 
     def _emcy_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
         sensor = tr.sensor
 
         def cb(can_id: int, data: bytearray, ts: float) -> None:
-            if len(data) != 8:                         # CiA 301: an EMCY has 8 bytes
+            if len(data) != 8:  # CiA 301: an EMCY has 8 bytes
                 msg = f"EMCY with {len(data)} bytes (8 expected): {bytes(data).hex(' ')}"
-                self._event(CanEvent("emcy", self.clock.now(), sensor.node_id, sensor.name, msg, "warn"))
+                self._event(
+                    CanEvent("emcy", self.clock.now(), sensor.node_id, sensor.name, msg, "warn")
+                )
                 return
             code = data[0] | data[1] << 8
             ev = sensor.on_emcy(code, data[2], bytes(data[3:8]))
@@ -899,12 +1000,20 @@ class CanMaster:
                     tr.faults.pop("emcy", None)
                 elif ev.effect == "trip":
                     tr.faults["emcy"] = InstrumentFault(
-                        f"node 0x{sensor.node_id:02X} ({sensor.name})", "EMCY",
+                        f"node 0x{sensor.node_id:02X} ({sensor.name})",
+                        "EMCY",
                         f"EMCY 0x{code:04X} ({ev.meaning}), error register 0x{data[2]:02X}",
-                        ("emcy",), bytes(data))
-            text = (f"node 0x{sensor.node_id:02X} ({sensor.name}): EMCY 0x{code:04X} {ev.meaning} "
-                    f"(error register 0x{data[2]:02X}, data {bytes(data[3:8]).hex(' ')}) -> {ev.effect}")
-            self._event(CanEvent("emcy", self.clock.now(), sensor.node_id, sensor.name, text, ev.effect))
+                        ("emcy",),
+                        bytes(data),
+                    )
+            text = (
+                f"node 0x{sensor.node_id:02X} ({sensor.name}): EMCY 0x{code:04X} {ev.meaning} "
+                f"(error register 0x{data[2]:02X}, data {bytes(data[3:8]).hex(' ')}) -> {ev.effect}"
+            )
+            self._event(
+                CanEvent("emcy", self.clock.now(), sensor.node_id, sensor.name, text, ev.effect)
+            )
+
         return cb
 
     def _event(self, ev: CanEvent) -> None:
@@ -942,7 +1051,7 @@ class CanMaster:
         with self._lock:
             k1 = self._final_k() + 1
             k0 = self._next_k
-            if k1 - k0 > self.log.capacity:             # not called for too long: ring overrun
+            if k1 - k0 > self.log.capacity:  # not called for too long: ring overrun
                 k0 = k1 - self.log.capacity
             ks, t = self.log.sent(k0, max(k0, k1))
             slots = ks & self.log.mask
@@ -964,7 +1073,9 @@ class CanMaster:
         go out, and (latched) bad frames, stuck values and EMCYs whose policy is to trip."""
         out: list[InstrumentError] = []
         if self.sync.error is not None:
-            out.append(InstrumentError("CAN bus", "SYNC", f"SYNC producer stopped: {self.sync.error!r}"))
+            out.append(
+                InstrumentError("CAN bus", "SYNC", f"SYNC producer stopped: {self.sync.error!r}")
+            )
         now = time.monotonic()
         K = self._k
         for tr in self._tracks.values():
@@ -974,17 +1085,32 @@ class CanMaster:
             ch = s.channels[0][0]
             if tr.hb_last is None or now - tr.hb_last > hb_s:
                 age = "never" if tr.hb_last is None else f"{now - tr.hb_last:.3f} s ago"
-                out.append(SensorSilent(s.node_id, ch, f"heartbeat lost (last {age}, consumer "
-                                                      f"time {hb_s:.3f} s)"))
+                out.append(
+                    SensorSilent(
+                        s.node_id, ch, f"heartbeat lost (last {age}, consumer time {hb_s:.3f} s)"
+                    )
+                )
             elif tr.hb_state != 5 and self.sync.running:
-                state = (None if tr.hb_state is None
-                         else canopen.nmt.NMT_STATES.get(tr.hb_state, tr.hb_state))
-                out.append(InstrumentFault(f"node 0x{s.node_id:02X} ({s.name})", "heartbeat",
-                                           f"not OPERATIONAL (state {state})", ("nmt",)))
+                state = (
+                    None
+                    if tr.hb_state is None
+                    else canopen.nmt.NMT_STATES.get(tr.hb_state, tr.hb_state)
+                )
+                out.append(
+                    InstrumentFault(
+                        f"node 0x{s.node_id:02X} ({s.name})",
+                        "heartbeat",
+                        f"not OPERATIONAL (state {state})",
+                        ("nmt",),
+                    )
+                )
             n_silent = int(math.ceil(consumer_s * self.sync.rate_hz))
             if self.sync.running and K - max(tr.last_k, self._k_start) > n_silent:
-                out.append(SensorSilent(s.node_id, ch, f"no TPDO for {K - tr.last_k} SYNCs",
-                                        command="TPDO"))
+                out.append(
+                    SensorSilent(
+                        s.node_id, ch, f"no TPDO for {K - tr.last_k} SYNCs", command="TPDO"
+                    )
+                )
             out.extend(tr.faults.values())
         return out
 
@@ -1002,24 +1128,45 @@ class CanMaster:
 
     def stats(self) -> CanStats:
         with self._lock:
-            per = {tr.sensor.name: NodeCounts(node_id=tr.sensor.node_id, received=tr.received,
-                                        missing=tr.missing, bad_frames=tr.bad_frames,
-                                        conflicts=tr.conflicts, early=tr.early, stuck=tr.stuck,
-                                        invalid=tr.invalid, emcy=tr.emcy)
-                   for tr in self._tracks.values()}
+            per = {
+                tr.sensor.name: NodeCounts(
+                    node_id=tr.sensor.node_id,
+                    received=tr.received,
+                    missing=tr.missing,
+                    bad_frames=tr.bad_frames,
+                    conflicts=tr.conflicts,
+                    early=tr.early,
+                    stuck=tr.stuck,
+                    invalid=tr.invalid,
+                    emcy=tr.emcy,
+                )
+                for tr in self._tracks.values()
+            }
             received = self._k + 1 - self._k_start
         sp = self.sync
         slots = max(received - 1, 0) + self.slots_missed
-        return CanStats(sync=SyncCounts(sent=sp.sent, received=received, on_time=sp.on_time,
-                              skipped=sp.skipped, skips=list(sp.skips),
-                              # as seen on the bus, whoever timed the SYNC (a BCM job, the kernel)
-                              bus_slots=slots + 1 if received else 0,
-                              bus_on_time=self.bus_on_time, bus_slots_missed=self.slots_missed,
-                              bus_on_time_fraction=(self.bus_on_time / (slots + 1) if received else None),
-                              bus_late_ms_hist=dict(zip(_LATE_LABELS, self.late_hist.tolist())),
-                              bus_gap_max_s=self.gap_max_s,
-                              reply_timeouts=sp.reply_timeouts, late_max_s=sp.late_max_s,
-                              rate_hz=sp.rate_hz, timer=sp.timer,
-                              timebase=self.timebase.mode, timebase_offset_s=self.timebase.offset_s),
-                    bus_load=self.load, events_dropped=self._events_dropped, nodes=per)
-
+        return CanStats(
+            sync=SyncCounts(
+                sent=sp.sent,
+                received=received,
+                on_time=sp.on_time,
+                skipped=sp.skipped,
+                skips=list(sp.skips),
+                # as seen on the bus, whoever timed the SYNC (a BCM job, the kernel)
+                bus_slots=slots + 1 if received else 0,
+                bus_on_time=self.bus_on_time,
+                bus_slots_missed=self.slots_missed,
+                bus_on_time_fraction=(self.bus_on_time / (slots + 1) if received else None),
+                bus_late_ms_hist=dict(zip(_LATE_LABELS, self.late_hist.tolist())),
+                bus_gap_max_s=self.gap_max_s,
+                reply_timeouts=sp.reply_timeouts,
+                late_max_s=sp.late_max_s,
+                rate_hz=sp.rate_hz,
+                timer=sp.timer,
+                timebase=self.timebase.mode,
+                timebase_offset_s=self.timebase.offset_s,
+            ),
+            bus_load=self.load,
+            events_dropped=self._events_dropped,
+            nodes=per,
+        )

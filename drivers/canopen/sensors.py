@@ -68,6 +68,7 @@ returns the effect: 0x0000 → "clear"; the Temposonics power-on EMCY (the first
 commissioning finished; re-armed by ``expect_power_on()`` after a node reset) → "ignore"; otherwise
 the sensor's ``emcy_policy`` (a magnet-missing one at least "flag").
 """
+
 from __future__ import annotations
 
 import logging
@@ -99,9 +100,13 @@ RTR_NOT_ALLOWED = 1 << 30
 #: device profile numbers (low 16 bits of 0x1000)
 PROFILE_401, PROFILE_404, PROFILE_406 = 0x0191, 0x0194, 0x0196
 PROFILES: dict[int, str] = {
-    0x0000: "no profile", 0x0191: "CiA 401 generic I/O", 0x0192: "CiA 402 drives",
-    0x0194: "CiA 404 measuring devices", 0x0196: "CiA 406 encoders",
+    0x0000: "no profile",
+    0x0191: "CiA 401 generic I/O",
+    0x0192: "CiA 402 drives",
+    0x0194: "CiA 404 measuring devices",
+    0x0196: "CiA 406 encoders",
 }
+
 
 #: CiA 303-2 prefix byte (bits 24–31 of a unit code): signed decimal exponent
 def prefix_exponent(byte: int) -> int:
@@ -110,26 +115,52 @@ def prefix_exponent(byte: int) -> int:
 
 #: CiA 303-2 unit byte (bits 16–23) → (symbol, SI unit, factor to SI); only what the rig reads
 UNITS_303_2: dict[int, tuple[str, str, float]] = {
-    0x00: ("-", "-", 1.0), 0x01: ("m", "m", 1.0), 0x03: ("s", "s", 1.0), 0x04: ("A", "A", 1.0),
-    0x05: ("K", "K", 1.0), 0x22: ("Pa", "Pa", 1.0), 0x26: ("V", "V", 1.0), 0x28: ("Ohm", "Ohm", 1.0),
-    0x2D: ("°C", "°C", 1.0), 0x4E: ("bar", "Pa", 1e5),
+    0x00: ("-", "-", 1.0),
+    0x01: ("m", "m", 1.0),
+    0x03: ("s", "s", 1.0),
+    0x04: ("A", "A", 1.0),
+    0x05: ("K", "K", 1.0),
+    0x22: ("Pa", "Pa", 1.0),
+    0x26: ("V", "V", 1.0),
+    0x28: ("Ohm", "Ohm", 1.0),
+    0x2D: ("°C", "°C", 1.0),
+    0x4E: ("bar", "Pa", 1e5),
 }
-PREFIX_SYMBOLS: dict[int, str] = {-9: "n", -6: "µ", -3: "m", -2: "c", -1: "d", 0: "", 1: "da",
-                                  2: "h", 3: "k", 6: "M", 9: "G"}
+PREFIX_SYMBOLS: dict[int, str] = {
+    -9: "n",
+    -6: "µ",
+    -3: "m",
+    -2: "c",
+    -1: "d",
+    0: "",
+    1: "da",
+    2: "h",
+    3: "k",
+    6: "M",
+    9: "G",
+}
 
 #: SDO abort codes (CiA 301; §0)
 SDO_ABORTS: dict[int, str] = {
-    0x05030000: "toggle bit not alternated", 0x05040000: "SDO protocol timed out",
-    0x05040001: "command specifier not valid or unknown", 0x06010000: "unsupported access to an object",
-    0x06010001: "attempt to read a write-only object", 0x06010002: "attempt to write a read-only object",
+    0x05030000: "toggle bit not alternated",
+    0x05040000: "SDO protocol timed out",
+    0x05040001: "command specifier not valid or unknown",
+    0x06010000: "unsupported access to an object",
+    0x06010001: "attempt to read a write-only object",
+    0x06010002: "attempt to write a read-only object",
     0x06020000: "object does not exist in the object dictionary",
-    0x06040041: "object cannot be mapped to the PDO", 0x06040042: "PDO length exceeded",
-    0x06040043: "general parameter incompatibility", 0x06040047: "general internal incompatibility",
+    0x06040041: "object cannot be mapped to the PDO",
+    0x06040042: "PDO length exceeded",
+    0x06040043: "general parameter incompatibility",
+    0x06040047: "general internal incompatibility",
     0x06060000: "access failed due to a hardware error",
     0x06070010: "data type does not match, length of service parameter does not match",
-    0x06090011: "sub-index does not exist", 0x06090030: "invalid value for parameter (download only)",
-    0x06090031: "value of parameter written too high", 0x06090032: "value of parameter written too low",
-    0x08000000: "general error", 0x08000020: "data cannot be transferred or stored to the application",
+    0x06090011: "sub-index does not exist",
+    0x06090030: "invalid value for parameter (download only)",
+    0x06090031: "value of parameter written too high",
+    0x06090032: "value of parameter written too low",
+    0x08000000: "general error",
+    0x08000020: "data cannot be transferred or stored to the application",
     0x08000021: "data cannot be transferred or stored because of local control",
     0x08000022: "data cannot be transferred or stored because of the present device state",
     0x08000024: "no data available",
@@ -138,52 +169,101 @@ _ABSENT = (0x06020000, 0x06090011)
 
 #: EMCY error codes (CiA 301): exact codes first, then classes by high byte, then by top nibble
 EMCY_CODES: dict[int, str] = {
-    0x0000: "error reset / no error", 0x1000: "generic error",
-    0x8110: "CAN overrun (objects lost)", 0x8120: "CAN in error passive mode",
-    0x8130: "life guard or heartbeat error", 0x8140: "recovered from bus off",
-    0x8150: "CAN-ID collision", 0x8210: "PDO not processed due to length error",
-    0x8220: "PDO length exceeded", 0x8240: "unexpected SYNC data length",
+    0x0000: "error reset / no error",
+    0x1000: "generic error",
+    0x8110: "CAN overrun (objects lost)",
+    0x8120: "CAN in error passive mode",
+    0x8130: "life guard or heartbeat error",
+    0x8140: "recovered from bus off",
+    0x8150: "CAN-ID collision",
+    0x8210: "PDO not processed due to length error",
+    0x8220: "PDO length exceeded",
+    0x8240: "unexpected SYNC data length",
     0x8250: "RPDO timeout",
 }
 EMCY_CLASSES: dict[int, str] = {
-    0x00: "error reset / no error", 0x10: "generic error", 0x20: "current",
+    0x00: "error reset / no error",
+    0x10: "generic error",
+    0x20: "current",
     0x21: "current, device input side",
-    0x22: "current inside the device", 0x23: "current, device output side", 0x30: "voltage",
-    0x31: "mains voltage", 0x32: "voltage inside the device", 0x33: "output voltage",
-    0x40: "temperature", 0x41: "ambient temperature", 0x42: "device temperature",
-    0x50: "device hardware", 0x60: "device software", 0x61: "internal software", 0x62: "user software",
-    0x63: "data set", 0x70: "additional modules", 0x80: "monitoring", 0x81: "communication",
-    0x82: "protocol error", 0x90: "external error", 0xF0: "additional functions",
+    0x22: "current inside the device",
+    0x23: "current, device output side",
+    0x30: "voltage",
+    0x31: "mains voltage",
+    0x32: "voltage inside the device",
+    0x33: "output voltage",
+    0x40: "temperature",
+    0x41: "ambient temperature",
+    0x42: "device temperature",
+    0x50: "device hardware",
+    0x60: "device software",
+    0x61: "internal software",
+    0x62: "user software",
+    0x63: "data set",
+    0x70: "additional modules",
+    0x80: "monitoring",
+    0x81: "communication",
+    0x82: "protocol error",
+    0x90: "external error",
+    0xF0: "additional functions",
     0xFF: "device specific",
 }
-EMCY_GROUPS: dict[int, str] = {0x1: "generic", 0x2: "current", 0x3: "voltage", 0x4: "temperature",
-                               0x5: "device hardware", 0x6: "device software", 0x7: "additional modules",
-                               0x8: "monitoring", 0x9: "external error", 0xF: "device specific"}
+EMCY_GROUPS: dict[int, str] = {
+    0x1: "generic",
+    0x2: "current",
+    0x3: "voltage",
+    0x4: "temperature",
+    0x5: "device hardware",
+    0x6: "device software",
+    0x7: "additional modules",
+    0x8: "monitoring",
+    0x9: "external error",
+    0xF: "device specific",
+}
 #: error register 0x1001 bits (CiA 301)
-ERROR_REGISTER_BITS: dict[int, str] = {0: "generic", 1: "current", 2: "voltage", 3: "temperature",
-                                       4: "communication", 5: "device profile specific",
-                                       6: "reserved", 7: "manufacturer specific"}
+ERROR_REGISTER_BITS: dict[int, str] = {
+    0: "generic",
+    1: "current",
+    2: "voltage",
+    3: "temperature",
+    4: "communication",
+    5: "device profile specific",
+    6: "reserved",
+    7: "manufacturer specific",
+}
 
 #: CiA vendor ids named in the sources (0x1018:01)
 VENDORS: dict[int, str] = {0x17: "esd electronics", 0x40: "MTS Sensors (Temposonics)", 0x47: "WIKA"}
 
 #: data type (struct code) of the objects a TPDO may map here; dummies 0x0002–0x0007 are CiA 301 types
 MAPPED_TYPES: dict[int, tuple[str, str]] = {
-    0x0001: ("?", "BOOLEAN"), 0x0002: ("b", "INTEGER8"), 0x0003: ("h", "INTEGER16"),
-    0x0004: ("i", "INTEGER32"), 0x0005: ("B", "UNSIGNED8"), 0x0006: ("H", "UNSIGNED16"),
+    0x0001: ("?", "BOOLEAN"),
+    0x0002: ("b", "INTEGER8"),
+    0x0003: ("h", "INTEGER16"),
+    0x0004: ("i", "INTEGER32"),
+    0x0005: ("B", "UNSIGNED8"),
+    0x0006: ("H", "UNSIGNED16"),
     0x0007: ("I", "UNSIGNED32"),
-    0x2090: ("i", "INTEGER32"),       # WIKA process value as integer (§4)
-    0x6130: ("f", "REAL32"),          # CiA 404 AI input PV
-    0x6150: ("B", "UNSIGNED8"),       # CiA 404 AI status
-    0x9130: ("i", "INTEGER32"),       # CiA 404 AI input field value
-    0x6020: ("i", "INTEGER32"),       # CiA 406 position value
-    0x6030: ("h", "INTEGER16"),       # CiA 406 speed value
-    0x6400: ("B", "UNSIGNED8"),       # CiA 406 work area state
-    0x6401: ("h", "INTEGER16"),       # CiA 401 analog input 16-bit
-    0x6402: ("i", "INTEGER32"),       # CiA 401 analog input 32-bit
+    0x2090: ("i", "INTEGER32"),  # WIKA process value as integer (§4)
+    0x6130: ("f", "REAL32"),  # CiA 404 AI input PV
+    0x6150: ("B", "UNSIGNED8"),  # CiA 404 AI status
+    0x9130: ("i", "INTEGER32"),  # CiA 404 AI input field value
+    0x6020: ("i", "INTEGER32"),  # CiA 406 position value
+    0x6030: ("h", "INTEGER16"),  # CiA 406 speed value
+    0x6400: ("B", "UNSIGNED8"),  # CiA 406 work area state
+    0x6401: ("h", "INTEGER16"),  # CiA 401 analog input 16-bit
+    0x6402: ("i", "INTEGER32"),  # CiA 401 analog input 32-bit
 }
-_OD_TYPES = {"?": odm.BOOLEAN, "b": odm.INTEGER8, "h": odm.INTEGER16, "i": odm.INTEGER32,
-             "B": odm.UNSIGNED8, "H": odm.UNSIGNED16, "I": odm.UNSIGNED32, "f": odm.REAL32}
+_OD_TYPES = {
+    "?": odm.BOOLEAN,
+    "b": odm.INTEGER8,
+    "h": odm.INTEGER16,
+    "i": odm.INTEGER32,
+    "B": odm.UNSIGNED8,
+    "H": odm.UNSIGNED16,
+    "I": odm.UNSIGNED32,
+    "f": odm.REAL32,
+}
 
 
 def sdo_abort_meaning(code: int) -> str:
@@ -213,6 +293,7 @@ def unit_name(code: int) -> str:
 @dataclass(frozen=True)
 class Calibration:
     """Per channel, from the rig file: value_SI = scale * device_value_SI + offset."""
+
     scale: float = 1.0
     offset: float = 0.0
 
@@ -225,6 +306,7 @@ _RANK: dict[str, int] = {"warn": 1, "flag": 2, "trip": 3}
 @dataclass(frozen=True)
 class EmcyEvent:
     """An interpreted EMCY: what the node said and what it does to the sensor's channels."""
+
     node_id: int
     code: int
     register: int
@@ -236,8 +318,9 @@ class EmcyEvent:
 class SdoAbort(ProtocolError):
     """An SDO abort from the node: names the node, the object and the abort code with its meaning."""
 
-    def __init__(self, instrument: str, command: str, node_id: int, index: int, subindex: int,
-                 code: int) -> None:
+    def __init__(
+        self, instrument: str, command: str, node_id: int, index: int, subindex: int, code: int
+    ) -> None:
         self.node_id, self.index, self.subindex, self.code = node_id, index, subindex, code
         super().__init__(instrument, command, f"SDO abort 0x{code:08X} ({sdo_abort_meaning(code)})")
 
@@ -245,6 +328,7 @@ class SdoAbort(ProtocolError):
 @dataclass(frozen=True)
 class MapEntry:
     """One TPDO mapping entry as read back: object, bit length, bit offset in the frame."""
+
     index: int
     subindex: int
     bits: int
@@ -261,6 +345,7 @@ class MapEntry:
 @dataclass(frozen=True)
 class Tpdo:
     """The TPDO that carries the sensor's values, as read back after commissioning."""
+
     number: int
     cob_id: int
     trans_type: int
@@ -272,15 +357,17 @@ class Tpdo:
 
 
 # ============================================================================ object dictionary
-def _var(name: str, index: int, sub: int, dtype: int, access: str = "rw",
-         mappable: bool = False) -> odm.ODVariable:
+def _var(
+    name: str, index: int, sub: int, dtype: int, access: str = "rw", mappable: bool = False
+) -> odm.ODVariable:
     v = odm.ODVariable(name, index, sub)
     v.data_type, v.access_type, v.pdo_mappable = dtype, access, mappable
     return v
 
 
-def _record(name: str, index: int, members: Sequence[tuple[int, str, int, str]],
-            mappable: bool = False) -> odm.ODRecord:
+def _record(
+    name: str, index: int, members: Sequence[tuple[int, str, int, str]], mappable: bool = False
+) -> odm.ODRecord:
     r = odm.ODRecord(name, index)
     r.add_member(_var("highest sub-index supported", index, 0, odm.UNSIGNED8, "ro"))
     for sub, mname, dtype, access in members:
@@ -289,33 +376,63 @@ def _record(name: str, index: int, members: Sequence[tuple[int, str, int, str]],
 
 
 def _array(name: str, index: int, fmt: str, n: int = 8) -> odm.ODRecord:
-    return _record(name, index, [(s, f"{name} {s}", _OD_TYPES[fmt], "ro") for s in range(1, n + 1)],
-                   mappable=True)
+    return _record(
+        name,
+        index,
+        [(s, f"{name} {s}", _OD_TYPES[fmt], "ro") for s in range(1, n + 1)],
+        mappable=True,
+    )
 
 
 def master_objects() -> list[odm.ODVariable | odm.ODRecord]:
     """The objects the master needs to address (CiA 301 + every mapped object in MAPPED_TYPES)."""
     U8, U16, U32, STR = odm.UNSIGNED8, odm.UNSIGNED16, odm.UNSIGNED32, odm.VISIBLE_STRING
     objs: list[odm.ODVariable | odm.ODRecord] = [
-        _var("device type", 0x1000, 0, U32, "ro"), _var("error register", 0x1001, 0, U8, "ro"),
-        _var("synchronous window length", 0x1007, 0, U32), _var("device name", 0x1008, 0, STR, "const"),
-        _var("hardware version", 0x1009, 0, STR, "const"), _var("software version", 0x100A, 0, STR, "const"),
+        _var("device type", 0x1000, 0, U32, "ro"),
+        _var("error register", 0x1001, 0, U8, "ro"),
+        _var("synchronous window length", 0x1007, 0, U32),
+        _var("device name", 0x1008, 0, STR, "const"),
+        _var("hardware version", 0x1009, 0, STR, "const"),
+        _var("software version", 0x100A, 0, STR, "const"),
         _var("producer heartbeat time", 0x1017, 0, U16),
-        _record("identity", 0x1018, [(1, "vendor id", U32, "ro"), (2, "product code", U32, "ro"),
-                                     (3, "revision", U32, "ro"), (4, "serial number", U32, "ro")]),
+        _record(
+            "identity",
+            0x1018,
+            [
+                (1, "vendor id", U32, "ro"),
+                (2, "product code", U32, "ro"),
+                (3, "revision", U32, "ro"),
+                (4, "serial number", U32, "ro"),
+            ],
+        ),
         _var("synchronous counter overflow value", 0x1019, 0, U8),
     ]
     for n in range(4):
-        objs.append(_record(f"TPDO{n + 1} communication", 0x1800 + n, [
-            (1, "COB-ID", U32, "rw"), (2, "transmission type", U8, "rw"), (3, "inhibit time", U16, "rw"),
-            (5, "event timer", U16, "rw"), (6, "SYNC start value", U8, "rw")]))
-        mapping = _record(f"TPDO{n + 1} mapping", 0x1A00 + n,
-                          [(s, f"mapped object {s}", U32, "rw") for s in range(1, 9)])
+        objs.append(
+            _record(
+                f"TPDO{n + 1} communication",
+                0x1800 + n,
+                [
+                    (1, "COB-ID", U32, "rw"),
+                    (2, "transmission type", U8, "rw"),
+                    (3, "inhibit time", U16, "rw"),
+                    (5, "event timer", U16, "rw"),
+                    (6, "SYNC start value", U8, "rw"),
+                ],
+            )
+        )
+        mapping = _record(
+            f"TPDO{n + 1} mapping",
+            0x1A00 + n,
+            [(s, f"mapped object {s}", U32, "rw") for s in range(1, 9)],
+        )
         mapping[0].access_type = "rw"
         objs.append(mapping)
     for index, (fmt, _) in MAPPED_TYPES.items():
         if index < 0x1000:
-            objs.append(_var(f"dummy {MAPPED_TYPES[index][1]}", index, 0, _OD_TYPES[fmt], "ro", True))
+            objs.append(
+                _var(f"dummy {MAPPED_TYPES[index][1]}", index, 0, _OD_TYPES[fmt], "ro", True)
+            )
         elif index == 0x2090:
             objs.append(_var("process value as integer", index, 0, odm.INTEGER32, "ro", True))
         else:
@@ -335,6 +452,7 @@ def build_od(path: str | None, node_id: int) -> odm.ObjectDictionary:
 # ============================================================================ drivers
 class SensorOptions(TypedDict, total=False):
     """The keywords every sensor class passes on to ``CanopenSensor.__init__``."""
+
     name: str | None
     heartbeat_ms: int
     stuck_limit: int | None
@@ -350,14 +468,25 @@ class CanopenSensor:
     The network is injected; construction adds a ``canopen.RemoteNode`` to it. ``decode`` is the hot
     path (CanMaster calls it for every TPDO, ~6000/s): one ``struct.unpack_from`` and a scale.
     """
+
     KIND: ClassVar[str] = "sensor"
     PROFILE: ClassVar[int] = 0
     EMCY_TABLE: ClassVar[Mapping[int, str]] = {}
 
-    def __init__(self, network: canopen.Network, node_id: int, channels: Sequence[tuple[str, str]],
-                 *, name: str | None = None, heartbeat_ms: int = 100, stuck_limit: int | None = None,
-                 emcy_policy: EmcyPolicy = "flag", calibration: Mapping[str, Calibration] | None = None,
-                 od: str | None = None, sdo_timeout_s: float = 0.3) -> None:
+    def __init__(
+        self,
+        network: canopen.Network,
+        node_id: int,
+        channels: Sequence[tuple[str, str]],
+        *,
+        name: str | None = None,
+        heartbeat_ms: int = 100,
+        stuck_limit: int | None = None,
+        emcy_policy: EmcyPolicy = "flag",
+        calibration: Mapping[str, Calibration] | None = None,
+        od: str | None = None,
+        sdo_timeout_s: float = 0.3,
+    ) -> None:
         if not 1 <= node_id <= 127:
             raise ValueError(f"node id {node_id} outside 1..127")
         if not 0 <= heartbeat_ms <= 0xFFFF:
@@ -374,10 +503,12 @@ class CanopenSensor:
         cal = dict(calibration or {})
         unknown = set(cal) - set(names)
         if unknown:
-            raise ValueError(f"calibration for unknown channel(s) {sorted(unknown)}; channels {names}")
+            raise ValueError(
+                f"calibration for unknown channel(s) {sorted(unknown)}; channels {names}"
+            )
         self.calibration: tuple[Calibration, ...] = tuple(cal.get(c, Calibration()) for c in names)
         self.cob_id = 0
-        self.payload_bytes = -1                   # no frame decodes before commission()
+        self.payload_bytes = -1  # no frame decodes before commission()
         self.tpdo: Tpdo | None = None
         self.device_type: int | None = None
         self.remap_refused: str | None = None
@@ -403,16 +534,21 @@ class CanopenSensor:
         except SdoAbortedError as e:
             raise SdoAbort(self.label, what, self.node_id, index, sub, e.code) from e
         except SdoCommunicationError as e:
-            raise InstrumentTimeout(self.label, what,
-                                    f"no SDO answer from node 0x{self.node_id:02X} ({e})") from e
+            raise InstrumentTimeout(
+                self.label, what, f"no SDO answer from node 0x{self.node_id:02X} ({e})"
+            ) from e
 
     def read(self, index: int, sub: int, fmt: str) -> int | float:
         """One typed SDO read (struct code ``fmt``); ProtocolError on a short reply."""
         data = self._upload(index, sub)
         size = struct.calcsize("<" + fmt)
         if len(data) < size:
-            raise ProtocolError(self.label, f"SDO read 0x{index:04X}:{sub:02X}",
-                                f"{len(data)} bytes, expected {size}", data)
+            raise ProtocolError(
+                self.label,
+                f"SDO read 0x{index:04X}:{sub:02X}",
+                f"{len(data)} bytes, expected {size}",
+                data,
+            )
         return struct.unpack_from("<" + fmt, data)[0]
 
     def try_read(self, index: int, sub: int, fmt: str) -> int | float | None:
@@ -441,8 +577,9 @@ class CanopenSensor:
         except SdoAbortedError as e:
             raise SdoAbort(self.label, what, self.node_id, index, sub, e.code) from e
         except SdoCommunicationError as e:
-            raise InstrumentTimeout(self.label, what,
-                                    f"no SDO answer from node 0x{self.node_id:02X} ({e})") from e
+            raise InstrumentTimeout(
+                self.label, what, f"no SDO answer from node 0x{self.node_id:02X} ({e})"
+            ) from e
 
     # ------------------------------------------------------------------ bring-up
     def ping(self, attempts: int = 3) -> int:
@@ -454,16 +591,24 @@ class CanopenSensor:
             except SdoCommunicationError:
                 continue
             except SdoAbortedError as e:
-                raise SdoAbort(self.label, "SDO read 0x1000:00 (device type)", self.node_id, 0x1000, 0,
-                               e.code) from e
+                raise SdoAbort(
+                    self.label, "SDO read 0x1000:00 (device type)", self.node_id, 0x1000, 0, e.code
+                ) from e
             if len(data) < 4:
-                raise ProtocolError(self.label, "SDO read 0x1000:00 (device type)",
-                                    f"{len(data)} bytes, expected 4", bytes(data))
+                raise ProtocolError(
+                    self.label,
+                    "SDO read 0x1000:00 (device type)",
+                    f"{len(data)} bytes, expected 4",
+                    bytes(data),
+                )
             self.device_type = struct.unpack_from("<I", data)[0]
             return self.device_type
-        raise InstrumentTimeout(self.label, "SDO read 0x1000:00 (device type)",
-                                f"node 0x{self.node_id:02X} did not answer {max(1, attempts)} SDO "
-                                f"request(s) of {timeout:g} s each")
+        raise InstrumentTimeout(
+            self.label,
+            "SDO read 0x1000:00 (device type)",
+            f"node 0x{self.node_id:02X} did not answer {max(1, attempts)} SDO "
+            f"request(s) of {timeout:g} s each",
+        )
 
     def commission(self, *, sync_counter: int = 0, sync_window_us: int = 0) -> None:
         """Configure the node for SYNC acquisition (order in the module docstring); node in PRE-OP."""
@@ -474,42 +619,62 @@ class CanopenSensor:
         maps = self._read_tpdos()
         number = self._find_carrier(maps)
         if number is None:
-            found = "; ".join(f"TPDO{n}: {', '.join(map(str, self._entries(p))) or 'empty'}"
-                              for n, p in maps.items())
-            raise ProtocolError(self.label, "read TPDO mapping",
-                                f"no TPDO maps {self._wanted_text()} (read: {found or 'no TPDO'})")
+            found = "; ".join(
+                f"TPDO{n}: {', '.join(map(str, self._entries(p))) or 'empty'}"
+                for n, p in maps.items()
+            )
+            raise ProtocolError(
+                self.label,
+                "read TPDO mapping",
+                f"no TPDO maps {self._wanted_text()} (read: {found or 'no TPDO'})",
+            )
         pdo = maps[number]
         if self._switch(number, pdo, self._remap(self._entries(pdo))):
             self._read_pdo(number, pdo)
         if pdo.trans_type != 1 or not pdo.enabled:
-            raise ProtocolError(self.label, f"read back TPDO{number}",
-                                f"transmission type {pdo.trans_type}, "
-                                f"{'valid' if pdo.enabled else 'not valid'}; wanted type 1, valid")
+            raise ProtocolError(
+                self.label,
+                f"read back TPDO{number}",
+                f"transmission type {pdo.trans_type}, "
+                f"{'valid' if pdo.enabled else 'not valid'}; wanted type 1, valid",
+            )
         self.tpdo = self._verified(number, pdo)
         self._read_scaling(self.tpdo)
         self._build_decoder(self.tpdo)
         self.cob_id, self.payload_bytes = self.tpdo.cob_id, self.tpdo.dlc
         self._unsubscribe_canopen_pdos()
         self._commissioned = True
-        log.info("%s: TPDO%d 0x%03X type 1, DLC %d, mapping %s", self.label, number, self.cob_id,
-                 self.payload_bytes, ", ".join(map(str, self.tpdo.entries)))
+        log.info(
+            "%s: TPDO%d 0x%03X type 1, DLC %d, mapping %s",
+            self.label,
+            number,
+            self.cob_id,
+            self.payload_bytes,
+            ", ".join(map(str, self.tpdo.entries)),
+        )
 
     def _check_profile(self) -> None:
         dt = self.device_type if self.device_type is not None else int(self.read(0x1000, 0, "I"))
         self.device_type = dt
         found = dt & 0xFFFF
         if found != self.PROFILE:
-            raise ProtocolError(self.label, "read 0x1000:00 (device type)",
-                                f"device type 0x{dt:08X}: profile 0x{found:04X} "
-                                f"({PROFILES.get(found, 'unknown')}), expected 0x{self.PROFILE:04X} "
-                                f"({PROFILES.get(self.PROFILE, '?')}) for node 0x{self.node_id:02X}")
+            raise ProtocolError(
+                self.label,
+                "read 0x1000:00 (device type)",
+                f"device type 0x{dt:08X}: profile 0x{found:04X} "
+                f"({PROFILES.get(found, 'unknown')}), expected 0x{self.PROFILE:04X} "
+                f"({PROFILES.get(self.PROFILE, '?')}) for node 0x{self.node_id:02X}",
+            )
 
     def _sync_settings(self, sync_counter: int, sync_window_us: int) -> None:
         have = self.try_read(0x1019, 0, "B")
         if have is None:
             if sync_counter:
-                raise ProtocolError(self.label, "read 0x1019:00",
-                                    f"node has no SYNC counter object, SYNC counter {sync_counter} asked")
+                raise ProtocolError(
+                    self.label,
+                    "read 0x1019:00",
+                    f"node has no SYNC counter object, SYNC counter {sync_counter} asked",
+                )
         elif have != sync_counter:
             self.write(0x1019, 0, "B", sync_counter)
         if sync_window_us:
@@ -526,8 +691,9 @@ class CanopenSensor:
         try:
             pdo.read()
         except SdoAbortedError as e:
-            raise SdoAbort(self.label, f"read TPDO{number}", self.node_id, 0x1800 + number - 1, 0,
-                           e.code) from e
+            raise SdoAbort(
+                self.label, f"read TPDO{number}", self.node_id, 0x1800 + number - 1, 0, e.code
+            ) from e
         except SdoCommunicationError as e:
             raise InstrumentTimeout(self.label, f"read TPDO{number}", f"no SDO answer ({e})") from e
 
@@ -563,37 +729,45 @@ class CanopenSensor:
         com, mp = 0x1800 + number - 1, 0x1A00 + number - 1
         cob = pdo.cob_id or pdo.predefined_cob_id or 0
         if cob > 0x7FF:
-            raise ProtocolError(self.label, f"read TPDO{number}", f"COB-ID 0x{cob:X} is not an 11-bit id")
+            raise ProtocolError(
+                self.label, f"read TPDO{number}", f"COB-ID 0x{cob:X} is not an 11-bit id"
+            )
         rtr = 0 if pdo.rtr_allowed else RTR_NOT_ALLOWED
         need_type = pdo.trans_type != 1
-        need_timer = bool(pdo.event_timer)          # read by canopen only for types 254/255
+        need_timer = bool(pdo.event_timer)  # read by canopen only for types 254/255
         if not (need_type or need_timer or not pdo.enabled or target is not None):
             return False
         if pdo.enabled:
-            self.write(com, 1, "I", cob | PDO_NOT_VALID | rtr)           # (1) PDO not valid
+            self.write(com, 1, "I", cob | PDO_NOT_VALID | rtr)  # (1) PDO not valid
         if need_type:
-            self.write(com, 2, "B", 1)                                   # (2) every SYNC
+            self.write(com, 2, "B", 1)  # (2) every SYNC
         if need_timer:
-            self.write(com, 5, "H", 0)                                   #     event timer off
-        if target is not None:                                           # (3)-(5) mapping
+            self.write(com, 5, "H", 0)  #     event timer off
+        if target is not None:  # (3)-(5) mapping
             old = self._entries(pdo)
             try:
                 self.write(mp, 0, "B", 0)
             except SdoAbort as e:
                 if e.code != 0x06010002:
-                    self._restore(number, old, cob | rtr | (0 if pdo.enabled else PDO_NOT_VALID), False)
+                    self._restore(
+                        number, old, cob | rtr | (0 if pdo.enabled else PDO_NOT_VALID), False
+                    )
                     raise
                 self.remap_refused = f"TPDO{number} mapping is fixed: {e.detail}"
-                log.warning("%s: %s; keeping %s", self.label, self.remap_refused, ", ".join(map(str, old)))
+                log.warning(
+                    "%s: %s; keeping %s", self.label, self.remap_refused, ", ".join(map(str, old))
+                )
             else:
                 try:
                     for k, entry in enumerate(target, 1):
                         self.write(mp, k, "I", entry.raw)
                     self.write(mp, 0, "B", len(target))
                 except (SdoAbort, InstrumentTimeout):
-                    self._restore(number, old, cob | rtr | (0 if pdo.enabled else PDO_NOT_VALID), True)
+                    self._restore(
+                        number, old, cob | rtr | (0 if pdo.enabled else PDO_NOT_VALID), True
+                    )
                     raise
-        self.write(com, 1, "I", cob | rtr)                               # (6) PDO valid
+        self.write(com, 1, "I", cob | rtr)  # (6) PDO valid
         return True
 
     def _restore(self, number: int, old: Sequence[MapEntry], cob_raw: int, mapping: bool) -> None:
@@ -606,7 +780,9 @@ class CanopenSensor:
                 self.write(mp, 0, "B", len(old))
             self.write(0x1800 + number - 1, 1, "I", cob_raw)
         except (SdoAbort, InstrumentTimeout) as e:
-            log.error("%s: could not restore TPDO%d after a refused remap: %s", self.label, number, e)
+            log.error(
+                "%s: could not restore TPDO%d after a refused remap: %s", self.label, number, e
+            )
 
     def _verified(self, number: int, pdo: PdoMap) -> Tpdo:
         """The mapping as the node holds it. canopen drops entries of objects absent from the
@@ -631,8 +807,9 @@ class CanopenSensor:
             if pdo.cob_id and pdo.on_message in net.subscribers.get(pdo.cob_id, []):
                 net.unsubscribe(pdo.cob_id, pdo.on_message)
 
-    def _layout(self, tpdo: Tpdo,
-                wanted: Sequence[tuple[int, int]]) -> tuple[struct.Struct, list[int | None]]:
+    def _layout(
+        self, tpdo: Tpdo, wanted: Sequence[tuple[int, int]]
+    ) -> tuple[struct.Struct, list[int | None]]:
         """A struct for the frame that unpacks only the ``wanted`` (index, sub) objects (everything
         else is skipped by its mapped length), and each one's position in the unpacked tuple
         (None: not mapped)."""
@@ -645,11 +822,17 @@ class CanopenSensor:
             code, tname = MAPPED_TYPES[e.index]
             size = struct.calcsize("<" + code)
             if e.offset % 8:
-                raise ProtocolError(self.label, f"TPDO{tpdo.number} mapping",
-                                    f"{e} starts at bit {e.offset}, not on a byte boundary")
+                raise ProtocolError(
+                    self.label,
+                    f"TPDO{tpdo.number} mapping",
+                    f"{e} starts at bit {e.offset}, not on a byte boundary",
+                )
             if size * 8 != e.bits:
-                raise ProtocolError(self.label, f"TPDO{tpdo.number} mapping",
-                                    f"{e}: mapped with {e.bits} bits, {tname} has {size * 8}")
+                raise ProtocolError(
+                    self.label,
+                    f"TPDO{tpdo.number} mapping",
+                    f"{e}: mapped with {e.bits} bits, {tname} has {size * 8}",
+                )
             fmt += "x" * (e.offset // 8 - used) + code
             used = e.offset // 8 + size
             pos[key] = len(pos)
@@ -678,10 +861,15 @@ class CanopenSensor:
 
     def _dlc_error(self, data: bytes) -> ProtocolError:
         if not self._commissioned:
-            return ProtocolError(self.label, "decode", "not commissioned: no mapping read yet", bytes(data))
-        return ProtocolError(self.label, f"TPDO{self.tpdo.number if self.tpdo else '?'} 0x{self.cob_id:03X}",
-                             f"DLC {len(data)}, the mapping read back gives {self.payload_bytes}",
-                             bytes(data))
+            return ProtocolError(
+                self.label, "decode", "not commissioned: no mapping read yet", bytes(data)
+            )
+        return ProtocolError(
+            self.label,
+            f"TPDO{self.tpdo.number if self.tpdo else '?'} 0x{self.cob_id:03X}",
+            f"DLC {len(data)}, the mapping read back gives {self.payload_bytes}",
+            bytes(data),
+        )
 
     # ------------------------------------------------------------------ EMCY
     def on_emcy(self, code: int, register: int, data: bytes) -> EmcyEvent:
@@ -705,14 +893,21 @@ class CanopenSensor:
         vendor = out.get("vendor")
         if isinstance(vendor, int) and vendor in VENDORS:
             out["vendor_name"] = VENDORS[vendor]
-        for key, index in (("device_name", 0x1008), ("hardware_version", 0x1009),
-                           ("software_version", 0x100A)):
+        for key, index in (
+            ("device_name", 0x1008),
+            ("hardware_version", 0x1009),
+            ("software_version", 0x100A),
+        ):
             s = self.read_string(index)
             if s is not None:
                 out[key] = s
         if self.tpdo is not None:
-            out |= {"tpdo": self.tpdo.number, "cob_id": f"0x{self.cob_id:03X}", "dlc": self.payload_bytes,
-                    "mapping": [str(e) for e in self.tpdo.entries]}
+            out |= {
+                "tpdo": self.tpdo.number,
+                "cob_id": f"0x{self.cob_id:03X}",
+                "dlc": self.payload_bytes,
+                "mapping": [str(e) for e in self.tpdo.entries],
+            }
         if self.remap_refused:
             out["remap_refused"] = self.remap_refused
         return out
@@ -725,11 +920,17 @@ class CanopenSensor:
     def identify(self) -> str:
         """The label and the 0x1018 identity (vendor, product code, revision, serial number)."""
         i = self.identity()
-        hexed = {k: f"0x{v:08X}" for k in ("vendor", "product", "revision")
-                 if isinstance(v := i.get(k), int)}
+        hexed = {
+            k: f"0x{v:08X}"
+            for k in ("vendor", "product", "revision")
+            if isinstance(v := i.get(k), int)
+        }
         hexed["vendor"] = str(i.get("vendor_name", hexed.get("vendor", "")))
-        parts = [f"{k} {hexed.get(k, i[k])}" for k in ("vendor", "product", "revision", "serial")
-                 if k in i]
+        parts = [
+            f"{k} {hexed.get(k, i[k])}"
+            for k in ("vendor", "product", "revision", "serial")
+            if k in i
+        ]
         name = i.get("device_name")
         return ", ".join([self.label + (f" {name}" if name else ""), *parts])
 
@@ -756,13 +957,21 @@ class PressureTransducer(CanopenSensor):
     ``remap="real32"`` (rig file): replace the process value entry by 0x6130:01 REAL32 (WIKA 0x2090 →
     0x6130, §4), keeping the other entries; done in PRE-OP, refused → kept as is on a fixed mapping.
     """
+
     KIND = "pressure transducer"
     PROFILE = PROFILE_404
     VALUES: ClassVar[tuple[tuple[int, int], ...]] = ((0x6130, 1), (0x9130, 1), (0x2090, 0))
     STATUS: ClassVar[tuple[int, int]] = (0x6150, 1)
 
-    def __init__(self, network: canopen.Network, node_id: int, channel: str, *,
-                 remap: Literal["none", "real32"] = "none", **kw: Unpack[SensorOptions]) -> None:
+    def __init__(
+        self,
+        network: canopen.Network,
+        node_id: int,
+        channel: str,
+        *,
+        remap: Literal["none", "real32"] = "none",
+        **kw: Unpack[SensorOptions],
+    ) -> None:
         if remap not in ("none", "real32"):
             raise ValueError(f"remap {remap!r}: 'none' or 'real32'")
         self.remap = remap
@@ -770,7 +979,7 @@ class PressureTransducer(CanopenSensor):
         self.value_object: tuple[int, int] | None = None
         self.unit_code: int | None = None
         self.decimals: int | None = None
-        self.factor = NAN                     # device value -> Pa, before calibration
+        self.factor = NAN  # device value -> Pa, before calibration
         self._iv: int = 0
         self._is: int | None = None
         self._k, self._o = NAN, 0.0
@@ -793,8 +1002,11 @@ class PressureTransducer(CanopenSensor):
             return None
         out, offset = [], 0
         for e in entries:
-            e = (MapEntry(0x6130, 1, 32, offset) if e is value
-                 else MapEntry(e.index, e.subindex, e.bits, offset))
+            e = (
+                MapEntry(0x6130, 1, 32, offset)
+                if e is value
+                else MapEntry(e.index, e.subindex, e.bits, offset)
+            )
             out.append(e)
             offset += e.bits
         return out
@@ -803,26 +1015,33 @@ class PressureTransducer(CanopenSensor):
         value = self._value_entry(tpdo.entries)
         assert value is not None
         self.value_object = (value.index, value.subindex)
-        sub = value.subindex or 1                          # [A] 0x2090:00 uses 0x6131:01 / 0x6132:01
+        sub = value.subindex or 1  # [A] 0x2090:00 uses 0x6131:01 / 0x6132:01
         code = self.try_read(0x6131, sub, "I")
         if code is None:
-            raise ProtocolError(self.label, f"read 0x6131:{sub:02X}",
-                                "no physical unit object: scale unknown")
+            raise ProtocolError(
+                self.label, f"read 0x6131:{sub:02X}", "no physical unit object: scale unknown"
+            )
         code = int(code)
         unit = UNITS_303_2.get(code >> 16 & 0xFF)
         if code & 0xFFFF or unit is None or unit[1] != "Pa":
-            raise ProtocolError(self.label, f"read 0x6131:{sub:02X}",
-                                f"physical unit 0x{code:08X} ({unit_name(code)}) is not a pressure unit "
-                                f"(CiA 303-2 Pa 0x22 or bar 0x4E with a prefix)")
+            raise ProtocolError(
+                self.label,
+                f"read 0x6131:{sub:02X}",
+                f"physical unit 0x{code:08X} ({unit_name(code)}) is not a pressure unit "
+                f"(CiA 303-2 Pa 0x22 or bar 0x4E with a prefix)",
+            )
         self.unit_code = code
         factor = unit[2] * 10.0 ** prefix_exponent(code >> 24 & 0xFF)
-        if value.index != 0x6130:                          # INT32: decimal digits
+        if value.index != 0x6130:  # INT32: decimal digits
             digits = self.try_read(0x6132, sub, "B")
             if digits is None:
-                raise ProtocolError(self.label, f"read 0x6132:{sub:02X}",
-                                    f"no decimal digits object for the INT32 value {value}: scale unknown")
+                raise ProtocolError(
+                    self.label,
+                    f"read 0x6132:{sub:02X}",
+                    f"no decimal digits object for the INT32 value {value}: scale unknown",
+                )
             self.decimals = int(digits)
-            factor *= 10.0 ** -self.decimals
+            factor *= 10.0**-self.decimals
         self.factor = factor
 
     def _build_decoder(self, tpdo: Tpdo) -> None:
@@ -842,9 +1061,13 @@ class PressureTransducer(CanopenSensor):
 
     def identity(self) -> dict[str, object]:
         out = super().identity()
-        if self.unit_code is not None:
-            out |= {"unit": unit_name(self.unit_code), "decimals": self.decimals,
-                    "value_object": f"0x{self.value_object[0]:04X}:{self.value_object[1]:02X}"}  # type: ignore[index]
+        if self.unit_code is not None and self.value_object is not None:
+            index, sub = self.value_object
+            out |= {
+                "unit": unit_name(self.unit_code),
+                "decimals": self.decimals,
+                "value_object": f"0x{index:04X}:{sub:02X}",
+            }
         return out
 
     def read_now(self) -> dict[str, float]:
@@ -864,25 +1087,38 @@ class PositionSensor(CanopenSensor):
     Commissioning disables the shipped 1 ms event timer (type 254 → 1, timer 0) and enables the
     heartbeat; 0x6005 steps are read once; 0x6503 bit 0 (missing magnet) is read at commissioning.
     """
+
     KIND = "position sensor"
     PROFILE = PROFILE_406
     EMCY_TABLE: ClassVar[Mapping[int, str]] = {
-        0x0000: "error reset or no error", 0x3100: "main voltage", 0x5000: "device hardware",
-        0x6300: "data set", 0x8100: "communication", 0x8110: "CAN overrun (objects lost)",
-        0x8120: "CAN in error or heartbeat error", 0x8130: "life guard or heartbeat error",
-        0x8140: "recovered from bus off", 0x8150: "CAN ID collision",
-        0x8210: "PDO not processed due to length error", 0xFF00: "magnet missing",   # 0xFF00 [A]
+        0x0000: "error reset or no error",
+        0x3100: "main voltage",
+        0x5000: "device hardware",
+        0x6300: "data set",
+        0x8100: "communication",
+        0x8110: "CAN overrun (objects lost)",
+        0x8120: "CAN in error or heartbeat error",
+        0x8130: "life guard or heartbeat error",
+        0x8140: "recovered from bus off",
+        0x8150: "CAN ID collision",
+        0x8210: "PDO not processed due to length error",
+        0xFF00: "magnet missing",  # 0xFF00 [A]
     }
     POSITION, VELOCITY, AREA = (0x6020, 1), (0x6030, 1), (0x6400, 1)
 
-    def __init__(self, network: canopen.Network, node_id: int,
-                 channels: Sequence[str] = ("x_L", "v_L"), **kw: Unpack[SensorOptions]) -> None:
+    def __init__(
+        self,
+        network: canopen.Network,
+        node_id: int,
+        channels: Sequence[str] = ("x_L", "v_L"),
+        **kw: Unpack[SensorOptions],
+    ) -> None:
         if not 1 <= len(channels) <= 2:
             raise ValueError("channels: (position,) or (position, velocity)")
         units = ("m", "m/s")
         super().__init__(network, node_id, [(c, units[i]) for i, c in enumerate(channels)], **kw)
         self.position_step_nm: int | None = None
-        self.velocity_step: int | None = None         # in 0.01 mm/s
+        self.velocity_step: int | None = None  # in 0.01 mm/s
         self.magnet_missing = False
         self._power_on_pending = True
         self._ix: int = 0
@@ -906,14 +1142,20 @@ class PositionSensor(CanopenSensor):
     def _read_scaling(self, tpdo: Tpdo) -> None:
         keys = {(e.index, e.subindex) for e in tpdo.entries}
         if len(self.channels) > 1 and self.VELOCITY not in keys:
-            raise ProtocolError(self.label, f"TPDO{tpdo.number} mapping",
-                                f"channel {self.channels[1][0]} needs 0x6030:01 velocity, mapping is "
-                                f"{', '.join(map(str, tpdo.entries))}")
+            raise ProtocolError(
+                self.label,
+                f"TPDO{tpdo.number} mapping",
+                f"channel {self.channels[1][0]} needs 0x6030:01 velocity, mapping is "
+                f"{', '.join(map(str, tpdo.entries))}",
+            )
         step = int(self.read(0x6005, 1, "I"))
         vstep = int(self.read(0x6005, 2, "I")) if len(self.channels) > 1 else 1
         if step <= 0 or vstep <= 0:
-            raise ProtocolError(self.label, "read 0x6005", f"measuring steps {step} × 0.001 µm, "
-                                f"{vstep} × 0.01 mm/s: must be positive")
+            raise ProtocolError(
+                self.label,
+                "read 0x6005",
+                f"measuring steps {step} × 0.001 µm, {vstep} × 0.01 mm/s: must be positive",
+            )
         self.position_step_nm, self.velocity_step = step, vstep
         alarms = self.try_read(0x6503, 0, "H")
         self.magnet_missing = bool(alarms is not None and int(alarms) & 0x0001)
@@ -921,7 +1163,11 @@ class PositionSensor(CanopenSensor):
     def _build_decoder(self, tpdo: Tpdo) -> None:
         st, pos = self._layout(tpdo, [self.POSITION, self.VELOCITY, self.AREA])
         self._unpack = st.unpack_from
-        self._ix, self._iv, self._ia = pos[0] or 0, pos[1] if len(self.channels) > 1 else None, pos[2]
+        self._ix, self._iv, self._ia = (
+            pos[0] or 0,
+            pos[1] if len(self.channels) > 1 else None,
+            pos[2],
+        )
         cx = self.calibration[0]
         self._kx, self._ox = (self.position_step_nm or 0) * 1e-9 * cx.scale, cx.offset
         if len(self.channels) > 1:
@@ -947,7 +1193,10 @@ class PositionSensor(CanopenSensor):
             effect = "clear"
         elif self._power_on_pending and not self._commissioned:
             self._power_on_pending = False
-            meaning, effect = f"power-on EMCY (no meaningful content, §5); code reads {meaning}", "ignore"
+            meaning, effect = (
+                f"power-on EMCY (no meaningful content, §5); code reads {meaning}",
+                "ignore",
+            )
         elif code == 0xFF00 or register & 0x80:
             self.magnet_missing = True
             meaning = f"{meaning}; position invalid (magnet missing / transducer error)"
@@ -959,9 +1208,11 @@ class PositionSensor(CanopenSensor):
     def identity(self) -> dict[str, object]:
         out = super().identity()
         if self.position_step_nm is not None:
-            out |= {"position_step_nm": self.position_step_nm,
-                    "velocity_step_mm_s": (self.velocity_step or 0) * 0.01,
-                    "magnet_missing": self.magnet_missing}
+            out |= {
+                "position_step_nm": self.position_step_nm,
+                "velocity_step_mm_s": (self.velocity_step or 0) * 0.01,
+                "magnet_missing": self.magnet_missing,
+            }
         return out
 
     def read_now(self) -> dict[str, float]:
@@ -983,13 +1234,22 @@ class CurrentMonitor(CanopenSensor):
     ``inputs``: the module's sub-indices of the two inputs (coil current, coil voltage); the TPDO that
     maps both (as 0x6402 INT32 or 0x6401 INT16) is used. Counts → volts → A and V by the factors given.
     """
+
     KIND = "current monitor"
     PROFILE = PROFILE_401
 
-    def __init__(self, network: canopen.Network, node_id: int,
-                 channels: Sequence[str] = ("i_coil", "u_coil"), *, inputs: tuple[int, int] = (1, 2),
-                 volts_per_count: float, amps_per_volt: float, volts_per_volt: float,
-                 **kw: Unpack[SensorOptions]) -> None:
+    def __init__(
+        self,
+        network: canopen.Network,
+        node_id: int,
+        channels: Sequence[str] = ("i_coil", "u_coil"),
+        *,
+        inputs: tuple[int, int] = (1, 2),
+        volts_per_count: float,
+        amps_per_volt: float,
+        volts_per_volt: float,
+        **kw: Unpack[SensorOptions],
+    ) -> None:
         if len(channels) != 2 or len(inputs) != 2:
             raise ValueError("channels and inputs: two each (current, voltage)")
         if not all(1 <= s <= 254 for s in inputs):
@@ -1037,8 +1297,10 @@ class CurrentMonitor(CanopenSensor):
     def identity(self) -> dict[str, object]:
         out = super().identity()
         if self.input_object is not None:
-            out |= {"inputs": [f"0x{self.input_object:04X}:{s:02X}" for s in self.inputs],
-                    "volts_per_count": self.volts_per_count}
+            out |= {
+                "inputs": [f"0x{self.input_object:04X}:{s:02X}" for s in self.inputs],
+                "volts_per_count": self.volts_per_count,
+            }
         return out
 
     def read_now(self) -> dict[str, float]:
@@ -1046,7 +1308,10 @@ class CurrentMonitor(CanopenSensor):
         assert self.input_object is not None
         fmt = MAPPED_TYPES[self.input_object][0]
         a, b = (self.read(self.input_object, s, fmt) for s in self.inputs)
-        return {self.channels[0][0]: a * self._ki + self._oi, self.channels[1][0]: b * self._ku + self._ou}
+        return {
+            self.channels[0][0]: a * self._ki + self._oi,
+            self.channels[1][0]: b * self._ku + self._ou,
+        }
 
 
 # ---------------------------------------------------------------------------- rig defaults
@@ -1054,19 +1319,52 @@ DEFAULT_PRESSURE_NODES: dict[str, int] = {"p_ch": 0x11, "p_h": 0x12, "p_l": 0x13
 DEFAULT_POSITION_NODE = 0x20
 
 
-def rig_sensors(network: canopen.Network, pressure_nodes: Mapping[str, int] | None = None,
-                position_node: int = DEFAULT_POSITION_NODE,
-                **kw: Unpack[SensorOptions]) -> list[CanopenSensor]:
+def rig_sensors(
+    network: canopen.Network,
+    pressure_nodes: Mapping[str, int] | None = None,
+    position_node: int = DEFAULT_POSITION_NODE,
+    **kw: Unpack[SensorOptions],
+) -> list[CanopenSensor]:
     """The rig's four pressure transducers and the position sensor with default node ids."""
     nodes = pressure_nodes or DEFAULT_PRESSURE_NODES
-    sensors: list[CanopenSensor] = [PressureTransducer(network, nid, ch, **kw) for ch, nid in nodes.items()]
+    sensors: list[CanopenSensor] = [
+        PressureTransducer(network, nid, ch, **kw) for ch, nid in nodes.items()
+    ]
     sensors.append(PositionSensor(network, position_node, **kw))
     return sensors
 
 
-__all__ = ["Calibration", "EmcyPolicy", "EmcyEvent", "CanopenSensor", "PressureTransducer",
-           "PositionSensor", "CurrentMonitor", "SdoAbort", "MapEntry", "Tpdo", "EMCY_COB_BASE",
-           "PROFILES", "PROFILE_401", "PROFILE_404", "PROFILE_406", "UNITS_303_2", "SDO_ABORTS",
-           "EMCY_CODES", "EMCY_CLASSES", "ERROR_REGISTER_BITS", "VENDORS", "MAPPED_TYPES",
-           "SensorOptions", "emcy_meaning", "sdo_abort_meaning", "unit_name", "prefix_exponent", "build_od",
-           "master_objects", "rig_sensors", "DEFAULT_PRESSURE_NODES", "DEFAULT_POSITION_NODE"]
+__all__ = [
+    "Calibration",
+    "EmcyPolicy",
+    "EmcyEvent",
+    "CanopenSensor",
+    "PressureTransducer",
+    "PositionSensor",
+    "CurrentMonitor",
+    "SdoAbort",
+    "MapEntry",
+    "Tpdo",
+    "EMCY_COB_BASE",
+    "PROFILES",
+    "PROFILE_401",
+    "PROFILE_404",
+    "PROFILE_406",
+    "UNITS_303_2",
+    "SDO_ABORTS",
+    "EMCY_CODES",
+    "EMCY_CLASSES",
+    "ERROR_REGISTER_BITS",
+    "VENDORS",
+    "MAPPED_TYPES",
+    "SensorOptions",
+    "emcy_meaning",
+    "sdo_abort_meaning",
+    "unit_name",
+    "prefix_exponent",
+    "build_od",
+    "master_objects",
+    "rig_sensors",
+    "DEFAULT_PRESSURE_NODES",
+    "DEFAULT_POSITION_NODE",
+]

@@ -22,6 +22,7 @@ The rig's process starts three kinds of child (multiprocessing, spawn): the simu
   would join it for ever), and queues are made with `cancel_join_thread()` so that exit never
   waits for a feeder thread blocked on a full pipe whose reader is gone or hung.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -34,13 +35,14 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Protocol
 
-PR_SET_PDEATHSIG = 1            # linux/prctl.h
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 PR_SET_NAME = 15
-WATCH_INTERVAL_S = 0.25         # the watch thread's fallback check of the parent's pid
+WATCH_INTERVAL_S = 0.25  # the watch thread's fallback check of the parent's pid
 
 
 class _Proc(Protocol):
     """What `stop_process` needs of a multiprocessing.Process."""
+
     @property
     def pid(self) -> int | None: ...
 
@@ -63,10 +65,11 @@ def spawning() -> Iterator[bool]:
     # which would lift this block before the child is made
     with contextlib.suppress(Exception):
         from multiprocessing import resource_tracker
+
         resource_tracker.ensure_running()
     try:
         old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    except (AttributeError, OSError, ValueError):      # not POSIX: nothing to inherit
+    except (AttributeError, OSError, ValueError):  # not POSIX: nothing to inherit
         yield main
         return
     try:
@@ -90,7 +93,7 @@ def stop_process(proc: _Proc, join_s: float = 2.0, term_s: float = 1.0, kill_s: 
     if not proc.is_alive():
         return "terminated"
     with contextlib.suppress(OSError, ValueError, AttributeError):
-        proc.kill()                    # a stopped (SIGSTOP) or wedged child
+        proc.kill()  # a stopped (SIGSTOP) or wedged child
     proc.join(max(0.0, kill_s))
     return "killed"
 
@@ -121,12 +124,13 @@ def _parent_sentinel() -> int | None:
     """The read end of the pipe multiprocessing keeps open to the parent (EOF: the parent is
     gone), or None outside a multiprocessing child."""
     import multiprocessing as mp
+
     parent = mp.parent_process()
     return getattr(parent, "sentinel", None) if parent is not None else None
 
 
 def _exit_now() -> None:
-    os._exit(0)       # no joining queue feeders nobody reads, no threads to wait for
+    os._exit(0)  # no joining queue feeders nobody reads, no threads to wait for
 
 
 def watch_parent(parent_pid: int, on_orphan: Callable[[], None] = _exit_now) -> threading.Thread:
@@ -136,6 +140,7 @@ def watch_parent(parent_pid: int, on_orphan: Callable[[], None] = _exit_now) -> 
 
     def watch() -> None:
         from multiprocessing.connection import wait
+
         while True:
             if sentinel is not None:
                 try:
@@ -154,8 +159,14 @@ def watch_parent(parent_pid: int, on_orphan: Callable[[], None] = _exit_now) -> 
     return th
 
 
-def child_init(parent_pid: int, *, pdeath: bool = True, death_signal: int = signal.SIGKILL,
-               on_orphan: Callable[[], None] = _exit_now, name: str = "") -> None:
+def child_init(
+    parent_pid: int,
+    *,
+    pdeath: bool = True,
+    death_signal: int = signal.SIGKILL,
+    on_orphan: Callable[[], None] = _exit_now,
+    name: str = "",
+) -> None:
     """The first line of a child's entry function: ignore SIGINT (and lift the block
     `spawning()` passed down), die with the parent (PR_SET_PDEATHSIG `death_signal` if `pdeath`,
     and a watch thread calling `on_orphan`). If the parent is already gone, `on_orphan()` now.
@@ -167,7 +178,7 @@ def child_init(parent_pid: int, *, pdeath: bool = True, death_signal: int = sign
         set_process_name(name)
     if pdeath:
         set_parent_death_signal(death_signal)
-    if os.getppid() != parent_pid:          # it died before the prctl: nobody will signal us
+    if os.getppid() != parent_pid:  # it died before the prctl: nobody will signal us
         on_orphan()
         return
     watch_parent(parent_pid, on_orphan)
@@ -177,6 +188,7 @@ def exit_guard(code: int, after_s: float = 4.0) -> threading.Thread:
     """Make sure this process is gone `after_s` from now: a daemon thread that flushes stdout and
     stderr and calls os._exit(code) if the interpreter's exit (atexit handlers, joins of
     threads and queue feeders) has not finished by then."""
+
     def guard() -> None:
         time.sleep(after_s)
         for f in (sys.stdout, sys.stderr):

@@ -12,6 +12,7 @@ cannot make virtual time run away from an instrument and trip its silence check.
 not moved on within ``hold_timeout_s`` of wall time is passed (counted in ``hold_timeouts``):
 a hung thread never freezes the rig; its own timeouts and the silence checks report it.
 """
+
 from __future__ import annotations
 
 import math
@@ -22,6 +23,7 @@ from typing import Literal
 
 class WallClock:
     """Real time. `sleep_until(t)` waits until rig time t (returns at once if it has passed)."""
+
     virtual: Literal[False] = False
 
     def __init__(self, origin: float | None = None) -> None:
@@ -74,10 +76,12 @@ class VirtualClock:
     falls behind, and once it is more than ``max_lag_s`` behind the anchor moves (the simulation
     runs slower than real time rather than racing to catch up). `realtime_factor()` says how fast
     it ran: rig seconds per wall second since the first advance (1.0 = real time)."""
+
     virtual: Literal[True] = True
 
-    def __init__(self, hold_timeout_s: float = 2.0, *, paced: bool = False,
-                 max_lag_s: float = 0.25) -> None:
+    def __init__(
+        self, hold_timeout_s: float = 2.0, *, paced: bool = False, max_lag_s: float = 0.25
+    ) -> None:
         self._t = 0.0
         self._cv = threading.Condition()
         self._holds: dict[str, float] = {}
@@ -86,9 +90,9 @@ class VirtualClock:
         self.hold_timeouts = 0
         self.paced = paced
         self.max_lag_s = max_lag_s
-        self._anchor: float | None = None         # time.monotonic() at which rig time 0 is due
-        self._first: tuple[float, float] | None = None   # (wall, rig time) at the first advance
-        self.lag_s = 0.0                          # wall time lost to a machine that fell behind
+        self._anchor: float | None = None  # time.monotonic() at which rig time 0 is due
+        self._first: tuple[float, float] | None = None  # (wall, rig time) at the first advance
+        self.lag_s = 0.0  # wall time lost to a machine that fell behind
 
     def now(self) -> float:
         return self._t
@@ -136,7 +140,7 @@ class VirtualClock:
                 if limit >= t:
                     break
                 if limit > self._t:
-                    self._set(limit)              # holders waiting for `limit` may go on
+                    self._set(limit)  # holders waiting for `limit` may go on
                 if deadline is None:
                     deadline = time.monotonic() + self.hold_timeout_s
                 left = deadline - time.monotonic()
@@ -149,7 +153,7 @@ class VirtualClock:
 
     def _set(self, t: float) -> None:
         self._t = t
-        if self._waiters:                         # wake only those whose time has come
+        if self._waiters:  # wake only those whose time has come
             keep = []
             for tw, ev in self._waiters:
                 if tw <= t:

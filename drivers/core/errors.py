@@ -5,6 +5,7 @@ Each error names the instrument, the command that was being executed and what ca
 value: a timeout, a malformed reply, a bad checksum or an error reported by the instrument
 raises one of these.
 """
+
 from __future__ import annotations
 
 
@@ -16,7 +17,9 @@ class InstrumentError(Exception):
 
     identified: tuple[str, ...] = ()
 
-    def __init__(self, instrument: str, command: str, detail: str, reply: bytes | str | None = None) -> None:
+    def __init__(
+        self, instrument: str, command: str, detail: str, reply: bytes | str | None = None
+    ) -> None:
         self.instrument = instrument
         self.command = command
         self.detail = detail
@@ -42,8 +45,14 @@ class ChecksumError(ProtocolError):
 class InstrumentFault(InstrumentError):
     """The instrument reports a fault condition (e.g. amplifier over-temperature)."""
 
-    def __init__(self, instrument: str, command: str, detail: str, faults: tuple[str, ...] = (),
-                 reply: bytes | str | None = None) -> None:
+    def __init__(
+        self,
+        instrument: str,
+        command: str,
+        detail: str,
+        faults: tuple[str, ...] = (),
+        reply: bytes | str | None = None,
+    ) -> None:
         self.faults = faults
         super().__init__(instrument, command, detail, reply)
 
@@ -54,7 +63,7 @@ class SCPIError(InstrumentError):
     def __init__(self, instrument: str, command: str, code: int, message: str) -> None:
         self.code = code
         self.message = message
-        super().__init__(instrument, command, f"SCPI error {code:+d},\"{message}\"")
+        super().__init__(instrument, command, f'SCPI error {code:+d},"{message}"')
 
 
 class ModbusError(InstrumentError):

@@ -12,6 +12,7 @@
 
 tests/drivers/test_all_instruments.py checks every instrument driver against it.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple, Protocol, runtime_checkable
@@ -19,6 +20,7 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 class Row(NamedTuple):
     """One line of `Instrument.describe()`."""
+
     name: str
     value: float | int | str | bool
     units: str = ""

@@ -1,5 +1,6 @@
 """OS-level names for the simulated rig's threads, so that per-thread CPU time (/proc, top -H,
 py-spy) says which instrument spends it: Python's thread names stay inside Python."""
+
 from __future__ import annotations
 
 import ctypes

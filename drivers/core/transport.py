@@ -4,6 +4,7 @@ A driver is given a transport; it never opens ports itself. Anything with this s
 pyserial `Serial` (a real port, a pty's slave path, or any pyserial URL such as
 ``socket://host:port``), or the scripted fake transport of the tests.
 """
+
 from __future__ import annotations
 
 from typing import Protocol
@@ -21,7 +22,9 @@ class Transport(Protocol):
     def close(self) -> None: ...
 
 
-def open_serial(port: str, *, baudrate: int = 115200, timeout_s: float = 0.2, **kwargs) -> serial.Serial:
+def open_serial(
+    port: str, *, baudrate: int = 115200, timeout_s: float = 0.2, **kwargs
+) -> serial.Serial:
     """Open a serial port by name or pyserial URL, with a read timeout (never blocking forever).
 
     pyserial's `read(n)` and `read_until()` apply `timeout` to the whole call, so every read a
@@ -29,8 +32,9 @@ def open_serial(port: str, *, baudrate: int = 115200, timeout_s: float = 0.2, **
     """
     if timeout_s is None or timeout_s <= 0:
         raise ValueError("a serial transport needs a finite, positive read timeout")
-    return serial.serial_for_url(port, baudrate=baudrate, timeout=timeout_s,
-                                 write_timeout=timeout_s, **kwargs)
+    return serial.serial_for_url(
+        port, baudrate=baudrate, timeout=timeout_s, write_timeout=timeout_s, **kwargs
+    )
 
 
 def drain(transport: Transport, max_bytes: int = 1 << 16) -> bytes:

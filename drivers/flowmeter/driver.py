@@ -69,6 +69,7 @@ exception code; a reply of the wrong size -> `ProtocolError`. A NaN value, or a 
 map's `status_ok`, gives `valid=False` with the values NaN. `poll(rate_hz, n)` turns failed
 requests into invalid readings instead of raising.
 """
+
 from __future__ import annotations
 
 import logging
@@ -102,6 +103,7 @@ from drivers.flowmeter.registers import (
     resolve_byte_order,
 )
 
+
 @dataclass(frozen=True)
 class FlowReading:
     t_s: float
@@ -111,19 +113,29 @@ class FlowReading:
     volume_m3: float
     status: int
     valid: bool
-    uncertainty_s: float = 0.0   # half the requests' duration: the meter sampled within t_s ± this
-    error: str | None = None     # set by `poll` when the request itself failed
+    uncertainty_s: float = 0.0  # half the requests' duration: the meter sampled within t_s ± this
+    error: str | None = None  # set by `poll` when the request itself failed
 
 
 class FlowMeter:
     """Modbus RTU flow meter. `transport` is an open pyserial port (or a fake with the same
     read/write/in_waiting shape); pymodbus runs the protocol on it. Read-only: never writes."""
 
-    def __init__(self, transport: Transport, clock: RigClock, *, device_id: int | None = None,
-                 byte_order: str | None = None, word_order: str | None = None,
-                 register_map: RegisterMap = PROMASS_83, timeout_s: float = 0.1,
-                 baudrate: int | None = None, parity: str | None = None, stopbits: int | None = None,
-                 name: str = "flowmeter") -> None:
+    def __init__(
+        self,
+        transport: Transport,
+        clock: RigClock,
+        *,
+        device_id: int | None = None,
+        byte_order: str | None = None,
+        word_order: str | None = None,
+        register_map: RegisterMap = PROMASS_83,
+        timeout_s: float = 0.1,
+        baudrate: int | None = None,
+        parity: str | None = None,
+        stopbits: int | None = None,
+        name: str = "flowmeter",
+    ) -> None:
         m = register_map
         self.map = m
         self.device_id = m.device_id if device_id is None else int(device_id)
@@ -141,30 +153,62 @@ class FlowMeter:
         # pymodbus logs every request that got no answer ("No response received ..."): this
         # driver raises a typed error for it, naming the meter, so the log line is only noise
         logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
-        self.client = ModbusSerialClient("injected", framer=FramerType.RTU, baudrate=self.baudrate,
-                                         parity=self.parity, stopbits=self.stopbits,
-                                         timeout=timeout_s, retries=0, trace_packet=self._trace)
+        self.client = ModbusSerialClient(
+            "injected",
+            framer=FramerType.RTU,
+            baudrate=self.baudrate,
+            parity=self.parity,
+            stopbits=self.stopbits,
+            timeout=timeout_s,
+            retries=0,
+            trace_packet=self._trace,
+        )
         self.transport = transport
         self.client.socket = transport  # type: ignore[assignment]  # pymodbus uses it as is
         self._blocks = self._plan(("volume_flow", "totalizer", "status"))
 
     @classmethod
-    def open(cls, port: str, clock: RigClock, *, baudrate: int | None = None, timeout_s: float = 0.1,
-             device_id: int | None = None, byte_order: str | None = None,
-             word_order: str | None = None, parity: str | None = None, stopbits: int | None = None,
-             register_map: RegisterMap = PROMASS_83, name: str = "flowmeter") -> FlowMeter:
+    def open(
+        cls,
+        port: str,
+        clock: RigClock,
+        *,
+        baudrate: int | None = None,
+        timeout_s: float = 0.1,
+        device_id: int | None = None,
+        byte_order: str | None = None,
+        word_order: str | None = None,
+        parity: str | None = None,
+        stopbits: int | None = None,
+        register_map: RegisterMap = PROMASS_83,
+        name: str = "flowmeter",
+    ) -> FlowMeter:
         """Open `port` with the caller's serial settings; any left None is the map's factory
         setting (Promass 83: 247, 19200 8E1, byte order 1-0-3-2)."""
         m = register_map
         par = m.parity if parity is None else parity
         if par not in ("E", "O", "N"):
             raise ValueError("parity must be 'E', 'O' or 'N'")
-        transport = open_serial(port, baudrate=m.baudrate if baudrate is None else baudrate,
-                                timeout_s=timeout_s, parity=par,
-                                stopbits=m.stopbits if stopbits is None else stopbits)
-        return cls(transport, clock, device_id=device_id, byte_order=byte_order,
-                   word_order=word_order, register_map=m, timeout_s=timeout_s, baudrate=baudrate,
-                   parity=par, stopbits=stopbits, name=name)
+        transport = open_serial(
+            port,
+            baudrate=m.baudrate if baudrate is None else baudrate,
+            timeout_s=timeout_s,
+            parity=par,
+            stopbits=m.stopbits if stopbits is None else stopbits,
+        )
+        return cls(
+            transport,
+            clock,
+            device_id=device_id,
+            byte_order=byte_order,
+            word_order=word_order,
+            register_map=m,
+            timeout_s=timeout_s,
+            baudrate=baudrate,
+            parity=par,
+            stopbits=stopbits,
+            name=name,
+        )
 
     def close(self) -> None:
         self.client.close()
@@ -179,7 +223,7 @@ class FlowMeter:
             n = 5 if data[1] & 0x80 else (3 + data[2] + 2 if data[1] in (3, 4) else len(data))
             if len(data) >= n:
                 crc = (data[n - 2] << 8) | data[n - 1]
-                if not FramerRTU.check_CRC(data[:n - 2], crc):
+                if not FramerRTU.check_CRC(data[: n - 2], crc):
                     self._bad_crc = bytes(data)
         return data
 
@@ -190,27 +234,36 @@ class FlowMeter:
         # silenced the meter for good. The port is ours: give it back before every request
         if self.client.socket is not self.transport:
             self.client.socket = self.transport  # type: ignore[assignment]
-        fn = (self.client.read_holding_registers if self.map.function_code == 3
-              else self.client.read_input_registers)
+        fn = (
+            self.client.read_holding_registers
+            if self.map.function_code == 3
+            else self.client.read_input_registers
+        )
         try:
             rr = fn(address, count=count, device_id=self.device_id)
         except ModbusException as exc:
             drain(self.transport)
             if self._bad_crc is not None:
-                raise ChecksumError(self.name, what, "reply with a bad CRC-16", self._bad_crc) from None
+                raise ChecksumError(
+                    self.name, what, "reply with a bad CRC-16", self._bad_crc
+                ) from None
             raise InstrumentTimeout(self.name, what, f"no reply ({exc})") from None
         if rr.isError():
             code = int(getattr(rr, "exception_code", -1))
             raise ModbusError(self.name, what, code, MODBUS_EXCEPTIONS.get(code, "unknown"))
         regs = list(rr.registers)
         if len(regs) != count:
-            raise ProtocolError(self.name, what, f"{len(regs)} registers, expected {count}", str(regs))
+            raise ProtocolError(
+                self.name, what, f"{len(regs)} registers, expected {count}", str(regs)
+            )
         return regs
 
     def _plan(self, names: tuple[str, ...]) -> list[tuple[int, int, list[tuple[str, Quantity]]]]:
         """Group the quantities into requests: contiguous registers share one (≤ 125)."""
-        qs = sorted(((n, q) for n in names if (q := getattr(self.map, n)) is not None),
-                    key=lambda nq: nq[1].address)
+        qs = sorted(
+            ((n, q) for n in names if (q := getattr(self.map, n)) is not None),
+            key=lambda nq: nq[1].address,
+        )
         blocks: list[tuple[int, int, list[tuple[str, Quantity]]]] = []
         for n, q in qs:
             if blocks:
@@ -221,13 +274,18 @@ class FlowMeter:
             blocks.append((q.address, q.count, [(n, q)]))
         return blocks
 
-    def _read_block_values(self, blocks: list[tuple[int, int, list[tuple[str, Quantity]]]],
-                           what: str) -> dict[str, float | int | str]:
+    def _read_block_values(
+        self, blocks: list[tuple[int, int, list[tuple[str, Quantity]]]], what: str
+    ) -> dict[str, float | int | str]:
         out: dict[str, float | int | str] = {}
         for start, count, members in blocks:
-            regs = self._read_registers(start, count, f"{what} (registers {start}..{start + count - 1})")
+            regs = self._read_registers(
+                start, count, f"{what} (registers {start}..{start + count - 1})"
+            )
             for n, q in members:
-                out[n] = q.decode(regs[q.address - start:q.address - start + q.count], self.byte_order)
+                out[n] = q.decode(
+                    regs[q.address - start : q.address - start + q.count], self.byte_order
+                )
         return out
 
     def read_quantity(self, name: str) -> float | int | str:
@@ -246,14 +304,19 @@ class FlowMeter:
             return str(self.read_quantity("identity"))
         probe = "status" if self.map.status is not None else "volume_flow"
         v = self.read_quantity(probe)
-        return (f"Modbus flow meter at address {self.device_id} (preset {self.map.name}, "
-                f"{probe} {v!r})")
+        return (
+            f"Modbus flow meter at address {self.device_id} (preset {self.map.name}, {probe} {v!r})"
+        )
 
     def describe(self) -> list[Row]:
         """One reading (`read`), as rows."""
         r = self.read()
-        return [Row("flow_lpm", r.flow_lpm, "L/min"), Row("total_l", r.total_l, "L"),
-                Row("status", r.status), Row("valid", r.valid)]
+        return [
+            Row("flow_lpm", r.flow_lpm, "L/min"),
+            Row("total_l", r.total_l, "L"),
+            Row("status", r.status),
+            Row("valid", r.valid),
+        ]
 
     def read(self) -> FlowReading:
         """One poll: volume flow, totaliser and status, stamped at the midpoint of the requests."""
@@ -263,13 +326,23 @@ class FlowMeter:
         flow_si = float(vals["volume_flow"]) * self.map.volume_flow.si_factor
         vol_si = float(vals["totalizer"]) * self.map.totalizer.si_factor
         status = int(vals.get("status", 0))
-        valid = (math.isfinite(flow_si) and math.isfinite(vol_si)
-                 and (self.map.status is None or status in self.map.status_ok))
+        valid = (
+            math.isfinite(flow_si)
+            and math.isfinite(vol_si)
+            and (self.map.status is None or status in self.map.status_ok)
+        )
         if not valid:
-            flow_si = vol_si = math.nan    # flagged, never a plausible-looking wrong number
-        return FlowReading(t_s=0.5 * (t0 + t1), flow_lpm=flow_si * LPM_PER_M3S, flow_m3s=flow_si,
-                           total_l=vol_si * L_PER_M3, volume_m3=vol_si, status=status, valid=valid,
-                           uncertainty_s=0.5 * (t1 - t0))
+            flow_si = vol_si = math.nan  # flagged, never a plausible-looking wrong number
+        return FlowReading(
+            t_s=0.5 * (t0 + t1),
+            flow_lpm=flow_si * LPM_PER_M3S,
+            flow_m3s=flow_si,
+            total_l=vol_si * L_PER_M3,
+            volume_m3=vol_si,
+            status=status,
+            valid=valid,
+            uncertainty_s=0.5 * (t1 - t0),
+        )
 
     def poll(self, rate_hz: float, n: int) -> list[FlowReading]:
         """n polls at `rate_hz` on the rig clock. A failed request gives a reading flagged
@@ -282,8 +355,17 @@ class FlowMeter:
             try:
                 out.append(self.read())
             except InstrumentError as exc:
-                out.append(FlowReading(t_s=0.5 * (t0 + self.clock.now()), flow_lpm=math.nan,
-                                       flow_m3s=math.nan, total_l=math.nan, volume_m3=math.nan,
-                                       status=0, valid=False, error=str(exc)))
+                out.append(
+                    FlowReading(
+                        t_s=0.5 * (t0 + self.clock.now()),
+                        flow_lpm=math.nan,
+                        flow_m3s=math.nan,
+                        total_l=math.nan,
+                        volume_m3=math.nan,
+                        status=0,
+                        valid=False,
+                        error=str(exc),
+                    )
+                )
             t_next += 1.0 / rate_hz
         return out

@@ -6,6 +6,7 @@ two presets ship (`PROMASS_83`, `SITRANS_F_MASS_6000`). The byte orders are thos
 4915 (see `drivers.flowmeter.driver`). `crc16_modbus` is the RTU frame check (the simulator frames
 its own replies with it; the driver's framing is pymodbus's).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,8 +23,14 @@ BYTE_ORDERS: tuple[str, ...] = ("0-1-2-3", "3-2-1-0", "2-3-0-1", "1-0-3-2")
 E_H_4915_CODES: dict[int, str] = {0: "0-1-2-3", 1: "3-2-1-0", 2: "2-3-0-1", 3: "1-0-3-2"}
 WORD_ORDER_ALIASES: dict[str, str] = {"big": "0-1-2-3", "little": "2-3-0-1"}
 RegType = Literal["float32", "float64", "int16", "uint16", "string"]
-MODBUS_EXCEPTIONS = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
-                     4: "device failure", 5: "acknowledge", 6: "device busy"}
+MODBUS_EXCEPTIONS = {
+    1: "illegal function",
+    2: "illegal data address",
+    3: "illegal data value",
+    4: "device failure",
+    5: "acknowledge",
+    6: "device busy",
+}
 
 
 def _swaps(byte_order: str) -> tuple[bool, bool]:
@@ -47,8 +54,10 @@ def registers_to_bytes(regs: list[int], byte_order: str) -> bytes:
 def bytes_to_registers(data: bytes, byte_order: str) -> list[int]:
     """Inverse of `registers_to_bytes` (used by tests and for documentation)."""
     words, swap = _swaps(byte_order)
-    regs = [(data[i + 1] << 8 | data[i]) if swap else (data[i] << 8 | data[i + 1])
-            for i in range(0, len(data), 2)]
+    regs = [
+        (data[i + 1] << 8 | data[i]) if swap else (data[i] << 8 | data[i + 1])
+        for i in range(0, len(data), 2)
+    ]
     return list(reversed(regs)) if words else regs
 
 
@@ -58,6 +67,7 @@ class Quantity:
     SI value = raw value × `si_factor` (e.g. L/min -> m³/s: 1/60000); `unit` is the meter's
     unit, for messages. `n_registers` is needed only for "string" (two characters a register,
     high byte first)."""
+
     address: int
     type: RegType = "float32"
     si_factor: float = 1.0
@@ -66,7 +76,9 @@ class Quantity:
 
     @property
     def count(self) -> int:
-        return {"float32": 2, "float64": 4, "int16": 1, "uint16": 1}.get(self.type, self.n_registers)
+        return {"float32": 2, "float64": 4, "int16": 1, "uint16": 1}.get(
+            self.type, self.n_registers
+        )
 
     def decode(self, regs: list[int], byte_order: str) -> float | int | str:
         if self.type == "uint16":
@@ -83,6 +95,7 @@ class Quantity:
 @dataclass(frozen=True)
 class RegisterMap:
     """Where a meter keeps its values, and its factory serial settings."""
+
     name: str
     volume_flow: Quantity
     totalizer: Quantity
@@ -92,7 +105,7 @@ class RegisterMap:
     identity: Quantity | None = None
     function_code: Literal[3, 4] = 3
     status_ok: frozenset[int] = field(default_factory=lambda: frozenset({1}))
-    device_id: int = 1                    # factory settings (the defaults of FlowMeter.open)
+    device_id: int = 1  # factory settings (the defaults of FlowMeter.open)
     baudrate: int = 19200
     parity: Literal["E", "O", "N"] = "E"
     stopbits: int = 1
@@ -112,8 +125,10 @@ class RegisterMap:
 
     def shifted(self, delta: int) -> RegisterMap:
         """The same map with every address moved by `delta` (the 0- vs 1-based question)."""
-        moved: dict[str, Any] = {n: dataclasses.replace(q, address=q.address + delta)
-                                 for n, q in self.quantities().items()}
+        moved: dict[str, Any] = {
+            n: dataclasses.replace(q, address=q.address + delta)
+            for n, q in self.quantities().items()
+        }
         return dataclasses.replace(self, name=f"{self.name}{delta:+d}", **moved)
 
 
@@ -124,9 +139,15 @@ PROMASS_83 = RegisterMap(
     temperature=Quantity(2016, "float32", 1.0, "°C"),
     totalizer=Quantity(2609, "float32", 1.0 / L_PER_M3, "L"),
     status=Quantity(6858, "uint16"),
-    function_code=3, status_ok=frozenset({1}),
-    device_id=247, baudrate=19200, parity="E", stopbits=1, byte_order="1-0-3-2",
-    note="E+H register numbers taken as 1-based: PDU = number - 1 [A]")
+    function_code=3,
+    status_ok=frozenset({1}),
+    device_id=247,
+    baudrate=19200,
+    parity="E",
+    stopbits=1,
+    byte_order="1-0-3-2",
+    note="E+H register numbers taken as 1-based: PDU = number - 1 [A]",
+)
 
 SITRANS_F_MASS_6000 = RegisterMap(
     name="SITRANS_F_MASS_6000",
@@ -136,18 +157,36 @@ SITRANS_F_MASS_6000 = RegisterMap(
     totalizer=Quantity(3014, "float64", 1.0, "m³"),
     status=None,
     function_code=3,
-    device_id=1, baudrate=19200, parity="E", stopbits=1, byte_order="0-1-2-3",
-    note="0-based holding-register addresses from the manual; no status register [A]")
+    device_id=1,
+    baudrate=19200,
+    parity="E",
+    stopbits=1,
+    byte_order="0-1-2-3",
+    note="0-based holding-register addresses from the manual; no status register [A]",
+)
 
 PRESETS: dict[str, RegisterMap] = {m.name: m for m in (PROMASS_83, SITRANS_F_MASS_6000)}
 
 #: the units a register map may give each quantity, with their SI factor (SI = raw × factor;
 #: temperature stays in °C). "m3" is accepted for "m³".
 UNITS: dict[str, dict[str, float]] = {
-    "volume_flow": {"L/min": 1.0 / LPM_PER_M3S, "L/s": 1e-3, "L/h": 1e-3 / 3600.0,
-                    "mL/min": 1e-6 / 60.0, "m³/s": 1.0, "m³/min": 1.0 / 60.0, "m³/h": 1.0 / M3H_PER_M3S},
+    "volume_flow": {
+        "L/min": 1.0 / LPM_PER_M3S,
+        "L/s": 1e-3,
+        "L/h": 1e-3 / 3600.0,
+        "mL/min": 1e-6 / 60.0,
+        "m³/s": 1.0,
+        "m³/min": 1.0 / 60.0,
+        "m³/h": 1.0 / M3H_PER_M3S,
+    },
     "totalizer": {"L": 1.0 / L_PER_M3, "mL": 1e-6, "m³": 1.0},
-    "mass_flow": {"kg/s": 1.0, "kg/min": 1.0 / 60.0, "kg/h": 1.0 / 3600.0, "g/s": 1e-3, "g/min": 1e-3 / 60.0},
+    "mass_flow": {
+        "kg/s": 1.0,
+        "kg/min": 1.0 / 60.0,
+        "kg/h": 1.0 / 3600.0,
+        "g/s": 1e-3,
+        "g/min": 1e-3 / 60.0,
+    },
     "temperature": {"°C": 1.0},
     "status": {"": 1.0},
     "identity": {"": 1.0},
@@ -156,15 +195,20 @@ QUANTITY_NAMES: tuple[str, ...] = tuple(UNITS)
 REQUIRED_QUANTITIES = ("volume_flow", "totalizer")
 
 
-def quantity(name: str, address: int, reg_type: RegType = "float32", unit: str = "",
-             n_registers: int = 0) -> Quantity:
+def quantity(
+    name: str, address: int, reg_type: RegType = "float32", unit: str = "", n_registers: int = 0
+) -> Quantity:
     """A map entry from the rig file's words: `unit` must be one of UNITS[name]; a status is an
     integer and an identity a string (ValueError names what is allowed)."""
     if name not in UNITS:
         raise ValueError(f"unknown quantity {name!r} (quantities: {', '.join(QUANTITY_NAMES)})")
     unit = unit.replace("m3", "m³").replace("degC", "°C")
     if unit not in UNITS[name]:
-        allowed = ", ".join(repr(u) for u in UNITS[name]) if name not in ("status", "identity") else "none"
+        allowed = (
+            ", ".join(repr(u) for u in UNITS[name])
+            if name not in ("status", "identity")
+            else "none"
+        )
         raise ValueError(f"{name}: unit {unit!r} is not allowed (allowed: {allowed})")
     if name == "status" and reg_type not in ("uint16", "int16"):
         raise ValueError(f"status: type must be uint16 or int16, not {reg_type}")
@@ -177,9 +221,13 @@ def quantity(name: str, address: int, reg_type: RegType = "float32", unit: str =
     return Quantity(address, reg_type, UNITS[name][unit], unit, n_registers)
 
 
-def custom_map(base: RegisterMap, entries: dict[str, Quantity | None], *,
-               function_code: Literal[3, 4] | None = None,
-               status_ok: frozenset[int] | None = None) -> RegisterMap:
+def custom_map(
+    base: RegisterMap,
+    entries: dict[str, Quantity | None],
+    *,
+    function_code: Literal[3, 4] | None = None,
+    status_ok: frozenset[int] | None = None,
+) -> RegisterMap:
     """`base` (a preset) with the rig file's entries: a Quantity replaces the preset's, None
     removes it (not allowed for the volume flow and the totaliser, which every reading needs)."""
     for n in entries:
@@ -203,7 +251,9 @@ def resolve_byte_order(byte_order: str | None, word_order: str | None, default: 
     if word_order is not None:
         wo = WORD_ORDER_ALIASES.get(word_order, word_order)
         if wo not in BYTE_ORDERS:
-            raise ValueError(f"word_order must be 'big' or 'little' (or a byte order), not {word_order!r}")
+            raise ValueError(
+                f"word_order must be 'big' or 'little' (or a byte order), not {word_order!r}"
+            )
     if byte_order is not None:
         if byte_order not in BYTE_ORDERS:
             raise ValueError(f"byte order must be one of {BYTE_ORDERS}, not {byte_order!r}")

@@ -42,6 +42,7 @@ the totaliser holds the plant's "volume" now; mass flow = density × flow; tempe
 Other fault injection: `inject_exception(code, n)`, `drop_replies(n)`, `corrupt_next_reply()`
 (flips a bit of the CRC), `delay_next_reply(s)`.
 """
+
 from __future__ import annotations
 
 import math
@@ -56,15 +57,23 @@ from drivers.flowmeter.registers import LPM_PER_M3S, PROMASS_83, Quantity, Regis
 from drivers.simkit.injection import FaultInjection
 from drivers.simkit.pty import PtyPort
 
-FAULT_STATUS = 2            # "not OK" system condition ([A]: the real code depends on the fault)
-DENSITY_KG_M3 = 850.0       # hydraulic oil
+FAULT_STATUS = 2  # "not OK" system condition ([A]: the real code depends on the fault)
+DENSITY_KG_M3 = 850.0  # hydraulic oil
 TEMPERATURE_C = 40.0
 
 # the encoding the simulator applies, written independently of the driver: for each code, the
 # index into the value's big-endian bytes A B C D of the byte sent at each wire position
 _CODE_4915 = {0: "0-1-2-3", 1: "3-2-1-0", 2: "2-3-0-1", 3: "1-0-3-2"}
-_CONFIG = {4910: "address", 4912: "baud", 4913: "mode", 4914: "parity", 4915: "byte_order",
-           4916: "delay", 4917: "delay", 4918: "write_protect"}
+_CONFIG = {
+    4910: "address",
+    4912: "baud",
+    4913: "mode",
+    4914: "parity",
+    4915: "byte_order",
+    4916: "delay",
+    4917: "delay",
+    4918: "write_protect",
+}
 _BAUD_CODES = {0: 1200, 1: 2400, 2: 4800, 3: 9600, 4: 19200, 5: 38400, 6: 57600, 7: 115200}
 _PARITY_CODES = {"E": 0, "O": 1, "N": 2}
 
@@ -76,10 +85,10 @@ def _with_crc(body: bytes) -> bytes:
 def encode_value(value: float, nbytes: int, code: str) -> list[int]:
     """A float as registers in byte-order `code` (float32: nbytes 4, float64: 8)."""
     be = struct.pack(">f" if nbytes == 4 else ">d", value)
-    order = [int(c) for c in code.split("-")]            # wire position k carries be[order[k]]
-    if nbytes == 8:                                       # same two choices, per 16-bit register
+    order = [int(c) for c in code.split("-")]  # wire position k carries be[order[k]]
+    if nbytes == 8:  # same two choices, per 16-bit register
         words_reversed, swapped = order[0] >= 2, order[0] % 2 == 1
-        regs = [be[i:i + 2] for i in range(0, 8, 2)]
+        regs = [be[i : i + 2] for i in range(0, 8, 2)]
         if words_reversed:
             regs.reverse()
         wire = b"".join(r[::-1] if swapped else r for r in regs)
@@ -93,12 +102,23 @@ class SimFlowMeter(FaultInjection[bool]):
 
     identity = "SIM MODBUS FLOW METER"
 
-    def __init__(self, plant: Any, clock: Any, *, device_id: int | None = None,
-                 word_order: str | None = None, byte_order: str | None = None,
-                 register_map: RegisterMap = PROMASS_83, baudrate: int | None = None,
-                 parity: str | None = None, seed: int = 0, noise_lpm: float = 0.005,
-                 damping_s: float = 0.05, reply_delay_s: float = 0.002,
-                 strict_gaps: bool = False) -> None:
+    def __init__(
+        self,
+        plant: Any,
+        clock: Any,
+        *,
+        device_id: int | None = None,
+        word_order: str | None = None,
+        byte_order: str | None = None,
+        register_map: RegisterMap = PROMASS_83,
+        baudrate: int | None = None,
+        parity: str | None = None,
+        seed: int = 0,
+        noise_lpm: float = 0.005,
+        damping_s: float = 0.05,
+        reply_delay_s: float = 0.002,
+        strict_gaps: bool = False,
+    ) -> None:
         self.plant = plant
         # the t1.5 rule (a pause inside a frame aborts it) on a pty: off unless asked. A pty has
         # no line timing; the host's writes of one frame, delayed by its other threads, came
@@ -122,12 +142,12 @@ class SimFlowMeter(FaultInjection[bool]):
         self.reply_delay_s = reply_delay_s
         self.is_promass = register_map.name.startswith("PROMASS")
         self.fault = False
-        self.requests = 0          # frames addressed to us with a good CRC
-        self.writes = 0            # accepted register writes (EEPROM wear in a real meter)
+        self.requests = 0  # frames addressed to us with a good CRC
+        self.writes = 0  # accepted register writes (EEPROM wear in a real meter)
         self.replies = 0
         self.write_protect = 0
         self._exc: list[int] = []
-        self._init_fault_injection()     # drop_replies, delay_next_reply, corrupt_next_reply
+        self._init_fault_injection()  # drop_replies, delay_next_reply, corrupt_next_reply
         self._lock = threading.Lock()
         self._rx = bytearray()
         self._rx_last = 0.0
@@ -164,10 +184,10 @@ class SimFlowMeter(FaultInjection[bool]):
     def receive(self, data: bytes) -> bytes:
         now = time.monotonic()
         t15, t35 = self._t15_t35()
-        if self._rx and now - self._rx_last >= t35:    # the previous frame ended (tick was late)
+        if self._rx and now - self._rx_last >= t35:  # the previous frame ended (tick was late)
             self._frame_done()
         if self.strict_gaps and self._rx and now - self._rx_last > t15:
-            self._rx_broken = True                      # inter-character gap > t1.5: aborted
+            self._rx_broken = True  # inter-character gap > t1.5: aborted
         self._rx += data
         self._rx_last = now
         return b""
@@ -239,13 +259,13 @@ class SimFlowMeter(FaultInjection[bool]):
             body = b"".join(regs[a].to_bytes(2, "big") for a in range(start, start + qty))
             return _with_crc(bytes((unit, fc, 2 * qty)) + body)
         if fc == 6:
-            values, qty = [qty], 1                    # FC06: the "quantity" field is the value
+            values, qty = [qty], 1  # FC06: the "quantity" field is the value
         else:
             if len(data) < 5 or len(data) != 5 + data[4]:
                 return None
             if not 1 <= qty <= 123 or data[4] != 2 * qty:
                 return exc(3)
-            values = [int.from_bytes(data[5 + 2 * i:7 + 2 * i], "big") for i in range(qty)]
+            values = [int.from_bytes(data[5 + 2 * i : 7 + 2 * i], "big") for i in range(qty)]
         regs = self._registers()
         if any(a not in regs or not self._writable(a) for a in range(start, start + qty)):
             return exc(2)
@@ -256,7 +276,7 @@ class SimFlowMeter(FaultInjection[bool]):
         with self._lock:
             self.writes += qty
         reply = None if broadcast else _with_crc(bytes((unit, fc)) + data[:4])
-        return reply            # carries the old address if 4910 was just written
+        return reply  # carries the old address if 4910 was just written
 
     def _injected(self) -> int | None:
         with self._lock:
@@ -300,9 +320,17 @@ class SimFlowMeter(FaultInjection[bool]):
         code = {v: k for k, v in _CODE_4915.items()}[self.byte_order]
         baud = {v: k for k, v in _BAUD_CODES.items()}.get(self.baudrate, 4)
         d = encode_value(self.reply_delay_s * 1000.0, 4, self.byte_order)
-        return {4910: self.device_id, 4911: 0, 4912: baud, 4913: 0,
-                4914: _PARITY_CODES.get(self.parity, 0), 4915: code, 4916: d[0], 4917: d[1],
-                4918: self.write_protect}
+        return {
+            4910: self.device_id,
+            4911: 0,
+            4912: baud,
+            4913: 0,
+            4914: _PARITY_CODES.get(self.parity, 0),
+            4915: code,
+            4916: d[0],
+            4917: d[1],
+            4918: self.write_protect,
+        }
 
     # -- values -----------------------------------------------------------------------------
     def _measure(self) -> dict[str, float]:
@@ -311,14 +339,18 @@ class SimFlowMeter(FaultInjection[bool]):
             return {k: math.nan for k in ("volume_flow", "totalizer", "mass_flow", "temperature")}
         t = self.clock.now()
         grid = t - np.arange(0.0, max(self.damping_s, 1e-3), 1e-3)[::-1]
-        grid = grid[grid >= getattr(self.plant, "t_start", -np.inf)]     # damped since power-on
+        grid = grid[grid >= getattr(self.plant, "t_start", -np.inf)]  # damped since power-on
         if not grid.size:
             grid = np.array([t])
         flow = float(np.mean(self.plant.samples(grid)["flow"]))
         flow += float(self.rng.normal(0.0, self.noise_lpm)) / LPM_PER_M3S
         volume = float(self.plant.sample(t)["volume"])
-        return {"volume_flow": flow, "totalizer": volume, "mass_flow": DENSITY_KG_M3 * flow,
-                "temperature": TEMPERATURE_C}
+        return {
+            "volume_flow": flow,
+            "totalizer": volume,
+            "mass_flow": DENSITY_KG_M3 * flow,
+            "temperature": TEMPERATURE_C,
+        }
 
     def _registers(self) -> dict[int, int]:
         regs = self._config_regs()
@@ -331,7 +363,7 @@ class SimFlowMeter(FaultInjection[bool]):
         if name == "status":
             vals = [self.status & 0xFFFF]
         elif name == "identity":
-            text = self.identity.encode("ascii")[:2 * q.n_registers].ljust(2 * q.n_registers, b" ")
+            text = self.identity.encode("ascii")[: 2 * q.n_registers].ljust(2 * q.n_registers, b" ")
             vals = [text[i] << 8 | text[i + 1] for i in range(0, len(text), 2)]
         elif q.type in ("float32", "float64"):
             raw = si[name] / q.si_factor

@@ -40,6 +40,7 @@ drains the line until it has been quiet for one timeout, so a late reply is not 
 to the next query. A reply that does not parse raises `ProtocolError`. `apply_sine` orders the
 amplitude and offset commands so that no intermediate state conflicts (see there).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -57,12 +58,12 @@ TERMINATOR = b"\n"
 ERROR_QUEUE_DEPTH = 20
 _ERR_RE = re.compile(r'^([+-]?\d+),"(.*)"$')
 
-SOURCE_OHM = 50.0              # fixed output impedance [C]
-WINDOW_EMF_V = 10.0            # |offset| + Vpp/2 <= 10 V as EMF (into high Z) [C]
+SOURCE_OHM = 50.0  # fixed output impedance [C]
+WINDOW_EMF_V = 10.0  # |offset| + Vpp/2 <= 10 V as EMF (into high Z) [C]
 VPP_EMF_RANGE_V = (2e-3, 20.0)  # 1 mVpp .. 10 Vpp into 50 Ω [C, family]
 FREQ_RANGE_HZ = (1e-6, 20e6)
-LOAD_RANGE_OHM = (1.0, 10e3)   # or INF [C]
-INF_REPLY = 9.9e37             # LOAD? answer for INF [C]
+LOAD_RANGE_OHM = (1.0, 10e3)  # or INF [C]
+INF_REPLY = 9.9e37  # LOAD? answer for INF [C]
 
 
 def emf_factor(load_ohm: float) -> float:
@@ -79,10 +80,11 @@ class Control:
     """One instrument setting: its set command (`set`, formatted with the value), its query and
     the values it accepts (a (lo, hi) range, a tuple of keywords, or a function of the driver
     giving the range at its load) — PyMeasure's `Instrument.control(..., values=...)` idea."""
+
     set: str
     get: str
     values: Values | None = None
-    inf_ok: bool = False           # a numeric control that also takes INF (sent as "INF")
+    inf_ok: bool = False  # a numeric control that also takes INF (sent as "INF")
 
     def check(self, drv: SignalGenerator, value: object) -> str:
         """The set command for `value`, or ValueError if the value is not allowed."""
@@ -91,7 +93,7 @@ class Control:
             if vals is None or not all(isinstance(v, str) for v in vals) or value not in vals:
                 raise ValueError(f"{self.set.split()[0]}: {value!r} is not one of {vals}")
             return self.set.format(value)
-        x = float(value)   # type: ignore[arg-type]
+        x = float(value)  # type: ignore[arg-type]
         if self.inf_ok and math.isinf(x) and x > 0:
             return self.set.format("INF")
         lo, hi = float(vals[0]), float(vals[1])  # type: ignore[index,arg-type]
@@ -127,6 +129,7 @@ IDN, RST, CLS, ERR = "*IDN?", "*RST", "*CLS", "SYST:ERR?"
 class GeneratorSettings:
     """The generator's settings as read back from the instrument at rig time `t_s` (levels at
     the load `load_ohm` the instrument reports)."""
+
     t_s: float
     function: str
     frequency_hz: float
@@ -140,22 +143,40 @@ class SignalGenerator:
     """SCPI signal generator on a serial/socket transport. `name` appears in every error;
     `load_ohm` (1..10e3 Ω or math.inf) is the load the levels refer to (module docstring)."""
 
-    def __init__(self, transport: Transport, clock: RigClock, *, name: str = "siggen",
-                 load_ohm: float = math.inf) -> None:
-        CONTROLS["load"].check(self, load_ohm)      # ValueError before anything is sent
+    def __init__(
+        self,
+        transport: Transport,
+        clock: RigClock,
+        *,
+        name: str = "siggen",
+        load_ohm: float = math.inf,
+    ) -> None:
+        CONTROLS["load"].check(self, load_ohm)  # ValueError before anything is sent
         self.transport = transport
         self.clock = clock
         self.name = name
         self.load_ohm = float(load_ohm)
-        self._load_confirmed = False                # LOAD sent and read back on this connection
-        self.retries = 0                            # safe_off retries (each counted in the safe state)
+        self._load_confirmed = False  # LOAD sent and read back on this connection
+        self.retries = 0  # safe_off retries (each counted in the safe state)
 
     @classmethod
-    def open(cls, port: str, clock: RigClock, *, baudrate: int = 115200, timeout_s: float = 0.5,
-             name: str = "siggen", load_ohm: float = math.inf) -> SignalGenerator:
+    def open(
+        cls,
+        port: str,
+        clock: RigClock,
+        *,
+        baudrate: int = 115200,
+        timeout_s: float = 0.5,
+        name: str = "siggen",
+        load_ohm: float = math.inf,
+    ) -> SignalGenerator:
         """`port`: a device path or any pyserial URL, e.g. ``socket://192.168.1.20:5025``."""
-        return cls(open_serial(port, baudrate=baudrate, timeout_s=timeout_s), clock, name=name,
-                   load_ohm=load_ohm)
+        return cls(
+            open_serial(port, baudrate=baudrate, timeout_s=timeout_s),
+            clock,
+            name=name,
+            load_ohm=load_ohm,
+        )
 
     # -- line level -------------------------------------------------------------------------
     def _write(self, command: str) -> None:
@@ -166,9 +187,10 @@ class SignalGenerator:
         self._write(command)
         line = self.transport.read_until(TERMINATOR)
         if not line.endswith(TERMINATOR):
-            drain(self.transport)       # a late reply must not answer the next query
-            raise InstrumentTimeout(self.name, command, "no complete reply line within the timeout",
-                                    line or None)
+            drain(self.transport)  # a late reply must not answer the next query
+            raise InstrumentTimeout(
+                self.name, command, "no complete reply line within the timeout", line or None
+            )
         try:
             text = line[:-1].decode("ascii").strip()
         except UnicodeDecodeError:
@@ -186,15 +208,16 @@ class SignalGenerator:
         text = self.query(ERR)
         m = _ERR_RE.match(text)
         if not m:
-            raise ProtocolError(self.name, f"{ERR} (after {command})",
-                                "reply is not an error-queue entry", text)
+            raise ProtocolError(
+                self.name, f"{ERR} (after {command})", "reply is not an error-queue entry", text
+            )
         return int(m.group(1)), m.group(2)
 
     def write(self, command: str) -> None:
         """Send a setting, then read the error queue; raise `SCPIError` for its first entry."""
         up = command.upper()
         if "*RST" in up or "LOAD" in up:
-            self._load_confirmed = False            # LOAD may no longer be ours
+            self._load_confirmed = False  # LOAD may no longer be ours
         self._write(command)
         code, message = self._read_error(command)
         if code != 0:
@@ -227,8 +250,12 @@ class SignalGenerator:
         self._set("load", self.load_ohm)
         got = self._read_load()
         if not (got == self.load_ohm or math.isclose(got, self.load_ohm, rel_tol=1e-9)):
-            raise ProtocolError(self.name, CONTROLS["load"].get,
-                                f"load reads {got:g} Ω, {self.load_ohm:g} Ω was set", str(got))
+            raise ProtocolError(
+                self.name,
+                CONTROLS["load"].get,
+                f"load reads {got:g} Ω, {self.load_ohm:g} Ω was set",
+                str(got),
+            )
         self._load_confirmed = True
 
     def apply_sine(self, frequency_hz: float, vpp_v: float, offset_v: float) -> GeneratorSettings:
@@ -241,13 +268,18 @@ class SignalGenerator:
         the amplitude is set first, else the offset (given a valid old and new state,
         |o_old| + a_new/2 <= |o_new| + a_new/2 and |o_new| + a_old/2 <= |o_old| + a_old/2).
         """
-        for control, value in (("frequency", frequency_hz), ("amplitude", vpp_v),
-                               ("offset", offset_v)):
+        for control, value in (
+            ("frequency", frequency_hz),
+            ("amplitude", vpp_v),
+            ("offset", offset_v),
+        ):
             CONTROLS[control].check(self, value)
         window = WINDOW_EMF_V / emf_factor(self.load_ohm)
         if abs(offset_v) + vpp_v / 2 > window * (1 + 1e-12):
-            raise ValueError(f"{CONTROLS['offset'].set.split()[0]}: |{offset_v:g}| + {vpp_v:g}/2 "
-                             f"is outside the output window [0, {window:g}] V at the load")
+            raise ValueError(
+                f"{CONTROLS['offset'].set.split()[0]}: |{offset_v:g}| + {vpp_v:g}/2 "
+                f"is outside the output window [0, {window:g}] V at the load"
+            )
         self.ensure_load()
         self._set("function", "SIN")
         self._set("unit", "VPP")
@@ -283,8 +315,15 @@ class SignalGenerator:
             raise ProtocolError(self.name, c["output"].get, "reply is not 0 or 1", out)
         load = self._read_load()
         t1 = self.clock.now()
-        return GeneratorSettings(t_s=0.5 * (t0 + t1), function=function, frequency_hz=frequency,
-                                 vpp_v=vpp, offset_v=offset, output_on=out == "1", load_ohm=load)
+        return GeneratorSettings(
+            t_s=0.5 * (t0 + t1),
+            function=function,
+            frequency_hz=frequency,
+            vpp_v=vpp,
+            offset_v=offset,
+            output_on=out == "1",
+            load_ohm=load,
+        )
 
     def safe_off(self) -> None:
         """Turn the output off and confirm it; one retry after clearing the input buffer.
@@ -310,9 +349,14 @@ class SignalGenerator:
     def describe(self) -> list[Row]:
         """The settings read back (`read_settings`), as rows."""
         s = self.read_settings()
-        return [Row("output_on", s.output_on), Row("function", s.function),
-                Row("frequency_hz", s.frequency_hz, "Hz"), Row("vpp_v", s.vpp_v, "Vpp"),
-                Row("offset_v", s.offset_v, "V"), Row("load_ohm", s.load_ohm, "Ω")]
+        return [
+            Row("output_on", s.output_on),
+            Row("function", s.function),
+            Row("frequency_hz", s.frequency_hz, "Hz"),
+            Row("vpp_v", s.vpp_v, "Vpp"),
+            Row("offset_v", s.offset_v, "V"),
+            Row("load_ohm", s.load_ohm, "Ω"),
+        ]
 
     def close(self) -> None:
         self.transport.close()

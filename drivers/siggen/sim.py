@@ -93,6 +93,7 @@ command had failed; `drop_replies(n)` swallows the next n reply lines (the host 
 `delay_next_reply(s)` sends the next reply s seconds late through the attached port;
 `garbage_reply(data)` sends `data` instead of the next reply line.
 """
+
 from __future__ import annotations
 
 import math
@@ -108,26 +109,47 @@ from typing import Any, ClassVar, Literal
 from drivers.simkit.injection import FaultInjection
 from drivers.simkit.pty import call_later
 
-VOLTAGE_WINDOW_V = 10.0        # EMF window: |offset| + Vpp/2 <= 10 V (into high Z) [C]
-FREQ_RANGE_HZ = (1e-6, 20e6)   # 33511B sine [A: from the data sheet's family figure]
-VPP_EMF_MIN_V = 2e-3           # 1 mVpp into 50 Ω = 2 mVpp EMF
-LOAD_RANGE_OHM = (1.0, 10e3)   # [C] §1
-LOAD_DEFAULT_OHM = 50.0        # [C] §1
-INF_REPLY = 9.9e37             # what the instrument answers for INF [C]
-SOURCE_OHM = 50.0              # fixed output impedance [C]
+VOLTAGE_WINDOW_V = 10.0  # EMF window: |offset| + Vpp/2 <= 10 V (into high Z) [C]
+FREQ_RANGE_HZ = (1e-6, 20e6)  # 33511B sine [A: from the data sheet's family figure]
+VPP_EMF_MIN_V = 2e-3  # 1 mVpp into 50 Ω = 2 mVpp EMF
+LOAD_RANGE_OHM = (1.0, 10e3)  # [C] §1
+LOAD_DEFAULT_OHM = 50.0  # [C] §1
+INF_REPLY = 9.9e37  # what the instrument answers for INF [C]
+SOURCE_OHM = 50.0  # fixed output impedance [C]
 QUEUE_DEPTH = 20
-DEFAULT_INPUT_OHM = 100e3      # HUBERT A1230 high-impedance input (§2)
+DEFAULT_INPUT_OHM = 100e3  # HUBERT A1230 high-impedance input (§2)
 
-_FUNCTIONS = {"SIN": "SINusoid", "SQU": "SQUare", "TRI": "TRIangle", "RAMP": "RAMP",
-              "PULS": "PULSe", "PRBS": "PRBS", "NOIS": "NOISe", "ARB": "ARBitrary", "DC": "DC"}
+_FUNCTIONS = {
+    "SIN": "SINusoid",
+    "SQU": "SQUare",
+    "TRI": "TRIangle",
+    "RAMP": "RAMP",
+    "PULS": "PULSe",
+    "PRBS": "PRBS",
+    "NOIS": "NOISe",
+    "ARB": "ARBitrary",
+    "DC": "DC",
+}
 # Vpp / Vrms per waveform (for VOLT:UNIT VRMS|DBM); other shapes as a sine [A]
-_CREST_PP_RMS = {"SIN": 2 * math.sqrt(2), "SQU": 2.0, "TRI": 2 * math.sqrt(3),
-                 "RAMP": 2 * math.sqrt(3)}
+_CREST_PP_RMS = {
+    "SIN": 2 * math.sqrt(2),
+    "SQU": 2.0,
+    "TRI": 2 * math.sqrt(3),
+    "RAMP": 2 * math.sqrt(3),
+}
 
-_ERRORS = {-102: "Syntax error", -104: "Data type error", -108: "Parameter not allowed",
-           -109: "Missing parameter", -113: "Undefined header", -131: "Invalid suffix",
-           -221: "Settings conflict", -222: "Data out of range",
-           -224: "Illegal parameter value", -350: "Queue overflow"}
+_ERRORS = {
+    -102: "Syntax error",
+    -104: "Data type error",
+    -108: "Parameter not allowed",
+    -109: "Missing parameter",
+    -113: "Undefined header",
+    -131: "Invalid suffix",
+    -221: "Settings conflict",
+    -222: "Data out of range",
+    -224: "Illegal parameter value",
+    -350: "Queue overflow",
+}
 
 _NUMBER_RE = re.compile(r"^([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)\s*([A-Za-z]*)$")
 _MNEMONIC_RE = re.compile(r"^([A-Z]+)(\d*)$")
@@ -144,7 +166,7 @@ class _CmdError(Exception):
 def _nr3(value: float) -> str:
     """SCPI NR3 as the 33500 writes it: sign, 16 significant digits, signed 2-digit exponent."""
     if math.isinf(value) or abs(value) >= INF_REPLY:
-        return "+9.900000000000000E+37"     # 9.9E+37 is not exact in binary: written literally
+        return "+9.900000000000000E+37"  # 9.9E+37 is not exact in binary: written literally
     return f"{value:+.15E}"
 
 
@@ -157,7 +179,7 @@ class _Node:
     short: str
     long: str
     optional: bool
-    suffix: bool          # accepts the numeric suffix 1
+    suffix: bool  # accepts the numeric suffix 1
 
     def matches(self, mnemonic: str) -> bool:
         m = _MNEMONIC_RE.match(mnemonic)
@@ -194,10 +216,11 @@ def _match(nodes: list[_Node], mnemonics: list[str]) -> bool:
 @dataclass
 class _State:
     """Programmed (queried) values at the current LOAD; the EMF follows from them."""
+
     function: str = "SIN"
     frequency_hz: float = 1e3
-    vpp_v: float = 0.1             # programmed amplitude, Vpp, referred to load_ohm
-    offset_v: float = 0.0          # programmed offset, V, referred to load_ohm
+    vpp_v: float = 0.1  # programmed amplitude, Vpp, referred to load_ohm
+    offset_v: float = 0.0  # programmed offset, V, referred to load_ohm
     output_on: bool = False
     unit: str = "VPP"
     load_ohm: float = LOAD_DEFAULT_OHM
@@ -225,10 +248,15 @@ class SimSignalGenerator(FaultInjection[bytes]):
 
     idn = "Keysight Technologies,33511B,MY00000001,SIM-2.0"
 
-    def __init__(self, plant: Any | None = None, *, max_output_v: float = VOLTAGE_WINDOW_V,
-                 input_ohm: float = DEFAULT_INPUT_OHM,
-                 conflict: Literal["clip", "refuse"] = "clip",
-                 apply_turns_output_on: bool = True) -> None:
+    def __init__(
+        self,
+        plant: Any | None = None,
+        *,
+        max_output_v: float = VOLTAGE_WINDOW_V,
+        input_ohm: float = DEFAULT_INPUT_OHM,
+        conflict: Literal["clip", "refuse"] = "clip",
+        apply_turns_output_on: bool = True,
+    ) -> None:
         self.plant = plant
         self.max_output_v = max_output_v
         self.input_ohm = input_ohm
@@ -240,10 +268,10 @@ class SimSignalGenerator(FaultInjection[bytes]):
         self.ese = 0
         self.sre = 0
         self._buf = b""
-        self._init_fault_injection()     # drop_replies, delay_next_reply, garbage_reply
+        self._init_fault_injection()  # drop_replies, delay_next_reply, garbage_reply
         self._port: Any = None
         self._lock = threading.RLock()
-        self.received: list[str] = []    # every command line, for tests
+        self.received: list[str] = []  # every command line, for tests
         self._tree: list[tuple[list[_Node], Handler]] = [
             (_compile("?SOURce#:FUNCtion"), self._h_function),
             (_compile("?SOURce#:FREQuency:?CW"), self._h_frequency),
@@ -252,8 +280,10 @@ class SimSignalGenerator(FaultInjection[bytes]):
             (_compile("?SOURce#:VOLTage:?LEVel:?IMMediate:OFFSet"), self._h_offset),
             (_compile("?SOURce#:VOLTage:UNIT"), self._h_unit),
             (_compile("?SOURce#:APPLy"), self._h_apply_query),
-            *[(_compile(f"?SOURce#:APPLy:{_FUNCTIONS[f]}"), self._apply_handler(f))
-              for f in ("SIN", "SQU", "TRI", "RAMP")],
+            *[
+                (_compile(f"?SOURce#:APPLy:{_FUNCTIONS[f]}"), self._apply_handler(f))
+                for f in ("SIN", "SQU", "TRI", "RAMP")
+            ],
             (_compile("OUTPut#:?STATe"), self._h_output),
             (_compile("OUTPut#:LOAD"), self._h_load),
             (_compile("SYSTem:ERRor:?NEXT"), self._h_error),
@@ -309,8 +339,7 @@ class SimSignalGenerator(FaultInjection[bytes]):
                     out += garbage
                     continue
                 if self._port is not None and (delay := self._take_delay()) is not None:
-                    call_later(delay, self._port.send,
-                               (reply.encode("ascii") + b"\n",))
+                    call_later(delay, self._port.send, (reply.encode("ascii") + b"\n",))
                     continue
                 out += reply.encode("ascii") + b"\n"
         return bytes(out)
@@ -372,7 +401,7 @@ class SimSignalGenerator(FaultInjection[bytes]):
         for unit in units:
             unit = unit.strip()
             if not unit:
-                if len(units) > 1:      # "A;;B" or a trailing ";" with nothing: syntax error
+                if len(units) > 1:  # "A;;B" or a trailing ";" with nothing: syntax error
                     self._error(-102)
                 continue
             head, _, arg = unit.partition(" ")
@@ -424,8 +453,15 @@ class SimSignalGenerator(FaultInjection[bytes]):
                 return _short(n).upper()
         return None
 
-    def _number(self, arg: str, units: dict[str, float], *, minmax: tuple[float, float],
-                default: float, extra: dict[str, float] | None = None) -> tuple[float, bool]:
+    def _number(
+        self,
+        arg: str,
+        units: dict[str, float],
+        *,
+        minmax: tuple[float, float],
+        default: float,
+        extra: dict[str, float] | None = None,
+    ) -> tuple[float, bool]:
         """Parse a numeric parameter; returns (value, is_keyword). `units` maps suffix ->
         factor (the empty suffix must be listed)."""
         kw = self._keyword(arg, "MINimum", "MAXimum", "DEFault")
@@ -479,7 +515,7 @@ class SimSignalGenerator(FaultInjection[bytes]):
             return value
         if unit == "VRMS":
             return value * crest
-        load = self.state.load_ohm      # DBM: P = Vrms² / L
+        load = self.state.load_ohm  # DBM: P = Vrms² / L
         return math.sqrt(1e-3 * 10 ** (value / 10) * load) * crest
 
     def _from_vpp(self, vpp: float, unit: str) -> float:
@@ -503,7 +539,14 @@ class SimSignalGenerator(FaultInjection[bytes]):
         self._push_plant()
         return None
 
-    _FREQ_UNITS: ClassVar[dict[str, float]] = {"": 1.0, "HZ": 1.0, "KHZ": 1e3, "MHZ": 1e6, "MAHZ": 1e6, "UHZ": 1e-6}
+    _FREQ_UNITS: ClassVar[dict[str, float]] = {
+        "": 1.0,
+        "HZ": 1.0,
+        "KHZ": 1e3,
+        "MHZ": 1e6,
+        "MAHZ": 1e6,
+        "UHZ": 1e-6,
+    }
 
     def _h_frequency(self, args: list[str], query: bool) -> str | None:
         if query:
@@ -518,16 +561,32 @@ class SimSignalGenerator(FaultInjection[bytes]):
         return None
 
     def _amp_units(self) -> dict[str, float]:
-        return {"": 1.0, "VPP": 1.0, "MVPP": 1e-3, "V": 1.0, "MV": 1e-3,
-                "VRMS": 1.0, "MVRMS": 1e-3, "DBM": 1.0}
+        return {
+            "": 1.0,
+            "VPP": 1.0,
+            "MVPP": 1e-3,
+            "V": 1.0,
+            "MV": 1e-3,
+            "VRMS": 1.0,
+            "MVRMS": 1e-3,
+            "DBM": 1.0,
+        }
 
     def _h_amplitude(self, args: list[str], query: bool) -> str | None:
         s = self.state
         lo, hi = self._vpp_range()
         if query:
             self._nargs(args, 0, 1)
-            vpp = self._number(args[0], {}, minmax=(lo, min(hi, 2 * (self._window() - abs(s.offset_v)))),
-                               default=0.1)[0] if args else s.vpp_v
+            vpp = (
+                self._number(
+                    args[0],
+                    {},
+                    minmax=(lo, min(hi, 2 * (self._window() - abs(s.offset_v)))),
+                    default=0.1,
+                )[0]
+                if args
+                else s.vpp_v
+            )
             return _nr3(self._from_vpp(vpp, s.unit))
         self._nargs(args, 1, 1)
         value, is_kw = self._number(args[0], self._amp_units(), minmax=(lo, hi), default=0.1)
@@ -536,8 +595,9 @@ class SimSignalGenerator(FaultInjection[bytes]):
         else:
             m = _NUMBER_RE.match(args[0])
             suffix = m.group(2).upper() if m else ""
-            unit = {"VPP": "VPP", "MVPP": "VPP", "VRMS": "VRMS", "MVRMS": "VRMS",
-                    "DBM": "DBM"}.get(suffix, s.unit)
+            unit = {"VPP": "VPP", "MVPP": "VPP", "VRMS": "VRMS", "MVRMS": "VRMS", "DBM": "DBM"}.get(
+                suffix, s.unit
+            )
             if unit == "DBM" and math.isinf(s.load_ohm):
                 raise _CmdError(-221)
             vpp = self._to_vpp(value, unit)
@@ -563,8 +623,9 @@ class SimSignalGenerator(FaultInjection[bytes]):
             return _nr3(s.offset_v)
         self._nargs(args, 1, 1)
         room = self._window() - s.vpp_v / 2
-        value, _ = self._number(args[0], {"": 1.0, "V": 1.0, "MV": 1e-3},
-                                minmax=(-room, room), default=0.0)
+        value, _ = self._number(
+            args[0], {"": 1.0, "V": 1.0, "MV": 1e-3}, minmax=(-room, room), default=0.0
+        )
         value = self._clip(value, -omax, omax)
         if abs(value) > room * (1 + 1e-12):
             if self.conflict == "refuse":
@@ -594,28 +655,34 @@ class SimSignalGenerator(FaultInjection[bytes]):
                 raise _CmdError(-113)
             self._nargs(args, 0, 3)
             s = self.state
-            f, a, o = 1e3, 0.1, 0.0          # DEF: 1 kHz, 100 mVpp, 0 V [C for freq/offset]
+            f, a, o = 1e3, 0.1, 0.0  # DEF: 1 kHz, 100 mVpp, 0 V [C for freq/offset]
             if len(args) > 0:
                 f = self._number(args[0], self._FREQ_UNITS, minmax=FREQ_RANGE_HZ, default=1e3)[0]
             lo, hi = self._vpp_range()
             if len(args) > 1:
-                a, kw = self._number(args[1], {"": 1.0, "VPP": 1.0, "MVPP": 1e-3, "V": 1.0,
-                                               "MV": 1e-3}, minmax=(lo, hi), default=0.1)
+                a, kw = self._number(
+                    args[1],
+                    {"": 1.0, "VPP": 1.0, "MVPP": 1e-3, "V": 1.0, "MV": 1e-3},
+                    minmax=(lo, hi),
+                    default=0.1,
+                )
                 if not kw:
                     a = self._to_vpp(a, s.unit)
             omax = self._offset_max()
             if len(args) > 2:
-                o = self._number(args[2], {"": 1.0, "V": 1.0, "MV": 1e-3},
-                                 minmax=(-omax, omax), default=0.0)[0]
+                o = self._number(
+                    args[2], {"": 1.0, "V": 1.0, "MV": 1e-3}, minmax=(-omax, omax), default=0.0
+                )[0]
             s.function = function
             s.frequency_hz = self._clip(f, *FREQ_RANGE_HZ)
             s.vpp_v = self._clip(a, lo, hi)
             room = self._window() - s.vpp_v / 2
-            s.offset_v = self._clip(o, -room, room)     # APPLy clips the offset, -222 [C 33210]
+            s.offset_v = self._clip(o, -room, room)  # APPLy clips the offset, -222 [C 33210]
             if self.apply_turns_output_on:
                 s.output_on = True
             self._push_plant()
             return None
+
         return handler
 
     def _h_apply_query(self, args: list[str], query: bool) -> str | None:
@@ -646,18 +713,23 @@ class SimSignalGenerator(FaultInjection[bytes]):
         if query:
             self._nargs(args, 0, 1)
             if args:
-                return _nr3(self._number(args[0], {}, minmax=LOAD_RANGE_OHM,
-                                         default=LOAD_DEFAULT_OHM)[0])
+                return _nr3(
+                    self._number(args[0], {}, minmax=LOAD_RANGE_OHM, default=LOAD_DEFAULT_OHM)[0]
+                )
             return _nr3(s.load_ohm)
         self._nargs(args, 1, 1)
-        value = self._number(args[0], {"": 1.0, "OHM": 1.0, "KOHM": 1e3},
-                             minmax=LOAD_RANGE_OHM, default=LOAD_DEFAULT_OHM,
-                             extra={"INFinity": math.inf})[0]
+        value = self._number(
+            args[0],
+            {"": 1.0, "OHM": 1.0, "KOHM": 1e3},
+            minmax=LOAD_RANGE_OHM,
+            default=LOAD_DEFAULT_OHM,
+            extra={"INFinity": math.inf},
+        )[0]
         if not math.isinf(value):
             value = self._clip(value, *LOAD_RANGE_OHM)
         if s.unit == "DBM" and math.isinf(value):
             raise _CmdError(-221)
-        vpp_emf, off_emf = s.vpp_emf_v, s.offset_emf_v     # the real output does not change
+        vpp_emf, off_emf = s.vpp_emf_v, s.offset_emf_v  # the real output does not change
         s.load_ohm = value
         s.vpp_v, s.offset_v = vpp_emf / s.emf_factor, off_emf / s.emf_factor
         self._push_plant()
@@ -735,8 +807,12 @@ class SimSignalGenerator(FaultInjection[bytes]):
     def _push_plant(self) -> None:
         if self.plant is not None:
             d = self.delivered
-            self.plant.set_generator(frequency_hz=self.state.frequency_hz, vpp_v=d["vpp_v"],
-                                     offset_v=d["offset_v"], output_on=self.state.output_on)
+            self.plant.set_generator(
+                frequency_hz=self.state.frequency_hz,
+                vpp_v=d["vpp_v"],
+                offset_v=d["offset_v"],
+                output_on=self.state.output_on,
+            )
 
 
 class ScpiTcpServer:

@@ -6,6 +6,7 @@ garbage): the mixin only queues what was asked for, in order, and hands it back 
 time. The simulator provides `_lock` (held by the `_take_*` callers, taken by the public methods)
 and calls `_init_fault_injection()` in its `__init__`.
 """
+
 from __future__ import annotations
 
 import threading

@@ -14,6 +14,7 @@ since readers only ask for t <= now) is discarded and recomputed from the saved 
 
 Sensor noise, quantisation and bandwidth belong to each simulated instrument, not to the plant.
 """
+
 from __future__ import annotations
 
 import bisect
@@ -29,16 +30,25 @@ from model import Conditions, Model, Params, SineDrive, State, load_params
 
 #: channels the plant serves (SI units, pressures gauge)
 CHANNELS: dict[str, str] = {
-    "p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s",
-    "i": "A", "U": "V", "flow": "m^3/s", "volume": "m^3",
+    "p_ch": "Pa",
+    "p_h": "Pa",
+    "p_l": "Pa",
+    "p_acc": "Pa",
+    "x_L": "m",
+    "v_L": "m/s",
+    "i": "A",
+    "U": "V",
+    "flow": "m^3/s",
+    "volume": "m^3",
 }
-PLANT_NICE = 10                 # the compute-ahead thread's nice value (the instruments' is 0)
+PLANT_NICE = 10  # the compute-ahead thread's nice value (the instruments' is 0)
 _FROM_MODEL = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i", "U", "flow")
 
 
 @dataclass(frozen=True)
 class PlantInputs:
     """What the instruments apply: generator settings and output, amplifier state."""
+
     frequency_hz: float = 0.0
     vpp_v: float = 0.0
     offset_v: float = 0.0
@@ -48,30 +58,41 @@ class PlantInputs:
 
 
 class Plant:
-    def __init__(self, params: Params | None = None, *, clock, seed: int = 0,
-                 accumulator_pa: float = 0.4e6, load_kg: float = 0.0, chunk_s: float = 0.02,
-                 rate_hz: float = 10_000.0, lead_s: float = 0.05, keep_s: float = 5.0):
+    def __init__(
+        self,
+        params: Params | None = None,
+        *,
+        clock,
+        seed: int = 0,
+        accumulator_pa: float = 0.4e6,
+        load_kg: float = 0.0,
+        chunk_s: float = 0.02,
+        rate_hz: float = 10_000.0,
+        lead_s: float = 0.05,
+        keep_s: float = 5.0,
+    ):
         self.params = params or load_params()
         self.model = Model(self.params)
         self.clock = clock
         self.seed = seed
         self.chunk_s, self.rate_hz, self.lead_s, self.keep_s = chunk_s, rate_hz, lead_s, keep_s
         self._inputs = PlantInputs()
-        self._phase0 = 0.0                    # generator phase = 2 pi f t + phase0 (continuous)
+        self._phase0 = 0.0  # generator phase = 2 pi f t + phase0 (continuous)
         self._offsets: dict[str, float] = {}
         self._lock = threading.RLock()
-        self._cond = Conditions(frequency_hz=0.0, vpp_v=0.0, bias_v=0.0,
-                                accumulator_pa=accumulator_pa, load_kg=load_kg)
+        self._cond = Conditions(
+            frequency_hz=0.0, vpp_v=0.0, bias_v=0.0, accumulator_pa=accumulator_pa, load_kg=load_kg
+        )
         t0 = clock.now()
-        self.t_start = t0                     # rig time the plant began at: nothing exists before
-        self._volume_base = 0.0              # volume pumped before the last re-centring
+        self.t_start = t0  # rig time the plant began at: nothing exists before
+        self._volume_base = 0.0  # volume pumped before the last re-centring
         self._state = self.model.start(self._cond, self._drive(), t0=t0)
         self._chunks: list[tuple[float, State, np.ndarray, dict[str, np.ndarray]]] = []
-        self._starts: list[float] = []        # chunk start times, for bisect
+        self._starts: list[float] = []  # chunk start times, for bisect
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.error: BaseException | None = None
-        self.revision = 0      # bumped by every change of input: readers' caches go stale
+        self.revision = 0  # bumped by every change of input: readers' caches go stale
 
     # ---------------------------------------------------------------- inputs
     def _drive(self) -> SineDrive:
@@ -85,16 +106,24 @@ class Plant:
             self._rollback(t_c)
             old = self._inputs
             new = replace(old, **changes)
-            if new.frequency_hz != old.frequency_hz:           # keep the generator's phase continuous
+            if new.frequency_hz != old.frequency_hz:  # keep the generator's phase continuous
                 phase = 2.0 * math.pi * old.frequency_hz * t_c + self._phase0
-                self._phase0 = math.fmod(phase - 2.0 * math.pi * new.frequency_hz * t_c, 2.0 * math.pi)
+                self._phase0 = math.fmod(
+                    phase - 2.0 * math.pi * new.frequency_hz * t_c, 2.0 * math.pi
+                )
             self._inputs = new
             self._state = replace(self._state, drive=self._drive())
 
-    def set_generator(self, *, frequency_hz: float, vpp_v: float, offset_v: float,
-                      output_on: bool) -> None:
-        self._apply(self.clock.now(), frequency_hz=float(frequency_hz), vpp_v=float(vpp_v),
-                    offset_v=float(offset_v), output_on=bool(output_on))
+    def set_generator(
+        self, *, frequency_hz: float, vpp_v: float, offset_v: float, output_on: bool
+    ) -> None:
+        self._apply(
+            self.clock.now(),
+            frequency_hz=float(frequency_hz),
+            vpp_v=float(vpp_v),
+            offset_v=float(offset_v),
+            output_on=bool(output_on),
+        )
 
     def set_amplifier(self, *, enabled: bool, gain: float) -> None:
         self._apply(self.clock.now(), amp_enabled=bool(enabled), gain=float(gain))
@@ -157,7 +186,7 @@ class Plant:
         t_k, state_k, _, _ = self._chunks[k]
         del self._chunks[k:]
         del self._starts[k:]
-        self._state = state_k          # with the inputs that held then; recompute up to t_c
+        self._state = state_k  # with the inputs that held then; recompute up to t_c
         self._compute_until(t_c, exact=True)
 
     def _compute_until(self, t_end: float, exact: bool = False) -> None:
@@ -189,8 +218,8 @@ class Plant:
                 # reader right after an input change (the CAN nodes at the next SYNC) waits for
                 # a millisecond of plant, not a whole chunk
                 self._compute_until(t, exact=not self.clock.virtual)
-            elif not self._chunks:             # nothing computed yet (t = the state's own time,
-                self._compute_until(self._state.t + self.chunk_s)   # e.g. at power-on): one chunk
+            elif not self._chunks:  # nothing computed yet (t = the state's own time,
+                self._compute_until(self._state.t + self.chunk_s)  # e.g. at power-on): one chunk
 
     # --------------------------------------------------------------- reading
     def samples(self, t: np.ndarray, keys=None) -> dict[str, np.ndarray]:
@@ -199,7 +228,7 @@ class Plant:
         t = np.atleast_1d(np.asarray(t, dtype=float))
         if self.error:
             raise RuntimeError("plant failed") from self.error
-        with self._lock:                # (one hold: an input change between computing and
+        with self._lock:  # (one hold: an input change between computing and
             self._ensure(float(t.max()))  # reading once took the data away: "no data")
             k0 = max(0, bisect.bisect_right(self._starts, float(t.min())) - 1)
             k1 = bisect.bisect_right(self._starts, float(t.max()))
@@ -208,7 +237,7 @@ class Plant:
                 raise RuntimeError(f"plant has no data at t = {t.min():.6f} s any more")
             tt = np.concatenate([c[2] for c in chunks])
             out = {}
-            for key in (keys or CHANNELS):
+            for key in keys or CHANNELS:
                 v = np.concatenate([c[3][key] for c in chunks])
                 out[key] = np.interp(t, tt, v) + self._offsets.get(key, 0.0)
         return out
@@ -228,8 +257,11 @@ class Plant:
                 _, _, tt, vals = self._chunks[k]
             j = min(max(int(np.searchsorted(tt, t)), 1), len(tt) - 1)
             w = (t - tt[j - 1]) / (tt[j] - tt[j - 1])
-            return {key: float(vals[key][j - 1] + w * (vals[key][j] - vals[key][j - 1]))
-                    + self._offsets.get(key, 0.0) for key in CHANNELS}
+            return {
+                key: float(vals[key][j - 1] + w * (vals[key][j] - vals[key][j - 1]))
+                + self._offsets.get(key, 0.0)
+                for key in CHANNELS
+            }
 
     @property
     def conditions(self) -> Conditions:
@@ -247,6 +279,7 @@ class Plant:
 
     def _run(self) -> None:
         from drivers.core.threads import name_this_thread
+
         name_this_thread("plant")
         # the integration runs in compiled code without the GIL, a core's worth in bursts: let
         # the instruments' threads (which must answer within a SYNC period) go first when the
@@ -277,7 +310,7 @@ class Plant:
             vals["volume"] = base + self.params.A_L * vals["x_L"]
             with self._lock:
                 if self.revision != rev or self._state is not start:
-                    continue                 # an input changed meanwhile: start again from it
+                    continue  # an input changed meanwhile: start again from it
                 self._chunks.append((t0, start, t_out, vals))
                 self._starts.append(t0)
                 self._state = state

@@ -19,6 +19,7 @@ the loss shows up in the driver (e.g. as a gap in a stream's sample counter), no
 
 `stop()` wakes the thread through a pipe, joins it and closes every fd; it takes well under 10 ms.
 """
+
 from __future__ import annotations
 
 import os
@@ -42,7 +43,9 @@ class SerialInstrument(Protocol):
 class PtyPort:
     """A pty pair with `instrument` answering on the master side. Use as a context manager."""
 
-    def __init__(self, instrument: Any, *, name: str = "sim", max_out_buffer: int = 1 << 20) -> None:
+    def __init__(
+        self, instrument: Any, *, name: str = "sim", max_out_buffer: int = 1 << 20
+    ) -> None:
         self.instrument = instrument
         self.name = name
         self.max_out_buffer = max_out_buffer
@@ -98,7 +101,7 @@ class PtyPort:
                 self.dropped_bytes += len(data) - max(room, 0)
                 data = data[: max(room, 0)]
             self._out += data
-        if threading.current_thread() is not self._thread:    # its own thread flushes anyway
+        if threading.current_thread() is not self._thread:  # its own thread flushes anyway
             self._wake()
 
     def _wake(self) -> None:

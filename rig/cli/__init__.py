@@ -1,6 +1,7 @@
 """cli: the `rig` command, one module per command group (`app` wires them).
 May import every room of rig; nothing below imports cli. Errors become one-line messages here.
 """
+
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -19,5 +20,6 @@ def __getattr__(name: str) -> object:
     already by the group's wiring."""
     if name == "main":
         from rig.cli.app import main
+
         return main
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -2,6 +2,7 @@
 
 Heavy imports (numba, h5py, rerun, canopen) happen inside the commands, so `rig --help` is instant.
 """
+
 from __future__ import annotations
 
 import logging
@@ -41,8 +42,22 @@ def _register() -> None:
     from rig.cli.sessions import recover, sessions
     from rig.cli.sim import sim
     from rig.cli.trend import trend
-    for cmd in (run, model, devices, check, protocols, sessions, recover, replay, report, fit,
-                sim, export, trend):
+
+    for cmd in (
+        run,
+        model,
+        devices,
+        check,
+        protocols,
+        sessions,
+        recover,
+        replay,
+        report,
+        fit,
+        sim,
+        export,
+        trend,
+    ):
         main.add_command(cmd)
 
 

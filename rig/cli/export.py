@@ -1,5 +1,6 @@
 """`rig export SESSION.h5 --format mdf4|tdms|csv|parquet`: a session for the tools test engineers
 use (rig/offline/export.py; docs/export.md)."""
+
 from __future__ import annotations
 
 import time
@@ -11,17 +12,38 @@ from rig.cli.errors import RigUsageError
 
 @click.command()
 @click.argument("session_path", metavar="SESSION.h5", type=click.Path(dir_okay=False))
-@click.option("--format", "fmt", type=click.Choice(["mdf4", "tdms", "csv", "parquet"]),
-              required=True, help="ASAM MDF4 (asammdf, CANape, MATLAB mdfRead), NI TDMS "
-                                  "(DIAdem, LabVIEW, npTDMS), or one CSV / parquet table per "
-                                  "sample rate.")
-@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
-              help="The file (default: beside the session, .mf4 / .tdms); for csv and parquet "
-                   "each table goes to OUT's name plus _<table>.")
-@click.option("--steps", "steps", metavar="I,J-K", default=None,
-              help="Steps to export, e.g. 0,2,5-7 (default: every step with data).")
-@click.option("--kinds", "kinds", metavar="KIND[,KIND]", default="measured,model,residual",
-              show_default=True, help="measured, model (the live twin's predictions), residual.")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["mdf4", "tdms", "csv", "parquet"]),
+    required=True,
+    help="ASAM MDF4 (asammdf, CANape, MATLAB mdfRead), NI TDMS "
+    "(DIAdem, LabVIEW, npTDMS), or one CSV / parquet table per "
+    "sample rate.",
+)
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="The file (default: beside the session, .mf4 / .tdms); for csv and parquet "
+    "each table goes to OUT's name plus _<table>.",
+)
+@click.option(
+    "--steps",
+    "steps",
+    metavar="I,J-K",
+    default=None,
+    help="Steps to export, e.g. 0,2,5-7 (default: every step with data).",
+)
+@click.option(
+    "--kinds",
+    "kinds",
+    metavar="KIND[,KIND]",
+    default="measured,model,residual",
+    show_default=True,
+    help="measured, model (the live twin's predictions), residual.",
+)
 def export(session_path, fmt, out, steps, kinds):
     """Export a recorded session (also one left by a crash, which the file then says).
 
@@ -34,6 +56,7 @@ def export(session_path, fmt, out, steps, kinds):
     Example: rig export sessions/x.h5 --format mdf4 --out x.mf4
     """
     from rig.offline import export as E
+
     t0 = time.perf_counter()
     try:
         sel = E.parse_steps(steps)
@@ -44,7 +67,9 @@ def export(session_path, fmt, out, steps, kinds):
     dt = time.perf_counter() - t0
     n = sum(c.value.size for g in data.groups for c in g.channels)
     note = f"  (CRASHED session: {data.reason})" if data.crashed else ""
-    click.echo(f"{data.path.name}: {len(data.steps)} steps, {len(data.groups)} channel groups, "
-               f"{n} samples -> {fmt} in {dt:.2f} s{note}")
+    click.echo(
+        f"{data.path.name}: {len(data.steps)} steps, {len(data.groups)} channel groups, "
+        f"{n} samples -> {fmt} in {dt:.2f} s{note}"
+    )
     for p in paths:
         click.echo(f"  {p}  ({p.stat().st_size / 1e6:.2f} MB)")

@@ -2,6 +2,7 @@
 
 The fit itself is `rig.offline.fit` (pure); this module parses options, prints and writes the file.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,62 +34,119 @@ def _echo_err(s: str) -> None:
 def format_residuals(result) -> list[str]:
     """The table of flows per step before and after, and the RMS (L/min)."""
     multi = len(result.sessions) > 1
-    lines = [f"{'session ' if multi else ''}{'step':>4} {'f Hz':>6} {'Vpp':>5} {'acc MPa':>7} "
-             f"{'load kg':>7} {'measured':>9} {'before':>9} {'after':>9} {'err before':>10} "
-             f"{'err after':>10}   (flows in L/min)"]
+    lines = [
+        f"{'session ' if multi else ''}{'step':>4} {'f Hz':>6} {'Vpp':>5} {'acc MPa':>7} "
+        f"{'load kg':>7} {'measured':>9} {'before':>9} {'after':>9} {'err before':>10} "
+        f"{'err after':>10}   (flows in L/min)"
+    ]
     for s in result.steps:
         c = s.conditions
-        lines.append(f"{f'{s.session:>7} ' if multi else ''}{s.index:>4} {c.frequency_hz:>6g} "
-                     f"{c.vpp_v:>5g} {c.accumulator_pa / 1e6:>7g} {c.load_kg:>7g} "
-                     f"{s.measured_lpm:>9.4f} {s.before_lpm:>9.4f} {s.after_lpm:>9.4f} "
-                     f"{s.before_lpm - s.measured_lpm:>+10.4f} {s.after_lpm - s.measured_lpm:>+10.4f}")
-    lines.append(f"RMS flow residual: {result.rms_before_lpm:.4f} L/min before, "
-                 f"{result.rms_after_lpm:.4f} L/min after")
+        lines.append(
+            f"{f'{s.session:>7} ' if multi else ''}{s.index:>4} {c.frequency_hz:>6g} "
+            f"{c.vpp_v:>5g} {c.accumulator_pa / 1e6:>7g} {c.load_kg:>7g} "
+            f"{s.measured_lpm:>9.4f} {s.before_lpm:>9.4f} {s.after_lpm:>9.4f} "
+            f"{s.before_lpm - s.measured_lpm:>+10.4f} {s.after_lpm - s.measured_lpm:>+10.4f}"
+        )
+    lines.append(
+        f"RMS flow residual: {result.rms_before_lpm:.4f} L/min before, "
+        f"{result.rms_after_lpm:.4f} L/min after"
+    )
     return lines
 
 
 def format_parameters(result) -> list[str]:
-    lines = [f"{'parameter':<10} {'start':>12} {'fitted':>12} {'std error':>10} {'change':>8}  unit"]
+    lines = [
+        f"{'parameter':<10} {'start':>12} {'fitted':>12} {'std error':>10} {'change':>8}  unit"
+    ]
     for p in result.parameters:
         se = f"{p.std_error:>10.3g}" if math.isfinite(p.std_error) else f"{'n/a':>10}"
         at_bound = "  (at its bound)" if p.fitted <= p.lo or p.fitted >= p.hi else ""
-        lines.append(f"{p.name:<10} {p.start:>12.6g} {p.fitted:>12.6g} {se} "
-                     f"{p.change_pct:>+7.2f}%  {p.unit}{at_bound}")
+        lines.append(
+            f"{p.name:<10} {p.start:>12.6g} {p.fitted:>12.6g} {se} "
+            f"{p.change_pct:>+7.2f}%  {p.unit}{at_bound}"
+        )
     if len(result.parameters) > 1:
         names = [p.name for p in result.parameters]
-        lines.append("correlation: " + "; ".join(
-            f"{names[i]}~{names[j]} {result.correlation[i][j]:+.3f}"
-            for i in range(len(names)) for j in range(i + 1, len(names))))
+        lines.append(
+            "correlation: "
+            + "; ".join(
+                f"{names[i]}~{names[j]} {result.correlation[i][j]:+.3f}"
+                for i in range(len(names))
+                for j in range(i + 1, len(names))
+            )
+        )
     if result.dof <= 0:
-        lines.append(f"no standard errors: {result.n_residuals} residuals for "
-                     f"{len(result.parameters)} parameters (n - p = 0)")
+        lines.append(
+            f"no standard errors: {result.n_residuals} residuals for "
+            f"{len(result.parameters)} parameters (n - p = 0)"
+        )
     return lines
 
 
 @click.command()
-@click.argument("sessions", nargs=-1, required=True, metavar="SESSION.h5 [MORE.h5 ...]",
-                type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--params", "names", required=True, metavar="NAME[,NAME...]",
-              help="The model parameters to identify (names as in model/parameters.yaml, e.g. "
-                   "fn_amp,lam_s); the others keep the sessions' values.")
-@click.option("--out", "out_file", type=click.Path(dir_okay=False, path_type=Path),
-              default=Path("fitted.yaml"), show_default=True,
-              help="The fitted parameter file (nominal layout; use it with --params elsewhere).")
-@click.option("--waveforms", is_flag=True,
-              help="Fit the measured pressure waveforms too (phase-aligned; see docs/offline.md).")
-@click.option("--waveform-channels", "wave_channels", default="p_h", show_default=True,
-              metavar="CH[,CH...]",
-              help="With --waveforms: which pressures (p_h, p_ch, p_l); one time shift per step "
-                   "for all of them.")
-@click.option("--scheduler", metavar="ADDRESS",
-              help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local "
-                   "processes; the results are the same.")
-@click.option("--workers", type=click.IntRange(min=1), default=None,
-              help="Local worker processes (default: all cores; 1 = this process).")
-@click.option("--rtol", type=click.FloatRange(1e-8, 1e-2), default=1e-4, show_default=True,
-              help="Integrator relative tolerance of the fit's model runs.")
-@click.option("--max-evals", type=click.IntRange(min=1), default=40, show_default=True,
-              help="Most residual evaluations (each runs every step once; Jacobians apart).")
+@click.argument(
+    "sessions",
+    nargs=-1,
+    required=True,
+    metavar="SESSION.h5 [MORE.h5 ...]",
+    type=click.Path(dir_okay=False, path_type=Path),
+)
+@click.option(
+    "--params",
+    "names",
+    required=True,
+    metavar="NAME[,NAME...]",
+    help="The model parameters to identify (names as in model/parameters.yaml, e.g. "
+    "fn_amp,lam_s); the others keep the sessions' values.",
+)
+@click.option(
+    "--out",
+    "out_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=Path("fitted.yaml"),
+    show_default=True,
+    help="The fitted parameter file (nominal layout; use it with --params elsewhere).",
+)
+@click.option(
+    "--waveforms",
+    is_flag=True,
+    help="Fit the measured pressure waveforms too (phase-aligned; see docs/offline.md).",
+)
+@click.option(
+    "--waveform-channels",
+    "wave_channels",
+    default="p_h",
+    show_default=True,
+    metavar="CH[,CH...]",
+    help="With --waveforms: which pressures (p_h, p_ch, p_l); one time shift per step "
+    "for all of them.",
+)
+@click.option(
+    "--scheduler",
+    metavar="ADDRESS",
+    help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local "
+    "processes; the results are the same.",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Local worker processes (default: all cores; 1 = this process).",
+)
+@click.option(
+    "--rtol",
+    type=click.FloatRange(1e-8, 1e-2),
+    default=1e-4,
+    show_default=True,
+    help="Integrator relative tolerance of the fit's model runs.",
+)
+@click.option(
+    "--max-evals",
+    type=click.IntRange(min=1),
+    default=40,
+    show_default=True,
+    help="Most residual evaluations (each runs every step once; Jacobians apart).",
+)
 def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers, rtol, max_evals):
     """Identify model parameters from recorded sessions.
 
@@ -104,25 +162,37 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
 
     Example: rig fit sessions/x.h5 --params fn_amp,lam_s --out fitted.yaml
     """
-    from rig.offline.fit import (WAVEFORM_CHOICES, FitError, FitOptions, check_names, fit as run_fit,
-                      fitted_yaml, load_sessions)
+    from rig.offline.fit import (
+        WAVEFORM_CHOICES,
+        FitError,
+        FitOptions,
+        check_names,
+        fit as run_fit,
+        fitted_yaml,
+        load_sessions,
+    )
     from rig.offline.executor import Executor, OfflineError
     from rig.session import SessionFileError
+
     channels = _waveform_channels(wave_channels, WAVEFORM_CHOICES)
     try:
         chosen = check_names(_names(names))
         data = load_sessions(sessions, waveforms=waveforms, channels=channels)
-    except (FitError, SessionFileError) as e:     # a damaged session: one line, exit 2
+    except (FitError, SessionFileError) as e:  # a damaged session: one line, exit 2
         raise RigUsageError(str(e)) from None
-    opts = FitOptions(rtol=rtol, waveforms=waveforms, waveform_channels=channels,
-                      max_evaluations=max_evals)
-    if scheduler is None:                 # local workers load the compiled model from the cache
+    opts = FitOptions(
+        rtol=rtol, waveforms=waveforms, waveform_channels=channels, max_evaluations=max_evals
+    )
+    if scheduler is None:  # local workers load the compiled model from the cache
         from rig.cli.model import ensure_model_compiled
+
         ensure_model_compiled()
     try:
         with Executor(scheduler=scheduler, workers=workers) as ex:
-            _echo_err(f"fitting {', '.join(chosen)} to {len(data.steps)} steps of "
-                      f"{len(data.sessions)} session(s) on {ex.describe()}")
+            _echo_err(
+                f"fitting {', '.join(chosen)} to {len(data.steps)} steps of "
+                f"{len(data.sessions)} session(s) on {ex.describe()}"
+            )
             result = run_fit(data, chosen, ex, opts, progress=_echo_err)
     except (FitError, OfflineError) as e:
         raise RigUsageError(str(e)) from None
@@ -133,9 +203,12 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
         click.echo(f"warning: the fit stopped before converging ({result.message})", err=True)
     cmd = _fit_command(sessions, chosen, channels if waveforms else None, rtol, max_evals)
     _write_fitted(out_file, fitted_yaml(result, data.param_text, command=cmd))
-    click.echo(f"{result.model_evaluations} model runs ({result.residual_evaluations} residual "
-               f"evaluations, {result.jacobian_evaluations} Jacobians); fitted parameters "
-               f"written to {out_file}", err=True)
+    click.echo(
+        f"{result.model_evaluations} model runs ({result.residual_evaluations} residual "
+        f"evaluations, {result.jacobian_evaluations} Jacobians); fitted parameters "
+        f"written to {out_file}",
+        err=True,
+    )
 
 
 def _waveform_channels(wave_channels: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
@@ -143,8 +216,10 @@ def _waveform_channels(wave_channels: str, allowed: tuple[str, ...]) -> tuple[st
     channels = tuple(dict.fromkeys(c.strip() for c in wave_channels.split(",") if c.strip()))
     bad = [c for c in channels if c not in allowed]
     if bad or not channels:
-        raise RigUsageError(f"--waveform-channels: {', '.join(bad) or 'none given'}: "
-                            f"allowed are {', '.join(allowed)}")
+        raise RigUsageError(
+            f"--waveform-channels: {', '.join(bad) or 'none given'}: "
+            f"allowed are {', '.join(allowed)}"
+        )
     return channels
 
 
@@ -154,19 +229,39 @@ def _warn_correlated(result: FitResult) -> None:
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
             if abs(result.correlation[i][j]) > 0.99:
-                click.echo(f"warning: {names[i]} and {names[j]} are correlated "
-                           f"{result.correlation[i][j]:+.3f}: these steps hardly separate them "
-                           f"(their standard errors are large for that reason)", err=True)
+                click.echo(
+                    f"warning: {names[i]} and {names[j]} are correlated "
+                    f"{result.correlation[i][j]:+.3f}: these steps hardly separate them "
+                    f"(their standard errors are large for that reason)",
+                    err=True,
+                )
 
 
-def _fit_command(sessions: Sequence[Path], chosen: Sequence[str],
-                 channels: tuple[str, ...] | None, rtol: float, max_evals: int) -> str:
+def _fit_command(
+    sessions: Sequence[Path],
+    chosen: Sequence[str],
+    channels: tuple[str, ...] | None,
+    rtol: float,
+    max_evals: int,
+) -> str:
     """The command line recorded in the fitted file (channels: None without --waveforms)."""
-    return " ".join(["rig fit", *(shlex.quote(str(s)) for s in sessions), "--params",
-                     ",".join(chosen),
-                     *(["--waveforms", "--waveform-channels", ",".join(channels)]
-                       if channels is not None else []),
-                     "--rtol", f"{rtol:g}", "--max-evals", str(max_evals)])
+    return " ".join(
+        [
+            "rig fit",
+            *(shlex.quote(str(s)) for s in sessions),
+            "--params",
+            ",".join(chosen),
+            *(
+                ["--waveforms", "--waveform-channels", ",".join(channels)]
+                if channels is not None
+                else []
+            ),
+            "--rtol",
+            f"{rtol:g}",
+            "--max-evals",
+            str(max_evals),
+        ]
+    )
 
 
 def _write_fitted(out_file: Path, text: str) -> None:
@@ -174,6 +269,7 @@ def _write_fitted(out_file: Path, text: str) -> None:
     try:
         out_file.parent.mkdir(parents=True, exist_ok=True)
         from rig.session.outfiles import replace_file
-        replace_file(out_file, text)             # never written through a symlink
+
+        replace_file(out_file, text)  # never written through a symlink
     except OSError as e:
         raise RigUsageError(f"{out_file}: cannot write ({e.strerror})") from None

@@ -3,6 +3,7 @@
 Bad input prints the ProtocolError (file:line: field: message) on stderr and exits with code 2,
 never a traceback.
 """
+
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -34,9 +35,17 @@ def _fail_rig(err: Exception) -> None:
     raise SystemExit(2)
 
 
-_COLS = [("step", "", 4), ("frequency", "Hz", 9), ("Vpp", "V", 5), ("bias", "V", 5),
-         ("accumulator", "MPa", 11), ("load", "kg", 5), ("ramp", "s", 5), ("settle", "s", 6),
-         ("measure", "s", 7)]
+_COLS = [
+    ("step", "", 4),
+    ("frequency", "Hz", 9),
+    ("Vpp", "V", 5),
+    ("bias", "V", 5),
+    ("accumulator", "MPa", 11),
+    ("load", "kg", 5),
+    ("ramp", "s", 5),
+    ("settle", "s", 6),
+    ("measure", "s", 7),
+]
 
 
 def format_steps(plan: "P.Plan") -> str:
@@ -45,9 +54,17 @@ def format_steps(plan: "P.Plan") -> str:
     lines = [head1, head2]
     for s in plan.steps:
         sp = s.setpoints
-        vals = [str(s.index), f"{sp.frequency_hz:g}", f"{sp.vpp_v:g}", f"{sp.bias_v:g}",
-                f"{sp.accumulator_mpa:g}", f"{sp.load_kg:g}", f"{s.ramp_s:g}", f"{s.settle_s:g}",
-                f"{s.measure_s:g}"]
+        vals = [
+            str(s.index),
+            f"{sp.frequency_hz:g}",
+            f"{sp.vpp_v:g}",
+            f"{sp.bias_v:g}",
+            f"{sp.accumulator_mpa:g}",
+            f"{sp.load_kg:g}",
+            f"{s.ramp_s:g}",
+            f"{s.settle_s:g}",
+            f"{s.measure_s:g}",
+        ]
         row = "  ".join(f"{v:>{w}}" for v, (_n, _u, w) in zip(vals, _COLS))
         if s.prompts:
             row += "  " + "; ".join(p.text for p in s.prompts)
@@ -57,11 +74,15 @@ def format_steps(plan: "P.Plan") -> str:
 
 @click.command("check")
 @click.argument("protocol_file", metavar="PROTOCOL.yaml")
-@click.option("--rig", "rig_file", metavar="FILE", default=None,
-              help="Rig file whose limits apply, as for `rig run` (default: the protocol's "
-                   "`rig`, else the built-in simulated rig).")
-@click.option("--allow-long", is_flag=True,
-              help="Accept a protocol of more than 24 h of rig time.")
+@click.option(
+    "--rig",
+    "rig_file",
+    metavar="FILE",
+    default=None,
+    help="Rig file whose limits apply, as for `rig run` (default: the protocol's "
+    "`rig`, else the built-in simulated rig).",
+)
+@click.option("--allow-long", is_flag=True, help="Accept a protocol of more than 24 h of rig time.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only the summary, not every step.")
 def check(protocol_file: str, rig_file: str | None, allow_long: bool, quiet: bool) -> None:
     """Validate a protocol against its own limits and the rig's, exactly as `rig run` does, and
@@ -69,6 +90,7 @@ def check(protocol_file: str, rig_file: str | None, allow_long: bool, quiet: boo
     protocol (or the rig file) is rejected."""
     from drivers.bench.rigfile import RigFileError
     from rig.run import protocol as P
+
     try:
         checked = P.load_on_rig(protocol_file, rig_file, allow_long=allow_long)
     except P.ProtocolError as e:
@@ -93,9 +115,11 @@ def check(protocol_file: str, rig_file: str | None, allow_long: bool, quiet: boo
         click.echo(line)
     click.echo("")
     click.echo(f"{len(plan)} steps, {plan.prompt_count} operator prompts")
-    click.echo(f"estimated duration {_dur(plan.total_s)} (settle {_dur(plan.settle_s)}, of which "
-               f"drive ramps {_dur(plan.ramp_s)}; measure {_dur(plan.measure_s)}; waiting for the "
-               f"operator not counted)")
+    click.echo(
+        f"estimated duration {_dur(plan.total_s)} (settle {_dur(plan.settle_s)}, of which "
+        f"drive ramps {_dur(plan.ramp_s)}; measure {_dur(plan.measure_s)}; waiting for the "
+        f"operator not counted)"
+    )
     click.echo("OK")
 
 
@@ -103,6 +127,7 @@ def check(protocol_file: str, rig_file: str | None, allow_long: bool, quiet: boo
 def protocols() -> None:
     """List the protocols shipped with meha-rig."""
     from rig.run import protocol as P
+
     files = P.shipped()
     if not files:
         click.echo("no shipped protocols found", err=True)
@@ -110,7 +135,7 @@ def protocols() -> None:
     rows = []
     for f in files:
         try:
-            plan = P.load(f, allow_long=True)      # a listing: long ones are shown
+            plan = P.load(f, allow_long=True)  # a listing: long ones are shown
             rows.append((f.name, str(len(plan)), _dur(plan.total_s), plan.protocol.description))
         except P.ProtocolError as e:
             rows.append((f.name, "-", "-", f"INVALID: {e.errors[0]}"))
@@ -118,5 +143,6 @@ def protocols() -> None:
     click.echo(f"{'file':<{w}}  {'steps':>5}  {'duration':>12}  description")
     for name, n, d, desc in rows:
         click.echo(f"{name:<{w}}  {n:>5}  {d:>12}  {desc}")
-    click.echo(f"\n({P.shipped_dir()}; run one by name from any directory, "
-               f"e.g. `rig check {rows[0][0]}`)")
+    click.echo(
+        f"\n({P.shipped_dir()}; run one by name from any directory, e.g. `rig check {rows[0][0]}`)"
+    )

@@ -2,6 +2,7 @@
 (rig/live/stream.py, docs/rerun.md): per step the step boundary and setpoints, the measured channels
 and, where the session has them, the model and residual series; then the sweep curve from the
 session's summary."""
+
 from __future__ import annotations
 
 import math
@@ -65,10 +66,9 @@ def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> di
         steps = s.steps
         summary = s.summary
         for st in steps:
-            have = s.step_channels(st.index)      # kind -> channels, whatever the layout
+            have = s.step_channels(st.index)  # kind -> channels, whatever the layout
             kinds = [k for k in ("channels", "model", "residual") if k in have]
-            t0 = _finite(summary.loc[st.index, "t_start_s"]) if st.index in summary.index \
-                else None
+            t0 = _finite(summary.loc[st.index, "t_start_s"]) if st.index in summary.index else None
             blocks_by_kind = {}
             for k in kinds:
                 names = have[k]
@@ -90,8 +90,12 @@ def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> di
                 counts["measured" if k == "channels" else k] += sum(len(b) for b in blocks)
             if st.index in summary.index:
                 row = summary.loc[st.index]
-                stream.log_step_end(st.index, str(row["status"]), t_s=_finite(row["t_end_s"]),
-                                    reason=str(row.get("reason", "")))
+                stream.log_step_end(
+                    st.index,
+                    str(row["status"]),
+                    t_s=_finite(row["t_end_s"]),
+                    reason=str(row.get("reason", "")),
+                )
             elif st.status not in ("not run",):
                 stream.log_step_end(st.index, st.status, t_s=None)
         # the sweep curve, from the summary
@@ -106,39 +110,75 @@ def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> di
                     continue
                 x = float(step.setpoints[axis])
                 mo = _finite(row[model]) if model else None
-                stream.log_sweep_point(axis, x, m * M3S_TO_LPM,
-                                       None if mo is None else mo * M3S_TO_LPM, step=int(i),
-                                       t_s=_finite(row["t_end_s"]))
+                stream.log_sweep_point(
+                    axis,
+                    x,
+                    m * M3S_TO_LPM,
+                    None if mo is None else mo * M3S_TO_LPM,
+                    step=int(i),
+                    t_s=_finite(row["t_end_s"]),
+                )
                 counts["sweep_points"] += 1
     return counts
 
 
 @click.command("replay")
 @click.argument("session_file", metavar="SESSION.h5", type=click.Path(dir_okay=False))
-@click.option("--rerun", "sink", type=click.Choice(["spawn", "save", "connect", "serve", "off"]),
-              default=None, help="where to stream: spawn a viewer (default with a display), save "
-                                 "an .rrd (default without), connect to --url, serve for remote "
-                                 "viewers, or off")
+@click.option(
+    "--rerun",
+    "sink",
+    type=click.Choice(["spawn", "save", "connect", "serve", "off"]),
+    default=None,
+    help="where to stream: spawn a viewer (default with a display), save "
+    "an .rrd (default without), connect to --url, serve for remote "
+    "viewers, or off",
+)
 @click.option("--url", default=None, help="for --rerun connect: rerun+http://HOST:PORT/proxy")
-@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
-              help="for --rerun save: the .rrd (default: beside SESSION.h5, same name)")
-@click.option("--bind", default="127.0.0.1", show_default=True,
-              help="for --rerun serve: the address to listen on (0.0.0.0 = every interface)")
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="for --rerun save: the .rrd (default: beside SESSION.h5, same name)",
+)
+@click.option(
+    "--bind",
+    default="127.0.0.1",
+    show_default=True,
+    help="for --rerun serve: the address to listen on (0.0.0.0 = every interface)",
+)
 @click.option("--port", type=int, default=None, help="for --rerun serve: port (default 9876)")
-@click.option("--axis", default=None, help="the swept setpoint for the sweep curve (default: "
-                                           "the one with the most distinct values)")
-@click.option("--serve-seconds", type=float, default=None,
-              help="for --rerun serve: stop serving after this long (default: until Ctrl-C)")
-def replay(session_file: str, sink: str | None, url: str | None, out: str | None, bind: str,
-               port: int | None, axis: str | None, serve_seconds: float | None) -> None:
+@click.option(
+    "--axis",
+    default=None,
+    help="the swept setpoint for the sweep curve (default: the one with the most distinct values)",
+)
+@click.option(
+    "--serve-seconds",
+    type=float,
+    default=None,
+    help="for --rerun serve: stop serving after this long (default: until Ctrl-C)",
+)
+def replay(
+    session_file: str,
+    sink: str | None,
+    url: str | None,
+    out: str | None,
+    bind: str,
+    port: int | None,
+    axis: str | None,
+    serve_seconds: float | None,
+) -> None:
     """Stream a recorded session to rerun, the way `rig run` streams it live: measured channels,
     model and residual series where the session has them, step boundaries and setpoints, and
     the sweep curve from the summary."""
     from rig.live import stream as R
+
     p = Path(session_file)
     channels = _session_channels(p)
-    stream = _open_stream(p, sink or R.default_sink(), url=url, out=out, bind=bind, port=port,
-                          channels=channels)
+    stream = _open_stream(
+        p, sink or R.default_sink(), url=url, out=out, bind=bind, port=port, channels=channels
+    )
     t0 = time.perf_counter()
     try:
         counts, broken = _replay_and_serve(p, stream, axis, serve_seconds)
@@ -146,14 +186,19 @@ def replay(session_file: str, sink: str | None, url: str | None, out: str | None
         st = stream.close(timeout=60)
     if broken is not None:
         from rig import session as S
+
         if isinstance(broken, S.SessionFileError):
             raise RigUsageError(str(broken))
-        raise RigUsageError(f"{p}: cannot read the session ({type(broken).__name__}: "
-                            f"{str(broken).splitlines()[0] if str(broken) else ''})")
+        raise RigUsageError(
+            f"{p}: cannot read the session ({type(broken).__name__}: "
+            f"{str(broken).splitlines()[0] if str(broken) else ''})"
+        )
     if counts is not None:
-        click.echo(f"{p.name}: {counts['steps']} steps, {counts['measured']} measured, "
-                   f"{counts['model']} model, {counts['residual']} residual samples, "
-                   f"{counts['sweep_points']} sweep points in {time.perf_counter() - t0:.1f} s")
+        click.echo(
+            f"{p.name}: {counts['steps']} steps, {counts['measured']} measured, "
+            f"{counts['model']} model, {counts['residual']} residual samples, "
+            f"{counts['sweep_points']} sweep points in {time.perf_counter() - t0:.1f} s"
+        )
     _report_stream(st)
 
 
@@ -162,33 +207,52 @@ def _session_channels(p: Path) -> dict[str, Any]:
     if not p.is_file():
         raise RigUsageError(f"no such session file: {p}")
     from rig import session as S
+
     try:
         with S.open(p) as s:
-            s.check()            # a damaged file fails here, before anything is streamed
+            s.check()  # a damaged file fails here, before anything is streamed
             return {**s.channels.get("channels", {})}
-    except S.SessionFileError as e:               # says the file and what is wrong, one line
+    except S.SessionFileError as e:  # says the file and what is wrong, one line
         raise RigUsageError(str(e)) from None
     except Exception as e:  # noqa: BLE001 - not HDF5, or not a session
-        raise RigUsageError(f"{p}: not a meha-rig session file ({type(e).__name__}: "
-                            f"{str(e).splitlines()[0] if str(e) else ''})") from None
+        raise RigUsageError(
+            f"{p}: not a meha-rig session file ({type(e).__name__}: "
+            f"{str(e).splitlines()[0] if str(e) else ''})"
+        ) from None
 
 
-def _open_stream(p: Path, sink: str, *, url: str | None, out: str | None, bind: str,
-                 port: int | None, channels: dict[str, Any]) -> Stream:
+def _open_stream(
+    p: Path,
+    sink: str,
+    *,
+    url: str | None,
+    out: str | None,
+    bind: str,
+    port: int | None,
+    channels: dict[str, Any],
+) -> Stream:
     """The rerun stream for the replay of `p`, its notes printed as warnings, and, when serving,
     the address once it listens."""
     from rig.live import stream as R
+
     if sink == "connect" and not url:
         raise RigUsageError("--rerun connect needs --url rerun+http://HOST:PORT/proxy")
     rrd = Path(out) if out else R.rrd_path_for(p)
     if sink in ("save", "spawn") and rrd.resolve() == p.resolve():
         raise RigUsageError("--out must not be the session file itself")
     try:
-        with warnings.catch_warnings():     # the notes are printed below
+        with warnings.catch_warnings():  # the notes are printed below
             warnings.simplefilter("ignore", RuntimeWarning)
-            stream = R.Stream(sink, path=rrd if sink in ("save", "spawn") else None, url=url,
-                              bind=bind, port=port, channels=channels, on_full="wait",
-                              recording_name=f"replay {p.name}")
+            stream = R.Stream(
+                sink,
+                path=rrd if sink in ("save", "spawn") else None,
+                url=url,
+                bind=bind,
+                port=port,
+                channels=channels,
+                on_full="wait",
+                recording_name=f"replay {p.name}",
+            )
     except ValueError as e:
         raise RigUsageError(str(e)) from None
     for note in stream.notes:
@@ -196,13 +260,15 @@ def _open_stream(p: Path, sink: str, *, url: str | None, out: str | None, bind: 
     if stream.sink == "serve":
         stream.wait_ready(10)
         if not stream.stats.failed:
-            click.echo(f"serving {stream.stats.target} (connect a viewer: rerun "
-                       f"{stream.stats.target})")
+            click.echo(
+                f"serving {stream.stats.target} (connect a viewer: rerun {stream.stats.target})"
+            )
     return stream
 
 
-def _replay_and_serve(p: Path, stream: Stream, axis: str | None, serve_seconds: float | None
-                      ) -> tuple[dict[str, int] | None, BaseException | None]:
+def _replay_and_serve(
+    p: Path, stream: Stream, axis: str | None, serve_seconds: float | None
+) -> tuple[dict[str, int] | None, BaseException | None]:
     """Replay `p` into `stream`, then keep serving if it serves. Returns (counts, the error that
     broke the reading); counts is None after Ctrl-C or a damaged file. The caller closes the
     stream."""
@@ -210,11 +276,14 @@ def _replay_and_serve(p: Path, stream: Stream, axis: str | None, serve_seconds: 
     try:
         try:
             counts = replay_session(p, stream, axis=axis)
-        except (KeyError, IndexError, ValueError, OSError) as e:   # a damaged session file
+        except (KeyError, IndexError, ValueError, OSError) as e:  # a damaged session file
             counts, broken = None, e
         if stream.sink == "serve" and not stream.stats.failed and broken is None:
-            click.echo("replayed; serving until Ctrl-C" if serve_seconds is None
-                       else f"replayed; serving for {serve_seconds:g} s")
+            click.echo(
+                "replayed; serving until Ctrl-C"
+                if serve_seconds is None
+                else f"replayed; serving for {serve_seconds:g} s"
+            )
             deadline = math.inf if serve_seconds is None else time.monotonic() + serve_seconds
             while time.monotonic() < deadline:
                 time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
@@ -225,12 +294,18 @@ def _replay_and_serve(p: Path, stream: Stream, axis: str | None, serve_seconds: 
 
 def _report_stream(st: StreamStats) -> None:
     """Print where the stream went and what it sent; exit 1 if it did not all reach rerun."""
-    where = {"save": f"saved to {st.target}", "connect": f"sent to {st.target}",
-             "serve": f"served at {st.target}", "spawn": "sent to the viewer",
-             "off": "rerun off"}[st.sink]
-    click.echo(f"rerun: {where}; {st.sent_samples} samples sent, {st.invalid_samples} invalid "
-               f"not sent, {st.dropped_samples} dropped, {st.errors} errors"
-               + (f" (first: {st.first_error})" if st.first_error else ""))
+    where = {
+        "save": f"saved to {st.target}",
+        "connect": f"sent to {st.target}",
+        "serve": f"served at {st.target}",
+        "spawn": "sent to the viewer",
+        "off": "rerun off",
+    }[st.sink]
+    click.echo(
+        f"rerun: {where}; {st.sent_samples} samples sent, {st.invalid_samples} invalid "
+        f"not sent, {st.dropped_samples} dropped, {st.errors} errors"
+        + (f" (first: {st.first_error})" if st.first_error else "")
+    )
     if st.failed or st.errors:
         click.echo("error: the replay did not fully reach rerun (see above)", err=True)
         raise SystemExit(1)

@@ -1,4 +1,5 @@
 """`rig report SESSION.h5 [MORE.h5 ...]`: the offline validation report (rig/offline/report.py)."""
+
 from __future__ import annotations
 
 import time
@@ -14,33 +15,65 @@ def _parse_steps(text: str | None) -> tuple[int, ...] | None:
     try:
         steps = tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
-        raise RigUsageError(f"--steps {text!r}: expected step indices separated by commas, "
-                            f"e.g. 0,5,9") from None
+        raise RigUsageError(
+            f"--steps {text!r}: expected step indices separated by commas, e.g. 0,5,9"
+        ) from None
     if not steps or any(i < 0 for i in steps):
         raise RigUsageError(f"--steps {text!r}: expected step indices >= 0, e.g. 0,5,9")
     return steps
 
 
 @click.command()
-@click.argument("sessions", nargs=-1, required=True, metavar="SESSION.h5 [MORE.h5 ...]",
-                type=click.Path(dir_okay=True))
-@click.option("--out", "out", type=click.Path(dir_okay=False), default="report.html",
-              show_default=True, help="The HTML report; the JSON summary goes beside it "
-                                      "(report.json).")
-@click.option("--steps", "steps", metavar="I,J,...", default=None,
-              help="Steps whose waveforms are overlaid (default: the first, the middle and the "
-                   "last completed step of each session).")
-@click.option("--params", "params_file", type=click.Path(dir_okay=False), default=None,
-              help="A parameter file (nominal layout, e.g. from rig fit): its model is shown "
-                   "beside the session's own (nominal) model.")
-@click.option("--scheduler", default=None, metavar="ADDRESS",
-              help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local "
-                   "processes.")
-@click.option("--workers", type=click.IntRange(min=1), default=None,
-              help="Local worker processes (default: all cores; 1 = in this process).")
-@click.option("--no-ablations", "no_ablations", is_flag=True,
-              help="Skip the ablation runs (no eddy current, no inertance, constant bulk "
-                   "modulus, constant pre-stress; Figs 8-9).")
+@click.argument(
+    "sessions",
+    nargs=-1,
+    required=True,
+    metavar="SESSION.h5 [MORE.h5 ...]",
+    type=click.Path(dir_okay=True),
+)
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(dir_okay=False),
+    default="report.html",
+    show_default=True,
+    help="The HTML report; the JSON summary goes beside it (report.json).",
+)
+@click.option(
+    "--steps",
+    "steps",
+    metavar="I,J,...",
+    default=None,
+    help="Steps whose waveforms are overlaid (default: the first, the middle and the "
+    "last completed step of each session).",
+)
+@click.option(
+    "--params",
+    "params_file",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="A parameter file (nominal layout, e.g. from rig fit): its model is shown "
+    "beside the session's own (nominal) model.",
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="ADDRESS",
+    help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local processes.",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Local worker processes (default: all cores; 1 = in this process).",
+)
+@click.option(
+    "--no-ablations",
+    "no_ablations",
+    is_flag=True,
+    help="Skip the ablation runs (no eddy current, no inertance, constant bulk "
+    "modulus, constant pre-stress; Figs 8-9).",
+)
 def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
     """Write a self-contained HTML validation report of recorded sessions and a JSON summary.
 
@@ -68,17 +101,21 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
             plan = R.plan_tasks(opened, opts)
         except (R.ReportError, SessionFileError) as e:
             raise RigUsageError(str(e)) from None
-        if scheduler is None:             # local workers load the compiled model from the cache
+        if scheduler is None:  # local workers load the compiled model from the cache
             from rig.cli.model import ensure_model_compiled
+
             ensure_model_compiled()
         try:
             with offline.Executor(scheduler=scheduler, workers=workers) as ex:
                 where = ex.describe()
                 n_op = sum(1 for k in plan.keys if k[2] != "wave")
                 n_wave = len(plan.keys) - n_op
-                click.echo(f"rig report: {len(plan.tasks)} model runs ({n_op} operating points"
-                           + (f", {n_wave} waveforms" if n_wave else "") + f") on {where}",
-                           err=True)
+                click.echo(
+                    f"rig report: {len(plan.tasks)} model runs ({n_op} operating points"
+                    + (f", {n_wave} waveforms" if n_wave else "")
+                    + f") on {where}",
+                    err=True,
+                )
                 t0 = time.monotonic()
                 results = ex.map(offline.run_task, plan.tasks, desc="model")
                 model_s = time.monotonic() - t0
@@ -86,14 +123,15 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
             raise RigUsageError(str(e)) from None
         try:
             rep = R.build_report(opened, plan, results, opts)
-        except SessionFileError as e:          # damaged after all (check() read it whole)
+        except SessionFileError as e:  # damaged after all (check() read it whole)
             raise RigUsageError(str(e)) from None
         rep.executor, rep.model_runs, rep.model_wall_s = where, len(plan.tasks), model_s
         html_path, json_path = R.write_report(rep, out)
     finally:
         for s in opened:
             s.close()
-    click.echo(f"rig report: model {model_s:.1f} s, total {time.monotonic() - t_start:.1f} s",
-               err=True)
+    click.echo(
+        f"rig report: model {model_s:.1f} s, total {time.monotonic() - t_start:.1f} s", err=True
+    )
     click.echo(f"report  {html_path}")
     click.echo(f"summary {json_path}")

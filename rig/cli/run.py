@@ -14,6 +14,7 @@ the safe state either way).
 Every run that passed validation leaves a session saying what happened, a failed connect
 included (status failed, the reason, what was opened and identified before it failed).
 """
+
 from __future__ import annotations
 
 import atexit
@@ -40,8 +41,15 @@ if TYPE_CHECKING:
     from rig.run.protocol import RigPlan
     from rig.run.runner import RunOutcome
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_TRIP, EXIT_INVALID_DATA, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
-EXIT_GUARD_S = 4.0      # the interpreter's exit after the last line, at most (then os._exit)
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_TRIP, EXIT_INVALID_DATA, EXIT_INTERRUPTED = (
+    0,
+    1,
+    2,
+    3,
+    4,
+    130,
+)
+EXIT_GUARD_S = 4.0  # the interpreter's exit after the last line, at most (then os._exit)
 
 
 class SetupInterrupted(BaseException):
@@ -72,7 +80,7 @@ class StopSignals:
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
-        self.signum = 0                      # the first signal, 0 if none came
+        self.signum = 0  # the first signal, 0 if none came
         self.count = 0
         self._target: Callable[[int, FrameType | None], None] | None = None
         self._old: dict[int, object] = {}
@@ -81,14 +89,14 @@ class StopSignals:
         for sig in self.SIGNALS:
             try:
                 self._old[sig] = signal.signal(sig, self)
-            except (ValueError, OSError):   # not the main thread (an embedding caller)
+            except (ValueError, OSError):  # not the main thread (an embedding caller)
                 pass
         return self
 
     def restore(self) -> None:
         for sig, h in self._old.items():
             try:
-                signal.signal(sig, h)       # type: ignore[arg-type]
+                signal.signal(sig, h)  # type: ignore[arg-type]
             except (ValueError, OSError, TypeError):
                 pass
         self._old.clear()
@@ -98,8 +106,11 @@ class StopSignals:
 
     @property
     def reason(self) -> str:
-        return ("interrupted by operator" if self.signum in (0, signal.SIGINT)
-                else f"terminated ({signal.Signals(self.signum).name})")
+        return (
+            "interrupted by operator"
+            if self.signum in (0, signal.SIGINT)
+            else f"terminated ({signal.Signals(self.signum).name})"
+        )
 
     def __call__(self, signum: int, frame: FrameType | None) -> None:
         self.count += 1
@@ -123,6 +134,7 @@ def _is_program() -> bool:
 
 def _arm_exit_guard() -> None:
     from drivers.core.children import exit_guard
+
     exit_guard(_exit_code if _exit_code is not None else EXIT_FAILED, EXIT_GUARD_S)
 
 
@@ -131,7 +143,7 @@ def _exit(code: int) -> NoReturn:
     the process ends with this code regardless."""
     global _exit_code
     if _exit_code is None and _is_program():
-        atexit.register(_arm_exit_guard)     # runs first of the exit hooks (last registered)
+        atexit.register(_arm_exit_guard)  # runs first of the exit hooks (last registered)
     _exit_code = code
     raise SystemExit(code)
 
@@ -143,31 +155,73 @@ def _usage(msg: str) -> NoReturn:
 
 @click.command("run")
 @click.argument("protocol_file", metavar="PROTOCOL.yaml")
-@click.option("--rig", "rig_file", metavar="FILE", default=None,
-              help="Rig file (default: the protocol's `rig`, else the built-in simulated rig).")
-@click.option("--out", "out_dir", metavar="DIR", default="sessions", show_default=True,
-              help="Directory for the session file (created if missing).")
-@click.option("--clock", "clock_mode", type=click.Choice(["paced", "wall", "fast"]), default=None,
-              help="Simulated rig only. paced: virtual time never ahead of real time (slower, and "
-                   "said so, on a busy machine; no sample lost); wall: true real time, the "
-                   "simulated instruments in their own process; fast: virtual time as fast as the "
-                   "plant computes. Default: the rig file's simulation.clock (paced).")
+@click.option(
+    "--rig",
+    "rig_file",
+    metavar="FILE",
+    default=None,
+    help="Rig file (default: the protocol's `rig`, else the built-in simulated rig).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    metavar="DIR",
+    default="sessions",
+    show_default=True,
+    help="Directory for the session file (created if missing).",
+)
+@click.option(
+    "--clock",
+    "clock_mode",
+    type=click.Choice(["paced", "wall", "fast"]),
+    default=None,
+    help="Simulated rig only. paced: virtual time never ahead of real time (slower, and "
+    "said so, on a busy machine; no sample lost); wall: true real time, the "
+    "simulated instruments in their own process; fast: virtual time as fast as the "
+    "plant computes. Default: the rig file's simulation.clock (paced).",
+)
 @click.option("--fast", is_flag=True, help="Same as --clock fast.")
-@click.option("--yes", "-y", is_flag=True,
-              help="Answer the operator prompts on a real rig without asking.")
-@click.option("--rerun", "rerun", type=click.Choice(["auto", "spawn", "save", "connect", "serve", "off"]),
-              default="auto", show_default=True,
-              help="Live view: spawn a viewer (needs a display), save an .rrd beside the session, "
-                   "connect to a viewer at --rerun-url, serve one (127.0.0.1), or off. "
-                   "auto: spawn with a display, else save.")
-@click.option("--rerun-url", "rerun_url", default=None, metavar="URL",
-              help="Viewer address for --rerun connect (e.g. rerun+http://127.0.0.1:9876/proxy).")
-@click.option("--twin/--no-twin", default=True, show_default=True,
-              help="Run the model beside the test and record model and residuals.")
+@click.option(
+    "--yes", "-y", is_flag=True, help="Answer the operator prompts on a real rig without asking."
+)
+@click.option(
+    "--rerun",
+    "rerun",
+    type=click.Choice(["auto", "spawn", "save", "connect", "serve", "off"]),
+    default="auto",
+    show_default=True,
+    help="Live view: spawn a viewer (needs a display), save an .rrd beside the session, "
+    "connect to a viewer at --rerun-url, serve one (127.0.0.1), or off. "
+    "auto: spawn with a display, else save.",
+)
+@click.option(
+    "--rerun-url",
+    "rerun_url",
+    default=None,
+    metavar="URL",
+    help="Viewer address for --rerun connect (e.g. rerun+http://127.0.0.1:9876/proxy).",
+)
+@click.option(
+    "--twin/--no-twin",
+    default=True,
+    show_default=True,
+    help="Run the model beside the test and record model and residuals.",
+)
 @click.option("--allow-long", is_flag=True, help="Accept a protocol of more than 24 h of rig time.")
 @click.option("--debug", is_flag=True, help="Show the traceback of an unexpected error.")
-def run(protocol_file: str, rig_file: str | None, out_dir: str, clock_mode: str | None, fast: bool,
-        yes: bool, rerun: str, rerun_url: str | None, twin: bool, allow_long: bool, debug: bool) -> None:
+def run(
+    protocol_file: str,
+    rig_file: str | None,
+    out_dir: str,
+    clock_mode: str | None,
+    fast: bool,
+    yes: bool,
+    rerun: str,
+    rerun_url: str | None,
+    twin: bool,
+    allow_long: bool,
+    debug: bool,
+) -> None:
     """Run PROTOCOL.yaml on the rig and write one HDF5 session file.
 
     The protocol is validated before any instrument is touched. The rig is brought to its safe
@@ -187,36 +241,81 @@ def run(protocol_file: str, rig_file: str | None, out_dir: str, clock_mode: str 
     # during the run they go to the runner; either way the safe state, exit 130
     stop = StopSignals().install()
     try:
-        code = _run(stop, protocol_file, rig_file, out_dir, clock_mode, fast, yes, rerun,
-                    rerun_url, twin, allow_long, debug)
+        code = _run(
+            stop,
+            protocol_file,
+            rig_file,
+            out_dir,
+            clock_mode,
+            fast,
+            yes,
+            rerun,
+            rerun_url,
+            twin,
+            allow_long,
+            debug,
+        )
     finally:
-        if _is_program():                 # the process ends now: a late Ctrl-C is ignored,
-            stop.hand_to(lambda signum, frame: None)    # never a traceback from the exit
+        if _is_program():  # the process ends now: a late Ctrl-C is ignored,
+            stop.hand_to(lambda signum, frame: None)  # never a traceback from the exit
         else:
-            stop.restore()                # (a caller invoking the command goes on)
+            stop.restore()  # (a caller invoking the command goes on)
     _exit(code)
 
 
-def _run(stop: StopSignals, protocol_file: str, rig_file: str | None, out_dir: str,
-         clock_mode: str | None, fast: bool, yes: bool, rerun: str, rerun_url: str | None,
-         twin: bool, allow_long: bool, debug: bool) -> int:
-    hold: list = []                       # [live, rig] as they are made
+def _run(
+    stop: StopSignals,
+    protocol_file: str,
+    rig_file: str | None,
+    out_dir: str,
+    clock_mode: str | None,
+    fast: bool,
+    yes: bool,
+    rerun: str,
+    rerun_url: str | None,
+    twin: bool,
+    allow_long: bool,
+    debug: bool,
+) -> int:
+    hold: list = []  # [live, rig] as they are made
     try:
-        return _run_inner(stop, protocol_file, rig_file, out_dir, clock_mode, fast, yes, rerun,
-                          rerun_url, twin, allow_long, debug, hold)
+        return _run_inner(
+            stop,
+            protocol_file,
+            rig_file,
+            out_dir,
+            clock_mode,
+            fast,
+            yes,
+            rerun,
+            rerun_url,
+            twin,
+            allow_long,
+            debug,
+            hold,
+        )
     except SetupInterrupted:
         # during set-up: what was made is stopped, the rig (if connected) put in its safe state
         live, rig = (hold + [None, None])[:2]
-        where = ("while connecting the rig" if rig is None and live is not None
-                 else "before connecting the rig" if rig is None else "before the run began")
-        _note(f"\nstopping: {stop.reason} {where}; "
-              + ("putting the rig in its safe state\n" if rig is not None else "nothing was run\n"))
+        where = (
+            "while connecting the rig"
+            if rig is None and live is not None
+            else "before connecting the rig"
+            if rig is None
+            else "before the run began"
+        )
+        _note(
+            f"\nstopping: {stop.reason} {where}; "
+            + ("putting the rig in its safe state\n" if rig is not None else "nothing was run\n")
+        )
         errors = _teardown(rig, live)
         for e in errors:
             click.echo(f"warning: {e}", err=True)
         if rig is not None:
-            click.echo("safe state: generator output off, amplifier standby"
-                       + (" (with errors, see above)" if errors else ""))
+            click.echo(
+                "safe state: generator output off, amplifier standby"
+                + (" (with errors, see above)" if errors else "")
+            )
         click.echo(f"aborted: {stop.reason} {where}; no session was written", err=True)
         return EXIT_INTERRUPTED
 
@@ -241,9 +340,21 @@ def _teardown(rig, live) -> list[str]:
     return errors
 
 
-def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_dir: str,
-               clock_mode: str | None, fast: bool, yes: bool, rerun: str, rerun_url: str | None,
-               twin: bool, allow_long: bool, debug: bool, hold: list) -> int:
+def _run_inner(
+    stop: StopSignals,
+    protocol_file: str,
+    rig_file: str | None,
+    out_dir: str,
+    clock_mode: str | None,
+    fast: bool,
+    yes: bool,
+    rerun: str,
+    rerun_url: str | None,
+    twin: bool,
+    allow_long: bool,
+    debug: bool,
+    hold: list,
+) -> int:
     """The command; `hold` gets [live, rig] as they are made (for the set-up interrupt)."""
     from drivers.bench.rigfile import RigFileError
     from rig.run import protocol as P
@@ -273,7 +384,7 @@ def _run_inner(stop: StopSignals, protocol_file: str, rig_file: str | None, out_
     outcome = _run_plan(stop, hold, checked, rig, live, out_dir, yes, debug)
     if outcome is None:
         return EXIT_FAILED
-    stop.hand_to(lambda signum, frame: None)      # the run is over: what is left is printing
+    stop.hand_to(lambda signum, frame: None)  # the run is over: what is left is printing
     _print_paced(rig, mode)
     return _report_outcome(outcome, debug)
 
@@ -287,8 +398,10 @@ def _clock_mode(config: RigConfig, path: Path, clock_mode: str | None, fast: boo
         clock_mode = "fast"
     if clock_mode in ("fast", "paced") and not config.simulated:
         opt = "--fast" if fast else f"--clock {clock_mode}"
-        _usage(f"{opt} runs the rig on a virtual clock, which only the simulated rig has: "
-               f"{path} describes real hardware (simulated: false). Run without {opt}.")
+        _usage(
+            f"{opt} runs the rig on a virtual clock, which only the simulated rig has: "
+            f"{path} describes real hardware (simulated: false). Run without {opt}."
+        )
     if clock_mode is None:
         clock_mode = config.simulation.clock if config.simulated and config.simulation else "wall"
     return clock_mode
@@ -300,11 +413,19 @@ def _check_free_space(checked: RigPlan, out_dir: str, twin: bool) -> None:
     from drivers.bench.rigfile import CHANNEL_UNITS
     from rig import session as S
     from rig.live.residuals import CHANNEL_MAP
+
     plan, config = checked.plan, checked.config
     twin_chans = [c for c in CHANNEL_UNITS if c in CHANNEL_MAP] if twin else []
-    space = S.check_free_space(out_dir, S.estimate_session_bytes(
-        plan.steps, S.default_clocks(CHANNEL_UNITS, config.can.sync_hz, config.flowmeter.poll_hz),
-        model=twin_chans, residual=twin_chans, texts_bytes=64 << 10))
+    space = S.check_free_space(
+        out_dir,
+        S.estimate_session_bytes(
+            plan.steps,
+            S.default_clocks(CHANNEL_UNITS, config.can.sync_hz, config.flowmeter.poll_hz),
+            model=twin_chans,
+            residual=twin_chans,
+            texts_bytes=64 << 10,
+        ),
+    )
     if not space.ok:
         _usage(space.message)
 
@@ -312,15 +433,21 @@ def _check_free_space(checked: RigPlan, out_dir: str, twin: bool) -> None:
 def _print_plan(checked: RigPlan, clock_mode: str) -> None:
     """The protocol, the rig, the clock and the limits in force, before anything is touched."""
     plan, config = checked.plan, checked.config
-    click.echo(f"protocol  {plan.name}  ({plan.source})  {len(plan.steps)} steps, "
-               f"{_fmt_s(plan.total_s)} of rig time")
+    click.echo(
+        f"protocol  {plan.name}  ({plan.source})  {len(plan.steps)} steps, "
+        f"{_fmt_s(plan.total_s)} of rig time"
+    )
     click.echo(f"rig       {config.name}  ({checked.rig_path})")
     if config.simulated:
-        click.echo("clock     " + {"paced": "paced: virtual time, never ahead of real time (slower, "
-                                             "and said so, when this machine cannot keep up)",
-                                   "wall": "wall: real time, the simulated instruments in their own "
-                                           "process",
-                                   "fast": "fast: virtual time, as fast as the plant computes"}[clock_mode])
+        click.echo(
+            "clock     "
+            + {
+                "paced": "paced: virtual time, never ahead of real time (slower, "
+                "and said so, when this machine cannot keep up)",
+                "wall": "wall: real time, the simulated instruments in their own process",
+                "fast": "fast: virtual time, as fast as the plant computes",
+            }[clock_mode]
+        )
     click.echo("limits in force (the stricter of protocol and rig):")
     for line in checked.limits.describe():
         click.echo(line)
@@ -335,20 +462,24 @@ def _start_live(checked: RigPlan, twin: bool, rerun: str, rerun_url: str | None)
     # twin's process and the simulated plant then load it from the disk cache)
     if twin or checked.config.simulated:
         from rig.cli.model import ensure_model_compiled
+
         ensure_model_compiled()
     if twin or rerun != "off":
         from rig.live.residuals import make_live
+
         return make_live(checked.plan, twin=twin, rerun=rerun, url=rerun_url)
     return None
 
 
-def _connect(checked: RigPlan, clock_mode: str, live: Live | None, out_dir: str,
-             debug: bool) -> Rig | None:
+def _connect(
+    checked: RigPlan, clock_mode: str, live: Live | None, out_dir: str, debug: bool
+) -> Rig | None:
     """The connected rig, its identities printed; None if it did not connect (said on stderr,
     recorded as a failed session, what was made stopped)."""
     from drivers.core.errors import InstrumentError
     from drivers.bench.rig import Rig
     from drivers.bench.rigfile import RigFileError
+
     t0 = time.monotonic()
     try:
         rig = Rig.open(checked.rig_path, fast=clock_mode == "fast", paced=clock_mode == "paced")
@@ -359,25 +490,42 @@ def _connect(checked: RigPlan, clock_mode: str, live: Live | None, out_dir: str,
         _teardown(None, live)
         text = str(e) if isinstance(e, InstrumentError) else f"{type(e).__name__}: {e}"
         click.echo(f"error: cannot connect the rig: {text}", err=True)
-        _record_failed_connect(checked.plan, checked.rig_text, out_dir, text,
-                               e.identified if isinstance(e, InstrumentError) else ())
+        _record_failed_connect(
+            checked.plan,
+            checked.rig_text,
+            out_dir,
+            text,
+            e.identified if isinstance(e, InstrumentError) else (),
+        )
         if debug and not isinstance(e, InstrumentError):
             traceback.print_exc()
         return None
     connect_s = time.monotonic() - t0
-    click.echo(f"connected in {connect_s:.1f} s: " + ", ".join(
-        f"{k} {v}" for k, v in _safe_identities(rig).items()))
+    click.echo(
+        f"connected in {connect_s:.1f} s: "
+        + ", ".join(f"{k} {v}" for k, v in _safe_identities(rig).items())
+    )
     return rig
 
 
-def _run_plan(stop: StopSignals, hold: list, checked: RigPlan, rig: Rig, live: Live | None,
-              out_dir: str, yes: bool, debug: bool) -> RunOutcome | None:
+def _run_plan(
+    stop: StopSignals,
+    hold: list,
+    checked: RigPlan,
+    rig: Rig,
+    live: Live | None,
+    out_dir: str,
+    yes: bool,
+    debug: bool,
+) -> RunOutcome | None:
     """The runner's run of the plan on the connected rig (the signals handed to it, the rig
     closed after it); None if the runner could not be made or raised (said on stderr)."""
     from rig.run import runner as R
+
     try:
-        runner = R.Runner(checked.plan, rig, out_dir=out_dir, yes=yes, live=live,
-                          limits=checked.limits)    # the limits checked once, above
+        runner = R.Runner(
+            checked.plan, rig, out_dir=out_dir, yes=yes, live=live, limits=checked.limits
+        )  # the limits checked once, above
     except Exception as e:  # noqa: BLE001 - set-up
         errors = _teardown(rig, live)
         click.echo(f"error: {type(e).__name__}: {e}", err=True)
@@ -390,7 +538,7 @@ def _run_plan(stop: StopSignals, hold: list, checked: RigPlan, rig: Rig, live: L
     # next check, the safe state and the cleanup always run); so it does before run() has
     # installed the runner's own handlers, and after it has put these back
     stop.hand_to(runner._on_signal)  # noqa: SLF001 - the runner's handler (no public name yet)
-    hold.clear()                          # the runner closes them
+    hold.clear()  # the runner closes them
     try:
         return runner.run()
     except Exception as e:  # noqa: BLE001 - the runner returns its failures; be sure
@@ -400,7 +548,7 @@ def _run_plan(stop: StopSignals, hold: list, checked: RigPlan, rig: Rig, live: L
             traceback.print_exc()
         return None
     finally:
-        with contextlib.suppress(Exception):      # close never raises; be sure
+        with contextlib.suppress(Exception):  # close never raises; be sure
             rig.close()
 
 
@@ -411,8 +559,10 @@ def _print_paced(rig: Rig, clock_mode: str) -> None:
         if rtf >= 0.97:
             click.echo(f"clock     paced: the simulation kept real time ({rtf:.2f}x)")
         else:
-            click.echo(f"clock     paced: this machine could not keep real time: the simulation ran "
-                       f"at {rtf:.2f}x real time (slower, no sample lost)")
+            click.echo(
+                f"clock     paced: this machine could not keep real time: the simulation ran "
+                f"at {rtf:.2f}x real time (slower, no sample lost)"
+            )
 
 
 def _report_outcome(outcome: RunOutcome, debug: bool) -> int:
@@ -426,13 +576,19 @@ def _report_outcome(outcome: RunOutcome, debug: bool) -> int:
         for action in outcome.by_hand:
             click.echo(f"  - {action}", err=True)
     else:
-        click.echo("safe state: generator output off, amplifier standby"
-                   + (" (with errors, see above)" if outcome.safe_state_errors else ""))
+        click.echo(
+            "safe state: generator output off, amplifier standby"
+            + (" (with errors, see above)" if outcome.safe_state_errors else "")
+        )
     if outcome.path is not None:
-        click.echo(f"session   {outcome.path}  ({outcome.status}, {outcome.steps_done}/"
-                   f"{outcome.n_steps} steps)")
-        click.echo(f"look at it: rig sessions {outcome.path.parent}   or in Python: "
-                   f"rig.session.open({str(outcome.path)!r}).summary")
+        click.echo(
+            f"session   {outcome.path}  ({outcome.status}, {outcome.steps_done}/"
+            f"{outcome.n_steps} steps)"
+        )
+        click.echo(
+            f"look at it: rig sessions {outcome.path.parent}   or in Python: "
+            f"rig.session.open({str(outcome.path)!r}).summary"
+        )
     return _exit_code_of(outcome, debug)
 
 
@@ -444,8 +600,9 @@ def _exit_code_of(outcome: RunOutcome, debug: bool) -> int:
         click.echo(f"warning: completed with invalid data: {outcome.reason}", err=True)
         return EXIT_INVALID_DATA
     from rig.session import SessionDiskFull
+
     if outcome.status == "failed" and isinstance(outcome.error, SessionDiskFull):
-        click.echo(f"error: {outcome.error}", err=True)      # one line: the file is valid so far
+        click.echo(f"error: {outcome.error}", err=True)  # one line: the file is valid so far
         return EXIT_FAILED
     if outcome.status == "failed":
         click.echo(f"error: run failed: {outcome.reason}", err=True)
@@ -458,18 +615,19 @@ def _exit_code_of(outcome: RunOutcome, debug: bool) -> int:
     return EXIT_TRIP if outcome.trip is not None else EXIT_INTERRUPTED
 
 
-def _record_failed_connect(plan, rig_text: str, out_dir: str, reason: str,
-                           identified) -> None:
+def _record_failed_connect(plan, rig_text: str, out_dir: str, reason: str, identified) -> None:
     """The session of a run whose rig did not connect (status failed, the reason, what was
     opened and identified); a session that cannot be written is only a warning here."""
     from drivers.bench.rigfile import CHANNEL_UNITS
     from rig.run import runner as R
+
     try:
         p = R.record_failed_connect(plan, rig_text, CHANNEL_UNITS, out_dir, reason, identified)
         click.echo(f"session   {p}  (failed: the rig did not connect)")
     except Exception as e:  # noqa: BLE001 - the connect error is the message that matters
-        click.echo(f"warning: the failed connect could not be recorded: {type(e).__name__}: {e}",
-                   err=True)
+        click.echo(
+            f"warning: the failed connect could not be recorded: {type(e).__name__}: {e}", err=True
+        )
 
 
 def _safe_identities(rig) -> dict[str, str]:

@@ -8,6 +8,7 @@ the real-hardware path end to end, and any python-can or canopen client can join
 `rig sim set load_kg=4` (or `accumulator_mpa=0.6`) does what the operator does on the bench,
 through a control socket on 127.0.0.1 whose address `serve` records in a state file.
 """
+
 from __future__ import annotations
 
 import json
@@ -47,23 +48,40 @@ def hardware_rig_file(config, ports: dict[str, str], can_kwargs: Mapping[str, An
         "name": f"{c.name} (served by rig sim serve)",
         "description": "instruments of a simulated bench reached as real hardware",
         "simulated": False,
-        "can": {"interface": "socketcand", "channel": can_kwargs["channel"],
-                "host": can_kwargs["host"], "port": int(can_kwargs["port"]),
-                "bitrate": c.can.bitrate, "sync_hz": c.can.sync_hz,
-                "heartbeat_ms": c.can.heartbeat_ms,
-                "heartbeat_timeout_s": c.can.heartbeat_timeout_s},
+        "can": {
+            "interface": "socketcand",
+            "channel": can_kwargs["channel"],
+            "host": can_kwargs["host"],
+            "port": int(can_kwargs["port"]),
+            "bitrate": c.can.bitrate,
+            "sync_hz": c.can.sync_hz,
+            "heartbeat_ms": c.can.heartbeat_ms,
+            "heartbeat_timeout_s": c.can.heartbeat_timeout_s,
+        },
         "pressure": {"nodes": dict(c.pressure.nodes), "remap": dict(c.pressure.remap)},
         "position": {"node_id": c.position.node_id},
-        "generator": {"port": ports["generator"], "baudrate": c.generator.baudrate,
-                      "timeout_s": c.generator.timeout_s, "max_output_v": c.generator.max_output_v,
-                      "load_ohm": c.generator.load_ohm},
-        "amplifier": {"port": ports["amplifier"], "baudrate": c.amplifier.baudrate,
-                      "timeout_s": c.amplifier.timeout_s, "address": c.amplifier.address,
-                      "input": c.amplifier.input, "gain": c.amplifier.gain},
+        "generator": {
+            "port": ports["generator"],
+            "baudrate": c.generator.baudrate,
+            "timeout_s": c.generator.timeout_s,
+            "max_output_v": c.generator.max_output_v,
+            "load_ohm": c.generator.load_ohm,
+        },
+        "amplifier": {
+            "port": ports["amplifier"],
+            "baudrate": c.amplifier.baudrate,
+            "timeout_s": c.amplifier.timeout_s,
+            "address": c.amplifier.address,
+            "input": c.amplifier.input,
+            "gain": c.amplifier.gain,
+        },
         # a pseudo-terminal carries no parity bit, and Linux refuses a second client's PARENB on
         # it (EINVAL): the served meter is reached 8N1, whatever the simulated product's setting
-        "flowmeter": {"port": ports["flowmeter"], **{k: v for k, v in c.flowmeter.model_dump().items()
-                                                     if k not in ("port", "parity")}, "parity": "N"},
+        "flowmeter": {
+            "port": ports["flowmeter"],
+            **{k: v for k, v in c.flowmeter.model_dump().items() if k not in ("port", "parity")},
+            "parity": "N",
+        },
         "channels": {k: v.model_dump() for k, v in c.channels.items()},
         "calibration": {k: v.model_dump() for k, v in c.calibration.items()},
         "limits": c.limits.model_dump(),
@@ -110,7 +128,7 @@ class _Control:
     def handle(self, req: dict) -> dict:
         changes = req.get("set") if isinstance(req, dict) else None
         if not isinstance(changes, dict) or not changes:
-            return {"error": "expected {\"set\": {NAME: VALUE, ...}}"}
+            return {"error": 'expected {"set": {NAME: VALUE, ...}}'}
         done = {}
         for name, value in changes.items():
             if name not in SETTABLE:
@@ -135,14 +153,26 @@ def sim() -> None:
 
 
 @sim.command()
-@click.option("--rig", "rig_file", type=click.Path(dir_okay=False),
-              help="A simulated rig file (default: the built-in simulated rig).")
-@click.option("--json", "as_json", is_flag=True,
-              help="Print one JSON line: the instruments' addresses, python-can arguments of the "
-                   "CAN bus, and the rig file that names them.")
-@click.option("--state", "state_file", type=click.Path(dir_okay=False),
-              help=f"Where to record the control address for `rig sim set` (default: "
-                   f"{default_state_file()}).")
+@click.option(
+    "--rig",
+    "rig_file",
+    type=click.Path(dir_okay=False),
+    help="A simulated rig file (default: the built-in simulated rig).",
+)
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="Print one JSON line: the instruments' addresses, python-can arguments of the "
+    "CAN bus, and the rig file that names them.",
+)
+@click.option(
+    "--state",
+    "state_file",
+    type=click.Path(dir_okay=False),
+    help=f"Where to record the control address for `rig sim set` (default: "
+    f"{default_state_file()}).",
+)
 def serve(rig_file, as_json, state_file):
     """Run the simulated bench until Ctrl-C or SIGTERM: generator, amplifier and flow meter on
     pseudo-terminals, the CAN nodes on a simulated bus served as socketcand on 127.0.0.1."""
@@ -151,18 +181,21 @@ def serve(rig_file, as_json, state_file):
 
     config, path = _simulated_rig(rig_file)
     from drivers.bench.simhost import SWITCH_INTERVAL_S
-    sys.setswitchinterval(SWITCH_INTERVAL_S)         # as the simulated rig's own process does
+
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the simulated rig's own process does
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     state = Path(state_file) if state_file else default_state_file()
     workdir = Path(tempfile.mkdtemp(prefix="meha-sim-serve-"))
     from rig.cli.model import ensure_model_compiled
-    ensure_model_compiled()                           # the plant's model, announced
+
+    ensure_model_compiled()  # the plant's model, announced
     with contextlib.ExitStack() as stack:
         plant, info = _serve_bench(config, path, stack, workdir)
         from rig.session.outfiles import replace_file
-        replace_file(state, json.dumps(info))   # (in /tmp: never through a planted symlink)
+
+        replace_file(state, json.dumps(info))  # (in /tmp: never through a planted symlink)
         stack.callback(lambda: state.unlink(missing_ok=True))
         _announce(info, path, as_json)
         sys.stdout.flush()
@@ -176,18 +209,22 @@ def _simulated_rig(rig_file: str | None) -> tuple[RigConfig, Path]:
     """(config, path) of a simulated rig file; a usage error for an unreadable or real one."""
     from drivers.bench.rigfile import RigFileError, load_rig
     from rig.cli import RigUsageError
+
     try:
         config, _, path = load_rig(rig_file)
     except RigFileError as e:
         raise RigUsageError(str(e)) from None
     if not config.simulated:
-        raise RigUsageError(f"{path}: describes real hardware (simulated: false); "
-                            f"rig sim serve needs a simulated rig file")
+        raise RigUsageError(
+            f"{path}: describes real hardware (simulated: false); "
+            f"rig sim serve needs a simulated rig file"
+        )
     return config, path
 
 
-def _serve_bench(config: RigConfig, path: Path, stack: ExitStack, workdir: Path
-                 ) -> tuple[Plant, dict[str, Any]]:
+def _serve_bench(
+    config: RigConfig, path: Path, stack: ExitStack, workdir: Path
+) -> tuple[Plant, dict[str, Any]]:
     """Build the simulated bench on `stack` and serve it: CAN as socketcand, the generator on its
     LAN port, the operator's control socket; write the hardware rig file naming them into
     `workdir`. Returns (the running plant, the addresses as `serve --json` prints them)."""
@@ -197,6 +234,7 @@ def _serve_bench(config: RigConfig, path: Path, stack: ExitStack, workdir: Path
     from drivers.bench.simulated import build
     from drivers.canopen.sim.hub import SocketcandServer
     from rig.cli import RigUsageError
+
     try:
         s = build(config, WallClock(), stack, rig_path=str(path))
     except ValueError as e:
@@ -205,6 +243,7 @@ def _serve_bench(config: RigConfig, path: Path, stack: ExitStack, workdir: Path
     # the generator on its LAN port, as a 33500B is reached (raw SCPI over TCP; any VISA
     # client joins with TCPIP0::HOST::PORT::SOCKET)
     from drivers.siggen.sim import ScpiTcpServer
+
     scpi = ScpiTcpServer(cast("SimSignalGenerator", s.instruments["generator"]))
     stack.callback(scpi.close)
     s.ports["generator"] = "socket://{}:{}".format(*scpi.address)
@@ -213,13 +252,20 @@ def _serve_bench(config: RigConfig, path: Path, stack: ExitStack, workdir: Path
     stack.callback(control.close)
     can_kwargs = server.python_can_kwargs()
     rig_out = workdir / "served_rig.yaml"
-    rig_out.write_text("# written by `rig sim serve`: the served bench, reached as hardware\n"
-                       "# (the flow meter's pseudo-terminal carries no parity bit: 8N1 here)\n"
-                       + yaml.safe_dump(hardware_rig_file(config, s.ports, can_kwargs),
-                                        sort_keys=False))
-    info = {"generator": s.ports["generator"], "amplifier": s.ports["amplifier"],
-            "flowmeter": s.ports["flowmeter"], "can": can_kwargs, "rig_file": str(rig_out),
-            "control": f"{control.address[0]}:{control.address[1]}", "pid": os.getpid()}
+    rig_out.write_text(
+        "# written by `rig sim serve`: the served bench, reached as hardware\n"
+        "# (the flow meter's pseudo-terminal carries no parity bit: 8N1 here)\n"
+        + yaml.safe_dump(hardware_rig_file(config, s.ports, can_kwargs), sort_keys=False)
+    )
+    info = {
+        "generator": s.ports["generator"],
+        "amplifier": s.ports["amplifier"],
+        "flowmeter": s.ports["flowmeter"],
+        "can": can_kwargs,
+        "rig_file": str(rig_out),
+        "control": f"{control.address[0]}:{control.address[1]}",
+        "pid": os.getpid(),
+    }
     return s.plant, info
 
 
@@ -232,24 +278,33 @@ def _announce(info: dict[str, Any], path: Path, as_json: bool) -> None:
     click.echo(f"simulated bench of {path} (Ctrl-C to stop)")
     for k in ("generator", "amplifier", "flowmeter"):
         click.echo(f"  {k:10s} {info[k]}")
-    click.echo(f"  CAN bus    socketcand {can_kwargs['host']}:{can_kwargs['port']}, "
-               f"bus {can_kwargs['channel']!r}  (python-can: {can_kwargs})")
+    click.echo(
+        f"  CAN bus    socketcand {can_kwargs['host']}:{can_kwargs['port']}, "
+        f"bus {can_kwargs['channel']!r}  (python-can: {can_kwargs})"
+    )
     click.echo(f"  rig file   {rig_out}   (rig run PROTOCOL --rig {rig_out})")
 
 
 @sim.command("set")
 @click.argument("settings", nargs=-1, required=True, metavar="NAME=VALUE...")
-@click.option("--state", "state_file", type=click.Path(dir_okay=False),
-              help="The state file `rig sim serve` wrote (default: its default).")
+@click.option(
+    "--state",
+    "state_file",
+    type=click.Path(dir_okay=False),
+    help="The state file `rig sim serve` wrote (default: its default).",
+)
 def set_(settings, state_file):
     """Do what the operator does on the bench: load_kg=KG (the mass on the rod),
     accumulator_mpa=MPA (the accumulator's pre-charge)."""
     from rig.cli import RigUsageError
+
     changes = {}
     for item in settings:
         name, eq, value = item.partition("=")
         if not eq or name not in SETTABLE:
-            raise RigUsageError(f"{item!r}: expected NAME=VALUE with NAME one of {', '.join(SETTABLE)}")
+            raise RigUsageError(
+                f"{item!r}: expected NAME=VALUE with NAME one of {', '.join(SETTABLE)}"
+            )
         try:
             changes[name] = float(value)
         except ValueError:
@@ -259,14 +314,18 @@ def set_(settings, state_file):
         info = json.loads(state.read_text())
         host, _, port = info["control"].rpartition(":")
     except (OSError, ValueError, KeyError):
-        raise click.ClickException(f"no simulated bench is being served ({state} not found or "
-                                   f"unreadable): start one with `rig sim serve`") from None
+        raise click.ClickException(
+            f"no simulated bench is being served ({state} not found or "
+            f"unreadable): start one with `rig sim serve`"
+        ) from None
     try:
         with socket.create_connection((host, int(port)), timeout=5.0) as conn:
             conn.sendall((json.dumps({"set": changes}) + "\n").encode())
             reply = json.loads(conn.makefile("r").readline() or "{}")
     except (OSError, ValueError) as e:
-        raise click.ClickException(f"the simulated bench at {host}:{port} did not answer ({e})") from None
+        raise click.ClickException(
+            f"the simulated bench at {host}:{port} did not answer ({e})"
+        ) from None
     if "error" in reply or not reply.get("ok"):
         raise click.ClickException(f"the simulated bench refused: {reply.get('error', reply)}")
     click.echo("set " + ", ".join(f"{k} = {v}" for k, v in reply["set"].items()))

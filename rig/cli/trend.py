@@ -1,5 +1,6 @@
 """`rig trend SESSIONS... --params NAME[,NAME]`: the actuator's health across sessions
 (rig/offline/trend.py; docs/trend.md)."""
+
 from __future__ import annotations
 
 import json
@@ -17,33 +18,78 @@ def _baseline(text: str | None) -> tuple[int | None, Path | None]:
         return int(text), None
     p = Path(text)
     if not p.is_file():
-        raise RigUsageError(f"--baseline {text!r}: neither a number of sessions (2 or more) nor "
-                            f"a trend JSON file that exists")
+        raise RigUsageError(
+            f"--baseline {text!r}: neither a number of sessions (2 or more) nor "
+            f"a trend JSON file that exists"
+        )
     return None, p
 
 
 @click.command()
-@click.argument("sessions", nargs=-1, required=True, metavar="SESSION.h5 [MORE.h5 ...]",
-                type=click.Path(dir_okay=False))
-@click.option("--params", "names", required=True, metavar="NAME[,NAME]",
-              help="The model parameters fitted on every session (names as in "
-                   "model/parameters.yaml, e.g. k_R,dV_air).")
-@click.option("--baseline", "baseline", metavar="N|FILE", default=None,
-              help="The first N sessions in time (default: half of them, 2 to 5), or the JSON "
-                   "of an earlier rig trend.")
-@click.option("--out", "out", type=click.Path(dir_okay=False), default="trend.html",
-              show_default=True, help="The HTML page; trend.json and trend.csv go beside it.")
-@click.option("--candidates", default=",".join(["V_g0", "dV_air", "k_R", "K", "sig0"]),
-              show_default=True, metavar="NAME[,NAME...]",
-              help="The parts the attribution considers (model parameters).")
-@click.option("--scheduler", default=None, metavar="ADDRESS",
-              help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786).")
-@click.option("--workers", type=click.IntRange(min=1), default=None,
-              help="Local worker processes (default: all cores; 1 = this process).")
-@click.option("--rtol", type=click.FloatRange(1e-8, 1e-2), default=1e-4, show_default=True,
-              help="Integrator relative tolerance of the model runs.")
-@click.option("--max-evals", type=click.IntRange(min=1), default=40, show_default=True,
-              help="Most residual evaluations of each session's fit.")
+@click.argument(
+    "sessions",
+    nargs=-1,
+    required=True,
+    metavar="SESSION.h5 [MORE.h5 ...]",
+    type=click.Path(dir_okay=False),
+)
+@click.option(
+    "--params",
+    "names",
+    required=True,
+    metavar="NAME[,NAME]",
+    help="The model parameters fitted on every session (names as in "
+    "model/parameters.yaml, e.g. k_R,dV_air).",
+)
+@click.option(
+    "--baseline",
+    "baseline",
+    metavar="N|FILE",
+    default=None,
+    help="The first N sessions in time (default: half of them, 2 to 5), or the JSON "
+    "of an earlier rig trend.",
+)
+@click.option(
+    "--out",
+    "out",
+    type=click.Path(dir_okay=False),
+    default="trend.html",
+    show_default=True,
+    help="The HTML page; trend.json and trend.csv go beside it.",
+)
+@click.option(
+    "--candidates",
+    default=",".join(["V_g0", "dV_air", "k_R", "K", "sig0"]),
+    show_default=True,
+    metavar="NAME[,NAME...]",
+    help="The parts the attribution considers (model parameters).",
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="ADDRESS",
+    help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786).",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Local worker processes (default: all cores; 1 = this process).",
+)
+@click.option(
+    "--rtol",
+    type=click.FloatRange(1e-8, 1e-2),
+    default=1e-4,
+    show_default=True,
+    help="Integrator relative tolerance of the model runs.",
+)
+@click.option(
+    "--max-evals",
+    type=click.IntRange(min=1),
+    default=40,
+    show_default=True,
+    help="Most residual evaluations of each session's fit.",
+)
 def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, max_evals):
     """Fit the same parameters on every session and flag where the actuator drifts.
 
@@ -59,13 +105,18 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
     from rig.offline.fit import FitError, FitOptions
     from rig.offline.executor import Executor, OfflineError
     from rig.offline import trend as T
+
     nb, bfile = _baseline(baseline)
-    opts = T.TrendOptions(names=tuple(n.strip() for n in names.split(",") if n.strip()),
-                          baseline_n=nb, baseline_file=bfile,
-                          candidates=tuple(c.strip() for c in candidates.split(",") if c.strip()),
-                          fit=FitOptions(rtol=rtol, max_evaluations=max_evals))
+    opts = T.TrendOptions(
+        names=tuple(n.strip() for n in names.split(",") if n.strip()),
+        baseline_n=nb,
+        baseline_file=bfile,
+        candidates=tuple(c.strip() for c in candidates.split(",") if c.strip()),
+        fit=FitOptions(rtol=rtol, max_evaluations=max_evals),
+    )
     if scheduler is None:
         from rig.cli.model import ensure_model_compiled
+
         ensure_model_compiled()
     try:
         with Executor(scheduler=scheduler, workers=workers) as ex:
@@ -75,7 +126,8 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        from rig.session.outfiles import replace_file          # never written through a planted symlink
+        from rig.session.outfiles import replace_file  # never written through a planted symlink
+
         replace_file(out, T.to_html(res))
         replace_file(out.with_suffix(".json"), json.dumps(T.to_json(res), indent=1))
         replace_file(out.with_suffix(".csv"), T.to_csv(res))
@@ -83,7 +135,9 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
         raise RigUsageError(f"{out}: cannot write ({e.strerror})") from None
     for n in opts.names:
         b = res.baseline.params[n]
-        click.echo(f"{n}: baseline {b.mean:.6g} {b.unit}, sigma {b.sigma:.3g} ({res.baseline.source})")
+        click.echo(
+            f"{n}: baseline {b.mean:.6g} {b.unit}, sigma {b.sigma:.3g} ({res.baseline.source})"
+        )
     for k, f in enumerate(res.fits):
         pts = [p for p in res.points if p.session == k]
         a = next((a for a in res.attributions if a.session == k), None)

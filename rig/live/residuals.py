@@ -16,6 +16,7 @@ coil-current RMS are checked against the protocol's bands (`residuals.warn`, `re
 and the step's flow error at its end. The windows are kept in `live.windows` (the runner stores
 them in the session).
 """
+
 from __future__ import annotations
 
 import math
@@ -38,7 +39,7 @@ PRESSURES = ("p_ch", "p_h", "p_l", "p_acc")
 
 @dataclass
 class LiveEvent:
-    level: str            # "warn" or "abort"
+    level: str  # "warn" or "abort"
     step: int
     t_s: float
     channel: str
@@ -51,12 +52,19 @@ class LiveEvent:
 class _Window:
     t0: float
     t1: float
-    data: dict = field(default_factory=dict)      # channel -> list of arrays
+    data: dict = field(default_factory=dict)  # channel -> list of arrays
 
 
 class Live:
-    def __init__(self, plan, rig_channels: dict[str, str] | None = None, *, params, stream=None,
-                 twin: bool = True):
+    def __init__(
+        self,
+        plan,
+        rig_channels: dict[str, str] | None = None,
+        *,
+        params,
+        stream=None,
+        twin: bool = True,
+    ):
         self.plan = plan
         self.cfg = plan.protocol.residuals
         self.params = params
@@ -64,11 +72,11 @@ class Live:
         self.attach(rig_channels or {})
         # started first: the process imports numba and loads the model while the rig connects
         self.twin = TwinProcess(params, drive=self.cfg.drive) if twin else None
-        self.late_blocks = 0          # model data for a step the session had already closed
+        self.late_blocks = 0  # model data for a step the session had already closed
         self.events: list[LiveEvent] = []
         self.windows: list[dict] = []
         self._step: Step | None = None
-        self._pending_out: list[tuple[str, int, Block]] = []     # collected by result_ready()
+        self._pending_out: list[tuple[str, int, Block]] = []  # collected by result_ready()
         #: (sink, url, bind) of the rerun stream on_session opens; None: no stream (make_live sets it)
         self.stream_args: tuple[str, str | None, str] | None = None
         self._win: _Window | None = None
@@ -80,19 +88,22 @@ class Live:
         self.channels = {ch: u for ch, u in rig_channels.items() if ch in CHANNEL_MAP}
         self.all_channels = dict(rig_channels)
 
-    def wait_ready(self, timeout_s: float = 30.0, stop: Callable[[], object] = lambda: False) -> bool:
+    def wait_ready(
+        self, timeout_s: float = 30.0, stop: Callable[[], object] = lambda: False
+    ) -> bool:
         """Wait (wall time) until the twin's process has loaded the model; no longer once
         `stop()` is true (a Ctrl-C) or the twin's process has ended."""
         if self.twin is None:
             return True
         t_end = time.monotonic() + timeout_s
-        while (not self.twin.ready and time.monotonic() < t_end and not stop()
-               and self.twin.alive):
+        while not self.twin.ready and time.monotonic() < t_end and not stop() and self.twin.alive:
             self.twin.poll()
             time.sleep(0.01)
         return self.twin.ready
 
-    def wait_stream(self, timeout_s: float = 5.0, stop: Callable[[], object] = lambda: False) -> bool:
+    def wait_stream(
+        self, timeout_s: float = 5.0, stop: Callable[[], object] = lambda: False
+    ) -> bool:
         """Wait (wall time) until the rerun stream's process has imported rerun and opened its
         sink, so that its start does not compete with the first steps' acquisition for the CPU
         (in the first seconds of short real-time runs it shared two cores with the rig, the
@@ -102,7 +113,7 @@ class Live:
         if wait is None:
             return True
         t_end = time.monotonic() + timeout_s
-        while True:                           # in slices, so that a Ctrl-C cuts it short
+        while True:  # in slices, so that a Ctrl-C cuts it short
             if wait(min(0.1, max(0.0, t_end - time.monotonic()))):
                 return True
             if stop() or time.monotonic() >= t_end or getattr(self.stream, "answered", False):
@@ -117,15 +128,21 @@ class Live:
         if sink == "off":
             return
         from rig.live.stream import StreamProcess, default_sink, rrd_path_for
+
         if sink == "auto":
             sink = default_sink()
         # in its own process (rerun's conversions hold the GIL, which the rig's SYNC master
         # needs). Starting it earlier, in make_live before the rig connects, was tried: in A/B
         # live runs that made the SYNC skip 4,000-5,000 slots and every process use ~30 % more
         # CPU (cause not found), against 0 skipped started here
-        self.stream = StreamProcess(sink, path=rrd_path_for(h5_path), url=url, bind=bind,
-                                    channels=dict(self.all_channels),
-                                    recording_name=self.plan.name)
+        self.stream = StreamProcess(
+            sink,
+            path=rrd_path_for(h5_path),
+            url=url,
+            bind=bind,
+            channels=dict(self.all_channels),
+            recording_name=self.plan.name,
+        )
 
     # ------------------------------------------------------------------ hooks
     def begin_step(self, step, applied: dict, t_apply: float, *, amp_enabled: bool = True) -> None:
@@ -134,11 +151,20 @@ class Live:
         self._win = None
         if self.twin is not None:
             sp = step.setpoints
-            self.twin.begin_step(StepInput(
-                index=step.index, t_apply_s=float(t_apply), frequency_hz=applied["frequency_hz"],
-                vpp_v=applied["vpp_v"], offset_v=applied["offset_v"], gain=applied.get("gain", 1.0),
-                accumulator_pa=sp.accumulator_pa, load_kg=sp.load_kg, amp_enabled=amp_enabled,
-                output_on=True))
+            self.twin.begin_step(
+                StepInput(
+                    index=step.index,
+                    t_apply_s=float(t_apply),
+                    frequency_hz=applied["frequency_hz"],
+                    vpp_v=applied["vpp_v"],
+                    offset_v=applied["offset_v"],
+                    gain=applied.get("gain", 1.0),
+                    accumulator_pa=sp.accumulator_pa,
+                    load_kg=sp.load_kg,
+                    amp_enabled=amp_enabled,
+                    output_on=True,
+                )
+            )
         if self.stream is not None:
             self.stream.log_step(step.index, step.as_dict(), t_s=t_apply, label=step.describe())
 
@@ -199,7 +225,7 @@ class Live:
                 self._win = w = None
                 break
             nxt = _Window(w.t1, w.t1 + period)
-            for ch, parts in w.data.items():          # carry what lies beyond this window
+            for ch, parts in w.data.items():  # carry what lies beyond this window
                 t = np.concatenate([p[0] for p in parts]) if parts else np.array([])
                 v = np.concatenate([p[1] for p in parts]) if parts else np.array([])
                 nxt.data[ch] = [(t[t >= nxt.t0], v[t >= nxt.t0])]
@@ -227,21 +253,42 @@ class Live:
                 for ch in PRESSURES:
                     rms = row.get(f"{ch}_rms")
                     if rms is not None and rms > band.pressure_rms_mpa * 1e6:
-                        self._event(level, w.t1, ch, rms / 1e6, band.pressure_rms_mpa,
-                                    f"residual RMS of {ch} {rms / 1e6:.4f} MPa over "
-                                    f"{self.cfg.window_cycles} cycles exceeds the {level} band "
-                                    f"{band.pressure_rms_mpa:g} MPa")
+                        self._event(
+                            level,
+                            w.t1,
+                            ch,
+                            rms / 1e6,
+                            band.pressure_rms_mpa,
+                            f"residual RMS of {ch} {rms / 1e6:.4f} MPa over "
+                            f"{self.cfg.window_cycles} cycles exceeds the {level} band "
+                            f"{band.pressure_rms_mpa:g} MPa",
+                        )
                         break
             if band.coil_current_rms_a is not None:
                 rms = row.get("i_coil_rms")
                 if rms is not None and rms > band.coil_current_rms_a:
-                    self._event(level, w.t1, "i_coil", rms, band.coil_current_rms_a,
-                                f"residual RMS of the coil current {rms:.4f} A exceeds the {level} "
-                                f"band {band.coil_current_rms_a:g} A")
+                    self._event(
+                        level,
+                        w.t1,
+                        "i_coil",
+                        rms,
+                        band.coil_current_rms_a,
+                        f"residual RMS of the coil current {rms:.4f} A exceeds the {level} "
+                        f"band {band.coil_current_rms_a:g} A",
+                    )
 
     def _event(self, level, t, channel, value, limit, message) -> None:
-        self.events.append(LiveEvent(level, self._current_step().index, float(t), channel, float(value),
-                                     float(limit), message))
+        self.events.append(
+            LiveEvent(
+                level,
+                self._current_step().index,
+                float(t),
+                channel,
+                float(value),
+                float(limit),
+                message,
+            )
+        )
 
     # -------------------------------------------------------------- results
     def step_result(self, step, wait_s: float) -> tuple[dict, list]:
@@ -257,18 +304,32 @@ class Live:
         out["model_complete"] = 0.0
         out["twin_lag_s"] = self.twin.lag_s if self.twin is not None else float("nan")
         if res:
-            out.update(flow_model_lpm=res["flow_lpm_model"], flow_error_lpm=res["flow_error_lpm"],
-                       flow_error_pct=res["flow_error_pct"], model_complete=1.0)
+            out.update(
+                flow_model_lpm=res["flow_lpm_model"],
+                flow_error_lpm=res["flow_error_lpm"],
+                flow_error_pct=res["flow_error_pct"],
+                model_complete=1.0,
+            )
             for k in RESULT_UNITS:
                 if k.startswith("res_") and k in res:
                     out[k] = res[k]
         self.lag_at_step_end[step.index] = out["twin_lag_s"]
         for level, band in (("abort", self.cfg.abort), ("warn", self.cfg.warn)):
             e = out["flow_error_pct"]
-            if band.flow_error_pct is not None and math.isfinite(e) and abs(e) > band.flow_error_pct:
-                self._event(level, self._measure[1] if self._measure else 0.0, "flow", e,
-                            band.flow_error_pct, f"flow error {e:+.1f} % (measured against the "
-                            f"model) exceeds the {level} band ±{band.flow_error_pct:g} %")
+            if (
+                band.flow_error_pct is not None
+                and math.isfinite(e)
+                and abs(e) > band.flow_error_pct
+            ):
+                self._event(
+                    level,
+                    self._measure[1] if self._measure else 0.0,
+                    "flow",
+                    e,
+                    band.flow_error_pct,
+                    f"flow error {e:+.1f} % (measured against the "
+                    f"model) exceeds the {level} band ±{band.flow_error_pct:g} %",
+                )
                 break
         return out, blocks
 
@@ -288,8 +349,9 @@ class Live:
 
     def sweep_point(self, axis: str, x: float, measured_lpm: float, model_lpm: float) -> None:
         if self.stream is not None:
-            self.stream.log_sweep_point(axis, x, measured_lpm,
-                                        model_lpm if math.isfinite(model_lpm) else None)
+            self.stream.log_sweep_point(
+                axis, x, measured_lpm, model_lpm if math.isfinite(model_lpm) else None
+            )
 
     def close(self) -> dict:
         """Stop the twin and the stream; returns their statistics."""
@@ -304,12 +366,20 @@ class Live:
         return stats
 
 
-def make_live(plan, *, twin: bool = True, rerun: str = "auto", url: str | None = None,
-              bind: str = "127.0.0.1", params=None) -> Live:
+def make_live(
+    plan,
+    *,
+    twin: bool = True,
+    rerun: str = "auto",
+    url: str | None = None,
+    bind: str = "127.0.0.1",
+    params=None,
+) -> Live:
     """The Live of a `rig run`: the twin (unless twin=False) and a rerun stream whose sink is
     `rerun` (auto: spawn with a display, else save an .rrd beside the session). Make it before
     connecting the rig, then `attach(rig.channels)`."""
     from model import load_params
+
     live = Live(plan, params=params or load_params(), twin=twin)
     live.stream_args = (rerun, url, bind)
     return live

@@ -22,6 +22,7 @@ This module is the `Stream`: its caller side, its queue and its worker thread. B
 `stream_render` (the worker's rerun calls) and `stream_process` (`StreamProcess`: the same Stream
 in a child process); their public names are importable from here too.
 """
+
 from __future__ import annotations
 
 import atexit
@@ -35,18 +36,54 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, Iterable, Mapping
 
-from rig.live.stream_layout import (RIG_CHANNELS, RIG_TIME, STEP_TIMELINE, build_blueprint,
-                                    display_units, entity_path, group_of, to_display)
+from rig.live.stream_layout import (
+    RIG_CHANNELS,
+    RIG_TIME,
+    STEP_TIMELINE,
+    build_blueprint,
+    display_units,
+    entity_path,
+    group_of,
+    to_display,
+)
 from rig.live.stream_process import CLOSE_TIMEOUT_S, ORPHAN_CLOSE_S, StreamProcess
 from rig.live.stream_render import Renderer
-from rig.live.stream_sink import (APPLICATION_ID, KINDS, SINKS, StreamStats, check_sink,
-                                  default_sink, free_local_port, has_display, kind_of,
-                                  resolve_sink, rrd_path_for)
+from rig.live.stream_sink import (
+    APPLICATION_ID,
+    KINDS,
+    SINKS,
+    StreamStats,
+    check_sink,
+    default_sink,
+    free_local_port,
+    has_display,
+    kind_of,
+    resolve_sink,
+    rrd_path_for,
+)
 
-__all__ = ["Stream", "StreamStats", "StreamProcess", "SINKS", "KINDS", "default_sink",
-           "has_display", "rrd_path_for", "entity_path", "group_of", "display_units",
-           "to_display", "free_local_port", "build_blueprint", "RIG_TIME", "STEP_TIMELINE",
-           "APPLICATION_ID", "RIG_CHANNELS", "CLOSE_TIMEOUT_S", "ORPHAN_CLOSE_S"]
+__all__ = [
+    "Stream",
+    "StreamStats",
+    "StreamProcess",
+    "SINKS",
+    "KINDS",
+    "default_sink",
+    "has_display",
+    "rrd_path_for",
+    "entity_path",
+    "group_of",
+    "display_units",
+    "to_display",
+    "free_local_port",
+    "build_blueprint",
+    "RIG_TIME",
+    "STEP_TIMELINE",
+    "APPLICATION_ID",
+    "RIG_CHANNELS",
+    "CLOSE_TIMEOUT_S",
+    "ORPHAN_CLOSE_S",
+]
 
 log = logging.getLogger("rig.live.stream")
 
@@ -90,15 +127,28 @@ class Stream:
         the caller; the worker is a daemon thread).
     """
 
-    def __init__(self, sink: str = "save", *, path: str | os.PathLike | None = None,
-                 url: str | None = None, bind: str = "127.0.0.1", port: int | None = None,
-                 channels: Mapping[str, str] | None = None, recording_name: str | None = None,
-                 application_id: str = APPLICATION_ID, sweep: bool = True,
-                 max_queue_blocks: int = 4096, max_queue_samples: int = 2_000_000,
-                 on_full: str = "drop_oldest", batch_interval_s: float = 0.25,
-                 close_timeout_s: float = 10.0, server_memory_limit: str = "1GiB",
-                 max_call_samples: int = 10_000, max_queue_events: int = 10_000,
-                 env: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        sink: str = "save",
+        *,
+        path: str | os.PathLike | None = None,
+        url: str | None = None,
+        bind: str = "127.0.0.1",
+        port: int | None = None,
+        channels: Mapping[str, str] | None = None,
+        recording_name: str | None = None,
+        application_id: str = APPLICATION_ID,
+        sweep: bool = True,
+        max_queue_blocks: int = 4096,
+        max_queue_samples: int = 2_000_000,
+        on_full: str = "drop_oldest",
+        batch_interval_s: float = 0.25,
+        close_timeout_s: float = 10.0,
+        server_memory_limit: str = "1GiB",
+        max_call_samples: int = 10_000,
+        max_queue_events: int = 10_000,
+        env: Mapping[str, str] | None = None,
+    ) -> None:
         check_sink(sink, {"path": path, "url": url})
         if on_full not in ("drop_oldest", "wait"):
             raise ValueError("on_full must be 'drop_oldest' or 'wait'")
@@ -140,9 +190,17 @@ class Stream:
         self._closing = False
         self._closed = False
         # counters (written under _cv or by the worker only)
-        self._n = dict(queued_blocks=0, sent_blocks=0, sent_samples=0, invalid_samples=0,
-                       dropped_blocks=0, dropped_samples=0, dropped_events=0, send_calls=0,
-                       errors=0)
+        self._n = dict(
+            queued_blocks=0,
+            sent_blocks=0,
+            sent_samples=0,
+            invalid_samples=0,
+            dropped_blocks=0,
+            dropped_samples=0,
+            dropped_events=0,
+            send_calls=0,
+            errors=0,
+        )
         self._first_error = ""
         self._failed = False
         self._ready = threading.Event()
@@ -151,8 +209,9 @@ class Stream:
 
     def _start(self) -> None:
         import rerun  # ~0.6 s: here, before the test, not in the worker
+
         self.rr = rerun
-        try:        # < 1 ms; here rather than in the worker (it may run during shutdown)
+        try:  # < 1 ms; here rather than in the worker (it may run during shutdown)
             self._blueprint = build_blueprint(self.channels, sweep=self.sweep)
         except Exception as e:  # noqa: BLE001
             self._blueprint = None
@@ -161,7 +220,7 @@ class Stream:
         self._worker.start()
         _LIVE.add(self)
         global _ATEXIT
-        if not _ATEXIT:     # registered after rerun's own exit hooks, so it runs before them
+        if not _ATEXIT:  # registered after rerun's own exit hooks, so it runs before them
             atexit.register(_close_all)
             _ATEXIT = True
 
@@ -184,25 +243,34 @@ class Stream:
                 continue
             self._put(("data", (k, b)), n)
 
-    def log_step(self, index: int, setpoints: Mapping[str, Any], t_s: float | None = None,
-                 label: str = "") -> None:
+    def log_step(
+        self, index: int, setpoints: Mapping[str, Any], t_s: float | None = None, label: str = ""
+    ) -> None:
         """A step begins at rig time t_s: a text entry in /steps/log and the setpoints as scalar
         series /steps/setpoints/<name> (accumulator_pa shown as accumulator_mpa)."""
         self._put_ctl(("step", (int(index), dict(setpoints), t_s, str(label))))
 
-    def log_step_end(self, index: int, status: str = "completed", t_s: float | None = None,
-                     reason: str = "") -> None:
+    def log_step_end(
+        self, index: int, status: str = "completed", t_s: float | None = None, reason: str = ""
+    ) -> None:
         """A step ended (completed, aborted, failed, incomplete): a text entry in /steps/log."""
         self._put_ctl(("step_end", (int(index), str(status), t_s, str(reason))))
 
-    def log_event(self, text: str, t_s: float | None = None, level: str = "INFO",
-                  step: int | None = None) -> None:
+    def log_event(
+        self, text: str, t_s: float | None = None, level: str = "INFO", step: int | None = None
+    ) -> None:
         """A free text entry in /steps/log (a trip, a prompt, a warning)."""
         self._put_ctl(("event", (str(text), t_s, str(level), step)))
 
-    def log_sweep_point(self, axis: str, x: float, measured_lpm: float,
-                        model_lpm: float | None = None, step: int | None = None,
-                        t_s: float | None = None) -> None:
+    def log_sweep_point(
+        self,
+        axis: str,
+        x: float,
+        measured_lpm: float,
+        model_lpm: float | None = None,
+        step: int | None = None,
+        t_s: float | None = None,
+    ) -> None:
         """One point of the sweep curve (flow against the swept variable `axis`, value x), as a
         step completes: /sweep/flow/measured, /sweep/flow/model [L/min] and /sweep/x/<axis> on
         the `step` timeline (step index; the n-th point if not given) and on the timeline
@@ -210,15 +278,25 @@ class Stream:
         if step is None:
             step = self._sweep_n
         self._sweep_n = int(step) + 1
-        self._put_ctl(("sweep", (str(axis), float(x), float(measured_lpm),
-                                 None if model_lpm is None else float(model_lpm), int(step),
-                                 t_s)))
+        self._put_ctl(
+            (
+                "sweep",
+                (
+                    str(axis),
+                    float(x),
+                    float(measured_lpm),
+                    None if model_lpm is None else float(model_lpm),
+                    int(step),
+                    t_s,
+                ),
+            )
+        )
 
     def _put_ctl(self, item: tuple[str, Any]) -> None:
         if self.sink == "off" or self._closing or self._failed or self._done.is_set():
             return
         with self._cv:
-            if self._q_ctl >= self.max_queue_events:      # a hung worker: bound these too
+            if self._q_ctl >= self.max_queue_events:  # a hung worker: bound these too
                 for i, (what, _) in enumerate(self._q):
                     if what != "data":
                         del self._q[i]
@@ -232,18 +310,26 @@ class Stream:
     def _put(self, item: tuple[str, Any], n: int) -> None:
         with self._cv:
             self._n["queued_blocks"] += 1
-            if self._failed or self._done.is_set():     # no sink, or the worker is gone
+            if self._failed or self._done.is_set():  # no sink, or the worker is gone
                 self._n["dropped_blocks"] += 1
                 self._n["dropped_samples"] += n
                 return
             if self.on_full == "wait":
-                while (self._q_blocks >= self.max_queue_blocks
-                       or self._q_samples + n > self.max_queue_samples) and self._q_blocks \
-                        and not self._failed and not self._done.is_set():
+                while (
+                    (
+                        self._q_blocks >= self.max_queue_blocks
+                        or self._q_samples + n > self.max_queue_samples
+                    )
+                    and self._q_blocks
+                    and not self._failed
+                    and not self._done.is_set()
+                ):
                     self._cv.wait(0.1)
             else:
-                while self._q_blocks and (self._q_blocks >= self.max_queue_blocks
-                                          or self._q_samples + n > self.max_queue_samples):
+                while self._q_blocks and (
+                    self._q_blocks >= self.max_queue_blocks
+                    or self._q_samples + n > self.max_queue_samples
+                ):
                     self._drop_oldest_locked()
             self._q.append(item)
             self._q_blocks += 1
@@ -266,8 +352,14 @@ class Stream:
     def stats(self) -> StreamStats:
         with self._cv:
             n = dict(self._n)
-        return StreamStats(sink=self.sink, target=self.target, first_error=self._first_error,
-                           failed=self._failed, notes=tuple(self.notes), **n)
+        return StreamStats(
+            sink=self.sink,
+            target=self.target,
+            first_error=self._first_error,
+            failed=self._failed,
+            notes=tuple(self.notes),
+            **n,
+        )
 
     def wait_ready(self, timeout: float | None = None) -> bool:
         """Wait until the sink is set up (or failed). Never needed by a test."""
@@ -290,9 +382,13 @@ class Stream:
         _LIVE.discard(self)
         st = self.stats
         if st.dropped_blocks or st.errors:
-            log.warning("rerun stream: %d blocks (%d samples) dropped, %d errors%s",
-                        st.dropped_blocks, st.dropped_samples, st.errors,
-                        f" (first: {st.first_error})" if st.first_error else "")
+            log.warning(
+                "rerun stream: %d blocks (%d samples) dropped, %d errors%s",
+                st.dropped_blocks,
+                st.dropped_samples,
+                st.errors,
+                f" (first: {st.first_error})" if st.first_error else "",
+            )
         return st
 
     def __enter__(self) -> "Stream":
@@ -309,8 +405,13 @@ class Stream:
             if first:
                 self._first_error = f"{what}: {type(e).__name__}: {e}"
         if first:
-            log.warning("rerun stream: %s failed (%s: %s); the test goes on, further rerun "
-                        "errors are only counted", what, type(e).__name__, e)
+            log.warning(
+                "rerun stream: %s failed (%s: %s); the test goes on, further rerun "
+                "errors are only counted",
+                what,
+                type(e).__name__,
+                e,
+            )
 
     def _call(self, what: str, fn: Any, *a: Any, **kw: Any) -> bool:
         try:
@@ -327,6 +428,7 @@ class Stream:
             self.rec = rec
             if self.sink == "save":
                 from rig.session.outfiles import library_file
+
                 if self.path is None:
                     raise ValueError("the 'save' sink has no .rrd path")
                 self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -335,10 +437,10 @@ class Stream:
                 # in a private folder, then it is hard-linked to its name (refused if taken)
                 try:
                     with library_file(self.path) as tmp:
-                        rec.save(tmp)          # creates the file at once (rerun 0.46)
+                        rec.save(tmp)  # creates the file at once (rerun 0.46)
                 except BaseException:
                     with contextlib.suppress(Exception):
-                        rec.disconnect()       # (its file is nameless now: stop writing it)
+                        rec.disconnect()  # (its file is nameless now: stop writing it)
                     self.rec = None
                     raise
             elif self.sink == "connect":
@@ -346,8 +448,11 @@ class Stream:
             elif self.sink == "serve":
                 if self.port is None:
                     raise ValueError("the 'serve' sink has no port")
-                srv = rr.GrpcServerSink(bind_ip=self.bind, port=int(self.port),
-                                        server_memory_limit=self.server_memory_limit)
+                srv = rr.GrpcServerSink(
+                    bind_ip=self.bind,
+                    port=int(self.port),
+                    server_memory_limit=self.server_memory_limit,
+                )
                 rec.set_sinks(srv)
                 self.target = srv.uri
             elif self.sink == "spawn":
@@ -377,7 +482,7 @@ class Stream:
                     while not self._q and not self._closing:
                         self._cv.wait(self.batch_interval_s)
                     closing = self._closing
-                if not closing:   # let a batch build up: few, large send_columns calls
+                if not closing:  # let a batch build up: few, large send_columns calls
                     dt = last + self.batch_interval_s - time.monotonic()
                     if dt > 0:
                         with self._cv:
@@ -412,7 +517,7 @@ class Stream:
 
     def _process(self, items: list[tuple[str, Any]]) -> None:
         render = self._render
-        assert render is not None                   # (set up before any item is processed)
+        assert render is not None  # (set up before any item is processed)
         data: dict[str, list[Any]] = {}
         units: dict[str, tuple[str, str, str]] = {}
         ctl = []
@@ -428,8 +533,11 @@ class Stream:
             render.series(p, *units[p], blocks)
         for what, payload in ctl:
             handlers: dict[str, Callable[..., None]] = {
-                "step": render.step, "step_end": render.step_end, "event": render.event,
-                "sweep": render.sweep}
+                "step": render.step,
+                "step_end": render.step_end,
+                "event": render.event,
+                "sweep": render.sweep,
+            }
             try:
                 handlers[what](*payload)
             except Exception as e:  # noqa: BLE001

@@ -2,6 +2,7 @@
 (/<kind>/<group>/<channel>), the display units of every SI unit, and the viewer's layout (the
 blueprint sent at start). docs/rerun.md shows the tree. No rerun call here but the blueprint's.
 """
+
 from __future__ import annotations
 
 from typing import Any, Mapping
@@ -31,19 +32,46 @@ _UNITS: dict[str, tuple[str, str, float, float]] = {
     "K": ("temperature", "K", 1.0, 1.0),
 }
 # the rig's own channel names (drivers/bench/rig.py) and their groups, whatever units they come in
-_NAME_GROUP = {"p_ch": "pressure", "p_h": "pressure", "p_l": "pressure", "p_acc": "pressure",
-               "x_L": "position", "v_L": "velocity", "i_coil": "coil", "u_coil": "coil",
-               "flow": "flow", "q": "flow", "volume": "volume"}
+_NAME_GROUP = {
+    "p_ch": "pressure",
+    "p_h": "pressure",
+    "p_l": "pressure",
+    "p_acc": "pressure",
+    "x_L": "position",
+    "v_L": "velocity",
+    "i_coil": "coil",
+    "u_coil": "coil",
+    "flow": "flow",
+    "q": "flow",
+    "volume": "volume",
+}
 #: the channels of the built-in rig (drivers/bench/rig.py), used for the blueprint when none are given
-RIG_CHANNELS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m", "v_L": "m/s",
-                "i_coil": "A", "u_coil": "V", "flow": "m^3/s", "volume": "m^3"}
-_GROUP_ORDER = ("pressure", "flow", "position", "velocity", "coil", "volume", "temperature",
-                "other")
+RIG_CHANNELS = {
+    "p_ch": "Pa",
+    "p_h": "Pa",
+    "p_l": "Pa",
+    "p_acc": "Pa",
+    "x_L": "m",
+    "v_L": "m/s",
+    "i_coil": "A",
+    "u_coil": "V",
+    "flow": "m^3/s",
+    "volume": "m^3",
+}
+_GROUP_ORDER = (
+    "pressure",
+    "flow",
+    "position",
+    "velocity",
+    "coil",
+    "volume",
+    "temperature",
+    "other",
+)
 #: setpoint names -> (display name, SI units): the accumulator is shown in MPa like the pressures
 SETPOINT_DISPLAY = {"accumulator_pa": ("accumulator_mpa", "Pa")}
 #: keys of Step.as_dict() that are not setpoints: not plotted
-NOT_SETPOINTS = {"index", "sweep", "repeat", "label", "prompts", "ramp_s", "settle_s",
-                 "measure_s"}
+NOT_SETPOINTS = {"index", "sweep", "repeat", "label", "prompts", "ramp_s", "settle_s", "measure_s"}
 KIND_COLOR = {"measured": (31, 119, 180), "model": (255, 127, 14), "residual": (44, 160, 44)}
 
 
@@ -79,7 +107,8 @@ def entity_path(kind: str, channel: str, units: str = "") -> str:
 def _series_views(channels: Mapping[str, str]) -> tuple[list[Any], list[Any]]:
     """(measured-and-model views, residual views): one per quantity (per display unit)."""
     import rerun.blueprint as rrb
-    groups: dict[str, dict[str, list[str]]] = {}     # group -> display units -> channels
+
+    groups: dict[str, dict[str, list[str]]] = {}  # group -> display units -> channels
     for ch, u in channels.items():
         groups.setdefault(group_of(ch, u), {}).setdefault(display_units(u)[0], []).append(ch)
     order = sorted(groups, key=lambda g: _GROUP_ORDER.index(g) if g in _GROUP_ORDER else 99)
@@ -90,13 +119,14 @@ def _series_views(channels: Mapping[str, str]) -> tuple[list[Any], list[Any]]:
             if len(per_unit) == 1:
                 contents = [f"+ /measured/{g}/**", f"+ /model/{g}/**"]
                 rcontents = [f"+ /residual/{g}/**"]
-            else:   # e.g. coil: current [A] and voltage [V] in views of their own
+            else:  # e.g. coil: current [A] and voltage [V] in views of their own
                 contents = [f"+ /{k}/{g}/{c}" for k in ("measured", "model") for c in chans]
                 rcontents = [f"+ /residual/{g}/{c}" for c in chans]
             name = f"{g} [{du}]" if len(per_unit) == 1 else f"{g} {', '.join(chans)} [{du}]"
             live.append(rrb.TimeSeriesView(origin="/", contents=contents, name=name))
-            resid.append(rrb.TimeSeriesView(origin="/", contents=rcontents,
-                                            name=f"residual {name}"))
+            resid.append(
+                rrb.TimeSeriesView(origin="/", contents=rcontents, name=f"residual {name}")
+            )
     return live, resid
 
 
@@ -105,16 +135,32 @@ def build_blueprint(channels: Mapping[str, str] | None = None, sweep: bool = Tru
     measured and model series overlaid, the residuals (one view per quantity), the sweep curve,
     the setpoints and the step log."""
     import rerun.blueprint as rrb
+
     live, resid = _series_views(dict(RIG_CHANNELS if channels is None else channels))
-    side: list[rrb.View] = [rrb.TimeSeriesView(origin="/sweep", contents=["+ /sweep/flow/**"], name="sweep: flow [L/min] (timeline 'step')")] \
-        if sweep else []
-    side += [rrb.TimeSeriesView(origin="/steps/setpoints", name="setpoints"),
-             rrb.TextLogView(origin="/steps/log", name="steps")]
+    side: list[rrb.View] = (
+        [
+            rrb.TimeSeriesView(
+                origin="/sweep",
+                contents=["+ /sweep/flow/**"],
+                name="sweep: flow [L/min] (timeline 'step')",
+            )
+        ]
+        if sweep
+        else []
+    )
+    side += [
+        rrb.TimeSeriesView(origin="/steps/setpoints", name="setpoints"),
+        rrb.TextLogView(origin="/steps/log", name="steps"),
+    ]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Grid(*live, name="measured and model", grid_columns=2),
-            rrb.Vertical(rrb.Grid(*resid, name="residuals (measured - model)", grid_columns=1),
-                         name="residuals"),
+            rrb.Vertical(
+                rrb.Grid(*resid, name="residuals (measured - model)", grid_columns=1),
+                name="residuals",
+            ),
             rrb.Vertical(*side, name="steps and sweep"),
-            column_shares=[3, 2, 2]),
-        collapse_panels=False)
+            column_shares=[3, 2, 2],
+        ),
+        collapse_panels=False,
+    )

@@ -2,6 +2,7 @@
 The caller side pickles onto a bounded queue and never blocks; the child runs an ordinary
 `rig.live.stream.Stream` at low priority and answers once it is ready and once it has closed.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -40,14 +41,15 @@ class StreamProcess:
 
     def __init__(self, sink: str | None = None, *, max_pending: int = 4000, **kw: Any) -> None:
         import multiprocessing as mp
+
         self.sink = "off"
         self.notes: list[str] = []
         self._dropped = {"blocks": 0, "samples": 0, "events": 0}
         self._closed = False
         self._opened = False
         self._stats: StreamStats | None = None
-        self._ready: bool | None = None             # the child's sink open (None: not heard)
-        self._final: dict[str, Any] | None = None   # the child's last word, if it came early
+        self._ready: bool | None = None  # the child's sink open (None: not heard)
+        self._final: dict[str, Any] | None = None  # the child's last word, if it came early
         self._proc = None
         if sink is not None:
             check_sink(sink, kw)
@@ -55,6 +57,7 @@ class StreamProcess:
             self._opened = True
             return
         from drivers.core.children import spawning
+
         ctx = mp.get_context("spawn")
         self._q = ctx.Queue(maxsize=max(1, int(max_pending)))
         # the end of this process never waits for the queue's feeder thread (blocked for ever
@@ -62,8 +65,12 @@ class StreamProcess:
         self._q.cancel_join_thread()
         self._reply, w = ctx.Pipe(duplex=False)
         with spawning() as pdeath:
-            self._proc = ctx.Process(target=_stream_main, name="rerun-stream", daemon=True,
-                                     args=(self._q, w, os.getpid(), pdeath))
+            self._proc = ctx.Process(
+                target=_stream_main,
+                name="rerun-stream",
+                daemon=True,
+                args=(self._q, w, os.getpid(), pdeath),
+            )
             self._proc.start()
         w.close()
         if sink is not None:
@@ -116,6 +123,7 @@ class StreamProcess:
         if self._proc is None or self._closed:
             return
         import queue
+
         try:
             self._q.put_nowait(item)
         except queue.Full:
@@ -126,7 +134,7 @@ class StreamProcess:
                 self._dropped["events"] += 1
 
     def log_blocks(self, kind: str, blocks: Iterable[Any]) -> None:
-        kind_of(kind)                     # (a bad kind raises here, in the caller)
+        kind_of(kind)  # (a bad kind raises here, in the caller)
         bl = [b for b in blocks if len(b.t_s)]
         if bl:
             self._send(("blocks", kind, bl), len(bl), sum(len(b.t_s) for b in bl))
@@ -154,6 +162,7 @@ class StreamProcess:
         got: dict[str, Any] = {}
         if self._proc is not None:
             from drivers.core.children import stop_process
+
             wait = CLOSE_TIMEOUT_S if timeout is None else float(timeout)
             t_end = time.monotonic() + wait
             if self._proc.is_alive():
@@ -169,10 +178,10 @@ class StreamProcess:
                     if self._reply.poll(max(0.0, min(0.2, left))):
                         try:
                             got = self._reply.recv()
-                        except EOFError:            # the child is gone
+                        except EOFError:  # the child is gone
                             got = {}
                             break
-                        if not got.get("ready"):    # (the set-up's answer, if not waited for)
+                        if not got.get("ready"):  # (the set-up's answer, if not waited for)
                             break
                         got = {}
                     elif left <= 0 or not self._proc.is_alive():
@@ -181,24 +190,42 @@ class StreamProcess:
             if how in ("terminated", "killed"):
                 self.notes.append(f"rerun stream process did not finish closing in time; {how}")
             elif self._proc.exitcode not in (0, None) and not got:
-                self.notes.append(f"rerun stream process ended early (exit code "
-                                  f"{self._proc.exitcode})")
+                self.notes.append(
+                    f"rerun stream process ended early (exit code {self._proc.exitcode})"
+                )
         base = StreamStats(
-            sink=self.sink, target="", queued_blocks=0, sent_blocks=0, sent_samples=0,
-            invalid_samples=0, dropped_blocks=0, dropped_samples=0, dropped_events=0,
-            send_calls=0, errors=0, first_error="", notes=(),
+            sink=self.sink,
+            target="",
+            queued_blocks=0,
+            sent_blocks=0,
+            sent_samples=0,
+            invalid_samples=0,
+            dropped_blocks=0,
+            dropped_samples=0,
+            dropped_events=0,
+            send_calls=0,
+            errors=0,
+            first_error="",
+            notes=(),
             # the child never answered: it died or hung (a stream never opened did not fail)
-            failed=self._proc is not None and self.sink != "off" and not got)
+            failed=self._proc is not None and self.sink != "off" and not got,
+        )
         base = replace(base, **got)
         self._stats = replace(
-            base, queued_blocks=base.queued_blocks + self._dropped["blocks"],
+            base,
+            queued_blocks=base.queued_blocks + self._dropped["blocks"],
             dropped_blocks=base.dropped_blocks + self._dropped["blocks"],
             dropped_samples=base.dropped_samples + self._dropped["samples"],
             dropped_events=base.dropped_events + self._dropped["events"],
-            notes=tuple(base.notes) + tuple(self.notes))
+            notes=tuple(base.notes) + tuple(self.notes),
+        )
         if self._stats.dropped_blocks or self._stats.errors:
-            log.warning("rerun stream: %d blocks (%d samples) dropped, %d errors",
-                        self._stats.dropped_blocks, self._stats.dropped_samples, self._stats.errors)
+            log.warning(
+                "rerun stream: %d blocks (%d samples) dropped, %d errors",
+                self._stats.dropped_blocks,
+                self._stats.dropped_samples,
+                self._stats.errors,
+            )
         return self._stats
 
     def __enter__(self) -> "StreamProcess":
@@ -211,12 +238,14 @@ class StreamProcess:
 def _on_orphan_handler(orphaned: threading.Event) -> Any:
     """A handler that raises `orphaned` (once) and makes sure the process ends ORPHAN_CLOSE_S
     later, finished or not."""
+
     def on_orphan(*_: Any) -> None:
         if not orphaned.is_set():
             orphaned.set()
             end = threading.Timer(ORPHAN_CLOSE_S + 0.5, os._exit, (0,))
             end.daemon = True
             end.start()
+
     return on_orphan
 
 
@@ -229,26 +258,34 @@ def _child_setup(parent_pid: int, pdeath: bool) -> threading.Event:
     import signal
 
     from drivers.core.children import child_init
+
     orphaned = threading.Event()
     on_orphan = _on_orphan_handler(orphaned)
-    signal.signal(signal.SIGTERM, on_orphan)          # also the rig's terminate(): close, end
-    child_init(parent_pid, pdeath=pdeath, death_signal=signal.SIGTERM, on_orphan=on_orphan,
-               name="rerun-stream")
+    signal.signal(signal.SIGTERM, on_orphan)  # also the rig's terminate(): close, end
+    child_init(
+        parent_pid,
+        pdeath=pdeath,
+        death_signal=signal.SIGTERM,
+        on_orphan=on_orphan,
+        name="rerun-stream",
+    )
     try:
-        os.nice(5)           # acquisition first: the viewer may lag (and drop), the rig may not
+        os.nice(5)  # acquisition first: the viewer may lag (and drop), the rig may not
     except OSError:
         pass
     import rerun  # noqa: F401 - warm: the import costs about a second of CPU, spent now
 
     import rig.live.stream  # noqa: F401 - (and the model's constants it uses), at nice 5 too
+
     return orphaned
 
 
 @dataclass
 class _Child:
     """The child's state, read by its final answer whatever ended the loop."""
-    stream: Any = None             # the Stream, once opened
-    orphan: bool = False           # the rig's process is gone
+
+    stream: Any = None  # the Stream, once opened
+    orphan: bool = False  # the rig's process is gone
 
 
 def _serve(q: Any, reply: Any, orphaned: threading.Event, child: _Child) -> None:
@@ -257,8 +294,9 @@ def _serve(q: Any, reply: Any, orphaned: threading.Event, child: _Child) -> None
     import queue
 
     from rig.live.stream import Stream
+
     while True:
-        if orphaned.is_set():                      # the rig's process died: close the sink
+        if orphaned.is_set():  # the rig's process died: close the sink
             child.orphan = True
             return
         try:
@@ -274,16 +312,17 @@ def _serve(q: Any, reply: Any, orphaned: threading.Event, child: _Child) -> None
             try:
                 child.stream = Stream(item[1], **item[2])
             except Exception as e:  # noqa: BLE001 - reported as a failed stream, never raised
-                reply.send({"failed": True, "errors": 1,
-                            "first_error": f"set-up: {type(e).__name__}: {e}"})
+                reply.send(
+                    {"failed": True, "errors": 1, "first_error": f"set-up: {type(e).__name__}: {e}"}
+                )
                 return
             reply.send({"ready": True})
         elif child.stream is None:
-            continue                               # (nothing is sent before open)
+            continue  # (nothing is sent before open)
         elif item[0] == "blocks":
             child.stream.log_blocks(item[1], item[2])
         else:
-            getattr(child.stream, item[1])(*item[2], **item[3])   # one of its log_* methods
+            getattr(child.stream, item[1])(*item[2], **item[3])  # one of its log_* methods
 
 
 def _finish(child: _Child, reply: Any) -> None:
@@ -302,4 +341,4 @@ def _stream_main(q: Any, reply: Any, parent_pid: int, pdeath: bool = False) -> N
     finally:
         _finish(child, reply)
     if child.orphan:
-        os._exit(0)     # (no waiting for the queue's feeder or the viewer's threads)
+        os._exit(0)  # (no waiting for the queue's feeder or the viewer's threads)

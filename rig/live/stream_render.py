@@ -2,6 +2,7 @@
 `RecordingStream` (series sent column-wise, step boundaries, setpoints, events and the sweep
 curve). Used by `Stream`'s worker thread only; every call here may raise (the Stream counts it).
 """
+
 from __future__ import annotations
 
 import math
@@ -9,8 +10,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from rig.live.stream_layout import (KIND_COLOR, NOT_SETPOINTS, RIG_TIME, SETPOINT_DISPLAY,
-                                    STEP_TIMELINE, display_units, to_display)
+from rig.live.stream_layout import (
+    KIND_COLOR,
+    NOT_SETPOINTS,
+    RIG_TIME,
+    SETPOINT_DISPLAY,
+    STEP_TIMELINE,
+    display_units,
+    to_display,
+)
 
 
 def _g(x: float) -> str:
@@ -22,8 +30,14 @@ class Renderer:
     `call(what, fn, *a, **kw)` makes a rerun call that must not raise (False if it failed);
     `count(**n)` adds to the stream's counters."""
 
-    def __init__(self, rr: Any, rec: Any, call: Callable[..., bool],
-                 count: Callable[..., None], max_call_samples: int) -> None:
+    def __init__(
+        self,
+        rr: Any,
+        rec: Any,
+        call: Callable[..., bool],
+        count: Callable[..., None],
+        max_call_samples: int,
+    ) -> None:
         self.rr, self.rec = rr, rec
         self.call, self.count = call, count
         self.max_call_samples = max_call_samples
@@ -34,9 +48,15 @@ class Renderer:
             return
         self._static_sent.add(p)
         rr = self.rr
-        self.call("series style", self.rec.log, p,
-                  rr.SeriesLines(names=[name], colors=[KIND_COLOR.get(kind, (128, 128, 128))],
-                                 widths=[1.5]), static=True)
+        self.call(
+            "series style",
+            self.rec.log,
+            p,
+            rr.SeriesLines(
+                names=[name], colors=[KIND_COLOR.get(kind, (128, 128, 128))], widths=[1.5]
+            ),
+            static=True,
+        )
 
     def series(self, p: str, kind: str, channel: str, units: str, blocks: list[Any]) -> None:
         """One entity's queued blocks in send_columns calls (invalid samples left out)."""
@@ -58,9 +78,13 @@ class Renderer:
         # length (~2 ms per 10k samples), and acquisition threads must not wait behind it
         for a in range(0, v.size, self.max_call_samples):
             z = slice(a, a + self.max_call_samples)
-            if self.call("send_columns", self.rec.send_columns, p,
-                         indexes=[rr.TimeColumn(RIG_TIME, duration=ns[z])],
-                         columns=rr.Scalars.columns(scalars=v[z])):
+            if self.call(
+                "send_columns",
+                self.rec.send_columns,
+                p,
+                indexes=[rr.TimeColumn(RIG_TIME, duration=ns[z])],
+                columns=rr.Scalars.columns(scalars=v[z]),
+            ):
                 self.count(send_calls=1, sent_samples=int(v[z].size))
 
     def _set_times(self, t_s: float | None, step: int | None) -> None:
@@ -71,8 +95,7 @@ class Renderer:
         if step is not None:
             rec.set_time(STEP_TIMELINE, sequence=int(step))
 
-    def step(self, index: int, setpoints: dict[str, Any], t_s: float | None,
-                 label: str) -> None:
+    def step(self, index: int, setpoints: dict[str, Any], t_s: float | None, label: str) -> None:
         rr, rec = self.rr, self.rec
         self._set_times(t_s, index)
         parts = []
@@ -99,8 +122,10 @@ class Renderer:
         rr, rec = self.rr, self.rec
         self._set_times(t_s, index)
         level = "INFO" if status == "completed" else "WARN"
-        rec.log("/steps/log", rr.TextLog(f"step {index} {status}" + (f": {reason}" if reason
-                                                                      else ""), level=level))
+        rec.log(
+            "/steps/log",
+            rr.TextLog(f"step {index} {status}" + (f": {reason}" if reason else ""), level=level),
+        )
         rec.reset_time()
 
     def event(self, text: str, t_s: float | None, level: str, step: int | None) -> None:
@@ -108,25 +133,43 @@ class Renderer:
         self.rec.log("/steps/log", self.rr.TextLog(text, level=level))
         self.rec.reset_time()
 
-    def sweep(self, axis: str, x: float, measured: float, model: float | None, step: int,
-                  t_s: float | None) -> None:
+    def sweep(
+        self,
+        axis: str,
+        x: float,
+        measured: float,
+        model: float | None,
+        step: int,
+        t_s: float | None,
+    ) -> None:
         rr, rec = self.rr, self.rec
-        idx = [rr.TimeColumn(STEP_TIMELINE, sequence=[step]),
-               rr.TimeColumn(f"sweep_{axis}_x1000", sequence=[int(round(x * 1000))])]
+        idx = [
+            rr.TimeColumn(STEP_TIMELINE, sequence=[step]),
+            rr.TimeColumn(f"sweep_{axis}_x1000", sequence=[int(round(x * 1000))]),
+        ]
         if t_s is not None and math.isfinite(t_s):
-            idx.append(rr.TimeColumn(RIG_TIME, duration=np.array([int(round(t_s * 1e9))],
-                                                                  dtype="timedelta64[ns]")))
-        series = [("/sweep/flow/measured", measured, "measured"), ("/sweep/flow/model", model,
-                                                                    "model")]
+            idx.append(
+                rr.TimeColumn(
+                    RIG_TIME, duration=np.array([int(round(t_s * 1e9))], dtype="timedelta64[ns]")
+                )
+            )
+        series = [
+            ("/sweep/flow/measured", measured, "measured"),
+            ("/sweep/flow/model", model, "model"),
+        ]
         for p, val, kind in series:
             if val is None or not math.isfinite(val):
                 continue
             if p not in self._static_sent:
                 self._static_sent.add(p)
-                rec.log(p, rr.SeriesPoints(names=[f"flow {kind} [L/min]"],
-                                           colors=[KIND_COLOR[kind]], marker_sizes=[4.0]),
-                        static=True)
+                rec.log(
+                    p,
+                    rr.SeriesPoints(
+                        names=[f"flow {kind} [L/min]"],
+                        colors=[KIND_COLOR[kind]],
+                        marker_sizes=[4.0],
+                    ),
+                    static=True,
+                )
             rec.send_columns(p, indexes=idx, columns=rr.Scalars.columns(scalars=[val]))
         rec.send_columns(f"/sweep/x/{axis}", indexes=idx, columns=rr.Scalars.columns(scalars=[x]))
-
-

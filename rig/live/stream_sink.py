@@ -3,6 +3,7 @@ share, and where a stream goes: the sink names and their checks, the choice of a
 with no display falls back to a saved .rrd), the kinds of series and the stats record.
 No rerun import here: the child process's parent side uses it before rerun is loaded.
 """
+
 from __future__ import annotations
 
 import os
@@ -17,8 +18,12 @@ SINKS = ("spawn", "save", "connect", "serve", "off")
 APPLICATION_ID = "meha-rig"
 #: the kinds of series: measured (a session's "channels"), model (the twin), residual
 KINDS = ("measured", "model", "residual")
-KIND_ALIASES = {"measured": "measured", "channels": "measured", "model": "model",
-                "residual": "residual"}
+KIND_ALIASES = {
+    "measured": "measured",
+    "channels": "measured",
+    "model": "model",
+    "residual": "residual",
+}
 #: where "connect" goes when no URL is given
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 
@@ -34,21 +39,22 @@ def kind_of(kind: str) -> str:
 @dataclass
 class StreamStats:
     """What the stream did (a snapshot; `Stream.stats`)."""
+
     sink: str
-    target: str                 # the .rrd path, the URL connected to, or the served URI
-    queued_blocks: int          # blocks taken in by log_blocks
+    target: str  # the .rrd path, the URL connected to, or the served URI
+    queued_blocks: int  # blocks taken in by log_blocks
     sent_blocks: int
-    sent_samples: int           # valid samples handed to rerun by send_columns (whether a
-                                # remote viewer got them is rerun's business: see errors)
-    invalid_samples: int        # samples not sent because they were flagged invalid
-    dropped_blocks: int         # dropped because the queue was full (or the sink had failed)
+    sent_samples: int  # valid samples handed to rerun by send_columns (whether a
+    # remote viewer got them is rerun's business: see errors)
+    invalid_samples: int  # samples not sent because they were flagged invalid
+    dropped_blocks: int  # dropped because the queue was full (or the sink had failed)
     dropped_samples: int
-    dropped_events: int         # step/event/sweep items dropped (only if the worker is stuck)
-    send_calls: int             # send_columns calls
-    errors: int                 # rerun calls that raised
+    dropped_events: int  # step/event/sweep items dropped (only if the worker is stuck)
+    send_calls: int  # send_columns calls
+    errors: int  # rerun calls that raised
     first_error: str
-    failed: bool                # the sink could not be set up: nothing more is sent
-    notes: tuple[str, ...]      # e.g. "no display: spawn fell back to save"
+    failed: bool  # the sink could not be set up: nothing more is sent
+    notes: tuple[str, ...]  # e.g. "no display: spawn fell back to save"
 
 
 def has_display(env: Mapping[str, str] | None = None) -> bool:
@@ -82,45 +88,63 @@ def check_sink(sink: str, kw: Mapping[str, Any]) -> None:
     if sink == "save" and kw.get("path") is None:
         raise ValueError("rerun sink 'save' needs a path for the .rrd file")
     url = kw.get("url")
-    if sink == "connect" and url and not url.startswith(("rerun://", "rerun+http://",
-                                                            "rerun+https://")):
-        raise ValueError(f"rerun URL must start with rerun://, rerun+http:// or "
-                         f"rerun+https:// (e.g. rerun+http://127.0.0.1:9876/proxy), not {url!r}")
+    if (
+        sink == "connect"
+        and url
+        and not url.startswith(("rerun://", "rerun+http://", "rerun+https://"))
+    ):
+        raise ValueError(
+            f"rerun URL must start with rerun://, rerun+http:// or "
+            f"rerun+https:// (e.g. rerun+http://127.0.0.1:9876/proxy), not {url!r}"
+        )
 
 
 @dataclass(frozen=True)
 class SinkChoice:
     """The sink a stream ends up with and where its data goes."""
+
     sink: str
     path: Path | None
     url: str | None
     bind: str
     port: int | None
-    target: str                 # the .rrd path, the URL, or the URI served ("" for spawn, off)
+    target: str  # the .rrd path, the URL, or the URI served ("" for spawn, off)
     notes: tuple[str, ...] = field(default_factory=tuple)
 
 
-def resolve_sink(sink: str, *, path: str | os.PathLike | None, url: str | None, bind: str,
-                 port: int | None, env: Mapping[str, str] | None) -> SinkChoice:
+def resolve_sink(
+    sink: str,
+    *,
+    path: str | os.PathLike | None,
+    url: str | None,
+    bind: str,
+    port: int | None,
+    env: Mapping[str, str] | None,
+) -> SinkChoice:
     """The sink as it will be used (checked before, `check_sink`): "spawn" with no display is
     not tried, it falls back to "save" at `path` with a warning (to "off" if no path is given);
     "connect" gets the default URL; "serve" its port (0: a free one; default 9876)."""
     notes: tuple[str, ...] = ()
     if sink == "spawn" and not has_display(env):
         if path is not None:
-            msg = (f"no display (DISPLAY/WAYLAND_DISPLAY unset): not spawning a viewer; "
-                   f"saving to {path} instead")
+            msg = (
+                f"no display (DISPLAY/WAYLAND_DISPLAY unset): not spawning a viewer; "
+                f"saving to {path} instead"
+            )
             sink = "save"
         else:
             msg = "no display (DISPLAY/WAYLAND_DISPLAY unset) and no .rrd path: rerun off"
             sink = "off"
-        notes = (msg,)                  # also in stats.notes, for the terminal
-        warnings.warn(msg, RuntimeWarning, stacklevel=3)    # (at the Stream's caller)
+        notes = (msg,)  # also in stats.notes, for the terminal
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)  # (at the Stream's caller)
     if sink == "connect":
         url = url or DEFAULT_CONNECT_URL
     if sink == "serve":
-        port = free_local_port(bind if bind not in ("0.0.0.0", "") else "127.0.0.1") \
-            if port == 0 else (9876 if port is None else int(port))
+        port = (
+            free_local_port(bind if bind not in ("0.0.0.0", "") else "127.0.0.1")
+            if port == 0
+            else (9876 if port is None else int(port))
+        )
     p = Path(path) if path is not None else None
     target = ""
     if sink == "save":

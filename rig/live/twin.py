@@ -19,6 +19,7 @@ the measured coil current itself instead (then the coil current has no residual)
 offline and by the tests); `TwinProcess` (rig.live.twin_process, importable from here too) runs it
 in its own process.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,19 +35,38 @@ from rig.run.flow import flow_from_displacement
 if TYPE_CHECKING:
     from drivers.core.blocks import Block
 
-__all__ = ["CHANNEL_MAP", "RELATIVE", "X_REF_GUARD_S", "StepInput", "TwinCore", "TwinProcess",
-           "SILENT_S", "cycle_window", "fundamental_phase", "residual_stats"]
+__all__ = [
+    "CHANNEL_MAP",
+    "RELATIVE",
+    "X_REF_GUARD_S",
+    "StepInput",
+    "TwinCore",
+    "TwinProcess",
+    "SILENT_S",
+    "cycle_window",
+    "fundamental_phase",
+    "residual_stats",
+]
 
 # measured channel -> model signal
-CHANNEL_MAP = {"p_ch": "p_ch", "p_h": "p_h", "p_l": "p_l", "p_acc": "p_acc", "x_L": "x_L",
-               "v_L": "v_L", "i_coil": "i", "flow": "flow"}
-RELATIVE = {"x_L"}            # compared as displacement from the start of the step's drive
-X_REF_GUARD_S = 2e-3          # x_L is referenced and compared from this long after the drive on
+CHANNEL_MAP = {
+    "p_ch": "p_ch",
+    "p_h": "p_h",
+    "p_l": "p_l",
+    "p_acc": "p_acc",
+    "x_L": "x_L",
+    "v_L": "v_L",
+    "i_coil": "i",
+    "flow": "flow",
+}
+RELATIVE = {"x_L"}  # compared as displacement from the start of the step's drive
+X_REF_GUARD_S = 2e-3  # x_L is referenced and compared from this long after the drive on
 
 
 @dataclass
 class StepInput:
     """What the rig applied for one step (SI; accumulator gauge)."""
+
     index: int
     t_apply_s: float
     frequency_hz: float
@@ -81,13 +101,24 @@ def residual_stats(res: np.ndarray, measured: np.ndarray) -> dict[str, float]:
     """bias, RMSE, normalised RMSE (by the measured range) and R^2 of one channel."""
     ok = np.isfinite(res) & np.isfinite(measured)
     if ok.sum() < 2:
-        return {"bias": float("nan"), "rmse": float("nan"), "nrmse": float("nan"), "r2": float("nan"), "n": int(ok.sum())}
+        return {
+            "bias": float("nan"),
+            "rmse": float("nan"),
+            "nrmse": float("nan"),
+            "r2": float("nan"),
+            "n": int(ok.sum()),
+        }
     r, m = res[ok], measured[ok]
-    rmse = float(np.sqrt(np.mean(r ** 2)))
+    rmse = float(np.sqrt(np.mean(r**2)))
     rng = float(np.ptp(m))
     var = float(np.var(m))
-    return {"bias": float(np.mean(r)), "rmse": rmse, "nrmse": rmse / rng if rng > 0 else float("nan"),
-            "r2": 1.0 - float(np.mean(r ** 2)) / var if var > 0 else float("nan"), "n": int(ok.sum())}
+    return {
+        "bias": float(np.mean(r)),
+        "rmse": rmse,
+        "nrmse": rmse / rng if rng > 0 else float("nan"),
+        "r2": 1.0 - float(np.mean(r**2)) / var if var > 0 else float("nan"),
+        "n": int(ok.sum()),
+    }
 
 
 @dataclass
@@ -98,25 +129,34 @@ class _Step:
     t_done: float = 0.0
     grid_t: list = field(default_factory=list)
     grid_v: dict = field(default_factory=dict)
-    pending: list = field(default_factory=list)      # (channel, t, value, valid, units)
+    pending: list = field(default_factory=list)  # (channel, t, value, valid, units)
     i_t: list = field(default_factory=list)
     i_v: list = field(default_factory=list)
-    x_offset: float | None = None          # measured - model x_L (the piston's reference)
-    measured: dict = field(default_factory=dict)      # channel -> list of (t, v)
+    x_offset: float | None = None  # measured - model x_L (the piston's reference)
+    measured: dict = field(default_factory=dict)  # channel -> list of (t, v)
     model: dict = field(default_factory=dict)
     measure: tuple[float, float] | None = None
     result: dict | None = None
-    final: State | None = None                        # the model state when the step finished
-    q_filt: float | None = None                       # the flow meter filter's last output
+    final: State | None = None  # the model state when the step finished
+    q_filt: float | None = None  # the flow meter filter's last output
 
 
 class TwinCore:
     """The twin's computation, in whatever process it is called."""
 
-    def __init__(self, params, *, drive: str = "voltage", rate_hz: float = 10_000.0,
-                 chunk_s: float = 0.02, phase_cycles: int = 5, phase_delay_s: float = 0.02,
-                 flow_meter_tau_s: float = 0.05):
+    def __init__(
+        self,
+        params,
+        *,
+        drive: str = "voltage",
+        rate_hz: float = 10_000.0,
+        chunk_s: float = 0.02,
+        phase_cycles: int = 5,
+        phase_delay_s: float = 0.02,
+        flow_meter_tau_s: float = 0.05,
+    ):
         from model import Model
+
         self.params = params
         self.model = Model(params)
         self.drive_mode = drive
@@ -124,18 +164,20 @@ class TwinCore:
         self.phase_cycles, self.phase_delay_s = phase_cycles, phase_delay_s
         self.flow_meter_tau_s = flow_meter_tau_s
         self.steps: dict[int, _Step] = {}
-        self.order: list[int] = []          # steps in the order they began
-        self.current: int | None = None     # the step being computed (the oldest unfinished)
+        self.order: list[int] = []  # steps in the order they began
+        self.current: int | None = None  # the step being computed (the oldest unfinished)
         self.latest_measured_s = 0.0
-        self._out: list[tuple[str, int, Block]] = []    # model and residual blocks not yet taken
+        self._out: list[tuple[str, int, Block]] = []  # model and residual blocks not yet taken
 
     # -- input --
     def warm_up(self) -> None:
         """Load (or compile) the model's kernel before the first step needs it."""
         from model import Conditions
+
         s = self.model.start(Conditions())
         self.model.advance(s, 1e-3)
-        from scipy.signal import lfilter                    # imported on the first step otherwise
+        from scipy.signal import lfilter  # imported on the first step otherwise
+
         lfilter([0.5], [1.0, -0.5], np.zeros(4), zi=[0.0])
         t = np.linspace(0.0, 0.01, 50)
         fundamental_phase(t, np.sin(2 * math.pi * 225.0 * t), 225.0)
@@ -164,7 +206,7 @@ class TwinCore:
                 t_next = live[j + 1].inp.t_apply_s if j + 1 < len(live) else math.inf
                 keep = (b.t_s >= st.inp.t_apply_s) & (b.t_s < t_next)
                 if st.measure is not None and math.isfinite(st.measure[1]):
-                    keep &= b.t_s <= st.measure[1] + 2e-3     # nothing needed past the window
+                    keep &= b.t_s <= st.measure[1] + 2e-3  # nothing needed past the window
                 if not keep.any():
                     continue
                 t, v, ok = b.t_s[keep], b.value[keep], b.valid[keep]
@@ -176,6 +218,7 @@ class TwinCore:
     # -- computing --
     def _drive(self, st: _Step):
         from model import SampledDrive, SineDrive
+
         p = st.inp
         if not (p.amp_enabled and p.output_on):
             return SineDrive(0.0, 0.0, 0.0)
@@ -188,6 +231,7 @@ class TwinCore:
     def _estimate_phase(self, st: _Step) -> bool:
         """Phase of the generator from the measured coil current (see the module docstring)."""
         from model.electromagnetic import amplifier_response
+
         f = st.inp.frequency_hz
         if f <= 0 or not (st.inp.amp_enabled and st.inp.output_on) or self.drive_mode == "current":
             st.phase = 0.0
@@ -211,6 +255,7 @@ class TwinCore:
     def step_compute(self, budget_s: float = 0.05) -> bool:
         """Advance the oldest unfinished step's model by at most one chunk; True if it did work."""
         from model import Conditions
+
         st = None
         for i in self.order:
             if not self._done(self.steps[i]):
@@ -222,7 +267,7 @@ class TwinCore:
         if st.phase is None and not self._estimate_phase(st):
             return False
         if self.drive_mode == "current" and st.state is not None:
-            st.state.drive = self._drive(st)          # extend with the current measured so far
+            st.state.drive = self._drive(st)  # extend with the current measured so far
         if st.state is None:
             st.state = self._initial_state(st, Conditions)
         want = max((float(b[1][-1]) for b in st.pending), default=st.t_done)
@@ -238,7 +283,7 @@ class TwinCore:
         st.grid_t.append(grid)
         for ch, sig in CHANNEL_MAP.items():
             v = r[sig]
-            if ch == "flow":                # the meter's reading is damped: first-order lag
+            if ch == "flow":  # the meter's reading is damped: first-order lag
                 v = self._meter_filter(st, grid, v)
             st.grid_v.setdefault(ch, []).append(v)
         st.t_done = t1
@@ -252,25 +297,38 @@ class TwinCore:
         accumulator recharge (the hydraulics restart at rest on the rig too), or with no
         previous step, start at the bias equilibrium."""
         import dataclasses
+
         p = st.inp
-        cond = Conditions(frequency_hz=max(p.frequency_hz, 0.0), vpp_v=p.vpp_v, bias_v=p.offset_v,
-                          accumulator_pa=p.accumulator_pa, load_kg=p.load_kg)
+        cond = Conditions(
+            frequency_hz=max(p.frequency_hz, 0.0),
+            vpp_v=p.vpp_v,
+            bias_v=p.offset_v,
+            accumulator_pa=p.accumulator_pa,
+            load_kg=p.load_kg,
+        )
         k = self.order.index(p.index)
         prev = self.steps[self.order[k - 1]] if k > 0 else None
-        if (prev is None or prev.final is None or prev.inp.accumulator_pa != p.accumulator_pa
-                or prev.final.t > p.t_apply_s):
+        if (
+            prev is None
+            or prev.final is None
+            or prev.inp.accumulator_pa != p.accumulator_pa
+            or prev.final.t > p.t_apply_s
+        ):
             return self.model.start(cond, self._drive(st), t0=p.t_apply_s)
         s0 = prev.final
         if s0.t < p.t_apply_s:
-            s0, _ = self.model.advance(s0, p.t_apply_s, t_out=np.array([p.t_apply_s]), signals=False)
+            s0, _ = self.model.advance(
+                s0, p.t_apply_s, t_out=np.array([p.t_apply_s]), signals=False
+            )
         y = s0.y.copy()
-        y[17] = 0.0                                    # x_L: the piston re-centred
+        y[17] = 0.0  # x_L: the piston re-centred
         return dataclasses.replace(s0, y=y, conditions=cond, drive=self._drive(st))
 
     def _meter_filter(self, st: _Step, t: np.ndarray, q: np.ndarray) -> np.ndarray:
         """The flow meter's damping (a first-order lag, tau = flow_meter_tau_s) applied to the
         model's instantaneous flow, so model and meter are compared like for like."""
         from scipy.signal import lfilter
+
         tau = self.flow_meter_tau_s
         if tau <= 0:
             return q
@@ -287,13 +345,14 @@ class TwinCore:
             return
         keep = []
         from drivers.core.blocks import Block
-        g_all_t = np.concatenate(st.grid_t)              # once per call, not per block
+
+        g_all_t = np.concatenate(st.grid_t)  # once per call, not per block
         g_all_v = {ch: np.concatenate(vs) for ch, vs in st.grid_v.items()}
         for ch, t, v, ok, units in st.pending:
             if t[0] > st.t_done:
                 keep.append((ch, t, v, ok, units))
                 continue
-            if t[-1] > st.t_done:                  # answer up to the horizon, keep the rest
+            if t[-1] > st.t_done:  # answer up to the horizon, keep the rest
                 j = int(np.searchsorted(t, st.t_done, side="right"))
                 keep.append((ch, t[j:], v[j:], ok[j:], units))
                 t, v, ok = t[:j], v[:j], ok[:j]
@@ -317,7 +376,9 @@ class TwinCore:
                 mv = mv + st.x_offset if st.x_offset is not None else np.full_like(mv, np.nan)
             res = np.where(ok, v - mv, np.nan)
             self._out.append(("model", st.inp.index, Block(ch, t, mv, np.isfinite(mv), units)))
-            self._out.append(("residual", st.inp.index, Block(ch, t, res, ok & np.isfinite(mv), units)))
+            self._out.append(
+                ("residual", st.inp.index, Block(ch, t, res, ok & np.isfinite(mv), units))
+            )
             st.measured.setdefault(ch, []).append((t, np.where(ok, v, np.nan)))
             st.model.setdefault(ch, []).append((t, mv))
         st.pending = keep
@@ -350,8 +411,9 @@ class TwinCore:
                 return np.array([]), np.array([])
             t = np.concatenate([a for a, _ in d[ch]])
             v = np.concatenate([b for _, b in d[ch]])
-            order = np.argsort(t, kind="stable")    # blocks held back for x_L's reference
-            return t[order], v[order]               # come in late: in time order again
+            order = np.argsort(t, kind="stable")  # blocks held back for x_L's reference
+            return t[order], v[order]  # come in late: in time order again
+
         tm, xm = series(st.measured, "x_L")
         tp, xp = series(st.model, "x_L")
         # the runner's definition (rig/run/flow.py) on both series, on the samples of the same
@@ -359,9 +421,14 @@ class TwinCore:
         im, ip = (tm >= t0) & (tm < t1), (tp >= t0) & (tp < t1)
         q_meas = flow_from_displacement(tm[im], xm[im], t0, t1, f, A_L)[0] * M3S_TO_LPM
         q_model = flow_from_displacement(tp[ip], xp[ip], t0, t1, f, A_L)[0] * M3S_TO_LPM
-        out.update(flow_lpm_measured=q_meas, flow_lpm_model=q_model,
-                   flow_error_lpm=q_meas - q_model,
-                   flow_error_pct=100.0 * (q_meas - q_model) / abs(q_model) if q_model and math.isfinite(q_model) and abs(q_model) > 1e-9 else float("nan"))
+        out.update(
+            flow_lpm_measured=q_meas,
+            flow_lpm_model=q_model,
+            flow_error_lpm=q_meas - q_model,
+            flow_error_pct=100.0 * (q_meas - q_model) / abs(q_model)
+            if q_model and math.isfinite(q_model) and abs(q_model) > 1e-9
+            else float("nan"),
+        )
         for ch in CHANNEL_MAP:
             t, m = series(st.measured, ch)
             _, p = series(st.model, ch)

@@ -2,6 +2,7 @@
 the runner's calls only queue and return; the child, at low priority, runs a
 `rig.live.twin.TwinCore` and sends back model and residual blocks, results, errors and its lag.
 """
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -10,7 +11,7 @@ import queue
 import time
 from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:                       # (the core is imported in the child, after its nice 10)
+if TYPE_CHECKING:  # (the core is imported in the child, after its nice 10)
     from drivers.core.blocks import Block
     from rig.live.twin import StepInput
 
@@ -19,14 +20,16 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
     # first: no Ctrl-C (the rig's process owns it), and end with the rig's process, whatever
     # this one is doing (the warm-up compiles the model for seconds)
     from drivers.core.children import child_init
+
     child_init(parent_pid, pdeath=pdeath, name="meha-twin")
     outq.cancel_join_thread()  # the end never waits for a reader that stopped reading
     try:
-        os.nice(10)            # acquisition first: the twin only gets the CPU acquisition leaves
+        os.nice(10)  # acquisition first: the twin only gets the CPU acquisition leaves
     except OSError:
         pass
     from model import Params
     from rig.live.twin import TwinCore
+
     core = TwinCore(Params(**params_dict), drive=drive)
     core.warm_up()
     outq.put(("ready", None, None))
@@ -35,7 +38,7 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
     while True:
         try:
             busy = core.step_compute()
-        except Exception as e:                              # noqa: BLE001 - report, keep serving
+        except Exception as e:  # noqa: BLE001 - report, keep serving
             outq.put(("error", core.current, repr(e)))
             busy = False
             if core.current is not None:
@@ -83,18 +86,22 @@ class TwinProcess:
 
     def __init__(self, params, *, drive: str = "voltage"):
         from drivers.core.children import spawning
+
         ctx = mp.get_context("spawn")
         self._in, self._out = ctx.Queue(), ctx.Queue()
         # the end of this process never waits for the feeder thread of `_in`: with the twin
         # gone or hung it blocks for ever on a full pipe (seen: > 7 min in the exit handler)
         self._in.cancel_join_thread()
-        self._gone: str | None = None           # why the twin's process ended early
-        self._closed: str | None = None         # how close() ended it
-        self._heard = time.monotonic()          # when it last said anything
+        self._gone: str | None = None  # why the twin's process ended early
+        self._closed: str | None = None  # how close() ended it
+        self._heard = time.monotonic()  # when it last said anything
         with spawning() as pdeath:
-            self._proc = ctx.Process(target=_worker, name="meha-twin", daemon=True,
-                                     args=(self._in, self._out, params.as_dict(), drive,
-                                           os.getpid(), pdeath))
+            self._proc = ctx.Process(
+                target=_worker,
+                name="meha-twin",
+                daemon=True,
+                args=(self._in, self._out, params.as_dict(), drive, os.getpid(), pdeath),
+            )
             self._proc.start()
         self.lag_s = 0.0
         self.max_lag_s = 0.0
@@ -121,8 +128,7 @@ class TwinProcess:
         if self._gone is None:
             if not self._proc.is_alive():
                 self._gone = f"the twin's process ended (exit code {self._proc.exitcode})"
-            elif (self.ready and time.monotonic() - self._heard > SILENT_S
-                  and self._out.empty()):
+            elif self.ready and time.monotonic() - self._heard > SILENT_S and self._out.empty():
                 self._gone = f"the twin's process stopped answering (nothing for {SILENT_S:g} s)"
             if self._gone is not None:
                 self.errors.append(self._gone)
@@ -183,6 +189,7 @@ class TwinProcess:
         """Stop the twin's process: asked to stop, then (after `timeout_s`, at once if it never
         got ready: it has nothing to give) SIGTERM, then SIGKILL. Returns how it ended."""
         from drivers.core.children import stop_process
+
         if self._closed is not None:
             return self._closed
         self._put(("stop", None))

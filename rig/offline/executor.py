@@ -10,6 +10,7 @@ inputs (parameters, operating point, ablations, tolerance), so where it runs can
         params = session_params(session)
         rows = ex.map(run_job, [job_for(p, params) for p in points], desc="model")
 """
+
 from __future__ import annotations
 
 import math
@@ -23,7 +24,7 @@ from typing import Any, Callable, Iterable, Sequence
 from model import Conditions, Model, ParameterError, Params
 from model.params import ParameterSet
 
-ABLATIONS = ("eddy", "inertance", "bulk", "prestress")     # Figs 8-9, as in `rig model --ablate`
+ABLATIONS = ("eddy", "inertance", "bulk", "prestress")  # Figs 8-9, as in `rig model --ablate`
 
 
 class OfflineError(RuntimeError):
@@ -33,36 +34,41 @@ class OfflineError(RuntimeError):
 
 # -- jobs -------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Job:
     """One model operating point: everything the result depends on, nothing else."""
+
     params: Params
     conditions: Conditions
     ablate: tuple[str, ...] = ()
     rtol: float = 1e-3
-    settle_s: float | None = None      # None: Model.default_timing
+    settle_s: float | None = None  # None: Model.default_timing
     window_s: float | None = None
 
 
 def run_job(job: Job) -> dict[str, Any]:
     """Evaluate one job (in a worker): the operating point's summary, `OperatingPoint.as_dict()`."""
     op = Model(job.params, ablate=job.ablate, rtol=job.rtol).operating_point(
-        job.conditions, job.settle_s, job.window_s)
+        job.conditions, job.settle_s, job.window_s
+    )
     return op.as_dict()
 
 
 # -- sessions -> jobs -------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class StepPoint:
     """A recorded step: its setpoints as model conditions and what the summary says was measured."""
+
     index: int
     label: str
     status: str
     conditions: Conditions
     settle_s: float
     measure_s: float
-    measured: dict[str, float] = field(default_factory=dict)   # the step's /summary row (numbers)
+    measured: dict[str, float] = field(default_factory=dict)  # the step's /summary row (numbers)
     #: whether settle_s counts from the start of the drive ramp (sessions recorded since the ramp
     #: became part of the settle: root attribute `settle_includes_ramp`); False: it followed it
     settle_includes_ramp: bool = True
@@ -88,31 +94,47 @@ def session_points(session: Any, completed_only: bool = True) -> list[StepPoint]
     except Exception:  # noqa: BLE001 - not an h5py-backed session: the current timing
         in_settle = True
     out: list[StepPoint] = []
-    for i, row in summ.sort_index().iterrows():        # the summary is indexed by step
+    for i, row in summ.sort_index().iterrows():  # the summary is indexed by step
         i = int(i)
         status = str(row.get("status", ""))
         if completed_only and status != "completed":
             continue
         try:
-            cond = Conditions(frequency_hz=float(row["frequency_hz"]), vpp_v=float(row["vpp_v"]),
-                              bias_v=float(row["bias_v"]),
-                              accumulator_pa=float(row["accumulator_pa"]),
-                              load_kg=float(row["load_kg"]))
+            cond = Conditions(
+                frequency_hz=float(row["frequency_hz"]),
+                vpp_v=float(row["vpp_v"]),
+                bias_v=float(row["bias_v"]),
+                accumulator_pa=float(row["accumulator_pa"]),
+                load_kg=float(row["load_kg"]),
+            )
         except (KeyError, ValueError) as e:
-            raise OfflineError(f"{session.path}: step {i}: setpoints unusable as model "
-                               f"conditions: {e}") from None
-        measured = {k: float(v) for k, v in row.items()
-                    if isinstance(v, (int, float)) and not isinstance(v, bool)}
+            raise OfflineError(
+                f"{session.path}: step {i}: setpoints unusable as model conditions: {e}"
+            ) from None
+        measured = {
+            k: float(v)
+            for k, v in row.items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool)
+        }
         info = infos.get(i)
-        out.append(StepPoint(index=i, label=str(getattr(info, "label", "") or ""), status=status,
-                             conditions=cond, settle_s=float(row.get("settle_s", math.nan)),
-                             measure_s=float(row.get("measure_s", math.nan)), measured=measured,
-                             settle_includes_ramp=in_settle))
+        out.append(
+            StepPoint(
+                index=i,
+                label=str(getattr(info, "label", "") or ""),
+                status=status,
+                conditions=cond,
+                settle_s=float(row.get("settle_s", math.nan)),
+                measure_s=float(row.get("measure_s", math.nan)),
+                measured=measured,
+                settle_includes_ramp=in_settle,
+            )
+        )
     return out
 
 
-def session_params(session: Any, params_file: str | os.PathLike | None = None,
-                   sets: Sequence[str] = ()) -> Params:
+def session_params(
+    session: Any, params_file: str | os.PathLike | None = None, sets: Sequence[str] = ()
+) -> Params:
     """The model parameters a session ran with (stored verbatim in it), then `params_file`, then
     NAME=VALUE overrides."""
     ps = ParameterSet()
@@ -129,32 +151,36 @@ def session_params(session: Any, params_file: str | os.PathLike | None = None,
     return ps.params()
 
 
-def job_for(point: StepPoint, params: Params, ablate: Iterable[str] = (),
-            rtol: float = 1e-3) -> Job:
+def job_for(
+    point: StepPoint, params: Params, ablate: Iterable[str] = (), rtol: float = 1e-3
+) -> Job:
     """The model job for a recorded step (steady operating point, default settle and window)."""
     return Job(params=params, conditions=point.conditions, ablate=tuple(ablate), rtol=rtol)
 
 
 # -- where jobs run ---------------------------------------------------------------------------------
 
+
 class Executor:
     """Runs `fn` over items, results in input order: in this process (workers=1), on local worker
     processes (default: all cores) or on a Dask cluster (`scheduler` = its address, e.g.
     tcp://10.0.0.5:8786; the workers need meha-rig installed)."""
 
-    def __init__(self, scheduler: str | None = None, workers: int | None = None,
-                 progress: bool | None = None) -> None:
+    def __init__(
+        self, scheduler: str | None = None, workers: int | None = None, progress: bool | None = None
+    ) -> None:
         self.scheduler = scheduler
         self.workers = int(workers) if workers else (os.cpu_count() or 1)
-        self.progress = progress           # None: tqdm decides (off when stderr is not a tty)
+        self.progress = progress  # None: tqdm decides (off when stderr is not a tty)
         self._pool: ProcessPoolExecutor | None = None
         self._client: Any = None
         if scheduler:
             try:
                 from distributed import Client
             except ImportError:
-                raise OfflineError("--scheduler needs dask.distributed: pip install "
-                                   "'dask[distributed]'") from None
+                raise OfflineError(
+                    "--scheduler needs dask.distributed: pip install 'dask[distributed]'"
+                ) from None
             try:
                 self._client = Client(scheduler, timeout="10s", set_as_default=False)
             except (OSError, TimeoutError) as e:
@@ -173,11 +199,19 @@ class Executor:
         if not items:
             return []
         from tqdm import tqdm
-        bar = tqdm(total=len(items), unit="run", desc=desc, file=sys.stderr,
-                   disable=(not self.progress) if self.progress is not None else None, leave=False)
+
+        bar = tqdm(
+            total=len(items),
+            unit="run",
+            desc=desc,
+            file=sys.stderr,
+            disable=(not self.progress) if self.progress is not None else None,
+            leave=False,
+        )
         try:
             if self._client is not None:
                 from distributed import as_completed
+
                 futures = self._client.map(fn, items, pure=False)
                 for _ in as_completed(futures, loop=self._client.loop):
                     bar.update(1)
@@ -189,7 +223,7 @@ class Executor:
                     bar.update(1)
                 return out
             out = []
-            for r in self._pool.map(fn, items):        # in input order
+            for r in self._pool.map(fn, items):  # in input order
                 out.append(r)
                 bar.update(1)
             return out
@@ -214,8 +248,16 @@ class Executor:
 # -- waveform jobs (rig report: sessions recorded without the live twin) ----------------------------
 
 #: measured channel -> model signal, as the live twin compares them (rig.live.twin.CHANNEL_MAP)
-WAVE_SIGNALS = {"p_ch": "p_ch", "p_h": "p_h", "p_l": "p_l", "p_acc": "p_acc", "x_L": "x_L",
-                "v_L": "v_L", "i_coil": "i", "flow": "flow"}
+WAVE_SIGNALS = {
+    "p_ch": "p_ch",
+    "p_h": "p_h",
+    "p_l": "p_l",
+    "p_acc": "p_acc",
+    "x_L": "x_L",
+    "v_L": "v_L",
+    "i_coil": "i",
+    "flow": "flow",
+}
 
 
 @dataclass(frozen=True)
@@ -223,6 +265,7 @@ class WaveJob:
     """A model time series for a recorded step: from the bias equilibrium at `t0_s` (rig clock) to
     `t1_s` under a constant sine drive U = bias + Vpp/2 sin(2 pi f t + phase_rad), sampled at
     `rate_hz`. `phase_rad` aligns the model's drive with the rig's generator (0: not aligned)."""
+
     params: Params
     conditions: Conditions
     t0_s: float
@@ -238,6 +281,7 @@ def run_waveform(job: WaveJob) -> dict[str, Any]:
     measured channels' names (WAVE_SIGNALS)."""
     import numpy as np
     from model import SineDrive
+
     c = job.conditions
     m = Model(job.params, ablate=job.ablate, rtol=job.rtol)
     n = max(2, int(round((job.t1_s - job.t0_s) * job.rate_hz)) + 1)

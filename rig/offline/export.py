@@ -26,6 +26,7 @@ Here: the entry point (`export_session`, `write`). The parts, their names import
 `export_data` (what an export holds), `export_collect` (reading the session), `export_mdf4`,
 `export_tdms`, `export_tables` (CSV and parquet).
 """
+
 from __future__ import annotations
 
 import os
@@ -33,20 +34,68 @@ from pathlib import Path
 from typing import Sequence
 
 from rig.offline.export_collect import channel_sources, collect, parse_kinds, parse_steps
-from rig.offline.export_data import (KIND_LABEL, KIND_NAMES, UNIFORM_RTOL, ChannelData,
-                                     ChannelSource, ExportData, ExportError, Group, StepBound,
-                                     rate_text, step_comment, step_span, uniform_increment)
+from rig.offline.export_data import (
+    KIND_LABEL,
+    KIND_NAMES,
+    UNIFORM_RTOL,
+    ChannelData,
+    ChannelSource,
+    ExportData,
+    ExportError,
+    Group,
+    StepBound,
+    rate_text,
+    step_comment,
+    step_span,
+    uniform_increment,
+)
 from rig.offline.export_mdf4 import mdf_channel_name, write_mdf4
-from rig.offline.export_tables import (Table, csv_column, table_frame, table_path, tables,
-                                       write_csv, write_parquet)
+from rig.offline.export_tables import (
+    Table,
+    csv_column,
+    table_frame,
+    table_path,
+    tables,
+    write_csv,
+    write_parquet,
+)
 from rig.offline.export_tdms import tdms_group_name, write_tdms
 
-__all__ = ["FORMATS", "SUFFIX", "KIND_NAMES", "KIND_LABEL", "UNIFORM_RTOL", "ExportError",
-           "ChannelSource", "ChannelData", "StepBound", "Group", "ExportData", "rate_text",
-           "uniform_increment", "step_comment", "step_span", "channel_sources", "parse_steps",
-           "parse_kinds", "collect", "mdf_channel_name", "write_mdf4", "tdms_group_name",
-           "write_tdms", "Table", "tables", "csv_column", "table_frame", "table_path",
-           "write_csv", "write_parquet", "default_out", "write", "export_session"]
+__all__ = [
+    "FORMATS",
+    "SUFFIX",
+    "KIND_NAMES",
+    "KIND_LABEL",
+    "UNIFORM_RTOL",
+    "ExportError",
+    "ChannelSource",
+    "ChannelData",
+    "StepBound",
+    "Group",
+    "ExportData",
+    "rate_text",
+    "uniform_increment",
+    "step_comment",
+    "step_span",
+    "channel_sources",
+    "parse_steps",
+    "parse_kinds",
+    "collect",
+    "mdf_channel_name",
+    "write_mdf4",
+    "tdms_group_name",
+    "write_tdms",
+    "Table",
+    "tables",
+    "csv_column",
+    "table_frame",
+    "table_path",
+    "write_csv",
+    "write_parquet",
+    "default_out",
+    "write",
+    "export_session",
+]
 
 FORMATS = ("mdf4", "tdms", "csv", "parquet")
 SUFFIX = {"mdf4": ".mf4", "tdms": ".tdms", "csv": ".csv", "parquet": ".parquet"}
@@ -62,6 +111,7 @@ def write(data: ExportData, fmt: str, out: Path) -> list[Path]:
         raise ExportError(f"--format {fmt!r}: allowed {', '.join(FORMATS)}")
     out.parent.mkdir(parents=True, exist_ok=True)
     from rig.session.outfiles import replacing
+
     # written in a private folder, then renamed over the names: never through a planted symlink
     with replacing(out.parent) as tmp_dir:
         tmp = tmp_dir / out.name
@@ -76,15 +126,22 @@ def write(data: ExportData, fmt: str, out: Path) -> list[Path]:
     return [out.parent / p.name for p in written]
 
 
-def export_session(path: str | os.PathLike, fmt: str, out: str | os.PathLike | None = None,
-                   steps: Sequence[int] | None = None,
-                   kinds: Sequence[str] = ("channels", "model", "residual")) -> tuple[ExportData, list[Path]]:
+def export_session(
+    path: str | os.PathLike,
+    fmt: str,
+    out: str | os.PathLike | None = None,
+    steps: Sequence[int] | None = None,
+    kinds: Sequence[str] = ("channels", "model", "residual"),
+) -> tuple[ExportData, list[Path]]:
     from rig import session as S
+
     p = Path(path)
     sess = S.open_or_raise(p, ExportError)
     with sess:
         data = collect(sess, steps, kinds)
     if not data.groups:
-        raise ExportError(f"{p}: nothing to export (no samples of {', '.join(KIND_LABEL.get(k, k) for k in kinds)} "
-                          f"in the selected steps)")
+        raise ExportError(
+            f"{p}: nothing to export (no samples of {', '.join(KIND_LABEL.get(k, k) for k in kinds)} "
+            f"in the selected steps)"
+        )
     return data, write(data, fmt, Path(out) if out else default_out(p, fmt))

@@ -3,6 +3,7 @@ named with its instrument, bus and address from the session's stored rig file
 (`channel_sources`), grouped by acquisition and time base; its steps, provenance and files. And
 the command line's step and kind selections (`parse_steps`, `parse_kinds`).
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -15,13 +16,22 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 
-from rig.offline.export_data import (KIND_LABEL, KIND_NAMES, ChannelData, ChannelSource,
-                                     ExportData, ExportError, Group, StepBound)
+from rig.offline.export_data import (
+    KIND_LABEL,
+    KIND_NAMES,
+    ChannelData,
+    ChannelSource,
+    ExportData,
+    ExportError,
+    Group,
+    StepBound,
+)
 
 if TYPE_CHECKING:
     from rig.session import Session
 
 # -- sources, from the rig file stored in the session ----------------------------------------------
+
 
 def channel_sources(rig_text: str | None) -> dict[str, ChannelSource]:
     """Measured channel -> its instrument, bus and address, from the session's stored rig file
@@ -29,6 +39,7 @@ def channel_sources(rig_text: str | None) -> dict[str, ChannelSource]:
     import yaml
 
     from drivers.bench.rigfile import RigConfig, builtin_path
+
     text = rig_text if rig_text else builtin_path().read_text()
     try:
         cfg = RigConfig.model_validate(yaml.safe_load(text))
@@ -37,26 +48,43 @@ def channel_sources(rig_text: str | None) -> dict[str, ChannelSource]:
     can = "CAN (CANopen)"
     out: dict[str, ChannelSource] = {
         str(ch): ChannelSource("can_sync", "pressure transmitter", can, f"node 0x{nid:02X}")
-        for ch, nid in cfg.pressure.nodes.items()}
+        for ch, nid in cfg.pressure.nodes.items()
+    }
     pos = f"node 0x{cfg.position.node_id:02X}"
     out["x_L"] = ChannelSource("can_sync", "position sensor (position)", can, pos)
     out["v_L"] = ChannelSource("can_sync", "position sensor (velocity)", can, pos)
     cm = cfg.current_monitor
     if cm is not None:
         nid = f"node 0x{cm.node_id:02X}"
-        out["i_coil"] = ChannelSource("analog_input", "analog-input module, amplifier current "
-                                      "monitor", can, f"{nid} input {cm.inputs[0]}")
-        out["u_coil"] = ChannelSource("analog_input", "analog-input module, amplifier voltage "
-                                      "monitor", can, f"{nid} input {cm.inputs[1]}")
+        out["i_coil"] = ChannelSource(
+            "analog_input",
+            "analog-input module, amplifier current monitor",
+            can,
+            f"{nid} input {cm.inputs[0]}",
+        )
+        out["u_coil"] = ChannelSource(
+            "analog_input",
+            "analog-input module, amplifier voltage monitor",
+            can,
+            f"{nid} input {cm.inputs[1]}",
+        )
     fm = cfg.flowmeter
     if fm is not None:
         rm = fm.register_map()
         bus = "RS-485 (Modbus RTU)"
         dev = f"device {fm.device_id}"
-        out["flow"] = ChannelSource("flowmeter", f"flow meter {fm.preset} (volume flow)", bus,
-                                    f"{dev} register {rm.volume_flow.address} (PDU)")
-        out["volume"] = ChannelSource("flowmeter", f"flow meter {fm.preset} (totaliser)", bus,
-                                      f"{dev} register {rm.totalizer.address} (PDU)")
+        out["flow"] = ChannelSource(
+            "flowmeter",
+            f"flow meter {fm.preset} (volume flow)",
+            bus,
+            f"{dev} register {rm.volume_flow.address} (PDU)",
+        )
+        out["volume"] = ChannelSource(
+            "flowmeter",
+            f"flow meter {fm.preset} (totaliser)",
+            bus,
+            f"{dev} register {rm.totalizer.address} (PDU)",
+        )
     return out
 
 
@@ -64,11 +92,14 @@ def _source_for(kind: str, name: str, sources: Mapping[str, ChannelSource]) -> C
     if kind == "model":
         return ChannelSource("twin", f"live model (twin) prediction of {name}", "model", "")
     if kind == "residual":
-        return ChannelSource("twin", f"residual: measured {name} minus the live model's", "model", "")
+        return ChannelSource(
+            "twin", f"residual: measured {name} minus the live model's", "model", ""
+        )
     return sources.get(name, ChannelSource("other", name, "", ""))
 
 
 # -- reading the session ----------------------------------------------------------------------------
+
 
 def parse_steps(text: str | None) -> tuple[int, ...] | None:
     """'0,2,5-7' -> (0, 2, 5, 6, 7); None: every step."""
@@ -79,8 +110,10 @@ def parse_steps(text: str | None) -> tuple[int, ...] | None:
         part = part.strip()
         m = re.fullmatch(r"(\d+)(?:\s*-\s*(\d+))?", part)
         if not m:
-            raise ExportError(f"--steps {text!r}: '{part}' is not a step index or a range "
-                              f"(allowed: indices >= 0 and ranges, e.g. 0,2,5-7)")
+            raise ExportError(
+                f"--steps {text!r}: '{part}' is not a step index or a range "
+                f"(allowed: indices >= 0 and ranges, e.g. 0,2,5-7)"
+            )
         a = int(m.group(1))
         b = int(m.group(2)) if m.group(2) else a
         if b < a:
@@ -96,8 +129,9 @@ def parse_kinds(text: str | None) -> tuple[str, ...]:
     out = []
     for k in (x.strip() for x in text.split(",") if x.strip()):
         if k not in KIND_NAMES:
-            raise ExportError(f"--kinds {text!r}: '{k}' is not a kind (allowed: "
-                              f"{', '.join(KIND_NAMES)})")
+            raise ExportError(
+                f"--kinds {text!r}: '{k}' is not a kind (allowed: {', '.join(KIND_NAMES)})"
+            )
         out.append(KIND_NAMES[k])
     return tuple(dict.fromkeys(out))
 
@@ -119,12 +153,30 @@ def _sha256(path: Path) -> str:
 
 def _provenance(session: "Session", data_path: Path) -> dict[str, str | int | float | bool]:
     from rig import __version__
+
     meta = session.meta
     prov: dict[str, str | int | float | bool] = {}
-    for k in ("protocol", "started", "ended", "operator", "layout_version", "package_version",
-              "git_commit", "host", "python", "h5py_version", "hdf5_version", "rig_name",
-              "rig_simulated", "fast", "n_steps", "steps_done", "samples", "flow_area_m2",
-              "settle_includes_ramp"):
+    for k in (
+        "protocol",
+        "started",
+        "ended",
+        "operator",
+        "layout_version",
+        "package_version",
+        "git_commit",
+        "host",
+        "python",
+        "h5py_version",
+        "hdf5_version",
+        "rig_name",
+        "rig_simulated",
+        "fast",
+        "n_steps",
+        "steps_done",
+        "samples",
+        "flow_area_m2",
+        "settle_includes_ramp",
+    ):
         v = meta.get(k)
         if isinstance(v, (bool, int, float, str)) and not isinstance(v, type(None)):
             prov[k] = v
@@ -132,9 +184,11 @@ def _provenance(session: "Session", data_path: Path) -> dict[str, str | int | fl
     prov["crashed"] = bool(session.crashed)
     prov["reason"] = str(session.reason or "")
     if session.crashed:
-        prov["note"] = ("this session CRASHED: its writer stopped without closing it (killed or "
-                        "power lost); it holds every completed step and the samples up to the "
-                        "last flush; a step without a summary row is 'incomplete'")
+        prov["note"] = (
+            "this session CRASHED: its writer stopped without closing it (killed or "
+            "power lost); it holds every completed step and the samples up to the "
+            "last flush; a step without a summary row is 'incomplete'"
+        )
     for name, h in sorted((meta.get("sha256") or {}).items()):
         prov[f"sha256_{name}"] = str(h)
     for k in ("identities", "limits_in_force"):
@@ -155,12 +209,19 @@ def _step_bounds(session: "Session", wanted: Sequence[int]) -> list[StepBound]:
     for i in wanted:
         info = infos[i]
         r = rows.get(i)
-        get = (lambda k, r=r: _num(r[k]) if r is not None and k in r.index else math.nan)  # noqa: E731
-        out.append(StepBound(index=i, status=info.status, t_start_s=get("t_start_s"),
-                             t_end_s=get("t_end_s"), measure_start_s=get("measure_start_s"),
-                             measure_end_s=get("measure_end_s"),
-                             setpoints=dict(info.setpoints),
-                             label=str(info.attrs.get("label", "") or "")))
+        get = lambda k, r=r: _num(r[k]) if r is not None and k in r.index else math.nan  # noqa: E731
+        out.append(
+            StepBound(
+                index=i,
+                status=info.status,
+                t_start_s=get("t_start_s"),
+                t_end_s=get("t_end_s"),
+                measure_start_s=get("measure_start_s"),
+                measure_end_s=get("measure_end_s"),
+                setpoints=dict(info.setpoints),
+                label=str(info.attrs.get("label", "") or ""),
+            )
+        )
     return out
 
 
@@ -171,8 +232,11 @@ class _Bucket:
     channels: list[ChannelData] = field(default_factory=list)
 
 
-def collect(session: "Session", steps: Sequence[int] | None = None,
-            kinds: Sequence[str] = ("channels", "model", "residual")) -> ExportData:
+def collect(
+    session: "Session",
+    steps: Sequence[int] | None = None,
+    kinds: Sequence[str] = ("channels", "model", "residual"),
+) -> ExportData:
     """Everything the writers need, read through the session reader. Steps without data (not
     run) are left out; a crashed session's incomplete step is kept."""
     infos = {s.index: s for s in session.steps}
@@ -181,8 +245,10 @@ def collect(session: "Session", steps: Sequence[int] | None = None,
     else:
         bad = [i for i in steps if i not in infos]
         if bad:
-            raise ExportError(f"{session.path}: --steps: step {bad[0]} is not in this session "
-                              f"(allowed: 0..{max(infos) if infos else -1})")
+            raise ExportError(
+                f"{session.path}: --steps: step {bad[0]} is not in this session "
+                f"(allowed: 0..{max(infos) if infos else -1})"
+            )
         wanted = [i for i in steps]
     declared = session.channels
     sources = channel_sources(session.files.get("rig.yaml"))
@@ -218,16 +284,36 @@ def collect(session: "Session", steps: Sequence[int] | None = None,
                 keyset.append(sig)
                 k = len(keyset) - 1
             b = buckets.setdefault((src.acquisition, k), _Bucket(t, np.concatenate(st)))
-            b.channels.append(ChannelData(name, declared[kind][name], src,
-                                       np.ascontiguousarray(np.concatenate(vs), dtype=np.float64),
-                                       np.concatenate(oks).astype(bool)))
+            b.channels.append(
+                ChannelData(
+                    name,
+                    declared[kind][name],
+                    src,
+                    np.ascontiguousarray(np.concatenate(vs), dtype=np.float64),
+                    np.concatenate(oks).astype(bool),
+                )
+            )
         for (acq, k), b in buckets.items():
             label = KIND_LABEL.get(kind, kind)
             gname = f"{label}_{acq}" + (f"_{'_'.join(c.name for c in b.channels)}" if k else "")
-            groups.append(Group(kind, acq, gname, np.ascontiguousarray(b.time_s, dtype=np.float64),
-                                b.step, tuple(b.channels)))
-    return ExportData(path=Path(session.path), status=str(session.status),
-                      crashed=bool(session.crashed), reason=str(session.reason or ""),
-                      started=session.started, provenance=_provenance(session, Path(session.path)),
-                      files=dict(session.files), steps=tuple(_step_bounds(session, wanted)),
-                      groups=tuple(groups))
+            groups.append(
+                Group(
+                    kind,
+                    acq,
+                    gname,
+                    np.ascontiguousarray(b.time_s, dtype=np.float64),
+                    b.step,
+                    tuple(b.channels),
+                )
+            )
+    return ExportData(
+        path=Path(session.path),
+        status=str(session.status),
+        crashed=bool(session.crashed),
+        reason=str(session.reason or ""),
+        started=session.started,
+        provenance=_provenance(session, Path(session.path)),
+        files=dict(session.files),
+        steps=tuple(_step_bounds(session, wanted)),
+        groups=tuple(groups),
+    )

@@ -2,6 +2,7 @@
 acquisition and time base (`Group`), the steps' boundaries and setpoints (`StepBound`), the
 provenance and stored files (`ExportData`); and the helpers every writer uses.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -30,10 +31,11 @@ class ExportError(ValueError):
 @dataclass(frozen=True)
 class ChannelSource:
     """Where a channel's samples came from."""
-    acquisition: str               # can_sync | analog_input | flowmeter | twin | other
-    instrument: str                # e.g. "pressure transmitter", "Promass 83 flow meter"
-    bus: str                       # "CAN (CANopen)", "RS-485 (Modbus RTU)", "model", ""
-    address: str                   # "node 0x12", "node 0x30 input 1", "register 2008 (PDU)", ""
+
+    acquisition: str  # can_sync | analog_input | flowmeter | twin | other
+    instrument: str  # e.g. "pressure transmitter", "Promass 83 flow meter"
+    bus: str  # "CAN (CANopen)", "RS-485 (Modbus RTU)", "model", ""
+    address: str  # "node 0x12", "node 0x30 input 1", "register 2008 (PDU)", ""
 
     def describe(self) -> str:
         parts = [self.instrument] + [p for p in (self.address, self.bus) if p]
@@ -45,13 +47,14 @@ class ChannelData:
     name: str
     units: str
     source: ChannelSource
-    value: np.ndarray              # float64, as recorded (NaN where the writer had no reading)
-    valid: np.ndarray              # bool
+    value: np.ndarray  # float64, as recorded (NaN where the writer had no reading)
+    valid: np.ndarray  # bool
 
 
 @dataclass(frozen=True)
 class StepBound:
     """A step's boundaries on the rig clock and its setpoints."""
+
     index: int
     status: str
     t_start_s: float
@@ -65,18 +68,21 @@ class StepBound:
 @dataclass(frozen=True)
 class Group:
     """Channels of one kind sampled on one time base, the selected steps one after another."""
-    kind: str                      # channels | model | residual
+
+    kind: str  # channels | model | residual
     acquisition: str
-    name: str                      # unique in the export: measured_can_sync, model_twin, ...
+    name: str  # unique in the export: measured_can_sync, model_twin, ...
     time_s: np.ndarray
-    step: np.ndarray               # the step of each sample (int32)
+    step: np.ndarray  # the step of each sample (int32)
     channels: tuple[ChannelData, ...]
 
     @property
     def comment(self) -> str:
         srcs = sorted({c.source.describe() for c in self.channels})
-        return (f"{KIND_LABEL.get(self.kind, self.kind)} samples, acquisition {self.acquisition}"
-                f" ({rate_text(self.time_s)}): " + "; ".join(srcs))
+        return (
+            f"{KIND_LABEL.get(self.kind, self.kind)} samples, acquisition {self.acquisition}"
+            f" ({rate_text(self.time_s)}): " + "; ".join(srcs)
+        )
 
     def step_slices(self) -> list[tuple[int, int, int]]:
         """(step, first sample, end sample) of each step's run of samples."""
@@ -91,12 +97,12 @@ class Group:
 @dataclass(frozen=True)
 class ExportData:
     path: Path
-    status: str                    # completed / aborted / failed / crashed / running
+    status: str  # completed / aborted / failed / crashed / running
     crashed: bool
     reason: str
     started: _dt.datetime | None
     provenance: dict[str, str | int | float | bool]
-    files: dict[str, str]          # protocol.yaml, rig.yaml, parameters.yaml, ... verbatim
+    files: dict[str, str]  # protocol.yaml, rig.yaml, parameters.yaml, ... verbatim
     steps: tuple[StepBound, ...]
     groups: tuple[Group, ...]
 
@@ -124,11 +130,19 @@ def uniform_increment(t: np.ndarray) -> float | None:
 
 def step_comment(b: StepBound) -> str:
     """The step as one JSON object (NaN as null)."""
-    d = {"step": b.index, "status": b.status, "label": b.label, "t_start_s": b.t_start_s,
-         "t_end_s": b.t_end_s, "measure_start_s": b.measure_start_s,
-         "measure_end_s": b.measure_end_s, **b.setpoints}
-    return json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                       for k, v in d.items()})
+    d = {
+        "step": b.index,
+        "status": b.status,
+        "label": b.label,
+        "t_start_s": b.t_start_s,
+        "t_end_s": b.t_end_s,
+        "measure_start_s": b.measure_start_s,
+        "measure_end_s": b.measure_end_s,
+        **b.setpoints,
+    }
+    return json.dumps(
+        {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+    )
 
 
 def step_span(b: StepBound, groups: Iterable[Group]) -> tuple[float, float]:

@@ -2,6 +2,7 @@
 time base (`tables`), one file per table beside the named one; each column's unit and source in
 the CSV's comment header or the parquet schema's field metadata.
 """
+
 from __future__ import annotations
 
 import json
@@ -12,9 +13,11 @@ import numpy as np
 
 from rig.offline.export_data import KIND_LABEL, ChannelData, ExportData, rate_text, step_comment
 
+
 @dataclass(frozen=True)
 class Table:
     """One table per kind and time base (rate): step, time and each channel."""
+
     name: str
     kind: str
     time_s: np.ndarray
@@ -29,10 +32,20 @@ def tables(data: ExportData) -> list[Table]:
     out: list[Table] = []
     for g in data.groups:
         for k, t in enumerate(out):
-            if t.kind == g.kind and t.time_s.shape == g.time_s.shape and np.array_equal(
-                    t.time_s, g.time_s) and np.array_equal(t.step, g.step):
-                out[k] = Table(t.name, t.kind, t.time_s, t.step, t.channels + g.channels,
-                               t.acquisitions + (g.acquisition,))
+            if (
+                t.kind == g.kind
+                and t.time_s.shape == g.time_s.shape
+                and np.array_equal(t.time_s, g.time_s)
+                and np.array_equal(t.step, g.step)
+            ):
+                out[k] = Table(
+                    t.name,
+                    t.kind,
+                    t.time_s,
+                    t.step,
+                    t.channels + g.channels,
+                    t.acquisitions + (g.acquisition,),
+                )
                 break
         else:
             out.append(Table(g.name, g.kind, g.time_s, g.step, g.channels, (g.acquisition,)))
@@ -45,6 +58,7 @@ def csv_column(name: str, units: str) -> str:
 
 def table_frame(t: Table):
     import pandas as pd
+
     cols: dict[str, np.ndarray] = {"step": t.step, csv_column("time", "s"): t.time_s}
     for c in t.channels:
         cols[csv_column(c.name, c.units)] = c.value
@@ -58,8 +72,10 @@ def table_path(out: Path, t: Table) -> Path:
 
 
 def _header_lines(data: ExportData, t: Table) -> list[str]:
-    lines = [f"# meha-rig session {data.path.name}: {KIND_LABEL.get(t.kind, t.kind)} samples, "
-             f"{rate_text(t.time_s)} ({', '.join(t.acquisitions)})"]
+    lines = [
+        f"# meha-rig session {data.path.name}: {KIND_LABEL.get(t.kind, t.kind)} samples, "
+        f"{rate_text(t.time_s)} ({', '.join(t.acquisitions)})"
+    ]
     if data.crashed:
         lines.append(f"# CRASHED session: {data.reason}")
     for c in t.channels:
@@ -86,6 +102,7 @@ def write_csv(data: ExportData, out: Path) -> list[Path]:
 def write_parquet(data: ExportData, out: Path) -> list[Path]:
     import pyarrow as pa
     import pyarrow.parquet as pq
+
     paths = []
     for t in tables(data):
         p = table_path(out, t)
@@ -96,14 +113,28 @@ def write_parquet(data: ExportData, out: Path) -> list[Path]:
         for c in t.channels:
             units[csv_column(c.name, c.units)] = c.units
             desc[csv_column(c.name, c.units)] = c.source.describe()
-        fields = [f.with_metadata({b"unit": units.get(f.name, "").encode(),
-                                   b"description": desc.get(f.name, "").encode()})
-                  for f in tab.schema]
+        fields = [
+            f.with_metadata(
+                {
+                    b"unit": units.get(f.name, "").encode(),
+                    b"description": desc.get(f.name, "").encode(),
+                }
+            )
+            for f in tab.schema
+        ]
         meta = dict(tab.schema.metadata or {})
-        meta[b"meha_rig"] = json.dumps({"session": data.path.name, "kind": KIND_LABEL.get(
-            t.kind, t.kind), "acquisitions": list(t.acquisitions), "status": data.status,
-            "crashed": data.crashed, "reason": data.reason, "provenance": data.provenance,
-            "steps": [json.loads(step_comment(b)) for b in data.steps]}).encode()
+        meta[b"meha_rig"] = json.dumps(
+            {
+                "session": data.path.name,
+                "kind": KIND_LABEL.get(t.kind, t.kind),
+                "acquisitions": list(t.acquisitions),
+                "status": data.status,
+                "crashed": data.crashed,
+                "reason": data.reason,
+                "provenance": data.provenance,
+                "steps": [json.loads(step_comment(b)) for b in data.steps],
+            }
+        ).encode()
         tab = tab.cast(pa.schema(fields, metadata=meta))
         pq.write_table(tab, p)
         paths.append(p)

@@ -31,6 +31,7 @@ Method
   the fitted parameters. Model-rig differences that are not noise (a systematic mismatch) show as
   scatter and so enlarge s, but the standard error does not bound a bias they cause.
 """
+
 from __future__ import annotations
 
 import difflib
@@ -45,13 +46,41 @@ from model import Conditions, ModelError, Params
 from model.params import ParameterSet
 
 from rig.offline.executor import Executor, Job, run_job
-from rig.offline.fit_data import (MAX_WAVE_SAMPLES, WAVEFORM_CHANNELS, FitData, FitError, FitStep,
-                                  MeasuredWave, SessionRef, load_sessions, sha256_file)
+from rig.offline.fit_data import (
+    MAX_WAVE_SAMPLES,
+    WAVEFORM_CHANNELS,
+    FitData,
+    FitError,
+    FitStep,
+    MeasuredWave,
+    SessionRef,
+    load_sessions,
+    sha256_file,
+)
 
-__all__ = ["WAVEFORM_CHANNELS", "WAVEFORM_CHOICES", "MAX_WAVE_SAMPLES", "PHASE_GRID", "FitError",
-           "SessionRef", "MeasuredWave", "FitStep", "FitData", "sha256_file", "load_sessions",
-           "FitJob", "waveform_residuals", "run_fit_job", "FitOptions", "FitParameter",
-           "StepResidual", "FitResult", "check_names", "fit", "fitted_yaml"]
+__all__ = [
+    "WAVEFORM_CHANNELS",
+    "WAVEFORM_CHOICES",
+    "MAX_WAVE_SAMPLES",
+    "PHASE_GRID",
+    "FitError",
+    "SessionRef",
+    "MeasuredWave",
+    "FitStep",
+    "FitData",
+    "sha256_file",
+    "load_sessions",
+    "FitJob",
+    "waveform_residuals",
+    "run_fit_job",
+    "FitOptions",
+    "FitParameter",
+    "StepResidual",
+    "FitResult",
+    "check_names",
+    "fit",
+    "fitted_yaml",
+]
 
 #: the channels --waveform-channels may name (pressures: the same name in the session and the model)
 WAVEFORM_CHOICES: tuple[str, ...] = ("p_h", "p_ch", "p_l")
@@ -60,6 +89,7 @@ PHASE_GRID = 256
 
 
 # -- model jobs (run in workers: importable, pure) --------------------------------------------------
+
 
 @dataclass(frozen=True)
 class FitJob:
@@ -76,6 +106,7 @@ def waveform_residuals(job: Job, waves: Sequence[MeasuredWave]) -> list[np.ndarr
     drive, one clock), chosen on their summed squared residuals, each scaled by the channel's
     measured peak-to-peak: the phases of the channels against each other are fitted too."""
     from model import Model
+
     f = job.conditions.frequency_hz
     if f <= 0 or not waves:
         raise ModelError("a waveform needs a drive frequency > 0")
@@ -92,8 +123,15 @@ def waveform_residuals(job: Job, waves: Sequence[MeasuredWave]) -> list[np.ndarr
     shifts = (np.arange(PHASE_GRID) / PHASE_GRID - 0.5) * T
     ys = [r[w.channel] for w in waves]
     scales = [1.0 / max(w.ptp, 1e-30) ** 2 for w in waves]
-    sse = np.array([sum(sc * np.sum((np.interp(w.t_s + d, t, y) - w.value) ** 2)
-                        for w, y, sc in zip(waves, ys, scales)) for d in shifts])
+    sse = np.array(
+        [
+            sum(
+                sc * np.sum((np.interp(w.t_s + d, t, y) - w.value) ** 2)
+                for w, y, sc in zip(waves, ys, scales)
+            )
+            for d in shifts
+        ]
+    )
     g = int(np.argmin(sse))
     a, b, c = sse[max(g - 1, 0)], sse[g], sse[min(g + 1, PHASE_GRID - 1)]
     den = a - 2 * b + c
@@ -117,6 +155,7 @@ def run_fit_job(fj: FitJob) -> dict[str, Any]:
 
 # -- the fit ----------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class FitOptions:
     # rtol 1e-4: measured at 225 Hz, free load, the flow's scatter about a straight line over
@@ -130,15 +169,15 @@ class FitOptions:
     fd_rel_step: float = 1e-2
     waveforms: bool = False
     waveform_channels: tuple[str, ...] = WAVEFORM_CHANNELS
-    max_evaluations: int = 40      # residual vectors (least_squares' max_nfev), Jacobians apart
-    xtol: float = 1e-5             # relative parameter change: far below any standard error
+    max_evaluations: int = 40  # residual vectors (least_squares' max_nfev), Jacobians apart
+    xtol: float = 1e-5  # relative parameter change: far below any standard error
     ftol: float = 1e-8
 
 
 @dataclass(frozen=True)
 class FitParameter:
     name: str
-    unit: str                      # the parameter file's unit (values below are in it)
+    unit: str  # the parameter file's unit (values below are in it)
     start: float
     fitted: float
     std_error: float
@@ -166,18 +205,18 @@ class FitResult:
     correlation: tuple[tuple[float, ...], ...]
     steps: tuple[StepResidual, ...]
     sessions: tuple[SessionRef, ...]
-    params: Params                 # the fitted set (SI)
+    params: Params  # the fitted set (SI)
     start_params: Params
-    rms_before_lpm: float          # RMS of the flow residuals
+    rms_before_lpm: float  # RMS of the flow residuals
     rms_after_lpm: float
-    cost_before: float             # 0.5 * sum of squared residuals (flow and waveform), (L/min)^2
+    cost_before: float  # 0.5 * sum of squared residuals (flow and waveform), (L/min)^2
     cost_after: float
     n_residuals: int
     dof: int
-    s2: float                      # SSR/(n - p), (L/min)^2
+    s2: float  # SSR/(n - p), (L/min)^2
     residual_evaluations: int
     jacobian_evaluations: int
-    model_evaluations: int         # operating points simulated (each one job)
+    model_evaluations: int  # operating points simulated (each one job)
     success: bool
     message: str
     options: FitOptions = field(default_factory=FitOptions)
@@ -197,8 +236,9 @@ def check_names(names: Sequence[str], ps: ParameterSet | None = None) -> list[st
         if n not in ps.specs:
             close = difflib.get_close_matches(n, ps.specs, n=3, cutoff=0.5)
             hint = f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else ""
-            raise FitError(f"unknown parameter '{n}'{hint}; the parameters are listed in "
-                           f"model/parameters.yaml")
+            raise FitError(
+                f"unknown parameter '{n}'{hint}; the parameters are listed in model/parameters.yaml"
+            )
         if n in out:
             raise FitError(f"parameter '{n}' is named twice")
         out.append(n)
@@ -210,8 +250,14 @@ def check_names(names: Sequence[str], ps: ParameterSet | None = None) -> list[st
 class _Problem:
     """Residuals and Jacobian of the fit in scaled variables z, every model run via the executor."""
 
-    def __init__(self, data: FitData, names: Sequence[str], executor: Executor, opts: FitOptions,
-                 progress: Callable[[str], None] | None) -> None:
+    def __init__(
+        self,
+        data: FitData,
+        names: Sequence[str],
+        executor: Executor,
+        opts: FitOptions,
+        progress: Callable[[str], None] | None,
+    ) -> None:
         self.data, self.names, self.ex, self.opts = data, list(names), executor, opts
         self.progress = progress or (lambda s: None)
         specs = ParameterSet().specs
@@ -235,8 +281,10 @@ class _Problem:
         return self.data.params.replace(**{n: float(v) for n, v in zip(self.names, si)})
 
     def describe(self, z: np.ndarray) -> str:
-        return ", ".join(f"{s.name} = {s.from_si(v):.6g}{'' if s.unit == '1' else ' ' + s.unit}"
-                         for s, v in zip(self.specs, z * self.scale))
+        return ", ".join(
+            f"{s.name} = {s.from_si(v):.6g}{'' if s.unit == '1' else ' ' + s.unit}"
+            for s, v in zip(self.specs, z * self.scale)
+        )
 
     def _residual(self, step: FitStep, out: dict[str, Any]) -> list[float]:
         r = [out["flow_lpm"] - step.measured_flow_lpm]
@@ -256,17 +304,22 @@ class _Problem:
         jobs: list[FitJob] = []
         for k in todo:
             p = self.params_at(np.frombuffer(k))
-            jobs.extend(FitJob(Job(p, s.conditions, rtol=self.opts.rtol),
-                               s.waves if self.opts.waveforms else ())
-                        for s in self.data.steps)
+            jobs.extend(
+                FitJob(
+                    Job(p, s.conditions, rtol=self.opts.rtol),
+                    s.waves if self.opts.waveforms else (),
+                )
+                for s in self.data.steps
+            )
         outs = self.ex.map(run_fit_job, jobs, desc=desc)
         self.model_evaluations += len(jobs)
         n = len(self.data.steps)
         for j, k in enumerate(todo):
-            chunk = outs[j * n:(j + 1) * n]
+            chunk = outs[j * n : (j + 1) * n]
             self.flows[k] = np.array([o["flow_lpm"] for o in chunk])
-            self.cache[k] = np.array([x for s, o in zip(self.data.steps, chunk)
-                                      for x in self._residual(s, o)])
+            self.cache[k] = np.array(
+                [x for s, o in zip(self.data.steps, chunk) for x in self._residual(s, o)]
+            )
         return [self.cache[k] for k in keys]
 
     def flows_at(self, z: np.ndarray) -> np.ndarray:
@@ -277,11 +330,15 @@ class _Problem:
         self.residual_evaluations += 1
         r = self.evaluate([z], "residuals")[0]
         if np.all(np.isfinite(r)):
-            self.progress(f"  evaluation {self.residual_evaluations}: cost {0.5 * r @ r:.6g} "
-                          f"(L/min)^2 at {self.describe(z)}")
+            self.progress(
+                f"  evaluation {self.residual_evaluations}: cost {0.5 * r @ r:.6g} "
+                f"(L/min)^2 at {self.describe(z)}"
+            )
         else:
-            self.progress(f"  evaluation {self.residual_evaluations}: the model failed at "
-                          f"{self.describe(z)} (the optimiser takes a shorter step)")
+            self.progress(
+                f"  evaluation {self.residual_evaluations}: the model failed at "
+                f"{self.describe(z)} (the optimiser takes a shorter step)"
+            )
         return r
 
     def steps_for(self, z: np.ndarray) -> np.ndarray:
@@ -297,12 +354,16 @@ class _Problem:
         J = np.column_stack([(rs[j + 1] - r0) / h[j] for j in range(z.size)])
         bad = [self.names[j] for j in range(z.size) if not np.all(np.isfinite(J[:, j]))]
         if bad:
-            raise FitError(f"the model failed near {self.describe(z)} while differencing "
-                           f"{', '.join(bad)}; narrow the parameter's range or fit fewer")
+            raise FitError(
+                f"the model failed near {self.describe(z)} while differencing "
+                f"{', '.join(bad)}; narrow the parameter's range or fit fewer"
+            )
         if self.jacobian_evaluations == 1:
             self.check_identifiable(J)
-        self.progress(f"iteration {self.jacobian_evaluations}: cost {0.5 * r0 @ r0:.6g} (L/min)^2, "
-                      f"{self.describe(z)}")
+        self.progress(
+            f"iteration {self.jacobian_evaluations}: cost {0.5 * r0 @ r0:.6g} (L/min)^2, "
+            f"{self.describe(z)}"
+        )
         return J
 
     def check_identifiable(self, J: np.ndarray) -> None:
@@ -311,36 +372,54 @@ class _Problem:
         tiny = 1e-4 * self.flow_norm
         dead = [self.names[j] for j in range(J.shape[1]) if np.linalg.norm(J[:, j]) <= tiny]
         if dead:
-            raise FitError(f"{', '.join(dead)} {'does' if len(dead) == 1 else 'do'} not influence "
-                           f"the {'flows' if not self.channels else 'flows or waveforms'} of these "
-                           f"steps: the Jacobian is singular in {'it' if len(dead) == 1 else 'them'} "
-                           f"(a change of {100 * self.opts.fd_rel_step:g} % changes no residual by "
-                           f"more than 1e-6 of the flows); leave {'it' if len(dead) == 1 else 'them'} out")
+            raise FitError(
+                f"{', '.join(dead)} {'does' if len(dead) == 1 else 'do'} not influence "
+                f"the {'flows' if not self.channels else 'flows or waveforms'} of these "
+                f"steps: the Jacobian is singular in {'it' if len(dead) == 1 else 'them'} "
+                f"(a change of {100 * self.opts.fd_rel_step:g} % changes no residual by "
+                f"more than 1e-6 of the flows); leave {'it' if len(dead) == 1 else 'them'} out"
+            )
         Jn = J / np.linalg.norm(J, axis=0)
         sv = np.linalg.svd(Jn, compute_uv=False)
         if sv[-1] < 1e-6 * sv[0]:
-            raise FitError(f"{', '.join(self.names)} cannot be told apart at these steps (their "
-                           f"Jacobian columns are nearly parallel, condition {sv[0] / sv[-1]:.3g}); "
-                           f"fit fewer or add steps that separate them")
+            raise FitError(
+                f"{', '.join(self.names)} cannot be told apart at these steps (their "
+                f"Jacobian columns are nearly parallel, condition {sv[0] / sv[-1]:.3g}); "
+                f"fit fewer or add steps that separate them"
+            )
 
 
-def fit(data: FitData, names: Sequence[str], executor: Executor,
-        options: FitOptions = FitOptions(),
-        progress: Callable[[str], None] | None = None) -> FitResult:
+def fit(
+    data: FitData,
+    names: Sequence[str],
+    executor: Executor,
+    options: FitOptions = FitOptions(),
+    progress: Callable[[str], None] | None = None,
+) -> FitResult:
     """Identify `names` from the recorded steps (see the module docstring for the method)."""
     from scipy.optimize import least_squares
+
     names = check_names(names)
     p = len(names)
     prob = _Problem(data, names, executor, options, progress)
     z0 = np.clip(prob.start_si / prob.scale, prob.lb, prob.ub)
-    r0 = prob.evaluate([z0], "model")[0]          # cached: least_squares starts here too
+    r0 = prob.evaluate([z0], "model")[0]  # cached: least_squares starts here too
     if not np.all(np.isfinite(r0)):
         raise FitError(f"the model fails at the starting parameters ({prob.describe(z0)})")
     if r0.size < p:
         raise FitError(f"{r0.size} residual(s) for {p} parameters: fewer steps than parameters")
-    res = least_squares(prob.fun, z0, jac=prob.jac, bounds=(prob.lb, prob.ub), method="trf",
-                        x_scale=1.0, xtol=options.xtol, ftol=options.ftol, gtol=1e-10,
-                        max_nfev=options.max_evaluations)
+    res = least_squares(
+        prob.fun,
+        z0,
+        jac=prob.jac,
+        bounds=(prob.lb, prob.ub),
+        method="trf",
+        x_scale=1.0,
+        xtol=options.xtol,
+        ftol=options.ftol,
+        gtol=1e-10,
+        max_nfev=options.max_evaluations,
+    )
     z = res.x
     r = prob.evaluate([z], "model")[0]
     J = res.jac
@@ -355,27 +434,50 @@ def fit(data: FitData, names: Sequence[str], executor: Executor,
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov_z / np.outer(sd_z, sd_z)
     params = prob.params_at(z)
-    fps = tuple(FitParameter(name=s.name, unit=s.unit, start=float(s.from_si(v0)),
-                             fitted=float(s.from_si(getattr(params, s.name))),
-                             std_error=float(s.from_si(sd * sc)), lo=s.lo, hi=s.hi)
-                for s, v0, sd, sc in zip(prob.specs, prob.start_si, sd_z, prob.scale))
+    fps = tuple(
+        FitParameter(
+            name=s.name,
+            unit=s.unit,
+            start=float(s.from_si(v0)),
+            fitted=float(s.from_si(getattr(params, s.name))),
+            std_error=float(s.from_si(sd * sc)),
+            lo=s.lo,
+            hi=s.hi,
+        )
+        for s, v0, sd, sc in zip(prob.specs, prob.start_si, sd_z, prob.scale)
+    )
     q0, q1 = prob.flows_at(z0), prob.flows_at(z)
-    steps = tuple(StepResidual(s.session, s.index, s.conditions, s.measured_flow_lpm, float(a),
-                               float(b)) for s, a, b in zip(data.steps, q0, q1))
+    steps = tuple(
+        StepResidual(s.session, s.index, s.conditions, s.measured_flow_lpm, float(a), float(b))
+        for s, a, b in zip(data.steps, q0, q1)
+    )
     meas = np.array([s.measured_flow_lpm for s in data.steps])
-    rms = lambda q: float(np.sqrt(np.mean((q - meas) ** 2)))                  # noqa: E731
+    rms = lambda q: float(np.sqrt(np.mean((q - meas) ** 2)))  # noqa: E731
     return FitResult(
-        parameters=fps, correlation=tuple(tuple(float(x) for x in row) for row in corr),
-        steps=steps, sessions=data.sessions, params=params, start_params=data.params,
-        rms_before_lpm=rms(q0), rms_after_lpm=rms(q1), cost_before=0.5 * float(r0 @ r0),
-        cost_after=0.5 * ssr, n_residuals=int(r.size), dof=dof, s2=s2,
+        parameters=fps,
+        correlation=tuple(tuple(float(x) for x in row) for row in corr),
+        steps=steps,
+        sessions=data.sessions,
+        params=params,
+        start_params=data.params,
+        rms_before_lpm=rms(q0),
+        rms_after_lpm=rms(q1),
+        cost_before=0.5 * float(r0 @ r0),
+        cost_after=0.5 * ssr,
+        n_residuals=int(r.size),
+        dof=dof,
+        s2=s2,
         residual_evaluations=prob.residual_evaluations,
         jacobian_evaluations=prob.jacobian_evaluations,
-        model_evaluations=prob.model_evaluations, success=bool(res.success),
-        message=str(res.message), options=options)
+        model_evaluations=prob.model_evaluations,
+        success=bool(res.success),
+        message=str(res.message),
+        options=options,
+    )
 
 
 # -- the fitted parameter file ----------------------------------------------------------------------
+
 
 def fitted_yaml(result: FitResult, base_text: str | None = None, command: str = "") -> str:
     """The fitted parameter set in the nominal layout (every parameter: value, unit, range,
@@ -383,52 +485,72 @@ def fitted_yaml(result: FitResult, base_text: str | None = None, command: str = 
     (skipped by the loader) saying how and from which sessions (path, SHA-256)."""
     import yaml
     from model.params import FIT_METADATA_KEY
+
     ps = ParameterSet()
     if base_text:
         nominal = ps.params()
         ps.override_text(base_text, "the sessions' parameter file")
-        for name in ps.specs:              # say "overridden" only where the sessions' file differs
+        for name in ps.specs:  # say "overridden" only where the sessions' file differs
             if getattr(nominal, name) == getattr(ps.params(), name):
                 ps.sources[name] = ps.path.name
     srcs = "; ".join(f"{Path(s.path).name} sha256:{s.sha256[:12]}" for s in result.sessions)
     for fp in result.parameters:
         v = min(max(fp.fitted, fp.lo), fp.hi)
-        ps.override({fp.name: float(f"{v:.12g}")},
-                    f"rig fit: {fp.fitted:.6g} +- {fp.std_error:.2g} (1 s.e.) from {srcs}")
+        ps.override(
+            {fp.name: float(f"{v:.12g}")},
+            f"rig fit: {fp.fitted:.6g} +- {fp.std_error:.2g} (1 s.e.) from {srcs}",
+        )
     doc = yaml.safe_load(ps.to_yaml())
     for fp in result.parameters:
         group = ps.specs[fp.name].group
-        doc[group][fp.name]["std_error"] = (float(f"{fp.std_error:.6g}") if math.isfinite(fp.std_error)
-                                            else None)   # the strict reader refuses .inf/.nan
+        doc[group][fp.name]["std_error"] = (
+            float(f"{fp.std_error:.6g}") if math.isfinite(fp.std_error) else None
+        )  # the strict reader refuses .inf/.nan
         doc[group][fp.name]["start"] = float(f"{fp.start:.12g}")
     meta = {
-        "method": ("scipy.optimize.least_squares (trf) on model - measured flow [L/min] per step"
-                   + (f" and the phase-aligned {', '.join(result.options.waveform_channels)}"
-                      " waveforms (flow-equivalent weight, one time shift per step)"
-                      if result.options.waveforms else "")
-                   + "; bounds: each parameter's range"),
+        "method": (
+            "scipy.optimize.least_squares (trf) on model - measured flow [L/min] per step"
+            + (
+                f" and the phase-aligned {', '.join(result.options.waveform_channels)}"
+                " waveforms (flow-equivalent weight, one time shift per step)"
+                if result.options.waveforms
+                else ""
+            )
+            + "; bounds: each parameter's range"
+        ),
         "std_error": "cov = s^2 (J^T J)^-1 at the solution, s^2 = SSR/(n - p); 1 standard error, "
-                     "in the parameter's unit",
+        "in the parameter's unit",
         "parameters": [fp.name for fp in result.parameters],
-        "sessions": [{"path": s.path, "sha256": s.sha256, "protocol": s.protocol,
-                      "steps_used": s.steps_used} for s in result.sessions],
+        "sessions": [
+            {"path": s.path, "sha256": s.sha256, "protocol": s.protocol, "steps_used": s.steps_used}
+            for s in result.sessions
+        ],
         "rms_flow_residual_before_lpm": float(f"{result.rms_before_lpm:.6g}"),
         "rms_flow_residual_after_lpm": float(f"{result.rms_after_lpm:.6g}"),
-        "n_residuals": result.n_residuals, "dof": result.dof,
+        "n_residuals": result.n_residuals,
+        "dof": result.dof,
         "s2_lpm2": float(f"{result.s2:.6g}") if math.isfinite(result.s2) else None,
-        "correlation": [[round(x, 4) if math.isfinite(x) else None for x in row]
-                        for row in result.correlation],
-        "rtol": result.options.rtol, "fd_rel_step": result.options.fd_rel_step,
+        "correlation": [
+            [round(x, 4) if math.isfinite(x) else None for x in row] for row in result.correlation
+        ],
+        "rtol": result.options.rtol,
+        "fd_rel_step": result.options.fd_rel_step,
         "model_evaluations": result.model_evaluations,
-        "converged": result.success, "message": result.message,
+        "converged": result.success,
+        "message": result.message,
     }
     if command:
         meta["command"] = command
-    head = ("# MEHA model parameters identified by `rig fit` (nominal layout; load with --params).\n"
-            "# Fitted: " + ", ".join(f"{fp.name} = {fp.fitted:.6g} +- {fp.std_error:.2g}"
-                                     f"{'' if fp.unit == '1' else ' ' + fp.unit}"
-                                     for fp in result.parameters) + "\n"
-            "# From: " + "; ".join(f"{s.path} (sha256 {s.sha256})" for s in result.sessions)
-            + "\n")
+    head = (
+        "# MEHA model parameters identified by `rig fit` (nominal layout; load with --params).\n"
+        "# Fitted: "
+        + ", ".join(
+            f"{fp.name} = {fp.fitted:.6g} +- {fp.std_error:.2g}"
+            f"{'' if fp.unit == '1' else ' ' + fp.unit}"
+            for fp in result.parameters
+        )
+        + "\n"
+        "# From: " + "; ".join(f"{s.path} (sha256 {s.sha256})" for s in result.sessions) + "\n"
+    )
     body = yaml.safe_dump(doc, sort_keys=False, width=200)
     return head + body + yaml.safe_dump({FIT_METADATA_KEY: meta}, sort_keys=False, width=200)

@@ -2,6 +2,7 @@
 setpoints, the model parameters they ran with and, for `--waveforms`, the measured samples of each
 step's measure window (`load_sessions`). `rig.offline.fit` fits them.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -30,6 +31,7 @@ class FitError(ValueError):
 
 # -- inputs -----------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class SessionRef:
     path: str
@@ -42,6 +44,7 @@ class SessionRef:
 class MeasuredWave:
     """One channel's samples over a step's measure window; time from the start of the step's
     drive ramp (the piston is recentred then), which is t = 0 of the model's run."""
+
     channel: str
     units: str
     t_s: np.ndarray
@@ -55,8 +58,9 @@ class MeasuredWave:
 @dataclass(frozen=True)
 class FitStep:
     """A recorded step as the fit sees it."""
-    session: int                   # index into the sessions
-    index: int                     # step index in its session
+
+    session: int  # index into the sessions
+    index: int  # step index in its session
     conditions: Conditions
     measured_flow_lpm: float
     waves: tuple[MeasuredWave, ...] = ()
@@ -65,8 +69,8 @@ class FitStep:
 @dataclass(frozen=True)
 class FitData:
     steps: tuple[FitStep, ...]
-    params: Params                 # what the sessions ran with (their stored parameter file)
-    param_text: str | None         # that file's text (the base of the fitted file)
+    params: Params  # what the sessions ran with (their stored parameter file)
+    param_text: str | None  # that file's text (the base of the fitted file)
     sessions: tuple[SessionRef, ...]
 
 
@@ -78,19 +82,24 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def _measured_waves(session: Any, point: StepPoint, channels: Sequence[str]) -> tuple[MeasuredWave, ...]:
+def _measured_waves(
+    session: Any, point: StepPoint, channels: Sequence[str]
+) -> tuple[MeasuredWave, ...]:
     t_end = point.measured.get("t_end_s", math.nan)
     out = []
     for ch in channels:
         try:
             c = session.channel(point.index, ch)
         except KeyError:
-            raise FitError(f"{session.path}: step {point.index} has no '{ch}' channel "
-                           f"(needed by --waveforms)") from None
+            raise FitError(
+                f"{session.path}: step {point.index} has no '{ch}' channel (needed by --waveforms)"
+            ) from None
         # the measure window the runner recorded (the last step's group runs on to the safe
         # state, so its t_end_s is later); older sessions: the measure_s before the step's end
-        t0, t1 = measure_window_s(point, t_end if math.isfinite(t_end) else
-                                  (float(c.time[-1]) if c.time.size else math.nan))
+        t0, t1 = measure_window_s(
+            point,
+            t_end if math.isfinite(t_end) else (float(c.time[-1]) if c.time.size else math.nan),
+        )
         t_ramp = t0 - point.lead_s
         sel = c.valid & np.isfinite(c.value) & (c.time >= t0) & (c.time <= t1)
         t, v = c.time[sel] - t_ramp, c.value[sel]
@@ -98,17 +107,23 @@ def _measured_waves(session: Any, point: StepPoint, channels: Sequence[str]) -> 
             k = np.linspace(0, t.size - 1, MAX_WAVE_SAMPLES).round().astype(int)
             t, v = t[k], v[k]
         if t.size < 8:
-            raise FitError(f"{session.path}: step {point.index}: only {t.size} valid '{ch}' "
-                           f"samples in the measure window (--waveforms needs some)")
+            raise FitError(
+                f"{session.path}: step {point.index}: only {t.size} valid '{ch}' "
+                f"samples in the measure window (--waveforms needs some)"
+            )
         out.append(MeasuredWave(ch, c.units, np.ascontiguousarray(t), np.ascontiguousarray(v)))
     return tuple(out)
 
 
-def load_sessions(paths: Sequence[str | os.PathLike], waveforms: bool = False,
-                  channels: Sequence[str] = WAVEFORM_CHANNELS) -> FitData:
+def load_sessions(
+    paths: Sequence[str | os.PathLike],
+    waveforms: bool = False,
+    channels: Sequence[str] = WAVEFORM_CHANNELS,
+) -> FitData:
     """The completed steps of every session with a finite measured flow, the sessions' model
     parameters (they must agree) and each file's SHA-256."""
     from rig import session as S
+
     steps: list[FitStep] = []
     refs: list[SessionRef] = []
     params: Params | None = None
@@ -124,7 +139,7 @@ def load_sessions(paths: Sequence[str | os.PathLike], waveforms: bool = False,
         except (OSError, ValueError) as e:
             raise FitError(f"{path}: not a meha-rig session file ({e})") from None
         try:
-            sess.check()          # a damaged file fails here, before any model runs
+            sess.check()  # a damaged file fails here, before any model runs
         except S.SessionFileError as e:
             sess.close()
             raise FitError(str(e)) from None
@@ -138,8 +153,10 @@ def load_sessions(paths: Sequence[str | os.PathLike], waveforms: bool = False,
                 params, text = p, sess.files.get("parameters.yaml")
             elif p != params:
                 diff = sorted(n for n, v in p.as_dict().items() if getattr(params, n) != v)
-                raise FitError(f"{path}: ran with other model parameters than {paths[0]} "
-                               f"(differ: {', '.join(diff)}); fit such sessions separately")
+                raise FitError(
+                    f"{path}: ran with other model parameters than {paths[0]} "
+                    f"(differ: {', '.join(diff)}); fit such sessions separately"
+                )
             used = 0
             for pt in points:
                 q = pt.measured.get("flow_lpm", math.nan)

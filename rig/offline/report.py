@@ -28,38 +28,133 @@ The report's rooms, their names importable from here: `report_data` (the typed d
 `report_sessions` (reading a session: provenance, series, measure windows), `report_build` (the
 model runs and the data assembly), `report_json`, `report_figures` and `report_html`.
 """
+
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from rig.offline.report_build import (Plan, build_report, default_steps, drive_phase, has_twin,
-                                      offline_pairs, plan_tasks, rereference, residual_stats,
-                                      twin_pairs)
-from rig.offline.report_data import (AXIS_LABELS, CHANNEL_UNITS, CHANNELS, ERROR_MIN_LPM,
-                                     FLOW_METER_TAU_S, FULL, HIDDEN_EVENTS, PARAMS, RELATIVE,
-                                     SETPOINTS, UNIT_KEY, VARIANT_LABELS, Options, Provenance,
-                                     Report, ReportError, Series, SessionReport, Stats,
-                                     StepReport, Waveform, Window, flow_error_pct)
-from rig.offline.report_figures import (AXIS_SCALE, WAVE_CYCLES, WAVE_PANELS, fig_ablation,
-                                        fig_error, fig_sweep, fig_waveform)
+from rig.offline.report_build import (
+    Plan,
+    build_report,
+    default_steps,
+    drive_phase,
+    has_twin,
+    offline_pairs,
+    plan_tasks,
+    rereference,
+    residual_stats,
+    twin_pairs,
+)
+from rig.offline.report_data import (
+    AXIS_LABELS,
+    CHANNEL_UNITS,
+    CHANNELS,
+    ERROR_MIN_LPM,
+    FLOW_METER_TAU_S,
+    FULL,
+    HIDDEN_EVENTS,
+    PARAMS,
+    RELATIVE,
+    SETPOINTS,
+    UNIT_KEY,
+    VARIANT_LABELS,
+    Options,
+    Provenance,
+    Report,
+    ReportError,
+    Series,
+    SessionReport,
+    Stats,
+    StepReport,
+    Waveform,
+    Window,
+    flow_error_pct,
+)
+from rig.offline.report_figures import (
+    AXIS_SCALE,
+    WAVE_CYCLES,
+    WAVE_PANELS,
+    fig_ablation,
+    fig_error,
+    fig_sweep,
+    fig_waveform,
+)
 from rig.offline.report_html import AXIS_FIGS, CSS, LOAD_SCRIPT, report_html
 from rig.offline.report_json import report_json, step_json, variant_summary
-from rig.offline.report_sessions import (SeriesReader, cycles_of, drive_off_s, group_key,
-                                         group_label, measure_window, open_session, provenance,
-                                         step_overhead_s, swept_axis)
+from rig.offline.report_sessions import (
+    SeriesReader,
+    cycles_of,
+    drive_off_s,
+    group_key,
+    group_label,
+    measure_window,
+    open_session,
+    provenance,
+    step_overhead_s,
+    swept_axis,
+)
 
-__all__ = ["SETPOINTS", "AXIS_LABELS", "AXIS_SCALE", "AXIS_FIGS", "CHANNELS", "CHANNEL_UNITS",
-           "UNIT_KEY", "RELATIVE", "WAVE_PANELS", "WAVE_CYCLES", "FLOW_METER_TAU_S",
-           "ERROR_MIN_LPM", "FULL", "PARAMS", "VARIANT_LABELS", "HIDDEN_EVENTS", "ReportError",
-           "Options", "Window", "Stats", "Series", "Waveform", "StepReport", "Provenance",
-           "SessionReport", "Report", "flow_error_pct", "open_session", "provenance",
-           "swept_axis", "group_key", "group_label", "SeriesReader", "step_overhead_s",
-           "measure_window", "drive_off_s", "cycles_of", "Plan", "has_twin", "default_steps",
-           "drive_phase", "plan_tasks", "residual_stats", "twin_pairs", "offline_pairs",
-           "rereference", "build_report", "report_json", "step_json", "variant_summary",
-           "fig_sweep", "fig_error", "fig_ablation", "fig_waveform", "CSS", "LOAD_SCRIPT",
-           "report_html", "write_report"]
+__all__ = [
+    "SETPOINTS",
+    "AXIS_LABELS",
+    "AXIS_SCALE",
+    "AXIS_FIGS",
+    "CHANNELS",
+    "CHANNEL_UNITS",
+    "UNIT_KEY",
+    "RELATIVE",
+    "WAVE_PANELS",
+    "WAVE_CYCLES",
+    "FLOW_METER_TAU_S",
+    "ERROR_MIN_LPM",
+    "FULL",
+    "PARAMS",
+    "VARIANT_LABELS",
+    "HIDDEN_EVENTS",
+    "ReportError",
+    "Options",
+    "Window",
+    "Stats",
+    "Series",
+    "Waveform",
+    "StepReport",
+    "Provenance",
+    "SessionReport",
+    "Report",
+    "flow_error_pct",
+    "open_session",
+    "provenance",
+    "swept_axis",
+    "group_key",
+    "group_label",
+    "SeriesReader",
+    "step_overhead_s",
+    "measure_window",
+    "drive_off_s",
+    "cycles_of",
+    "Plan",
+    "has_twin",
+    "default_steps",
+    "drive_phase",
+    "plan_tasks",
+    "residual_stats",
+    "twin_pairs",
+    "offline_pairs",
+    "rereference",
+    "build_report",
+    "report_json",
+    "step_json",
+    "variant_summary",
+    "fig_sweep",
+    "fig_error",
+    "fig_ablation",
+    "fig_waveform",
+    "CSS",
+    "LOAD_SCRIPT",
+    "report_html",
+    "write_report",
+]
 
 
 def write_report(rep: Report, out: str | Path) -> tuple[Path, Path]:
@@ -67,7 +162,8 @@ def write_report(rep: Report, out: str | Path) -> tuple[Path, Path]:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     js = out.with_suffix(".json")
-    from rig.session.outfiles import replace_file      # never written through a symlink at either name
+    from rig.session.outfiles import replace_file  # never written through a symlink at either name
+
     replace_file(js, json.dumps(report_json(rep), indent=1, allow_nan=False) + "\n")
     replace_file(out, report_html(rep))
     return out, js

@@ -3,6 +3,7 @@ points of every variant, and waveform re-simulations for sessions without the li
 measured and model series paired per step and channel, their residual statistics, and the
 `Report` built from the runs' results (`build_report`).
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -14,20 +15,51 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from rig.offline.executor import ABLATIONS, Job, StepPoint, WaveJob, job_for, session_params, session_points
-from rig.offline.report_data import (CHANNEL_UNITS, CHANNELS, FLOW_METER_TAU_S, FULL, PARAMS,
-                                     RELATIVE, Options, Report, ReportError, Series, SessionReport,
-                                     Stats, StepReport, Waveform, Window)
-from rig.offline.report_sessions import (SeriesReader, cycles_of, iso_utc, measure_window,
-                                         provenance, step_overhead_s, swept_axis)
+from rig.offline.executor import (
+    ABLATIONS,
+    Job,
+    StepPoint,
+    WaveJob,
+    job_for,
+    session_params,
+    session_points,
+)
+from rig.offline.report_data import (
+    CHANNEL_UNITS,
+    CHANNELS,
+    FLOW_METER_TAU_S,
+    FULL,
+    PARAMS,
+    RELATIVE,
+    Options,
+    Report,
+    ReportError,
+    Series,
+    SessionReport,
+    Stats,
+    StepReport,
+    Waveform,
+    Window,
+)
+from rig.offline.report_sessions import (
+    SeriesReader,
+    cycles_of,
+    iso_utc,
+    measure_window,
+    provenance,
+    step_overhead_s,
+    swept_axis,
+)
 
 # -- model runs ----------------------------------------------------------------------------------------
+
 
 @dataclass
 class Plan:
     """Every model run of a report, and what each one is for."""
+
     tasks: list[Job | WaveJob] = field(default_factory=list)
-    keys: list[tuple[int, int, str]] = field(default_factory=list)   # (session, step, variant)
+    keys: list[tuple[int, int, str]] = field(default_factory=list)  # (session, step, variant)
     variants: list[str] = field(default_factory=list)
     windows: dict[tuple[int, int], Window] = field(default_factory=dict)
     wave_steps: dict[int, list[int]] = field(default_factory=dict)
@@ -48,12 +80,15 @@ def default_steps(indices: Sequence[int]) -> list[int]:
     return sorted(set(pick))
 
 
-def drive_phase(reader: SeriesReader, p: StepPoint, w: Window, params: Any) -> tuple[float, bool, str]:
+def drive_phase(
+    reader: SeriesReader, p: StepPoint, w: Window, params: Any
+) -> tuple[float, bool, str]:
     """The generator's phase from the measured coil current's fundamental (least squares over up
     to 10 cycles at the window's start) minus the model amplifier's lag arg G(j 2 pi f), eq 1 —
     as the live twin does. -> (phase, aligned, how)."""
     from model.electromagnetic import amplifier_response
     from rig.live.twin import fundamental_phase
+
     f = p.conditions.frequency_hz
     if f <= 0:
         return 0.0, True, "no drive"
@@ -64,8 +99,11 @@ def drive_phase(reader: SeriesReader, p: StepPoint, w: Window, params: Any) -> t
     phi_i, amp = fundamental_phase(ser.t[ok], ser.v[ok], f)
     if not amp > 0:
         return 0.0, False, "not phase-aligned (no coil current fundamental)"
-    lag = float(np.angle(amplifier_response(f, params.K, 2 * math.pi * params.fn_amp,
-                                            params.zeta, params.T_lead)))
+    lag = float(
+        np.angle(
+            amplifier_response(f, params.K, 2 * math.pi * params.fn_amp, params.zeta, params.T_lead)
+        )
+    )
     return phi_i - lag, True, "phase-aligned to the measured coil current's fundamental"
 
 
@@ -74,6 +112,7 @@ def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
     ablations and the --params model (operating points), and for sessions recorded without the
     live twin a waveform re-simulation of every completed step (residuals need them)."""
     from model import Model
+
     plan = Plan()
     plan.variants = [FULL] + (list(ABLATIONS) if options.ablations else [])
     alt = None
@@ -89,7 +128,7 @@ def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
             params = session_params(s)
             if options.params_file:
                 alt = session_params(s, options.params_file)
-        except Exception as e:                   # noqa: BLE001 - OfflineError, named
+        except Exception as e:  # noqa: BLE001 - OfflineError, named
             raise ReportError(f"{e}") from None
         reader = SeriesReader(s)
         safe_t = [float(e["t_s"]) for _, e in s.events.iterrows() if e["kind"] == "safe_state"]
@@ -98,8 +137,14 @@ def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
         indices = [p.index for p in points]
         want = list(options.steps) if options.steps is not None else default_steps(indices)
         missing = [i for i in want if i not in indices]
-        plan.notes[k] = ([f"--steps {', '.join(map(str, missing))}: not completed steps of this "
-                          f"session, no waveform"] if missing else [])
+        plan.notes[k] = (
+            [
+                f"--steps {', '.join(map(str, missing))}: not completed steps of this "
+                f"session, no waveform"
+            ]
+            if missing
+            else []
+        )
         plan.wave_steps[k] = [i for i in want if i in indices]
         twin = has_twin(s)
         overhead = step_overhead_s(points, last_ran)
@@ -119,13 +164,21 @@ def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
                 phase, aligned, how = drive_phase(reader, p, w, params)
                 plan.phase[(k, p.index)] = (phase, aligned, how)
                 settle, _ = Model.default_timing(p.conditions.frequency_hz)
-                plan.tasks.append(WaveJob(params=params, conditions=p.conditions,
-                                          t0_s=w.t0_s - settle, t1_s=w.t1_s, phase_rad=phase))
+                plan.tasks.append(
+                    WaveJob(
+                        params=params,
+                        conditions=p.conditions,
+                        t0_s=w.t0_s - settle,
+                        t1_s=w.t1_s,
+                        phase_rad=phase,
+                    )
+                )
                 plan.keys.append((k, p.index, "wave"))
     return plan
 
 
 # -- statistics ----------------------------------------------------------------------------------------
+
 
 def residual_stats(res: np.ndarray, measured: np.ndarray, units: str) -> Stats:
     """bias, RMSE, NRMSE (by the measured range, %) and R^2 over the samples where both exist."""
@@ -137,14 +190,20 @@ def residual_stats(res: np.ndarray, measured: np.ndarray, units: str) -> Stats:
     mse = float(np.mean(r * r))
     rng = float(np.ptp(m))
     var = float(np.var(m))
-    return Stats(units, n, float(np.mean(r)), math.sqrt(mse),
-                 100.0 * math.sqrt(mse) / rng if rng > 0 else math.nan,
-                 1.0 - mse / var if var > 0 else math.nan)
+    return Stats(
+        units,
+        n,
+        float(np.mean(r)),
+        math.sqrt(mse),
+        100.0 * math.sqrt(mse) / rng if rng > 0 else math.nan,
+        1.0 - mse / var if var > 0 else math.nan,
+    )
 
 
 def _meter_lag(t: np.ndarray, q: np.ndarray, tau: float = FLOW_METER_TAU_S) -> np.ndarray:
     """The flow meter's damping (first-order lag) on the model's instantaneous flow."""
     from scipy.signal import lfilter
+
     if q.size < 2 or tau <= 0:
         return q
     a = math.exp(-float(t[1] - t[0]) / tau)
@@ -166,8 +225,9 @@ def twin_pairs(reader: SeriesReader, i: int, ch: str, w: Window) -> tuple[Series
     return Series(m.t[:n], m.v[:n] + r.v[:n]), Series(m.t[:n], m.v[:n])
 
 
-def offline_pairs(reader: SeriesReader, i: int, ch: str, w: Window,
-                  wave: dict[str, Any]) -> tuple[Series, Series]:
+def offline_pairs(
+    reader: SeriesReader, i: int, ch: str, w: Window, wave: dict[str, Any]
+) -> tuple[Series, Series]:
     """(measured, model) with the offline re-simulation interpolated at the measured times."""
     meas = reader.window(i, ch, "channels", w.t0_s, w.t1_s)
     sig = np.asarray(wave["signals"][ch], float)
@@ -190,8 +250,10 @@ def rereference(meas: Series, mod: Series) -> Series:
 
 # -- the report --------------------------------------------------------------------------------------
 
-def _step_pairs(reader: SeriesReader, p: StepPoint, w: Window, twin: bool,
-                wave: dict[str, Any] | None) -> dict[str, tuple[Series, Series]]:
+
+def _step_pairs(
+    reader: SeriesReader, p: StepPoint, w: Window, twin: bool, wave: dict[str, Any] | None
+) -> dict[str, tuple[Series, Series]]:
     """(measured, model) of every channel with both in the step's window: the live twin's stored
     series, or the offline re-simulation `wave` (None: not run); x_L re-referenced."""
     pairs = {}
@@ -210,22 +272,29 @@ def _step_pairs(reader: SeriesReader, p: StepPoint, w: Window, twin: bool,
     return pairs
 
 
-def _waveform(p: StepPoint, w: Window, k: int, plan: Plan, twin: bool,
-              pairs: dict[str, tuple[Series, Series]]) -> Waveform:
+def _waveform(
+    p: StepPoint, w: Window, k: int, plan: Plan, twin: bool, pairs: dict[str, tuple[Series, Series]]
+) -> Waveform:
     if twin:
         how = "live twin (stored /steps/NNN/model), phase-aligned by the twin to the measured coil current"
         aligned = True
     else:
         _, aligned, how = plan.phase.get((k, p.index), (0.0, False, "not phase-aligned"))
         how = f"offline re-simulation (model.Model, model.SineDrive), {how}"
-    return Waveform(index=p.index, source="live twin" if twin else "offline re-simulation",
-                    phase_aligned=aligned, note=how, window=w,
-                    measured={c: a for c, (a, _) in pairs.items()},
-                    model={c: b for c, (_, b) in pairs.items()})
+    return Waveform(
+        index=p.index,
+        source="live twin" if twin else "offline re-simulation",
+        phase_aligned=aligned,
+        note=how,
+        window=w,
+        measured={c: a for c, (a, _) in pairs.items()},
+        model={c: b for c, (_, b) in pairs.items()},
+    )
 
 
-def _session_report(k: int, s: Any, plan: Plan, by_key: dict[tuple[int, int, str], dict[str, Any]]
-                    ) -> SessionReport:
+def _session_report(
+    k: int, s: Any, plan: Plan, by_key: dict[tuple[int, int, str], dict[str, Any]]
+) -> SessionReport:
     prov = provenance(s)
     points = session_points(s)
     axis = swept_axis(points)
@@ -255,27 +324,48 @@ def _session_report(k: int, s: Any, plan: Plan, by_key: dict[tuple[int, int, str
     overall = {}
     for ch, parts in pooled.items():
         if parts:
-            overall[ch] = residual_stats(np.concatenate([a for a, _ in parts]),
-                                         np.concatenate([b for _, b in parts]),
-                                         CHANNEL_UNITS[ch])
-    src = ("live twin: the session's stored model series (/steps/NNN/model, /residual)" if twin
-           else "offline re-simulation of every completed step (the session has no live-twin "
-                "series: recorded with --no-twin)")
+            overall[ch] = residual_stats(
+                np.concatenate([a for a, _ in parts]),
+                np.concatenate([b for _, b in parts]),
+                CHANNEL_UNITS[ch],
+            )
+    src = (
+        "live twin: the session's stored model series (/steps/NNN/model, /residual)"
+        if twin
+        else "offline re-simulation of every completed step (the session has no live-twin "
+        "series: recorded with --no-twin)"
+    )
     notes = list(plan.notes.get(k, []))
     if any(sr.window.estimated for sr in steps):
-        notes.append("the last step's measure window is estimated: it ends where the measured "
-                     "coil current stops (the session has no live-twin series to mark it)")
-    return SessionReport(provenance=prov, axis=axis, steps=steps, overall=overall,
-                         residual_source=src, waveforms=waves, notes=notes)
+        notes.append(
+            "the last step's measure window is estimated: it ends where the measured "
+            "coil current stops (the session has no live-twin series to mark it)"
+        )
+    return SessionReport(
+        provenance=prov,
+        axis=axis,
+        steps=steps,
+        overall=overall,
+        residual_source=src,
+        waveforms=waves,
+        notes=notes,
+    )
 
 
-def build_report(sessions: Sequence[Any], plan: Plan, results: Sequence[dict[str, Any]],
-                 options: Options) -> Report:
+def build_report(
+    sessions: Sequence[Any], plan: Plan, results: Sequence[dict[str, Any]], options: Options
+) -> Report:
     """The report of `sessions` from the model runs of `plan` (`results` in its order)."""
     from rig import session as S
+
     by_key = dict(zip(plan.keys, results))
     out = [_session_report(k, s, plan, by_key) for k, s in enumerate(sessions)]
-    return Report(sessions=out, variants=list(plan.variants), params_file=options.params_file,
-                  params_sha256=plan.params_sha256,
-                  generated_utc=iso_utc(_dt.datetime.now(_dt.timezone.utc)),
-                  package_version=S.package_version(), git_commit=S.git_commit())
+    return Report(
+        sessions=out,
+        variants=list(plan.variants),
+        params_file=options.params_file,
+        params_sha256=plan.params_sha256,
+        generated_utc=iso_utc(_dt.datetime.now(_dt.timezone.utc)),
+        package_version=S.package_version(),
+        git_commit=S.git_commit(),
+    )

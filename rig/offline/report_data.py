@@ -2,6 +2,7 @@
 series and waveforms, the per-step, per-session and whole report (`Report`), and the vocabulary
 the rest of the report shares (channels, setpoints, model variants).
 """
+
 from __future__ import annotations
 
 import math
@@ -14,22 +15,39 @@ from rig.offline.executor import StepPoint
 
 #: setpoints in the order a tie for the swept axis is broken
 SETPOINTS = ("frequency_hz", "load_kg", "vpp_v", "accumulator_pa", "bias_v")
-AXIS_LABELS = {"frequency_hz": "Frequency (Hz)", "load_kg": "Load (kg)",
-               "vpp_v": "Driving voltage (Vpp)", "accumulator_pa": "Accumulator pressure (MPa)",
-               "bias_v": "Bias voltage (V)"}
+AXIS_LABELS = {
+    "frequency_hz": "Frequency (Hz)",
+    "load_kg": "Load (kg)",
+    "vpp_v": "Driving voltage (Vpp)",
+    "accumulator_pa": "Accumulator pressure (MPa)",
+    "bias_v": "Bias voltage (V)",
+}
 #: residual channels (measured name) and the units of each
 CHANNELS = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i_coil", "flow")
-CHANNEL_UNITS = {"p_ch": "Pa", "p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "x_L": "m",
-                 "v_L": "m/s", "i_coil": "A", "flow": "m^3/s"}
+CHANNEL_UNITS = {
+    "p_ch": "Pa",
+    "p_h": "Pa",
+    "p_l": "Pa",
+    "p_acc": "Pa",
+    "x_L": "m",
+    "v_L": "m/s",
+    "i_coil": "A",
+    "flow": "m^3/s",
+}
 UNIT_KEY = {"Pa": "Pa", "A": "A", "m": "m", "m/s": "m_s", "m^3/s": "m3_s"}
-RELATIVE = {"x_L"}                     # compared as displacement from the first sample
-FLOW_METER_TAU_S = 0.05                # the flow meter's first-order lag (rig.live.twin.TwinCore default)
-ERROR_MIN_LPM = 0.02                   # no percentage error below this model flow
+RELATIVE = {"x_L"}  # compared as displacement from the first sample
+FLOW_METER_TAU_S = 0.05  # the flow meter's first-order lag (rig.live.twin.TwinCore default)
+ERROR_MIN_LPM = 0.02  # no percentage error below this model flow
 FULL, PARAMS = "full", "params"
-VARIANT_LABELS = {FULL: "full model", "eddy": "no eddy current", "inertance": "no fluid inertance",
-                  "bulk": "constant bulk modulus", "prestress": "constant pre-stress",
-                  PARAMS: "model with --params"}
-HIDDEN_EVENTS = {"residual_windows"}   # bulky per-window rows (JSON, kept whole in the file)
+VARIANT_LABELS = {
+    FULL: "full model",
+    "eddy": "no eddy current",
+    "inertance": "no fluid inertance",
+    "bulk": "constant bulk modulus",
+    "prestress": "constant pre-stress",
+    PARAMS: "model with --params",
+}
+HIDDEN_EVENTS = {"residual_windows"}  # bulky per-window rows (JSON, kept whole in the file)
 
 
 class ReportError(RuntimeError):
@@ -38,7 +56,7 @@ class ReportError(RuntimeError):
 
 @dataclass(frozen=True)
 class Options:
-    steps: tuple[int, ...] | None = None       # waveform steps; None: first, middle, last
+    steps: tuple[int, ...] | None = None  # waveform steps; None: first, middle, last
     params_file: str | None = None
     ablations: bool = True
 
@@ -46,6 +64,7 @@ class Options:
 @dataclass(frozen=True)
 class Window:
     """A step's measure window on the rig clock [s]; `estimated` when its end had to be guessed."""
+
     t0_s: float
     t1_s: float
     estimated: bool = False
@@ -54,6 +73,7 @@ class Window:
 @dataclass(frozen=True)
 class Stats:
     """Residual statistics of one channel over some samples (SI units of the channel)."""
+
     units: str
     n: int
     bias: float
@@ -63,13 +83,19 @@ class Stats:
 
     def as_dict(self) -> dict[str, Any]:
         u = UNIT_KEY.get(self.units, self.units.replace("/", "_").replace("^", ""))
-        return {f"bias_{u}": self.bias, f"rmse_{u}": self.rmse, "nrmse_pct": self.nrmse_pct,
-                "r2": self.r2, "n_samples": self.n}
+        return {
+            f"bias_{u}": self.bias,
+            f"rmse_{u}": self.rmse,
+            "nrmse_pct": self.nrmse_pct,
+            "r2": self.r2,
+            "n_samples": self.n,
+        }
 
 
 @dataclass
 class Series:
     """Samples of one channel (t [s], value SI), NaN where not valid."""
+
     t: np.ndarray
     v: np.ndarray
 
@@ -77,8 +103,9 @@ class Series:
 @dataclass
 class Waveform:
     """Measured and model series of one step in its measure window."""
+
     index: int
-    source: str                      # "live twin" or "offline re-simulation"
+    source: str  # "live twin" or "offline re-simulation"
     phase_aligned: bool
     note: str
     window: Window
@@ -90,13 +117,14 @@ class Waveform:
 class StepReport:
     point: StepPoint
     window: Window
-    flows_lpm: dict[str, float] = field(default_factory=dict)    # variant -> model flow
+    flows_lpm: dict[str, float] = field(default_factory=dict)  # variant -> model flow
     steady: dict[str, bool] = field(default_factory=dict)
     residuals: dict[str, Stats] = field(default_factory=dict)
 
     def error_pct(self, variant: str) -> float:
-        return flow_error_pct(self.point.measured.get("flow_lpm", math.nan),
-                              self.flows_lpm.get(variant, math.nan))
+        return flow_error_pct(
+            self.point.measured.get("flow_lpm", math.nan), self.flows_lpm.get(variant, math.nan)
+        )
 
 
 @dataclass
@@ -118,8 +146,8 @@ class Provenance:
     rig: str
     simulated: bool | None
     fast: bool | None
-    files: dict[str, dict[str, Any]]            # /meta file -> sha256, bytes, verified
-    stopped_at: dict[str, Any] | None           # an unfinished session: where and why
+    files: dict[str, dict[str, Any]]  # /meta file -> sha256, bytes, verified
+    stopped_at: dict[str, Any] | None  # an unfinished session: where and why
     events: list[dict[str, Any]]
 
 
@@ -149,7 +177,10 @@ class Report:
 
 
 def flow_error_pct(measured_lpm: float, model_lpm: float) -> float:
-    if not (math.isfinite(measured_lpm) and math.isfinite(model_lpm)) or abs(model_lpm) < ERROR_MIN_LPM:
+    if (
+        not (math.isfinite(measured_lpm) and math.isfinite(model_lpm))
+        or abs(model_lpm) < ERROR_MIN_LPM
+    ):
         return math.nan
     return 100.0 * (measured_lpm - model_lpm) / abs(model_lpm)
 

@@ -2,6 +2,7 @@
 swept variable (Figs 3-7), its error (Fig 9), every model variant (Figs 8-9) and the waveform
 overlays of measured against model.
 """
+
 from __future__ import annotations
 
 import base64
@@ -11,20 +12,34 @@ from typing import Sequence
 
 import numpy as np
 
-from rig.offline.report_data import (AXIS_LABELS, FULL, PARAMS, VARIANT_LABELS, SessionReport,
-                                     StepReport, Waveform, num)
+from rig.offline.report_data import (
+    AXIS_LABELS,
+    FULL,
+    PARAMS,
+    VARIANT_LABELS,
+    SessionReport,
+    StepReport,
+    Waveform,
+    num,
+)
 from rig.offline.report_sessions import group_key, group_label
 
-AXIS_SCALE = {"accumulator_pa": 1e-6}          # SI -> plotted unit (MPa); others 1
-WAVE_PANELS = (("p_ch", 1e-6, "p_ch (MPa)"), ("p_h", 1e-6, "p_h (MPa)"),
-               ("i_coil", 1.0, "i_coil (A)"), ("x_L", 1e3, "x_L (mm)"))
-WAVE_CYCLES = 5                        # pump cycles shown in the waveform overlays
+AXIS_SCALE = {"accumulator_pa": 1e-6}  # SI -> plotted unit (MPa); others 1
+WAVE_PANELS = (
+    ("p_ch", 1e-6, "p_ch (MPa)"),
+    ("p_h", 1e-6, "p_h (MPa)"),
+    ("i_coil", 1.0, "i_coil (A)"),
+    ("x_L", 1e3, "x_L (mm)"),
+)
+WAVE_CYCLES = 5  # pump cycles shown in the waveform overlays
 
 
 def _plt():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -43,9 +58,14 @@ def _png(fig, dpi: int = 90) -> str:
 
 
 MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
-VARIANT_STYLE = {FULL: ("tab:red", "-"), "eddy": ("tab:blue", "--"),
-                 "inertance": ("tab:green", "-."), "bulk": ("tab:purple", ":"),
-                 "prestress": ("tab:orange", (0, (5, 1, 1, 1))), PARAMS: ("black", "--")}
+VARIANT_STYLE = {
+    FULL: ("tab:red", "-"),
+    "eddy": ("tab:blue", "--"),
+    "inertance": ("tab:green", "-."),
+    "bulk": ("tab:purple", ":"),
+    "prestress": ("tab:orange", (0, (5, 1, 1, 1))),
+    PARAMS: ("black", "--"),
+}
 
 
 def _curves(sr: SessionReport) -> list[tuple[str, list[StepReport]]]:
@@ -70,13 +90,19 @@ def _each_curve(plt, sessions: Sequence[SessionReport], axis: str, multi: bool):
     n = 0
     for si, sr in enumerate(sessions):
         for label, ss in _curves(sr):
-            yield (si, colours[n % len(colours)], f"{sr.provenance.name}: {label}" if multi else label,
-                   ss, [_x(s, axis) for s in ss])
+            yield (
+                si,
+                colours[n % len(colours)],
+                f"{sr.provenance.name}: {label}" if multi else label,
+                ss,
+                [_x(s, axis) for s in ss],
+            )
             n += 1
 
 
-def fig_sweep(sessions: Sequence[SessionReport], axis: str, variants: Sequence[str],
-              multi: bool) -> str:
+def fig_sweep(
+    sessions: Sequence[SessionReport], axis: str, variants: Sequence[str], multi: bool
+) -> str:
     """Flow against the swept variable: measured (markers) and model (lines), one curve per
     session and group of the other setpoints (Figs 3-7)."""
     plt = _plt()
@@ -84,13 +110,31 @@ def fig_sweep(sessions: Sequence[SessionReport], axis: str, variants: Sequence[s
     n = 0
     for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
         n += 1
-        ax.plot(x, [num(s.point.measured, "flow_lpm") for s in ss], MARKERS[si % len(MARKERS)],
-                color=c, markersize=5, label=f"{lab} measured")
-        ax.plot(x, [s.flows_lpm.get(FULL, math.nan) for s in ss], "-", color=c, linewidth=1.2,
-                label=f"{lab} model")
+        ax.plot(
+            x,
+            [num(s.point.measured, "flow_lpm") for s in ss],
+            MARKERS[si % len(MARKERS)],
+            color=c,
+            markersize=5,
+            label=f"{lab} measured",
+        )
+        ax.plot(
+            x,
+            [s.flows_lpm.get(FULL, math.nan) for s in ss],
+            "-",
+            color=c,
+            linewidth=1.2,
+            label=f"{lab} model",
+        )
         if PARAMS in variants:
-            ax.plot(x, [s.flows_lpm.get(PARAMS, math.nan) for s in ss], "--", color=c,
-                    linewidth=1.0, label=f"{lab} model (--params)")
+            ax.plot(
+                x,
+                [s.flows_lpm.get(PARAMS, math.nan) for s in ss],
+                "--",
+                color=c,
+                linewidth=1.0,
+                label=f"{lab} model (--params)",
+            )
     _style(ax, AXIS_LABELS[axis], "Flow rate (L min$^{-1}$)")
     ax.set_ylim(bottom=0)
     ax.legend(frameon=False, fontsize=6.5, ncol=2 if n > 4 else 1)
@@ -98,19 +142,32 @@ def fig_sweep(sessions: Sequence[SessionReport], axis: str, variants: Sequence[s
     return _png(fig)
 
 
-def fig_error(sessions: Sequence[SessionReport], axis: str, variants: Sequence[str],
-              multi: bool) -> str:
+def fig_error(
+    sessions: Sequence[SessionReport], axis: str, variants: Sequence[str], multi: bool
+) -> str:
     """Flow error (measured - model)/model against the swept variable (Fig 9)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
     n = 0
     for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
         n += 1
-        ax.plot(x, [s.error_pct(FULL) for s in ss], "-" + MARKERS[si % len(MARKERS)], color=c,
-                markersize=4, label=lab)
+        ax.plot(
+            x,
+            [s.error_pct(FULL) for s in ss],
+            "-" + MARKERS[si % len(MARKERS)],
+            color=c,
+            markersize=4,
+            label=lab,
+        )
         if PARAMS in variants:
-            ax.plot(x, [s.error_pct(PARAMS) for s in ss], "--", color=c, linewidth=1.0,
-                    label=f"{lab} (--params)")
+            ax.plot(
+                x,
+                [s.error_pct(PARAMS) for s in ss],
+                "--",
+                color=c,
+                linewidth=1.0,
+                label=f"{lab} (--params)",
+            )
     ax.axhline(0.0, color="0.5", linewidth=0.8)
     _style(ax, AXIS_LABELS[axis], "Flow rate error (%)")
     ax.legend(frameon=False, fontsize=6.5, ncol=2 if n > 4 else 1)
@@ -128,12 +185,20 @@ def fig_ablation(sr: SessionReport, variants: Sequence[str], error: bool) -> str
     for ax, (label, ss) in zip(axes.flat, curves):
         x = [_x(s, sr.axis) for s in ss]
         if not error:
-            ax.plot(x, [num(s.point.measured, "flow_lpm") for s in ss], "ko", markersize=4,
-                    markerfacecolor="none", label="measured")
+            ax.plot(
+                x,
+                [num(s.point.measured, "flow_lpm") for s in ss],
+                "ko",
+                markersize=4,
+                markerfacecolor="none",
+                label="measured",
+            )
         for v in variants:
             col, ls = VARIANT_STYLE[v]
             y = [s.error_pct(v) if error else s.flows_lpm.get(v, math.nan) for s in ss]
-            ax.plot(x, y, color=col, linestyle=ls, marker=".", linewidth=1.1, label=VARIANT_LABELS[v])
+            ax.plot(
+                x, y, color=col, linestyle=ls, marker=".", linewidth=1.1, label=VARIANT_LABELS[v]
+            )
         if error:
             ax.axhline(0.0, color="0.5", linewidth=0.8)
         _style(ax, AXIS_LABELS[sr.axis], "Flow error (%)" if error else "Flow (L min$^{-1}$)")
@@ -141,7 +206,7 @@ def fig_ablation(sr: SessionReport, variants: Sequence[str], error: bool) -> str
         ax.xaxis.label.set_size(8)
         ax.yaxis.label.set_size(8)
         ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(curves):]:
+    for ax in list(axes.flat)[len(curves) :]:
         ax.set_visible(False)
     axes.flat[0].legend(frameon=False, fontsize=6)
     fig.tight_layout()
@@ -160,15 +225,15 @@ def fig_waveform(w: Waveform, frequency_hz: float) -> str:
     measure window)."""
     plt = _plt()
     panels = [p for p in WAVE_PANELS if p[0] in w.measured]
-    fig, axes = plt.subplots(len(panels), 1, figsize=(6.4, 1.55 * len(panels) + 0.5),
-                             squeeze=False)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(6.4, 1.55 * len(panels) + 0.5), squeeze=False)
     t1 = w.window.t1_s
     t0 = t1 - WAVE_CYCLES / frequency_hz if frequency_hz > 0 else w.window.t0_s
     for ax, (ch, scale, label) in zip(axes[:, 0], panels):
         lo = w.window.t0_s if ch == "x_L" else t0
-        for ser, style, lab in ((w.measured[ch], dict(color="k", marker=".", markersize=3,
-                                                      linewidth=0.8), "measured"),
-                                (w.model[ch], dict(color="tab:red", linewidth=1.2), "model")):
+        for ser, style, lab in (
+            (w.measured[ch], dict(color="k", marker=".", markersize=3, linewidth=0.8), "measured"),
+            (w.model[ch], dict(color="tab:red", linewidth=1.2), "model"),
+        ):
             sel = (ser.t >= lo) & (ser.t <= t1)
             t, v = _decimate(ser.t[sel], ser.v[sel])
             ax.plot((t - t1) * 1e3, v * scale, label=lab, **style)

@@ -2,6 +2,7 @@
 the sweep figures, and per session its steps, model variants, residual statistics and waveforms;
 figures inline as base64 PNG, no external URL.
 """
+
 from __future__ import annotations
 
 import html
@@ -9,8 +10,17 @@ import math
 from typing import Any, Sequence
 
 from rig.offline.executor import ABLATIONS
-from rig.offline.report_data import (AXIS_LABELS, FULL, PARAMS, SETPOINTS, VARIANT_LABELS,
-                                     Provenance, Report, SessionReport, Stats)
+from rig.offline.report_data import (
+    AXIS_LABELS,
+    FULL,
+    PARAMS,
+    SETPOINTS,
+    VARIANT_LABELS,
+    Provenance,
+    Report,
+    SessionReport,
+    Stats,
+)
 from rig.offline.report_figures import fig_ablation, fig_error, fig_sweep, fig_waveform
 from rig.offline.report_json import variant_summary
 
@@ -58,47 +68,80 @@ def _f(x: Any, fmt: str = ".4g") -> str:
 
 def _table(head: Sequence[str], rows: Sequence[Sequence[Any]], left: int = 0) -> str:
     h = "".join(f"<th{' class=l' if j < left else ''}>{_e(c)}</th>" for j, c in enumerate(head))
-    body = "".join("<tr>" + "".join(f"<td{' class=l' if j < left else ''}>{c}</td>"
-                                    for j, c in enumerate(r)) + "</tr>" for r in rows)
+    body = "".join(
+        "<tr>"
+        + "".join(f"<td{' class=l' if j < left else ''}>{c}</td>" for j, c in enumerate(r))
+        + "</tr>"
+        for r in rows
+    )
     return f"<table><tr>{h}</tr>{body}</table>"
 
 
 def _img(b64: str, caption: str, alt: str) -> str:
-    return (f'<figure><img alt="{_e(alt)}" src="data:image/png;base64,{b64}">'
-            f"<figcaption>{caption}</figcaption></figure>")
+    return (
+        f'<figure><img alt="{_e(alt)}" src="data:image/png;base64,{b64}">'
+        f"<figcaption>{caption}</figcaption></figure>"
+    )
 
 
 def _provenance_html(pv: Provenance) -> str:
     st = pv.status
     cls = "" if st == "completed" else " class=bad"
-    rows = [("file", _e(pv.path)), ("protocol", _e(f"{pv.protocol} — {pv.description}")),
-            ("status", f"<span{cls}>{_e(st)}</span>" + (f": {_e(pv.reason)}" if pv.reason else "")),
-            ("steps completed", f"{pv.steps_completed} of {pv.n_steps}"),
-            ("started / ended (UTC)", _e(f"{pv.started_utc} / {pv.ended_utc or '–'}")),
-            ("duration", f"{_f(pv.duration_s, '.1f')} s"),
-            ("rig", _e(f"{pv.rig}" + (" (simulated" + (", fast" if pv.fast else "") + ")"
-                                      if pv.simulated else ""))),
-            ("package version / git commit", _e(f"{pv.package_version} / {pv.git_commit or '–'}")),
-            ("host", _e(pv.host))]
+    rows = [
+        ("file", _e(pv.path)),
+        ("protocol", _e(f"{pv.protocol} — {pv.description}")),
+        ("status", f"<span{cls}>{_e(st)}</span>" + (f": {_e(pv.reason)}" if pv.reason else "")),
+        ("steps completed", f"{pv.steps_completed} of {pv.n_steps}"),
+        ("started / ended (UTC)", _e(f"{pv.started_utc} / {pv.ended_utc or '–'}")),
+        ("duration", f"{_f(pv.duration_s, '.1f')} s"),
+        (
+            "rig",
+            _e(
+                f"{pv.rig}"
+                + (" (simulated" + (", fast" if pv.fast else "") + ")" if pv.simulated else "")
+            ),
+        ),
+        ("package version / git commit", _e(f"{pv.package_version} / {pv.git_commit or '–'}")),
+        ("host", _e(pv.host)),
+    ]
     for name, d in pv.files.items():
-        ok = "" if d["verified"] else ' <span class=bad>(does not match its stored hash)</span>'
+        ok = "" if d["verified"] else " <span class=bad>(does not match its stored hash)</span>"
         rows.append((f"/meta/{name} SHA-256", f"<code>{_e(d['sha256'])}</code>{ok}"))
     out = _table(["", ""], [(_e(a), b) for a, b in rows], left=2)
     if pv.stopped_at:
         sa = pv.stopped_at
-        where = (f"step {sa['step']} ({sa['step_status']})" if sa.get("step") is not None
-                 else "before any step")
+        where = (
+            f"step {sa['step']} ({sa['step_status']})"
+            if sa.get("step") is not None
+            else "before any step"
+        )
         out += f"<p class=bad>Stopped at {_e(where)}: {_e(sa.get('reason') or 'no reason recorded')}</p>"
         if sa.get("events"):
-            out += _table(["t (s)", "step", "kind", "message"],
-                          [(_f(e["t_s"], ".3f"), e["step"], _e(e["kind"]), _e(e["message"]))
-                           for e in sa["events"]], left=0)
+            out += _table(
+                ["t (s)", "step", "kind", "message"],
+                [
+                    (_f(e["t_s"], ".3f"), e["step"], _e(e["kind"]), _e(e["message"]))
+                    for e in sa["events"]
+                ],
+                left=0,
+            )
     return out
 
 
 def _steps_html(sr: SessionReport, variants: Sequence[str]) -> str:
-    head = ["step", "f (Hz)", "Vpp (V)", "bias (V)", "acc (MPa)", "load (kg)", "measured (L/min)",
-            "meter (L/min)", "live twin (L/min)", "model (L/min)", "error (%)"]
+    head = [
+        "step",
+        "f (Hz)",
+        "Vpp (V)",
+        "bias (V)",
+        "acc (MPa)",
+        "load (kg)",
+        "measured (L/min)",
+        "meter (L/min)",
+        "live twin (L/min)",
+        "model (L/min)",
+        "error (%)",
+    ]
     abl = [v for v in variants if v in ABLATIONS]
     head += [f"{VARIANT_LABELS[v]} (L/min)" for v in abl]
     if PARAMS in variants:
@@ -106,11 +149,20 @@ def _steps_html(sr: SessionReport, variants: Sequence[str]) -> str:
     rows = []
     for s in sr.steps:
         c, m = s.point.conditions, s.point.measured
-        r = [str(s.point.index), _f(c.frequency_hz, "g"), _f(c.vpp_v, "g"), _f(c.bias_v, "g"),
-             _f(c.accumulator_pa / 1e6, "g"), _f(c.load_kg, "g"), _f(m.get("flow_lpm"), ".4f"),
-             _f(m.get("flow_meter_lpm"), ".4f"), _f(m.get("flow_model_lpm"), ".4f"),
-             _f(s.flows_lpm.get(FULL), ".4f") + ("" if s.steady.get(FULL, True) else " (not steady)"),
-             _f(s.error_pct(FULL), "+.2f")]
+        r = [
+            str(s.point.index),
+            _f(c.frequency_hz, "g"),
+            _f(c.vpp_v, "g"),
+            _f(c.bias_v, "g"),
+            _f(c.accumulator_pa / 1e6, "g"),
+            _f(c.load_kg, "g"),
+            _f(m.get("flow_lpm"), ".4f"),
+            _f(m.get("flow_meter_lpm"), ".4f"),
+            _f(m.get("flow_model_lpm"), ".4f"),
+            _f(s.flows_lpm.get(FULL), ".4f")
+            + ("" if s.steady.get(FULL, True) else " (not steady)"),
+            _f(s.error_pct(FULL), "+.2f"),
+        ]
         r += [_f(s.flows_lpm.get(v), ".4f") for v in abl]
         if PARAMS in variants:
             r += [_f(s.flows_lpm.get(PARAMS), ".4f"), _f(s.error_pct(PARAMS), "+.2f")]
@@ -119,8 +171,13 @@ def _steps_html(sr: SessionReport, variants: Sequence[str]) -> str:
 
 
 def _stats_cells(st: Stats) -> list[str]:
-    return [_f(st.bias, ".4g"), _f(st.rmse, ".4g"), _f(st.nrmse_pct, ".3g"), _f(st.r2, ".4f"),
-            str(st.n)]
+    return [
+        _f(st.bias, ".4g"),
+        _f(st.rmse, ".4g"),
+        _f(st.nrmse_pct, ".3g"),
+        _f(st.r2, ".4f"),
+        str(st.n),
+    ]
 
 
 def _residuals_html(sr: SessionReport) -> str:
@@ -131,8 +188,11 @@ def _residuals_html(sr: SessionReport) -> str:
     for s in sr.steps:
         for ch, st in s.residuals.items():
             rows.append([str(s.point.index), _e(ch), _e(st.units)] + _stats_cells(st))
-    out += ("<details><summary>Per step and channel</summary>"
-            + _table(["step"] + head, rows, left=3) + "</details>")
+    out += (
+        "<details><summary>Per step and channel</summary>"
+        + _table(["step"] + head, rows, left=3)
+        + "</details>"
+    )
     return out
 
 
@@ -140,50 +200,83 @@ def _variants_html(sr: SessionReport, variants: Sequence[str]) -> str:
     rows = []
     for v in variants:
         d = variant_summary(sr.steps, v)
-        rows.append([_e(d["label"]), _f(d["flow_error_rms_pct"], ".3g"),
-                     _f(d["flow_error_mean_abs_pct"], ".3g"), _f(d["flow_error_rms_lpm"], ".4f"),
-                     str(d["steps_with_error"])])
-    return _table(["model", "RMS flow error (%)", "mean |error| (%)", "RMS error (L/min)",
-                   "steps"], rows, left=1)
+        rows.append(
+            [
+                _e(d["label"]),
+                _f(d["flow_error_rms_pct"], ".3g"),
+                _f(d["flow_error_mean_abs_pct"], ".3g"),
+                _f(d["flow_error_rms_lpm"], ".4f"),
+                str(d["steps_with_error"]),
+            ]
+        )
+    return _table(
+        ["model", "RMS flow error (%)", "mean |error| (%)", "RMS error (L/min)", "steps"],
+        rows,
+        left=1,
+    )
 
 
 def _head_html(rep: Report) -> list[str]:
-    parts = [f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8>"
-             f"<title>MEHA validation report</title><style>{CSS}</style></head><body>"]
+    parts = [
+        f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8>"
+        f"<title>MEHA validation report</title><style>{CSS}</style></head><body>"
+    ]
     names = ", ".join(s.provenance.name for s in rep.sessions)
-    parts.append(f"<h1>MEHA validation report</h1><p>{_e(names)}</p>"
-                 f"<p class=note>Generated {_e(rep.generated_utc)} by meha-rig "
-                 f"{_e(rep.package_version)} (commit {_e(rep.git_commit or '–')}); "
-                 f"{rep.model_runs} model runs on {_e(rep.executor)} in "
-                 f"{_f(rep.model_wall_s, '.1f')} s."
-                 + (f" --params {_e(rep.params_file)} (SHA-256 <code>{_e(rep.params_sha256)}</code>)."
-                    if rep.params_file else "") + "</p>")
+    parts.append(
+        f"<h1>MEHA validation report</h1><p>{_e(names)}</p>"
+        f"<p class=note>Generated {_e(rep.generated_utc)} by meha-rig "
+        f"{_e(rep.package_version)} (commit {_e(rep.git_commit or '–')}); "
+        f"{rep.model_runs} model runs on {_e(rep.executor)} in "
+        f"{_f(rep.model_wall_s, '.1f')} s."
+        + (
+            f" --params {_e(rep.params_file)} (SHA-256 <code>{_e(rep.params_sha256)}</code>)."
+            if rep.params_file
+            else ""
+        )
+        + "</p>"
+    )
     # provenance, side by side
     parts.append("<h2>Sessions</h2><div class=side>")
     for sr in rep.sessions:
-        parts.append(f"<div><h3>{_e(sr.provenance.name)}</h3>{_provenance_html(sr.provenance)}"
-                     + "".join(f"<p class=note>{_e(n)}</p>" for n in sr.notes) + "</div>")
+        parts.append(
+            f"<div><h3>{_e(sr.provenance.name)}</h3>{_provenance_html(sr.provenance)}"
+            + "".join(f"<p class=note>{_e(n)}</p>" for n in sr.notes)
+            + "</div>"
+        )
     parts.append("</div>")
     return parts
 
 
 def _sweeps_html(rep: Report, multi: bool) -> list[str]:
     """The sweep curves, one figure per swept axis across sessions (and their errors)."""
-    parts = ["<h2>Flow: measured against model</h2>"
-             "<p class=note>Markers: measured flow (from the displacement, the session "
-             "summary's flow_lpm); lines: the offline model's operating point at the step's "
-             "setpoints. One curve per group of the other setpoints"
-             + (" and per session" if multi else "") + ".</p>"]
+    parts = [
+        "<h2>Flow: measured against model</h2>"
+        "<p class=note>Markers: measured flow (from the displacement, the session "
+        "summary's flow_lpm); lines: the offline model's operating point at the step's "
+        "setpoints. One curve per group of the other setpoints"
+        + (" and per session" if multi else "")
+        + ".</p>"
+    ]
     axes = sorted({sr.axis for sr in rep.sessions}, key=SETPOINTS.index)
     for axis in axes:
         ss = [sr for sr in rep.sessions if sr.axis == axis]
         figs = AXIS_FIGS.get(axis, "")
-        parts.append(_img(fig_sweep(ss, axis, rep.variants, multi),
-                          f"Flow rate against {AXIS_LABELS[axis].split(' (')[0].lower()}"
-                          + (f", as in the paper's {figs}" if figs else ""), f"sweep {axis}"))
-        parts.append(_img(fig_error(ss, axis, rep.variants, multi),
-                          "Flow rate error 100 (measured − model)/model against the swept "
-                          "variable, as in the paper's Fig 9", f"error {axis}"))
+        parts.append(
+            _img(
+                fig_sweep(ss, axis, rep.variants, multi),
+                f"Flow rate against {AXIS_LABELS[axis].split(' (')[0].lower()}"
+                + (f", as in the paper's {figs}" if figs else ""),
+                f"sweep {axis}",
+            )
+        )
+        parts.append(
+            _img(
+                fig_error(ss, axis, rep.variants, multi),
+                "Flow rate error 100 (measured − model)/model against the swept "
+                "variable, as in the paper's Fig 9",
+                f"error {axis}",
+            )
+        )
     return parts
 
 
@@ -192,27 +285,43 @@ def _session_html(sr: SessionReport, variants: Sequence[str]) -> list[str]:
     name = _e(sr.provenance.name)
     parts = [f"<h2>{name}: steps</h2>" + _steps_html(sr, variants)]
     if len(variants) > 1:
-        parts.append(f"<h3>{name}: model variants (Figs 8–9)</h3>"
-                     + _variants_html(sr, variants))
-        parts.append(_img(fig_ablation(sr, variants, error=False),
-                          "Flow rate: measured and every model variant (Fig 8)",
-                          f"ablation flow {sr.provenance.name}"))
-        parts.append(_img(fig_ablation(sr, variants, error=True),
-                          "Flow rate error of every model variant (Fig 9)",
-                          f"ablation error {sr.provenance.name}"))
-    parts.append(f"<h3>{name}: residual statistics</h3><p class=note>Source: "
-                 f"{_e(sr.residual_source)}. Residual = measured − model over the whole pump "
-                 f"cycles of each step's measure window; NRMSE = RMSE / (max − min of the "
-                 f"measured values); R² = 1 − mean(r²)/var(measured); x_L relative to its "
-                 f"first sample. SI units.</p>" + _residuals_html(sr))
+        parts.append(f"<h3>{name}: model variants (Figs 8–9)</h3>" + _variants_html(sr, variants))
+        parts.append(
+            _img(
+                fig_ablation(sr, variants, error=False),
+                "Flow rate: measured and every model variant (Fig 8)",
+                f"ablation flow {sr.provenance.name}",
+            )
+        )
+        parts.append(
+            _img(
+                fig_ablation(sr, variants, error=True),
+                "Flow rate error of every model variant (Fig 9)",
+                f"ablation error {sr.provenance.name}",
+            )
+        )
+    parts.append(
+        f"<h3>{name}: residual statistics</h3><p class=note>Source: "
+        f"{_e(sr.residual_source)}. Residual = measured − model over the whole pump "
+        f"cycles of each step's measure window; NRMSE = RMSE / (max − min of the "
+        f"measured values); R² = 1 − mean(r²)/var(measured); x_L relative to its "
+        f"first sample. SI units.</p>" + _residuals_html(sr)
+    )
     parts.append(f"<h3>{name}: waveforms</h3>")
     by_index = {s.point.index: s for s in sr.steps}
     for w in sr.waveforms:
         c = by_index[w.index].point.conditions
-        cap = (f"Step {w.index}: {c.frequency_hz:g} Hz, {c.vpp_v:g} Vpp / {c.bias_v:g} V, "
-               f"{c.accumulator_pa / 1e6:g} MPa, {c.load_kg:g} kg. Model: {_e(w.note)}.")
-        parts.append(_img(fig_waveform(w, c.frequency_hz), cap,
-                          f"waveform {sr.provenance.name} step {w.index}"))
+        cap = (
+            f"Step {w.index}: {c.frequency_hz:g} Hz, {c.vpp_v:g} Vpp / {c.bias_v:g} V, "
+            f"{c.accumulator_pa / 1e6:g} MPa, {c.load_kg:g} kg. Model: {_e(w.note)}."
+        )
+        parts.append(
+            _img(
+                fig_waveform(w, c.frequency_hz),
+                cap,
+                f"waveform {sr.provenance.name} step {w.index}",
+            )
+        )
     return parts
 
 

@@ -2,6 +2,7 @@
 provenance, the swept axis and curve groups, its series by time (`SeriesReader`), and each step's
 measure window (recorded, or for older sessions estimated: `measure_window`).
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -12,13 +13,22 @@ from typing import Any, Sequence
 import numpy as np
 
 from rig.offline.executor import StepPoint, session_points
-from rig.offline.report_data import HIDDEN_EVENTS, SETPOINTS, Provenance, ReportError, Series, Window
+from rig.offline.report_data import (
+    HIDDEN_EVENTS,
+    SETPOINTS,
+    Provenance,
+    ReportError,
+    Series,
+    Window,
+)
 from rig.offline.windows import measure_window_s, recorded_window
+
 
 def open_session(path: str | Path) -> Any:
     """rig.session.open with errors that name the file (missing, not HDF5, not a session, no
     completed steps)."""
     from rig import session as S
+
     p = Path(path)
     if not p.exists():
         raise ReportError(f"{p}: no such file")
@@ -29,16 +39,18 @@ def open_session(path: str | Path) -> Any:
     except ValueError as e:
         raise ReportError(str(e)) from None
     try:
-        s.check()                 # a damaged file fails here, before any model runs
+        s.check()  # a damaged file fails here, before any model runs
     except S.SessionFileError as e:
         s.close()
         raise ReportError(str(e)) from None
     except OSError as e:
-        raise ReportError(f"{p}: not a meha-rig session file (cannot be read as HDF5: "
-                          f"{str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        raise ReportError(
+            f"{p}: not a meha-rig session file (cannot be read as HDF5: "
+            f"{str(e).splitlines()[0] if str(e) else type(e).__name__})"
+        ) from None
     try:
         points = session_points(s)
-    except Exception as e:                       # noqa: BLE001 - a broken table, said plainly
+    except Exception as e:  # noqa: BLE001 - a broken table, said plainly
         s.close()
         raise ReportError(f"{p}: its step summary cannot be read: {e}") from None
     if not points:
@@ -49,16 +61,22 @@ def open_session(path: str | Path) -> Any:
 
 
 def iso_utc(t: _dt.datetime | None) -> str:
-    return "" if t is None else t.astimezone(_dt.timezone.utc).isoformat(
-        timespec="milliseconds").replace("+00:00", "Z")
+    return (
+        ""
+        if t is None
+        else t.astimezone(_dt.timezone.utc)
+        .isoformat(timespec="milliseconds")
+        .replace("+00:00", "Z")
+    )
 
 
 def _description(protocol_text: str) -> str:
     try:
         import yaml
+
         doc = yaml.safe_load(protocol_text)
         return str(doc.get("description", "")) if isinstance(doc, dict) else ""
-    except Exception:                            # noqa: BLE001 - a description is optional
+    except Exception:  # noqa: BLE001 - a description is optional
         return ""
 
 
@@ -68,8 +86,14 @@ def provenance(s: Any) -> Provenance:
     files_text = s.files
     verified = s.verify()
     sha = meta.get("sha256") or {}
-    files = {k: {"sha256": sha.get(k, ""), "bytes": len(v.encode("utf-8")),
-                 "verified": bool(verified.get(k, False))} for k, v in files_text.items()}
+    files = {
+        k: {
+            "sha256": sha.get(k, ""),
+            "bytes": len(v.encode("utf-8")),
+            "verified": bool(verified.get(k, False)),
+        }
+        for k, v in files_text.items()
+    }
     steps = s.steps
     done = [st for st in steps if st.status == "completed"]
     ev = s.events
@@ -77,39 +101,61 @@ def provenance(s: Any) -> Provenance:
     for _, e in ev.iterrows():
         if str(e["kind"]) in HIDDEN_EVENTS:
             continue
-        events.append({"t_s": float(e["t_s"]), "time_utc": str(e["time"]),
-                       "step": int(e["step"]), "kind": str(e["kind"]),
-                       "message": str(e["message"])})
+        events.append(
+            {
+                "t_s": float(e["t_s"]),
+                "time_utc": str(e["time"]),
+                "step": int(e["step"]),
+                "kind": str(e["kind"]),
+                "message": str(e["message"]),
+            }
+        )
     status = s.status
     stopped = None
     if status != "completed":
         bad = [st for st in steps if st.status not in ("completed", "not run")]
         st = bad[0] if bad else None
         kinds = {"trip", "aborted", "failed", "error", "interrupted", "residual_abort"}
-        stopped = {"step": st.index if st else None, "step_status": st.status if st else None,
-                   "step_label": (st.attrs.get("label") or "") if st else None,
-                   "reason": s.reason or (st.results.get("reason", "") if st else ""),
-                   "events": [e for e in events if e["kind"] in kinds]}
+        stopped = {
+            "step": st.index if st else None,
+            "step_status": st.status if st else None,
+            "step_label": (st.attrs.get("label") or "") if st else None,
+            "reason": s.reason or (st.results.get("reason", "") if st else ""),
+            "events": [e for e in events if e["kind"] in kinds],
+        }
         if status == "crashed" and not stopped["reason"]:
             stopped["reason"] = "the writer stopped without closing the file (killed or lost power)"
     ptext = files_text.get("protocol.yaml", "")
     return Provenance(
-        path=str(s.path), name=Path(s.path).stem, protocol=str(meta.get("protocol", "")),
-        description=_description(ptext), status=status, reason=s.reason,
-        started_utc=iso_utc(s.started), ended_utc=iso_utc(s.ended), duration_s=s.duration_s,
-        n_steps=int(s.n_steps), steps_completed=len(done),
+        path=str(s.path),
+        name=Path(s.path).stem,
+        protocol=str(meta.get("protocol", "")),
+        description=_description(ptext),
+        status=status,
+        reason=s.reason,
+        started_utc=iso_utc(s.started),
+        ended_utc=iso_utc(s.ended),
+        duration_s=s.duration_s,
+        n_steps=int(s.n_steps),
+        steps_completed=len(done),
         package_version=str(meta.get("package_version", "")),
-        git_commit=str(meta.get("git_commit", "")), host=str(meta.get("host", "")),
+        git_commit=str(meta.get("git_commit", "")),
+        host=str(meta.get("host", "")),
         rig=str(meta.get("rig_name", "")),
         simulated=bool(meta["rig_simulated"]) if "rig_simulated" in meta else None,
         fast=bool(meta["fast"]) if "fast" in meta else None,
-        files=files, stopped_at=stopped, events=events)
+        files=files,
+        stopped_at=stopped,
+        events=events,
+    )
 
 
 def swept_axis(points: Sequence[StepPoint]) -> str:
     """The setpoint with the most distinct values (ties: frequency, load, Vpp, accumulator)."""
+
     def n(name: str) -> int:
         return len({round(getattr(p.conditions, name), 9) for p in points})
+
     return max(SETPOINTS, key=lambda a: (n(a), -SETPOINTS.index(a)))
 
 
@@ -160,10 +206,10 @@ class SeriesReader:
     def has(self, kind: str, name: str) -> bool:
         return name in self.kinds.get(kind, {})
 
-    def window(self, i: int, name: str, kind: str, t0: float, t1: float,
-               around: int = 1) -> Series:
-        raws = [self.raw(j, name, kind) for j in range(i - around, i + around + 1)
-                if j in self.indices]
+    def window(self, i: int, name: str, kind: str, t0: float, t1: float, around: int = 1) -> Series:
+        raws = [
+            self.raw(j, name, kind) for j in range(i - around, i + around + 1) if j in self.indices
+        ]
         parts = [p for p in raws if p is not None and p.t.size]
         if not parts:
             return Series(np.empty(0), np.empty(0))
@@ -186,14 +232,24 @@ def _nominal_s(p: StepPoint) -> float:
 def step_overhead_s(points: Sequence[StepPoint], last: int | None) -> float:
     """The least time a step took beyond its planned time (t_end_s - t_start_s -
     nominal) among the session's other steps: the steps without operator prompts take that."""
-    over = [float(p.measured.get("t_end_s", math.nan)) - float(p.measured.get("t_start_s", math.nan))
-            - _nominal_s(p) for p in points if p.index != last]
+    over = [
+        float(p.measured.get("t_end_s", math.nan))
+        - float(p.measured.get("t_start_s", math.nan))
+        - _nominal_s(p)
+        for p in points
+        if p.index != last
+    ]
     over = [x for x in over if math.isfinite(x) and x >= 0]
     return min(over) if over else 0.0
 
 
-def measure_window(reader: SeriesReader, p: StepPoint, last: bool, safe_state_t: Sequence[float],
-                   overhead_s: float = 0.0) -> Window:
+def measure_window(
+    reader: SeriesReader,
+    p: StepPoint,
+    last: bool,
+    safe_state_t: Sequence[float],
+    overhead_s: float = 0.0,
+) -> Window:
     """The measure window the runner recorded (`measure_start_s`, `measure_end_s`); in older
     sessions [t1 - measure_s, t1]: t1 is the step's end (`t_end_s`). The session's last step stays open
     until the safe state, so there t1 is the end of its live-twin model series (the twin stops at

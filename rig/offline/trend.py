@@ -26,6 +26,7 @@ Dask). docs/trend.md has the method; in short:
 Here: the whole trend (`run_trend`). The parts, importable from here: `trend_band` (sessions,
 fits, the baseline band, flags), `trend_attribution`, `trend_output` (JSON, CSV, HTML).
 """
+
 from __future__ import annotations
 
 import os
@@ -37,22 +38,76 @@ import numpy as np
 
 from rig.offline.executor import Executor
 from rig.offline.fit import FitOptions, check_names
-from rig.offline.trend_attribution import (MIN_OBSERVABLE, MIN_PHASES, SENS_STEP, Attribution,
-                                           Candidate, attribute, phases_per_cycle, sensitivities)
-from rig.offline.trend_band import (FEATURES, FLAG_SIGMA, BandParam, Baseline, Feature,
-                                    FeatureBand, Point, SessionFit, SessionRecord, StepFeatures,
-                                    TrendError, baseline_from_file, baseline_to_json, cond_key,
-                                    feature_sigma_floor, fit_session, make_baseline, points,
-                                    read_session)
+from rig.offline.trend_attribution import (
+    MIN_OBSERVABLE,
+    MIN_PHASES,
+    SENS_STEP,
+    Attribution,
+    Candidate,
+    attribute,
+    phases_per_cycle,
+    sensitivities,
+)
+from rig.offline.trend_band import (
+    FEATURES,
+    FLAG_SIGMA,
+    BandParam,
+    Baseline,
+    Feature,
+    FeatureBand,
+    Point,
+    SessionFit,
+    SessionRecord,
+    StepFeatures,
+    TrendError,
+    baseline_from_file,
+    baseline_to_json,
+    cond_key,
+    feature_sigma_floor,
+    fit_session,
+    make_baseline,
+    points,
+    read_session,
+)
 from rig.offline.trend_output import to_csv, to_html, to_json
 
-__all__ = ["CANDIDATES", "FLAG_SIGMA", "SENS_STEP", "MIN_OBSERVABLE", "MIN_PHASES", "FEATURES",
-           "Feature", "phases_per_cycle", "TrendError", "StepFeatures", "SessionRecord",
-           "cond_key", "read_session", "SessionFit", "fit_session", "BandParam", "FeatureBand",
-           "Baseline", "feature_sigma_floor", "make_baseline", "baseline_to_json",
-           "baseline_from_file", "Point", "points", "Candidate", "Attribution", "sensitivities",
-           "attribute", "TrendOptions", "TrendResult", "default_baseline_n", "run_trend",
-           "to_json", "to_csv", "to_html"]
+__all__ = [
+    "CANDIDATES",
+    "FLAG_SIGMA",
+    "SENS_STEP",
+    "MIN_OBSERVABLE",
+    "MIN_PHASES",
+    "FEATURES",
+    "Feature",
+    "phases_per_cycle",
+    "TrendError",
+    "StepFeatures",
+    "SessionRecord",
+    "cond_key",
+    "read_session",
+    "SessionFit",
+    "fit_session",
+    "BandParam",
+    "FeatureBand",
+    "Baseline",
+    "feature_sigma_floor",
+    "make_baseline",
+    "baseline_to_json",
+    "baseline_from_file",
+    "Point",
+    "points",
+    "Candidate",
+    "Attribution",
+    "sensitivities",
+    "attribute",
+    "TrendOptions",
+    "TrendResult",
+    "default_baseline_n",
+    "run_trend",
+    "to_json",
+    "to_csv",
+    "to_html",
+]
 
 #: the parts `rig trend` considers by default: parameter -> what it is on the rig
 CANDIDATES: dict[str, str] = {
@@ -65,6 +120,7 @@ CANDIDATES: dict[str, str] = {
 
 
 # -- the whole trend -------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class TrendOptions:
@@ -92,22 +148,35 @@ def default_baseline_n(n_sessions: int) -> int:
     return max(2, min(5, n_sessions // 2))
 
 
-def run_trend(paths: Sequence[str | os.PathLike], options: TrendOptions, executor: Executor,
-              progress: Callable[[str], None] | None = None) -> TrendResult:
+def run_trend(
+    paths: Sequence[str | os.PathLike],
+    options: TrendOptions,
+    executor: Executor,
+    progress: Callable[[str], None] | None = None,
+) -> TrendResult:
     say = progress or (lambda s: None)
     names = tuple(check_names(list(options.names)))
     from model.params import ParameterSet
+
     specs = ParameterSet().specs
     for c in options.candidates:
         if c not in specs:
-            raise TrendError(f"--candidates: unknown parameter '{c}' (the parameters are in "
-                             f"model/parameters.yaml)")
+            raise TrendError(
+                f"--candidates: unknown parameter '{c}' (the parameters are in "
+                f"model/parameters.yaml)"
+            )
     records = sorted((read_session(p) for p in paths), key=lambda r: r.started)
     if options.baseline_file is None:
-        nb = options.baseline_n if options.baseline_n is not None else default_baseline_n(len(records))
+        nb = (
+            options.baseline_n
+            if options.baseline_n is not None
+            else default_baseline_n(len(records))
+        )
         if not 2 <= nb <= len(records):
-            raise TrendError(f"--baseline {nb}: allowed 2..{len(records)} (the number of sessions "
-                             f"given), or a trend JSON file")
+            raise TrendError(
+                f"--baseline {nb}: allowed 2..{len(records)} (the number of sessions "
+                f"given), or a trend JSON file"
+            )
     fits = []
     for k, r in enumerate(records):
         say(f"[{k + 1}/{len(records)}] fitting {', '.join(names)} on {Path(r.path).name}")
@@ -127,9 +196,11 @@ def run_trend(paths: Sequence[str | os.PathLike], options: TrendOptions, executo
             key = tuple(cond_key(s.conditions) for s in steps)
             if key not in cache:
                 say(f"sensitivities of {', '.join(options.candidates)} at {len(steps)} steps")
-                cache[key] = sensitivities(steps, base, options.candidates, executor,
-                                           options.fit.rtol)
+                cache[key] = sensitivities(
+                    steps, base, options.candidates, executor, options.fit.rtol
+                )
             f0, J = cache[key]
-            attrs.append(attribute(k, fits[k].record, baseline, f0, J, options.candidates,
-                                   CANDIDATES))
+            attrs.append(
+                attribute(k, fits[k].record, baseline, f0, J, options.candidates, CANDIDATES)
+            )
     return TrendResult(tuple(fits), baseline, tuple(pts), tuple(attrs), options)

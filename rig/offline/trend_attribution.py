@@ -3,6 +3,7 @@ The measured signature (each step's features against the baseline band, in its s
 against each candidate's model sensitivity (a forward difference at the baseline's parameters):
 the candidate whose sensitivity explains the signature best (the largest cos^2) is named.
 """
+
 from __future__ import annotations
 
 import math
@@ -45,16 +46,16 @@ def phases_per_cycle(frequency_hz: float, sample_rate_hz: float) -> int:
 class Candidate:
     name: str
     part: str
-    explained: float               # cos^2 of signature and sensitivity: 0..1
-    implied_change_pct: float      # the change of this parameter that fits the signature best
-    norm: float                    # |sensitivity| for a 5 % change, in baseline sigmas
+    explained: float  # cos^2 of signature and sensitivity: 0..1
+    implied_change_pct: float  # the change of this parameter that fits the signature best
+    norm: float  # |sensitivity| for a 5 % change, in baseline sigmas
     observable: bool
 
 
 @dataclass(frozen=True)
 class Attribution:
     session: int
-    signature_norm: float          # |signature| in baseline sigmas
+    signature_norm: float  # |signature| in baseline sigmas
     ranking: tuple[Candidate, ...]  # best first
     evidence: tuple[str, ...]
 
@@ -67,8 +68,13 @@ def _features(op: Mapping[str, float]) -> np.ndarray:
     return np.array([float(op[f.model_key]) * f.model_factor for f in FEATURES])
 
 
-def sensitivities(steps: Sequence[StepFeatures], base: Params, candidates: Sequence[str],
-                  executor: Executor, rtol: float) -> tuple[np.ndarray, np.ndarray]:
+def sensitivities(
+    steps: Sequence[StepFeatures],
+    base: Params,
+    candidates: Sequence[str],
+    executor: Executor,
+    rtol: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """(model features at `base`, [step, feature]; d features / d ln(candidate) by a forward
     difference of SENS_STEP, [candidate, step, feature]) at the steps' conditions."""
     sets = [base] + [base.replace(**{c: getattr(base, c) * (1 + SENS_STEP)}) for c in candidates]
@@ -79,8 +85,15 @@ def sensitivities(steps: Sequence[StepFeatures], base: Params, candidates: Seque
     return f[0], (f[1:] - f[0]) / SENS_STEP
 
 
-def attribute(k: int, record: SessionRecord, baseline: Baseline, f0: np.ndarray, J: np.ndarray,
-              candidates: Sequence[str], parts: Mapping[str, str]) -> Attribution:
+def attribute(
+    k: int,
+    record: SessionRecord,
+    baseline: Baseline,
+    f0: np.ndarray,
+    J: np.ndarray,
+    candidates: Sequence[str],
+    parts: Mapping[str, str],
+) -> Attribution:
     rows: list[np.ndarray] = []
     sig_rows: list[np.ndarray] = []
     labels: list[str] = []
@@ -99,7 +112,7 @@ def attribute(k: int, record: SessionRecord, baseline: Baseline, f0: np.ndarray,
     if not rows:
         return Attribution(k, math.nan, (), ("no step of this session matches a baseline step",))
     sig = np.concatenate(sig_rows)
-    Js = np.concatenate(rows, axis=1)              # [candidate, features]
+    Js = np.concatenate(rows, axis=1)  # [candidate, features]
     ss = float(sig @ sig)
     cands = []
     for c, col in zip(candidates, Js):
@@ -109,8 +122,16 @@ def attribute(k: int, record: SessionRecord, baseline: Baseline, f0: np.ndarray,
             cands.append(Candidate(c, parts.get(c, c), 0.0, math.nan, norm, False))
             continue
         a = float(col @ sig) / cc
-        cands.append(Candidate(c, parts.get(c, c), float((col @ sig) ** 2 / (cc * ss)),
-                               100.0 * a, norm, norm >= MIN_OBSERVABLE))
+        cands.append(
+            Candidate(
+                c,
+                parts.get(c, c),
+                float((col @ sig) ** 2 / (cc * ss)),
+                100.0 * a,
+                norm,
+                norm >= MIN_OBSERVABLE,
+            )
+        )
     ranking = tuple(sorted(cands, key=lambda c: (not c.observable, -c.explained)))
     ev: list[str] = []
     best = next((c for c in ranking if c.observable), None)
@@ -118,14 +139,20 @@ def attribute(k: int, record: SessionRecord, baseline: Baseline, f0: np.ndarray,
         col = Js[list(candidates).index(best.name)]
         pred = col * best.implied_change_pct / 100.0
         for j in np.argsort(-np.abs(sig))[:4]:
-            ev.append(f"{labels[j]}: {sig[j]:+.1f} sigma from the baseline; a {best.implied_change_pct:+.1f} % "
-                      f"change of {best.name} gives {pred[j]:+.1f} sigma")
+            ev.append(
+                f"{labels[j]}: {sig[j]:+.1f} sigma from the baseline; a {best.implied_change_pct:+.1f} % "
+                f"change of {best.name} gives {pred[j]:+.1f} sigma"
+            )
         runner = next((c for c in ranking if c.observable and c.name != best.name), None)
-        ev.append(f"{best.name} explains {100 * best.explained:.0f} % of the signature "
-                  f"({math.sqrt(ss):.1f} sigma over {sig.size} features)"
-                  + (f"; next {runner.name} {100 * runner.explained:.0f} %" if runner else ""))
+        ev.append(
+            f"{best.name} explains {100 * best.explained:.0f} % of the signature "
+            f"({math.sqrt(ss):.1f} sigma over {sig.size} features)"
+            + (f"; next {runner.name} {100 * runner.explained:.0f} %" if runner else "")
+        )
     unseen = [c.name for c in ranking if not c.observable]
     if unseen:
-        ev.append(f"not observable at these steps (a 5 % change moves the features by less than "
-                  f"{MIN_OBSERVABLE} sigma): {', '.join(unseen)}")
+        ev.append(
+            f"not observable at these steps (a 5 % change moves the features by less than "
+            f"{MIN_OBSERVABLE} sigma): {', '.join(unseen)}"
+        )
     return Attribution(k, math.sqrt(ss), ranking, tuple(ev))

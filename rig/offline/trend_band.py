@@ -3,6 +3,7 @@ features (`read_session`) and its own fit (`fit_session`); the baseline band of 
 sessions (`make_baseline`, or a trend JSON written earlier); each fitted value's z against it
 (`points`). The method is in rig.offline.trend and docs/trend.md.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -28,13 +29,12 @@ class TrendError(ValueError):
     """The trend cannot be made as asked; the message names the file or option."""
 
 
-
 @dataclass(frozen=True)
 class Feature:
     name: str
-    summary_column: str            # in the session's /summary (measured, SI)
-    model_key: str                 # in OperatingPoint.as_dict()
-    model_factor: float            # model value x this -> the summary's unit
+    summary_column: str  # in the session's /summary (measured, SI)
+    model_key: str  # in OperatingPoint.as_dict()
+    model_factor: float  # model value x this -> the summary's unit
     unit: str
     phase_sensitive: bool = False  # a window's peak or mean of a waveform with strong harmonics
 
@@ -52,11 +52,12 @@ FEATURES: tuple[Feature, ...] = (
 
 # -- sessions --------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class StepFeatures:
     index: int
     conditions: Conditions
-    values: tuple[float, ...]      # one per FEATURES entry, NaN where the summary has none
+    values: tuple[float, ...]  # one per FEATURES entry, NaN where the summary has none
 
 
 @dataclass(frozen=True)
@@ -70,12 +71,15 @@ class SessionRecord:
 
 
 def cond_key(c: Conditions) -> str:
-    return (f"{c.frequency_hz:g} Hz {c.vpp_v:g} Vpp {c.bias_v:g} V {c.accumulator_pa / 1e6:g} MPa "
-            f"{c.load_kg:g} kg")
+    return (
+        f"{c.frequency_hz:g} Hz {c.vpp_v:g} Vpp {c.bias_v:g} V {c.accumulator_pa / 1e6:g} MPa "
+        f"{c.load_kg:g} kg"
+    )
 
 
 def read_session(path: str | os.PathLike) -> SessionRecord:
     from rig import session as S
+
     p = Path(path)
     s = S.open_or_raise(p, TrendError)
     with s:
@@ -85,14 +89,21 @@ def read_session(path: str | os.PathLike) -> SessionRecord:
             vals = tuple(float(pt.measured.get(f.summary_column, math.nan)) for f in FEATURES)
             steps.append(StepFeatures(pt.index, pt.conditions, vals))
         started = s.started or _dt.datetime.fromtimestamp(p.stat().st_mtime, _dt.timezone.utc)
-        return SessionRecord(str(p), started, s.protocol, s.status, tuple(steps),
-                             _sync_hz(s.files.get("rig.yaml", "")))
+        return SessionRecord(
+            str(p),
+            started,
+            s.protocol,
+            s.status,
+            tuple(steps),
+            _sync_hz(s.files.get("rig.yaml", "")),
+        )
 
 
 def _sync_hz(rig_text: str) -> float:
     """The SYNC rate the session's stored rig file gave (the rig file's default if it gives none)."""
     import yaml
     from drivers.bench.rigfile import CanBus
+
     try:
         doc = yaml.safe_load(rig_text) or {}
         return float(doc.get("can", {}).get("sync_hz", CanBus.model_fields["sync_hz"].default))
@@ -102,55 +113,68 @@ def _sync_hz(rig_text: str) -> float:
 
 # -- fits and the baseline band --------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class SessionFit:
     record: SessionRecord
-    values: dict[str, float]       # fitted, in the parameter file's unit
+    values: dict[str, float]  # fitted, in the parameter file's unit
     std_errors: dict[str, float]
     units: dict[str, str]
     rms_after_lpm: float
     converged: bool
     model_evaluations: int
-    params: Params                 # the fitted set (SI)
+    params: Params  # the fitted set (SI)
 
 
-def fit_session(path: str, record: SessionRecord, names: Sequence[str], executor: Executor,
-                options: FitOptions, progress: Callable[[str], None] | None = None) -> SessionFit:
+def fit_session(
+    path: str,
+    record: SessionRecord,
+    names: Sequence[str],
+    executor: Executor,
+    options: FitOptions,
+    progress: Callable[[str], None] | None = None,
+) -> SessionFit:
     try:
         data = load_sessions([path])
         res: FitResult = fit(data, names, executor, options, progress=progress)
     except FitError as e:
         raise TrendError(f"{path}: {e}") from None
-    return SessionFit(record=record, values={p.name: p.fitted for p in res.parameters},
-                      std_errors={p.name: p.std_error for p in res.parameters},
-                      units={p.name: p.unit for p in res.parameters},
-                      rms_after_lpm=res.rms_after_lpm, converged=res.success,
-                      model_evaluations=res.model_evaluations, params=res.params)
+    return SessionFit(
+        record=record,
+        values={p.name: p.fitted for p in res.parameters},
+        std_errors={p.name: p.std_error for p in res.parameters},
+        units={p.name: p.unit for p in res.parameters},
+        rms_after_lpm=res.rms_after_lpm,
+        converged=res.success,
+        model_evaluations=res.model_evaluations,
+        params=res.params,
+    )
 
 
 @dataclass(frozen=True)
 class BandParam:
     mean: float
     sigma: float
-    scatter: float                 # sample standard deviation of the baseline values
-    rms_se: float                  # RMS of their standard errors
+    scatter: float  # sample standard deviation of the baseline values
+    rms_se: float  # RMS of their standard errors
     unit: str
 
 
 @dataclass(frozen=True)
 class FeatureBand:
     """Per step (keyed by its conditions), per feature: the baseline sessions' mean and scatter."""
+
     mean: tuple[float, ...]
     sigma: tuple[float, ...]
 
 
 @dataclass(frozen=True)
 class Baseline:
-    source: str                    # "first 5 sessions" or the file
+    source: str  # "first 5 sessions" or the file
     sessions: tuple[str, ...]
     params: dict[str, BandParam]
-    features: dict[str, FeatureBand]     # condition key -> band
-    model_params: dict[str, float]       # the fitted parameters' baseline means, SI
+    features: dict[str, FeatureBand]  # condition key -> band
+    model_params: dict[str, float]  # the fitted parameters' baseline means, SI
 
 
 def feature_sigma_floor(mean: float, unit: str) -> float:
@@ -163,17 +187,20 @@ def feature_sigma_floor(mean: float, unit: str) -> float:
 
 def make_baseline(fits: Sequence[SessionFit], names: Sequence[str], source: str) -> Baseline:
     if len(fits) < 2:
-        raise TrendError(f"--baseline: {len(fits)} session(s) in the baseline; it needs at least 2 "
-                         f"(allowed: 2 .. the number of sessions given, or a trend JSON file)")
+        raise TrendError(
+            f"--baseline: {len(fits)} session(s) in the baseline; it needs at least 2 "
+            f"(allowed: 2 .. the number of sessions given, or a trend JSON file)"
+        )
     params = {}
     for n in names:
         v = np.array([f.values[n] for f in fits])
         se = np.array([f.std_errors[n] for f in fits])
         se = se[np.isfinite(se)]
         scatter = float(np.std(v, ddof=1))
-        rms_se = float(np.sqrt(np.mean(se ** 2))) if se.size else 0.0
-        params[n] = BandParam(float(v.mean()), max(scatter, rms_se), scatter, rms_se,
-                              fits[0].units[n])
+        rms_se = float(np.sqrt(np.mean(se**2))) if se.size else 0.0
+        params[n] = BandParam(
+            float(v.mean()), max(scatter, rms_se), scatter, rms_se, fits[0].units[n]
+        )
     feats: dict[str, FeatureBand] = {}
     by_key: dict[str, list[tuple[float, ...]]] = {}
     for f in fits:
@@ -185,11 +212,13 @@ def make_baseline(fits: Sequence[SessionFit], names: Sequence[str], source: str)
             continue
         mean = np.nanmean(a, axis=0)
         sd = np.nanstd(a, axis=0, ddof=1)
-        sig = tuple(float(max(s, feature_sigma_floor(m, ft.unit)))
-                    for s, m, ft in zip(sd, mean, FEATURES))
+        sig = tuple(
+            float(max(s, feature_sigma_floor(m, ft.unit))) for s, m, ft in zip(sd, mean, FEATURES)
+        )
         feats[key] = FeatureBand(tuple(float(x) for x in mean), sig)
     si = {}
     from model.params import ParameterSet
+
     specs = ParameterSet().specs
     for n in names:
         si[n] = float(specs[n].to_si(params[n].mean))
@@ -197,12 +226,16 @@ def make_baseline(fits: Sequence[SessionFit], names: Sequence[str], source: str)
 
 
 def baseline_to_json(b: Baseline) -> dict:
-    return {"source": b.source, "sessions": list(b.sessions),
-            "parameters": {n: vars(p) for n, p in b.params.items()},
-            "features": {k: {"mean": list(v.mean), "sigma": list(v.sigma)}
-                         for k, v in b.features.items()},
-            "feature_names": [f.name for f in FEATURES],
-            "model_params_si": b.model_params}
+    return {
+        "source": b.source,
+        "sessions": list(b.sessions),
+        "parameters": {n: vars(p) for n, p in b.params.items()},
+        "features": {
+            k: {"mean": list(v.mean), "sigma": list(v.sigma)} for k, v in b.features.items()
+        },
+        "feature_names": [f.name for f in FEATURES],
+        "model_params_si": b.model_params,
+    }
 
 
 def baseline_from_file(path: Path, names: Sequence[str]) -> Baseline:
@@ -210,20 +243,29 @@ def baseline_from_file(path: Path, names: Sequence[str]) -> Baseline:
         doc = json.loads(path.read_text())
         d = doc["baseline"] if "baseline" in doc else doc
         params = {n: BandParam(**d["parameters"][n]) for n in names}
-        feats = {k: FeatureBand(tuple(v["mean"]), tuple(v["sigma"]))
-                 for k, v in d["features"].items()}
+        feats = {
+            k: FeatureBand(tuple(v["mean"]), tuple(v["sigma"])) for k, v in d["features"].items()
+        }
         if d.get("feature_names") != [f.name for f in FEATURES]:
             raise KeyError("feature_names")
-        return Baseline(f"{path}", tuple(d["sessions"]), params, feats,
-                        {n: float(d["model_params_si"][n]) for n in names})
+        return Baseline(
+            f"{path}",
+            tuple(d["sessions"]),
+            params,
+            feats,
+            {n: float(d["model_params_si"][n]) for n in names},
+        )
     except OSError as e:
         raise TrendError(f"{path}: cannot read the baseline file ({e.strerror})") from None
     except (ValueError, KeyError, TypeError) as e:
-        raise TrendError(f"{path}: not a baseline of these parameters (a JSON written by rig "
-                         f"trend with --params {','.join(names)}; missing or bad: {e})") from None
+        raise TrendError(
+            f"{path}: not a baseline of these parameters (a JSON written by rig "
+            f"trend with --params {','.join(names)}; missing or bad: {e})"
+        ) from None
 
 
 # -- flags -----------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Point:
@@ -240,8 +282,8 @@ def points(fits: Sequence[SessionFit], baseline: Baseline) -> list[Point]:
     for k, f in enumerate(fits):
         for n, band in baseline.params.items():
             v, se = f.values[n], f.std_errors[n]
-            se2 = se ** 2 if math.isfinite(se) else 0.0
-            den = math.sqrt(band.sigma ** 2 + se2)
+            se2 = se**2 if math.isfinite(se) else 0.0
+            den = math.sqrt(band.sigma**2 + se2)
             z = (v - band.mean) / den if den > 0 else math.inf * np.sign(v - band.mean)
             out.append(Point(k, n, v, se, float(z), bool(abs(z) >= FLAG_SIGMA)))
     return out

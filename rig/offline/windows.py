@@ -1,6 +1,7 @@
 """A recorded step's measure window on the rig clock, as the report and the fit both read it.
 (rig.session is to gain a Session.measure_window; until then this is the one lookup.)
 """
+
 from __future__ import annotations
 
 import math

@@ -8,6 +8,7 @@ not single samples. Per channel it tracks the newest sample, the newest valid on
 silence check), the sample interval (for knowing when the data have reached a rig time) and the
 samples in the measure window (for the step's results).
 """
+
 from __future__ import annotations
 
 import math
@@ -29,16 +30,26 @@ Window = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 class Channel:
     """What the runner knows about one channel while running."""
-    __slots__ = ("name", "units", "last_t", "last_valid_t", "dt", "kind", "limit", "absolute",
-                 "win")
+
+    __slots__ = (
+        "name",
+        "units",
+        "last_t",
+        "last_valid_t",
+        "dt",
+        "kind",
+        "limit",
+        "absolute",
+        "win",
+    )
 
     def __init__(self, name: str, units: str, t_start: float) -> None:
         self.name, self.units = name, units
-        self.last_t = -math.inf            # newest sample time
-        self.last_valid_t = t_start        # newest valid sample (silence is judged from here)
-        self.dt = math.nan                 # sample interval estimate
-        self.win: list[Block] = []         # measure window
-        self.kind = ""                     # 'pressure' | 'current' | '' (rig.run.safety.classify)
+        self.last_t = -math.inf  # newest sample time
+        self.last_valid_t = t_start  # newest valid sample (silence is judged from here)
+        self.dt = math.nan  # sample interval estimate
+        self.win: list[Block] = []  # measure window
+        self.kind = ""  # 'pressure' | 'current' | '' (rig.run.safety.classify)
         self.limit = math.inf
         self.absolute = False
 
@@ -51,18 +62,26 @@ class Channel:
         # the SYNC) must never enter it: a one-sample block after one once made every CAN
         # channel look 'slow', and the step ended before its samples had come
         if m >= 3:
-            new = float(np.median(np.diff(t)))       # (a gap inside the block: one diff)
+            new = float(np.median(np.diff(t)))  # (a gap inside the block: one diff)
         elif m == 2 and not math.isfinite(self.dt):
             new = float(t[1] - t[0])
-        elif m == 1 and not math.isfinite(self.dt) and math.isfinite(self.last_t) and t[-1] > self.last_t:
+        elif (
+            m == 1
+            and not math.isfinite(self.dt)
+            and math.isfinite(self.last_t)
+            and t[-1] > self.last_t
+        ):
             new = float(t[-1] - self.last_t)
         else:
             new = math.nan
         if math.isfinite(new):
             # a block's median spacing well below the estimate: the estimate came from a gap
             # (a first one-sample block): take the block's
-            self.dt = new if not math.isfinite(self.dt) or (m >= 3 and new < 0.5 * self.dt) \
+            self.dt = (
+                new
+                if not math.isfinite(self.dt) or (m >= 3 and new < 0.5 * self.dt)
                 else 0.7 * self.dt + 0.3 * new
+            )
         self.last_t = max(self.last_t, float(t[-1]))
         good = ok & np.isfinite(v)
         if good.any():
@@ -70,8 +89,11 @@ class Channel:
 
 
 def _join(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    return (np.concatenate([b.t_s for b in blocks]), np.concatenate([b.value for b in blocks]),
-            np.concatenate([b.valid for b in blocks]))
+    return (
+        np.concatenate([b.t_s for b in blocks]),
+        np.concatenate([b.value for b in blocks]),
+        np.concatenate([b.valid for b in blocks]),
+    )
 
 
 class SessionBuffer:
@@ -83,7 +105,7 @@ class SessionBuffer:
     def __init__(self) -> None:
         self.measured: dict[str, list[Block]] = {}
         self.model: dict[tuple[int, str, str], list[Block]] = {}
-        self.model_errors = 0              # model writes that failed (the first one is said)
+        self.model_errors = 0  # model writes that failed (the first one is said)
 
     def add(self, b: Block) -> None:
         self.measured.setdefault(b.channel, []).append(b)
@@ -91,8 +113,9 @@ class SessionBuffer:
     def add_model(self, step: int, kind: str, b: Block) -> None:
         self.model.setdefault((step, kind, b.channel), []).append(b)
 
-    def write_measured(self, session: SessionWriter, step: int, until: float,
-                       declared: Mapping[str, str]) -> None:
+    def write_measured(
+        self, session: SessionWriter, step: int, until: float, declared: Mapping[str, str]
+    ) -> None:
         """The buffered samples with t < until to `step`; the rest stays. A channel the session
         has no place for (not declared by the rig) is dropped (it was checked)."""
         for name in list(self.measured):
@@ -105,8 +128,9 @@ class SessionBuffer:
             t, v, ok = _join(parts)
             if math.isfinite(until):
                 k = int(np.searchsorted(t, until, side="left"))
-                self.measured[name] = ([Block(name, t[k:], v[k:], ok[k:], parts[0].units)]
-                                       if k < t.size else [])
+                self.measured[name] = (
+                    [Block(name, t[k:], v[k:], ok[k:], parts[0].units)] if k < t.size else []
+                )
                 t, v, ok = t[:k], v[:k], ok[:k]
             else:
                 self.measured[name] = []
@@ -134,12 +158,12 @@ class Acquisition:
     marks the channels whose samples are checked against a limit (rig.run.safety.classify)."""
 
     def __init__(self, declared: Mapping[str, str], classify: Callable[[Channel], None]) -> None:
-        self.declared = dict(declared)     # the rig's channels: the session has a place for them
+        self.declared = dict(declared)  # the rig's channels: the session has a place for them
         self.classify = classify
         self.channels: dict[str, Channel] = {}
         self.buffer = SessionBuffer()
         self.t_start = 0.0
-        self.window: tuple[float, float] | None = None   # the measure window, while measuring
+        self.window: tuple[float, float] | None = None  # the measure window, while measuring
 
     def start(self, t_start: float) -> None:
         """Acquisition started at rig time t_start: every declared channel is tracked from it."""
@@ -149,7 +173,7 @@ class Acquisition:
 
     def channel(self, name: str, units: str) -> Channel:
         c = self.channels.get(name)
-        if c is None:              # a channel the rig did not announce: track it, don't write it
+        if c is None:  # a channel the rig did not announce: track it, don't write it
             c = self.channels[name] = Channel(name, units, self.t_start)
             self.classify(c)
         return c

@@ -5,6 +5,7 @@ call guarded so that an instrument fault is a trip.
 Ramp settings are spaced RAMP_DT_S (20 ms) apart, or 1.5x the time one generator setting takes
 if that is longer, 2 to RAMP_MAX_STEPS of them; a ramp from zero starts at RAMP_MIN_VPP.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -35,15 +36,16 @@ class Drive:
     """The rig's drive during one run. on_trip(trip) -> trip: the runner's (safe state first,
     then the trip is recorded); every Trip raised here has been through it."""
 
-    def __init__(self, rig: RigLike, limits: LimitsInForce,
-                 on_trip: Callable[[Trip], Trip]) -> None:
+    def __init__(
+        self, rig: RigLike, limits: LimitsInForce, on_trip: Callable[[Trip], Trip]
+    ) -> None:
         self.rig = rig
         self.limits = limits
         self.on_trip = on_trip
         self.virtual = bool(rig.clock.virtual)
-        self.on = False                     # generator output and amplifier enabled
-        self.setting = (0.0, 0.0, 0.0)      # last applied (frequency, vpp, offset)
-        self.apply_cost = 0.0               # rig seconds one generator setting takes (smoothed)
+        self.on = False  # generator output and amplifier enabled
+        self.setting = (0.0, 0.0, 0.0)  # last applied (frequency, vpp, offset)
+        self.apply_cost = 0.0  # rig seconds one generator setting takes (smoothed)
         self.last_safe: SafeStateReport | None = None
         self.by_hand: dict[str, None] = {}  # what the operator must do (ordered, no repeats)
 
@@ -55,8 +57,11 @@ class Drive:
         try:
             rep = self.rig.safe_state()
         except Exception as e:  # noqa: BLE001 - safe_state never raises, but be sure
-            rep = SafeStateReport(errors=(f"safe_state raised {type(e).__name__}: {e}",),
-                                  generator_off_s=None, standby_s=None)
+            rep = SafeStateReport(
+                errors=(f"safe_state raised {type(e).__name__}: {e}",),
+                generator_off_s=None,
+                standby_s=None,
+            )
         self.on = False
         self.last_safe = rep
         self.by_hand.update(dict.fromkeys(rep.by_hand))
@@ -123,8 +128,13 @@ class Drive:
         event("drive off for an operator action")
         return True
 
-    def ramp(self, step: Step, ramp_s: float, wait_clock: Callable[[float], None],
-             event: Callable[[str], None]) -> float:
+    def ramp(
+        self,
+        step: Step,
+        ramp_s: float,
+        wait_clock: Callable[[float], None],
+        event: Callable[[str], None],
+    ) -> float:
         """From the previous drive to this step's over ramp_s (switching the drive on, on the
         first step, is part of it); wait_clock(T) polls the rig until rig time T; -> the rig
         time the ramp ends."""
@@ -150,4 +160,3 @@ class Drive:
             a = k / n
             t_last = self.apply(f0 + (f1 - f0) * a, v0 + (v1 - v0) * a, b0 + (b1 - b0) * a)
         return max(t0 + ramp_s, t_last)
-

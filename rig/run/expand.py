@@ -1,23 +1,38 @@
 """The expansion of a validated protocol into a plan: the sweeps walked (outer x inner, repeats),
 each step's setpoints from the nearest place that sets them, every step checked against the
 protocol's limits, the operator prompts wherever the load or the accumulator changes."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 
-
 from rig.run.plan import Plan, Prompt, Setpoints, Step, StepOrigin
-from rig.run.schema import (AXES, MAX_PLAN_S, MAX_STEPS, MPA, ErrorItem, Limits, Protocol,
-                            ProtocolError, Sweep, _field, _g, _line_for, _tidy)
+from rig.run.schema import (
+    AXES,
+    MAX_PLAN_S,
+    MAX_STEPS,
+    MPA,
+    ErrorItem,
+    Limits,
+    Protocol,
+    ProtocolError,
+    Sweep,
+    _field,
+    _g,
+    _line_for,
+    _tidy,
+)
 
 
 # --------------------------------------------------------------------------------------------
 # expansion
 
+
 @dataclass
 class _Ctx:
     """Values in force while walking a nest: axis -> (value, loc of where it came from)."""
+
     values: dict[str, tuple[float, tuple]] = field(default_factory=dict)
     durations: dict[str, tuple[float, tuple]] = field(default_factory=dict)
 
@@ -61,13 +76,14 @@ def _points(protocol: Protocol):
                 yield rep, si, vals, durs, label
 
 
-Problem = tuple[str, tuple, str]        # (field, loc, message)
+Problem = tuple[str, tuple, str]  # (field, loc, message)
 
 
 @dataclass(frozen=True)
 class _Point:
     """One step's setpoints as the protocol gives them (the accumulator in MPa), with where each
     came from (its loc in the file)."""
+
     f_hz: float
     vpp: float
     bias: float
@@ -85,45 +101,91 @@ class _Point:
             bias, bias_loc = vpp / 2.0, vpp_loc
         acc_mpa, acc_loc = vals["accumulator_mpa"]
         load, load_loc = vals.get("load_kg", (0.0, ("defaults", "load_kg")))
-        return cls(f_hz, vpp, bias, acc_mpa, load,
-                   StepOrigin(f_loc, vpp_loc, bias_loc, acc_loc, load_loc))
+        return cls(
+            f_hz, vpp, bias, acc_mpa, load, StepOrigin(f_loc, vpp_loc, bias_loc, acc_loc, load_loc)
+        )
 
     def setpoints(self) -> Setpoints:
-        return Setpoints(frequency_hz=self.f_hz, vpp_v=self.vpp, bias_v=_tidy(self.bias),
-                         accumulator_pa=_tidy(self.acc_mpa * MPA), load_kg=self.load)
+        return Setpoints(
+            frequency_hz=self.f_hz,
+            vpp_v=self.vpp,
+            bias_v=_tidy(self.bias),
+            accumulator_pa=_tidy(self.acc_mpa * MPA),
+            load_kg=self.load,
+        )
 
 
-def _limit_problems(idx: int, p: _Point, lim: Limits, durs: dict[str, tuple[float, tuple]],
-                    seen_timing: set[tuple[tuple, tuple]]) -> list[Problem] | None:
+def _limit_problems(
+    idx: int,
+    p: _Point,
+    lim: Limits,
+    durs: dict[str, tuple[float, tuple]],
+    seen_timing: set[tuple[tuple, tuple]],
+) -> list[Problem] | None:
     """A step against the protocol's limits and its ramp against its settle (the messages are
     made only for a step that breaks one: plans are up to MAX_STEPS long); None: it breaks none."""
     (ramp, ramp_loc), (settle, settle_loc) = durs["ramp_s"], durs["settle_s"]
     f_hz, vpp, acc_mpa, load, o = p.f_hz, p.vpp, p.acc_mpa, p.load, p.origin
-    if not (vpp > lim.max_vpp_v or not lim.min_frequency_hz <= f_hz <= lim.max_frequency_hz
-            or not 0 < acc_mpa <= lim.max_pressure_mpa or not 0 <= load <= lim.max_load_kg
-            or vpp < 0 or f_hz < 0 or ramp > settle):
+    if not (
+        vpp > lim.max_vpp_v
+        or not lim.min_frequency_hz <= f_hz <= lim.max_frequency_hz
+        or not 0 < acc_mpa <= lim.max_pressure_mpa
+        or not 0 <= load <= lim.max_load_kg
+        or vpp < 0
+        or f_hz < 0
+        or ramp > settle
+    ):
         return None
-    desc = (f"step {idx} ({_g(f_hz)} Hz, {_g(vpp)} Vpp, bias {_g(p.bias)} V, "
-            f"accumulator {_g(acc_mpa)} MPa, load {_g(load)} kg)")
+    desc = (
+        f"step {idx} ({_g(f_hz)} Hz, {_g(vpp)} Vpp, bias {_g(p.bias)} V, "
+        f"accumulator {_g(acc_mpa)} MPa, load {_g(load)} kg)"
+    )
     checks = [
-        (vpp > lim.max_vpp_v, "vpp_v", o.vpp_v,
-         f"{_g(vpp)} V is above limits.max_vpp_v = {_g(lim.max_vpp_v)} V"),
-        (f_hz > lim.max_frequency_hz, "frequency_hz", o.frequency_hz,
-         f"{_g(f_hz)} Hz is above limits.max_frequency_hz = {_g(lim.max_frequency_hz)} Hz"),
-        (f_hz < lim.min_frequency_hz, "frequency_hz", o.frequency_hz,
-         f"{_g(f_hz)} Hz is below limits.min_frequency_hz = {_g(lim.min_frequency_hz)} Hz"),
-        (acc_mpa > lim.max_pressure_mpa, "accumulator_mpa", o.accumulator_mpa,
-         f"{_g(acc_mpa)} MPa is above limits.max_pressure_mpa = {_g(lim.max_pressure_mpa)} MPa"),
-        (load > lim.max_load_kg, "load_kg", o.load_kg,
-         f"{_g(load)} kg is above limits.max_load_kg = {_g(lim.max_load_kg)} kg"),
+        (
+            vpp > lim.max_vpp_v,
+            "vpp_v",
+            o.vpp_v,
+            f"{_g(vpp)} V is above limits.max_vpp_v = {_g(lim.max_vpp_v)} V",
+        ),
+        (
+            f_hz > lim.max_frequency_hz,
+            "frequency_hz",
+            o.frequency_hz,
+            f"{_g(f_hz)} Hz is above limits.max_frequency_hz = {_g(lim.max_frequency_hz)} Hz",
+        ),
+        (
+            f_hz < lim.min_frequency_hz,
+            "frequency_hz",
+            o.frequency_hz,
+            f"{_g(f_hz)} Hz is below limits.min_frequency_hz = {_g(lim.min_frequency_hz)} Hz",
+        ),
+        (
+            acc_mpa > lim.max_pressure_mpa,
+            "accumulator_mpa",
+            o.accumulator_mpa,
+            f"{_g(acc_mpa)} MPa is above limits.max_pressure_mpa = {_g(lim.max_pressure_mpa)} MPa",
+        ),
+        (
+            load > lim.max_load_kg,
+            "load_kg",
+            o.load_kg,
+            f"{_g(load)} kg is above limits.max_load_kg = {_g(lim.max_load_kg)} kg",
+        ),
         (load < 0, "load_kg", o.load_kg, "a load mass cannot be negative"),
         (vpp < 0, "vpp_v", o.vpp_v, "Vpp cannot be negative"),
         (f_hz < 0, "frequency_hz", o.frequency_hz, "a frequency cannot be negative"),
-        (acc_mpa <= 0, "accumulator_mpa", o.accumulator_mpa,
-         "the accumulator pressure must be above 0 MPa"),
+        (
+            acc_mpa <= 0,
+            "accumulator_mpa",
+            o.accumulator_mpa,
+            "the accumulator pressure must be above 0 MPa",
+        ),
     ]
-    problems = [(_field(loc) or name, loc, f"{desc}: {name} = {msg}")
-                for bad, name, loc, msg in checks if bad]
+    problems = [
+        (_field(loc) or name, loc, f"{desc}: {name} = {msg}")
+        for bad, name, loc, msg in checks
+        if bad
+    ]
     if ramp > settle and (ramp_loc, settle_loc) not in seen_timing:
         seen_timing.add((ramp_loc, settle_loc))
         problems.append(_ramp_problem(desc + ": ", ramp_loc, settle_loc, ramp, settle))
@@ -135,11 +197,20 @@ def _prompts(prev: Setpoints | None, sp: Setpoints, p: _Point) -> tuple[Prompt, 
     prompts: list[Prompt] = []
     if prev is None or sp.accumulator_pa != prev.accumulator_pa:
         verb = "Charge" if prev is None or sp.accumulator_pa > prev.accumulator_pa else "Bleed"
-        prompts.append(Prompt("accumulator", "accumulator_pa", sp.accumulator_pa,
-                              f"{verb} the accumulator to {_g(p.acc_mpa)} MPa"))
+        prompts.append(
+            Prompt(
+                "accumulator",
+                "accumulator_pa",
+                sp.accumulator_pa,
+                f"{verb} the accumulator to {_g(p.acc_mpa)} MPa",
+            )
+        )
     if prev is None or sp.load_kg != prev.load_kg:
-        text = (f"Set the load mass to {_g(p.load)} kg" if p.load > 0
-                else "Remove the load mass (free load, 0 kg)")
+        text = (
+            f"Set the load mass to {_g(p.load)} kg"
+            if p.load > 0
+            else "Remove the load mass (free load, 0 kg)"
+        )
         prompts.append(Prompt("load", "load_kg", sp.load_kg, text))
     return tuple(prompts)
 
@@ -152,21 +223,30 @@ def _expand(protocol: Protocol) -> tuple[list[Step], list[StepOrigin], list[Prob
     prev: Setpoints | None = None
     seen_timing: set[tuple[tuple, tuple]] = set()
     d = protocol.defaults
-    if d.ramp_s > d.settle_s:           # used after a drive-off prompt even where sweeps override
-        problems.append(_ramp_problem("", ("defaults", "ramp_s"), ("defaults", "settle_s"),
-                                      d.ramp_s, d.settle_s))
+    if d.ramp_s > d.settle_s:  # used after a drive-off prompt even where sweeps override
+        problems.append(
+            _ramp_problem(
+                "", ("defaults", "ramp_s"), ("defaults", "settle_s"), d.ramp_s, d.settle_s
+            )
+        )
         seen_timing.add((("defaults", "ramp_s"), ("defaults", "settle_s")))
     for rep, si, vals, durs, label in _points(protocol):
         idx = len(steps)
         if idx >= MAX_STEPS:
-            problems.append(("sweeps", ("sweeps",),
-                             f"the protocol expands to more than {MAX_STEPS} steps"))
+            problems.append(
+                ("sweeps", ("sweeps",), f"the protocol expands to more than {MAX_STEPS} steps")
+            )
             break
         missing = [ax for ax in ("frequency_hz", "vpp_v", "accumulator_mpa") if ax not in vals]
         if missing:
-            problems += [(f"defaults.{ax}", ("defaults",),
-                          f"step {idx} has no {ax}: give defaults.{ax}, a sweep's fixed.{ax} "
-                          f"or sweep it") for ax in missing]
+            problems += [
+                (
+                    f"defaults.{ax}",
+                    ("defaults",),
+                    f"step {idx} has no {ax}: give defaults.{ax}, a sweep's fixed.{ax} or sweep it",
+                )
+                for ax in missing
+            ]
             if len(problems) > 20:
                 break
             continue
@@ -178,25 +258,39 @@ def _expand(protocol: Protocol) -> tuple[list[Step], list[StepOrigin], list[Prob
             if len(problems) > 20:
                 break
         ramp = durs["ramp_s"][0] if (prev is None or sp.drive() != prev.drive()) else 0.0
-        steps.append(Step(index=idx, setpoints=sp, settle_s=durs["settle_s"][0],
-                          measure_s=durs["measure_s"][0], ramp_s=ramp,
-                          prompts=_prompts(prev, sp, p), sweep=si, repeat=rep, label=label))
+        steps.append(
+            Step(
+                index=idx,
+                setpoints=sp,
+                settle_s=durs["settle_s"][0],
+                measure_s=durs["measure_s"][0],
+                ramp_s=ramp,
+                prompts=_prompts(prev, sp, p),
+                sweep=si,
+                repeat=rep,
+                label=label,
+            )
+        )
         origins.append(p.origin)
         prev = sp
     return steps, origins, problems
 
 
-def _ramp_problem(where: str, ramp_loc: tuple, settle_loc: tuple, ramp: float,
-                  settle: float) -> tuple[str, tuple, str]:
+def _ramp_problem(
+    where: str, ramp_loc: tuple, settle_loc: tuple, ramp: float, settle: float
+) -> tuple[str, tuple, str]:
     """A ramp longer than the settle it runs in: (field, loc, message). The error points at
     whichever of the two was set nearer the step (a sweep's over the defaults, an inner sweep's
     over an outer one's); the message names both."""
     loc = ramp_loc if len(ramp_loc) >= len(settle_loc) else settle_loc
-    return (_field(loc), loc,
-            f"{where}ramp_s = {_g(ramp)} s ({_field(ramp_loc)}) is longer than settle_s = "
-            f"{_g(settle)} s ({_field(settle_loc)}): the drive ramp runs inside the settle time "
-            f"(settle_s counts from the start of the drive change), so ramp_s must be between 0 "
-            f"and settle_s = {_g(settle)} s")
+    return (
+        _field(loc),
+        loc,
+        f"{where}ramp_s = {_g(ramp)} s ({_field(ramp_loc)}) is longer than settle_s = "
+        f"{_g(settle)} s ({_field(settle_loc)}): the drive ramp runs inside the settle time "
+        f"(settle_s counts from the start of the drive change), so ramp_s must be between 0 "
+        f"and settle_s = {_g(settle)} s",
+    )
 
 
 def expand(protocol: Protocol, *, allow_long: bool = False) -> Plan:
@@ -208,21 +302,43 @@ def expand(protocol: Protocol, *, allow_long: bool = False) -> Plan:
     fname = str(src) if src else None
     n = protocol.repeats * sum(sw.step_count() for sw in protocol.sweeps)
     if n > MAX_STEPS:
-        raise ProtocolError([ErrorItem(fname, _line_for(protocol._nodes, ("sweeps",)), "sweeps",
-                                       f"the protocol expands to {n} steps: more than "
-                                       f"{MAX_STEPS} steps are not allowed")])
+        raise ProtocolError(
+            [
+                ErrorItem(
+                    fname,
+                    _line_for(protocol._nodes, ("sweeps",)),
+                    "sweeps",
+                    f"the protocol expands to {n} steps: more than "
+                    f"{MAX_STEPS} steps are not allowed",
+                )
+            ]
+        )
     steps, origins, problems = _expand(protocol)
     if problems:
-        raise ProtocolError([ErrorItem(fname, _line_for(protocol._nodes, loc), fld, msg)
-                             for fld, loc, msg in problems])
-    plan = Plan(protocol=protocol, steps=tuple(steps), source=src, text=protocol._text,
-                origins=tuple(origins))
+        raise ProtocolError(
+            [
+                ErrorItem(fname, _line_for(protocol._nodes, loc), fld, msg)
+                for fld, loc, msg in problems
+            ]
+        )
+    plan = Plan(
+        protocol=protocol,
+        steps=tuple(steps),
+        source=src,
+        text=protocol._text,
+        origins=tuple(origins),
+    )
     if plan.total_s > MAX_PLAN_S and not allow_long:
-        raise ProtocolError([ErrorItem(
-            fname, _line_for(protocol._nodes, ("sweeps",)), "sweeps",
-            f"the plan takes {plan.total_s / 3600:.4g} h of rig time ({len(plan)} steps of settle "
-            f"+ measure): a protocol longer than {MAX_PLAN_S / 3600:g} h needs --allow-long "
-            f"(rig check --allow-long, rig run --allow-long)")])
+        raise ProtocolError(
+            [
+                ErrorItem(
+                    fname,
+                    _line_for(protocol._nodes, ("sweeps",)),
+                    "sweeps",
+                    f"the plan takes {plan.total_s / 3600:.4g} h of rig time ({len(plan)} steps of settle "
+                    f"+ measure): a protocol longer than {MAX_PLAN_S / 3600:g} h needs --allow-long "
+                    f"(rig check --allow-long, rig run --allow-long)",
+                )
+            ]
+        )
     return plan
-
-

@@ -6,6 +6,7 @@ flow = A_L (mean x over the second half - mean x over the first half) / (m / f),
 whole pump cycles of the window (sensor noise and the pulsation within a cycle average out); the
 slope of a least-squares line with fewer than two cycles.
 """
+
 from __future__ import annotations
 
 import math
@@ -32,8 +33,9 @@ def _interp_mean(t: np.ndarray, x: np.ndarray, a: float, b: float) -> float:
     return float(np.sum(0.5 * (xx[1:] + xx[:-1]) * np.diff(tt)) / (b - a))
 
 
-def flow_from_displacement(t: np.ndarray, x: np.ndarray, t0: float, t1: float,
-                           frequency_hz: float, area_m2: float) -> tuple[float, int]:
+def flow_from_displacement(
+    t: np.ndarray, x: np.ndarray, t0: float, t1: float, frequency_hz: float, area_m2: float
+) -> tuple[float, int]:
     """(mean flow m^3/s, whole cycles used) from displacement samples in [t0, t1). See the
     module docstring: the difference of the means of two halves of whole pump cycles."""
     t = np.asarray(t, float)

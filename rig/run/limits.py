@@ -7,6 +7,7 @@ Three things are called limits, each in its own place: the protocol's `limits:` 
 `rig.run.runner.Limits`), made once by `effective_limits` (`rig.run.protocol.load_on_rig` does it
 for `rig check` and `rig run`) and handed to the runner.
 """
+
 from __future__ import annotations
 
 import math
@@ -31,6 +32,7 @@ class LimitsError(ValueError):
 class LimitsInForce:
     """The limits in force: the stricter of the protocol's and the rig's, in SI units.
     `source[name]` says which one set it ('protocol', 'rig' or 'both')."""
+
     max_pressure_pa: float
     max_coil_current_a: float
     max_vpp_v: float
@@ -38,7 +40,7 @@ class LimitsInForce:
     max_frequency_hz: float
     max_load_kg: float
     sensor_timeout_s: float
-    max_output_v: float = math.inf          # generator output window, |bias| + Vpp/2
+    max_output_v: float = math.inf  # generator output window, |bias| + Vpp/2
     source: dict[str, str] = field(default_factory=dict)
 
     def describe(self) -> list[str]:
@@ -53,9 +55,19 @@ class LimitsInForce:
         ]
 
     def as_dict(self) -> dict[str, float]:
-        return {k: getattr(self, k) for k in (
-            "max_pressure_pa", "max_coil_current_a", "max_vpp_v", "min_frequency_hz",
-            "max_frequency_hz", "max_load_kg", "sensor_timeout_s", "max_output_v")}
+        return {
+            k: getattr(self, k)
+            for k in (
+                "max_pressure_pa",
+                "max_coil_current_a",
+                "max_vpp_v",
+                "min_frequency_hz",
+                "max_frequency_hz",
+                "max_load_kg",
+                "sensor_timeout_s",
+                "max_output_v",
+            )
+        }
 
 
 def _pick(proto: float, rig: float, stricter: Callable[[float, float], float]) -> tuple[float, str]:
@@ -73,16 +85,18 @@ def effective_limits(plan: Plan, config: RigConfig) -> LimitsInForce:
     src: dict[str, str] = {}
     vals: dict[str, float] = {}
     for name, pv, rv, fn in (
-            ("max_pressure_pa", p["max_pressure_pa"], r.max_pressure_mpa * MPA, min),
-            ("max_coil_current_a", p["max_coil_current_a"], r.max_coil_current_a, min),
-            ("max_vpp_v", p["max_vpp_v"], r.max_vpp_v, min),
-            ("min_frequency_hz", p["min_frequency_hz"], r.min_frequency_hz, max),
-            ("max_frequency_hz", p["max_frequency_hz"], r.max_frequency_hz, min),
-            ("max_load_kg", p["max_load_kg"], r.max_load_kg, min)):
+        ("max_pressure_pa", p["max_pressure_pa"], r.max_pressure_mpa * MPA, min),
+        ("max_coil_current_a", p["max_coil_current_a"], r.max_coil_current_a, min),
+        ("max_vpp_v", p["max_vpp_v"], r.max_vpp_v, min),
+        ("min_frequency_hz", p["min_frequency_hz"], r.min_frequency_hz, max),
+        ("max_frequency_hz", p["max_frequency_hz"], r.max_frequency_hz, min),
+        ("max_load_kg", p["max_load_kg"], r.max_load_kg, min),
+    ):
         vals[name], src[name] = _pick(float(pv), float(rv), fn)
     max_out = float(config.generator.max_output_v)
-    return LimitsInForce(sensor_timeout_s=float(r.sensor_timeout_s), max_output_v=max_out,
-                         source=src, **vals)
+    return LimitsInForce(
+        sensor_timeout_s=float(r.sensor_timeout_s), max_output_v=max_out, source=src, **vals
+    )
 
 
 def check_plan(plan: Plan, lim: LimitsInForce) -> None:
@@ -92,20 +106,29 @@ def check_plan(plan: Plan, lim: LimitsInForce) -> None:
         sp = s.setpoints
         what = []
         if sp.vpp_v > lim.max_vpp_v:
-            what.append(f"vpp_v = {sp.vpp_v:g} V is above max_vpp_v = {lim.max_vpp_v:g} V "
-                        f"({lim.source.get('max_vpp_v')})")
+            what.append(
+                f"vpp_v = {sp.vpp_v:g} V is above max_vpp_v = {lim.max_vpp_v:g} V "
+                f"({lim.source.get('max_vpp_v')})"
+            )
         if not lim.min_frequency_hz <= sp.frequency_hz <= lim.max_frequency_hz:
-            what.append(f"frequency_hz = {sp.frequency_hz:g} Hz is outside "
-                        f"{lim.min_frequency_hz:g}..{lim.max_frequency_hz:g} Hz")
+            what.append(
+                f"frequency_hz = {sp.frequency_hz:g} Hz is outside "
+                f"{lim.min_frequency_hz:g}..{lim.max_frequency_hz:g} Hz"
+            )
         if sp.load_kg > lim.max_load_kg:
-            what.append(f"load_kg = {sp.load_kg:g} kg is above max_load_kg = "
-                        f"{lim.max_load_kg:g} kg ({lim.source.get('max_load_kg')})")
+            what.append(
+                f"load_kg = {sp.load_kg:g} kg is above max_load_kg = "
+                f"{lim.max_load_kg:g} kg ({lim.source.get('max_load_kg')})"
+            )
         peak = abs(sp.bias_v) + sp.vpp_v / 2
         if peak > lim.max_output_v + 1e-12:
-            what.append(f"|bias| + Vpp/2 = {peak:g} V is beyond the generator's output window "
-                        f"±{lim.max_output_v:g} V (rig file)")
+            what.append(
+                f"|bias| + Vpp/2 = {peak:g} V is beyond the generator's output window "
+                f"±{lim.max_output_v:g} V (rig file)"
+            )
         problems += [f"{s.describe()}: {w}" for w in what]
     if problems:
         more = f"\n... and {len(problems) - 10} more" if len(problems) > 10 else ""
-        raise LimitsError("the protocol exceeds the rig's hard limits:\n"
-                          + "\n".join(problems[:10]) + more)
+        raise LimitsError(
+            "the protocol exceeds the rig's hard limits:\n" + "\n".join(problems[:10]) + more
+        )

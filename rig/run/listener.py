@@ -7,6 +7,7 @@ Like bluesky's `RunEngine.subscribe`, the runner does not know what listens: it 
 (`poll`, `take_pending`), and acts on its events (an `abort` event is a trip; a warning is
 recorded and printed). rig.run never imports rig.live.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,6 +33,7 @@ ModelBlocks = Sequence[tuple[str, int, Block]]
 
 class ListenerEvent(Protocol):
     """A listener's verdict at rig time t_s: level 'warn' (recorded) or 'abort' (a trip)."""
+
     @property
     def level(self) -> str: ...
     @property
@@ -53,6 +55,7 @@ class RunListener(Protocol):
     """What the runner calls on what listens to a run. `channels`: the channels it writes
     model/residual data for (name -> units, once attached); `late_blocks`: its blocks that came
     after their step was closed (counted by the runner, reported by the listener's close)."""
+
     late_blocks: int
 
     @property
@@ -93,33 +96,46 @@ class ListenerLink:
     already ended), its events acted on, its per-step windows and sweep points.
     trip_now(trip) -> trip: the runner's (safe state first)."""
 
-    def __init__(self, listener: RunListener, plan: Plan, buffer: SessionBuffer,
-                 echo: Callable[[str], None], trip_now: Callable[[Trip], Trip]) -> None:
+    def __init__(
+        self,
+        listener: RunListener,
+        plan: Plan,
+        buffer: SessionBuffer,
+        echo: Callable[[str], None],
+        trip_now: Callable[[Trip], Trip],
+    ) -> None:
         self.listener = listener
         self.plan = plan
         self.buffer = buffer
         self.echo = echo
         self.trip_now = trip_now
-        self.ended: set[int] = set()       # steps whose summary row is written
+        self.ended: set[int] = set()  # steps whose summary row is written
         self.axis = sweep_axis(plan)
-        self.stats: dict = {}              # the listener's statistics, from its close()
-        self.busy = False                  # a forced wait for a step's result is under way
-        self.deadline: float | None = None # until when a closing step's result is waited for
-        self._seen = 0                     # events already acted on
-        self._polled = 0.0                 # wall time of the last poll
+        self.stats: dict = {}  # the listener's statistics, from its close()
+        self.busy = False  # a forced wait for a step's result is under way
+        self.deadline: float | None = None  # until when a closing step's result is waited for
+        self._seen = 0  # events already acted on
+        self._polled = 0.0  # wall time of the last poll
 
-    def start(self, s: SessionWriter, stopping: Callable[[], object],
-              now: Callable[[], float]) -> None:
+    def start(
+        self, s: SessionWriter, stopping: Callable[[], object], now: Callable[[], float]
+    ) -> None:
         """The session exists: the listener told, its stream and its twin waited for (not
         longer once stopping() is true); what did not start is said in /events."""
         live = self.listener
         live.on_session(s.path)
         if not live.wait_stream(5.0, stop=stopping) and not stopping():
-            s.event("stream", "the rerun stream was not ready within 5 s (or failed): the run "
-                    "starts without it", t_s=now())
+            s.event(
+                "stream",
+                "the rerun stream was not ready within 5 s (or failed): the run starts without it",
+                t_s=now(),
+            )
         if not live.wait_ready(30.0, stop=stopping) and not stopping():
-            s.event("twin", "the twin did not start within 30 s: its steps will be marked "
-                    "incomplete", t_s=now())
+            s.event(
+                "twin",
+                "the twin did not start within 30 s: its steps will be marked incomplete",
+                t_s=now(),
+            )
 
     def write(self, out: list) -> None:
         """Buffer the listener's model and residual blocks for their step of the session; they
@@ -127,7 +143,7 @@ class ListenerLink:
         chans = self.listener.channels
         for kind, i, b in out:
             if len(b.t_s) and b.channel in chans:
-                if i in self.ended:                # past its step's end: the next step's ramp
+                if i in self.ended:  # past its step's end: the next step's ramp
                     self.listener.late_blocks += 1
                     continue
                 self.buffer.add_model(i, kind, b)
@@ -141,17 +157,26 @@ class ListenerLink:
 
     def act_on_events(self, session: SessionWriter) -> None:
         """Warnings recorded and printed; an abort band trips the rig."""
-        for e in self.listener.events[self._seen:]:
+        for e in self.listener.events[self._seen :]:
             self._seen += 1
             if e.level == "abort":
-                raise self.trip_now(Trip("residual", f"residual interlock: {e.message} at t = "
-                                         f"{e.t_s:.4f} s", channel=e.channel, value=e.value,
-                                         limit=e.limit, units="", t_s=e.t_s))
+                raise self.trip_now(
+                    Trip(
+                        "residual",
+                        f"residual interlock: {e.message} at t = {e.t_s:.4f} s",
+                        channel=e.channel,
+                        value=e.value,
+                        limit=e.limit,
+                        units="",
+                        t_s=e.t_s,
+                    )
+                )
             session.event("residual_warning", e.message, t_s=e.t_s, step=e.step)
             self.echo(f"  warning: {e.message}")
 
-    def blocks(self, session: SessionWriter, step: Step | None, blocks: list[Block],
-               wall: float) -> None:
+    def blocks(
+        self, session: SessionWriter, step: Step | None, blocks: list[Block], wall: float
+    ) -> None:
         """Every block to the listener; its answers taken at 20 Hz (wall time)."""
         self.listener.measured(step, blocks)
         if wall - self._polled >= 0.05:
@@ -177,8 +202,9 @@ class ListenerLink:
         self.write(self.listener.take_pending())
         return ready
 
-    def await_result(self, step: Step, force: bool, poll: Callable[[], object] | None,
-                     poll_s: float) -> bool:
+    def await_result(
+        self, step: Step, force: bool, poll: Callable[[], object] | None, poll_s: float
+    ) -> bool:
         """Close the step now? Yes once its result has come, or its deadline (3 s, or its
         measure_s if longer, from the first ask) has passed; force=True: waits for it now (5 s
         more at least), polling the rig meanwhile (poll=None: without). Never blocks otherwise."""
@@ -200,12 +226,20 @@ class ListenerLink:
         return ready or force or time.monotonic() >= deadline
 
     def sweep_point(self, step: Step, results: Mapping[str, float]) -> None:
-        self.listener.sweep_point(self.axis, getattr(step.setpoints, self.axis),
-                                  results.get("flow_lpm", math.nan),
-                                  results.get("flow_model_lpm", math.nan))
+        self.listener.sweep_point(
+            self.axis,
+            getattr(step.setpoints, self.axis),
+            results.get("flow_lpm", math.nan),
+            results.get("flow_model_lpm", math.nan),
+        )
 
-    def close(self, session: SessionWriter, last: Step | None,
-              results: Mapping[str, float] | None, t_s: float) -> None:
+    def close(
+        self,
+        session: SessionWriter,
+        last: Step | None,
+        results: Mapping[str, float] | None,
+        t_s: float,
+    ) -> None:
         """The last step's sweep point, then stop the listener; its statistics (the twin's
         largest lag, its errors, what the stream sent and dropped) go in /events."""
         if last is not None and results is not None:

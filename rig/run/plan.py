@@ -1,5 +1,6 @@
 """The plan a protocol expands to: frozen `Step`s with their setpoints in SI units, the operator
 prompts each needs, their durations, and where in the file each setpoint came from."""
+
 from __future__ import annotations
 
 import math
@@ -8,16 +9,17 @@ from pathlib import Path
 from typing import Any, Literal, Union
 
 
-
 from rig.run.schema import MPA, Protocol, _g
 
 
 # --------------------------------------------------------------------------------------------
 # the plan
 
+
 @dataclass(frozen=True)
 class Setpoints:
     """What the rig is set to during a step, in SI units."""
+
     frequency_hz: float
     vpp_v: float
     bias_v: float
@@ -36,6 +38,7 @@ class Setpoints:
 class Prompt:
     """An action a person must take (and confirm) before a step can run. On the simulated rig
     the runner sets `quantity` to `value` (SI) on the plant directly."""
+
     kind: Literal["load", "accumulator"]
     quantity: Literal["load_kg", "accumulator_pa"]
     value: float
@@ -49,14 +52,15 @@ class Prompt:
 class Step:
     """One step of a plan: settle (settle_s, counted from the start of the drive change; the
     drive is ramped during its first ramp_s, only when the drive changes), then measure."""
+
     index: int
     setpoints: Setpoints
     settle_s: float
     measure_s: float
     ramp_s: float
     prompts: tuple[Prompt, ...] = ()
-    sweep: int = 0        # which top-level sweep made it
-    repeat: int = 0       # which protocol repeat
+    sweep: int = 0  # which top-level sweep made it
+    repeat: int = 0  # which protocol repeat
     label: str = ""
 
     # shortcuts
@@ -89,27 +93,38 @@ class Step:
         """Flat attributes (units in names) as stored on the step's group in a session file."""
         sp = self.setpoints
         return {
-            "index": self.index, "frequency_hz": sp.frequency_hz, "vpp_v": sp.vpp_v,
-            "bias_v": sp.bias_v, "accumulator_pa": sp.accumulator_pa, "load_kg": sp.load_kg,
-            "settle_s": self.settle_s, "measure_s": self.measure_s, "ramp_s": self.ramp_s,
-            "prompts": [p.text for p in self.prompts], "sweep": self.sweep,
-            "repeat": self.repeat, "label": self.label,
+            "index": self.index,
+            "frequency_hz": sp.frequency_hz,
+            "vpp_v": sp.vpp_v,
+            "bias_v": sp.bias_v,
+            "accumulator_pa": sp.accumulator_pa,
+            "load_kg": sp.load_kg,
+            "settle_s": self.settle_s,
+            "measure_s": self.measure_s,
+            "ramp_s": self.ramp_s,
+            "prompts": [p.text for p in self.prompts],
+            "sweep": self.sweep,
+            "repeat": self.repeat,
+            "label": self.label,
         }
 
     def describe(self) -> str:
         sp = self.setpoints
-        return (f"step {self.index} ({_g(sp.frequency_hz)} Hz, {_g(sp.vpp_v)} Vpp, bias "
-                f"{_g(sp.bias_v)} V, accumulator {_g(sp.accumulator_mpa)} MPa, load "
-                f"{_g(sp.load_kg)} kg)")
+        return (
+            f"step {self.index} ({_g(sp.frequency_hz)} Hz, {_g(sp.vpp_v)} Vpp, bias "
+            f"{_g(sp.bias_v)} V, accumulator {_g(sp.accumulator_mpa)} MPa, load "
+            f"{_g(sp.load_kg)} kg)"
+        )
 
 
-Loc = tuple[Union[str, int], ...]   # a place in the protocol, as pydantic writes it
+Loc = tuple[Union[str, int], ...]  # a place in the protocol, as pydantic writes it
 
 
 @dataclass(frozen=True)
 class StepOrigin:
     """Where in the protocol each setpoint of a step was given (for the file, line and field of
     an error about the step)."""
+
     frequency_hz: Loc
     vpp_v: Loc
     bias_v: Loc
@@ -120,10 +135,11 @@ class StepOrigin:
 @dataclass(frozen=True)
 class Plan:
     """A validated, expanded protocol."""
+
     protocol: Protocol
     steps: tuple[Step, ...]
     source: Path | None = None
-    text: str | None = None          # the protocol file verbatim (for the session's /meta)
+    text: str | None = None  # the protocol file verbatim (for the session's /meta)
     origins: tuple[StepOrigin, ...] = field(default=(), repr=False, compare=False)
 
     @property
@@ -143,10 +159,14 @@ class Plan:
     @property
     def limits_si(self) -> dict[str, float]:
         lim = self.protocol.limits
-        return {"max_pressure_pa": lim.max_pressure_mpa * MPA,
-                "max_coil_current_a": lim.max_coil_current_a, "max_vpp_v": lim.max_vpp_v,
-                "min_frequency_hz": lim.min_frequency_hz,
-                "max_frequency_hz": lim.max_frequency_hz, "max_load_kg": lim.max_load_kg}
+        return {
+            "max_pressure_pa": lim.max_pressure_mpa * MPA,
+            "max_coil_current_a": lim.max_coil_current_a,
+            "max_vpp_v": lim.max_vpp_v,
+            "min_frequency_hz": lim.min_frequency_hz,
+            "max_frequency_hz": lim.max_frequency_hz,
+            "max_load_kg": lim.max_load_kg,
+        }
 
     @property
     def total_s(self) -> float:
@@ -176,5 +196,3 @@ class Plan:
 
     def __iter__(self):
         return iter(self.steps)
-
-

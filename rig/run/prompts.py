@@ -1,6 +1,7 @@
 """Operator prompts of a step: on the simulated rig the plant is set directly and the prompt
 answers itself; on a real rig the drive is switched off and a person confirms (unless `yes`),
 asked in a helper thread while acquisition keeps being checked."""
+
 from __future__ import annotations
 
 import threading
@@ -20,6 +21,7 @@ __all__ = ["Prompts", "ask_in_thread", "default_confirm"]
 
 def default_confirm(text: str) -> bool:
     import click
+
     return bool(click.confirm(text, default=True))
 
 
@@ -33,6 +35,7 @@ def ask_in_thread(confirm: Callable[[str], bool], text: str, poll: Callable[[], 
             box["answer"] = bool(confirm(text))
         except BaseException:  # noqa: BLE001 - EOF / Abort: not confirmed
             box["answer"] = False
+
     th = threading.Thread(target=ask, name="operator-prompt", daemon=True)
     th.start()
     while th.is_alive():
@@ -42,13 +45,21 @@ def ask_in_thread(confirm: Callable[[str], bool], text: str, poll: Callable[[], 
 
 
 class Prompts:
-    def __init__(self, drive: Drive, terminal: Terminal, *, simulated: bool, yes: bool,
-                 confirm: Callable[[str], bool]) -> None:
+    def __init__(
+        self,
+        drive: Drive,
+        terminal: Terminal,
+        *,
+        simulated: bool,
+        yes: bool,
+        confirm: Callable[[str], bool],
+    ) -> None:
         self.drive, self.terminal = drive, terminal
         self.simulated, self.yes, self.confirm = simulated, yes, confirm
 
-    def handle(self, step: Step, event: Callable[[str, str], None],
-               poll: Callable[[], object]) -> bool:
+    def handle(
+        self, step: Step, event: Callable[[str, str], None], poll: Callable[[], object]
+    ) -> bool:
         """The step's prompts; event(kind, message) records them; -> whether the drive was
         switched off. Raises Interrupted if the operator declines."""
         rig = self.drive.rig
@@ -57,8 +68,9 @@ class Prompts:
             if self.simulated:
                 fn = rig.set_load if p.quantity == "load_kg" else rig.set_accumulator
                 self.drive.call(f"set {p.quantity}", fn, p.value)
-                self.terminal.echo(f"  operator: {p.text} (simulated rig: set directly, answered "
-                                   "automatically)")
+                self.terminal.echo(
+                    f"  operator: {p.text} (simulated rig: set directly, answered automatically)"
+                )
                 event("prompt", f"{p.text}: set on the simulated plant")
                 continue
             if self.drive.switch_off(lambda msg: event("drive", msg)):

@@ -27,6 +27,7 @@ Public API (for the runner and the CLI):
     shipped() -> list[Path]               # the shipped protocol files
     ProtocolError                         # bad input; str() names file, line, field, what is allowed
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -41,25 +42,72 @@ from model import yamlsafe
 from rig.run.expand import expand
 from rig.run.limits import LimitsInForce, effective_limits
 from rig.run.plan import Plan, Prompt, Setpoints, Step, StepOrigin
-from rig.run.schema import (AXES, MAX_DURATION_S, MAX_FILE_BYTES, MAX_PLAN_S, MAX_STEPS, MPA,
-                            VALUES_FORMS, CountRange, Defaults, ErrorItem, Fixed, Limits,
-                            LinearStep, Protocol, ProtocolError, ResidualBand, Residuals, Sweep,
-                            _field, _g, _line_for, _pydantic_item)
+from rig.run.schema import (
+    AXES,
+    MAX_DURATION_S,
+    MAX_FILE_BYTES,
+    MAX_PLAN_S,
+    MAX_STEPS,
+    MPA,
+    VALUES_FORMS,
+    CountRange,
+    Defaults,
+    ErrorItem,
+    Fixed,
+    Limits,
+    LinearStep,
+    Protocol,
+    ProtocolError,
+    ResidualBand,
+    Residuals,
+    Sweep,
+    _field,
+    _g,
+    _line_for,
+    _pydantic_item,
+)
 
 if TYPE_CHECKING:
     from drivers.bench.rigfile import RigConfig
 
 __all__ = [
-    "ProtocolError", "Protocol", "Limits", "Defaults", "Sweep", "Setpoints", "Prompt", "Step",
-    "Plan", "RigPlan", "load", "load_on_rig", "check_limits", "parse", "expand", "resolve",
-    "shipped", "AXES", "MAX_STEPS", "MAX_DURATION_S", "MAX_PLAN_S",
+    "ProtocolError",
+    "Protocol",
+    "Limits",
+    "Defaults",
+    "Sweep",
+    "Setpoints",
+    "Prompt",
+    "Step",
+    "Plan",
+    "RigPlan",
+    "load",
+    "load_on_rig",
+    "check_limits",
+    "parse",
+    "expand",
+    "resolve",
+    "shipped",
+    "AXES",
+    "MAX_STEPS",
+    "MAX_DURATION_S",
+    "MAX_PLAN_S",
     # the schema's and the plan's other names, from rig.run.schema and rig.run.plan
-    "ErrorItem", "Fixed", "LinearStep", "CountRange", "Residuals", "ResidualBand", "StepOrigin",
-    "VALUES_FORMS", "MAX_FILE_BYTES", "MPA",
+    "ErrorItem",
+    "Fixed",
+    "LinearStep",
+    "CountRange",
+    "Residuals",
+    "ResidualBand",
+    "StepOrigin",
+    "VALUES_FORMS",
+    "MAX_FILE_BYTES",
+    "MPA",
 ]
 
 # --------------------------------------------------------------------------------------------
 # loading
+
 
 def _validate(text: str, source: str | Path | None) -> Protocol:
     """The protocol model of YAML text: read strictly, then the schema. Raises ProtocolError."""
@@ -69,8 +117,17 @@ def _validate(text: str, source: str | Path | None) -> Protocol:
     except yamlsafe.YamlInputError as e:
         raise ProtocolError([ErrorItem(fname, e.line, e.field, e.message)]) from None
     if not isinstance(doc.data, dict):
-        raise ProtocolError([ErrorItem(fname, 1, "", "a protocol must be a mapping of keys "
-                                       "(name, description, limits, defaults, sweeps, ...)")])
+        raise ProtocolError(
+            [
+                ErrorItem(
+                    fname,
+                    1,
+                    "",
+                    "a protocol must be a mapping of keys "
+                    "(name, description, limits, defaults, sweeps, ...)",
+                )
+            ]
+        )
     try:
         protocol = Protocol.model_validate(doc.data)
     except ValidationError as e:
@@ -90,7 +147,9 @@ def _read(p: Path) -> str:
     try:
         return yamlsafe.read_text(p, MAX_FILE_BYTES)
     except OSError as e:
-        raise ProtocolError([ErrorItem(str(p), None, "", f"cannot read: {e.strerror or e}")]) from None
+        raise ProtocolError(
+            [ErrorItem(str(p), None, "", f"cannot read: {e.strerror or e}")]
+        ) from None
     except yamlsafe.YamlInputError as e:
         raise ProtocolError([ErrorItem(str(p), e.line, e.field, e.message)]) from None
 
@@ -105,10 +164,12 @@ def load(path: str | Path, *, allow_long: bool = False) -> Plan:
 # --------------------------------------------------------------------------------------------
 # the rig's limits
 
+
 @dataclass(frozen=True)
 class RigPlan:
     """A plan checked against the limits in force on a rig: the stricter of the protocol's and
     the rig file's, each step inside them. What `rig check` prints and `rig run` runs."""
+
     plan: Plan
     config: "RigConfig"
     rig_text: str
@@ -116,8 +177,9 @@ class RigPlan:
     limits: "LimitsInForce"
 
 
-def load_on_rig(path: str | Path, rig_file: str | Path | None = None, *,
-                allow_long: bool = False) -> RigPlan:
+def load_on_rig(
+    path: str | Path, rig_file: str | Path | None = None, *, allow_long: bool = False
+) -> RigPlan:
     """The one check of a protocol against a rig, for `rig check` and `rig run` alike: load the
     protocol (as `load`), read the rig file (`rig_file`, else the protocol's `rig`, else the
     built-in simulated rig), take the limits in force (rig.run.limits.effective_limits: the
@@ -126,11 +188,12 @@ def load_on_rig(path: str | Path, rig_file: str | Path | None = None, *,
     drivers.bench.rigfile.RigFileError (the rig file, or the parameter file its simulation names)."""
     from drivers.bench.rigfile import RigFileError, load_rig
     from model.params import ParameterError, load_params
+
     plan = load(path, allow_long=allow_long)
     config, rig_text, rig_path = load_rig(Path(rig_file) if rig_file else plan.rig_file)
     sim = config.simulation
     if config.simulated and sim is not None and (sim.params or sim.set):
-        try:       # the simulated plant's parameter file, read now as the rig will read it
+        try:  # the simulated plant's parameter file, read now as the rig will read it
             load_params(sim.params, tuple(sim.set))
         except ParameterError as e:
             raise RigFileError(f"{rig_path}: simulation parameters: {e}") from None
@@ -147,10 +210,13 @@ def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | Non
     rig = f"the rig file {rig_path}" if rig_path is not None else "the rig file"
     src = limits.source
 
-    def who(name: str) -> str:      # "(rig), set by the rig file ...", as Limits.describe tags it
+    def who(name: str) -> str:  # "(rig), set by the rig file ...", as Limits.describe tags it
         tag = src.get(name, "")
-        by = {"protocol": "the protocol's limits", "rig": rig,
-              "both": f"the protocol and {rig}"}.get(tag, "the limits in force")
+        by = {
+            "protocol": "the protocol's limits",
+            "rig": rig,
+            "both": f"the protocol and {rig}",
+        }.get(tag, "the limits in force")
         return f"({tag}), set by {by}" if tag else f"set by {by}"
 
     fname = str(plan.source) if plan.source is not None else None
@@ -161,29 +227,50 @@ def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | Non
         peak = abs(sp.bias_v) + sp.vpp_v / 2
         acc_mpa, max_mpa = sp.accumulator_pa / MPA, limits.max_pressure_pa / MPA
         checks = (
-            (sp.vpp_v > limits.max_vpp_v, org.vpp_v,
-             f"vpp_v = {_g(sp.vpp_v)} V is above max_vpp_v = {_g(limits.max_vpp_v)} V "
-             f"{who('max_vpp_v')}"),
-            (sp.frequency_hz > limits.max_frequency_hz, org.frequency_hz,
-             f"frequency_hz = {_g(sp.frequency_hz)} Hz is above max_frequency_hz = "
-             f"{_g(limits.max_frequency_hz)} Hz {who('max_frequency_hz')}"),
-            (sp.frequency_hz < limits.min_frequency_hz, org.frequency_hz,
-             f"frequency_hz = {_g(sp.frequency_hz)} Hz is below min_frequency_hz = "
-             f"{_g(limits.min_frequency_hz)} Hz {who('min_frequency_hz')}"),
-            (acc_mpa > max_mpa, org.accumulator_mpa,
-             f"accumulator_mpa = {_g(acc_mpa)} MPa is above max_pressure_mpa = {_g(max_mpa)} MPa "
-             f"{who('max_pressure_pa')}"),
-            (sp.load_kg > limits.max_load_kg, org.load_kg,
-             f"load_kg = {_g(sp.load_kg)} kg is above max_load_kg = {_g(limits.max_load_kg)} kg "
-             f"{who('max_load_kg')}"),
-            (peak > limits.max_output_v + 1e-12, org.bias_v,      # as rig.run.limits.check_plan
-             f"|bias| + Vpp/2 = {_g(peak)} V is beyond the generator's output window "
-             f"+-{_g(limits.max_output_v)} V (generator.max_output_v of {rig})"),
+            (
+                sp.vpp_v > limits.max_vpp_v,
+                org.vpp_v,
+                f"vpp_v = {_g(sp.vpp_v)} V is above max_vpp_v = {_g(limits.max_vpp_v)} V "
+                f"{who('max_vpp_v')}",
+            ),
+            (
+                sp.frequency_hz > limits.max_frequency_hz,
+                org.frequency_hz,
+                f"frequency_hz = {_g(sp.frequency_hz)} Hz is above max_frequency_hz = "
+                f"{_g(limits.max_frequency_hz)} Hz {who('max_frequency_hz')}",
+            ),
+            (
+                sp.frequency_hz < limits.min_frequency_hz,
+                org.frequency_hz,
+                f"frequency_hz = {_g(sp.frequency_hz)} Hz is below min_frequency_hz = "
+                f"{_g(limits.min_frequency_hz)} Hz {who('min_frequency_hz')}",
+            ),
+            (
+                acc_mpa > max_mpa,
+                org.accumulator_mpa,
+                f"accumulator_mpa = {_g(acc_mpa)} MPa is above max_pressure_mpa = {_g(max_mpa)} MPa "
+                f"{who('max_pressure_pa')}",
+            ),
+            (
+                sp.load_kg > limits.max_load_kg,
+                org.load_kg,
+                f"load_kg = {_g(sp.load_kg)} kg is above max_load_kg = {_g(limits.max_load_kg)} kg "
+                f"{who('max_load_kg')}",
+            ),
+            (
+                peak > limits.max_output_v + 1e-12,
+                org.bias_v,  # as rig.run.limits.check_plan
+                f"|bias| + Vpp/2 = {_g(peak)} V is beyond the generator's output window "
+                f"+-{_g(limits.max_output_v)} V (generator.max_output_v of {rig})",
+            ),
         )
         for bad, loc, msg in checks:
             if bad:
-                items.append(ErrorItem(fname, _line_for(nodes, loc), _field(loc),
-                                       f"{step.describe()}: {msg}"))
+                items.append(
+                    ErrorItem(
+                        fname, _line_for(nodes, loc), _field(loc), f"{step.describe()}: {msg}"
+                    )
+                )
         if len(items) >= 20:
             break
     if items:
@@ -195,6 +282,7 @@ def shipped_dir() -> Path:
     # not installed as a package: fall back to the source tree
     with contextlib.suppress(Exception):
         from importlib.resources import files
+
         d = Path(str(files("protocols")))
         if d.is_dir() and any(d.glob("*.yaml")):
             return d
@@ -222,8 +310,13 @@ def resolve(name: str | Path) -> Path:
                 if q.is_file():
                     return q
     names = ", ".join(q.name for q in shipped()) or "none"
-    raise ProtocolError([ErrorItem(str(name), None, "",
-                                   f"no such protocol file, and no shipped protocol of that name "
-                                   f"(shipped: {names})")])
-
-
+    raise ProtocolError(
+        [
+            ErrorItem(
+                str(name),
+                None,
+                "",
+                f"no such protocol file, and no shipped protocol of that name (shipped: {names})",
+            )
+        ]
+    )

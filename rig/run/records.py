@@ -1,6 +1,7 @@
 """What a run records in its session besides the data: the run's attributes (rig, limits in
 force, identities), why it stopped (the trip, the safe state and its timing), what acquisition
 delivered and lost, and the session of a run whose rig did not connect."""
+
 from __future__ import annotations
 
 import json
@@ -17,8 +18,15 @@ if TYPE_CHECKING:
     from rig.run.protocol import Plan
     from rig.session import SessionWriter
 
-__all__ = ["Guard", "session_attrs", "record_stop", "acquisition_event", "record_failed_connect",
-           "to_json", "model_facts"]
+__all__ = [
+    "Guard",
+    "session_attrs",
+    "record_stop",
+    "acquisition_event",
+    "record_failed_connect",
+    "to_json",
+    "model_facts",
+]
 
 
 def to_json(x: object) -> str:
@@ -38,17 +46,26 @@ class Guard:
             self.errors.append(f"{what}: {type(e).__name__}: {e}")
 
 
-def session_attrs(rig: RigLike, limits: LimitsInForce, *, virtual: bool, area_m2: float,
-                  extra: Mapping[str, object]) -> dict[str, object]:
+def session_attrs(
+    rig: RigLike,
+    limits: LimitsInForce,
+    *,
+    virtual: bool,
+    area_m2: float,
+    extra: Mapping[str, object],
+) -> dict[str, object]:
     """The session's attributes of a run (the caller's `extra` last)."""
     attrs: dict[str, object] = {
-        "rig_name": str(rig.config.name), "rig_simulated": bool(rig.simulated),
-        "fast": virtual, "limits_in_force": to_json(limits.as_dict()),
+        "rig_name": str(rig.config.name),
+        "rig_simulated": bool(rig.simulated),
+        "fast": virtual,
+        "limits_in_force": to_json(limits.as_dict()),
         "limits_source": to_json(limits.source),
         "flow_area_m2": area_m2,
         # a step's settle_s counts from the start of its drive ramp (sessions
         # without this attribute: the settle followed the ramp)
-        "settle_includes_ramp": True}
+        "settle_includes_ramp": True,
+    }
     try:
         attrs["identities"] = to_json(rig.identities())
     except Exception as e:  # noqa: BLE001 - identities are informative only
@@ -57,26 +74,47 @@ def session_attrs(rig: RigLike, limits: LimitsInForce, *, virtual: bool, area_m2
     return attrs
 
 
-def record_stop(s: SessionWriter, guard: Guard, status: str, reason: str, trip: Trip | None,
-                safe_errors: list[str], t_now: float, step: int | None) -> None:
+def record_stop(
+    s: SessionWriter,
+    guard: Guard,
+    status: str,
+    reason: str,
+    trip: Trip | None,
+    safe_errors: list[str],
+    t_now: float,
+    step: int | None,
+) -> None:
     """The trip, the safe state (and its timing after a trip), why the run stopped."""
     if trip is not None:
         guard("trip event", lambda: s.event("trip", str(trip), t_s=trip.t_s, step=trip.step))
         rep = trip.safe_state
         if rep is not None:
-            guard("safe_state event", lambda: s.event(
-                "safe_state", "after the trip: " + safe_timing(rep),
-                t_s=trip.t_s, step=trip.step))
+            guard(
+                "safe_state event",
+                lambda: s.event(
+                    "safe_state",
+                    "after the trip: " + safe_timing(rep),
+                    t_s=trip.t_s,
+                    step=trip.step,
+                ),
+            )
     msg = "generator output off, amplifier standby"
-    guard("safe_state event", lambda: s.event(
-        "safe_state", msg + ("" if not safe_errors else " - FAILED: " + "; ".join(safe_errors)),
-        t_s=t_now, step=step))
+    guard(
+        "safe_state event",
+        lambda: s.event(
+            "safe_state",
+            msg + ("" if not safe_errors else " - FAILED: " + "; ".join(safe_errors)),
+            t_s=t_now,
+            step=step,
+        ),
+    )
     if status != "completed":
         guard("stop event", lambda: s.event(status, reason, t_s=t_now, step=step))
 
 
-def acquisition_event(rig: RigLike, s: SessionWriter, t_now: float,
-                      echo: Callable[[str], None]) -> None:
+def acquisition_event(
+    rig: RigLike, s: SessionWriter, t_now: float, echo: Callable[[str], None]
+) -> None:
     """What acquisition delivered and lost, into /events; a line on the terminal if the CAN
     side fell behind or lost samples (the samples are flagged or absent, never invented)."""
     d = rig.acquisition_stats()
@@ -84,24 +122,35 @@ def acquisition_event(rig: RigLike, s: SessionWriter, t_now: float,
     sent, skipped, missing = d["can_sync_sent"], d["can_sync_skipped"], d["can_missing"]
     if skipped or missing:
         total = sent + skipped
-        echo(f"warning: acquisition fell behind: {sent} of {total} CAN SYNC slots sent "
-             f"({100.0 * sent / max(total, 1):.1f} %), {missing} sensor samples missing "
-             f"(flagged invalid); this machine is short of CPU for the rig")
+        echo(
+            f"warning: acquisition fell behind: {sent} of {total} CAN SYNC slots sent "
+            f"({100.0 * sent / max(total, 1):.1f} %), {missing} sensor samples missing "
+            f"(flagged invalid); this machine is short of CPU for the rig"
+        )
     elif sent:
         on_time, slots = d.get("can_sync_on_time", sent), d.get("can_sync_slots", sent)
-        echo(f"acquisition: {sent} CAN SYNCs ({100.0 * on_time / max(slots, 1):.2f} % "
-             f"within half a period of their slot), none skipped, no sample missing")
+        echo(
+            f"acquisition: {sent} CAN SYNCs ({100.0 * on_time / max(slots, 1):.2f} % "
+            f"within half a period of their slot), none skipped, no sample missing"
+        )
 
 
-def record_failed_connect(plan: Plan, rig_text: str, channels: Mapping[str, str],
-                          out_dir: str | os.PathLike, reason: str,
-                          identified: Sequence[str] = ()) -> Path:
+def record_failed_connect(
+    plan: Plan,
+    rig_text: str,
+    channels: Mapping[str, str],
+    out_dir: str | os.PathLike,
+    reason: str,
+    identified: Sequence[str] = (),
+) -> Path:
     """The session of a run whose rig did not connect: status failed, the reason, and what was
     opened and identified before it failed (its `connect` event), like a run's start and stop
     documents. No step was run."""
     from rig.session import SessionWriter
-    w = SessionWriter.from_plan(plan, channels, out_dir, rig_text=rig_text,
-                                attrs={"connect_failed": True})
+
+    w = SessionWriter.from_plan(
+        plan, channels, out_dir, rig_text=rig_text, attrs={"connect_failed": True}
+    )
     try:
         w.event("connect", "before it failed: " + ("; ".join(identified) or "nothing opened"))
     finally:
@@ -115,6 +164,7 @@ def model_facts(params_text: str | None, area_m2: float | None) -> tuple[str, fl
     if params_text is None or area_m2 is None:
         from model import load_params
         from model.params import ParameterSet
+
         if params_text is None:
             params_text = ParameterSet().to_yaml()
         if area_m2 is None:

@@ -14,6 +14,7 @@ cycles and sensor noise averages out). A_L is the model's effective piston area,
 area. With fewer than two cycles the slope of a least-squares line is used. `flow_meter_lpm` is the
 mean of the flow meter's valid readings in the window. Peaks and means are over valid samples.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,35 +30,58 @@ from rig.run.flow import flow_from_displacement
 if TYPE_CHECKING:
     from rig.run.protocol import Step
 
-__all__ = ["RESULTS", "RESULT_UNITS", "M3S_TO_LPM", "MPA", "Trip", "Interrupted", "RigStalled",
-           "RunOutcome", "step_results", "format_step_line", "safe_timing"]
+__all__ = [
+    "RESULTS",
+    "RESULT_UNITS",
+    "M3S_TO_LPM",
+    "MPA",
+    "Trip",
+    "Interrupted",
+    "RigStalled",
+    "RunOutcome",
+    "step_results",
+    "format_step_line",
+    "safe_timing",
+]
 
 MPA = 1e6
 M3S_TO_LPM = 60_000.0
 
 #: the per-step results written to the session summary (name -> units)
 RESULTS: dict[str, str] = {
-    "flow_lpm": "L/min",            # A_L * dx_L/dt over whole pump cycles of the measure window
-    "flow_meter_lpm": "L/min",      # mean of the flow meter's readings in the measure window
+    "flow_lpm": "L/min",  # A_L * dx_L/dt over whole pump cycles of the measure window
+    "flow_meter_lpm": "L/min",  # mean of the flow meter's readings in the measure window
     "p_ch_peak_mpa": "MPa",
     "p_h_peak_mpa": "MPa",
     "p_h_mean_mpa": "MPa",
     "p_acc_mean_mpa": "MPa",
-    "i_peak_a": "A",                # peak of |coil current|
-    "flow_cycles": "1",             # whole pump cycles used for flow_lpm
-    "measure_samples": "1",         # samples (all channels) in the measure window
-    "invalid_samples": "1",         # of them, flagged invalid
-    "measure_start_s": "s",         # the measure window on the rig clock (the last step's group
-    "measure_end_s": "s",           #   stays open to the safe state: its t_end_s is later)
+    "i_peak_a": "A",  # peak of |coil current|
+    "flow_cycles": "1",  # whole pump cycles used for flow_lpm
+    "measure_samples": "1",  # samples (all channels) in the measure window
+    "invalid_samples": "1",  # of them, flagged invalid
+    "measure_start_s": "s",  # the measure window on the rig clock (the last step's group
+    "measure_end_s": "s",  #   stays open to the safe state: its t_end_s is later)
 }
 
 #: per-step results a listener's model (the live twin) adds to the session's summary table
 #: (name -> units); rig.live.residuals fills them
 RESULT_UNITS: dict[str, str] = {
-    "flow_model_lpm": "L/min", "flow_error_lpm": "L/min", "flow_error_pct": "%",
-    "model_complete": "1", "twin_lag_s": "s",
-    **{f"res_{ch}_rmse": u for ch, u in (("p_ch", "Pa"), ("p_h", "Pa"), ("p_l", "Pa"),
-                                         ("p_acc", "Pa"), ("i_coil", "A"), ("v_L", "m/s"))},
+    "flow_model_lpm": "L/min",
+    "flow_error_lpm": "L/min",
+    "flow_error_pct": "%",
+    "model_complete": "1",
+    "twin_lag_s": "s",
+    **{
+        f"res_{ch}_rmse": u
+        for ch, u in (
+            ("p_ch", "Pa"),
+            ("p_h", "Pa"),
+            ("p_l", "Pa"),
+            ("p_acc", "Pa"),
+            ("i_coil", "A"),
+            ("v_L", "m/s"),
+        )
+    },
     **{f"res_{ch}_bias": u for ch, u in (("p_h", "Pa"), ("i_coil", "A"))},
 }
 
@@ -65,13 +89,22 @@ RESULT_UNITS: dict[str, str] = {
 class Trip(Exception):
     """A limit or a fault stopped the run (the rig was put in its safe state first)."""
 
-    def __init__(self, kind: str, message: str, *, channel: str = "", value: float = math.nan,
-                 limit: float = math.nan, units: str = "", t_s: float = math.nan,
-                 step: int | None = None) -> None:
+    def __init__(
+        self,
+        kind: str,
+        message: str,
+        *,
+        channel: str = "",
+        value: float = math.nan,
+        limit: float = math.nan,
+        units: str = "",
+        t_s: float = math.nan,
+        step: int | None = None,
+    ) -> None:
         self.kind, self.channel, self.value, self.limit = kind, channel, value, limit
         self.units, self.t_s, self.step = units, t_s, step
         self.safe_state_errors: list[str] = []
-        self.safe_state: SafeStateReport | None = None     # the safe state this trip ran
+        self.safe_state: SafeStateReport | None = None  # the safe state this trip ran
         super().__init__(message)
 
     @property
@@ -81,10 +114,16 @@ class Trip(Exception):
 
 def safe_timing(rep: SafeStateReport) -> str:
     """'generator output off in 12 ms, amplifier standby in 45 ms' (from the trip's detection)."""
+
     def one(what: str, t: float | None) -> str:
         return f"{what} in {1e3 * t:.0f} ms" if t is not None else f"{what} NOT CONFIRMED"
-    return (one("generator output off", rep.generator_off_s) + ", "
-            + one("amplifier standby", rep.standby_s) + f" ({rep.attempts} requests)")
+
+    return (
+        one("generator output off", rep.generator_off_s)
+        + ", "
+        + one("amplifier standby", rep.standby_s)
+        + f" ({rep.attempts} requests)"
+    )
 
 
 class Interrupted(Exception):
@@ -97,7 +136,7 @@ class RigStalled(RuntimeError):
 
 @dataclass
 class RunOutcome:
-    status: str                       # completed / aborted / failed
+    status: str  # completed / aborted / failed
     reason: str
     path: Path | None
     steps_done: int
@@ -106,13 +145,13 @@ class RunOutcome:
     error: BaseException | None = None
     traceback: str = ""
     safe_state_errors: list[str] = field(default_factory=list)
-    by_hand: tuple[str, ...] = ()     # what the operator must do when the safe state failed
+    by_hand: tuple[str, ...] = ()  # what the operator must do when the safe state failed
     cleanup_errors: list[str] = field(default_factory=list)
-    wall_setup_s: float = math.nan    # session created, safe state, acquisition started
-    wall_steps_s: float = math.nan    # first step begun .. last measurement done
+    wall_setup_s: float = math.nan  # session created, safe state, acquisition started
+    wall_steps_s: float = math.nan  # first step begun .. last measurement done
     wall_cleanup_s: float = math.nan  # safe state, drain, session and rig closed
     wall_total_s: float = math.nan
-    rig_steps_s: float = math.nan     # rig time from the first step's start to the last measurement
+    rig_steps_s: float = math.nan  # rig time from the first step's start to the last measurement
     results: list[dict[str, float]] = field(default_factory=list)
 
     @property
@@ -120,10 +159,15 @@ class RunOutcome:
         return self.status == "completed"
 
 
-
-def step_results(window: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], t0: float,
-                 t1: float, frequency_hz: float, area_m2: float) -> dict[str, float]:
+def step_results(
+    window: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    t0: float,
+    t1: float,
+    frequency_hz: float,
+    area_m2: float,
+) -> dict[str, float]:
     """The RESULTS of one step from its measure-window samples: channel -> (t, value, valid)."""
+
     def valid(ch: str) -> tuple[np.ndarray, np.ndarray]:
         if ch not in window:
             return np.empty(0), np.empty(0)
@@ -148,10 +192,14 @@ def step_results(window: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], t
     return {
         "flow_lpm": flow * M3S_TO_LPM,
         "flow_meter_lpm": mean("flow", 1.0 / M3S_TO_LPM),
-        "p_ch_peak_mpa": peak("p_ch", MPA), "p_h_peak_mpa": peak("p_h", MPA),
-        "p_h_mean_mpa": mean("p_h", MPA), "p_acc_mean_mpa": mean("p_acc", MPA),
+        "p_ch_peak_mpa": peak("p_ch", MPA),
+        "p_h_peak_mpa": peak("p_h", MPA),
+        "p_h_mean_mpa": mean("p_h", MPA),
+        "p_acc_mean_mpa": mean("p_acc", MPA),
         "i_peak_a": peak("i_coil", absolute=True),
-        "flow_cycles": float(cycles), "measure_samples": float(n), "invalid_samples": float(bad),
+        "flow_cycles": float(cycles),
+        "measure_samples": float(n),
+        "invalid_samples": float(bad),
     }
 
 
@@ -163,15 +211,21 @@ def format_step_line(step: Step, n_steps: int, r: dict[str, float], status: str 
     """One line per step: setpoints with units, mean flow, peak pressures, peak current."""
     sp = step.setpoints
     w = len(str(n_steps))
-    head = (f"[{step.index + 1:>{w}}/{n_steps}] {sp.frequency_hz:g} Hz  {sp.vpp_v:g} Vpp  "
-            f"bias {sp.bias_v:g} V  acc {sp.accumulator_mpa:g} MPa  load {sp.load_kg:g} kg")
-    tail = (f"flow {_f(r.get('flow_lpm'), '.3f')} L/min (meter {_f(r.get('flow_meter_lpm'), '.3f')})"
-            f"  peak p_ch {_f(r.get('p_ch_peak_mpa'), '.3f')} MPa"
-            f"  p_h {_f(r.get('p_h_peak_mpa'), '.3f')} MPa  i {_f(r.get('i_peak_a'), '.2f')} A")
+    head = (
+        f"[{step.index + 1:>{w}}/{n_steps}] {sp.frequency_hz:g} Hz  {sp.vpp_v:g} Vpp  "
+        f"bias {sp.bias_v:g} V  acc {sp.accumulator_mpa:g} MPa  load {sp.load_kg:g} kg"
+    )
+    tail = (
+        f"flow {_f(r.get('flow_lpm'), '.3f')} L/min (meter {_f(r.get('flow_meter_lpm'), '.3f')})"
+        f"  peak p_ch {_f(r.get('p_ch_peak_mpa'), '.3f')} MPa"
+        f"  p_h {_f(r.get('p_h_peak_mpa'), '.3f')} MPa  i {_f(r.get('i_peak_a'), '.2f')} A"
+    )
     if r.get("flow_model_lpm") is not None and "flow_model_lpm" in r:
         if r.get("model_complete", 1.0) >= 1.0:
-            tail += (f"  | model {_f(r.get('flow_model_lpm'), '.3f')} L/min, error "
-                     f"{_f(r.get('flow_error_pct'), '+.1f')} %")
+            tail += (
+                f"  | model {_f(r.get('flow_model_lpm'), '.3f')} L/min, error "
+                f"{_f(r.get('flow_error_pct'), '+.1f')} %"
+            )
         else:
             tail += "  | model incomplete (the twin did not catch up)"
     line = f"{head}  ->  {tail}"

@@ -42,6 +42,7 @@ listener (listener.py, e.g. the live twin) hears every block and step; its model
 same buffer. Per-step results and the outcome: results.py; the session's other records:
 records.py; the terminal: terminal.py.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -61,10 +62,26 @@ from rig.run.flow import flow_from_displacement
 from rig.run.limits import LimitsError, LimitsInForce, check_plan, effective_limits
 from rig.run.listener import ListenerLink, RunListener
 from rig.run.prompts import Prompts, default_confirm
-from rig.run.records import (Guard, acquisition_event, model_facts, record_failed_connect,
-                             record_stop, session_attrs)
-from rig.run.results import (M3S_TO_LPM, MPA, RESULT_UNITS, RESULTS, Interrupted, RigStalled,
-                             RunOutcome, Trip, format_step_line, step_results)
+from rig.run.records import (
+    Guard,
+    acquisition_event,
+    model_facts,
+    record_failed_connect,
+    record_stop,
+    session_attrs,
+)
+from rig.run.results import (
+    M3S_TO_LPM,
+    MPA,
+    RESULT_UNITS,
+    RESULTS,
+    Interrupted,
+    RigStalled,
+    RunOutcome,
+    Trip,
+    format_step_line,
+    step_results,
+)
 from rig.run.safety import Monitor, classify, invalid_data, is_instrument_error
 from rig.run.signals import StopSignals
 from rig.run.steps import StepBook
@@ -74,13 +91,33 @@ if TYPE_CHECKING:
     from rig.run.protocol import Plan, Step
     from rig.session import SessionWriter
 
-Limits = LimitsInForce    #: the limits in force, by the name it has always had here
+Limits = LimitsInForce  #: the limits in force, by the name it has always had here
 
-__all__ = ["Runner", "RunOutcome", "Limits", "LimitsInForce", "LimitsError", "Trip",
-           "Interrupted", "RigStalled", "effective_limits", "check_plan", "step_results",
-           "RESULTS", "RESULT_UNITS", "format_step_line", "record_failed_connect", "RunListener",
-           "RAMP_DT_S", "RAMP_MAX_STEPS", "RAMP_MIN_VPP", "flow_from_displacement",
-           "SafeStateReport", "M3S_TO_LPM", "MPA"]
+__all__ = [
+    "Runner",
+    "RunOutcome",
+    "Limits",
+    "LimitsInForce",
+    "LimitsError",
+    "Trip",
+    "Interrupted",
+    "RigStalled",
+    "effective_limits",
+    "check_plan",
+    "step_results",
+    "RESULTS",
+    "RESULT_UNITS",
+    "format_step_line",
+    "record_failed_connect",
+    "RunListener",
+    "RAMP_DT_S",
+    "RAMP_MAX_STEPS",
+    "RAMP_MIN_VPP",
+    "flow_from_displacement",
+    "SafeStateReport",
+    "M3S_TO_LPM",
+    "MPA",
+]
 
 
 class Runner:
@@ -95,15 +132,28 @@ class Runner:
     computed here from the plan and the rig file). live: a RunListener (the live twin), or None.
     """
 
-    def __init__(self, plan: Plan, rig: RigLike, *, out_dir: str | os.PathLike = "sessions",
-                 yes: bool = False, confirm: Callable[[str], bool] | None = None,
-                 echo: Callable[[str], None] | None = None, progress: bool | None = None,
-                 params_text: str | None = None, area_m2: float | None = None,
-                 close_rig: bool = True, handle_signals: bool = True,
-                 write_interval_s: float = 0.25, check_interval_s: float = 0.1,
-                 stall_timeout_s: float = 10.0, poll_s: float | None = None,
-                 attrs: dict[str, object] | None = None, live: RunListener | None = None,
-                 limits: LimitsInForce | None = None) -> None:
+    def __init__(
+        self,
+        plan: Plan,
+        rig: RigLike,
+        *,
+        out_dir: str | os.PathLike = "sessions",
+        yes: bool = False,
+        confirm: Callable[[str], bool] | None = None,
+        echo: Callable[[str], None] | None = None,
+        progress: bool | None = None,
+        params_text: str | None = None,
+        area_m2: float | None = None,
+        close_rig: bool = True,
+        handle_signals: bool = True,
+        write_interval_s: float = 0.25,
+        check_interval_s: float = 0.1,
+        stall_timeout_s: float = 10.0,
+        poll_s: float | None = None,
+        attrs: dict[str, object] | None = None,
+        live: RunListener | None = None,
+        limits: LimitsInForce | None = None,
+    ) -> None:
         self.plan, self.rig, self.live = plan, rig, live
         self.out_dir = Path(out_dir)
         self.close_rig, self.handle_signals = close_rig, handle_signals
@@ -120,29 +170,43 @@ class Runner:
         self.params_text, self.area_m2 = model_facts(params_text, area_m2)
         self.terminal = Terminal(plan, echo, progress)
         self.drive = Drive(rig, self.limits, self._trip_now)
-        self.prompts = Prompts(self.drive, self.terminal, simulated=self.simulated, yes=yes,
-                               confirm=confirm or default_confirm)
+        self.prompts = Prompts(
+            self.drive,
+            self.terminal,
+            simulated=self.simulated,
+            yes=yes,
+            confirm=confirm or default_confirm,
+        )
         lim = self.limits
         self.acq = Acquisition(rig.channels, lambda c: classify(c, lim))
-        self.monitor = Monitor(rig, self.acq, lim, self._trip_now,
-                               check_interval_s=check_interval_s, stall_timeout_s=stall_timeout_s)
-        self.link = (ListenerLink(live, plan, self.acq.buffer, self.echo, self._trip_now)
-                     if live is not None else None)
+        self.monitor = Monitor(
+            rig,
+            self.acq,
+            lim,
+            self._trip_now,
+            check_interval_s=check_interval_s,
+            stall_timeout_s=stall_timeout_s,
+        )
+        self.link = (
+            ListenerLink(live, plan, self.acq.buffer, self.echo, self._trip_now)
+            if live is not None
+            else None
+        )
         self._results_units = {**RESULTS, **(RESULT_UNITS if live is not None else {})}
         self._init_run_state()
 
     def _init_run_state(self) -> None:
         self.book = StepBook(self.plan, self.acq, self.link, self.echo, self._poll, self.poll_s)
-        self._t_end = math.inf             # current step's end of measurement (split point)
+        self._t_end = math.inf  # current step's end of measurement (split point)
         self._in_ramp = False
         self.stop = StopSignals()
-        self._on_signal = self.stop.on_signal   # what a caller hands its signals to (rig run)
+        self._on_signal = self.stop.on_signal  # what a caller hands its signals to (rig run)
         self._last_write = 0.0
-        self._done_s = 0.0                 # planned rig seconds of the steps done
+        self._done_s = 0.0  # planned rig seconds of the steps done
         self._step_t0 = 0.0
         self.results: list[dict[str, float]] = []
         self.timeline: list[tuple[str, int | None, float, float]] = []
-        self.live_stats: dict = {}          # the listener's statistics, once closed
+        self.live_stats: dict = {}  # the listener's statistics, once closed
 
     def echo(self, line: str) -> None:
         self.terminal.echo(line)
@@ -178,7 +242,7 @@ class Runner:
         if self.stop.count:
             raise Interrupted(self.stop.reason or "interrupted by operator")
         if time.monotonic() - self._last_write >= self.write_interval_s:
-            self._write_pending(self._t_end)     # what is past this step's end waits for the next
+            self._write_pending(self._t_end)  # what is past this step's end waits for the next
         return n_new
 
     def _wait_clock(self, T: float, step: Step) -> None:
@@ -209,7 +273,7 @@ class Runner:
     def _write_pending(self, until: float = math.inf) -> None:
         """Write the buffered samples with t < until to the open step; keep the rest. The
         step before it, if it is still being closed, gets its samples first."""
-        if self._in_ramp:                   # not while the generator is being stepped
+        if self._in_ramp:  # not while the generator is being stepped
             return
         self._last_write = time.monotonic()
         self.book.finish_closing()
@@ -239,7 +303,7 @@ class Runner:
         self.book.open_step(i)
         self._t_end = math.inf
         self.acq.clear_window()
-        if step.prompts:                        # the previous step's line before the prompts
+        if step.prompts:  # the previous step's line before the prompts
             self.book.finish_closing(force=True)
         t_change, t_ramp_end = self._change_drive(step)
         t_m0 = max(t_change + step.settle_s, t_ramp_end)
@@ -248,12 +312,19 @@ class Runner:
         s.begin_measure(i, t_s=t_m0)
         if self.live is not None:
             f, vpp, off = self.drive.setting
-            self.live.begin_step(step, {"frequency_hz": f, "vpp_v": vpp, "offset_v": off,
-                                        "gain": float(self.rig.config.amplifier.gain)},
-                                 t_ramp_end)
+            self.live.begin_step(
+                step,
+                {
+                    "frequency_hz": f,
+                    "vpp_v": vpp,
+                    "offset_v": off,
+                    "gain": float(self.rig.config.amplifier.gain),
+                },
+                t_ramp_end,
+            )
             self.live.begin_measure(step, t_m0, t_m1)
         self._mark("settle", i)
-        self._wait_clock(t_m0, step)            # settle
+        self._wait_clock(t_m0, step)  # settle
         self._mark("measure", i)
         self._wait_until(t_m1, step, slow=True)  # measure: every channel, the flow meter too
         self._mark("measured", i)
@@ -261,7 +332,7 @@ class Runner:
         self._check_invalid(i, t_m0, t_m1)
         if self.live is not None:
             self.live.end_measure(step, t_m0, t_m1)
-            if last:        # nothing follows: give the twin a moment to finish the last step
+            if last:  # nothing follows: give the twin a moment to finish the last step
                 results.update(self._last_listener_result(step, t_m1))
         self._done_s += step.duration_s
         self.results.append(results)
@@ -278,13 +349,14 @@ class Runner:
             self.drive.call("recentre", self.rig.recentre)
         self._mark("ramp", i)
         ramp_s = step.ramp_s
-        if was_off:     # back on from zero after an operator action: ramp, inside the settle
+        if was_off:  # back on from zero after an operator action: ramp, inside the settle
             ramp_s = max(ramp_s, min(float(self.plan.protocol.defaults.ramp_s), step.settle_s))
-        t_change = self._now()                  # the settle counts from the drive change on
-        self._in_ramp = True                    # writing waits: the settle has time for it
+        t_change = self._now()  # the settle counts from the drive change on
+        self._in_ramp = True  # writing waits: the settle has time for it
         try:
-            t_ramp_end = self.drive.ramp(step, ramp_s, lambda T: self._wait_clock(T, step),
-                                         lambda msg: event("drive", msg))
+            t_ramp_end = self.drive.ramp(
+                step, ramp_s, lambda T: self._wait_clock(T, step), lambda msg: event("drive", msg)
+            )
         finally:
             self._in_ramp = False
         return t_change, t_ramp_end
@@ -295,7 +367,7 @@ class Runner:
         # on a virtual clock, hold it meanwhile: time running on for nothing took both
         # cores from the (low-priority) twin, which then missed its 5 s (seen in 1 of 4
         # --fast runs once the amplifier's stream no longer paced the clock)
-        if self.virtual:       # (past the window by a few samples: the twin needs one after it)
+        if self.virtual:  # (past the window by a few samples: the twin needs one after it)
             self.rig.clock.hold("runner-twin", max(self._now(), t_m1 + 0.02))
         try:
             # the twin's model must reach the window's end: it runs on the measured
@@ -307,8 +379,9 @@ class Runner:
             if self.virtual:
                 self.rig.clock.release("runner-twin")
 
-    def _step_measured(self, step: Step, results: dict[str, float], t_m1: float,
-                       last: bool) -> None:
+    def _step_measured(
+        self, step: Step, results: dict[str, float], t_m1: float, last: bool
+    ) -> None:
         i = step.index
         if last:
             # keep the step open: the samples up to the safe state go in it too, but no longer
@@ -334,8 +407,11 @@ class Runner:
         if self.acq.window is None:
             return {}
         t0, t1 = self.acq.window
-        return {**step_results(self.acq.window_data(), t0, t1, step.frequency_hz, self.area_m2),
-                "measure_start_s": float(t0), "measure_end_s": float(t1)}
+        return {
+            **step_results(self.acq.window_data(), t0, t1, step.frequency_hz, self.area_m2),
+            "measure_start_s": float(t0),
+            "measure_end_s": float(t1),
+        }
 
     # ---------------------------------------------------------------- the run
     def run(self) -> RunOutcome:
@@ -362,7 +438,7 @@ class Runner:
             trip, status, reason = e, "aborted", e.reason
         except Interrupted as e:
             status, reason = "aborted", str(e)
-        except KeyboardInterrupt:          # signal handlers not installed (not the main thread)
+        except KeyboardInterrupt:  # signal handlers not installed (not the main thread)
             status, reason = "aborted", "interrupted by operator"
         except BaseException as e:  # noqa: BLE001 - any failure: safe state, session failed
             trip, status, reason = self._failure(e)
@@ -372,21 +448,32 @@ class Runner:
             status, reason = self._cleanup(status, reason, trip, safe_errors, cleanup_errors)
             self.stop.restore(old_handlers)
         return RunOutcome(
-            status=status, reason=reason,
+            status=status,
+            reason=reason,
             path=self.session.path if self.session is not None else None,
-            steps_done=self.book.done, n_steps=len(self.plan.steps), trip=trip, error=error,
-            traceback=tb, safe_state_errors=safe_errors, by_hand=tuple(self.drive.by_hand),
+            steps_done=self.book.done,
+            n_steps=len(self.plan.steps),
+            trip=trip,
+            error=error,
+            traceback=tb,
+            safe_state_errors=safe_errors,
+            by_hand=tuple(self.drive.by_hand),
             cleanup_errors=cleanup_errors,
-            wall_setup_s=wall_setup, wall_steps_s=wall_steps,
-            wall_cleanup_s=time.monotonic() - wall_c, wall_total_s=time.monotonic() - wall0,
-            rig_steps_s=rig_steps, results=list(self.results))
+            wall_setup_s=wall_setup,
+            wall_steps_s=wall_steps,
+            wall_cleanup_s=time.monotonic() - wall_c,
+            wall_total_s=time.monotonic() - wall0,
+            rig_steps_s=rig_steps,
+            results=list(self.results),
+        )
 
     def _failure(self, e: BaseException) -> tuple[Trip | None, str, str]:
         """Any other exception: an instrument fault from an unguarded call is a trip; anything
         else fails the run. -> (trip, status, reason)."""
         if is_instrument_error(e):
-            trip = self._trip_now(Trip("instrument fault", f"instrument fault: {e}",
-                                       t_s=self._now()))
+            trip = self._trip_now(
+                Trip("instrument fault", f"instrument fault: {e}", t_s=self._now())
+            )
             return trip, "aborted", trip.reason
         return None, "failed", f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
 
@@ -394,36 +481,51 @@ class Runner:
         """The session (every step and channel pre-created), the listener ready, the rig in
         its safe state, acquisition started."""
         from rig.session import SessionWriter
+
         rig = self.rig
         self.acq.declared = dict(rig.channels)
-        attrs = session_attrs(rig, self.limits, virtual=self.virtual, area_m2=self.area_m2,
-                              extra=self.extra_attrs)
+        attrs = session_attrs(
+            rig, self.limits, virtual=self.virtual, area_m2=self.area_m2, extra=self.extra_attrs
+        )
         if self.live is not None:
             self.live.attach(rig.channels)
         model = dict(self.live.channels) if self.live is not None else None
         s = self.book.session = SessionWriter.from_plan(
-            self.plan, self.acq.declared, self.out_dir, rig_text=rig.rig_text,
-            params_text=self.params_text, results=self._results_units, attrs=attrs,
-            **({"model": model, "residual": model} if model is not None else {}))
+            self.plan,
+            self.acq.declared,
+            self.out_dir,
+            rig_text=rig.rig_text,
+            params_text=self.params_text,
+            results=self._results_units,
+            attrs=attrs,
+            **({"model": model, "residual": model} if model is not None else {}),
+        )
         if self.link is not None:
-            self.link.start(s, lambda: self.stop.count, self._now)   # a Ctrl-C cuts the waits short
-        if self.stop.count:          # a signal during the set-up: no step is begun
+            self.link.start(s, lambda: self.stop.count, self._now)  # a Ctrl-C cuts the waits short
+        if self.stop.count:  # a signal during the set-up: no step is begun
             raise Interrupted(self.stop.reason)
         errs = self.drive.safe_state()
         s.event("safe_state", "initial safe state: " + ("; ".join(errs) or "ok"), t_s=self._now())
         if errs:
-            raise RuntimeError("could not bring the rig to its safe state before the run: "
-                               + "; ".join(errs))
+            raise RuntimeError(
+                "could not bring the rig to its safe state before the run: " + "; ".join(errs)
+            )
         self.drive.call("start", rig.start)
         self.acq.start(self._now())
         self.monitor.last_data_wall = time.monotonic()
         self.terminal.open()
 
     # ---------------------------------------------------------------- cleanup
-    def _cleanup(self, status: str, reason: str, trip: Trip | None, safe_errors: list[str],
-                 cleanup_errors: list[str]) -> tuple[str, str]:
+    def _cleanup(
+        self,
+        status: str,
+        reason: str,
+        trip: Trip | None,
+        safe_errors: list[str],
+        cleanup_errors: list[str],
+    ) -> tuple[str, str]:
         """Safe state, last samples, the open step, the session, the rig: each guarded."""
-        errs = self.drive.safe_state()     # idempotent; after a trip it ran already, once more
+        errs = self.drive.safe_state()  # idempotent; after a trip it ran already, once more
         safe_errors.extend(trip.safe_state_errors if trip else [])
         safe_errors.extend(e for e in errs if e not in safe_errors)
         s = self.session
@@ -443,13 +545,20 @@ class Runner:
                 status, reason = "failed", "safe state failed: " + "; ".join(safe_errors)
             elif status == "completed" and self.book.invalid:
                 status = "completed_with_invalid_data"
-                reason = "; ".join(f"step {k + 1}: no valid {', '.join(v)}"
-                                   for k, v in sorted(self.book.invalid.items()))
+                reason = "; ".join(
+                    f"step {k + 1}: no valid {', '.join(v)}"
+                    for k, v in sorted(self.book.invalid.items())
+                )
             guard("acquisition", lambda: acquisition_event(self.rig, s, t_now, self.echo))
             link = self.link
-            if link is not None:       # the last step's sweep point only if it was completed
-                last = (self.plan.steps[-1] if self.results and self.book.open_results is not None
-                        and self.book.done == len(self.plan.steps) else None)
+            if link is not None:  # the last step's sweep point only if it was completed
+                last = (
+                    self.plan.steps[-1]
+                    if self.results
+                    and self.book.open_results is not None
+                    and self.book.done == len(self.plan.steps)
+                    else None
+                )
                 guard("live", lambda: link.close(s, last, self.book.open_results, self._now()))
                 self.live_stats = link.stats
             try:
@@ -463,8 +572,9 @@ class Runner:
                 cleanup_errors.append(f"rig close: {type(e).__name__}: {e}")
         return status, reason
 
-    def _close_open_step(self, s: SessionWriter, guard: Guard, status: str, reason: str,
-                         t_now: float) -> None:
+    def _close_open_step(
+        self, s: SessionWriter, guard: Guard, status: str, reason: str, t_now: float
+    ) -> None:
         """The open step gets what arrived up to the safe state, its results and its end."""
         i = self.book.open
         assert i is not None
@@ -486,12 +596,19 @@ class Runner:
         res = {k: v for k, v in (self.book.open_results or {}).items() if k in self._results_units}
         link = self.link
         if link is not None:
+
             def model_data() -> None:
                 link.flush(s, i)
                 link.windows(s, i)
+
             guard("model data", model_data)
-        why = ("" if st == "completed" else self.book.why_invalid(i) if st == "invalid_data"
-               else reason)
+        why = (
+            ""
+            if st == "completed"
+            else self.book.why_invalid(i)
+            if st == "invalid_data"
+            else reason
+        )
         guard("end_step", lambda: s.end_step(i, st, results=res, t_s=t_now, reason=why))
         if st in ("completed", "invalid_data"):
             self.book.done += 1

@@ -10,6 +10,7 @@ a rig call, a generator read-back above the limits (or missing). Each check retu
 it found (or None); the runner puts the rig in its safe state first and raises it second
 (`Monitor` does the checks of every poll).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,8 +31,17 @@ from rig.run.results import RigStalled, Trip
 if TYPE_CHECKING:
     from rig.session import SessionWriter
 
-__all__ = ["Monitor", "classify", "over_limit", "silent", "silence_s", "readback_trip",
-           "rig_error_trip", "is_instrument_error", "invalid_data"]
+__all__ = [
+    "Monitor",
+    "classify",
+    "over_limit",
+    "silent",
+    "silence_s",
+    "readback_trip",
+    "rig_error_trip",
+    "is_instrument_error",
+    "invalid_data",
+]
 
 
 def is_instrument_error(e: BaseException) -> bool:
@@ -47,8 +57,9 @@ def classify(c: Channel, limits: LimitsInForce) -> None:
         c.kind, c.limit, c.absolute = "current", limits.max_coil_current_a, True
 
 
-def over_limit(blocks: Iterable[Block], channel: Callable[[str, str], Channel],
-               limits: LimitsInForce) -> Trip | None:
+def over_limit(
+    blocks: Iterable[Block], channel: Callable[[str, str], Channel], limits: LimitsInForce
+) -> Trip | None:
     """The earliest valid sample over its channel's limit in these blocks, as a Trip.
     channel(name, units): the channel's state (a channel not seen before is made on the spot,
     so that its first block is checked too)."""
@@ -71,14 +82,14 @@ def over_limit(blocks: Iterable[Block], channel: Callable[[str, str], Channel],
     t, c, x = worst
     what = "over-pressure" if c.kind == "pressure" else "over-current"
     lim_name = "max_pressure" if c.kind == "pressure" else "max_coil_current"
-    src = limits.source.get("max_pressure_pa" if c.kind == "pressure"
-                            else "max_coil_current_a", "")
+    src = limits.source.get("max_pressure_pa" if c.kind == "pressure" else "max_coil_current_a", "")
     if c.kind == "pressure":
-        msg = (f"{what}: {c.name} = {x / MPA:.4g} MPa > {lim_name} {c.limit / MPA:g} MPa "
-               f"({src}) at t = {t:.4f} s")
+        msg = (
+            f"{what}: {c.name} = {x / MPA:.4g} MPa > {lim_name} {c.limit / MPA:g} MPa "
+            f"({src}) at t = {t:.4f} s"
+        )
         return Trip(what, msg, channel=c.name, value=x, limit=c.limit, units="Pa", t_s=t)
-    msg = (f"{what}: {c.name} = {x:.4g} A (|i| > {lim_name} {c.limit:g} A, {src}) "
-           f"at t = {t:.4f} s")
+    msg = f"{what}: {c.name} = {x:.4g} A (|i| > {lim_name} {c.limit:g} A, {src}) at t = {t:.4f} s"
     return Trip(what, msg, channel=c.name, value=x, limit=c.limit, units="A", t_s=t)
 
 
@@ -93,8 +104,13 @@ def silence_s(channel: str, limits: LimitsInForce, config: RigConfig) -> float:
     return t
 
 
-def silent(channels: Mapping[str, Channel], ref: float, t_start: float, limits: LimitsInForce,
-           config: RigConfig) -> Trip | None:
+def silent(
+    channels: Mapping[str, Channel],
+    ref: float,
+    t_start: float,
+    limits: LimitsInForce,
+    config: RigConfig,
+) -> Trip | None:
     """A channel silent for longer than it may be at rig time `ref`, as a Trip."""
     for c in channels.values():
         # a channel the limits are checked on (pressures, coil current) must keep giving
@@ -105,14 +121,22 @@ def silent(channels: Mapping[str, Channel], ref: float, t_start: float, limits: 
         timeout = silence_s(c.name, limits, config)
         if quiet > timeout:
             what = "no valid reading" if c.kind else "no reading"
-            return Trip("sensor silent", f"sensor silent: {c.name}: {what} for {quiet:.3f} s "
-                        f"(sensor_timeout_s {timeout:g} s) at t = {ref:.4f} s", channel=c.name,
-                        value=quiet, limit=timeout, units="s", t_s=ref)
+            return Trip(
+                "sensor silent",
+                f"sensor silent: {c.name}: {what} for {quiet:.3f} s "
+                f"(sensor_timeout_s {timeout:g} s) at t = {ref:.4f} s",
+                channel=c.name,
+                value=quiet,
+                limit=timeout,
+                units="s",
+                t_s=ref,
+            )
     return None
 
 
-def invalid_data(names: Iterable[str], config: RigConfig, i: int, t0: float,
-                 t1: float) -> tuple[Trip | None, list[str]]:
+def invalid_data(
+    names: Iterable[str], config: RigConfig, i: int, t0: float, t1: float
+) -> tuple[Trip | None, list[str]]:
     """Channels with no valid sample in the whole measurement of step i: never a silent success.
     Per the rig file each trips (pressures, position, coil current by default: the first one is
     the Trip) or marks the step invalid_data (the flow meter by default; the session then ends
@@ -120,9 +144,14 @@ def invalid_data(names: Iterable[str], config: RigConfig, i: int, t0: float,
     marked = []
     for name in names:
         if config.when_invalid_of(name) == "trip":
-            return Trip("channel invalid", f"channel invalid: {name}: no valid sample in the "
-                        f"whole measurement of step {i + 1} ({t0:.3f} .. {t1:.3f} s)",
-                        channel=name, t_s=t1, step=i), []
+            return Trip(
+                "channel invalid",
+                f"channel invalid: {name}: no valid sample in the "
+                f"whole measurement of step {i + 1} ({t0:.3f} .. {t1:.3f} s)",
+                channel=name,
+                t_s=t1,
+                step=i,
+            ), []
         marked.append(name)
     return None, marked
 
@@ -133,21 +162,35 @@ def readback_trip(got: AppliedDrive, limits: LimitsInForce) -> Trip | None:
     t, g_vpp, g_f = float(got.t_s), float(got.vpp_v), float(got.frequency_hz)
     missing = [n for n, x in (("frequency", g_f), ("amplitude", g_vpp)) if not math.isfinite(x)]
     if missing:
-        return Trip("generator", f"generator read-back missing ({' and '.join(missing)}: "
-                    f"{g_f:g} Hz, {g_vpp:g} Vpp): the drive cannot be checked against the "
-                    f"limits at t = {t:.4f} s", channel="generator", value=g_vpp,
-                    limit=limits.max_vpp_v, units="V", t_s=t)
-    if (g_vpp > limits.max_vpp_v * (1 + 1e-9) + 1e-9
-            or g_f > limits.max_frequency_hz * (1 + 1e-9)):
-        return Trip("generator", f"generator read back {g_f:g} Hz, {g_vpp:g} Vpp: beyond the "
-                    f"limits in force (max_vpp_v {limits.max_vpp_v:g} V, max_frequency_hz "
-                    f"{limits.max_frequency_hz:g} Hz) at t = {t:.4f} s", channel="generator",
-                    value=g_vpp, limit=limits.max_vpp_v, units="V", t_s=t)
+        return Trip(
+            "generator",
+            f"generator read-back missing ({' and '.join(missing)}: "
+            f"{g_f:g} Hz, {g_vpp:g} Vpp): the drive cannot be checked against the "
+            f"limits at t = {t:.4f} s",
+            channel="generator",
+            value=g_vpp,
+            limit=limits.max_vpp_v,
+            units="V",
+            t_s=t,
+        )
+    if g_vpp > limits.max_vpp_v * (1 + 1e-9) + 1e-9 or g_f > limits.max_frequency_hz * (1 + 1e-9):
+        return Trip(
+            "generator",
+            f"generator read back {g_f:g} Hz, {g_vpp:g} Vpp: beyond the "
+            f"limits in force (max_vpp_v {limits.max_vpp_v:g} V, max_frequency_hz "
+            f"{limits.max_frequency_hz:g} Hz) at t = {t:.4f} s",
+            channel="generator",
+            value=g_vpp,
+            limit=limits.max_vpp_v,
+            units="V",
+            t_s=t,
+        )
     return None
 
 
-def rig_error_trip(e: BaseException, t_s: float, what: str = "",
-                   from_check: bool = False) -> Trip | None:
+def rig_error_trip(
+    e: BaseException, t_s: float, what: str = "", from_check: bool = False
+) -> Trip | None:
     """An instrument error from a rig call as a Trip (None: not an instrument error). From
     rig.check(): a silent CAN node (SensorSilent) is a 'sensor silent' trip naming its channel."""
     if not is_instrument_error(e):
@@ -167,15 +210,22 @@ class Monitor:
     trip_now(trip) -> trip: the runner's (safe state first); every Trip raised has been
     through it."""
 
-    def __init__(self, rig: RigLike, acq: Acquisition, limits: LimitsInForce,
-                 trip_now: Callable[[Trip], Trip], *, check_interval_s: float = 0.1,
-                 stall_timeout_s: float = 10.0) -> None:
+    def __init__(
+        self,
+        rig: RigLike,
+        acq: Acquisition,
+        limits: LimitsInForce,
+        trip_now: Callable[[Trip], Trip],
+        *,
+        check_interval_s: float = 0.1,
+        stall_timeout_s: float = 10.0,
+    ) -> None:
         self.rig, self.acq, self.limits, self.trip_now = rig, acq, limits, trip_now
         self.check_interval_s = check_interval_s
         self.stall_timeout_s = stall_timeout_s
         self.virtual = bool(rig.clock.virtual)
-        self.last_check = -math.inf         # wall time of the last rig.check()
-        self.last_check_rig = -math.inf     # and its rig time: whichever is 0.1 s old first
+        self.last_check = -math.inf  # wall time of the last rig.check()
+        self.last_check_rig = -math.inf  # and its rig time: whichever is 0.1 s old first
         self.last_data_wall = time.monotonic()
 
     def now(self) -> float:
@@ -184,7 +234,7 @@ class Monitor:
     def read(self, session: SessionWriter, step: int | None) -> list[Block]:
         """The rig's events to the session, then every block that arrived, checked sample by
         sample and buffered (an over-limit sample: the safe state at once, then buffered)."""
-        for kind, message, t_s in self.rig.take_events():   # e.g. a CAN node's EMCY, as read
+        for kind, message, t_s in self.rig.take_events():  # e.g. a CAN node's EMCY, as read
             session.event(kind, message, t_s=t_s, step=step)
         try:
             blocks = self.rig.read_blocks()
@@ -195,7 +245,7 @@ class Monitor:
             raise
         trip = over_limit(blocks, self.acq.channel, self.limits)
         if trip is not None:
-            self.trip_now(trip)      # safe state AT ONCE, before anything is written
+            self.trip_now(trip)  # safe state AT ONCE, before anything is written
             self.acq.ingest(blocks)
             raise trip
         self.acq.ingest(blocks)
@@ -207,8 +257,10 @@ class Monitor:
         if n_new:
             self.last_data_wall = wall
         elif wall - self.last_data_wall > self.stall_timeout_s:
-            raise RigStalled(f"the rig delivered no data for {self.stall_timeout_s:g} s (wall "
-                             f"time); rig clock at {self.now():.3f} s")
+            raise RigStalled(
+                f"the rig delivered no data for {self.stall_timeout_s:g} s (wall "
+                f"time); rig clock at {self.now():.3f} s"
+            )
         self.check_silence()
         self.check_rig(wall)
 
@@ -228,8 +280,10 @@ class Monitor:
     def check_rig(self, wall: float) -> None:
         """rig.check() every check_interval_s of rig or wall time, whichever comes first."""
         t_rig = self.now()
-        if (wall - self.last_check < self.check_interval_s
-                and t_rig - self.last_check_rig < self.check_interval_s):
+        if (
+            wall - self.last_check < self.check_interval_s
+            and t_rig - self.last_check_rig < self.check_interval_s
+        ):
             return
         self.last_check, self.last_check_rig = wall, t_rig
         try:

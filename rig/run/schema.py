@@ -3,6 +3,7 @@ the bounds on it (MAX_STEPS, MAX_DURATION_S, ...), and ProtocolError with the he
 where in the file (line, field) a problem is. Loading is rig.run.protocol's; the expansion into
 steps is rig.run.expand's.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -15,8 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import (BaseModel, ConfigDict, Discriminator, Field, PrivateAttr, Tag,
-                      model_validator)
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, PrivateAttr, Tag, model_validator
 
 from model import yamlsafe
 
@@ -39,6 +39,7 @@ MPA = 1e6  # Pa per MPa
 # --------------------------------------------------------------------------------------------
 # errors
 
+
 @dataclass
 class ErrorItem:
     file: str | None
@@ -50,7 +51,9 @@ class ErrorItem:
         where = self.file or "<protocol>"
         if self.line is not None:
             where += f":{self.line}"
-        return f"{where}: {self.field}: {self.message}" if self.field else f"{where}: {self.message}"
+        return (
+            f"{where}: {self.field}: {self.message}" if self.field else f"{where}: {self.message}"
+        )
 
 
 class ProtocolError(ValueError):
@@ -79,6 +82,7 @@ class ProtocolError(ValueError):
 # --------------------------------------------------------------------------------------------
 # schema
 
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 
@@ -93,6 +97,7 @@ Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
 class Limits(_Strict):
     """Limits in force for the whole protocol. Every step is checked against them when the
     protocol is loaded; the runner also checks the measurements against them on every sample."""
+
     max_pressure_mpa: Pos = Field(description="highest pressure anywhere in the circuit, MPa")
     max_coil_current_a: Pos = Field(description="highest coil current, A (checked while running)")
     max_vpp_v: Pos = Field(description="highest drive amplitude, V peak-to-peak")
@@ -109,24 +114,35 @@ class Limits(_Strict):
 
 class ResidualBand(_Strict):
     """Residual limits (measured - model). Absent entries are not checked."""
-    flow_error_pct: Pos | None = Field(default=None, description="|flow error| of a step, % of the model flow")
-    pressure_rms_mpa: Pos | None = Field(default=None, description="RMS pressure residual over a window, any pressure channel, MPa")
-    coil_current_rms_a: Pos | None = Field(default=None, description="RMS coil-current residual over a window, A")
+
+    flow_error_pct: Pos | None = Field(
+        default=None, description="|flow error| of a step, % of the model flow"
+    )
+    pressure_rms_mpa: Pos | None = Field(
+        default=None, description="RMS pressure residual over a window, any pressure channel, MPa"
+    )
+    coil_current_rms_a: Pos | None = Field(
+        default=None, description="RMS coil-current residual over a window, A"
+    )
 
 
 class Residuals(_Strict):
     """The live twin's residual bands: leaving `warn` prints a warning; leaving `abort` trips the
     rig like an over-pressure (a residual-driven interlock). Windows are whole pump cycles of the
     measure phase."""
+
     window_cycles: Annotated[int, Field(ge=1, le=10_000)] = 10
     drive: Literal["voltage", "current"] = Field(
-        default="voltage", description="what drives the twin: the generator's settings or the measured coil current")
+        default="voltage",
+        description="what drives the twin: the generator's settings or the measured coil current",
+    )
     warn: ResidualBand = ResidualBand()
     abort: ResidualBand = ResidualBand()
 
 
 class Defaults(_Strict):
     """Setpoints and durations used where no sweep sets them. `bias_v` left out means Vpp/2."""
+
     frequency_hz: NonNeg | None = None
     vpp_v: NonNeg | None = None
     bias_v: float | None = None
@@ -139,6 +155,7 @@ class Defaults(_Strict):
 
 class Fixed(_Strict):
     """Setpoints held fixed for one sweep (and everything nested in it)."""
+
     frequency_hz: NonNeg | None = None
     vpp_v: NonNeg | None = None
     bias_v: float | None = None
@@ -148,6 +165,7 @@ class Fixed(_Strict):
 
 class LinearStep(_Strict):
     """start, start+step, ... up to and including stop (within a rounding tolerance)."""
+
     start: float
     stop: float
     step: float
@@ -173,6 +191,7 @@ class LinearStep(_Strict):
 
 class CountRange(_Strict):
     """num values from start to stop inclusive, evenly spaced (log: true for log spacing)."""
+
     start: float
     stop: float
     num: Annotated[int, Field(ge=1, le=MAX_STEPS)]
@@ -194,8 +213,10 @@ class CountRange(_Strict):
         if self.log:
             a, b = math.log(self.start), math.log(self.stop)
             return [_tidy(math.exp(a + (b - a) * i / (self.num - 1))) for i in range(self.num)]
-        return [_tidy(self.start + (self.stop - self.start) * i / (self.num - 1))
-                for i in range(self.num)]
+        return [
+            _tidy(self.start + (self.stop - self.start) * i / (self.num - 1))
+            for i in range(self.num)
+        ]
 
 
 def _values_kind(v: Any) -> str | None:
@@ -208,8 +229,9 @@ def _values_kind(v: Any) -> str | None:
     return None
 
 
-VALUES_FORMS = ("a list of numbers, {start, stop, step} or {start, stop, num} "
-                "(add log: true for log spacing)")
+VALUES_FORMS = (
+    "a list of numbers, {start, stop, step} or {start, stop, num} (add log: true for log spacing)"
+)
 
 Values = Annotated[
     Union[
@@ -217,8 +239,11 @@ Values = Annotated[
         Annotated[LinearStep, Tag("range_step")],
         Annotated[CountRange, Tag("range_num")],
     ],
-    Discriminator(_values_kind, custom_error_type="values_form",
-                  custom_error_message=f"values must be {VALUES_FORMS}"),
+    Discriminator(
+        _values_kind,
+        custom_error_type="values_form",
+        custom_error_message=f"values must be {VALUES_FORMS}",
+    ),
 ]
 _TAGS = {"list", "range_step", "range_num"}
 
@@ -228,6 +253,7 @@ class Sweep(_Strict):
     changing fastest); `fixed` holds other setpoints for this sweep; durations given here
     override the defaults for this sweep and its inner sweeps; `repeats` runs the whole sweep
     (with its inner sweeps) that many times in a row."""
+
     axis: Literal["frequency_hz", "vpp_v", "bias_v", "accumulator_mpa", "load_kg"]
     values: Values
     inner: "Sweep | None" = None
@@ -272,6 +298,7 @@ Sweep.model_rebuild()
 
 class Protocol(_Strict):
     """A whole protocol file."""
+
     name: Name
     description: str
     operator: str = ""
@@ -289,6 +316,7 @@ class Protocol(_Strict):
 
 # --------------------------------------------------------------------------------------------
 # error helpers
+
 
 def _tidy(x: float) -> float:
     """Round away binary noise (0.30000000000000004 -> 0.3)."""
@@ -328,7 +356,10 @@ def _model_at(loc: tuple) -> type[BaseModel] | None:
             continue
         if item in _TAGS:
             continue
-        if not (isinstance(cls, type) and issubclass(cls, BaseModel)) or item not in cls.model_fields:
+        if (
+            not (isinstance(cls, type) and issubclass(cls, BaseModel))
+            or item not in cls.model_fields
+        ):
             return None
         cls = _inner_model(cls.model_fields[item].annotation)
     return cls if isinstance(cls, type) and issubclass(cls, BaseModel) else None
@@ -367,7 +398,7 @@ def _pydantic_item(err: Mapping[str, Any], root: Any, fname: str | None) -> Erro
         return ErrorItem(fname, line, fld, "required, but missing")
     msg = err.get("msg", "invalid")
     if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
+        msg = msg[len("Value error, ") :]
     if kind not in ("missing",) and not isinstance(inp, (dict, list)):
         msg += f" (got {inp!r})"
         if isinstance(inp, str) and re.fullmatch(r"[-+]?\d+(\.\d*)?[eE][-+]?\d+", inp.strip()):

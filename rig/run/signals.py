@@ -1,5 +1,6 @@
 """SIGINT (Ctrl-C) and SIGTERM during a run: their handlers only count and say so, so a second
 Ctrl-C cannot skip the safe state or the cleanup; the runner stops at its next poll."""
+
 from __future__ import annotations
 
 import os
@@ -16,16 +17,21 @@ _Handler = Union[Callable[[int, FrameType | None], object], int, None]
 
 class StopSignals:
     def __init__(self) -> None:
-        self.count = 0          # signals received
-        self.reason = ""        # what the first one means
+        self.count = 0  # signals received
+        self.reason = ""  # what the first one means
 
     def on_signal(self, signum: int, frame: FrameType | None) -> None:
         self.count += 1
         if self.count == 1:
-            self.reason = ("interrupted by operator" if signum == signal.SIGINT
-                           else f"terminated ({signal.Signals(signum).name})")
-            msg = ("\nstopping: putting the rig in its safe state and closing the session "
-                   "(Ctrl-C again will not skip it)\n")
+            self.reason = (
+                "interrupted by operator"
+                if signum == signal.SIGINT
+                else f"terminated ({signal.Signals(signum).name})"
+            )
+            msg = (
+                "\nstopping: putting the rig in its safe state and closing the session "
+                "(Ctrl-C again will not skip it)\n"
+            )
         else:
             msg = "\nstill stopping: the safe state and the cleanup always run\n"
         try:

@@ -7,6 +7,7 @@ its ramp (or before its prompts), so that the drive change of the next step is n
 the writing: the settle has the time. A result line on the terminal therefore means: that step
 is in the file.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -27,6 +28,7 @@ __all__ = ["StepBook", "Closing"]
 @dataclass
 class Closing:
     """A step measured, its summary row not yet written (deferred to the next step's writes)."""
+
     index: int
     t_end: float
     results: dict[str, float]
@@ -36,16 +38,23 @@ class Closing:
 class StepBook:
     """poll(): the runner's (a forced wait for a listener's result keeps the rig polled)."""
 
-    def __init__(self, plan: Plan, acq: Acquisition, link: ListenerLink | None,
-                 echo: Callable[[str], None], poll: Callable[[], object], poll_s: float) -> None:
+    def __init__(
+        self,
+        plan: Plan,
+        acq: Acquisition,
+        link: ListenerLink | None,
+        echo: Callable[[str], None],
+        poll: Callable[[], object],
+        poll_s: float,
+    ) -> None:
         self.plan, self.acq, self.link, self.echo = plan, acq, link, echo
         self.poll, self.poll_s = poll, poll_s
         self.session: SessionWriter | None = None
-        self.open: int | None = None                  # the step the samples go to
+        self.open: int | None = None  # the step the samples go to
         self.open_results: dict[str, float] | None = None
         self.closing: Closing | None = None
-        self.invalid: dict[int, list[str]] = {}       # step -> channels with no valid sample
-        self.done = 0                                 # steps ended completed or invalid_data
+        self.invalid: dict[int, list[str]] = {}  # step -> channels with no valid sample
+        self.done = 0  # steps ended completed or invalid_data
 
     def s(self) -> SessionWriter:
         assert self.session is not None, "the session is not open"
@@ -61,15 +70,20 @@ class StepBook:
 
     def measured(self, step: Step, t_end: float, results: dict[str, float]) -> None:
         """A step (not the last) measured: closed at the next write (_finish_closing)."""
-        if self.closing is not None:          # the one before still waits for the twin
+        if self.closing is not None:  # the one before still waits for the twin
             self.finish_closing(force=True)
         self.closing = Closing(step.index, t_end, results, step)
         self.open = None
 
     def mark_invalid(self, i: int, names: list[str], t0: float, t1: float) -> None:
         self.invalid[i] = names
-        self.s().event("invalid_data", f"step {i + 1}: no valid sample of {', '.join(names)} in "
-                       f"its measurement ({t0:.3f} .. {t1:.3f} s)", t_s=t1, step=i)
+        self.s().event(
+            "invalid_data",
+            f"step {i + 1}: no valid sample of {', '.join(names)} in "
+            f"its measurement ({t0:.3f} .. {t1:.3f} s)",
+            t_s=t1,
+            step=i,
+        )
 
     def why_invalid(self, i: int) -> str:
         return f"no valid {', '.join(self.invalid[i])}"
@@ -101,7 +115,12 @@ class StepBook:
             link.windows(self.s(), c.index)
             link.ended.add(c.index)
         st = "invalid_data" if c.index in self.invalid else "completed"
-        self.s().end_step(c.index, st, results=c.results, t_s=c.t_end,
-                          reason="" if st == "completed" else self.why_invalid(c.index))
+        self.s().end_step(
+            c.index,
+            st,
+            results=c.results,
+            t_s=c.t_end,
+            reason="" if st == "completed" else self.why_invalid(c.index),
+        )
         self.done += 1
         self.echo(format_step_line(c.step, len(self.plan.steps), c.results, st))

@@ -1,5 +1,6 @@
 """The run on the terminal: result and status lines (stdout, above the progress bar) and a tqdm
 progress bar of rig time on stderr (only if stderr is a terminal, unless told)."""
+
 from __future__ import annotations
 
 import contextlib
@@ -22,8 +23,9 @@ class Terminal:
     """echo(line): where lines go (default: stdout, above the bar). progress: show the bar
     (None: only if stderr is a terminal)."""
 
-    def __init__(self, plan: Plan, echo: Callable[[str], None] | None = None,
-                 progress: bool | None = None) -> None:
+    def __init__(
+        self, plan: Plan, echo: Callable[[str], None] | None = None, progress: bool | None = None
+    ) -> None:
         self.plan = plan
         self._echo = echo
         self.progress = progress
@@ -37,6 +39,7 @@ class Terminal:
             return
         try:
             from tqdm import tqdm
+
             tqdm.write(line, file=sys.stdout)
         except Exception:  # noqa: BLE001
             print(line)
@@ -47,9 +50,16 @@ class Terminal:
         if not show:
             return
         from tqdm import tqdm
-        self.bar = tqdm(total=round(self.plan.total_s, 3), unit="s", file=sys.stderr,
-                        leave=False, mininterval=0.25, dynamic_ncols=True,
-                        bar_format="{desc} |{bar}| {n:.1f}/{total:.1f} s")
+
+        self.bar = tqdm(
+            total=round(self.plan.total_s, 3),
+            unit="s",
+            file=sys.stderr,
+            leave=False,
+            mininterval=0.25,
+            dynamic_ncols=True,
+            bar_format="{desc} |{bar}| {n:.1f}/{total:.1f} s",
+        )
 
     def update(self, step: Step, into_s: float, done_s: float) -> None:
         """into_s: rig seconds into this step; done_s: planned rig seconds of the steps done."""
@@ -65,8 +75,10 @@ class Terminal:
         done = min(done_s + into, total)
         left = max(total - done, 0.0)
         self.bar.n = round(done, 3)
-        self.bar.set_description_str(f"step {step.index + 1}/{len(self.plan.steps)}, "
-                                     f"{left:.1f} s of rig time left", refresh=False)
+        self.bar.set_description_str(
+            f"step {step.index + 1}/{len(self.plan.steps)}, {left:.1f} s of rig time left",
+            refresh=False,
+        )
         self.bar.refresh()
 
     def clear(self) -> None:

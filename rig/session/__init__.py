@@ -2,6 +2,7 @@
 May import drivers' vocabulary and model only; rig.run, rig.live and rig.offline build on it.
 Behind this facade: writer.py (SessionWriter), reader.py (Session, open), recover.py, layout.py.
 """
+
 # the session API: `import rig.session as S; S.open(p)`; the names below are re-exported
 from rig.session.create import git_commit, package_version  # noqa: F401
 from rig.session.layout import (  # noqa: F401
@@ -32,4 +33,31 @@ from rig.session.space import FreeSpace, check_free_space, estimate_session_byte
 from rig.session.superblock import Superblock, lookup3, superblock  # noqa: F401
 from rig.session.writer import SessionWriter
 
-__all__ = ["SessionWriter", "Session", "StepInfo", "Channel", "Clock", "open", "list_sessions", "sanitize_name", "session_filename", "LAYOUT_VERSION", "STATUSES", "STEP_STATUSES", "KINDS", "SessionFileError", "SessionDiskFull", "default_clocks", "recover", "RecoverResult", "estimate_session_bytes", "check_free_space", "FreeSpace", "clean_stale_parts", "open_or_raise", "superblock", "Superblock", "MeasureWindow"]
+__all__ = [
+    "SessionWriter",
+    "Session",
+    "StepInfo",
+    "Channel",
+    "Clock",
+    "open",
+    "list_sessions",
+    "sanitize_name",
+    "session_filename",
+    "LAYOUT_VERSION",
+    "STATUSES",
+    "STEP_STATUSES",
+    "KINDS",
+    "SessionFileError",
+    "SessionDiskFull",
+    "default_clocks",
+    "recover",
+    "RecoverResult",
+    "estimate_session_bytes",
+    "check_free_space",
+    "FreeSpace",
+    "clean_stale_parts",
+    "open_or_raise",
+    "superblock",
+    "Superblock",
+    "MeasureWindow",
+]

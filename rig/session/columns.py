@@ -3,6 +3,7 @@ channel, value and validity fields, units), read from the field names, and how m
 channel has written (its validity bytes not NOT_WRITTEN); and in the per-channel groups of
 layouts 1 and 2 (`<kind>/<channel>/{time,value,valid}`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -18,15 +19,17 @@ from rig.session.series import Channel
 @dataclass(frozen=True)
 class Column:
     """One channel's columns in a step's table."""
-    kind: str                        # channels | model | residual
+
+    kind: str  # channels | model | residual
     channel: str
-    value: str                       # the value field
-    valid: str                       # its validity field
+    value: str  # the value field
+    valid: str  # its validity field
     units: str
 
 
-def step_tables(g: h5py.Group, units: Mapping[str, Mapping[str, str]],
-                swmr: bool) -> list[tuple[h5py.Dataset, list[Column]]]:
+def step_tables(
+    g: h5py.Group, units: Mapping[str, Mapping[str, str]], swmr: bool
+) -> list[tuple[h5py.Dataset, list[Column]]]:
     """A step's tables (`channels.<clock>`, `twin.<clock>`) and their columns: in a `channels.`
     table a value field is the channel's name, in a `twin.` table it is `model.<channel>` or
     `residual.<channel>`; `<value field>:valid` is its validity. units: kind -> channel ->
@@ -46,21 +49,21 @@ def step_tables(g: h5py.Group, units: Mapping[str, Mapping[str, str]],
             if fname == "time" or fname.endswith(":valid"):
                 continue
             kind, ch = ("channels", fname) if scope == "channels" else fname.split(".", 1)
-            cols.append(Column(kind, ch, fname, fname + ":valid",
-                               units.get(kind, {}).get(ch, "")))
+            cols.append(Column(kind, ch, fname, fname + ":valid", units.get(kind, {}).get(ch, "")))
         out.append((ds, cols))
     return out
 
 
-def rows_written(ds: h5py.Dataset, okfield: str,
-                 read: Callable[[Any, Any, str], np.ndarray]) -> int:
+def rows_written(
+    ds: h5py.Dataset, okfield: str, read: Callable[[Any, Any, str], np.ndarray]
+) -> int:
     """How many rows of a table a channel has written: up to its last validity byte that is not
     NOT_WRITTEN (channels are written one after another, so only a tail can be unwritten; its
     tail is read, not the whole column). read(ds, selection, name): the reader's checked read."""
     rows = ds.shape[0]
-    k = min(rows, 1)                  # mostly the last row is the channel's: one row read
+    k = min(rows, 1)  # mostly the last row is the channel's: one row read
     while k:
-        ok = read(ds.fields(okfield), np.s_[rows - k:rows], ds.name)
+        ok = read(ds.fields(okfield), np.s_[rows - k : rows], ds.name)
         idx = np.flatnonzero(ok != NOT_WRITTEN)
         if idx.size:
             return rows - k + int(idx[-1]) + 1
@@ -83,8 +86,9 @@ def legacy_samples(g: h5py.Group, kind: str, swmr: bool) -> int:
     return total
 
 
-def legacy_channel(g: h5py.Group, kind: str, name: str, swmr: bool,
-                   read: Callable[..., np.ndarray]) -> Channel:
+def legacy_channel(
+    g: h5py.Group, kind: str, name: str, swmr: bool, read: Callable[..., np.ndarray]
+) -> Channel:
     """Layouts 1-2: one channel of a step."""
     cg = g[kind][name]
     ds = [cg[n] for n in ("time", "value", "valid")]
@@ -93,5 +97,10 @@ def legacy_channel(g: h5py.Group, kind: str, name: str, swmr: bool,
             d.refresh()
     n = min(d.shape[0] for d in ds)  # a crash can leave them a block apart
     t, v, ok = (read(d, np.s_[:n]) for d in ds)
-    return Channel(name, _text(ds[1].attrs.get("units", "")), t.astype(np.float64, copy=False),
-                   v.astype(np.float64, copy=False), ok.astype(bool))
+    return Channel(
+        name,
+        _text(ds[1].attrs.get("units", "")),
+        t.astype(np.float64, copy=False),
+        v.astype(np.float64, copy=False),
+        ok.astype(bool),
+    )

@@ -3,6 +3,7 @@ created after): the root attributes (provenance), the texts under /meta, the rec
 /summary, /events and /event_text, and every step's group with its tables (through h5py's
 low-level API, with shared property lists: a few thousand objects in ~0.1 s).
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -19,9 +20,18 @@ from typing import Any, Callable, Mapping, Sequence
 import h5py
 import numpy as np
 
-from rig.session.layout import (DEFAULT_RATE_HZ, LAYOUT_VERSION, NOT_WRITTEN, Clock,
-                                _iso, _step_seconds, _table_name, _value_field,
-                                chunk_samples_for, field_names)
+from rig.session.layout import (
+    DEFAULT_RATE_HZ,
+    LAYOUT_VERSION,
+    NOT_WRITTEN,
+    Clock,
+    _iso,
+    _step_seconds,
+    _table_name,
+    _value_field,
+    chunk_samples_for,
+    field_names,
+)
 from rig.session.naming import sanitize_name
 from rig.session.tables import _Chan, _Maker, _Table
 
@@ -29,10 +39,12 @@ from rig.session.tables import _Chan, _Maker, _Table
 def package_version() -> str:
     try:
         from importlib.metadata import version
+
         return version("meha-rig")
     except Exception:  # noqa: BLE001
         try:
             from rig import __version__
+
             return __version__
         except Exception:  # noqa: BLE001
             return ""
@@ -42,8 +54,13 @@ def git_commit() -> str:
     """The commit of the source tree this package runs from, if it is a git checkout."""
     here = Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=3, check=False)
+        out = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=3,
+            check=False,
+        )
         return out.stdout.strip() if out.returncode == 0 else ""
     except (OSError, subprocess.SubprocessError):
         return ""
@@ -59,11 +76,12 @@ def _as_text(v: str | bytes | os.PathLike) -> tuple[str, str]:
     return str(v), ""
 
 
-def meta_files(protocol_text: str | bytes | os.PathLike | None,
-               rig_text: str | bytes | os.PathLike | None,
-               params_text: str | bytes | os.PathLike | None,
-               meta: Mapping[str, str | bytes | os.PathLike] | None
-               ) -> dict[str, str | bytes | os.PathLike]:
+def meta_files(
+    protocol_text: str | bytes | os.PathLike | None,
+    rig_text: str | bytes | os.PathLike | None,
+    params_text: str | bytes | os.PathLike | None,
+    meta: Mapping[str, str | bytes | os.PathLike] | None,
+) -> dict[str, str | bytes | os.PathLike]:
     """The texts stored under /meta, by their file name there."""
     files: dict[str, str | bytes | os.PathLike] = {}
     if protocol_text is not None:
@@ -80,10 +98,11 @@ def meta_files(protocol_text: str | bytes | os.PathLike | None,
 @dataclass(frozen=True)
 class Provenance:
     """What the root attributes say about the session besides its layout."""
+
     protocol_name: str
     started: _dt.datetime
     operator: str
-    git_commit: str | None          # None: the commit of this source tree
+    git_commit: str | None  # None: the commit of this source tree
     n_steps: int
     kinds: Mapping[str, Mapping[str, str]]
     results: Mapping[str, str]
@@ -96,7 +115,7 @@ def write_root_attrs(f: h5py.File, p: Provenance) -> None:
     a["layout_version"] = LAYOUT_VERSION
     a["protocol"] = p.protocol_name
     a["started"] = _iso(p.started)
-    a["status_dataset"] = "/state"   # status, reason, ended live there (see docs)
+    a["status_dataset"] = "/state"  # status, reason, ended live there (see docs)
     a["operator"] = str(p.operator)
     a["package_version"] = package_version()
     a["git_commit"] = git_commit() if p.git_commit is None else p.git_commit
@@ -119,9 +138,15 @@ def write_meta(f: h5py.File, files: Mapping[str, str | bytes | os.PathLike]) -> 
         raw = text.encode("utf-8")
         # one fixed-length UTF-8 string, compressed (a variable-length string would sit
         # uncompressed in HDF5's global heap); h5dump shows it as the text
-        ds = m.create_dataset(name, shape=(1,), chunks=(1,),
-                              dtype=h5py.string_dtype("utf-8", max(1, len(raw))),
-                              compression="gzip", compression_opts=9, fletcher32=True)
+        ds = m.create_dataset(
+            name,
+            shape=(1,),
+            chunks=(1,),
+            dtype=h5py.string_dtype("utf-8", max(1, len(raw))),
+            compression="gzip",
+            compression_opts=9,
+            fletcher32=True,
+        )
         ds[0] = raw
         ds.attrs["sha256"] = hashlib.sha256(text.encode("utf-8")).hexdigest()
         ds.attrs["bytes"] = len(text.encode("utf-8"))
@@ -132,6 +157,7 @@ def write_meta(f: h5py.File, files: Mapping[str, str | bytes | os.PathLike]) -> 
 class StepsPlan:
     """What every step's group holds: the steps, the channels by kind, each channel's clock and
     stored width, the clocks, the longest chunk and the deflate level."""
+
     steps: Sequence[Mapping[str, Any]]
     kinds: Mapping[str, Mapping[str, str]]
     clock_of: Mapping[str, str]
@@ -152,8 +178,9 @@ def _table_members(sp: StepsPlan) -> dict[str, list[tuple[str, str]]]:
     return tables
 
 
-def _table_layout(sp: StepsPlan, tname: str,
-                  members: list[tuple[str, str]]) -> tuple[np.dtype, np.ndarray, float]:
+def _table_layout(
+    sp: StepsPlan, tname: str, members: list[tuple[str, str]]
+) -> tuple[np.dtype, np.ndarray, float]:
     """A table's record (time, values, validities), its fill and its clock's rate."""
     fields: list[tuple[str, str]] = [("time", "<f8")]
     fields += [(_value_field(k, n), "<" + sp.dtypes[n]) for k, n in members]
@@ -179,8 +206,9 @@ def _step_attrs(gid: Any, i: int, sd: Mapping[str, Any]) -> None:
     del ga
 
 
-def create_steps(f: h5py.File, sp: StepsPlan, sname: Callable[[int], str]
-                 ) -> tuple[dict[tuple[int, str], _Table], dict[tuple[int, str, str], _Chan]]:
+def create_steps(
+    f: h5py.File, sp: StepsPlan, sname: Callable[[int], str]
+) -> tuple[dict[tuple[int, str], _Table], dict[tuple[int, str, str], _Chan]]:
     """/steps/<sname(i)> for every step, its attributes and its tables; -> the tables by (step,
     table name) and the channels by (step, kind, channel), as the writer fills them."""
     mk = _Maker(sp.deflate_level)
@@ -201,8 +229,14 @@ def create_steps(f: h5py.File, sp: StepsPlan, sname: Callable[[int], str]
             tables[(i, tname)] = tb
             for kind, ch_name in members:
                 vf = _value_field(kind, ch_name)
-                ch = _Chan(f"/steps/{name}/{kind}/{ch_name}", sp.kinds[kind][ch_name], tb, vf,
-                           vf + ":valid", np.dtype(sp.dtypes[ch_name]))
+                ch = _Chan(
+                    f"/steps/{name}/{kind}/{ch_name}",
+                    sp.kinds[kind][ch_name],
+                    tb,
+                    vf,
+                    vf + ":valid",
+                    np.dtype(sp.dtypes[ch_name]),
+                )
                 chans[(i, kind, ch_name)] = ch
                 tb.chans.append(ch)
         gid.close()

@@ -2,6 +2,7 @@
 /events (their whole messages from /event_text) and the live twin's residual windows (parsed
 from their events).
 """
+
 from __future__ import annotations
 
 import json
@@ -15,9 +16,16 @@ from rig.session.layout import _EVENT_DT, _text, field_names
 
 def summary_frame(arr: np.ndarray, units: Mapping[str, str]) -> pd.DataFrame:
     """/summary's records, indexed by step, texts decoded, units in `df.attrs['units']`."""
-    df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(
-        {n: pd.Series(dtype=arr.dtype[n].str if arr.dtype[n].kind != "S" else object)
-         for n in field_names(arr.dtype)})
+    df = (
+        pd.DataFrame.from_records(arr)
+        if arr.size
+        else pd.DataFrame(
+            {
+                n: pd.Series(dtype=arr.dtype[n].str if arr.dtype[n].kind != "S" else object)
+                for n in field_names(arr.dtype)
+            }
+        )
+    )
     for c in df.columns:
         if arr.dtype[c].kind == "S":
             df[c] = [_text(x) for x in df[c]]
@@ -37,7 +45,7 @@ def events_frame(arr: np.ndarray, text: bytes | None) -> pd.DataFrame:
     if text is not None:
         full = []
         for m, o, nb in zip(df["message"], arr["text_offset"], arr["text_bytes"]):
-            chunk = text[int(o):int(o) + int(nb)]
+            chunk = text[int(o) : int(o) + int(nb)]
             full.append(chunk.decode("utf-8", "replace") if len(chunk) == nb else m)
         df["message"] = full
     return df.drop(columns=[c for c in ("text_offset", "text_bytes") if c in df.columns])

@@ -10,6 +10,7 @@ clock (the CAN SYNC, the flow meter's polls) share one float64 time dataset per 
 channel's `time` is a hard link to it). The file is written with the HDF5 1.10 format
 (`libver=("v110", "v110")`, the lowest SWMR allows), so HDF5 1.10 tools read it.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -51,20 +52,45 @@ HEARTBEAT_STALE_S = 10.0
 _S_STATUS, _S_REASON, _S_TIME, _S_KIND, _S_MSG = 32, 256, 32, 32, 256
 _CHANNEL_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]{0,63}$")
 
-_STATE_DT = np.dtype([("status", f"S{_S_STATUS}"), ("reason", f"S{_S_REASON}"),
-                      ("started", f"S{_S_TIME}"), ("ended", f"S{_S_TIME}"),
-                      ("updated", f"S{_S_TIME}"), ("current_step", "i4"),
-                      ("steps_done", "i4"), ("samples", "i8")])
-_EVENT_DT = np.dtype([("t_s", "f8"), ("time", f"S{_S_TIME}"), ("step", "i4"),
-                      ("kind", f"S{_S_KIND}"), ("message", f"S{_S_MSG}"),
-                      ("text_offset", "i8"), ("text_bytes", "i8")])
+_STATE_DT = np.dtype(
+    [
+        ("status", f"S{_S_STATUS}"),
+        ("reason", f"S{_S_REASON}"),
+        ("started", f"S{_S_TIME}"),
+        ("ended", f"S{_S_TIME}"),
+        ("updated", f"S{_S_TIME}"),
+        ("current_step", "i4"),
+        ("steps_done", "i4"),
+        ("samples", "i8"),
+    ]
+)
+_EVENT_DT = np.dtype(
+    [
+        ("t_s", "f8"),
+        ("time", f"S{_S_TIME}"),
+        ("step", "i4"),
+        ("kind", f"S{_S_KIND}"),
+        ("message", f"S{_S_MSG}"),
+        ("text_offset", "i8"),
+        ("text_bytes", "i8"),
+    ]
+)
 #: setpoint/duration keys of a step, in the order of the summary's columns
-_STEP_NUMERIC = ("frequency_hz", "vpp_v", "bias_v", "accumulator_pa", "load_kg",
-                 "ramp_s", "settle_s", "measure_s")
+_STEP_NUMERIC = (
+    "frequency_hz",
+    "vpp_v",
+    "bias_v",
+    "accumulator_pa",
+    "load_kg",
+    "ramp_s",
+    "settle_s",
+    "measure_s",
+)
 
 
 # --------------------------------------------------------------------------------------------
 # errors, clocks, storage widths
+
 
 class SessionFileError(ValueError):
     """A file that cannot be read as a session (not HDF5, truncated, corrupted, not ours): the
@@ -76,8 +102,13 @@ class SessionDiskFull(OSError):
     holds everything up to its last flush; `path` is the session, `step` the last step in it."""
 
     def __init__(self, directory: Path, path: Path, step: int) -> None:
-        kept = (f"session kept up to step {step}" if step >= 0 else
-                "session kept, before its first step" if path.exists() else "no session written")
+        kept = (
+            f"session kept up to step {step}"
+            if step >= 0
+            else "session kept, before its first step"
+            if path.exists()
+            else "no session written"
+        )
         super().__init__(_errno.ENOSPC, f"no space left on {directory}: {kept}")
         self.directory, self.path, self.step = directory, path, step
 
@@ -89,6 +120,7 @@ class SessionDiskFull(OSError):
 class Clock:
     """Channels stamped on one clock (every sample k of each at the same instant): they share one
     time dataset per step. rate_hz sizes the chunks and the estimate of the file's size."""
+
     rate_hz: float
     channels: tuple[str, ...]
 
@@ -101,11 +133,13 @@ class Clock:
 #: own tolerance, >= 1e-6 relative, is far above float32's 6e-8).
 def _rig_channels() -> tuple[dict[str, str], dict[str, str]]:
     from drivers.bench.rigfile import CAN_CHANNELS, FLOW_CHANNELS
+
     return dict(CAN_CHANNELS), dict(FLOW_CHANNELS)
 
 
-def default_clocks(channels: Mapping[str, str] | Sequence[str], sync_hz: float = 1000.0,
-                   poll_hz: float = 15.0) -> dict[str, Clock]:
+def default_clocks(
+    channels: Mapping[str, str] | Sequence[str], sync_hz: float = 1000.0, poll_hz: float = 15.0
+) -> dict[str, Clock]:
     """The rig's clocks among `channels`: `can` (every CAN sensor, stamped with its SYNC,
     sync_hz) and `flow` (the flow meter's polls, poll_hz); other channels have a clock each."""
     can, flow = _rig_channels()
@@ -124,8 +158,10 @@ def storage_dtype(name: str, dtypes: Mapping[str, str] | None = None) -> str:
     if dtypes and name in dtypes:
         dt = np.dtype(dtypes[name])
         if dt.kind != "f" or dt.itemsize not in (4, 8):
-            raise ValueError(f"channel {name!r}: dtype {dtypes[name]!r}: allowed are float32 "
-                             f"(f4) and float64 (f8)")
+            raise ValueError(
+                f"channel {name!r}: dtype {dtypes[name]!r}: allowed are float32 "
+                f"(f4) and float64 (f8)"
+            )
         return f"f{dt.itemsize}"
     can, flow = _rig_channels()
     return "f4" if name in can or name in flow else "f8"
@@ -162,6 +198,7 @@ def chunk_samples_for(seconds: float, rate_hz: float, max_samples: int = MAX_CHU
 # --------------------------------------------------------------------------------------------
 # the plan's steps and channels, as the layout takes them; the tables' field names
 
+
 def _step_dict(step: Any) -> dict[str, Any]:
     if isinstance(step, Mapping):
         d = dict(step)
@@ -186,8 +223,11 @@ def _table_name(scope: str, clock: str) -> str:
     return f"{scope}.{clock}"
 
 
-def declared_kinds(channels: Mapping[str, str] | None, model: Mapping[str, str] | None,
-                   residual: Mapping[str, str] | None) -> dict[str, dict[str, str]]:
+def declared_kinds(
+    channels: Mapping[str, str] | None,
+    model: Mapping[str, str] | None,
+    residual: Mapping[str, str] | None,
+) -> dict[str, dict[str, str]]:
     """kind -> {channel: units} of a session (model and residual only if given), checked."""
     kinds = {"channels": dict(channels or {})}
     if model:
@@ -203,8 +243,10 @@ def check_channel_names(kinds: Mapping[str, Mapping[str, str]]) -> None:
     for kind, chans in kinds.items():
         for name, units in chans.items():
             if not _CHANNEL_RE.match(name):
-                raise ValueError(f"{kind} channel name {name!r}: use letters, digits, _ . + - "
-                                 f"(at most 64, no '/')")
+                raise ValueError(
+                    f"{kind} channel name {name!r}: use letters, digits, _ . + - "
+                    f"(at most 64, no '/')"
+                )
             if not isinstance(units, str):
                 raise ValueError(f"{kind} channel {name!r}: units must be a string")
 
@@ -216,14 +258,15 @@ def clock_of_channels(clocks: Mapping[str, Clock], names: Sequence[str]) -> dict
     for cname, ck in clocks.items():
         if not re.match(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]{0,63}$", cname):
             raise ValueError(f"clock name {cname!r}: use letters, digits, _ . + -")
-        if not (isinstance(ck.rate_hz, (int, float)) and math.isfinite(ck.rate_hz)
-                and ck.rate_hz > 0):
+        if not (
+            isinstance(ck.rate_hz, (int, float)) and math.isfinite(ck.rate_hz) and ck.rate_hz > 0
+        ):
             raise ValueError(f"clock {cname!r}: rate_hz must be > 0, not {ck.rate_hz!r}")
         for c in ck.channels:
             if c in clock_of:
                 raise ValueError(f"channel {c!r} is in two clocks ({clock_of[c]}, {cname})")
             clock_of[c] = cname
-    for c in names:                      # a channel of its own: its own clock, named by it
+    for c in names:  # a channel of its own: its own clock, named by it
         if c not in clock_of:
             if c in clocks:
                 raise ValueError(f"channel {c!r} has no clock but a clock has its name")
@@ -233,6 +276,7 @@ def clock_of_channels(clocks: Mapping[str, Clock], names: Sequence[str]) -> dict
 
 # --------------------------------------------------------------------------------------------
 # texts and times as stored
+
 
 def _first_line(e: BaseException) -> str:
     text = str(e).strip()

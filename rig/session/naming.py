@@ -2,6 +2,7 @@
 overwriting: `_2`, `_3`, ... when the name is taken), the hidden `.part` file a session is set up
 in before it gets its name, and the sessions of a directory.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -31,9 +32,9 @@ def session_filename(protocol_name: str, started: _dt.datetime, suffix: str = ""
     return f"{stamp}_{sanitize_name(protocol_name)}{suffix}.h5"
 
 
-
-def _free_name(d: Path, protocol_name: str, started: _dt.datetime,
-               start: int = 1) -> tuple[int, Path]:
+def _free_name(
+    d: Path, protocol_name: str, started: _dt.datetime, start: int = 1
+) -> tuple[int, Path]:
     for k in range(start, 10_000):
         p = d / session_filename(protocol_name, started, "" if k == 1 else f"_{k}")
         if not p.exists():
@@ -64,11 +65,11 @@ def publish(tmp: Path, protocol_name: str, started: _dt.datetime) -> Path:
     while True:
         k, final = _free_name(tmp.parent, protocol_name, started, k)
         try:
-            os.link(tmp, final)          # fails if `final` exists: no overwrite, no race
+            os.link(tmp, final)  # fails if `final` exists: no overwrite, no race
         except FileExistsError:
             k += 1
             continue
-        except OSError:                  # no hard links here: check, then rename
+        except OSError:  # no hard links here: check, then rename
             if final.exists():
                 k += 1
                 continue

@@ -13,6 +13,7 @@ exists and never follows a symlink there).
     replace_file(path, text)                     # a file the user named and may re-make:
                                                  # replaces the name, never what it points to
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -21,7 +22,13 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-_NEW = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+_NEW = (
+    os.O_WRONLY
+    | os.O_CREAT
+    | os.O_EXCL
+    | getattr(os, "O_NOFOLLOW", 0)
+    | getattr(os, "O_CLOEXEC", 0)
+)
 
 
 class OutputExistsError(FileExistsError):
@@ -29,8 +36,10 @@ class OutputExistsError(FileExistsError):
 
     def __init__(self, path: Path) -> None:
         kind = "a symlink" if path.is_symlink() else "a file" if path.exists() else "something"
-        super().__init__(f"{path}: {kind} of that name exists already; not written (an output "
-                         f"is only ever created new, never through a symlink)")
+        super().__init__(
+            f"{path}: {kind} of that name exists already; not written (an output "
+            f"is only ever created new, never through a symlink)"
+        )
         self.path = path
 
 
@@ -86,9 +95,9 @@ def publish(tmp: Path, final: Path) -> None:
     except FileExistsError:
         raise OutputExistsError(final) from None
     except OSError:
-        pass                                    # no hard links here (some file systems)
-    os.close(create_new(final))                 # claim the name (fails if taken) ...
-    os.replace(tmp, final)                      # ... then put the file in its place
+        pass  # no hard links here (some file systems)
+    os.close(create_new(final))  # claim the name (fails if taken) ...
+    os.replace(tmp, final)  # ... then put the file in its place
 
 
 @contextlib.contextmanager

@@ -8,6 +8,7 @@ A file left by a crash keeps HDF5's "open for SWMR writing" flag, which plain HD
 refuse: `rig.session.recover` clears it once the writer is gone (`rig recover`, `rig sessions`).
 Untrusted files (truncated, corrupted, foreign) give `SessionFileError`, one line naming the file.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -24,9 +25,17 @@ import h5py
 import numpy as np
 import pandas as pd
 
-from rig.session.layout import (HEARTBEAT_STALE_S, KINDS, _STEP_NUMERIC,
-                                SessionFileError, _first_line, _now, _parse_iso, _text,
-                                field_names)
+from rig.session.layout import (
+    HEARTBEAT_STALE_S,
+    KINDS,
+    _STEP_NUMERIC,
+    SessionFileError,
+    _first_line,
+    _now,
+    _parse_iso,
+    _text,
+    field_names,
+)
 from rig.session.columns import Column, legacy_channel, legacy_samples, rows_written, step_tables
 from rig.session.frames import events_frame, residual_windows_frame, summary_frame
 from rig.session.series import Channel, MeasureWindow, cut, window_of
@@ -36,12 +45,12 @@ from rig.session.superblock import _check_superblock
 @dataclass
 class StepInfo:
     index: int
-    setpoints: dict[str, float]           # frequency_hz, vpp_v, bias_v, accumulator_pa, load_kg
+    setpoints: dict[str, float]  # frequency_hz, vpp_v, bias_v, accumulator_pa, load_kg
     settle_s: float
     measure_s: float
     ramp_s: float
     prompts: list[str]
-    status: str                           # completed/aborted/failed/incomplete/running/not run
+    status: str  # completed/aborted/failed/incomplete/running/not run
     n_samples: int
     results: dict[str, Any] = field(default_factory=dict)
     attrs: dict[str, Any] = field(default_factory=dict)
@@ -72,8 +81,9 @@ class Session:
         try:
             self._f = h5py.File(self.path, "r", swmr=self._swmr)
         except OSError as e:
-            raise SessionFileError(f"{self.path}: cannot be opened as HDF5 "
-                                   f"({_first_line(e)})") from None
+            raise SessionFileError(
+                f"{self.path}: cannot be opened as HDF5 ({_first_line(e)})"
+            ) from None
         try:
             layout = self._f.attrs.get("layout")
         except (OSError, RuntimeError, KeyError) as e:
@@ -81,13 +91,15 @@ class Session:
             raise SessionFileError(f"{self.path}: damaged ({_first_line(e)})") from None
         if layout not in ("meha-rig session", b"meha-rig session"):
             self._f.close()
-            raise SessionFileError(f"{self.path}: not a meha-rig session file (an HDF5 file "
-                                   f"without the session layout)")
+            raise SessionFileError(
+                f"{self.path}: not a meha-rig session file (an HDF5 file "
+                f"without the session layout)"
+            )
         try:
             missing = [n for n in ("state", "summary", "steps", "meta") if n not in self._f]
             if missing:
                 raise KeyError(f"no /{', /'.join(missing)}")
-            self.state                    # noqa: B018 - reads /state: damaged or not
+            self.state  # noqa: B018 - reads /state: damaged or not
             self.layout_version = int(self._f.attrs.get("layout_version", 1))
         except (OSError, RuntimeError, KeyError, ValueError, IndexError) as e:
             self._f.close()
@@ -98,14 +110,16 @@ class Session:
         """Read every dataset of the file once (each chunk's fletcher32 checksum and deflate
         stream checked): SessionFileError names the first damaged one. Commands that read a
         whole session (report, fit, replay) call it first, so a damaged file fails at once."""
+
         def visit(name: str, obj: Any) -> None:
             if isinstance(obj, h5py.Dataset):
                 if self._swmr:
                     obj.refresh()
                 self._read(obj)
+
         try:
             self._f.visititems(visit)
-        except (OSError, RuntimeError, KeyError) as e:     # a damaged group or object header
+        except (OSError, RuntimeError, KeyError) as e:  # a damaged group or object header
             raise SessionFileError(f"{self.path}: damaged ({_first_line(e)})") from None
 
     def close(self) -> None:
@@ -136,8 +150,10 @@ class Session:
         try:
             return ds[sel]
         except (OSError, RuntimeError, ValueError) as e:
-            raise SessionFileError(f"{self.path}: {name or ds.name} cannot be read, the file is "
-                                   f"damaged ({_first_line(e)})") from None
+            raise SessionFileError(
+                f"{self.path}: {name or ds.name} cannot be read, the file is "
+                f"damaged ({_first_line(e)})"
+            ) from None
 
     def refresh(self) -> None:
         """Nothing to do: every read refreshes the datasets it touches (SWMR)."""
@@ -165,7 +181,9 @@ class Session:
             if isinstance(d.get(k), str):
                 d[k] = json.loads(d[k])
         d["files"] = self.files
-        d["sha256"] = {k: _text(self._f["meta"][k].attrs.get("sha256", "")) for k in self._f["meta"]}
+        d["sha256"] = {
+            k: _text(self._f["meta"][k].attrs.get("sha256", "")) for k in self._f["meta"]
+        }
         return d
 
     @property
@@ -222,8 +240,9 @@ class Session:
     def reason(self) -> str:
         st = self.state
         if st["status"] == "running" and self.status == "crashed":
-            return st["reason"] or (f"the writer stopped without closing the file "
-                                    f"(last update {st['updated']})")
+            return st["reason"] or (
+                f"the writer stopped without closing the file (last update {st['updated']})"
+            )
         return st["reason"]
 
     @property
@@ -294,7 +313,16 @@ class Session:
     def steps(self) -> list[StepInfo]:
         rows = {int(r["index"]): r for r in self._summary_records()}
         names = self._summary_records().dtype.names or ()
-        fixed = {"index", "status", "reason", "started", "ended", "t_start_s", "t_end_s", "n_samples"}
+        fixed = {
+            "index",
+            "status",
+            "reason",
+            "started",
+            "ended",
+            "t_start_s",
+            "t_end_s",
+            "n_samples",
+        }
         running = self.stored_status == "running"
         alive = running and self.status == "running"
         out = []
@@ -311,9 +339,12 @@ class Session:
             if i in rows:
                 r = rows[i]
                 status = _text(r["status"])
-                results = {k: _text(r[k]) for k in names if k not in fixed and k not in _STEP_NUMERIC}
-                results.update({k: _text(r[k]) for k in ("reason", "started", "ended",
-                                                         "t_start_s", "t_end_s")})
+                results = {
+                    k: _text(r[k]) for k in names if k not in fixed and k not in _STEP_NUMERIC
+                }
+                results.update(
+                    {k: _text(r[k]) for k in ("reason", "started", "ended", "t_start_s", "t_end_s")}
+                )
             else:
                 results = {}
                 cur = int(self.state["current_step"])
@@ -321,12 +352,25 @@ class Session:
                     status = "running" if alive else "incomplete"
                 else:
                     status = "not run"
-            sp = {k: float(a[k]) for k in ("frequency_hz", "vpp_v", "bias_v", "accumulator_pa",
-                                            "load_kg") if k in a}
-            out.append(StepInfo(index=i, setpoints=sp, settle_s=float(a.get("settle_s", math.nan)),
-                                measure_s=float(a.get("measure_s", math.nan)),
-                                ramp_s=float(a.get("ramp_s", math.nan)), prompts=prompts,
-                                status=status, n_samples=n, results=results, attrs=a))
+            sp = {
+                k: float(a[k])
+                for k in ("frequency_hz", "vpp_v", "bias_v", "accumulator_pa", "load_kg")
+                if k in a
+            }
+            out.append(
+                StepInfo(
+                    index=i,
+                    setpoints=sp,
+                    settle_s=float(a.get("settle_s", math.nan)),
+                    measure_s=float(a.get("measure_s", math.nan)),
+                    ramp_s=float(a.get("ramp_s", math.nan)),
+                    prompts=prompts,
+                    status=status,
+                    n_samples=n,
+                    results=results,
+                    attrs=a,
+                )
+            )
         return out
 
     def _tables(self, g: h5py.Group) -> list[tuple[h5py.Dataset, list[Column]]]:
@@ -355,8 +399,12 @@ class Session:
 
     def _n_samples(self, g: h5py.Group, kind: str = "channels") -> int:
         if self.layout_version >= 3:
-            return sum(self._written(ds, c.valid) for ds, cols in self._tables(g)
-                       for c in cols if c.kind == kind)
+            return sum(
+                self._written(ds, c.valid)
+                for ds, cols in self._tables(g)
+                for c in cols
+                if c.kind == kind
+            )
         return legacy_samples(g, kind, self._swmr)
 
     # -- data
@@ -368,13 +416,16 @@ class Session:
                 for c in cols:
                     if c.kind == kind and c.channel == name:
                         n = self._written(ds, c.valid)
-                        rows = self._read(ds.fields(["time", c.value, c.valid]), np.s_[:n],
-                                          ds.name)
+                        rows = self._read(ds.fields(["time", c.value, c.valid]), np.s_[:n], ds.name)
                         # values are stored in their source's width (float32 for the rig's
                         # sensors) and given as float64, as before
-                        return Channel(name, c.units, rows["time"].astype(np.float64),
-                                       rows[c.value].astype(np.float64),
-                                       rows[c.valid] == 1)
+                        return Channel(
+                            name,
+                            c.units,
+                            rows["time"].astype(np.float64),
+                            rows[c.value].astype(np.float64),
+                            rows[c.valid] == 1,
+                        )
             raise KeyError(f"step {i} has no {kind} channel {name!r}")
         return legacy_channel(g, kind, name, self._swmr, self._read)
 
@@ -409,7 +460,6 @@ class Session:
         df.attrs["units"] = units
         return df
 
-
     # -- lookups: a step's measure window, a channel's series in it
     def measure_window(self, i: int) -> MeasureWindow:
         """Step i's measure window on the rig clock: the runner's record (`measure_start_s`,
@@ -418,26 +468,37 @@ class Session:
         g = self._step_group(i)
         rows = self._summary_records()
         mine = rows[rows["index"] == i] if rows.size else rows
-        row = ({n: float(mine[n][0]) for n in field_names(mine.dtype) if mine.dtype[n].kind == "f"}
-               if mine.size else {})
+        row = (
+            {n: float(mine[n][0]) for n in field_names(mine.dtype) if mine.dtype[n].kind == "f"}
+            if mine.size
+            else {}
+        )
         measure_s = row.get("measure_s", float(_text(g.attrs.get("measure_s", math.nan))))
         last = math.nan
         if not math.isfinite(row.get("t_end_s", math.nan)):
-            ends = [c.time[-1] for c in (self.channel(i, n)
-                                         for n in self.step_channels(i).get("channels", []))
-                    if c.time.size]
+            ends = [
+                c.time[-1]
+                for c in (self.channel(i, n) for n in self.step_channels(i).get("channels", []))
+                if c.time.size
+            ]
             last = float(max(ends)) if ends else math.nan
         return window_of(row, measure_s, last)
 
-    def series(self, i: int, name: str, kind: str = "channels",
-               window: bool | tuple[float, float] = True, around: int = 0) -> Channel:
+    def series(
+        self,
+        i: int,
+        name: str,
+        kind: str = "channels",
+        window: bool | tuple[float, float] = True,
+        around: int = 0,
+    ) -> Channel:
         """One channel of step i (times s, values in its SI units, validity, `units`) within a
         window: True, the step's `measure_window`; a (t0_s, t1_s) pair; False, the whole step.
         around=k also takes the samples of the k steps either side in that window (a step's
         samples near its ends can be stored in its neighbour's group). KeyError if step i has
         no such channel."""
         parts = []
-        for j in range(i - around, i + around + 1):     # in step order: the earlier one's first
+        for j in range(i - around, i + around + 1):  # in step order: the earlier one's first
             try:
                 parts.append(self.channel(j, name, kind))
             except (KeyError, IndexError):
@@ -451,6 +512,7 @@ class Session:
         else:
             t0, t1 = float(window[0]), float(window[1])
         return cut(parts, t0, t1)
+
 
 def open(path: str | os.PathLike) -> Session:  # noqa: A001 - rig.session.open, as in the issue
     """Open a session file for reading (also one still being written, or left by a crash)."""

@@ -2,6 +2,7 @@
 readers (its SWMR flags cleared once the writer is gone), `clean_stale_parts` removes the
 hidden files of a session being set up or compacted when its writer was killed.
 """
+
 from __future__ import annotations
 
 import os
@@ -16,8 +17,8 @@ from rig.session.superblock import _FLAG_SWMR, _FLAG_WRITE, _check_superblock, _
 @dataclass(frozen=True)
 class RecoverResult:
     path: Path
-    cleared: bool        # True: the flags were set and are now cleared
-    message: str         # one line, for the operator
+    cleared: bool  # True: the flags were set and are now cleared
+    message: str  # one line, for the operator
 
 
 def recover(path: str | os.PathLike) -> RecoverResult:
@@ -36,9 +37,13 @@ def recover(path: str | os.PathLike) -> RecoverResult:
     if status == "running":
         return RecoverResult(p, False, f"{p.name}: its writer is still running: left as it is")
     _clear_swmr_flags(p, sb)
-    (p.parent / f".{p.name}.reserve").unlink(missing_ok=True)    # the writer's, left behind
-    return RecoverResult(p, True, f"{p.name}: writer gone (session {status}): SWMR flag cleared, "
-                                  f"plain HDF5 readers open it now")
+    (p.parent / f".{p.name}.reserve").unlink(missing_ok=True)  # the writer's, left behind
+    return RecoverResult(
+        p,
+        True,
+        f"{p.name}: writer gone (session {status}): SWMR flag cleared, "
+        f"plain HDF5 readers open it now",
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -64,4 +69,3 @@ def clean_stale_parts(directory: str | os.PathLike = "sessions") -> list[Path]:
             except OSError:
                 pass
     return gone
-

@@ -2,6 +2,7 @@
 units), a step's measure window (`MeasureWindow`, the runner's record or, in older sessions,
 derived from the step's end), and the selection of a series by time.
 """
+
 from __future__ import annotations
 
 import math
@@ -14,6 +15,7 @@ import numpy as np
 @dataclass
 class Channel:
     """One channel's samples: time [s, rig clock], value (float64, SI units), valid (bool)."""
+
     name: str
     units: str
     time: np.ndarray
@@ -26,6 +28,7 @@ class MeasureWindow:
     """A step's measure window on the rig clock [s]. `recorded`: the runner's record
     (`measure_start_s`, `measure_end_s` in the summary); otherwise derived: the step's
     `measure_s` before its end (`t_end_s`, or its last measured sample), not before its start."""
+
     t0_s: float
     t1_s: float
     recorded: bool

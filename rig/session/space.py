@@ -8,6 +8,7 @@ beside the session; when space runs out it closes the session (`failed`, valid u
 flush) and raises `SessionDiskFull`. `estimate_session_bytes` and `check_free_space` let a run
 check before it starts.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -19,8 +20,14 @@ from typing import Any, Mapping, Sequence
 
 import h5py
 
-from rig.session.layout import (LIBVER, RESERVE_BYTES, Clock, _step_dict, _step_seconds,
-                                storage_dtype)
+from rig.session.layout import (
+    LIBVER,
+    RESERVE_BYTES,
+    Clock,
+    _step_dict,
+    _step_seconds,
+    storage_dtype,
+)
 
 #: per step and channel group: object headers, chunk index, attributes (measured: ~1.1 kB)
 _OBJECT_BYTES = 1500
@@ -30,9 +37,13 @@ _FIXED_BYTES = 64 << 10
 _TAIL_S = 5.0
 
 
-def estimate_session_bytes(steps: Sequence[Any], clocks: Mapping[str, Clock],
-                           model: Sequence[str] = (), residual: Sequence[str] = (),
-                           texts_bytes: int = 0) -> int:
+def estimate_session_bytes(
+    steps: Sequence[Any],
+    clocks: Mapping[str, Clock],
+    model: Sequence[str] = (),
+    residual: Sequence[str] = (),
+    texts_bytes: int = 0,
+) -> int:
     """An upper bound of a session file's size [bytes] from the plan's steps (settle_s +
     measure_s each), the clocks' rates and channels, and the twin's model / residual channels:
     every sample at its stored width uncompressed (compression only shrinks it; a chunk
@@ -43,14 +54,16 @@ def estimate_session_bytes(steps: Sequence[Any], clocks: Mapping[str, Clock],
     per_s = 0.0
     n_groups = 0
     for ck in clocks.values():
-        for kinds, names in ((1, ck.channels), (2, [c for c in ck.channels
-                                                   if c in model or c in residual])):
+        for kinds, names in (
+            (1, ck.channels),
+            (2, [c for c in ck.channels if c in model or c in residual]),
+        ):
             if not names:
                 continue
-            per_s += ck.rate_hz * 8                                  # one float64 time stamp
+            per_s += ck.rate_hz * 8  # one float64 time stamp
             for c in names:
                 k = (c in model) + (c in residual) if kinds == 2 else 1
-                per_s += ck.rate_hz * k * (int(storage_dtype(c)[1]) + 1)   # value + valid
+                per_s += ck.rate_hz * k * (int(storage_dtype(c)[1]) + 1)  # value + valid
                 n_groups += k
     n_groups = (n_groups + 2 * len(clocks)) * max(1, len(sd))
     return int(_FIXED_BYTES + texts_bytes + n_groups * _OBJECT_BYTES + 2 * per_s * total_s)
@@ -69,8 +82,10 @@ class FreeSpace:
     @property
     def message(self) -> str:
         mb = 1 << 20
-        return (f"{self.directory}: {self.free_bytes / mb:.1f} MB free, the session needs up to "
-                f"{self.needed_bytes / mb:.1f} MB" + ("" if self.ok else ": not enough space"))
+        return (
+            f"{self.directory}: {self.free_bytes / mb:.1f} MB free, the session needs up to "
+            f"{self.needed_bytes / mb:.1f} MB" + ("" if self.ok else ": not enough space")
+        )
 
 
 def check_free_space(directory: str | os.PathLike, needed_bytes: int) -> FreeSpace:

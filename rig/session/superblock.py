@@ -3,6 +3,7 @@ truncated or foreign file is a one-line SessionFileError, not minutes of SWMR re
 "open for SWMR writing" flags cleared after a crash (what `h5clear -s` does), with lookup3, the
 checksum of HDF5's metadata.
 """
+
 from __future__ import annotations
 
 import os
@@ -13,18 +14,18 @@ from rig.session.layout import SessionFileError
 
 
 _SIGNATURE = b"\x89HDF\r\n\x1a\n"
-_FLAG_WRITE, _FLAG_SWMR = 0x01, 0x04     # superblock v2/v3 status flags (file open for write, SWMR)
+_FLAG_WRITE, _FLAG_SWMR = 0x01, 0x04  # superblock v2/v3 status flags (file open for write, SWMR)
 
 
 @dataclass(frozen=True)
 class Superblock:
-    offset: int          # where the superblock starts (0, 512, 1024, ...)
+    offset: int  # where the superblock starts (0, 512, 1024, ...)
     version: int
-    flags: int           # status flags (versions 2/3; 0 for older superblocks)
-    base: int            # base address
-    eof: int             # the end-of-file address HDF5 recorded (relative to base)
-    size: int            # the file's size on disk
-    checksum_ok: bool    # versions 2/3: the superblock's checksum; True for older ones
+    flags: int  # status flags (versions 2/3; 0 for older superblocks)
+    base: int  # base address
+    eof: int  # the end-of-file address HDF5 recorded (relative to base)
+    size: int  # the file's size on disk
+    checksum_ok: bool  # versions 2/3: the superblock's checksum; True for older ones
 
     @property
     def swmr_writing(self) -> bool:
@@ -47,15 +48,27 @@ def lookup3(data: bytes, initval: int = 0) -> int:
     a = b = c = (0xDEADBEEF + n + initval) & m
     i = 0
     while n - i > 12:
-        a = (a + int.from_bytes(data[i:i + 4], "little")) & m
-        b = (b + int.from_bytes(data[i + 4:i + 8], "little")) & m
-        c = (c + int.from_bytes(data[i + 8:i + 12], "little")) & m
-        a = (a - c) & m; a ^= _rot(c, 4); c = (c + b) & m         # noqa: E702 - the mix, as written
-        b = (b - a) & m; b ^= _rot(a, 6); a = (a + c) & m         # noqa: E702
-        c = (c - b) & m; c ^= _rot(b, 8); b = (b + a) & m         # noqa: E702
-        a = (a - c) & m; a ^= _rot(c, 16); c = (c + b) & m        # noqa: E702
-        b = (b - a) & m; b ^= _rot(a, 19); a = (a + c) & m        # noqa: E702
-        c = (c - b) & m; c ^= _rot(b, 4); b = (b + a) & m         # noqa: E702
+        a = (a + int.from_bytes(data[i : i + 4], "little")) & m
+        b = (b + int.from_bytes(data[i + 4 : i + 8], "little")) & m
+        c = (c + int.from_bytes(data[i + 8 : i + 12], "little")) & m
+        a = (a - c) & m
+        a ^= _rot(c, 4)
+        c = (c + b) & m
+        b = (b - a) & m
+        b ^= _rot(a, 6)
+        a = (a + c) & m
+        c = (c - b) & m
+        c ^= _rot(b, 8)
+        b = (b + a) & m
+        a = (a - c) & m
+        a ^= _rot(c, 16)
+        c = (c + b) & m
+        b = (b - a) & m
+        b ^= _rot(a, 19)
+        a = (a + c) & m
+        c = (c - b) & m
+        c ^= _rot(b, 4)
+        b = (b + a) & m
         i += 12
     if n - i == 0:
         return c
@@ -63,18 +76,25 @@ def lookup3(data: bytes, initval: int = 0) -> int:
     a = (a + int.from_bytes(tail[0:4], "little")) & m
     b = (b + int.from_bytes(tail[4:8], "little")) & m
     c = (c + int.from_bytes(tail[8:12], "little")) & m
-    c ^= b; c = (c - _rot(b, 14)) & m       # noqa: E702 - the final mix
-    a ^= c; a = (a - _rot(c, 11)) & m       # noqa: E702
-    b ^= a; b = (b - _rot(a, 25)) & m       # noqa: E702
-    c ^= b; c = (c - _rot(b, 16)) & m       # noqa: E702
-    a ^= c; a = (a - _rot(c, 4)) & m        # noqa: E702
-    b ^= a; b = (b - _rot(a, 14)) & m       # noqa: E702
-    c ^= b; c = (c - _rot(b, 24)) & m       # noqa: E702
+    c ^= b
+    c = (c - _rot(b, 14)) & m
+    a ^= c
+    a = (a - _rot(c, 11)) & m
+    b ^= a
+    b = (b - _rot(a, 25)) & m
+    c ^= b
+    c = (c - _rot(b, 16)) & m
+    a ^= c
+    a = (a - _rot(c, 4)) & m
+    b ^= a
+    b = (b - _rot(a, 14)) & m
+    c ^= b
+    c = (c - _rot(b, 24)) & m
     return c
 
 
 def _sb_v23_len(head: bytes, o: int) -> int:
-    return 12 + 4 * head[o + 9]          # up to the checksum: 12 bytes + 4 addresses
+    return 12 + 4 * head[o + 9]  # up to the checksum: 12 bytes + 4 addresses
 
 
 def superblock(path: str | os.PathLike) -> Superblock:
@@ -91,8 +111,9 @@ def superblock(path: str | os.PathLike) -> Superblock:
                     break
                 off = 512 if off == 0 else off * 2
                 if off >= size or off > (1 << 30):
-                    raise SessionFileError(f"{p}: not a meha-rig session file: not an HDF5 file "
-                                           f"(no HDF5 signature)")
+                    raise SessionFileError(
+                        f"{p}: not a meha-rig session file: not an HDF5 file (no HDF5 signature)"
+                    )
     except OSError as e:
         raise SessionFileError(f"{p}: cannot be read ({e.strerror or e})") from None
     ver = head[8] if len(head) > 8 else -1
@@ -101,23 +122,28 @@ def superblock(path: str | os.PathLike) -> Superblock:
             so = head[9]
             if so not in (2, 4, 8) or len(head) < 12 + 4 * so + 4:
                 raise ValueError
-            addr = [int.from_bytes(head[12 + k * so:12 + (k + 1) * so], "little")
-                    for k in range(4)]
+            addr = [
+                int.from_bytes(head[12 + k * so : 12 + (k + 1) * so], "little") for k in range(4)
+            ]
             n = _sb_v23_len(head, 0)
-            ok = lookup3(head[:n]) == int.from_bytes(head[n:n + 4], "little")
+            ok = lookup3(head[:n]) == int.from_bytes(head[n : n + 4], "little")
             return Superblock(off, ver, head[11], addr[0], addr[2], size, ok)
         if ver in (0, 1):
             so = head[13]
             base_at = 24 + (4 if ver == 1 else 0)
             if so not in (2, 4, 8) or len(head) < base_at + 4 * so:
                 raise ValueError
-            addr = [int.from_bytes(head[base_at + k * so:base_at + (k + 1) * so], "little")
-                    for k in range(4)]
+            addr = [
+                int.from_bytes(head[base_at + k * so : base_at + (k + 1) * so], "little")
+                for k in range(4)
+            ]
             return Superblock(off, ver, 0, addr[0], addr[2], size, True)
     except (ValueError, IndexError):
         pass
-    raise SessionFileError(f"{p}: not a meha-rig session file: not a readable HDF5 file "
-                           f"(superblock version {ver} unknown or cut short)")
+    raise SessionFileError(
+        f"{p}: not a meha-rig session file: not a readable HDF5 file "
+        f"(superblock version {ver} unknown or cut short)"
+    )
 
 
 def _check_superblock(p: Path) -> Superblock:
@@ -125,8 +151,10 @@ def _check_superblock(p: Path) -> Superblock:
     if not sb.checksum_ok:
         raise SessionFileError(f"{p}: damaged (the HDF5 superblock's checksum does not match)")
     if sb.truncated:
-        raise SessionFileError(f"{p}: truncated ({sb.size} bytes on disk, HDF5 recorded "
-                               f"{sb.base + sb.eof}): the file was cut short (copy interrupted?)")
+        raise SessionFileError(
+            f"{p}: truncated ({sb.size} bytes on disk, HDF5 recorded "
+            f"{sb.base + sb.eof}): the file was cut short (copy interrupted?)"
+        )
     return sb
 
 
@@ -138,9 +166,8 @@ def _clear_swmr_flags(p: Path, sb: Superblock) -> None:
         head = bytearray(fh.read(96))
         n = _sb_v23_len(bytes(head), 0)
         head[11] &= ~(_FLAG_WRITE | _FLAG_SWMR) & 0xFF
-        head[n:n + 4] = lookup3(bytes(head[:n])).to_bytes(4, "little")
+        head[n : n + 4] = lookup3(bytes(head[:n])).to_bytes(4, "little")
         fh.seek(sb.offset)
-        fh.write(bytes(head[:n + 4]))
+        fh.write(bytes(head[: n + 4]))
         fh.flush()
         os.fsync(fh.fileno())
-

@@ -3,6 +3,7 @@ buffered until every channel has written them), `_Chan` (a channel's columns the
 (a channel's running summary statistics) and `_Maker`, which creates the groups and tables
 through h5py's low-level API before SWMR is switched on.
 """
+
 from __future__ import annotations
 
 import math
@@ -14,17 +15,22 @@ import numpy as np
 from h5py import h5d, h5g, h5p, h5s, h5t
 
 
-def as_samples(channel: str, t: Any, value: Any,
-               valid: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def as_samples(
+    channel: str, t: Any, value: Any, valid: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A block's time (float64), values (float64) and validity (uint8, default all valid) as
     flat arrays of one length."""
     t = np.asarray(t, dtype=np.float64).reshape(-1)
     v = np.asarray(value, dtype=np.float64).reshape(-1)
-    ok = (np.ones(t.shape, np.uint8) if valid is None
-          else np.asarray(valid).astype(np.uint8, copy=False).reshape(-1))
+    ok = (
+        np.ones(t.shape, np.uint8)
+        if valid is None
+        else np.asarray(valid).astype(np.uint8, copy=False).reshape(-1)
+    )
     if not (t.shape == v.shape == ok.shape):
-        raise ValueError(f"{channel}: time, value and valid differ in length "
-                         f"({t.size}, {v.size}, {ok.size})")
+        raise ValueError(
+            f"{channel}: time, value and valid differ in length ({t.size}, {v.size}, {ok.size})"
+        )
     return t, v, ok
 
 
@@ -34,14 +40,15 @@ class _Table:
     value and a validity column per channel). Channels are written one by one; `buf` holds the
     rows not yet complete (from the least advanced channel on), so that every write puts whole
     rows, and checks that each channel brings the stamps its clock already has."""
+
     path: str
     dtype: np.dtype
     fill: np.ndarray
     members: list[tuple[str, str]]
-    rows: int = 0                    # rows with data: the most advanced channel
-    done: int = 0                    # rows every channel has written, all in the file
-    extent: int = 0                  # the dataset's length
-    base: int = 0                    # the row buf[0] is
+    rows: int = 0  # rows with data: the most advanced channel
+    done: int = 0  # rows every channel has written, all in the file
+    extent: int = 0  # the dataset's length
+    base: int = 0  # the row buf[0] is
     buf: np.ndarray | None = None
     ds: h5py.Dataset | None = None
     chans: list["_Chan"] = field(default_factory=list)
@@ -53,9 +60,9 @@ class _Table:
         if need > self.buf.size:
             grown = np.empty(max(need, 2 * self.buf.size, 256), self.dtype)
             grown[:] = self.fill
-            grown[:self.buf.size] = self.buf
+            grown[: self.buf.size] = self.buf
             self.buf = grown
-        return self.buf[start - self.base:end - self.base]
+        return self.buf[start - self.base : end - self.base]
 
     def take(self, ch: "_Chan", t: np.ndarray, v: np.ndarray, ok: np.ndarray) -> int:
         """Append to channel ch (one of this table's): its rows get its values (in their stored
@@ -67,11 +74,13 @@ class _Table:
         if self.buf is None:
             self.buf = np.empty(0, self.dtype)
         rows = self.rows_of(n, end)
-        have = max(0, min(self.rows, end) - n)     # stamps of this block already in the table
+        have = max(0, min(self.rows, end) - n)  # stamps of this block already in the table
         if have and not np.array_equal(rows["time"][:have], t[:have]):
-            raise ValueError(f"{ch.path}: its time stamps differ from those its clock already "
-                             f"has ({self.path}): each channel of a clock must be sampled at the "
-                             f"same instants")
+            raise ValueError(
+                f"{ch.path}: its time stamps differ from those its clock already "
+                f"has ({self.path}): each channel of a clock must be sampled at the "
+                f"same instants"
+            )
         rows["time"][have:] = t[have:]
         rows[ch.vfield] = v
         rows[ch.okfield] = ok
@@ -85,7 +94,7 @@ class _Table:
         start = self.done
         if end <= start:
             return
-        if self.ds is None:                       # the step's first samples: open its table
+        if self.ds is None:  # the step's first samples: open its table
             self.ds = h5py.Dataset(h5d.open(f.id, self.path.encode("ascii")))
         if end > self.extent:
             self.ds.resize((end,))
@@ -102,14 +111,15 @@ class _Table:
             rest = self.buf[k:]
             self.buf = np.empty(max(rest.size, 256), self.dtype)
             self.buf[:] = self.fill
-            self.buf[:rest.size] = rest
+            self.buf[: rest.size] = rest
             self.base = lowest
 
 
 @dataclass
 class _Chan:
     """One channel of one step: its table, its columns there, how many samples it has."""
-    path: str                        # table path + "/" + kind + "/" + name (for messages)
+
+    path: str  # table path + "/" + kind + "/" + name (for messages)
     units: str
     table: _Table
     vfield: str

@@ -20,6 +20,7 @@ closed.
 A full disk (`rig.session.space`): the writer closes the session (`failed`, valid up to its
 last flush) and raises `SessionDiskFull`.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -33,15 +34,43 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from rig.session.create import (Provenance, StepsPlan, create_steps, meta_files, write_meta,
-                                write_root_attrs)
-from rig.session.layout import (DEFLATE_LEVEL, MAX_CHUNK_SAMPLES, RESERVE_BYTES, STATUSES,
-                                STEP_STATUSES, _S_TIME, Clock, SessionDiskFull,
-                                _fixed, _iso, _now, _step_dict, declared_kinds,
-                                clock_of_channels, default_clocks, storage_dtype)
+from rig.session.create import (
+    Provenance,
+    StepsPlan,
+    create_steps,
+    meta_files,
+    write_meta,
+    write_root_attrs,
+)
+from rig.session.layout import (
+    DEFLATE_LEVEL,
+    MAX_CHUNK_SAMPLES,
+    RESERVE_BYTES,
+    STATUSES,
+    STEP_STATUSES,
+    _S_TIME,
+    Clock,
+    SessionDiskFull,
+    _fixed,
+    _iso,
+    _now,
+    _step_dict,
+    declared_kinds,
+    clock_of_channels,
+    default_clocks,
+    storage_dtype,
+)
 from rig.session.naming import create_part_file, publish
-from rig.session.records import (StepEnd, append_event, create_records, event_row, mark_ended,
-                                 new_state_row, summary_layout, summary_row)
+from rig.session.records import (
+    StepEnd,
+    append_event,
+    create_records,
+    event_row,
+    mark_ended,
+    new_state_row,
+    summary_layout,
+    summary_row,
+)
 from rig.session.space import DiskRoom, _is_enospc, compact_file, release_file
 from rig.session.tables import _Chan, _Stats, _Table, as_samples
 
@@ -75,23 +104,33 @@ class SessionWriter:
         (`space.compact_file`).
     """
 
-    def __init__(self, directory: str | os.PathLike = "sessions", protocol_name: str = "session",
-                 steps: Sequence[Any] = (), channels: Mapping[str, str] | None = None, *,
-                 model: Mapping[str, str] | None = None,
-                 residual: Mapping[str, str] | None = None,
-                 results: Mapping[str, str] | None = None,
-                 protocol_text: str | bytes | os.PathLike | None = None,
-                 rig_text: str | bytes | os.PathLike | None = None,
-                 params_text: str | bytes | os.PathLike | None = None,
-                 meta: Mapping[str, str | bytes | os.PathLike] | None = None,
-                 operator: str = "", started: _dt.datetime | None = None,
-                 attrs: Mapping[str, Any] | None = None,
-                 git_commit: str | None = None,
-                 flush_interval_s: float = 0.5, chunk_samples: int = MAX_CHUNK_SAMPLES,
-                 autoflush: bool = True, clocks: Mapping[str, Clock] | None = None,
-                 dtypes: Mapping[str, str] | None = None,
-                 deflate_level: int = DEFLATE_LEVEL,
-                 reserve_bytes: int = RESERVE_BYTES, compact: bool = True) -> None:
+    def __init__(
+        self,
+        directory: str | os.PathLike = "sessions",
+        protocol_name: str = "session",
+        steps: Sequence[Any] = (),
+        channels: Mapping[str, str] | None = None,
+        *,
+        model: Mapping[str, str] | None = None,
+        residual: Mapping[str, str] | None = None,
+        results: Mapping[str, str] | None = None,
+        protocol_text: str | bytes | os.PathLike | None = None,
+        rig_text: str | bytes | os.PathLike | None = None,
+        params_text: str | bytes | os.PathLike | None = None,
+        meta: Mapping[str, str | bytes | os.PathLike] | None = None,
+        operator: str = "",
+        started: _dt.datetime | None = None,
+        attrs: Mapping[str, Any] | None = None,
+        git_commit: str | None = None,
+        flush_interval_s: float = 0.5,
+        chunk_samples: int = MAX_CHUNK_SAMPLES,
+        autoflush: bool = True,
+        clocks: Mapping[str, Clock] | None = None,
+        dtypes: Mapping[str, str] | None = None,
+        deflate_level: int = DEFLATE_LEVEL,
+        reserve_bytes: int = RESERVE_BYTES,
+        compact: bool = True,
+    ) -> None:
         self._lock = threading.RLock()
         self._closed = True
         self._full: SessionDiskFull | None = None
@@ -105,14 +144,34 @@ class SessionWriter:
         d.mkdir(parents=True, exist_ok=True)
         self._f, self.path = create_part_file(d, self.protocol_name, self.started)
         try:
-            write_root_attrs(self._f, Provenance(
-                self.protocol_name, self.started, operator, git_commit, self.n_steps, self.kinds,
-                self.results, dict(attrs or {})))
+            write_root_attrs(
+                self._f,
+                Provenance(
+                    self.protocol_name,
+                    self.started,
+                    operator,
+                    git_commit,
+                    self.n_steps,
+                    self.kinds,
+                    self.results,
+                    dict(attrs or {}),
+                ),
+            )
             write_meta(self._f, files)
             self._set_up_records(units, deflate_level)
-            self._tables, self._chans = create_steps(self._f, StepsPlan(
-                self.steps, self.kinds, self._clock_of, self.clocks, self.dtypes,
-                chunk_samples, deflate_level), self._sname)
+            self._tables, self._chans = create_steps(
+                self._f,
+                StepsPlan(
+                    self.steps,
+                    self.kinds,
+                    self._clock_of,
+                    self.clocks,
+                    self.dtypes,
+                    chunk_samples,
+                    deflate_level,
+                ),
+                self._sname,
+            )
             self._write_state()
             self._f.swmr_mode = True
             self._f.flush()
@@ -125,10 +184,16 @@ class SessionWriter:
         self._room = DiskRoom(d, self.path, int(reserve_bytes))
         self._start_running(autoflush)
 
-    def _declare(self, channels: Mapping[str, str] | None, model: Mapping[str, str] | None,
-                 residual: Mapping[str, str] | None, results: Mapping[str, str] | None,
-                 steps: Sequence[Any], clocks: Mapping[str, Clock] | None,
-                 dtypes: Mapping[str, str] | None) -> None:
+    def _declare(
+        self,
+        channels: Mapping[str, str] | None,
+        model: Mapping[str, str] | None,
+        residual: Mapping[str, str] | None,
+        results: Mapping[str, str] | None,
+        steps: Sequence[Any],
+        clocks: Mapping[str, Clock] | None,
+        dtypes: Mapping[str, str] | None,
+    ) -> None:
         """The plan as the file will hold it: channels by kind (names checked), their clocks and
         stored widths, the results' units, the steps."""
         self.kinds = kinds = declared_kinds(channels, model, residual)
@@ -172,13 +237,19 @@ class SessionWriter:
         self._stop = threading.Event()
         self._flusher: threading.Thread | None = None
         if autoflush:
-            self._flusher = threading.Thread(target=self._autoflush, name="session-flush",
-                                             daemon=True)
+            self._flusher = threading.Thread(
+                target=self._autoflush, name="session-flush", daemon=True
+            )
             self._flusher.start()
 
     @classmethod
-    def from_plan(cls, plan: Any, channels: Mapping[str, str], directory: str | os.PathLike = "sessions",
-                  **kw: Any) -> "SessionWriter":
+    def from_plan(
+        cls,
+        plan: Any,
+        channels: Mapping[str, str],
+        directory: str | os.PathLike = "sessions",
+        **kw: Any,
+    ) -> "SessionWriter":
         """A writer for a `rig.run.protocol.Plan`: its name, steps, protocol text and operator."""
         kw.setdefault("protocol_text", plan.text)
         kw.setdefault("operator", getattr(plan.protocol, "operator", ""))
@@ -233,7 +304,7 @@ class SessionWriter:
         with contextlib.suppress(Exception):  # the file keeps its last good flush
             self._state[0] = self._state_row
             self._f.flush()
-        release_file(self._f, self._drop_objects)     # every identifier let go, then the file
+        release_file(self._f, self._drop_objects)  # every identifier let go, then the file
         raise err
 
     def _drop_objects(self) -> None:
@@ -270,8 +341,16 @@ class SessionWriter:
             self._check_step(i)
             self._measure_from[i] = float(t_s)
 
-    def write_block(self, step: int, kind: str, channel: str, t: Any, value: Any,
-                    valid: Any = None, units: str | None = None) -> None:
+    def write_block(
+        self,
+        step: int,
+        kind: str,
+        channel: str,
+        t: Any,
+        value: Any,
+        valid: Any = None,
+        units: str | None = None,
+    ) -> None:
         """Append samples of one channel to a step. kind: 'channels' | 'model' | 'residual'.
         t: rig-clock seconds; value: SI units; valid: bool mask (default all valid)."""
         t, v, ok = as_samples(channel, t, value, valid)
@@ -282,13 +361,17 @@ class SessionWriter:
             except KeyError:
                 self._check_step(step)
                 if kind not in self.kinds:
-                    raise ValueError(f"kind {kind!r} was not declared (declared: "
-                                     f"{list(self.kinds)})") from None
-                raise ValueError(f"{kind} channel {channel!r} was not declared (declared: "
-                                 f"{list(self.kinds[kind])})") from None
+                    raise ValueError(
+                        f"kind {kind!r} was not declared (declared: {list(self.kinds)})"
+                    ) from None
+                raise ValueError(
+                    f"{kind} channel {channel!r} was not declared (declared: "
+                    f"{list(self.kinds[kind])})"
+                ) from None
             if units is not None and units != ch.units:
-                raise ValueError(f"{channel}: units {units!r}, but the channel was declared in "
-                                 f"{ch.units!r}")
+                raise ValueError(
+                    f"{channel}: units {units!r}, but the channel was declared in {ch.units!r}"
+                )
             self._check_running(step)
             m = t.size
             if m:
@@ -303,7 +386,7 @@ class SessionWriter:
         """Append to a channel (`_Table.take`); the rows every channel has go to the file."""
         tb = ch.table
         lowest = tb.take(ch, t, v, ok)
-        if lowest > tb.done:                     # rows every channel has: to the file, once
+        if lowest > tb.done:  # rows every channel has: to the file, once
             self._put_rows(tb, lowest)
             tb.trim(lowest)
 
@@ -323,8 +406,15 @@ class SessionWriter:
 
     def write(self, step: int, block: Any, kind: str = "channels") -> None:
         """Append a block (anything with channel, t_s, value, valid, units: drivers.core.blocks.Block)."""
-        self.write_block(step, kind, block.channel, block.t_s, block.value, block.valid,
-                         getattr(block, "units", None))
+        self.write_block(
+            step,
+            kind,
+            block.channel,
+            block.t_s,
+            block.value,
+            block.valid,
+            getattr(block, "units", None),
+        )
 
     def _stat(self, step: int, channel: str, t: np.ndarray, v: np.ndarray, ok: np.ndarray) -> None:
         sel = ok.astype(bool) & np.isfinite(v)
@@ -335,8 +425,14 @@ class SessionWriter:
             return
         self._stats.setdefault(step, {}).setdefault(channel, _Stats()).add(v[sel])
 
-    def end_step(self, i: int, status: str = "completed", results: Mapping[str, float] | None = None,
-                 reason: str = "", t_s: float | None = None) -> None:
+    def end_step(
+        self,
+        i: int,
+        status: str = "completed",
+        results: Mapping[str, float] | None = None,
+        reason: str = "",
+        t_s: float | None = None,
+    ) -> None:
         """End step i: append its row to /summary (setpoints, statistics, results) and flush.
         status: 'completed', 'aborted', 'failed' or 'incomplete'. Unknown result names are errors."""
         with self._lock:
@@ -347,8 +443,9 @@ class SessionWriter:
             results = dict(results or {})
             unknown = set(results) - set(self.results)
             if unknown:
-                raise ValueError(f"results not declared: {sorted(unknown)} (declared: "
-                                 f"{list(self.results)})")
+                raise ValueError(
+                    f"results not declared: {sorted(unknown)} (declared: {list(self.results)})"
+                )
             row = self._summary_row(i, status, reason, t_s, results)
             n = self._summary.shape[0]
             try:
@@ -359,23 +456,28 @@ class SessionWriter:
                 raise
             self._close_step(i, status)
 
-    def _summary_row(self, i: int, status: str, reason: str, t_s: float | None,
-                     results: Mapping[str, float]) -> np.ndarray:
+    def _summary_row(
+        self, i: int, status: str, reason: str, t_s: float | None, results: Mapping[str, float]
+    ) -> np.ndarray:
         started, t0 = self._step_started.get(i, ("", math.nan))
         n = sum(c.n for (s, k, _n), c in self._chans.items() if s == i and k == "channels")
-        return summary_row(self._summary_dt, StepEnd(
-            i, status, reason, started, t0, math.nan if t_s is None else float(t_s), n),
-            self.steps[i], self._stats.get(i, {}), results)
+        return summary_row(
+            self._summary_dt,
+            StepEnd(i, status, reason, started, t0, math.nan if t_s is None else float(t_s), n),
+            self.steps[i],
+            self._stats.get(i, {}),
+            results,
+        )
 
     def _close_step(self, i: int, status: str) -> None:
         """After step i's summary row: its pending rows to the file, its tables let go, /state
         brought up to date, flushed."""
         self._step_ended.add(i)
         self._put_pending(i)
-        for (s, _n), tb in self._tables.items():     # nothing more goes to this step
+        for (s, _n), tb in self._tables.items():  # nothing more goes to this step
             if s == i:
                 tb.ds, tb.buf = None, None
-        if status in ("completed", "invalid_data"):      # run through, its data on record
+        if status in ("completed", "invalid_data"):  # run through, its data on record
             self._state_row["steps_done"] += 1
         if self._current == i:
             self._current = None
@@ -384,13 +486,16 @@ class SessionWriter:
         self._write_state()
         self._flush_locked()
 
-    def event(self, kind: str, message: str, t_s: float | None = None, step: int | None = None) -> None:
+    def event(
+        self, kind: str, message: str, t_s: float | None = None, step: int | None = None
+    ) -> None:
         """Record an event (a trip, a prompt answered, ...) in /events and flush at once."""
         with self._lock:
             self._check_open()
             try:
-                append_event(self._events, self._event_text, event_row(kind, message, t_s, step),
-                             message)
+                append_event(
+                    self._events, self._event_text, event_row(kind, message, t_s, step), message
+                )
             except (OSError, RuntimeError) as e:
                 self._raise_if_full(e)
                 raise
@@ -442,13 +547,14 @@ class SessionWriter:
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}, not {status!r}")
         with self._lock:
-            if self._closed:             # also after a full disk: closed there, as `failed`
+            if self._closed:  # also after a full disk: closed there, as `failed`
                 return self.path
             if self._current is not None:
-                self.end_step(self._current, "incomplete" if status == "completed" else status,
-                              reason=reason)
+                self.end_step(
+                    self._current, "incomplete" if status == "completed" else status, reason=reason
+                )
             mark_ended(self._state_row, status, reason)
-            self._room.give_back()             # the last flush may use the reserve's room
+            self._room.give_back()  # the last flush may use the reserve's room
             self._flush_locked(guard=False)
             self._closed = True
             self._stop.set()

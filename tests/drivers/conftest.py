@@ -1,5 +1,6 @@
 """Shared test helpers: a scripted serial transport (PyMeasure `expected_protocol` style) and a
 tiny fake plant with the interface of drivers/simkit/plant.py."""
+
 from __future__ import annotations
 
 import math
@@ -32,8 +33,9 @@ class ScriptedTransport:
         self._pending_out += bytes(data)
         assert self.exchanges, f"unexpected write {bytes(data)!r}: no exchange left"
         expected, reply = self.exchanges[0]
-        assert expected.startswith(self._pending_out), \
+        assert expected.startswith(self._pending_out), (
             f"wrote {self._pending_out!r}, expected {expected!r}"
+        )
         if self._pending_out == expected:
             self.exchanges.pop(0)
             self._pending_out = b""
@@ -104,8 +106,12 @@ class FakePlant:
     def stop(self) -> None:
         pass
 
-    def set_generator(self, *, frequency_hz: float, vpp_v: float, offset_v: float, output_on: bool) -> None:
-        self.gen = dict(frequency_hz=frequency_hz, vpp_v=vpp_v, offset_v=offset_v, output_on=output_on)
+    def set_generator(
+        self, *, frequency_hz: float, vpp_v: float, offset_v: float, output_on: bool
+    ) -> None:
+        self.gen = dict(
+            frequency_hz=frequency_hz, vpp_v=vpp_v, offset_v=offset_v, output_on=output_on
+        )
         self.generator_calls.append(dict(self.gen))
 
     def set_amplifier(self, *, enabled: bool, gain: float) -> None:
@@ -141,6 +147,7 @@ def wall_clock() -> WallClock:
 def real_plant(wall_clock):
     """The real simulated plant (drivers/simkit/plant.py) in real time on a wall clock, drive on."""
     from drivers.simkit.plant import Plant
+
     plant = Plant(clock=wall_clock, seed=0)
     plant.start()
     yield plant

@@ -1,6 +1,7 @@
 """Every instrument driver conforms to drivers.core.instrument.Instrument (after PyMeasure's
 tests/instruments/test_all_instruments.py): found by walking the driver modules, checked member by
 member, then each instrument of the built-in simulated rig identified, described, switched off."""
+
 from __future__ import annotations
 
 import importlib
@@ -13,8 +14,12 @@ from drivers.canopen.sensors import CanopenSensor
 from drivers.core.instrument import Instrument, Row
 
 #: the modules holding instrument drivers (a new instrument's driver module goes here)
-DRIVER_MODULES = ("drivers.siggen.driver", "drivers.amplifier.driver", "drivers.flowmeter.driver",
-                  "drivers.canopen.sensors")
+DRIVER_MODULES = (
+    "drivers.siggen.driver",
+    "drivers.amplifier.driver",
+    "drivers.flowmeter.driver",
+    "drivers.canopen.sensors",
+)
 MEMBERS = ("identify", "describe", "safe_off", "close")
 
 
@@ -28,7 +33,11 @@ def _instrument_classes() -> list[type]:
         for _, cls in inspect.getmembers(mod, inspect.isclass):
             if cls.__module__ != name or cls is CanopenSensor:
                 continue
-            if issubclass(cls, CanopenSensor) or hasattr(cls, "safe_off") or hasattr(cls, "identify"):
+            if (
+                issubclass(cls, CanopenSensor)
+                or hasattr(cls, "safe_off")
+                or hasattr(cls, "identify")
+            ):
                 found.append(cls)
     return found
 
@@ -42,8 +51,14 @@ def _params(fn) -> list[str]:
 
 def test_every_instrument_is_found():
     names = {c.__name__ for c in CLASSES}
-    assert names >= {"SignalGenerator", "Amplifier", "FlowMeter", "PressureTransducer",
-                     "PositionSensor", "CurrentMonitor"}, names
+    assert names >= {
+        "SignalGenerator",
+        "Amplifier",
+        "FlowMeter",
+        "PressureTransducer",
+        "PositionSensor",
+        "CurrentMonitor",
+    }, names
 
 
 @pytest.mark.parametrize("cls", CLASSES, ids=[c.__name__ for c in CLASSES])
@@ -56,6 +71,7 @@ def test_every_member_with_the_protocols_parameters(cls, member):
 @pytest.fixture(scope="module")
 def sim_rig():
     from drivers.bench.rig import Rig
+
     with Rig.open(fast=True) as rig:
         yield rig
 
@@ -78,7 +94,7 @@ def test_each_identifies_and_describes_itself_in_rows(sim_rig):
     described = sim_rig.describe()
     assert list(described) == list(sim_rig.instruments())
     units = sim_rig.channels
-    for sensor in sim_rig.can.sensors:            # a sensor's rows are its channels, in SI
+    for sensor in sim_rig.can.sensors:  # a sensor's rows are its channels, in SI
         rows = described[sensor.name]
         assert [r.name for r in rows] == [c for c, _ in sensor.channels]
         assert all(r.units == units[r.name] and math.isfinite(float(r.value)) for r in rows)

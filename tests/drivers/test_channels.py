@@ -1,4 +1,5 @@
 """The one channel table (drivers/channels.py) against the model's own signal table."""
+
 from drivers.channels import CHANNELS, MODEL_SIGNAL, RELATIVE
 from model import SIGNAL_UNITS
 from model.units import M3S_TO_LPM, lpm_to_m3s, m3s_to_lpm
@@ -18,4 +19,4 @@ def test_flow_conversion_closed_form():
     # 1 L/min = 1e-3 m^3 / 60 s
     assert M3S_TO_LPM == 60_000.0
     assert abs(lpm_to_m3s(1.0) - 1e-3 / 60.0) < 1e-18
-    assert abs(m3s_to_lpm(lpm_to_m3s(0.49)) - 0.49) < 1e-15   # one rounding each way
+    assert abs(m3s_to_lpm(lpm_to_m3s(0.49)) - 0.49) < 1e-15  # one rounding each way

@@ -5,6 +5,7 @@ computes what its Python source does.
 Cold compiles run in subprocesses on a copy of the model package with its own NUMBA_CACHE_DIR, so
 they neither use nor disturb the cache of the tree under test (three compiles, ~5 s each).
 """
+
 import json
 import os
 import shutil
@@ -49,8 +50,14 @@ def _copy_model(dst: Path) -> Path:
 def _probe(root: Path, cache: Path, what: str = "warm") -> dict:
     env = dict(os.environ, PYTHONPATH=str(root), NUMBA_CACHE_DIR=str(cache))
     env.pop("NUMBA_DISABLE_JIT", None)
-    out = subprocess.run([sys.executable, "-c", PROBE, what], env=env, capture_output=True,
-                         text=True, timeout=240, cwd=root)
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE, what],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=root,
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -69,8 +76,8 @@ def test_cache_written_by_a_process_that_exits_at_once_and_found_by_the_next(tmp
     assert set(second["before"]["functions"].values()) == {"cache"}
     assert second["before"]["integrate_loaded"] == 0
     third = _probe(root, cache)
-    assert set(third["sources"].values()) == {"cache"}           # nothing compiled again
-    assert third["flow_lpm"] == first["flow_lpm"]                 # the same code: bit for bit
+    assert set(third["sources"].values()) == {"cache"}  # nothing compiled again
+    assert third["flow_lpm"] == first["flow_lpm"]  # the same code: bit for bit
 
 
 @pytest.mark.skipif(not JIT_ON, reason="NUMBA_DISABLE_JIT: nothing is compiled")
@@ -101,11 +108,20 @@ def test_cache_is_compiled_again_when_a_stage_source_changes_and_the_cli_says_so
 
 def _cli_point(root: Path, cache: Path) -> subprocess.CompletedProcess:
     """`rig model point --json` with the copied model package (rig itself from this tree)."""
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache),
-               PYTHONPATH=os.pathsep.join([str(root), str(MODEL_DIR.parent)]))
+    env = dict(
+        os.environ,
+        NUMBA_CACHE_DIR=str(cache),
+        PYTHONPATH=os.pathsep.join([str(root), str(MODEL_DIR.parent)]),
+    )
     env.pop("NUMBA_DISABLE_JIT", None)
-    out = subprocess.run([sys.executable, "-m", "rig", "model", "point", "--json"], env=env,
-                         capture_output=True, text=True, timeout=240, cwd=root)
+    out = subprocess.run(
+        [sys.executable, "-m", "rig", "model", "point", "--json"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=root,
+    )
     assert out.returncode == 0, out.stderr
     return out
 
@@ -114,21 +130,38 @@ def _cli_point(root: Path, cache: Path) -> subprocess.CompletedProcess:
 def test_each_kernel_is_compiled_for_its_one_signature_whatever_the_drive():
     m = Model(load_params())
     t = np.linspace(0.0, 0.004, 81)
-    for drive in (SineDrive(200.0, 5.0, 2.5, 0.3), SampledDrive(t, 3 + 3 * np.sin(1e3 * t)),
-                  SampledDrive(t, 2 + 2 * np.sin(1e3 * t), "current")):
+    for drive in (
+        SineDrive(200.0, 5.0, 2.5, 0.3),
+        SampledDrive(t, 3 + 3 * np.sin(1e3 * t)),
+        SampledDrive(t, 2 + 2 * np.sin(1e3 * t), "current"),
+    ):
         s = m.start(Conditions(load_kg=2), drive)
         s, _ = m.advance(s, 0.002)
-        s, _ = m.advance(s, 0.004, t_out=np.array([0.003, 0.004, 0.01]))     # one outside
+        s, _ = m.advance(s, 0.004, t_out=np.array([0.003, 0.004, 0.01]))  # one outside
     Model(load_params(), ablate=("inertance", "eddy")).simulate(Conditions(), 0.002)
-    for e in kn.ENTRIES:              # (the stage functions' own tests call them with other types)
+    for e in kn.ENTRIES:  # (the stage functions' own tests call them with other types)
         assert e.function.signatures == [e.signature], e.name
     assert model.is_compiled()
     # an exclusive kernel refuses a type it would otherwise have compiled a second time for
     y = np.zeros(kn.N_STATES)
     with pytest.raises(TypeError):
-        kn.integrate(y.astype(np.float32), 0.0, 1e-4, np.zeros(1), np.zeros((1, kn.N_STATES)),
-                     np.zeros(kn.N_P), kn.F_ALL, 0, np.zeros(4), np.empty(0), np.empty(0), 1e-3,
-                     _SCALE, 1e-7, 100)
+        kn.integrate(
+            y.astype(np.float32),
+            0.0,
+            1e-4,
+            np.zeros(1),
+            np.zeros((1, kn.N_STATES)),
+            np.zeros(kn.N_P),
+            kn.F_ALL,
+            0,
+            np.zeros(4),
+            np.empty(0),
+            np.empty(0),
+            1e-3,
+            _SCALE,
+            1e-7,
+            100,
+        )
 
 
 RUN_BOTH = r"""
@@ -155,8 +188,13 @@ def test_compiled_kernel_computes_what_its_python_source_does(tmp_path):
     for name, off in (("py", "1"), ("jit", "0")):
         env = dict(os.environ, PYTHONPATH=str(MODEL_DIR.parent), NUMBA_DISABLE_JIT=off)
         f = tmp_path / f"{name}.npz"
-        out = subprocess.run([sys.executable, "-c", RUN_BOTH, str(f)], env=env,
-                             capture_output=True, text=True, timeout=240)
+        out = subprocess.run(
+            [sys.executable, "-c", RUN_BOTH, str(f)],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
         assert out.returncode == 0, out.stderr
         files[name] = np.load(f)
     py, jit = files["py"], files["jit"]
@@ -170,5 +208,5 @@ def test_compiled_kernel_computes_what_its_python_source_does(tmp_path):
         # or more.
         assert np.all(np.isnan(a) == np.isnan(b)), k
         ok = ~np.isnan(b)
-        err = np.abs(a - b) / (np.abs(b) + scale + 1e-300)       # (a signal that is all zero)
+        err = np.abs(a - b) / (np.abs(b) + scale + 1e-300)  # (a signal that is all zero)
         assert np.max(err[ok]) <= 1e-9, k

@@ -1,4 +1,5 @@
 """The parameter file: Table 1 verbatim, every omitted parameter sourced, overrides validated."""
+
 import dataclasses
 import math
 
@@ -9,11 +10,20 @@ from model import ParameterError, ParameterSet, load_params
 from model.params import PARAM_NAMES, nominal_path
 
 TABLE1 = {  # name: (value as printed, unit as printed, SI)
-    "r_G": (6.4, "mm", 6.4e-3), "l_G": (80, "mm", 0.08), "mu_G": (5, "1", 5.0),
-    "mu0": (4 * math.pi * 1e-7, "H/m", 4 * math.pi * 1e-7), "N": (1000, "1", 1000.0),
-    "E_G": (14, "GPa", 14e9), "c_G": (1280, "N s/m", 1280.0), "m_G": (0.12, "kg", 0.12),
-    "m_p": (0.042, "kg", 0.042), "L_p": (0.5, "mm", 0.5e-3), "r_ch": (23.4, "mm", 23.4e-3),
-    "beta_f": (1800, "MPa", 1.8e9), "w": (0.0126, "m", 0.0126), "rho": (860, "kg/m^3", 860.0),
+    "r_G": (6.4, "mm", 6.4e-3),
+    "l_G": (80, "mm", 0.08),
+    "mu_G": (5, "1", 5.0),
+    "mu0": (4 * math.pi * 1e-7, "H/m", 4 * math.pi * 1e-7),
+    "N": (1000, "1", 1000.0),
+    "E_G": (14, "GPa", 14e9),
+    "c_G": (1280, "N s/m", 1280.0),
+    "m_G": (0.12, "kg", 0.12),
+    "m_p": (0.042, "kg", 0.042),
+    "L_p": (0.5, "mm", 0.5e-3),
+    "r_ch": (23.4, "mm", 23.4e-3),
+    "beta_f": (1800, "MPa", 1.8e9),
+    "w": (0.0126, "m", 0.0126),
+    "rho": (860, "kg/m^3", 860.0),
     "h_R": (0.15, "mm", 0.15e-3),
 }
 
@@ -39,8 +49,10 @@ def test_every_parameter_has_value_unit_range_and_source():
         lo, hi = e["range"]
         assert lo <= e["value"] <= hi, name
         if name not in TABLE1:
-            assert any(w in e["source"] for w in ("literature", "assumed", "calibrated",
-                                                  "numerical", "Boyle", "standard")), name
+            assert any(
+                w in e["source"]
+                for w in ("literature", "assumed", "calibrated", "numerical", "Boyle", "standard")
+            ), name
 
 
 def test_params_are_immutable():
@@ -51,7 +63,7 @@ def test_params_are_immutable():
 
 def test_override_strings_and_file(tmp_path):
     p = load_params(overrides=["K=0.9", "E_G=20"])
-    assert p.K == 0.9 and p.E_G == 20e9                       # nominal units (GPa) on input
+    assert p.K == 0.9 and p.E_G == 20e9  # nominal units (GPa) on input
     f = tmp_path / "p.yaml"
     f.write_text("fn_amp: 300\nhydraulic:\n  V_th: {value: 9.0e-5}\n")
     q = load_params(f)
@@ -59,13 +71,16 @@ def test_override_strings_and_file(tmp_path):
     assert "overridden by" in ParameterSet().override_file(f).to_yaml()
 
 
-@pytest.mark.parametrize("item, words", [
-    ("m_pist=-1", ["m_pist", "-1", "0 to 1000 kg"]),
-    ("dV_air=1", ["dV_air", "0 to 0.999999"]),
-    ("K=abc", ["K", "not a number"]),
-    ("Kk=1", ["unknown parameter 'Kk'", "did you mean 'K'"]),
-    ("K", ["NAME=VALUE"]),
-])
+@pytest.mark.parametrize(
+    "item, words",
+    [
+        ("m_pist=-1", ["m_pist", "-1", "0 to 1000 kg"]),
+        ("dV_air=1", ["dV_air", "0 to 0.999999"]),
+        ("K=abc", ["K", "not a number"]),
+        ("Kk=1", ["unknown parameter 'Kk'", "did you mean 'K'"]),
+        ("K", ["NAME=VALUE"]),
+    ],
+)
 def test_bad_overrides_name_parameter_and_range(item, words):
     with pytest.raises(ParameterError) as e:
         load_params(overrides=[item])
@@ -87,17 +102,26 @@ def test_malformed_file(tmp_path):
 
 # ---------------------------------------------------------------- strict reading (model/yamlsafe.py)
 
-LAUGHS_PARAMS = ('K: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n'
-                 'c: [*b, *b, *b, *b, *b, *b, *b, *b, *b]\n')
+LAUGHS_PARAMS = (
+    "K: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
+    "c: [*b, *b, *b, *b, *b, *b, *b, *b, *b]\n"
+)
 
 
-@pytest.mark.parametrize("text, where, word", [
-    (LAUGHS_PARAMS, ":1: K: ", "anchor &a"),
-    ("K: " + "[" * 5000 + "]" * 5000 + "\n", ":1: K: ", "nested too deep"),
-    ("K: 0.8\nzeta: .nan\n", ":2: zeta: ", "not a finite number"),
-    ("hydraulic:\n  V_th: {value: .inf}\n", ":2: hydraulic.V_th.value: ", "not a finite number"),
-    ("K: 0.8\nK: 0.9\n", ":2: K: ", "twice"),
-])
+@pytest.mark.parametrize(
+    "text, where, word",
+    [
+        (LAUGHS_PARAMS, ":1: K: ", "anchor &a"),
+        ("K: " + "[" * 5000 + "]" * 5000 + "\n", ":1: K: ", "nested too deep"),
+        ("K: 0.8\nzeta: .nan\n", ":2: zeta: ", "not a finite number"),
+        (
+            "hydraulic:\n  V_th: {value: .inf}\n",
+            ":2: hydraulic.V_th.value: ",
+            "not a finite number",
+        ),
+        ("K: 0.8\nK: 0.9\n", ":2: K: ", "twice"),
+    ],
+)
 def test_bad_parameter_file_names_line_and_field(tmp_path, text, where, word):
     f = tmp_path / "p.yaml"
     f.write_text(text)
@@ -108,6 +132,7 @@ def test_bad_parameter_file_names_line_and_field(tmp_path, text, where, word):
 
 def test_random_bytes_parameter_file(tmp_path):
     import os
+
     f = tmp_path / "p.yaml"
     f.write_bytes(b"\xff" + os.urandom(4096))
     with pytest.raises(ParameterError, match=rf"^{f}:1: not UTF-8 text"):
@@ -120,9 +145,17 @@ def test_override_text_read_strictly():
     assert ParameterSet().override_text("K: 0.9\n", "s").params().K == 0.9
 
 
-@pytest.mark.parametrize("old, new, word", [("range: [0, 100],    source: \"calibrated: flow",
-                                             "range: 5,    source: \"calibrated: flow", "range must be"),
-                                            ("unit: A/V,", "unit: [A, V],", "unknown unit")])
+@pytest.mark.parametrize(
+    "old, new, word",
+    [
+        (
+            'range: [0, 100],    source: "calibrated: flow',
+            'range: 5,    source: "calibrated: flow',
+            "range must be",
+        ),
+        ("unit: A/V,", "unit: [A, V],", "unknown unit"),
+    ],
+)
 def test_bad_base_file_entry(tmp_path, old, new, word):
     """A parameter set given as the base (load_params(base=...)): one message, no TypeError."""
     text = nominal_path().read_text()

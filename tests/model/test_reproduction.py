@@ -4,6 +4,7 @@ The integrator's flow is converged to better than 0.1 % at the default tolerance
 (benchmarks/model_speed.py prints the figure), so every bound below has margin for the numerics;
 the bounds themselves are the paper's shapes as the issue states them.
 """
+
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -46,7 +47,7 @@ def test_free_load_flow_rises_then_falls_with_peak_200_to_250_hz(free_sweep):
 @pytest.mark.parametrize("freq", [200, 250])
 def test_flow_falls_linearly_with_load(model, freq):
     q = flows(model, [Conditions(frequency_hz=freq, load_kg=m) for m in LOADS])
-    assert np.all(np.diff(q[q > 0]) < 0), q                    # monotone until blocked
+    assert np.all(np.diff(q[q > 0]) < 0), q  # monotone until blocked
     assert np.all(q[1:] <= q[:-1])
     line = q[0] + (q[-1] - q[0]) * np.array(LOADS) / LOADS[-1]
     assert np.max(np.abs(q - line)) <= 0.15, q
@@ -73,12 +74,14 @@ def test_each_ablation_changes_the_flow(model, ablation):
 
 
 def test_zero_frequency_pumps_nothing(model):
-    assert model.operating_point(Conditions(frequency_hz=0.0)).flow_lpm == pytest.approx(0.0, abs=1e-6)
+    assert model.operating_point(Conditions(frequency_hz=0.0)).flow_lpm == pytest.approx(
+        0.0, abs=1e-6
+    )
 
 
 def test_no_drive_no_flow_and_bias_equilibrium_is_at_rest(model):
     # starting at the bias equilibrium with a constant drive, nothing moves
     r = model.simulate(Conditions(frequency_hz=0.0), 0.05, t_out=np.linspace(0, 0.05, 51))
-    assert np.ptp(r["x_p"]) < 1e-9          # 1 nm: the equilibrium is exact up to the JA start
-    assert np.ptp(r["p_ch"]) < 10.0         # 10 Pa
+    assert np.ptp(r["x_p"]) < 1e-9  # 1 nm: the equilibrium is exact up to the JA start
+    assert np.ptp(r["p_ch"]) < 10.0  # 10 Pa
     assert np.max(np.abs(r["x_L"])) < 1e-9

@@ -1,10 +1,11 @@
 """The stepping interface, drives, outputs and conservation."""
+
 import math
 
 import numpy as np
 import pytest
 
-from model import (SIGNAL_UNITS, Conditions, Model, SampledDrive, SineDrive, load_params)
+from model import SIGNAL_UNITS, Conditions, Model, SampledDrive, SineDrive, load_params
 from model.hydraulic import bulk_modulus
 
 C = Conditions()
@@ -17,8 +18,24 @@ def model():
 
 def test_outputs_have_units_and_are_finite(model):
     r = model.simulate(C, 0.02)
-    for name in ("i", "H", "M", "lambda", "x_p", "p_ch", "x_Ri", "x_Ro", "q_in", "q_out", "p_h",
-                 "p_l", "p_acc", "x_L", "v_L", "flow"):
+    for name in (
+        "i",
+        "H",
+        "M",
+        "lambda",
+        "x_p",
+        "p_ch",
+        "x_Ri",
+        "x_Ro",
+        "q_in",
+        "q_out",
+        "p_h",
+        "p_l",
+        "p_acc",
+        "x_L",
+        "v_L",
+        "flow",
+    ):
         assert name in r.signals and name in SIGNAL_UNITS
         assert np.all(np.isfinite(r[name])), name
     assert r.units["p_ch"] == "Pa" and r.units["flow"] == "m^3/s"
@@ -30,8 +47,8 @@ def test_chunked_advance_equals_one_run(model):
     whole = model.simulate(C, t_end, t_out=grid)
     s = model.start(C)
     parts = []
-    for k in range(10):                                       # 10 ms chunks
-        sel = grid[(0 if k == 0 else 100 * k + 1):100 * (k + 1) + 1]
+    for k in range(10):  # 10 ms chunks
+        sel = grid[(0 if k == 0 else 100 * k + 1) : 100 * (k + 1) + 1]
         s, r = model.advance(s, float(sel[-1]), t_out=sel)
         parts.append(r["x_L"])
     x = np.concatenate(parts)
@@ -75,7 +92,7 @@ def test_phase_of_sine_drive(model):
 def test_flow_converged_at_default_tolerance():
     a = Model(load_params(), rtol=1e-3).operating_point(C).flow_lpm
     b = Model(load_params(), rtol=5e-4).operating_point(C).flow_lpm
-    assert a == pytest.approx(b, rel=5e-3)                   # the issue's 0.5 %
+    assert a == pytest.approx(b, rel=5e-3)  # the issue's 0.5 %
 
 
 def test_volume_conservation(model):
@@ -84,20 +101,26 @@ def test_volume_conservation(model):
     p = model.params
     f = 225.0
     t1, t2 = 0.2, 0.2 + 20 / f
-    grid = np.linspace(t1, t2, 200_001)          # 0.44 µs: well below the integrator's steps
+    grid = np.linspace(t1, t2, 200_001)  # 0.44 µs: well below the integrator's steps
     s = model.start(C)
     s, _ = model.advance(s, t1, t_out=np.array([t1]))
     _, r = model.advance(s, t2, t_out=grid)
     V_out = np.trapezoid(r["q_out"], grid)
     V_cyl = p.A_L * (r["x_L"][-1] - r["x_L"][0])
 
-    def stored(V, pr):          # integral of V dp / beta(p), beta from eq 18 at each sample
-        beta = np.array([bulk_modulus(x + p.p_atm, p.beta_f, p.dV_air, p.p_atm, p.p_min) for x in pr])
+    def stored(V, pr):  # integral of V dp / beta(p), beta from eq 18 at each sample
+        beta = np.array(
+            [bulk_modulus(x + p.p_atm, p.beta_f, p.dV_air, p.p_atm, p.p_min) for x in pr]
+        )
         return np.sum(V * np.diff(pr) / (0.5 * (beta[1:] + beta[:-1])))
+
     V_h = p.A_L * (p.l_0 + r["x_L"])
-    V_st = stored(p.V_th, r["p_th"]) + np.sum(0.5 * (V_h[1:] + V_h[:-1]) * np.diff(r["p_h"]) /
-                                              bulk_modulus(r["p_h"].mean() + p.p_atm, p.beta_f,
-                                                           p.dV_air, p.p_atm, p.p_min))
+    V_st = stored(p.V_th, r["p_th"]) + np.sum(
+        0.5
+        * (V_h[1:] + V_h[:-1])
+        * np.diff(r["p_h"])
+        / bulk_modulus(r["p_h"].mean() + p.p_atm, p.beta_f, p.dV_air, p.p_atm, p.p_min)
+    )
     assert V_out == pytest.approx(V_cyl + V_st, rel=1e-2)
     assert V_cyl > 0
 

@@ -1,5 +1,6 @@
 """The strict YAML reader (model/yamlsafe.py): each refusal names the line and the field, none
 raises anything but YamlInputError, and every file the package ships reads as PyYAML reads it."""
+
 from __future__ import annotations
 
 import os
@@ -13,9 +14,9 @@ from model import yamlsafe as Y
 REPO = Path(__file__).resolve().parents[2]
 
 # a billion-laughs document of about 1 kB: 9^9 strings once expanded
-LAUGHS = ('a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]\n'
-          + "".join(f"{chr(98 + i)}: &{chr(98 + i)} [{', '.join(['*' + chr(97 + i)] * 9)}]\n"
-                    for i in range(8)))
+LAUGHS = 'a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]\n' + "".join(
+    f"{chr(98 + i)}: &{chr(98 + i)} [{', '.join(['*' + chr(97 + i)] * 9)}]\n" for i in range(8)
+)
 
 
 def refused(text: str, **kw) -> Y.YamlInputError:
@@ -30,11 +31,14 @@ def test_billion_laughs_refused_at_the_first_anchor():
     assert e.line == 1 and e.field == "a" and "anchor &a" in e.message
 
 
-@pytest.mark.parametrize("text, field, line", [
-    ("x: 1\ny: *a\n", "y", 2),                       # an alias alone (undefined, but refused first)
-    ("x:\n  - &k 1\n  - 2\n", "x[0]", 2),             # an anchor on a scalar in a list
-    ("base: &b {a: 1}\nother: {<<: *b}\n", "base", 1),  # a merge needs an alias: refused
-])
+@pytest.mark.parametrize(
+    "text, field, line",
+    [
+        ("x: 1\ny: *a\n", "y", 2),  # an alias alone (undefined, but refused first)
+        ("x:\n  - &k 1\n  - 2\n", "x[0]", 2),  # an anchor on a scalar in a list
+        ("base: &b {a: 1}\nother: {<<: *b}\n", "base", 1),  # a merge needs an alias: refused
+    ],
+)
 def test_anchors_and_aliases_refused(text, field, line):
     e = refused(text)
     assert (e.field, e.line) == (field, line)
@@ -48,45 +52,60 @@ def test_flow_nesting_bounded(depth):
 
 
 def test_block_nesting_bounded_and_32_levels_allowed():
-    def nest(n: int) -> str:          # n mappings inside one another, in block style
+    def nest(n: int) -> str:  # n mappings inside one another, in block style
         return "".join("  " * i + "k:\n" for i in range(n - 1)) + "  " * (n - 1) + "k: 1\n"
+
     assert Y.load_text(nest(Y.MAX_DEPTH)).data is not None
     e = refused(nest(Y.MAX_DEPTH + 1))
     assert e.field == ".".join(["k"] * Y.MAX_DEPTH) and e.line == Y.MAX_DEPTH + 1
 
 
-@pytest.mark.parametrize("text, field", [
-    ("a:\n  b: .nan\n", "a.b"), ("a: [1, .inf]\n", "a[1]"), ("a: -.inf\n", "a"),
-    ("a: 1.0e+400\n", "a"), ("a: 1e400\n", "a"), ("a: !!float nan\n", "a"),
-    ("a: [{b: -1.0e+999}]\n", "a[0].b"),
-])
+@pytest.mark.parametrize(
+    "text, field",
+    [
+        ("a:\n  b: .nan\n", "a.b"),
+        ("a: [1, .inf]\n", "a[1]"),
+        ("a: -.inf\n", "a"),
+        ("a: 1.0e+400\n", "a"),
+        ("a: 1e400\n", "a"),
+        ("a: !!float nan\n", "a"),
+        ("a: [{b: -1.0e+999}]\n", "a[0].b"),
+    ],
+)
 def test_non_finite_numbers_refused(text, field):
     e = refused(text)
     assert e.field == field and "not a finite number" in e.message
 
 
 def test_inf_only_where_allowed():
-    assert Y.load_text("g: {ohm: .inf}\n", allow_inf=("g.ohm",)).data == {"g": {"ohm": float("inf")}}
+    assert Y.load_text("g: {ohm: .inf}\n", allow_inf=("g.ohm",)).data == {
+        "g": {"ohm": float("inf")}
+    }
     for text in ("g: {ohm: .nan}\n", "g: {ohm: -.inf}\n", "g: {other: .inf}\n"):
         refused(text, allow_inf=("g.ohm",))
 
 
 def test_quoted_and_ordinary_numbers_pass():
     d = Y.load_text('a: "1e400"\nb: 1e3\nc: 1.0e+308\nd: -0.0\ne: 9223372036854775807\n').data
-    assert d == {"a": "1e400", "b": "1e3", "c": 1.0e308, "d": 0.0, "e": 2 ** 63 - 1}
+    assert d == {"a": "1e400", "b": "1e3", "c": 1.0e308, "d": 0.0, "e": 2**63 - 1}
 
 
-@pytest.mark.parametrize("text", ["a: 9223372036854775808\n", "a: " + "9" * 5000 + "\n",
-                                  "a: 0x" + "f" * 17 + "\n"])
+@pytest.mark.parametrize(
+    "text", ["a: 9223372036854775808\n", "a: " + "9" * 5000 + "\n", "a: 0x" + "f" * 17 + "\n"]
+)
 def test_integers_bounded_to_64_bits(text):
     assert "too large" in refused(text).message
 
 
-@pytest.mark.parametrize("text, words", [
-    ("a: !!python/object/apply:os.system ['true']\n", ["!!python/object/apply:os.system"]),
-    ("a: !!binary aGk=\n", ["!!binary"]), ("a: !!set {x}\n", ["!!set"]),
-    ("a: !custom 1\n", ["!custom"]),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("a: !!python/object/apply:os.system ['true']\n", ["!!python/object/apply:os.system"]),
+        ("a: !!binary aGk=\n", ["!!binary"]),
+        ("a: !!set {x}\n", ["!!set"]),
+        ("a: !custom 1\n", ["!custom"]),
+    ],
+)
 def test_tags_refused(text, words):
     e = refused(text)
     assert e.field == "a" and all(w in e.message for w in words)
@@ -137,12 +156,17 @@ def test_size_bounded_and_only_that_much_read(tmp_path):
 def test_line_of_and_field_name():
     doc = Y.load_text("a:\n  - x: 1\n  - y: 2\n")
     assert Y.line_of(doc.root, ("a", 1, "y")) == 3
-    assert Y.line_of(doc.root, ("a", 1, "nope")) == 3           # as deep as the document goes
+    assert Y.line_of(doc.root, ("a", 1, "nope")) == 3  # as deep as the document goes
     assert Y.field_name(("a", 1, "y")) == "a[1].y"
 
 
-SHIPPED = sorted([*REPO.glob("protocols/*.yaml"), REPO / "drivers" / "simulated_rig.yaml",
-                  REPO / "model" / "parameters.yaml"])
+SHIPPED = sorted(
+    [
+        *REPO.glob("protocols/*.yaml"),
+        REPO / "drivers" / "simulated_rig.yaml",
+        REPO / "model" / "parameters.yaml",
+    ]
+)
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
@@ -153,7 +177,7 @@ def test_every_shipped_file_reads_as_pyyaml_reads_it(path):
 
 
 def test_node_count_bounded():
-    ok = "x: [" + ", ".join(["1"] * (Y.MAX_NODES - 3)) + "]\n"   # the mapping, its key, the list
+    ok = "x: [" + ", ".join(["1"] * (Y.MAX_NODES - 3)) + "]\n"  # the mapping, its key, the list
     assert len(Y.load_text(ok).data["x"]) == Y.MAX_NODES - 3
     e = refused("y: 0\nx: [" + ", ".join(["1"] * (Y.MAX_NODES - 3)) + "]\n")
     assert e.field.startswith("x[") and f"at most {Y.MAX_NODES}" in e.message

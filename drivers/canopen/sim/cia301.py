@@ -81,6 +81,7 @@ samples the plant once (lazily: only if some TPDO is due) and packs precomputed 
 nodes with seven type-1 TPDOs cost ~40 µs per SYNC through a null wire, ~15-20 % of one core at
 1 kHz over the hub including its delivery (measured on the 2-core development machine).
 """
+
 from __future__ import annotations
 
 import heapq
@@ -97,12 +98,31 @@ from typing import Protocol, runtime_checkable, Self
 
 import can
 
-from drivers.canopen.sim.od import (Abort, EMCY_BASE, EMCY_NO_ERROR, EMCY_SYNC_LENGTH,
-                                    ERR_COMMUNICATION, ERR_GENERIC, FRAME_29BIT, HEARTBEAT_BASE,
-                                    MAX_MAPPED, MAX_PDO_BITS, NMT_COB_ID, NmtCommand, NmtState,
-                                    ObjectDictionary, OdEntry, PDO_NOT_VALID, SDO_RX_BASE,
-                                    SDO_TX_BASE, SIGNATURE_LOAD, SIGNATURE_SAVE, SYNC_COB_ID,
-                                    SdoAbort, Value)
+from drivers.canopen.sim.od import (
+    Abort,
+    EMCY_BASE,
+    EMCY_NO_ERROR,
+    EMCY_SYNC_LENGTH,
+    ERR_COMMUNICATION,
+    ERR_GENERIC,
+    FRAME_29BIT,
+    HEARTBEAT_BASE,
+    MAX_MAPPED,
+    MAX_PDO_BITS,
+    NMT_COB_ID,
+    NmtCommand,
+    NmtState,
+    ObjectDictionary,
+    OdEntry,
+    PDO_NOT_VALID,
+    SDO_RX_BASE,
+    SDO_TX_BASE,
+    SIGNATURE_LOAD,
+    SIGNATURE_SAVE,
+    SYNC_COB_ID,
+    SdoAbort,
+    Value,
+)
 from drivers.core.threads import name_this_thread
 
 log = logging.getLogger(__name__)
@@ -114,6 +134,7 @@ def _worth_logging(count: int) -> bool:
     """Log the 1st, 2nd, 4th, 8th ... occurrence of a repeating failure (at 1 kHz a failure
     logged every time would flood the log)."""
     return count & (count - 1) == 0
+
 
 # ---------------------------------------------------------------------------------- transport
 class Wire(Protocol):
@@ -155,7 +176,9 @@ class BusWire:
     when it is sent from another thread than the receiving one. `poll_s`: the notifier's receive
     timeout [s] (how long `disconnect` may take). The caller owns (and shuts down) the bus."""
 
-    def __init__(self, bus: can.BusABC, *, sync_cob_id: int = SYNC_COB_ID, poll_s: float = 0.05) -> None:
+    def __init__(
+        self, bus: can.BusABC, *, sync_cob_id: int = SYNC_COB_ID, poll_s: float = 0.05
+    ) -> None:
         self.bus = bus
         self.sync_cob_id = sync_cob_id
         self.poll_s = poll_s
@@ -184,8 +207,12 @@ class BusWire:
         self._sink = None
 
     def _receive(self, msg: can.Message) -> None:
-        if (msg.arbitration_id == self.sync_cob_id and not msg.is_extended_id
-                and not msg.is_remote_frame and not msg.is_error_frame):
+        if (
+            msg.arbitration_id == self.sync_cob_id
+            and not msg.is_extended_id
+            and not msg.is_remote_frame
+            and not msg.is_error_frame
+        ):
             with self._lock:
                 self._count += 1
         sink = self._sink
@@ -196,8 +223,9 @@ class BusWire:
         except Exception:
             self.sink_errors += 1
             if _worth_logging(self.sink_errors):
-                log.exception("node set failed on frame 0x%X (%d times)", msg.arbitration_id,
-                              self.sink_errors)
+                log.exception(
+                    "node set failed on frame 0x%X (%d times)", msg.arbitration_id, self.sink_errors
+                )
 
     def send(self, msg: can.Message, *, unless_sync_after: int | None = None) -> bool:
         with self._lock:
@@ -215,17 +243,18 @@ class BusWire:
 @dataclass(slots=True)
 class NodeStats:
     """Counters of one node (since construction)."""
+
     tpdo_sent: int = 0
-    dropped_window: int = 0     # synchronous TPDO not ready within the 0x1007 window
-    dropped_late: int = 0       # refused by the wire: a newer SYNC was already on the bus
-    tx_refused: int = 0         # other frames the wire refused
-    syncs: int = 0              # SYNCs seen in PRE-OPERATIONAL/OPERATIONAL
-    sync_errors: int = 0        # SYNCs with the wrong DLC for 0x1019
+    dropped_window: int = 0  # synchronous TPDO not ready within the 0x1007 window
+    dropped_late: int = 0  # refused by the wire: a newer SYNC was already on the bus
+    tx_refused: int = 0  # other frames the wire refused
+    syncs: int = 0  # SYNCs seen in PRE-OPERATIONAL/OPERATIONAL
+    sync_errors: int = 0  # SYNCs with the wrong DLC for 0x1019
     sdo_requests: int = 0
     sdo_aborts: int = 0
     emcy_sent: int = 0
     heartbeats: int = 0
-    sample_errors: int = 0      # the plant sampler raised: no TPDO
+    sample_errors: int = 0  # the plant sampler raised: no TPDO
 
     def copy(self) -> NodeStats:
         return NodeStats(**{f.name: getattr(self, f.name) for f in fields(self)})
@@ -235,9 +264,29 @@ class Tpdo:
     """Run-time view of one TPDO: its parameters decoded from the object dictionary (rebuilt on
     every write to them) and its transmission state."""
 
-    __slots__ = ("number", "comm_index", "map_index", "_comm", "_map", "_od", "valid", "can_id",
-                 "extended", "ttype", "inhibit_s", "event_s", "start_value", "objects", "packer",
-                 "dlc", "countdown", "next_event", "last_tx", "last_payload", "stuck")
+    __slots__ = (
+        "number",
+        "comm_index",
+        "map_index",
+        "_comm",
+        "_map",
+        "_od",
+        "valid",
+        "can_id",
+        "extended",
+        "ttype",
+        "inhibit_s",
+        "event_s",
+        "start_value",
+        "objects",
+        "packer",
+        "dlc",
+        "countdown",
+        "next_event",
+        "last_tx",
+        "last_payload",
+        "stuck",
+    )
 
     def __init__(self, od: ObjectDictionary, comm_index: int) -> None:
         self.number = comm_index - 0x1800 + 1
@@ -271,7 +320,7 @@ class Tpdo:
 
     def mapping(self) -> list[int]:
         """0x1Axx:01..n as written (n = sub 0)."""
-        return [e.as_int for e in self._map[1:self.map_count + 1] if e is not None]
+        return [e.as_int for e in self._map[1 : self.map_count + 1] if e is not None]
 
     def configure(self) -> None:
         """Decode the parameters from the object dictionary."""
@@ -355,6 +404,7 @@ class NodeHost(Protocol):
 @dataclass(slots=True)
 class _Transfer:
     """An SDO segmented transfer in progress."""
+
     entry: OdEntry
     download: bool
     toggle: int = 0
@@ -378,9 +428,16 @@ class Node:
     #: plant keys this node reads (for lookup by channel)
     channels: tuple[str, ...] = ()
 
-    def __init__(self, node_id: int, od: ObjectDictionary, *, name: str = "",
-                 auto_operational: bool = False, heartbeat_on_state_change: bool = True,
-                 store_delay_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        node_id: int,
+        od: ObjectDictionary,
+        *,
+        name: str = "",
+        auto_operational: bool = False,
+        heartbeat_on_state_change: bool = True,
+        store_delay_s: float = 0.0,
+    ) -> None:
         if not 1 <= node_id <= 127:
             raise ValueError(f"node-ID {node_id} outside 1..127")
         self.node_id = node_id
@@ -395,8 +452,11 @@ class Node:
         self._lock: threading.RLock = threading.RLock()
         self._host: NodeHost | None = None
         self._stored: dict[tuple[int, int], Value] = {}
-        self._tpdos: dict[int, Tpdo] = {idx: Tpdo(od, idx) for idx in range(0x1800, 0x1A00)
-                                        if od.has_index(idx) and od.has_index(idx + 0x200)}
+        self._tpdos: dict[int, Tpdo] = {
+            idx: Tpdo(od, idx)
+            for idx in range(0x1800, 0x1A00)
+            if od.has_index(idx) and od.has_index(idx + 0x200)
+        }
         self._sync_pdos: tuple[Tpdo, ...] = ()
         self._event_pdos: tuple[Tpdo, ...] = ()
         self._e1001 = od.get(0x1001)
@@ -408,7 +468,7 @@ class Node:
         self._e1019 = od.get(0x1019)
         self._history_len = sum(1 for s in range(1, 255) if (0x1003, s) in od)
         self._history: list[int] = []
-        self._conditions: dict[str, tuple[int, int]] = {}     # name -> (EMCY code, register bits)
+        self._conditions: dict[str, tuple[int, int]] = {}  # name -> (EMCY code, register bits)
         self._emcy_queue: deque[bytes] = deque()
         self._emcy_ready = -INF
         self._hb_period = 0.0
@@ -433,8 +493,11 @@ class Node:
     def storable(self, entry: OdEntry) -> bool:
         """Whether `save` keeps this entry (default: every rw/wo parameter except the
         store/restore commands and the error history)."""
-        return entry.access.writable and entry.index not in (0x1003, 0x1010, 0x1011) \
+        return (
+            entry.access.writable
+            and entry.index not in (0x1003, 0x1010, 0x1011)
             and entry.key not in self.process_keys
+        )
 
     def starts_operational(self) -> bool:
         """Whether the node enters OPERATIONAL by itself after boot-up."""
@@ -547,8 +610,14 @@ class Node:
         self._host = host
         self._lock = lock
 
-    def _send(self, cob_id: int, data: bytes, *, extended: bool = False,
-              unless_sync_after: int | None = None) -> bool:
+    def _send(
+        self,
+        cob_id: int,
+        data: bytes,
+        *,
+        extended: bool = False,
+        unless_sync_after: int | None = None,
+    ) -> bool:
         if self._silent or self._host is None:
             return False
         msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=extended)
@@ -641,7 +710,7 @@ class Node:
         if not self._history_len or not code:
             return
         self._history.insert(0, code & 0xFFFF)
-        del self._history[self._history_len:]
+        del self._history[self._history_len :]
         self._sync_history_entries()
 
     def _sync_history_entries(self) -> None:
@@ -699,7 +768,7 @@ class Node:
         """Pack a TPDO, applying `stick` and `bad_frames`; None if nothing to send."""
         try:
             payload = pdo.pack()
-        except (struct.error, OverflowError):                # a value outside its type
+        except (struct.error, OverflowError):  # a value outside its type
             self.stats.sample_errors += 1
             return None
         if payload is None:
@@ -717,7 +786,7 @@ class Node:
                 pdo.stuck = payload
             payload = pdo.stuck
         if self._bad_dlc is not None:
-            payload = (payload + bytes(8))[:self._bad_dlc]
+            payload = (payload + bytes(8))[: self._bad_dlc]
         return payload
 
     # ------------------------------------------------------------------ SYNC
@@ -751,8 +820,9 @@ class Node:
                     due.append(p)
         return due
 
-    def send_sync(self, due: Sequence[Tpdo], sample: Mapping[str, float], sync: can.Message,
-                  sync_count: int) -> None:
+    def send_sync(
+        self, due: Sequence[Tpdo], sample: Mapping[str, float], sync: can.Message, sync_count: int
+    ) -> None:
         """Send the due synchronous TPDOs with the process values of `sample` (taken at the
         SYNC's receive time), each refused by the wire if a newer SYNC is on the bus."""
         try:
@@ -814,7 +884,7 @@ class Node:
             due = []
         for p in due:
             ready = p.last_tx + p.inhibit_s
-            if now < ready:                                 # inside the inhibit time: later
+            if now < ready:  # inside the inhibit time: later
                 p.next_event = min(p.next_event, ready)
                 continue
             payload = self._payload(p)
@@ -839,7 +909,7 @@ class Node:
             return
         self.stats.sdo_requests += 1
         cs = data[0] >> 5
-        if cs == 4:                                         # abort from the client
+        if cs == 4:  # abort from the client
             self._sdo = None
             return
         index, sub = struct.unpack_from("<HB", data, 1)
@@ -853,7 +923,7 @@ class Node:
                 reply = self._sdo_initiate_upload(index, sub, sample)
             elif cs == 3:
                 reply = self._sdo_upload_segment(data)
-            else:                                           # block transfer and reserved
+            else:  # block transfer and reserved
                 raise SdoAbort(Abort.COMMAND)
         except SdoAbort as a:
             t = self._sdo
@@ -867,8 +937,10 @@ class Node:
             delay = 0.0
         cob = SDO_TX_BASE + self.node_id
         if delay > 0 and self._host is not None:
+
             def answer() -> None:
                 self._send(cob, reply)
+
             self._host.schedule(time.monotonic() + delay, answer)
         else:
             self._send(cob, reply)
@@ -882,10 +954,10 @@ class Node:
         ok = struct.pack("<BHB4x", 0x60, index, sub)
         if expedited:
             if size_given:
-                payload = data[4:8 - ((data[0] >> 2) & 0x03)]
-            else:                                           # size not indicated: the type's size
+                payload = data[4 : 8 - ((data[0] >> 2) & 0x03)]
+            else:  # size not indicated: the type's size
                 n = entry.dtype.size
-                payload = data[4:4 + n] if n is not None and n <= 4 else data[4:8]
+                payload = data[4 : 4 + n] if n is not None and n <= 4 else data[4:8]
             return ok, self._download(entry, payload)
         size = struct.unpack_from("<I", data, 4)[0] if size_given else None
         n = entry.dtype.size
@@ -902,21 +974,22 @@ class Node:
         if toggle != t.toggle:
             raise SdoAbort(Abort.TOGGLE)
         unused = (data[0] >> 1) & 0x07
-        t.data += data[1:8 - unused]
+        t.data += data[1 : 8 - unused]
         if t.size is not None and len(t.data) > t.size:
             raise SdoAbort(Abort.LENGTH)
         t.toggle ^= 0x10
         reply = bytes((0x20 | toggle,)) + bytes(7)
         delay = 0.0
-        if data[0] & 0x01:                                  # last segment
+        if data[0] & 0x01:  # last segment
             if t.size is not None and len(t.data) != t.size:
                 raise SdoAbort(Abort.LENGTH)
             delay = self._download(t.entry, bytes(t.data))
             self._sdo = None
         return reply, delay
 
-    def _sdo_initiate_upload(self, index: int, sub: int,
-                             sample: Callable[[], Mapping[str, float]]) -> bytes:
+    def _sdo_initiate_upload(
+        self, index: int, sub: int, sample: Callable[[], Mapping[str, float]]
+    ) -> bytes:
         self._sdo = None
         entry = self.od.find(index, sub)
         if not entry.access.readable:
@@ -935,24 +1008,26 @@ class Node:
         toggle = data[0] & 0x10
         if toggle != t.toggle:
             raise SdoAbort(Abort.TOGGLE)
-        chunk = bytes(t.data[t.pos:t.pos + 7])
+        chunk = bytes(t.data[t.pos : t.pos + 7])
         t.pos += len(chunk)
         last = t.pos >= len(t.data)
         t.toggle ^= 0x10
         if last:
             self._sdo = None
-        return bytes((toggle | ((7 - len(chunk)) << 1) | int(last),)) + chunk + bytes(7 - len(chunk))
+        return (
+            bytes((toggle | ((7 - len(chunk)) << 1) | int(last),)) + chunk + bytes(7 - len(chunk))
+        )
 
     def _upload(self, entry: OdEntry, sample: Callable[[], Mapping[str, float]]) -> bytes:
         idx, sub = entry.index, entry.sub
         if idx in (0x1010, 0x1011) and sub >= 1:
-            return entry.encode(1)                          # bit 0: on command
+            return entry.encode(1)  # bit 0: on command
         if idx == 0x1003 and sub >= 1 and sub > len(self._history):
             raise SdoAbort(Abort.NO_DATA)
         if entry.key in self.process_keys:
             try:
                 self.refresh(sample())
-            except Exception:                               # noqa: BLE001 - the plant failed
+            except Exception:  # noqa: BLE001 - the plant failed
                 self.stats.sample_errors += 1
                 raise SdoAbort(Abort.HARDWARE) from None
         return entry.encode()
@@ -965,7 +1040,8 @@ class Node:
         value = entry.decode(payload)
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             if (entry.low is not None and value < entry.low) or (
-                    entry.high is not None and value > entry.high):
+                entry.high is not None and value > entry.high
+            ):
                 raise SdoAbort(Abort.VALUE)
         if entry.index in (0x1010, 0x1011) and entry.sub >= 1:
             return self._store_command(entry, int(value))
@@ -978,7 +1054,9 @@ class Node:
 
     def _store_command(self, entry: OdEntry, signature: int) -> float:
         sub = entry.sub
-        lo, hi = {1: (0x0000, 0xFFFF), 2: (0x1000, 0x1FFF), 3: (0x6000, 0x9FFF)}.get(sub, (0x2000, 0x5FFF))
+        lo, hi = {1: (0x0000, 0xFFFF), 2: (0x1000, 0x1FFF), 3: (0x6000, 0x9FFF)}.get(
+            sub, (0x2000, 0x5FFF)
+        )
         chosen = [e for e in self.od if lo <= e.index <= hi and self.storable(e)]
         if entry.index == 0x1010:
             if signature != SIGNATURE_SAVE:
@@ -1000,7 +1078,7 @@ class Node:
                 raise SdoAbort(Abort.VALUE)
         elif idx == 0x1005:
             if v & ~0x7FF:
-                raise SdoAbort(Abort.VALUE)                 # no SYNC production, 11-bit only
+                raise SdoAbort(Abort.VALUE)  # no SYNC production, 11-bit only
         elif idx == 0x1014:
             if v & 0x7FFFF800:
                 raise SdoAbort(Abort.VALUE)
@@ -1109,9 +1187,15 @@ class NodeSet:
     request's rig time.
     """
 
-    def __init__(self, wire: Wire | Hub | Callable[[FrameSink], Wire], nodes: Iterable[Node],
-                 sampler: Callable[[float], Mapping[str, float]],
-                 rig_time: Callable[[can.Message], float], *, port_name: str = "can-nodes") -> None:
+    def __init__(
+        self,
+        wire: Wire | Hub | Callable[[FrameSink], Wire],
+        nodes: Iterable[Node],
+        sampler: Callable[[float], Mapping[str, float]],
+        rig_time: Callable[[can.Message], float],
+        *,
+        port_name: str = "can-nodes",
+    ) -> None:
         self._nodes: tuple[Node, ...] = tuple(nodes)
         self._by_id: dict[int, Node] = {}
         self._by_name: dict[str, Node] = {}
@@ -1119,7 +1203,7 @@ class NodeSet:
             if n.node_id in self._by_id:
                 raise ValueError(f"node-ID 0x{n.node_id:02X} used twice")
             self._by_id[n.node_id] = n
-        for n in self._nodes:                             # names first, channels may not shadow
+        for n in self._nodes:  # names first, channels may not shadow
             self._by_name[n.name] = n
         for n in self._nodes:
             for ch in n.channels:
@@ -1141,7 +1225,7 @@ class NodeSet:
         self._thread: threading.Thread | None = None
         self._closed = False
         self._started = False
-        self.sync_samples = 0            # plant samples taken for SYNCs
+        self.sync_samples = 0  # plant samples taken for SYNCs
         self.sampler_errors = 0
         self.timer_errors = 0
         for n in self._nodes:
@@ -1287,8 +1371,9 @@ class NodeSet:
                 except Exception:
                     self.sampler_errors += 1
                     if _worth_logging(self.sampler_errors):
-                        log.exception("sampler failed for SYNC %d (%d times)", sync_count,
-                                      self.sampler_errors)
+                        log.exception(
+                            "sampler failed for SYNC %d (%d times)", sync_count, self.sampler_errors
+                        )
                     for m in nodes:
                         m.stats.sample_errors += 1
                     return
@@ -1325,6 +1410,8 @@ class NodeSet:
                         except Exception:
                             self.timer_errors += 1
                             if _worth_logging(self.timer_errors):
-                                log.exception("%s: timer failed (%d times)", n.name, self.timer_errors)
+                                log.exception(
+                                    "%s: timer failed (%d times)", n.name, self.timer_errors
+                                )
                             n._deadline = now + 0.01
                 self._tick = None

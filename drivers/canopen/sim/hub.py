@@ -66,6 +66,7 @@ Choices where the protocol document is silent (or where socketcand's source beha
 * ``< error unknown command >`` is sent in every mode for unknown commands (socketcand's NO_BUS
   state follows it with a stray ``< ok >``; not copied).
 """
+
 from __future__ import annotations
 
 import itertools
@@ -86,15 +87,17 @@ from drivers.core.threads import name_this_thread
 log = logging.getLogger(__name__)
 
 Deliver = Callable[[can.Message, int], None]
-_JOIN_S = 0.5                     # how long close() waits for each thread (s); they stop in ~ms
-ARBITRATION_SLACK_S = 50e-6       # a timed frame this far past its slot counts as pending
+_JOIN_S = 0.5  # how long close() waits for each thread (s); they stop in ~ms
+ARBITRATION_SLACK_S = 50e-6  # a timed frame this far past its slot counts as pending
 
 
 # ---------------------------------------------------------------------------------------- hub
 class Port:
     """One node's attachment to a :class:`CanHub`. Create with :meth:`CanHub.attach`."""
 
-    def __init__(self, hub: CanHub, name: str, deliver: Deliver | None, inline: bool = False) -> None:
+    def __init__(
+        self, hub: CanHub, name: str, deliver: Deliver | None, inline: bool = False
+    ) -> None:
         self.name = name
         self._hub = hub
         self._deliver = deliver
@@ -102,19 +105,21 @@ class Port:
         self._cv = threading.Condition(threading.Lock())
         self._q: deque[tuple[can.Message, int]] = deque()
         self._closed = False
-        self._listening = True          # False: the hub skips this port (socketcand BCM mode)
-        self.sent = 0                   # frames this port put on the wire
-        self.dropped_by_window = 0      # replies refused by unless_sync_after
-        self.delivered = 0              # frames handed to the consumer (callback or recv)
-        self.queued_max = 0             # high-water mark of the queue (frames)
+        self._listening = True  # False: the hub skips this port (socketcand BCM mode)
+        self.sent = 0  # frames this port put on the wire
+        self.dropped_by_window = 0  # replies refused by unless_sync_after
+        self.delivered = 0  # frames handed to the consumer (callback or recv)
+        self.queued_max = 0  # high-water mark of the queue (frames)
         self._thread: threading.Thread | None = None
         if deliver is not None and not self.inline:
-            self._thread = threading.Thread(target=self._run, name=f"canhub-{hub.name}-{name}",
-                                            daemon=True)
+            self._thread = threading.Thread(
+                target=self._run, name=f"canhub-{hub.name}-{name}", daemon=True
+            )
 
     # -- sending
-    def send(self, msg: can.Message, *, unless_sync_after: int | None = None,
-             at: float | None = None) -> bool:
+    def send(
+        self, msg: can.Message, *, unless_sync_after: int | None = None, at: float | None = None
+    ) -> bool:
         """Put ``msg`` on the wire (stamps ``msg.timestamp``, s). False if ``unless_sync_after``
         is given and a later SYNC is already on the hub (the frame is then not sent).
         ``at``: the bus time (host wall clock, s) the frame went out, for a sender timed by a
@@ -211,9 +216,10 @@ class Port:
                 self.delivered += 1
             try:
                 deliver(msg, count)
-            except Exception:                      # a faulty consumer must not stop delivery
-                log.exception("canhub %s: deliver callback of port %r failed", self._hub.name,
-                              self.name)
+            except Exception:  # a faulty consumer must not stop delivery
+                log.exception(
+                    "canhub %s: deliver callback of port %r failed", self._hub.name, self.name
+                )
 
 
 class CanHub:
@@ -274,11 +280,23 @@ class CanHub:
         """Frames and SYNCs carried; per attached port: sent, delivered, queued now, queued max
         (frames), dropped by window (replies refused by ``unless_sync_after``)."""
         with self._lock:
-            ports = {p.name: {"sent": p.sent, "delivered": p.delivered, "queued": p.queued,
-                              "queued_max": p.queued_max, "dropped_by_window": p.dropped_by_window}
-                     for p in self._ports}
-            return {"name": self.name, "frames": self._frames, "sync_count": self._syncs,
-                    "held_frames": self.held_frames, "ports": ports}
+            ports = {
+                p.name: {
+                    "sent": p.sent,
+                    "delivered": p.delivered,
+                    "queued": p.queued,
+                    "queued_max": p.queued_max,
+                    "dropped_by_window": p.dropped_by_window,
+                }
+                for p in self._ports
+            }
+            return {
+                "name": self.name,
+                "frames": self._frames,
+                "sync_count": self._syncs,
+                "held_frames": self.held_frames,
+                "ports": ports,
+            }
 
     def close(self) -> None:
         """Detach every port and stop their threads (within ~0.5 s; idempotent)."""
@@ -307,7 +325,7 @@ class CanHub:
         for src, msg, usa in held:
             try:
                 self._carry(src, msg, usa)
-            except can.CanOperationError:             # its port has gone meanwhile
+            except can.CanOperationError:  # its port has gone meanwhile
                 pass
 
     def _detach(self, port: Port) -> None:
@@ -315,8 +333,9 @@ class CanHub:
             if port in self._ports:
                 self._ports.remove(port)
 
-    def _carry(self, src: Port, msg: can.Message, unless_sync_after: int | None,
-               at: float | None = None) -> bool:
+    def _carry(
+        self, src: Port, msg: can.Message, unless_sync_after: int | None, at: float | None = None
+    ) -> bool:
         ext = bool(msg.is_extended_id)
         arb = msg.arbitration_id
         rtr = bool(msg.is_remote_frame)
@@ -325,17 +344,23 @@ class CanHub:
         if msg.is_fd or msg.is_error_frame:
             raise can.CanOperationError("canhub carries classic CAN data/remote frames only")
         if not 0 <= arb <= (0x1FFFFFFF if ext else 0x7FF):
-            raise can.CanOperationError(f"arbitration id {arb:#x} out of range "
-                                        f"({'29' if ext else '11'}-bit)")
+            raise can.CanOperationError(
+                f"arbitration id {arb:#x} out of range ({'29' if ext else '11'}-bit)"
+            )
         if not 0 <= dlc <= 8 or len(data) > 8 or (not rtr and len(data) != dlc) or (rtr and data):
             raise can.CanOperationError(f"bad frame: dlc {dlc}, {len(data)} data bytes")
         is_sync = arb == self.sync_cob_id and not ext
         with self._lock:
             if src._closed or src not in self._ports:
-                raise can.CanOperationError(f"port {src.name!r} is not attached to canhub "
-                                            f"{self.name!r}")
-            if (at is None and self._due and getattr(self._answering, "at", None) is None
-                    and time.time() > min(self._due.values()) + ARBITRATION_SLACK_S):
+                raise can.CanOperationError(
+                    f"port {src.name!r} is not attached to canhub {self.name!r}"
+                )
+            if (
+                at is None
+                and self._due
+                and getattr(self._answering, "at", None) is None
+                and time.time() > min(self._due.values()) + ARBITRATION_SLACK_S
+            ):
                 # a timed frame (the SYNC, id 0x080) has been pending since its slot: on a bus
                 # it wins arbitration over this one, which goes out after it (in the transmit
                 # buffer meanwhile: accepted now, carried when the timed sender has caught up)
@@ -349,8 +374,8 @@ class CanHub:
             # sender's frame carried after a later one)
             if at is None:
                 at = getattr(self._answering, "at", None)
-                if at is not None:                 # an inline node answering a frame: within
-                    at += 1e-6                     # microseconds of it, as a CAN controller does
+                if at is not None:  # an inline node answering a frame: within
+                    at += 1e-6  # microseconds of it, as a CAN controller does
                     self._answering.at = at
             stamp = max(time.time() if at is None else at, self._last_stamp)
             self._last_stamp = stamp
@@ -366,25 +391,48 @@ class CanHub:
                     if p.inline:
                         now.append(p)
                         continue
-                    p._put((can.Message(timestamp=stamp, arbitration_id=arb, is_extended_id=ext,
-                                        is_remote_frame=rtr, dlc=dlc, data=data, is_rx=True,
-                                        channel=self.name, check=False), count))
+                    p._put(
+                        (
+                            can.Message(
+                                timestamp=stamp,
+                                arbitration_id=arb,
+                                is_extended_id=ext,
+                                is_remote_frame=rtr,
+                                dlc=dlc,
+                                data=data,
+                                is_rx=True,
+                                channel=self.name,
+                                check=False,
+                            ),
+                            count,
+                        )
+                    )
         if not now:
             return True
         tls = self._answering
         outer = getattr(tls, "at", None)
-        tls.at = stamp                 # what the inline nodes send meanwhile is their answer
+        tls.at = stamp  # what the inline nodes send meanwhile is their answer
         try:
             for p in now:
                 if p._closed:
                     continue
                 p.delivered += 1
                 try:
-                    p._deliver(can.Message(timestamp=stamp, arbitration_id=arb,  # type: ignore[misc]
-                                           is_extended_id=ext, is_remote_frame=rtr, dlc=dlc,
-                                           data=data, is_rx=True, channel=self.name,
-                                           check=False), count)
-                except Exception:                      # a faulty consumer must not stop the bus
+                    p._deliver(
+                        can.Message(
+                            timestamp=stamp,
+                            arbitration_id=arb,  # type: ignore[misc]
+                            is_extended_id=ext,
+                            is_remote_frame=rtr,
+                            dlc=dlc,
+                            data=data,
+                            is_rx=True,
+                            channel=self.name,
+                            check=False,
+                        ),
+                        count,
+                    )
+                except Exception:  # a faulty consumer must not stop the bus
                     log.exception("canhub %s: inline deliver of port %r failed", self.name, p.name)
         finally:
             tls.at = outer
@@ -398,9 +446,15 @@ _hubbus_ids = itertools.count(1)
 class HubBus(can.BusABC):
     """A python-can bus on a :class:`CanHub` port (no echo of its own frames)."""
 
-    def __init__(self, hub: CanHub, name: str | None = None, *,
-                 can_filters: can.typechecking.CanFilters | None = None, listen: bool = True,
-                 **kwargs: object) -> None:
+    def __init__(
+        self,
+        hub: CanHub,
+        name: str | None = None,
+        *,
+        can_filters: can.typechecking.CanFilters | None = None,
+        listen: bool = True,
+        **kwargs: object,
+    ) -> None:
         """listen=False: a bus that only sends (the rig's SYNC bus): the hub queues nothing for
         it (a listening port nobody reads holds every frame of the bus: ~110 MB a minute)."""
         self._port = hub.attach(name or f"hubbus-{next(_hubbus_ids)}")
@@ -433,9 +487,9 @@ class HubBus(can.BusABC):
 
 
 # ---------------------------------------------------------------------------------- socketcand
-_MAX_ELEMENT = 4096               # longest "< ... >" accepted (characters)
+_MAX_ELEMENT = 4096  # longest "< ... >" accepted (characters)
 _UNKNOWN = "< error unknown command >"
-_HOLD = float("inf")              # _frames_from while the rawmode ack is being sent
+_HOLD = float("inf")  # _frames_from while the rawmode ack is being sent
 _HEX = frozenset("0123456789abcdefABCDEF")
 # Linux delays ACKs (up to ~40 ms) and python-can's client leaves Nagle on unless tcp_tune=True:
 # its second small send then waits for the server's ACK. socketcand sets TCP_QUICKACK after every
@@ -447,7 +501,7 @@ def frame_line(msg: can.Message) -> str:
     """``msg`` as socketcand prints a received frame in raw mode."""
     us = round(msg.timestamp * 1e6)
     sec, usec = divmod(us, 1_000_000)
-    data = bytes(msg.data[:msg.dlc]).hex().upper()
+    data = bytes(msg.data[: msg.dlc]).hex().upper()
     if msg.is_extended_id:
         return f"< frame {msg.arbitration_id:08X} {sec}.{usec:06d} {data} >"
     return f"< frame {msg.arbitration_id:03X} {sec}.{usec:06d} {data} >"
@@ -467,8 +521,9 @@ def parse_send(tokens: list[str]) -> can.Message | None:
         return None
     if any(not 1 <= len(b) <= 2 or not set(b) <= _HEX for b in body):
         return None
-    return can.Message(arbitration_id=arb, is_extended_id=ext, data=bytes(int(b, 16) for b in body),
-                       check=False)
+    return can.Message(
+        arbitration_id=arb, is_extended_id=ext, data=bytes(int(b, 16) for b in body), check=False
+    )
 
 
 class _CyclicJob:
@@ -494,7 +549,7 @@ class _CyclicJob:
     def __init__(self, port: Port, msg: can.Message, interval_s: float, name: str) -> None:
         self.port, self.msg, self.interval_s = port, msg, interval_s
         self.sent = self.skipped = 0
-        self.late_hist = [0] * len(self.EDGES_S)      # carried late by [edge_i, edge_i+1) s
+        self.late_hist = [0] * len(self.EDGES_S)  # carried late by [edge_i, edge_i+1) s
         self.late_max_s = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -510,7 +565,7 @@ class _CyclicJob:
         self.late_hist[i] += 1
         try:
             self.port.send(self.msg, at=wall0 + k * T)
-        except can.CanOperationError:                   # port detached: the client is gone
+        except can.CanOperationError:  # port detached: the client is gone
             return False
         self.sent += 1
         if T > 0:
@@ -523,7 +578,7 @@ class _CyclicJob:
         mono0, wall0 = time.monotonic(), time.time()
         k = 0
         while True:
-            if not self._carry(k, mono0, wall0) or T <= 0:   # an interval of 0: sent once (BCM)
+            if not self._carry(k, mono0, wall0) or T <= 0:  # an interval of 0: sent once (BCM)
                 return
             k += 1
             now = time.monotonic()
@@ -531,7 +586,7 @@ class _CyclicJob:
                 n = int((now - mono0) / T)
                 self.skipped += n - k
                 k = n
-            while mono0 + k * T <= time.monotonic():        # slots passed meanwhile: carry them
+            while mono0 + k * T <= time.monotonic():  # slots passed meanwhile: carry them
                 if not self._carry(k, mono0, wall0):
                     return
                 k += 1
@@ -540,17 +595,21 @@ class _CyclicJob:
 
     def stats(self) -> dict[str, object]:
         labels = [f">={e * 1e3:g} ms" for e in self.EDGES_S]
-        return {"sent": self.sent, "skipped": self.skipped, "late_max_s": self.late_max_s,
-                "carried_late": dict(zip(labels, self.late_hist))}
+        return {
+            "sent": self.sent,
+            "skipped": self.skipped,
+            "late_max_s": self.late_max_s,
+            "carried_late": dict(zip(labels, self.late_hist)),
+        }
 
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not threading.current_thread():
             self._thread.join(_JOIN_S)
-        self.port._hub._set_due(id(self), None)         # nothing pending any more: let go
+        self.port._hub._set_due(id(self), None)  # nothing pending any more: let go
 
 
-TX_COALESCE_S = 0.005      # socketcand server: frames gathered this long per write (see _write_loop)
+TX_COALESCE_S = 0.005  # socketcand server: frames gathered this long per write (see _write_loop)
 
 
 class _Client:
@@ -559,7 +618,9 @@ class _Client:
 
     NO_BUS, BCM, RAW = "NO_BUS", "BCM", "RAW"
 
-    def __init__(self, server: SocketcandServer, sock: socket.socket, peer: tuple[str, int]) -> None:
+    def __init__(
+        self, server: SocketcandServer, sock: socket.socket, peer: tuple[str, int]
+    ) -> None:
         self.server = server
         self.sock = sock
         self.peer = peer
@@ -567,10 +628,10 @@ class _Client:
         self.mode = self.NO_BUS
         self.port: Port | None = None
         self.malformed = 0
-        self.jobs: dict[tuple[int, bool], _CyclicJob] = {}   # BCM send jobs by (id, extended)
+        self.jobs: dict[tuple[int, bool], _CyclicJob] = {}  # BCM send jobs by (id, extended)
         self._send_lock = threading.Lock()
         self._down = threading.Event()
-        self._frames_from = _HOLD           # time.monotonic() before which frames are held back
+        self._frames_from = _HOLD  # time.monotonic() before which frames are held back
         self.reader = threading.Thread(target=self._read_loop, name=f"{self.name}-rx", daemon=True)
         self.writer: threading.Thread | None = None
 
@@ -583,7 +644,7 @@ class _Client:
         if self._down.is_set():
             return
         self._down.set()
-        for job in list(self.jobs.values()):            # socketcand: jobs end with their socket
+        for job in list(self.jobs.values()):  # socketcand: jobs end with their socket
             job.stop()
         if self.port is not None:
             self.port.close()
@@ -615,7 +676,7 @@ class _Client:
                 if not items:
                     break
                 while (wait := self._frames_from - time.monotonic()) > 0:
-                    if self._down.wait(min(wait, 0.005)):   # 5 ms polls only while the ack is sent
+                    if self._down.wait(min(wait, 0.005)):  # 5 ms polls only while the ack is sent
                         return
                 text = "".join([frame_line(m) for m, _ in items if not m.is_remote_frame])
                 if text:
@@ -642,7 +703,7 @@ class _Client:
                 chunk = self.sock.recv(65536)
                 if not chunk:
                     break
-                if _QUICKACK is not None:            # ack at once: the client's Nagle waits for it
+                if _QUICKACK is not None:  # ack at once: the client's Nagle waits for it
                     self.sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
                 try:
                     pending += chunk.decode("ascii")
@@ -681,7 +742,7 @@ class _Client:
                     log.warning("%s: element over %d characters: closing", self.name, _MAX_ELEMENT)
                     return "", False
                 return rest, True
-            element, pending = pending[start:stop + 1], pending[stop + 1:]
+            element, pending = pending[start : stop + 1], pending[stop + 1 :]
             if not self._command(element):
                 return "", False
 
@@ -702,7 +763,7 @@ class _Client:
             assert self.port is not None
             try:
                 self.port.send(msg)
-            except can.CanOperationError:               # hub closed or port detached
+            except can.CanOperationError:  # hub closed or port detached
                 return False
             return True
         if cmd == "echo" and len(tokens) == 1:
@@ -711,7 +772,7 @@ class _Client:
             return self._job(cmd, tokens, element)
         if cmd == "rawmode" and len(tokens) == 1 and self.mode == self.BCM:
             assert self.port is not None
-            self._frames_from = _HOLD                   # queue from now on, send after the ack
+            self._frames_from = _HOLD  # queue from now on, send after the ack
             self.port._set_listening(True)
             self.mode = self.RAW
             if not self._reply("< ok >"):
@@ -741,8 +802,9 @@ class _Client:
                 key = (msg.arbitration_id, msg.is_extended_id)
                 if key in self.jobs:
                     self.jobs.pop(key).stop()
-                self.jobs[key] = _CyclicJob(self.port, msg, secs + usecs * 1e-6,
-                                            f"{self.name}-job-{msg.arbitration_id:X}")
+                self.jobs[key] = _CyclicJob(
+                    self.port, msg, secs + usecs * 1e-6, f"{self.name}-job-{msg.arbitration_id:X}"
+                )
             elif cmd == "update":
                 msg = parse_send(["send", *tokens[1:]])
                 if msg is None:
@@ -774,10 +836,10 @@ class _Client:
         except (can.CanOperationError, ValueError):
             self._reply("< error could not open bus >")
             return False
-        port._set_listening(False)                     # BCM mode without subscriptions: no frames
+        port._set_listening(False)  # BCM mode without subscriptions: no frames
         self.port = port
         self.mode = self.BCM
-        if self._down.is_set():                        # closed meanwhile
+        if self._down.is_set():  # closed meanwhile
             port.close()
             return False
         self.writer = threading.Thread(target=self._write_loop, name=f"{self.name}-tx", daemon=True)
@@ -787,6 +849,7 @@ class _Client:
 
 class SocketcandKwargs(TypedDict):
     """``can.Bus`` keyword arguments that join a :class:`SocketcandServer`."""
+
     interface: str
     channel: str
     host: str
@@ -799,8 +862,15 @@ class SocketcandServer:
     own default is 29536). ``handshake_gap`` (s): how long frames are held after a client's
     ``rawmode`` ack, so that none shares a read with that ack."""
 
-    def __init__(self, hub: CanHub, *, host: str = "127.0.0.1", port: int = 0,
-                 bus_name: str = "meha", handshake_gap: float = 0.05) -> None:
+    def __init__(
+        self,
+        hub: CanHub,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        bus_name: str = "meha",
+        handshake_gap: float = 0.05,
+    ) -> None:
         if not 1 <= len(bus_name) <= 16 or any(c.isspace() or c in "<>" for c in bus_name):
             raise ValueError(f"bus name {bus_name!r}: 1-16 characters, no spaces or '<', '>'")
         self.hub = hub
@@ -820,8 +890,9 @@ class SocketcandServer:
         self._wake_r, self._wake_w = socket.socketpair()
         addr = self._listener.getsockname()
         self._address: tuple[str, int] = (addr[0], addr[1])
-        self._acceptor = threading.Thread(target=self._accept_loop,
-                                          name=f"socketcand-{bus_name}-accept", daemon=True)
+        self._acceptor = threading.Thread(
+            target=self._accept_loop, name=f"socketcand-{bus_name}-accept", daemon=True
+        )
         self._acceptor.start()
 
     @property
@@ -834,8 +905,11 @@ class SocketcandServer:
         the hub's own counters."""
         with self._lock:
             clients = list(self._clients)
-        jobs = {f"{c.name} {cid:03X}": job.stats() for c in clients
-                for (cid, _), job in list(c.jobs.items())}
+        jobs = {
+            f"{c.name} {cid:03X}": job.stats()
+            for c in clients
+            for (cid, _), job in list(c.jobs.items())
+        }
         return {"clients": len(clients), "jobs": jobs, "hub": self.hub.stats()}
 
     @property
@@ -846,8 +920,12 @@ class SocketcandServer:
 
     def python_can_kwargs(self) -> SocketcandKwargs:
         """Keyword arguments for ``can.Bus(**...)`` (or ``canopen.Network().connect(**...)``)."""
-        return {"interface": "socketcand", "channel": self.bus_name,
-                "host": self._address[0], "port": self._address[1]}
+        return {
+            "interface": "socketcand",
+            "channel": self.bus_name,
+            "host": self._address[0],
+            "port": self._address[1],
+        }
 
     def close(self) -> None:
         """Stop listening and close every connection and its threads (idempotent, < ~0.5 s)."""
@@ -874,8 +952,12 @@ class SocketcandServer:
     def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         self.close()
 
     # -- internals

@@ -7,6 +7,7 @@ The node engine that answers over it is drivers/canopen/sim/cia301.py. Written f
 the products' manuals, not shared with the rig's drivers (they use canopen's own dictionary), so
 the simulated nodes stay a second witness.
 """
+
 from __future__ import annotations
 
 import struct
@@ -22,15 +23,15 @@ if TYPE_CHECKING:
 NMT_COB_ID = 0x000
 SYNC_COB_ID = 0x080
 EMCY_BASE = 0x080
-SDO_RX_BASE = 0x600          # client -> server (the node receives)
-SDO_TX_BASE = 0x580          # server -> client
+SDO_RX_BASE = 0x600  # client -> server (the node receives)
+SDO_TX_BASE = 0x580  # server -> client
 HEARTBEAT_BASE = 0x700
 TPDO_BASES = (0x180, 0x280, 0x380, 0x480)
 
 PDO_NOT_VALID = 1 << 31
 RTR_NOT_ALLOWED = 1 << 30
 FRAME_29BIT = 1 << 29
-SYNC_PRODUCER = 1 << 30      # 0x1005 bit 30
+SYNC_PRODUCER = 1 << 30  # 0x1005 bit 30
 
 SIGNATURE_SAVE = 0x65766173  # b"save" little-endian
 SIGNATURE_LOAD = 0x64616F6C  # b"load" little-endian
@@ -53,21 +54,22 @@ MAX_MAPPED = 8
 
 class Abort(IntEnum):
     """SDO abort codes (CiA 301) this engine produces."""
-    TOGGLE = 0x05030000            # toggle bit not alternated
-    COMMAND = 0x05040001           # command specifier not valid or unknown
-    UNSUPPORTED = 0x06010000       # unsupported access (e.g. PDO mapping while the PDO is valid)
-    WRITE_ONLY = 0x06010001        # attempt to read a write-only object
-    READ_ONLY = 0x06010002         # attempt to write a read-only object
-    NO_OBJECT = 0x06020000         # object does not exist
-    NOT_MAPPABLE = 0x06040041      # object cannot be mapped to the PDO
-    PDO_LENGTH = 0x06040042        # number and length of mapped objects exceed the PDO
-    HARDWARE = 0x06060000          # access failed due to a hardware error
-    LENGTH = 0x06070010            # data type does not match, length of service parameter
-    NO_SUB = 0x06090011            # sub-index does not exist
-    VALUE = 0x06090030             # invalid value for parameter (value range)
-    CANNOT_STORE = 0x08000020      # data cannot be transferred or stored (wrong signature)
-    DEVICE_STATE = 0x08000022      # ... because of the present device state
-    NO_DATA = 0x08000024           # no data available (e.g. 0x1003:n beyond the count)
+
+    TOGGLE = 0x05030000  # toggle bit not alternated
+    COMMAND = 0x05040001  # command specifier not valid or unknown
+    UNSUPPORTED = 0x06010000  # unsupported access (e.g. PDO mapping while the PDO is valid)
+    WRITE_ONLY = 0x06010001  # attempt to read a write-only object
+    READ_ONLY = 0x06010002  # attempt to write a read-only object
+    NO_OBJECT = 0x06020000  # object does not exist
+    NOT_MAPPABLE = 0x06040041  # object cannot be mapped to the PDO
+    PDO_LENGTH = 0x06040042  # number and length of mapped objects exceed the PDO
+    HARDWARE = 0x06060000  # access failed due to a hardware error
+    LENGTH = 0x06070010  # data type does not match, length of service parameter
+    NO_SUB = 0x06090011  # sub-index does not exist
+    VALUE = 0x06090030  # invalid value for parameter (value range)
+    CANNOT_STORE = 0x08000020  # data cannot be transferred or stored (wrong signature)
+    DEVICE_STATE = 0x08000022  # ... because of the present device state
+    NO_DATA = 0x08000024  # no data available (e.g. 0x1003:n beyond the count)
 
 
 class SdoAbort(Exception):
@@ -80,6 +82,7 @@ class SdoAbort(Exception):
 
 class NmtState(IntEnum):
     """NMT states with their heartbeat byte."""
+
     INITIALISING = 0x00
     STOPPED = 0x04
     OPERATIONAL = 0x05
@@ -97,6 +100,7 @@ class NmtCommand(IntEnum):
 # ------------------------------------------------------------------------- object dictionary
 class DataType(IntEnum):
     """CiA 301 data type codes."""
+
     BOOLEAN = 0x01
     INTEGER8 = 0x02
     INTEGER16 = 0x03
@@ -134,11 +138,21 @@ class DataType(IntEnum):
 
 
 _STRUCT_CHARS: dict[DataType, str] = {
-    DataType.BOOLEAN: "B", DataType.INTEGER8: "b", DataType.INTEGER16: "h", DataType.INTEGER32: "i",
-    DataType.UNSIGNED8: "B", DataType.UNSIGNED16: "H", DataType.UNSIGNED32: "I",
-    DataType.REAL32: "f", DataType.REAL64: "d", DataType.INTEGER64: "q", DataType.UNSIGNED64: "Q",
+    DataType.BOOLEAN: "B",
+    DataType.INTEGER8: "b",
+    DataType.INTEGER16: "h",
+    DataType.INTEGER32: "i",
+    DataType.UNSIGNED8: "B",
+    DataType.UNSIGNED16: "H",
+    DataType.UNSIGNED32: "I",
+    DataType.REAL32: "f",
+    DataType.REAL64: "d",
+    DataType.INTEGER64: "q",
+    DataType.UNSIGNED64: "Q",
 }
-_STRUCTS: dict[DataType, struct.Struct] = {t: struct.Struct("<" + c) for t, c in _STRUCT_CHARS.items()}
+_STRUCTS: dict[DataType, struct.Struct] = {
+    t: struct.Struct("<" + c) for t, c in _STRUCT_CHARS.items()
+}
 
 Value = int | float | bool | str | bytes
 
@@ -164,6 +178,7 @@ class OdEntry:
 
     `low`/`high`: optional inclusive value limits checked on SDO download (abort 0x06090030).
     """
+
     index: int
     sub: int
     name: str
@@ -227,20 +242,42 @@ class ObjectDictionary:
         self._indices.add(entry.index)
         return entry
 
-    def var(self, index: int, name: str, dtype: DataType, access: Access, default: Value, *,
-            sub: int = 0, mappable: bool = False, low: float | None = None,
-            high: float | None = None) -> OdEntry:
+    def var(
+        self,
+        index: int,
+        name: str,
+        dtype: DataType,
+        access: Access,
+        default: Value,
+        *,
+        sub: int = 0,
+        mappable: bool = False,
+        low: float | None = None,
+        high: float | None = None,
+    ) -> OdEntry:
         """Add one entry (a VAR at sub 0, or one sub-index of a record)."""
         return self.add(OdEntry(index, sub, name, dtype, access, default, mappable, low, high))
 
-    def array(self, index: int, name: str, dtype: DataType, access: Access,
-              defaults: Sequence[Value], *, mappable: bool = False, low: float | None = None,
-              high: float | None = None) -> tuple[OdEntry, ...]:
+    def array(
+        self,
+        index: int,
+        name: str,
+        dtype: DataType,
+        access: Access,
+        defaults: Sequence[Value],
+        *,
+        mappable: bool = False,
+        low: float | None = None,
+        high: float | None = None,
+    ) -> tuple[OdEntry, ...]:
         """Add sub 0 (UNSIGNED8 const = number of entries) and subs 1..n of one type."""
         self.var(index, f"{name}: number of entries", DataType.UNSIGNED8, Access.RO, len(defaults))
-        return tuple(self.var(index, f"{name} {i}", dtype, access, d, sub=i, mappable=mappable,
-                              low=low, high=high)
-                     for i, d in enumerate(defaults, 1))
+        return tuple(
+            self.var(
+                index, f"{name} {i}", dtype, access, d, sub=i, mappable=mappable, low=low, high=high
+            )
+            for i, d in enumerate(defaults, 1)
+        )
 
     def get(self, index: int, sub: int = 0) -> OdEntry | None:
         return self._entries.get((index, sub))
@@ -281,8 +318,14 @@ class ObjectDictionary:
         resolved by canopen when a node-id was given)."""
         import canopen.objectdictionary as cod
 
-        access_map = {"ro": Access.RO, "const": Access.CONST, "rw": Access.RW, "rwr": Access.RW,
-                      "rww": Access.RW, "wo": Access.WO}
+        access_map = {
+            "ro": Access.RO,
+            "const": Access.CONST,
+            "rw": Access.RW,
+            "rwr": Access.RW,
+            "rww": Access.RW,
+            "wo": Access.WO,
+        }
         od = cls()
 
         def take(var: cod.ODVariable) -> None:
@@ -300,8 +343,17 @@ class ObjectDictionary:
                     default = b""
                 else:
                     default = 0.0 if dtype in (DataType.REAL32, DataType.REAL64) else 0
-            od.var(var.index, var.name, dtype, access_map.get(var.access_type, Access.RW), default,
-                   sub=var.subindex, mappable=bool(var.pdo_mappable), low=var.min, high=var.max)
+            od.var(
+                var.index,
+                var.name,
+                dtype,
+                access_map.get(var.access_type, Access.RW),
+                default,
+                sub=var.subindex,
+                mappable=bool(var.pdo_mappable),
+                low=var.min,
+                high=var.max,
+            )
 
         for obj in source.values():
             if isinstance(obj, cod.ODVariable):
@@ -315,6 +367,7 @@ class ObjectDictionary:
 @dataclass(frozen=True)
 class Identity:
     """0x1018: vendor-ID, product code, revision number, serial number."""
+
     vendor_id: int
     product_code: int
     revision: int
@@ -328,6 +381,7 @@ class TpdoDefault:
     `cob_id`: the whole 0x18xx:01 (bit 31 = not valid, bit 30 = no RTR); `mapping`: 0x1Axx:01..n
     (``index << 16 | sub << 8 | bits``); `map_capacity`: how many mapping sub-indices exist;
     `mapping_access`: RO for fixed-mapping devices."""
+
     cob_id: int
     transmission_type: int = 255
     inhibit_100us: int = 0
@@ -338,17 +392,30 @@ class TpdoDefault:
     mapping_access: Access = Access.RW
 
 
-def add_communication_profile(od: ObjectDictionary, node_id: int, *, device_type: int,
-                              identity: Identity, device_name: str | None = None,
-                              heartbeat_ms: int = 0, tpdos: Sequence[TpdoDefault] = (),
-                              error_history: int = 4, sync_window_us: int = 0,
-                              hardware_version: str | None = None,
-                              software_version: str | None = None) -> None:
+def add_communication_profile(
+    od: ObjectDictionary,
+    node_id: int,
+    *,
+    device_type: int,
+    identity: Identity,
+    device_name: str | None = None,
+    heartbeat_ms: int = 0,
+    tpdos: Sequence[TpdoDefault] = (),
+    error_history: int = 4,
+    sync_window_us: int = 0,
+    hardware_version: str | None = None,
+    software_version: str | None = None,
+) -> None:
     """Add the CiA 301 communication objects 0x1000-0x1BFF with the given factory values.
 
     TPDO n (1-based, in `tpdos` order) gets 0x1800+n-1 (subs 0-3, 5, 6; sub 4 is reserved and
     absent) and 0x1A00+n-1 (sub 0 = number of mapped objects, subs 1..map_capacity)."""
-    U8, U16, U32, STR = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32, DataType.VISIBLE_STRING
+    U8, U16, U32, STR = (
+        DataType.UNSIGNED8,
+        DataType.UNSIGNED16,
+        DataType.UNSIGNED32,
+        DataType.VISIBLE_STRING,
+    )
     RO, RW, CONST = Access.RO, Access.RW, Access.CONST
     od.var(0x1000, "device type", U32, RO, device_type)
     od.var(0x1001, "error register", U8, RO, 0)
@@ -393,5 +460,11 @@ def add_communication_profile(od: ObjectDictionary, node_id: int, *, device_type
             raise ValueError("mapping longer than its capacity")
         od.var(m, "number of mapped objects", U8, t.mapping_access, len(t.mapping))
         for i in range(1, t.map_capacity + 1):
-            od.var(m, f"mapped object {i}", U32, t.mapping_access,
-                   t.mapping[i - 1] if i <= len(t.mapping) else 0, sub=i)
+            od.var(
+                m,
+                f"mapped object {i}",
+                U32,
+                t.mapping_access,
+                t.mapping[i - 1] if i <= len(t.mapping) else 0,
+                sub=i,
+            )

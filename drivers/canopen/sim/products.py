@@ -68,6 +68,7 @@ Plant channels (the node set's sampler): ``p_ch p_h p_l p_acc`` [Pa], ``x_L`` [m
 in the channel's SI unit) applied before the product's own encoding, drawn from a per-node rng
 seeded with ``[seed, node_id]``.
 """
+
 from __future__ import annotations
 
 import time
@@ -78,16 +79,49 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.canopen.sim.cia301 import (INF, BusWire, FrameSink, Hub, Node, NodeSet, NodeStats,
-                                        Tpdo, Wire)
-from drivers.canopen.sim.od import (ERR_MANUFACTURER, PDO_NOT_VALID, RTR_NOT_ALLOWED, Abort,
-                                    Access, DataType, Identity, NmtState, ObjectDictionary,
-                                    OdEntry, SdoAbort, TpdoDefault, Value,
-                                    add_communication_profile)
+from drivers.canopen.sim.cia301 import (
+    INF,
+    BusWire,
+    FrameSink,
+    Hub,
+    Node,
+    NodeSet,
+    NodeStats,
+    Tpdo,
+    Wire,
+)
+from drivers.canopen.sim.od import (
+    ERR_MANUFACTURER,
+    PDO_NOT_VALID,
+    RTR_NOT_ALLOWED,
+    Abort,
+    Access,
+    DataType,
+    Identity,
+    NmtState,
+    ObjectDictionary,
+    OdEntry,
+    SdoAbort,
+    TpdoDefault,
+    Value,
+    add_communication_profile,
+)
 
-__all__ = ["Sensing", "PRESSURE_UNITS", "DanfossDSTP92C", "WikaD209", "JumoCANtransP",
-           "TemposonicsE", "EsdCbxAi420", "NodeSet", "BusWire", "RIG_NODE_IDS", "DEFAULT_SENSING",
-           "build_rig_nodes", "NodeStats"]
+__all__ = [
+    "Sensing",
+    "PRESSURE_UNITS",
+    "DanfossDSTP92C",
+    "WikaD209",
+    "JumoCANtransP",
+    "TemposonicsE",
+    "EsdCbxAi420",
+    "NodeSet",
+    "BusWire",
+    "RIG_NODE_IDS",
+    "DEFAULT_SENSING",
+    "build_rig_nodes",
+    "NodeStats",
+]
 
 U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
 I16, I32, F32 = DataType.INTEGER16, DataType.INTEGER32, DataType.REAL32
@@ -98,10 +132,15 @@ INT16_MIN, INT16_MAX = -(1 << 15), (1 << 15) - 1
 
 #: CiA 303-2 unit codes of 0x6131 (prefix << 24 | unit << 16) -> (symbol, pascal per unit);
 #: the prefix byte is a signed power of ten (0x03 = 10^3, 0xFD = 10^-3) [A: bit-level coding]
-PRESSURE_UNITS: Mapping[str | int, tuple[str, float]] = types.MappingProxyType({
-    0x004E0000: ("bar", 1e5), 0x00220000: ("Pa", 1.0), 0x03220000: ("kPa", 1e3),
-    0x06220000: ("MPa", 1e6), 0xFD4E0000: ("mbar", 1e2),
-})
+PRESSURE_UNITS: Mapping[str | int, tuple[str, float]] = types.MappingProxyType(
+    {
+        0x004E0000: ("bar", 1e5),
+        0x00220000: ("Pa", 1.0),
+        0x03220000: ("kPa", 1e3),
+        0x06220000: ("MPa", 1e6),
+        0xFD4E0000: ("mbar", 1e2),
+    }
+)
 UNIT_BAR = 0x004E0000
 
 #: status bits of 0x6150 (JUMO [C]; Danfoss [A])
@@ -109,13 +148,14 @@ STATUS_SENSOR_FAULT = 0x01
 STATUS_OVERRANGE = 0x02
 STATUS_UNDERRANGE = 0x04
 
-EMCY_HARDWARE = 0x5000           # CiA 301 "device hardware"
+EMCY_HARDWARE = 0x5000  # CiA 301 "device hardware"
 
 
 @dataclass(frozen=True)
 class Sensing:
     """A simulated channel's imperfections in the channel's SI unit: measured = truth + offset +
     N(0, sigma), rounded to a multiple of `quantum` (if > 0)."""
+
     sigma: float = 0.0
     offset: float = 0.0
     quantum: float = 0.0
@@ -156,9 +196,18 @@ class _Cia404Pressure(Node):
     HAS_STATUS = True
     INTEGER_KEY: tuple[int, int] = (0x9130, 1)
 
-    def __init__(self, node_id: int, channel: str, od: ObjectDictionary, *, name: str,
-                 sensing: Sensing, seed: int, range_pa: tuple[float, float],
-                 auto_operational: bool = False) -> None:
+    def __init__(
+        self,
+        node_id: int,
+        channel: str,
+        od: ObjectDictionary,
+        *,
+        name: str,
+        sensing: Sensing,
+        seed: int,
+        range_pa: tuple[float, float],
+        auto_operational: bool = False,
+    ) -> None:
         self.channels = (channel,)
         self.channel = channel
         self.range_pa = range_pa
@@ -177,8 +226,9 @@ class _Cia404Pressure(Node):
         self._scale()
 
     @staticmethod
-    def _add_ai_objects(od: ObjectDictionary, *, unit: int, digits: int, integer_9130: bool,
-                        status: bool) -> None:
+    def _add_ai_objects(
+        od: ObjectDictionary, *, unit: int, digits: int, integer_9130: bool, status: bool
+    ) -> None:
         od.array(0x6130, "AI input PV", F32, RO, [0.0], mappable=True)
         if integer_9130:
             od.array(0x9130, "AI input PV (integer)", I32, RO, [0], mappable=True)
@@ -189,11 +239,11 @@ class _Cia404Pressure(Node):
 
     def _scale(self) -> None:
         self._pa_per_unit = PRESSURE_UNITS[self._unit.as_int][1]
-        self._ten_pow = 10.0 ** self._digits.as_int
+        self._ten_pow = 10.0**self._digits.as_int
 
     # hooks
     def refresh(self, sample: Mapping[str, float]) -> None:
-        p = self._ch.read(sample)                           # Pa
+        p = self._ch.read(sample)  # Pa
         lo, hi = self.range_pa
         status = 0
         if self._fault:
@@ -237,29 +287,49 @@ class _Cia404Pressure(Node):
                 self.clear_error("sensor")
 
 
-def _pressure_tpdo1(node_id: int, mapping: tuple[int, ...], *, capacity: int = 8,
-                    access: Access = RW) -> TpdoDefault:
+def _pressure_tpdo1(
+    node_id: int, mapping: tuple[int, ...], *, capacity: int = 8, access: Access = RW
+) -> TpdoDefault:
     # [A] event driven, 100 ms event timer
-    return TpdoDefault(cob_id=0x180 + node_id, transmission_type=255, event_timer_ms=100,
-                       mapping=mapping, map_capacity=capacity, mapping_access=access)
+    return TpdoDefault(
+        cob_id=0x180 + node_id,
+        transmission_type=255,
+        event_timer_ms=100,
+        mapping=mapping,
+        map_capacity=capacity,
+        mapping_access=access,
+    )
 
 
 class DanfossDSTP92C(_Cia404Pressure):
     """Danfoss DST P92C pressure transmitter, CiA 404 (factory defaults: module docstring)."""
 
-    def __init__(self, node_id: int, channel: str = "p_ch", *, name: str = "",
-                 sensing: Sensing = Sensing(), seed: int = 0,
-                 range_pa: tuple[float, float] = (-1e5, 40e5), unit: int = UNIT_BAR,
-                 digits: int = 3, identity: Identity | None = None) -> None:
+    def __init__(
+        self,
+        node_id: int,
+        channel: str = "p_ch",
+        *,
+        name: str = "",
+        sensing: Sensing = Sensing(),
+        seed: int = 0,
+        range_pa: tuple[float, float] = (-1e5, 40e5),
+        unit: int = UNIT_BAR,
+        digits: int = 3,
+        identity: Identity | None = None,
+    ) -> None:
         od = ObjectDictionary()
         add_communication_profile(
-            od, node_id, device_type=0x00000194,
+            od,
+            node_id,
+            device_type=0x00000194,
             identity=identity or Identity(0x00000000, 0x00000092, 0x00010000, 1000 + node_id),
             device_name="DST P92C",
-            tpdos=[_pressure_tpdo1(node_id, (0x91300120, 0x61500108), capacity=4)])
+            tpdos=[_pressure_tpdo1(node_id, (0x91300120, 0x61500108), capacity=4)],
+        )
         self._add_ai_objects(od, unit=unit, digits=digits, integer_9130=True, status=True)
-        super().__init__(node_id, channel, od, name=name, sensing=sensing, seed=seed,
-                         range_pa=range_pa)
+        super().__init__(
+            node_id, channel, od, name=name, sensing=sensing, seed=seed, range_pa=range_pa
+        )
 
 
 class WikaD209(_Cia404Pressure):
@@ -270,22 +340,35 @@ class WikaD209(_Cia404Pressure):
     #: the objects `save`/`load` cover (the modelled part of the manual's list)
     STORED_INDICES = frozenset({0x1017, 0x1800, 0x1A00, 0x6131, 0x6132, 0x61A1, 0x2330})
 
-    def __init__(self, node_id: int, channel: str = "p_l", *, name: str = "",
-                 sensing: Sensing = Sensing(), seed: int = 0,
-                 range_pa: tuple[float, float] = (-1e5, 40e5), unit: int = UNIT_BAR,
-                 digits: int = 3, identity: Identity | None = None) -> None:
+    def __init__(
+        self,
+        node_id: int,
+        channel: str = "p_l",
+        *,
+        name: str = "",
+        sensing: Sensing = Sensing(),
+        seed: int = 0,
+        range_pa: tuple[float, float] = (-1e5, 40e5),
+        unit: int = UNIT_BAR,
+        digits: int = 3,
+        identity: Identity | None = None,
+    ) -> None:
         od = ObjectDictionary()
         add_communication_profile(
-            od, node_id, device_type=0x00000194,
+            od,
+            node_id,
+            device_type=0x00000194,
             identity=identity or Identity(0x00000047, 0x00000209, 0x00010000, 1000 + node_id),
             device_name="D-20-9",
-            tpdos=[_pressure_tpdo1(node_id, (0x20900020,))])
+            tpdos=[_pressure_tpdo1(node_id, (0x20900020,))],
+        )
         od.var(0x2090, "process value as integer", I32, RO, 0, mappable=True)
         od.var(0x2330, "auto-operational (1 = on)", U8, RW, 0, low=0, high=1)
         self._add_ai_objects(od, unit=unit, digits=digits, integer_9130=False, status=False)
         od.array(0x61A1, "AI filter constant", U8, RW, [0])
-        super().__init__(node_id, channel, od, name=name, sensing=sensing, seed=seed,
-                         range_pa=range_pa)
+        super().__init__(
+            node_id, channel, od, name=name, sensing=sensing, seed=seed, range_pa=range_pa
+        )
 
     def starts_operational(self) -> bool:
         return self.od.value(0x2330) == 1
@@ -303,21 +386,34 @@ class JumoCANtransP(_Cia404Pressure):
     """JUMO CANtrans p pressure transmitter, CiA 404, fixed TPDO1 mapping (defaults: module
     docstring). 0x2002 [ms]: while an error is active, its EMCY is repeated at this period."""
 
-    def __init__(self, node_id: int = 124, channel: str = "p_ch", *, name: str = "",
-                 sensing: Sensing = Sensing(), seed: int = 0,
-                 range_pa: tuple[float, float] = (-1e5, 40e5), unit: int = UNIT_BAR,
-                 digits: int = 3, identity: Identity | None = None) -> None:
+    def __init__(
+        self,
+        node_id: int = 124,
+        channel: str = "p_ch",
+        *,
+        name: str = "",
+        sensing: Sensing = Sensing(),
+        seed: int = 0,
+        range_pa: tuple[float, float] = (-1e5, 40e5),
+        unit: int = UNIT_BAR,
+        digits: int = 3,
+        identity: Identity | None = None,
+    ) -> None:
         od = ObjectDictionary()
         add_communication_profile(
-            od, node_id, device_type=0x00000194,
+            od,
+            node_id,
+            device_type=0x00000194,
             identity=identity or Identity(0x00000000, 0x00902910, 0x00010000, 1000 + node_id),
             device_name="CANtrans p",
-            tpdos=[_pressure_tpdo1(node_id, (0x91300120, 0x61500108), capacity=2, access=RO)])
+            tpdos=[_pressure_tpdo1(node_id, (0x91300120, 0x61500108), capacity=2, access=RO)],
+        )
         od.var(0x2002, "EMCY repeat time [ms]", U16, RW, 1000)
         self._add_ai_objects(od, unit=unit, digits=digits, integer_9130=True, status=True)
         self._next_repeat = INF
-        super().__init__(node_id, channel, od, name=name, sensing=sensing, seed=seed,
-                         range_pa=range_pa)
+        super().__init__(
+            node_id, channel, od, name=name, sensing=sensing, seed=seed, range_pa=range_pa
+        )
 
     def _repeat_s(self) -> float:
         return self.od.int_value(0x2002) * 1e-3
@@ -339,7 +435,9 @@ class JumoCANtransP(_Cia404Pressure):
         super().after_write(entry, value)
         if entry.index == 0x2002:
             period = self._repeat_s()
-            self._next_repeat = time.monotonic() + period if period > 0 and self._conditions else INF
+            self._next_repeat = (
+                time.monotonic() + period if period > 0 and self._conditions else INF
+            )
             self._plan()
 
     def on_reset(self, application: bool) -> None:
@@ -369,13 +467,23 @@ class TemposonicsE(Node):
 
     ALARM_MAGNET = 0x0001
     MAGNET_EMCY = EMCY_HARDWARE
-    MAGNET_REGISTER = ERR_MANUFACTURER      # + generic bit 0 -> 0x81 "transducer"
+    MAGNET_REGISTER = ERR_MANUFACTURER  # + generic bit 0 -> 0x81 "transducer"
 
-    def __init__(self, node_id: int, *, name: str = "x_L", position_key: str = "x_L",
-                 velocity_key: str = "v_L", sensing: Mapping[str, Sensing] | None = None,
-                 seed: int = 0, position_step: int = 1000, velocity_step: int = 10,
-                 missing_position: str = "hold", identity: Identity | None = None,
-                 store_delay_s: float = 0.025) -> None:
+    def __init__(
+        self,
+        node_id: int,
+        *,
+        name: str = "x_L",
+        position_key: str = "x_L",
+        velocity_key: str = "v_L",
+        sensing: Mapping[str, Sensing] | None = None,
+        seed: int = 0,
+        position_step: int = 1000,
+        velocity_step: int = 10,
+        missing_position: str = "hold",
+        identity: Identity | None = None,
+        store_delay_s: float = 0.025,
+    ) -> None:
         if missing_position not in ("hold", "zero"):
             raise ValueError("missing_position must be 'hold' or 'zero'")
         self.channels = (position_key, velocity_key)
@@ -386,16 +494,32 @@ class TemposonicsE(Node):
         self.missing_position = missing_position
         self._missing = False
         od = ObjectDictionary()
-        tpdos = [TpdoDefault(cob_id=RTR_NOT_ALLOWED | (0x180 + node_id), transmission_type=254,
-                             event_timer_ms=1, mapping=(0x60200120, 0x60300110, 0x64000108))]
+        tpdos = [
+            TpdoDefault(
+                cob_id=RTR_NOT_ALLOWED | (0x180 + node_id),
+                transmission_type=254,
+                event_timer_ms=1,
+                mapping=(0x60200120, 0x60300110, 0x64000108),
+            )
+        ]
         for n in (2, 3, 4):
-            tpdos.append(TpdoDefault(cob_id=PDO_NOT_VALID | RTR_NOT_ALLOWED | (0x80 + 0x100 * n + node_id),
-                                     transmission_type=254, event_timer_ms=1,
-                                     mapping=(0x60200020 | n << 8, 0x60300010 | n << 8, 0x64000008 | n << 8)))
+            tpdos.append(
+                TpdoDefault(
+                    cob_id=PDO_NOT_VALID | RTR_NOT_ALLOWED | (0x80 + 0x100 * n + node_id),
+                    transmission_type=254,
+                    event_timer_ms=1,
+                    mapping=(0x60200020 | n << 8, 0x60300010 | n << 8, 0x64000008 | n << 8),
+                )
+            )
         add_communication_profile(
-            od, node_id, device_type=0x00000196,
+            od,
+            node_id,
+            device_type=0x00000196,
             identity=identity or Identity(0x00000040, 0x45000000, 0x00010000, 1000 + node_id),
-            device_name="Temposonics E", heartbeat_ms=0, tpdos=tpdos)
+            device_name="Temposonics E",
+            heartbeat_ms=0,
+            tpdos=tpdos,
+        )
         od.var(0x6005, "measuring step settings: highest sub-index", U8, RO, 2)
         od.var(0x6005, "position step [0.001 um]", U32, RW, position_step, sub=1, low=1)
         od.var(0x6005, "velocity step [0.01 mm/s]", U32, RW, velocity_step, sub=2, low=1)
@@ -434,7 +558,7 @@ class TemposonicsE(Node):
     def after_write(self, entry: OdEntry, value: Value) -> None:
         if entry.index == 0x6005:
             self._scale()
-        elif entry.index == 0x6200:                        # [A] 0x6200 = 0x1800:05
+        elif entry.index == 0x6200:  # [A] 0x6200 = 0x1800:05
             e = self.od[(0x1800, 5)]
             e.value = value
             self._after_local_change(e)
@@ -446,23 +570,30 @@ class TemposonicsE(Node):
         self._alarms.value = self.ALARM_MAGNET if self._missing else 0
 
     def on_boot(self) -> None:
-        self._emit_emcy(0x0000, 0, b"")                    # the power-on EMCY [C], content [A]
+        self._emit_emcy(0x0000, 0, b"")  # the power-on EMCY [C], content [A]
         if self._missing:
-            self.set_error("magnet", self.MAGNET_EMCY, self.MAGNET_REGISTER,
-                           bytes((self.ALARM_MAGNET,)))
+            self.set_error(
+                "magnet", self.MAGNET_EMCY, self.MAGNET_REGISTER, bytes((self.ALARM_MAGNET,))
+            )
 
     def magnet_missing(self, on: bool) -> None:
         """Position magnet lost (True) or back (False)."""
         with self._lock:
             self._missing = on
             alarms = self._alarms.as_int
-            self._alarms.value = (alarms | self.ALARM_MAGNET) if on else (alarms & ~self.ALARM_MAGNET)
+            self._alarms.value = (
+                (alarms | self.ALARM_MAGNET) if on else (alarms & ~self.ALARM_MAGNET)
+            )
             if on:
                 self._vel.value = 0
                 if self.missing_position == "zero":
                     self._pos.value = 0
-                self.set_error("magnet", self.MAGNET_EMCY, self.MAGNET_REGISTER,
-                               bytes((int(self._alarms.value) & 0xFF,)))
+                self.set_error(
+                    "magnet",
+                    self.MAGNET_EMCY,
+                    self.MAGNET_REGISTER,
+                    bytes((int(self._alarms.value) & 0xFF,)),
+                )
             else:
                 self.clear_error("magnet")
 
@@ -477,11 +608,20 @@ class EsdCbxAi420(Node):
     COUNTS_PER_FULL_SCALE = 1 << 19
     COUNT_MIN, COUNT_MAX = -(1 << 19), (1 << 19) - 1
 
-    def __init__(self, node_id: int, *, name: str = "i_coil", current_key: str = "i",
-                 voltage_key: str = "U", sensing: Mapping[str, Sensing] | None = None,
-                 seed: int = 0, current_monitor_v_per_a: float = 1.0,
-                 voltage_monitor_v_per_v: float = 0.1, conversion_period_s: float = 0.01,
-                 identity: Identity | None = None) -> None:
+    def __init__(
+        self,
+        node_id: int,
+        *,
+        name: str = "i_coil",
+        current_key: str = "i",
+        voltage_key: str = "U",
+        sensing: Mapping[str, Sensing] | None = None,
+        seed: int = 0,
+        current_monitor_v_per_a: float = 1.0,
+        voltage_monitor_v_per_v: float = 0.1,
+        conversion_period_s: float = 0.01,
+        identity: Identity | None = None,
+    ) -> None:
         self.channels = (current_key, voltage_key)
         sensing = sensing or {}
         rng = _rng(seed, node_id)
@@ -494,15 +634,25 @@ class EsdCbxAi420(Node):
         od = ObjectDictionary()
         tpdos = [
             TpdoDefault(cob_id=PDO_NOT_VALID | (0x180 + node_id), transmission_type=255),
-            TpdoDefault(cob_id=0x280 + node_id, transmission_type=255, mapping=(0x64020120, 0x64020220)),
-            TpdoDefault(cob_id=0x380 + node_id, transmission_type=255, mapping=(0x64020320, 0x64020420)),
+            TpdoDefault(
+                cob_id=0x280 + node_id, transmission_type=255, mapping=(0x64020120, 0x64020220)
+            ),
+            TpdoDefault(
+                cob_id=0x380 + node_id, transmission_type=255, mapping=(0x64020320, 0x64020420)
+            ),
             TpdoDefault(cob_id=PDO_NOT_VALID | (0x480 + node_id), transmission_type=255),
         ]
         add_communication_profile(
-            od, node_id, device_type=0x00040191,
+            od,
+            node_id,
+            device_type=0x00040191,
             identity=identity or Identity(0x00000017, 0x23030002, 0x00010000, 1000 + node_id),
-            device_name="CAN-CBX-AI420", tpdos=tpdos)
-        self._inputs = od.array(0x6402, "read analog input 32 bit [counts]", I32, RO, [0] * 4, mappable=True)
+            device_name="CAN-CBX-AI420",
+            tpdos=tpdos,
+        )
+        self._inputs = od.array(
+            0x6402, "read analog input 32 bit [counts]", I32, RO, [0] * 4, mappable=True
+        )
         od.array(0x6421, "analog input interrupt trigger selection", U8, RW, [7] * 4)
         od.var(0x6423, "analog input global interrupt enable", DataType.BOOLEAN, RW, False)
         od.array(0x6424, "analog input interrupt upper limit [counts]", I32, RW, [0] * 4)
@@ -552,11 +702,13 @@ class EsdCbxAi420(Node):
         sel = od.int_value(0x6421, ch + 1)
         last = self._last_sent[ch]
         delta = od.int_value(0x6426, ch + 1)
-        return bool((sel & 0x01 and v > od.int_value(0x6424, ch + 1))
-                    or (sel & 0x02 and v < od.int_value(0x6425, ch + 1))
-                    or (sel & 0x04 and abs(v - last) >= delta)
-                    or (sel & 0x08 and last - v >= delta)
-                    or (sel & 0x10 and v - last >= delta))
+        return bool(
+            (sel & 0x01 and v > od.int_value(0x6424, ch + 1))
+            or (sel & 0x02 and v < od.int_value(0x6425, ch + 1))
+            or (sel & 0x04 and abs(v - last) >= delta)
+            or (sel & 0x08 and last - v >= delta)
+            or (sel & 0x10 and v - last >= delta)
+        )
 
     def product_timer(self, now: float, ensure_refreshed: Callable[[], None]) -> Sequence[Tpdo]:
         if now < self._next_conversion:
@@ -586,24 +738,35 @@ class EsdCbxAi420(Node):
 #: pressure above any of the rig's trip limits (the built-in rig's is 6 MPa) is still measured [A]
 RIG_PRESSURE_RANGE_PA = (-1e5, 100e5)
 RIG_NODE_IDS: Mapping[str, int] = types.MappingProxyType(
-    {"p_ch": 0x11, "p_h": 0x12, "p_l": 0x13, "p_acc": 0x14, "x_L": 0x20, "i_coil": 0x30})
+    {"p_ch": 0x11, "p_h": 0x12, "p_l": 0x13, "p_acc": 0x14, "x_L": 0x20, "i_coil": 0x30}
+)
 
 #: channel imperfections of the simulated rig (SI units of each plant key) [A]
-DEFAULT_SENSING: Mapping[str, Sensing] = types.MappingProxyType({
-    "p_ch": Sensing(sigma=200.0), "p_h": Sensing(sigma=200.0),
-    "p_l": Sensing(sigma=200.0), "p_acc": Sensing(sigma=200.0),
-    "x_L": Sensing(sigma=0.3e-6), "v_L": Sensing(sigma=1e-4),
-    "i": Sensing(sigma=2e-3), "U": Sensing(sigma=5e-3),
-})
+DEFAULT_SENSING: Mapping[str, Sensing] = types.MappingProxyType(
+    {
+        "p_ch": Sensing(sigma=200.0),
+        "p_h": Sensing(sigma=200.0),
+        "p_l": Sensing(sigma=200.0),
+        "p_acc": Sensing(sigma=200.0),
+        "x_L": Sensing(sigma=0.3e-6),
+        "v_L": Sensing(sigma=1e-4),
+        "i": Sensing(sigma=2e-3),
+        "U": Sensing(sigma=5e-3),
+    }
+)
 
 
-def build_rig_nodes(wire: Wire | Hub | Callable[[FrameSink], Wire],
-                    sampler: Callable[[float], Mapping[str, float]],
-                    rig_time: Callable[[can.Message], float], *,
-                    nodes: Mapping[str, int] = RIG_NODE_IDS, seed: int = 0,
-                    sensing: Mapping[str, Sensing] | None = None,
-                    current_monitor_v_per_a: float = 1.0,
-                    voltage_monitor_v_per_v: float = 0.1) -> NodeSet:
+def build_rig_nodes(
+    wire: Wire | Hub | Callable[[FrameSink], Wire],
+    sampler: Callable[[float], Mapping[str, float]],
+    rig_time: Callable[[can.Message], float],
+    *,
+    nodes: Mapping[str, int] = RIG_NODE_IDS,
+    seed: int = 0,
+    sensing: Mapping[str, Sensing] | None = None,
+    current_monitor_v_per_a: float = 1.0,
+    voltage_monitor_v_per_v: float = 0.1,
+) -> NodeSet:
     """The built-in simulated rig's CAN nodes, all at factory defaults: two Danfoss DST P92C
     (p_ch, p_h), two WIKA D-20-9 (p_l, p_acc), one Temposonics E (x_L, v_L) and one esd
     CAN-CBX-AI420 (i_coil: coil current and voltage monitors). `wire`: as for `NodeSet` (a hub
@@ -616,20 +779,39 @@ def build_rig_nodes(wire: Wire | Hub | Callable[[FrameSink], Wire],
     built: list[Node] = []
     for name in ("p_ch", "p_h"):
         if name in nodes:
-            built.append(DanfossDSTP92C(nodes[name], name, sensing=s.get(name, Sensing()), seed=seed,
-                                        range_pa=RIG_PRESSURE_RANGE_PA))
+            built.append(
+                DanfossDSTP92C(
+                    nodes[name],
+                    name,
+                    sensing=s.get(name, Sensing()),
+                    seed=seed,
+                    range_pa=RIG_PRESSURE_RANGE_PA,
+                )
+            )
     for name in ("p_l", "p_acc"):
         if name in nodes:
-            built.append(WikaD209(nodes[name], name, sensing=s.get(name, Sensing()), seed=seed,
-                                  range_pa=RIG_PRESSURE_RANGE_PA))
+            built.append(
+                WikaD209(
+                    nodes[name],
+                    name,
+                    sensing=s.get(name, Sensing()),
+                    seed=seed,
+                    range_pa=RIG_PRESSURE_RANGE_PA,
+                )
+            )
     if "x_L" in nodes:
         built.append(TemposonicsE(nodes["x_L"], sensing=s, seed=seed))
     if "i_coil" in nodes:
-        built.append(EsdCbxAi420(nodes["i_coil"], sensing=s, seed=seed,
-                                 current_monitor_v_per_a=current_monitor_v_per_a,
-                                 voltage_monitor_v_per_v=voltage_monitor_v_per_v))
+        built.append(
+            EsdCbxAi420(
+                nodes["i_coil"],
+                sensing=s,
+                seed=seed,
+                current_monitor_v_per_a=current_monitor_v_per_a,
+                voltage_monitor_v_per_v=voltage_monitor_v_per_v,
+            )
+        )
     unknown = set(nodes) - set(RIG_NODE_IDS)
     if unknown:
         raise ValueError(f"unknown rig node names {sorted(unknown)}")
     return NodeSet(wire, built, sampler, rig_time)
-

@@ -26,6 +26,7 @@ What it does (INSTRUMENTS.md §0):
 Product presets at the bottom (``danfoss_dst_p92c`` …) encode the manuals' factory defaults; every
 value that the manuals do not give is marked **[A]** where it is set.
 """
+
 from __future__ import annotations
 
 import struct
@@ -62,6 +63,7 @@ ABORT_DEVICE_STATE = 0x08000022
 @dataclass
 class Obj:
     """One object-dictionary entry of a scripted node: type (struct code), value, access, mappable."""
+
     fmt: str
     value: Value
     access: Access = "rw"
@@ -69,7 +71,9 @@ class Obj:
 
     def encode(self) -> bytes:
         if self.fmt == "s":
-            return self.value if isinstance(self.value, bytes) else str(self.value).encode("latin-1")
+            return (
+                self.value if isinstance(self.value, bytes) else str(self.value).encode("latin-1")
+            )
         return struct.pack("<" + self.fmt, self.value)
 
     def decode(self, data: bytes) -> Value:
@@ -117,6 +121,7 @@ def string(v: str, access: Access = "const") -> Obj:
 @dataclass(frozen=True)
 class SdoWrite:
     """One SDO download request as received: node, object, data bytes, abort code (None = accepted)."""
+
     node_id: int
     index: int
     subindex: int
@@ -141,6 +146,7 @@ class MockNode:
     ``on_write``: an extra product rule, returning an abort code or None.
     ``ignored``: objects whose writes are acknowledged but not applied (a misbehaving device).
     """
+
     node_id: int
     objects: dict[tuple[int, int], Obj]
     product: str = ""
@@ -149,7 +155,9 @@ class MockNode:
     on_write: WriteHook | None = None
     ignored: set[tuple[int, int]] = field(default_factory=set)
     state: int = PRE_OPERATIONAL
-    segmented_upload: tuple[bytes, int, int] | None = field(default=None, repr=False)   # data, position, toggle
+    segmented_upload: tuple[bytes, int, int] | None = field(
+        default=None, repr=False
+    )  # data, position, toggle
 
     # -- typed access for tests
     def get(self, index: int, sub: int = 0) -> Value:
@@ -179,10 +187,10 @@ class MockNode:
             index, sub, bits = entry >> 16, entry >> 8 & 0xFF, entry & 0xFF
             if bits % 8:
                 raise ValueError("the mock maps whole bytes only")
-            if 1 <= index <= 7:                                   # dummy entry (CiA 301 data type)
+            if 1 <= index <= 7:  # dummy entry (CiA 301 data type)
                 out += bytes(bits // 8)
             else:
-                out += self.objects[(index, sub)].encode()[:bits // 8]
+                out += self.objects[(index, sub)].encode()[: bits // 8]
         return bytes(out)
 
     def tpdo_cob_id(self, n: int) -> int:
@@ -207,9 +215,9 @@ class MockNode:
         if 0x1A00 <= index <= 0x1BFF:
             com = (index - 0x1A00 + 0x1800, 1)
             if com in self.objects and not int(self.get(*com)) & PDO_NOT_VALID:
-                return ABORT_DEVICE_STATE                         # PDO still valid [I], code [A]
+                return ABORT_DEVICE_STATE  # PDO still valid [I], code [A]
             if sub >= 1 and int(self.get(index, 0)) != 0:
-                return ABORT_DEVICE_STATE                         # entries only while count = 0 [I]
+                return ABORT_DEVICE_STATE  # entries only while count = 0 [I]
             if sub == 0 and value:
                 bits = 0
                 for k in range(1, value + 1):
@@ -226,11 +234,14 @@ class MockNode:
                     return ABORT_PDO_LENGTH
         if 0x1800 <= index <= 0x19FF and sub == 1:
             old = int(self.get(index, 1))
-            if not old & PDO_NOT_VALID and not value & PDO_NOT_VALID and \
-                    (old & 0x1FFFFFFF) != (value & 0x1FFFFFFF):
-                return ABORT_VALUE_RANGE                          # COB-ID of a valid PDO
+            if (
+                not old & PDO_NOT_VALID
+                and not value & PDO_NOT_VALID
+                and (old & 0x1FFFFFFF) != (value & 0x1FFFFFFF)
+            ):
+                return ABORT_VALUE_RANGE  # COB-ID of a valid PDO
         if index == 0x1019 and sub == 0 and (value == 1 or value > 240):
-            return ABORT_VALUE_RANGE                              # §0: 1 and > 240 invalid
+            return ABORT_VALUE_RANGE  # §0: 1 and > 240 invalid
         if self.on_write is not None:
             return self.on_write(self, index, sub, data)
         return None
@@ -242,8 +253,9 @@ class CanopenMock:
     Use as a context manager or call ``close()``. ``mute`` holds node ids that stay silent.
     """
 
-    def __init__(self, channel: str, nodes: Iterable[MockNode] = (), *,
-                 interface: str = "virtual") -> None:
+    def __init__(
+        self, channel: str, nodes: Iterable[MockNode] = (), *, interface: str = "virtual"
+    ) -> None:
         self.bus = can.Bus(interface=interface, channel=channel)
         self.nodes: dict[int, MockNode] = {}
         self.writes: list[SdoWrite] = []
@@ -254,7 +266,9 @@ class CanopenMock:
         for n in nodes:
             self.add(n)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"canopen-mock {channel}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run, name=f"canopen-mock {channel}", daemon=True
+        )
         self._thread.start()
 
     def add(self, node: MockNode) -> MockNode:
@@ -287,8 +301,11 @@ class CanopenMock:
 
     def writes_to(self, node_id: int, *, accepted_only: bool = False) -> list[SdoWrite]:
         with self._lock:
-            return [w for w in self.writes if w.node_id == node_id
-                    and (w.abort is None or not accepted_only)]
+            return [
+                w
+                for w in self.writes
+                if w.node_id == node_id and (w.abort is None or not accepted_only)
+            ]
 
     # -- server loop
     def _run(self) -> None:
@@ -311,8 +328,13 @@ class CanopenMock:
                         self.send(0x580 + node.node_id, reply)
 
     def _nmt(self, cmd: int, target: int) -> None:
-        states = {0x01: OPERATIONAL, 0x02: STOPPED, 0x80: PRE_OPERATIONAL,
-                  0x81: PRE_OPERATIONAL, 0x82: PRE_OPERATIONAL}
+        states = {
+            0x01: OPERATIONAL,
+            0x02: STOPPED,
+            0x80: PRE_OPERATIONAL,
+            0x81: PRE_OPERATIONAL,
+            0x82: PRE_OPERATIONAL,
+        }
         for node in self.nodes.values():
             if target in (0, node.node_id) and cmd in states:
                 node.state = states[cmd]
@@ -327,10 +349,10 @@ class CanopenMock:
         cs, head = req[0], req[1:4]
         index, sub = req[1] | req[2] << 8, req[3]
         ccs = cs >> 5
-        if ccs == 4:                                               # abort from the client
+        if ccs == 4:  # abort from the client
             node.segmented_upload = None
             return None
-        if ccs == 2:                                               # initiate upload
+        if ccs == 2:  # initiate upload
             with self._lock:
                 self.reads.append((node.node_id, index, sub))
             obj = node.objects.get((index, sub))
@@ -343,23 +365,27 @@ class CanopenMock:
                 return bytes([0x43 | (4 - len(data)) << 2]) + head + data.ljust(4, b"\0")
             node.segmented_upload = (data, 0, 0)
             return bytes([0x41]) + head + struct.pack("<I", len(data))
-        if ccs == 3:                                               # upload segment
+        if ccs == 3:  # upload segment
             if node.segmented_upload is None:
                 return self._abort(head, ABORT_UNKNOWN_COMMAND)
             data, pos, toggle = node.segmented_upload
             if (cs & 0x10) != toggle:
                 node.segmented_upload = None
                 return self._abort(head, ABORT_TOGGLE)
-            chunk = data[pos:pos + 7]
+            chunk = data[pos : pos + 7]
             last = pos + 7 >= len(data)
             node.segmented_upload = None if last else (data, pos + 7, toggle ^ 0x10)
             return bytes([toggle | (7 - len(chunk)) << 1 | int(last)]) + chunk.ljust(7, b"\0")
-        if ccs == 1:                                               # initiate download
-            if not cs & 0x02:                                      # segmented: not supported here
+        if ccs == 1:  # initiate download
+            if not cs & 0x02:  # segmented: not supported here
                 return self._abort(head, ABORT_UNKNOWN_COMMAND)
             obj = node.objects.get((index, sub))
-            n = 4 - (cs >> 2 & 3) if cs & 0x01 else (obj.size if obj is not None and obj.size else 4)
-            data = req[4:4 + n]
+            n = (
+                4 - (cs >> 2 & 3)
+                if cs & 0x01
+                else (obj.size if obj is not None and obj.size else 4)
+            )
+            data = req[4 : 4 + n]
             code = node.check_write(index, sub, data)
             with self._lock:
                 self.writes.append(SdoWrite(node.node_id, index, sub, data, code))
@@ -384,10 +410,19 @@ class CanopenMock:
 
 
 # ============================================================================ product presets
-def communication(node_id: int, *, device_type: int, vendor: int = 0, product: int = 0,
-                  revision: int = 0, serial: int = 0, name: str | None = None,
-                  heartbeat_ms: int = 0, sync_counter: int | None = 0,
-                  sync_window: bool = False) -> dict[tuple[int, int], Obj]:
+def communication(
+    node_id: int,
+    *,
+    device_type: int,
+    vendor: int = 0,
+    product: int = 0,
+    revision: int = 0,
+    serial: int = 0,
+    name: str | None = None,
+    heartbeat_ms: int = 0,
+    sync_counter: int | None = 0,
+    sync_window: bool = False,
+) -> dict[tuple[int, int], Obj]:
     """The CiA 301 objects every preset has (§0). ``sync_counter=None``: node without 0x1019."""
     objs: dict[tuple[int, int], Obj] = {
         (0x1000, 0): u32(device_type, "ro"),
@@ -396,8 +431,10 @@ def communication(node_id: int, *, device_type: int, vendor: int = 0, product: i
         (0x1014, 0): u32(0x80 + node_id),
         (0x1017, 0): u16(heartbeat_ms),
         (0x1018, 0): u8(4, "ro"),
-        (0x1018, 1): u32(vendor, "ro"), (0x1018, 2): u32(product, "ro"),
-        (0x1018, 3): u32(revision, "ro"), (0x1018, 4): u32(serial, "ro"),
+        (0x1018, 1): u32(vendor, "ro"),
+        (0x1018, 2): u32(product, "ro"),
+        (0x1018, 3): u32(revision, "ro"),
+        (0x1018, 4): u32(serial, "ro"),
     }
     if name is not None:
         objs[(0x1008, 0)] = string(name)
@@ -408,13 +445,28 @@ def communication(node_id: int, *, device_type: int, vendor: int = 0, product: i
     return objs
 
 
-def tpdo(n: int, cob_id: int, trans_type: int, mapping: Iterable[int], *, event_timer: int = 0,
-         inhibit: int = 0, entries: int = 8, sync_start: bool = False) -> dict[tuple[int, int], Obj]:
+def tpdo(
+    n: int,
+    cob_id: int,
+    trans_type: int,
+    mapping: Iterable[int],
+    *,
+    event_timer: int = 0,
+    inhibit: int = 0,
+    entries: int = 8,
+    sync_start: bool = False,
+) -> dict[tuple[int, int], Obj]:
     """TPDO n: communication record 0x18xx and mapping 0x1Axx with ``entries`` mapping slots."""
     com, mp = 0x1800 + n - 1, 0x1A00 + n - 1
     mapping = list(mapping)
-    objs = {(com, 0): u8(6 if sync_start else 5, "ro"), (com, 1): u32(cob_id), (com, 2): u8(trans_type),
-            (com, 3): u16(inhibit), (com, 5): u16(event_timer), (mp, 0): u8(len(mapping))}
+    objs = {
+        (com, 0): u8(6 if sync_start else 5, "ro"),
+        (com, 1): u32(cob_id),
+        (com, 2): u8(trans_type),
+        (com, 3): u16(inhibit),
+        (com, 5): u16(event_timer),
+        (mp, 0): u8(len(mapping)),
+    }
     if sync_start:
         objs[(com, 6)] = u8(0)
     for k in range(1, entries + 1):
@@ -426,43 +478,78 @@ def tpdo(n: int, cob_id: int, trans_type: int, mapping: Iterable[int], *, event_
 BAR, PASCAL, MBAR = 0x004E0000, 0x00220000, 0xFD4E0000
 
 
-def danfoss_dst_p92c(node_id: int, *, pressure: int = 100000, digits: int = 3, unit: int = BAR,
-                     trans_type: int = 254, event_timer: int = 100) -> MockNode:
+def danfoss_dst_p92c(
+    node_id: int,
+    *,
+    pressure: int = 100000,
+    digits: int = 3,
+    unit: int = BAR,
+    trans_type: int = 254,
+    event_timer: int = 100,
+) -> MockNode:
     """Danfoss DST P92C (§4 [DAN]): TPDO1 0x180+id, DLC 5, 0x1A00:01 = 0x91300120, :02 = 0x61500108,
     :03/:04 = 0; the manual's frame `A0 86 01 00 00` is pressure 100000, status 0.
     [A]: device type 0x00000194 (no additional-info bits), vendor/product ids 0, 0x6131 = bar and
     0x6132 = 3 (the example gives neither), transmission type 254 with a 100 ms event timer,
     only TPDO1 present, 0x1019 present and 0."""
     objs = communication(node_id, device_type=0x00000194, name="DST P92C")
-    objs |= tpdo(1, 0x180 + node_id, trans_type, [0x91300120, 0x61500108], event_timer=event_timer,
-                 entries=4)
-    objs |= {(0x9130, 0): u8(1, "ro"), (0x9130, 1): i32(pressure),
-             (0x6150, 0): u8(1, "ro"), (0x6150, 1): Obj("B", 0, "ro", True),
-             (0x6131, 0): u8(1, "ro"), (0x6131, 1): u32(unit),
-             (0x6132, 0): u8(1, "ro"), (0x6132, 1): u8(digits),
-             (0x6130, 0): u8(1, "ro"), (0x6130, 1): f32(pressure / 10 ** digits)}
+    objs |= tpdo(
+        1, 0x180 + node_id, trans_type, [0x91300120, 0x61500108], event_timer=event_timer, entries=4
+    )
+    objs |= {
+        (0x9130, 0): u8(1, "ro"),
+        (0x9130, 1): i32(pressure),
+        (0x6150, 0): u8(1, "ro"),
+        (0x6150, 1): Obj("B", 0, "ro", True),
+        (0x6131, 0): u8(1, "ro"),
+        (0x6131, 1): u32(unit),
+        (0x6132, 0): u8(1, "ro"),
+        (0x6132, 1): u8(digits),
+        (0x6130, 0): u8(1, "ro"),
+        (0x6130, 1): f32(pressure / 10**digits),
+    }
     return MockNode(node_id, objs, product="Danfoss DST P92C")
 
 
-def wika_d20_9(node_id: int, *, pressure: int = 123456, digits: int = 3, unit: int = BAR,
-               trans_type: int = 254, event_timer: int = 10) -> MockNode:
+def wika_d20_9(
+    node_id: int,
+    *,
+    pressure: int = 123456,
+    digits: int = 3,
+    unit: int = BAR,
+    trans_type: int = 254,
+    event_timer: int = 10,
+) -> MockNode:
     """WIKA D-20-9 (§4 [WIKA5], [WIKA7], [WIKA13]): TPDO1 0x180+NID, DLC 4, default mapping
     0x2090:00 INT32 "process value as integer", remappable to 0x6130:01 REAL32 in PRE-OP only
     (else abort 0x08000022); vendor 0x47.
     [A]: device type 0x00000194, product code 0x00000D20, 0x6131 = bar, 0x6132 = 3, and 0x2090
     scaled like 0x9130; transmission type 254 with a 10 ms event timer."""
-    objs = communication(node_id, device_type=0x00000194, vendor=0x47, product=0xD20,
-                         revision=0x00010002, serial=4711, name="WIKA D-20-9")
+    objs = communication(
+        node_id,
+        device_type=0x00000194,
+        vendor=0x47,
+        product=0xD20,
+        revision=0x00010002,
+        serial=4711,
+        name="WIKA D-20-9",
+    )
     objs |= tpdo(1, 0x180 + node_id, trans_type, [0x20900020], event_timer=event_timer, entries=4)
-    objs |= {(0x2090, 0): i32(pressure),
-             (0x6130, 0): u8(1, "ro"), (0x6130, 1): f32(pressure / 10 ** digits),
-             (0x6131, 0): u8(1, "ro"), (0x6131, 1): u32(unit),
-             (0x6132, 0): u8(1, "ro"), (0x6132, 1): u8(digits)}
+    objs |= {
+        (0x2090, 0): i32(pressure),
+        (0x6130, 0): u8(1, "ro"),
+        (0x6130, 1): f32(pressure / 10**digits),
+        (0x6131, 0): u8(1, "ro"),
+        (0x6131, 1): u32(unit),
+        (0x6132, 0): u8(1, "ro"),
+        (0x6132, 1): u8(digits),
+    }
     return MockNode(node_id, objs, product="WIKA D-20-9", mapping_preop_only=True)
 
 
-def jumo_cantrans_p(node_id: int = 124, *, pressure: int = 25000, digits: int = 2,
-                    unit: int = BAR) -> MockNode:
+def jumo_cantrans_p(
+    node_id: int = 124, *, pressure: int = 25000, digits: int = 2, unit: int = BAR
+) -> MockNode:
     """JUMO CANtrans p (§4 [JUMO17], [JUMO14], [JUMO-DEF]): node-ID 124, TPDO1 0x180+id, 5 bytes,
     FIXED mapping 0x9130 INT32 + 0x6150 status (every mapping write aborts 0x06010002); status b0
     sensor faulty, b1 overrange, b2 underrange; TPDO5 inactive (not modelled).
@@ -470,15 +557,27 @@ def jumo_cantrans_p(node_id: int = 124, *, pressure: int = 25000, digits: int = 
     event timer, the mapping entries themselves answering 0x06010002 (read-only)."""
     objs = communication(node_id, device_type=0x00000194, name="JUMO CANtrans p")
     objs |= tpdo(1, 0x180 + node_id, 255, [0x91300120, 0x61500108], event_timer=100, entries=2)
-    objs |= {(0x9130, 0): u8(1, "ro"), (0x9130, 1): i32(pressure),
-             (0x6150, 0): u8(1, "ro"), (0x6150, 1): Obj("B", 0, "ro", True),
-             (0x6131, 0): u8(1, "ro"), (0x6131, 1): u32(unit),
-             (0x6132, 0): u8(1, "ro"), (0x6132, 1): u8(digits)}
+    objs |= {
+        (0x9130, 0): u8(1, "ro"),
+        (0x9130, 1): i32(pressure),
+        (0x6150, 0): u8(1, "ro"),
+        (0x6150, 1): Obj("B", 0, "ro", True),
+        (0x6131, 0): u8(1, "ro"),
+        (0x6131, 1): u32(unit),
+        (0x6132, 0): u8(1, "ro"),
+        (0x6132, 1): u8(digits),
+    }
     return MockNode(node_id, objs, product="JUMO CANtrans p", fixed_mapping=True)
 
 
-def temposonics_e(node_id: int, *, position: int = 0, velocity: int = 0, position_step: int = 1000,
-                  velocity_step: int = 100) -> MockNode:
+def temposonics_e(
+    node_id: int,
+    *,
+    position: int = 0,
+    velocity: int = 0,
+    position_step: int = 1000,
+    velocity_step: int = 100,
+) -> MockNode:
     """Temposonics E-Series CANopen (§5 [TS-E32], [TS-E33], [TS-E36], [TS-E26]): TPDO1 COB-ID
     0x40000180+id, type 254, inhibit 0, event timer 1 ms, mapping 0x60200120 / 0x60300110 /
     0x64000108 (7 bytes); TPDO2–4 disabled (bit 31), magnets 2–4; 0x6005:01 position step in
@@ -486,19 +585,35 @@ def temposonics_e(node_id: int, *, position: int = 0, velocity: int = 0, positio
     0x6200 cyclic timer 1 ms; heartbeat 0x1017 = 0.
     [A]: device type 0x00000196, vendor 0x40 (the T-Series' MTS id, [TS-T38]), step values
     1000 (1 µm) and 100 (1 mm/s), magnets 2–4 mapped as 0x6020:0n/0x6030:0n/0x6400:0n."""
-    objs = communication(node_id, device_type=0x00000196, vendor=0x40, product=0x45,
-                         name="Temposonics E-Series CANopen")
+    objs = communication(
+        node_id,
+        device_type=0x00000196,
+        vendor=0x40,
+        product=0x45,
+        name="Temposonics E-Series CANopen",
+    )
     objs |= tpdo(1, 0x40000180 + node_id, 254, [0x60200120, 0x60300110, 0x64000108], event_timer=1)
     for m in (2, 3, 4):
-        objs |= tpdo(m, PDO_NOT_VALID | RTR_NOT_ALLOWED | (0x80 + m * 0x100 + node_id), 254,
-                     [0x60200020 | m << 8, 0x60300010 | m << 8, 0x64000008 | m << 8], event_timer=1)
+        objs |= tpdo(
+            m,
+            PDO_NOT_VALID | RTR_NOT_ALLOWED | (0x80 + m * 0x100 + node_id),
+            254,
+            [0x60200020 | m << 8, 0x60300010 | m << 8, 0x64000008 | m << 8],
+            event_timer=1,
+        )
     objs |= {(0x6020, 0): u8(4, "ro"), (0x6030, 0): u8(4, "ro"), (0x6400, 0): u8(4, "ro")}
     for m in (1, 2, 3, 4):
         objs[(0x6020, m)] = i32(position if m == 1 else 0)
         objs[(0x6030, m)] = i16(velocity if m == 1 else 0)
         objs[(0x6400, m)] = Obj("B", 0, "ro", True)
-    objs |= {(0x6005, 0): u8(2, "ro"), (0x6005, 1): u32(position_step), (0x6005, 2): u32(velocity_step),
-             (0x6200, 0): u16(1), (0x6503, 0): u16(0, "ro"), (0x6504, 0): u16(1, "ro")}
+    objs |= {
+        (0x6005, 0): u8(2, "ro"),
+        (0x6005, 1): u32(position_step),
+        (0x6005, 2): u32(velocity_step),
+        (0x6200, 0): u16(1),
+        (0x6503, 0): u16(0, "ro"),
+        (0x6504, 0): u16(1, "ro"),
+    }
     return MockNode(node_id, objs, product="Temposonics E")
 
 
@@ -507,13 +622,18 @@ def esd_cbx_ai420(node_id: int, *, counts: tuple[int, int, int, int] = (0, 0, 0,
     TPDO1 unused; TPDO2 = 0x280+id, 8 bytes, ch1–2; TPDO3 = 0x380+id, ch3–4; 0x6421 = 7; 0x6426 = 0.
     [A]: "unused" TPDO1 modelled as COB-ID with bit 31 and no mapping; device type 0x00040191
     (CiA 401 with analog inputs, [I]); TPDO2/3 transmission type 255; 0x6423 FALSE."""
-    objs = communication(node_id, device_type=0x00040191, vendor=0x17, product=0x23030002,
-                         name="CAN-CBX-AI420")
+    objs = communication(
+        node_id, device_type=0x00040191, vendor=0x17, product=0x23030002, name="CAN-CBX-AI420"
+    )
     objs |= tpdo(1, PDO_NOT_VALID | (0x180 + node_id), 255, [])
     objs |= tpdo(2, 0x280 + node_id, 255, [0x64020120, 0x64020220])
     objs |= tpdo(3, 0x380 + node_id, 255, [0x64020320, 0x64020420])
-    objs |= {(0x6402, 0): u8(4, "ro"), (0x6421, 0): u8(4, "ro"), (0x6423, 0): boolean(False),
-             (0x6426, 0): u8(4, "ro")}
+    objs |= {
+        (0x6402, 0): u8(4, "ro"),
+        (0x6421, 0): u8(4, "ro"),
+        (0x6423, 0): boolean(False),
+        (0x6426, 0): u8(4, "ro"),
+    }
     for ch in (1, 2, 3, 4):
         objs[(0x6402, ch)] = i32(counts[ch - 1])
         objs[(0x6421, ch)] = u8(7)
@@ -521,16 +641,21 @@ def esd_cbx_ai420(node_id: int, *, counts: tuple[int, int, int, int] = (0, 0, 0,
     return MockNode(node_id, objs, product="esd CAN-CBX-AI420")
 
 
-def wago_750(node_id: int, *, counts: tuple[int, int, int, int] = (0, 0, 0, 0),
-             prefix: Iterable[int] = ()) -> MockNode:
+def wago_750(
+    node_id: int, *, counts: tuple[int, int, int, int] = (0, 0, 0, 0), prefix: Iterable[int] = ()
+) -> MockNode:
     """WAGO 750 CANopen coupler with analog input modules (§3 [WAGO129]): 0x6401 16-bit inputs,
     0x6423 BOOLEAN. [A]: TPDO1 0x180+id maps four 16-bit inputs (8 bytes), type 255, device type
     0x00040191, vendor 0x21. ``prefix``: extra mapping entries put before the inputs (e.g. a
     manufacturer object) to exercise decoding of objects the master does not know."""
     prefix = list(prefix)
     objs = communication(node_id, device_type=0x00040191, vendor=0x21, name="750-347")
-    objs |= tpdo(1, 0x180 + node_id, 255, prefix + [0x64010110, 0x64010210, 0x64010310, 0x64010410][
-        :4 - len(prefix)])
+    objs |= tpdo(
+        1,
+        0x180 + node_id,
+        255,
+        prefix + [0x64010110, 0x64010210, 0x64010310, 0x64010410][: 4 - len(prefix)],
+    )
     objs |= {(0x6401, 0): u8(4, "ro"), (0x6423, 0): boolean(False)}
     for ch in (1, 2, 3, 4):
         objs[(0x6401, ch)] = i16(counts[ch - 1])
@@ -542,11 +667,40 @@ def wago_750(node_id: int, *, counts: tuple[int, int, int, int] = (0, 0, 0, 0),
 
 
 PRESETS: Mapping[str, Callable[..., MockNode]] = {
-    "danfoss_dst_p92c": danfoss_dst_p92c, "wika_d20_9": wika_d20_9, "jumo_cantrans_p": jumo_cantrans_p,
-    "temposonics_e": temposonics_e, "esd_cbx_ai420": esd_cbx_ai420, "wago_750": wago_750,
+    "danfoss_dst_p92c": danfoss_dst_p92c,
+    "wika_d20_9": wika_d20_9,
+    "jumo_cantrans_p": jumo_cantrans_p,
+    "temposonics_e": temposonics_e,
+    "esd_cbx_ai420": esd_cbx_ai420,
+    "wago_750": wago_750,
 }
 
-__all__ = ["CanopenMock", "MockNode", "Obj", "SdoWrite", "PRESETS", "communication", "tpdo",
-           "danfoss_dst_p92c", "wika_d20_9", "jumo_cantrans_p", "temposonics_e", "esd_cbx_ai420",
-           "wago_750", "u8", "u16", "u32", "i16", "i32", "f32", "boolean", "string",
-           "BAR", "PASCAL", "MBAR", "PRE_OPERATIONAL", "OPERATIONAL", "STOPPED"]
+__all__ = [
+    "CanopenMock",
+    "MockNode",
+    "Obj",
+    "SdoWrite",
+    "PRESETS",
+    "communication",
+    "tpdo",
+    "danfoss_dst_p92c",
+    "wika_d20_9",
+    "jumo_cantrans_p",
+    "temposonics_e",
+    "esd_cbx_ai420",
+    "wago_750",
+    "u8",
+    "u16",
+    "u32",
+    "i16",
+    "i32",
+    "f32",
+    "boolean",
+    "string",
+    "BAR",
+    "PASCAL",
+    "MBAR",
+    "PRE_OPERATIONAL",
+    "OPERATIONAL",
+    "STOPPED",
+]

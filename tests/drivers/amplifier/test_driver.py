@@ -7,6 +7,7 @@ The pty tests use a 0.2 s read timeout: a request/response on a pty takes ~0.1 m
 three orders of magnitude of margin; the split-frame test waits for the amplifier's 500 ms timer
 once (real time, ~0.6 s).
 """
+
 from __future__ import annotations
 
 import inspect
@@ -35,14 +36,14 @@ STATUS, ERRORS, TEMP, INTERLOCK = H("03 01 01"), H("03 01 09"), H("03 01 06"), H
 TYPE, FIRMWARE, HARDWARE = H("03 01 14"), H("03 01 15"), H("03 01 17")
 NO_ERRORS, INTERLOCK_OFF = H("04 01 09 00"), H("04 01 56 00")
 # status bytes: b0 ready, b3 output, b4 50 Ω, b5 100 kΩ, b6/b7 supplies high
-ST_IDLE = H("04 01 01 c1")                # ready, both supplies high, relays open (0x0C start)
-ST_ON_100K = H("04 01 01 e9")             # + output + 100 kΩ
-ST_50 = H("04 01 01 d1")                  # ready + 50 Ω
+ST_IDLE = H("04 01 01 c1")  # ready, both supplies high, relays open (0x0C start)
+ST_ON_100K = H("04 01 01 e9")  # + output + 100 kΩ
+ST_50 = H("04 01 01 d1")  # ready + 50 Ω
 ST_100K = H("04 01 01 e1")
 # sets (4-byte request, 3-byte mirrored reply)
 OUT_ON, OUT_ON_OK = H("04 01 04 01"), H("03 01 04")
 OUT_OFF, OUT_OFF_OK = H("04 01 04 00"), H("03 01 04")
-IN50_ON, IN50_ON_OK = H("04 01 02 01"), H("03 01 02")          # the manual's example
+IN50_ON, IN50_ON_OK = H("04 01 02 01"), H("03 01 02")  # the manual's example
 IN50_OFF, IN50_OFF_OK = H("04 01 02 00"), H("03 01 02")
 IN100K_ON, IN100K_ON_OK = H("04 01 03 01"), H("03 01 03")
 IN100K_OFF, IN100K_OFF_OK = H("04 01 03 00"), H("03 01 03")
@@ -55,10 +56,30 @@ def amp(exchanges, address: int = 1):
 
 # -- the command table -----------------------------------------------------------------------
 
+
 def test_command_table_matches_the_manual_and_never_sets_the_hardware_revision():
     codes = {c.code for c in COMMANDS.values()}
-    assert codes == {0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x08, 0x09, 0x10, 0x11, 0x12, 0x13,
-                     0x14, 0x15, 0x17, 0x53, 0x54, 0x55, 0x56}
+    assert codes == {
+        0x01,
+        0x02,
+        0x03,
+        0x04,
+        0x05,
+        0x06,
+        0x08,
+        0x09,
+        0x10,
+        0x11,
+        0x12,
+        0x13,
+        0x14,
+        0x15,
+        0x17,
+        0x53,
+        0x54,
+        0x55,
+        0x56,
+    }
     assert 0x16 not in codes
     assert COMMANDS["input_50"].request_length == 4 and COMMANDS["input_50"].reply_length == 3
     assert COMMANDS["temperature"].request_length == 3 and COMMANDS["temperature"].reply_length == 4
@@ -68,14 +89,16 @@ def test_open_defaults_are_9600_baud_address_1():
     sig = inspect.signature(Amplifier.open)
     assert sig.parameters["baudrate"].default == 9600
     assert sig.parameters["address"].default == 1
-    assert sig.parameters["timeout_s"].default == DEFAULT_TIMEOUT_S > 0.5   # sees a 0xFD in one read
+    assert sig.parameters["timeout_s"].default == DEFAULT_TIMEOUT_S > 0.5  # sees a 0xFD in one read
 
 
 # -- recorded exchanges ----------------------------------------------------------------------
 
+
 def test_identify_from_type_firmware_hardware():
-    a, t = amp([(TYPE, H("04 01 14 10")), (FIRMWARE, H("04 01 15 12")),
-                (HARDWARE, H("04 01 17 21"))])
+    a, t = amp(
+        [(TYPE, H("04 01 14 10")), (FIRMWARE, H("04 01 15 12")), (HARDWARE, H("04 01 17 21"))]
+    )
     ident = a.identify()
     assert "A1230" in ident and "hardware 2.1" in ident and "firmware 1.2" in ident
     t.done()
@@ -96,18 +119,19 @@ def test_manual_example_50_ohm_input_and_temperature_query():
 
 
 def test_enable_checks_errors_and_interlock_then_reads_back_the_output_relay():
-    a, t = amp([(ERRORS, NO_ERRORS), (INTERLOCK, INTERLOCK_OFF), (OUT_ON, OUT_ON_OK),
-                (STATUS, ST_ON_100K)])
+    a, t = amp(
+        [(ERRORS, NO_ERRORS), (INTERLOCK, INTERLOCK_OFF), (OUT_ON, OUT_ON_OK), (STATUS, ST_ON_100K)]
+    )
     a.enable()
     t.done()
 
 
 def test_enable_is_refused_while_an_error_bit_is_set():
-    a, t = amp([(ERRORS, H("04 01 09 20"))])          # b5 heat-sink overtemp
+    a, t = amp([(ERRORS, H("04 01 09 20"))])  # b5 heat-sink overtemp
     with pytest.raises(InstrumentFault) as e:
         a.enable()
     assert e.value.faults == ("heatsink_overtemp",)
-    t.done()                                          # no 0x04 was written
+    t.done()  # no 0x04 was written
 
 
 def test_enable_is_refused_while_the_interlock_is_open():
@@ -119,8 +143,14 @@ def test_enable_is_refused_while_the_interlock_is_open():
 
 
 def test_enable_raises_when_the_read_back_shows_the_relay_open():
-    a, t = amp([(ERRORS, NO_ERRORS), (INTERLOCK, INTERLOCK_OFF), (OUT_ON, OUT_ON_OK),
-                (STATUS, H("04 01 01 c4"))])         # not ready, overtemp, output open
+    a, t = amp(
+        [
+            (ERRORS, NO_ERRORS),
+            (INTERLOCK, INTERLOCK_OFF),
+            (OUT_ON, OUT_ON_OK),
+            (STATUS, H("04 01 01 c4")),
+        ]
+    )  # not ready, overtemp, output open
     with pytest.raises(InstrumentFault) as e:
         a.enable()
     assert e.value.faults == ("over_temperature",)
@@ -147,14 +177,21 @@ def test_select_input_breaks_before_make_and_reads_back():
     with pytest.raises(InstrumentFault, match="did not follow"):
         a.select_input("100k")
     with pytest.raises(ValueError):
-        a.select_input("1M")          # type: ignore[arg-type]
+        a.select_input("1M")  # type: ignore[arg-type]
 
 
 def test_check_faults_names_error_bits_status_bits_and_interlock():
-    a, t = amp([(ERRORS, H("04 01 09 03")), (STATUS, H("04 01 01 c2")), (INTERLOCK, H("04 01 56 01"))])
+    a, t = amp(
+        [(ERRORS, H("04 01 09 03")), (STATUS, H("04 01 01 c2")), (INTERLOCK, H("04 01 56 01"))]
+    )
     with pytest.raises(InstrumentFault) as e:
         a.check_faults()
-    assert e.value.faults == ("short_circuit", "overcurrent_pos", "overload_shutdown", "interlock_open")
+    assert e.value.faults == (
+        "short_circuit",
+        "overcurrent_pos",
+        "overload_shutdown",
+        "interlock_open",
+    )
     t.done()
     a, t = amp([(ERRORS, NO_ERRORS), (STATUS, ST_IDLE), (INTERLOCK, INTERLOCK_OFF)])
     a.check_faults()
@@ -162,12 +199,24 @@ def test_check_faults_names_error_bits_status_bits_and_interlock():
 
 
 def test_read_state():
-    a, t = amp([(STATUS, ST_ON_100K), (ERRORS, NO_ERRORS), (TEMP, H("04 01 06 2a")),
-                (INTERLOCK, INTERLOCK_OFF)])
+    a, t = amp(
+        [
+            (STATUS, ST_ON_100K),
+            (ERRORS, NO_ERRORS),
+            (TEMP, H("04 01 06 2a")),
+            (INTERLOCK, INTERLOCK_OFF),
+        ]
+    )
     st = a.read_state()
     assert isinstance(st, AmplifierState)
-    assert (st.enabled, st.input, st.faults, st.status, st.temperature_c, st.interlock) == \
-        (True, "100k", (), 0xE9, 42, False)
+    assert (st.enabled, st.input, st.faults, st.status, st.temperature_c, st.interlock) == (
+        True,
+        "100k",
+        (),
+        0xE9,
+        42,
+        False,
+    )
     t.done()
 
 
@@ -212,7 +261,7 @@ def test_a_reply_for_another_address_is_skipped():
     a, t = amp([(STATUS, H("04 02 01 e9") + ST_IDLE)])
     assert a.status() == 0xC1 and a.skipped_frames == 1
     t.done()
-    a, t = amp([(STATUS, H("04 02 01 e9"))])           # only another amplifier answers
+    a, t = amp([(STATUS, H("04 02 01 e9"))])  # only another amplifier answers
     with pytest.raises(InstrumentTimeout):
         a.status()
 
@@ -234,6 +283,7 @@ def test_address_2_and_broadcast_address():
 
 
 # -- driver against the simulator over a pty -------------------------------------------------
+
 
 @pytest.fixture
 def sim_amp(fake_plant):
@@ -296,7 +346,7 @@ def test_sim_recovers_from_a_split_request(sim_amp):
     """The first write is split with a 0.55 s gap: the amplifier answers 0xFD, the driver
     sends the request again and gets the status."""
     sim, a, _, _ = sim_amp
-    a.transport.timeout = DEFAULT_TIMEOUT_S          # > 500 ms, so the 0xFD comes in one read
+    a.transport.timeout = DEFAULT_TIMEOUT_S  # > 500 ms, so the 0xFD comes in one read
     real_write = a.transport.write
     calls = []
 
@@ -316,10 +366,10 @@ def test_sim_recovers_from_a_split_request(sim_amp):
 
 def test_sim_late_reply_is_not_taken_for_the_next_answer(sim_amp):
     sim, a, _, _ = sim_amp
-    sim.delay_next_reply(0.3)                        # > the 0.2 s read timeout
+    sim.delay_next_reply(0.3)  # > the 0.2 s read timeout
     with pytest.raises(InstrumentTimeout):
         a.temperature_c()
-    assert a.status() & 0xC1 == 0xC1                 # not the late 04 01 06 xx
+    assert a.status() & 0xC1 == 0xC1  # not the late 04 01 06 xx
 
 
 def test_sim_dropped_and_corrupted_replies(sim_amp):
@@ -330,8 +380,8 @@ def test_sim_dropped_and_corrupted_replies(sim_amp):
     sim.corrupt_next_reply("command")
     with pytest.raises(ProtocolError):
         a.status()
-    sim.corrupt_next_reply("address")                # looks like another amplifier's answer
+    sim.corrupt_next_reply("address")  # looks like another amplifier's answer
     with pytest.raises(InstrumentTimeout):
         a.status()
-    sim.corrupt_next_reply("truncate")               # retried once
+    sim.corrupt_next_reply("truncate")  # retried once
     assert a.status() & 0xC1 == 0xC1

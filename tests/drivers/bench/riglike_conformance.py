@@ -1,5 +1,6 @@
 """Checked by a type checker (tests/drivers/bench/test_riglike.py runs mypy on this file): both rigs
 are RigLike, so a member the runner uses cannot exist on one side only."""
+
 from __future__ import annotations
 
 from drivers.bench.rig import Rig

@@ -1,4 +1,5 @@
 """The rig file, the rig factory on the built-in simulated rig, and `rig devices`."""
+
 import json
 import subprocess
 import sys
@@ -25,18 +26,31 @@ def test_builtin_rig_is_valid_and_simulated():
     assert cfg.can.sync_hz == 1000 and cfg.current_monitor is not None
     # the products' factory settings: A1230 9600 baud at address 1, Promass 247 19200 8E1 1-0-3-2
     assert (cfg.amplifier.baudrate, cfg.amplifier.address, cfg.amplifier.input) == (9600, 1, "100k")
-    assert (cfg.flowmeter.device_id, cfg.flowmeter.baudrate, cfg.flowmeter.parity,
-            cfg.flowmeter.byte_order) == (247, 19200, "E", "1-0-3-2")
+    assert (
+        cfg.flowmeter.device_id,
+        cfg.flowmeter.baudrate,
+        cfg.flowmeter.parity,
+        cfg.flowmeter.byte_order,
+    ) == (247, 19200, "E", "1-0-3-2")
     assert cfg.generator.load_ohm == float("inf")
     assert 10 <= cfg.flowmeter.poll_hz <= 20
     assert text == builtin_text()
 
 
-@pytest.mark.parametrize("edit, words", [
-    (("  max_pressure_mpa: 6.0", "  max_presure_mpa: 6.0"), ["limits.max_presure_mpa", "Extra inputs"]),
-    (("bitrate: 1000000, sync_hz: 1000", "bitrate: 1000000, sync_hz: -5"), ["can.sync_hz", "greater than 0"]),
-    (("simulated: true", "simulated: false"), ["port is 'sim'"]),
-])
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (
+            ("  max_pressure_mpa: 6.0", "  max_presure_mpa: 6.0"),
+            ["limits.max_presure_mpa", "Extra inputs"],
+        ),
+        (
+            ("bitrate: 1000000, sync_hz: 1000", "bitrate: 1000000, sync_hz: -5"),
+            ["can.sync_hz", "greater than 0"],
+        ),
+        (("simulated: true", "simulated: false"), ["port is 'sim'"]),
+    ],
+)
 def test_bad_rig_file_names_file_line_field(tmp_path, edit, words):
     f = tmp_path / "rig.yaml"
     assert edit[0] in builtin_text()
@@ -47,7 +61,7 @@ def test_bad_rig_file_names_file_line_field(tmp_path, edit, words):
     assert str(f) in msg
     for w in words:
         assert w in msg
-    if "limits" in words[0]:                             # the line of the misspelt key
+    if "limits" in words[0]:  # the line of the misspelt key
         line = 1 + f.read_text().splitlines().index("  max_presure_mpa: 6.0")
         assert f"{f}:{line}:" in msg
 
@@ -64,9 +78,11 @@ def test_malformed_and_unsafe_rig_files(tmp_path):
 
 def test_fast_mode_refused_on_real_hardware(tmp_path):
     f = tmp_path / "hw.yaml"
-    f.write_text("name: bench rig\nsimulated: false\ncan: {interface: socketcan, channel: can0}\n"
-                 "generator: {port: /dev/ttyUSB0}\namplifier: {port: /dev/ttyUSB1}\n"
-                 "flowmeter: {port: /dev/ttyUSB2}\n")
+    f.write_text(
+        "name: bench rig\nsimulated: false\ncan: {interface: socketcan, channel: can0}\n"
+        "generator: {port: /dev/ttyUSB0}\namplifier: {port: /dev/ttyUSB1}\n"
+        "flowmeter: {port: /dev/ttyUSB2}\n"
+    )
     cfg, _, _ = load_rig(f)
     assert not cfg.simulated and cfg.simulation is None
     with pytest.raises(RigFileError, match="--fast"):
@@ -106,7 +122,7 @@ def test_simulated_rig_acquires_every_channel_on_one_clock():
         i = b["i_coil"].value[b["i_coil"].t_s > b["i_coil"].t_s[0] + 0.1]
         assert 0.5 < np.ptp(i) < 5.0
         fl = b["flow"]
-        rate = (len(fl) - 1) / (fl.t_s[-1] - fl.t_s[0])        # polled at 15 Hz of rig time
+        rate = (len(fl) - 1) / (fl.t_s[-1] - fl.t_s[0])  # polled at 15 Hz of rig time
         assert fl.valid.any() and 10 <= rate <= 20
         # pressures near the accumulator pre-charge; the pump raises the high side
         assert 0.3e6 < np.nanmean(b["p_acc"].value) < 0.5e6
@@ -153,7 +169,7 @@ def test_amplifier_fault_is_reported_and_safe_state_still_runs(fast):
                 err = e
             time.sleep(0.02)
         assert err is not None and "over" in str(err).lower()
-        errors = rig.safe_state()                       # generator off even with the fault
+        errors = rig.safe_state()  # generator off even with the fault
         assert rig.sim["generator"].state.output_on is False
         assert rig.sim["amplifier"].enabled is False
         assert errors.generator_off_s is not None and errors.standby_s is not None
@@ -161,20 +177,21 @@ def test_amplifier_fault_is_reported_and_safe_state_still_runs(fast):
 
 def test_real_time_simulation_runs_in_its_own_process_and_ends_with_the_rig():
     import os
+
     with Rig.open() as rig:
         host = rig._host
         assert rig.separate_simulation and host.pid != os.getpid() and running(host.pid)
         rig.start()
         b = collect(rig, 0.6)
         rig.check()
-        for ch in ("p_h", "x_L", "i_coil"):        # CAN through the simulated bench's socketcand
+        for ch in ("p_h", "x_L", "i_coil"):  # CAN through the simulated bench's socketcand
             assert b[ch].valid.sum() > 300, ch
         # what a person does, through the control pipe: the plant in the other process changes
         rig.set_load(3.5)
         assert rig.plant.conditions.load_kg == 3.5
         assert rig.plant.inputs.output_on is False
         with pytest.raises(ValueError, match="outside 0..1000 kg"):
-            rig.set_load(-1.0)                     # the plant's own error, raised here
+            rig.set_load(-1.0)  # the plant's own error, raised here
         pid = host.pid
     deadline = time.monotonic() + 5
     while running(pid) and time.monotonic() < deadline:
@@ -201,22 +218,32 @@ def test_bad_plant_parameters_in_the_separate_process_name_the_rig_file(tmp_path
 
 
 def test_rig_devices_cli():
-    r = subprocess.run([sys.executable, "-m", "rig", "devices", "--json"], capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "rig", "devices", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["rig"]["simulated"] and d["can"]["bus_load"] < 0.8
     assert "33511B" in d["generator"]["identity"]
     assert set(d["can"]["nodes"]) == {"0x11", "0x12", "0x13", "0x14", "0x20", "0x30"}
-    r = subprocess.run([sys.executable, "-m", "rig", "devices"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "rig", "devices"], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0 and "CAN bus" in r.stdout and "Pa" in r.stdout
 
 
 def test_rig_devices_bad_rig_file(tmp_path):
     f = tmp_path / "r.yaml"
     f.write_text("name: x\nfoo: 1\n")
-    r = subprocess.run([sys.executable, "-m", "rig", "devices", "--rig", str(f)], capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "rig", "devices", "--rig", str(f)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr and "r.yaml" in r.stderr
 
 
@@ -243,16 +270,16 @@ def test_safe_state_completes_over_a_bad_reply_and_is_timed(fault):
         assert gen.state.output_on is False and amp.enabled is False
         assert rep.generator_off_s is not None and rep.standby_s is not None
         assert 0 <= rep.generator_off_s <= rep.standby_s
-        assert rep.attempts > 2                       # a retry was needed and made
+        assert rep.attempts > 2  # a retry was needed and made
         assert rep.by_hand == ()
 
 
 def test_safe_state_that_cannot_complete_says_what_to_do_by_hand():
     with Rig.open(paced=True) as rig:
         rig.start()
-        rig.sim["amplifier"].drop_replies(100)         # the amplifier stopped answering
+        rig.sim["amplifier"].drop_replies(100)  # the amplifier stopped answering
         rep = rig.safe_state()
         assert not rep.ok and rep.standby_s is None and rep.generator_off_s is not None
         assert "amplifier standby failed after 3 attempts" in rep.errors[0]
         assert len(rep.by_hand) == 1 and "amplifier" in rep.by_hand[0]
-        rig.sim["amplifier"].drop_replies(-100)        # (the close below stays quick)
+        rig.sim["amplifier"].drop_replies(-100)  # (the close below stays quick)

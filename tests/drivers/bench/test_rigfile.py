@@ -1,6 +1,7 @@
 """The rig file's reading (drivers/bench/rigfile.py, through model/yamlsafe.py): bad input is one
 RigFileError naming the file, the line and the field; NaN and inf are refused wherever a number
 goes, except `generator.load_ohm: .inf`, which the product's documentation uses."""
+
 from __future__ import annotations
 
 import math
@@ -33,14 +34,21 @@ def line(text: str, needle: str) -> int:
     return next(i for i, ln in enumerate(text.splitlines(), 1) if needle in ln)
 
 
-@pytest.mark.parametrize("old, new, field", [
-    ("max_vpp_v: 10.0", "max_vpp_v: .nan", "limits.max_vpp_v"),
-    ("max_load_kg: 25", "max_load_kg: .inf", "limits.max_load_kg"),
-    ("seed: 0", "seed: 1.0e+400", "simulation.seed"),
-    ("flow_noise_lpm: 0.005", "flow_noise_lpm: -.inf", "simulation.flow_noise_lpm"),
-    ("max_output_v: 10}", "max_output_v: .inf}", "generator.max_output_v"),
-    ("max_output_v: 10}", "max_output_v: 10, load_ohm: .nan}", "generator.load_ohm"),  # inf only
-])
+@pytest.mark.parametrize(
+    "old, new, field",
+    [
+        ("max_vpp_v: 10.0", "max_vpp_v: .nan", "limits.max_vpp_v"),
+        ("max_load_kg: 25", "max_load_kg: .inf", "limits.max_load_kg"),
+        ("seed: 0", "seed: 1.0e+400", "simulation.seed"),
+        ("flow_noise_lpm: 0.005", "flow_noise_lpm: -.inf", "simulation.flow_noise_lpm"),
+        ("max_output_v: 10}", "max_output_v: .inf}", "generator.max_output_v"),
+        (
+            "max_output_v: 10}",
+            "max_output_v: 10, load_ohm: .nan}",
+            "generator.load_ohm",
+        ),  # inf only
+    ],
+)
 def test_non_finite_numbers_refused(tmp_path, old, new, field):
     text = edit(old, new)
     msg, f = refused(tmp_path, text)

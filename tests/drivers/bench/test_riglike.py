@@ -1,6 +1,7 @@
 """Every rig the runner can be given conforms to drivers.bench.riglike.RigLike: the real Rig and the
 tests' fake, member by member and parameter by parameter (a method the runner calls cannot exist
 on one side only)."""
+
 from __future__ import annotations
 
 import inspect
@@ -32,8 +33,11 @@ def test_the_protocol_names_what_the_runner_calls():
 
     import rig
     from rig.run import runner
+
     src = inspect.getsource(runner)
-    modules = {m.name for m in pkgutil.iter_modules(rig.__path__)}     # rig.session, rig.live.residuals, ...
+    modules = {
+        m.name for m in pkgutil.iter_modules(rig.__path__)
+    }  # rig.session, rig.live.residuals, ...
     called = set(re.findall(r"\brig\.([a-z_]+)\b", src)) - modules
     missing = {n for n in called if n not in METHODS and n not in ATTRS}
     assert not missing, f"the runner uses rig members outside RigLike: {sorted(missing)}"
@@ -54,9 +58,22 @@ def test_a_type_checker_agrees(tmp_path):
     import subprocess
     import sys
     from pathlib import Path
+
     root = Path(__file__).resolve().parents[3]
-    r = subprocess.run([sys.executable, "-m", "mypy", "--follow-imports=silent",
-                        "--ignore-missing-imports", "--cache-dir", str(tmp_path / "cache"),
-                        "tests/drivers/bench/riglike_conformance.py"], cwd=root, capture_output=True,
-                       text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mypy",
+            "--follow-imports=silent",
+            "--ignore-missing-imports",
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "tests/drivers/bench/riglike_conformance.py",
+        ],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stdout + r.stderr

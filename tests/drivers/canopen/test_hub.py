@@ -1,5 +1,6 @@
 """The simulated CAN wire (drivers/canopen/sim/hub.py): hub order, SYNC windows, python-can and canopen
 clients over the socketcand server, the exact wire text, disconnects and shutdown."""
+
 from __future__ import annotations
 
 import socket
@@ -57,7 +58,9 @@ def recv_n(bus: can.BusABC, n: int, deadline_s: float = DEADLINE_S) -> list[can.
     return out
 
 
-def port_recv_n(port: Port, n: int, deadline_s: float = DEADLINE_S) -> list[tuple[can.Message, int]]:
+def port_recv_n(
+    port: Port, n: int, deadline_s: float = DEADLINE_S
+) -> list[tuple[can.Message, int]]:
     out: list[tuple[can.Message, int]] = []
     end = time.monotonic() + deadline_s
     while len(out) < n and time.monotonic() < end:
@@ -80,13 +83,25 @@ def frames_of(sender: int, n: int) -> list[can.Message]:
         if kind == 0 and sender == 1:
             out.append(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
         elif kind in (0, 1):
-            out.append(can.Message(arbitration_id=0x100 * sender + 1, is_extended_id=False,
-                                   data=struct.pack("<HHI", i, sender, 0xA5A5A5A5)))
+            out.append(
+                can.Message(
+                    arbitration_id=0x100 * sender + 1,
+                    is_extended_id=False,
+                    data=struct.pack("<HHI", i, sender, 0xA5A5A5A5),
+                )
+            )
         elif kind == 2:
-            out.append(can.Message(arbitration_id=0x1ABC0000 + sender, is_extended_id=True,
-                                   data=struct.pack("<H", i)))
+            out.append(
+                can.Message(
+                    arbitration_id=0x1ABC0000 + sender,
+                    is_extended_id=True,
+                    data=struct.pack("<H", i),
+                )
+            )
         else:
-            out.append(can.Message(arbitration_id=0x100 * sender + 2, data=b"", is_extended_id=False))
+            out.append(
+                can.Message(arbitration_id=0x100 * sender + 2, data=b"", is_extended_id=False)
+            )
     return out
 
 
@@ -99,11 +114,11 @@ def sender_of(m: can.Message) -> int:
 # ------------------------------------------------------------------------------------ ordering
 def test_every_frame_reaches_every_other_client_in_one_bus_order(hub_server, buses):
     hub, server = hub_server
-    a, b = pc_client(server, buses), pc_client(server, buses)   # socketcand clients 1 and 2
-    h = HubBus(hub, "inproc")                                   # in-process client 3
+    a, b = pc_client(server, buses), pc_client(server, buses)  # socketcand clients 1 and 2
+    h = HubBus(hub, "inproc")  # in-process client 3
     buses.append(h)
-    observer = hub.attach("observer")               # sends nothing, so sees the whole bus order
-    n = 200                                           # frames per sender
+    observer = hub.attach("observer")  # sends nothing, so sees the whole bus order
+    n = 200  # frames per sender
     plan = {1: (a, frames_of(1, n)), 2: (b, frames_of(2, n)), 3: (h, frames_of(3, n))}
     t0 = time.time()
 
@@ -111,7 +126,7 @@ def test_every_frame_reaches_every_other_client_in_one_bus_order(hub_server, bus
         for m in msgs:
             bus.send(m)
 
-    threads = [threading.Thread(target=run, args=p) for p in plan.values()]   # concurrently
+    threads = [threading.Thread(target=run, args=p) for p in plan.values()]  # concurrently
     for t in threads:
         t.start()
     for t in threads:
@@ -120,7 +135,7 @@ def test_every_frame_reaches_every_other_client_in_one_bus_order(hub_server, bus
     got = {1: recv_n(a, 2 * n), 2: recv_n(b, 2 * n), 3: recv_n(h, 2 * n)}
     t1 = time.time()
     assert len(bus_order) == 3 * n
-    for s, (_, msgs) in plan.items():               # each sender's frames in its send order
+    for s, (_, msgs) in plan.items():  # each sender's frames in its send order
         assert [key(m) for m in bus_order if sender_of(m) == s] == [key(m) for m in msgs]
 
     for s, msgs in got.items():
@@ -132,13 +147,13 @@ def test_every_frame_reaches_every_other_client_in_one_bus_order(hub_server, bus
         # to the microsecond, hence the 1 µs margin
         assert t0 - 1e-6 <= ts[0] and ts[-1] <= t1 + 1e-6
         assert all(m.dlc == len(m.data) for m in msgs)
-    for s in (2, 3):                                 # a SYNC with no data, from a socketcand client
+    for s in (2, 3):  # a SYNC with no data, from a socketcand client
         assert sum(m.arbitration_id == 0x80 and m.dlc == 0 for m in got[s]) == n // 4
-    for s in (1, 2):                                 # DLC 0, 8 bytes, extended id, to socketcand clients
+    for s in (1, 2):  # DLC 0, 8 bytes, extended id, to socketcand clients
         assert any(m.dlc == 0 and sender_of(m) == 3 for m in got[s])
         assert any(m.dlc == 8 for m in got[s]) and any(m.is_extended_id for m in got[s])
     assert hub.sync_count == n // 4
-    assert a.recv(QUIET_S) is None and h.recv(QUIET_S) is None        # nothing more, no echo
+    assert a.recv(QUIET_S) is None and h.recv(QUIET_S) is None  # nothing more, no echo
 
 
 # ---------------------------------------------------------------------------------- SYNC window
@@ -157,24 +172,28 @@ def test_unless_sync_after_and_sync_count_in_callbacks():
         master = hub.attach("master")
         sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
         assert master.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
-        assert master.send(sync)                                               # SYNC 1
+        assert master.send(sync)  # SYNC 1
         # an extended id 0x80 is not a SYNC
         assert master.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=True))
         assert hub.sync_count == 1
         # the reply to SYNC 1 goes out while SYNC 1 is the latest ...
-        assert node.send(can.Message(arbitration_id=0x181, data=b"\x11", is_extended_id=False),
-                         unless_sync_after=1)
+        assert node.send(
+            can.Message(arbitration_id=0x181, data=b"\x11", is_extended_id=False),
+            unless_sync_after=1,
+        )
         r = master.recv(1.0)
         assert r is not None and r[1] == 1
-        assert master.send(sync)                                               # SYNC 2
+        assert master.send(sync)  # SYNC 2
         # ... and is refused once SYNC 2 is on the bus (a late reply to SYNC 1)
         late = can.Message(arbitration_id=0x181, data=b"\x12", is_extended_id=False)
         assert not node.send(late, unless_sync_after=1)
-        assert node.send(can.Message(arbitration_id=0x181, data=b"\x13", is_extended_id=False),
-                         unless_sync_after=2)
+        assert node.send(
+            can.Message(arbitration_id=0x181, data=b"\x13", is_extended_id=False),
+            unless_sync_after=2,
+        )
         assert master.send(can.Message(arbitration_id=0x124, data=b"", is_extended_id=False))
         r = master.recv(1.0)
-        assert r is not None and bytes(r[0].data) == b"\x13" and r[1] == 2     # not b"\x12"
+        assert r is not None and bytes(r[0].data) == b"\x13" and r[1] == 2  # not b"\x12"
         assert master.recv(QUIET_S) is None
         assert got.wait(DEADLINE_S)
         # sync_count includes the frame itself when it is a SYNC
@@ -192,16 +211,21 @@ def test_unless_sync_after_and_sync_count_in_callbacks():
 def test_callback_answers_each_sync_within_its_window():
     hub = CanHub()
     try:
+
         def answer(msg: can.Message, k: int) -> None:
             if msg.arbitration_id == 0x80:
-                responder.send(can.Message(arbitration_id=0x185, data=struct.pack("<I", k),
-                                           is_extended_id=False), unless_sync_after=k)
+                responder.send(
+                    can.Message(
+                        arbitration_id=0x185, data=struct.pack("<I", k), is_extended_id=False
+                    ),
+                    unless_sync_after=k,
+                )
 
         responder = hub.attach("responder", answer)
         master = hub.attach("master")
         for k in range(1, 51):
             master.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
-            r = master.recv(DEADLINE_S)                 # wait for the reply: never late
+            r = master.recv(DEADLINE_S)  # wait for the reply: never late
             assert r is not None and struct.unpack("<I", r[0].data)[0] == k and r[1] == k
     finally:
         hub.close()
@@ -213,11 +237,13 @@ def test_bad_frames_are_refused():
         p = hub.attach("p")
         with pytest.raises(ValueError):
             hub.attach("p")
-        bad = [can.Message(arbitration_id=0x800, is_extended_id=False, data=b""),
-               can.Message(arbitration_id=0x20000000, is_extended_id=True, data=b"", check=False),
-               can.Message(arbitration_id=0x1, is_extended_id=False, data=bytes(12), is_fd=True),
-               can.Message(arbitration_id=0x1, is_extended_id=False, data=bytes(9), check=False),
-               can.Message(arbitration_id=0x1, is_extended_id=False, is_error_frame=True)]
+        bad = [
+            can.Message(arbitration_id=0x800, is_extended_id=False, data=b""),
+            can.Message(arbitration_id=0x20000000, is_extended_id=True, data=b"", check=False),
+            can.Message(arbitration_id=0x1, is_extended_id=False, data=bytes(12), is_fd=True),
+            can.Message(arbitration_id=0x1, is_extended_id=False, data=bytes(9), check=False),
+            can.Message(arbitration_id=0x1, is_extended_id=False, is_error_frame=True),
+        ]
         for m in bad:
             with pytest.raises(can.CanOperationError):
                 p.send(m)
@@ -232,9 +258,11 @@ def test_bad_frames_are_refused():
 # -------------------------------------------------------------------------------------- canopen
 def small_od() -> odm.ObjectDictionary:
     od = odm.ObjectDictionary()
-    for index, name, access, default in [(0x1000, "Device type", "ro", 0x00000194),
-                                         (0x1017, "Producer heartbeat time", "rw", 20),
-                                         (0x2000, "Setting", "rw", 0)]:
+    for index, name, access, default in [
+        (0x1000, "Device type", "ro", 0x00000194),
+        (0x1017, "Producer heartbeat time", "rw", 20),
+        (0x2000, "Setting", "rw", 0),
+    ]:
         v = odm.ODVariable(name, index)
         v.data_type = odm.UNSIGNED16 if index == 0x1017 else odm.UNSIGNED32
         v.access_type = access
@@ -246,7 +274,7 @@ def small_od() -> odm.ObjectDictionary:
 def test_canopen_remote_node_through_socketcand_talks_to_local_node(hub_server):
     hub, server = hub_server
     sim = canopen.Network(HubBus(hub, "sim"))
-    sim.NOTIFIER_CYCLE = 0.1                         # fast disconnect (NOTES.md: ~0.9 s otherwise)
+    sim.NOTIFIER_CYCLE = 0.1  # fast disconnect (NOTES.md: ~0.9 s otherwise)
     sim.connect()
     master = canopen.Network()
     master.NOTIFIER_CYCLE = 0.1
@@ -263,11 +291,13 @@ def test_canopen_remote_node_through_socketcand_talks_to_local_node(hub_server):
         # INITIALISING -> PRE-OPERATIONAL starts the node's 20 ms heartbeat (0x1017)
         local.nmt.state = "PRE-OPERATIONAL"
         assert remote.nmt.wait_for_heartbeat(timeout=DEADLINE_S) == "PRE-OPERATIONAL"
-        remote.nmt.state = "OPERATIONAL"             # NMT start over socketcand
+        remote.nmt.state = "OPERATIONAL"  # NMT start over socketcand
         end = time.monotonic() + DEADLINE_S
         state = ""
         while state != "OPERATIONAL" and time.monotonic() < end:
-            state = remote.nmt.wait_for_heartbeat(timeout=DEADLINE_S)   # one old one may be in flight
+            state = remote.nmt.wait_for_heartbeat(
+                timeout=DEADLINE_S
+            )  # one old one may be in flight
         assert state == "OPERATIONAL" and local.nmt.state == "OPERATIONAL"
     finally:
         local.nmt.stop_heartbeat()
@@ -301,7 +331,7 @@ def test_exact_wire_text(hub_server):
     inproc = hub.attach("inproc")
     with socket.create_connection(server.address, timeout=DEADLINE_S) as s:
         expect(s, "< hi >")
-        s.sendall(b"< echo >")                       # no bus open yet: socketcand does not echo here
+        s.sendall(b"< echo >")  # no bus open yet: socketcand does not echo here
         expect(s, "< error unknown command >")
         s.sendall(b"< open meha >")
         expect(s, "< ok >")
@@ -312,31 +342,38 @@ def test_exact_wire_text(hub_server):
         s.sendall(b"< rawmode >")
         expect(s, "< ok >")
         sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
-        ext = can.Message(arbitration_id=0x1ABCDEF, data=bytes([0x01, 0xAB, 0xFF]), is_extended_id=True)
+        ext = can.Message(
+            arbitration_id=0x1ABCDEF, data=bytes([0x01, 0xAB, 0xFF]), is_extended_id=True
+        )
         inproc.send(sync)
         inproc.send(ext)
-        lines = (f"< frame 080 {stamp_text(sync.timestamp)}  >"
-                 f"< frame 01ABCDEF {stamp_text(ext.timestamp)} 01ABFF >")
+        lines = (
+            f"< frame 080 {stamp_text(sync.timestamp)}  >"
+            f"< frame 01ABCDEF {stamp_text(ext.timestamp)} 01ABFF >"
+        )
         expect(s, lines)
         # a client's frames: hex in any case, unpadded bytes, 8-digit id = extended; DLC 0
         s.sendall(b"< send 1aBcDeF0 3 1 a FF >< send 123 0 >")
-        s.sendall(b"< send 123 2 1 >")               # malformed (LEN 2, one byte): ignored, no reply
-        s.sendall(b"< send 800 0 >")                 # an 11-bit id out of range: ignored
+        s.sendall(b"< send 123 2 1 >")  # malformed (LEN 2, one byte): ignored, no reply
+        s.sendall(b"< send 800 0 >")  # an 11-bit id out of range: ignored
         s.sendall(b"<echo>")
-        expect(s, "< echo >")                        # nothing else came back: no own frames
+        expect(s, "< echo >")  # nothing else came back: no own frames
         got = port_recv_n(inproc, 2)
-        assert [key(m) for m, _ in got] == [(0x1ABCDEF0, True, b"\x01\x0a\xff"), (0x123, False, b"")]
+        assert [key(m) for m, _ in got] == [
+            (0x1ABCDEF0, True, b"\x01\x0a\xff"),
+            (0x123, False, b""),
+        ]
         assert inproc.recv(QUIET_S) is None
         s.sendall(b"< bcmmode >")
         expect(s, "< ok >")
-        inproc.send(sync)                            # BCM mode without subscriptions: not sent
+        inproc.send(sync)  # BCM mode without subscriptions: not sent
         s.sendall(b"< echo >")
         expect(s, "< echo >")
     with socket.create_connection(server.address, timeout=DEADLINE_S) as s:
         expect(s, "< hi >")
         s.sendall(b"< open can0 >")
         expect(s, "< error could not open bus >")
-        assert read_exact(s, 1) == b""               # and the connection is closed
+        assert read_exact(s, 1) == b""  # and the connection is closed
 
 
 # --------------------------------------------------------------------- disconnects and shutdown
@@ -361,14 +398,14 @@ def test_abrupt_disconnect_and_garbage_close_only_that_client(hub_server, buses)
         s.sendall(b"< rawmode >")
         expect(s, "< ok >")
         assert wait_until(lambda: server.client_count == 3)
-        if payload is None:                          # reset, not a clean close
+        if payload is None:  # reset, not a clean close
             s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
         else:
             s.sendall(payload)
-            assert read_exact(s, 1) == b""           # the server hung up on it
+            assert read_exact(s, 1) == b""  # the server hung up on it
         s.close()
         assert wait_until(lambda: server.client_count == 2)
-        assert len(hub.stats()["ports"]) == 3        # a, b, inproc
+        assert len(hub.stats()["ports"]) == 3  # a, b, inproc
         a.send(can.Message(arbitration_id=0x111, data=b"\x01", is_extended_id=False))
         # a's frame crosses TCP: wait until it is on the hub before inproc sends
         assert [key(m) for m, _ in port_recv_n(inproc, 1)] == [(0x111, False, b"\x01")]
@@ -390,7 +427,7 @@ def test_close_stops_every_thread_promptly():
     hub.attach("queue")
     inproc = HubBus(hub)
     inproc.send(can.Message(arbitration_id=0x1, data=b"", is_extended_id=False))
-    assert len(set(threading.enumerate()) - before) >= 5       # accept, 2 x (rx, tx), callback
+    assert len(set(threading.enumerate()) - before) >= 5  # accept, 2 x (rx, tx), callback
     t0 = time.monotonic()
     server.close()
     hub.close()
@@ -399,13 +436,14 @@ def test_close_stops_every_thread_promptly():
     # did not would hold close() for its full join bound (0.5 s each, 5 threads): 2 s tells the two
     # apart on a busy machine
     assert elapsed < 2.0
-    assert wait_until(lambda: set(threading.enumerate()) <= before, 1.0), \
-        [t.name for t in set(threading.enumerate()) - before]
-    server.close()                                   # idempotent
+    assert wait_until(lambda: set(threading.enumerate()) <= before, 1.0), [
+        t.name for t in set(threading.enumerate()) - before
+    ]
+    server.close()  # idempotent
     hub.close()
     with pytest.raises(OSError):
         socket.create_connection(server.address, timeout=0.5)
-    with pytest.raises(can.CanOperationError):      # a bus whose hub is gone says so
+    with pytest.raises(can.CanOperationError):  # a bus whose hub is gone says so
         inproc.recv(None)
     inproc.shutdown()
     client.shutdown()
@@ -417,8 +455,12 @@ def test_context_manager_and_kwargs():
     with SocketcandServer(hub, bus_name="rig") as server:
         host, port = server.address
         assert host == "127.0.0.1" and port > 0
-        assert server.python_can_kwargs() == {"interface": "socketcand", "channel": "rig",
-                                               "host": "127.0.0.1", "port": port}
+        assert server.python_can_kwargs() == {
+            "interface": "socketcand",
+            "channel": "rig",
+            "host": "127.0.0.1",
+            "port": port,
+        }
         with HubBus(hub, "x") as bus:
             assert "rig" in bus.channel_info and "x" in bus.channel_info
     assert server.client_count == 0
@@ -432,8 +474,13 @@ def test_6000_frames_through_the_server_arrive_complete_and_in_order(hub_server,
     src = hub.attach("source")
     n = 6000
     for i in range(n):
-        src.send(can.Message(arbitration_id=0x180 + (i % 8), is_extended_id=False,
-                             data=struct.pack("<IHBB", i, i & 0xFFFF, 0, 0)))
+        src.send(
+            can.Message(
+                arbitration_id=0x180 + (i % 8),
+                is_extended_id=False,
+                data=struct.pack("<IHBB", i, i & 0xFFFF, 0, 0),
+            )
+        )
     # no speed assertion, only loss and order: ~0.1 s measured; 10 s is reached only on failure
     got = recv_n(client, n, deadline_s=10.0)
     assert len(got) == n
@@ -446,14 +493,17 @@ def test_a_bus_that_only_sends_queues_nothing():
     """The rig's SYNC bus only sends: its port must not hold the bus's frames (it held every one,
     ~110 MB a minute, found by the soak)."""
     from drivers.canopen.sim.hub import CanHub, HubBus
+
     hub = CanHub()
     sender, listener, quiet = HubBus(hub, "a"), HubBus(hub, "b"), HubBus(hub, "sync", listen=False)
     try:
         for k in range(100):
-            sender.send(can.Message(arbitration_id=0x181, data=bytes([k % 256]), is_extended_id=False))
+            sender.send(
+                can.Message(arbitration_id=0x181, data=bytes([k % 256]), is_extended_id=False)
+            )
         quiet.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
         assert quiet.port.queued == 0
-        assert listener.port.queued == 101              # the others still see every frame
+        assert listener.port.queued == 101  # the others still see every frame
     finally:
         for b in (sender, listener, quiet):
             b.shutdown()

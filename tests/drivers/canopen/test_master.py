@@ -1,5 +1,6 @@
 """Bus load, the SYNC producer and the time base (drivers/canopen/master.py). The master against the
 simulated products: tests/drivers/canopen/test_master_on_hub.py."""
+
 from __future__ import annotations
 
 import itertools
@@ -10,8 +11,16 @@ import canopen
 import numpy as np
 import pytest
 
-from drivers.canopen.master import (BusLoadError, CanMaster, SyncProducer, TimeBase, bus_load,
-                            check_bus_load, frame_bits, rig_frames)
+from drivers.canopen.master import (
+    BusLoadError,
+    CanMaster,
+    SyncProducer,
+    TimeBase,
+    bus_load,
+    check_bus_load,
+    frame_bits,
+    rig_frames,
+)
 from drivers.canopen.sensors import PositionSensor, PressureTransducer
 from drivers.core.clock import VirtualClock, WallClock
 
@@ -27,7 +36,7 @@ def test_frame_bits_closed_form():
     # 34 + 8n stuffable bits, 13 fixed, floor((33 + 8n)/4) worst-case stuff bits = 55 + 10 n
     for n in range(9):
         assert frame_bits(n) == 55 + 10 * n
-    assert frame_bits(8) == 135                     # the textbook worst case for 8 bytes
+    assert frame_bits(8) == 135  # the textbook worst case for 8 bytes
     with pytest.raises(ValueError):
         frame_bits(9)
 
@@ -51,7 +60,7 @@ def test_bus_load_refused_above_80_percent_with_what_to_change():
     msg = str(e.value)
     assert e.value.load == pytest.approx((2000 * 560 + 3250) / 1e6)
     assert "112.3%" in msg and "80%" in msg
-    assert "SYNC rate to at most 1422 Hz" in msg          # (0.8e6 - 3250) / 560 = 1422.8
+    assert "SYNC rate to at most 1422 Hz" in msg  # (0.8e6 - 3250) / 560 = 1422.8
     assert "bitrate" in msg
     # just below the limit passes and returns the load
     assert check_bus_load(1_000_000, 1422.0, [4, 4, 4, 4, 6], [0.1] * 5, sync_counter=True) < 0.8
@@ -61,13 +70,21 @@ def test_bus_load_refused_above_80_percent_with_what_to_change():
 
 
 def test_connect_refuses_overload_before_touching_the_bus():
-    net = canopen.Network()                       # not even connected: the check comes first
-    sensors = [PressureTransducer(net, 0x11 + i, ch) for i, ch in enumerate(("p_ch", "p_h", "p_l", "p_acc"))]
+    net = canopen.Network()  # not even connected: the check comes first
+    sensors = [
+        PressureTransducer(net, 0x11 + i, ch)
+        for i, ch in enumerate(("p_ch", "p_h", "p_l", "p_acc"))
+    ]
     sensors.append(PositionSensor(net, 0x20))
     # 5 nodes at 3 kHz even with 1-byte TPDOs (the least before their mappings are read):
     # 3000 * (55 + 5 * 65) bits = 114 % of 1 Mbit/s
-    master = CanMaster(net, WallClock(), sensors, sync_bus=can.Bus(interface="virtual", channel=channel()),
-                       sync_rate_hz=3000.0)
+    master = CanMaster(
+        net,
+        WallClock(),
+        sensors,
+        sync_bus=can.Bus(interface="virtual", channel=channel()),
+        sync_rate_hz=3000.0,
+    )
     with pytest.raises(BusLoadError, match="exceeds the 80% limit"):
         master.connect()
 
@@ -118,11 +135,11 @@ def test_sync_virtual_clock_is_lock_step_and_exact():
         n = sp.sent
         assert n >= 500
         t = np.array([sp.sent_time(j) for j in range(n)])
-        np.testing.assert_array_equal(t, sp.t0 + np.arange(n) * 1e-3)     # t_k = t0 + k T exactly
-        assert seen[:n] == list(t)                    # the plant is asked for t_k before SYNC k
+        np.testing.assert_array_equal(t, sp.t0 + np.arange(n) * 1e-3)  # t_k = t0 + k T exactly
+        assert seen[:n] == list(t)  # the plant is asked for t_k before SYNC k
         assert clock.now() == pytest.approx(t[-1])
         time.sleep(0.05)
-        assert len(rx.got) == n and all(d == b"" for d, _ in rx.got)       # DLC 0: no counter
+        assert len(rx.got) == n and all(d == b"" for d, _ in rx.got)  # DLC 0: no counter
     finally:
         tx.shutdown(), rx.close()
 
@@ -137,7 +154,7 @@ def test_sync_counter_when_asked():
         while len(rx.got) < 245 and time.monotonic() < deadline:
             time.sleep(0.01)
         sp.stop()
-        assert [d[0] for d, _ in rx.got[:3]] == [1, 2, 3]          # CiA 301 counter 1..240
+        assert [d[0] for d, _ in rx.got[:3]] == [1, 2, 3]  # CiA 301 counter 1..240
         assert rx.got[240][0][0] == 1
     finally:
         tx.shutdown(), rx.close()
@@ -184,11 +201,11 @@ def test_sync_catches_up_after_a_stall_without_skipping_or_bursting():
         stamps = np.array([ts for _, ts in rx.got])
         gaps = np.diff(stamps)
         assert sp.skipped == 0
-        assert gaps.max() > 0.05                                # the stall is in the stamps ...
+        assert gaps.max() > 0.05  # the stall is in the stamps ...
         # ... and made up at >= 0.2 T between SYNCs (0.05 ms slack for the clock read and the
         # virtual bus's own stamping)
         assert gaps.min() > 0.15e-3
-        assert sp.on_time < sp.sent                            # the caught-up SYNCs were late
+        assert sp.on_time < sp.sent  # the caught-up SYNCs were late
     finally:
         bus.shutdown(), rx.close()
 
@@ -220,10 +237,10 @@ def test_sync_periodic_timer_uses_python_can_send_periodic():
         sp.start()
         time.sleep(0.3)
         sp.stop()
-        time.sleep(0.05)                                        # (a frame in the notifier)
+        time.sleep(0.05)  # (a frame in the notifier)
         n = len(rx.got)
         time.sleep(0.1)
-        assert len(rx.got) == n                                 # stopped
+        assert len(rx.got) == n  # stopped
         # python-can's periodic task on the virtual bus (a thread): about 150 in 0.3 s at 500 Hz;
         # a loaded machine may delay its thread, so only a third is required
         assert n >= 50 and all(d == b"" for d, _ in rx.got)
@@ -243,7 +260,7 @@ def test_timebase_host_and_estimated_offsets():
     est = TimeBase(clock, "estimate")
     for delay in (500e-6, 50e-6, 200e-6):
         est.observe(time.time() - 1000.0 - delay)
-    assert est.offset_s == pytest.approx(1000.0 + 50e-6, abs=1e-4)    # the smallest delay wins
+    assert est.offset_s == pytest.approx(1000.0 + 50e-6, abs=1e-4)  # the smallest delay wins
     assert est.rig_time(time.time() - 1000.0) == pytest.approx(clock.now(), abs=2e-3)
     with pytest.raises(ValueError):
         TimeBase(clock, "boot")

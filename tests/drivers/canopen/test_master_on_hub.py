@@ -5,6 +5,7 @@ every channel on the SYNC, EMCY policies, faults, SYNC counter, and interface ti
 The sampler is a closed form of t, so each sample can be checked against the value at its
 stamp; the products' own quantisation sets the tolerances.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,21 +25,35 @@ from drivers.bench.simulated import frame_rig_time
 from drivers.canopen.sim.products import RIG_NODE_IDS, Sensing, build_rig_nodes
 from drivers.canopen.sim.hub import CanHub, HubBus
 
-F = 50.0                                             # Hz of the closed-form signals
+F = 50.0  # Hz of the closed-form signals
 
 
 def truth(t: float) -> dict[str, float]:
     w = 2 * math.pi * F * t
-    return {"p_ch": 2e5 + 1e5 * math.sin(w), "p_h": 3e5 + 1e5 * math.cos(w),
-            "p_l": 1.5e5 + 5e4 * math.sin(w), "p_acc": 4e5 + 1e3 * math.sin(w),
-            "x_L": 0.01 * math.sin(w), "v_L": 0.01 * 2 * math.pi * F * math.cos(w),
-            "i": 2.0 * math.sin(w), "U": 20.0 * math.cos(w)}
+    return {
+        "p_ch": 2e5 + 1e5 * math.sin(w),
+        "p_h": 3e5 + 1e5 * math.cos(w),
+        "p_l": 1.5e5 + 5e4 * math.sin(w),
+        "p_acc": 4e5 + 1e3 * math.sin(w),
+        "x_L": 0.01 * math.sin(w),
+        "v_L": 0.01 * 2 * math.pi * F * math.cos(w),
+        "i": 2.0 * math.sin(w),
+        "U": 20.0 * math.cos(w),
+    }
 
 
 #: what each channel's product resolves (its quantum) [SI]: Danfoss/WIKA 3 decimals of bar,
 #: Temposonics 1 um and 0.1 mm/s steps, the AI420's 10 V / 2^19 counts at 1 V/A and 0.1 V/V
-QUANTUM = {"p_ch": 100.0, "p_h": 100.0, "p_l": 100.0, "p_acc": 100.0, "x_L": 1e-6, "v_L": 1e-4,
-           "i_coil": 10 / 2**19, "u_coil": 10 / 2**19 * 10}
+QUANTUM = {
+    "p_ch": 100.0,
+    "p_h": 100.0,
+    "p_l": 100.0,
+    "p_acc": 100.0,
+    "x_L": 1e-6,
+    "v_L": 1e-4,
+    "i_coil": 10 / 2**19,
+    "u_coil": 10 / 2**19 * 10,
+}
 PLANT_KEY = {"i_coil": "i", "u_coil": "U"}
 NO_NOISE = {k: Sensing() for k in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i", "U")}
 
@@ -46,14 +61,24 @@ NO_NOISE = {k: Sensing() for k in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", 
 class Bench:
     """The simulated products on a hub, the master on two in-process buses of it."""
 
-    def __init__(self, clock, *, nodes=RIG_NODE_IDS, rig_text: str | None = None,
-                 sampler=truth, master_bus=None, **master_kw) -> None:
+    def __init__(
+        self,
+        clock,
+        *,
+        nodes=RIG_NODE_IDS,
+        rig_text: str | None = None,
+        sampler=truth,
+        master_bus=None,
+        **master_kw,
+    ) -> None:
         import tempfile
         from pathlib import Path
+
         self.clock = clock
         self.hub = CanHub()
-        self.nodes = build_rig_nodes(self.hub, sampler, frame_rig_time(clock), nodes=nodes,
-                                     sensing=NO_NOISE)
+        self.nodes = build_rig_nodes(
+            self.hub, sampler, frame_rig_time(clock), nodes=nodes, sensing=NO_NOISE
+        )
         self.nodes.start()
         if rig_text is None:
             config = load_rig(None)[0]
@@ -64,8 +89,14 @@ class Bench:
         self.config = config
         self.net = open_network(bus=master_bus or HubBus(self.hub, "master"))
         self.sync_bus = HubBus(self.hub, "sync")
-        self.master = CanMaster(self.net, clock, can_sensors(self.net, config),
-                                sync_bus=self.sync_bus, connect_timeout_s=2.0, **master_kw)
+        self.master = CanMaster(
+            self.net,
+            clock,
+            can_sensors(self.net, config),
+            sync_bus=self.sync_bus,
+            connect_timeout_s=2.0,
+            **master_kw,
+        )
 
     def collect(self, seconds: float) -> dict[str, Block]:
         parts: dict[str, list[Block]] = {}
@@ -92,6 +123,7 @@ def bench_of():
         b = Bench(clock, **kw)
         made.append(b)
         return b
+
     yield make
     for b in made:
         b.close()
@@ -118,7 +150,13 @@ def test_factory_default_products_commissioned_and_every_channel_on_the_sync(ben
     for s in m.sensors:
         assert s.payload_bytes in (4, 5, 7, 8)
     assert {s.name: s.payload_bytes for s in m.sensors} == {
-        "p_ch": 5, "p_h": 5, "p_l": 4, "p_acc": 4, "x_L": 7, "i_coil": 8}
+        "p_ch": 5,
+        "p_h": 5,
+        "p_l": 4,
+        "p_acc": 4,
+        "x_L": 7,
+        "i_coil": 8,
+    }
     m.start()
     blocks = b.collect(0.6)
     m.check()
@@ -154,24 +192,25 @@ def test_emcy_flags_a_channel_until_the_error_reset(bench_of):
     m.connect()
     m.start()
     b.collect(0.1)
-    m.take_events()                                   # whatever came at power-on
+    m.take_events()  # whatever came at power-on
     b.nodes["x_L"].magnet_missing(True)
     flagged = b.collect(0.2)
     ev = m.take_events()
     assert any(e.kind == "emcy" and e.node_id == 0x20 and e.effect == "flag" for e in ev), ev
-    assert not flagged["x_L"].valid[-50:].any()      # flagged, not invented
-    assert flagged["p_ch"].valid.all()               # the other nodes are untouched
+    assert not flagged["x_L"].valid[-50:].any()  # flagged, not invented
+    assert flagged["p_ch"].valid.all()  # the other nodes are untouched
     b.nodes["x_L"].magnet_missing(False)
     again = b.collect(0.2)
     ev = m.take_events()
     assert any(e.effect == "clear" for e in ev), ev
     assert again["x_L"].valid[-50:].all()
-    m.check()                                         # a flag is not a trip
+    m.check()  # a flag is not a trip
 
 
 def test_emcy_trips_where_the_rig_file_says_so(bench_of):
-    text = load_rig(None)[1].replace("  p_ch: {emcy: flag, stuck_frames: 500}",
-                                     "  p_ch: {emcy: trip, stuck_frames: 500}")
+    text = load_rig(None)[1].replace(
+        "  p_ch: {emcy: flag, stuck_frames: 500}", "  p_ch: {emcy: trip, stuck_frames: 500}"
+    )
     b = bench_of(VirtualClock(), rig_text=text)
     b.master.connect()
     b.master.start()
@@ -197,7 +236,7 @@ def test_silent_node_is_reported_and_does_not_stall_the_virtual_clock(bench_of):
     with pytest.raises(SensorSilent, match="p_l"):
         b.master.check()
     assert clock.now() - t0 > 0.3
-    assert b.master.stats()["sync"]["reply_timeouts"] == 1       # one wait for it, not one a SYNC
+    assert b.master.stats()["sync"]["reply_timeouts"] == 1  # one wait for it, not one a SYNC
 
 
 def test_stuck_value_and_bad_frames_are_flagged(bench_of):
@@ -250,15 +289,19 @@ class _BootClockBus(HubBus):
 
 
 def test_adapter_clock_stamps_mapped_by_the_estimated_offset(bench_of):
-    hub_bench = bench_of(WallClock(), timebase="estimate",
-                         master_bus=None)
+    hub_bench = bench_of(WallClock(), timebase="estimate", master_bus=None)
     # rebuild the master on a boot-clock bus of the same hub
     hub_bench.master.close()
     hub_bench.net.disconnect()
     net = open_network(bus=_BootClockBus(hub_bench.hub, "boot-clock master"))
     hub_bench.net = net
-    hub_bench.master = CanMaster(net, hub_bench.clock, can_sensors(net, hub_bench.config),
-                                 sync_bus=hub_bench.sync_bus, timebase="estimate")
+    hub_bench.master = CanMaster(
+        net,
+        hub_bench.clock,
+        can_sensors(net, hub_bench.config),
+        sync_bus=hub_bench.sync_bus,
+        timebase="estimate",
+    )
     hub_bench.master.connect()
     hub_bench.master.start()
     blocks = hub_bench.collect(0.6)
@@ -277,8 +320,8 @@ def test_sync_on_the_bus_counts_slots_and_lateness():
         m = CanMaster(net, WallClock(), [], sync_bus=HubBus(hub, "s"))
         T = 1e-3
         stamps = [10.0 + k * T for k in range(10)]
-        stamps[4] += 0.7 * T                       # late (not on time)
-        del stamps[7]                              # one slot missed
+        stamps[4] += 0.7 * T  # late (not on time)
+        del stamps[7]  # one slot missed
         for ts in stamps:
             m._sync_cb(0x80, bytearray(), ts)
         st = m.stats()["sync"]
@@ -292,26 +335,44 @@ def test_sync_on_the_bus_counts_slots_and_lateness():
 def test_real_bus_kwargs_and_a_bus_that_cannot_open(tmp_path):
     from drivers.core.errors import InstrumentError
     from drivers.bench.rig import Rig
+
     text = load_rig(None)[1]
     f = tmp_path / "rig.yaml"
-    f.write_text(text.replace("simulated: true", "simulated: false")
-                 .replace("port: sim", "port: /dev/null")
-                 .replace("interface: socketcand, channel: meha, host: 127.0.0.1",
-                          "interface: socketcand, channel: meha, host: 127.0.0.1, port: 9"))
+    f.write_text(
+        text.replace("simulated: true", "simulated: false")
+        .replace("port: sim", "port: /dev/null")
+        .replace(
+            "interface: socketcand, channel: meha, host: 127.0.0.1",
+            "interface: socketcand, channel: meha, host: 127.0.0.1, port: 9",
+        )
+    )
     # a refused socketcand connection is a clear error naming the bus, not a traceback
-    with pytest.raises(InstrumentError, match=r"CAN bus \(interface socketcand, channel meha, host "
-                                              r"127.0.0.1, port 9\)"):
+    with pytest.raises(
+        InstrumentError,
+        match=r"CAN bus \(interface socketcand, channel meha, host "
+        r"127.0.0.1, port 9\)",
+    ):
         Rig.open(f)
     assert load_rig(None)[0].can.python_can_kwargs() == {
-        "interface": "socketcand", "channel": "meha", "host": "127.0.0.1", "port": 29536}
+        "interface": "socketcand",
+        "channel": "meha",
+        "host": "127.0.0.1",
+        "port": 29536,
+    }
 
 
-@pytest.mark.parametrize("iface,timer,tb", [("socketcan", "periodic", "host"),
-                                            ("socketcand", "bcm", "host"),
-                                            ("kvaser", "thread", "estimate"),
-                                            ("virtual", "thread", "host")])
+@pytest.mark.parametrize(
+    "iface,timer,tb",
+    [
+        ("socketcan", "periodic", "host"),
+        ("socketcand", "bcm", "host"),
+        ("kvaser", "thread", "estimate"),
+        ("virtual", "thread", "host"),
+    ],
+)
 def test_sync_timer_and_timebase_by_interface(tmp_path, iface, timer, tb):
     from drivers.bench.rigfile import CanBus
+
     kw = {"host": "h"} if iface == "socketcand" else {}
     c = CanBus(interface=iface, channel="0" if iface == "kvaser" else "can0", **kw)
     assert c.resolved_timer() == timer and c.resolved_timebase() == tb
@@ -322,8 +383,10 @@ def test_sync_timer_and_timebase_by_interface(tmp_path, iface, timer, tb):
 
 def test_pcan_timebase_depends_on_uptime():
     from drivers.bench.rigfile import CanBus
+
     try:
         import uptime  # noqa: F401
+
         want = "host"
     except ImportError:
         want = "estimate"

@@ -8,6 +8,7 @@ Tolerances: samplers are noise-free (Sensing() = exact) unless a test says other
 are compared to their encoding's resolution; timed behaviour (1 kHz stream, EMCY repeat, save
 latency) is checked on bus timestamps with margins of a timer thread's wake-up jitter.
 """
+
 from __future__ import annotations
 
 import struct
@@ -20,14 +21,34 @@ import canopen.objectdictionary as cod
 import pytest
 from canopen.sdo import SdoAbortedError
 
-from drivers.canopen.sim.products import (RIG_NODE_IDS, DanfossDSTP92C, EsdCbxAi420, JumoCANtransP,
-                                      Sensing, TemposonicsE, WikaD209, build_rig_nodes)
-from tests.drivers.canopen.test_cia301 import Bench, ClientOD, bench_factory, sends_per_sync, to_sync_type
+from drivers.canopen.sim.products import (
+    RIG_NODE_IDS,
+    DanfossDSTP92C,
+    EsdCbxAi420,
+    JumoCANtransP,
+    Sensing,
+    TemposonicsE,
+    WikaD209,
+    build_rig_nodes,
+)
+from tests.drivers.canopen.test_cia301 import (
+    Bench,
+    ClientOD,
+    bench_factory,
+    sends_per_sync,
+    to_sync_type,
+)
 
-__all__ = ["bench_factory"]       # the fixture, re-used from the engine's tests
+__all__ = ["bench_factory"]  # the fixture, re-used from the engine's tests
 
-U8, U16, U32, I16, I32, F32 = (cod.UNSIGNED8, cod.UNSIGNED16, cod.UNSIGNED32, cod.INTEGER16,
-                               cod.INTEGER32, cod.REAL32)
+U8, U16, U32, I16, I32, F32 = (
+    cod.UNSIGNED8,
+    cod.UNSIGNED16,
+    cod.UNSIGNED32,
+    cod.INTEGER16,
+    cod.INTEGER32,
+    cod.REAL32,
+)
 PA_PER_BAR = 1e5
 UNIT_PA = 0x00220000
 
@@ -37,10 +58,16 @@ def const(**values: float) -> Callable[[float], Mapping[str, float]]:
 
 
 # ------------------------------------------------------------------------ client ODs (manuals)
-def cia404_od(*, integer: tuple[int, int], status: bool, fixed: bool = False,
-              extra: Callable[[ClientOD], object] | None = None) -> cod.ObjectDictionary:
-    c = ClientOD().communication(tpdos=1, mapping_access="ro" if fixed else "rw",
-                                 map_capacity=2 if fixed else 4)
+def cia404_od(
+    *,
+    integer: tuple[int, int],
+    status: bool,
+    fixed: bool = False,
+    extra: Callable[[ClientOD], object] | None = None,
+) -> cod.ObjectDictionary:
+    c = ClientOD().communication(
+        tpdos=1, mapping_access="ro" if fixed else "rw", map_capacity=2 if fixed else 4
+    )
     c.array1(0x6130, "AI input PV", F32, "ro", pdo=True)
     if integer == (0x9130, 1):
         c.array1(0x9130, "AI input PV integer", I32, "ro", pdo=True)
@@ -59,19 +86,33 @@ def danfoss_od() -> cod.ObjectDictionary:
 
 
 def wika_od() -> cod.ObjectDictionary:
-    return cia404_od(integer=(0x2090, 0), status=False,
-                     extra=lambda c: c.var(0x2330, "auto-operational", U8, "rw"))
+    return cia404_od(
+        integer=(0x2090, 0),
+        status=False,
+        extra=lambda c: c.var(0x2330, "auto-operational", U8, "rw"),
+    )
 
 
 def jumo_od() -> cod.ObjectDictionary:
-    return cia404_od(integer=(0x9130, 1), status=True, fixed=True,
-                     extra=lambda c: c.var(0x2002, "EMCY repeat time", U16, "rw"))
+    return cia404_od(
+        integer=(0x9130, 1),
+        status=True,
+        fixed=True,
+        extra=lambda c: c.var(0x2002, "EMCY repeat time", U16, "rw"),
+    )
 
 
 def temposonics_od() -> cod.ObjectDictionary:
     c = ClientOD().communication(tpdos=4)
-    c.record(0x6005, "measuring step", [(0, "n", U8, "ro", False), (1, "position step", U32, "rw", False),
-                                        (2, "velocity step", U32, "rw", False)])
+    c.record(
+        0x6005,
+        "measuring step",
+        [
+            (0, "n", U8, "ro", False),
+            (1, "position step", U32, "rw", False),
+            (2, "velocity step", U32, "rw", False),
+        ],
+    )
     c.array1(0x6020, "position", I32, "ro", pdo=True, n=4)
     c.array1(0x6030, "velocity", I16, "ro", pdo=True, n=4)
     c.array1(0x6400, "work area state", U8, "ro", pdo=True, n=4)
@@ -112,13 +153,13 @@ def test_danfoss_factory_defaults_and_frame(bench_factory: Callable[..., Bench])
     assert [node.sdo[0x1A00][i].raw for i in (1, 2, 3, 4)] == [0x91300120, 0x61500108, 0, 0]
     assert mapping(tp) == [(0x9130, 1, 32), (0x6150, 1, 8)]
     unit, digits = node.sdo[0x6131][1].raw, node.sdo[0x6132][1].raw
-    assert (unit, digits) == (0x004E0000, 3)           # bar, 3 decimals
+    assert (unit, digits) == (0x004E0000, 3)  # bar, 3 decimals
     node.nmt.state = "OPERATIONAL"
     f = b.rec.wait(0x191)[0]
     assert f.dlc == 5
-    raw, status = struct.unpack("<iB", f.data)         # manual: INT32 LE + status byte
-    assert raw / 10 ** digits == pytest.approx(1.234, abs=1e-9) and status == 0
-    assert node.sdo[0x6130][1].raw == pytest.approx(1.234, rel=1e-6)   # REAL32 in bar
+    raw, status = struct.unpack("<iB", f.data)  # manual: INT32 LE + status byte
+    assert raw / 10**digits == pytest.approx(1.234, abs=1e-9) and status == 0
+    assert node.sdo[0x6130][1].raw == pytest.approx(1.234, rel=1e-6)  # REAL32 in bar
 
 
 def test_danfoss_status_faults_and_emcy(bench_factory: Callable[..., Bench]) -> None:
@@ -136,7 +177,7 @@ def test_danfoss_status_faults_and_emcy(bench_factory: Callable[..., Bench]) -> 
         return struct.unpack("<iB", b.rec.wait(0x191, since=start)[0].data)[1]
 
     assert status() == 0
-    level["p_ch"] = 50e5                               # above the 40 bar range
+    level["p_ch"] = 50e5  # above the 40 bar range
     assert status() == 0x02
     level["p_ch"] = -2e5
     assert status() == 0x04
@@ -183,7 +224,7 @@ def test_wika_factory_mapping_and_frame(bench_factory: Callable[..., Bench]) -> 
     node.nmt.state = "OPERATIONAL"
     f = b.rec.wait(0x193)[0]
     assert f.dlc == 4
-    assert struct.unpack("<i", f.data)[0] == 2500       # 2.500 bar with 3 decimals
+    assert struct.unpack("<i", f.data)[0] == 2500  # 2.500 bar with 3 decimals
 
 
 def test_wika_mapping_only_in_preoperational(bench_factory: Callable[..., Bench]) -> None:
@@ -200,17 +241,17 @@ def test_wika_mapping_only_in_preoperational(bench_factory: Callable[..., Bench]
         tp.save()
     assert e.value.code == 0x08000022
     node.nmt.state = "PRE-OPERATIONAL"
-    tp.save()                                           # the same in PRE-OPERATIONAL: accepted
+    tp.save()  # the same in PRE-OPERATIONAL: accepted
     start = b.rec.mark()
     node.nmt.state = "OPERATIONAL"
     f = b.rec.wait(0x193, since=start)[0]
     assert f.dlc == 4 and struct.unpack("<f", f.data)[0] == pytest.approx(2.5, rel=1e-6)
     node.nmt.state = "PRE-OPERATIONAL"
     tp.clear()
-    tp.save()                                           # 0x1A00:00 = 0: no PDO data
+    tp.save()  # 0x1A00:00 = 0: no PDO data
     start = b.rec.mark()
     node.nmt.state = "OPERATIONAL"
-    time.sleep(0.3)                                     # 3 event-timer periods
+    time.sleep(0.3)  # 3 event-timer periods
     assert b.rec.of(0x193, since=start) == []
 
 
@@ -231,16 +272,16 @@ def test_wika_save_load_and_reset(bench_factory: Callable[..., Bench]) -> None:
     start = b.rec.mark()
     node.nmt.state = "RESET"
     frames = b.rec.wait(hb, n=3, since=start)
-    assert [bytes(f.data) for f in frames] == [b"\x00", b"\x7f", b"\x7f"]   # boot-up, PRE-OP
+    assert [bytes(f.data) for f in frames] == [b"\x00", b"\x7f", b"\x7f"]  # boot-up, PRE-OP
     # the stored 40 ms, not the 0 written after the store (no heartbeat) nor a default: the
     # timer keeps its schedule, so on a busy machine one late beat shortens the next gap
     # (seen: 37 ms) and lengthens its own: 20..200 ms tells 40 ms from anything else
     assert 0.02 < frames[2].timestamp - frames[1].timestamp < 0.2
     node.tpdo.read()
     assert mapping(node.tpdo[1]) == [(0x6130, 1, 32)]
-    node.restore()                                      # `load`: factory values after reset
+    node.restore()  # `load`: factory values after reset
     node.tpdo.read()
-    assert mapping(node.tpdo[1]) == [(0x6130, 1, 32)]   # not before the reset
+    assert mapping(node.tpdo[1]) == [(0x6130, 1, 32)]  # not before the reset
     start = b.rec.mark()
     node.nmt.state = "RESET"
     boot(b, 0x13)
@@ -258,7 +299,7 @@ def test_wika_auto_operational(bench_factory: Callable[..., Bench]) -> None:
     node.store()
     start = b.rec.mark()
     node.nmt.state = "RESET"
-    assert b.rec.wait(0x193, since=start)[0].dlc == 4   # PDOs without an NMT start
+    assert b.rec.wait(0x193, since=start)[0].dlc == 4  # PDOs without an NMT start
 
 
 # ======================================================================================== JUMO
@@ -273,7 +314,7 @@ def test_jumo_fixed_mapping(bench_factory: Callable[..., Bench]) -> None:
         assert e.value.code == 0x06010002
     node.tpdo.read()
     assert mapping(node.tpdo[1]) == [(0x9130, 1, 32), (0x6150, 1, 8)]
-    to_sync_type(node)                                  # canopen tolerates exactly 0x06010002
+    to_sync_type(node)  # canopen tolerates exactly 0x06010002
     node.nmt.state = "OPERATIONAL"
     assert sends_per_sync(b, node, 0x1FC, [None]) == [True]
     f = b.rec.of(0x1FC)[-1]
@@ -286,7 +327,7 @@ def test_jumo_status_and_emcy_repeat(bench_factory: Callable[..., Bench]) -> Non
     node = b.add(124, jumo_od())
     b.start()
     assert node.sdo[0x2002].raw == 1000
-    node.sdo[0x2002].raw = 40                           # repeat every 40 ms
+    node.sdo[0x2002].raw = 40  # repeat every 40 ms
     to_sync_type(node)
     node.nmt.state = "OPERATIONAL"
     start = b.rec.mark()
@@ -295,12 +336,12 @@ def test_jumo_status_and_emcy_repeat(bench_factory: Callable[..., Bench]) -> Non
     gaps = [f2.timestamp - f1.timestamp for f1, f2 in pairwise(frames)]
     assert all(0.03 < g < 0.07 for g in gaps), gaps
     sends_per_sync(b, node, 0x1FC, [None])
-    assert b.rec.of(0x1FC)[-1].data[4] & 0x01           # status b0: sensor faulty
+    assert b.rec.of(0x1FC)[-1].data[4] & 0x01  # status b0: sensor faulty
     dev.sensor_fault(False)
     assert node.emcy.wait(0x0000, timeout=1.0) is not None
     time.sleep(0.05)
     start = b.rec.mark()
-    time.sleep(0.12)                                    # 3 repeat periods: no more EMCY
+    time.sleep(0.12)  # 3 repeat periods: no more EMCY
     assert b.rec.of(0xFC, since=start) == []
 
 
@@ -311,7 +352,7 @@ def test_temposonics_factory_stream(bench_factory: Callable[..., Bench]) -> None
     node = b.add(0x20, temposonics_od())
     b.start()
     boot(b, 0x20)
-    power_on = b.rec.wait(0xA0)[0]                      # one EMCY after boot-up
+    power_on = b.rec.wait(0xA0)[0]  # one EMCY after boot-up
     assert power_on.dlc == 8
     assert node.sdo[0x1800][1].raw == 0x400001A0
     assert node.sdo[0x1800][2].raw == 254 and node.sdo[0x1800][5].raw == 1
@@ -319,7 +360,7 @@ def test_temposonics_factory_stream(bench_factory: Callable[..., Bench]) -> None
     assert mapping(node.tpdo[1]) == [(0x6020, 1, 32), (0x6030, 1, 16), (0x6400, 1, 8)]
     assert not any(node.tpdo[n].enabled for n in (2, 3, 4))
     assert node.sdo[0x6504].raw == 0x0001 and node.sdo[0x6503].raw == 0
-    pos_step_nm, vel_step = node.sdo[0x6005][1].raw, node.sdo[0x6005][2].raw   # 0.001 µm, 0.01 mm/s
+    pos_step_nm, vel_step = node.sdo[0x6005][1].raw, node.sdo[0x6005][2].raw  # 0.001 µm, 0.01 mm/s
     assert node.sdo[0x1017].raw == 0
     node.nmt.state = "OPERATIONAL"
     frames = b.rec.wait(0x1A0, n=200, timeout=2.0)
@@ -341,7 +382,7 @@ def test_temposonics_heartbeat_off_then_on(bench_factory: Callable[..., Bench]) 
     node = b.add(0x20, temposonics_od())
     b.start()
     time.sleep(0.2)
-    assert [bytes(f.data) for f in b.rec.of(0x720)] == [b"\x00"]   # boot-up only
+    assert [bytes(f.data) for f in b.rec.of(0x720)] == [b"\x00"]  # boot-up only
     node.sdo[0x1017].raw = 20
     node.nmt.wait_for_heartbeat(timeout=1.0)
     assert node.nmt.state == "PRE-OPERATIONAL"
@@ -354,7 +395,7 @@ def test_temposonics_magnet_missing(bench_factory: Callable[..., Bench]) -> None
     node = b.add(0x20, temposonics_od())
     b.start()
     boot(b, 0x20)
-    to_sync_type(node)                                  # the driver's way: SYNC before start
+    to_sync_type(node)  # the driver's way: SYNC before start
     node.nmt.state = "OPERATIONAL"
     sends_per_sync(b, node, 0x1A0, [None])
     node.emcy.reset()
@@ -365,7 +406,7 @@ def test_temposonics_magnet_missing(bench_factory: Callable[..., Bench]) -> None
     level["x_L"] = 9e-3
     sends_per_sync(b, node, 0x1A0, [None])
     pos, vel, _ = struct.unpack("<ihB", b.rec.of(0x1A0)[-1].data)
-    assert pos == 5000 and vel == 0                     # held at the last valid 5 mm, 1 µm steps
+    assert pos == 5000 and vel == 0  # held at the last valid 5 mm, 1 µm steps
     dev.magnet_missing(False)
     assert node.emcy.wait(0x0000, timeout=1.0) is not None
     assert not node.emcy.active
@@ -399,13 +440,13 @@ def test_ai420_factory_pdos_and_interrupt_enable(bench_factory: Callable[..., Be
     assert [node.sdo[0x6421][i].raw for i in (1, 2, 3, 4)] == [7] * 4
     assert node.sdo[0x6423].raw is False and node.sdo[0x6426][1].raw == 0
     node.nmt.state = "OPERATIONAL"
-    time.sleep(0.1)                                     # 10 conversions: nothing with 0x6423 FALSE
+    time.sleep(0.1)  # 10 conversions: nothing with 0x6423 FALSE
     assert b.rec.of(0x2B0) == []
     node.sdo[0x6423].raw = True
     frames = b.rec.wait(0x2B0, n=3, timeout=1.0)
     c1, c2 = struct.unpack("<ii", frames[-1].data)
-    volts_per_count = 10.0 / 2 ** 19
-    assert c1 * volts_per_count == pytest.approx(2.5 * 1.0, abs=volts_per_count)   # 1 V/A
+    volts_per_count = 10.0 / 2**19
+    assert c1 * volts_per_count == pytest.approx(2.5 * 1.0, abs=volts_per_count)  # 1 V/A
     assert c2 * volts_per_count == pytest.approx(-30.0 * 0.1, abs=volts_per_count)  # 0.1 V/V
 
 
@@ -420,7 +461,7 @@ def test_ai420_sync_type1(bench_factory: Callable[..., Bench]) -> None:
     assert sends_per_sync(b, node, 0x2B0, [None, None]) == [True, True]
     assert len(b.rec.of(0x3B0)) == 2
     c1, _ = struct.unpack("<ii", b.rec.of(0x2B0)[-1].data)
-    assert c1 == round(4.0 * 0.5 * 2 ** 19 / 10.0)
+    assert c1 == round(4.0 * 0.5 * 2**19 / 10.0)
 
 
 # ============================================================================ the rig's set
@@ -429,14 +470,33 @@ def test_rig_nodes_all_answer_one_sync_with_one_sample(bench_factory: Callable[.
 
     def sampler(t: float) -> dict[str, float]:
         calls.append(t)
-        return {"p_ch": 1e5, "p_h": 2e5, "p_l": 3e5, "p_acc": 4e5, "x_L": 1e-3, "v_L": 0.0,
-                "i": 1.0, "U": 2.0}
+        return {
+            "p_ch": 1e5,
+            "p_h": 2e5,
+            "p_l": 3e5,
+            "p_acc": 4e5,
+            "x_L": 1e-3,
+            "v_L": 0.0,
+            "i": 1.0,
+            "U": 2.0,
+        }
 
-    channel_od = {"p_ch": danfoss_od, "p_h": danfoss_od, "p_l": wika_od, "p_acc": wika_od,
-                  "x_L": temposonics_od, "i_coil": ai420_od}
+    channel_od = {
+        "p_ch": danfoss_od,
+        "p_h": danfoss_od,
+        "p_l": wika_od,
+        "p_acc": wika_od,
+        "x_L": temposonics_od,
+        "i_coil": ai420_od,
+    }
     b = bench_factory([], sampler, start=False)
-    b.ns = build_rig_nodes(b.wire, sampler, lambda m: m.timestamp - b.t0, seed=1,
-                           sensing={k: Sensing() for k in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i", "U")})
+    b.ns = build_rig_nodes(
+        b.wire,
+        sampler,
+        lambda m: m.timestamp - b.t0,
+        seed=1,
+        sensing={k: Sensing() for k in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i", "U")},
+    )
     ns = b.ns
     assert ns["p_ch"].node_id == 0x11 and ns["v_L"] is ns["x_L"] and ns["i"] is ns.node(0x30)
     assert isinstance(ns["p_h"], DanfossDSTP92C) and isinstance(ns["p_acc"], WikaD209)
@@ -445,9 +505,9 @@ def test_rig_nodes_all_answer_one_sync_with_one_sample(bench_factory: Callable[.
     for nid in RIG_NODE_IDS.values():
         boot(b, nid)
     for name, node in nodes.items():
-        for n in ((2, 3) if name == "i_coil" else (1,)):
+        for n in (2, 3) if name == "i_coil" else (1,):
             to_sync_type(node, n)
-    b.net.nmt.state = "OPERATIONAL"                      # broadcast start
+    b.net.nmt.state = "OPERATIONAL"  # broadcast start
     calls.clear()
     tpdo_ids = [0x191, 0x192, 0x193, 0x194, 0x1A0, 0x2B0, 0x3B0]
     for _ in range(3):
@@ -455,7 +515,7 @@ def test_rig_nodes_all_answer_one_sync_with_one_sample(bench_factory: Callable[.
         b.net.sync.transmit()
         for cid in tpdo_ids:
             b.rec.wait(cid, since=start)
-    assert len(calls) == 3                               # the plant sampled once per SYNC
+    assert len(calls) == 3  # the plant sampled once per SYNC
     b.barrier(nodes["p_ch"])
     assert all(len(b.rec.of(cid)) == 3 for cid in tpdo_ids)
     assert all(s.dropped_late == 0 and s.dropped_window == 0 for s in ns.stats().values())

@@ -2,6 +2,7 @@
 holds each product's factory defaults as its manual gives them (INSTRUMENTS.md §3–§5) and answers a
 real canopen master over python-can's virtual bus. Values the manuals do not give are [A] in the
 presets' docstrings."""
+
 from __future__ import annotations
 
 import itertools
@@ -14,13 +15,21 @@ import canopen
 import pytest
 
 from drivers.canopen.sim import scripted as M
-from drivers.canopen.sensors import (EMCY_COB_BASE, Calibration, CurrentMonitor, EmcyEvent,
-                                     PositionSensor, PressureTransducer, SdoAbort, emcy_meaning,
-                                     unit_name)
+from drivers.canopen.sensors import (
+    EMCY_COB_BASE,
+    Calibration,
+    CurrentMonitor,
+    EmcyEvent,
+    PositionSensor,
+    PressureTransducer,
+    SdoAbort,
+    emcy_meaning,
+    unit_name,
+)
 from drivers.core.errors import InstrumentTimeout, ProtocolError
 
 _chan = itertools.count()
-SDO_S = 0.2                        # SDO timeout for the scripted peer (answers in < 1 ms)
+SDO_S = 0.2  # SDO timeout for the scripted peer (answers in < 1 ms)
 
 
 @pytest.fixture
@@ -67,13 +76,18 @@ def test_danfoss_dst_p92c_manual_frame(bus):
     assert (p.cob_id, p.payload_bytes) == (0x191, 5)
     assert [str(e) for e in p.tpdo.entries] == ["0x9130:01/32", "0x6150:01/8"]
     frame = node.tpdo_payload(1)
-    assert frame == bytes.fromhex("A0 86 01 00 00")           # the manual's own frame
+    assert frame == bytes.fromhex("A0 86 01 00 00")  # the manual's own frame
     assert p.decode(frame) == pytest.approx((1e7,))
-    node.set(0x6150, 1, 0x01)                                 # status != 0: value invalid
+    node.set(0x6150, 1, 0x01)  # status != 0: value invalid
     assert math.isnan(p.decode(node.tpdo_payload(1))[0])
     # heartbeat first, then the §0 order; no mapping write (nothing to remap)
-    assert writes(mock, 0x11) == [(0x1017, 0, 100), (0x1800, 1, 0x80000191), (0x1800, 2, 1),
-                                  (0x1800, 5, 0), (0x1800, 1, 0x191)]
+    assert writes(mock, 0x11) == [
+        (0x1017, 0, 100),
+        (0x1800, 1, 0x80000191),
+        (0x1800, 2, 1),
+        (0x1800, 5, 0),
+        (0x1800, 1, 0x191),
+    ]
     assert node.get(0x1800, 2) == 1 and node.get(0x1800, 5) == 0
 
 
@@ -96,8 +110,16 @@ def test_wika_remap_real32_follows_canopen_save_order(bus):
     node = mock.add(M.wika_d20_9(0x12))
     p = up(PressureTransducer(net, 0x12, "p_h", remap="real32", sdo_timeout_s=SDO_S))
     mine = writes(mock, 0x12)
-    assert mine == [(0x1017, 0, 100), (0x1800, 1, 0x80000192), (0x1800, 2, 1), (0x1800, 5, 0),
-                    (0x1A00, 0, 0), (0x1A00, 1, 0x61300120), (0x1A00, 0, 1), (0x1800, 1, 0x192)]
+    assert mine == [
+        (0x1017, 0, 100),
+        (0x1800, 1, 0x80000192),
+        (0x1800, 2, 1),
+        (0x1800, 5, 0),
+        (0x1A00, 0, 0),
+        (0x1A00, 1, 0x61300120),
+        (0x1A00, 0, 1),
+        (0x1800, 1, 0x192),
+    ]
     assert p.payload_bytes == 4 and [str(e) for e in p.tpdo.entries] == ["0x6130:01/32"]
     assert p.decode(struct.pack("<f", 2.5)) == pytest.approx((2.5e5,))
     node.set(0x6130, 1, 61.25)
@@ -115,10 +137,12 @@ def test_wika_remap_real32_follows_canopen_save_order(bus):
     pdo.add_variable(0x6130, 1, 32)
     pdo.trans_type, pdo.event_timer = 1, 0
     pdo.save()
-    def norm(ws, nid):                                         # COB-IDs relative to the node id
+
+    def norm(ws, nid):  # COB-IDs relative to the node id
         return [(i, s, v - nid if 0x1800 <= i <= 0x19FF and s == 1 else v) for i, s, v in ws]
+
     theirs = norm(writes(mock, 0x13), 0x13)
-    assert (0x1800, 3, 0) in theirs                           # canopen also rewrites the inhibit time
+    assert (0x1800, 3, 0) in theirs  # canopen also rewrites the inhibit time
     it = iter(theirs)
     assert all(w in it for w in norm(mine[1:], 0x12)), (mine, theirs)
 
@@ -135,8 +159,17 @@ def test_wika_remap_outside_preop_is_refused_and_restored(bus):
         p.commission()
     assert ei.value.code == 0x08000022 and (ei.value.index, ei.value.subindex) == (0x1A00, 0)
     text = str(ei.value)
-    assert "0x08000022" in text and "node 0x12" in text and "0x1A00:00" in text and "device state" in text
-    assert node.get(0x1800, 1) == 0x192 and node.get(0x1A00, 0) == 1 and node.get(0x1A00, 1) == 0x20900020
+    assert (
+        "0x08000022" in text
+        and "node 0x12" in text
+        and "0x1A00:00" in text
+        and "device state" in text
+    )
+    assert (
+        node.get(0x1800, 1) == 0x192
+        and node.get(0x1A00, 0) == 1
+        and node.get(0x1A00, 1) == 0x20900020
+    )
 
 
 def test_jumo_fixed_mapping(bus):
@@ -160,7 +193,7 @@ def test_jumo_remap_refused_count_write(bus):
     assert [(w.index, w.subindex, w.abort) for w in aborted] == [(0x1A00, 0, 0x06010002)]
     assert p.remap_refused and "0x06010002" in p.remap_refused
     assert [str(e) for e in p.tpdo.entries] == ["0x9130:01/32", "0x6150:01/8"]
-    assert node.get(0x1800, 1) == 0x180 + 124 and node.get(0x1800, 2) == 1     # still switched, valid
+    assert node.get(0x1800, 1) == 0x180 + 124 and node.get(0x1800, 2) == 1  # still switched, valid
     assert p.decode(node.tpdo_payload(1)) == pytest.approx((-12.34e5,))
     for bit in (0x01, 0x02, 0x04):
         node.set(0x6150, 1, bit)
@@ -171,12 +204,19 @@ def test_jumo_remap_refused_count_write(bus):
 def test_pressure_units_and_calibration(bus):
     net, mock = bus
     mock.add(M.danfoss_dst_p92c(0x11, pressure=1000, digits=0, unit=M.MBAR))
-    p = up(PressureTransducer(net, 0x11, "p_ch", calibration={"p_ch": Calibration(2.0, -1000.0)},
-                              sdo_timeout_s=SDO_S))
-    assert unit_name(M.MBAR) == "mbar" and unit_name(M.PASCAL) == "Pa" and unit_name(0x034E0000) == "kbar"
+    p = up(
+        PressureTransducer(
+            net, 0x11, "p_ch", calibration={"p_ch": Calibration(2.0, -1000.0)}, sdo_timeout_s=SDO_S
+        )
+    )
+    assert (
+        unit_name(M.MBAR) == "mbar"
+        and unit_name(M.PASCAL) == "Pa"
+        and unit_name(0x034E0000) == "kbar"
+    )
     assert p.decode(bytes.fromhex("E8 03 00 00 00")) == pytest.approx((2 * 1e5 - 1000.0,))
     assert p.read_now() == {"p_ch": pytest.approx(2 * 1e5 - 1000.0)}
-    mock.add(M.danfoss_dst_p92c(0x15, unit=0x002D0000))                # °C: not a pressure
+    mock.add(M.danfoss_dst_p92c(0x15, unit=0x002D0000))  # °C: not a pressure
     with pytest.raises(ProtocolError, match=r"0x002D0000.*not a pressure unit"):
         up(PressureTransducer(net, 0x15, "p_acc", sdo_timeout_s=SDO_S))
     with pytest.raises(ValueError, match="unknown channel"):
@@ -193,11 +233,16 @@ def test_temposonics_e_defaults(bus):
     x = PositionSensor(net, 0x20, sdo_timeout_s=SDO_S)
     x.ping()
     pdo = x.node.tpdo[1]
-    x._read_tpdos()                                                   # what the node ships
+    x._read_tpdos()  # what the node ships
     assert (pdo.trans_type, pdo.event_timer, pdo.cob_id, pdo.rtr_allowed) == (254, 1, 0x1A0, False)
     x.commission()
-    assert writes(mock, 0x20) == [(0x1017, 0, 100), (0x1800, 1, 0xC00001A0), (0x1800, 2, 1),
-                                  (0x1800, 5, 0), (0x1800, 1, 0x400001A0)]
+    assert writes(mock, 0x20) == [
+        (0x1017, 0, 100),
+        (0x1800, 1, 0xC00001A0),
+        (0x1800, 2, 1),
+        (0x1800, 5, 0),
+        (0x1800, 1, 0x400001A0),
+    ]
     assert node.get(0x1017, 0) == 100
     assert x.channels == (("x_L", "m"), ("v_L", "m/s"))
     assert (x.cob_id, x.payload_bytes) == (0x1A0, 7)
@@ -205,14 +250,14 @@ def test_temposonics_e_defaults(bus):
     assert len(frame) == 7
     assert x.decode(frame) == pytest.approx((0.123456, -0.25))
     assert x.decode(struct.pack("<ihB", -2000, 32767, 0)) == pytest.approx((-0.002, 32.767))
-    node.set(0x6400, 1, 0x01)                                         # work area: out of range
+    node.set(0x6400, 1, 0x01)  # work area: out of range
     assert all(math.isnan(v) for v in x.decode(node.tpdo_payload(1)))
-    node.set(0x6400, 1, 0x06)                                         # work-area limits only
+    node.set(0x6400, 1, 0x06)  # work-area limits only
     assert x.decode(node.tpdo_payload(1)) == pytest.approx((0.123456, -0.25))
     assert x.read_now() == {"x_L": pytest.approx(0.123456), "v_L": pytest.approx(-0.25)}
     ident = x.identity()
     assert str(ident["vendor_name"]).startswith("MTS")
-    assert ident["device_name"] == "Temposonics E-Series CANopen"               # segmented upload
+    assert ident["device_name"] == "Temposonics E-Series CANopen"  # segmented upload
     assert ident["position_step_nm"] == 1000
     assert ident["mapping"] == ["0x6020:01/32", "0x6030:01/16", "0x6400:01/8"]
 
@@ -226,7 +271,7 @@ def test_temposonics_emcy(bus):
     events: list[EmcyEvent] = []
     x.node.emcy.add_callback(lambda e: events.append(x.on_emcy(e.code, e.register, e.data)))
     assert x.emcy_cob_id == EMCY_COB_BASE + 0x20 == 0xA0
-    mock.send_emcy(0x20, 0x5000, 0x00, b"\x01\x02")                   # power-on, content [A]
+    mock.send_emcy(0x20, 0x5000, 0x00, b"\x01\x02")  # power-on, content [A]
     assert wait_for(lambda: len(events) == 1)
     assert events[0].effect == "ignore" and "power-on" in events[0].meaning
     up(x)
@@ -234,13 +279,15 @@ def test_temposonics_emcy(bus):
     assert x.decode(frame) == pytest.approx((0.005, 0.01))
     mock.send_emcy(0x20, 0xFF00, 0x81)
     assert wait_for(lambda: len(events) == 2)
-    assert events[1].effect == "flag" and "magnet" in events[1].meaning and events[1].register == 0x81
+    assert (
+        events[1].effect == "flag" and "magnet" in events[1].meaning and events[1].register == 0x81
+    )
     assert all(math.isnan(v) for v in x.decode(frame))
     mock.send_emcy(0x20, 0x0000, 0x00)
     assert wait_for(lambda: len(events) == 3)
     assert events[2].effect == "clear" and events[2].meaning.startswith("error reset")
     assert x.decode(frame) == pytest.approx((0.005, 0.01))
-    mock.send_emcy(0x20, 0x8130, 0x11)                                # heartbeat error: policy
+    mock.send_emcy(0x20, 0x8130, 0x11)  # heartbeat error: policy
     assert wait_for(lambda: len(events) == 4)
     assert events[3].effect == "flag" and "heartbeat" in events[3].meaning
     assert x.decode(frame) == pytest.approx((0.005, 0.01))
@@ -255,7 +302,8 @@ def test_temposonics_emcy(bus):
     assert trip.on_emcy(0xFF00, 0x81, bytes(5)).effect == "trip"
     p = PressureTransducer(net, 0x23, "p", sdo_timeout_s=SDO_S)
     assert p.on_emcy(0x8240, 0x11, bytes(5)) == EmcyEvent(
-        0x23, 0x8240, 0x11, bytes(5), "unexpected SYNC data length", "flag")
+        0x23, 0x8240, 0x11, bytes(5), "unexpected SYNC data length", "flag"
+    )
 
 
 def test_temposonics_magnet_missing_at_commissioning(bus):
@@ -277,11 +325,24 @@ def test_esd_ai420_tpdo2_int32(bus):
     and switched, TPDO1 is not touched."""
     net, mock = bus
     node = mock.add(M.esd_cbx_ai420(0x30, counts=(262144, -131072, 7, 8)))
-    c = up(CurrentMonitor(net, 0x30, volts_per_count=10 / 2 ** 19, amps_per_volt=2.0, volts_per_volt=10.0,
-                          calibration={"u_coil": Calibration(1.0, 0.5)}, sdo_timeout_s=SDO_S))
+    c = up(
+        CurrentMonitor(
+            net,
+            0x30,
+            volts_per_count=10 / 2**19,
+            amps_per_volt=2.0,
+            volts_per_volt=10.0,
+            calibration={"u_coil": Calibration(1.0, 0.5)},
+            sdo_timeout_s=SDO_S,
+        )
+    )
     assert (c.tpdo.number, c.cob_id, c.payload_bytes) == (2, 0x2B0, 8)
-    assert writes(mock, 0x30) == [(0x1017, 0, 100), (0x1801, 1, 0x800002B0), (0x1801, 2, 1),
-                                  (0x1801, 1, 0x2B0)]
+    assert writes(mock, 0x30) == [
+        (0x1017, 0, 100),
+        (0x1801, 1, 0x800002B0),
+        (0x1801, 2, 1),
+        (0x1801, 1, 0x2B0),
+    ]
     frame = node.tpdo_payload(2)
     assert frame == struct.pack("<ii", 262144, -131072)
     assert c.decode(frame) == pytest.approx((5.0 * 2.0, -2.5 * 10.0 + 0.5))
@@ -294,10 +355,21 @@ def test_wago_6401_int16_tpdo1(bus):
     decoded signed."""
     net, mock = bus
     node = mock.add(M.wago_750(0x31, counts=(1, 2, 16384, -8192)))
-    c = up(CurrentMonitor(net, 0x31, inputs=(3, 4), volts_per_count=10 / 32767, amps_per_volt=1.0,
-                          volts_per_volt=20.0, sdo_timeout_s=SDO_S))
+    c = up(
+        CurrentMonitor(
+            net,
+            0x31,
+            inputs=(3, 4),
+            volts_per_count=10 / 32767,
+            amps_per_volt=1.0,
+            volts_per_volt=20.0,
+            sdo_timeout_s=SDO_S,
+        )
+    )
     assert (c.tpdo.number, c.cob_id, c.payload_bytes) == (1, 0x1B1, 8)
-    assert c.decode(node.tpdo_payload(1)) == pytest.approx((16384 * 10 / 32767, -8192 * 10 / 32767 * 20))
+    assert c.decode(node.tpdo_payload(1)) == pytest.approx(
+        (16384 * 10 / 32767, -8192 * 10 / 32767 * 20)
+    )
 
 
 def test_unknown_mapped_objects_are_skipped(bus):
@@ -306,9 +378,22 @@ def test_unknown_mapped_objects_are_skipped(bus):
     net, mock = bus
     node = mock.add(M.wago_750(0x32, counts=(-300, 400, 0, 0), prefix=[0x21000108, 0x00050008]))
     node.set(0x2100, 1, 0xAA)
-    c = up(CurrentMonitor(net, 0x32, volts_per_count=1.0, amps_per_volt=1.0, volts_per_volt=1.0,
-                          sdo_timeout_s=SDO_S))
-    assert [str(e) for e in c.tpdo.entries] == ["0x2100:01/8", "0x0005:00/8", "0x6401:01/16", "0x6401:02/16"]
+    c = up(
+        CurrentMonitor(
+            net,
+            0x32,
+            volts_per_count=1.0,
+            amps_per_volt=1.0,
+            volts_per_volt=1.0,
+            sdo_timeout_s=SDO_S,
+        )
+    )
+    assert [str(e) for e in c.tpdo.entries] == [
+        "0x2100:01/8",
+        "0x0005:00/8",
+        "0x6401:01/16",
+        "0x6401:02/16",
+    ]
     assert c.payload_bytes == 6
     assert node.tpdo_payload(1) == bytes([0xAA, 0]) + struct.pack("<hh", -300, 400)
     assert c.decode(node.tpdo_payload(1)) == (-300.0, 400.0)
@@ -324,7 +409,7 @@ def test_sync_counter_written_only_when_it_differs(bus):
     up(PositionSensor(net, 0x24, heartbeat_ms=50, sdo_timeout_s=SDO_S), sync_counter=16)
     w = writes(mock, 0x24)
     assert w[:3] == [(0x1017, 0, 50), (0x1019, 0, 16), (0x1800, 1, 0xC00001A4)]
-    with pytest.raises(SdoAbort, match="0x06090030"):                  # §0: 1 is invalid
+    with pytest.raises(SdoAbort, match="0x06090030"):  # §0: 1 is invalid
         up(PositionSensor(net, 0x24, sdo_timeout_s=SDO_S), sync_counter=1)
 
 
@@ -332,18 +417,29 @@ def test_sync_window_and_missing_sync_counter(bus):
     net, mock = bus
     node = mock.add(M.esd_cbx_ai420(0x30))
     node.objects[(0x1007, 0)] = M.u32(0)
-    up(CurrentMonitor(net, 0x30, volts_per_count=1, amps_per_volt=1, volts_per_volt=1, sdo_timeout_s=SDO_S),
-       sync_window_us=800)
+    up(
+        CurrentMonitor(
+            net, 0x30, volts_per_count=1, amps_per_volt=1, volts_per_volt=1, sdo_timeout_s=SDO_S
+        ),
+        sync_window_us=800,
+    )
     assert writes(mock, 0x30)[:2] == [(0x1017, 0, 100), (0x1007, 0, 800)]
     plain = mock.add(M.esd_cbx_ai420(0x33))
-    del plain.objects[(0x1019, 0)]                                     # no 0x1007, no 0x1019
-    up(CurrentMonitor(net, 0x33, volts_per_count=1, amps_per_volt=1, volts_per_volt=1, sdo_timeout_s=SDO_S),
-       sync_window_us=800)
+    del plain.objects[(0x1019, 0)]  # no 0x1007, no 0x1019
+    up(
+        CurrentMonitor(
+            net, 0x33, volts_per_count=1, amps_per_volt=1, volts_per_volt=1, sdo_timeout_s=SDO_S
+        ),
+        sync_window_us=800,
+    )
     assert not any(i in (0x1007, 0x1019) for i, _, _ in writes(mock, 0x33))
     with pytest.raises(ProtocolError, match="no SYNC counter object"):
-        up(CurrentMonitor(net, 0x33, volts_per_count=1, amps_per_volt=1, volts_per_volt=1,
-                          sdo_timeout_s=SDO_S),
-           sync_counter=8)
+        up(
+            CurrentMonitor(
+                net, 0x33, volts_per_count=1, amps_per_volt=1, volts_per_volt=1, sdo_timeout_s=SDO_S
+            ),
+            sync_counter=8,
+        )
 
 
 def test_recommissioning_writes_nothing_new(bus):
@@ -403,7 +499,7 @@ def test_wrong_device_type(bus):
     assert p.ping() == 0x196
     with pytest.raises(ProtocolError, match=r"profile 0x0196 .*expected 0x0194.*node 0x20"):
         p.commission()
-    assert mock.writes_to(0x20) == []                                  # nothing written
+    assert mock.writes_to(0x20) == []  # nothing written
 
 
 def test_wrong_dlc_and_uncommissioned(bus):
@@ -423,8 +519,17 @@ def test_no_carrier_tpdo(bus):
     net, mock = bus
     node = mock.add(M.esd_cbx_ai420(0x30))
     with pytest.raises(ProtocolError, match=r"no TPDO maps inputs \(5, 6\).*TPDO2: 0x6402:01/32"):
-        up(CurrentMonitor(net, 0x30, inputs=(5, 6), volts_per_count=1, amps_per_volt=1,
-                          volts_per_volt=1, sdo_timeout_s=SDO_S))
+        up(
+            CurrentMonitor(
+                net,
+                0x30,
+                inputs=(5, 6),
+                volts_per_count=1,
+                amps_per_volt=1,
+                volts_per_volt=1,
+                sdo_timeout_s=SDO_S,
+            )
+        )
     assert node.get(0x1801, 1) == 0x2B0
 
 
@@ -439,10 +544,11 @@ def test_emcy_tables():
 def test_dictionary_from_eds_file(bus, tmp_path):
     """od= an EDS/DCF path: canopen.import_od, completed with the objects the master needs."""
     from drivers.canopen.sensors import build_od
+
     net, mock = bus
     path = tmp_path / "dst_p92c.eds"
     od = build_od(None, 0x11)
-    del od[0x6150]                                       # an EDS without the status object
+    del od[0x6150]  # an EDS without the status object
     canopen.export_od(od, str(path))
     node = mock.add(M.danfoss_dst_p92c(0x11))
     p = up(PressureTransducer(net, 0x11, "p_ch", od=str(path), sdo_timeout_s=SDO_S))

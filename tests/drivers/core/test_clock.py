@@ -1,4 +1,5 @@
 """The rig clock: virtual time and its holds (drivers/core/clock.py)."""
+
 from __future__ import annotations
 
 import threading
@@ -14,14 +15,14 @@ def test_advance_stops_at_a_hold_until_it_is_moved_on():
 
     def poller():
         assert clock.wait_until(0.5)
-        seen.append(clock.now())          # the clock stands at the held instant while we act
+        seen.append(clock.now())  # the clock stands at the held instant while we act
         time.sleep(0.05)
         seen.append(clock.now())
         clock.hold("flowmeter", 2.0)
 
     th = threading.Thread(target=poller)
     th.start()
-    clock.advance_to(1.0)                 # blocks until the poller moved its hold on
+    clock.advance_to(1.0)  # blocks until the poller moved its hold on
     th.join()
     assert seen == [0.5, 0.5]
     assert clock.now() == 1.0
@@ -34,7 +35,7 @@ def test_release_lets_time_pass_and_an_abandoned_hold_times_out():
     threading.Timer(0.05, clock.release, ("a",)).start()
     clock.advance_to(0.3)
     assert clock.now() == 0.3 and clock.hold_timeouts == 0
-    clock.hold("b", 0.4)                  # never moved on: passed after hold_timeout_s
+    clock.hold("b", 0.4)  # never moved on: passed after hold_timeout_s
     t0 = time.monotonic()
     clock.advance_to(0.5)
     assert clock.now() == 0.5 and clock.hold_timeouts == 1
@@ -49,7 +50,7 @@ def test_wait_until_wakes_when_time_passes_and_honours_stop():
     th.start()
     clock.advance_to(0.5)
     time.sleep(0.02)
-    assert not got                        # not yet
+    assert not got  # not yet
     clock.advance_to(1.0)
     th.join(1.0)
     assert got == [True]

@@ -1,6 +1,7 @@
 """Flow meter driver: recorded Modbus RTU exchanges (frames written out from the Modbus spec and the
 E+H / Siemens maps, CRCs from a small CRC function of this file), then the driver against the
 simulated meter over a pty at the Promass factory settings."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -49,7 +50,7 @@ def test_crc_helper_matches_the_spec_example():
 REQ_FLOW = crc(H("F7 03 07 D8 00 02"))
 REQ_TOTAL = crc(H("F7 03 0A 31 00 02"))
 REQ_STATUS = crc(H("F7 03 1A CA 00 01"))
-REQ_MASS = crc(H("F7 03 07 D6 00 02"))          # E+H "register 2007" -> PDU 2006
+REQ_MASS = crc(H("F7 03 07 D6 00 02"))  # E+H "register 2007" -> PDU 2006
 STATUS_OK = crc(H("F7 03 02 00 01"))
 
 # 1.5 L/min = float 3F C0 00 00 (A B C D), 12.345 L = 41 45 85 1F, in each byte order
@@ -78,16 +79,17 @@ def meter(exchanges, **kw):
 
 # -- recorded exchanges ----------------------------------------------------------------------
 
+
 def test_read_at_promass_factory_settings():
     f, t = meter(promass_exchanges())
     r = f.read()
     t.done()
     assert r.valid and r.status == 1
-    assert r.flow_lpm == pytest.approx(1.5, rel=1e-12)          # 1.5 is exact in float32
+    assert r.flow_lpm == pytest.approx(1.5, rel=1e-12)  # 1.5 is exact in float32
     assert r.flow_m3s == pytest.approx(1.5 / 60_000, rel=1e-12)
-    assert r.total_l == pytest.approx(12.345, rel=1e-7)         # float32 resolution
+    assert r.total_l == pytest.approx(12.345, rel=1e-7)  # float32 resolution
     assert r.volume_m3 == pytest.approx(0.012345, rel=1e-7)
-    assert r.t_s == pytest.approx(0.0005, abs=1e-12)            # FakeClock midpoint
+    assert r.t_s == pytest.approx(0.0005, abs=1e-12)  # FakeClock midpoint
     assert f.device_id == 247 and f.byte_order == "1-0-3-2" and f.parity == "E"
 
 
@@ -134,7 +136,7 @@ def test_contradicting_or_unknown_settings_are_refused():
 def test_identify_reads_the_status_once_and_demands_no_check_value():
     f, t = meter([(REQ_STATUS, STATUS_OK)])
     ident = f.identify()
-    t.done()                                     # exactly one request, nothing else
+    t.done()  # exactly one request, nothing else
     assert "247" in ident and "PROMASS_83" in ident
 
 
@@ -153,8 +155,12 @@ def test_non_ok_status_flags_the_reading_invalid():
 
 
 def test_nan_value_flags_the_reading_invalid():
-    nan_1032 = "C0 7F 00 00"                     # quiet NaN 7F C0 00 00 in 1-0-3-2
-    ex = [(REQ_FLOW, reply(nan_1032)), (REQ_TOTAL, reply(WIRE["1-0-3-2"][1])), (REQ_STATUS, STATUS_OK)]
+    nan_1032 = "C0 7F 00 00"  # quiet NaN 7F C0 00 00 in 1-0-3-2
+    ex = [
+        (REQ_FLOW, reply(nan_1032)),
+        (REQ_TOTAL, reply(WIRE["1-0-3-2"][1])),
+        (REQ_STATUS, STATUS_OK),
+    ]
     f, _t = meter(ex)
     r = f.read()
     assert not r.valid and r.status == 1 and math.isnan(r.flow_m3s) and math.isnan(r.total_l)
@@ -188,9 +194,11 @@ def test_wrong_register_count_raises_protocol_error():
 
 def test_function_code_04_map():
     m = dataclasses.replace(PROMASS_83, function_code=4)
-    ex = [(crc(H("F7 04 07 D8 00 02")), reply(WIRE["1-0-3-2"][0], fc=4)),
-          (crc(H("F7 04 0A 31 00 02")), reply(WIRE["1-0-3-2"][1], fc=4)),
-          (crc(H("F7 04 1A CA 00 01")), reply("00 01", fc=4))]
+    ex = [
+        (crc(H("F7 04 07 D8 00 02")), reply(WIRE["1-0-3-2"][0], fc=4)),
+        (crc(H("F7 04 0A 31 00 02")), reply(WIRE["1-0-3-2"][1], fc=4)),
+        (crc(H("F7 04 1A CA 00 01")), reply("00 01", fc=4)),
+    ]
     f, t = meter(ex, register_map=m)
     assert f.read().flow_lpm == 1.5
     t.done()
@@ -198,29 +206,35 @@ def test_function_code_04_map():
 
 def test_shifted_map_probes_the_other_numbering():
     m = PROMASS_83.shifted(+1)
-    ex = [(crc(H("F7 03 07 D9 00 02")), reply(WIRE["1-0-3-2"][0])),
-          (crc(H("F7 03 0A 32 00 02")), reply(WIRE["1-0-3-2"][1])),
-          (crc(H("F7 03 1A CB 00 01")), STATUS_OK)]
+    ex = [
+        (crc(H("F7 03 07 D9 00 02")), reply(WIRE["1-0-3-2"][0])),
+        (crc(H("F7 03 0A 32 00 02")), reply(WIRE["1-0-3-2"][1])),
+        (crc(H("F7 03 1A CB 00 01")), STATUS_OK),
+    ]
     f, t = meter(ex, register_map=m)
     assert f.read().valid
     t.done()
 
 
 def test_mass_flow_at_pdu_2006_in_si():
-    f, _t = meter([(REQ_MASS, reply("C0 3F 00 00"))])            # 1.5 kg/h
+    f, _t = meter([(REQ_MASS, reply("C0 3F 00 00"))])  # 1.5 kg/h
     assert f.read_quantity("mass_flow") == pytest.approx(1.5 / 3600, rel=1e-12)
 
 
 def test_sitrans_preset_float64_totaliser_in_si():
     # address 1, FC 03: volume flow 3002 (0B BA) m³/s float, totaliser 1 at 3014 (0B C6) double;
     # no status register: validity from NaN only
-    ex = [(crc(H("01 03 0B BA 00 02")), reply("37 D1 B7 17", unit=1)),     # 2.5e-5 m³/s
-          (crc(H("01 03 0B C6 00 04")), reply("3F 89 48 55 DA 27 28 63", unit=1))]  # 0.012345 m³
+    ex = [
+        (crc(H("01 03 0B BA 00 02")), reply("37 D1 B7 17", unit=1)),  # 2.5e-5 m³/s
+        (crc(H("01 03 0B C6 00 04")), reply("3F 89 48 55 DA 27 28 63", unit=1)),
+    ]  # 0.012345 m³
     f, t = meter(ex, register_map=SITRANS_F_MASS_6000)
     r = f.read()
     t.done()
     assert r.valid and f.device_id == 1
-    assert r.flow_m3s == pytest.approx(2.5e-5, rel=1e-7) and r.flow_lpm == pytest.approx(1.5, rel=1e-7)
+    assert r.flow_m3s == pytest.approx(2.5e-5, rel=1e-7) and r.flow_lpm == pytest.approx(
+        1.5, rel=1e-7
+    )
     assert r.volume_m3 == 0.012345 and r.total_l == pytest.approx(12.345, rel=1e-15)
 
 
@@ -231,7 +245,7 @@ def test_the_driver_never_writes():
     f.poll(1000.0, 1)
     t.done()
     # every frame written was a read (FC 03): 8 bytes each, function byte 03
-    frames = [bytes(t.written[i:i + 8]) for i in range(0, len(t.written), 8)]
+    frames = [bytes(t.written[i : i + 8]) for i in range(0, len(t.written), 8)]
     assert len(t.written) == 8 * len(frames) and all(fr[1] == 3 for fr in frames)
 
 
@@ -243,6 +257,7 @@ def test_poll_turns_a_failed_request_into_an_invalid_reading():
 
 
 # -- against the simulated meter over a pty, factory settings --------------------------------
+
 
 @pytest.fixture
 def sim_meter(wall_clock):
@@ -268,7 +283,7 @@ def test_sim_factory_settings_identify_and_poll_at_20hz(sim_meter, wall_clock):
         wall_clock.sleep_until(t_next)
     for r in readings:
         assert r.valid and r.status == 1
-        assert r.flow_lpm == pytest.approx(1.2, abs=0.025)       # noise sigma 0.005: 5 sigma
+        assert r.flow_lpm == pytest.approx(1.2, abs=0.025)  # noise sigma 0.005: 5 sigma
         tol_l = FakePlant.FLOW_M3S * 1e3 * r.uncertainty_s + 1e-6
         assert r.total_l == pytest.approx(FakePlant.FLOW_M3S * 1e3 * r.t_s, abs=tol_l)
     ts = [r.t_s for r in readings]
@@ -354,14 +369,16 @@ def test_sim_sitrans_preset_end_to_end(wall_clock):
 def test_legacy_rig_settings_agree_between_driver_and_sim(wall_clock):
     # what drivers/bench/rig.py and drivers/bench/simulated.py pass today: device 1, word order "big", 115200
     with SimFlowMeter(FakePlant(), wall_clock, device_id=1, word_order="big", seed=2) as sim:
-        f = FlowMeter.open(sim.path, wall_clock, baudrate=115200, timeout_s=0.3, device_id=1,
-                           word_order="big")
+        f = FlowMeter.open(
+            sim.path, wall_clock, baudrate=115200, timeout_s=0.3, device_id=1, word_order="big"
+        )
         assert f.read().flow_lpm == pytest.approx(1.2, abs=0.025)
         f.close()
 
 
 def test_sim_reads_the_real_plant(real_plant, wall_clock):
     import numpy as np
+
     real_plant.set_amplifier(enabled=True, gain=1.0)
     real_plant.set_generator(frequency_hz=225.0, vpp_v=6.0, offset_v=3.0, output_on=True)
     wall_clock.sleep_until(wall_clock.now() + 0.1)
@@ -383,46 +400,59 @@ def test_sim_reads_the_real_plant(real_plant, wall_clock):
 
 def rig_file_meter(**fields):
     from drivers.bench.rigfile import FlowMeter as FlowMeterConfig
+
     return FlowMeterConfig(port="x", **fields).register_map()
 
 
 def test_register_map_from_the_rig_file_addresses_types_units():
     # a meter configured in L/s (2.5e-2 L/s = 1.5 L/min) and its totaliser in m³, as a float64 at
     # PDU 4000; status dropped (validity from NaN only); the requests go where the rig file says
-    m = rig_file_meter(registers={"volume_flow": {"address": 3000, "unit": "L/s"},
-                                  "totalizer": {"address": 4000, "type": "float64", "unit": "m3"},
-                                  "status": None}, function_code=4)
+    m = rig_file_meter(
+        registers={
+            "volume_flow": {"address": 3000, "unit": "L/s"},
+            "totalizer": {"address": 4000, "type": "float64", "unit": "m3"},
+            "status": None,
+        },
+        function_code=4,
+    )
     assert m.status is None and m.function_code == 4
-    ex = [(crc(H("F7 04 0B B8 00 02")), reply("CC 3C CD CC", fc=4)),      # 0.025 in 1-0-3-2
-          (crc(H("F7 04 0F A0 00 04")), reply("89 3F 55 48 27 DA 63 28", fc=4))]  # 0.012345
+    ex = [
+        (crc(H("F7 04 0B B8 00 02")), reply("CC 3C CD CC", fc=4)),  # 0.025 in 1-0-3-2
+        (crc(H("F7 04 0F A0 00 04")), reply("89 3F 55 48 27 DA 63 28", fc=4)),
+    ]  # 0.012345
     f, t = meter(ex, register_map=m)
     r = f.read()
     t.done()
     # float32 0.025 is 0.0250000004: the tolerance is float32's rounding
     assert r.valid and r.flow_lpm == pytest.approx(1.5, rel=1e-7)
-    assert r.volume_m3 == 0.012345                      # float64 on the wire: exact
+    assert r.volume_m3 == 0.012345  # float64 on the wire: exact
 
 
 def test_rig_file_status_values_and_identity():
-    m = rig_file_meter(registers={"identity": {"address": 100, "type": "string", "registers": 4}},
-                       status_ok=[1, 2])
+    m = rig_file_meter(
+        registers={"identity": {"address": 100, "type": "string", "registers": 4}}, status_ok=[1, 2]
+    )
     assert m.status_ok == frozenset({1, 2})
     f, t = meter([(crc(H("F7 03 00 64 00 04")), reply("50 52 4F 4D 41 53 53 20"))], register_map=m)
     assert f.identify() == "PROMASS"
     t.done()
 
 
-@pytest.mark.parametrize("registers, words", [
-    ({"volume_flow": {"address": 1, "unit": "gal/min"}}, ["volume_flow", "gal/min", "L/min"]),
-    ({"totalizer": None}, ["totalizer cannot be removed"]),
-    ({"flux": {"address": 1}}, ["unknown quantity 'flux'", "volume_flow"]),
-    ({"status": {"address": 1, "type": "float32"}}, ["status: type must be uint16"]),
-    ({"identity": {"address": 1, "type": "string"}}, ["registers: 1..125"]),
-])
+@pytest.mark.parametrize(
+    "registers, words",
+    [
+        ({"volume_flow": {"address": 1, "unit": "gal/min"}}, ["volume_flow", "gal/min", "L/min"]),
+        ({"totalizer": None}, ["totalizer cannot be removed"]),
+        ({"flux": {"address": 1}}, ["unknown quantity 'flux'", "volume_flow"]),
+        ({"status": {"address": 1, "type": "float32"}}, ["status: type must be uint16"]),
+        ({"identity": {"address": 1, "type": "string"}}, ["registers: 1..125"]),
+    ],
+)
 def test_bad_register_map_in_a_rig_file_names_the_field(tmp_path, registers, words):
     import yaml
 
     from drivers.bench.rigfile import RigFileError, builtin_path, load_rig
+
     doc = yaml.safe_load(builtin_path().read_text())
     doc["flowmeter"]["registers"] = registers
     f = tmp_path / "rig.yaml"
@@ -438,9 +468,13 @@ def test_bad_register_map_in_a_rig_file_names_the_field(tmp_path, registers, wor
 def test_rig_file_map_against_the_simulated_promass(wall_clock):
     # the rig file spells out the Promass's own map (E+H numbers minus one) with the flow in L/min:
     # the simulator, written from the E+H map, answers it like the preset
-    m = rig_file_meter(registers={"volume_flow": {"address": 2008, "unit": "L/min"},
-                                  "totalizer": {"address": 2609, "unit": "L"},
-                                  "status": {"address": 6858, "type": "uint16"}})
+    m = rig_file_meter(
+        registers={
+            "volume_flow": {"address": 2008, "unit": "L/min"},
+            "totalizer": {"address": 2609, "unit": "L"},
+            "status": {"address": 6858, "type": "uint16"},
+        }
+    )
     with SimFlowMeter(FakePlant(), wall_clock, seed=1) as sim:
         f = FlowMeter.open(sim.path, wall_clock, register_map=m, timeout_s=0.3)
         try:

@@ -1,5 +1,6 @@
 """The simulated flow meter as a Modbus RTU slave (INSTRUMENTS.md §6–§7): against a plain pymodbus
 client at the Promass factory settings, and against raw RTU frames written on the pty."""
+
 from __future__ import annotations
 
 import math
@@ -17,7 +18,7 @@ from drivers.flowmeter.sim import SimFlowMeter
 from tests.drivers.conftest import FakePlant
 
 H = bytes.fromhex
-QUIET_S = 0.15          # the simulator replies ~4 ms after a frame: 150 ms of silence is "no reply"
+QUIET_S = 0.15  # the simulator replies ~4 ms after a frame: 150 ms of silence is "no reply"
 
 
 def crc(frame: bytes) -> bytes:
@@ -68,6 +69,7 @@ def read_frame(unit: int, fc: int, start: int, qty: int) -> bytes:
 
 # -- a plain pymodbus master at the factory settings -----------------------------------------
 
+
 @pytest.fixture
 def client(sim):
     c = ModbusSerialClient(sim.path, baudrate=19200, parity="E", stopbits=1, timeout=0.3, retries=0)
@@ -75,19 +77,20 @@ def client(sim):
     # later re-configuration changes nothing and tcsetattr fails (EINVAL). pymodbus's connect()
     # re-configures at <= 19200 baud (inter_byte_timeout), so hand it the port opened with the
     # same settings instead (what a connect() would open, minus that second tcsetattr).
-    c.socket = serial.serial_for_url(sim.path, baudrate=19200, parity="E", stopbits=1, bytesize=8,
-                                     timeout=0.3, write_timeout=0.3)
+    c.socket = serial.serial_for_url(
+        sim.path, baudrate=19200, parity="E", stopbits=1, bytesize=8, timeout=0.3, write_timeout=0.3
+    )
     yield c
     c.close()
 
 
 def test_pymodbus_client_reads_flow_in_1032_and_big_endian_is_wrong(client):
-    rr = client.read_holding_registers(2008, count=2, device_id=247)     # E+H register 2009
+    rr = client.read_holding_registers(2008, count=2, device_id=247)  # E+H register 2009
     assert not rr.isError()
     wire = b"".join(r.to_bytes(2, "big") for r in rr.registers)
     # 1-0-3-2: wire B A D C -> A B C D
     value = struct.unpack(">f", bytes((wire[1], wire[0], wire[3], wire[2])))[0]
-    assert value == pytest.approx(1.2, rel=1e-6)                           # L/min, FakePlant
+    assert value == pytest.approx(1.2, rel=1e-6)  # L/min, FakePlant
     wrong = struct.unpack(">f", wire)[0]
     assert wrong != pytest.approx(1.2, rel=0.1)
 
@@ -101,7 +104,9 @@ def test_pymodbus_client_fc03_and_fc04_identical(client):
     status = client.read_holding_registers(6858, count=1, device_id=247).registers
     assert status == [1]
     config = client.read_holding_registers(4910, count=9, device_id=247).registers
-    assert config[0] == 247 and config[2] == 4 and config[4] == 0 and config[5] == 3   # 19200 8E1 1-0-3-2
+    assert (
+        config[0] == 247 and config[2] == 4 and config[4] == 0 and config[5] == 3
+    )  # 19200 8E1 1-0-3-2
 
 
 def test_pymodbus_client_other_unit_id_times_out(client):
@@ -122,16 +127,17 @@ def test_sensor_fault_nan_and_status(client, sim):
 
 def test_4915_changes_the_encoding_live_and_writes_are_counted(client, sim):
     assert sim.writes == 0
-    assert not client.write_register(4915, 0, device_id=247).isError()          # 0-1-2-3
+    assert not client.write_register(4915, 0, device_id=247).isError()  # 0-1-2-3
     regs = client.read_holding_registers(2008, count=2, device_id=247).registers
     wire = b"".join(r.to_bytes(2, "big") for r in regs)
     assert struct.unpack(">f", wire)[0] == pytest.approx(1.2, rel=1e-6)
     assert sim.writes == 1
-    rr = client.write_register(4918, 1, device_id=247)                          # read-only
+    rr = client.write_register(4918, 1, device_id=247)  # read-only
     assert rr.isError() and rr.exception_code == 2 and sim.writes == 1
 
 
 # -- raw RTU frames ------------------------------------------------------------------------
+
 
 def test_raw_read_answered_with_the_right_frame(line):
     r = exchange(line, read_frame(247, 3, 6858, 1))
@@ -146,7 +152,7 @@ def test_other_unit_id_is_silent(line, sim):
 
 def test_broadcast_read_is_silent_and_broadcast_write_is_executed_silently(line, sim):
     assert exchange(line, read_frame(0, 3, 6858, 1)) == b""
-    assert exchange(line, crc(H("00 06 13 33 00 00"))) == b""                  # 4915 := 0
+    assert exchange(line, crc(H("00 06 13 33 00 00"))) == b""  # 4915 := 0
     assert sim.writes == 1 and sim.byte_order == "0-1-2-3"
 
 
@@ -160,7 +166,7 @@ def test_exception_check_order(line, sim):
     # quantity is checked before the address: 126 registers at a missing address -> 03, not 02
     assert exchange(line, read_frame(247, 3, 0, 126)) == crc(H("F7 83 03"))
     assert exchange(line, read_frame(247, 3, 0, 2)) == crc(H("F7 83 02"))
-    assert exchange(line, read_frame(247, 3, 2609, 3)) == crc(H("F7 83 02"))   # runs past the end
+    assert exchange(line, read_frame(247, 3, 2609, 3)) == crc(H("F7 83 02"))  # runs past the end
     # a processing failure comes last: it does not pre-empt 03/02
     sim.inject_exception(4)
     assert exchange(line, read_frame(247, 3, 0, 2)) == crc(H("F7 83 02"))
@@ -182,9 +188,11 @@ def test_bad_crc_is_silent_and_the_next_request_is_answered(line):
 
 def test_fc16_quantity_limit_and_counted_write(line, sim):
     assert exchange(line, crc(H("F7 10 13 33 00 00 00"))) == crc(H("F7 90 03"))
-    ok = exchange(line, crc(H("F7 10 13 33 00 01 02 00 02")))                   # 4915 := 2
+    ok = exchange(line, crc(H("F7 10 13 33 00 01 02 00 02")))  # 4915 := 2
     assert ok == crc(H("F7 10 13 33 00 01")) and sim.byte_order == "2-3-0-1" and sim.writes == 1
-    assert exchange(line, crc(H("F7 10 07 D8 00 01 02 00 00"))) == crc(H("F7 90 02"))  # measured value
+    assert exchange(line, crc(H("F7 10 07 D8 00 01 02 00 00"))) == crc(
+        H("F7 90 02")
+    )  # measured value
 
 
 def test_frame_broken_by_an_inter_character_gap_is_dropped():
@@ -206,6 +214,6 @@ def test_reply_delay_is_respected(line, sim):
     line.write(read_frame(247, 3, 6858, 1))
     first = b""
     while not first and time.monotonic() - t0 < 0.5:
-        first = line.read(1)                   # the port's 10 ms timeout (not re-set: see above)
+        first = line.read(1)  # the port's 10 ms timeout (not re-set: see above)
     dt = time.monotonic() - t0
     assert first == b"\xf7" and dt >= 0.03

@@ -1,4 +1,5 @@
 """Signal generator: recorded SCPI exchanges, then the driver against its simulator over a pty."""
+
 from __future__ import annotations
 
 import math
@@ -27,10 +28,15 @@ LOAD_INF = [(b"OUTP1:LOAD INF\n", b""), OK, (b"OUTP1:LOAD?\n", b"+9.900000000000
 
 
 def readback(freq: bytes, vpp: bytes, offs: bytes, out: bytes) -> list:
-    return [(b"SOUR1:FUNC?\n", b"SIN\n"), (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
-            (b"SOUR1:FREQ?\n", freq + b"\n"), (b"SOUR1:VOLT?\n", vpp + b"\n"),
-            (b"SOUR1:VOLT:OFFS?\n", offs + b"\n"), (b"OUTP1?\n", out + b"\n"),
-            (b"OUTP1:LOAD?\n", b"+9.900000000000000E+37\n")]
+    return [
+        (b"SOUR1:FUNC?\n", b"SIN\n"),
+        (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
+        (b"SOUR1:FREQ?\n", freq + b"\n"),
+        (b"SOUR1:VOLT?\n", vpp + b"\n"),
+        (b"SOUR1:VOLT:OFFS?\n", offs + b"\n"),
+        (b"OUTP1?\n", out + b"\n"),
+        (b"OUTP1:LOAD?\n", b"+9.900000000000000E+37\n"),
+    ]
 
 
 def test_siggen_identify_exchange():
@@ -48,31 +54,59 @@ def test_siggen_reset_reads_error_queue_after_each_setting():
 def test_siggen_apply_sine_sends_load_inf_first_and_reads_it_back():
     """LOAD INF before any level, read back (9.9E+37 = INF); then the growing offset sets the
     amplitude first; every setting read back."""
-    g, t = gen([
-        *LOAD_INF,
-        (b"SOUR1:FUNC SIN\n", b""), OK,
-        (b"SOUR1:VOLT:UNIT VPP\n", b""), OK,
-        (b"SOUR1:FREQ 225\n", b""), OK,
-        (b"SOUR1:VOLT:OFFS?\n", b"+0.000000000000000E+00\n"),
-        (b"SOUR1:VOLT 4\n", b""), OK,
-        (b"SOUR1:VOLT:OFFS 3\n", b""), OK,
-        *readback(b"+2.250000000000000E+02", b"+4.000000000000000E+00",
-                  b"+3.000000000000000E+00", b"0"),
-    ])
+    g, t = gen(
+        [
+            *LOAD_INF,
+            (b"SOUR1:FUNC SIN\n", b""),
+            OK,
+            (b"SOUR1:VOLT:UNIT VPP\n", b""),
+            OK,
+            (b"SOUR1:FREQ 225\n", b""),
+            OK,
+            (b"SOUR1:VOLT:OFFS?\n", b"+0.000000000000000E+00\n"),
+            (b"SOUR1:VOLT 4\n", b""),
+            OK,
+            (b"SOUR1:VOLT:OFFS 3\n", b""),
+            OK,
+            *readback(
+                b"+2.250000000000000E+02",
+                b"+4.000000000000000E+00",
+                b"+3.000000000000000E+00",
+                b"0",
+            ),
+        ]
+    )
     s = g.apply_sine(225.0, 4.0, 3.0)
     t.done()
-    assert (s.function, s.frequency_hz, s.vpp_v, s.offset_v, s.output_on) == ("SIN", 225.0, 4.0, 3.0, False)
+    assert (s.function, s.frequency_hz, s.vpp_v, s.offset_v, s.output_on) == (
+        "SIN",
+        225.0,
+        4.0,
+        3.0,
+        False,
+    )
     assert s.load_ohm == math.inf
 
 
 def test_siggen_load_is_sent_once_per_connection_and_again_after_reset():
-    g, t = gen([
-        *LOAD_INF, (b"OUTP1 ON\n", b""), OK,
-        (b"OUTP1 OFF\n", b""), OK,
-        (b"OUTP1 ON\n", b""), OK,                       # LOAD already confirmed
-        (b"*RST\n", b""), OK, (b"*CLS\n", b""), OK,
-        *LOAD_INF, (b"OUTP1 ON\n", b""), OK,             # *RST put LOAD back to 50 Ω
-    ])
+    g, t = gen(
+        [
+            *LOAD_INF,
+            (b"OUTP1 ON\n", b""),
+            OK,
+            (b"OUTP1 OFF\n", b""),
+            OK,
+            (b"OUTP1 ON\n", b""),
+            OK,  # LOAD already confirmed
+            (b"*RST\n", b""),
+            OK,
+            (b"*CLS\n", b""),
+            OK,
+            *LOAD_INF,
+            (b"OUTP1 ON\n", b""),
+            OK,  # *RST put LOAD back to 50 Ω
+        ]
+    )
     g.output(True)
     g.output(False)
     g.output(True)
@@ -82,8 +116,15 @@ def test_siggen_load_is_sent_once_per_connection_and_again_after_reset():
 
 
 def test_siggen_load_50_ohm_keyword_and_mismatched_readback():
-    g, t = gen([(b"OUTP1:LOAD 50\n", b""), OK, (b"OUTP1:LOAD?\n", b"+5.000000000000000E+01\n"),
-                (b"OUTP1 ON\n", b""), OK])
+    g, t = gen(
+        [
+            (b"OUTP1:LOAD 50\n", b""),
+            OK,
+            (b"OUTP1:LOAD?\n", b"+5.000000000000000E+01\n"),
+            (b"OUTP1 ON\n", b""),
+            OK,
+        ]
+    )
     g.load_ohm = 50.0
     g.output(True)
     t.done()
@@ -93,30 +134,44 @@ def test_siggen_load_50_ohm_keyword_and_mismatched_readback():
 
 
 def test_siggen_apply_sine_shrinking_offset_sets_offset_first():
-    g, t = gen([
-        *LOAD_INF,
-        (b"SOUR1:FUNC SIN\n", b""), OK,
-        (b"SOUR1:VOLT:UNIT VPP\n", b""), OK,
-        (b"SOUR1:FREQ 100.5\n", b""), OK,
-        (b"SOUR1:VOLT:OFFS?\n", b"+5.000000000000000E+00\n"),
-        (b"SOUR1:VOLT:OFFS 1\n", b""), OK,
-        (b"SOUR1:VOLT 10\n", b""), OK,
-        *readback(b"+1.005000000000000E+02", b"+1.000000000000000E+01",
-                  b"+1.000000000000000E+00", b"1"),
-    ])
+    g, t = gen(
+        [
+            *LOAD_INF,
+            (b"SOUR1:FUNC SIN\n", b""),
+            OK,
+            (b"SOUR1:VOLT:UNIT VPP\n", b""),
+            OK,
+            (b"SOUR1:FREQ 100.5\n", b""),
+            OK,
+            (b"SOUR1:VOLT:OFFS?\n", b"+5.000000000000000E+00\n"),
+            (b"SOUR1:VOLT:OFFS 1\n", b""),
+            OK,
+            (b"SOUR1:VOLT 10\n", b""),
+            OK,
+            *readback(
+                b"+1.005000000000000E+02",
+                b"+1.000000000000000E+01",
+                b"+1.000000000000000E+00",
+                b"1",
+            ),
+        ]
+    )
     s = g.apply_sine(100.5, 10.0, 1.0)
     t.done()
     assert s.output_on and s.offset_v == 1.0
 
 
-@pytest.mark.parametrize("args, match", [
-    ((30e6, 1.0, 0.0), r"SOUR1:FREQ: 3e\+07 is outside \[1e-06, 2e\+07\]"),
-    ((225.0, 25.0, 0.0), r"SOUR1:VOLT: 25 is outside"),
-    ((225.0, 1.0, -11.0), r"SOUR1:VOLT:OFFS: -11 is outside"),
-    ((225.0, 8.0, 7.0), r"output window"),          # 7 + 4 > 10 V
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ((30e6, 1.0, 0.0), r"SOUR1:FREQ: 3e\+07 is outside \[1e-06, 2e\+07\]"),
+        ((225.0, 25.0, 0.0), r"SOUR1:VOLT: 25 is outside"),
+        ((225.0, 1.0, -11.0), r"SOUR1:VOLT:OFFS: -11 is outside"),
+        ((225.0, 8.0, 7.0), r"output window"),  # 7 + 4 > 10 V
+    ],
+)
 def test_siggen_range_check_refuses_before_sending(args, match):
-    g, t = gen([])                                   # any write would fail the script
+    g, t = gen([])  # any write would fail the script
     with pytest.raises(ValueError, match=match):
         g.apply_sine(*args)
     assert bytes(t.written) == b""
@@ -124,7 +179,7 @@ def test_siggen_range_check_refuses_before_sending(args, match):
 
 def test_siggen_ranges_follow_the_load():
     g, t = gen([])
-    g.load_ohm = 50.0                                # into 50 Ω: 10 Vpp and ±5 V at most
+    g.load_ohm = 50.0  # into 50 Ω: 10 Vpp and ±5 V at most
     with pytest.raises(ValueError, match="SOUR1:VOLT: 12 is outside"):
         g.apply_sine(225.0, 12.0, 0.0)
     with pytest.raises(ValueError, match=r"OUTP1:LOAD: 0.5 is outside \[1, 10000\] or INF"):
@@ -133,12 +188,17 @@ def test_siggen_ranges_follow_the_load():
 
 
 def test_siggen_read_settings_is_stamped_at_the_midpoint():
-    g, t = gen([
-        (b"SOUR1:FUNC?\n", b"SIN\n"), (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
-        (b"SOUR1:FREQ?\n", b"+1E+03\n"), (b"SOUR1:VOLT?\n", b"+1E-01\n"),
-        (b"SOUR1:VOLT:OFFS?\n", b"+0E+00\n"), (b"OUTP1?\n", b"0\n"),
-        (b"OUTP1:LOAD?\n", b"+5E+01\n"),
-    ])
+    g, t = gen(
+        [
+            (b"SOUR1:FUNC?\n", b"SIN\n"),
+            (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
+            (b"SOUR1:FREQ?\n", b"+1E+03\n"),
+            (b"SOUR1:VOLT?\n", b"+1E-01\n"),
+            (b"SOUR1:VOLT:OFFS?\n", b"+0E+00\n"),
+            (b"OUTP1?\n", b"0\n"),
+            (b"OUTP1:LOAD?\n", b"+5E+01\n"),
+        ]
+    )
     s = g.read_settings()
     assert s.load_ohm == 50.0
     # FakeClock: first now() 0.0, second 0.001 -> midpoint 0.0005; abs=1e-12 only absorbs the
@@ -147,12 +207,14 @@ def test_siggen_read_settings_is_stamped_at_the_midpoint():
 
 
 def test_siggen_scpi_error_raises_with_code_and_message_and_drains_queue():
-    g, t = gen([
-        (b"SOUR1:FREQ 30000000\n", b""),
-        (b"SYST:ERR?\n", b'-222,"Data out of range"\n'),
-        (b"SYST:ERR?\n", b'-350,"Queue overflow"\n'),
-        (b"SYST:ERR?\n", b'+0,"No error"\n'),
-    ])
+    g, t = gen(
+        [
+            (b"SOUR1:FREQ 30000000\n", b""),
+            (b"SYST:ERR?\n", b'-222,"Data out of range"\n'),
+            (b"SYST:ERR?\n", b'-350,"Queue overflow"\n'),
+            (b"SYST:ERR?\n", b'+0,"No error"\n'),
+        ]
+    )
     with pytest.raises(SCPIError) as e:
         g.write("SOUR1:FREQ 30000000")
     t.done()
@@ -167,14 +229,19 @@ def test_siggen_timeout_when_no_reply():
 
 
 def test_siggen_timeout_on_partial_line():
-    g, t = gen([(b"OUTP1?\n", b"1")])   # terminator never arrives
+    g, t = gen([(b"OUTP1?\n", b"1")])  # terminator never arrives
     with pytest.raises(InstrumentTimeout):
         g.query("OUTP1?")
 
 
 def test_siggen_malformed_number_raises_protocol_error():
-    g, t = gen([(b"SOUR1:FUNC?\n", b"SIN\n"), (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
-                (b"SOUR1:FREQ?\n", b"+2.25E+0#\n")])
+    g, t = gen(
+        [
+            (b"SOUR1:FUNC?\n", b"SIN\n"),
+            (b"SOUR1:VOLT:UNIT?\n", b"VPP\n"),
+            (b"SOUR1:FREQ?\n", b"+2.25E+0#\n"),
+        ]
+    )
     with pytest.raises(ProtocolError, match="not a number"):
         g.read_settings()
 
@@ -198,26 +265,34 @@ def test_siggen_wrong_unit_raises_protocol_error():
 
 
 def test_siggen_safe_off_retries_once_then_confirms():
-    g, t = gen([(b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b""),       # first reply lost
-                (b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b"0\n")])
+    g, t = gen(
+        [
+            (b"OUTP1 OFF\n", b""),
+            (b"OUTP1?\n", b""),  # first reply lost
+            (b"OUTP1 OFF\n", b""),
+            (b"OUTP1?\n", b"0\n"),
+        ]
+    )
     g.safe_off()
     t.done()
 
 
 def test_siggen_safe_off_raises_when_output_cannot_be_confirmed_off():
-    g, t = gen([(b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b"1\n"),
-                (b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b"1\n")])
+    g, t = gen(
+        [(b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b"1\n"), (b"OUTP1 OFF\n", b""), (b"OUTP1?\n", b"1\n")]
+    )
     with pytest.raises(ProtocolError, match="still on"):
         g.safe_off()
 
 
 # -- against the simulator over a pty --------------------------------------------------------
 
+
 @pytest.fixture
 def sim_gen(fake_plant, wall_clock):
     sim = SimSignalGenerator(fake_plant)
     with PtyPort(sim, name="siggen") as port:
-        g = SignalGenerator.open(port.path, wall_clock, timeout_s=0.3)   # ≫ the ~0.1 ms exchange
+        g = SignalGenerator.open(port.path, wall_clock, timeout_s=0.3)  # ≫ the ~0.1 ms exchange
         yield sim, g, fake_plant
         g.transport.close()
 
@@ -246,13 +321,13 @@ def test_siggen_sim_settings_conflict_raises_and_leaves_state(fake_plant, wall_c
     sim = SimSignalGenerator(fake_plant, conflict="refuse")
     with PtyPort(sim, name="siggen") as port:
         g = SignalGenerator.open(port.path, wall_clock, timeout_s=0.3)
-        g.apply_sine(225.0, 4.0, 7.0)           # 7 + 2 = 9 V: inside the ±10 V window
+        g.apply_sine(225.0, 4.0, 7.0)  # 7 + 2 = 9 V: inside the ±10 V window
         with pytest.raises(SCPIError) as e:
-            g.write("SOUR1:VOLT 8")             # 7 + 4 = 11 V: conflict (the driver's own
-        assert e.value.code == -221             # apply_sine would refuse it before sending)
+            g.write("SOUR1:VOLT 8")  # 7 + 4 = 11 V: conflict (the driver's own
+        assert e.value.code == -221  # apply_sine would refuse it before sending)
         assert e.value.message == "Settings conflict"
         s = g.read_settings()
-        assert (s.vpp_v, s.offset_v) == (4.0, 7.0)   # the refused setting was not applied
+        assert (s.vpp_v, s.offset_v) == (4.0, 7.0)  # the refused setting was not applied
         g.transport.close()
 
 
@@ -260,16 +335,16 @@ def test_siggen_sim_clipped_setting_raises_data_out_of_range(sim_gen):
     sim, g, plant = sim_gen
     g.apply_sine(225.0, 4.0, 7.0)
     with pytest.raises(SCPIError) as e:
-        g.write("SOUR1:VOLT 8")                 # default: clipped to fit, -222 queued
+        g.write("SOUR1:VOLT 8")  # default: clipped to fit, -222 queued
     assert e.value.code == -222
     s = g.read_settings()
-    assert s.vpp_v == 6.0                        # clipped: 2 · (10 − 7) V
+    assert s.vpp_v == 6.0  # clipped: 2 · (10 − 7) V
 
 
 def test_siggen_sim_queue_overflow_after_20_errors(sim_gen):
     sim, g, plant = sim_gen
     for _ in range(25):
-        g._write("SOUR1:FREQ -1")           # settings without reading the queue
+        g._write("SOUR1:FREQ -1")  # settings without reading the queue
     entries = [g.query("SYST:ERR?") for _ in range(21)]
     assert entries[:19] == ['-222,"Data out of range"'] * 19
     assert entries[19] == '-350,"Queue overflow"'
@@ -282,7 +357,7 @@ def test_siggen_sim_injected_scpi_error_is_raised_by_next_setting(sim_gen):
     with pytest.raises(SCPIError) as e:
         g.output(False)
     assert e.value.code == -310
-    g.output(False)                         # the queue was drained: the next setting is clean
+    g.output(False)  # the queue was drained: the next setting is clean
 
 
 def test_siggen_sim_dropped_reply_times_out_without_hanging(sim_gen):
@@ -298,11 +373,11 @@ def test_siggen_sim_dropped_reply_times_out_without_hanging(sim_gen):
 
 def test_siggen_sim_late_reply_is_not_taken_for_the_next_answer(sim_gen, wall_clock):
     sim, g, plant = sim_gen
-    sim.delay_next_reply(0.45)              # after the 0.3 s timeout
+    sim.delay_next_reply(0.45)  # after the 0.3 s timeout
     with pytest.raises(InstrumentTimeout):
         g.identify()
-    wall_clock.sleep_until(wall_clock.now() + 0.3)   # the late reply is in by now
-    assert g.query("OUTP1?") == "0"         # not the late "*IDN?" reply
+    wall_clock.sleep_until(wall_clock.now() + 0.3)  # the late reply is in by now
+    assert g.query("OUTP1?") == "0"  # not the late "*IDN?" reply
 
 
 def test_siggen_sim_garbage_reply_raises_protocol_error(sim_gen):
@@ -321,6 +396,7 @@ def test_siggen_sim_unknown_command_gives_undefined_header(sim_gen):
 
 # -- integration with the real plant ---------------------------------------------------------
 
+
 def test_siggen_sim_drives_the_real_plant(real_plant, wall_clock):
     sim = SimSignalGenerator(real_plant)
     with PtyPort(sim, name="siggen") as port:
@@ -329,9 +405,9 @@ def test_siggen_sim_drives_the_real_plant(real_plant, wall_clock):
         applied = g.apply_sine(225.0, 6.0, 3.0)
         g.output(True)
         inp = real_plant.inputs
-        k = 1e5 / (1e5 + 50)                    # delivered into the 100 kΩ input (LOAD INF)
+        k = 1e5 / (1e5 + 50)  # delivered into the 100 kΩ input (LOAD INF)
         assert (inp.frequency_hz, inp.output_on) == (applied.frequency_hz, True)
-        assert inp.vpp_v == pytest.approx(applied.vpp_v * k, rel=1e-12)   # float rounding only
+        assert inp.vpp_v == pytest.approx(applied.vpp_v * k, rel=1e-12)  # float rounding only
         assert inp.offset_v == pytest.approx(applied.offset_v * k, rel=1e-12)
         g.safe_off()
         assert real_plant.inputs.output_on is False
@@ -340,8 +416,10 @@ def test_siggen_sim_drives_the_real_plant(real_plant, wall_clock):
 
 # -- over the LAN raw socket -----------------------------------------------------------------
 
+
 def test_siggen_over_tcp_socket_url(fake_plant, wall_clock):
     from drivers.siggen.sim import ScpiTcpServer
+
     sim = SimSignalGenerator(fake_plant)
     with ScpiTcpServer(sim) as server:
         host, port = server.address
@@ -352,7 +430,7 @@ def test_siggen_over_tcp_socket_url(fake_plant, wall_clock):
             assert (s.frequency_hz, s.vpp_v, s.offset_v, s.load_ohm) == (225.0, 6.0, 3.0, math.inf)
             g.output(True)
             assert sim.state.output_on and sim.received[0] == "*IDN?"
-            assert sim.received[1] == "OUTP1:LOAD INF"   # LOAD before any level
+            assert sim.received[1] == "OUTP1:LOAD INF"  # LOAD before any level
             g.safe_off()
             assert fake_plant.gen["output_on"] is False
         finally:

@@ -1,5 +1,6 @@
 """The simulated 33500B against an independent client: pyvisa (pyvisa-py backend) over the LAN
 raw-socket server, speaking a standard 33500B session in short and long forms."""
+
 from __future__ import annotations
 
 import threading
@@ -17,10 +18,12 @@ class RecordingPlant:
     def __init__(self) -> None:
         self.calls: list[dict] = []
 
-    def set_generator(self, *, frequency_hz: float, vpp_v: float, offset_v: float,
-                      output_on: bool) -> None:
-        self.calls.append(dict(frequency_hz=frequency_hz, vpp_v=vpp_v, offset_v=offset_v,
-                               output_on=output_on))
+    def set_generator(
+        self, *, frequency_hz: float, vpp_v: float, offset_v: float, output_on: bool
+    ) -> None:
+        self.calls.append(
+            dict(frequency_hz=frequency_hz, vpp_v=vpp_v, offset_v=offset_v, output_on=output_on)
+        )
 
 
 @pytest.fixture
@@ -29,8 +32,9 @@ def visa():
     sim = SimSignalGenerator(plant)
     server = ScpiTcpServer(sim)
     rm = pyvisa.ResourceManager("@py")
-    inst = rm.open_resource(server.resource, read_termination="\n", write_termination="\n",
-                            timeout=2000)     # ms; the exchange takes < 1 ms
+    inst = rm.open_resource(
+        server.resource, read_termination="\n", write_termination="\n", timeout=2000
+    )  # ms; the exchange takes < 1 ms
     yield inst, sim, plant
     inst.close()
     rm.close()
@@ -62,7 +66,10 @@ def test_standard_session_short_and_long_forms(visa):
     assert inst.query("SOURCE1:VOLTAGE:OFFSET?") == "+3.000000000000000E+00"
     assert inst.query("OUTPut1?") == "1"
     inst.write("APPL:SIN 225,6,3")
-    assert inst.query("APPL?") == '"SIN +2.250000000000000E+02,+6.000000000000000E+00,+3.000000000000000E+00"'
+    assert (
+        inst.query("APPL?")
+        == '"SIN +2.250000000000000E+02,+6.000000000000000E+00,+3.000000000000000E+00"'
+    )
     assert inst.query("*OPC?") == "1"
     assert inst.query("*ESR?") == "+0"
     assert inst.query("*STB?") == "+0"
@@ -73,9 +80,11 @@ def test_standard_session_short_and_long_forms(visa):
 def test_compound_commands_units_and_min_max(visa):
     inst, sim, plant = visa
     inst.write("OUTP:LOAD INF;:FREQ 1KHZ;VOLT 500MV;VOLT:OFFS -250MV;UNIT VPP")
-    assert inst.query("FREQ?;VOLT?;VOLT:OFFS?") == \
-        "+1.000000000000000E+03;+5.000000000000000E-01;-2.500000000000000E-01"
-    inst.write("SOUR1:VOLT 6VPP;:SOUR1:VOLT:UNIT VPP;OFFS 1V")   # OFFS relative to SOUR1:VOLT
+    assert (
+        inst.query("FREQ?;VOLT?;VOLT:OFFS?")
+        == "+1.000000000000000E+03;+5.000000000000000E-01;-2.500000000000000E-01"
+    )
+    inst.write("SOUR1:VOLT 6VPP;:SOUR1:VOLT:UNIT VPP;OFFS 1V")  # OFFS relative to SOUR1:VOLT
     assert inst.query("VOLT:OFFS?") == "+1.000000000000000E+00"
     inst.write("FREQ MAX")
     assert inst.query("FREQ?") == "+2.000000000000000E+07"
@@ -94,9 +103,9 @@ def test_compound_commands_units_and_min_max(visa):
 def test_unknown_command_queues_113_and_sets_esr_command_error(visa):
     inst, sim, plant = visa
     inst.write("SOUR1:BOGUS 1")
-    assert inst.query("*STB?") == "+4"                     # bit 2: queue not empty
-    assert inst.query("*ESR?") == "+32"                    # command error
-    assert inst.query("*ESR?") == "+0"                     # read clears
+    assert inst.query("*STB?") == "+4"  # bit 2: queue not empty
+    assert inst.query("*ESR?") == "+32"  # command error
+    assert inst.query("*ESR?") == "+0"  # read clears
     assert errors(inst) == ['-113,"Undefined header"', '+0,"No error"']
     inst.write("FREQ abc")
     inst.write("FREQ 5 PARSEC")
@@ -106,10 +115,10 @@ def test_unknown_command_queues_113_and_sets_esr_command_error(visa):
 def test_out_of_range_is_clipped_with_222(visa):
     inst, sim, plant = visa
     inst.write("FREQ 30E6")
-    assert inst.query("FREQ?") == "+2.000000000000000E+07"   # clipped to the limit
-    assert inst.query("*ESR?") == "+16"                      # execution error
+    assert inst.query("FREQ?") == "+2.000000000000000E+07"  # clipped to the limit
+    assert inst.query("*ESR?") == "+16"  # execution error
     assert errors(inst) == ['-222,"Data out of range"', '+0,"No error"']
-    inst.write("OUTP:LOAD INF;:VOLT 4;VOLT:OFFS 9")          # 9 + 2 > 10 V: offset clipped
+    inst.write("OUTP:LOAD INF;:VOLT 4;VOLT:OFFS 9")  # 9 + 2 > 10 V: offset clipped
     assert inst.query("VOLT:OFFS?") == "+8.000000000000000E+00"
     assert errors(inst) == ['-222,"Data out of range"', '+0,"No error"']
 
@@ -134,15 +143,15 @@ def test_load_semantics_at_the_plant(visa):
     k = 1e5 / (1e5 + 50)
     inst.write("*RST;OUTP:LOAD 50;:VOLT 1;OUTP ON")
     sync(inst)
-    assert plant.calls[-1]["vpp_v"] == pytest.approx(2.0 * k, rel=1e-12)    # ≈ 2 Vpp: doubled
-    inst.write("OUTP:LOAD INF")                   # bookkeeping only: output unchanged, query x2
+    assert plant.calls[-1]["vpp_v"] == pytest.approx(2.0 * k, rel=1e-12)  # ≈ 2 Vpp: doubled
+    inst.write("OUTP:LOAD INF")  # bookkeeping only: output unchanged, query x2
     assert inst.query("VOLT?") == "+2.000000000000000E+00"
     assert plant.calls[-1]["vpp_v"] == pytest.approx(2.0 * k, rel=1e-12)
     inst.write("VOLT 1")
     sync(inst)
-    assert plant.calls[-1]["vpp_v"] == pytest.approx(1.0 * k, rel=1e-12)    # ≈ 1 Vpp
+    assert plant.calls[-1]["vpp_v"] == pytest.approx(1.0 * k, rel=1e-12)  # ≈ 1 Vpp
     assert inst.query("OUTP:LOAD?") == "+9.900000000000000E+37"
-    sim.set_input_ohm(50.0)                       # the amplifier's 50 Ω input relay: halved
+    sim.set_input_ohm(50.0)  # the amplifier's 50 Ω input relay: halved
     assert plant.calls[-1]["vpp_v"] == pytest.approx(0.5, rel=1e-12)
     assert errors(inst) == ['+0,"No error"']
 
@@ -151,8 +160,10 @@ def test_rst_defaults(visa):
     inst, sim, plant = visa
     inst.write("FUNC SQU;:FREQ 5;:OUTP ON;:OUTP:LOAD INF")
     inst.write("*RST")
-    assert inst.query("FUNC?;FREQ?;VOLT?;VOLT:OFFS?") == \
-        "SIN;+1.000000000000000E+03;+1.000000000000000E-01;+0.000000000000000E+00"
+    assert (
+        inst.query("FUNC?;FREQ?;VOLT?;VOLT:OFFS?")
+        == "SIN;+1.000000000000000E+03;+1.000000000000000E-01;+0.000000000000000E+00"
+    )
     assert inst.query("OUTP?;:OUTP:LOAD?;:VOLT:UNIT?") == "0;+5.000000000000000E+01;VPP"
 
 
@@ -162,8 +173,9 @@ def test_server_serves_sequential_clients_and_closes_its_thread():
     with ScpiTcpServer(sim) as server:
         rm = pyvisa.ResourceManager("@py")
         for i in range(3):
-            inst = rm.open_resource(server.resource, read_termination="\n",
-                                    write_termination="\n", timeout=2000)
+            inst = rm.open_resource(
+                server.resource, read_termination="\n", write_termination="\n", timeout=2000
+            )
             inst.write(f"FREQ {100 + i}")
             assert float(inst.query("FREQ?")) == 100 + i
             inst.close()

@@ -1,4 +1,5 @@
 """The simulated plant: the model on the rig clock, inputs applied at exact rig times."""
+
 import threading
 import time
 
@@ -48,8 +49,8 @@ def test_change_applies_at_the_command_time_even_if_computed_ahead():
     c = VirtualClock()
     p = running(c)
     c.advance_to(0.1)
-    p.sample(0.15)                           # computed beyond "now"
-    p.set_generator(frequency_hz=225, vpp_v=6, offset_v=3, output_on=False)   # at t = 0.1
+    p.sample(0.15)  # computed beyond "now"
+    p.set_generator(frequency_hz=225, vpp_v=6, offset_v=3, output_on=False)  # at t = 0.1
     U = p.samples(np.array([0.099, 0.1005, 0.12]))["U"]
     assert U[0] != 0.0 and U[1] == 0.0 and U[2] == 0.0
 
@@ -108,11 +109,11 @@ def test_a_value_read_ahead_of_the_clock_is_not_reused_after_a_change():
     plant = running(clock)
     clock.advance_to(0.2)
     t_k = 0.201
-    before = plant.sample(t_k)["x_L"]          # computed ahead (the master's before_sync)
-    assert abs(before) > 1e-3                  # the piston has moved (0.2 s at 225 Hz, 6 Vpp)
-    plant.recentre()                           # at t_c = 0.2 < t_k
+    before = plant.sample(t_k)["x_L"]  # computed ahead (the master's before_sync)
+    assert abs(before) > 1e-3  # the piston has moved (0.2 s at 225 Hz, 6 Vpp)
+    plant.recentre()  # at t_c = 0.2 < t_k
     clock.advance_to(t_k)
-    after = plant.sample(t_k)["x_L"]           # what the nodes read when SYNC k arrives
+    after = plant.sample(t_k)["x_L"]  # what the nodes read when SYNC k arrives
     assert abs(after) < 1e-4, (before, after)  # ~0.1 mm/ms of travel since t_c
 
 
@@ -129,15 +130,18 @@ def test_computing_ahead_holds_no_lock_and_drops_a_chunk_an_input_change_overtoo
             changed.append(None)
             # an instrument changes an input while the background thread integrates: it must
             # not have to wait for the chunk (the lock is free), and the chunk must not be kept
-            th = threading.Thread(target=p.set_generator, kwargs=dict(
-                frequency_hz=225, vpp_v=6, offset_v=3, output_on=False))
+            th = threading.Thread(
+                target=p.set_generator,
+                kwargs=dict(frequency_hz=225, vpp_v=6, offset_v=3, output_on=False),
+            )
             th.start()
             th.join(2.0)
             changed[0] = not th.is_alive()
         return orig(*a, **k)
+
     p.model.advance = advance
     p._compute_ahead(0.12)
-    assert changed == [True]                  # the change went through during the integration
+    assert changed == [True]  # the change went through during the integration
     assert p._state.t >= 0.12 - 1e-9
     U = p.samples(np.array([0.049, 0.0505, 0.1, 0.119]))["U"]
     assert U[0] != 0.0 and np.all(U[1:] == 0.0)  # the change holds from t = 0.05 on

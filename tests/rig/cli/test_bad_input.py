@@ -2,6 +2,7 @@
 refused with exit code 2 and one message naming the file, the line and the field, without a
 traceback, and `rig run` writes nothing (no session file). `rig check` applies the rig's limits
 exactly as `rig run` does."""
+
 from __future__ import annotations
 
 import os
@@ -26,9 +27,18 @@ GUARD_S = 60
 
 
 def rig(cwd: Path, *args: str) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    return subprocess.run([sys.executable, "-m", "rig", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=GUARD_S)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+    }
+    return subprocess.run(
+        [sys.executable, "-m", "rig", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=GUARD_S,
+    )
 
 
 def edit(text: str, old: str, new: str) -> str:
@@ -43,42 +53,78 @@ def line_of(text: str, needle: str) -> int:
 @dataclass(frozen=True)
 class Case:
     """A bad protocol, and the `line: field` its refusal must name (`needle` finds the line)."""
+
     text: str | bytes
     field: str
-    needle: str | None        # None: line 1 (binary content)
+    needle: str | None  # None: line 1 (binary content)
     words: tuple[str, ...]
 
 
 E12 = SMOKE
-for _old, _new in [("max_pressure_mpa: 4.0", "max_pressure_mpa: 1.0e+12"),
-                   ("max_vpp_v: 8.0", "max_vpp_v: 1.0e+12"),
-                   ("max_frequency_hz: 450.0", "max_frequency_hz: 1.0e+12"),
-                   ("max_load_kg: 18.0", "max_load_kg: 1.0e+12"),
-                   ("frequency_hz: 200", "frequency_hz: 1.0e+12"), ("vpp_v: 4", "vpp_v: 1.0e+12"),
-                   ("accumulator_mpa: 0.4", "accumulator_mpa: 1.0e+12"),
-                   ("values: [150, 200]", "values: [1.0e+12, 1.0e+12]"),
-                   ("values: [2]", "values: [1.0e+12]")]:
+for _old, _new in [
+    ("max_pressure_mpa: 4.0", "max_pressure_mpa: 1.0e+12"),
+    ("max_vpp_v: 8.0", "max_vpp_v: 1.0e+12"),
+    ("max_frequency_hz: 450.0", "max_frequency_hz: 1.0e+12"),
+    ("max_load_kg: 18.0", "max_load_kg: 1.0e+12"),
+    ("frequency_hz: 200", "frequency_hz: 1.0e+12"),
+    ("vpp_v: 4", "vpp_v: 1.0e+12"),
+    ("accumulator_mpa: 0.4", "accumulator_mpa: 1.0e+12"),
+    ("values: [150, 200]", "values: [1.0e+12, 1.0e+12]"),
+    ("values: [2]", "values: [1.0e+12]"),
+]:
     E12 = edit(E12, _old, _new)
 
 CASES = {
-    "billion_laughs": Case(SMOKE + "\nbomb:\n" + "".join("  " + ln for ln in LAUGHS.splitlines(True)),
-                           "bomb.a", "  a: &a", ("anchor &a", "not allowed")),
-    "deep_nesting": Case(edit(SMOKE, "values: [2]", f"values: {DEEP}"), "values", f"values: {DEEP[:5]}",
-                         ("nested too deep", "at most 32")),
+    "billion_laughs": Case(
+        SMOKE + "\nbomb:\n" + "".join("  " + ln for ln in LAUGHS.splitlines(True)),
+        "bomb.a",
+        "  a: &a",
+        ("anchor &a", "not allowed"),
+    ),
+    "deep_nesting": Case(
+        edit(SMOKE, "values: [2]", f"values: {DEEP}"),
+        "values",
+        f"values: {DEEP[:5]}",
+        ("nested too deep", "at most 32"),
+    ),
     "random_bytes": Case(b"\xff\xfe" + os.urandom(4096), "", None, ("not UTF-8",)),
-    "settle_inf": Case(edit(SMOKE, "settle_s: 0.25", "settle_s: .inf"), "defaults.settle_s",
-                       "settle_s: .inf", ("not a finite number",)),
-    "measure_1e300": Case(edit(SMOKE, "measure_s: 0.3", "measure_s: 1.0e+300"), "defaults.measure_s",
-                          "measure_s: 1.0e+300", ("less than or equal to 86400",)),
-    "nan_in_values": Case(edit(SMOKE, "values: [150, 200]", "values: [150, .nan]"),
-                          "sweeps[0].values[1]", "values: [150, .nan]", ("not a finite number",)),
-    "nan_bias": Case(edit(SMOKE, "  vpp_v: 4\n", "  vpp_v: 4\n  bias_v: .nan\n"), "defaults.bias_v",
-                     "bias_v: .nan", ("not a finite number",)),
+    "settle_inf": Case(
+        edit(SMOKE, "settle_s: 0.25", "settle_s: .inf"),
+        "defaults.settle_s",
+        "settle_s: .inf",
+        ("not a finite number",),
+    ),
+    "measure_1e300": Case(
+        edit(SMOKE, "measure_s: 0.3", "measure_s: 1.0e+300"),
+        "defaults.measure_s",
+        "measure_s: 1.0e+300",
+        ("less than or equal to 86400",),
+    ),
+    "nan_in_values": Case(
+        edit(SMOKE, "values: [150, 200]", "values: [150, .nan]"),
+        "sweeps[0].values[1]",
+        "values: [150, .nan]",
+        ("not a finite number",),
+    ),
+    "nan_bias": Case(
+        edit(SMOKE, "  vpp_v: 4\n", "  vpp_v: 4\n  bias_v: .nan\n"),
+        "defaults.bias_v",
+        "bias_v: .nan",
+        ("not a finite number",),
+    ),
     # inside the protocol's own limits, far outside the simulated rig's (1000 Hz, 10 Vpp, 6 MPa)
-    "1e12_against_the_rig": Case(E12, "defaults.vpp_v", "  vpp_v: 1.0e+12",
-                                 ("above max_vpp_v = 10 V (rig), set by the rig file",)),
-    "longer_than_24h": Case(edit(SMOKE, "measure_s: 0.3", "measure_s: 30000"), "sweeps", "sweeps:",
-                            ("needs --allow-long",)),
+    "1e12_against_the_rig": Case(
+        E12,
+        "defaults.vpp_v",
+        "  vpp_v: 1.0e+12",
+        ("above max_vpp_v = 10 V (rig), set by the rig file",),
+    ),
+    "longer_than_24h": Case(
+        edit(SMOKE, "measure_s: 0.3", "measure_s: 30000"),
+        "sweeps",
+        "sweeps:",
+        ("needs --allow-long",),
+    ),
 }
 
 
@@ -119,26 +165,31 @@ def test_rig_run_refuses_and_writes_nothing(tmp_path, name):
     r = rig(tmp_path, "run", str(p), "--fast", "--rerun", "off", "--no-twin", "--out", str(out))
     assert_refused(r, where_of(p, case), case.words)
     assert not out.exists() or not any(out.iterdir())
-    assert "connected" not in r.stdout                       # no instrument was touched
+    assert "connected" not in r.stdout  # no instrument was touched
 
 
 def test_check_and_run_name_the_same_limits(tmp_path):
     """Both print the limits in force from the one check (the stricter of protocol and rig)."""
     p = tmp_path / "p.yaml"
-    p.write_text(edit(SMOKE, "max_load_kg: 18.0", "max_load_kg: 40"))     # the rig allows 25 kg
+    p.write_text(edit(SMOKE, "max_load_kg: 18.0", "max_load_kg: 40"))  # the rig allows 25 kg
     check = rig(tmp_path, "check", "-q", str(p))
     assert check.returncode == 0, check.stderr
     assert "load mass     <= 25 kg (rig)" in check.stdout
     bad = tmp_path / "bad.yaml"
     bad.write_text(edit(p.read_text(), "values: [2]", "values: [30]"))
-    msgs = [rig(tmp_path, "check", str(bad)),
-            rig(tmp_path, "run", str(bad), "--fast", "--rerun", "off", "--out", str(tmp_path / "s"))]
+    msgs = [
+        rig(tmp_path, "check", str(bad)),
+        rig(tmp_path, "run", str(bad), "--fast", "--rerun", "off", "--out", str(tmp_path / "s")),
+    ]
     lines = []
     for r in msgs:
-        assert_refused(r, f"{bad}:{line_of(bad.read_text(), 'values: [30]')}: sweeps[1].values[0]: ",
-                       ("load_kg = 30 kg is above max_load_kg = 25 kg (rig), set by the rig file",))
+        assert_refused(
+            r,
+            f"{bad}:{line_of(bad.read_text(), 'values: [30]')}: sweeps[1].values[0]: ",
+            ("load_kg = 30 kg is above max_load_kg = 25 kg (rig), set by the rig file",),
+        )
         lines.append([ln for ln in r.stderr.splitlines() if "p.yaml" in ln or "bad.yaml" in ln])
-    assert lines[0] == lines[1]                              # word for word the same refusal
+    assert lines[0] == lines[1]  # word for word the same refusal
     assert not (tmp_path / "s").exists()
 
 
@@ -160,12 +211,20 @@ def test_every_shipped_protocol_still_ok(tmp_path, name):
 # ------------------------------------------------------------------ rig files and parameter files
 
 RIG_CASES = {
-    "billion_laughs": (BUILTIN_RIG + "\n" + LAUGHS.replace("a: &a", "x_bomb: &a", 1), "x_bomb",
-                       "x_bomb:", "anchor &a"),
+    "billion_laughs": (
+        BUILTIN_RIG + "\n" + LAUGHS.replace("a: &a", "x_bomb: &a", 1),
+        "x_bomb",
+        "x_bomb:",
+        "anchor &a",
+    ),
     "deep_nesting": (BUILTIN_RIG + f"\nextra: {DEEP}\n", "extra", "extra:", "nested too deep"),
     "random_bytes": (b"\x80" + os.urandom(4096), "(top level)", None, "not UTF-8"),
-    "nan_limit": (edit(BUILTIN_RIG, "max_vpp_v: 10.0", "max_vpp_v: .nan"), "limits.max_vpp_v",
-                  "max_vpp_v: .nan", "not a finite number"),
+    "nan_limit": (
+        edit(BUILTIN_RIG, "max_vpp_v: 10.0", "max_vpp_v: .nan"),
+        "limits.max_vpp_v",
+        "max_vpp_v: .nan",
+        "not a finite number",
+    ),
 }
 
 
@@ -212,7 +271,9 @@ def test_bad_parameter_file_of_the_simulated_rig_refused_before_the_run(tmp_path
     f = tmp_path / "rig.yaml"
     f.write_text(edit(BUILTIN_RIG, "params: null", f"params: {pf}"))
     for command in ("check", "run"):
-        extra = ["--fast", "--rerun", "off", "--out", str(tmp_path / "s")] if command == "run" else []
+        extra = (
+            ["--fast", "--rerun", "off", "--out", str(tmp_path / "s")] if command == "run" else []
+        )
         r = rig(tmp_path, command, "smoke.yaml", "--rig", str(f), *extra)
         assert_refused(r, f"{f}: simulation parameters: {pf}:1: K: ", ("nested too deep",))
     assert not (tmp_path / "s").exists()
@@ -224,5 +285,6 @@ def test_messages_are_one_line_per_problem(tmp_path):
     r = rig(tmp_path, "check", str(p))
     lines = r.stderr.strip().splitlines()
     assert lines[0] == "error: protocol rejected"
-    assert lines[1:] and all(re.match(rf"{re.escape(str(p))}:\d+: [\w.\[\]]+: step \d+ ", ln)
-                             for ln in lines[1:])
+    assert lines[1:] and all(
+        re.match(rf"{re.escape(str(p))}:\d+: [\w.\[\]]+: step \d+ ", ln) for ln in lines[1:]
+    )

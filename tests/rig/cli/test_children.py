@@ -1,6 +1,7 @@
 """drivers/core/children.py: children that ignore Ctrl-C from their first instant, end with their
 parent however it ends, and are ended even when hung; rig/session/outfiles.py: outputs never written
 through a symlink."""
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -50,9 +51,15 @@ PARENT = textwrap.dedent("""
 
 @pytest.mark.parametrize("where", ["main", "thread"])
 def test_child_ignores_ctrl_c_from_its_first_instant_and_ends_with_its_parent(where):
-    p = subprocess.Popen([sys.executable, "-c", PARENT, where], cwd=REPO, text=True,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
-                         env=dict(os.environ, PYTHONPATH=str(REPO)))
+    p = subprocess.Popen(
+        [sys.executable, "-c", PARENT, where],
+        cwd=REPO,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
     try:
         assert p.stdout.readline() == "ready\n"
         # Ctrl-C to the whole group every 10 ms from before the child's start until well after
@@ -73,7 +80,7 @@ def test_child_ignores_ctrl_c_from_its_first_instant_and_ends_with_its_parent(wh
         assert int(line[0]) == child
         # PR_SET_PDEATHSIG only from the main thread: it fires when the starting thread ends
         assert line[1] == ("True" if where == "main" else "False")
-        p.kill()                                   # kill -9 of the parent
+        p.kill()  # kill -9 of the parent
         p.wait(10)
         # gone: by the kernel's signal, or the watch of the parent (from a thread); the
         # resource tracker follows once no process holds its pipe. 5 s: the issue's bound
@@ -92,7 +99,7 @@ def test_stop_process_ends_a_stopped_child():
         p = ctx.Process(target=sleeper, args=(os.getpid(), pdeath), daemon=True)
         p.start()
     try:
-        os.kill(p.pid, signal.SIGSTOP)         # hung: SIGTERM stays pending, join never ends
+        os.kill(p.pid, signal.SIGSTOP)  # hung: SIGTERM stays pending, join never ends
         assert stop_process(p, join_s=0.2, term_s=0.2, kill_s=5.0) == "killed"
         assert not p.is_alive() and p.exitcode == -signal.SIGKILL
     finally:
@@ -107,6 +114,7 @@ def test_stop_process_lets_a_child_end_by_itself():
 
 
 # ------------------------------------------------------------------------------ output files
+
 
 def test_create_new_refuses_every_existing_name(tmp_path):
     victim = tmp_path / "victim"
@@ -139,12 +147,12 @@ def test_library_file_publishes_the_librarys_file_or_refuses(tmp_path):
     final = tmp_path / "x.rrd"
     with library_file(final) as tmp:
         assert tmp.parent != tmp_path and oct(tmp.parent.stat().st_mode & 0o777) == "0o700"
-        fh = open(tmp, "wb")              # the library opens by name and keeps writing
+        fh = open(tmp, "wb")  # the library opens by name and keeps writing
         fh.write(b"head")
     fh.write(b"+tail")
     fh.close()
     assert final.read_bytes() == b"head+tail" and final.stat().st_nlink == 1
-    assert [p.name for p in tmp_path.iterdir()] == ["x.rrd"]          # no temporary left
+    assert [p.name for p in tmp_path.iterdir()] == ["x.rrd"]  # no temporary left
     victim = tmp_path / "victim"
     victim.write_text("precious")
     planted = tmp_path / "y.rrd"

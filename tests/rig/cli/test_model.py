@@ -1,4 +1,5 @@
 """`rig model point` / `rig model sweep` as a user runs them (a real subprocess for exit codes)."""
+
 import csv
 import json
 import subprocess
@@ -11,13 +12,30 @@ from rig.cli import main
 
 
 def rig(*args):
-    return subprocess.run([sys.executable, "-m", "rig", *args], capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "rig", *args], capture_output=True, text=True, timeout=120
+    )
 
 
 def test_point_json_has_the_documented_keys():
-    r = CliRunner().invoke(main, ["model", "point", "--frequency", "225", "--vpp", "6", "--bias",
-                                  "3", "--accumulator", "0.4", "--load", "0", "--json"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "model",
+            "point",
+            "--frequency",
+            "225",
+            "--vpp",
+            "6",
+            "--bias",
+            "3",
+            "--accumulator",
+            "0.4",
+            "--load",
+            "0",
+            "--json",
+        ],
+    )
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     for k in ("flow_lpm", "frequency_hz", "vpp_v", "bias_v", "accumulator_mpa", "load_kg"):
@@ -36,14 +54,17 @@ def test_point_text_ablation_and_override():
     assert r.exit_code == 0 and "L/min" in r.output
 
 
-@pytest.mark.parametrize("args, words", [
-    (["--set", "m_pist=-1"], ["m_pist", "0 to 1000 kg"]),
-    (["--set", "dV_air=1.5"], ["dV_air", "0 to 0.999999"]),
-    (["--set", "nonsense=3"], ["unknown parameter 'nonsense'"]),
-    (["--frequency", "-5"], ["--frequency", "-5"]),
-    (["--load", "-1"], ["--load"]),
-    (["--duration", "0.001", "--frequency", "25"], ["--duration", "too short"]),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--set", "m_pist=-1"], ["m_pist", "0 to 1000 kg"]),
+        (["--set", "dV_air=1.5"], ["dV_air", "0 to 0.999999"]),
+        (["--set", "nonsense=3"], ["unknown parameter 'nonsense'"]),
+        (["--frequency", "-5"], ["--frequency", "-5"]),
+        (["--load", "-1"], ["--load"]),
+        (["--duration", "0.001", "--frequency", "25"], ["--duration", "too short"]),
+    ],
+)
 def test_bad_input_exit_2_without_traceback(args, words):
     r = rig("model", "point", *args)
     assert r.returncode == 2, r.stderr
@@ -62,8 +83,23 @@ def test_malformed_params_file(tmp_path):
 def test_sweep_table_csv_json_plot(tmp_path):
     out = tmp_path / "s.csv"
     png = tmp_path / "s.png"
-    r = CliRunner().invoke(main, ["model", "sweep", "--load", "0:16:8", "--frequency", "200",
-                                  "--csv", str(out), "--plot", str(png), "--workers", "2"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "model",
+            "sweep",
+            "--load",
+            "0:16:8",
+            "--frequency",
+            "200",
+            "--csv",
+            str(out),
+            "--plot",
+            str(png),
+            "--workers",
+            "2",
+        ],
+    )
     assert r.exit_code == 0, r.output
     rows = list(csv.DictReader(out.open()))
     assert [float(x["load_kg"]) for x in rows] == [0.0, 8.0, 16.0]
@@ -72,7 +108,7 @@ def test_sweep_table_csv_json_plot(tmp_path):
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
     r = CliRunner().invoke(main, ["model", "sweep", "--vpp", "3,6", "--json", "--workers", "1"])
     rows = json.loads(r.stdout)
-    assert [x["bias_v"] for x in rows] == [1.5, 3.0]            # bias follows Vpp/2
+    assert [x["bias_v"] for x in rows] == [1.5, 3.0]  # bias follows Vpp/2
 
 
 def test_sweep_rejects_two_axes_and_bad_ranges():

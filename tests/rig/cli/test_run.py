@@ -1,5 +1,6 @@
 """`rig run PROTOCOL.yaml` (rig/cli/run.py): the built-in simulated rig end to end, bad input,
 and real signals to a real run in a subprocess: Ctrl-C twice, and kill -9."""
+
 from __future__ import annotations
 
 import os
@@ -41,8 +42,9 @@ def only_session(d: Path) -> Path:
 # --------------------------------------------------------------------------------------------
 # the built-in simulated rig
 
+
 def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)                 # a bare name is found among the shipped ones
+    monkeypatch.chdir(tmp_path)  # a bare name is found among the shipped ones
     res = invoke(["smoke.yaml", "--fast", "--out", "tmp"])
     assert res.exit_code == 0, res.output
     path = only_session(tmp_path / "tmp")
@@ -77,6 +79,7 @@ def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
         assert (summ["flow_lpm"] > 0.1).all()
         # what acquisition delivered is on record; in --fast nothing is skipped or missing
         import json
+
         acq = json.loads(s.events.set_index("kind").loc["acquisition", "message"])
         assert acq["can_sync_skipped"] == 0 and acq["can_missing"] == 0, acq
         assert acq["can_sync_sent"] > 1500 and acq["can_bad_frames"] == 0, acq
@@ -89,7 +92,9 @@ def test_smoke_fast_on_the_simulated_rig(tmp_path, monkeypatch):
 
 def test_default_out_is_sessions_under_the_working_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(lambda cls, f=None, **kw: FakeRig()))
+    monkeypatch.setattr(
+        "drivers.bench.rig.Rig.open", classmethod(lambda cls, f=None, **kw: FakeRig())
+    )
     res = invoke(["smoke"])
     assert res.exit_code == 0, res.output
     assert only_session(tmp_path / "sessions").name.endswith("_smoke.h5")
@@ -100,6 +105,7 @@ def test_trip_exits_3_with_the_reason(tmp_path, monkeypatch):
         rig = FakeRig()
         rig.spike = (0.3, "p_ch", 9e6)
         return rig
+
     monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(fake))
     res = invoke(["smoke", "--out", tmp_path])
     assert res.exit_code == 3, res.output
@@ -113,6 +119,7 @@ def test_unexpected_error_exits_1_in_one_line(tmp_path, monkeypatch):
         rig = FakeRig()
         rig.raise_at = (0.3, KeyError("no such thing"))
         return rig
+
     monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(fake))
     res = invoke(["smoke", "--out", tmp_path])
     assert res.exit_code == 1
@@ -125,10 +132,12 @@ def test_unexpected_error_exits_1_in_one_line(tmp_path, monkeypatch):
 # --------------------------------------------------------------------------------------------
 # bad input: exit 2, no traceback, nothing touched
 
+
 @pytest.fixture
 def no_rig(monkeypatch):
     def refuse(*a, **k):
         raise AssertionError("the rig was opened for bad input")
+
     monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(refuse))
 
 
@@ -193,8 +202,11 @@ def test_bad_rig_file(tmp_path, no_rig):
 
 def test_protocol_beyond_the_rigs_hard_limits(tmp_path, no_rig):
     rf = tmp_path / "sim.yaml"
-    rf.write_text((REPO / "drivers" / "simulated_rig.yaml").read_text()
-                  .replace("max_vpp_v: 10.0", "max_vpp_v: 3.0"))
+    rf.write_text(
+        (REPO / "drivers" / "simulated_rig.yaml")
+        .read_text()
+        .replace("max_vpp_v: 10.0", "max_vpp_v: 3.0")
+    )
     res = invoke(["smoke", "--rig", rf, "--fast"])
     assert res.exit_code == 2
     assert "vpp_v = 4 V is above max_vpp_v = 3 V (rig)" in res.output
@@ -202,22 +214,31 @@ def test_protocol_beyond_the_rigs_hard_limits(tmp_path, no_rig):
 
 def test_registered_on_the_rig_group():
     from rig.cli import main
+
     if "run" not in main.commands:
-        pytest.skip("`run` is not registered on the rig group yet (rig/cli/app.py: the lead's file)")
+        pytest.skip(
+            "`run` is not registered on the rig group yet (rig/cli/app.py: the lead's file)"
+        )
     assert main.commands["run"] is run
 
 
 # --------------------------------------------------------------------------------------------
 # real signals to a real run (subprocess, real time)
 
+
 class Proc:
     """`python -m rig.cli.run ...` with its stdout read line by line in a thread."""
 
     def __init__(self, args, cwd):
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.p = subprocess.Popen([sys.executable, "-m", "rig.cli.run", *map(str, args)],
-                                  cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                  text=True, env=env)
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "rig.cli.run", *map(str, args)],
+            cwd=cwd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
         self.lines: list[str] = []
         self.q: queue.Queue[str] = queue.Queue()
         self.t = threading.Thread(target=self._read, daemon=True)
@@ -241,25 +262,29 @@ class Proc:
             if rx.search(line):
                 return line
         self.p.kill()
-        raise AssertionError(f"{pattern!r} not seen; stdout:\n{''.join(self.lines)}\nstderr:\n"
-                             f"{self.p.stderr.read()}")
+        raise AssertionError(
+            f"{pattern!r} not seen; stdout:\n{''.join(self.lines)}\nstderr:\n{self.p.stderr.read()}"
+        )
 
 
 def real_time_protocol(tmp_path, steps, settle, measure):
     p = tmp_path / "rt.yaml"
-    p.write_text(protocol_text(name="rt", steps=steps, axis="vpp_v", settle=settle,
-                               measure=measure, ramp=0.05))
+    p.write_text(
+        protocol_text(
+            name="rt", steps=steps, axis="vpp_v", settle=settle, measure=measure, ramp=0.05
+        )
+    )
     return p
 
 
 def test_ctrl_c_twice_aborts_after_the_safe_state(tmp_path):
-    p = real_time_protocol(tmp_path, "[4, 5, 6]", settle=0.5, measure=2.0)     # 7.7 s rig time
+    p = real_time_protocol(tmp_path, "[4, 5, 6]", settle=0.5, measure=2.0)  # 7.7 s rig time
     proc = Proc([p, "--out", tmp_path / "out"], cwd=tmp_path)
-    proc.wait_for(r"operator: Remove the load mass", timeout=60)    # connected, step 1 running
-    time.sleep(1.0)                               # (the paced clock may run at half speed here)
+    proc.wait_for(r"operator: Remove the load mass", timeout=60)  # connected, step 1 running
+    time.sleep(1.0)  # (the paced clock may run at half speed here)
     proc.p.send_signal(signal.SIGINT)
     time.sleep(0.05)
-    proc.p.send_signal(signal.SIGINT)             # a second Ctrl-C during the safe state
+    proc.p.send_signal(signal.SIGINT)  # a second Ctrl-C during the safe state
     rc = proc.p.wait(timeout=30)
     proc.t.join(5)
     err = proc.p.stderr.read()
@@ -272,7 +297,7 @@ def test_ctrl_c_twice_aborts_after_the_safe_state(tmp_path):
     with S.open(path) as s:
         assert s.status == "aborted" and s.reason == "interrupted by operator"
         ev = s.events
-        assert (ev["kind"] == "safe_state").sum() == 2          # before the run, and at the end
+        assert (ev["kind"] == "safe_state").sum() == 2  # before the run, and at the end
         assert "FAILED" not in " ".join(ev["message"])
         assert s.summary.iloc[-1]["status"] == "aborted"
         # the data up to the stop are kept: the last samples are from the safe state's time,
@@ -281,6 +306,7 @@ def test_ctrl_c_twice_aborts_after_the_safe_state(tmp_path):
         # holds 0.4 s or more of them (1 s of wall time after the step began, on a paced clock
         # that a busy machine may slow to half speed, less its start)
         import json
+
         acq = json.loads(ev.loc[ev["kind"] == "acquisition", "message"].iloc[-1])
         t_stop = ev.loc[ev["kind"] == "aborted", "t_s"].iloc[0]
         c = s.channel(0, "p_h")
@@ -291,8 +317,8 @@ def test_ctrl_c_twice_aborts_after_the_safe_state(tmp_path):
 def test_kill_9_leaves_every_completed_step(tmp_path):
     p = real_time_protocol(tmp_path, "[4, 5, 6, 4]", settle=0.2, measure=0.6)
     proc = Proc([p, "--out", tmp_path / "out"], cwd=tmp_path)
-    proc.wait_for(r"^\[2/4\] ", timeout=60)        # two steps completed
-    kids = children(proc.p.pid)                      # the simulated rig's process, the twin's
+    proc.wait_for(r"^\[2/4\] ", timeout=60)  # two steps completed
+    kids = children(proc.p.pid)  # the simulated rig's process, the twin's
     assert len(kids) >= 2, kids
     proc.p.send_signal(signal.SIGKILL)
     proc.p.wait(timeout=10)
@@ -328,16 +354,22 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
                     if ch in ("flow", "volume"):
                         continue
                     nxt = s.channel(i + 1, ch).time
-                    assert nxt.size == 0 or nxt.min() >= row["t_end_s"], (ch, nxt.min(), row["t_end_s"])
+                    assert nxt.size == 0 or nxt.min() >= row["t_end_s"], (
+                        ch,
+                        nxt.min(),
+                        row["t_end_s"],
+                    )
 
 
 def test_real_rig_prompts_ask_the_operator(tmp_path, monkeypatch):
     """On a real rig (here the fake, simulated=False) each prompt asks; --yes answers them."""
-    monkeypatch.setattr("drivers.bench.rig.Rig.open",
-                        classmethod(lambda cls, f=None, **kw: FakeRig(simulated=False)))
+    monkeypatch.setattr(
+        "drivers.bench.rig.Rig.open",
+        classmethod(lambda cls, f=None, **kw: FakeRig(simulated=False)),
+    )
     res = CliRunner().invoke(run, ["smoke", "--out", str(tmp_path / "a")], input="y\ny\ny\n")
     assert res.exit_code == 0, res.output
-    assert res.output.count("Done? [Y/n]") == 3               # smoke: 3 prompts
+    assert res.output.count("Done? [Y/n]") == 3  # smoke: 3 prompts
     assert "Set the load mass to 2 kg" in res.output
     res = CliRunner().invoke(run, ["smoke", "--out", str(tmp_path / "b")], input="n\n")
     assert res.exit_code == 130 and "operator declined" in res.output
@@ -353,9 +385,12 @@ def test_a_failed_connect_leaves_a_session_saying_so(tmp_path, monkeypatch):
 
     def fail(cls, f=None, **kw):
         e = SensorSilent(0x13, "p_l", "no SDO answer to a ping", command="SDO 0x1000")
-        e.identified = ("CAN bus (socketcand, meha): opened",
-                        "CAN node 0x11 (p_ch): Danfoss DST P92C, commissioned")
+        e.identified = (
+            "CAN bus (socketcand, meha): opened",
+            "CAN node 0x11 (p_ch): Danfoss DST P92C, commissioned",
+        )
         raise e
+
     monkeypatch.setattr("drivers.bench.rig.Rig.open", classmethod(fail))
     res = invoke(["smoke", "--out", tmp_path])
     assert res.exit_code == 1 and "cannot connect the rig" in res.output
@@ -373,22 +408,31 @@ def test_a_disk_that_fills_mid_run_ends_in_one_line(tmp_path):
     import subprocess
 
     from tests.procs import RigRun
+
     mnt = tmp_path / "small"
     mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mnt)],
-                      capture_output=True).returncode != 0:
+    if (
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mnt)], capture_output=True
+        ).returncode
+        != 0
+    ):
         pytest.skip("cannot mount a small tmpfs here (not root)")
     try:
-        run = RigRun(["sweep_200Hz.yaml", "--no-twin", "--rerun", "off", "--out", mnt], cwd=tmp_path)
+        run = RigRun(
+            ["sweep_200Hz.yaml", "--no-twin", "--rerun", "off", "--out", mnt], cwd=tmp_path
+        )
         run.wait_line(r"^\[\s*2/36\]", 60)
-        with open(mnt / "filler", "wb") as f:                 # the other program
+        with open(mnt / "filler", "wb") as f:  # the other program
             with contextlib.suppress(OSError):
                 while True:
                     f.write(b"\0" * (1 << 16))
         rc = run.wait(60)
         assert rc == 1, (run.stdout, run.stderr)
         errors = [ln for ln in run.stderr.splitlines() if ln.strip()]
-        assert len(errors) == 1 and errors[0].startswith(f"error: no space left on {mnt}"), run.stderr
+        assert len(errors) == 1 and errors[0].startswith(f"error: no space left on {mnt}"), (
+            run.stderr
+        )
         assert "session kept up to step" in errors[0] and "Traceback" not in run.stderr
         (mnt / "filler").unlink()
         with S.open(only_session(mnt)) as s:

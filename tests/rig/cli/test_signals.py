@@ -8,6 +8,7 @@ may be loaded by other work):
 - LEFT_AFTER_S = 5: nothing of the run (children, multiprocessing's resource tracker) is left
   5 s after the rig's process has ended, however it ended.
 """
+
 from __future__ import annotations
 
 import datetime as dt
@@ -36,7 +37,10 @@ def sessions(d: Path) -> list[Path]:
 def ended_cleanly(run: RigRun, *, tracebacks_allowed: bool = False) -> None:
     """The exit came promptly after the last line and nothing of the run is left."""
     assert run.last_line_to_exit_s() < EXIT_AFTER_LAST_LINE_S, (
-        run.last_line_to_exit_s(), run.stdout, run.stderr)
+        run.last_line_to_exit_s(),
+        run.stdout,
+        run.stderr,
+    )
     left = wait_gone(run.pid, LEFT_AFTER_S)
     run.kill()
     assert not left, f"left running: {left}"
@@ -46,7 +50,7 @@ def ended_cleanly(run: RigRun, *, tracebacks_allowed: bool = False) -> None:
 
 def test_sigterm_before_connecting_exits_130_with_nothing_written(tmp_path):
     run = RigRun([SMOKE, "--fast", "--out", tmp_path / "out"], cwd=tmp_path)
-    run.wait_line(r"sensor silent", 60)           # the limits printed: the twin starts next
+    run.wait_line(r"sensor silent", 60)  # the limits printed: the twin starts next
     run.signal(signal.SIGTERM)
     rc = run.wait(60)
     assert rc == 130, (run.stdout, run.stderr)
@@ -71,8 +75,11 @@ def test_ctrl_c_to_the_group_while_connecting(tmp_path):
 def test_ctrl_c_while_the_model_compiles(tmp_path):
     """A first run on a machine compiles the plant's and the twin's model (numba, tens of
     seconds; an empty cache here makes it so): a Ctrl-C 2 s into it is honoured at once."""
-    run = RigRun([SMOKE, "--fast", "--out", tmp_path / "out"], cwd=tmp_path,
-                 env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")})
+    run = RigRun(
+        [SMOKE, "--fast", "--out", tmp_path / "out"],
+        cwd=tmp_path,
+        env={"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")},
+    )
     # the compile is announced (rig/cli/model.py ensure_model_compiled) before the twin starts
     run.wait_line(r"compiling the model", 60, stream="stderr")
     time.sleep(2.0)
@@ -105,7 +112,7 @@ def test_ctrl_c_mid_step_then_sigterm_during_the_safe_state(tmp_path):
     run.wait_line(r"^\[1/3\] ", 60)
     run.signal(signal.SIGINT, group=True)
     time.sleep(0.05)
-    run.signal(signal.SIGTERM)                    # while it stops: it cannot skip the cleanup
+    run.signal(signal.SIGTERM)  # while it stops: it cannot skip the cleanup
     rc = run.wait(60)
     assert rc == 130, (run.stdout, run.stderr)
     assert "stopping: putting the rig in its safe state" in run.stderr
@@ -137,7 +144,9 @@ def test_a_child_that_dies_or_hangs_mid_run(tmp_path, child, sig):
     """The run goes on without the twin or the stream (the session says what happened to them)
     and stops on a trip or a failure without its simulated instruments; either way it exits
     promptly after its last line, and nothing is left running (a hung child is killed)."""
-    run = RigRun([SMOKE, "--clock", "wall", "--rerun", "save", "--out", tmp_path / "out"], cwd=tmp_path)
+    run = RigRun(
+        [SMOKE, "--clock", "wall", "--rerun", "save", "--out", tmp_path / "out"], cwd=tmp_path
+    )
     pid = run.wait_child(child, 60)
     run.wait_line(r"^\[1/3\] ", 60)
     os.kill(pid, sig)
@@ -172,17 +181,19 @@ def test_a_planted_rrd_symlink_is_never_written_through(tmp_path):
     victim.write_text("precious")
     # the session's name is its start time to the second: plant every name of the next 2 min
     now = dt.datetime.now(dt.UTC)
-    planted = [out / ((now + dt.timedelta(seconds=k)).strftime("%Y%m%dT%H%M%SZ") + "_smoke.rrd")
-               for k in range(-2, 120)]
+    planted = [
+        out / ((now + dt.timedelta(seconds=k)).strftime("%Y%m%dT%H%M%SZ") + "_smoke.rrd")
+        for k in range(-2, 120)
+    ]
     for p in planted:
         p.symlink_to(victim)
     run = RigRun([SMOKE, "--fast", "--no-twin", "--rerun", "save", "--out", out], cwd=tmp_path)
     rc = run.wait(120)
-    assert rc == 0, (run.stdout, run.stderr)          # the stream is best effort: the run goes on
+    assert rc == 0, (run.stdout, run.stderr)  # the stream is best effort: the run goes on
     assert victim.read_text() == "precious"
     assert all(p.is_symlink() and p.resolve() == victim for p in planted)
     [path] = sessions(out)
-    assert path.with_suffix(".rrd") in planted         # the name was taken, and refused
+    assert path.with_suffix(".rrd") in planted  # the name was taken, and refused
     assert "a symlink of that name exists already" in run.stderr
     ended_cleanly(run)
 

@@ -1,5 +1,6 @@
 """`rig sim serve` / `rig sim set`: the simulated bench as standalone instruments that outside
 clients (canopen, plain python-can) join, and the rig reaches as real hardware."""
+
 from __future__ import annotations
 
 import json
@@ -21,10 +22,14 @@ RIG = [sys.executable, "-m", "rig"]
 @pytest.fixture
 def served(tmp_path):
     state = tmp_path / "state.json"
-    p = subprocess.Popen(RIG + ["sim", "serve", "--json", "--state", str(state)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        RIG + ["sim", "serve", "--json", "--state", str(state)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        line = p.stdout.readline()             # one JSON line once the bench is up
+        line = p.stdout.readline()  # one JSON line once the bench is up
         assert line, p.stderr.read()
         info = json.loads(line)
         info["state"] = str(state)
@@ -32,7 +37,7 @@ def served(tmp_path):
     finally:
         p.send_signal(signal.SIGTERM)
         try:
-            p.wait(10)                         # SIGTERM ends it promptly, the state file removed
+            p.wait(10)  # SIGTERM ends it promptly, the state file removed
         finally:
             if p.poll() is None:
                 p.kill()
@@ -43,8 +48,10 @@ def served(tmp_path):
 def _od(device_type: int) -> canopen.ObjectDictionary:
     """The little an outside client needs: written from CiA 301 (0x1000, 0x1017, 0x1018)."""
     od = canopen.ObjectDictionary()
-    for idx, name, dt in ((0x1000, "device type", canopen.objectdictionary.UNSIGNED32),
-                          (0x1017, "producer heartbeat time", canopen.objectdictionary.UNSIGNED16)):
+    for idx, name, dt in (
+        (0x1000, "device type", canopen.objectdictionary.UNSIGNED32),
+        (0x1017, "producer heartbeat time", canopen.objectdictionary.UNSIGNED16),
+    ):
         v = canopen.objectdictionary.ODVariable(name, idx, 0)
         v.data_type, v.access_type = dt, "rw"
         od.add_object(v)
@@ -55,13 +62,18 @@ def test_outside_clients_join_the_served_bus(served):
     assert set(served) >= {"generator", "amplifier", "flowmeter", "can", "rig_file", "control"}
     # the generator on its LAN socket, for a VISA client (pyvisa with the pure-Python backend)
     import pyvisa
+
     host, port = served["generator"].removeprefix("socket://").rsplit(":", 1)
     rm = pyvisa.ResourceManager("@py")
-    gen = rm.open_resource(f"TCPIP0::{host}::{port}::SOCKET", read_termination="\n",
-                           write_termination="\n", timeout=5000)
+    gen = rm.open_resource(
+        f"TCPIP0::{host}::{port}::SOCKET",
+        read_termination="\n",
+        write_termination="\n",
+        timeout=5000,
+    )
     try:
         assert "33511B" in gen.query("*IDN?")
-        assert float(gen.query("OUTPut:LOAD?")) == 50.0          # the factory setting
+        assert float(gen.query("OUTPut:LOAD?")) == 50.0  # the factory setting
     finally:
         gen.close()
         rm.close()
@@ -71,25 +83,38 @@ def test_outside_clients_join_the_served_bus(served):
     net = canopen.Network()
     net.NOTIFIER_CYCLE = 0.1
     net.connect(**kw)
-    watcher = can.Bus(**kw)                     # and a second, plain python-can client
+    watcher = can.Bus(**kw)  # and a second, plain python-can client
     try:
         for nid, profile in ((0x11, 0x194), (0x13, 0x194), (0x20, 0x196), (0x30, 0x191)):
             node = net.add_node(nid, _od(0))
             node.sdo.RESPONSE_TIMEOUT = 1.0
             assert node.sdo[0x1000].raw & 0xFFFF == profile, hex(nid)
         pos = net[0x20]
-        pos.sdo[0x1017].raw = 50                # heartbeat on (off at the factory)
+        pos.sdo[0x1017].raw = 50  # heartbeat on (off at the factory)
         pos.nmt.wait_for_heartbeat(2.0)
         # python-can's own command-line logger joins too (a third client, nobody's code here)
-        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcand",
-                                   "-c", kw["channel"], "--bus-kwargs", f"host={kw['host']}",
-                                   f"port={kw['port']}"], stdout=subprocess.PIPE,
-                                  stderr=subprocess.DEVNULL, text=True)
-        lines: list[str] = []                   # read as it prints (a full pipe would stall it)
+        logger = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "can.logger",
+                "-i",
+                "socketcand",
+                "-c",
+                kw["channel"],
+                "--bus-kwargs",
+                f"host={kw['host']}",
+                f"port={kw['port']}",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        lines: list[str] = []  # read as it prints (a full pipe would stall it)
         reader = threading.Thread(target=lambda: lines.extend(logger.stdout), daemon=True)
         reader.start()
-        time.sleep(1.5)                         # its start-up (imports, connect) before traffic
-        pos.nmt.state = "OPERATIONAL"           # the Temposonics streams on its 1 ms timer
+        time.sleep(1.5)  # its start-up (imports, connect) before traffic
+        pos.nmt.state = "OPERATIONAL"  # the Temposonics streams on its 1 ms timer
         t_end = time.monotonic() + 1.0
         n = 0
         while time.monotonic() < t_end:
@@ -97,9 +122,11 @@ def test_outside_clients_join_the_served_bus(served):
             if m is not None and m.arbitration_id == 0x1A0:
                 assert m.dlc == 7
                 n += 1
-        assert n > 100                          # ~1000 in 1 s; a busy machine still gives >100
+        assert n > 100  # ~1000 in 1 s; a busy machine still gives >100
+
         def logged() -> int:
             return sum(" 1a0 " in ln.lower() or "id: 1a0" in ln.lower() for ln in list(lines))
+
         # on a busy machine its start-up may take longer than the 1.5 s: give it the stream's
         # time to show up in its output before stopping it (the point is that it joined)
         deadline = time.monotonic() + 20.0
@@ -109,7 +136,7 @@ def test_outside_clients_join_the_served_bus(served):
         logger.send_signal(signal.SIGINT)
         try:
             logger.wait(timeout=10)
-        except subprocess.TimeoutExpired:       # its own exit is python-can's business
+        except subprocess.TimeoutExpired:  # its own exit is python-can's business
             logger.kill()
             logger.wait()
         reader.join(5)
@@ -120,18 +147,27 @@ def test_outside_clients_join_the_served_bus(served):
 
 
 def test_operator_settings_and_the_rig_as_real_hardware(served, tmp_path):
-    r = subprocess.run(RIG + ["sim", "set", "load_kg=2", "accumulator_mpa=0.4",
-                              "--state", served["state"]], capture_output=True, text=True, timeout=30)
+    r = subprocess.run(
+        RIG + ["sim", "set", "load_kg=2", "accumulator_mpa=0.4", "--state", served["state"]],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 0, r.stderr
     assert "load_kg = 2 kg" in r.stdout
-    r = subprocess.run(RIG + ["sim", "set", "nozzle=3", "--state", served["state"]],
-                       capture_output=True, text=True, timeout=30)
+    r = subprocess.run(
+        RIG + ["sim", "set", "nozzle=3", "--state", served["state"]],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 2 and "load_kg" in r.stderr and "Traceback" not in r.stderr
     rig_file = served["rig_file"]
     doc = yaml.safe_load(open(rig_file))
     assert doc["simulated"] is False and doc["can"]["interface"] == "socketcand"
-    r = subprocess.run(RIG + ["devices", "--rig", rig_file, "--json"], capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run(
+        RIG + ["devices", "--rig", rig_file, "--json"], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["rig"]["simulated"] is False
@@ -139,18 +175,37 @@ def test_operator_settings_and_the_rig_as_real_hardware(served, tmp_path):
     # the real-rig path end to end: commissioning from factory defaults, the operator's prompt
     # (answered by --yes), a session on disk
     out = tmp_path / "sessions"
-    r = subprocess.run(RIG + ["run", "protocols/smoke.yaml", "--rig", rig_file, "--yes",
-                              "--rerun", "off", "--no-twin", "--out", str(out)],
-                       capture_output=True, text=True, timeout=120,
-                       cwd=str(Path(__file__).resolve().parents[3]))
+    r = subprocess.run(
+        RIG
+        + [
+            "run",
+            "protocols/smoke.yaml",
+            "--rig",
+            rig_file,
+            "--yes",
+            "--rerun",
+            "off",
+            "--no-twin",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=str(Path(__file__).resolve().parents[3]),
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "[3/3]" in r.stdout and "answered yes" in r.stdout
     assert list(out.glob("*.h5"))
 
 
 def test_no_bench_served_is_a_clear_error(tmp_path):
-    r = subprocess.run(RIG + ["sim", "set", "load_kg=1", "--state", str(tmp_path / "none.json")],
-                       capture_output=True, text=True, timeout=30)
+    r = subprocess.run(
+        RIG + ["sim", "set", "load_kg=1", "--state", str(tmp_path / "none.json")],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 1 and "rig sim serve" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -164,25 +219,44 @@ def test_absent_port_or_node_on_a_real_rig_is_one_clear_line(served, tmp_path):
     d["flowmeter"]["port"] = "socket://127.0.0.1:9"
     cases.append((d, "flow meter: open socket://127.0.0.1:9: cannot open the port"))
     d = json.loads(json.dumps(doc))
-    d["pressure"]["nodes"]["p_l"] = 0x33                    # no node answers there
+    d["pressure"]["nodes"]["p_l"] = 0x33  # no node answers there
     cases.append((d, "CAN node 0x33 (p_l)"))
     # an absent bus, or an interface whose vendor library is not installed (none is, here)
-    for can_section, words in (({"interface": "socketcan", "channel": "can9"},
-                                "CAN bus (interface socketcan, channel can9): open: cannot open"),
-                               ({"interface": "pcan", "channel": "PCAN_USBBUS1"},
-                                "CAN bus (interface pcan, channel PCAN_USBBUS1): open: cannot open"),
-                               ({"interface": "kvaser", "channel": 0},
-                                "CAN bus (interface kvaser, channel 0): open: cannot open")):
+    for can_section, words in (
+        (
+            {"interface": "socketcan", "channel": "can9"},
+            "CAN bus (interface socketcan, channel can9): open: cannot open",
+        ),
+        (
+            {"interface": "pcan", "channel": "PCAN_USBBUS1"},
+            "CAN bus (interface pcan, channel PCAN_USBBUS1): open: cannot open",
+        ),
+        (
+            {"interface": "kvaser", "channel": 0},
+            "CAN bus (interface kvaser, channel 0): open: cannot open",
+        ),
+    ):
         d = json.loads(json.dumps(doc))
         d["can"].update(can_section)
         cases.append((d, words))
     for i, (d, words) in enumerate(cases):
         f = tmp_path / f"rig{i}.yaml"
         f.write_text(yaml.safe_dump(d))
-        for cmd in (["devices", "--rig", str(f)],
-                    ["run", "smoke.yaml", "--rig", str(f), "--yes", "--rerun", "off",
-                     "--out", str(tmp_path / "s")]):
+        for cmd in (
+            ["devices", "--rig", str(f)],
+            [
+                "run",
+                "smoke.yaml",
+                "--rig",
+                str(f),
+                "--yes",
+                "--rerun",
+                "off",
+                "--out",
+                str(tmp_path / "s"),
+            ],
+        ):
             r = subprocess.run(RIG + cmd, capture_output=True, text=True, timeout=60)
             assert r.returncode == 1, (cmd, r.stdout, r.stderr)
             assert words in r.stderr and "Traceback" not in r.stderr, r.stderr
-            assert len(r.stderr.strip().splitlines()) == 1, r.stderr      # one line, no log noise
+            assert len(r.stderr.strip().splitlines()) == 1, r.stderr  # one line, no log noise

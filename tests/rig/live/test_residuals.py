@@ -1,4 +1,5 @@
 """rig run with the live twin and the rerun stream (issue 5), on the simulated rig in fast mode."""
+
 import subprocess
 import sys
 
@@ -23,8 +24,24 @@ def rig_run(tmp_path, residuals="", *extra):
     p = tmp_path / "live.yaml"
     p.write_text(PROTOCOL.format(residuals=residuals))
     out = tmp_path / "out"
-    r = subprocess.run([sys.executable, "-m", "rig", "run", str(p), "--fast", "--out", str(out),
-                        "--rerun", "save", *extra], capture_output=True, text=True, timeout=240)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "run",
+            str(p),
+            "--fast",
+            "--out",
+            str(out),
+            "--rerun",
+            "save",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     files = sorted(out.glob("*.h5"))
     return r, (files[-1] if files else None)
 
@@ -32,7 +49,7 @@ def rig_run(tmp_path, residuals="", *extra):
 def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
     r, path = rig_run(tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "| model" in r.stdout and "error" in r.stdout          # the step lines carry the twin
+    assert "| model" in r.stdout and "error" in r.stdout  # the step lines carry the twin
     with S.open(path) as s:
         summ = s.summary
         # every step's model is complete, except that the session's first step may be marked
@@ -49,11 +66,14 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
         # flow against the model's, as the summary shows them (float rounding only)
         d = summ.loc[done]
         np.testing.assert_allclose(
-            d["flow_error_pct"], 100 * (d["flow_lpm"] - d["flow_model_lpm"]) / d["flow_model_lpm"].abs(),
-            rtol=1e-6, atol=1e-9)
+            d["flow_error_pct"],
+            100 * (d["flow_lpm"] - d["flow_model_lpm"]) / d["flow_model_lpm"].abs(),
+            rtol=1e-6,
+            atol=1e-9,
+        )
         assert np.isfinite(summ.loc[1, "flow_model_lpm"])
         if 0 in done:
-            assert summ.loc[1, "flow_model_lpm"] < summ.loc[0, "flow_model_lpm"]   # 4 kg pumps less
+            assert summ.loc[1, "flow_model_lpm"] < summ.loc[0, "flow_model_lpm"]  # 4 kg pumps less
         for i in done:
             model = s.step(i, kind="model")
             res = s.step(i, kind="residual")
@@ -65,7 +85,7 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
             j = res.index.intersection(meas.index)
             m, mo, r = meas.loc[j, "p_h"], model.loc[j, "p_h"], res.loc[j, "p_h"]
             d = (m - mo - r).dropna()
-            bound = (2.0 ** -24 * (m.abs() + mo.abs() + r.abs()) + 1e-6).loc[d.index]
+            bound = (2.0**-24 * (m.abs() + mo.abs() + r.abs()) + 1e-6).loc[d.index]
             assert len(d) > 100 and (np.abs(d) <= bound).all()
             # the piston position is compared from the re-centred start of the drive: the
             # residual stays within 2 mm (the piston travels tens of mm per step; a reference
@@ -84,11 +104,12 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
             assert (g["t0_s"] >= row["measure_start_s"] - 1e-9).all()
             assert (g["t1_s"] <= row["measure_end_s"] + 1e-9).all()
             assert len(g) >= 2 and (np.diff(g["t0_s"]) > 0).all()
-            assert (g["p_h_rms"] >= g["p_h_mean"].abs() - 1e-6).all()   # RMS >= |mean|
+            assert (g["p_h_rms"] >= g["p_h_mean"].abs() - 1e-6).all()  # RMS >= |mean|
         assert (ev["kind"] == "twin").sum() == 1
     rrd = path.with_suffix(".rrd")
     assert rrd.exists() and rrd.stat().st_size > 10_000
     import rerun as rr
+
     paths = set()
     for chunk in rr.chunk.RrdReader(str(rrd)).stream():
         paths.add(str(chunk.entity_path))
@@ -99,7 +120,7 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
 def test_tight_residual_band_trips_the_interlock(tmp_path):
     bands = "residuals: {window_cycles: 10, abort: {pressure_rms_mpa: 0.0001}}"
     r, path = rig_run(tmp_path, bands)
-    assert r.returncode == 3, r.stdout + r.stderr                   # aborted by a trip
+    assert r.returncode == 3, r.stdout + r.stderr  # aborted by a trip
     assert "residual interlock" in r.stderr
     with S.open(path) as s:
         assert s.status == "aborted"
@@ -136,15 +157,15 @@ def test_residual_windows_stay_inside_the_measure_phase():
 
     plan = P.parse(PROTOCOL.format(residuals=""), "live.yaml")
     live = Live(plan, {"p_h": "Pa"}, params=None, twin=False)
-    step = plan.steps[0]                                   # 225 Hz, 10-cycle windows
+    step = plan.steps[0]  # 225 Hz, 10-cycle windows
     live.begin_step(step, {"frequency_hz": 225.0, "vpp_v": 6.0, "offset_v": 3.0}, 0.0)
     t0, t1 = 0.3, 0.7
     live.begin_measure(step, t0, t1)
-    t = np.arange(0.3, 0.85, 1e-3)                          # 0.15 s past the end
+    t = np.arange(0.3, 0.85, 1e-3)  # 0.15 s past the end
     live._consume([("residual", 0, Block("p_h", t, np.ones_like(t), np.ones(t.shape, bool), "Pa"))])
     w = live.windows
     period = 10 / 225.0
-    assert len(w) == int((t1 - t0) / period + 1e-9) == 9    # whole windows inside [t0, t1] only
+    assert len(w) == int((t1 - t0) / period + 1e-9) == 9  # whole windows inside [t0, t1] only
     assert w[-1]["t1_s"] <= t1 + 1e-9 and w[0]["t0_s"] == t0
     np.testing.assert_allclose(np.diff([r["t0_s"] for r in w]), period)
     assert all(r["p_h_rms"] == 1.0 for r in w)

@@ -1,6 +1,7 @@
 """The rerun stream (rig/live/stream.py) and `rig replay`: read the .rrd back and compare it with what was
 logged / with the HDF5 session; no display -> no spawn; back-pressure drops and never blocks;
 a failing or hung viewer never reaches the caller; `serve` listens on 127.0.0.1 only."""
+
 from __future__ import annotations
 
 import datetime as dt
@@ -20,11 +21,19 @@ from rig.live import stream as R  # noqa: E402
 from rig.cli.replay import replay  # noqa: E402
 
 T0 = dt.datetime(2026, 12, 14, 1, 30, 0, tzinfo=dt.timezone.utc)
-RIG = {"p_h": "Pa", "p_l": "Pa", "x_L": "m", "v_L": "m/s", "i_coil": "A", "u_coil": "V",
-       "flow": "m^3/s"}
+RIG = {
+    "p_h": "Pa",
+    "p_l": "Pa",
+    "x_L": "m",
+    "v_L": "m/s",
+    "i_coil": "A",
+    "u_coil": "V",
+    "flow": "m^3/s",
+}
 
 
 # ------------------------------------------------------------------ reading an .rrd back
+
 
 def read_rrd(path: Path) -> dict[str, dict[str, np.ndarray]]:
     """entity path -> {"t_ns": rig_time (int ns), "v": values, plus "step" / other sequence
@@ -68,13 +77,14 @@ def make_blocks(channels: dict[str, str], t0: float, n: int, seed: int, bad_ever
     for c, u in channels.items():
         v = rng.normal(size=n) * {"Pa": 1e6, "m": 1e-3, "m/s": 1e-2, "m^3/s": 1e-5}.get(u, 1.0)
         ok = np.ones(n, bool)
-        ok[(seed % bad_every)::bad_every] = False
+        ok[(seed % bad_every) :: bad_every] = False
         v[~ok] = np.nan
         out.append(Block(c, t, v, ok, u))
     return out
 
 
 # ------------------------------------------------------------------ save mode round trip
+
 
 @pytest.mark.parametrize("cls", [R.Stream, R.StreamProcess], ids=["thread", "process"])
 def test_save_round_trip(tmp_path, cls):
@@ -83,21 +93,39 @@ def test_save_round_trip(tmp_path, cls):
     s = cls("save", path=path, channels=RIG, batch_interval_s=0.02)
     logged: dict[str, list[Block]] = {}
     for step in range(3):
-        s.log_step(step, {"frequency_hz": 200.0, "vpp_v": 4.0 + step, "accumulator_pa": 4e5,
-                          "load_kg": 2.0 * step, "index": step, "settle_s": 0.3,
-                          "prompts": ["mount 2 kg"], "label": ""}, t_s=step * 1.0)
+        s.log_step(
+            step,
+            {
+                "frequency_hz": 200.0,
+                "vpp_v": 4.0 + step,
+                "accumulator_pa": 4e5,
+                "load_kg": 2.0 * step,
+                "index": step,
+                "settle_s": 0.3,
+                "prompts": ["mount 2 kg"],
+                "label": "",
+            },
+            t_s=step * 1.0,
+        )
         for b in range(4):
             for kind in ("measured", "model", "residual"):
                 chans = RIG if kind != "residual" else {"p_h": "Pa", "flow": "m^3/s"}
-                blocks = make_blocks(chans, step + b * 0.2, 200, seed=100 * step + 10 * b
-                                     + len(kind))
+                blocks = make_blocks(
+                    chans, step + b * 0.2, 200, seed=100 * step + 10 * b + len(kind)
+                )
                 s.log_blocks(kind, blocks)
                 for blk in blocks:
                     logged.setdefault(R.entity_path(kind, blk.channel, blk.units), []).append(blk)
             time.sleep(0.005)
         s.log_step_end(step, "completed", t_s=step + 0.9)
-        s.log_sweep_point("load_kg", 2.0 * step, measured_lpm=0.5 + step,
-                          model_lpm=0.55 + step, step=step, t_s=step + 0.9)
+        s.log_sweep_point(
+            "load_kg",
+            2.0 * step,
+            measured_lpm=0.5 + step,
+            model_lpm=0.55 + step,
+            step=step,
+            t_s=step + 0.9,
+        )
     st = s.close()
     assert st.errors == 0 and st.dropped_blocks == 0 and not st.failed, st
     assert path.stat().st_size > 0
@@ -115,10 +143,11 @@ def test_save_round_trip(tmp_path, cls):
         ok = b.valid
         np.testing.assert_array_equal(got[p]["t_ns"], ns(b.t_s[ok]), err_msg=p)
         np.testing.assert_array_equal(got[p]["v"], R.to_display(b.units, b.value[ok]), err_msg=p)
-        assert got[p]["v"].size == int(ok.sum()) < b.t_s.size     # invalid samples not sent
+        assert got[p]["v"].size == int(ok.sum()) < b.t_s.size  # invalid samples not sent
         total += int(ok.sum())
     assert st.sent_samples == total and st.invalid_samples == sum(
-        Block.concat(b).n_invalid for b in logged.values())
+        Block.concat(b).n_invalid for b in logged.values()
+    )
     # display units: pressure in MPa, flow in L/min
     assert R.display_units("Pa") == ("MPa", 1e-6) and R.display_units("m^3/s") == ("L/min", 6e4)
     assert R.to_display("Pa", 4e5) == 0.4 and R.to_display("m^3/s", 1e-5) == pytest.approx(0.6)
@@ -130,7 +159,8 @@ def test_save_round_trip(tmp_path, cls):
     np.testing.assert_array_equal(got["/steps/setpoints/vpp_v"]["t_ns"], ns([0.0, 1.0, 2.0]))
     np.testing.assert_array_equal(got["/steps/setpoints/accumulator_mpa"]["v"], [0.4] * 3)
     assert {p for p in got if p.startswith("/steps/setpoints/")} == {
-        f"/steps/setpoints/{k}" for k in ("frequency_hz", "vpp_v", "accumulator_mpa", "load_kg")}
+        f"/steps/setpoints/{k}" for k in ("frequency_hz", "vpp_v", "accumulator_mpa", "load_kg")
+    }
     # the sweep curve: on the step timeline and against the swept value (x1000)
     sm = got["/sweep/flow/measured"]
     np.testing.assert_array_equal(sm["step"], [0, 1, 2])
@@ -142,36 +172,61 @@ def test_save_round_trip(tmp_path, cls):
     # a blueprint is in the file; the DataFusion reader sees the same rows
     reader = rr.chunk.RrdReader(str(path))
     assert any(e.kind == "blueprint" for e in reader.blueprints())
-    table = reader.stream().collect().reader(index="rig_time",
-                                             contents="/measured/pressure/p_h").to_arrow_table()
+    table = (
+        reader.stream()
+        .collect()
+        .reader(index="rig_time", contents="/measured/pressure/p_h")
+        .to_arrow_table()
+    )
     assert table.num_rows == got["/measured/pressure/p_h"]["v"].size
 
 
 # ------------------------------------------------------------------ rig replay
 
+
 def write_session(tmp_path: Path) -> Path:
-    chans = {"p_h": "Pa", "p_acc": "Pa", "x_L": "m", "i_coil": "A", "u_coil": "V",
-             "flow": "m^3/s"}
-    steps = [{"frequency_hz": 200.0, "vpp_v": 4.0, "bias_v": 2.0, "accumulator_pa": 4e5,
-              "load_kg": float(k), "settle_s": 0.1, "measure_s": 0.2, "ramp_s": 0.0}
-             for k in (0, 4, 8)]
-    w = S.SessionWriter(tmp_path, "replaytest", steps, chans, model={"p_h": "Pa", "flow": "m^3/s"},
-                        residual={"p_h": "Pa", "flow": "m^3/s"},
-                        results={"flow_mean_m3_s": "m^3/s", "model_flow_mean_m3_s": "m^3/s"},
-                        started=T0, autoflush=False)
+    chans = {"p_h": "Pa", "p_acc": "Pa", "x_L": "m", "i_coil": "A", "u_coil": "V", "flow": "m^3/s"}
+    steps = [
+        {
+            "frequency_hz": 200.0,
+            "vpp_v": 4.0,
+            "bias_v": 2.0,
+            "accumulator_pa": 4e5,
+            "load_kg": float(k),
+            "settle_s": 0.1,
+            "measure_s": 0.2,
+            "ramp_s": 0.0,
+        }
+        for k in (0, 4, 8)
+    ]
+    w = S.SessionWriter(
+        tmp_path,
+        "replaytest",
+        steps,
+        chans,
+        model={"p_h": "Pa", "flow": "m^3/s"},
+        residual={"p_h": "Pa", "flow": "m^3/s"},
+        results={"flow_mean_m3_s": "m^3/s", "model_flow_mean_m3_s": "m^3/s"},
+        started=T0,
+        autoflush=False,
+    )
     for i in range(3):
         w.begin_step(i, t_s=i * 1.0)
         for b in range(3):
             for blk in make_blocks(chans, i + b * 0.25, 250, seed=7 * i + b):
                 w.write(i, blk)
-            if i != 1:                        # step 1 has no model/residual data
+            if i != 1:  # step 1 has no model/residual data
                 for kind in ("model", "residual"):
-                    for blk in make_blocks({"p_h": "Pa", "flow": "m^3/s"}, i + b * 0.25, 250,
-                                           seed=100 + 7 * i + b):
+                    for blk in make_blocks(
+                        {"p_h": "Pa", "flow": "m^3/s"}, i + b * 0.25, 250, seed=100 + 7 * i + b
+                    ):
                         w.write(i, blk, kind=kind)
-        w.end_step(i, "completed", results={"flow_mean_m3_s": 1e-5 * (i + 1),
-                                            "model_flow_mean_m3_s": 1.1e-5 * (i + 1)},
-                   t_s=i + 0.9)
+        w.end_step(
+            i,
+            "completed",
+            results={"flow_mean_m3_s": 1e-5 * (i + 1), "model_flow_mean_m3_s": 1.1e-5 * (i + 1)},
+            t_s=i + 0.9,
+        )
     return w.close("completed")
 
 
@@ -179,7 +234,7 @@ def test_replay_matches_session(tmp_path, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     h5 = write_session(tmp_path)
-    res = CliRunner().invoke(replay, [str(h5)])          # no display: save beside the .h5
+    res = CliRunner().invoke(replay, [str(h5)])  # no display: save beside the .h5
     assert res.exit_code == 0, res.output
     rrd = h5.with_suffix(".rrd")
     assert rrd.is_file() and "0 dropped" in res.output and "0 errors" in res.output
@@ -211,16 +266,21 @@ def test_replay_matches_session(tmp_path, monkeypatch):
     # step boundaries and the sweep curve (load_kg has the most distinct values)
     np.testing.assert_array_equal(got["/steps/setpoints/load_kg"]["v"], [0.0, 4.0, 8.0])
     np.testing.assert_array_equal(got["/steps/setpoints/load_kg"]["t_ns"], ns([0.0, 1.0, 2.0]))
-    np.testing.assert_allclose(got["/sweep/flow/measured"]["v"],
-                               summary["flow_mean_m3_s"].to_numpy() * 6e4)
-    np.testing.assert_allclose(got["/sweep/flow/model"]["v"],
-                               summary["model_flow_mean_m3_s"].to_numpy() * 6e4)
-    np.testing.assert_array_equal(got["/sweep/flow/measured"]["sweep_load_kg_x1000"],
-                                  [0, 4000, 8000])
+    np.testing.assert_allclose(
+        got["/sweep/flow/measured"]["v"], summary["flow_mean_m3_s"].to_numpy() * 6e4
+    )
+    np.testing.assert_allclose(
+        got["/sweep/flow/model"]["v"], summary["model_flow_mean_m3_s"].to_numpy() * 6e4
+    )
+    np.testing.assert_array_equal(
+        got["/sweep/flow/measured"]["sweep_load_kg_x1000"], [0, 4000, 8000]
+    )
 
     # --out and --rerun off
     out = tmp_path / "other.rrd"
-    assert CliRunner().invoke(replay, [str(h5), "--rerun", "save", "--out", str(out)]).exit_code == 0
+    assert (
+        CliRunner().invoke(replay, [str(h5), "--rerun", "save", "--out", str(out)]).exit_code == 0
+    )
     assert read_rrd(out).keys() == got.keys()
     res = CliRunner().invoke(replay, [str(h5), "--rerun", "off"])
     assert res.exit_code == 0 and "rerun off" in res.output
@@ -234,6 +294,7 @@ def test_replay_bad_input(tmp_path):
     r = CliRunner().invoke(replay, [str(junk), "--rerun", "off"])
     assert r.exit_code == 2 and "not a meha-rig session" in r.output
     import h5py
+
     with h5py.File(tmp_path / "other.h5", "w") as f:
         f["x"] = 1
     r = CliRunner().invoke(replay, [str(tmp_path / "other.h5"), "--rerun", "off"])
@@ -244,6 +305,7 @@ def test_replay_bad_input(tmp_path):
 
 
 # ------------------------------------------------------------------ no display
+
 
 def test_no_display_never_spawns(tmp_path, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
@@ -261,12 +323,12 @@ def test_no_display_never_spawns(tmp_path, monkeypatch):
     st = s.close()
     assert not calls and st.sent_samples > 0
     assert "/measured/pressure/p_h" in read_rrd(tmp_path / "x.rrd")
-    h5 = write_session(tmp_path)                      # rig replay --rerun spawn: saves
+    h5 = write_session(tmp_path)  # rig replay --rerun spawn: saves
     res = CliRunner().invoke(replay, [str(h5), "--rerun", "spawn"])
     assert res.exit_code == 0 and "no display" in res.output, res.output
     assert not calls and h5.with_suffix(".rrd").is_file()
     with pytest.warns(RuntimeWarning):
-        s = R.Stream("spawn")                         # nowhere to save: off, not spawn
+        s = R.Stream("spawn")  # nowhere to save: off, not spawn
     assert s.sink == "off"
     s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 10, 1))
     s.close()
@@ -274,6 +336,7 @@ def test_no_display_never_spawns(tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------ back-pressure
+
 
 def test_back_pressure_drops_and_never_blocks(tmp_path):
     # A tiny queue (4 blocks) and a worker that sends at most every 0.5 s: nearly all of the 2000
@@ -306,8 +369,13 @@ def test_hung_or_failing_viewer_never_reaches_the_caller(tmp_path, monkeypatch):
     # a hung sink: the worker blocks in its first rerun call; the caller does not notice
     gate = __import__("threading").Event()
     monkeypatch.setattr(R.Stream, "_process", lambda self, items: gate.wait(30))
-    s = R.Stream("save", path=tmp_path / "hung.rrd", max_queue_blocks=16, batch_interval_s=0.01,
-                 max_queue_events=100)
+    s = R.Stream(
+        "save",
+        path=tmp_path / "hung.rrd",
+        max_queue_blocks=16,
+        batch_interval_s=0.01,
+        max_queue_events=100,
+    )
     blk = make_blocks({"p_h": "Pa"}, 0.0, 1000, 3)[0]
     t0 = time.perf_counter()
     for _ in range(500):
@@ -317,13 +385,14 @@ def test_hung_or_failing_viewer_never_reaches_the_caller(tmp_path, monkeypatch):
     t1 = time.perf_counter()
     st = s.close(timeout=0.5)
     assert time.perf_counter() - t1 < 2.0 and st.dropped_blocks > 400
-    assert st.dropped_events >= 390                  # the step items are bounded too
+    assert st.dropped_events >= 390  # the step items are bounded too
     gate.set()
     monkeypatch.undo()
 
     # every rerun call failing: counted, reported once, never raised
     def boom(*a, **k):
         raise RuntimeError("viewer went away")
+
     monkeypatch.setattr(rr.RecordingStream, "send_columns", boom)
     monkeypatch.setattr(rr.RecordingStream, "log", boom)
     s = R.Stream("save", path=tmp_path / "fail.rrd", batch_interval_s=0.01)
@@ -338,6 +407,7 @@ def test_hung_or_failing_viewer_never_reaches_the_caller(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------ serve
 
+
 def _listening(port: int) -> list[str]:
     """Local addresses (hex, as in /proc/net/tcp) listening on `port`."""
     out = []
@@ -349,7 +419,7 @@ def _listening(port: int) -> list[str]:
         for ln in lines:
             parts = ln.split()
             addr, state = parts[1], parts[3]
-            if state == "0A" and int(addr.rsplit(":", 1)[1], 16) == port:   # 0A = LISTEN
+            if state == "0A" and int(addr.rsplit(":", 1)[1], 16) == port:  # 0A = LISTEN
                 out.append(addr.rsplit(":", 1)[0])
     return out
 
@@ -365,7 +435,7 @@ def test_serve_binds_localhost(tmp_path):
         while not _listening(port) and time.monotonic() < deadline:
             time.sleep(0.05)
         addrs = _listening(port)
-        assert addrs and all(a == "0100007F" for a in addrs), addrs    # 127.0.0.1 only
+        assert addrs and all(a == "0100007F" for a in addrs), addrs  # 127.0.0.1 only
     # a client can stream into it over loopback
     s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 100, 1))
     st = s.close()
@@ -387,13 +457,16 @@ def test_replay_serve_and_aborted_session(tmp_path):
     res = CliRunner().invoke(replay, [str(h5), "--rerun", "save"])
     assert res.exit_code == 0, res.output
     got = read_rrd(h5.with_suffix(".rrd"))
-    assert got["/steps/setpoints/frequency_hz"]["v"].tolist() == [100.0]   # steps not run: skipped
+    assert got["/steps/setpoints/frequency_hz"]["v"].tolist() == [100.0]  # steps not run: skipped
     assert any("aborted" in x for x in got["/steps/log"]["text"])
     # the session stores p_h in its source's width, float32 (docs/sessions.md)
-    np.testing.assert_array_equal(got["/measured/pressure/p_h"]["v"],
-                                  blk.value[blk.valid].astype(np.float32).astype(float) / 1e6)
-    res = CliRunner().invoke(replay, [str(h5), "--rerun", "serve", "--port", "0",
-                                      "--serve-seconds", "0.2"])
+    np.testing.assert_array_equal(
+        got["/measured/pressure/p_h"]["v"],
+        blk.value[blk.valid].astype(np.float32).astype(float) / 1e6,
+    )
+    res = CliRunner().invoke(
+        replay, [str(h5), "--rerun", "serve", "--port", "0", "--serve-seconds", "0.2"]
+    )
     assert res.exit_code == 0, res.output
     assert "serving rerun+http://127.0.0.1:" in res.output and "0 errors" in res.output
 
@@ -406,7 +479,7 @@ def test_stream_process_checks_its_sink_at_once_and_off_starts_nothing(tmp_path)
     s = R.StreamProcess("off")
     assert s.pid is None and not s.enabled
     s.close()
-    w = R.StreamProcess()                          # started early, never opened: closes quietly
+    w = R.StreamProcess()  # started early, never opened: closes quietly
     assert w.pid is not None
     st = w.close()
     assert not st.failed and st.sent_blocks == 0
@@ -431,7 +504,7 @@ def test_stream_process_ready_once_its_sink_is_open(tmp_path):
     # then does not fall in the first steps. The ready message is not taken for the stats
     path = tmp_path / "r.rrd"
     s = R.StreamProcess("save", path=path, channels={"p_h": "Pa"}, batch_interval_s=0.01)
-    assert s.wait_ready(30.0) is True and s.wait_ready(0.0) is True     # (asked twice: the same)
+    assert s.wait_ready(30.0) is True and s.wait_ready(0.0) is True  # (asked twice: the same)
     blocks = make_blocks({"p_h": "Pa"}, 0.0, 100, seed=3)
     s.log_blocks("measured", blocks)
     st = s.close()
@@ -442,4 +515,5 @@ def test_stream_process_ready_once_its_sink_is_open(tmp_path):
 def test_the_stream_s_flow_unit_is_the_model_s():
     from model.units import M3S_TO_LPM
     from rig.live import stream_layout
+
     assert stream_layout.M3S_TO_LPM == M3S_TO_LPM

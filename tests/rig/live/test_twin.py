@@ -1,4 +1,5 @@
 """The live twin: its pure functions, and the twin against the simulated rig."""
+
 import math
 import time
 
@@ -7,8 +8,14 @@ import pytest
 
 from drivers.bench.rig import Rig
 from model import load_params
-from rig.live.twin import (StepInput, TwinCore, TwinProcess, cycle_window, fundamental_phase,
-                      residual_stats)
+from rig.live.twin import (
+    StepInput,
+    TwinCore,
+    TwinProcess,
+    cycle_window,
+    fundamental_phase,
+    residual_stats,
+)
 
 
 def test_cycle_window_whole_cycles_ending_at_t1():
@@ -46,8 +53,9 @@ def run_step(rig, twin, f=225.0, vpp=6.0, settle=0.3, measure=0.5, process=False
     finally:
         rig.clock.release("test-apply")
     plant = rig.plant.conditions
-    inp = StepInput(0, t_apply, a.frequency_hz, a.vpp_v, a.offset_v, a.gain,
-                    plant.accumulator_pa, plant.load_kg)
+    inp = StepInput(
+        0, t_apply, a.frequency_hz, a.vpp_v, a.offset_v, a.gain, plant.accumulator_pa, plant.load_kg
+    )
     twin.begin_step(inp)
     t0, t1 = t_apply + settle, t_apply + settle + measure
     out = []
@@ -87,7 +95,7 @@ def test_twin_matches_a_plant_with_the_same_parameters():
         # alignment of the two clocks' stamps: p_h moves at up to ~300 MPa/s, so a few us of
         # stamping error of the coil-current stream (which sets the twin's phase) add a few kPa.
         # 1.5 % of the range bounds both; a wrong phase or level gives tens of percent
-        assert r[f"res_{ch}_rmse"] > 0.5 * noise, ch       # the noise is really there
+        assert r[f"res_{ch}_rmse"] > 0.5 * noise, ch  # the noise is really there
         assert r[f"res_{ch}_nrmse"] < 0.015, ch
         assert r[f"res_{ch}_r2"] > 0.99
     assert r["res_i_coil_rmse"] < 2 * rig.config.simulation.current_noise_a
@@ -102,10 +110,13 @@ def test_perturbed_cylinder_area_gives_a_flow_residual_of_the_expected_sign_and_
     volume: the flow from the displacement (nominal area x velocity) reads ~1/0.8 = 1.25 times the
     model's, less what the higher pressure per kg costs (free load: little)."""
     from drivers.bench.rigfile import builtin_path
+
     text = builtin_path().read_text()
     A = load_params().A_L
     f = tmp_path / "rig.yaml"
-    f.write_text(text.replace("  set: []", f"  set: [A_L={0.8 * A}]").replace("meha-sim", "meha-perturbed"))
+    f.write_text(
+        text.replace("  set: []", f"  set: [A_L={0.8 * A}]").replace("meha-sim", "meha-perturbed")
+    )
     with Rig.open(f, fast=True) as rig:
         rig.start()
         r, _ = run_step(rig, TwinCore(load_params()))

@@ -1,5 +1,6 @@
 """rig.offline.executor: sessions -> model jobs, and jobs run in this process, on local processes or on a
 Dask cluster with identical results (a local cluster of 2 spawned worker processes here)."""
+
 import pytest
 import yaml
 from click.testing import CliRunner
@@ -14,14 +15,15 @@ from rig.offline.executor import Executor, Job, run_job, session_params, session
 from .test_fit import CONDS, write_synthetic_session
 
 NOMINAL = load_params()
-UNREACHABLE = "tcp://127.0.0.1:9"          # the discard port: nothing listens there
+UNREACHABLE = "tcp://127.0.0.1:9"  # the discard port: nothing listens there
 
 
 @pytest.fixture(scope="module")
 def scheduler():
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
         yield cluster.scheduler_address
 
 
@@ -36,7 +38,7 @@ def test_executor_gives_identical_results_everywhere(scheduler):
     with Executor(scheduler=scheduler) as ex:
         dask = ex.map(run_job, jobs)
         assert ex.describe().startswith(f"dask scheduler {scheduler} (2 workers")
-    assert here == local == dask                        # every number bit for bit, in input order
+    assert here == local == dask  # every number bit for bit, in input order
     assert [d["frequency_hz"] for d in dask] == [c.frequency_hz for c in CONDS]
 
 
@@ -53,45 +55,50 @@ def test_fit_on_dask_is_identical_to_local_processes(scheduler, tmp_path):
     true = NOMINAL.replace(lam_s=NOMINAL.lam_s * 0.95, k_R=NOMINAL.k_R * 1.05)
     path = write_synthetic_session(tmp_path, true, CONDS)
     data = load_sessions([path])
-    opts = FitOptions(max_evaluations=4)       # the same few iterations on both: enough to compare
+    opts = FitOptions(max_evaluations=4)  # the same few iterations on both: enough to compare
     with Executor(workers=2) as ex:
         local = fit(data, ["lam_s", "k_R"], ex, opts)
     with Executor(scheduler=scheduler) as ex:
         dask = fit(data, ["lam_s", "k_R"], ex, opts)
-    assert local == dask                              # every value, residual and count
+    assert local == dask  # every value, residual and count
     assert local.model_evaluations > 4 * len(CONDS)
     # and the command: the same parameter file, byte for byte
     outs = []
     for extra in (["--workers", "2"], ["--scheduler", scheduler]):
         out = tmp_path / f"fitted_{len(outs)}.yaml"
-        r = CliRunner().invoke(main, ["fit", str(path), "--params", "lam_s", "--max-evals", "3",
-                                      "--out", str(out), *extra])
+        r = CliRunner().invoke(
+            main,
+            ["fit", str(path), "--params", "lam_s", "--max-evals", "3", "--out", str(out), *extra],
+        )
         assert r.exit_code == 0, r.output
         outs.append((r.stdout, out.read_text()))
     assert outs[0] == outs[1]
 
 
-@pytest.mark.parametrize("args", [
-    ["model", "sweep", "--frequency", "100"],
-    ["fit", "SESSION", "--params", "lam_s"],
-])
+@pytest.mark.parametrize(
+    "args", [["model", "sweep", "--frequency", "100"], ["fit", "SESSION", "--params", "lam_s"]]
+)
 def test_unreachable_scheduler_is_a_clear_error(tmp_path, args):
     path = write_synthetic_session(tmp_path, NOMINAL, CONDS[:2])
     args = [str(path) if a == "SESSION" else a for a in args]
     r = CliRunner().invoke(main, [*args, "--scheduler", UNREACHABLE])
     assert r.exit_code == 2, r.output
     assert f"cannot reach the Dask scheduler at {UNREACHABLE}" in r.output
-    assert isinstance(r.exception, SystemExit)              # a message, not a traceback
+    assert isinstance(r.exception, SystemExit)  # a message, not a traceback
 
 
 def test_session_points_and_params(tmp_path):
     ps = ParameterSet().override({"k_R": 6500.0, "c_R": 0.35}, "test")
-    path = write_synthetic_session(tmp_path, NOMINAL, CONDS[:3],
-                                   statuses=["completed", "aborted", "completed"],
-                                   params_text=ps.to_yaml())
+    path = write_synthetic_session(
+        tmp_path,
+        NOMINAL,
+        CONDS[:3],
+        statuses=["completed", "aborted", "completed"],
+        params_text=ps.to_yaml(),
+    )
     with S.open(path) as sess:
         points = session_points(sess)
-        assert [p.index for p in points] == [0, 2]             # the aborted step is skipped
+        assert [p.index for p in points] == [0, 2]  # the aborted step is skipped
         assert [p.conditions for p in points] == [CONDS[0], CONDS[2]]
         assert all(p.status == "completed" and p.measure_s == 0.3 for p in points)
         assert [p.index for p in session_points(sess, completed_only=False)] == [0, 1, 2]
@@ -113,13 +120,30 @@ def test_lead_time_reads_the_session_timing_rule(tmp_path):
     """From the start of the drive ramp to the start of the measurement: settle_s in sessions
     recorded with the ramp inside the settle (root attribute settle_includes_ramp), ramp_s +
     settle_s in older ones (no attribute)."""
-    steps = [{"index": 0, "frequency_hz": 200.0, "vpp_v": 6.0, "bias_v": 3.0,
-              "accumulator_pa": 4e5, "load_kg": 0.0, "ramp_s": 0.1, "settle_s": 0.4,
-              "measure_s": 0.5}]
+    steps = [
+        {
+            "index": 0,
+            "frequency_hz": 200.0,
+            "vpp_v": 6.0,
+            "bias_v": 3.0,
+            "accumulator_pa": 4e5,
+            "load_kg": 0.0,
+            "ramp_s": 0.1,
+            "settle_s": 0.4,
+            "measure_s": 0.5,
+        }
+    ]
     leads = {}
     for name, attrs in (("old", {}), ("new", {"settle_includes_ramp": True})):
-        w = S.SessionWriter(tmp_path / name, name, steps, {"x_L": "m"},
-                            results={"flow_lpm": "L/min"}, attrs=attrs, autoflush=False)
+        w = S.SessionWriter(
+            tmp_path / name,
+            name,
+            steps,
+            {"x_L": "m"},
+            results={"flow_lpm": "L/min"},
+            attrs=attrs,
+            autoflush=False,
+        )
         w.begin_step(0, t_s=0.0)
         w.end_step(0, "completed", results={"flow_lpm": 1.0}, t_s=0.9)
         with S.open(w.close()) as sess:

@@ -1,6 +1,7 @@
 """`rig export`: MDF4 (read back with asammdf), TDMS (npTDMS), CSV and parquet (pandas) against the
 session reader, sample by sample, bit for bit; units, sources, step boundaries, provenance; a
 crashed session with flagged samples; bad input."""
+
 from __future__ import annotations
 
 import json
@@ -37,9 +38,23 @@ def _record(out: Path) -> Path:
     silent flow meter (exit 3: the simulator's matter, not the export's): then once more."""
     for attempt in range(2):
         d = out / f"try{attempt}"
-        r = subprocess.run([sys.executable, "-m", "rig", "run", "smoke.yaml", "--fast",
-                            "--rerun", "off", "--out", str(d)], capture_output=True, text=True,
-                           timeout=240)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "rig",
+                "run",
+                "smoke.yaml",
+                "--fast",
+                "--rerun",
+                "off",
+                "--out",
+                str(d),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
         if r.returncode != 3:
             break
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -57,8 +72,9 @@ def exported(smoke, tmp_path_factory) -> dict[str, list[Path]]:
     d = tmp_path_factory.mktemp("export_out")
     out = {}
     for fmt in E.FORMATS:
-        r = CliRunner().invoke(main, ["export", str(smoke), "--format", fmt, "--out",
-                                      str(d / f"x{E.SUFFIX[fmt]}")])
+        r = CliRunner().invoke(
+            main, ["export", str(smoke), "--format", fmt, "--out", str(d / f"x{E.SUFFIX[fmt]}")]
+        )
         assert r.exit_code == 0, r.output
         out[fmt] = [Path(line.split()[0]) for line in r.output.splitlines()[1:]]
     return out
@@ -81,8 +97,10 @@ def _expected(path: Path):
 # --------------------------------------------------------------------------------------------
 # MDF4
 
+
 def test_mdf4_round_trip_bit_exact(smoke, exported):
     from asammdf import MDF
+
     steps, exp, summ, files, _ = _expected(smoke)
     (path,) = exported["mdf4"]
     assert path.read_bytes()[:8] == b"MDF     " and path.read_bytes()[8:12] == b"4.10"
@@ -91,22 +109,26 @@ def test_mdf4_round_trip_bit_exact(smoke, exported):
         seen = set()
         for gi, grp in enumerate(mdf.groups):
             names = [c.name for c in grp.channels]
-            assert names[0] == "time" and grp.channels[0].unit == "s"     # each group's master
+            assert names[0] == "time" and grp.channels[0].unit == "s"  # each group's master
             for name in names[1:]:
                 # ignore_invalidation_bits: every sample with its bit (asammdf's default drops the
                 # flagged ones)
                 sig = mdf.get(name, group=gi, ignore_invalidation_bits=True)
-                kind = next((k for k in ("model", "residual") if name.endswith("_" + k)),
-                            "channels")
-                base = name if kind == "channels" else name[:-len(kind) - 1]
+                kind = next(
+                    (k for k in ("model", "residual") if name.endswith("_" + k)), "channels"
+                )
+                base = name if kind == "channels" else name[: -len(kind) - 1]
                 units, per_step = exp[(kind, base)]
                 t = np.concatenate([per_step[i].time for i in steps])
                 v = np.concatenate([per_step[i].value for i in steps])
                 ok = np.concatenate([per_step[i].valid for i in steps])
                 assert _same(sig.timestamps, t), name
                 assert _same(sig.samples, v), name
-                bad = (np.zeros(v.size, bool) if sig.invalidation_bits is None
-                       else np.asarray(sig.invalidation_bits, dtype=bool))
+                bad = (
+                    np.zeros(v.size, bool)
+                    if sig.invalidation_bits is None
+                    else np.asarray(sig.invalidation_bits, dtype=bool)
+                )
                 assert np.array_equal(~bad, ok), name
                 assert sig.unit == units, name
                 assert sig.source is not None and sig.source.name and sig.comment
@@ -114,7 +136,7 @@ def test_mdf4_round_trip_bit_exact(smoke, exported):
                 # the samples whose invalidation bit is set) must keep exactly the valid ones
                 assert _same(sig.validate().samples, v[ok]), name
                 seen.add((kind, base))
-        assert seen == set(exp)                      # every channel of every kind, once
+        assert seen == set(exp)  # every channel of every kind, once
         # the sources: the node ids of the built-in simulated rig's file
         assert mdf.get("p_h", group=0).source.path == "node 0x12"
         acq = [g.channel_group.acq_name for g in mdf.groups]
@@ -125,14 +147,20 @@ def test_mdf4_round_trip_bit_exact(smoke, exported):
         for i in steps:
             assert abs(ev[(f"step {i}", 1)] - summ.loc[i, "t_start_s"]) <= 1e-9
             assert abs(ev[(f"step {i}", 2)] - summ.loc[i, "t_end_s"]) <= 1e-9
-        att = {a.file_name.name if hasattr(a.file_name, "name") else str(a.file_name):
-               mdf.extract_attachment(k)[0] for k, a in enumerate(mdf.attachments)}
+        att = {
+            a.file_name.name
+            if hasattr(a.file_name, "name")
+            else str(a.file_name): mdf.extract_attachment(k)[0]
+            for k, a in enumerate(mdf.attachments)
+        }
         for name, text in files.items():
             assert att[name].decode("utf-8") == text
         prov = json.loads(att["provenance.json"])
         assert prov["status"] == "completed" and not prov["crashed"]
         assert prov["sha256_parameters.yaml"] and prov["git_commit"] is not None
-        assert "<common_properties>" in mdf.header.comment and "package_version" in mdf.header.comment
+        assert (
+            "<common_properties>" in mdf.header.comment and "package_version" in mdf.header.comment
+        )
     finally:
         mdf.close()
 
@@ -140,8 +168,10 @@ def test_mdf4_round_trip_bit_exact(smoke, exported):
 # --------------------------------------------------------------------------------------------
 # TDMS
 
+
 def test_tdms_round_trip_bit_exact(smoke, exported):
     from nptdms import TdmsFile
+
     steps, exp, summ, files, _ = _expected(smoke)
     (path,) = exported["tdms"]
     f = TdmsFile.read(path)
@@ -173,6 +203,7 @@ def test_tdms_round_trip_bit_exact(smoke, exported):
 # --------------------------------------------------------------------------------------------
 # CSV and parquet
 
+
 def _check_tables(frames: dict[str, pd.DataFrame], exp, steps) -> None:
     found = set()
     for tname, df in frames.items():
@@ -184,25 +215,28 @@ def _check_tables(frames: dict[str, pd.DataFrame], exp, steps) -> None:
             u, per_step = exp[(kind, name)]
             assert units == u
             assert _same(df[col].to_numpy(), np.concatenate([per_step[i].value for i in steps]))
-            assert _same(df["time [s]"].to_numpy(),
-                         np.concatenate([per_step[i].time for i in steps]))
-            assert np.array_equal(df["step"].to_numpy(),
-                                  np.concatenate([np.full(per_step[i].time.size, i) for i in steps]))
+            assert _same(
+                df["time [s]"].to_numpy(), np.concatenate([per_step[i].time for i in steps])
+            )
+            assert np.array_equal(
+                df["step"].to_numpy(),
+                np.concatenate([np.full(per_step[i].time.size, i) for i in steps]),
+            )
             found.add((kind, name))
     assert found == set(exp)
 
 
 def test_csv_and_parquet_round_trip(smoke, exported):
     import pyarrow.parquet as pq
+
     steps, exp, *_ = _expected(smoke)
     stem = "x_"
-    csv = {p.stem[len(stem):]: pd.read_csv(p, comment="#")
-           for p in exported["csv"]}
+    csv = {p.stem[len(stem) :]: pd.read_csv(p, comment="#") for p in exported["csv"]}
     _check_tables(csv, exp, steps)
     # one table per rate: the CAN sensors and the analog-input node share the SYNC's stamps
     assert "measured_can_sync" in csv and "measured_analog_input" not in csv
     assert {"i_coil [A]", "p_h [Pa]"} <= set(csv["measured_can_sync"].columns)
-    par = {p.stem[len(stem):]: pd.read_parquet(p) for p in exported["parquet"]}
+    par = {p.stem[len(stem) :]: pd.read_parquet(p) for p in exported["parquet"]}
     _check_tables(par, exp, steps)
     schema = pq.read_schema(exported["parquet"][0])
     assert schema.field("p_h [Pa]").metadata[b"unit"] == b"Pa"
@@ -240,11 +274,13 @@ WRITER = textwrap.dedent("""
 def test_crashed_session_exports_and_says_so(tmp_path):
     from asammdf import MDF
     from nptdms import TdmsFile
+
     script = tmp_path / "writer.py"
     script.write_text(WRITER)
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[3]))
-    p = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stdout=subprocess.PIPE,
-                         text=True, env=env)
+    p = subprocess.Popen(
+        [sys.executable, str(script), str(tmp_path)], stdout=subprocess.PIPE, text=True, env=env
+    )
     try:
         assert p.stdout.readline().strip() == "ready"
         os.kill(p.pid, signal.SIGKILL)
@@ -264,16 +300,23 @@ def test_crashed_session_exports_and_says_so(tmp_path):
         assert "CRASHED" in mdf.header.comment
         sig = mdf.get("p_h", ignore_invalidation_bits=True)
         assert _same(sig.samples, np.concatenate([want[0].value, want[1].value]))
-        assert np.array_equal(~np.asarray(sig.invalidation_bits, dtype=bool),
-                              np.concatenate([want[0].valid, want[1].valid]))
+        assert np.array_equal(
+            ~np.asarray(sig.invalidation_bits, dtype=bool),
+            np.concatenate([want[0].valid, want[1].valid]),
+        )
         ev = {(e.name, e.range_type): e.sync_base * e.sync_factor for e in mdf.events}
         # the incomplete step has no summary row: its boundaries are its first and last
         # samples (1 ns: the events' resolution)
         assert abs(ev[("step 1", 1)] - want[1].time[0]) <= 1e-9
         assert abs(ev[("step 1", 2)] - want[1].time[-1]) <= 1e-9
-        assert ("step 2", 1) not in ev                 # never run: not exported
-        prov = json.loads(next(mdf.extract_attachment(k)[0] for k, a in enumerate(mdf.attachments)
-                               if str(a.file_name).endswith("provenance.json")))
+        assert ("step 2", 1) not in ev  # never run: not exported
+        prov = json.loads(
+            next(
+                mdf.extract_attachment(k)[0]
+                for k, a in enumerate(mdf.attachments)
+                if str(a.file_name).endswith("provenance.json")
+            )
+        )
         assert prov["crashed"] is True and prov["status"] == "crashed" and "CRASHED" in prov["note"]
     finally:
         mdf.close()
@@ -291,25 +334,44 @@ def test_crashed_session_exports_and_says_so(tmp_path):
 # --------------------------------------------------------------------------------------------
 # selection and bad input
 
+
 def test_steps_and_kinds_select(smoke, tmp_path):
     from nptdms import TdmsFile
+
     out = tmp_path / "sel.tdms"
-    r = CliRunner().invoke(main, ["export", str(smoke), "--format", "tdms", "--out", str(out),
-                                  "--steps", "1-2", "--kinds", "measured"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "export",
+            str(smoke),
+            "--format",
+            "tdms",
+            "--out",
+            str(out),
+            "--steps",
+            "1-2",
+            "--kinds",
+            "measured",
+        ],
+    )
     assert r.exit_code == 0, r.output
     names = [g.name for g in TdmsFile.read(out).groups()]
     assert names == [E.tdms_group_name(1, "channels"), E.tdms_group_name(2, "channels")]
 
 
-@pytest.mark.parametrize("args, words", [
-    (["--steps", "7"], ["step 7", "0..2"]),
-    (["--steps", "3-1"], ["backwards"]),
-    (["--steps", "a"], ["'a'", "allowed"]),
-    (["--kinds", "measured,foo"], ["'foo'", "measured, model, residual"]),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--steps", "7"], ["step 7", "0..2"]),
+        (["--steps", "3-1"], ["backwards"]),
+        (["--steps", "a"], ["'a'", "allowed"]),
+        (["--kinds", "measured,foo"], ["'foo'", "measured, model, residual"]),
+    ],
+)
 def test_bad_options_one_line(smoke, tmp_path, args, words):
-    r = CliRunner().invoke(main, ["export", str(smoke), "--format", "csv", "--out",
-                                  str(tmp_path / "x.csv"), *args])
+    r = CliRunner().invoke(
+        main, ["export", str(smoke), "--format", "csv", "--out", str(tmp_path / "x.csv"), *args]
+    )
     assert r.exit_code == 2 and "Traceback" not in r.output
     msg = r.output.strip().splitlines()
     assert len(msg) == 1 and all(w in msg[0] for w in words), r.output
@@ -318,8 +380,10 @@ def test_bad_options_one_line(smoke, tmp_path, args, words):
 def test_bad_files_one_line(tmp_path):
     junk = tmp_path / "junk.h5"
     junk.write_bytes(b"not hdf5")
-    for path, word in ((tmp_path / "missing.h5", "no such session file"),
-                       (junk, "not a meha-rig session file")):
+    for path, word in (
+        (tmp_path / "missing.h5", "no such session file"),
+        (junk, "not a meha-rig session file"),
+    ):
         r = CliRunner().invoke(main, ["export", str(path), "--format", "mdf4"])
         assert r.exit_code == 2 and word in r.output and str(path) in r.output
         assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output

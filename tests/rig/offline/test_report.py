@@ -1,6 +1,7 @@
 """`rig report` (rig/offline/report.py, rig/cli/report.py): reports of sessions recorded on the simulated
 rig, their JSON summary against the sessions, the HTML rendered in headless Chromium, several
 sessions side by side, --params, a crashed session, and the error paths."""
+
 from __future__ import annotations
 
 import json
@@ -22,7 +23,7 @@ from rig import session as S
 from rig.cli import main
 
 REPO = Path(__file__).resolve().parents[3]
-ARTIFACTS = REPO / "tests" / "artifacts"          # gitignored; the screenshot is kept there
+ARTIFACTS = REPO / "tests" / "artifacts"  # gitignored; the screenshot is kept there
 SMOKE = (REPO / "protocols" / "smoke.yaml").read_text()
 
 
@@ -32,9 +33,24 @@ def _record(out: Path, protocol: Path | str, *extra: str) -> Path:
     report's): then it is recorded once more, in a fresh directory."""
     for attempt in range(2):
         d = out / f"try{attempt}"
-        r = subprocess.run([sys.executable, "-m", "rig", "run", str(protocol), "--fast",
-                            "--rerun", "off", "--out", str(d), *extra], capture_output=True,
-                           text=True, timeout=240)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "rig",
+                "run",
+                str(protocol),
+                "--fast",
+                "--rerun",
+                "off",
+                "--out",
+                str(d),
+                *extra,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
         if r.returncode != 3 or "trip" not in r.stdout + r.stderr:
             break
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -44,8 +60,12 @@ def _record(out: Path, protocol: Path | str, *extra: str) -> Path:
 
 
 def _report(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rig", "report", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "rig", "report", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +75,11 @@ def sessions(tmp_path_factory):
     d = tmp_path_factory.mktemp("report_sessions")
     twin = _record(d / "twin", "smoke.yaml")
     p06 = d / "smoke_06.yaml"
-    p06.write_text(SMOKE.replace("accumulator_mpa: 0.4", "accumulator_mpa: 0.6")
-                   .replace("name: smoke", "name: smoke_06"))
+    p06.write_text(
+        SMOKE.replace("accumulator_mpa: 0.4", "accumulator_mpa: 0.6").replace(
+            "name: smoke", "name: smoke_06"
+        )
+    )
     notwin = _record(d / "notwin", p06, "--no-twin")
     return {"twin": twin, "notwin": notwin, "dir": d}
 
@@ -72,9 +95,10 @@ def single(sessions, tmp_path_factory):
 # --------------------------------------------------------------------------------------------
 # one session: the JSON summary against the session file
 
+
 def test_summary_holds_the_session(sessions, single):
     rep, r = single["json"], single["run"]
-    assert "model runs" in r.stderr and "report" in r.stdout          # progress on stderr
+    assert "model runs" in r.stderr and "report" in r.stdout  # progress on stderr
     assert len(rep["sessions"]) == 1
     js = rep["sessions"][0]
     with S.open(sessions["twin"]) as s:
@@ -100,7 +124,8 @@ def test_summary_holds_the_session(sessions, single):
                 assert st["flow_live_model_lpm"] == row["flow_model_lpm"]
                 assert st["flow_model_lpm"] == pytest.approx(row["flow_model_lpm"], rel=0.03)
             assert st["flow_error_pct"] == pytest.approx(
-                100 * (st["flow_lpm"] - st["flow_model_lpm"]) / st["flow_model_lpm"])
+                100 * (st["flow_lpm"] - st["flow_model_lpm"]) / st["flow_model_lpm"]
+            )
             # residuals: the same definitions and the same samples as the twin's own statistics
             # (the whole pump cycles of the measure window the runner recorded, the last step's
             # too), so they agree where the twin gave them: to 2^-24 + 1e-9 (the session stores
@@ -108,16 +133,22 @@ def test_summary_holds_the_session(sessions, single):
             # by at most 2^-24 of it; then float64 rounding; when the last step's window was
             # estimated from the twin's series, 2 ms past its end, they differed by up to 12 %)
             if row.get("model_complete") == 1.0:
-                rel = 2.0 ** -24 + 1e-9
+                rel = 2.0**-24 + 1e-9
                 for ch in ("p_ch", "p_h", "i_coil"):
                     unit = "Pa" if ch.startswith("p_") else "A"
                     assert st["residuals"][ch][f"rmse_{unit}"] == pytest.approx(
-                        row[f"res_{ch}_rmse"], rel=rel), (i, ch)
+                        row[f"res_{ch}_rmse"], rel=rel
+                    ), (i, ch)
         # ablations are real re-simulations: every one changes the flow of some step by > 0.5 %
         for a in ("eddy", "inertance", "bulk", "prestress"):
             assert all(math.isfinite(st["flow_ablated_lpm"][a]) for st in steps.values())
-            assert max(abs(st["flow_ablated_lpm"][a] / st["flow_model_lpm"] - 1)
-                       for st in steps.values()) > 0.005, a
+            assert (
+                max(
+                    abs(st["flow_ablated_lpm"][a] / st["flow_model_lpm"] - 1)
+                    for st in steps.values()
+                )
+                > 0.005
+            ), a
     # the overall statistics pool every step's samples
     for ch, o in js["residuals_overall"].items():
         assert o["n_samples"] == sum(st["residuals"][ch]["n_samples"] for st in js["steps"])
@@ -147,16 +178,29 @@ def _chromium() -> str | None:
 
 
 def _chrome(exe: str, profile: Path, *args: str) -> subprocess.CompletedProcess:
-    cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           "--disable-dev-shm-usage", f"--user-data-dir={profile}", *args]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
+    cmd = [
+        exe,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-dev-shm-usage",
+        f"--user-data-dir={profile}",
+        *args,
+    ]
+    p = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
     try:
         out, err = p.communicate(timeout=90)
     except subprocess.TimeoutExpired:
         import os
-        os.killpg(p.pid, signal.SIGKILL)         # only the Chromium this test started
+
+        os.killpg(p.pid, signal.SIGKILL)  # only the Chromium this test started
         out, err = p.communicate()
         pytest.fail(f"chromium did not finish in 90 s: {err[-2000:]}")
     return subprocess.CompletedProcess(cmd, p.returncode, out, err)
@@ -173,14 +217,20 @@ def test_report_renders_in_headless_chromium(single, tmp_path):
     assert body, r.stdout[:500]
     total = re.search(r'data-images-total="(\d+)"', body.group(0))
     loaded = re.search(r'data-images-loaded="(\d+)"', body.group(0))
-    assert total and loaded, body.group(0)           # the report's load script ran
+    assert total and loaded, body.group(0)  # the report's load script ran
     assert int(total.group(1)) == 7 and int(loaded.group(1)) == 7
     assert r.stdout.count('data-loaded="1"') == 7 and 'data-loaded="0"' not in r.stdout
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     shot = ARTIFACTS / "report.png"
     shot.unlink(missing_ok=True)
-    r = _chrome(exe, tmp_path / "profile", "--hide-scrollbars", "--window-size=1200,4000",
-                f"--screenshot={shot}", url)
+    r = _chrome(
+        exe,
+        tmp_path / "profile",
+        "--hide-scrollbars",
+        "--window-size=1200,4000",
+        f"--screenshot={shot}",
+        url,
+    )
     assert r.returncode == 0 and shot.is_file() and shot.stat().st_size > 10_000, r.stderr[-2000:]
     print(f"screenshot: {shot}")
 
@@ -188,14 +238,27 @@ def test_report_renders_in_headless_chromium(single, tmp_path):
 # --------------------------------------------------------------------------------------------
 # two sessions side by side, a --no-twin session, --params
 
+
 def test_two_sessions_side_by_side_with_params(sessions, tmp_path):
     from model.params import ParameterSet
+
     nominal_K = ParameterSet().params().K
-    pf = tmp_path / "fitted.yaml"                   # the nominal layout, as rig fit writes it
+    pf = tmp_path / "fitted.yaml"  # the nominal layout, as rig fit writes it
     pf.write_text(ParameterSet().override_strings((f"K={nominal_K * 1.05}",)).to_yaml())
     out = tmp_path / "cmp" / "report.html"
-    r = _report(sessions["twin"], sessions["notwin"], "--out", out, "--params", pf,
-                "--no-ablations", "--steps", "1", "--workers", "2")
+    r = _report(
+        sessions["twin"],
+        sessions["notwin"],
+        "--out",
+        out,
+        "--params",
+        pf,
+        "--no-ablations",
+        "--steps",
+        "1",
+        "--workers",
+        "2",
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     rep = json.loads(out.with_suffix(".json").read_text())
     assert rep["report"]["params_file"] == str(pf)
@@ -231,14 +294,30 @@ def test_two_sessions_side_by_side_with_params(sessions, tmp_path):
 # --------------------------------------------------------------------------------------------
 # a crashed session (its writer killed) still reports what it holds
 
+
 def test_crashed_session_reports_what_it_holds(tmp_path):
     out = tmp_path / "crash"
-    p = subprocess.Popen([sys.executable, "-m", "rig", "run", "smoke.yaml", "--fast", "--rerun",
-                          "off", "--no-twin", "--out", str(out)], stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "run",
+            "smoke.yaml",
+            "--fast",
+            "--rerun",
+            "off",
+            "--no-twin",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         t_end = time.monotonic() + 120
-        for line in p.stdout:                  # kill -9 once the first step has been recorded
+        for line in p.stdout:  # kill -9 once the first step has been recorded
             if line.startswith("[1/3]") or time.monotonic() > t_end:
                 break
         p.send_signal(signal.SIGKILL)
@@ -246,7 +325,7 @@ def test_crashed_session_reports_what_it_holds(tmp_path):
         p.wait(timeout=30)
     (path,) = sorted(out.glob("*.h5"))
     with S.open(path) as s:
-        if s.status != "crashed":               # it finished before the kill landed
+        if s.status != "crashed":  # it finished before the kill landed
             pytest.skip(f"the run ended {s.status} before it was killed")
         done = [st.index for st in s.steps if st.status == "completed"]
     html = tmp_path / "crash.html"
@@ -260,6 +339,7 @@ def test_crashed_session_reports_what_it_holds(tmp_path):
 
 # --------------------------------------------------------------------------------------------
 # errors: exit code 2, a message naming the file, no traceback
+
 
 def _cli(*args) -> object:
     return CliRunner().invoke(main, ["report", *map(str, args)])
@@ -286,11 +366,24 @@ def test_not_a_session_file(tmp_path):
 
 
 def test_session_without_completed_steps(tmp_path):
-    w = S.SessionWriter(tmp_path, "empty", steps=[dict(frequency_hz=200.0, vpp_v=4.0, bias_v=2.0,
-                                                       accumulator_pa=0.4e6, load_kg=0.0,
-                                                       ramp_s=0.05, settle_s=0.2,
-                                                       measure_s=0.3)],
-                        channels={"p_h": "Pa"}, results={"flow_lpm": "L/min"})
+    w = S.SessionWriter(
+        tmp_path,
+        "empty",
+        steps=[
+            dict(
+                frequency_hz=200.0,
+                vpp_v=4.0,
+                bias_v=2.0,
+                accumulator_pa=0.4e6,
+                load_kg=0.0,
+                ramp_s=0.05,
+                settle_s=0.2,
+                measure_s=0.3,
+            )
+        ],
+        channels={"p_h": "Pa"},
+        results={"flow_lpm": "L/min"},
+    )
     w.close("aborted", "operator stopped before the first step")
     res = _cli(w.path, "--out", tmp_path / "r.html")
     assert res.exit_code == 2 and str(w.path) in res.output

@@ -1,6 +1,7 @@
 """The simulated rig's fault schedule from the rig file (simulation.faults): every fault the
 simulators support can be rehearsed from the command line, and a channel invalid for a whole
 measurement is never a silent success (trip, or invalid_data and exit 4)."""
+
 from __future__ import annotations
 
 import contextlib
@@ -24,8 +25,20 @@ def rig_file(tmp_path, faults=(), **top):
 
 
 def run_smoke(tmp_path, f):
-    res = CliRunner().invoke(run, ["smoke.yaml", "--fast", "--rig", str(f), "--rerun", "off",
-                                   "--no-twin", "--out", str(tmp_path / "s")])
+    res = CliRunner().invoke(
+        run,
+        [
+            "smoke.yaml",
+            "--fast",
+            "--rig",
+            str(f),
+            "--rerun",
+            "off",
+            "--no-twin",
+            "--out",
+            str(tmp_path / "s"),
+        ],
+    )
     path = next((tmp_path / "s").glob("*.h5"))
     return res, path
 
@@ -41,12 +54,17 @@ def test_flow_meter_sensor_fault_marks_every_step_and_exits_4(tmp_path):
         ev = s.events
         assert (ev["kind"] == "invalid_data").sum() == 3
         assert (ev["kind"] == "fault_injected").sum() == 1
-        assert "flowmeter: sensor_fault" in ev.loc[ev["kind"] == "fault_injected", "message"].iloc[0]
+        assert (
+            "flowmeter: sensor_fault" in ev.loc[ev["kind"] == "fault_injected", "message"].iloc[0]
+        )
 
 
 def test_flow_invalid_trips_when_the_rig_file_says_so(tmp_path):
-    f = rig_file(tmp_path, [{"at_s": 0.0, "instrument": "flowmeter", "fault": "sensor_fault"}],
-                 when_invalid={"flow": "trip"})
+    f = rig_file(
+        tmp_path,
+        [{"at_s": 0.0, "instrument": "flowmeter", "fault": "sensor_fault"}],
+        when_invalid={"flow": "trip"},
+    )
     res, path = run_smoke(tmp_path, f)
     assert res.exit_code == 3, res.output
     assert "channel invalid: flow" in res.output
@@ -68,13 +86,16 @@ def test_a_silent_pressure_node_at_its_time_trips_the_run(tmp_path):
         assert 0.9 <= t_fault < 0.9 + 0.01 and t_fault < t_trip < t_fault + 0.85
 
 
-@pytest.mark.parametrize("entry, words", [
-    ({"at_s": 1, "instrument": "valve", "fault": "silent"}, ["valve", "one of"]),
-    ({"at_s": 1, "instrument": "p_h", "fault": "explode"}, ["explode", "silent"]),
-    ({"at_s": 1, "instrument": "generator", "fault": "error"}, ["needs a value"]),
-    ({"at_s": 1, "instrument": "p_h", "fault": "silent", "value": 3}, ["takes no value"]),
-    ({"at_s": -1, "instrument": "p_h", "fault": "silent"}, ["at_s"]),
-])
+@pytest.mark.parametrize(
+    "entry, words",
+    [
+        ({"at_s": 1, "instrument": "valve", "fault": "silent"}, ["valve", "one of"]),
+        ({"at_s": 1, "instrument": "p_h", "fault": "explode"}, ["explode", "silent"]),
+        ({"at_s": 1, "instrument": "generator", "fault": "error"}, ["needs a value"]),
+        ({"at_s": 1, "instrument": "p_h", "fault": "silent", "value": 3}, ["takes no value"]),
+        ({"at_s": -1, "instrument": "p_h", "fault": "silent"}, ["at_s"]),
+    ],
+)
 def test_bad_fault_entries_are_refused_naming_the_field(tmp_path, entry, words):
     f = rig_file(tmp_path, [entry])
     with pytest.raises(RigFileError) as e:
@@ -90,16 +111,26 @@ def test_every_fault_of_the_vocabulary_is_carried_out():
     from drivers.core.clock import VirtualClock
     from drivers.bench.simulated import build
     from drivers.bench.faults import apply
+
     cfg, _t, _p = load_rig()
     with contextlib.ExitStack() as stack:
         sim = build(cfg, VirtualClock(), stack)
-        targets = {"plant": sim.plant, **{k: v for k, v in sim.instruments.items()
-                                          if k in ("generator", "amplifier", "flowmeter")}}
-        targets.update({k: sim.instruments["can"][k] for k in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "i_coil")})
+        targets = {
+            "plant": sim.plant,
+            **{
+                k: v
+                for k, v in sim.instruments.items()
+                if k in ("generator", "amplifier", "flowmeter")
+            },
+        }
+        targets.update(
+            {k: sim.instruments["can"][k] for k in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "i_coil")}
+        )
         for inst, kinds in SIM_FAULTS.items():
             for fault, needs in kinds.items():
                 value = None
                 if needs is not None:
-                    value = {"bad_frames": 3, "emcy": 0x5000, "error": -222,
-                             "exception": 4}.get(fault, 1.0)
+                    value = {"bad_frames": 3, "emcy": 0x5000, "error": -222, "exception": 4}.get(
+                        fault, 1.0
+                    )
                 apply(targets, inst, fault, value)

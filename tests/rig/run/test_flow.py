@@ -1,4 +1,5 @@
 """The flow from the piston's displacement (rig/run/flow.py), shared by the runner and the twin."""
+
 import math
 
 import numpy as np
@@ -19,5 +20,5 @@ def test_flow_is_area_times_displacement_rate_over_whole_cycles():
 def test_flow_from_a_window_the_samples_only_partly_cover_uses_what_is_there():
     t = np.linspace(0, 1, 1001)
     q, n = flow_from_displacement(t, 0.05 * t, 0.5, 1.5, 200.0, 1e-4)
-    assert q == pytest.approx(5e-6, rel=1e-9) and n == 100          # 0.5 .. 1.0 s: 100 cycles
+    assert q == pytest.approx(5e-6, rel=1e-9) and n == 100  # 0.5 .. 1.0 s: 100 cycles
     assert math.isnan(flow_from_displacement(t[:1], t[:1], 0, 1, 200.0, 1e-4)[0])

@@ -1,5 +1,6 @@
 """The runner's listener seam (rig/run/listener.py): the live twin (rig.live.residuals.Live)
 conforms to RunListener, and rig.run does not import rig.live."""
+
 from __future__ import annotations
 
 import ast
@@ -15,25 +16,31 @@ ROOT = Path(__file__).resolve().parents[3]
 
 
 def _members(proto: type) -> list[str]:
-    return [n for n, v in vars(proto).items()
-            if not n.startswith("_") and (inspect.isfunction(v) or isinstance(v, property))]
+    return [
+        n
+        for n, v in vars(proto).items()
+        if not n.startswith("_") and (inspect.isfunction(v) or isinstance(v, property))
+    ]
 
 
 def test_live_has_every_member_the_runner_calls_with_its_parameters():
     from rig.live.residuals import Live
+
     for name in _members(RunListener):
         member = getattr(RunListener, name)
         assert hasattr(Live, name) or name in ("channels", "events", "windows"), name
         if inspect.isfunction(member):
             want = list(inspect.signature(member).parameters)
             got = list(inspect.signature(getattr(Live, name)).parameters)
-            assert got[:len(want)] == want, (name, got, want)
+            assert got[: len(want)] == want, (name, got, want)
 
 
 def test_a_live_instance_is_a_run_listener():
     from rig.live.residuals import Live
     from rig.run import protocol as P
-    plan = P.parse(textwrap.dedent("""\
+
+    plan = P.parse(
+        textwrap.dedent("""\
         name: t
         description: a listener test
         operator: tester
@@ -43,7 +50,8 @@ def test_a_live_instance_is_a_run_listener():
         sweeps:
           - axis: vpp_v
             values: [4, 6]
-        """))
+        """)
+    )
     live = Live(plan, {"p_h": "Pa", "x_L": "m"}, params=None, twin=False)
     assert isinstance(live, RunListener)
     assert sweep_axis(plan) == "vpp_v"
@@ -55,8 +63,11 @@ def test_rig_run_imports_nothing_above_it(path):
     tree = ast.parse(path.read_text())
     names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
     names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
-    bad = [n for n in names if n.split(".")[:2] in (["rig", "live"], ["rig", "offline"],
-                                                    ["rig", "cli"])]
+    bad = [
+        n
+        for n in names
+        if n.split(".")[:2] in (["rig", "live"], ["rig", "offline"], ["rig", "cli"])
+    ]
     assert not bad, f"{path.name} imports {bad}"
 
 
@@ -68,6 +79,7 @@ def test_every_rig_member_rig_run_uses_is_in_riglike():
 
     import rig
     from drivers.bench.riglike import RigLike
+
     modules = {m.name for m in pkgutil.iter_modules(rig.__path__)}
     members = set(dir(RigLike)) | set(RigLike.__annotations__)
     for path in sorted((ROOT / "rig" / "run").glob("*.py")):

@@ -1,4 +1,5 @@
 """Protocols: schema, validation errors (file, line, field), expansion, shipped files, CLI."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -58,9 +59,16 @@ def line_of(text: str, needle: str) -> int:
 
 # ---------------------------------------------------------------- shipped protocols
 
-EXPECTED_STEPS = {"sweep_200Hz.yaml": 36, "sweep_250Hz.yaml": 36, "freq_sweep_free.yaml": 128,
-                  "freq_sweep_2kg.yaml": 32, "freq_sweep_4kg.yaml": 32, "smoke.yaml": 3,
-                  "bias_sweep.yaml": 16, "accumulator_sweep.yaml": 7}
+EXPECTED_STEPS = {
+    "sweep_200Hz.yaml": 36,
+    "sweep_250Hz.yaml": 36,
+    "freq_sweep_free.yaml": 128,
+    "freq_sweep_2kg.yaml": 32,
+    "freq_sweep_4kg.yaml": 32,
+    "smoke.yaml": 3,
+    "bias_sweep.yaml": 16,
+    "accumulator_sweep.yaml": 7,
+}
 
 
 def test_shipped_set():
@@ -76,14 +84,14 @@ def test_shipped_validates_and_expands(name):
     for i, s in enumerate(plan.steps):
         assert s.index == i
         sp = s.setpoints
-        if name != "bias_sweep.yaml":                            # (its axis is the bias)
-            assert sp.bias_v == pytest.approx(sp.vpp_v / 2)    # bias Vpp/2 unless given
-        if name != "accumulator_sweep.yaml":                     # (its axis is the pre-charge)
-            assert sp.accumulator_pa in (4e5, 6e5)               # SI inside
-        assert 1e5 <= sp.accumulator_pa <= 1e6                   # SI inside: Pa, not MPa
+        if name != "bias_sweep.yaml":  # (its axis is the bias)
+            assert sp.bias_v == pytest.approx(sp.vpp_v / 2)  # bias Vpp/2 unless given
+        if name != "accumulator_sweep.yaml":  # (its axis is the pre-charge)
+            assert sp.accumulator_pa in (4e5, 6e5)  # SI inside
+        assert 1e5 <= sp.accumulator_pa <= 1e6  # SI inside: Pa, not MPa
         assert s.measure_s > 0 and s.settle_s >= 0
-        assert s.ramp_s <= s.settle_s                            # the ramp is part of the settle
-    assert plan.steps[0].prompts                                  # the first step sets up the rig
+        assert s.ramp_s <= s.settle_s  # the ramp is part of the settle
+    assert plan.steps[0].prompts  # the first step sets up the rig
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED_STEPS))
@@ -107,7 +115,7 @@ def test_sweep_200hz_matches_fig4():
     assert len({(sp.vpp_v, sp.accumulator_pa, sp.load_kg) for sp in sps}) == 36
     # measuring time is sensible for a < 60 s --fast run (the plant runs ~10x real time)
     assert plan.measure_s <= 30 and plan.total_s <= 60
-    assert plan.total_s == pytest.approx(36 * (0.4 + 0.5))      # 32.4 s, as before the ramp moved
+    assert plan.total_s == pytest.approx(36 * (0.4 + 0.5))  # 32.4 s, as before the ramp moved
     # load changes ask the operator, once per load per accumulator charge
     texts = [p.text for s in plan for p in s.prompts]
     assert "Set the load mass to 8 kg" in texts
@@ -135,7 +143,7 @@ def test_resolve(tmp_path, monkeypatch):
     assert P.resolve("sweep_200Hz.yaml") == P.shipped_dir() / "sweep_200Hz.yaml"
     assert P.resolve("sweep_200Hz") == P.shipped_dir() / "sweep_200Hz.yaml"
     assert P.resolve("protocols/smoke.yaml") == P.shipped_dir() / "smoke.yaml"
-    local = write(tmp_path, GOOD, "sweep_200Hz.yaml")   # a file in the working directory wins
+    local = write(tmp_path, GOOD, "sweep_200Hz.yaml")  # a file in the working directory wins
     assert P.resolve("sweep_200Hz.yaml") == Path("sweep_200Hz.yaml")
     assert local.exists()
     with pytest.raises(P.ProtocolError, match="no such protocol"):
@@ -146,26 +154,33 @@ def test_resolve(tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------- expansion
 
+
 def test_expansion_order_prompts_ramps(tmp_path):
     plan = P.load(write(tmp_path, GOOD))
     assert len(plan) == 2 * 3 * 2
     s = plan.steps
     assert [(x.accumulator_pa, x.load_kg, x.vpp_v) for x in s[:4]] == [
-        (4e5, 0, 4), (4e5, 0, 6), (4e5, 8, 4), (4e5, 8, 6)]
-    assert [p.text for p in s[0].prompts] == ["Charge the accumulator to 0.4 MPa",
-                                              "Remove the load mass (free load, 0 kg)"]
+        (4e5, 0, 4),
+        (4e5, 0, 6),
+        (4e5, 8, 4),
+        (4e5, 8, 6),
+    ]
+    assert [p.text for p in s[0].prompts] == [
+        "Charge the accumulator to 0.4 MPa",
+        "Remove the load mass (free load, 0 kg)",
+    ]
     assert s[1].prompts == ()
     assert [p.text for p in s[2].prompts] == ["Set the load mass to 8 kg"]
     assert s[2].prompts[0].kind == "load" and s[2].prompts[0].value == 8.0
     acc = [p for x in s for p in x.prompts if p.kind == "accumulator"]
     assert [p.value for p in acc] == [4e5, 6e5]
-    assert all(x.ramp_s == 0.1 for x in s)          # the drive changes on every step
+    assert all(x.ramp_s == 0.1 for x in s)  # the drive changes on every step
     # the ramp runs inside the settle: a step is settle + measure
     assert all(x.duration_s == pytest.approx(0.3 + 0.5) for x in s)
     assert plan.total_s == pytest.approx(12 * 0.8)
     assert plan.settle_s == pytest.approx(12 * 0.3) and plan.ramp_s == pytest.approx(12 * 0.1)
     with pytest.raises(dataclasses.FrozenInstanceError):
-        s[0].index = 5                               # frozen
+        s[0].index = 5  # frozen
 
 
 def test_value_forms_and_overrides(tmp_path):
@@ -194,11 +209,12 @@ def test_value_forms_and_overrides(tmp_path):
     assert [s.vpp_v for s in plan.steps[6:9]] == [1.0, 1.5, 2.0]
     assert [s.bias_v for s in plan.steps[6:9]] == [0.5, 0.75, 1.0]
     assert all(s.ramp_s == 0 for s in plan.steps[6:9])
-    assert [s.bias_v for s in plan.steps[9:12]] == [0.3, 0.6, 0.9]   # no 0.6000000000000001
+    assert [s.bias_v for s in plan.steps[9:12]] == [0.3, 0.6, 0.9]  # no 0.6000000000000001
     assert plan.steps[per].repeat == 1
 
 
 # ---------------------------------------------------------------- bad input
+
 
 def bad(tmp_path, text) -> P.ProtocolError:
     p = write(tmp_path, text)
@@ -224,7 +240,7 @@ def test_misspelt_limit_is_never_dropped(tmp_path):
     assert "limits.max_presure_mpa" in fields
     assert fields["limits.max_presure_mpa"].line == line_of(text, "max_presure_mpa")
     assert "did you mean 'max_pressure_mpa'" in str(e)
-    assert "limits.max_pressure_mpa" in fields     # and the real one is missing
+    assert "limits.max_pressure_mpa" in fields  # and the real one is missing
 
 
 def test_misspelt_key_in_nested_sweep(tmp_path):
@@ -278,8 +294,9 @@ def test_malformed_yaml(tmp_path):
 
 def test_python_tag_is_refused(tmp_path):
     marker = tmp_path / "pwned"
-    text = GOOD.replace("operator: tester",
-                        f"operator: !!python/object/apply:os.system ['touch {marker}']")
+    text = GOOD.replace(
+        "operator: tester", f"operator: !!python/object/apply:os.system ['touch {marker}']"
+    )
     e = bad(tmp_path, text)
     assert e.field == "operator" and e.line == line_of(text, "!!python")
     assert "not allowed" in str(e)
@@ -308,6 +325,7 @@ def test_huge_range_refused(tmp_path):
 
 
 # ---------------------------------------------------------------- CLI
+
 
 @click.group()
 def rig():
@@ -347,10 +365,13 @@ def test_cli_bad_exits_2_without_traceback(tmp_path):
 def test_cli_subprocess_exit_code(tmp_path):
     """The real process: exit status 2, message on stderr, no traceback."""
     p = write(tmp_path, GOOD.replace("frequency_hz: 200", "frequency_hz: [1"))
-    code = ("import click, sys; from rig.cli.protocols import check; "
-            "g = click.Group(); g.add_command(check); g(['check', sys.argv[1]])")
-    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True,
-                       timeout=60)
+    code = (
+        "import click, sys; from rig.cli.protocols import check; "
+        "g = click.Group(); g.add_command(check); g(['check', sys.argv[1]])"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 2
     assert "Traceback" not in r.stderr + r.stdout
     assert str(p) in r.stderr and "not valid YAML" in r.stderr
@@ -360,9 +381,12 @@ def test_ramp_longer_than_settle_in_defaults(tmp_path):
     text = GOOD.replace("ramp_s: 0.1", "ramp_s: 0.5")
     e = bad(tmp_path, text)
     assert e.field == "defaults.ramp_s" and e.line == line_of(text, "ramp_s: 0.5")
-    assert "ramp_s = 0.5 s (defaults.ramp_s) is longer than settle_s = 0.3 s (defaults.settle_s)" in str(e)
+    assert (
+        "ramp_s = 0.5 s (defaults.ramp_s) is longer than settle_s = 0.3 s (defaults.settle_s)"
+        in str(e)
+    )
     assert "between 0 and settle_s = 0.3 s" in str(e)
-    assert len(e.errors) == 1                       # once, not once per step
+    assert len(e.errors) == 1  # once, not once per step
 
 
 def test_ramp_equal_to_settle_is_allowed(tmp_path):
@@ -372,11 +396,15 @@ def test_ramp_equal_to_settle_is_allowed(tmp_path):
 
 def test_sweep_settle_shorter_than_the_default_ramp(tmp_path):
     """The error points at the value set nearer the step (here the sweep's settle_s)."""
-    text = GOOD.replace("    inner:\n      axis: load_kg", "    settle_s: 0.05\n    inner:\n      axis: load_kg")
+    text = GOOD.replace(
+        "    inner:\n      axis: load_kg", "    settle_s: 0.05\n    inner:\n      axis: load_kg"
+    )
     assert "settle_s: 0.05" in text
     e = bad(tmp_path, text)
     assert e.field == "sweeps[0].settle_s" and e.line == line_of(text, "settle_s: 0.05")
-    assert "step 0 " in str(e) and "(defaults.ramp_s)" in str(e) and "(sweeps[0].settle_s)" in str(e)
+    assert (
+        "step 0 " in str(e) and "(defaults.ramp_s)" in str(e) and "(sweeps[0].settle_s)" in str(e)
+    )
     assert len(e.errors) == 1
 
 
@@ -398,12 +426,14 @@ def test_cli_ramp_longer_than_settle_exits_2(tmp_path):
 def test_cli_check_duration_is_settle_plus_measure():
     r = CliRunner().invoke(rig, ["check", "-q", "sweep_200Hz.yaml"])
     assert r.exit_code == 0, r.output
-    assert ("estimated duration 32.4 s (settle 14.4 s, of which drive ramps 3.6 s; measure "
-            "18.0 s;") in r.output
+    assert (
+        "estimated duration 32.4 s (settle 14.4 s, of which drive ramps 3.6 s; measure 18.0 s;"
+    ) in r.output
 
 
 def test_too_many_steps_in_total(tmp_path, monkeypatch):
-    from rig.run import expand as E              # the expansion counts against its MAX_STEPS
+    from rig.run import expand as E  # the expansion counts against its MAX_STEPS
+
     monkeypatch.setattr(E, "MAX_STEPS", 10)
     e = bad(tmp_path, GOOD)
     assert "more than 10 steps" in str(e)
@@ -411,9 +441,15 @@ def test_too_many_steps_in_total(tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------- bounds (issue 13)
 
-@pytest.mark.parametrize("values", ["{start: -1.0e+308, stop: 1.0e+308, step: 1}",
-                                    "{start: -1.0e+308, stop: 1.0e+308, num: 3}",
-                                    "{start: 0, stop: 1.0e+300, step: 1.0e-300}"])
+
+@pytest.mark.parametrize(
+    "values",
+    [
+        "{start: -1.0e+308, stop: 1.0e+308, step: 1}",
+        "{start: -1.0e+308, stop: 1.0e+308, num: 3}",
+        "{start: 0, stop: 1.0e+300, step: 1.0e-300}",
+    ],
+)
 def test_ranges_that_overflow_are_refused(tmp_path, values):
     e = bad(tmp_path, GOOD.replace("{start: 0, stop: 16, step: 8}", values))
     assert e.field == "sweeps[0].inner.values"
@@ -426,19 +462,24 @@ def test_steps_counted_before_expansion(tmp_path):
     text = text.replace("{start: 0, stop: 16, step: 8}", f"{{start: 0, stop: 16, num: {n}}}")
     text = text.replace("values: [4, 6]", f"values: {{start: 1, stop: 8, num: {n}}}")
     e = bad(tmp_path, text)
-    assert e.field == "sweeps" and f"expands to {n ** 3} steps" in str(e)
+    assert e.field == "sweeps" and f"expands to {n**3} steps" in str(e)
 
 
-@pytest.mark.parametrize("old, new", [("settle_s: 0.3", "settle_s: 86401"),
-                                      ("measure_s: 0.5", "measure_s: 86401"),
-                                      ("ramp_s: 0.1", "ramp_s: 86401")])
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("settle_s: 0.3", "settle_s: 86401"),
+        ("measure_s: 0.5", "measure_s: 86401"),
+        ("ramp_s: 0.1", "ramp_s: 86401"),
+    ],
+)
 def test_durations_bounded(tmp_path, old, new):
     e = bad(tmp_path, GOOD.replace(old, new))
     assert e.field == f"defaults.{old.split(':')[0]}" and "less than or equal to 86400" in str(e)
 
 
 def test_plan_over_24_h_needs_allow_long(tmp_path):
-    text = GOOD.replace("measure_s: 0.5", "measure_s: 7500")      # 12 steps of 7500.3 s: 25 h
+    text = GOOD.replace("measure_s: 0.5", "measure_s: 7500")  # 12 steps of 7500.3 s: 25 h
     e = bad(tmp_path, text)
     assert e.field == "sweeps" and e.line == line_of(text, "sweeps:")
     assert "25 h of rig time" in str(e) and "--allow-long" in str(e)
@@ -457,22 +498,29 @@ def test_nan_refused_from_python_too():
 def test_load_on_rig_checks_the_rig_limits(tmp_path):
     """Inside the protocol's limits (450 Hz) but not the rig's: a rig file allowing 300 Hz."""
     rig_file = tmp_path / "rig.yaml"
-    rig_file.write_text((Path(P.__file__).parents[2] / "drivers" / "simulated_rig.yaml")
-                        .read_text().replace("max_frequency_hz: 1000", "max_frequency_hz: 150"))
+    rig_file.write_text(
+        (Path(P.__file__).parents[2] / "drivers" / "simulated_rig.yaml")
+        .read_text()
+        .replace("max_frequency_hz: 1000", "max_frequency_hz: 150")
+    )
     p = write(tmp_path, GOOD)
     with pytest.raises(P.ProtocolError) as ei:
         P.load_on_rig(p, rig_file)
     e = ei.value
-    assert (e.file, e.line, e.field) == (str(p), line_of(GOOD, "frequency_hz: 200"),
-                                         "defaults.frequency_hz")
+    assert (e.file, e.line, e.field) == (
+        str(p),
+        line_of(GOOD, "frequency_hz: 200"),
+        "defaults.frequency_hz",
+    )
     assert f"above max_frequency_hz = 150 Hz (rig), set by the rig file {rig_file}" in str(e)
-    ok = P.load_on_rig(p)                                   # the built-in rig: 1000 Hz
+    ok = P.load_on_rig(p)  # the built-in rig: 1000 Hz
     assert ok.limits.max_frequency_hz == 450 and ok.limits.source["max_frequency_hz"] == "protocol"
     assert len(ok.plan) == 12 and ok.config.simulated
 
 
 def test_load_on_rig_bad_rig_file(tmp_path):
     from drivers.bench.rigfile import RigFileError
+
     f = tmp_path / "rig.yaml"
     f.write_text("name: &n x\n")
     with pytest.raises(RigFileError, match=rf"^{f}:1: field 'name': YAML anchor &n"):

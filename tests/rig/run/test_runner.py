@@ -4,6 +4,7 @@ Most tests drive a small fake rig (same methods as drivers.bench.rig.Rig, synthe
 virtual clock that moves 10 ms per read_blocks call), so the logic is checked exactly and fast.
 The last ones run the real built-in simulated rig in --fast mode.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -25,10 +26,22 @@ from rig import session as S
 from drivers.bench.fake import A_L, CAN_CHANNELS, CHANNELS, FakeRig
 
 
-def protocol_text(name="t", *, steps="[150, 200]", axis="frequency_hz", settle=0.2, measure=0.3,
-                  ramp=0.05, max_p=4.0, max_i=5.0, extra_defaults="", sweeps=None) -> str:
+def protocol_text(
+    name="t",
+    *,
+    steps="[150, 200]",
+    axis="frequency_hz",
+    settle=0.2,
+    measure=0.3,
+    ramp=0.05,
+    max_p=4.0,
+    max_i=5.0,
+    extra_defaults="",
+    sweeps=None,
+) -> str:
     sweeps = sweeps or f"  - axis: {axis}\n    values: {steps}\n"
-    return textwrap.dedent(f"""\
+    return (
+        textwrap.dedent(f"""\
         name: {name}
         description: "runner test"
         limits:
@@ -47,7 +60,9 @@ def protocol_text(name="t", *, steps="[150, 200]", axis="frequency_hz", settle=0
           ramp_s: {ramp}
         {extra_defaults}
         sweeps:
-        """) + sweeps
+        """)
+        + sweeps
+    )
 
 
 def plan_of(text: str) -> P.Plan:
@@ -66,6 +81,7 @@ def run_fake(tmp_path, text=None, rig=None, **kw):
 
 # --------------------------------------------------------------------------------------------
 # a normal run
+
 
 def test_completed_run_writes_every_step_channel_and_result(tmp_path):
     plan, rig, out = run_fake(tmp_path)
@@ -102,12 +118,13 @@ def test_completed_run_writes_every_step_channel_and_result(tmp_path):
         assert json_units(s)["flow_lpm"] == "L/min"
     assert rig.closed
     names = rig.names()
-    assert names[0] == "safe_state" and names[1] == "start"      # safe first, then acquire
+    assert names[0] == "safe_state" and names[1] == "start"  # safe first, then acquire
     assert names[-2:] == ["safe_state", "close"]
 
 
 def json_units(s):
     import json
+
     return json.loads(s.file["summary"].attrs["units"])
 
 
@@ -115,24 +132,31 @@ def test_nothing_measured_is_lost_and_steps_split_at_the_end_of_measurement(tmp_
     # write_interval_s=0: every poll writes, so the split at each step's end is exercised on
     # the way (not only at the end of the step); reads of 7 ms do not line up with the steps'
     # ends (multiples of 10 ms), so reads straddle them
-    plan, rig, out = run_fake(tmp_path, protocol_text(steps="[150, 200, 250]"),
-                              rig=FakeRig(dt_read=0.007), write_interval_s=0.0)
+    plan, rig, out = run_fake(
+        tmp_path,
+        protocol_text(steps="[150, 200, 250]"),
+        rig=FakeRig(dt_read=0.007),
+        write_interval_s=0.0,
+    )
     assert out.status == "completed"
     with S.open(out.path) as s:
         summ = s.summary
         for ch in CHANNELS:
             produced = np.concatenate(rig.produced[ch])
             stored = np.concatenate([s.channel(i, ch).time for i in range(3)])
-            np.testing.assert_array_equal(stored, produced)     # every sample, once, in order
-        for i in range(2):                                      # split exactly at t_end_s
+            np.testing.assert_array_equal(stored, produced)  # every sample, once, in order
+        for i in range(2):  # split exactly at t_end_s
             t_end = summ.loc[i, "t_end_s"]
             # (t_end is a sum of floats, the samples are k/1000: equal to within rounding)
-            assert s.channel(i, "p_h").time.max() < t_end <= s.channel(i + 1, "p_h").time.min() + 1e-12
+            assert (
+                s.channel(i, "p_h").time.max() < t_end <= s.channel(i + 1, "p_h").time.min() + 1e-12
+            )
         # the session's own statistics cover the measure window only (begin_measure .. t_end),
         # so its p_h max equals the runner's peak for every step, the last one included
         for i in range(3):
-            assert summ.loc[i, "p_h_max"] / 1e6 == pytest.approx(summ.loc[i, "p_h_peak_mpa"],
-                                                                 rel=1e-12)
+            assert summ.loc[i, "p_h_max"] / 1e6 == pytest.approx(
+                summ.loc[i, "p_h_peak_mpa"], rel=1e-12
+            )
 
 
 def test_a_sync_stall_does_not_make_the_can_channels_look_slow():
@@ -142,11 +166,15 @@ def test_a_sync_stall_does_not_make_the_can_channels_look_slow():
     plan = plan_of(protocol_text())
     r = R.Runner(plan, FakeRig(), out_dir="unused", progress=False, echo=lambda line: None)
     t = 1.0 + 1e-3 * np.arange(10)
+
     def blocks(tt):
-        return [Block(ch, tt, np.zeros(tt.size), np.ones(tt.size, bool), "Pa") for ch in ("p_ch", "p_h")]
-    r.acq.ingest(blocks(t))                                  # 1 kHz
-    r.acq.ingest(blocks(np.array([1.089])))                  # one sample after an 80 ms stall
-    r.acq.ingest(blocks(np.array([1.090, 1.091, 1.170, 1.171])))    # a gap inside a block
+        return [
+            Block(ch, tt, np.zeros(tt.size), np.ones(tt.size, bool), "Pa") for ch in ("p_ch", "p_h")
+        ]
+
+    r.acq.ingest(blocks(t))  # 1 kHz
+    r.acq.ingest(blocks(np.array([1.089])))  # one sample after an 80 ms stall
+    r.acq.ingest(blocks(np.array([1.090, 1.091, 1.170, 1.171])))  # a gap inside a block
     for ch in ("p_ch", "p_h"):
         assert r.acq.channels[ch].dt == pytest.approx(1e-3, rel=0.01), r.acq.channels[ch].dt
     # so the data are waited for: not reached at a time past the newest sample (+ one interval)
@@ -162,8 +190,9 @@ def test_lagging_can_samples_stay_in_their_step(tmp_path):
     CAN samples went to the next step's group)."""
     rig = FakeRig(dt_read=0.007)
     rig.can_lag_s = 0.3
-    plan, rig, out = run_fake(tmp_path, protocol_text(steps="[150, 200, 250]"), rig=rig,
-                              write_interval_s=0.0)
+    plan, rig, out = run_fake(
+        tmp_path, protocol_text(steps="[150, 200, 250]"), rig=rig, write_interval_s=0.0
+    )
     assert out.status == "completed", out.reason
     with S.open(out.path) as s:
         summ = s.summary
@@ -175,7 +204,7 @@ def test_lagging_can_samples_stay_in_their_step(tmp_path):
                 delivered = delivered[delivered < rig.clock.now() - rig.can_lag_s]
             stored = np.concatenate([s.channel(i, ch).time for i in range(3)])
             np.testing.assert_array_equal(stored, delivered)
-        for i in range(2):      # (the last step stays open to the safe state: no split there)
+        for i in range(2):  # (the last step stays open to the safe state: no split there)
             t_end = summ.loc[i, "t_end_s"]
             for ch in CAN_CHANNELS:
                 # the step has its samples up to its end of measurement (1 kHz: the last within
@@ -192,15 +221,16 @@ def test_ramp_from_zero_then_between_steps(tmp_path):
     applies = [c for c in rig.calls if c[0] == "apply_drive"]
     on = rig.names().index("drive_on")
     first_apply = rig.names().index("apply_drive")
-    assert first_apply < on                                   # amplitude set before output on
+    assert first_apply < on  # amplitude set before output on
     a0 = applies[0]
-    assert a0[3] <= R.RAMP_MIN_VPP and a0[4] == 0.0           # from (almost) zero, no offset
+    assert a0[3] <= R.RAMP_MIN_VPP and a0[4] == 0.0  # from (almost) zero, no offset
     # step 0: ramp to 4 Vpp (bias 2 V) in 5 settings 20 ms apart; step 1: 4 -> 6 Vpp likewise;
     # step 2 has the same drive: no setting at all
     ramp0, ramp1 = applies[1:6], applies[6:11]
     assert len(applies) == 11
     assert [round(c[3], 9) for c in ramp0] == pytest.approx(
-        [R.RAMP_MIN_VPP + (4 - R.RAMP_MIN_VPP) * k / 5 for k in range(1, 6)])
+        [R.RAMP_MIN_VPP + (4 - R.RAMP_MIN_VPP) * k / 5 for k in range(1, 6)]
+    )
     assert ramp0[-1][3:] == (4.0, 2.0) and ramp1[-1][3:] == (6.0, 3.0)
     assert [round(c[3], 9) for c in ramp1] == pytest.approx([4.4, 4.8, 5.2, 5.6, 6.0])
     gaps = np.diff([c[1] for c in ramp1])
@@ -219,8 +249,16 @@ def test_the_ramp_runs_inside_the_settle(tmp_path):
     plan = plan_of(text)
     assert [s.ramp_s for s in plan.steps] == [0.1, 0.1, 0.0]
     rig = FakeRig()
-    r = R.Runner(plan, rig, out_dir=tmp_path / "s", params_text="fake: 1\n", area_m2=A_L,
-                 poll_s=0.0, echo=lambda line: None, progress=False)
+    r = R.Runner(
+        plan,
+        rig,
+        out_dir=tmp_path / "s",
+        params_text="fake: 1\n",
+        area_m2=A_L,
+        poll_s=0.0,
+        echo=lambda line: None,
+        progress=False,
+    )
     out = r.run()
     assert out.status == "completed", out.reason
     ramp, measure, measured = (_marks(r.timeline, w) for w in ("ramp", "measure", "measured"))
@@ -232,7 +270,7 @@ def test_the_ramp_runs_inside_the_settle(tmp_path):
         assert measured[i] - measure[i] == pytest.approx(0.3, abs=0.011)
         # every generator setting of the step's ramp is inside its settle
         assert all(t < measure[i] for t in applies if ramp[i] <= t < measured[i])
-    assert measured[2] == pytest.approx(3 * 0.5, abs=0.04)      # 3 x (settle + measure)
+    assert measured[2] == pytest.approx(3 * 0.5, abs=0.04)  # 3 x (settle + measure)
     assert out.rig_steps_s == pytest.approx(plan.total_s, abs=0.04)
     with S.open(out.path) as s:
         assert bool(s.meta["settle_includes_ramp"]) is True
@@ -243,6 +281,7 @@ def test_the_ramp_runs_inside_the_settle(tmp_path):
 
 class SlowGeneratorRig(FakeRig):
     """Every generator setting takes 40 ms of rig time (a slow serial round trip)."""
+
     def apply_drive(self, frequency_hz, vpp_v, offset_v):
         out = super().apply_drive(frequency_hz, vpp_v, offset_v)
         self._t += 0.04
@@ -256,21 +295,28 @@ def test_a_ramp_longer_than_its_settle_delays_the_measurement(tmp_path):
     text = protocol_text(steps="[4, 6]", axis="vpp_v", settle=0.05, ramp=0.05)
     rig = SlowGeneratorRig()
     plan = plan_of(text)
-    r = R.Runner(plan, rig, out_dir=tmp_path / "s", params_text="fake: 1\n", area_m2=A_L,
-                 poll_s=0.0, echo=lambda line: None, progress=False)
+    r = R.Runner(
+        plan,
+        rig,
+        out_dir=tmp_path / "s",
+        params_text="fake: 1\n",
+        area_m2=A_L,
+        poll_s=0.0,
+        echo=lambda line: None,
+        progress=False,
+    )
     out = r.run()
     assert out.status == "completed", out.reason
     ramp, measure = _marks(r.timeline, "ramp"), _marks(r.timeline, "measure")
     applies = [c[1] for c in rig.calls if c[0] == "apply_drive"]
     for i in range(2):
         last = max(t for t in applies if t >= ramp[i] and (i == 1 or t < ramp[1]))
-        assert measure[i] >= last + 0.04 - 1e-9            # after the last setting completed
-        assert measure[i] - ramp[i] > 0.05                  # later than planned
+        assert measure[i] >= last + 0.04 - 1e-9  # after the last setting completed
+        assert measure[i] - ramp[i] > 0.05  # later than planned
 
 
 def test_prompts_on_the_simulated_rig_set_the_plant(tmp_path):
-    sweeps = ("  - axis: load_kg\n    values: [0, 2]\n"
-              "  - axis: accumulator_mpa\n    values: [0.6]\n")
+    sweeps = "  - axis: load_kg\n    values: [0, 2]\n  - axis: accumulator_mpa\n    values: [0.6]\n"
     lines = []
     plan, rig, out = run_fake(tmp_path, protocol_text(sweeps=sweeps), echo=lines.append)
     assert out.status == "completed"
@@ -296,6 +342,7 @@ def test_prompts_on_a_real_rig_switch_the_drive_off_and_ask(tmp_path):
     def confirm(text):
         asked.append(text)
         return True
+
     rig = FakeRig(simulated=False)
     rig.acc_pa = 4e5
     plan, rig, out = run_fake(tmp_path, protocol_text(sweeps=sweeps), rig=rig, confirm=confirm)
@@ -319,13 +366,15 @@ def test_declined_prompt_aborts(tmp_path):
 
 def test_yes_answers_prompts_on_a_real_rig(tmp_path):
     rig = FakeRig(simulated=False)
-    plan, rig, out = run_fake(tmp_path, rig=rig, yes=True,
-                              confirm=lambda text: pytest.fail("asked despite --yes"))
+    plan, rig, out = run_fake(
+        tmp_path, rig=rig, yes=True, confirm=lambda text: pytest.fail("asked despite --yes")
+    )
     assert out.status == "completed"
 
 
 # --------------------------------------------------------------------------------------------
 # trips
+
 
 def _events(path):
     with S.open(path) as s:
@@ -341,12 +390,14 @@ def test_over_pressure_trips_at_once_and_records(tmp_path, monkeypatch):
     def event(self, kind, message, t_s=None, step=None):
         order.append(("event", kind))
         return real_event(self, kind, message, t_s, step)
+
     monkeypatch.setattr(S.SessionWriter, "event", event)
     real_safe = rig.safe_state
 
     def safe_state():
         order.append(("safe_state", rig.clock.now()))
         return real_safe()
+
     rig.safe_state = safe_state
     plan, rig, out = run_fake(tmp_path, rig=rig)
     assert out.status == "aborted"
@@ -373,8 +424,9 @@ def test_over_pressure_trips_at_once_and_records(tmp_path, monkeypatch):
 
 def test_rig_limit_stricter_than_protocol_wins(tmp_path):
     rig = FakeRig()
-    rig.config = rig.config.model_copy(update={"limits": rig.config.limits.model_copy(
-        update={"max_pressure_mpa": 0.7})})
+    rig.config = rig.config.model_copy(
+        update={"limits": rig.config.limits.model_copy(update={"max_pressure_mpa": 0.7})}
+    )
     # p_h reaches 0.82 MPa at 4 Vpp: above the rig's 0.7 MPa, below the protocol's 4 MPa
     plan, rig, out = run_fake(tmp_path, rig=rig)
     assert out.status == "aborted"
@@ -439,6 +491,7 @@ def test_sensor_silent_error_from_the_rig_trips(tmp_path):
 
 class ReadBackRig(FakeRig):
     """A generator whose read-back of the amplitude is missing (NaN) or beyond what was asked."""
+
     read_back_vpp = math.nan
 
     def apply_drive(self, frequency_hz, vpp_v, offset_v):
@@ -459,7 +512,7 @@ def test_a_missing_generator_read_back_trips_and_is_said_missing(tmp_path):
 
 def test_a_generator_read_back_beyond_the_limits_trips(tmp_path):
     rig = ReadBackRig()
-    rig.read_back_vpp = 9.5                  # the protocol's max_vpp_v is 8
+    rig.read_back_vpp = 9.5  # the protocol's max_vpp_v is 8
     plan, rig, out = run_fake(tmp_path, rig=rig)
     assert out.status == "aborted" and out.trip.kind == "generator", out.reason
     assert "generator read back" in out.reason and "9.5 Vpp" in out.reason
@@ -471,8 +524,17 @@ def test_the_runner_takes_the_limits_in_force_it_is_given(tmp_path):
     plan = plan_of(protocol_text())
     rig = FakeRig()
     lim = dataclasses.replace(R.effective_limits(plan, rig.config), max_pressure_pa=0.7e6)
-    r = R.Runner(plan, rig, out_dir=tmp_path / "s", params_text="fake: 1\n", area_m2=A_L,
-                 poll_s=0.0, echo=lambda line: None, progress=False, limits=lim)
+    r = R.Runner(
+        plan,
+        rig,
+        out_dir=tmp_path / "s",
+        params_text="fake: 1\n",
+        area_m2=A_L,
+        poll_s=0.0,
+        echo=lambda line: None,
+        progress=False,
+        limits=lim,
+    )
     assert r.limits is lim
     out = r.run()
     assert out.status == "aborted" and out.trip.kind == "over-pressure", out.reason
@@ -496,7 +558,7 @@ def test_initial_safe_state_failure_runs_nothing(tmp_path):
     plan, rig, out = run_fake(tmp_path, rig=rig)
     assert out.status == "failed" and "safe state" in out.reason
     assert "drive_on" not in rig.names() and "start" not in rig.names()
-    assert rig.names().count("safe_state") == 2 and rig.closed     # tried again in cleanup
+    assert rig.names().count("safe_state") == 2 and rig.closed  # tried again in cleanup
 
 
 def test_close_failure_does_not_hide_the_outcome(tmp_path):
@@ -516,6 +578,7 @@ def test_stalled_rig_fails(tmp_path):
     def read():
         blocks = real()
         return [] if rig.clock.now() > 0.3 else blocks
+
     rig.read_blocks = read
     # virtual time: the silence check follows the data, so only the (wall) watchdog can see it
     plan, rig, out = run_fake(tmp_path, rig=rig, stall_timeout_s=0.3, poll_s=0.01)
@@ -530,13 +593,14 @@ def test_sigint_twice_aborts_after_the_safe_state(tmp_path):
         if t >= 0.3 and not sent:
             sent.append(t)
             os.kill(os.getpid(), signal.SIGINT)
-            os.kill(os.getpid(), signal.SIGINT)       # a second Ctrl-C: must not skip cleanup
+            os.kill(os.getpid(), signal.SIGINT)  # a second Ctrl-C: must not skip cleanup
+
     rig.on_read = on_read
     before = signal.getsignal(signal.SIGINT)
     plan, rig, out = run_fake(tmp_path, rig=rig)
     assert out.status == "aborted" and out.reason == "interrupted by operator"
     assert rig.names()[-2:] == ["safe_state", "close"]
-    assert signal.getsignal(signal.SIGINT) is before       # handler restored
+    assert signal.getsignal(signal.SIGINT) is before  # handler restored
     ev, summ, status, reason = _events(out.path)
     assert status == "aborted" and "interrupted" in reason
     assert "safe_state" in set(ev["kind"])
@@ -553,16 +617,18 @@ def test_progress_bar_on_stderr(tmp_path, capsys):
 # --------------------------------------------------------------------------------------------
 # limits and results (pure functions)
 
+
 def test_effective_limits_take_the_stricter_and_check_plan():
-    config, _, _ = load_rig(None)            # rig: 6 MPa, 8 A, 10 Vpp, 0..1000 Hz, 25 kg
+    config, _, _ = load_rig(None)  # rig: 6 MPa, 8 A, 10 Vpp, 0..1000 Hz, 25 kg
     plan = plan_of(protocol_text(max_p=7.0, max_i=5.0))
     lim = R.effective_limits(plan, config)
     assert lim.max_pressure_pa == 6e6 and lim.source["max_pressure_pa"] == "rig"
     assert lim.max_coil_current_a == 5.0 and lim.source["max_coil_current_a"] == "protocol"
     assert lim.min_frequency_hz == 1.0 and lim.max_frequency_hz == 450.0
     R.check_plan(plan, lim)
-    strict = config.model_copy(update={"limits": config.limits.model_copy(
-        update={"max_vpp_v": 3.0})})
+    strict = config.model_copy(
+        update={"limits": config.limits.model_copy(update={"max_vpp_v": 3.0})}
+    )
     with pytest.raises(R.LimitsError, match=r"vpp_v = 4 V is above max_vpp_v = 3 V \(rig\)"):
         R.check_plan(plan, R.effective_limits(plan, strict))
 
@@ -589,8 +655,10 @@ def test_flow_from_displacement():
 # --------------------------------------------------------------------------------------------
 # the real (built-in simulated) rig, --fast
 
+
 def test_trip_on_the_simulated_rig_puts_it_in_the_safe_state(tmp_path):
     from drivers.bench.rig import Rig
+
     plan = plan_of(protocol_text(steps="[200]", settle=0.3, measure=0.5))
     rig = Rig.open(None, fast=True)
     real_read = rig.read_blocks
@@ -604,6 +672,7 @@ def test_trip_on_the_simulated_rig_puts_it_in_the_safe_state(tmp_path):
             rig.plant.inject_pressure_offset("p_h", 5e6)
             injected.append(rig.clock.now())
         return real_read()
+
     rig.read_blocks = read_blocks
     out = R.Runner(plan, rig, out_dir=tmp_path, progress=False, echo=lambda line: None).run()
     assert injected, (out.status, out.reason)
@@ -622,9 +691,16 @@ def test_trip_on_the_simulated_rig_puts_it_in_the_safe_state(tmp_path):
         ev = s.events
         assert set(ev["kind"]) >= {"trip", "safe_state", "drive"}
         # how long the safe state took after the trip is on record (its speed is a benchmark's)
-        after = [m for m in ev.loc[ev["kind"] == "safe_state", "message"] if m.startswith("after the trip")]
-        assert len(after) == 1 and re.search(r"generator output off in \d+ ms, amplifier standby in "
-                                             r"\d+ ms", after[0]), after
+        after = [
+            m
+            for m in ev.loc[ev["kind"] == "safe_state", "message"]
+            if m.startswith("after the trip")
+        ]
+        assert len(after) == 1 and re.search(
+            r"generator output off in \d+ ms, amplifier standby in "
+            r"\d+ ms",
+            after[0],
+        ), after
         assert s.summary.iloc[0]["status"] == "aborted"
         # every channel was written up to the trip (and a little after: the safe state)
         df = s.step(0)

@@ -1,6 +1,7 @@
 """The bias and accumulator sweeps (protocols/bias_sweep.yaml, accumulator_sweep.yaml) run on the
 simulated rig in --fast, and the measured flow follows what their descriptions say the model
 expects (the simulated plant is the model with sensor noise: the shapes must agree)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,8 +15,15 @@ from rig.run import runner as R
 
 def _run(name: str, tmp_path) -> "S.Session":
     plan = P.load(name)
-    out = R.Runner(plan, Rig.open(None, fast=True), out_dir=tmp_path, yes=True, live=None,
-                   echo=lambda s: None, progress=False).run()
+    out = R.Runner(
+        plan,
+        Rig.open(None, fast=True),
+        out_dir=tmp_path,
+        yes=True,
+        live=None,
+        echo=lambda s: None,
+        progress=False,
+    ).run()
     assert out.status == "completed", out.reason
     return S.open(out.path)
 
@@ -27,8 +35,10 @@ def test_listed_and_checked(name):
 
 
 #: the model's operating points, nominal parameters (`rig model sweep`, as in the protocols' comments)
-BIAS_MODEL_LPM = {200.0: [1.1759, 1.2252, 1.2981, 1.3490, 1.3662, 1.3267, 1.2427, 1.1344],
-                  225.0: [1.2488, 1.3245, 1.4045, 1.4577, 1.4478, 1.3793, 1.2735, 1.1518]}
+BIAS_MODEL_LPM = {
+    200.0: [1.1759, 1.2252, 1.2981, 1.3490, 1.3662, 1.3267, 1.2427, 1.1344],
+    225.0: [1.2488, 1.3245, 1.4045, 1.4577, 1.4478, 1.3793, 1.2735, 1.1518],
+}
 ACC_MODEL_LPM = [1.2998, 1.2946, 1.2735, 1.2420, 1.2002, 1.1646, 1.1419]
 
 
@@ -55,7 +65,7 @@ def test_accumulator_sweep_follows_the_model_and_falls_with_the_pre_charge(tmp_p
     acc = t["accumulator_pa"].to_numpy()
     assert np.allclose(acc, np.arange(0.2e6, 0.81e6, 0.1e6), rtol=1e-6)
     flow = t["flow_lpm"].to_numpy()
-    assert np.allclose(flow, ACC_MODEL_LPM, rtol=0.03), list(flow)    # (as above)
+    assert np.allclose(flow, ACC_MODEL_LPM, rtol=0.03), list(flow)  # (as above)
     # from 0.3 MPa on each 0.1 MPa step lowers the model's flow by 0.02-0.04 L/min, 10x what a
     # step's history moved it: monotone there; below, the model's flow is flat (0.005 L/min)
     assert np.all(np.diff(flow[1:]) < 0), list(flow)

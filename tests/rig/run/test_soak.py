@@ -2,6 +2,7 @@
 --fast, in this process, with this process's memory sampled every 50 steps: the session file
 is complete and the resident memory does not grow with the steps. (The long real-time soak, with
 the twin and the stream, is benchmarks/soak.py.)"""
+
 from __future__ import annotations
 
 import re
@@ -59,7 +60,7 @@ class Soak:
     path: Path
     status: str
     reason: str
-    rss_kb: dict[int, int]          # after step N (every EVERY steps): this process's VmRSS
+    rss_kb: dict[int, int]  # after step N (every EVERY steps): this process's VmRSS
 
 
 @pytest.fixture(scope="module")
@@ -75,8 +76,9 @@ def soak(tmp_path_factory) -> Soak:
         if m and int(m.group(1)) % EVERY == 0:
             rss[int(m.group(1))] = _rss_kb()
 
-    out = R.Runner(plan, Rig.open(None, fast=True), out_dir=tmp, yes=True, live=None,
-                   echo=echo, progress=False).run()
+    out = R.Runner(
+        plan, Rig.open(None, fast=True), out_dir=tmp, yes=True, live=None, echo=echo, progress=False
+    ).run()
     return Soak(Path(out.path), out.status, out.reason, rss)
 
 
@@ -95,5 +97,6 @@ def test_rss_does_not_grow_over_310_steps(soak):
     rss = soak.rss_kb
     assert sorted(rss) == list(range(EVERY, N_STEPS + 1, EVERY))
     growth = rss[max(rss)] - rss[EVERY]
-    assert growth < MAX_GROWTH_KB, (f"RSS grew {growth / 1024:.1f} MB from step {EVERY} to "
-                                    f"{max(rss)}: {rss}")
+    assert growth < MAX_GROWTH_KB, (
+        f"RSS grew {growth / 1024:.1f} MB from step {EVERY} to {max(rss)}: {rss}"
+    )

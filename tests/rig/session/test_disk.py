@@ -1,6 +1,7 @@
 """A session on a disk that fills, for real: a 4 MB tmpfs, a writer in its own process (so that
 a crash at its exit, as h5py's ObjectID.__dealloc__ after "No space left on device" was, shows
 as its exit code)."""
+
 from __future__ import annotations
 
 import os
@@ -63,11 +64,14 @@ CHILD = textwrap.dedent("""\
 def small_disk(tmp_path):
     d = tmp_path / f"disk-{uuid.uuid4().hex[:6]}"
     d.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(d)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(d)], capture_output=True, text=True
+    )
     if r.returncode != 0:
-        pytest.skip(f"cannot mount a 4 MB tmpfs here ({r.stderr.strip() or r.returncode}): "
-                    f"the full disk needs root or a user namespace")
+        pytest.skip(
+            f"cannot mount a 4 MB tmpfs here ({r.stderr.strip() or r.returncode}): "
+            f"the full disk needs root or a user namespace"
+        )
     try:
         yield d
     finally:
@@ -77,9 +81,14 @@ def small_disk(tmp_path):
 def _run(disk: Path, mode: str) -> tuple[int, dict, Path | None, str]:
     script = disk.parent / "child.py"
     script.write_text(CHILD)
-    proc = subprocess.Popen([sys.executable, str(script), str(disk), mode], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(disk), mode],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     seen: dict = {"FLUSHED": {}, "DONE": -1}
     path = None
     lines = []
@@ -93,12 +102,12 @@ def _run(disk: Path, mode: str) -> tuple[int, dict, Path | None, str]:
                 seen["FLUSHED"][int(parts[1])] = int(parts[2])
             elif parts[0] == "DONE":
                 seen["DONE"] = int(parts[1])
-            elif parts[0] == "FILL":                 # another program takes the free space
+            elif parts[0] == "FILL":  # another program takes the free space
                 fd = os.open(disk / "filler", os.O_WRONLY | os.O_CREAT, 0o600)
                 try:
                     while os.write(fd, b"\0" * 65536):
                         pass
-                except OSError:          # ENOSPC: the disk is full
+                except OSError:  # ENOSPC: the disk is full
                     pass
                 finally:
                     os.close(fd)
@@ -120,22 +129,23 @@ def test_a_full_disk_is_one_typed_error_and_a_valid_file(small_disk, mode):
     """grow: the session fills the disk itself; filler: another program takes the free space
     between two flushes; raw: no free-space check and no reserve, HDF5 itself meets ENOSPC."""
     code, seen, path, out = _run(small_disk, mode)
-    assert code == 0, out                    # no SIGSEGV (-11) at exit, no traceback
+    assert code == 0, out  # no SIGSEGV (-11) at exit, no traceback
     assert "Traceback" not in out
-    m = re.match(r"FULL (-?\d+) no space left on (\S+): session kept up to step (\d+)$",
-                 seen.get("FULL", ""))
+    m = re.match(
+        r"FULL (-?\d+) no space left on (\S+): session kept up to step (\d+)$", seen.get("FULL", "")
+    )
     assert m, out
     step = int(m.group(1))
     assert m.group(2) == str(small_disk) and int(m.group(3)) == step
     assert seen.get("AGAIN") == "AGAIN SessionDiskFull" and seen.get("CLOSE"), out
-    assert step == seen["DONE"] + 1          # the step being written when the disk filled
+    assert step == seen["DONE"] + 1  # the step being written when the disk filled
     assert path is not None and path.is_file()
     assert not list(small_disk.glob(".*reserve")) and not list(small_disk.glob(".*part"))
     (small_disk / "filler").unlink(missing_ok=True)
-    if mode != "raw":                         # closed: plain HDF5 readers open it
+    if mode != "raw":  # closed: plain HDF5 readers open it
         assert not S.superblock(path).swmr_writing
         h5py.File(path, "r").close()
-    with S.open(path) as s:                   # valid up to its last flush, every chunk sound
+    with S.open(path) as s:  # valid up to its last flush, every chunk sound
         s.check()
         assert [st.status for st in s.steps[:step]] == ["completed"] * step
         assert len(s.step(step - 1)) == 2000 if step else True
@@ -153,8 +163,11 @@ def test_rig_run_refuses_a_session_that_cannot_fit(small_disk):
     from click.testing import CliRunner
 
     from rig.cli import main
-    res = CliRunner().invoke(main, ["run", "sweep_200Hz.yaml", "--fast", "--yes", "--rerun", "off",
-                                    "--out", str(small_disk)])
+
+    res = CliRunner().invoke(
+        main,
+        ["run", "sweep_200Hz.yaml", "--fast", "--yes", "--rerun", "off", "--out", str(small_disk)],
+    )
     assert res.exit_code == 2, res.output
     assert "not enough space" in res.output and str(small_disk) in res.output
     assert "connected" not in res.output and not list(small_disk.iterdir())

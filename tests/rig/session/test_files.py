@@ -1,5 +1,6 @@
 """Session files as other programs meet them: HDF5 1.10's tools, a crash's SWMR flag cleared by
 `rig recover` / `rig sessions`, untrusted files given to every command that reads sessions."""
+
 from __future__ import annotations
 
 import os
@@ -20,19 +21,40 @@ from tests.rig.session.test_store import T0, _run_and_kill
 
 REPO = Path(__file__).resolve().parents[3]
 H5DUMP, H5LS = shutil.which("h5dump"), shutil.which("h5ls")
-needs_tools = pytest.mark.skipif(H5DUMP is None or H5LS is None,
-                                 reason="HDF5's command-line tools are not installed "
-                                        "(Debian: apt-get install hdf5-tools; .ci/run does)")
+needs_tools = pytest.mark.skipif(
+    H5DUMP is None or H5LS is None,
+    reason="HDF5's command-line tools are not installed "
+    "(Debian: apt-get install hdf5-tools; .ci/run does)",
+)
 
 
 def write_session(directory: Path, steps: int = 3, n: int = 2000) -> Path:
     """A closed session with the runner's kinds: CAN channels, the flow meter, model, residual."""
     chans = {"p_ch": "Pa", "p_h": "Pa", "x_L": "m", "i_coil": "A", "flow": "m^3/s"}
     twin = {"p_ch": "Pa", "p_h": "Pa"}
-    plan = [{"frequency_hz": 200.0, "vpp_v": 4.0, "bias_v": 2.0, "accumulator_pa": 4e5,
-             "load_kg": float(k), "settle_s": 1.0, "measure_s": 1.0} for k in range(steps)]
-    w = S.SessionWriter(directory, "files", plan, chans, model=twin, residual=twin,
-                        results={"flow_lpm": "L/min"}, started=T0, autoflush=False)
+    plan = [
+        {
+            "frequency_hz": 200.0,
+            "vpp_v": 4.0,
+            "bias_v": 2.0,
+            "accumulator_pa": 4e5,
+            "load_kg": float(k),
+            "settle_s": 1.0,
+            "measure_s": 1.0,
+        }
+        for k in range(steps)
+    ]
+    w = S.SessionWriter(
+        directory,
+        "files",
+        plan,
+        chans,
+        model=twin,
+        residual=twin,
+        results={"flow_lpm": "L/min"},
+        started=T0,
+        autoflush=False,
+    )
     rng = np.random.default_rng(1)
     for i in range(steps):
         w.begin_step(i, t_s=2.0 * i)
@@ -53,6 +75,7 @@ def _run(tool: str, *args: str) -> subprocess.CompletedProcess:
 
 # ---------------------------------------------------------------- HDF5 1.10's tools
 
+
 @needs_tools
 def test_h5dump_and_h5ls_read_a_real_session(tmp_path):
     path = write_session(tmp_path)
@@ -70,27 +93,28 @@ def test_h5dump_and_h5ls_read_a_real_session(tmp_path):
 
 # ---------------------------------------------------------------- a crash's SWMR flag
 
+
 def test_recover_clears_the_flag_of_a_session_killed_with_sigkill(tmp_path):
     path, done, flushed = _run_and_kill(tmp_path, 1, 0.0)
     assert S.superblock(path).swmr_writing
-    with pytest.raises(OSError):                 # what a plain HDF5 reader says ...
+    with pytest.raises(OSError):  # what a plain HDF5 reader says ...
         h5py.File(path, "r").close()
-    reserve = path.parent / f".{path.name}.reserve"      # the writer's room for a full disk
+    reserve = path.parent / f".{path.name}.reserve"  # the writer's room for a full disk
     assert reserve.exists()
     res = CliRunner().invoke(rig_cli, ["recover", str(path)])
     assert res.exit_code == 0, res.output
     assert "SWMR flag cleared" in res.output and "crashed" in res.output
-    assert not reserve.exists()                            # given back
+    assert not reserve.exists()  # given back
     assert not S.superblock(path).swmr_writing and S.superblock(path).checksum_ok
-    with h5py.File(path, "r") as f:              # ... and after: it opens, with its data
+    with h5py.File(path, "r") as f:  # ... and after: it opens, with its data
         assert f.attrs["layout"] == "meha-rig session"
-    with S.open(path) as r:                      # still a crashed session, every step there
+    with S.open(path) as r:  # still a crashed session, every step there
         assert r.status == "crashed"
-        assert [s.status for s in r.steps[:done + 1]] == ["completed"] * (done + 1)
+        assert [s.status for s in r.steps[: done + 1]] == ["completed"] * (done + 1)
         assert len(r.step(done)) == 30_000
     if H5DUMP:
         assert _run(H5DUMP, "-H", str(path)).returncode == 0
-    res = CliRunner().invoke(rig_cli, ["recover", str(path)])    # a second time: nothing to do
+    res = CliRunner().invoke(rig_cli, ["recover", str(path)])  # a second time: nothing to do
     assert res.exit_code == 0 and "nothing to recover" in res.output
 
 
@@ -101,16 +125,20 @@ def test_rig_sessions_recovers_crashed_sessions_and_says_so(tmp_path):
     assert "crashed" in res.output and f"recovered {path.name}" in res.output
     h5py.File(path, "r").close()
     res = CliRunner().invoke(rig_cli, ["sessions", str(path.parent)])
-    assert "crashed" in res.output and "recovered" not in res.output      # once is enough
+    assert "crashed" in res.output and "recovered" not in res.output  # once is enough
 
 
 def test_rig_sessions_removes_what_killed_writers_left(tmp_path):
     path = write_session(tmp_path, steps=1, n=10)
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True, check=True)
-    pid = int(dead.stdout)                                   # a pid that has ended
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    pid = int(dead.stdout)  # a pid that has ended
     left = [tmp_path / f".{path.name}.{pid}.compact.part", tmp_path / f".{path.name}.{pid}.0.part"]
-    alive = tmp_path / f".{path.name}.{os.getpid()}.compact.part"     # this process: running
+    alive = tmp_path / f".{path.name}.{os.getpid()}.compact.part"  # this process: running
     for q in (*left, alive):
         q.write_bytes(b"x")
     res = CliRunner().invoke(rig_cli, ["sessions", str(tmp_path)])
@@ -141,6 +169,7 @@ def test_lookup3_is_hdf5_s_checksum():
 
 # ---------------------------------------------------------------- untrusted files
 
+
 def _truncated(src: Path, dst: Path) -> None:
     shutil.copy(src, dst)
     os.truncate(dst, dst.stat().st_size // 2)
@@ -165,13 +194,18 @@ def _random(_src: Path, dst: Path) -> None:
     dst.write_bytes(np.random.default_rng(3).bytes(200_000))
 
 
-BAD = {"truncated": (_truncated, "truncated"), "corrupted": (_corrupted, "damaged"),
-       "foreign": (_foreign, "not a meha-rig session"), "random": (_random, "not an HDF5 file")}
-COMMANDS = {"report": ["report", "{f}", "--out", "{d}/report.html", "--workers", "1"],
-            "replay": ["replay", "{f}", "--rerun", "off"],
-            "fit": ["fit", "{f}", "--params", "fn_amp", "--out", "{d}/fitted.yaml",
-                    "--workers", "1"],
-            "sessions": ["sessions", "{f}"]}
+BAD = {
+    "truncated": (_truncated, "truncated"),
+    "corrupted": (_corrupted, "damaged"),
+    "foreign": (_foreign, "not a meha-rig session"),
+    "random": (_random, "not an HDF5 file"),
+}
+COMMANDS = {
+    "report": ["report", "{f}", "--out", "{d}/report.html", "--workers", "1"],
+    "replay": ["replay", "{f}", "--rerun", "off"],
+    "fit": ["fit", "{f}", "--params", "fn_amp", "--out", "{d}/fitted.yaml", "--workers", "1"],
+    "sessions": ["sessions", "{f}"],
+}
 
 
 @pytest.fixture(scope="module")
@@ -188,8 +222,14 @@ def test_untrusted_files_give_one_line_and_exit_2(tmp_path, good_session, comman
     args = [a.format(f=bad, d=tmp_path) for a in COMMANDS[command]]
     # the requirement: an answer within 10 s, never a hang (today's truncated file hung report
     # and replay > 30 s); the process's own start (imports) is inside those 10 s
-    proc = subprocess.run([sys.executable, "-m", "rig", *args], capture_output=True, text=True,
-                          timeout=10, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
+    proc = subprocess.run(
+        [sys.executable, "-m", "rig", *args],
+        capture_output=True,
+        text=True,
+        timeout=10,
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
     err = [line for line in proc.stderr.splitlines() if line.strip()]
@@ -204,13 +244,13 @@ def test_the_good_session_passes_those_commands_checks(good_session):
 
 # ---------------------------------------------------------------- the size, before a run
 
+
 def test_estimate_is_an_upper_bound_and_free_space_is_checked(tmp_path):
     path = write_session(tmp_path, steps=3, n=2000)
     chans = ("p_ch", "p_h", "x_L", "i_coil", "flow")
     clocks = S.default_clocks(chans)
     steps = [{"settle_s": 1.0, "measure_s": 1.0}] * 3
-    est = S.estimate_session_bytes(steps, clocks, model=("p_ch", "p_h"),
-                                   residual=("p_ch", "p_h"))
+    est = S.estimate_session_bytes(steps, clocks, model=("p_ch", "p_h"), residual=("p_ch", "p_h"))
     # noise compresses little: the estimate (uncompressed widths + overheads) must still bound it
     assert path.stat().st_size <= est
     ok = S.check_free_space(tmp_path, est)
@@ -221,15 +261,24 @@ def test_estimate_is_an_upper_bound_and_free_space_is_checked(tmp_path):
 
 # ---------------------------------------------------------------- earlier layouts
 
+
 def test_a_layout_2_session_reads_as_before(tmp_path):
     """Sessions written before layout 3 (three float64 datasets per channel and step) keep
     reading through the same API (here one made by hand in that layout)."""
     path = tmp_path / "old.h5"
     t = np.arange(5) * 1e-3
     with h5py.File(path, "w") as f:
-        f.attrs.update({"layout": "meha-rig session", "layout_version": 2, "protocol": "old",
-                        "started": "2026-12-01T00:00:00.000Z", "n_steps": 1,
-                        "channels": '{"channels": {"p_h": "Pa"}}', "results": "{}"})
+        f.attrs.update(
+            {
+                "layout": "meha-rig session",
+                "layout_version": 2,
+                "protocol": "old",
+                "started": "2026-12-01T00:00:00.000Z",
+                "n_steps": 1,
+                "channels": '{"channels": {"p_h": "Pa"}}',
+                "results": "{}",
+            }
+        )
         st = np.zeros(1, S._STATE_DT)
         st["status"], st["steps_done"] = b"completed", 1
         f["state"] = st

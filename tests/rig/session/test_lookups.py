@@ -1,5 +1,6 @@
 """The reader's lookups the report and the fit share: a step's measure window (the runner's
 record, or derived from the step's end in older sessions) and a channel's series in it."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,15 +13,16 @@ RESULTS = {"measure_start_s": "s", "measure_end_s": "s"}
 
 
 def _t(step: int) -> np.ndarray:
-    return step * 3.0 + np.arange(300) / 100.0        # 100 Hz, 3 s a step
+    return step * 3.0 + np.arange(300) / 100.0  # 100 Hz, 3 s a step
 
 
 def _write(tmp_path):
     """Step 0 records its window [0.995, 3.055] (past its own samples: its neighbour's first
     ones are in it); step 1 records none (ended at 6.0); step 2 never ends (the file is closed
     while it runs: no end time)."""
-    w = S.SessionWriter(tmp_path, "lookups", STEPS, {"p_h": "Pa"}, results=RESULTS,
-                        dtypes={"p_h": "f8"})
+    w = S.SessionWriter(
+        tmp_path, "lookups", STEPS, {"p_h": "Pa"}, results=RESULTS, dtypes={"p_h": "f8"}
+    )
     for i in range(3):
         w.begin_step(i, t_s=3.0 * i)
         t = _t(i)
@@ -37,8 +39,8 @@ def _write(tmp_path):
 def test_measure_window_recorded_derived_and_without_an_end(tmp_path):
     with S.open(_write(tmp_path)) as s:
         assert s.measure_window(0) == S.MeasureWindow(0.995, 3.055, True)
-        assert s.measure_window(1) == S.MeasureWindow(4.0, 6.0, False)      # measure_s before t_end
-        w2 = s.measure_window(2)                                          # its last sample, 8.99
+        assert s.measure_window(1) == S.MeasureWindow(4.0, 6.0, False)  # measure_s before t_end
+        w2 = s.measure_window(2)  # its last sample, 8.99
         assert not w2.recorded and w2.t1_s == pytest.approx(8.99) and w2.t0_s == pytest.approx(6.99)
         with pytest.raises(IndexError):
             s.measure_window(3)
@@ -54,7 +56,7 @@ def test_series_in_the_window_with_units_and_validity(tmp_path):
         np.testing.assert_array_equal(c.value, 2.0 * t[sel])
         np.testing.assert_array_equal(c.valid, (np.arange(300) % 7 != 0)[sel])
 
-        near = s.series(0, "p_h", around=1)            # step 1's first samples, 3.00 .. 3.05
+        near = s.series(0, "p_h", around=1)  # step 1's first samples, 3.00 .. 3.05
         np.testing.assert_allclose(near.time[-6:], 3.0 + np.arange(6) / 100.0)
         assert near.time.size == c.time.size + 6 and np.all(np.diff(near.time) > 0)
 

@@ -1,5 +1,6 @@
 """Session files: round trip, layout, naming, crash safety with a real SIGKILL, `rig sessions`
 (the speed of appending is in benchmarks/session.py)."""
+
 from __future__ import annotations
 
 import datetime as dt
@@ -23,8 +24,16 @@ from rig.run import protocol as P
 from rig import session as S
 from rig.cli.sessions import sessions
 
-CHANNELS = {"p_h": "Pa", "p_l": "Pa", "p_acc": "Pa", "q": "m^3/s", "x_L": "m", "i_coil": "A",
-            "v_drive": "V", "T_oil": "K"}
+CHANNELS = {
+    "p_h": "Pa",
+    "p_l": "Pa",
+    "p_acc": "Pa",
+    "q": "m^3/s",
+    "x_L": "m",
+    "i_coil": "A",
+    "v_drive": "V",
+    "T_oil": "K",
+}
 RESULTS = {"flow_mean_m3_s": "m^3/s", "p_h_peak_pa": "Pa"}
 T0 = dt.datetime(2026, 12, 14, 1, 30, 0, tzinfo=dt.timezone.utc)
 
@@ -38,8 +47,16 @@ def block(i: int, b: int, n: int = 1000, seed: int = 0):
 def test_round_trip(tmp_path):
     plan = P.load("smoke")
     params = "a: 1\nb: [2, 3]\n"
-    w = S.SessionWriter.from_plan(plan, CHANNELS, tmp_path, results=RESULTS, params_text=params,
-                                  rig_text=b"rig: sim\n", started=T0, model={"p_h": "Pa"})
+    w = S.SessionWriter.from_plan(
+        plan,
+        CHANNELS,
+        tmp_path,
+        results=RESULTS,
+        params_text=params,
+        rig_text=b"rig: sim\n",
+        started=T0,
+        model={"p_h": "Pa"},
+    )
     assert w.path.name == "20261214T013000Z_smoke.h5"
     written = {}
     for s in plan:
@@ -88,8 +105,9 @@ def test_round_trip(tmp_path):
             ch = r.channel(i, "q")
             assert ch.units == "m^3/s" and ch.time.dtype == np.float64
             np.testing.assert_array_equal(ch.valid, ok)
-            np.testing.assert_array_equal(r.step(i, kind="model")["p_h"].to_numpy(),
-                                          (v * 2).astype(np.float32))
+            np.testing.assert_array_equal(
+                r.step(i, kind="model")["p_h"].to_numpy(), (v * 2).astype(np.float32)
+            )
         f = r.file
         # one table per clock: the rig's CAN channels share theirs, q (no clock) has its own
         can = f["steps/000/channels.can"]
@@ -117,7 +135,7 @@ def test_round_trip(tmp_path):
         st = f["state"][0]
         assert st["status"] == b"completed" and st["ended"] and st["steps_done"] == 3
         assert f.attrs["protocol"] == "smoke" and f.attrs["status_dataset"] == "/state"
-    assert not list(tmp_path.glob(".*part"))          # the temporary name is gone
+    assert not list(tmp_path.glob(".*part"))  # the temporary name is gone
 
 
 def test_long_event_messages_are_kept_whole(tmp_path):
@@ -125,14 +143,17 @@ def test_long_event_messages_are_kept_whole(tmp_path):
     than an event row's 256-byte message field: the whole message is kept, read back while the
     file is being written and after, byte for byte (non-ASCII too)."""
     import json
+
     plan = P.load("smoke")
     w = S.SessionWriter.from_plan(plan, CHANNELS, tmp_path, started=T0)
-    long = json.dumps([{"window": k, "p_ch_rms_Pa": 1234.5 + k, "note": "Δp über"} for k in range(40)])
+    long = json.dumps(
+        [{"window": k, "p_ch_rms_Pa": 1234.5 + k, "note": "Δp über"} for k in range(40)]
+    )
     assert len(long.encode()) > 2000
     w.event("residual_windows", long, step=0)
     w.event("prompt", "short")
     w.event("empty", "")
-    with S.open(w.path) as r:                                  # while it is being written (SWMR)
+    with S.open(w.path) as r:  # while it is being written (SWMR)
         assert list(r.events["message"]) == [long, "short", ""]
     w.close("completed")
     with S.open(w.path) as r:
@@ -140,7 +161,7 @@ def test_long_event_messages_are_kept_whole(tmp_path):
         assert list(ev["message"]) == [long, "short", ""]
         assert json.loads(ev.loc[0, "message"])[-1]["window"] == 39
         assert list(ev.columns) == ["t_s", "time", "step", "kind", "message"]
-    with h5py.File(w.path, "r") as f:         # the row's own field: the first 256 bytes
+    with h5py.File(w.path, "r") as f:  # the row's own field: the first 256 bytes
         assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 3
     # a file without /event_text (layout 1) reads its rows' 256 bytes, and no windows from them
     with h5py.File(w.path, "r+") as f:
@@ -158,17 +179,29 @@ def test_tables_are_compact_checksummed_and_sized_to_their_step(tmp_path):
     HDF5 1.10 format."""
     plan = P.load("sweep_200Hz")
     chans = {"p_ch": "Pa", "p_h": "Pa", "x_L": "m", "flow": "m^3/s"}
-    w = S.SessionWriter.from_plan(plan, chans, tmp_path / "w", model={"p_h": "Pa"},
-                                  residual={"p_h": "Pa"}, autoflush=False)
+    w = S.SessionWriter.from_plan(
+        plan, chans, tmp_path / "w", model={"p_h": "Pa"}, residual={"p_h": "Pa"}, autoflush=False
+    )
     path = w.close("completed")
     with h5py.File(tmp_path / "ref.h5", "w", libver=S.LIBVER) as ref:
-        d = ref.create_dataset("d", shape=(0,), maxshape=(None,), chunks=(100,), dtype="f4",
-                               shuffle=True, compression="gzip", compression_opts=S.DEFLATE_LEVEL,
-                               fletcher32=True)
+        d = ref.create_dataset(
+            "d",
+            shape=(0,),
+            maxshape=(None,),
+            chunks=(100,),
+            dtype="f4",
+            shuffle=True,
+            compression="gzip",
+            compression_opts=S.DEFLATE_LEVEL,
+            fletcher32=True,
+        )
         rpl = d.id.get_create_plist()
-        want = [rpl.get_filter(k)[:2] for k in range(rpl.get_nfilters())]   # (filter, flags)
-    assert [f[0] for f in want] == [h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE,
-                                    h5py.h5z.FILTER_FLETCHER32]
+        want = [rpl.get_filter(k)[:2] for k in range(rpl.get_nfilters())]  # (filter, flags)
+    assert [f[0] for f in want] == [
+        h5py.h5z.FILTER_SHUFFLE,
+        h5py.h5z.FILTER_DEFLATE,
+        h5py.h5z.FILTER_FLETCHER32,
+    ]
     with h5py.File(path, "r") as f:
         # HDF5 1.10's format: superblock version 3 (SWMR's), not 2.0's newer object versions
         assert S.superblock(path).version == 3 and not S.superblock(path).swmr_writing
@@ -177,8 +210,11 @@ def test_tables_are_compact_checksummed_and_sized_to_their_step(tmp_path):
         for sname, sg in steps.items():
             st = plan.steps[int(sname)]
             assert sorted(sg) == ["channels.can", "channels.flow", "twin.can"]
-            for tname, rate in (("channels.can", 1000.0), ("channels.flow", 15.0),
-                                ("twin.can", 1000.0)):
+            for tname, rate in (
+                ("channels.can", 1000.0),
+                ("channels.flow", 15.0),
+                ("twin.can", 1000.0),
+            ):
                 ds = sg[tname]
                 pl = ds.id.get_create_plist()
                 got = [pl.get_filter(k) for k in range(pl.get_nfilters())]
@@ -188,28 +224,33 @@ def test_tables_are_compact_checksummed_and_sized_to_their_step(tmp_path):
                 expect = S.chunk_samples_for(st.settle_s + st.measure_s, rate)
                 assert ds.chunks == (expect,) and ds.maxshape == (None,) and ds.shape == (0,)
                 # 0.9 s steps: at 1 kHz 945 + 16 samples (the margin); at 15 Hz the cap, 2 s
-                assert expect == (math.ceil((st.settle_s + st.measure_s) * rate * 1.05) + 16
-                                  if rate > 100 else math.ceil(S.MAX_CHUNK_S * rate))
+                assert expect == (
+                    math.ceil((st.settle_s + st.measure_s) * rate * 1.05) + 16
+                    if rate > 100
+                    else math.ceil(S.MAX_CHUNK_S * rate)
+                )
                 fill = ds.fillvalue
                 assert np.isnan(fill["time"]) and all(
-                    fill[n] == S.NOT_WRITTEN for n in ds.dtype.names if n.endswith(":valid"))
+                    fill[n] == S.NOT_WRITTEN for n in ds.dtype.names if n.endswith(":valid")
+                )
         # the texts: one compressed fixed-length UTF-8 string each
         assert f["meta/protocol.yaml"][0].decode() == plan.text
 
 
 def test_a_clock_s_channels_must_share_their_stamps(tmp_path):
-    w = S.SessionWriter(tmp_path, "x", [{"vpp_v": 1.0}], {"p_h": "Pa", "p_l": "Pa"},
-                        autoflush=False)
+    w = S.SessionWriter(
+        tmp_path, "x", [{"vpp_v": 1.0}], {"p_h": "Pa", "p_l": "Pa"}, autoflush=False
+    )
     t = np.arange(5) * 1e-3
     w.write_block(0, "channels", "p_h", t, np.ones(5))
     with pytest.raises(ValueError, match="time stamps differ"):
         w.write_block(0, "channels", "p_l", t + 1e-4, np.ones(5))
-    w.write_block(0, "channels", "p_l", t[:3], np.full(3, 2.0))     # behind p_h: fine
+    w.write_block(0, "channels", "p_l", t[:3], np.full(3, 2.0))  # behind p_h: fine
     w.write_block(0, "channels", "p_l", np.arange(3, 8) * 1e-3, np.full(5, 3.0))  # and ahead
     w.close()
     with S.open(w.path) as r:
         np.testing.assert_array_equal(r.channel(0, "p_l").value, [2, 2, 2, 3, 3, 3, 3, 3])
-        assert r.channel(0, "p_h").time.size == 5           # p_h has written 5 of the 8 rows
+        assert r.channel(0, "p_h").time.size == 5  # p_h has written 5 of the 8 rows
         assert r.steps[0].n_samples == 13
 
 
@@ -233,11 +274,15 @@ def test_a_corrupted_chunk_is_an_error_not_a_value(tmp_path):
 def test_never_overwrites(tmp_path):
     paths = []
     for _ in range(3):
-        w = S.SessionWriter(tmp_path, "smoke", [{"frequency_hz": 1.0}], {"a": "V"}, started=T0,
-                            autoflush=False)
+        w = S.SessionWriter(
+            tmp_path, "smoke", [{"frequency_hz": 1.0}], {"a": "V"}, started=T0, autoflush=False
+        )
         paths.append(w.close())
-    assert [p.name for p in paths] == ["20261214T013000Z_smoke.h5", "20261214T013000Z_smoke_2.h5",
-                                       "20261214T013000Z_smoke_3.h5"]
+    assert [p.name for p in paths] == [
+        "20261214T013000Z_smoke.h5",
+        "20261214T013000Z_smoke_2.h5",
+        "20261214T013000Z_smoke_3.h5",
+    ]
     other = tmp_path / "20261214T013000Z_smoke_4.h5"
     other.write_bytes(b"precious")
     w = S.SessionWriter(tmp_path, "smoke", [], {}, started=T0, autoflush=False)
@@ -245,10 +290,20 @@ def test_never_overwrites(tmp_path):
     assert other.read_bytes() == b"precious"
 
 
-@pytest.mark.parametrize("name,expect", [
-    ("../../etc/passwd", "etc_passwd"), ("a/b\\c", "a_b_c"), ("..", "session"),
-    (".hidden", "hidden"), ("sweep 200 Hz!", "sweep_200_Hz"), ("x..y", "x_y"),
-    ("Ünïcôdé", "Unicode"), ("", "session"), ("a" * 200, "a" * 64)])
+@pytest.mark.parametrize(
+    "name,expect",
+    [
+        ("../../etc/passwd", "etc_passwd"),
+        ("a/b\\c", "a_b_c"),
+        ("..", "session"),
+        (".hidden", "hidden"),
+        ("sweep 200 Hz!", "sweep_200_Hz"),
+        ("x..y", "x_y"),
+        ("Ünïcôdé", "Unicode"),
+        ("", "session"),
+        ("a" * 200, "a" * 64),
+    ],
+)
 def test_sanitize(name, expect):
     assert S.sanitize_name(name) == expect
 
@@ -262,8 +317,9 @@ def test_sanitized_name_stays_in_dir(tmp_path):
 def test_bad_use_is_refused(tmp_path):
     with pytest.raises(ValueError):
         S.SessionWriter(tmp_path, "x", [{}], {"a/b": "V"})
-    w = S.SessionWriter(tmp_path, "x", [{"vpp_v": 1.0}], {"a": "V"}, results={"r": "1"},
-                        autoflush=False)
+    w = S.SessionWriter(
+        tmp_path, "x", [{"vpp_v": 1.0}], {"a": "V"}, results={"r": "1"}, autoflush=False
+    )
     with pytest.raises(ValueError, match="not declared"):
         w.write_block(0, "channels", "nope", [0.0], [1.0])
     with pytest.raises(ValueError, match="units"):
@@ -328,8 +384,12 @@ CHILD = textwrap.dedent("""\
 def _run_and_kill(tmp_path: Path, kill_after_step: int, extra_delay_s: float):
     script = tmp_path / "child.py"
     script.write_text(CHILD)
-    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path / "out")],
-                            stdout=subprocess.PIPE, text=True, bufsize=1)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(tmp_path / "out")],
+        stdout=subprocess.PIPE,
+        text=True,
+        bufsize=1,
+    )
     path, done, flushed = None, -1, {}
     live_checked = False
     try:
@@ -378,15 +438,15 @@ def _run_and_kill(tmp_path: Path, kill_after_step: int, extra_delay_s: float):
 def test_kill_9_leaves_a_readable_file(tmp_path, kill_after_step, extra_delay_s):
     path, done, flushed = _run_and_kill(tmp_path, kill_after_step, extra_delay_s)
     assert path is not None and path.exists()
-    with pytest.raises(OSError):           # a plain open refuses a crashed SWMR file ...
+    with pytest.raises(OSError):  # a plain open refuses a crashed SWMR file ...
         h5py.File(path, "r").close()
-    with S.open(path) as r:                # ... the reader opens it
+    with S.open(path) as r:  # ... the reader opens it
         assert r.stored_status == "running"
         assert r.status == "crashed"
         assert "without closing" in r.reason
         steps = r.steps
         assert r.steps_done >= done + 1
-        for i in range(done + 1):          # every completed step is there, in full
+        for i in range(done + 1):  # every completed step is there, in full
             assert steps[i].status == "completed"
             df = r.step(i)
             assert len(df) == 30_000 and set(df.columns) == {"p_h", "q", "x_L", "i_coil"}
@@ -397,7 +457,7 @@ def test_kill_9_leaves_a_readable_file(tmp_path, kill_after_step, extra_delay_s)
         # the step being written holds at least what was flushed
         cur = max(flushed)
         for c in ("p_h", "q", "x_L", "i_coil"):
-            ch = r.channel(cur, c)          # channels may be a block apart (a flush between them)
+            ch = r.channel(cur, c)  # channels may be a block apart (a flush between them)
             assert ch.time.size >= flushed[cur]
             assert np.isfinite(ch.value).all() and ch.valid.all()
             assert (np.diff(ch.time) > 0).all()
@@ -407,30 +467,32 @@ def test_kill_9_leaves_a_readable_file(tmp_path, kill_after_step, extra_delay_s)
         # the writer may have begun one more step and its 0.2 s autoflush put some of it on disk
         # before the kill, with no FLUSHED line printed for it: that step may be incomplete; it
         # can begin only after the previous one ended, so every step after it never ran
-        nxt = steps[cur + 1:cur + 2]
+        nxt = steps[cur + 1 : cur + 2]
         for s in nxt:
             assert s.status in ("not run", "incomplete")
-        for s in steps[cur + 1 + (1 if nxt and nxt[0].status == "incomplete" else 0):]:
+        for s in steps[cur + 1 + (1 if nxt and nxt[0].status == "incomplete" else 0) :]:
             assert s.status == "not run" and s.n_samples == 0
 
 
 def test_kill_9_while_creating_leaves_no_broken_session(tmp_path):
     """Killed before the file is set up: no half-made file under a session name."""
     script = tmp_path / "child.py"
-    script.write_text(CHILD.replace("range(40)", "range(400)"))   # a long set-up
+    script.write_text(CHILD.replace("range(40)", "range(400)"))  # a long set-up
     out = tmp_path / "out"
     for delay in (0.45, 0.7, 0.9):
-        proc = subprocess.Popen([sys.executable, str(script), str(out)], stdout=subprocess.PIPE,
-                                text=True)
+        proc = subprocess.Popen(
+            [sys.executable, str(script), str(out)], stdout=subprocess.PIPE, text=True
+        )
         time.sleep(delay)
         os.kill(proc.pid, signal.SIGKILL)
         proc.communicate(timeout=10)
-    for p in out.glob("*.h5"):              # anything published opens
+    for p in out.glob("*.h5"):  # anything published opens
         with S.open(p) as r:
             assert r.status == "crashed"
 
 
 # ---------------------------------------------------------------- rig sessions
+
 
 @click.group()
 def rig():
@@ -441,8 +503,9 @@ rig.add_command(sessions)
 
 
 def test_rig_sessions_lists(tmp_path):
-    w = S.SessionWriter(tmp_path, "sweep_200Hz", [{"vpp_v": 1.0}, {"vpp_v": 2.0}], {"a": "V"},
-                        started=T0)
+    w = S.SessionWriter(
+        tmp_path, "sweep_200Hz", [{"vpp_v": 1.0}, {"vpp_v": 2.0}], {"a": "V"}, started=T0
+    )
     w.begin_step(0)
     w.end_step(0)
     w.close("aborted", "over-pressure")
@@ -450,7 +513,7 @@ def test_rig_sessions_lists(tmp_path):
     w2.close()
     (tmp_path / "junk.h5").write_bytes(b"not hdf5")
     r = CliRunner().invoke(rig, ["sessions", str(tmp_path)])
-    assert r.exit_code == 2, r.output               # every file listed, then: one is not a session
+    assert r.exit_code == 2, r.output  # every file listed, then: one is not a session
     out = r.output
     assert out.strip().splitlines()[-1].startswith("Error: 1 of 3 files cannot be read")
     assert "sweep_200Hz" in out and "aborted" in out and "1/2" in out
@@ -463,16 +526,33 @@ def test_rig_sessions_lists(tmp_path):
 def test_write_accepts_blocks(tmp_path):
     """The runner hands over blocks (drivers.core.blocks.Block: channel, t_s, value, valid, units)."""
     from types import SimpleNamespace
+
     w = S.SessionWriter(tmp_path, "b", [{"vpp_v": 1.0}], {"p_h": "Pa", "q": "m^3/s"})
     w.begin_step(0)
-    w.write(0, SimpleNamespace(channel="p_h", t_s=np.arange(3.0), value=np.ones(3),
-                               valid=np.array([True, False, True]), units="Pa"))
-    w.write(0, SimpleNamespace(channel="q", t_s=np.arange(0.5, 2.5), value=np.ones(2),
-                               valid=np.ones(2, bool), units="m^3/s"))
+    w.write(
+        0,
+        SimpleNamespace(
+            channel="p_h",
+            t_s=np.arange(3.0),
+            value=np.ones(3),
+            valid=np.array([True, False, True]),
+            units="Pa",
+        ),
+    )
+    w.write(
+        0,
+        SimpleNamespace(
+            channel="q",
+            t_s=np.arange(0.5, 2.5),
+            value=np.ones(2),
+            valid=np.ones(2, bool),
+            units="m^3/s",
+        ),
+    )
     w.end_step(0)
     w.close()
     with S.open(w.path) as r:
-        df = r.step(0)                       # different time bases: joined on time
+        df = r.step(0)  # different time bases: joined on time
         assert list(df.index) == [0.0, 0.5, 1.0, 1.5, 2.0]
         assert df["p_h"].isna().tolist() == [False, True, True, True, False]
         assert r.summary.loc[0, "n_samples"] == 5
