@@ -78,7 +78,7 @@ SIGNAL_UNITS: dict[str, str] = {
     "flow": "m^3/s",
     "beta_ch": "Pa",
 }
-M3S_TO_LPM = 60_000.0
+from .units import M3S_TO_LPM  # noqa: E402 - the one definition (model/units.py)
 
 # ---------------------------------------------------------------------------------------------
 # Compiling.

@@ -25,19 +25,9 @@ from model import yamlsafe
 if TYPE_CHECKING:
     from drivers.flowmeter.registers import RegisterMap
 
-#: every channel a rig acquires, with its SI units (the one table: drivers/bench/rig.py groups it by source)
-CAN_CHANNELS: dict[str, str] = {
-    "p_ch": "Pa",
-    "p_h": "Pa",
-    "p_l": "Pa",
-    "p_acc": "Pa",
-    "x_L": "m",
-    "v_L": "m/s",
-    "i_coil": "A",
-    "u_coil": "V",
-}
-FLOW_CHANNELS: dict[str, str] = {"flow": "m^3/s", "volume": "m^3"}
-CHANNEL_UNITS: dict[str, str] = {**CAN_CHANNELS, **FLOW_CHANNELS}
+#: every channel a rig acquires, with its SI units, by source (the one table: drivers/channels.py)
+from drivers.channels import CAN_CHANNELS, CHANNEL_UNITS, FLOW_CHANNELS
+
 #: the first channel of each CAN sensor (how `eds:` names a sensor)
 SENSOR_KEYS = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "i_coil")
 
