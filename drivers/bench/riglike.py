@@ -1,7 +1,7 @@
 """The runner's only view of a rig: what `rig.run.runner.Runner` calls, typed, in one place.
 
 `drivers.bench.rig.Rig` (every rig, simulated or real) and the tests' fake rig both conform; a test
-(tests/drivers/test_riglike.py) checks every member and its parameters on both, so a method the
+(tests/drivers/bench/test_riglike.py) checks every member and its parameters on both, so a method the
 runner calls cannot exist on one side only (the way `drive_off` once existed on the fake only,
 and every operator prompt on a real rig ended the run).
 """

@@ -72,7 +72,7 @@ def test_rig_run_imports_nothing_above_it(path):
 
 
 def test_every_rig_member_rig_run_uses_is_in_riglike():
-    """What tests/drivers/test_riglike.py checks of runner.py, over every module of rig/run (the
+    """What tests/drivers/bench/test_riglike.py checks of runner.py, over every module of rig/run (the
     rig's calls moved into drive, safety, prompts, records with the runner's split)."""
     import pkgutil
     import re
