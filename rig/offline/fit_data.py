@@ -17,7 +17,7 @@ import numpy as np
 from model import Conditions, Params
 
 from rig.offline.executor import OfflineError, StepPoint, session_params, session_points
-from rig.offline.windows import measure_window_s
+from rig.offline.windows import step_window
 
 #: waveform channels compared with --waveforms by default (a channel of both the session and the model)
 WAVEFORM_CHANNELS: tuple[str, ...] = ("p_h",)
@@ -85,7 +85,10 @@ def sha256_file(path: str | os.PathLike) -> str:
 def _measured_waves(
     session: Any, point: StepPoint, channels: Sequence[str]
 ) -> tuple[MeasuredWave, ...]:
-    t_end = point.measured.get("t_end_s", math.nan)
+    # the measure window the runner recorded (the last step's group runs on to the safe state, so
+    # its t_end_s is later); older sessions: the measure_s before the step's end
+    w = step_window(session, point)
+    t0, t1 = w.t0_s, w.t1_s
     out = []
     for ch in channels:
         try:
@@ -94,12 +97,6 @@ def _measured_waves(
             raise FitError(
                 f"{session.path}: step {point.index} has no '{ch}' channel (needed by --waveforms)"
             ) from None
-        # the measure window the runner recorded (the last step's group runs on to the safe
-        # state, so its t_end_s is later); older sessions: the measure_s before the step's end
-        t0, t1 = measure_window_s(
-            point,
-            t_end if math.isfinite(t_end) else (float(c.time[-1]) if c.time.size else math.nan),
-        )
         t_ramp = t0 - point.lead_s
         sel = c.valid & np.isfinite(c.value) & (c.time >= t0) & (c.time <= t1)
         t, v = c.time[sel] - t_ramp, c.value[sel]

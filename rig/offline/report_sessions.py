@@ -21,7 +21,7 @@ from rig.offline.report_data import (
     Series,
     Window,
 )
-from rig.offline.windows import measure_window_s, recorded_window
+from rig.offline.windows import measure_window_s, recorded_window, step_window
 
 
 def open_session(path: str | Path) -> Any:
@@ -255,22 +255,21 @@ def measure_window(
     until the safe state, so there t1 is the end of its live-twin model series (the twin stops at
     the end of the measure window) or, without one, `estimated`: the step's start + its planned
     time (settle + measure) + the least overhead of the other steps, at most the safe state."""
+    if not last or recorded_window(p) is not None:
+        w = step_window(reader.s, p)
+        return Window(w.t0_s, w.t1_s, False)
     t_end = float(p.measured.get("t_end_s", math.nan))
-    estimated = False
-    if last and recorded_window(p) is None:
-        t_start = float(p.measured.get("t_start_s", math.nan))
-        m = reader.raw(p.index, "x_L", "model") if reader.has("model", "x_L") else None
-        if m is not None and np.isfinite(m.v).any():
-            t_end = min(t_end, float(m.t[np.isfinite(m.v)][-1]))
-        else:
-            off = drive_off_s(reader, p, t_start, t_end)
-            if off is None:
-                later = [t for t in safe_state_t if t >= t_start]
-                off = min([t_start + _nominal_s(p) + overhead_s] + later[:1])
-            t_end = min(t_end, off)
-            estimated = True
-    t0, t1 = measure_window_s(p, t_end)
-    return Window(t0, t1, estimated)
+    t_start = float(p.measured.get("t_start_s", math.nan))
+    m = reader.raw(p.index, "x_L", "model") if reader.has("model", "x_L") else None
+    if m is not None and np.isfinite(m.v).any():
+        t0, t1 = measure_window_s(p, min(t_end, float(m.t[np.isfinite(m.v)][-1])))
+        return Window(t0, t1, False)
+    off = drive_off_s(reader, p, t_start, t_end)
+    if off is None:
+        later = [t for t in safe_state_t if t >= t_start]
+        off = min([t_start + _nominal_s(p) + overhead_s] + later[:1])
+    t0, t1 = measure_window_s(p, min(t_end, off))
+    return Window(t0, t1, True)
 
 
 def drive_off_s(reader: SeriesReader, p: StepPoint, t0: float, t1: float) -> float | None:
