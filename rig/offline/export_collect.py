@@ -232,6 +232,90 @@ class _Bucket:
     channels: list[ChannelData] = field(default_factory=list)
 
 
+def _wanted_steps(session: "Session", steps: Sequence[int] | None) -> list[int]:
+    """The steps to export: those given (each must be in the session), or every step that ran."""
+    infos = {s.index: s for s in session.steps}
+    if steps is None:
+        return [i for i, s in sorted(infos.items()) if s.status != "not run"]
+    bad = [i for i in steps if i not in infos]
+    if bad:
+        raise ExportError(
+            f"{session.path}: --steps: step {bad[0]} is not in this session "
+            f"(allowed: 0..{max(infos) if infos else -1})"
+        )
+    return [i for i in steps]
+
+
+def _channel_over_steps(
+    session: "Session", wanted: Sequence[int], name: str, kind: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """One channel's (time, value, valid, step) over the wanted steps, or None if it has no
+    samples in them."""
+    ts, vs, oks, st = [], [], [], []
+    for i in wanted:
+        try:
+            c = session.channel(i, name, kind)
+        except KeyError:
+            continue
+        ts.append(c.time)
+        vs.append(c.value)
+        oks.append(c.valid)
+        st.append(np.full(c.time.size, i, np.int32))
+    if not ts:
+        return None
+    t = np.concatenate(ts)
+    if t.size == 0:
+        return None
+    return t, np.concatenate(vs), np.concatenate(oks), np.concatenate(st)
+
+
+def _kind_groups(
+    session: "Session",
+    wanted: Sequence[int],
+    kind: str,
+    units: Mapping[str, str],
+    sources: Mapping[str, ChannelSource],
+) -> list[Group]:
+    """The groups of one kind of series: channels of one acquisition on exactly the same stamps
+    share a group."""
+    buckets: dict[tuple[str, int], _Bucket] = {}
+    signatures: dict[str, list[bytes]] = {}
+    for name in units:
+        src = _source_for(kind, name, sources)
+        got = _channel_over_steps(session, wanted, name, kind)
+        if got is None:
+            continue
+        t, v, ok, st = got
+        sig = t.tobytes()
+        keyset = signatures.setdefault(src.acquisition, [])
+        if sig in keyset:
+            k = keyset.index(sig)
+        else:
+            keyset.append(sig)
+            k = len(keyset) - 1
+        b = buckets.setdefault((src.acquisition, k), _Bucket(t, st))
+        b.channels.append(
+            ChannelData(
+                name, units[name], src, np.ascontiguousarray(v, dtype=np.float64), ok.astype(bool)
+            )
+        )
+    groups = []
+    for (acq, k), b in buckets.items():
+        label = KIND_LABEL.get(kind, kind)
+        gname = f"{label}_{acq}" + (f"_{'_'.join(c.name for c in b.channels)}" if k else "")
+        groups.append(
+            Group(
+                kind,
+                acq,
+                gname,
+                np.ascontiguousarray(b.time_s, dtype=np.float64),
+                b.step,
+                tuple(b.channels),
+            )
+        )
+    return groups
+
+
 def collect(
     session: "Session",
     steps: Sequence[int] | None = None,
@@ -239,73 +323,12 @@ def collect(
 ) -> ExportData:
     """Everything the writers need, read through the session reader. Steps without data (not
     run) are left out; a crashed session's incomplete step is kept."""
-    infos = {s.index: s for s in session.steps}
-    if steps is None:
-        wanted = [i for i, s in sorted(infos.items()) if s.status != "not run"]
-    else:
-        bad = [i for i in steps if i not in infos]
-        if bad:
-            raise ExportError(
-                f"{session.path}: --steps: step {bad[0]} is not in this session "
-                f"(allowed: 0..{max(infos) if infos else -1})"
-            )
-        wanted = [i for i in steps]
+    wanted = _wanted_steps(session, steps)
     declared = session.channels
     sources = channel_sources(session.files.get("rig.yaml"))
     groups: list[Group] = []
     for kind in kinds:
-        names = list(declared.get(kind, {}))
-        # acquisition -> list of (time arrays per step, channel data per step)
-        buckets: dict[tuple[str, int], _Bucket] = {}
-        signatures: dict[str, list[bytes]] = {}
-        for name in names:
-            src = _source_for(kind, name, sources)
-            ts, vs, oks, st = [], [], [], []
-            for i in wanted:
-                try:
-                    c = session.channel(i, name, kind)
-                except KeyError:
-                    continue
-                ts.append(c.time)
-                vs.append(c.value)
-                oks.append(c.valid)
-                st.append(np.full(c.time.size, i, np.int32))
-            if not ts:
-                continue
-            t = np.concatenate(ts)
-            if t.size == 0:
-                continue
-            sig = t.tobytes()
-            # channels of one acquisition on exactly the same stamps share a group
-            keyset = signatures.setdefault(src.acquisition, [])
-            if sig in keyset:
-                k = keyset.index(sig)
-            else:
-                keyset.append(sig)
-                k = len(keyset) - 1
-            b = buckets.setdefault((src.acquisition, k), _Bucket(t, np.concatenate(st)))
-            b.channels.append(
-                ChannelData(
-                    name,
-                    declared[kind][name],
-                    src,
-                    np.ascontiguousarray(np.concatenate(vs), dtype=np.float64),
-                    np.concatenate(oks).astype(bool),
-                )
-            )
-        for (acq, k), b in buckets.items():
-            label = KIND_LABEL.get(kind, kind)
-            gname = f"{label}_{acq}" + (f"_{'_'.join(c.name for c in b.channels)}" if k else "")
-            groups.append(
-                Group(
-                    kind,
-                    acq,
-                    gname,
-                    np.ascontiguousarray(b.time_s, dtype=np.float64),
-                    b.step,
-                    tuple(b.channels),
-                )
-            )
+        groups += _kind_groups(session, wanted, kind, declared.get(kind, {}), sources)
     return ExportData(
         path=Path(session.path),
         status=str(session.status),

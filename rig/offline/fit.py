@@ -2,7 +2,8 @@
 
 Pure: recorded steps in, a `FitResult` out; model evaluations go through `rig.offline.executor.Executor`
 (this process, local worker processes or a Dask cluster: the same numbers, jobs are pure). The
-sessions are read by `rig.offline.fit_data.load_sessions` (its names are importable from here).
+sessions are read by `rig.offline.fit_data.load_sessions`, the fitted file written by
+`rig.offline.fit_yaml.fitted_yaml` (their names are importable from here).
 
 Method
 ------
@@ -37,7 +38,6 @@ from __future__ import annotations
 import difflib
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -57,6 +57,7 @@ from rig.offline.fit_data import (
     load_sessions,
     sha256_file,
 )
+from rig.offline.fit_yaml import fitted_yaml
 
 __all__ = [
     "WAVEFORM_CHANNELS",
@@ -389,26 +390,22 @@ class _Problem:
             )
 
 
-def fit(
-    data: FitData,
-    names: Sequence[str],
-    executor: Executor,
-    options: FitOptions = FitOptions(),
-    progress: Callable[[str], None] | None = None,
-) -> FitResult:
-    """Identify `names` from the recorded steps (see the module docstring for the method)."""
-    from scipy.optimize import least_squares
-
-    names = check_names(names)
-    p = len(names)
-    prob = _Problem(data, names, executor, options, progress)
+def _start(prob: _Problem, p: int) -> tuple[np.ndarray, np.ndarray]:
+    """The starting point z0 (inside the bounds) and its residuals, checked usable."""
     z0 = np.clip(prob.start_si / prob.scale, prob.lb, prob.ub)
     r0 = prob.evaluate([z0], "model")[0]  # cached: least_squares starts here too
     if not np.all(np.isfinite(r0)):
         raise FitError(f"the model fails at the starting parameters ({prob.describe(z0)})")
     if r0.size < p:
         raise FitError(f"{r0.size} residual(s) for {p} parameters: fewer steps than parameters")
-    res = least_squares(
+    return z0, r0
+
+
+def _solve(prob: _Problem, z0: np.ndarray, options: FitOptions) -> Any:
+    """scipy.optimize.least_squares from z0 (trust region reflective, within the bounds)."""
+    from scipy.optimize import least_squares
+
+    return least_squares(
         prob.fun,
         z0,
         jac=prob.jac,
@@ -420,12 +417,13 @@ def fit(
         gtol=1e-10,
         max_nfev=options.max_evaluations,
     )
-    z = res.x
-    r = prob.evaluate([z], "model")[0]
-    J = res.jac
+
+
+def _covariance(J: np.ndarray, r: np.ndarray, p: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """s^2 = SSR/(n - p), the standard errors in z and the correlation matrix, from
+    cov = s^2 (J^T J)^-1."""
     dof = r.size - p
-    ssr = float(r @ r)
-    s2 = ssr / dof if dof > 0 else math.nan
+    s2 = float(r @ r) / dof if dof > 0 else math.nan
     try:
         cov_z = s2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
@@ -433,8 +431,12 @@ def fit(
     sd_z = np.sqrt(np.abs(np.diag(cov_z)))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov_z / np.outer(sd_z, sd_z)
-    params = prob.params_at(z)
-    fps = tuple(
+    return s2, sd_z, corr
+
+
+def _fit_parameters(prob: _Problem, params: Params, sd_z: np.ndarray) -> tuple[FitParameter, ...]:
+    """Each fitted parameter's start, value and standard error, in its unit."""
+    return tuple(
         FitParameter(
             name=s.name,
             unit=s.unit,
@@ -446,6 +448,25 @@ def fit(
         )
         for s, v0, sd, sc in zip(prob.specs, prob.start_si, sd_z, prob.scale)
     )
+
+
+def fit(
+    data: FitData,
+    names: Sequence[str],
+    executor: Executor,
+    options: FitOptions = FitOptions(),
+    progress: Callable[[str], None] | None = None,
+) -> FitResult:
+    """Identify `names` from the recorded steps (see the module docstring for the method)."""
+    names = check_names(names)
+    p = len(names)
+    prob = _Problem(data, names, executor, options, progress)
+    z0, r0 = _start(prob, p)
+    res = _solve(prob, z0, options)
+    z = res.x
+    r = prob.evaluate([z], "model")[0]
+    s2, sd_z, corr = _covariance(res.jac, r, p)
+    params = prob.params_at(z)
     q0, q1 = prob.flows_at(z0), prob.flows_at(z)
     steps = tuple(
         StepResidual(s.session, s.index, s.conditions, s.measured_flow_lpm, float(a), float(b))
@@ -454,7 +475,7 @@ def fit(
     meas = np.array([s.measured_flow_lpm for s in data.steps])
     rms = lambda q: float(np.sqrt(np.mean((q - meas) ** 2)))  # noqa: E731
     return FitResult(
-        parameters=fps,
+        parameters=_fit_parameters(prob, params, sd_z),
         correlation=tuple(tuple(float(x) for x in row) for row in corr),
         steps=steps,
         sessions=data.sessions,
@@ -463,9 +484,9 @@ def fit(
         rms_before_lpm=rms(q0),
         rms_after_lpm=rms(q1),
         cost_before=0.5 * float(r0 @ r0),
-        cost_after=0.5 * ssr,
+        cost_after=0.5 * float(r @ r),
         n_residuals=int(r.size),
-        dof=dof,
+        dof=r.size - p,
         s2=s2,
         residual_evaluations=prob.residual_evaluations,
         jacobian_evaluations=prob.jacobian_evaluations,
@@ -474,83 +495,3 @@ def fit(
         message=str(res.message),
         options=options,
     )
-
-
-# -- the fitted parameter file ----------------------------------------------------------------------
-
-
-def fitted_yaml(result: FitResult, base_text: str | None = None, command: str = "") -> str:
-    """The fitted parameter set in the nominal layout (every parameter: value, unit, range,
-    source; the fitted ones also `std_error`, in their unit) with a top-level `fit` key
-    (skipped by the loader) saying how and from which sessions (path, SHA-256)."""
-    import yaml
-    from model.params import FIT_METADATA_KEY
-
-    ps = ParameterSet()
-    if base_text:
-        nominal = ps.params()
-        ps.override_text(base_text, "the sessions' parameter file")
-        for name in ps.specs:  # say "overridden" only where the sessions' file differs
-            if getattr(nominal, name) == getattr(ps.params(), name):
-                ps.sources[name] = ps.path.name
-    srcs = "; ".join(f"{Path(s.path).name} sha256:{s.sha256[:12]}" for s in result.sessions)
-    for fp in result.parameters:
-        v = min(max(fp.fitted, fp.lo), fp.hi)
-        ps.override(
-            {fp.name: float(f"{v:.12g}")},
-            f"rig fit: {fp.fitted:.6g} +- {fp.std_error:.2g} (1 s.e.) from {srcs}",
-        )
-    doc = yaml.safe_load(ps.to_yaml())
-    for fp in result.parameters:
-        group = ps.specs[fp.name].group
-        doc[group][fp.name]["std_error"] = (
-            float(f"{fp.std_error:.6g}") if math.isfinite(fp.std_error) else None
-        )  # the strict reader refuses .inf/.nan
-        doc[group][fp.name]["start"] = float(f"{fp.start:.12g}")
-    meta = {
-        "method": (
-            "scipy.optimize.least_squares (trf) on model - measured flow [L/min] per step"
-            + (
-                f" and the phase-aligned {', '.join(result.options.waveform_channels)}"
-                " waveforms (flow-equivalent weight, one time shift per step)"
-                if result.options.waveforms
-                else ""
-            )
-            + "; bounds: each parameter's range"
-        ),
-        "std_error": "cov = s^2 (J^T J)^-1 at the solution, s^2 = SSR/(n - p); 1 standard error, "
-        "in the parameter's unit",
-        "parameters": [fp.name for fp in result.parameters],
-        "sessions": [
-            {"path": s.path, "sha256": s.sha256, "protocol": s.protocol, "steps_used": s.steps_used}
-            for s in result.sessions
-        ],
-        "rms_flow_residual_before_lpm": float(f"{result.rms_before_lpm:.6g}"),
-        "rms_flow_residual_after_lpm": float(f"{result.rms_after_lpm:.6g}"),
-        "n_residuals": result.n_residuals,
-        "dof": result.dof,
-        "s2_lpm2": float(f"{result.s2:.6g}") if math.isfinite(result.s2) else None,
-        "correlation": [
-            [round(x, 4) if math.isfinite(x) else None for x in row] for row in result.correlation
-        ],
-        "rtol": result.options.rtol,
-        "fd_rel_step": result.options.fd_rel_step,
-        "model_evaluations": result.model_evaluations,
-        "converged": result.success,
-        "message": result.message,
-    }
-    if command:
-        meta["command"] = command
-    head = (
-        "# MEHA model parameters identified by `rig fit` (nominal layout; load with --params).\n"
-        "# Fitted: "
-        + ", ".join(
-            f"{fp.name} = {fp.fitted:.6g} +- {fp.std_error:.2g}"
-            f"{'' if fp.unit == '1' else ' ' + fp.unit}"
-            for fp in result.parameters
-        )
-        + "\n"
-        "# From: " + "; ".join(f"{s.path} (sha256 {s.sha256})" for s in result.sessions) + "\n"
-    )
-    body = yaml.safe_dump(doc, sort_keys=False, width=200)
-    return head + body + yaml.safe_dump({FIT_METADATA_KEY: meta}, sort_keys=False, width=200)
