@@ -15,6 +15,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from model import Params
+
 from rig.offline.executor import (
     ABLATIONS,
     Job,
@@ -107,15 +109,77 @@ def drive_phase(
     return phi_i - lag, True, "phase-aligned to the measured coil current's fundamental"
 
 
+def _params_of(s: Any, options: Options) -> tuple[Params, Params | None]:
+    """The session's model parameters, and with --params those of the parameter file."""
+    try:
+        params = session_params(s)
+        alt = session_params(s, options.params_file) if options.params_file else None
+    except Exception as e:  # noqa: BLE001 - OfflineError, named
+        raise ReportError(f"{e}") from None
+    return params, alt
+
+
+def _plan_wave_steps(plan: Plan, k: int, points: Sequence[StepPoint], options: Options) -> None:
+    """Session k's steps shown as waveforms (--steps, or the default choice), and a note naming
+    those asked for that did not complete."""
+    indices = [p.index for p in points]
+    want = list(options.steps) if options.steps is not None else default_steps(indices)
+    missing = [i for i in want if i not in indices]
+    plan.notes[k] = (
+        [
+            f"--steps {', '.join(map(str, missing))}: not completed steps of this session, no waveform"
+        ]
+        if missing
+        else []
+    )
+    plan.wave_steps[k] = [i for i in want if i in indices]
+
+
+def _plan_step(
+    plan: Plan,
+    k: int,
+    p: StepPoint,
+    w: Window,
+    params: Params,
+    alt: Params | None,
+    resimulate: SeriesReader | None,
+) -> None:
+    """Step p's operating-point runs, one per variant, and with `resimulate` (the session's
+    SeriesReader, for sessions without the live twin) its waveform re-simulation."""
+    from model import Model
+
+    for v in plan.variants:
+        if v == PARAMS:
+            if alt is None:
+                raise ReportError("the --params variant without parameters (a bug)")
+            job = job_for(p, alt)
+        else:
+            job = job_for(p, params, () if v == FULL else (v,))
+        plan.tasks.append(job)
+        plan.keys.append((k, p.index, v))
+    if resimulate is None:
+        return
+    phase, aligned, how = drive_phase(resimulate, p, w, params)
+    plan.phase[(k, p.index)] = (phase, aligned, how)
+    settle, _ = Model.default_timing(p.conditions.frequency_hz)
+    plan.tasks.append(
+        WaveJob(
+            params=params,
+            conditions=p.conditions,
+            t0_s=w.t0_s - settle,
+            t1_s=w.t1_s,
+            phase_rad=phase,
+        )
+    )
+    plan.keys.append((k, p.index, "wave"))
+
+
 def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
     """The model runs of a report: per session and completed step the full model, the four
     ablations and the --params model (operating points), and for sessions recorded without the
     live twin a waveform re-simulation of every completed step (residuals need them)."""
-    from model import Model
-
     plan = Plan()
     plan.variants = [FULL] + (list(ABLATIONS) if options.ablations else [])
-    alt = None
     if options.params_file:
         pf = Path(options.params_file)
         if not pf.is_file():
@@ -124,56 +188,18 @@ def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
         plan.variants.append(PARAMS)
     for k, s in enumerate(sessions):
         points = session_points(s)
-        try:
-            params = session_params(s)
-            if options.params_file:
-                alt = session_params(s, options.params_file)
-        except Exception as e:  # noqa: BLE001 - OfflineError, named
-            raise ReportError(f"{e}") from None
+        params, alt = _params_of(s, options)
         reader = SeriesReader(s)
         safe_t = [float(e["t_s"]) for _, e in s.events.iterrows() if e["kind"] == "safe_state"]
         ran = [st.index for st in s.steps if st.n_samples > 0]
         last_ran = max(ran) if ran else None
-        indices = [p.index for p in points]
-        want = list(options.steps) if options.steps is not None else default_steps(indices)
-        missing = [i for i in want if i not in indices]
-        plan.notes[k] = (
-            [
-                f"--steps {', '.join(map(str, missing))}: not completed steps of this "
-                f"session, no waveform"
-            ]
-            if missing
-            else []
-        )
-        plan.wave_steps[k] = [i for i in want if i in indices]
+        _plan_wave_steps(plan, k, points, options)
         twin = has_twin(s)
         overhead = step_overhead_s(points, last_ran)
         for p in points:
             w = measure_window(reader, p, p.index == last_ran, safe_t, overhead)
             plan.windows[(k, p.index)] = w
-            for v in plan.variants:
-                if v == PARAMS:
-                    if alt is None:
-                        raise ReportError("the --params variant without parameters (a bug)")
-                    job = job_for(p, alt)
-                else:
-                    job = job_for(p, params, () if v == FULL else (v,))
-                plan.tasks.append(job)
-                plan.keys.append((k, p.index, v))
-            if not twin:
-                phase, aligned, how = drive_phase(reader, p, w, params)
-                plan.phase[(k, p.index)] = (phase, aligned, how)
-                settle, _ = Model.default_timing(p.conditions.frequency_hz)
-                plan.tasks.append(
-                    WaveJob(
-                        params=params,
-                        conditions=p.conditions,
-                        t0_s=w.t0_s - settle,
-                        t1_s=w.t1_s,
-                        phase_rad=phase,
-                    )
-                )
-                plan.keys.append((k, p.index, "wave"))
+            _plan_step(plan, k, p, w, params, alt, None if twin else reader)
     return plan
 
 

@@ -15,7 +15,9 @@ from rig.offline.report_data import (
     FULL,
     PARAMS,
     VARIANT_LABELS,
+    Provenance,
     Report,
+    SessionReport,
     StepReport,
     num,
 )
@@ -82,50 +84,57 @@ def variant_summary(steps: Sequence[StepReport], variant: str) -> dict[str, Any]
     }
 
 
-def report_json(rep: Report) -> dict[str, Any]:
-    sessions = []
-    for sr in rep.sessions:
-        pv = sr.provenance
-        sessions.append(
+def _provenance_json(pv: Provenance) -> dict[str, Any]:
+    """A session's provenance as the report's JSON keys."""
+    return {
+        "name": pv.name,
+        "path": pv.path,
+        "protocol": pv.protocol,
+        "description": pv.description,
+        "status": pv.status,
+        "reason": pv.reason,
+        "stopped_at": pv.stopped_at,
+        "started_utc": pv.started_utc,
+        "ended_utc": pv.ended_utc,
+        "duration_s": pv.duration_s,
+        "n_steps": pv.n_steps,
+        "steps_completed": pv.steps_completed,
+        "package_version": pv.package_version,
+        "git_commit": pv.git_commit,
+        "host": pv.host,
+        "rig": pv.rig,
+        "rig_simulated": pv.simulated,
+        "fast": pv.fast,
+        "files": pv.files,
+        "events": pv.events,
+    }
+
+
+def session_json(sr: SessionReport, variants: Sequence[str]) -> dict[str, Any]:
+    """One session of the report: provenance, swept axis, variants, residuals, waveforms, steps."""
+    return {
+        **_provenance_json(sr.provenance),
+        "swept_axis": sr.axis,
+        "residual_source": sr.residual_source,
+        "notes": sr.notes,
+        "model_variants": {v: variant_summary(sr.steps, v) for v in variants},
+        "residuals_overall": {ch: st.as_dict() for ch, st in sr.overall.items()},
+        "waveforms": [
             {
-                "name": pv.name,
-                "path": pv.path,
-                "protocol": pv.protocol,
-                "description": pv.description,
-                "status": pv.status,
-                "reason": pv.reason,
-                "stopped_at": pv.stopped_at,
-                "started_utc": pv.started_utc,
-                "ended_utc": pv.ended_utc,
-                "duration_s": pv.duration_s,
-                "n_steps": pv.n_steps,
-                "steps_completed": pv.steps_completed,
-                "package_version": pv.package_version,
-                "git_commit": pv.git_commit,
-                "host": pv.host,
-                "rig": pv.rig,
-                "rig_simulated": pv.simulated,
-                "fast": pv.fast,
-                "files": pv.files,
-                "events": pv.events,
-                "swept_axis": sr.axis,
-                "residual_source": sr.residual_source,
-                "notes": sr.notes,
-                "model_variants": {v: variant_summary(sr.steps, v) for v in rep.variants},
-                "residuals_overall": {ch: st.as_dict() for ch, st in sr.overall.items()},
-                "waveforms": [
-                    {
-                        "step": w.index,
-                        "source": w.source,
-                        "phase_aligned": w.phase_aligned,
-                        "note": w.note,
-                        "measure_window_s": [w.window.t0_s, w.window.t1_s],
-                    }
-                    for w in sr.waveforms
-                ],
-                "steps": [step_json(s, rep.variants) for s in sr.steps],
+                "step": w.index,
+                "source": w.source,
+                "phase_aligned": w.phase_aligned,
+                "note": w.note,
+                "measure_window_s": [w.window.t0_s, w.window.t1_s],
             }
-        )
+            for w in sr.waveforms
+        ],
+        "steps": [step_json(s, variants) for s in sr.steps],
+    }
+
+
+def report_json(rep: Report) -> dict[str, Any]:
+    sessions = [session_json(sr, rep.variants) for sr in rep.sessions]
     return _clean(
         {
             "report": {

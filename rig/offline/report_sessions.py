@@ -80,13 +80,11 @@ def _description(protocol_text: str) -> str:
         return ""
 
 
-def provenance(s: Any) -> Provenance:
-    """Who, what and how of a session; for one that did not complete, where it stopped and why."""
-    meta = s.meta
-    files_text = s.files
+def _files(s: Any, meta: dict[str, Any], files_text: dict[str, str]) -> dict[str, dict]:
+    """The session's stored files: SHA-256 as recorded, size, and whether it verifies."""
     verified = s.verify()
     sha = meta.get("sha256") or {}
-    files = {
+    return {
         k: {
             "sha256": sha.get(k, ""),
             "bytes": len(v.encode("utf-8")),
@@ -94,37 +92,51 @@ def provenance(s: Any) -> Provenance:
         }
         for k, v in files_text.items()
     }
+
+
+def _events(s: Any) -> list[dict[str, Any]]:
+    """The session's events the report lists (all but the bulky HIDDEN_EVENTS)."""
+    return [
+        {
+            "t_s": float(e["t_s"]),
+            "time_utc": str(e["time"]),
+            "step": int(e["step"]),
+            "kind": str(e["kind"]),
+            "message": str(e["message"]),
+        }
+        for _, e in s.events.iterrows()
+        if str(e["kind"]) not in HIDDEN_EVENTS
+    ]
+
+
+def _stopped_at(s: Any, steps: Sequence[Any], events: Sequence[dict]) -> dict[str, Any]:
+    """For a session that did not complete: the step it stopped in, why, and the events that
+    say so."""
+    bad = [st for st in steps if st.status not in ("completed", "not run")]
+    st = bad[0] if bad else None
+    kinds = {"trip", "aborted", "failed", "error", "interrupted", "residual_abort"}
+    stopped = {
+        "step": st.index if st else None,
+        "step_status": st.status if st else None,
+        "step_label": (st.attrs.get("label") or "") if st else None,
+        "reason": s.reason or (st.results.get("reason", "") if st else ""),
+        "events": [e for e in events if e["kind"] in kinds],
+    }
+    if s.status == "crashed" and not stopped["reason"]:
+        stopped["reason"] = "the writer stopped without closing the file (killed or lost power)"
+    return stopped
+
+
+def provenance(s: Any) -> Provenance:
+    """Who, what and how of a session; for one that did not complete, where it stopped and why."""
+    meta = s.meta
+    files_text = s.files
+    files = _files(s, meta, files_text)
     steps = s.steps
     done = [st for st in steps if st.status == "completed"]
-    ev = s.events
-    events = []
-    for _, e in ev.iterrows():
-        if str(e["kind"]) in HIDDEN_EVENTS:
-            continue
-        events.append(
-            {
-                "t_s": float(e["t_s"]),
-                "time_utc": str(e["time"]),
-                "step": int(e["step"]),
-                "kind": str(e["kind"]),
-                "message": str(e["message"]),
-            }
-        )
+    events = _events(s)
     status = s.status
-    stopped = None
-    if status != "completed":
-        bad = [st for st in steps if st.status not in ("completed", "not run")]
-        st = bad[0] if bad else None
-        kinds = {"trip", "aborted", "failed", "error", "interrupted", "residual_abort"}
-        stopped = {
-            "step": st.index if st else None,
-            "step_status": st.status if st else None,
-            "step_label": (st.attrs.get("label") or "") if st else None,
-            "reason": s.reason or (st.results.get("reason", "") if st else ""),
-            "events": [e for e in events if e["kind"] in kinds],
-        }
-        if status == "crashed" and not stopped["reason"]:
-            stopped["reason"] = "the writer stopped without closing the file (killed or lost power)"
+    stopped = _stopped_at(s, steps, events) if status != "completed" else None
     ptext = files_text.get("protocol.yaml", "")
     return Provenance(
         path=str(s.path),

@@ -85,15 +85,13 @@ def sensitivities(
     return f[0], (f[1:] - f[0]) / SENS_STEP
 
 
-def attribute(
-    k: int,
-    record: SessionRecord,
-    baseline: Baseline,
-    f0: np.ndarray,
-    J: np.ndarray,
-    candidates: Sequence[str],
-    parts: Mapping[str, str],
-) -> Attribution:
+def _signature(
+    record: SessionRecord, baseline: Baseline, J: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
+    """The session's features in baseline sigmas over its steps that match a baseline step, the
+    sensitivities in the same sigmas [candidate, features] and each feature's label; None if no
+    step matches. Features without a band, and phase-sensitive ones at too few samples per
+    cycle, count as 0."""
     rows: list[np.ndarray] = []
     sig_rows: list[np.ndarray] = []
     labels: list[str] = []
@@ -110,9 +108,15 @@ def attribute(
         rows.append(np.where(ok[None, :], J[:, si, :] / s[None, :], 0.0))
         labels.extend(f"step {st.index} ({cond_key(st.conditions)}) {ft.name}" for ft in FEATURES)
     if not rows:
-        return Attribution(k, math.nan, (), ("no step of this session matches a baseline step",))
-    sig = np.concatenate(sig_rows)
-    Js = np.concatenate(rows, axis=1)  # [candidate, features]
+        return None
+    return np.concatenate(sig_rows), np.concatenate(rows, axis=1), labels
+
+
+def _candidates(
+    candidates: Sequence[str], parts: Mapping[str, str], Js: np.ndarray, sig: np.ndarray
+) -> list[Candidate]:
+    """Each candidate's share of the signature its sensitivity explains, the change that
+    implies, and whether a SENS_STEP change is observable at these steps."""
     ss = float(sig @ sig)
     cands = []
     for c, col in zip(candidates, Js):
@@ -132,7 +136,19 @@ def attribute(
                 norm >= MIN_OBSERVABLE,
             )
         )
-    ranking = tuple(sorted(cands, key=lambda c: (not c.observable, -c.explained)))
+    return cands
+
+
+def _evidence(
+    ranking: Sequence[Candidate],
+    candidates: Sequence[str],
+    Js: np.ndarray,
+    sig: np.ndarray,
+    labels: Sequence[str],
+) -> list[str]:
+    """The lines that back the ranking: the largest deviations against what the best candidate
+    predicts, its share against the next one's, and the candidates these steps cannot see."""
+    ss = float(sig @ sig)
     ev: list[str] = []
     best = next((c for c in ranking if c.observable), None)
     if best is not None:
@@ -155,4 +171,23 @@ def attribute(
             f"not observable at these steps (a 5 % change moves the features by less than "
             f"{MIN_OBSERVABLE} sigma): {', '.join(unseen)}"
         )
-    return Attribution(k, math.sqrt(ss), ranking, tuple(ev))
+    return ev
+
+
+def attribute(
+    k: int,
+    record: SessionRecord,
+    baseline: Baseline,
+    f0: np.ndarray,
+    J: np.ndarray,
+    candidates: Sequence[str],
+    parts: Mapping[str, str],
+) -> Attribution:
+    got = _signature(record, baseline, J)
+    if got is None:
+        return Attribution(k, math.nan, (), ("no step of this session matches a baseline step",))
+    sig, Js, labels = got
+    cands = _candidates(candidates, parts, Js, sig)
+    ranking = tuple(sorted(cands, key=lambda c: (not c.observable, -c.explained)))
+    ev = _evidence(ranking, candidates, Js, sig, labels)
+    return Attribution(k, math.sqrt(float(sig @ sig)), ranking, tuple(ev))
