@@ -13,6 +13,8 @@ inputs (parameters, operating point, ablations, tolerance), so where it runs can
 
 from __future__ import annotations
 
+from drivers.channels import MODEL_SIGNAL
+
 import math
 import os
 import sys
@@ -247,17 +249,8 @@ class Executor:
 
 # -- waveform jobs (rig report: sessions recorded without the live twin) ----------------------------
 
-#: measured channel -> model signal, as the live twin compares them (rig.live.twin.CHANNEL_MAP)
-WAVE_SIGNALS = {
-    "p_ch": "p_ch",
-    "p_h": "p_h",
-    "p_l": "p_l",
-    "p_acc": "p_acc",
-    "x_L": "x_L",
-    "v_L": "v_L",
-    "i_coil": "i",
-    "flow": "flow",
-}
+#: measured channel -> model signal, as the live twin compares them (the one table: drivers/channels.py)
+WAVE_SIGNALS = MODEL_SIGNAL
 
 
 @dataclass(frozen=True)

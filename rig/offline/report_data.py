@@ -5,6 +5,10 @@ the rest of the report shares (channels, setpoints, model variants).
 
 from __future__ import annotations
 
+from drivers.channels import CHANNEL_UNITS as _CHANNEL_UNITS
+from drivers.channels import MODEL_SIGNAL
+from drivers.channels import RELATIVE as _RELATIVE
+
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,20 +26,12 @@ AXIS_LABELS = {
     "accumulator_pa": "Accumulator pressure (MPa)",
     "bias_v": "Bias voltage (V)",
 }
-#: residual channels (measured name) and the units of each
-CHANNELS = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i_coil", "flow")
-CHANNEL_UNITS = {
-    "p_ch": "Pa",
-    "p_h": "Pa",
-    "p_l": "Pa",
-    "p_acc": "Pa",
-    "x_L": "m",
-    "v_L": "m/s",
-    "i_coil": "A",
-    "flow": "m^3/s",
-}
+#: residual channels (measured name: every channel held against a model signal) and the units of
+#: each (the one table: drivers/channels.py)
+CHANNELS = tuple(MODEL_SIGNAL)
+CHANNEL_UNITS = {c: _CHANNEL_UNITS[c] for c in CHANNELS}
 UNIT_KEY = {"Pa": "Pa", "A": "A", "m": "m", "m/s": "m_s", "m^3/s": "m3_s"}
-RELATIVE = {"x_L"}  # compared as displacement from the first sample
+RELATIVE = set(_RELATIVE)  # compared as displacement from the first sample
 FLOW_METER_TAU_S = 0.05  # the flow meter's first-order lag (rig.live.twin.TwinCore default)
 ERROR_MIN_LPM = 0.02  # no percentage error below this model flow
 FULL, PARAMS = "full", "params"
