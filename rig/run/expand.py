@@ -115,32 +115,24 @@ class _Point:
         )
 
 
-def _limit_problems(
-    idx: int,
-    p: _Point,
-    lim: Limits,
-    durs: dict[str, tuple[float, tuple]],
-    seen_timing: set[tuple[tuple, tuple]],
-) -> list[Problem] | None:
-    """A step against the protocol's limits and its ramp against its settle (the messages are
-    made only for a step that breaks one: plans are up to MAX_STEPS long); None: it breaks none."""
-    (ramp, ramp_loc), (settle, settle_loc) = durs["ramp_s"], durs["settle_s"]
-    f_hz, vpp, acc_mpa, load, o = p.f_hz, p.vpp, p.acc_mpa, p.load, p.origin
-    if not (
-        vpp > lim.max_vpp_v
-        or not lim.min_frequency_hz <= f_hz <= lim.max_frequency_hz
-        or not 0 < acc_mpa <= lim.max_pressure_mpa
-        or not 0 <= load <= lim.max_load_kg
-        or vpp < 0
-        or f_hz < 0
+def _breaks_a_limit(p: _Point, lim: Limits, ramp: float, settle: float) -> bool:
+    """Whether a step breaks any of the protocol's limits, or its ramp is longer than its settle
+    (cheap: no message is made)."""
+    return (
+        p.vpp > lim.max_vpp_v
+        or not lim.min_frequency_hz <= p.f_hz <= lim.max_frequency_hz
+        or not 0 < p.acc_mpa <= lim.max_pressure_mpa
+        or not 0 <= p.load <= lim.max_load_kg
+        or p.vpp < 0
+        or p.f_hz < 0
         or ramp > settle
-    ):
-        return None
-    desc = (
-        f"step {idx} ({_g(f_hz)} Hz, {_g(vpp)} Vpp, bias {_g(p.bias)} V, "
-        f"accumulator {_g(acc_mpa)} MPa, load {_g(load)} kg)"
     )
-    checks = [
+
+
+def _limit_checks(p: _Point, lim: Limits) -> list[tuple[bool, str, tuple, str]]:
+    """A step's checks against the protocol's limits: (broken, field, loc, message) each."""
+    f_hz, vpp, acc_mpa, load, o = p.f_hz, p.vpp, p.acc_mpa, p.load, p.origin
+    return [
         (
             vpp > lim.max_vpp_v,
             "vpp_v",
@@ -181,9 +173,27 @@ def _limit_problems(
             "the accumulator pressure must be above 0 MPa",
         ),
     ]
+
+
+def _limit_problems(
+    idx: int,
+    p: _Point,
+    lim: Limits,
+    durs: dict[str, tuple[float, tuple]],
+    seen_timing: set[tuple[tuple, tuple]],
+) -> list[Problem] | None:
+    """A step against the protocol's limits and its ramp against its settle (the messages are
+    made only for a step that breaks one: plans are up to MAX_STEPS long); None: it breaks none."""
+    (ramp, ramp_loc), (settle, settle_loc) = durs["ramp_s"], durs["settle_s"]
+    if not _breaks_a_limit(p, lim, ramp, settle):
+        return None
+    desc = (
+        f"step {idx} ({_g(p.f_hz)} Hz, {_g(p.vpp)} Vpp, bias {_g(p.bias)} V, "
+        f"accumulator {_g(p.acc_mpa)} MPa, load {_g(p.load)} kg)"
+    )
     problems = [
         (_field(loc) or name, loc, f"{desc}: {name} = {msg}")
-        for bad, name, loc, msg in checks
+        for bad, name, loc, msg in _limit_checks(p, lim)
         if bad
     ]
     if ramp > settle and (ramp_loc, settle_loc) not in seen_timing:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -202,15 +203,12 @@ def load_on_rig(
     return RigPlan(plan=plan, config=config, rig_text=rig_text, rig_path=rig_path, limits=limits)
 
 
-def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | None = None) -> None:
-    """Every step against the limits in force (SI, as rig.run.limits.LimitsInForce holds): the drive
-    amplitude, the frequency range, the accumulator pressure, the load mass and the generator's
-    output window |bias| + Vpp/2. Raises ProtocolError, one line per problem (at most 20), each
-    at the protocol's file, line and field where the setpoint was given."""
-    rig = f"the rig file {rig_path}" if rig_path is not None else "the rig file"
+def _namer(limits: "LimitsInForce", rig: str) -> Callable[[str], str]:
+    """who(name): "(rig), set by the rig file ...", which of the limits sets one, as
+    Limits.describe tags it."""
     src = limits.source
 
-    def who(name: str) -> str:  # "(rig), set by the rig file ...", as Limits.describe tags it
+    def who(name: str) -> str:
         tag = src.get(name, "")
         by = {
             "protocol": "the protocol's limits",
@@ -219,52 +217,67 @@ def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | Non
         }.get(tag, "the limits in force")
         return f"({tag}), set by {by}" if tag else f"set by {by}"
 
+    return who
+
+
+def _step_checks(
+    sp: Setpoints, org: StepOrigin, limits: "LimitsInForce", who: Callable[[str], str], rig: str
+) -> tuple[tuple[bool, tuple, str], ...]:
+    """One step's checks against the limits in force: (broken, loc, message) each."""
+    peak = abs(sp.bias_v) + sp.vpp_v / 2
+    acc_mpa, max_mpa = sp.accumulator_pa / MPA, limits.max_pressure_pa / MPA
+    return (
+        (
+            sp.vpp_v > limits.max_vpp_v,
+            org.vpp_v,
+            f"vpp_v = {_g(sp.vpp_v)} V is above max_vpp_v = {_g(limits.max_vpp_v)} V "
+            f"{who('max_vpp_v')}",
+        ),
+        (
+            sp.frequency_hz > limits.max_frequency_hz,
+            org.frequency_hz,
+            f"frequency_hz = {_g(sp.frequency_hz)} Hz is above max_frequency_hz = "
+            f"{_g(limits.max_frequency_hz)} Hz {who('max_frequency_hz')}",
+        ),
+        (
+            sp.frequency_hz < limits.min_frequency_hz,
+            org.frequency_hz,
+            f"frequency_hz = {_g(sp.frequency_hz)} Hz is below min_frequency_hz = "
+            f"{_g(limits.min_frequency_hz)} Hz {who('min_frequency_hz')}",
+        ),
+        (
+            acc_mpa > max_mpa,
+            org.accumulator_mpa,
+            f"accumulator_mpa = {_g(acc_mpa)} MPa is above max_pressure_mpa = {_g(max_mpa)} MPa "
+            f"{who('max_pressure_pa')}",
+        ),
+        (
+            sp.load_kg > limits.max_load_kg,
+            org.load_kg,
+            f"load_kg = {_g(sp.load_kg)} kg is above max_load_kg = {_g(limits.max_load_kg)} kg "
+            f"{who('max_load_kg')}",
+        ),
+        (
+            peak > limits.max_output_v + 1e-12,
+            org.bias_v,  # as rig.run.limits.check_plan
+            f"|bias| + Vpp/2 = {_g(peak)} V is beyond the generator's output window "
+            f"+-{_g(limits.max_output_v)} V (generator.max_output_v of {rig})",
+        ),
+    )
+
+
+def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | None = None) -> None:
+    """Every step against the limits in force (SI, as rig.run.limits.LimitsInForce holds): the drive
+    amplitude, the frequency range, the accumulator pressure, the load mass and the generator's
+    output window |bias| + Vpp/2. Raises ProtocolError, one line per problem (at most 20), each
+    at the protocol's file, line and field where the setpoint was given."""
+    rig = f"the rig file {rig_path}" if rig_path is not None else "the rig file"
+    who = _namer(limits, rig)
     fname = str(plan.source) if plan.source is not None else None
     nodes = plan.protocol._nodes
     items: list[ErrorItem] = []
     for step, org in zip(plan.steps, plan.origins):
-        sp = step.setpoints
-        peak = abs(sp.bias_v) + sp.vpp_v / 2
-        acc_mpa, max_mpa = sp.accumulator_pa / MPA, limits.max_pressure_pa / MPA
-        checks = (
-            (
-                sp.vpp_v > limits.max_vpp_v,
-                org.vpp_v,
-                f"vpp_v = {_g(sp.vpp_v)} V is above max_vpp_v = {_g(limits.max_vpp_v)} V "
-                f"{who('max_vpp_v')}",
-            ),
-            (
-                sp.frequency_hz > limits.max_frequency_hz,
-                org.frequency_hz,
-                f"frequency_hz = {_g(sp.frequency_hz)} Hz is above max_frequency_hz = "
-                f"{_g(limits.max_frequency_hz)} Hz {who('max_frequency_hz')}",
-            ),
-            (
-                sp.frequency_hz < limits.min_frequency_hz,
-                org.frequency_hz,
-                f"frequency_hz = {_g(sp.frequency_hz)} Hz is below min_frequency_hz = "
-                f"{_g(limits.min_frequency_hz)} Hz {who('min_frequency_hz')}",
-            ),
-            (
-                acc_mpa > max_mpa,
-                org.accumulator_mpa,
-                f"accumulator_mpa = {_g(acc_mpa)} MPa is above max_pressure_mpa = {_g(max_mpa)} MPa "
-                f"{who('max_pressure_pa')}",
-            ),
-            (
-                sp.load_kg > limits.max_load_kg,
-                org.load_kg,
-                f"load_kg = {_g(sp.load_kg)} kg is above max_load_kg = {_g(limits.max_load_kg)} kg "
-                f"{who('max_load_kg')}",
-            ),
-            (
-                peak > limits.max_output_v + 1e-12,
-                org.bias_v,  # as rig.run.limits.check_plan
-                f"|bias| + Vpp/2 = {_g(peak)} V is beyond the generator's output window "
-                f"+-{_g(limits.max_output_v)} V (generator.max_output_v of {rig})",
-            ),
-        )
-        for bad, loc, msg in checks:
+        for bad, loc, msg in _step_checks(step.setpoints, org, limits, who, rig):
             if bad:
                 items.append(
                     ErrorItem(

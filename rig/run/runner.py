@@ -40,12 +40,10 @@ at each step's end of measurement. After the last step's measurement and after a
 samples up to the safe state are kept in the last step (not counted in its statistics). A
 listener (listener.py, e.g. the live twin) hears every block and step; its model blocks take the
 same buffer. Per-step results and the outcome: results.py; the session's other records:
-records.py; the terminal: terminal.py.
+records.py; the terminal: terminal.py; the set-up and the cleanup: run_ends.py.
 """
 
 from __future__ import annotations
-
-import contextlib
 
 import math
 import os
@@ -62,14 +60,7 @@ from rig.run.flow import flow_from_displacement
 from rig.run.limits import LimitsError, LimitsInForce, check_plan, effective_limits
 from rig.run.listener import ListenerLink, RunListener
 from rig.run.prompts import Prompts, default_confirm
-from rig.run.records import (
-    Guard,
-    acquisition_event,
-    model_facts,
-    record_failed_connect,
-    record_stop,
-    session_attrs,
-)
+from rig.run.records import model_facts, record_failed_connect
 from rig.run.results import (
     M3S_TO_LPM,
     MPA,
@@ -82,6 +73,7 @@ from rig.run.results import (
     format_step_line,
     step_results,
 )
+from rig.run.run_ends import RunEnds
 from rig.run.safety import Monitor, classify, invalid_data, is_instrument_error
 from rig.run.signals import StopSignals
 from rig.run.steps import StepBook
@@ -120,7 +112,7 @@ __all__ = [
 ]
 
 
-class Runner:
+class Runner(RunEnds):
     """Runs one plan on one (opened, connected) rig. `run()` never raises for a trip, a Ctrl-C or
     an instrument failure: it returns a RunOutcome (and the session says the same).
 
@@ -177,10 +169,16 @@ class Runner:
             yes=yes,
             confirm=confirm or default_confirm,
         )
-        lim = self.limits
-        self.acq = Acquisition(rig.channels, lambda c: classify(c, lim))
+        self._init_data_path(check_interval_s, stall_timeout_s)
+        self._init_run_state()
+
+    def _init_data_path(self, check_interval_s: float, stall_timeout_s: float) -> None:
+        """Acquisition (every sample classified against the limits), the safety monitor, the
+        listener's link and the results the session holds."""
+        lim, live = self.limits, self.live
+        self.acq = Acquisition(self.rig.channels, lambda c: classify(c, lim))
         self.monitor = Monitor(
-            rig,
+            self.rig,
             self.acq,
             lim,
             self._trip_now,
@@ -188,12 +186,11 @@ class Runner:
             stall_timeout_s=stall_timeout_s,
         )
         self.link = (
-            ListenerLink(live, plan, self.acq.buffer, self.echo, self._trip_now)
+            ListenerLink(live, self.plan, self.acq.buffer, self.echo, self._trip_now)
             if live is not None
             else None
         )
         self._results_units = {**RESULTS, **(RESULT_UNITS if live is not None else {})}
-        self._init_run_state()
 
     def _init_run_state(self) -> None:
         self.book = StepBook(self.plan, self.acq, self.link, self.echo, self._poll, self.poll_s)
@@ -476,142 +473,3 @@ class Runner:
             )
             return trip, "aborted", trip.reason
         return None, "failed", f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-
-    def _setup(self) -> None:
-        """The session (every step and channel pre-created), the listener ready, the rig in
-        its safe state, acquisition started."""
-        from rig.session import SessionWriter
-
-        rig = self.rig
-        self.acq.declared = dict(rig.channels)
-        attrs = session_attrs(
-            rig, self.limits, virtual=self.virtual, area_m2=self.area_m2, extra=self.extra_attrs
-        )
-        if self.live is not None:
-            self.live.attach(rig.channels)
-        model = dict(self.live.channels) if self.live is not None else None
-        s = self.book.session = SessionWriter.from_plan(
-            self.plan,
-            self.acq.declared,
-            self.out_dir,
-            rig_text=rig.rig_text,
-            params_text=self.params_text,
-            results=self._results_units,
-            attrs=attrs,
-            **({"model": model, "residual": model} if model is not None else {}),
-        )
-        if self.link is not None:
-            self.link.start(s, lambda: self.stop.count, self._now)  # a Ctrl-C cuts the waits short
-        if self.stop.count:  # a signal during the set-up: no step is begun
-            raise Interrupted(self.stop.reason)
-        errs = self.drive.safe_state()
-        s.event("safe_state", "initial safe state: " + ("; ".join(errs) or "ok"), t_s=self._now())
-        if errs:
-            raise RuntimeError(
-                "could not bring the rig to its safe state before the run: " + "; ".join(errs)
-            )
-        self.drive.call("start", rig.start)
-        self.acq.start(self._now())
-        self.monitor.last_data_wall = time.monotonic()
-        self.terminal.open()
-
-    # ---------------------------------------------------------------- cleanup
-    def _cleanup(
-        self,
-        status: str,
-        reason: str,
-        trip: Trip | None,
-        safe_errors: list[str],
-        cleanup_errors: list[str],
-    ) -> tuple[str, str]:
-        """Safe state, last samples, the open step, the session, the rig: each guarded."""
-        errs = self.drive.safe_state()  # idempotent; after a trip it ran already, once more
-        safe_errors.extend(trip.safe_state_errors if trip else [])
-        safe_errors.extend(e for e in errs if e not in safe_errors)
-        s = self.session
-        t_now = math.nan
-        with contextlib.suppress(Exception):
-            t_now = self._now()
-        self.terminal.close()
-        if s is not None and not s.closed:
-            guard = Guard(cleanup_errors)
-            record_stop(s, guard, status, reason, trip, safe_errors, t_now, self.book.open)
-            # a step measured completely but not yet ended is completed
-            guard("previous step", lambda: self.book.finish_closing(force=True, poll=False))
-            # nothing measured is lost: what arrived up to the safe state goes to the open step
-            if self.book.open is not None:
-                self._close_open_step(s, guard, status, reason, t_now)
-            if safe_errors and status == "completed":
-                status, reason = "failed", "safe state failed: " + "; ".join(safe_errors)
-            elif status == "completed" and self.book.invalid:
-                status = "completed_with_invalid_data"
-                reason = "; ".join(
-                    f"step {k + 1}: no valid {', '.join(v)}"
-                    for k, v in sorted(self.book.invalid.items())
-                )
-            guard("acquisition", lambda: acquisition_event(self.rig, s, t_now, self.echo))
-            link = self.link
-            if link is not None:  # the last step's sweep point only if it was completed
-                last = (
-                    self.plan.steps[-1]
-                    if self.results
-                    and self.book.open_results is not None
-                    and self.book.done == len(self.plan.steps)
-                    else None
-                )
-                guard("live", lambda: link.close(s, last, self.book.open_results, self._now()))
-                self.live_stats = link.stats
-            try:
-                s.close(status, reason)
-            except Exception as e:  # noqa: BLE001
-                cleanup_errors.append(f"session close: {type(e).__name__}: {e}")
-        if self.close_rig:
-            try:
-                self.rig.close()
-            except Exception as e:  # noqa: BLE001
-                cleanup_errors.append(f"rig close: {type(e).__name__}: {e}")
-        return status, reason
-
-    def _close_open_step(
-        self, s: SessionWriter, guard: Guard, status: str, reason: str, t_now: float
-    ) -> None:
-        """The open step gets what arrived up to the safe state, its results and its end."""
-        i = self.book.open
-        assert i is not None
-        step = self.plan.steps[i]
-        if self.acq.window is not None and status != "completed":
-            # partial results of an interrupted measurement
-            guard("results", lambda: setattr(self.book, "open_results", self._results(step)))
-        guard("write", lambda: self._write_pending())
-        # what comes after the safe state is kept but not counted in the statistics
-        guard("stats", lambda: s.begin_measure(i, math.inf))
-        try:
-            self.acq.ingest(self.rig.read_blocks())
-        except Exception as e:  # noqa: BLE001
-            guard.errors.append(f"read_blocks: {type(e).__name__}: {e}")
-        guard("write", lambda: self._write_pending())
-        st = "completed" if status == "completed" else status
-        if st == "completed" and i in self.book.invalid:
-            st = "invalid_data"
-        res = {k: v for k, v in (self.book.open_results or {}).items() if k in self._results_units}
-        link = self.link
-        if link is not None:
-
-            def model_data() -> None:
-                link.flush(s, i)
-                link.windows(s, i)
-
-            guard("model data", model_data)
-        why = (
-            ""
-            if st == "completed"
-            else self.book.why_invalid(i)
-            if st == "invalid_data"
-            else reason
-        )
-        guard("end_step", lambda: s.end_step(i, st, results=res, t_s=t_now, reason=why))
-        if st in ("completed", "invalid_data"):
-            self.book.done += 1
-        if self.book.open_results:
-            self.echo(format_step_line(step, len(self.plan.steps), self.book.open_results, st))
-        self.book.open = None

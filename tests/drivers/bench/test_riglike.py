@@ -32,9 +32,9 @@ def test_the_protocol_names_what_the_runner_calls():
     import re
 
     import rig
-    from rig.run import runner
+    from rig.run import run_ends, runner
 
-    src = inspect.getsource(runner)
+    src = inspect.getsource(runner) + inspect.getsource(run_ends)  # the Runner and its base
     modules = {
         m.name for m in pkgutil.iter_modules(rig.__path__)
     }  # rig.session, rig.live.residuals, ...
