@@ -1,17 +1,18 @@
 """The session's records as pandas DataFrames, for the reader: /summary (a row per ended step),
-/events (their whole messages from /event_text) and the live twin's residual windows (parsed
-from their events).
+/events (their whole messages from /event_text), the live twin's residual windows (parsed
+from their events) and a step's channels joined on time.
 """
 
 from __future__ import annotations
 
 import json
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
 from rig.session.layout import _EVENT_DT, _text, field_names
+from rig.session.series import Channel
 
 
 def summary_frame(arr: np.ndarray, units: Mapping[str, str]) -> pd.DataFrame:
@@ -68,5 +69,33 @@ def residual_windows_frame(events: pd.DataFrame, residual_units: Mapping[str, st
             units[c] = "s"
         elif base in residual_units:
             units[c] = residual_units[base]
+    df.attrs["units"] = units
+    return df
+
+
+def channels_frame(chans: Sequence[Channel], mask_invalid: bool = True) -> pd.DataFrame:
+    """A step's channels as one DataFrame: index `time_s`, a column each (units in
+    `df.attrs['units']`), invalid samples NaN unless mask_invalid=False; channels on different
+    time bases joined on time (NaN where a channel has no sample)."""
+    units = {c.name: c.units for c in chans}
+    if not chans:
+        df = pd.DataFrame(index=pd.Index([], name="time_s", dtype="f8"))
+    else:
+        vals = {}
+        for c in chans:
+            v = c.value.copy()
+            if mask_invalid:
+                v[~c.valid] = np.nan
+            vals[c.name] = v
+        t0 = chans[0].time
+        if all(c.time.shape == t0.shape and np.array_equal(c.time, t0) for c in chans):
+            df = pd.DataFrame(vals, index=pd.Index(t0, name="time_s"))
+        else:
+            series = []
+            for c in chans:
+                s = pd.Series(vals[c.name], index=c.time, name=c.name)
+                series.append(s[~s.index.duplicated(keep="last")])
+            df = pd.concat(series, axis=1).sort_index()
+            df.index.name = "time_s"
     df.attrs["units"] = units
     return df

@@ -17,7 +17,6 @@ import json
 import math
 import os
 import socket
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,6 @@ import pandas as pd
 from rig.session.layout import (
     HEARTBEAT_STALE_S,
     KINDS,
-    _STEP_NUMERIC,
     SessionFileError,
     _first_line,
     _now,
@@ -37,23 +35,10 @@ from rig.session.layout import (
     field_names,
 )
 from rig.session.columns import Column, legacy_channel, legacy_samples, rows_written, step_tables
-from rig.session.frames import events_frame, residual_windows_frame, summary_frame
+from rig.session.frames import channels_frame, events_frame, residual_windows_frame, summary_frame
 from rig.session.series import Channel, MeasureWindow, cut, window_of
+from rig.session.stepinfo import StepInfo, step_info
 from rig.session.superblock import _check_superblock
-
-
-@dataclass
-class StepInfo:
-    index: int
-    setpoints: dict[str, float]  # frequency_hz, vpp_v, bias_v, accumulator_pa, load_kg
-    settle_s: float
-    measure_s: float
-    ramp_s: float
-    prompts: list[str]
-    status: str  # completed/aborted/failed/incomplete/running/not run
-    n_samples: int
-    results: dict[str, Any] = field(default_factory=dict)
-    attrs: dict[str, Any] = field(default_factory=dict)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -311,66 +296,18 @@ class Session:
 
     @property
     def steps(self) -> list[StepInfo]:
-        rows = {int(r["index"]): r for r in self._summary_records()}
-        names = self._summary_records().dtype.names or ()
-        fixed = {
-            "index",
-            "status",
-            "reason",
-            "started",
-            "ended",
-            "t_start_s",
-            "t_end_s",
-            "n_samples",
-        }
-        running = self.stored_status == "running"
-        alive = running and self.status == "running"
+        recs = self._summary_records()
+        rows = {int(r["index"]): r for r in recs}
+        names = recs.dtype.names or ()
+        alive = self.stored_status == "running" and self.status == "running"
         out = []
         for name in sorted(self._f["steps"], key=int):
             g = self._f["steps"][name]
             i = int(name)
             a = {k: _text(v) for k, v in g.attrs.items()}
-            prompts = a.get("prompts", "[]")
-            try:
-                prompts = json.loads(prompts) if isinstance(prompts, str) else list(prompts)
-            except ValueError:
-                prompts = [prompts]
             n = self._n_samples(g)
-            if i in rows:
-                r = rows[i]
-                status = _text(r["status"])
-                results = {
-                    k: _text(r[k]) for k in names if k not in fixed and k not in _STEP_NUMERIC
-                }
-                results.update(
-                    {k: _text(r[k]) for k in ("reason", "started", "ended", "t_start_s", "t_end_s")}
-                )
-            else:
-                results = {}
-                cur = int(self.state["current_step"])
-                if n or cur == i:
-                    status = "running" if alive else "incomplete"
-                else:
-                    status = "not run"
-            sp = {
-                k: float(a[k])
-                for k in ("frequency_hz", "vpp_v", "bias_v", "accumulator_pa", "load_kg")
-                if k in a
-            }
-            out.append(
-                StepInfo(
-                    index=i,
-                    setpoints=sp,
-                    settle_s=float(a.get("settle_s", math.nan)),
-                    measure_s=float(a.get("measure_s", math.nan)),
-                    ramp_s=float(a.get("ramp_s", math.nan)),
-                    prompts=prompts,
-                    status=status,
-                    n_samples=n,
-                    results=results,
-                    attrs=a,
-                )
-            )
+            cur = lambda: int(self.state["current_step"])  # noqa: E731 - read only if needed
+            out.append(step_info(i, a, rows.get(i), names, n, alive, cur))
         return out
 
     def _tables(self, g: h5py.Group) -> list[tuple[h5py.Dataset, list[Column]]]:
@@ -437,28 +374,7 @@ class Session:
         if kind not in have:
             raise KeyError(f"step {i} has no {kind!r} data (has: {list(have)})")
         chans = [self.channel(i, name, kind) for name in have[kind]]
-        units = {c.name: c.units for c in chans}
-        if not chans:
-            df = pd.DataFrame(index=pd.Index([], name="time_s", dtype="f8"))
-        else:
-            vals = {}
-            for c in chans:
-                v = c.value.copy()
-                if mask_invalid:
-                    v[~c.valid] = np.nan
-                vals[c.name] = v
-            t0 = chans[0].time
-            if all(c.time.shape == t0.shape and np.array_equal(c.time, t0) for c in chans):
-                df = pd.DataFrame(vals, index=pd.Index(t0, name="time_s"))
-            else:
-                series = []
-                for c in chans:
-                    s = pd.Series(vals[c.name], index=c.time, name=c.name)
-                    series.append(s[~s.index.duplicated(keep="last")])
-                df = pd.concat(series, axis=1).sort_index()
-                df.index.name = "time_s"
-        df.attrs["units"] = units
-        return df
+        return channels_frame(chans, mask_invalid)
 
     # -- lookups: a step's measure window, a channel's series in it
     def measure_window(self, i: int) -> MeasureWindow:

@@ -19,6 +19,9 @@ closed.
 
 A full disk (`rig.session.space`): the writer closes the session (`failed`, valid up to its
 last flush) and raises `SessionDiskFull`.
+
+The writer's bases: appending.py (the sample path: blocks checked, rows to the tables, the
+statistics) and flushing.py (/state, the flushes, a full disk).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from rig.session.appending import Appending
 from rig.session.create import (
     Provenance,
     StepsPlan,
@@ -48,10 +52,8 @@ from rig.session.layout import (
     RESERVE_BYTES,
     STATUSES,
     STEP_STATUSES,
-    _S_TIME,
     Clock,
     SessionDiskFull,
-    _fixed,
     _iso,
     _now,
     _step_dict,
@@ -71,11 +73,11 @@ from rig.session.records import (
     summary_layout,
     summary_row,
 )
-from rig.session.space import DiskRoom, _is_enospc, compact_file, release_file
-from rig.session.tables import _Chan, _Stats, _Table, as_samples
+from rig.session.space import DiskRoom, _is_enospc, compact_file
+from rig.session.tables import _Stats
 
 
-class SessionWriter:
+class SessionWriter(Appending):
     """Writes one session file. Create it with the whole plan (the steps and every channel name):
     under SWMR nothing can be created once writing has begun.
 
@@ -144,38 +146,7 @@ class SessionWriter:
         d.mkdir(parents=True, exist_ok=True)
         self._f, self.path = create_part_file(d, self.protocol_name, self.started)
         try:
-            write_root_attrs(
-                self._f,
-                Provenance(
-                    self.protocol_name,
-                    self.started,
-                    operator,
-                    git_commit,
-                    self.n_steps,
-                    self.kinds,
-                    self.results,
-                    dict(attrs or {}),
-                ),
-            )
-            write_meta(self._f, files)
-            self._set_up_records(units, deflate_level)
-            self._tables, self._chans = create_steps(
-                self._f,
-                StepsPlan(
-                    self.steps,
-                    self.kinds,
-                    self._clock_of,
-                    self.clocks,
-                    self.dtypes,
-                    chunk_samples,
-                    deflate_level,
-                ),
-                self._sname,
-            )
-            self._write_state()
-            self._f.swmr_mode = True
-            self._f.flush()
-            self.path = publish(self.path, self.protocol_name, self.started)
+            self._lay_out(files, units, operator, git_commit, attrs, chunk_samples, deflate_level)
         except BaseException as e:
             self._abandon(d, e)
             raise
@@ -205,6 +176,50 @@ class SessionWriter:
         self.steps = [_step_dict(s) for s in steps]
         self.n_steps = len(self.steps)
         self._width = max(3, len(str(max(self.n_steps - 1, 0))))
+
+    def _lay_out(
+        self,
+        files: Mapping[str, str | bytes | os.PathLike],
+        units: Mapping[str, str],
+        operator: str,
+        git_commit: str | None,
+        attrs: Mapping[str, Any] | None,
+        chunk_samples: int,
+        deflate_level: int,
+    ) -> None:
+        """Everything the new file holds before SWMR is switched on (the root attributes,
+        /meta, the records, every step's tables, /state); then SWMR on, the file flushed and
+        published under its name."""
+        prov = Provenance(
+            self.protocol_name,
+            self.started,
+            operator,
+            git_commit,
+            self.n_steps,
+            self.kinds,
+            self.results,
+            dict(attrs or {}),
+        )
+        write_root_attrs(self._f, prov)
+        write_meta(self._f, files)
+        self._set_up_records(units, deflate_level)
+        self._tables, self._chans = create_steps(
+            self._f,
+            StepsPlan(
+                self.steps,
+                self.kinds,
+                self._clock_of,
+                self.clocks,
+                self.dtypes,
+                chunk_samples,
+                deflate_level,
+            ),
+            self._sname,
+        )
+        self._write_state()
+        self._f.swmr_mode = True
+        self._f.flush()
+        self.path = publish(self.path, self.protocol_name, self.started)
 
     def _set_up_records(self, units: Mapping[str, str], deflate_level: int) -> None:
         rec = create_records(self._f, self._summary_dt, units, self.n_steps, deflate_level)
@@ -258,70 +273,7 @@ class SessionWriter:
     def _sname(self, i: int) -> str:
         return f"{i:0{self._width}d}"
 
-    # -- state
-    def _write_state(self) -> None:
-        self._state_row["updated"] = _fixed(_iso(_now()), _S_TIME)
-        try:
-            self._state[0] = self._state_row
-        except (OSError, RuntimeError) as e:
-            self._raise_if_full(e)
-            raise
-
-    def _check_open(self) -> None:
-        if self._full is not None:
-            raise self._full
-        if self._closed:
-            raise ValueError(f"session {self.path.name} is closed")
-
-    # -- a full disk
-    def _guard_space(self) -> None:
-        if not self._room.enough():
-            self._disk_full()
-
-    def _raise_if_full(self, e: BaseException) -> None:
-        if self._full is not None:
-            raise self._full from None
-        if _is_enospc(e):
-            self._disk_full()
-
-    def _disk_full(self) -> None:
-        """Close the file on a full disk (the reserve given back first): status `failed` with the
-        reason, everything up to this flush kept; then raise SessionDiskFull (and again on every
-        later call). The current step stays without a summary row: the reader calls it
-        `incomplete`."""
-        if self._current is not None:
-            step = self._current
-        else:
-            step = max(self._step_ended) if self._step_ended else -1
-        err = SessionDiskFull(self._room.directory, self.path, step)
-        self._full = err
-        self._room.give_back()
-        mark_ended(self._state_row, "failed", str(err))
-        self._state_row["samples"] = self._samples
-        self._state_row["updated"] = _fixed(_iso(_now()), _S_TIME)
-        self._closed = True
-        self._stop.set()
-        with contextlib.suppress(Exception):  # the file keeps its last good flush
-            self._state[0] = self._state_row
-            self._f.flush()
-        release_file(self._f, self._drop_objects)  # every identifier let go, then the file
-        raise err
-
-    def _drop_objects(self) -> None:
-        for tb in self._tables.values():
-            tb.ds = tb.buf = None
-        self._state = self._summary = self._events = self._event_text = None  # type: ignore[assignment]
-
-    def _check_step(self, i: int) -> None:
-        if not (0 <= i < self.n_steps):
-            raise IndexError(f"step {i} is not in the plan (0..{self.n_steps - 1})")
-
-    def _check_running(self, i: int) -> None:
-        """Step i is in the plan and has not ended."""
-        self._check_step(i)
-        if i in self._step_ended:
-            raise ValueError(f"step {i} has already ended")
-
+    # -- steps
     def begin_step(self, i: int, t_s: float | None = None) -> None:
         """Mark step i as running (t_s: its start on the rig clock)."""
         with self._lock:
@@ -340,90 +292,6 @@ class SessionWriter:
         with self._lock:
             self._check_step(i)
             self._measure_from[i] = float(t_s)
-
-    def write_block(
-        self,
-        step: int,
-        kind: str,
-        channel: str,
-        t: Any,
-        value: Any,
-        valid: Any = None,
-        units: str | None = None,
-    ) -> None:
-        """Append samples of one channel to a step. kind: 'channels' | 'model' | 'residual'.
-        t: rig-clock seconds; value: SI units; valid: bool mask (default all valid)."""
-        t, v, ok = as_samples(channel, t, value, valid)
-        with self._lock:
-            self._check_open()
-            try:
-                ch = self._chans[(step, kind, channel)]
-            except KeyError:
-                self._check_step(step)
-                if kind not in self.kinds:
-                    raise ValueError(
-                        f"kind {kind!r} was not declared (declared: {list(self.kinds)})"
-                    ) from None
-                raise ValueError(
-                    f"{kind} channel {channel!r} was not declared (declared: "
-                    f"{list(self.kinds[kind])})"
-                ) from None
-            if units is not None and units != ch.units:
-                raise ValueError(
-                    f"{channel}: units {units!r}, but the channel was declared in {ch.units!r}"
-                )
-            self._check_running(step)
-            m = t.size
-            if m:
-                self._append(ch, t, v, ok)
-                self._samples += m
-                self._dirty = True
-                if kind == "channels":
-                    self._stat(step, channel, t, v, ok)
-            self._maybe_flush()
-
-    def _append(self, ch: _Chan, t: np.ndarray, v: np.ndarray, ok: np.ndarray) -> None:
-        """Append to a channel (`_Table.take`); the rows every channel has go to the file."""
-        tb = ch.table
-        lowest = tb.take(ch, t, v, ok)
-        if lowest > tb.done:  # rows every channel has: to the file, once
-            self._put_rows(tb, lowest)
-            tb.trim(lowest)
-
-    def _put_rows(self, tb: _Table, end: int) -> None:
-        try:
-            tb.put_rows(self._f, end)
-        except (OSError, RuntimeError) as e:
-            self._raise_if_full(e)
-            raise
-
-    def _put_pending(self, step: int | None = None) -> None:
-        """Before a flush (and at a step's end): the rows not every channel has reached yet go
-        to the file as they are, so that the file holds every sample written so far."""
-        for (s, _n), tb in self._tables.items():
-            if tb.buf is not None and tb.rows > tb.done and (step is None or s == step):
-                self._put_rows(tb, tb.rows)
-
-    def write(self, step: int, block: Any, kind: str = "channels") -> None:
-        """Append a block (anything with channel, t_s, value, valid, units: drivers.core.blocks.Block)."""
-        self.write_block(
-            step,
-            kind,
-            block.channel,
-            block.t_s,
-            block.value,
-            block.valid,
-            getattr(block, "units", None),
-        )
-
-    def _stat(self, step: int, channel: str, t: np.ndarray, v: np.ndarray, ok: np.ndarray) -> None:
-        sel = ok.astype(bool) & np.isfinite(v)
-        t0 = self._measure_from.get(step)
-        if t0 is not None:
-            sel &= t >= t0
-        if not sel.any():
-            return
-        self._stats.setdefault(step, {}).setdefault(channel, _Stats()).add(v[sel])
 
     def end_step(
         self,
@@ -500,44 +368,6 @@ class SessionWriter:
                 self._raise_if_full(e)
                 raise
             self._flush_locked()
-
-    # -- flushing
-    def flush(self) -> None:
-        """Write everything to disk now (the file on disk then holds all data written so far)."""
-        with self._lock:
-            if not self._closed:
-                self._flush_locked()
-
-    def _flush_locked(self, guard: bool = True) -> None:
-        if guard:
-            self._guard_space()
-        self._put_pending()
-        self._state_row["samples"] = self._samples
-        self._write_state()
-        try:
-            self._f.flush()
-        except (OSError, RuntimeError) as e:
-            self._raise_if_full(e)
-            raise
-        self._room.flushed()
-        self._last_flush = time.monotonic()
-        self._dirty = False
-
-    def _maybe_flush(self) -> None:
-        if time.monotonic() - self._last_flush >= self.flush_interval_s:
-            self._flush_locked()
-
-    def _autoflush(self) -> None:
-        # also a heartbeat: /state.updated moves on while the writer lives, even when idle
-        while not self._stop.wait(self.flush_interval_s / 2):
-            with self._lock:
-                if self._closed:
-                    return
-                if time.monotonic() - self._last_flush >= self.flush_interval_s:
-                    try:
-                        self._flush_locked()
-                    except Exception:  # noqa: BLE001 - the writer thread will see the error
-                        return
 
     # -- closing
     def close(self, status: str = "completed", reason: str = "") -> Path:
