@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from model.units import M3S_TO_LPM, MPA_TO_PA
+
 from drivers.bench.riglike import SafeStateReport
 from rig.run.flow import flow_from_displacement
 
@@ -44,8 +46,7 @@ __all__ = [
     "safe_timing",
 ]
 
-MPA = 1e6
-M3S_TO_LPM = 60_000.0
+MPA = MPA_TO_PA  # Pa per MPa
 
 #: the per-step results written to the session summary (name -> units)
 RESULTS: dict[str, str] = {
