@@ -19,7 +19,7 @@ def devices(rig_file, as_json):
     """Connect to every instrument; print identity, state and a few live readings with units.
 
     Ctrl-C or SIGTERM at any moment: the rig (if connected) is closed, exit 130."""
-    from rig.cli.run import EXIT_INTERRUPTED, SetupInterrupted, StopSignals, _exit
+    from rig.cli.stopping import EXIT_INTERRUPTED, SetupInterrupted, StopSignals, exit_command
 
     stop = StopSignals().install()
     try:
@@ -27,7 +27,7 @@ def devices(rig_file, as_json):
     except SetupInterrupted:
         click.echo(f"aborted: {stop.reason}; nothing was changed", err=True)
         stop.restore()
-        _exit(EXIT_INTERRUPTED)
+        exit_command(EXIT_INTERRUPTED)
     finally:
         stop.restore()
 
