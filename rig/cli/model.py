@@ -2,10 +2,8 @@
 
 Units on the command line: Hz, V, MPa (gauge), kg, s. Output: L/min, MPa, µm, A.
 
-`ensure_model_compiled()` is for every command that is about to run the model (here, and the rig's
-commands before they start the simulated rig or the twin): on a machine where the model's kernel
-is not compiled yet it says so on stderr before anything waits on it, then compiles it once (the
-numba disk cache keeps it for later runs and for the rig's other processes).
+`ensure_model_compiled()` (rig/cli/model_compile.py, importable from here as well) is for every
+command that is about to run the model.
 """
 
 from __future__ import annotations
@@ -13,11 +11,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 from pathlib import Path
-from typing import Callable
 
 import click
+
+from rig.cli.model_compile import ensure_model_compiled
 
 ABLATION_CHOICES = ("eddy", "inertance", "bulk", "prestress")
 AXES = {  # option name -> (Conditions field, unit, factor to SI)
@@ -40,78 +38,6 @@ COLUMNS = (
     "p_h_peak_mpa",
     "x_p_pp_um",
 )
-
-
-def ensure_model_compiled(echo: Callable[[str], None] | None = None) -> float | None:
-    """Compile the model's kernel now if it is not compiled (or cached on disk) yet, announcing it
-    on stderr (`echo`: where the lines go instead). Returns the compile's wall seconds, or None if
-    there was nothing to compile (it was loaded, at most a fraction of a second).
-
-    The compile runs in a child process that writes the disk cache (this process then loads it):
-    a Ctrl-C or SIGTERM meanwhile ends the child at once and leaves no half-compiled numba state
-    in this process (interrupted in-process, numba was left with 'no compiled object yet' and
-    the command ended with a traceback); the child ignores Ctrl-C and dies with this process."""
-    import subprocess
-    import time
-
-    import model
-
-    say = echo or (lambda line: click.echo(line, err=True))
-    if model.is_compiled():
-        model.warm_up()  # load it now rather than at the first step
-        return None
-    say(f"compiling the model (first run on this machine, ~{model.COLD_COMPILE_S:.0f} s)...")
-    t0 = time.monotonic()
-    live = echo is None and sys.stderr.isatty()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            f"from rig.cli.model import _compile_child; _compile_child({live!r})",
-        ],
-        preexec_fn=_child_preexec,
-    )
-    try:
-        rc = proc.wait()
-    except BaseException:
-        proc.kill()
-        proc.wait()
-        raise
-    if rc != 0:  # compile here instead, to show what is wrong
-        say(f"  (the compiling process ended with code {rc}: compiling here)")
-    model.warm_up()  # from the cache the child wrote
-    elapsed = time.monotonic() - t0
-    where = model.compile_status().cache_dir
-    say(f"model compiled in {elapsed:.1f} s" + (f" (cached in {where})" if where else ""))
-    return elapsed
-
-
-def _child_preexec() -> None:
-    """In the compiling child before exec: ignore Ctrl-C (the parent owns it) and die with the
-    parent (Linux PR_SET_PDEATHSIG)."""
-    import signal
-
-    from drivers.core.children import set_parent_death_signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    set_parent_death_signal(signal.SIGKILL)
-
-
-def _compile_child(live: bool) -> None:
-    """The compiling child: warm_up (numba writes the disk cache), progress on a terminal."""
-    import model
-
-    def show(p: "model.Progress") -> None:  # on a terminal: what it is compiling now
-        if live and not p.done:
-            click.echo(
-                f"\r\033[K  {p.index}/{p.total} {p.name} (at {p.elapsed_s:.1f} s)",
-                err=True,
-                nl=False,
-            )
-
-    model.warm_up(show)
-    if live:
-        click.echo("\r\033[K", err=True, nl=False)
 
 
 def _error(msg: str):
@@ -379,9 +305,27 @@ def sweep(
 
     Example: rig model sweep --frequency 0:400:25
     """
-    from rig.offline.executor import Executor, OfflineError
-
     p = _params(params_file, sets)
+    axis, conds = _sweep_conditions(frequency, vpp, bias, accumulator, load)
+    jobs = []
+    for c in conds:
+        settle, window = _timing(duration, c.frequency_hz)
+        jobs.append((p, tuple(ablate), rtol, c, settle, window))
+    rows = _run_sweep(jobs, axis, workers, scheduler)
+    if csv_file:
+        _write_csv(rows, csv_file)
+    if as_json:
+        click.echo(json.dumps(rows))
+    else:
+        _print_table(rows, axis)
+    if plot_file:
+        _plot(rows, axis, plot_file, ablate)
+        click.echo(f"plot written to {plot_file}", err=True)
+
+
+def _sweep_conditions(frequency, vpp, bias, accumulator, load):
+    """The swept axis (frequency if none has several values) and the conditions of its points,
+    from the options' AXIS texts; a usage error if more than one axis has several values."""
     axes = {
         "frequency": parse_axis(frequency, "frequency"),
         "vpp": parse_axis(vpp, "vpp"),
@@ -411,45 +355,55 @@ def sweep(
                 load_kg=c["load"],
             )
         )
-    jobs = []
-    for c in conds:
-        settle, window = _timing(duration, c.frequency_hz)
-        jobs.append((p, tuple(ablate), rtol, c, settle, window))
+    return axis, conds
+
+
+def _run_sweep(jobs, axis, workers, scheduler):
+    """The points' rows (operating points as dicts), run on local worker processes or a Dask
+    cluster; a usage error if the executor cannot run them."""
+    from rig.offline.executor import Executor, OfflineError
+
     workers = workers or os.cpu_count() or 1
     if scheduler is None:
         ensure_model_compiled()  # once, before the worker processes (they inherit it)
     try:
         with Executor(scheduler=scheduler, workers=min(workers, len(jobs))) as ex:
-            rows = ex.map(_run_point, jobs, desc=f"sweep {axis}")
+            return ex.map(_run_point, jobs, desc=f"sweep {axis}")
     except OfflineError as e:
         raise _error(str(e)) from None
-    if csv_file:
-        import csv
-        import io
-        from rig.session.outfiles import replace_file
 
-        with io.StringIO(newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=COLUMNS + ("steady",), extrasaction="ignore")
-            w.writeheader()
-            w.writerows(rows)
-            replace_file(csv_file, fh.getvalue())  # never written through a symlink
-    if as_json:
-        click.echo(json.dumps(rows))
-    else:
-        field, unit, _ = AXES[axis]
+
+def _write_csv(rows, path):
+    """The sweep's table as CSV (COLUMNS and `steady`), replacing `path`."""
+    import csv
+    import io
+    from rig.session.outfiles import replace_file
+
+    with io.StringIO(newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS + ("steady",), extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+        replace_file(path, fh.getvalue())  # never written through a symlink
+
+
+def _column(axis: str) -> str:
+    """The key of a row's value of the swept axis, in the command line's units (so named)."""
+    field, _, _ = AXES[axis]
+    return field if axis != "accumulator" else "accumulator_mpa"
+
+
+def _print_table(rows, axis):
+    """The sweep's table: the swept axis (its column named by the unit of its values), flow,
+    drift, pressure and stroke."""
+    key = _column(axis)
+    click.echo(
+        f"{'':>3}{key:>16} {'flow L/min':>11} {'drift %':>8} {'p_h peak MPa':>13} {'stroke µm':>10}"
+    )
+    for k, d in enumerate(rows):
         click.echo(
-            f"{'':>3}{field:>16} {'flow L/min':>11} {'drift %':>8} {'p_h peak MPa':>13} "
-            f"{'stroke µm':>10}"
+            f"{k:>3}{d[key]:>16g} {d['flow_lpm']:>11.4f} {d['flow_drift_pct']:>+8.2f} "
+            f"{d['p_h_peak_mpa']:>13.4f} {d['x_p_pp_um']:>10.2f}"
         )
-        key = field if axis != "accumulator" else "accumulator_mpa"
-        for k, d in enumerate(rows):
-            click.echo(
-                f"{k:>3}{d[key]:>16g} {d['flow_lpm']:>11.4f} {d['flow_drift_pct']:>+8.2f} "
-                f"{d['p_h_peak_mpa']:>13.4f} {d['x_p_pp_um']:>10.2f}"
-            )
-    if plot_file:
-        _plot(rows, axis, plot_file, ablate)
-        click.echo(f"plot written to {plot_file}", err=True)
 
 
 def _plot(rows, axis, path, ablate):
@@ -458,9 +412,7 @@ def _plot(rows, axis, path, ablate):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    field, unit, _ = AXES[axis]
-    key = field if axis != "accumulator" else "accumulator_mpa"
-    x = [r[key] for r in rows]
+    x = [r[_column(axis)] for r in rows]
     y = [r["flow_lpm"] for r in rows]
     fig, ax = plt.subplots(figsize=(5.0, 3.6), dpi=120)
     r0 = rows[0]

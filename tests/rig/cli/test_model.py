@@ -116,3 +116,18 @@ def test_sweep_rejects_two_axes_and_bad_ranges():
     assert r.returncode == 2 and "one axis" in r.stderr
     r = rig("model", "sweep", "--frequency", "400:0:25")
     assert r.returncode == 2 and "START:STOP:STEP" in r.stderr
+
+
+def test_sweep_table_header_names_the_unit_of_its_values():
+    """The swept axis's column is headed by the unit of the values it shows: the accumulator's
+    pre-charge in MPa, as given on the command line (not `accumulator_pa` over MPa values)."""
+    r = CliRunner().invoke(
+        main,
+        ["model", "sweep", "--accumulator", "0.2:0.8:0.3", "--duration", "0.3", "--workers", "1"],
+    )
+    assert r.exit_code == 0, r.output
+    lines = r.stdout.splitlines()
+    header = next(line for line in lines if "flow L/min" in line)
+    assert header.split()[0] == "accumulator_mpa" and "accumulator_pa" not in r.stdout
+    values = [float(line.split()[1]) for line in lines[lines.index(header) + 1 :]]
+    assert values == [0.2, 0.5, 0.8]
