@@ -16,7 +16,7 @@ import click
 from rig.cli.errors import RigUsageError
 
 if TYPE_CHECKING:
-    from rig.offline.fit import FitResult
+    from rig.offline.fit import FitData, FitOptions, FitResult
 
 
 def _names(text: str) -> list[str]:
@@ -167,11 +167,9 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
         FitError,
         FitOptions,
         check_names,
-        fit as run_fit,
         fitted_yaml,
         load_sessions,
     )
-    from rig.offline.executor import Executor, OfflineError
     from rig.session import SessionFileError
 
     channels = _waveform_channels(wave_channels, WAVEFORM_CHOICES)
@@ -183,19 +181,7 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
     opts = FitOptions(
         rtol=rtol, waveforms=waveforms, waveform_channels=channels, max_evaluations=max_evals
     )
-    if scheduler is None:  # local workers load the compiled model from the cache
-        from rig.cli.model import ensure_model_compiled
-
-        ensure_model_compiled()
-    try:
-        with Executor(scheduler=scheduler, workers=workers) as ex:
-            _echo_err(
-                f"fitting {', '.join(chosen)} to {len(data.steps)} steps of "
-                f"{len(data.sessions)} session(s) on {ex.describe()}"
-            )
-            result = run_fit(data, chosen, ex, opts, progress=_echo_err)
-    except (FitError, OfflineError) as e:
-        raise RigUsageError(str(e)) from None
+    result = _run_fit(data, chosen, opts, scheduler, workers)
     for line in format_residuals(result) + [""] + format_parameters(result):
         click.echo(line)
     _warn_correlated(result)
@@ -209,6 +195,33 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
         f"written to {out_file}",
         err=True,
     )
+
+
+def _run_fit(
+    data: FitData,
+    chosen: Sequence[str],
+    opts: FitOptions,
+    scheduler: str | None,
+    workers: int | None,
+) -> FitResult:
+    """The fit of `chosen` to `data`, its model runs on local workers or a Dask cluster (said on
+    stderr, with its progress); a usage error if it cannot be done."""
+    from rig.offline.executor import Executor, OfflineError
+    from rig.offline.fit import FitError, fit as run_fit
+
+    if scheduler is None:  # local workers load the compiled model from the cache
+        from rig.cli.model import ensure_model_compiled
+
+        ensure_model_compiled()
+    try:
+        with Executor(scheduler=scheduler, workers=workers) as ex:
+            _echo_err(
+                f"fitting {', '.join(chosen)} to {len(data.steps)} steps of "
+                f"{len(data.sessions)} session(s) on {ex.describe()}"
+            )
+            return run_fit(data, chosen, ex, opts, progress=_echo_err)
+    except (FitError, OfflineError) as e:
+        raise RigUsageError(str(e)) from None
 
 
 def _waveform_channels(wave_channels: str, allowed: tuple[str, ...]) -> tuple[str, ...]:

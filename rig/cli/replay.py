@@ -58,7 +58,6 @@ def _finite(x: Any) -> float | None:
 
 def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> dict[str, int]:
     """Stream session `path` into `stream` (a rig.live.stream.Stream). Returns counts per kind."""
-    from drivers.core.blocks import Block
     from rig import session as S
 
     counts = {"measured": 0, "model": 0, "residual": 0, "steps": 0, "sweep_points": 0}
@@ -67,17 +66,8 @@ def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> di
         summary = s.summary
         for st in steps:
             have = s.step_channels(st.index)  # kind -> channels, whatever the layout
-            kinds = [k for k in ("channels", "model", "residual") if k in have]
             t0 = _finite(summary.loc[st.index, "t_start_s"]) if st.index in summary.index else None
-            blocks_by_kind = {}
-            for k in kinds:
-                names = have[k]
-                blocks = []
-                for n in names:
-                    ch = s.channel(st.index, n, kind=k)
-                    if ch.time.size:
-                        blocks.append(Block(n, ch.time, ch.value, ch.valid, ch.units))
-                blocks_by_kind[k] = blocks
+            blocks_by_kind = _step_blocks(s, st.index, have)
             if t0 is None:
                 firsts = [b.t_s[0] for bl in blocks_by_kind.values() for b in bl]
                 t0 = min(firsts) if firsts else None
@@ -98,28 +88,52 @@ def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> di
                 )
             elif st.status not in ("not run",):
                 stream.log_step_end(st.index, st.status, t_s=None)
-        # the sweep curve, from the summary
-        axis = axis or sweep_axis(steps)
-        meas, model = flow_columns(summary)
-        if axis and meas:
-            by_index = {st.index: st for st in steps}
-            for i, row in summary.iterrows():
-                step = by_index.get(int(i))
-                m = _finite(row[meas])
-                if step is None or axis not in step.setpoints or m is None:
-                    continue
-                x = float(step.setpoints[axis])
-                mo = _finite(row[model]) if model else None
-                stream.log_sweep_point(
-                    axis,
-                    x,
-                    m * M3S_TO_LPM,
-                    None if mo is None else mo * M3S_TO_LPM,
-                    step=int(i),
-                    t_s=_finite(row["t_end_s"]),
-                )
-                counts["sweep_points"] += 1
+        counts["sweep_points"] += _log_sweep_curve(stream, steps, summary, axis)
     return counts
+
+
+def _step_blocks(s: Any, index: int, have: dict[str, Any]) -> dict[str, list[Any]]:
+    """Step `index`'s recorded blocks of session `s`, by kind (channels, model, residual: those
+    in `have`, kind -> channel names), the empty channels left out."""
+    from drivers.core.blocks import Block
+
+    blocks_by_kind: dict[str, list[Any]] = {}
+    for k in [k for k in ("channels", "model", "residual") if k in have]:
+        blocks = []
+        for n in have[k]:
+            ch = s.channel(index, n, kind=k)
+            if ch.time.size:
+                blocks.append(Block(n, ch.time, ch.value, ch.valid, ch.units))
+        blocks_by_kind[k] = blocks
+    return blocks_by_kind
+
+
+def _log_sweep_curve(stream: Any, steps: Any, summary: Any, axis: str | None) -> int:
+    """The sweep curve (measured and modelled flow against the swept setpoint, `axis` or the
+    steps' own), from the summary, into `stream`; the number of points logged."""
+    axis = axis or sweep_axis(steps)
+    meas, model = flow_columns(summary)
+    if not (axis and meas):
+        return 0
+    n = 0
+    by_index = {st.index: st for st in steps}
+    for i, row in summary.iterrows():
+        step = by_index.get(int(i))
+        m = _finite(row[meas])
+        if step is None or axis not in step.setpoints or m is None:
+            continue
+        x = float(step.setpoints[axis])
+        mo = _finite(row[model]) if model else None
+        stream.log_sweep_point(
+            axis,
+            x,
+            m * M3S_TO_LPM,
+            None if mo is None else mo * M3S_TO_LPM,
+            step=int(i),
+            t_s=_finite(row["t_end_s"]),
+        )
+        n += 1
+    return n
 
 
 @click.command("replay")

@@ -86,7 +86,6 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
 
     Example: rig report sessions/*_sweep_200Hz.h5 --out report.html
     """
-    from rig.offline import executor as offline
     from rig.offline import report as R
     from rig.session import SessionFileError
 
@@ -101,26 +100,7 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
             plan = R.plan_tasks(opened, opts)
         except (R.ReportError, SessionFileError) as e:
             raise RigUsageError(str(e)) from None
-        if scheduler is None:  # local workers load the compiled model from the cache
-            from rig.cli.model import ensure_model_compiled
-
-            ensure_model_compiled()
-        try:
-            with offline.Executor(scheduler=scheduler, workers=workers) as ex:
-                where = ex.describe()
-                n_op = sum(1 for k in plan.keys if k[2] != "wave")
-                n_wave = len(plan.keys) - n_op
-                click.echo(
-                    f"rig report: {len(plan.tasks)} model runs ({n_op} operating points"
-                    + (f", {n_wave} waveforms" if n_wave else "")
-                    + f") on {where}",
-                    err=True,
-                )
-                t0 = time.monotonic()
-                results = ex.map(offline.run_task, plan.tasks, desc="model")
-                model_s = time.monotonic() - t0
-        except offline.OfflineError as e:
-            raise RigUsageError(str(e)) from None
+        results, where, model_s = _run_models(plan, scheduler, workers)
         try:
             rep = R.build_report(opened, plan, results, opts)
         except SessionFileError as e:  # damaged after all (check() read it whole)
@@ -135,3 +115,30 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
     )
     click.echo(f"report  {html_path}")
     click.echo(f"summary {json_path}")
+
+
+def _run_models(plan, scheduler: str | None, workers: int | None):
+    """The report's model runs (`plan.tasks`) on local workers or a Dask cluster, said on stderr:
+    (their results, where they ran, their wall seconds); a usage error if they cannot run."""
+    from rig.offline import executor as offline
+
+    if scheduler is None:  # local workers load the compiled model from the cache
+        from rig.cli.model import ensure_model_compiled
+
+        ensure_model_compiled()
+    try:
+        with offline.Executor(scheduler=scheduler, workers=workers) as ex:
+            where = ex.describe()
+            n_op = sum(1 for k in plan.keys if k[2] != "wave")
+            n_wave = len(plan.keys) - n_op
+            click.echo(
+                f"rig report: {len(plan.tasks)} model runs ({n_op} operating points"
+                + (f", {n_wave} waveforms" if n_wave else "")
+                + f") on {where}",
+                err=True,
+            )
+            t0 = time.monotonic()
+            results = ex.map(offline.run_task, plan.tasks, desc="model")
+            return results, where, time.monotonic() - t0
+    except offline.OfflineError as e:
+        raise RigUsageError(str(e)) from None
