@@ -18,8 +18,9 @@ worker and wrapped: an error is counted, reported once (log warning) and never r
 caller. The HDF5 session is written elsewhere and never drops anything.
 
 This module is the `Stream`: its caller side, its queue and its worker thread. Beside it:
-`stream_sink` (sinks, kinds, stats), `stream_layout` (entity paths, display units, the blueprint),
-`stream_render` (the worker's rerun calls) and `stream_process` (`StreamProcess`: the same Stream
+`stream_queue` (its queue and counters: Stream's base class), `stream_sink` (sinks, kinds, stats),
+`stream_layout` (entity paths, display units, the blueprint), `stream_render` (the worker's rerun
+calls) and `stream_process` (`StreamProcess`: the same Stream
 in a child process); their public names are importable from here too.
 """
 
@@ -32,7 +33,6 @@ import os
 import threading
 import time
 import weakref
-from collections import deque
 from collections.abc import Callable
 from typing import Any, Iterable, Mapping
 
@@ -47,6 +47,7 @@ from rig.live.stream_layout import (
     to_display,
 )
 from rig.live.stream_process import CLOSE_TIMEOUT_S, ORPHAN_CLOSE_S, StreamProcess
+from rig.live.stream_queue import StreamQueue
 from rig.live.stream_render import Renderer
 from rig.live.stream_sink import (
     APPLICATION_ID,
@@ -98,7 +99,7 @@ def _close_all() -> None:
             st.close(timeout=3.0)
 
 
-class Stream:
+class Stream(StreamQueue):
     """A rerun stream that never blocks or slows its caller.
 
     Parameters
@@ -161,15 +162,16 @@ class Stream:
         self.recording_name = recording_name
         self.application_id = application_id
         self.sweep = sweep
-        self.max_queue_blocks = max(1, int(max_queue_blocks))
-        self.max_queue_samples = max(1, int(max_queue_samples))
-        self.on_full = on_full
         self.batch_interval_s = float(batch_interval_s)
         self.max_call_samples = max(1, int(max_call_samples))
-        self.max_queue_events = max(1, int(max_queue_events))
         self.close_timeout_s = float(close_timeout_s)
         self.server_memory_limit = server_memory_limit
-        self._init_queue()
+        super().__init__(
+            max_queue_blocks=max_queue_blocks,
+            max_queue_samples=max_queue_samples,
+            on_full=on_full,
+            max_queue_events=max_queue_events,
+        )
         self.rr: Any = None
         self.rec: Any = None
         self._render: Renderer | None = None
@@ -179,33 +181,6 @@ class Stream:
         else:
             self._ready.set()
             self._done.set()
-
-    def _init_queue(self) -> None:
-        # the queue (guarded by _cv)
-        self._cv = threading.Condition(threading.Lock())
-        self._q: deque[tuple[str, Any]] = deque()
-        self._q_blocks = 0
-        self._q_samples = 0
-        self._q_ctl = 0
-        self._closing = False
-        self._closed = False
-        # counters (written under _cv or by the worker only)
-        self._n = dict(
-            queued_blocks=0,
-            sent_blocks=0,
-            sent_samples=0,
-            invalid_samples=0,
-            dropped_blocks=0,
-            dropped_samples=0,
-            dropped_events=0,
-            send_calls=0,
-            errors=0,
-        )
-        self._first_error = ""
-        self._failed = False
-        self._ready = threading.Event()
-        self._done = threading.Event()
-        self._sweep_n = 0
 
     def _start(self) -> None:
         import rerun  # ~0.6 s: here, before the test, not in the worker
@@ -292,62 +267,6 @@ class Stream:
             )
         )
 
-    def _put_ctl(self, item: tuple[str, Any]) -> None:
-        if self.sink == "off" or self._closing or self._failed or self._done.is_set():
-            return
-        with self._cv:
-            if self._q_ctl >= self.max_queue_events:  # a hung worker: bound these too
-                for i, (what, _) in enumerate(self._q):
-                    if what != "data":
-                        del self._q[i]
-                        self._q_ctl -= 1
-                        self._n["dropped_events"] += 1
-                        break
-            self._q.append(item)
-            self._q_ctl += 1
-            self._cv.notify()
-
-    def _put(self, item: tuple[str, Any], n: int) -> None:
-        with self._cv:
-            self._n["queued_blocks"] += 1
-            if self._failed or self._done.is_set():  # no sink, or the worker is gone
-                self._n["dropped_blocks"] += 1
-                self._n["dropped_samples"] += n
-                return
-            if self.on_full == "wait":
-                while (
-                    (
-                        self._q_blocks >= self.max_queue_blocks
-                        or self._q_samples + n > self.max_queue_samples
-                    )
-                    and self._q_blocks
-                    and not self._failed
-                    and not self._done.is_set()
-                ):
-                    self._cv.wait(0.1)
-            else:
-                while self._q_blocks and (
-                    self._q_blocks >= self.max_queue_blocks
-                    or self._q_samples + n > self.max_queue_samples
-                ):
-                    self._drop_oldest_locked()
-            self._q.append(item)
-            self._q_blocks += 1
-            self._q_samples += n
-            if self._q_samples >= 10_000 or self._q_blocks >= 64:
-                self._cv.notify()
-
-    def _drop_oldest_locked(self) -> None:
-        for i, (what, payload) in enumerate(self._q):
-            if what == "data":
-                del self._q[i]
-                n = len(payload[1].t_s)
-                self._q_blocks -= 1
-                self._q_samples -= n
-                self._n["dropped_blocks"] += 1
-                self._n["dropped_samples"] += n
-                return
-
     @property
     def stats(self) -> StreamStats:
         with self._cv:
@@ -398,21 +317,6 @@ class Stream:
         self.close()
 
     # ------------------------------------------------------------------ worker side
-    def _error(self, what: str, e: BaseException) -> None:
-        with self._cv:
-            self._n["errors"] += 1
-            first = not self._first_error
-            if first:
-                self._first_error = f"{what}: {type(e).__name__}: {e}"
-        if first:
-            log.warning(
-                "rerun stream: %s failed (%s: %s); the test goes on, further rerun "
-                "errors are only counted",
-                what,
-                type(e).__name__,
-                e,
-            )
-
     def _call(self, what: str, fn: Any, *a: Any, **kw: Any) -> bool:
         try:
             fn(*a, **kw)
@@ -461,9 +365,7 @@ class Stream:
             self._error(f"rerun sink {self.sink!r} set-up", e)
             with self._cv:
                 self._failed = True
-                self._q.clear()
-                self._q_blocks = self._q_samples = self._q_ctl = 0
-                self._cv.notify_all()
+                self._clear_locked()
             return False
         self._render = Renderer(rr, rec, self._call, self._count, self.max_call_samples)
         if self.recording_name:
@@ -487,12 +389,7 @@ class Stream:
                     if dt > 0:
                         with self._cv:
                             self._cv.wait_for(lambda: self._closing, dt)
-                with self._cv:
-                    items = list(self._q)
-                    self._q.clear()
-                    self._q_blocks = self._q_samples = self._q_ctl = 0
-                    self._cv.notify_all()
-                    closing = self._closing
+                items, closing = self._take_all()
                 last = time.monotonic()
                 if items:
                     self._process(items)
@@ -509,11 +406,6 @@ class Stream:
             self._done.set()
             with self._cv:
                 self._cv.notify_all()
-
-    def _count(self, **n: int) -> None:
-        with self._cv:
-            for k, v in n.items():
-                self._n[k] += v
 
     def _process(self, items: list[tuple[str, Any]]) -> None:
         render = self._render

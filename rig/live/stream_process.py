@@ -159,40 +159,58 @@ class StreamProcess:
         if self._stats is not None:
             return self._stats
         self._closed = True
-        got: dict[str, Any] = {}
-        if self._proc is not None:
-            from drivers.core.children import stop_process
+        got = self._stop_child(timeout) if self._proc is not None else {}
+        self._stats = self._merged_stats(got)
+        if self._stats.dropped_blocks or self._stats.errors:
+            log.warning(
+                "rerun stream: %d blocks (%d samples) dropped, %d errors",
+                self._stats.dropped_blocks,
+                self._stats.dropped_samples,
+                self._stats.errors,
+            )
+        return self._stats
 
-            wait = CLOSE_TIMEOUT_S if timeout is None else float(timeout)
-            t_end = time.monotonic() + wait
-            if self._proc.is_alive():
+    def _stop_child(self, timeout: float | None) -> dict[str, Any]:
+        """Ask the child to close, wait for its last word (at most `timeout`, default
+        CLOSE_TIMEOUT_S), then stop it, said in `notes` if it had to be ended or had ended
+        early. Returns its last word (its stats' fields), {} if none came."""
+        from drivers.core.children import stop_process
+
+        assert self._proc is not None
+        wait = CLOSE_TIMEOUT_S if timeout is None else float(timeout)
+        t_end = time.monotonic() + wait
+        if self._proc.is_alive():
+            try:
+                self._q.put(("close",), timeout=min(wait, 2.0))
+            except Exception:  # noqa: BLE001 - a full queue of a hung child: give up on it
+                self.notes.append("rerun stream process did not take the close request")
+        got = self._final if self._final is not None else self._last_word(t_end)
+        how = stop_process(self._proc, join_s=max(0.0, min(2.0, t_end - time.monotonic())))
+        if how in ("terminated", "killed"):
+            self.notes.append(f"rerun stream process did not finish closing in time; {how}")
+        elif self._proc.exitcode not in (0, None) and not got:
+            self.notes.append(f"rerun stream process ended early (exit code {self._proc.exitcode})")
+        return got
+
+    def _last_word(self, t_end: float) -> dict[str, Any]:
+        """The child's answer to the close request, waited for until `t_end` (monotonic) or
+        the child's end; {} if none came (a set-up answer on the way is skipped)."""
+        assert self._proc is not None
+        while True:
+            left = t_end - time.monotonic()
+            if self._reply.poll(max(0.0, min(0.2, left))):
                 try:
-                    self._q.put(("close",), timeout=min(wait, 2.0))
-                except Exception:  # noqa: BLE001 - a full queue of a hung child: give up on it
-                    self.notes.append("rerun stream process did not take the close request")
-            if self._final is not None:
-                got = self._final
-            else:
-                while True:
-                    left = t_end - time.monotonic()
-                    if self._reply.poll(max(0.0, min(0.2, left))):
-                        try:
-                            got = self._reply.recv()
-                        except EOFError:  # the child is gone
-                            got = {}
-                            break
-                        if not got.get("ready"):  # (the set-up's answer, if not waited for)
-                            break
-                        got = {}
-                    elif left <= 0 or not self._proc.is_alive():
-                        break
-            how = stop_process(self._proc, join_s=max(0.0, min(2.0, t_end - time.monotonic())))
-            if how in ("terminated", "killed"):
-                self.notes.append(f"rerun stream process did not finish closing in time; {how}")
-            elif self._proc.exitcode not in (0, None) and not got:
-                self.notes.append(
-                    f"rerun stream process ended early (exit code {self._proc.exitcode})"
-                )
+                    got = self._reply.recv()
+                except EOFError:  # the child is gone
+                    return {}
+                if not got.get("ready"):  # (the set-up's answer, if not waited for)
+                    return got
+            elif left <= 0 or not self._proc.is_alive():
+                return {}
+
+    def _merged_stats(self, got: dict[str, Any]) -> StreamStats:
+        """The stream's stats: the child's last word over a record of zeros, with what this
+        side dropped (a full queue) and its notes added."""
         base = StreamStats(
             sink=self.sink,
             target="",
@@ -211,7 +229,7 @@ class StreamProcess:
             failed=self._proc is not None and self.sink != "off" and not got,
         )
         base = replace(base, **got)
-        self._stats = replace(
+        return replace(
             base,
             queued_blocks=base.queued_blocks + self._dropped["blocks"],
             dropped_blocks=base.dropped_blocks + self._dropped["blocks"],
@@ -219,14 +237,6 @@ class StreamProcess:
             dropped_events=base.dropped_events + self._dropped["events"],
             notes=tuple(base.notes) + tuple(self.notes),
         )
-        if self._stats.dropped_blocks or self._stats.errors:
-            log.warning(
-                "rerun stream: %d blocks (%d samples) dropped, %d errors",
-                self._stats.dropped_blocks,
-                self._stats.dropped_samples,
-                self._stats.errors,
-            )
-        return self._stats
 
     def __enter__(self) -> "StreamProcess":
         return self
