@@ -22,7 +22,6 @@ if TYPE_CHECKING:
 #: summary columns tried, in order, for the measured and the model mean flow (SI, m^3/s)
 MEASURED_FLOW_COLUMNS = ("flow_mean_m3_s", "flow_mean", "q_mean")
 _MODEL_FLOW_RE = re.compile(r"^(model_flow|flow_model)(_mean)?(_m3_s)?$")
-M3S_TO_LPM = 6e4
 
 
 def sweep_axis(steps: list[Any]) -> str | None:
@@ -111,6 +110,8 @@ def _step_blocks(s: Any, index: int, have: dict[str, Any]) -> dict[str, list[Any
 def _log_sweep_curve(stream: Any, steps: Any, summary: Any, axis: str | None) -> int:
     """The sweep curve (measured and modelled flow against the swept setpoint, `axis` or the
     steps' own), from the summary, into `stream`; the number of points logged."""
+    from model.units import M3S_TO_LPM
+
     axis = axis or sweep_axis(steps)
     meas, model = flow_columns(summary)
     if not (axis and meas):

@@ -5,6 +5,8 @@ blueprint sent at start). docs/rerun.md shows the tree. No rerun call here but t
 
 from __future__ import annotations
 
+from drivers.channels import CHANNEL_UNITS, GROUP
+
 from typing import Any, Mapping
 
 from rig.live.stream_sink import kind_of
@@ -32,32 +34,9 @@ _UNITS: dict[str, tuple[str, str, float, float]] = {
     "K": ("temperature", "K", 1.0, 1.0),
 }
 # the rig's own channel names (drivers/bench/rig.py) and their groups, whatever units they come in
-_NAME_GROUP = {
-    "p_ch": "pressure",
-    "p_h": "pressure",
-    "p_l": "pressure",
-    "p_acc": "pressure",
-    "x_L": "position",
-    "v_L": "velocity",
-    "i_coil": "coil",
-    "u_coil": "coil",
-    "flow": "flow",
-    "q": "flow",
-    "volume": "volume",
-}
+_NAME_GROUP = {**GROUP, "q": "flow"}  # (drivers/channels.py; "q": a flow by its symbol)
 #: the channels of the built-in rig (drivers/bench/rig.py), used for the blueprint when none are given
-RIG_CHANNELS = {
-    "p_ch": "Pa",
-    "p_h": "Pa",
-    "p_l": "Pa",
-    "p_acc": "Pa",
-    "x_L": "m",
-    "v_L": "m/s",
-    "i_coil": "A",
-    "u_coil": "V",
-    "flow": "m^3/s",
-    "volume": "m^3",
-}
+RIG_CHANNELS = dict(CHANNEL_UNITS)
 _GROUP_ORDER = (
     "pressure",
     "flow",

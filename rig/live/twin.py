@@ -22,6 +22,9 @@ in its own process.
 
 from __future__ import annotations
 
+from drivers.channels import MODEL_SIGNAL
+from drivers.channels import RELATIVE as _RELATIVE
+
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -49,17 +52,8 @@ __all__ = [
 ]
 
 # measured channel -> model signal
-CHANNEL_MAP = {
-    "p_ch": "p_ch",
-    "p_h": "p_h",
-    "p_l": "p_l",
-    "p_acc": "p_acc",
-    "x_L": "x_L",
-    "v_L": "v_L",
-    "i_coil": "i",
-    "flow": "flow",
-}
-RELATIVE = {"x_L"}  # compared as displacement from the start of the step's drive
+CHANNEL_MAP = MODEL_SIGNAL  # measured channel -> model signal (the one table: drivers/channels.py)
+RELATIVE = set(_RELATIVE)  # compared as displacement from the start of the step's drive
 X_REF_GUARD_S = 2e-3  # x_L is referenced and compared from this long after the drive on
 
 
