@@ -54,32 +54,36 @@ def _devices(rig_file, as_json):
     with rig:
         try:
             st = rig.status()
+            st["describe"] = {n: [r._asdict() for r in rows] for n, rows in rig.describe().items()}
         except InstrumentError as e:
             raise click.ClickException(f"reading the instruments failed: {e}") from None
         st["rig"] = {"name": rig.config.name, "file": str(rig.rig_path), "simulated": rig.simulated}
         if as_json:
             click.echo(json.dumps(st, default=float))
             return
-        g, a, f, c = st["generator"], st["amplifier"], st["flowmeter"], st["can"]
         click.echo(
             f"rig: {rig.config.name} ({'simulated' if rig.simulated else 'hardware'}; {rig.rig_path})"
         )
-        click.echo(f"signal generator  {g['identity']}")
-        click.echo(
-            f"    output {'ON' if g['output_on'] else 'off'}, {g['function']} "
-            f"{g['frequency_hz']:g} Hz, {g['vpp_v']:g} Vpp, offset {g['offset_v']:g} V"
-        )
-        click.echo(f"power amplifier   {a['identity']}")
-        click.echo(
-            f"    output {'ON' if a['enabled'] else 'off'}, input {a['input'] or 'none'}, gain "
-            f"{a['gain']:g} (rig file), faults: {', '.join(a['faults']) or 'none'}, heat sink "
-            f"{a['temperature_c']:g} °C; coil current {a['current_a']:.4f} A, voltage "
-            f"{a['voltage_v']:.3f} V (monitor outputs, CAN)"
-        )
-        click.echo(f"flow meter        {f['identity']}")
-        click.echo(f"    flow {f['flow_lpm']:.4f} L/min, totaliser {f['total_l']:.4f} L")
+        _print_instruments(rig)
+        c = st["can"]
         click.echo(f"CAN bus           load {c['bus_load']:.1%} at {c['sync_hz']:g} Hz SYNC")
-        units = rig.channels
-        for nid, n in c["nodes"].items():
-            vals = ", ".join(f"{ch} {v:.6g} {units.get(ch, '')}" for ch, v in n["readings"].items())
-            click.echo(f"    node {nid}: {vals}")
+
+
+def _row_text(value: object, units: str) -> str:
+    if isinstance(value, bool):
+        return "ON" if value else "off"
+    text = f"{value:.6g}" if isinstance(value, float) else str(value)
+    return f"{text} {units}".rstrip()
+
+
+def _print_instruments(rig) -> None:
+    """One line per instrument (its name and identity), then its rows: a loop over the rig's
+    instruments, each as its Instrument.describe() gives it (name, value, units)."""
+    idents = rig.identities()
+    for name, inst in rig.instruments().items():
+        ident = idents.get(name) or next(
+            (f"{k.split(' (')[0]}: {v}" for k, v in idents.items() if k.endswith(f"({name})")), ""
+        )
+        click.echo(f"{name:<17s} {ident}")
+        rows = ", ".join(f"{r.name} {_row_text(r.value, r.units)}" for r in inst.describe())
+        click.echo(f"    {rows}")

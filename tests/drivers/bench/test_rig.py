@@ -229,10 +229,32 @@ def test_rig_devices_cli():
     assert d["rig"]["simulated"] and d["can"]["bus_load"] < 0.8
     assert "33511B" in d["generator"]["identity"]
     assert set(d["can"]["nodes"]) == {"0x11", "0x12", "0x13", "0x14", "0x20", "0x30"}
+    # every instrument's Instrument.describe() rows, with units where the value has one
+    assert set(d["describe"]) == {
+        "generator",
+        "amplifier",
+        "flowmeter",
+        "p_ch",
+        "p_h",
+        "p_l",
+        "p_acc",
+        "x_L",
+        "i_coil",
+    }
+    assert {
+        "name": "frequency_hz",
+        "value": d["describe"]["generator"][2]["value"],
+        "units": "Hz",
+    } in d["describe"]["generator"]
     r = subprocess.run(
         [sys.executable, "-m", "rig", "devices"], capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 0 and "CAN bus" in r.stdout and "Pa" in r.stdout
+    # the text is a loop over the instruments: a line naming each, then its rows
+    lines = r.stdout.splitlines()
+    for name in d["describe"]:
+        k = next(i for i, line in enumerate(lines) if line.split()[:1] == [name])
+        assert lines[k + 1].startswith("    ") and d["describe"][name][0]["name"] in lines[k + 1]
 
 
 def test_rig_devices_bad_rig_file(tmp_path):
