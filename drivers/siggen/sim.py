@@ -117,6 +117,7 @@ LOAD_DEFAULT_OHM = 50.0  # [C] §1
 INF_REPLY = 9.9e37  # what the instrument answers for INF [C]
 SOURCE_OHM = 50.0  # fixed output impedance [C]
 QUEUE_DEPTH = 20
+RECEIVED_KEEP = 10_000  # command lines kept in `received`
 DEFAULT_INPUT_OHM = 100e3  # HUBERT A1230 high-impedance input (§2)
 
 _FUNCTIONS = {
@@ -271,7 +272,8 @@ class SimSignalGenerator(FaultInjection[bytes]):
         self._init_fault_injection()  # drop_replies, delay_next_reply, garbage_reply
         self._port: Any = None
         self._lock = threading.RLock()
-        self.received: list[str] = []  # every command line, for tests
+        # the last command lines, for tests (every line grew a run of hours by ~80 kB a minute)
+        self.received: deque[str] = deque(maxlen=RECEIVED_KEEP)
         self._tree: list[tuple[list[_Node], Handler]] = [
             (_compile("?SOURce#:FUNCtion"), self._h_function),
             (_compile("?SOURce#:FREQuency:?CW"), self._h_frequency),

@@ -13,8 +13,8 @@ The runner calls these hooks; none of them blocks on the twin or the viewer:
 Residual windows: during the measure phase every `window_cycles` whole pump cycles, each
 channel's residual mean, amplitude (half the peak-to-peak) and RMS are computed; pressure and
 coil-current RMS are checked against the protocol's bands (`residuals.warn`, `residuals.abort`),
-and the step's flow error at its end. The windows are kept in `live.windows` (the runner stores
-them in the session).
+and the step's flow error at its end. The windows are kept in `live.windows` until the runner has
+stored them in the session (`forget_windows`: a run of hours keeps only its open steps').
 """
 
 from __future__ import annotations
@@ -276,6 +276,10 @@ class Live:
                         f"residual RMS of the coil current {rms:.4f} A exceeds the {level} "
                         f"band {band.coil_current_rms_a:g} A",
                     )
+
+    def forget_windows(self, upto_step: int) -> None:
+        """The windows of the steps up to `upto_step` are stored: not kept any more."""
+        self.windows = [r for r in self.windows if r["step"] > upto_step]
 
     def _event(self, level, t, channel, value, limit, message) -> None:
         self.events.append(

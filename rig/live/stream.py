@@ -33,6 +33,7 @@ import os
 import threading
 import time
 import weakref
+from datetime import timedelta
 from collections.abc import Callable
 from typing import Any, Iterable, Mapping
 
@@ -88,6 +89,9 @@ __all__ = [
 
 log = logging.getLogger("rig.live.stream")
 
+LIVE_BATCH_S = 0.25  # batch_interval_s to a viewer (spawn, connect, serve)
+SAVE_BATCH_S = 2.0  # ... and to an .rrd file (fewer chunks: a bounded footer growth; see Stream)
+
 _LIVE: "weakref.WeakSet[Stream]" = weakref.WeakSet()
 _ATEXIT = False
 
@@ -119,9 +123,13 @@ class Stream(StreamQueue):
     max_queue_events : step/event/sweep items queued at most (only a stuck worker reaches it;
         then the oldest are dropped and counted).
     batch_interval_s : the worker sends at most this often (per entity, one send_columns call
-        per interval), so the rerun per-call cost stays small. 0.25 s: in a real-time
-        sweep_200Hz the stream thread took 0.10 of a core at 0.1 s, 0.06 at 0.25 s and 0.04 at
-        0.5 s of the acquisition process's one GIL; the viewer lags by about this much.
+        per interval), so the rerun per-call cost stays small. Default 0.25 s to a viewer
+        (LIVE_BATCH_S: in a real-time sweep_200Hz the stream thread took 0.10 of a core at 0.1 s,
+        0.06 at 0.25 s and 0.04 at 0.5 s of the acquisition process's one GIL; the viewer lags by
+        about this much), SAVE_BATCH_S to an .rrd file: every send_columns call is a chunk, and
+        rerun's file encoder keeps a row per chunk in memory for the file's footer until the
+        file is closed, so a saved stream's memory grows with its chunks (~1 kB each; at 0.25 s
+        the stream's process grew ~8 MB a minute in a real-time sweep_200Hz).
     max_call_samples : a batch larger than this is sent in several send_columns calls (each
         call holds the GIL for about its length: ~2 ms per 10k samples).
     close_timeout_s : close() waits at most this long for the worker (a hung viewer cannot hold
@@ -143,7 +151,7 @@ class Stream(StreamQueue):
         max_queue_blocks: int = 4096,
         max_queue_samples: int = 2_000_000,
         on_full: str = "drop_oldest",
-        batch_interval_s: float = 0.25,
+        batch_interval_s: float | None = None,
         close_timeout_s: float = 10.0,
         server_memory_limit: str = "1GiB",
         max_call_samples: int = 10_000,
@@ -162,6 +170,8 @@ class Stream(StreamQueue):
         self.recording_name = recording_name
         self.application_id = application_id
         self.sweep = sweep
+        if batch_interval_s is None:
+            batch_interval_s = SAVE_BATCH_S if self.sink == "save" else LIVE_BATCH_S
         self.batch_interval_s = float(batch_interval_s)
         self.max_call_samples = max(1, int(max_call_samples))
         self.close_timeout_s = float(close_timeout_s)
@@ -328,7 +338,10 @@ class Stream(StreamQueue):
     def _setup(self) -> bool:
         rr = self.rr
         try:
-            rec = rr.RecordingStream(self.application_id)
+            batcher = None
+            if self.sink == "save":  # its rows (steps, setpoints, events) in chunks as few
+                batcher = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=SAVE_BATCH_S))
+            rec = rr.RecordingStream(self.application_id, batcher_config=batcher)
             self.rec = rec
             if self.sink == "save":
                 from rig.session.outfiles import library_file

@@ -79,6 +79,9 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
 #: a started twin that says nothing for this long is taken as hung (it reports every 0.1 s; at
 #: nice 10 on a loaded 2-core machine it may be starved for a while, hence the margin)
 SILENT_S = 10.0
+#: the steps whose results are kept (the runner takes a step's result as the step closes, at most
+#: a few steps later; all of them grew the rig process by ~5 kB a step in a run of hours)
+KEEP_RESULTS = 64
 
 
 class TwinProcess:
@@ -168,6 +171,8 @@ class TwinProcess:
                 self.max_lag_s = max(self.max_lag_s, self.lag_s)
             elif kind == "result":
                 self.results[i] = x
+                while len(self.results) > KEEP_RESULTS:  # a run of hours: only the last steps'
+                    del self.results[next(iter(self.results))]
             elif kind == "error":
                 self.errors.append(f"step {i}: {x}")
             elif kind == "ready":

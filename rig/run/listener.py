@@ -65,6 +65,8 @@ class RunListener(Protocol):
     @property
     def windows(self) -> Sequence[Mapping[str, float]]: ...
 
+    def forget_windows(self, upto_step: int) -> None: ...
+
     def attach(self, rig_channels: dict[str, str]) -> None: ...
     def on_session(self, h5_path: Path) -> None: ...
     def wait_stream(self, timeout_s: float = 5.0, stop: Callable[[], object] = ...) -> bool: ...
@@ -189,6 +191,7 @@ class ListenerLink:
         rows = [r for r in self.listener.windows if r["step"] == i]
         if rows:
             session.event("residual_windows", _json(rows), t_s=rows[-1]["t1_s"], step=i)
+        self.listener.forget_windows(i)  # written: steps close in order (a run of hours)
 
     def results(self, session: SessionWriter, step: Step, wait_s: float) -> dict[str, float]:
         r, out = self.listener.step_result(step, wait_s)

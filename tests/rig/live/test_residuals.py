@@ -175,3 +175,25 @@ def test_residual_windows_stay_inside_the_measure_phase():
     t = np.arange(1.0, 1.2, 1e-3)
     live._consume([("residual", 0, Block("p_h", t, np.ones_like(t), np.ones(t.shape, bool), "Pa"))])
     assert len(live.windows) == 9
+
+
+def test_windows_of_stored_steps_are_not_kept():
+    """A run of hours: the windows the runner has stored (forget_windows, after each step) are
+    dropped, so Live keeps only its open steps' windows however many steps ran."""
+    from drivers.core.blocks import Block
+    from rig.run import protocol as P
+    from rig.live.residuals import Live
+
+    plan = P.parse(PROTOCOL.format(residuals=""), "live.yaml")
+    live = Live(plan, {"p_h": "Pa"}, params=None, twin=False)
+    step = plan.steps[0]
+    for i in range(300):
+        t0 = float(i)
+        live.begin_step(step, {"frequency_hz": 225.0, "vpp_v": 6.0, "offset_v": 3.0}, t0)
+        live.begin_measure(step, t0 + 0.3, t0 + 0.7)
+        t = np.arange(t0 + 0.3, t0 + 0.75, 1e-3)
+        b = Block("p_h", t, np.ones_like(t), np.ones(t.shape, bool), "Pa")
+        live._consume([("residual", step.index, b)])
+        assert len(live.windows) == 9  # this step's (the earlier ones were stored)
+        live.forget_windows(step.index)
+    assert live.windows == []

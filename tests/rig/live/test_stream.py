@@ -517,3 +517,22 @@ def test_the_stream_s_flow_unit_is_the_model_s():
     from rig.live import stream_layout
 
     assert stream_layout.M3S_TO_LPM == M3S_TO_LPM
+
+
+def test_saved_stream_sends_few_chunks(tmp_path):
+    """Every send_columns call is a chunk, and rerun's file encoder keeps a row per chunk (the
+    .rrd footer's index) in memory until the file closes: a saved stream batches for
+    SAVE_BATCH_S (a bounded memory growth in a run of hours), a viewer's for LIVE_BATCH_S."""
+    assert R.SAVE_BATCH_S >= 1.0 > R.LIVE_BATCH_S
+    s = R.Stream("save", path=tmp_path / "few.rrd")
+    try:
+        assert s.batch_interval_s == R.SAVE_BATCH_S
+        t = np.arange(0.0, 4.0, 1e-3)
+        for a in range(0, t.size, 100):  # 40 blocks of 0.1 s, given 0.1 s apart
+            z = slice(a, a + 100)
+            s.log_blocks("measured", [Block("p_h", t[z], t[z], np.ones(100, bool), "Pa")])
+            time.sleep(0.1)
+    finally:
+        st = s.close()
+    assert st.sent_samples == t.size and st.send_calls <= 4  # (40 at 0.1 s)
+    assert R.Stream("off", batch_interval_s=0.5).batch_interval_s == 0.5

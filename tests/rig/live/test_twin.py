@@ -137,3 +137,20 @@ def test_twin_process_keeps_up_and_reports_lag():
     assert twin.max_lag_s < 1.0
     assert not twin.errors
     assert any(k == "residual" and b.channel == "p_h" for k, _, b in out)
+
+
+def test_twin_results_kept_for_the_last_steps_only():
+    """A run of hours: the twin's per-step results are kept for the last KEEP_RESULTS steps
+    (the runner takes each as its step closes), not for every step of the run."""
+    import queue
+
+    from rig.live.twin_process import KEEP_RESULTS
+
+    twin = object.__new__(TwinProcess)  # its link only: no process
+    twin._out, twin.results, twin.errors = queue.Queue(), {}, []
+    twin.lag_s = twin.max_lag_s = 0.0
+    for i in range(5 * KEEP_RESULTS):
+        twin._out.put(("result", i, {"flow_lpm_model": 0.5}))
+        twin.poll()
+        assert i in twin.results
+    assert sorted(twin.results) == list(range(4 * KEEP_RESULTS, 5 * KEEP_RESULTS))
