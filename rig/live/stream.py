@@ -91,6 +91,9 @@ log = logging.getLogger("rig.live.stream")
 
 LIVE_BATCH_S = 0.25  # batch_interval_s to a viewer (spawn, connect, serve)
 SAVE_BATCH_S = 2.0  # ... and to an .rrd file (fewer chunks: a bounded footer growth; see Stream)
+#: max_queue_blocks (a real-time sweep_200Hz queues ~1500 blocks a second): to a viewer, and to a
+#: file (2 s of batching: a soak dropped 3983 blocks at 4096 on a loaded machine)
+LIVE_QUEUE_BLOCKS, SAVE_QUEUE_BLOCKS = 4096, 16384
 
 _LIVE: "weakref.WeakSet[Stream]" = weakref.WeakSet()
 _ATEXIT = False
@@ -117,7 +120,8 @@ class Stream(StreamQueue):
     url : for "connect", e.g. rerun+http://127.0.0.1:9876/proxy (default that).
     bind, port : for "serve" (and the viewer's port for "spawn"); port 0 picks a free port.
     channels : {channel: SI units} used to lay out the blueprint (default: the rig's channels).
-    max_queue_blocks, max_queue_samples : the queue's bounds; beyond them the oldest data blocks
+    max_queue_blocks, max_queue_samples : the queue's bounds (blocks: LIVE_QUEUE_BLOCKS, or
+        SAVE_QUEUE_BLOCKS to a file, by default); beyond them the oldest data blocks
         are dropped (counted) -- or, with on_full="wait" (used by `rig replay`, never by a test),
         the caller waits for room.
     max_queue_events : step/event/sweep items queued at most (only a stuck worker reaches it;
@@ -148,7 +152,7 @@ class Stream(StreamQueue):
         recording_name: str | None = None,
         application_id: str = APPLICATION_ID,
         sweep: bool = True,
-        max_queue_blocks: int = 4096,
+        max_queue_blocks: int | None = None,
         max_queue_samples: int = 2_000_000,
         on_full: str = "drop_oldest",
         batch_interval_s: float | None = None,
@@ -170,14 +174,15 @@ class Stream(StreamQueue):
         self.recording_name = recording_name
         self.application_id = application_id
         self.sweep = sweep
+        save = self.sink == "save"
         if batch_interval_s is None:
-            batch_interval_s = SAVE_BATCH_S if self.sink == "save" else LIVE_BATCH_S
+            batch_interval_s = SAVE_BATCH_S if save else LIVE_BATCH_S
         self.batch_interval_s = float(batch_interval_s)
         self.max_call_samples = max(1, int(max_call_samples))
         self.close_timeout_s = float(close_timeout_s)
         self.server_memory_limit = server_memory_limit
         super().__init__(
-            max_queue_blocks=max_queue_blocks,
+            max_queue_blocks=max_queue_blocks or (SAVE_QUEUE_BLOCKS if save else LIVE_QUEUE_BLOCKS),
             max_queue_samples=max_queue_samples,
             on_full=on_full,
             max_queue_events=max_queue_events,

@@ -527,6 +527,7 @@ def test_saved_stream_sends_few_chunks(tmp_path):
     s = R.Stream("save", path=tmp_path / "few.rrd")
     try:
         assert s.batch_interval_s == R.SAVE_BATCH_S
+        assert s.max_queue_blocks == R.SAVE_QUEUE_BLOCKS  # (room for the longer batches)
         t = np.arange(0.0, 4.0, 1e-3)
         for a in range(0, t.size, 100):  # 40 blocks of 0.1 s, given 0.1 s apart
             z = slice(a, a + 100)
@@ -535,4 +536,5 @@ def test_saved_stream_sends_few_chunks(tmp_path):
     finally:
         st = s.close()
     assert st.sent_samples == t.size and st.send_calls <= 4  # (40 at 0.1 s)
-    assert R.Stream("off", batch_interval_s=0.5).batch_interval_s == 0.5
+    off = R.Stream("off", batch_interval_s=0.5)
+    assert off.batch_interval_s == 0.5 and off.max_queue_blocks == R.LIVE_QUEUE_BLOCKS
