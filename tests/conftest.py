@@ -73,6 +73,7 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         "rig/run/test_runner.py::test_prompts_on_the_simulated_rig_set_the_plant",
         "rig/run/test_runner.py::test_a_ramp_longer_than_its_settle_delays_the_measurement",  # 10 s
         "rig/run/test_shipped_sweeps.py::test_bias_sweep_follows_the_model_and_peaks_at_2_25_to_2_5_V",
+        "rig/run/test_settle.py::test_auto_on_the_simulated_rig_settles_between_its_bounds_with_the_fixed_settles_flow",
         "rig/run/test_shipped_sweeps.py::test_accumulator_sweep_follows_the_model_and_falls_with_the_pre_charge",
         "rig/session/test_store.py::test_kill_9_leaves_a_readable_file",
         "rig/session/test_store.py::test_kill_9_while_creating_leaves_no_broken_session",

@@ -72,6 +72,23 @@ def format_steps(plan: "P.Plan") -> str:
     return "\n".join(lines)
 
 
+def settle_bounds(plan: "P.Plan") -> list[str]:
+    """`settle: auto`'s bounds, one line per distinct (tolerance, min, max) with its steps."""
+    groups: dict[tuple[float, float, float], list[int]] = {}
+    for st in plan.steps:
+        a = st.settle_auto
+        if a is not None:
+            groups.setdefault((a.tolerance_pct, a.min_s, a.max_s), []).append(st.index)
+    lines = []
+    for (tol, lo, hi), idx in groups.items():
+        lines.append(
+            f"settle: auto on {len(idx)} step(s) ({idx[0]}..{idx[-1]}): until the flow drifts "
+            f"< {tol:g} % cycle to cycle, between settle_min_s {lo:.4g} s and settle_max_s "
+            f"{hi:.4g} s (the duration counts settle_max_s)"
+        )
+    return lines
+
+
 @click.command("check")
 @click.argument("protocol_file", metavar="PROTOCOL.yaml")
 @click.option(
@@ -115,6 +132,8 @@ def check(protocol_file: str, rig_file: str | None, allow_long: bool, quiet: boo
         click.echo(line)
     click.echo("")
     click.echo(f"{len(plan)} steps, {plan.prompt_count} operator prompts")
+    for line in settle_bounds(plan):
+        click.echo(line)
     click.echo(
         f"estimated duration {_dur(plan.total_s)} (settle {_dur(plan.settle_s)}, of which "
         f"drive ramps {_dur(plan.ramp_s)}; measure {_dur(plan.measure_s)}; waiting for the "

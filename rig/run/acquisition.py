@@ -96,6 +96,11 @@ def _join(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     )
 
 
+def _cut(b: Block, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    sel = (b.t_s >= t0) & (b.t_s < t1)
+    return b.t_s[sel], b.value[sel], b.valid[sel]
+
+
 class SessionBuffer:
     """Blocks not yet written: measured ones per channel (their step is decided when written,
     by the split at its end of measurement), model and residual ones per (step, kind, channel)
@@ -195,6 +200,23 @@ class Acquisition:
         self.window = None
         for c in self.channels.values():
             c.win = []
+
+    def narrow(self, t0: float, t1: float) -> None:
+        """The window becomes [t0, t1): what it holds outside is dropped (a settle: auto
+        watches x_L from the ramp's end, then measures from where it was steady)."""
+        self.window = (t0, t1)
+        for c in self.channels.values():
+            w = [Block(b.channel, *_cut(b, t0, t1), b.units) for b in c.win]
+            c.win = [b for b in w if len(b.t_s)]
+
+    def samples(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """One channel's valid samples in the window: (t, value)."""
+        c = self.channels.get(name)
+        if c is None or not c.win:
+            return np.empty(0), np.empty(0)
+        t, v, ok = _join(c.win)
+        sel = ok.astype(bool) & np.isfinite(v)
+        return t[sel], v[sel]
 
     def window_data(self) -> dict[str, Window]:
         """The measure window's samples: channel -> (t, value, valid)."""

@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 
-from rig.run.plan import Plan, Prompt, Setpoints, Step, StepOrigin
+from rig.run.plan import Plan, Prompt, SettleAuto, Setpoints, Step, StepOrigin
 from rig.run.schema import (
     AXES,
     MAX_PLAN_S,
@@ -37,6 +37,47 @@ class _Ctx:
     durations: dict[str, tuple[float, tuple]] = field(default_factory=dict)
 
 
+#: a step's timing keys, as the nearest place sets them (`settle`: 1.0 for auto, 0.0 fixed)
+DURATIONS = (
+    "settle_s",
+    "measure_s",
+    "ramp_s",
+    "settle",
+    "settle_tolerance_pct",
+    "settle_min_s",
+    "settle_max_s",
+)
+
+
+def _num(v: object) -> float:
+    return float(v == "auto") if isinstance(v, str) else float(v)  # type: ignore[arg-type]
+
+
+def _settle(
+    durs: dict[str, tuple[float, tuple]], ramp: float, f_hz: float
+) -> tuple[float, SettleAuto | None, Problem | None]:
+    """A step's settle_s and its `settle: auto` bounds (None: fixed); a problem if the bounds
+    in force contradict each other. settle_max_s defaults to settle_s, settle_min_s to the ramp
+    + 4 pump cycles (at most settle_max_s)."""
+    settle = durs["settle_s"][0]
+    if durs["settle"][0] < 0.5:
+        return settle, None, None
+    hi, hi_loc = durs.get("settle_max_s", durs["settle_s"])
+    cycles = 4.0 / f_hz if f_hz > 0 else 0.0
+    lo, lo_loc = durs.get("settle_min_s", (min(ramp + cycles, hi), ()))
+    tol = durs["settle_tolerance_pct"][0]
+    problem = None
+    if lo > hi:
+        loc = lo_loc if len(lo_loc) >= len(hi_loc) else hi_loc
+        problem = (
+            _field(loc),
+            loc,
+            f"settle_min_s = {_g(lo)} s ({_field(lo_loc)}) is above settle_max_s = {_g(hi)} s "
+            f"({_field(hi_loc)}): settle_min_s must be between 0 and {_g(hi)} s",
+        )
+    return hi, SettleAuto(tol, max(lo, ramp), hi), problem
+
+
 def _walk(sweep: Sweep, loc: tuple, ctx: _Ctx):
     vals = dict(ctx.values)
     durs = dict(ctx.durations)
@@ -45,10 +86,10 @@ def _walk(sweep: Sweep, loc: tuple, ctx: _Ctx):
             v = getattr(sweep.fixed, ax)
             if v is not None:
                 vals[ax] = (float(v), loc + ("fixed", ax))
-    for d in ("settle_s", "measure_s", "ramp_s"):
+    for d in DURATIONS:
         v = getattr(sweep, d)
         if v is not None:
-            durs[d] = (float(v), loc + (d,))
+            durs[d] = (_num(v), loc + (d,))
     values = sweep.value_list()
     for _rep in range(sweep.repeats):
         for i, x in enumerate(values):
@@ -68,8 +109,10 @@ def _points(protocol: Protocol):
         v = getattr(d, ax)
         if v is not None:
             base.values[ax] = (float(v), ("defaults", ax))
-    for dname in ("settle_s", "measure_s", "ramp_s"):
-        base.durations[dname] = (float(getattr(d, dname)), ("defaults", dname))
+    for dname in DURATIONS:
+        v = getattr(d, dname)
+        if v is not None:
+            base.durations[dname] = (_num(v), ("defaults", dname))
     for rep in range(protocol.repeats):
         for si, sw in enumerate(protocol.sweeps):
             for vals, durs, label in _walk(sw, ("sweeps", si), base):
@@ -225,6 +268,18 @@ def _prompts(prev: Setpoints | None, sp: Setpoints, p: _Point) -> tuple[Prompt, 
     return tuple(prompts)
 
 
+def _missing(idx: int, vals: dict[str, tuple[float, tuple]]) -> list[Problem]:
+    return [
+        (
+            f"defaults.{ax}",
+            ("defaults",),
+            f"step {idx} has no {ax}: give defaults.{ax}, a sweep's fixed.{ax} or sweep it",
+        )
+        for ax in ("frequency_hz", "vpp_v", "accumulator_mpa")
+        if ax not in vals
+    ]
+
+
 def _expand(protocol: Protocol) -> tuple[list[Step], list[StepOrigin], list[Problem]]:
     """-> steps, where their setpoints come from, problems [(field, loc, message)]"""
     steps: list[Step] = []
@@ -247,16 +302,9 @@ def _expand(protocol: Protocol) -> tuple[list[Step], list[StepOrigin], list[Prob
                 ("sweeps", ("sweeps",), f"the protocol expands to more than {MAX_STEPS} steps")
             )
             break
-        missing = [ax for ax in ("frequency_hz", "vpp_v", "accumulator_mpa") if ax not in vals]
+        missing = _missing(idx, vals)
         if missing:
-            problems += [
-                (
-                    f"defaults.{ax}",
-                    ("defaults",),
-                    f"step {idx} has no {ax}: give defaults.{ax}, a sweep's fixed.{ax} or sweep it",
-                )
-                for ax in missing
-            ]
+            problems += missing
             if len(problems) > 20:
                 break
             continue
@@ -268,11 +316,16 @@ def _expand(protocol: Protocol) -> tuple[list[Step], list[StepOrigin], list[Prob
             if len(problems) > 20:
                 break
         ramp = durs["ramp_s"][0] if (prev is None or sp.drive() != prev.drive()) else 0.0
+        settle_s, auto, bad = _settle(durs, ramp, p.f_hz)
+        if bad is not None and (bad[1], ()) not in seen_timing:
+            seen_timing.add((bad[1], ()))
+            problems.append(bad)
         steps.append(
             Step(
                 index=idx,
                 setpoints=sp,
-                settle_s=durs["settle_s"][0],
+                settle_s=settle_s,
+                settle_auto=auto,
                 measure_s=durs["measure_s"][0],
                 ramp_s=ramp,
                 prompts=_prompts(prev, sp, p),

@@ -17,6 +17,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
+import numpy as np
+
 from drivers.core.blocks import Block
 from rig.run.acquisition import SessionBuffer
 from rig.run.results import Trip
@@ -115,6 +117,7 @@ class ListenerLink:
         self.busy = False  # a forced wait for a step's result is under way
         self.deadline: float | None = None  # until when a closing step's result is waited for
         self._seen = 0  # events already acted on
+        self.model_x: tuple[int, list[Block]] = (-1, [])  # a step's model x_L (settle: auto)
         self._polled = 0.0  # wall time of the last poll
 
     def start(
@@ -146,7 +149,23 @@ class ListenerLink:
                 if i in self.ended:  # past its step's end: the next step's ramp
                     self.listener.late_blocks += 1
                     continue
+                if kind == "model" and b.channel == "x_L" and i == self.model_x[0]:
+                    self.model_x[1].append(b)
                 self.buffer.add_model(i, kind, b)
+
+    def watch_model_x(self, i: int) -> None:
+        """Keep step i's model x_L blocks from now on (for its settle: auto)."""
+        self.model_x = (i, [])
+
+    def model_x_samples(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The watched step's model x_L so far: (t, x); None: none yet."""
+        blocks = self.model_x[1]
+        if not blocks:
+            return None
+        t = np.concatenate([b.t_s for b in blocks])
+        x = np.concatenate([b.value for b in blocks])
+        ok = np.concatenate([b.valid for b in blocks]).astype(bool) & np.isfinite(x)
+        return t[ok], x[ok]
 
     def flush(self, session: SessionWriter | None, only_step: int | None = None) -> None:
         if session is None:

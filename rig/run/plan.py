@@ -49,6 +49,17 @@ class Prompt:
 
 
 @dataclass(frozen=True)
+class SettleAuto:
+    """`settle: auto`: the step leaves settling once the measured flow's cycle-to-cycle drift
+    (and the twin's, if one runs) is below tolerance_pct, not before min_s and at the latest at
+    max_s (both counted like settle_s, from the drive change; the step's settle_s is max_s)."""
+
+    tolerance_pct: float
+    min_s: float
+    max_s: float
+
+
+@dataclass(frozen=True)
 class Step:
     """One step of a plan: settle (settle_s, counted from the start of the drive change; the
     drive is ramped during its first ramp_s, only when the drive changes), then measure."""
@@ -62,6 +73,7 @@ class Step:
     sweep: int = 0  # which top-level sweep made it
     repeat: int = 0  # which protocol repeat
     label: str = ""
+    settle_auto: SettleAuto | None = None  # None: a fixed settle of settle_s
 
     # shortcuts
     @property
@@ -86,7 +98,8 @@ class Step:
 
     @property
     def duration_s(self) -> float:
-        """Planned rig time: settle + measure (the ramp is part of the settle)."""
+        """Planned rig time: settle + measure (the ramp is part of the settle; with settle: auto
+        the longest: settle_max_s)."""
         return self.settle_s + self.measure_s
 
     def as_dict(self) -> dict[str, Any]:
@@ -106,6 +119,16 @@ class Step:
             "sweep": self.sweep,
             "repeat": self.repeat,
             "label": self.label,
+            "settle": "auto" if self.settle_auto is not None else "fixed",
+            **(
+                {
+                    "settle_tolerance_pct": self.settle_auto.tolerance_pct,
+                    "settle_min_s": self.settle_auto.min_s,
+                    "settle_max_s": self.settle_auto.max_s,
+                }
+                if self.settle_auto is not None
+                else {}
+            ),
         }
 
     def describe(self) -> str:

@@ -10,6 +10,8 @@ Every step is checked against the protocol's limits before anything is run.
 Timing of a step: `settle_s` counts from the moment the drive starts to change (the set-point
 change); the drive ramp (`ramp_s`) runs during the first `ramp_s` of it, so `ramp_s` may not be
 longer than `settle_s`, and a step takes `settle_s + measure_s` (operator prompts aside).
+`settle: auto` (rig.run.settle) ends the settle once the flow is steady, between `settle_min_s`
+and `settle_max_s` (the step's `settle_s`, which the durations count).
 
 Bad input never gets further than this module: the YAML is read by the strict reader
 (model/yamlsafe.py: no anchors or aliases, nesting bounded, UTF-8 text only, every number finite),

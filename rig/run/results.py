@@ -62,6 +62,9 @@ RESULTS: dict[str, str] = {
     "invalid_samples": "1",  # of them, flagged invalid
     "measure_start_s": "s",  # the measure window on the rig clock (the last step's group
     "measure_end_s": "s",  #   stays open to the safe state: its t_end_s is later)
+    "settle_used_s": "s",  # the settle used: drive change .. measure start (rig.run.settle)
+    "settle_by_criterion": "1",  # settle: auto: 1 ended by the criterion, 0 by settle_max_s
+    "settle_twin": "1",  # settle: auto with a twin: 1 its flow steady too, 0 the measured alone
 }
 
 #: per-step results a listener's model (the live twin) adds to the session's summary table

@@ -75,6 +75,7 @@ from rig.run.results import (
 )
 from rig.run.run_ends import RunEnds
 from rig.run.safety import Monitor, classify, invalid_data, is_instrument_error
+from rig.run.settle import SettleUsed, watch_and_settle
 from rig.run.signals import StopSignals
 from rig.run.steps import StepBook
 from rig.run.terminal import Terminal
@@ -303,29 +304,23 @@ class Runner(RunEnds):
         if step.prompts:  # the previous step's line before the prompts
             self.book.finish_closing(force=True)
         t_change, t_ramp_end = self._change_drive(step)
-        t_m0 = max(t_change + step.settle_s, t_ramp_end)
+        if step.settle_auto is None:
+            t_m0 = max(t_change + step.settle_s, t_ramp_end)
+            self._begin_measure(step, t_m0, t_ramp_end)
+            self._mark("settle", i)
+            self._wait_clock(t_m0, step)  # settle
+            settled = SettleUsed(t_m0, t_m0 - t_change, None, None)
+        else:
+            self._begin_live(step, t_ramp_end)
+            self._mark("settle", i)
+            settled = self._settle_auto(step, t_change, t_ramp_end)
+            t_m0 = settled.t_m0
+            self._begin_measure(step, t_m0, None)
         t_m1 = t_m0 + step.measure_s
-        self.acq.window, self._t_end = (t_m0, t_m1), t_m1
-        s.begin_measure(i, t_s=t_m0)
-        if self.live is not None:
-            f, vpp, off = self.drive.setting
-            self.live.begin_step(
-                step,
-                {
-                    "frequency_hz": f,
-                    "vpp_v": vpp,
-                    "offset_v": off,
-                    "gain": float(self.rig.config.amplifier.gain),
-                },
-                t_ramp_end,
-            )
-            self.live.begin_measure(step, t_m0, t_m1)
-        self._mark("settle", i)
-        self._wait_clock(t_m0, step)  # settle
         self._mark("measure", i)
         self._wait_until(t_m1, step, slow=True)  # measure: every channel, the flow meter too
         self._mark("measured", i)
-        results = self._results(step)
+        results = {**self._results(step), **settled.results()}
         self._check_invalid(i, t_m0, t_m1)
         if self.live is not None:
             self.live.end_measure(step, t_m0, t_m1)
@@ -335,6 +330,33 @@ class Runner(RunEnds):
         self.results.append(results)
         self._step_measured(step, results, t_m1, last)
         self.acq.window = None
+
+    def _begin_live(self, step: Step, t_ramp_end: float) -> None:
+        """The listener told what the rig applied (at the ramp's end)."""
+        if self.live is not None:
+            f, vpp, off = self.drive.setting
+            gain = float(self.rig.config.amplifier.gain)
+            d = {"frequency_hz": f, "vpp_v": vpp, "offset_v": off, "gain": gain}
+            self.live.begin_step(step, d, t_ramp_end)
+
+    def _begin_measure(self, step: Step, t_m0: float, t_ramp_end: float | None) -> None:
+        """The measure window [t_m0, t_m0 + measure_s) (t_ramp_end: the listener's step begins
+        too)."""
+        t_m1 = t_m0 + step.measure_s
+        self.acq.narrow(t_m0, t_m1)
+        self._t_end = t_m1
+        self._s().begin_measure(step.index, t_s=t_m0)
+        if t_ramp_end is not None:
+            self._begin_live(step, t_ramp_end)
+        if self.live is not None:
+            self.live.begin_measure(step, t_m0, t_m1)
+
+    def _settle_auto(self, step: Step, t_change: float, t_ramp_end: float) -> SettleUsed:
+        """settle: auto (rig.run.settle): x_L watched from the ramp's end until steady."""
+        wait = lambda T: self._wait_clock(T, step)  # noqa: E731
+        return watch_and_settle(
+            step, t_change, t_ramp_end, self.acq, self.link, self._now, wait, self._event(step)
+        )
 
     def _change_drive(self, step: Step) -> tuple[float, float]:
         """The prompts, the piston re-centred (simulated rig), the ramp; -> (the rig time the

@@ -92,6 +92,16 @@ Pos = Annotated[float, Field(gt=0)]
 Seconds = Annotated[float, Field(ge=0, le=MAX_DURATION_S)]
 PosSeconds = Annotated[float, Field(gt=0, le=MAX_DURATION_S)]
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+#: `settle: auto`'s tolerance on the measured flow's cycle-to-cycle drift, % (default 0.5)
+TolerancePct = Annotated[float, Field(gt=0, le=100)]
+SETTLE_TOLERANCE_PCT = 0.5
+
+
+def _settle_bounds(m: Any) -> Any:
+    lo, hi = m.settle_min_s, m.settle_max_s
+    if lo is not None and hi is not None and lo > hi:
+        raise ValueError(f"settle_min_s = {lo:g} s must not be above settle_max_s = {hi:g} s")
+    return m
 
 
 class Limits(_Strict):
@@ -151,6 +161,18 @@ class Defaults(_Strict):
     settle_s: Seconds
     measure_s: PosSeconds
     ramp_s: Seconds = 0.0
+    settle: Literal["fixed", "auto"] = Field(
+        default="fixed",
+        description="auto: leave settling once the measured flow is steady (settle_tolerance_pct), "
+        "between settle_min_s and settle_max_s",
+    )
+    settle_tolerance_pct: TolerancePct = SETTLE_TOLERANCE_PCT
+    settle_min_s: Seconds | None = Field(default=None, description="default: the ramp + 4 cycles")
+    settle_max_s: Seconds | None = Field(default=None, description="default: settle_s")
+
+    @model_validator(mode="after")
+    def _settle(self) -> "Defaults":
+        return typing.cast("Defaults", _settle_bounds(self))
 
 
 class Fixed(_Strict):
@@ -261,6 +283,10 @@ class Sweep(_Strict):
     settle_s: Seconds | None = None
     measure_s: PosSeconds | None = None
     ramp_s: Seconds | None = None
+    settle: Literal["fixed", "auto"] | None = None
+    settle_tolerance_pct: TolerancePct | None = None
+    settle_min_s: Seconds | None = None
+    settle_max_s: Seconds | None = None
     repeats: Annotated[int, Field(ge=1, le=1000)] = 1
     label: str | None = None
 
@@ -290,7 +316,7 @@ class Sweep(_Strict):
                 raise ValueError(f"fixed.{s.axis} is also the swept axis")
             axes.append(s.axis)
             s = s.inner
-        return self
+        return typing.cast("Sweep", _settle_bounds(self))
 
 
 Sweep.model_rebuild()
