@@ -256,10 +256,9 @@ def _run_inner(
     hold.append(live)
 
     # 4. connect
-    rig = connect(checked, mode, live, out_dir, debug)
+    rig = connect(checked, mode, live, out_dir, debug, hold)  # (it goes into hold at once)
     if rig is None:
         return EXIT_FAILED
-    hold.append(rig)
 
     # 5. run (the runner owns safety and cleanup, and closes the rig)
     outcome = _run_plan(stop, hold, checked, rig, live, out_dir, yes, debug)

@@ -116,10 +116,12 @@ def start_live(checked: RigPlan, twin: bool, rerun: str, rerun_url: str | None) 
 
 
 def connect(
-    checked: RigPlan, clock_mode: str, live: Live | None, out_dir: str, debug: bool
+    checked: RigPlan, clock_mode: str, live: Live | None, out_dir: str, debug: bool, hold: list
 ) -> Rig | None:
     """The connected rig, its identities printed; None if it did not connect (said on stderr,
-    recorded as a failed session, what was made stopped)."""
+    recorded as a failed session, what was made stopped). The rig goes into `hold` before
+    anything is printed: a Ctrl-C right after "connected" must find it to put it in its safe
+    state (appended after the line, a signal in between left it out: exit 130, no safe state)."""
     from drivers.core.errors import InstrumentError
     from drivers.bench.rig import Rig
     from drivers.bench.rigfile import RigFileError
@@ -144,6 +146,7 @@ def connect(
         if debug and not isinstance(e, InstrumentError):
             traceback.print_exc()
         return None
+    hold.append(rig)
     connect_s = time.monotonic() - t0
     click.echo(
         f"connected in {connect_s:.1f} s: "
