@@ -40,6 +40,14 @@ from drivers.core.instrument import Instrument, Row
 from typing import TYPE_CHECKING, Literal
 
 from drivers.bench.rigfile import CAN_CHANNELS, FLOW_CHANNELS, RigConfig, RigFileError, load_rig
+from drivers.bench.status import (
+    AmplifierStatus,
+    CanNodeStatus,
+    CanStatus,
+    FlowmeterStatus,
+    GeneratorStatus,
+    RigStatus,
+)
 
 if TYPE_CHECKING:
     from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
@@ -632,7 +640,7 @@ class Rig:
                 out[name] = inst.describe()
         return out
 
-    def status(self) -> dict:
+    def status(self) -> RigStatus:
         """Identity, state and a few live readings with units (for `rig devices`)."""
         gen = self.generator.read_settings()
         with self._amp_lock:
@@ -640,43 +648,43 @@ class Rig:
         flow = self.flowmeter.read()
         can = {s.name: s.read_now() for s in self.can.sensors}
         coil = can.get("i_coil", {})  # the monitor outputs, through the CiA 401 module
-        return {
-            "generator": {
-                "identity": self._identities["generator"],
-                "output_on": gen.output_on,
-                "function": gen.function,
-                "frequency_hz": gen.frequency_hz,
-                "vpp_v": gen.vpp_v,
-                "offset_v": gen.offset_v,
-            },
-            "amplifier": {
-                "identity": self._identities["amplifier"],
-                "enabled": st.enabled,
-                "input": st.input,
-                "gain": self.config.amplifier.gain,
-                "faults": list(st.faults),
-                "temperature_c": st.temperature_c,
-                "current_a": coil.get("i_coil", math.nan),
-                "voltage_v": coil.get("u_coil", math.nan),
-            },
-            "flowmeter": {
-                "identity": self._identities["flowmeter"],
-                "flow_lpm": flow.flow_lpm,
-                "total_l": flow.total_l,
-                "status": flow.status,
-            },
-            "can": {
-                "bus_load": self.can.check_bus_load(),
-                "sync_hz": self.config.can.sync_hz,
-                "nodes": {
-                    f"0x{s.node_id:02X}": {
-                        "channels": [c for c, _ in s.channels],
-                        "readings": can[s.name],
-                    }
+        return RigStatus(
+            generator=GeneratorStatus(
+                identity=self._identities["generator"],
+                output_on=gen.output_on,
+                function=gen.function,
+                frequency_hz=gen.frequency_hz,
+                vpp_v=gen.vpp_v,
+                offset_v=gen.offset_v,
+                load_ohm=gen.load_ohm,
+            ),
+            amplifier=AmplifierStatus(
+                identity=self._identities["amplifier"],
+                enabled=st.enabled,
+                input=st.input,
+                gain=self.config.amplifier.gain,
+                faults=tuple(st.faults),
+                temperature_c=float(st.temperature_c),
+                current_a=coil.get("i_coil", math.nan),
+                voltage_v=coil.get("u_coil", math.nan),
+            ),
+            flowmeter=FlowmeterStatus(
+                identity=self._identities["flowmeter"],
+                flow_lpm=flow.flow_lpm,
+                total_l=flow.total_l,
+                status=flow.status,
+            ),
+            can=CanStatus(
+                bus_load=self.can.check_bus_load(),
+                sync_hz=self.config.can.sync_hz,
+                nodes={
+                    f"0x{s.node_id:02X}": CanNodeStatus(
+                        channels=tuple(c for c, _ in s.channels), readings=can[s.name]
+                    )
                     for s in self.can.sensors
                 },
-            },
-        }
+            ),
+        )
 
     # ------------------------------------------------------------------ closing
     def close(self) -> None:

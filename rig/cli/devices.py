@@ -53,7 +53,8 @@ def _devices(rig_file, as_json):
         raise click.ClickException(f"cannot connect the rig: {e}") from None
     with rig:
         try:
-            st = rig.status()
+            status = rig.status()
+            st = status.to_json()
             st["describe"] = {n: [r._asdict() for r in rows] for n, rows in rig.describe().items()}
         except InstrumentError as e:
             raise click.ClickException(f"reading the instruments failed: {e}") from None
@@ -65,8 +66,8 @@ def _devices(rig_file, as_json):
             f"rig: {rig.config.name} ({'simulated' if rig.simulated else 'hardware'}; {rig.rig_path})"
         )
         _print_instruments(rig)
-        c = st["can"]
-        click.echo(f"CAN bus           load {c['bus_load']:.1%} at {c['sync_hz']:g} Hz SYNC")
+        c = status.can
+        click.echo(f"CAN bus           load {c.bus_load:.1%} at {c.sync_hz:g} Hz SYNC")
 
 
 def _row_text(value: object, units: str) -> str:

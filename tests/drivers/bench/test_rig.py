@@ -129,7 +129,11 @@ def test_simulated_rig_acquires_every_channel_on_one_clock():
         assert np.nanmax(b["p_h"].value) > np.nanmean(b["p_acc"].value)
         assert rig.safe_state().ok
         st = rig.status()
-        assert st["generator"]["output_on"] is False and st["amplifier"]["enabled"] is False
+        assert st.generator.output_on is False and st.amplifier.enabled is False
+        # the typed status is what `rig devices --json` prints, field for field
+        doc = st.to_json()
+        assert doc["generator"]["load_ohm"] == st.generator.load_ohm
+        assert set(doc["can"]["nodes"]) == set(st.can.nodes)
 
 
 @pytest.mark.parametrize("fast", [True, False], ids=["fast-inline", "real-time-separate"])
