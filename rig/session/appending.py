@@ -23,6 +23,7 @@ class Appending(Flushing):
     kinds: dict[str, dict[str, str]]
     n_steps: int
     _chans: dict[tuple[int, str, str], _Chan]
+    _chans_of: dict[int, list[_Chan]]  # by step, its "channels" kind only
     _measure_from: dict[int, float]
     _stats: dict[int, dict[str, _Stats]]
 
@@ -71,6 +72,7 @@ class Appending(Flushing):
             m = t.size
             if m:
                 self._append(ch, t, v, ok)
+                self._written.add(step)
                 self._samples += m
                 self._dirty = True
                 if kind == "channels":

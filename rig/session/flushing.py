@@ -40,6 +40,8 @@ class Flushing:
     _event_text: h5py.Dataset
     _state_row: np.ndarray
     _tables: dict[tuple[int, str], _Table]
+    _tables_of: dict[int, list[_Table]]  # by step
+    _written: set[int]  # the steps written to and not ended (their tables may hold rows)
     _current: int | None
     _step_ended: set[int]
     _samples: int
@@ -111,9 +113,10 @@ class Flushing:
     def _put_pending(self, step: int | None = None) -> None:
         """Before a flush (and at a step's end): the rows not every channel has reached yet go
         to the file as they are, so that the file holds every sample written so far."""
-        for (s, _n), tb in self._tables.items():
-            if tb.buf is not None and tb.rows > tb.done and (step is None or s == step):
-                self._put_rows(tb, tb.rows)
+        for s in (step,) if step is not None else sorted(self._written):
+            for tb in self._tables_of.get(s, ()):
+                if tb.buf is not None and tb.rows > tb.done:
+                    self._put_rows(tb, tb.rows)
 
     def flush(self) -> None:
         """Write everything to disk now (the file on disk then holds all data written so far)."""

@@ -74,7 +74,7 @@ from rig.session.records import (
     summary_row,
 )
 from rig.session.space import DiskRoom, _is_enospc, compact_file
-from rig.session.tables import _Stats
+from rig.session.tables import _Chan, _Stats, _Table
 
 
 class SessionWriter(Appending):
@@ -135,6 +135,9 @@ class SessionWriter(Appending):
     ) -> None:
         self._lock = threading.RLock()
         self._closed = True
+        self._tables_of: dict[int, list[_Table]] = {}
+        self._chans_of: dict[int, list[_Chan]] = {}
+        self._written: set[int] = set()
         self._full: SessionDiskFull | None = None
         self.protocol_name = str(protocol_name)
         self.started = started or _now()
@@ -216,6 +219,13 @@ class SessionWriter(Appending):
             ),
             self._sname,
         )
+        # by step, so that a step's end and a flush touch its own tables only (not every step's:
+        # a soak's 8000-step plan made each step's end and each flush scan 10^5 entries)
+        for (i, _n), tb in self._tables.items():
+            self._tables_of.setdefault(i, []).append(tb)
+        for (i, kind, _c), ch in self._chans.items():
+            if kind == "channels":
+                self._chans_of.setdefault(i, []).append(ch)
         self._write_state()
         self._f.swmr_mode = True
         self._f.flush()
@@ -328,7 +338,7 @@ class SessionWriter(Appending):
         self, i: int, status: str, reason: str, t_s: float | None, results: Mapping[str, float]
     ) -> np.ndarray:
         started, t0 = self._step_started.get(i, ("", math.nan))
-        n = sum(c.n for (s, k, _n), c in self._chans.items() if s == i and k == "channels")
+        n = sum(c.n for c in self._chans_of.get(i, ()))
         return summary_row(
             self._summary_dt,
             StepEnd(i, status, reason, started, t0, math.nan if t_s is None else float(t_s), n),
@@ -342,9 +352,9 @@ class SessionWriter(Appending):
         brought up to date, flushed."""
         self._step_ended.add(i)
         self._put_pending(i)
-        for (s, _n), tb in self._tables.items():  # nothing more goes to this step
-            if s == i:
-                tb.ds, tb.buf = None, None
+        for tb in self._tables_of.get(i, ()):  # nothing more goes to this step
+            tb.ds, tb.buf = None, None
+        self._written.discard(i)
         if status in ("completed", "invalid_data"):  # run through, its data on record
             self._state_row["steps_done"] += 1
         if self._current == i:
