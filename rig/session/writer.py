@@ -355,6 +355,8 @@ class SessionWriter(Appending):
         for tb in self._tables_of.get(i, ()):  # nothing more goes to this step
             tb.ds, tb.buf = None, None
         self._written.discard(i)
+        for kept in (self._stats, self._step_started, self._measure_from):  # in /summary now
+            kept.pop(i, None)
         if status in ("completed", "invalid_data"):  # run through, its data on record
             self._state_row["steps_done"] += 1
         if self._current == i:
