@@ -148,7 +148,11 @@ def _log_sweep_curve(stream: Any, steps: Any, summary: Any, axis: str | None) ->
     "an .rrd (default without), connect to --url, serve for remote "
     "viewers, or off",
 )
-@click.option("--url", default=None, help="for --rerun connect: rerun+http://HOST:PORT/proxy")
+@click.option(
+    "--url",
+    default=None,
+    help="for --rerun connect: rerun+http://HOST:PORT/relay (/proxy before rerun 0.47)",
+)
 @click.option(
     "--out",
     "out",
@@ -251,7 +255,9 @@ def _open_stream(
     from rig.live import stream as R
 
     if sink == "connect" and not url:
-        raise RigUsageError("--rerun connect needs --url rerun+http://HOST:PORT/proxy")
+        raise RigUsageError(
+            "--rerun connect needs --url rerun+http://HOST:PORT/relay (/proxy before rerun 0.47)"
+        )
     rrd = Path(out) if out else R.rrd_path_for(p)
     if sink in ("save", "spawn") and rrd.resolve() == p.resolve():
         raise RigUsageError("--out must not be the session file itself")

@@ -100,7 +100,7 @@ if TYPE_CHECKING:
     "rerun_url",
     default=None,
     metavar="URL",
-    help="Viewer address for --rerun connect (e.g. rerun+http://127.0.0.1:9876/proxy).",
+    help="Viewer address for --rerun connect (e.g. rerun+http://127.0.0.1:9876/relay; /proxy before rerun 0.47).",
 )
 @click.option(
     "--twin/--no-twin",

@@ -117,7 +117,7 @@ class Stream(StreamQueue):
         "spawn" with no display is not tried: it falls back to "save" at `path` with a warning
         (to "off" if no path is given).
     path : the .rrd file for "save" (use `rrd_path_for(session.h5)`).
-    url : for "connect", e.g. rerun+http://127.0.0.1:9876/proxy (default that).
+    url : for "connect", e.g. rerun+http://127.0.0.1:9876/relay (default that; /proxy before rerun 0.47).
     bind, port : for "serve" (and the viewer's port for "spawn"); port 0 picks a free port.
     channels : {channel: SI units} used to lay out the blueprint (default: the rig's channels).
     max_queue_blocks, max_queue_samples : the queue's bounds (blocks: LIVE_QUEUE_BLOCKS, or
@@ -370,7 +370,9 @@ class Stream(StreamQueue):
             elif self.sink == "serve":
                 if self.port is None:
                     raise ValueError("the 'serve' sink has no port")
-                srv = rr.GrpcServerSink(
+                # RelayServerSink from rerun-sdk 0.47 on (GrpcServerSink its deprecated alias)
+                server_sink = getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink
+                srv = server_sink(
                     bind_ip=self.bind,
                     port=int(self.port),
                     server_memory_limit=self.server_memory_limit,

@@ -10,6 +10,7 @@ import os
 import socket
 import warnings
 from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -24,8 +25,20 @@ KIND_ALIASES = {
     "model": "model",
     "residual": "residual",
 }
+
+
+def relay_path() -> str:
+    """The path of a rerun server's URL: "relay" from rerun-sdk 0.47 on (which still accepts
+    "proxy"), "proxy" before. From the installed version, without importing rerun."""
+    try:
+        major, minor = (int(x) for x in version("rerun-sdk").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        return "relay"
+    return "relay" if (major, minor) >= (0, 47) else "proxy"
+
+
 #: where "connect" goes when no URL is given
-DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_CONNECT_URL = f"rerun+http://127.0.0.1:9876/{relay_path()}"
 
 
 def kind_of(kind: str) -> str:
@@ -95,7 +108,7 @@ def check_sink(sink: str, kw: Mapping[str, Any]) -> None:
     ):
         raise ValueError(
             f"rerun URL must start with rerun://, rerun+http:// or "
-            f"rerun+https:// (e.g. rerun+http://127.0.0.1:9876/proxy), not {url!r}"
+            f"rerun+https:// (e.g. rerun+http://127.0.0.1:9876/relay), not {url!r}"
         )
 
 
@@ -152,5 +165,5 @@ def resolve_sink(
     elif sink == "connect":
         target = str(url)
     elif sink == "serve":
-        target = f"rerun+http://{bind or '0.0.0.0'}:{port}/proxy"
+        target = f"rerun+http://{bind or '0.0.0.0'}:{port}/{relay_path()}"
     return SinkChoice(sink, p, url, bind, port, target, notes)

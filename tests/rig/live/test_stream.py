@@ -18,6 +18,7 @@ pytest.importorskip("rerun.chunk")
 from drivers.core.blocks import Block  # noqa: E402
 from rig import session as S  # noqa: E402
 from rig.live import stream as R  # noqa: E402
+from rig.live.stream_sink import relay_path  # noqa: E402
 from rig.cli.replay import replay  # noqa: E402
 
 T0 = dt.datetime(2026, 12, 14, 1, 30, 0, tzinfo=dt.timezone.utc)
@@ -429,7 +430,8 @@ def test_serve_binds_localhost(tmp_path):
     assert s.wait_ready(10)
     port = s.port
     st = s.stats
-    assert not st.failed and st.target == f"rerun+http://127.0.0.1:{port}/proxy"
+    # rerun's own URL for the server ("/relay" from rerun-sdk 0.47, "/proxy" before)
+    assert not st.failed and st.target == f"rerun+http://127.0.0.1:{port}/{relay_path()}"
     if Path("/proc/net/tcp").exists():
         deadline = time.monotonic() + 5
         while not _listening(port) and time.monotonic() < deadline:
