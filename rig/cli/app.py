@@ -35,6 +35,7 @@ def _register() -> None:
     from rig.cli.export import export
     from rig.cli.fit import fit
     from rig.cli.model import model
+    from rig.cli.pause import pause, resume
     from rig.cli.protocols import check, protocols
     from rig.cli.replay import replay
     from rig.cli.report import report
@@ -45,6 +46,8 @@ def _register() -> None:
 
     for cmd in (
         run,
+        pause,
+        resume,
         model,
         devices,
         check,

@@ -82,6 +82,7 @@ class Live:
         self._win: _Window | None = None
         self._measure: tuple[float, float] | None = None
         self.lag_at_step_end: dict[int, float] = {}
+        self._gain = 1.0  # the amplifier's gain, as the last step was told
 
     def attach(self, rig_channels: dict[str, str]) -> None:
         """The rig's channels (name -> units): those the model predicts get model/residual."""
@@ -149,6 +150,7 @@ class Live:
         self._step = step
         self._measure = None
         self._win = None
+        self._gain = float(applied.get("gain", 1.0))
         if self.twin is not None:
             sp = step.setpoints
             self.twin.begin_step(
@@ -356,6 +358,33 @@ class Live:
             self.stream.log_sweep_point(
                 axis, x, measured_lpm, model_lpm if math.isfinite(model_lpm) else None
             )
+
+    def run_state(self, state, cause: str, step, t_s: float, drive, output_on: bool) -> None:
+        """The run suspended (the drive held at `drive`, output_on or off) or resumed: the twin
+        goes on with the hold's drive (no residual windows meanwhile: nothing is measured), the
+        rerun view logs it (a WARN entry in /steps/log)."""
+        if state == "suspended":
+            self._measure, self._win = None, None
+            if self.twin is not None and drive is not None:
+                sp = step.setpoints
+                f, vpp, off = drive
+                self.twin.begin_step(
+                    StepInput(
+                        index=step.index,
+                        t_apply_s=float(t_s),
+                        frequency_hz=float(f),
+                        vpp_v=float(vpp),
+                        offset_v=float(off),
+                        gain=self._gain,
+                        accumulator_pa=sp.accumulator_pa,
+                        load_kg=sp.load_kg,
+                        amp_enabled=output_on,
+                        output_on=output_on,
+                    )
+                )
+        if self.stream is not None:
+            level = "WARN" if state == "suspended" else "INFO"
+            self.stream.log_event(f"{state}: {cause}", t_s=t_s, level=level, step=step.index)
 
     def close(self) -> dict:
         """Stop the twin and the stream; returns their statistics."""

@@ -5,7 +5,7 @@ Like bluesky's `RunEngine.subscribe`, the runner does not know what listens: it 
 (`begin_step`, `measured` for every block, `begin_measure`/`end_measure`, `step_result`,
 `sweep_point`, `close`), takes back the listener's model and residual blocks for the session
 (`poll`, `take_pending`), and acts on its events (an `abort` event is a trip; a warning is
-recorded and printed). rig.run never imports rig.live.
+recorded and printed, and may suspend: rig.run.suspend); `run_state` tells it of a suspension. rig.run never imports rig.live.
 """
 
 from __future__ import annotations
@@ -82,6 +82,15 @@ class RunListener(Protocol):
     def result_ready(self, step: Step) -> bool: ...
     def take_pending(self) -> list: ...
     def sweep_point(self, axis: str, x: float, measured_lpm: float, model_lpm: float) -> None: ...
+    def run_state(
+        self,
+        state: str,
+        cause: str,
+        step: Step,
+        t_s: float,
+        drive: tuple[float, float, float] | None,
+        output_on: bool,
+    ) -> None: ...
     def close(self) -> dict: ...
 
 
@@ -121,6 +130,7 @@ class ListenerLink:
         self._seen = 0  # events already acted on
         self.model_x: tuple[int, list[Block]] = (-1, [])  # a step's model x_L (settle: auto)
         self._polled = 0.0  # wall time of the last poll
+        self.on_warning: Callable[[float], None] | None = None  # a warning's rig time (suspend)
 
     def start(
         self, s: SessionWriter, stopping: Callable[[], object], now: Callable[[], float]
@@ -194,6 +204,8 @@ class ListenerLink:
                 )
             session.event("residual_warning", e.message, t_s=e.t_s, step=e.step)
             self.echo(f"  warning: {e.message}")
+            if self.on_warning is not None:
+                self.on_warning(e.t_s)
 
     def blocks(
         self, session: SessionWriter, step: Step | None, blocks: list[Block], wall: float

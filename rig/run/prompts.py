@@ -80,7 +80,9 @@ class Prompts:
                 event("prompt", f"{p.text}: answered by --yes")
                 continue
             self.terminal.clear()
-            if not ask_in_thread(self.confirm, f"  operator: {p.text}. Done?", poll):
+            with self.terminal.lent():
+                yes = ask_in_thread(self.confirm, f"  operator: {p.text}. Done?", poll)
+            if not yes:
                 event("prompt", f"{p.text}: declined")
                 raise Interrupted(f"operator declined: {p.text}")
             event("prompt", f"{p.text}: confirmed by the operator")

@@ -288,8 +288,32 @@ def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | Non
                 )
         if len(items) >= 20:
             break
+    items += _suspend_items(plan, limits, fname)
     if items:
         raise ProtocolError(items)
+
+
+def _suspend_items(plan: Plan, limits: "LimitsInForce", fname: str | None) -> list[ErrorItem]:
+    """The suspend block's hold and silence against the limits in force."""
+    from rig.run.suspend_schema import hold_problems
+
+    sus = plan.protocol.defaults.suspend
+    if sus is None:
+        return []
+    lim = limits
+    bad = hold_problems(
+        sus,
+        lim.max_vpp_v,
+        lim.min_frequency_hz,
+        lim.max_frequency_hz,
+        lim.max_output_v,
+        lim.sensor_timeout_s,
+    )
+    out = []
+    for name, msg in bad:
+        loc = ("defaults", "suspend", name)
+        out.append(ErrorItem(fname, _line_for(plan.protocol._nodes, loc), _field(loc), msg))
+    return out
 
 
 def shipped_dir() -> Path:

@@ -16,14 +16,16 @@ from typing import TYPE_CHECKING
 
 from drivers.bench.riglike import RigLike
 from rig.run.acquisition import Acquisition
+from rig.run.control import Operator, open_operator
 from rig.run.drive import Drive
 from rig.run.limits import LimitsInForce
 from rig.run.listener import ListenerLink, RunListener
 from rig.run.records import Guard, acquisition_event, record_stop, session_attrs
-from rig.run.results import Interrupted, Trip, format_step_line
-from rig.run.safety import Monitor
+from rig.run.results import Interrupted, Trip, format_step_line, step_results
+from rig.run.safety import Monitor, is_instrument_error
 from rig.run.signals import StopSignals
 from rig.run.steps import StepBook
+from rig.run.suspend import SuspendControl
 from rig.run.terminal import Terminal
 
 if TYPE_CHECKING:
@@ -57,13 +59,57 @@ class RunEnds:
     results: list[dict[str, float]]
     live_stats: dict
     _results_units: dict[str, str]
+    suspend: SuspendControl
+    keys: bool | None
+    operator: Operator | None = None
 
     if TYPE_CHECKING:  # the Runner's
 
         def _now(self) -> float: ...
         def echo(self, line: str) -> None: ...
-        def _results(self, step: Step) -> dict[str, float]: ...
         def _write_pending(self, until: float = math.inf) -> None: ...
+        def _wait_until(self, T: float, step: Step, slow: bool = False) -> None: ...
+        def _trip_now(self, trip: Trip) -> Trip: ...
+        def _s(self) -> SessionWriter: ...
+
+    # the last step's result, the step results, a failure: what the Runner's run ends with
+    def _last_listener_result(self, step: Step, t_m1: float) -> dict[str, float]:
+        """The last step's result from the listener, waited for (at most 5 s of wall time)."""
+        assert self.link is not None
+        # on a virtual clock, hold it meanwhile: time running on for nothing took both
+        # cores from the (low-priority) twin, which then missed its 5 s (seen in 1 of 4
+        # --fast runs once the amplifier's stream no longer paced the clock)
+        if self.virtual:  # (past the window by a few samples: the twin needs one after it)
+            self.rig.clock.hold("runner-twin", max(self._now(), t_m1 + 0.02))
+        try:
+            # the twin's model must reach the window's end: it runs on the measured
+            # samples, and the window ends between two of them (the last one read may be
+            # up to a sample interval before it), so read on until a sample past it
+            self._wait_until(t_m1 + 0.002, step)
+            return self.link.results(self._s(), step, wait_s=5.0)
+        finally:
+            if self.virtual:
+                self.rig.clock.release("runner-twin")
+
+    def _results(self, step: Step) -> dict[str, float]:
+        if self.acq.window is None:
+            return {}
+        t0, t1 = self.acq.window
+        return {
+            **step_results(self.acq.window_data(), t0, t1, step.frequency_hz, self.area_m2),
+            "measure_start_s": float(t0),
+            "measure_end_s": float(t1),
+        }
+
+    def _failure(self, e: BaseException) -> tuple[Trip | None, str, str]:
+        """Any other exception: an instrument fault from an unguarded call is a trip; anything
+        else fails the run. -> (trip, status, reason)."""
+        if is_instrument_error(e):
+            trip = self._trip_now(
+                Trip("instrument fault", f"instrument fault: {e}", t_s=self._now())
+            )
+            return trip, "aborted", trip.reason
+        return None, "failed", f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
 
     def _setup(self) -> None:
         """The session (every step and channel pre-created), the listener ready, the rig in
@@ -98,6 +144,8 @@ class RunEnds:
             raise RuntimeError(
                 "could not bring the rig to its safe state before the run: " + "; ".join(errs)
             )
+        self.operator = open_operator(s.path, self.keys, self.terminal)
+        self.suspend.operator = self.operator if self.suspend.cfg.operator else None
         self.drive.call("start", rig.start)
         self.acq.start(self._now())
         self.monitor.last_data_wall = time.monotonic()
@@ -113,6 +161,9 @@ class RunEnds:
     ) -> tuple[str, str]:
         """Safe state, last samples, the open step, the session, the rig: each guarded."""
         errs = self.drive.safe_state()  # idempotent; after a trip it ran already, once more
+        if self.operator is not None:  # the terminal's mode back, the control file gone
+            with contextlib.suppress(Exception):
+                self.operator.close()
         safe_errors.extend(trip.safe_state_errors if trip else [])
         safe_errors.extend(e for e in errs if e not in safe_errors)
         s = self.book.session

@@ -74,10 +74,11 @@ from rig.run.results import (
     step_results,
 )
 from rig.run.run_ends import RunEnds
-from rig.run.safety import Monitor, classify, invalid_data, is_instrument_error
+from rig.run.safety import Monitor, classify, invalid_data
 from rig.run.settle import SettleUsed, watch_and_settle
 from rig.run.signals import StopSignals
 from rig.run.steps import StepBook
+from rig.run.suspend import SuspendControl, Suspended
 from rig.run.terminal import Terminal
 
 if TYPE_CHECKING:
@@ -146,6 +147,7 @@ class Runner(RunEnds):
         attrs: dict[str, object] | None = None,
         live: RunListener | None = None,
         limits: LimitsInForce | None = None,
+        keys: bool | None = None,
     ) -> None:
         self.plan, self.rig, self.live = plan, rig, live
         self.out_dir = Path(out_dir)
@@ -172,6 +174,13 @@ class Runner(RunEnds):
         )
         self._init_data_path(check_interval_s, stall_timeout_s)
         self._init_run_state()
+        self.suspend = SuspendControl(
+            plan, self.limits, rig.config, self.drive, self.terminal, self._trip_now, live=live
+        )
+        self.monitor.on_event = self.suspend.cond.rig_event
+        if self.link is not None:
+            self.link.on_warning = self.suspend.cond.warning
+        self.keys = keys  # the operator's p and r keys (None: if stdin is a terminal)
 
     def _init_data_path(self, check_interval_s: float, stall_timeout_s: float) -> None:
         """Acquisition (every sample classified against the limits), the safety monitor, the
@@ -200,6 +209,7 @@ class Runner(RunEnds):
         self.stop = StopSignals()
         self._on_signal = self.stop.on_signal  # what a caller hands its signals to (rig run)
         self._last_write = 0.0
+        self._suspendable = False  # the open step may be suspended now (rig.run.suspend)
         self._done_s = 0.0  # planned rig seconds of the steps done
         self._step_t0 = 0.0
         self.results: list[dict[str, float]] = []
@@ -232,13 +242,15 @@ class Runner(RunEnds):
         """Read every block that arrived, check each sample, buffer it for the session, tell
         the listener. Raises Trip (after the safe state) or Interrupted."""
         blocks = self.monitor.read(self._s(), self.book.open)
+        step = self.plan.steps[self.book.open] if self.book.open is not None else None
         if self.link is not None:
-            step = self.plan.steps[self.book.open] if self.book.open is not None else None
             self.link.blocks(self._s(), step, blocks, time.monotonic())
         n_new = sum(len(b.t_s) for b in blocks)
         self.monitor.watch(n_new)
         if self.stop.count:
             raise Interrupted(self.stop.reason or "interrupted by operator")
+        ref = self.acq.newest() if self.virtual else self._now()  # as the silence check's
+        self.suspend.after_poll(self._s(), step, self._suspendable, blocks, self.acq, ref)
         if time.monotonic() - self._last_write >= self.write_interval_s:
             self._write_pending(self._t_end)  # what is past this step's end waits for the next
         return n_new
@@ -294,7 +306,8 @@ class Runner(RunEnds):
         i = step.index
         self._step_t0 = self._now()
         self._mark("step", i)
-        s.begin_step(i, t_s=self._step_t0)
+        if i not in self.suspend.counts:  # (a re-run after a suspension: begun already)
+            s.begin_step(i, t_s=self._step_t0)
         # the session's statistics: nothing counts until the measure start is known (from
         # begin_measure(t_m0) on, samples with t >= t_m0 count; the split at t_m1 ends it)
         s.begin_measure(i, t_s=math.inf)
@@ -319,6 +332,7 @@ class Runner(RunEnds):
         t_m1 = t_m0 + step.measure_s
         self._mark("measure", i)
         self._wait_until(t_m1, step, slow=True)  # measure: every channel, the flow meter too
+        self._suspendable = False
         self._mark("measured", i)
         results = {**self._results(step), **settled.results()}
         self._check_invalid(i, t_m0, t_m1)
@@ -363,7 +377,11 @@ class Runner(RunEnds):
         drive began to change, the rig time the ramp ended)."""
         i = step.index
         event = self._event(step)
-        was_off = self.prompts.handle(step, event, self._poll)
+        if i in self.suspend.counts:  # re-run after a suspension: its prompts were answered
+            was_off = not self.drive.on
+        else:
+            was_off = self.prompts.handle(step, event, self._poll)
+        self._suspendable = True
         if self.simulated:
             self.drive.call("recentre", self.rig.recentre)
         self._mark("ramp", i)
@@ -379,24 +397,6 @@ class Runner(RunEnds):
         finally:
             self._in_ramp = False
         return t_change, t_ramp_end
-
-    def _last_listener_result(self, step: Step, t_m1: float) -> dict[str, float]:
-        """The last step's result from the listener, waited for (at most 5 s of wall time)."""
-        assert self.link is not None
-        # on a virtual clock, hold it meanwhile: time running on for nothing took both
-        # cores from the (low-priority) twin, which then missed its 5 s (seen in 1 of 4
-        # --fast runs once the amplifier's stream no longer paced the clock)
-        if self.virtual:  # (past the window by a few samples: the twin needs one after it)
-            self.rig.clock.hold("runner-twin", max(self._now(), t_m1 + 0.02))
-        try:
-            # the twin's model must reach the window's end: it runs on the measured
-            # samples, and the window ends between two of them (the last one read may be
-            # up to a sample interval before it), so read on until a sample past it
-            self._wait_until(t_m1 + 0.002, step)
-            return self.link.results(self._s(), step, wait_s=5.0)
-        finally:
-            if self.virtual:
-                self.rig.clock.release("runner-twin")
 
     def _step_measured(
         self, step: Step, results: dict[str, float], t_m1: float, last: bool
@@ -422,16 +422,6 @@ class Runner(RunEnds):
         if marked:
             self.book.mark_invalid(i, marked, t0, t1)
 
-    def _results(self, step: Step) -> dict[str, float]:
-        if self.acq.window is None:
-            return {}
-        t0, t1 = self.acq.window
-        return {
-            **step_results(self.acq.window_data(), t0, t1, step.frequency_hz, self.area_m2),
-            "measure_start_s": float(t0),
-            "measure_end_s": float(t1),
-        }
-
     # ---------------------------------------------------------------- the run
     def run(self) -> RunOutcome:
         wall0 = time.monotonic()
@@ -447,10 +437,15 @@ class Runner(RunEnds):
             self._setup()
             wall_setup = time.monotonic() - wall0
             w1, r1 = time.monotonic(), self._now()
-            for k, step in enumerate(self.plan.steps):
+            k = 0
+            while k < len(self.plan.steps):
                 if self.stop.count:
                     raise Interrupted(self.stop.reason)
-                self._run_step(step, last=(k == len(self.plan.steps) - 1))
+                try:
+                    self._run_step(self.plan.steps[k], last=(k == len(self.plan.steps) - 1))
+                    k += 1
+                except Suspended:
+                    self._hold(self.plan.steps[k])
             wall_steps, rig_steps = time.monotonic() - w1, self._now() - r1
             status, reason = "completed", ""
         except Trip as e:
@@ -486,12 +481,17 @@ class Runner(RunEnds):
             results=list(self.results),
         )
 
-    def _failure(self, e: BaseException) -> tuple[Trip | None, str, str]:
-        """Any other exception: an instrument fault from an unguarded call is a trip; anything
-        else fails the run. -> (trip, status, reason)."""
-        if is_instrument_error(e):
-            trip = self._trip_now(
-                Trip("instrument fault", f"instrument fault: {e}", t_s=self._now())
-            )
-            return trip, "aborted", trip.reason
-        return None, "failed", f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+    def _hold(self, step: Step) -> None:
+        """Suspended (the drive held): acquisition goes on into the step, nothing of it in a
+        result, until the step may be re-run from its settle (rig.run.suspend)."""
+        self._suspendable, self._t_end, self._in_ramp = False, math.inf, False
+        self.acq.clear_window()
+
+        def nap() -> None:
+            self._bar(step, self._now())
+            time.sleep(self.poll_s)
+
+        self.suspend.hold(self._s(), step, self._poll, self._now, nap)
+        self.book.finish_closing(force=True)  # the step before, if it waits still
+        if self.live is not None:  # the interrupted measurement's windows are not the step's
+            self.live.forget_windows(step.index)

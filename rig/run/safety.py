@@ -227,6 +227,7 @@ class Monitor:
         self.last_check = -math.inf  # wall time of the last rig.check()
         self.last_check_rig = -math.inf  # and its rig time: whichever is 0.1 s old first
         self.last_data_wall = time.monotonic()
+        self.on_event: Callable[[str, str, float], None] | None = None  # each rig event, too
 
     def now(self) -> float:
         return float(self.rig.clock.now())
@@ -236,6 +237,8 @@ class Monitor:
         sample and buffered (an over-limit sample: the safe state at once, then buffered)."""
         for kind, message, t_s in self.rig.take_events():  # e.g. a CAN node's EMCY, as read
             session.event(kind, message, t_s=t_s, step=step)
+            if self.on_event is not None:  # (the suspenders: rig.run.suspend)
+                self.on_event(kind, message, t_s)
         try:
             blocks = self.rig.read_blocks()
         except Exception as e:

@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, PrivateAttr, Tag, model_validator
 
 from model import yamlsafe
+from rig.run.suspend_schema import Suspend
 
 #: the quantities a sweep can vary (units in the names; the accumulator is in MPa in a protocol)
 AXES = ("frequency_hz", "vpp_v", "bias_v", "accumulator_mpa", "load_kg")
@@ -169,6 +170,9 @@ class Defaults(_Strict):
     settle_tolerance_pct: TolerancePct = SETTLE_TOLERANCE_PCT
     settle_min_s: Seconds | None = Field(default=None, description="default: the ramp + 4 cycles")
     settle_max_s: Seconds | None = Field(default=None, description="default: settle_s")
+    suspend: Suspend | None = Field(
+        default=None, description="suspenders (rig.run.suspend_schema); none: the operator's only"
+    )
 
     @model_validator(mode="after")
     def _settle(self) -> "Defaults":

@@ -1,5 +1,6 @@
 """The run on the terminal: result and status lines (stdout, above the progress bar) and a tqdm
-progress bar of rig time on stderr (only if stderr is a terminal, unless told)."""
+progress bar of rig time on stderr (only if stderr is a terminal, unless told), its status line
+saying whether the run is suspended and which keys the operator has (p: pause, r: resume)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from tqdm import tqdm
+
+    from rig.run.control import Keys
 
     from rig.run.protocol import Plan, Step
 
@@ -32,6 +35,8 @@ class Terminal:
         self.bar: tqdm | None = None
         self._bar_last = -math.inf
         self._bar_step = -1
+        self.note = ""  # the status line's end: the keys, or SUSPENDED and why
+        self.key_reader: Keys | None = None  # the operator's keys (rig.run.control), if any
 
     def echo(self, line: str) -> None:
         if self._echo is not None:
@@ -76,10 +81,27 @@ class Terminal:
         left = max(total - done, 0.0)
         self.bar.n = round(done, 3)
         self.bar.set_description_str(
-            f"step {step.index + 1}/{len(self.plan.steps)}, {left:.1f} s of rig time left",
+            f"step {step.index + 1}/{len(self.plan.steps)}, {left:.1f} s of rig time left"
+            + self.note,
             refresh=False,
         )
         self.bar.refresh()
+
+    def keys(self, on: bool) -> None:
+        """The operator's keys work in this run: said in the status line."""
+        self.note = " (p: pause)" if on else ""
+
+    def suspended(self, cause: str | None, keys: bool) -> None:
+        """The status line says SUSPENDED and why (None: running again), at its next update."""
+        if cause is None:
+            self.keys(keys)
+        else:
+            self.note = f" SUSPENDED: {cause[:60]}" + (" (r: resume)" if keys else "")
+        self._bar_last = -math.inf
+
+    def lent(self) -> contextlib.AbstractContextManager[object]:
+        """The terminal lent to an operator prompt (the keys' mode undone meanwhile)."""
+        return self.key_reader.lent() if self.key_reader is not None else contextlib.nullcontext()
 
     def clear(self) -> None:
         if self.bar is not None:

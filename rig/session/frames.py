@@ -6,6 +6,7 @@ from their events) and a step's channels joined on time.
 from __future__ import annotations
 
 import json
+import math
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -99,3 +100,35 @@ def channels_frame(chans: Sequence[Channel], mask_invalid: bool = True) -> pd.Da
             df.index.name = "time_s"
     df.attrs["units"] = units
     return df
+
+
+SUSPENSION_COLUMNS = ("step", "t0_s", "t_hold_s", "t1_s", "cause", "ended", "hold")
+
+
+def suspensions_frame(events: pd.DataFrame) -> pd.DataFrame:
+    """The run's suspensions: the `suspension` events (a JSON record each, written as a
+    suspension ends) and, for a `suspended` event with no record (the writer stopped while
+    suspended), a row with t1_s NaN and `ended` 'open'. Units: s for the times."""
+    rows: list[dict[str, Any]] = []
+    for msg in events.loc[events["kind"] == "suspension", "message"]:
+        try:
+            rows.append({k: v for k, v in json.loads(msg).items() if k in SUSPENSION_COLUMNS})
+        except (ValueError, AttributeError):
+            continue
+    seen = {round(float(r.get("t0_s", math.nan)), 9) for r in rows}
+    sus = events.loc[events["kind"] == "suspended"]
+    for t, step, msg in zip(sus["t_s"], sus["step"], sus["message"]):
+        if round(float(t), 9) not in seen:
+            rows.append(
+                {
+                    "step": int(step),
+                    "t0_s": float(t),
+                    "t_hold_s": math.nan,
+                    "t1_s": math.nan,
+                    "cause": str(msg),
+                    "ended": "open",
+                }
+            )
+    df = pd.DataFrame(rows, columns=list(SUSPENSION_COLUMNS))
+    df.attrs["units"] = {"t0_s": "s", "t_hold_s": "s", "t1_s": "s"}
+    return df.sort_values("t0_s").reset_index(drop=True) if len(df) else df

@@ -42,6 +42,9 @@ DEFAULT_RATE_HZ = 1000.0
 RESERVE_BYTES = 1 << 20
 #: final statuses a session can be closed with ("running" is the status while it is written)
 STATUSES = ("completed", "completed_with_invalid_data", "aborted", "failed")
+#: the statuses of a session whose writer is at work: running, or suspended (rig.run.suspend:
+#: the drive held, acquisition going on; /state's reason says why)
+LIVE_STATUSES = ("running", "suspended")
 #: how a step can end
 STEP_STATUSES = ("completed", "invalid_data", "aborted", "failed", "incomplete")
 #: kinds of per-step data: measured channels, the live twin's predictions, residuals

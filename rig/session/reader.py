@@ -27,6 +27,7 @@ import pandas as pd
 from rig.session.layout import (
     HEARTBEAT_STALE_S,
     KINDS,
+    LIVE_STATUSES,
     SessionFileError,
     _first_line,
     _now,
@@ -35,7 +36,13 @@ from rig.session.layout import (
     field_names,
 )
 from rig.session.columns import Column, legacy_channel, legacy_samples, rows_written, step_tables
-from rig.session.frames import channels_frame, events_frame, residual_windows_frame, summary_frame
+from rig.session.frames import (
+    channels_frame,
+    events_frame,
+    residual_windows_frame,
+    summary_frame,
+    suspensions_frame,
+)
 from rig.session.series import Channel, MeasureWindow, cut, window_of
 from rig.session.stepinfo import StepInfo, step_info
 from rig.session.superblock import _check_superblock
@@ -204,9 +211,9 @@ class Session:
         """'completed', 'aborted', 'failed'; 'running' while a live writer holds it; 'crashed'
         when it was left 'running' by a writer that is gone (killed, power lost)."""
         st = self.state
-        if st["status"] != "running":
+        if st["status"] not in LIVE_STATUSES:
             return st["status"]
-        return "running" if self._writer_alive(st) else "crashed"
+        return st["status"] if self._writer_alive(st) else "crashed"
 
     def _writer_alive(self, st: dict[str, Any]) -> bool:
         upd = _parse_iso(st.get("updated", ""))
@@ -224,7 +231,7 @@ class Session:
     @property
     def reason(self) -> str:
         st = self.state
-        if st["status"] == "running" and self.status == "crashed":
+        if st["status"] in LIVE_STATUSES and self.status == "crashed":
             return st["reason"] or (
                 f"the writer stopped without closing the file (last update {st['updated']})"
             )
@@ -278,6 +285,15 @@ class Session:
         return events_frame(arr, text)
 
     @property
+    def suspensions(self) -> pd.DataFrame:
+        """The run's suspensions (rig.run.suspend): one row per `suspended` event: `step`,
+        `t0_s` (the condition's rig time), `t_hold_s` (the hold reached), `t1_s` (resumed; NaN
+        if the run ended suspended), `cause`, `ended` ('resumed' or 'aborted'), `hold` (the drive meanwhile). The samples with
+        t0_s <= t < t1_s (t_end of the step if aborted) are in their step's data but in no
+        result: the step was re-run from its settle after t1_s."""
+        return suspensions_frame(self.events)
+
+    @property
     def residual_windows(self) -> pd.DataFrame:
         """The live twin's residual windows (every `window_cycles` whole pump cycles of each
         measure phase): one row per window, `step`, `t0_s`, `t1_s` and, per channel, the
@@ -299,7 +315,7 @@ class Session:
         recs = self._summary_records()
         rows = {int(r["index"]): r for r in recs}
         names = recs.dtype.names or ()
-        alive = self.stored_status == "running" and self.status == "running"
+        alive = self.stored_status in LIVE_STATUSES and self.status in LIVE_STATUSES
         out = []
         for name in sorted(self._f["steps"], key=int):
             g = self._f["steps"][name]

@@ -34,7 +34,7 @@ def recover(path: str | os.PathLike) -> RecoverResult:
         return RecoverResult(p, False, f"{p.name}: not a session file (superblock v{sb.version})")
     with Session(p) as s:
         status = s.status
-    if status == "running":
+    if status in ("running", "suspended"):
         return RecoverResult(p, False, f"{p.name}: its writer is still running: left as it is")
     _clear_swmr_flags(p, sb)
     (p.parent / f".{p.name}.reserve").unlink(missing_ok=True)  # the writer's, left behind

@@ -47,6 +47,7 @@ from rig.session.create import (
     write_root_attrs,
 )
 from rig.session.layout import (
+    _S_REASON,
     DEFLATE_LEVEL,
     MAX_CHUNK_SAMPLES,
     RESERVE_BYTES,
@@ -367,6 +368,23 @@ class SessionWriter(Appending):
             except (OSError, RuntimeError) as e:
                 self._raise_if_full(e)
                 raise
+            self._flush_locked()
+
+    def discard_measure(self, i: int) -> None:
+        """Step i's measurement so far does not count (a suspended step, re-run from its
+        settle): its statistics start again at its next begin_measure."""
+        with self._lock:
+            self._check_step(i)
+            self._stats[i] = {}
+            self._measure_from[i] = math.inf
+
+    def set_suspended(self, cause: str | None) -> None:
+        """/state says `suspended` with the cause (None: `running` again), flushed at once."""
+        with self._lock:
+            self._check_open()
+            self._state_row["status"] = b"suspended" if cause is not None else b"running"
+            self._state_row["reason"] = (cause or "").encode("utf-8")[:_S_REASON]
+            self._write_state()
             self._flush_locked()
 
     # -- closing
