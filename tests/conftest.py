@@ -38,6 +38,7 @@ SYSTEM_MODULES: frozenset[str] = frozenset(
         "rig/offline/test_executor.py",  # local worker processes and a dask cluster
         "rig/run/test_fault_schedule.py",  # `rig run` with scheduled faults
         "rig/run/test_soak.py",  # 310 steps on the simulated rig (--fast), RSS sampled
+        "rig/run/test_suspend_sim.py",  # suspend and resume, `rig pause` on the simulated rig
         "rig/session/test_disk.py",  # a run that fills a small file system
     }
 )

@@ -89,6 +89,13 @@ def settle_bounds(plan: "P.Plan") -> list[str]:
     return lines
 
 
+def suspenders(checked: "P.RigPlan") -> list[str]:
+    """What suspends the run (the protocol's `suspend:` block, or the operator's pause only)."""
+    from rig.run.suspend import suspenders_of
+
+    return suspenders_of(checked.plan).describe(checked.limits.sensor_timeout_s)
+
+
 @click.command("check")
 @click.argument("protocol_file", metavar="PROTOCOL.yaml")
 @click.option(
@@ -133,6 +140,8 @@ def check(protocol_file: str, rig_file: str | None, allow_long: bool, quiet: boo
     click.echo("")
     click.echo(f"{len(plan)} steps, {plan.prompt_count} operator prompts")
     for line in settle_bounds(plan):
+        click.echo(line)
+    for line in suspenders(checked):
         click.echo(line)
     click.echo(
         f"estimated duration {_dur(plan.total_s)} (settle {_dur(plan.settle_s)}, of which "

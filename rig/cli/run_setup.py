@@ -95,6 +95,10 @@ def print_plan(checked: RigPlan, clock_mode: str) -> None:
     click.echo("limits in force (the stricter of protocol and rig):")
     for line in checked.limits.describe():
         click.echo(line)
+    from rig.cli.protocols import suspenders
+
+    for line in suspenders(checked):
+        click.echo(line)
 
 
 def start_live(checked: RigPlan, twin: bool, rerun: str, rerun_url: str | None) -> Live | None:

@@ -169,10 +169,14 @@ class Conditions:
             ok = b.valid.astype(bool) & np.isfinite(b.value)
             if not ok.any():
                 continue
-            p = float(np.mean(b.value[ok])) / MPA
-            out = (lo is not None and p < lo) or (hi is not None and p > hi)
+            v = b.value[ok] / MPA
+            p = float(np.mean(v))
+            lo_, hi_ = lo if lo is not None else -math.inf, hi if hi is not None else math.inf
+            out = p < lo_ or p > hi_
             band = f"[{lo if lo is not None else 0:g}, {hi if hi is not None else math.inf:g}]"
-            t = float(b.t_s[ok][0]) if out else float(b.t_s[-1])
+            # out: from the block's first sample out of the band; clear: from its last
+            k = int(np.argmax((v < lo_) | (v > hi_)))
+            t = float(b.t_s[ok][k]) if out else float(b.t_s[-1])
             self._set("p_acc", out, f"p_acc = {p:.4g} MPa outside {band} MPa", t)
 
     def silence(self, acq: Acquisition, ref: float) -> None:

@@ -22,6 +22,7 @@ this and always win. The hold set-point is checked against the limits in force l
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -77,6 +78,36 @@ class Suspend(_Strict):
         if lo is not None and hi is not None and lo >= hi:
             raise ValueError(f"p_acc_min_mpa = {lo:g} MPa must be below p_acc_max_mpa = {hi:g} MPa")
         return self
+
+    def describe(self, sensor_timeout_s: float) -> list[str]:
+        """What suspends and how, for `rig check` and `rig run` (two lines)."""
+        conds = []
+        lo, hi = self.p_acc_min_mpa, self.p_acc_max_mpa
+        if lo is not None or hi is not None:
+            conds.append(
+                f"the accumulator outside [{lo if lo is not None else 0:g}, "
+                f"{hi if hi is not None else math.inf:g}] MPa"
+            )
+        if self.residual_windows is not None:
+            conds.append(f"the residual warning for {self.residual_windows} windows in a row")
+        if self.sensor_silent:
+            t = self.sensor_silent_s if self.sensor_silent_s is not None else sensor_timeout_s / 2
+            conds.append(f"a channel silent {t:g} s (of its {sensor_timeout_s:g} s trip time)")
+        if self.emcy:
+            conds.append("an EMCY warning (rig file: channels.<ch>.emcy: warn)")
+        if self.operator:
+            conds.append("the operator's pause (key p, rig pause)")
+        hold = "output off" if self.hold == "output_off" else "at hold_frequency_hz/hold_vpp_v"
+        d = self.hold_drive(math.nan)
+        if d is not None:
+            f = "the step's frequency" if math.isnan(d[0]) else f"{d[0]:g} Hz"
+            hold = f"at {f}, {d[1]:g} Vpp, bias {d[2]:g} V"
+        return [
+            "suspend: " + ("; ".join(conds) if conds else "nothing (operator: false)"),
+            f"         the drive held {hold}; resume {self.resume_after_s:g} s after it is clear "
+            f"(the step re-run from its settle); abort after {self.max_suspend_s:g} s "
+            f"suspended or {self.max_suspensions} suspensions of a step",
+        ]
 
     def hold_drive(self, frequency_hz: float) -> tuple[float, float, float] | None:
         """The hold's (frequency, vpp, bias) while the step at frequency_hz is suspended;

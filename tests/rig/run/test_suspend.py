@@ -113,7 +113,8 @@ def test_p_acc_out_of_band_suspends_holds_and_the_step_is_re_run(tmp_path):
         assert len(sus) == 1, sus
         row = sus.iloc[0]
         assert row["step"] == 0 and row["ended"] == "resumed" and "p_acc" in row["cause"]
-        # the condition: the block read at t = 0.35 (its samples 0.34..0.349) is the first out
+        # the condition: the block read at t = 0.35 (its samples 0.34..0.349) is the first out,
+        # all of it (the fake sets the pressure per read)
         assert row["t0_s"] == pytest.approx(0.34, abs=1e-9)
         # the hold (the safe state: output off) at the same poll, rig time not moved by it
         t_safe = [c[1] for c in rig.calls if c[0] == "safe_state" and c[1] > 0.3]

@@ -1,0 +1,216 @@
+"""Suspend and resume on the built-in simulated rig (--fast), the fault schedule of the rig file
+moving the accumulator pressure out of its band in the middle of a sweep: the step is suspended
+with the drive off, re-run, and its flow is the uninterrupted run's; `rig pause` / `rig resume`
+from another process on a running `rig run --fast`; a bad suspender field refused in one line.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from click.testing import CliRunner
+
+from drivers.bench.rigfile import builtin_path
+from rig import session as S
+from rig.cli.protocols import check
+from rig.cli.run import run
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def protocol(tmp_path: Path, steps: str = "[150, 200, 250]", suspend: str = "") -> Path:
+    suspend = suspend or "p_acc_min_mpa: 0.2\np_acc_max_mpa: 0.8\nresume_after_s: 0.2\n"
+    p = tmp_path / "sus.yaml"
+    p.write_text(
+        textwrap.dedent("""\
+        name: sus
+        description: "suspend on the simulated rig"
+        limits: {max_pressure_mpa: 4.0, max_coil_current_a: 5.0, max_vpp_v: 8.0,
+                 min_frequency_hz: 1.0, max_frequency_hz: 450.0, max_load_kg: 18.0}
+        defaults:
+          frequency_hz: 200
+          vpp_v: 4
+          accumulator_mpa: 0.4
+          settle_s: 0.25
+          measure_s: 0.3
+          ramp_s: 0.05
+          suspend:
+        """)
+        + textwrap.indent(suspend, "    ")
+        + f"sweeps:\n  - axis: frequency_hz\n    values: {steps}\n"
+    )
+    return p
+
+
+def rig_file(tmp_path: Path, faults: list[dict]) -> Path:
+    d = yaml.safe_load(builtin_path().read_text())
+    d["simulation"]["faults"] = faults
+    f = tmp_path / "rig.yaml"
+    f.write_text(yaml.safe_dump(d))
+    return f
+
+
+def run_fast(tmp_path: Path, name: str, faults: list[dict]) -> tuple[object, Path]:
+    out = tmp_path / name
+    out.mkdir()
+    res = CliRunner().invoke(
+        run,
+        [
+            str(protocol(out)),
+            "--fast",
+            "--rig",
+            str(rig_file(out, faults)),
+            "--rerun",
+            "off",
+            "--no-twin",
+            "--out",
+            str(out / "s"),
+        ],
+    )
+    return res, next((out / "s").glob("*.h5"))
+
+
+# step 1 (200 Hz) measures over ~0.82..1.12 s of rig time: p_acc +1 MPa (out of the band
+# [0.2, 0.8] MPa around its 0.4 MPa) from 0.95 s, back at 1.1 s
+P_ACC_OUT = [
+    {"at_s": 0.95, "instrument": "plant", "fault": "pressure_offset_p_acc", "value": 1.0e6},
+    {"at_s": 1.1, "instrument": "plant", "fault": "pressure_offset_p_acc", "value": 0.0},
+]
+
+
+def test_a_suspension_mid_sweep_on_the_simulated_rig(tmp_path):
+    res0, plain = run_fast(tmp_path, "plain", [])
+    res, path = run_fast(tmp_path, "sus", P_ACC_OUT)
+    assert res0.exit_code == 0 and res.exit_code == 0, res.output
+    assert "SUSPENDED step 2" in res.output and "resumed at" in res.output
+    with S.open(plain) as s0, S.open(path) as s:
+        assert s.status == "completed" and s.steps_done == 3
+        sus = s.suspensions
+        assert len(sus) == 1, sus
+        row = sus.iloc[0]
+        assert row["step"] == 1 and row["ended"] == "resumed" and "p_acc" in row["cause"]
+        # the condition from the first sample out of the band: the fault's SYNC, 1 ms steps
+        assert 0.95 <= row["t0_s"] <= 0.95 + 0.005
+        # the hold within 50 ms of rig time of it, as the runner saw it ...
+        assert row["t_hold_s"] - row["t0_s"] <= 0.05
+        # ... and as the instruments say: the coil current gone (below 0.05 A, 25x the
+        # simulated monitor's 2 mA noise; it runs at ~3 A) from 50 ms after the condition on
+        i = s.channel(1, "i_coil")
+        held = (i.time >= row["t0_s"] + 0.05) & (i.time < row["t1_s"])
+        assert held.sum() > 200 and np.max(np.abs(i.value[held])) < 0.05
+        # resumed once clear (from ~1.1 s) for resume_after_s 0.2 s
+        assert 1.3 <= row["t1_s"] <= 1.3 + 0.05
+        # 0 duplicate or out-of-order samples: every CAN channel's samples over the steps in
+        # order, one per 1 ms SYNC, none twice, none missing (the suspended ones included)
+        for ch in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i_coil"):
+            parts = [s.channel(k, ch).time for k in range(3)]
+            t = np.concatenate(parts)
+            d = np.diff(t)
+            assert d.min() > 0.5e-3 and d.max() < 1.5e-3, (ch, d.min(), d.max())
+        # the held samples are in step 1's data, and in none of its results: its measurement
+        # is the re-run's, from its own settle after the resume
+        summ, summ0 = s.summary, s0.summary
+        assert summ.loc[1, "measure_start_s"] >= row["t1_s"] + 0.25 - 1e-6
+        p = s.channel(1, "p_acc")
+        assert np.max(p.value[(p.time > 0.96) & (p.time < 1.09)]) > 1.2e6
+        assert summ.loc[1, "p_acc_mean_mpa"] == pytest.approx(0.4, abs=0.01)
+        # the re-run step's flow is the uninterrupted run's: within 0.2 %. Two uninterrupted
+        # --fast runs differ by ~0.01 % (1 um position noise over a 0.3 s window, a few ms of
+        # timing); the re-run (from rest, output off) measured 0.014 % off. A held sample in
+        # the window would show: 10 ms of a still piston in the 0.3 s window is 3 %
+        for k in range(3):
+            assert summ.loc[k, "flow_lpm"] == pytest.approx(summ0.loc[k, "flow_lpm"], rel=2e-3)
+
+
+def test_a_bad_suspender_field_is_refused_in_one_line(tmp_path):
+    p = protocol(tmp_path, suspend="p_acc_min_mpa: 0.5\np_acc_max_mpa: 0.4\n")
+    for cmd in (check, run):
+        res = CliRunner().invoke(cmd, [str(p)] + (["--fast"] if cmd is run else []))
+        assert res.exit_code == 2, res.output
+        lines = res.output.strip().splitlines()
+        assert lines[0] == "error: protocol rejected" and len(lines) == 2, lines
+        assert lines[1].startswith(f"{p}:") and "defaults.suspend" in lines[1]
+        assert "p_acc_min_mpa = 0.5 MPa must be below p_acc_max_mpa = 0.4 MPa" in lines[1]
+        assert "Traceback" not in res.output
+    p = protocol(tmp_path, suspend="resume_after_s: -1\n")
+    res = CliRunner().invoke(check, [str(p)])
+    assert res.exit_code == 2
+    assert "defaults.suspend.resume_after_s: Input should be greater than or equal to 0" in (
+        res.output
+    )
+    p = protocol(tmp_path, suspend="hold: setpoint\nhold_vpp_v: 9\n")  # above max_vpp_v 8 V
+    res = CliRunner().invoke(check, [str(p)])
+    assert res.exit_code == 2 and "defaults.suspend.hold_vpp_v: hold_vpp_v = 9 V is above" in (
+        res.output
+    )
+
+
+def test_rig_check_shows_the_suspenders(tmp_path):
+    res = CliRunner().invoke(check, [str(protocol(tmp_path))])
+    assert res.exit_code == 0, res.output
+    assert "suspend: the accumulator outside [0.2, 0.8] MPa" in res.output
+    assert "resume 0.2 s after it is clear" in res.output
+
+
+def _rig(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-m", "rig", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=ROOT,
+    )
+
+
+def test_rig_pause_and_resume_on_a_running_rig_run(tmp_path):
+    out = tmp_path / "s"
+    p = protocol(tmp_path, steps="[150, 175, 200, 225, 250, 275]", suspend="operator: true\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "rig", "run", str(p), "--fast", "--rerun", "off"]
+    proc = subprocess.Popen(
+        cmd + ["--no-twin", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
+    try:
+        t0 = time.monotonic()
+        while not list(out.glob(".*.h5.run")) and time.monotonic() - t0 < 60:
+            time.sleep(0.05)
+        t1 = time.monotonic()
+        paused = _rig("pause", "--out", str(out))
+        assert paused.returncode == 0, paused.stderr
+        assert "suspended (operator pause (rig pause))" in paused.stdout
+        time.sleep(0.5)
+        resumed = _rig("resume", "--out", str(out))
+        assert resumed.returncode == 0, resumed.stderr
+        assert "running" in resumed.stdout
+        text_out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, text_out
+    assert t1 - t0 < 60
+    path = next(out.glob("*.h5"))
+    with S.open(path) as s:
+        assert s.status == "completed" and s.steps_done == 6
+        sus = s.suspensions
+        assert len(sus) == 1 and sus.iloc[0]["cause"] == "operator pause (rig pause)"
+        assert sus.iloc[0]["ended"] == "resumed"
+    # the run over: no session running any more, said in one line, within seconds
+    t = time.monotonic()
+    gone = _rig("pause", "--out", str(out))
+    assert gone.returncode == 2 and time.monotonic() - t < 10
+    assert gone.stderr.strip().count("\n") == 0 and "no running session" in gone.stderr
