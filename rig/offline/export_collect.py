@@ -205,6 +205,14 @@ def _step_bounds(session: "Session", wanted: Sequence[int]) -> list[StepBound]:
     summ = session.summary
     rows = {int(i): r for i, r in summ.iterrows()} if len(summ) else {}
     infos = {s.index: s for s in session.steps}
+    sus = session.suspensions
+    held = {
+        i: tuple(
+            (float(a), float(b))
+            for a, b in zip(sus["t0_s"][sus["step"] == i], sus["t1_s"][sus["step"] == i])
+        )
+        for i in wanted
+    }
     out = []
     for i in wanted:
         info = infos[i]
@@ -220,6 +228,7 @@ def _step_bounds(session: "Session", wanted: Sequence[int]) -> list[StepBound]:
                 measure_end_s=get("measure_end_s"),
                 setpoints=dict(info.setpoints),
                 label=str(info.attrs.get("label", "") or ""),
+                suspended=held[i],
             )
         )
     return out

@@ -63,6 +63,9 @@ class StepBound:
     measure_end_s: float
     setpoints: dict[str, float]
     label: str = ""
+    #: the step's suspensions (rig.run.suspend): [t0_s, t1_s] each, the samples between them in
+    #: the step's data but in none of its results (t1_s None: the run ended suspended)
+    suspended: tuple[tuple[float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -139,6 +142,7 @@ def step_comment(b: StepBound) -> str:
         "measure_start_s": b.measure_start_s,
         "measure_end_s": b.measure_end_s,
         **b.setpoints,
+        "suspended": [[t0, t1 if math.isfinite(t1) else None] for t0, t1 in b.suspended],
     }
     return json.dumps(
         {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}

@@ -6,6 +6,8 @@ uniform) and each channel with a "valid" channel beside it where samples are fla
 from __future__ import annotations
 
 import datetime as _dt
+import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -131,6 +133,10 @@ def _step_objects(data: ExportData, b: StepBound, kind: str) -> list[Any]:
         "measure_end_s": b.measure_end_s,
     }
     gprops.update(b.setpoints)
+    if b.suspended:  # TDMS properties are scalars: the suspensions as JSON [[t0_s, t1_s], ...]
+        gprops["suspended_s"] = json.dumps(
+            [[a, e if math.isfinite(e) else None] for a, e in b.suspended]
+        )
     gname = tdms_group_name(b.index, kind)
     chans: list[Any] = []
     for g in (g for g in data.groups if g.kind == kind):

@@ -137,6 +137,14 @@ def test_p_acc_out_of_band_suspends_holds_and_the_step_is_re_run(tmp_path):
         assert_every_sample_once_in_order(s, rig, 2)
         kinds = list(s.events["kind"])
         assert {"suspended", "resumed", "suspension"} <= set(kinds)
+        # `rig export`: the suspended interval in the step's record (MDF4 event comments,
+        # parquet metadata; TDMS: the group's suspended_s)
+        from rig.offline.export_collect import collect
+        from rig.offline.export_data import step_comment
+
+        b = collect(s, steps=None, kinds=("channels",)).steps[0]
+        assert b.suspended == ((row["t0_s"], row["t1_s"]),)
+        assert json.loads(step_comment(b))["suspended"] == [[row["t0_s"], row["t1_s"]]]
     # the drive: off at the hold, back on (ramped from zero) for the re-run
     names = [c[0] for c in rig.calls if c[1] > 0.3]
     assert names.index("safe_state") < names.index("drive_on")
