@@ -7,6 +7,7 @@ from another process on a running `rig run --fast`; a bad suspender field refuse
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -172,8 +173,8 @@ def _rig(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
     )
 
 
-def test_rig_pause_and_resume_on_a_running_rig_run(tmp_path):
-    out = tmp_path / "s"
+def _start_run(tmp_path: Path, out: Path) -> subprocess.Popen:
+    """`rig run --fast` of six steps in a process of its own, once its control file is there."""
     p = protocol(tmp_path, steps="[150, 175, 200, 225, 250, 275]", suspend="operator: true\n")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "rig", "run", str(p), "--fast", "--rerun", "off"]
@@ -185,11 +186,41 @@ def test_rig_pause_and_resume_on_a_running_rig_run(tmp_path):
         env=env,
         cwd=ROOT,
     )
+    t0 = time.monotonic()
+    while not list(out.glob(".*.h5.run")) and time.monotonic() - t0 < 60:
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    return proc
+
+
+def test_ctrl_c_while_suspended_by_rig_pause(tmp_path):
+    out = tmp_path / "s"
+    proc = _start_run(tmp_path, out)
     try:
-        t0 = time.monotonic()
-        while not list(out.glob(".*.h5.run")) and time.monotonic() - t0 < 60:
-            time.sleep(0.05)
-        t1 = time.monotonic()
+        paused = _rig("pause", "--out", str(out))
+        assert paused.returncode == 0, paused.stderr
+        assert "suspended" in paused.stdout
+        proc.send_signal(signal.SIGINT)
+        text_out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, text_out
+    assert "safe state: generator output off, amplifier standby" in text_out
+    path = next(out.glob("*.h5"))
+    with S.open(path) as s:
+        assert s.status == "aborted" and s.reason == "interrupted by operator"
+        sus = s.suspensions
+        assert len(sus) == 1 and sus.iloc[0]["ended"] == "aborted"
+        assert s.steps_done < 6
+    assert not list(out.glob(".*.h5.run"))  # the control file gone with the run
+
+
+def test_rig_pause_and_resume_on_a_running_rig_run(tmp_path):
+    out = tmp_path / "s"
+    proc = _start_run(tmp_path, out)
+    try:
         paused = _rig("pause", "--out", str(out))
         assert paused.returncode == 0, paused.stderr
         assert "suspended (operator pause (rig pause))" in paused.stdout
@@ -202,7 +233,6 @@ def test_rig_pause_and_resume_on_a_running_rig_run(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, text_out
-    assert t1 - t0 < 60
     path = next(out.glob("*.h5"))
     with S.open(path) as s:
         assert s.status == "completed" and s.steps_done == 6
