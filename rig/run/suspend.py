@@ -111,6 +111,7 @@ class Conditions:
         self._warned: set[float] = set()  # residual warnings' window ends
         self._last_t1 = -math.inf  # the newest residual window looked at
         self._run = 0  # residual windows in a row with a warning
+        self._run_step = -1  # ... of this step
 
     # -- inputs
     def _set(self, kind: str, on: bool, cause: str, t: float) -> None:
@@ -133,6 +134,11 @@ class Conditions:
         self.operator_resume = True
         self._set("operator", False, "", t)
 
+    def resumed(self) -> None:
+        """The step is re-run: the operator's resume is used, its windows count afresh."""
+        self.operator_resume = False
+        self._run = 0
+
     def rig_event(self, kind: str, message: str, t: float) -> None:
         """An instrument's event: an EMCY the rig file makes a warning ('-> warn') suspends."""
         if self.cfg.emcy and kind == "emcy" and message.rstrip().endswith("-> warn"):
@@ -151,6 +157,8 @@ class Conditions:
             t1 = float(r["t1_s"])
             if t1 <= self._last_t1:
                 continue
+            if int(r["step"]) != self._run_step:  # in a row: within one step's measurement
+                self._run_step, self._run = int(r["step"]), 0
             self._last_t1 = t1
             self._run = self._run + 1 if round(t1, 9) in self._warned else 0
             if self._run >= n:
@@ -246,9 +254,9 @@ class SuspendControl:
         cond.silence(acq, ref)
         if self.live is not None:
             cond.windows(self.live.windows)
+        # an event while the step may not be suspended (its prompts, its measurement done: a
+        # twin's warning often comes after it) suspends the next step that may be
         if self.current is not None or not suspendable or step is None:
-            if self.current is None:
-                cond.pending.clear()  # an instant's event outside a step: nothing to suspend
             return
         got = cond.first()
         if got is None:
@@ -361,7 +369,7 @@ class SuspendControl:
         self.terminal.echo(f"  resumed at t = {s.t1_s:.3f} s ({why}): step {step.index + 1} re-run")
         if self.live is not None:
             self.live.run_state("resumed", why, step, s.t1_s, None, False)
-        self.cond.operator_resume = False
+        self.cond.resumed()
 
     def _wait_clear(
         self,
