@@ -33,7 +33,8 @@ Safety (safety.py): every sample is checked as it arrives. A TRIP: `rig.safe_sta
 then the trip is recorded (`/events`, kind `trip`), the step and the session end `aborted` with
 that reason. SIGINT and SIGTERM do the same (signals.py: a second Ctrl-C cannot skip the safe
 state or the cleanup). Any other exception: the safe state, the session `failed` with the reason.
-Cleanup always runs and is guarded call by call.
+Cleanup always runs and is guarded call by call. A suspender (suspend.py) holds the drive
+instead: the step is re-run from its settle once it is clear (the abort conditions win).
 
 Data (acquisition.py): every block goes to the session as it arrives, batched for ~0.25 s, split
 at each step's end of measurement. After the last step's measurement and after a trip, the
