@@ -45,6 +45,7 @@ def _ask(what: str, out_dir: str, session: str | None, timeout_s: float) -> int:
         run = send_request(Path(out_dir), what, session, timeout_s)
     except ControlError as e:
         no_run = str(e).startswith("no running") or " sessions are running" in str(e)
+        no_run = no_run or "takes no pause" in str(e)
         click.echo(f"error: rig {what}: {e}", err=True)
         return EXIT_USAGE if no_run else EXIT_FAILED
     # answered: the run acts at its next check (a step's prompts, or its end, come first)

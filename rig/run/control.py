@@ -62,9 +62,17 @@ class Keys:
             except (AttributeError, ValueError, OSError):
                 fd = -1
         self.fd = fd
-        self.enabled = fd >= 0 and os.isatty(fd)
+        self.enabled = fd >= 0 and os.isatty(fd) and self._foreground()
         self._saved: list | None = None
         self.paused_reading = False  # a prompt has the terminal
+
+    def _foreground(self) -> bool:
+        """Ours the terminal's foreground: a background job reading it (or setting its mode)
+        would be stopped by SIGTTIN (SIGTTOU), the run with it."""
+        try:
+            return os.tcgetpgrp(self.fd) == os.getpgrp()
+        except OSError:
+            return False
 
     def open(self) -> None:
         """cbreak mode (keys one at a time, not echoed) for the run."""
@@ -101,7 +109,7 @@ class Keys:
                 self.open()
 
     def take(self) -> list[tuple[str, str]]:
-        if not self.enabled or self.paused_reading:
+        if not self.enabled or self.paused_reading or not self._foreground():
             return []
         out: list[tuple[str, str]] = []
         try:
@@ -136,7 +144,7 @@ class ControlFile:
     """The runner's side: `.<session>.run` beside the session, requests taken from
     `.<session>.request`."""
 
-    def __init__(self, session_path: Path) -> None:
+    def __init__(self, session_path: Path, accepts: bool = True) -> None:
         self.session = Path(session_path)
         d, n = self.session.parent, self.session.name
         self.path, self.request = d / f".{n}.run", d / f".{n}.request"
@@ -148,6 +156,7 @@ class ControlFile:
             "cause": "",
             "t_s": 0.0,
             "answered": 0,
+            "accepts": bool(accepts),  # the protocol's suspend.operator
         }
         self._write()
 
@@ -263,6 +272,11 @@ def send_request(
         names = ", ".join(r.session.name for r in runs)
         raise ControlError(f"{len(runs)} sessions are running in {directory}/: name one ({names})")
     run = runs[0]
+    if not (_read_json(run.control) or {}).get("accepts", True):
+        raise ControlError(
+            f"the run of {run.session.name} takes no pause: its protocol says suspend.operator: "
+            "false"
+        )
     rid = int(time.time() * 1000) % 1_000_000_000
     req = run.control.with_name(run.control.name.removesuffix(".run") + ".request")
     _atomic_write(req, {"what": what, "id": rid})
@@ -281,14 +295,17 @@ def send_request(
     raise ControlError(f"the run of {run.session.name} did not answer within {timeout_s:g} s")
 
 
-def open_operator(session_path: Path, keys: bool | None, terminal: Terminal) -> Operator:
+def open_operator(
+    session_path: Path, keys: bool | None, terminal: Terminal, accepts: bool = True
+) -> Operator:
     """The operator's input of a run: the control file beside its session, and the keys (keys
-    None: if stdin is a terminal; the terminal's status line says so)."""
-    k = Keys() if keys is not False else None
+    None: if stdin is a terminal in the foreground; the terminal's status line says so).
+    accepts=False (the protocol's suspend.operator: false): no keys, `rig pause` refused."""
+    k = Keys() if keys is not False and accepts else None
     if k is not None and not k.enabled:
         k = None
     if k is not None:
         k.open()
         terminal.key_reader = k
     terminal.keys(k is not None)
-    return Operator(k, ControlFile(session_path))
+    return Operator(k, ControlFile(session_path, accepts))

@@ -144,7 +144,7 @@ class RunEnds:
             raise RuntimeError(
                 "could not bring the rig to its safe state before the run: " + "; ".join(errs)
             )
-        self.operator = open_operator(s.path, self.keys, self.terminal)
+        self.operator = open_operator(s.path, self.keys, self.terminal, self.suspend.cfg.operator)
         self.suspend.operator = self.operator if self.suspend.cfg.operator else None
         self.drive.call("start", rig.start)
         self.acq.start(self._now())

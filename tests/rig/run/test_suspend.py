@@ -318,6 +318,10 @@ def test_the_p_and_r_keys_on_a_terminal(tmp_path, monkeypatch):
             return slave
 
     monkeypatch.setattr("sys.stdin", Stdin())
+    # a terminal not ours in the foreground (a background job's: reading it would stop the
+    # run with SIGTTIN) gives no keys; this pty is no process's controlling terminal
+    assert not C.Keys(slave).enabled
+    monkeypatch.setattr(C.Keys, "_foreground", lambda self: True)  # as if it were ours
     rig = FakeRig()
     sent = []
 
@@ -388,3 +392,30 @@ def test_residual_warning_held_for_n_windows():
     c.windows(rows)
     got = c.first()
     assert got is not None and got[0] == "residual" and got[1].since == pytest.approx(0.7)
+
+
+def test_operator_false_refuses_rig_pause(tmp_path):
+    rig = FakeRig()
+    rig.on_read = lambda t: (setattr(rig, "acc_pa", 4e5), time.sleep(0.002))
+    r = runner(tmp_path, text("operator: false\n", steps="[150, 200, 250]"), rig)
+    d = tmp_path / "s"
+    errors: list[str] = []
+
+    def operator() -> None:
+        assert _wait_for(lambda: bool(C.running_sessions(d)))
+        try:
+            C.send_request(d, "pause", timeout_s=2)
+        except C.ControlError as e:
+            errors.append(str(e))
+
+    th = threading.Thread(target=operator, daemon=True)
+    th.start()
+    out = r.run()
+    th.join(5)
+    assert out.status == "completed"
+    assert (
+        len(errors) == 1
+        and "takes no pause: its protocol says suspend.operator: false" in (errors[0])
+    )
+    with S.open(out.path) as s:
+        assert len(s.suspensions) == 0

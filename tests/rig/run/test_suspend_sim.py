@@ -213,6 +213,7 @@ def _start_run(tmp_path: Path, out: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "rig", "run", str(p), "--fast", "--rerun", "off"]
     proc = subprocess.Popen(
         cmd + ["--no-twin", "--out", str(out)],
+        stdin=subprocess.DEVNULL,  # not the terminal pytest may run in: no keys
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
