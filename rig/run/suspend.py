@@ -166,9 +166,15 @@ class Conditions:
                 self._event("residual", f"residual warning held for {n} windows", t1)
         self._warned = {t for t in self._warned if t > self._last_t1}
 
-    def blocks(self, blocks: Iterable[Block]) -> None:
-        """The accumulator pressure: each p_acc block's mean against the band."""
+    def blocks(self, blocks: Iterable[Block], step: Step | None) -> None:
+        """The accumulator pressure: each p_acc block's mean against the band (and the step's
+        accumulator_mpa +- p_acc_tolerance_pct, inside a step)."""
         lo, hi = self.cfg.p_acc_min_mpa, self.cfg.p_acc_max_mpa
+        tol = self.cfg.p_acc_tolerance_pct
+        if tol is not None and step is not None:
+            a = step.accumulator_pa / MPA
+            lo = max(lo, a * (1 - tol / 100)) if lo is not None else a * (1 - tol / 100)
+            hi = min(hi, a * (1 + tol / 100)) if hi is not None else a * (1 + tol / 100)
         if lo is None and hi is None:
             return
         for b in blocks:
@@ -181,7 +187,7 @@ class Conditions:
             p = float(np.mean(v))
             lo_, hi_ = lo if lo is not None else -math.inf, hi if hi is not None else math.inf
             out = p < lo_ or p > hi_
-            band = f"[{lo if lo is not None else 0:g}, {hi if hi is not None else math.inf:g}]"
+            band = f"[{lo if lo is not None else 0:.4g}, {hi if hi is not None else math.inf:.4g}]"
             # out: from the block's first sample out of the band; clear: from its last
             k = int(np.argmax((v < lo_) | (v > hi_)))
             t = float(b.t_s[ok][k]) if out else float(b.t_s[-1])
@@ -250,7 +256,7 @@ class SuspendControl:
         cond = self.cond
         now = self.drive.now()
         self._operator_input(session, now)
-        cond.blocks(blocks)
+        cond.blocks(blocks, step)
         cond.silence(acq, ref)
         if self.live is not None:
             cond.windows(self.live.windows)

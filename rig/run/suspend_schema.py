@@ -14,6 +14,7 @@ aborting it, how the drive is held meanwhile, and when the run resumes or gives 
         residual_windows: 3       # the twin's residual warning held for 3 windows (null: off)
         p_acc_min_mpa: 0.3        # the accumulator pressure outside [min, max] (each optional)
         p_acc_max_mpa: 0.5
+        p_acc_tolerance_pct: 10   # or: more than 10 % off the step's accumulator_mpa (a sweep)
 
 Without a `suspend:` block only the operator's pause suspends (with the defaults above). The
 abort conditions (the limits, the trips, the residual `abort` band) are not changed by any of
@@ -62,6 +63,9 @@ class Suspend(_Strict):
     residual_windows: Annotated[int, Field(ge=1, le=10_000)] | None = None
     p_acc_min_mpa: Annotated[float, Field(ge=0)] | None = None
     p_acc_max_mpa: Annotated[float, Field(gt=0)] | None = None
+    p_acc_tolerance_pct: Annotated[float, Field(gt=0, le=100)] | None = Field(
+        default=None, description="p_acc more than this % off the step's accumulator_mpa"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> "Suspend":
@@ -88,6 +92,8 @@ class Suspend(_Strict):
                 f"the accumulator outside [{lo if lo is not None else 0:g}, "
                 f"{hi if hi is not None else math.inf:g}] MPa"
             )
+        if self.p_acc_tolerance_pct is not None:
+            conds.append(f"the accumulator more than {self.p_acc_tolerance_pct:g} % off the step's")
         if self.residual_windows is not None:
             conds.append(f"the residual warning for {self.residual_windows} windows in a row")
         if self.sensor_silent:

@@ -419,3 +419,28 @@ def test_operator_false_refuses_rig_pause(tmp_path):
     )
     with S.open(out.path) as s:
         assert len(s.suspensions) == 0
+
+
+def test_p_acc_off_the_steps_accumulator_by_more_than_its_tolerance(tmp_path):
+    """An accumulator sweep: the band follows each step's accumulator_mpa (0.4, then 0.6)."""
+    rig = FakeRig()  # the simulated fake: the prompt sets acc_pa to the step's
+
+    def on_read(t):
+        if 0.35 <= t < 0.45:
+            rig.acc_pa = 4.5e5  # 12.5 % over step 0's 0.4 MPa
+        elif abs(rig.acc_pa - 4.5e5) < 1:
+            rig.acc_pa = 4e5
+
+    rig.on_read = on_read
+    sweep = "[0.4, 0.6]\n    "
+    txt = text("p_acc_tolerance_pct: 10\nresume_after_s: 0.1\n", steps=sweep).replace(
+        "axis: frequency_hz", "axis: accumulator_mpa"
+    )
+    out = runner(tmp_path, txt, rig).run()
+    assert out.status == "completed", out.reason
+    with S.open(out.path) as s:
+        sus = s.suspensions
+        # once: 0.6 MPa at step 1 is inside its own band [0.54, 0.66]
+        assert len(sus) == 1 and sus.iloc[0]["step"] == 0, sus
+        assert "p_acc = 0.45 MPa outside [0.36, 0.44] MPa" == sus.iloc[0]["cause"]
+        assert s.summary.loc[1, "p_acc_mean_mpa"] == pytest.approx(0.6, rel=1e-12)
