@@ -130,7 +130,8 @@ class ListenerLink:
         self._seen = 0  # events already acted on
         self.model_x: tuple[int, list[Block]] = (-1, [])  # a step's model x_L (settle: auto)
         self._polled = 0.0  # wall time of the last poll
-        self.on_warning: Callable[[float], None] | None = None  # a warning's rig time (suspend)
+        #: each warning: (its window's end, its step, the window's length), for rig.run.suspend
+        self.on_warning: Callable[[float, int, float], None] | None = None
 
     def start(
         self, s: SessionWriter, stopping: Callable[[], object], now: Callable[[], float]
@@ -204,8 +205,10 @@ class ListenerLink:
                 )
             session.event("residual_warning", e.message, t_s=e.t_s, step=e.step)
             self.echo(f"  warning: {e.message}")
-            if self.on_warning is not None:
-                self.on_warning(e.t_s)
+            if self.on_warning is not None and 0 <= e.step < len(self.plan.steps):
+                f = self.plan.steps[e.step].frequency_hz
+                period = self.plan.protocol.residuals.window_cycles / f if f > 0 else math.inf
+                self.on_warning(e.t_s, e.step, period)
 
     def blocks(
         self, session: SessionWriter, step: Step | None, blocks: list[Block], wall: float

@@ -161,6 +161,8 @@ class RunEnds:
     ) -> tuple[str, str]:
         """Safe state, last samples, the open step, the session, the rig: each guarded."""
         errs = self.drive.safe_state()  # idempotent; after a trip it ran already, once more
+        with contextlib.suppress(Exception):
+            self.suspend.release()
         if self.operator is not None:  # the terminal's mode back, the control file gone
             with contextlib.suppress(Exception):
                 self.operator.close()

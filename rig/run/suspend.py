@@ -29,7 +29,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
@@ -54,6 +54,15 @@ if TYPE_CHECKING:
 __all__ = ["Suspended", "Suspension", "Conditions", "SuspendControl", "suspenders_of"]
 
 MPA = 1e6
+#: on a virtual clock, with a protocol's suspenders: rig time may run at most this far past the
+#: newest sample the runner has checked (a clock hold, moved on at every poll), so that the hold
+#: follows a condition within 50 ms of rig time however late the runner's polls come (--fast on
+#: a loaded machine: the clock ran 0.1 s and more between two polls); the clock's own hold
+#: timeout (2 s of wall time) keeps a stuck runner from stopping it
+PACE_S = 0.03
+#: the accumulator's band is judged on the mean of this many p_acc samples in a row (5 ms at
+#: the 1 kHz SYNC: a 2 kPa sensor noise becomes 0.9 kPa)
+P_ACC_SAMPLES = 5
 
 
 def suspenders_of(plan: Plan) -> Suspend:
@@ -108,10 +117,9 @@ class Conditions:
         self.pending: list[tuple[str, _Held]] = []
         self.clear_t = -math.inf
         self.operator_resume = False  # the operator asked to resume (skips resume_after_s)
-        self._warned: set[float] = set()  # residual warnings' window ends
-        self._last_t1 = -math.inf  # the newest residual window looked at
         self._run = 0  # residual windows in a row with a warning
-        self._run_step = -1  # ... of this step
+        self._last_warned = (-1, -math.inf)  # the last one: (step, its window's end)
+        self._p_acc: tuple[np.ndarray, np.ndarray] = (np.empty(0), np.empty(0))  # the last few
 
     # -- inputs
     def _set(self, kind: str, on: bool, cause: str, t: float) -> None:
@@ -137,38 +145,31 @@ class Conditions:
     def resumed(self) -> None:
         """The step is re-run: the operator's resume is used, its windows count afresh."""
         self.operator_resume = False
-        self._run = 0
+        self._run, self._last_warned = 0, (-1, -math.inf)
 
     def rig_event(self, kind: str, message: str, t: float) -> None:
         """An instrument's event: an EMCY the rig file makes a warning ('-> warn') suspends."""
         if self.cfg.emcy and kind == "emcy" and message.rstrip().endswith("-> warn"):
             self._event("emcy", f"EMCY warning: {message}", t)
 
-    def warning(self, t_window_end: float) -> None:
-        """A residual warning of the twin, at the end of its window."""
-        self._warned.add(round(t_window_end, 9))
-
-    def windows(self, rows: Sequence[Mapping[str, float]]) -> None:
-        """The twin's residual windows so far: N in a row with a warning suspend."""
+    def warning(self, t_window_end: float, step: int, period_s: float) -> None:
+        """A residual warning of the twin at the end of its window (period_s long, of `step`'s
+        measurement): N windows in a row with one (each a period after the one before, in one
+        step; several channels' warnings of one window count once) suspend."""
         n = self.cfg.residual_windows
-        if n is None:
+        t = round(float(t_window_end), 9)
+        if n is None or (step, t) == self._last_warned:
             return
-        for r in rows:
-            t1 = float(r["t1_s"])
-            if t1 <= self._last_t1:
-                continue
-            if int(r["step"]) != self._run_step:  # in a row: within one step's measurement
-                self._run_step, self._run = int(r["step"]), 0
-            self._last_t1 = t1
-            self._run = self._run + 1 if round(t1, 9) in self._warned else 0
-            if self._run >= n:
-                self._run = 0
-                self._event("residual", f"residual warning held for {n} windows", t1)
-        self._warned = {t for t in self._warned if t > self._last_t1}
+        step0, t0 = self._last_warned
+        in_row = step == step0 and abs(t - t0 - period_s) <= 1e-6 + 1e-6 * period_s
+        self._run = self._run + 1 if in_row else 1
+        self._last_warned = (step, t)
+        if self._run >= n:
+            self._run = 0
+            self._event("residual", f"residual warning held for {n} windows", t)
 
-    def blocks(self, blocks: Iterable[Block], step: Step | None) -> None:
-        """The accumulator pressure: each p_acc block's mean against the band (and the step's
-        accumulator_mpa +- p_acc_tolerance_pct, inside a step)."""
+    def _band(self, step: Step | None) -> tuple[float, float] | None:
+        """The accumulator's band in force (MPa), or None: none."""
         lo, hi = self.cfg.p_acc_min_mpa, self.cfg.p_acc_max_mpa
         tol = self.cfg.p_acc_tolerance_pct
         if tol is not None and step is not None:
@@ -176,22 +177,36 @@ class Conditions:
             lo = max(lo, a * (1 - tol / 100)) if lo is not None else a * (1 - tol / 100)
             hi = min(hi, a * (1 + tol / 100)) if hi is not None else a * (1 + tol / 100)
         if lo is None and hi is None:
+            return None
+        return (lo if lo is not None else -math.inf, hi if hi is not None else math.inf)
+
+    def blocks(self, blocks: Iterable[Block], step: Step | None) -> None:
+        """The accumulator pressure: the mean of every P_ACC_SAMPLES valid p_acc samples in a
+        row (a moving mean, blocks joined: one noisy sample does not decide, a block's bounds do
+        not either) against the band (and the step's accumulator_mpa +- p_acc_tolerance_pct)."""
+        band = self._band(step)
+        parts = [b for b in blocks if b.channel == "p_acc" and len(b.t_s)]
+        if band is None or not parts:
             return
-        for b in blocks:
-            if b.channel != "p_acc" or not len(b.t_s):
-                continue
-            ok = b.valid.astype(bool) & np.isfinite(b.value)
-            if not ok.any():
-                continue
-            v = b.value[ok] / MPA
-            p = float(np.mean(v))
-            lo_, hi_ = lo if lo is not None else -math.inf, hi if hi is not None else math.inf
-            out = p < lo_ or p > hi_
-            band = f"[{lo if lo is not None else 0:.4g}, {hi if hi is not None else math.inf:.4g}]"
-            # out: from the block's first sample out of the band; clear: from its last
-            k = int(np.argmax((v < lo_) | (v > hi_)))
-            t = float(b.t_s[ok][k]) if out else float(b.t_s[-1])
-            self._set("p_acc", out, f"p_acc = {p:.4g} MPa outside {band} MPa", t)
+        t = np.concatenate([self._p_acc[0]] + [b.t_s[b.valid.astype(bool)] for b in parts])
+        v = np.concatenate([self._p_acc[1]] + [b.value[b.valid.astype(bool)] for b in parts])
+        ok = np.isfinite(v)
+        t, v = t[ok], v[ok] / MPA
+        w = P_ACC_SAMPLES
+        self._p_acc = (t[-(w - 1) :], v[-(w - 1) :] * MPA)
+        if t.size < w:
+            return
+        mean = np.convolve(v, np.ones(w) / w, mode="valid")  # mean[k]: v[k:k + w], at t[k + w-1]
+        tm = t[w - 1 :]
+        lo, hi = band
+        out = (mean < lo) | (mean > hi)
+        shown = f"[{max(lo, 0):.4g}, {hi:.4g}]"
+        if "p_acc" not in self.active and out.any():
+            k = int(np.argmax(out))
+            self._set("p_acc", True, f"p_acc = {mean[k]:.4g} MPa outside {shown} MPa", float(tm[k]))
+        if "p_acc" in self.active and not out[-1]:  # clear since its last sample out
+            k = int(np.flatnonzero(out)[-1]) + 1 if out.any() else 0
+            self._set("p_acc", False, "", float(tm[k]))
 
     def silence(self, acq: Acquisition, ref: float) -> None:
         """A channel quiet for its share of its trip time (the trip itself is safety's)."""
@@ -240,6 +255,8 @@ class SuspendControl:
         self.done: list[Suspension] = []
         self.counts: dict[int, int] = {}  # step -> suspensions
         self._looked = -math.inf  # wall time the operator's input was last read
+        clock = drive.rig.clock
+        self._pace = clock if clock.virtual and plan.protocol.defaults.suspend else None
 
     # -- every poll
     def after_poll(
@@ -255,11 +272,11 @@ class SuspendControl:
         suspended and the step may be: hold the drive and raise Suspended if one holds."""
         cond = self.cond
         now = self.drive.now()
+        if self._pace is not None and math.isfinite(ref):
+            self._pace.hold("runner-suspend", ref + PACE_S)
         self._operator_input(session, now)
         cond.blocks(blocks, step)
         cond.silence(acq, ref)
-        if self.live is not None:
-            cond.windows(self.live.windows)
         # an event while the step may not be suspended (its prompts, its measurement done: a
         # twin's warning often comes after it) suspends the next step that may be
         if self.current is not None or not suspendable or step is None:
@@ -405,6 +422,11 @@ class SuspendControl:
                     return
             cond.pending.clear()  # an event while held: held on from it (clear_t)
             nap()
+
+    def release(self) -> None:
+        """The run is over: the clock no longer paced by its polls."""
+        if self._pace is not None:
+            self._pace.release("runner-suspend")
 
     def _give_up(self, s: Suspension, why: str) -> Trip:
         return self.trip_now(

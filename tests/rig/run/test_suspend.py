@@ -12,6 +12,7 @@ import signal
 import textwrap
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -107,15 +108,17 @@ def test_p_acc_out_of_band_suspends_holds_and_the_step_is_re_run(tmp_path):
     out = r.run()
     assert out.status == "completed", out.reason
     assert out.steps_done == 2
-    assert seen and seen[0][1] == "suspended" and "p_acc = 0.6 MPa" in seen[0][2], seen
+    assert (
+        seen and seen[0][1] == "suspended" and "p_acc = 0.52 MPa outside [0.3, 0.5]" in seen[0][2]
+    ), seen
     with S.open(out.path) as s:
         sus = s.suspensions
         assert len(sus) == 1, sus
         row = sus.iloc[0]
         assert row["step"] == 0 and row["ended"] == "resumed" and "p_acc" in row["cause"]
-        # the condition: the block read at t = 0.35 (its samples 0.34..0.349) is the first out,
-        # all of it (the fake sets the pressure per read)
-        assert row["t0_s"] == pytest.approx(0.34, abs=1e-9)
+        # the condition: the read at t = 0.35 (samples 0.34..0.349) the first at 0.6 MPa; the
+        # mean of 5 samples in a row leaves [0.3, 0.5] at its third (0.44, 0.48, 0.52 MPa)
+        assert row["t0_s"] == pytest.approx(0.342, abs=1e-9)
         # the hold (the safe state: output off) at the same poll, rig time not moved by it
         t_safe = [c[1] for c in rig.calls if c[0] == "safe_state" and c[1] > 0.3]
         assert t_safe and 0 <= t_safe[0] - row["t0_s"] <= 0.05
@@ -383,15 +386,16 @@ def test_residual_warning_held_for_n_windows():
     plan = P.parse(text(), "t.yaml")
     config = load_rig(None)[0]
     c = Conditions(cfg, effective_limits(plan, config), config)
-    rows = [{"step": 0, "t0_s": 0.1 * k, "t1_s": 0.1 * (k + 1)} for k in range(8)]
-    # warnings at windows 1, 2, (3 clean), 4, 5, 6: the third in a row ends at 0.7
-    for k in (1, 2, 4, 5, 6):
-        c.warning(rows[k]["t1_s"])
-    c.windows(rows[:6])
+    # windows of 0.05 s: warned at the ends 0.2, 0.25, (0.3 clean), 0.35, 0.4 (twice: two
+    # channels), then 0.45 of another step, then 0.5, 0.55, 0.6 of step 0 again
+    for t, step in ((0.2, 0), (0.25, 0), (0.35, 0), (0.4, 0), (0.4, 0), (0.45, 1), (0.5, 0)):
+        c.warning(t, step, 0.05)
+        assert c.first() is None, t
+    c.warning(0.55, 0, 0.05)
     assert c.first() is None
-    c.windows(rows)
+    c.warning(0.6, 0, 0.05)
     got = c.first()
-    assert got is not None and got[0] == "residual" and got[1].since == pytest.approx(0.7)
+    assert got is not None and got[0] == "residual" and got[1].since == pytest.approx(0.6)
 
 
 def test_operator_false_refuses_rig_pause(tmp_path):
@@ -427,8 +431,8 @@ def test_p_acc_off_the_steps_accumulator_by_more_than_its_tolerance(tmp_path):
 
     def on_read(t):
         if 0.35 <= t < 0.45:
-            rig.acc_pa = 4.5e5  # 12.5 % over step 0's 0.4 MPa
-        elif abs(rig.acc_pa - 4.5e5) < 1:
+            rig.acc_pa = 5e5  # 25 % over step 0's 0.4 MPa
+        elif abs(rig.acc_pa - 5e5) < 1:
             rig.acc_pa = 4e5
 
     rig.on_read = on_read
@@ -442,5 +446,122 @@ def test_p_acc_off_the_steps_accumulator_by_more_than_its_tolerance(tmp_path):
         sus = s.suspensions
         # once: 0.6 MPa at step 1 is inside its own band [0.54, 0.66]
         assert len(sus) == 1 and sus.iloc[0]["step"] == 0, sus
-        assert "p_acc = 0.45 MPa outside [0.36, 0.44] MPa" == sus.iloc[0]["cause"]
+        # (the mean of 5 samples: 0.42, 0.44, 0.46 MPa: out at the third)
+        assert "p_acc = 0.46 MPa outside [0.36, 0.44] MPa" == sus.iloc[0]["cause"]
         assert s.summary.loc[1, "p_acc_mean_mpa"] == pytest.approx(0.6, rel=1e-12)
+
+
+class WarningListener:
+    """A listener (RunListener) that closes a residual window every 10 pump cycles of each
+    measurement (the protocol's window_cycles, as the live twin) and warns in the windows
+    `warn(step, attempt, k)` says: the twin, without its lag."""
+
+    def __init__(self, warn) -> None:
+        self.warn = warn
+        self.late_blocks = 0
+        self.channels: dict[str, str] = {}
+        self.events: list = []
+        self.windows: list[dict] = []
+        self.attempts: dict[int, int] = {}
+        self.states: list[tuple] = []
+        self._m: tuple[int, float, float, int] | None = None  # step, t0, t1, windows done
+        self._period = 0.0
+
+    def forget_windows(self, upto_step):
+        self.windows = [r for r in self.windows if r["step"] > upto_step]
+
+    def attach(self, rig_channels):
+        pass
+
+    def on_session(self, h5_path):
+        pass
+
+    def wait_stream(self, timeout_s=5.0, stop=None):
+        return True
+
+    def wait_ready(self, timeout_s=30.0, stop=None):
+        return True
+
+    def begin_step(self, step, applied, t_apply):
+        self._m = None
+
+    def begin_measure(self, step, t0, t1=float("inf")):
+        self.attempts[step.index] = self.attempts.get(step.index, 0) + 1
+        self._m = (step.index, t0, t1, 0)
+        self._period = 10 / step.frequency_hz
+
+    def measured(self, step, blocks):
+        if self._m is None or not blocks:
+            return
+        i, t0, t1, k = self._m
+        newest = max(float(b.t_s[-1]) for b in blocks if b.channel == "x_L" and len(b.t_s))
+        p = self._period
+        while t0 + p * (k + 1) <= min(newest, t1) + 1e-9:
+            w0, w1 = t0 + p * k, t0 + p * (k + 1)
+            self.windows.append({"step": i, "t0_s": w0, "t1_s": w1})
+            if self.warn(i, self.attempts[i], k):
+                self.events.append(
+                    SimpleNamespace(
+                        level="warn",
+                        step=i,
+                        t_s=w1,
+                        channel="p_ch",
+                        value=2e-3,
+                        limit=1e-4,
+                        message=f"window {k} warned",
+                    )
+                )
+            k += 1
+        self._m = (i, t0, t1, k)
+
+    def end_measure(self, step, t0, t1):
+        self._m = None
+
+    def poll(self):
+        return []
+
+    def step_result(self, step, wait_s):
+        return {}, []
+
+    def result_ready(self, step):
+        return True
+
+    def take_pending(self):
+        return []
+
+    def sweep_point(self, axis, x, measured_lpm, model_lpm):
+        pass
+
+    def run_state(self, state, cause, step, t_s, drive, output_on):
+        self.states.append((state, step.index, t_s, drive, output_on))
+
+    def close(self):
+        return {}
+
+
+def test_the_residual_warning_held_for_n_windows_suspends_and_the_re_run_is_clean(tmp_path):
+    rig = FakeRig()
+    rig.on_read = lambda t: (setattr(rig, "acc_pa", 4e5), time.sleep(0.005))
+    # step 0, first attempt: windows 0, 1 warn, 2 clean, 3, 4, 5 warn: 3 in a row end at 5
+    live = WarningListener(lambda i, attempt, k: i == 0 and attempt == 1 and k in (0, 1, 3, 4, 5))
+    txt = text("residual_windows: 3\nresume_after_s: 0.1\n").replace(
+        "measure_s: 0.3", "measure_s: 0.5"
+    )
+    out = runner(tmp_path, txt, rig, live=live).run()
+    assert out.status == "completed", out.reason
+    with S.open(out.path) as s:
+        sus = s.suspensions
+        assert len(sus) == 1 and sus.iloc[0]["cause"] == "residual warning held for 3 windows"
+        row = sus.iloc[0]
+        t_m0 = 0.2  # the first attempt's measure start (settle 0.2 s from the drive change at 0)
+        assert row["t0_s"] == pytest.approx(t_m0 + 6 * 10 / 150, abs=1e-9)  # window 5's end
+        # the fake's twin tells at once; the runner asks its listener at 20 Hz of wall time
+        # (ListenerLink.blocks): 50 ms of wall, at most 10 reads of 10 ms here (each sleeps
+        # 5 ms), and the poll that sees it holds
+        assert 0 <= row["t_hold_s"] - row["t0_s"] <= 0.11
+        assert live.attempts == {0: 2, 1: 1}  # step 0 re-run, clean
+        assert s.summary.loc[0, "measure_start_s"] >= row["t1_s"] + 0.2 - 1e-9
+        assert (s.events["kind"] == "residual_warning").sum() == 5
+    # the listener told of the hold (output off: no drive) and of the resume
+    assert [x[0] for x in live.states] == ["suspended", "resumed"]
+    assert live.states[0][3] == (150.0, 0.0, 0.0) and live.states[0][4] is False

@@ -131,39 +131,6 @@ def test_a_suspension_mid_sweep_on_the_simulated_rig(tmp_path):
             assert summ.loc[k, "flow_lpm"] == pytest.approx(summ0.loc[k, "flow_lpm"], rel=2e-3)
 
 
-def test_the_twins_residual_warning_held_for_n_windows_suspends(tmp_path):
-    """A warn band no real twin meets (0.1 kPa RMS; the simulated sensors' noise alone is 2 kPa):
-    every window warns, so 2 in a row suspend the step, and its re-run again: a step suspended
-    more than max_suspensions = 1 times aborts the run. 1 s of measurement (20 windows of 10
-    cycles at 200 Hz) leaves the twin's lag (~0.15 s in --fast) time to tell inside it."""
-    p = protocol(
-        tmp_path,
-        steps="[200]",
-        suspend="residual_windows: 2\nresume_after_s: 0.1\nmax_suspensions: 1\n",
-    )
-    p.write_text(
-        p.read_text()
-        .replace("measure_s: 0.3", "measure_s: 1.0")
-        .replace("defaults:", "residuals:\n  warn: {pressure_rms_mpa: 0.0001}\ndefaults:")
-    )
-    res = CliRunner().invoke(
-        run, [str(p), "--fast", "--rerun", "off", "--out", str(tmp_path / "s")]
-    )
-    assert res.exit_code == 3, res.output
-    assert "max_suspensions = 1" in res.output
-    with S.open(next((tmp_path / "s").glob("*.h5"))) as s:
-        sus = s.suspensions
-        assert list(sus["cause"]) == ["residual warning held for 2 windows"] * 2, sus
-        assert list(sus["ended"]) == ["resumed", "aborted"]
-        ev = s.events
-        warned = sorted(ev.loc[ev["kind"] == "residual_warning", "t_s"])
-        # each suspension at the end of the second of two warned windows in a row
-        for t0 in sus["t0_s"]:
-            k = warned.index(t0)
-            assert k >= 1 and t0 - warned[k - 1] == pytest.approx(10 / 200, abs=1e-6)
-        assert s.status == "aborted"
-
-
 def test_a_bad_suspender_field_is_refused_in_one_line(tmp_path):
     p = protocol(tmp_path, suspend="p_acc_min_mpa: 0.5\np_acc_max_mpa: 0.4\n")
     for cmd in (check, run):
