@@ -4,7 +4,8 @@ with the drive held, or to resume it (the step re-run from its settle): rig.run.
 The run is found by its control file beside its session (rig.run.control) in --out (default
 `sessions`, as `rig run`'s); with more than one running there, name the session. The command
 waits for the run's answer (at most --timeout seconds) and says in one line what the run does.
-Exit codes: 0 answered; 1 the run did not answer in time; 2 no running session (one line).
+Exit codes: 0 answered; 1 the run did not answer in time; 2 no running session, or one whose
+protocol takes no pause (one line); 130 interrupted.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import click
 
-from rig.cli.stopping import EXIT_FAILED, EXIT_OK, EXIT_USAGE
+from rig.cli.stopping import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 __all__ = ["pause", "resume"]
 
@@ -43,6 +44,9 @@ def _ask(what: str, out_dir: str, session: str | None, timeout_s: float) -> int:
     t0 = time.monotonic()
     try:
         run = send_request(Path(out_dir), what, session, timeout_s)
+    except KeyboardInterrupt:
+        click.echo(f"error: rig {what}: interrupted before the run answered", err=True)
+        return EXIT_INTERRUPTED
     except ControlError as e:
         no_run = str(e).startswith("no running") or " sessions are running" in str(e)
         no_run = no_run or "takes no pause" in str(e)
