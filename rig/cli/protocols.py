@@ -93,6 +93,11 @@ def suspenders(checked: "P.RigPlan") -> list[str]:
     """What suspends the run (the protocol's `suspend:` block, or the operator's pause only)."""
     from rig.run.suspend import suspenders_of
 
+    if checked.plan.protocol.defaults.suspend is None:
+        return [
+            "suspend: the operator's pause only (key p, rig pause; the drive held output off; "
+            "defaults.suspend adds conditions)"
+        ]
     return suspenders_of(checked.plan).describe(checked.limits.sensor_timeout_s)
 
 
