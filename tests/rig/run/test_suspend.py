@@ -16,14 +16,19 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
 from drivers.bench.fake import A_L, CAN_CHANNELS, FakeRig
 from rig import session as S
+from rig.cli.protocols import check
+from rig.cli.run import run
 from rig.run import control as C
 from rig.run import protocol as P
 from rig.run import runner as R
 from rig.run.suspend import Conditions
 from rig.run.suspend_schema import Suspend
+
+from tests.rig.run.test_suspend_sim import protocol as sim_protocol
 
 FLOW_LPM = A_L * FakeRig.V_PER_VPP * 4 * R.M3S_TO_LPM  # the fake's flow at 4 Vpp
 
@@ -565,3 +570,39 @@ def test_the_residual_warning_held_for_n_windows_suspends_and_the_re_run_is_clea
     # the listener told of the hold (output off: no drive) and of the resume
     assert [x[0] for x in live.states] == ["suspended", "resumed"]
     assert live.states[0][3] == (150.0, 0.0, 0.0) and live.states[0][4] is False
+
+
+# ------------------------------------------------------------------ the protocol's block
+# (nothing is connected: a bad block is refused before, `rig check` connects nothing)
+
+
+def test_a_bad_suspender_field_is_refused_in_one_line(tmp_path):
+    p = sim_protocol(tmp_path, suspend="p_acc_min_mpa: 0.5\np_acc_max_mpa: 0.4\n")
+    for cmd in (check, run):
+        res = CliRunner().invoke(cmd, [str(p)] + (["--fast"] if cmd is run else []))
+        assert res.exit_code == 2, res.output
+        lines = res.output.strip().splitlines()
+        assert lines[0] == "error: protocol rejected" and len(lines) == 2, lines
+        assert lines[1].startswith(f"{p}:") and "defaults.suspend" in lines[1]
+        assert "p_acc_min_mpa = 0.5 MPa must be below p_acc_max_mpa = 0.4 MPa" in lines[1]
+        assert "Traceback" not in res.output
+    p = sim_protocol(tmp_path, suspend="resume_after_s: -1\n")
+    res = CliRunner().invoke(check, [str(p)])
+    assert res.exit_code == 2
+    assert "defaults.suspend.resume_after_s: Input should be greater than or equal to 0" in (
+        res.output
+    )
+    p = sim_protocol(tmp_path, suspend="hold: setpoint\nhold_vpp_v: 9\n")  # above max_vpp_v 8 V
+    res = CliRunner().invoke(check, [str(p)])
+    assert res.exit_code == 2 and "defaults.suspend.hold_vpp_v: hold_vpp_v = 9 V is above" in (
+        res.output
+    )
+
+
+def test_rig_check_shows_the_suspenders(tmp_path):
+    res = CliRunner().invoke(check, [str(sim_protocol(tmp_path))])
+    assert res.exit_code == 0, res.output
+    assert "suspend: the accumulator outside [0.2, 0.8] MPa" in res.output
+    assert "resume 0.2 s after it is clear" in res.output
+    res = CliRunner().invoke(check, ["smoke.yaml"])  # no suspend block: the operator only
+    assert res.exit_code == 0 and "suspend: the operator's pause only (key p" in res.output

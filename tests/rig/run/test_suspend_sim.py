@@ -21,7 +21,6 @@ from click.testing import CliRunner
 
 from drivers.bench.rigfile import builtin_path
 from rig import session as S
-from rig.cli.protocols import check
 from rig.cli.run import run
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -129,36 +128,6 @@ def test_a_suspension_mid_sweep_on_the_simulated_rig(tmp_path):
         # the window would show: 10 ms of a still piston in the 0.3 s window is 3 %
         for k in range(3):
             assert summ.loc[k, "flow_lpm"] == pytest.approx(summ0.loc[k, "flow_lpm"], rel=2e-3)
-
-
-def test_a_bad_suspender_field_is_refused_in_one_line(tmp_path):
-    p = protocol(tmp_path, suspend="p_acc_min_mpa: 0.5\np_acc_max_mpa: 0.4\n")
-    for cmd in (check, run):
-        res = CliRunner().invoke(cmd, [str(p)] + (["--fast"] if cmd is run else []))
-        assert res.exit_code == 2, res.output
-        lines = res.output.strip().splitlines()
-        assert lines[0] == "error: protocol rejected" and len(lines) == 2, lines
-        assert lines[1].startswith(f"{p}:") and "defaults.suspend" in lines[1]
-        assert "p_acc_min_mpa = 0.5 MPa must be below p_acc_max_mpa = 0.4 MPa" in lines[1]
-        assert "Traceback" not in res.output
-    p = protocol(tmp_path, suspend="resume_after_s: -1\n")
-    res = CliRunner().invoke(check, [str(p)])
-    assert res.exit_code == 2
-    assert "defaults.suspend.resume_after_s: Input should be greater than or equal to 0" in (
-        res.output
-    )
-    p = protocol(tmp_path, suspend="hold: setpoint\nhold_vpp_v: 9\n")  # above max_vpp_v 8 V
-    res = CliRunner().invoke(check, [str(p)])
-    assert res.exit_code == 2 and "defaults.suspend.hold_vpp_v: hold_vpp_v = 9 V is above" in (
-        res.output
-    )
-
-
-def test_rig_check_shows_the_suspenders(tmp_path):
-    res = CliRunner().invoke(check, [str(protocol(tmp_path))])
-    assert res.exit_code == 0, res.output
-    assert "suspend: the accumulator outside [0.2, 0.8] MPa" in res.output
-    assert "resume 0.2 s after it is clear" in res.output
 
 
 def _rig(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
