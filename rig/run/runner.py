@@ -125,6 +125,7 @@ class Runner(RunEnds):
     tqdm bar on stderr (None: only if stderr is a terminal). close_rig: close the rig at the end.
     limits: the limits in force, as checked (`rig.run.protocol.load_on_rig(...).limits`; None:
     computed here from the plan and the rig file). live: a RunListener (the live twin), or None.
+    keys: the operator's p/r keys (rig.run.control; None: if stdin is the terminal in front).
     """
 
     def __init__(
@@ -181,7 +182,7 @@ class Runner(RunEnds):
         self.monitor.on_event = self.suspend.cond.rig_event
         if self.link is not None:
             self.link.on_warning = self.suspend.cond.warning
-        self.keys = keys  # the operator's p and r keys (None: if stdin is a terminal)
+        self.keys = keys
 
     def _init_data_path(self, check_interval_s: float, stall_timeout_s: float) -> None:
         """Acquisition (every sample classified against the limits), the safety monitor, the
