@@ -18,6 +18,7 @@ mean of the flow meter's valid readings in the window. Peaks and means are over 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -33,6 +34,8 @@ if TYPE_CHECKING:
     from rig.run.protocol import Step
 
 __all__ = [
+    "kept_results",
+    "kept_timeline",
     "RESULTS",
     "RESULT_UNITS",
     "M3S_TO_LPM",
@@ -45,6 +48,23 @@ __all__ = [
     "format_step_line",
     "safe_timing",
 ]
+
+#: what the runner keeps in memory of the steps done (every step is in the session's /summary):
+#: the last results, and the timeline's last marks, so that a run of hours does not grow with
+#: its steps (a soak: ~1.5 KB a step before)
+KEEP_RESULTS = 64
+KEEP_TIMELINE = 20_000
+
+Mark = tuple[str, "int | None", float, float]  # what, step, wall, rig time
+
+
+def kept_results() -> deque[dict[str, float]]:
+    return deque(maxlen=KEEP_RESULTS)
+
+
+def kept_timeline() -> deque[Mark]:
+    return deque(maxlen=KEEP_TIMELINE)
+
 
 MPA = MPA_TO_PA  # Pa per MPa
 
@@ -156,7 +176,7 @@ class RunOutcome:
     wall_cleanup_s: float = math.nan  # safe state, drain, session and rig closed
     wall_total_s: float = math.nan
     rig_steps_s: float = math.nan  # rig time from the first step's start to the last measurement
-    results: list[dict[str, float]] = field(default_factory=list)
+    results: list[dict[str, float]] = field(default_factory=list)  # the last KEEP_RESULTS steps'
 
     @property
     def ok(self) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -56,7 +57,7 @@ class RunEnds:
     link: ListenerLink | None
     book: StepBook
     stop: StopSignals
-    results: list[dict[str, float]]
+    results: deque[dict[str, float]]  # the last steps' (rig.run.results.kept_results)
     live_stats: dict
     _results_units: dict[str, str]
     suspend: SuspendControl

@@ -72,6 +72,8 @@ from rig.run.results import (
     RunOutcome,
     Trip,
     format_step_line,
+    kept_results,
+    kept_timeline,
     step_results,
 )
 from rig.run.run_ends import RunEnds
@@ -214,8 +216,7 @@ class Runner(RunEnds):
         self._suspendable = False  # the open step may be suspended now (rig.run.suspend)
         self._done_s = 0.0  # planned rig seconds of the steps done
         self._step_t0 = 0.0
-        self.results: list[dict[str, float]] = []
-        self.timeline: list[tuple[str, int | None, float, float]] = []
+        self.results, self.timeline = kept_results(), kept_timeline()  # the last ones only
         self.live_stats: dict = {}  # the listener's statistics, once closed
 
     def echo(self, line: str) -> None:
