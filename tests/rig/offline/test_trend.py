@@ -28,7 +28,17 @@ def _record(out: Path, seeds: range, sets: list[str]) -> list[Path]:
 
     base = builtin_path().read_text()
     assert "  seed: 0" in base and "  set: []" in base
-    plan = P.load("smoke.yaml")
+    # smoke.yaml at 150 and 175 Hz rather than 150 and 200: on the 1 kHz SYNC a 200 Hz drive is
+    # sampled at only 5 phases of its cycle, so that step's peaks and pressure/current means hang
+    # on where the drive's phase fell (the attribution leaves them out there: phases_per_cycle),
+    # and two of smoke's three steps gave the attribution flow and p_acc alone: dV_air was once
+    # named k_R in CI. 175 Hz is sampled at 40 phases, 150 Hz at 20: every feature counts.
+    smoke = P.load("smoke.yaml")
+    assert smoke.text is not None and "values: [150, 200]" in smoke.text
+    text = smoke.text.replace("frequency_hz: 200", "frequency_hz: 175").replace(
+        "values: [150, 200]", "values: [150, 175]"
+    )
+    plan = P.parse(text, out / "smoke_150_175.yaml")
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for seed in seeds:
