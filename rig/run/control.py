@@ -26,6 +26,8 @@ from pathlib import Path
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Protocol
 
+from rig.session.reader import _pid_alive  # (as rig.session.recover uses it)
+
 if TYPE_CHECKING:
     from rig.run.terminal import Terminal
 
@@ -224,23 +226,13 @@ class RunningSession:
     cause: str
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def running_sessions(directory: Path) -> list[RunningSession]:
     """The sessions a live `rig run` on this host writes in `directory`."""
     out = []
     host = socket.gethostname()
     for p in sorted(Path(directory).glob(".*.h5.run")):
         d = _read_json(p)
-        if d is None or d.get("host") != host or not _alive(int(d.get("pid", 0) or 0)):
+        if d is None or d.get("host") != host or not _pid_alive(int(d.get("pid", 0) or 0)):
             continue
         out.append(
             RunningSession(
