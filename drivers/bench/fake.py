@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from drivers.bench.rigfile import load_rig
-from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
+from drivers.bench.riglike import AcquisitionStats, AppliedDrive, RigEvent, SafeStateReport
 from drivers.core.blocks import Block
 from drivers.core.clock import RigClock, VirtualClock
 from drivers.core.errors import InstrumentFault
@@ -218,7 +218,7 @@ class FakeRig:
             flow_errors=0,
         )
 
-    def take_events(self):
+    def take_events(self) -> list[RigEvent]:
         return []
 
     def check(self):

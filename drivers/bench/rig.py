@@ -49,6 +49,8 @@ from drivers.bench.status import (
     RigStatus,
 )
 
+from drivers.bench.riglike import RigEvent
+
 if TYPE_CHECKING:
     from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
 
@@ -605,21 +607,16 @@ class Rig:
             "flow_errors": self.stats["flow_errors"],
         }
 
-    def take_events(self) -> list[tuple[str, str, float]]:
-        """What the instruments said since the last call that the session keeps: (kind,
-        message, rig time), e.g. every EMCY of a CAN node."""
-        out = [(e.kind, e.message, e.t_s) for e in self.can.take_events()]
+    def take_events(self) -> list[RigEvent]:
+        """What the instruments said since the last call that the session keeps, e.g. every
+        EMCY of a CAN node (with the effect the rig file gives its code)."""
+        out = [RigEvent(e.kind, e.message, e.t_s, e.effect) for e in self.can.take_events()]
         sim = self.config.simulation
         faults = self.sim.get("faults") if sim is not None and sim.faults else None
         if faults is not None:  # the simulated rig's fault schedule
             for t, inst, fault, value in faults.take():  # type: ignore[attr-defined]
-                out.append(
-                    (
-                        "fault_injected",
-                        f"simulation: {inst}: {fault}" + ("" if value is None else f" ({value:g})"),
-                        t,
-                    )
-                )
+                text = f"simulation: {inst}: {fault}" + ("" if value is None else f" ({value:g})")
+                out.append(RigEvent("fault_injected", text, t))
         return out
 
     def instruments(self) -> dict[str, Instrument]:

@@ -61,6 +61,19 @@ class SafeStateReport:
         )
 
 
+@dataclass(frozen=True)
+class RigEvent:
+    """Something an instrument said that the session keeps: its kind ("emcy",
+    "fault_injected"), the text as written to the session's events, the rig time it arrived,
+    and what the rig file makes of it (an EMCY's effect: flag | warn | trip | clear | ignore;
+    "" for an event with no such setting)."""
+
+    kind: str
+    message: str
+    t_s: float
+    effect: str = ""
+
+
 class AcquisitionStats(TypedDict):
     """What acquisition delivered and lost so far (counts since `start`), for the session's record."""
 
@@ -104,8 +117,8 @@ class RigLike(Protocol):
     def set_accumulator(self, pa: float) -> None: ...
     def recentre(self) -> None: ...
     def acquisition_stats(self) -> AcquisitionStats: ...
-    def take_events(self) -> list[tuple[str, str, float]]: ...
+    def take_events(self) -> list[RigEvent]: ...
     def close(self) -> None: ...
 
 
-__all__ = ["RigLike", "AppliedDrive", "AcquisitionStats", "SafeStateReport", "BY_HAND"]
+__all__ = ["RigLike", "RigEvent", "AppliedDrive", "AcquisitionStats", "SafeStateReport", "BY_HAND"]

@@ -23,7 +23,7 @@ import numpy as np
 from drivers.core.blocks import Block
 from drivers.core.errors import InstrumentError, SensorSilent
 from drivers.bench.rigfile import RigConfig
-from drivers.bench.riglike import AppliedDrive, RigLike
+from drivers.bench.riglike import AppliedDrive, RigEvent, RigLike
 from rig.run.acquisition import Acquisition, Channel
 from rig.run.limits import MPA, LimitsInForce
 from rig.run.results import RigStalled, Trip
@@ -227,7 +227,7 @@ class Monitor:
         self.last_check = -math.inf  # wall time of the last rig.check()
         self.last_check_rig = -math.inf  # and its rig time: whichever is 0.1 s old first
         self.last_data_wall = time.monotonic()
-        self.on_event: Callable[[str, str, float], None] | None = None  # each rig event, too
+        self.on_event: Callable[[RigEvent], None] | None = None  # each rig event, too
 
     def now(self) -> float:
         return float(self.rig.clock.now())
@@ -235,10 +235,10 @@ class Monitor:
     def read(self, session: SessionWriter, step: int | None) -> list[Block]:
         """The rig's events to the session, then every block that arrived, checked sample by
         sample and buffered (an over-limit sample: the safe state at once, then buffered)."""
-        for kind, message, t_s in self.rig.take_events():  # e.g. a CAN node's EMCY, as read
-            session.event(kind, message, t_s=t_s, step=step)
+        for ev in self.rig.take_events():  # e.g. a CAN node's EMCY, as read
+            session.event(ev.kind, ev.message, t_s=ev.t_s, step=step)
             if self.on_event is not None:  # (the suspenders: rig.run.suspend)
-                self.on_event(kind, message, t_s)
+                self.on_event(ev)
         try:
             blocks = self.rig.read_blocks()
         except Exception as e:

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from drivers.bench.riglike import RigEvent
 from drivers.core.blocks import Block
 from rig.run.results import Trip
 from rig.run.safety import silence_s
@@ -147,10 +148,10 @@ class Conditions:
         self.operator_resume = False
         self._run, self._last_warned = 0, (-1, -math.inf)
 
-    def rig_event(self, kind: str, message: str, t: float) -> None:
-        """An instrument's event: an EMCY the rig file makes a warning ('-> warn') suspends."""
-        if self.cfg.emcy and kind == "emcy" and message.rstrip().endswith("-> warn"):
-            self._event("emcy", f"EMCY warning: {message}", t)
+    def rig_event(self, ev: RigEvent) -> None:
+        """An instrument's event: an EMCY whose code the rig file makes a warning suspends."""
+        if self.cfg.emcy and ev.kind == "emcy" and ev.effect == "warn":
+            self._event("emcy", f"EMCY warning: {ev.message}", ev.t_s)
 
     def warning(self, t_window_end: float, step: int, period_s: float) -> None:
         """A residual warning of the twin at the end of its window (period_s long, of `step`'s

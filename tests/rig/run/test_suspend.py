@@ -19,6 +19,7 @@ import pytest
 from click.testing import CliRunner
 
 from drivers.bench.fake import A_L, CAN_CHANNELS, FakeRig
+from drivers.bench.riglike import RigEvent
 from rig import session as S
 from rig.cli.protocols import check
 from rig.cli.run import run
@@ -251,7 +252,8 @@ def test_an_emcy_warning_suspends(tmp_path):
     def take_events():
         if rig.clock.now() >= 0.3 and not fired:
             fired.append(rig.clock.now())
-            return [("emcy", "node 0x12 (p_h): EMCY 0x4210 temperature -> warn", 0.3)]
+            msg = "node 0x12 (p_h): EMCY 0x4210 temperature -> warn"
+            return [RigEvent("emcy", msg, 0.3, "warn")]
         return []
 
     rig.take_events = take_events

@@ -50,15 +50,19 @@ def protocol(tmp_path: Path, steps: str = "[150, 200, 250]", suspend: str = "") 
     return p
 
 
-def rig_file(tmp_path: Path, faults: list[dict]) -> Path:
+def rig_file(tmp_path: Path, faults: list[dict], channels: dict | None = None) -> Path:
     d = yaml.safe_load(builtin_path().read_text())
     d["simulation"]["faults"] = faults
+    if channels:
+        d["channels"] = {**d.get("channels", {}), **channels}
     f = tmp_path / "rig.yaml"
     f.write_text(yaml.safe_dump(d))
     return f
 
 
-def run_fast(tmp_path: Path, name: str, faults: list[dict]) -> tuple[object, Path]:
+def run_fast(
+    tmp_path: Path, name: str, faults: list[dict], channels: dict | None = None
+) -> tuple[object, Path]:
     out = tmp_path / name
     out.mkdir()
     res = CliRunner().invoke(
@@ -67,7 +71,7 @@ def run_fast(tmp_path: Path, name: str, faults: list[dict]) -> tuple[object, Pat
             str(protocol(out)),
             "--fast",
             "--rig",
-            str(rig_file(out, faults)),
+            str(rig_file(out, faults, channels)),
             "--rerun",
             "off",
             "--no-twin",
@@ -129,6 +133,35 @@ def test_a_suspension_mid_sweep_on_the_simulated_rig(tmp_path):
         for k in range(3):
             assert summ.loc[k, "flow_lpm"] == pytest.approx(summ0.loc[k, "flow_lpm"], rel=2e-3)
 
+
+
+def test_an_emcy_the_rig_file_makes_a_warning_suspends_on_the_simulated_rig(tmp_path):
+    """The p_h sensor's node raises EMCY 0x4210 (temperature) in step 1's measurement; the rig
+    file says `channels.p_h.emcy: warn`: the CAN master reads the EMCY on the bus, its sensor
+    driver gives it the rig file's effect, and that effect (not the event's text) suspends."""
+    emcy = [{"at_s": 0.95, "instrument": "p_h", "fault": "emcy", "value": 0x4210}]
+    res, path = run_fast(tmp_path, "emcy", emcy, {"p_h": {"emcy": "warn", "stuck_frames": 500}})
+    assert res.exit_code == 0, res.output
+    with S.open(path) as s:
+        assert s.status == "completed" and s.steps_done == 3
+        sus = s.suspensions
+        assert len(sus) >= 1, sus
+        row = sus.iloc[0]
+        assert row["step"] == 1 and row["ended"] == "resumed", row
+        assert "EMCY warning" in row["cause"] and "0x4210" in row["cause"], row["cause"]
+        # the EMCY travels the bus as a frame: received within a few SYNC periods of 0.95 s
+        assert 0.95 <= row["t0_s"] <= 0.95 + 0.02, row
+        assert row["t_hold_s"] - row["t0_s"] <= 0.05
+        # the same EMCY under the built-in rig file's `flag`: p_h's readings are invalid from
+        # it on (no EMCY 0x0000 follows): the EMCY suspends nothing; p_h is then silent (the
+        # silence suspender holds) until its trip time ends the run
+    res0, flagged = run_fast(tmp_path, "flag", emcy)
+    assert res0.exit_code == 3, res0.output
+    assert "p_h: no valid reading" in res0.output
+    with S.open(flagged) as s0:
+        causes = list(s0.suspensions["cause"])
+        assert s0.status == "aborted" and not [c for c in causes if "EMCY" in c], causes
+        assert all("p_h silent" in c for c in causes), causes
 
 def _rig(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
