@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import click
 
 from rig.cli.errors import RigUsageError
+from rig.cli.offline_opts import executor_options, fit_options, open_executor
 
 if TYPE_CHECKING:
     from rig.offline.fit import FitData, FitOptions, FitResult
@@ -121,32 +122,8 @@ def format_parameters(result) -> list[str]:
     help="With --waveforms: which pressures (p_h, p_ch, p_l); one time shift per step "
     "for all of them.",
 )
-@click.option(
-    "--scheduler",
-    metavar="ADDRESS",
-    help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local "
-    "processes; the results are the same.",
-)
-@click.option(
-    "--workers",
-    type=click.IntRange(min=1),
-    default=None,
-    help="Local worker processes (default: all cores; 1 = this process).",
-)
-@click.option(
-    "--rtol",
-    type=click.FloatRange(1e-8, 1e-2),
-    default=1e-4,
-    show_default=True,
-    help="Integrator relative tolerance of the fit's model runs.",
-)
-@click.option(
-    "--max-evals",
-    type=click.IntRange(min=1),
-    default=40,
-    show_default=True,
-    help="Most residual evaluations (each runs every step once; Jacobians apart).",
-)
+@executor_options
+@fit_options("the fit (each runs every step once; Jacobians apart)")
 def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers, rtol, max_evals):
     """Identify model parameters from recorded sessions.
 
@@ -206,15 +183,11 @@ def _run_fit(
 ) -> FitResult:
     """The fit of `chosen` to `data`, its model runs on local workers or a Dask cluster (said on
     stderr, with its progress); a usage error if it cannot be done."""
-    from rig.offline.executor import Executor, OfflineError
+    from rig.offline.executor import OfflineError
     from rig.offline.fit import FitError, fit as run_fit
 
-    if scheduler is None:  # local workers load the compiled model from the cache
-        from rig.cli.model import ensure_model_compiled
-
-        ensure_model_compiled()
     try:
-        with Executor(scheduler=scheduler, workers=workers) as ex:
+        with open_executor(scheduler, workers) as ex:
             _echo_err(
                 f"fitting {', '.join(chosen)} to {len(data.steps)} steps of "
                 f"{len(data.sessions)} session(s) on {ex.describe()}"

@@ -7,6 +7,7 @@ import time
 import click
 
 from rig.cli.errors import RigUsageError
+from rig.cli.offline_opts import executor_options, open_executor
 
 
 def _parse_steps(text: str | None) -> tuple[int, ...] | None:
@@ -55,18 +56,7 @@ def _parse_steps(text: str | None) -> tuple[int, ...] | None:
     help="A parameter file (nominal layout, e.g. from rig fit): its model is shown "
     "beside the session's own (nominal) model.",
 )
-@click.option(
-    "--scheduler",
-    default=None,
-    metavar="ADDRESS",
-    help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local processes.",
-)
-@click.option(
-    "--workers",
-    type=click.IntRange(min=1),
-    default=None,
-    help="Local worker processes (default: all cores; 1 = in this process).",
-)
+@executor_options
 @click.option(
     "--no-ablations",
     "no_ablations",
@@ -122,12 +112,8 @@ def _run_models(plan, scheduler: str | None, workers: int | None):
     (their results, where they ran, their wall seconds); a usage error if they cannot run."""
     from rig.offline import executor as offline
 
-    if scheduler is None:  # local workers load the compiled model from the cache
-        from rig.cli.model import ensure_model_compiled
-
-        ensure_model_compiled()
     try:
-        with offline.Executor(scheduler=scheduler, workers=workers) as ex:
+        with open_executor(scheduler, workers) as ex:
             where = ex.describe()
             n_op = sum(1 for k in plan.keys if k[2] != "wave")
             n_wave = len(plan.keys) - n_op

@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from rig.cli.errors import RigUsageError
+from rig.cli.offline_opts import executor_options, fit_options, open_executor
 
 
 def _baseline(text: str | None) -> tuple[int | None, Path | None]:
@@ -64,32 +65,8 @@ def _baseline(text: str | None) -> tuple[int | None, Path | None]:
     metavar="NAME[,NAME...]",
     help="The parts the attribution considers (model parameters).",
 )
-@click.option(
-    "--scheduler",
-    default=None,
-    metavar="ADDRESS",
-    help="Run the model on a Dask cluster (e.g. tcp://10.0.0.5:8786).",
-)
-@click.option(
-    "--workers",
-    type=click.IntRange(min=1),
-    default=None,
-    help="Local worker processes (default: all cores; 1 = this process).",
-)
-@click.option(
-    "--rtol",
-    type=click.FloatRange(1e-8, 1e-2),
-    default=1e-4,
-    show_default=True,
-    help="Integrator relative tolerance of the model runs.",
-)
-@click.option(
-    "--max-evals",
-    type=click.IntRange(min=1),
-    default=40,
-    show_default=True,
-    help="Most residual evaluations of each session's fit.",
-)
+@executor_options
+@fit_options("each session's fit")
 def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, max_evals):
     """Fit the same parameters on every session and flag where the actuator drifts.
 
@@ -103,7 +80,7 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
     Example: rig trend sessions/*_smoke.h5 --params k_R --baseline 5
     """
     from rig.offline.fit import FitError, FitOptions
-    from rig.offline.executor import Executor, OfflineError
+    from rig.offline.executor import OfflineError
     from rig.offline import trend as T
 
     nb, bfile = _baseline(baseline)
@@ -114,12 +91,8 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
         candidates=tuple(c.strip() for c in candidates.split(",") if c.strip()),
         fit=FitOptions(rtol=rtol, max_evaluations=max_evals),
     )
-    if scheduler is None:
-        from rig.cli.model import ensure_model_compiled
-
-        ensure_model_compiled()
     try:
-        with Executor(scheduler=scheduler, workers=workers) as ex:
+        with open_executor(scheduler, workers) as ex:
             res = T.run_trend(sessions, opts, ex, progress=lambda s: click.echo(s, err=True))
     except (T.TrendError, FitError, OfflineError) as e:
         raise RigUsageError(str(e)) from None
