@@ -26,6 +26,12 @@ import numpy as np
 LAYOUT_VERSION = 3
 #: the HDF5 format bounds the writer uses: the lowest that SWMR allows (HDF5 1.10 reads it)
 LIBVER = ("v110", "v110")
+#: the writer's HDF5 metadata cache, a fixed size (bytes as HDF5 counts them): HDF5's default
+#: (2 MB, growing to 32 MB) kept the object headers of every step written so far, ~11 entries a
+#: step at ~3 kB of memory each against ~0.2 kB counted, so a 1000-step --fast run grew by
+#: 34 kB a step from step ~600 on; at 256 kB it stayed flat (1.3 kB a step to step 1500), its
+#: hit rate the same 0.95 (a step's writes touch that step's tables and the records only)
+MDC_BYTES = 256 * 1024
 #: deflate level of every series (1-9): 4 compresses within a few % of 9 at about 3x its speed
 DEFLATE_LEVEL = 4
 #: no chunk longer than this (samples)

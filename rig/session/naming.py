@@ -13,7 +13,7 @@ from pathlib import Path
 
 import h5py
 
-from rig.session.layout import LIBVER
+from rig.session.layout import LIBVER, MDC_BYTES
 
 
 def sanitize_name(name: str, default: str = "session") -> str:
@@ -49,14 +49,26 @@ def create_part_file(d: Path, protocol_name: str, started: _dt.datetime) -> tupl
         tmp = d / f".{session_filename(protocol_name, started)}.{os.getpid()}.{k}.part"
         try:
             # "x": create, fail if it exists (O_EXCL)
-            return h5py.File(tmp, "x", libver=LIBVER), tmp
+            f = h5py.File(tmp, "x", libver=LIBVER)
         except FileExistsError:
             continue
         except OSError:
             if tmp.exists():
                 continue
             raise
+        fixed_metadata_cache(f, MDC_BYTES)
+        return f, tmp
     raise FileExistsError(f"cannot create a temporary file in {d}")
+
+
+def fixed_metadata_cache(f: h5py.File, size: int) -> None:
+    """HDF5's metadata cache of `f` held at `size` bytes: no adaptive growth (see MDC_BYTES)."""
+    c = f.id.get_mdc_config()
+    c.set_initial_size = True
+    c.initial_size = c.max_size = int(size)
+    c.min_size = int(size) // 2
+    c.incr_mode = c.flash_incr_mode = c.decr_mode = 0  # H5C_incr__off, flash off, decr off
+    f.id.set_mdc_config(c)
 
 
 def publish(tmp: Path, protocol_name: str, started: _dt.datetime) -> Path:
