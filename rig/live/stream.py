@@ -35,6 +35,7 @@ import time
 import weakref
 from datetime import timedelta
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from rig.live.stream_layout import (
@@ -61,6 +62,8 @@ from rig.live.stream_sink import (
     has_display,
     kind_of,
     resolve_sink,
+    rrd_part_path,
+    rrd_parts,
     rrd_path_for,
 )
 
@@ -73,6 +76,8 @@ __all__ = [
     "default_sink",
     "has_display",
     "rrd_path_for",
+    "rrd_part_path",
+    "rrd_parts",
     "entity_path",
     "group_of",
     "display_units",
@@ -90,10 +95,12 @@ __all__ = [
 log = logging.getLogger("rig.live.stream")
 
 LIVE_BATCH_S = 0.25  # batch_interval_s to a viewer (spawn, connect, serve)
-SAVE_BATCH_S = 2.0  # ... and to an .rrd file (fewer chunks: a bounded footer growth; see Stream)
+SAVE_BATCH_S = 5.0  # ... and to an .rrd file (fewer chunks: less footer to hold; see Stream)
+#: a saved stream closes its .rrd and goes on in a new part this often (wall seconds; see Stream)
+SAVE_PART_S = 300.0
 #: max_queue_blocks (a real-time sweep_200Hz queues ~1500 blocks a second): to a viewer, and to a
-#: file (2 s of batching: a soak dropped 3983 blocks at 4096 on a loaded machine)
-LIVE_QUEUE_BLOCKS, SAVE_QUEUE_BLOCKS = 4096, 16384
+#: file (5 s of batching; at 2 s a soak dropped 3983 blocks at 4096 on a loaded machine)
+LIVE_QUEUE_BLOCKS, SAVE_QUEUE_BLOCKS = 4096, 32768
 
 _LIVE: "weakref.WeakSet[Stream]" = weakref.WeakSet()
 _ATEXIT = False
@@ -132,8 +139,12 @@ class Stream(StreamQueue):
         0.06 at 0.25 s and 0.04 at 0.5 s of the acquisition process's one GIL; the viewer lags by
         about this much), SAVE_BATCH_S to an .rrd file: every send_columns call is a chunk, and
         rerun's file encoder keeps a row per chunk in memory for the file's footer until the
-        file is closed, so a saved stream's memory grows with its chunks (~1 kB each; at 0.25 s
-        the stream's process grew ~8 MB a minute in a real-time sweep_200Hz).
+        file is closed, so a saved stream's memory grows with its chunks (~2 kB each; at 0.25 s
+        the stream's process grew ~8 MB a minute in a real-time sweep_200Hz, at 2 s ~2 MB).
+    part_s : to an .rrd file: after this many wall seconds the file is closed (its footer
+        written, that memory freed) and the stream goes on in the next part, `rrd_part_path`
+        (X.rrd, X.part002.rrd, ...: one recording, which a viewer opened on all parts merges);
+        default SAVE_PART_S. None: one file however long the run.
     max_call_samples : a batch larger than this is sent in several send_columns calls (each
         call holds the GIL for about its length: ~2 ms per 10k samples).
     close_timeout_s : close() waits at most this long for the worker (a hung viewer cannot hold
@@ -156,6 +167,7 @@ class Stream(StreamQueue):
         max_queue_samples: int = 2_000_000,
         on_full: str = "drop_oldest",
         batch_interval_s: float | None = None,
+        part_s: float | None = SAVE_PART_S,
         close_timeout_s: float = 10.0,
         server_memory_limit: str = "1GiB",
         max_call_samples: int = 10_000,
@@ -178,6 +190,8 @@ class Stream(StreamQueue):
         if batch_interval_s is None:
             batch_interval_s = SAVE_BATCH_S if save else LIVE_BATCH_S
         self.batch_interval_s = float(batch_interval_s)
+        self.part_s = float(part_s) if save and part_s else None
+        self._part, self._part_t0 = 1, 0.0
         self.max_call_samples = max(1, int(max_call_samples))
         self.close_timeout_s = float(close_timeout_s)
         self.server_memory_limit = server_memory_limit
@@ -292,6 +306,7 @@ class Stream(StreamQueue):
             first_error=self._first_error,
             failed=self._failed,
             notes=tuple(self.notes),
+            parts=self._part,
             **n,
         )
 
@@ -349,17 +364,11 @@ class Stream(StreamQueue):
             rec = rr.RecordingStream(self.application_id, batcher_config=batcher)
             self.rec = rec
             if self.sink == "save":
-                from rig.session.outfiles import library_file
-
                 if self.path is None:
                     raise ValueError("the 'save' sink has no .rrd path")
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-                # created new, never through a symlink planted at that name (rerun opens its
-                # file by name and would truncate whatever the name points to): rerun makes it
-                # in a private folder, then it is hard-linked to its name (refused if taken)
                 try:
-                    with library_file(self.path) as tmp:
-                        rec.save(tmp)  # creates the file at once (rerun 0.46)
+                    self._save_to(self.path)
                 except BaseException:
                     with contextlib.suppress(Exception):
                         rec.disconnect()  # (its file is nameless now: stop writing it)
@@ -388,11 +397,44 @@ class Stream(StreamQueue):
                 self._clear_locked()
             return False
         self._render = Renderer(rr, rec, self._call, self._count, self.max_call_samples)
-        if self.recording_name:
-            self._call("recording name", rec.send_recording_name, self.recording_name)
-        if self._blueprint is not None:
-            self._call("blueprint", rec.send_blueprint, self._blueprint)
+        self._announce()
         return True
+
+    def _save_to(self, path: Path) -> None:
+        """rec's sink: a new .rrd at `path`, created new, never through a symlink planted at
+        that name (rerun opens its file by name and would truncate whatever the name points
+        to): rerun makes it in a private folder, then it is hard-linked to its name (refused
+        if taken). A file it wrote before is closed by this (its footer written)."""
+        from rig.session.outfiles import library_file
+
+        with library_file(path) as tmp:
+            self.rec.save(tmp)  # creates the file at once (rerun 0.46)
+        self._part_t0 = time.monotonic()
+
+    def _announce(self) -> None:
+        """What a file or a viewer needs before the data: the recording's name, the layout."""
+        if self.recording_name:
+            self._call("recording name", self.rec.send_recording_name, self.recording_name)
+        if self._blueprint is not None:
+            self._call("blueprint", self.rec.send_blueprint, self._blueprint)
+
+    def _next_part(self) -> None:
+        """Close this .rrd part (rerun holds its footer's index in memory until then) and go
+        on in the next: everything queued so far is in this one; the next starts with the
+        recording's name, the layout and the series' styles again, so each part opens alone."""
+        assert self.path is not None and self._render is not None
+        if not self._call("flush", self.rec.flush, timeout_sec=max(1.0, self.close_timeout_s / 2)):
+            return
+        path = rrd_part_path(self.path, self._part + 1)
+        try:
+            self._save_to(path)
+        except Exception as e:  # noqa: BLE001 - the viewer never stops a test
+            self._error(f"rerun part {path.name}", e)
+            self.part_s = None  # (the old part stays open: go on in it)
+            return
+        self._part += 1
+        self._render.forget_static()
+        self._announce()
 
     def _run(self) -> None:
         ok = self._setup()
@@ -413,6 +455,8 @@ class Stream(StreamQueue):
                 last = time.monotonic()
                 if items:
                     self._process(items)
+                if self.part_s and not closing and last - self._part_t0 >= self.part_s:
+                    self._next_part()
                 if closing:
                     with self._cv:
                         if not self._q:

@@ -43,6 +43,10 @@ class Renderer:
         self.max_call_samples = max_call_samples
         self._static_sent: set[str] = set()
 
+    def forget_static(self) -> None:
+        """A new .rrd part: its static rows (the series' styles) are sent again, as first."""
+        self._static_sent.clear()
+
     def _static_series(self, p: str, kind: str, name: str) -> None:
         if p in self._static_sent:
             return

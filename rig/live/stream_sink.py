@@ -68,6 +68,7 @@ class StreamStats:
     first_error: str
     failed: bool  # the sink could not be set up: nothing more is sent
     notes: tuple[str, ...]  # e.g. "no display: spawn fell back to save"
+    parts: int = 1  # .rrd files written (save: a new part every part_s; rrd_part_path)
 
 
 def has_display(env: Mapping[str, str] | None = None) -> bool:
@@ -84,6 +85,20 @@ def default_sink(env: Mapping[str, str] | None = None) -> str:
 def rrd_path_for(session_path: str | os.PathLike) -> Path:
     """The default .rrd of a session: beside its .h5, same name."""
     return Path(session_path).with_suffix(".rrd")
+
+
+def rrd_part_path(path: str | os.PathLike, part: int) -> Path:
+    """Part `part` (1, 2, ...) of a saved stream: the first is `path` itself, the next ones
+    beside it as <name>.part002.rrd, ... (one recording: a viewer given them all merges them)."""
+    p = Path(path)
+    return p if part <= 1 else p.with_name(f"{p.stem}.part{part:03d}{p.suffix}")
+
+
+def rrd_parts(path: str | os.PathLike) -> list[Path]:
+    """Every part of the saved stream at `path` that exists, in order."""
+    p = Path(path)
+    more = sorted(p.parent.glob(f"{p.stem}.part[0-9][0-9][0-9]{p.suffix}"))
+    return ([p] if p.exists() else []) + more
 
 
 def free_local_port(host: str = "127.0.0.1") -> int:

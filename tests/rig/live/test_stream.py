@@ -540,3 +540,66 @@ def test_saved_stream_sends_few_chunks(tmp_path):
     assert st.sent_samples == t.size and st.send_calls <= 4  # (40 at 0.1 s)
     off = R.Stream("off", batch_interval_s=0.5)
     assert off.batch_interval_s == 0.5 and off.max_queue_blocks == R.LIVE_QUEUE_BLOCKS
+
+
+def _static_paths(path: Path) -> set[str]:
+    return {ch.entity_path for ch in rr.chunk.RrdReader(str(path)).stream() if ch.is_static}
+
+
+@pytest.mark.parametrize("cls", [R.Stream, R.StreamProcess], ids=["thread", "process"])
+def test_a_saved_stream_goes_on_in_parts(tmp_path, cls):
+    """rerun holds a file's footer index (a row per chunk) in memory until the file closes: a
+    saved stream closes its .rrd every part_s and goes on in the next part. Every sample is in
+    exactly one part, in order; each part opens on its own (`rerun rrd verify`, the recording's
+    name, the layout and the series' styles in it)."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "long.rrd"
+    s = cls(
+        "save",
+        path=path,
+        channels=RIG,
+        batch_interval_s=0.05,
+        part_s=0.4,
+        recording_name="long run",
+    )
+    assert s.wait_ready(60)  # (a StreamProcess imports rerun first)
+    logged: list[Block] = []
+    for k in range(30):  # 30 blocks of 0.1 s of rig time, ~40 ms apart: ~1.2 s of wall time
+        b = make_blocks({"p_h": "Pa"}, k * 0.1, 100, seed=k)[0]
+        s.log_blocks("measured", [b])
+        logged.append(b)
+        if k % 10 == 0:
+            s.log_step(k // 10, {"frequency_hz": 200.0, "vpp_v": 4.0}, t_s=k * 0.1)
+        time.sleep(0.04)
+    st = s.close()
+    assert st.errors == 0 and st.dropped_blocks == 0 and not st.failed, st
+    parts = R.rrd_parts(path)
+    # 1.2 s of wall time in parts of 0.4 s: 2 to 4 parts (a batch boundary ends a part)
+    assert 2 <= st.parts == len(parts) <= 4, (st.parts, parts)
+    assert parts[0] == path and parts[1] == tmp_path / "long.part002.rrd"
+    p = "/measured/pressure/p_h"
+    t_all = []
+    for part in parts:
+        ok = subprocess.run(
+            [str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(part)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert ok.returncode == 0, (part, ok.stderr[-2000:])
+        got = read_rrd(part)
+        if p in got:
+            t_all.append(got[p]["t_ns"])
+            assert p in _static_paths(part), part  # the style, again in each part with data
+        assert any(e.kind == "blueprint" for e in rr.chunk.RrdReader(str(part)).blueprints())
+    b = Block.concat(logged)
+    t = np.concatenate(t_all)
+    np.testing.assert_array_equal(t, ns(b.t_s[b.valid]))  # all, once each, in order
+    assert st.sent_samples == t.size
+
+
+def test_a_saved_stream_in_one_part_when_asked():
+    s = R.Stream("off", part_s=1.0)
+    assert s.part_s is None  # (parts are for files only)
