@@ -28,7 +28,8 @@ and once at the end, prints one JSON line:
   and last 10 steps and the max so far; at the end also the twin's own max (twin_max_lag_s of
   the session's "twin" event) and late_model_blocks_dropped.
 - session: the .h5 file's size, its sample count (the session's state) and bytes per sample
-  (linear in samples: the same figure at every line), and the .rrd's size (outside: its file).
+  (linear in samples: the same figure at every line), and the .rrd's size (outside: its files,
+  the saved stream's parts summed).
 - frames_lost: at the end, the session's "acquisition" event (can_missing, can_sync_skipped,
   can_bad_frames, can_invalid, flow_errors) and the rig's acquisition line as printed; before
   the end the program reports nothing, so the line count of warnings on its stdout/stderr so
@@ -195,7 +196,8 @@ def report(
         return doc
     sf = _session_figures(h5s[-1])
     size = h5s[-1].stat().st_size
-    rrd = rrds[-1].stat().st_size if rrds else 0
+    # the saved stream in parts (X.rrd, X.part002.rrd, ...: rig.live.stream.SAVE_PART_S)
+    rrd = sum(p.stat().st_size for p in rrds)
     doc["steps_done"], doc["status"] = sf["steps_done"], sf["status"]
     doc["step_overhead"] = {
         "summary_step_minus_settle_measure_s": _stats(sf["overhead"]),
@@ -209,6 +211,7 @@ def report(
         "samples": sf["samples"],
         "bytes_per_sample": round(size / max(sf["samples"], 1), 2),
         "outside_rrd_bytes": rrd,
+        "outside_rrd_parts": len(rrds),
         "outside_rrd_growth_bytes": rrd - rrd_before,
     }
     warnings = sum("warning:" in line for _, line in run.out + run.err)

@@ -143,8 +143,8 @@ class Stream(StreamQueue):
         the stream's process grew ~8 MB a minute in a real-time sweep_200Hz, at 2 s ~2 MB).
     part_s : to an .rrd file: after this many wall seconds the file is closed (its footer
         written, that memory freed) and the stream goes on in the next part, `rrd_part_path`
-        (X.rrd, X.part002.rrd, ...: one recording, which a viewer opened on all parts merges);
-        default SAVE_PART_S. None: one file however long the run.
+        (X.rrd, X.part002.rrd, ...: one recording, which a viewer opened on all parts merges;
+        the layout is in the first); default SAVE_PART_S. None: one file however long the run.
     max_call_samples : a batch larger than this is sent in several send_columns calls (each
         call holds the GIL for about its length: ~2 ms per 10k samples).
     close_timeout_s : close() waits at most this long for the worker (a hung viewer cannot hold
@@ -411,17 +411,20 @@ class Stream(StreamQueue):
             self.rec.save(tmp)  # creates the file at once (rerun 0.46)
         self._part_t0 = time.monotonic()
 
-    def _announce(self) -> None:
+    def _announce(self, blueprint: bool = True) -> None:
         """What a file or a viewer needs before the data: the recording's name, the layout."""
         if self.recording_name:
             self._call("recording name", self.rec.send_recording_name, self.recording_name)
-        if self._blueprint is not None:
+        if blueprint and self._blueprint is not None:
             self._call("blueprint", self.rec.send_blueprint, self._blueprint)
 
     def _next_part(self) -> None:
         """Close this .rrd part (rerun holds its footer's index in memory until then) and go
         on in the next: everything queued so far is in this one; the next starts with the
-        recording's name, the layout and the series' styles again, so each part opens alone."""
+        recording's name and the series' styles again. The layout (blueprint) is in the first
+        part only: rerun keeps ~1 MB of every blueprint sent for good (a probe: parts of 5 s grew
+        the process 13.8 MB in 70 s with it, nothing without), and a viewer given every part
+        takes it from the first; a later part opened alone gets rerun's own layout."""
         assert self.path is not None and self._render is not None
         if not self._call("flush", self.rec.flush, timeout_sec=max(1.0, self.close_timeout_s / 2)):
             return
@@ -434,7 +437,7 @@ class Stream(StreamQueue):
             return
         self._part += 1
         self._render.forget_static()
-        self._announce()
+        self._announce(blueprint=False)
 
     def _run(self) -> None:
         ok = self._setup()

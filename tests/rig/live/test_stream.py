@@ -550,8 +550,8 @@ def _static_paths(path: Path) -> set[str]:
 def test_a_saved_stream_goes_on_in_parts(tmp_path, cls):
     """rerun holds a file's footer index (a row per chunk) in memory until the file closes: a
     saved stream closes its .rrd every part_s and goes on in the next part. Every sample is in
-    exactly one part, in order; each part opens on its own (`rerun rrd verify`, the recording's
-    name, the layout and the series' styles in it)."""
+    exactly one part, in order; each part opens on its own (`rerun rrd verify`, the series'
+    styles in it); the layout is in the first part only (rerun keeps every blueprint sent)."""
     import subprocess
     import sys
 
@@ -593,7 +593,8 @@ def test_a_saved_stream_goes_on_in_parts(tmp_path, cls):
         if p in got:
             t_all.append(got[p]["t_ns"])
             assert p in _static_paths(part), part  # the style, again in each part with data
-        assert any(e.kind == "blueprint" for e in rr.chunk.RrdReader(str(part)).blueprints())
+        has_layout = any(e.kind == "blueprint" for e in rr.chunk.RrdReader(str(part)).blueprints())
+        assert has_layout == (part == path), part
     b = Block.concat(logged)
     t = np.concatenate(t_all)
     np.testing.assert_array_equal(t, ns(b.t_s[b.valid]))  # all, once each, in order
