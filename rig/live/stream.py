@@ -419,12 +419,10 @@ class Stream(StreamQueue):
             self._call("blueprint", self.rec.send_blueprint, self._blueprint)
 
     def _next_part(self) -> None:
-        """Close this .rrd part (rerun holds its footer's index in memory until then) and go
-        on in the next: everything queued so far is in this one; the next starts with the
-        recording's name and the series' styles again. The layout (blueprint) is in the first
-        part only: rerun keeps ~1 MB of every blueprint sent for good (a probe: parts of 5 s grew
-        the process 13.8 MB in 70 s with it, nothing without), and a viewer given every part
-        takes it from the first; a later part opened alone gets rerun's own layout."""
+        """Close this .rrd part (rerun holds its footer's index until then), go on in the next
+        (the recording's name and the series' styles again). The layout only in the first:
+        rerun keeps ~1 MB of every blueprint sent (5-s parts: +13.8 MB in 70 s with it, 0
+        without); a viewer given every part takes it from there."""
         assert self.path is not None and self._render is not None
         if not self._call("flush", self.rec.flush, timeout_sec=max(1.0, self.close_timeout_s / 2)):
             return

@@ -134,7 +134,6 @@ def test_a_suspension_mid_sweep_on_the_simulated_rig(tmp_path):
             assert summ.loc[k, "flow_lpm"] == pytest.approx(summ0.loc[k, "flow_lpm"], rel=2e-3)
 
 
-
 def test_an_emcy_the_rig_file_makes_a_warning_suspends_on_the_simulated_rig(tmp_path):
     """The p_h sensor's node raises EMCY 0x4210 (temperature) in step 1's measurement; the rig
     file says `channels.p_h.emcy: warn`: the CAN master reads the EMCY on the bus, its sensor
@@ -162,6 +161,7 @@ def test_an_emcy_the_rig_file_makes_a_warning_suspends_on_the_simulated_rig(tmp_
         causes = list(s0.suspensions["cause"])
         assert s0.status == "aborted" and not [c for c in causes if "EMCY" in c], causes
         assert all("p_h silent" in c for c in causes), causes
+
 
 def _rig(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
