@@ -96,8 +96,7 @@ log = logging.getLogger("rig.live.stream")
 
 LIVE_BATCH_S = 0.25  # batch_interval_s to a viewer (spawn, connect, serve)
 SAVE_BATCH_S = 5.0  # ... and to an .rrd file (fewer chunks: less footer to hold; see Stream)
-#: a saved stream closes its .rrd and goes on in a new part this often (wall seconds; see Stream)
-SAVE_PART_S = 300.0
+SAVE_PART_S = 300.0  # a saved stream goes on in a new .rrd part this often (wall s; see Stream)
 #: max_queue_blocks (a real-time sweep_200Hz queues ~1500 blocks a second): to a viewer, and to a
 #: file (5 s of batching; at 2 s a soak dropped 3983 blocks at 4096 on a loaded machine)
 LIVE_QUEUE_BLOCKS, SAVE_QUEUE_BLOCKS = 4096, 32768
