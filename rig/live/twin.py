@@ -135,6 +135,11 @@ class _Step:
     q_filt: float | None = None  # the flow meter filter's last output
 
 
+#: finished steps the twin keeps (the newest is the next step's start: its final model state);
+#: all of them, with their results and states, grew the twin's process ~6 kB a step in a soak
+KEEP_DONE = 4
+
+
 class TwinCore:
     """The twin's computation, in whatever process it is called."""
 
@@ -441,7 +446,16 @@ class TwinCore:
         st.i_t.clear()
         st.i_v.clear()
         st.final, st.state = st.state, None
+        self._forget()
         return out
+
+    def _forget(self) -> None:
+        """Let go of the oldest finished steps beyond KEEP_DONE (never one still computing:
+        the steps finish in order, the oldest first)."""
+        while len(self.order) > KEEP_DONE and self._done(self.steps[self.order[0]]):
+            i = self.order.pop(0)
+            if i not in self.order:  # (a step re-run after a suspension is in it twice)
+                self.steps.pop(i, None)
 
     def lag_s(self) -> float:
         """Rig time between the newest measured sample and what the model has reached."""

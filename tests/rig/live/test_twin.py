@@ -154,3 +154,32 @@ def test_twin_results_kept_for_the_last_steps_only():
         twin.poll()
         assert i in twin.results
     assert sorted(twin.results) == list(range(4 * KEEP_RESULTS, 5 * KEEP_RESULTS))
+
+
+def test_the_twin_keeps_its_last_finished_steps_only():
+    """A run of hours: each finished step's results and model state stay only while a later
+    step may start from them (KEEP_DONE), not for the whole run; every step is still computed
+    and finished, and an unfinished step is never let go."""
+    from rig.live.twin import KEEP_DONE
+
+    core = TwinCore(load_params())
+    t = 0.0
+    for i in range(3 * KEEP_DONE):
+        core.begin_step(StepInput(i, t, 225.0, 6.0, 3.0, 1.0, 0.4e6, 0.0))
+        core.steps[i].phase = 0.0  # (no coil current fed: the drive's phase given)
+        core.set_measure_window(i, t + 0.01, t + 0.02)
+        # one sample after the window: the model computes up to it
+        late = ("p_h", np.array([t + 0.03]), np.zeros(1), np.ones(1, bool), "Pa")
+        core.steps[i].pending.append(late)
+        while core.step_compute():
+            pass
+        assert core.steps[i].t_done >= t + 0.02
+        core.steps[i].pending.clear()
+        assert core.finish_step(i) is not None, i
+        assert len(core.steps) <= KEEP_DONE and i in core.steps
+        t += 0.03
+    assert sorted(core.steps) == list(range(2 * KEEP_DONE, 3 * KEEP_DONE))
+    # a step begun, not finished, stays however many finish after it
+    core.begin_step(StepInput(99, t, 225.0, 6.0, 3.0, 1.0, 0.4e6, 0.0))
+    core._forget()
+    assert 99 in core.steps
