@@ -41,8 +41,9 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
         except Exception as e:  # noqa: BLE001 - report, keep serving
             outq.put(("error", core.current, repr(e)))
             busy = False
-            if core.current is not None:
-                core.steps[core.current].pending.clear()
+            st = core.steps.get(core.current) if core.current is not None else None
+            if st is not None:
+                st.pending.clear()
         for item in core.take_output():
             outq.put(item)
         for i in list(finishing):
