@@ -601,6 +601,11 @@ def test_a_saved_stream_goes_on_in_parts(tmp_path, cls):
     assert st.sent_samples == t.size
 
 
-def test_a_saved_stream_in_one_part_when_asked():
+def test_parts_are_for_files_only(tmp_path):
     s = R.Stream("off", part_s=1.0)
-    assert s.part_s is None  # (parts are for files only)
+    assert s.part_s is None  # (no file: no parts)
+    one = R.Stream("save", path=tmp_path / "one.rrd", part_s=None)
+    try:
+        assert one.part_s is None  # one file however long the run
+    finally:
+        assert one.close().parts == 1
