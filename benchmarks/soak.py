@@ -240,6 +240,7 @@ def report(
         )
     if twin is not None:
         doc["twin_lag_s"]["twin_max_lag_s"] = twin.get("twin_max_lag_s")
+        doc["twin_lag_s"]["twin_steps_given_up"] = twin.get("twin_steps_given_up")
         doc["twin_lag_s"]["late_model_blocks_dropped"] = twin.get("late_model_blocks_dropped")
         st = twin.get("stream") or {}
         doc["rerun"] = {

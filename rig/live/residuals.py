@@ -346,7 +346,8 @@ class Live:
         blocks = self.twin.poll()
         self._pending_out = self._pending_out + blocks
         # a twin that died or hung will not answer: not waited for (the step is model-incomplete)
-        return step.index in self.twin.results or not self.twin.alive
+        twin = self.twin
+        return step.index in twin.results or step.index in twin.given_up or not twin.alive
 
     def take_pending(self) -> list:
         """Blocks result_ready() collected (model/residual), for the session."""
@@ -391,6 +392,8 @@ class Live:
         stats: dict[str, object] = {"late_model_blocks_dropped": self.late_blocks}
         if self.twin is not None:
             stats["twin_max_lag_s"] = self.twin.max_lag_s
+            # steps with no model: the twin was more than MAX_BEHIND_S of work behind
+            stats["twin_steps_given_up"] = self.twin.given_up_total
             stats["twin_errors"] = list(self.twin.errors)
             self.twin.close()
         if self.stream is not None:

@@ -5,7 +5,8 @@ It runs in its own process (`TwinProcess`), so that acquisition never waits for 
 hands it what the rig applied at the start of each step and then every block it measures (through
 a queue; the call never blocks), and collects model and residual blocks, step results and the lag
 whenever it likes. If the twin falls behind, acquisition goes on; the lag is reported and a step
-whose model never caught up is marked incomplete.
+whose model never caught up is marked incomplete; more than MAX_BEHIND_S of work behind, the
+twin gives up its oldest unfinished steps (no model for them) and goes on with the newest.
 
 Per step the model carries on from the previous step's state (held under the previous drive up to
 the rig time this step's drive was applied, the piston re-centred as the rig does between steps),
@@ -33,6 +34,7 @@ import numpy as np
 
 from model import M3S_TO_LPM, State
 from rig.live.twin_process import SILENT_S, TwinProcess
+from rig.live.twin_stats import cycle_window, fundamental_phase, residual_stats
 from rig.run.flow import flow_from_displacement
 
 if TYPE_CHECKING:
@@ -73,48 +75,6 @@ class StepInput:
     output_on: bool = True
 
 
-def cycle_window(t0: float, t1: float, frequency_hz: float) -> tuple[float, float, int]:
-    """The longest stretch of whole pump cycles inside [t0, t1] (ending at t1)."""
-    if frequency_hz <= 0:
-        return t0, t1, 0
-    period = 1.0 / frequency_hz
-    n = int(math.floor((t1 - t0) / period + 1e-9))
-    return t1 - n * period, t1, n
-
-
-def fundamental_phase(t: np.ndarray, y: np.ndarray, f: float) -> tuple[float, float]:
-    """Least-squares fit y = a + b sin(wt) + c cos(wt): returns (phase, amplitude) of the
-    fundamental, y ~ a + A sin(wt + phase)."""
-    w = 2 * math.pi * f
-    M = np.column_stack([np.ones_like(t), np.sin(w * t), np.cos(w * t)])
-    (a, b, c), *_ = np.linalg.lstsq(M, y, rcond=None)
-    return math.atan2(c, b), math.hypot(b, c)
-
-
-def residual_stats(res: np.ndarray, measured: np.ndarray) -> dict[str, float]:
-    """bias, RMSE, normalised RMSE (by the measured range) and R^2 of one channel."""
-    ok = np.isfinite(res) & np.isfinite(measured)
-    if ok.sum() < 2:
-        return {
-            "bias": float("nan"),
-            "rmse": float("nan"),
-            "nrmse": float("nan"),
-            "r2": float("nan"),
-            "n": int(ok.sum()),
-        }
-    r, m = res[ok], measured[ok]
-    rmse = float(np.sqrt(np.mean(r**2)))
-    rng = float(np.ptp(m))
-    var = float(np.var(m))
-    return {
-        "bias": float(np.mean(r)),
-        "rmse": rmse,
-        "nrmse": rmse / rng if rng > 0 else float("nan"),
-        "r2": 1.0 - float(np.mean(r**2)) / var if var > 0 else float("nan"),
-        "n": int(ok.sum()),
-    }
-
-
 @dataclass
 class _Step:
     inp: StepInput
@@ -133,11 +93,31 @@ class _Step:
     result: dict | None = None
     final: State | None = None  # the model state when the step finished
     q_filt: float | None = None  # the flow meter filter's last output
+    given_up: bool = False  # the model fell too far behind to compute it (TwinCore.max_behind_s)
 
 
 #: finished steps the twin keeps (the newest is the next step's start: its final model state);
 #: all of them, with their results and states, grew the twin's process ~6 kB a step in a soak
 KEEP_DONE = 4
+
+#: how far (rig time) the model may fall behind a step's start before the unfinished steps before
+#: that step are given up: no model, no residuals, no result for them (the run's record says how
+#: many). A machine too slow for the model in real time (or a --fast run) would otherwise leave
+#: the twin ever further behind and its process holding every step not reached, for hours. In the
+#: 1-hour and 2-hour soaks the twin's lag was 0 at the median, 9.7 s at most.
+MAX_BEHIND_S = 60.0
+
+
+def _free(st: _Step) -> None:
+    """A step's data let go (finished or given up); its final model state stays."""
+    st.grid_t.clear()
+    st.grid_v.clear()
+    st.measured.clear()
+    st.model.clear()
+    st.pending.clear()
+    st.i_t.clear()
+    st.i_v.clear()
+    st.state = None
 
 
 class TwinCore:
@@ -153,6 +133,7 @@ class TwinCore:
         phase_cycles: int = 5,
         phase_delay_s: float = 0.02,
         flow_meter_tau_s: float = 0.05,
+        max_behind_s: float = MAX_BEHIND_S,
     ):
         from model import Model
 
@@ -162,6 +143,9 @@ class TwinCore:
         self.rate_hz, self.chunk_s = rate_hz, chunk_s
         self.phase_cycles, self.phase_delay_s = phase_cycles, phase_delay_s
         self.flow_meter_tau_s = flow_meter_tau_s
+        self.max_behind_s = max_behind_s
+        self.given_up_total = 0  # steps given up in the run
+        self._given_up: list[int] = []  # given up, not yet taken (take_given_up)
         self.steps: dict[int, _Step] = {}
         self.order: list[int] = []  # steps in the order they began
         self.current: int | None = None  # the step being computed (the oldest unfinished)
@@ -186,9 +170,43 @@ class TwinCore:
         self.order.append(inp.index)
         if self.current is None:
             self.current = inp.index
+        self._give_up_behind(inp)
+
+    def _give_up_behind(self, new: StepInput) -> None:
+        """If the model's backlog before `new` (the rig time it has still to compute for the
+        unfinished steps begun before it, each up to its measure window's end or the next
+        step's start) is over max_behind_s, the oldest of those steps are given up until it is
+        not (see MAX_BEHIND_S). A long pause between two steps (an operator's prompt) adds
+        nothing to it: it is work to do, not time gone by."""
+        behind = [i for i in dict.fromkeys(self.order) if i != new.index]
+        behind = [i for i in behind if not self._done(self.steps[i])]
+        starts = [self.steps[i].inp.t_apply_s for i in behind[1:]] + [new.t_apply_s]
+        backlog = []
+        for i, t_next in zip(behind, starts):
+            st = self.steps[i]
+            end = t_next
+            if st.measure is not None and math.isfinite(st.measure[1]):
+                end = min(end, st.measure[1])
+            backlog.append(max(0.0, end - st.t_done))
+        total = sum(backlog)
+        for i, b in zip(behind, backlog):
+            if total <= self.max_behind_s:
+                break
+            st = self.steps[i]
+            _free(st)
+            st.given_up = True
+            self.given_up_total += 1
+            self._given_up.append(i)
+            total -= b
+        self._forget()
+
+    def take_given_up(self) -> list[int]:
+        """The steps given up since the last call."""
+        out, self._given_up = self._given_up, []
+        return out
 
     def _done(self, st: _Step) -> bool:
-        return st.result is not None
+        return st.result is not None or st.given_up
 
     def set_measure_window(self, index: int, t0: float, t1: float) -> None:
         self.steps[index].measure = (t0, t1)
@@ -395,7 +413,7 @@ class TwinCore:
     def finish_step(self, index: int) -> dict | None:
         """The step's results, once the model has reached the end of its measure window."""
         st = self.steps.get(index)
-        if st is None or st.measure is None:
+        if st is None or st.measure is None or st.given_up:
             return None
         t0, t1 = st.measure
         if st.t_done < t1 - 1e-9 or any(p[1][0] <= t1 for p in st.pending):
@@ -437,15 +455,8 @@ class TwinCore:
             s = residual_stats(m[sel] - p[sel], m[sel])
             out.update({f"res_{ch}_{k}": v for k, v in s.items() if k != "n"})
         st.result = out
-        # free the step's memory
-        st.grid_t.clear()
-        st.grid_v.clear()
-        st.measured.clear()
-        st.model.clear()
-        st.pending.clear()
-        st.i_t.clear()
-        st.i_v.clear()
-        st.final, st.state = st.state, None
+        st.final = st.state
+        _free(st)
         self._forget()
         return out
 

@@ -16,7 +16,7 @@ if TYPE_CHECKING:  # (the core is imported in the child, after its nice 10)
     from rig.live.twin import StepInput
 
 
-def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
+def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_behind_s: float):
     # first: no Ctrl-C (the rig's process owns it), and end with the rig's process, whatever
     # this one is doing (the warm-up compiles the model for seconds)
     from drivers.core.children import child_init
@@ -30,7 +30,7 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
     from model import Params
     from rig.live.twin import TwinCore
 
-    core = TwinCore(Params(**params_dict), drive=drive)
+    core = TwinCore(Params(**params_dict), drive=drive, max_behind_s=max_behind_s)
     core.warm_up()
     outq.put(("ready", None, None))
     finishing: set[int] = set()
@@ -44,13 +44,7 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
             st = core.steps.get(core.current) if core.current is not None else None
             if st is not None:
                 st.pending.clear()
-        for item in core.take_output():
-            outq.put(item)
-        for i in list(finishing):
-            r = core.finish_step(i)
-            if r is not None:
-                outq.put(("result", i, r))
-                finishing.discard(i)
+        _send(core, outq, finishing)
         now = time.monotonic()
         if now - last_lag > 0.1:
             outq.put(("lag", core.current, core.lag_s()))
@@ -77,6 +71,21 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool):
                 msg = None
 
 
+def _send(core, outq, finishing: set[int]) -> None:
+    """The model and residual blocks computed, the steps given up and the results of the steps
+    in `finishing` (their measure windows known) that are complete, to the rig's process."""
+    for item in core.take_output():
+        outq.put(item)
+    for i in core.take_given_up():
+        finishing.discard(i)
+        outq.put(("given_up", i, None))
+    for i in list(finishing):
+        r = core.finish_step(i)
+        if r is not None:
+            outq.put(("result", i, r))
+            finishing.discard(i)
+
+
 #: a started twin that says nothing for this long is taken as hung (it reports every 0.1 s; at
 #: nice 10 on a loaded 2-core machine it may be starved for a while, hence the margin)
 SILENT_S = 10.0
@@ -88,8 +97,9 @@ KEEP_RESULTS = 64
 class TwinProcess:
     """The twin in a separate process. Every call returns at once."""
 
-    def __init__(self, params, *, drive: str = "voltage"):
+    def __init__(self, params, *, drive: str = "voltage", max_behind_s: float | None = None):
         from drivers.core.children import spawning
+        from rig.live.twin import MAX_BEHIND_S
 
         ctx = mp.get_context("spawn")
         self._in, self._out = ctx.Queue(), ctx.Queue()
@@ -104,13 +114,19 @@ class TwinProcess:
                 target=_worker,
                 name="meha-twin",
                 daemon=True,
-                args=(self._in, self._out, params.as_dict(), drive, os.getpid(), pdeath),
+                args=(
+                    *(self._in, self._out, params.as_dict(), drive, os.getpid(), pdeath),
+                    MAX_BEHIND_S if max_behind_s is None else max_behind_s,
+                ),
             )
             self._proc.start()
         self.lag_s = 0.0
         self.max_lag_s = 0.0
         self.errors: list[str] = []
         self.results: dict[int, dict] = {}
+        #: steps the twin gave up (too far behind: rig.live.twin.MAX_BEHIND_S), the last ones
+        self.given_up: dict[int, None] = {}
+        self.given_up_total = 0
         self.ready = False
         self._batch: list = []
         self._batch_t = time.monotonic()
@@ -174,6 +190,11 @@ class TwinProcess:
                 self.results[i] = x
                 while len(self.results) > KEEP_RESULTS:  # a run of hours: only the last steps'
                     del self.results[next(iter(self.results))]
+            elif kind == "given_up":
+                self.given_up_total += 1
+                self.given_up[i] = None
+                while len(self.given_up) > KEEP_RESULTS:
+                    del self.given_up[next(iter(self.given_up))]
             elif kind == "error":
                 self.errors.append(f"step {i}: {x}")
             elif kind == "ready":
@@ -185,7 +206,12 @@ class TwinProcess:
         self._flush_batch()
         t_end = time.monotonic() + timeout_s
         got = []
-        while index not in self.results and time.monotonic() < t_end and self.alive:
+        while (
+            index not in self.results
+            and index not in self.given_up
+            and time.monotonic() < t_end
+            and self.alive
+        ):
             got += self.poll()
             time.sleep(0.005)
         got += self.poll()

@@ -89,7 +89,7 @@ def drive_phase(
     to 10 cycles at the window's start) minus the model amplifier's lag arg G(j 2 pi f), eq 1 —
     as the live twin does. -> (phase, aligned, how)."""
     from model.electromagnetic import amplifier_response
-    from rig.live.twin import fundamental_phase
+    from rig.live.twin_stats import fundamental_phase
 
     f = p.conditions.frequency_hz
     if f <= 0:

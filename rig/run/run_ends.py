@@ -152,6 +152,16 @@ class RunEnds:
         self.monitor.last_data_wall = time.monotonic()
         self.terminal.open()
 
+    def _keep_live_stats(self, stats: dict) -> None:
+        """The listener's statistics kept; a line if the twin gave steps up."""
+        self.live_stats = stats
+        gave_up = stats.get("twin_steps_given_up")
+        if isinstance(gave_up, int) and gave_up:
+            self.echo(
+                f"warning: the twin fell behind and gave up {gave_up} step(s): no model for "
+                "them (this machine is short of CPU for the model in real time)"
+            )
+
     def _cleanup(
         self,
         status: str,
@@ -201,7 +211,7 @@ class RunEnds:
                     else None
                 )
                 guard("live", lambda: link.close(s, last, self.book.open_results, self._now()))
-                self.live_stats = link.stats
+                self._keep_live_stats(link.stats)
             try:
                 s.close(status, reason)
             except Exception as e:  # noqa: BLE001

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from drivers.bench.rig import Rig
+from drivers.core.blocks import Block
 from model import load_params
 from rig.live.twin import (
     StepInput,
@@ -183,3 +184,75 @@ def test_the_twin_keeps_its_last_finished_steps_only():
     core.begin_step(StepInput(99, t, 225.0, 6.0, 3.0, 1.0, 0.4e6, 0.0))
     core._forget()
     assert 99 in core.steps
+
+
+def _begin(core: TwinCore, i: int, t: float, measure_s: float) -> None:
+    """Step i begun at rig time t and its measure window [t, t + measure_s] known (the drive's
+    phase given: no coil current is fed)."""
+    core.begin_step(StepInput(i, t, 225.0, 6.0, 3.0, 1.0, 0.4e6, 0.0))
+    core.steps[i].phase = 0.0
+    core.set_measure_window(i, t, t + measure_s)
+
+
+def test_a_twin_too_far_behind_gives_up_its_oldest_steps():
+    """Steps of 1 s begun with nothing computed (a twin with no CPU): once the work not done
+    before the newest step is over max_behind_s, the oldest steps are given up, never the
+    newest, and the backlog left is at most max_behind_s; a given-up step gives no result and is
+    let go, and the next step is computed from the bias equilibrium."""
+    core = TwinCore(load_params(), max_behind_s=3.5)
+    for i in range(10):
+        _begin(core, i, float(i), 1.0)
+        undone = [k for k in core.order if not core._done(core.steps[k])]
+        # each step has 1 s of work: at most 3 (3 s <= 3.5 s) before the newest stay
+        assert undone == list(range(max(0, i - 3), i + 1)), (i, undone)
+    assert core.given_up_total == 6 and core.take_given_up() == [0, 1, 2, 3, 4, 5]
+    assert core.take_given_up() == []
+    assert all(core.finish_step(k) is None for k in range(6))
+    assert 0 not in core.steps  # let go (KEEP_DONE finished or given up are kept at most)
+    # the model goes on with the oldest step kept (6), from the bias equilibrium at its start
+    core.feed([Block("p_h", np.array([6.5]), np.zeros(1), np.ones(1, bool), "Pa")])
+    assert core.step_compute() and core.current == 6
+    assert core.steps[6].state.t == pytest.approx(6.0 + core.chunk_s)
+
+
+def test_a_long_pause_between_steps_is_not_work_behind():
+    """An operator's prompt of 10 minutes between two steps: the earlier step's backlog is its
+    own unfinished measure window, not the time gone by, and nothing is given up."""
+    core = TwinCore(load_params(), max_behind_s=3.5)
+    _begin(core, 0, 0.0, 1.0)
+    _begin(core, 1, 600.0, 1.0)
+    assert core.given_up_total == 0 and not core._done(core.steps[0])
+
+
+def test_the_twin_process_says_which_steps_it_gave_up_and_is_not_waited_for():
+    """Through the process: steps of 1 s with nothing measured (the model has nothing to
+    reach), max_behind_s 2.5: steps 0-2 are given up as 3-5 begin, the rig's side hears it,
+    and waiting for a given-up step's result returns at once, with nothing."""
+    twin = TwinProcess(load_params(), max_behind_s=2.5)
+    try:
+        assert _polled(twin, lambda: twin.ready, 60.0), twin.errors  # (numba loads the model)
+        for i in range(6):
+            twin.begin_step(StepInput(i, float(i), 225.0, 6.0, 3.0, 1.0, 0.4e6, 0.0))
+            twin.end_measure(i, float(i), i + 1.0)
+        assert _polled(twin, lambda: twin.given_up_total >= 3, 30.0), twin.given_up
+        t0 = time.monotonic()
+        r, _ = twin.wait_result(0, 30.0)
+        waited = time.monotonic() - t0
+    finally:
+        twin.close()
+    assert r is None and sorted(twin.given_up) == [0, 1, 2] and twin.given_up_total == 3
+    # a given-up step is not waited for: it returns at once, not after the 30 s asked (5 s: room
+    # for a starved test process, far below the 30)
+    assert waited < 5.0
+    assert not twin.errors
+
+
+def _polled(twin: TwinProcess, cond, timeout_s: float) -> bool:
+    """Poll the twin until `cond()` holds or timeout_s (wall time) passes."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        twin.poll()
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
