@@ -1,4 +1,5 @@
-"""The two lanes of the suite: `system` marks the tests that run the simulated rig.
+"""The two lanes of the suite: `system` marks the tests that run the simulated rig; and the two
+groups the suite runs in side by side (`pytest -n 2`, pyproject.toml's addopts).
 
 A test is `system` when it runs a real or simulated bus, socket or pseudo-terminal, a `rig`
 subprocess, the Runner on the simulated Rig, the model twin's process, or renders a report; the
@@ -7,11 +8,19 @@ protocol parser, the session writer and reader on the fake rig, the drivers' cod
 recorded exchanges. The marker is set here from the tables below (by what each test does, and its
 measured duration), never by hand in the test files, so a test moved between files keeps its lane
 by a one-line change here. `pytest -q` runs both lanes.
+
+The groups (pytest-xdist's `--dist loadgroup`, two workers): `realtime`, the system tests that run
+the simulated rig against a clock (paced or wall: the rig, its instruments and the twin on real
+time), one after another on one worker; and `cpu`, everything else (the fast lane, and the system
+tests whose rig, if any, runs --fast: fits, reports, the model's compiles, the CI soak), on the
+other, at nice 15, so that a real-time test's processes have the CPU first. Without xdist (or
+with -n 0 / 1) they run one after the other as before.
 """
 
 from __future__ import annotations
 
 import ast
+import os
 from functools import cache
 from pathlib import Path
 
@@ -87,6 +96,23 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
 )
 
 
+#: System-lane modules and tests that do not run the simulated rig against a clock (their rig, if
+#: any, runs --fast): CPU-bound, they run in the `cpu` group beside the real-time tests.
+NOT_REAL_TIME: frozenset[str] = frozenset(
+    {
+        "model/test_compile.py",
+        "rig/cli/test_model.py",  # the model's commands, no rig
+        "rig/offline/",
+        "rig/session/test_files.py",  # h5dump, recovery of killed writers: no rig
+        "rig/session/test_store.py",
+        "rig/run/test_soak.py",
+        "drivers/bench/test_riglike.py::test_a_type_checker_agrees",
+    }
+)
+
+#: nice of the `cpu` group's worker (the twin of a real-time test runs at nice 10)
+CPU_GROUP_NICE = 15
+
 #: Fixtures that put the simulated instrument on a pty against its driver, or run the real plant:
 #: every test that requests one is in the system lane (tests/drivers/test_*.py, "-- against the
 #: simulator over a pty" halves).
@@ -105,8 +131,10 @@ def _test_names(module: Path) -> frozenset[str]:
 def _check_tables() -> None:
     """Every entry names a file (or folder) and a test that exist: a test renamed or moved must
     not fall silently into the fast lane's other side."""
-    stale = [m for m in SYSTEM_MODULES if not (TESTS / m).exists()]
-    for entry in SYSTEM_TESTS:
+    stale = [
+        m for m in SYSTEM_MODULES | NOT_REAL_TIME if "::" not in m and not (TESTS / m).exists()
+    ]
+    for entry in SYSTEM_TESTS | {e for e in NOT_REAL_TIME if "::" in e}:
         module, name = entry.split("::")
         if not (TESTS / module).is_file() or name not in _test_names(TESTS / module):
             stale.append(entry)
@@ -122,7 +150,7 @@ def is_system(module: str, name: str, fixtures: frozenset[str] = frozenset()) ->
     return (
         f"{module}::{name}" in SYSTEM_TESTS
         or bool(fixtures & SYSTEM_FIXTURES)
-        or any(module == m or (m.endswith("/") and module.startswith(m)) for m in SYSTEM_MODULES)
+        or _listed(SYSTEM_MODULES, module, name)
     )
 
 
@@ -137,5 +165,28 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             name, fixtures = item.originalname, frozenset(item.fixturenames)
         else:
             name, fixtures = item.name, frozenset()
-        if is_system(module, name, fixtures):
+        system = is_system(module, name, fixtures)
+        if system:
             item.add_marker(pytest.mark.system)
+        real_time = system and not _listed(NOT_REAL_TIME, module, name)
+        item.add_marker(pytest.mark.xdist_group("realtime" if real_time else "cpu"))
+
+
+def _listed(table: frozenset[str], module: str, name: str) -> bool:
+    return f"{module}::{name}" in table or any(
+        module == m or (m.endswith("/") and module.startswith(m)) for m in table
+    )
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """A worker of `pytest -n 2` that runs the `cpu` group yields the CPU to the other one."""
+    group = item.get_closest_marker("xdist_group")
+    if os.environ.get("PYTEST_XDIST_WORKER") and group is not None and group.args[0] == "cpu":
+        _nice_cpu_worker()
+
+
+@cache
+def _nice_cpu_worker() -> None:
+    now = os.getpriority(os.PRIO_PROCESS, 0)
+    if now < CPU_GROUP_NICE:
+        os.setpriority(os.PRIO_PROCESS, 0, CPU_GROUP_NICE)
