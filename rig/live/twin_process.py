@@ -109,6 +109,7 @@ class TwinProcess:
         self._gone: str | None = None  # why the twin's process ended early
         self._closed: str | None = None  # how close() ended it
         self._heard = time.monotonic()  # when it last said anything
+        self._silent_since: float | None = None  # silent (see `alive`) since, if it is now
         with spawning() as pdeath:
             self._proc = ctx.Process(
                 target=_worker,
@@ -141,21 +142,43 @@ class TwinProcess:
 
     @property
     def alive(self) -> bool:
-        """The twin's process is running and answering. Once it has ended (killed, crashed) or
-        has said nothing for SILENT_S after its start (hung: it reports its lag every 0.1 s),
-        nothing more is queued for it (a queue nobody reads only grows), nobody waits for its
-        results, `close` ends it, and the reason is in `errors`."""
-        if self._gone is None:
-            if not self._proc.is_alive():
-                self._gone = f"the twin's process ended (exit code {self._proc.exitcode})"
-            elif self.ready and time.monotonic() - self._heard > SILENT_S and self._out.empty():
-                self._gone = f"the twin's process stopped answering (nothing for {SILENT_S:g} s)"
-            if self._gone is not None:
-                self.errors.append(self._gone)
-        return self._gone is None
+        """The twin's process is running and answering. Once it has ended (killed, crashed),
+        for good: nothing more is queued for it, nobody waits for its results, and the reason is
+        in `errors`. Silent for SILENT_S after its start (it reports its lag every 0.1 s: hung,
+        or starved of the CPU), only while it is: no measured blocks are queued for it (a queue
+        nobody reads only grows) and nobody waits for its results, but it is still told each
+        step, so that once it answers again it goes on with the newest ones (the steps it has
+        no data for are given up: rig.live.twin.MAX_BEHIND_S); each silence is in `errors`.
+        In a 2-hour soak a twin starved for 10 s by a neighbour was dropped for the remaining
+        118 minutes when a silence was for good."""
+        if self._gone is not None:
+            return False
+        if not self._proc.is_alive():
+            self._gone = f"the twin's process ended (exit code {self._proc.exitcode})"
+            self.errors.append(self._gone)
+            return False
+        silent = self.ready and time.monotonic() - self._heard > SILENT_S and self._out.empty()
+        if silent and self._silent_since is None:
+            self._silent_since = self._heard
+            self.errors.append(f"the twin's process stopped answering (nothing for {SILENT_S:g} s)")
+        return not silent
+
+    def _heard_again(self, now: float) -> None:
+        if self._silent_since is not None:
+            self.errors.append(
+                f"the twin's process answered again after {now - self._silent_since:.1f} s"
+            )
+            self._silent_since = None
+        self._heard = now
 
     def _put(self, item: tuple) -> None:
-        if self._closed is None and self.alive:
+        """Blocks only while the twin answers; a step's start and measure window while its
+        process runs (see `alive`)."""
+        if self._closed is not None or self._gone is not None:
+            return
+        if item[0] == "blocks" and not self.alive:
+            return
+        if self._proc.is_alive():
             self._in.put(item)
 
     def _flush_batch(self, now: float | None = None) -> None:
@@ -180,7 +203,7 @@ class TwinProcess:
                 kind, i, x = self._out.get_nowait()
             except queue.Empty:
                 return out
-            self._heard = time.monotonic()
+            self._heard_again(time.monotonic())
             if kind in ("model", "residual"):
                 out.append((kind, i, x))
             elif kind == "lag":

@@ -1,6 +1,7 @@
 """The live twin: its pure functions, and the twin against the simulated rig."""
 
 import math
+import os
 import time
 
 import numpy as np
@@ -256,3 +257,35 @@ def _polled(twin: TwinProcess, cond, timeout_s: float) -> bool:
             return True
         time.sleep(0.02)
     return cond()
+
+
+def test_a_silent_twin_is_left_alone_while_silent_and_goes_on_when_it_answers(monkeypatch):
+    """A twin stopped (SIGSTOP: as starved of the CPU, or hung) for longer than SILENT_S is not
+    waited for, but it is not dropped for the rest of the run: it is still told each step, and
+    once it runs again it answers, and goes on with the newest steps (the ones it has no data
+    for are given up). Both turns are in its errors."""
+    import signal
+
+    from rig.live import twin_process
+
+    monkeypatch.setattr(twin_process, "SILENT_S", 1.0)  # (the rig side's check: 10 s in a run)
+    twin = TwinProcess(load_params(), max_behind_s=2.5)
+    try:
+        assert _polled(twin, lambda: twin.ready, 60.0), twin.errors
+        os.kill(twin._proc.pid, signal.SIGSTOP)
+        try:
+            assert _polled(twin, lambda: not twin.alive, 30.0)
+            t0 = time.monotonic()
+            assert twin.wait_result(0, 30.0)[0] is None
+            assert time.monotonic() - t0 < 5.0  # not waited for (5 s: far below the 30 asked)
+            for i in range(6):  # told while it is silent
+                twin.begin_step(StepInput(i, float(i), 225.0, 6.0, 3.0, 1.0, 0.4e6, 0.0))
+                twin.end_measure(i, float(i), i + 1.0)
+        finally:
+            os.kill(twin._proc.pid, signal.SIGCONT)
+        assert _polled(twin, lambda: twin.alive and twin.given_up_total >= 3, 30.0), twin.errors
+    finally:
+        twin.close()
+    assert sorted(twin.given_up) == [0, 1, 2]
+    assert twin.errors[0] == "the twin's process stopped answering (nothing for 1 s)"
+    assert twin.errors[1].startswith("the twin's process answered again after ")
