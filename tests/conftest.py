@@ -13,13 +13,15 @@ The groups (pytest-xdist's `--dist loadgroup`, two workers): `realtime`, the sys
 the simulated rig against a clock (paced or wall: the rig, its instruments and the twin on real
 time), one after another on one worker; and `cpu`, everything else (the fast lane, and the system
 tests whose rig, if any, runs --fast: fits, reports, the model's compiles, the CI soak), on the
-other, at nice 15, so that a real-time test's processes have the CPU first. Without xdist (or
+other, at nice 15 in a session of its own (see `_nice_cpu_worker`), so that a real-time test's
+processes have the CPU first. Without xdist (or
 with -n 0 / 1) they run one after the other as before.
 """
 
 from __future__ import annotations
 
 import ast
+import contextlib
 import os
 from functools import cache
 from pathlib import Path
@@ -187,6 +189,13 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 
 @cache
 def _nice_cpu_worker() -> None:
-    now = os.getpriority(os.PRIO_PROCESS, 0)
-    if now < CPU_GROUP_NICE:
+    """At nice 15, and in a session of its own at autogroup nice 15: on a machine that schedules
+    by session (Linux's autogroup, as here) nice ranks processes only within their session, and
+    a `rig` a test starts has a session of its own. Without this a wall-clock run got about one
+    core of two beside this worker and tripped a CAN heartbeat (0.36 s silent, 0.3 s allowed)."""
+    with contextlib.suppress(OSError):
+        os.setsid()  # (the worker is no group leader; a pty it opens does not become its terminal)
+    with contextlib.suppress(OSError):
+        Path("/proc/self/autogroup").write_text(f"{CPU_GROUP_NICE}\n")
+    if os.getpriority(os.PRIO_PROCESS, 0) < CPU_GROUP_NICE:
         os.setpriority(os.PRIO_PROCESS, 0, CPU_GROUP_NICE)

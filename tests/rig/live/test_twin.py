@@ -151,6 +151,7 @@ def test_twin_results_kept_for_the_last_steps_only():
     twin = object.__new__(TwinProcess)  # its link only: no process
     twin._out, twin.results, twin.errors = queue.Queue(), {}, []
     twin.lag_s = twin.max_lag_s = 0.0
+    twin._silent_since = None
     for i in range(5 * KEEP_RESULTS):
         twin._out.put(("result", i, {"flow_lpm_model": 0.5}))
         twin.poll()
