@@ -14,8 +14,7 @@ the simulated rig against a clock (paced or wall: the rig, its instruments and t
 time), one after another on one worker; and `cpu`, everything else (the fast lane, and the system
 tests whose rig, if any, runs --fast: fits, reports, the model's compiles, the CI soak), on the
 other, at nice 15 in a session of its own (see `_nice_cpu_worker`), so that a real-time test's
-processes have the CPU first. Without xdist (or
-with -n 0 / 1) they run one after the other as before.
+processes have the CPU first. Without xdist (or with -n 0 / 1) they run one after the other.
 """
 
 from __future__ import annotations

@@ -174,11 +174,10 @@ class TwinProcess:
     def _put(self, item: tuple) -> None:
         """Blocks only while the twin answers; a step's start and measure window while its
         process runs (see `alive`)."""
-        if self._closed is not None or self._gone is not None:
+        if self._closed is not None:
             return
-        if item[0] == "blocks" and not self.alive:
-            return
-        if self._proc.is_alive():
+        answering = self.alive  # (marks the process gone if it has ended)
+        if self._gone is None and (answering or item[0] != "blocks"):
             self._in.put(item)
 
     def _flush_batch(self, now: float | None = None) -> None:

@@ -237,16 +237,35 @@ def test_the_twin_process_says_which_steps_it_gave_up_and_is_not_waited_for():
             twin.begin_step(StepInput(i, float(i), 225.0, 6.0, 3.0, 1.0, 0.4e6, 0.0))
             twin.end_measure(i, float(i), i + 1.0)
         assert _polled(twin, lambda: twin.given_up_total >= 3, 30.0), twin.given_up
-        t0 = time.monotonic()
-        r, _ = twin.wait_result(0, 30.0)
-        waited = time.monotonic() - t0
+        r, _, naps = _wait_result_counting_naps(twin, 0, 30.0)
     finally:
         twin.close()
     assert r is None and sorted(twin.given_up) == [0, 1, 2] and twin.given_up_total == 3
-    # a given-up step is not waited for: it returns at once, not after the 30 s asked (5 s: room
-    # for a starved test process, far below the 30)
-    assert waited < 5.0
+    assert naps == 0  # a given-up step is not waited for: wait_result's loop never slept
     assert not twin.errors
+
+
+def _wait_result_counting_naps(twin: TwinProcess, index: int, timeout_s: float):
+    """twin.wait_result(index, timeout_s) and how often its loop slept (0: it did not wait)."""
+    from rig.live import twin_process
+
+    naps = []
+    real = twin_process.time
+
+    class _Time:  # twin_process's `time`, its sleep counted
+        monotonic = staticmethod(real.monotonic)
+
+        @staticmethod
+        def sleep(s: float) -> None:
+            naps.append(s)
+            real.sleep(s)
+
+    twin_process.time = _Time  # type: ignore[assignment]
+    try:
+        r, blocks = twin.wait_result(index, timeout_s)
+    finally:
+        twin_process.time = real
+    return r, blocks, len(naps)
 
 
 def _polled(twin: TwinProcess, cond, timeout_s: float) -> bool:
@@ -276,9 +295,8 @@ def test_a_silent_twin_is_left_alone_while_silent_and_goes_on_when_it_answers(mo
         os.kill(twin._proc.pid, signal.SIGSTOP)
         try:
             assert _polled(twin, lambda: not twin.alive, 30.0)
-            t0 = time.monotonic()
-            assert twin.wait_result(0, 30.0)[0] is None
-            assert time.monotonic() - t0 < 5.0  # not waited for (5 s: far below the 30 asked)
+            r, _, naps = _wait_result_counting_naps(twin, 0, 30.0)
+            assert r is None and naps == 0  # a silent twin is not waited for
             for i in range(6):  # told while it is silent
                 twin.begin_step(StepInput(i, float(i), 225.0, 6.0, 3.0, 1.0, 0.4e6, 0.0))
                 twin.end_measure(i, float(i), i + 1.0)
