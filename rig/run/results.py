@@ -51,9 +51,10 @@ __all__ = [
 
 #: what the runner keeps in memory of the steps done (every step is in the session's /summary):
 #: the last results, and the timeline's last marks, so that a run of hours does not grow with
-#: its steps (a soak: ~1.5 KB a step before)
+#: its steps (a soak: ~1.5 KB a step before). The timeline: a few hundred steps' marks (20 000
+#: grew a 2-hour soak's rig process ~3 MB before they were reached; tracemalloc, 2026-12-24)
 KEEP_RESULTS = 64
-KEEP_TIMELINE = 20_000
+KEEP_TIMELINE = 2_000
 
 Mark = tuple[str, "int | None", float, float]  # what, step, wall, rig time
 

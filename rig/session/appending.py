@@ -55,7 +55,7 @@ class Appending(Flushing):
             try:
                 ch = self._chans[(step, kind, channel)]
             except KeyError:
-                self._check_step(step)
+                self._check_running(step)  # (an ended step's channels are let go)
                 if kind not in self.kinds:
                     raise ValueError(
                         f"kind {kind!r} was not declared (declared: {list(self.kinds)})"

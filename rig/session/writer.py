@@ -138,6 +138,9 @@ class SessionWriter(Appending):
         self._closed = True
         self._tables_of: dict[int, list[_Table]] = {}
         self._chans_of: dict[int, list[_Chan]] = {}
+        #: each step's keys in _tables and _chans: its objects are let go when it ends
+        self._table_keys_of: dict[int, list[tuple[int, str]]] = {}
+        self._chan_keys_of: dict[int, list[tuple[int, str, str]]] = {}
         self._written: set[int] = set()
         self._full: SessionDiskFull | None = None
         self.protocol_name = str(protocol_name)
@@ -222,11 +225,13 @@ class SessionWriter(Appending):
         )
         # by step, so that a step's end and a flush touch its own tables only (not every step's:
         # a soak's 8000-step plan made each step's end and each flush scan 10^5 entries)
-        for (i, _n), tb in self._tables.items():
-            self._tables_of.setdefault(i, []).append(tb)
-        for (i, kind, _c), ch in self._chans.items():
-            if kind == "channels":
-                self._chans_of.setdefault(i, []).append(ch)
+        for tkey, tb in self._tables.items():
+            self._tables_of.setdefault(tkey[0], []).append(tb)
+            self._table_keys_of.setdefault(tkey[0], []).append(tkey)
+        for ckey, ch in self._chans.items():
+            self._chan_keys_of.setdefault(ckey[0], []).append(ckey)
+            if ckey[1] == "channels":
+                self._chans_of.setdefault(ckey[0], []).append(ch)
         self._write_state()
         self._f.swmr_mode = True
         self._f.flush()
@@ -353,8 +358,15 @@ class SessionWriter(Appending):
         brought up to date, flushed."""
         self._step_ended.add(i)
         self._put_pending(i)
-        for tb in self._tables_of.get(i, ()):  # nothing more goes to this step
+        for tb in self._tables_of.pop(i, ()):  # nothing more goes to this step
             tb.ds, tb.buf = None, None
+        # its tables and channels let go: kept, a soak's 8000 steps grew the rig's memory by
+        # their sample counters (~22 a step, 0.7 kB; tracemalloc, 2026-12-24)
+        for tkey in self._table_keys_of.pop(i, ()):
+            del self._tables[tkey]
+        for ckey in self._chan_keys_of.pop(i, ()):
+            del self._chans[ckey]
+        self._chans_of.pop(i, None)
         self._written.discard(i)
         for kept in (self._stats, self._step_started, self._measure_from):  # in /summary now
             kept.pop(i, None)

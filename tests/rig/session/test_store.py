@@ -340,6 +340,34 @@ def test_bad_use_is_refused(tmp_path):
         assert r.status == "aborted" and r.reason == "over-pressure p_h 4.2 MPa"
 
 
+def test_an_ended_steps_tables_are_let_go(tmp_path):
+    """A run of hours must not keep what it wrote: once a step has ended, the writer holds none
+    of its tables or channels (a 2-hour soak's rig process grew with their sample counters), and
+    the steps not yet ended keep theirs."""
+    steps = [{"vpp_v": 1.0}] * 3
+    w = S.SessionWriter(
+        tmp_path, "x", steps, {"a": "V", "b": "Pa"}, model={"a": "V"}, autoflush=False
+    )
+
+    def held(i):
+        return [k for k in (*w._tables, *w._chans) if k[0] == i]
+
+    assert all(held(i) for i in range(3))
+    w.begin_step(0, t_s=0.0)
+    w.write_block(0, "channels", "a", [0.0, 0.001], [1.0, 2.0])
+    w.write_block(0, "model", "a", [0.0], [1.0])
+    w.end_step(0)
+    assert held(0) == [] and held(1) and held(2)
+    with pytest.raises(ValueError, match="already ended"):
+        w.write_block(0, "model", "a", [0.002], [1.0])  # a late model block
+    w.begin_step(1, t_s=1.0)
+    w.write_block(1, "channels", "b", [1.0], [5.0])
+    w.close("aborted", "test")
+    with S.open(w.path) as r:
+        assert r.step(0)["a"].tolist() == [1.0, 2.0]
+        assert r.step(1)["b"].tolist() == [5.0]
+
+
 def test_context_manager_marks_failure(tmp_path):
     with pytest.raises(RuntimeError):
         with S.SessionWriter(tmp_path, "x", [{"vpp_v": 1.0}], {"a": "V"}) as w:
