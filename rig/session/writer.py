@@ -63,6 +63,7 @@ from rig.session.layout import (
     default_clocks,
     storage_dtype,
 )
+from rig.session.freelists import release_free_lists
 from rig.session.naming import create_part_file, publish
 from rig.session.records import (
     StepEnd,
@@ -367,6 +368,7 @@ class SessionWriter(Appending):
         for ckey in self._chan_keys_of.pop(i, ()):
             del self._chans[ckey]
         self._chans_of.pop(i, None)
+        release_free_lists()  # what HDF5 freed of them, back to the heap (rig.session.freelists)
         self._written.discard(i)
         for kept in (self._stats, self._step_started, self._measure_from):  # in /summary now
             kept.pop(i, None)
