@@ -13,6 +13,11 @@ append             SessionWriter.write_block of the runner's CAN channels (8 at 
                    SYNC), blocks of 1000 samples for 100 blocks, the flushes included (every
                    0.5 s, as the writer does) and the last one timed too: samples per second in
                    all channels. Target >= 1 M samples/s. Then close (with its compaction).
+memory             SessionWriter alone over --memory-steps steps (0.9 s of the runner's channels
+                   at their clocks, model and residual series too, in 0.1-s blocks; each step
+                   begun, written, ended): this process's VmRSS after step 250 and at the end,
+                   kB per step between. Target <= 1 kB a step (a 2-hour soak's 8000 steps:
+                   8 MB, under 2 % of the rig process: the soak's budget is 5 %).
 create             SessionWriter.from_plan for `--protocol` without the twin and with it: the
                    file set up (every step's tables made, SWMR on, flushed, published):
                    min / median / max over --repeats, and a step's first writes.
@@ -137,6 +142,49 @@ def bench_append(channels: dict[str, str], n_blocks: int = 100, n: int = 1000) -
     }
 
 
+def _rss_kb() -> int:
+    with open("/proc/self/status") as f:
+        return next(int(ln.split()[1]) for ln in f if ln.startswith("VmRSS:"))
+
+
+def bench_memory(channels: dict[str, str], model: dict[str, str], n_steps: int) -> dict:
+    """The writer's own growth per step over a long plan (see the module's docstring)."""
+    from drivers.bench.rigfile import CAN_CHANNELS
+    from rig import session as S
+
+    rng = np.random.default_rng(0)
+    slow = [c for c in channels if c not in CAN_CHANNELS]
+    rss: dict[int, int] = {}
+    first = min(250, n_steps // 2)
+    with tempfile.TemporaryDirectory() as d:
+        w = S.SessionWriter(
+            d, "memory", [{"vpp_v": 6.0}] * n_steps, channels, model=model, residual=model
+        )
+        t = 0.0
+        for i in range(n_steps):
+            w.begin_step(i, t_s=t)
+            w.begin_measure(i, t_s=t + 0.4)
+            for _ in range(9):
+                tt = t + np.arange(100) * 1e-3
+                for c in CAN_CHANNELS:
+                    w.write_block(i, "channels", c, tt, rng.normal(size=100))
+                for c in slow:
+                    w.write_block(i, "channels", c, tt[:2], rng.normal(size=2))
+                for kind in ("model", "residual"):
+                    for c in model:
+                        w.write_block(i, kind, c, tt, rng.normal(size=100))
+                t += 0.1
+            w.end_step(i)
+            if i + 1 in (first, n_steps):
+                rss[i + 1] = _rss_kb()
+        w.close()
+    return {
+        "steps": n_steps,
+        "rss_kb": rss,
+        "kb_per_step": (rss[n_steps] - rss[first]) / (n_steps - first),
+    }
+
+
 def bench_size(repo: Path, realtime: bool) -> list[dict]:
     """`rig run protocols/smoke.yaml` into a temporary directory; the file's bytes per measured
     sample, read with the measured tree's own reader."""
@@ -205,6 +253,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--realtime", action="store_true", help="also run smoke in real time")
     ap.add_argument("--repo", type=Path, default=REPO, help="the source tree to measure")
+    ap.add_argument("--memory-steps", type=int, default=2000)
     a = ap.parse_args()
     repo = a.repo.resolve()
     sys.path.insert(0, str(repo))
@@ -223,6 +272,7 @@ def main() -> None:
         "channels": len(channels),
         "model_channels": len(model),
     }
+    out["memory"] = bench_memory(channels, model, a.memory_steps)
     out["bytes_per_sample"] = bench_size(repo, a.realtime)
     bench_append(dict(CAN_CHANNELS), n_blocks=5)  # warm-up: imports, h5py's first file
     out["append"] = bench_append(dict(CAN_CHANNELS))
