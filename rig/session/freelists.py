@@ -1,12 +1,12 @@
-"""HDF5's free lists, emptied: the library keeps the blocks it frees (a chunk's buffer, a dataset's
-header, ...) on lists of its own for reuse, up to 16 MB of them by default, and a writer that
-opens and closes a few datasets every step of a run of hours grows with them. h5py does not
-expose `H5garbage_collect`; it is called here through ctypes on the very library h5py loaded,
-under h5py's lock (its HDF5 is not built thread-safe: every call into it holds that lock).
+"""HDF5's free lists, emptied: the library keeps blocks it frees on lists of its own for reuse
+(by default up to 16 MB for its block lists alone, more for the others), and a writer that opens
+and closes a few datasets every step of a run of hours grows with them. h5py does not expose
+`H5garbage_collect`; it is called here through ctypes on the very library h5py loaded, under
+h5py's lock (its HDF5 is not built thread-safe: every call into it holds that lock).
 
-Measured (a SessionWriter alone, 2000 steps of 9 tables, this machine, 2026-12-24): its process
-grew 0.98 kB a step without, 0.25 kB a step with a collection at every step's end; one
-collection with nothing to free costs ~0.5 us.
+Measured (a SessionWriter alone, 2000 steps of 9 series: 5 channels at two clocks, 2 model, 2
+residual; this machine, 2026-12-24): its process grew 0.98 kB a step without, 0.25 kB a step
+with a collection at every step's end; one collection with nothing to free costs ~0.5 us.
 """
 
 from __future__ import annotations
