@@ -13,7 +13,7 @@ from pathlib import Path
 
 import h5py
 
-from rig.session.layout import LIBVER, MDC_BYTES
+from rig.session.layout import LIBVER, MDC_BYTES, RECORDS_CHUNK_CACHE_BYTES
 
 
 def sanitize_name(name: str, default: str = "session") -> str:
@@ -49,7 +49,7 @@ def create_part_file(d: Path, protocol_name: str, started: _dt.datetime) -> tupl
         tmp = d / f".{session_filename(protocol_name, started)}.{os.getpid()}.{k}.part"
         try:
             # "x": create, fail if it exists (O_EXCL)
-            f = h5py.File(tmp, "x", libver=LIBVER)
+            f = h5py.File(tmp, "x", libver=LIBVER, rdcc_nbytes=RECORDS_CHUNK_CACHE_BYTES)
         except FileExistsError:
             continue
         except OSError:

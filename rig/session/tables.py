@@ -14,6 +14,8 @@ import h5py
 import numpy as np
 from h5py import h5d, h5g, h5p, h5s, h5t
 
+from rig.session.layout import TABLE_CHUNK_CACHE
+
 
 def as_samples(
     channel: str, t: Any, value: Any, valid: Any
@@ -95,7 +97,9 @@ class _Table:
         if end <= start:
             return
         if self.ds is None:  # the step's first samples: open its table
-            self.ds = h5py.Dataset(h5d.open(f.id, self.path.encode("ascii")))
+            dapl = h5p.create(h5p.DATASET_ACCESS)
+            dapl.set_chunk_cache(*TABLE_CHUNK_CACHE)  # the file's default is none (layout.py)
+            self.ds = h5py.Dataset(h5d.open(f.id, self.path.encode("ascii"), dapl=dapl))
         if end > self.extent:
             self.ds.resize((end,))
             self.extent = end
