@@ -584,3 +584,29 @@ def test_write_accepts_blocks(tmp_path):
         assert list(df.index) == [0.0, 0.5, 1.0, 1.5, 2.0]
         assert df["p_h"].isna().tolist() == [False, True, True, True, False]
         assert r.summary.loc[0, "n_samples"] == 5
+
+
+def test_the_records_have_no_chunk_cache_and_an_open_table_has_one(tmp_path):
+    """The records (written a row at a time, flushed at once) hold no HDF5 chunk cache while the
+    session runs under SWMR (with the library's default, 8 MB each in HDF5 2.0, the rig process
+    grew ~8 kB a step: rig/session/layout.py); a step's table, open while it fills, has one (its
+    chunk rewritten once a flush). Checked on the open datasets' access lists after SWMR began,
+    which reopens the datasets open then with the file's default (HDFGroup/hdf5 #1730)."""
+    w = S.SessionWriter(tmp_path, "x", [{"vpp_v": 1.0}] * 2, {"a": "V"}, autoflush=False)
+    w.begin_step(0, t_s=0.0)
+    w.write_block(0, "channels", "a", [0.0, 0.001], [1.0, 2.0])
+    w.event("note", "x" * 5000, t_s=0.001, step=0)
+    w.flush()
+    assert w._f.swmr_mode
+    for ds in (w._state, w._summary, w._events, w._event_text):
+        assert ds.id.get_access_plist().get_chunk_cache()[1] == 0, ds.name
+    (tb,) = w._tables_of[0]
+    assert tb.ds is not None
+    nbytes = tb.ds.id.get_access_plist().get_chunk_cache()[1]
+    assert nbytes >= tb.ds.chunks[0] * tb.ds.dtype.itemsize > 0  # its chunk fits in it
+    w.end_step(0)
+    w.close()
+    with S.open(w.path) as r:  # what the uncached records hold is all there
+        assert r.step(0)["a"].tolist() == [1.0, 2.0]
+        ev = r.events
+        assert list(ev.loc[ev["kind"] == "note", "message"]) == ["x" * 5000]
