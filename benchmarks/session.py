@@ -2,7 +2,7 @@
 object.
 
     python benchmarks/session.py [--protocol sweep_200Hz.yaml] [--repeats 7] [--realtime]
-                                 [--repo DIR]
+                                 [--repo DIR] [--only memory|bytes_per_sample|append|create]
 
 bytes_per_sample   `rig run protocols/smoke.yaml --fast` (twin on, and with --no-twin), and
                    with --realtime the same in real time: the session file's size over its
@@ -14,8 +14,10 @@ append             SessionWriter.write_block of the runner's CAN channels (8 at 
                    0.5 s, as the writer does) and the last one timed too: samples per second in
                    all channels. Target >= 1 M samples/s. Then close (with its compaction).
 memory             SessionWriter alone over --memory-steps steps (0.9 s of the runner's channels
-                   at their clocks, model and residual series too, in 0.1-s blocks; each step
-                   begun, written, ended): this process's VmRSS after step 250 and at the end,
+                   at their clocks, model and residual series too, in 0.1-s blocks, and the
+                   step's residual windows as the runner records them: one "residual_windows"
+                   event of ~7 kB of JSON; each step begun, written, ended): this process's
+                   VmRSS after step 250 and at the end,
                    kB per step between. Target <= 1 kB a step (a 2-hour soak's 8000 steps:
                    8 MB, under 2 % of the rig process: the soak's budget is 5 %).
 create             SessionWriter.from_plan for `--protocol` without the twin and with it: the
@@ -156,6 +158,14 @@ def bench_memory(channels: dict[str, str], model: dict[str, str], n_steps: int) 
     slow = [c for c in channels if c not in CAN_CHANNELS]
     rss: dict[int, int] = {}
     first = min(250, n_steps // 2)
+    # a step's residual windows as rig.run.listener records them (~7 kB a step in the 2-hour
+    # soak's file: 48 MB of /event_text for 8028 steps)
+    windows = [
+        {"window": k, "t0_s": 0.4 + 0.05 * k, "t1_s": 0.45 + 0.05 * k, "step": 0}
+        | {f"{c}_rms": 1234.5678 + k for c in model}
+        | {f"{c}_band": "ok" for c in model}
+        for k in range(18)
+    ]
     with tempfile.TemporaryDirectory() as d:
         w = S.SessionWriter(
             d, "memory", [{"vpp_v": 6.0}] * n_steps, channels, model=model, residual=model
@@ -174,6 +184,7 @@ def bench_memory(channels: dict[str, str], model: dict[str, str], n_steps: int) 
                     for c in model:
                         w.write_block(i, kind, c, tt, rng.normal(size=100))
                 t += 0.1
+            w.event("residual_windows", json.dumps(windows), t_s=t, step=i)
             w.end_step(i)
             if i + 1 in (first, n_steps):
                 rss[i + 1] = _rss_kb()
@@ -181,6 +192,7 @@ def bench_memory(channels: dict[str, str], model: dict[str, str], n_steps: int) 
     return {
         "steps": n_steps,
         "rss_kb": rss,
+        "event_bytes_per_step": len(json.dumps(windows)),
         "kb_per_step": (rss[n_steps] - rss[first]) / (n_steps - first),
     }
 
@@ -254,7 +266,10 @@ def main() -> None:
     ap.add_argument("--realtime", action="store_true", help="also run smoke in real time")
     ap.add_argument("--repo", type=Path, default=REPO, help="the source tree to measure")
     ap.add_argument("--memory-steps", type=int, default=2000)
+    parts = ("memory", "bytes_per_sample", "append", "create")
+    ap.add_argument("--only", choices=parts, action="append", help="this part (repeatable)")
     a = ap.parse_args()
+    only = set(a.only or parts)
     repo = a.repo.resolve()
     sys.path.insert(0, str(repo))
     from drivers.bench.rigfile import CAN_CHANNELS, CHANNEL_UNITS
@@ -272,13 +287,17 @@ def main() -> None:
         "channels": len(channels),
         "model_channels": len(model),
     }
-    out["memory"] = bench_memory(channels, model, a.memory_steps)
-    out["bytes_per_sample"] = bench_size(repo, a.realtime)
-    bench_append(dict(CAN_CHANNELS), n_blocks=5)  # warm-up: imports, h5py's first file
-    out["append"] = bench_append(dict(CAN_CHANNELS))
-    bench_create(plan, channels, None, 1)
-    out["create_no_twin"] = bench_create(plan, channels, None, a.repeats)
-    out["create_twin"] = bench_create(plan, channels, model, a.repeats)
+    if "memory" in only:
+        out["memory"] = bench_memory(channels, model, a.memory_steps)
+    if "bytes_per_sample" in only:
+        out["bytes_per_sample"] = bench_size(repo, a.realtime)
+    if "append" in only:
+        bench_append(dict(CAN_CHANNELS), n_blocks=5)  # warm-up: imports, h5py's first file
+        out["append"] = bench_append(dict(CAN_CHANNELS))
+    if "create" in only:
+        bench_create(plan, channels, None, 1)
+        out["create_no_twin"] = bench_create(plan, channels, None, a.repeats)
+        out["create_twin"] = bench_create(plan, channels, model, a.repeats)
     out["load_average_after"] = os.getloadavg()
     print(json.dumps(out, indent=2))
 
