@@ -34,8 +34,8 @@ LIBVER = ("v110", "v110")
 MDC_BYTES = 256 * 1024
 #: HDF5's chunk cache of the file's datasets by default: none. The records (/state, /summary,
 #: /events, /event_text) are written a row or an event at a time and flushed at once, so a cache
-#: saves them nothing; with the library's default (HDF5 2.0: 8 MB a dataset) each kept its chunks
-#: as it grew (/event_text ~7 kB a step: its 8 MB full after ~1100 steps), and the rig process
+#: saves them nothing; with the library's default (HDF5 2.0: 8 MB a dataset) each keeps the chunks
+#: it wrote until it is full (/event_text takes ~7 kB a step: 8 MB in ~1100 steps), and the rig process
 #: grew ~8 kB a step (--fast sweep_200Hz repeated, twin on, steps 300-700: 10.9 kB a step, 2.3
 #: with none for the records; 2026-12-24). Set on the file: H5Fstart_swmr_write reopens the
 #: datasets open at that moment with the file's default, whatever they were opened with
