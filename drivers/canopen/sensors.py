@@ -462,6 +462,49 @@ class SensorOptions(TypedDict, total=False):
     sdo_timeout_s: float
 
 
+class SensorIdentity(TypedDict, total=False):
+    """What a sensor says of itself, for `rig devices` (``CanopenSensor.identity``): the keys it
+    could read; those after ``remap_refused`` belong to one sensor class each."""
+
+    node_id: int
+    kind: str
+    name: str
+    device_type: str  # 0x1000, hex
+    profile: str  # CiA profile of 0x1000's low word
+    vendor: int  # 0x1018 sub 1-4
+    product: int
+    revision: int
+    serial: int
+    vendor_name: str
+    device_name: str  # 0x1008-0x100A
+    hardware_version: str
+    software_version: str
+    tpdo: int
+    cob_id: str
+    dlc: int
+    mapping: list[str]
+    remap_refused: str
+    unit: str  # the pressure transmitter's (CiA 404)
+    decimals: int | None
+    value_object: str
+    position_step_nm: int  # the position transducer's (CiA 406)
+    velocity_step_mm_s: float
+    magnet_missing: bool
+    inputs: list[str]  # the analogue input module's (CiA 401)
+    volts_per_count: float
+
+
+_IDENTITY_SUBS: tuple[tuple[Literal["vendor", "product", "revision", "serial"], int], ...] = (
+    ("vendor", 1),
+    ("product", 2),
+    ("revision", 3),
+    ("serial", 4),
+)  # 0x1018's subindices
+_NAME_OBJECTS: tuple[
+    tuple[Literal["device_name", "hardware_version", "software_version"], int], ...
+] = (("device_name", 0x1008), ("hardware_version", 0x1009), ("software_version", 0x100A))
+
+
 class CanopenSensor:
     """A SYNC-driven CANopen sensor (base class; see the module docstring).
 
@@ -879,28 +922,24 @@ class CanopenSensor:
         return EmcyEvent(self.node_id, code, register, bytes(data), meaning, effect)
 
     # ------------------------------------------------------------------ display
-    def identity(self) -> dict[str, object]:
+    def identity(self) -> SensorIdentity:
         """For `rig devices`: 0x1018 identity, 0x1008–0x100A names where present, and the TPDO."""
-        out: dict[str, object] = {"node_id": self.node_id, "kind": self.KIND, "name": self.name}
+        out: SensorIdentity = {"node_id": self.node_id, "kind": self.KIND, "name": self.name}
         dt = self.try_read(0x1000, 0, "I")
         if dt is not None:
             out["device_type"] = f"0x{int(dt):08X}"
             out["profile"] = PROFILES.get(int(dt) & 0xFFFF, f"0x{int(dt) & 0xFFFF:04X}")
-        for key, sub in (("vendor", 1), ("product", 2), ("revision", 3), ("serial", 4)):
+        for key, sub in _IDENTITY_SUBS:
             v = self.try_read(0x1018, sub, "I")
             if v is not None:
                 out[key] = int(v)
         vendor = out.get("vendor")
         if isinstance(vendor, int) and vendor in VENDORS:
             out["vendor_name"] = VENDORS[vendor]
-        for key, index in (
-            ("device_name", 0x1008),
-            ("hardware_version", 0x1009),
-            ("software_version", 0x100A),
-        ):
+        for name_key, index in _NAME_OBJECTS:
             s = self.read_string(index)
             if s is not None:
-                out[key] = s
+                out[name_key] = s
         if self.tpdo is not None:
             out |= {
                 "tpdo": self.tpdo.number,
@@ -1059,7 +1098,7 @@ class PressureTransducer(CanopenSensor):
             return (NAN,)
         return (r[self._iv] * self._k + self._o,)
 
-    def identity(self) -> dict[str, object]:
+    def identity(self) -> SensorIdentity:
         out = super().identity()
         if self.unit_code is not None and self.value_object is not None:
             index, sub = self.value_object
@@ -1205,7 +1244,7 @@ class PositionSensor(CanopenSensor):
             effect = self.emcy_policy
         return EmcyEvent(self.node_id, code, register, bytes(data), meaning, effect)
 
-    def identity(self) -> dict[str, object]:
+    def identity(self) -> SensorIdentity:
         out = super().identity()
         if self.position_step_nm is not None:
             out |= {
@@ -1294,7 +1333,7 @@ class CurrentMonitor(CanopenSensor):
         r = self._unpack(data)
         return (r[self._ia] * self._ki + self._oi, r[self._ib] * self._ku + self._ou)
 
-    def identity(self) -> dict[str, object]:
+    def identity(self) -> SensorIdentity:
         out = super().identity()
         if self.input_object is not None:
             out |= {
@@ -1339,6 +1378,7 @@ __all__ = [
     "EmcyPolicy",
     "EmcyEvent",
     "CanopenSensor",
+    "SensorIdentity",
     "PressureTransducer",
     "PositionSensor",
     "CurrentMonitor",
