@@ -34,18 +34,19 @@ LIBVER = ("v110", "v110")
 MDC_BYTES = 256 * 1024
 #: HDF5's chunk cache of the file's datasets by default: none. The records (/state, /summary,
 #: /events, /event_text) are written a row or an event at a time and flushed at once, so a cache
-#: saves them nothing; with the library's default (HDF5 2.0: 8 MB a dataset) each keeps the chunks
-#: it wrote until it is full (/event_text takes ~7 kB a step: 8 MB in ~1100 steps), and the rig process
-#: grew ~8 kB a step (--fast sweep_200Hz repeated, twin on, steps 300-700: 10.9 kB a step, 2.3
-#: with none for the records; 2026-12-24). Set on the file: H5Fstart_swmr_write reopens the
-#: datasets open at that moment with the file's default, whatever they were opened with
-#: (HDFGroup/hdf5 #1730; a per-dataset setting on the records was measured to change nothing)
+#: saves them nothing; with the library's default (HDF5 2.0: 8 MB a dataset) each keeps the
+#: chunks it wrote until it is full (/event_text takes ~7 kB a step: 8 MB in ~1100 steps), and
+#: the rig process grew ~8 kB a step (--fast sweep_200Hz repeated, twin on, steps 300-700: 10.9
+#: kB a step, 2.3 with none for the records; 2026-12-24). Set on the file: H5Fstart_swmr_write
+#: reopens the datasets open at that moment with the file's default, whatever they were opened
+#: with (HDFGroup/hdf5 #1730; a per-dataset setting on the records was measured to change nothing)
 RECORDS_CHUNK_CACHE_BYTES = 0
 #: a step's tables have a chunk cache of their own (opened after SWMR starts, let go at the
 #: step's end): the chunk being filled stays in memory between flushes, rewritten once a flush,
 #: not once a write (without it the file grew a third faster, paced). Slots: a step holds a few
-#: chunks a table (HDF5 1.x's default 521); bytes: HDF5 2.0's default, above any chunk the
-#: layout makes (a chunk larger than the cache bypasses it)
+#: chunks a table (HDF5 1.x's default 521); bytes: HDF5 2.0's default, above the largest chunk
+#: of up to 55 channels at one clock (16384 rows of 8 + 9 bytes a channel; a chunk larger than
+#: the cache bypasses it, rewritten once a write); the shipped rig's largest is 156 kB
 TABLE_CHUNK_CACHE = (521, 8 * 1024 * 1024, 0.75)  # slots, bytes, w0 (HDF5's default)
 #: deflate level of every series (1-9): 4 compresses within a few % of 9 at about 3x its speed
 DEFLATE_LEVEL = 4
