@@ -23,6 +23,8 @@ import math
 from dataclasses import dataclass, replace
 from typing import Literal
 
+import numpy as np
+
 Distribution = Literal["rectangular", "triangular", "normal"]
 DISTRIBUTIONS: tuple[str, ...] = ("rectangular", "triangular", "normal")
 SPAN = "% of span"
@@ -253,3 +255,48 @@ def product_components(product: str, group: str) -> tuple[Component, ...]:
 def combine(components: tuple[Component, ...], reading: float, span: float | None) -> float:
     """u_c = sqrt(sum u_i^2) of these components at a reading (SI units)."""
     return math.sqrt(sum(c.standard(reading, span) ** 2 for c in components))
+
+
+#: the cylinder's effective area A_L, which turns dx_L/dt into a flow: calibrated against the
+#: paper's blocked loads and flow-vs-load lines (model/parameters.yaml); the bound is the
+#: resolution that calibration was made to [A] (a bench measures its bore and rod instead)
+AREA_L = Component(
+    "effective_area",
+    0.5,
+    READING,
+    "rectangular",
+    "A_L, model/parameters.yaml (calibrated against Figs 4-5): +-0.5 % [A]",
+    assumed=True,
+)
+#: the rig clock's rate, which scales a window's length: the adapters' crystal, +-100 ppm [A]
+CLOCK = Component(
+    "clock_rate", 0.01, READING, "rectangular", "rig clock rate +-100 ppm [A]", assumed=True
+)
+
+
+def law(terms: list[tuple[float, float]]) -> float:
+    """The GUM's law of propagation (JCGM 100 5.1.2), inputs uncorrelated: u_c(y) =
+    sqrt(sum (c_i u_i)^2) over (sensitivity c_i = dy/dx_i, standard uncertainty u_i); NaN where
+    a term is not finite."""
+    return math.sqrt(sum((c * u) ** 2 for c, u in terms))
+
+
+def draw(
+    component: Component, reading: float, span: float | None, rng: np.random.Generator, n: int
+) -> np.ndarray:
+    """n errors drawn from a component's distribution at a reading (JCGM 101 6.4): rectangular
+    on +-a, triangular on +-a, normal with u = U/k. SI units; rng a numpy Generator."""
+    a = component.bound(reading, span)
+    if component.distribution == "rectangular":
+        return rng.uniform(-a, a, n)
+    if component.distribution == "triangular":
+        return rng.triangular(-a, 0.0, a, n)
+    return rng.normal(0.0, a / component.k, n)
+
+
+def draw_budget(budget: Budget, reading: float, rng: np.random.Generator, n: int) -> np.ndarray:
+    """n errors of a reading drawn from every component of its budget, summed."""
+    out = np.zeros(n)
+    for c in budget.components:
+        out += draw(c, reading, budget.span, rng, n)
+    return out

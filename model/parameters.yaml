@@ -5,6 +5,10 @@
 # Source key: "Table 1" = the paper's Table 1, verbatim; "literature" = Terfenol-D or hydraulics
 # handbooks; "assumed" = a plausible choice; "calibrated: <result>" = tuned to that result of the
 # paper; "numerical" = a property of the numerical method, not of the rig.
+# tol_pct (optional): the stated tolerance, +-% of the value (a rectangular bound), for the model
+# flow's uncertainty U_model and E_n (rig/run/model_u.py, docs/uncertainty.md); given for the
+# parameters calibrated against the paper's figures (the resolution that calibration was made to
+# [A]); a parameter without it counts as exact. `rig fit`'s std_error replaces it.
 # The starting point for everything not in Table 1 is ../shared/paper/STARTING_PARAMETERS.md.
 
 table1:
@@ -25,8 +29,8 @@ table1:
   h_R:    {value: 0.15,   unit: mm,     range: [0.001, 10], source: "Table 1 (reed valve thickness; enters through m_R and k_R)"}
 
 electromagnetic:
-  K:      {value: 0.8,    unit: A/V,    range: [0, 100],    source: "calibrated: flow level at 225 Hz (amplifier static gain, eq 1)"}
-  fn_amp: {value: 280,    unit: Hz,     range: [1, 1.0e+6],  source: "calibrated: single free-load flow peak at 225 Hz, Fig 3 (omega_n / 2 pi, eq 1; STARTING_PARAMETERS had 290)"}
+  K:      {value: 0.8,    unit: A/V,    range: [0, 100], tol_pct: 0.5,    source: "calibrated: flow level at 225 Hz (amplifier static gain, eq 1)"}
+  fn_amp: {value: 280,    unit: Hz,     range: [1, 1.0e+6], tol_pct: 0.5,  source: "calibrated: single free-load flow peak at 225 Hz, Fig 3 (omega_n / 2 pi, eq 1; STARTING_PARAMETERS had 290)"}
   zeta:   {value: 0.7,    unit: "1",    range: [0.01, 10],  source: "assumed (amplifier + coil damping ratio, eq 1)"}
   T_lead: {value: 0.000106103, unit: s, range: [0, 1],      source: "assumed (RC lead time constant of eq 1; the paper calls it a corner frequency, ERRATA)"}
   k_f:    {value: 1.2,    unit: "1",    range: [0.1, 100],  source: "assumed (flux leakage coefficient, eq 2)"}
@@ -39,7 +43,7 @@ electromagnetic:
   c_JA:   {value: 0.2,    unit: "1",    range: [0, 0.999],  source: "literature range (J-A reversibility c)"}
 
 magnetoelastic:
-  lam_s:   {value: 0.0012, unit: "1",   range: [0, 0.01],   source: "calibrated: free-load flow level (saturation magnetostriction)"}
+  lam_s:   {value: 0.0012, unit: "1",   range: [0, 0.01], tol_pct: 0.5,   source: "calibrated: free-load flow level (saturation magnetostriction)"}
   sig0:    {value: 1.0,    unit: MPa,   range: [0, 1000],   source: "assumed (spring pre-stress on the rod)"}
   sig_opt: {value: 10,     unit: MPa,   range: [0.001, 1000], source: "literature range (optimal pre-stress, eq 5)"}
   sig_max: {value: 100,    unit: MPa,   range: [0.001, 10000], source: "assumed (maximal pre-stress, eq 5)"}
@@ -57,7 +61,7 @@ hydraulic:
   A_R:     {value: 1.25664e-05, unit: m^2, range: [1.0e-9, 1.0e-2], source: "assumed (fluid pressure area on each reed, A_Ra = A_Rb)"}
   m_R:     {value: 3.0e-5, unit: kg,    range: [1.0e-9, 1],  source: "assumed (0.15 mm steel reed plus added fluid mass; m_Ri = m_Ro)"}
   k_R:     {value: 6000,   unit: N/m,   range: [1, 1.0e+9],  source: "assumed (reed stiffness, f_n ~2.2 kHz with m_R; k_Ri = k_Ro)"}
-  c_R:     {value: 0.3,    unit: N s/m, range: [0, 1000],   source: "calibrated: no second flow maximum near 275 Hz, Fig 3 (reed damping incl. squeeze film, zeta ~0.35; c_Ri = c_Ro; STARTING_PARAMETERS had 0.15)"}
+  c_R:     {value: 0.3,    unit: N s/m, range: [0, 1000], tol_pct: 5,   source: "calibrated: no second flow maximum near 275 Hz, Fig 3 (reed damping incl. squeeze film, zeta ~0.35; c_Ri = c_Ro; STARTING_PARAMETERS had 0.15)"}
   k_seat:  {value: 1.0e+6,  unit: N/m,   range: [1, 1.0e+10], source: "assumed (penalty stiffness of the reed seat contact)"}
   c_seat:  {value: 10,     unit: N s/m, range: [0, 1.0e+6],  source: "assumed (damping of the reed seat contact)"}
   p_tr:    {value: 2000,   unit: Pa,    range: [1, 1.0e+6],  source: "numerical (smoothing band of the square-root orifice law)"}

@@ -25,6 +25,7 @@ from rig.offline.export_data import (
     ExportError,
     Group,
     StepBound,
+    result_units,
 )
 
 if TYPE_CHECKING:
@@ -229,6 +230,7 @@ def _step_bounds(session: "Session", wanted: Sequence[int]) -> list[StepBound]:
                 setpoints=dict(info.setpoints),
                 label=str(info.attrs.get("label", "") or ""),
                 suspended=held[i],
+                results={k: get(k) for k in result_units() if r is not None and k in r.index},
             )
         )
     return out

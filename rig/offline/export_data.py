@@ -8,7 +8,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
@@ -66,6 +66,9 @@ class StepBound:
     #: the step's suspensions (rig.run.suspend): [t0_s, t1_s] each, the samples between them in
     #: the step's data but in none of its results (t1_s None: the run ended suspended)
     suspended: tuple[tuple[float, float], ...] = ()
+    #: the step's results with their expanded uncertainties (X and X_U, k = 2; E_n with a
+    #: twin): name -> value in UNCERTAIN_UNITS' unit (issue 28)
+    results: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -143,10 +146,25 @@ def step_comment(b: StepBound) -> str:
         "measure_end_s": b.measure_end_s,
         **b.setpoints,
         "suspended": [[t0, t1 if math.isfinite(t1) else None] for t0, t1 in b.suspended],
+        **({"results": _nulls(b.results)} if b.results else {}),
     }
     return json.dumps(
         {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
     )
+
+
+def _nulls(d: dict[str, float]) -> dict[str, float | None]:
+    return {k: (v if math.isfinite(v) else None) for k, v in d.items()}
+
+
+def result_units() -> dict[str, str]:
+    """The units of the results an export carries with their uncertainties (rig.run.results)."""
+    from rig.run.results import RESULT_UNITS, RESULTS
+
+    units = {**RESULTS, **RESULT_UNITS}
+    keep = {k for k in units if k.endswith("_U")} | {"flow_model_lpm", "flow_En", "model_agrees"}
+    keep |= {k.removesuffix("_U") for k in keep}
+    return {k: u for k, u in units.items() if k in keep}
 
 
 def step_span(b: StepBound, groups: Iterable[Group]) -> tuple[float, float]:

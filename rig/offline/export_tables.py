@@ -11,7 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.offline.export_data import KIND_LABEL, ChannelData, ExportData, rate_text, step_comment
+from rig.offline.export_data import (
+    KIND_LABEL,
+    ChannelData,
+    ExportData,
+    rate_text,
+    result_units,
+    step_comment,
+)
 
 
 @dataclass(frozen=True)
@@ -85,6 +92,37 @@ def _header_lines(data: ExportData, t: Table) -> list[str]:
     return lines
 
 
+def results_frame(data: ExportData):
+    """One row per step: its set-points, each result X beside its expanded uncertainty X_U
+    (k = 2), E_n with a twin; None where the session has no results."""
+    import pandas as pd
+
+    units = result_units()
+    names = [k for k in units if any(k in b.results for b in data.steps)]
+    if not names:
+        return None
+    rows = []
+    for b in data.steps:
+        row: dict[str, object] = {"step": b.index, "status": b.status, **b.setpoints}
+        row.update({csv_column(k, units[k]): b.results.get(k, np.nan) for k in names})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _write_results_csv(data: ExportData, out: Path) -> list[Path]:
+    df = results_frame(data)
+    if df is None:
+        return []
+    p = out.with_name(f"{out.stem}_results{out.suffix}")
+    with p.open("w", encoding="utf-8", newline="") as fh:
+        fh.write(
+            f"# meha-rig session {data.path.name}: each step's results, X_U the expanded "
+            "uncertainty of X (k = 2, X's unit; docs/uncertainty.md)\n"
+        )
+        df.to_csv(fh, index=False)
+    return [p]
+
+
 def write_csv(data: ExportData, out: Path) -> list[Path]:
     paths = []
     for t in tables(data):
@@ -96,7 +134,7 @@ def write_csv(data: ExportData, out: Path) -> list[Path]:
             # same float64
             df.to_csv(fh, index=False)
         paths.append(p)
-    return paths
+    return paths + _write_results_csv(data, out)
 
 
 def write_parquet(data: ExportData, out: Path) -> list[Path]:
@@ -137,5 +175,10 @@ def write_parquet(data: ExportData, out: Path) -> list[Path]:
         ).encode()
         tab = tab.cast(pa.schema(fields, metadata=meta))
         pq.write_table(tab, p)
+        paths.append(p)
+    res = results_frame(data)
+    if res is not None:
+        p = out.with_name(f"{out.stem}_results{out.suffix}")
+        pq.write_table(pa.Table.from_pandas(res, preserve_index=False), p)
         paths.append(p)
     return paths

@@ -33,6 +33,31 @@ def _interp_mean(t: np.ndarray, x: np.ndarray, a: float, b: float) -> float:
     return float(np.sum(0.5 * (xx[1:] + xx[:-1]) * np.diff(tt)) / (b - a))
 
 
+def window_ends(t: np.ndarray, t0: float, t1: float) -> tuple[float, float]:
+    """The window's ends, where the data reach them to within a sample interval (the samples are
+    taken on the rig's grid, not at t0 and t1: the last one before t1 may be up to dt early)."""
+    dt = float(t[-1] - t[0]) / (t.size - 1)
+    lo = t0 if t[0] - t0 <= 1.01 * dt else float(t[0])
+    hi = t1 if t1 - t[-1] <= 1.01 * dt else float(t[-1])
+    return lo, hi
+
+
+def cycle_means(
+    t: np.ndarray, x: np.ndarray, t0: float, t1: float, frequency_hz: float
+) -> np.ndarray:
+    """The mean of x over each of the 2m whole pump cycles flow_from_displacement uses (the same
+    cut of the window), in order; empty with fewer than two cycles."""
+    t, x = np.asarray(t, float), np.asarray(x, float)
+    ok = np.isfinite(x) & np.isfinite(t)
+    t, x = t[ok], x[ok]
+    if t.size < 2 or frequency_hz <= 0:
+        return np.empty(0)
+    lo, hi = window_ends(t, t0, t1)
+    T = 1.0 / frequency_hz
+    m = int(math.floor((hi - lo) / T + 1e-9)) // 2
+    return np.array([_interp_mean(t, x, lo + j * T, lo + (j + 1) * T) for j in range(2 * m)])
+
+
 def flow_from_displacement(
     t: np.ndarray, x: np.ndarray, t0: float, t1: float, frequency_hz: float, area_m2: float
 ) -> tuple[float, int]:
@@ -44,11 +69,7 @@ def flow_from_displacement(
     t, x = t[ok], x[ok]
     if t.size < 2:
         return math.nan, 0
-    # the window's ends, where the data reach them to within a sample interval (the samples are
-    # taken on the rig's grid, not at t0 and t1: the last one before t1 may be up to dt early)
-    dt = float(t[-1] - t[0]) / (t.size - 1)
-    lo = t0 if t[0] - t0 <= 1.01 * dt else float(t[0])
-    hi = t1 if t1 - t[-1] <= 1.01 * dt else float(t[-1])
+    lo, hi = window_ends(t, t0, t1)
     if frequency_hz > 0:
         T = 1.0 / frequency_hz
         n = int(math.floor((hi - lo) / T + 1e-9))

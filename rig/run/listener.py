@@ -134,6 +134,8 @@ class ListenerLink:
         v = plan.protocol.residuals.verdict
         #: the twin's verdict's band in force (rig.run.verdict; the runner adds the rig file's)
         self.band_pct = band_of(v.flow_error_pct, "flow_error_pct" in v.model_fields_set, None)
+        #: each step's model-flow uncertainty U_model (rig.run.model_u), set by the runner
+        self.model_u: Callable[[int], float] | None = None
         #: each warning: (its window's end, its step, the window's length), for rig.run.suspend
         self.on_warning: Callable[[float, int, float], None] | None = None
 
@@ -235,7 +237,8 @@ class ListenerLink:
         r, out = self.listener.step_result(step, wait_s)
         self.write(out)
         self.act_on_events(session)
-        return {**r, **judge(r, self.band_pct)}
+        u = self.model_u(step.index) if self.model_u is not None else math.nan
+        return {**r, **judge(r, self.band_pct), "flow_model_lpm_U": u}
 
     def ready(self, step: Step) -> bool:
         """Has the listener's result for the step come (its blocks meanwhile buffered)?"""

@@ -29,7 +29,8 @@ from model.units import M3S_TO_LPM, MPA_TO_PA
 
 from drivers.bench.riglike import SafeStateReport
 from rig.run.flow import flow_from_displacement
-from rig.run.verdict import VERDICT_UNITS, is_outside
+from rig.run.result_u import UNCERTAIN
+from rig.run.verdict import AGREEMENT_UNITS, VERDICT_UNITS, agreement_words, is_outside
 
 if TYPE_CHECKING:
     from rig.run.protocol import Step
@@ -87,6 +88,7 @@ RESULTS: dict[str, str] = {
     "settle_used_s": "s",  # the settle used: drive change .. measure start (rig.run.settle)
     "settle_by_criterion": "1",  # settle: auto: 1 ended by the criterion, 0 by settle_max_s
     "settle_twin": "1",  # settle: auto with a twin: 1 its flow steady too, 0 the measured alone
+    **UNCERTAIN,  # each result's expanded uncertainty X_U (k = 2, X's unit; rig.run.result_u)
 }
 
 #: per-step results a listener's model (the live twin) adds to the session's summary table
@@ -110,6 +112,7 @@ RESULT_UNITS: dict[str, str] = {
     },
     **{f"res_{ch}_bias": u for ch, u in (("p_h", "Pa"), ("i_coil", "A"))},
     **VERDICT_UNITS,  # the twin's verdict on the step (rig.run.verdict)
+    **AGREEMENT_UNITS,  # E_n: the verdict within the uncertainties (rig.run.verdict)
 }
 
 
@@ -235,6 +238,12 @@ def _f(x: float | None, fmt: str) -> str:
     return "n/a" if x is None or not math.isfinite(x) else format(x, fmt)
 
 
+def _pm(r: dict[str, float], name: str, fmt: str) -> str:
+    """' ± U' where the result's expanded uncertainty X_U is known, else ''."""
+    u = r.get(f"{name}_U")
+    return "" if u is None or not math.isfinite(u) else f" ± {format(u, fmt)}"
+
+
 #: below this model flow the step line gives the flow error in L/min, not in % (+284.6 % of
 #: 0.001 L/min says nothing; the smallest flows of the paper's sweeps are ~0.14 L/min)
 FLOW_ERROR_ABS_BELOW_LPM = 0.02
@@ -256,7 +265,8 @@ def format_step_line(step: Step, n_steps: int, r: dict[str, float], status: str 
         f"bias {sp.bias_v:g} V  acc {sp.accumulator_mpa:g} MPa  load {sp.load_kg:g} kg"
     )
     tail = (
-        f"flow {_f(r.get('flow_lpm'), '.3f')} L/min (meter {_f(r.get('flow_meter_lpm'), '.3f')})"
+        f"flow {_f(r.get('flow_lpm'), '.3f')}{_pm(r, 'flow_lpm', '.3f')} L/min"
+        f" (meter {_f(r.get('flow_meter_lpm'), '.3f')}{_pm(r, 'flow_meter_lpm', '.3f')})"
         f"  peak p_ch {_f(r.get('p_ch_peak_mpa'), '.3f')} MPa"
         f"  p_h {_f(r.get('p_h_peak_mpa'), '.3f')} MPa  i {_f(r.get('i_peak_a'), '.2f')} A"
     )
@@ -265,6 +275,8 @@ def format_step_line(step: Step, n_steps: int, r: dict[str, float], status: str 
             tail += f"  | model {_f(r.get('flow_model_lpm'), '.3f')} L/min, {_flow_error(r)}"
             if is_outside(r):  # the twin's verdict (rig.run.verdict)
                 tail += f" OUTSIDE ±{r.get('model_band_pct', math.nan):g} %"
+            if words := agreement_words(r):  # E_n (rig.run.verdict.agreement)
+                tail += f"; {words}"
         else:
             tail += "  | model incomplete (the twin did not catch up)"
     line = f"{head}  ->  {tail}"

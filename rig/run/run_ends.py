@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.bench.riglike import RigLike
+from drivers.uncertainty import Budget
 from rig.run.acquisition import Acquisition
 from rig.run.control import Keys, Operator, open_operator
 from rig.run.drive import Drive
@@ -31,13 +32,14 @@ from rig.run.records import (
     safe_attempts_event,
     session_attrs,
 )
+from rig.run.result_u import result_uncertainties
 from rig.run.results import Interrupted, Trip, format_step_line, step_results
 from rig.run.safety import Monitor, is_instrument_error
 from rig.run.signals import StopSignals
 from rig.run.steps import StepBook
 from rig.run.suspend import SuspendControl
 from rig.run.terminal import Terminal
-from rig.run.verdict import band_of
+from rig.run.verdict import agreement, band_of
 
 if TYPE_CHECKING:
     from rig.run.probe import CommissioningResult
@@ -117,10 +119,38 @@ class RunEnds:
         data = self.acq.window_data()
         return {
             **step_results(data, t0, t1, step.frequency_hz, self.area_m2),
+            **result_uncertainties(data, t0, t1, step.frequency_hz, self.area_m2, self._budgets()),
             "measure_start_s": float(t0),
             "measure_end_s": float(t1),
             **(self._plausible(step, data, t0, t1) if judge else {}),
         }
+
+    def _budgets(self) -> dict[str, Budget]:
+        """Each channel's uncertainty budget (the rig file's, its calibrations'), read once."""
+        if not hasattr(self, "_budgets_of"):
+            from drivers.bench.calibration import budgets
+
+            self._budgets_of = budgets(self.rig.config)
+        return self._budgets_of
+
+    def _start_model_u(self) -> None:
+        """Each step's U_model, computed beside the run for E_n (rig.run.model_u)."""
+        from model.params import ParameterSet
+        from rig.run.model_u import ModelU, parameter_u
+
+        if self.link is None:
+            return
+        try:
+            ps = ParameterSet().override_text(self.params_text, "the session's parameters")
+            u = parameter_u(self.params_text, ps)
+        except Exception as e:  # noqa: BLE001 - a listener not of these parameters: E_n n/a
+            self.echo(f"warning: no model uncertainty, E_n not judged: {e}")
+            return
+        steps = [s.setpoints for s in self.plan.steps]
+        gain = float(self.rig.config.amplifier.gain)
+        self._mu = ModelU(ps.params(), u, steps, gain)
+        self._mu.start()
+        self.link.model_u = self._mu.get
 
     def _plausible(self, step: Step, data: dict, t0: float, t1: float) -> dict[str, float]:
         """The per-step plausibility checks: the summary's columns; a failure flagged (an
@@ -184,6 +214,7 @@ class RunEnds:
         )
         if self.live is not None:
             self.live.attach(rig.channels)
+            self._start_model_u()
         model = dict(self.live.channels) if self.live is not None else None
         from rig.run.plausibility import NAMES, RESULT_COLUMNS
 
@@ -284,6 +315,8 @@ class RunEnds:
     ) -> tuple[str, str]:
         """Safe state, last samples, the open step, the session, the rig: each guarded."""
         errs = self.drive.safe_state()  # idempotent; after a trip it ran already, once more
+        if (mu := getattr(self, "_mu", None)) is not None:
+            mu.stop()
         with contextlib.suppress(Exception):
             self.suspend.release()
         if self.operator is not None:  # the terminal's mode back, the control file gone
@@ -389,6 +422,8 @@ class RunEnds:
         st = "completed" if status == "completed" else status
         if st == "completed" and i in self.book.invalid:
             st = "invalid_data"
+        if self.book.open_results and "flow_model_lpm" in self.book.open_results:
+            self.book.open_results.update(agreement(self.book.open_results))  # E_n
         res = {k: v for k, v in (self.book.open_results or {}).items() if k in self._results_units}
         link = self.link
         if link is not None:

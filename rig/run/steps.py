@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from rig.run.acquisition import Acquisition
 from rig.run.listener import ListenerLink
 from rig.run.results import format_step_line
-from rig.run.verdict import is_outside
+from rig.run.verdict import agreement, is_outside
 
 if TYPE_CHECKING:
     from rig.run.protocol import Plan, Step
@@ -127,6 +127,7 @@ class StepBook:
             if not link.await_result(c.step, force, self.poll if poll else None, self.poll_s):
                 return
             c.results.update(link.results(self.s(), c.step, wait_s=0.0))
+            c.results.update(agreement(c.results))  # E_n (rig.run.verdict)
         self.closing = None
         if link is not None:
             link.deadline = None

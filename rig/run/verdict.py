@@ -14,8 +14,11 @@ each with its result; the largest 0.14 of the band, the blocked 16 kg step; docs
 on a real bench the measured flow is A_L·dx_L/dt with A_L the calibrated effective area (a few %
 [A]) and the model's calibration against the paper's figures is within ~10 % over the sweeps
 [A]. 25 % leaves that margin twice over while an operator action not done stands far outside it:
-a load left at 0 kg on a 12-14 kg step measured +580 to +787 % (issue 26). Once every number
-carries its uncertainty this becomes an E_n test.
+a load left at 0 kg on a 12-14 kg step measured +580 to +787 % (issue 26). Beside the band, the step is judged
+within its uncertainties (issue 28): E_n = (model - measured) / sqrt(U_meas^2 + U_model^2)
+(ISO 13528), U_meas the measured flow's `flow_lpm_U` (rig.run.result_u), U_model the model
+flow's from its parameters' uncertainty (rig.run.model_u); |E_n| <= 1: the model agrees within
+uncertainty (`model_agrees`). The band stays what ends a session `completed_model_disagrees`.
 """
 
 from __future__ import annotations
@@ -31,6 +34,9 @@ __all__ = [
     "judge",
     "is_outside",
     "verdict_word",
+    "AGREEMENT_UNITS",
+    "agreement",
+    "agreement_words",
 ]
 
 #: the default band of the flow error, % of the model flow (see the module's docstring)
@@ -75,3 +81,28 @@ def verdict_word(r: Mapping[str, float]) -> str:
     """'ok', 'outside' or 'n/a' (no twin's result, or the verdict not counted)."""
     v = r.get("model_outside", math.nan)
     return "outside" if v == 1.0 else "ok" if v == 0.0 else "n/a"
+
+
+#: the summary's columns (with a twin): U_model (k = 2), E_n, 1 agrees / 0 not / NaN n/a
+AGREEMENT_UNITS: dict[str, str] = {"flow_model_lpm_U": "L/min", "flow_En": "1", "model_agrees": "1"}
+
+
+def agreement(r: Mapping[str, float]) -> dict[str, float]:
+    """E_n and the verdict on it from a step's results (measured and the twin's)."""
+    nan = math.nan
+    model, meas = r.get("flow_model_lpm", nan), r.get("flow_lpm", nan)
+    complete = r.get("model_complete", 0.0) >= 1.0
+    u2 = r.get("flow_lpm_U", nan) ** 2 + r.get("flow_model_lpm_U", nan) ** 2
+    if not (complete and math.isfinite(model + meas + u2) and u2 > 0):
+        return {"flow_En": nan, "model_agrees": nan}
+    en = (model - meas) / math.sqrt(u2)
+    return {"flow_En": en, "model_agrees": float(abs(en) <= 1.0)}
+
+
+def agreement_words(r: Mapping[str, float]) -> str:
+    """'E_n +0.42: agrees within uncertainty' / 'E_n -2.31: DISAGREES beyond uncertainty' / ''."""
+    en = r.get("flow_En", math.nan)
+    if not math.isfinite(en):
+        return ""
+    word = "agrees within uncertainty" if abs(en) <= 1.0 else "DISAGREES beyond uncertainty"
+    return f"E_n {en:+.2f}: {word}"

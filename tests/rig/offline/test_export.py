@@ -226,17 +226,31 @@ def _check_tables(frames: dict[str, pd.DataFrame], exp, steps) -> None:
     assert found == set(exp)
 
 
+def _check_results(df: pd.DataFrame, summ: pd.DataFrame) -> None:
+    """The results table: each step's result X beside its expanded uncertainty X_U, as the
+    session's summary holds them (issue 28)."""
+    for x in ("flow_lpm", "flow_meter_lpm", "p_h_mean_mpa", "i_peak_a", "flow_model_lpm"):
+        units = {"i_peak_a": "A"}.get(x, "MPa" if x.endswith("_mpa") else "L/min")
+        for col in (x, f"{x}_U"):
+            got = df[f"{col} [{units}]"].to_numpy()
+            assert _same(got, summ[col].to_numpy()), col
+    assert np.all(df["flow_lpm_U [L/min]"] > 0)
+    assert _same(df["flow_En [1]"].to_numpy(), summ["flow_En"].to_numpy())
+
+
 def test_csv_and_parquet_round_trip(smoke, exported):
     import pyarrow.parquet as pq
 
-    steps, exp, *_ = _expected(smoke)
+    steps, exp, summ, *_ = _expected(smoke)
     stem = "x_"
     csv = {p.stem[len(stem) :]: pd.read_csv(p, comment="#") for p in exported["csv"]}
+    _check_results(csv.pop("results"), summ)
     _check_tables(csv, exp, steps)
     # one table per rate: the CAN sensors and the analog-input node share the SYNC's stamps
     assert "measured_can_sync" in csv and "measured_analog_input" not in csv
     assert {"i_coil [A]", "p_h [Pa]"} <= set(csv["measured_can_sync"].columns)
     par = {p.stem[len(stem) :]: pd.read_parquet(p) for p in exported["parquet"]}
+    _check_results(par.pop("results"), summ)
     _check_tables(par, exp, steps)
     schema = pq.read_schema(exported["parquet"][0])
     assert schema.field("p_h [Pa]").metadata[b"unit"] == b"Pa"

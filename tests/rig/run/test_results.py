@@ -27,3 +27,23 @@ def test_a_flow_the_percentage_says_something_of():
     assert "error +2.0 %" in _line(0.51, 0.5)
     # at the boundary the relative error is used again
     assert "%" in _line(FLOW_ERROR_ABS_BELOW_LPM * 1.1, FLOW_ERROR_ABS_BELOW_LPM)
+
+
+def test_the_line_gives_each_flow_with_its_uncertainty_and_the_verdict_on_e_n():
+    r = {
+        "flow_lpm": 0.490,
+        "flow_lpm_U": 0.004,
+        "flow_meter_lpm": 0.489,
+        "flow_meter_lpm_U": 0.002,
+        "flow_model_lpm": 0.488,
+        "flow_error_pct": 0.4,
+        "flow_En": -0.44,
+        "model_complete": 1.0,
+    }
+    line = format_step_line(STEP, 1, r)
+    assert "flow 0.490 ± 0.004 L/min (meter 0.489 ± 0.002)" in line
+    assert line.endswith("error +0.4 %; E_n -0.44: agrees within uncertainty")
+    # no uncertainty known: the value alone, as before
+    assert "flow 0.490 L/min (meter 0.489)" in format_step_line(
+        STEP, 1, {**r, "flow_lpm_U": float("nan"), "flow_meter_lpm_U": float("nan")}
+    )

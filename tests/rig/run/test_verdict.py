@@ -128,3 +128,34 @@ def test_the_band_in_force_protocol_then_rig_file_then_default(tmp_path):
     proto = "residuals:\n  verdict: {flow_error_pct: 1000}\n"
     out, _ = _run(tmp_path / "c", ModelListener(bad), proto, rig_band=100.0)
     assert out.status == "completed", out.reason
+
+
+# ------------------------------------------------------------------ E_n (issue 28)
+def test_en_is_the_normalised_error_of_iso_13528():
+    from rig.run.verdict import agreement, agreement_words
+
+    r = {
+        "flow_lpm": 0.500,
+        "flow_lpm_U": 0.003,
+        "flow_model_lpm": 0.504,
+        "flow_model_lpm_U": 0.004,
+        "model_complete": 1.0,
+    }
+    a = agreement(r)
+    assert a["flow_En"] == pytest.approx(0.004 / 0.005)  # sqrt(3^2 + 4^2) = 5
+    assert a["model_agrees"] == 1.0
+    assert agreement_words({**r, **a}) == "E_n +0.80: agrees within uncertainty"
+    far = agreement({**r, "flow_model_lpm": 0.490})
+    assert far["flow_En"] == pytest.approx(-2.0) and far["model_agrees"] == 0.0
+    assert "DISAGREES beyond uncertainty" in agreement_words({**r, **far})
+
+
+def test_en_is_na_without_a_complete_model_or_an_uncertainty():
+    from rig.run.verdict import agreement, agreement_words
+
+    base = {"flow_lpm": 0.5, "flow_lpm_U": 0.003, "flow_model_lpm": 0.5, "flow_model_lpm_U": 0.0}
+    assert math.isnan(agreement(base)["flow_En"])  # model_complete missing: the twin lagged
+    done = {**base, "model_complete": 1.0}
+    assert agreement(done)["flow_En"] == 0.0  # U_model 0 (no tolerances): U_meas alone
+    assert math.isnan(agreement({**done, "flow_lpm_U": math.nan})["flow_En"])
+    assert agreement_words({"flow_En": math.nan}) == ""
