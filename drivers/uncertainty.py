@@ -20,6 +20,7 @@ uncorrelated); expanded U(x) = k * u_c(x), k = 2 (about 95 % for a near-normal c
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -300,3 +301,29 @@ def draw_budget(budget: Budget, reading: float, rng: np.random.Generator, n: int
     for c in budget.components:
         out += draw(c, reading, budget.span, rng, n)
     return out
+
+
+@dataclass(frozen=True)
+class MonteCarlo:
+    """A Monte Carlo propagation's outcome (JCGM 101 7.5-7.7): the estimate (the mean of the
+    model's values), its standard uncertainty, the probabilistically symmetric 95 % interval."""
+
+    estimate: float
+    u: float
+    low: float
+    high: float
+    n: int
+
+
+def monte_carlo(
+    f: Callable[[dict[str, np.ndarray]], np.ndarray],
+    inputs: dict[str, Callable[[np.random.Generator, int], np.ndarray]],
+    n: int = 200_000,
+    seed: int = 0,
+) -> MonteCarlo:
+    """Propagate the inputs' distributions through f (JCGM 101): n draws of every input (each a
+    function (rng, n) -> n values, seeded), y = f(draws), vectorised."""
+    rng = np.random.default_rng(seed)
+    y = np.asarray(f({k: d(rng, n) for k, d in inputs.items()}), float)
+    lo, hi = np.quantile(y, [0.025, 0.975])
+    return MonteCarlo(float(y.mean()), float(y.std(ddof=1)), float(lo), float(hi), n)

@@ -25,11 +25,21 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from drivers.uncertainty import AREA_L, CLOCK, K_EXPANDED, Budget, law
+from drivers.uncertainty import (
+    AREA_L,
+    CLOCK,
+    K_EXPANDED,
+    Budget,
+    MonteCarlo,
+    draw,
+    draw_budget,
+    law,
+    monte_carlo,
+)
 from model.units import M3S_TO_LPM, MPA_TO_PA
 from rig.run.flow import cycle_means, window_ends
 
-__all__ = ["UNCERTAIN", "BATCHES", "result_uncertainties", "flow_u"]
+__all__ = ["UNCERTAIN", "BATCHES", "result_uncertainties", "flow_u", "flow_monte_carlo"]
 
 Window = Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -92,6 +102,40 @@ def flow_u(
         (area_m2 / span, u_dx),
         (flow, CLOCK.standard(1.0, None)),  # d flow / d(ln span) = -flow
     ])  # fmt: skip
+
+
+def flow_monte_carlo(
+    t: np.ndarray,
+    x: np.ndarray,
+    t0: float,
+    t1: float,
+    frequency_hz: float,
+    area_m2: float,
+    budget: Budget,
+    n: int = 200_000,
+    seed: int = 0,
+) -> MonteCarlo:
+    """flow_u's propagation by Monte Carlo (JCGM 101), m^3/s: the same inputs drawn from their
+    distributions (the area and the clock rectangular, each half's mean from the x_L budget's
+    components plus its type A, normal with s/sqrt(m)) through flow = A (x2 - x1) / (m T)."""
+    c = cycle_means(t, x, t0, t1, frequency_hz)
+    m = c.size // 2
+    j = np.arange(c.size)
+    s = math.sqrt(float(np.sum((c - np.polyval(np.polyfit(j, c, 1), j)) ** 2)) / (c.size - 2))
+    x1, x2, span = float(c[:m].mean()), float(c[m:].mean()), m / frequency_hz
+
+    def half(xh: float):
+        return lambda rng, k: xh + rng.normal(0, s / math.sqrt(m), k) + draw_budget(
+            budget, xh, rng, k
+        )  # fmt: skip
+
+    inputs = {
+        "A": lambda rng, k: area_m2 * (1.0 + draw(AREA_L, 1.0, None, rng, k)),
+        "x1": half(x1),
+        "x2": half(x2),
+        "span": lambda rng, k: span * (1.0 + draw(CLOCK, 1.0, None, rng, k)),
+    }
+    return monte_carlo(lambda d: d["A"] * (d["x2"] - d["x1"]) / d["span"], inputs, n, seed)
 
 
 def _batch_u(t: np.ndarray, v: np.ndarray, lo: float, T: float, n_cycles: int) -> float:

@@ -89,3 +89,35 @@ def test_the_columns_of_a_window_and_nan_where_it_cannot_be_judged():
     # fewer than four whole cycles: no scatter to judge, NaN rather than a type B alone
     short = {"x_L": (t[:15], x[:15], ok[:15])}
     assert math.isnan(result_uncertainties(short, T0, 0.015, F_HZ, AREA, b)["flow_lpm_U"])
+
+
+@pytest.mark.parametrize(
+    "noise_m, bound_m, what",
+    [
+        (5e-6, None, "the area dominates (the Temposonics' own budget)"),
+        (1e-3, None, "the cycle-to-cycle scatter dominates"),
+        (5e-6, 300e-6, "the position's rectangular bound dominates"),
+    ],
+)
+def test_monte_carlo_agrees_with_the_law_within_5_percent(noise_m, bound_m, what):
+    """JCGM 101 against JCGM 100 where the law holds: flow = A (x2 - x1)/(m T) is linear in
+    each input to first order, its inputs' relative uncertainties well below 1 %."""
+    from drivers.uncertainty import product_components
+    from rig.run.result_u import flow_monte_carlo
+
+    if bound_m is None:
+        b = Budget(
+            "x_L", "m", "TEMPOSONICS_E", 0.1, product_components("TEMPOSONICS_E", "position")
+        )
+    else:
+        b = _budget(bound_m)
+    t, x = _x(noise_m, seed=3)
+    law_u = flow_u(t, x, T0, T1, F_HZ, AREA, b)
+    mc = flow_monte_carlo(t, x, T0, T1, F_HZ, AREA, b, n=200_000, seed=7)
+    # 200 000 draws: the MC's own u is known to ~1/sqrt(2n) = 0.16 %, far inside the 5 %
+    assert mc.u == pytest.approx(law_u, rel=0.05), what
+    assert mc.estimate == pytest.approx(AREA * V, rel=0.01)
+    # the 95 % interval: about +-2u (k = 2) wherever the sum is near normal; a dominating
+    # rectangular term gives a narrower one (+-1.65u for a lone rectangle), never a wider
+    half = (mc.high - mc.low) / 2
+    assert 1.6 * law_u < half < 2.05 * law_u, what
