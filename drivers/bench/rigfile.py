@@ -679,6 +679,12 @@ class Simulation(_Strict):
     position_noise_m: float = Field(1e-6, ge=0)
     current_noise_a: float = Field(2e-3, ge=0)
     flow_noise_lpm: float = Field(0.005, ge=0)
+    sensor_errors: Literal["none", "budget"] = Field(
+        "none",
+        description="budget: each simulated sensor's own error (a gain and an offset) drawn, "
+        "seeded by `seed`, from its channel's uncertainty budget (docs/uncertainty.md); none: "
+        "only the noise above",
+    )
     flowmeter: SimFlowMeterTiming = Field(
         default_factory=SimFlowMeterTiming,
         description="the simulated flow meter's reply delay and access times (default: its manual's)",

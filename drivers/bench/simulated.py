@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
 import can
+import numpy as np
 
 if TYPE_CHECKING:
     from drivers.core.clock import RigClock
@@ -54,6 +55,55 @@ def frame_rig_time(clock: "RigClock") -> Callable[[can.Message], float]:
     return lambda msg: msg.timestamp + offset
 
 
+#: plant key -> the channel whose budget its simulated sensor's error is drawn from
+_BUDGET_OF = {
+    "p_ch": "p_ch", "p_h": "p_h", "p_l": "p_l", "p_acc": "p_acc", "x_L": "x_L", "v_L": "v_L",
+    "i": "i_coil", "U": "u_coil", "flow": "flow",
+}  # fmt: skip
+
+
+def sensor_errors(config) -> dict[str, tuple[float, float]]:
+    """Each simulated sensor's own error, plant key -> (gain, offset SI): with
+    `simulation.sensor_errors: budget`, one draw (seeded by simulation.seed) of every component
+    of its channel's budget (drivers.bench.calibration; a % of reading one into the gain, the
+    others into the offset, at the reading's scale: the budget's span), the resolution left to
+    the simulated product's own rounding; (1, 0) each otherwise."""
+    from drivers.bench.calibration import channel_budget
+    from drivers.uncertainty import READING, draw
+
+    out = {k: (1.0, 0.0) for k in _BUDGET_OF}
+    if config.simulation.sensor_errors != "budget":
+        return out
+    for n, (key, ch) in enumerate(_BUDGET_OF.items()):
+        rng = np.random.default_rng([config.simulation.seed, 28, n])
+        b = channel_budget(config, ch)
+        gain, offset = 1.0, 0.0
+        for comp in b.components:
+            if comp.name == "resolution":
+                continue
+            if comp.unit == READING:
+                gain += float(draw(comp, 1.0, b.span, rng, 1)[0])
+            else:
+                offset += float(draw(comp, 0.0, b.span, rng, 1)[0])
+        out[key] = (gain, offset)
+    return out
+
+
+def sensings(config) -> dict:
+    """The CAN sensors' imperfections by plant key (drivers.canopen.sim.products.Sensing): the
+    simulation's noise, a pressure transmitter's 100 Pa step, the errors of sensor_errors."""
+    from drivers.canopen.sim.products import Sensing
+
+    s, err = config.simulation, sensor_errors(config)
+    q = 100.0  # Pa: a 16-bit-class transducer's step
+    noise = {ch: (s.pressure_noise_pa, q) for ch in ("p_ch", "p_h", "p_l", "p_acc")}
+    noise.update(x_L=(s.position_noise_m, 0.0), i=(s.current_noise_a, 0.0))
+    return {
+        k: Sensing(sigma=sig, quantum=qq, gain=err[k][0], offset=err[k][1])
+        for k, (sig, qq) in noise.items()
+    }
+
+
 def build(
     config, clock: "RigClock", stack: contextlib.ExitStack, *, rig_path: str = "<rig>"
 ) -> Simulation:
@@ -61,7 +111,7 @@ def build(
     Raises ValueError (with the rig file's name) for bad simulation parameters."""
     from model import ParameterError, load_params
     from drivers.amplifier.sim import SimAmplifier
-    from drivers.canopen.sim.products import Sensing, build_rig_nodes
+    from drivers.canopen.sim.products import build_rig_nodes
     from drivers.canopen.sim.hub import CanHub
     from drivers.flowmeter.sim import SimFlowMeter
     from drivers.simkit.plant import Plant
@@ -102,6 +152,7 @@ def build(
     from drivers.flowmeter.registers import PRESETS
 
     fm = c.flowmeter
+    errors = sensor_errors(config)
     flow = SimFlowMeter(
         plant,
         clock,
@@ -112,6 +163,8 @@ def build(
         parity=fm.parity,
         seed=s.seed + 2,
         noise_lpm=s.flow_noise_lpm,
+        gain=errors["flow"][0],
+        offset_lpm=errors["flow"][1] * 60e3,  # m^3/s -> L/min
         reply_delay_s=s.flowmeter.reply_delay_ms / 1e3,
         direct_access_s=(
             s.flowmeter.direct_access_ms[0] / 1e3,
@@ -124,12 +177,7 @@ def build(
     stack.enter_context(flow)
     hub = CanHub(name=str(c.can.channel))
     stack.callback(hub.close)
-    q = 100.0  # Pa: a 16-bit-class transducer's step
-    sensing = {
-        ch: Sensing(sigma=s.pressure_noise_pa, quantum=q) for ch in ("p_ch", "p_h", "p_l", "p_acc")
-    }
-    sensing["x_L"] = Sensing(sigma=s.position_noise_m)
-    sensing["i"] = Sensing(sigma=s.current_noise_a)
+    sensing = sensings(config)
     nodes = {**dict(c.pressure.nodes), "x_L": c.position.node_id}
     if c.current_monitor is not None:
         nodes["i_coil"] = c.current_monitor.node_id

@@ -52,7 +52,9 @@ under 1-0-3-2 and 3-2-1-0 and LSB first under the other two. Defaults are the Pr
 settings: address 247, 19200 baud, 8E1, byte order 1-0-3-2.
 
 Meter model (seeded): the volume-flow register holds the mean of the plant's "flow" over the last
-`damping_s` (sampled on a 1 kHz grid, not before `plant.t_start`) plus Gaussian noise `noise_lpm`;
+`damping_s` (sampled on a 1 kHz grid, not before `plant.t_start`), times `gain` plus `offset_lpm`
+(the meter's own error, 1 and 0 unless the rig's simulation draws them), plus Gaussian noise
+`noise_lpm`;
 the totaliser holds the plant's "volume" now; mass flow = density × flow; temperature constant.
 `set_sensor_fault(True)`: the measured values read NaN and the status reads `FAULT_STATUS` (≠ 1).
 
@@ -169,6 +171,8 @@ class SimFlowMeter(FaultInjection[bool]):
         parity: str | None = None,
         seed: int = 0,
         noise_lpm: float = 0.005,
+        gain: float = 1.0,
+        offset_lpm: float = 0.0,
         damping_s: float = 0.05,
         reply_delay_s: float = MANUAL_REPLY_DELAY_S,
         direct_access_s: tuple[float, float] = MANUAL_DIRECT_ACCESS_S,
@@ -196,6 +200,10 @@ class SimFlowMeter(FaultInjection[bool]):
         self.rng = np.random.default_rng(seed)
         self._timing_rng = np.random.default_rng(seed + 7919)  # the noise sequence stays as it was
         self.noise_lpm = noise_lpm
+        self.gain, self.offset_lpm = (
+            gain,
+            offset_lpm,
+        )  # the meter's own error (a % of reading, zero)
         self.damping_s = damping_s
         self.reply_delay_s = reply_delay_s
         for name, (lo, hi) in (
@@ -497,6 +505,7 @@ class SimFlowMeter(FaultInjection[bool]):
         if not grid.size:
             grid = np.array([t])
         flow = float(np.mean(self.plant.samples(grid)["flow"]))
+        flow = self.gain * flow + self.offset_lpm / LPM_PER_M3S
         flow += float(self.rng.normal(0.0, self.noise_lpm)) / LPM_PER_M3S
         volume = float(self.plant.sample(t)["volume"])
         return {

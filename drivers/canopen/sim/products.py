@@ -155,26 +155,28 @@ EMCY_HARDWARE = 0x5000  # CiA 301 "device hardware"
 
 @dataclass(frozen=True)
 class Sensing:
-    """A simulated channel's imperfections in the channel's SI unit: measured = truth + offset +
-    N(0, sigma), rounded to a multiple of `quantum` (if > 0)."""
+    """A simulated channel's imperfections in the channel's SI unit: measured = gain * truth +
+    offset + N(0, sigma), rounded to a multiple of `quantum` (if > 0)."""
 
     sigma: float = 0.0
     offset: float = 0.0
     quantum: float = 0.0
+    gain: float = 1.0  # a % of reading error: 1 + its fraction
 
 
 class _Channel:
     """One plant key read through a :class:`Sensing` with its own rng."""
 
-    __slots__ = ("key", "sigma", "offset", "quantum", "_rng")
+    __slots__ = ("key", "sigma", "offset", "quantum", "gain", "_rng")
 
     def __init__(self, key: str, sensing: Sensing, rng: np.random.Generator) -> None:
         self.key = key
         self.sigma, self.offset, self.quantum = sensing.sigma, sensing.offset, sensing.quantum
+        self.gain = sensing.gain
         self._rng = rng
 
     def read(self, sample: Mapping[str, float]) -> float:
-        x = sample[self.key] + self.offset
+        x = self.gain * sample[self.key] + self.offset
         if self.sigma:
             x += self.sigma * self._rng.standard_normal()
         if self.quantum:
