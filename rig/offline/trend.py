@@ -8,7 +8,8 @@ Dask). docs/trend.md has the method; in short:
   against each completed step's measured flow, standard errors from the Jacobian), from the
   parameters the session ran with.
 - **Baseline.** The first N sessions in time (`--baseline N`) or a trend JSON written earlier
-  (`--baseline FILE`). Per parameter: the mean of their fitted values and the band's sigma
+  (`--baseline FILE`). Per parameter: the mean of their fitted values, each weighed by its
+  standard error (inverse-variance; trend_band.weighted_mean), and the band's sigma
   `sigma_b` = the sample standard deviation of those values (ddof 1), at least the RMS of their
   own standard errors (five sessions give a poor standard deviation; a session's own standard
   error is a floor no scatter can go under).

@@ -185,6 +185,17 @@ def feature_sigma_floor(mean: float, unit: str) -> float:
     return max(1e-3 * abs(mean), res)
 
 
+def weighted_mean(values: np.ndarray, std_errors: np.ndarray) -> float:
+    """Each session's estimate weighed by its uncertainty (issue 28): the inverse-variance mean
+    sum(v / se^2) / sum(1 / se^2) where every session has a standard error (> 0), else the
+    plain mean."""
+    se = np.asarray(std_errors, float)
+    if se.size and np.all(np.isfinite(se)) and np.all(se > 0):
+        w = 1.0 / se**2
+        return float(np.sum(w * values) / np.sum(w))
+    return float(np.mean(values))
+
+
 def make_baseline(fits: Sequence[SessionFit], names: Sequence[str], source: str) -> Baseline:
     if len(fits) < 2:
         raise TrendError(
@@ -199,7 +210,11 @@ def make_baseline(fits: Sequence[SessionFit], names: Sequence[str], source: str)
         scatter = float(np.std(v, ddof=1))
         rms_se = float(np.sqrt(np.mean(se**2))) if se.size else 0.0
         params[n] = BandParam(
-            float(v.mean()), max(scatter, rms_se), scatter, rms_se, fits[0].units[n]
+            weighted_mean(v, np.array([f.std_errors[n] for f in fits])),
+            max(scatter, rms_se),
+            scatter,
+            rms_se,
+            fits[0].units[n],
         )
     feats: dict[str, FeatureBand] = {}
     by_key: dict[str, list[tuple[float, ...]]] = {}
