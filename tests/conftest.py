@@ -51,6 +51,7 @@ SYSTEM_MODULES: frozenset[str] = frozenset(
         "rig/run/test_commissioning_sim.py",  # the commissioning checks on the simulated rig
         "rig/run/test_fault_schedule.py",  # `rig run` with scheduled faults
         "rig/run/test_soak.py",  # 310 steps on the simulated rig (--fast), RSS sampled
+        "rig/run/test_en_sweep.py",  # sweep_200Hz's 36 steps on the model plant twice: ~20 s CPU
         "rig/run/test_suspend_sim.py",  # suspend and resume, `rig pause` on the simulated rig
         "rig/run/test_hangup.py",  # the key reader on a pseudo-terminal whose master closes
         "rig/session/test_disk.py",  # a run that fills a small file system
@@ -133,6 +134,7 @@ NOT_REAL_TIME: frozenset[str] = frozenset(
         "rig/session/test_store.py",
         "rig/catalog/",  # Tiled servers and PostgreSQL, runs --fast
         "rig/run/test_soak.py",
+        "rig/run/test_en_sweep.py",  # the model only, no rig
         "rig/run/test_hangup.py",  # a pty, no rig
         "drivers/bench/test_riglike.py::test_a_type_checker_agrees",
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # --fast
