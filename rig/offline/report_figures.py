@@ -14,6 +14,7 @@ import numpy as np
 
 from rig.offline.report_data import (
     AXIS_LABELS,
+    ERROR_MIN_LPM,
     FULL,
     PARAMS,
     VARIANT_LABELS,
@@ -58,6 +59,21 @@ def _png(fig, dpi: int = 90) -> str:
 
 
 MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+
+
+def _u(ss: Sequence[StepReport], relative: bool = False) -> list[float]:
+    """Each step's measured flow's expanded uncertainty flow_lpm_U (k = 2; 0, no bar, where the
+    session has none); relative: as % of the model's flow, for the error figure."""
+    out = []
+    for s in ss:
+        u = num(s.point.measured, "flow_lpm_U")
+        if relative:
+            model = s.flows_lpm.get(FULL, math.nan)
+            u = 100.0 * u / abs(model) if abs(model) >= ERROR_MIN_LPM else math.nan
+        out.append(u if math.isfinite(u) else 0.0)
+    return out
+
+
 VARIANT_STYLE = {
     FULL: ("tab:red", "-"),
     "eddy": ("tab:blue", "--"),
@@ -110,12 +126,15 @@ def fig_sweep(
     n = 0
     for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
         n += 1
-        ax.plot(
+        ax.errorbar(  # the bars: each measured flow's expanded uncertainty (k = 2, issue 28)
             x,
             [num(s.point.measured, "flow_lpm") for s in ss],
-            MARKERS[si % len(MARKERS)],
+            yerr=_u(ss),
+            fmt=MARKERS[si % len(MARKERS)],
             color=c,
             markersize=5,
+            capsize=2,
+            elinewidth=0.8,
             label=f"{lab} measured",
         )
         ax.plot(
@@ -151,12 +170,15 @@ def fig_error(
     n = 0
     for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
         n += 1
-        ax.plot(
+        ax.errorbar(  # the bars: the measured flow's U as % of the model's flow
             x,
             [s.error_pct(FULL) for s in ss],
-            "-" + MARKERS[si % len(MARKERS)],
+            yerr=_u(ss, relative=True),
+            fmt="-" + MARKERS[si % len(MARKERS)],
             color=c,
             markersize=4,
+            capsize=2,
+            elinewidth=0.8,
             label=lab,
         )
         if PARAMS in variants:
@@ -185,12 +207,15 @@ def fig_ablation(sr: SessionReport, variants: Sequence[str], error: bool) -> str
     for ax, (label, ss) in zip(axes.flat, curves):
         x = [_x(s, sr.axis) for s in ss]
         if not error:
-            ax.plot(
+            ax.errorbar(
                 x,
                 [num(s.point.measured, "flow_lpm") for s in ss],
-                "ko",
+                yerr=_u(ss),
+                fmt="ko",
                 markersize=4,
                 markerfacecolor="none",
+                capsize=2,
+                elinewidth=0.8,
                 label="measured",
             )
         for v in variants:

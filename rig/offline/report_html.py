@@ -135,6 +135,8 @@ def _steps_html(sr: SessionReport, variants: Sequence[str]) -> str:
         "live twin (L/min)",
         "model (L/min)",
         "error (%)",
+        "E_n",
+        "U's top contributors",
     ]
     abl = [v for v in variants if v in ABLATIONS]
     head += [f"{VARIANT_LABELS[v]} (L/min)" for v in abl]
@@ -150,18 +152,34 @@ def _steps_html(sr: SessionReport, variants: Sequence[str]) -> str:
             _f(c.bias_v, "g"),
             _f(c.accumulator_pa / 1e6, "g"),
             _f(c.load_kg, "g"),
-            _f(m.get("flow_lpm"), ".4f"),
-            _f(m.get("flow_meter_lpm"), ".4f"),
+            _f(m.get("flow_lpm"), ".4f") + _pm(m, "flow_lpm"),
+            _f(m.get("flow_meter_lpm"), ".4f") + _pm(m, "flow_meter_lpm"),
             _f(m.get("flow_model_lpm"), ".4f"),
             _f(s.flows_lpm.get(FULL), ".4f")
             + ("" if s.steady.get(FULL, True) else " (not steady)"),
             _f(s.error_pct(FULL), "+.2f"),
+            _f(m.get("flow_En"), "+.2f"),
+            _contributors(m),
         ]
         r += [_f(s.flows_lpm.get(v), ".4f") for v in abl]
         if PARAMS in variants:
             r += [_f(s.flows_lpm.get(PARAMS), ".4f"), _f(s.error_pct(PARAMS), "+.2f")]
         rows.append(r)
     return _table(head, rows)
+
+
+def _pm(m: dict, name: str) -> str:
+    """' ± U' (k = 2) where the summary has the result's X_U (issue 28)."""
+    u = m.get(f"{name}_U")
+    return f" ± {u:.4f}" if isinstance(u, float) and math.isfinite(u) else ""
+
+
+def _contributors(m: dict) -> str:
+    """The displacement flow's budget, its two largest shares of u^2 (rig.run.result_u)."""
+    from rig.run.result_u import flow_shares
+
+    top = flow_shares(m.get("flow_lpm", math.nan), m.get("flow_lpm_U", math.nan))[:2]
+    return ", ".join(f"{k} {v:.0f} %" for k, v in top) or "n/a"
 
 
 def _stats_cells(st: Stats) -> list[str]:

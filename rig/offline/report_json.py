@@ -51,6 +51,8 @@ def step_json(sr: StepReport, variants: Sequence[str]) -> dict[str, Any]:
         "measure_window_estimated": sr.window.estimated,
         "flow_lpm": num(p.measured, "flow_lpm"),
         "flow_meter_lpm": num(p.measured, "flow_meter_lpm"),
+        **{f"{k}_U": num(p.measured, f"{k}_U") for k in ("flow_lpm", "flow_meter_lpm")},
+        "flow_En": num(p.measured, "flow_En"),  # the live twin's, within the uncertainties
         "flow_live_model_lpm": num(p.measured, "flow_model_lpm"),
         "flow_live_error_pct": num(p.measured, "flow_error_pct"),
         "flow_model_lpm": sr.flows_lpm.get(FULL, math.nan),

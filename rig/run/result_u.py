@@ -39,7 +39,14 @@ from drivers.uncertainty import (
 from model.units import M3S_TO_LPM, MPA_TO_PA
 from rig.run.flow import cycle_means, window_ends
 
-__all__ = ["UNCERTAIN", "BATCHES", "result_uncertainties", "flow_u", "flow_monte_carlo"]
+__all__ = [
+    "UNCERTAIN",
+    "BATCHES",
+    "result_uncertainties",
+    "flow_u",
+    "flow_terms",
+    "flow_monte_carlo",
+]
 
 Window = Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -74,6 +81,37 @@ def _valid(window: Window, ch: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(t, float)[sel], np.asarray(v, float)[sel]
 
 
+def flow_terms(
+    t: np.ndarray,
+    x: np.ndarray,
+    t0: float,
+    t1: float,
+    frequency_hz: float,
+    area_m2: float,
+    budget: Budget,
+) -> dict[str, float]:
+    """The displacement flow's budget: each input's contribution c_i u_i to its standard
+    uncertainty, m^3/s (module docstring): `cycle_scatter` (type A), `x_L` (its budget at both
+    halves' means), `effective_area`, `clock_rate`; empty with fewer than four whole cycles."""
+    c = cycle_means(t, x, t0, t1, frequency_hz)
+    m = c.size // 2
+    if m < 2:
+        return {}
+    T = 1.0 / frequency_hz
+    j = np.arange(c.size)
+    resid = c - np.polyval(np.polyfit(j, c, 1), j)
+    s = math.sqrt(float(np.sum(resid**2)) / (c.size - 2))
+    x1, x2 = float(c[:m].mean()), float(c[m:].mean())
+    dx, span = x2 - x1, m * T
+    u_x = law([(1.0, budget.standard_uncertainty(x1)), (1.0, budget.standard_uncertainty(x2))])
+    return {
+        "cycle_scatter": area_m2 / span * s * math.sqrt(2.0 / m),
+        "x_L": area_m2 / span * u_x,
+        "effective_area": abs(dx / span) * area_m2 * AREA_L.standard(1.0, None),
+        "clock_rate": abs(area_m2 * dx / span) * CLOCK.standard(1.0, None),  # d flow/d ln span
+    }
+
+
 def flow_u(
     t: np.ndarray,
     x: np.ndarray,
@@ -83,25 +121,10 @@ def flow_u(
     area_m2: float,
     budget: Budget,
 ) -> float:
-    """The standard uncertainty of flow_from_displacement's flow, m^3/s (module docstring)."""
-    c = cycle_means(t, x, t0, t1, frequency_hz)
-    m = c.size // 2
-    if m < 2:
-        return math.nan
-    T = 1.0 / frequency_hz
-    j = np.arange(c.size)
-    resid = c - np.polyval(np.polyfit(j, c, 1), j)
-    s = math.sqrt(float(np.sum(resid**2)) / (c.size - 2))
-    x1, x2 = float(c[:m].mean()), float(c[m:].mean())
-    dx, span = x2 - x1, m * T
-    flow = area_m2 * dx / span
-    u_dx = law([(1.0, s * math.sqrt(2.0 / m)), (1.0, budget.standard_uncertainty(x1)),
-                (1.0, budget.standard_uncertainty(x2))])  # fmt: skip
-    return law([
-        (dx / span, area_m2 * AREA_L.standard(1.0, None)),
-        (area_m2 / span, u_dx),
-        (flow, CLOCK.standard(1.0, None)),  # d flow / d(ln span) = -flow
-    ])  # fmt: skip
+    """The standard uncertainty of flow_from_displacement's flow, m^3/s: the law over
+    flow_terms (NaN with fewer than four whole cycles)."""
+    terms = flow_terms(t, x, t0, t1, frequency_hz, area_m2, budget)
+    return law([(1.0, u) for u in terms.values()]) if terms else math.nan
 
 
 def flow_monte_carlo(
@@ -200,3 +223,20 @@ def result_uncertainties(
         u = flow_u(tx, x, t0, t1, frequency_hz, area_m2, budgets["x_L"])
     out["flow_lpm_U"] = K_EXPANDED * u * M3S_TO_LPM
     return {k: out[k] for k in UNCERTAIN}
+
+
+def flow_shares(flow_lpm: float, flow_lpm_U: float) -> list[tuple[str, float]]:
+    """The displacement flow's budget from its summary row, largest first: each contribution's
+    share of u^2 (%). The effective area's and the clock's follow from the flow alone; the rest
+    is the position's (x_L's budget and the cycle-to-cycle scatter), u^2 less those two."""
+    if not (math.isfinite(flow_lpm) and math.isfinite(flow_lpm_U) and flow_lpm_U > 0):
+        return []
+    u2 = (flow_lpm_U / K_EXPANDED) ** 2
+    area = (abs(flow_lpm) * AREA_L.standard(1.0, None)) ** 2
+    clock = (abs(flow_lpm) * CLOCK.standard(1.0, None)) ** 2
+    shares = {
+        "effective area": area,
+        "x_L and cycle scatter": max(u2 - area - clock, 0.0),
+        "clock": clock,
+    }
+    return sorted(((k, 100.0 * v / u2) for k, v in shares.items()), key=lambda kv: -kv[1])

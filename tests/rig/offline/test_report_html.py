@@ -65,3 +65,15 @@ def test_the_session_records_which_clock():
     assert clock_name(rig) == "fast"
     rig.clock = WallClock()
     assert clock_name(rig) == "wall"
+
+
+def test_the_step_table_gives_u_e_n_and_the_budgets_top_contributors():
+    """Issue 28: each measured flow with its U, the live twin's E_n, the U's largest shares."""
+    from rig.offline.report_html import _contributors, _pm
+
+    m = {"flow_lpm": 0.7925, "flow_lpm_U": 0.0048, "flow_En": -0.06}
+    assert _pm(m, "flow_lpm") == " ± 0.0048"
+    assert _pm({"flow_lpm_U": float("nan")}, "flow_lpm") == ""  # a session without U
+    # 0.5 % area bound (rectangular) on 0.7925 L/min: u 0.00229 of u = 0.0024, 91 % of u^2
+    assert _contributors(m) == "effective area 91 %, x_L and cycle scatter 9 %"
+    assert _contributors({}) == "n/a"

@@ -121,3 +121,24 @@ def test_monte_carlo_agrees_with_the_law_within_5_percent(noise_m, bound_m, what
     # rectangular term gives a narrower one (+-1.65u for a lone rectangle), never a wider
     half = (mc.high - mc.low) / 2
     assert 1.6 * law_u < half < 2.05 * law_u, what
+
+
+def test_the_shares_from_a_summary_row_are_the_windows_terms():
+    """flow_shares (the report's 'top contributors', from flow_lpm and flow_lpm_U alone) against
+    flow_terms computed from the window itself."""
+    from rig.run.result_u import flow_shares, flow_terms
+
+    t, x = _x(20e-6)
+    b = _budget(10e-6)
+    terms = flow_terms(t, x, T0, T1, F_HZ, AREA, b)
+    u2 = sum(v * v for v in terms.values())
+    out = result_uncertainties(
+        {"x_L": (t, x, np.ones(t.size, bool))}, T0, T1, F_HZ, AREA, {"x_L": b}
+    )
+    shares = dict(flow_shares(V * AREA * M3S_TO_LPM, out["flow_lpm_U"]))
+    # the flow's estimate is V A to ~1e-4 relative (noise 20 um on 21 mm): the area's share alike
+    assert shares["effective area"] == pytest.approx(
+        100 * terms["effective_area"] ** 2 / u2, rel=1e-3
+    )
+    rest = 100 * (terms["x_L"] ** 2 + terms["cycle_scatter"] ** 2) / u2
+    assert shares["x_L and cycle scatter"] == pytest.approx(rest, rel=1e-2)
