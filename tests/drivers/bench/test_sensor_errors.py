@@ -37,3 +37,19 @@ def test_budget_draws_are_seeded_and_inside_the_budgets_bounds():
     gain, _ = a["flow"]  # the Promass's 0.10 % of reading: a gain
     assert gain != 1.0 and abs(gain - 1.0) <= 0.001
     assert sensings(cfg)["p_h"].offset == pytest.approx(a["p_h"][1])
+
+
+def test_a_wrong_mode_is_refused_naming_the_field_and_what_is_allowed(tmp_path):
+    from drivers.bench.rigfile import RigFileError, builtin_path
+
+    f = tmp_path / "rig.yaml"
+    text = (
+        builtin_path()
+        .read_text()
+        .replace("  seed: 0\n", "  seed: 0\n  sensor_errors: datasheet\n", 1)
+    )
+    f.write_text(text)
+    with pytest.raises(RigFileError) as e:
+        load_rig(f)
+    msg = str(e.value)
+    assert "simulation.sensor_errors" in msg and "'none'" in msg and "'budget'" in msg, msg
