@@ -81,6 +81,7 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         "drivers/siggen/test_driver.py::test_siggen_sim_settings_conflict_raises_and_leaves_state",
         "drivers/siggen/test_driver.py::test_siggen_over_tcp_socket_url",
         "drivers/simkit/test_plant.py::test_real_time_thread_keeps_ahead_of_the_wall_clock",
+        "drivers/simkit/test_plant.py::test_real_time_thread_is_not_niced_below_the_instruments",
         # real-time gaps of a threaded simulated node (40 ms EMCY repeats within 30-70 ms): flaked under load
         "drivers/canopen/test_products.py::test_jumo_status_and_emcy_repeat",
         "drivers/canopen/test_master_on_hub.py::test_emcy_flags_a_channel_until_the_error_reset",
@@ -141,7 +142,7 @@ NOT_REAL_TIME: frozenset[str] = frozenset(
     }
 )
 
-#: nice of the `cpu` group's worker (the twin of a real-time test runs at nice 10)
+#: nice of the `cpu` group's worker (a real-time test's processes run at nice 0, its stream at 5)
 CPU_GROUP_NICE = 15
 
 #: Fixtures that put the simulated instrument on a pty against its driver, or run the real plant:

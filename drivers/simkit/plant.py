@@ -44,7 +44,10 @@ CHANNELS: dict[str, str] = {
     "volume": "m^3",
 }
 WAVEFORM_SAMPLES_MAX = 20_001  # per chunk (1 MS/s at 20 ms): faster than that is aliased
-PLANT_NICE = 10  # the compute-ahead thread's nice value (the instruments' is 0)
+#: the compute-ahead thread's nice value, the instruments' (0): a niced thread that holds the GIL
+#: (its Python between integrations) and is then preempted by the machine's other work stalls every
+#: thread of the process until it runs again (SYNC gaps of 0.3 s seen at load 9 with nice 10)
+PLANT_NICE = 0
 _FROM_MODEL = ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i", "U", "flow")
 #: also kept (not a sensor's): what the end-stop test balances, the pump's outflow and outlet node
 _INTERNAL = ("q_out", "p_th")
@@ -377,11 +380,11 @@ class Plant:
         from drivers.core.threads import name_this_thread
 
         name_this_thread("plant")
-        # the integration runs in compiled code without the GIL, a core's worth in bursts: let
-        # the instruments' threads (which must answer within a SYNC period) go first when the
-        # machine is short of cores (raising a thread's nice value needs no privilege)
-        with contextlib.suppress(OSError, AttributeError):
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), PLANT_NICE)
+        # the integration runs in compiled code without the GIL; the Python around it holds the
+        # GIL, so this thread must not be starved while the instruments' threads wait for it
+        if PLANT_NICE:
+            with contextlib.suppress(OSError, AttributeError):
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), PLANT_NICE)
         try:
             while not self._stop.wait(self.chunk_s / 2):
                 self._compute_ahead(self.clock.now() + self.lead_s)

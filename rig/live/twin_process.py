@@ -11,9 +11,15 @@ import queue
 import time
 from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:  # (the core is imported in the child, after its nice 10)
+if TYPE_CHECKING:  # (the core is imported in the child)
     from drivers.core.blocks import Block
     from rig.live.twin import StepInput
+
+
+#: the twin's nice value: the rig's own (0). The twin is the product (the stream, a view, runs at
+#: nice 5); at nice 10 two CPU-bound neighbours starved it: 0.65-1.2 s behind at load 3-4, 11 s
+#: at load 9. It needs ~0.1 core, in bursts that leave the acquisition's threads their wake-ups.
+TWIN_NICE = 0
 
 
 def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_behind_s: float):
@@ -23,10 +29,11 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_be
 
     child_init(parent_pid, pdeath=pdeath, name="meha-twin")
     outq.cancel_join_thread()  # the end never waits for a reader that stopped reading
-    try:
-        os.nice(10)  # acquisition first: the twin only gets the CPU acquisition leaves
-    except OSError:
-        pass
+    if TWIN_NICE:
+        try:
+            os.nice(TWIN_NICE)
+        except OSError:
+            pass
     from model import Params
     from rig.live.twin import TwinCore
 
@@ -86,8 +93,8 @@ def _send(core, outq, finishing: set[int]) -> None:
             finishing.discard(i)
 
 
-#: a started twin that says nothing for this long is taken as hung (it reports every 0.1 s; at
-#: nice 10 on a loaded 2-core machine it may be starved for a while, hence the margin)
+#: a started twin that says nothing for this long is taken as hung (it reports every 0.1 s; on a
+#: loaded 2-core machine it may be starved for a while, hence the margin)
 SILENT_S = 10.0
 #: the steps whose results are kept (the runner takes a step's result as the step closes, at most
 #: a few steps later; all of them grew the rig process by ~5 kB a step in a run of hours)

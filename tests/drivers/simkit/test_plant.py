@@ -101,6 +101,25 @@ def test_real_time_thread_keeps_ahead_of_the_wall_clock():
     assert np.isfinite(v["p_h"])
 
 
+def test_real_time_thread_is_not_niced_below_the_instruments():
+    """The compute-ahead thread holds the GIL between integrations: niced, it was preempted
+    holding it and stalled the process's every thread (the SYNC answers among them)."""
+    import os
+
+    w = WallClock()
+    p = running(w)
+    p.start()
+    try:
+        t_end = time.monotonic() + 30.0  # a budget for the thread's first loop, not a measurement
+        while p._state.t < w.now() and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert p._thread is not None and p._thread.native_id is not None
+        nice = os.getpriority(os.PRIO_PROCESS, p._thread.native_id)
+    finally:
+        p.stop()
+    assert nice == os.getpriority(os.PRIO_PROCESS, 0)
+
+
 def test_a_value_read_ahead_of_the_clock_is_not_reused_after_a_change():
     """In --fast the SYNC thread has the plant compute t_k before the clock reaches it; the
     piston re-centred at t_c < t_k meanwhile must show in SYNC k's sample (seen once in CI: a

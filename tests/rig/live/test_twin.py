@@ -74,8 +74,8 @@ def run_step(rig, twin, f=225.0, vpp=6.0, settle=0.3, measure=0.5, process=False
     twin.feed(rig.read_blocks())
     if process:
         twin.end_measure(0, t0, t1)
-        # the twin's process runs at nice 10: beside a CPU-bound neighbour (nice 0) it gets a
-        # small share of a core, and took more than 20 s once; 90 s bounds a hang
+        # beside CPU-bound neighbours the twin's process gets a share of a core (at its old nice
+        # 10 it took more than 20 s once); 90 s bounds a hang
         r, more = twin.wait_result(0, 90.0)
         return r, out + more
     while twin.step_compute():
@@ -139,6 +139,20 @@ def test_twin_process_keeps_up_and_reports_lag():
     assert twin.max_lag_s < 1.0
     assert not twin.errors
     assert any(k == "residual" and b.channel == "p_h" for k, _, b in out)
+
+
+def test_twin_process_runs_at_the_rigs_own_priority():
+    """The twin is the product (the stream, a view, is the one niced): its process is not niced
+    below the rig's. At nice 10, two CPU-bound neighbours left it seconds behind."""
+    import os
+
+    twin = TwinProcess(load_params())
+    try:
+        assert _polled(twin, lambda: twin.ready, 90.0)  # (a budget: the warm-up loads the model)
+        child = os.getpriority(os.PRIO_PROCESS, twin._proc.pid)
+    finally:
+        twin.close()
+    assert child == os.getpriority(os.PRIO_PROCESS, 0)
 
 
 def test_twin_results_kept_for_the_last_steps_only():
