@@ -158,6 +158,16 @@ class Hub(Protocol):
 
 
 @runtime_checkable
+class BurstWire(Protocol):
+    """A wire that also carries several 11-bit frames back to back, all or none (the hub's port:
+    drivers/canopen/sim/hub.py's `Port.send_burst`)."""
+
+    def send_burst(
+        self, frames: Sequence[tuple[int, bytes]], *, unless_sync_after: int | None = None
+    ) -> bool: ...
+
+
+@runtime_checkable
 class ConnectableWire(Protocol):
     """A wire that delivers received frames itself once told where (e.g. :class:`BusWire`)."""
 
@@ -820,6 +830,44 @@ class Node:
                     due.append(p)
         return due
 
+    def sync_frames(
+        self, due: Sequence[Tpdo], sample: Mapping[str, float], sync: can.Message, sync_count: int
+    ) -> list[tuple[int, bytes]]:
+        """:meth:`send_sync`'s frames, for the node set to send in one burst with the other nodes'
+        (:meth:`count_burst` then counts them): the due 11-bit TPDOs as (COB-ID, payload); a
+        29-bit one is sent here and now, as `send_sync` sends it."""
+        try:
+            self.refresh(sample)
+        except Exception:
+            self.stats.sample_errors += 1
+            if _worth_logging(self.stats.sample_errors):
+                log.exception("%s: refresh failed (%d times)", self.name, self.stats.sample_errors)
+            return []
+        w = self._e1007
+        window = w.as_int * 1e-6 if w is not None else 0.0
+        out: list[tuple[int, bytes]] = []
+        for p in due:
+            payload = self._payload(p)
+            if payload is None:
+                continue
+            if window and time.time() - sync.timestamp > window:
+                self.stats.dropped_window += 1
+                continue
+            if not p.extended:
+                out.append((p.can_id, payload))
+            elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):
+                self.stats.tpdo_sent += 1
+            elif not self._silent:
+                self.stats.dropped_late += 1
+        return out
+
+    def count_burst(self, frames: int, sent: bool) -> None:
+        """`frames` TPDOs of :meth:`sync_frames` sent (or refused: a newer SYNC was on the bus)."""
+        if sent:
+            self.stats.tpdo_sent += frames
+        elif not self._silent:
+            self.stats.dropped_late += frames
+
     def send_sync(
         self, due: Sequence[Tpdo], sample: Mapping[str, float], sync: can.Message, sync_count: int
     ) -> None:
@@ -1213,6 +1261,7 @@ class NodeSet:
         self._wire: Wire | None = None
         self._connected: ConnectableWire | None = None
         self._attached: Wire | None = None
+        self._burst: BurstWire | None = None  # the wire, if it carries a SYNC's answers at once
         self._sampler = sampler
         self._rig_time = rig_time
         self._lock = threading.RLock()
@@ -1269,6 +1318,7 @@ class NodeSet:
             self._wire = w  # type: ignore[assignment]
         else:
             self._wire = w(self.on_frame)  # type: ignore[operator]
+        self._burst = self._wire if isinstance(self._wire, BurstWire) else None
         with self._lock:
             for n in self._nodes:
                 n.power_on()
@@ -1360,7 +1410,12 @@ class NodeSet:
                 node.on_sdo(msg, lambda: self.sample_for(msg))
 
     def _on_sync(self, msg: can.Message, sync_count: int, nodes: tuple[Node, ...]) -> None:
+        """Every due node's TPDOs from one plant sample; on a wire that carries bursts (the
+        hub's port) all of them in one, in node order, as they would have gone one by one."""
         sample: Mapping[str, float] | None = None
+        burst = self._burst if not self._closed else None
+        frames: list[tuple[int, bytes]] = []
+        counted: list[tuple[Node, int]] = []
         for n in nodes:
             due = n.sync_due(msg)
             if not due:
@@ -1378,7 +1433,21 @@ class NodeSet:
                         m.stats.sample_errors += 1
                     return
                 self.sync_samples += 1
-            n.send_sync(due, sample, msg, sync_count)
+            if burst is None:
+                n.send_sync(due, sample, msg, sync_count)
+                continue
+            got = n.sync_frames(due, sample, msg, sync_count)
+            if got:
+                frames += got
+                counted.append((n, len(got)))
+        if frames:
+            assert burst is not None
+            try:
+                sent = burst.send_burst(frames, unless_sync_after=sync_count)
+            except can.CanError:
+                sent = False
+            for n, k in counted:
+                n.count_burst(k, sent)
 
     # ------------------------------------------------------------------ timer thread
     def _run(self) -> None:

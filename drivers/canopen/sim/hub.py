@@ -77,7 +77,7 @@ import socket
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from types import TracebackType
 from typing import Self, TypedDict
 
@@ -139,6 +139,15 @@ class Port:
         clock of its own (a cyclic job: see ``_CyclicJob``); never earlier than the frame
         before it on the bus."""
         return self._hub._carry(self, msg, unless_sync_after, at)
+
+    def send_burst(
+        self, frames: Sequence[tuple[int, bytes]], *, unless_sync_after: int | None = None
+    ) -> bool:
+        """Put several 11-bit data frames ``(arbitration id, data)`` on the wire back to back,
+        in order, as :meth:`send` would one after the other, in one hold of the hub's lock (the
+        simulated nodes' answers to one SYNC): all or none, False if ``unless_sync_after`` is
+        given and a later SYNC is already on the hub."""
+        return self._hub._carry_burst(self, frames, unless_sync_after)
 
     # -- receiving (ports without a callback)
     def recv(self, timeout: float | None) -> tuple[can.Message, int] | None:
@@ -212,6 +221,23 @@ class Port:
             q = self._q
             q.append(item)
             self.queued_max = max(self.queued_max, len(q))
+            self._cv.notify()
+
+    def _put_lines(self, lines: Sequence[bytes]) -> None:
+        """:meth:`_put_line` for several frames' text, in one hold of the port's lock."""
+        with self._cv:
+            n = self._line_bytes
+            for line in lines:
+                if n + len(line) > self.wire_limit_bytes:
+                    self.dropped += 1
+                    continue
+                n += len(line)
+                self._lines.append(line)
+            self._line_bytes = n
+            if n > self.queued_bytes_max:
+                self.queued_bytes_max = n
+            if len(self._lines) > self.queued_max:
+                self.queued_max = len(self._lines)
             self._cv.notify()
 
     def _put_line(self, line: bytes) -> None:
@@ -535,6 +561,117 @@ class CanHub:
         finally:
             tls.at = outer
         return True
+
+    def _carry_burst(
+        self, src: Port, frames: Sequence[tuple[int, bytes]], unless_sync_after: int | None
+    ) -> bool:
+        """Port.send_burst: as many `_carry` calls, with one hold of the lock and one queueing per
+        wire port. A burst that would be held behind an overdue timed frame, or that holds a
+        SYNC, is carried frame by frame instead (the same rules, frame by frame)."""
+        for arb, data in frames:
+            if not 0 <= arb <= 0x7FF or len(data) > 8:
+                raise can.CanOperationError(f"bad frame: id {arb:#x}, {len(data)} data bytes")
+        if not frames:
+            return True
+        tls = self._answering
+        with self._lock:
+            if src._closed or src not in self._ports:
+                raise can.CanOperationError(
+                    f"port {src.name!r} is not attached to canhub {self.name!r}"
+                )
+            at = getattr(tls, "at", None)
+            one_by_one = any(arb == self.sync_cob_id for arb, _ in frames) or (
+                at is None
+                and self._due
+                and time.time() > min(self._due.values()) + ARBITRATION_SLACK_S
+            )
+            if not one_by_one:
+                if unless_sync_after is not None and self._syncs > unless_sync_after:
+                    src.dropped_by_window += len(frames)
+                    return False
+                stamps = []
+                last = self._last_stamp
+                for _ in frames:
+                    if at is not None:
+                        at += 1e-6  # an inline node's answers: a microsecond apart, as in _carry
+                    last = max(time.time() if at is None else at, last)
+                    stamps.append(last)
+                if at is not None:
+                    tls.at = at
+                self._last_stamp = last
+                self._frames += len(frames)
+                src.sent += len(frames)
+                count = self._syncs
+                now = self._queue_burst(src, frames, stamps, count)
+        if one_by_one:
+            ok = True
+            for arb, data in frames:
+                msg = can.Message(arbitration_id=arb, data=data, is_extended_id=False, check=False)
+                ok = self._carry(src, msg, unless_sync_after) and ok
+            return ok
+        if now:
+            self._deliver_burst(now, frames, stamps, count)
+        return True
+
+    def _queue_burst(
+        self, src: Port, frames: Sequence[tuple[int, bytes]], stamps: list[float], count: int
+    ) -> list[Port]:
+        """Under the lock: a burst's frames to every other listening port; the inline ones are
+        returned (delivered after the lock, in the sending thread)."""
+        now: list[Port] = []
+        lines: list[bytes] | None = None
+        for p in self._ports:
+            if p is src or not p._listening:
+                continue
+            if p.wire:
+                if lines is None:
+                    lines = [
+                        frame_bytes(arb, False, st, data) for (arb, data), st in zip(frames, stamps)
+                    ]
+                p._put_lines(lines)
+            elif p.inline:
+                now.append(p)
+            else:
+                for (arb, data), st in zip(frames, stamps):
+                    p._put((self._message(arb, data, st), count))
+        return now
+
+    def _deliver_burst(
+        self,
+        ports: list[Port],
+        frames: Sequence[tuple[int, bytes]],
+        stamps: list[float],
+        count: int,
+    ) -> None:
+        tls = self._answering
+        outer = getattr(tls, "at", None)
+        try:
+            for (arb, data), st in zip(frames, stamps):
+                tls.at = st  # what the inline nodes send meanwhile is their answer to it
+                for p in ports:
+                    if p._closed:
+                        continue
+                    p.delivered += 1
+                    try:
+                        p._deliver(self._message(arb, data, st), count)  # type: ignore[misc]
+                    except Exception:  # a faulty consumer must not stop the bus
+                        log.exception(
+                            "canhub %s: inline deliver of port %r failed", self.name, p.name
+                        )
+        finally:
+            tls.at = outer
+
+    def _message(self, arb: int, data: bytes, stamp: float) -> can.Message:
+        return can.Message(
+            timestamp=stamp,
+            arbitration_id=arb,
+            is_extended_id=False,
+            dlc=len(data),
+            data=data,
+            is_rx=True,
+            channel=self.name,
+            check=False,
+        )
 
 
 # ---------------------------------------------------------------------------------- python-can

@@ -231,6 +231,49 @@ def test_callback_answers_each_sync_within_its_window():
         hub.close()
 
 
+def test_a_burst_answering_a_sync_goes_out_as_its_frames_one_by_one(hub_server, buses):
+    """Port.send_burst (the simulated nodes' answers to one SYNC in one hold of the hub): a
+    python-can socketcand client and an in-process port get the frames in order, each stamped a
+    microsecond after the one before (as inline answers sent one by one are), with the SYNC's
+    count; a burst answering a SYNC that a later one has overtaken is refused whole."""
+    hub, server = hub_server
+    rx = pc_client(server, buses)
+    burst = [(0x181, b"\x01"), (0x182, b"\x02\x03"), (0x2A0, bytes(range(8))), (0x183, b"")]
+    sent: list[bool] = []
+
+    def answer(msg: can.Message, k: int) -> None:
+        if msg.arbitration_id == 0x80:
+            sent.append(nodes.send_burst(burst, unless_sync_after=k))
+
+    nodes = hub.attach("nodes", answer, inline=True)
+    master = hub.attach("master")
+    sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+    assert master.send(sync)
+    got = recv_n(rx, 1 + len(burst))
+    assert [key(m) for m in got] == [key(sync)] + [(a, False, d) for a, d in burst]
+    here = port_recv_n(master, len(burst))
+    assert [(key(m), k) for m, k in here] == [((a, False, d), 1) for a, d in burst]
+    # the hub's stamps: a microsecond apart after the SYNC's (within a float's step at today's
+    # epoch, 2.4e-7 s), as answers sent one by one are; the wire text carries them to the
+    # microsecond (python-can's float of it is within a quarter of one)
+    t_sync = sync.timestamp  # (the hub stamps the frame it carries)
+    steps = [m.timestamp - t_sync for m, _ in here]
+    assert all(abs(d - 1e-6 * (i + 1)) < 0.3e-6 for i, d in enumerate(steps)), steps
+    assert [round(m.timestamp * 1e6) for m in got[1:]] == [
+        round(m.timestamp * 1e6) for m, _ in here
+    ]
+    assert sent == [True]
+    # a burst for SYNC 1 once SYNC 2 is out: nothing of it is carried
+    assert master.send(sync)
+    assert recv_n(rx, 1 + len(burst))[0].arbitration_id == 0x80
+    port_recv_n(master, len(burst))
+    assert not nodes.send_burst(burst, unless_sync_after=1)
+    assert rx.recv(QUIET_S) is None and master.recv(QUIET_S) is None
+    st = hub.stats()["ports"]
+    assert isinstance(st, dict)
+    assert st["nodes"]["sent"] == 2 * len(burst) and st["nodes"]["dropped_by_window"] == len(burst)
+
+
 def test_bad_frames_are_refused():
     hub = CanHub()
     try:
