@@ -496,7 +496,7 @@ class SimFlowMeter(FaultInjection[bool]):
         grid = grid[grid >= getattr(self.plant, "t_start", -np.inf)]  # damped since power-on
         if not grid.size:
             grid = np.array([t])
-        flow = float(np.mean(self.plant.samples(grid)["flow"]))
+        flow = float(np.mean(self.plant.samples(grid, keys=("flow",))["flow"]))  # (only it)
         flow += float(self.rng.normal(0.0, self.noise_lpm)) / LPM_PER_M3S
         volume = float(self.plant.sample(t)["volume"])
         return {

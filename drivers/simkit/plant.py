@@ -119,6 +119,9 @@ class Plant:
         self._stop = threading.Event()
         self.error: BaseException | None = None
         self.revision = 0  # bumped by every change of input: readers' caches go stale
+        # sample()'s per-SYNC path: the last chunk it read, its channels as rows (CHANNELS order)
+        self._rows_of: dict[str, np.ndarray] | None = None
+        self._rows = np.zeros((len(CHANNELS), 0))
 
     # ---------------------------------------------------------------- inputs
     def _drive(self) -> SineDrive:
@@ -354,13 +357,15 @@ class Plant:
             if t > tt[-1] and k + 1 < len(self._chunks):
                 k += 1
                 _, _, tt, vals = self._chunks[k]
-            j = min(max(int(np.searchsorted(tt, t)), 1), len(tt) - 1)
+            j = min(max(int(tt.searchsorted(t)), 1), len(tt) - 1)
             w = (t - tt[j - 1]) / (tt[j] - tt[j - 1])
-            return {
-                key: float(vals[key][j - 1] + w * (vals[key][j] - vals[key][j - 1]))
-                + self._offsets.get(key, 0.0)
-                for key in CHANNELS
-            }
+            if vals is not self._rows_of:  # the chunk's channels as rows, once per chunk
+                self._rows_of, self._rows = vals, np.array([vals[key] for key in CHANNELS])
+            a, b = self._rows[:, j - 1], self._rows[:, j]
+            out = dict(zip(CHANNELS, (a + w * (b - a)).tolist()))
+            for key, add in self._offsets.items():
+                out[key] += add
+        return out
 
     @property
     def conditions(self) -> Conditions:
