@@ -20,6 +20,9 @@ if TYPE_CHECKING:  # (the core is imported in the child)
 #: nice 5); at nice 10 two CPU-bound neighbours starved it: 0.65-1.2 s behind at load 3-4, 11 s
 #: at load 9. It needs ~0.1 core, in bursts that leave the acquisition's threads their wake-ups.
 TWIN_NICE = 0
+#: while the model is behind the data, its blocks go to the rig's process at most this often
+#: (wall s): each chunk of 20 ms gave 20 blocks, ~1000 a second to pickle, send and write
+SEND_S = 0.05
 
 
 def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_behind_s: float):
@@ -41,7 +44,7 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_be
     core.warm_up()
     outq.put(("ready", None, None))
     finishing: set[int] = set()
-    last_lag = 0.0
+    last_lag = last_out = 0.0
     while True:
         try:
             busy = core.step_compute()
@@ -51,8 +54,10 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_be
             st = core.steps.get(core.current) if core.current is not None else None
             if st is not None:
                 st.pending.clear()
-        _send(core, outq, finishing)
         now = time.monotonic()
+        # the blocks go whenever the model has caught up with the data, else every SEND_S
+        if _send(core, outq, finishing, not busy or now - last_out >= SEND_S):
+            last_out = now
         if now - last_lag > 0.1:
             outq.put(("lag", core.current, core.lag_s()))
             last_lag = now
@@ -63,6 +68,7 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_be
         while msg is not None:
             kind, arg = msg
             if kind == "stop":
+                _send(core, outq, finishing, True)
                 outq.put(("stopped", None, None))
                 return
             if kind == "step":
@@ -78,19 +84,48 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_be
                 msg = None
 
 
-def _send(core, outq, finishing: set[int]) -> None:
-    """The model and residual blocks computed, the steps given up and the results of the steps
-    in `finishing` (their measure windows known) that are complete, to the rig's process."""
-    for item in core.take_output():
-        outq.put(item)
+def _send(core, outq, finishing: set[int], flush: bool) -> bool:
+    """To the rig's process: the steps given up, the results of the steps in `finishing` (their
+    measure windows known) that are complete, and before them (or with `flush`) the model and
+    residual blocks computed so far, in one message, a channel's consecutive pieces joined.
+    True if the blocks went."""
+    after: list[tuple[str, int, dict | None]] = []
     for i in core.take_given_up():
         finishing.discard(i)
-        outq.put(("given_up", i, None))
+        after.append(("given_up", i, None))
     for i in list(finishing):
         r = core.finish_step(i)
         if r is not None:
-            outq.put(("result", i, r))
+            after.append(("result", i, r))
             finishing.discard(i)
+    if flush or after:
+        out = core.take_output()
+        if out:
+            outq.put(("blocks", None, packed(out)))
+    for item in after:
+        outq.put(item)
+    return flush or bool(after)
+
+
+def packed(items: list[tuple[str, int, Block]]) -> list[tuple[str, int, Block]]:
+    """(kind, step, block) items with each channel's consecutive pieces (same kind and step,
+    each after the one before) joined into one block, in the order of their first piece: one
+    pickle and one session write instead of one per poll's piece (each answered chunk cuts
+    every pending block)."""
+    from drivers.core.blocks import Block
+
+    runs: dict[tuple[str, int, str], list[Block]] = {}
+    order: list[tuple[tuple[str, int, str], list[Block]]] = []
+    for kind, i, b in items:
+        key = (kind, i, b.channel)
+        run = runs.get(key)
+        if run is not None and len(b.t_s) and len(run[-1].t_s) and b.t_s[0] <= run[-1].t_s[-1]:
+            run = None  # not after it (never seen): a piece of its own
+        if run is None:
+            run = runs[key] = []
+            order.append((key, run))
+        run.append(b)
+    return [(k[0], k[1], r[0] if len(r) == 1 else Block.concat(r)) for k, r in order]
 
 
 #: a started twin that says nothing for this long is taken as hung (it reports every 0.1 s; on a
@@ -189,7 +224,7 @@ class TwinProcess:
 
     def _flush_batch(self, now: float | None = None) -> None:
         if self._batch:
-            self._put(("blocks", self._batch))
+            self._put(("blocks", [b for _, _, b in packed([("", 0, b) for b in self._batch])]))
             self._batch = []
         self._batch_t = time.monotonic() if now is None else now
 
@@ -210,7 +245,9 @@ class TwinProcess:
             except queue.Empty:
                 return out
             self._heard_again(time.monotonic())
-            if kind in ("model", "residual"):
+            if kind == "blocks":
+                out.extend(x)
+            elif kind in ("model", "residual"):
                 out.append((kind, i, x))
             elif kind == "lag":
                 self.lag_s = float(x)
