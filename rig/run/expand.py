@@ -7,12 +7,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 
+from model.units import MPA_TO_PA
 from rig.run.plan import Plan, Prompt, SettleAuto, Setpoints, Step, StepOrigin
 from rig.run.schema import (
     AXES,
     MAX_PLAN_S,
     MAX_STEPS,
-    MPA,
     ErrorItem,
     Limits,
     Protocol,
@@ -153,7 +153,7 @@ class _Point:
             frequency_hz=self.f_hz,
             vpp_v=self.vpp,
             bias_v=_tidy(self.bias),
-            accumulator_pa=_tidy(self.acc_mpa * MPA),
+            accumulator_pa=_tidy(self.acc_mpa * MPA_TO_PA),
             load_kg=self.load,
         )
 

@@ -15,13 +15,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from model.units import MPA_TO_PA
+
 if TYPE_CHECKING:
     from drivers.bench.rigfile import RigConfig
     from rig.run.protocol import Plan
 
-__all__ = ["LimitsInForce", "LimitsError", "effective_limits", "check_plan", "MPA"]
-
-MPA = 1e6
+__all__ = ["LimitsInForce", "LimitsError", "effective_limits", "check_plan"]
 
 
 class LimitsError(ValueError):
@@ -46,7 +46,7 @@ class LimitsInForce:
     def describe(self) -> list[str]:
         s = self.source
         return [
-            f"  pressure      <= {self.max_pressure_pa / MPA:g} MPa ({s.get('max_pressure_pa', '?')})",
+            f"  pressure      <= {self.max_pressure_pa / MPA_TO_PA:g} MPa ({s.get('max_pressure_pa', '?')})",
             f"  coil current  <= {self.max_coil_current_a:g} A ({s.get('max_coil_current_a', '?')})",
             f"  drive         <= {self.max_vpp_v:g} Vpp ({s.get('max_vpp_v', '?')})",
             f"  frequency     {self.min_frequency_hz:g} .. {self.max_frequency_hz:g} Hz",
@@ -85,7 +85,7 @@ def effective_limits(plan: Plan, config: RigConfig) -> LimitsInForce:
     src: dict[str, str] = {}
     vals: dict[str, float] = {}
     for name, pv, rv, fn in (
-        ("max_pressure_pa", p["max_pressure_pa"], r.max_pressure_mpa * MPA, min),
+        ("max_pressure_pa", p["max_pressure_pa"], r.max_pressure_mpa * MPA_TO_PA, min),
         ("max_coil_current_a", p["max_coil_current_a"], r.max_coil_current_a, min),
         ("max_vpp_v", p["max_vpp_v"], r.max_vpp_v, min),
         ("min_frequency_hz", p["min_frequency_hz"], r.min_frequency_hz, max),

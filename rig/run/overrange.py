@@ -27,8 +27,9 @@ import numpy as np
 
 from drivers.core.blocks import Block
 from drivers.bench.rigfile import RigConfig
+from model.units import MPA_TO_PA
 from rig.run.acquisition import Channel
-from rig.run.limits import MPA, LimitsInForce
+from rig.run.limits import LimitsInForce
 from rig.run.results import Trip
 
 __all__ = ["range_trip", "earliest", "range_text"]
@@ -38,7 +39,7 @@ def range_text(r: tuple[float, float] | None) -> str:
     """'sensor range -0.1..10 MPa' (r in Pa), or that the rig file gives none."""
     if r is None:
         return "sensor range not in the rig file"
-    return f"sensor range {r[0] / MPA:g}..{r[1] / MPA:g} MPa"
+    return f"sensor range {r[0] / MPA_TO_PA:g}..{r[1] / MPA_TO_PA:g} MPa"
 
 
 def _first(
@@ -73,12 +74,12 @@ def range_trip(
         return None
     t, c, sign, x = hit
     rng = range_text(config.range_pa_of(c.name))
-    reading = f"{x / MPA:.4g} MPa" if math.isfinite(x) else "beyond range"
+    reading = f"{x / MPA_TO_PA:.4g} MPa" if math.isfinite(x) else "beyond range"
     src = limits.source.get("max_pressure_pa", "")
     if sign > 0:
         msg = (
             f"over-pressure: {c.name}: {reading} reported over range ({rng}; max_pressure "
-            f"{c.limit / MPA:g} MPa ({src})) at t = {t:.4f} s"
+            f"{c.limit / MPA_TO_PA:g} MPa ({src})) at t = {t:.4f} s"
         )
         value = x if math.isfinite(x) else math.inf
         return Trip(
@@ -87,7 +88,7 @@ def range_trip(
     msg = (
         f"sensor fault: {c.name}: {reading} reported under range ({rng}): a broken "
         f"transmitter or its wiring; the pressure cannot be checked against max_pressure "
-        f"{c.limit / MPA:g} MPa at t = {t:.4f} s"
+        f"{c.limit / MPA_TO_PA:g} MPa at t = {t:.4f} s"
     )
     value = x if math.isfinite(x) else -math.inf
     return Trip("sensor fault", msg, channel=c.name, value=value, limit=c.limit, units="Pa", t_s=t)

@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any, Literal, Union
 
 
-from rig.run.schema import MPA, Protocol, _g
+from model.units import MPA_TO_PA
+from rig.run.schema import Protocol, _g
 
 
 # --------------------------------------------------------------------------------------------
@@ -28,7 +29,7 @@ class Setpoints:
 
     @property
     def accumulator_mpa(self) -> float:
-        return self.accumulator_pa / MPA
+        return self.accumulator_pa / MPA_TO_PA
 
     def drive(self) -> tuple[float, float, float]:
         return (self.frequency_hz, self.vpp_v, self.bias_v)
@@ -183,7 +184,7 @@ class Plan:
     def limits_si(self) -> dict[str, float]:
         lim = self.protocol.limits
         return {
-            "max_pressure_pa": lim.max_pressure_mpa * MPA,
+            "max_pressure_pa": lim.max_pressure_mpa * MPA_TO_PA,
             "max_coil_current_a": lim.max_coil_current_a,
             "max_vpp_v": lim.max_vpp_v,
             "min_frequency_hz": lim.min_frequency_hz,

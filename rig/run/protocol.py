@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING
 from pydantic import ValidationError
 
 from model import yamlsafe
+from model.units import MPA_TO_PA
 from rig.run.expand import expand
 from rig.run.limits import LimitsInForce, effective_limits
 from rig.run.plan import Plan, Prompt, Setpoints, Step, StepOrigin
@@ -51,7 +52,6 @@ from rig.run.schema import (
     MAX_FILE_BYTES,
     MAX_PLAN_S,
     MAX_STEPS,
-    MPA,
     VALUES_FORMS,
     CountRange,
     Defaults,
@@ -105,7 +105,6 @@ __all__ = [
     "StepOrigin",
     "VALUES_FORMS",
     "MAX_FILE_BYTES",
-    "MPA",
 ]
 
 # --------------------------------------------------------------------------------------------
@@ -233,7 +232,7 @@ def _step_checks(
 ) -> tuple[tuple[bool, tuple, str], ...]:
     """One step's checks against the limits in force: (broken, loc, message) each."""
     peak = abs(sp.bias_v) + sp.vpp_v / 2
-    acc_mpa, max_mpa = sp.accumulator_pa / MPA, limits.max_pressure_pa / MPA
+    acc_mpa, max_mpa = sp.accumulator_pa / MPA_TO_PA, limits.max_pressure_pa / MPA_TO_PA
     return (
         (
             sp.vpp_v > limits.max_vpp_v,

@@ -41,7 +41,6 @@ __all__ = [
     "RESULTS",
     "RESULT_UNITS",
     "M3S_TO_LPM",
-    "MPA",
     "Trip",
     "Interrupted",
     "RigStalled",
@@ -68,8 +67,6 @@ def kept_results() -> deque[dict[str, float]]:
 def kept_timeline() -> deque[Mark]:
     return deque(maxlen=KEEP_TIMELINE)
 
-
-MPA = MPA_TO_PA  # Pa per MPa
 
 #: the per-step results written to the session summary (name -> units)
 RESULTS: dict[str, str] = {
@@ -223,10 +220,10 @@ def step_results(
     return {
         "flow_lpm": flow * M3S_TO_LPM,
         "flow_meter_lpm": mean("flow", 1.0 / M3S_TO_LPM),
-        "p_ch_peak_mpa": peak("p_ch", MPA),
-        "p_h_peak_mpa": peak("p_h", MPA),
-        "p_h_mean_mpa": mean("p_h", MPA),
-        "p_acc_mean_mpa": mean("p_acc", MPA),
+        "p_ch_peak_mpa": peak("p_ch", MPA_TO_PA),
+        "p_h_peak_mpa": peak("p_h", MPA_TO_PA),
+        "p_h_mean_mpa": mean("p_h", MPA_TO_PA),
+        "p_acc_mean_mpa": mean("p_acc", MPA_TO_PA),
         "i_peak_a": peak("i_coil", absolute=True),
         "flow_cycles": float(cycles),
         "measure_samples": float(n),

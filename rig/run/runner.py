@@ -63,7 +63,6 @@ from rig.run.prompts import Prompts, default_confirm
 from rig.run.records import model_facts, record_failed_connect
 from rig.run.results import (
     M3S_TO_LPM,
-    MPA,
     RESULT_UNITS,
     RESULTS,
     Interrupted,
@@ -114,7 +113,6 @@ __all__ = [
     "flow_from_displacement",
     "SafeStateReport",
     "M3S_TO_LPM",
-    "MPA",
 ]
 
 

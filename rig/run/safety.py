@@ -25,8 +25,9 @@ from drivers.core.blocks import Block
 from drivers.core.errors import InstrumentError, SensorSilent
 from drivers.bench.rigfile import RigConfig
 from drivers.bench.riglike import AppliedDrive, RigEvent, RigLike
+from model.units import MPA_TO_PA
 from rig.run.acquisition import Acquisition, Channel
-from rig.run.limits import MPA, LimitsInForce
+from rig.run.limits import LimitsInForce
 from rig.run.overrange import earliest, range_trip
 from rig.run.results import RigStalled, Trip
 
@@ -87,7 +88,7 @@ def over_limit(
     src = limits.source.get("max_pressure_pa" if c.kind == "pressure" else "max_coil_current_a", "")
     if c.kind == "pressure":
         msg = (
-            f"{what}: {c.name} = {x / MPA:.4g} MPa > {lim_name} {c.limit / MPA:g} MPa "
+            f"{what}: {c.name} = {x / MPA_TO_PA:.4g} MPa > {lim_name} {c.limit / MPA_TO_PA:g} MPa "
             f"({src}) at t = {t:.4f} s"
         )
         return Trip(what, msg, channel=c.name, value=x, limit=c.limit, units="Pa", t_s=t)

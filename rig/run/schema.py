@@ -35,8 +35,6 @@ MAX_DURATION_S = 86_400.0
 #: a plan longer than this (rig time) is refused unless asked for (`allow_long`, --allow-long)
 MAX_PLAN_S = 86_400.0
 
-MPA = 1e6  # Pa per MPa
-
 
 # --------------------------------------------------------------------------------------------
 # errors

@@ -37,6 +37,7 @@ import numpy as np
 
 from drivers.bench.riglike import RigEvent
 from drivers.core.blocks import Block
+from model.units import MPA_TO_PA
 from rig.run.results import Trip
 from rig.run.safety import silence_s
 from rig.run.suspend_schema import Suspend
@@ -54,7 +55,6 @@ if TYPE_CHECKING:
 
 __all__ = ["Suspended", "Suspension", "Conditions", "SuspendControl", "suspenders_of"]
 
-MPA = 1e6
 #: on a virtual clock, with a protocol's suspenders: rig time may run at most this far past the
 #: newest sample the runner has checked (a clock hold, moved on at every poll), so that the hold
 #: follows a condition within 50 ms of rig time however late the runner's polls come (--fast on
@@ -174,7 +174,7 @@ class Conditions:
         lo, hi = self.cfg.p_acc_min_mpa, self.cfg.p_acc_max_mpa
         tol = self.cfg.p_acc_tolerance_pct
         if tol is not None and step is not None:
-            a = step.accumulator_pa / MPA
+            a = step.accumulator_pa / MPA_TO_PA
             lo = max(lo, a * (1 - tol / 100)) if lo is not None else a * (1 - tol / 100)
             hi = min(hi, a * (1 + tol / 100)) if hi is not None else a * (1 + tol / 100)
         if lo is None and hi is None:
@@ -192,9 +192,9 @@ class Conditions:
         t = np.concatenate([self._p_acc[0]] + [b.t_s[b.valid.astype(bool)] for b in parts])
         v = np.concatenate([self._p_acc[1]] + [b.value[b.valid.astype(bool)] for b in parts])
         ok = np.isfinite(v)
-        t, v = t[ok], v[ok] / MPA
+        t, v = t[ok], v[ok] / MPA_TO_PA
         w = P_ACC_SAMPLES
-        self._p_acc = (t[-(w - 1) :], v[-(w - 1) :] * MPA)
+        self._p_acc = (t[-(w - 1) :], v[-(w - 1) :] * MPA_TO_PA)
         if t.size < w:
             return
         mean = np.convolve(v, np.ones(w) / w, mode="valid")  # mean[k]: v[k:k + w], at t[k + w-1]
