@@ -66,7 +66,14 @@ def _parse_steps(text: str | None) -> tuple[int, ...] | None:
     help="Skip the ablation runs (no eddy current, no inertance, constant bulk "
     "modulus, constant pre-stress; Figs 8-9).",
 )
-def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
+@click.option(
+    "--no-cache",
+    "no_cache",
+    is_flag=True,
+    help="Run every operating point afresh, neither reading nor writing the model-run cache "
+    "($RIG_MODEL_CACHE, default ~/.cache/meha-rig/model-runs; docs/report.md).",
+)
+def report(sessions, out, steps, params_file, scheduler, workers, no_ablations, no_cache):
     """Write a self-contained HTML validation report of recorded sessions and a JSON summary.
 
     For each session: provenance (protocol, rig and parameter file hashes, versions, status and,
@@ -93,12 +100,13 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
             plan = R.plan_tasks(opened, opts)
         except (R.ReportError, SessionFileError) as e:
             raise RigUsageError(str(e)) from None
-        results, where, model_s = _run_models(plan, scheduler, workers)
+        results, where, model_s, cached = _run_models(plan, scheduler, workers, not no_cache)
         try:
             rep = R.build_report(opened, plan, results, opts)
         except SessionFileError as e:  # damaged after all (check() read it whole)
             raise RigUsageError(str(e)) from None
         rep.executor, rep.model_runs, rep.model_wall_s = where, len(plan.tasks), model_s
+        rep.model_runs_cached = cached
         html_path, json_path = R.write_report(rep, out)
     finally:
         for s in opened:
@@ -110,24 +118,38 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations):
     click.echo(f"summary {json_path}")
 
 
-def _run_models(plan, scheduler: str | None, workers: int | None):
-    """The report's model runs (`plan.tasks`) on local workers or a Dask cluster, said on stderr:
-    (their results, where they ran, their wall seconds); a usage error if they cannot run."""
+def _run_models(plan, scheduler: str | None, workers: int | None, use_cache: bool = True):
+    """The report's model runs (`plan.tasks`): from the model-run cache where there, the others
+    on local workers or a Dask cluster (none started when every run is cached), said on stderr:
+    (their results, where they ran, their wall seconds, how many came from the cache); a usage
+    error if they cannot run."""
     from rig.offline import executor as offline
+    from rig.offline import report_cache as C
 
+    n_op = sum(1 for k in plan.keys if k[2] != "wave")
+    n_wave = len(plan.keys) - n_op
+    what = f"{len(plan.tasks)} model runs ({n_op} operating points" + (
+        f", {n_wave} waveforms" if n_wave else ""
+    )
+    cache = C.open_cache(use_cache)
+    t0 = time.monotonic()
+    found, todo = C.lookup(cache, plan.tasks)
+    if not todo:
+        click.echo(f"rig report: {what}) all from the model-run cache", err=True)
+        return [r for r in found if r is not None], "the model-run cache", 0.0, len(found)
     try:
         with open_executor(scheduler, workers) as ex:
             where = ex.describe()
-            n_op = sum(1 for k in plan.keys if k[2] != "wave")
-            n_wave = len(plan.keys) - n_op
+            hits = len(plan.tasks) - len(todo)
             click.echo(
-                f"rig report: {len(plan.tasks)} model runs ({n_op} operating points"
-                + (f", {n_wave} waveforms" if n_wave else "")
+                f"rig report: {what}"
+                + (f", {hits} from the model-run cache" if hits else "")
                 + f") on {where}",
                 err=True,
             )
-            t0 = time.monotonic()
-            results = ex.map(offline.run_task, plan.tasks, desc="model")
-            return results, where, time.monotonic() - t0
+            results, cached = C.cached_map(
+                lambda ts: ex.map(offline.run_task, ts, desc="model"), cache, plan.tasks, found
+            )
+            return results, where, time.monotonic() - t0, cached
     except offline.OfflineError as e:
         raise RigUsageError(str(e)) from None

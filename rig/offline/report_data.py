@@ -171,6 +171,7 @@ class Report:
     executor: str = ""
     model_runs: int = 0
     model_wall_s: float = math.nan
+    model_runs_cached: int = 0  # of model_runs, taken from the model-run cache (report_cache)
 
 
 def flow_error_pct(measured_lpm: float, model_lpm: float) -> float:

@@ -221,7 +221,12 @@ def _head_html(rep: Report) -> list[str]:
         f"<p class=note>Generated {_e(rep.generated_utc)} by meha-rig "
         f"{_e(rep.package_version)} (commit {_e(rep.git_commit or '–')}); "
         f"{rep.model_runs} model runs on {_e(rep.executor)} in "
-        f"{_f(rep.model_wall_s, '.1f')} s."
+        f"{_f(rep.model_wall_s, '.1f')} s"
+        + (
+            f" ({rep.model_runs_cached} from the model-run cache)."
+            if rep.model_runs_cached
+            else "."
+        )
         + (
             f" --params {_e(rep.params_file)} (SHA-256 <code>{_e(rep.params_sha256)}</code>)."
             if rep.params_file

@@ -144,6 +144,7 @@ def report_json(rep: Report) -> dict[str, Any]:
                 "executor": rep.executor,
                 "model_runs": rep.model_runs,
                 "model_wall_s": rep.model_wall_s,
+                "model_runs_cached": rep.model_runs_cached,
                 "params_file": rep.params_file,
                 "params_sha256": rep.params_sha256,
                 "model_variants": {v: VARIANT_LABELS[v] for v in rep.variants},

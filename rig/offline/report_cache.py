@@ -1,0 +1,129 @@
+"""The report's model-run cache: an operating point (`rig.offline.executor.Job`) is a pure function of
+its inputs, so its result is kept on disk under a digest of everything it depends on and reused by
+the next report that needs the same run (the same session reported again, or another session of
+the same protocol with the same parameters).
+
+The key: SHA-256 over the job's repr (parameters, conditions, ablations, tolerance, timing; floats
+as their exact repr), the contents of the `model` package's source files, and the Python, numpy
+and numba versions. A change to any of them is a new key, never a stale hit. Waveform jobs
+(sessions without the live twin) are not cached: they are few and large.
+
+Where: $RIG_MODEL_CACHE (a directory; `off` turns the cache off), else
+$XDG_CACHE_HOME/meha-rig/model-runs, else ~/.cache/meha-rig/model-runs. One JSON file per run,
+written atomically; an unreadable or unwritable entry is a miss, never an error.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import platform
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rig.offline.executor import Job, WaveJob
+
+CACHE_ENV = "RIG_MODEL_CACHE"
+OFF = "off"
+
+
+def cache_dir() -> Path | None:
+    """The cache directory ($RIG_MODEL_CACHE, the XDG cache, ~/.cache), None when turned off."""
+    env = os.environ.get(CACHE_ENV, "").strip()
+    if env.lower() == OFF:
+        return None
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME", "").strip() or str(Path.home() / ".cache")
+    return Path(base) / "meha-rig" / "model-runs"
+
+
+@functools.lru_cache(maxsize=1)
+def model_digest() -> str:
+    """SHA-256 over the model package's sources and the versions its numbers depend on."""
+    import model
+    import numba
+    import numpy
+
+    h = hashlib.sha256()
+    for f in sorted(Path(model.__file__).parent.glob("*.py")):
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    h.update(f"{platform.python_version()} {numpy.__version__} {numba.__version__}".encode())
+    return h.hexdigest()
+
+
+def task_key(task: Job) -> str:
+    return hashlib.sha256(f"{model_digest()}\n{task!r}".encode()).hexdigest()
+
+
+@dataclass
+class ModelCache:
+    """Operating-point results on disk, by `task_key`."""
+
+    root: Path
+
+    def _path(self, key: str) -> Path:
+        return self.root / key[:2] / f"{key}.json"
+
+    def get(self, task: Job) -> dict[str, Any] | None:
+        try:
+            d = json.loads(self._path(task_key(task)).read_text())
+        except (OSError, ValueError):
+            return None
+        return d if isinstance(d, dict) else None
+
+    def put(self, task: Job, result: dict[str, Any]) -> None:
+        p = self._path(task_key(task))
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=".tmp-", suffix=".json")
+            with os.fdopen(fd, "w") as fh:
+                json.dump(result, fh, allow_nan=True)
+            os.replace(tmp, p)
+        except (OSError, TypeError, ValueError):
+            pass  # a read-only or full cache: the report is made all the same
+
+
+def open_cache(enabled: bool = True) -> ModelCache | None:
+    d = cache_dir() if enabled else None
+    return ModelCache(d) if d is not None else None
+
+
+def lookup(
+    cache: ModelCache | None, tasks: Sequence[Job | WaveJob]
+) -> tuple[list[dict[str, Any] | None], list[int]]:
+    """(results found, None where not; the indices of the tasks still to run)."""
+    found: list[dict[str, Any] | None] = [
+        cache.get(t) if cache is not None and isinstance(t, Job) else None for t in tasks
+    ]
+    return found, [i for i, r in enumerate(found) if r is None]
+
+
+def cached_map(
+    run: Callable[[list[Job | WaveJob]], list[dict[str, Any]]],
+    cache: ModelCache | None,
+    tasks: Sequence[Job | WaveJob],
+    found: list[dict[str, Any] | None] | None = None,
+) -> tuple[list[dict[str, Any]], int]:
+    """Every task's result, in order: from the cache where there (or `found`, a `lookup` made
+    before), else from `run(the missing tasks)` (then stored). -> (results, how many came from
+    the cache)."""
+    if found is None:
+        found, _ = lookup(cache, tasks)
+    found = list(found)
+    todo = [i for i, r in enumerate(found) if r is None]
+    fresh = run([tasks[i] for i in todo]) if todo else []
+    for i, r in zip(todo, fresh):
+        found[i] = r
+        t = tasks[i]
+        if cache is not None and isinstance(t, Job):
+            cache.put(t, r)
+    out = [r for r in found if r is not None]
+    if len(out) != len(tasks):
+        raise RuntimeError("a model run returned no result (a bug)")
+    return out, len(tasks) - len(todo)
