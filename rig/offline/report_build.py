@@ -50,6 +50,7 @@ from rig.offline.report_sessions import (
     iso_utc,
     measure_window,
     provenance,
+    reader_of,
     step_overhead_s,
     swept_axis,
 )
@@ -190,7 +191,7 @@ def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
     for k, s in enumerate(sessions):
         points = session_points(s)
         params, alt = _params_of(s, options)
-        reader = SeriesReader(s)
+        reader = reader_of(s)
         safe_t = [float(e["t_s"]) for _, e in s.events.iterrows() if e["kind"] == "safe_state"]
         ran = [st.index for st in s.steps if st.n_samples > 0]
         last_ran = max(ran) if ran else None
@@ -325,7 +326,7 @@ def _session_report(
     prov = provenance(s)
     points = session_points(s)
     axis = swept_axis(points)
-    reader = SeriesReader(s)
+    reader = reader_of(s)
     twin = has_twin(s)
     steps: list[StepReport] = []
     pooled: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {c: [] for c in CHANNELS}

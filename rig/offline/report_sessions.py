@@ -24,9 +24,52 @@ from rig.offline.report_data import (
 from rig.offline.windows import measure_window_s, recorded_window, step_window
 
 
+class ReportSession:
+    """A session as the report reads it: the session's own attributes, with the ones the reader
+    recomputes on every access (`steps`, `summary`, `events`: ~1 s for the 36 steps of a
+    sweep) read once, and one `SeriesReader` shared by the planning and the assembly. The report
+    reads a closed file; what it shows is the file as it was opened."""
+
+    def __init__(self, s: Any) -> None:
+        self.session = s
+        self._kept: dict[str, Any] = {}
+        self._reader: SeriesReader | None = None
+
+    def _once(self, name: str) -> Any:
+        if name not in self._kept:
+            self._kept[name] = getattr(self.session, name)
+        return self._kept[name]
+
+    @property
+    def steps(self) -> Any:
+        return self._once("steps")
+
+    @property
+    def summary(self) -> Any:
+        return self._once("summary")
+
+    @property
+    def events(self) -> Any:
+        return self._once("events")
+
+    @property
+    def reader(self) -> SeriesReader:
+        if self._reader is None:
+            self._reader = SeriesReader(self)
+        return self._reader
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.session, name)
+
+
+def reader_of(s: Any) -> SeriesReader:
+    """The session's SeriesReader: the one a ReportSession keeps, else a new one."""
+    return s.reader if isinstance(s, ReportSession) else SeriesReader(s)
+
+
 def open_session(path: str | Path) -> Any:
     """rig.session.open with errors that name the file (missing, not HDF5, not a session, no
-    completed steps)."""
+    completed steps); a ReportSession."""
     from rig import session as S
 
     p = Path(path)
@@ -48,8 +91,9 @@ def open_session(path: str | Path) -> Any:
             f"{p}: not a meha-rig session file (cannot be read as HDF5: "
             f"{str(e).splitlines()[0] if str(e) else type(e).__name__})"
         ) from None
+    rs = ReportSession(s)
     try:
-        points = session_points(s)
+        points = session_points(rs)
     except Exception as e:  # noqa: BLE001 - a broken table, said plainly
         s.close()
         raise ReportError(f"{p}: its step summary cannot be read: {e}") from None
@@ -57,7 +101,7 @@ def open_session(path: str | Path) -> Any:
         status = s.status
         s.close()
         raise ReportError(f"{p}: no completed steps (session {status}): nothing to report")
-    return s
+    return rs
 
 
 def iso_utc(t: _dt.datetime | None) -> str:
@@ -196,6 +240,36 @@ def group_label(key: tuple[float, ...], axis: str) -> str:
     return ", ".join(parts)
 
 
+def _series(t: Any, v: Any, valid: Any) -> Series:
+    return Series(np.asarray(t, float), np.where(valid, v, np.nan).astype(float))
+
+
+def step_series(s: Any, i: int) -> dict[tuple[int, str, str], Series]:
+    """Every series of step i, {(i, channel, kind): Series}, each of the step's tables read once
+    (layout 3: a table holds a clock's channels, or the twin's model and residual series) rather
+    than once per channel; the same rows as `Session.channel` (each column's written rows,
+    values as float64, invalid samples NaN). {} where that cannot be done (older layouts, a step
+    not stored): then the series are read one by one."""
+    from rig.session.columns import step_tables
+    from rig.session.layout import NOT_WRITTEN
+
+    read = getattr(s, "_read", None)
+    if getattr(s, "layout_version", 0) < 3 or read is None:
+        return {}
+    groups = s.file["steps"]
+    names = {int(n): n for n in groups}
+    if i not in names:
+        return {}
+    out: dict[tuple[int, str, str], Series] = {}
+    for ds, cols in step_tables(groups[names[i]], s.channels, bool(getattr(s, "_swmr", False))):
+        rows = read(ds, np.s_[:], ds.name)
+        for c in cols:
+            written = np.flatnonzero(rows[c.valid] != NOT_WRITTEN)  # as rows_written counts
+            r = rows[: int(written[-1]) + 1 if written.size else 0]
+            out[(i, c.channel, c.kind)] = _series(r["time"], r[c.value], r[c.valid] == 1)
+    return out
+
+
 class SeriesReader:
     """Cached reads of a session's per-step series, selected by time across neighbouring steps
     (a step's samples near its ends can be stored in the next or the previous step's group)."""
@@ -205,15 +279,18 @@ class SeriesReader:
         self.kinds = s.channels
         self.indices = {st.index for st in s.steps if st.n_samples > 0}
         self._cache: dict[tuple[int, str, str], Series | None] = {}
+        self._tabled: set[int] = set()  # steps whose tables were read at once (step_series)
 
     def raw(self, i: int, name: str, kind: str) -> Series | None:
         """Step i's whole series `name` of `kind` as stored (None if it has none)."""
         key = (i, name, kind)
+        if key not in self._cache and i not in self._tabled:
+            self._tabled.add(i)
+            self._cache.update(step_series(self.s, i))
         if key not in self._cache:
             try:
                 c = self.s.channel(i, name, kind)
-                v = np.where(c.valid, c.value, np.nan).astype(float)
-                self._cache[key] = Series(np.asarray(c.time, float), v)
+                self._cache[key] = _series(c.time, c.value, c.valid)
             except (KeyError, IndexError):
                 self._cache[key] = None
         return self._cache[key]

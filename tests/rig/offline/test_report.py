@@ -59,6 +59,15 @@ def _record(out: Path, protocol: Path | str, *extra: str) -> Path:
     return files[0]
 
 
+@pytest.fixture(scope="module", autouse=True)
+def model_cache(tmp_path_factory):
+    """This module's reports keep their model runs in a cache of their own, not the user's."""
+    d = tmp_path_factory.mktemp("model_runs")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RIG_MODEL_CACHE", str(d))
+        yield d
+
+
 def _report(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "rig", "report", *map(str, args)],
@@ -93,7 +102,56 @@ def single(sessions, tmp_path_factory):
 
 
 # --------------------------------------------------------------------------------------------
+# reading: each step's tables read at once give what the reader gives channel by channel
+
+
+def test_tables_read_at_once_are_the_readers_channels(sessions):
+    from rig.offline.report_sessions import open_session, step_series
+
+    for key in ("twin", "notwin"):
+        s = open_session(sessions[key])
+        try:
+            n = 0
+            for st in s.steps:
+                got = step_series(s, st.index)
+                assert got, (key, st.index)  # layout 3: the fast path is taken
+                for kind, chans in s.channels.items():
+                    for ch in chans:
+                        try:
+                            c = s.session.channel(st.index, ch, kind)
+                        except KeyError:
+                            assert (st.index, ch, kind) not in got
+                            continue
+                        ser = got[(st.index, ch, kind)]
+                        assert np.array_equal(ser.t, c.time)
+                        assert np.array_equal(
+                            ser.v, np.where(c.valid, c.value, np.nan), equal_nan=True
+                        )
+                        n += 1
+            assert n > 0
+        finally:
+            s.close()
+
+
+# --------------------------------------------------------------------------------------------
 # one session: the JSON summary against the session file
+
+
+def test_a_second_report_takes_its_model_runs_from_the_cache(sessions, single, tmp_path):
+    """The same session reported again: every operating point from the model-run cache (no
+    worker started), the same numbers; --no-cache runs them all again, with the same numbers."""
+    first = single["json"]
+    assert first["report"]["model_runs_cached"] == 0
+    body = {k: v for k, v in first.items() if k != "report"}
+    for extra, cached in (((), 15), (("--no-cache",), 0)):
+        out = tmp_path / f"again{len(extra)}.html"
+        r = _report(sessions["twin"], "--out", out, *extra)
+        assert r.returncode == 0, r.stdout + r.stderr
+        js = json.loads(out.with_suffix(".json").read_text())
+        assert js["report"]["model_runs"] == 15
+        assert js["report"]["model_runs_cached"] == cached
+        assert ("all from the model-run cache" in r.stderr) == (cached == 15), r.stderr
+        assert {k: v for k, v in js.items() if k != "report"} == body
 
 
 def test_summary_holds_the_session(sessions, single):
