@@ -44,6 +44,7 @@ SYSTEM_MODULES: frozenset[str] = frozenset(
         "rig/live/test_twin.py",  # the model twin's process beside the simulated rig
         "rig/live/test_residuals.py",  # runs with the twin, residual trips
         "rig/offline/test_report.py",  # renders the report (headless Chromium)
+        "rig/offline/test_report_render.py",  # figures drawn on forked worker processes
         "rig/offline/test_export.py",  # runs a session, then `rig export` (and readers)
         "rig/offline/test_fit.py",  # sessions recorded on the simulated rig, fitted
         "rig/offline/test_trend.py",  # several sessions run by the Runner

@@ -23,6 +23,7 @@ from rig.offline.report_data import (
 )
 from rig.offline.report_figures import fig_ablation, fig_error, fig_sweep, fig_waveform
 from rig.offline.report_json import variant_summary
+from rig.offline.report_render import FigureBatch
 
 AXIS_FIGS = {"frequency_hz": "Figs 3, 6, 7", "load_kg": "Figs 4, 5"}
 
@@ -246,7 +247,7 @@ def _head_html(rep: Report) -> list[str]:
     return parts
 
 
-def _sweeps_html(rep: Report, multi: bool) -> list[str]:
+def _sweeps_html(rep: Report, multi: bool, batch: FigureBatch) -> list[str]:
     """The sweep curves, one figure per swept axis across sessions (and their errors)."""
     parts = [
         "<h2>Flow: measured against model</h2>"
@@ -262,7 +263,7 @@ def _sweeps_html(rep: Report, multi: bool) -> list[str]:
         figs = AXIS_FIGS.get(axis, "")
         parts.append(
             _img(
-                fig_sweep(ss, axis, rep.variants, multi),
+                batch.add(fig_sweep, ss, axis, rep.variants, multi),
                 f"Flow rate against {AXIS_LABELS[axis].split(' (')[0].lower()}"
                 + (f", as in the paper's {figs}" if figs else ""),
                 f"sweep {axis}",
@@ -270,7 +271,7 @@ def _sweeps_html(rep: Report, multi: bool) -> list[str]:
         )
         parts.append(
             _img(
-                fig_error(ss, axis, rep.variants, multi),
+                batch.add(fig_error, ss, axis, rep.variants, multi),
                 "Flow rate error 100 (measured − model)/model against the swept "
                 "variable, as in the paper's Fig 9",
                 f"error {axis}",
@@ -279,7 +280,7 @@ def _sweeps_html(rep: Report, multi: bool) -> list[str]:
     return parts
 
 
-def _session_html(sr: SessionReport, variants: Sequence[str]) -> list[str]:
+def _session_html(sr: SessionReport, variants: Sequence[str], batch: FigureBatch) -> list[str]:
     """One session: its steps, model variants, residual statistics and waveforms."""
     name = _e(sr.provenance.name)
     parts = [f"<h2>{name}: steps</h2>" + _steps_html(sr, variants)]
@@ -287,14 +288,14 @@ def _session_html(sr: SessionReport, variants: Sequence[str]) -> list[str]:
         parts.append(f"<h3>{name}: model variants (Figs 8–9)</h3>" + _variants_html(sr, variants))
         parts.append(
             _img(
-                fig_ablation(sr, variants, error=False),
+                batch.add(fig_ablation, sr, variants, error=False),
                 "Flow rate: measured and every model variant (Fig 8)",
                 f"ablation flow {sr.provenance.name}",
             )
         )
         parts.append(
             _img(
-                fig_ablation(sr, variants, error=True),
+                batch.add(fig_ablation, sr, variants, error=True),
                 "Flow rate error of every model variant (Fig 9)",
                 f"ablation error {sr.provenance.name}",
             )
@@ -316,7 +317,7 @@ def _session_html(sr: SessionReport, variants: Sequence[str]) -> list[str]:
         )
         parts.append(
             _img(
-                fig_waveform(w, c.frequency_hz),
+                batch.add(fig_waveform, w, c.frequency_hz),
                 cap,
                 f"waveform {sr.provenance.name} step {w.index}",
             )
@@ -324,15 +325,17 @@ def _session_html(sr: SessionReport, variants: Sequence[str]) -> list[str]:
     return parts
 
 
-def report_html(rep: Report) -> str:
-    """The report as one self-contained HTML page (figures inline, no external URL)."""
+def report_html(rep: Report, workers: int | None = None) -> str:
+    """The report as one self-contained HTML page (figures inline, no external URL); the figures
+    drawn on up to `workers` processes (rig.offline.report_render; default: the cores)."""
     multi = len(rep.sessions) > 1
-    parts = _head_html(rep) + _sweeps_html(rep, multi)
+    batch = FigureBatch(workers)
+    parts = _head_html(rep) + _sweeps_html(rep, multi, batch)
     # per session: tables, ablations, residuals, waveforms
     for sr in rep.sessions:
-        parts += _session_html(sr, rep.variants)
+        parts += _session_html(sr, rep.variants, batch)
     parts.append(LOAD_SCRIPT + "</body></html>")
-    return "\n".join(parts)
+    return batch.fill("\n".join(parts))
 
 
 def _clock_label(pv: Provenance) -> str:
