@@ -19,7 +19,8 @@
     does: import (rig.offline.report), read (open the session, plan the runs, read the series
     and make the statistics: `plan_tasks` + `build_report`), model (the CLI's `_run_models`),
     figures (every fig_* call of the HTML), render (the HTML without its figures, the JSON,
-    writing both).
+    writing both); and cpu_s, the CPU seconds of each phase (this process and its reaped
+    workers; figures and render together).
 - load: the 1-min load average before and after each tree (other engineers share the 2 cores).
 """
 
@@ -40,13 +41,22 @@ REPO = Path(__file__).resolve().parents[1]
 TARGET_S = 5.0
 
 CHILD = r"""
-import json, sys, time, inspect
+import json, sys, time, resource
+def cpu():
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+c = [cpu()]
+def lap():
+    now = cpu()
+    d, c[0] = now - c[0], now
+    return d
 t0 = time.perf_counter()
 import rig
 from rig.offline import report as R
 from rig.offline import report_html as H
 from rig.cli import report as CLI
 t_import = time.perf_counter() - t0
+cpu_s = {"import": lap()}
 fig_s = [0.0]
 def timed(f):
     def g(*a, **k):
@@ -68,15 +78,19 @@ t = time.perf_counter()
 s = R.open_session(session)
 plan = R.plan_tasks([s], opts)
 t_plan = time.perf_counter() - t
+cpu_s["read"] = lap()
 t = time.perf_counter()
 got = CLI._run_models(plan, None, None)
 t_model = time.perf_counter() - t
+cpu_s["model"] = lap()
 t = time.perf_counter()
 rep = R.build_report([s], plan, got[0], opts)
 t_build = time.perf_counter() - t
+cpu_s["read"] += lap()
 t = time.perf_counter()
 R.write_report(rep, out)
 t_write = time.perf_counter() - t
+cpu_s["figures_and_render"] = lap()
 s.close()
 print(json.dumps({
     "rig_from": rig.__file__,
@@ -86,6 +100,7 @@ print(json.dumps({
     "figures": fig_s[0],
     "render": t_write - fig_s[0],
     "model_runs": len(plan.tasks),
+    "cpu_s": cpu_s,
 }))
 """
 
