@@ -347,7 +347,10 @@ def measure_window(
     until the safe state, so there t1 is the end of its live-twin model series (the twin stops at
     the end of the measure window) or, without one, `estimated`: the step's start + its planned
     time (settle + measure) + the least overhead of the other steps, at most the safe state."""
-    if not last or recorded_window(p) is not None:
+    rec = recorded_window(p)
+    if rec is not None:  # what Session.measure_window gives then, without reading the file again
+        return Window(rec[0], rec[1], False)
+    if not last:
         w = step_window(reader.s, p)
         return Window(w.t0_s, w.t1_s, False)
     t_end = float(p.measured.get("t_end_s", math.nan))

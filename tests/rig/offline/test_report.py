@@ -133,6 +133,24 @@ def test_tables_read_at_once_are_the_readers_channels(sessions):
             s.close()
 
 
+def test_recorded_windows_are_the_sessions(sessions):
+    """A step's measure window from its summary row, without the file read again: the session's
+    own `measure_window` (every step of sessions recording the runner's window)."""
+    from rig.offline.executor import session_points
+    from rig.offline.report_sessions import measure_window, open_session
+
+    for key in ("twin", "notwin"):
+        s = open_session(sessions[key])
+        try:
+            points = session_points(s)
+            for p in points:
+                w = measure_window(s.reader, p, p is points[-1], [], 0.0)
+                x = s.session.measure_window(p.index)
+                assert x.recorded and (w.t0_s, w.t1_s) == (x.t0_s, x.t1_s), (key, p.index)
+        finally:
+            s.close()
+
+
 # --------------------------------------------------------------------------------------------
 # one session: the JSON summary against the session file
 
