@@ -25,9 +25,9 @@ def devices(rig_file, as_json, check):
     """Connect to every instrument; print identity, state and a few live readings with units.
 
     Ctrl-C or SIGTERM at any moment: the rig (if connected) is closed, exit 130 (SIGHUP: 129)."""
-    from rig.cli.stopping import SetupInterrupted, StopSignals, exit_command
+    from rig.cli.stopping import SetupInterrupted, CommandSignals, exit_command
 
-    stop = StopSignals().install()
+    stop = CommandSignals().install()
     try:
         _devices(rig_file, as_json, check)
     except SetupInterrupted:

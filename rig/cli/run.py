@@ -49,7 +49,7 @@ from rig.cli.stopping import (
     EXIT_TRIP,
     EXIT_USAGE,
     SetupInterrupted,
-    StopSignals,
+    CommandSignals,
     exit_command,
     is_program,
     note,
@@ -167,7 +167,7 @@ def run(
     # Ctrl-C, SIGTERM and SIGHUP from here on: during set-up they cut it short
     # (SetupInterrupted), during the run they go to the runner; either way the safe state,
     # exit 130 (129: SIGHUP)
-    stop = StopSignals().install()
+    stop = CommandSignals().install()
     click.get_current_context().meta["rig.catalog"] = catalog  # rig.cli.catalog.register_after_run
     try:
         code = _run(
@@ -193,7 +193,7 @@ def run(
 
 
 def _run(
-    stop: StopSignals,
+    stop: CommandSignals,
     protocol_file: str,
     rig_file: str | None,
     out_dir: str,
@@ -236,7 +236,7 @@ def _run(
         keys.close()  # the terminal's own mode back, however the run ended
 
 
-def _setup_interrupted(stop: StopSignals, hold: list, si: SetupInterrupted) -> int:
+def _setup_interrupted(stop: CommandSignals, hold: list, si: SetupInterrupted) -> int:
     """A signal during set-up: what was made is stopped, the rig (if connected) put in its safe
     state (if it was connecting: what had connected, which Rig.open says on the exception)."""
     live, rig = (hold + [None, None])[:2]
@@ -267,7 +267,7 @@ def _setup_interrupted(stop: StopSignals, hold: list, si: SetupInterrupted) -> i
 
 
 def _run_inner(
-    stop: StopSignals,
+    stop: CommandSignals,
     protocol_file: str,
     rig_file: str | None,
     out_dir: str,
@@ -324,7 +324,7 @@ def _run_inner(
 
 
 def _run_plan(
-    stop: StopSignals,
+    stop: CommandSignals,
     hold: list,
     checked: RigPlan,
     rig: Rig,

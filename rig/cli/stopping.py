@@ -1,6 +1,6 @@
 """How the commands that drive the rig (`rig run`, `rig devices`) stop and end: their exit codes,
 Ctrl-C, SIGTERM and SIGHUP (a hangup: rig.run.hangup) from their first line to their last
-(`StopSignals`, `SetupInterrupted`), and
+(`CommandSignals`, `SetupInterrupted`), and
 the exit guard that ends the process within EXIT_GUARD_S of the command's last line whatever the
 interpreter's exit waits on.
 """
@@ -18,7 +18,8 @@ from typing import NoReturn
 
 import click
 
-from rig.run.hangup import SIGHUP_REASON, detach_lost_terminal, sighup_ignored
+from rig.run.hangup import detach_lost_terminal, sighup_ignored
+from rig.run.signals import stop_reason
 
 __all__ = [
     "EXIT_OK",
@@ -31,7 +32,7 @@ __all__ = [
     "EXIT_HANGUP",
     "EXIT_GUARD_S",
     "SetupInterrupted",
-    "StopSignals",
+    "CommandSignals",
     "note",
     "is_program",
     "exit_command",
@@ -54,7 +55,7 @@ EXIT_GUARD_S = 4.0  # the interpreter's exit after the last line, at most (then 
 
 class SetupInterrupted(BaseException):
     """Ctrl-C, SIGTERM or SIGHUP while the command sets up (before the runner owns the signals):
-    raised in the main thread by `StopSignals`, whatever it was waiting on. A BaseException, so that
+    raised in the main thread by `CommandSignals`, whatever it was waiting on. A BaseException, so that
     no `except Exception` on the way swallows it."""
 
     def __init__(self, signum: int) -> None:
@@ -70,7 +71,7 @@ def note(text: str) -> None:
         pass
 
 
-class StopSignals:
+class CommandSignals:
     """SIGINT, SIGTERM and SIGHUP from the command's first line to its last, the same for all
     (SIGHUP left alone if it is ignored: a run under nohup outlives its terminal; a SIGHUP
     points the terminal's file descriptors at /dev/null if it is gone).
@@ -88,7 +89,7 @@ class StopSignals:
         self._target: Callable[[int, FrameType | None], None] | None = None
         self._old: dict[int, object] = {}
 
-    def install(self) -> "StopSignals":
+    def install(self) -> "CommandSignals":
         for sig in self.SIGNALS:
             if sig == signal.SIGHUP and sighup_ignored():
                 continue
@@ -111,13 +112,7 @@ class StopSignals:
 
     @property
     def reason(self) -> str:
-        return (
-            "interrupted by operator"
-            if self.signum in (0, signal.SIGINT)
-            else SIGHUP_REASON
-            if self.signum == signal.SIGHUP
-            else f"terminated ({signal.Signals(self.signum).name})"
-        )
+        return stop_reason(self.signum)
 
     @property
     def exit_code(self) -> int:

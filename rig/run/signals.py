@@ -14,12 +14,24 @@ from typing import Union
 
 from rig.run.hangup import LOST_TERMINAL_REASON, SIGHUP_REASON, detach_lost_terminal, sighup_ignored
 
-__all__ = ["StopSignals"]
+__all__ = ["StopSignals", "stop_reason"]
 
 _Handler = Union[Callable[[int, FrameType | None], object], int, None]
 
 
+def stop_reason(signum: int) -> str:
+    """What a stop signal means, in the session's words (0: none came, an operator's stop)."""
+    if signum in (0, signal.SIGINT):
+        return "interrupted by operator"
+    if signum == signal.SIGHUP:
+        return SIGHUP_REASON
+    return f"terminated ({signal.Signals(signum).name})"
+
+
 class StopSignals:
+    """The run's own count of stop signals (the runner polls it); `rig.cli.stopping`'s
+    CommandSignals hands them here once the run has begun."""
+
     def __init__(self) -> None:
         self.count = 0  # signals received
         self.reason = ""  # what the first one means
@@ -31,13 +43,7 @@ class StopSignals:
         self.count += 1
         if self.count == 1:
             self.signum = signum
-            self.reason = (
-                "interrupted by operator"
-                if signum == signal.SIGINT
-                else SIGHUP_REASON
-                if signum == signal.SIGHUP
-                else f"terminated ({signal.Signals(signum).name})"
-            )
+            self.reason = stop_reason(signum)
             msg = (
                 "\nstopping: putting the rig in its safe state and closing the session "
                 "(Ctrl-C again will not skip it)\n"
