@@ -9,6 +9,12 @@
 - baseline_scipy_compiled_rhs: LSODA calling the compiled right-hand side (a stronger baseline).
 - flow at the default tolerance and at half of it, and their difference.
 - the CLI: a warm `rig model point` and `rig model sweep --frequency 0:400:25`.
+- reference_p_ch_deviation_pct: p_ch against the committed reference waveform
+  (tests/model/data/reference_p_ch.npz: four cycles from the start and after 0.2 s), max |dev|
+  in % of the reference's peak-to-peak, at the default tolerance.
+Wall time on a shared machine measures the load as much as the code, so the model's runs and the
+baselines are also timed in CPU seconds of their own thread/process (*_cpu_*), and the speed-up
+is given both ways; `load_average` is the 1-minute load when the model was timed.
 (The first compile, cold and warm: benchmarks/compile.py.)
 """
 
@@ -21,6 +27,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -40,10 +47,10 @@ def f(t, y):
     kn.rhs(t, y, P, m.flags, mode, dpar, ts, us, dy, obs)
     return dy
 f(0.0, s.y); n[0] = 0                      # compile (when jitted) before timing
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 sol = solve_ivp(f, (0.0, span), s.y, method="LSODA", rtol=rtol, atol=rtol * _SCALE)
-wall = time.perf_counter() - t0
-print(json.dumps({"wall_s": wall, "sim_s": span, "nfev": n[0], "success": bool(sol.success),
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+print(json.dumps({"wall_s": wall, "cpu_s": cpu, "sim_s": span, "nfev": n[0], "success": bool(sol.success),
                   "x_L_end_m": float(sol.y[17, -1]), "x_p_end_m": float(sol.y[4, -1])}))
 """
 
@@ -63,7 +70,30 @@ def run_baseline(span: float, rtol: float, compiled: bool) -> dict:
         raise RuntimeError(out.stderr)
     d = json.loads(out.stdout.strip().splitlines()[-1])
     d["wall_s_per_sim_s"] = d["wall_s"] / d["sim_s"]
+    d["cpu_s_per_sim_s"] = d["cpu_s"] / d["sim_s"]
     return d
+
+
+REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "model" / "data" / "reference_p_ch.npz"
+
+
+def reference_deviation_pct(m, c) -> dict[str, float]:
+    """p_ch at the default tolerance against the committed reference (its grid: four cycles of
+    200 samples from each window's start), max |dev| in % of the reference's peak-to-peak."""
+    import numpy as np
+
+    out = {}
+    ref = np.load(REFERENCE)
+    period = 1.0 / c.frequency_hz
+    for t0 in (0.0, 0.2):
+        p_ref = ref[f"p_ch_pa_from_{t0:g}_s"]
+        t = t0 + np.arange(p_ref.size) * (period / 200)
+        s = m.start(c)
+        if t0 > 0:
+            s, _ = m.advance(s, t0, t_out=np.array([t0]), signals=False)
+        _, r = m.advance(s, float(t[-1]), t_out=t)
+        out[f"from_{t0:g}_s"] = float(100 * np.max(np.abs(r["p_ch"] - p_ref)) / np.ptp(p_ref))
+    return out
 
 
 def timed(cmd: list[str]) -> float:
@@ -89,14 +119,18 @@ def main() -> None:
 
     model.warm_up()  # compile / load the cache
     m = Model(load_params())
-    walls, steps = [], 0
+    walls, cpus, steps = [], [], 0
+    load = os.getloadavg()[0]
     for _ in range(a.repeats):
         s = m.start(c)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         s, _ = m.advance(s, a.sim_s, t_out=np.array([a.sim_s]), signals=False)
         walls.append(time.perf_counter() - t0)
+        cpus.append(time.thread_time() - c0)
         steps = s.steps
     model_rate = statistics.median(walls) / a.sim_s
+    model_cpu_rate = statistics.median(cpus) / a.sim_s
+    deviation = reference_deviation_pct(m, c)
     # the same span with the kernel, to compare end states with the baseline
     s, _ = m.advance(m.start(c), a.baseline_s, t_out=np.array([a.baseline_s]), signals=False)
     x_p_model = float(s.y[4])
@@ -123,14 +157,19 @@ def main() -> None:
                     "load_kg": 0,
                 },
                 "rtol": m.rtol,
+                "load_average": load,
                 "wall_s_per_sim_s": model_rate,
+                "cpu_s_per_sim_s": model_cpu_rate,
                 "model_runs_wall_s": walls,
+                "model_runs_cpu_s": cpus,
                 "model_steps_per_sim_s": steps / a.sim_s,
                 "realtime_factor": 1.0 / model_rate,
                 "baseline_scipy_python": base_py,
                 "baseline_scipy_compiled_rhs": base_c,
                 "speedup_vs_scipy_python": base_py["wall_s_per_sim_s"] / model_rate,
                 "speedup_vs_scipy_compiled_rhs": base_c["wall_s_per_sim_s"] / model_rate,
+                "speedup_vs_scipy_python_cpu": base_py["cpu_s_per_sim_s"] / model_cpu_rate,
+                "reference_p_ch_deviation_pct": deviation,
                 "x_p_end_model_vs_scipy_um": (x_p_model - base_py["x_p_end_m"]) * 1e6,
                 "flow_lpm": flow,
                 "flow_lpm_half_rtol": flow_half,
@@ -138,8 +177,9 @@ def main() -> None:
                 "cli_model_point_warm_s": point_s,
                 "cli_sweep_0_400_25_s": sweep_s,
                 "targets": {
-                    "wall_s_per_sim_s": 0.10,
-                    "speedup_vs_scipy_python": 100,
+                    "wall_s_per_sim_s": 0.02,
+                    "speedup_vs_scipy_python": 500,
+                    "reference_p_ch_deviation_pct": 0.1,
                     "flow_converged_pct": 0.5,
                     "cli_model_point_warm_s": 3.0,
                     "cli_sweep_0_400_25_s": 30.0,

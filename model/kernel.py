@@ -33,7 +33,14 @@ from numba import types as nt
 
 from . import _jit, electromagnetic, hydraulic, magnetoelastic, mechanical
 from ._jit import Entry, jit, jit_inline
-from .electromagnetic import amplifier_accel, amplifier_current, static_field, eddy_dHdt, ja_dMdH
+from .electromagnetic import (
+    amplifier_accel,
+    amplifier_current,
+    anhysteretic,
+    static_field,
+    eddy_dHdt,
+    ja_dMdH,
+)
 from .magnetoelastic import prestress, magnetostriction, magnetostrictive_force, piston_accel
 from .hydraulic import (
     bulk_modulus,
@@ -321,10 +328,10 @@ def _series_flow(p_up, p_down, x_R, P, R_pipe, K_pipe, valve_first):
     )
 
 
-@jit
-def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
-    """dy = f(t, y). If obs has N_OBS entries, the derived signals are written there too."""
-    # ---- stage 1: electrical-magnetic (eqs 1-3) ----
+@jit_inline
+def _stage1(t, y, P, flags, dmode, dpar, ts, us, dy):
+    """Stage 1, electrical-magnetic (eqs 1-3): dy[XA], dy[XAD], dy[HH], dy[MM] from t and
+    y[XA], y[XAD], y[HH], y[MM] alone (no other state feeds back into it). Returns U, i, H."""
     if dmode == 2:
         i, didt = _interp(ts, us, t)
         U = 0.0
@@ -347,7 +354,13 @@ def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
     dy[HH] = dH
     delta = 1.0 if dH >= 0.0 else -1.0
     dy[MM] = ja_dMdH(H, y[MM], delta, P[P_MS], P[P_A], P[P_ALPHA], P[P_C], P[P_KJA]) * dH  # eq 3
+    return U, i, H
 
+
+@jit_inline
+def _stages234(t, y, P, flags, dy, obs, U, i, H):
+    """Stages 2-4 (eqs 4-36): dy[XP:] from y (of stage 1 only the magnetisation y[MM]); the
+    derived signals into obs if it has N_OBS entries (U, i, H: stage 1's, for obs only)."""
     # ---- stage 2: magneto-elastic (eqs 4-7) ----
     p_ch = y[PCH]
     sigma = prestress(p_ch, P[P_SIG0], P[P_AP], P[P_AG], (flags & F_PRESTRESS) != 0)
@@ -435,23 +448,226 @@ def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
         obs[O_BETA] = beta_ch
 
 
+@jit
+def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
+    """dy = f(t, y), all four stages. If obs has N_OBS entries, the derived signals are written
+    there too."""
+    U, i, H = _stage1(t, y, P, flags, dmode, dpar, ts, us, dy)
+    _stages234(t, y, P, flags, dy, obs, U, i, H)
+
+
+@jit_inline
+def rhs_em(t, y, P, flags, dmode, dpar, ts, us, dy):
+    """Stage 1 alone: dy[XA:MM + 1] (y and dy may hold only those four states)."""
+    _stage1(t, y, P, flags, dmode, dpar, ts, us, dy)
+
+
+@jit
+def rhs_mech(t, y, P, flags, dy, obs):
+    """Stages 2-4 alone: dy[XP:] (dy[XA:MM + 1] untouched), y[MM] given."""
+    _stages234(t, y, P, flags, dy, obs, 0.0, 0.0, 0.0)
+
+
 # ---------------------------------------------------------------------------------------------
 # The integrator.
+#
+# Stage 1 (eqs 1-3: x_a, x_a', H, M) feeds the rest through the magnetisation M and takes nothing
+# back, so it is integrated on its own, with its own (longer) steps and error control: its four
+# states are not carried through the short steps the reed seats and the oil spring impose on the
+# hydraulics, and its transcendental functions (the drive's sine, the Langevin function) are
+# evaluated once per stage-1 step stage instead of at every hydraulic stage. Stage 1's accepted
+# steps are kept as knots (t, y, y'); the hydraulic stages read M from the cubic Hermite
+# interpolant between the knots around them (fourth-order accurate, like the steps themselves).
+
+EM = MM + 1  # states 0..MM are stage 1's
+N_KNOTS = 16  # stage-1 knots kept: the hydraulic step in progress needs two or three
+#: stage 1's tolerance, as a fraction of the integrator's rtol. Eq 3 integrates M along H without
+#: forgetting (hysteresis: an error in M stays), so stage 1 is held tighter than the hydraulics,
+#: whose errors decay: at 0.03 its M is within 0.002 % of M's swing of the reference after 0.2 s,
+#: as close as when it shared the hydraulics' short steps (0.1: 0.01 %; 1: 0.12 %)
+EM_RTOL = 0.03
+
+
+@jit_inline
+def _hermite(th, h, ya, fa, yb, fb):
+    """The cubic through (0, ya) and (1, yb) with slopes h fa and h fb, at th in [0, 1]."""
+    h00 = (1.0 + 2.0 * th) * (1.0 - th) * (1.0 - th)
+    h10 = th * (1.0 - th) * (1.0 - th)
+    h01 = th * th * (3.0 - 2.0 * th)
+    h11 = th * th * (th - 1.0)
+    return h00 * ya + h10 * h * fa + h01 * yb + h11 * h * fb
+
+
+@jit_inline
+def _knot_value(Kt, Ky, Kf, nk, tau, q):
+    """Stage-1 state q at time tau, from the knots 0..nk-1 (nk >= 2) around it."""
+    k = 0
+    while k < nk - 2 and Kt[k + 1] < tau:
+        k += 1
+    h = Kt[k + 1] - Kt[k]
+    return _hermite((tau - Kt[k]) / h, h, Ky[k, q], Kf[k, q], Ky[k + 1, q], Kf[k + 1, q])
+
+
+@jit
+def _em_step(Kt, Ky, Kf, nk, t1, P, flags, dmode, dpar, ts, us, rtol, scale, ctl, W):
+    """One accepted step of stage 1 (the integrator of `integrate`, on states 0..MM only) from
+    knot nk-1, stored as knot nk. ctl = [h, err_old] of stage 1's step control (updated); W a
+    (5, EM) work array. Returns (rejected, status) with `integrate`'s status codes."""
+    a = nk - 1
+    t = Kt[a]
+    h = ctl[0]
+    rejected = 0
+    k1 = Kf[a]
+    y = Ky[a]
+    k2, k3, k4, yt, y4 = W[0], W[1], W[2], W[3], W[4]
+    h_full = 0.0  # the step size before it was shortened to a field reversal
+    while True:
+        if t + h > t1:
+            h = t1 - t
+        hh = 0.5 * h
+        for q in range(EM):
+            yt[q] = y[q] + hh * k1[q]
+        rhs_em(t + hh, yt, P, flags, dmode, dpar, ts, us, k2)
+        for q in range(EM):
+            yt[q] = y[q] + hh * k2[q]
+        rhs_em(t + hh, yt, P, flags, dmode, dpar, ts, us, k3)
+        for q in range(EM):
+            yt[q] = y[q] + h * k3[q]
+        rhs_em(t + h, yt, P, flags, dmode, dpar, ts, us, k4)
+        h6 = h / 6.0
+        for q in range(EM):
+            y4[q] = y[q] + h6 * (k1[q] + 2.0 * (k2[q] + k3[q]) + k4[q])
+        k5 = Kf[nk]
+        rhs_em(t + h, y4, P, flags, dmode, dpar, ts, us, k5)
+        err = 0.0
+        for q in range(EM):
+            r = h6 * (k4[q] - k5[q]) / (rtol * (max(abs(y[q]), abs(y4[q])) + scale[q]))
+            err += r * r
+        err = math.sqrt(err / EM)
+        if not math.isfinite(err):
+            h *= 0.1
+            rejected += 1
+            if h < 1e-14:
+                return rejected, 3
+            continue
+        if err <= 1.0:
+            th = 1.0
+            if h_full == 0.0:  # a switch of eq 3 inside the step: end the step there
+                th = min(
+                    _reversal(y[HH], k1[HH], y4[HH], k5[HH], h), _ja_release(y, k1, y4, k5, h, P)
+                )
+            if th < 0.999:
+                h_full = h
+                h *= th
+                continue
+            Kt[nk] = t + h
+            for q in range(EM):
+                Ky[nk, q] = y4[q]
+            ctl[0] = (h_full if h_full > h else h) * _step_factor(err, ctl)
+            return rejected, 0
+        fac = 0.9 * err ** (-0.25)
+        h *= fac if fac > 0.1 else 0.1
+        rejected += 1
+        if h < 1e-14:
+            return rejected, 2
+
+
+@jit_inline
+def _reversal(Ha, fa, Hb, fb, h):
+    """Where in a step (fraction in (0, 1), else 1) the field's rate H' changes sign, from the
+    step's cubic Hermite H(theta): eq 3's direction delta = sgn(H') flips there, a kink in M'
+    that the error estimate does not see (measured: 0.005 % of M's swing at rtol 1e-7)."""
+    if fa * fb >= 0.0:
+        return 1.0
+    d = Ha - Hb  # dH/dtheta = a theta^2 + b theta + c
+    a = 6.0 * d + 3.0 * h * (fa + fb)
+    b = -6.0 * d - 4.0 * h * fa - 2.0 * h * fb
+    c = h * fa
+    if abs(a) < 1e-12 * (abs(b) + abs(c)):
+        r = -c / b
+    else:
+        disc = b * b - 4.0 * a * c
+        if disc < 0.0:
+            return 1.0
+        sq = math.sqrt(disc)
+        q = -0.5 * (b + sq) if b >= 0.0 else -0.5 * (b - sq)
+        r1, r2 = q / a, c / q
+        r = r1 if 0.0 < r1 < 1.0 else r2
+    return r if 0.001 < r < 1.0 else 1.0
+
+
+@jit_inline
+def _ja_gap(y, k1, y4, k5, h, th, P):
+    """(M_an - M) delta at the fraction th of a stage-1 step (cubic Hermite of H and M): eq 3's
+    irreversible rate dM_irr/dH_e = (M_an - M_irr)/(k delta) = (M_an - M)/((1 - c) k delta) is
+    clipped at zero while this is negative, so M' has a kink where it changes sign."""
+    H = _hermite(th, h, y[HH], k1[HH], y4[HH], k5[HH])
+    M = _hermite(th, h, y[MM], k1[MM], y4[MM], k5[MM])
+    delta = 1.0 if k1[HH] + k5[HH] >= 0.0 else -1.0
+    return (anhysteretic(H + P[P_ALPHA] * M, P[P_MS], P[P_A]) - M) * delta
+
+
+@jit_inline
+def _ja_release(y, k1, y4, k5, h, P):
+    """Where in a stage-1 step (fraction in (0, 1), else 1) eq 3's clip of dM_irr/dH_e begins or
+    ends (`_ja_gap` changes sign with H' of one sign), by regula falsi (Illinois)."""
+    if k1[HH] * k5[HH] < 0.0:
+        return 1.0  # H turns in this step: `_reversal` ends it first
+    a, b = 0.0, 1.0
+    ga = _ja_gap(y, k1, y4, k5, h, a, P)
+    gb = _ja_gap(y, k1, y4, k5, h, b, P)
+    if ga * gb >= 0.0:
+        return 1.0
+    side = 0
+    for _ in range(30):
+        c = (a * gb - b * ga) / (gb - ga)
+        gc = _ja_gap(y, k1, y4, k5, h, c, P)
+        if gc * gb > 0.0:
+            b, gb = c, gc
+            if side == -1:
+                ga *= 0.5
+            side = -1
+        else:
+            a, ga = c, gc
+            if side == 1:
+                gb *= 0.5
+            side = 1
+        if b - a < 1e-6:
+            break
+    r = 0.5 * (a + b)
+    return r if 0.001 < r < 1.0 else 1.0
+
+
+@jit_inline
+def _step_factor(err, ctl):
+    """The PI step-size factor after an accepted step with error norm err; ctl[1] is the previous
+    accepted step's norm (updated)."""
+    e = err if err > 1e-10 else 1e-10
+    fac = 0.9 * e ** (-0.7 / 4.0) * ctl[1] ** (0.4 / 4.0)
+    if fac > 5.0:
+        fac = 5.0
+    if fac < 0.2:
+        fac = 0.2
+    ctl[1] = e if e > 1e-4 else 1e-4
+    return fac
 
 
 @jit
 def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps):
     """Advance y (in place) from t0 to t1; write y at each t_out[j] in [t0, t1] into Y_out[j].
 
-    Classic RK4 with an FSAL third-order embedded estimate, adaptive step, cubic Hermite output.
+    Classic RK4 with an FSAL third-order embedded estimate, adaptive step, cubic Hermite output,
+    for stage 1 (states 0..MM, `_em_step`) and, with steps of its own, for stages 2-4 (states
+    XP.., M read from stage 1's knots).
 
     y4 = y + h (k1 + 2 k2 + 2 k3 + k4)/6; k5 = f(t + h, y4); y3 = y + h (k1 + 2 k2 + 2 k3 + k5)/6
     satisfies the four third-order conditions, so err = h (k4 - k5)/6. Four new evaluations per
     step; RK4's stability interval on the imaginary axis (2.83) suits the lightly damped
     rod-piston mode on the oil spring, which sets the step size over most of a pump cycle
     (measured: ~8 % fewer evaluations and less wall time than Dormand-Prince 5(4) here).
-    Error per state is measured against rtol (|y_i| + scale_i). Returns (h_next, steps, rejected,
-    status): status 0 ok, 1 too many steps, 2 step size underflow, 3 non-finite state.
+    Error per state is measured against rtol (|y_i| + scale_i), RMS over each part's states.
+    Returns (h_next, steps, rejected, status): steps of stages 2-4; rejected steps of both;
+    status 0 ok, 1 too many steps, 2 step size underflow, 3 non-finite state.
     """
     n = y.shape[0]
     k1 = np.empty(n)
@@ -462,9 +678,21 @@ def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scal
     yt = np.empty(n)
     y4 = np.empty(n)
     no_obs = np.empty(0)
-    rhs(t0, y, P, flags, dmode, dpar, ts, us, k1, no_obs)
-    t = t0
+    # stage 1's knots, its step control [h, err_old] and work space
+    Kt = np.empty(N_KNOTS)
+    Ky = np.empty((N_KNOTS, EM))
+    Kf = np.empty((N_KNOTS, EM))
+    W = np.empty((5, EM))
     h = h0 if h0 > 0.0 else 1e-7
+    ctl_em = np.array([4.0 * h, 1e-4])
+    ctl = np.array([h, 1e-4])
+    Kt[0] = t0
+    for q in range(EM):
+        Ky[0, q] = y[q]
+    rhs_em(t0, Ky[0], P, flags, dmode, dpar, ts, us, Kf[0])
+    nk = 1
+    rhs_mech(t0, y, P, flags, k1, no_obs)
+    t = t0
     j = 0
     n_out = t_out.shape[0]
     while j < n_out and t_out[j] < t0:
@@ -475,31 +703,55 @@ def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scal
         j += 1
     steps = 0
     rejected = 0
-    err_old = 1e-4
+    em_steps = 0
+    n_mech = n - EM
     while t < t1:
-        if steps + rejected >= max_steps:
+        if steps + rejected + em_steps >= max_steps:
             return h, steps, rejected, 1
         if t + h > t1:
             h = t1 - t
+        while nk > 2 and Kt[1] <= t:  # drop the knots behind
+            nk -= 1
+            for k in range(nk):
+                Kt[k] = Kt[k + 1]
+                for q in range(EM):
+                    Ky[k, q] = Ky[k + 1, q]
+                    Kf[k, q] = Kf[k + 1, q]
+        while Kt[nk - 1] < t + h:  # stage 1 must reach the step's end
+            if nk == N_KNOTS:
+                h = Kt[nk - 1] - t
+                break
+            rej, status = _em_step(
+                Kt, Ky, Kf, nk, t1, P, flags, dmode, dpar, ts, us, rtol * EM_RTOL, scale, ctl_em, W
+            )
+            rejected += rej
+            if status:
+                return h, steps, rejected, status
+            nk += 1
+            em_steps += 1
         hh = 0.5 * h
-        for q in range(n):
+        for q in range(EM, n):
             yt[q] = y[q] + hh * k1[q]
-        rhs(t + hh, yt, P, flags, dmode, dpar, ts, us, k2, no_obs)
-        for q in range(n):
+        yt[MM] = _knot_value(Kt, Ky, Kf, nk, t + hh, MM)
+        rhs_mech(t + hh, yt, P, flags, k2, no_obs)
+        for q in range(EM, n):
             yt[q] = y[q] + hh * k2[q]
-        rhs(t + hh, yt, P, flags, dmode, dpar, ts, us, k3, no_obs)
-        for q in range(n):
+        rhs_mech(t + hh, yt, P, flags, k3, no_obs)
+        for q in range(EM, n):
             yt[q] = y[q] + h * k3[q]
-        rhs(t + h, yt, P, flags, dmode, dpar, ts, us, k4, no_obs)
+        M_end = _knot_value(Kt, Ky, Kf, nk, t + h, MM)
+        yt[MM] = M_end
+        rhs_mech(t + h, yt, P, flags, k4, no_obs)
         h6 = h / 6.0
-        for q in range(n):
+        for q in range(EM, n):
             y4[q] = y[q] + h6 * (k1[q] + 2.0 * (k2[q] + k3[q]) + k4[q])
-        rhs(t + h, y4, P, flags, dmode, dpar, ts, us, k5, no_obs)
+        y4[MM] = M_end
+        rhs_mech(t + h, y4, P, flags, k5, no_obs)
         err = 0.0
-        for q in range(n):
+        for q in range(EM, n):
             r = h6 * (k4[q] - k5[q]) / (rtol * (max(abs(y[q]), abs(y4[q])) + scale[q]))
             err += r * r
-        err = math.sqrt(err / n)
+        err = math.sqrt(err / n_mech)
         if not math.isfinite(err):
             h *= 0.1
             rejected += 1
@@ -510,26 +762,19 @@ def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scal
             t_new = t + h
             while j < n_out and t_out[j] <= t_new:
                 th = (t_out[j] - t) / h
-                h00 = (1.0 + 2.0 * th) * (1.0 - th) * (1.0 - th)
-                h10 = th * (1.0 - th) * (1.0 - th)
-                h01 = th * th * (3.0 - 2.0 * th)
-                h11 = th * th * (th - 1.0)
-                for q in range(n):
-                    Y_out[j, q] = h00 * y[q] + h10 * h * k1[q] + h01 * y4[q] + h11 * h * k5[q]
+                for q in range(EM, n):
+                    Y_out[j, q] = _hermite(th, h, y[q], k1[q], y4[q], k5[q])
+                for q in range(EM):
+                    Y_out[j, q] = _knot_value(Kt, Ky, Kf, nk, t_out[j], q)
                 j += 1
-            for q in range(n):
+            for q in range(EM, n):
                 y[q] = y4[q]
                 k1[q] = k5[q]
             t = t_new
+            for q in range(EM):
+                y[q] = _knot_value(Kt, Ky, Kf, nk, t, q)
             steps += 1
-            e = err if err > 1e-10 else 1e-10
-            fac = 0.9 * e ** (-0.7 / 4.0) * err_old ** (0.4 / 4.0)
-            if fac > 5.0:
-                fac = 5.0
-            if fac < 0.2:
-                fac = 0.2
-            err_old = e if e > 1e-4 else 1e-4
-            h *= fac
+            h *= _step_factor(err, ctl)
         else:
             fac = 0.9 * err ** (-0.25)
             if fac < 0.1:
@@ -564,6 +809,10 @@ _M = nt.float64[:, ::1]  # 2-D C-contiguous float64
 
 #: t, y, P, flags, dmode, dpar, ts, us, dy, obs
 RHS_SIG = (_F, _V, _V, _I, _I, _V, _V, _V, _V, _V)
+#: t, y, P, flags, dy, obs
+RHS_MECH_SIG = (_F, _V, _V, _I, _V, _V)
+#: Kt, Ky, Kf, nk, t1, P, flags, dmode, dpar, ts, us, rtol, scale, ctl, W
+EM_STEP_SIG = (_V, _M, _M, _I, _F, _V, _I, _I, _V, _V, _V, _F, _V, _V, _M)
 #: y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps
 INTEGRATE_SIG = (_V, _F, _F, _V, _M, _V, _I, _I, _V, _V, _V, _F, _V, _F, _I)
 #: T, Y, P, flags, dmode, dpar, ts, us, Obs
@@ -576,10 +825,14 @@ SOURCES: tuple[str, ...] = tuple(
     str(m.__file__) for m in (_jit, electromagnetic, magnetoelastic, hydraulic, mechanical)
 ) + (__file__,)
 
-#: in the order they are best compiled: the right-hand side first (the integrator's and the
-#: observer's compiles then reuse it), the integrator, the observer, the initial drive value
+#: in the order they are best compiled: the right-hand sides first (the integrator's and the
+#: observer's compiles then reuse them), stage 1's step, the integrator, the observer, the
+#: initial drive value. Every function with a disk cache of its own that the integrator calls is
+#: here, so that a change of a stage's source compiles it again (model/_jit.py).
 ENTRIES: tuple[Entry, ...] = (
     Entry("rhs", rhs, RHS_SIG),
+    Entry("rhs_mech", rhs_mech, RHS_MECH_SIG, exclusive=True),
+    Entry("em_step", _em_step, EM_STEP_SIG, exclusive=True),
     Entry("integrate", integrate, INTEGRATE_SIG, exclusive=True),
     Entry("observe_all", observe_all, OBSERVE_SIG, exclusive=True),
     Entry("drive_voltage", drive_voltage, DRIVE_VOLTAGE_SIG),
