@@ -480,6 +480,7 @@ def rhs_mech(t, y, P, flags, dy, obs):
 # interpolant between the knots around them (fourth-order accurate, like the steps themselves).
 
 EM = MM + 1  # states 0..MM are stage 1's
+LOG_1E_4 = math.log(1e-4)  # the step control's floor of the previous error norm
 N_KNOTS = 16  # stage-1 knots kept: the hydraulic step in progress needs two or three
 #: stage 1's tolerance, as a fraction of the integrator's rtol. Eq 3 integrates M along H without
 #: forgetting (hysteresis: an error in M stays), so stage 1 is held tighter than the hydraulics,
@@ -511,7 +512,7 @@ def _knot_value(Kt, Ky, Kf, nk, tau, q):
 @jit
 def _em_step(Kt, Ky, Kf, nk, t1, P, flags, dmode, dpar, ts, us, rtol, scale, ctl, W):
     """One accepted step of stage 1 (the integrator of `integrate`, on states 0..MM only) from
-    knot nk-1, stored as knot nk. ctl = [h, err_old] of stage 1's step control (updated); W a
+    knot nk-1, stored as knot nk. ctl = [h, log err_old] of stage 1's step control (updated); W a
     (5, EM) work array. Returns (rejected, status) with `integrate`'s status codes."""
     a = nk - 1
     t = Kt[a]
@@ -640,15 +641,17 @@ def _ja_release(y, k1, y4, k5, h, P):
 
 @jit_inline
 def _step_factor(err, ctl):
-    """The PI step-size factor after an accepted step with error norm err; ctl[1] is the previous
-    accepted step's norm (updated)."""
+    """The PI step-size factor 0.9 err^(-0.7/4) err_old^(0.4/4) after an accepted step with error
+    norm err; ctl[1] is log(err_old), the previous accepted step's (updated). One log and one exp
+    instead of two powers: they were a sixth of the integrator's own work per step."""
     e = err if err > 1e-10 else 1e-10
-    fac = 0.9 * e ** (-0.7 / 4.0) * ctl[1] ** (0.4 / 4.0)
+    le = math.log(e)
+    fac = 0.9 * math.exp(-0.7 / 4.0 * le + 0.4 / 4.0 * ctl[1])
     if fac > 5.0:
         fac = 5.0
     if fac < 0.2:
         fac = 0.2
-    ctl[1] = e if e > 1e-4 else 1e-4
+    ctl[1] = le if e > 1e-4 else LOG_1E_4
     return fac
 
 
@@ -678,14 +681,14 @@ def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scal
     yt = np.empty(n)
     y4 = np.empty(n)
     no_obs = np.empty(0)
-    # stage 1's knots, its step control [h, err_old] and work space
+    # stage 1's knots, its step control [h, log err_old] and work space
     Kt = np.empty(N_KNOTS)
     Ky = np.empty((N_KNOTS, EM))
     Kf = np.empty((N_KNOTS, EM))
     W = np.empty((5, EM))
     h = h0 if h0 > 0.0 else 1e-7
-    ctl_em = np.array([4.0 * h, 1e-4])
-    ctl = np.array([h, 1e-4])
+    ctl_em = np.array([4.0 * h, LOG_1E_4])
+    ctl = np.array([h, LOG_1E_4])
     Kt[0] = t0
     for q in range(EM):
         Ky[0, q] = y[q]
