@@ -774,8 +774,6 @@ def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scal
                 y[q] = y4[q]
                 k1[q] = k5[q]
             t = t_new
-            for q in range(EM):
-                y[q] = _knot_value(Kt, Ky, Kf, nk, t, q)
             steps += 1
             h *= _step_factor(err, ctl)
         else:
@@ -786,6 +784,9 @@ def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scal
             rejected += 1
             if h < 1e-14:
                 return h, steps, rejected, 2
+    if nk >= 2:  # stage 1 at the end (the hydraulic stages read M from the knots meanwhile)
+        for q in range(EM):
+            y[q] = _knot_value(Kt, Ky, Kf, nk, t, q)
     return h, steps, rejected, 0
 
 
