@@ -456,7 +456,7 @@ def rhs(t, y, P, flags, dmode, dpar, ts, us, dy, obs):
     _stages234(t, y, P, flags, dy, obs, U, i, H)
 
 
-@jit_inline
+@jit
 def rhs_em(t, y, P, flags, dmode, dpar, ts, us, dy):
     """Stage 1 alone: dy[XA:MM + 1] (y and dy may hold only those four states)."""
     _stage1(t, y, P, flags, dmode, dpar, ts, us, dy)
@@ -813,6 +813,8 @@ _M = nt.float64[:, ::1]  # 2-D C-contiguous float64
 
 #: t, y, P, flags, dmode, dpar, ts, us, dy, obs
 RHS_SIG = (_F, _V, _V, _I, _I, _V, _V, _V, _V, _V)
+#: t, y, P, flags, dmode, dpar, ts, us, dy
+RHS_EM_SIG = (_F, _V, _V, _I, _I, _V, _V, _V, _V)
 #: t, y, P, flags, dy, obs
 RHS_MECH_SIG = (_F, _V, _V, _I, _V, _V)
 #: Kt, Ky, Kf, nk, t1, P, flags, dmode, dpar, ts, us, rtol, scale, ctl, W
@@ -835,6 +837,7 @@ SOURCES: tuple[str, ...] = tuple(
 #: here, so that a change of a stage's source compiles it again (model/_jit.py).
 ENTRIES: tuple[Entry, ...] = (
     Entry("rhs", rhs, RHS_SIG),
+    Entry("rhs_em", rhs_em, RHS_EM_SIG, exclusive=True),
     Entry("rhs_mech", rhs_mech, RHS_MECH_SIG, exclusive=True),
     Entry("em_step", _em_step, EM_STEP_SIG, exclusive=True),
     Entry("integrate", integrate, INTEGRATE_SIG, exclusive=True),
