@@ -97,8 +97,10 @@ COMPILED: tuple[Entry, ...] = kn.ENTRIES + (
 )
 
 #: wall seconds of a first compile (empty cache) to announce: benchmarks/compile.py measured
-#: 4.6-6.5 s on a quiet 2-core machine, 7.9-12 s with both cores busy (load average 4.6)
-COLD_COMPILE_S = 10.0
+#: 4.6-6.5 s on a quiet 2-core machine, 7.9-12 s with both cores busy (load average 4.6) for the
+#: single-step kernel; with stage 1 on its own steps (three more entries) warm_up took 26 s at
+#: load average 7-10 where the single-step kernel took 10.9 s at 10-12 (not measured quiet)
+COLD_COMPILE_S = 20.0
 
 
 @dataclass(frozen=True)
