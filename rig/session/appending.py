@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from rig.session.derived import Witness
 from rig.session.flushing import Flushing
 from rig.session.tables import _Chan, _Stats, as_samples
 
@@ -26,6 +27,7 @@ class Appending(Flushing):
     _chans_of: dict[int, list[_Chan]]  # by step, its "channels" kind only
     _measure_from: dict[int, float]
     _stats: dict[int, dict[str, _Stats]]
+    _witness: Witness  # what a residual is checked against (rig.session.derived)
 
     def _check_step(self, i: int) -> None:
         if not (0 <= i < self.n_steps):
@@ -71,6 +73,10 @@ class Appending(Flushing):
             self._check_running(step)
             m = t.size
             if m:
+                if kind == "residual":  # DERIVED where it is measured - model (derived.py)
+                    v, ok = self._witness.split(step, channel, t, v, ok)
+                else:
+                    self._witness.keep(step, kind, channel, t.copy(), v.copy(), ok.copy())
                 self._append(ch, t, v, ok)
                 self._written.add(step)
                 self._samples += m

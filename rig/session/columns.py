@@ -12,6 +12,7 @@ from typing import Any, Callable, Mapping
 import h5py
 import numpy as np
 
+from rig.session.derived import DERIVED, residual_values
 from rig.session.layout import NOT_WRITTEN, _text
 from rig.session.series import Channel
 
@@ -71,6 +72,33 @@ def rows_written(
             return 0
         k = min(rows, 64 * k)
     return 0
+
+
+def table_channel(
+    ds: h5py.Dataset,
+    c: Column,
+    n: int,
+    read: Callable[[Any, Any, str], np.ndarray],
+    measured: Callable[[], Channel],
+) -> Channel:
+    """Channel c of a step's table (its first n rows): time, value as float64 (values are stored
+    in their source's width: float32 for the rig's sensors), valid. A residual's DERIVED samples
+    (layout 4) are the measured value (measured(): the step's channel) minus the stored model."""
+    fields = ["time", c.value, c.valid]
+    model = f"model.{c.channel}"
+    derive = c.kind == "residual" and model in (ds.dtype.names or ())
+    rows = read(ds.fields(fields + [model] if derive else fields), np.s_[:n], ds.name)
+    t = rows["time"].astype(np.float64)
+    code = rows[c.valid]
+    if derive and (code == DERIVED).any():
+        try:
+            m = measured()
+            have: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (m.time, m.value, m.valid)
+        except KeyError:
+            have = None
+        value, valid = residual_values(t, rows[c.value], code, rows[model], have)
+        return Channel(c.channel, c.units, t, value, valid)
+    return Channel(c.channel, c.units, t, rows[c.value].astype(np.float64), code == 1)
 
 
 def legacy_samples(g: h5py.Group, kind: str, swmr: bool) -> int:

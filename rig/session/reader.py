@@ -35,7 +35,14 @@ from rig.session.layout import (
     _text,
     field_names,
 )
-from rig.session.columns import Column, legacy_channel, legacy_samples, rows_written, step_tables
+from rig.session.columns import (
+    Column,
+    legacy_channel,
+    legacy_samples,
+    rows_written,
+    step_tables,
+    table_channel,
+)
 from rig.session.frames import (
     channels_frame,
     events_frame,
@@ -379,16 +386,7 @@ class Session:
                 for c in cols:
                     if c.kind == kind and c.channel == name:
                         n = self._written(ds, c.valid)
-                        rows = self._read(ds.fields(["time", c.value, c.valid]), np.s_[:n], ds.name)
-                        # values are stored in their source's width (float32 for the rig's
-                        # sensors) and given as float64, as before
-                        return Channel(
-                            name,
-                            c.units,
-                            rows["time"].astype(np.float64),
-                            rows[c.value].astype(np.float64),
-                            rows[c.valid] == 1,
-                        )
+                        return table_channel(ds, c, n, self._read, lambda: self.channel(i, name))
             raise KeyError(f"step {i} has no {kind} channel {name!r}")
         return legacy_channel(g, kind, name, self._swmr, self._read)
 

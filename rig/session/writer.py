@@ -64,6 +64,7 @@ from rig.session.layout import (
     storage_dtype,
 )
 from rig.session.commissioning import create_commissioning
+from rig.session.derived import Witness
 from rig.session.freelists import release_free_lists
 from rig.session.naming import create_part_file, publish
 from rig.session.records import (
@@ -182,6 +183,7 @@ class SessionWriter(Appending):
         self._clock_of = clock_of_channels(self.clocks, all_names)
         self.dtypes = {c: storage_dtype(c, dtypes) for c in all_names}
         self.results = dict(results or {})
+        self._witness = Witness(set(kinds.get("residual", {})))
         self.steps = [_step_dict(s) for s in steps]
         self.n_steps = len(self.steps)
         self._width = max(3, len(str(max(self.n_steps - 1, 0))))
@@ -372,6 +374,7 @@ class SessionWriter(Appending):
         self._chans_of.pop(i, None)
         release_free_lists()  # what HDF5 freed of them, back to the heap (rig.session.freelists)
         self._written.discard(i)
+        self._witness.drop(i)
         for kept in (self._stats, self._step_started, self._measure_from):  # in /summary now
             kept.pop(i, None)
         if status in ("completed", "invalid_data"):  # run through, its data on record

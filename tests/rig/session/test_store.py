@@ -162,7 +162,7 @@ def test_long_event_messages_are_kept_whole(tmp_path):
         assert json.loads(ev.loc[0, "message"])[-1]["window"] == 39
         assert list(ev.columns) == ["t_s", "time", "step", "kind", "message"]
     with h5py.File(w.path, "r") as f:  # the row's own field: the first 256 bytes
-        assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 3
+        assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 4
     # a file without /event_text (layout 1) reads its rows' 256 bytes, and no windows from them
     with h5py.File(w.path, "r+") as f:
         del f["event_text"]
