@@ -93,6 +93,9 @@ class FakeRig:
     def identities(self):
         return {"generator": "FAKE,GEN", "amplifier": "FAKE AMP", "flowmeter": "FAKE FLOW"}
 
+    def quanta(self):
+        return {}  # its values are floats of its own, no sensor's counts
+
     def start(self):
         self.calls.append(("start", self.clock.now()))
         self.started = True

@@ -384,6 +384,12 @@ class Rig:
     def identities(self) -> dict[str, str]:
         return dict(self._identities)
 
+    def quanta(self) -> dict[str, tuple[float, float]]:
+        """channel -> (scale, offset) of the channels whose values are integer counts x scale +
+        offset (the CAN sensors' INT16/INT32 once commissioned): the session stores the counts."""
+        can = getattr(self, "can", None)
+        return can.quanta() if can is not None else {}
+
     def _generator_known_state(self) -> None:
         """The generator in a known state (drivers/siggen/driver.py: stale errors read out,
         *RST, whatever is left on switched off, the rig's settings); what it found and set is

@@ -556,6 +556,7 @@ class SyncSensor(Protocol):
     def reported(self, data: bytes) -> tuple[float, ...]: ...  # where decode gave ±inf
     def on_emcy(self, code: int, register: int, data: bytes) -> "EmcyEventLike": ...
     def read_now(self) -> dict[str, float]: ...
+    def quanta(self) -> dict[str, tuple[float, float]]: ...  # channel -> (scale, offset) of counts
 
 
 class EmcyEventLike(Protocol):
@@ -1075,6 +1076,10 @@ class CanMaster:
         if time.monotonic() - self._k_wall < self.grace_s:
             k -= 1
         return k
+
+    def quanta(self) -> dict[str, tuple[float, float]]:
+        """channel -> (scale, offset): its values are integer counts x scale + offset."""
+        return {c: q for s in self.sensors for c, q in s.quanta().items()}
 
     def read_blocks(self) -> list[Block]:
         """One block per channel with every SYNC that became final since the last call (blocks

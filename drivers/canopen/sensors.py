@@ -912,6 +912,11 @@ class CanopenSensor:
         decode where it never does."""
         return self.decode(data)
 
+    def quanta(self) -> dict[str, tuple[float, float]]:
+        """channel -> (scale, offset) where the decoded value is ``count * scale + offset`` of an
+        integer count in the frame (after commissioning; the session stores the counts)."""
+        return {}
+
     def _dlc_error(self, data: bytes) -> ProtocolError:
         if not self._commissioned:
             return ProtocolError(
@@ -1132,6 +1137,11 @@ class PressureTransducer(CanopenSensor):
             raise self._dlc_error(data)
         return (self._unpack(data)[self._iv] * self._k + self._o,)
 
+    def quanta(self) -> dict[str, tuple[float, float]]:
+        if self.decimals is None or not math.isfinite(self._k):  # REAL32, or not commissioned
+            return {}
+        return {self.channels[0][0]: (self._k, self._o)}
+
     def identity(self) -> SensorIdentity:
         out = super().identity()
         if self.unit_code is not None and self.value_object is not None:
@@ -1258,6 +1268,10 @@ class PositionSensor(CanopenSensor):
             return (r[self._ix] * self._kx + self._ox,)
         return (r[self._ix] * self._kx + self._ox, r[self._iv] * self._kv + self._ov)
 
+    def quanta(self) -> dict[str, tuple[float, float]]:
+        q = ((self._kx, self._ox), (self._kv, self._ov))
+        return {c: q[i] for i, (c, _u) in enumerate(self.channels) if math.isfinite(q[i][0])}
+
     def on_emcy(self, code: int, register: int, data: bytes) -> EmcyEvent:
         meaning = emcy_meaning(code, self.EMCY_TABLE)
         effect: EmcyEffect
@@ -1366,6 +1380,10 @@ class CurrentMonitor(CanopenSensor):
             raise self._dlc_error(data)
         r = self._unpack(data)
         return (r[self._ia] * self._ki + self._oi, r[self._ib] * self._ku + self._ou)
+
+    def quanta(self) -> dict[str, tuple[float, float]]:
+        q = ((self._ki, self._oi), (self._ku, self._ou))
+        return {c: q[i] for i, (c, _u) in enumerate(self.channels) if math.isfinite(q[i][0])}
 
     def identity(self) -> SensorIdentity:
         out = super().identity()

@@ -197,6 +197,7 @@ class RunEnds:
             params_text=self.params_text,
             results=self._results_units,
             attrs=attrs,
+            quanta=rig.quanta(),  # the sensors' counts stored as counts (docs/sessions.md)
             **({"model": model, "residual": model} if model is not None else {}),
         )
         if self.link is not None:

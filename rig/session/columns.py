@@ -12,8 +12,9 @@ from typing import Any, Callable, Mapping
 import h5py
 import numpy as np
 
+from rig.session.counts import EXACT, QUANTA_ATTR, quanta_of, values
 from rig.session.derived import DERIVED, residual_values
-from rig.session.layout import NOT_WRITTEN, _text
+from rig.session.layout import NOT_WRITTEN, SessionFileError, _text
 from rig.session.series import Channel
 
 
@@ -47,7 +48,7 @@ def step_tables(
             ds.refresh()
         cols = []
         for fname in ds.dtype.names:
-            if fname == "time" or fname.endswith(":valid"):
+            if fname == "time" or fname.endswith((":valid", EXACT)):
                 continue
             kind, ch = ("channels", fname) if scope == "channels" else fname.split(".", 1)
             cols.append(Column(kind, ch, fname, fname + ":valid", units.get(kind, {}).get(ch, "")))
@@ -87,9 +88,21 @@ def table_channel(
     fields = ["time", c.value, c.valid]
     model = f"model.{c.channel}"
     derive = c.kind == "residual" and model in (ds.dtype.names or ())
-    rows = read(ds.fields(fields + [model] if derive else fields), np.s_[:n], ds.name)
+    counted = ds.dtype[c.value].kind == "i"  # the sensor's counts (layout 4)
+    more = [model] if derive else [c.value + EXACT] if counted else []
+    rows = read(ds.fields(fields + more), np.s_[:n], ds.name)
     t = rows["time"].astype(np.float64)
     code = rows[c.valid]
+    if counted:
+        try:
+            scale, offset = quanta_of(ds.attrs[QUANTA_ATTR])[c.value]
+        except (KeyError, ValueError, TypeError, AttributeError, OSError):
+            raise SessionFileError(
+                f"{ds.file.filename}: {ds.name}: {c.value} holds counts but the table's "
+                f"{QUANTA_ATTR!r} attribute gives no scale and offset for them"
+            ) from None
+        v = values(rows[c.value], rows[c.value + EXACT], scale, offset)
+        return Channel(c.channel, c.units, t, v, code == 1)
     if derive and (code == DERIVED).any():
         try:
             m = measured()

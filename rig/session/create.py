@@ -13,13 +13,14 @@ import os
 import socket
 import subprocess
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import h5py
 import numpy as np
 
+from rig.session.counts import EXACT, MISSING, QUANTA_ATTR, quanta_text
 from rig.session.layout import (
     DEFAULT_RATE_HZ,
     LAYOUT_VERSION,
@@ -165,6 +166,8 @@ class StepsPlan:
     dtypes: Mapping[str, str]
     chunk_samples: int
     deflate_level: int
+    #: measured channel -> (scale, offset): stored as counts (rig.session.counts)
+    quanta: Mapping[str, tuple[float, float]] = field(default_factory=dict)
 
 
 def _table_members(sp: StepsPlan) -> dict[str, list[tuple[str, str]]]:
@@ -182,13 +185,19 @@ def _table_layout(
     sp: StepsPlan, tname: str, members: list[tuple[str, str]]
 ) -> tuple[np.dtype, np.ndarray, float]:
     """A table's record (time, values, validities), its fill and its clock's rate."""
+    counted = [n for k, n in members if k == "channels" and n in sp.quanta]
     fields: list[tuple[str, str]] = [("time", "<f8")]
-    fields += [(_value_field(k, n), "<" + sp.dtypes[n]) for k, n in members]
+    fields += [
+        (_value_field(k, n), "<i4" if n in counted else "<" + sp.dtypes[n]) for k, n in members
+    ]
     fields += [(_value_field(k, n) + ":valid", "u1") for k, n in members]
+    fields += [(n + EXACT, "<f8") for n in counted]
     dt = np.dtype(fields)
     fill = np.zeros((), dt)
     for fname in field_names(dt):
-        fill[fname] = NOT_WRITTEN if fname.endswith(":valid") else np.nan
+        fill[fname] = (
+            NOT_WRITTEN if fname.endswith(":valid") else MISSING if fname in counted else np.nan
+        )
     ck = sp.clocks.get(tname.split(".", 1)[1])
     return dt, fill, ck.rate_hz if ck else DEFAULT_RATE_HZ
 
@@ -224,7 +233,15 @@ def create_steps(
         seconds = _step_seconds(sd)
         for tname, members in members_of.items():
             dt, fill, rate = layouts[tname]
-            mk.table(gid, tname, dt, fill, chunk_samples_for(seconds, rate, sp.chunk_samples))
+            q = {n: sp.quanta[n] for k, n in members if k == "channels" and n in sp.quanta}
+            mk.table(
+                gid,
+                tname,
+                dt,
+                fill,
+                chunk_samples_for(seconds, rate, sp.chunk_samples),
+                {QUANTA_ATTR: quanta_text(q)} if q else None,
+            )
             tb = _Table(f"/steps/{name}/{tname}", dt, fill, members)
             tables[(i, tname)] = tb
             for kind, ch_name in members:
@@ -236,6 +253,7 @@ def create_steps(
                     vf,
                     vf + ":valid",
                     np.dtype(sp.dtypes[ch_name]),
+                    sp.quanta.get(ch_name) if kind == "channels" else None,
                 )
                 chans[(i, kind, ch_name)] = ch
                 tb.chans.append(ch)

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 import h5py
 import numpy as np
 from h5py import h5d, h5g, h5p, h5s, h5t
 
+from rig.session.counts import EXACT, encode
 from rig.session.layout import TABLE_CHUNK_CACHE
 
 
@@ -84,7 +85,10 @@ class _Table:
                 f"same instants"
             )
         rows["time"][have:] = t[have:]
-        rows[ch.vfield] = v
+        if ch.quantum is None:
+            rows[ch.vfield] = v
+        else:  # the sensor's counts (rig.session.counts)
+            rows[ch.vfield], rows[ch.vfield + EXACT] = encode(v, *ch.quantum)
         rows[ch.okfield] = ok
         ch.n = end
         self.rows = max(self.rows, end)
@@ -129,6 +133,7 @@ class _Chan:
     vfield: str
     okfield: str
     dtype: np.dtype
+    quantum: tuple[float, float] | None = None  # (scale, offset): stored as counts
     n: int = 0
 
 
@@ -151,7 +156,15 @@ class _Maker:
     def group(self, parent: Any, name: str) -> Any:
         return h5g.create(parent, name.encode("ascii"), gcpl=self.gcpl)
 
-    def table(self, parent: Any, name: str, dt: np.dtype, fill: np.ndarray, chunk: int) -> None:
+    def table(
+        self,
+        parent: Any,
+        name: str,
+        dt: np.dtype,
+        fill: np.ndarray,
+        chunk: int,
+        attrs: Mapping[str, str] | None = None,
+    ) -> None:
         tid = self._types.get(name)
         if tid is None:
             tid = self._types[name] = h5t.py_create(dt, logical=True)
@@ -164,7 +177,12 @@ class _Maker:
             pl.set_shuffle()
             pl.set_deflate(self.level)
             pl.set_fletcher32()
-        h5d.create(parent, name.encode("ascii"), tid, self.space, dcpl=pl).close()
+        dsid = h5d.create(parent, name.encode("ascii"), tid, self.space, dcpl=pl)
+        if attrs:
+            am = h5py.AttributeManager(h5py.Dataset(dsid))
+            for k, v in attrs.items():
+                am[k] = v
+        dsid.close()
 
 
 @dataclass

@@ -64,6 +64,7 @@ from rig.session.layout import (
     storage_dtype,
 )
 from rig.session.commissioning import create_commissioning
+from rig.session.counts import check_quanta
 from rig.session.derived import Witness
 from rig.session.freelists import release_free_lists
 from rig.session.naming import create_part_file, publish
@@ -103,6 +104,9 @@ class SessionWriter(Appending):
         dataset per step (model and residual series share theirs); default `default_clocks`
         (the CAN SYNC at 1 kHz, the flow meter at 15 Hz). A channel in no clock has its own.
     dtypes : channel -> "f4" | "f8", the stored width of its values (default `storage_dtype`).
+    quanta : measured channel -> (scale, offset) where its values are integer counts x scale +
+        offset (`RigLike.quanta()`): stored as int32 counts, each checked to give the value back
+        bit for bit (one that does not is stored in full: rig.session.counts).
     chunk_samples : the longest chunk; each series' chunk is its step's expected samples.
     reserve_bytes : kept free in a reserve file beside the session, given back to close the file
         when the disk fills (0: none; the free-space check at every flush remains).
@@ -133,6 +137,7 @@ class SessionWriter(Appending):
         autoflush: bool = True,
         clocks: Mapping[str, Clock] | None = None,
         dtypes: Mapping[str, str] | None = None,
+        quanta: Mapping[str, tuple[float, float]] | None = None,
         deflate_level: int = DEFLATE_LEVEL,
         reserve_bytes: int = RESERVE_BYTES,
         compact: bool = True,
@@ -150,6 +155,8 @@ class SessionWriter(Appending):
         self.started = started or _now()
         self.flush_interval_s = float(flush_interval_s)
         self._declare(channels, model, residual, results, steps, clocks, dtypes)
+        #: measured channel -> (scale, offset): its values are counts (rig.session.counts)
+        self.quanta = {c: q for c, q in check_quanta(quanta).items() if c in self.kinds["channels"]}
         files = meta_files(protocol_text, rig_text, params_text, meta)
         self._summary_dt, units = summary_layout(self.kinds["channels"], self.results)
         d = Path(directory)
@@ -224,6 +231,7 @@ class SessionWriter(Appending):
                 self.dtypes,
                 chunk_samples,
                 deflate_level,
+                self.quanta,
             ),
             self._sname,
         )

@@ -1,0 +1,100 @@
+"""The sensors' counts stored as counts (layout 4, rig.session.counts): every value read back is
+the driver's, bit for bit, whatever it was (on the grid, NaN, +-inf, off the grid), and the
+counts take fewer bytes than the float32 values did."""
+
+from __future__ import annotations
+
+import math
+
+import h5py
+import numpy as np
+import pytest
+
+from rig import session as S
+from rig.session import counts as C
+
+# a CiA 404 INT32 in 0.001 bar (10**-3 x 1e5 Pa, as drivers/canopen/sensors.py computes the
+# factor) with a rig-file calibration; a position step of 1000 nm; an INT16 monitor
+K_P = 10.0**-3 * 1e5 * 1.0013
+O_P = -12.5
+K_X = 1000 * 1e-9 * 1.0
+QUANTA = {"p_h": (K_P, O_P), "x_L": (K_X, 0.0)}
+CHANNELS = {"p_h": "Pa", "x_L": "m", "i_coil": "A"}
+
+
+def _driver(counts: np.ndarray, k: float, o: float) -> np.ndarray:
+    """What the driver gives: `x * self._k + self._o` per sample, Python floats."""
+    return np.array([int(x) * k + o for x in counts], np.float64)
+
+
+def _session(tmp_path, n=3000, quanta=QUANTA, i_noise=0.1):
+    rng = np.random.default_rng(1)
+    t = np.arange(n) * 1e-3
+    cp = np.round(1e4 + 3000 * np.sin(2 * np.pi * 200 * t) + rng.normal(0, 3, n)).astype(int)
+    cx = np.round(20000 + 5000 * np.sin(2 * np.pi * 200 * t + 1)).astype(int)
+    p, x = _driver(cp, K_P, O_P), _driver(cx, K_X, 0.0)
+    ok = np.ones(n, bool)
+    p[5], ok[5] = np.nan, False  # a status != 0
+    p[6] = math.inf  # over range, as decode gives it
+    p[7] = -math.inf
+    p[8] = 1234.5678  # off the grid (the sensor re-commissioned with another scale, say)
+    i = rng.normal(3.0, i_noise, n).astype(np.float32).astype(np.float64)
+    w = S.SessionWriter(
+        tmp_path,
+        "counts",
+        [{"settle_s": 1.0, "measure_s": 2.0}],
+        CHANNELS,
+        quanta=quanta,
+        compact=False,
+    )
+    w.begin_step(0, t_s=0.0)
+    for sl in (slice(0, 1000), slice(1000, None)):
+        w.write_block(0, "channels", "p_h", t[sl], p[sl], ok[sl])
+        w.write_block(0, "channels", "x_L", t[sl], x[sl])
+        w.write_block(0, "channels", "i_coil", t[sl], i[sl])
+    w.end_step(0)
+    return w.close(), t, p, x, i, ok
+
+
+def test_counts_read_back_bit_for_bit(tmp_path):
+    path, t, p, x, i, ok = _session(tmp_path)
+    with h5py.File(path, "r") as f:
+        ds = f["steps/000/channels.can"]
+        assert ds.dtype["p_h"] == np.int32 and ds.dtype["x_L"] == np.int32
+        assert ds.dtype["i_coil"] == np.float32  # no quantum given: float32 as before
+        q = C.quanta_of(ds.attrs["quanta"])
+        assert q == {"p_h": (K_P, O_P), "x_L": (K_X, 0.0)}
+        rows = ds[()]
+        assert (rows["p_h"][5:9] == C.MISSING).all() and rows["p_h:exact"][8] == 1234.5678
+        assert (rows["p_h:exact"][9:] == 0).all() and (rows["x_L"] != C.MISSING).all()
+    with S.open(path) as s:
+        ph, xl = s.channel(0, "p_h"), s.channel(0, "x_L")
+        assert s.channels["channels"] == CHANNELS and s.steps[0].n_samples == 3 * t.size
+    assert ph.value.view(np.int64).tolist() == p.view(np.int64).tolist()  # NaN, infs too
+    assert xl.value.view(np.int64).tolist() == x.view(np.int64).tolist()
+    assert ph.valid.tolist() == ok.tolist()
+    np.testing.assert_array_equal(ph.time, t)
+
+
+def test_counts_take_fewer_bytes_than_float32(tmp_path):
+    a, *_ = _session(tmp_path / "counts", i_noise=0.0)  # i_coil constant: the others count
+    b, *_ = _session(tmp_path / "floats", quanta=None, i_noise=0.0)
+    with h5py.File(a, "r") as fa, h5py.File(b, "r") as fb:
+        na = fa["steps/000/channels.can"].id.get_storage_size()
+        nb = fb["steps/000/channels.can"].id.get_storage_size()
+    # measured here (2026-12-24): 0.77 of the float32 table's bytes (the time and the float
+    # i_coil column are in both); 0.85 leaves room for zlib's versions
+    assert na < 0.85 * nb, (na, nb)
+
+
+@pytest.mark.parametrize("q", [(0.0, 0.0), (math.nan, 0.0), (1.0, math.inf)])
+def test_a_bad_quantum_is_refused(tmp_path, q):
+    with pytest.raises(ValueError, match="quanta"):
+        S.SessionWriter(tmp_path, "bad", [{}], {"p_h": "Pa"}, quanta={"p_h": q})
+
+
+def test_encode_keeps_what_does_not_fit_int32():
+    v = np.array([3.0 * 2**31, -(2.0**31) * 3.0, 5.0, 2.0**31 - 1.0])
+    c, ex = C.encode(v, 1.0, 0.0)
+    assert c.tolist() == [C.MISSING, C.MISSING, 5, 2**31 - 1]
+    assert C.values(c, ex, 1.0, 0.0).tolist() == v.tolist()
