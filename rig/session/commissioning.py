@@ -86,7 +86,11 @@ class CommissioningRecord:
         for (phase, source, ch), (t, v) in samples.items():
             r = np.zeros(len(t), SAMPLE_DT)
             r["phase"], r["source"], r["channel"] = phase.encode(), source.encode(), ch.encode()
-            r["t_s"], r["value"] = t, v
+            # the model's values to float32, as in the steps' twin tables (its own tolerance,
+            # >= 1e-6 relative, is far above float32's 6e-8): its float64 noise was 8 bytes a
+            # sample, half a smoke session's file (layout 4); measured values stay as given
+            r["t_s"] = t
+            r["value"] = np.asarray(v, np.float64).astype(np.float32) if source == "model" else v
             parts.append(r)
         if parts:
             _grow(self.samples, np.concatenate(parts))
