@@ -95,11 +95,11 @@ def table_channel(
     code = rows[c.valid]
     if counted:
         try:
-            scale, offset = quanta_of(ds.attrs[QUANTA_ATTR])[c.value]
+            scale, offset = quanta_of(ds.file.attrs[QUANTA_ATTR])[c.channel]
         except (KeyError, ValueError, TypeError, AttributeError, OSError):
             raise SessionFileError(
-                f"{ds.file.filename}: {ds.name}: {c.value} holds counts but the table's "
-                f"{QUANTA_ATTR!r} attribute gives no scale and offset for them"
+                f"{ds.file.filename}: {ds.name}: {c.value} holds counts but the root "
+                f"attribute {QUANTA_ATTR!r} gives no scale and offset for them"
             ) from None
         v = values(rows[c.value], rows[c.value + EXACT], scale, offset)
         return Channel(c.channel, c.units, t, v, code == 1)

@@ -25,7 +25,7 @@ MISSING = np.iinfo(np.int32).min
 _LIMIT = float(np.iinfo(np.int32).max)
 #: the suffix of a counted channel's field of the samples that are not counts
 EXACT = ":exact"
-#: the table attribute that gives each counted field's scale and offset (JSON)
+#: the root attribute that gives each counted channel's scale and offset (JSON)
 QUANTA_ATTR = "quanta"
 
 
@@ -71,11 +71,11 @@ def values(counts: np.ndarray, exact: np.ndarray, scale: float, offset: float) -
 
 
 def quanta_text(quanta: Mapping[str, tuple[float, float]]) -> str:
-    """The table attribute: field -> {"scale", "offset"} (JSON: floats round-trip exactly)."""
+    """The root attribute: channel -> {"scale", "offset"} (JSON: floats round-trip exactly)."""
     return json.dumps({f: {"scale": s, "offset": o} for f, (s, o) in quanta.items()})
 
 
 def quanta_of(attr: object) -> dict[str, tuple[float, float]]:
-    """The attribute back: field -> (scale, offset)."""
+    """The attribute back: channel -> (scale, offset)."""
     text = attr.decode() if isinstance(attr, bytes) else str(attr)
     return {f: (float(d["scale"]), float(d["offset"])) for f, d in json.loads(text).items()}

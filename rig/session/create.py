@@ -20,7 +20,7 @@ from typing import Any, Callable, Mapping, Sequence
 import h5py
 import numpy as np
 
-from rig.session.counts import EXACT, MISSING, QUANTA_ATTR, quanta_text
+from rig.session.counts import EXACT, MISSING
 from rig.session.layout import (
     DEFAULT_RATE_HZ,
     LAYOUT_VERSION,
@@ -225,6 +225,7 @@ def create_steps(
     chans: dict[tuple[int, str, str], _Chan] = {}
     members_of = _table_members(sp)
     layouts = {tname: _table_layout(sp, tname, m) for tname, m in members_of.items()}
+    mk.group(f.id, "types").close()  # the tables' record types, committed (tables._Maker)
     steps_g = mk.group(f.id, "steps")
     for i, sd in enumerate(sp.steps):
         name = sname(i)
@@ -233,15 +234,7 @@ def create_steps(
         seconds = _step_seconds(sd)
         for tname, members in members_of.items():
             dt, fill, rate = layouts[tname]
-            q = {n: sp.quanta[n] for k, n in members if k == "channels" and n in sp.quanta}
-            mk.table(
-                gid,
-                tname,
-                dt,
-                fill,
-                chunk_samples_for(seconds, rate, sp.chunk_samples),
-                {QUANTA_ATTR: quanta_text(q)} if q else None,
-            )
+            mk.table(gid, tname, dt, fill, chunk_samples_for(seconds, rate, sp.chunk_samples))
             tb = _Table(f"/steps/{name}/{tname}", dt, fill, members)
             tables[(i, tname)] = tb
             for kind, ch_name in members:

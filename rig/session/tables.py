@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import h5py
 import numpy as np
@@ -149,6 +149,9 @@ class _Maker:
         self.level = int(level)
         self.gcpl = h5p.create(h5p.GROUP_CREATE)
         self.gcpl.set_obj_track_times(False)
+        # a step's attributes (its ~13 setpoints) in its object header: past HDF5's default of 8
+        # they went to a fractal heap and a B-tree of their own, ~1.9 kB a step (h5stat)
+        self.gcpl.set_attr_phase_change(64, 48)
         self.space = h5s.create_simple((0,), (h5s.UNLIMITED,))
         self._types: dict[str, Any] = {}
         self._dcpl: dict[tuple[str, int], Any] = {}
@@ -156,18 +159,12 @@ class _Maker:
     def group(self, parent: Any, name: str) -> Any:
         return h5g.create(parent, name.encode("ascii"), gcpl=self.gcpl)
 
-    def table(
-        self,
-        parent: Any,
-        name: str,
-        dt: np.dtype,
-        fill: np.ndarray,
-        chunk: int,
-        attrs: Mapping[str, str] | None = None,
-    ) -> None:
+    def table(self, parent: Any, name: str, dt: np.dtype, fill: np.ndarray, chunk: int) -> None:
         tid = self._types.get(name)
-        if tid is None:
+        if tid is None:  # one committed (named) type a table, /types/<table>: each step's
+            # table refers to it instead of holding its ~1 kB description of 25-31 fields
             tid = self._types[name] = h5t.py_create(dt, logical=True)
+            tid.commit(parent, f"/types/{name}".encode("ascii"))
         pl = self._dcpl.get((name, chunk))
         if pl is None:
             pl = self._dcpl[(name, chunk)] = h5p.create(h5p.DATASET_CREATE)
@@ -177,12 +174,7 @@ class _Maker:
             pl.set_shuffle()
             pl.set_deflate(self.level)
             pl.set_fletcher32()
-        dsid = h5d.create(parent, name.encode("ascii"), tid, self.space, dcpl=pl)
-        if attrs:
-            am = h5py.AttributeManager(h5py.Dataset(dsid))
-            for k, v in attrs.items():
-                am[k] = v
-        dsid.close()
+        h5d.create(parent, name.encode("ascii"), tid, self.space, dcpl=pl).close()
 
 
 @dataclass

@@ -64,7 +64,7 @@ from rig.session.layout import (
     storage_dtype,
 )
 from rig.session.commissioning import create_commissioning
-from rig.session.counts import check_quanta
+from rig.session.counts import QUANTA_ATTR, check_quanta, quanta_text
 from rig.session.derived import Witness
 from rig.session.freelists import release_free_lists
 from rig.session.naming import create_part_file, publish
@@ -216,7 +216,11 @@ class SessionWriter(Appending):
             self.n_steps,
             self.kinds,
             self.results,
-            dict(attrs or {}),
+            # the counted channels' scales, once (rig.session.counts)
+            {
+                **dict(attrs or {}),
+                **({QUANTA_ATTR: quanta_text(self.quanta)} if self.quanta else {}),
+            },
         )
         write_root_attrs(self._f, prov)
         write_meta(self._f, files)

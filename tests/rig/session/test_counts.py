@@ -62,7 +62,7 @@ def test_counts_read_back_bit_for_bit(tmp_path):
         ds = f["steps/000/channels.can"]
         assert ds.dtype["p_h"] == np.int32 and ds.dtype["x_L"] == np.int32
         assert ds.dtype["i_coil"] == np.float32  # no quantum given: float32 as before
-        q = C.quanta_of(ds.attrs["quanta"])
+        q = C.quanta_of(f.attrs["quanta"])
         assert q == {"p_h": (K_P, O_P), "x_L": (K_X, 0.0)}
         rows = ds[()]
         assert (rows["p_h"][5:9] == C.MISSING).all() and rows["p_h:exact"][8] == 1234.5678
