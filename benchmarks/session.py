@@ -3,12 +3,17 @@ object.
 
     python benchmarks/session.py [--protocol sweep_200Hz.yaml] [--repeats 7] [--realtime]
                                  [--repo DIR] [--only memory|bytes_per_sample|append|create]
+                                 [--size-protocol protocols/sweep_200Hz.yaml]
 
 bytes_per_sample   `rig run protocols/smoke.yaml --fast` (twin on, and with --no-twin), and
                    with --realtime the same in real time: the session file's size over its
                    measured samples (every channel of kind `channels`, all steps). Model and
                    residual series, time stamps, validity, texts and metadata are in the file's
-                   size. Target <= 12 bytes per measured sample.
+                   size. Target <= 4 bytes per measured sample (issue 29). Each run's
+                   `breakdown`: the stored bytes of each kind of dataset (the steps' tables
+                   by scope and clock, /commissioning, the records, /meta) and the rest
+                   (object headers, attributes, chunk indexes, free space), also per
+                   measured sample. --size-protocol protocols/sweep_200Hz.yaml adds that run.
 append             SessionWriter.write_block of the runner's CAN channels (8 at one clock, the
                    SYNC), blocks of 1000 samples for 100 blocks, the flushes included (every
                    0.5 s, as the writer does) and the last one timed too: samples per second in
@@ -197,15 +202,46 @@ def bench_memory(channels: dict[str, str], model: dict[str, str], n_steps: int) 
     }
 
 
-def bench_size(repo: Path, realtime: bool) -> list[dict]:
+def _kind_of(name: str) -> str:
+    """A dataset's part of the file: steps' tables by scope and clock, else its top group."""
+    parts = name.split("/")
+    if parts[0] == "steps":
+        return "steps/" + parts[-1]  # channels.can, twin.can, ...
+    return parts[0] if parts[0] in ("commissioning", "meta") else name
+
+
+def _breakdown(path: Path, measured: int) -> dict:
+    """Where the file's bytes go: each kind of dataset's stored (compressed) bytes, and the
+    rest (object headers, attributes, chunk indexes, free space), per measured sample too."""
+    import h5py
+
+    kinds: dict[str, int] = {}
+
+    def visit(name: str, obj: object) -> None:
+        if isinstance(obj, h5py.Dataset):
+            k = _kind_of(name)
+            kinds[k] = kinds.get(k, 0) + obj.id.get_storage_size()
+
+    with h5py.File(path, "r") as f:
+        f.visititems(visit)
+    kinds["headers, attributes, indexes, free space"] = path.stat().st_size - sum(kinds.values())
+    return {
+        k: {"bytes": v, "per_measured_sample": v / measured if measured else None}
+        for k, v in sorted(kinds.items(), key=lambda kv: -kv[1])
+    }
+
+
+def bench_size(repo: Path, realtime: bool, protocols: list[str]) -> list[dict]:
     """`rig run protocols/smoke.yaml` into a temporary directory; the file's bytes per measured
     sample, read with the measured tree's own reader."""
     from rig import session as S
 
     out = []
     modes = [("fast, twin", ["--fast"]), ("fast, no twin", ["--fast", "--no-twin"])]
+    modes += [(f"{p} fast, twin", ["--fast"]) for p in protocols]
     if realtime:
         modes += [("real time, twin", []), ("real time, no twin", ["--no-twin"])]
+    extra_runs = {f"{p} fast, twin" for p in protocols}
     for label, extra in modes:
         with tempfile.TemporaryDirectory() as d:
             cmd = [
@@ -213,7 +249,7 @@ def bench_size(repo: Path, realtime: bool) -> list[dict]:
                 "-m",
                 "rig",
                 "run",
-                "protocols/smoke.yaml",
+                label.split(" ", 1)[0] if label in extra_runs else "protocols/smoke.yaml",
                 "--yes",
                 "--rerun",
                 "off",
@@ -254,6 +290,7 @@ def bench_size(repo: Path, realtime: bool) -> list[dict]:
                     "model_and_residual_samples": twin,
                     "bytes_per_measured_sample": size / measured if measured else None,
                     "run_wall_s": wall,
+                    "breakdown": _breakdown(p, measured),
                 }
             )
     return out
@@ -266,6 +303,11 @@ def main() -> None:
     ap.add_argument("--realtime", action="store_true", help="also run smoke in real time")
     ap.add_argument("--repo", type=Path, default=REPO, help="the source tree to measure")
     ap.add_argument("--memory-steps", type=int, default=2000)
+    ap.add_argument(
+        "--size-protocol",
+        action="append",
+        help="bytes_per_sample: also `rig run PROTOCOL --fast` (a path in the tree; repeatable)",
+    )
     parts = ("memory", "bytes_per_sample", "append", "create")
     ap.add_argument("--only", choices=parts, action="append", help="this part (repeatable)")
     a = ap.parse_args()
@@ -290,7 +332,7 @@ def main() -> None:
     if "memory" in only:
         out["memory"] = bench_memory(channels, model, a.memory_steps)
     if "bytes_per_sample" in only:
-        out["bytes_per_sample"] = bench_size(repo, a.realtime)
+        out["bytes_per_sample"] = bench_size(repo, a.realtime, a.size_protocol or [])
     if "append" in only:
         bench_append(dict(CAN_CHANNELS), n_blocks=5)  # warm-up: imports, h5py's first file
         out["append"] = bench_append(dict(CAN_CHANNELS))

@@ -28,6 +28,7 @@ from tiled.structures.core import Spec
 from tiled.utils import path_from_uri
 
 from rig.catalog.meta import SPEC
+from rig.session.columns import decoded_table
 
 PARTITION_ROWS = 200_000
 
@@ -81,7 +82,10 @@ class _Group(Mapping[str, Any]):
                 if full == "/meta":
                     return MapAdapter({}, metadata={"texts": _texts(obj)})
                 return MapAdapter(_Group(self._path, full), metadata=_attrs(obj))
-            arr = obj[()]
+            if isinstance(obj, h5py.Datatype):  # /types (layout 4): a table's record type
+                return MapAdapter({}, metadata={"fields": list(obj.dtype.names or ())})
+            # a step's table as its values (counts decoded, residuals derived: layout 4)
+            arr = decoded_table(obj) if full.startswith("/steps/") else obj[()]
         if arr.dtype.names:
             df = table_frame(np.atleast_1d(arr))
             parts = max(1, -(-len(df) // PARTITION_ROWS))

@@ -145,3 +145,34 @@ def legacy_channel(
         v.astype(np.float64, copy=False),
         ok.astype(bool),
     )
+
+
+def decoded_table(ds: h5py.Dataset) -> np.ndarray:
+    """A step's table (layout 3 or 4) as its values: a counted channel's column float64 values
+    (its `:exact` column dropped), a derived residual's measured - model; every other field as
+    stored. For readers that serve the tables whole (rig.catalog)."""
+    arr = ds[()]
+    names = [n for n in arr.dtype.names or () if not n.endswith(EXACT)]
+    scope = ds.name.rsplit("/", 1)[-1].split(".", 1)
+    cols: dict[str, np.ndarray] = {}
+    quanta = quanta_of(ds.file.attrs[QUANTA_ATTR]) if QUANTA_ATTR in ds.file.attrs else {}
+    measured: Any = None  # the step's measured table of the clock, decoded (a structured array)
+    for n in names:
+        col = arr[n]
+        if col.dtype.kind == "i" and n in quanta:
+            col = values(col, arr[n + EXACT], *quanta[n])
+        elif n.startswith("residual.") and not n.endswith(":valid"):
+            ch = n.split(".", 1)[1]
+            if measured is None and len(scope) == 2:
+                sib = ds.parent.get(f"channels.{scope[1]}")
+                measured = decoded_table(sib) if isinstance(sib, h5py.Dataset) else np.zeros(0)
+            have = None
+            if measured is not None and ch in (measured.dtype.names or ()):
+                have = (measured["time"], measured[ch], measured[ch + ":valid"] == 1)
+            code = arr[n + ":valid"]
+            col, _ok = residual_values(arr["time"], col, code, arr[f"model.{ch}"], have)
+        cols[n] = col
+    out = np.empty(arr.shape, [(n, cols[n].dtype) for n in names])
+    for n in names:
+        out[n] = cols[n]
+    return out

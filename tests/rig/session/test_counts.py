@@ -98,3 +98,52 @@ def test_encode_keeps_what_does_not_fit_int32():
     c, ex = C.encode(v, 1.0, 0.0)
     assert c.tolist() == [C.MISSING, C.MISSING, 5, 2**31 - 1]
     assert C.values(c, ex, 1.0, 0.0).tolist() == v.tolist()
+
+
+def test_a_layout_3_session_reads_as_before(tmp_path):
+    """Layout 3 (every value float32, every residual stored, no /types, no quanta): the same
+    tables without the column kinds layout 4 added; made by hand in that layout."""
+    from rig.session.layout import _EVENT_DT, _STATE_DT
+
+    path = tmp_path / "v3.h5"
+    t = 1.0 + np.arange(6) * 1e-3
+    meas = np.array([1e5, 2e5, np.nan, 4e5, 5e5, 6e5], np.float32)
+    with h5py.File(path, "w") as f:
+        f.attrs.update(
+            {
+                "layout": "meha-rig session",
+                "layout_version": 3,
+                "protocol": "v3",
+                "started": "2026-12-16T00:00:00.000Z",
+                "n_steps": 1,
+                "channels": '{"channels": {"p_h": "Pa"}, "model": {"p_h": "Pa"}, '
+                '"residual": {"p_h": "Pa"}}',
+                "results": "{}",
+            }
+        )
+        st = np.zeros(1, _STATE_DT)
+        st["status"], st["steps_done"] = b"completed", 1
+        f["state"] = st
+        f["summary"] = np.zeros(0, [("index", "i4"), ("status", "S16")])
+        f["events"] = np.zeros(0, _EVENT_DT)
+        f.create_group("meta")["protocol.yaml"] = "name: v3\n"
+        g = f.create_group("steps/000")
+        c = np.zeros(6, [("time", "<f8"), ("p_h", "<f4"), ("p_h:valid", "u1")])
+        c["time"], c["p_h"], c["p_h:valid"] = t, meas, [1, 1, 0, 1, 1, 255]
+        g.create_dataset("channels.can", data=c, shuffle=True, compression="gzip")
+        tw = np.zeros(
+            6,
+            [("time", "<f8"), ("model.p_h", "<f4"), ("residual.p_h", "<f4")]
+            + [("model.p_h:valid", "u1"), ("residual.p_h:valid", "u1")],
+        )
+        tw["time"], tw["model.p_h"], tw["residual.p_h"] = t, 1.5e5, meas - 1.5e5
+        tw["model.p_h:valid"], tw["residual.p_h:valid"] = 1, [1, 1, 0, 1, 1, 1]
+        g.create_dataset("twin.can", data=tw, shuffle=True, compression="gzip")
+    with S.open(path) as s:
+        s.check()
+        assert s.layout_version == 3 and s.steps[0].n_samples == 5  # the 255 row not written
+        ch, res = s.channel(0, "p_h"), s.channel(0, "p_h", "residual")
+    np.testing.assert_array_equal(ch.value, meas[:5].astype(np.float64))
+    assert ch.valid.tolist() == [True, True, False, True, True]
+    np.testing.assert_array_equal(res.value, (meas - np.float32(1.5e5)).astype(np.float64))
+    assert res.valid.tolist() == [True, True, False, True, True, True]
