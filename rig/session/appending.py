@@ -76,7 +76,7 @@ class Appending(Flushing):
                 if kind == "residual":  # DERIVED where it is measured - model (derived.py)
                     v, ok = self._witness.split(step, channel, t, v, ok)
                 else:
-                    self._witness.keep(step, kind, channel, t.copy(), v.copy(), ok.copy())
+                    self._witness.keep(step, kind, channel, t, v, ok)
                 self._append(ch, t, v, ok)
                 self._written.add(step)
                 self._samples += m

@@ -72,9 +72,12 @@ class Witness:
     def keep(
         self, step: int, kind: str, channel: str, t: np.ndarray, v: np.ndarray, ok: np.ndarray
     ) -> None:
-        """A measured or model block of a channel with a residual: remembered for the step."""
+        """A measured or model block of a channel with a residual: remembered for the step (a
+        copy: the caller may reuse its arrays)."""
         if channel in self.channels and kind in ("channels", "model"):
-            self._seen.setdefault((step, kind, channel), _Series()).add(t, v, ok)
+            self._seen.setdefault((step, kind, channel), _Series()).add(
+                t.copy(), v.copy(), ok.copy()
+            )
 
     def split(
         self, step: int, channel: str, t: np.ndarray, r: np.ndarray, ok: np.ndarray
