@@ -12,6 +12,7 @@ import time
 from collections.abc import Iterator
 
 import canopen
+import numpy as np
 import pytest
 
 from drivers.canopen.sim import scripted as M
@@ -634,3 +635,58 @@ def test_dictionary_from_eds_file(bus, tmp_path):
     p = up(PressureTransducer(net, 0x11, "p_ch", od=str(path), sdo_timeout_s=SDO_S))
     assert 0x6150 in p.node.object_dictionary
     assert p.decode(node.tpdo_payload(1)) == pytest.approx((1e7,))
+
+
+# ============================================================================ counts (sessions)
+def _decodes_as_counts(sensor, frames_counts):
+    """Each frame's decoded values are count x scale + offset of its counts, bit for bit, with
+    the sensor's quanta() (what the session stores: rig/session/counts.py)."""
+    q = sensor.quanta()
+    names = [c for c, _u in sensor.channels]
+    for frame, counts in frames_counts:
+        got = sensor.decode(frame)
+        for name, value, count in zip(names, got, counts):
+            scale, offset = q[name]
+            want = float(np.float64(count) * scale + offset)  # the session reader's formula
+            assert struct.pack("<d", value) == struct.pack("<d", want), (name, count)
+
+
+def test_quanta_give_the_decoded_values_back_bit_for_bit(bus):
+    net, mock = bus
+    mock.add(M.danfoss_dst_p92c(0x11, pressure=1000, digits=3, unit=M.MBAR))
+    p = up(
+        PressureTransducer(
+            net, 0x11, "p_ch", calibration={"p_ch": Calibration(1.0013, -12.5)}, sdo_timeout_s=SDO_S
+        )
+    )
+    pv = [(struct.pack("<iB", n, 0), (n,)) for n in (0, 1, -1, 1000, 123457, -98765, 2**31 - 1)]
+    _decodes_as_counts(p, pv)
+    mock.add(M.temposonics_e(0x20, position=123456, velocity=-250))
+    x = up(PositionSensor(net, 0x20, sdo_timeout_s=SDO_S))
+    fr = [
+        (struct.pack("<ihB", a, b, 0), (a, b)) for a, b in ((123456, -250), (-2000, 32767), (7, -7))
+    ]
+    _decodes_as_counts(x, fr)
+    mock.add(M.esd_cbx_ai420(0x30, counts=(262144, -131072, 7, 8)))
+    c = up(
+        CurrentMonitor(
+            net,
+            0x30,
+            volts_per_count=10 / 2**19,
+            amps_per_volt=2.0,
+            volts_per_volt=10.0,
+            calibration={"u_coil": Calibration(1.0, 0.5)},
+            sdo_timeout_s=SDO_S,
+        )
+    )
+    _decodes_as_counts(
+        c, [(struct.pack("<ii", a, b), (a, b)) for a, b in ((262144, -131072), (1, -1))]
+    )
+    assert set(p.quanta()) == {"p_ch"} and set(x.quanta()) == {"x_L", "v_L"}
+
+
+def test_a_real32_pressure_has_no_quantum(bus):
+    net, mock = bus
+    mock.add(M.wika_d20_9(0x12))
+    p = up(PressureTransducer(net, 0x12, "p_h", remap="real32", sdo_timeout_s=SDO_S))
+    assert p.quanta() == {}  # a REAL32 is no count: the session stores it as float32
