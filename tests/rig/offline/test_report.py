@@ -128,16 +128,20 @@ def test_summary_holds_the_session(sessions, single):
             )
             # residuals: the same definitions and the same samples as the twin's own statistics
             # (the whole pump cycles of the measure window the runner recorded, the last step's
-            # too), so they agree where the twin gave them: to 2^-24 + 1e-9 (the session stores
-            # the residuals as float32, each rounded by at most 2^-24 of itself, so their RMS
-            # by at most 2^-24 of it; then float64 rounding; when the last step's window was
-            # estimated from the twin's series, 2 ms past its end, they differed by up to 12 %)
+            # too), so they agree where the twin gave them: to 2^-24 of the model's peak + 1e-9
+            # (layout 4: a residual that is measured - model is read back as the exact measured
+            # value minus the model stored as float32, so each sample is off by at most 2^-24 of
+            # the model's value, and the RMS by at most that (|RMS(a) - RMS(b)| <= max|a - b|);
+            # a residual stored as float32 is off by 2^-24 of itself, less; the peaks bounded by
+            # smoke's limits, 4 MPa and 5 A, twice for margin; then float64 rounding; when the
+            # last step's window was estimated from the twin's series, 2 ms past its end, they
+            # differed by up to 12 %)
             if row.get("model_complete") == 1.0:
-                rel = 2.0**-24 + 1e-9
                 for ch in ("p_ch", "p_h", "i_coil"):
                     unit = "Pa" if ch.startswith("p_") else "A"
+                    peak = 8e6 if ch.startswith("p_") else 10.0
                     assert st["residuals"][ch][f"rmse_{unit}"] == pytest.approx(
-                        row[f"res_{ch}_rmse"], rel=rel
+                        row[f"res_{ch}_rmse"], rel=1e-9, abs=2.0**-24 * peak
                     ), (i, ch)
         # ablations are real re-simulations: every one changes the flow of some step by > 0.5 %
         for a in ("eddy", "inertance", "bulk", "prestress"):
