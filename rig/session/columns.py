@@ -12,7 +12,9 @@ from typing import Any, Callable, Mapping
 import h5py
 import numpy as np
 
-from rig.session.layout import NOT_WRITTEN, _text
+from rig.session.counts import EXACT, QUANTA_ATTR, quanta_of, values
+from rig.session.derived import DERIVED, residual_values
+from rig.session.layout import NOT_WRITTEN, SessionFileError, _text
 from rig.session.series import Channel
 
 
@@ -46,7 +48,7 @@ def step_tables(
             ds.refresh()
         cols = []
         for fname in ds.dtype.names:
-            if fname == "time" or fname.endswith(":valid"):
+            if fname == "time" or fname.endswith((":valid", EXACT)):
                 continue
             kind, ch = ("channels", fname) if scope == "channels" else fname.split(".", 1)
             cols.append(Column(kind, ch, fname, fname + ":valid", units.get(kind, {}).get(ch, "")))
@@ -71,6 +73,45 @@ def rows_written(
             return 0
         k = min(rows, 64 * k)
     return 0
+
+
+def table_channel(
+    ds: h5py.Dataset,
+    c: Column,
+    n: int,
+    read: Callable[[Any, Any, str], np.ndarray],
+    measured: Callable[[], Channel],
+) -> Channel:
+    """Channel c of a step's table (its first n rows): time, value as float64 (values are stored
+    in their source's width: float32 for the rig's sensors), valid. A residual's DERIVED samples
+    (layout 4) are the measured value (measured(): the step's channel) minus the stored model."""
+    fields = ["time", c.value, c.valid]
+    model = f"model.{c.channel}"
+    derive = c.kind == "residual" and model in (ds.dtype.names or ())
+    counted = ds.dtype[c.value].kind == "i"  # the sensor's counts (layout 4)
+    more = [model] if derive else [c.value + EXACT] if counted else []
+    rows = read(ds.fields(fields + more), np.s_[:n], ds.name)
+    t = rows["time"].astype(np.float64)
+    code = rows[c.valid]
+    if counted:
+        try:
+            scale, offset = quanta_of(ds.file.attrs[QUANTA_ATTR])[c.channel]
+        except (KeyError, ValueError, TypeError, AttributeError, OSError):
+            raise SessionFileError(
+                f"{ds.file.filename}: {ds.name}: {c.value} holds counts but the root "
+                f"attribute {QUANTA_ATTR!r} gives no scale and offset for them"
+            ) from None
+        v = values(rows[c.value], rows[c.value + EXACT], scale, offset)
+        return Channel(c.channel, c.units, t, v, code == 1)
+    if derive and (code == DERIVED).any():
+        try:
+            m = measured()
+            have: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (m.time, m.value, m.valid)
+        except KeyError:
+            have = None
+        value, valid = residual_values(t, rows[c.value], code, rows[model], have)
+        return Channel(c.channel, c.units, t, value, valid)
+    return Channel(c.channel, c.units, t, rows[c.value].astype(np.float64), code == 1)
 
 
 def legacy_samples(g: h5py.Group, kind: str, swmr: bool) -> int:
@@ -104,3 +145,34 @@ def legacy_channel(
         v.astype(np.float64, copy=False),
         ok.astype(bool),
     )
+
+
+def decoded_table(ds: h5py.Dataset) -> np.ndarray:
+    """A step's table (layout 3 or 4) as its values: a counted channel's column float64 values
+    (its `:exact` column dropped), a derived residual's measured - model; every other field as
+    stored. For readers that serve the tables whole (rig.catalog)."""
+    arr = ds[()]
+    names = [n for n in arr.dtype.names or () if not n.endswith(EXACT)]
+    scope = ds.name.rsplit("/", 1)[-1].split(".", 1)
+    cols: dict[str, np.ndarray] = {}
+    quanta = quanta_of(ds.file.attrs[QUANTA_ATTR]) if QUANTA_ATTR in ds.file.attrs else {}
+    measured: Any = None  # the step's measured table of the clock, decoded (a structured array)
+    for n in names:
+        col = arr[n]
+        if col.dtype.kind == "i" and n in quanta:
+            col = values(col, arr[n + EXACT], *quanta[n])
+        elif n.startswith("residual.") and not n.endswith(":valid"):
+            ch = n.split(".", 1)[1]
+            if measured is None and len(scope) == 2:
+                sib = ds.parent.get(f"channels.{scope[1]}")
+                measured = decoded_table(sib) if isinstance(sib, h5py.Dataset) else np.zeros(0)
+            have = None
+            if measured is not None and ch in (measured.dtype.names or ()):
+                have = (measured["time"], measured[ch], measured[ch + ":valid"] == 1)
+            code = arr[n + ":valid"]
+            col, _ok = residual_values(arr["time"], col, code, arr[f"model.{ch}"], have)
+        cols[n] = col
+    out = np.empty(arr.shape, [(n, cols[n].dtype) for n in names])
+    for n in names:
+        out[n] = cols[n]
+    return out

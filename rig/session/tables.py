@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 from h5py import h5d, h5g, h5p, h5s, h5t
 
+from rig.session.counts import EXACT, encode
 from rig.session.layout import TABLE_CHUNK_CACHE
 
 
@@ -84,7 +85,10 @@ class _Table:
                 f"same instants"
             )
         rows["time"][have:] = t[have:]
-        rows[ch.vfield] = v
+        if ch.quantum is None:
+            rows[ch.vfield] = v
+        else:  # the sensor's counts (rig.session.counts)
+            rows[ch.vfield], rows[ch.vfield + EXACT] = encode(v, *ch.quantum)
         rows[ch.okfield] = ok
         ch.n = end
         self.rows = max(self.rows, end)
@@ -129,6 +133,7 @@ class _Chan:
     vfield: str
     okfield: str
     dtype: np.dtype
+    quantum: tuple[float, float] | None = None  # (scale, offset): stored as counts
     n: int = 0
 
 
@@ -144,6 +149,9 @@ class _Maker:
         self.level = int(level)
         self.gcpl = h5p.create(h5p.GROUP_CREATE)
         self.gcpl.set_obj_track_times(False)
+        # a step's attributes (its ~13 setpoints) in its object header: past HDF5's default of 8
+        # they went to a fractal heap and a B-tree of their own, ~1.9 kB a step (h5stat)
+        self.gcpl.set_attr_phase_change(64, 48)
         self.space = h5s.create_simple((0,), (h5s.UNLIMITED,))
         self._types: dict[str, Any] = {}
         self._dcpl: dict[tuple[str, int], Any] = {}
@@ -153,8 +161,10 @@ class _Maker:
 
     def table(self, parent: Any, name: str, dt: np.dtype, fill: np.ndarray, chunk: int) -> None:
         tid = self._types.get(name)
-        if tid is None:
+        if tid is None:  # one committed (named) type a table, /types/<table>: each step's
+            # table refers to it instead of holding its ~1 kB description of 25-31 fields
             tid = self._types[name] = h5t.py_create(dt, logical=True)
+            tid.commit(parent, f"/types/{name}".encode("ascii"))
         pl = self._dcpl.get((name, chunk))
         if pl is None:
             pl = self._dcpl[(name, chunk)] = h5p.create(h5p.DATASET_CREATE)

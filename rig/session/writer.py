@@ -64,6 +64,8 @@ from rig.session.layout import (
     storage_dtype,
 )
 from rig.session.commissioning import create_commissioning
+from rig.session.counts import QUANTA_ATTR, check_quanta, quanta_text
+from rig.session.derived import Witness
 from rig.session.freelists import release_free_lists
 from rig.session.naming import create_part_file, publish
 from rig.session.records import (
@@ -102,6 +104,9 @@ class SessionWriter(Appending):
         dataset per step (model and residual series share theirs); default `default_clocks`
         (the CAN SYNC at 1 kHz, the flow meter at 15 Hz). A channel in no clock has its own.
     dtypes : channel -> "f4" | "f8", the stored width of its values (default `storage_dtype`).
+    quanta : measured channel -> (scale, offset) where its values are integer counts x scale +
+        offset (`RigLike.quanta()`): stored as int32 counts, each checked to give the value back
+        bit for bit (one that does not is stored in full: rig.session.counts).
     chunk_samples : the longest chunk; each series' chunk is its step's expected samples.
     reserve_bytes : kept free in a reserve file beside the session, given back to close the file
         when the disk fills (0: none; the free-space check at every flush remains).
@@ -132,6 +137,7 @@ class SessionWriter(Appending):
         autoflush: bool = True,
         clocks: Mapping[str, Clock] | None = None,
         dtypes: Mapping[str, str] | None = None,
+        quanta: Mapping[str, tuple[float, float]] | None = None,
         deflate_level: int = DEFLATE_LEVEL,
         reserve_bytes: int = RESERVE_BYTES,
         compact: bool = True,
@@ -149,6 +155,8 @@ class SessionWriter(Appending):
         self.started = started or _now()
         self.flush_interval_s = float(flush_interval_s)
         self._declare(channels, model, residual, results, steps, clocks, dtypes)
+        #: measured channel -> (scale, offset): its values are counts (rig.session.counts)
+        self.quanta = {c: q for c, q in check_quanta(quanta).items() if c in self.kinds["channels"]}
         files = meta_files(protocol_text, rig_text, params_text, meta)
         self._summary_dt, units = summary_layout(self.kinds["channels"], self.results)
         d = Path(directory)
@@ -182,6 +190,7 @@ class SessionWriter(Appending):
         self._clock_of = clock_of_channels(self.clocks, all_names)
         self.dtypes = {c: storage_dtype(c, dtypes) for c in all_names}
         self.results = dict(results or {})
+        self._witness = Witness(set(kinds.get("residual", {})))
         self.steps = [_step_dict(s) for s in steps]
         self.n_steps = len(self.steps)
         self._width = max(3, len(str(max(self.n_steps - 1, 0))))
@@ -207,7 +216,11 @@ class SessionWriter(Appending):
             self.n_steps,
             self.kinds,
             self.results,
-            dict(attrs or {}),
+            # the counted channels' scales, once (rig.session.counts)
+            {
+                **dict(attrs or {}),
+                **({QUANTA_ATTR: quanta_text(self.quanta)} if self.quanta else {}),
+            },
         )
         write_root_attrs(self._f, prov)
         write_meta(self._f, files)
@@ -222,6 +235,7 @@ class SessionWriter(Appending):
                 self.dtypes,
                 chunk_samples,
                 deflate_level,
+                self.quanta,
             ),
             self._sname,
         )
@@ -372,6 +386,7 @@ class SessionWriter(Appending):
         self._chans_of.pop(i, None)
         release_free_lists()  # what HDF5 freed of them, back to the heap (rig.session.freelists)
         self._written.discard(i)
+        self._witness.drop(i)
         for kept in (self._stats, self._step_started, self._measure_from):  # in /summary now
             kept.pop(i, None)
         if status in ("completed", "invalid_data"):  # run through, its data on record
