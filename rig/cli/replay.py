@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import click
 
 from rig.cli.errors import RigUsageError
+from rig.cli.rerun_rate import DEFAULT_HZ, rerun_rate_hz, rerun_rate_option
 
 if TYPE_CHECKING:
     from rig.live.stream import Stream, StreamStats
@@ -179,6 +180,7 @@ def _log_sweep_curve(stream: Any, steps: Any, summary: Any, axis: str | None) ->
     default=None,
     help="for --rerun serve: stop serving after this long (default: until Ctrl-C)",
 )
+@rerun_rate_option  # (the same default as rig run's: a replay's .rrd is the run's size)
 def replay(
     session_file: str,
     sink: str | None,
@@ -191,13 +193,21 @@ def replay(
 ) -> None:
     """Stream a recorded session to rerun, the way `rig run` streams it live: measured channels,
     model and residual series where the session has them, step boundaries and setpoints, and
-    the sweep curve from the summary."""
+    the sweep curve from the summary. At `rig run`'s rate by default (the series' min/max
+    envelope); --rerun-rate full sends every sample the session has."""
     from rig.live import stream as R
 
     p = Path(session_file)
     channels = _session_channels(p)
     stream = _open_stream(
-        p, sink or R.default_sink(), url=url, out=out, bind=bind, port=port, channels=channels
+        p,
+        sink or R.default_sink(),
+        url=url,
+        out=out,
+        bind=bind,
+        port=port,
+        channels=channels,
+        rate_hz=rerun_rate_hz(),
     )
     t0 = time.perf_counter()
     try:
@@ -250,6 +260,7 @@ def _open_stream(
     bind: str,
     port: int | None,
     channels: dict[str, Any],
+    rate_hz: float | None = DEFAULT_HZ,
 ) -> Stream:
     """The rerun stream for the replay of `p`, its notes printed as warnings, and, when serving,
     the address once it listens."""
@@ -279,6 +290,7 @@ def _open_stream(
                 channels=channels,
                 on_full="wait",
                 recording_name=f"replay {p.name}",
+                rate_hz=rate_hz,
             )
     except ValueError as e:
         raise RigUsageError(str(e)) from None
@@ -328,8 +340,13 @@ def _report_stream(st: StreamStats) -> None:
         "spawn": "sent to the viewer",
         "off": "rerun off",
     }[st.sink]
+    env = (
+        ""
+        if st.rate_hz is None
+        else f" (the {st.rate_hz:g} Hz min/max envelope of {st.sent_samples + st.reduced_samples})"
+    )
     click.echo(
-        f"rerun: {where}; {st.sent_samples} samples sent, {st.invalid_samples} invalid "
+        f"rerun: {where}; {st.sent_samples} samples sent{env}, {st.invalid_samples} invalid "
         f"not sent, {st.dropped_samples} dropped, {st.errors} errors"
         + (f" (first: {st.first_error})" if st.first_error else "")
     )

@@ -30,6 +30,7 @@ import click
 
 from rig.cli.calibration import allow_expired_option, allowed, refuse_expired
 from rig.cli.calibration import session_attrs as calibration_attrs
+from rig.cli.rerun_rate import rerun_rate_hz, rerun_rate_option
 from rig.cli.run_setup import (
     check_out_dir,
     check_free_space,
@@ -130,6 +131,7 @@ if TYPE_CHECKING:
     "down leaves it pending, registered later). [env: RIG_CATALOG; key: TILED_API_KEY]",
 )
 @allow_expired_option  # read where it applies (rig.cli.calibration.allowed)
+@rerun_rate_option  # read where the stream is made (rerun_rate_hz(), in _run_inner)
 def run(
     protocol_file: str,
     rig_file: str | None,
@@ -306,7 +308,7 @@ def _run_inner(
     check_out_dir(out_dir)
     check_free_space(checked, out_dir, twin)
     print_plan(checked, mode)
-    live = start_live(checked, twin, rerun, rerun_url)
+    live = start_live(checked, twin, rerun, rerun_url, rerun_rate_hz=rerun_rate_hz())
     hold.append(live)
 
     # 4. connect

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 import click
 
+from rig.cli.rerun_rate import DEFAULT_HZ
 from rig.cli.protocols import _dur as _fmt_s  # one duration format for check and run
 from rig.cli.stopping import usage
 
@@ -117,9 +118,15 @@ def print_plan(checked: RigPlan, clock_mode: str) -> None:
         click.echo(line)
 
 
-def start_live(checked: RigPlan, twin: bool, rerun: str, rerun_url: str | None) -> Live | None:
-    """The twin's process and the rerun stream (None with neither), started now: the twin loads
-    the model while the rig connects."""
+def start_live(
+    checked: RigPlan,
+    twin: bool,
+    rerun: str,
+    rerun_url: str | None,
+    rerun_rate_hz: float | None = DEFAULT_HZ,
+) -> Live | None:
+    """The twin's process and the rerun stream (None with neither) at `rerun_rate_hz` (None:
+    every sample), started now: the twin loads the model while the rig connects."""
     if rerun == "connect" and not rerun_url:
         usage("--rerun connect needs --rerun-url URL (the viewer's address)")
     # the model's first compile on this machine, announced, before anything waits on it (the
@@ -140,7 +147,9 @@ def start_live(checked: RigPlan, twin: bool, rerun: str, rerun_url: str | None) 
     if twin or rerun != "off":
         from rig.live.residuals import make_live
 
-        return make_live(checked.plan, twin=twin, rerun=rerun, url=rerun_url)
+        return make_live(
+            checked.plan, twin=twin, rerun=rerun, url=rerun_url, rerun_rate_hz=rerun_rate_hz
+        )
     return None
 
 

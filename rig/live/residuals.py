@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from rig.live.stream_envelope import DEFAULT_RATE_HZ
 from rig.live.twin import CHANNEL_MAP, StepInput, TwinProcess
 from rig.run.results import RESULT_UNITS  # the per-step results the twin adds (name -> units)
 
@@ -79,6 +80,8 @@ class Live:
         self._pending_out: list[tuple[str, int, Block]] = []  # collected by result_ready()
         #: (sink, url, bind) of the rerun stream on_session opens; None: no stream (make_live sets it)
         self.stream_args: tuple[str, str | None, str] | None = None
+        #: its rate (rig.live.stream_envelope: bins a second, None: every sample; make_live sets it)
+        self.stream_rate_hz: float | None = None
         self._win: _Window | None = None
         self._measure: tuple[float, float] | None = None
         self.lag_at_step_end: dict[int, float] = {}
@@ -143,6 +146,7 @@ class Live:
             bind=bind,
             channels=dict(self.all_channels),
             recording_name=self.plan.name,
+            rate_hz=self.stream_rate_hz,
         )
 
     # ------------------------------------------------------------------ hooks
@@ -410,12 +414,15 @@ def make_live(
     url: str | None = None,
     bind: str = "127.0.0.1",
     params=None,
+    rerun_rate_hz: float | None = DEFAULT_RATE_HZ,
 ) -> Live:
     """The Live of a `rig run`: the twin (unless twin=False) and a rerun stream whose sink is
-    `rerun` (auto: spawn with a display, else save an .rrd beside the session). Make it before
+    `rerun` (auto: spawn with a display, else save an .rrd beside the session), at
+    `rerun_rate_hz` (min/max envelope bins a second; None: every sample). Make it before
     connecting the rig, then `attach(rig.channels)`."""
     from model import load_params
 
     live = Live(plan, params=params or load_params(), twin=twin)
     live.stream_args = (rerun, url, bind)
+    live.stream_rate_hz = rerun_rate_hz
     return live

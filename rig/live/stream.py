@@ -34,7 +34,6 @@ import threading
 import time
 import weakref
 from datetime import timedelta
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -48,6 +47,7 @@ from rig.live.stream_layout import (
     group_of,
     to_display,
 )
+from rig.live.stream_envelope import DEFAULT_RATE_HZ, check_rate, parse_rate
 from rig.live.stream_process import CLOSE_TIMEOUT_S, ORPHAN_CLOSE_S, StreamProcess
 from rig.live.stream_queue import StreamQueue
 from rig.live.stream_render import Renderer
@@ -90,6 +90,8 @@ __all__ = [
     "RIG_CHANNELS",
     "CLOSE_TIMEOUT_S",
     "ORPHAN_CLOSE_S",
+    "DEFAULT_RATE_HZ",
+    "parse_rate",
 ]
 
 log = logging.getLogger("rig.live.stream")
@@ -146,6 +148,10 @@ class Stream(StreamQueue):
         the layout is in the first); default SAVE_PART_S. None: one file however long the run.
     max_call_samples : a batch larger than this is sent in several send_columns calls (each
         call holds the GIL for about its length: ~2 ms per 10k samples).
+    rate_hz : None (the default): every valid sample is sent; a rate (Hz): each series is sent
+        as its min/max envelope in bins of 1/rate_hz s of rig time (rig.live.stream_envelope:
+        at most 2 x rate_hz points a second per series, every spike kept; the rig's CLI uses
+        DEFAULT_RATE_HZ). Steps, events and the sweep curve are sent as they are.
     close_timeout_s : close() waits at most this long for the worker (a hung viewer cannot hold
         the caller; the worker is a daemon thread).
     """
@@ -172,8 +178,10 @@ class Stream(StreamQueue):
         max_call_samples: int = 10_000,
         max_queue_events: int = 10_000,
         env: Mapping[str, str] | None = None,
+        rate_hz: float | None = None,
     ) -> None:
         check_sink(sink, {"path": path, "url": url})
+        self.rate_hz = check_rate(rate_hz)
         if on_full not in ("drop_oldest", "wait"):
             raise ValueError("on_full must be 'drop_oldest' or 'wait'")
         self.requested_sink = sink
@@ -182,8 +190,7 @@ class Stream(StreamQueue):
         self.sink, self.path, self.url = choice.sink, choice.path, choice.url
         self.bind, self.port, self.target = choice.bind, choice.port, choice.target
         self.channels = dict(channels) if channels is not None else None
-        self.recording_name = recording_name
-        self.application_id = application_id
+        self.recording_name, self.application_id = recording_name, application_id
         self.sweep = sweep
         save = self.sink == "save"
         if batch_interval_s is None:
@@ -306,6 +313,7 @@ class Stream(StreamQueue):
             failed=self._failed,
             notes=tuple(self.notes),
             parts=self._part,
+            rate_hz=self.rate_hz,
             **n,
         )
 
@@ -395,7 +403,9 @@ class Stream(StreamQueue):
                 self._failed = True
                 self._clear_locked()
             return False
-        self._render = Renderer(rr, rec, self._call, self._count, self.max_call_samples)
+        self._render = Renderer(
+            rr, rec, self._call, self._count, self.max_call_samples, self.rate_hz
+        )
         self._announce()
         return True
 
@@ -464,6 +474,8 @@ class Stream(StreamQueue):
         except Exception as e:  # noqa: BLE001
             self._error("stream worker", e)
         finally:
+            if self._render is not None:  # (the envelope's last bins)
+                self._call("the envelope's last bins", self._render.flush_held)
             if self.rec is not None:
                 self._call("flush", self.rec.flush, timeout_sec=max(1.0, self.close_timeout_s / 2))
                 self._call("disconnect", self.rec.disconnect)
@@ -472,29 +484,5 @@ class Stream(StreamQueue):
                 self._cv.notify_all()
 
     def _process(self, items: list[tuple[str, Any]]) -> None:
-        render = self._render
-        assert render is not None  # (set up before any item is processed)
-        data: dict[str, list[Any]] = {}
-        units: dict[str, tuple[str, str, str]] = {}
-        ctl = []
-        for what, payload in items:
-            if what == "data":
-                k, b = payload
-                p = entity_path(k, b.channel, b.units)
-                data.setdefault(p, []).append(b)
-                units[p] = (k, b.channel, b.units)
-            else:
-                ctl.append((what, payload))
-        for p, blocks in data.items():
-            render.series(p, *units[p], blocks)
-        for what, payload in ctl:
-            handlers: dict[str, Callable[..., None]] = {
-                "step": render.step,
-                "step_end": render.step_end,
-                "event": render.event,
-                "sweep": render.sweep,
-            }
-            try:
-                handlers[what](*payload)
-            except Exception as e:  # noqa: BLE001
-                self._error(what, e)
+        assert self._render is not None  # (set up before any item is processed)
+        self._render.items(items, self._error)

@@ -50,6 +50,7 @@ class StreamQueue:
             dropped_events=0,
             send_calls=0,
             errors=0,
+            reduced_samples=0,
         )
         self._first_error = ""
         self._failed = False

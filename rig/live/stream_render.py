@@ -10,6 +10,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from rig.live.stream_envelope import Envelope
 from rig.live.stream_layout import (
     KIND_COLOR,
     NOT_SETPOINTS,
@@ -17,6 +18,7 @@ from rig.live.stream_layout import (
     SETPOINT_DISPLAY,
     STEP_TIMELINE,
     display_units,
+    entity_path,
     to_display,
 )
 
@@ -28,7 +30,9 @@ def _g(x: float) -> str:
 class Renderer:
     """Items in, rerun calls out, on `rec` (a rerun.RecordingStream; `rr` is the rerun module).
     `call(what, fn, *a, **kw)` makes a rerun call that must not raise (False if it failed);
-    `count(**n)` adds to the stream's counters."""
+    `count(**n)` adds to the stream's counters. `rate_hz`: None sends every valid sample; a
+    rate sends each series' min/max envelope in bins of 1/rate_hz s (rig.live.stream_envelope),
+    the newest bin held back until the next batch or `flush_held`."""
 
     def __init__(
         self,
@@ -37,11 +41,14 @@ class Renderer:
         call: Callable[..., bool],
         count: Callable[..., None],
         max_call_samples: int,
+        rate_hz: float | None = None,
     ) -> None:
         self.rr, self.rec = rr, rec
         self.call, self.count = call, count
         self.max_call_samples = max_call_samples
+        self.rate_hz = rate_hz
         self._static_sent: set[str] = set()
+        self._env: dict[str, tuple[Envelope, tuple[str, str, str]]] = {}
 
     def forget_static(self) -> None:
         """A new .rrd part: its static rows (the series' styles) are sent again, as first."""
@@ -62,10 +69,39 @@ class Renderer:
             static=True,
         )
 
+    def items(
+        self, items: list[tuple[str, Any]], error: Callable[[str, BaseException], None]
+    ) -> None:
+        """A batch of queued items: the data blocks joined per entity (one `series` each),
+        then the step, event and sweep items in order; an item's error goes to `error`."""
+        data: dict[str, list[Any]] = {}
+        units: dict[str, tuple[str, str, str]] = {}
+        ctl = []
+        for what, payload in items:
+            if what == "data":
+                k, b = payload
+                p = entity_path(k, b.channel, b.units)
+                data.setdefault(p, []).append(b)
+                units[p] = (k, b.channel, b.units)
+            else:
+                ctl.append((what, payload))
+        for p, blocks in data.items():
+            self.series(p, *units[p], blocks)
+        handlers: dict[str, Callable[..., None]] = {
+            "step": self.step,
+            "step_end": self.step_end,
+            "event": self.event,
+            "sweep": self.sweep,
+        }
+        for what, payload in ctl:
+            try:
+                handlers[what](*payload)
+            except Exception as e:  # noqa: BLE001
+                error(what, e)
+
     def series(self, p: str, kind: str, channel: str, units: str, blocks: list[Any]) -> None:
-        """One entity's queued blocks in send_columns calls (invalid samples left out)."""
-        rr = self.rr
-        du, _ = display_units(units)
+        """One entity's queued blocks in send_columns calls (invalid samples left out; with a
+        rate, the envelope of the bins closed so far)."""
         t = np.concatenate([np.asarray(b.t_s, dtype=np.float64) for b in blocks])
         v = np.concatenate([np.asarray(b.value, dtype=np.float64) for b in blocks])
         ok = np.concatenate([np.asarray(b.valid, dtype=bool) for b in blocks])
@@ -75,6 +111,28 @@ class Renderer:
         if not ok.any():
             return
         t, v = t[ok], v[ok]
+        if self.rate_hz is not None:
+            if p not in self._env:
+                self._env[p] = (Envelope(1.0 / self.rate_hz), (kind, channel, units))
+            n_in = t.size
+            t, v = self._env[p][0].push(t, v)
+            self.count(reduced_samples=n_in - t.size)  # (the held back: taken back at send)
+        self._send(p, kind, channel, units, t, v)
+
+    def flush_held(self) -> None:
+        """The held back bins' points of every series (the stream's end)."""
+        for p, (env, (kind, channel, units)) in self._env.items():
+            t, v = env.flush()
+            self.count(reduced_samples=-t.size)
+            self._send(p, kind, channel, units, t, v)
+
+    def _send(
+        self, p: str, kind: str, channel: str, units: str, t: np.ndarray, v: np.ndarray
+    ) -> None:
+        if not t.size:
+            return
+        rr = self.rr
+        du, _ = display_units(units)
         self._static_series(p, kind, f"{channel} {kind} [{du}]")
         ns = np.rint(t * 1e9).astype(np.int64).view("timedelta64[ns]")
         v = to_display(units, v)

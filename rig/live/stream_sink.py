@@ -69,6 +69,8 @@ class StreamStats:
     failed: bool  # the sink could not be set up: nothing more is sent
     notes: tuple[str, ...]  # e.g. "no display: spawn fell back to save"
     parts: int = 1  # .rrd files written (save: a new part every part_s; rrd_part_path)
+    rate_hz: float | None = None  # the envelope's bins a second; None: every sample sent
+    reduced_samples: int = 0  # valid samples the envelope stood for, not sent themselves
 
 
 def has_display(env: Mapping[str, str] | None = None) -> bool:

@@ -237,13 +237,14 @@ def test_replay_matches_session(tmp_path, monkeypatch):
     h5 = write_session(tmp_path)
     run_rrd = h5.with_suffix(".rrd")
     run_rrd.write_bytes(b"the run's own stream")  # what `rig run` leaves beside its session
-    res = CliRunner().invoke(replay, [str(h5)])  # no display: save beside the .h5
+    # no display: save beside the .h5; every sample (the default rate: below)
+    res = CliRunner().invoke(replay, [str(h5), "--rerun-rate", "full"])
     assert res.exit_code == 0, res.output
     rrd = h5.with_suffix(".replay.rrd")
     assert rrd.is_file() and "0 dropped" in res.output and "0 errors" in res.output
     assert run_rrd.read_bytes() == b"the run's own stream"  # left as it is
     # a second replay: one line before anything is streamed, naming --out (was exit 1, 3 times)
-    again = CliRunner().invoke(replay, [str(h5)])
+    again = CliRunner().invoke(replay, [str(h5), "--rerun-rate", "full"])
     assert again.exit_code == 2 and "--out" in again.output and "exists already" in again.output
     assert again.output.count("exists already") == 1 and "Traceback" not in again.output
     got = read_rrd(rrd)
@@ -284,12 +285,32 @@ def test_replay_matches_session(tmp_path, monkeypatch):
         got["/sweep/flow/measured"]["sweep_load_kg_x1000"], [0, 4000, 8000]
     )
 
-    # --out and --rerun off
+    # --out, at the default rate (rig run's): each series' min/max envelope, every marker
+    from rig.live.stream_envelope import envelope
+
     out = tmp_path / "other.rrd"
-    assert (
-        CliRunner().invoke(replay, [str(h5), "--rerun", "save", "--out", str(out)]).exit_code == 0
-    )
-    assert read_rrd(out).keys() == got.keys()
+    res = CliRunner().invoke(replay, [str(h5), "--rerun", "save", "--out", str(out)])
+    assert res.exit_code == 0 and f"{R.DEFAULT_RATE_HZ:g} Hz min/max envelope" in res.output
+    env = read_rrd(out)
+    assert env.keys() == got.keys()
+    with S.open(h5) as s:
+        for kind, chans in s.channels.items():
+            for c, units in chans.items():
+                p = R.entity_path(kind, c, units)
+                parts = [s.channel(st.index, c, kind=kind) for st in s.steps]
+                ok = np.concatenate([x.valid for x in parts])
+                te, ve = envelope(
+                    np.concatenate([x.time for x in parts])[ok],
+                    np.concatenate([x.value for x in parts])[ok],
+                    1 / R.DEFAULT_RATE_HZ,
+                )
+                np.testing.assert_array_equal(env[p]["t_ns"], ns(te), err_msg=p)
+                np.testing.assert_array_equal(env[p]["v"], R.to_display(units, ve), err_msg=p)
+                assert env[p]["v"].size < got[p]["v"].size / 5
+    np.testing.assert_array_equal(env["/steps/log"]["text"], got["/steps/log"]["text"])
+    bad = CliRunner().invoke(replay, [str(h5), "--rerun", "off", "--rerun-rate", "0"])
+    assert bad.exit_code == 2 and "--rerun-rate" in bad.output and "from 1 to 1000" in bad.output
+    assert "Traceback" not in bad.output
     res = CliRunner().invoke(replay, [str(h5), "--rerun", "off"])
     assert res.exit_code == 0 and "rerun off" in res.output
 
@@ -463,7 +484,7 @@ def test_replay_serve_and_aborted_session(tmp_path):
     w.write(0, blk)
     w.end_step(0, "aborted", t_s=0.5)
     h5 = w.close("aborted", "trip: p_h")
-    res = CliRunner().invoke(replay, [str(h5), "--rerun", "save"])
+    res = CliRunner().invoke(replay, [str(h5), "--rerun", "save", "--rerun-rate", "full"])
     assert res.exit_code == 0, res.output
     got = read_rrd(h5.with_suffix(".replay.rrd"))
     assert got["/steps/setpoints/frequency_hz"]["v"].tolist() == [100.0]  # steps not run: skipped
@@ -616,3 +637,62 @@ def test_parts_are_for_files_only(tmp_path):
         assert one.part_s is None  # one file however long the run
     finally:
         assert one.close().parts == 1
+
+
+@pytest.mark.parametrize("cls", [R.Stream, R.StreamProcess], ids=["thread", "process"])
+def test_a_stream_at_a_rate_sends_the_envelope_and_every_marker(tmp_path, cls):
+    """rate_hz (the CLI's default): each series as its min/max envelope (the one
+    rig.live.stream_envelope computes from the raw valid samples, whatever the batches), the
+    spike in it, every step, event and sweep item as logged; the file passes `rerun rrd verify`."""
+    import subprocess
+    import sys
+
+    from rig.live.stream_envelope import envelope
+
+    path = tmp_path / "env.rrd"
+    s = cls("save", path=path, channels=RIG, batch_interval_s=0.05, rate_hz=R.DEFAULT_RATE_HZ)
+    logged: dict[str, list[Block]] = {}
+    for k in range(12):  # 12 blocks of 0.25 s: 3 s of rig time, some bins across blocks
+        for kind in ("measured", "model"):
+            blocks = make_blocks({"p_h": "Pa", "x_L": "m"}, k * 0.25, 250, seed=k + len(kind))
+            if k == 5 and kind == "measured":
+                blocks[0].value[101] = 3.9e6  # a spike, one sample wide
+            s.log_blocks(kind, blocks)
+            for b in blocks:
+                logged.setdefault(R.entity_path(kind, b.channel, b.units), []).append(b)
+        if k % 4 == 0:
+            s.log_step(k // 4, {"frequency_hz": 200.0, "vpp_v": 4.0}, t_s=k * 0.25)
+            s.log_event(
+                f"trip {k}: p_h over its limit", t_s=k * 0.25 + 0.1, level="WARN", step=k // 4
+            )
+        if k % 4 == 3:
+            s.log_step_end(k // 4, "completed", t_s=k * 0.25 + 0.2)
+        time.sleep(0.02)
+    st = s.close()
+    assert st.errors == 0 and st.dropped_blocks == 0 and not st.failed, st
+    assert st.rate_hz == R.DEFAULT_RATE_HZ
+    got = read_rrd(path)
+    n_valid = 0
+    for p, blocks in logged.items():
+        b = Block.concat(blocks)
+        te, ve = envelope(b.t_s[b.valid], b.value[b.valid], 1 / R.DEFAULT_RATE_HZ)
+        np.testing.assert_array_equal(got[p]["t_ns"], ns(te), err_msg=p)
+        np.testing.assert_array_equal(got[p]["v"], R.to_display(b.units, ve), err_msg=p)
+        assert got[p]["v"].size <= 2 * (3.0 * R.DEFAULT_RATE_HZ + 2)  # (a part-bin each end)
+        n_valid += int(b.valid.sum())
+    assert got["/measured/pressure/p_h"]["v"].max() == 3.9  # MPa: the spike is there
+    assert st.sent_samples + st.reduced_samples == n_valid and st.sent_samples < n_valid / 5
+    text = list(got["/steps/log"]["text"])
+    assert sum("begins" in x for x in text) == 3 and sum("completed" in x for x in text) == 3
+    assert [x for x in text if x.startswith("trip")] == [
+        f"trip {k}: p_h over its limit" for k in (0, 4, 8)
+    ]
+    ok = subprocess.run(
+        [str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    with pytest.raises(ValueError, match="rate_hz"):
+        R.Stream("off", rate_hz=0.0)
