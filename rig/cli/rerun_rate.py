@@ -11,7 +11,7 @@ import click
 
 #: the default rate (rig.live.stream_envelope.DEFAULT_RATE_HZ; not imported here: numpy would
 #: load with `rig --help`); tests/rig/cli/test_rerun_rate.py checks they agree
-DEFAULT_HZ = 25.0
+DEFAULT_HZ = 20.0
 _META = "rig.rerun_rate_hz"
 
 

@@ -403,8 +403,9 @@ class Stream(StreamQueue):
                 self._failed = True
                 self._clear_locked()
             return False
+        hold_s = self.batch_interval_s if self.sink == "save" else 0.0  # (Renderer)
         self._render = Renderer(
-            rr, rec, self._call, self._count, self.max_call_samples, self.rate_hz
+            rr, rec, self._call, self._count, self.max_call_samples, self.rate_hz, hold_s
         )
         self._announce()
         return True
@@ -433,6 +434,7 @@ class Stream(StreamQueue):
         rerun keeps ~1 MB of every blueprint sent (5-s parts: +13.8 MB in 70 s with it, 0
         without); a viewer given every part takes it from there."""
         assert self.path is not None and self._render is not None
+        self._call("pending points", self._render.send_pending)  # (in this part)
         if not self._call("flush", self.rec.flush, timeout_sec=max(1.0, self.close_timeout_s / 2)):
             return
         path = rrd_part_path(self.path, self._part + 1)
@@ -463,6 +465,8 @@ class Stream(StreamQueue):
                             self._cv.wait_for(lambda: self._closing, dt)
                 items, closing = self._take_all()
                 last = time.monotonic()
+                if self._render is not None:  # (the last batch: no bin held back)
+                    self._render.closing = closing
                 if items:
                     self._process(items)
                 if self.part_s and not closing and last - self._part_t0 >= self.part_s:

@@ -8,7 +8,7 @@ and the extremes are real samples, at their own times. A series gets at most 2 x
 second whatever its sample rate (a slower channel, e.g. the flow meter's, keeps its samples:
 one per bin). The HDF5 session keeps every sample; this is the view's rate only.
 
-    env = Envelope(bin_s=1 / 25)       # one per entity
+    env = Envelope(bin_s=1 / 20)       # one per entity
     t, v = env.push(t_s, values)       # the closed bins' points; the open bin is held back
     t, v = env.flush()                 # at the end: the open bin's points
 """
@@ -29,9 +29,9 @@ __all__ = [
     "parse_rate",
 ]
 
-#: the stream's default rate (bins a second): 25 -> at most 50 points a second per series; a
+#: the stream's default rate (bins a second): 20 -> at most 40 points a second per series; a
 #: real-time sweep_200Hz's saved stream fell from ~400 kB to under 40 kB per second of rig time
-DEFAULT_RATE_HZ = 25.0
+DEFAULT_RATE_HZ = 20.0
 #: the rates allowed (`--rerun-rate`): from 1 bin a second to 1000 (the rig's 1 kHz)
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0
 

@@ -355,8 +355,12 @@ def _finish(child: _Child, reply: Any) -> None:
     """Close the Stream (an orphan's briefly) and send its stats ({} if it never opened)."""
     s = child.stream
     st = None if s is None else s.close(timeout=ORPHAN_CLOSE_S if child.orphan else None)
+    last = {} if st is None else dict(st.__dict__)
+    if last:  # (the rerun import at its start included: about a second)
+        t = os.times()
+        last["cpu_s"] = t.user + t.system
     with contextlib.suppress(Exception):  # nobody left to tell
-        reply.send({} if st is None else dict(st.__dict__))
+        reply.send(last)
 
 
 def _stream_main(q: Any, reply: Any, parent_pid: int, pdeath: bool = False) -> None:

@@ -32,7 +32,10 @@ class Renderer:
     `call(what, fn, *a, **kw)` makes a rerun call that must not raise (False if it failed);
     `count(**n)` adds to the stream's counters. `rate_hz`: None sends every valid sample; a
     rate sends each series' min/max envelope in bins of 1/rate_hz s (rig.live.stream_envelope),
-    the newest bin held back until the next batch or `flush_held`."""
+    the newest bin held back until the next batch or `flush_held`. `hold_s` (a saved stream's):
+    a series' points are kept until they span this much rig time (or `send_pending`), so that
+    a chunk (~1.1 kB of overhead in the file) covers as much rig time whatever the wall's pace
+    (a paced clock on a loaded machine: rig time slower than the batches)."""
 
     def __init__(
         self,
@@ -42,13 +45,20 @@ class Renderer:
         count: Callable[..., None],
         max_call_samples: int,
         rate_hz: float | None = None,
+        hold_s: float = 0.0,
     ) -> None:
         self.rr, self.rec = rr, rec
+        self.hold_s = hold_s
+        self._meta: dict[str, tuple[str, str, str]] = {}  # entity -> kind, channel, units
+        self._pending: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
         self.call, self.count = call, count
         self.max_call_samples = max_call_samples
         self.rate_hz = rate_hz
         self._static_sent: set[str] = set()
-        self._env: dict[str, tuple[Envelope, tuple[str, str, str]]] = {}
+        self._env: dict[str, Envelope] = {}
+        #: the stream is closing: this batch is the last, no bin is held back (each held bin
+        #: sent apart at the end would be one more chunk per series, ~1.1 kB each in the file)
+        self.closing = False
 
     def forget_static(self) -> None:
         """A new .rrd part: its static rows (the series' styles) are sent again, as first."""
@@ -111,20 +121,40 @@ class Renderer:
         if not ok.any():
             return
         t, v = t[ok], v[ok]
+        self._meta[p] = (kind, channel, units)
         if self.rate_hz is not None:
-            if p not in self._env:
-                self._env[p] = (Envelope(1.0 / self.rate_hz), (kind, channel, units))
+            env = self._env.setdefault(p, Envelope(1.0 / self.rate_hz))
             n_in = t.size
-            t, v = self._env[p][0].push(t, v)
+            t, v = env.push(t, v)
+            if self.closing:
+                t, v = (np.concatenate(x) for x in zip((t, v), env.flush()))
             self.count(reduced_samples=n_in - t.size)  # (the held back: taken back at send)
-        self._send(p, kind, channel, units, t, v)
+        self._hold(p, t, v)
+
+    def _hold(self, p: str, t: np.ndarray, v: np.ndarray) -> None:
+        """Points of `p` sent once its pending points span hold_s of rig time (or closing)."""
+        pend = self._pending.setdefault(p, [])
+        if t.size:
+            pend.append((t, v))
+        if pend and (self.closing or pend[-1][0][-1] - pend[0][0][0] >= self.hold_s):
+            self._send(p, *self._meta[p], *(np.concatenate(x) for x in zip(*pend)))
+            pend.clear()
+
+    def send_pending(self) -> None:
+        """Every series' pending points now (a part's end), the open envelope bins kept."""
+        for p, pend in self._pending.items():
+            if pend:
+                self._send(p, *self._meta[p], *(np.concatenate(x) for x in zip(*pend)))
+                pend.clear()
 
     def flush_held(self) -> None:
-        """The held back bins' points of every series (the stream's end)."""
-        for p, (env, (kind, channel, units)) in self._env.items():
+        """The held back bins' points and the pending points of every series (the end)."""
+        for p, env in self._env.items():
             t, v = env.flush()
             self.count(reduced_samples=-t.size)
-            self._send(p, kind, channel, units, t, v)
+            if t.size:
+                self._pending.setdefault(p, []).append((t, v))
+        self.send_pending()
 
     def _send(
         self, p: str, kind: str, channel: str, units: str, t: np.ndarray, v: np.ndarray

@@ -71,6 +71,7 @@ class StreamStats:
     parts: int = 1  # .rrd files written (save: a new part every part_s; rrd_part_path)
     rate_hz: float | None = None  # the envelope's bins a second; None: every sample sent
     reduced_samples: int = 0  # valid samples the envelope stood for, not sent themselves
+    cpu_s: float | None = None  # a StreamProcess's child: its CPU seconds (user + system), all told
 
 
 def has_display(env: Mapping[str, str] | None = None) -> bool:

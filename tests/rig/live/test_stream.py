@@ -651,6 +651,7 @@ def test_a_stream_at_a_rate_sends_the_envelope_and_every_marker(tmp_path, cls):
 
     path = tmp_path / "env.rrd"
     s = cls("save", path=path, channels=RIG, batch_interval_s=0.05, rate_hz=R.DEFAULT_RATE_HZ)
+    assert s.wait_ready(60)  # (a StreamProcess imports rerun first: seconds on a loaded machine)
     logged: dict[str, list[Block]] = {}
     for k in range(12):  # 12 blocks of 0.25 s: 3 s of rig time, some bins across blocks
         for kind in ("measured", "model"):
@@ -668,7 +669,7 @@ def test_a_stream_at_a_rate_sends_the_envelope_and_every_marker(tmp_path, cls):
         if k % 4 == 3:
             s.log_step_end(k // 4, "completed", t_s=k * 0.25 + 0.2)
         time.sleep(0.02)
-    st = s.close()
+    st = s.close(timeout=60)  # (a generous budget: a loaded machine's nice-5 child is slow)
     assert st.errors == 0 and st.dropped_blocks == 0 and not st.failed, st
     assert st.rate_hz == R.DEFAULT_RATE_HZ
     got = read_rrd(path)
@@ -696,3 +697,25 @@ def test_a_stream_at_a_rate_sends_the_envelope_and_every_marker(tmp_path, cls):
     assert ok.returncode == 0, ok.stderr[-2000:]
     with pytest.raises(ValueError, match="rate_hz"):
         R.Stream("off", rate_hz=0.0)
+
+
+def test_a_saved_series_chunk_spans_a_batch_of_rig_time_whatever_the_wall(tmp_path):
+    """Every chunk costs ~1.1 kB in the .rrd: a saved stream sends a series once its points span
+    batch_interval_s of rig time, so a rig slower than the wall (a paced clock on a loaded
+    machine) does not make more chunks per second of rig time. Here 0.4 s of rig time comes over
+    ~2 s of wall time in batches of 0.2 s: per batch that would be ~10 sends; held, 2 and the
+    close's (the wall's scheduling may split one more)."""
+    s = R.Stream("save", path=tmp_path / "slow.rrd", batch_interval_s=0.2)
+    assert s.wait_ready(30)
+    logged = []
+    for k in range(40):  # 10 ms of rig time every 50 ms of wall time
+        b = make_blocks({"p_h": "Pa"}, k * 0.01, 10, seed=k)[0]
+        s.log_blocks("measured", [b])
+        logged.append(b)
+        time.sleep(0.05)
+    st = s.close()
+    b = Block.concat(logged)
+    assert st.errors == 0 and st.sent_samples == int(b.valid.sum())
+    assert 1 <= st.send_calls <= 4, st.send_calls
+    got = read_rrd(tmp_path / "slow.rrd")["/measured/pressure/p_h"]
+    np.testing.assert_array_equal(got["t_ns"], ns(b.t_s[b.valid]))  # all, once each, in order
