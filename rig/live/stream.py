@@ -98,6 +98,12 @@ log = logging.getLogger("rig.live.stream")
 
 LIVE_BATCH_S = 0.25  # batch_interval_s to a viewer (spawn, connect, serve)
 SAVE_BATCH_S = 5.0  # ... and to an .rrd file (fewer chunks: less footer to hold; see Stream)
+#: a saved series is sent once its points span this much rig time (or a part ends, or the stream
+#: closes): a chunk costs ~1.4 kB in the file (26 series: ~3.6 kB per rig second at 10 s)
+SAVE_HOLD_S = 10.0
+#: ... and its rows (steps, setpoints, events, the sweep curve) go out this often (wall s): at
+#: 5 s a sweep_200Hz made a chunk of ~1 row each time (36 steps: 295 chunks, ~12 kB per rig s)
+SAVE_ROWS_TICK_S = 30.0
 SAVE_PART_S = 300.0  # a saved stream goes on in a new .rrd part this often (wall s; see Stream)
 #: max_queue_blocks (a real-time sweep_200Hz queues ~1500 blocks a second): to a viewer, and to a
 #: file (5 s of batching; at 2 s a soak dropped 3983 blocks at 4096 on a loaded machine)
@@ -366,8 +372,8 @@ class Stream(StreamQueue):
         rr = self.rr
         try:
             batcher = None
-            if self.sink == "save":  # its rows (steps, setpoints, events) in chunks as few
-                batcher = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=SAVE_BATCH_S))
+            if self.sink == "save":  # its rows (steps, setpoints, events, sweep) in few chunks
+                batcher = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=SAVE_ROWS_TICK_S))
             rec = rr.RecordingStream(self.application_id, batcher_config=batcher)
             self.rec = rec
             if self.sink == "save":
@@ -403,7 +409,7 @@ class Stream(StreamQueue):
                 self._failed = True
                 self._clear_locked()
             return False
-        hold_s = self.batch_interval_s if self.sink == "save" else 0.0  # (Renderer)
+        hold_s = max(SAVE_HOLD_S, self.batch_interval_s) if self.sink == "save" else 0.0
         self._render = Renderer(
             rr, rec, self._call, self._count, self.max_call_samples, self.rate_hz, hold_s
         )

@@ -34,7 +34,7 @@ class Renderer:
     rate sends each series' min/max envelope in bins of 1/rate_hz s (rig.live.stream_envelope),
     the newest bin held back until the next batch or `flush_held`. `hold_s` (a saved stream's):
     a series' points are kept until they span this much rig time (or `send_pending`), so that
-    a chunk (~1.1 kB of overhead in the file) covers as much rig time whatever the wall's pace
+    a chunk (~1.4 kB of overhead in the file) covers as much rig time whatever the wall's pace
     (a paced clock on a loaded machine: rig time slower than the batches)."""
 
     def __init__(
@@ -235,16 +235,10 @@ class Renderer:
         t_s: float | None,
     ) -> None:
         rr, rec = self.rr, self.rec
-        idx = [
-            rr.TimeColumn(STEP_TIMELINE, sequence=[step]),
-            rr.TimeColumn(f"sweep_{axis}_x1000", sequence=[int(round(x * 1000))]),
-        ]
-        if t_s is not None and math.isfinite(t_s):
-            idx.append(
-                rr.TimeColumn(
-                    RIG_TIME, duration=np.array([int(round(t_s * 1e9))], dtype="timedelta64[ns]")
-                )
-            )
+        # logged as rows (the batcher's: a saved stream's in chunks of many points, not one
+        # chunk of ~1.4 kB per point)
+        self._set_times(t_s, step)
+        rec.set_time(f"sweep_{axis}_x1000", sequence=int(round(x * 1000)))
         series = [
             ("/sweep/flow/measured", measured, "measured"),
             ("/sweep/flow/model", model, "model"),
@@ -263,5 +257,6 @@ class Renderer:
                     ),
                     static=True,
                 )
-            rec.send_columns(p, indexes=idx, columns=rr.Scalars.columns(scalars=[val]))
-        rec.send_columns(f"/sweep/x/{axis}", indexes=idx, columns=rr.Scalars.columns(scalars=[x]))
+            rec.log(p, rr.Scalars(val))
+        rec.log(f"/sweep/x/{axis}", rr.Scalars(x))
+        rec.reset_time()

@@ -699,12 +699,13 @@ def test_a_stream_at_a_rate_sends_the_envelope_and_every_marker(tmp_path, cls):
         R.Stream("off", rate_hz=0.0)
 
 
-def test_a_saved_series_chunk_spans_a_batch_of_rig_time_whatever_the_wall(tmp_path):
-    """Every chunk costs ~1.1 kB in the .rrd: a saved stream sends a series once its points span
-    batch_interval_s of rig time, so a rig slower than the wall (a paced clock on a loaded
-    machine) does not make more chunks per second of rig time. Here 0.4 s of rig time comes over
-    ~2 s of wall time in batches of 0.2 s: per batch that would be ~10 sends; held, 2 and the
-    close's (the wall's scheduling may split one more)."""
+def test_a_saved_series_chunk_spans_its_rig_time_whatever_the_wall(tmp_path, monkeypatch):
+    """Every chunk costs ~1.4 kB in the .rrd: a saved stream sends a series once its points span
+    SAVE_HOLD_S of rig time (here 0.2 s), so a rig slower than the wall (a paced clock on a
+    loaded machine) does not make more chunks per second of rig time. Here 0.4 s of rig time
+    comes over ~2 s of wall time in batches of 0.2 s: per batch that would be ~10 sends; held,
+    2 and the close's (the wall's scheduling may split one more)."""
+    monkeypatch.setattr(R, "SAVE_HOLD_S", 0.2)
     s = R.Stream("save", path=tmp_path / "slow.rrd", batch_interval_s=0.2)
     assert s.wait_ready(30)
     logged = []
