@@ -21,6 +21,11 @@ log = logging.getLogger("rig.live.stream")
 CLOSE_TIMEOUT_S = 5.0
 #: how long an orphaned stream process (the rig's process died) spends closing its sink
 ORPHAN_CLOSE_S = 3.0
+#: data blocks are gathered on the caller's side for this long (or COALESCE_BLOCKS of them) and
+#: handed over as one item: per item the child spent ~0.2 ms (queue, pipe, unpickling), most of
+#: its CPU at the ~100 log_blocks calls a second of a real-time run; a step, event or sweep item
+#: sends what is gathered first (so the view lags the data by this much at most while they flow)
+COALESCE_S, COALESCE_BLOCKS = 0.1, 512
 
 
 class StreamProcess:
@@ -45,6 +50,9 @@ class StreamProcess:
         self.sink = "off"
         self.notes: list[str] = []
         self._dropped = {"blocks": 0, "samples": 0, "events": 0}
+        self._gathered: list[tuple[str, list[Any]]] = []  # (kind, blocks) not yet handed over
+        self._gathered_n = 0
+        self._gathered_t = 0.0  # (monotonic) the first's
         self._closed = False
         self._opened = False
         self._stats: StreamStats | None = None
@@ -136,20 +144,39 @@ class StreamProcess:
     def log_blocks(self, kind: str, blocks: Iterable[Any]) -> None:
         kind_of(kind)  # (a bad kind raises here, in the caller)
         bl = [b for b in blocks if len(b.t_s)]
-        if bl:
-            self._send(("blocks", kind, bl), len(bl), sum(len(b.t_s) for b in bl))
+        if not bl or self._proc is None or self._closed:
+            return
+        now = time.monotonic()
+        if not self._gathered:
+            self._gathered_t = now
+        self._gathered.append((kind, bl))
+        self._gathered_n += len(bl)
+        if now - self._gathered_t >= COALESCE_S or self._gathered_n >= COALESCE_BLOCKS:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        """The gathered blocks to the child, as one item."""
+        if not self._gathered:
+            return
+        g, n = self._gathered, self._gathered_n
+        self._gathered, self._gathered_n = [], 0
+        self._send(("blocks_of", g), n, sum(len(b.t_s) for _, bl in g for b in bl))
+
+    def _call(self, name: str, a: tuple, kw: dict[str, Any]) -> None:
+        self._hand_over()  # (the data first, as logged)
+        self._send(("call", name, a, kw))
 
     def log_step(self, *a: Any, **kw: Any) -> None:
-        self._send(("call", "log_step", a, kw))
+        self._call("log_step", a, kw)
 
     def log_step_end(self, *a: Any, **kw: Any) -> None:
-        self._send(("call", "log_step_end", a, kw))
+        self._call("log_step_end", a, kw)
 
     def log_event(self, *a: Any, **kw: Any) -> None:
-        self._send(("call", "log_event", a, kw))
+        self._call("log_event", a, kw)
 
     def log_sweep_point(self, *a: Any, **kw: Any) -> None:
-        self._send(("call", "log_sweep_point", a, kw))
+        self._call("log_sweep_point", a, kw)
 
     def close(self, timeout: float | None = None) -> StreamStats:
         """Send what is queued, let the child flush and close its sink, and return its stats
@@ -158,6 +185,7 @@ class StreamProcess:
         A child that has died is not waited for."""
         if self._stats is not None:
             return self._stats
+        self._hand_over()  # (what is gathered, before the close request)
         self._closed = True
         got = self._stop_child(timeout) if self._proc is not None else {}
         self._stats = self._merged_stats(got)
@@ -345,8 +373,9 @@ def _serve(q: Any, reply: Any, orphaned: OrphanFlag, child: _Child) -> None:
             reply.send({"ready": True})
         elif child.stream is None:
             continue  # (nothing is sent before open)
-        elif item[0] == "blocks":
-            child.stream.log_blocks(item[1], item[2])
+        elif item[0] == "blocks_of":
+            for kind, blocks in item[1]:
+                child.stream.log_blocks(kind, blocks)
         else:
             getattr(child.stream, item[1])(*item[2], **item[3])  # one of its log_* methods
 

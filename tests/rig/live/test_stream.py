@@ -720,3 +720,39 @@ def test_a_saved_series_chunk_spans_its_rig_time_whatever_the_wall(tmp_path, mon
     assert 1 <= st.send_calls <= 4, st.send_calls
     got = read_rrd(tmp_path / "slow.rrd")["/measured/pressure/p_h"]
     np.testing.assert_array_equal(got["t_ns"], ns(b.t_s[b.valid]))  # all, once each, in order
+
+
+def test_stream_process_hands_blocks_over_gathered(tmp_path, monkeypatch):
+    """The child's CPU went mostly into taking items off its queue (~0.2 ms each): the caller's
+    side gathers data blocks for COALESCE_S (or COALESCE_BLOCKS) and hands them over as one item;
+    a step or event item hands over what is gathered first. Nothing is lost or reordered."""
+    from rig.live import stream_process as SP
+
+    items: list[str] = []
+    send = SP.StreamProcess._send
+    monkeypatch.setattr(
+        SP.StreamProcess,
+        "_send",
+        lambda self, item, *a: (items.append(item[0]), send(self, item, *a)),
+    )
+    path = tmp_path / "g.rrd"
+    s = R.StreamProcess("save", path=path, channels={"p_h": "Pa"}, batch_interval_s=0.05)
+    assert s.wait_ready(60)
+    logged = []
+    t0 = time.monotonic()
+    for k in range(300):  # 300 calls as fast as the loop goes (well under a second)
+        b = make_blocks({"p_h": "Pa"}, k * 0.01, 10, seed=k)[0]
+        s.log_blocks("measured", [b])
+        logged.append(b)
+        if k == 149:
+            s.log_event("half way", t_s=1.5, step=0)
+    elapsed = time.monotonic() - t0
+    st = s.close(timeout=60)
+    b = Block.concat(logged)
+    assert st.errors == 0 and st.dropped_blocks == 0 and st.sent_samples == int(b.valid.sum())
+    n_data = items.count("blocks_of")
+    # one per COALESCE_S of the loop's time (and one each side of the event), not one per call
+    assert 1 <= n_data <= elapsed / SP.COALESCE_S + 3 < 300, (n_data, elapsed)
+    assert items.index("call") > items.index("blocks_of")  # the first 150 went over before it
+    got = read_rrd(path)["/measured/pressure/p_h"]
+    np.testing.assert_array_equal(got["t_ns"], ns(b.t_s[b.valid]))
