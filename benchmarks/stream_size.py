@@ -12,8 +12,9 @@ by side: one at `--rate` (the min/max envelope, `rig run`'s default) and one at 
 to last step's end), the same net of what any saved stream of this rig starts with (the
 recording's name, the layout and the series' styles: an .rrd of the same stream given no data,
 `fixed_kB`), the points sent, and the stream process's CPU: seconds in all (its rerun import
-included) and its share of one core from its sink being open to its close (the import excluded;
-the two processes share the machine, and its load, said as `loadavg`).
+included), from its sink being open to its close (the import excluded), that per second of rig
+time (a real-time run's share of a core) and per second of wall time (the two processes share
+the machine, and its load, said as `loadavg`).
 """
 
 from __future__ import annotations
@@ -143,6 +144,7 @@ def run_once(protocol: str, rate_hz: float, mode: str) -> dict[str, Any]:
         "fixed_kB": round(fixed / 1e3, 1),
         "log_blocks_calls_per_wall_s": round(t.calls / max(1e-9, t.t_closed - t.t_ready), 1),
         "blocks_per_call": round(t.blocks / max(1, t.calls), 1),
+        "wall_s_open_to_close": round(t.t_closed - t.t_ready, 1),
     }
     for k, st in t.stats.items():
         size = sum(p.stat().st_size for p in rrd_parts(st.target))
@@ -157,6 +159,10 @@ def run_once(protocol: str, rate_hz: float, mode: str) -> dict[str, Any]:
             "dropped_samples": st.dropped_samples,
             "errors": st.errors,
             "cpu_s": round(cpu_total, 2),
+            "cpu_s_open_to_close": round(cpu_total - t.cpu_ready[k], 2),
+            # per second of rig time: a real-time run's share of a core (a paced run's wall
+            # is longer than its rig time on a loaded machine, its share per wall s smaller)
+            "cpu_s_per_rig_s": round((cpu_total - t.cpu_ready[k]) / span, 3),
             "cpu_share_open_to_close": round(
                 (cpu_total - t.cpu_ready[k]) / max(1e-9, t.t_closed - t.t_ready), 3
             ),

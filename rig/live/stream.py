@@ -484,8 +484,8 @@ class Stream(StreamQueue):
         except Exception as e:  # noqa: BLE001
             self._error("stream worker", e)
         finally:
-            if self._render is not None:  # (the envelope's last bins)
-                self._call("the envelope's last bins", self._render.flush_held)
+            if self._render is not None:  # (held envelope bins, pending points)
+                self._call("the last points", self._render.flush_held)
             if self.rec is not None:
                 self._call("flush", self.rec.flush, timeout_sec=max(1.0, self.close_timeout_s / 2))
                 self._call("disconnect", self.rec.disconnect)

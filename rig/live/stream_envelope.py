@@ -30,7 +30,8 @@ __all__ = [
 ]
 
 #: the stream's default rate (bins a second): 20 -> at most 40 points a second per series; a
-#: real-time sweep_200Hz's saved stream fell from ~400 kB to under 40 kB per second of rig time
+#: paced sweep_200Hz's saved stream: 29 kB per second of rig time, 417 kB at full rate
+#: (benchmarks/stream_size.py, docs/rerun.md)
 DEFAULT_RATE_HZ = 20.0
 #: the rates allowed (`--rerun-rate`): from 1 bin a second to 1000 (the rig's 1 kHz)
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0

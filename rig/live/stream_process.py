@@ -158,7 +158,7 @@ class StreamProcess:
         """The gathered blocks to the child, as one item."""
         if not self._gathered:
             return
-        g, n = self._gathered, self._gathered_n
+        g, n = _joined(self._gathered), self._gathered_n
         self._gathered, self._gathered_n = [], 0
         self._send(("blocks_of", g), n, sum(len(b.t_s) for _, bl in g for b in bl))
 
@@ -378,6 +378,23 @@ def _serve(q: Any, reply: Any, orphaned: OrphanFlag, child: _Child) -> None:
                 child.stream.log_blocks(kind, blocks)
         else:
             getattr(child.stream, item[1])(*item[2], **item[3])  # one of its log_* methods
+
+
+def _joined(gathered: list[tuple[str, list[Any]]]) -> list[tuple[str, list[Any]]]:
+    """Gathered (kind, blocks) joined into one block per kind and channel, in order, before
+    they are pickled: the pickling (the caller's feeder thread) and unpickling (the child) cost
+    ~10 us a block, a join ~3 us an array. (So this flavour's stats count joined blocks;
+    samples are as logged.)"""
+    from drivers.core.blocks import Block
+
+    by: dict[tuple[str, str, str], list[Any]] = {}
+    for kind, bl in gathered:
+        for b in bl:
+            by.setdefault((kind, b.channel, b.units), []).append(b)
+    out: dict[str, list[Any]] = {}
+    for (kind, _, _), bl in by.items():
+        out.setdefault(kind, []).append(bl[0] if len(bl) == 1 else Block.concat(bl))
+    return list(out.items())
 
 
 def _finish(child: _Child, reply: Any) -> None:
