@@ -69,6 +69,9 @@ class StreamStats:
     failed: bool  # the sink could not be set up: nothing more is sent
     notes: tuple[str, ...]  # e.g. "no display: spawn fell back to save"
     parts: int = 1  # .rrd files written (save: a new part every part_s; rrd_part_path)
+    rate_hz: float | None = None  # the envelope's bins a second; None: every sample sent
+    reduced_samples: int = 0  # valid samples the envelope stood for, not sent themselves
+    cpu_s: float | None = None  # a StreamProcess's child: its CPU seconds (user + system), all told
 
 
 def has_display(env: Mapping[str, str] | None = None) -> bool:
