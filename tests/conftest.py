@@ -9,12 +9,15 @@ recorded exchanges. The marker is set here from the tables below (by what each t
 measured duration), never by hand in the test files, so a test moved between files keeps its lane
 by a one-line change here. `pytest -q` runs both lanes.
 
-The groups (pytest-xdist's `--dist loadgroup`, two workers): `realtime`, the system tests that run
-the simulated rig against a clock (paced or wall: the rig, its instruments and the twin on real
-time), one after another on one worker; and `cpu`, everything else (the fast lane, and the system
-tests whose rig, if any, runs --fast: fits, reports, the model's compiles, the CI soak), on the
-other, at nice 15 in a session of its own (see `_nice_cpu_worker`), so that a real-time test's
-processes have the CPU first. Without xdist (or with -n 0 / 1) they run one after the other.
+The groups (pytest-xdist's `--dist loadgroup` with the scheduler below, three workers):
+`realtime`, the system tests that run the simulated rig against a clock (paced or wall: the rig,
+its instruments and the twin on real time), one after another on one worker that runs nothing
+else until they are done; everything else (the fast lane, and the system tests whose rig, if
+any, runs --fast: fits, reports, the model's compiles, the CI soak) grouped by module (a
+module's fixtures are made once) on the other two, each at nice 15 in a session of its own (see
+`_nice_cpu_worker`), so that a real-time test's processes have the CPU first. The heaviest
+groups go first (see `_RealtimeFirst`). Without xdist (or with -n 0 / 1) they run one after the
+other.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import ast
 import contextlib
 import os
+from collections import OrderedDict
 from functools import cache
 from pathlib import Path
 
@@ -122,12 +126,22 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
 
 
 #: System-lane modules and tests that do not run the simulated rig against a clock (their rig, if
-#: any, runs --fast): CPU-bound, they run in the `cpu` group beside the real-time tests.
+#: any, runs --fast): CPU-bound, they run on the other workers beside the real-time tests.
 NOT_REAL_TIME: frozenset[str] = frozenset(
     {
         "model/test_compile.py",
         "test_import_contracts.py",
         "rig/cli/test_model.py",  # the model's commands, no rig
+        "rig/cli/test_bad_input.py",  # refusals before anything connects, and --fast runs
+        "rig/cli/test_calibration.py",  # the calibration rule over the FakeRig: no clock
+        "rig/cli/test_run.py::test_unknown_key_in_protocol",  # refused before any rig
+        "rig/cli/test_run.py::test_bad_value_in_protocol",  # refused before any rig
+        "rig/cli/test_run.py::test_missing_protocol",  # refused before any rig
+        "rig/cli/test_run.py::test_fast_on_a_real_rig_is_refused",  # refused before any rig
+        "rig/cli/test_run.py::test_protocol_rig_file_is_used_and_checked",  # refused before any rig
+        "rig/cli/test_run.py::test_bad_rig_file",  # refused before any rig
+        "rig/cli/test_run.py::test_protocol_beyond_the_rigs_hard_limits",  # refused before any rig
+        "rig/cli/test_run.py::test_registered_on_the_rig_group",
         "rig/offline/",
         "rig/session/test_files.py",  # h5dump, recovery of killed writers: no rig
         "rig/session/test_store.py",
@@ -141,7 +155,7 @@ NOT_REAL_TIME: frozenset[str] = frozenset(
     }
 )
 
-#: nice of the `cpu` group's worker (the twin of a real-time test runs at nice 10)
+#: nice of the workers beside the real-time one (the twin of a real-time test runs at nice 10)
 CPU_GROUP_NICE = 15
 
 #: Fixtures that put the simulated instrument on a pty against its driver, or run the real plant:
@@ -200,7 +214,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if system:
             item.add_marker(pytest.mark.system)
         real_time = system and not _listed(NOT_REAL_TIME, module, name)
-        item.add_marker(pytest.mark.xdist_group("realtime" if real_time else "cpu"))
+        item.add_marker(pytest.mark.xdist_group(_group(module, system, real_time)))
 
 
 def _listed(table: frozenset[str], module: str, name: str) -> bool:
@@ -209,10 +223,69 @@ def _listed(table: frozenset[str], module: str, name: str) -> bool:
     )
 
 
-def pytest_runtest_setup(item: pytest.Item) -> None:
-    """A worker of `pytest -n 2` that runs the `cpu` group yields the CPU to the other one."""
+def _group(module: str, system: bool, real_time: bool) -> str:
+    """The xdist group of a test: `realtime`, or its module with its lane (the scheduler's
+    order)."""
+    if real_time:
+        return REALTIME
+    return f"{'system' if system else 'fast'}:{module}"
+
+
+#: the group of the real-time tests (one worker, one after another)
+REALTIME = "realtime"
+
+
+class _RealtimeFirst(OrderedDict[str, dict[str, bool]]):
+    """xdist's queue of work units (scopes = groups here), popped in this order: the real-time
+    group first (so that the first worker gets it, and nothing more until it is almost done:
+    xdist gives a worker more once it has two tests or fewer pending), then the system modules,
+    then the fast lane's, each in the order collected. xdist pops with popitem(last=False)."""
+
+    def popitem(self, last: bool = True) -> tuple[str, dict[str, bool]]:
+        if last:
+            return super().popitem(last=True)
+        key = min(self, key=_rank)  # min keeps the first of equal ranks
+        return key, self.pop(key)
+
+
+def _rank(scope: str) -> int:
+    if scope == REALTIME:
+        return 0
+    return 1 if scope.startswith("system:") else 2
+
+
+def pytest_xdist_make_scheduler(config: pytest.Config, log: object) -> object | None:
+    """`--dist loadgroup` with the queue above (xdist's documented hook; None: its own)."""
+    if config.getoption("dist", None) != "loadgroup":
+        return None
+    from xdist.scheduler import LoadGroupScheduling
+
+    scheduler = LoadGroupScheduling(config, log)
+    scheduler.workqueue = _RealtimeFirst()
+    return scheduler
+
+
+#: whether the tests this process runs include real-time ones (set once collected)
+_HAS_REALTIME = pytest.StashKey[bool]()
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    session.config.stash[_HAS_REALTIME] = any(_group_of(i) == REALTIME for i in session.items)
+
+
+def _group_of(item: pytest.Item) -> str | None:
     group = item.get_closest_marker("xdist_group")
-    if os.environ.get("PYTEST_XDIST_WORKER") and group is not None and group.args[0] == "cpu":
+    return None if group is None else str(group.args[0])
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """A worker of `pytest -n 3` that runs anything but the real-time group yields the CPU to
+    the one that runs it, when there is one (the fast lane alone is not niced)."""
+    if (
+        os.environ.get("PYTEST_XDIST_WORKER")
+        and item.config.stash.get(_HAS_REALTIME, False)
+        and _group_of(item) not in (None, REALTIME)
+    ):
         _nice_cpu_worker()
 
 
