@@ -149,8 +149,8 @@ def test_override_text_read_strictly():
     "old, new, word",
     [
         (
-            'range: [0, 100],    source: "calibrated: flow',
-            'range: 5,    source: "calibrated: flow',
+            'range: [0, 100], tol_pct: 0.5,    source: "calibrated: flow',
+            'range: 5, tol_pct: 0.5,    source: "calibrated: flow',
             "range must be",
         ),
         ("unit: A/V,", "unit: [A, V],", "unknown unit"),
