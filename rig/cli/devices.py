@@ -61,7 +61,8 @@ def _devices(rig_file, as_json, check=False):
         try:
             status = rig.status()
             st = status.to_json()
-            st["describe"] = {n: [r._asdict() for r in rows] for n, rows in rig.describe().items()}
+            described = rig.describe()  # read once: the JSON and the lines below both show it
+            st["describe"] = {n: [r._asdict() for r in rows] for n, rows in described.items()}
         except InstrumentError as e:
             raise click.ClickException(f"reading the instruments failed: {e}") from None
         st["rig"] = {"name": rig.config.name, "file": str(rig.rig_path), "simulated": rig.simulated}
@@ -75,7 +76,7 @@ def _devices(rig_file, as_json, check=False):
         click.echo(
             f"rig: {rig.config.name} ({'simulated' if rig.simulated else 'hardware'}; {rig.rig_path})"
         )
-        _print_instruments(rig)
+        _print_instruments(rig, described)
         c = status.can
         click.echo(f"CAN bus           load {c.bus_load:.1%} at {c.sync_hz:g} Hz SYNC")
         _print_calibrations(rig.config)
@@ -141,14 +142,15 @@ def _row_text(value: object, units: str) -> str:
     return f"{text} {units}".rstrip()
 
 
-def _print_instruments(rig) -> None:
+def _print_instruments(rig, described) -> None:
     """One line per instrument (its name and identity), then its rows: a loop over the rig's
-    instruments, each as its Instrument.describe() gives it (name, value, units)."""
+    instruments, each as its Instrument.describe() gave it (name, value, units), read once
+    inside the command's InstrumentError guard (an SDO without an answer is one line)."""
     idents = rig.identities()
-    for name, inst in rig.instruments().items():
+    for name in described:
         ident = idents.get(name) or next(
             (f"{k.split(' (')[0]}: {v}" for k, v in idents.items() if k.endswith(f"({name})")), ""
         )
         click.echo(f"{name:<17s} {ident}")
-        rows = ", ".join(f"{r.name} {_row_text(r.value, r.units)}" for r in inst.describe())
+        rows = ", ".join(f"{r.name} {_row_text(r.value, r.units)}" for r in described[name])
         click.echo(f"    {rows}")

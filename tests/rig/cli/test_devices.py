@@ -1,0 +1,50 @@
+"""`rig devices` when an instrument stops answering while it is read: one line naming the
+instrument and what it was asked, exit 1, never a traceback (seen at load: an SDO read of a
+pressure transmitter without an answer came out as canopen's traceback)."""
+
+from __future__ import annotations
+
+from click.testing import CliRunner
+
+from drivers.canopen import sensors as CS
+from drivers.core.errors import InstrumentTimeout
+from rig.cli.devices import devices
+
+
+def test_an_sdo_without_an_answer_is_one_line(monkeypatch):
+    def silent(self):
+        raise InstrumentTimeout(self.label, "SDO read 0x6130:01", "no SDO answer from node 0x14")
+
+    monkeypatch.setattr(CS.PressureTransducer, "read_now", silent)
+    res = CliRunner().invoke(devices, [])  # the built-in simulated rig, in this process
+    assert res.exit_code == 1, res.output
+    assert (
+        "Traceback" not in res.output
+        and res.exception is None
+        or isinstance(res.exception, SystemExit)
+    )
+    last = res.output.strip().splitlines()[-1]
+    assert (
+        last.startswith("Error: reading the instruments failed: ") and "SDO read 0x6130:01" in last
+    )
+
+
+def test_each_instrument_is_read_once_so_a_later_silence_cannot_break_the_listing(monkeypatch):
+    """The old command read every instrument's rows twice (once for --json, once to print them;
+    the status read before both), the last time outside its error guard: a transmitter that
+    answered the status and the rows and then fell silent gave a traceback. Now the rows printed
+    are the rows read (reads: the status's and the rows', two)."""
+    real = CS.PressureTransducer.read_now
+    calls: dict[int, int] = {}
+
+    def once(self):
+        calls[id(self)] = calls.get(id(self), 0) + 1
+        if calls[id(self)] > 2:
+            raise InstrumentTimeout(self.label, "SDO read 0x6130:01", "no SDO answer")
+        return real(self)
+
+    monkeypatch.setattr(CS.PressureTransducer, "read_now", once)
+    res = CliRunner().invoke(devices, [])
+    assert res.exit_code == 0, res.output
+    assert "Traceback" not in res.output
+    assert calls and set(calls.values()) == {2}
