@@ -54,6 +54,7 @@ class _Window:
     t0: float
     t1: float
     data: dict = field(default_factory=dict)  # channel -> list of arrays
+    reached: dict[str, float] = field(default_factory=dict)  # channel -> its newest sample's t
 
 
 class Live:
@@ -211,26 +212,30 @@ class Live:
                     self.stream.log_blocks(kind, bl)
         if step_index is None and self._step is not None:
             step_index = self._step.index
-        for kind, i, b in out:
-            if kind == "residual" and i == step_index:
-                self._window_feed(b)
+        self._window_feed([b for kind, i, b in out if kind == "residual" and i == step_index])
         return out
 
     # -------------------------------------------------------- residual windows
-    def _window_feed(self, b) -> None:
+    def _window_feed(self, blocks: list) -> None:
+        """A poll's residual blocks into the open window; it closes once every channel has
+        reached its end (the twin sends a stretch of rig time per channel at once: one channel's
+        block past the end must not close the window before the others' blocks are in)."""
         w = self._win
         if w is None:
             return
-        ok = b.valid & (b.t_s >= w.t0)
-        w.data.setdefault(b.channel, []).append((b.t_s[ok], b.value[ok]))
-        while w is not None and b.t_s.size and b.t_s[-1] >= w.t1:
+        for b in blocks:
+            ok = b.valid & (b.t_s >= w.t0)
+            w.data.setdefault(b.channel, []).append((b.t_s[ok], b.value[ok]))
+            if b.t_s.size:
+                w.reached[b.channel] = max(w.reached.get(b.channel, -math.inf), b.t_s[-1])
+        while w is not None and w.reached and min(w.reached.values()) >= w.t1:
             self._window_close(w)
             period = w.t1 - w.t0
             end = self._measure[1] if self._measure else math.inf
             if w.t1 + period > end + 1e-9:
                 self._win = w = None
                 break
-            nxt = _Window(w.t1, w.t1 + period)
+            nxt = _Window(w.t1, w.t1 + period, reached=dict(w.reached))
             for ch, parts in w.data.items():  # carry what lies beyond this window
                 t = np.concatenate([p[0] for p in parts]) if parts else np.array([])
                 v = np.concatenate([p[1] for p in parts]) if parts else np.array([])

@@ -87,9 +87,11 @@ def _header_lines(data: ExportData, t: Table) -> list[str]:
         lines.append(f"# CRASHED session: {data.reason}")
     for c in t.channels:
         lines.append(f"# {c.name} [{c.units}]: {c.source.describe()}")
-    for k, v in data.provenance.items():
-        lines.append(f"# {k}: {str(v).replace(chr(10), ' ')}")
-    return lines
+    return lines + _provenance_lines(data)
+
+
+def _provenance_lines(data: ExportData) -> list[str]:
+    return [f"# {k}: {str(v).replace(chr(10), ' ')}" for k, v in data.provenance.items()]
 
 
 def results_frame(data: ExportData):
@@ -119,6 +121,9 @@ def _write_results_csv(data: ExportData, out: Path) -> list[Path]:
             f"# meha-rig session {data.path.name}: each step's results, X_U the expanded "
             "uncertainty of X (k = 2, X's unit; docs/uncertainty.md)\n"
         )
+        if data.crashed:
+            fh.write(f"# CRASHED session: {data.reason}\n")
+        fh.write("".join(f"{ln}\n" for ln in _provenance_lines(data)))  # as every table's
         df.to_csv(fh, index=False)
     return [p]
 

@@ -246,11 +246,12 @@ def _series(t: Any, v: Any, valid: Any) -> Series:
 
 def step_series(s: Any, i: int) -> dict[tuple[int, str, str], Series]:
     """Every series of step i, {(i, channel, kind): Series}, each of the step's tables read once
-    (layout 3: a table holds a clock's channels, or the twin's model and residual series) rather
-    than once per channel; the same rows as `Session.channel` (each column's written rows,
-    values as float64, invalid samples NaN). {} where that cannot be done (older layouts, a step
-    not stored): then the series are read one by one."""
-    from rig.session.columns import step_tables
+    (layout 3 and 4: a table holds a clock's channels, or the twin's model and residual series)
+    rather than once per channel; the same rows as `Session.channel`, decoded by the reader's
+    own `table_channel` (layout 4: counts times their scale, derived residuals measured - model)
+    from the table read once. {} where that cannot be done (older layouts, a step not stored):
+    then the series are read one by one."""
+    from rig.session.columns import step_tables, table_channel
     from rig.session.layout import NOT_WRITTEN
 
     read = getattr(s, "_read", None)
@@ -263,10 +264,20 @@ def step_series(s: Any, i: int) -> dict[tuple[int, str, str], Series]:
     out: dict[tuple[int, str, str], Series] = {}
     for ds, cols in step_tables(groups[names[i]], s.channels, bool(getattr(s, "_swmr", False))):
         rows = read(ds, np.s_[:], ds.name)
+
+        def once(view: Any, sel: Any, _name: str, rows: np.ndarray = rows) -> np.ndarray:
+            fields = getattr(view, "read_dtype", rows.dtype).names or ()
+            return rows[list(fields)][sel]
+
         for c in cols:
             written = np.flatnonzero(rows[c.valid] != NOT_WRITTEN)  # as rows_written counts
-            r = rows[: int(written[-1]) + 1 if written.size else 0]
-            out[(i, c.channel, c.kind)] = _series(r["time"], r[c.value], r[c.valid] == 1)
+            n = int(written[-1]) + 1 if written.size else 0
+
+            def measured(c: Any = c) -> Any:  # a derived residual's measured channel
+                return s.channel(i, c.channel)
+
+            ch = table_channel(ds, c, n, once, measured)
+            out[(i, c.channel, c.kind)] = _series(ch.time, ch.value, ch.valid)
     return out
 
 

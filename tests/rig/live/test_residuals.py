@@ -180,6 +180,32 @@ def test_residual_windows_stay_inside_the_measure_phase():
     assert len(live.windows) == 9
 
 
+def test_a_window_closes_once_every_channel_has_reached_its_end():
+    """The twin sends a stretch of rig time per channel at once (its blocks joined per channel):
+    one poll brings p_ch for the whole measure phase, then p_h for it. Every window holds both
+    channels (the first channel's block once closed every window before p_h's came: NaN RMS)."""
+    from drivers.core.blocks import Block
+    from rig.run import protocol as P
+    from rig.live.residuals import Live
+
+    plan = P.parse(PROTOCOL.format(residuals=""), "live.yaml")
+    live = Live(plan, {"p_h": "Pa", "p_ch": "Pa"}, params=None, twin=False)
+    step = plan.steps[0]  # 225 Hz, 10-cycle windows
+    live.begin_step(step, {"frequency_hz": 225.0, "vpp_v": 6.0, "offset_v": 3.0}, 0.0)
+    live.begin_measure(step, 0.3, 0.7)
+    t = np.arange(0.3, 0.75, 1e-3)
+    ok = np.ones(t.shape, bool)
+    live._consume(
+        [
+            ("residual", 0, Block("p_ch", t, np.full_like(t, 2.0), ok, "Pa")),
+            ("residual", 0, Block("p_h", t, np.full_like(t, 3.0), ok, "Pa")),
+        ]
+    )
+    w = live.windows
+    assert len(w) == 9
+    assert all(r["p_ch_rms"] == 2.0 and r["p_h_rms"] == 3.0 for r in w)
+
+
 def test_windows_of_stored_steps_are_not_kept():
     """A run of hours: the windows the runner has stored (forget_windows, after each step) are
     dropped, so Live keeps only its open steps' windows however many steps ran."""
