@@ -21,18 +21,7 @@ import time
 
 import numpy as np
 
-CHANNELS = {
-    "p_ch": "Pa",
-    "p_h": "Pa",
-    "p_l": "Pa",
-    "p_acc": "Pa",
-    "x_L": "m",
-    "v_L": "m/s",
-    "i_coil": "A",
-    "u_coil": "V",
-    "flow": "m^3/s",
-    "volume": "m^3",
-}
+from drivers.bench.fake import CHANNELS  # the fake rig's channels and units
 
 
 def _cpu_s(pid: int) -> float:

@@ -843,16 +843,8 @@ class Node:
             if _worth_logging(self.stats.sample_errors):
                 log.exception("%s: refresh failed (%d times)", self.name, self.stats.sample_errors)
             return []
-        w = self._e1007
-        window = w.as_int * 1e-6 if w is not None else 0.0
         out: list[tuple[int, bytes]] = []
-        for p in due:
-            payload = self._payload(p)
-            if payload is None:
-                continue
-            if window and time.time() - sync.timestamp > window:
-                self.stats.dropped_window += 1
-                continue
+        for p, payload in self._in_window(due, sync):
             if not p.extended:
                 out.append((p.can_id, payload))
             elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):
@@ -860,6 +852,20 @@ class Node:
             elif not self._silent:
                 self.stats.dropped_late += 1
         return out
+
+    def _in_window(self, due: Sequence[Tpdo], sync: can.Message) -> Iterator[tuple[Tpdo, bytes]]:
+        """The due TPDOs with their payloads, those past the synchronous window (0x1007) after
+        the SYNC counted as dropped and left out."""
+        w = self._e1007
+        window = w.as_int * 1e-6 if w is not None else 0.0
+        for p in due:
+            payload = self._payload(p)
+            if payload is None:
+                continue
+            if window and time.time() - sync.timestamp > window:
+                self.stats.dropped_window += 1
+                continue
+            yield p, payload
 
     def count_burst(self, frames: int, sent: bool) -> None:
         """`frames` TPDOs of :meth:`sync_frames` sent (or refused: a newer SYNC was on the bus)."""
@@ -880,15 +886,7 @@ class Node:
             if _worth_logging(self.stats.sample_errors):
                 log.exception("%s: refresh failed (%d times)", self.name, self.stats.sample_errors)
             return
-        w = self._e1007
-        window = w.as_int * 1e-6 if w is not None else 0.0
-        for p in due:
-            payload = self._payload(p)
-            if payload is None:
-                continue
-            if window and time.time() - sync.timestamp > window:
-                self.stats.dropped_window += 1
-                continue
+        for p, payload in self._in_window(due, sync):
             if self._send(p.can_id, payload, extended=p.extended, unless_sync_after=sync_count):
                 self.stats.tpdo_sent += 1
             elif not self._silent:

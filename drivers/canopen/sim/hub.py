@@ -243,18 +243,7 @@ class Port:
     def _put_line(self, line: bytes) -> None:
         """Called by the hub under its lock: queue a frame's text, or drop it for this port
         alone if the queue would pass its limit (the writer is behind: a slow reader)."""
-        with self._cv:
-            n = self._line_bytes + len(line)
-            if n > self.wire_limit_bytes:
-                self.dropped += 1
-                return
-            self._lines.append(line)
-            self._line_bytes = n
-            if n > self.queued_bytes_max:
-                self.queued_bytes_max = n
-            if len(self._lines) > self.queued_max:
-                self.queued_max = len(self._lines)
-            self._cv.notify()
+        self._put_lines((line,))
 
     def _set_listening(self, on: bool) -> None:
         """Start or stop receiving frames; stopping also empties the queue."""
