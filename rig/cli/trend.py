@@ -96,8 +96,9 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
         fit=FitOptions(rtol=rtol, max_evaluations=max_evals),
     )
     try:
+        records = T.read_records(sessions)  # a damaged file is one line before the model compiles
         with open_executor(scheduler, workers) as ex:
-            res = T.run_trend(sessions, opts, ex, progress=lambda s: click.echo(s, err=True))
+            res = T.run_trend(sessions, opts, ex, lambda s: click.echo(s, err=True), records)
     except (T.TrendError, FitError, OfflineError, SessionFileError) as e:
         raise RigUsageError(str(e)) from None
     out = Path(out)

@@ -149,12 +149,20 @@ def default_baseline_n(n_sessions: int) -> int:
     return max(2, min(5, n_sessions // 2))
 
 
+def read_records(paths: Sequence[str | os.PathLike]) -> list[SessionRecord]:
+    """The sessions' records in the order they were started (a damaged file: SessionFileError,
+    before anything is computed or compiled)."""
+    return sorted((read_session(p) for p in paths), key=lambda r: r.started)
+
+
 def run_trend(
     paths: Sequence[str | os.PathLike],
     options: TrendOptions,
     executor: Executor,
     progress: Callable[[str], None] | None = None,
+    records: list[SessionRecord] | None = None,
 ) -> TrendResult:
+    """records: the sessions already read (read_records), else read here."""
     say = progress or (lambda s: None)
     names = tuple(check_names(list(options.names)))
     from model.params import ParameterSet
@@ -166,7 +174,7 @@ def run_trend(
                 f"--candidates: unknown parameter '{c}' (the parameters are in "
                 f"model/parameters.yaml)"
             )
-    records = sorted((read_session(p) for p in paths), key=lambda r: r.started)
+    records = records if records is not None else read_records(paths)
     if options.baseline_file is None:
         nb = (
             options.baseline_n
