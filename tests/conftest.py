@@ -1,5 +1,5 @@
-"""The two lanes of the suite: `system` marks the tests that run the simulated rig; and the two
-groups the suite runs in side by side (`pytest -n 2`, pyproject.toml's addopts).
+"""The two lanes of the suite: `system` marks the tests that run the simulated rig; and the
+groups the suite runs in side by side (`pytest -n 3`, pyproject.toml's addopts).
 
 A test is `system` when it runs a real or simulated bus, socket or pseudo-terminal, a `rig`
 subprocess, the Runner on the simulated Rig, the model twin's process, or renders a report; the
