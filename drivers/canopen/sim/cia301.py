@@ -836,12 +836,7 @@ class Node:
         """:meth:`send_sync`'s frames, for the node set to send in one burst with the other nodes'
         (:meth:`count_burst` then counts them): the due 11-bit TPDOs as (COB-ID, payload); a
         29-bit one is sent here and now, as `send_sync` sends it."""
-        try:
-            self.refresh(sample)
-        except Exception:
-            self.stats.sample_errors += 1
-            if _worth_logging(self.stats.sample_errors):
-                log.exception("%s: refresh failed (%d times)", self.name, self.stats.sample_errors)
+        if not self._refreshed(sample):
             return []
         out: list[tuple[int, bytes]] = []
         for p, payload in self._in_window(due, sync):
@@ -852,6 +847,18 @@ class Node:
             elif not self._silent:
                 self.stats.dropped_late += 1
         return out
+
+    def _refreshed(self, sample: Mapping[str, float]) -> bool:
+        """The node's process values refreshed from `sample`; False (counted, logged now and
+        then) if that failed: the node sends nothing on this SYNC."""
+        try:
+            self.refresh(sample)
+        except Exception:
+            self.stats.sample_errors += 1
+            if _worth_logging(self.stats.sample_errors):
+                log.exception("%s: refresh failed (%d times)", self.name, self.stats.sample_errors)
+            return False
+        return True
 
     def _in_window(self, due: Sequence[Tpdo], sync: can.Message) -> Iterator[tuple[Tpdo, bytes]]:
         """The due TPDOs with their payloads, those past the synchronous window (0x1007) after
@@ -879,12 +886,7 @@ class Node:
     ) -> None:
         """Send the due synchronous TPDOs with the process values of `sample` (taken at the
         SYNC's receive time), each refused by the wire if a newer SYNC is on the bus."""
-        try:
-            self.refresh(sample)
-        except Exception:
-            self.stats.sample_errors += 1
-            if _worth_logging(self.stats.sample_errors):
-                log.exception("%s: refresh failed (%d times)", self.name, self.stats.sample_errors)
+        if not self._refreshed(sample):
             return
         for p, payload in self._in_window(due, sync):
             if self._send(p.can_id, payload, extended=p.extended, unless_sync_after=sync_count):

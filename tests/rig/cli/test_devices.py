@@ -18,11 +18,8 @@ def test_an_sdo_without_an_answer_is_one_line(monkeypatch):
     monkeypatch.setattr(CS.PressureTransducer, "read_now", silent)
     res = CliRunner().invoke(devices, [])  # the built-in simulated rig, in this process
     assert res.exit_code == 1, res.output
-    assert (
-        "Traceback" not in res.output
-        and res.exception is None
-        or isinstance(res.exception, SystemExit)
-    )
+    assert "Traceback" not in res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit)
     last = res.output.strip().splitlines()[-1]
     assert (
         last.startswith("Error: reading the instruments failed: ") and "SDO read 0x6130:01" in last
