@@ -25,7 +25,10 @@ from __future__ import annotations
 import ast
 import contextlib
 import os
+import shutil
+import tempfile
 from collections import OrderedDict
+from collections.abc import Iterator
 from functools import cache
 from pathlib import Path
 
@@ -274,8 +277,14 @@ def pytest_xdist_make_scheduler(config: pytest.Config, log: object) -> object | 
 _HAS_REALTIME = pytest.StashKey[bool]()
 
 
+#: how many real-time tests were collected
+_N_REALTIME = pytest.StashKey[int]()
+
+
 def pytest_collection_finish(session: pytest.Session) -> None:
-    session.config.stash[_HAS_REALTIME] = any(_group_of(i) == REALTIME for i in session.items)
+    n = sum(_group_of(i) == REALTIME for i in session.items)
+    session.config.stash[_N_REALTIME] = n
+    session.config.stash[_HAS_REALTIME] = n > 0
 
 
 def _group_of(item: pytest.Item) -> str | None:
@@ -283,15 +292,52 @@ def _group_of(item: pytest.Item) -> str | None:
     return None if group is None else str(group.args[0])
 
 
+#: the environment variable naming a private directory, made by the controlling process, in which
+#: the worker that runs the real-time group marks it done (the other workers then stop yielding)
+_FLAGS_ENV = "RIG_TEST_FLAGS_DIR"
+_REALTIME_DONE = "realtime-done"
+#: how many real-time tests this process has run to the end
+_REALTIME_RUN = pytest.StashKey[int]()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The controller (or a run without xdist) makes the flag directory its workers inherit."""
+    if os.environ.get("PYTEST_XDIST_WORKER") or os.environ.get(_FLAGS_ENV):
+        return
+    flags = tempfile.mkdtemp(prefix="meha-rig-tests-")  # 0700, made exclusively
+    os.environ[_FLAGS_ENV] = flags
+    config.add_cleanup(lambda: shutil.rmtree(flags, ignore_errors=True))
+
+
+def _realtime_done() -> bool:
+    flags = os.environ.get(_FLAGS_ENV)
+    return flags is not None and (Path(flags) / _REALTIME_DONE).exists()
+
+
 def pytest_runtest_setup(item: pytest.Item) -> None:
     """A worker of `pytest -n 3` that runs anything but the real-time group yields the CPU to
-    the one that runs it, when there is one (the fast lane alone is not niced)."""
-    if (
-        os.environ.get("PYTEST_XDIST_WORKER")
-        and item.config.stash.get(_HAS_REALTIME, False)
-        and _group_of(item) not in (None, REALTIME)
-    ):
+    the one that runs it while it runs (the fast lane alone is not niced); once the real-time
+    group is done, it takes its share again."""
+    if not (os.environ.get("PYTEST_XDIST_WORKER") and item.config.stash.get(_HAS_REALTIME, False)):
+        return
+    if _realtime_done():
+        _unnice_cpu_worker()
+    elif _group_of(item) not in (None, REALTIME):
         _nice_cpu_worker()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    """The worker that runs the real-time group marks it done after its last test's teardown
+    (the group runs on one worker: xdist's loadgroup)."""
+    yield
+    if _group_of(item) != REALTIME or not os.environ.get(_FLAGS_ENV):
+        return
+    run = item.config.stash.get(_REALTIME_RUN, 0) + 1
+    item.config.stash[_REALTIME_RUN] = run
+    if run == item.config.stash.get(_N_REALTIME, -1):
+        with contextlib.suppress(FileExistsError):
+            (Path(os.environ[_FLAGS_ENV]) / _REALTIME_DONE).touch(exist_ok=False)
 
 
 @cache
@@ -302,7 +348,21 @@ def _nice_cpu_worker() -> None:
     core of two beside this worker and tripped a CAN heartbeat (0.36 s silent, 0.3 s allowed)."""
     with contextlib.suppress(OSError):
         os.setsid()  # (the worker is no group leader; a pty it opens does not become its terminal)
+    _set_nice(CPU_GROUP_NICE)
+
+
+@cache
+def _unnice_cpu_worker() -> None:
+    """Back to nice 0 once the real-time group is done: beside another user's CPU-bound
+    processes a worker left at nice 15 got ~2 % of the machine and the rest of the suite
+    would not finish (issue 27). Lowering a nice takes CAP_SYS_NICE (root, as on CI) or an
+    RLIMIT_NICE that allows it; without either the worker stays at nice 15."""
+    if _nice_cpu_worker.cache_info().currsize:  # it was niced
+        _set_nice(0)
+
+
+def _set_nice(nice: int) -> None:
     with contextlib.suppress(OSError):
-        Path("/proc/self/autogroup").write_text(f"{CPU_GROUP_NICE}\n")
-    if os.getpriority(os.PRIO_PROCESS, 0) < CPU_GROUP_NICE:
-        os.setpriority(os.PRIO_PROCESS, 0, CPU_GROUP_NICE)
+        Path("/proc/self/autogroup").write_text(f"{nice}\n")
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, nice)

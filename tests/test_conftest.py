@@ -1,0 +1,53 @@
+"""The suite's own scheduling (tests/conftest.py): a worker that yielded the CPU to the real-time
+group takes its share back once that group is done."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+PROBE = """
+import os, sys
+from pathlib import Path
+import tests.conftest as c
+def nice(): return os.getpriority(os.PRIO_PROCESS, 0)
+c._nice_cpu_worker()
+niced = nice()
+c._unnice_cpu_worker()  # no flag yet: the caller decides; this is the call it makes once set
+print(niced, nice(), Path('/proc/self/autogroup').read_text().split()[-1])
+"""
+
+
+@pytest.mark.skipif(
+    os.geteuid() != 0, reason="lowering a nice takes CAP_SYS_NICE; this user stays niced"
+)
+def test_a_niced_worker_returns_to_nice_0() -> None:
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.split()
+    assert out == ["15", "0", "0"]
+
+
+def test_the_real_time_group_marks_itself_done_in_a_private_directory(tmp_path: Path) -> None:
+    """The flag directory the controller makes is private, and the flag is what workers read."""
+    import tests.conftest as c
+
+    env = os.environ.get(c._FLAGS_ENV)
+    try:
+        os.environ[c._FLAGS_ENV] = str(tmp_path)
+        assert not c._realtime_done()
+        (tmp_path / c._REALTIME_DONE).touch()
+        assert c._realtime_done()
+    finally:
+        if env is None:
+            os.environ.pop(c._FLAGS_ENV, None)
+        else:
+            os.environ[c._FLAGS_ENV] = env
+    flags = os.environ.get(c._FLAGS_ENV)
+    assert flags and (os.stat(flags).st_mode & 0o077) == 0
