@@ -50,6 +50,6 @@ def refuse_expired(config: RigConfig, allow: bool) -> None:
     raise SystemExit(2)
 
 
-def session_attrs() -> dict[str, object]:
+def session_attrs(allow: bool) -> dict[str, object]:
     """What `rig run` adds to the session's attributes for the flag."""
-    return {FLAG: True} if allowed() else {}
+    return {FLAG: True} if allow else {}

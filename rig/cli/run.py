@@ -32,6 +32,7 @@ from rig.cli.calibration import allow_expired_option, allowed, refuse_expired
 from rig.cli.calibration import session_attrs as calibration_attrs
 from rig.cli.rerun_rate import rerun_rate_hz, rerun_rate_option
 from rig.cli.run_setup import (
+    RunOptions,
     check_out_dir,
     check_free_space,
     choose_clock,
@@ -56,6 +57,7 @@ from rig.cli.stopping import (
     note,
     usage,
 )
+
 
 if TYPE_CHECKING:
     from drivers.bench.rig import Rig
@@ -171,43 +173,36 @@ def run(
     # exit 130 (129: SIGHUP)
     stop = CommandSignals().install()
     click.get_current_context().meta["rig.catalog"] = catalog  # rig.cli.catalog.register_after_run
+    options = RunOptions(
+        protocol_file=protocol_file,
+        rig_file=rig_file,
+        out_dir=out_dir,
+        clock_mode=clock_mode,
+        fast=fast,
+        yes=yes,
+        rerun=rerun,
+        rerun_url=rerun_url,
+        rerun_rate_hz=rerun_rate_hz(),
+        twin=twin,
+        allow_long=allow_long,
+        allow_expired_calibration=allowed(),
+        debug=debug,
+    )
     try:
-        code = _run(
-            stop,
-            protocol_file,
-            rig_file,
-            out_dir,
-            clock_mode,
-            fast,
-            yes,
-            rerun,
-            rerun_url,
-            twin,
-            allow_long,
-            debug,
-        )
+        code = _run(stop, options)
     finally:
-        if is_program():  # the process ends now: a late Ctrl-C is ignored,
-            stop.hand_to(lambda signum, frame: None)  # never a traceback from the exit
-        else:
-            stop.restore()  # (a caller invoking the command goes on)
+        _signals_after(stop)
     exit_command(code)
 
 
-def _run(
-    stop: CommandSignals,
-    protocol_file: str,
-    rig_file: str | None,
-    out_dir: str,
-    clock_mode: str | None,
-    fast: bool,
-    yes: bool,
-    rerun: str,
-    rerun_url: str | None,
-    twin: bool,
-    allow_long: bool,
-    debug: bool,
-) -> int:
+def _signals_after(stop: CommandSignals) -> None:
+    if is_program():  # the process ends now: a late Ctrl-C is ignored,
+        stop.hand_to(lambda signum, frame: None)  # never a traceback from the exit
+    else:
+        stop.restore()  # (a caller invoking the command goes on)
+
+
+def _run(stop: CommandSignals, o: RunOptions) -> int:
     hold: list = []  # [live, rig] as they are made
     # the p and r keys from the first moment: cbreak now, so that a key pressed while the rig
     # connects is neither echoed nor lost; the runner takes its keys from here
@@ -216,22 +211,7 @@ def _run(
     keys = Keys()
     keys.open()
     try:
-        return _run_inner(
-            stop,
-            protocol_file,
-            rig_file,
-            out_dir,
-            clock_mode,
-            fast,
-            yes,
-            rerun,
-            rerun_url,
-            twin,
-            allow_long,
-            debug,
-            hold,
-            keys if keys.enabled else None,
-        )
+        return _run_inner(stop, o, hold, keys if keys.enabled else None)
     except SetupInterrupted as si:
         return _setup_interrupted(stop, hold, si)
     finally:
@@ -268,22 +248,7 @@ def _setup_interrupted(stop: CommandSignals, hold: list, si: SetupInterrupted) -
     return stop.exit_code
 
 
-def _run_inner(
-    stop: CommandSignals,
-    protocol_file: str,
-    rig_file: str | None,
-    out_dir: str,
-    clock_mode: str | None,
-    fast: bool,
-    yes: bool,
-    rerun: str,
-    rerun_url: str | None,
-    twin: bool,
-    allow_long: bool,
-    debug: bool,
-    hold: list,
-    keys: Keys | None = None,
-) -> int:
+def _run_inner(stop: CommandSignals, o: RunOptions, hold: list, keys: Keys | None = None) -> int:
     """The command; `hold` gets [live, rig] as they are made (for the set-up interrupt); `keys`
     the terminal's key reader, open since the command started (None: no terminal)."""
     from drivers.bench.rigfile import RigFileError
@@ -297,32 +262,34 @@ def _run_inner(
     if not model.is_compiled():  # announced: the stroke check runs the model (rig/run/stroke.py)
         ensure_model_compiled()
     try:
-        checked = P.load_on_rig(protocol_file, rig_file, allow_long=allow_long)
+        checked = P.load_on_rig(o.protocol_file, o.rig_file, allow_long=o.allow_long)
     except P.ProtocolError as e:
         click.echo(f"error: protocol rejected\n{e}", err=True)
         return EXIT_USAGE
     except RigFileError as e:
         usage(f"rig file rejected\n{e}")
-    refuse_expired(checked.config, allowed())  # a past-due calibration: exit 2, nothing touched
-    mode = choose_clock(checked.config, checked.rig_path, clock_mode, fast)
-    check_out_dir(out_dir)
-    check_free_space(checked, out_dir, twin)
+    refuse_expired(
+        checked.config, o.allow_expired_calibration
+    )  # a past-due calibration: exit 2, nothing touched
+    mode = choose_clock(checked.config, checked.rig_path, o.clock_mode, o.fast)
+    check_out_dir(o.out_dir)
+    check_free_space(checked, o.out_dir, o.twin)
     print_plan(checked, mode)
-    live = start_live(checked, twin, rerun, rerun_url, rerun_rate_hz=rerun_rate_hz())
+    live = start_live(checked, o.twin, o.rerun, o.rerun_url, rerun_rate_hz=o.rerun_rate_hz)
     hold.append(live)
 
     # 4. connect
-    rig = connect(checked, mode, live, out_dir, debug, hold)  # (it goes into hold at once)
+    rig = connect(checked, mode, live, o, hold)  # (it goes into hold at once)
     if rig is None:
         return EXIT_FAILED
 
     # 5. run (the runner owns safety and cleanup, and closes the rig)
-    outcome = _run_plan(stop, hold, checked, rig, live, out_dir, yes, debug, keys)
+    outcome = _run_plan(stop, hold, checked, rig, live, o, keys)
     if outcome is None:
         return EXIT_FAILED
     stop.hand_to(lambda signum, frame: None)  # the run is over: what is left is printing
     _print_paced(rig, mode)
-    return _report_outcome(outcome, debug)
+    return _report_outcome(outcome, o.debug)
 
 
 def _run_plan(
@@ -331,9 +298,7 @@ def _run_plan(
     checked: RigPlan,
     rig: Rig,
     live: Live | None,
-    out_dir: str,
-    yes: bool,
-    debug: bool,
+    o: RunOptions,
     keys: Keys | None = None,
 ) -> RunOutcome | None:
     """The runner's run of the plan on the connected rig (the signals handed to it, the rig
@@ -344,19 +309,19 @@ def _run_plan(
         runner = R.Runner(
             checked.plan,
             rig,
-            out_dir=out_dir,
-            yes=yes,
+            out_dir=o.out_dir,
+            yes=o.yes,
             live=live,
             limits=checked.limits,  # checked once, above
             keys=keys if keys is not None else False,  # no terminal: no keys read
-            attrs=calibration_attrs(),  # --allow-expired-calibration, recorded
+            attrs=calibration_attrs(o.allow_expired_calibration),  # the flag, recorded
         )
     except Exception as e:  # noqa: BLE001 - set-up
         errors = teardown(rig, live)
         click.echo(f"error: {type(e).__name__}: {e}", err=True)
         for w in errors:
             click.echo(f"warning: {w}", err=True)
-        if debug:
+        if o.debug:
             traceback.print_exc()
         return None
     # from here on a signal goes to the runner (it only raises a flag: the run stops at its
@@ -369,7 +334,7 @@ def _run_plan(
     except Exception as e:  # noqa: BLE001 - the runner returns its failures; be sure
         teardown(rig, live)
         click.echo(f"error: {type(e).__name__}: {e}", err=True)
-        if debug:
+        if o.debug:
             traceback.print_exc()
         return None
     finally:

@@ -9,6 +9,7 @@ import os
 import time
 import traceback
 from pathlib import Path
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import click
@@ -33,6 +34,25 @@ __all__ = [
     "safe_identities",
     "teardown",
 ]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What `rig run` was asked, read once from its options (their help says what each is)."""
+
+    protocol_file: str
+    rig_file: str | None
+    out_dir: str
+    clock_mode: str | None
+    fast: bool
+    yes: bool
+    rerun: str
+    rerun_url: str | None
+    rerun_rate_hz: float | None  # None: full rate
+    twin: bool
+    allow_long: bool
+    allow_expired_calibration: bool
+    debug: bool
 
 
 def choose_clock(config: RigConfig, path: Path, clock_mode: str | None, fast: bool) -> str:
@@ -154,7 +174,7 @@ def start_live(
 
 
 def connect(
-    checked: RigPlan, clock_mode: str, live: Live | None, out_dir: str, debug: bool, hold: list
+    checked: RigPlan, clock_mode: str, live: Live | None, o: RunOptions, hold: list
 ) -> Rig | None:
     """The connected rig, its identities printed; None if it did not connect (said on stderr,
     recorded as a failed session, what was made stopped). The rig goes into `hold` before
@@ -179,12 +199,14 @@ def connect(
         record_connect_failure(
             checked.plan,
             checked.rig_text,
-            out_dir,
+            o.out_dir,
             text,
             e.identified if isinstance(e, InstrumentError) else (),
-            config=checked.config,  # the calibrations in force and the budgets, recorded too
+            config=checked.config,
+            # the calibrations in force and the budgets, recorded too
+            allow_expired=o.allow_expired_calibration,
         )
-        if debug and not isinstance(e, InstrumentError):
+        if o.debug and not isinstance(e, InstrumentError):
             traceback.print_exc()
         return None
     hold.append(rig)
@@ -211,7 +233,13 @@ def connect(
 
 
 def record_connect_failure(
-    plan, rig_text: str, out_dir: str, reason: str, identified, config: RigConfig | None = None
+    plan,
+    rig_text: str,
+    out_dir: str,
+    reason: str,
+    identified,
+    config: RigConfig | None = None,
+    allow_expired: bool = False,
 ) -> None:
     """The session of a run whose rig did not connect (status failed, the reason, what was
     opened and identified, the calibrations in force); a session that cannot be written is only
@@ -222,7 +250,11 @@ def record_connect_failure(
     from rig.run.records import calibration_attrs
 
     try:
-        attrs = {**calibration_attrs(config), **flag_attrs()} if config is not None else None
+        attrs = (
+            {**calibration_attrs(config), **flag_attrs(allow_expired)}
+            if config is not None
+            else None
+        )
         p = R.record_failed_connect(
             plan, rig_text, CHANNEL_UNITS, out_dir, reason, identified, attrs=attrs
         )
