@@ -1,8 +1,8 @@
 """Re-export check for CI: one import path per name (issue 30).
 
 A name is imported from the module that defines it, never through a module (not a package) that
-only imports it: `from rig.run.protocol import Step` where rig/run/protocol.py itself has `from
-rig.run.plan import Step` is a second path to the same name, and two modules that import each
+only imports it: `from rig.protocol.load import Step` where rig/protocol/load.py itself has `from
+rig.protocol.plan import Step` is a second path to the same name, and two modules that import each
 other's names make an import circle. Packages (`__init__.py`) are rooms, not re-exporters: theirs
 are three lines with no names.
 

@@ -65,7 +65,7 @@ def main() -> None:
         h.start()
     from drivers.bench.rig import Rig
     from rig.live.residuals import make_live
-    from rig.run.protocol import load
+    from rig.protocol.load import load
     from rig.run.runner import Runner
 
     plan = load(a.protocol)

@@ -53,7 +53,7 @@ SMALL = textwrap.dedent("""\
 
 def real_time(repeats: int, protocol: str | None = None) -> dict:
     from drivers.bench.rig import Rig
-    from rig.run import protocol as P
+    from rig.protocol import load as P
     from rig.run import runner as R
 
     runs = []

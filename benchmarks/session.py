@@ -315,7 +315,7 @@ def main() -> None:
     repo = a.repo.resolve()
     sys.path.insert(0, str(repo))
     from drivers.bench.rigfile import CAN_CHANNELS, CHANNEL_UNITS
-    from rig.run import protocol as P
+    from rig.protocol import load as P
     from rig.live.residuals import CHANNEL_MAP
 
     plan = P.load(a.protocol)

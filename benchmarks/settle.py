@@ -29,7 +29,7 @@ import time
 
 from drivers.bench.rig import Rig
 from rig import session as S
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.run import runner as R
 
 

@@ -63,7 +63,7 @@ STEP_LINE = re.compile(r"^\[\s*(\d+)/(\d+)\] ")
 def soak_protocol(src: Path, minutes: float, dest: Path) -> tuple[Path, int, float]:
     """`src` renamed soak_<name> with a top-level `repeats:` so that its plan covers at least
     `minutes` of rig time; (the file, the repeats, the plan's rig seconds)."""
-    from rig.run import protocol as P
+    from rig.protocol import load as P
 
     once = P.load(src)
     repeats = max(1, math.ceil(minutes * 60.0 / once.total_s))
@@ -268,7 +268,7 @@ def main() -> int:
     ap.add_argument("--clock", choices=("paced", "wall"), default=None)
     ap.add_argument("--out", default=None, help="keep the session here (default: a temp dir)")
     a = ap.parse_args()
-    from rig.run import protocol as P
+    from rig.protocol import load as P
 
     with tempfile.TemporaryDirectory() as d:
         work = Path(d)

@@ -113,7 +113,7 @@ def run_once(protocol: str, rate_hz: float, mode: str) -> dict[str, Any]:
     from drivers.bench.rig import Rig
     from rig.live.residuals import make_live
     from rig.live.stream import StreamProcess, rrd_parts, rrd_path_for
-    from rig.run.protocol import load
+    from rig.protocol.load import load
     from rig.run.runner import Runner
 
     plan = load(protocol)

@@ -1,6 +1,6 @@
 """The test suite's wall time, quiet or beside CPU-bound processes. Prints one JSON object.
 
-    python benchmarks/suite.py [--busy N] [--lane all|fast] [-- extra pytest arguments]
+    python benchmarks/suite.py [--busy N] [--lane all|fast] [--log FILE] [-- extra pytest arguments]
 
 Runs README's test command (`pytest -q`, or the fast lane `pytest -q -m "not system"`) in this
 checkout with N processes beside it that only spin (`--busy 2`: the "two CPU-bound processes"
@@ -45,6 +45,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--busy", type=int, default=0, help="CPU-bound processes beside the suite")
     ap.add_argument("--lane", choices=("all", "fast"), default="all")
+    ap.add_argument("--log", type=Path, help="write pytest's whole output to this file")
     ap.add_argument("pytest_args", nargs="*", help="more pytest arguments (after --)")
     a = ap.parse_args()
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"]
@@ -63,6 +64,8 @@ def main() -> None:
             p.kill()
             p.wait()
     wall = time.monotonic() - t0
+    if a.log is not None:
+        a.log.write_text(res.stdout + res.stderr, encoding="utf-8")
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
     failed = [ln for ln in res.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))]
     print(

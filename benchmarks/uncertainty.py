@@ -28,7 +28,7 @@ def main() -> None:
     from drivers.bench.rigfile import load_rig
     from model.params import ParameterSet
     from model.simulate import warm_up
-    from rig.run import protocol as P
+    from rig.protocol import load as P
     from rig.run.model_u import ModelU, parameter_u
     from rig.run.result_u import flow_monte_carlo, result_uncertainties
 

@@ -75,7 +75,7 @@ MAX_BYTES = 1_000_000
 MAX_DEPTH = 32
 #: documents of more nodes (mappings, lists, keys and values) than this are refused: reading one
 #: costs some microseconds, and a protocol has about a hundred (its longest list of values is
-#: bounded lower, by rig.run.protocol.MAX_STEPS)
+#: bounded lower, by rig.protocol.load.MAX_STEPS)
 MAX_NODES = 50_000
 #: integers beyond +-MAX_INT are refused (64 bits)
 MAX_INT = 2**63 - 1

@@ -113,7 +113,7 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         "drivers/canopen/test_echo.py::test_socketcand_auto_receives_the_sync_echo_and_own_would_not",
         "drivers/amplifier/test_driver.py::test_sim_both_interlock_readings_refuse_an_open_loop",
         "drivers/amplifier/test_driver.py::test_sim_a_wrong_reading_still_leaves_the_output_off",
-        "rig/run/test_protocol.py::test_cli_subprocess_exit_code",
+        "rig/protocol/test_load.py::test_cli_subprocess_exit_code",
         "rig/run/test_runner.py::test_trip_on_the_simulated_rig_puts_it_in_the_safe_state",
         "rig/run/test_runner.py::test_prompts_on_the_simulated_rig_set_the_plant",
         "rig/run/test_runner.py::test_a_ramp_longer_than_its_settle_delays_the_measurement",  # 10 s

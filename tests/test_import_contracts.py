@@ -15,12 +15,12 @@ REPO = Path(__file__).resolve().parents[1]
 LINT = Path(sys.executable).with_name("lint-imports")
 
 MUTANTS = {  # module file -> the import it must not have, and the contract that says so
-    "rig/run/limits.py": ("import drivers.bench.fake", "through RigLike only"),
+    "rig/protocol/limits.py": ("import drivers.bench.fake", "through RigLike only"),
     "rig/live/twin.py": ("import drivers.canopen.master", "through RigLike only"),
     "rig/session/naming.py": ("from drivers.bench.rig import Rig", "through RigLike only"),
     "rig/offline/windows.py": ("import drivers.siggen.driver", "through RigLike only"),
     "model/units.py": ("import rig.session", "model imports neither"),
-    "rig/run/plan.py": ("import drivers.siggen.sim", "simulators are used by"),
+    "rig/protocol/plan.py": ("import drivers.siggen.sim", "simulators are used by"),
 }
 
 

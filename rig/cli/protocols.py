@@ -13,7 +13,7 @@ import click
 from rig.cli.calibration import allow_expired_option, refuse_expired
 
 if TYPE_CHECKING:
-    from rig.run import protocol as P
+    from rig.protocol import load as P
 
 
 def _dur(s: float) -> str:
@@ -51,7 +51,7 @@ _COLS = [
 
 
 def format_steps(plan: "P.Plan", travel: tuple = ()) -> str:
-    """The steps, one a line; `travel` (rig.run.stroke.StepTravel each): a stroke column."""
+    """The steps, one a line; `travel` (rig.protocol.stroke.StepTravel each): a stroke column."""
     cols = _COLS + ([("stroke", "m", 6)] if travel else [])
     head1 = "  ".join(f"{n:>{w}}" for n, _u, w in cols) + "  operator prompts"
     head2 = "  ".join(f"{('[' + u + ']') if u else '':>{w}}" for _n, u, w in cols)
@@ -131,7 +131,7 @@ def check(
     from drivers.bench.rigfile import RigFileError
     import model
     from rig.cli.model_compile import ensure_model_compiled
-    from rig.run import protocol as P
+    from rig.protocol import load as P
 
     if not model.is_compiled():  # announced: the stroke check runs the model (rig/run/stroke.py)
         ensure_model_compiled()
@@ -160,7 +160,7 @@ def check(
         click.echo(line)
     click.echo("")
     click.echo(f"{len(plan)} steps, {plan.prompt_count} operator prompts")
-    from rig.run.stroke import describe_travel
+    from rig.protocol.stroke import describe_travel
 
     for line in describe_travel(checked.config, checked.travel):
         click.echo(line)
@@ -179,7 +179,7 @@ def check(
 @click.command("protocols")
 def protocols() -> None:
     """List the protocols shipped with meha-rig."""
-    from rig.run import protocol as P
+    from rig.protocol import load as P
 
     files = P.shipped()
     if not files:

@@ -63,7 +63,7 @@ if TYPE_CHECKING:
     from drivers.bench.rig import Rig
     from rig.run.control import Keys
     from rig.live.residuals import Live
-    from rig.run.protocol import RigPlan
+    from rig.protocol.load import RigPlan
     from rig.run.runner import RunOutcome
 
 
@@ -252,7 +252,7 @@ def _run_inner(stop: CommandSignals, o: RunOptions, hold: list, keys: Keys | Non
     """The command; `hold` gets [live, rig] as they are made (for the set-up interrupt); `keys`
     the terminal's key reader, open since the command started (None: no terminal)."""
     from drivers.bench.rigfile import RigFileError
-    from rig.run import protocol as P
+    from rig.protocol import load as P
 
     # 1-3. the protocol, the rig file (--rig, else the protocol's, else the built-in simulated
     # rig) and every step against the limits in force: one check, the one `rig check` makes

@@ -22,7 +22,7 @@ if TYPE_CHECKING:
     from drivers.bench.rig import Rig
     from drivers.bench.rigfile import RigConfig
     from rig.live.residuals import Live
-    from rig.run.protocol import RigPlan
+    from rig.protocol.load import RigPlan
 
 __all__ = [
     "choose_clock",

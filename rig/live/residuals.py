@@ -33,7 +33,7 @@ from rig.run.results import RESULT_UNITS  # the per-step results the twin adds (
 
 if TYPE_CHECKING:
     from drivers.core.blocks import Block
-    from rig.run.protocol import Step
+    from rig.protocol.load import Step
 
 PRESSURES = ("p_ch", "p_h", "p_l", "p_acc")
 

@@ -14,12 +14,12 @@ from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, TypeVar
 
 from drivers.bench.riglike import RigLike, SafeStateReport
-from rig.run.limits import LimitsInForce
+from rig.protocol.limits import LimitsInForce
 from rig.run.results import Trip
 from rig.run.safety import readback_trip, rig_error_trip
 
 if TYPE_CHECKING:
-    from rig.run.protocol import Step
+    from rig.protocol.load import Step
 
 __all__ = ["Drive", "RAMP_DT_S", "RAMP_MAX_STEPS", "RAMP_MIN_VPP", "WAIT_SLACK_S"]
 

@@ -25,7 +25,7 @@ from rig.run.results import Trip
 from rig.run.verdict import band_of, judge
 
 if TYPE_CHECKING:
-    from rig.run.protocol import Plan, Step
+    from rig.protocol.load import Plan, Step
     from rig.session import SessionWriter
 
 __all__ = ["RunListener", "ListenerEvent", "ListenerLink", "ModelBlocks", "sweep_axis"]

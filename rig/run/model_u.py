@@ -26,7 +26,7 @@ import yaml
 
 from model.params import Params, ParameterSet, nominal_path
 from model.simulate import Conditions, Model
-from rig.run.plan import Setpoints
+from rig.protocol.plan import Setpoints
 
 __all__ = ["SETTLE_S", "WINDOW_S", "parameter_u", "ModelU"]
 

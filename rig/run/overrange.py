@@ -29,7 +29,7 @@ from drivers.core.blocks import Block
 from drivers.bench.rigfile import RigConfig
 from model.units import MPA_TO_PA
 from rig.run.acquisition import Channel
-from rig.run.limits import LimitsInForce
+from rig.protocol.limits import LimitsInForce
 from rig.run.results import Trip
 
 __all__ = ["range_trip", "earliest", "range_text"]

@@ -25,7 +25,7 @@ from rig.run import commissioning as cm
 from rig.run import probe_checks as pc
 from rig.run.acquisition import Acquisition
 from rig.run.drive import RAMP_MIN_VPP, Drive
-from rig.run.limits import LimitsInForce
+from rig.protocol.limits import LimitsInForce
 
 __all__ = ["Commissioning", "CommissioningResult", "REST_S", "PROBE_S", "JUDGE_S"]
 

@@ -17,8 +17,8 @@ from rig.run.verify import AccCheck, accumulator_tolerance_pa, measure_mean
 if TYPE_CHECKING:
     from rig.run.acquisition import Acquisition
     from rig.run.drive import Drive
-    from rig.run.plan import Prompt
-    from rig.run.protocol import Step
+    from rig.protocol.plan import Prompt
+    from rig.protocol.load import Step
     from rig.run.terminal import Terminal
 
 __all__ = ["Prompts", "ask_in_thread", "default_confirm"]

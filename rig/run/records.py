@@ -12,12 +12,12 @@ from typing import TYPE_CHECKING
 
 from drivers.bench.riglike import RigLike, SafeStateReport
 from drivers.core.clock import VirtualClock
-from rig.run.limits import LimitsInForce
+from rig.protocol.limits import LimitsInForce
 from rig.run.results import Trip, safe_timing
 
 if TYPE_CHECKING:
     from drivers.bench.rigfile import RigConfig
-    from rig.run.protocol import Plan
+    from rig.protocol.load import Plan
     from rig.session import SessionWriter
 
 __all__ = [

@@ -33,7 +33,7 @@ from rig.run.result_u import UNCERTAIN
 from rig.run.verdict import AGREEMENT_UNITS, VERDICT_UNITS, agreement_words, is_outside
 
 if TYPE_CHECKING:
-    from rig.run.protocol import Step
+    from rig.protocol.load import Step
 
 __all__ = [
     "kept_results",

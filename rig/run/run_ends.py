@@ -21,7 +21,7 @@ from rig.run.acquisition import Acquisition
 from rig.run.control import Keys, Operator, open_operator
 from rig.run.drive import Drive
 from rig.run import interlock
-from rig.run.limits import LimitsInForce
+from rig.protocol.limits import LimitsInForce
 from rig.run.listener import ListenerLink, RunListener
 from rig.run.prompts import default_confirm
 from rig.run.records import (
@@ -44,7 +44,7 @@ from rig.run.verdict import agreement, band_of
 if TYPE_CHECKING:
     from rig.run.probe import CommissioningResult
     from rig.run.prompts import Prompts
-    from rig.run.protocol import Plan, Step
+    from rig.protocol.load import Plan, Step
     from rig.session import SessionWriter
 
 __all__ = ["RunEnds"]

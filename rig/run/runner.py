@@ -1,6 +1,6 @@
 """The runner: walks a validated protocol plan on a rig and writes one session file.
 
-    from rig.run import protocol
+    from rig.protocol import load as protocol
     from rig.run import runner
     from drivers.bench.rig import Rig
     plan = protocol.load("smoke.yaml")
@@ -10,8 +10,8 @@
 
 What one run does (the runner owns safety):
 
-1. The limits in force (rig/run/limits.py: the stricter of the protocol's and the rig's, given
-   as checked by `rig.run.protocol.load_on_rig`, else computed here); every step is checked
+1. The limits in force (rig/protocol/limits.py: the stricter of the protocol's and the rig's, given
+   as checked by `rig.protocol.load.load_on_rig`, else computed here); every step is checked
    against them before anything moves.
 2. The session file is opened (every step and channel pre-created), the rig is brought to its
    safe state (generator output off, amplifier standby) and acquisition is started.
@@ -57,7 +57,7 @@ from drivers.bench.riglike import RigLike, SafeStateReport
 from rig.run.acquisition import Acquisition
 from rig.run.drive import RAMP_DT_S, RAMP_MAX_STEPS, RAMP_MIN_VPP, WAIT_SLACK_S, Drive
 from rig.run.flow import flow_from_displacement
-from rig.run.limits import LimitsError, LimitsInForce, check_plan, effective_limits
+from rig.protocol.limits import LimitsError, LimitsInForce, check_plan, effective_limits
 from rig.run.listener import ListenerLink, RunListener
 from rig.run.prompts import Prompts, default_confirm
 from rig.run.records import model_facts, record_failed_connect
@@ -84,7 +84,7 @@ from rig.run.suspend import SuspendControl, Suspended
 from rig.run.terminal import Terminal
 
 if TYPE_CHECKING:
-    from rig.run.protocol import Plan, Step
+    from rig.protocol.load import Plan, Step
     from rig.run.control import Keys
     from rig.session import SessionWriter
 
@@ -124,7 +124,7 @@ class Runner(RunEnds):
     rig without asking. confirm(text) -> bool: how a person is asked (default click.confirm).
     echo(line): result and status lines (default: stdout, above the progress bar). progress: a
     tqdm bar on stderr (None: only if stderr is a terminal). close_rig: close the rig at the end.
-    limits: the limits in force, as checked (`rig.run.protocol.load_on_rig(...).limits`; None:
+    limits: the limits in force, as checked (`rig.protocol.load.load_on_rig(...).limits`; None:
     computed here from the plan and the rig file). live: a RunListener (the live twin), or None.
     keys: the operator's p/r keys (None: if stdin is the terminal in front; a Keys: that one)."""
 

@@ -27,7 +27,7 @@ from drivers.bench.rigfile import RigConfig
 from drivers.bench.riglike import AppliedDrive, RigEvent, RigLike
 from model.units import MPA_TO_PA
 from rig.run.acquisition import Acquisition, Channel
-from rig.run.limits import LimitsInForce
+from rig.protocol.limits import LimitsInForce
 from rig.run.overrange import earliest, range_trip
 from rig.run.results import RigStalled, Trip
 

@@ -21,7 +21,7 @@ from rig.run.results import format_step_line
 from rig.run.verdict import agreement, is_outside
 
 if TYPE_CHECKING:
-    from rig.run.protocol import Plan, Step
+    from rig.protocol.load import Plan, Step
     from rig.session import SessionWriter
 
 __all__ = ["StepBook", "Closing"]

@@ -1,4 +1,4 @@
-"""Suspend and resume: the protocol's suspenders (rig.run.suspend_schema) judged at every poll of
+"""Suspend and resume: the protocol's suspenders (rig.protocol.suspend_schema) judged at every poll of
 the runner, the drive held while one holds, and the step re-run from its settle once it is clear.
 
 At each poll (`SuspendControl.after_poll`) the conditions are brought up to date from what came
@@ -40,16 +40,16 @@ from drivers.core.blocks import Block
 from model.units import MPA_TO_PA
 from rig.run.results import Trip
 from rig.run.safety import silence_s
-from rig.run.suspend_schema import Suspend
+from rig.protocol.suspend_schema import Suspend
 
 if TYPE_CHECKING:
     from drivers.bench.rigfile import RigConfig
     from rig.run.acquisition import Acquisition
     from rig.run.control import OperatorInput
     from rig.run.drive import Drive
-    from rig.run.limits import LimitsInForce
+    from rig.protocol.limits import LimitsInForce
     from rig.run.listener import RunListener
-    from rig.run.protocol import Plan, Step
+    from rig.protocol.load import Plan, Step
     from rig.run.terminal import Terminal
     from rig.session import SessionWriter
 

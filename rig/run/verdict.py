@@ -25,9 +25,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from rig.protocol.schema import DEFAULT_FLOW_BAND_PCT
 
 __all__ = [
-    "DEFAULT_FLOW_BAND_PCT",
     "FLOW_FLOOR_LPM",
     "VERDICT_UNITS",
     "band_of",
@@ -39,8 +39,6 @@ __all__ = [
     "agreement_words",
 ]
 
-#: the default band of the flow error, % of the model flow (see the module's docstring)
-DEFAULT_FLOW_BAND_PCT = 25.0
 #: below this model flow the band is taken of this flow instead (a blocked load's few mL/min
 #: make any % meaningless; the step line gives the error in L/min there as well)
 FLOW_FLOOR_LPM = 0.02

@@ -91,7 +91,7 @@ class SessionWriter(Appending):
     directory : where the file goes (created if missing); default `sessions`.
     protocol_name : names the file: `<UTC start>_<name>.h5` (sanitised; never overwrites:
         `_2`, `_3`, ... are added when a file of that name exists).
-    steps : the plan's steps (`rig.run.protocol.Step`, or Mappings with the same keys).
+    steps : the plan's steps (`rig.protocol.load.Step`, or Mappings with the same keys).
     channels : measured channel name -> units (SI), e.g. {"p_h": "Pa", "q": "m^3/s"}.
     model, residual : the same for the live twin's predictions and the residuals (optional;
         their datasets are pre-created too, so they must be known now).
@@ -298,7 +298,7 @@ class SessionWriter(Appending):
         directory: str | os.PathLike = "sessions",
         **kw: Any,
     ) -> "SessionWriter":
-        """A writer for a `rig.run.protocol.Plan`: its name, steps, protocol text and operator."""
+        """A writer for a `rig.protocol.load.Plan`: its name, steps, protocol text and operator."""
         kw.setdefault("protocol_text", plan.text)
         kw.setdefault("operator", getattr(plan.protocol, "operator", ""))
         return cls(directory, plan.name, plan.steps, channels, **kw)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.run import protocol as P
+from rig.protocol import load as P
 from tests.model.test_yamlsafe import LAUGHS
 
 REPO = Path(__file__).resolve().parents[3]

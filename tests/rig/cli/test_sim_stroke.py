@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from rig import session as S
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.run import runner as R
 
 RIG = [sys.executable, "-m", "rig"]

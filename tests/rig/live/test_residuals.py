@@ -155,7 +155,7 @@ def test_residual_windows_stay_inside_the_measure_phase():
     runner calls end_measure (the runner waits there for lagging CAN samples while the coil
     current runs on): no window may run past that end. (A CI run had one window 44 ms past it.)"""
     from drivers.core.blocks import Block
-    from rig.run import protocol as P
+    from rig.protocol import load as P
     from rig.live.residuals import Live
 
     plan = P.parse(PROTOCOL.format(residuals=""), "live.yaml")
@@ -185,7 +185,7 @@ def test_a_window_closes_once_every_channel_has_reached_its_end():
     one poll brings p_ch for the whole measure phase, then p_h for it. Every window holds both
     channels (the first channel's block once closed every window before p_h's came: NaN RMS)."""
     from drivers.core.blocks import Block
-    from rig.run import protocol as P
+    from rig.protocol import load as P
     from rig.live.residuals import Live
 
     plan = P.parse(PROTOCOL.format(residuals=""), "live.yaml")
@@ -210,7 +210,7 @@ def test_windows_of_stored_steps_are_not_kept():
     """A run of hours: the windows the runner has stored (forget_windows, after each step) are
     dropped, so Live keeps only its open steps' windows however many steps ran."""
     from drivers.core.blocks import Block
-    from rig.run import protocol as P
+    from rig.protocol import load as P
     from rig.live.residuals import Live
 
     plan = P.parse(PROTOCOL.format(residuals=""), "live.yaml")

@@ -8,7 +8,7 @@ import io
 import textwrap
 
 from rig.live.residuals import Live
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.run.terminal import Terminal
 
 PLAN = P.parse(

@@ -23,7 +23,7 @@ N_CHANGED = 5  # sessions 6-10 after the change
 def _record(out: Path, seeds: range, sets: list[str]) -> list[Path]:
     from drivers.bench.rig import Rig
     from drivers.bench.rigfile import builtin_path
-    from rig.run import protocol as P
+    from rig.protocol import load as P
     from rig.run import runner as R
 
     base = builtin_path().read_text()

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from rig.run import protocol
-from rig.run.limits import effective_limits
+from rig.protocol import load as protocol
+from rig.protocol.limits import effective_limits
 from rig.run.probe import check_rig
 
 ROOT = Path(__file__).resolve().parents[3]

@@ -22,9 +22,9 @@ from drivers.canopen.sim.products import _Channel
 from model.params import Params, load_params
 from model.simulate import Conditions, Model
 from model.units import M3S_TO_LPM
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.run.model_u import ModelU, parameter_u
-from rig.run.plan import Step
+from rig.protocol.plan import Step
 from rig.run.result_u import result_uncertainties
 from rig.run.results import step_results
 from rig.run.verdict import agreement

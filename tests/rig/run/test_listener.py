@@ -37,7 +37,7 @@ def test_live_has_every_member_the_runner_calls_with_its_parameters():
 
 def test_a_live_instance_is_a_run_listener():
     from rig.live.residuals import Live
-    from rig.run import protocol as P
+    from rig.protocol import load as P
 
     plan = P.parse(
         textwrap.dedent("""\

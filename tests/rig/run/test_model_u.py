@@ -9,7 +9,7 @@ import pytest
 
 from model.params import ParameterSet
 from rig.run.model_u import ModelU, parameter_u
-from rig.run.plan import Setpoints
+from rig.protocol.plan import Setpoints
 
 SP = Setpoints(200.0, 4.0, 2.0, 4e5, 4.0)
 

@@ -12,7 +12,7 @@ import pytest
 from drivers.bench.rigfile import RigFileError, builtin_path, load_rig
 from drivers.core.blocks import Block
 from rig.run.acquisition import Channel
-from rig.run.limits import LimitsInForce
+from rig.protocol.limits import LimitsInForce
 from rig.run.overrange import earliest, range_trip
 from rig.run.safety import classify, over_limit
 

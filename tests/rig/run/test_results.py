@@ -3,7 +3,7 @@ elsewhere in % of the model flow."""
 
 from __future__ import annotations
 
-from rig.run.plan import Setpoints, Step
+from rig.protocol.plan import Setpoints, Step
 from rig.run.results import FLOW_ERROR_ABS_BELOW_LPM, format_step_line
 
 STEP = Step(0, Setpoints(200.0, 4.0, 2.0, 4e5, 16.0), settle_s=0.5, measure_s=0.3, ramp_s=0.0)

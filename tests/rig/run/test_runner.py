@@ -20,7 +20,7 @@ import pytest
 from drivers.core.blocks import Block
 from drivers.core.errors import SensorSilent
 from drivers.bench.rigfile import load_rig
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.run import runner as R
 from rig import session as S
 from drivers.bench.fake import A_L, CAN_CHANNELS, CHANNELS, FakeRig
@@ -555,7 +555,7 @@ def test_a_generator_read_back_beyond_the_limits_trips(tmp_path):
 
 
 def test_the_runner_takes_the_limits_in_force_it_is_given(tmp_path):
-    """The limits checked once (rig.run.protocol.load_on_rig) are the runner's: not computed
+    """The limits checked once (rig.protocol.load.load_on_rig) are the runner's: not computed
     again. Stricter ones given: a trip the plan's own limits would not make."""
     plan = plan_of(protocol_text())
     rig = FakeRig()

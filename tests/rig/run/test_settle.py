@@ -9,8 +9,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from rig.run import protocol as P
-from rig.run.plan import SettleAuto
+from rig.protocol import load as P
+from rig.protocol.plan import SettleAuto
 from rig.run.settle import drift_pct, estimate_cycles, settle_auto
 
 BASE = textwrap.dedent("""\

@@ -9,7 +9,7 @@ import pytest
 
 from drivers.bench.rig import Rig
 from rig import session as S
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.run import runner as R
 
 

@@ -14,7 +14,7 @@ import pytest
 
 from drivers.bench.rig import Rig
 from rig import session as S
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.run import runner as R
 
 #: 5 frequencies x 62 repeats = 310 steps of 0.02 s settle (the 0.01 s ramp in it) + 0.15 s

@@ -14,7 +14,7 @@ from drivers.bench.fake import A_L, FakeRig
 from drivers.bench.rigfile import RigFileError, builtin_path, load_rig
 from drivers.bench.stroke import travel_of
 from rig import session as S
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.run import runner as R
 from tests.rig.run.test_suspend import WarningListener
 

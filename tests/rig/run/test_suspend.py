@@ -25,10 +25,10 @@ from rig import session as S
 from rig.cli.protocols import check
 from rig.cli.run import run
 from rig.run import control as C
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.run import runner as R
 from rig.run.suspend import Conditions
-from rig.run.suspend_schema import Suspend
+from rig.protocol.suspend_schema import Suspend
 
 from tests.rig.run.test_suspend_sim import protocol as sim_protocol
 
@@ -388,7 +388,7 @@ def test_rig_pause_without_a_running_session_says_so(tmp_path):
 
 def test_residual_warning_held_for_n_windows():
     from drivers.bench.rigfile import load_rig
-    from rig.run.limits import effective_limits
+    from rig.protocol.limits import effective_limits
 
     cfg = Suspend(residual_windows=3)
     plan = P.parse(text(), "t.yaml")

@@ -12,8 +12,9 @@ from drivers.bench.rigfile import Twin
 from rig import session as S
 from rig.cli.run import _exit_code_of
 from rig.cli.stopping import EXIT_MODEL_DISAGREES, EXIT_OK
-from rig.run.schema import VerdictBand
-from rig.run.verdict import DEFAULT_FLOW_BAND_PCT, band_of, judge, verdict_word
+from rig.protocol.schema import VerdictBand
+from rig.protocol.schema import DEFAULT_FLOW_BAND_PCT
+from rig.run.verdict import band_of, judge, verdict_word
 
 from .test_suspend import WarningListener, runner, text
 

@@ -20,7 +20,7 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig import session as S
 from rig.cli.sessions import sessions
 

@@ -13,7 +13,7 @@ import click
 import pytest
 from click.testing import CliRunner
 
-from rig.run import protocol as P
+from rig.protocol import load as P
 from rig.cli.protocols import check, protocols
 
 GOOD = textwrap.dedent("""\
@@ -432,7 +432,7 @@ def test_cli_check_duration_is_settle_plus_measure():
 
 
 def test_too_many_steps_in_total(tmp_path, monkeypatch):
-    from rig.run import expand as E  # the expansion counts against its MAX_STEPS
+    from rig.protocol import expand as E  # the expansion counts against its MAX_STEPS
 
     monkeypatch.setattr(E, "MAX_STEPS", 10)
     e = bad(tmp_path, GOOD)

@@ -43,10 +43,10 @@ from pydantic import ValidationError
 
 from model import yamlsafe
 from model.units import MPA_TO_PA
-from rig.run.expand import expand
-from rig.run.limits import LimitsInForce, effective_limits
-from rig.run.plan import Plan, Prompt, Setpoints, Step, StepOrigin
-from rig.run.schema import (
+from rig.protocol.expand import expand
+from rig.protocol.limits import LimitsInForce, effective_limits
+from rig.protocol.plan import Plan, Prompt, Setpoints, Step, StepOrigin
+from rig.protocol.schema import (
     AXES,
     MAX_DURATION_S,
     MAX_FILE_BYTES,
@@ -95,7 +95,7 @@ __all__ = [
     "MAX_STEPS",
     "MAX_DURATION_S",
     "MAX_PLAN_S",
-    # the schema's and the plan's other names, from rig.run.schema and rig.run.plan
+    # the schema's and the plan's other names, from rig.protocol.schema and rig.protocol.plan
     "ErrorItem",
     "Fixed",
     "LinearStep",
@@ -177,7 +177,7 @@ class RigPlan:
     rig_text: str
     rig_path: Path
     limits: "LimitsInForce"
-    travel: tuple = ()  # each step's StepTravel (rig.run.stroke): what it needs of the stroke
+    travel: tuple = ()  # each step's StepTravel (rig.protocol.stroke): what it needs of the stroke
 
 
 def load_on_rig(
@@ -185,7 +185,7 @@ def load_on_rig(
 ) -> RigPlan:
     """The one check of a protocol against a rig, for `rig check` and `rig run` alike: load the
     protocol (as `load`), read the rig file (`rig_file`, else the protocol's `rig`, else the
-    built-in simulated rig), take the limits in force (rig.run.limits.effective_limits: the
+    built-in simulated rig), take the limits in force (rig.protocol.limits.effective_limits: the
     stricter of each) and check every step against them. Raises ProtocolError (the protocol, or a step
     outside the limits in force: the protocol's file, line and field) or
     drivers.bench.rigfile.RigFileError (the rig file, or the parameter file its simulation names)."""
@@ -202,7 +202,7 @@ def load_on_rig(
             raise RigFileError(f"{rig_path}: simulation parameters: {e}") from None
     limits = effective_limits(plan, config)
     check_limits(plan, limits, rig_path)
-    from rig.run.stroke import check_stroke
+    from rig.protocol.stroke import check_stroke
 
     travel = check_stroke(plan, config, rig_path)  # every step fits in the cylinder's stroke
     return RigPlan(
@@ -266,7 +266,7 @@ def _step_checks(
         ),
         (
             peak > limits.max_output_v + 1e-12,
-            org.bias_v,  # as rig.run.limits.check_plan
+            org.bias_v,  # as rig.protocol.limits.check_plan
             f"|bias| + Vpp/2 = {_g(peak)} V is beyond the generator's output window "
             f"+-{_g(limits.max_output_v)} V (generator.max_output_v of {rig})",
         ),
@@ -274,7 +274,7 @@ def _step_checks(
 
 
 def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | None = None) -> None:
-    """Every step against the limits in force (SI, as rig.run.limits.LimitsInForce holds): the drive
+    """Every step against the limits in force (SI, as rig.protocol.limits.LimitsInForce holds): the drive
     amplitude, the frequency range, the accumulator pressure, the load mass and the generator's
     output window |bias| + Vpp/2. Raises ProtocolError, one line per problem (at most 20), each
     at the protocol's file, line and field where the setpoint was given."""
@@ -300,7 +300,7 @@ def check_limits(plan: Plan, limits: "LimitsInForce", rig_path: str | Path | Non
 
 def _suspend_items(plan: Plan, limits: "LimitsInForce", fname: str | None) -> list[ErrorItem]:
     """The suspend block's hold and silence against the limits in force."""
-    from rig.run.suspend_schema import hold_problems
+    from rig.protocol.suspend_schema import hold_problems
 
     sus = plan.protocol.defaults.suspend
     if sus is None:

@@ -2,9 +2,9 @@
 checked against them before anything moves.
 
 Three things are called limits, each in its own place: the protocol's `limits:` block
-(`rig.run.protocol.Limits`, the YAML schema), the rig file's hard limits
+(`rig.protocol.load.Limits`, the YAML schema), the rig file's hard limits
 (`drivers.bench.rigfile.Limits`) and, here, what a run obeys: `LimitsInForce` (also importable as
-`rig.run.runner.Limits`), made once by `effective_limits` (`rig.run.protocol.load_on_rig` does it
+`rig.run.runner.Limits`), made once by `effective_limits` (`rig.protocol.load.load_on_rig` does it
 for `rig check` and `rig run`) and handed to the runner.
 """
 
@@ -19,7 +19,7 @@ from model.units import MPA_TO_PA
 
 if TYPE_CHECKING:
     from drivers.bench.rigfile import RigConfig
-    from rig.run.protocol import Plan
+    from rig.protocol.load import Plan
 
 __all__ = ["LimitsInForce", "LimitsError", "effective_limits", "check_plan"]
 

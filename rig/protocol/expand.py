@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 
 
 from model.units import MPA_TO_PA
-from rig.run.plan import Plan, Prompt, SettleAuto, Setpoints, Step, StepOrigin
-from rig.run.schema import (
+from rig.protocol.plan import Plan, Prompt, SettleAuto, Setpoints, Step, StepOrigin
+from rig.protocol.schema import (
     AXES,
     MAX_PLAN_S,
     MAX_STEPS,

@@ -1,7 +1,7 @@
 """The protocol file's schema: the strict pydantic models a protocol YAML is validated against,
 the bounds on it (MAX_STEPS, MAX_DURATION_S, ...), and ProtocolError with the helpers that say
-where in the file (line, field) a problem is. Loading is rig.run.protocol's; the expansion into
-steps is rig.run.expand's.
+where in the file (line, field) a problem is. Loading is rig.protocol.load's; the expansion into
+steps is rig.protocol.expand's.
 """
 
 from __future__ import annotations
@@ -19,8 +19,7 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, PrivateAttr, Tag, model_validator
 
 from model import yamlsafe
-from rig.run.suspend_schema import Suspend
-from rig.run.verdict import DEFAULT_FLOW_BAND_PCT
+from rig.protocol.suspend_schema import Suspend
 
 #: the quantities a sweep can vary (units in the names; the accumulator is in MPa in a protocol)
 AXES = ("frequency_hz", "vpp_v", "bias_v", "accumulator_mpa", "load_kg")
@@ -34,6 +33,9 @@ MAX_FILE_BYTES = yamlsafe.MAX_BYTES
 MAX_DURATION_S = 86_400.0
 #: a plan longer than this (rig time) is refused unless asked for (`allow_long`, --allow-long)
 MAX_PLAN_S = 86_400.0
+#: the default band of the flow error, % of the model flow (justified in rig/run/verdict.py's
+#: docstring, which judges a step by it)
+DEFAULT_FLOW_BAND_PCT = 25.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -182,7 +184,8 @@ class Defaults(_Strict):
     settle_min_s: Seconds | None = Field(default=None, description="default: the ramp + 4 cycles")
     settle_max_s: Seconds | None = Field(default=None, description="default: settle_s")
     suspend: Suspend | None = Field(
-        default=None, description="suspenders (rig.run.suspend_schema); none: the operator's only"
+        default=None,
+        description="suspenders (rig.protocol.suspend_schema); none: the operator's only",
     )
 
     @model_validator(mode="after")

@@ -10,7 +10,7 @@ from typing import Any, Literal, Union
 
 
 from model.units import MPA_TO_PA
-from rig.run.schema import Protocol, _g
+from rig.protocol.schema import Protocol, _g
 
 
 # --------------------------------------------------------------------------------------------
