@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -29,10 +29,12 @@ import numpy as np
 
 from rig.live.stream_envelope import DEFAULT_RATE_HZ
 from rig.live.twin import CHANNEL_MAP, StepInput, TwinProcess
+from rig.live.window_en import EnVerdict, UModelOf, WindowEn
 from rig.run.results import RESULT_UNITS  # the per-step results the twin adds (name -> units)
 
 if TYPE_CHECKING:
     from drivers.core.blocks import Block
+    from drivers.uncertainty import Budget
     from rig.run.protocol import Step
 
 PRESSURES = ("p_ch", "p_h", "p_l", "p_acc")
@@ -87,6 +89,13 @@ class Live:
         self._measure: tuple[float, float] | None = None
         self.lag_at_step_end: dict[int, float] = {}
         self._gain = 1.0  # the amplifier's gain, as the last step was told
+        #: the windows' E_n (rig.live.window_en), once the runner gives the uncertainties
+        self.en: WindowEn | None = None
+
+    def uncertainties(self, budgets: Mapping[str, Budget], u_model_of: UModelOf) -> None:
+        """The channels' budgets and each step's U_model: the windows get their E_n, judged
+        against residuals.warn.en / abort.en (rig.live.window_en)."""
+        self.en = WindowEn(budgets, u_model_of)
 
     def attach(self, rig_channels: dict[str, str]) -> None:
         """The rig's channels (name -> units): those the model predicts get model/residual."""
@@ -155,6 +164,8 @@ class Live:
         self._step = step
         self._measure = None
         self._win = None
+        if self.en is not None:
+            self.en.begin()
         self._gain = float(applied.get("gain", 1.0))
         if self.twin is not None:
             sp = step.setpoints
@@ -188,6 +199,8 @@ class Live:
         runs past it even when data beyond it come back before end_measure)."""
         f = step.setpoints.frequency_hz
         self._measure = (t0, t1)
+        if self.en is not None:
+            self.en.begin(t0)
         if f > 0 and t0 + self.cfg.window_cycles / f <= t1 + 1e-9:
             self._win = _Window(t0, t0 + self.cfg.window_cycles / f)
 
@@ -212,6 +225,8 @@ class Live:
                     self.stream.log_blocks(kind, bl)
         if step_index is None and self._step is not None:
             step_index = self._step.index
+        if self.en is not None:  # (first: a window closing below needs its model mean)
+            self.en.model_blocks([b for kind, i, b in out if kind == "model" and i == step_index])
         self._window_feed([b for kind, i, b in out if kind == "residual" and i == step_index])
         return out
 
@@ -258,6 +273,8 @@ class Live:
             row[f"{ch}_mean"] = float(np.mean(v))
             row[f"{ch}_amp"] = float(0.5 * np.ptp(v))
             row[f"{ch}_rms"] = float(np.sqrt(np.mean(v * v)))
+        if self.en is not None:
+            self._en_check(self.en.judge(row, int(row["step"]), w.t0, w.t1), w.t1)
         self.windows.append(row)
         for level, band in (("abort", self.cfg.abort), ("warn", self.cfg.warn)):
             if band.pressure_rms_mpa is not None:
@@ -287,6 +304,16 @@ class Live:
                         f"residual RMS of the coil current {rms:.4f} A exceeds the {level} "
                         f"band {band.coil_current_rms_a:g} A",
                     )
+
+    def _en_check(self, verdicts: list[EnVerdict], t1: float) -> None:
+        """A window's E_n against residuals.abort.en, then warn.en (the first channel beyond)."""
+        for level, band in (("abort", self.cfg.abort), ("warn", self.cfg.warn)):
+            lim = band.en
+            e = next((e for e in verdicts if lim is not None and abs(e.en) > lim), None)
+            if e is not None and lim is not None:
+                units = self.channels.get(e.channel, "")
+                msg = f"{e.line(units)} over {self.cfg.window_cycles} cycles beyond the {level}"
+                self._event(level, t1, e.channel, e.en, lim, f"{msg} limit |E_n| {lim:g}")
 
     def forget_windows(self, upto_step: int) -> None:
         """The windows of the steps up to `upto_step` are stored: not kept any more."""

@@ -146,6 +146,9 @@ class Provenance:
     files: dict[str, dict[str, Any]]  # /meta file -> sha256, bytes, verified
     stopped_at: dict[str, Any] | None  # an unfinished session: where and why
     events: list[dict[str, Any]]
+    #: what judged the twin's verdict (residuals.verdict.criterion): band or en; None: a
+    #: session before the choice (the band)
+    model_criterion: str | None = None
 
 
 @dataclass

@@ -98,6 +98,7 @@ def _provenance_html(pv: Provenance) -> str:
         ("rig", _e(f"{pv.rig}" + (f" (simulated, {_clock_label(pv)})" if pv.simulated else ""))),
         ("package version / git commit", _e(f"{pv.package_version} / {pv.git_commit or '–'}")),
         ("host", _e(pv.host)),
+        ("the twin's verdict", _criterion_label(pv.model_criterion)),
     ]
     for name, d in pv.files.items():
         ok = "" if d["verified"] else " <span class=bad>(does not match its stored hash)</span>"
@@ -354,6 +355,15 @@ def report_html(rep: Report, workers: int | None = None) -> str:
         parts += _session_html(sr, rep.variants, batch)
     parts.append(LOAD_SCRIPT + "</body></html>")
     return batch.fill("\n".join(parts))
+
+
+def _criterion_label(criterion: str | None) -> str:
+    """What judged the steps against the twin (rig.run.verdict; docs/uncertainty.md)."""
+    if criterion == "en":
+        return "on E_n: |E_n| ≤ 1 agrees (the flow band only for a step without an E_n)"
+    return "on the flow band (residuals.verdict.flow_error_pct)" + (
+        "" if criterion == "band" else "; the session does not record it (before the choice)"
+    )
 
 
 def _clock_label(pv: Provenance) -> str:

@@ -109,6 +109,7 @@ def _provenance_json(pv: Provenance) -> dict[str, Any]:
         "fast": pv.fast,
         "files": pv.files,
         "events": pv.events,
+        "model_criterion": pv.model_criterion,
     }
 
 

@@ -206,6 +206,7 @@ def provenance(s: Any) -> Provenance:
         files=files,
         stopped_at=stopped,
         events=events,
+        model_criterion=str(meta["model_criterion"]) if "model_criterion" in meta else None,
     )
 
 

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import numpy as np
 
 from drivers.core.blocks import Block
+from drivers.uncertainty import Budget
 from rig.run.acquisition import SessionBuffer
 from rig.run.results import Trip
 from rig.run.verdict import band_of, judge
@@ -28,7 +29,14 @@ if TYPE_CHECKING:
     from rig.run.protocol import Plan, Step
     from rig.session import SessionWriter
 
-__all__ = ["RunListener", "ListenerEvent", "ListenerLink", "ModelBlocks", "sweep_axis"]
+__all__ = [
+    "RunListener",
+    "JudgesOnEn",
+    "ListenerEvent",
+    "ListenerLink",
+    "ModelBlocks",
+    "sweep_axis",
+]
 
 #: the listener's blocks for the session: (kind 'model' | 'residual', step index, block)
 ModelBlocks = Sequence[tuple[str, int, Block]]
@@ -51,6 +59,17 @@ class ListenerEvent(Protocol):
     def limit(self) -> float: ...
     @property
     def message(self) -> str: ...
+
+
+@runtime_checkable
+class JudgesOnEn(Protocol):
+    """A listener that judges its residual windows on E_n (rig.live.window_en): given each
+    channel's budget and a never-waiting look-up of each step's U_model (SI, k = 2; None while
+    not yet computed: rig.run.model_u.ModelU.peek)."""
+
+    def uncertainties(
+        self, budgets: Mapping[str, Budget], u_model_of: Callable[[int], Mapping[str, float] | None]
+    ) -> None: ...
 
 
 @runtime_checkable
@@ -239,6 +258,14 @@ class ListenerLink:
         self.act_on_events(session)
         u = self.model_u(step.index) if self.model_u is not None else math.nan
         return {**r, **judge(r, self.band_pct), "flow_model_lpm_U": u}
+
+    def offer_uncertainties(
+        self, budgets: Mapping[str, Budget], u_model_of: Callable[[int], Mapping[str, float] | None]
+    ) -> None:
+        """The budgets and U_model to a listener that judges on E_n (JudgesOnEn); others
+        are not told."""
+        if isinstance(self.listener, JudgesOnEn):
+            self.listener.uncertainties(budgets, u_model_of)
 
     def ready(self, step: Step) -> bool:
         """Has the listener's result for the step come (its blocks meanwhile buffered)?"""

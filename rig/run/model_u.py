@@ -12,7 +12,8 @@ as the model's, and is in U_meas (drivers.uncertainty.AREA_L).
 
 ModelU computes each step's U_model in a background thread at low priority from the run's start
 (the kernel releases the GIL), in the plan's order; a step asked for before its turn is computed
-at once.
+at once. The same runs give the U_model of the channels the live interlock judges on E_n
+(CHANNELS: `channel_u`, `peek`).
 """
 
 from __future__ import annotations
@@ -26,12 +27,17 @@ import yaml
 
 from model.params import Params, ParameterSet, nominal_path
 from model.simulate import Conditions, Model
+from model.units import M3S_TO_LPM
 from rig.run.plan import Setpoints
 
-__all__ = ["SETTLE_S", "WINDOW_S", "parameter_u", "ModelU"]
+__all__ = ["SETTLE_S", "WINDOW_S", "CHANNELS", "parameter_u", "ModelU"]
 
 #: the perturbed runs' settle and window (s): the sensitivity of the steady flow, not its level
 SETTLE_S, WINDOW_S = 0.2, 0.1
+#: the measured channels whose model value's uncertainty the perturbed runs give (the flow meter's
+#: flow, the load's velocity, the pressures the operating point averages); p_l, i_coil and x_L
+#: have none here (rig.live.window_en does not judge them on E_n)
+CHANNELS = ("flow", "v_L", "p_ch", "p_h", "p_acc")
 
 
 def _entries(doc: object) -> dict[str, dict]:
@@ -70,42 +76,66 @@ class ModelU:
         self, params: Params, u: Mapping[str, float], steps: Sequence[Setpoints], gain: float
     ) -> None:
         self.params, self.u, self.steps, self.gain = params, dict(u), list(steps), gain
-        self._done: dict[int, float] = {}
-        self._memo: dict[Setpoints, float] = {}
+        self._done: dict[int, dict[str, float]] = {}
+        self._memo: dict[Setpoints, dict[str, float]] = {}
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
-    def flow_u(self, sp: Setpoints) -> float:
-        """U_model of the steady flow at these set-points (L/min, k = 2)."""
-        if not self.u:
-            return 0.0
+    def channel_u(self, sp: Setpoints) -> dict[str, float]:
+        """U_model (k = 2, SI) at these set-points of each of CHANNELS: the steady flow (m^3/s),
+        the load's mean velocity (the flow over A_L, m/s) and the pressures' whole-cycle means
+        (Pa), from the same perturbed runs."""
         c = Conditions(
             sp.frequency_hz, sp.vpp_v * self.gain, sp.bias_v * self.gain, sp.accumulator_pa,
             sp.load_kg,
         )  # fmt: skip
 
-        def flow(p: Params) -> float:
-            return Model(p).operating_point(c, settle_s=SETTLE_S, window_s=WINDOW_S).flow_lpm
+        def levels(p: Params) -> dict[str, float]:
+            op = Model(p).operating_point(c, settle_s=SETTLE_S, window_s=WINDOW_S)
+            return {
+                "flow": op.flow_lpm / M3S_TO_LPM,
+                "p_ch": op.p_ch_mean_pa,
+                "p_h": op.p_h_mean_pa,
+                "p_acc": op.p_acc_mean_pa,
+            }
 
-        f0 = flow(self.params)
-        d2 = 0.0
-        for name, ui in self.u.items():
-            v = getattr(self.params, name)
-            d2 += (flow(self.params.replace(**{name: v + ui})) - f0) ** 2
-        return 2.0 * math.sqrt(d2)
+        d2 = {"flow": 0.0, "p_ch": 0.0, "p_h": 0.0, "p_acc": 0.0}
+        if self.u:
+            f0 = levels(self.params)
+            for name, ui in self.u.items():
+                v = getattr(self.params, name)
+                f1 = levels(self.params.replace(**{name: v + ui}))
+                d2 = {k: d2[k] + (f1[k] - f0[k]) ** 2 for k in d2}
+        out = {k: 2.0 * math.sqrt(v) for k, v in d2.items()}
+        out["v_L"] = out["flow"] / float(self.params.A_L)
+        return out
+
+    def flow_u(self, sp: Setpoints) -> float:
+        """U_model of the steady flow at these set-points (L/min, k = 2)."""
+        return self.channel_u(sp)["flow"] * M3S_TO_LPM
 
     def get(self, i: int) -> float:
-        """Step i's U_model, computed now if the thread has not come to it."""
+        """Step i's U_model of the flow (L/min), computed now if the thread has not come to
+        it."""
+        return self.get_channels(i).get("flow", math.nan) * M3S_TO_LPM
+
+    def get_channels(self, i: int) -> dict[str, float]:
+        """Step i's U_model of each of CHANNELS (SI, k = 2), computed now if not yet."""
         if not 0 <= i < len(self.steps):
-            return math.nan
+            return {}
         with self._lock:
             if i not in self._done:
                 sp = self.steps[i]
                 if sp not in self._memo:
-                    self._memo[sp] = self.flow_u(sp)
+                    self._memo[sp] = self.channel_u(sp)
                 self._done[i] = self._memo[sp]
             return self._done[i]
+
+    def peek(self, i: int) -> Mapping[str, float] | None:
+        """Step i's U_model of each of CHANNELS if computed already, else None: never waits
+        (the live interlock's, rig.live.window_en; a dict read needs no lock)."""
+        return self._done.get(i)
 
     def start(self) -> None:
         def work() -> None:

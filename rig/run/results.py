@@ -30,7 +30,14 @@ from model.units import M3S_TO_LPM, MPA_TO_PA
 from drivers.bench.riglike import SafeStateReport
 from rig.run.flow import flow_from_displacement
 from rig.run.result_u import UNCERTAIN
-from rig.run.verdict import AGREEMENT_UNITS, VERDICT_UNITS, agreement_words, is_outside
+from rig.run.verdict import (
+    AGREEMENT_UNITS,
+    VERDICT_UNITS,
+    agreement_words,
+    is_outside,
+    judged_on_en,
+    verdict_word,
+)
 
 if TYPE_CHECKING:
     from rig.run.protocol import Step
@@ -253,8 +260,11 @@ def _flow_error(r: dict[str, float]) -> str:
     return f"error {_f(r.get('flow_error_pct'), '+.1f')} %"
 
 
-def format_step_line(step: Step, n_steps: int, r: dict[str, float], status: str = "") -> str:
-    """One line per step: setpoints with units, mean flow, peak pressures, peak current."""
+def format_step_line(
+    step: Step, n_steps: int, r: dict[str, float], status: str = "", criterion: str = "band"
+) -> str:
+    """One line per step: setpoints with units, mean flow, peak pressures, peak current; with
+    the twin its flow and verdict (criterion: the protocol's residuals.verdict.criterion)."""
     sp = step.setpoints
     w = len(str(n_steps))
     head = (
@@ -270,10 +280,13 @@ def format_step_line(step: Step, n_steps: int, r: dict[str, float], status: str 
     if r.get("flow_model_lpm") is not None and "flow_model_lpm" in r:
         if r.get("model_complete", 1.0) >= 1.0:
             tail += f"  | model {_f(r.get('flow_model_lpm'), '.3f')} L/min, {_flow_error(r)}"
-            if is_outside(r):  # the twin's verdict (rig.run.verdict)
+            on_en = judged_on_en(r)  # which criterion judged (residuals.verdict.criterion)
+            if is_outside(r) and not on_en:  # the twin's verdict (rig.run.verdict)
                 tail += f" OUTSIDE ±{r.get('model_band_pct', math.nan):g} %"
             if words := agreement_words(r):  # E_n (rig.run.verdict.agreement)
-                tail += f"; {words}"
+                tail += f"; {words}" + (" (the verdict, on E_n)" if on_en else "")
+            elif criterion == "en":  # no E_n: the band judged it (never passed unseen)
+                tail += f"; no E_n: {verdict_word(r)} on the band"
         else:
             tail += "  | model incomplete (the twin did not catch up)"
     line = f"{head}  ->  {tail}"

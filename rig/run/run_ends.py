@@ -145,12 +145,14 @@ class RunEnds:
             u = parameter_u(self.params_text, ps)
         except Exception as e:  # noqa: BLE001 - a listener not of these parameters: E_n n/a
             self.echo(f"warning: no model uncertainty, E_n not judged: {e}")
+            self.link.offer_uncertainties(self._budgets(), lambda i: None)  # windows: U_meas
             return
         steps = [s.setpoints for s in self.plan.steps]
         gain = float(self.rig.config.amplifier.gain)
         self._mu = ModelU(ps.params(), u, steps, gain)
         self._mu.start()
         self.link.model_u = self._mu.get
+        self.link.offer_uncertainties(self._budgets(), self._mu.peek)  # the windows' E_n
 
     def _plausible(self, step: Step, data: dict, t0: float, t1: float) -> dict[str, float]:
         """The per-step plausibility checks: the summary's columns; a failure flagged (an
@@ -202,6 +204,10 @@ class RunEnds:
             return trip, "aborted", trip.reason
         return None, "failed", f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
 
+    def _extra(self) -> dict[str, object]:
+        """The caller's attributes and the twin's verdict's criterion (band or en)."""
+        return {"model_criterion": self.book.criterion, **self.extra_attrs}
+
     def _setup(self) -> None:
         """The session (every step and channel pre-created), the listener ready, the rig in
         its safe state, acquisition started."""
@@ -210,7 +216,7 @@ class RunEnds:
         rig = self.rig
         self.acq.declared = dict(rig.channels)
         attrs = session_attrs(
-            rig, self.limits, virtual=self.virtual, area_m2=self.area_m2, extra=self.extra_attrs
+            rig, self.limits, virtual=self.virtual, area_m2=self.area_m2, extra=self._extra()
         )
         if self.live is not None:
             self.live.attach(rig.channels)
@@ -424,7 +430,7 @@ class RunEnds:
         if st == "completed" and i in self.book.invalid:
             st = "invalid_data"
         if self.book.open_results and "flow_model_lpm" in self.book.open_results:
-            self.book.open_results.update(agreement(self.book.open_results))  # E_n
+            self.book.open_results.update(agreement(self.book.open_results, self.book.criterion))
         res = {k: v for k, v in (self.book.open_results or {}).items() if k in self._results_units}
         link = self.link
         if link is not None:
@@ -446,5 +452,6 @@ class RunEnds:
             self.book.done += 1
             self.book.judged(i, self.book.open_results)
         if self.book.open_results:
-            self.echo(format_step_line(step, len(self.plan.steps), self.book.open_results, st))
+            r = self.book.open_results
+            self.echo(format_step_line(step, len(self.plan.steps), r, st, self.book.criterion))
         self.book.open = None

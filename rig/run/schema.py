@@ -122,6 +122,10 @@ class Limits(_Strict):
         return self
 
 
+#: an E_n limit (|E_n| = 1: the model and the measurement just agree within their uncertainties)
+EnLimit = Annotated[float, Field(gt=0, le=100)]
+
+
 class ResidualBand(_Strict):
     """Residual limits (measured - model). Absent entries are not checked."""
 
@@ -134,6 +138,11 @@ class ResidualBand(_Strict):
     coil_current_rms_a: Pos | None = Field(
         default=None, description="RMS coil-current residual over a window, A"
     )
+    en: EnLimit | None = Field(
+        default=None,
+        description="|E_n| of a window's residual mean (rig.live.window_en): its mean over "
+        "sqrt(U_meas^2 + U_model^2), k = 2; the channels the model's uncertainty covers",
+    )
 
 
 class VerdictBand(_Strict):
@@ -144,6 +153,11 @@ class VerdictBand(_Strict):
         default=DEFAULT_FLOW_BAND_PCT,
         description="|measured - model flow| of a step, % of the model flow (of 0.02 L/min at "
         "least); the default is justified in rig/run/verdict.py",
+    )
+    criterion: Literal["band", "en"] = Field(
+        default="band",
+        description="en: a step is outside when |E_n| > 1 (rig.run.verdict.agreement), the band "
+        "judging only a step without an E_n (no U_meas or U_model)",
     )
 
 

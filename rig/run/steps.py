@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from rig.run.acquisition import Acquisition
 from rig.run.listener import ListenerLink
 from rig.run.results import format_step_line
-from rig.run.verdict import agreement, is_outside
+from rig.run.verdict import agreement, is_outside, judged_on_en
 
 if TYPE_CHECKING:
     from rig.run.protocol import Plan, Step
@@ -59,6 +59,9 @@ class StepBook:
         self.done = 0  # steps ended completed or invalid_data
         self.outside: list[int] = []  # steps the twin's verdict puts outside its band
         self.band_pct = math.nan  # the band they were judged against
+        #: the verdict's criterion (residuals.verdict.criterion: band, or en: |E_n| <= 1)
+        self.criterion = plan.protocol.residuals.verdict.criterion
+        self.outside_en: list[int] = []  # those of them judged on their E_n
 
     def s(self) -> SessionWriter:
         assert self.session is not None, "the session is not open"
@@ -93,7 +96,10 @@ class StepBook:
         """A step ended with its results: outside the twin's band, it is noted."""
         if results is not None and is_outside(results) and i not in self.outside:
             self.outside.append(i)
-            self.band_pct = results.get("model_band_pct", math.nan)
+            if judged_on_en(results):
+                self.outside_en.append(i)
+            else:
+                self.band_pct = results.get("model_band_pct", math.nan)
 
     def why_outside(self) -> str:
         """'the model disagrees: steps 3, 5 outside the twin's band (flow error beyond ±25 %)'"""
@@ -102,6 +108,12 @@ class StepBook:
             f" and {n - 8} more" if n > 8 else ""
         )
         band = self.band_pct
+        if self.criterion == "en":
+            n_en = len(self.outside_en)
+            how = f"{n_en} beyond their uncertainty (|E_n| > 1)" if n_en else ""
+            if n_en < n:
+                how += ", " * bool(how) + f"{n - n_en} without an E_n beyond the band ±{band:g} %"
+            return f"the model disagrees: step(s) {steps} outside the twin's verdict ({how})"
         return (
             f"the model disagrees: step(s) {steps} outside the twin's band (flow error beyond "
             f"±{band:g} %): an operator action not done (load, accumulator) or a model off"
@@ -127,7 +139,7 @@ class StepBook:
             if not link.await_result(c.step, force, self.poll if poll else None, self.poll_s):
                 return
             c.results.update(link.results(self.s(), c.step, wait_s=0.0))
-            c.results.update(agreement(c.results))  # E_n (rig.run.verdict)
+            c.results.update(agreement(c.results, self.criterion))  # E_n (rig.run.verdict)
         self.closing = None
         if link is not None:
             link.deadline = None
@@ -147,4 +159,4 @@ class StepBook:
         )
         self.done += 1
         self.judged(c.index, c.results)
-        self.echo(format_step_line(c.step, len(self.plan.steps), c.results, st))
+        self.echo(format_step_line(c.step, len(self.plan.steps), c.results, st, self.criterion))

@@ -18,7 +18,14 @@ a load left at 0 kg on a 12-14 kg step measured +580 to +787 % (issue 26). Besid
 within its uncertainties (issue 28): E_n = (model - measured) / sqrt(U_meas^2 + U_model^2)
 (ISO 13528), U_meas the measured flow's `flow_lpm_U` (rig.run.result_u), U_model the model
 flow's from its parameters' uncertainty (rig.run.model_u); |E_n| <= 1: the model agrees within
-uncertainty (`model_agrees`). The band stays what ends a session `completed_model_disagrees`.
+uncertainty (`model_agrees`).
+
+Which of the two judges (`residuals.verdict.criterion`): `band` (the default) the band above;
+`en` the E_n (`agreement(r, "en")`): a step is outside when |E_n| > 1, and the band judges only a
+step without an E_n (no U_meas: fewer than four whole cycles; no U_model: the model's uncertainty
+could not be computed), so that such a step is still judged, never passed unseen. The summary's
+`model_judged_en` says per step which one did (1 E_n, 0 the band, NaN n/a); `model_outside` is
+the verdict either way, and decides `completed_model_disagrees`.
 """
 
 from __future__ import annotations
@@ -37,6 +44,8 @@ __all__ = [
     "AGREEMENT_UNITS",
     "agreement",
     "agreement_words",
+    "CRITERIA",
+    "judged_on_en",
 ]
 
 #: the default band of the flow error, % of the model flow (see the module's docstring)
@@ -47,7 +56,13 @@ FLOW_FLOOR_LPM = 0.02
 
 #: the summary's columns the verdict adds (with the twin): 1 outside / 0 inside / NaN n/a, and
 #: the band it was judged against
-VERDICT_UNITS: dict[str, str] = {"model_outside": "1", "model_band_pct": "%"}
+VERDICT_UNITS: dict[str, str] = {
+    "model_outside": "1",
+    "model_band_pct": "%",
+    "model_judged_en": "1",  # which criterion judged: 1 E_n, 0 the band, NaN n/a
+}
+#: `residuals.verdict.criterion`'s choices
+CRITERIA = ("band", "en")
 
 
 def band_of(
@@ -64,13 +79,14 @@ def judge(r: Mapping[str, float], band_pct: float | None) -> dict[str, float]:
     """The verdict's columns for a step's results (the twin's among them)."""
     nan = math.nan
     if band_pct is None:
-        return {"model_outside": nan, "model_band_pct": nan}
+        return {"model_outside": nan, "model_band_pct": nan, "model_judged_en": nan}
     model, error = r.get("flow_model_lpm", nan), r.get("flow_error_lpm", nan)  # the twin's
     complete = r.get("model_complete", 0.0) >= 1.0
     if not (complete and math.isfinite(model) and math.isfinite(error)):
-        return {"model_outside": nan, "model_band_pct": band_pct}
+        return {"model_outside": nan, "model_band_pct": band_pct, "model_judged_en": nan}
     allowed = band_pct / 100.0 * max(abs(model), FLOW_FLOOR_LPM)
-    return {"model_outside": float(abs(error) > allowed), "model_band_pct": band_pct}
+    outside = float(abs(error) > allowed)
+    return {"model_outside": outside, "model_band_pct": band_pct, "model_judged_en": 0.0}
 
 
 def is_outside(r: Mapping[str, float]) -> bool:
@@ -87,8 +103,10 @@ def verdict_word(r: Mapping[str, float]) -> str:
 AGREEMENT_UNITS: dict[str, str] = {"flow_model_lpm_U": "L/min", "flow_En": "1", "model_agrees": "1"}
 
 
-def agreement(r: Mapping[str, float]) -> dict[str, float]:
-    """E_n and the verdict on it from a step's results (measured and the twin's)."""
+def agreement(r: Mapping[str, float], criterion: str = "band") -> dict[str, float]:
+    """E_n and the verdict on it from a step's results (measured and the twin's); criterion
+    'en': the step's verdict (`model_outside`) is the E_n's where there is one (module
+    docstring), else the band's as `judge` gave it."""
     nan = math.nan
     model, meas = r.get("flow_model_lpm", nan), r.get("flow_lpm", nan)
     complete = r.get("model_complete", 0.0) >= 1.0
@@ -96,7 +114,14 @@ def agreement(r: Mapping[str, float]) -> dict[str, float]:
     if not (complete and math.isfinite(model + meas + u2) and u2 > 0):
         return {"flow_En": nan, "model_agrees": nan}
     en = (model - meas) / math.sqrt(u2)
-    return {"flow_En": en, "model_agrees": float(abs(en) <= 1.0)}
+    out = {"flow_En": en, "model_agrees": float(abs(en) <= 1.0)}
+    if criterion == "en":
+        out.update(model_outside=float(abs(en) > 1.0), model_judged_en=1.0)
+    return out
+
+
+def judged_on_en(r: Mapping[str, float]) -> bool:
+    return r.get("model_judged_en", math.nan) == 1.0
 
 
 def agreement_words(r: Mapping[str, float]) -> str:

@@ -68,6 +68,8 @@ def residual_windows_frame(events: pd.DataFrame, residual_units: Mapping[str, st
         base = c.rsplit("_", 1)[0]
         if c in ("t0_s", "t1_s"):
             units[c] = "s"
+        elif c.endswith("_En") or c == "U_model_known":  # E_n (rig.live.window_en): a ratio
+            units[c] = "1"
         elif base in residual_units:
             units[c] = residual_units[base]
     df.attrs["units"] = units
