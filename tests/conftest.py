@@ -50,6 +50,7 @@ SYSTEM_MODULES: frozenset[str] = frozenset(
         "rig/live/test_stream.py",  # the rerun stream and its process
         "rig/live/test_twin.py",  # the model twin's process beside the simulated rig
         "rig/live/test_residuals.py",  # runs with the twin, residual trips
+        "rig/live/test_residuals_en.py",  # runs with the twin, the interlock on E_n
         "rig/offline/test_report.py",  # renders the report (headless Chromium)
         "rig/offline/test_report_render.py",  # figures drawn on forked worker processes
         "rig/offline/test_export.py",  # runs a session, then `rig export` (and readers)

@@ -12,6 +12,7 @@ from drivers.bench.rigfile import Twin
 from rig import session as S
 from rig.cli.run import _exit_code_of
 from rig.cli.stopping import EXIT_MODEL_DISAGREES, EXIT_OK
+from rig.run import protocol as P
 from rig.run.schema import VerdictBand
 from rig.run.verdict import DEFAULT_FLOW_BAND_PCT, band_of, judge, verdict_word
 
@@ -159,3 +160,69 @@ def test_en_is_na_without_a_complete_model_or_an_uncertainty():
     assert agreement(done)["flow_En"] == 0.0  # U_model 0 (no tolerances): U_meas alone
     assert math.isnan(agreement({**done, "flow_lpm_U": math.nan})["flow_En"])
     assert agreement_words({"flow_En": math.nan}) == ""
+
+
+# ------------------------------------------- the criterion: band or E_n (issue 28's last item)
+def test_criterion_en_judges_on_en_and_the_band_only_without_one():
+    from rig.run.results import format_step_line
+    from rig.run.steps import StepBook
+    from rig.run.verdict import agreement, judged_on_en
+
+    # -2 % off the model: inside the 25 % band, but E_n -3.2 (U 0.003 and 0.004 L/min)
+    r = {
+        "flow_lpm": 0.784,
+        "flow_lpm_U": 0.003,
+        "flow_model_lpm": 0.800,
+        "flow_model_lpm_U": 0.004,
+        "flow_error_lpm": -0.016,
+        "flow_error_pct": -2.0,
+        "model_complete": 1.0,
+    }
+    r.update(judge(r, DEFAULT_FLOW_BAND_PCT))
+    assert verdict_word(r) == "ok" and r["model_judged_en"] == 0.0
+    band = {**r, **agreement(r)}  # the default criterion: the band stands
+    assert verdict_word(band) == "ok" and not judged_on_en(band)
+    en = {**r, **agreement(r, "en")}
+    assert en["flow_En"] == pytest.approx(0.016 / 0.005)
+    assert verdict_word(en) == "outside" and judged_on_en(en)
+    # and the other way: +550 % outside the band, E_n within (a U of 2 L/min: made up)
+    wide = {**r, "flow_lpm": 1.1, "flow_model_lpm": 0.2, "flow_error_lpm": 0.9}
+    wide.update(judge(wide, DEFAULT_FLOW_BAND_PCT))
+    wide.update(flow_lpm_U=2.0, flow_model_lpm_U=0.5)
+    assert verdict_word({**wide, **agreement(wide)}) == "outside"
+    assert verdict_word({**wide, **agreement(wide, "en")}) == "ok"
+    # no E_n (no U_meas: fewer than four cycles): the band's verdict, never passed unseen
+    no_u = {**wide, "flow_lpm_U": math.nan}
+    fb = {**no_u, **agreement(no_u, "en")}
+    assert verdict_word(fb) == "outside" and fb["model_judged_en"] == 0.0
+    # the step line says which judged
+    plan = P.parse(text() + "residuals:\n  verdict: {criterion: en}\n", "p.yaml")
+    step = plan.steps[0]
+    line = format_step_line(step, 2, en, "", "en")
+    assert "E_n +3.20: DISAGREES beyond uncertainty (the verdict, on E_n)" in line
+    assert "OUTSIDE ±" not in line  # the band did not judge it
+    assert "no E_n: outside on the band" in format_step_line(step, 2, fb, "", "en")
+    assert "OUTSIDE ±25 %" in format_step_line(step, 2, fb, "", "en")
+    # and the session's reason
+    book = StepBook(plan, None, None, print, lambda: None, 0.01)  # type: ignore[arg-type]
+    assert book.criterion == "en"
+    book.judged(0, en)
+    book.judged(1, fb)
+    why = book.why_outside()
+    assert "step(s) 1, 2 outside the twin's verdict" in why
+    assert "1 beyond their uncertainty (|E_n| > 1)" in why and "1 without an E_n" in why
+
+
+def test_the_criterion_is_validated_like_the_rest_of_the_protocol():
+    from rig.run.schema import ProtocolError
+
+    assert P.parse(text(), "p.yaml").protocol.residuals.verdict.criterion == "band"
+    for bad, field in (
+        ("  verdict: {criterion: En}\n", "residuals.verdict.criterion"),
+        ("  warn: {en: 0}\n", "residuals.warn.en"),
+        ("  abort: {en: 1000}\n", "residuals.abort.en"),
+    ):
+        with pytest.raises(ProtocolError) as e:
+            P.parse(text() + "residuals:\n" + bad, "p.yaml")
+        msg = str(e.value)
+        assert msg.startswith("p.yaml:") and field in msg, msg
