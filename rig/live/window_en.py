@@ -15,11 +15,13 @@ hundred Pa against a U_meas of tens of kPa. U_model = the step's from the parame
 uncertainty (rig.run.model_u.ModelU, the same perturbed runs as the step's flow_model_lpm_U):
 the flow's over A_L for `v_L` (a window's mean load velocity is its mean flow over A_L), the
 whole-cycle means' for the pressures. The flow meter (`flow`) is not judged per window: polled
-at ~45 Hz and damped, it gives a window a few samples whose scatter (type A) and lag no budget
-covers; the step's E_n judges the flow (rig.run.verdict.agreement).
+at the rig file's flowmeter.poll_hz (15 Hz on the simulated rig) and damped, it gives a window
+one or two samples whose scatter (type A) and lag no budget covers; the step's E_n judges the
+flow (rig.run.verdict.agreement).
 
 **Where the step's U_model is not yet known** (its perturbed runs still under way in their
-low-priority thread; the interlock never waits for them): the window is judged on U_meas alone
+low-priority thread, and the interlock never waits for them; or never, when the runner could not
+compute the model's uncertainty and said so): the window is judged on U_meas alone
 (U_model taken as 0). |E_n| can then only come out larger than with U_model, so the interlock is
 stricter meanwhile, never laxer, and never silently passes a window; the event's message and the
 window's `U_model_known` (0) say so. The fixed bands (`pressure_rms_mpa`, ...) are checked as

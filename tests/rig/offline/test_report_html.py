@@ -77,3 +77,17 @@ def test_the_step_table_gives_u_e_n_and_the_budgets_top_contributors():
     # 0.5 % area bound (rectangular) on 0.7925 L/min: u 0.00229 of u = 0.0024, 91 % of u^2
     assert _contributors(m) == "effective area 91 %, x_L and cycle scatter 9 %"
     assert _contributors({}) == "n/a"
+
+
+@pytest.mark.parametrize(
+    "criterion, words",
+    [
+        ("en", "on E_n: |E_n| ≤ 1 agrees"),
+        ("band", "on the flow band (residuals.verdict.flow_error_pct)"),
+        (None, "the session does not record it"),  # a session before the choice (issue 28)
+    ],
+)
+def test_the_report_says_which_criterion_judged_the_twins_verdict(criterion, words):
+    html = _provenance_html(_prov(model_criterion=criterion))
+    assert "the twin&#x27;s verdict" in html or "the twin's verdict" in html
+    assert words in html
