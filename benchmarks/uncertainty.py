@@ -7,7 +7,9 @@
   the same as a share of the step's own rig time (settle + measure), which the background
   thread must stay under to keep ahead of a real-time run;
 - `result_u_ms_per_step`: the X_U columns of one 0.5 s, 1 kHz window (rig/run/result_u.py);
-- `monte_carlo_ms`: the displacement flow's Monte Carlo at 200 000 draws.
+- `monte_carlo_ms`: the displacement flow's Monte Carlo at 200 000 draws;
+- `window_en_us_per_window`: the live interlock's E_n of one residual window (rig/live/
+  window_en.py: 20 cycles at 200 Hz, 1 kHz samples, its four channels), in the runner's process.
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ def main() -> None:
     t = time.perf_counter()
     flow_monte_carlo(w["x_L"][0], w["x_L"][1], 0.0, 0.5, 200.0, 1.9e-4, b["x_L"], n=200_000)
     mc_ms = (time.perf_counter() - t) * 1e3
+    en_us = _window_en_us(b, mu.peek(0))
     print(
         json.dumps(
             {
@@ -74,10 +77,30 @@ def main() -> None:
                 "model_u_share_of_step_rig_time": round(per_step / rig_s, 3),
                 "result_u_ms_per_step": round(ru_ms, 3),
                 "monte_carlo_ms": round(mc_ms, 1),
+                "window_en_us_per_window": round(en_us, 1),
                 "loadavg_1min": os.getloadavg()[0],
             }
         )
     )
+
+
+def _window_en_us(b, u_model) -> float:
+    """WindowEn.judge of one 0.1 s window (its model blocks fed first), microseconds."""
+    from drivers.core.blocks import Block
+    from rig.live.window_en import JUDGED, WindowEn
+
+    t = np.arange(0.0, 0.1, 1e-3)
+    ok = np.ones(t.size, bool)
+    blocks = [Block(ch, t, np.full(t.size, 1.0), ok, "") for ch in JUDGED]
+    row = {f"{ch}_mean": 0.01 for ch in JUDGED}
+    n = 2000
+    we = WindowEn(b, lambda i: u_model)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        we.begin(0.0)
+        we.model_blocks(blocks)
+        we.judge(dict(row), 0, 0.0, 0.1)
+    return (time.perf_counter() - t0) / n * 1e6
 
 
 if __name__ == "__main__":

@@ -8,7 +8,8 @@ Exit codes: 0 completed; 1 failed (an unexpected error, or the rig could not be 
 (over-pressure, over-current, a silent sensor, an instrument fault); 4 completed with invalid data
 (a channel whose rig-file `when_invalid` is `mark`, the flow meter's default, had no valid sample
 in a step's measurement: the step is marked invalid_data); 5 completed, but the model disagrees
-(a step's flow outside the twin's band, `residuals.verdict`: rig/run/verdict.py; status
+(a step's flow outside the twin's band, or beyond its uncertainty with `residuals.verdict.criterion:
+en`, `residuals.verdict`: rig/run/verdict.py; status
 completed_model_disagrees; it wins over 4); 130 interrupted (Ctrl-C or SIGTERM, at
 any moment: during set-up it is cut short, during the run the runner stops at its next check;
 the safe state either way); 129 the terminal hung up (SIGHUP, or the terminal found gone: the
@@ -162,7 +163,8 @@ def run(
     invalid data (a step's measurement had no valid sample of a channel marked, not tripped, by
     the rig file's when_invalid: the flow meter by default), 5 completed but the model
     disagrees (a step's flow outside the twin's band: the protocol's residuals.verdict, else the
-    rig file's twin.flow_error_band_pct, else 25 %: an operator action not done?), 130
+    rig file's twin.flow_error_band_pct, else 25 %: an operator action not done?; or, with
+    residuals.verdict.criterion: en, beyond its uncertainty, |E_n| > 1), 130
     interrupted, 129 the terminal hung up (SIGHUP; a run meant to outlive its terminal: under
     tmux, nohup or systemd-run).
     """
