@@ -34,13 +34,15 @@ K_R = 6600.0  # N/m: the nominal 6000 (model/parameters.yaml) +10 %
 
 
 def _run(
-    tmp_path: Path, residuals: str, k_r: float | None
+    tmp_path: Path, residuals: str, k_r: float | None, faults: str = ""
 ) -> tuple[subprocess.CompletedProcess, Path]:
     (tmp_path / "p.yaml").write_text(PROTOCOL.format(residuals=residuals))
     rig_text = (Path(drivers.__file__).parent / "simulated_rig.yaml").read_text()
+    assert "\n  set: []\n" in rig_text
     if k_r is not None:
-        assert "\n  set: []\n" in rig_text
         rig_text = rig_text.replace("\n  set: []\n", f'\n  set: ["k_R={k_r:g}"]\n')
+    if faults:
+        rig_text = rig_text.replace("\n  set: []\n", f"\n  set: []\n  faults:\n{faults}")
     (tmp_path / "rig.yaml").write_text(rig_text)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "rig", "run", str(tmp_path / "p.yaml"), "--rig"]
@@ -121,3 +123,16 @@ def test_the_same_change_on_wide_fixed_bands_passes(tmp_path):
         done = _judged(s.summary)
         assert (done["model_outside"] == 0.0).all() and (done["model_judged_en"] == 0.0).all()
         assert (done["flow_En"] > 1.0).all()
+
+
+def test_a_pressure_offset_trips_the_abort_limit_on_the_pressures_en(tmp_path):
+    """p_h reads +0.3 MPa from the second step's settle on (a fault after the commissioning,
+    which catches it at the start: rig/run/commissioning.py): its windows' E_n ~ -4.7 (U_meas
+    ~63 kPa, the Danfoss budget's; U_model ~0.6 kPa) against the abort limit 3."""
+    fault = "    - {at_s: 2.0, instrument: plant, fault: pressure_offset_p_h, value: 3.0e+5}\n"
+    r, path = _run(tmp_path, EN, None, fault)
+    assert r.returncode == 3, r.stdout + r.stderr
+    with S.open(path) as s:
+        assert s.status == "aborted"
+        assert "residual interlock: E_n of p_h -4." in s.reason, s.reason
+        assert s.summary.loc[0, "status"] == "completed"  # the first step, before the fault
