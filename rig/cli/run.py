@@ -163,8 +163,7 @@ def run(
     invalid data (a step's measurement had no valid sample of a channel marked, not tripped, by
     the rig file's when_invalid: the flow meter by default), 5 completed but the model
     disagrees (a step's flow outside the twin's band: the protocol's residuals.verdict, else the
-    rig file's twin.flow_error_band_pct, else 25 %: an operator action not done?; or, with
-    residuals.verdict.criterion: en, beyond its uncertainty, |E_n| > 1), 130
+    rig file's twin.flow_error_band_pct, else 25 %: an operator action not done?), 130
     interrupted, 129 the terminal hung up (SIGHUP; a run meant to outlive its terminal: under
     tmux, nohup or systemd-run).
     """
