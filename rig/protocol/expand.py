@@ -14,7 +14,7 @@ from rig.protocol.schema import (
     MAX_PLAN_S,
     MAX_STEPS,
     ErrorItem,
-    Limits,
+    ProtocolLimits,
     Protocol,
     ProtocolError,
     Sweep,
@@ -158,7 +158,7 @@ class _Point:
         )
 
 
-def _breaks_a_limit(p: _Point, lim: Limits, ramp: float, settle: float) -> bool:
+def _breaks_a_limit(p: _Point, lim: ProtocolLimits, ramp: float, settle: float) -> bool:
     """Whether a step breaks any of the protocol's limits, or its ramp is longer than its settle
     (cheap: no message is made)."""
     return (
@@ -172,7 +172,7 @@ def _breaks_a_limit(p: _Point, lim: Limits, ramp: float, settle: float) -> bool:
     )
 
 
-def _limit_checks(p: _Point, lim: Limits) -> list[tuple[bool, str, tuple, str]]:
+def _limit_checks(p: _Point, lim: ProtocolLimits) -> list[tuple[bool, str, tuple, str]]:
     """A step's checks against the protocol's limits: (broken, field, loc, message) each."""
     f_hz, vpp, acc_mpa, load, o = p.f_hz, p.vpp, p.acc_mpa, p.load, p.origin
     return [
@@ -221,7 +221,7 @@ def _limit_checks(p: _Point, lim: Limits) -> list[tuple[bool, str, tuple, str]]:
 def _limit_problems(
     idx: int,
     p: _Point,
-    lim: Limits,
+    lim: ProtocolLimits,
     durs: dict[str, tuple[float, tuple]],
     seen_timing: set[tuple[tuple, tuple]],
 ) -> list[Problem] | None:

@@ -2,9 +2,8 @@
 checked against them before anything moves.
 
 Three things are called limits, each in its own place: the protocol's `limits:` block
-(`rig.protocol.load.Limits`, the YAML schema), the rig file's hard limits
-(`drivers.bench.rigfile.Limits`) and, here, what a run obeys: `LimitsInForce` (also importable as
-`rig.run.runner.Limits`), made once by `effective_limits` (`rig.protocol.load.load_on_rig` does it
+(`rig.protocol.schema.ProtocolLimits`, the YAML schema), the rig file's hard limits
+(`drivers.bench.rigfile.RigLimits`) and, here, what a run obeys: `LimitsInForce`, made once by `effective_limits` (`rig.protocol.load.load_on_rig` does it
 for `rig check` and `rig run`) and handed to the runner.
 """
 

@@ -57,7 +57,7 @@ from rig.protocol.schema import (
     Defaults,
     ErrorItem,
     Fixed,
-    Limits,
+    ProtocolLimits,
     LinearStep,
     Protocol,
     ProtocolError,
@@ -76,7 +76,7 @@ if TYPE_CHECKING:
 __all__ = [
     "ProtocolError",
     "Protocol",
-    "Limits",
+    "ProtocolLimits",
     "Defaults",
     "Sweep",
     "Setpoints",
@@ -212,7 +212,7 @@ def load_on_rig(
 
 def _namer(limits: "LimitsInForce", rig: str) -> Callable[[str], str]:
     """who(name): "(rig), set by the rig file ...", which of the limits sets one, as
-    Limits.describe tags it."""
+    LimitsInForce.describe tags it."""
     src = limits.source
 
     def who(name: str) -> str:

@@ -106,9 +106,10 @@ def _settle_bounds(m: Any) -> Any:
     return m
 
 
-class Limits(_Strict):
-    """Limits in force for the whole protocol. Every step is checked against them when the
-    protocol is loaded; the runner also checks the measurements against them on every sample."""
+class ProtocolLimits(_Strict):
+    """The protocol's `limits:`, in force for the whole protocol (beside the rig file's
+    RigLimits: rig.protocol.limits). Every step is checked against them when the protocol is
+    loaded; the runner also checks the measurements against them on every sample."""
 
     max_pressure_mpa: Pos = Field(description="highest pressure anywhere in the circuit, MPa")
     max_coil_current_a: Pos = Field(description="highest coil current, A (checked while running)")
@@ -118,7 +119,7 @@ class Limits(_Strict):
     max_load_kg: NonNeg = Field(description="heaviest load mass, kg")
 
     @model_validator(mode="after")
-    def _range(self) -> "Limits":
+    def _range(self) -> "ProtocolLimits":
         if self.min_frequency_hz > self.max_frequency_hz:
             raise ValueError("min_frequency_hz must not be above max_frequency_hz")
         return self
@@ -361,7 +362,7 @@ class Protocol(_Strict):
     description: str
     operator: str = ""
     rig: str | None = Field(default=None, description="rig file, relative to the protocol file")
-    limits: Limits
+    limits: ProtocolLimits
     defaults: Defaults
     sweeps: Annotated[list[Sweep], Field(min_length=1)]
     repeats: Annotated[int, Field(ge=1, le=1000)] = 1

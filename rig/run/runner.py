@@ -88,12 +88,10 @@ if TYPE_CHECKING:
     from rig.run.control import Keys
     from rig.session import SessionWriter
 
-Limits = LimitsInForce  #: the limits in force, by the name it has always had here
 
 __all__ = [
     "Runner",
     "RunOutcome",
-    "Limits",
     "LimitsInForce",
     "LimitsError",
     "Trip",
