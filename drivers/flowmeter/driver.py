@@ -119,8 +119,9 @@ from drivers.flowmeter.registers import (
 )
 
 
-#: one request: (start PDU address, register count, [(quantity name, quantity, offset), ...])
-Block = tuple[int, int, list[tuple[str, Quantity, int]]]
+#: one request, a span of registers (not a Block of samples): (start PDU address, register count,
+#: [(quantity name, quantity, offset), ...])
+RegisterSpan = tuple[int, int, list[tuple[str, Quantity, int]]]
 READING = ("volume_flow", "totalizer", "status")
 
 
@@ -294,13 +295,13 @@ class FlowMeter:
             code = int(getattr(rr, "exception_code", -1))
             raise ModbusError(self.name, what, code, MODBUS_EXCEPTIONS.get(code, "unknown"))
 
-    def _plan(self, names: tuple[str, ...]) -> list[Block]:
+    def _plan(self, names: tuple[str, ...]) -> list[RegisterSpan]:
         """Group the quantities into requests: contiguous registers share one (≤ 125)."""
         qs = sorted(
             ((n, q) for n in names if (q := getattr(self.map, n)) is not None),
             key=lambda nq: nq[1].address,
         )
-        blocks: list[Block] = []
+        blocks: list[RegisterSpan] = []
         for n, q in qs:
             if blocks:
                 start, count, members = blocks[-1]
@@ -310,7 +311,7 @@ class FlowMeter:
             blocks.append((q.address, q.count, [(n, q, 0)]))
         return blocks
 
-    def _read_block_values(self, blocks: list[Block], what: str) -> dict[str, float | int | str]:
+    def _read_block_values(self, blocks: list[RegisterSpan], what: str) -> dict[str, float | int | str]:
         out: dict[str, float | int | str] = {}
         for start, count, members in blocks:
             regs = self._read_registers(
@@ -321,7 +322,7 @@ class FlowMeter:
         return out
 
     # -- the scan list and the poll rate (at connect) ---------------------------------------
-    def _scan_plan(self) -> Block | None:
+    def _scan_plan(self) -> RegisterSpan | None:
         """The reading's quantities as one request to the scan list's data area (a slot of two
         registers each: a float fills it, an integer takes its first register); None where
         the map has no scan list or a quantity does not fit a slot (float64, string)."""
