@@ -18,7 +18,7 @@ worker and wrapped: an error is counted, reported once (log warning) and never r
 caller. The HDF5 session is written elsewhere and never drops anything.
 
 This module is the `Stream`: its caller side, its queue and its worker thread. Beside it:
-`stream_queue` (its queue and counters: Stream's base class), `stream_sink` (sinks, kinds, stats),
+`stream_queue` (its queue and counters: a part the Stream owns), `stream_sink` (sinks, kinds, stats),
 `stream_layout` (entity paths, display units, the blueprint), `stream_render` (the worker's rerun
 calls) and `stream_process` (`StreamProcess`: the same Stream
 in a child process); their public names are importable from here too.
@@ -120,7 +120,7 @@ def _close_all() -> None:
             st.close(timeout=3.0)
 
 
-class Stream(StreamQueue):
+class Stream:
     """A rerun stream that never blocks or slows its caller.
 
     Parameters
@@ -207,12 +207,17 @@ class Stream(StreamQueue):
         self.max_call_samples = max(1, int(max_call_samples))
         self.close_timeout_s = float(close_timeout_s)
         self.server_memory_limit = server_memory_limit
-        super().__init__(
+        self._queue = q = StreamQueue(
+            enabled=self.sink != "off",
             max_queue_blocks=max_queue_blocks or (SAVE_QUEUE_BLOCKS if save else LIVE_QUEUE_BLOCKS),
             max_queue_samples=max_queue_samples,
             on_full=on_full,
             max_queue_events=max_queue_events,
         )
+        self.max_queue_blocks, self.max_queue_samples = q.max_queue_blocks, q.max_queue_samples
+        self.on_full, self.max_queue_events = q.on_full, q.max_queue_events
+        self._sweep_n = 0  # the next sweep point's default step
+        self._closed = False
         self.rr: Any = None
         self.rec: Any = None
         self._render: Renderer | None = None
@@ -220,8 +225,8 @@ class Stream(StreamQueue):
         if self.sink != "off":
             self._start()
         else:
-            self._ready.set()
-            self._done.set()
+            q.ready.set()
+            q.done.set()
 
     def _start(self) -> None:
         import rerun  # ~0.6 s: here, before the test, not in the worker
@@ -231,7 +236,7 @@ class Stream(StreamQueue):
             self._blueprint = build_blueprint(self.channels, sweep=self.sweep)
         except Exception as e:  # noqa: BLE001
             self._blueprint = None
-            self._error("blueprint", e)
+            self._queue.error("blueprint", e)
         self._worker = threading.Thread(target=self._run, name="rerun-stream", daemon=True)
         self._worker.start()
         _LIVE.add(self)
@@ -251,32 +256,32 @@ class Stream(StreamQueue):
         not copied: do not change them afterwards. Invalid samples are not sent (the viewer draws
         its line across them; the session keeps the mask)."""
         k = kind_of(kind)
-        if self.sink == "off" or self._closing:
+        if self.sink == "off" or self._queue.closing:
             return
         for b in blocks:
             n = len(b.t_s)
             if n == 0:
                 continue
-            self._put(("data", (k, b)), n)
+            self._queue.put(("data", (k, b)), n)
 
     def log_step(
         self, index: int, setpoints: Mapping[str, Any], t_s: float | None = None, label: str = ""
     ) -> None:
         """A step begins at rig time t_s: a text entry in /steps/log and the setpoints as scalar
         series /steps/setpoints/<name> (accumulator_pa shown as accumulator_mpa)."""
-        self._put_ctl(("step", (int(index), dict(setpoints), t_s, str(label))))
+        self._queue.put_ctl(("step", (int(index), dict(setpoints), t_s, str(label))))
 
     def log_step_end(
         self, index: int, status: str = "completed", t_s: float | None = None, reason: str = ""
     ) -> None:
         """A step ended (completed, aborted, failed, incomplete): a text entry in /steps/log."""
-        self._put_ctl(("step_end", (int(index), str(status), t_s, str(reason))))
+        self._queue.put_ctl(("step_end", (int(index), str(status), t_s, str(reason))))
 
     def log_event(
         self, text: str, t_s: float | None = None, level: str = "INFO", step: int | None = None
     ) -> None:
         """A free text entry in /steps/log (a trip, a prompt, a warning)."""
-        self._put_ctl(("event", (str(text), t_s, str(level), step)))
+        self._queue.put_ctl(("event", (str(text), t_s, str(level), step)))
 
     def log_sweep_point(
         self,
@@ -294,7 +299,7 @@ class Stream(StreamQueue):
         if step is None:
             step = self._sweep_n
         self._sweep_n = int(step) + 1
-        self._put_ctl(
+        self._queue.put_ctl(
             (
                 "sweep",
                 (
@@ -310,13 +315,13 @@ class Stream(StreamQueue):
 
     @property
     def stats(self) -> StreamStats:
-        with self._cv:
-            n = dict(self._n)
+        q = self._queue
+        n = q.counts()
         return StreamStats(
             sink=self.sink,
             target=self.target,
-            first_error=self._first_error,
-            failed=self._failed,
+            first_error=q.first_error,
+            failed=q.failed,
             notes=tuple(self.notes),
             parts=self._part,
             rate_hz=self.rate_hz,
@@ -325,15 +330,12 @@ class Stream(StreamQueue):
 
     def wait_ready(self, timeout: float | None = None) -> bool:
         """Wait until the sink is set up (or failed). Never needed by a test."""
-        return self._ready.wait(timeout)
+        return self._queue.ready.wait(timeout)
 
     def close(self, timeout: float | None = None) -> StreamStats:
         """Send what is queued, flush and disconnect (a saved .rrd gets its footer). Waits at most
         `timeout` (default close_timeout_s) for the worker, then returns regardless."""
-        with self._cv:
-            already = self._closing
-            self._closing = True
-            self._cv.notify_all()
+        already = self._queue.begin_closing()
         if self._worker is not None and not already:
             self._worker.join(self.close_timeout_s if timeout is None else timeout)
             if self._worker.is_alive():
@@ -365,7 +367,7 @@ class Stream(StreamQueue):
             fn(*a, **kw)
             return True
         except Exception as e:  # noqa: BLE001 - the viewer never stops a test
-            self._error(what, e)
+            self._queue.error(what, e)
             return False
 
     def _setup(self) -> bool:
@@ -404,14 +406,12 @@ class Stream(StreamQueue):
             elif self.sink == "spawn":
                 rec.spawn(port=int(self.port or 9876), connect=True)
         except Exception as e:  # noqa: BLE001
-            self._error(f"rerun sink {self.sink!r} set-up", e)
-            with self._cv:
-                self._failed = True
-                self._clear_locked()
+            self._queue.error(f"rerun sink {self.sink!r} set-up", e)
+            self._queue.fail()
             return False
         hold_s = max(SAVE_HOLD_S, self.batch_interval_s) if self.sink == "save" else 0.0
         self._render = Renderer(
-            rr, rec, self._call, self._count, self.max_call_samples, self.rate_hz, hold_s
+            rr, rec, self._call, self._queue.count, self.max_call_samples, self.rate_hz, hold_s
         )
         self._announce()
         return True
@@ -447,7 +447,7 @@ class Stream(StreamQueue):
         try:
             self._save_to(path)
         except Exception as e:  # noqa: BLE001 - the viewer never stops a test
-            self._error(f"rerun part {path.name}", e)
+            self._queue.error(f"rerun part {path.name}", e)
             self.part_s = None  # (the old part stays open: go on in it)
             return
         self._part += 1
@@ -455,21 +455,14 @@ class Stream(StreamQueue):
         self._announce(blueprint=False)
 
     def _run(self) -> None:
+        q = self._queue
         ok = self._setup()
-        self._ready.set()
+        q.ready.set()
         last = 0.0
         try:
             while ok:
-                with self._cv:
-                    while not self._q and not self._closing:
-                        self._cv.wait(self.batch_interval_s)
-                    closing = self._closing
-                if not closing:  # let a batch build up: few, large send_columns calls
-                    dt = last + self.batch_interval_s - time.monotonic()
-                    if dt > 0:
-                        with self._cv:
-                            self._cv.wait_for(lambda: self._closing, dt)
-                items, closing = self._take_all()
+                q.wait_batch(last, self.batch_interval_s)  # few, large send_columns calls
+                items, closing = q.take_all()
                 last = time.monotonic()
                 if self._render is not None:  # (the last batch: no bin held back)
                     self._render.closing = closing
@@ -477,22 +470,18 @@ class Stream(StreamQueue):
                     self._process(items)
                 if self.part_s and not closing and last - self._part_t0 >= self.part_s:
                     self._next_part()
-                if closing:
-                    with self._cv:
-                        if not self._q:
-                            break
+                if closing and q.is_empty():
+                    break
         except Exception as e:  # noqa: BLE001
-            self._error("stream worker", e)
+            q.error("stream worker", e)
         finally:
             if self._render is not None:  # (held envelope bins, pending points)
                 self._call("the last points", self._render.flush_held)
             if self.rec is not None:
                 self._call("flush", self.rec.flush, timeout_sec=max(1.0, self.close_timeout_s / 2))
                 self._call("disconnect", self.rec.disconnect)
-            self._done.set()
-            with self._cv:
-                self._cv.notify_all()
+            q.finished()
 
     def _process(self, items: list[tuple[str, Any]]) -> None:
         assert self._render is not None  # (set up before any item is processed)
-        self._render.items(items, self._error)
+        self._render.items(items, self._queue.error)

@@ -1,16 +1,18 @@
 """The bounded queue between a `Stream`'s callers and its worker thread, and the counters both
-sides write (rig/live/stream.py is the Stream; this is its base class).
+sides write (rig/live/stream.py is the Stream; this is a part it owns, `Stream._queue`).
 
 A caller's `log_*` only appends here and returns: data blocks beyond `max_queue_blocks` or
 `max_queue_samples` drop the oldest data blocks (counted), or with on_full="wait" the caller waits
 for room; step, event and sweep items are bounded by `max_queue_events` only (a stuck worker),
-the oldest dropped and counted. The worker takes everything queued at once (`_take_all`).
+the oldest dropped and counted. The worker takes everything queued at once (`take_all`). Every wait on the queue's condition is
+here: the Stream only calls these methods.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from typing import Any
 
@@ -20,13 +22,20 @@ log = logging.getLogger("rig.live.stream")
 
 
 class StreamQueue:
-    """The queue (guarded by `_cv`), its bounds, and the stream's counters and state flags."""
-
-    sink: str  # the stream's sink (set by Stream before the queue is made)
+    """The queue (guarded by `_cv`), its bounds, and the stream's counters and state flags.
+    enabled: False for a stream to no sink ("off"): its step, event and sweep items are not
+    queued."""
 
     def __init__(
-        self, *, max_queue_blocks: int, max_queue_samples: int, on_full: str, max_queue_events: int
+        self,
+        *,
+        enabled: bool,
+        max_queue_blocks: int,
+        max_queue_samples: int,
+        on_full: str,
+        max_queue_events: int,
     ) -> None:
+        self.enabled = enabled
         self.max_queue_blocks = max(1, int(max_queue_blocks))
         self.max_queue_samples = max(1, int(max_queue_samples))
         self.on_full = on_full
@@ -37,8 +46,7 @@ class StreamQueue:
         self._q_blocks = 0
         self._q_samples = 0
         self._q_ctl = 0
-        self._closing = False
-        self._closed = False
+        self.closing = False  # close() asked (read without the lock by the caller side)
         # counters (written under _cv or by the worker only)
         self._n = dict(
             queued_blocks=0,
@@ -52,15 +60,15 @@ class StreamQueue:
             errors=0,
             reduced_samples=0,
         )
-        self._first_error = ""
-        self._failed = False
-        self._ready = threading.Event()
-        self._done = threading.Event()
-        self._sweep_n = 0
+        self.first_error = ""
+        self.failed = False  # the sink could not be set up
+        self.ready = threading.Event()  # the sink set up (or failed)
+        self.done = threading.Event()  # the worker gone
 
     # ------------------------------------------------------------------ caller side
-    def _put_ctl(self, item: tuple[str, Any]) -> None:
-        if self.sink == "off" or self._closing or self._failed or self._done.is_set():
+    def put_ctl(self, item: tuple[str, Any]) -> None:
+        """A step, event or sweep item (bounded by max_queue_events only)."""
+        if not self.enabled or self.closing or self.failed or self.done.is_set():
             return
         with self._cv:
             if self._q_ctl >= self.max_queue_events:  # a hung worker: bound these too
@@ -74,10 +82,11 @@ class StreamQueue:
             self._q_ctl += 1
             self._cv.notify()
 
-    def _put(self, item: tuple[str, Any], n: int) -> None:
+    def put(self, item: tuple[str, Any], n: int) -> None:
+        """A data item of n samples (the oldest dropped for room, or waited for: on_full)."""
         with self._cv:
             self._n["queued_blocks"] += 1
-            if self._failed or self._done.is_set():  # no sink, or the worker is gone
+            if self.failed or self.done.is_set():  # no sink, or the worker is gone
                 self._n["dropped_blocks"] += 1
                 self._n["dropped_samples"] += n
                 return
@@ -88,8 +97,8 @@ class StreamQueue:
                         or self._q_samples + n > self.max_queue_samples
                     )
                     and self._q_blocks
-                    and not self._failed
-                    and not self._done.is_set()
+                    and not self.failed
+                    and not self.done.is_set()
                 ):
                     self._cv.wait(0.1)
             else:
@@ -122,25 +131,67 @@ class StreamQueue:
         self._q_blocks = self._q_samples = self._q_ctl = 0
         self._cv.notify_all()
 
-    def _take_all(self) -> tuple[list[tuple[str, Any]], bool]:
+    def begin_closing(self) -> bool:
+        """close() asked: the worker woken; -> whether it had been asked already."""
+        with self._cv:
+            already = self.closing
+            self.closing = True
+            self._cv.notify_all()
+        return already
+
+    def counts(self) -> dict[str, int]:
+        """The counters, as they are now."""
+        with self._cv:
+            return dict(self._n)
+
+    def wait_batch(self, last: float, interval_s: float) -> None:
+        """The worker's wait: until something is queued (or closing), then, unless closing, until
+        `interval_s` after `last` (monotonic s), so that a batch builds up: few, large sends."""
+        with self._cv:
+            while not self._q and not self.closing:
+                self._cv.wait(interval_s)
+            if self.closing:
+                return
+        dt = last + interval_s - time.monotonic()
+        if dt > 0:
+            with self._cv:
+                self._cv.wait_for(lambda: self.closing, dt)
+
+    def is_empty(self) -> bool:
+        with self._cv:
+            return not self._q
+
+    def fail(self) -> None:
+        """The sink could not be set up: nothing more is queued, what is queued is let go."""
+        with self._cv:
+            self.failed = True
+            self._clear_locked()
+
+    def finished(self) -> None:
+        """The worker is gone: every waiter woken."""
+        self.done.set()
+        with self._cv:
+            self._cv.notify_all()
+
+    def take_all(self) -> tuple[list[tuple[str, Any]], bool]:
         """Everything queued, the queue emptied; and whether the stream is closing."""
         with self._cv:
             items = list(self._q)
             self._clear_locked()
-            return items, self._closing
+            return items, self.closing
 
-    def _count(self, **n: int) -> None:
+    def count(self, **n: int) -> None:
         with self._cv:
             for k, v in n.items():
                 self._n[k] += v
 
-    def _error(self, what: str, e: BaseException) -> None:
+    def error(self, what: str, e: BaseException) -> None:
         """An error of the stream counted; the first one kept and reported (log warning)."""
         with self._cv:
             self._n["errors"] += 1
-            first = not self._first_error
+            first = not self.first_error
             if first:
-                self._first_error = f"{what}: {type(e).__name__}: {e}"
+                self.first_error = f"{what}: {type(e).__name__}: {e}"
         if first:
             log.warning(
                 "rerun stream: %s failed (%s: %s); the test goes on, further rerun "
