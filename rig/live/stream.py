@@ -188,8 +188,6 @@ class Stream:
     ) -> None:
         check_sink(sink, {"path": path, "url": url})
         self.rate_hz = check_rate(rate_hz)
-        if on_full not in ("drop_oldest", "wait"):
-            raise ValueError("on_full must be 'drop_oldest' or 'wait'")
         self.requested_sink = sink
         choice = resolve_sink(sink, path=path, url=url, bind=bind, port=port, env=env)
         self.notes: list[str] = list(choice.notes)
@@ -217,16 +215,12 @@ class Stream:
         self.max_queue_blocks, self.max_queue_samples = q.max_queue_blocks, q.max_queue_samples
         self.on_full, self.max_queue_events = q.on_full, q.max_queue_events
         self._sweep_n = 0  # the next sweep point's default step
-        self._closed = False
         self.rr: Any = None
         self.rec: Any = None
         self._render: Renderer | None = None
         self._worker: threading.Thread | None = None
-        if self.sink != "off":
+        if self.sink != "off":  # (else the queue is ready and done at once)
             self._start()
-        else:
-            q.ready.set()
-            q.done.set()
 
     def _start(self) -> None:
         import rerun  # ~0.6 s: here, before the test, not in the worker
@@ -342,7 +336,6 @@ class Stream:
                 msg = "rerun stream did not finish closing in time (viewer hung?); left behind"
                 self.notes.append(msg)
                 log.warning(msg)
-        self._closed = True
         _LIVE.discard(self)
         st = self.stats
         if st.dropped_blocks or st.errors:

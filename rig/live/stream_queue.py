@@ -35,6 +35,8 @@ class StreamQueue:
         on_full: str,
         max_queue_events: int,
     ) -> None:
+        if on_full not in ("drop_oldest", "wait"):
+            raise ValueError("on_full must be 'drop_oldest' or 'wait'")
         self.enabled = enabled
         self.max_queue_blocks = max(1, int(max_queue_blocks))
         self.max_queue_samples = max(1, int(max_queue_samples))
@@ -64,6 +66,9 @@ class StreamQueue:
         self.failed = False  # the sink could not be set up
         self.ready = threading.Event()  # the sink set up (or failed)
         self.done = threading.Event()  # the worker gone
+        if not enabled:  # no sink, no worker
+            self.ready.set()
+            self.done.set()
 
     # ------------------------------------------------------------------ caller side
     def put_ctl(self, item: tuple[str, Any]) -> None:
