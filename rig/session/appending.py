@@ -6,6 +6,7 @@ statistics for /summary.
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -17,25 +18,39 @@ from rig.session.tables import _Chan, _Stats, as_samples
 __all__ = ["Appending"]
 
 
-class Appending(Flushing):
-    """The SessionWriter's sample path (a base of rig.session.writer.SessionWriter, whose
-    __init__ sets the parts declared here)."""
+class Appending:
+    """The SessionWriter's sample path (a part it owns, `SessionWriter._in`).
 
-    kinds: dict[str, dict[str, str]]
-    n_steps: int
-    _chans: dict[tuple[int, str, str], _Chan]
-    _chans_of: dict[int, list[_Chan]]  # by step, its "channels" kind only
-    _measure_from: dict[int, float]
-    _stats: dict[int, dict[str, _Stats]]
-    _witness: Witness  # what a residual is checked against (rig.session.derived)
+    kinds : kind -> channel -> units, as declared. n_steps : the plan's steps. chans : the
+    writer's channels by (step, kind, name) (the writer lets an ended step's go). measure_from,
+    stats : by step, the rig time its statistics count from and the statistics (the writer's,
+    read at each step's end). step_ended : the writer's steps ended. witness : what a residual is checked against (rig.session.derived). lock :
+    the writer's. disk : the file kept on disk (rows put, samples counted, flushes)."""
 
-    def _check_step(self, i: int) -> None:
+    def __init__(
+        self,
+        kinds: dict[str, dict[str, str]],
+        n_steps: int,
+        chans: dict[tuple[int, str, str], _Chan],
+        measure_from: dict[int, float],
+        stats: dict[int, dict[str, _Stats]],
+        step_ended: set[int],
+        witness: Witness,
+        lock: threading.RLock,
+        disk: Flushing,
+    ) -> None:
+        self.kinds, self.n_steps, self._chans = kinds, n_steps, chans
+        self._measure_from, self._stats = measure_from, stats
+        self._step_ended = step_ended
+        self._witness, self._lock, self._disk = witness, lock, disk
+
+    def check_step(self, i: int) -> None:
         if not (0 <= i < self.n_steps):
             raise IndexError(f"step {i} is not in the plan (0..{self.n_steps - 1})")
 
-    def _check_running(self, i: int) -> None:
+    def check_running(self, i: int) -> None:
         """Step i is in the plan and has not ended."""
-        self._check_step(i)
+        self.check_step(i)
         if i in self._step_ended:
             raise ValueError(f"step {i} has already ended")
 
@@ -53,11 +68,11 @@ class Appending(Flushing):
         t: rig-clock seconds; value: SI units; valid: bool mask (default all valid)."""
         t, v, ok = as_samples(channel, t, value, valid)
         with self._lock:
-            self._check_open()
+            self._disk.check_open()
             try:
                 ch = self._chans[(step, kind, channel)]
             except KeyError:
-                self._check_running(step)  # (an ended step's channels are let go)
+                self.check_running(step)  # (an ended step's channels are let go)
                 if kind not in self.kinds:
                     raise ValueError(
                         f"kind {kind!r} was not declared (declared: {list(self.kinds)})"
@@ -70,7 +85,7 @@ class Appending(Flushing):
                 raise ValueError(
                     f"{channel}: units {units!r}, but the channel was declared in {ch.units!r}"
                 )
-            self._check_running(step)
+            self.check_running(step)
             m = t.size
             if m:
                 if kind == "residual":  # DERIVED where it is measured - model (derived.py)
@@ -78,19 +93,17 @@ class Appending(Flushing):
                 else:
                     self._witness.keep(step, kind, channel, t, v, ok)
                 self._append(ch, t, v, ok)
-                self._written.add(step)
-                self._samples += m
-                self._dirty = True
+                self._disk.wrote(step, m)
                 if kind == "channels":
                     self._stat(step, channel, t, v, ok)
-            self._maybe_flush()
+            self._disk.maybe_flush()
 
     def _append(self, ch: _Chan, t: np.ndarray, v: np.ndarray, ok: np.ndarray) -> None:
         """Append to a channel (`_Table.take`); the rows every channel has go to the file."""
         tb = ch.table
         lowest = tb.take(ch, t, v, ok)
         if lowest > tb.done:  # rows every channel has: to the file, once
-            self._put_rows(tb, lowest)
+            self._disk.put_rows(tb, lowest)
             tb.trim(lowest)
 
     def write(self, step: int, block: Any, kind: str = "channels") -> None:

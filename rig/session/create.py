@@ -15,7 +15,7 @@ import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 import h5py
 import numpy as np
@@ -35,6 +35,9 @@ from rig.session.layout import (
 )
 from rig.session.naming import sanitize_name
 from rig.session.tables import _Chan, _Maker, _Table
+
+_K = TypeVar("_K", bound=tuple)
+_V = TypeVar("_V")
 
 
 def package_version() -> str:
@@ -253,3 +256,19 @@ def create_steps(
         gid.close()
     steps_g.close()
     return tables, chans
+
+
+def by_step(
+    items: Mapping[_K, _V], keep: Callable[[_K], bool] = lambda key: True
+) -> tuple[dict[int, list[_V]], dict[int, list[_K]]]:
+    """create_steps' tables or channels by step (their key's first element): the objects (those
+    `keep` keeps) and every key, so that a step's end and a flush touch its own tables only (not
+    every step's: a soak's 8000-step plan made each step's end and each flush scan 10^5
+    entries)."""
+    objs: dict[int, list[_V]] = {}
+    keys: dict[int, list[_K]] = {}
+    for key, obj in items.items():
+        keys.setdefault(key[0], []).append(key)
+        if keep(key):
+            objs.setdefault(key[0], []).append(obj)
+    return objs, keys

@@ -2,6 +2,12 @@
 from the flush thread), the flushes at least every `flush_interval_s`, the free space checked
 at each, and a full disk: the file closed `failed`, valid up to its last flush, and
 `SessionDiskFull` raised (`rig.session.space`).
+
+`Flushing` is a part the writer owns (`SessionWriter._disk`), made once the file is laid out: it
+is given the file, its /state, the writer's lock and the writer's tables by step (the same dict the
+writer keeps up to date), and asks the writer through two
+callables what it cannot know: the step a full disk falls in, and how to let go of the writer's
+datasets.
 """
 
 from __future__ import annotations
@@ -9,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import h5py
@@ -19,48 +26,72 @@ from rig.session.records import mark_ended
 from rig.session.space import DiskRoom, _is_enospc, release_file
 from rig.session.tables import _Table
 
-__all__ = ["Flushing"]
+__all__ = ["Flushing", "stamp_state"]
+
+
+def stamp_state(state: h5py.Dataset, row: np.ndarray) -> None:
+    """/state written from `row`, its `updated` time now."""
+    row["updated"] = _fixed(_iso(_now()), _S_TIME)
+    state[0] = row
 
 
 class Flushing:
-    """The SessionWriter's flushing and its full disk (a base of rig.session.writer.SessionWriter,
-    whose __init__ sets the parts declared here)."""
+    """The open file kept on disk: whether it is open (`closed`, a full disk), the samples
+    written (`samples`), the flushes and the flush thread.
 
-    path: Path
-    flush_interval_s: float
-    _f: h5py.File
-    _lock: threading.RLock
-    _stop: threading.Event
-    _closed: bool
-    _full: SessionDiskFull | None
-    _room: DiskRoom
-    _state: h5py.Dataset
-    _summary: h5py.Dataset
-    _events: h5py.Dataset
-    _event_text: h5py.Dataset
-    _state_row: np.ndarray
-    _tables: dict[tuple[int, str], _Table]
-    _tables_of: dict[int, list[_Table]]  # by step
-    _written: set[int]  # the steps written to and not ended (their tables may hold rows)
-    _current: int | None
-    _step_ended: set[int]
-    _samples: int
-    _last_flush: float
-    _dirty: bool
+    f, path : the open file and its (published) name. state, state_row : /state and its row (the
+    writer changes the row's other fields; this writes it). room : the free-space check and the
+    reserve. lock : the writer's lock (the flush thread takes it). tables_of : the writer's
+    tables by step (those of the steps in `written`, written to and not ended, have their
+    pending rows put at each flush; the writer discards a step at its end). step_now() : the
+    step a full disk is reported in. drop() : the writer's datasets let go (before the file is
+    released)."""
+
+    def __init__(
+        self,
+        f: h5py.File,
+        path: Path,
+        state: h5py.Dataset,
+        state_row: np.ndarray,
+        room: DiskRoom,
+        lock: threading.RLock,
+        flush_interval_s: float,
+        tables_of: dict[int, list[_Table]],
+        step_now: Callable[[], int],
+        drop: Callable[[], None],
+    ) -> None:
+        self._f, self.path, self._state, self._state_row = f, path, state, state_row
+        self._room, self._lock = room, lock
+        self.flush_interval_s = flush_interval_s
+        self._tables_of = tables_of
+        self.written: set[int] = set()  # the steps written to and not ended (rows pending)
+        self._step_now, self._drop = step_now, drop
+        self.closed = False
+        self.full: SessionDiskFull | None = None
+        self.samples = 0  # samples written
+        self._dirty = False
+        self._last_flush = time.monotonic()
+        self._stop = threading.Event()
+        self._flusher: threading.Thread | None = None
 
     # -- state
-    def _check_open(self) -> None:
-        if self._full is not None:
-            raise self._full
-        if self._closed:
+    def check_open(self) -> None:
+        if self.full is not None:
+            raise self.full
+        if self.closed:
             raise ValueError(f"session {self.path.name} is closed")
 
-    def _write_state(self) -> None:
-        self._state_row["updated"] = _fixed(_iso(_now()), _S_TIME)
+    def wrote(self, step: int, n: int) -> None:
+        """n samples written to step (counted in /state at the next flush)."""
+        self.written.add(step)
+        self.samples += n
+        self._dirty = True
+
+    def write_state(self) -> None:
         try:
-            self._state[0] = self._state_row
+            stamp_state(self._state, self._state_row)
         except (OSError, RuntimeError) as e:
-            self._raise_if_full(e)
+            self.raise_if_full(e)
             raise
 
     # -- a full disk
@@ -68,9 +99,18 @@ class Flushing:
         if not self._room.enough():
             self._disk_full()
 
-    def _raise_if_full(self, e: BaseException) -> None:
-        if self._full is not None:
-            raise self._full from None
+    @contextlib.contextmanager
+    def full_guard(self) -> Iterator[None]:
+        """Around a write to the file: a full disk met in it closes the session (raise_if_full)."""
+        try:
+            yield
+        except (OSError, RuntimeError) as e:
+            self.raise_if_full(e)
+            raise
+
+    def raise_if_full(self, e: BaseException) -> None:
+        if self.full is not None:
+            raise self.full from None
         if _is_enospc(e):
             self._disk_full()
 
@@ -79,17 +119,13 @@ class Flushing:
         reason, everything up to this flush kept; then raise SessionDiskFull (and again on every
         later call). The current step stays without a summary row: the reader calls it
         `incomplete`."""
-        if self._current is not None:
-            step = self._current
-        else:
-            step = max(self._step_ended) if self._step_ended else -1
-        err = SessionDiskFull(self._room.directory, self.path, step)
-        self._full = err
+        err = SessionDiskFull(self._room.directory, self.path, self._step_now())
+        self.full = err
         self._room.give_back()
         mark_ended(self._state_row, "failed", str(err))
-        self._state_row["samples"] = self._samples
+        self._state_row["samples"] = self.samples
         self._state_row["updated"] = _fixed(_iso(_now()), _S_TIME)
-        self._closed = True
+        self.closed = True
         self._stop.set()
         with contextlib.suppress(Exception):  # the file keeps its last good flush
             self._state[0] = self._state_row
@@ -98,59 +134,81 @@ class Flushing:
         raise err
 
     def _drop_objects(self) -> None:
-        for tb in self._tables.values():
-            tb.ds = tb.buf = None
-        self._state = self._summary = self._events = self._event_text = None  # type: ignore[assignment]
+        self._drop()
+        self._state = None  # type: ignore[assignment]
 
     # -- flushing
-    def _put_rows(self, tb: _Table, end: int) -> None:
+    def put_rows(self, tb: _Table, end: int) -> None:
         try:
             tb.put_rows(self._f, end)
         except (OSError, RuntimeError) as e:
-            self._raise_if_full(e)
+            self.raise_if_full(e)
             raise
 
-    def _put_pending(self, step: int | None = None) -> None:
+    def put_pending(self, step: int | None = None) -> None:
         """Before a flush (and at a step's end): the rows not every channel has reached yet go
         to the file as they are, so that the file holds every sample written so far."""
-        for s in (step,) if step is not None else sorted(self._written):
+        for s in (step,) if step is not None else sorted(self.written):
             for tb in self._tables_of.get(s, ()):
                 if tb.buf is not None and tb.rows > tb.done:
-                    self._put_rows(tb, tb.rows)
+                    self.put_rows(tb, tb.rows)
 
     def flush(self) -> None:
         """Write everything to disk now (the file on disk then holds all data written so far)."""
         with self._lock:
-            if not self._closed:
-                self._flush_locked()
+            if not self.closed:
+                self.flush_locked()
 
-    def _flush_locked(self, guard: bool = True) -> None:
+    def flush_locked(self, guard: bool = True) -> None:
         if guard:
             self._guard_space()
-        self._put_pending()
-        self._state_row["samples"] = self._samples
-        self._write_state()
+        self.put_pending()
+        self._state_row["samples"] = self.samples
+        self.write_state()
         try:
             self._f.flush()
         except (OSError, RuntimeError) as e:
-            self._raise_if_full(e)
+            self.raise_if_full(e)
             raise
         self._room.flushed()
         self._last_flush = time.monotonic()
         self._dirty = False
 
-    def _maybe_flush(self) -> None:
+    def maybe_flush(self) -> None:
         if time.monotonic() - self._last_flush >= self.flush_interval_s:
-            self._flush_locked()
+            self.flush_locked()
+
+    # -- the flush thread, and the end
+    def start(self) -> None:
+        """The flush thread started (also a heartbeat: /state.updated moves on while idle)."""
+        self._flusher = threading.Thread(target=self._autoflush, name="session-flush", daemon=True)
+        self._flusher.start()
 
     def _autoflush(self) -> None:
-        # also a heartbeat: /state.updated moves on while the writer lives, even when idle
         while not self._stop.wait(self.flush_interval_s / 2):
             with self._lock:
-                if self._closed:
+                if self.closed:
                     return
                 if time.monotonic() - self._last_flush >= self.flush_interval_s:
                     try:
-                        self._flush_locked()
+                        self.flush_locked()
                     except Exception:  # noqa: BLE001 - the writer thread will see the error
                         return
+
+    def close(self) -> None:
+        """The last flush (the reserve's room given to it), the file closed, the thread told."""
+        self._room.give_back()  # the last flush may use the reserve's room
+        self.flush_locked(guard=False)
+        self.closed = True
+        self._stop.set()
+        self._f.close()
+        self._room.give_back()
+
+    def join(self, timeout: float) -> None:
+        """Wait for the flush thread to end (not from the flush thread itself)."""
+        if self._flusher is not None and self._flusher is not threading.current_thread():
+            self._flusher.join(timeout=timeout)
+
+    def stop(self) -> None:
+        """The flush thread told to end (a writer left open and collected)."""
+        self._stop.set()

@@ -24,6 +24,7 @@ from rig.session.layout import (
     LIBVER,
     RESERVE_BYTES,
     Clock,
+    SessionDiskFull,
     _step_dict,
     _step_seconds,
     storage_dtype,
@@ -240,3 +241,16 @@ def release_file(f: h5py.File, drop_objects: Any) -> None:
     if not redirected and _to_devnull(fd):
         with contextlib.suppress(Exception):  # nothing more can be done for it
             f.close()
+
+
+def abandon_file(f: h5py.File, path: Path, directory: Path, e: BaseException) -> None:
+    """A new session file whose setting up failed (with e): closed and removed; a full disk
+    said as SessionDiskFull."""
+    with contextlib.suppress(Exception):  # the error that got us here is the one to report
+        f.close()
+    try:
+        path.unlink()
+    except OSError:
+        pass
+    if isinstance(e, (OSError, RuntimeError)) and _is_enospc(e):
+        raise SessionDiskFull(directory, path, -1) from None

@@ -20,8 +20,9 @@ closed.
 A full disk (`rig.session.space`): the writer closes the session (`failed`, valid up to its
 last flush) and raises `SessionDiskFull`.
 
-The writer's bases: appending.py (the sample path: blocks checked, rows to the tables, the
-statistics) and flushing.py (/state, the flushes, a full disk).
+The writer's parts, each given what it needs and owned by the writer: `_in`, appending.py (the
+sample path: blocks checked, rows to the tables, the statistics) and `_disk`, flushing.py
+(/state, the flushes and their thread, a full disk).
 """
 
 from __future__ import annotations
@@ -31,16 +32,17 @@ import datetime as _dt
 import math
 import os
 import threading
-import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from rig.session.appending import Appending
+from rig.session.flushing import Flushing, stamp_state
 from rig.session.create import (
     Provenance,
     StepsPlan,
+    by_step,
     create_steps,
     meta_files,
     write_meta,
@@ -54,7 +56,6 @@ from rig.session.layout import (
     STATUSES,
     STEP_STATUSES,
     Clock,
-    SessionDiskFull,
     _iso,
     _now,
     _step_dict,
@@ -78,11 +79,11 @@ from rig.session.records import (
     summary_layout,
     summary_row,
 )
-from rig.session.space import DiskRoom, _is_enospc, compact_file
-from rig.session.tables import _Chan, _Stats, _Table
+from rig.session.space import DiskRoom, abandon_file, compact_file
+from rig.session.tables import _Stats
 
 
-class SessionWriter(Appending):
+class SessionWriter:
     """Writes one session file. Create it with the whole plan (the steps and every channel name):
     under SWMR nothing can be created once writing has begun.
 
@@ -143,14 +144,6 @@ class SessionWriter(Appending):
         compact: bool = True,
     ) -> None:
         self._lock = threading.RLock()
-        self._closed = True
-        self._tables_of: dict[int, list[_Table]] = {}
-        self._chans_of: dict[int, list[_Chan]] = {}
-        #: each step's keys in _tables and _chans: its objects are let go when it ends
-        self._table_keys_of: dict[int, list[tuple[int, str]]] = {}
-        self._chan_keys_of: dict[int, list[tuple[int, str, str]]] = {}
-        self._written: set[int] = set()
-        self._full: SessionDiskFull | None = None
         self.protocol_name = str(protocol_name)
         self.started = started or _now()
         self.flush_interval_s = float(flush_interval_s)
@@ -165,12 +158,11 @@ class SessionWriter(Appending):
         try:
             self._lay_out(files, units, operator, git_commit, attrs, chunk_samples, deflate_level)
         except BaseException as e:
-            self._abandon(d, e)
+            abandon_file(self._f, self.path, d, e)
             raise
         self.compact = bool(compact)
         self.compacted = False
-        self._room = DiskRoom(d, self.path, int(reserve_bytes))
-        self._start_running(autoflush)
+        self._start_running(autoflush, DiskRoom(d, self.path, int(reserve_bytes)))
 
     def _declare(
         self,
@@ -208,6 +200,8 @@ class SessionWriter(Appending):
         """Everything the new file holds before SWMR is switched on (the root attributes,
         /meta, the records, every step's tables, /state); then SWMR on, the file flushed and
         published under its name."""
+        # the counted channels' scales, once (rig.session.counts)
+        scales = {QUANTA_ATTR: quanta_text(self.quanta)} if self.quanta else {}
         prov = Provenance(
             self.protocol_name,
             self.started,
@@ -216,11 +210,7 @@ class SessionWriter(Appending):
             self.n_steps,
             self.kinds,
             self.results,
-            # the counted channels' scales, once (rig.session.counts)
-            {
-                **dict(attrs or {}),
-                **({QUANTA_ATTR: quanta_text(self.quanta)} if self.quanta else {}),
-            },
+            {**dict(attrs or {}), **scales},
         )
         write_root_attrs(self._f, prov)
         write_meta(self._f, files)
@@ -239,16 +229,9 @@ class SessionWriter(Appending):
             ),
             self._sname,
         )
-        # by step, so that a step's end and a flush touch its own tables only (not every step's:
-        # a soak's 8000-step plan made each step's end and each flush scan 10^5 entries)
-        for tkey, tb in self._tables.items():
-            self._tables_of.setdefault(tkey[0], []).append(tb)
-            self._table_keys_of.setdefault(tkey[0], []).append(tkey)
-        for ckey, ch in self._chans.items():
-            self._chan_keys_of.setdefault(ckey[0], []).append(ckey)
-            if ckey[1] == "channels":
-                self._chans_of.setdefault(ckey[0], []).append(ch)
-        self._write_state()
+        self._tables_of, self._table_keys_of = by_step(self._tables)
+        self._chans_of, self._chan_keys_of = by_step(self._chans, lambda k: k[1] == "channels")
+        stamp_state(self._state, self._state_row)
         self._f.swmr_mode = True
         self._f.flush()
         self.path = publish(self.path, self.protocol_name, self.started)
@@ -260,35 +243,72 @@ class SessionWriter(Appending):
         self._state_row = new_state_row(self.started)
         self._commissioning = create_commissioning(self._f, deflate_level)
 
-    def _abandon(self, d: Path, e: BaseException) -> None:
-        """Setting up failed: the half-made file closed and removed; a full disk said as
-        SessionDiskFull."""
-        with contextlib.suppress(Exception):  # the error that got us here is the one to report
-            self._f.close()
-        try:
-            self.path.unlink()
-        except OSError:
-            pass
-        if isinstance(e, (OSError, RuntimeError)) and _is_enospc(e):
-            raise SessionDiskFull(d, self.path, -1) from None
-
-    def _start_running(self, autoflush: bool) -> None:
-        self._closed = False
-        self._last_flush = time.monotonic()
-        self._dirty = False
+    def _start_running(self, autoflush: bool, room: DiskRoom) -> None:
+        """The steps' bookkeeping, and the parts: the file kept on disk, the sample path."""
         self._current: int | None = None
         self._step_started: dict[int, tuple[str, float]] = {}
         self._step_ended: set[int] = set()
         self._measure_from: dict[int, float] = {}
         self._stats: dict[int, dict[str, _Stats]] = {}
-        self._samples = 0
-        self._stop = threading.Event()
-        self._flusher: threading.Thread | None = None
+        self._disk = Flushing(
+            self._f,
+            self.path,
+            self._state,
+            self._state_row,
+            room,
+            self._lock,
+            self.flush_interval_s,
+            self._tables_of,
+            self._step_now,
+            self._drop_objects,
+        )
+        self._in = Appending(
+            self.kinds,
+            self.n_steps,
+            self._chans,
+            self._measure_from,
+            self._stats,
+            self._step_ended,
+            self._witness,
+            self._lock,
+            self._disk,
+        )
         if autoflush:
-            self._flusher = threading.Thread(
-                target=self._autoflush, name="session-flush", daemon=True
-            )
-            self._flusher.start()
+            self._disk.start()
+
+    def _step_now(self) -> int:
+        """The step a full disk falls in: the current one, else the last ended (-1: none)."""
+        if self._current is not None:
+            return self._current
+        return max(self._step_ended) if self._step_ended else -1
+
+    def _drop_objects(self) -> None:
+        for tb in self._tables.values():
+            tb.ds = tb.buf = None
+        self._state = self._summary = self._events = self._event_text = None  # type: ignore[assignment]
+
+    # -- samples (appending.py), flushes (flushing.py)
+    def write_block(
+        self,
+        step: int,
+        kind: str,
+        channel: str,
+        t: Any,
+        value: Any,
+        valid: Any = None,
+        units: str | None = None,
+    ) -> None:
+        """Append samples of one channel to a step. kind: 'channels' | 'model' | 'residual'.
+        t: rig-clock seconds; value: SI units; valid: bool mask (default all valid)."""
+        self._in.write_block(step, kind, channel, t, value, valid, units)
+
+    def write(self, step: int, block: Any, kind: str = "channels") -> None:
+        """Append a block (anything with channel, t_s, value, valid, units: drivers.core.blocks.Block)."""
+        self._in.write(step, block, kind)
+
+    def flush(self) -> None:
+        """Write everything to disk now (the file on disk then holds all data written so far)."""
+        self._disk.flush()
 
     @classmethod
     def from_plan(
@@ -310,20 +330,20 @@ class SessionWriter(Appending):
     def begin_step(self, i: int, t_s: float | None = None) -> None:
         """Mark step i as running (t_s: its start on the rig clock)."""
         with self._lock:
-            self._check_open()
-            self._check_running(i)
+            self._disk.check_open()
+            self._in.check_running(i)
             self._current = i
             self._step_started[i] = (_iso(_now()), math.nan if t_s is None else float(t_s))
             self._stats.setdefault(i, {})
             self._state_row["current_step"] = i
-            self._write_state()
-            self._maybe_flush()
+            self._disk.write_state()
+            self._disk.maybe_flush()
 
     def begin_measure(self, i: int, t_s: float) -> None:
         """From rig time t_s on, samples of step i count towards its summary statistics
         (without it, every sample of the step counts)."""
         with self._lock:
-            self._check_step(i)
+            self._in.check_step(i)
             self._measure_from[i] = float(t_s)
 
     def end_step(
@@ -337,8 +357,8 @@ class SessionWriter(Appending):
         """End step i: append its row to /summary (setpoints, statistics, results) and flush.
         status: 'completed', 'aborted', 'failed' or 'incomplete'. Unknown result names are errors."""
         with self._lock:
-            self._check_open()
-            self._check_running(i)
+            self._disk.check_open()
+            self._in.check_running(i)
             if status not in STEP_STATUSES:
                 raise ValueError(f"step status must be one of {STEP_STATUSES}, not {status!r}")
             results = dict(results or {})
@@ -349,12 +369,9 @@ class SessionWriter(Appending):
                 )
             row = self._summary_row(i, status, reason, t_s, results)
             n = self._summary.shape[0]
-            try:
+            with self._disk.full_guard():
                 self._summary.resize((n + 1,))
                 self._summary[n] = row
-            except (OSError, RuntimeError) as e:
-                self._raise_if_full(e)
-                raise
             self._close_step(i, status)
 
     def _summary_row(
@@ -374,7 +391,7 @@ class SessionWriter(Appending):
         """After step i's summary row: its pending rows to the file, its tables let go, /state
         brought up to date, flushed."""
         self._step_ended.add(i)
-        self._put_pending(i)
+        self._disk.put_pending(i)
         for tb in self._tables_of.pop(i, ()):  # nothing more goes to this step
             tb.ds, tb.buf = None, None
         # its tables and channels let go: kept, a soak's 8000 steps grew the rig's memory by
@@ -385,7 +402,7 @@ class SessionWriter(Appending):
             del self._chans[ckey]
         self._chans_of.pop(i, None)
         release_free_lists()  # what HDF5 freed of them, back to the heap (rig.session.freelists)
-        self._written.discard(i)
+        self._disk.written.discard(i)
         self._witness.drop(i)
         for kept in (self._stats, self._step_started, self._measure_from):  # in /summary now
             kept.pop(i, None)
@@ -394,52 +411,46 @@ class SessionWriter(Appending):
         if self._current == i:
             self._current = None
             self._state_row["current_step"] = -1
-        self._state_row["samples"] = self._samples
-        self._write_state()
-        self._flush_locked()
+        self._state_row["samples"] = self._disk.samples
+        self._disk.write_state()
+        self._disk.flush_locked()
 
     def event(
         self, kind: str, message: str, t_s: float | None = None, step: int | None = None
     ) -> None:
         """Record an event (a trip, a prompt answered, ...) in /events and flush at once."""
         with self._lock:
-            self._check_open()
-            try:
+            self._disk.check_open()
+            with self._disk.full_guard():
                 append_event(
                     self._events, self._event_text, event_row(kind, message, t_s, step), message
                 )
-            except (OSError, RuntimeError) as e:
-                self._raise_if_full(e)
-                raise
-            self._flush_locked()
+            self._disk.flush_locked()
 
     def commissioning(self, checks: Sequence[Mapping[str, Any]], probe: Any, samples: Any) -> None:
         """The checks before the first step to /commissioning (rig.session.commissioning)."""
         with self._lock:
-            self._check_open()
-            try:
+            self._disk.check_open()
+            with self._disk.full_guard():
                 self._commissioning.append(checks, probe, samples)
-            except (OSError, RuntimeError) as e:
-                self._raise_if_full(e)
-                raise
-            self._flush_locked()
+            self._disk.flush_locked()
 
     def discard_measure(self, i: int) -> None:
         """Step i's measurement so far does not count (a suspended step, re-run from its
         settle): its statistics start again at its next begin_measure."""
         with self._lock:
-            self._check_step(i)
+            self._in.check_step(i)
             self._stats[i] = {}
             self._measure_from[i] = math.inf
 
     def set_suspended(self, cause: str | None) -> None:
         """/state says `suspended` with the cause (None: `running` again), flushed at once."""
         with self._lock:
-            self._check_open()
+            self._disk.check_open()
             self._state_row["status"] = b"suspended" if cause is not None else b"running"
             self._state_row["reason"] = (cause or "").encode("utf-8")[:_S_REASON]
-            self._write_state()
-            self._flush_locked()
+            self._disk.write_state()
+            self._disk.flush_locked()
 
     # -- closing
     def close(self, status: str = "completed", reason: str = "") -> Path:
@@ -449,34 +460,28 @@ class SessionWriter(Appending):
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}, not {status!r}")
         with self._lock:
-            if self._closed:  # also after a full disk: closed there, as `failed`
+            if self._disk.closed:  # also after a full disk: closed there, as `failed`
                 return self.path
             if self._current is not None:
                 self.end_step(
                     self._current, "incomplete" if status == "completed" else status, reason=reason
                 )
             mark_ended(self._state_row, status, reason)
-            self._room.give_back()  # the last flush may use the reserve's room
-            self._flush_locked(guard=False)
-            self._closed = True
-            self._stop.set()
-            self._f.close()
-            self._room.give_back()
+            self._disk.close()
             if self.compact:
                 self.compacted = compact_file(self.path)
-        if self._flusher is not None and self._flusher is not threading.current_thread():
-            self._flusher.join(timeout=5)
+        self._disk.join(timeout=5)
         return self.path
 
     @property
     def closed(self) -> bool:
-        return self._closed
+        return self._disk.closed
 
     def __enter__(self) -> "SessionWriter":
         return self
 
     def __exit__(self, et: Any, ev: Any, tb: Any) -> None:
-        if self._closed:
+        if self._disk.closed:
             return
         if et is None:
             self.close("completed")
@@ -487,5 +492,5 @@ class SessionWriter(Appending):
 
     def __del__(self) -> None:  # pragma: no cover - a last resort; the runner closes explicitly
         with contextlib.suppress(Exception):  # at interpreter exit nothing can be reported
-            if not self._closed:
-                self._stop.set()
+            if not self._disk.closed:  # (no _disk: the writer was never made)
+                self._disk.stop()
