@@ -11,12 +11,13 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import traceback
+from collections.abc import Callable
 from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.bench.riglike import RigLike
-from drivers.uncertainty import Budget
 from rig.run.acquisition import Acquisition
 from rig.run.control import Keys, Operator, open_operator
 from rig.run.drive import Drive
@@ -32,16 +33,17 @@ from rig.run.records import (
     safe_attempts_event,
     session_attrs,
 )
-from rig.run.result_u import result_uncertainties
-from rig.run.results import Interrupted, Trip, format_step_line, step_results
+from rig.run.results import RESULT_UNITS, RESULTS, Interrupted, RunOutcome, Trip, format_step_line
 from rig.run.safety import Monitor, is_instrument_error
 from rig.run.signals import StopSignals
+from rig.run.step_results import RunCalls, StepResults
 from rig.run.steps import StepBook
-from rig.run.suspend import SuspendControl
+from rig.run.suspend import SuspendControl, Suspended
 from rig.run.terminal import Terminal
 from rig.run.verdict import agreement, band_of
 
 if TYPE_CHECKING:
+    from rig.run.model_u import ModelU
     from rig.run.probe import CommissioningResult
     from rig.run.prompts import Prompts
     from rig.run.protocol import Plan, Step
@@ -51,87 +53,88 @@ __all__ = ["RunEnds"]
 
 
 class RunEnds:
-    """The Runner's set-up and cleanup (a base of rig.run.runner.Runner, whose __init__ sets the
-    parts declared here)."""
+    """The Runner's set-up and cleanup, a part it owns (`Runner._ends`), given everything it
+    uses: the run's facts (plan, rig, live, out_dir, close_rig, virtual, limits, area_m2,
+    params_text, extra_attrs: the session's extra attributes, keys: the operator's keys), the
+    Runner's other parts (terminal, drive, prompts, acq, monitor, link, book, stop, suspend, the
+    kept `results`, `results_of`: a step's results) and its calls (`RunCalls`). What it finds
+    out is its own: `operator`, `commissioned`, `live_stats`, `results_units` (the session's
+    result columns)."""
 
-    plan: Plan
-    rig: RigLike
-    live: RunListener | None
-    out_dir: Path
-    close_rig: bool
-    virtual: bool
-    limits: LimitsInForce
-    area_m2: float
-    params_text: str
-    extra_attrs: dict[str, object]
-    terminal: Terminal
-    drive: Drive
-    prompts: Prompts
-    acq: Acquisition
-    monitor: Monitor
-    link: ListenerLink | None
-    book: StepBook
-    stop: StopSignals
-    results: deque[dict[str, float]]  # the last steps' (rig.run.results.kept_results)
-    live_stats: dict
-    _results_units: dict[str, str]
-    suspend: SuspendControl
-    keys: bool | Keys | None
-    operator: Operator | None = None
-    commissioned: CommissioningResult | None = None
+    def __init__(
+        self,
+        *,
+        plan: Plan,
+        rig: RigLike,
+        live: RunListener | None,
+        out_dir: Path,
+        close_rig: bool,
+        virtual: bool,
+        limits: LimitsInForce,
+        area_m2: float,
+        params_text: str,
+        extra_attrs: dict[str, object],
+        keys: bool | Keys | None,
+        poll_s: float,
+        terminal: Terminal,
+        drive: Drive,
+        prompts: Prompts,
+        acq: Acquisition,
+        monitor: Monitor,
+        link: ListenerLink | None,
+        book: StepBook,
+        stop: StopSignals,
+        suspend: SuspendControl,
+        results: deque[dict[str, float]],  # the last steps' (rig.run.results.kept_results)
+        results_of: StepResults,
+        calls: RunCalls,
+    ) -> None:
+        self.plan, self.rig, self.live, self.out_dir = plan, rig, live, out_dir
+        self.close_rig, self.virtual, self.limits = close_rig, virtual, limits
+        self.area_m2, self.params_text, self.extra_attrs = area_m2, params_text, extra_attrs
+        self.keys, self.poll_s = keys, poll_s
+        self.terminal, self.drive, self.prompts, self.acq = terminal, drive, prompts, acq
+        self.monitor, self.link, self.book, self.stop = monitor, link, book, stop
+        self.suspend, self.results, self.results_of, self.calls = (
+            suspend,
+            results,
+            results_of,
+            calls,
+        )
+        self.results_units = {**RESULTS, **(RESULT_UNITS if live is not None else {})}
+        self.operator: Operator | None = None
+        self.commissioned: CommissioningResult | None = None
+        self.live_stats: dict = {}  # the listener's statistics, once closed
+        self._mu: ModelU | None = None
 
-    if TYPE_CHECKING:  # the Runner's
-
-        def _now(self) -> float: ...
-        def echo(self, line: str) -> None: ...
-        def _write_pending(self, until: float = math.inf) -> None: ...
-        def _wait_until(self, T: float, step: Step, slow: bool = False) -> None: ...
-        def _trip_now(self, trip: Trip) -> Trip: ...
-        def _s(self) -> SessionWriter: ...
-        def _poll(self) -> int: ...
-
-    poll_s: float
-
-    # the last step's result, the step results, a failure: what the Runner's run ends with
-    def _last_listener_result(self, step: Step, t_m1: float) -> dict[str, float]:
+    # the last step's result, a failure: what the Runner's run ends with
+    def last_listener_result(self, step: Step, t_m1: float) -> dict[str, float]:
         """The last step's result from the listener, waited for (at most 5 s of wall time)."""
         assert self.link is not None
         # on a virtual clock, hold it meanwhile: time running on for nothing took both
         # cores from the (low-priority) twin, which then missed its 5 s (seen in 1 of 4
         # --fast runs once the amplifier's stream no longer paced the clock)
         if self.virtual:  # (past the window by a few samples: the twin needs one after it)
-            self.rig.clock.hold("runner-twin", max(self._now(), t_m1 + 0.02))
+            self.rig.clock.hold("runner-twin", max(self.calls.now(), t_m1 + 0.02))
         try:
             # the twin's model must reach the window's end: it runs on the measured
             # samples, and the window ends between two of them (the last one read may be
             # up to a sample interval before it), so read on until a sample past it
-            self._wait_until(t_m1 + 0.002, step)
-            return self.link.results(self._s(), step, wait_s=5.0)
+            self.calls.wait_until(t_m1 + 0.002, step)
+            return self.link.results(self.calls.session(), step, wait_s=5.0)
         finally:
             if self.virtual:
                 self.rig.clock.release("runner-twin")
 
-    def _results(self, step: Step, judge: bool = False) -> dict[str, float]:
-        """The step's results; judge: its plausibility too (rig.run.plausibility), acted on."""
-        if self.acq.window is None:
-            return {}
-        t0, t1 = self.acq.window
-        data = self.acq.window_data()
-        return {
-            **step_results(data, t0, t1, step.frequency_hz, self.area_m2),
-            **result_uncertainties(data, t0, t1, step.frequency_hz, self.area_m2, self._budgets()),
-            "measure_start_s": float(t0),
-            "measure_end_s": float(t1),
-            **(self._plausible(step, data, t0, t1) if judge else {}),
-        }
-
-    def _budgets(self) -> dict[str, Budget]:
-        """Each channel's uncertainty budget (the rig file's, its calibrations'), read once."""
-        if not hasattr(self, "_budgets_of"):
-            from drivers.bench.calibration import budgets
-
-            self._budgets_of = budgets(self.rig.config)
-        return self._budgets_of
+    def failure(self, e: BaseException) -> tuple[Trip | None, str, str]:
+        """Any other exception: an instrument fault from an unguarded call is a trip; anything
+        else fails the run. -> (trip, status, reason)."""
+        if is_instrument_error(e):
+            trip = Trip("instrument fault", f"instrument fault: {e}", t_s=self.calls.now())
+            trip.faults = tuple(getattr(e, "faults", ()))
+            trip = self.calls.trip_now(trip)
+            return trip, "aborted", trip.reason
+        return None, "failed", f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
 
     def _start_model_u(self) -> None:
         """Each step's U_model, computed beside the run for E_n (rig.run.model_u)."""
@@ -144,67 +147,89 @@ class RunEnds:
             ps = ParameterSet().override_text(self.params_text, "the session's parameters")
             u = parameter_u(self.params_text, ps)
         except Exception as e:  # noqa: BLE001 - a listener not of these parameters: E_n n/a
-            self.echo(f"warning: no model uncertainty, E_n not judged: {e}")
+            self.calls.echo(f"warning: no model uncertainty, E_n not judged: {e}")
             return
         steps = [s.setpoints for s in self.plan.steps]
         gain = float(self.rig.config.amplifier.gain)
-        self._mu = ModelU(ps.params(), u, steps, gain)
-        self._mu.start()
-        self.link.model_u = self._mu.get
+        self._mu = mu = ModelU(ps.params(), u, steps, gain)
+        mu.start()
+        self.link.model_u = mu.get
 
-    def _plausible(self, step: Step, data: dict, t0: float, t1: float) -> dict[str, float]:
-        """The per-step plausibility checks: the summary's columns; a failure flagged (an
-        event), warned (and a line) or a trip, as the rig file's checks.<name>.each_step says."""
-        from rig.run import plausibility as pl
+    def run(
+        self, run_step: Callable[[Step, bool], None], hold: Callable[[Step], None], signals: bool
+    ) -> RunOutcome:
+        """The Runner's run: the set-up, each step (run_step(step, last); hold(step) after a
+        suspension), a trip, a stop or a failure, the cleanup; -> the outcome. signals: the
+        SIGINT/SIGTERM handlers installed for the run."""
+        wall0 = time.monotonic()
+        old_handlers = self.stop.install() if signals else {}
+        status, reason = "failed", "not started"
+        trip: Trip | None = None
+        error: BaseException | None = None
+        tb = ""
+        safe_errors: list[str] = []
+        cleanup_errors: list[str] = []
+        wall_setup = wall_steps = rig_steps = math.nan
+        try:
+            self.setup()
+            wall_setup = time.monotonic() - wall0
+            wall_steps, rig_steps = self._walk(run_step, hold)
+            status, reason = "completed", ""
+        except Trip as e:
+            trip, status, reason = e, "aborted", e.reason
+        except Interrupted as e:
+            status, reason = "aborted", str(e)
+        except KeyboardInterrupt:  # signal handlers not installed (not the main thread)
+            status, reason = "aborted", "interrupted by operator"
+        except BaseException as e:  # noqa: BLE001 - any failure: safe state, session failed
+            trip, status, reason = self.failure(e)
+            error, tb = e, traceback.format_exc()
+        finally:
+            wall_c = time.monotonic()
+            status, reason = self.cleanup(status, reason, trip, safe_errors, cleanup_errors)
+            self.stop.restore(old_handlers)
+        session = self.book.session
+        return RunOutcome(
+            status=status,
+            reason=reason,
+            path=session.path if session is not None else None,
+            steps_done=self.book.done,
+            n_steps=len(self.plan.steps),
+            trip=trip,
+            error=error,
+            traceback=tb,
+            safe_state_errors=safe_errors,
+            by_hand=tuple(self.drive.by_hand),
+            cleanup_errors=cleanup_errors,
+            wall_setup_s=wall_setup,
+            wall_steps_s=wall_steps,
+            wall_cleanup_s=time.monotonic() - wall_c,
+            wall_total_s=time.monotonic() - wall0,
+            rig_steps_s=rig_steps,
+            results=list(self.results),
+        )
 
-        eff = {n: self.rig.config.check_of(n).each_step for n in pl.NAMES}
-        if all(e == "off" for e in eff.values()):
-            return {}
-        f, _, off = step.setpoints.drive()
-        d = pl.StepDrive(f, off, float(self.rig.config.amplifier.gain), self._conductance())
-        checks = pl.step_checks(data, t0, t1, d, self.area_m2, self._tolerances())
-        s, now = self._s(), self._now()
-        for c in checks:
-            e = eff[c.name]
-            if c.ok or e == "off":
-                continue
-            line = f"step {step.index + 1}: plausibility " + c.line().removeprefix("commissioning ")
-            s.event("plausibility", f"{e}: {line}", t_s=now, step=step.index)
-            if e == "warn":
-                self.echo("warning: " + line)
-            elif e == "trip":
-                raise self._trip_now(Trip("plausibility", line, channel=c.channel, t_s=now))
-            elif e == "suspend":  # held, the step re-run (max_suspensions bounds a lasting one)
-                raise self.suspend.suspend_now(s, step, "plausibility", line)
-        return pl.columns(checks, {n for n, e in eff.items() if e == "off"})
+    def _walk(
+        self, run_step: Callable[[Step, bool], None], hold: Callable[[Step], None]
+    ) -> tuple[float, float]:
+        """Each step in turn (a suspended one held, then run again from its settle); -> the wall
+        and the rig seconds they took."""
+        steps = self.plan.steps
+        w1, r1 = time.monotonic(), self.calls.now()
+        k = 0
+        while k < len(steps):
+            if self.stop.count:
+                raise Interrupted(self.stop.reason)
+            try:
+                run_step(steps[k], k == len(steps) - 1)
+                k += 1
+            except Suspended:
+                hold(steps[k])
+        return time.monotonic() - w1, self.calls.now() - r1
 
-    def _conductance(self) -> float:
-        """The model's K (A per V at the coil), from the run's parameters."""
-        if not hasattr(self, "_k_a_per_v"):
-            from model.params import ParameterSet
-
-            ps = ParameterSet().override_text(self.params_text, "the session's parameters")
-            self._k_a_per_v = float(ps.params().K)
-        return self._k_a_per_v
-
-    def _tolerances(self):  # (rig.run.commissioning.Tolerances, from the rig file's ranges)
-        from rig.run.probe import tolerances_of
-
-        return tolerances_of(self.rig)
-
-    def _failure(self, e: BaseException) -> tuple[Trip | None, str, str]:
-        """Any other exception: an instrument fault from an unguarded call is a trip; anything
-        else fails the run. -> (trip, status, reason)."""
-        if is_instrument_error(e):
-            trip = Trip("instrument fault", f"instrument fault: {e}", t_s=self._now())
-            trip.faults = tuple(getattr(e, "faults", ()))
-            trip = self._trip_now(trip)
-            return trip, "aborted", trip.reason
-        return None, "failed", f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-
-    def _setup(self) -> None:
-        """The session (every step and channel pre-created), the listener ready, the rig in
-        its safe state, acquisition started."""
+    def _open_session(self) -> SessionWriter:
+        """The session, every step and channel pre-created (the listener attached first: its
+        channels are the model's)."""
         from rig.session import SessionWriter
 
         rig = self.rig
@@ -219,18 +244,24 @@ class RunEnds:
         from rig.run.plausibility import NAMES, RESULT_COLUMNS
 
         if any(rig.config.check_of(n).each_step != "off" for n in NAMES):  # the monitors' columns
-            self._results_units = {**self._results_units, **RESULT_COLUMNS}
-        s = self.book.session = SessionWriter.from_plan(
+            self.results_units = {**self.results_units, **RESULT_COLUMNS}
+        return SessionWriter.from_plan(
             self.plan,
             self.acq.declared,
             self.out_dir,
             rig_text=rig.rig_text,
             params_text=self.params_text,
-            results=self._results_units,
+            results=self.results_units,
             attrs=attrs,
             quanta=rig.quanta(),  # the sensors' counts stored as counts (docs/sessions.md)
             **({"model": model, "residual": model} if model is not None else {}),
         )
+
+    def setup(self) -> None:
+        """The session (every step and channel pre-created), the listener ready, the rig in
+        its safe state, acquisition started."""
+        rig, now = self.rig, self.calls.now
+        s = self.book.session = self._open_session()
         if self.link is not None:
             v = self.plan.protocol.residuals.verdict  # the twin's verdict: the band in force
             self.link.band_pct = band_of(
@@ -238,15 +269,15 @@ class RunEnds:
                 "flow_error_pct" in v.model_fields_set,
                 rig.config.twin.flow_error_band_pct,
             )
-            self.link.start(s, lambda: self.stop.count, self._now)  # a Ctrl-C cuts the waits short
+            self.link.start(s, lambda: self.stop.count, now)  # a Ctrl-C cuts the waits short
         if self.stop.count:  # a signal during the set-up: no step is begun
             raise Interrupted(self.stop.reason)
         allowed = bool(self.extra_attrs.get("allow_expired_calibration"))
-        calibration_events(s, rig.config, allowed, self._now())
+        calibration_events(s, rig.config, allowed, now())
         errs = self.drive.safe_state()
-        s.event("safe_state", "initial safe state: " + ("; ".join(errs) or "ok"), t_s=self._now())
+        s.event("safe_state", "initial safe state: " + ("; ".join(errs) or "ok"), t_s=now())
         if self.drive.last_safe is not None:
-            safe_attempts_event(s, self.drive.last_safe, "before the run", self._now())
+            safe_attempts_event(s, self.drive.last_safe, "before the run", now())
         if errs:
             raise RuntimeError(
                 "could not bring the rig to its safe state before the run: " + "; ".join(errs)
@@ -256,7 +287,7 @@ class RunEnds:
         )
         self.suspend.operator = self.operator if self.suspend.cfg.operator else None
         self.drive.call("start", rig.start)
-        self.acq.start(self._now())
+        self.acq.start(now())
         self.drive.hold_still()  # virtual time passes only while the runner waits for it
         self.monitor.last_data_wall = time.monotonic()
         self.terminal.on_lost = self.stop.lost_terminal  # (a hangup, as the keys find it)
@@ -268,7 +299,7 @@ class RunEnds:
         trip before any step, after the safe state), a warned one is said."""
         from rig.run.probe import Commissioning, effects_of
 
-        s = self._s()
+        s = self.calls.session()
         c = Commissioning(
             self.rig,
             self.drive,
@@ -276,7 +307,7 @@ class RunEnds:
             self.limits,
             self.area_m2,
             self.params_text,
-            self._poll,
+            self.calls.poll,
             self.poll_s,
         )
         with self.drive.passing():  # (a virtual clock: the probe's rig time passes)
@@ -285,28 +316,30 @@ class RunEnds:
         verdict = res.refusal.line() if res.refusal else "passed"
         n_ok = sum(c.ok for c in res.checks)
         s.event(
-            "commissioning", f"{n_ok}/{len(res.checks)} checks passed: {verdict}", t_s=self._now()
+            "commissioning",
+            f"{n_ok}/{len(res.checks)} checks passed: {verdict}",
+            t_s=self.calls.now(),
         )
         for w in res.warnings:
-            self.echo("warning: " + w.line())
+            self.calls.echo("warning: " + w.line())
         if res.refusal is not None:
             ch = res.refusal.channel
-            raise self._trip_now(
-                Trip("commissioning", res.refusal.line(), channel=ch, t_s=self._now())
+            raise self.calls.trip_now(
+                Trip("commissioning", res.refusal.line(), channel=ch, t_s=self.calls.now())
             )
-        self.echo(f"commissioning: {n_ok}/{len(res.checks)} checks passed")
+        self.calls.echo(f"commissioning: {n_ok}/{len(res.checks)} checks passed")
 
     def _keep_live_stats(self, stats: dict) -> None:
         """The listener's statistics kept; a line if the twin gave steps up."""
         self.live_stats = stats
         gave_up = stats.get("twin_steps_given_up")
         if isinstance(gave_up, int) and gave_up:
-            self.echo(
+            self.calls.echo(
                 f"warning: the twin fell behind and gave up {gave_up} step(s): no model for "
                 "them (this machine is short of CPU for the model in real time)"
             )
 
-    def _cleanup(
+    def cleanup(
         self,
         status: str,
         reason: str,
@@ -316,8 +349,8 @@ class RunEnds:
     ) -> tuple[str, str]:
         """Safe state, last samples, the open step, the session, the rig: each guarded."""
         errs = self.drive.safe_state()  # idempotent; after a trip it ran already, once more
-        if (mu := getattr(self, "_mu", None)) is not None:
-            mu.stop()
+        if self._mu is not None:
+            self._mu.stop()
         with contextlib.suppress(Exception):
             self.suspend.release()
         if self.operator is not None:  # the terminal's mode back, the control file gone
@@ -338,7 +371,7 @@ class RunEnds:
             if self.book.open is not None:
                 self._close_open_step(s, guard, status, reason, t_now)
             status, reason = self._final_status(status, reason, safe_errors)
-            guard("acquisition", lambda: acquisition_event(self.rig, s, t_now, self.echo))
+            guard("acquisition", lambda: acquisition_event(self.rig, s, t_now, self.calls.echo))
             link = self.link
             if link is not None:  # the last step's sweep point only if it was completed
                 last = (
@@ -348,7 +381,7 @@ class RunEnds:
                     and self.book.done == len(self.plan.steps)
                     else None
                 )
-                guard("live", lambda: link.close(s, last, self.book.open_results, self._now()))
+                guard("live", lambda: link.close(s, last, self.book.open_results, self.calls.now()))
                 self._keep_live_stats(link.stats)
             try:
                 s.close(status, reason)
@@ -388,17 +421,17 @@ class RunEnds:
         s = self.book.session
 
         def say(line: str) -> None:
-            self.echo(line)
+            self.calls.echo(line)
             if s is not None and not s.closed:
                 with contextlib.suppress(Exception):
-                    s.event("interlock", line, t_s=self._now())
+                    s.event("interlock", line, t_s=self.calls.now())
 
         ask = interlock.confirm_no if p.confirm is default_confirm else p.confirm
         interlock.offer_reset(self.rig, yes=p.yes, confirm=ask, say=say)
 
     def _now_or_nan(self) -> float:
         try:
-            return self._now()
+            return self.calls.now()
         except Exception:  # noqa: BLE001 - a rig whose clock cannot be read: no time
             return math.nan
 
@@ -411,21 +444,21 @@ class RunEnds:
         step = self.plan.steps[i]
         if self.acq.window is not None and status != "completed":
             # partial results of an interrupted measurement
-            guard("results", lambda: setattr(self.book, "open_results", self._results(step)))
-        guard("write", lambda: self._write_pending())
+            guard("results", lambda: setattr(self.book, "open_results", self.results_of.of(step)))
+        guard("write", lambda: self.calls.write_pending())
         # what comes after the safe state is kept but not counted in the statistics
         guard("stats", lambda: s.begin_measure(i, math.inf))
         try:
             self.acq.ingest(self.rig.read_blocks())
         except Exception as e:  # noqa: BLE001
             guard.errors.append(f"read_blocks: {type(e).__name__}: {e}")
-        guard("write", lambda: self._write_pending())
+        guard("write", lambda: self.calls.write_pending())
         st = "completed" if status == "completed" else status
         if st == "completed" and i in self.book.invalid:
             st = "invalid_data"
         if self.book.open_results and "flow_model_lpm" in self.book.open_results:
             self.book.open_results.update(agreement(self.book.open_results))  # E_n
-        res = {k: v for k, v in (self.book.open_results or {}).items() if k in self._results_units}
+        res = {k: v for k, v in (self.book.open_results or {}).items() if k in self.results_units}
         link = self.link
         if link is not None:
 
@@ -446,5 +479,7 @@ class RunEnds:
             self.book.done += 1
             self.book.judged(i, self.book.open_results)
         if self.book.open_results:
-            self.echo(format_step_line(step, len(self.plan.steps), self.book.open_results, st))
+            self.calls.echo(
+                format_step_line(step, len(self.plan.steps), self.book.open_results, st)
+            )
         self.book.open = None

@@ -40,7 +40,8 @@ at each step's end of measurement. After the last step's measurement and after a
 samples up to the safe state are kept in the last step (not counted in its statistics). A
 listener (listener.py, e.g. the live twin) hears every block and step; its model blocks take the
 same buffer. Per-step results and the outcome: results.py; the session's other records:
-records.py; the terminal: terminal.py; the set-up and the cleanup: run_ends.py.
+records.py; the terminal: terminal.py. The Runner's parts, each given what it uses: a step's
+results (step_results.py), the set-up and the cleanup (run_ends.py).
 """
 
 from __future__ import annotations
@@ -48,7 +49,6 @@ from __future__ import annotations
 import math
 import os
 import time
-import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -75,12 +75,13 @@ from rig.run.results import (
     step_results,
 )
 from rig.run.run_ends import RunEnds
+from rig.run.step_results import RunCalls, StepResults
 from rig.run.safety import Monitor, classify, invalid_data
 from rig.run.settle import SettleUsed, watch_and_settle
 from rig.run.signals import StopSignals
 from rig.run.steps import StepBook
 from rig.run.stroke import StrokeKeeper
-from rig.run.suspend import SuspendControl, Suspended
+from rig.run.suspend import SuspendControl
 from rig.run.terminal import Terminal
 
 if TYPE_CHECKING:
@@ -116,7 +117,7 @@ __all__ = [
 ]
 
 
-class Runner(RunEnds):
+class Runner:
     """Runs one plan on one (opened, connected) rig. `run()` never raises for a trip, a Ctrl-C or
     an instrument failure: it returns a RunOutcome (and the session says the same).
 
@@ -183,7 +184,7 @@ class Runner(RunEnds):
         self.monitor.on_event = self.suspend.cond.rig_event
         if self.link is not None:
             self.link.on_warning = self.suspend.cond.warning
-        self.keys = keys
+        self._init_ends(keys)
 
     def _init_data_path(self, check_interval_s: float, stall_timeout_s: float) -> None:
         """Acquisition (every sample classified against the limits), the safety monitor, the
@@ -203,7 +204,6 @@ class Runner(RunEnds):
             if live is not None
             else None
         )
-        self._results_units = {**RESULTS, **(RESULT_UNITS if live is not None else {})}
 
     def _init_run_state(self) -> None:
         self.book = StepBook(self.plan, self.acq, self.link, self.echo, self._poll, self.poll_s)
@@ -216,7 +216,51 @@ class Runner(RunEnds):
         self._done_s = 0.0  # planned rig seconds of the steps done
         self._step_t0 = 0.0
         self.results, self.timeline = kept_results(), kept_timeline()  # the last ones only
-        self.live_stats: dict = {}  # the listener's statistics, once closed
+
+    def _init_ends(self, keys: bool | Keys | None) -> None:
+        """The parts given the rest: a step's results (_results_of), the set-up and cleanup."""
+        calls = RunCalls(
+            self._now,
+            self.echo,
+            self._write_pending,
+            self._wait_until,
+            self._trip_now,
+            self._s,
+            self._poll,
+        )
+        a, p = self.area_m2, self.params_text
+        self._results_of = StepResults(self.rig, self.acq, a, p, self.suspend, calls)
+        self._ends = RunEnds(
+            plan=self.plan,
+            rig=self.rig,
+            live=self.live,
+            out_dir=self.out_dir,
+            close_rig=self.close_rig,
+            virtual=self.virtual,
+            limits=self.limits,
+            area_m2=a,
+            params_text=p,
+            extra_attrs=self.extra_attrs,
+            keys=keys,
+            poll_s=self.poll_s,
+            terminal=self.terminal,
+            drive=self.drive,
+            prompts=self.prompts,
+            acq=self.acq,
+            monitor=self.monitor,
+            link=self.link,
+            book=self.book,
+            stop=self.stop,
+            suspend=self.suspend,
+            results=self.results,
+            results_of=self._results_of,
+            calls=calls,
+        )
+
+    @property
+    def live_stats(self) -> dict:
+        """The listener's statistics, once closed ({} before)."""
+        return self._ends.live_stats
 
     def echo(self, line: str) -> None:
         self.terminal.echo(line)
@@ -335,12 +379,12 @@ class Runner(RunEnds):
         self._wait_until(t_m1, step, slow=True)  # measure: every channel, the flow meter too
         self._suspendable = False
         self._mark("measured", i)
-        results = {**self._results(step, judge=True), **settled.results()}
+        results = {**self._results_of.of(step, judge=True), **settled.results()}
         self._check_invalid(i, t_m0, t_m1)
         if self.live is not None:
             self.live.end_measure(step, t_m0, t_m1)
             if last:  # nothing follows: give the twin a moment to finish the last step
-                results.update(self._last_listener_result(step, t_m1))
+                results.update(self._ends.last_listener_result(step, t_m1))
         self._done_s += step.duration_s
         self.results.append(results)
         self._step_measured(step, results, t_m1, last)
@@ -424,62 +468,8 @@ class Runner(RunEnds):
 
     # ---------------------------------------------------------------- the run
     def run(self) -> RunOutcome:
-        wall0 = time.monotonic()
-        old_handlers = self.stop.install() if self.handle_signals else {}
-        status, reason = "failed", "not started"
-        trip: Trip | None = None
-        error: BaseException | None = None
-        tb = ""
-        safe_errors: list[str] = []
-        cleanup_errors: list[str] = []
-        wall_setup = wall_steps = rig_steps = math.nan
-        try:
-            self._setup()
-            wall_setup = time.monotonic() - wall0
-            w1, r1 = time.monotonic(), self._now()
-            k = 0
-            while k < len(self.plan.steps):
-                if self.stop.count:
-                    raise Interrupted(self.stop.reason)
-                try:
-                    self._run_step(self.plan.steps[k], last=(k == len(self.plan.steps) - 1))
-                    k += 1
-                except Suspended:
-                    self._hold(self.plan.steps[k])
-            wall_steps, rig_steps = time.monotonic() - w1, self._now() - r1
-            status, reason = "completed", ""
-        except Trip as e:
-            trip, status, reason = e, "aborted", e.reason
-        except Interrupted as e:
-            status, reason = "aborted", str(e)
-        except KeyboardInterrupt:  # signal handlers not installed (not the main thread)
-            status, reason = "aborted", "interrupted by operator"
-        except BaseException as e:  # noqa: BLE001 - any failure: safe state, session failed
-            trip, status, reason = self._failure(e)
-            error, tb = e, traceback.format_exc()
-        finally:
-            wall_c = time.monotonic()
-            status, reason = self._cleanup(status, reason, trip, safe_errors, cleanup_errors)
-            self.stop.restore(old_handlers)
-        return RunOutcome(
-            status=status,
-            reason=reason,
-            path=self.session.path if self.session is not None else None,
-            steps_done=self.book.done,
-            n_steps=len(self.plan.steps),
-            trip=trip,
-            error=error,
-            traceback=tb,
-            safe_state_errors=safe_errors,
-            by_hand=tuple(self.drive.by_hand),
-            cleanup_errors=cleanup_errors,
-            wall_setup_s=wall_setup,
-            wall_steps_s=wall_steps,
-            wall_cleanup_s=time.monotonic() - wall_c,
-            wall_total_s=time.monotonic() - wall0,
-            rig_steps_s=rig_steps,
-            results=list(self.results),
-        )
+        """The run: the set-up, the steps, the cleanup (run_ends.RunEnds.run)."""
+        return self._ends.run(self._run_step, self._hold, self.handle_signals)
 
     def _hold(self, step: Step) -> None:
         """Suspended (the drive held): acquisition goes on into the step, nothing of it in a

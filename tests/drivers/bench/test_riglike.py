@@ -32,9 +32,9 @@ def test_the_protocol_names_what_the_runner_calls():
     import re
 
     import rig
-    from rig.run import run_ends, runner
+    from rig.run import run_ends, runner, step_results
 
-    src = inspect.getsource(runner) + inspect.getsource(run_ends)  # the Runner and its base
+    src = "".join(inspect.getsource(m) for m in (runner, run_ends, step_results))  # its parts too
     modules = {
         m.name for m in pkgutil.iter_modules(rig.__path__)
     }  # rig.session, rig.live.residuals, ...
