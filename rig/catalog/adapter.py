@@ -8,6 +8,8 @@ step table) and lists /meta empty; this one serves:
       summary, state, events, steps/<i>/<table>   tables (one column per field; text decoded)
       meta              a container whose metadata holds the stored texts (protocol.yaml, ...)
       event_text        the events' text bytes (array)
+      reader            the reader's views of the session (rig.catalog.views): what the
+                        commands read (rig.catalog.remote), channels as chunked arrays
 
 Read lazily: the file is opened for each request and only the node asked for is read; a table is
 served in partitions of PARTITION_ROWS rows (the client fetches them one by one)."""
@@ -28,9 +30,12 @@ from tiled.structures.core import Spec
 from tiled.utils import path_from_uri
 
 from rig.catalog.meta import SPEC
+from rig.catalog.views import reader_node
 from rig.session.columns import decoded_table
 
 PARTITION_ROWS = 200_000
+#: the entry's node of the reader's views (rig.catalog.views), beside the file's own objects
+READER = "reader"
 
 
 def table_frame(arr: np.ndarray) -> pd.DataFrame:
@@ -64,7 +69,7 @@ class _Group(Mapping[str, Any]):
     def __init__(self, path: Path, name: str) -> None:
         self._path, self._name = path, name
         with h5py.File(path, "r", locking=False) as f:
-            self._keys = sorted(f[name]) if name != "/" else list(f)
+            self._keys = sorted(f[name]) if name != "/" else [*f, READER]
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._keys)
@@ -75,6 +80,8 @@ class _Group(Mapping[str, Any]):
     def __getitem__(self, key: str) -> Any:
         if key not in self._keys:
             raise KeyError(key)
+        if self._name == "/" and key == READER:
+            return reader_node(self._path)
         full = f"{self._name.rstrip('/')}/{key}"
         with h5py.File(self._path, "r", locking=False) as f:
             obj = f[full]

@@ -41,6 +41,15 @@ def flow_error_stats(values: list[float]) -> dict[str, float | int | None]:
     }
 
 
+def file_sha256(path: Path) -> str:
+    """The file's SHA-256 (what `rig fit` records of the sessions it read)."""
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def session_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """The catalog entry's metadata of one session file (SessionFileError if it is not one)."""
     from rig import session as S
@@ -75,6 +84,7 @@ def session_metadata(path: str | os.PathLike) -> dict[str, Any]:
                 "path": str(p),
                 "size_bytes": st.st_size,
                 "mtime_ns": st.st_mtime_ns,
+                "sha256": file_sha256(p),
             },
         }
 
