@@ -1,17 +1,15 @@
 """Registering sessions in a Tiled catalog, searching it and reading sessions back, through
 Tiled's own client (`tiled.client.from_uri`, `Container.new`, `search(Key(...) == ...)`,
-`raw_export`). A catalog that cannot be reached never stops the caller: `register` leaves a
+and the session's nodes, rig.catalog.remote). A catalog that cannot be reached never stops the caller: `register` leaves a
 pending file beside the session (`<session>.h5.catalog-pending`), which the next `rig catalog
 register`, `rig sessions` or `rig run --catalog` registers."""
 
 from __future__ import annotations
 
 import ast
-import contextlib
 import datetime as _dt
 import json
 import os
-import sys
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -207,22 +205,9 @@ def search(root: Any, where: str | None) -> Any:
     return node
 
 
-def fetch_sessions(node: Any, cache: Path) -> list[Path]:
-    """Each session of a search result as a local file, read through Tiled's client from the
-    catalog's server (its raw asset, streamed in chunks over HTTP) into `cache`, kept while the
-    catalog's record of the file (size, mtime) is the same."""
-    cache.mkdir(parents=True, exist_ok=True)
-    out = []
-    for key, entry in node.items():
-        f = entry.metadata.get("file", {})
-        dest = cache / key
-        local = dest / f.get("name", f"{key}.h5")
-        stamp = dest / ".catalog-file.json"
-        if not (local.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == f):
-            dest.mkdir(parents=True, exist_ok=True)
-            local.unlink(missing_ok=True)
-            with contextlib.redirect_stdout(sys.stderr):  # Tiled's progress bar: not our output
-                entry.raw_export(destination=dest)
-            stamp.write_text(json.dumps(f))
-        out.append(local)
-    return out
+def sources(node: Any, url: str) -> list[Any]:
+    """Each session of a search result as a rig.session.SessionSource (rig.catalog.remote): the
+    commands read it through Tiled's client, node by node, not as a file."""
+    from rig.catalog.remote import CatalogSource
+
+    return [CatalogSource(url, key, entry) for key, entry in node.items()]

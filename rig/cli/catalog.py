@@ -18,6 +18,8 @@ from rig.cli.errors import RigUsageError
 #: the catalog's URL and API key, for every command that takes one
 URL_ENV = "RIG_CATALOG"
 KEY_ENV = "TILED_API_KEY"
+#: the click context's record of a command's --catalog URL and --where EXPR
+QUERY_META = "rig.catalog.query"
 
 
 def catalog_option(
@@ -198,17 +200,18 @@ def search_entries(url: str, where: str | None, api_key: str | None) -> list[tup
         raise RigUsageError(str(e)) from None
 
 
-def fetch_from_catalog(url: str, where: str | None, api_key: str | None, cache: Path) -> list[Path]:
-    """The sessions --where finds, read through Tiled into `cache` (for trend, report, fit)."""
+def fetch_from_catalog(url: str, where: str | None, api_key: str | None) -> list[Any]:
+    """The sessions --where finds, as sources read through Tiled (for trend, report, fit,
+    export: rig.catalog.remote)."""
     from rig.catalog import client as C
 
     try:
-        paths = C.fetch_sessions(C.search(C.connect(url, api_key), where), cache)
+        found = C.sources(C.search(C.connect(url, api_key), where), url)
     except (C.CatalogError, C.QueryError) as e:
         raise RigUsageError(str(e)) from None
-    if not paths:
+    if not found:
         raise RigUsageError(f"--where {where!r}: no session in the catalog {url} matches")
-    return paths
+    return found
 
 
 def catalog_query_options(
@@ -226,9 +229,14 @@ def catalog_query_options(
             given = kw[arg]
             given = ([given] if given else []) if one else list(given)
             found = sessions_or_query(given, catalog, where, api_key)
+            if catalog:  # what the command records of where its sessions came from
+                click.get_current_context().meta[QUERY_META] = (catalog, where)
             if one and len(found) != 1:
                 raise RigUsageError(f"--where: {len(found)} sessions match; this command takes one")
-            kw[arg] = as_type(found[0]) if one else tuple(as_type(p) for p in found)
+            from rig.session.source import SessionSource
+
+            typed = [p if isinstance(p, SessionSource) else as_type(p) for p in found]
+            kw[arg] = typed[0] if one else tuple(typed)
             return f(*a, **kw)
 
         g = click.option(
@@ -245,18 +253,9 @@ def catalog_query_options(
     return wrap
 
 
-def cache_dir(url: str) -> Path:
-    """Where sessions read from a catalog are kept: $XDG_CACHE_HOME/meha-rig/catalog/<host_port>."""
-    import os
-    import re
-
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "meha-rig" / "catalog" / re.sub(r"[^A-Za-z0-9_.-]+", "_", url.split("://")[-1])
-
-
 def sessions_or_query(
     sessions: Sequence[str], catalog: str | None, where: str | None, api_key: str | None
-) -> list[str]:
+) -> list[Any]:
     """The files given, or (--catalog) the sessions --where finds, read through Tiled."""
     if catalog and sessions:
         raise RigUsageError("give session files or --catalog (with --where), not both")
@@ -266,7 +265,7 @@ def sessions_or_query(
         if not sessions:
             raise RigUsageError("no session given: SESSION.h5 ... or --catalog URL --where EXPR")
         return list(sessions)
-    return [str(p) for p in fetch_from_catalog(catalog, where, api_key, cache_dir(catalog))]
+    return fetch_from_catalog(catalog, where, api_key)
 
 
 def register_after_run(path: Path | None) -> None:

@@ -59,7 +59,7 @@ def export(session_path, fmt, out, steps, kinds):
 
     Example: rig export sessions/x.h5 --format mdf4 --out x.mf4; or the one session a catalog
     query finds: rig export --catalog URL --where "..." --format csv --out x (default --out:
-    beside the session's copy in the cache)
+    the session file's name in the current folder)
     """
     from rig.offline import export as E
     from rig.session import SessionFileError

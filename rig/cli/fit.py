@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import click
 
-from rig.cli.catalog import catalog_query_options
+from rig.cli.catalog import QUERY_META, catalog_query_options
 from rig.cli.errors import RigUsageError
 from rig.cli.offline_opts import executor_options, fit_options, open_executor
 
@@ -167,7 +167,8 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
     _warn_correlated(result)
     if not result.success:
         click.echo(f"warning: the fit stopped before converging ({result.message})", err=True)
-    cmd = _fit_command(sessions, chosen, channels if waveforms else None, rtol, max_evals)
+    query = click.get_current_context().meta.get(QUERY_META)
+    cmd = _fit_command(sessions, chosen, channels if waveforms else None, rtol, max_evals, query)
     _write_fitted(out_file, fitted_yaml(result, data.param_text, command=cmd))
     click.echo(
         f"{result.model_evaluations} model runs ({result.residual_evaluations} residual "
@@ -232,12 +233,19 @@ def _fit_command(
     channels: tuple[str, ...] | None,
     rtol: float,
     max_evals: int,
+    query: tuple[str, str | None] | None = None,
 ) -> str:
-    """The command line recorded in the fitted file (channels: None without --waveforms)."""
+    """The command line recorded in the fitted file (channels: None without --waveforms;
+    query: the --catalog URL and --where EXPR the sessions came from)."""
     return " ".join(
         [
             "rig fit",
-            *(shlex.quote(str(s)) for s in sessions),
+            *(
+                ["--catalog", shlex.quote(query[0])]
+                + (["--where", shlex.quote(query[1])] if query[1] else [])
+                if query
+                else [shlex.quote(str(s)) for s in sessions]
+            ),
             "--params",
             ",".join(chosen),
             *(

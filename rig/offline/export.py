@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 from rig.offline.export_collect import channel_sources, collect, parse_kinds, parse_steps
 from rig.offline.export_data import (
@@ -60,6 +60,9 @@ from rig.offline.export_tables import (
     write_parquet,
 )
 from rig.offline.export_tdms import tdms_group_name, write_tdms
+
+if TYPE_CHECKING:
+    from rig.session import SessionSource
 
 __all__ = [
     "FORMATS",
@@ -127,7 +130,7 @@ def write(data: ExportData, fmt: str, out: Path) -> list[Path]:
 
 
 def export_session(
-    path: str | os.PathLike,
+    path: "str | os.PathLike[str] | SessionSource",
     fmt: str,
     out: str | os.PathLike | None = None,
     steps: Sequence[int] | None = None,
@@ -135,8 +138,12 @@ def export_session(
 ) -> tuple[ExportData, list[Path]]:
     from rig import session as S
 
-    p = Path(path)
-    sess = S.open_or_raise(p, ExportError)
+    if isinstance(path, S.SessionSource):  # a catalog's session: --out default here, by name
+        p = Path(Path(path.path).name)
+        sess = path.open_session()
+    else:
+        p = Path(path)
+        sess = S.open_or_raise(p, ExportError)
     with sess:
         data = collect(sess, steps, kinds)
     if not data.groups:

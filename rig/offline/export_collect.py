@@ -196,7 +196,8 @@ def _provenance(session: "Session", data_path: Path) -> dict[str, str | int | fl
         if isinstance(meta.get(k), str):
             prov[k] = meta[k]
     prov["session_file"] = data_path.name
-    prov["session_sha256"] = _sha256(data_path)
+    known = getattr(session, "file_sha256", None)  # a session not read from a file says it
+    prov["session_sha256"] = known if isinstance(known, str) else _sha256(data_path)
     prov["exported_by"] = f"meha-rig {__version__} rig export"
     prov["exported_at"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     return prov

@@ -10,7 +10,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from model import Conditions, Params
 
 from rig.offline.executor import OfflineError, StepPoint, session_params, session_points
 from rig.offline.windows import step_window
+
+if TYPE_CHECKING:
+    from rig.session import SessionSource
 
 #: waveform channels compared with --waveforms by default (a channel of both the session and the model)
 WAVEFORM_CHANNELS: tuple[str, ...] = ("p_h",)
@@ -113,7 +116,7 @@ def _measured_waves(
 
 
 def load_sessions(
-    paths: Sequence[str | os.PathLike],
+    paths: "Sequence[str | os.PathLike[str] | SessionSource]",
     waveforms: bool = False,
     channels: Sequence[str] = WAVEFORM_CHANNELS,
 ) -> FitData:
@@ -125,12 +128,13 @@ def load_sessions(
     refs: list[SessionRef] = []
     params: Params | None = None
     text: str | None = None
-    for k, path in enumerate(paths):
-        path = Path(path)
-        if not path.is_file():
+    for k, given in enumerate(paths):
+        source = given if isinstance(given, S.SessionSource) else None  # a catalog's session
+        path = Path(given.path if isinstance(given, S.SessionSource) else given)
+        if source is None and not path.is_file():
             raise FitError(f"{path}: no such session file")
         try:
-            sess = S.open(path)
+            sess = source.open_session() if source else S.open(path)
         except S.SessionFileError as e:
             raise FitError(str(e)) from None
         except (OSError, ValueError) as e:
@@ -162,7 +166,8 @@ def load_sessions(
                 waves = _measured_waves(sess, pt, channels) if waveforms else ()
                 steps.append(FitStep(k, pt.index, pt.conditions, q, waves))
                 used += 1
-            refs.append(SessionRef(str(path), sha256_file(path), sess.protocol, used))
+            sha = source.file_sha256() if source else sha256_file(path)
+            refs.append(SessionRef(str(source.path if source else path), sha, sess.protocol, used))
     if not steps:
         raise FitError(f"no completed step with a measured flow in {', '.join(map(str, paths))}")
     assert params is not None

@@ -67,20 +67,24 @@ def reader_of(s: Any) -> SeriesReader:
     return s.reader if isinstance(s, ReportSession) else SeriesReader(s)
 
 
-def open_session(path: str | Path) -> Any:
+def open_session(path: Any) -> Any:
     """rig.session.open with errors that name the file (missing, not HDF5, not a session, no
     completed steps); a ReportSession."""
     from rig import session as S
 
-    p = Path(path)
-    if not p.exists():
-        raise ReportError(f"{p}: no such file")
-    if not p.is_file():
-        raise ReportError(f"{p}: not a file")
-    try:
-        s = S.open(p)
-    except ValueError as e:
-        raise ReportError(str(e)) from None
+    if isinstance(path, S.SessionSource):  # e.g. a catalog's session (rig.catalog.remote)
+        p = Path(path.path)
+        s = path.open_session()
+    else:
+        p = Path(path)
+        if not p.exists():
+            raise ReportError(f"{p}: no such file")
+        if not p.is_file():
+            raise ReportError(f"{p}: not a file")
+        try:
+            s = S.open(p)
+        except ValueError as e:
+            raise ReportError(str(e)) from None
     try:
         s.check()  # a damaged file fails here, before any model runs
     except S.SessionFileError as e:

@@ -189,7 +189,7 @@ def run_trend(
     fits = []
     for k, r in enumerate(records):
         say(f"[{k + 1}/{len(records)}] fitting {', '.join(names)} on {Path(r.path).name}")
-        fits.append(fit_session(r.path, r, names, executor, options.fit))
+        fits.append(fit_session(r.source or r.path, r, names, executor, options.fit))
     if options.baseline_file is not None:
         baseline = baseline_from_file(options.baseline_file, names)
     else:

@@ -9,10 +9,9 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -68,6 +67,8 @@ class SessionRecord:
     status: str
     steps: tuple[StepFeatures, ...]
     sample_rate_hz: float = 1000.0  # the CAN sensors' (the SYNC rate of the session's rig file)
+    #: where it was read from if not a file (rig.session.SessionSource: a catalog's session)
+    source: Any = field(default=None, compare=False, repr=False)
 
 
 def cond_key(c: Conditions) -> str:
@@ -77,25 +78,29 @@ def cond_key(c: Conditions) -> str:
     )
 
 
-def read_session(path: str | os.PathLike) -> SessionRecord:
+def read_session(path: Any) -> SessionRecord:
     from rig import session as S
 
-    p = Path(path)
-    s = S.open_or_raise(p, TrendError)
+    source = path if isinstance(path, S.SessionSource) else None  # a catalog's session
+    p = Path(source.path if source else path)
+    s = source.open_session() if source else S.open_or_raise(p, TrendError)
     with s:
         pts = session_points(s)
         steps = []
         for pt in pts:
             vals = tuple(float(pt.measured.get(f.summary_column, math.nan)) for f in FEATURES)
             steps.append(StepFeatures(pt.index, pt.conditions, vals))
-        started = s.started or _dt.datetime.fromtimestamp(p.stat().st_mtime, _dt.timezone.utc)
+        started = s.started or _dt.datetime.fromtimestamp(
+            source.mtime_s() if source else p.stat().st_mtime, _dt.timezone.utc
+        )
         return SessionRecord(
-            str(p),
+            str(source.path if source else p),
             started,
             s.protocol,
             s.status,
             tuple(steps),
             _sync_hz(s.files.get("rig.yaml", "")),
+            source,
         )
 
 
@@ -127,7 +132,7 @@ class SessionFit:
 
 
 def fit_session(
-    path: str,
+    path: Any,
     record: SessionRecord,
     names: Sequence[str],
     executor: Executor,

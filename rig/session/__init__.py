@@ -29,6 +29,7 @@ from rig.session.naming import list_sessions, sanitize_name, session_filename
 from rig.session.reader import Session, StepInfo, open, open_or_raise  # noqa: A004 - S.open(p) is the API
 from rig.session.recover import RecoverResult, clean_stale_parts, recover
 from rig.session.series import Channel, MeasureWindow
+from rig.session.source import SessionSource
 from rig.session.space import FreeSpace, check_free_space, estimate_session_bytes
 from rig.session.superblock import Superblock, lookup3, superblock  # noqa: F401
 from rig.session.writer import SessionWriter
@@ -60,4 +61,5 @@ __all__ = [
     "superblock",
     "Superblock",
     "MeasureWindow",
+    "SessionSource",
 ]

@@ -39,7 +39,7 @@ def test_trend_over_the_catalog_is_the_trend_over_the_files(tmp_path):
         over_catalog = _trend(
             ["--catalog", s.url, "--where", where], tmp_path / "cat" / "trend.html", env
         )
-        # and the fits on a Dask cluster (rig.offline.executor), the sessions read from the cache
+        # and the fits on a Dask cluster (rig.offline.executor), the sessions read through Tiled
         import distributed
 
         with distributed.LocalCluster(
@@ -72,5 +72,8 @@ def test_trend_over_the_catalog_is_the_trend_over_the_files(tmp_path):
             x for i, x in enumerate(b) if i not in drop
         ], t
     assert over_files.count("\n") == 1 + len(paths)  # a header and one row per session
-    # read through Tiled into the cache, not from the bench's folder
-    assert len(list((tmp_path / "cache").rglob("*.h5"))) == len(paths)
+    # read through Tiled's client node by node: no copy of a session file anywhere
+    assert not list((tmp_path / "cache").rglob("*.h5"))
+    assert sorted(p.name for p in tmp_path.rglob("*.h5")) == sorted(
+        p.name for p in [*paths, *other]
+    )
