@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pandas as pd
 
@@ -86,8 +87,8 @@ class RemoteSession:
     def __init__(self, entry: Any, path: str, file_sha256: str = "") -> None:
         self.path = path
         self.file_sha256 = file_sha256  # the file's, as registered ('' if not recorded)
-        self._node = entry["reader"]
-        v = json.loads(self._node["session"].metadata["json"])
+        self._node = self._ask(lambda: entry["reader"])
+        v = json.loads(self._ask(lambda: self._node["session"].metadata["json"]))
         self._v = v
         self.meta: dict[str, Any] = v["meta"]
         self.state: dict[str, Any] = v["state"]
@@ -102,6 +103,17 @@ class RemoteSession:
         self.files: dict[str, str] = v["files"]
         self.file = _File(v["attrs"], self._node, bool(v["has_commissioning"]))
         self._steps: dict[int, Any] = {}
+
+    def _ask(self, read: Callable[[], Any]) -> Any:
+        """A read through Tiled's client; the catalog's failure (the file gone from the server,
+        the server down) as SessionFileError, one line naming the session."""
+        try:
+            return read()
+        except (httpx.HTTPError, OSError, RuntimeError, ValueError) as e:
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise SessionFileError(
+                f"{self.path}: cannot be read from the catalog ({type(e).__name__}: {first})"
+            ) from None
 
     # the reader's own code, over this session's primitives (channel, measure_window, events)
     series = Session.series
@@ -129,7 +141,7 @@ class RemoteSession:
     def check(self) -> None:
         """The server's reader read every dataset of the file once: SessionFileError if it
         found one damaged (the line names the file on the server)."""
-        damaged = self._node["check"].metadata.get("damaged", "")
+        damaged = self._ask(lambda: self._node["check"].metadata.get("damaged", ""))
         if damaged:
             raise SessionFileError(f"{self.path}: {damaged}")
 
@@ -150,11 +162,11 @@ class RemoteSession:
 
     @functools.cached_property
     def summary(self) -> pd.DataFrame:
-        return read_frame(self._node["summary"])
+        return self._ask(lambda: read_frame(self._node["summary"]))
 
     @functools.cached_property
     def events(self) -> pd.DataFrame:
-        return read_frame(self._node["events"])
+        return self._ask(lambda: read_frame(self._node["events"]))
 
     @property
     def residual_windows(self) -> pd.DataFrame:
@@ -164,7 +176,7 @@ class RemoteSession:
     def _step_node(self, i: int) -> Any:
         if i not in self._steps:
             try:
-                self._steps[i] = self._node["steps"][str(int(i))]
+                self._steps[i] = self._ask(lambda: self._node["steps"][str(int(i))])
             except KeyError:
                 raise IndexError(
                     f"step {i} is not in this session (0..{self.n_steps - 1})"
@@ -182,9 +194,9 @@ class RemoteSession:
         """One channel of step i, read through Tiled's array client chunk by chunk."""
         if name not in self.step_channels(i).get(kind, []):
             raise KeyError(f"step {i} has no {kind} channel {name!r}")
-        node = self._step_node(i)[kind][name]
+        node = self._ask(lambda: self._step_node(i)[kind][name])
         node.RESPONSE_BYTESIZE_LIMIT = REQUEST_BYTES  # Tiled's client: larger reads split
-        arr = np.asarray(node.read(), dtype=np.float64).reshape(3, -1)
+        arr = np.asarray(self._ask(node.read), dtype=np.float64).reshape(3, -1)
         units = str(node.metadata.get("units", ""))
         return Channel(name, units, arr[0].copy(), arr[1].copy(), arr[2] == 1.0)
 

@@ -83,7 +83,10 @@ def command(config_path: Path) -> list[str]:
 
 def start(config_path: Path, api_key: str, log: Path | None = None) -> subprocess.Popen[bytes]:
     """Start Tiled on the configuration (its own process group: stop with `stop`)."""
-    env = dict(os.environ, **{KEY_ENV: api_key})
+    # the server only reads: every HDF5 open without file locks, our adapter's and the session
+    # reader's alike (HDF5 refuses a second open of a file with other locking flags, as two
+    # threads serving one session's nodes did)
+    env = dict(os.environ, **{KEY_ENV: api_key, "HDF5_USE_FILE_LOCKING": "FALSE"})
     with open(log if log else os.devnull, "ab") as out:  # the child keeps its own copy
         return subprocess.Popen(
             command(config_path),

@@ -22,7 +22,7 @@ from rig import session as S
 from rig.catalog import client as C
 from rig.cli import main as rig_cli
 
-from tests.rig.catalog.helpers import tiled_server
+from tests.rig.catalog.helpers import T0, bench_session, tiled_server
 from tests.rig.offline.test_trend import _record
 
 
@@ -31,6 +31,7 @@ class Traffic:
     """What came over HTTP: each request's path and the bytes of its body, as received."""
 
     paths: list[str] = field(default_factory=list)
+    urls: list[str] = field(default_factory=list)
     bytes: int = 0
 
 
@@ -55,6 +56,7 @@ def counted(monkeypatch: pytest.MonkeyPatch) -> Iterator[Traffic]:
     def handle(self: httpx.HTTPTransport, request: httpx.Request) -> httpx.Response:
         r = send(self, request)
         seen.paths.append(request.url.path)
+        seen.urls.append(str(request.url))
         r.stream = Counting(r.stream)  # type: ignore[arg-type]
         return r
 
@@ -178,3 +180,70 @@ def test_report_over_the_catalog_is_the_report_over_the_files(catalog, tmp_path)
     over_catalog = _report(["--catalog", s.url, "--where", one], tmp_path / "cat" / "r.html", env)
     assert over_files["sessions"] and over_files["sessions"][0]["steps"]
     assert _report_body(over_catalog) == _report_body(over_files)
+
+
+def _long_session(directory: Path, n: int) -> Path:
+    """A closed session of one step whose two channels have n samples each."""
+    plan = [{"frequency_hz": 200.0, "vpp_v": 4.0, "settle_s": 0.1, "measure_s": 0.1}]
+    w = S.SessionWriter(
+        directory,
+        "long",
+        plan,
+        {"p_h": "Pa", "flow": "m^3/s"},
+        started=T0,
+        attrs={"rig_name": "bench-long"},
+        autoflush=False,
+    )
+    w.begin_step(0, t_s=0.0)
+    block = 50_000
+    for a in range(0, n, block):
+        t = (a + np.arange(min(block, n - a))) * 1e-3
+        w.write_block(0, "channels", "p_h", t, 1e5 + np.sin(t))
+        w.write_block(0, "channels", "flow", t, np.full(t.size, 1e-6))
+    w.end_step(0, "completed", t_s=n * 1e-3)
+    return w.close("completed")
+
+
+def test_a_long_channel_travels_in_chunks(catalog, monkeypatch):
+    from rig.catalog import remote, views
+
+    s, paths, _base = catalog
+    p = _long_session(paths[0].parent, 3 * views.CHUNK_SAMPLES + 123)
+    C.register_paths(s.url, [p], s.api_key)
+    (src,) = C.sources(C.search(C.connect(s.url, s.api_key), "rig == 'bench-long'"), s.url)
+    r = src.open_session()
+    # the client asks for at most one server chunk a request (3 x CHUNK_SAMPLES float64)
+    monkeypatch.setattr(remote, "REQUEST_BYTES", 3 * views.CHUNK_SAMPLES * 8)
+    before = s.log.stat().st_size
+    with counted(monkeypatch) as seen:
+        got = r.channel(0, "p_h")
+    # Tiled's client asks for the chunks from several threads: the server served each at once
+    # (a file opened twice with other HDF5 locking flags was a 500, hidden by the client's retry)
+    with s.log.open("rb") as f:
+        f.seek(before)
+        assert b"Internal Server Error" not in f.read()
+    with S.open(p) as local:
+        want = local.channel(0, "p_h")
+    np.testing.assert_array_equal(got.time, want.time)
+    np.testing.assert_array_equal(got.value, want.value)
+    # 3 whole chunks and the 123 samples left, each asked for (once, but a request the loaded
+    # machine timed out is asked for again by Tiled's client: the same URL)
+    arrays = sorted({q for q in seen.urls if "/array/" in q})
+    assert len(arrays) == 4, arrays
+
+
+def test_a_session_gone_from_the_server_is_one_line(catalog, tmp_path):
+    s, paths, base = catalog
+    p = bench_session(paths[0].parent, "gone", "bench-gone", "MEHA-0009", 7)
+    C.register_paths(s.url, [p], s.api_key)
+    p.unlink()
+    r = CliRunner().invoke(
+        rig_cli,
+        ["fit", "--catalog", s.url, "--where", "rig == 'bench-gone'", *FIT],
+        env=_env(s, base),
+    )
+    assert r.exit_code == 2, r.output
+    # one line of ours; Tiled's client says on stderr that it retried the server's 500 first
+    lines = [x for x in r.output.strip().splitlines() if x != "Retrying…"]
+    assert len(lines) == 1 and "Traceback" not in r.output, r.output
+    assert "cannot be read from the catalog" in lines[0] and p.name in lines[0], r.output
