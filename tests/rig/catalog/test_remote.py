@@ -131,6 +131,9 @@ def test_a_slice_of_a_channel_travels_alone_and_channels_are_the_readers(catalog
     (src,) = [x for x in C.sources(C.search(root, None), s.url) if x.path.endswith(paths[0].name)]
     remote = src.open_session()
     with S.open(paths[0]) as local:
+        # the reader's API, every public name of it (the commands take either)
+        public = {n for n in dir(local) if not n.startswith("_")}
+        assert public - set(dir(remote)) == set()
         assert remote.step_channels(1) == local.step_channels(1)
         for i in range(local.n_steps):
             for kind, names in local.step_channels(i).items():
