@@ -56,7 +56,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from drivers.simkit.injection import FaultInjection
+from drivers.simkit.injection import FaultInjection, scheduled_count
 from drivers.simkit.pty import call_later
 
 FRAME_TIMEOUT_S = 0.5
@@ -237,6 +237,19 @@ class SimAmplifier(FaultInjection[str]):
         """ "command": wrong command byte; "address": wrong address; "truncate": last byte lost."""
         assert kind in ("command", "address", "truncate")
         self._queue_corruption(kind)
+
+    def inject_scheduled(self, fault: str, value: float | None) -> None:
+        """One fault of the rig file's schedule (drivers.bench.rigfile.SIM_FAULTS["amplifier"])."""
+        if fault == "clear":
+            self.clear_faults()
+        elif fault == "interlock_closed":
+            self.close_interlock()
+        elif fault == "drop_replies":
+            self.drop_replies(scheduled_count(fault, value))
+        elif fault == "corrupt_reply":
+            self.corrupt_next_reply("command")
+        else:
+            self.inject_fault(fault)
 
     def attach(self, port: Any) -> None:
         self._port = port

@@ -10,6 +10,8 @@ silent or flagged channels, faults raised by `check`, failing safe states and cl
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -52,7 +54,9 @@ class FakeRig:
     V_PER_VPP = 0.02
     RIPPLE = 5e-5
 
-    def __init__(self, *, simulated: bool = True, dt_read: float = 0.01, rig_file=None):
+    def __init__(
+        self, *, simulated: bool = True, dt_read: float = 0.01, rig_file: str | Path | None = None
+    ) -> None:
         self.config, self.rig_text, self.rig_path = load_rig(rig_file)
         if not self.config.checks:  # its signals are no plant's: the model's checks are off
             off = CheckOptions(commissioning="off", each_step="off")
@@ -62,7 +66,7 @@ class FakeRig:
         self.simulated = simulated
         self.channels = dict(CHANNELS)
         self.dt_read = dt_read
-        self.calls: list[tuple] = []
+        self.calls: list[tuple[object, ...]] = []  # (name, rig time, arguments ...)
         self.gen = {"f": 1000.0, "vpp": 0.1, "off": 0.0, "on": False}
         self.amp_on = False
         self.acc_pa, self.load_kg = 3e5, 0.0
@@ -83,30 +87,32 @@ class FakeRig:
         self.raise_at: tuple[float, BaseException] | None = None
         self.safe_state_errors: list[str] = []
         self.close_raises = False
-        self.on_read = None  # callback(t) per read
+        self.on_read: Callable[[float], None] | None = None  # callback(t) per read
         # the CAN channels delivered this late (a SYNC master running behind: each sample is
         # still stamped with its own time, it only reaches the runner later)
         self.can_lag_s = 0.0
         self._held: dict[str, list[Block]] = {}
 
     # -- the Rig API
-    def identities(self):
+    def identities(self) -> dict[str, str]:
         return {"generator": "FAKE,GEN", "amplifier": "FAKE AMP", "flowmeter": "FAKE FLOW"}
 
-    def quanta(self):
+    def quanta(self) -> dict[str, tuple[float, float]]:
         return {}  # its values are floats of its own, no sensor's counts
 
-    def start(self):
+    def start(self) -> None:
         self.calls.append(("start", self.clock.now()))
         self.started = True
 
     def _driving(self) -> bool:
         return bool(self.gen["on"]) and self.amp_on
 
-    def read_blocks(self):
+    def read_blocks(self) -> list[Block]:
         # time moves dt_read a read, as far as the clock's holders let it (the runner holds rig
         # time still while it works, as the simulated rig's clock does: the reads come from the
         # holder's own thread here, so they never wait for it)
+        if not isinstance(self.clock, VirtualClock):
+            raise TypeError(f"the fake rig reads on a virtual clock, not {self.clock!r}")
         self.clock.advance_to(self._t + self.dt_read, wait=False)
         t0, t1 = self._t, max(self._t, self.clock.now())
         self._t = t1
@@ -140,7 +146,7 @@ class FakeRig:
             "i_coil": 0.7 * vpp * s * drive,
             "u_coil": (off + vpp / 2 * s) * drive,
         }
-        out = []
+        out: list[Block] = []
         for ch, val in vals.items():
             out.append(self._block(ch, t, np.asarray(val, float) + 0 * t))
         out.append(self._block("flow", tf, np.full(tf.shape, A_L * v)))
@@ -149,7 +155,7 @@ class FakeRig:
             out = [
                 self._hold(b, t1 - self.can_lag_s) if b.channel in CAN_CHANNELS else b for b in out
             ]
-        return [b for b in out if b is not None and len(b)]
+        return [b for b in out if len(b)]
 
     def _hold(self, b: Block, until: float) -> Block:
         """Keep back the part of a CAN block stamped at or after `until`; hand out the rest."""
@@ -161,7 +167,7 @@ class FakeRig:
         self._held[b.channel] = [Block(b.channel, t[k:], v[k:], ok[k:], b.units)]
         return Block(b.channel, t[:k], v[:k], ok[:k], b.units)
 
-    def _block(self, ch, t, v):
+    def _block(self, ch: str, t: np.ndarray, v: np.ndarray) -> Block:
         v = v.copy()
         ok = np.ones(t.shape, bool)
         if self.spike and ch == self.spike[1]:
@@ -177,7 +183,7 @@ class FakeRig:
             self.produced[ch].append(t.copy())
         return Block(ch, t, v, ok, CHANNELS[ch])
 
-    def apply_drive(self, frequency_hz, vpp_v, offset_v):
+    def apply_drive(self, frequency_hz: float, vpp_v: float, offset_v: float) -> AppliedDrive:
         t = self.clock.now()
         self.calls.append(("apply_drive", t, frequency_hz, vpp_v, offset_v))
         self.gen.update(f=frequency_hz, vpp=vpp_v, off=offset_v)
@@ -185,34 +191,34 @@ class FakeRig:
             frequency_hz=frequency_hz,
             vpp_v=vpp_v,
             offset_v=offset_v,
-            output_on=self.gen["on"],
+            output_on=bool(self.gen["on"]),
             t_s=t,
             gain=1.0,
         )
 
-    def drive_on(self):
+    def drive_on(self) -> None:
         self.calls.append(("drive_on", self.clock.now()))
         self.amp_on = True
         self.gen["on"] = True
 
-    def drive_off(self):
+    def drive_off(self) -> None:
         self.calls.append(("drive_off", self.clock.now()))
         self.gen["on"] = False
         self.amp_on = False
 
-    def set_load(self, kg):
+    def set_load(self, kg: float) -> None:
         if not self.simulated:
             raise NotImplementedError("changing the load is done by the operator")
         self.calls.append(("set_load", self.clock.now(), kg))
         self.load_kg = kg
 
-    def set_accumulator(self, pa):
+    def set_accumulator(self, pa: float) -> None:
         if not self.simulated:
             raise NotImplementedError("recharging the accumulator is done by the operator")
         self.calls.append(("set_accumulator", self.clock.now(), pa))
         self.acc_pa = pa
 
-    def recentre(self):
+    def recentre(self) -> None:
         """The piston back to x_L = 0, as the simulated plant does (the volume keeps counting)."""
         self.calls.append(("recentre", self.clock.now()))
         self.vol_base += A_L * self.x
@@ -223,13 +229,13 @@ class FakeRig:
         self.interlock_at = None
         return True
 
-    def acquisition_stats(self):
+    def acquisition_stats(self) -> AcquisitionStats:
         return AcquisitionStats(
             can_sync_sent=self._k,
             can_sync_skipped=0,
             can_sync_slots=self._k,
             can_sync_on_time=self._k,
-            can_sync_late_ms_hist=[self._k],
+            can_sync_late_ms_hist={"<0.1": self._k},  # every SYNC on time
             can_sync_producer_sent=self._k,
             can_reply_timeouts=0,
             can_late_max_s=0.0,
@@ -247,7 +253,7 @@ class FakeRig:
     def take_events(self) -> list[RigEvent]:
         return []
 
-    def check(self):
+    def check(self) -> None:
         if self.interlock_at is not None and self.clock.now() >= self.interlock_at:
             raise InstrumentFault(
                 "amplifier", "check_faults", "amplifier fault: interlock_open", ("interlock_open",)
@@ -260,7 +266,7 @@ class FakeRig:
                 ("over_temperature",),
             )
 
-    def safe_state(self):
+    def safe_state(self) -> SafeStateReport:
         self.calls.append(("safe_state", self.clock.now()))
         self.gen["on"] = False
         self.amp_on = False
@@ -276,15 +282,15 @@ class FakeRig:
             log=log,
         )
 
-    def close(self):
+    def close(self) -> None:
         self.calls.append(("close", self.clock.now()))
         self.closed = True
         if self.close_raises:
             raise RuntimeError("transport would not close")
 
     # helpers for the tests
-    def names(self):
+    def names(self) -> list[object]:
         return [c[0] for c in self.calls]
 
-    def first(self, name):
+    def first(self, name: str) -> tuple[object, ...]:
         return next(c for c in self.calls if c[0] == name)

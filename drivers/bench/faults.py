@@ -4,6 +4,7 @@ its rig time on the simulated instrument it names, through that simulator's own 
 The vocabulary (instrument -> fault -> value) is `drivers.bench.rigfile.SIM_FAULTS`, checked when the
 rig file is read; `FaultSchedule` carries it out. On a virtual clock it waits for the clock to
 reach each time (woken by the clock, never polling ahead of it); in real time it sleeps until then.
+Each simulator injects through its own typed `inject_scheduled(fault, value)` (`FaultTarget`).
 What fired is kept in `fired` (rig time, instrument, fault, value), for the session's events.
 """
 
@@ -11,60 +12,32 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Mapping, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
     from drivers.core.clock import RigClock
     from drivers.bench.rigfile import Fault
 
 
-def _can(n: object, fault: str, value: float | None) -> None:
-    if fault == "silent":
-        n.silence()  # type: ignore[attr-defined]
-    elif fault == "resume":
-        n.resume()  # type: ignore[attr-defined]
-    elif fault == "stuck":
-        n.stick()  # type: ignore[attr-defined]
-    elif fault == "bad_frames":
-        n.bad_frames(int(value))  # type: ignore[attr-defined,arg-type]
-    elif fault == "emcy":
-        n.set_error(f"scheduled 0x{int(value):04X}", int(value), 0x01)  # type: ignore[attr-defined,arg-type]
-    else:
-        raise ValueError(fault)
+class FaultTarget(Protocol):
+    """What the schedule calls: a simulator's typed fault injection (each simulator maps its
+    part of SIM_FAULTS onto its own methods; the plant, the serial simulators, the CAN nodes)."""
+
+    def inject_scheduled(self, fault: str, value: float | None) -> None: ...
 
 
-def apply(targets: Mapping[str, object], instrument: str, fault: str, value: float | None) -> None:
+def apply(
+    targets: Mapping[str, FaultTarget], instrument: str, fault: str, value: float | None
+) -> None:
     """Inject one fault now (the names as in drivers.bench.rigfile.SIM_FAULTS)."""
-    t = targets[instrument]
-    if instrument == "plant":
-        t.inject_pressure_offset(fault.removeprefix("pressure_offset_"), float(value))  # type: ignore[attr-defined,arg-type]
-    elif instrument == "amplifier":
-        if fault == "clear":
-            t.clear_faults()  # type: ignore[attr-defined]
-        elif fault == "interlock_closed":
-            t.close_interlock()  # type: ignore[attr-defined]
-        elif fault == "drop_replies":
-            t.drop_replies(int(value))  # type: ignore[attr-defined,arg-type]
-        elif fault == "corrupt_reply":
-            t.corrupt_next_reply("command")  # type: ignore[attr-defined]
-        else:
-            t.inject_fault(fault)  # type: ignore[attr-defined]
-    elif instrument == "generator":
-        if fault == "error":
-            t.inject_error(int(value), "Scheduled fault")  # type: ignore[attr-defined,arg-type]
-        else:
-            t.drop_replies(int(value))  # type: ignore[attr-defined,arg-type]
-    elif instrument == "flowmeter":
-        if fault in ("sensor_fault", "sensor_ok"):
-            t.set_sensor_fault(fault == "sensor_fault")  # type: ignore[attr-defined]
-        elif fault == "exception":
-            t.inject_exception(int(value), 1)  # type: ignore[attr-defined,arg-type]
-        elif fault == "drop_replies":
-            t.drop_replies(int(value))  # type: ignore[attr-defined,arg-type]
-        else:
-            t.corrupt_next_reply()  # type: ignore[attr-defined]
-    else:  # a CAN sensor, by its first channel
-        _can(t, fault, value)
+    targets[instrument].inject_scheduled(fault, value)
+
+
+class FaultLog(Protocol):
+    """The schedule as its user (drivers/bench/rig.py) sees it, in this process or by proxy."""
+
+    def start(self, t0_s: float = 0.0) -> None: ...
+    def take(self) -> list[tuple[float, str, str, float | None]]: ...
 
 
 class FaultSchedule:
@@ -73,7 +46,7 @@ class FaultSchedule:
     def __init__(
         self,
         faults: Sequence["Fault"],
-        targets: Mapping[str, object],
+        targets: Mapping[str, FaultTarget],
         clock: "RigClock",
         *,
         on_fire: Callable[[float, str, str, float | None], None] | None = None,

@@ -36,7 +36,7 @@ from drivers.core.blocks import Block
 from drivers.core.clock import VirtualClock, WallClock
 from drivers.core.errors import InstrumentError, InstrumentFault
 from drivers.core.instrument import Instrument, Row
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, Protocol
 
 from drivers.bench.rigfile import CAN_CHANNELS, FLOW_CHANNELS, RigConfig, RigFileError, load_rig
 from drivers.bench.status import (
@@ -51,9 +51,25 @@ from drivers.bench.status import (
 from drivers.bench.riglike import RigEvent
 
 if TYPE_CHECKING:
+    from drivers.bench.faults import FaultLog
+    from drivers.bench.simhost import SimHost
     from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
 
 ClockMode = Literal["wall", "paced", "fast"]
+
+
+class SimulatedPlant(Protocol):
+    """What the rig asks of the simulated plant (drivers/simkit/plant.py, in this process or
+    its proxy in the simulation's own): the rig names no simulator, so it types it here."""
+
+    error: BaseException | None
+
+    def start(self) -> None: ...
+    def set_load(self, kg: float) -> None: ...
+    def set_accumulator(self, pa_gauge: float) -> None: ...
+    def recentre(self) -> None: ...
+
+
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval while acquiring in real time
 AMP_POLL_S = 0.2  # how often (rig time) the amplifier's fault state is read
 
@@ -95,8 +111,9 @@ class Rig:
             },
             **FLOW_CHANNELS,
         }
-        self.plant = None
+        self.plant: SimulatedPlant | None = None
         self.sim: dict[str, object] = {}
+        self._fault_log: FaultLog | None = None  # the simulation's fault schedule (sim["faults"])
         # the simulated rig in its own process (drivers/bench/simhost.py): in real time, unless the
         # rig file says `simulation: {process: inline}`; on a virtual clock always in this one
         self.separate_simulation = bool(
@@ -105,7 +122,7 @@ class Rig:
             and config.simulation is not None
             and config.simulation.process == "separate"
         )
-        self._host = None
+        self._host: SimHost | None = None
         self._switch_interval: float | None = None
         self._stack = contextlib.ExitStack()
         self._queue: SimpleQueue[Block] = SimpleQueue()
@@ -341,6 +358,7 @@ class Rig:
             self.sim = {
                 n: host.proxy(n) for n in ("generator", "amplifier", "flowmeter", "can", "faults")
             }
+            self._fault_log = host.proxy("faults")
             return host.ports, None, host.can_kwargs, None
         from drivers.bench.simulated import build
 
@@ -350,6 +368,7 @@ class Rig:
             raise RigFileError(str(e)) from None
         self.plant = sim.plant
         self.sim = dict(sim.instruments)
+        self._fault_log = sim.faults
         # the SYNC bus only sends: a listening port nobody reads would hold every frame of the bus
         buses = (sim.bus("rig master"), sim.bus("rig SYNC", listen=False))
         before = sim.plant_at if self.clock.virtual else None
@@ -438,10 +457,10 @@ class Rig:
     def _arm_faults(self) -> None:
         """The simulated rig's fault schedule counts from now, the run's start, on every clock."""
         sim = self.config.simulation
-        faults = self.sim.get("faults") if sim is not None and sim.faults else None
+        faults = self._fault_log if sim is not None and sim.faults else None
         if faults is not None:
             t0 = self.clock.now()
-            faults.start(t0)  # type: ignore[attr-defined]
+            faults.start(t0)
             self._connect_events.append(
                 RigEvent("fault_schedule", f"armed: at_s counts from rig time {t0:.4f} s", t0)
             )
@@ -662,9 +681,9 @@ class Rig:
         out, self._connect_events = self._connect_events, []
         out += [RigEvent(e.kind, e.message, e.t_s, e.effect) for e in self.can.take_events()]
         sim = self.config.simulation
-        faults = self.sim.get("faults") if sim is not None and sim.faults else None
+        faults = self._fault_log if sim is not None and sim.faults else None
         if faults is not None:  # the simulated rig's fault schedule
-            for t, inst, fault, value in faults.take():  # type: ignore[attr-defined]
+            for t, inst, fault, value in faults.take():
                 text = f"simulation: {inst}: {fault}" + ("" if value is None else f" ({value:g})")
                 out.append(RigEvent("fault_injected", text, t))
         return out

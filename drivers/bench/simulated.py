@@ -24,6 +24,7 @@ import numpy as np
 if TYPE_CHECKING:
     from drivers.core.clock import RigClock
 
+    from drivers.bench.faults import FaultSchedule
     from drivers.canopen.sim.hub import CanHub, HubBus
     from drivers.simkit.plant import Plant
 
@@ -34,6 +35,7 @@ class Simulation:
     instruments: dict[str, object]  # generator, amplifier, flowmeter, can (the CAN node set)
     ports: dict[str, str]  # generator / amplifier / flowmeter -> the pty path to open
     hub: "CanHub"  # the simulated CAN bus
+    faults: "FaultSchedule"  # the rig file's fault schedule (also instruments["faults"])
 
     def plant_at(self, t: float) -> dict[str, float]:
         """The plant's true values at rig time t (the CAN master's before_sync in --fast: the
@@ -205,6 +207,7 @@ def build(
         {"generator": gen, "amplifier": amp, "flowmeter": flow, "can": cannodes, "faults": faults},
         {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path},
         hub,
+        faults,
     )
 
 

@@ -73,7 +73,7 @@ from typing import Any, Self
 import numpy as np
 
 from drivers.flowmeter.registers import LPM_PER_M3S, PROMASS_83, Quantity, RegisterMap, crc16_modbus
-from drivers.simkit.injection import FaultInjection
+from drivers.simkit.injection import FaultInjection, scheduled_count
 from drivers.simkit.pty import PtyPort
 
 FAULT_STATUS = 2  # "not OK" system condition ([A]: the real code depends on the fault)
@@ -260,6 +260,17 @@ class SimFlowMeter(FaultInjection[bool]):
     def set_sensor_fault(self, on: bool) -> None:
         with self._lock:
             self.fault = bool(on)
+
+    def inject_scheduled(self, fault: str, value: float | None) -> None:
+        """One fault of the rig file's schedule (drivers.bench.rigfile.SIM_FAULTS["flowmeter"])."""
+        if fault in ("sensor_fault", "sensor_ok"):
+            self.set_sensor_fault(fault == "sensor_fault")
+        elif fault == "exception":
+            self.inject_exception(scheduled_count(fault, value), 1)
+        elif fault == "drop_replies":
+            self.drop_replies(scheduled_count(fault, value))
+        else:
+            self.corrupt_next_reply()
 
     @property
     def status(self) -> int:

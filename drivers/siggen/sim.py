@@ -132,7 +132,7 @@ from drivers.siggen.sim_modes import (
     is_plain,
     output_emf,
 )
-from drivers.simkit.injection import FaultInjection
+from drivers.simkit.injection import FaultInjection, scheduled_count
 from drivers.simkit.pty import call_later
 
 VOLTAGE_WINDOW_V = 10.0  # EMF window: |offset| + Vpp/2 <= 10 V (into high Z) [C]
@@ -383,6 +383,16 @@ class SimSignalGenerator(FaultInjection[bytes]):
     def inject_error(self, code: int, message: str) -> None:
         with self._lock:
             self._error(code, message)
+
+    def inject_scheduled(self, fault: str, value: float | None) -> None:
+        """One fault of the rig file's schedule (drivers.bench.rigfile.SIM_FAULTS["generator"]):
+        "error" puts SCPI error `value` in the queue, "drop_replies" swallows `value` replies."""
+        if fault == "error":
+            self.inject_error(scheduled_count(fault, value), "Scheduled fault")
+        elif fault == "drop_replies":
+            self.drop_replies(scheduled_count(fault, value))
+        else:
+            raise ValueError(f"generator: no scheduled fault {fault!r}")
 
     def garbage_reply(self, data: bytes) -> None:
         """The next reply is `data` instead."""

@@ -16,6 +16,14 @@ from typing import Generic, TypeVar
 C = TypeVar("C")
 
 
+def scheduled_count(fault: str, value: float | None) -> int:
+    """The whole number a scheduled fault takes (the rig file checked it is there; a call
+    without one names the fault rather than failing on `int(None)`)."""
+    if value is None:
+        raise ValueError(f"fault {fault!r} needs a value")
+    return int(value)
+
+
 class FaultInjection(Generic[C]):
     """Queued reply faults for a simulator whose lock is `_lock` (see the module docstring)."""
 

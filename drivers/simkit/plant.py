@@ -231,6 +231,12 @@ class Plant:
         self._offsets[channel] = float(add_pa)
         self.revision += 1
 
+    def inject_scheduled(self, fault: str, value: float | None) -> None:
+        """One fault of the rig file's schedule: "pressure_offset_<channel>", `value` Pa."""
+        if value is None:
+            raise ValueError(f"plant: fault {fault!r} needs a value (Pa)")
+        self.inject_pressure_offset(fault.removeprefix("pressure_offset_"), value)
+
     # ------------------------------------------------------------- computing
     def _rollback(self, t_c: float) -> None:
         """Discard everything computed beyond t_c and bring the state exactly to t_c (every

@@ -124,6 +124,7 @@ from drivers.canopen.sim.od import (
     Value,
 )
 from drivers.core.threads import name_this_thread
+from drivers.simkit.injection import scheduled_count
 
 log = logging.getLogger(__name__)
 
@@ -584,6 +585,23 @@ class Node:
         """TPDOs cut or zero-padded to `dlc` bytes (None: normal)."""
         with self._lock:
             self._bad_dlc = dlc
+
+    def inject_scheduled(self, fault: str, value: float | None) -> None:
+        """One fault of the rig file's schedule (drivers.bench.rigfile.CAN_FAULTS): "silent",
+        "resume", "stuck", "bad_frames" (DLC `value`), "emcy" (error code `value`)."""
+        if fault == "silent":
+            self.silence()
+        elif fault == "resume":
+            self.resume()
+        elif fault == "stuck":
+            self.stick()
+        elif fault == "bad_frames":
+            self.bad_frames(scheduled_count(fault, value))
+        elif fault == "emcy":
+            code = scheduled_count(fault, value)
+            self.set_error(f"scheduled 0x{code:04X}", code, 0x01)
+        else:
+            raise ValueError(fault)
 
     def emcy(self, code: int, register: int, data: bytes = b"") -> None:
         """Send one EMCY frame (fault injection); 0x1001 takes `register`."""
