@@ -21,19 +21,23 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from rig.live.stream_envelope import DEFAULT_RATE_HZ
 from rig.live.twin import CHANNEL_MAP, StepInput, TwinProcess
+from rig.live.listening import drain, route
 from rig.run.results import RESULT_UNITS  # the per-step results the twin adds (name -> units)
 
 if TYPE_CHECKING:
     from drivers.core.blocks import Block
-    from rig.run.protocol import Step
+    from model import Params
+    from rig.run.listener_docs import Document, Drained, Until
+    from rig.run.protocol import Plan, Step
 
 PRESSURES = ("p_ch", "p_h", "p_l", "p_acc")
 
@@ -49,6 +53,23 @@ class LiveEvent:
     message: str
 
 
+class LiveStream(Protocol):
+    """The rerun stream as Live uses it: rig.live.stream.Stream in this process, or
+    rig.live.stream_process.StreamProcess (its own; `wait_ready` and `answered` it has alone)."""
+
+    def log_step(
+        self, index: int, setpoints: Mapping[str, object], t_s: float | None = ..., label: str = ...
+    ) -> None: ...
+    def log_blocks(self, kind: str, blocks: Iterable[Block]) -> None: ...
+    def log_event(
+        self, text: str, t_s: float | None = ..., level: str = ..., step: int | None = ...
+    ) -> None: ...
+    def log_sweep_point(
+        self, axis: str, x: float, measured_lpm: float, model_lpm: float | None = ...
+    ) -> None: ...
+    def close(self, timeout: float | None = ...) -> object: ...
+
+
 @dataclass
 class _Window:
     t0: float
@@ -60,13 +81,13 @@ class _Window:
 class Live:
     def __init__(
         self,
-        plan,
+        plan: Plan,
         rig_channels: dict[str, str] | None = None,
         *,
-        params,
-        stream=None,
+        params: Params | None,
+        stream: LiveStream | None = None,
         twin: bool = True,
-    ):
+    ) -> None:
         self.plan = plan
         self.cfg = plan.protocol.residuals
         self.params = params
@@ -76,7 +97,7 @@ class Live:
         self.twin = TwinProcess(params, drive=self.cfg.drive) if twin else None
         self.late_blocks = 0  # model data for a step the session had already closed
         self.events: list[LiveEvent] = []
-        self.windows: list[dict] = []
+        self.windows: list[dict[str, float]] = []
         self._step: Step | None = None
         self._pending_out: list[tuple[str, int, Block]] = []  # collected by result_ready()
         #: (sink, url, bind) of the rerun stream on_session opens; None: no stream (make_live sets it)
@@ -124,7 +145,7 @@ class Live:
             if stop() or time.monotonic() >= t_end or getattr(self.stream, "answered", False):
                 return False
 
-    def on_session(self, h5_path) -> None:
+    def on_session(self, h5_path: Path) -> None:
         """The session file exists: open the rerun stream (an .rrd beside it when saving)."""
         args = self.stream_args
         if args is None or self.stream is not None:
@@ -151,7 +172,9 @@ class Live:
         )
 
     # ------------------------------------------------------------------ hooks
-    def begin_step(self, step, applied: dict, t_apply: float, *, amp_enabled: bool = True) -> None:
+    def begin_step(
+        self, step: Step, applied: dict[str, float], t_apply: float, *, amp_enabled: bool = True
+    ) -> None:
         self._step = step
         self._measure = None
         self._win = None
@@ -175,7 +198,7 @@ class Live:
         if self.stream is not None:
             self.stream.log_step(step.index, step.as_dict(), t_s=t_apply, label=step.describe())
 
-    def measured(self, step, blocks) -> None:
+    def measured(self, step: Step | None, blocks: list[Block]) -> None:
         if not blocks:
             return
         if self.twin is not None:
@@ -183,7 +206,7 @@ class Live:
         if self.stream is not None:
             self.stream.log_blocks("measured", blocks)
 
-    def begin_measure(self, step, t0: float, t1: float = math.inf) -> None:
+    def begin_measure(self, step: Step, t0: float, t1: float = math.inf) -> None:
         """The measure phase [t0, t1] begins (t1: its planned end, so that no residual window
         runs past it even when data beyond it come back before end_measure)."""
         f = step.setpoints.frequency_hz
@@ -191,18 +214,20 @@ class Live:
         if f > 0 and t0 + self.cfg.window_cycles / f <= t1 + 1e-9:
             self._win = _Window(t0, t0 + self.cfg.window_cycles / f)
 
-    def end_measure(self, step, t0: float, t1: float) -> None:
+    def end_measure(self, step: Step, t0: float, t1: float) -> None:
         self._measure = (t0, t1)
         if self.twin is not None:
             self.twin.end_measure(step.index, t0, t1)
 
-    def poll(self) -> list:
+    def poll(self) -> list[tuple[str, int, Block]]:
         """Model and residual blocks that came back from the twin (already streamed)."""
         if self.twin is None:
             return []
         return self._consume(self.twin.poll())
 
-    def _consume(self, out: list, step_index: int | None = None) -> list:
+    def _consume(
+        self, out: list[tuple[str, int, Block]], step_index: int | None = None
+    ) -> list[tuple[str, int, Block]]:
         """Stream the twin's model/residual blocks and feed the residual windows of the step
         being measured (default: the current step)."""
         if self.stream is not None:
@@ -216,7 +241,7 @@ class Live:
         return out
 
     # -------------------------------------------------------- residual windows
-    def _window_feed(self, blocks: list) -> None:
+    def _window_feed(self, blocks: list[Block]) -> None:
         """A poll's residual blocks into the open window; it closes once every channel has
         reached its end (the twin sends a stretch of rig time per channel at once: one channel's
         block past the end must not close the window before the others' blocks are in)."""
@@ -292,7 +317,9 @@ class Live:
         """The windows of the steps up to `upto_step` are stored: not kept any more."""
         self.windows = [r for r in self.windows if r["step"] > upto_step]
 
-    def _event(self, level, t, channel, value, limit, message) -> None:
+    def _event(
+        self, level: str, t: float, channel: str, value: float, limit: float, message: str
+    ) -> None:
         self.events.append(
             LiveEvent(
                 level,
@@ -306,11 +333,13 @@ class Live:
         )
 
     # -------------------------------------------------------------- results
-    def step_result(self, step, wait_s: float) -> tuple[dict, list]:
+    def step_result(
+        self, step: Step, wait_s: float
+    ) -> tuple[dict[str, float], list[tuple[str, int, Block]]]:
         """The twin's results for a step (waiting at most wait_s of wall time) and the
         model/residual blocks that arrived meanwhile. A twin that did not catch up gives
         model_complete = 0 and NaN model results."""
-        blocks: list = []
+        blocks: list[tuple[str, int, Block]] = []
         res = None
         if self.twin is not None:
             res, blocks = self.twin.wait_result(step.index, wait_s)
@@ -348,7 +377,7 @@ class Live:
                 break
         return out, blocks
 
-    def result_ready(self, step) -> bool:
+    def result_ready(self, step: Step) -> bool:
         """Has the twin's result for this step arrived (polls the twin once, never waits)?"""
         if self.twin is None:
             return True
@@ -358,7 +387,7 @@ class Live:
         twin = self.twin
         return step.index in twin.results or step.index in twin.given_up or not twin.alive
 
-    def take_pending(self) -> list:
+    def take_pending(self) -> list[tuple[str, int, Block]]:
         """Blocks result_ready() collected (model/residual), for the session."""
         out, self._pending_out = self._pending_out, []
         return self._consume(out)
@@ -369,7 +398,15 @@ class Live:
                 axis, x, measured_lpm, model_lpm if math.isfinite(model_lpm) else None
             )
 
-    def run_state(self, state, cause: str, step, t_s: float, drive, output_on: bool) -> None:
+    def run_state(
+        self,
+        state: str,
+        cause: str,
+        step: Step,
+        t_s: float,
+        drive: tuple[float, float, float] | None,
+        output_on: bool,
+    ) -> None:
         """The run suspended (the drive held at `drive`, output_on or off) or resumed: the twin
         goes on with the hold's drive (no residual windows meanwhile: nothing is measured), the
         rerun view logs it (a WARN entry in /steps/log)."""
@@ -396,7 +433,7 @@ class Live:
             level = "WARN" if state == "suspended" else "INFO"
             self.stream.log_event(f"{state}: {cause}", t_s=t_s, level=level, step=step.index)
 
-    def close(self) -> dict:
+    def close(self) -> dict[str, object]:
         """Stop the twin and the stream; returns their statistics."""
         stats: dict[str, object] = {"late_model_blocks_dropped": self.late_blocks}
         if self.twin is not None:
@@ -410,15 +447,24 @@ class Live:
             stats["stream"] = getattr(s, "__dict__", s)
         return stats
 
+    # ------------------------------------------- the runner's listener (rig/run/listener.py)
+    def emit(self, doc: Document) -> None:
+        """One document of the run (rig/run/listener_docs.py), to the hook that handles it."""
+        route(self, doc)
+
+    def drain(self, until: Until | None = None) -> Drained:
+        """What the runner takes back: blocks, verdicts, windows, results (rig.live.listening)."""
+        return drain(self, until)
+
 
 def make_live(
-    plan,
+    plan: Plan,
     *,
     twin: bool = True,
     rerun: str = "auto",
     url: str | None = None,
     bind: str = "127.0.0.1",
-    params=None,
+    params: Params | None = None,
     rerun_rate_hz: float | None = DEFAULT_RATE_HZ,
 ) -> Live:
     """The Live of a `rig run`: the twin (unless twin=False) and a rerun stream whose sink is

@@ -1,11 +1,12 @@
 """The runner's listener: what beside a run is told of it (the live twin and its rerun stream,
 `rig.live.residuals.Live`, is one), as a Protocol, and the runner's side of the conversation.
 
-Like bluesky's `RunEngine.subscribe`, the runner does not know what listens: it calls the hooks
-(`begin_step`, `measured` for every block, `begin_measure`/`end_measure`, `step_result`,
-`sweep_point`, `close`), takes back the listener's model and residual blocks for the session
-(`poll`, `take_pending`), and acts on its events (an `abort` event is a trip; a warning is
-recorded and printed, and may suspend: rig.run.suspend); `run_state` tells it of a suspension. rig.run never imports rig.live.
+Like bluesky's RunEngine and its callbacks, the runner does not know what listens: it sends one
+typed document per thing that happens (rig/run/listener_docs.py) through `emit`, one way. What
+comes back comes only through `drain(until)`: the listener's model and residual blocks for the
+session, its verdicts (an `abort` event is a trip; a warning is recorded and printed, and may
+suspend: rig.run.suspend), its residual windows, and a step's results when asked; `close()` ends
+it with its statistics. rig.run never imports rig.live.
 """
 
 from __future__ import annotations
@@ -13,14 +14,25 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
 from drivers.core.blocks import Block
 from rig.run.acquisition import SessionBuffer
+from rig.run.listener_docs import (
+    BlocksMeasured,
+    Document,
+    Drained,
+    ListenerEvent,
+    ModelBlocks,
+    RigAttached,
+    SessionOpened,
+    SweepPoint,
+    Until,
+    WindowsDiscarded,
+)
 from rig.run.results import Trip
 from rig.run.verdict import band_of, judge
 
@@ -28,71 +40,19 @@ if TYPE_CHECKING:
     from rig.run.protocol import Plan, Step
     from rig.session import SessionWriter
 
-__all__ = ["RunListener", "ListenerEvent", "ListenerLink", "ModelBlocks", "sweep_axis"]
-
-#: the listener's blocks for the session: (kind 'model' | 'residual', step index, block)
-ModelBlocks = Sequence[tuple[str, int, Block]]
-
-
-class ListenerEvent(Protocol):
-    """A listener's verdict at rig time t_s: level 'warn' (recorded) or 'abort' (a trip)."""
-
-    @property
-    def level(self) -> str: ...
-    @property
-    def step(self) -> int: ...
-    @property
-    def t_s(self) -> float: ...
-    @property
-    def channel(self) -> str: ...
-    @property
-    def value(self) -> float: ...
-    @property
-    def limit(self) -> float: ...
-    @property
-    def message(self) -> str: ...
+__all__ = [
+    "RunListener", "ListenerEvent", "ListenerLink", "ModelBlocks", "Document", "Drained",
+    "Until", "sweep_axis",
+]  # fmt: skip
 
 
 @runtime_checkable
 class RunListener(Protocol):
-    """What the runner calls on what listens to a run. `channels`: the channels it writes
-    model/residual data for (name -> units, once attached); `late_blocks`: its blocks that came
-    after their step was closed (counted by the runner, reported by the listener's close)."""
+    """What the runner calls on what listens to a run: documents in, drains out, close."""
 
-    late_blocks: int
-
-    @property
-    def channels(self) -> Mapping[str, str]: ...
-    @property
-    def events(self) -> Sequence[ListenerEvent]: ...
-    @property
-    def windows(self) -> Sequence[Mapping[str, float]]: ...
-
-    def forget_windows(self, upto_step: int) -> None: ...
-
-    def attach(self, rig_channels: dict[str, str]) -> None: ...
-    def on_session(self, h5_path: Path) -> None: ...
-    def wait_stream(self, timeout_s: float = 5.0, stop: Callable[[], object] = ...) -> bool: ...
-    def wait_ready(self, timeout_s: float = 30.0, stop: Callable[[], object] = ...) -> bool: ...
-    def begin_step(self, step: Step, applied: dict, t_apply: float) -> None: ...
-    def measured(self, step: Step | None, blocks: list[Block]) -> None: ...
-    def begin_measure(self, step: Step, t0: float, t1: float = math.inf) -> None: ...
-    def end_measure(self, step: Step, t0: float, t1: float) -> None: ...
-    def poll(self) -> list: ...
-    def step_result(self, step: Step, wait_s: float) -> tuple[dict, list]: ...
-    def result_ready(self, step: Step) -> bool: ...
-    def take_pending(self) -> list: ...
-    def sweep_point(self, axis: str, x: float, measured_lpm: float, model_lpm: float) -> None: ...
-    def run_state(
-        self,
-        state: str,
-        cause: str,
-        step: Step,
-        t_s: float,
-        drive: tuple[float, float, float] | None,
-        output_on: bool,
-    ) -> None: ...
-    def close(self) -> dict: ...
+    def emit(self, doc: Document) -> None: ...
+    def drain(self, until: Until | None = None) -> Drained: ...
+    def close(self) -> Mapping[str, object]: ...
 
 
 def sweep_axis(plan: Plan) -> str:
@@ -125,10 +85,13 @@ class ListenerLink:
         self.trip_now = trip_now
         self.ended: set[int] = set()  # steps whose summary row is written
         self.axis = sweep_axis(plan)
-        self.stats: dict = {}  # the listener's statistics, from its close()
+        self.stats: dict[str, object] = {}  # the listener's statistics, from its close()
         self.busy = False  # a forced wait for a step's result is under way
         self.deadline: float | None = None  # until when a closing step's result is waited for
-        self._seen = 0  # events already acted on
+        self.channels: dict[str, str] = {}  # the listener's model channels (name -> units)
+        self.late_blocks = 0  # its blocks that came after their step was closed
+        self._events: list[ListenerEvent] = []  # drained, not yet acted on
+        self._windows: list[Mapping[str, float]] = []  # drained, not yet in the session
         self.model_x: tuple[int, list[Block]] = (-1, [])  # a step's model x_L (settle: auto)
         self._polled = 0.0  # wall time of the last poll
         v = plan.protocol.residuals.verdict
@@ -139,34 +102,52 @@ class ListenerLink:
         #: each warning: (its window's end, its step, the window's length), for rig.run.suspend
         self.on_warning: Callable[[float, int, float], None] | None = None
 
+    def emit(self, doc: Document) -> None:
+        self.listener.emit(doc)
+
+    def drain(self, until: Until | None = None) -> Drained:
+        """Drain the listener: its blocks buffered for the session, its events and windows kept
+        until acted on / written; -> what it handed back."""
+        d = self.listener.drain(until)
+        self.channels = dict(d.channels)
+        self._events.extend(d.events)
+        self._windows.extend(d.windows)
+        self.write(d.blocks)
+        return d
+
+    def attach(self, rig_channels: Mapping[str, str]) -> dict[str, str]:
+        """The rig's channels told; -> the listener's model channels (name -> units)."""
+        self.emit(RigAttached(dict(rig_channels)))
+        self.drain()
+        return dict(self.channels)
+
     def start(
         self, s: SessionWriter, stopping: Callable[[], object], now: Callable[[], float]
     ) -> None:
         """The session exists: the listener told, its stream and its twin waited for (not
         longer once stopping() is true); what did not start is said in /events."""
-        live = self.listener
-        live.on_session(s.path)
-        if not live.wait_stream(5.0, stop=stopping) and not stopping():
+        self.emit(SessionOpened(s.path))
+        if not self.drain(Until("stream", 5.0, stop=stopping)).ready and not stopping():
             s.event(
                 "stream",
                 "the rerun stream was not ready within 5 s (or failed): the run starts without it",
                 t_s=now(),
             )
-        if not live.wait_ready(30.0, stop=stopping) and not stopping():
+        if not self.drain(Until("twin", 30.0, stop=stopping)).ready and not stopping():
             s.event(
                 "twin",
                 "the twin did not start within 30 s: its steps will be marked incomplete",
                 t_s=now(),
             )
 
-    def write(self, out: list) -> None:
+    def write(self, out: ModelBlocks) -> None:
         """Buffer the listener's model and residual blocks for their step of the session; they
         are written with the measured data (every write_interval_s)."""
-        chans = self.listener.channels
+        chans = self.channels
         for kind, i, b in out:
             if len(b.t_s) and b.channel in chans:
                 if i in self.ended:  # past its step's end: the next step's ramp
-                    self.listener.late_blocks += 1
+                    self.late_blocks += 1
                     continue
                 if kind == "model" and b.channel == "x_L" and i == self.model_x[0]:
                     self.model_x[1].append(b)
@@ -195,8 +176,8 @@ class ListenerLink:
 
     def act_on_events(self, session: SessionWriter) -> None:
         """Warnings recorded and printed; an abort band trips the rig."""
-        for e in self.listener.events[self._seen :]:
-            self._seen += 1
+        while self._events:
+            e = self._events.pop(0)
             if e.level == "abort":
                 raise self.trip_now(
                     Trip(
@@ -220,31 +201,34 @@ class ListenerLink:
         self, session: SessionWriter, step: Step | None, blocks: list[Block], wall: float
     ) -> None:
         """Every block to the listener; its answers taken at 20 Hz (wall time)."""
-        self.listener.measured(step, blocks)
+        self.emit(BlocksMeasured(step, blocks))
         if wall - self._polled >= 0.05:
             self._polled = wall
-            self.write(self.listener.poll())
+            self.drain()
             self.act_on_events(session)
 
     def windows(self, session: SessionWriter, i: int) -> None:
         """The step's residual windows as one event (a JSON list of rows): one flush per step."""
-        rows = [r for r in self.listener.windows if r["step"] == i]
+        rows = [r for r in self._windows if r["step"] == i]
         if rows:
             session.event("residual_windows", _json(rows), t_s=rows[-1]["t1_s"], step=i)
-        self.listener.forget_windows(i)  # written: steps close in order (a run of hours)
+        self.discard_windows(i)  # written: steps close in order (a run of hours)
+
+    def discard_windows(self, upto_step: int) -> None:
+        """No residual window of the steps up to `upto_step` kept, here or by the listener."""
+        self._windows = [r for r in self._windows if r["step"] > upto_step]
+        self.emit(WindowsDiscarded(upto_step))
 
     def results(self, session: SessionWriter, step: Step, wait_s: float) -> dict[str, float]:
-        r, out = self.listener.step_result(step, wait_s)
-        self.write(out)
+        d = self.drain(Until("result", wait_s, step))
         self.act_on_events(session)
+        r = dict(d.results or {})
         u = self.model_u(step.index) if self.model_u is not None else math.nan
         return {**r, **judge(r, self.band_pct), "flow_model_lpm_U": u}
 
     def ready(self, step: Step) -> bool:
         """Has the listener's result for the step come (its blocks meanwhile buffered)?"""
-        ready = self.listener.result_ready(step)
-        self.write(self.listener.take_pending())
-        return ready
+        return self.drain(Until("arrived", 0.0, step)).ready
 
     def await_result(
         self, step: Step, force: bool, poll: Callable[[], object] | None, poll_s: float
@@ -270,11 +254,13 @@ class ListenerLink:
         return ready or force or time.monotonic() >= deadline
 
     def sweep_point(self, step: Step, results: Mapping[str, float]) -> None:
-        self.listener.sweep_point(
-            self.axis,
-            getattr(step.setpoints, self.axis),
-            results.get("flow_lpm", math.nan),
-            results.get("flow_model_lpm", math.nan),
+        self.emit(
+            SweepPoint(
+                self.axis,
+                getattr(step.setpoints, self.axis),
+                results.get("flow_lpm", math.nan),
+                results.get("flow_model_lpm", math.nan),
+            )
         )
 
     def close(
@@ -285,8 +271,9 @@ class ListenerLink:
         t_s: float,
     ) -> None:
         """The last step's sweep point, then stop the listener; its statistics (the twin's
-        largest lag, its errors, what the stream sent and dropped) go in /events."""
+        largest lag, its errors, what the stream sent and dropped, the blocks that came after
+        their step was closed) go in /events."""
         if last is not None and results is not None:
             self.sweep_point(last, results)
-        self.stats = self.listener.close()
+        self.stats = {**self.listener.close(), "late_model_blocks_dropped": self.late_blocks}
         session.event("twin", _json(self.stats), t_s=t_s)

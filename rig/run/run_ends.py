@@ -212,10 +212,10 @@ class RunEnds:
         attrs = session_attrs(
             rig, self.limits, virtual=self.virtual, area_m2=self.area_m2, extra=self.extra_attrs
         )
-        if self.live is not None:
-            self.live.attach(rig.channels)
+        if self.link is not None:
+            self.link.attach(rig.channels)
             self._start_model_u()
-        model = dict(self.live.channels) if self.live is not None else None
+        model = dict(self.link.channels) if self.link is not None else None
         from rig.run.plausibility import NAMES, RESULT_COLUMNS
 
         if any(rig.config.check_of(n).each_step != "off" for n in NAMES):  # the monitors' columns

@@ -59,6 +59,7 @@ from rig.run.drive import RAMP_DT_S, RAMP_MAX_STEPS, RAMP_MIN_VPP, WAIT_SLACK_S,
 from rig.run.flow import flow_from_displacement
 from rig.run.limits import LimitsError, LimitsInForce, check_plan, effective_limits
 from rig.run.listener import ListenerLink, RunListener
+from rig.run.listener_docs import MeasureBegan, MeasureEnded, StepBegan
 from rig.run.prompts import Prompts, default_confirm
 from rig.run.records import model_facts, record_failed_connect
 from rig.run.results import (
@@ -338,7 +339,7 @@ class Runner(RunEnds):
         results = {**self._results(step, judge=True), **settled.results()}
         self._check_invalid(i, t_m0, t_m1)
         if self.live is not None:
-            self.live.end_measure(step, t_m0, t_m1)
+            self.live.emit(MeasureEnded(step, t_m0, t_m1))
             if last:  # nothing follows: give the twin a moment to finish the last step
                 results.update(self._last_listener_result(step, t_m1))
         self._done_s += step.duration_s
@@ -352,7 +353,7 @@ class Runner(RunEnds):
             f, vpp, off = self.drive.setting
             gain = float(self.rig.config.amplifier.gain)
             d = {"frequency_hz": f, "vpp_v": vpp, "offset_v": off, "gain": gain}
-            self.live.begin_step(step, d, t_ramp_end)
+            self.live.emit(StepBegan(step, d, t_ramp_end))
 
     def _begin_measure(self, step: Step, t_m0: float, t_ramp_end: float | None) -> None:
         """The measure window [t_m0, t_m0 + measure_s) (t_ramp_end: the listener's step begins
@@ -364,7 +365,7 @@ class Runner(RunEnds):
         if t_ramp_end is not None:
             self._begin_live(step, t_ramp_end)
         if self.live is not None:
-            self.live.begin_measure(step, t_m0, t_m1)
+            self.live.emit(MeasureBegan(step, t_m0, t_m1))
 
     def _settle_auto(self, step: Step, t_change: float, t_ramp_end: float) -> SettleUsed:
         """settle: auto (rig.run.settle): x_L watched from the ramp's end until steady."""
@@ -494,5 +495,5 @@ class Runner(RunEnds):
         with self.drive.passing():  # (virtual) time runs while suspended, paced by the hold
             self.suspend.hold(self._s(), step, self._poll, self._now, nap)
         self.book.finish_closing(force=True)  # the step before, if it waits still
-        if self.live is not None:  # the interrupted measurement's windows are not the step's
-            self.live.forget_windows(step.index)
+        if self.link is not None:  # the interrupted measurement's windows are not the step's
+            self.link.discard_windows(step.index)

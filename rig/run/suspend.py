@@ -38,6 +38,7 @@ import numpy as np
 from drivers.bench.riglike import RigEvent
 from drivers.core.blocks import Block
 from model.units import MPA_TO_PA
+from rig.run.listener_docs import RunStateChanged
 from rig.run.results import Trip
 from rig.run.safety import silence_s
 from rig.run.suspend_schema import Suspend
@@ -350,8 +351,10 @@ class SuspendControl:
         )
         if self.live is not None:
             f, vpp, off = hold if hold is not None else (step.frequency_hz, 0.0, 0.0)
-            self.live.run_state(
-                "suspended", held.cause, step, t_hold, (f, vpp, off), hold is not None
+            self.live.emit(
+                RunStateChanged(
+                    "suspended", held.cause, step, t_hold, (f, vpp, off), hold is not None
+                )
             )
         return s
 
@@ -398,7 +401,7 @@ class SuspendControl:
         self.terminal.suspended(None, self.operator is not None)
         self.terminal.echo(f"  resumed at t = {s.t1_s:.3f} s ({why}): step {step.index + 1} re-run")
         if self.live is not None:
-            self.live.run_state("resumed", why, step, s.t1_s, None, False)
+            self.live.emit(RunStateChanged("resumed", why, step, s.t1_s, None, False))
         self.cond.resumed()
 
     def _wait_clear(

@@ -9,6 +9,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from types import SimpleNamespace
 
 from rig.run.listener import RunListener, sweep_axis
 
@@ -86,3 +87,82 @@ def test_every_rig_member_rig_run_uses_is_in_riglike():
         called = set(re.findall(r"\brig\.([a-z_]+)\b", path.read_text())) - modules
         missing = {n for n in called if n not in members}
         assert not missing, f"{path.name} uses rig members outside RigLike: {sorted(missing)}"
+
+
+class _Hooks:
+    """Stands in for Live at the router: records each hook called with its arguments, and
+    answers the drains' waits as a live twin would."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+        self.events: list = ["warning 1"]
+        self.windows: list[dict] = [{"step": 0, "t0_s": 0.0, "t1_s": 0.05}]
+        self.channels = {"p_h": "Pa"}
+
+    def __getattr__(self, name):
+        def hook(*a, **k):
+            self.calls.append((name, *a, *k.values()))
+            return {
+                "poll": [("model", 0, "poll block")],
+                "take_pending": [("model", 0, "pending block")],
+                "step_result": ({"flow_model_lpm": 1.5}, [("residual", 0, "result block")]),
+                "result_ready": False,
+                "wait_stream": True,
+                "wait_ready": False,
+            }.get(name)
+
+        return hook
+
+
+def test_every_document_reaches_its_hook_of_the_live_twin():
+    """One document per kind, each routed to the Live hook that handles it, arguments in order
+    (a kind with no case would fail here: assert_never raises)."""
+    from rig.live.listening import route
+    from rig.run import listener_docs as D
+
+    step = object()
+    docs_calls = [
+        (D.RigAttached({"p_h": "Pa"}), ("attach", {"p_h": "Pa"})),
+        (D.SessionOpened(Path("s.h5")), ("on_session", Path("s.h5"))),
+        (D.StepBegan(step, {"vpp_v": 4.0}, 1.5), ("begin_step", step, {"vpp_v": 4.0}, 1.5)),
+        (D.BlocksMeasured(step, ("b",)), ("measured", step, ["b"])),
+        (D.MeasureBegan(step, 1.0, 2.0), ("begin_measure", step, 1.0, 2.0)),
+        (D.MeasureEnded(step, 1.0, 2.0), ("end_measure", step, 1.0, 2.0)),
+        (D.WindowsDiscarded(3), ("forget_windows", 3)),
+        (D.SweepPoint("vpp_v", 4.0, 1.0, 1.1), ("sweep_point", "vpp_v", 4.0, 1.0, 1.1)),
+        (
+            D.RunStateChanged("suspended", "p_acc", step, 2.0, (200.0, 0.0, 0.0), False),
+            ("run_state", "suspended", "p_acc", step, 2.0, (200.0, 0.0, 0.0), False),
+        ),
+    ]
+    for doc, call in docs_calls:
+        live = _Hooks()
+        route(live, doc)  # (the stand-in, not a Live)
+        assert live.calls == [call], doc
+    with pytest.raises(AssertionError):
+        route(_Hooks(), "not a document")
+
+
+def test_a_drain_hands_each_verdict_and_window_once_and_answers_what_it_waited_for():
+    from rig.live.listening import drain
+    from rig.run.listener_docs import Until
+
+    live = _Hooks()
+    step = SimpleNamespace(index=0)
+    d = drain(live, None)
+    assert list(d.blocks) == [("model", 0, "poll block")] and d.ready and d.results is None
+    assert list(d.events) == ["warning 1"] and [w["step"] for w in d.windows] == [0]
+    assert d.channels == {"p_h": "Pa"}
+    again = drain(live, None)
+    assert not again.events and not again.windows  # handed over: not twice
+    d = drain(live, Until("arrived", 0.0, step))
+    assert not d.ready and list(d.blocks) == [("model", 0, "pending block")]
+    d = drain(live, Until("result", 5.0, step))
+    assert d.results == {"flow_model_lpm": 1.5} and list(d.blocks) == [
+        ("residual", 0, "result block")
+    ]
+    assert ("step_result", step, 5.0) in live.calls
+    assert drain(live, Until("stream", 1.0)).ready
+    assert not drain(live, Until("twin", 1.0)).ready
+    with pytest.raises(ValueError, match="needs a step"):
+        drain(live, Until("result", 1.0))

@@ -27,6 +27,15 @@ from rig.cli.run import run
 from rig.run import control as C
 from rig.run import protocol as P
 from rig.run import runner as R
+from rig.run.listener_docs import (
+    BlocksMeasured,
+    Drained,
+    MeasureBegan,
+    MeasureEnded,
+    RunStateChanged,
+    StepBegan,
+    WindowsDiscarded,
+)
 from rig.run.suspend import Conditions
 from rig.run.suspend_schema import Suspend
 
@@ -460,45 +469,36 @@ def test_p_acc_off_the_steps_accumulator_by_more_than_its_tolerance(tmp_path):
 
 
 class WarningListener:
-    """A listener (RunListener) that closes a residual window every 10 pump cycles of each
-    measurement (the protocol's window_cycles, as the live twin) and warns in the windows
-    `warn(step, attempt, k)` says: the twin, without its lag."""
+    """A listener (RunListener: documents in, drains out) that closes a residual window every
+    10 pump cycles of each measurement (the protocol's window_cycles, as the live twin) and warns
+    in the windows `warn(step, attempt, k)` says: the twin, without its lag. `step_result` and
+    `result_ready` are its answers to Until("result") / Until("arrived")."""
 
     def __init__(self, warn) -> None:
         self.warn = warn
-        self.late_blocks = 0
-        self.channels: dict[str, str] = {}
-        self.events: list = []
+        self.events: list = []  # not yet drained
         self.windows: list[dict] = []
         self.attempts: dict[int, int] = {}
         self.states: list[tuple] = []
         self._m: tuple[int, float, float, int] | None = None  # step, t0, t1, windows done
         self._period = 0.0
 
-    def forget_windows(self, upto_step):
-        self.windows = [r for r in self.windows if r["step"] > upto_step]
+    def emit(self, doc) -> None:
+        match doc:
+            case StepBegan() | MeasureEnded():
+                self._m = None
+            case MeasureBegan(step, t0, t1):
+                self.attempts[step.index] = self.attempts.get(step.index, 0) + 1
+                self._m = (step.index, t0, t1, 0)
+                self._period = 10 / step.frequency_hz
+            case BlocksMeasured(_, blocks):
+                self._measured(blocks)
+            case WindowsDiscarded(upto_step):
+                self.windows = [r for r in self.windows if r["step"] > upto_step]
+            case RunStateChanged(state, _, step, t_s, drive, output_on):
+                self.states.append((state, step.index, t_s, drive, output_on))
 
-    def attach(self, rig_channels):
-        pass
-
-    def on_session(self, h5_path):
-        pass
-
-    def wait_stream(self, timeout_s=5.0, stop=None):
-        return True
-
-    def wait_ready(self, timeout_s=30.0, stop=None):
-        return True
-
-    def begin_step(self, step, applied, t_apply):
-        self._m = None
-
-    def begin_measure(self, step, t0, t1=float("inf")):
-        self.attempts[step.index] = self.attempts.get(step.index, 0) + 1
-        self._m = (step.index, t0, t1, 0)
-        self._period = 10 / step.frequency_hz
-
-    def measured(self, step, blocks):
+    def _measured(self, blocks):
         if self._m is None or not blocks:
             return
         i, t0, t1, k = self._m
@@ -522,26 +522,22 @@ class WarningListener:
             k += 1
         self._m = (i, t0, t1, k)
 
-    def end_measure(self, step, t0, t1):
-        self._m = None
-
-    def poll(self):
-        return []
-
-    def step_result(self, step, wait_s):
-        return {}, []
+    def step_result(self, step):
+        return {}
 
     def result_ready(self, step):
         return True
 
-    def take_pending(self):
-        return []
-
-    def sweep_point(self, axis, x, measured_lpm, model_lpm):
-        pass
-
-    def run_state(self, state, cause, step, t_s, drive, output_on):
-        self.states.append((state, step.index, t_s, drive, output_on))
+    def drain(self, until=None):
+        events, self.events = self.events, []
+        windows, self.windows = self.windows, []
+        what = until.what if until is not None else None
+        return Drained(
+            events=events,
+            windows=windows,
+            ready=self.result_ready(until.step) if what == "arrived" else True,
+            results=self.step_result(until.step) if what == "result" else None,
+        )
 
     def close(self):
         return {}

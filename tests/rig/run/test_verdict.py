@@ -50,16 +50,16 @@ class ModelListener(WarningListener):
         super().__init__(lambda i, attempt, k: False)
         self.per_step = per_step
 
-    def step_result(self, step, wait_s):
+    def step_result(self, step):
         if step.index not in self.per_step:
-            return {"flow_model_lpm": math.nan, "model_complete": 0.0}, []
+            return {"flow_model_lpm": math.nan, "model_complete": 0.0}
         model, err = self.per_step[step.index]
         return {
             "flow_model_lpm": model,
             "flow_error_lpm": err,
             "flow_error_pct": 100.0 * err / model,
             "model_complete": 1.0,
-        }, []
+        }
 
 
 def _run(tmp_path, live, residuals: str = "", rig_band: float | None = None):
