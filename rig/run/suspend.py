@@ -2,7 +2,8 @@
 the runner, the drive held while one holds, and the step re-run from its settle once it is clear.
 
 At each poll (`SuspendControl.after_poll`) the conditions are brought up to date from what came
-in: the operator's pause (the terminal's p key, `rig pause`: rig.run.control), a channel silent
+in, each by its rule (rig.run.suspenders: one class per rule, fed everything observed): the
+operator's pause (the terminal's p key, `rig pause`: rig.run.control), a channel silent
 for its share of its trip time, an EMCY warning of a CAN node (the rig's events), the twin's
 residual warning held for `residual_windows` windows in a row (the listener's windows and
 warnings), the accumulator pressure (each p_acc block's mean) outside its band. When one holds
@@ -33,15 +34,21 @@ from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from drivers.bench.riglike import RigEvent
 from drivers.core.blocks import Block
-from model.units import MPA_TO_PA
 from rig.run.listener_docs import RunStateChanged
 from rig.run.results import Trip
-from rig.run.safety import silence_s
 from rig.run.suspend_schema import Suspend
+from rig.run.suspenders import (
+    RULES,
+    Checked,
+    Measured,
+    ReRun,
+    RigEventSeen,
+    Rule,
+    Seen,
+    WarningSeen,
+)
 
 if TYPE_CHECKING:
     from drivers.bench.rigfile import RigConfig
@@ -62,9 +69,6 @@ __all__ = ["Suspended", "Suspension", "Conditions", "SuspendControl", "suspender
 #: a loaded machine: the clock ran 0.1 s and more between two polls); the clock's own hold
 #: timeout (2 s of wall time) keeps a stuck runner from stopping it
 PACE_S = 0.03
-#: the accumulator's band is judged on the mean of this many p_acc samples in a row (5 ms at
-#: the 1 kHz SYNC: a 2 kPa sensor noise becomes 0.9 kPa)
-P_ACC_SAMPLES = 5
 
 
 def suspenders_of(plan: Plan) -> Suspend:
@@ -106,25 +110,21 @@ class _Held:
 
 
 class Conditions:
-    """The suspenders' conditions. Level conditions (operator, sensor silent, p_acc) are in
-    `active` while they hold; events (EMCY, residual) are `pending` until acted on. `clear_t`:
-    the rig time since which nothing holds."""
+    """The suspenders' conditions: the rules of rig.run.suspenders (one class each) built from
+    the suspend block, fed everything observed, plus the operator's pause. Level conditions
+    (operator, sensor silent, p_acc) are in `active` while they hold; events (EMCY, residual)
+    are `pending` until acted on. `clear_t`: the rig time since which nothing holds."""
 
     def __init__(self, cfg: Suspend, limits: LimitsInForce, config: RigConfig) -> None:
         self.cfg, self.limits, self.config = cfg, limits, config
-        timeout = limits.sensor_timeout_s
-        silent_s = cfg.sensor_silent_s if cfg.sensor_silent_s is not None else timeout / 2
-        self.silent_share = min(silent_s / timeout, 1.0) if timeout > 0 else 1.0
+        self.rules: list[Rule] = [r(cfg, limits, config) for r in RULES if r.enabled(cfg)]
         self.active: dict[str, _Held] = {}
         self.pending: list[tuple[str, _Held]] = []
         self.clear_t = -math.inf
         self.operator_resume = False  # the operator asked to resume (skips resume_after_s)
-        self._run = 0  # residual windows in a row with a warning
-        self._last_warned = (-1, -math.inf)  # the last one: (step, its window's end)
-        self._p_acc: tuple[np.ndarray, np.ndarray] = (np.empty(0), np.empty(0))  # the last few
 
-    # -- inputs
-    def _set(self, kind: str, on: bool, cause: str, t: float) -> None:
+    # -- the board the rules report to
+    def set(self, kind: str, on: bool, cause: str, t: float) -> None:
         if on and kind not in self.active:
             self.active[kind] = _Held(cause, t)
         elif not on and kind in self.active:
@@ -132,99 +132,46 @@ class Conditions:
             if not self.active:
                 self.clear_t = t
 
-    def _event(self, kind: str, cause: str, t: float) -> None:
+    def event(self, kind: str, cause: str, t: float) -> None:
         self.pending.append((kind, _Held(cause, t)))
         self.clear_t = max(self.clear_t, t)  # clear from the event on (it is an instant)
 
+    def holds(self, kind: str) -> bool:
+        return kind in self.active
+
+    def _observe(self, seen: Seen) -> None:
+        for rule in self.rules:
+            rule.observe(seen, self)
+
+    # -- inputs
     def pause(self, t: float, how: str) -> None:
         self.operator_resume = False
-        self._set("operator", True, f"operator pause ({how})", t)
+        self.set("operator", True, f"operator pause ({how})", t)
 
     def resume(self, t: float) -> None:
         self.operator_resume = True
-        self._set("operator", False, "", t)
+        self.set("operator", False, "", t)
 
     def resumed(self) -> None:
         """The step is re-run: the operator's resume is used, its windows count afresh."""
         self.operator_resume = False
-        self._run, self._last_warned = 0, (-1, -math.inf)
+        self._observe(ReRun())
 
     def rig_event(self, ev: RigEvent) -> None:
-        """An instrument's event: an EMCY whose code the rig file makes a warning suspends."""
-        if self.cfg.emcy and ev.kind == "emcy" and ev.effect == "warn":
-            self._event("emcy", f"EMCY warning: {ev.message}", ev.t_s)
+        """An instrument's event (an EMCY whose code the rig file makes a warning suspends)."""
+        self._observe(RigEventSeen(ev))
 
     def warning(self, t_window_end: float, step: int, period_s: float) -> None:
-        """A residual warning of the twin at the end of its window (period_s long, of `step`'s
-        measurement): N windows in a row with one (each a period after the one before, in one
-        step; several channels' warnings of one window count once) suspend."""
-        n = self.cfg.residual_windows
-        t = round(float(t_window_end), 9)
-        if n is None or (step, t) == self._last_warned:
-            return
-        step0, t0 = self._last_warned
-        in_row = step == step0 and abs(t - t0 - period_s) <= 1e-6 + 1e-6 * period_s
-        self._run = self._run + 1 if in_row else 1
-        self._last_warned = (step, t)
-        if self._run >= n:
-            self._run = 0
-            self._event("residual", f"residual warning held for {n} windows", t)
-
-    def _band(self, step: Step | None) -> tuple[float, float] | None:
-        """The accumulator's band in force (MPa), or None: none."""
-        lo, hi = self.cfg.p_acc_min_mpa, self.cfg.p_acc_max_mpa
-        tol = self.cfg.p_acc_tolerance_pct
-        if tol is not None and step is not None:
-            a = step.accumulator_pa / MPA_TO_PA
-            lo = max(lo, a * (1 - tol / 100)) if lo is not None else a * (1 - tol / 100)
-            hi = min(hi, a * (1 + tol / 100)) if hi is not None else a * (1 + tol / 100)
-        if lo is None and hi is None:
-            return None
-        return (lo if lo is not None else -math.inf, hi if hi is not None else math.inf)
+        """A residual warning of the twin at the end of its window (period_s long)."""
+        self._observe(WarningSeen(t_window_end, step, period_s))
 
     def blocks(self, blocks: Iterable[Block], step: Step | None) -> None:
-        """The accumulator pressure: the mean of every P_ACC_SAMPLES valid p_acc samples in a
-        row (a moving mean, blocks joined: one noisy sample does not decide, a block's bounds do
-        not either) against the band (and the step's accumulator_mpa +- p_acc_tolerance_pct)."""
-        band = self._band(step)
-        parts = [b for b in blocks if b.channel == "p_acc" and len(b.t_s)]
-        if band is None or not parts:
-            return
-        t = np.concatenate([self._p_acc[0]] + [b.t_s[b.valid.astype(bool)] for b in parts])
-        v = np.concatenate([self._p_acc[1]] + [b.value[b.valid.astype(bool)] for b in parts])
-        ok = np.isfinite(v)
-        t, v = t[ok], v[ok] / MPA_TO_PA
-        w = P_ACC_SAMPLES
-        self._p_acc = (t[-(w - 1) :], v[-(w - 1) :] * MPA_TO_PA)
-        if t.size < w:
-            return
-        mean = np.convolve(v, np.ones(w) / w, mode="valid")  # mean[k]: v[k:k + w], at t[k + w-1]
-        tm = t[w - 1 :]
-        lo, hi = band
-        out = (mean < lo) | (mean > hi)
-        shown = f"[{max(lo, 0):.4g}, {hi:.4g}]"
-        if "p_acc" not in self.active and out.any():
-            k = int(np.argmax(out))
-            self._set("p_acc", True, f"p_acc = {mean[k]:.4g} MPa outside {shown} MPa", float(tm[k]))
-        if "p_acc" in self.active and not out[-1]:  # clear since its last sample out
-            k = int(np.flatnonzero(out)[-1]) + 1 if out.any() else 0
-            self._set("p_acc", False, "", float(tm[k]))
+        """A poll's blocks (the accumulator pressure's band)."""
+        self._observe(Measured(blocks, step))
 
     def silence(self, acq: Acquisition, ref: float) -> None:
         """A channel quiet for its share of its trip time (the trip itself is safety's)."""
-        if not self.cfg.sensor_silent or not math.isfinite(ref):
-            return
-        worst: tuple[float, str, float] | None = None
-        for c in acq.channels.values():
-            last = c.last_valid_t if c.kind else max(c.last_t, acq.t_start)
-            limit = silence_s(c.name, self.limits, self.config) * self.silent_share
-            if ref - last > limit and (worst is None or last < worst[0]):
-                worst = (last, c.name, limit)
-        if worst is None:
-            self._set("sensor_silent", False, "", ref)
-            return
-        last, name, limit = worst
-        self._set("sensor_silent", True, f"{name} silent for more than {limit:.3g} s", last + limit)
+        self._observe(Checked(acq, ref))
 
     # -- what to do
     def first(self) -> tuple[str, _Held] | None:

@@ -85,22 +85,9 @@ class Suspend(_Strict):
 
     def describe(self, sensor_timeout_s: float) -> list[str]:
         """What suspends and how, for `rig check` and `rig run` (two lines)."""
-        conds = []
-        lo, hi = self.p_acc_min_mpa, self.p_acc_max_mpa
-        if lo is not None or hi is not None:
-            conds.append(
-                f"the accumulator outside [{lo if lo is not None else 0:g}, "
-                f"{hi if hi is not None else math.inf:g}] MPa"
-            )
-        if self.p_acc_tolerance_pct is not None:
-            conds.append(f"the accumulator more than {self.p_acc_tolerance_pct:g} % off the step's")
-        if self.residual_windows is not None:
-            conds.append(f"the residual warning for {self.residual_windows} windows in a row")
-        if self.sensor_silent:
-            t = self.sensor_silent_s if self.sensor_silent_s is not None else sensor_timeout_s / 2
-            conds.append(f"a channel silent {t:g} s (of its {sensor_timeout_s:g} s trip time)")
-        if self.emcy:
-            conds.append("an EMCY warning (rig file: channels.<ch>.emcy: warn)")
+        from rig.run.suspenders import RULES  # (the rules import this module's Suspend)
+
+        conds = [phrase for rule in RULES for phrase in rule.describe(self, sensor_timeout_s)]
         if self.operator:
             conds.append("the operator's pause (key p, rig pause)")
         hold = "output off" if self.hold == "output_off" else "at hold_frequency_hz/hold_vpp_v"
