@@ -21,10 +21,14 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Protocol, Sequence
 
 from model import Conditions, Model, ParameterError, Params
 from model.params import ParameterSet
+
+if TYPE_CHECKING:
+    from rig.session import StepInfo
 
 ABLATIONS = ("eddy", "inertance", "bulk", "prestress")  # Figs 8-9, as in `rig model --ablate`
 
@@ -85,7 +89,23 @@ class StepPoint:
         return settle + (ramp if math.isfinite(ramp) else 0.0)
 
 
-def session_points(session: Any, completed_only: bool = True) -> list[StepPoint]:
+class RecordedSession(Protocol):
+    """What the offline tools read of a recorded session: a rig.session.Session, or the
+    report's ReportSession around one (pandas and h5py are untyped: their objects stay Any)."""
+
+    @property
+    def path(self) -> Path: ...
+    @property
+    def summary(self) -> Any: ...  # pandas DataFrame (indexed by step), or None
+    @property
+    def steps(self) -> Sequence[StepInfo]: ...
+    @property
+    def file(self) -> Any: ...  # the open h5py.File
+    @property
+    def files(self) -> Mapping[str, str]: ...  # /meta's verbatim files by name
+
+
+def session_points(session: RecordedSession, completed_only: bool = True) -> list[StepPoint]:
     """The steps of a session (rig.session.Session) that have a summary row, in step order."""
     summ = session.summary
     if summ is None or len(summ) == 0:
@@ -135,12 +155,12 @@ def session_points(session: Any, completed_only: bool = True) -> list[StepPoint]
 
 
 def session_params(
-    session: Any, params_file: str | os.PathLike | None = None, sets: Sequence[str] = ()
+    session: RecordedSession, params_file: str | os.PathLike | None = None, sets: Sequence[str] = ()
 ) -> Params:
     """The model parameters a session ran with (stored verbatim in it), then `params_file`, then
     NAME=VALUE overrides."""
     ps = ParameterSet()
-    text = session.files.get("parameters.yaml") if hasattr(session, "files") else None
+    text = session.files.get("parameters.yaml")
     try:
         if text:
             ps.override_text(text, f"{session.path}:/meta/parameters.yaml")

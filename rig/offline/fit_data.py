@@ -10,7 +10,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from model import Conditions, Params
 
 from rig.offline.executor import OfflineError, StepPoint, session_params, session_points
 from rig.offline.windows import step_window
+
+if TYPE_CHECKING:
+    from rig.session import Session
 
 #: waveform channels compared with --waveforms by default (a channel of both the session and the model)
 WAVEFORM_CHANNELS: tuple[str, ...] = ("p_h",)
@@ -83,7 +86,7 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 
 def _measured_waves(
-    session: Any, point: StepPoint, channels: Sequence[str]
+    session: Session, point: StepPoint, channels: Sequence[str]
 ) -> tuple[MeasuredWave, ...]:
     # the measure window the runner recorded (the last step's group runs on to the safe state, so
     # its t_end_s is later); older sessions: the measure_s before the step's end

@@ -45,6 +45,7 @@ from rig.offline.report_data import (
     Window,
 )
 from rig.offline.report_sessions import (
+    SessionLike,
     SeriesReader,
     cycles_of,
     iso_utc,
@@ -72,7 +73,7 @@ class Plan:
     params_sha256: str | None = None
 
 
-def has_twin(s: Any) -> bool:
+def has_twin(s: SessionLike) -> bool:
     return bool(s.channels.get("model"))
 
 
@@ -111,7 +112,7 @@ def drive_phase(
     return phi_i - lag, True, "phase-aligned to the measured coil current's fundamental"
 
 
-def _params_of(s: Any, options: Options) -> tuple[Params, Params | None]:
+def _params_of(s: SessionLike, options: Options) -> tuple[Params, Params | None]:
     """The session's model parameters, and with --params those of the parameter file."""
     try:
         params = session_params(s)
@@ -321,7 +322,7 @@ def _waveform(
 
 
 def _session_report(
-    k: int, s: Any, plan: Plan, by_key: dict[tuple[int, int, str], dict[str, Any]]
+    k: int, s: SessionLike, plan: Plan, by_key: dict[tuple[int, int, str], dict[str, Any]]
 ) -> SessionReport:
     prov = provenance(s)
     points = session_points(s)

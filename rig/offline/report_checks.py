@@ -5,12 +5,15 @@ first step found (/commissioning/checks) and which steps a per-step monitor foun
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rig.offline.report_sessions import SessionLike
 
 __all__ = ["checks_notes"]
 
 
-def _commissioning(s: Any) -> list[str]:
+def _commissioning(s: SessionLike) -> list[str]:
     f = s.file
     if "commissioning/checks" not in f:
         return ["commissioning checks: none recorded (a session from before them)"]
@@ -34,7 +37,7 @@ def _commissioning(s: Any) -> list[str]:
     return out
 
 
-def _monitors(s: Any) -> list[str]:
+def _monitors(s: SessionLike) -> list[str]:
     sm = s.summary
     cols = [c for c in sm.columns if str(c).startswith("plausible_")]
     if not cols:
@@ -52,7 +55,7 @@ def _monitors(s: Any) -> list[str]:
     return out
 
 
-def checks_notes(s: Any) -> list[str]:
+def checks_notes(s: SessionLike) -> list[str]:
     """The report's notes on the checks (never raises for a session without them)."""
     try:
         return _commissioning(s) + _monitors(s)

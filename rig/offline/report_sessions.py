@@ -8,7 +8,7 @@ from __future__ import annotations
 import datetime as _dt
 import math
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence, TypeAlias
 
 import numpy as np
 
@@ -23,6 +23,9 @@ from rig.offline.report_data import (
 )
 from rig.offline.windows import measure_window_s, recorded_window, step_window
 
+if TYPE_CHECKING:
+    from rig.session import Session
+
 
 class ReportSession:
     """A session as the report reads it: the session's own attributes, with the ones the reader
@@ -30,7 +33,7 @@ class ReportSession:
     sweep) read once, and one `SeriesReader` shared by the planning and the assembly. The report
     reads a closed file; what it shows is the file as it was opened."""
 
-    def __init__(self, s: Any) -> None:
+    def __init__(self, s: Session) -> None:
         self.session = s
         self._kept: dict[str, Any] = {}
         self._reader: SeriesReader | None = None
@@ -62,7 +65,11 @@ class ReportSession:
         return getattr(self.session, name)
 
 
-def reader_of(s: Any) -> SeriesReader:
+#: a session the report reads: the file's own, or the report's wrapper around it
+SessionLike: TypeAlias = "Session | ReportSession"
+
+
+def reader_of(s: SessionLike) -> SeriesReader:
     """The session's SeriesReader: the one a ReportSession keeps, else a new one."""
     return s.reader if isinstance(s, ReportSession) else SeriesReader(s)
 
@@ -124,7 +131,7 @@ def _description(protocol_text: str) -> str:
         return ""
 
 
-def _files(s: Any, meta: dict[str, Any], files_text: dict[str, str]) -> dict[str, dict]:
+def _files(s: SessionLike, meta: dict[str, Any], files_text: dict[str, str]) -> dict[str, dict]:
     """The session's stored files: SHA-256 as recorded, size, and whether it verifies."""
     verified = s.verify()
     sha = meta.get("sha256") or {}
@@ -138,7 +145,7 @@ def _files(s: Any, meta: dict[str, Any], files_text: dict[str, str]) -> dict[str
     }
 
 
-def _events(s: Any) -> list[dict[str, Any]]:
+def _events(s: SessionLike) -> list[dict[str, Any]]:
     """The session's events the report lists (all but the bulky HIDDEN_EVENTS)."""
     return [
         {
@@ -153,7 +160,7 @@ def _events(s: Any) -> list[dict[str, Any]]:
     ]
 
 
-def _stopped_at(s: Any, steps: Sequence[Any], events: Sequence[dict]) -> dict[str, Any]:
+def _stopped_at(s: SessionLike, steps: Sequence[Any], events: Sequence[dict]) -> dict[str, Any]:
     """For a session that did not complete: the step it stopped in, why, and the events that
     say so."""
     bad = [st for st in steps if st.status not in ("completed", "not run")]
@@ -171,7 +178,7 @@ def _stopped_at(s: Any, steps: Sequence[Any], events: Sequence[dict]) -> dict[st
     return stopped
 
 
-def provenance(s: Any) -> Provenance:
+def provenance(s: SessionLike) -> Provenance:
     """Who, what and how of a session; for one that did not complete, where it stopped and why."""
     meta = s.meta
     files_text = s.files
@@ -244,7 +251,7 @@ def _series(t: Any, v: Any, valid: Any) -> Series:
     return Series(np.asarray(t, float), np.where(valid, v, np.nan).astype(float))
 
 
-def step_series(s: Any, i: int) -> dict[tuple[int, str, str], Series]:
+def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
     """Every series of step i, {(i, channel, kind): Series}, each of the step's tables read once
     (layout 3 and 4: a table holds a clock's channels, or the twin's model and residual series)
     rather than once per channel; the same rows as `Session.channel`, decoded by the reader's
@@ -285,7 +292,7 @@ class SeriesReader:
     """Cached reads of a session's per-step series, selected by time across neighbouring steps
     (a step's samples near its ends can be stored in the next or the previous step's group)."""
 
-    def __init__(self, s: Any) -> None:
+    def __init__(self, s: SessionLike) -> None:
         self.s = s
         self.kinds = s.channels
         self.indices = {st.index for st in s.steps if st.n_samples > 0}

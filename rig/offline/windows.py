@@ -7,13 +7,16 @@ session, which stays open to the safe state).
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING
 
 from rig.offline.executor import StepPoint
 from rig.session.series import MeasureWindow, window_of
 
+if TYPE_CHECKING:
+    from rig.offline.report_sessions import SessionLike
 
-def step_window(session: Any, p: StepPoint) -> MeasureWindow:
+
+def step_window(session: SessionLike, p: StepPoint) -> MeasureWindow:
     """Step p's measure window as the session gives it (`Session.measure_window`)."""
     return session.measure_window(p.index)
 
