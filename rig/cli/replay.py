@@ -10,6 +10,7 @@ import re
 import time
 import warnings
 from pathlib import Path
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import click
@@ -19,13 +20,14 @@ from rig.cli.rerun_rate import DEFAULT_HZ, rerun_rate_hz, rerun_rate_option
 
 if TYPE_CHECKING:
     from rig.live.stream import Stream, StreamStats
+    from rig.session import StepInfo
 
 #: summary columns tried, in order, for the measured and the model mean flow (SI, m^3/s)
 MEASURED_FLOW_COLUMNS = ("flow_mean_m3_s", "flow_mean", "q_mean")
 _MODEL_FLOW_RE = re.compile(r"^(model_flow|flow_model)(_mean)?(_m3_s)?$")
 
 
-def sweep_axis(steps: list[Any]) -> str | None:
+def sweep_axis(steps: Sequence[StepInfo]) -> str | None:
     """The swept variable of a session: the setpoint with the most distinct values over its
     steps (ties: the one that changes most often from step to step); None if none varies."""
     best, key = None, (1, -1)
@@ -56,7 +58,7 @@ def _finite(x: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def replay_session(path: str | Path, stream: Any, axis: str | None = None) -> dict[str, int]:
+def replay_session(path: str | Path, stream: Stream, axis: str | None = None) -> dict[str, int]:
     """Stream session `path` into `stream` (a rig.live.stream.Stream). Returns counts per kind."""
     from rig import session as S
 
@@ -108,7 +110,9 @@ def _step_blocks(s: Any, index: int, have: dict[str, Any]) -> dict[str, list[Any
     return blocks_by_kind
 
 
-def _log_sweep_curve(stream: Any, steps: Any, summary: Any, axis: str | None) -> int:
+def _log_sweep_curve(
+    stream: Stream, steps: Sequence[StepInfo], summary: Any, axis: str | None
+) -> int:
     """The sweep curve (measured and modelled flow against the swept setpoint, `axis` or the
     steps' own), from the summary, into `stream`; the number of points logged."""
     from model.units import M3S_TO_LPM

@@ -45,7 +45,9 @@ def default_state_file() -> Path:
     return Path(base) / f"meha-rig-sim-{os.getuid()}.json"
 
 
-def hardware_rig_file(config, ports: dict[str, str], can_kwargs: Mapping[str, Any]) -> dict:
+def hardware_rig_file(
+    config: RigConfig, ports: dict[str, str], can_kwargs: Mapping[str, Any]
+) -> dict[str, Any]:  # YAML-shaped
     """A rig file (as a mapping) for the served bench: `simulated: false`, only its addresses."""
     c = config
     doc: dict = {

@@ -86,7 +86,7 @@ def default_steps(indices: Sequence[int]) -> list[int]:
 
 
 def drive_phase(
-    reader: SeriesReader, p: StepPoint, w: Window, params: Any
+    reader: SeriesReader, p: StepPoint, w: Window, params: Params
 ) -> tuple[float, bool, str]:
     """The generator's phase from the measured coil current's fundamental (least squares over up
     to 10 cycles at the window's start) minus the model amplifier's lag arg G(j 2 pi f), eq 1 —
@@ -177,7 +177,7 @@ def _plan_step(
     plan.keys.append((k, p.index, "wave"))
 
 
-def plan_tasks(sessions: Sequence[Any], options: Options) -> Plan:
+def plan_tasks(sessions: Sequence[SessionLike], options: Options) -> Plan:
     """The model runs of a report: per session and completed step the full model, the four
     ablations and the --params model (operating points), and for sessions recorded without the
     live twin a waveform re-simulation of every completed step (residuals need them)."""

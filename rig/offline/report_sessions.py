@@ -24,7 +24,7 @@ from rig.offline.report_data import (
 from rig.offline.windows import measure_window_s, recorded_window, step_window
 
 if TYPE_CHECKING:
-    from rig.session import Session
+    from rig.session import Session, StepInfo
 
 
 class ReportSession:
@@ -44,7 +44,7 @@ class ReportSession:
         return self._kept[name]
 
     @property
-    def steps(self) -> Any:
+    def steps(self) -> list[StepInfo]:
         return self._once("steps")
 
     @property
@@ -74,7 +74,7 @@ def reader_of(s: SessionLike) -> SeriesReader:
     return s.reader if isinstance(s, ReportSession) else SeriesReader(s)
 
 
-def open_session(path: str | Path) -> Any:
+def open_session(path: str | Path) -> ReportSession:
     """rig.session.open with errors that name the file (missing, not HDF5, not a session, no
     completed steps); a ReportSession."""
     from rig import session as S
