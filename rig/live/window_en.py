@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -130,3 +131,35 @@ class WindowEn:
         if out:
             row["U_model_known"] = float(all(e.u_model_known for e in out))
         return out
+
+
+class _Bands(Protocol):
+    """What beyond_limits reads of the protocol's `residuals` (rig.protocol.schema.Residuals)."""
+
+    @property
+    def window_cycles(self) -> int: ...
+    @property
+    def abort(self) -> _Band: ...
+    @property
+    def warn(self) -> _Band: ...
+
+
+class _Band(Protocol):
+    @property
+    def en(self) -> float | None: ...
+
+
+def beyond_limits(
+    verdicts: list[EnVerdict], cfg: _Bands, units: Mapping[str, str]
+) -> list[tuple[str, EnVerdict, float, str]]:
+    """A window's E_n against residuals.abort.en, then warn.en: (level, the first channel's
+    verdict beyond the limit, the limit, the message) for each level a channel is beyond."""
+    out = []
+    for level, band in (("abort", cfg.abort), ("warn", cfg.warn)):
+        lim = band.en
+        e = next((e for e in verdicts if lim is not None and abs(e.en) > lim), None)
+        if e is not None and lim is not None:
+            line = e.line(units.get(e.channel, ""))
+            msg = f"{line} over {cfg.window_cycles} cycles beyond the {level} limit |E_n| {lim:g}"
+            out.append((level, e, lim, msg))
+    return out
