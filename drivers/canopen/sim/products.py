@@ -81,17 +81,8 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.canopen.sim.cia301 import (
-    INF,
-    BusWire,
-    FrameSink,
-    Hub,
-    Node,
-    NodeSet,
-    NodeStats,
-    Tpdo,
-    Wire,
-)
+from drivers.canopen.sim.cia301 import Node
+from drivers.canopen.sim.nodeset import NodeSet
 from drivers.canopen.sim.od import (
     ERR_MANUFACTURER,
     PDO_NOT_VALID,
@@ -108,6 +99,8 @@ from drivers.canopen.sim.od import (
     Value,
     add_communication_profile,
 )
+from drivers.canopen.sim.tpdo import INF, NodeStats, Tpdo
+from drivers.canopen.sim.wire import BusWire, FrameSink, Hub, Wire
 
 __all__ = [
     "Sensing",

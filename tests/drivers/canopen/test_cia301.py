@@ -23,7 +23,8 @@ import canopen.objectdictionary as cod
 import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.canopen.sim.cia301 import BusWire, Node, NodeSet
+from drivers.canopen.sim.cia301 import Node
+from drivers.canopen.sim.nodeset import NodeSet
 from drivers.canopen.sim.od import (
     PDO_NOT_VALID,
     Abort,
@@ -35,6 +36,7 @@ from drivers.canopen.sim.od import (
     TpdoDefault,
     add_communication_profile,
 )
+from drivers.canopen.sim.wire import BusWire
 
 U8, U16, U32, I32 = cod.UNSIGNED8, cod.UNSIGNED16, cod.UNSIGNED32, cod.INTEGER32
 STR = cod.VISIBLE_STRING
