@@ -156,7 +156,7 @@ def _rss_kb() -> int:
 
 def bench_memory(channels: dict[str, str], model: dict[str, str], n_steps: int) -> dict:
     """The writer's own growth per step over a long plan (see the module's docstring)."""
-    from drivers.bench.rigfile import CAN_CHANNELS
+    from drivers.channels import CAN_CHANNELS
     from rig import session as S
 
     rng = np.random.default_rng(0)
@@ -314,7 +314,7 @@ def main() -> None:
     only = set(a.only or parts)
     repo = a.repo.resolve()
     sys.path.insert(0, str(repo))
-    from drivers.bench.rigfile import CAN_CHANNELS, CHANNEL_UNITS
+    from drivers.channels import CAN_CHANNELS, CHANNEL_UNITS
     from rig.run import protocol as P
     from rig.live.residuals import CHANNEL_MAP
 

@@ -38,7 +38,8 @@ from drivers.core.errors import InstrumentError, InstrumentFault
 from drivers.core.instrument import Instrument, Row
 from typing import TYPE_CHECKING, Literal
 
-from drivers.bench.rigfile import CAN_CHANNELS, FLOW_CHANNELS, RigConfig, RigFileError, load_rig
+from drivers.channels import CAN_CHANNELS, FLOW_CHANNELS
+from drivers.bench.rigfile import RigConfig, RigFileError, load_rig
 from drivers.bench.status import (
     AmplifierStatus,
     CanNodeStatus,

@@ -71,7 +71,7 @@ def check_out_dir(out_dir: str) -> None:
 def check_free_space(checked: RigPlan, out_dir: str, twin: bool) -> None:
     """The session file's size at most (rig/session/space.py) against the free space in --out:
     a usage error if it may not fit."""
-    from drivers.bench.rigfile import CHANNEL_UNITS
+    from drivers.channels import CHANNEL_UNITS
     from rig import session as S
     from rig.live.residuals import CHANNEL_MAP
 
@@ -216,7 +216,7 @@ def record_connect_failure(
     """The session of a run whose rig did not connect (status failed, the reason, what was
     opened and identified, the calibrations in force); a session that cannot be written is only
     a warning here."""
-    from drivers.bench.rigfile import CHANNEL_UNITS
+    from drivers.channels import CHANNEL_UNITS
     from rig.cli.calibration import session_attrs as flag_attrs
     from rig.run import runner as R
     from rig.run.records import calibration_attrs

@@ -163,7 +163,7 @@ class Clock:
 #: below every sensor's resolution; the model and residual series are float32 as well (the model's
 #: own tolerance, >= 1e-6 relative, is far above float32's 6e-8).
 def _rig_channels() -> tuple[dict[str, str], dict[str, str]]:
-    from drivers.bench.rigfile import CAN_CHANNELS, FLOW_CHANNELS
+    from drivers.channels import CAN_CHANNELS, FLOW_CHANNELS
 
     return dict(CAN_CHANNELS), dict(FLOW_CHANNELS)
 

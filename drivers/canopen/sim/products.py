@@ -99,8 +99,8 @@ from drivers.canopen.sim.od import (
     Value,
     add_communication_profile,
 )
-from drivers.canopen.sim.tpdo import INF, NodeStats, Tpdo
-from drivers.canopen.sim.wire import BusWire, FrameSink, Hub, Wire
+from drivers.canopen.sim.tpdo import INF, Tpdo
+from drivers.canopen.sim.wire import FrameSink, Hub, Wire
 
 __all__ = [
     "Sensing",
@@ -110,12 +110,9 @@ __all__ = [
     "JumoCANtransP",
     "TemposonicsE",
     "EsdCbxAi420",
-    "NodeSet",
-    "BusWire",
     "RIG_NODE_IDS",
     "DEFAULT_SENSING",
     "build_rig_nodes",
-    "NodeStats",
 ]
 
 U8, U16, U32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32

@@ -11,7 +11,8 @@ import math
 import pytest
 
 from drivers.bench import calibration as C
-from drivers.bench.rigfile import CHANNEL_UNITS, RigFileError, builtin_path, load_rig
+from drivers.channels import CHANNEL_UNITS
+from drivers.bench.rigfile import RigFileError, builtin_path, load_rig
 
 BUILTIN = builtin_path().read_text()
 D = datetime.date

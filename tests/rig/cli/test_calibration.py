@@ -14,7 +14,8 @@ import pytest
 from click.testing import CliRunner
 
 from drivers.bench.fake import FakeRig
-from drivers.bench.rigfile import CHANNEL_UNITS, builtin_path
+from drivers.channels import CHANNEL_UNITS
+from drivers.bench.rigfile import builtin_path
 from rig import session as S
 from rig.cli.devices import devices
 from rig.cli.protocols import check
