@@ -772,12 +772,10 @@ def _opened(instrument: str, port: str, open_fn):
 
 def can_sensors(net, config: RigConfig) -> list:
     """The rig file's CAN sensors on `net`, with their per-channel calibration and options."""
-    from drivers.canopen.sensors import (
-        Calibration,
-        CurrentMonitor,
-        PositionSensor,
-        PressureTransducer,
-    )
+    from drivers.canopen.current_monitor import CurrentMonitor
+    from drivers.canopen.position import PositionSensor
+    from drivers.canopen.pressure import PressureTransducer
+    from drivers.canopen.sensor_types import Calibration
 
     c = config
     cal = {ch: Calibration(scale=v.scale, offset=v.offset) for ch, v in c.calibration.items()}

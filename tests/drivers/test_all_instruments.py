@@ -18,7 +18,9 @@ DRIVER_MODULES = (
     "drivers.siggen.driver",
     "drivers.amplifier.driver",
     "drivers.flowmeter.driver",
-    "drivers.canopen.sensors",
+    "drivers.canopen.pressure",
+    "drivers.canopen.position",
+    "drivers.canopen.current_monitor",
 )
 MEMBERS = ("identify", "describe", "safe_off", "close")
 

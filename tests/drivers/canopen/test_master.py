@@ -21,7 +21,8 @@ from drivers.canopen.master import (
     frame_bits,
     rig_frames,
 )
-from drivers.canopen.sensors import PositionSensor, PressureTransducer
+from drivers.canopen.position import PositionSensor
+from drivers.canopen.pressure import PressureTransducer
 from drivers.core.clock import VirtualClock, WallClock
 
 _chan = itertools.count()

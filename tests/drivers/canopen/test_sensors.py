@@ -16,17 +16,11 @@ import numpy as np
 import pytest
 
 from drivers.canopen.sim import scripted as M
-from drivers.canopen.sensors import (
-    EMCY_COB_BASE,
-    Calibration,
-    CurrentMonitor,
-    EmcyEvent,
-    PositionSensor,
-    PressureTransducer,
-    SdoAbort,
-    emcy_meaning,
-    unit_name,
-)
+from drivers.canopen.current_monitor import CurrentMonitor
+from drivers.canopen.position import PositionSensor
+from drivers.canopen.pressure import PressureTransducer
+from drivers.canopen.sensor_types import Calibration, EmcyEvent, SdoAbort
+from drivers.canopen.codes import EMCY_COB_BASE, emcy_meaning, unit_name
 from drivers.core.errors import InstrumentTimeout, ProtocolError
 
 _chan = itertools.count()
@@ -624,7 +618,7 @@ def test_emcy_tables():
 
 def test_dictionary_from_eds_file(bus, tmp_path):
     """od= an EDS/DCF path: canopen.import_od, completed with the objects the master needs."""
-    from drivers.canopen.sensors import build_od
+    from drivers.canopen.master_od import build_od
 
     net, mock = bus
     path = tmp_path / "dst_p92c.eds"
