@@ -242,7 +242,8 @@ class Rig:
         reads its SYNC back in bus order), then the sensors of the rig file and the master."""
         import can
 
-        from drivers.canopen.master import CanMaster, open_network
+        from drivers.canopen.master import CanMaster
+        from drivers.canopen.network import open_network
 
         c = self.config.can
         where = ", ".join(
@@ -281,7 +282,7 @@ class Rig:
                 net = open_network(bus=buses[0])
                 sync_bus = buses[1]
             elif timer == "bcm":
-                from drivers.canopen.master import SocketcandBcm
+                from drivers.canopen.sync import SocketcandBcm
 
                 net = open_network(**kwargs)
                 self._stack.callback(net.disconnect)

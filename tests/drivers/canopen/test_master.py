@@ -11,16 +11,9 @@ import canopen
 import numpy as np
 import pytest
 
-from drivers.canopen.master import (
-    BusLoadError,
-    CanMaster,
-    SyncProducer,
-    TimeBase,
-    bus_load,
-    check_bus_load,
-    frame_bits,
-    rig_frames,
-)
+from drivers.canopen.master import CanMaster
+from drivers.canopen.sync import SyncProducer, TimeBase
+from drivers.canopen.network import BusLoadError, bus_load, check_bus_load, frame_bits, rig_frames
 from drivers.canopen.position import PositionSensor
 from drivers.canopen.pressure import PressureTransducer
 from drivers.core.clock import VirtualClock, WallClock

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from drivers.core.blocks import Block
-from drivers.canopen.master import CanMaster, open_network
+from drivers.canopen.master import CanMaster
+from drivers.canopen.network import open_network
 from drivers.core.clock import VirtualClock, WallClock
 from drivers.core.errors import InstrumentFault, SensorSilent
 from drivers.bench.rig import can_sensors

@@ -1,0 +1,277 @@
+"""The CAN master's receive path: SYNCs into slots, TPDOs decoded into each sensor's track, EMCYs into events, blocks handed out."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import TYPE_CHECKING, Callable
+import numpy as np
+from drivers.core.blocks import Block
+from drivers.core.errors import InstrumentFault, ProtocolError
+
+if TYPE_CHECKING:
+    from drivers.core.clock import RigClock
+from drivers.canopen.sync import ON_TIME_FRACTION, SyncProducer, SyncRecord, TimeBase, _LATE_EDGES_S
+from drivers.canopen.master_types import (
+    BAD_FRAME,
+    CONFLICT,
+    FLAGGED,
+    NOT_FINITE,
+    OK,
+    OVER_RANGE,
+    STUCK,
+    UNDER_RANGE,
+    CanEvent,
+    MAX_EVENTS,
+    _Track,
+    _range_flags,
+)
+
+
+class MasterReceive:
+    """The receive path of :class:`~drivers.canopen.master.CanMaster` (mixed into it): the callbacks
+    canopen calls for SYNC, TPDO and EMCY frames, and read_blocks/take_events."""
+
+    if TYPE_CHECKING:  # what the mixin uses of the master it is mixed into (master.CanMaster)
+        clock: RigClock
+        sync: SyncProducer
+        timebase: TimeBase
+        log: SyncRecord
+        grace_s: float
+        _tracks: dict[str, _Track]
+        _lock: threading.Lock
+        _k: int
+        _k_wall: float
+        _prev_stamp: float | None
+        _slot: int
+        _base: float
+        bus_on_time: int
+        slots_missed: int
+        gap_max_s: float
+        late_hist: np.ndarray
+        _next_k: int
+        _events: list[CanEvent]
+        _events_dropped: int
+
+    def _init_receive_state(self) -> None:
+        """The receive path's state before the first SYNC (called by CanMaster.__init__)."""
+        self._lock = threading.Lock()
+        self._k = -1  # the latest SYNC received
+        self._k_wall = 0.0  # time.monotonic() when it was received
+        # the SYNC as the bus carried it, whoever timed it (see _sync_cb): slots, and how late
+        self._prev_stamp: float | None = None
+        self._slot = -1  # slot index of the latest SYNC
+        self._base = math.inf  # min(stamp - slot T): the schedule's origin
+        self.bus_on_time = 0
+        self.slots_missed = 0
+        self.gap_max_s = 0.0
+        self.late_hist = np.zeros(8, np.int64)  # SYNCs late by [0, .1, .2, .5, 1, 2, 5, 10+) ms
+        self._next_k = 0  # first SYNC not yet delivered
+        self._events: list[CanEvent] = []
+        self._events_dropped = 0
+
+    def _sync_cb(self, can_id: int, data: bytearray, ts: float) -> None:
+        tb = self.timebase
+        tb.observe(ts)
+        if not self.clock.virtual:
+            self._schedule(ts)
+        else:  # lock-step: each SYNC at its slot by construction
+            self._slot += 1
+            self.bus_on_time += 1
+        with self._lock:
+            k = self._k + 1
+            if self.clock.virtual:
+                t_sent = self.sync.sent_time(k)
+                t = t_sent if t_sent is not None else self.clock.now()
+            else:
+                t = tb.rig_time(ts)
+            self.log.record(k, t)
+            self._k = k
+            self._k_wall = time.monotonic()
+
+    def _schedule(self, ts: float) -> None:
+        """How late this SYNC is against the producer's schedule, as seen on the bus.
+
+        Each SYNC takes the earliest free slot it is less than a period late for (slots passed
+        over were missed); the schedule's origin is the smallest stamp - slot x T seen, i.e. the
+        earliest any SYNC came relative to its slot. A SYNC is on time within
+        ON_TIME_FRACTION of a period of its slot. (A producer whose period differs from ours by
+        a fraction f drifts by f x T per slot: the rig writes the period, so f is the oscillator's.)
+        """
+        T = self.sync.period_s
+        prev = self._prev_stamp
+        if prev is None:
+            self._slot = 0
+            self._base = ts
+        else:
+            self.gap_max_s = max(self.gap_max_s, ts - prev)
+            # the earliest slot it can be: a timer never fires early, so a SYNC less than a
+            # period behind a free slot is that slot's, late (1 % of T for the stamps' rounding)
+            slot = max(self._slot + 1, int(math.floor((ts - self._base) / T + 0.01)))
+            self.slots_missed += slot - self._slot - 1
+            self._slot = slot
+        self._prev_stamp = ts
+        rel = ts - self._slot * T
+        if rel < self._base:
+            self._base = rel
+        late = rel - self._base
+        if late <= ON_TIME_FRACTION * T:
+            self.bus_on_time += 1
+        self.late_hist[int(np.searchsorted(_LATE_EDGES_S, late, side="right")) - 1] += 1
+
+    def _pdo_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
+        mask, sync = self.log.mask, self.sync
+        sensor = tr.sensor
+        size, stuck_limit, name = sensor.payload_bytes, sensor.stuck_limit, sensor.name
+        isfinite, inf = math.isfinite, math.inf
+
+        def cb(can_id: int, data: bytearray, ts: float) -> None:
+            with self._lock:
+                k = self._k
+                if k < self._next_k:  # before the first SYNC, or delivered
+                    tr.early += 1
+                    return
+                s = k & mask
+                if tr.have[s] == k:  # a second frame for the same SYNC
+                    tr.conflicts += 1
+                    tr.flag[s] = CONFLICT
+                    return
+                tr.have[s] = k
+                tr.last_k = k
+                tr.received += 1
+                if len(data) != size:
+                    tr.bad_frames += 1
+                    tr.flag[s] = BAD_FRAME
+                    tr.faults["bad_frame"] = ProtocolError(
+                        f"node 0x{sensor.node_id:02X} ({name})",
+                        f"TPDO 0x{can_id:03X}",
+                        f"DLC {len(data)}, expected {size}",
+                        bytes(data),
+                    )
+                    sync.replied(k, name)
+                    return
+                raw = bytes(data)
+                if raw == tr.last_raw:
+                    tr.run += 1
+                else:
+                    tr.run = 0
+                    tr.last_raw = raw
+                values = sensor.decode(raw)
+                tr.val[s] = values
+                finite = all(isfinite(v) for v in values)
+                if not finite and (inf in values or -inf in values):
+                    # out of range (rig/run/overrange.py trips on it): first, whatever an EMCY says
+                    tr.flag[s] = OVER_RANGE if inf in values else UNDER_RANGE
+                    tr.val[s] = sensor.reported(raw)
+                    tr.invalid += 1
+                elif tr.flagged_by is not None:
+                    tr.flag[s] = FLAGGED
+                elif not finite:
+                    tr.flag[s] = NOT_FINITE
+                    tr.invalid += 1
+                elif stuck_limit is not None and tr.run >= stuck_limit:
+                    tr.flag[s] = STUCK
+                    tr.stuck += 1
+                    tr.faults["stuck"] = InstrumentFault(
+                        f"node 0x{sensor.node_id:02X} ({name})",
+                        f"TPDO 0x{can_id:03X}",
+                        f"value stuck: {tr.run + 1} identical frames in a row",
+                        ("stuck",),
+                        raw,
+                    )
+                else:
+                    tr.flag[s] = OK
+            sync.replied(k, name)
+
+        return cb
+
+    def _emcy_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
+        sensor = tr.sensor
+
+        def cb(can_id: int, data: bytearray, ts: float) -> None:
+            if len(data) != 8:  # CiA 301: an EMCY has 8 bytes
+                msg = f"EMCY with {len(data)} bytes (8 expected): {bytes(data).hex(' ')}"
+                self._event(
+                    CanEvent("emcy", self.clock.now(), sensor.node_id, sensor.name, msg, "warn")
+                )
+                return
+            code = data[0] | data[1] << 8
+            ev = sensor.on_emcy(code, data[2], bytes(data[3:8]))
+            with self._lock:
+                tr.emcy += 1
+                if ev.effect == "flag":
+                    tr.flagged_by = code
+                elif ev.effect == "clear":
+                    tr.flagged_by = None
+                    tr.faults.pop("emcy", None)
+                elif ev.effect == "trip":
+                    tr.faults["emcy"] = InstrumentFault(
+                        f"node 0x{sensor.node_id:02X} ({sensor.name})",
+                        "EMCY",
+                        f"EMCY 0x{code:04X} ({ev.meaning}), error register 0x{data[2]:02X}",
+                        ("emcy",),
+                        bytes(data),
+                    )
+            text = (
+                f"node 0x{sensor.node_id:02X} ({sensor.name}): EMCY 0x{code:04X} {ev.meaning} "
+                f"(error register 0x{data[2]:02X}, data {bytes(data[3:8]).hex(' ')}) -> {ev.effect}"
+            )
+            self._event(
+                CanEvent("emcy", self.clock.now(), sensor.node_id, sensor.name, text, ev.effect)
+            )
+
+        return cb
+
+    def _event(self, ev: CanEvent) -> None:
+        with self._lock:
+            if len(self._events) < MAX_EVENTS:
+                self._events.append(ev)
+            else:
+                self._events_dropped += 1
+
+    def take_events(self) -> list[CanEvent]:
+        """The events received since the last call."""
+        with self._lock:
+            out, self._events = self._events, []
+        return out
+
+    # ------------------------------------------------------------ blocks
+    def _final_k(self) -> int:
+        """Latest SYNC whose samples can no longer change: every SYNC before the latest one
+        received (its answers came before the next SYNC on the bus), and the latest one once
+        grace_s has passed since it was received. On a virtual clock (lock-step) the latest
+        one once the producer has every reply to it: a busy machine may deliver them late, and a
+        wall-time grace would then count them missing and drop them when they came."""
+        k = self._k
+        if k < 0:
+            return k
+        if self.clock.virtual:
+            return k if self.sync.answered_k >= k else k - 1
+        if time.monotonic() - self._k_wall < self.grace_s:
+            k -= 1
+        return k
+
+    def read_blocks(self) -> list[Block]:
+        """One block per channel with every SYNC that became final since the last call (blocks
+        may be empty). Samples are stamped with their SYNC's rig time."""
+        with self._lock:
+            k1 = self._final_k() + 1
+            k0 = self._next_k
+            if k1 - k0 > self.log.capacity:  # not called for too long: ring overrun
+                k0 = k1 - self.log.capacity
+            ks, t = self.log.sent(k0, max(k0, k1))
+            slots = ks & self.log.mask
+            out = []
+            for tr in self._tracks.values():
+                here = tr.have[slots] == ks
+                flag = tr.flag[slots]
+                ok = here & (flag == OK)
+                tr.missing += int(ks.size - np.count_nonzero(here))
+                rng = _range_flags(here, flag)
+                for i, (ch, units) in enumerate(tr.sensor.channels):
+                    v = np.where(ok, tr.val[slots, i], np.nan)
+                    rep = None if rng is None else np.where(rng != 0, tr.val[slots, i], np.nan)
+                    out.append(Block(ch, t.copy(), v, ok.copy(), units, rng, rep))
+            self._next_k = max(k0, k1)
+        return out
