@@ -28,7 +28,8 @@ import time
 import can
 import numpy as np
 
-from drivers.canopen.sim.hub import CanHub, SocketcandServer
+from drivers.canopen.sim.hub import CanHub
+from drivers.canopen.sim.socketcand import SocketcandServer
 
 REPLY = struct.Struct("<IB3x")  # SYNC count, reply index, pad to 8 bytes
 

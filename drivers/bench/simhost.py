@@ -231,7 +231,7 @@ def _main(config, rig_path, origin, conn, parent_pid, pdeath: bool = False) -> N
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     from drivers.core.clock import WallClock
     from drivers.bench.simulated import build
-    from drivers.canopen.sim.hub import SocketcandServer
+    from drivers.canopen.sim.socketcand import SocketcandServer
 
     clock = WallClock(origin)
     with contextlib.ExitStack() as stack:

@@ -24,7 +24,8 @@ import numpy as np
 if TYPE_CHECKING:
     from drivers.core.clock import RigClock
 
-    from drivers.canopen.sim.hub import CanHub, HubBus
+    from drivers.canopen.sim.hub import CanHub
+    from drivers.canopen.sim.hub_bus import HubBus
     from drivers.simkit.plant import Plant
 
 
@@ -42,7 +43,7 @@ class Simulation:
 
     def bus(self, name: str, *, listen: bool = True) -> "HubBus":
         """An in-process python-can bus on the simulated CAN bus (listen=False: it only sends)."""
-        from drivers.canopen.sim.hub import HubBus
+        from drivers.canopen.sim.hub_bus import HubBus
 
         return HubBus(self.hub, name, listen=listen)
 

@@ -269,7 +269,7 @@ def _serve_bench(
 
     from drivers.core.clock import WallClock
     from drivers.bench.simulated import build
-    from drivers.canopen.sim.hub import SocketcandServer
+    from drivers.canopen.sim.socketcand import SocketcandServer
     from rig.cli import RigUsageError
 
     try:

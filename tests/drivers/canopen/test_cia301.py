@@ -839,11 +839,12 @@ def test_canhub_if_present(given: str) -> None:
     SYNCs overtaken by a newer one are refused and counted, never delivered late. The node set
     is given the hub itself, or a function attaching its port."""
     canhub = pytest.importorskip("drivers.canopen.sim.hub")
+    hub_bus = pytest.importorskip("drivers.canopen.sim.hub_bus")
     hub = canhub.CanHub()
     probe = Probe(tpdo1=TpdoDefault(cob_id=0x185, transmission_type=1, mapping=(0x60000120,)))
     wire = hub if given == "hub" else (lambda sink: hub.attach("sim", sink))
     ns = NodeSet(wire, [probe], microseconds, since_import, port_name="sim")
-    bus = canhub.HubBus(hub)
+    bus = hub_bus.HubBus(hub)
     try:
         ns.start()
         net = canopen.Network(bus)

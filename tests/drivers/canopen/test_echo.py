@@ -102,7 +102,8 @@ def test_virtual_bus_receives_the_sync_echo(mode):
 
 @pytest.fixture
 def served() -> Iterator[dict]:
-    from drivers.canopen.sim.hub import CanHub, SocketcandServer
+    from drivers.canopen.sim.hub import CanHub
+    from drivers.canopen.sim.socketcand import SocketcandServer
 
     hub = CanHub(name="meha")
     server = SocketcandServer(hub, bus_name="meha")

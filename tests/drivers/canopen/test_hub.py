@@ -14,7 +14,10 @@ import canopen
 import canopen.objectdictionary as odm
 import pytest
 
-from drivers.canopen.sim.hub import CanHub, HubBus, Port, SocketcandServer
+from drivers.canopen.sim.hub import CanHub
+from drivers.canopen.sim.hub_port import Port
+from drivers.canopen.sim.hub_bus import HubBus
+from drivers.canopen.sim.socketcand import SocketcandServer
 
 # Generous deadline for anything that should take milliseconds: only reached when a test fails,
 # so it costs nothing on success and absorbs a loaded 2-core machine (GIL, scheduler) otherwise.
@@ -535,7 +538,8 @@ def test_6000_frames_through_the_server_arrive_complete_and_in_order(hub_server,
 def test_a_bus_that_only_sends_queues_nothing():
     """The rig's SYNC bus only sends: its port must not hold the bus's frames (it held every one,
     ~110 MB a minute, found by the soak)."""
-    from drivers.canopen.sim.hub import CanHub, HubBus
+    from drivers.canopen.sim.hub import CanHub
+    from drivers.canopen.sim.hub_bus import HubBus
 
     hub = CanHub()
     sender, listener, quiet = HubBus(hub, "a"), HubBus(hub, "b"), HubBus(hub, "sync", listen=False)
@@ -650,7 +654,7 @@ def test_a_stalled_reader_has_its_frames_dropped_and_counted_the_others_get_ever
 def test_a_send_job_whose_client_is_gone_leaves_nothing_due():
     """A BCM job ended by its port's detach (its client gone) must not leave its slot due: the
     hub would then hold every other sender's frames behind it for ever."""
-    from drivers.canopen.sim.hub import _CyclicJob
+    from drivers.canopen.sim.socketcand_client import _CyclicJob
 
     hub = CanHub(name="meha")
     a, b, c = hub.attach("a"), hub.attach("b"), hub.attach("c")

@@ -24,7 +24,8 @@ from drivers.bench.rig import can_sensors
 from drivers.bench.rigfile import load_rig
 from drivers.bench.simulated import frame_rig_time
 from drivers.canopen.sim.products import RIG_NODE_IDS, Sensing, build_rig_nodes
-from drivers.canopen.sim.hub import CanHub, HubBus
+from drivers.canopen.sim.hub import CanHub
+from drivers.canopen.sim.hub_bus import HubBus
 
 F = 50.0  # Hz of the closed-form signals
 
