@@ -112,7 +112,7 @@ def build(
     Raises ValueError (with the rig file's name) for bad simulation parameters."""
     from model import ParameterError, load_params
     from drivers.amplifier.sim import SimAmplifier
-    from drivers.canopen.sim.products import build_rig_nodes
+    from drivers.canopen.sim.rig_nodes import build_rig_nodes
     from drivers.canopen.sim.hub import CanHub
     from drivers.flowmeter.sim import SimFlowMeter
     from drivers.simkit.plant import Plant

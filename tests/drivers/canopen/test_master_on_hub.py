@@ -23,7 +23,8 @@ from drivers.core.errors import InstrumentFault, SensorSilent
 from drivers.bench.rig import can_sensors
 from drivers.bench.rigfile import load_rig
 from drivers.bench.simulated import frame_rig_time
-from drivers.canopen.sim.products import RIG_NODE_IDS, Sensing, build_rig_nodes
+from drivers.canopen.sim.products import Sensing
+from drivers.canopen.sim.rig_nodes import RIG_NODE_IDS, build_rig_nodes
 from drivers.canopen.sim.hub import CanHub
 from drivers.canopen.sim.hub_bus import HubBus
 

@@ -21,16 +21,11 @@ import canopen.objectdictionary as cod
 import pytest
 from canopen.sdo import SdoAbortedError
 
-from drivers.canopen.sim.products import (
-    RIG_NODE_IDS,
-    DanfossDSTP92C,
-    EsdCbxAi420,
-    JumoCANtransP,
-    Sensing,
-    TemposonicsE,
-    WikaD209,
-    build_rig_nodes,
-)
+from drivers.canopen.sim.products import Sensing
+from drivers.canopen.sim.rig_nodes import RIG_NODE_IDS, build_rig_nodes
+from drivers.canopen.sim.esd_ai import EsdCbxAi420
+from drivers.canopen.sim.temposonics import TemposonicsE
+from drivers.canopen.sim.pressure_nodes import DanfossDSTP92C, JumoCANtransP, WikaD209
 from tests.drivers.canopen.test_cia301 import (
     Bench,
     ClientOD,

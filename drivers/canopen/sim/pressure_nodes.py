@@ -1,0 +1,334 @@
+"""The simulated CiA 404 pressure transducers: Danfoss DST P92C, WIKA D-20-9, JUMO CANtrans p (INSTRUMENTS.md §4)."""
+
+from __future__ import annotations
+
+import time
+import types
+from collections.abc import Callable, Mapping, Sequence
+from drivers.canopen.sim.cia301 import Node
+from drivers.canopen.sim.od import (
+    Abort,
+    Access,
+    Identity,
+    NmtState,
+    ObjectDictionary,
+    OdEntry,
+    SdoAbort,
+    TpdoDefault,
+    Value,
+    add_communication_profile,
+)
+from drivers.canopen.sim.tpdo import INF, Tpdo
+from drivers.canopen.sim.products import (
+    EMCY_HARDWARE,
+    F32,
+    I32,
+    INT32_MAX,
+    INT32_MIN,
+    RO,
+    RW,
+    Sensing,
+    U16,
+    U32,
+    U8,
+    _Channel,
+    _clamp,
+    _rng,
+)
+
+
+#: CiA 303-2 unit codes of 0x6131 (prefix << 24 | unit << 16) -> (symbol, pascal per unit);
+#: the prefix byte is a signed power of ten (0x03 = 10^3, 0xFD = 10^-3) [A: bit-level coding]
+PRESSURE_UNITS: Mapping[str | int, tuple[str, float]] = types.MappingProxyType(
+    {
+        0x004E0000: ("bar", 1e5),
+        0x00220000: ("Pa", 1.0),
+        0x03220000: ("kPa", 1e3),
+        0x06220000: ("MPa", 1e6),
+        0xFD4E0000: ("mbar", 1e2),
+    }
+)
+
+
+UNIT_BAR = 0x004E0000
+
+
+#: status bits of 0x6150 (JUMO [C]; Danfoss [A])
+STATUS_SENSOR_FAULT = 0x01
+
+
+STATUS_OVERRANGE = 0x02
+
+
+STATUS_UNDERRANGE = 0x04
+
+
+# ------------------------------------------------------------------------------- CiA 404 base
+class _Cia404Pressure(Node):
+    """A CiA 404 pressure transmitter on one plant key: PV in the 0x6131 unit with 0x6132
+    decimals; subclasses choose the objects and their factory values."""
+
+    HAS_STATUS = True
+    INTEGER_KEY: tuple[int, int] = (0x9130, 1)
+
+    def __init__(
+        self,
+        node_id: int,
+        channel: str,
+        od: ObjectDictionary,
+        *,
+        name: str,
+        sensing: Sensing,
+        seed: int,
+        range_pa: tuple[float, float],
+        auto_operational: bool = False,
+    ) -> None:
+        self.channels = (channel,)
+        self.channel = channel
+        self.range_pa = range_pa
+        self._ch = _Channel(channel, sensing, _rng(seed, node_id))
+        self._fault = False
+        super().__init__(node_id, od, name=name or channel, auto_operational=auto_operational)
+        self._pv = od[(0x6130, 1)]
+        self._int = od[self.INTEGER_KEY]
+        self._unit = od[(0x6131, 1)]
+        self._digits = od[(0x6132, 1)]
+        self._status = od.get(0x6150, 1) if self.HAS_STATUS else None
+        keys = {self._pv.key, self._int.key}
+        if self._status is not None:
+            keys.add(self._status.key)
+        self.process_keys = frozenset(keys)
+        self._scale()
+
+    @staticmethod
+    def _add_ai_objects(
+        od: ObjectDictionary, *, unit: int, digits: int, integer_9130: bool, status: bool
+    ) -> None:
+        od.array(0x6130, "AI input PV", F32, RO, [0.0], mappable=True)
+        if integer_9130:
+            od.array(0x9130, "AI input PV (integer)", I32, RO, [0], mappable=True)
+        od.array(0x6131, "AI physical unit PV", U32, RW, [unit])
+        od.array(0x6132, "AI decimal digits PV", U8, RW, [digits], low=0, high=6)
+        if status:
+            od.array(0x6150, "AI status", U8, RO, [0], mappable=True)
+
+    def _scale(self) -> None:
+        self._pa_per_unit = PRESSURE_UNITS[self._unit.as_int][1]
+        self._ten_pow = 10.0**self._digits.as_int
+
+    # hooks
+    def refresh(self, sample: Mapping[str, float]) -> None:
+        p = self._ch.read(sample)  # Pa
+        lo, hi = self.range_pa
+        status = 0
+        if self._fault:
+            status = STATUS_SENSOR_FAULT
+            pv = 0.0
+        else:
+            pv = p / self._pa_per_unit
+            if p > hi:
+                status |= STATUS_OVERRANGE
+            elif p < lo:
+                status |= STATUS_UNDERRANGE
+        self._pv.value = pv
+        self._int.value = _clamp(round(pv * self._ten_pow), INT32_MIN, INT32_MAX)
+        if self._status is not None:
+            self._status.value = status
+
+    def check_write(self, entry: OdEntry, value: Value) -> None:
+        if entry.key == (0x6131, 1) and value not in PRESSURE_UNITS:
+            raise SdoAbort(Abort.VALUE)
+
+    def after_write(self, entry: OdEntry, value: Value) -> None:
+        if entry.index in (0x6131, 0x6132):
+            self._scale()
+
+    def on_reset(self, application: bool) -> None:
+        self._scale()
+
+    def on_boot(self) -> None:
+        if self._fault:
+            self.set_error("sensor", EMCY_HARDWARE, 0)
+
+    # faults
+    def sensor_fault(self, on: bool) -> None:
+        """Sensor element faulty: value invalid (status b0 where the product has 0x6150), EMCY
+        0x5000 on, EMCY 0x0000 off."""
+        with self._lock:
+            self._fault = on
+            if on:
+                self.set_error("sensor", EMCY_HARDWARE, 0)
+            else:
+                self.clear_error("sensor")
+
+
+def _pressure_tpdo1(
+    node_id: int, mapping: tuple[int, ...], *, capacity: int = 8, access: Access = RW
+) -> TpdoDefault:
+    # [A] event driven, 100 ms event timer
+    return TpdoDefault(
+        cob_id=0x180 + node_id,
+        transmission_type=255,
+        event_timer_ms=100,
+        mapping=mapping,
+        map_capacity=capacity,
+        mapping_access=access,
+    )
+
+
+class DanfossDSTP92C(_Cia404Pressure):
+    """Danfoss DST P92C pressure transmitter, CiA 404 (factory defaults: module docstring)."""
+
+    def __init__(
+        self,
+        node_id: int,
+        channel: str = "p_ch",
+        *,
+        name: str = "",
+        sensing: Sensing = Sensing(),
+        seed: int = 0,
+        range_pa: tuple[float, float] = (-1e5, 40e5),
+        unit: int = UNIT_BAR,
+        digits: int = 3,
+        identity: Identity | None = None,
+    ) -> None:
+        od = ObjectDictionary()
+        add_communication_profile(
+            od,
+            node_id,
+            device_type=0x00000194,
+            identity=identity or Identity(0x00000000, 0x00000092, 0x00010000, 1000 + node_id),
+            device_name="DST P92C",
+            tpdos=[_pressure_tpdo1(node_id, (0x91300120, 0x61500108), capacity=4)],
+        )
+        self._add_ai_objects(od, unit=unit, digits=digits, integer_9130=True, status=True)
+        super().__init__(
+            node_id, channel, od, name=name, sensing=sensing, seed=seed, range_pa=range_pa
+        )
+
+
+class WikaD209(_Cia404Pressure):
+    """WIKA D-20-9 / D-21-9 pressure transmitter, CiA 404 (factory defaults: module docstring)."""
+
+    HAS_STATUS = False
+    INTEGER_KEY = (0x2090, 0)
+    #: the objects `save`/`load` cover (the modelled part of the manual's list)
+    STORED_INDICES = frozenset({0x1017, 0x1800, 0x1A00, 0x6131, 0x6132, 0x61A1, 0x2330})
+
+    def __init__(
+        self,
+        node_id: int,
+        channel: str = "p_l",
+        *,
+        name: str = "",
+        sensing: Sensing = Sensing(),
+        seed: int = 0,
+        range_pa: tuple[float, float] = (-1e5, 40e5),
+        unit: int = UNIT_BAR,
+        digits: int = 3,
+        identity: Identity | None = None,
+    ) -> None:
+        od = ObjectDictionary()
+        add_communication_profile(
+            od,
+            node_id,
+            device_type=0x00000194,
+            identity=identity or Identity(0x00000047, 0x00000209, 0x00010000, 1000 + node_id),
+            device_name="D-20-9",
+            tpdos=[_pressure_tpdo1(node_id, (0x20900020,))],
+        )
+        od.var(0x2090, "process value as integer", I32, RO, 0, mappable=True)
+        od.var(0x2330, "auto-operational (1 = on)", U8, RW, 0, low=0, high=1)
+        self._add_ai_objects(od, unit=unit, digits=digits, integer_9130=False, status=False)
+        od.array(0x61A1, "AI filter constant", U8, RW, [0])
+        super().__init__(
+            node_id, channel, od, name=name, sensing=sensing, seed=seed, range_pa=range_pa
+        )
+
+    def starts_operational(self) -> bool:
+        return self.od.value(0x2330) == 1
+
+    def storable(self, entry: OdEntry) -> bool:
+        return entry.index in self.STORED_INDICES and entry.access.writable
+
+    def check_write(self, entry: OdEntry, value: Value) -> None:
+        if 0x1A00 <= entry.index <= 0x1BFF and self.state is not NmtState.PRE_OPERATIONAL:
+            raise SdoAbort(Abort.DEVICE_STATE)
+        super().check_write(entry, value)
+
+
+class JumoCANtransP(_Cia404Pressure):
+    """JUMO CANtrans p pressure transmitter, CiA 404, fixed TPDO1 mapping (defaults: module
+    docstring). 0x2002 [ms]: while an error is active, its EMCY is repeated at this period."""
+
+    def __init__(
+        self,
+        node_id: int = 124,
+        channel: str = "p_ch",
+        *,
+        name: str = "",
+        sensing: Sensing = Sensing(),
+        seed: int = 0,
+        range_pa: tuple[float, float] = (-1e5, 40e5),
+        unit: int = UNIT_BAR,
+        digits: int = 3,
+        identity: Identity | None = None,
+    ) -> None:
+        od = ObjectDictionary()
+        add_communication_profile(
+            od,
+            node_id,
+            device_type=0x00000194,
+            identity=identity or Identity(0x00000000, 0x00902910, 0x00010000, 1000 + node_id),
+            device_name="CANtrans p",
+            tpdos=[_pressure_tpdo1(node_id, (0x91300120, 0x61500108), capacity=2, access=RO)],
+        )
+        od.var(0x2002, "EMCY repeat time [ms]", U16, RW, 1000)
+        self._add_ai_objects(od, unit=unit, digits=digits, integer_9130=True, status=True)
+        self._next_repeat = INF
+        super().__init__(
+            node_id, channel, od, name=name, sensing=sensing, seed=seed, range_pa=range_pa
+        )
+
+    def _repeat_s(self) -> float:
+        return self.od.int_value(0x2002) * 1e-3
+
+    def set_error(self, name: str, code: int, register_bits: int, data: bytes = b"") -> None:
+        with self._lock:
+            super().set_error(name, code, register_bits, data)
+            period = self._repeat_s()
+            self._next_repeat = time.monotonic() + period if period > 0 else INF
+            self._plan()
+
+    def clear_error(self, name: str) -> None:
+        with self._lock:
+            super().clear_error(name)
+            if not self._conditions:
+                self._next_repeat = INF
+
+    def after_write(self, entry: OdEntry, value: Value) -> None:
+        super().after_write(entry, value)
+        if entry.index == 0x2002:
+            period = self._repeat_s()
+            self._next_repeat = (
+                time.monotonic() + period if period > 0 and self._conditions else INF
+            )
+            self._plan()
+
+    def on_reset(self, application: bool) -> None:
+        super().on_reset(application)
+        self._next_repeat = INF
+
+    def product_deadline(self) -> float:
+        return self._next_repeat
+
+    def product_timer(self, now: float, ensure_refreshed: Callable[[], None]) -> Sequence[Tpdo]:
+        if now >= self._next_repeat:
+            period = self._repeat_s()
+            if self._conditions and period > 0:
+                for code, _ in self._conditions.values():
+                    self._emit_emcy(code, self.error_register, b"")
+                self._next_repeat = max(self._next_repeat + period, now)
+            else:
+                self._next_repeat = INF
+        return ()
