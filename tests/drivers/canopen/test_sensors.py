@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from drivers.canopen.sim import scripted as M
+from drivers.canopen.sim import scripted_presets as P
 from drivers.canopen.current_monitor import CurrentMonitor
 from drivers.canopen.position import PositionSensor
 from drivers.canopen.pressure import PressureTransducer
@@ -65,7 +66,7 @@ def test_danfoss_dst_p92c_manual_frame(bus):
     byte; the physical value needs 0x6131/0x6132 from the device, which the example does not give.
     With 0x6132 = 3 and bar ([A] preset values) it is 100.000 bar = 1e7 Pa."""
     net, mock = bus
-    node = mock.add(M.danfoss_dst_p92c(0x11, pressure=100000, digits=3, unit=M.BAR))
+    node = mock.add(P.danfoss_dst_p92c(0x11, pressure=100000, digits=3, unit=M.BAR))
     p = up(PressureTransducer(net, 0x11, "p_ch", sdo_timeout_s=SDO_S))
     assert p.channels == (("p_ch", "Pa"),)
     assert (p.cob_id, p.payload_bytes) == (0x191, 5)
@@ -89,7 +90,7 @@ def test_danfoss_dst_p92c_manual_frame(bus):
 def test_wika_default_int32_dlc4(bus):
     """§4 [WIKA5]: default 0x2090:00 INT32, DLC 4 ([A] scaled like 0x9130 by 0x6132/0x6131)."""
     net, mock = bus
-    node = mock.add(M.wika_d20_9(0x12, pressure=123456, digits=3))
+    node = mock.add(P.wika_d20_9(0x12, pressure=123456, digits=3))
     p = up(PressureTransducer(net, 0x12, "p_h", sdo_timeout_s=SDO_S))
     assert (p.cob_id, p.payload_bytes) == (0x192, 4)
     assert [str(e) for e in p.tpdo.entries] == ["0x2090:00/32"]
@@ -102,7 +103,7 @@ def test_wika_remap_real32_follows_canopen_save_order(bus):
     """remap="real32" in PRE-OP: the writes follow canopen's PdoMap.save() order (§0), only what must
     change, and a REAL32 frame decodes; canopen's own save() on a twin node writes a superset."""
     net, mock = bus
-    node = mock.add(M.wika_d20_9(0x12))
+    node = mock.add(P.wika_d20_9(0x12))
     p = up(PressureTransducer(net, 0x12, "p_h", remap="real32", sdo_timeout_s=SDO_S))
     mine = writes(mock, 0x12)
     assert mine == [
@@ -123,7 +124,7 @@ def test_wika_remap_real32_follows_canopen_save_order(bus):
     assert p.read_now() == {"p_h": pytest.approx(61.25e5)}
 
     # canopen's own save() on an identical node: my sequence is an ordered subsequence of its one
-    mock.add(M.wika_d20_9(0x13))
+    mock.add(P.wika_d20_9(0x13))
     twin = canopen.RemoteNode(0x13, p.node.object_dictionary)
     net.add_node(twin)
     pdo = twin.tpdo[1]
@@ -146,7 +147,7 @@ def test_wika_remap_outside_preop_is_refused_and_restored(bus):
     """§4 [WIKA-TOC]: mapping changes only in PRE-OP (abort 0x08000022): ProtocolError with the code,
     and the TPDO is left valid with its old mapping."""
     net, mock = bus
-    node = mock.add(M.wika_d20_9(0x12))
+    node = mock.add(P.wika_d20_9(0x12))
     node.state = M.OPERATIONAL
     p = PressureTransducer(net, 0x12, "p_h", remap="real32", sdo_timeout_s=SDO_S)
     p.ping()
@@ -172,7 +173,7 @@ def test_jumo_fixed_mapping(bus):
     remap="real32" the count write aborts 0x06010002 and commissioning still succeeds, decoding the
     mapping it read. Status b0 sensor faulty / b1 overrange → NaN."""
     net, mock = bus
-    node = mock.add(M.jumo_cantrans_p(124, pressure=25000, digits=2))
+    node = mock.add(P.jumo_cantrans_p(124, pressure=25000, digits=2))
     p = up(PressureTransducer(net, 124, "p_l", sdo_timeout_s=SDO_S))
     assert not any(i == 0x1A00 for i, _, _ in writes(mock, 124))
     assert (p.cob_id, p.payload_bytes) == (0x180 + 124, 5)
@@ -182,7 +183,7 @@ def test_jumo_fixed_mapping(bus):
 def test_jumo_remap_refused_count_write(bus):
     """remap="real32" on the fixed mapping: abort 0x06010002 on the count write only; kept mapping."""
     net, mock = bus
-    node = mock.add(M.jumo_cantrans_p(124, pressure=-1234, digits=2))
+    node = mock.add(P.jumo_cantrans_p(124, pressure=-1234, digits=2))
     p = up(PressureTransducer(net, 124, "p_l", remap="real32", sdo_timeout_s=SDO_S))
     aborted = [w for w in mock.writes_to(124) if w.abort is not None]
     assert [(w.index, w.subindex, w.abort) for w in aborted] == [(0x1A00, 0, 0x06010002)]
@@ -205,7 +206,7 @@ def test_status_over_and_under_range_is_out_of_range_not_invalid(bus, product):
     decodes as +inf / -inf (out of range), and `reported` is the reading the frame carries; b0
     sensor faulty, or b0 with b1, stays invalid (NaN). No rig-file range is needed for it."""
     net, mock = bus
-    make, nid = (M.danfoss_dst_p92c, 0x11) if product == "danfoss" else (M.jumo_cantrans_p, 124)
+    make, nid = (P.danfoss_dst_p92c, 0x11) if product == "danfoss" else (P.jumo_cantrans_p, 124)
     node = mock.add(make(nid, pressure=120000, digits=3, unit=M.BAR))  # 120 bar
     p = up(PressureTransducer(net, nid, "p_h", sdo_timeout_s=SDO_S))
     assert p.decode(node.tpdo_payload(1)) == pytest.approx((120e5,))
@@ -226,7 +227,7 @@ def test_danfoss_value_beyond_the_rig_file_range_without_its_flag(bus):
     """A value beyond `range_pa` is out of range even when the status says valid (compared before
     calibration); inside the range it decodes as before, the ends included."""
     net, mock = bus
-    node = mock.add(M.danfoss_dst_p92c(0x11, pressure=100000, digits=3, unit=M.BAR))
+    node = mock.add(P.danfoss_dst_p92c(0x11, pressure=100000, digits=3, unit=M.BAR))
     p = up(
         PressureTransducer(
             net,
@@ -251,7 +252,7 @@ def test_wika_beyond_the_range_both_mappings(bus, remap):
     mappings (0x2090 INT32, 0x6130 REAL32): beyond the range ±inf with the reading reported; no
     range given: the value as it comes."""
     net, mock = bus
-    node = mock.add(M.wika_d20_9(0x13, pressure=105000, digits=3))  # 105 bar
+    node = mock.add(P.wika_d20_9(0x13, pressure=105000, digits=3))  # 105 bar
     p = up(
         PressureTransducer(
             net, 0x13, "p_l", remap=remap, range_pa=(-1e5, 100e5), sdo_timeout_s=SDO_S
@@ -271,14 +272,14 @@ def test_wika_beyond_the_range_both_mappings(bus, remap):
     else:
         node.set(0x2090, 0, -1500)
         assert p.decode(node.tpdo_payload(1)) == (-math.inf,)
-    mock.add(M.wika_d20_9(0x14, pressure=105000, digits=3))
+    mock.add(P.wika_d20_9(0x14, pressure=105000, digits=3))
     q = up(PressureTransducer(net, 0x14, "p_acc", sdo_timeout_s=SDO_S))
     assert q.decode(mock.nodes[0x14].tpdo_payload(1)) == pytest.approx((105e5,))
 
 
 def test_pressure_units_and_calibration(bus):
     net, mock = bus
-    mock.add(M.danfoss_dst_p92c(0x11, pressure=1000, digits=0, unit=M.MBAR))
+    mock.add(P.danfoss_dst_p92c(0x11, pressure=1000, digits=0, unit=M.MBAR))
     p = up(
         PressureTransducer(
             net, 0x11, "p_ch", calibration={"p_ch": Calibration(2.0, -1000.0)}, sdo_timeout_s=SDO_S
@@ -291,7 +292,7 @@ def test_pressure_units_and_calibration(bus):
     )
     assert p.decode(bytes.fromhex("E8 03 00 00 00")) == pytest.approx((2 * 1e5 - 1000.0,))
     assert p.read_now() == {"p_ch": pytest.approx(2 * 1e5 - 1000.0)}
-    mock.add(M.danfoss_dst_p92c(0x15, unit=0x002D0000))  # °C: not a pressure
+    mock.add(P.danfoss_dst_p92c(0x15, unit=0x002D0000))  # °C: not a pressure
     with pytest.raises(ProtocolError, match=r"0x002D0000.*not a pressure unit"):
         up(PressureTransducer(net, 0x15, "p_acc", sdo_timeout_s=SDO_S))
     with pytest.raises(ValueError, match="unknown channel"):
@@ -304,7 +305,7 @@ def test_temposonics_e_defaults(bus):
     Commissioning writes the heartbeat first, then type 1 / timer 0 in the §0 order keeping bit 30;
     steps: 0x6005:01 = 1000 × 0.001 µm = 1 µm per count, 0x6005:02 = 100 × 0.01 mm/s = 1 mm/s."""
     net, mock = bus
-    node = mock.add(M.temposonics_e(0x20, position=123456, velocity=-250))
+    node = mock.add(P.temposonics_e(0x20, position=123456, velocity=-250))
     x = PositionSensor(net, 0x20, sdo_timeout_s=SDO_S)
     x.ping()
     pdo = x.node.tpdo[1]
@@ -341,7 +342,7 @@ def test_temposonics_emcy(bus):
     """§5: the power-on EMCY is harmless; magnet missing → position invalid (effect flag), 0x0000
     clears; EMCY frames are 8 bytes at 0x80+id."""
     net, mock = bus
-    node = mock.add(M.temposonics_e(0x20, position=5000, velocity=10))
+    node = mock.add(P.temposonics_e(0x20, position=5000, velocity=10))
     x = PositionSensor(net, 0x20, sdo_timeout_s=SDO_S)
     events: list[EmcyEvent] = []
     x.node.emcy.add_callback(lambda e: events.append(x.on_emcy(e.code, e.register, e.data)))
@@ -367,8 +368,8 @@ def test_temposonics_emcy(bus):
     assert events[3].effect == "flag" and "heartbeat" in events[3].meaning
     assert x.decode(frame) == pytest.approx((0.005, 0.01))
     # policies: magnet missing is at least "flag"; other codes take the policy as given
-    mock.add(M.temposonics_e(0x21))
-    mock.add(M.temposonics_e(0x22))
+    mock.add(P.temposonics_e(0x21))
+    mock.add(P.temposonics_e(0x22))
     warn = up(PositionSensor(net, 0x21, emcy_policy="warn", sdo_timeout_s=SDO_S))
     assert warn.on_emcy(0xFF00, 0x81, bytes(5)).effect == "flag"
     assert warn.on_emcy(0x3100, 0x05, bytes(5)).effect == "warn"
@@ -384,7 +385,7 @@ def test_temposonics_emcy(bus):
 def test_temposonics_magnet_missing_at_commissioning(bus):
     """0x6503 bit 0 (missing magnet, §5) read at commissioning → position invalid until 0x0000."""
     net, mock = bus
-    node = mock.add(M.temposonics_e(0x20, position=1000))
+    node = mock.add(P.temposonics_e(0x20, position=1000))
     node.set(0x6503, 0, 0x0001)
     x = up(PositionSensor(net, 0x20, channels=("x_L",), sdo_timeout_s=SDO_S))
     assert x.channels == (("x_L", "m"),)
@@ -399,7 +400,7 @@ def test_esd_ai420_tpdo2_int32(bus):
     """§3 [ESD-AI46/83]: TPDO1 unused, TPDO2 = 0x280+id with ch1–2 as INT32 0x6402: TPDO2 is found
     and switched, TPDO1 is not touched."""
     net, mock = bus
-    node = mock.add(M.esd_cbx_ai420(0x30, counts=(262144, -131072, 7, 8)))
+    node = mock.add(P.esd_cbx_ai420(0x30, counts=(262144, -131072, 7, 8)))
     c = up(
         CurrentMonitor(
             net,
@@ -429,7 +430,7 @@ def test_wago_6401_int16_tpdo1(bus):
     """§3 [WAGO129]: 0x6401 16-bit inputs on TPDO1 ([A] four of them, 8 bytes); inputs 3 and 4 used,
     decoded signed."""
     net, mock = bus
-    node = mock.add(M.wago_750(0x31, counts=(1, 2, 16384, -8192)))
+    node = mock.add(P.wago_750(0x31, counts=(1, 2, 16384, -8192)))
     c = up(
         CurrentMonitor(
             net,
@@ -451,7 +452,7 @@ def test_unknown_mapped_objects_are_skipped(bus):
     """A manufacturer object the master's dictionary lacks (canopen drops it from its map) and a
     CiA 301 dummy entry: the raw entries are read and the inputs decode at the right offsets."""
     net, mock = bus
-    node = mock.add(M.wago_750(0x32, counts=(-300, 400, 0, 0), prefix=[0x21000108, 0x00050008]))
+    node = mock.add(P.wago_750(0x32, counts=(-300, 400, 0, 0), prefix=[0x21000108, 0x00050008]))
     node.set(0x2100, 1, 0xAA)
     c = up(
         CurrentMonitor(
@@ -477,10 +478,10 @@ def test_unknown_mapped_objects_are_skipped(bus):
 # ============================================================================ bring-up rules
 def test_sync_counter_written_only_when_it_differs(bus):
     net, mock = bus
-    mock.add(M.temposonics_e(0x20))
+    mock.add(P.temposonics_e(0x20))
     up(PositionSensor(net, 0x20, sdo_timeout_s=SDO_S), sync_counter=0)
     assert (0x1019, 0, 0) not in writes(mock, 0x20)
-    mock.add(M.temposonics_e(0x24))
+    mock.add(P.temposonics_e(0x24))
     up(PositionSensor(net, 0x24, heartbeat_ms=50, sdo_timeout_s=SDO_S), sync_counter=16)
     w = writes(mock, 0x24)
     assert w[:3] == [(0x1017, 0, 50), (0x1019, 0, 16), (0x1800, 1, 0xC00001A4)]
@@ -490,7 +491,7 @@ def test_sync_counter_written_only_when_it_differs(bus):
 
 def test_sync_window_and_missing_sync_counter(bus):
     net, mock = bus
-    node = mock.add(M.esd_cbx_ai420(0x30))
+    node = mock.add(P.esd_cbx_ai420(0x30))
     node.objects[(0x1007, 0)] = M.u32(0)
     up(
         CurrentMonitor(
@@ -499,7 +500,7 @@ def test_sync_window_and_missing_sync_counter(bus):
         sync_window_us=800,
     )
     assert writes(mock, 0x30)[:2] == [(0x1017, 0, 100), (0x1007, 0, 800)]
-    plain = mock.add(M.esd_cbx_ai420(0x33))
+    plain = mock.add(P.esd_cbx_ai420(0x33))
     del plain.objects[(0x1019, 0)]  # no 0x1007, no 0x1019
     up(
         CurrentMonitor(
@@ -520,7 +521,7 @@ def test_sync_window_and_missing_sync_counter(bus):
 def test_recommissioning_writes_nothing_new(bus):
     """Already type 1 / timer 0 / valid: the second commissioning writes only the heartbeat."""
     net, mock = bus
-    mock.add(M.temposonics_e(0x20))
+    mock.add(P.temposonics_e(0x20))
     x = up(PositionSensor(net, 0x20, sdo_timeout_s=SDO_S))
     n = len(mock.writes_to(0x20))
     x.commission()
@@ -530,7 +531,7 @@ def test_recommissioning_writes_nothing_new(bus):
 def test_switch_not_applied_is_detected(bus):
     """A node that acknowledges the type write but keeps type 254: the read-back check catches it."""
     net, mock = bus
-    node = mock.add(M.danfoss_dst_p92c(0x11))
+    node = mock.add(P.danfoss_dst_p92c(0x11))
     node.ignored.add((0x1800, 2))
     with pytest.raises(ProtocolError, match="transmission type 254, valid; wanted type 1"):
         up(PressureTransducer(net, 0x11, "p_ch", sdo_timeout_s=SDO_S))
@@ -538,7 +539,7 @@ def test_switch_not_applied_is_detected(bus):
 
 def test_sdo_abort_is_protocol_error_with_code(bus):
     net, mock = bus
-    node = mock.add(M.danfoss_dst_p92c(0x11))
+    node = mock.add(P.danfoss_dst_p92c(0x11))
     node.objects[(0x1017, 0)].access = "ro"
     p = PressureTransducer(net, 0x11, "p_ch", sdo_timeout_s=SDO_S)
     p.ping()
@@ -558,7 +559,7 @@ def test_no_answer_is_timeout_naming_the_node(bus):
     # a bad input is refused, never a hang: two 30 ms attempts return well within 5 s even on a
     # loaded machine (the bound is a hang detector, not a speed target)
     assert time.monotonic() - t0 < 5.0
-    node = mock.add(M.danfoss_dst_p92c(0x34))
+    node = mock.add(P.danfoss_dst_p92c(0x34))
     mock.mute.add(0x34)
     q = PressureTransducer(net, 0x34, "p_acc", sdo_timeout_s=0.03)
     with pytest.raises(InstrumentTimeout, match="0x34"):
@@ -569,7 +570,7 @@ def test_no_answer_is_timeout_naming_the_node(bus):
 
 def test_wrong_device_type(bus):
     net, mock = bus
-    mock.add(M.temposonics_e(0x20))
+    mock.add(P.temposonics_e(0x20))
     p = PressureTransducer(net, 0x20, "p_ch", sdo_timeout_s=SDO_S)
     assert p.ping() == 0x196
     with pytest.raises(ProtocolError, match=r"profile 0x0196 .*expected 0x0194.*node 0x20"):
@@ -579,7 +580,7 @@ def test_wrong_device_type(bus):
 
 def test_wrong_dlc_and_uncommissioned(bus):
     net, mock = bus
-    mock.add(M.danfoss_dst_p92c(0x11))
+    mock.add(P.danfoss_dst_p92c(0x11))
     p = PressureTransducer(net, 0x11, "p_ch", sdo_timeout_s=SDO_S)
     with pytest.raises(ProtocolError, match="not commissioned"):
         p.decode(bytes(5))
@@ -592,7 +593,7 @@ def test_wrong_dlc_and_uncommissioned(bus):
 
 def test_no_carrier_tpdo(bus):
     net, mock = bus
-    node = mock.add(M.esd_cbx_ai420(0x30))
+    node = mock.add(P.esd_cbx_ai420(0x30))
     with pytest.raises(ProtocolError, match=r"no TPDO maps inputs \(5, 6\).*TPDO2: 0x6402:01/32"):
         up(
             CurrentMonitor(
@@ -625,7 +626,7 @@ def test_dictionary_from_eds_file(bus, tmp_path):
     od = build_od(None, 0x11)
     del od[0x6150]  # an EDS without the status object
     canopen.export_od(od, str(path))
-    node = mock.add(M.danfoss_dst_p92c(0x11))
+    node = mock.add(P.danfoss_dst_p92c(0x11))
     p = up(PressureTransducer(net, 0x11, "p_ch", od=str(path), sdo_timeout_s=SDO_S))
     assert 0x6150 in p.node.object_dictionary
     assert p.decode(node.tpdo_payload(1)) == pytest.approx((1e7,))
@@ -647,7 +648,7 @@ def _decodes_as_counts(sensor, frames_counts):
 
 def test_quanta_give_the_decoded_values_back_bit_for_bit(bus):
     net, mock = bus
-    mock.add(M.danfoss_dst_p92c(0x11, pressure=1000, digits=3, unit=M.MBAR))
+    mock.add(P.danfoss_dst_p92c(0x11, pressure=1000, digits=3, unit=M.MBAR))
     p = up(
         PressureTransducer(
             net, 0x11, "p_ch", calibration={"p_ch": Calibration(1.0013, -12.5)}, sdo_timeout_s=SDO_S
@@ -655,13 +656,13 @@ def test_quanta_give_the_decoded_values_back_bit_for_bit(bus):
     )
     pv = [(struct.pack("<iB", n, 0), (n,)) for n in (0, 1, -1, 1000, 123457, -98765, 2**31 - 1)]
     _decodes_as_counts(p, pv)
-    mock.add(M.temposonics_e(0x20, position=123456, velocity=-250))
+    mock.add(P.temposonics_e(0x20, position=123456, velocity=-250))
     x = up(PositionSensor(net, 0x20, sdo_timeout_s=SDO_S))
     fr = [
         (struct.pack("<ihB", a, b, 0), (a, b)) for a, b in ((123456, -250), (-2000, 32767), (7, -7))
     ]
     _decodes_as_counts(x, fr)
-    mock.add(M.esd_cbx_ai420(0x30, counts=(262144, -131072, 7, 8)))
+    mock.add(P.esd_cbx_ai420(0x30, counts=(262144, -131072, 7, 8)))
     c = up(
         CurrentMonitor(
             net,
@@ -681,6 +682,6 @@ def test_quanta_give_the_decoded_values_back_bit_for_bit(bus):
 
 def test_a_real32_pressure_has_no_quantum(bus):
     net, mock = bus
-    mock.add(M.wika_d20_9(0x12))
+    mock.add(P.wika_d20_9(0x12))
     p = up(PressureTransducer(net, 0x12, "p_h", remap="real32", sdo_timeout_s=SDO_S))
     assert p.quanta() == {}  # a REAL32 is no count: the session stores it as float32
