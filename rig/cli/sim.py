@@ -281,7 +281,7 @@ def _serve_bench(
     server = stack.enter_context(SocketcandServer(s.hub, bus_name=s.hub.name))
     # the generator on its LAN port, as a 33500B is reached (raw SCPI over TCP; any VISA
     # client joins with TCPIP0::HOST::PORT::SOCKET)
-    from drivers.siggen.sim import ScpiTcpServer
+    from drivers.siggen.sim_tcp import ScpiTcpServer
 
     scpi = ScpiTcpServer(cast("SimSignalGenerator", s.instruments["generator"]))
     stack.callback(scpi.close)

@@ -418,7 +418,7 @@ def test_siggen_sim_drives_the_real_plant(real_plant, wall_clock):
 
 
 def test_siggen_over_tcp_socket_url(fake_plant, wall_clock):
-    from drivers.siggen.sim import ScpiTcpServer
+    from drivers.siggen.sim_tcp import ScpiTcpServer
 
     sim = SimSignalGenerator(fake_plant)
     with ScpiTcpServer(sim) as server:

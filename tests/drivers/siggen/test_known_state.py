@@ -14,7 +14,8 @@ pyvisa = pytest.importorskip("pyvisa")
 from drivers.core.clock import VirtualClock  # noqa: E402 - after the skip
 from drivers.core.errors import SCPIError  # noqa: E402
 from drivers.siggen.driver import SignalGenerator  # noqa: E402
-from drivers.siggen.sim import ScpiTcpServer, SimSignalGenerator  # noqa: E402
+from drivers.siggen.sim import SimSignalGenerator  # noqa: E402
+from drivers.siggen.sim_tcp import ScpiTcpServer  # noqa: E402
 from drivers.simkit.plant import Plant  # noqa: E402
 
 F_HZ = 225.0

@@ -10,7 +10,8 @@ import pytest
 
 pyvisa = pytest.importorskip("pyvisa")
 
-from drivers.siggen.sim import ScpiTcpServer, SimSignalGenerator  # noqa: E402 - after the skip
+from drivers.siggen.sim import SimSignalGenerator  # noqa: E402 - after the skip
+from drivers.siggen.sim_tcp import ScpiTcpServer  # noqa: E402
 
 
 class RecordingPlant:
