@@ -65,95 +65,36 @@ Other fault injection: `inject_exception(code, n)`, `drop_replies(n)`, `corrupt_
 from __future__ import annotations
 
 import math
-import struct
 import threading
 import time
 from typing import Any, Self
 
 import numpy as np
 
-from drivers.flowmeter.registers import LPM_PER_M3S, PROMASS_83, Quantity, RegisterMap, crc16_modbus
+from drivers.flowmeter.registers import LPM_PER_M3S, PROMASS_83, Quantity, RegisterMap
 from drivers.simkit.injection import FaultInjection
 from drivers.simkit.pty import PtyPort
-
-FAULT_STATUS = 2  # "not OK" system condition ([A]: the real code depends on the fault)
-DENSITY_KG_M3 = 850.0  # hydraulic oil
-TEMPERATURE_C = 40.0
-
-_CODE_4915 = {0: "0-1-2-3", 1: "3-2-1-0", 2: "2-3-0-1", 3: "1-0-3-2"}
-# E+H's table (INSTRUMENTS.md §6, written here from the manual, not from the driver's codec): a
-# FLOAT's bytes are numbered 3 (the most significant: sign and exponent) down to 0, and the option
-# lists them in the order they go on the wire. A float64 (not an E+H type; the Siemens preset's
-# totaliser) extends the same pattern over bytes 7..0 [A].
-_SENT_8 = {
-    "3-2-1-0": (7, 6, 5, 4, 3, 2, 1, 0),
-    "1-0-3-2": (1, 0, 3, 2, 5, 4, 7, 6),
-    "2-3-0-1": (6, 7, 4, 5, 2, 3, 0, 1),
-    "0-1-2-3": (0, 1, 2, 3, 4, 5, 6, 7),
-}
-# the Promass's register numbers as its manual gives them (INSTRUMENTS.md §6): measured values,
-# the configuration block, the scan list and its data area (two registers a slot)
-PROMASS_NUMBERS = {
-    "mass_flow": 2007,
-    "volume_flow": 2009,
-    "temperature": 2017,
-    "totalizer": 2610,
-    "status": 6859,
-}
-_CONFIG = {
-    4910: "address",
-    4912: "baud",
-    4913: "mode",
-    4914: "parity",
-    4915: "byte_order",
-    4916: "delay",
-    4917: "delay",
-    4918: "write_protect",
-}
-SCAN_LIST, SCAN_DATA, SCAN_SLOTS = 5001, 5051, 16
-_BAUD_CODES = {0: 1200, 1: 2400, 2: 4800, 3: 9600, 4: 19200, 5: 38400, 6: 57600, 7: 115200}
-_PARITY_CODES = {"E": 0, "O": 1, "N": 2}
-#: the manual's timing (s): "direct access typically 25-50 ms, auto-scan buffer 3-5 ms"; reply
-#: delay 10 ms (4916, factory). The reply leaves after the longer of the delay and the access [A]
-MANUAL_DIRECT_ACCESS_S = (0.025, 0.050)
-MANUAL_SCAN_ACCESS_S = (0.003, 0.005)
-MANUAL_REPLY_DELAY_S = 0.010
-FC23_MAX = 118  # E+H: FC 23 reads and writes at most 118 registers
+from drivers.flowmeter.sim_functions import ModbusFunctions
+from drivers.flowmeter.sim_codec import (
+    DENSITY_KG_M3,
+    FAULT_STATUS,
+    MANUAL_DIRECT_ACCESS_S,
+    MANUAL_REPLY_DELAY_S,
+    MANUAL_SCAN_ACCESS_S,
+    PROMASS_NUMBERS,
+    SCAN_DATA,
+    SCAN_LIST,
+    SCAN_SLOTS,
+    TEMPERATURE_C,
+    _BAUD_CODES,
+    _CODE_4915,
+    _PARITY_CODES,
+    encode_value,
+    integer_register,
+)
 
 
-def _with_crc(body: bytes) -> bytes:
-    return body + crc16_modbus(body).to_bytes(2, "little")
-
-
-def encode_value(value: float, nbytes: int, code: str) -> list[int]:
-    """A float as registers in byte-order `code` (float32: nbytes 4, float64: 8): the bytes are
-    sent in the order the code lists them, byte nbytes-1 being the value's most significant."""
-    be = struct.pack(">f" if nbytes == 4 else ">d", value)
-    sent = [int(c) for c in code.split("-")] if nbytes == 4 else _SENT_8[code]
-    wire = bytes(be[nbytes - 1 - k] for k in sent)
-    return [wire[i] << 8 | wire[i + 1] for i in range(0, nbytes, 2)]
-
-
-def decode_value(regs: list[int], code: str) -> float:
-    """Inverse of `encode_value` (the float written to 4916)."""
-    wire = b"".join(r.to_bytes(2, "big") for r in regs)
-    n = len(wire)
-    sent = [int(c) for c in code.split("-")] if n == 4 else _SENT_8[code]
-    be = bytearray(n)
-    for pos, k in enumerate(sent):
-        be[n - 1 - k] = wire[pos]
-    return float(struct.unpack(">f" if n == 4 else ">d", bytes(be))[0])
-
-
-def integer_register(value: int, code: str) -> int:
-    """An INTEGER as its register: MSB first under 1-0-3-2 and 3-2-1-0 (the manual); the two
-    other orders send the lower-numbered byte first, as in their first pair [I]. Its own inverse."""
-    sent = [int(c) for c in code.split("-")]
-    v = value & 0xFFFF
-    return ((v & 0xFF) << 8 | v >> 8) if sent[0] < sent[1] else v
-
-
-class SimFlowMeter(FaultInjection[bool]):
+class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
     """A Modbus RTU flow meter on a pty (`path`). Use as a context manager."""
 
     identity = "SIM MODBUS FLOW METER"
@@ -312,154 +253,6 @@ class SimFlowMeter(FaultInjection[bool]):
             after = max(self.reply_delay_s, self._access_s)
             self._out.append((self._rx_last + after + extra, reply))
             self.replies += 1
-
-    # -- the slave --------------------------------------------------------------------------
-    def handle_frame(self, frame: bytes) -> bytes | None:
-        """One complete RTU frame in; the reply frame, or None for silence."""
-        if len(frame) < 4 or crc16_modbus(frame[:-2]) != int.from_bytes(frame[-2:], "little"):
-            return None
-        unit, fc, data = frame[0], frame[1], frame[2:-2]
-        broadcast = unit == 0
-        if unit != self.device_id and not broadcast:
-            return None
-        if broadcast and fc not in (6, 16, 23):
-            return None
-        with self._lock:
-            self.requests += 1
-        handler = {
-            3: self._fc_read,
-            4: self._fc_read,
-            6: self._fc06,
-            8: self._fc08,
-            16: self._fc16,
-            23: self._fc23,
-        }.get(fc)
-        result = handler(data) if handler is not None else 1
-        if result is None or broadcast:
-            return None
-        if isinstance(result, int):
-            return _with_crc(bytes((unit, fc | 0x80, result)))
-        return _with_crc(bytes((unit, fc)) + result)
-
-    # each handler: the reply's data (after the function code), an exception code, or None
-    def _fc_read(self, data: bytes) -> bytes | int | None:
-        if len(data) != 4:
-            return None  # a request of the wrong length: a framing error, no reply
-        start, qty = struct.unpack(">HH", data)
-        if not 1 <= qty <= 125:
-            return 3
-        return self._read(start, qty)
-
-    def _read(self, start: int, qty: int) -> bytes | int:
-        regs = self._registers()
-        if any(a not in regs for a in range(start, start + qty)):
-            return 2
-        if (code := self._injected()) is not None:
-            return code
-        data0 = self._pdu(SCAN_DATA)
-        if self.is_promass and data0 <= start and start + qty <= data0 + 2 * SCAN_SLOTS:
-            self._access_s = self._draw(self.scan_access_s)  # served from the auto-scan buffer
-        body = b"".join(regs[a].to_bytes(2, "big") for a in range(start, start + qty))
-        return bytes((2 * qty,)) + body
-
-    def _fc06(self, data: bytes) -> bytes | int | None:
-        if len(data) != 4:
-            return None
-        start, value = struct.unpack(">HH", data)
-        code = self._write_block(start, [value])
-        return data if code is None else code
-
-    def _fc16(self, data: bytes) -> bytes | int | None:
-        if len(data) < 5 or len(data) != 5 + data[4]:
-            return None
-        start, qty = struct.unpack(">HH", data[:4])
-        if not 1 <= qty <= 123 or data[4] != 2 * qty:
-            return 3
-        values = [int.from_bytes(data[5 + 2 * i : 7 + 2 * i], "big") for i in range(qty)]
-        code = self._write_block(start, values)
-        return data[:4] if code is None else code  # carries the old address if 4910 was written
-
-    def _fc08(self, data: bytes) -> bytes | int | None:
-        """Diagnostics: sub-function 00 echoes the request, 02 returns the diagnostic register
-        (its data field must be 0000); any other sub-function is not supported (01)."""
-        if len(data) != 4:
-            return None
-        sub, value = struct.unpack(">HH", data)
-        if sub == 0:
-            return data
-        if sub == 2:
-            return 3 if value != 0 else struct.pack(">HH", 2, self.diagnostic_register)
-        return 1
-
-    def _fc23(self, data: bytes) -> bytes | int | None:
-        """Read/write multiple registers: the write is done first, then the read (E+H)."""
-        if len(data) < 9 or len(data) != 9 + data[8]:
-            return None
-        r_start, r_qty, w_start, w_qty = struct.unpack(">HHHH", data[:8])
-        if not 1 <= r_qty <= FC23_MAX or not 1 <= w_qty <= FC23_MAX or data[8] != 2 * w_qty:
-            return 3
-        values = [int.from_bytes(data[9 + 2 * i : 11 + 2 * i], "big") for i in range(w_qty)]
-        code = self._write_block(w_start, values)
-        return self._read(r_start, r_qty) if code is None else code
-
-    def _write_block(self, start: int, values: list[int]) -> int | None:
-        """Write `values` from `start` (all or none); None when done, else the exception code."""
-        addrs = range(start, start + len(values))
-        regs = self._registers()
-        if any(a not in regs or self._writable(a) is None for a in addrs):
-            return 2
-        if any(
-            self._writable(a) == "scan" and integer_register(v, self.byte_order) > 9999
-            for a, v in zip(addrs, values)
-        ):
-            return 3  # a scan list entry is a register number, 0..9999
-        if (code := self._injected()) is not None:
-            return code
-        for a, v in zip(addrs, values):
-            self._write(a, v)
-        with self._lock:
-            self.writes += len(values)
-            self.write_requests += 1
-        return None
-
-    def _injected(self) -> int | None:
-        with self._lock:
-            return self._exc.pop(0) if self._exc else None
-
-    def _pdu(self, number: int) -> int:
-        return number + self.pdu_offset
-
-    def _writable(self, address: int) -> str | None:
-        """ "config" or "scan" for a writable register, None otherwise."""
-        if not self.is_promass:
-            return None
-        number = address - self.pdu_offset
-        if number in _CONFIG and number != 4918:
-            return "config"
-        return "scan" if SCAN_LIST <= number < SCAN_LIST + SCAN_SLOTS else None
-
-    def _write(self, address: int, reg: int) -> None:
-        number = address - self.pdu_offset
-        value = integer_register(reg, self.byte_order)
-        if SCAN_LIST <= number < SCAN_LIST + SCAN_SLOTS:
-            self.scan_list[number - SCAN_LIST] = value
-            return
-        what = _CONFIG[number]
-        if what == "address" and 1 <= value <= 247:
-            self.device_id = value
-        elif what == "byte_order" and value in _CODE_4915:
-            self.byte_order = _CODE_4915[value]
-        elif what == "baud" and value in _BAUD_CODES:
-            self.baudrate = _BAUD_CODES[value]
-        elif what == "parity" and 0 <= value <= 2:
-            self.parity = "EON"[value]
-        elif what == "delay":
-            cur = self._config_regs()
-            pair = [cur[self._pdu(4916)], cur[self._pdu(4917)]]
-            pair[number - 4916] = reg
-            ms = decode_value(pair, self.byte_order)
-            if math.isfinite(ms) and 0.0 <= ms <= 100.0:
-                self.reply_delay_s = ms / 1000.0
 
     def _config_regs(self) -> dict[int, int]:
         if not self.is_promass:
