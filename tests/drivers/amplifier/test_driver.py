@@ -15,14 +15,8 @@ import time
 
 import pytest
 
-from drivers.amplifier.driver import (
-    COMMANDS,
-    DEFAULT_TIMEOUT_S,
-    Amplifier,
-    AmplifierState,
-    FrameDropped,
-    UnknownCommand,
-)
+from drivers.amplifier.driver import Amplifier, AmplifierState, FrameDropped, UnknownCommand
+from drivers.amplifier.protocol import COMMANDS, DEFAULT_TIMEOUT_S
 from drivers.core.clock import WallClock
 from drivers.core.errors import InstrumentFault, InstrumentTimeout, ProtocolError
 from drivers.amplifier.sim import SimAmplifier
@@ -178,7 +172,8 @@ def test_an_interlock_answer_other_than_0_or_1_is_never_taken_for_a_closed_loop(
 
 
 def test_no_driver_or_rig_code_sends_the_interlock_reset_on_its_own():
-    """0x54 is the operator's: only the driver names the command, only the rig's
+    """0x54 is the operator's: only the driver names the command (its table in protocol.py, its
+    reset_interlock in driver.py), only the rig's
     reset_interlock calls the driver's, and only rig/run/interlock.py (after the operator's
     answer) calls the rig's."""
     import pathlib
@@ -190,7 +185,7 @@ def test_no_driver_or_rig_code_sends_the_interlock_reset_on_its_own():
         for f in (root / d).rglob("*.py")
     }
     naming = sorted(p for p, t in texts.items() if '"interlock_reset"' in t)
-    assert naming == ["drivers/amplifier/driver.py"]
+    assert naming == ["drivers/amplifier/driver.py", "drivers/amplifier/protocol.py"]
     calling = sorted(p for p, t in texts.items() if ".reset_interlock(" in t)
     assert calling == ["drivers/bench/rig.py", "rig/run/interlock.py"]
 
