@@ -63,6 +63,17 @@ AMP_POLL_S = 0.2  # how often (rig time) the amplifier's fault state is read
 NOTHING_FILTER: list[dict] = [{"can_id": 0, "can_mask": 0, "extended": True}]
 
 
+def _quiet_python_can() -> None:
+    """Quiet python-can's loggers of pcan and kvaser (the start of Rig._open_can)."""
+    import logging
+
+    # python-can warns that, without the `uptime` package, pcan stamps are relative to the
+    # boot (the rig's time base already handles it: CanBus.resolved_timebase), and that
+    # kvaser's canlib is absent (_open_can's one-line error says so): noise beside that line
+    for name in ("can.pcan", "can.kvaser"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+
+
 class Rig:
     """A connected rig. Use `Rig.open(...)` as a context manager."""
 
@@ -237,6 +248,17 @@ class Rig:
         self._stack.callback(self.flowmeter.close)
         self._progress.append(f"flow meter: {ports['flowmeter']} opened")
 
+    def _sync_timer(self, buses) -> str:
+        """What times the SYNC (the start of _open_can): the master's thread, the simulated bench's
+        socketcand server (BCM), or the rig file's choice."""
+        c = self.config.can
+        if self.clock.virtual or buses is not None:
+            return "thread"  # lock-step, or the simulated bus in this process
+        elif self.simulated and "sync_timer" not in c.model_fields_set:
+            return "bcm"  # the simulated bench's socketcand server times it
+        else:
+            return c.resolved_timer()
+
     def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> None:
         """The master's network and the bus its SYNC goes out on (drivers/canopen/master.py: the master
         reads its SYNC back in bus order), then the sensors of the rig file and the master."""
@@ -253,19 +275,8 @@ class Rig:
         def bus_error(e: Exception) -> InstrumentError:
             return InstrumentError(f"CAN bus ({where})", "open", f"cannot open the bus: {e}")
 
-        if self.clock.virtual or buses is not None:
-            timer = "thread"  # lock-step, or the simulated bus in this process
-        elif self.simulated and "sync_timer" not in c.model_fields_set:
-            timer = "bcm"  # the simulated bench's socketcand server times it
-        else:
-            timer = c.resolved_timer()
-        import logging
-
-        # python-can warns that, without the `uptime` package, pcan stamps are relative to the
-        # boot (the rig's time base already handles it: CanBus.resolved_timebase), and that
-        # kvaser's canlib is absent (the one-line error below says so): noise beside that line
-        for name in ("can.pcan", "can.kvaser"):
-            logging.getLogger(name).setLevel(logging.ERROR)
+        timer = self._sync_timer(buses)
+        _quiet_python_can()
         try:
             if buses is None and kwargs.get("interface") == "socketcand":
                 # python-can's client warns each time a read ends mid-frame (it keeps the part and

@@ -114,7 +114,6 @@ def build(
     from drivers.amplifier.sim import SimAmplifier
     from drivers.canopen.sim.rig_nodes import build_rig_nodes
     from drivers.canopen.sim.hub import CanHub
-    from drivers.flowmeter.sim import SimFlowMeter
     from drivers.simkit.plant import Plant
     from drivers.simkit.pty import PtyPort
     from drivers.siggen.sim import SimSignalGenerator
@@ -150,29 +149,7 @@ def build(
         on_input_change=gen.set_input_ohm,
     )
     gen.set_input_ohm(amp.input_ohm)
-    from drivers.flowmeter.registers import PRESETS
-
-    fm = c.flowmeter
-    errors = sensor_errors(config)
-    flow = SimFlowMeter(
-        plant,
-        clock,
-        device_id=fm.device_id,
-        byte_order=fm.byte_order,
-        register_map=PRESETS[fm.preset],
-        baudrate=fm.baudrate,
-        parity=fm.parity,
-        seed=s.seed + 2,
-        noise_lpm=s.flow_noise_lpm,
-        gain=errors["flow"][0],
-        offset_lpm=errors["flow"][1] * 60e3,  # m^3/s -> L/min
-        reply_delay_s=s.flowmeter.reply_delay_ms / 1e3,
-        direct_access_s=(
-            s.flowmeter.direct_access_ms[0] / 1e3,
-            s.flowmeter.direct_access_ms[1] / 1e3,
-        ),
-        scan_access_s=(s.flowmeter.scan_access_ms[0] / 1e3, s.flowmeter.scan_access_ms[1] / 1e3),
-    )
+    flow = _flowmeter(config, plant, clock)
     gen_port = stack.enter_context(PtyPort(gen, name="siggen"))
     amp_port = stack.enter_context(PtyPort(amp, name="amplifier"))
     stack.enter_context(flow)
@@ -207,6 +184,37 @@ def build(
         {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path},
         hub,
     )
+
+
+def _flowmeter(config, plant, clock: "RigClock"):
+    """The simulated flow meter of the rig file (part of `build`)."""
+    from drivers.flowmeter.sim import SimFlowMeter
+
+    c, s = config, config.simulation
+    from drivers.flowmeter.registers import PRESETS
+
+    fm = c.flowmeter
+    errors = sensor_errors(config)
+    flow = SimFlowMeter(
+        plant,
+        clock,
+        device_id=fm.device_id,
+        byte_order=fm.byte_order,
+        register_map=PRESETS[fm.preset],
+        baudrate=fm.baudrate,
+        parity=fm.parity,
+        seed=s.seed + 2,
+        noise_lpm=s.flow_noise_lpm,
+        gain=errors["flow"][0],
+        offset_lpm=errors["flow"][1] * 60e3,  # m^3/s -> L/min
+        reply_delay_s=s.flowmeter.reply_delay_ms / 1e3,
+        direct_access_s=(
+            s.flowmeter.direct_access_ms[0] / 1e3,
+            s.flowmeter.direct_access_ms[1] / 1e3,
+        ),
+        scan_access_s=(s.flowmeter.scan_access_ms[0] / 1e3, s.flowmeter.scan_access_ms[1] / 1e3),
+    )
+    return flow
 
 
 def _ends(config) -> tuple[float, float]:
