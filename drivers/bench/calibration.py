@@ -24,7 +24,8 @@ from drivers.uncertainty import (
 )
 
 if TYPE_CHECKING:
-    from drivers.bench.rigfile import Calibration, RigConfig
+    from drivers.bench.rigfile import RigConfig
+    from drivers.bench.rigfile_channels import Calibration
 
 #: `rig devices` warns this many days before a calibration is due
 WARN_DAYS = 30

@@ -1,7 +1,7 @@
 """The simulated rig's fault schedule (the rig file's `simulation.faults`): each entry fires at
 its rig time on the simulated instrument it names, through that simulator's own fault injection.
 
-The vocabulary (instrument -> fault -> value) is `drivers.bench.rigfile.SIM_FAULTS`, checked when the
+The vocabulary (instrument -> fault -> value) is `drivers.bench.rigfile_sim.SIM_FAULTS`, checked when the
 rig file is read; `FaultSchedule` carries it out. On a virtual clock it waits for the clock to
 reach each time (woken by the clock, never polling ahead of it); in real time it sleeps until then.
 What fired is kept in `fired` (rig time, instrument, fault, value), for the session's events.
@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from drivers.core.clock import RigClock
-    from drivers.bench.rigfile import Fault
+    from drivers.bench.rigfile_sim import Fault
 
 
 def _can(n: object, fault: str, value: float | None) -> None:
@@ -34,7 +34,7 @@ def _can(n: object, fault: str, value: float | None) -> None:
 
 
 def apply(targets: Mapping[str, object], instrument: str, fault: str, value: float | None) -> None:
-    """Inject one fault now (the names as in drivers.bench.rigfile.SIM_FAULTS)."""
+    """Inject one fault now (the names as in drivers.bench.rigfile_sim.SIM_FAULTS)."""
     t = targets[instrument]
     if instrument == "plant":
         t.inject_pressure_offset(fault.removeprefix("pressure_offset_"), float(value))  # type: ignore[attr-defined,arg-type]

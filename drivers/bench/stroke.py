@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from drivers.bench.rigfile import Cylinder, RigConfig
+    from drivers.bench.rigfile import RigConfig
+    from drivers.bench.rigfile_channels import Cylinder
 
 __all__ = ["Travel", "travel", "travel_of"]
 

@@ -233,7 +233,7 @@ def serve(rig_file, as_json, state_file):
 
 def _with_manual_flowmeter_timing(config: RigConfig) -> RigConfig:
     """`config` with its simulated flow meter at its manual's timing (10 ms, 25-50 ms, 3-5 ms)."""
-    from drivers.bench.rigfile import SimFlowMeterTiming
+    from drivers.bench.rigfile_sim import SimFlowMeterTiming
 
     sim = config.simulation
     if sim is None:

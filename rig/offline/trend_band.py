@@ -102,7 +102,7 @@ def read_session(path: str | os.PathLike) -> SessionRecord:
 def _sync_hz(rig_text: str) -> float:
     """The SYNC rate the session's stored rig file gave (the rig file's default if it gives none)."""
     import yaml
-    from drivers.bench.rigfile import CanBus
+    from drivers.bench.rigfile_can import CanBus
 
     try:
         doc = yaml.safe_load(rig_text) or {}

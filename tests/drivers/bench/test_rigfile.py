@@ -125,7 +125,7 @@ def test_sync_echo_auto_by_interface_and_second_bus_on_pcan_refused(tmp_path):
     """can.sync_echo: auto (the default) resolves per interface (drivers/canopen/echo.py); a
     second bus on a PCAN channel (PCAN-Basic opens a channel once) is refused at reading, with
     the file, the line, the key, why and what to use."""
-    from drivers.bench.rigfile import CanBus
+    from drivers.bench.rigfile_can import CanBus
 
     assert load_rig(builtin_path())[0].can.resolved_echo() == "second_bus"  # socketcand
     assert CanBus(interface="pcan", channel="PCAN_USBBUS1").resolved_echo() == "own"

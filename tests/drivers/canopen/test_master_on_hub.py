@@ -374,7 +374,7 @@ def test_real_bus_kwargs_and_a_bus_that_cannot_open(tmp_path):
     ],
 )
 def test_sync_timer_and_timebase_by_interface(tmp_path, iface, timer, tb):
-    from drivers.bench.rigfile import CanBus
+    from drivers.bench.rigfile_can import CanBus
 
     kw = {"host": "h"} if iface == "socketcand" else {}
     c = CanBus(interface=iface, channel="0" if iface == "kvaser" else "can0", **kw)
@@ -385,7 +385,7 @@ def test_sync_timer_and_timebase_by_interface(tmp_path, iface, timer, tb):
 
 
 def test_pcan_timebase_depends_on_uptime():
-    from drivers.bench.rigfile import CanBus
+    from drivers.bench.rigfile_can import CanBus
 
     try:
         import uptime  # noqa: F401

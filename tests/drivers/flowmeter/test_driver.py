@@ -427,7 +427,7 @@ def test_sim_reads_the_real_plant(real_plant, wall_clock):
 
 
 def rig_file_meter(**fields):
-    from drivers.bench.rigfile import FlowMeter as FlowMeterConfig
+    from drivers.bench.rigfile_serial import FlowMeter as FlowMeterConfig
 
     return FlowMeterConfig(port="x", **fields).register_map()
 

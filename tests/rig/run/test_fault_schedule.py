@@ -14,7 +14,8 @@ import yaml
 from drivers.bench.rigfile import CHECK_NAMES
 from click.testing import CliRunner
 
-from drivers.bench.rigfile import SIM_FAULTS, RigFileError, builtin_path, load_rig
+from drivers.bench.rigfile import RigFileError, builtin_path, load_rig
+from drivers.bench.rigfile_sim import SIM_FAULTS
 from rig import session as S
 from rig.cli.run import run
 
