@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import math
 import sys
 import threading
 from pathlib import Path
@@ -35,46 +34,24 @@ import numpy as np
 from drivers.core.blocks import Block
 from drivers.core.clock import VirtualClock, WallClock
 from drivers.core.errors import InstrumentError, InstrumentFault
-from drivers.core.instrument import Instrument, Row
 from typing import TYPE_CHECKING, Literal
 
 from drivers.channels import CAN_CHANNELS, FLOW_CHANNELS
 from drivers.bench.rigfile import RigConfig, RigFileError, load_rig
-from drivers.bench.status import (
-    AmplifierStatus,
-    CanNodeStatus,
-    CanStatus,
-    FlowmeterStatus,
-    GeneratorStatus,
-    RigStatus,
-)
 
 from drivers.bench.riglike import RigEvent
 
 if TYPE_CHECKING:
-    from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
+    from drivers.bench.riglike import AppliedDrive, SafeStateReport
+from drivers.bench.rig_open import RigOpening
+from drivers.bench.rig_status import RigReports
 
 ClockMode = Literal["wall", "paced", "fast"]
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval while acquiring in real time
 AMP_POLL_S = 0.2  # how often (rig time) the amplifier's fault state is read
 
 
-#: python-can filters that pass no frame of a CANopen (11-bit) network: extended frames only
-NOTHING_FILTER: list[dict] = [{"can_id": 0, "can_mask": 0, "extended": True}]
-
-
-def _quiet_python_can() -> None:
-    """Quiet python-can's loggers of pcan and kvaser (the start of Rig._open_can)."""
-    import logging
-
-    # python-can warns that, without the `uptime` package, pcan stamps are relative to the
-    # boot (the rig's time base already handles it: CanBus.resolved_timebase), and that
-    # kvaser's canlib is absent (_open_can's one-line error says so): noise beside that line
-    for name in ("can.pcan", "can.kvaser"):
-        logging.getLogger(name).setLevel(logging.ERROR)
-
-
-class Rig:
+class Rig(RigReports, RigOpening):
     """A connected rig. Use `Rig.open(...)` as a context manager."""
 
     def __init__(
@@ -179,221 +156,6 @@ class Rig:
         ]
         return out
 
-    def _build(self) -> None:
-        from drivers.amplifier.driver import Amplifier
-        from drivers.flowmeter.driver import FlowMeter
-        from drivers.siggen.driver import SignalGenerator
-
-        c = self.config
-        ports = {
-            "generator": c.generator.port,
-            "amplifier": c.amplifier.port,
-            "flowmeter": c.flowmeter.port,
-        }
-        before_sync = None
-        can_kwargs = c.can.python_can_kwargs()
-        timebase = c.can.resolved_timebase()
-        buses: tuple[object, object] | None = None
-        if self.simulated:
-            ports, before_sync, can_kwargs, buses = self._build_simulation()
-            timebase = "host"  # the simulated bus stamps on time.time()
-        self._open_can(can_kwargs, buses, timebase, before_sync)
-        self.can.heartbeat_consumer_s = c.can.consumer_time_s()  # the rig file's, or 3 x producer
-        self._progress.append(
-            f"CAN bus ({can_kwargs.get('interface')}, {can_kwargs.get('channel')}): opened"
-        )
-        self.generator = _opened(
-            "signal generator",
-            ports["generator"],
-            lambda: SignalGenerator.open(
-                ports["generator"],
-                self.clock,
-                baudrate=c.generator.baudrate,
-                timeout_s=c.generator.timeout_s,
-                load_ohm=c.generator.load_ohm,
-            ),
-        )
-        self._stack.callback(self.generator.close)
-        self._progress.append(f"signal generator: {ports['generator']} opened")
-        self.amplifier = _opened(
-            "power amplifier",
-            ports["amplifier"],
-            lambda: Amplifier.open(
-                ports["amplifier"],
-                self.clock,
-                baudrate=c.amplifier.baudrate,
-                timeout_s=c.amplifier.timeout_s,
-                address=c.amplifier.address,
-                interlock_on_means=c.amplifier.interlock_on_means,
-            ),
-        )
-        self._stack.callback(self.amplifier.close)
-        self._progress.append(f"power amplifier: {ports['amplifier']} opened")
-        fm = c.flowmeter
-        self.flowmeter = _opened(
-            "flow meter",
-            ports["flowmeter"],
-            lambda: FlowMeter.open(
-                ports["flowmeter"],
-                self.clock,
-                baudrate=fm.baudrate,
-                timeout_s=fm.timeout_s,
-                device_id=fm.device_id,
-                byte_order=fm.byte_order,
-                parity=fm.parity,
-                stopbits=fm.stopbits,
-                register_map=fm.register_map(),
-            ),
-        )
-        self._stack.callback(self.flowmeter.close)
-        self._progress.append(f"flow meter: {ports['flowmeter']} opened")
-
-    def _sync_timer(self, buses) -> str:
-        """What times the SYNC (the start of _open_can): the master's thread, the simulated bench's
-        socketcand server (BCM), or the rig file's choice."""
-        c = self.config.can
-        if self.clock.virtual or buses is not None:
-            return "thread"  # lock-step, or the simulated bus in this process
-        elif self.simulated and "sync_timer" not in c.model_fields_set:
-            return "bcm"  # the simulated bench's socketcand server times it
-        else:
-            return c.resolved_timer()
-
-    def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> None:
-        """The master's network and the bus its SYNC goes out on (drivers/canopen/master.py: the master
-        reads its SYNC back in bus order), then the sensors of the rig file and the master."""
-        import can
-
-        from drivers.canopen.master import CanMaster
-        from drivers.canopen.network import open_network
-
-        c = self.config.can
-        where = ", ".join(
-            f"{k} {v}" for k, v in kwargs.items() if k in ("interface", "channel", "host", "port")
-        )
-
-        def bus_error(e: Exception) -> InstrumentError:
-            return InstrumentError(f"CAN bus ({where})", "open", f"cannot open the bus: {e}")
-
-        timer = self._sync_timer(buses)
-        _quiet_python_can()
-        try:
-            if buses is None and kwargs.get("interface") == "socketcand":
-                # python-can's client warns each time a read ends mid-frame (it keeps the part and
-                # reads on: harmless, frequent on a busy bus), and retries a refused connection
-                # for 10 s: quiet the one, and ask once, at once, for the other
-                import logging
-                import socket
-
-                logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
-                socket.create_connection(
-                    (str(kwargs["host"]), int(kwargs["port"])), timeout=3.0
-                ).close()
-            if buses is not None:
-                net = open_network(bus=buses[0])
-                sync_bus = buses[1]
-            elif timer == "bcm":
-                from drivers.canopen.sync import SocketcandBcm
-
-                net = open_network(**kwargs)
-                self._stack.callback(net.disconnect)
-                sync_bus = SocketcandBcm(
-                    str(kwargs["host"]), int(kwargs["port"]), str(kwargs["channel"])
-                )
-            elif c.resolved_echo() == "own":
-                net = open_network(**{**kwargs, "receive_own_messages": True})
-                sync_bus = net.bus
-            else:
-                net = open_network(**kwargs)
-                self._stack.callback(net.disconnect)
-                # the SYNC bus only sends: a filter no frame of an 11-bit CANopen network matches
-                # keeps its receive queue empty (socketcan filters in the kernel)
-                sync_bus = can.Bus(**kwargs, can_filters=NOTHING_FILTER)
-        except (can.CanError, OSError, ValueError, ImportError, TimeoutError) as e:
-            raise bus_error(e) from None
-        except InstrumentError as e:
-            raise bus_error(Exception(e.detail)) from None
-        except Exception as e:  # noqa: BLE001 - a vendor library absent or broken fails in its own way
-            # (python-can's kvaser interface without canlib raises NameError): say which, in one line
-            raise bus_error(
-                Exception(f"the interface's library is missing or broken ({type(e).__name__}: {e})")
-            ) from None
-        if buses is not None or (timer != "bcm" and c.resolved_echo() == "own"):
-            self._stack.callback(net.disconnect)
-        if sync_bus is not net.bus:
-            self._stack.callback(sync_bus.shutdown)
-        self.can = CanMaster(
-            net,
-            self.clock,
-            can_sensors(net, self.config),
-            sync_bus=sync_bus,
-            sync_rate_hz=c.sync_hz,
-            bitrate=c.bitrate,
-            sync_counter=c.sync_counter,
-            sync_window_us=c.sync_window_us,
-            sync_timer=timer,
-            timebase=timebase,
-            connect_timeout_s=c.heartbeat_timeout_s,
-            before_sync=before_sync,
-        )
-        self._stack.callback(self.can.close)
-
-    def _build_simulation(self):
-        """-> (pty paths, the CAN master's before_sync, python-can kwargs of the simulated bus,
-        or the two in-process buses on it)."""
-        if self.separate_simulation:
-            from drivers.bench.simhost import SimHost
-
-            try:
-                host = SimHost(self.config, str(self.rig_path), self.clock)
-            except ValueError as e:  # bad simulation parameters
-                raise RigFileError(str(e)) from None
-            self._stack.callback(host.close)
-            self._host = host
-            self.plant = host.proxy("plant")
-            self.sim = {
-                n: host.proxy(n) for n in ("generator", "amplifier", "flowmeter", "can", "faults")
-            }
-            return host.ports, None, host.can_kwargs, None
-        from drivers.bench.simulated import build
-
-        try:
-            sim = build(self.config, self.clock, self._stack, rig_path=str(self.rig_path))
-        except ValueError as e:
-            raise RigFileError(str(e)) from None
-        self.plant = sim.plant
-        self.sim = dict(sim.instruments)
-        # the SYNC bus only sends: a listening port nobody reads would hold every frame of the bus
-        buses = (sim.bus("rig master"), sim.bus("rig SYNC", listen=False))
-        before = sim.plant_at if self.clock.virtual else None
-        return sim.ports, before, {"interface": "simulated bus"}, buses
-
-    def _connect(self) -> None:
-        """CAN commissioning (drivers/canopen/master.py), *IDN?, amplifier faults."""
-        self.can.connect()
-        self._identities = {}
-        for name, inst in (
-            ("generator", self.generator),
-            ("amplifier", self.amplifier),
-            ("flowmeter", self.flowmeter),
-        ):
-            self._identities[name] = inst.identify()
-        self._generator_known_state()
-        # the scan list (written only where the meter's differs) and the poll rate reachable
-        self._identities["flowmeter polling"] = self.flowmeter.commission(
-            self.config.flowmeter.poll_hz
-        )
-        for s in self.can.sensors:
-            self._identities[f"can node 0x{s.node_id:02X} ({s.name})"] = s.KIND
-        try:
-            self.amplifier.check_faults()
-        except InstrumentFault as e:
-            # an open (latched) interlock alone opens the rig: the drive stays refused, and a
-            # run trips at once and offers the operator its reset (rig/run/interlock.py)
-            if e.faults != ("interlock_open",):
-                raise
-            self._progress.append("power amplifier: interlock open (the drive is refused)")
-
     def identities(self) -> dict[str, str]:
         return dict(self._identities)
 
@@ -402,25 +164,6 @@ class Rig:
         offset (the CAN sensors' INT16/INT32 once commissioned): the session stores the counts."""
         can = getattr(self, "can", None)
         return can.quanta() if can is not None else {}
-
-    def _generator_known_state(self) -> None:
-        """The generator in a known state (drivers/siggen/driver.py: stale errors read out,
-        *RST, whatever is left on switched off, the rig's settings); what it found and set is
-        logged, and recorded as the session's first `generator_connect` event."""
-        import json
-        import logging
-
-        rep = self.generator.known_state()
-        record = rep.as_record()
-        # someone else's errors or modes are worth a warning; LOAD and FUNC are ours to set
-        left = rep.stale_errors or set(rep.changed) - {"load_ohm", "function"}
-        log = logging.getLogger("drivers.siggen")
-        (log.warning if left else log.info)("signal generator at connect: %s", record)
-        self._progress.append(
-            f"signal generator: known state ({len(rep.stale_errors)} stale errors read out, "
-            f"changed: {', '.join(rep.changed) or 'nothing'})"
-        )
-        self._connect_events.append(RigEvent("generator_connect", json.dumps(record), rep.t_s))
 
     # --------------------------------------------------------------- acquisition
     def start(self) -> None:
@@ -642,33 +385,6 @@ class Rig:
             self.amplifier.reset_interlock()
             return not self.amplifier.interlock_open()
 
-    # ------------------------------------------------------------------ status
-    def acquisition_stats(self) -> AcquisitionStats:
-        """What acquisition delivered and lost so far (for the session's record)."""
-        can = self.can.stats()
-        sync = can["sync"]
-        nodes = can["nodes"].values()
-        # the SYNC as the bus carried it (whoever timed it: a BCM job, the kernel, our thread)
-        return {
-            "can_sync_sent": sync["received"],
-            "can_sync_skipped": sync["skipped"] + sync["bus_slots_missed"],
-            "can_sync_slots": sync["bus_slots"],
-            "can_sync_on_time": sync["bus_on_time"],
-            "can_sync_late_ms_hist": sync["bus_late_ms_hist"],
-            "can_sync_producer_sent": sync["sent"],
-            "can_reply_timeouts": sync["reply_timeouts"],
-            "can_late_max_s": sync["late_max_s"],
-            "can_sync_timer": sync["timer"],
-            "can_timebase": sync["timebase"],
-            "can_missing": sum(v["missing"] for v in nodes),
-            "can_bad_frames": sum(v["bad_frames"] for v in nodes),
-            "can_invalid": sum(v["invalid"] for v in nodes),
-            "can_emcy": sum(v["emcy"] for v in nodes),
-            "can_bus_load": can["bus_load"],
-            "flow_polls": self.stats["flow_polls"],
-            "flow_errors": self.stats["flow_errors"],
-        }
-
     def take_events(self) -> list[RigEvent]:
         """What the instruments said since the last call that the session keeps, e.g. every
         EMCY of a CAN node (with the effect the rig file gives its code)."""
@@ -681,70 +397,6 @@ class Rig:
                 text = f"simulation: {inst}: {fault}" + ("" if value is None else f" ({value:g})")
                 out.append(RigEvent("fault_injected", text, t))
         return out
-
-    def instruments(self) -> dict[str, Instrument]:
-        """Every instrument by name: generator, amplifier, flow meter, then the CAN sensors."""
-        return {
-            "generator": self.generator,
-            "amplifier": self.amplifier,
-            "flowmeter": self.flowmeter,
-            **{s.name: s for s in self.can.sensors},
-        }
-
-    def describe(self) -> dict[str, list[Row]]:
-        """Each instrument's rows (name, value, units), by name: a loop over `instruments`
-        (the amplifier's poller kept off its port meanwhile)."""
-        out: dict[str, list[Row]] = {}
-        for name, inst in self.instruments().items():
-            with self._amp_lock if inst is self.amplifier else contextlib.nullcontext():
-                out[name] = inst.describe()
-        return out
-
-    def status(self) -> RigStatus:
-        """Identity, state and a few live readings with units (for `rig devices`)."""
-        gen = self.generator.read_settings()
-        with self._amp_lock:
-            st = self.amplifier.read_state()
-        flow = self.flowmeter.read()
-        can = {s.name: s.read_now() for s in self.can.sensors}
-        coil = can.get("i_coil", {})  # the monitor outputs, through the CiA 401 module
-        return RigStatus(
-            generator=GeneratorStatus(
-                identity=self._identities["generator"],
-                output_on=gen.output_on,
-                function=gen.function,
-                frequency_hz=gen.frequency_hz,
-                vpp_v=gen.vpp_v,
-                offset_v=gen.offset_v,
-                load_ohm=gen.load_ohm,
-            ),
-            amplifier=AmplifierStatus(
-                identity=self._identities["amplifier"],
-                enabled=st.enabled,
-                input=st.input,
-                gain=self.config.amplifier.gain,
-                faults=tuple(st.faults),
-                temperature_c=float(st.temperature_c),
-                current_a=coil.get("i_coil", math.nan),
-                voltage_v=coil.get("u_coil", math.nan),
-            ),
-            flowmeter=FlowmeterStatus(
-                identity=self._identities["flowmeter"],
-                flow_lpm=flow.flow_lpm,
-                total_l=flow.total_l,
-                status=flow.status,
-            ),
-            can=CanStatus(
-                bus_load=self.can.check_bus_load(),
-                sync_hz=self.config.can.sync_hz,
-                nodes={
-                    f"0x{s.node_id:02X}": CanNodeStatus(
-                        channels=tuple(c for c, _ in s.channels), readings=can[s.name]
-                    )
-                    for s in self.can.sensors
-                },
-            ),
-        )
 
     # ------------------------------------------------------------------ closing
     def close(self) -> None:
@@ -769,68 +421,3 @@ class Rig:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _opened(instrument: str, port: str, open_fn):
-    """Open an instrument's port; a port that is absent, busy or refused is one clear error
-    naming the instrument, the port and what the system said (no traceback)."""
-    import serial
-
-    try:
-        return open_fn()
-    except (serial.SerialException, OSError, ValueError) as e:
-        raise InstrumentError(instrument, f"open {port}", f"cannot open the port: {e}") from None
-
-
-def can_sensors(net, config: RigConfig) -> list:
-    """The rig file's CAN sensors on `net`, with their per-channel calibration and options."""
-    from drivers.canopen.current_monitor import CurrentMonitor
-    from drivers.canopen.position import PositionSensor
-    from drivers.canopen.pressure import PressureTransducer
-    from drivers.canopen.sensor_types import Calibration
-
-    c = config
-    cal = {ch: Calibration(scale=v.scale, offset=v.offset) for ch, v in c.calibration.items()}
-
-    def opts(channels: tuple[str, ...]) -> dict:
-        first = c.channels.get(channels[0])
-        stuck = [
-            n
-            for ch in channels
-            if ch in c.channels and (n := c.channels[ch].stuck_frames) is not None
-        ]
-        return dict(
-            heartbeat_ms=c.can.heartbeat_ms,
-            stuck_limit=min(stuck) if stuck else None,
-            emcy_policy=first.emcy if first is not None else "flag",
-            calibration={ch: cal[ch] for ch in channels if ch in cal},
-            od=c.eds.get(channels[0]),
-        )
-
-    sensors: list = [
-        PressureTransducer(
-            net,
-            nid,
-            ch,
-            remap=c.pressure.remap.get(ch, "none"),
-            range_pa=c.range_pa_of(ch),
-            **opts((ch,)),
-        )
-        for ch, nid in c.pressure.nodes.items()
-    ]
-    sensors.append(PositionSensor(net, c.position.node_id, ("x_L", "v_L"), **opts(("x_L", "v_L"))))
-    m = c.current_monitor
-    if m is not None:
-        sensors.append(
-            CurrentMonitor(
-                net,
-                m.node_id,
-                ("i_coil", "u_coil"),
-                inputs=m.inputs,
-                volts_per_count=m.volts_per_count,
-                amps_per_volt=m.amps_per_volt,
-                volts_per_volt=m.volts_per_volt,
-                **opts(("i_coil", "u_coil")),
-            )
-        )
-    return sensors

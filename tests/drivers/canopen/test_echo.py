@@ -13,7 +13,7 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.bench.rig import NOTHING_FILTER
+from drivers.bench.rig_can import NOTHING_FILTER
 from drivers.canopen.echo import AUTO, UNSUPPORTED, auto_echo, resolve_echo
 
 SYNC = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)

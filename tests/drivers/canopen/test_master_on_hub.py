@@ -20,7 +20,7 @@ from drivers.canopen.master import CanMaster
 from drivers.canopen.network import open_network
 from drivers.core.clock import VirtualClock, WallClock
 from drivers.core.errors import InstrumentFault, SensorSilent
-from drivers.bench.rig import can_sensors
+from drivers.bench.rig_can import can_sensors
 from drivers.bench.rigfile import load_rig
 from drivers.bench.simulated import frame_rig_time
 from drivers.canopen.sim.products import Sensing
