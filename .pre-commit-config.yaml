@@ -32,3 +32,9 @@ repos:
         language: system
         pass_filenames: false
         types: [python]
+      - id: sizes-drivers
+        name: module and function sizes (drivers)
+        entry: python .ci/sizes.py --max-function 80 drivers
+        language: system
+        pass_filenames: false
+        types: [python]

@@ -4,6 +4,12 @@ A function is measured from its `def` line to its last line, nested functions in
 command's option decorators do not count, its inner helpers do). Numba kernels are written as one
 long loop on purpose and are exempt, by path, in EXEMPT.
 
+drivers/ is checked too (issue 30), modules at 500 lines, functions at 80 (.ci/run): eleven functions
+there are between 60 and 80 lines, most of them constructors taking an instrument's whole
+configuration one keyword or check a line (CanMaster, SimFlowMeter, TemposonicsE) and the per-frame
+paths (CanHub._carry, the master's TPDO callback) where each call costs on every frame; splitting
+them to 60 is a pass of its own, not part of the move that brought drivers/ under the check.
+
 usage: python .ci/sizes.py [--max-module N] [--max-function M] [PATH ...]   (default PATH: rig)
 Prints each module and function over its limit and exits 1 if there is any.
 """

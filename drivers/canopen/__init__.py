@@ -1,3 +1,3 @@
 """drivers.canopen: the CAN bus: the master (SYNC, PDO decoding, commissioning) and the CANopen sensors.
-master.py and sensors.py may import drivers.core only; the simulated nodes, the bus hub and the scripted
+The master's and the sensors' modules may import drivers.core only; the simulated nodes, the bus hub and the scripted
 test peer are in canopen/sim/ (never imported by the master or the sensors)."""
