@@ -1,10 +1,10 @@
-"""The HUBERT A1230's serial protocol as its manual gives it (INSTRUMENTS.md §2): the line settings, the command table with ranges, the status and error bits, a request frame."""
+"""The HUBERT A1230's serial protocol as its manual gives it (INSTRUMENTS.md §2): the line
+settings, the command table with ranges, the status and error bits, a request frame."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Literal
-
 
 BAUDRATE = 9600
 

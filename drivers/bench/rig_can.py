@@ -1,10 +1,12 @@
-"""The rig's CAN pieces: the sensors of the rig file on the network, the SYNC bus's filter, python-can's loggers quieted, an instrument opened with one-line errors."""
+"""The rig's CAN pieces: the sensors of the rig file on the network, the SYNC bus's filter, python-
+can's loggers quieted, an instrument opened with one-line errors."""
 
 from __future__ import annotations
 
-from drivers.core.errors import InstrumentError
 from typing import TYPE_CHECKING
+
 from drivers.bench.rigfile import RigConfig
+from drivers.core.errors import InstrumentError
 
 if TYPE_CHECKING:
     pass

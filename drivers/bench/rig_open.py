@@ -1,21 +1,21 @@
-"""How the rig opens: the instruments of the rig file (or the simulated bench), the CAN master on its bus, the first contact with each."""
+"""How the rig opens: the instruments of the rig file (or the simulated bench), the CAN master on
+its bus, the first contact with each."""
 
 from __future__ import annotations
 
-from drivers.core.errors import InstrumentError, InstrumentFault
 from typing import TYPE_CHECKING
+
 from drivers.bench.rigfile import RigFileError
 from drivers.bench.riglike import RigEvent
+from drivers.core.errors import InstrumentError, InstrumentFault
 
 if TYPE_CHECKING:
     pass
 from drivers.bench.rig_can import NOTHING_FILTER, _opened, _quiet_python_can, can_sensors
 
-
 if TYPE_CHECKING:
     import contextlib
 
-    from drivers.bench.riglike import RigEvent
     from drivers.bench.rigfile import RigConfig
     from drivers.core.clock import VirtualClock, WallClock
 

@@ -1,11 +1,12 @@
-"""What the open rig reports: its acquisition counters, its instruments and their description, its status line by line."""
+"""What the open rig reports: its acquisition counters, its instruments and their description, its
+status line by line."""
 
 from __future__ import annotations
 
 import contextlib
 import math
-from drivers.core.instrument import Instrument, Row
 from typing import TYPE_CHECKING
+
 from drivers.bench.status import (
     AmplifierStatus,
     CanNodeStatus,
@@ -14,6 +15,7 @@ from drivers.bench.status import (
     GeneratorStatus,
     RigStatus,
 )
+from drivers.core.instrument import Instrument, Row
 
 if TYPE_CHECKING:
     from drivers.bench.riglike import AcquisitionStats

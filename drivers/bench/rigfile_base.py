@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
+
 from pydantic import BaseModel, ConfigDict
 
 if TYPE_CHECKING:

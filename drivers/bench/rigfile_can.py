@@ -1,10 +1,12 @@
-"""The rig file's CAN section: interface, bitrate, SYNC and its timer, echo, time base, heartbeats."""
+"""The rig file's CAN section: interface, bitrate, SYNC and its timer, echo, time base,
+heartbeats."""
 
 from __future__ import annotations
 
-from typing import Literal
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
+
 from pydantic import Field, ValidationInfo, field_validator, model_validator
+
 from drivers.canopen.echo import EchoMode, resolve_echo
 
 if TYPE_CHECKING:

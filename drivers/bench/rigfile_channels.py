@@ -1,12 +1,13 @@
-"""The rig file's sensor and channel sections: calibrations, uncertainties, the pressure and position sensors, the cylinder, the current monitor, the channel options."""
+"""The rig file's sensor and channel sections: calibrations, uncertainties, the pressure and
+position sensors, the cylinder, the current monitor, the channel options."""
 
 from __future__ import annotations
 
 import datetime
 import math
 import re
-from typing import Literal
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
+
 from pydantic import Field, field_validator, model_validator
 
 if TYPE_CHECKING:

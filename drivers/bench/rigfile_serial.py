@@ -1,10 +1,11 @@
-"""The rig file's serial instruments: the generator, the amplifier, the flow meter and its registers."""
+"""The rig file's serial instruments: the generator, the amplifier, the flow meter and its
+registers."""
 
 from __future__ import annotations
 
 import math
-from typing import Literal
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
+
 from pydantic import Field, model_validator
 
 if TYPE_CHECKING:

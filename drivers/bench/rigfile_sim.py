@@ -1,16 +1,16 @@
-"""The rig file's simulation section: the simulated bench's parameters, noise, flow-meter timing and scheduled faults."""
+"""The rig file's simulation section: the simulated bench's parameters, noise, flow-meter timing
+and scheduled faults."""
 
 from __future__ import annotations
 
 import math
-from typing import Literal
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
+
 from pydantic import Field, model_validator
 
 if TYPE_CHECKING:
     pass
 from drivers.bench.rigfile_base import SENSOR_KEYS, _Strict
-
 
 #: the faults a simulated rig's schedule may inject, by instrument: fault -> what `value` is (or None)
 CAN_FAULTS: dict[str, str | None] = {

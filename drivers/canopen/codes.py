@@ -1,12 +1,13 @@
-"""The CANopen codes and tables the master side reads: device profiles, CiA 303-2 units, SDO abort and EMCY meanings, the data types a TPDO may map."""
+"""The CANopen codes and tables the master side reads: device profiles, CiA 303-2 units, SDO abort
+and EMCY meanings, the data types a TPDO may map."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+
 from canopen import objectdictionary as odm
 from canopen.sdo import SdoAbortedError
-
 
 NAN = math.nan
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from typing import Unpack
+
 import canopen
+
 from drivers.canopen.codes import MAPPED_TYPES, NAN, PROFILE_401
 from drivers.canopen.sensor_types import MapEntry, SensorIdentity, SensorOptions, Tpdo
 from drivers.canopen.sensors import CanopenSensor

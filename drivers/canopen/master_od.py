@@ -1,11 +1,14 @@
-"""The object dictionary the master gives each sensor's canopen RemoteNode: the CiA 301 communication objects and the objects a TPDO may map."""
+"""The object dictionary the master gives each sensor's canopen RemoteNode: the CiA 301
+communication objects and the objects a TPDO may map."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+
 import canopen
 from canopen import objectdictionary as odm
-from drivers.canopen.codes import MAPPED_TYPES, _OD_TYPES
+
+from drivers.canopen.codes import _OD_TYPES, MAPPED_TYPES
 
 
 # ============================================================================ object dictionary

@@ -1,4 +1,5 @@
-"""The CAN master's receive path: SYNCs into slots, TPDOs decoded into each sensor's track, EMCYs into events, blocks handed out."""
+"""The CAN master's receive path: SYNCs into slots, TPDOs decoded into each sensor's track, EMCYs
+into events, blocks handed out."""
 
 from __future__ import annotations
 
@@ -6,27 +7,29 @@ import math
 import threading
 import time
 from typing import TYPE_CHECKING, Callable
+
 import numpy as np
+
 from drivers.core.blocks import Block
 from drivers.core.errors import InstrumentFault, ProtocolError
 
 if TYPE_CHECKING:
     from drivers.core.clock import RigClock
-from drivers.canopen.sync import ON_TIME_FRACTION, SyncProducer, SyncRecord, TimeBase, _LATE_EDGES_S
 from drivers.canopen.master_types import (
     BAD_FRAME,
     CONFLICT,
     FLAGGED,
+    MAX_EVENTS,
     NOT_FINITE,
     OK,
     OVER_RANGE,
     STUCK,
     UNDER_RANGE,
     CanEvent,
-    MAX_EVENTS,
-    _Track,
     _range_flags,
+    _Track,
 )
+from drivers.canopen.sync import _LATE_EDGES_S, ON_TIME_FRACTION, SyncProducer, SyncRecord, TimeBase
 
 
 class MasterReceive:

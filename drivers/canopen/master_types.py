@@ -1,13 +1,15 @@
-"""What the CAN master works with and reports: the sensor seam it decodes through, its events, per-node tracks and counters."""
+"""What the CAN master works with and reports: the sensor seam it decodes through, its events, per-
+node tracks and counters."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import ClassVar, Protocol, TypedDict
+
 import canopen
 import numpy as np
-from drivers.core.errors import InstrumentError
 
+from drivers.core.errors import InstrumentError
 
 OK, MISSING, BAD_FRAME, CONFLICT, STUCK, NOT_FINITE, FLAGGED = 0, 1, 2, 3, 4, 5, 6
 OVER_RANGE, UNDER_RANGE = 7, 8  # decode gave +inf / -inf: the sensor's reading is out of range

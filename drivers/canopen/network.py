@@ -1,13 +1,15 @@
-"""The CAN network of the rig: opening it (canopen over python-can) and its bus-load budget (frames per SYNC against the bitrate)."""
+"""The CAN network of the rig: opening it (canopen over python-can) and its bus-load budget (frames
+per SYNC against the bitrate)."""
 
 from __future__ import annotations
 
 import math
 from typing import Iterable, Sequence
+
 import can
 import canopen
-from drivers.core.errors import InstrumentError
 
+from drivers.core.errors import InstrumentError
 
 DEFAULT_BITRATE = 1_000_000
 

@@ -5,19 +5,21 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from typing import ClassVar, Unpack
+
 import canopen
-from drivers.core.errors import ProtocolError
+
 from drivers.canopen.codes import NAN, PROFILE_406, emcy_meaning
 from drivers.canopen.sensor_types import (
+    _RANK,
     EmcyEffect,
     EmcyEvent,
     MapEntry,
     SensorIdentity,
     SensorOptions,
     Tpdo,
-    _RANK,
 )
 from drivers.canopen.sensors import CanopenSensor
+from drivers.core.errors import ProtocolError
 
 
 # ---------------------------------------------------------------------------- CiA 406 position

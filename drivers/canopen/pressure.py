@@ -1,12 +1,14 @@
-"""The CiA 404 pressure transducers' driver (Danfoss DST P92C, WIKA D-20-9, JUMO CANtrans p; INSTRUMENTS.md §4)."""
+"""The CiA 404 pressure transducers' driver (Danfoss DST P92C, WIKA D-20-9, JUMO CANtrans p;
+INSTRUMENTS.md §4)."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
 from typing import ClassVar, Literal, Unpack
+
 import canopen
-from drivers.core.errors import ProtocolError
+
 from drivers.canopen.codes import (
     MAPPED_TYPES,
     NAN,
@@ -17,7 +19,7 @@ from drivers.canopen.codes import (
 )
 from drivers.canopen.sensor_types import MapEntry, SensorIdentity, SensorOptions, Tpdo
 from drivers.canopen.sensors import CanopenSensor
-
+from drivers.core.errors import ProtocolError
 
 # ---------------------------------------------------------------------------- CiA 404 pressure
 #: 0x6150 status (JUMO [C], Danfoss [A]) -> decoded value: b1 alone over range (+inf), b2 alone

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from typing import Unpack
-import canopen
-from drivers.canopen.sensor_types import SensorOptions
-from drivers.canopen.pressure import PressureTransducer
-from drivers.canopen.position import PositionSensor
-from drivers.canopen.sensors import CanopenSensor
 
+import canopen
+
+from drivers.canopen.position import PositionSensor
+from drivers.canopen.pressure import PressureTransducer
+from drivers.canopen.sensor_types import SensorOptions
+from drivers.canopen.sensors import CanopenSensor
 
 # ---------------------------------------------------------------------------- rig defaults
 DEFAULT_PRESSURE_NODES: dict[str, int] = {"p_ch": 0x11, "p_h": 0x12, "p_l": 0x13, "p_acc": 0x14}

@@ -1,12 +1,14 @@
-"""The sensor drivers' public types: calibration, EMCY policy and events, SDO aborts, a TPDO's mapping, a sensor's options and identity."""
+"""The sensor drivers' public types: calibration, EMCY policy and events, SDO aborts, a TPDO's
+mapping, a sensor's options and identity."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal, TypedDict
-from drivers.core.errors import ProtocolError
+
 from drivers.canopen.codes import sdo_abort_meaning
+from drivers.core.errors import ProtocolError
 
 
 # ============================================================================ public types

@@ -1,4 +1,5 @@
-"""The SYNC producer (the rig clock on the bus): the thread or socketcand BCM timer, the record of SYNCs sent, the time base."""
+"""The SYNC producer (the rig clock on the bus): the thread or socketcand BCM timer, the record of
+SYNCs sent, the time base."""
 
 from __future__ import annotations
 
@@ -6,8 +7,10 @@ import math
 import threading
 import time
 from typing import TYPE_CHECKING, Callable, Iterable, Protocol
+
 import can
 import numpy as np
+
 from drivers.core.errors import InstrumentError
 
 if TYPE_CHECKING:

@@ -1,17 +1,20 @@
-"""How a sensor driver reads, switches and verifies the TPDO that carries its values (INSTRUMENTS.md §0: canopen's save() order)."""
+"""How a sensor driver reads, switches and verifies the TPDO that carries its values
+(INSTRUMENTS.md §0: canopen's save() order)."""
 
 from __future__ import annotations
 
 import logging
 import struct
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
+
 import canopen
 from canopen.pdo.base import PdoMap
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
-from drivers.core.errors import InstrumentTimeout, ProtocolError
-from drivers.canopen.codes import MAPPED_TYPES, PDO_NOT_VALID, RTR_NOT_ALLOWED, _ABSENT
+
+from drivers.canopen.codes import _ABSENT, MAPPED_TYPES, PDO_NOT_VALID, RTR_NOT_ALLOWED
 from drivers.canopen.sensor_types import MapEntry, SdoAbort, Tpdo
-from typing import TYPE_CHECKING
+from drivers.core.errors import InstrumentTimeout, ProtocolError
 
 log = logging.getLogger(__name__)
 

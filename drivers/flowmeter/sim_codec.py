@@ -1,10 +1,11 @@
-"""The simulated Promass's numbers on the wire: its constants and configuration registers (from the E+H manual), values to and from registers, the frame CRC."""
+"""The simulated Promass's numbers on the wire: its constants and configuration registers (from the
+E+H manual), values to and from registers, the frame CRC."""
 
 from __future__ import annotations
 
 import struct
-from drivers.flowmeter.registers import crc16_modbus
 
+from drivers.flowmeter.registers import crc16_modbus
 
 FAULT_STATUS = 2  # "not OK" system condition ([A]: the real code depends on the fault)
 

@@ -1,21 +1,22 @@
-"""The simulated Promass's Modbus function codes (03/04 read, 06/16 write, 08 diagnostics, 23 read/write), mixed into SimFlowMeter."""
+"""The simulated Promass's Modbus function codes (03/04 read, 06/16 write, 08 diagnostics, 23
+read/write), mixed into SimFlowMeter."""
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import math
 import struct
 import threading
+from typing import TYPE_CHECKING
+
 from drivers.flowmeter.registers import crc16_modbus
 from drivers.flowmeter.sim_codec import (
+    _BAUD_CODES,
+    _CODE_4915,
+    _CONFIG,
     FC23_MAX,
     SCAN_DATA,
     SCAN_LIST,
     SCAN_SLOTS,
-    _BAUD_CODES,
-    _CODE_4915,
-    _CONFIG,
     _with_crc,
     decode_value,
     integer_register,

@@ -1,25 +1,26 @@
-"""The simulated 33500B's command handlers (SOURce, OUTPut, SYSTem, DATA:ARB and the mode parameters), mixed into SimSignalGenerator."""
+"""The simulated 33500B's command handlers (SOURce, OUTPut, SYSTem, DATA:ARB and the mode
+parameters), mixed into SimSignalGenerator."""
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import math
 import re
 from collections import deque
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
+
 import numpy as np
+
 from drivers.siggen.sim_modes import EXCLUSIVE, Modes, Parameter
+from drivers.siggen.sim_scpi import _NUMBER_RE, BLOCK_MARK, Handler, _CmdError, _nr3
 from drivers.siggen.sim_state import (
+    _CREST_PP_RMS,
+    _FUNCTIONS,
     FREQ_RANGE_HZ,
     LOAD_DEFAULT_OHM,
     LOAD_RANGE_OHM,
     VPP_EMF_MIN_V,
-    _CREST_PP_RMS,
-    _FUNCTIONS,
     _State,
 )
-from drivers.siggen.sim_scpi import BLOCK_MARK, Handler, _CmdError, _NUMBER_RE, _nr3
 
 
 class CommandHandlers:

@@ -1,4 +1,5 @@
-"""SCPI as the simulated 33500B reads it: message framing with binary blocks, the command tree's mnemonics, numbers in replies, the error texts."""
+"""SCPI as the simulated 33500B reads it: message framing with binary blocks, the command tree's
+mnemonics, numbers in replies, the error texts."""
 
 from __future__ import annotations
 
@@ -6,7 +7,6 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
-
 
 INF_REPLY = 9.9e37  # what the instrument answers for INF [C]
 

@@ -1,4 +1,5 @@
-"""The simulated 33500B's ranges (from the manual) and its waveform settings, the state *RST restores."""
+"""The simulated 33500B's ranges (from the manual) and its waveform settings, the state *RST
+restores."""
 
 from __future__ import annotations
 
@@ -7,7 +8,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivers.siggen.sim_modes import Carrier, Modes, highest_hz, output_emf
-
 
 VOLTAGE_WINDOW_V = 10.0  # EMF window: |offset| + Vpp/2 <= 10 V (into high Z) [C]
 

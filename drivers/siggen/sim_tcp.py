@@ -5,6 +5,7 @@ from __future__ import annotations
 import select
 import socket
 import threading
+
 from drivers.siggen.sim import SimSignalGenerator
 
 

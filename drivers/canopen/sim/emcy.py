@@ -1,11 +1,13 @@
-"""A simulated node's EMCY producer (CiA 301): error conditions by name, the error register 0x1001, the history 0x1003, the inhibit queue."""
+"""A simulated node's EMCY producer (CiA 301): error conditions by name, the error register 0x1001,
+the history 0x1003, the inhibit queue."""
 
 from __future__ import annotations
 
 import struct
 import time
-from drivers.canopen.sim.od import EMCY_BASE, EMCY_NO_ERROR, ERR_GENERIC, PDO_NOT_VALID
 from typing import TYPE_CHECKING
+
+from drivers.canopen.sim.od import EMCY_BASE, EMCY_NO_ERROR, ERR_GENERIC, PDO_NOT_VALID
 
 if TYPE_CHECKING:
     import threading

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
+
 from drivers.canopen.sim.cia301 import Node
 from drivers.canopen.sim.od import (
     PDO_NOT_VALID,
@@ -16,8 +17,8 @@ from drivers.canopen.sim.od import (
     Value,
     add_communication_profile,
 )
+from drivers.canopen.sim.products import I32, RO, RW, U8, U32, Sensing, _Channel, _clamp, _rng
 from drivers.canopen.sim.tpdo import INF, Tpdo
-from drivers.canopen.sim.products import I32, RO, RW, Sensing, U32, U8, _Channel, _clamp, _rng
 
 
 # ---------------------------------------------------------------------------- esd AI420

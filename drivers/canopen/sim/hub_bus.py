@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-
 import itertools
+
 import can
+
 from drivers.canopen.sim.hub import CanHub
 from drivers.canopen.sim.hub_port import Port
-
 
 # ---------------------------------------------------------------------------------- python-can
 _hubbus_ids = itertools.count(1)

@@ -1,15 +1,17 @@
-"""One attachment to the simulated CAN hub: a port's queue, its delivery thread or inline delivery, its counters."""
+"""One attachment to the simulated CAN hub: a port's queue, its delivery thread or inline delivery,
+its counters."""
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import logging
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
 import can
+
 from drivers.core.threads import name_this_thread
 
 if TYPE_CHECKING:

@@ -1,4 +1,5 @@
-"""A set of simulated CiA 301 nodes on one wire: frame routing, one plant sample per SYNC, the timer thread."""
+"""A set of simulated CiA 301 nodes on one wire: frame routing, one plant sample per SYNC, the
+timer thread."""
 
 from __future__ import annotations
 

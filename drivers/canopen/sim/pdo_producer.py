@@ -1,4 +1,5 @@
-"""A simulated node's SYNC consumer and TPDO producer (CiA 301): which TPDOs a SYNC or a timer sends, and their payloads."""
+"""A simulated node's SYNC consumer and TPDO producer (CiA 301): which TPDOs a SYNC or a timer
+sends, and their payloads."""
 
 from __future__ import annotations
 
@@ -6,16 +7,18 @@ import logging
 import struct
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING
+
 import can
+
 from drivers.canopen.sim.od import EMCY_SYNC_LENGTH, ERR_COMMUNICATION, NmtState
 from drivers.canopen.sim.tpdo import INF, Tpdo
 from drivers.canopen.sim.wire import _worth_logging
-from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from drivers.canopen.sim.cia301 import NodeHost
-    from drivers.canopen.sim.od import NmtState, OdEntry
-    from drivers.canopen.sim.tpdo import NodeStats, Tpdo
+    from drivers.canopen.sim.od import OdEntry
+    from drivers.canopen.sim.tpdo import NodeStats
 
 
 log = logging.getLogger(__name__)

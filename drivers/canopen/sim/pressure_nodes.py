@@ -1,10 +1,12 @@
-"""The simulated CiA 404 pressure transducers: Danfoss DST P92C, WIKA D-20-9, JUMO CANtrans p (INSTRUMENTS.md §4)."""
+"""The simulated CiA 404 pressure transducers: Danfoss DST P92C, WIKA D-20-9, JUMO CANtrans p
+(INSTRUMENTS.md §4)."""
 
 from __future__ import annotations
 
 import time
 import types
 from collections.abc import Callable, Mapping, Sequence
+
 from drivers.canopen.sim.cia301 import Node
 from drivers.canopen.sim.od import (
     Abort,
@@ -18,7 +20,6 @@ from drivers.canopen.sim.od import (
     Value,
     add_communication_profile,
 )
-from drivers.canopen.sim.tpdo import INF, Tpdo
 from drivers.canopen.sim.products import (
     EMCY_HARDWARE,
     F32,
@@ -27,15 +28,15 @@ from drivers.canopen.sim.products import (
     INT32_MIN,
     RO,
     RW,
-    Sensing,
+    U8,
     U16,
     U32,
-    U8,
+    Sensing,
     _Channel,
     _clamp,
     _rng,
 )
-
+from drivers.canopen.sim.tpdo import INF, Tpdo
 
 #: CiA 303-2 unit codes of 0x6131 (prefix << 24 | unit << 16) -> (symbol, pascal per unit);
 #: the prefix byte is a signed power of ten (0x03 = 10^3, 0xFD = 10^-3) [A: bit-level coding]

@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import types
 from collections.abc import Callable, Mapping
-import can
-from drivers.canopen.sim.cia301 import Node
-from drivers.canopen.sim.nodeset import NodeSet
-from drivers.canopen.sim.wire import FrameSink, Hub, Wire
-from drivers.canopen.sim.pressure_nodes import DanfossDSTP92C, WikaD209
-from drivers.canopen.sim.temposonics import TemposonicsE
-from drivers.canopen.sim.esd_ai import EsdCbxAi420
-from drivers.canopen.sim.products import Sensing
 
+import can
+
+from drivers.canopen.sim.cia301 import Node
+from drivers.canopen.sim.esd_ai import EsdCbxAi420
+from drivers.canopen.sim.nodeset import NodeSet
+from drivers.canopen.sim.pressure_nodes import DanfossDSTP92C, WikaD209
+from drivers.canopen.sim.products import Sensing
+from drivers.canopen.sim.temposonics import TemposonicsE
+from drivers.canopen.sim.wire import FrameSink, Hub, Wire
 
 # ---------------------------------------------------------------------------- the rig's set
 #: the simulated rig's node-IDs by name

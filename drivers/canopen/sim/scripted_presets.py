@@ -1,22 +1,24 @@
-"""The scripted SDO peer's product presets: each sensor's objects as its manual lists them (INSTRUMENTS.md §4, §5)."""
+"""The scripted SDO peer's product presets: each sensor's objects as its manual lists them
+(INSTRUMENTS.md §4, §5)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
+
 from drivers.canopen.sim.scripted import (
     BAR,
-    MockNode,
-    Obj,
     PDO_NOT_VALID,
     RTR_NOT_ALLOWED,
+    MockNode,
+    Obj,
     boolean,
     f32,
     i16,
     i32,
     string,
+    u8,
     u16,
     u32,
-    u8,
 )
 
 

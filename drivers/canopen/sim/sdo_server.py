@@ -1,4 +1,5 @@
-"""A simulated node's SDO server (CiA 301): expedited and segmented transfers, the CiA 301 write rules, store/restore."""
+"""A simulated node's SDO server (CiA 301): expedited and segmented transfers, the CiA 301 write
+rules, store/restore."""
 
 from __future__ import annotations
 
@@ -6,7 +7,10 @@ import struct
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
 import can
+
 from drivers.canopen.sim.od import (
     FRAME_29BIT,
     MAX_MAPPED,
@@ -21,11 +25,10 @@ from drivers.canopen.sim.od import (
     SdoAbort,
     Value,
 )
-from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from drivers.canopen.sim.cia301 import NodeHost
-    from drivers.canopen.sim.od import NmtState, ObjectDictionary, OdEntry, Value
+    from drivers.canopen.sim.od import ObjectDictionary
     from drivers.canopen.sim.tpdo import NodeStats, Tpdo
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import logging
 import select
 import socket
@@ -10,10 +9,11 @@ import threading
 import time
 from types import TracebackType
 from typing import Self, TypedDict
-from drivers.core.threads import name_this_thread
-from drivers.canopen.sim.socketcand_client import _Client
+
 from drivers.canopen.sim.hub import CanHub
 from drivers.canopen.sim.hub_port import _JOIN_S
+from drivers.canopen.sim.socketcand_client import _Client
+from drivers.core.threads import name_this_thread
 
 log = logging.getLogger(__name__)
 

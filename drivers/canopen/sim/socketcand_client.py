@@ -1,17 +1,19 @@
-"""One socketcand client connection of the simulated bus: its reader (commands), its writer (frames) and its BCM send jobs."""
+"""One socketcand client connection of the simulated bus: its reader (commands), its writer
+(frames) and its BCM send jobs."""
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import logging
 import socket
 import threading
 import time
+from typing import TYPE_CHECKING
+
 import can
-from drivers.core.threads import name_this_thread
-from drivers.canopen.sim.socketcand_text import _HOLD, _MAX_ELEMENT, _UNKNOWN, parse_send
+
 from drivers.canopen.sim.hub_port import _JOIN_S, Port
+from drivers.canopen.sim.socketcand_text import _HOLD, _MAX_ELEMENT, _UNKNOWN, parse_send
+from drivers.core.threads import name_this_thread
 
 if TYPE_CHECKING:
     from drivers.canopen.sim.socketcand import SocketcandServer

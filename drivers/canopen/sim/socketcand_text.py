@@ -1,10 +1,11 @@
-"""The socketcand protocol's frame text (raw mode): a frame as the server prints it, a send command parsed."""
+"""The socketcand protocol's frame text (raw mode): a frame as the server prints it, a send command
+parsed."""
 
 from __future__ import annotations
 
 from binascii import hexlify
-import can
 
+import can
 
 # ---------------------------------------------------------------------------------- socketcand
 _MAX_ELEMENT = 4096  # longest "< ... >" accepted (characters)

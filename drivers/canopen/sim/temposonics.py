@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+
 from drivers.canopen.sim.cia301 import Node
 from drivers.canopen.sim.od import (
     ERR_MANUFACTURER,
@@ -25,10 +26,10 @@ from drivers.canopen.sim.products import (
     INT32_MIN,
     RO,
     RW,
-    Sensing,
+    U8,
     U16,
     U32,
-    U8,
+    Sensing,
     _Channel,
     _clamp,
     _rng,

@@ -1,4 +1,5 @@
-"""A simulated node's TPDOs: communication and mapping parameters packed for the SYNC, and the node's counters."""
+"""A simulated node's TPDOs: communication and mapping parameters packed for the SYNC, and the
+node's counters."""
 
 from __future__ import annotations
 
