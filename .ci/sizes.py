@@ -5,6 +5,15 @@ A function is measured from its `def` line to its last line, nested functions in
 command's option decorators do not count, its inner helpers do). Numba kernels are written as one
 long loop on purpose and are exempt, by path, in EXEMPT.
 
+drivers/ is checked too (issue 30), modules at 500 lines, functions at 80 (.ci/run): eleven functions
+there are between 60 and 80 lines, most of them constructors taking an instrument's whole
+configuration one keyword or check a line (CanMaster, SimFlowMeter, TemposonicsE) and the per-frame
+paths (CanHub._carry, the master's TPDO callback) where each call costs on every frame; splitting
+them to 60 is a pass of its own, not part of the move that brought drivers/ under the check. Its
+classes are not measured yet (`--max-class 0`): the move split the largest into mixins, which
+the class measure counts together (Rig 731 lines, the simulated CAN nodes up to ~1,100 with Node):
+composing them is the pass still to do.
+
 A class is measured from its `class` line to its last, plus each of its bases (and theirs) that
 is defined in the checked files, found through the module's imports (`from a.b import C`,
 `import a.b as m` ... `m.C`, relative imports, re-exports by a package's __init__).
@@ -174,7 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-module", type=int, default=500)
     parser.add_argument("--max-function", type=int, default=60)
-    parser.add_argument("--max-class", type=int, default=500)
+    parser.add_argument(
+        "--max-class", type=int, default=500, help="0: classes not measured (drivers/, for now)"
+    )
     parser.add_argument("paths", nargs="*", default=["rig"])
     args = parser.parse_args(argv)
     findings = [
@@ -182,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
         for path in python_files(args.paths)
         for line in oversize(path, args.max_module, args.max_function)
     ]
-    findings += oversize_classes(list(python_files(args.paths)), args.max_class)
+    if args.max_class > 0:
+        findings += oversize_classes(list(python_files(args.paths)), args.max_class)
     for line in findings:
         print(line)
     print(f"{len(findings)} over")

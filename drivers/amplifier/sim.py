@@ -239,7 +239,7 @@ class SimAmplifier(FaultInjection[str]):
         self._queue_corruption(kind)
 
     def inject_scheduled(self, fault: str, value: float | None) -> None:
-        """One fault of the rig file's schedule (drivers.bench.rigfile.SIM_FAULTS["amplifier"])."""
+        """One fault of the rig file's schedule (drivers.bench.rigfile_sim.SIM_FAULTS["amplifier"])."""
         if fault == "clear":
             self.clear_faults()
         elif fault == "interlock_closed":

@@ -1,7 +1,7 @@
 """The simulated rig's fault schedule (the rig file's `simulation.faults`): each entry fires at
 its rig time on the simulated instrument it names, through that simulator's own fault injection.
 
-The vocabulary (instrument -> fault -> value) is `drivers.bench.rigfile.SIM_FAULTS`, checked when the
+The vocabulary (instrument -> fault -> value) is `drivers.bench.rigfile_sim.SIM_FAULTS`, checked when the
 rig file is read; `FaultSchedule` carries it out. On a virtual clock it waits for the clock to
 reach each time (woken by the clock, never polling ahead of it); in real time it sleeps until then.
 Each simulator injects through its own typed `inject_scheduled(fault, value)` (`FaultTarget`).
@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
     from drivers.core.clock import RigClock
-    from drivers.bench.rigfile import Fault
+    from drivers.bench.rigfile_sim import Fault
 
 
 class FaultTarget(Protocol):
@@ -29,7 +29,7 @@ class FaultTarget(Protocol):
 def apply(
     targets: Mapping[str, FaultTarget], instrument: str, fault: str, value: float | None
 ) -> None:
-    """Inject one fault now (the names as in drivers.bench.rigfile.SIM_FAULTS)."""
+    """Inject one fault now (the names as in drivers.bench.rigfile_sim.SIM_FAULTS)."""
     targets[instrument].inject_scheduled(fault, value)
 
 

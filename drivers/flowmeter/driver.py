@@ -311,7 +311,9 @@ class FlowMeter:
             blocks.append((q.address, q.count, [(n, q, 0)]))
         return blocks
 
-    def _read_block_values(self, blocks: list[RegisterSpan], what: str) -> dict[str, float | int | str]:
+    def _read_block_values(
+        self, blocks: list[RegisterSpan], what: str
+    ) -> dict[str, float | int | str]:
         out: dict[str, float | int | str] = {}
         for start, count, members in blocks:
             regs = self._read_registers(

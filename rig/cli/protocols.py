@@ -102,7 +102,9 @@ def suspenders(checked: "P.RigPlan") -> list[str]:
             "suspend: the operator's pause only (key p, rig pause; the drive held output off; "
             "defaults.suspend adds conditions)"
         ]
-    return suspenders_of(checked.plan).describe(checked.limits.sensor_timeout_s)
+    from rig.run.suspenders import describe
+
+    return describe(suspenders_of(checked.plan), checked.limits.sensor_timeout_s)
 
 
 @click.command("check")

@@ -235,7 +235,7 @@ def serve(rig_file, as_json, state_file):
 
 def _with_manual_flowmeter_timing(config: RigConfig) -> RigConfig:
     """`config` with its simulated flow meter at its manual's timing (10 ms, 25-50 ms, 3-5 ms)."""
-    from drivers.bench.rigfile import SimFlowMeterTiming
+    from drivers.bench.rigfile_sim import SimFlowMeterTiming
 
     sim = config.simulation
     if sim is None:
@@ -271,7 +271,7 @@ def _serve_bench(
 
     from drivers.core.clock import WallClock
     from drivers.bench.simulated import build
-    from drivers.canopen.sim.hub import SocketcandServer
+    from drivers.canopen.sim.socketcand import SocketcandServer
     from rig.cli import RigUsageError
 
     try:
@@ -283,7 +283,7 @@ def _serve_bench(
     server = stack.enter_context(SocketcandServer(s.hub, bus_name=s.hub.name))
     # the generator on its LAN port, as a 33500B is reached (raw SCPI over TCP; any VISA
     # client joins with TCPIP0::HOST::PORT::SOCKET)
-    from drivers.siggen.sim import ScpiTcpServer
+    from drivers.siggen.sim_tcp import ScpiTcpServer
 
     scpi = ScpiTcpServer(cast("SimSignalGenerator", s.instruments["generator"]))
     stack.callback(scpi.close)

@@ -281,3 +281,21 @@ class EmcyWarning:
 
 #: every rule, in the order `rig check` describes them
 RULES: tuple[RuleClass, ...] = (AccumulatorBand, ResidualHeld, SensorSilent, EmcyWarning)
+
+
+def describe(s: Suspend, sensor_timeout_s: float) -> list[str]:
+    """What suspends and how, for `rig check` and `rig run` (two lines)."""
+    conds = [phrase for rule in RULES for phrase in rule.describe(s, sensor_timeout_s)]
+    if s.operator:
+        conds.append("the operator's pause (key p, rig pause)")
+    hold = "output off" if s.hold == "output_off" else "at hold_frequency_hz/hold_vpp_v"
+    d = s.hold_drive(math.nan)
+    if d is not None:
+        f = "the step's frequency" if math.isnan(d[0]) else f"{d[0]:g} Hz"
+        hold = f"at {f}, {d[1]:g} Vpp, bias {d[2]:g} V"
+    return [
+        "suspend: " + ("; ".join(conds) if conds else "nothing (operator: false)"),
+        f"         the drive held {hold}; resume {s.resume_after_s:g} s after it is clear "
+        f"(the step re-run from its settle); abort after {s.max_suspend_s:g} s "
+        f"suspended or {s.max_suspensions} suspensions of a step",
+    ]

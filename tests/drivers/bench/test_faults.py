@@ -9,7 +9,7 @@ import pytest
 
 from drivers.amplifier.sim import SimAmplifier
 from drivers.bench.faults import apply
-from drivers.bench.rigfile import CAN_FAULTS, SIM_FAULTS
+from drivers.bench.rigfile_sim import CAN_FAULTS, SIM_FAULTS
 from drivers.canopen.sim.cia301 import Node
 from drivers.flowmeter.sim import SimFlowMeter
 from drivers.siggen.sim import SimSignalGenerator

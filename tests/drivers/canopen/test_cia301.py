@@ -23,7 +23,8 @@ import canopen.objectdictionary as cod
 import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.canopen.sim.cia301 import BusWire, Node, NodeSet
+from drivers.canopen.sim.cia301 import Node
+from drivers.canopen.sim.nodeset import NodeSet
 from drivers.canopen.sim.od import (
     PDO_NOT_VALID,
     Abort,
@@ -35,6 +36,7 @@ from drivers.canopen.sim.od import (
     TpdoDefault,
     add_communication_profile,
 )
+from drivers.canopen.sim.wire import BusWire
 
 U8, U16, U32, I32 = cod.UNSIGNED8, cod.UNSIGNED16, cod.UNSIGNED32, cod.INTEGER32
 STR = cod.VISIBLE_STRING
@@ -837,11 +839,12 @@ def test_canhub_if_present(given: str) -> None:
     SYNCs overtaken by a newer one are refused and counted, never delivered late. The node set
     is given the hub itself, or a function attaching its port."""
     canhub = pytest.importorskip("drivers.canopen.sim.hub")
+    hub_bus = pytest.importorskip("drivers.canopen.sim.hub_bus")
     hub = canhub.CanHub()
     probe = Probe(tpdo1=TpdoDefault(cob_id=0x185, transmission_type=1, mapping=(0x60000120,)))
     wire = hub if given == "hub" else (lambda sink: hub.attach("sim", sink))
     ns = NodeSet(wire, [probe], microseconds, since_import, port_name="sim")
-    bus = canhub.HubBus(hub)
+    bus = hub_bus.HubBus(hub)
     try:
         ns.start()
         net = canopen.Network(bus)

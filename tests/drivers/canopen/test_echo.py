@@ -13,7 +13,7 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.bench.rig import NOTHING_FILTER
+from drivers.bench.rig_can import NOTHING_FILTER
 from drivers.canopen.echo import AUTO, UNSUPPORTED, auto_echo, resolve_echo
 
 SYNC = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
@@ -102,7 +102,8 @@ def test_virtual_bus_receives_the_sync_echo(mode):
 
 @pytest.fixture
 def served() -> Iterator[dict]:
-    from drivers.canopen.sim.hub import CanHub, SocketcandServer
+    from drivers.canopen.sim.hub import CanHub
+    from drivers.canopen.sim.socketcand import SocketcandServer
 
     hub = CanHub(name="meha")
     server = SocketcandServer(hub, bus_name="meha")

@@ -16,14 +16,17 @@ import numpy as np
 import pytest
 
 from drivers.core.blocks import Block
-from drivers.canopen.master import CanMaster, open_network
+from drivers.canopen.master import CanMaster
+from drivers.canopen.network import open_network
 from drivers.core.clock import VirtualClock, WallClock
 from drivers.core.errors import InstrumentFault, SensorSilent
-from drivers.bench.rig import can_sensors
+from drivers.bench.rig_can import can_sensors
 from drivers.bench.rigfile import load_rig
 from drivers.bench.simulated import frame_rig_time
-from drivers.canopen.sim.products import RIG_NODE_IDS, Sensing, build_rig_nodes
-from drivers.canopen.sim.hub import CanHub, HubBus
+from drivers.canopen.sim.products import Sensing
+from drivers.canopen.sim.rig_nodes import RIG_NODE_IDS, build_rig_nodes
+from drivers.canopen.sim.hub import CanHub
+from drivers.canopen.sim.hub_bus import HubBus
 
 F = 50.0  # Hz of the closed-form signals
 
@@ -371,7 +374,7 @@ def test_real_bus_kwargs_and_a_bus_that_cannot_open(tmp_path):
     ],
 )
 def test_sync_timer_and_timebase_by_interface(tmp_path, iface, timer, tb):
-    from drivers.bench.rigfile import CanBus
+    from drivers.bench.rigfile_can import CanBus
 
     kw = {"host": "h"} if iface == "socketcand" else {}
     c = CanBus(interface=iface, channel="0" if iface == "kvaser" else "can0", **kw)
@@ -382,7 +385,7 @@ def test_sync_timer_and_timebase_by_interface(tmp_path, iface, timer, tb):
 
 
 def test_pcan_timebase_depends_on_uptime():
-    from drivers.bench.rigfile import CanBus
+    from drivers.bench.rigfile_can import CanBus
 
     try:
         import uptime  # noqa: F401

@@ -84,4 +84,4 @@ def test_a_new_rule_is_one_class(monkeypatch):
     c.blocks([Block("i_coil", t + 1, np.array([6.0, 1.0]), np.ones(2, bool), "A")], None)
     got = c.first()
     assert got is not None and got[0] == "coil_hot" and got[1].since == 3.0
-    assert "the coil hot" in cfg.describe(1.0)[0]
+    assert "the coil hot" in R.describe(cfg, 1.0)[0]
