@@ -74,7 +74,7 @@ class CheckOptions(_Strict):
         return "off" if v is False else v  # YAML 1.1 reads a bare `off` as false
 
 
-class Limits(_Strict):
+class RigLimits(_Strict):
     """The rig's hard limits; a protocol may only tighten them."""
 
     max_pressure_mpa: float = Field(6.0, gt=0, le=100)
@@ -143,7 +143,7 @@ class RigConfig(_Strict):
         "trip (the default for pressures, position and coil current), or mark the step "
         "invalid_data and end the session completed_with_invalid_data (the flow meter's default)",
     )
-    limits: Limits = Limits()
+    limits: RigLimits = RigLimits()
     twin: Twin = Twin()
     checks: dict[Literal[CHECK_NAMES], CheckOptions] = Field(  # type: ignore[valid-type]
         default_factory=dict,
