@@ -38,3 +38,9 @@ repos:
         language: system
         pass_filenames: false
         types: [python]
+      - id: reexports
+        name: one import path per name
+        entry: python .ci/reexports.py
+        language: system
+        pass_filenames: false
+        types: [python]

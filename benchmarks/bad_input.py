@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from model import yamlsafe  # noqa: E402
-from rig.protocol.load import MAX_STEPS  # noqa: E402
+from rig.protocol.schema import MAX_STEPS  # noqa: E402
 from tests.rig.cli.test_bad_input import CASES, SMOKE, Case, write_case  # noqa: E402
 from tests.rig.session.test_files import BAD, COMMANDS, write_session  # noqa: E402
 

@@ -129,7 +129,8 @@ def warm_up(ex, n: int = 4) -> None:
 
 
 def time_fit(session: Path, names: list[str]) -> dict:
-    from rig.offline.fit import FitOptions, fit, load_sessions
+    from rig.offline.fit import FitOptions, fit
+    from rig.offline.fit_data import load_sessions
     from rig.offline.executor import Executor
 
     data = load_sessions([session])

@@ -316,7 +316,7 @@ def main() -> None:
     sys.path.insert(0, str(repo))
     from drivers.channels import CAN_CHANNELS, CHANNEL_UNITS
     from rig.protocol import load as P
-    from rig.live.residuals import CHANNEL_MAP
+    from rig.live.twin import CHANNEL_MAP
 
     plan = P.load(a.protocol)
     channels = dict(CHANNEL_UNITS)

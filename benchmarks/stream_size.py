@@ -112,7 +112,8 @@ def _rig_span_s(rrd: Path) -> float:
 def run_once(protocol: str, rate_hz: float, mode: str) -> dict[str, Any]:
     from drivers.bench.rig import Rig
     from rig.live.residuals import make_live
-    from rig.live.stream import StreamProcess, rrd_parts, rrd_path_for
+    from rig.live.stream_process import StreamProcess
+    from rig.live.stream_sink import rrd_parts, rrd_path_for
     from rig.protocol.load import load
     from rig.run.runner import Runner
 
@@ -176,7 +177,7 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=None, help="Hz (default: rig run's)")
     ap.add_argument("--modes", default="fast,paced", help="of fast, paced, wall")
     a = ap.parse_args()
-    from rig.live.stream import DEFAULT_RATE_HZ
+    from rig.live.stream_envelope import DEFAULT_RATE_HZ
 
     rate = a.rate or DEFAULT_RATE_HZ
     out: dict[str, Any] = {"protocol": a.protocol, "rate_hz": rate}

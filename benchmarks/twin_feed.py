@@ -36,7 +36,8 @@ def main() -> None:
     a = ap.parse_args()
     from drivers.core.blocks import Block
     from model import load_params
-    from rig.live.twin import StepInput, TwinProcess
+    from rig.live.twin import StepInput
+    from rig.live.twin_process import TwinProcess
 
     twin = TwinProcess(load_params())
     t_end = time.monotonic() + 120.0  # (a first run compiles the model)

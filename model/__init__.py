@@ -11,7 +11,6 @@ from .simulate import (
     ABLATIONS,
     COLD_COMPILE_S,
     SIGNAL_UNITS,
-    M3S_TO_LPM,
     CompileStatus,
     Conditions,
     Model,
@@ -26,6 +25,7 @@ from .simulate import (
     is_compiled,
     warm_up,
 )
+from model.units import M3S_TO_LPM
 
 __all__ = [
     "Params",

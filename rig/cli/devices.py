@@ -49,7 +49,7 @@ def _devices(rig_file, as_json, check=False):
         from drivers.bench.rigfile import load_rig
 
         if check or load_rig(rig_file)[0].simulated:  # the model (plant, probe), announced
-            from rig.cli.model import ensure_model_compiled
+            from rig.cli.model_compile import ensure_model_compiled
 
             ensure_model_compiled()
         rig = Rig.open(rig_file, safe_if_failed=False)  # (it only looks: nothing is changed)

@@ -18,7 +18,8 @@ from rig.cli.errors import RigUsageError
 from rig.cli.offline_opts import executor_options, fit_options, open_executor
 
 if TYPE_CHECKING:
-    from rig.offline.fit import FitData, FitOptions, FitResult
+    from rig.offline.fit_data import FitData
+    from rig.offline.fit import FitOptions, FitResult
 
 
 def _names(text: str) -> list[str]:
@@ -142,14 +143,9 @@ def fit(sessions, names, out_file, waveforms, wave_channels, scheduler, workers,
     Example: rig fit sessions/x.h5 --params fn_amp,lam_s --out fitted.yaml; from a catalog:
     rig fit --catalog URL --where "rig == 'bench-2'" --params k_R
     """
-    from rig.offline.fit import (
-        WAVEFORM_CHOICES,
-        FitError,
-        FitOptions,
-        check_names,
-        fitted_yaml,
-        load_sessions,
-    )
+    from rig.offline.fit import WAVEFORM_CHOICES, FitOptions, check_names
+    from rig.offline.fit_data import FitError, load_sessions
+    from rig.offline.fit_yaml import fitted_yaml
     from rig.session import SessionFileError
 
     channels = _waveform_channels(wave_channels, WAVEFORM_CHOICES)
@@ -188,7 +184,8 @@ def _run_fit(
     """The fit of `chosen` to `data`, its model runs on local workers or a Dask cluster (said on
     stderr, with its progress); a usage error if it cannot be done."""
     from rig.offline.executor import OfflineError
-    from rig.offline.fit import FitError, fit as run_fit
+    from rig.offline.fit_data import FitError
+    from rig.offline.fit import fit as run_fit
 
     try:
         with open_executor(scheduler, workers) as ex:

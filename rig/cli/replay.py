@@ -19,7 +19,8 @@ from rig.cli.errors import RigUsageError
 from rig.cli.rerun_rate import DEFAULT_HZ, rerun_rate_hz, rerun_rate_option
 
 if TYPE_CHECKING:
-    from rig.live.stream import Stream, StreamStats
+    from rig.live.stream import Stream
+    from rig.live.stream_sink import StreamStats
     from rig.session import StepInfo
 
 #: summary columns tried, in order, for the measured and the model mean flow (SI, m^3/s)

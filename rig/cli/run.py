@@ -65,7 +65,7 @@ if TYPE_CHECKING:
     from rig.run.control import Keys
     from rig.live.residuals import Live
     from rig.protocol.load import RigPlan
-    from rig.run.runner import RunOutcome
+    from rig.run.results import RunOutcome
 
 
 @click.command("run")

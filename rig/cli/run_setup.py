@@ -93,7 +93,7 @@ def check_free_space(checked: RigPlan, out_dir: str, twin: bool) -> None:
     a usage error if it may not fit."""
     from drivers.channels import CHANNEL_UNITS
     from rig import session as S
-    from rig.live.residuals import CHANNEL_MAP
+    from rig.live.twin import CHANNEL_MAP
 
     plan, config = checked.plan, checked.config
     twin_chans = [c for c in CHANNEL_UNITS if c in CHANNEL_MAP] if twin else []
@@ -153,7 +153,7 @@ def start_live(
     # twin's process and the simulated plant then load it from the disk cache); every run needs
     # it: the commissioning checks' probe is judged against it (rig.run.probe)
     if True:
-        from rig.cli.model import ensure_model_compiled
+        from rig.cli.model_compile import ensure_model_compiled
 
         ensure_model_compiled()
     if rerun == "serve":  # the address to open, said before the run starts

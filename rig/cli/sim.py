@@ -208,7 +208,7 @@ def serve(rig_file, as_json, state_file):
         signal.signal(sig, lambda *_: stop.set())
     state = Path(state_file) if state_file else default_state_file()
     workdir = Path(tempfile.mkdtemp(prefix="meha-sim-serve-"))
-    from rig.cli.model import ensure_model_compiled
+    from rig.cli.model_compile import ensure_model_compiled
 
     ensure_model_compiled()  # the plant's model, announced
     with contextlib.ExitStack() as stack:

@@ -82,9 +82,11 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
     Example: rig trend sessions/*_smoke.h5 --params k_R --baseline 5; or the sessions a
     catalog query finds (docs/catalog.md): rig trend --catalog URL --where "rig == 'b2'" ...
     """
-    from rig.offline.fit import FitError, FitOptions
+    from rig.offline.fit_data import FitError
+    from rig.offline.fit import FitOptions
     from rig.offline.executor import OfflineError
     from rig.offline import trend as T
+    from rig.offline import trend_output as TO
     from rig.session import SessionFileError
 
     nb, bfile = _baseline(baseline)
@@ -106,9 +108,9 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
         out.parent.mkdir(parents=True, exist_ok=True)
         from rig.session.outfiles import replace_file  # never written through a planted symlink
 
-        replace_file(out, T.to_html(res))
-        replace_file(out.with_suffix(".json"), json.dumps(T.to_json(res), indent=1))
-        replace_file(out.with_suffix(".csv"), T.to_csv(res))
+        replace_file(out, TO.to_html(res))
+        replace_file(out.with_suffix(".json"), json.dumps(TO.to_json(res), indent=1))
+        replace_file(out.with_suffix(".csv"), TO.to_csv(res))
     except OSError as e:
         raise RigUsageError(f"{out}: cannot write ({e.strerror})") from None
     for n in opts.names:

@@ -29,7 +29,8 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from rig.live.stream_envelope import DEFAULT_RATE_HZ
-from rig.live.twin import CHANNEL_MAP, StepInput, TwinProcess
+from rig.live.twin import CHANNEL_MAP, StepInput
+from rig.live.twin_process import TwinProcess
 from rig.live.window_en import UModelOf, WindowEn, beyond_limits
 from rig.live.listening import drain, route
 from rig.run.results import RESULT_UNITS  # the per-step results the twin adds (name -> units)
@@ -38,7 +39,7 @@ if TYPE_CHECKING:
     from drivers.core.blocks import Block
     from drivers.uncertainty import Budget
     from model import Params
-    from rig.protocol.load import Plan, Step
+    from rig.protocol.plan import Plan, Step
     from rig.run.listener_docs import Document, Drained, Until
 
 PRESSURES = ("p_ch", "p_h", "p_l", "p_acc")
@@ -162,7 +163,8 @@ class Live:
         sink, url, bind = args
         if sink == "off":
             return
-        from rig.live.stream import StreamProcess, default_sink, rrd_path_for
+        from rig.live.stream_process import StreamProcess
+        from rig.live.stream_sink import default_sink, rrd_path_for
 
         if sink == "auto":
             sink = default_sink()

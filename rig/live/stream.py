@@ -48,7 +48,6 @@ from rig.live.stream_layout import (
     to_display,
 )
 from rig.live.stream_envelope import DEFAULT_RATE_HZ, check_rate, parse_rate
-from rig.live.stream_process import CLOSE_TIMEOUT_S, ORPHAN_CLOSE_S, StreamProcess
 from rig.live.stream_queue import StreamQueue
 from rig.live.stream_render import Renderer
 from rig.live.stream_sink import (
@@ -70,7 +69,6 @@ from rig.live.stream_sink import (
 __all__ = [
     "Stream",
     "StreamStats",
-    "StreamProcess",
     "SINKS",
     "KINDS",
     "default_sink",
@@ -88,8 +86,6 @@ __all__ = [
     "STEP_TIMELINE",
     "APPLICATION_ID",
     "RIG_CHANNELS",
-    "CLOSE_TIMEOUT_S",
-    "ORPHAN_CLOSE_S",
     "DEFAULT_RATE_HZ",
     "parse_rate",
 ]

@@ -17,7 +17,7 @@ amplifier's own phase lag arg G(j 2 pi f) (eq 1). With `drive="current"` the mod
 the measured coil current itself instead (then the coil current has no residual).
 
 `TwinCore` (here) is the same thing without a process (used by the process, by `rig report`
-offline and by the tests); `TwinProcess` (rig.live.twin_process, importable from here too) runs it
+offline and by the tests); `TwinProcess` (rig.live.twin_process) runs it
 in its own process.
 """
 
@@ -33,7 +33,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from model import M3S_TO_LPM, State
-from rig.live.twin_process import SILENT_S, TwinProcess
 from rig.live.twin_stats import cycle_window, fundamental_phase, residual_stats
 from rig.run.flow import flow_from_displacement
 
@@ -46,8 +45,6 @@ __all__ = [
     "X_REF_GUARD_S",
     "StepInput",
     "TwinCore",
-    "TwinProcess",
-    "SILENT_S",
     "cycle_window",
     "fundamental_phase",
     "residual_stats",

@@ -3,7 +3,7 @@
 Pure: recorded steps in, a `FitResult` out; model evaluations go through `rig.offline.executor.Executor`
 (this process, local worker processes or a Dask cluster: the same numbers, jobs are pure). The
 sessions are read by `rig.offline.fit_data.load_sessions`, the fitted file written by
-`rig.offline.fit_yaml.fitted_yaml` (their names are importable from here).
+`rig.offline.fit_yaml.fitted_yaml`.
 
 Method
 ------
@@ -57,7 +57,6 @@ from rig.offline.fit_data import (
     load_sessions,
     sha256_file,
 )
-from rig.offline.fit_yaml import fitted_yaml
 
 __all__ = [
     "WAVEFORM_CHANNELS",
@@ -80,7 +79,6 @@ __all__ = [
     "FitResult",
     "check_names",
     "fit",
-    "fitted_yaml",
 ]
 
 #: the channels --waveform-channels may name (pressures: the same name in the session and the model)

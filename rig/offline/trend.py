@@ -70,7 +70,6 @@ from rig.offline.trend_band import (
     points,
     read_session,
 )
-from rig.offline.trend_output import to_csv, to_html, to_json
 
 __all__ = [
     "CANDIDATES",
@@ -105,9 +104,6 @@ __all__ = [
     "TrendResult",
     "default_baseline_n",
     "run_trend",
-    "to_json",
-    "to_csv",
-    "to_html",
 ]
 
 #: the parts `rig trend` considers by default: parameter -> what it is on the rig

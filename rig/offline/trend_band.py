@@ -18,7 +18,8 @@ import numpy as np
 from model import Conditions, Params
 
 from rig.offline.executor import Executor, session_points
-from rig.offline.fit import FitError, FitOptions, FitResult, fit, load_sessions
+from rig.offline.fit_data import FitError, load_sessions
+from rig.offline.fit import FitOptions, FitResult, fit
 
 #: a band's width in sigma
 FLAG_SIGMA = 3.0

@@ -18,7 +18,7 @@ from model.units import MPA_TO_PA
 
 if TYPE_CHECKING:
     from drivers.bench.rigfile import RigConfig
-    from rig.protocol.load import Plan
+    from rig.protocol.plan import Plan
 
 __all__ = ["LimitsInForce", "LimitsError", "effective_limits", "check_plan"]
 

@@ -19,7 +19,7 @@ from rig.run.results import Trip
 from rig.run.safety import readback_trip, rig_error_trip
 
 if TYPE_CHECKING:
-    from rig.protocol.load import Step
+    from rig.protocol.plan import Step
 
 __all__ = ["Drive", "RAMP_DT_S", "RAMP_MAX_STEPS", "RAMP_MIN_VPP", "WAIT_SLACK_S"]
 

@@ -38,7 +38,7 @@ from rig.run.results import Trip
 from rig.run.verdict import band_of, judge
 
 if TYPE_CHECKING:
-    from rig.protocol.load import Plan, Step
+    from rig.protocol.plan import Plan, Step
     from rig.session import SessionWriter
 
 __all__ = [

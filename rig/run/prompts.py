@@ -18,7 +18,7 @@ if TYPE_CHECKING:
     from rig.run.acquisition import Acquisition
     from rig.run.drive import Drive
     from rig.protocol.plan import Prompt
-    from rig.protocol.load import Step
+    from rig.protocol.plan import Step
     from rig.run.terminal import Terminal
 
 __all__ = ["Prompts", "ask_in_thread", "default_confirm"]

@@ -17,7 +17,7 @@ from rig.run.results import Trip, safe_timing
 
 if TYPE_CHECKING:
     from drivers.bench.rigfile import RigConfig
-    from rig.protocol.load import Plan
+    from rig.protocol.plan import Plan
     from rig.session import SessionWriter
 
 __all__ = [

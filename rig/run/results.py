@@ -40,7 +40,7 @@ from rig.run.verdict import (
 )
 
 if TYPE_CHECKING:
-    from rig.protocol.load import Step
+    from rig.protocol.plan import Step
 
 __all__ = [
     "kept_results",

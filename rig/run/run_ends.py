@@ -46,7 +46,7 @@ if TYPE_CHECKING:
     from rig.run.model_u import ModelU
     from rig.run.probe import CommissioningResult
     from rig.run.prompts import Prompts
-    from rig.protocol.load import Plan, Step
+    from rig.protocol.plan import Plan, Step
     from rig.session import SessionWriter
 
 __all__ = ["RunEnds"]

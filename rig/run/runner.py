@@ -62,8 +62,8 @@ from rig.run.listener import ListenerLink, RunListener
 from rig.run.listener_docs import MeasureBegan, MeasureEnded, StepBegan
 from rig.run.prompts import Prompts, default_confirm
 from rig.run.records import model_facts, record_failed_connect
+from model.units import M3S_TO_LPM
 from rig.run.results import (
-    M3S_TO_LPM,
     RESULT_UNITS,
     RESULTS,
     Interrupted,
@@ -86,7 +86,7 @@ from rig.run.suspend import SuspendControl
 from rig.run.terminal import Terminal
 
 if TYPE_CHECKING:
-    from rig.protocol.load import Plan, Step
+    from rig.protocol.plan import Plan, Step
     from rig.run.control import Keys
     from rig.session import SessionWriter
 

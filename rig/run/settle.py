@@ -26,7 +26,7 @@ from rig.run.flow import flow_from_displacement
 if TYPE_CHECKING:
     from rig.run.acquisition import Acquisition
     from rig.run.listener import ListenerLink
-    from rig.protocol.load import Step
+    from rig.protocol.plan import Step
 
 __all__ = ["watch_and_settle", "SettleUsed", "drift_pct", "estimate_cycles", "settle_auto"]
 

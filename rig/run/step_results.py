@@ -22,7 +22,7 @@ from rig.run.results import Trip, step_results
 from rig.run.suspend import SuspendControl
 
 if TYPE_CHECKING:
-    from rig.protocol.load import Step
+    from rig.protocol.plan import Step
     from rig.session import SessionWriter
 
 __all__ = ["RunCalls", "StepResults"]

@@ -21,7 +21,7 @@ from rig.run.results import format_step_line
 from rig.run.verdict import agreement, is_outside, judged_on_en
 
 if TYPE_CHECKING:
-    from rig.protocol.load import Plan, Step
+    from rig.protocol.plan import Plan, Step
     from rig.session import SessionWriter
 
 __all__ = ["StepBook", "Closing"]

@@ -57,7 +57,7 @@ if TYPE_CHECKING:
     from rig.run.drive import Drive
     from rig.protocol.limits import LimitsInForce
     from rig.run.listener import RunListener
-    from rig.protocol.load import Plan, Step
+    from rig.protocol.plan import Plan, Step
     from rig.run.terminal import Terminal
     from rig.session import SessionWriter
 

@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from drivers.bench.rigfile import RigConfig
     from rig.run.acquisition import Acquisition
     from rig.protocol.limits import LimitsInForce
-    from rig.protocol.load import Step
+    from rig.protocol.plan import Step
     from rig.protocol.suspend_schema import Suspend
 
 __all__ = [

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
     from rig.run.control import Keys
 
-    from rig.protocol.load import Plan, Step
+    from rig.protocol.plan import Plan, Step
 
 __all__ = ["Terminal"]
 

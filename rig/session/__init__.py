@@ -26,7 +26,8 @@ from rig.session.layout import (  # noqa: F401
     default_clocks,
 )
 from rig.session.naming import list_sessions, sanitize_name, session_filename
-from rig.session.reader import Session, StepInfo, open, open_or_raise  # noqa: A004 - S.open(p) is the API
+from rig.session.reader import Session, open, open_or_raise  # noqa: A004 - S.open(p) is the API
+from rig.session.stepinfo import StepInfo
 from rig.session.recover import RecoverResult, clean_stale_parts, recover
 from rig.session.series import Channel, MeasureWindow
 from rig.session.source import SessionSource

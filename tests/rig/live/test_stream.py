@@ -18,6 +18,7 @@ pytest.importorskip("rerun.chunk")
 from drivers.core.blocks import Block  # noqa: E402
 from rig import session as S  # noqa: E402
 from rig.live import stream as R  # noqa: E402
+from rig.live.stream_process import StreamProcess  # noqa: E402
 from rig.live.stream_sink import relay_path  # noqa: E402
 from rig.cli.replay import replay  # noqa: E402
 
@@ -87,7 +88,7 @@ def make_blocks(channels: dict[str, str], t0: float, n: int, seed: int, bad_ever
 # ------------------------------------------------------------------ save mode round trip
 
 
-@pytest.mark.parametrize("cls", [R.Stream, R.StreamProcess], ids=["thread", "process"])
+@pytest.mark.parametrize("cls", [R.Stream, StreamProcess], ids=["thread", "process"])
 def test_save_round_trip(tmp_path, cls):
     # StreamProcess: the same Stream in a child process (what `rig run` uses): same file
     path = tmp_path / "live.rrd"
@@ -503,17 +504,17 @@ def test_replay_serve_and_aborted_session(tmp_path):
 
 def test_stream_process_checks_its_sink_at_once_and_off_starts_nothing(tmp_path):
     with pytest.raises(ValueError, match="sink must be one of"):
-        R.StreamProcess("nowhere")
+        StreamProcess("nowhere")
     with pytest.raises(ValueError, match="rerun URL must start with"):
-        R.StreamProcess("connect", url="http://example.org")
-    s = R.StreamProcess("off")
+        StreamProcess("connect", url="http://example.org")
+    s = StreamProcess("off")
     assert s.pid is None and not s.enabled
     s.close()
-    w = R.StreamProcess()  # started early, never opened: closes quietly
+    w = StreamProcess()  # started early, never opened: closes quietly
     assert w.pid is not None
     st = w.close()
     assert not st.failed and st.sent_blocks == 0
-    s = R.StreamProcess("off")
+    s = StreamProcess("off")
     s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 10, seed=1))
     st = s.close()
     assert st.sink == "off" and st.sent_blocks == 0 and not st.failed
@@ -523,7 +524,7 @@ def test_stream_process_that_cannot_set_up_is_reported_failed_not_raised(tmp_pat
     # a save path under a regular file: the child's sink set-up fails; the caller just gets it
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    s = R.StreamProcess("save", path=blocker / "sub" / "x.rrd", batch_interval_s=0.01)
+    s = StreamProcess("save", path=blocker / "sub" / "x.rrd", batch_interval_s=0.01)
     s.log_blocks("measured", make_blocks({"p_h": "Pa"}, 0.0, 100, seed=2))
     st = s.close()
     assert st.failed and st.errors >= 1 and st.sent_blocks == 0
@@ -533,7 +534,7 @@ def test_stream_process_ready_once_its_sink_is_open(tmp_path):
     # the runner waits for this before acquiring: the import of rerun (about a second of CPU)
     # then does not fall in the first steps. The ready message is not taken for the stats
     path = tmp_path / "r.rrd"
-    s = R.StreamProcess("save", path=path, channels={"p_h": "Pa"}, batch_interval_s=0.01)
+    s = StreamProcess("save", path=path, channels={"p_h": "Pa"}, batch_interval_s=0.01)
     assert s.wait_ready(30.0) is True and s.wait_ready(0.0) is True  # (asked twice: the same)
     blocks = make_blocks({"p_h": "Pa"}, 0.0, 100, seed=3)
     s.log_blocks("measured", blocks)
@@ -574,7 +575,7 @@ def _static_paths(path: Path) -> set[str]:
     return {ch.entity_path for ch in rr.chunk.RrdReader(str(path)).stream() if ch.is_static}
 
 
-@pytest.mark.parametrize("cls", [R.Stream, R.StreamProcess], ids=["thread", "process"])
+@pytest.mark.parametrize("cls", [R.Stream, StreamProcess], ids=["thread", "process"])
 def test_a_saved_stream_goes_on_in_parts(tmp_path, cls):
     """rerun holds a file's footer index (a row per chunk) in memory until the file closes: a
     saved stream closes its .rrd every part_s and goes on in the next part. Every sample is in
@@ -639,7 +640,7 @@ def test_parts_are_for_files_only(tmp_path):
         assert one.close().parts == 1
 
 
-@pytest.mark.parametrize("cls", [R.Stream, R.StreamProcess], ids=["thread", "process"])
+@pytest.mark.parametrize("cls", [R.Stream, StreamProcess], ids=["thread", "process"])
 def test_a_stream_at_a_rate_sends_the_envelope_and_every_marker(tmp_path, cls):
     """rate_hz (the CLI's default): each series as its min/max envelope (the one
     rig.live.stream_envelope computes from the raw valid samples, whatever the batches), the
@@ -736,7 +737,7 @@ def test_stream_process_hands_blocks_over_gathered(tmp_path, monkeypatch):
         lambda self, item, *a: (items.append(item[0]), send(self, item, *a)),
     )
     path = tmp_path / "g.rrd"
-    s = R.StreamProcess("save", path=path, channels={"p_h": "Pa"}, batch_interval_s=0.05)
+    s = StreamProcess("save", path=path, channels={"p_h": "Pa"}, batch_interval_s=0.05)
     assert s.wait_ready(60)
     logged = []
     t0 = time.monotonic()

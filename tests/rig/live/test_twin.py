@@ -10,14 +10,9 @@ import pytest
 from drivers.bench.rig import Rig
 from drivers.core.blocks import Block
 from model import load_params
-from rig.live.twin import (
-    StepInput,
-    TwinCore,
-    TwinProcess,
-    cycle_window,
-    fundamental_phase,
-    residual_stats,
-)
+from rig.live.twin import StepInput, TwinCore
+from rig.live.twin_process import TwinProcess
+from rig.live.twin_stats import cycle_window, fundamental_phase, residual_stats
 
 
 def test_cycle_window_whole_cycles_ending_at_t1():

@@ -9,7 +9,8 @@ from model import load_params
 from model.params import ParameterSet
 from rig import session as S
 from rig.cli import main
-from rig.offline.fit import FitOptions, fit, load_sessions
+from rig.offline.fit import FitOptions, fit
+from rig.offline.fit_data import load_sessions
 from rig.offline.executor import Executor, Job, run_job, session_params, session_points
 
 from .test_fit import CONDS, write_synthetic_session

@@ -14,7 +14,8 @@ from model import Conditions, load_params
 from model.params import ParameterError, ParameterSet
 from rig import session as S
 from rig.cli import main
-from rig.offline.fit import FitOptions, fit, load_sessions
+from rig.offline.fit import FitOptions, fit
+from rig.offline.fit_data import load_sessions
 from rig.offline.executor import Executor, Job, run_job, session_params
 
 # A few steps that separate fn_amp (the amplifier's corner: its effect on the flow grows with the
@@ -284,7 +285,8 @@ def test_waveforms_of_one_step_share_one_time_shift():
     import numpy as np
 
     from model import Model
-    from rig.offline.fit import MeasuredWave, waveform_residuals
+    from rig.offline.fit_data import MeasuredWave
+    from rig.offline.fit import waveform_residuals
 
     cond = Conditions(frequency_hz=200.0, vpp_v=6.0, bias_v=3.0, accumulator_pa=4e5, load_kg=0.0)
     job = Job(NOMINAL, cond, rtol=1e-6)

@@ -165,7 +165,7 @@ def test_baseline_file_and_bad_input(baseline_sessions, tmp_path):
 
 
 def test_phases_per_cycle_closed_forms():
-    from rig.offline.trend import phases_per_cycle
+    from rig.offline.trend_attribution import phases_per_cycle
 
     # f / f_s in lowest terms: 200/1000 = 1/5, 150/1000 = 3/20, 225/1000 = 9/40
     assert phases_per_cycle(200.0, 1000.0) == 5

@@ -1,0 +1,61 @@
+"""The re-export check (.ci/reexports.py, issue 30): a name imported through a module that only
+imports it is found, and --fix imports it from where it is defined."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / ".ci" / "reexports.py"
+
+
+@pytest.fixture(scope="module")
+def rx():
+    spec = importlib.util.spec_from_file_location("ci_reexports", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["ci_reexports"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _modules(rx):
+    """rig.a defines X; rig.b imports it (a re-export if anyone imports X from rig.b); rig.c
+    imports it from rig.b (a chain); the package rig re-exports Y on purpose (a facade)."""
+    M = rx.Module
+    return {
+        "rig.a": M("rig.a", Path("rig/a.py"), frozenset({"X", "Y"}), {}),
+        "rig.b": M("rig.b", Path("rig/b.py"), frozenset({"Z"}), {"X": ("rig.a", "X")}),
+        "rig.c": M("rig.c", Path("rig/c.py"), frozenset(), {"X": ("rig.b", "X")}),
+        "rig": M("rig", Path("rig/__init__.py"), frozenset(), {"Y": ("rig.a", "Y")}),
+    }
+
+
+def test_a_name_through_a_module_that_only_imports_it_is_found_and_fixed(rx, tmp_path: Path):
+    user = tmp_path / "user.py"
+    user.write_text(
+        "from rig.b import X, Z  # noqa: E402\nfrom rig.c import X as X2\nfrom rig import Y\n"
+    )
+    found = rx.findings(_modules(rx), [user])
+    assert sorted((f.alias.name, f.origin) for f in found) == [
+        ("X", ("rig.a", "X")),
+        ("X", ("rig.a", "X")),  # through the chain rig.c -> rig.b -> rig.a
+    ]
+    rx.fix(user, found)
+    assert user.read_text().splitlines() == [
+        "from rig.a import X  # noqa: E402",
+        "from rig.b import Z  # noqa: E402",
+        "from rig.a import X as X2",
+        "from rig import Y",  # a package's facade is its API: left
+    ]
+    assert rx.findings(_modules(rx), [user]) == []
+
+
+def test_this_repository_has_none(rx):
+    """What CI runs (.ci/run): every name of model, drivers, rig, tests, benchmarks imported
+    from its own module."""
+    root = SCRIPT.parents[1]
+    assert rx.main([str(root / p) for p in ("model", "drivers", "rig", "tests", "benchmarks")]) == 0
