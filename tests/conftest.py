@@ -15,7 +15,8 @@ its instruments and the twin on real time), one after another on one worker that
 else until they are done; everything else (the fast lane, and the system tests whose rig, if
 any, runs --fast: fits, reports, the model's compiles, the CI soak) grouped by module (a
 module's fixtures are made once) on the other two, each at nice 15 in a session of its own (see
-`_nice_cpu_worker`), so that a real-time test's processes have the CPU first. The heaviest
+`_nice_cpu_worker`), so that a real-time test's processes have the CPU first, and back at nice 0
+once the real-time group is done (`_unnice_cpu_worker`). The heaviest
 groups go first (see `_RealtimeFirst`). Without xdist (or with -n 0 / 1) they run one after the
 other.
 """
