@@ -5,12 +5,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from rig.cli.catalog import catalog_query_options
 from rig.cli.errors import RigUsageError
 from rig.cli.offline_opts import executor_options, fit_options, open_executor
+
+if TYPE_CHECKING:
+    from rig.offline.trend import TrendResult
 
 
 def _baseline(text: str | None) -> tuple[int | None, Path | None]:
@@ -25,6 +29,21 @@ def _baseline(text: str | None) -> tuple[int | None, Path | None]:
             f"a trend JSON file that exists"
         )
     return None, p
+
+
+def _write(out: Path, res: TrendResult) -> Path:
+    """The trend's HTML page, JSON and CSV beside each other at `out`."""
+    from rig.offline import trend_output as TO
+    from rig.session.outfiles import replace_file  # never written through a planted symlink
+
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        replace_file(out, TO.to_html(res))
+        replace_file(out.with_suffix(".json"), json.dumps(TO.to_json(res), indent=1))
+        replace_file(out.with_suffix(".csv"), TO.to_csv(res))
+    except OSError as e:
+        raise RigUsageError(f"{out}: cannot write ({e.strerror})") from None
+    return out
 
 
 @click.command()
@@ -86,7 +105,6 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
     from rig.offline.fit import FitOptions
     from rig.offline.executor import OfflineError
     from rig.offline import trend as T
-    from rig.offline import trend_output as TO
     from rig.session import SessionFileError
 
     nb, bfile = _baseline(baseline)
@@ -103,16 +121,7 @@ def trend(sessions, names, baseline, out, candidates, scheduler, workers, rtol, 
             res = T.run_trend(sessions, opts, ex, lambda s: click.echo(s, err=True), records)
     except (T.TrendError, FitError, OfflineError, SessionFileError) as e:
         raise RigUsageError(str(e)) from None
-    out = Path(out)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        from rig.session.outfiles import replace_file  # never written through a planted symlink
-
-        replace_file(out, TO.to_html(res))
-        replace_file(out.with_suffix(".json"), json.dumps(TO.to_json(res), indent=1))
-        replace_file(out.with_suffix(".csv"), TO.to_csv(res))
-    except OSError as e:
-        raise RigUsageError(f"{out}: cannot write ({e.strerror})") from None
+    out = _write(Path(out), res)
     for n in opts.names:
         b = res.baseline.params[n]
         click.echo(
