@@ -27,6 +27,7 @@ import ast
 import contextlib
 import os
 import shutil
+import signal
 import tempfile
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -303,7 +304,11 @@ _REALTIME_RUN = pytest.StashKey[int]()
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """The controller (or a run without xdist) makes the flag directory its workers inherit."""
+    """SIGHUP back to its default (a suite started under nohup would hand its `rig` processes an
+    ignored SIGHUP, and the hangup tests would see runs that cannot hang up); the controller (or
+    a run without xdist) makes the flag directory its workers inherit."""
+    if signal.getsignal(signal.SIGHUP) is signal.SIG_IGN:
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)
     if os.environ.get("PYTEST_XDIST_WORKER") or os.environ.get(_FLAGS_ENV):
         return
     flags = tempfile.mkdtemp(prefix="meha-rig-tests-")  # 0700, made exclusively

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from click.testing import CliRunner
 
-from drivers.canopen import sensors as CS
+from drivers.canopen.pressure import PressureTransducer
 from drivers.core.errors import InstrumentTimeout
 from rig.cli.devices import devices
 
@@ -15,7 +15,7 @@ def test_an_sdo_without_an_answer_is_one_line(monkeypatch):
     def silent(self):
         raise InstrumentTimeout(self.label, "SDO read 0x6130:01", "no SDO answer from node 0x14")
 
-    monkeypatch.setattr(CS.PressureTransducer, "read_now", silent)
+    monkeypatch.setattr(PressureTransducer, "read_now", silent)
     res = CliRunner().invoke(devices, [])  # the built-in simulated rig, in this process
     assert res.exit_code == 1, res.output
     assert "Traceback" not in res.output
@@ -31,7 +31,7 @@ def test_each_instrument_is_read_once_so_a_later_silence_cannot_break_the_listin
     the status read before both), the last time outside its error guard: a transmitter that
     answered the status and the rows and then fell silent gave a traceback. Now the rows printed
     are the rows read (reads: the status's and the rows', two)."""
-    real = CS.PressureTransducer.read_now
+    real = PressureTransducer.read_now
     calls: dict[int, int] = {}
 
     def once(self):
@@ -40,7 +40,7 @@ def test_each_instrument_is_read_once_so_a_later_silence_cannot_break_the_listin
             raise InstrumentTimeout(self.label, "SDO read 0x6130:01", "no SDO answer")
         return real(self)
 
-    monkeypatch.setattr(CS.PressureTransducer, "read_now", once)
+    monkeypatch.setattr(PressureTransducer, "read_now", once)
     res = CliRunner().invoke(devices, [])
     assert res.exit_code == 0, res.output
     assert "Traceback" not in res.output
