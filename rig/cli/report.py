@@ -107,7 +107,7 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations, 
             raise RigUsageError(str(e)) from None
         rep.executor, rep.model_runs, rep.model_wall_s = where, len(plan.tasks), model_s
         rep.model_runs_cached = cached
-        html_path, json_path = R.write_report(rep, out, workers)
+        html_path, json_path = R.write_report(rep, out)
     finally:
         for s in opened:
             s.close()

@@ -157,13 +157,13 @@ __all__ = [
 ]
 
 
-def write_report(rep: Report, out: str | Path, workers: int | None = None) -> tuple[Path, Path]:
-    """report.html and report.json beside it (the figures drawn on up to `workers` processes)."""
+def write_report(rep: Report, out: str | Path) -> tuple[Path, Path]:
+    """report.html and report.json beside it."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     js = out.with_suffix(".json")
     from rig.session.outfiles import replace_file  # never written through a symlink at either name
 
     replace_file(js, json.dumps(report_json(rep), indent=1, allow_nan=False) + "\n")
-    replace_file(out, report_html(rep, workers))
+    replace_file(out, report_html(rep))
     return out, js

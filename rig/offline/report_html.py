@@ -344,11 +344,10 @@ def _session_html(sr: SessionReport, variants: Sequence[str], batch: FigureBatch
     return parts
 
 
-def report_html(rep: Report, workers: int | None = None) -> str:
-    """The report as one self-contained HTML page (figures inline, no external URL); the figures
-    drawn on up to `workers` processes (rig.offline.report_render; default: the cores)."""
+def report_html(rep: Report) -> str:
+    """The report as one self-contained HTML page (figures inline, no external URL)."""
     multi = len(rep.sessions) > 1
-    batch = FigureBatch(workers)
+    batch = FigureBatch()
     parts = _head_html(rep) + _sweeps_html(rep, multi, batch)
     # per session: tables, ablations, residuals, waveforms
     for sr in rep.sessions:
