@@ -1,7 +1,7 @@
 """The HDF5 superblock of a session file, read by hand: checked before HDF5 sees a file (a
-truncated or foreign file is a one-line SessionFileError, not minutes of SWMR retries) and its
-"open for SWMR writing" flags cleared after a crash (what `h5clear -s` does), with lookup3, the
-checksum of HDF5's metadata.
+truncated or foreign file is a one-line SessionFileError, not minutes of SWMR retries) and, after
+a crash, its "open for SWMR writing" flags cleared and its recorded end moved on to the file's
+(what `h5clear --status --increment=0` does), with lookup3, the checksum of HDF5's metadata.
 """
 
 from __future__ import annotations
@@ -159,13 +159,19 @@ def _check_superblock(p: Path) -> Superblock:
 
 
 def _clear_swmr_flags(p: Path, sb: Superblock) -> None:
-    """Clear the "open for (SWMR) writing" status flags of a v2/v3 superblock in place (what
-    `h5clear -s` does), its checksum recomputed."""
+    """Clear the "open for (SWMR) writing" status flags of a v2/v3 superblock in place and set
+    its end-of-file address to the file's size where it was recorded short (what `h5clear -s
+    --increment=0` does), its checksum recomputed. A SWMR writer killed between writing a chunk
+    and its next superblock flush leaves the recorded address behind the chunks its index
+    already holds: a plain reader refuses them ("addr overflow") until it is moved on."""
     with p.open("r+b") as fh:
         fh.seek(sb.offset)
         head = bytearray(fh.read(96))
+        so = head[9]
         n = _sb_v23_len(bytes(head), 0)
         head[11] &= ~(_FLAG_WRITE | _FLAG_SWMR) & 0xFF
+        eof_at = 12 + 2 * so  # base, extension, end-of-file, root: addresses of `so` bytes
+        head[eof_at : eof_at + so] = max(sb.eof, sb.size - sb.base).to_bytes(so, "little")
         head[n : n + 4] = lookup3(bytes(head[:n])).to_bytes(4, "little")
         fh.seek(sb.offset)
         fh.write(bytes(head[: n + 4]))

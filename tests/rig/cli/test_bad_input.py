@@ -277,7 +277,7 @@ def test_bad_out_refused_before_anything_connects(tmp_path, kind):
 PARAM_CASES = {
     "billion_laughs": (LAUGHS, "a", 1, "anchor &a"),
     "deep_nesting": (f"K: {DEEP}\n", "K", 1, "nested too deep"),
-    "random_bytes": (b"\xc3" + os.urandom(4096), "", 1, "not UTF-8"),
+    "random_bytes": (b"\xff" + os.urandom(4096), "", 1, "not UTF-8"),
     "nan": ("K: 0.8\nzeta: .nan\n", "zeta", 2, "not a finite number"),
 }
 

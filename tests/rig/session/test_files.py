@@ -127,6 +127,39 @@ def test_recover_clears_the_flag_of_a_session_killed_with_sigkill(tmp_path):
     assert res.exit_code == 0 and "nothing to recover" in res.output
 
 
+def _set_recorded_end(path: Path, eof: int) -> None:
+    """Write `eof` into the superblock's end-of-file address (v2/v3), its checksum redone."""
+    sb = S.superblock(path)
+    with path.open("r+b") as fh:
+        fh.seek(sb.offset)
+        head = bytearray(fh.read(96))
+        so, n = head[9], 12 + 4 * head[9]
+        head[12 + 2 * so : 12 + 3 * so] = eof.to_bytes(so, "little")
+        head[n : n + 4] = S.lookup3(bytes(head[:n])).to_bytes(4, "little")
+        fh.seek(sb.offset)
+        fh.write(bytes(head[: n + 4]))
+
+
+@pytest.mark.parametrize("short_by", [1000, 8000])
+def test_recover_moves_a_recorded_end_left_behind_the_chunks_on(tmp_path, short_by):
+    """A writer killed between writing a chunk and its next superblock flush: fresh-clone CI met
+    one whose recorded end was 8,874 bytes short of a chunk its index held (eoa 986564, chunk at
+    995438: "addr overflow" on every read of that step after `rig recover`). Here the same state
+    is made by hand from a killed writer's file: its recorded end moved back by `short_by`."""
+    path, done, _flushed = _run_and_kill(tmp_path, 1, 0.0)
+    sb = S.superblock(path)
+    _set_recorded_end(path, sb.size - sb.base - short_by)
+    res = CliRunner().invoke(rig_cli, ["recover", str(path)])
+    assert res.exit_code == 0 and "SWMR flag cleared" in res.output, res.output
+    after = S.superblock(path)
+    assert after.eof == after.size - after.base and after.checksum_ok and not after.swmr_writing
+    with S.open(path) as r:  # every step listed, the last one whole, nothing said damaged
+        assert r.status == "crashed" and len(r.steps) == 40
+        assert [s.status for s in r.steps[: done + 1]] == ["completed"] * (done + 1)
+        assert len(r.step(done)) == 30_000
+        assert all(s.n_samples >= 0 for s in r.steps)
+
+
 def test_rig_sessions_recovers_crashed_sessions_and_says_so(tmp_path):
     path, _done, _flushed = _run_and_kill(tmp_path, 1, 0.0)
     res = CliRunner().invoke(rig_cli, ["sessions", str(path.parent)])
