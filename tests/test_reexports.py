@@ -3,23 +3,16 @@ imports it is found, and --fix imports it from where it is defined."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / ".ci" / "reexports.py"
+from tests import ci_script
 
 
 @pytest.fixture(scope="module")
 def rx():
-    spec = importlib.util.spec_from_file_location("ci_reexports", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["ci_reexports"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return ci_script.load("reexports")
 
 
 def _modules(rx):
@@ -57,5 +50,5 @@ def test_a_name_through_a_module_that_only_imports_it_is_found_and_fixed(rx, tmp
 def test_this_repository_has_none(rx):
     """What CI runs (.ci/run): every name of model, drivers, rig, tests, benchmarks imported
     from its own module."""
-    root = SCRIPT.parents[1]
+    root = ci_script.CI.parent
     assert rx.main([str(root / p) for p in ("model", "drivers", "rig", "tests", "benchmarks")]) == 0

@@ -3,23 +3,16 @@ in the checked files, found through the module's imports."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 
-SIZES = Path(__file__).resolve().parents[1] / ".ci" / "sizes.py"
+from tests import ci_script
 
 
 @pytest.fixture(scope="module")
 def sizes():
-    spec = importlib.util.spec_from_file_location("ci_sizes", SIZES)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["ci_sizes"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return ci_script.load("sizes")
 
 
 def _class(name: str, n_lines: int, bases: str = "") -> str:

@@ -19,6 +19,7 @@ import signal
 import socket
 import tempfile
 import threading
+import time
 from collections.abc import Callable, Mapping
 from contextlib import ExitStack
 from pathlib import Path
@@ -203,9 +204,11 @@ def serve(rig_file, as_json, state_file):
     from drivers.bench.simhost import SWITCH_INTERVAL_S
 
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the simulated rig's own process does
-    stop = threading.Event()
+    # the handler only appends: an Event's set() takes a plain lock the interrupted main thread
+    # may be holding (inside wait()), and a handler that blocks on it never returns
+    stopping: list[int] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda signum, _frame: stopping.append(signum))
     state = Path(state_file) if state_file else default_state_file()
     workdir = Path(tempfile.mkdtemp(prefix="meha-sim-serve-"))
     from rig.cli.model_compile import ensure_model_compiled
@@ -227,7 +230,8 @@ def serve(rig_file, as_json, state_file):
         stack.callback(lambda: state.unlink(missing_ok=True))
         _announce(info, path, as_json)
         sys.stdout.flush()
-        while not stop.wait(0.2):
+        while not stopping:
+            time.sleep(0.2)
             if plant.error is not None:
                 click.echo(f"the simulated plant failed: {plant.error!r}", err=True)
                 break

@@ -98,7 +98,6 @@ class Live:
         self.attach(rig_channels or {})
         # started first: the process imports numba and loads the model while the rig connects
         self.twin = TwinProcess(params, drive=self.cfg.drive) if twin else None
-        self.late_blocks = 0  # model data for a step the session had already closed
         self.events: list[LiveEvent] = []
         self.windows: list[dict[str, float]] = []
         self._step: Step | None = None
@@ -456,7 +455,7 @@ class Live:
 
     def close(self) -> dict[str, object]:
         """Stop the twin and the stream; returns their statistics."""
-        stats: dict[str, object] = {"late_model_blocks_dropped": self.late_blocks}
+        stats: dict[str, object] = {}
         if self.twin is not None:
             stats["twin_max_lag_s"] = self.twin.max_lag_s
             # steps with no model: the twin was more than MAX_BEHIND_S of work behind
