@@ -84,17 +84,16 @@ nodes with seven type-1 TPDOs cost ~40 µs per SYNC through a null wire, ~15-20 
 
 from __future__ import annotations
 
-import logging
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from typing import Protocol
 
 import can
 
+from drivers.canopen.sim.emcy import EmcyProducer
+from drivers.canopen.sim.heartbeat import Heartbeat
 from drivers.canopen.sim.od import (
-    HEARTBEAT_BASE,
     SYNC_COB_ID,
     NmtCommand,
     NmtState,
@@ -102,13 +101,13 @@ from drivers.canopen.sim.od import (
     OdEntry,
     Value,
 )
-from drivers.canopen.sim.tpdo import INF, NodeStats, Tpdo
-from drivers.canopen.sim.sdo_server import SdoServer, _Transfer
-from drivers.canopen.sim.emcy import EmcyProducer
 from drivers.canopen.sim.pdo_producer import PdoProducer
+from drivers.canopen.sim.sdo_server import SdoServer
+from drivers.canopen.sim.tpdo import INF, NodeStats, Tpdo
 from drivers.simkit.injection import scheduled_count
 
-log = logging.getLogger(__name__)
+#: the NMT states in which a node answers SDO and consumes SYNC
+_COMMUNICATING = (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL)
 
 
 class NodeHost(Protocol):
@@ -128,13 +127,17 @@ class NodeHost(Protocol):
 
 
 # ---------------------------------------------------------------------------------------- node
-class Node(PdoProducer, EmcyProducer, SdoServer):
+class Node:
     """One simulated CANopen device: object dictionary + CiA 301 behaviour.
 
-    Product subclasses override the hooks: `refresh` (plant sample -> process objects),
-    `check_write` / `after_write` (product write rules), `storable`, `starts_operational`,
-    `on_boot`, `on_reset`, `product_deadline` / `product_timer` (own timed events), and list
-    their process objects in `process_keys` (an SDO read of one refreshes it from the plant).
+    The node owns the NMT state machine and its parts, each given what it uses: an
+    :class:`SdoServer`, an :class:`EmcyProducer`, a :class:`PdoProducer` (SYNC consumer, TPDOs)
+    and a :class:`Heartbeat`; the parts call back into the node through the small Protocols of
+    their modules (the product's hooks below). Product subclasses override the hooks: `refresh`
+    (plant sample -> process objects), `check_write` / `after_write` (product write rules),
+    `storable`, `starts_operational`, `on_boot`, `on_reset`, `product_deadline` /
+    `product_timer` (own timed events), and list their process objects in `process_keys` (an
+    SDO read of one refreshes it from the plant).
 
     All state is guarded by the node set's lock (one per set); public methods take it.
     """
@@ -158,41 +161,45 @@ class Node(PdoProducer, EmcyProducer, SdoServer):
         self.od = od
         self.name = name or f"node 0x{node_id:02X}"
         self.auto_operational = auto_operational
-        self.heartbeat_on_state_change = heartbeat_on_state_change
-        self.store_delay_s = store_delay_s
         self.process_keys: frozenset[tuple[int, int]] = frozenset()
         self.state = NmtState.INITIALISING
         self.stats = NodeStats()
         self._lock: threading.RLock = threading.RLock()
         self._host: NodeHost | None = None
-        self._stored: dict[tuple[int, int], Value] = {}
+        self._stored: dict[tuple[int, int], Value] = {}  # non-volatile memory (0x1010 / 0x1011)
         self._tpdos: dict[int, Tpdo] = {
             idx: Tpdo(od, idx)
             for idx in range(0x1800, 0x1A00)
             if od.has_index(idx) and od.has_index(idx + 0x200)
         }
-        self._sync_pdos: tuple[Tpdo, ...] = ()
-        self._event_pdos: tuple[Tpdo, ...] = ()
-        self._e1001 = od.get(0x1001)
         self._e1005 = od.get(0x1005)
-        self._e1007 = od.get(0x1007)
-        self._e1014 = od.get(0x1014)
-        self._e1015 = od.get(0x1015)
-        self._e1017 = od.get(0x1017)
-        self._e1019 = od.get(0x1019)
-        self._history_len = sum(1 for s in range(1, 255) if (0x1003, s) in od)
-        self._history: list[int] = []
-        self._conditions: dict[str, tuple[int, int]] = {}  # name -> (EMCY code, register bits)
-        self._emcy_queue: deque[bytes] = deque()
-        self._emcy_ready = -INF
-        self._hb_period = 0.0
-        self._next_hb = INF
         self._deadline = INF
-        self._sdo: _Transfer | None = None
         self._silent = False
-        self._stick_next = False
-        self._sticking = False
-        self._bad_dlc: int | None = None
+        send, stats = self._send, self.stats
+        self._errors = EmcyProducer(od, node_id, send=send, schedule=self._schedule, stats=stats)
+        self._heartbeat = Heartbeat(
+            od, node_id, send=send, stats=stats, on_state_change=heartbeat_on_state_change
+        )
+        self._pdos = PdoProducer(
+            od,
+            self._tpdos,
+            self,
+            name=self.name,
+            send=send,
+            tick_sample=self._tick_sample,
+            stats=stats,
+        )
+        self._sdo = SdoServer(
+            od,
+            node_id,
+            self,
+            send=send,
+            schedule=self._schedule,
+            stats=stats,
+            tpdos=self._tpdos,
+            stored=self._stored,
+            store_delay_s=store_delay_s,
+        )
 
     # ------------------------------------------------------------------ hooks for products
     def refresh(self, sample: Mapping[str, float]) -> None:
@@ -232,14 +239,24 @@ class Node(PdoProducer, EmcyProducer, SdoServer):
         `ensure_refreshed()` before reading process objects (one plant sample per tick)."""
         return ()
 
+    def written(self, entry: OdEntry, value: Value) -> None:
+        """The SDO server stored a download: the CiA 301 effects, then `after_write`."""
+        self._after_local_change(entry)
+        self.after_write(entry, value)
+
     # ------------------------------------------------------------------ public API
     @property
     def error_register(self) -> int:
-        return self._e1001.as_int if self._e1001 is not None else 0
+        return self._errors.error_register
 
     @property
     def sync_cob_id(self) -> int:
         return (self._e1005.as_int & 0x7FF) if self._e1005 is not None else SYNC_COB_ID
+
+    @property
+    def silent(self) -> bool:
+        """Whether the node is silenced (unplugged, `silence`)."""
+        return self._silent
 
     def tpdo(self, number: int) -> Tpdo:
         """TPDO `number` (1-based)."""
@@ -264,6 +281,26 @@ class Node(PdoProducer, EmcyProducer, SdoServer):
         with self._lock:
             self._reset(application=True)
 
+    # ------------------------------------------------------------------ errors (EMCY)
+    def emcy(self, code: int, register: int, data: bytes = b"") -> None:
+        """Send one EMCY frame (fault injection); 0x1001 takes `register`."""
+        with self._lock:
+            self._errors.emcy(code, register, data)
+
+    def set_error(self, name: str, code: int, register_bits: int, data: bytes = b"") -> None:
+        """Raise error condition `name` (no-op if active): EMCY `code`, register bits set."""
+        with self._lock:
+            self._errors.set_error(name, code, register_bits, data)
+
+    def clear_error(self, name: str) -> None:
+        """Clear condition `name` (no-op if not active): EMCY 0x0000 with the remaining register."""
+        with self._lock:
+            self._errors.clear_error(name)
+
+    def has_error(self, name: str) -> bool:
+        return self._errors.has_error(name)
+
+    # ------------------------------------------------------------------ fault injection
     def silence(self) -> None:
         """Unplug: no frames out (heartbeat, PDO, SDO, EMCY), nothing processed in."""
         with self._lock:
@@ -273,21 +310,17 @@ class Node(PdoProducer, EmcyProducer, SdoServer):
         """Undo `silence`, `stick` and `bad_frames`."""
         with self._lock:
             self._silent = False
-            self._stick_next = False
-            self._sticking = False
-            self._bad_dlc = None
-            for p in self._tpdos.values():
-                p.stuck = None
+            self._pdos.clear_faults()
 
     def stick(self) -> None:
         """From the next TPDO on, every TPDO repeats the payload it had then."""
         with self._lock:
-            self._stick_next = True
+            self._pdos.stick()
 
     def bad_frames(self, dlc: int | None) -> None:
         """TPDOs cut or zero-padded to `dlc` bytes (None: normal)."""
         with self._lock:
-            self._bad_dlc = dlc
+            self._pdos.bad_frames(dlc)
 
     def inject_scheduled(self, fault: str, value: float | None) -> None:
         """One fault of the rig file's schedule (drivers.bench.rigfile_sim.CAN_FAULTS): "silent",
@@ -306,10 +339,42 @@ class Node(PdoProducer, EmcyProducer, SdoServer):
         else:
             raise ValueError(fault)
 
-    # ------------------------------------------------------------------ attach / send
+    # ------------------------------------------------------------------ the node set's side
+    def on_sdo(self, msg: can.Message, sample: Callable[[], Mapping[str, float]]) -> None:
+        """An SDO request (0x600+id); none answered in STOPPED. `sample()`: the plant then."""
+        if not self._silent and self.state in _COMMUNICATING:
+            self._sdo.on_sdo(msg, sample)
+
+    def sync_due(self, msg: can.Message) -> list[Tpdo] | None:
+        """A SYNC arrived: the synchronous TPDOs due (:meth:`PdoProducer.sync_due`)."""
+        if self._silent or self.state not in _COMMUNICATING:
+            return None
+        return self._pdos.sync_due(msg)
+
+    def sync_frames(
+        self, due: Sequence[Tpdo], sample: Mapping[str, float], sync: can.Message, sync_count: int
+    ) -> list[tuple[int, bytes]]:
+        """The due TPDOs' frames for one burst (:meth:`PdoProducer.sync_frames`)."""
+        return self._pdos.sync_frames(due, sample, sync, sync_count)
+
+    def count_burst(self, frames: int, sent: bool) -> None:
+        self._pdos.count_burst(frames, sent)
+
+    def send_sync(
+        self, due: Sequence[Tpdo], sample: Mapping[str, float], sync: can.Message, sync_count: int
+    ) -> None:
+        """Send the due synchronous TPDOs (:meth:`PdoProducer.send_sync`)."""
+        self._pdos.send_sync(due, sample, sync, sync_count)
+
     def _attach(self, host: NodeHost, lock: threading.RLock) -> None:
         self._host = host
         self._lock = lock
+
+    def _on_timer(self, now: float) -> None:
+        """Timer thread: heartbeat, event timers, product events."""
+        self._heartbeat.tick(self.state, now)
+        self._pdos.on_timer(now, self.product_timer)
+        self._plan()
 
     def _send(
         self,
@@ -324,9 +389,20 @@ class Node(PdoProducer, EmcyProducer, SdoServer):
         msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=extended)
         return self._host.transmit(msg, unless_sync_after)
 
-    def _send_heartbeat(self) -> None:
-        if self._send(HEARTBEAT_BASE + self.node_id, bytes((self.state,))):
-            self.stats.heartbeats += 1
+    def _schedule(self, at: float, action: Callable[[], None]) -> None:
+        if self._host is not None:
+            self._host.schedule(at, action)
+
+    def _tick_sample(self) -> Mapping[str, float]:
+        assert self._host is not None
+        return self._host.tick_sample()
+
+    def _plan(self) -> None:
+        """The node's next deadline (heartbeat, event timers, the product's) to its set."""
+        d = min(self._heartbeat.deadline, self._pdos.next_event())
+        self._deadline = min(d, self.product_deadline())
+        if self._host is not None:
+            self._host.wake()
 
     # ------------------------------------------------------------------ NMT
     def on_nmt(self, msg: can.Message) -> None:
@@ -353,69 +429,43 @@ class Node(PdoProducer, EmcyProducer, SdoServer):
         self.state = new
         now = time.monotonic()
         if new is NmtState.OPERATIONAL:
-            for p in self._tpdos.values():
-                p.restart(now)
-        else:
-            self._sdo = None if new is NmtState.STOPPED else self._sdo
-        self._rebuild_pdo_lists()
-        if self._hb_period > 0 and self.heartbeat_on_state_change:
-            self._send_heartbeat()
-            self._next_hb = now + self._hb_period
+            self._pdos.restart(now)
+        elif new is NmtState.STOPPED:
+            self._sdo.abort_transfer()
+        self._pdos.rebuild(new is NmtState.OPERATIONAL)
+        self._heartbeat.state_changed(new, now)
         self._plan()
 
     def _reset(self, application: bool) -> None:
         """Reset node (application) or reset communication, then boot."""
-        self._sdo = None
+        self._sdo.abort_transfer()
         for e in self.od:
             if application or 0x1000 <= e.index <= 0x1FFF:
                 e.value = self._stored.get(e.key, e.default)
-        self._conditions.clear()
-        self._history.clear()
-        self._sync_history_entries()
-        if self._e1001 is not None:
-            self._e1001.value = 0
-        self._emcy_queue.clear()
-        self._emcy_ready = -INF
+        self._errors.reset()
         now = time.monotonic()
-        for p in self._tpdos.values():
-            p.configure()
-            p.stuck = None
-            p.restart(now)
+        self._pdos.reset(now)
         self.on_reset(application)
         # boot: INITIALISING -> boot-up frame -> PRE-OPERATIONAL (or OPERATIONAL)
         self.state = NmtState.INITIALISING
-        self._send(HEARTBEAT_BASE + self.node_id, b"\x00")
+        self._heartbeat.boot(now)
         self.state = NmtState.OPERATIONAL if self.starts_operational() else NmtState.PRE_OPERATIONAL
-        self._hb_period = self._heartbeat_s()
-        self._next_hb = now + self._hb_period if self._hb_period > 0 else INF
-        self._rebuild_pdo_lists()
+        self._pdos.rebuild(self.state is NmtState.OPERATIONAL)
         if self._host is not None:
             self._host.routes_changed()
         self.on_boot()
         self._plan()
 
-    def _heartbeat_s(self) -> float:
-        return self._e1017.as_int * 1e-3 if self._e1017 is not None else 0.0
-
     def _after_local_change(self, entry: OdEntry) -> None:
         idx, sub = entry.index, entry.sub
         now = time.monotonic()
         if 0x1800 <= idx <= 0x1BFF:
-            pdo = self._tpdos.get(idx if idx < 0x1A00 else idx - 0x200)
-            if pdo is not None:
-                was_valid, was_type, was_event = pdo.valid, pdo.ttype, pdo.event_s
-                pdo.configure()
-                if (pdo.valid and not was_valid) or pdo.ttype != was_type:
-                    pdo.restart(now)
-                elif pdo.event_s != was_event:
-                    pdo.next_event = now + pdo.event_s if pdo.event_s > 0 else INF
-                self._rebuild_pdo_lists()
+            self._pdos.parameters_changed(idx, now)
+            self._pdos.rebuild(self.state is NmtState.OPERATIONAL)
         elif idx == 0x1017:
-            self._hb_period = self._heartbeat_s()
-            self._next_hb = now if self._hb_period > 0 else INF
+            self._heartbeat.period_written(now)
         elif idx == 0x1003 and sub == 0:
-            self._history.clear()
-            self._sync_history_entries()
+            self._errors.clear_history()
         elif idx == 0x1005 and self._host is not None:
             self._host.routes_changed()
         self._plan()

@@ -141,7 +141,7 @@ class EsdCbxAi420(Node):
             return ()
         nxt = self._next_conversion + self.conversion_period_s
         self._next_conversion = nxt if nxt > now else now + self.conversion_period_s
-        event_pdos = [p for p in self._event_pdos if p.objects]
+        event_pdos = [p for p in self._pdos.event_pdos if p.objects]
         if not event_pdos:
             return ()
         ensure_refreshed()

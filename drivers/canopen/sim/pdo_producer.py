@@ -7,94 +7,142 @@ import logging
 import struct
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import can
 
-from drivers.canopen.sim.od import EMCY_SYNC_LENGTH, ERR_COMMUNICATION, NmtState
-from drivers.canopen.sim.tpdo import INF, Tpdo
+from drivers.canopen.sim.od import EMCY_SYNC_LENGTH, ERR_COMMUNICATION, ObjectDictionary
+from drivers.canopen.sim.tpdo import INF, NodeStats, Send, Tpdo
 from drivers.canopen.sim.wire import _worth_logging
-
-if TYPE_CHECKING:
-    from drivers.canopen.sim.cia301 import NodeHost
-    from drivers.canopen.sim.od import OdEntry
-    from drivers.canopen.sim.tpdo import NodeStats
-
 
 log = logging.getLogger(__name__)
 
+#: a product's own timed work: (now, ensure_refreshed) -> event-driven TPDOs to send now
+ProductTimer = Callable[[float, Callable[[], None]], Sequence[Tpdo]]
+
+
+class PdoApplication(Protocol):
+    """What the PDO producer asks of the device it sends for (its node)."""
+
+    @property
+    def silent(self) -> bool:
+        """Unplugged (fault injection): a refused frame is then not counted as dropped."""
+        ...
+
+    def refresh(self, sample: Mapping[str, float]) -> None:
+        """The process objects from one plant sample (SI units)."""
+
+    def set_error(self, name: str, code: int, register_bits: int, data: bytes = b"") -> None: ...
+
+    def clear_error(self, name: str) -> None: ...
+
+    def has_error(self, name: str) -> bool: ...
+
 
 class PdoProducer:
-    """The SYNC consumer and TPDO producer of a :class:`~drivers.canopen.sim.cia301.Node` (mixed into it),
-    and its timer (heartbeat, event timers, product events)."""
+    """The SYNC consumer and TPDO producer a :class:`~drivers.canopen.sim.cia301.Node` owns: its
+    TPDOs (`tpdos`, by 0x18xx index, the node's table), which of them a SYNC or a timer sends and
+    their payloads (with the `stick` / `bad_frames` faults), frames out through `send`; an
+    event-driven TPDO refreshes the process objects from `tick_sample()`. The SYNC length rule
+    (0x1019) raises and clears the node's "sync length" error. The node checks its NMT state
+    and holds its lock around every call."""
 
-    if TYPE_CHECKING:  # what the mixin uses of the node it is mixed into (cia301.Node)
-        _bad_dlc: int | None
-        _conditions: dict[str, tuple[int, int]]
-        _deadline: float
-        _e1007: OdEntry | None
-        _e1019: OdEntry | None
-        _event_pdos: tuple[Tpdo, ...]
-        _hb_period: float
-        _host: NodeHost | None
-        _next_hb: float
-
-        def _send(
-            self,
-            cob_id: int,
-            data: bytes,
-            *,
-            extended: bool = False,
-            unless_sync_after: int | None = None,
-        ) -> bool: ...
-        def _send_heartbeat(self) -> None: ...
-
-        _silent: bool
-        _stick_next: bool
-        _sticking: bool
-        _sync_pdos: tuple[Tpdo, ...]
-        _tpdos: dict[int, Tpdo]
-
-        def clear_error(self, name: str) -> None: ...
-
-        name: str
-
-        def product_deadline(self) -> float: ...
-        def product_timer(
-            self, now: float, ensure_refreshed: Callable[[], None]
-        ) -> Sequence[Tpdo]: ...
-        def refresh(self, sample: Mapping[str, float]) -> None: ...
-        def set_error(
-            self, name: str, code: int, register_bits: int, data: bytes = b""
-        ) -> None: ...
-
-        state: NmtState
-        stats: NodeStats
+    def __init__(
+        self,
+        od: ObjectDictionary,
+        tpdos: Mapping[int, Tpdo],
+        app: PdoApplication,
+        *,
+        name: str,
+        send: Send,
+        tick_sample: Callable[[], Mapping[str, float]],
+        stats: NodeStats,
+    ) -> None:
+        self._tpdos = tpdos
+        self._app = app
+        self._name = name
+        self._send = send
+        self._tick_sample = tick_sample
+        self._stats = stats
+        self._e1007 = od.get(0x1007)
+        self._e1019 = od.get(0x1019)
+        self._sync_pdos: tuple[Tpdo, ...] = ()
+        self._event_pdos: tuple[Tpdo, ...] = ()
+        self._stick_next = False
+        self._sticking = False
+        self._bad_dlc: int | None = None
 
     # ------------------------------------------------------------------ PDO bookkeeping
-    def _rebuild_pdo_lists(self) -> None:
-        if self.state is NmtState.OPERATIONAL:
-            valid = [p for p in self._tpdos.values() if p.valid and p.packer is not None]
-        else:
-            valid = []
+    @property
+    def event_pdos(self) -> tuple[Tpdo, ...]:
+        """The valid, mapped event-driven TPDOs (none unless OPERATIONAL)."""
+        return self._event_pdos
+
+    def rebuild(self, operational: bool) -> None:
+        """Which TPDOs a SYNC or a timer may send (none unless `operational`)."""
+        valid = (
+            [p for p in self._tpdos.values() if p.valid and p.packer is not None]
+            if operational
+            else []
+        )
         self._sync_pdos = tuple(p for p in valid if p.synchronous)
         self._event_pdos = tuple(p for p in valid if not p.synchronous)
 
-    def _plan(self) -> None:
-        d = self._next_hb if self._hb_period > 0 else INF
+    def restart(self, now: float) -> None:
+        """Every TPDO (re)started (the node entered OPERATIONAL)."""
+        for p in self._tpdos.values():
+            p.restart(now)
+
+    def reset(self, now: float) -> None:
+        """Reset node / communication: parameters decoded anew, no stuck payload, restarted."""
+        for p in self._tpdos.values():
+            p.configure()
+            p.stuck = None
+            p.restart(now)
+
+    def parameters_changed(self, index: int, now: float) -> None:
+        """0x18xx or 0x1Axx `index` was written: decode that TPDO again, restart it if it became
+        valid or changed type, move its event timer if that changed."""
+        pdo = self._tpdos.get(index if index < 0x1A00 else index - 0x200)
+        if pdo is None:
+            return
+        was_valid, was_type, was_event = pdo.valid, pdo.ttype, pdo.event_s
+        pdo.configure()
+        if (pdo.valid and not was_valid) or pdo.ttype != was_type:
+            pdo.restart(now)
+        elif pdo.event_s != was_event:
+            pdo.next_event = now + pdo.event_s if pdo.event_s > 0 else INF
+
+    def next_event(self) -> float:
+        """The earliest event timer of the event-driven TPDOs [s, monotonic] (INF: none)."""
+        d = INF
         for p in self._event_pdos:
             d = min(d, p.next_event)
-        pd = self.product_deadline()
-        self._deadline = min(d, pd)
-        if self._host is not None:
-            self._host.wake()
+        return d
+
+    # ------------------------------------------------------------------ faults
+    def stick(self) -> None:
+        """From the next TPDO on, every TPDO repeats the payload it had then."""
+        self._stick_next = True
+
+    def bad_frames(self, dlc: int | None) -> None:
+        """TPDOs cut or zero-padded to `dlc` bytes (None: normal)."""
+        self._bad_dlc = dlc
+
+    def clear_faults(self) -> None:
+        """Undo `stick` and `bad_frames`."""
+        self._stick_next = False
+        self._sticking = False
+        self._bad_dlc = None
+        for p in self._tpdos.values():
+            p.stuck = None
 
     def _payload(self, pdo: Tpdo) -> bytes | None:
         """Pack a TPDO, applying `stick` and `bad_frames`; None if nothing to send."""
         try:
             payload = pdo.pack()
         except (struct.error, OverflowError):  # a value outside its type
-            self.stats.sample_errors += 1
+            self._stats.sample_errors += 1
             return None
         if payload is None:
             return None
@@ -116,23 +164,18 @@ class PdoProducer:
 
     # ------------------------------------------------------------------ SYNC
     def sync_due(self, msg: can.Message) -> list[Tpdo] | None:
-        """A SYNC arrived: check its length against 0x1019 and return the synchronous TPDOs due
-        (None if none). Fast path: called for every SYNC."""
-        if self._silent:
-            return None
-        state = self.state
-        if state is not NmtState.OPERATIONAL and state is not NmtState.PRE_OPERATIONAL:
-            return None
-        self.stats.syncs += 1
+        """A SYNC arrived (the node PRE-OPERATIONAL or OPERATIONAL): check its length against
+        0x1019 and return the synchronous TPDOs due (None if none). Fast path: every SYNC."""
+        self._stats.syncs += 1
         e = self._e1019
         overflow = e.as_int if e is not None else 0
         dlc = msg.dlc
         if (dlc != 0) if overflow == 0 else (dlc != 1):
-            self.stats.sync_errors += 1
-            self.set_error("sync length", EMCY_SYNC_LENGTH, ERR_COMMUNICATION, bytes((dlc,)))
+            self._stats.sync_errors += 1
+            self._app.set_error("sync length", EMCY_SYNC_LENGTH, ERR_COMMUNICATION, bytes((dlc,)))
             return None
-        if self._conditions and "sync length" in self._conditions:
-            self.clear_error("sync length")
+        if self._app.has_error("sync length"):
+            self._app.clear_error("sync length")
         if not self._sync_pdos:
             return None
         counter = msg.data[0] if overflow else 0
@@ -158,20 +201,22 @@ class PdoProducer:
             if not p.extended:
                 out.append((p.can_id, payload))
             elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):
-                self.stats.tpdo_sent += 1
-            elif not self._silent:
-                self.stats.dropped_late += 1
+                self._stats.tpdo_sent += 1
+            elif not self._app.silent:
+                self._stats.dropped_late += 1
         return out
 
     def _refreshed(self, sample: Mapping[str, float]) -> bool:
         """The node's process values refreshed from `sample`; False (counted, logged now and
         then) if that failed: the node sends nothing on this SYNC."""
         try:
-            self.refresh(sample)
+            self._app.refresh(sample)
         except Exception:
-            self.stats.sample_errors += 1
-            if _worth_logging(self.stats.sample_errors):
-                log.exception("%s: refresh failed (%d times)", self.name, self.stats.sample_errors)
+            self._stats.sample_errors += 1
+            if _worth_logging(self._stats.sample_errors):
+                log.exception(
+                    "%s: refresh failed (%d times)", self._name, self._stats.sample_errors
+                )
             return False
         return True
 
@@ -185,16 +230,16 @@ class PdoProducer:
             if payload is None:
                 continue
             if window and time.time() - sync.timestamp > window:
-                self.stats.dropped_window += 1
+                self._stats.dropped_window += 1
                 continue
             yield p, payload
 
     def count_burst(self, frames: int, sent: bool) -> None:
         """`frames` TPDOs of :meth:`sync_frames` sent (or refused: a newer SYNC was on the bus)."""
         if sent:
-            self.stats.tpdo_sent += frames
-        elif not self._silent:
-            self.stats.dropped_late += frames
+            self._stats.tpdo_sent += frames
+        elif not self._app.silent:
+            self._stats.dropped_late += frames
 
     def send_sync(
         self, due: Sequence[Tpdo], sample: Mapping[str, float], sync: can.Message, sync_count: int
@@ -205,17 +250,14 @@ class PdoProducer:
             return
         for p, payload in self._in_window(due, sync):
             if self._send(p.can_id, payload, extended=p.extended, unless_sync_after=sync_count):
-                self.stats.tpdo_sent += 1
-            elif not self._silent:
-                self.stats.dropped_late += 1
+                self._stats.tpdo_sent += 1
+            elif not self._app.silent:
+                self._stats.dropped_late += 1
 
     # ------------------------------------------------------------------ timers
-    def _on_timer(self, now: float) -> None:
-        """Timer thread: heartbeat, event timers, product events."""
-        if self._hb_period > 0 and now >= self._next_hb:
-            self._send_heartbeat()
-            nxt = self._next_hb + self._hb_period
-            self._next_hb = nxt if nxt > now else now + self._hb_period
+    def on_timer(self, now: float, product_timer: ProductTimer) -> None:
+        """Timer thread: the event-driven TPDOs whose event timer ran out, and those the
+        product's `product_timer` names, each sent unless inside its inhibit time."""
         due: list[Tpdo] = []
         for p in self._event_pdos:
             if p.next_event <= now:
@@ -231,31 +273,34 @@ class PdoProducer:
             nonlocal refreshed
             if not refreshed:
                 refreshed = True
-                assert self._host is not None
-                self.refresh(self._host.tick_sample())
+                self._app.refresh(self._tick_sample())
 
         try:
-            for p in self.product_timer(now, ensure_refreshed):
+            for p in product_timer(now, ensure_refreshed):
                 if p not in due and p in self._event_pdos:
                     due.append(p)
             if due:
                 ensure_refreshed()
         except Exception:
-            self.stats.sample_errors += 1
-            if _worth_logging(self.stats.sample_errors):
-                log.exception("%s: sampling failed (%d times)", self.name, self.stats.sample_errors)
+            self._stats.sample_errors += 1
+            if _worth_logging(self._stats.sample_errors):
+                log.exception(
+                    "%s: sampling failed (%d times)", self._name, self._stats.sample_errors
+                )
             due = []
         for p in due:
-            ready = p.last_tx + p.inhibit_s
-            if now < ready:  # inside the inhibit time: later
-                p.next_event = min(p.next_event, ready)
-                continue
-            payload = self._payload(p)
-            if payload is None:
-                continue
-            p.last_tx = now
-            if self._send(p.can_id, payload, extended=p.extended):
-                self.stats.tpdo_sent += 1
-            elif not self._silent:
-                self.stats.tx_refused += 1
-        self._plan()
+            self._send_event(p, now)
+
+    def _send_event(self, p: Tpdo, now: float) -> None:
+        ready = p.last_tx + p.inhibit_s
+        if now < ready:  # inside the inhibit time: later
+            p.next_event = min(p.next_event, ready)
+            return
+        payload = self._payload(p)
+        if payload is None:
+            return
+        p.last_tx = now
+        if self._send(p.can_id, payload, extended=p.extended):
+            self._stats.tpdo_sent += 1
+        elif not self._app.silent:
+            self._stats.tx_refused += 1

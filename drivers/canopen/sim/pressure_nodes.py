@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 import types
 from collections.abc import Callable, Mapping, Sequence
+from typing import Protocol
 
 from drivers.canopen.sim.cia301 import Node
 from drivers.canopen.sim.od import (
@@ -64,47 +65,51 @@ STATUS_OVERRANGE = 0x02
 STATUS_UNDERRANGE = 0x04
 
 
-# ------------------------------------------------------------------------------- CiA 404 base
-class _Cia404Pressure(Node):
-    """A CiA 404 pressure transmitter on one plant key: PV in the 0x6131 unit with 0x6132
-    decimals; subclasses choose the objects and their factory values."""
+# ----------------------------------------------------------------------- the CiA 404 input
+class ErrorReporter(Protocol):
+    """Where the CiA 404 input reports its sensor fault: its node's error conditions (EMCY)."""
 
-    HAS_STATUS = True
-    INTEGER_KEY: tuple[int, int] = (0x9130, 1)
+    def set_error(self, name: str, code: int, register_bits: int, data: bytes = b"") -> None: ...
+
+    def clear_error(self, name: str) -> None: ...
+
+
+class Cia404Input:
+    """The CiA 404 analog input a pressure transmitter owns, on one plant key: PV (0x6130:01
+    REAL32 and the integer object `integer_key`) in the 0x6131 unit with 0x6132 decimals, the
+    status 0x6150:01 where the product has it, its range flags against `range_pa` and the sensor
+    fault, reported to `errors`. The node calls it from its hooks, under its lock."""
 
     def __init__(
         self,
-        node_id: int,
-        channel: str,
         od: ObjectDictionary,
+        channel: _Channel,
+        errors: ErrorReporter,
         *,
-        name: str,
-        sensing: Sensing,
-        seed: int,
         range_pa: tuple[float, float],
-        auto_operational: bool = False,
+        integer_key: tuple[int, int],
+        has_status: bool,
     ) -> None:
-        self.channels = (channel,)
-        self.channel = channel
         self.range_pa = range_pa
-        self._ch = _Channel(channel, sensing, _rng(seed, node_id))
+        self._ch = channel
+        self._errors = errors
         self._fault = False
-        super().__init__(node_id, od, name=name or channel, auto_operational=auto_operational)
         self._pv = od[(0x6130, 1)]
-        self._int = od[self.INTEGER_KEY]
+        self._int = od[integer_key]
         self._unit = od[(0x6131, 1)]
         self._digits = od[(0x6132, 1)]
-        self._status = od.get(0x6150, 1) if self.HAS_STATUS else None
+        self._status = od.get(0x6150, 1) if has_status else None
         keys = {self._pv.key, self._int.key}
         if self._status is not None:
             keys.add(self._status.key)
         self.process_keys = frozenset(keys)
-        self._scale()
+        self.rescale()
 
     @staticmethod
-    def _add_ai_objects(
+    def add_objects(
         od: ObjectDictionary, *, unit: int, digits: int, integer_9130: bool, status: bool
     ) -> None:
+        """The CiA 404 input objects, at their factory values."""
         od.array(0x6130, "AI input PV", F32, RO, [0.0], mappable=True)
         if integer_9130:
             od.array(0x9130, "AI input PV (integer)", I32, RO, [0], mappable=True)
@@ -113,11 +118,11 @@ class _Cia404Pressure(Node):
         if status:
             od.array(0x6150, "AI status", U8, RO, [0], mappable=True)
 
-    def _scale(self) -> None:
+    def rescale(self) -> None:
+        """The unit 0x6131 and decimals 0x6132 as they are now (after a write or a reset)."""
         self._pa_per_unit = PRESSURE_UNITS[self._unit.as_int][1]
         self._ten_pow = 10.0**self._digits.as_int
 
-    # hooks
     def refresh(self, sample: Mapping[str, float]) -> None:
         p = self._ch.read(sample)  # Pa
         lo, hi = self.range_pa
@@ -140,27 +145,21 @@ class _Cia404Pressure(Node):
         if entry.key == (0x6131, 1) and value not in PRESSURE_UNITS:
             raise SdoAbort(Abort.VALUE)
 
-    def after_write(self, entry: OdEntry, value: Value) -> None:
+    def after_write(self, entry: OdEntry) -> None:
         if entry.index in (0x6131, 0x6132):
-            self._scale()
-
-    def on_reset(self, application: bool) -> None:
-        self._scale()
+            self.rescale()
 
     def on_boot(self) -> None:
+        """A fault that persists through a reset is reported again."""
         if self._fault:
-            self.set_error("sensor", EMCY_HARDWARE, 0)
+            self._errors.set_error("sensor", EMCY_HARDWARE, 0)
 
-    # faults
     def sensor_fault(self, on: bool) -> None:
-        """Sensor element faulty: value invalid (status b0 where the product has 0x6150), EMCY
-        0x5000 on, EMCY 0x0000 off."""
-        with self._lock:
-            self._fault = on
-            if on:
-                self.set_error("sensor", EMCY_HARDWARE, 0)
-            else:
-                self.clear_error("sensor")
+        self._fault = on
+        if on:
+            self._errors.set_error("sensor", EMCY_HARDWARE, 0)
+        else:
+            self._errors.clear_error("sensor")
 
 
 def _pressure_tpdo1(
@@ -177,8 +176,9 @@ def _pressure_tpdo1(
     )
 
 
-class DanfossDSTP92C(_Cia404Pressure):
-    """Danfoss DST P92C pressure transmitter, CiA 404 (factory defaults: module docstring)."""
+class DanfossDSTP92C(Node):
+    """Danfoss DST P92C pressure transmitter, CiA 404 (factory defaults: module docstring), its
+    measurement a :class:`Cia404Input`."""
 
     def __init__(
         self,
@@ -202,17 +202,46 @@ class DanfossDSTP92C(_Cia404Pressure):
             device_name="DST P92C",
             tpdos=[_pressure_tpdo1(node_id, (0x91300120, 0x61500108), capacity=4)],
         )
-        self._add_ai_objects(od, unit=unit, digits=digits, integer_9130=True, status=True)
-        super().__init__(
-            node_id, channel, od, name=name, sensing=sensing, seed=seed, range_pa=range_pa
+        Cia404Input.add_objects(od, unit=unit, digits=digits, integer_9130=True, status=True)
+        super().__init__(node_id, od, name=name or channel)
+        self.channels = (channel,)
+        self.channel = channel
+        self._ai = Cia404Input(
+            od,
+            _Channel(channel, sensing, _rng(seed, node_id)),
+            self,
+            range_pa=range_pa,
+            integer_key=(0x9130, 1),
+            has_status=True,
         )
+        self.process_keys = self._ai.process_keys
+
+    # hooks: the CiA 404 input's
+    def refresh(self, sample: Mapping[str, float]) -> None:
+        self._ai.refresh(sample)
+
+    def check_write(self, entry: OdEntry, value: Value) -> None:
+        self._ai.check_write(entry, value)
+
+    def after_write(self, entry: OdEntry, value: Value) -> None:
+        self._ai.after_write(entry)
+
+    def on_reset(self, application: bool) -> None:
+        self._ai.rescale()
+
+    def on_boot(self) -> None:
+        self._ai.on_boot()
+
+    def sensor_fault(self, on: bool) -> None:
+        """Sensor element faulty: value invalid (status b0), EMCY 0x5000 on, 0x0000 off."""
+        with self._lock:
+            self._ai.sensor_fault(on)
 
 
-class WikaD209(_Cia404Pressure):
-    """WIKA D-20-9 / D-21-9 pressure transmitter, CiA 404 (factory defaults: module docstring)."""
+class WikaD209(Node):
+    """WIKA D-20-9 / D-21-9 pressure transmitter, CiA 404 (factory defaults: module docstring),
+    its measurement a :class:`Cia404Input` (no status object)."""
 
-    HAS_STATUS = False
-    INTEGER_KEY = (0x2090, 0)
     #: the objects `save`/`load` cover (the modelled part of the manual's list)
     STORED_INDICES = frozenset({0x1017, 0x1800, 0x1A00, 0x6131, 0x6132, 0x61A1, 0x2330})
 
@@ -240,11 +269,43 @@ class WikaD209(_Cia404Pressure):
         )
         od.var(0x2090, "process value as integer", I32, RO, 0, mappable=True)
         od.var(0x2330, "auto-operational (1 = on)", U8, RW, 0, low=0, high=1)
-        self._add_ai_objects(od, unit=unit, digits=digits, integer_9130=False, status=False)
+        Cia404Input.add_objects(od, unit=unit, digits=digits, integer_9130=False, status=False)
         od.array(0x61A1, "AI filter constant", U8, RW, [0])
-        super().__init__(
-            node_id, channel, od, name=name, sensing=sensing, seed=seed, range_pa=range_pa
+        super().__init__(node_id, od, name=name or channel)
+        self.channels = (channel,)
+        self.channel = channel
+        self._ai = Cia404Input(
+            od,
+            _Channel(channel, sensing, _rng(seed, node_id)),
+            self,
+            range_pa=range_pa,
+            integer_key=(0x2090, 0),
+            has_status=False,
         )
+        self.process_keys = self._ai.process_keys
+
+    # hooks: the CiA 404 input's
+    def refresh(self, sample: Mapping[str, float]) -> None:
+        self._ai.refresh(sample)
+
+    def check_write(self, entry: OdEntry, value: Value) -> None:
+        if 0x1A00 <= entry.index <= 0x1BFF and self.state is not NmtState.PRE_OPERATIONAL:
+            raise SdoAbort(Abort.DEVICE_STATE)
+        self._ai.check_write(entry, value)
+
+    def after_write(self, entry: OdEntry, value: Value) -> None:
+        self._ai.after_write(entry)
+
+    def on_reset(self, application: bool) -> None:
+        self._ai.rescale()
+
+    def on_boot(self) -> None:
+        self._ai.on_boot()
+
+    def sensor_fault(self, on: bool) -> None:
+        """Sensor element faulty: value invalid (read 0), EMCY 0x5000 on, 0x0000 off."""
+        with self._lock:
+            self._ai.sensor_fault(on)
 
     def starts_operational(self) -> bool:
         return self.od.value(0x2330) == 1
@@ -252,15 +313,11 @@ class WikaD209(_Cia404Pressure):
     def storable(self, entry: OdEntry) -> bool:
         return entry.index in self.STORED_INDICES and entry.access.writable
 
-    def check_write(self, entry: OdEntry, value: Value) -> None:
-        if 0x1A00 <= entry.index <= 0x1BFF and self.state is not NmtState.PRE_OPERATIONAL:
-            raise SdoAbort(Abort.DEVICE_STATE)
-        super().check_write(entry, value)
 
-
-class JumoCANtransP(_Cia404Pressure):
+class JumoCANtransP(Node):
     """JUMO CANtrans p pressure transmitter, CiA 404, fixed TPDO1 mapping (defaults: module
-    docstring). 0x2002 [ms]: while an error is active, its EMCY is repeated at this period."""
+    docstring), its measurement a :class:`Cia404Input`. 0x2002 [ms]: while an error is active,
+    its EMCY is repeated at this period."""
 
     def __init__(
         self,
@@ -285,12 +342,50 @@ class JumoCANtransP(_Cia404Pressure):
             tpdos=[_pressure_tpdo1(node_id, (0x91300120, 0x61500108), capacity=2, access=RO)],
         )
         od.var(0x2002, "EMCY repeat time [ms]", U16, RW, 1000)
-        self._add_ai_objects(od, unit=unit, digits=digits, integer_9130=True, status=True)
+        Cia404Input.add_objects(od, unit=unit, digits=digits, integer_9130=True, status=True)
         self._next_repeat = INF
-        super().__init__(
-            node_id, channel, od, name=name, sensing=sensing, seed=seed, range_pa=range_pa
+        super().__init__(node_id, od, name=name or channel)
+        self.channels = (channel,)
+        self.channel = channel
+        self._ai = Cia404Input(
+            od,
+            _Channel(channel, sensing, _rng(seed, node_id)),
+            self,
+            range_pa=range_pa,
+            integer_key=(0x9130, 1),
+            has_status=True,
         )
+        self.process_keys = self._ai.process_keys
 
+    # hooks: the CiA 404 input's
+    def refresh(self, sample: Mapping[str, float]) -> None:
+        self._ai.refresh(sample)
+
+    def check_write(self, entry: OdEntry, value: Value) -> None:
+        self._ai.check_write(entry, value)
+
+    def after_write(self, entry: OdEntry, value: Value) -> None:
+        self._ai.after_write(entry)
+        if entry.index == 0x2002:
+            period = self._repeat_s()
+            self._next_repeat = (
+                time.monotonic() + period if period > 0 and self._errors.active else INF
+            )
+            self._plan()
+
+    def on_reset(self, application: bool) -> None:
+        self._ai.rescale()
+        self._next_repeat = INF
+
+    def on_boot(self) -> None:
+        self._ai.on_boot()
+
+    def sensor_fault(self, on: bool) -> None:
+        """Sensor element faulty: value invalid (status b0), EMCY 0x5000 on, 0x0000 off."""
+        with self._lock:
+            self._ai.sensor_fault(on)
+
+    # the EMCY repeat
     def _repeat_s(self) -> float:
         return self.od.int_value(0x2002) * 1e-3
 
@@ -304,21 +399,8 @@ class JumoCANtransP(_Cia404Pressure):
     def clear_error(self, name: str) -> None:
         with self._lock:
             super().clear_error(name)
-            if not self._conditions:
+            if not self._errors.active:
                 self._next_repeat = INF
-
-    def after_write(self, entry: OdEntry, value: Value) -> None:
-        super().after_write(entry, value)
-        if entry.index == 0x2002:
-            period = self._repeat_s()
-            self._next_repeat = (
-                time.monotonic() + period if period > 0 and self._conditions else INF
-            )
-            self._plan()
-
-    def on_reset(self, application: bool) -> None:
-        super().on_reset(application)
-        self._next_repeat = INF
 
     def product_deadline(self) -> float:
         return self._next_repeat
@@ -326,9 +408,9 @@ class JumoCANtransP(_Cia404Pressure):
     def product_timer(self, now: float, ensure_refreshed: Callable[[], None]) -> Sequence[Tpdo]:
         if now >= self._next_repeat:
             period = self._repeat_s()
-            if self._conditions and period > 0:
-                for code, _ in self._conditions.values():
-                    self._emit_emcy(code, self.error_register, b"")
+            if self._errors.active and period > 0:
+                for code in self._errors.active_codes():
+                    self._errors.emit(code, self.error_register, b"")
                 self._next_repeat = max(self._next_repeat + period, now)
             else:
                 self._next_repeat = INF

@@ -7,7 +7,7 @@ import struct
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import can
 
@@ -20,16 +20,12 @@ from drivers.canopen.sim.od import (
     SIGNATURE_LOAD,
     SIGNATURE_SAVE,
     Abort,
-    NmtState,
+    ObjectDictionary,
     OdEntry,
     SdoAbort,
     Value,
 )
-
-if TYPE_CHECKING:
-    from drivers.canopen.sim.cia301 import NodeHost
-    from drivers.canopen.sim.od import ObjectDictionary
-    from drivers.canopen.sim.tpdo import NodeStats, Tpdo
+from drivers.canopen.sim.tpdo import NodeStats, Schedule, Send, Tpdo
 
 
 @dataclass(slots=True)
@@ -44,58 +40,67 @@ class _Transfer:
     pos: int = 0
 
 
+class SdoApplication(Protocol):
+    """What the SDO server asks of the device it serves (its node: the product's hooks)."""
+
+    @property
+    def process_keys(self) -> frozenset[tuple[int, int]]:
+        """The objects an upload refreshes from the plant first."""
+        ...
+
+    def refresh(self, sample: Mapping[str, float]) -> None: ...
+
+    def check_write(self, entry: OdEntry, value: Value) -> None:
+        """The product's write rules, before the CiA 301 ones (raise SdoAbort)."""
+
+    def storable(self, entry: OdEntry) -> bool: ...
+
+    def written(self, entry: OdEntry, value: Value) -> None:
+        """A download was stored in `entry`."""
+
+
 class SdoServer:
-    """The SDO server of a :class:`~drivers.canopen.sim.cia301.Node` (mixed into it): 0x600+id requests,
-    0x580+id answers, the CiA 301 write rules of the communication objects."""
+    """The SDO server a :class:`~drivers.canopen.sim.cia301.Node` owns: 0x600+id requests,
+    0x580+id answers through `send` (a delayed answer through `schedule`), the CiA 301 write rules
+    of the communication objects (against the node's TPDOs, `tpdos` by 0x18xx index), and
+    store/restore into `stored` (the node's non-volatile memory). The node answers only in
+    PRE-OPERATIONAL and OPERATIONAL and holds its lock around every call."""
 
-    if TYPE_CHECKING:  # what the mixin uses of the node it is mixed into (cia301.Node)
+    def __init__(
+        self,
+        od: ObjectDictionary,
+        node_id: int,
+        app: SdoApplication,
+        *,
+        send: Send,
+        schedule: Schedule,
+        stats: NodeStats,
+        tpdos: Mapping[int, Tpdo],
+        stored: dict[tuple[int, int], Value],
+        store_delay_s: float = 0.0,
+    ) -> None:
+        self._od = od
+        self._cob = SDO_TX_BASE + node_id
+        self._app = app
+        self._send = send
+        self._schedule = schedule
+        self._stats = stats
+        self._tpdos = tpdos
+        self._stored = stored
+        self._store_delay_s = store_delay_s
+        self._sdo: _Transfer | None = None
 
-        def _after_local_change(self, entry: OdEntry) -> None: ...
-
-        _history: list[int]
-        _host: NodeHost | None
-        _sdo: _Transfer | None
-
-        def _send(
-            self,
-            cob_id: int,
-            data: bytes,
-            *,
-            extended: bool = False,
-            unless_sync_after: int | None = None,
-        ) -> bool: ...
-
-        _silent: bool
-        _stored: dict[tuple[int, int], Value]
-        _tpdos: dict[int, Tpdo]
-
-        def after_write(self, entry: OdEntry, value: Value) -> None: ...
-        def check_write(self, entry: OdEntry, value: Value) -> None: ...
-
-        node_id: int
-        od: ObjectDictionary
-        process_keys: frozenset[tuple[int, int]]
-
-        def refresh(self, sample: Mapping[str, float]) -> None: ...
-
-        state: NmtState
-        stats: NodeStats
-
-        def storable(self, entry: OdEntry) -> bool: ...
-
-        store_delay_s: float
+    def abort_transfer(self) -> None:
+        """Forget a segmented transfer in progress (reset, STOPPED)."""
+        self._sdo = None
 
     # ------------------------------------------------------------------ SDO server
     def on_sdo(self, msg: can.Message, sample: Callable[[], Mapping[str, float]]) -> None:
         """An SDO request (0x600+id). `sample()` gives the plant at the request's time."""
-        if self._silent:
-            return
-        if self.state is not NmtState.PRE_OPERATIONAL and self.state is not NmtState.OPERATIONAL:
-            return
         data = bytes(msg.data)
         if len(data) != 8:
             return
-        self.stats.sdo_requests += 1
+        self._stats.sdo_requests += 1
         cs = data[0] >> 5
         if cs == 4:  # abort from the client
             self._sdo = None
@@ -120,22 +125,22 @@ class SdoServer:
             elif cs in (0, 3):
                 index, sub = 0, 0
             self._sdo = None
-            self.stats.sdo_aborts += 1
+            self._stats.sdo_aborts += 1
             reply = struct.pack("<BHBI", 0x80, index, sub, a.code)
             delay = 0.0
-        cob = SDO_TX_BASE + self.node_id
-        if delay > 0 and self._host is not None:
+        cob = self._cob
+        if delay > 0:
 
             def answer() -> None:
                 self._send(cob, reply)
 
-            self._host.schedule(time.monotonic() + delay, answer)
+            self._schedule(time.monotonic() + delay, answer)
         else:
             self._send(cob, reply)
 
     def _sdo_initiate_download(self, data: bytes, index: int, sub: int) -> tuple[bytes, float]:
         self._sdo = None
-        entry = self.od.find(index, sub)
+        entry = self._od.find(index, sub)
         if not entry.access.writable:
             raise SdoAbort(Abort.READ_ONLY)
         expedited, size_given = data[0] & 0x02, data[0] & 0x01
@@ -179,7 +184,7 @@ class SdoServer:
         self, index: int, sub: int, sample: Callable[[], Mapping[str, float]]
     ) -> bytes:
         self._sdo = None
-        entry = self.od.find(index, sub)
+        entry = self._od.find(index, sub)
         if not entry.access.readable:
             raise SdoAbort(Abort.WRITE_ONLY)
         raw = self._upload(entry, sample)
@@ -210,13 +215,13 @@ class SdoServer:
         idx, sub = entry.index, entry.sub
         if idx in (0x1010, 0x1011) and sub >= 1:
             return entry.encode(1)  # bit 0: on command
-        if idx == 0x1003 and sub >= 1 and sub > len(self._history):
-            raise SdoAbort(Abort.NO_DATA)
-        if entry.key in self.process_keys:
+        if idx == 0x1003 and sub >= 1 and sub > self._od.int_value(0x1003, 0):
+            raise SdoAbort(Abort.NO_DATA)  # 0x1003:00 = the number of errors in the history
+        if entry.key in self._app.process_keys:
             try:
-                self.refresh(sample())
+                self._app.refresh(sample())
             except Exception:  # noqa: BLE001 - the plant failed
-                self.stats.sample_errors += 1
+                self._stats.sample_errors += 1
                 raise SdoAbort(Abort.HARDWARE) from None
         return entry.encode()
 
@@ -233,11 +238,10 @@ class SdoServer:
                 raise SdoAbort(Abort.VALUE)
         if entry.index in (0x1010, 0x1011) and entry.sub >= 1:
             return self._store_command(entry, int(value))
-        self.check_write(entry, value)
+        self._app.check_write(entry, value)
         self._check_write_cia301(entry, value)
         entry.value = value
-        self._after_write_cia301(entry)
-        self.after_write(entry, value)
+        self._app.written(entry, value)
         return 0.0
 
     def _store_command(self, entry: OdEntry, signature: int) -> float:
@@ -245,13 +249,13 @@ class SdoServer:
         lo, hi = {1: (0x0000, 0xFFFF), 2: (0x1000, 0x1FFF), 3: (0x6000, 0x9FFF)}.get(
             sub, (0x2000, 0x5FFF)
         )
-        chosen = [e for e in self.od if lo <= e.index <= hi and self.storable(e)]
+        chosen = [e for e in self._od if lo <= e.index <= hi and self._app.storable(e)]
         if entry.index == 0x1010:
             if signature != SIGNATURE_SAVE:
                 raise SdoAbort(Abort.CANNOT_STORE)
             for e in chosen:
                 self._stored[e.key] = e.value
-            return self.store_delay_s
+            return self._store_delay_s
         if signature != SIGNATURE_LOAD:
             raise SdoAbort(Abort.CANNOT_STORE)
         for e in chosen:
@@ -276,7 +280,7 @@ class SdoServer:
         elif idx == 0x1019:
             if v == 1 or v > 240:
                 raise SdoAbort(Abort.VALUE)
-            p = self.od.get(0x1006)
+            p = self._od.get(0x1006)
             if p is not None and p.value:
                 raise SdoAbort(Abort.DEVICE_STATE)
         elif 0x1800 <= idx <= 0x19FF:
@@ -310,7 +314,7 @@ class SdoServer:
                     raise SdoAbort(Abort.PDO_LENGTH)
                 bits = 0
                 for s in range(1, v + 1):
-                    e = self.od.get(idx, s)
+                    e = self._od.get(idx, s)
                     if e is None:
                         raise SdoAbort(Abort.PDO_LENGTH)
                     m = e.as_int
@@ -328,10 +332,7 @@ class SdoServer:
 
     def _mappable(self, m: int) -> OdEntry:
         """Check one mapping entry: object exists, is mappable, length = its type's bits."""
-        e = self.od.find(m >> 16, (m >> 8) & 0xFF)
+        e = self._od.find(m >> 16, (m >> 8) & 0xFF)
         if not e.pdo_mappable or not e.access.readable or e.dtype.pdo_bits != (m & 0xFF):
             raise SdoAbort(Abort.NOT_MAPPABLE)
         return e
-
-    def _after_write_cia301(self, entry: OdEntry) -> None:
-        self._after_local_change(entry)

@@ -147,7 +147,7 @@ class TemposonicsE(Node):
         self._alarms.value = self.ALARM_MAGNET if self._missing else 0
 
     def on_boot(self) -> None:
-        self._emit_emcy(0x0000, 0, b"")  # the power-on EMCY [C], content [A]
+        self._errors.emit(0x0000, 0, b"")  # the power-on EMCY [C], content [A]
         if self._missing:
             self.set_error(
                 "magnet", self.MAGNET_EMCY, self.MAGNET_REGISTER, bytes((self.ALARM_MAGNET,))

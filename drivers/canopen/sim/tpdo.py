@@ -6,7 +6,9 @@ from __future__ import annotations
 import math
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
+from typing import Protocol
 
 from drivers.canopen.sim.od import FRAME_29BIT, MAX_MAPPED, PDO_NOT_VALID, ObjectDictionary, OdEntry
 
@@ -14,6 +16,24 @@ INF = math.inf
 
 
 # ---------------------------------------------------------------------------------- node parts
+class Send(Protocol):
+    """How a part of a node puts a frame on the bus: the node's own send (nothing goes out while
+    the node is silenced or not on a wire; False then, or when the wire refused the frame)."""
+
+    def __call__(
+        self,
+        cob_id: int,
+        data: bytes,
+        *,
+        extended: bool = False,
+        unless_sync_after: int | None = None,
+    ) -> bool: ...
+
+
+#: run an action at a monotonic time [s] in the node set's timer thread (under its lock)
+Schedule = Callable[[float, Callable[[], None]], None]
+
+
 @dataclass(slots=True)
 class NodeStats:
     """Counters of one node (since construction)."""
