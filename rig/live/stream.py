@@ -37,6 +37,8 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from drivers.core.blocks import Block
+
 from rig.live.stream_layout import (
     RIG_CHANNELS,
     RIG_TIME,
@@ -240,7 +242,7 @@ class Stream:
     def enabled(self) -> bool:
         return self.sink != "off"
 
-    def log_blocks(self, kind: str, blocks: Iterable[Any]) -> None:
+    def log_blocks(self, kind: str, blocks: Iterable[Block]) -> None:
         """Queue blocks (`drivers.core.blocks.Block`: channel, t_s, value, valid, units) of one kind:
         measured (or "channels"), model or residual. Returns at once. The arrays are referenced,
         not copied: do not change them afterwards. Invalid samples are not sent (the viewer draws

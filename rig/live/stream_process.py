@@ -11,7 +11,9 @@ import math
 import os
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Iterable
+from typing import Any, Iterable, Mapping
+
+from drivers.core.blocks import Block
 
 from rig.live.stream_sink import StreamStats, check_sink, kind_of
 
@@ -50,7 +52,7 @@ class StreamProcess:
         self.sink = "off"
         self.notes: list[str] = []
         self._dropped = {"blocks": 0, "samples": 0, "events": 0}
-        self._gathered: list[tuple[str, list[Any]]] = []  # (kind, blocks) not yet handed over
+        self._gathered: list[tuple[str, list[Block]]] = []  # (kind, blocks) not yet handed over
         self._gathered_n = 0
         self._gathered_t = 0.0  # (monotonic) the first's
         self._closed = False
@@ -141,7 +143,7 @@ class StreamProcess:
             else:
                 self._dropped["events"] += 1
 
-    def log_blocks(self, kind: str, blocks: Iterable[Any]) -> None:
+    def log_blocks(self, kind: str, blocks: Iterable[Block]) -> None:
         kind_of(kind)  # (a bad kind raises here, in the caller)
         bl = [b for b in blocks if len(b.t_s)]
         if not bl or self._proc is None or self._closed:
@@ -166,17 +168,33 @@ class StreamProcess:
         self._hand_over()  # (the data first, as logged)
         self._send(("call", name, a, kw))
 
-    def log_step(self, *a: Any, **kw: Any) -> None:
-        self._call("log_step", a, kw)
+    # the Stream's calls, forwarded as they are (their signatures are Stream's: a caller's
+    # mistake is mypy's to find here, not the child's to raise)
+    def log_step(
+        self, index: int, setpoints: Mapping[str, object], t_s: float | None = None, label: str = ""
+    ) -> None:
+        self._call("log_step", (index, dict(setpoints), t_s, label), {})
 
-    def log_step_end(self, *a: Any, **kw: Any) -> None:
-        self._call("log_step_end", a, kw)
+    def log_step_end(
+        self, index: int, status: str = "completed", t_s: float | None = None, reason: str = ""
+    ) -> None:
+        self._call("log_step_end", (index, status, t_s, reason), {})
 
-    def log_event(self, *a: Any, **kw: Any) -> None:
-        self._call("log_event", a, kw)
+    def log_event(
+        self, text: str, t_s: float | None = None, level: str = "INFO", step: int | None = None
+    ) -> None:
+        self._call("log_event", (text, t_s, level, step), {})
 
-    def log_sweep_point(self, *a: Any, **kw: Any) -> None:
-        self._call("log_sweep_point", a, kw)
+    def log_sweep_point(
+        self,
+        axis: str,
+        x: float,
+        measured_lpm: float,
+        model_lpm: float | None = None,
+        step: int | None = None,
+        t_s: float | None = None,
+    ) -> None:
+        self._call("log_sweep_point", (axis, x, measured_lpm, model_lpm, step, t_s), {})
 
     def close(self, timeout: float | None = None) -> StreamStats:
         """Send what is queued, let the child flush and close its sink, and return its stats
@@ -380,18 +398,18 @@ def _serve(q: Any, reply: Any, orphaned: OrphanFlag, child: _Child) -> None:
             getattr(child.stream, item[1])(*item[2], **item[3])  # one of its log_* methods
 
 
-def _joined(gathered: list[tuple[str, list[Any]]]) -> list[tuple[str, list[Any]]]:
+def _joined(gathered: list[tuple[str, list[Block]]]) -> list[tuple[str, list[Block]]]:
     """Gathered (kind, blocks) joined into one block per kind and channel, in order, before
     they are pickled: the pickling (the caller's feeder thread) and unpickling (the child) cost
     ~10 us a block, a join ~3 us an array. (So this flavour's stats count joined blocks;
     samples are as logged.)"""
     from drivers.core.blocks import Block
 
-    by: dict[tuple[str, str, str], list[Any]] = {}
+    by: dict[tuple[str, str, str], list[Block]] = {}
     for kind, bl in gathered:
         for b in bl:
             by.setdefault((kind, b.channel, b.units), []).append(b)
-    out: dict[str, list[Any]] = {}
+    out: dict[str, list[Block]] = {}
     for (kind, _, _), bl in by.items():
         out.setdefault(kind, []).append(bl[0] if len(bl) == 1 else Block.concat(bl))
     return list(out.items())

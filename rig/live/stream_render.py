@@ -10,6 +10,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from drivers.core.blocks import Block
+
 from rig.live.stream_envelope import Envelope
 from rig.live.stream_layout import (
     KIND_COLOR,
@@ -109,7 +111,7 @@ class Renderer:
             except Exception as e:  # noqa: BLE001
                 error(what, e)
 
-    def series(self, p: str, kind: str, channel: str, units: str, blocks: list[Any]) -> None:
+    def series(self, p: str, kind: str, channel: str, units: str, blocks: list[Block]) -> None:
         """One entity's queued blocks in send_columns calls (invalid samples left out; with a
         rate, the envelope of the bins closed so far)."""
         t = np.concatenate([np.asarray(b.t_s, dtype=np.float64) for b in blocks])
