@@ -11,6 +11,7 @@ import canopen
 from drivers.canopen.codes import MAPPED_TYPES, NAN, PROFILE_401
 from drivers.canopen.sensor_types import MapEntry, SensorIdentity, SensorOptions, Tpdo
 from drivers.canopen.sensors import CanopenSensor
+from drivers.canopen.tpdo_setup import NO_LAYOUT, FrameUnpack, frame_layout
 
 
 # ---------------------------------------------------------------------------- CiA 401 analog in
@@ -41,6 +42,7 @@ class CurrentMonitor(CanopenSensor):
         if not all(1 <= s <= 254 for s in inputs):
             raise ValueError(f"inputs {inputs}: sub-indices 1..254")
         super().__init__(network, node_id, [(channels[0], "A"), (channels[1], "V")], **kw)
+        self._unpack: FrameUnpack = NO_LAYOUT.unpack_from
         self.inputs = tuple(inputs)
         self.volts_per_count = float(volts_per_count)
         self.amps_per_volt = float(amps_per_volt)
@@ -67,7 +69,7 @@ class CurrentMonitor(CanopenSensor):
 
     def _build_decoder(self, tpdo: Tpdo) -> None:
         assert self.input_object is not None
-        st, pos = self._layout(tpdo, [(self.input_object, s) for s in self.inputs])
+        st, pos = frame_layout(self.label, tpdo, [(self.input_object, s) for s in self.inputs])
         self._unpack = st.unpack_from
         self._ia, self._ib = pos[0] or 0, pos[1] or 0
         ci, cu = self.calibration
@@ -97,7 +99,7 @@ class CurrentMonitor(CanopenSensor):
         self._require_commissioned()
         assert self.input_object is not None
         fmt = MAPPED_TYPES[self.input_object][0]
-        a, b = (self.read(self.input_object, s, fmt) for s in self.inputs)
+        a, b = (self.sdo.read(self.input_object, s, fmt) for s in self.inputs)
         return {
             self.channels[0][0]: a * self._ki + self._oi,
             self.channels[1][0]: b * self._ku + self._ou,

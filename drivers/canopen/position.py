@@ -19,6 +19,7 @@ from drivers.canopen.sensor_types import (
     Tpdo,
 )
 from drivers.canopen.sensors import CanopenSensor
+from drivers.canopen.tpdo_setup import NO_LAYOUT, FrameUnpack, frame_layout
 from drivers.core.errors import ProtocolError
 
 
@@ -59,6 +60,7 @@ class PositionSensor(CanopenSensor):
             raise ValueError("channels: (position,) or (position, velocity)")
         units = ("m", "m/s")
         super().__init__(network, node_id, [(c, units[i]) for i, c in enumerate(channels)], **kw)
+        self._unpack: FrameUnpack = NO_LAYOUT.unpack_from
         self.position_step_nm: int | None = None
         self.velocity_step: int | None = None  # in 0.01 mm/s
         self.magnet_missing = False
@@ -90,8 +92,8 @@ class PositionSensor(CanopenSensor):
                 f"channel {self.channels[1][0]} needs 0x6030:01 velocity, mapping is "
                 f"{', '.join(map(str, tpdo.entries))}",
             )
-        step = int(self.read(0x6005, 1, "I"))
-        vstep = int(self.read(0x6005, 2, "I")) if len(self.channels) > 1 else 1
+        step = int(self.sdo.read(0x6005, 1, "I"))
+        vstep = int(self.sdo.read(0x6005, 2, "I")) if len(self.channels) > 1 else 1
         if step <= 0 or vstep <= 0:
             raise ProtocolError(
                 self.label,
@@ -99,11 +101,11 @@ class PositionSensor(CanopenSensor):
                 f"measuring steps {step} × 0.001 µm, {vstep} × 0.01 mm/s: must be positive",
             )
         self.position_step_nm, self.velocity_step = step, vstep
-        alarms = self.try_read(0x6503, 0, "H")
+        alarms = self.sdo.try_read(0x6503, 0, "H")
         self.magnet_missing = bool(alarms is not None and int(alarms) & 0x0001)
 
     def _build_decoder(self, tpdo: Tpdo) -> None:
-        st, pos = self._layout(tpdo, [self.POSITION, self.VELOCITY, self.AREA])
+        st, pos = frame_layout(self.label, tpdo, [self.POSITION, self.VELOCITY, self.AREA])
         self._unpack = st.unpack_from
         self._ix, self._iv, self._ia = (
             pos[0] or 0,
@@ -163,11 +165,11 @@ class PositionSensor(CanopenSensor):
 
     def read_now(self) -> dict[str, float]:
         self._require_commissioned()
-        alarms = self.try_read(0x6503, 0, "H")
+        alarms = self.sdo.try_read(0x6503, 0, "H")
         invalid = self.magnet_missing or bool(alarms is not None and int(alarms) & 1)
-        x = NAN if invalid else int(self.read(0x6020, 1, "i")) * self._kx + self._ox
+        x = NAN if invalid else int(self.sdo.read(0x6020, 1, "i")) * self._kx + self._ox
         out = {self.channels[0][0]: x}
         if len(self.channels) > 1:
-            v = NAN if invalid else int(self.read(0x6030, 1, "h")) * self._kv + self._ov
+            v = NAN if invalid else int(self.sdo.read(0x6030, 1, "h")) * self._kv + self._ov
             out[self.channels[1][0]] = v
         return out

@@ -19,6 +19,7 @@ from drivers.canopen.codes import (
 )
 from drivers.canopen.sensor_types import MapEntry, SensorIdentity, SensorOptions, Tpdo
 from drivers.canopen.sensors import CanopenSensor
+from drivers.canopen.tpdo_setup import NO_LAYOUT, FrameUnpack, frame_layout
 from drivers.core.errors import ProtocolError
 
 # ---------------------------------------------------------------------------- CiA 404 pressure
@@ -56,6 +57,7 @@ class PressureTransducer(CanopenSensor):
         self.remap = remap
         self.range_pa = range_pa  # the measuring range, Pa as the device reads (None: unknown)
         super().__init__(network, node_id, ((channel, "Pa"),), **kw)
+        self._unpack: FrameUnpack = NO_LAYOUT.unpack_from
         self.value_object: tuple[int, int] | None = None
         self.unit_code: int | None = None
         self.decimals: int | None = None
@@ -97,7 +99,7 @@ class PressureTransducer(CanopenSensor):
         assert value is not None
         self.value_object = (value.index, value.subindex)
         sub = value.subindex or 1  # [A] 0x2090:00 uses 0x6131:01 / 0x6132:01
-        code = self.try_read(0x6131, sub, "I")
+        code = self.sdo.try_read(0x6131, sub, "I")
         if code is None:
             raise ProtocolError(
                 self.label, f"read 0x6131:{sub:02X}", "no physical unit object: scale unknown"
@@ -114,7 +116,7 @@ class PressureTransducer(CanopenSensor):
         self.unit_code = code
         factor = unit[2] * 10.0 ** prefix_exponent(code >> 24 & 0xFF)
         if value.index != 0x6130:  # INT32: decimal digits
-            digits = self.try_read(0x6132, sub, "B")
+            digits = self.sdo.try_read(0x6132, sub, "B")
             if digits is None:
                 raise ProtocolError(
                     self.label,
@@ -126,7 +128,7 @@ class PressureTransducer(CanopenSensor):
         self.factor = factor
 
     def _build_decoder(self, tpdo: Tpdo) -> None:
-        st, pos = self._layout(tpdo, [self.value_object, self.STATUS])  # type: ignore[list-item]
+        st, pos = frame_layout(self.label, tpdo, [self.value_object, self.STATUS])  # type: ignore[list-item]
         self._unpack = st.unpack_from
         self._iv, self._is = pos[0] or 0, pos[1]
         cal = self.calibration[0]
@@ -174,7 +176,7 @@ class PressureTransducer(CanopenSensor):
         self._require_commissioned()
         assert self.value_object is not None
         index, sub = self.value_object
-        raw = self.read(index, sub, MAPPED_TYPES[index][0])
-        if self._is is not None and self.read(*self.STATUS, "B"):
+        raw = self.sdo.read(index, sub, MAPPED_TYPES[index][0])
+        if self._is is not None and self.sdo.read(*self.STATUS, "B"):
             return {self.channels[0][0]: NAN}
         return {self.channels[0][0]: raw * self._k + self._o}

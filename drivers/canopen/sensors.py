@@ -77,24 +77,22 @@ the sensor's ``emcy_policy`` (a magnet-missing one at least "flag").
 from __future__ import annotations
 
 import logging
-import struct
-from collections.abc import Callable, Mapping, Sequence
-from typing import ClassVar, Literal
+from collections.abc import Mapping, Sequence
+from typing import ClassVar
 
 import canopen
-from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.core.errors import InstrumentTimeout, ProtocolError
+from drivers.core.errors import ProtocolError
 from drivers.core.instrument import Row
-from drivers.canopen.codes import EMCY_COB_BASE, PROFILES, VENDORS, _ABSENT, emcy_meaning
+from drivers.canopen.codes import EMCY_COB_BASE, PROFILES, emcy_meaning
 from drivers.canopen.master_od import build_od
+from drivers.canopen.node_sdo import NodeSdo
 from drivers.canopen.sensor_types import (
     Calibration,
     EmcyEffect,
     EmcyEvent,
     EmcyPolicy,
     MapEntry,
-    SdoAbort,
     SensorIdentity,
     Tpdo,
     _RANK,
@@ -102,27 +100,18 @@ from drivers.canopen.sensor_types import (
 from drivers.canopen.tpdo_setup import TpdoSetup
 
 log = logging.getLogger(__name__)
-# canopen logs an error line for every SDO request it gives up on ("Transfer aborted by client"):
-# the driver raises a typed error for it that names the node and the object, so the line is noise
-logging.getLogger("canopen.sdo.client").setLevel(logging.CRITICAL)
 
 
-_IDENTITY_SUBS: tuple[tuple[Literal["vendor", "product", "revision", "serial"], int], ...] = (
-    ("vendor", 1),
-    ("product", 2),
-    ("revision", 3),
-    ("serial", 4),
-)  # 0x1018's subindices
-_NAME_OBJECTS: tuple[
-    tuple[Literal["device_name", "hardware_version", "software_version"], int], ...
-] = (("device_name", 0x1008), ("hardware_version", 0x1009), ("software_version", 0x100A))
+class CanopenSensor:
+    """A SYNC-driven CANopen sensor: what the three products share (see the module docstring).
 
-
-class CanopenSensor(TpdoSetup):
-    """A SYNC-driven CANopen sensor (base class; see the module docstring).
-
-    The network is injected; construction adds a ``canopen.RemoteNode`` to it. ``decode`` is the hot
-    path (CanMaster calls it for every TPDO, ~6000/s): one ``struct.unpack_from`` and a scale.
+    The network is injected; construction adds a ``canopen.RemoteNode`` to it. The sensor owns
+    two parts built on that node (issue 30): ``sdo`` (:class:`NodeSdo`, typed SDO access) and
+    ``pdos`` (:class:`TpdoSetup`, given ``sdo``: its carrying TPDO read, switched and verified).
+    A product class (pressure.py, position.py, current_monitor.py) says which TPDO carries its
+    values, reads its scale and builds its decoder (the methods "to be specialised" below); this
+    class reads none of a product's attributes. ``decode`` is the hot path (CanMaster calls it
+    for every TPDO, ~6000/s): the product's one ``struct.unpack_from`` and a scale.
     """
 
     KIND: ClassVar[str] = "sensor"
@@ -167,12 +156,12 @@ class CanopenSensor(TpdoSetup):
         self.payload_bytes = -1  # no frame decodes before commission()
         self.tpdo: Tpdo | None = None
         self.device_type: int | None = None
-        self.remap_refused: str | None = None
         self._commissioned = False
-        self._unpack: Callable[[bytes], tuple[int | float, ...]] = struct.Struct("<").unpack_from
         self.node = canopen.RemoteNode(node_id, build_od(od, node_id))
         self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
         network.add_node(self.node)
+        self.sdo = NodeSdo(self.node, node_id, self.label)
+        self.pdos = TpdoSetup(self.sdo)
 
     @property
     def label(self) -> str:
@@ -182,136 +171,42 @@ class CanopenSensor(TpdoSetup):
     def emcy_cob_id(self) -> int:
         return EMCY_COB_BASE + self.node_id
 
-    # ------------------------------------------------------------------ SDO with typed errors
-    def _upload(self, index: int, sub: int) -> bytes:
-        what = f"SDO read 0x{index:04X}:{sub:02X}"
-        try:
-            return bytes(self.node.sdo.upload(index, sub))
-        except SdoAbortedError as e:
-            raise SdoAbort(self.label, what, self.node_id, index, sub, e.code) from e
-        except SdoCommunicationError as e:
-            raise InstrumentTimeout(
-                self.label, what, f"no SDO answer from node 0x{self.node_id:02X} ({e})"
-            ) from e
-
-    def read(self, index: int, sub: int, fmt: str) -> int | float:
-        """One typed SDO read (struct code ``fmt``); ProtocolError on a short reply."""
-        data = self._upload(index, sub)
-        size = struct.calcsize("<" + fmt)
-        if len(data) < size:
-            raise ProtocolError(
-                self.label,
-                f"SDO read 0x{index:04X}:{sub:02X}",
-                f"{len(data)} bytes, expected {size}",
-                data,
-            )
-        return struct.unpack_from("<" + fmt, data)[0]
-
-    def try_read(self, index: int, sub: int, fmt: str) -> int | float | None:
-        """Like ``read``; None when the node has no such object (abort 0x06020000 / 0x06090011)."""
-        try:
-            return self.read(index, sub, fmt)
-        except SdoAbort as e:
-            if e.code in _ABSENT:
-                return None
-            raise
-
-    def read_string(self, index: int, sub: int = 0) -> str | None:
-        try:
-            data = self._upload(index, sub)
-        except SdoAbort as e:
-            if e.code in _ABSENT:
-                return None
-            raise
-        return data.rstrip(b"\0").decode("latin-1")
-
-    def write(self, index: int, sub: int, fmt: str, value: int) -> None:
-        """One typed expedited SDO write."""
-        what = f"SDO write 0x{index:04X}:{sub:02X} = 0x{value & 0xFFFFFFFF:X}"
-        try:
-            self.node.sdo.download(index, sub, struct.pack("<" + fmt, value))
-        except SdoAbortedError as e:
-            raise SdoAbort(self.label, what, self.node_id, index, sub, e.code) from e
-        except SdoCommunicationError as e:
-            raise InstrumentTimeout(
-                self.label, what, f"no SDO answer from node 0x{self.node_id:02X} ({e})"
-            ) from e
+    @property
+    def remap_refused(self) -> str | None:
+        """Why the remap the rig file asked for was not done (a fixed mapping); None otherwise."""
+        return self.pdos.remap_refused
 
     # ------------------------------------------------------------------ bring-up
     def ping(self, attempts: int = 3) -> int:
         """SDO read of 0x1000 (device type), up to ``attempts`` times; returns it."""
-        timeout = self.node.sdo.RESPONSE_TIMEOUT
-        for _ in range(max(1, attempts)):
-            try:
-                data = self.node.sdo.upload(0x1000, 0)
-            except SdoCommunicationError:
-                continue
-            except SdoAbortedError as e:
-                raise SdoAbort(
-                    self.label, "SDO read 0x1000:00 (device type)", self.node_id, 0x1000, 0, e.code
-                ) from e
-            if len(data) < 4:
-                raise ProtocolError(
-                    self.label,
-                    "SDO read 0x1000:00 (device type)",
-                    f"{len(data)} bytes, expected 4",
-                    bytes(data),
-                )
-            self.device_type = struct.unpack_from("<I", data)[0]
-            return self.device_type
-        raise InstrumentTimeout(
-            self.label,
-            "SDO read 0x1000:00 (device type)",
-            f"node 0x{self.node_id:02X} did not answer {max(1, attempts)} SDO "
-            f"request(s) of {timeout:g} s each",
-        )
+        self.device_type = self.sdo.ping(attempts)
+        return self.device_type
 
     def commission(self, *, sync_counter: int = 0, sync_window_us: int = 0) -> None:
         """Configure the node for SYNC acquisition (order in the module docstring); node in PRE-OP."""
         self._commissioned = False
         self._check_profile()
-        self.write(0x1017, 0, "H", self.heartbeat_ms)
+        self.sdo.write(0x1017, 0, "H", self.heartbeat_ms)
         self._sync_settings(sync_counter, sync_window_us)
-        maps = self._read_tpdos()
-        number = self._find_carrier(maps)
-        if number is None:
-            found = "; ".join(
-                f"TPDO{n}: {', '.join(map(str, self._entries(p))) or 'empty'}"
-                for n, p in maps.items()
-            )
-            raise ProtocolError(
-                self.label,
-                "read TPDO mapping",
-                f"no TPDO maps {self._wanted_text()} (read: {found or 'no TPDO'})",
-            )
-        pdo = maps[number]
-        if self._switch(number, pdo, self._remap(self._entries(pdo))):
-            self._read_pdo(number, pdo)
-        if pdo.trans_type != 1 or not pdo.enabled:
-            raise ProtocolError(
-                self.label,
-                f"read back TPDO{number}",
-                f"transmission type {pdo.trans_type}, "
-                f"{'valid' if pdo.enabled else 'not valid'}; wanted type 1, valid",
-            )
-        self.tpdo = self._verified(number, pdo)
+        self.tpdo = self.pdos.carrier(self._carries, self._wanted_text(), self._remap)
         self._read_scaling(self.tpdo)
         self._build_decoder(self.tpdo)
         self.cob_id, self.payload_bytes = self.tpdo.cob_id, self.tpdo.dlc
-        self._unsubscribe_canopen_pdos()
+        self.pdos.unsubscribe_canopen_pdos()
         self._commissioned = True
         log.info(
             "%s: TPDO%d 0x%03X type 1, DLC %d, mapping %s",
             self.label,
-            number,
+            self.tpdo.number,
             self.cob_id,
             self.payload_bytes,
             ", ".join(map(str, self.tpdo.entries)),
         )
 
     def _check_profile(self) -> None:
-        dt = self.device_type if self.device_type is not None else int(self.read(0x1000, 0, "I"))
-        self.device_type = dt
+        if self.device_type is None:
+            self.device_type = int(self.sdo.read(0x1000, 0, "I"))
+        dt = self.device_type
         found = dt & 0xFFFF
         if found != self.PROFILE:
             raise ProtocolError(
@@ -323,7 +218,7 @@ class CanopenSensor(TpdoSetup):
             )
 
     def _sync_settings(self, sync_counter: int, sync_window_us: int) -> None:
-        have = self.try_read(0x1019, 0, "B")
+        have = self.sdo.try_read(0x1019, 0, "B")
         if have is None:
             if sync_counter:
                 raise ProtocolError(
@@ -332,13 +227,13 @@ class CanopenSensor(TpdoSetup):
                     f"node has no SYNC counter object, SYNC counter {sync_counter} asked",
                 )
         elif have != sync_counter:
-            self.write(0x1019, 0, "B", sync_counter)
+            self.sdo.write(0x1019, 0, "B", sync_counter)
         if sync_window_us:
-            window = self.try_read(0x1007, 0, "I")
+            window = self.sdo.try_read(0x1007, 0, "I")
             if window is None:
                 log.info("%s: no 0x1007 (sync window), not set", self.label)
             elif window != sync_window_us:
-                self.write(0x1007, 0, "I", sync_window_us)
+                self.sdo.write(0x1007, 0, "I", sync_window_us)
 
     # ------------------------------------------------------------------ to be specialised
     def _carries(self, entries: Sequence[MapEntry]) -> bool:
@@ -393,21 +288,7 @@ class CanopenSensor(TpdoSetup):
     def identity(self) -> SensorIdentity:
         """For `rig devices`: 0x1018 identity, 0x1008–0x100A names where present, and the TPDO."""
         out: SensorIdentity = {"node_id": self.node_id, "kind": self.KIND, "name": self.name}
-        dt = self.try_read(0x1000, 0, "I")
-        if dt is not None:
-            out["device_type"] = f"0x{int(dt):08X}"
-            out["profile"] = PROFILES.get(int(dt) & 0xFFFF, f"0x{int(dt) & 0xFFFF:04X}")
-        for key, sub in _IDENTITY_SUBS:
-            v = self.try_read(0x1018, sub, "I")
-            if v is not None:
-                out[key] = int(v)
-        vendor = out.get("vendor")
-        if isinstance(vendor, int) and vendor in VENDORS:
-            out["vendor_name"] = VENDORS[vendor]
-        for name_key, index in _NAME_OBJECTS:
-            s = self.read_string(index)
-            if s is not None:
-                out[name_key] = s
+        out |= self.sdo.identity()
         if self.tpdo is not None:
             out |= {
                 "tpdo": self.tpdo.number,

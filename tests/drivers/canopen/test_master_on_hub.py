@@ -276,7 +276,7 @@ def test_sync_counter_written_to_every_node(bench_of):
     assert all(blk.valid.all() and len(blk) > 50 for blk in blocks.values())
     assert not [e for e in b.master.take_events() if "0x8240" in e.message]
     for s in b.master.sensors:
-        assert s.read(0x1019, 0, "B") == 16
+        assert s.sdo.read(0x1019, 0, "B") == 16
 
 
 class _BootClockBus(HubBus):

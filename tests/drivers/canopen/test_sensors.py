@@ -309,7 +309,7 @@ def test_temposonics_e_defaults(bus):
     x = PositionSensor(net, 0x20, sdo_timeout_s=SDO_S)
     x.ping()
     pdo = x.node.tpdo[1]
-    x._read_tpdos()  # what the node ships
+    x.pdos.read_tpdos()  # what the node ships
     assert (pdo.trans_type, pdo.event_timer, pdo.cob_id, pdo.rtr_allowed) == (254, 1, 0x1A0, False)
     x.commission()
     assert writes(mock, 0x20) == [
