@@ -77,7 +77,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import threading
 import time
 from typing import TYPE_CHECKING, Callable, Sequence
 
@@ -85,6 +84,7 @@ import can
 import canopen
 import numpy as np
 
+from drivers.core.blocks import Block
 from drivers.core.errors import InstrumentError, InstrumentFault, SensorSilent
 
 if TYPE_CHECKING:
@@ -92,6 +92,7 @@ if TYPE_CHECKING:
 from drivers.canopen.network import DEFAULT_BITRATE, LOAD_LIMIT, check_bus_load
 from drivers.canopen.sync import SYNC_COB_ID, SyncProducer, SyncRecord, TimeBase, _LATE_LABELS
 from drivers.canopen.master_types import (
+    CanEvent,
     CanStats,
     NodeCounts,
     SyncCounts,
@@ -104,7 +105,7 @@ from drivers.canopen.master_rx import MasterReceive
 EMCY_COB_BASE = 0x80  # EMCY COB-ID = 0x80 + node id (CiA 301 default, 0x1014)
 
 
-class CanMaster(MasterReceive):
+class CanMaster:
     """The rig's CAN master: commissions the SYNC-driven sensors, runs the SYNC, hands out blocks.
 
     Lifecycle: ``connect()`` -> ``start()`` (SYNC) -> ``read_blocks()`` repeatedly -> ``close()``.
@@ -186,13 +187,14 @@ class CanMaster(MasterReceive):
             )
             for s in self.sensors
         }
-        self._init_receive_state()
+        # the receive path (master_rx.py), a part given the state it writes: the SYNC record and
+        # the tracks; faults() and stats() read them and its counters
+        self.rx = MasterReceive(clock, self.sync, self.timebase, self.log, self._tracks, grace_s)
         self._k_start = 0
-        self._hb_cv = threading.Condition()
         self._subscribed = False
         self.load: float | None = None
         for tr in self._tracks.values():
-            tr.sensor.node.nmt.add_heartbeat_callback(self._heartbeat_cb(tr))
+            tr.sensor.node.nmt.add_heartbeat_callback(self.rx.heartbeat_cb(tr))
 
     # ------------------------------------------------------------ connect
     def _payloads(self, commissioned: bool) -> list[int]:
@@ -245,9 +247,9 @@ class CanMaster(MasterReceive):
     def subscribe(self) -> None:
         """Listen for SYNC and the nodes' EMCYs (idempotent; connect() does it)."""
         if not self._subscribed:
-            self.network.subscribe(SYNC_COB_ID, self._sync_cb)
+            self.network.subscribe(SYNC_COB_ID, self.rx.sync_cb)
             for tr in self._tracks.values():
-                self.network.subscribe(EMCY_COB_BASE + tr.sensor.node_id, self._emcy_cb(tr))
+                self.network.subscribe(EMCY_COB_BASE + tr.sensor.node_id, self.rx.emcy_cb(tr))
             self._subscribed = True
 
     def _subscribe_pdos(self) -> None:
@@ -257,17 +259,10 @@ class CanMaster(MasterReceive):
             s = tr.sensor
             for cb in list(self.network.subscribers.get(s.cob_id, [])):
                 self.network.unsubscribe(s.cob_id, cb)
-            self.network.subscribe(s.cob_id, self._pdo_cb(tr))
+            self.network.subscribe(s.cob_id, self.rx.pdo_cb(tr))
 
     def _wait_heartbeats(self, ok: Callable[[_Track], bool], what: str) -> None:
-        deadline = time.monotonic() + self.connect_timeout_s
-        with self._hb_cv:
-            while True:
-                bad = [tr for tr in self._tracks.values() if not ok(tr)]
-                left = deadline - time.monotonic()
-                if not bad or left <= 0:
-                    break
-                self._hb_cv.wait(min(left, 0.05))
+        bad = self.rx.wait_heartbeats(ok, self.connect_timeout_s)
         if bad:
             tr = bad[0]
             raise SensorSilent(
@@ -297,7 +292,7 @@ class CanMaster(MasterReceive):
 
     # ------------------------------------------------------------ running
     def start(self) -> None:
-        self._k_start = self._k + 1
+        self._k_start = self.rx.k + 1
         self.sync.start()
 
     def stop(self) -> None:
@@ -310,15 +305,15 @@ class CanMaster(MasterReceive):
             with contextlib.suppress(Exception):  # bus already gone
                 s.node.nmt.state = "PRE-OPERATIONAL"
 
-    # ------------------------------------------------------------ callbacks (receive thread)
-    def _heartbeat_cb(self, tr: _Track) -> Callable[[int], None]:
-        def cb(state: int) -> None:
-            with self._hb_cv:
-                tr.hb_last = time.monotonic()
-                tr.hb_state = state
-                self._hb_cv.notify_all()
+    # ------------------------------------------------------------ receiving (the part's)
+    def read_blocks(self) -> list[Block]:
+        """One block per channel with every SYNC that became final since the last call
+        (``MasterReceive.read_blocks``)."""
+        return self.rx.read_blocks()
 
-        return cb
+    def take_events(self) -> list[CanEvent]:
+        """The events received since the last call."""
+        return self.rx.take_events()
 
     def quanta(self) -> dict[str, tuple[float, float]]:
         """channel -> (scale, offset): its values are integer counts x scale + offset."""
@@ -335,7 +330,7 @@ class CanMaster(MasterReceive):
                 InstrumentError("CAN bus", "SYNC", f"SYNC producer stopped: {self.sync.error!r}")
             )
         now = time.monotonic()
-        K = self._k
+        K = self.rx.k
         for tr in self._tracks.values():
             s = tr.sensor
             consumer_s = self._consumer_s(s)
@@ -380,12 +375,12 @@ class CanMaster(MasterReceive):
             raise faults[0]
 
     def clear_faults(self) -> None:
-        with self._lock:
+        with self.rx.lock:
             for tr in self._tracks.values():
                 tr.faults.clear()
 
     def stats(self) -> CanStats:
-        with self._lock:
+        with self.rx.lock:
             per = {
                 tr.sensor.name: NodeCounts(
                     node_id=tr.sensor.node_id,
@@ -400,9 +395,9 @@ class CanMaster(MasterReceive):
                 )
                 for tr in self._tracks.values()
             }
-            received = self._k + 1 - self._k_start
+            received = self.rx.k + 1 - self._k_start
         sp = self.sync
-        slots = max(received - 1, 0) + self.slots_missed
+        slots = max(received - 1, 0) + self.rx.slots_missed
         return CanStats(
             sync=SyncCounts(
                 sent=sp.sent,
@@ -412,11 +407,11 @@ class CanMaster(MasterReceive):
                 skips=list(sp.skips),
                 # as seen on the bus, whoever timed the SYNC (a BCM job, the kernel)
                 bus_slots=slots + 1 if received else 0,
-                bus_on_time=self.bus_on_time,
-                bus_slots_missed=self.slots_missed,
-                bus_on_time_fraction=(self.bus_on_time / (slots + 1) if received else None),
-                bus_late_ms_hist=dict(zip(_LATE_LABELS, self.late_hist.tolist())),
-                bus_gap_max_s=self.gap_max_s,
+                bus_on_time=self.rx.bus_on_time,
+                bus_slots_missed=self.rx.slots_missed,
+                bus_on_time_fraction=(self.rx.bus_on_time / (slots + 1) if received else None),
+                bus_late_ms_hist=dict(zip(_LATE_LABELS, self.rx.late_hist.tolist())),
+                bus_gap_max_s=self.rx.gap_max_s,
                 reply_timeouts=sp.reply_timeouts,
                 late_max_s=sp.late_max_s,
                 rate_hz=sp.rate_hz,
@@ -425,6 +420,6 @@ class CanMaster(MasterReceive):
                 timebase_offset_s=self.timebase.offset_s,
             ),
             bus_load=self.load,
-            events_dropped=self._events_dropped,
+            events_dropped=self.rx.events_dropped,
             nodes=per,
         )

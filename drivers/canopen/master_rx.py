@@ -1,12 +1,19 @@
 """The CAN master's receive path: SYNCs into slots, TPDOs decoded into each sensor's track, EMCYs
-into events, blocks handed out."""
+into events, heartbeats into the tracks, blocks handed out.
+
+A part (issue 30): :class:`~drivers.canopen.master.CanMaster` owns one, constructed with what it
+reads (the clock, the time base, the SYNC producer through the small :class:`SyncSide` protocol,
+the grace time) and the state it writes (the SYNC record, the per-node tracks); the counters,
+the events and the lock that guards them are its own, and the master reads them for its faults and
+statistics.
+"""
 
 from __future__ import annotations
 
 import math
 import threading
 import time
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
@@ -29,40 +36,43 @@ from drivers.canopen.master_types import (
     _range_flags,
     _Track,
 )
-from drivers.canopen.sync import _LATE_EDGES_S, ON_TIME_FRACTION, SyncProducer, SyncRecord, TimeBase
+from drivers.canopen.sync import _LATE_EDGES_S, ON_TIME_FRACTION, SyncRecord, TimeBase
+
+
+class SyncSide(Protocol):
+    """What the receive path asks of the SYNC producer (drivers.canopen.sync.SyncProducer)."""
+
+    period_s: float  # the SYNC period
+    answered_k: int  # virtual clock: the latest SYNC whose replies are all in
+
+    def sent_time(self, j: int) -> float | None: ...  # virtual clock: rig time SYNC j was sent
+    def replied(self, k: int, key: str) -> None: ...  # node `key` answered SYNC k
 
 
 class MasterReceive:
-    """The receive path of :class:`~drivers.canopen.master.CanMaster` (mixed into it): the callbacks
-    canopen calls for SYNC, TPDO and EMCY frames, and read_blocks/take_events."""
+    """The receive path of :class:`~drivers.canopen.master.CanMaster` (a part it owns): the
+    callbacks canopen calls for SYNC, TPDO, EMCY and heartbeat frames, and read_blocks/take_events.
 
-    if TYPE_CHECKING:  # what the mixin uses of the master it is mixed into (master.CanMaster)
-        clock: RigClock
-        sync: SyncProducer
-        timebase: TimeBase
-        log: SyncRecord
-        grace_s: float
-        _tracks: dict[str, _Track]
-        _lock: threading.Lock
-        _k: int
-        _k_wall: float
-        _prev_stamp: float | None
-        _slot: int
-        _base: float
-        bus_on_time: int
-        slots_missed: int
-        gap_max_s: float
-        late_hist: np.ndarray
-        _next_k: int
-        _events: list[CanEvent]
-        _events_dropped: int
+    ``k`` is the latest SYNC received (-1: none yet); ``lock`` guards it, the tracks' rings and
+    counters, and the events.
+    """
 
-    def _init_receive_state(self) -> None:
-        """The receive path's state before the first SYNC (called by CanMaster.__init__)."""
-        self._lock = threading.Lock()
-        self._k = -1  # the latest SYNC received
+    def __init__(
+        self,
+        clock: RigClock,
+        sync: SyncSide,
+        timebase: TimeBase,
+        log: SyncRecord,
+        tracks: dict[str, _Track],
+        grace_s: float,
+    ) -> None:
+        self.clock, self.sync, self.timebase, self.log = clock, sync, timebase, log
+        self.tracks = tracks
+        self.grace_s = grace_s
+        self.lock = threading.Lock()
+        self.k = -1  # the latest SYNC received
         self._k_wall = 0.0  # time.monotonic() when it was received
-        # the SYNC as the bus carried it, whoever timed it (see _sync_cb): slots, and how late
+        # the SYNC as the bus carried it, whoever timed it (see sync_cb): slots, and how late
         self._prev_stamp: float | None = None
         self._slot = -1  # slot index of the latest SYNC
         self._base = math.inf  # min(stamp - slot T): the schedule's origin
@@ -72,9 +82,10 @@ class MasterReceive:
         self.late_hist = np.zeros(8, np.int64)  # SYNCs late by [0, .1, .2, .5, 1, 2, 5, 10+) ms
         self._next_k = 0  # first SYNC not yet delivered
         self._events: list[CanEvent] = []
-        self._events_dropped = 0
+        self.events_dropped = 0
+        self._hb_cv = threading.Condition()  # notified on every heartbeat (wait_heartbeats)
 
-    def _sync_cb(self, can_id: int, data: bytearray, ts: float) -> None:
+    def sync_cb(self, can_id: int, data: bytearray, ts: float) -> None:
         tb = self.timebase
         tb.observe(ts)
         if not self.clock.virtual:
@@ -82,15 +93,15 @@ class MasterReceive:
         else:  # lock-step: each SYNC at its slot by construction
             self._slot += 1
             self.bus_on_time += 1
-        with self._lock:
-            k = self._k + 1
+        with self.lock:
+            k = self.k + 1
             if self.clock.virtual:
                 t_sent = self.sync.sent_time(k)
                 t = t_sent if t_sent is not None else self.clock.now()
             else:
                 t = tb.rig_time(ts)
             self.log.record(k, t)
-            self._k = k
+            self.k = k
             self._k_wall = time.monotonic()
 
     def _schedule(self, ts: float) -> None:
@@ -123,15 +134,15 @@ class MasterReceive:
             self.bus_on_time += 1
         self.late_hist[int(np.searchsorted(_LATE_EDGES_S, late, side="right")) - 1] += 1
 
-    def _pdo_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
+    def pdo_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
         mask, sync = self.log.mask, self.sync
         sensor = tr.sensor
         size, stuck_limit, name = sensor.payload_bytes, sensor.stuck_limit, sensor.name
         isfinite, inf = math.isfinite, math.inf
 
         def cb(can_id: int, data: bytearray, ts: float) -> None:
-            with self._lock:
-                k = self._k
+            with self.lock:
+                k = self.k
                 if k < self._next_k:  # before the first SYNC, or delivered
                     tr.early += 1
                     return
@@ -189,7 +200,7 @@ class MasterReceive:
 
         return cb
 
-    def _emcy_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
+    def emcy_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
         sensor = tr.sensor
 
         def cb(can_id: int, data: bytearray, ts: float) -> None:
@@ -201,7 +212,7 @@ class MasterReceive:
                 return
             code = data[0] | data[1] << 8
             ev = sensor.on_emcy(code, data[2], bytes(data[3:8]))
-            with self._lock:
+            with self.lock:
                 tr.emcy += 1
                 if ev.effect == "flag":
                     tr.flagged_by = code
@@ -226,16 +237,37 @@ class MasterReceive:
 
         return cb
 
+    def heartbeat_cb(self, tr: _Track) -> Callable[[int], None]:
+        def cb(state: int) -> None:
+            with self._hb_cv:
+                tr.hb_last = time.monotonic()
+                tr.hb_state = state
+                self._hb_cv.notify_all()
+
+        return cb
+
+    def wait_heartbeats(self, ok: Callable[[_Track], bool], timeout_s: float) -> list[_Track]:
+        """Wait up to ``timeout_s`` until ``ok`` holds for every track; the tracks it does not
+        hold for then (empty: all did)."""
+        deadline = time.monotonic() + timeout_s
+        with self._hb_cv:
+            while True:
+                bad = [tr for tr in self.tracks.values() if not ok(tr)]
+                left = deadline - time.monotonic()
+                if not bad or left <= 0:
+                    return bad
+                self._hb_cv.wait(min(left, 0.05))
+
     def _event(self, ev: CanEvent) -> None:
-        with self._lock:
+        with self.lock:
             if len(self._events) < MAX_EVENTS:
                 self._events.append(ev)
             else:
-                self._events_dropped += 1
+                self.events_dropped += 1
 
     def take_events(self) -> list[CanEvent]:
         """The events received since the last call."""
-        with self._lock:
+        with self.lock:
             out, self._events = self._events, []
         return out
 
@@ -246,7 +278,7 @@ class MasterReceive:
         grace_s has passed since it was received. On a virtual clock (lock-step) the latest
         one once the producer has every reply to it: a busy machine may deliver them late, and a
         wall-time grace would then count them missing and drop them when they came."""
-        k = self._k
+        k = self.k
         if k < 0:
             return k
         if self.clock.virtual:
@@ -258,7 +290,7 @@ class MasterReceive:
     def read_blocks(self) -> list[Block]:
         """One block per channel with every SYNC that became final since the last call (blocks
         may be empty). Samples are stamped with their SYNC's rig time."""
-        with self._lock:
+        with self.lock:
             k1 = self._final_k() + 1
             k0 = self._next_k
             if k1 - k0 > self.log.capacity:  # not called for too long: ring overrun
@@ -266,7 +298,7 @@ class MasterReceive:
             ks, t = self.log.sent(k0, max(k0, k1))
             slots = ks & self.log.mask
             out = []
-            for tr in self._tracks.values():
+            for tr in self.tracks.values():
                 here = tr.have[slots] == ks
                 flag = tr.flag[slots]
                 ok = here & (flag == OK)

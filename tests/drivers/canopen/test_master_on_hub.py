@@ -326,7 +326,7 @@ def test_sync_on_the_bus_counts_slots_and_lateness():
         stamps[4] += 0.7 * T  # late (not on time)
         del stamps[7]  # one slot missed
         for ts in stamps:
-            m._sync_cb(0x80, bytearray(), ts)
+            m.rx.sync_cb(0x80, bytearray(), ts)
         st = m.stats()["sync"]
         assert st["bus_slots"] == 10 and st["bus_slots_missed"] == 1
         assert st["bus_on_time"] == 8
