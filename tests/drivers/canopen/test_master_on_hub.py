@@ -276,7 +276,7 @@ def test_sync_counter_written_to_every_node(bench_of):
     assert all(blk.valid.all() and len(blk) > 50 for blk in blocks.values())
     assert not [e for e in b.master.take_events() if "0x8240" in e.message]
     for s in b.master.sensors:
-        assert s.read(0x1019, 0, "B") == 16
+        assert s.sdo.read(0x1019, 0, "B") == 16
 
 
 class _BootClockBus(HubBus):
@@ -326,7 +326,7 @@ def test_sync_on_the_bus_counts_slots_and_lateness():
         stamps[4] += 0.7 * T  # late (not on time)
         del stamps[7]  # one slot missed
         for ts in stamps:
-            m._sync_cb(0x80, bytearray(), ts)
+            m.rx.sync_cb(0x80, bytearray(), ts)
         st = m.stats()["sync"]
         assert st["bus_slots"] == 10 and st["bus_slots_missed"] == 1
         assert st["bus_on_time"] == 8
