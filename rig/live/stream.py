@@ -49,6 +49,7 @@ from rig.live.stream_layout import (
     group_of,
     to_display,
 )
+from rig.live.cpu_watch import CpuWatch
 from rig.live.stream_envelope import DEFAULT_RATE_HZ, check_rate, parse_rate
 from rig.live.stream_queue import StreamQueue
 from rig.live.stream_render import Renderer
@@ -158,6 +159,8 @@ class Stream:
         DEFAULT_RATE_HZ). Steps, events and the sweep curve are sent as they are.
     close_timeout_s : close() waits at most this long for the worker (a hung viewer cannot hold
         the caller; the worker is a daemon thread).
+    close_working_max_s : and this much longer at most while this process's CPU time goes on
+        (StreamProcess's child, whose process is the stream: rerun still writing); 0: never.
     """
 
     def __init__(
@@ -178,6 +181,7 @@ class Stream:
         batch_interval_s: float | None = None,
         part_s: float | None = SAVE_PART_S,
         close_timeout_s: float = 10.0,
+        close_working_max_s: float = 0.0,
         server_memory_limit: str = "1GiB",
         max_call_samples: int = 10_000,
         max_queue_events: int = 10_000,
@@ -201,7 +205,7 @@ class Stream:
         self.part_s = float(part_s) if save and part_s else None
         self._part, self._part_t0 = 1, 0.0
         self.max_call_samples = max(1, int(max_call_samples))
-        self.close_timeout_s = float(close_timeout_s)
+        self.close_timeout_s, self.close_working_max_s = close_timeout_s, close_working_max_s
         self.server_memory_limit = server_memory_limit
         self._queue = q = StreamQueue(
             enabled=self.sink != "off",
@@ -329,7 +333,7 @@ class Stream:
         `timeout` (default close_timeout_s) for the worker, then returns regardless."""
         already = self._queue.begin_closing()
         if self._worker is not None and not already:
-            self._worker.join(self.close_timeout_s if timeout is None else timeout)
+            self._join_worker(self.close_timeout_s if timeout is None else timeout)
             if self._worker.is_alive():
                 msg = "rerun stream did not finish closing in time (viewer hung?); left behind"
                 self.notes.append(msg)
@@ -345,6 +349,18 @@ class Stream:
                 f" (first: {st.first_error})" if st.first_error else "",
             )
         return st
+
+    def _join_worker(self, timeout_s: float) -> None:
+        """Wait `timeout_s` for the worker, then on while this process is still working (its CPU
+        time goes on: rerun writing the tail), up to `close_working_max_s` more (0 by default:
+        only a process that is the stream alone, StreamProcess's child, can tell so)."""
+        assert self._worker is not None
+        self._worker.join(timeout_s)
+        if self.close_working_max_s <= 0:
+            return
+        busy, end = CpuWatch(), time.monotonic() + self.close_working_max_s
+        while self._worker.is_alive() and time.monotonic() < end and busy.working():
+            self._worker.join(0.2)
 
     def __enter__(self) -> "Stream":
         return self

@@ -15,12 +15,18 @@ from typing import Any, Iterable, Mapping
 
 from drivers.core.blocks import Block
 
+from rig.live.cpu_watch import CpuWatch
 from rig.live.stream_sink import StreamStats, check_sink, kind_of
 
 log = logging.getLogger("rig.live.stream")
 
-#: how long StreamProcess.close waits for the child's answer before stopping it
-CLOSE_TIMEOUT_S = 5.0
+#: how long StreamProcess.close waits for the child's answer before stopping it, and how much
+#: longer at most while the child is still working (its CPU time went on in the last second:
+#: at nice 5 on a loaded machine, importing rerun and writing a saved stream's tail took more
+#: than 5 s; a hung child uses none and is stopped at the first)
+CLOSE_TIMEOUT_S, CLOSE_WORKING_MAX_S = 5.0, 45.0
+#: ... and the child's Stream waits so for its worker (within the parent's wait above)
+CHILD_WORKING_MAX_S = 30.0
 #: how long an orphaned stream process (the rig's process died) spends closing its sink
 ORPHAN_CLOSE_S = 3.0
 #: data blocks are gathered on the caller's side for this long (or COALESCE_BLOCKS of them) and
@@ -231,7 +237,9 @@ class StreamProcess:
             except Exception:  # noqa: BLE001 - a full queue of a hung child: give up on it
                 self.notes.append("rerun stream process did not take the close request")
         got = self._final if self._final is not None else self._last_word(t_end)
-        how = stop_process(self._proc, join_s=max(0.0, min(2.0, t_end - time.monotonic())))
+        # a child that answered is ending: it gets its 2 s to exit, whatever the wait took
+        join_s = 2.0 if got else max(0.0, min(2.0, t_end - time.monotonic()))
+        how = stop_process(self._proc, join_s=join_s)
         if how in ("terminated", "killed"):
             self.notes.append(f"rerun stream process did not finish closing in time; {how}")
         elif self._proc.exitcode not in (0, None) and not got:
@@ -239,19 +247,24 @@ class StreamProcess:
         return got
 
     def _last_word(self, t_end: float) -> dict[str, Any]:
-        """The child's answer to the close request, waited for until `t_end` (monotonic) or
-        the child's end; {} if none came (a set-up answer on the way is skipped)."""
+        """The child's answer to the close request, waited for until `t_end` (monotonic) — or,
+        while the child is still working, up to CLOSE_WORKING_MAX_S past it — or the child's
+        end; {} if none came (a set-up answer on the way is skipped)."""
         assert self._proc is not None
+        hard_end = t_end + CLOSE_WORKING_MAX_S
+        busy = CpuWatch(self._proc.pid)
         while True:
             left = t_end - time.monotonic()
-            if self._reply.poll(max(0.0, min(0.2, left))):
+            if self._reply.poll(max(0.0, min(0.2, left if left > 0 else 0.2))):
                 try:
                     got = self._reply.recv()
                 except EOFError:  # the child is gone
                     return {}
                 if not got.get("ready"):  # (the set-up's answer, if not waited for)
                     return got
-            elif left <= 0 or not self._proc.is_alive():
+            elif not self._proc.is_alive():
+                return {}
+            elif left <= 0 and (time.monotonic() >= hard_end or not busy.working()):
                 return {}
 
     def _merged_stats(self, got: dict[str, Any]) -> StreamStats:
@@ -382,7 +395,9 @@ def _serve(q: Any, reply: Any, orphaned: OrphanFlag, child: _Child) -> None:
             return
         if item[0] == "open":
             try:
-                child.stream = Stream(item[1], **item[2])
+                child.stream = Stream(
+                    item[1], **{"close_working_max_s": CHILD_WORKING_MAX_S, **item[2]}
+                )
             except Exception as e:  # noqa: BLE001 - reported as a failed stream, never raised
                 reply.send(
                     {"failed": True, "errors": 1, "first_error": f"set-up: {type(e).__name__}: {e}"}

@@ -5,6 +5,8 @@ a failing or hung viewer never reaches the caller; `serve` listens on 127.0.0.1 
 from __future__ import annotations
 
 import datetime as dt
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -757,3 +759,40 @@ def test_stream_process_hands_blocks_over_gathered(tmp_path, monkeypatch):
     assert items.index("call") > items.index("blocks_of")  # the first 150 went over before it
     got = read_rrd(path)["/measured/pressure/p_h"]
     np.testing.assert_array_equal(got["t_ns"], ns(b.t_s[b.valid]))
+
+
+def _child(code: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen([sys.executable, "-c", code])
+
+
+def test_close_waits_on_for_a_child_still_working_and_not_for_a_hung_one(monkeypatch):
+    """StreamProcess.close: past CLOSE_TIMEOUT_S it waits on while the child's CPU time goes
+    on (importing rerun and writing a saved stream's tail at nice 5 on a loaded machine took
+    longer than 5 s: the .rrd's end was cut), up to CLOSE_WORKING_MAX_S; a child that uses no
+    CPU (hung) is given up at CLOSE_TIMEOUT_S. Here the child is a spinning or a sleeping
+    process and its answer a pipe written after 3.5 s of a 1.5 s timeout."""
+    import multiprocessing as mp
+    import threading
+
+    from rig.live import stream_process as SP
+
+    monkeypatch.setattr(SP, "CLOSE_WORKING_MAX_S", 20.0)
+    for code, answered in (("while True: pass", True), ("import time; time.sleep(60)", False)):
+        proc = _child(code)
+        try:
+            sp = SP.StreamProcess.__new__(SP.StreamProcess)
+            sp._proc = type("P", (), {"pid": proc.pid, "is_alive": lambda self: True})()
+            sp._reply, w = mp.Pipe(duplex=False)
+            later = threading.Timer(3.5, w.send, args=({"sent_blocks": 7},))
+            later.start()
+            t0 = time.monotonic()
+            got = sp._last_word(time.monotonic() + 1.5)
+            took = time.monotonic() - t0
+            later.cancel()
+            if answered:  # the spinning child: waited for past the timeout, its word taken
+                assert got == {"sent_blocks": 7}, took
+            else:  # the sleeping one: given up after the timeout and the 1 s look at its CPU
+                assert got == {} and took < 3.5, took
+        finally:
+            proc.kill()
+            proc.wait()
