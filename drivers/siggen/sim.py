@@ -98,12 +98,20 @@ error (-4xx), 8 device-dependent error (-3xx and positive codes), 16 execution e
 (4) error queue not empty [C], bit 5 (32) ``ESR & ESE``, bit 6 (64) master summary
 ``STB & SRE``; MAV (16) is not reported [A].
 
+Parts
+-----
+The simulator owns its parts, each given what it acts on: `commands` (sim_commands.ScpiCommands:
+the command table and its handlers, given the waveform state, the modes and the status),
+`status` (sim_status.StatusRegisters: error queue, *ESR/*ESE/*SRE, *STB), `reply_faults`
+(drivers/simkit/injection.py). It keeps the message parsing, the IEEE 488.2 common commands
+and what the plant is given.
+
 Transport and fault injection
 -----------------------------
 `receive(data) -> bytes` is the byte stream of drivers/simkit/pty.py; `ScpiTcpServer` serves the
 same object on a raw TCP socket (the 33500B's port 5025 [C]; here an ephemeral port).
-Fault injection (for tests): `inject_error(code, message)` queues an error as if the last
-command had failed; `drop_replies(n)` swallows the next n reply lines (the host times out);
+Fault injection (for tests; the queueing is simkit's `ReplyFaults`, a part the simulator owns):
+`inject_error(code, message)` queues an error as if the last command had failed; `drop_replies(n)` swallows the next n reply lines (the host times out);
 `delay_next_reply(s)` sends the next reply s seconds late through the attached port;
 `garbage_reply(data)` sends `data` instead of the next reply line.
 """
@@ -115,35 +123,24 @@ from collections import deque
 from dataclasses import replace
 from typing import Any, Literal
 
-
-from drivers.siggen.sim_modes import PARAMETERS, Carrier, Modes, is_plain
-from drivers.simkit.injection import FaultInjection, scheduled_count
-from drivers.simkit.pty import call_later
-from drivers.siggen.sim_commands import CommandHandlers
-from drivers.siggen.sim_scpi import (
-    Handler,
-    _CmdError,
-    _ERRORS,
-    _NUMBER_RE,
-    _Node,
-    _compile,
-    _match,
-    _short,
-    next_message,
-)
+from drivers.siggen.sim_commands import ScpiCommands
+from drivers.siggen.sim_modes import Carrier, Modes, is_plain
+from drivers.siggen.sim_scpi import _CmdError, nargs, next_message, split_unquoted
 from drivers.siggen.sim_state import (
     DEFAULT_INPUT_OHM,
-    QUEUE_DEPTH,
     RECEIVED_KEEP,
     SOURCE_OHM,
     VOLTAGE_WINDOW_V,
-    _FUNCTIONS,
+    OutputWaveform,
     _State,
+    reset_to_defaults,
 )
-from drivers.siggen.sim_state import OutputWaveform
+from drivers.siggen.sim_status import StatusRegisters
+from drivers.simkit.injection import ReplyFaults, scheduled_count
+from drivers.simkit.pty import call_later
 
 
-class SimSignalGenerator(CommandHandlers, FaultInjection[bytes]):
+class SimSignalGenerator:
     """The simulated 33511B. `plant.set_generator(...)` gets every change, as delivered into
     `input_ohm`. `conflict` chooses the amplitude/offset window behaviour (module docstring)."""
 
@@ -164,43 +161,26 @@ class SimSignalGenerator(CommandHandlers, FaultInjection[bytes]):
         self.input_ohm = input_ohm
         self.conflict = conflict
         self.apply_turns_output_on = apply_turns_output_on
-        self.state = _State()
-        self.modes = Modes()  # burst, modulation, sweep, limits (sim_modes.py)
+        self.state = _State()  # reset in place by *RST: the command handlers hold it
+        self.modes = Modes()  # burst, modulation, sweep, limits (sim_modes.py); likewise
         self.rst_clears_limits = rst_clears_limits  # whether *RST switches the limits off [A]
-        self.errors: deque[tuple[int, str]] = deque()
-        self.esr = 0
-        self.ese = 0
-        self.sre = 0
+        self.status = StatusRegisters()
+        self.commands = ScpiCommands(
+            self.state,
+            self.modes,
+            self.status,
+            self._push_plant,
+            max_output_v=max_output_v,
+            conflict=conflict,
+            apply_turns_output_on=apply_turns_output_on,
+        )
+        self.arbs = self.commands.arbs  # DATA:ARB volatile memory: name -> -1..1
+        self.reply_faults: ReplyFaults[bytes] = ReplyFaults()  # called with _lock held
         self._buf = b""
-        self._blocks: list[bytes] = []  # the current message's blocks (see `next_message`)
-        self.arbs: dict[str, list[float]] = {}  # DATA:ARB volatile memory: name -> -1..1
-        self._init_fault_injection()  # drop_replies, delay_next_reply, garbage_reply
         self._port: Any = None
         self._lock = threading.RLock()
         # the last command lines, for tests (every line grew a run of hours by ~80 kB a minute)
         self.received: deque[str] = deque(maxlen=RECEIVED_KEEP)
-        self._tree: list[tuple[list[_Node], Handler]] = [
-            (_compile("?SOURce#:FUNCtion"), self._h_function),
-            (_compile("?SOURce#:FREQuency:?CW"), self._h_frequency),
-            (_compile("?SOURce#:FREQuency:FIXed"), self._h_frequency),
-            (_compile("?SOURce#:VOLTage:?LEVel:?IMMediate:?AMPLitude"), self._h_amplitude),
-            (_compile("?SOURce#:VOLTage:?LEVel:?IMMediate:OFFSet"), self._h_offset),
-            (_compile("?SOURce#:VOLTage:UNIT"), self._h_unit),
-            (_compile("?SOURce#:APPLy"), self._h_apply_query),
-            *[
-                (_compile(f"?SOURce#:APPLy:{_FUNCTIONS[f]}"), self._apply_handler(f))
-                for f in ("SIN", "SQU", "TRI", "RAMP")
-            ],
-            (_compile("OUTPut#:?STATe"), self._h_output),
-            (_compile("OUTPut#:LOAD"), self._h_load),
-            (_compile("SYSTem:ERRor:?NEXT"), self._h_error),
-            (_compile("SYSTem:VERSion"), self._h_version),
-            *[(_compile(p.pattern), self._param_handler(p)) for p in PARAMETERS],
-            (_compile("?SOURce#:DATA:ARBitrary#:DAC"), self._arb_handler(dac=True)),
-            (_compile("?SOURce#:DATA:ARBitrary#"), self._arb_handler(dac=False)),
-            (_compile("?SOURce#:DATA:VOLatile:CATalog"), self._h_arb_catalog),
-            (_compile("?SOURce#:DATA:VOLatile:CLEar"), self._h_arb_clear),
-        ]
         self._push_plant()
 
     # -- configuration and fault injection --------------------------------------------------
@@ -212,7 +192,7 @@ class SimSignalGenerator(CommandHandlers, FaultInjection[bytes]):
 
     def inject_error(self, code: int, message: str) -> None:
         with self._lock:
-            self._error(code, message)
+            self.status.error(code, message)
 
     def inject_scheduled(self, fault: str, value: float | None) -> None:
         """A scheduled fault (rigfile_sim.SIM_FAULTS): "error" (SCPI error `value`), "drop_replies"."""
@@ -223,9 +203,25 @@ class SimSignalGenerator(CommandHandlers, FaultInjection[bytes]):
         else:
             raise ValueError(f"generator: no scheduled fault {fault!r}")
 
+    def drop_replies(self, n: int = 1) -> None:
+        """Swallow the next `n` replies (the host times out)."""
+        with self._lock:
+            self.reply_faults.drop(n)
+
+    def delay_next_reply(self, seconds: float) -> None:
+        """The next reply goes out `seconds` later, through the attached port."""
+        with self._lock:
+            self.reply_faults.delay(seconds)
+
     def garbage_reply(self, data: bytes) -> None:
         """The next reply is `data` instead."""
-        self._queue_corruption(data)
+        with self._lock:
+            self.reply_faults.corrupt(data)
+
+    def clear_reply_faults(self) -> None:
+        """Every queued reply fault dropped: the replies go out as they should again."""
+        with self._lock:
+            self.reply_faults.clear()
 
     def attach(self, port: Any) -> None:
         """`port.send(data)` carries late replies (the pty port, or the TCP server)."""
@@ -246,76 +242,35 @@ class SimSignalGenerator(CommandHandlers, FaultInjection[bytes]):
     # -- byte stream ------------------------------------------------------------------------
     def receive(self, data: bytes) -> bytes:
         out = bytearray()
+        faults = self.reply_faults
         with self._lock:
             self._buf += data
             while (message := next_message(self._buf)) is not None:
-                line, self._blocks, self._buf = message
+                line, self.commands.blocks, self._buf = message
                 reply = self._execute(line.decode("ascii", "replace").strip())
                 if reply is None:
                     continue
-                if self._take_drop():
+                if faults.take_drop():
                     continue
-                garbage = self._take_corruption()
+                garbage = faults.take_corruption()
                 if garbage is not None:
                     out += garbage
                     continue
-                if self._port is not None and (delay := self._take_delay()) is not None:
+                if self._port is not None and (delay := faults.take_delay()) is not None:
                     call_later(delay, self._port.send, (reply.encode("ascii") + b"\n",))
                     continue
                 out += reply.encode("ascii") + b"\n"
         return bytes(out)
 
-    # -- status -----------------------------------------------------------------------------
-    def _error(self, code: int, message: str | None = None) -> None:
-        message = message if message is not None else _ERRORS.get(code, "Error")
-        if len(self.errors) >= QUEUE_DEPTH:
-            self.errors[-1] = (-350, "Queue overflow")
-        else:
-            self.errors.append((code, message))
-        if -199 <= code <= -100:
-            self.esr |= 32
-        elif -299 <= code <= -200:
-            self.esr |= 16
-        elif -499 <= code <= -400:
-            self.esr |= 4
-        elif code != 0:
-            self.esr |= 8
-
-    def _stb(self) -> int:
-        stb = (4 if self.errors else 0) | (32 if self.esr & self.ese else 0)
-        return stb | (64 if stb & self.sre else 0)
-
     # -- message parsing --------------------------------------------------------------------
-    @staticmethod
-    def _split(text: str, sep: str) -> list[str] | None:
-        """Split at `sep` outside double/single quotes; None for an unterminated quote."""
-        parts, cur, quote = [], [], ""
-        for c in text:
-            if quote:
-                cur.append(c)
-                if c == quote:
-                    quote = ""
-            elif c in "\"'":
-                quote = c
-                cur.append(c)
-            elif c == sep:
-                parts.append("".join(cur))
-                cur = []
-            else:
-                cur.append(c)
-        if quote:
-            return None
-        parts.append("".join(cur))
-        return parts
-
     def _execute(self, line: str) -> str | None:
         """Execute one program message (a line); return the response line or None."""
         if not line:
             return None
         self.received.append(line)
-        units = self._split(line, ";")
+        units = split_unquoted(line, ";")
         if units is None:
-            self._error(-102)
+            self.status.error(-102)
             return None
         path: list[str] = []
         replies: list[str] = []
@@ -323,16 +278,16 @@ class SimSignalGenerator(CommandHandlers, FaultInjection[bytes]):
             unit = unit.strip()
             if not unit:
                 if len(units) > 1:  # "A;;B" or a trailing ";" with nothing: syntax error
-                    self._error(-102)
+                    self.status.error(-102)
                 continue
             head, _, arg = unit.partition(" ")
             if "\t" in head:
                 head, _, more = head.partition("\t")
                 arg = more + " " + arg
             head = head.upper()
-            args = self._split(arg.strip(), ",") if arg.strip() else []
+            args = split_unquoted(arg.strip(), ",") if arg.strip() else []
             if args is None:
-                self._error(-102)
+                self.status.error(-102)
                 break
             args = [a.strip() for a in args]
             try:
@@ -346,101 +301,43 @@ class SimSignalGenerator(CommandHandlers, FaultInjection[bytes]):
                     if any(not m for m in mnemonics):
                         raise _CmdError(-102)
                     full = mnemonics if absolute else path + mnemonics
-                    handler = self._lookup(full)
+                    handler = self.commands.lookup(full)
                     if handler is None:
                         raise _CmdError(-113)
                     path = full[:-1]
                     reply = handler(args, query)
             except _CmdError as e:
-                self._error(e.code)
+                self.status.error(e.code)
                 continue
             if reply is not None:
                 replies.append(reply)
         return ";".join(replies) if replies else None
 
-    def _lookup(self, mnemonics: list[str]) -> Handler | None:
-        for nodes, handler in self._tree:
-            if _match(nodes, mnemonics):
-                return handler
-        return None
-
-    # -- parameter parsing ------------------------------------------------------------------
-    @staticmethod
-    def _keyword(arg: str, *names: str) -> str | None:
-        """The keyword (its short form) that `arg` spells, short or long form, or None."""
-        a = arg.upper()
-        for n in names:
-            if a in (_short(n).upper(), n.upper()):
-                return _short(n).upper()
-        return None
-
-    def _number(
-        self,
-        arg: str,
-        units: dict[str, float],
-        *,
-        minmax: tuple[float, float],
-        default: float,
-        extra: dict[str, float] | None = None,
-    ) -> tuple[float, bool]:
-        """Parse a numeric parameter; returns (value, is_keyword). `units` maps suffix ->
-        factor (the empty suffix must be listed)."""
-        kw = self._keyword(arg, "MINimum", "MAXimum", "DEFault")
-        if kw == "MIN":
-            return minmax[0], True
-        if kw == "MAX":
-            return minmax[1], True
-        if kw == "DEF":
-            return default, True
-        if extra:
-            for name, value in extra.items():
-                if self._keyword(arg, name):
-                    return value, True
-        m = _NUMBER_RE.match(arg)
-        if not m:
-            raise _CmdError(-104)
-        value, suffix = float(m.group(1)), m.group(2).upper()
-        if suffix not in units:
-            raise _CmdError(-131)
-        return value * units[suffix], False
-
-    @staticmethod
-    def _nargs(args: list[str], lo: int, hi: int) -> None:
-        if len(args) < lo:
-            raise _CmdError(-109)
-        if len(args) > hi:
-            raise _CmdError(-108)
-
-    def _clip(self, value: float, lo: float, hi: float) -> float:
-        if value < lo or value > hi:
-            self._error(-222)
-            return min(max(value, lo), hi)
-        return value
-
+    # -- IEEE 488.2 common commands ---------------------------------------------------------
     def _common(self, head: str, args: list[str]) -> str | None:
         def noargs() -> None:
-            self._nargs(args, 0, 0)
+            nargs(args, 0, 0)
 
         if head == "*IDN?":
             noargs()
             return self.idn
         if head == "*RST":
             noargs()
-            self.state = _State()
-            old, self.modes = self.modes, Modes()
+            m = self.modes
+            limits = m.limit_on, m.limit_high_v, m.limit_low_v
+            reset_to_defaults(self.state)
+            reset_to_defaults(m)
             if not self.rst_clears_limits:
-                self.modes.limit_on = old.limit_on
-                self.modes.limit_high_v, self.modes.limit_low_v = old.limit_high_v, old.limit_low_v
+                m.limit_on, m.limit_high_v, m.limit_low_v = limits
             self._push_plant()
             return None
         if head == "*CLS":
             noargs()
-            self.errors.clear()
-            self.esr = 0
+            self.status.clear()
             return None
         if head == "*OPC":
             noargs()
-            self.esr |= 1
+            self.status.esr |= 1
             return None
         if head == "*OPC?":
             noargs()
@@ -453,16 +350,15 @@ class SimSignalGenerator(CommandHandlers, FaultInjection[bytes]):
             return "+0"
         if head == "*ESR?":
             noargs()
-            esr, self.esr = self.esr, 0
-            return f"+{esr}"
+            return f"+{self.status.take_esr()}"
         if head == "*STB?":
             noargs()
-            return f"+{self._stb()}"
+            return f"+{self.status.stb()}"
         if head in ("*ESE?", "*SRE?"):
             noargs()
-            return f"+{self.ese if head == '*ESE?' else self.sre}"
+            return f"+{self.status.ese if head == '*ESE?' else self.status.sre}"
         if head in ("*ESE", "*SRE"):
-            self._nargs(args, 1, 1)
+            nargs(args, 1, 1)
             try:
                 value = int(float(args[0]))
             except ValueError:
@@ -470,9 +366,9 @@ class SimSignalGenerator(CommandHandlers, FaultInjection[bytes]):
             if not 0 <= value <= 255:
                 raise _CmdError(-222)
             if head == "*ESE":
-                self.ese = value
+                self.status.ese = value
             else:
-                self.sre = value & ~64
+                self.status.sre = value & ~64
             return None
         raise _CmdError(-113)
 

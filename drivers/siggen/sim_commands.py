@@ -1,17 +1,29 @@
-"""The simulated 33500B's command handlers (SOURce, OUTPut, SYSTem, DATA:ARB and the mode
-parameters), mixed into SimSignalGenerator."""
+"""The simulated 33500B's command table and handlers (SOURce, OUTPut, SYSTem, DATA:ARB and the
+mode parameters): a part its simulator (sim.SimSignalGenerator) owns, given the state it acts on."""
 
 from __future__ import annotations
 
 import math
 import re
-from collections import deque
-from typing import TYPE_CHECKING, ClassVar
+from collections.abc import Callable
+from typing import ClassVar, Literal
 
 import numpy as np
 
-from drivers.siggen.sim_modes import EXCLUSIVE, Modes, Parameter
-from drivers.siggen.sim_scpi import _NUMBER_RE, BLOCK_MARK, Handler, _CmdError, _nr3
+from drivers.siggen.sim_modes import EXCLUSIVE, PARAMETERS, Modes, Parameter
+from drivers.siggen.sim_scpi import (
+    _NUMBER_RE,
+    BLOCK_MARK,
+    Handler,
+    _CmdError,
+    _compile,
+    _match,
+    _Node,
+    _nr3,
+    keyword,
+    nargs,
+    number,
+)
 from drivers.siggen.sim_state import (
     _CREST_PP_RMS,
     _FUNCTIONS,
@@ -21,40 +33,69 @@ from drivers.siggen.sim_state import (
     VPP_EMF_MIN_V,
     _State,
 )
+from drivers.siggen.sim_status import StatusRegisters
 
 
-class CommandHandlers:
-    """The command handlers of :class:`~drivers.siggen.sim.SimSignalGenerator` (mixed into it): one
-    method per SCPI command of its tree, each reading and setting the instrument's state."""
+class ScpiCommands:
+    """The instrument's command tree (`lookup`: mnemonics -> handler) and one handler per SCPI
+    command, each reading and setting the waveform `state` and the `modes` (never replaced:
+    *RST resets them in place), queueing errors in `status`, and calling `changed()` after a
+    change the output sees. `arbs` is the volatile arbitrary-waveform memory; `blocks` the
+    current message's IEEE 488.2 blocks (the simulator sets them for each message)."""
 
-    if (
-        TYPE_CHECKING
-    ):  # what the mixin uses of the instrument it is mixed into (sim.SimSignalGenerator)
-        state: _State
-        modes: Modes
-        max_output_v: float
-        conflict: str
-        apply_turns_output_on: bool
-        errors: deque[tuple[int, str]]
-        arbs: dict[str, list[float]]
-        _blocks: list[bytes]
+    def __init__(
+        self,
+        state: _State,
+        modes: Modes,
+        status: StatusRegisters,
+        changed: Callable[[], None],
+        *,
+        max_output_v: float,
+        conflict: Literal["clip", "refuse"],
+        apply_turns_output_on: bool,
+    ) -> None:
+        self.state, self.modes, self.status, self._changed = state, modes, status, changed
+        self.max_output_v = max_output_v
+        self.conflict = conflict
+        self.apply_turns_output_on = apply_turns_output_on
+        self.arbs: dict[str, list[float]] = {}  # DATA:ARB volatile memory: name -> -1..1
+        self.blocks: list[bytes] = []
+        self._tree: list[tuple[list[_Node], Handler]] = [
+            (_compile("?SOURce#:FUNCtion"), self._h_function),
+            (_compile("?SOURce#:FREQuency:?CW"), self._h_frequency),
+            (_compile("?SOURce#:FREQuency:FIXed"), self._h_frequency),
+            (_compile("?SOURce#:VOLTage:?LEVel:?IMMediate:?AMPLitude"), self._h_amplitude),
+            (_compile("?SOURce#:VOLTage:?LEVel:?IMMediate:OFFSet"), self._h_offset),
+            (_compile("?SOURce#:VOLTage:UNIT"), self._h_unit),
+            (_compile("?SOURce#:APPLy"), self._h_apply_query),
+            *[
+                (_compile(f"?SOURce#:APPLy:{_FUNCTIONS[f]}"), self._apply_handler(f))
+                for f in ("SIN", "SQU", "TRI", "RAMP")
+            ],
+            (_compile("OUTPut#:?STATe"), self._h_output),
+            (_compile("OUTPut#:LOAD"), self._h_load),
+            (_compile("SYSTem:ERRor:?NEXT"), self._h_error),
+            (_compile("SYSTem:VERSion"), self._h_version),
+            *[(_compile(p.pattern), self._param_handler(p)) for p in PARAMETERS],
+            (_compile("?SOURce#:DATA:ARBitrary#:DAC"), self._arb_handler(dac=True)),
+            (_compile("?SOURce#:DATA:ARBitrary#"), self._arb_handler(dac=False)),
+            (_compile("?SOURce#:DATA:VOLatile:CATalog"), self._h_arb_catalog),
+            (_compile("?SOURce#:DATA:VOLatile:CLEar"), self._h_arb_clear),
+        ]
 
-        def _clip(self, value: float, lo: float, hi: float) -> float: ...
-        def _error(self, code: int, message: str | None = None) -> None: ...
-        @staticmethod
-        def _keyword(arg: str, *names: str) -> str | None: ...
-        @staticmethod
-        def _nargs(args: list[str], lo: int, hi: int) -> None: ...
-        def _number(
-            self,
-            arg: str,
-            units: dict[str, float],
-            *,
-            minmax: tuple[float, float],
-            default: float,
-            extra: dict[str, float] | None = None,
-        ) -> tuple[float, bool]: ...
-        def _push_plant(self) -> None: ...
+    def lookup(self, mnemonics: list[str]) -> Handler | None:
+        """The handler of a header's full path (its mnemonics), or None: undefined."""
+        for nodes, handler in self._tree:
+            if _match(nodes, mnemonics):
+                return handler
+        return None
+
+    def _clip(self, value: float, lo: float, hi: float) -> float:
+        """`value` within [lo, hi]; -222 queued if it was not."""
+        if value < lo or value > hi:
+            self.status.error(-222)
+            return min(max(value, lo), hi)
+        return value
 
     # -- limits in programmed units ---------------------------------------------------------
     def _vpp_range(self) -> tuple[float, float]:
@@ -89,14 +130,14 @@ class CommandHandlers:
     # -- handlers ---------------------------------------------------------------------------
     def _h_function(self, args: list[str], query: bool) -> str | None:
         if query:
-            self._nargs(args, 0, 0)
+            nargs(args, 0, 0)
             return self.state.function
-        self._nargs(args, 1, 1)
-        f = self._keyword(args[0], *_FUNCTIONS.values())
+        nargs(args, 1, 1)
+        f = keyword(args[0], *_FUNCTIONS.values())
         if f is None:
             raise _CmdError(-224)
         self.state.function = f
-        self._push_plant()
+        self._changed()
         return None
 
     _FREQ_UNITS: ClassVar[dict[str, float]] = {
@@ -110,14 +151,14 @@ class CommandHandlers:
 
     def _h_frequency(self, args: list[str], query: bool) -> str | None:
         if query:
-            self._nargs(args, 0, 1)
+            nargs(args, 0, 1)
             if args:
-                return _nr3(self._number(args[0], {}, minmax=FREQ_RANGE_HZ, default=1e3)[0])
+                return _nr3(number(args[0], {}, minmax=FREQ_RANGE_HZ, default=1e3)[0])
             return _nr3(self.state.frequency_hz)
-        self._nargs(args, 1, 1)
-        value, _ = self._number(args[0], self._FREQ_UNITS, minmax=FREQ_RANGE_HZ, default=1e3)
+        nargs(args, 1, 1)
+        value, _ = number(args[0], self._FREQ_UNITS, minmax=FREQ_RANGE_HZ, default=1e3)
         self.state.frequency_hz = self._clip(value, *FREQ_RANGE_HZ)
-        self._push_plant()
+        self._changed()
         return None
 
     def _amp_units(self) -> dict[str, float]:
@@ -136,9 +177,9 @@ class CommandHandlers:
         s = self.state
         lo, hi = self._vpp_range()
         if query:
-            self._nargs(args, 0, 1)
+            nargs(args, 0, 1)
             vpp = (
-                self._number(
+                number(
                     args[0],
                     {},
                     minmax=(lo, min(hi, 2 * (self._window() - abs(s.offset_v)))),
@@ -148,8 +189,8 @@ class CommandHandlers:
                 else s.vpp_v
             )
             return _nr3(self._from_vpp(vpp, s.unit))
-        self._nargs(args, 1, 1)
-        value, is_kw = self._number(args[0], self._amp_units(), minmax=(lo, hi), default=0.1)
+        nargs(args, 1, 1)
+        value, is_kw = number(args[0], self._amp_units(), minmax=(lo, hi), default=0.1)
         if is_kw:
             vpp = value
         else:
@@ -166,42 +207,42 @@ class CommandHandlers:
         if vpp > room * (1 + 1e-12):
             if self.conflict == "refuse":
                 raise _CmdError(-221)
-            self._error(-222)
+            self.status.error(-222)
             vpp = max(room, lo)
         s.vpp_v = vpp
-        self._push_plant()
+        self._changed()
         return None
 
     def _h_offset(self, args: list[str], query: bool) -> str | None:
         s = self.state
         omax = self._offset_max()
         if query:
-            self._nargs(args, 0, 1)
+            nargs(args, 0, 1)
             if args:
                 room = self._window() - s.vpp_v / 2
-                return _nr3(self._number(args[0], {}, minmax=(-room, room), default=0.0)[0])
+                return _nr3(number(args[0], {}, minmax=(-room, room), default=0.0)[0])
             return _nr3(s.offset_v)
-        self._nargs(args, 1, 1)
+        nargs(args, 1, 1)
         room = self._window() - s.vpp_v / 2
-        value, _ = self._number(
+        value, _ = number(
             args[0], {"": 1.0, "V": 1.0, "MV": 1e-3}, minmax=(-room, room), default=0.0
         )
         value = self._clip(value, -omax, omax)
         if abs(value) > room * (1 + 1e-12):
             if self.conflict == "refuse":
                 raise _CmdError(-221)
-            self._error(-222)
+            self.status.error(-222)
             value = math.copysign(room, value)
         s.offset_v = value
-        self._push_plant()
+        self._changed()
         return None
 
     def _h_unit(self, args: list[str], query: bool) -> str | None:
         if query:
-            self._nargs(args, 0, 0)
+            nargs(args, 0, 0)
             return self.state.unit
-        self._nargs(args, 1, 1)
-        u = self._keyword(args[0], "VPP", "VRMS", "DBM")
+        nargs(args, 1, 1)
+        u = keyword(args[0], "VPP", "VRMS", "DBM")
         if u is None:
             raise _CmdError(-224)
         if u == "DBM" and math.isinf(self.state.load_ohm):
@@ -213,14 +254,14 @@ class CommandHandlers:
         def handler(args: list[str], query: bool) -> str | None:
             if query:
                 raise _CmdError(-113)
-            self._nargs(args, 0, 3)
+            nargs(args, 0, 3)
             s = self.state
             f, a, o = 1e3, 0.1, 0.0  # DEF: 1 kHz, 100 mVpp, 0 V [C for freq/offset]
             if len(args) > 0:
-                f = self._number(args[0], self._FREQ_UNITS, minmax=FREQ_RANGE_HZ, default=1e3)[0]
+                f = number(args[0], self._FREQ_UNITS, minmax=FREQ_RANGE_HZ, default=1e3)[0]
             lo, hi = self._vpp_range()
             if len(args) > 1:
-                a, kw = self._number(
+                a, kw = number(
                     args[1],
                     {"": 1.0, "VPP": 1.0, "MVPP": 1e-3, "V": 1.0, "MV": 1e-3},
                     minmax=(lo, hi),
@@ -230,7 +271,7 @@ class CommandHandlers:
                     a = self._to_vpp(a, s.unit)
             omax = self._offset_max()
             if len(args) > 2:
-                o = self._number(
+                o = number(
                     args[2], {"": 1.0, "V": 1.0, "MV": 1e-3}, minmax=(-omax, omax), default=0.0
                 )[0]
             s.function = function
@@ -240,7 +281,7 @@ class CommandHandlers:
             s.offset_v = self._clip(o, -room, room)  # APPLy clips the offset, -222 [C 33210]
             if self.apply_turns_output_on:
                 s.output_on = True
-            self._push_plant()
+            self._changed()
             return None
 
         return handler
@@ -248,16 +289,16 @@ class CommandHandlers:
     def _h_apply_query(self, args: list[str], query: bool) -> str | None:
         if not query:
             raise _CmdError(-113)
-        self._nargs(args, 0, 0)
+        nargs(args, 0, 0)
         s = self.state
         amp = self._from_vpp(s.vpp_v, s.unit)
         return f'"{s.function} {_nr3(s.frequency_hz)},{_nr3(amp)},{_nr3(s.offset_v)}"'
 
     def _h_output(self, args: list[str], query: bool) -> str | None:
         if query:
-            self._nargs(args, 0, 0)
+            nargs(args, 0, 0)
             return "1" if self.state.output_on else "0"
-        self._nargs(args, 1, 1)
+        nargs(args, 1, 1)
         a = args[0].upper()
         if a in ("ON", "1"):
             self.state.output_on = True
@@ -265,20 +306,18 @@ class CommandHandlers:
             self.state.output_on = False
         else:
             raise _CmdError(-224 if a.isalpha() else -104)
-        self._push_plant()
+        self._changed()
         return None
 
     def _h_load(self, args: list[str], query: bool) -> str | None:
         s = self.state
         if query:
-            self._nargs(args, 0, 1)
+            nargs(args, 0, 1)
             if args:
-                return _nr3(
-                    self._number(args[0], {}, minmax=LOAD_RANGE_OHM, default=LOAD_DEFAULT_OHM)[0]
-                )
+                return _nr3(number(args[0], {}, minmax=LOAD_RANGE_OHM, default=LOAD_DEFAULT_OHM)[0])
             return _nr3(s.load_ohm)
-        self._nargs(args, 1, 1)
-        value = self._number(
+        nargs(args, 1, 1)
+        value = number(
             args[0],
             {"": 1.0, "OHM": 1.0, "KOHM": 1e3},
             minmax=LOAD_RANGE_OHM,
@@ -294,17 +333,14 @@ class CommandHandlers:
         vpp_emf, off_emf = s.vpp_emf_v, s.offset_emf_v  # the real output does not change
         s.load_ohm = value
         s.vpp_v, s.offset_v = vpp_emf / s.emf_factor, off_emf / s.emf_factor
-        self._push_plant()
+        self._changed()
         return None
 
     def _h_error(self, args: list[str], query: bool) -> str | None:
         if not query:
             raise _CmdError(-113)
-        self._nargs(args, 0, 0)
-        if not self.errors:
-            return '+0,"No error"'
-        code, message = self.errors.popleft()
-        return f'{code:+d},"{message}"'
+        nargs(args, 0, 0)
+        return self.status.next_error()
 
     # -- arbitrary waveforms: the command that takes a binary block -------------------------
     ARB_POINTS = (8, 65536)  # points per waveform [A: pymeasure's reading of the 33500]
@@ -312,7 +348,7 @@ class CommandHandlers:
     def _block(self, arg: str) -> bytes | None:
         """The block an argument stands for (`next_message`'s placeholder), or None."""
         if len(arg) > 2 and arg[0] == arg[-1] == BLOCK_MARK and arg[1:-1].isdigit():
-            return self._blocks[int(arg[1:-1])]
+            return self.blocks[int(arg[1:-1])]
         return None
 
     def _arb_handler(self, dac: bool) -> Handler:
@@ -322,7 +358,7 @@ class CommandHandlers:
         def handler(args: list[str], query: bool) -> str | None:
             if query:
                 raise _CmdError(-113)
-            self._nargs(args, 2, self.ARB_POINTS[1] + 1)
+            nargs(args, 2, self.ARB_POINTS[1] + 1)
             name, full = args[0].upper(), 32767.0 if dac else 1.0
             if not re.fullmatch(r"[A-Z][A-Z0-9_]{0,11}", name):
                 raise _CmdError(-224)
@@ -348,13 +384,13 @@ class CommandHandlers:
     def _h_arb_catalog(self, args: list[str], query: bool) -> str | None:
         if not query:
             raise _CmdError(-113)
-        self._nargs(args, 0, 0)
+        nargs(args, 0, 0)
         return ",".join(f'"{n}"' for n in self.arbs) or '""'
 
     def _h_arb_clear(self, args: list[str], query: bool) -> str | None:
         if query:
             raise _CmdError(-113)
-        self._nargs(args, 0, 0)
+        nargs(args, 0, 0)
         self.arbs.clear()
         return None
 
@@ -381,17 +417,17 @@ class CommandHandlers:
         def handler(args: list[str], query: bool) -> str | None:
             m = self.modes
             if query:
-                self._nargs(args, 0, 1 if p.kind == "number" else 0)
+                nargs(args, 0, 1 if p.kind == "number" else 0)
                 if p.kind == "bool":
                     return "1" if getattr(m, p.attr) else "0"
                 if p.kind == "keyword":
                     return str(getattr(m, p.attr))
                 if args:
-                    return _nr3(self._number(args[0], {}, minmax=p.range, default=0.0)[0])
+                    return _nr3(number(args[0], {}, minmax=p.range, default=0.0)[0])
                 return _nr3(getattr(m, p.attr))
-            self._nargs(args, 1, 1)
+            nargs(args, 1, 1)
             self._set_param(p, args[0])
-            self._push_plant()
+            self._changed()
             return None
 
         return handler
@@ -411,16 +447,14 @@ class CommandHandlers:
             setattr(m, p.attr, on)
             return
         if p.kind == "keyword":
-            kw = self._keyword(arg, *p.keywords)
+            kw = keyword(arg, *p.keywords)
             if kw is None:
                 raise _CmdError(-224)
             setattr(m, p.attr, kw)
             return
         units = {u: self._MODE_UNITS[u] for u in ("", *p.units)}
         extra = {"INFinity": math.inf} if p.inf_ok else None
-        value, _ = self._number(
-            arg, units, minmax=p.range, default=Modes.default(p.attr), extra=extra
-        )
+        value, _ = number(arg, units, minmax=p.range, default=Modes.default(p.attr), extra=extra)
         if not math.isinf(value):
             value = self._clip(value, *p.range)
         if p.attr == "limit_high_v" and value <= m.limit_low_v:

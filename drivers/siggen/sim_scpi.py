@@ -1,5 +1,6 @@
 """SCPI as the simulated 33500B reads it: message framing with binary blocks, the command tree's
-mnemonics, numbers in replies, the error texts."""
+mnemonics, a message's units and a unit's parameters (keywords, numbers with units, their count),
+numbers in replies, the error texts."""
 
 from __future__ import annotations
 
@@ -134,3 +135,72 @@ def _match(nodes: list[_Node], mnemonics: list[str]) -> bool:
 
 
 Handler = Callable[[list[str], bool], "str | None"]
+
+
+def split_unquoted(text: str, sep: str) -> list[str] | None:
+    """Split at `sep` outside double/single quotes; None for an unterminated quote."""
+    parts, cur, quote = [], [], ""
+    for c in text:
+        if quote:
+            cur.append(c)
+            if c == quote:
+                quote = ""
+        elif c in "\"'":
+            quote = c
+            cur.append(c)
+        elif c == sep:
+            parts.append("".join(cur))
+            cur = []
+        else:
+            cur.append(c)
+    if quote:
+        return None
+    parts.append("".join(cur))
+    return parts
+
+
+def keyword(arg: str, *names: str) -> str | None:
+    """The keyword (its short form) that `arg` spells, short or long form, or None."""
+    a = arg.upper()
+    for n in names:
+        if a in (_short(n).upper(), n.upper()):
+            return _short(n).upper()
+    return None
+
+
+def nargs(args: list[str], lo: int, hi: int) -> None:
+    """-109 for fewer than `lo` parameters, -108 for more than `hi`."""
+    if len(args) < lo:
+        raise _CmdError(-109)
+    if len(args) > hi:
+        raise _CmdError(-108)
+
+
+def number(
+    arg: str,
+    units: dict[str, float],
+    *,
+    minmax: tuple[float, float],
+    default: float,
+    extra: dict[str, float] | None = None,
+) -> tuple[float, bool]:
+    """Parse a numeric parameter; returns (value, is_keyword). `units` maps suffix -> factor
+    (the empty suffix must be listed); `extra` more keywords (INFinity) and their values."""
+    kw = keyword(arg, "MINimum", "MAXimum", "DEFault")
+    if kw == "MIN":
+        return minmax[0], True
+    if kw == "MAX":
+        return minmax[1], True
+    if kw == "DEF":
+        return default, True
+    if extra:
+        for name, value in extra.items():
+            if keyword(arg, name):
+                return value, True
+    m = _NUMBER_RE.match(arg)
+    if not m:
+        raise _CmdError(-104)
+    value, suffix = float(m.group(1)), m.group(2).upper()
+    if suffix not in units:
+        raise _CmdError(-131)
+    return value * units[suffix], False

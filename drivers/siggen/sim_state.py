@@ -4,7 +4,7 @@ restores."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 from drivers.siggen.sim_modes import Carrier, Modes, highest_hz, output_emf
@@ -82,6 +82,14 @@ class _State:
     @property
     def offset_emf_v(self) -> float:
         return self.offset_v * self.emf_factor
+
+
+def reset_to_defaults(settings: _State | Modes) -> None:
+    """Every field of `settings` back to its default (*RST), in place: whoever holds the object
+    (the simulator and its command handlers) sees the reset."""
+    fresh = type(settings)()
+    for f in fields(settings):
+        setattr(settings, f.name, getattr(fresh, f.name))
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,12 @@
-"""`FaultInjection`: the reply faults every serial simulator offers its tests and the fault
-schedule, written once: drop the next n replies, delay the next reply, corrupt the next reply.
+"""The reply faults every serial simulator offers its tests and the fault schedule, written once:
+drop the next n replies, delay the next reply, corrupt the next reply.
 
 What a corruption does is the simulator's own (a wrong command byte, a flipped CRC bit, a line of
-garbage): the mixin only queues what was asked for, in order, and hands it back one reply at a
-time. The simulator provides `_lock` (held by the `_take_*` callers, taken by the public methods)
-and calls `_init_fault_injection()` in its `__init__`.
+garbage): `ReplyFaults` only queues what was asked for, in order, and hands it back one reply at a
+time. It is a part its simulator owns (the simulated generator's), called with the simulator's
+own lock held. `FaultInjection` is the same part as a mixin (the amplifier's and the flow meter's
+simulators): the simulator provides `_lock` (held by the `_take_*` callers, taken by the public
+methods) and calls `_init_fault_injection()` in its `__init__`.
 """
 
 from __future__ import annotations
@@ -24,50 +26,87 @@ def scheduled_count(fault: str, value: float | None) -> int:
     return int(value)
 
 
-class FaultInjection(Generic[C]):
-    """Queued reply faults for a simulator whose lock is `_lock` (see the module docstring)."""
+class ReplyFaults(Generic[C]):
+    """The queued reply faults of one simulator. It holds no lock: its owner calls it with its
+    own lock held (the queueing from a test's or the schedule's thread, the taking in its reply
+    path), so that a fault asked for lands on a whole reply."""
 
-    _lock: threading.Lock | threading.RLock
-
-    def _init_fault_injection(self) -> None:
+    def __init__(self) -> None:
         self._drop = 0
         self._delay: list[float] = []
         self._corrupt: list[C] = []
 
-    # -- for tests and the fault schedule ----------------------------------------------------
-    def drop_replies(self, n: int = 1) -> None:
-        """Swallow the next `n` replies (the host times out)."""
-        with self._lock:
-            self._drop += n
+    def drop(self, n: int) -> None:
+        """Swallow the next `n` replies."""
+        self._drop += n
 
-    def delay_next_reply(self, seconds: float) -> None:
+    def delay(self, seconds: float) -> None:
         """The next reply goes out `seconds` later than it would."""
-        with self._lock:
-            self._delay.append(seconds)
+        self._delay.append(seconds)
 
-    def clear_reply_faults(self) -> None:
-        """Every queued reply fault dropped: the replies go out as they should again."""
-        with self._lock:
-            self._drop = 0
-            self._delay.clear()
-            self._corrupt.clear()
+    def corrupt(self, how: C) -> None:
+        """The next reply not yet corrupted is corrupted `how` (the simulator's meaning)."""
+        self._corrupt.append(how)
 
-    def _queue_corruption(self, how: C) -> None:
-        with self._lock:
-            self._corrupt.append(how)
+    def clear(self) -> None:
+        """Every queued reply fault dropped."""
+        self._drop = 0
+        self._delay.clear()
+        self._corrupt.clear()
 
-    # -- for the simulator, with `_lock` held --------------------------------------------------
-    def _take_drop(self) -> bool:
+    def take_drop(self) -> bool:
         """Whether this reply is to be dropped (counts it)."""
         if self._drop:
             self._drop -= 1
             return True
         return False
 
-    def _take_corruption(self) -> C | None:
+    def take_corruption(self) -> C | None:
         """The corruption queued for this reply, if any."""
         return self._corrupt.pop(0) if self._corrupt else None
 
-    def _take_delay(self) -> float | None:
+    def take_delay(self) -> float | None:
         """The extra delay queued for this reply, if any."""
         return self._delay.pop(0) if self._delay else None
+
+
+class FaultInjection(Generic[C]):
+    """Queued reply faults for a simulator whose lock is `_lock` (see the module docstring)."""
+
+    _lock: threading.Lock | threading.RLock
+
+    def _init_fault_injection(self) -> None:
+        self._reply_faults: ReplyFaults[C] = ReplyFaults()
+
+    # -- for tests and the fault schedule ----------------------------------------------------
+    def drop_replies(self, n: int = 1) -> None:
+        """Swallow the next `n` replies (the host times out)."""
+        with self._lock:
+            self._reply_faults.drop(n)
+
+    def delay_next_reply(self, seconds: float) -> None:
+        """The next reply goes out `seconds` later than it would."""
+        with self._lock:
+            self._reply_faults.delay(seconds)
+
+    def clear_reply_faults(self) -> None:
+        """Every queued reply fault dropped: the replies go out as they should again."""
+        with self._lock:
+            self._reply_faults.clear()
+
+    def _queue_corruption(self, how: C) -> None:
+        with self._lock:
+            self._reply_faults.corrupt(how)
+
+    # -- for the simulator, with `_lock` held --------------------------------------------------
+    def _take_drop(self) -> bool:
+        """Whether this reply is to be dropped (counts it)."""
+        return self._reply_faults.take_drop()
+
+    def _take_corruption(self) -> C | None:
+        """The corruption queued for this reply, if any."""
+        return self._reply_faults.take_corruption()
+
+    def _take_delay(self) -> float | None:
+        """The extra delay queued for this reply, if any."""
+        return self._reply_faults.take_delay()
