@@ -34,7 +34,7 @@ import numpy as np
 from drivers.core.blocks import Block
 from drivers.core.clock import VirtualClock, WallClock
 from drivers.core.errors import InstrumentError, InstrumentFault
-from typing import TYPE_CHECKING, Literal, Protocol
+from typing import TYPE_CHECKING, Literal
 
 from drivers.channels import CAN_CHANNELS, FLOW_CHANNELS
 from drivers.bench.rigfile import RigConfig, RigFileError, load_rig
@@ -42,33 +42,36 @@ from drivers.bench.rigfile import RigConfig, RigFileError, load_rig
 from drivers.bench.riglike import RigEvent
 
 if TYPE_CHECKING:
+    from drivers.amplifier.driver import Amplifier
     from drivers.bench.faults import FaultLog
+    from drivers.bench.riglike import AcquisitionStats, AppliedDrive, SafeStateReport
     from drivers.bench.simhost import SimHost
-    from drivers.bench.riglike import AppliedDrive, SafeStateReport
-from drivers.bench.rig_open import RigOpening
-from drivers.bench.rig_status import RigReports
+    from drivers.bench.status import RigStatus
+    from drivers.canopen.master import CanMaster
+    from drivers.core.instrument import Instrument, Row
+    from drivers.flowmeter.driver import FlowMeter
+    from drivers.siggen.driver import SignalGenerator
+from drivers.bench.rig_open import RigOpener, SimulatedPlant
+from drivers.bench.rig_status import RigReporter
 
 ClockMode = Literal["wall", "paced", "fast"]
-
-
-class SimulatedPlant(Protocol):
-    """What the rig asks of the simulated plant (drivers/simkit/plant.py, in this process or
-    its proxy in the simulation's own): the rig names no simulator, so it types it here."""
-
-    error: BaseException | None
-
-    def start(self) -> None: ...
-    def set_load(self, kg: float) -> None: ...
-    def set_accumulator(self, pa_gauge: float) -> None: ...
-    def recentre(self) -> None: ...
 
 
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval while acquiring in real time
 AMP_POLL_S = 0.2  # how often (rig time) the amplifier's fault state is read
 
 
-class Rig(RigReports, RigOpening):
-    """A connected rig. Use `Rig.open(...)` as a context manager."""
+class Rig:
+    """A connected rig. Use `Rig.open(...)` as a context manager. It owns two parts: its opener
+    (drivers/bench/rig_open.py: builds and connects the instruments) and, once they are open,
+    its reporter (drivers/bench/rig_status.py: what it reports about them)."""
+
+    # the instruments, each set as soon as it is open (`_build`): absent before
+    generator: SignalGenerator
+    amplifier: Amplifier
+    flowmeter: FlowMeter
+    can: CanMaster
+    _reporter: RigReporter
 
     def __init__(
         self,
@@ -125,6 +128,16 @@ class Rig(RigReports, RigOpening):
         self.stats = {"flow_polls": 0, "flow_errors": 0}
         self._progress: list[str] = []
         self._connect_events: list[RigEvent] = []  # what connecting found: to the session
+        self._identities: dict[str, str] = {}
+        self._opener = RigOpener(
+            config,
+            self.clock,
+            self._stack,
+            rig_path,
+            progress=self._progress,
+            events=self._connect_events,
+            identities=self._identities,
+        )
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -166,12 +179,36 @@ class Rig(RigReports, RigOpening):
         can = getattr(self, "can", None)
         if can is not None:
             out += can.commissioned
-        out += [
-            f"{k}: {v}"
-            for k, v in getattr(self, "_identities", {}).items()
-            if not k.startswith("can node")
-        ]
+        out += [f"{k}: {v}" for k, v in self._identities.items() if not k.startswith("can node")]
         return out
+
+    def _build(self) -> None:
+        """The instruments opened in order by the opener, each kept here as soon as it is open
+        (a failed connect's safe state needs what had opened), then the reporter given them."""
+        o = self._opener
+        bench = o.simulation(self.separate_simulation) if self.simulated else None
+        if bench is not None:
+            self._host, self.plant, self.sim = bench.host, bench.plant, bench.instruments
+            self._fault_log = bench.faults
+        ports = o.ports(bench)
+        self.can = o.can_master(bench)
+        self.generator = o.generator(ports["generator"])
+        self.amplifier = o.amplifier(ports["amplifier"])
+        self.flowmeter = o.flowmeter(ports["flowmeter"])
+        self._reporter = RigReporter(
+            self.config,
+            self.generator,
+            self.amplifier,
+            self.flowmeter,
+            self.can,
+            stats=self.stats,
+            amp_lock=self._amp_lock,
+            identities=self._identities,
+        )
+
+    def _connect(self) -> None:
+        """CAN commissioning, *IDN?, the generator's known state, amplifier faults (the opener's)."""
+        self._opener.connect(self.generator, self.amplifier, self.flowmeter, self.can)
 
     def identities(self) -> dict[str, str]:
         return dict(self._identities)
@@ -181,6 +218,23 @@ class Rig(RigReports, RigOpening):
         offset (the CAN sensors' INT16/INT32 once commissioned): the session stores the counts."""
         can = getattr(self, "can", None)
         return can.quanta() if can is not None else {}
+
+    # ------------------------------------------------------------ what it reports
+    def acquisition_stats(self) -> AcquisitionStats:
+        """What acquisition delivered and lost so far (for the session's record)."""
+        return self._reporter.acquisition_stats()
+
+    def instruments(self) -> dict[str, Instrument]:
+        """Every instrument by name: generator, amplifier, flow meter, then the CAN sensors."""
+        return self._reporter.instruments()
+
+    def describe(self) -> dict[str, list[Row]]:
+        """Each instrument's rows (name, value, units), by name."""
+        return self._reporter.describe()
+
+    def status(self) -> RigStatus:
+        """Identity, state and a few live readings with units (for `rig devices`)."""
+        return self._reporter.status()
 
     # --------------------------------------------------------------- acquisition
     def start(self) -> None:
@@ -405,7 +459,8 @@ class Rig(RigReports, RigOpening):
     def take_events(self) -> list[RigEvent]:
         """What the instruments said since the last call that the session keeps, e.g. every
         EMCY of a CAN node (with the effect the rig file gives its code)."""
-        out, self._connect_events = self._connect_events, []
+        out = list(self._connect_events)  # (the list the opener writes: emptied, not replaced)
+        self._connect_events.clear()
         out += [RigEvent(e.kind, e.message, e.t_s, e.effect) for e in self.can.take_events()]
         sim = self.config.simulation
         faults = self._fault_log if sim is not None and sim.faults else None

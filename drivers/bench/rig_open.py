@@ -1,9 +1,15 @@
 """How the rig opens: the instruments of the rig file (or the simulated bench), the CAN master on
-its bus, the first contact with each."""
+its bus, the first contact with each. `RigOpener` is a part the rig (drivers/bench/rig.py) owns:
+given the rig file, the clock, the rig's exit stack (every transport it opens is closed there)
+and the records it writes as it goes (progress lines, events for the session, identities), it
+opens one instrument a call, so that the rig holds each as soon as it is open (the safe state of
+a failed connect needs what had opened)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 from drivers.bench.rigfile import RigFileError
 from drivers.bench.riglike import RigEvent
@@ -15,96 +21,175 @@ if TYPE_CHECKING:
     import contextlib
 
     from pathlib import Path
-    from typing import Any
 
     from drivers.amplifier.driver import Amplifier
     from drivers.bench.faults import FaultLog
+    from drivers.canopen.master import CanMaster
     from drivers.flowmeter.driver import FlowMeter
     from drivers.siggen.driver import SignalGenerator
-    from drivers.bench.rig import SimulatedPlant
     from drivers.bench.rigfile import RigConfig
     from drivers.bench.simhost import SimHost
     from drivers.core.clock import VirtualClock, WallClock
 
 
-class RigOpening:
-    """Opening the rig's instruments (mixed into :class:`~drivers.bench.rig.Rig`): `Rig.open` builds, then connects."""
+class SimulatedPlant(Protocol):
+    """What the rig asks of the simulated plant (drivers/simkit/plant.py, in this process or
+    its proxy in the simulation's own): the rig names no simulator, so it types it here."""
 
-    if TYPE_CHECKING:  # what the mixin uses of the rig it is mixed into (rig.Rig)
-        config: RigConfig
-        clock: WallClock | VirtualClock
-        simulated: bool
-        _stack: contextlib.ExitStack
-        _progress: list[str]
-        _connect_events: list[RigEvent]
-        plant: SimulatedPlant | None
-        sim: dict[str, object]
-        _host: SimHost | None
-        _fault_log: FaultLog | None
-        separate_simulation: bool
-        rig_path: Path
-        generator: SignalGenerator
-        amplifier: Amplifier
-        flowmeter: FlowMeter
-        can: Any  # CanMaster (as rig_status declares it)
-        _identities: dict[str, Any]
+    error: BaseException | None
 
-    def _build(self) -> None:
-        from drivers.amplifier.driver import Amplifier
-        from drivers.flowmeter.driver import FlowMeter
-        from drivers.siggen.driver import SignalGenerator
+    def start(self) -> None: ...
+    def set_load(self, kg: float) -> None: ...
+    def set_accumulator(self, pa_gauge: float) -> None: ...
+    def recentre(self) -> None: ...
 
+
+@dataclass(frozen=True)
+class SimulatedBench:
+    """The simulated rig as built (in this process or in its own): its plant, its instruments by
+    name (generator, amplifier, flowmeter, can, faults; proxies when separate), its fault
+    schedule, its process (None: this one), and what the drivers open on it: the pty paths,
+    python-can's arguments of the simulated bus or the two in-process buses on it (the master's,
+    the SYNC's), and the CAN master's `before_sync` (the plant computed up to a SYNC's time on a
+    virtual clock)."""
+
+    plant: SimulatedPlant
+    instruments: dict[str, object]
+    faults: FaultLog
+    host: SimHost | None
+    ports: dict[str, str]
+    can_kwargs: dict
+    buses: tuple[object, object] | None = None
+    before_sync: Callable[[float], object] | None = None
+
+
+class RigOpener:
+    """Opens the rig's instruments, one a call, in the order `Rig._build` calls them (the
+    simulation, the CAN master, generator, amplifier, flow meter), then `connect`s them."""
+
+    def __init__(
+        self,
+        config: RigConfig,
+        clock: WallClock | VirtualClock,
+        stack: contextlib.ExitStack,
+        rig_path: Path,
+        *,
+        progress: list[str],
+        events: list[RigEvent],
+        identities: dict[str, str],
+    ) -> None:
+        self.config, self.clock, self._stack, self.rig_path = config, clock, stack, rig_path
+        self.simulated = config.simulated
+        self._progress, self._events, self._identities = progress, events, identities
+
+    # ------------------------------------------------------------------ opening
+    def simulation(self, separate: bool) -> SimulatedBench:
+        """The simulated bench: in its own process (drivers/bench/simhost.py) if `separate`."""
+        if separate:
+            from drivers.bench.simhost import SimHost
+
+            try:
+                host = SimHost(self.config, str(self.rig_path), self.clock)
+            except ValueError as e:  # bad simulation parameters
+                raise RigFileError(str(e)) from None
+            self._stack.callback(host.close)
+            names = ("generator", "amplifier", "flowmeter", "can", "faults")
+            return SimulatedBench(
+                plant=host.proxy("plant"),
+                instruments={n: host.proxy(n) for n in names},
+                faults=host.proxy("faults"),
+                host=host,
+                ports=host.ports,
+                can_kwargs=host.can_kwargs,
+            )
+        from drivers.bench.simulated import build
+
+        try:
+            sim = build(self.config, self.clock, self._stack, rig_path=str(self.rig_path))
+        except ValueError as e:
+            raise RigFileError(str(e)) from None
+        return SimulatedBench(
+            plant=sim.plant,
+            instruments=dict(sim.instruments),
+            faults=sim.faults,
+            host=None,
+            ports=sim.ports,
+            can_kwargs={"interface": "simulated bus"},
+            # the SYNC bus only sends: a listening port nobody reads would hold every frame
+            buses=(sim.bus("rig master"), sim.bus("rig SYNC", listen=False)),
+            before_sync=sim.plant_at if self.clock.virtual else None,
+        )
+
+    def ports(self, bench: SimulatedBench | None) -> dict[str, str]:
+        """The serial instruments' ports: the rig file's, or the simulated bench's ptys."""
+        if bench is not None:
+            return dict(bench.ports)
         c = self.config
-        ports = {
+        return {
             "generator": c.generator.port,
             "amplifier": c.amplifier.port,
             "flowmeter": c.flowmeter.port,
         }
-        before_sync = None
-        can_kwargs = c.can.python_can_kwargs()
-        timebase = c.can.resolved_timebase()
-        buses: tuple[object, object] | None = None
-        if self.simulated:
-            ports, before_sync, can_kwargs, buses = self._build_simulation()
-            timebase = "host"  # the simulated bus stamps on time.time()
-        self._open_can(can_kwargs, buses, timebase, before_sync)
-        self.can.heartbeat_consumer_s = c.can.consumer_time_s()  # the rig file's, or 3 x producer
+
+    def can_master(self, bench: SimulatedBench | None) -> CanMaster:
+        """The CAN master on the rig file's bus, or on the simulated bench's."""
+        c = self.config.can
+        if bench is None:
+            kwargs, timebase = c.python_can_kwargs(), c.resolved_timebase()
+            master = self._open_can(kwargs, None, timebase, None)
+        else:  # the simulated bus stamps on time.time()
+            kwargs = bench.can_kwargs
+            master = self._open_can(kwargs, bench.buses, "host", bench.before_sync)
+        master.heartbeat_consumer_s = c.consumer_time_s()  # the rig file's, or 3 x producer
         self._progress.append(
-            f"CAN bus ({can_kwargs.get('interface')}, {can_kwargs.get('channel')}): opened"
+            f"CAN bus ({kwargs.get('interface')}, {kwargs.get('channel')}): opened"
         )
-        self.generator = _opened(
+        return master
+
+    def generator(self, port: str) -> SignalGenerator:
+        from drivers.siggen.driver import SignalGenerator
+
+        g = self.config.generator
+        gen = _opened(
             "signal generator",
-            ports["generator"],
+            port,
             lambda: SignalGenerator.open(
-                ports["generator"],
-                self.clock,
-                baudrate=c.generator.baudrate,
-                timeout_s=c.generator.timeout_s,
-                load_ohm=c.generator.load_ohm,
+                port, self.clock, baudrate=g.baudrate, timeout_s=g.timeout_s, load_ohm=g.load_ohm
             ),
         )
-        self._stack.callback(self.generator.close)
-        self._progress.append(f"signal generator: {ports['generator']} opened")
-        self.amplifier = _opened(
+        self._stack.callback(gen.close)
+        self._progress.append(f"signal generator: {port} opened")
+        return gen
+
+    def amplifier(self, port: str) -> Amplifier:
+        from drivers.amplifier.driver import Amplifier
+
+        a = self.config.amplifier
+        amp = _opened(
             "power amplifier",
-            ports["amplifier"],
+            port,
             lambda: Amplifier.open(
-                ports["amplifier"],
+                port,
                 self.clock,
-                baudrate=c.amplifier.baudrate,
-                timeout_s=c.amplifier.timeout_s,
-                address=c.amplifier.address,
-                interlock_on_means=c.amplifier.interlock_on_means,
+                baudrate=a.baudrate,
+                timeout_s=a.timeout_s,
+                address=a.address,
+                interlock_on_means=a.interlock_on_means,
             ),
         )
-        self._stack.callback(self.amplifier.close)
-        self._progress.append(f"power amplifier: {ports['amplifier']} opened")
-        fm = c.flowmeter
-        self.flowmeter = _opened(
+        self._stack.callback(amp.close)
+        self._progress.append(f"power amplifier: {port} opened")
+        return amp
+
+    def flowmeter(self, port: str) -> FlowMeter:
+        from drivers.flowmeter.driver import FlowMeter
+
+        fm = self.config.flowmeter
+        meter = _opened(
             "flow meter",
-            ports["flowmeter"],
+            port,
             lambda: FlowMeter.open(
-                ports["flowmeter"],
+                port,
                 self.clock,
                 baudrate=fm.baudrate,
                 timeout_s=fm.timeout_s,
@@ -115,8 +200,9 @@ class RigOpening:
                 register_map=fm.register_map(),
             ),
         )
-        self._stack.callback(self.flowmeter.close)
-        self._progress.append(f"flow meter: {ports['flowmeter']} opened")
+        self._stack.callback(meter.close)
+        self._progress.append(f"flow meter: {port} opened")
+        return meter
 
     def _sync_timer(self, buses) -> str:
         """What times the SYNC (the start of _open_can): the master's thread, the simulated bench's
@@ -129,7 +215,7 @@ class RigOpening:
         else:
             return c.resolved_timer()
 
-    def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> None:
+    def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> CanMaster:
         """The master's network and the bus its SYNC goes out on (drivers/canopen/master.py: the master
         reads its SYNC back in bus order), then the sensors of the rig file and the master."""
         import can
@@ -192,7 +278,7 @@ class RigOpening:
             self._stack.callback(net.disconnect)
         if sync_bus is not net.bus:
             self._stack.callback(sync_bus.shutdown)
-        self.can = CanMaster(
+        master = CanMaster(
             net,
             self.clock,
             can_sensors(net, self.config),
@@ -206,59 +292,28 @@ class RigOpening:
             connect_timeout_s=c.heartbeat_timeout_s,
             before_sync=before_sync,
         )
-        self._stack.callback(self.can.close)
+        self._stack.callback(master.close)
+        return master
 
-    def _build_simulation(self):
-        """-> (pty paths, the CAN master's before_sync, python-can kwargs of the simulated bus,
-        or the two in-process buses on it)."""
-        if self.separate_simulation:
-            from drivers.bench.simhost import SimHost
-
-            try:
-                host = SimHost(self.config, str(self.rig_path), self.clock)
-            except ValueError as e:  # bad simulation parameters
-                raise RigFileError(str(e)) from None
-            self._stack.callback(host.close)
-            self._host = host
-            self.plant = host.proxy("plant")
-            self.sim = {
-                n: host.proxy(n) for n in ("generator", "amplifier", "flowmeter", "can", "faults")
-            }
-            self._fault_log = host.proxy("faults")
-            return host.ports, None, host.can_kwargs, None
-        from drivers.bench.simulated import build
-
-        try:
-            sim = build(self.config, self.clock, self._stack, rig_path=str(self.rig_path))
-        except ValueError as e:
-            raise RigFileError(str(e)) from None
-        self.plant = sim.plant
-        self.sim = dict(sim.instruments)
-        self._fault_log = sim.faults
-        # the SYNC bus only sends: a listening port nobody reads would hold every frame of the bus
-        buses = (sim.bus("rig master"), sim.bus("rig SYNC", listen=False))
-        before = sim.plant_at if self.clock.virtual else None
-        return sim.ports, before, {"interface": "simulated bus"}, buses
-
-    def _connect(self) -> None:
+    # ------------------------------------------------------------------ connecting
+    def connect(
+        self, generator: SignalGenerator, amplifier: Amplifier, flowmeter: FlowMeter, can: CanMaster
+    ) -> None:
         """CAN commissioning (drivers/canopen/master.py), *IDN?, amplifier faults."""
-        self.can.connect()
-        self._identities = {}
+        can.connect()
         for name, inst in (
-            ("generator", self.generator),
-            ("amplifier", self.amplifier),
-            ("flowmeter", self.flowmeter),
+            ("generator", generator),
+            ("amplifier", amplifier),
+            ("flowmeter", flowmeter),
         ):
             self._identities[name] = inst.identify()
-        self._generator_known_state()
+        self._generator_known_state(generator)
         # the scan list (written only where the meter's differs) and the poll rate reachable
-        self._identities["flowmeter polling"] = self.flowmeter.commission(
-            self.config.flowmeter.poll_hz
-        )
-        for s in self.can.sensors:
+        self._identities["flowmeter polling"] = flowmeter.commission(self.config.flowmeter.poll_hz)
+        for s in can.sensors:
             self._identities[f"can node 0x{s.node_id:02X} ({s.name})"] = s.KIND
         try:
-            self.amplifier.check_faults()
+            amplifier.check_faults()
         except InstrumentFault as e:
             # an open (latched) interlock alone opens the rig: the drive stays refused, and a
             # run trips at once and offers the operator its reset (rig/run/interlock.py)
@@ -266,14 +321,14 @@ class RigOpening:
                 raise
             self._progress.append("power amplifier: interlock open (the drive is refused)")
 
-    def _generator_known_state(self) -> None:
+    def _generator_known_state(self, generator: SignalGenerator) -> None:
         """The generator in a known state (drivers/siggen/driver.py: stale errors read out,
         *RST, whatever is left on switched off, the rig's settings); what it found and set is
         logged, and recorded as the session's first `generator_connect` event."""
         import json
         import logging
 
-        rep = self.generator.known_state()
+        rep = generator.known_state()
         record = rep.as_record()
         # someone else's errors or modes are worth a warning; LOAD and FUNC are ours to set
         left = rep.stale_errors or set(rep.changed) - {"load_ohm", "function"}
@@ -283,4 +338,4 @@ class RigOpening:
             f"signal generator: known state ({len(rep.stale_errors)} stale errors read out, "
             f"changed: {', '.join(rep.changed) or 'nothing'})"
         )
-        self._connect_events.append(RigEvent("generator_connect", json.dumps(record), rep.t_s))
+        self._events.append(RigEvent("generator_connect", json.dumps(record), rep.t_s))

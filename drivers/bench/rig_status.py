@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 from drivers.bench.status import (
     AmplifierStatus,
@@ -18,31 +18,41 @@ from drivers.bench.status import (
 from drivers.core.instrument import Instrument, Row
 
 if TYPE_CHECKING:
-    from drivers.bench.riglike import AcquisitionStats
-
-
-if TYPE_CHECKING:
     import threading
-    from typing import Any
 
     from drivers.amplifier.driver import Amplifier
     from drivers.bench.rigfile import RigConfig
+    from drivers.bench.riglike import AcquisitionStats
+    from drivers.canopen.master import CanMaster
     from drivers.flowmeter.driver import FlowMeter
     from drivers.siggen.driver import SignalGenerator
 
 
-class RigReports:
-    """What the open rig reports (mixed into :class:`~drivers.bench.rig.Rig`)."""
+class RigReporter:
+    """What the open rig reports, a part the rig (drivers/bench/rig.py) owns once its instruments
+    are open: given them, the rig file, the rig's acquisition counters, the lock that keeps the
+    amplifier's poller off its port, and the identities connecting reads (filled in by then)."""
 
-    if TYPE_CHECKING:  # what the mixin uses of the rig it is mixed into (rig.Rig)
-        config: RigConfig
-        generator: SignalGenerator
-        amplifier: Amplifier
-        flowmeter: FlowMeter
-        can: Any  # CanMaster; its sensors are SyncSensors, which instruments() hands out as Instruments
-        stats: dict[str, int]
-        _amp_lock: threading.Lock
-        _identities: dict[str, Any]
+    def __init__(
+        self,
+        config: RigConfig,
+        generator: SignalGenerator,
+        amplifier: Amplifier,
+        flowmeter: FlowMeter,
+        can: CanMaster,
+        *,
+        stats: dict[str, int],
+        amp_lock: threading.Lock,
+        identities: dict[str, str],
+    ) -> None:
+        self.config = config
+        self.generator, self.amplifier, self.flowmeter, self.can = (
+            generator,
+            amplifier,
+            flowmeter,
+            can,
+        )
+        self.stats, self._amp_lock, self._identities = stats, amp_lock, identities
 
     # ------------------------------------------------------------------ status
     def acquisition_stats(self) -> AcquisitionStats:
@@ -77,7 +87,9 @@ class RigReports:
             "generator": self.generator,
             "amplifier": self.amplifier,
             "flowmeter": self.flowmeter,
-            **{s.name: s for s in self.can.sensors},
+            # the master types its sensors by what it uses of them (SyncSensor); the rig built
+            # them (rig_can.can_sensors), each a CanopenSensor, which is an Instrument
+            **{s.name: cast("Instrument", s) for s in self.can.sensors},
         }
 
     def describe(self) -> dict[str, list[Row]]:
