@@ -157,15 +157,12 @@ class SimSignalGenerator:
         rst_clears_limits: bool = True,
     ) -> None:
         self.plant = plant
-        self.max_output_v = max_output_v
         self.input_ohm = input_ohm
-        self.conflict = conflict
-        self.apply_turns_output_on = apply_turns_output_on
         self.state = _State()  # reset in place by *RST: the command handlers hold it
         self.modes = Modes()  # burst, modulation, sweep, limits (sim_modes.py); likewise
         self.rst_clears_limits = rst_clears_limits  # whether *RST switches the limits off [A]
         self.status = StatusRegisters()
-        self.commands = ScpiCommands(
+        self.commands = ScpiCommands(  # (the window, conflict and APPLy settings are its own)
             self.state,
             self.modes,
             self.status,
