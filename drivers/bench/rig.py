@@ -459,8 +459,9 @@ class Rig:
     def take_events(self) -> list[RigEvent]:
         """What the instruments said since the last call that the session keeps, e.g. every
         EMCY of a CAN node (with the effect the rig file gives its code)."""
-        out = list(self._connect_events)  # (the list the opener writes: emptied, not replaced)
-        self._connect_events.clear()
+        n = len(self._connect_events)  # (the list the opener writes: taken from, not replaced;
+        out = self._connect_events[:n]  # one appended meanwhile stays for the next call)
+        del self._connect_events[:n]
         out += [RigEvent(e.kind, e.message, e.t_s, e.effect) for e in self.can.take_events()]
         sim = self.config.simulation
         faults = self._fault_log if sim is not None and sim.faults else None
