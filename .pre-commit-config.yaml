@@ -34,7 +34,7 @@ repos:
         types: [python]
       - id: sizes-drivers
         name: module and function sizes (drivers)
-        entry: python .ci/sizes.py --max-function 80 --max-class 0 drivers
+        entry: python .ci/sizes.py --max-function 80 drivers
         language: system
         pass_filenames: false
         types: [python]

@@ -5,14 +5,13 @@ A function is measured from its `def` line to its last line, nested functions in
 command's option decorators do not count, its inner helpers do). Numba kernels are written as one
 long loop on purpose and are exempt, by path, in EXEMPT.
 
-drivers/ is checked too (issue 30), modules at 500 lines, functions at 80 (.ci/run): eleven functions
-there are between 60 and 80 lines, most of them constructors taking an instrument's whole
-configuration one keyword or check a line (CanMaster, SimFlowMeter, TemposonicsE) and the per-frame
-paths (CanHub._carry, the master's TPDO callback) where each call costs on every frame; splitting
-them to 60 is a pass of its own, not part of the move that brought drivers/ under the check. Its
-classes are not measured yet (`--max-class 0`): the move split the largest into mixins, which
-the class measure counts together (Rig 731 lines, the simulated CAN nodes up to ~1,100 with Node):
-composing them is the pass still to do.
+drivers/ is checked too (issue 30), modules and classes at 500 lines, functions at 80 (.ci/run):
+eleven functions there are between 60 and 80 lines, most of them constructors taking an
+instrument's whole configuration one keyword or check a line (CanMaster, SimFlowMeter,
+TemposonicsE) and the per-frame paths (CanHub._carry, the master's TPDO callback) where each call
+costs on every frame. Its large classes, first split into mixins, are composed of parts now (the
+simulated CANopen Node, the CAN sensors, CanMaster, the Rig, the simulated generator), so the class
+measure runs there too.
 
 A class is measured from its `class` line to its last, plus each of its bases (and theirs) that
 is defined in the checked files, found through the module's imports (`from a.b import C`,
@@ -184,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-module", type=int, default=500)
     parser.add_argument("--max-function", type=int, default=60)
     parser.add_argument(
-        "--max-class", type=int, default=500, help="0: classes not measured (drivers/, for now)"
+        "--max-class", type=int, default=500, help="0: classes not measured"
     )
     parser.add_argument("paths", nargs="*", default=["rig"])
     args = parser.parse_args(argv)
