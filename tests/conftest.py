@@ -28,7 +28,11 @@ import contextlib
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import tempfile
+import threading
+import time
 from collections import OrderedDict
 from collections.abc import Iterator
 from functools import cache
@@ -314,6 +318,60 @@ def pytest_configure(config: pytest.Config) -> None:
     flags = tempfile.mkdtemp(prefix="meha-rig-tests-")  # 0700, made exclusively
     os.environ[_FLAGS_ENV] = flags
     config.add_cleanup(lambda: shutil.rmtree(flags, ignore_errors=True))
+    _start_model_warm_up(config, Path(flags))
+
+
+#: the flag the controller's model warm-up leaves (its exit code in it) once it has ended
+_MODEL_WARM = "model-warm"
+#: what the warm-up process runs: the model's kernel compiled into the disk cache (or loaded)
+WARM_UP_MODEL = "import model; model.warm_up()"
+#: how long a test waits for it: a generous budget (a cold compile under load took ~70 s)
+MODEL_WARM_BUDGET_S = 600.0
+
+
+def _start_model_warm_up(config: pytest.Config, flags: Path) -> None:
+    """The model's kernel compiled once, into the disk cache every process of the suite reads,
+    by one process the controller starts before any test: on a cold cache (a fresh clone) every
+    worker and every `rig` process it started compiled the same kernel at once (tens of seconds
+    each at load), each until the first had written it. It runs while the workers collect; each
+    waits for it before its first test (`_wait_model_warm`). Tests of the compile itself use
+    caches of their own (tests/model/test_compile.py, the Ctrl-C-while-compiling test)."""
+    flag = flags / _MODEL_WARM
+    if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
+        flag.write_text("0\n")  # nothing to compile
+        return
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WARM_UP_MODEL],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+    def wait() -> None:
+        rc = proc.wait()
+        with contextlib.suppress(OSError):  # (the directory is gone once the run has ended)
+            flag.write_text(f"{rc}\n")
+
+    threading.Thread(target=wait, name="model-warm-up", daemon=True).start()
+
+    def stop() -> None:  # a run shorter than the compile does not leave it behind
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+    config.add_cleanup(stop)
+
+
+@cache
+def _wait_model_warm() -> None:
+    """Until the controller's model warm-up has ended (once per process). If it failed, the
+    tests compile or fail on their own, as without it."""
+    flags = os.environ.get(_FLAGS_ENV)
+    if flags is None:
+        return
+    flag, t_end = Path(flags) / _MODEL_WARM, time.monotonic() + MODEL_WARM_BUDGET_S
+    while not flag.exists() and time.monotonic() < t_end and Path(flags).is_dir():
+        time.sleep(0.1)
 
 
 def _realtime_done() -> bool:
@@ -324,7 +382,8 @@ def _realtime_done() -> bool:
 def pytest_runtest_setup(item: pytest.Item) -> None:
     """A worker of `pytest -n 3` that runs anything but the real-time group yields the CPU to
     the one that runs it while it runs (the fast lane alone is not niced); once the real-time
-    group is done, it takes its share again."""
+    group is done, it takes its share again. Every test waits for the model warm-up first."""
+    _wait_model_warm()
     if not (os.environ.get("PYTEST_XDIST_WORKER") and item.config.stash.get(_HAS_REALTIME, False)):
         return
     if _realtime_done():

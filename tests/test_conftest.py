@@ -51,3 +51,26 @@ def test_the_real_time_group_marks_itself_done_in_a_private_directory(tmp_path: 
             os.environ[c._FLAGS_ENV] = env
     flags = os.environ.get(c._FLAGS_ENV)
     assert flags and (os.stat(flags).st_mode & 0o077) == 0
+
+
+def test_the_model_was_compiled_once_before_the_first_test() -> None:
+    """The controller's warm-up ended, and well (its exit code in the flag): a warm-up that broke
+    would otherwise go unseen, every process compiling the kernel on its own again."""
+    import tests.conftest as c
+
+    flag = Path(os.environ[c._FLAGS_ENV]) / c._MODEL_WARM
+    assert flag.read_text() == "0\n"
+
+
+def test_a_test_waits_for_the_warm_up_flag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    import tests.conftest as c
+
+    monkeypatch.setenv(c._FLAGS_ENV, str(tmp_path))
+    flag = tmp_path / c._MODEL_WARM
+    timer = threading.Timer(0.3, flag.write_text, ("0\n",))
+    timer.start()
+    c._wait_model_warm.__wrapped__()  # (the cached one has returned already in this process)
+    assert flag.exists()  # it returned once the flag was there, not before
+    timer.join()
