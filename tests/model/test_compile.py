@@ -3,7 +3,8 @@ a process exiting right after compiling, a cache that follows its sources, and c
 computes what its Python source does.
 
 Cold compiles run in subprocesses on a copy of the model package with its own NUMBA_CACHE_DIR, so
-they neither use nor disturb the cache of the tree under test (three compiles, ~5 s each).
+they neither use nor disturb the cache of the tree under test (two compiles, ~12 s each quiet:
+one cold, shared by the two cache tests, and one after a source changed).
 """
 
 import json
@@ -11,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -62,28 +64,49 @@ def _probe(root: Path, cache: Path, what: str = "warm") -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(not JIT_ON, reason="NUMBA_DISABLE_JIT: nothing is compiled")
-def test_cache_written_by_a_process_that_exits_at_once_and_found_by_the_next(tmp_path):
-    root, cache = _copy_model(tmp_path), tmp_path / "cache"
+@dataclass(frozen=True)
+class Compiled:
+    """A copy of the model package, its own cache, and what three processes said of it: the first
+    compiled it cold and left at once, the second asked, the third warmed up from that cache."""
+
+    root: Path
+    cache: Path
+    first: dict
+    second: dict
+    third: dict
+
+
+@pytest.fixture(scope="module")
+def compiled(tmp_path_factory) -> Compiled:
+    """The one cold compile the two tests below share (each took one of its own: ~12 s quiet,
+    40-80 s in CI at load), all three processes run before either test looks: the second test
+    then edits this copy's sources, so the order they run in does not matter."""
+    root = _copy_model(tmp_path_factory.mktemp("compiled"))
+    cache = root / "cache"
     first = _probe(root, cache)
+    second = _probe(root, cache, "query")
+    return Compiled(root, cache, first, second, _probe(root, cache))
+
+
+@pytest.mark.skipif(not JIT_ON, reason="NUMBA_DISABLE_JIT: nothing is compiled")
+def test_cache_written_by_a_process_that_exits_at_once_and_found_by_the_next(compiled):
+    first, second, third = compiled.first, compiled.second, compiled.third
     assert first["before"]["ready"] is False
     assert set(first["before"]["functions"].values()) == {"missing"}
     assert first["sources"]["integrate"] == "compiled"
     assert first["sources"]["rhs"] == "compiled"
     # the second process: the query says cached, and has loaded nothing to say so
-    second = _probe(root, cache, "query")
     assert second["before"]["ready"] is True
     assert set(second["before"]["functions"].values()) == {"cache"}
     assert second["before"]["integrate_loaded"] == 0
-    third = _probe(root, cache)
     assert set(third["sources"].values()) == {"cache"}  # nothing compiled again
     assert third["flow_lpm"] == first["flow_lpm"]  # the same code: bit for bit
 
 
 @pytest.mark.skipif(not JIT_ON, reason="NUMBA_DISABLE_JIT: nothing is compiled")
-def test_cache_is_compiled_again_when_a_stage_source_changes_and_the_cli_says_so(tmp_path):
-    root, cache = _copy_model(tmp_path), tmp_path / "cache"
-    first = _probe(root, cache)
+def test_cache_is_compiled_again_when_a_stage_source_changes_and_the_cli_says_so(compiled):
+    root, cache, first = compiled.root, compiled.cache, compiled.first
+    assert set(compiled.third["sources"].values()) == {"cache"}  # (the cache as first wrote it)
     hyd = root / "model" / "hydraulic.py"
     text = hyd.read_text()
     old = "return c_d * A * math.sqrt(2.0 / rho)"
