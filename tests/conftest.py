@@ -323,8 +323,9 @@ def pytest_configure(config: pytest.Config) -> None:
 
 #: the flag the controller's model warm-up leaves (its exit code in it) once it has ended
 _MODEL_WARM = "model-warm"
-#: what the warm-up process runs: the model's kernel compiled into the disk cache (or loaded)
-WARM_UP_MODEL = "import model; model.warm_up()"
+#: what the warm-up process runs: the model's kernel compiled into the disk cache, unless the
+#: cache has it already (a query that reads the cache's index and loads nothing)
+WARM_UP_MODEL = "import model\nif not model.is_compiled():\n    model.warm_up()"
 #: how long a test waits for it: a generous budget (a cold compile under load took ~70 s)
 MODEL_WARM_BUDGET_S = 600.0
 
