@@ -214,6 +214,23 @@ def is_system(module: str, name: str, fixtures: frozenset[str] = frozenset()) ->
     )
 
 
+def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:
+    """The fast lane (`-m "not system"`, exactly) does not import the modules whose every test is
+    in the system lane (SYSTEM_MODULES): it would deselect all of them anyway, and importing them
+    in each worker (Tiled, Dask, rerun, the catalog's servers) was a good part of its start."""
+    if config.getoption("markexpr", "") != "not system":
+        return None
+    try:
+        rel = collection_path.resolve().relative_to(TESTS).as_posix()
+    except ValueError:
+        return None
+    if collection_path.is_dir():
+        rel += "/"
+    elif not rel.endswith(".py") or not Path(rel).name.startswith("test_"):
+        return None
+    return any(rel == m or (m.endswith("/") and rel.startswith(m)) for m in SYSTEM_MODULES) or None
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     _check_tables()
     for item in items:

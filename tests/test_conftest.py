@@ -74,3 +74,24 @@ def test_a_test_waits_for_the_warm_up_flag(tmp_path: Path, monkeypatch: pytest.M
     c._wait_model_warm.__wrapped__()  # (the cached one has returned already in this process)
     assert flag.exists()  # it returned once the flag was there, not before
     timer.join()
+
+
+class _Config:
+    def __init__(self, markexpr: str) -> None:
+        self.markexpr = markexpr
+
+    def getoption(self, name: str, default: object = None) -> object:
+        return self.markexpr if name == "markexpr" else default
+
+
+def test_the_fast_lane_leaves_out_only_the_modules_that_are_system_throughout() -> None:
+    import tests.conftest as c
+
+    fast = _Config("not system")
+    assert c.pytest_ignore_collect(c.TESTS / "rig/run/test_soak.py", fast) is True
+    assert c.pytest_ignore_collect(c.TESTS / "rig/cli", fast) is True  # a folder of SYSTEM_MODULES
+    # a module with system tests and fast ones, a helper module, and other lanes: collected
+    assert c.pytest_ignore_collect(c.TESTS / "rig/run/test_runner.py", fast) is None
+    assert c.pytest_ignore_collect(c.TESTS / "rig/catalog/helpers.py", fast) is None
+    for expr in ("", "system", "not system and not slow"):
+        assert c.pytest_ignore_collect(c.TESTS / "rig/run/test_soak.py", _Config(expr)) is None
