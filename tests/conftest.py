@@ -19,6 +19,11 @@ module's fixtures are made once) on the other two, each at nice 15 in a session 
 once the real-time group is done (`_unnice_cpu_worker`). The heaviest
 groups go first (see `_RealtimeFirst`). Without xdist (or with -n 0 / 1) they run one after the
 other.
+
+Before any test the controller has one process compile the model's kernel into the disk cache (or
+find it there), and every test waits for it (`_start_model_warm_up`): on a cold cache every worker
+and `rig` process compiled it at once. The fast lane (`-m "not system"`) does not even import the
+modules that are system throughout (`pytest_ignore_collect`).
 """
 
 from __future__ import annotations
