@@ -19,6 +19,11 @@ module's fixtures are made once) on the other two, each at nice 15 in a session 
 once the real-time group is done (`_unnice_cpu_worker`). The heaviest
 groups go first (see `_RealtimeFirst`). Without xdist (or with -n 0 / 1) they run one after the
 other.
+
+Before any test the controller has one process compile the model's kernel into the disk cache (or
+find it there), and every test waits for it (`_start_model_warm_up`): on a cold cache every worker
+and `rig` process compiled it at once. The fast lane (`-m "not system"`) does not even import the
+modules that are system throughout (`pytest_ignore_collect`).
 """
 
 from __future__ import annotations
@@ -28,7 +33,11 @@ import contextlib
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import tempfile
+import threading
+import time
 from collections import OrderedDict
 from collections.abc import Iterator
 from functools import cache
@@ -210,6 +219,23 @@ def is_system(module: str, name: str, fixtures: frozenset[str] = frozenset()) ->
     )
 
 
+def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:
+    """The fast lane (`-m "not system"`, exactly) does not import the modules whose every test is
+    in the system lane (SYSTEM_MODULES): it would deselect all of them anyway, and importing them
+    in each worker (Tiled, Dask, rerun, the catalog's servers) was a good part of its start."""
+    if config.getoption("markexpr", "") != "not system":
+        return None
+    try:
+        rel = collection_path.resolve().relative_to(TESTS).as_posix()
+    except ValueError:
+        return None
+    if collection_path.is_dir():
+        rel += "/"
+    elif not rel.endswith(".py") or not Path(rel).name.startswith("test_"):
+        return None
+    return any(rel == m or (m.endswith("/") and rel.startswith(m)) for m in SYSTEM_MODULES) or None
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     _check_tables()
     for item in items:
@@ -314,6 +340,61 @@ def pytest_configure(config: pytest.Config) -> None:
     flags = tempfile.mkdtemp(prefix="meha-rig-tests-")  # 0700, made exclusively
     os.environ[_FLAGS_ENV] = flags
     config.add_cleanup(lambda: shutil.rmtree(flags, ignore_errors=True))
+    _start_model_warm_up(config, Path(flags))
+
+
+#: the flag the controller's model warm-up leaves (its exit code in it) once it has ended
+_MODEL_WARM = "model-warm"
+#: what the warm-up process runs: the model's kernel compiled into the disk cache, unless the
+#: cache has it already (a query that reads the cache's index and loads nothing)
+WARM_UP_MODEL = "import model\nif not model.is_compiled():\n    model.warm_up()"
+#: how long a test waits for it: a generous budget (a cold compile under load took ~70 s)
+MODEL_WARM_BUDGET_S = 600.0
+
+
+def _start_model_warm_up(config: pytest.Config, flags: Path) -> None:
+    """The model's kernel compiled once, into the disk cache every process of the suite reads,
+    by one process the controller starts before any test: on a cold cache (a fresh clone) every
+    worker and every `rig` process it started compiled the same kernel at once (tens of seconds
+    each at load), each until the first had written it. It runs while the workers collect; each
+    waits for it before its first test (`_wait_model_warm`). Tests of the compile itself use
+    caches of their own (tests/model/test_compile.py, the Ctrl-C-while-compiling test)."""
+    flag = flags / _MODEL_WARM
+    if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
+        flag.write_text("0\n")  # nothing to compile
+        return
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WARM_UP_MODEL],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+    def wait() -> None:
+        rc = proc.wait()
+        with contextlib.suppress(OSError):  # (the directory is gone once the run has ended)
+            flag.write_text(f"{rc}\n")
+
+    threading.Thread(target=wait, name="model-warm-up", daemon=True).start()
+
+    def stop() -> None:  # a run shorter than the compile does not leave it behind
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+    config.add_cleanup(stop)
+
+
+@cache
+def _wait_model_warm() -> None:
+    """Until the controller's model warm-up has ended (once per process). If it failed, the
+    tests compile or fail on their own, as without it."""
+    flags = os.environ.get(_FLAGS_ENV)
+    if flags is None:
+        return
+    flag, t_end = Path(flags) / _MODEL_WARM, time.monotonic() + MODEL_WARM_BUDGET_S
+    while not flag.exists() and time.monotonic() < t_end and Path(flags).is_dir():
+        time.sleep(0.1)
 
 
 def _realtime_done() -> bool:
@@ -324,7 +405,8 @@ def _realtime_done() -> bool:
 def pytest_runtest_setup(item: pytest.Item) -> None:
     """A worker of `pytest -n 3` that runs anything but the real-time group yields the CPU to
     the one that runs it while it runs (the fast lane alone is not niced); once the real-time
-    group is done, it takes its share again."""
+    group is done, it takes its share again. Every test waits for the model warm-up first."""
+    _wait_model_warm()
     if not (os.environ.get("PYTEST_XDIST_WORKER") and item.config.stash.get(_HAS_REALTIME, False)):
         return
     if _realtime_done():

@@ -51,3 +51,47 @@ def test_the_real_time_group_marks_itself_done_in_a_private_directory(tmp_path: 
             os.environ[c._FLAGS_ENV] = env
     flags = os.environ.get(c._FLAGS_ENV)
     assert flags and (os.stat(flags).st_mode & 0o077) == 0
+
+
+def test_the_model_was_compiled_once_before_the_first_test() -> None:
+    """The controller's warm-up ended, and well (its exit code in the flag): a warm-up that broke
+    would otherwise go unseen, every process compiling the kernel on its own again."""
+    import tests.conftest as c
+
+    flag = Path(os.environ[c._FLAGS_ENV]) / c._MODEL_WARM
+    assert flag.read_text() == "0\n"
+
+
+def test_a_test_waits_for_the_warm_up_flag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    import tests.conftest as c
+
+    monkeypatch.setenv(c._FLAGS_ENV, str(tmp_path))
+    flag = tmp_path / c._MODEL_WARM
+    timer = threading.Timer(0.3, flag.write_text, ("0\n",))
+    timer.start()
+    c._wait_model_warm.__wrapped__()  # (the cached one has returned already in this process)
+    assert flag.exists()  # it returned once the flag was there, not before
+    timer.join()
+
+
+class _Config:
+    def __init__(self, markexpr: str) -> None:
+        self.markexpr = markexpr
+
+    def getoption(self, name: str, default: object = None) -> object:
+        return self.markexpr if name == "markexpr" else default
+
+
+def test_the_fast_lane_leaves_out_only_the_modules_that_are_system_throughout() -> None:
+    import tests.conftest as c
+
+    fast = _Config("not system")
+    assert c.pytest_ignore_collect(c.TESTS / "rig/run/test_soak.py", fast) is True
+    assert c.pytest_ignore_collect(c.TESTS / "rig/cli", fast) is True  # a folder of SYSTEM_MODULES
+    # a module with system tests and fast ones, a helper module, and other lanes: collected
+    assert c.pytest_ignore_collect(c.TESTS / "rig/run/test_runner.py", fast) is None
+    assert c.pytest_ignore_collect(c.TESTS / "rig/catalog/helpers.py", fast) is None
+    for expr in ("", "system", "not system and not slow"):
+        assert c.pytest_ignore_collect(c.TESTS / "rig/run/test_soak.py", _Config(expr)) is None
