@@ -60,6 +60,16 @@ def ensure_model_compiled(echo: Callable[[str], None] | None = None) -> float | 
     return elapsed
 
 
+def compile_if_needed() -> None:
+    """Compile the model (announced) only if it is not compiled yet, without loading it: what
+    `rig check` and `rig run` pass to load_on_rig as `before_model` (the stroke check then
+    loads what it needs)."""
+    import model
+
+    if not model.is_compiled():
+        ensure_model_compiled()
+
+
 def _child_preexec() -> None:
     """In the compiling child before exec: ignore Ctrl-C (the parent owns it) and die with the
     parent (Linux PR_SET_PDEATHSIG)."""

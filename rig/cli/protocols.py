@@ -131,14 +131,13 @@ def check(
     print its expanded steps, the limits in force and the estimated duration. Exits 2 if the
     protocol (or the rig file) is rejected."""
     from drivers.bench.rigfile import RigFileError
-    import model
-    from rig.cli.model_compile import ensure_model_compiled
+    from rig.cli.model_compile import compile_if_needed
     from rig.protocol import load as P
 
-    if not model.is_compiled():  # announced: the stroke check runs the model (rig/run/stroke.py)
-        ensure_model_compiled()
-    try:
-        checked = P.load_on_rig(protocol_file, rig_file, allow_long=allow_long)
+    try:  # (the model compiled, announced, only once the rest has passed: the stroke check runs it)
+        checked = P.load_on_rig(
+            protocol_file, rig_file, allow_long=allow_long, before_model=compile_if_needed
+        )
     except P.ProtocolError as e:
         _fail(e)
         return

@@ -257,13 +257,14 @@ def _run_inner(stop: CommandSignals, o: RunOptions, hold: list, keys: Keys | Non
 
     # 1-3. the protocol, the rig file (--rig, else the protocol's, else the built-in simulated
     # rig) and every step against the limits in force: one check, the one `rig check` makes
-    import model
-    from rig.cli.model_compile import ensure_model_compiled
+    # (the model is compiled, announced, once everything else has passed: the stroke check
+    # runs it, rig/protocol/stroke.py; a typo is refused without waiting for a compile)
+    from rig.cli.model_compile import compile_if_needed
 
-    if not model.is_compiled():  # announced: the stroke check runs the model (rig/run/stroke.py)
-        ensure_model_compiled()
     try:
-        checked = P.load_on_rig(o.protocol_file, o.rig_file, allow_long=o.allow_long)
+        checked = P.load_on_rig(
+            o.protocol_file, o.rig_file, allow_long=o.allow_long, before_model=compile_if_needed
+        )
     except P.ProtocolError as e:
         click.echo(f"error: protocol rejected\n{e}", err=True)
         return EXIT_USAGE

@@ -181,14 +181,20 @@ class RigPlan:
 
 
 def load_on_rig(
-    path: str | Path, rig_file: str | Path | None = None, *, allow_long: bool = False
+    path: str | Path,
+    rig_file: str | Path | None = None,
+    *,
+    allow_long: bool = False,
+    before_model: Callable[[], None] | None = None,
 ) -> RigPlan:
     """The one check of a protocol against a rig, for `rig check` and `rig run` alike: load the
     protocol (as `load`), read the rig file (`rig_file`, else the protocol's `rig`, else the
     built-in simulated rig), take the limits in force (rig.protocol.limits.effective_limits: the
     stricter of each) and check every step against them. Raises ProtocolError (the protocol, or a step
     outside the limits in force: the protocol's file, line and field) or
-    drivers.bench.rigfile.RigFileError (the rig file, or the parameter file its simulation names)."""
+    drivers.bench.rigfile.RigFileError (the rig file, or the parameter file its simulation names).
+    `before_model` is called once every other check has passed, before the stroke check runs the
+    model (the CLI compiles it there: a typo is refused without waiting for a compile)."""
     from drivers.bench.rigfile import RigFileError, load_rig
     from model.params import ParameterError, load_params
 
@@ -204,6 +210,8 @@ def load_on_rig(
     check_limits(plan, limits, rig_path)
     from rig.protocol.stroke import check_stroke
 
+    if before_model is not None:
+        before_model()
     travel = check_stroke(plan, config, rig_path)  # every step fits in the cylinder's stroke
     return RigPlan(
         plan=plan, config=config, rig_text=rig_text, rig_path=rig_path, limits=limits, travel=travel

@@ -318,3 +318,29 @@ def test_messages_are_one_line_per_problem(tmp_path):
     assert lines[1:] and all(
         re.match(rf"{re.escape(str(p))}:\d+: [\w.\[\]]+: step \d+ ", ln) for ln in lines[1:]
     )
+
+
+@pytest.mark.parametrize("command", ["check", "run"])
+def test_a_refused_protocol_is_refused_before_the_model_is_compiled(tmp_path, command):
+    """On a machine whose model cache is empty (a fresh clone), a protocol with a typo was refused
+    only after the model's compile (62 s seen at load): the compile comes after every check that
+    does not need the model now. An empty NUMBA_CACHE_DIR here: no 'compiling' line, exit 2."""
+    f = tmp_path / "typo.yaml"
+    f.write_text(edit(SMOKE, "settle_s: 0.25", "setle_s: 0.25"))
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+        "NUMBA_CACHE_DIR": str(tmp_path / "empty-cache"),
+    }
+    r = subprocess.run(
+        [sys.executable, "-m", "rig", command, str(f)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=GUARD_S,
+    )
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "setle_s" in r.stderr and "compiling the model" not in r.stderr, r.stderr
+    # nothing compiled into the cache (looking for it may make its empty folder)
+    assert not [q for q in (tmp_path / "empty-cache").rglob("*") if q.is_file()]
