@@ -297,35 +297,49 @@ def _beta(p_gauge, P, flags):
 
 
 @jit_inline
-def _series_flow(p_up, p_down, x_R, P, R_pipe, K_pipe, valve_first):
-    """Inertance off: a reed orifice and a resistive pipe in series carry one flow q.
-    Solves orifice(p_up - p_n) = pipe(p_n - p_down) (valve first) or pipe(p_up - p_n) =
-    orifice(p_n - p_down) for the node pressure p_n by bisection (both sides monotone)."""
+def _series_flow(p_up, p_down, x_R, P, R_pipe, K_pipe):
+    """Inertance off: a reed orifice and a resistive pipe in series carry one flow q (eqs 21/22
+    and 28-29 without the inertia term), whichever comes first. With D = |p_up - p_down| and
+    d(q) = R q + K q^2 the pipe's drop, q >= 0 solves F(q) = q - G(D - d(q)) = 0, G the orifice
+    law (eqs 21-22, smoothed); F is increasing (F' = 1 + G' d' >= 1) and F(0) <= 0 <= F(q_hi), q_hi
+    = min(G(D), pipe(D)), so Newton's method kept inside the bracket [lo, hi] (a bisection step
+    where Newton's would leave it) converges, to rounding, in a few iterations."""
     if x_R <= 0.0:
         return 0.0
-    lo, hi = (p_down, p_up) if p_up >= p_down else (p_up, p_down)
-    for _ in range(48):
-        pn = 0.5 * (lo + hi)
-        if valve_first:
-            r = orifice_flow(
-                x_R, p_up - pn, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR]
-            ) - pipe_flow_static(pn - p_down, R_pipe, K_pipe)
+    D = p_up - p_down
+    sgn = 1.0
+    if D < 0.0:
+        D, sgn = -D, -1.0
+    A = P[P_W] * x_R
+    if A > P[P_APORT]:
+        A = P[P_APORT]
+    C = P[P_CD] * A * math.sqrt(2.0 / P[P_RHO])
+    pt2 = P[P_PTR] * P[P_PTR]
+    lo = 0.0
+    hi = C * D / math.sqrt(math.sqrt(D * D + pt2))  # G(D): the orifice alone
+    q_pipe = pipe_flow_static(D, R_pipe, K_pipe)  # the pipe alone
+    if q_pipe < hi:
+        hi = q_pipe
+    if hi <= 0.0:
+        return 0.0
+    q = hi
+    for _ in range(60):
+        x = D - (R_pipe + K_pipe * q) * q  # the orifice's drop
+        s = math.sqrt(math.sqrt(x * x + pt2))
+        F = q - C * x / s
+        if F > 0.0:
+            hi = q
         else:
-            r = pipe_flow_static(p_up - pn, R_pipe, K_pipe) - orifice_flow(
-                x_R, pn - p_down, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR]
-            )
-        if r > 0.0:
-            lo = pn
-        else:
-            hi = pn
-        if hi - lo < 1e-3:
+            lo = q
+        dG = C * (0.5 * x * x + pt2) / (s * s * s * s * s)  # G'(x)
+        q_new = q - F / (1.0 + dG * (R_pipe + 2.0 * K_pipe * q))
+        if not lo < q_new < hi:
+            q_new = 0.5 * (lo + hi)
+        if abs(q_new - q) <= 1e-13 * q_new or hi - lo <= 1e-13 * hi:
+            q = q_new
             break
-    pn = 0.5 * (lo + hi)
-    return (
-        pipe_flow_static(pn - p_down, R_pipe, K_pipe)
-        if valve_first
-        else pipe_flow_static(p_up - pn, R_pipe, K_pipe)
-    )
+        q = q_new
+    return sgn * q
 
 
 @jit_inline
@@ -392,8 +406,8 @@ def _stages234(t, y, P, flags, dy, obs, U, i, H):
     else:
         # no inertance: pipe flow = valve flow (eqs 21/22 with 30/34 lacking the inertia term); the
         # outlet-line compliance V_th joins the cylinder high side; node pressures are algebraic.
-        q_in = _series_flow(p_acc, p_ch, x_Ri, P, P[P_RTL], P[P_KTL], False)
-        q_out = _series_flow(p_ch, p_h, x_Ro, P, P[P_RTH], P[P_KTH], True)
+        q_in = _series_flow(p_acc, p_ch, x_Ri, P, P[P_RTL], P[P_KTL])
+        q_out = _series_flow(p_ch, p_h, x_Ro, P, P[P_RTH], P[P_KTH])
         q_tl, q_th = q_in, q_out
         dy[QTL] = 0.0
         dy[QTH] = 0.0
