@@ -45,7 +45,8 @@ whenever one of them changes; the gain is a constructor fact (the rig file's), n
 
 Fault injection for tests: `inject_fault(name)` (ERROR_BITS names, or "over_temperature",
 "over_current", "interlock"), `clear_faults()`, `trip_interlock()` / `close_interlock()`,
-`drop_replies(n)`, `delay_next_reply(s)`, `corrupt_next_reply(kind)`.
+`drop_replies(n)`, `delay_next_reply(s)`, `corrupt_next_reply(kind)` (the queueing is simkit's
+`ReplyFaults`, a part the simulator owns and calls with its lock held).
 """
 
 from __future__ import annotations
@@ -54,10 +55,11 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Protocol
 
-from drivers.simkit.injection import FaultInjection, scheduled_count
-from drivers.simkit.pty import call_later
+from drivers.core.clock import RigClock
+from drivers.simkit.injection import ReplyFaults, scheduled_count
+from drivers.simkit.pty import ReplyPort, call_later
 
 FRAME_TIMEOUT_S = 0.5
 BROADCAST = 100
@@ -86,13 +88,19 @@ _SETS = {0x02: 1, 0x03: 1, 0x04: 1, 0x05: 1, 0x10: 1, 0x12: 1, 0x16: 1, 0x53: 1,
 _QUERIES = (0x01, 0x06, 0x08, 0x09, 0x11, 0x13, 0x14, 0x15, 0x17, 0x55, 0x56)
 
 
-class SimAmplifier(FaultInjection[str]):
+class AmplifierPlant(Protocol):
+    """What the amplifier drives (drivers.simkit.plant.Plant, a test's fake)."""
+
+    def set_amplifier(self, *, enabled: bool, gain: float) -> None: ...
+
+
+class SimAmplifier:
     """One A1230 at `address`. Thread-safe: the pty thread and a test may call it at once."""
 
     def __init__(
         self,
-        plant: Any,
-        clock: Any = None,
+        plant: AmplifierPlant,
+        clock: RigClock | None = None,
         *,
         seed: int = 0,
         current_noise_a: float = 0.0,
@@ -130,8 +138,9 @@ class SimAmplifier(FaultInjection[str]):
         self._lock = threading.RLock()
         self._buf = bytearray()
         self._t_first = 0.0  # monotonic time of the buffered frame's first byte
-        self._init_fault_injection()  # delay_next_reply needs `attach` (a PtyPort)
-        self._port: Any = None
+        # queued with _lock held, taken in _deliver (under it); delay_next_reply needs `attach`
+        self.reply_faults: ReplyFaults[str] = ReplyFaults()
+        self._port: ReplyPort | None = None
         self.frames_timed_out = 0
         # power-on [C]: start configuration 0x0C, output off [A]
         self.start_config = START_CONFIG_DEFAULT
@@ -236,7 +245,23 @@ class SimAmplifier(FaultInjection[str]):
     def corrupt_next_reply(self, kind: str = "command") -> None:
         """ "command": wrong command byte; "address": wrong address; "truncate": last byte lost."""
         assert kind in ("command", "address", "truncate")
-        self._queue_corruption(kind)
+        with self._lock:
+            self.reply_faults.corrupt(kind)
+
+    def drop_replies(self, n: int = 1) -> None:
+        """Swallow the next `n` replies (the host times out)."""
+        with self._lock:
+            self.reply_faults.drop(n)
+
+    def delay_next_reply(self, seconds: float) -> None:
+        """The next reply goes out `seconds` later, through the attached port."""
+        with self._lock:
+            self.reply_faults.delay(seconds)
+
+    def clear_reply_faults(self) -> None:
+        """Every queued reply fault dropped: the replies go out as they should again."""
+        with self._lock:
+            self.reply_faults.clear()
 
     def inject_scheduled(self, fault: str, value: float | None) -> None:
         """One fault of the rig file's schedule (drivers.bench.rigfile_sim.SIM_FAULTS["amplifier"])."""
@@ -251,7 +276,8 @@ class SimAmplifier(FaultInjection[str]):
         else:
             self.inject_fault(fault)
 
-    def attach(self, port: Any) -> None:
+    def attach(self, port: ReplyPort) -> None:
+        """`port.send(data)` carries late replies (the pty port)."""
         self._port = port
 
     # -- byte stream ------------------------------------------------------------------------
@@ -371,9 +397,9 @@ class SimAmplifier(FaultInjection[str]):
         raise AssertionError(code)
 
     def _deliver(self, reply: bytes) -> bytes:
-        if self._take_drop():
+        if self.reply_faults.take_drop():
             return b""
-        kind = self._take_corruption()
+        kind = self.reply_faults.take_corruption()
         if kind is not None:
             if kind == "truncate":
                 reply = reply[:-1]
@@ -381,7 +407,7 @@ class SimAmplifier(FaultInjection[str]):
                 reply = reply[:2] + bytes((reply[2] ^ 0x40,)) + reply[3:]
             elif len(reply) >= 3:
                 reply = reply[:1] + bytes(((reply[1] % 99) + 1,)) + reply[2:]
-        if self._port is not None and (delay := self._take_delay()) is not None:
+        if self._port is not None and (delay := self.reply_faults.take_delay()) is not None:
             call_later(delay, self._port.send, (reply,))
             return b""
         return reply

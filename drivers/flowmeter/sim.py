@@ -59,7 +59,13 @@ the totaliser holds the plant's "volume" now; mass flow = density × flow; tempe
 `set_sensor_fault(True)`: the measured values read NaN and the status reads `FAULT_STATUS` (≠ 1).
 
 Other fault injection: `inject_exception(code, n)`, `drop_replies(n)`, `corrupt_next_reply()`
-(flips a bit of the CRC), `delay_next_reply(s)`.
+(flips a bit of the CRC), `delay_next_reply(s)`, `clear_reply_faults()`.
+
+Parts: the meter owns `settings` (sim_functions.MeterSettings: what a Modbus write changes; read
+here as the meter's attributes), `modbus` (sim_functions.ModbusFunctions: the function codes,
+given the settings, the register image and the lock; it counts `requests`, `writes` and
+`write_requests`) and `reply_faults` (drivers/simkit/injection.py). It keeps the framing, the
+timing, the measured values and the register image.
 """
 
 from __future__ import annotations
@@ -67,14 +73,16 @@ from __future__ import annotations
 import math
 import threading
 import time
-from typing import Any, Self
+from collections.abc import Sequence
+from typing import Protocol, Self
 
 import numpy as np
 
+from drivers.core.clock import RigClock
 from drivers.flowmeter.registers import LPM_PER_M3S, PROMASS_83, Quantity, RegisterMap
-from drivers.simkit.injection import FaultInjection, scheduled_count
+from drivers.simkit.injection import ReplyFaults, scheduled_count
 from drivers.simkit.pty import PtyPort
-from drivers.flowmeter.sim_functions import ModbusFunctions
+from drivers.flowmeter.sim_functions import MeterSettings, ModbusFunctions
 from drivers.flowmeter.sim_codec import (
     DENSITY_KG_M3,
     FAULT_STATUS,
@@ -84,7 +92,6 @@ from drivers.flowmeter.sim_codec import (
     PROMASS_NUMBERS,
     SCAN_DATA,
     SCAN_LIST,
-    SCAN_SLOTS,
     TEMPERATURE_C,
     _BAUD_CODES,
     _CODE_4915,
@@ -94,15 +101,24 @@ from drivers.flowmeter.sim_codec import (
 )
 
 
-class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
+class FlowPlant(Protocol):
+    """What the meter measures (drivers.simkit.plant.Plant, a test's stand-in): "flow" (m³/s) at
+    rig times t, "volume" (m³) at one. A plant may also have `t_start` (nothing before it)."""
+
+    def samples(self, t: np.ndarray, keys: Sequence[str]) -> dict[str, np.ndarray]: ...
+
+    def sample(self, t: float) -> dict[str, float]: ...
+
+
+class SimFlowMeter:
     """A Modbus RTU flow meter on a pty (`path`). Use as a context manager."""
 
     identity = "SIM MODBUS FLOW METER"
 
     def __init__(
         self,
-        plant: Any,
-        clock: Any,
+        plant: FlowPlant,
+        clock: RigClock,
         *,
         device_id: int | None = None,
         word_order: str | None = None,
@@ -128,16 +144,25 @@ class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
         self.strict_gaps = strict_gaps
         self.clock = clock
         self.map = register_map
-        self.device_id = register_map.device_id if device_id is None else device_id
-        if not 1 <= self.device_id <= 247:
+        device_id = register_map.device_id if device_id is None else device_id
+        if not 1 <= device_id <= 247:
             raise ValueError("device_id must be 1..247")
         if byte_order is None and word_order is not None:
             byte_order = {"big": "3-2-1-0", "little": "1-0-3-2"}.get(word_order, word_order)
-        self.byte_order = register_map.byte_order if byte_order is None else byte_order
-        if self.byte_order not in _CODE_4915.values():
-            raise ValueError(f"unknown byte order {self.byte_order!r}")
-        self.baudrate = register_map.baudrate if baudrate is None else baudrate
-        self.parity = register_map.parity if parity is None else parity
+        byte_order = register_map.byte_order if byte_order is None else byte_order
+        if byte_order not in _CODE_4915.values():
+            raise ValueError(f"unknown byte order {byte_order!r}")
+        # one rule for every register of the Promass: PDU address = the manual's number +
+        # pdu_offset (-1: E+H numbers taken 1-based, the project's [A]; 0: PDU = number)
+        self.settings = MeterSettings(
+            device_id=device_id,
+            byte_order=byte_order,
+            baudrate=register_map.baudrate if baudrate is None else baudrate,
+            parity=register_map.parity if parity is None else parity,
+            reply_delay_s=reply_delay_s,
+            is_promass=register_map.name.startswith("PROMASS"),
+            pdu_offset=pdu_offset,
+        )
         self.rng = np.random.default_rng(seed)
         self._timing_rng = np.random.default_rng(seed + 7919)  # the noise sequence stays as it was
         self.noise_lpm = noise_lpm
@@ -146,7 +171,6 @@ class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
             offset_lpm,
         )  # the meter's own error (a % of reading, zero)
         self.damping_s = damping_s
-        self.reply_delay_s = reply_delay_s
         for name, (lo, hi) in (
             ("direct_access_s", direct_access_s),
             ("scan_access_s", scan_access_s),
@@ -155,21 +179,11 @@ class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
                 raise ValueError(f"{name} must be (low, high) with 0 <= low <= high <= 1 s")
         self.direct_access_s = direct_access_s
         self.scan_access_s = scan_access_s
-        self.is_promass = register_map.name.startswith("PROMASS")
-        # one rule for every register of the Promass: PDU address = the manual's number + this
-        # (-1: E+H numbers taken 1-based, the project's [A]; 0: PDU = number)
-        self.pdu_offset = pdu_offset
-        self.scan_list = [0] * SCAN_SLOTS  # EEPROM-backed in the real meter
-        self.diagnostic_register = 0  # FC 08 sub-function 02 ([A]: no fault bits simulated)
         self.fault = False
-        self.requests = 0  # frames addressed to us with a good CRC
-        self.writes = 0  # accepted register writes (EEPROM wear in a real meter)
-        self.write_requests = 0  # accepted write requests (06/16/23), however many registers
         self.replies = 0
-        self.write_protect = 0
-        self._exc: list[int] = []
-        self._init_fault_injection()  # drop_replies, delay_next_reply, corrupt_next_reply
         self._lock = threading.Lock()
+        self.modbus = ModbusFunctions(self.settings, self._registers, self._lock, self._scan_read)
+        self.reply_faults: ReplyFaults[bool] = ReplyFaults()  # called with _lock held
         self._rx = bytearray()
         self._rx_last = 0.0
         self._rx_broken = False
@@ -189,14 +203,77 @@ class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
         lo, hi = span
         return lo if hi <= lo else float(self._timing_rng.uniform(lo, hi))
 
+    def _scan_read(self) -> None:
+        """The request is served from the auto-scan buffer: the scan list's access time."""
+        self._access_s = self._draw(self.scan_access_s)
+
+    # -- the settings and counters, as the meter's --------------------------------------------
+    @property
+    def device_id(self) -> int:
+        return self.settings.device_id
+
+    @property
+    def byte_order(self) -> str:
+        return self.settings.byte_order
+
+    @property
+    def baudrate(self) -> int:
+        return self.settings.baudrate
+
+    @property
+    def parity(self) -> str:
+        return self.settings.parity
+
+    @property
+    def reply_delay_s(self) -> float:
+        return self.settings.reply_delay_s
+
+    @reply_delay_s.setter
+    def reply_delay_s(self, seconds: float) -> None:
+        self.settings.reply_delay_s = seconds
+
+    @property
+    def scan_list(self) -> list[int]:
+        return self.settings.scan_list
+
+    @property
+    def requests(self) -> int:
+        """Frames addressed to us with a good CRC."""
+        return self.modbus.requests
+
+    @property
+    def writes(self) -> int:
+        """Accepted register writes (EEPROM wear in a real meter)."""
+        return self.modbus.writes
+
+    @property
+    def write_requests(self) -> int:
+        """Accepted write requests (06/16/23), however many registers."""
+        return self.modbus.write_requests
+
     # -- fault injection --------------------------------------------------------------------
     def inject_exception(self, code: int = 4, n: int = 1) -> None:
-        with self._lock:
-            self._exc += [code] * n
+        self.modbus.inject_exception(code, n)
 
     def corrupt_next_reply(self) -> None:
         """The next reply's CRC is wrong (its last bit flipped)."""
-        self._queue_corruption(True)
+        with self._lock:
+            self.reply_faults.corrupt(True)
+
+    def drop_replies(self, n: int = 1) -> None:
+        """Swallow the next `n` replies (the host times out)."""
+        with self._lock:
+            self.reply_faults.drop(n)
+
+    def delay_next_reply(self, seconds: float) -> None:
+        """The next reply goes out `seconds` later than it would."""
+        with self._lock:
+            self.reply_faults.delay(seconds)
+
+    def clear_reply_faults(self) -> None:
+        """Every queued reply fault dropped: the replies go out as they should again."""
+        with self._lock:
+            self.reply_faults.clear()
 
     def set_sensor_fault(self, on: bool) -> None:
         with self._lock:
@@ -252,37 +329,38 @@ class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
         if broken:
             return
         self._access_s = self._draw(self.direct_access_s)
-        reply = self.handle_frame(frame)
+        reply = self.modbus.handle_frame(frame)
         if reply is None:
             return
         with self._lock:
-            if self._take_drop():
+            if self.reply_faults.take_drop():
                 return
-            if self._take_corruption():
+            if self.reply_faults.take_corruption():
                 reply = reply[:-1] + bytes((reply[-1] ^ 0x01,))
-            extra = self._take_delay() or 0.0
+            extra = self.reply_faults.take_delay() or 0.0
             after = max(self.reply_delay_s, self._access_s)
             self._out.append((self._rx_last + after + extra, reply))
             self.replies += 1
 
     def _config_regs(self) -> dict[int, int]:
-        if not self.is_promass:
+        s = self.settings
+        if not s.is_promass:
             return {}
-        code = {v: k for k, v in _CODE_4915.items()}[self.byte_order]
-        baud = {v: k for k, v in _BAUD_CODES.items()}.get(self.baudrate, 4)
-        d = encode_value(self.reply_delay_s * 1000.0, 4, self.byte_order)
+        code = {v: k for k, v in _CODE_4915.items()}[s.byte_order]
+        baud = {v: k for k, v in _BAUD_CODES.items()}.get(s.baudrate, 4)
+        d = encode_value(s.reply_delay_s * 1000.0, 4, s.byte_order)
         ints = {
-            4910: self.device_id,
+            4910: s.device_id,
             4911: 0,
             4912: baud,
             4913: 0,
-            4914: _PARITY_CODES.get(self.parity, 0),
+            4914: _PARITY_CODES.get(s.parity, 0),
             4915: code,
-            4918: self.write_protect,
+            4918: s.write_protect,
         }
-        ints.update({SCAN_LIST + i: v for i, v in enumerate(self.scan_list)})
-        regs = {self._pdu(n): integer_register(v, self.byte_order) for n, v in ints.items()}
-        regs[self._pdu(4916)], regs[self._pdu(4917)] = d
+        ints.update({SCAN_LIST + i: v for i, v in enumerate(s.scan_list)})
+        regs = {s.pdu(n): integer_register(v, s.byte_order) for n, v in ints.items()}
+        regs[s.pdu(4916)], regs[s.pdu(4917)] = d
         return regs
 
     def _scan_data(self, regs: dict[int, int]) -> dict[int, int]:
@@ -291,10 +369,11 @@ class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
         ([A]: the second reads 0); an empty or unknown entry reads 0."""
         floats = {2007, 2009, 2017, 2610, 4916}  # the manual's FLOATs among PROMASS_NUMBERS
         out = {}
-        for i, number in enumerate(self.scan_list):
-            at = self._pdu(SCAN_DATA + 2 * i)
-            first = regs.get(self._pdu(number), 0) if number else 0
-            second = regs.get(self._pdu(number) + 1, 0) if number in floats else 0
+        pdu = self.settings.pdu
+        for i, number in enumerate(self.settings.scan_list):
+            at = pdu(SCAN_DATA + 2 * i)
+            first = regs.get(pdu(number), 0) if number else 0
+            second = regs.get(pdu(number) + 1, 0) if number in floats else 0
             out[at], out[at + 1] = first, second
         return out
 
@@ -324,7 +403,7 @@ class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
         si = self._measure()
         for name, q in self.map.quantities().items():
             regs.update(self._encode(name, q, si))
-        if self.is_promass:
+        if self.settings.is_promass:
             regs.update(self._scan_data(regs))
         return regs
 
@@ -341,8 +420,8 @@ class SimFlowMeter(ModbusFunctions, FaultInjection[bool]):
             raw_i = 0 if math.isnan(si.get(name, 0.0)) else round(si[name] / q.si_factor)
             vals = [integer_register(raw_i, self.byte_order)]
         # the Promass's values where its manual numbers them; another map's where the map says
-        number = PROMASS_NUMBERS.get(name) if self.is_promass else None
-        at = q.address if number is None else self._pdu(number)
+        number = PROMASS_NUMBERS.get(name) if self.settings.is_promass else None
+        at = q.address if number is None else self.settings.pdu(number)
         return {at + i: v for i, v in enumerate(vals)}
 
     # -- life cycle -------------------------------------------------------------------------

@@ -1,12 +1,15 @@
 """The simulated Promass's Modbus function codes (03/04 read, 06/16 write, 08 diagnostics, 23
-read/write), mixed into SimFlowMeter."""
+read/write): a part SimFlowMeter owns, given the settings it serves and writes (`MeterSettings`),
+the meter's register image and lock, and what to call when a read is served from the scan buffer.
+"""
 
 from __future__ import annotations
 
 import math
 import struct
 import threading
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 from drivers.flowmeter.registers import crc16_modbus
 from drivers.flowmeter.sim_codec import (
@@ -19,35 +22,59 @@ from drivers.flowmeter.sim_codec import (
     SCAN_SLOTS,
     _with_crc,
     decode_value,
+    encode_value,
     integer_register,
 )
 
 
+@dataclass
+class MeterSettings:
+    """The meter's settings a Modbus write changes (EEPROM-backed in the real meter; 4910 and
+    4915 take effect after the reply) and its configuration registers read."""
+
+    device_id: int
+    byte_order: str
+    baudrate: int
+    parity: str
+    reply_delay_s: float
+    is_promass: bool
+    #: PDU address = the manual's register number + this (-1: E+H numbers taken 1-based)
+    pdu_offset: int
+    scan_list: list[int] = field(default_factory=lambda: [0] * SCAN_SLOTS)
+    write_protect: int = 0
+    diagnostic_register: int = 0  # FC 08 sub-function 02 ([A]: no fault bits simulated)
+
+    def pdu(self, number: int) -> int:
+        """The PDU address of the manual's register `number`."""
+        return number + self.pdu_offset
+
+
 class ModbusFunctions:
-    """The Modbus function codes of :class:`~drivers.flowmeter.sim.SimFlowMeter` (mixed into it): a
-    request PDU in, the reply PDU (or an exception) out."""
+    """The Modbus function codes of :class:`~drivers.flowmeter.sim.SimFlowMeter`: a request frame
+    in, the reply frame (or an exception, or silence) out. `registers()` is the meter's register
+    image now (its measured values included); the counters and the injected exceptions are the
+    part's, changed with `lock` held."""
 
-    if TYPE_CHECKING:  # what the mixin uses of the meter it is mixed into (sim.SimFlowMeter)
-        baudrate: int
-        byte_order: str
-        device_id: int
-        diagnostic_register: int
-        is_promass: bool
-        parity: str
-        pdu_offset: int
-        reply_delay_s: float
-        requests: int
-        scan_access_s: tuple[float, float]
-        scan_list: list[int]
-        write_requests: int
-        writes: int
-        _exc: list[int]
-        _lock: threading.Lock | threading.RLock
-        _access_s: float
+    def __init__(
+        self,
+        settings: MeterSettings,
+        registers: Callable[[], dict[int, int]],
+        lock: threading.Lock | threading.RLock,
+        on_scan_read: Callable[[], None],
+    ) -> None:
+        self.settings = settings
+        self._registers = registers
+        self._lock = lock
+        self._on_scan_read = on_scan_read
+        self.requests = 0  # frames addressed to us with a good CRC
+        self.writes = 0  # accepted register writes (EEPROM wear in a real meter)
+        self.write_requests = 0  # accepted write requests (06/16/23), however many registers
+        self._exc: list[int] = []
 
-        def _config_regs(self) -> dict[int, int]: ...
-        def _draw(self, span: tuple[float, float]) -> float: ...
-        def _registers(self) -> dict[int, int]: ...
+    def inject_exception(self, code: int, n: int) -> None:
+        """The next `n` requests that pass every check fail with exception `code`."""
+        with self._lock:
+            self._exc += [code] * n
 
     # -- the slave --------------------------------------------------------------------------
     def handle_frame(self, frame: bytes) -> bytes | None:
@@ -56,7 +83,7 @@ class ModbusFunctions:
             return None
         unit, fc, data = frame[0], frame[1], frame[2:-2]
         broadcast = unit == 0
-        if unit != self.device_id and not broadcast:
+        if unit != self.settings.device_id and not broadcast:
             return None
         if broadcast and fc not in (6, 16, 23):
             return None
@@ -93,8 +120,8 @@ class ModbusFunctions:
         if (code := self._injected()) is not None:
             return code
         data0 = self._pdu(SCAN_DATA)
-        if self.is_promass and data0 <= start and start + qty <= data0 + 2 * SCAN_SLOTS:
-            self._access_s = self._draw(self.scan_access_s)  # served from the auto-scan buffer
+        if self.settings.is_promass and data0 <= start and start + qty <= data0 + 2 * SCAN_SLOTS:
+            self._on_scan_read()  # served from the auto-scan buffer
         body = b"".join(regs[a].to_bytes(2, "big") for a in range(start, start + qty))
         return bytes((2 * qty,)) + body
 
@@ -124,7 +151,7 @@ class ModbusFunctions:
         if sub == 0:
             return data
         if sub == 2:
-            return 3 if value != 0 else struct.pack(">HH", 2, self.diagnostic_register)
+            return 3 if value != 0 else struct.pack(">HH", 2, self.settings.diagnostic_register)
         return 1
 
     def _fc23(self, data: bytes) -> bytes | int | None:
@@ -145,7 +172,7 @@ class ModbusFunctions:
         if any(a not in regs or self._writable(a) is None for a in addrs):
             return 2
         if any(
-            self._writable(a) == "scan" and integer_register(v, self.byte_order) > 9999
+            self._writable(a) == "scan" and integer_register(v, self.settings.byte_order) > 9999
             for a, v in zip(addrs, values)
         ):
             return 3  # a scan list entry is a register number, 0..9999
@@ -163,36 +190,36 @@ class ModbusFunctions:
             return self._exc.pop(0) if self._exc else None
 
     def _pdu(self, number: int) -> int:
-        return number + self.pdu_offset
+        return self.settings.pdu(number)
 
     def _writable(self, address: int) -> str | None:
         """ "config" or "scan" for a writable register, None otherwise."""
-        if not self.is_promass:
+        if not self.settings.is_promass:
             return None
-        number = address - self.pdu_offset
+        number = address - self.settings.pdu_offset
         if number in _CONFIG and number != 4918:
             return "config"
         return "scan" if SCAN_LIST <= number < SCAN_LIST + SCAN_SLOTS else None
 
     def _write(self, address: int, reg: int) -> None:
-        number = address - self.pdu_offset
-        value = integer_register(reg, self.byte_order)
+        s = self.settings
+        number = address - s.pdu_offset
+        value = integer_register(reg, s.byte_order)
         if SCAN_LIST <= number < SCAN_LIST + SCAN_SLOTS:
-            self.scan_list[number - SCAN_LIST] = value
+            s.scan_list[number - SCAN_LIST] = value
             return
         what = _CONFIG[number]
         if what == "address" and 1 <= value <= 247:
-            self.device_id = value
+            s.device_id = value
         elif what == "byte_order" and value in _CODE_4915:
-            self.byte_order = _CODE_4915[value]
+            s.byte_order = _CODE_4915[value]
         elif what == "baud" and value in _BAUD_CODES:
-            self.baudrate = _BAUD_CODES[value]
+            s.baudrate = _BAUD_CODES[value]
         elif what == "parity" and 0 <= value <= 2:
-            self.parity = "EON"[value]
-        elif what == "delay":
-            cur = self._config_regs()
-            pair = [cur[self._pdu(4916)], cur[self._pdu(4917)]]
+            s.parity = "EON"[value]
+        elif what == "delay":  # registers 4916/4917 as the meter's configuration reads them now
+            pair = encode_value(s.reply_delay_s * 1000.0, 4, s.byte_order)
             pair[number - 4916] = reg
-            ms = decode_value(pair, self.byte_order)
+            ms = decode_value(pair, s.byte_order)
             if math.isfinite(ms) and 0.0 <= ms <= 100.0:
-                self.reply_delay_s = ms / 1000.0
+                s.reply_delay_s = ms / 1000.0

@@ -3,15 +3,14 @@ drop the next n replies, delay the next reply, corrupt the next reply.
 
 What a corruption does is the simulator's own (a wrong command byte, a flipped CRC bit, a line of
 garbage): `ReplyFaults` only queues what was asked for, in order, and hands it back one reply at a
-time. It is a part its simulator owns (the simulated generator's), called with the simulator's
-own lock held. `FaultInjection` is the same part as a mixin (the amplifier's and the flow meter's
-simulators): the simulator provides `_lock` (held by the `_take_*` callers, taken by the public
-methods) and calls `_init_fault_injection()` in its `__init__`.
+time. It is a part its simulator owns (the generator's, the amplifier's and
+the flow meter's simulators'), called with the simulator's own lock held: the simulator's public
+`drop_replies`, `delay_next_reply`, `corrupt_next_reply` (or `garbage_reply`) and
+`clear_reply_faults` take its lock and queue here; its reply path takes them, under the same lock.
 """
 
 from __future__ import annotations
 
-import threading
 from typing import Generic, TypeVar
 
 #: what the simulator queues to describe one corruption (a kind name, the bytes to send ...)
@@ -68,45 +67,3 @@ class ReplyFaults(Generic[C]):
     def take_delay(self) -> float | None:
         """The extra delay queued for this reply, if any."""
         return self._delay.pop(0) if self._delay else None
-
-
-class FaultInjection(Generic[C]):
-    """Queued reply faults for a simulator whose lock is `_lock` (see the module docstring)."""
-
-    _lock: threading.Lock | threading.RLock
-
-    def _init_fault_injection(self) -> None:
-        self._reply_faults: ReplyFaults[C] = ReplyFaults()
-
-    # -- for tests and the fault schedule ----------------------------------------------------
-    def drop_replies(self, n: int = 1) -> None:
-        """Swallow the next `n` replies (the host times out)."""
-        with self._lock:
-            self._reply_faults.drop(n)
-
-    def delay_next_reply(self, seconds: float) -> None:
-        """The next reply goes out `seconds` later than it would."""
-        with self._lock:
-            self._reply_faults.delay(seconds)
-
-    def clear_reply_faults(self) -> None:
-        """Every queued reply fault dropped: the replies go out as they should again."""
-        with self._lock:
-            self._reply_faults.clear()
-
-    def _queue_corruption(self, how: C) -> None:
-        with self._lock:
-            self._reply_faults.corrupt(how)
-
-    # -- for the simulator, with `_lock` held --------------------------------------------------
-    def _take_drop(self) -> bool:
-        """Whether this reply is to be dropped (counts it)."""
-        return self._reply_faults.take_drop()
-
-    def _take_corruption(self) -> C | None:
-        """The corruption queued for this reply, if any."""
-        return self._reply_faults.take_corruption()
-
-    def _take_delay(self) -> float | None:
-        """The extra delay queued for this reply, if any."""
-        return self._reply_faults.take_delay()

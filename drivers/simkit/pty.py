@@ -26,7 +26,7 @@ import os
 import select
 import threading
 import tty
-from typing import Any, Protocol
+from typing import Protocol
 
 
 def call_later(delay_s: float, fn, args: tuple) -> None:
@@ -34,6 +34,12 @@ def call_later(delay_s: float, fn, args: tuple) -> None:
     timer = threading.Timer(delay_s, fn, args)
     timer.daemon = True
     timer.start()
+
+
+class ReplyPort(Protocol):
+    """Where a simulator sends what leaves later than its reply (`PtyPort.send`, a TCP server's)."""
+
+    def send(self, data: bytes) -> None: ...
 
 
 class SerialInstrument(Protocol):
@@ -44,7 +50,7 @@ class PtyPort:
     """A pty pair with `instrument` answering on the master side. Use as a context manager."""
 
     def __init__(
-        self, instrument: Any, *, name: str = "sim", max_out_buffer: int = 1 << 20
+        self, instrument: SerialInstrument, *, name: str = "sim", max_out_buffer: int = 1 << 20
     ) -> None:
         self.instrument = instrument
         self.name = name
