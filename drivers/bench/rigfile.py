@@ -145,6 +145,7 @@ class RigConfig(_Strict):
     )
     limits: RigLimits = RigLimits()
     twin: Twin = Twin()
+    # Literal of a tuple: pydantic checks the keys against CHECK_NAMES; mypy takes literals only
     checks: dict[Literal[CHECK_NAMES], CheckOptions] = Field(  # type: ignore[valid-type]
         default_factory=dict,
         description="the plausibility checks before the first step and on every step "
@@ -227,7 +228,7 @@ class RigConfig(_Strict):
         return self
 
     def check_of(self, name: str) -> CheckOptions:
-        return self.checks.get(name, CheckOptions())  # type: ignore[call-overload]
+        return self.checks.get(name, CheckOptions())
 
     def when_invalid_of(self, channel: str) -> Literal["trip", "mark"]:
         return self.when_invalid.get(channel, WHEN_INVALID_DEFAULT.get(channel, "trip"))

@@ -62,6 +62,8 @@ def resolve_echo(interface: str, sync_echo: str) -> EchoMode:
     why = UNSUPPORTED.get((interface, mode))
     if why is not None:
         raise ValueError(f"sync_echo {mode} does not work with interface {interface}: {why}")
-    if mode not in ("second_bus", "own"):
-        raise ValueError(f"sync_echo {sync_echo!r}: auto, second_bus or own")
-    return mode  # type: ignore[return-value]
+    if mode == "second_bus":
+        return "second_bus"
+    if mode == "own":
+        return "own"
+    raise ValueError(f"sync_echo {sync_echo!r}: auto, second_bus or own")

@@ -128,7 +128,9 @@ class PressureTransducer(CanopenSensor):
         self.factor = factor
 
     def _build_decoder(self, tpdo: Tpdo) -> None:
-        st, pos = frame_layout(self.label, tpdo, [self.value_object, self.STATUS])  # type: ignore[list-item]
+        value = self.value_object
+        assert value is not None  # commission reads the scaling (and it) before the decoder
+        st, pos = frame_layout(self.label, tpdo, [value, self.STATUS])
         self._unpack = st.unpack_from
         self._iv, self._is = pos[0] or 0, pos[1]
         cal = self.calibration[0]

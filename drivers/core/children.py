@@ -99,7 +99,7 @@ def stop_process(proc: _Proc, join_s: float = 2.0, term_s: float = 1.0, kill_s: 
 
 
 # ----------------------------------------------------------------------------- child side
-def _prctl(option: int, arg: int | bytes) -> bool:
+def _prctl(option: int, arg: int | ctypes.Array[ctypes.c_char]) -> bool:
     if not sys.platform.startswith("linux"):
         return False
     try:
@@ -117,7 +117,7 @@ def set_parent_death_signal(signum: int) -> bool:
 
 def set_process_name(name: str) -> bool:
     """The name `ps`, `top` and /proc/PID/comm show for this process (15 bytes at most)."""
-    return _prctl(PR_SET_NAME, ctypes.create_string_buffer(name.encode()[:15]))  # type: ignore[arg-type]
+    return _prctl(PR_SET_NAME, ctypes.create_string_buffer(name.encode()[:15]))
 
 
 def _parent_sentinel() -> int | None:

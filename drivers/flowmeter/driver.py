@@ -186,7 +186,7 @@ class FlowMeter:
             trace_packet=self._trace,
         )
         self.transport = transport
-        self.client.socket = transport  # type: ignore[assignment]  # pymodbus uses it as is
+        self.client.socket = transport  # pymodbus uses it as is
         self._blocks = self._plan(READING)
         self.scan_list_in_use = False
         self.reachable_hz: float | None = None  # set by `commission`
@@ -257,7 +257,7 @@ class FlowMeter:
         # CONNECTION") and, with an injected port, never opens it again: one missed poll then
         # silenced the meter for good. The port is ours: give it back before every request
         if self.client.socket is not self.transport:
-            self.client.socket = self.transport  # type: ignore[assignment]
+            self.client.socket = self.transport
         fn = (
             self.client.read_holding_registers
             if self.map.function_code == 3
@@ -285,7 +285,7 @@ class FlowMeter:
     def _write_registers(self, address: int, values: list[int], what: str) -> None:
         """One FC 16 request (only ever the scan list, at connect: see `commission`)."""
         if self.client.socket is not self.transport:
-            self.client.socket = self.transport  # type: ignore[assignment]
+            self.client.socket = self.transport
         try:
             rr = self.client.write_registers(address, values, device_id=self.device_id)
         except ModbusException as exc:

@@ -62,6 +62,7 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import SupportsFloat
 
 from drivers.core.clock import RigClock
 from drivers.core.errors import InstrumentTimeout, ProtocolError, SCPIError
@@ -107,14 +108,24 @@ class Control:
             if vals is None or not all(isinstance(v, str) for v in vals) or value not in vals:
                 raise ValueError(f"{self.set.split()[0]}: {value!r} is not one of {vals}")
             return self.set.format(value)
-        x = float(value)  # type: ignore[arg-type]
+        name = self.set.split()[0]
+        if not isinstance(value, SupportsFloat):
+            raise TypeError(f"{name}: {value!r} is not a number")
+        x = float(value)
         if self.inf_ok and math.isinf(x) and x > 0:
             return self.set.format("INF")
-        lo, hi = float(vals[0]), float(vals[1])  # type: ignore[index,arg-type]
+        lo, hi = _numeric_range(name, vals)
         if not (math.isfinite(x) and lo <= x <= hi):
             extra = " or INF" if self.inf_ok else ""
             raise ValueError(f"{self.set.split()[0]}: {x:g} is outside [{lo:g}, {hi:g}]{extra}")
         return self.set.format(f"{x:.12G}")
+
+
+def _numeric_range(name: str, vals: Range | tuple[str, ...] | None) -> Range:
+    """The (lo, hi) a numeric value is checked against; ValueError for a keyword control."""
+    if vals is None or len(vals) != 2 or isinstance(vals[0], str) or isinstance(vals[1], str):
+        raise ValueError(f"{name}: takes one of {vals}, not a number")
+    return float(vals[0]), float(vals[1])
 
 
 def _vpp_range(drv: SignalGenerator) -> Range:

@@ -128,7 +128,10 @@ class Modes:
     @staticmethod
     def default(name: str) -> float:
         """The *RST value of a numeric parameter (its DEF)."""
-        return float(next(f.default for f in fields(Modes) if f.name == name))  # type: ignore[arg-type]
+        default = next(f.default for f in fields(Modes) if f.name == name)
+        if not isinstance(default, int | float):  # a keyword one, or no default (MISSING)
+            raise TypeError(f"{name}: no numeric default ({default!r})")
+        return float(default)
 
     @property
     def any_on(self) -> bool:

@@ -343,10 +343,10 @@ class CanHub:
                     continue
                 p.delivered += 1
                 try:
-                    p._deliver(
+                    p._deliver_now(
                         can.Message(
                             timestamp=stamp,
-                            arbitration_id=arb,  # type: ignore[misc]
+                            arbitration_id=arb,
                             is_extended_id=ext,
                             is_remote_frame=rtr,
                             dlc=dlc,
@@ -453,7 +453,7 @@ class CanHub:
                         continue
                     p.delivered += 1
                     try:
-                        p._deliver(self._message(arb, data, st), count)  # type: ignore[misc]
+                        p._deliver_now(self._message(arb, data, st), count)
                     except Exception:  # a faulty consumer must not stop the bus
                         log.exception(
                             "canhub %s: inline deliver of port %r failed", self.name, p.name

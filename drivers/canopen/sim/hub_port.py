@@ -146,6 +146,12 @@ class Port:
         if self.wire:
             raise RuntimeError(f"port {self.name!r} queues text; take_lines() reads it")
 
+    def _deliver_now(self, msg: can.Message, count: int) -> None:
+        """An inline port's delivery, in the hub's sending thread (`inline` means a callback)."""
+        deliver = self._deliver
+        assert deliver is not None, self.name
+        deliver(msg, count)
+
     def _put(self, item: tuple[can.Message, int]) -> None:
         """Called by the hub under its lock."""
         with self._cv:

@@ -123,10 +123,10 @@ class NodeSet:
             self._connected = w
         elif isinstance(w, Hub):
             self._wire = self._attached = w.attach(self.port_name, self.on_frame, inline=True)
-        elif hasattr(w, "send"):
-            self._wire = w  # type: ignore[assignment]
+        elif isinstance(w, Wire):
+            self._wire = w
         else:
-            self._wire = w(self.on_frame)  # type: ignore[operator]
+            self._wire = w(self.on_frame)
         self._burst = self._wire if isinstance(self._wire, BurstWire) else None
         with self._lock:
             for n in self._nodes:

@@ -200,7 +200,7 @@ class OdEntry:
     @property
     def as_int(self) -> int:
         """The current value of a numeric entry as an int."""
-        return int(self.value)  # type: ignore[arg-type]
+        return int(self.value)
 
     def encode(self, value: Value | None = None) -> bytes:
         """The SDO bytes of `value` (default: the current value)."""
@@ -210,7 +210,9 @@ class OdEntry:
             return s.pack(v)
         if isinstance(v, str):
             return v.encode("latin-1")
-        return bytes(v)  # type: ignore[arg-type]
+        if not isinstance(v, bytes | bytearray):  # an OCTET STRING / DOMAIN takes bytes only
+            raise TypeError(f"0x{self.index:04X}:{self.sub:02X}: {v!r} is not bytes")
+        return bytes(v)
 
     def decode(self, data: bytes) -> Value:
         """Value from SDO bytes (length already checked). Raises SdoAbort(VALUE) for a BOOLEAN

@@ -21,6 +21,7 @@ def _worth_logging(count: int) -> bool:
 
 
 # ---------------------------------------------------------------------------------- transport
+@runtime_checkable
 class Wire(Protocol):
     """Where a node set's frames go. `unless_sync_after=n`: refuse (return False) if more than n
     SYNCs have been carried on the bus, i.e. a newer SYNC closed the window being answered."""
