@@ -87,6 +87,10 @@ class RigOpener:
         """The simulated bench: in its own process (drivers/bench/simhost.py) if `separate`."""
         if separate:
             from drivers.bench.simhost import SimHost
+            from drivers.core.clock import WallClock
+
+            # Rig.separate_simulation: in real time only (the child starts at the clock's origin)
+            assert isinstance(self.clock, WallClock)
 
             try:
                 host = SimHost(self.config, str(self.rig_path), self.clock)

@@ -33,9 +33,13 @@ import sys
 import tempfile
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING
 
 from drivers.core.children import child_init, spawning, stop_process
+
+if TYPE_CHECKING:
+    from drivers.bench.rigfile import RigConfig
+    from drivers.core.clock import WallClock
 
 START_TIMEOUT_S = 120.0
 REQUEST_TIMEOUT_S = 5.0  # a control request's answer (a hung simulation: it has failed)
@@ -51,7 +55,7 @@ class SimHost:
     `can_kwargs`: python-can's arguments for the simulated bus (socketcand on 127.0.0.1);
     `call(path, ...)` / `proxy(name)`: control."""
 
-    def __init__(self, config: Any, rig_path: str, clock: Any) -> None:
+    def __init__(self, config: RigConfig, rig_path: str, clock: WallClock) -> None:
         ctx = mp.get_context("spawn")
         self._dir = tempfile.mkdtemp(prefix="meha-sim-")
         self._lock = threading.Lock()
@@ -71,7 +75,7 @@ class SimHost:
             if reply[0] == "error":
                 raise (ValueError if reply[1] == "ValueError" else SimHostError)(reply[2])
             self.ports: dict[str, str] = reply[1]
-            self.can_kwargs: dict[str, Any] = reply[2]
+            self.can_kwargs: dict[str, str | int] = reply[2]  # socketcand.SocketcandKwargs
         except BaseException:
             self.close()
             raise
@@ -210,7 +214,7 @@ def _plain(value):
         return repr(value)
 
 
-def _describe(obj) -> tuple[str, Any]:
+def _describe(obj: object) -> tuple[str, object]:
     import pickle
 
     if isinstance(obj, BaseException):

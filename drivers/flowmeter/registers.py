@@ -147,6 +147,7 @@ class RegisterMap:
 
     def shifted(self, delta: int) -> RegisterMap:
         """The same map with every address moved by `delta` (the 0- vs 1-based question)."""
+        # Any: replace() takes several fields' types; mypy checks a ** dict's value type against each
         moved: dict[str, Any] = {
             n: dataclasses.replace(q, address=q.address + delta)
             for n, q in self.quantities().items()
@@ -272,7 +273,7 @@ def custom_map(
             raise ValueError(f"unknown quantity {n!r} (quantities: {', '.join(QUANTITY_NAMES)})")
         if entries[n] is None and n in REQUIRED_QUANTITIES:
             raise ValueError(f"{n} cannot be removed: every reading needs it")
-    changed: dict[str, Any] = dict(entries)
+    changed: dict[str, Any] = dict(entries)  # Any: replace()'s fields of several types (above)
     if function_code is not None:
         changed["function_code"] = function_code
     if status_ok is not None:

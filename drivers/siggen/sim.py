@@ -121,7 +121,8 @@ from __future__ import annotations
 import threading
 from collections import deque
 from dataclasses import replace
-from typing import Any, Literal
+from functools import partial
+from typing import TYPE_CHECKING, Literal, Protocol
 
 from drivers.siggen.sim_commands import ScpiCommands
 from drivers.siggen.sim_modes import Carrier, Modes, is_plain
@@ -137,7 +138,24 @@ from drivers.siggen.sim_state import (
 )
 from drivers.siggen.sim_status import StatusRegisters
 from drivers.simkit.injection import ReplyFaults, scheduled_count
-from drivers.simkit.pty import call_later
+from drivers.simkit.pty import ReplyPort, call_later
+
+if TYPE_CHECKING:
+    from drivers.simkit.plant import GeneratorWaveform
+
+
+class GeneratorPlant(Protocol):
+    """What the generator drives (drivers.simkit.plant.Plant, a test's fake)."""
+
+    def set_generator(
+        self,
+        *,
+        frequency_hz: float,
+        vpp_v: float,
+        offset_v: float,
+        output_on: bool,
+        waveform: GeneratorWaveform | None = None,
+    ) -> None: ...
 
 
 class SimSignalGenerator:
@@ -148,7 +166,7 @@ class SimSignalGenerator:
 
     def __init__(
         self,
-        plant: Any | None = None,
+        plant: GeneratorPlant | None = None,
         *,
         max_output_v: float = VOLTAGE_WINDOW_V,
         input_ohm: float = DEFAULT_INPUT_OHM,
@@ -174,7 +192,7 @@ class SimSignalGenerator:
         self.arbs = self.commands.arbs  # DATA:ARB volatile memory: name -> -1..1
         self.reply_faults: ReplyFaults[bytes] = ReplyFaults()  # called with _lock held
         self._buf = b""
-        self._port: Any = None
+        self._port: ReplyPort | None = None
         self._lock = threading.RLock()
         # the last command lines, for tests (every line grew a run of hours by ~80 kB a minute)
         self.received: deque[str] = deque(maxlen=RECEIVED_KEEP)
@@ -220,7 +238,7 @@ class SimSignalGenerator:
         with self._lock:
             self.reply_faults.clear()
 
-    def attach(self, port: Any) -> None:
+    def attach(self, port: ReplyPort) -> None:
         """`port.send(data)` carries late replies (the pty port, or the TCP server)."""
         self._port = port
 
@@ -375,17 +393,19 @@ class SimSignalGenerator:
         if self.plant is None:
             return
         d = self.delivered
-        kwargs: dict[str, Any] = dict(
+        push = partial(
+            self.plant.set_generator,
             frequency_hz=self.state.frequency_hz,
             vpp_v=d["vpp_v"],
             offset_v=d["offset_v"],
             output_on=self.state.output_on,
         )
         carrier = self.carrier
-        if not is_plain(carrier, self.modes):
+        if is_plain(carrier, self.modes):
+            push()  # (no waveform: a plain sine)
+        else:
             k = self.input_ohm / (self.input_ohm + SOURCE_OHM)
-            kwargs["waveform"] = OutputWaveform(carrier, replace(self.modes), k)
-        self.plant.set_generator(**kwargs)
+            push(waveform=OutputWaveform(carrier, replace(self.modes), k))
 
     @property
     def carrier(self) -> Carrier:

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Any
+
+import numpy as np
 
 from drivers.siggen.sim_modes import Carrier, Modes, highest_hz, output_emf
 
@@ -106,5 +107,5 @@ class OutputWaveform:
     def max_step_s(self) -> float:
         return 1.0 / (64.0 * max(highest_hz(self.carrier, self.modes), 1e-3))
 
-    def __call__(self, t: Any) -> Any:
+    def __call__(self, t: np.ndarray) -> np.ndarray:
         return self.k * output_emf(t, self.carrier, self.modes)

@@ -61,7 +61,8 @@ class GeneratorWaveform(Protocol):
     """A generator output that is not a plain sine (burst, modulation, clipped by limits): the
     volts at the amplifier input at rig times t, and the sampling step that resolves it."""
 
-    max_step_s: float
+    @property
+    def max_step_s(self) -> float: ...
 
     def __call__(self, t: np.ndarray) -> np.ndarray: ...
 
