@@ -182,9 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-module", type=int, default=500)
     parser.add_argument("--max-function", type=int, default=60)
-    parser.add_argument(
-        "--max-class", type=int, default=500, help="0: classes not measured"
-    )
+    parser.add_argument("--max-class", type=int, default=500, help="0: classes not measured")
     parser.add_argument("paths", nargs="*", default=["rig"])
     args = parser.parse_args(argv)
     findings = [
