@@ -872,3 +872,11 @@ def test_canhub_if_present(given: str) -> None:
     finally:
         ns.close()
         hub.close()
+
+
+def test_an_octet_string_entry_encodes_bytes_only():
+    entry = OdEntry(0x2000, 0, "blob", DataType.OCTET_STRING, Access.RW, b"\x01\x02")
+    assert entry.encode() == b"\x01\x02"
+    assert entry.encode(bytearray(b"\x03")) == b"\x03"
+    with pytest.raises(TypeError, match="0x2000:00"):
+        entry.encode(3)  # bytes(3) would be three zero bytes on the wire

@@ -538,3 +538,14 @@ def test_siggen_known_state_raises_when_a_mode_stays_on():
     with pytest.raises(ProtocolError, match="burst still on"):
         g.known_state()
     t.done()
+
+
+def test_a_keyword_control_given_a_number_says_so():
+    from drivers.siggen.driver import CONTROLS
+
+    drv, _ = gen([])  # nothing sent: the checks come before any write
+    with pytest.raises(ValueError, match=r"OUTP1: takes one of \('ON', 'OFF'\), not a number"):
+        CONTROLS["output"].check(drv, 1.0)
+    with pytest.raises(TypeError, match="SOUR1:FREQ: None is not a number"):
+        CONTROLS["frequency"].check(drv, None)
+    assert CONTROLS["frequency"].check(drv, 1e3) == "SOUR1:FREQ 1000"
