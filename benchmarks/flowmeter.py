@@ -38,7 +38,8 @@ class SteadyPlant:
 
     FLOW_M3S = 2e-5
 
-    def samples(self, t: np.ndarray) -> dict[str, np.ndarray]:
+    def samples(self, t: np.ndarray, keys: object = None) -> dict[str, np.ndarray]:
+        # (`keys`: the meter asks for "flow" only; this plant has two values and gives both)
         t = np.asarray(t, dtype=float)
         return {"flow": np.full(t.shape, self.FLOW_M3S), "volume": self.FLOW_M3S * t}
 
