@@ -16,6 +16,7 @@ from rig.session.counts import EXACT, QUANTA_ATTR, quanta_of, values
 from rig.session.derived import DERIVED, residual_values
 from rig.session.layout import NOT_WRITTEN, SessionFileError, _text
 from rig.session.series import Channel
+from rig.session.times import REST, TICK, TICKS_ATTR, decode, is_time_field, ticks_of, time_fields
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,7 @@ def step_tables(
             ds.refresh()
         cols = []
         for fname in ds.dtype.names:
-            if fname == "time" or fname.endswith((":valid", EXACT)):
+            if is_time_field(fname) or fname.endswith((":valid", EXACT)):
                 continue
             kind, ch = ("channels", fname) if scope == "channels" else fname.split(".", 1)
             cols.append(Column(kind, ch, fname, fname + ":valid", units.get(kind, {}).get(ch, "")))
@@ -85,13 +86,13 @@ def table_channel(
     """Channel c of a step's table (its first n rows): time, value as float64 (values are stored
     in their source's width: float32 for the rig's sensors), valid. A residual's DERIVED samples
     (layout 4) are the measured value (measured(): the step's channel) minus the stored model."""
-    fields = ["time", c.value, c.valid]
+    fields = [*time_fields(ds.dtype.names or ()), c.value, c.valid]
     model = f"model.{c.channel}"
     derive = c.kind == "residual" and model in (ds.dtype.names or ())
     counted = ds.dtype[c.value].kind == "i"  # the sensor's counts (layout 4)
     more = [model] if derive else [c.value + EXACT] if counted else []
     rows = read(ds.fields(fields + more), np.s_[:n], ds.name)
-    t = rows["time"].astype(np.float64)
+    t = stamps(ds, rows)
     code = rows[c.valid]
     if counted:
         try:
@@ -112,6 +113,22 @@ def table_channel(
         value, valid = residual_values(t, rows[c.value], code, rows[model], have)
         return Channel(c.channel, c.units, t, value, valid)
     return Channel(c.channel, c.units, t, rows[c.value].astype(np.float64), code == 1)
+
+
+def stamps(ds: h5py.Dataset, rows: np.ndarray) -> np.ndarray:
+    """The time stamps (float64 s) of rows read from table ds: its `time` (layouts 3-4), or its
+    ticks times the table's period plus the rests (layout 5, rig.session.times)."""
+    if TICK not in (rows.dtype.names or ()):
+        return rows["time"].astype(np.float64)
+    table = ds.name.rsplit("/", 1)[-1]
+    try:
+        tick_s = ticks_of(ds.file.attrs[TICKS_ATTR])[table]
+    except (KeyError, ValueError, TypeError, AttributeError, OSError):
+        raise SessionFileError(
+            f"{ds.file.filename}: {ds.name}: its stamps are ticks but the root attribute "
+            f"{TICKS_ATTR!r} gives no period for {table!r}"
+        ) from None
+    return decode(rows[TICK], rows[REST], tick_s)
 
 
 def legacy_samples(g: h5py.Group, kind: str, swmr: bool) -> int:
@@ -148,15 +165,17 @@ def legacy_channel(
 
 
 def decoded_table(ds: h5py.Dataset) -> np.ndarray:
-    """A step's table (layout 3 or 4) as its values: a counted channel's column float64 values
-    (its `:exact` column dropped), a derived residual's measured - model; every other field as
-    stored. For readers that serve the tables whole (rig.catalog)."""
+    """A step's table (layouts 3-5) as its values: `time` first (float64 s; layout 5's ticks and
+    rests decoded), a counted channel's column float64 values (its `:exact` column dropped), a
+    derived residual's measured - model; every other field as stored. For readers that serve
+    the tables whole (rig.catalog)."""
     arr = ds[()]
-    names = [n for n in arr.dtype.names or () if not n.endswith(EXACT)]
+    names = [n for n in arr.dtype.names or () if not n.endswith(EXACT) and not is_time_field(n)]
     scope = ds.name.rsplit("/", 1)[-1].split(".", 1)
     cols: dict[str, np.ndarray] = {}
     quanta = quanta_of(ds.file.attrs[QUANTA_ATTR]) if QUANTA_ATTR in ds.file.attrs else {}
     measured: Any = None  # the step's measured table of the clock, decoded (a structured array)
+    cols["time"] = stamps(ds, arr)
     for n in names:
         col = arr[n]
         if col.dtype.kind == "i" and n in quanta:
@@ -170,9 +189,9 @@ def decoded_table(ds: h5py.Dataset) -> np.ndarray:
             if measured is not None and ch in (measured.dtype.names or ()):
                 have = (measured["time"], measured[ch], measured[ch + ":valid"] == 1)
             code = arr[n + ":valid"]
-            col, _ok = residual_values(arr["time"], col, code, arr[f"model.{ch}"], have)
+            col, _ok = residual_values(cols["time"], col, code, arr[f"model.{ch}"], have)
         cols[n] = col
-    out = np.empty(arr.shape, [(n, cols[n].dtype) for n in names])
-    for n in names:
+    out = np.empty(arr.shape, [(n, cols[n].dtype) for n in cols])
+    for n in cols:
         out[n] = cols[n]
     return out

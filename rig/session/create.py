@@ -35,6 +35,7 @@ from rig.session.layout import (
 )
 from rig.session.naming import sanitize_name
 from rig.session.tables import _Chan, _Maker, _Table
+from rig.session.times import REST, TICK, TICKS_ATTR, ticks_text
 
 _K = TypeVar("_K", bound=tuple)
 _V = TypeVar("_V")
@@ -189,7 +190,7 @@ def _table_layout(
 ) -> tuple[np.dtype, np.ndarray, float]:
     """A table's record (time, values, validities), its fill and its clock's rate."""
     counted = [n for k, n in members if k == "channels" and n in sp.quanta]
-    fields: list[tuple[str, str]] = [("time", "<f8")]
+    fields: list[tuple[str, str]] = [(TICK, "<i8"), (REST, "<f8")]  # the stamps (times.py)
     fields += [
         (_value_field(k, n), "<i4" if n in counted else "<" + sp.dtypes[n]) for k, n in members
     ]
@@ -199,7 +200,13 @@ def _table_layout(
     fill = np.zeros((), dt)
     for fname in field_names(dt):
         fill[fname] = (
-            NOT_WRITTEN if fname.endswith(":valid") else MISSING if fname in counted else np.nan
+            NOT_WRITTEN
+            if fname.endswith(":valid")
+            else MISSING
+            if fname in counted
+            else 0
+            if fname == TICK
+            else np.nan
         )
     ck = sp.clocks.get(tname.split(".", 1)[1])
     return dt, fill, ck.rate_hz if ck else DEFAULT_RATE_HZ
@@ -228,6 +235,9 @@ def create_steps(
     chans: dict[tuple[int, str, str], _Chan] = {}
     members_of = _table_members(sp)
     layouts = {tname: _table_layout(sp, tname, m) for tname, m in members_of.items()}
+    # each table's stamps in ticks of its clock's period (times.py), the periods once
+    tick_s = {tname: 1.0 / rate for tname, (_dt, _fill, rate) in layouts.items()}
+    f.attrs[TICKS_ATTR] = ticks_text(tick_s)
     mk.group(f.id, "types").close()  # the tables' record types, committed (tables._Maker)
     steps_g = mk.group(f.id, "steps")
     for i, sd in enumerate(sp.steps):
@@ -238,7 +248,7 @@ def create_steps(
         for tname, members in members_of.items():
             dt, fill, rate = layouts[tname]
             mk.table(gid, tname, dt, fill, chunk_samples_for(seconds, rate, sp.chunk_samples))
-            tb = _Table(f"/steps/{name}/{tname}", dt, fill, members)
+            tb = _Table(f"/steps/{name}/{tname}", dt, fill, members, tick_s[tname])
             tables[(i, tname)] = tb
             for kind, ch_name in members:
                 vf = _value_field(kind, ch_name)

@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-LAYOUT_VERSION = 4
+LAYOUT_VERSION = 5
 #: the HDF5 format bounds the writer uses: the lowest that SWMR allows (HDF5 1.10 reads it)
 LIBVER = ("v110", "v110")
 #: the writer's HDF5 metadata cache, a fixed size (bytes as HDF5 counts them): HDF5's default

@@ -61,7 +61,7 @@ def estimate_session_bytes(
         ):
             if not names:
                 continue
-            per_s += ck.rate_hz * 8  # one float64 time stamp
+            per_s += ck.rate_hz * 16  # a stamp: int64 tick + float64 rest (times.py)
             for c in names:
                 k = (c in model) + (c in residual) if kinds == 2 else 1
                 per_s += ck.rate_hz * k * (int(storage_dtype(c)[1]) + 1)  # value + valid

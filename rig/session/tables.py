@@ -16,6 +16,7 @@ from h5py import h5d, h5g, h5p, h5s, h5t
 
 from rig.session.counts import EXACT, encode
 from rig.session.layout import TABLE_CHUNK_CACHE
+from rig.session.times import REST, TICK, decode, encode as encode_times
 
 
 def as_samples(
@@ -48,6 +49,7 @@ class _Table:
     dtype: np.dtype
     fill: np.ndarray
     members: list[tuple[str, str]]
+    tick_s: float  # the clock's period: the stamps' tick (times.py)
     rows: int = 0  # rows with data: the most advanced channel
     done: int = 0  # rows every channel has written, all in the file
     extent: int = 0  # the dataset's length
@@ -78,13 +80,14 @@ class _Table:
             self.buf = np.empty(0, self.dtype)
         rows = self.rows_of(n, end)
         have = max(0, min(self.rows, end) - n)  # stamps of this block already in the table
-        if have and not np.array_equal(rows["time"][:have], t[:have]):
+        known = rows[:have]
+        if have and not np.array_equal(decode(known[TICK], known[REST], self.tick_s), t[:have]):
             raise ValueError(
                 f"{ch.path}: its time stamps differ from those its clock already "
                 f"has ({self.path}): each channel of a clock must be sampled at the "
                 f"same instants"
             )
-        rows["time"][have:] = t[have:]
+        rows[TICK][have:], rows[REST][have:] = encode_times(t[have:], self.tick_s)
         if ch.quantum is None:
             rows[ch.vfield] = v
         else:  # the sensor's counts (rig.session.counts)

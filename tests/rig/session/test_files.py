@@ -89,6 +89,11 @@ def test_h5dump_and_h5ls_read_a_real_session(tmp_path):
     data = _run(H5DUMP, "-d", "/steps/001/channels.can", "-c", "1", str(path))
     assert data.returncode == 0 and not data.stderr, data.stderr
     assert "DATA {" in data.stdout and "(0): {" in data.stdout
+    # and the whole of a small session, every dataset through its filters (layout 5's stamps)
+    small = write_session(tmp_path / "small", steps=1, n=50)
+    full = _run(H5DUMP, str(small))
+    assert full.returncode == 0 and not full.stderr, full.stderr
+    assert '"time:tick"' in full.stdout and 'ATTRIBUTE "time_tick_s"' in full.stdout
 
 
 # ---------------------------------------------------------------- a crash's SWMR flag

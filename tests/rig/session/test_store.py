@@ -111,10 +111,17 @@ def test_round_trip(tmp_path):
         f = r.file
         # one table per clock: the rig's CAN channels share theirs, q (no clock) has its own
         can = f["steps/000/channels.can"]
-        assert can.dtype["time"] == np.float64 and can.dtype["p_h"] == np.float32
+        # the stamps: ticks of the clock's period and a rest (layout 5, rig.session.times)
+        assert can.dtype["time:tick"] == np.int64 and can.dtype["time:rest"] == np.float64
+        assert can.dtype["p_h"] == np.float32
         assert can.dtype["p_h:valid"] == np.uint8 and "q" not in can.dtype.names
         assert f["steps/000/channels.q"].dtype["q"] == np.float64
-        assert f["steps/000/twin.can"].dtype.names == ("time", "model.p_h", "model.p_h:valid")
+        assert f["steps/000/twin.can"].dtype.names == (
+            "time:tick",
+            "time:rest",
+            "model.p_h",
+            "model.p_h:valid",
+        )
         assert f["steps/001"].attrs["frequency_hz"] == 200.0
         summ = r.summary
         assert isinstance(summ, pd.DataFrame) and list(summ.index) == [0, 1, 2]
@@ -162,7 +169,7 @@ def test_long_event_messages_are_kept_whole(tmp_path):
         assert json.loads(ev.loc[0, "message"])[-1]["window"] == 39
         assert list(ev.columns) == ["t_s", "time", "step", "kind", "message"]
     with h5py.File(w.path, "r") as f:  # the row's own field: the first 256 bytes
-        assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 4
+        assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 5
     # a file without /event_text (layout 1) reads its rows' 256 bytes, and no windows from them
     with h5py.File(w.path, "r+") as f:
         del f["event_text"]
@@ -230,8 +237,12 @@ def test_tables_are_compact_checksummed_and_sized_to_their_step(tmp_path):
                     else math.ceil(S.MAX_CHUNK_S * rate)
                 )
                 fill = ds.fillvalue
-                assert np.isnan(fill["time"]) and all(
-                    fill[n] == S.NOT_WRITTEN for n in ds.dtype.names if n.endswith(":valid")
+                assert (
+                    fill["time:tick"] == 0
+                    and np.isnan(fill["time:rest"])
+                    and all(
+                        fill[n] == S.NOT_WRITTEN for n in ds.dtype.names if n.endswith(":valid")
+                    )
                 )
         # the texts: one compressed fixed-length UTF-8 string each
         assert f["meta/protocol.yaml"][0].decode() == plan.text
