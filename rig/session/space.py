@@ -100,10 +100,43 @@ def check_free_space(directory: str | os.PathLike, needed_bytes: int) -> FreeSpa
     return FreeSpace(d, int(st.f_bavail * st.f_frsize), int(needed_bytes) + RESERVE_BYTES)
 
 
+#: the records appended a row or a message at a time in small chunks (so that each append
+#: rewrites little under SWMR): rewritten at compaction in chunks of up to REPACK_CHUNK_BYTES,
+#: deflated at level 9. /event_text's JSON deflated 4096 bytes at a time was 116 kB of a
+#: sweep_200Hz session; whole, at level 9, 92 kB (measured 2026-12-25)
+REPACKED = ("event_text", "events", "summary")
+REPACK_CHUNK_BYTES = 1 << 20
+REPACK_LEVEL = 9
+
+
+def _repack(ds: h5py.Dataset, dst: h5py.File, name: str) -> None:
+    """Dataset ds (1-D) copied to dst/name with the same type, shape, filters and attributes, in
+    chunks of up to REPACK_CHUNK_BYTES at deflate level REPACK_LEVEL."""
+    n = ds.shape[0]
+    chunk = max(1, min(n, REPACK_CHUNK_BYTES // max(1, ds.dtype.itemsize)))
+    out = dst.create_dataset(
+        name,
+        shape=ds.shape,
+        maxshape=(None,),
+        chunks=(chunk,),
+        dtype=ds.dtype,
+        shuffle=ds.shuffle,
+        compression="gzip",
+        compression_opts=REPACK_LEVEL,
+        fletcher32=ds.fletcher32,
+        track_times=False,
+    )
+    for k in range(0, n, chunk):
+        out[k : k + chunk] = ds[k : k + chunk]
+    for key, value in ds.attrs.items():
+        out.attrs[key] = value
+
+
 def compact_file(path: Path) -> bool:
     """Rewrite a closed session without the dead space of its rewritten chunks (SWMR never
     reuses it): every object copied as it is (HDF5's object copy: the compressed chunks move
-    unchanged) into a hidden file, which then replaces the session by an atomic rename. A crash
+    unchanged), but the small appended records (REPACKED), rewritten in large chunks, into a
+    hidden file, which then replaces the session by an atomic rename. A crash
     meanwhile leaves the session as it was (and a hidden .part file); so does too little free
     space. Returns whether it compacted."""
     tmp = path.parent / f".{path.name}.{os.getpid()}.compact.part"
@@ -115,7 +148,10 @@ def compact_file(path: Path) -> bool:
             for k in src.attrs:
                 dst.attrs[k] = src.attrs[k]
             for name in src:
-                src.copy(src[name], dst, name=name)
+                if name in REPACKED and isinstance(src[name], h5py.Dataset):
+                    _repack(src[name], dst, name)
+                else:
+                    src.copy(src[name], dst, name=name)
         with tmp.open("rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)

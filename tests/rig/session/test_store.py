@@ -145,6 +145,40 @@ def test_round_trip(tmp_path):
     assert not list(tmp_path.glob(".*part"))  # the temporary name is gone
 
 
+def test_compaction_repacks_the_appended_records_in_large_chunks(tmp_path):
+    """/event_text, /events and /summary are appended in small chunks while the run is written
+    (each append rewrites one); the compaction at close rewrites them in large chunks at deflate
+    level 9: the same rows, the same attributes, fewer bytes (JSON deflated whole, not 4 kB at a
+    time)."""
+    import json
+
+    sizes, rows = {}, {}
+    for compact in (False, True):
+        w = S.SessionWriter(tmp_path / str(compact), "repack", [{}] * 3, CHANNELS, compact=compact)
+        for i in range(3):
+            w.begin_step(i, t_s=float(i))
+            rec = [{"window": k, "p_ch_rms_Pa": 1234.5 + k * 0.37, "step": i} for k in range(300)]
+            w.event("residual_windows", json.dumps(rec), t_s=float(i), step=i)
+            w.end_step(i, t_s=i + 0.5)
+        path = w.close()
+        assert w.compacted == compact
+        with h5py.File(path, "r") as f:
+            et = f["event_text"]
+            sizes[compact] = et.id.get_storage_size()
+            rows[compact] = [  # (the rest differs by the wall-clock times)
+                et[()].tobytes(),
+                f["events"]["message"].tolist(),
+                f["summary"]["index"].tolist(),
+            ]
+            attrs = {n: dict(f[n].attrs) for n in ("event_text", "events", "summary")}
+            if compact:
+                assert et.chunks == et.shape and et.compression_opts == 9 and et.fletcher32
+                assert f["events"].chunks == f["events"].shape
+    assert rows[True] == rows[False] and attrs["summary"]["units"]
+    # measured here: 0.75 of the 4096-byte chunks' bytes; 0.9 leaves room for zlib's versions
+    assert sizes[True] < 0.9 * sizes[False], sizes
+
+
 def test_long_event_messages_are_kept_whole(tmp_path):
     """A JSON record (the acquisition's statistics, a step's residual windows) is often longer
     than an event row's 256-byte message field: the whole message is kept, read back while the
