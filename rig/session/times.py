@@ -9,10 +9,11 @@ deflates to almost nothing) and `time:rest` (float64: the stamp minus tick x per
 one to three values on that grid), ~0.5 bytes a row together. The period is the root attribute
 `time_tick_s` (JSON: table -> seconds). A block of stamps off a grid (a real bus's receive times:
 a jitter in every rest, which deflates worse than the stamps themselves) keeps its stamps whole
-in `time:rest` with tick 0, as layout 4 stored them; so does every stamp for which
-`tick x period + rest`, in float64, would not give it back bit for bit (the writer checks each:
-near 0, where the subtraction need not be exact; NaN). The reader takes tick 0 as "the rest is
-the stamp". `decode` is the one formula both sides use.
+in `time:rest` with tick 0, as layout 4 stored them; so would any stamp whose
+`tick x period + rest`, in float64, were not the stamp bit for bit. The writer checks each,
+as a guard: for a finite stamp tick x period is within a factor 2 of it, so the subtraction is
+exact (Sterbenz's lemma) and so is the sum; NaN and +-inf get tick 0. The reader takes tick 0
+as "the rest is the stamp". `decode` is the one formula both sides use.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def encode(t: np.ndarray, tick_s: float) -> tuple[np.ndarray, np.ndarray]:
     rests take a few values: the virtual clock's t0 + k x T), else tick 0 and the stamp itself
     (a receive time's jitter makes every rest a different value, which deflates worse than the
     stamps: ~4.6-4.8 bytes a row against 4.4, measured on a 30-us jitter), and so wherever the
-    subtraction is not exact (near 0; NaN)."""
+    decoded stamp would not be the stamp bit for bit (a guard: see the module's docstring)."""
     t = np.asarray(t, np.float64)
     with np.errstate(invalid="ignore", over="ignore"):
         k = np.rint(t / tick_s)

@@ -31,7 +31,7 @@ def _stamps() -> dict[str, np.ndarray]:
         "grid": 12.345678901 + k * _T,
         # a real bus: the slot plus a receive jitter of tens of microseconds
         "jitter": 1234.5 + k * _T + rng.normal(0, 3e-5, k.size),
-        # near 0, where stamp - tick x period need not be exact, and the odd ones
+        # near 0 and around half a tick (where the rounding to a tick turns), and the odd ones
         "odd": np.array(
             [0.0, -0.0, 1e-300, 5e-324, 4e-4, 6e-4, 1e-3, -7e-4, np.nan, np.inf, -np.inf]
             + [2.0**60, -(2.0**60), 1e18 + 0.5, 1 / 3, 0.0005, 0.0015, 0.0025]
