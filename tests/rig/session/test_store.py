@@ -111,10 +111,17 @@ def test_round_trip(tmp_path):
         f = r.file
         # one table per clock: the rig's CAN channels share theirs, q (no clock) has its own
         can = f["steps/000/channels.can"]
-        assert can.dtype["time"] == np.float64 and can.dtype["p_h"] == np.float32
+        # the stamps: ticks of the clock's period and a rest (layout 5, rig.session.times)
+        assert can.dtype["time:tick"] == np.int64 and can.dtype["time:rest"] == np.float64
+        assert can.dtype["p_h"] == np.float32
         assert can.dtype["p_h:valid"] == np.uint8 and "q" not in can.dtype.names
         assert f["steps/000/channels.q"].dtype["q"] == np.float64
-        assert f["steps/000/twin.can"].dtype.names == ("time", "model.p_h", "model.p_h:valid")
+        assert f["steps/000/twin.can"].dtype.names == (
+            "time:tick",
+            "time:rest",
+            "model.p_h",
+            "model.p_h:valid",
+        )
         assert f["steps/001"].attrs["frequency_hz"] == 200.0
         summ = r.summary
         assert isinstance(summ, pd.DataFrame) and list(summ.index) == [0, 1, 2]
@@ -136,6 +143,40 @@ def test_round_trip(tmp_path):
         assert st["status"] == b"completed" and st["ended"] and st["steps_done"] == 3
         assert f.attrs["protocol"] == "smoke" and f.attrs["status_dataset"] == "/state"
     assert not list(tmp_path.glob(".*part"))  # the temporary name is gone
+
+
+def test_compaction_repacks_the_appended_records_in_large_chunks(tmp_path):
+    """/event_text, /events and /summary are appended in small chunks while the run is written
+    (each append rewrites one); the compaction at close rewrites them in large chunks at deflate
+    level 9: the same rows, the same attributes, fewer bytes (JSON deflated whole, not 4 kB at a
+    time)."""
+    import json
+
+    sizes, rows = {}, {}
+    for compact in (False, True):
+        w = S.SessionWriter(tmp_path / str(compact), "repack", [{}] * 3, CHANNELS, compact=compact)
+        for i in range(3):
+            w.begin_step(i, t_s=float(i))
+            rec = [{"window": k, "p_ch_rms_Pa": 1234.5 + k * 0.37, "step": i} for k in range(300)]
+            w.event("residual_windows", json.dumps(rec), t_s=float(i), step=i)
+            w.end_step(i, t_s=i + 0.5)
+        path = w.close()
+        assert w.compacted == compact
+        with h5py.File(path, "r") as f:
+            et = f["event_text"]
+            sizes[compact] = et.id.get_storage_size()
+            rows[compact] = [  # (the rest differs by the wall-clock times)
+                et[()].tobytes(),
+                f["events"]["message"].tolist(),
+                f["summary"]["index"].tolist(),
+            ]
+            attrs = {n: dict(f[n].attrs) for n in ("event_text", "events", "summary")}
+            if compact:
+                assert et.chunks == et.shape and et.compression_opts == 9 and et.fletcher32
+                assert f["events"].chunks == f["events"].shape
+    assert rows[True] == rows[False] and attrs["summary"]["units"]
+    # measured here: 0.75 of the 4096-byte chunks' bytes; 0.9 leaves room for zlib's versions
+    assert sizes[True] < 0.9 * sizes[False], sizes
 
 
 def test_long_event_messages_are_kept_whole(tmp_path):
@@ -162,7 +203,7 @@ def test_long_event_messages_are_kept_whole(tmp_path):
         assert json.loads(ev.loc[0, "message"])[-1]["window"] == 39
         assert list(ev.columns) == ["t_s", "time", "step", "kind", "message"]
     with h5py.File(w.path, "r") as f:  # the row's own field: the first 256 bytes
-        assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 4
+        assert len(f["events"][0]["message"]) <= 256 and f.attrs["layout_version"] == 5
     # a file without /event_text (layout 1) reads its rows' 256 bytes, and no windows from them
     with h5py.File(w.path, "r+") as f:
         del f["event_text"]
@@ -230,8 +271,12 @@ def test_tables_are_compact_checksummed_and_sized_to_their_step(tmp_path):
                     else math.ceil(S.MAX_CHUNK_S * rate)
                 )
                 fill = ds.fillvalue
-                assert np.isnan(fill["time"]) and all(
-                    fill[n] == S.NOT_WRITTEN for n in ds.dtype.names if n.endswith(":valid")
+                assert (
+                    fill["time:tick"] == 0
+                    and np.isnan(fill["time:rest"])
+                    and all(
+                        fill[n] == S.NOT_WRITTEN for n in ds.dtype.names if n.endswith(":valid")
+                    )
                 )
         # the texts: one compressed fixed-length UTF-8 string each
         assert f["meta/protocol.yaml"][0].decode() == plan.text
