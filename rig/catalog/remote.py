@@ -19,7 +19,9 @@ import pandas as pd
 from rig.session import Session, SessionFileError, StepInfo
 from rig.session.frames import residual_windows_frame
 from rig.session.layout import _parse_iso
-from rig.session.series import Channel, MeasureWindow
+from drivers.core.blocks import Block
+
+from rig.session.series import MeasureWindow
 
 #: the most a channel's read asks for in one request (Tiled's client splits a larger read at
 #: the array's chunks, rig.catalog.views.CHUNK_SAMPLES): a long channel travels piece by piece
@@ -190,7 +192,7 @@ class RemoteSession:
         t0, t1, recorded = json.loads(self._step_node(i).metadata["window"])
         return MeasureWindow(float(t0), float(t1), bool(recorded))
 
-    def channel(self, i: int, name: str, kind: str = "channels") -> Channel:
+    def channel(self, i: int, name: str, kind: str = "channels") -> Block:
         """One channel of step i, read through Tiled's array client chunk by chunk."""
         if name not in self.step_channels(i).get(kind, []):
             raise KeyError(f"step {i} has no {kind} channel {name!r}")
@@ -198,7 +200,7 @@ class RemoteSession:
         node.RESPONSE_BYTESIZE_LIMIT = REQUEST_BYTES  # Tiled's client: larger reads split
         arr = np.asarray(self._ask(node.read), dtype=np.float64).reshape(3, -1)
         units = str(node.metadata.get("units", ""))
-        return Channel(name, units, arr[0].copy(), arr[1].copy(), arr[2] == 1.0)
+        return Block(name, arr[0].copy(), arr[1].copy(), arr[2] == 1.0, units)
 
 
 class CatalogSource:

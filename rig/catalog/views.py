@@ -109,7 +109,7 @@ def _channel_array(
     """Step i's channel as (3, n): time s, value, valid 0/1; and its units."""
     with S.open(path) as s:
         c = s.channel(i, name, kind)
-    return np.stack([c.time, c.value, c.valid.astype(np.float64)]).reshape(3, -1), c.units
+    return np.stack([c.t_s, c.value, c.valid.astype(np.float64)]).reshape(3, -1), c.units
 
 
 def _stamp(path: Path) -> tuple[int, int]:

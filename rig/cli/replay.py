@@ -10,7 +10,7 @@ import re
 import time
 import warnings
 from pathlib import Path
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import click
@@ -19,9 +19,12 @@ from rig.cli.errors import RigUsageError
 from rig.cli.rerun_rate import DEFAULT_HZ, rerun_rate_hz, rerun_rate_option
 
 if TYPE_CHECKING:
+    from drivers.core.blocks import Block
+
     from rig.live.stream import Stream
     from rig.live.stream_sink import StreamStats
     from rig.session import StepInfo
+    from rig.session.reader import Session
 
 #: summary columns tried, in order, for the measured and the model mean flow (SI, m^3/s)
 MEASURED_FLOW_COLUMNS = ("flow_mean_m3_s", "flow_mean", "q_mean")
@@ -95,20 +98,16 @@ def replay_session(path: str | Path, stream: Stream, axis: str | None = None) ->
     return counts
 
 
-def _step_blocks(s: Any, index: int, have: dict[str, Any]) -> dict[str, list[Any]]:
-    """Step `index`'s recorded blocks of session `s`, by kind (channels, model, residual: those
-    in `have`, kind -> channel names), the empty channels left out."""
-    from drivers.core.blocks import Block
-
-    blocks_by_kind: dict[str, list[Any]] = {}
-    for k in [k for k in ("channels", "model", "residual") if k in have]:
-        blocks = []
-        for n in have[k]:
-            ch = s.channel(index, n, kind=k)
-            if ch.time.size:
-                blocks.append(Block(n, ch.time, ch.value, ch.valid, ch.units))
-        blocks_by_kind[k] = blocks
-    return blocks_by_kind
+def _step_blocks(
+    s: Session, index: int, have: Mapping[str, Sequence[str]]
+) -> dict[str, list[Block]]:
+    """Step `index`'s recorded blocks of session `s` (the reader's channels are Blocks), by kind
+    (channels, model, residual: those in `have`, kind -> channel names), the empty ones left out."""
+    return {
+        k: [b for b in (s.channel(index, n, kind=k) for n in have[k]) if b.t_s.size]
+        for k in ("channels", "model", "residual")
+        if k in have
+    }
 
 
 def _log_sweep_curve(

@@ -269,10 +269,10 @@ def _channel_over_steps(
             c = session.channel(i, name, kind)
         except KeyError:
             continue
-        ts.append(c.time)
+        ts.append(c.t_s)
         vs.append(c.value)
         oks.append(c.valid)
-        st.append(np.full(c.time.size, i, np.int32))
+        st.append(np.full(c.t_s.size, i, np.int32))
     if not ts:
         return None
     t = np.concatenate(ts)

@@ -101,8 +101,8 @@ def _measured_waves(
                 f"{session.path}: step {point.index} has no '{ch}' channel (needed by --waveforms)"
             ) from None
         t_ramp = t0 - point.lead_s
-        sel = c.valid & np.isfinite(c.value) & (c.time >= t0) & (c.time <= t1)
-        t, v = c.time[sel] - t_ramp, c.value[sel]
+        sel = c.valid & np.isfinite(c.value) & (c.t_s >= t0) & (c.t_s <= t1)
+        t, v = c.t_s[sel] - t_ramp, c.value[sel]
         if t.size > MAX_WAVE_SAMPLES:
             k = np.linspace(0, t.size - 1, MAX_WAVE_SAMPLES).round().astype(int)
             t, v = t[k], v[k]

@@ -289,7 +289,7 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
                 return s.channel(i, c.channel)
 
             ch = table_channel(ds, c, n, once, measured)
-            out[(i, c.channel, c.kind)] = _series(ch.time, ch.value, ch.valid)
+            out[(i, c.channel, c.kind)] = _series(ch.t_s, ch.value, ch.valid)
     return out
 
 
@@ -313,7 +313,7 @@ class SeriesReader:
         if key not in self._cache:
             try:
                 c = self.s.channel(i, name, kind)
-                self._cache[key] = _series(c.time, c.value, c.valid)
+                self._cache[key] = _series(c.t_s, c.value, c.valid)
             except (KeyError, IndexError):
                 self._cache[key] = None
         return self._cache[key]

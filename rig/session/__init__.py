@@ -29,7 +29,7 @@ from rig.session.naming import list_sessions, sanitize_name, session_filename
 from rig.session.reader import Session, open, open_or_raise  # noqa: A004 - S.open(p) is the API
 from rig.session.stepinfo import StepInfo
 from rig.session.recover import RecoverResult, clean_stale_parts, recover
-from rig.session.series import Channel, MeasureWindow
+from rig.session.series import MeasureWindow
 from rig.session.source import SessionSource
 from rig.session.space import FreeSpace, check_free_space, estimate_session_bytes
 from rig.session.superblock import Superblock, lookup3, superblock  # noqa: F401
@@ -39,7 +39,6 @@ __all__ = [
     "SessionWriter",
     "Session",
     "StepInfo",
-    "Channel",
     "Clock",
     "open",
     "list_sessions",

@@ -15,7 +15,7 @@ import numpy as np
 from rig.session.counts import EXACT, QUANTA_ATTR, quanta_of, values
 from rig.session.derived import DERIVED, residual_values
 from rig.session.layout import NOT_WRITTEN, SessionFileError, _text
-from rig.session.series import Channel
+from drivers.core.blocks import Block
 from rig.session.times import REST, TICK, TICKS_ATTR, decode, is_time_field, ticks_of, time_fields
 
 
@@ -81,10 +81,10 @@ def table_channel(
     c: Column,
     n: int,
     read: Callable[[Any, Any, str], np.ndarray],
-    measured: Callable[[], Channel],
-) -> Channel:
-    """Channel c of a step's table (its first n rows): time, value as float64 (values are stored
-    in their source's width: float32 for the rig's sensors), valid. A residual's DERIVED samples
+    measured: Callable[[], Block],
+) -> Block:
+    """Channel c of a step's table (its first n rows) as a Block: t_s, value as float64 (values are
+    stored in their source's width: float32 for the rig's sensors), valid. A residual's DERIVED samples
     (layout 4) are the measured value (measured(): the step's channel) minus the stored model."""
     fields = [*time_fields(ds.dtype.names or ()), c.value, c.valid]
     model = f"model.{c.channel}"
@@ -103,16 +103,16 @@ def table_channel(
                 f"attribute {QUANTA_ATTR!r} gives no scale and offset for them"
             ) from None
         v = values(rows[c.value], rows[c.value + EXACT], scale, offset)
-        return Channel(c.channel, c.units, t, v, code == 1)
+        return Block(c.channel, t, v, code == 1, c.units)
     if derive and (code == DERIVED).any():
         try:
             m = measured()
-            have: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (m.time, m.value, m.valid)
+            have: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (m.t_s, m.value, m.valid)
         except KeyError:
             have = None
         value, valid = residual_values(t, rows[c.value], code, rows[model], have)
-        return Channel(c.channel, c.units, t, value, valid)
-    return Channel(c.channel, c.units, t, rows[c.value].astype(np.float64), code == 1)
+        return Block(c.channel, t, value, valid, c.units)
+    return Block(c.channel, t, rows[c.value].astype(np.float64), code == 1, c.units)
 
 
 def stamps(ds: h5py.Dataset, rows: np.ndarray) -> np.ndarray:
@@ -146,7 +146,7 @@ def legacy_samples(g: h5py.Group, kind: str, swmr: bool) -> int:
 
 def legacy_channel(
     g: h5py.Group, kind: str, name: str, swmr: bool, read: Callable[..., np.ndarray]
-) -> Channel:
+) -> Block:
     """Layouts 1-2: one channel of a step."""
     cg = g[kind][name]
     ds = [cg[n] for n in ("time", "value", "valid")]
@@ -155,12 +155,12 @@ def legacy_channel(
             d.refresh()
     n = min(d.shape[0] for d in ds)  # a crash can leave them a block apart
     t, v, ok = (read(d, np.s_[:n]) for d in ds)
-    return Channel(
+    return Block(
         name,
-        _text(ds[1].attrs.get("units", "")),
         t.astype(np.float64, copy=False),
         v.astype(np.float64, copy=False),
         ok.astype(bool),
+        _text(ds[1].attrs.get("units", "")),
     )
 
 

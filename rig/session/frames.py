@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from rig.session.layout import _EVENT_DT, _text, field_names
-from rig.session.series import Channel
+from drivers.core.blocks import Block
 
 
 def summary_frame(arr: np.ndarray, units: Mapping[str, str]) -> pd.DataFrame:
@@ -76,11 +76,11 @@ def residual_windows_frame(events: pd.DataFrame, residual_units: Mapping[str, st
     return df
 
 
-def channels_frame(chans: Sequence[Channel], mask_invalid: bool = True) -> pd.DataFrame:
+def channels_frame(chans: Sequence[Block], mask_invalid: bool = True) -> pd.DataFrame:
     """A step's channels as one DataFrame: index `time_s`, a column each (units in
     `df.attrs['units']`), invalid samples NaN unless mask_invalid=False; channels on different
     time bases joined on time (NaN where a channel has no sample)."""
-    units = {c.name: c.units for c in chans}
+    units = {c.channel: c.units for c in chans}
     if not chans:
         df = pd.DataFrame(index=pd.Index([], name="time_s", dtype="f8"))
     else:
@@ -89,14 +89,14 @@ def channels_frame(chans: Sequence[Channel], mask_invalid: bool = True) -> pd.Da
             v = c.value.copy()
             if mask_invalid:
                 v[~c.valid] = np.nan
-            vals[c.name] = v
-        t0 = chans[0].time
-        if all(c.time.shape == t0.shape and np.array_equal(c.time, t0) for c in chans):
+            vals[c.channel] = v
+        t0 = chans[0].t_s
+        if all(c.t_s.shape == t0.shape and np.array_equal(c.t_s, t0) for c in chans):
             df = pd.DataFrame(vals, index=pd.Index(t0, name="time_s"))
         else:
             series = []
             for c in chans:
-                s = pd.Series(vals[c.name], index=c.time, name=c.name)
+                s = pd.Series(vals[c.channel], index=c.t_s, name=c.channel)
                 series.append(s[~s.index.duplicated(keep="last")])
             df = pd.concat(series, axis=1).sort_index()
             df.index.name = "time_s"

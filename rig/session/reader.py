@@ -24,6 +24,8 @@ import h5py
 import numpy as np
 import pandas as pd
 
+from drivers.core.blocks import Block
+
 from rig.session.layout import (
     HEARTBEAT_STALE_S,
     KINDS,
@@ -51,7 +53,7 @@ from rig.session.frames import (
     summary_frame,
     suspensions_frame,
 )
-from rig.session.series import Channel, MeasureWindow, cut, window_of
+from rig.session.series import MeasureWindow, cut, window_of
 from rig.session.stepinfo import StepInfo, step_info
 from rig.session.superblock import _check_superblock
 
@@ -378,7 +380,7 @@ class Session:
         return legacy_samples(g, kind, self._swmr)
 
     # -- data
-    def channel(self, i: int, name: str, kind: str = "channels") -> Channel:
+    def channel(self, i: int, name: str, kind: str = "channels") -> Block:
         """One channel of step i as arrays (time s, value float64, valid bool)."""
         g = self._step_group(i)
         if self.layout_version >= 3:
@@ -417,9 +419,9 @@ class Session:
         last = math.nan
         if not math.isfinite(row.get("t_end_s", math.nan)):
             ends = [
-                c.time[-1]
+                c.t_s[-1]
                 for c in (self.channel(i, n) for n in self.step_channels(i).get("channels", []))
-                if c.time.size
+                if c.t_s.size
             ]
             last = float(max(ends)) if ends else math.nan
         return window_of(row, measure_s, last)
@@ -431,7 +433,7 @@ class Session:
         kind: str = "channels",
         window: bool | tuple[float, float] = True,
         around: int = 0,
-    ) -> Channel:
+    ) -> Block:
         """One channel of step i (times s, values in its SI units, validity, `units`) within a
         window: True, the step's `measure_window`; a (t0_s, t1_s) pair; False, the whole step.
         around=k also takes the samples of the k steps either side in that window (a step's

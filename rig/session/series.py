@@ -1,5 +1,5 @@
-"""What the reader gives of a step's data: a channel's series (`Channel`: times, values, validity,
-units), a step's measure window (`MeasureWindow`, the runner's record or, in older sessions,
+"""What the reader gives of a step's data: a channel's series (a `drivers.core.blocks.Block`, as
+the rig delivered it: channel, t_s, value, valid, units), a step's measure window (`MeasureWindow`, the runner's record or, in older sessions,
 derived from the step's end), and the selection of a series by time.
 """
 
@@ -11,16 +11,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-
-@dataclass
-class Channel:
-    """One channel's samples: time [s, rig clock], value (float64, SI units), valid (bool)."""
-
-    name: str
-    units: str
-    time: np.ndarray
-    value: np.ndarray
-    valid: np.ndarray
+from drivers.core.blocks import Block
 
 
 @dataclass(frozen=True)
@@ -54,11 +45,11 @@ def window_of(row: Mapping[str, float], measure_s: float, last_t_s: float) -> Me
     return MeasureWindow(t0, t1, False)
 
 
-def cut(parts: Sequence[Channel], t0_s: float, t1_s: float) -> Channel:
+def cut(parts: Sequence[Block], t0_s: float, t1_s: float) -> Block:
     """The samples of `parts` (one channel, from one or neighbouring steps) with t0_s <= t <=
     t1_s, in time order, each time once (the first part's sample where two share a time)."""
     first = parts[0]
-    t = np.concatenate([p.time for p in parts])
+    t = np.concatenate([p.t_s for p in parts])
     v = np.concatenate([p.value for p in parts])
     ok = np.concatenate([p.valid for p in parts])
     sel = (t >= t0_s) & (t <= t1_s)
@@ -66,4 +57,4 @@ def cut(parts: Sequence[Channel], t0_s: float, t1_s: float) -> Channel:
     order = np.argsort(t, kind="stable")
     t, v, ok = t[order], v[order], ok[order]
     keep = np.concatenate([[True], np.diff(t) > 0]) if t.size else np.empty(0, bool)
-    return Channel(first.name, first.units, t[keep], v[keep], ok[keep])
+    return Block(first.channel, t[keep], v[keep], ok[keep], first.units)

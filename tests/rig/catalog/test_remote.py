@@ -140,23 +140,23 @@ def test_a_slice_of_a_channel_travels_alone_and_channels_are_the_readers(catalog
                 for name in names:
                     a, b = remote.channel(i, name, kind), local.channel(i, name, kind)
                     assert a.units == b.units
-                    for x, y in ((a.time, b.time), (a.value, b.value), (a.valid, b.valid)):
+                    for x, y in ((a.t_s, b.t_s), (a.value, b.value), (a.valid, b.valid)):
                         np.testing.assert_array_equal(x, y)
             assert remote.measure_window(i) == local.measure_window(i)
         assert remote.summary.equals(local.summary)
         assert list(remote.summary.index) == list(local.summary.index)
         assert remote.files == local.files and remote.meta == local.meta
-        i = max(range(local.n_steps), key=lambda k: local.channel(k, "p_h").time.size)
+        i = max(range(local.n_steps), key=lambda k: local.channel(k, "p_h").t_s.size)
         whole = local.channel(i, "p_h")
         node = root[C.catalog_key(C.session_metadata(paths[0]))]["reader"]["steps"][str(i)]
         node = node["channels"]["p_h"]
-    assert whole.time.size > 500  # a channel worth slicing
+    assert whole.t_s.size > 500  # a channel worth slicing
     with counted(monkeypatch) as seen:
         part = node[:, 100:116]  # Tiled's array client: the slice is asked for, nothing else
-    np.testing.assert_array_equal(part[0], whole.time[100:116])
+    np.testing.assert_array_equal(part[0], whole.t_s[100:116])
     np.testing.assert_array_equal(part[1], whole.value[100:116])
     # 3 x 16 float64 (384 bytes) and the response's framing; the whole channel is 24 bytes a sample
-    assert seen.bytes < whole.time.size * 24 / 10, (seen.bytes, whole.time.size)
+    assert seen.bytes < whole.t_s.size * 24 / 10, (seen.bytes, whole.t_s.size)
 
 
 def _report(args: list[str], out: Path, env: dict[str, str]) -> dict:
@@ -227,7 +227,7 @@ def test_a_long_channel_travels_in_chunks(catalog, monkeypatch):
         assert b"Internal Server Error" not in f.read()
     with S.open(p) as local:
         want = local.channel(0, "p_h")
-    np.testing.assert_array_equal(got.time, want.time)
+    np.testing.assert_array_equal(got.t_s, want.t_s)
     np.testing.assert_array_equal(got.value, want.value)
     # 3 whole chunks and the 123 samples left, each asked for (once, but a request the loaded
     # machine timed out is asked for again by Tiled's client: the same URL)

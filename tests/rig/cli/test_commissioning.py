@@ -141,7 +141,7 @@ def test_the_right_rig_file_passes_and_the_session_holds_the_probe(bench, tmp_pa
     import rig.session
 
     with rig.session.open(path) as s:
-        t = s.channel(0, "p_h").time
+        t = s.channel(0, "p_h").t_s
     assert t.size and t[0] >= probe["window_end_s"] - 0.01
 
 

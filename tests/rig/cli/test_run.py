@@ -324,8 +324,8 @@ def test_ctrl_c_twice_aborts_after_the_safe_state(tmp_path):
         acq = json.loads(ev.loc[ev["kind"] == "acquisition", "message"].iloc[-1])
         t_stop = ev.loc[ev["kind"] == "aborted", "t_s"].iloc[0]
         c = s.channel(0, "p_h")
-        assert c.time.max() >= t_stop - 0.05 - acq["can_late_max_s"], (c.time.max(), t_stop, acq)
-        assert c.time.max() - c.time.min() >= 0.4
+        assert c.t_s.max() >= t_stop - 0.05 - acq["can_late_max_s"], (c.t_s.max(), t_stop, acq)
+        assert c.t_s.max() - c.t_s.min() >= 0.4
 
 
 def test_kill_9_leaves_every_completed_step(tmp_path):
@@ -355,8 +355,8 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
             stored = 0
             for ch in CHANNELS:
                 c = s.channel(i, ch)
-                stored += c.time.size
-                assert c.time.size and c.time.max() < row["t_end_s"], ch
+                stored += c.t_s.size
+                assert c.t_s.size and c.t_s.max() < row["t_end_s"], ch
             assert stored == row["n_samples"] > 0
             assert set(s.step(i).columns) == set(CHANNELS)
             # the runner waits for every fast channel (CAN, coil current) to reach the end of
@@ -367,7 +367,7 @@ def test_kill_9_leaves_every_completed_step(tmp_path):
                 for ch in CHANNELS:
                     if ch in ("flow", "volume"):
                         continue
-                    nxt = s.channel(i + 1, ch).time
+                    nxt = s.channel(i + 1, ch).t_s
                     assert nxt.size == 0 or nxt.min() >= row["t_end_s"], (
                         ch,
                         nxt.min(),

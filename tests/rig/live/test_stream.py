@@ -257,7 +257,7 @@ def test_replay_matches_session(tmp_path, monkeypatch):
             for kind, chans in s.channels.items():
                 for c, units in chans.items():
                     ch = s.channel(st.index, c, kind=kind)
-                    if not ch.time.size:
+                    if not ch.t_s.size:
                         continue
                     p = R.entity_path(kind, c, units)
                     expect.add(p)
@@ -266,7 +266,7 @@ def test_replay_matches_session(tmp_path, monkeypatch):
             for c, units in chans.items():
                 p = R.entity_path(kind, c, units)
                 parts = [s.channel(st.index, c, kind=kind) for st in s.steps]
-                t = np.concatenate([x.time for x in parts])
+                t = np.concatenate([x.t_s for x in parts])
                 v = np.concatenate([x.value for x in parts])
                 ok = np.concatenate([x.valid for x in parts])
                 np.testing.assert_array_equal(got[p]["t_ns"], ns(t[ok]), err_msg=p)
@@ -303,7 +303,7 @@ def test_replay_matches_session(tmp_path, monkeypatch):
                 parts = [s.channel(st.index, c, kind=kind) for st in s.steps]
                 ok = np.concatenate([x.valid for x in parts])
                 te, ve = envelope(
-                    np.concatenate([x.time for x in parts])[ok],
+                    np.concatenate([x.t_s for x in parts])[ok],
                     np.concatenate([x.value for x in parts])[ok],
                     1 / R.DEFAULT_RATE_HZ,
                 )

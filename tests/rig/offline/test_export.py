@@ -119,7 +119,7 @@ def test_mdf4_round_trip_bit_exact(smoke, exported):
                 )
                 base = name if kind == "channels" else name[: -len(kind) - 1]
                 units, per_step = exp[(kind, base)]
-                t = np.concatenate([per_step[i].time for i in steps])
+                t = np.concatenate([per_step[i].t_s for i in steps])
                 v = np.concatenate([per_step[i].value for i in steps])
                 ok = np.concatenate([per_step[i].valid for i in steps])
                 assert _same(sig.timestamps, t), name
@@ -188,12 +188,12 @@ def test_tdms_round_trip_bit_exact(smoke, exported):
             c = g[name]
             assert _same(c[:], per_step[i].value), (i, kind, name)
             assert c.properties["unit_string"] == units
-            assert _same(g[c.properties["time_channel"]][:], per_step[i].time)
+            assert _same(g[c.properties["time_channel"]][:], per_step[i].t_s)
             if "wf_increment" in c.properties:
                 # the --fast clock's stamps are uniform: the waveform's own time track equals the
                 # recorded stamps to float rounding of k * increment (a few ulps of 2 s)
                 tt = c.time_track()
-                assert np.max(np.abs(tt - per_step[i].time)) < 1e-12
+                assert np.max(np.abs(tt - per_step[i].t_s)) < 1e-12
             n += 1
     assert n == len(exp) * len(steps)
     # the CAN SYNC channels of the fast clock are uniform and say so
@@ -216,11 +216,11 @@ def _check_tables(frames: dict[str, pd.DataFrame], exp, steps) -> None:
             assert units == u
             assert _same(df[col].to_numpy(), np.concatenate([per_step[i].value for i in steps]))
             assert _same(
-                df["time [s]"].to_numpy(), np.concatenate([per_step[i].time for i in steps])
+                df["time [s]"].to_numpy(), np.concatenate([per_step[i].t_s for i in steps])
             )
             assert np.array_equal(
                 df["step"].to_numpy(),
-                np.concatenate([np.full(per_step[i].time.size, i) for i in steps]),
+                np.concatenate([np.full(per_step[i].t_s.size, i) for i in steps]),
             )
             found.add((kind, name))
     assert found == set(exp)
@@ -321,8 +321,8 @@ def test_crashed_session_exports_and_says_so(tmp_path):
         ev = {(e.name, e.range_type): e.sync_base * e.sync_factor for e in mdf.events}
         # the incomplete step has no summary row: its boundaries are its first and last
         # samples (1 ns: the events' resolution)
-        assert abs(ev[("step 1", 1)] - want[1].time[0]) <= 1e-9
-        assert abs(ev[("step 1", 2)] - want[1].time[-1]) <= 1e-9
+        assert abs(ev[("step 1", 1)] - want[1].t_s[0]) <= 1e-9
+        assert abs(ev[("step 1", 2)] - want[1].t_s[-1]) <= 1e-9
         assert ("step 2", 1) not in ev  # never run: not exported
         prov = json.loads(
             next(

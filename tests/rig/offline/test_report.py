@@ -123,7 +123,7 @@ def test_tables_read_at_once_are_the_readers_channels(sessions):
                             assert (st.index, ch, kind) not in got
                             continue
                         ser = got[(st.index, ch, kind)]
-                        assert np.array_equal(ser.t, c.time)
+                        assert np.array_equal(ser.t, c.t_s)
                         assert np.array_equal(
                             ser.v, np.where(c.valid, c.value, np.nan), equal_nan=True
                         )

@@ -138,7 +138,7 @@ def test_p_h_driven_beyond_its_range_trips_over_pressure_at_that_sample(tmp_path
         ch = s.channel(0, "p_h")
     bad = np.flatnonzero(~ch.valid)
     assert bad.size, "no over-range sample recorded"
-    t_bad = float(ch.time[bad[0]])
+    t_bad = float(ch.t_s[bad[0]])
     # every sample before it valid (the pressure was in range), it after the fault fired (to a
     # SYNC period: the fault and the SYNC are stamped by two threads on one virtual clock)
     assert ch.valid[: bad[0]].all() and t_bad >= t_fault - 1e-3

@@ -143,13 +143,13 @@ def test_nothing_measured_is_lost_and_steps_split_at_the_end_of_measurement(tmp_
         summ = s.summary
         for ch in CHANNELS:
             produced = np.concatenate(rig.produced[ch])
-            stored = np.concatenate([s.channel(i, ch).time for i in range(3)])
+            stored = np.concatenate([s.channel(i, ch).t_s for i in range(3)])
             np.testing.assert_array_equal(stored, produced)  # every sample, once, in order
         for i in range(2):  # split exactly at t_end_s
             t_end = summ.loc[i, "t_end_s"]
             # (t_end is a sum of floats, the samples are k/1000: equal to within rounding)
             assert (
-                s.channel(i, "p_h").time.max() < t_end <= s.channel(i + 1, "p_h").time.min() + 1e-12
+                s.channel(i, "p_h").t_s.max() < t_end <= s.channel(i + 1, "p_h").t_s.min() + 1e-12
             )
         # the session's own statistics cover the measure window only (begin_measure .. t_end),
         # so its p_h max equals the runner's peak for every step, the last one included
@@ -202,7 +202,7 @@ def test_lagging_can_samples_stay_in_their_step(tmp_path):
             delivered = np.concatenate(rig.produced[ch])
             if ch in CAN_CHANNELS:
                 delivered = delivered[delivered < rig.clock.now() - rig.can_lag_s]
-            stored = np.concatenate([s.channel(i, ch).time for i in range(3)])
+            stored = np.concatenate([s.channel(i, ch).t_s for i in range(3)])
             np.testing.assert_array_equal(stored, delivered)
         for i in range(2):  # (the last step stays open to the safe state: no split there)
             t_end = summ.loc[i, "t_end_s"]
@@ -210,8 +210,8 @@ def test_lagging_can_samples_stay_in_their_step(tmp_path):
                 # the step has its samples up to its end of measurement (1 kHz: the last within
                 # 1 ms) and the next starts after it (t_end is a sum of floats, the samples
                 # k/1000: equal to within rounding)
-                assert t_end - 1.5e-3 < s.channel(i, ch).time.max() < t_end, ch
-                assert t_end <= s.channel(i + 1, ch).time.min() + 1e-12, ch
+                assert t_end - 1.5e-3 < s.channel(i, ch).t_s.max() < t_end, ch
+                assert t_end <= s.channel(i + 1, ch).t_s.min() + 1e-12, ch
 
 
 def test_ramp_from_zero_then_between_steps(tmp_path):
@@ -763,6 +763,6 @@ def test_trip_in_the_next_ramp_keeps_the_previous_step_completed(tmp_path):
         summ = s.summary
         assert summ.loc[0, "status"] == "completed" and summ.loc[1, "status"] == "aborted"
         assert summ.loc[0, "flow_lpm"] > 0 and s.steps_done == 1
-        assert s.channel(0, "p_h").time.max() < summ.loc[0, "t_end_s"]
+        assert s.channel(0, "p_h").t_s.max() < summ.loc[0, "t_end_s"]
         assert np.nanmax(s.channel(1, "p_h").value) > 4e6
     assert sum(ln.startswith("[1/2]") for ln in lines) == 1

@@ -227,7 +227,7 @@ def test_the_drive_goes_off_while_the_runner_waits_to_ask(tmp_path):
         t_on = float(
             ev[(ev["step"] == 1) & ev["message"].str.startswith("drive on")]["t_s"].iloc[0]
         )
-    wait = x.time < t_on  # from step 1's start to its drive back on: the wait and the prompt
+    wait = x.t_s < t_on  # from step 1's start to its drive back on: the wait and the prompt
     # on this virtual clock the wait costs no rig time (the runner holds it: rig/run/drive.py
     # passing), so the piston cannot run on here; on a real rig's wall clock it would, and the
     # drive went off at once (the event above)

@@ -95,7 +95,7 @@ def assert_every_sample_once_in_order(s: S.Session, rig: FakeRig, n_steps: int) 
     """Every sample the rig handed out is in the session once: each step's times strictly
     increasing, each step after the one before, and all of them together what was produced."""
     for ch in CAN_CHANNELS + ("flow",):
-        parts = [s.channel(i, ch).time for i in range(n_steps)]
+        parts = [s.channel(i, ch).t_s for i in range(n_steps)]
         for t in parts:
             assert np.all(np.diff(t) > 0), ch
         for a, b in zip(parts, parts[1:]):
@@ -151,8 +151,8 @@ def test_p_acc_out_of_band_suspends_holds_and_the_step_is_re_run(tmp_path):
         assert summ.loc[1, "flow_lpm"] == pytest.approx(FLOW_LPM, rel=1e-3)
         # ... but the held samples are in the step's data
         p = s.channel(0, "p_acc")
-        held = (p.time >= row["t0_s"]) & (p.time < row["t1_s"])
-        assert held.sum() >= 290 and np.all(p.value[(p.time >= 0.35) & (p.time < 0.44)] > 5e5)
+        held = (p.t_s >= row["t0_s"]) & (p.t_s < row["t1_s"])
+        assert held.sum() >= 290 and np.all(p.value[(p.t_s >= 0.35) & (p.t_s < 0.44)] > 5e5)
         assert_every_sample_once_in_order(s, rig, 2)
         kinds = list(s.events["kind"])
         assert {"suspended", "resumed", "suspension"} <= set(kinds)
@@ -180,7 +180,7 @@ def test_the_drive_held_at_a_set_point(tmp_path):
     with S.open(out.path) as s:
         assert s.suspensions.iloc[0]["hold"] == "at 100 Hz, 1 Vpp, bias 0.5 V"
         x = s.channel(0, "v_L")
-        held = (x.time > 0.36) & (x.time < 0.6)
+        held = (x.t_s > 0.36) & (x.t_s < 0.6)
         # the fake moves at 0.02 m/s per Vpp: 0.02 m/s held at 1 Vpp
         assert np.allclose(x.value[held], 0.02, rtol=1e-9)
 

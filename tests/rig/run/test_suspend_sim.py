@@ -120,14 +120,14 @@ def test_a_suspension_mid_sweep_on_the_simulated_rig(tmp_path):
         # ... and as the instruments say: the coil current gone (below 0.05 A, 25x the
         # simulated monitor's 2 mA noise; it runs at ~3 A) from 50 ms after the condition on
         i = s.channel(1, "i_coil")
-        held = (i.time >= row["t0_s"] + 0.05) & (i.time < row["t1_s"])
+        held = (i.t_s >= row["t0_s"] + 0.05) & (i.t_s < row["t1_s"])
         assert held.sum() > 200 and np.max(np.abs(i.value[held])) < 0.05
         # resumed once clear (from ~1.1 s) for resume_after_s 0.2 s
         assert a + 1.3 <= row["t1_s"] <= a + 1.3 + 0.05
         # 0 duplicate or out-of-order samples: every CAN channel's samples over the steps in
         # order, one per 1 ms SYNC, none twice, none missing (the suspended ones included)
         for ch in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i_coil"):
-            parts = [s.channel(k, ch).time for k in range(3)]
+            parts = [s.channel(k, ch).t_s for k in range(3)]
             t = np.concatenate(parts)
             d = np.diff(t)
             assert d.min() > 0.5e-3 and d.max() < 1.5e-3, (ch, d.min(), d.max())
@@ -136,7 +136,7 @@ def test_a_suspension_mid_sweep_on_the_simulated_rig(tmp_path):
         summ, summ0 = s.summary, s0.summary
         assert summ.loc[1, "measure_start_s"] >= row["t1_s"] + 0.25 - 1e-6
         p = s.channel(1, "p_acc")
-        assert np.max(p.value[(p.time > 0.96) & (p.time < 1.09)]) > 1.2e6
+        assert np.max(p.value[(p.t_s > 0.96) & (p.t_s < 1.09)]) > 1.2e6
         assert summ.loc[1, "p_acc_mean_mpa"] == pytest.approx(0.4, abs=0.01)
         # the re-run step's flow is the uninterrupted run's: within 0.2 %. Two uninterrupted
         # --fast runs differ by ~0.01 % (1 um position noise over a 0.3 s window, a few ms of

@@ -73,7 +73,7 @@ def test_counts_read_back_bit_for_bit(tmp_path):
     assert ph.value.view(np.int64).tolist() == p.view(np.int64).tolist()  # NaN, infs too
     assert xl.value.view(np.int64).tolist() == x.view(np.int64).tolist()
     assert ph.valid.tolist() == ok.tolist()
-    np.testing.assert_array_equal(ph.time, t)
+    np.testing.assert_array_equal(ph.t_s, t)
 
 
 def test_counts_take_fewer_bytes_than_float32(tmp_path):

@@ -74,7 +74,7 @@ def test_residuals_equal_to_measured_minus_model_are_derived_and_read_back(tmp_p
         res = s.channel(0, "p_h", "residual")
         meas = s.channel(0, "p_h")
         model = s.channel(0, "p_h", "model")
-    np.testing.assert_array_equal(res.time, mt)
+    np.testing.assert_array_equal(res.t_s, mt)
     assert res.valid.tolist() == (np.isfinite(rr)).tolist()
     # derived: the stored measured value minus the stored model, exactly (float64)
     np.testing.assert_array_equal(

@@ -378,7 +378,7 @@ def test_a_layout_2_session_reads_as_before(tmp_path):
         assert s.layout_version == 2 and s.status == "completed"
         assert s.step_channels(0) == {"channels": ["p_h"]} and s.steps[0].n_samples == 5
         ch = s.channel(0, "p_h")
-        np.testing.assert_array_equal(ch.time, t)
+        np.testing.assert_array_equal(ch.t_s, t)
         assert ch.units == "Pa" and ch.valid.tolist() == [True, True, False, True, True]
         assert s.step(0)["p_h"].isna().tolist() == [False, False, True, False, False]
         assert s.files["protocol.yaml"] == "name: old\n"

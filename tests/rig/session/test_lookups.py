@@ -51,20 +51,20 @@ def test_series_in_the_window_with_units_and_validity(tmp_path):
         c = s.series(0, "p_h")
         t = _t(0)
         sel = (t >= 0.995) & (t <= 3.055)
-        assert c.name == "p_h" and c.units == "Pa"
-        np.testing.assert_array_equal(c.time, t[sel])
+        assert c.channel == "p_h" and c.units == "Pa"
+        np.testing.assert_array_equal(c.t_s, t[sel])
         np.testing.assert_array_equal(c.value, 2.0 * t[sel])
         np.testing.assert_array_equal(c.valid, (np.arange(300) % 7 != 0)[sel])
 
         near = s.series(0, "p_h", around=1)  # step 1's first samples, 3.00 .. 3.05
-        np.testing.assert_allclose(near.time[-6:], 3.0 + np.arange(6) / 100.0)
-        assert near.time.size == c.time.size + 6 and np.all(np.diff(near.time) > 0)
+        np.testing.assert_allclose(near.t_s[-6:], 3.0 + np.arange(6) / 100.0)
+        assert near.t_s.size == c.t_s.size + 6 and np.all(np.diff(near.t_s) > 0)
 
         whole = s.series(1, "p_h", window=False)
-        np.testing.assert_array_equal(whole.time, _t(1))
+        np.testing.assert_array_equal(whole.t_s, _t(1))
         part = s.series(1, "p_h", window=(4.5, 4.6))
-        np.testing.assert_allclose(part.time, 4.5 + np.arange(11) / 100.0)
+        np.testing.assert_allclose(part.t_s, 4.5 + np.arange(11) / 100.0)
         derived = s.series(1, "p_h")
-        assert derived.time[0] >= 4.0 and derived.time[-1] <= 6.0 and derived.time.size == 200
+        assert derived.t_s[0] >= 4.0 and derived.t_s[-1] <= 6.0 and derived.t_s.size == 200
         with pytest.raises(KeyError):
             s.series(0, "q")

@@ -103,7 +103,7 @@ def test_round_trip(tmp_path):
             masked = r.step(i)
             assert masked["q"].isna().to_numpy().tolist() == (~ok).tolist()
             ch = r.channel(i, "q")
-            assert ch.units == "m^3/s" and ch.time.dtype == np.float64
+            assert ch.units == "m^3/s" and ch.t_s.dtype == np.float64
             np.testing.assert_array_equal(ch.valid, ok)
             np.testing.assert_array_equal(
                 r.step(i, kind="model")["p_h"].to_numpy(), (v * 2).astype(np.float32)
@@ -295,7 +295,7 @@ def test_a_clock_s_channels_must_share_their_stamps(tmp_path):
     w.close()
     with S.open(w.path) as r:
         np.testing.assert_array_equal(r.channel(0, "p_l").value, [2, 2, 2, 3, 3, 3, 3, 3])
-        assert r.channel(0, "p_h").time.size == 5  # p_h has written 5 of the 8 rows
+        assert r.channel(0, "p_h").t_s.size == 5  # p_h has written 5 of the 8 rows
         assert r.steps[0].n_samples == 13
 
 
@@ -531,9 +531,9 @@ def test_kill_9_leaves_a_readable_file(tmp_path, kill_after_step, extra_delay_s)
         cur = max(flushed)
         for c in ("p_h", "q", "x_L", "i_coil"):
             ch = r.channel(cur, c)  # channels may be a block apart (a flush between them)
-            assert ch.time.size >= flushed[cur]
+            assert ch.t_s.size >= flushed[cur]
             assert np.isfinite(ch.value).all() and ch.valid.all()
-            assert (np.diff(ch.time) > 0).all()
+            assert (np.diff(ch.t_s) > 0).all()
         assert len(r.step(cur)) >= flushed[cur]
         if cur > done:
             assert steps[cur].status == "incomplete"

@@ -102,8 +102,8 @@ def test_a_session_gives_its_stamps_back_bit_for_bit(tmp_path, kind):
         flow = s.channel(0, "flow")
         res = s.channel(0, "p_h", "residual")
     for c in chans:
-        assert _bits(c.time) == _bits(t_can)
-    assert _bits(flow.time) == _bits(t_flow)
+        assert _bits(c.t_s) == _bits(t_can)
+    assert _bits(flow.t_s) == _bits(t_flow)
     assert _bits(tables["channels.can"]["time"]) == _bits(t_can)
     assert _bits(tables["twin.can"]["time"]) == _bits(t_can)
     assert _bits(flow_table["time"]) == _bits(t_flow)
