@@ -7,9 +7,11 @@ statistics for /summary.
 from __future__ import annotations
 
 import threading
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+from drivers.core.blocks import Block
 
 from rig.session.derived import Witness
 from rig.session.flushing import Flushing
@@ -59,9 +61,9 @@ class Appending:
         step: int,
         kind: str,
         channel: str,
-        t: Any,
-        value: Any,
-        valid: Any = None,
+        t: ArrayLike,
+        value: ArrayLike,
+        valid: ArrayLike | None = None,
         units: str | None = None,
     ) -> None:
         """Append samples of one channel to a step. kind: 'channels' | 'model' | 'residual'.
@@ -106,8 +108,8 @@ class Appending:
             self._disk.put_rows(tb, lowest)
             tb.trim(lowest)
 
-    def write(self, step: int, block: Any, kind: str = "channels") -> None:
-        """Append a block (anything with channel, t_s, value, valid, units: drivers.core.blocks.Block)."""
+    def write(self, step: int, block: Block, kind: str = "channels") -> None:
+        """Append a block (drivers.core.blocks.Block: channel, t_s, value, valid, units)."""
         self.write_block(
             step,
             kind,

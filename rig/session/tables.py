@@ -12,6 +12,7 @@ from typing import Any
 
 import h5py
 import numpy as np
+from numpy.typing import ArrayLike
 from h5py import h5d, h5g, h5p, h5s, h5t
 
 from rig.session.counts import EXACT, encode
@@ -20,7 +21,7 @@ from rig.session.times import REST, TICK, decode, encode as encode_times
 
 
 def as_samples(
-    channel: str, t: Any, value: Any, valid: Any
+    channel: str, t: ArrayLike, value: ArrayLike, valid: ArrayLike | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A block's time (float64), values (float64) and validity (uint8, default all valid) as
     flat arrays of one length."""

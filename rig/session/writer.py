@@ -18,11 +18,9 @@ running (the session status, the current step, the step results) lives in small 
 closed.
 
 A full disk (`rig.session.space`): the writer closes the session (`failed`, valid up to its
-last flush) and raises `SessionDiskFull`.
-
-The writer's parts, each given what it needs and owned by the writer: `_in`, appending.py (the
-sample path: blocks checked, rows to the tables, the statistics) and `_disk`, flushing.py
-(/state, the flushes and their thread, a full disk).
+last flush) and raises `SessionDiskFull`. The writer's parts, each given what it needs and owned
+by it: `_in`, appending.py (the sample path: blocks checked, rows to the tables, the statistics)
+and `_disk`, flushing.py (/state, the flushes and their thread, a full disk).
 """
 
 from __future__ import annotations
@@ -33,9 +31,13 @@ import math
 import os
 import threading
 from pathlib import Path
+from types import TracebackType
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+from drivers.core.blocks import Block
 
 from rig.session.appending import Appending
 from rig.session.flushing import Flushing, stamp_state
@@ -293,17 +295,17 @@ class SessionWriter:
         step: int,
         kind: str,
         channel: str,
-        t: Any,
-        value: Any,
-        valid: Any = None,
+        t: ArrayLike,
+        value: ArrayLike,
+        valid: ArrayLike | None = None,
         units: str | None = None,
     ) -> None:
         """Append samples of one channel to a step. kind: 'channels' | 'model' | 'residual'.
         t: rig-clock seconds; value: SI units; valid: bool mask (default all valid)."""
         self._in.write_block(step, kind, channel, t, value, valid, units)
 
-    def write(self, step: int, block: Any, kind: str = "channels") -> None:
-        """Append a block (anything with channel, t_s, value, valid, units: drivers.core.blocks.Block)."""
+    def write(self, step: int, block: Block, kind: str = "channels") -> None:
+        """Append a block (drivers.core.blocks.Block: channel, t_s, value, valid, units)."""
         self._in.write(step, block, kind)
 
     def flush(self) -> None:
@@ -480,7 +482,9 @@ class SessionWriter:
     def __enter__(self) -> "SessionWriter":
         return self
 
-    def __exit__(self, et: Any, ev: Any, tb: Any) -> None:
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
         if self._disk.closed:
             return
         if et is None:
