@@ -21,9 +21,11 @@ REPO = Path(__file__).resolve().parents[3]
 SMOKE = (REPO / "protocols" / "smoke.yaml").read_text()
 BUILTIN_RIG = (REPO / "drivers" / "simulated_rig.yaml").read_text()
 DEEP = "[" * 5000 + "]" * 5000
-# a refusal takes well under a second; this only keeps a regression (a hang) from stalling the
-# suite, with room for cold imports on a loaded 2-core machine
-GUARD_S = 60
+# a refusal takes well under a second (benchmarks/bad_input.py times it); this only keeps a
+# regression (a hang) from stalling the suite. 600 s, not 60: beside two CPU-bound processes (the
+# suite's run for issue 27, load ~6) these tests run on workers at nice 15 while the real-time
+# group runs, and nine `rig run` / `rig check` refusals took more than 60 s there to import
+GUARD_S = 600
 
 
 def rig(cwd: Path, *args: str) -> subprocess.CompletedProcess[str]:

@@ -607,9 +607,14 @@ def test_a_saved_stream_goes_on_in_parts(tmp_path, cls):
     st = s.close()
     assert st.errors == 0 and st.dropped_blocks == 0 and not st.failed, st
     parts = R.rrd_parts(path)
-    # 1.2 s of wall time in parts of 0.4 s: 2 to 4 parts (a batch boundary ends a part)
-    assert 2 <= st.parts == len(parts) <= 4, (st.parts, parts)
-    assert parts[0] == path and parts[1] == tmp_path / "long.part002.rrd"
+    # 1.2 s of wall time in parts of 0.4 s: 2 to 4 parts (a batch boundary ends a part). The
+    # child of StreamProcess runs at nice 5: beside two CPU-bound processes (load ~6) it took all
+    # 30 blocks in one batch, one part. The split is the same Stream's in either flavour and is
+    # held to 2-4 on the thread's; the process's parts are held to whole and in order below.
+    fewest = 2 if cls is R.Stream else 1
+    assert fewest <= st.parts == len(parts) <= 4, (st.parts, parts)
+    assert parts[0] == path
+    assert len(parts) == 1 or parts[1] == tmp_path / "long.part002.rrd"
     p = "/measured/pressure/p_h"
     t_all = []
     for part in parts:
