@@ -94,6 +94,11 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         "drivers/canopen/test_master.py::test_sync_periodic_timer_uses_python_can_send_periodic",
         "drivers/canopen/test_master_on_hub.py::test_real_time_on_the_bus_order_every_sample_at_its_sync_time",
         "drivers/canopen/test_master_on_hub.py::test_adapter_clock_stamps_mapped_by_the_estimated_offset",
+        # a simulated node's 1 ms event timer against its 10 ms inhibit time, on the wall clock:
+        # on a worker at nice 15 (the fast lane's, while the real-time group runs) its timer
+        # thread woke late and the median gap was 15.2 ms (fresh-clone CI of 6a810d2); it
+        # passes beside two spinners at nice 0
+        "drivers/canopen/test_cia301.py::test_event_timer_and_inhibit",
         # the driver against the simulated meter or generator on a pty or a socket
         "drivers/flowmeter/test_driver.py::test_sim_sitrans_preset_end_to_end",
         "drivers/flowmeter/test_driver.py::test_legacy_rig_settings_agree_between_driver_and_sim",
