@@ -253,7 +253,7 @@ class FakeRig:
     def take_events(self) -> list[RigEvent]:
         return []
 
-    def check(self) -> None:
+    def check(self, *, fresh: bool = False) -> None:
         if self.interlock_at is not None and self.clock.now() >= self.interlock_at:
             raise InstrumentFault(
                 "amplifier", "check_faults", "amplifier fault: interlock_open", ("interlock_open",)

@@ -3,7 +3,8 @@ its rig time on the simulated instrument it names, through that simulator's own 
 
 The vocabulary (instrument -> fault -> value) is `drivers.bench.rigfile_sim.SIM_FAULTS`, checked when the
 rig file is read; `FaultSchedule` carries it out. On a virtual clock it waits for the clock to
-reach each time (woken by the clock, never polling ahead of it); in real time it sleeps until then.
+reach each time (woken by the clock, never polling ahead of it), holding the clock there until the
+fault has fired; in real time it sleeps until then.
 Each simulator injects through its own typed `inject_scheduled(fault, value)` (`FaultTarget`).
 What fired is kept in `fired` (rig time, instrument, fault, value), for the session's events.
 """
@@ -65,14 +66,25 @@ class FaultSchedule:
         """Fire each fault at rig time t0_s + at_s: the rig arms it when it starts acquiring
         (`Rig.start`, t0_s = that instant), so `at_s` counts from the run's start on every clock
         (on the wall clock rig time has run on through the connect; on a virtual one it has not).
-        A second call does nothing."""
+        A second call does nothing. On a virtual clock the schedule holds the clock at each
+        fault's time until it has fired (a busy machine slow to wake its thread cannot make the
+        fault land later in rig time)."""
+        if self._thread is not None:
+            return
         self.t0_s = float(t0_s)
-        if self.faults and self._thread is None:
+        if self.faults:
+            self.clock.hold("sim-faults", self.t0_s + self.faults[0].at_s)
             self._thread = threading.Thread(target=self._run, name="sim-faults", daemon=True)
             self._thread.start()
 
     def _run(self) -> None:
-        for f in self.faults:
+        try:
+            self._fire_all()
+        finally:
+            self.clock.release("sim-faults")
+
+    def _fire_all(self) -> None:
+        for n, f in enumerate(self.faults):
             at = self.t0_s + f.at_s
             if self.clock.virtual:
                 if not self.clock.wait_until(at, self._stop):
@@ -82,15 +94,20 @@ class FaultSchedule:
                     self._stop.wait(min(0.05, max(at - self.clock.now(), 0.0)))
                 if self._stop.is_set():
                     return
-            try:
-                apply(self.targets, f.instrument, f.fault, f.value)
-            except Exception as e:  # noqa: BLE001 - a fault that cannot be injected is reported
-                self.errors.append(f"{f.instrument}.{f.fault} at {f.at_s:g} s: {e!r}")
-                continue
-            entry = (self.clock.now(), f.instrument, f.fault, f.value)
-            self.fired.append(entry)
-            if self.on_fire is not None:
-                self.on_fire(*entry)
+            self._fire(f)
+            if n + 1 < len(self.faults):  # the clock on to the next fault's time, not past it
+                self.clock.hold("sim-faults", self.t0_s + self.faults[n + 1].at_s)
+
+    def _fire(self, f: "Fault") -> None:
+        try:
+            apply(self.targets, f.instrument, f.fault, f.value)
+        except Exception as e:  # noqa: BLE001 - a fault that cannot be injected is reported
+            self.errors.append(f"{f.instrument}.{f.fault} at {f.at_s:g} s: {e!r}")
+            return
+        entry = (self.clock.now(), f.instrument, f.fault, f.value)
+        self.fired.append(entry)
+        if self.on_fire is not None:
+            self.on_fire(*entry)
 
     def take(self) -> list[tuple[float, str, str, float | None]]:
         """What fired since the last call."""

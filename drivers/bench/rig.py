@@ -288,9 +288,22 @@ class Rig:
 
     def _amp_poller(self) -> None:
         """The amplifier's faults, read every AMP_POLL_S of rig time (it reports them only when
-        asked); a fault or a lost amplifier becomes a rig fault, which check() raises."""
+        asked); a fault or a lost amplifier becomes a rig fault, which check() raises. On a
+        virtual clock it holds the clock at its next read, as the flow meter's poller does: a
+        busy machine that is slow to wake this thread cannot let rig time run on unread (an
+        interlock opened in the commissioning probe was seen 0.1 s of rig time late at load, after
+        the probe, whose velocity check then blamed the position sensor)."""
+        try:
+            self._poll_amp()
+        finally:
+            self.clock.release("amp-poll")
+
+    def _poll_amp(self) -> None:
         t_next = self.clock.now()
-        while self._wait_rig_time(t_next):
+        while True:
+            self.clock.hold("amp-poll", t_next)
+            if not self._wait_rig_time(t_next):
+                return
             t_next += AMP_POLL_S
             if self._safing.is_set():
                 continue
@@ -354,8 +367,17 @@ class Rig:
                 break
         return [b for b in out if len(b)]
 
-    def check(self) -> None:
-        """Raise the first fault seen: an instrument thread's error or a CAN sensor's."""
+    def check(self, *, fresh: bool = False) -> None:
+        """Raise the first fault seen: an instrument thread's error or a CAN sensor's.
+        ``fresh``: first read the amplifier's fault state now (it reports faults only when asked;
+        its poller reads them every AMP_POLL_S), e.g. at the end of a window whose data are only
+        a verdict on the sensors if the drive stayed on throughout (the commissioning probe)."""
+        if fresh and not self._faults and not self._safing.is_set():
+            try:
+                with self._amp_lock:
+                    self.amplifier.check_faults()
+            except InstrumentError as e:
+                self._fault(e)
         if self._faults:
             raise self._faults[0]
         self.can.check()

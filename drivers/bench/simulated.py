@@ -8,8 +8,9 @@ the clock's holds tie everything to one process), in the simulated rig's own pro
 
 The CAN nodes sample the plant at the rig time of the SYNC frame they answer: in real time the
 frame's bus stamp (host wall clock) mapped to the rig clock, which every process of the machine
-shares; on a virtual clock the clock's reading when the frame arrives (the master holds the clock
-at the SYNC's time until every node has answered).
+shares; on a virtual clock the clock's reading at the frame's bus stamp (`VirtualClock.at_wall`:
+the master holds the clock at the SYNC's time until every node has answered, but only for its
+reply timeout; a node a busy machine stalled longer still samples at its SYNC's time).
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ class Simulation:
 def frame_rig_time(clock: "RigClock") -> Callable[[can.Message], float]:
     """Rig time of a frame on the simulated bus (see the module docstring)."""
     if clock.virtual:
-        return lambda msg: clock.now()
+        return lambda msg: clock.at_wall(msg.timestamp)
     offset = clock.wall_offset()  # once: the master maps the same stamps the same way
     return lambda msg: msg.timestamp + offset
 

@@ -20,6 +20,9 @@ import threading
 import time
 from typing import Literal
 
+#: how many of the virtual clock's recent settings `at_wall` looks back over
+_HISTORY = 4096
+
 
 class WallClock:
     """Real time. `sleep_until(t)` waits until rig time t (returns at once if it has passed)."""
@@ -93,9 +96,29 @@ class VirtualClock:
         self._anchor: float | None = None  # time.monotonic() at which rig time 0 is due
         self._first: tuple[float, float] | None = None  # (wall, rig time) at the first advance
         self.lag_s = 0.0  # wall time lost to a machine that fell behind
+        # (host wall time, rig time) of each recent setting, a ring: at_wall's history
+        self._hist: list[tuple[float, float]] = [(-math.inf, 0.0)] * _HISTORY
+        self._n_set = 0
 
     def now(self) -> float:
         return self._t
+
+    def at_wall(self, stamp: float) -> float:
+        """The rig time this clock read at host wall time `stamp` (time.time() base: a frame's
+        bus stamp). A simulated node that answers a SYNC late, after the clock moved on (a busy
+        machine stalled its thread past the master's reply timeout), samples the plant at the
+        SYNC's own rig time, not at the clock's reading when it got round to it. Before the
+        recent history kept: its oldest setting."""
+        with self._cv:
+            n = self._n_set
+            if n == 0:
+                return self._t
+            oldest = max(n - _HISTORY, 0)
+            for j in range(n - 1, oldest - 1, -1):
+                w, t = self._hist[j % _HISTORY]
+                if w <= stamp:
+                    return t
+            return self._hist[oldest % _HISTORY][1]
 
     def realtime_factor(self) -> float:
         """Rig seconds per wall second since the first advance (nan before the second)."""
@@ -156,6 +179,8 @@ class VirtualClock:
 
     def _set(self, t: float) -> None:
         self._t = t
+        self._hist[self._n_set % _HISTORY] = (time.time(), t)
+        self._n_set += 1
         if self._waiters:  # wake only those whose time has come
             keep = []
             for tw, ev in self._waiters:

@@ -16,6 +16,7 @@ import tempfile
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,7 @@ from drivers.bench.riglike import RigLike
 from rig.run import commissioning as cm
 from rig.run import probe_checks as pc
 from rig.run.acquisition import Acquisition
-from rig.run.drive import RAMP_MIN_VPP, Drive
+from rig.run.drive import RAMP_MIN_VPP, WAIT_SLACK_S, Drive
 from rig.protocol.limits import LimitsInForce
 
 __all__ = ["Commissioning", "CommissioningResult", "REST_S", "PROBE_S", "JUDGE_S"]
@@ -132,7 +133,10 @@ def probe_drive(limits: LimitsInForce, gain: float) -> tuple[float, float, float
 
 class Commissioning:
     """Runs the rest window and the probe on the runner's rig (poll(): the runner's poll, every
-    sample checked; event(kind, message): to the session)."""
+    sample checked; verify(): the rig's faults read now, a fault raised as the runner's trip).
+
+    On a virtual clock rig time passes only while the data are waited for (the model's
+    prediction of the probe takes no rig time, however long a busy machine takes for it)."""
 
     def __init__(
         self,
@@ -144,10 +148,11 @@ class Commissioning:
         params_text: str,
         poll: Callable[[], int],
         poll_s: float,
+        verify: Callable[[], None],
     ) -> None:
         self.rig, self.drive, self.acq, self.limits = rig, drive, acq, limits
         self.area_m2, self.params_text = area_m2, params_text
-        self.poll, self.poll_s = poll, poll_s
+        self.poll, self.poll_s, self.verify = poll, poll_s, verify
         self.tol = tolerances_of(rig)
         self.t_rest = 0.0
 
@@ -160,16 +165,17 @@ class Commissioning:
         safety monitor trips a silent sensor first; outside one (`rig devices --check`) a rig
         whose data stop is an error after a generous WAIT_S of wall time."""
         deadline = time.monotonic() + WAIT_S + max(T - self._now(), 0.0)
-        while True:
-            self.poll()
-            if self.acq.reached(T, self._now(), slow=True):
-                return
-            if time.monotonic() > deadline:
-                raise RuntimeError(
-                    f"the rig's data did not reach rig time {T:.3f} s within {WAIT_S:g} s "
-                    f"(now {self._now():.3f} s): a sensor silent?"
-                )
-            time.sleep(self.poll_s)
+        with self.drive.passing(T + WAIT_SLACK_S):
+            while True:
+                self.poll()
+                if self.acq.reached(T, self._now(), slow=True):
+                    return
+                if time.monotonic() > deadline:
+                    raise RuntimeError(
+                        f"the rig's data did not reach rig time {T:.3f} s within {WAIT_S:g} s "
+                        f"(now {self._now():.3f} s): a sensor silent?"
+                    )
+                time.sleep(self.poll_s)
 
     def _take(self) -> dict[str, cm.Series]:
         """The samples buffered so far, out of the session's buffer (the session gets them
@@ -288,6 +294,10 @@ class Commissioning:
         t_on = self.drive.apply(f, vpp, off)
         try:
             self._wait_data(t_on + PROBE_S)
+            # the drive on throughout, or no verdict on the sensors: the amplifier's faults read
+            # now, not at its poller's next read (an interlock opened in the probe's last 0.2 s
+            # was judged as a position sensor 10 % off); a fault raises the runner's trip
+            self.verify()
         finally:
             errs = self.drive.safe_state()
         if errs:
@@ -345,7 +355,8 @@ def check_rig(
         drive.call("start", rig.start)
         acq.start(float(rig.clock.now()))
         poll_s = 0.01 if rig.clock.virtual else 0.02
-        c = Commissioning(rig, drive, acq, limits, area, params_text, poll, poll_s)
+        verify = partial(drive.call, "check", partial(rig.check, fresh=True))
+        c = Commissioning(rig, drive, acq, limits, area, params_text, poll, poll_s, verify)
         return c.run(effects_of(rig))
     finally:
         drive.safe_state()

@@ -315,9 +315,9 @@ class RunEnds:
             self.params_text,
             self.calls.poll,
             self.poll_s,
+            self.monitor.verify,
         )
-        with self.drive.passing():  # (a virtual clock: the probe's rig time passes)
-            res = self.commissioned = c.run(effects_of(self.rig))
+        res = self.commissioned = c.run(effects_of(self.rig))  # (rig time passes in its waits)
         s.commissioning(res.rows(), res.probe, res.samples)
         verdict = res.refusal.line() if res.refusal else "passed"
         n_ok = sum(c.ok for c in res.checks)

@@ -304,8 +304,17 @@ class Monitor:
         ):
             return
         self.last_check, self.last_check_rig = wall, t_rig
+        self._check()
+
+    def verify(self) -> None:
+        """rig.check() now, the amplifier's faults read first (rig.check's `fresh`): the end of
+        a window that is a verdict on the sensors only if the drive stayed on (the probe)."""
+        self.last_check, self.last_check_rig = time.monotonic(), self.now()
+        self._check(fresh=True)
+
+    def _check(self, fresh: bool = False) -> None:
         try:
-            self.rig.check()
+            self.rig.check(fresh=fresh)
         except Exception as e:
             trip = rig_error_trip(e, self.now(), from_check=True)
             if trip is not None:

@@ -85,3 +85,35 @@ def test_a_scheduled_fault_makes_its_simulators_call(inst, fault):
 def test_a_fault_that_needs_a_value_says_so_without_one(cls, fault):
     with pytest.raises(ValueError, match="needs a value"):
         cls.inject_scheduled(Spy(cls), fault, None)
+
+
+def test_on_a_virtual_clock_each_fault_lands_at_its_own_rig_time():
+    """The schedule holds the virtual clock at each fault's time until it has fired: a clock
+    driven on at once to 5 s (a busy machine that woke the schedule's thread late) still has
+    every fault fired at its at_s, in order; before, both fired at 5 s."""
+    import threading
+    import time
+
+    from drivers.bench.faults import FaultSchedule
+    from drivers.bench.rigfile_sim import Fault
+    from drivers.core.clock import VirtualClock
+
+    clock = VirtualClock(hold_timeout_s=30.0)  # (a wall bound far beyond any stall: no pass)
+    seen: list[tuple[str, float]] = []
+
+    class Slow:
+        def inject_scheduled(self, fault, value):
+            time.sleep(0.05)  # the simulator takes its time; the clock must wait
+            seen.append((fault, clock.now()))
+
+    faults = [Fault(at_s=2.0, instrument="amplifier", fault="clear"),
+              Fault(at_s=1.0, instrument="amplifier", fault="interlock")]  # fmt: skip
+    sched = FaultSchedule(faults, {"amplifier": Slow()}, clock)
+    sched.start(0.5)
+    driver = threading.Thread(target=clock.advance_to, args=(5.0,))
+    driver.start()
+    driver.join(20.0)
+    sched.stop()
+    assert seen == [("interlock", 1.5), ("clear", 2.5)]
+    assert [f[0] for f in sched.fired] == [1.5, 2.5] and clock.now() == 5.0
+    assert clock.hold_timeouts == 0

@@ -187,6 +187,27 @@ def test_amplifier_fault_is_reported_and_safe_state_still_runs(fast):
         assert errors.generator_off_s is not None and errors.standby_s is not None
 
 
+def test_fast_rig_time_does_not_pass_an_amplifier_read_unmade():
+    """On a virtual clock the amplifier's poller holds the clock at its next read, as the flow
+    meter's does: with its reads made slow (0.3 s of wall each, a busy machine), a fault there
+    from the start is known to check() once the clock is past its reads at 0 and 0.2 s; before,
+    the clock ran on unread and check() said nothing until later in rig time."""
+    with Rig.open(fast=True) as rig:
+        amp = rig.amplifier
+        read = amp.check_faults
+
+        def slow() -> None:
+            time.sleep(0.3)
+            read()
+
+        amp.check_faults = slow  # type: ignore[method-assign]
+        rig.sim["amplifier"].inject_fault("over_temperature")
+        rig.start()  # the SYNC drives the clock on, as fast as the nodes answer
+        assert rig.clock.wait_until(0.21)
+        with pytest.raises(InstrumentError, match="over"):
+            rig.check()
+
+
 def test_real_time_simulation_runs_in_its_own_process_and_ends_with_the_rig():
     import os
 

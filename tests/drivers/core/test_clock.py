@@ -66,3 +66,31 @@ def test_wall_clock_holds_are_no_ops():
     clock.hold("x", 0.0)
     clock.release("x")
     assert clock.now() >= 0.0
+
+
+def test_at_wall_gives_the_reading_at_a_stamp_not_the_reading_now():
+    """A frame stamped while the clock read 0.1 s is at rig time 0.1 s however far the clock
+    has moved on since (a simulated node stalled past the master's reply timeout)."""
+    clock = VirtualClock()
+    assert clock.at_wall(time.time()) == 0.0  # never set: its reading
+    before = time.time()
+    clock.advance_to(0.1)
+    stamp = time.time()  # the SYNC put on the bus at 0.1
+    time.sleep(0.002)  # (time.time() moves on: the next setting's wall time is later)
+    clock.advance_to(0.2)
+    clock.advance_to(0.3)
+    assert clock.now() == 0.3
+    assert clock.at_wall(stamp) == 0.1
+    assert clock.at_wall(time.time()) == 0.3
+    assert clock.at_wall(before - 1.0) == 0.1  # before its first setting: the oldest known
+
+
+def test_at_wall_looks_back_over_a_bounded_history():
+    from drivers.core import clock as mod
+
+    clock = VirtualClock()
+    early = time.time() - 1.0
+    for k in range(1, mod._HISTORY + 10):  # nine settings more than the ring holds
+        clock.advance_to(k * 1e-3)
+    # settings 1..9 have left the ring: a stamp before them gets the oldest kept, the 10th
+    assert clock.at_wall(early) == 10e-3

@@ -206,3 +206,40 @@ def test_a_latched_interlock_does_not_refuse_connect_and_the_run_asks(tmp_path, 
         rig.drive_on()  # reset by the operator: usable again
         assert rig.sim["amplifier"].enabled
         rig.safe_state()
+
+
+@pytest.mark.parametrize("where", ["check_rig", "runner"])
+def test_an_interlock_opened_in_the_probe_is_the_trip_not_a_sensor_verdict(
+    tmp_path, monkeypatch, where
+):
+    """The loop opens in the commissioning probe (0.8 s: the probe runs ~0.4-1.0 s) and the
+    amplifier's poller does not read it before the probe ends (its cadence made 30 s here; at
+    load, a late poll did this). The probe's end reads the amplifier's faults itself: the run
+    trips on interlock_open. Before, the probe's checks judged a drive that went off (fresh-clone
+    CI, at load: "v_L ... 6.96 mm/s apart", the position sensor blamed)."""
+    import drivers.bench.rig as rig_mod
+    from drivers.bench.rig import Rig
+    from rig.protocol.limits import effective_limits
+    from rig.run.probe import check_rig
+    from rig.run.safety import Trip
+
+    monkeypatch.setattr(rig_mod, "AMP_POLL_S", 30.0)
+    plan = plan_of(protocol_text(steps="[200]", settle=0.3, measure=0.5))
+    with Rig.open(_rig_file(tmp_path, 0.8), fast=True) as rig:
+        if where == "check_rig":
+            with pytest.raises(Trip) as got:
+                check_rig(rig, effective_limits(plan, rig.config))
+            assert got.value.faults == ("interlock_open",), got.value
+        else:
+            out = R.Runner(
+                plan,
+                rig,
+                out_dir=tmp_path / "s",
+                progress=False,
+                echo=lambda line: None,
+                close_rig=False,
+                yes=True,
+            ).run()
+            assert out.status == "aborted" and "interlock_open" in out.reason, out.reason
+            assert out.trip is not None and interlock.tripped(out.trip)
+        assert not rig.sim["amplifier"].enabled  # the safe state
