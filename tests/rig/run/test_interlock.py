@@ -221,7 +221,7 @@ def test_an_interlock_opened_in_the_probe_is_the_trip_not_a_sensor_verdict(
     from drivers.bench.rig import Rig
     from rig.protocol.limits import effective_limits
     from rig.run.probe import check_rig
-    from rig.run.safety import Trip
+    from rig.run.results import Trip
 
     monkeypatch.setattr(rig_mod, "AMP_POLL_S", 30.0)
     plan = plan_of(protocol_text(steps="[200]", settle=0.3, measure=0.5))
