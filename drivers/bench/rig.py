@@ -27,9 +27,8 @@ import gc
 import sys
 import threading
 from pathlib import Path
-from queue import Empty, SimpleQueue
+from queue import Empty
 
-import numpy as np
 
 from drivers.core.blocks import Block
 from drivers.core.clock import VirtualClock, WallClock
@@ -52,13 +51,13 @@ if TYPE_CHECKING:
     from drivers.flowmeter.driver import FlowMeter
     from drivers.siggen.driver import SignalGenerator
 from drivers.bench.rig_open import RigOpener, SimulatedPlant
+from drivers.bench.rig_pollers import RigPollers
 from drivers.bench.rig_status import RigReporter
 
 ClockMode = Literal["wall", "paced", "fast"]
 
 
 SWITCH_INTERVAL_S = 0.0005  # the GIL hand-over interval while acquiring in real time
-AMP_POLL_S = 0.2  # how often (rig time) the amplifier's fault state is read
 
 
 class Rig:
@@ -117,12 +116,10 @@ class Rig:
         self._host: SimHost | None = None
         self._switch_interval: float | None = None
         self._stack = contextlib.ExitStack()
-        self._queue: SimpleQueue[Block] = SimpleQueue()
+        self._pollers: RigPollers | None = None  # the amplifier's and flow meter's threads
         self._faults: list[InstrumentError] = []
         self._amp_lock = threading.Lock()
         self._safing = threading.Event()  # set during the safe state: the poller keeps off
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
         self._started = False
         self._closed = False
         self.stats = {"flow_polls": 0, "flow_errors": 0}
@@ -205,6 +202,17 @@ class Rig:
             amp_lock=self._amp_lock,
             identities=self._identities,
         )
+        self._pollers = RigPollers(
+            self.clock,
+            self.amplifier,
+            self._amp_lock,
+            self.flowmeter,
+            self.config.flowmeter.poll_hz,
+            self._calibrated,
+            self._fault,
+            self._safing,
+            self.stats,
+        )
 
     def _connect(self) -> None:
         """CAN commissioning, *IDN?, the generator's known state, amplifier faults (the opener's)."""
@@ -257,10 +265,8 @@ class Rig:
             self.plant.start()  # (in its own process it runs from the start)
         self._arm_faults()
         self.can.start()
-        for target, name in ((self._flow_poller, "flow-poll"), (self._amp_poller, "amp-poll")):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
+        assert self._pollers is not None  # (built with the instruments)
+        self._pollers.start()
 
     def _arm_faults(self) -> None:
         """The simulated rig's fault schedule counts from now, the run's start, on every clock."""
@@ -276,93 +282,18 @@ class Rig:
     def _fault(self, e: InstrumentError) -> None:
         self._faults.append(e)
 
-    def _wait_rig_time(self, t: float) -> bool:
-        """Wait until rig time t (False if stopping). On a virtual clock, whoever owns the clock
-        moves it: wait to be woken when it passes t rather than moving it ourselves."""
-        if self.clock.virtual:
-            return self.clock.wait_until(t, self._stop) and not self._stop.is_set()
-        while self.clock.now() < t:
-            if self._stop.wait(min(0.05, max(0.0, t - self.clock.now()))):
-                return False
-        return not self._stop.is_set()
-
-    def _amp_poller(self) -> None:
-        """The amplifier's faults, read every AMP_POLL_S of rig time (it reports them only when
-        asked); a fault or a lost amplifier becomes a rig fault, which check() raises. On a
-        virtual clock it holds the clock at its next read, as the flow meter's poller does: a
-        busy machine that is slow to wake this thread cannot let rig time run on unread (an
-        interlock opened in the commissioning probe was seen 0.1 s of rig time late at load, after
-        the probe, whose velocity check then blamed the position sensor)."""
-        try:
-            self._poll_amp()
-        finally:
-            self.clock.release("amp-poll")
-
-    def _poll_amp(self) -> None:
-        t_next = self.clock.now()
-        while True:
-            self.clock.hold("amp-poll", t_next)
-            if not self._wait_rig_time(t_next):
-                return
-            t_next += AMP_POLL_S
-            if self._safing.is_set():
-                continue
-            try:
-                with self._amp_lock:
-                    self.amplifier.check_faults()
-            except InstrumentError as e:
-                self._fault(e)
-                return
-
     def _calibrated(self, channel: str, value: float) -> float:
         """The rig file's calibration of a channel read here (CAN sensors apply their own)."""
         cal = self.config.calibration.get(channel)
         return value if cal is None else cal.scale * value + cal.offset
 
-    def _flow_poller(self) -> None:
-        try:
-            self._poll_flow()
-        finally:
-            self.clock.release("flowmeter")
-
-    def _poll_flow(self) -> None:
-        period = 1.0 / self.config.flowmeter.poll_hz
-        t_next = self.clock.now()
-        errors_in_row = 0
-        while True:
-            self.clock.hold("flowmeter", t_next)  # virtual time: not past t_next unpolled
-            if not self._wait_rig_time(t_next):
-                break
-            t_next += period
-            # polling now: the clock may go on while the requests travel (the reading is
-            # stamped at their midpoint), only not past the next poll
-            self.clock.hold("flowmeter", t_next)
-            try:
-                r = self.flowmeter.read()
-                errors_in_row = 0
-                ok = bool(r.valid)
-                vals = (
-                    (self._calibrated("flow", r.flow_m3s), self._calibrated("volume", r.volume_m3))
-                    if ok
-                    else (np.nan, np.nan)
-                )
-                t = r.t_s
-            except InstrumentError as e:
-                self.stats["flow_errors"] += 1
-                errors_in_row += 1
-                if errors_in_row >= 5:
-                    self._fault(e)
-                ok, vals, t = False, (np.nan, np.nan), self.clock.now()
-            self.stats["flow_polls"] += 1
-            for (ch, units), v in zip(FLOW_CHANNELS.items(), vals):
-                self._queue.put(Block(ch, np.array([t]), np.array([v]), np.array([ok]), units))
-
     def read_blocks(self) -> list[Block]:
         """Every block that arrived since the last call (CAN, flow meter)."""
         out = list(self.can.read_blocks()) if self._started else []
-        while True:
+        flow = self._pollers.blocks if self._pollers is not None else None
+        while flow is not None:
             try:
-                out.append(self._queue.get_nowait())
+                out.append(flow.get_nowait())
             except Empty:
                 break
         return [b for b in out if len(b)]
@@ -370,7 +301,7 @@ class Rig:
     def check(self, *, fresh: bool = False) -> None:
         """Raise the first fault seen: an instrument thread's error or a CAN sensor's.
         ``fresh``: first read the amplifier's fault state now (it reports faults only when asked;
-        its poller reads them every AMP_POLL_S), e.g. at the end of a window whose data are only
+        its poller reads them every AMP_POLL_S, drivers/bench/rig_pollers.py), e.g. at the end of a window whose data are only
         a verdict on the sensors if the drive stayed on throughout (the commissioning probe)."""
         if fresh and not self._faults and not self._safing.is_set():
             try:
@@ -502,9 +433,8 @@ class Rig:
         if self._switch_interval is not None:
             sys.setswitchinterval(self._switch_interval)
             self._switch_interval = None
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=2.0)
+        if self._pollers is not None:
+            self._pollers.stop()
         with contextlib.suppress(Exception):
             if getattr(self, "can", None) is not None:
                 self.can.stop()

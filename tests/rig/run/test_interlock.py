@@ -217,7 +217,7 @@ def test_an_interlock_opened_in_the_probe_is_the_trip_not_a_sensor_verdict(
     load, a late poll did this). The probe's end reads the amplifier's faults itself: the run
     trips on interlock_open. Before, the probe's checks judged a drive that went off (fresh-clone
     CI, at load: "v_L ... 6.96 mm/s apart", the position sensor blamed)."""
-    import drivers.bench.rig as rig_mod
+    import drivers.bench.rig_pollers as rig_mod
     from drivers.bench.rig import Rig
     from rig.protocol.limits import effective_limits
     from rig.run.probe import check_rig
