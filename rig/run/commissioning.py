@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.bench.rigfile import CHECK_NAMES
+from rig.run.window_stats import weighted_mean_std
 
 
 __all__ = [
@@ -145,7 +146,9 @@ class Check:
 def mean_std(
     s: Series | None, t0: float = -math.inf, t1: float = math.inf
 ) -> tuple[float, float, int]:
-    """(mean, standard deviation, samples) of a series' finite values in [t0, t1)."""
+    """(mean, standard deviation, samples) of a series' finite values in [t0, t1), over the time
+    they cover (rig/run/window_stats.py: a burst of samples crowded together is not weighed as
+    many periods)."""
     if s is None:
         return math.nan, math.nan, 0
     t, v = np.asarray(s[0], float), np.asarray(s[1], float)
@@ -153,7 +156,8 @@ def mean_std(
     n = int(np.count_nonzero(sel))
     if n == 0:
         return math.nan, math.nan, 0
-    return float(np.mean(v[sel])), float(np.std(v[sel])), n
+    m, sd = weighted_mean_std(t[sel], v[sel])
+    return m, sd, n
 
 
 def _mpa(x: float) -> str:

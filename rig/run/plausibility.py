@@ -25,6 +25,7 @@ import numpy as np
 
 from rig.run.commissioning import CAUSES, WHO, Check, Tolerances, _kpa, _lpm
 from rig.run.flow import flow_from_displacement
+from rig.run.window_stats import weighted_mean_std
 
 __all__ = ["StepDrive", "step_checks", "RESULT_COLUMNS", "columns", "NAMES"]
 
@@ -63,10 +64,10 @@ def _flow(
     tx, x = _valid(w, "x_L")
     if not q.size or tx.size < 2:
         return None
-    q_m = float(np.mean(q))
+    q_m, q_sd = weighted_mean_std(tf, q)
     # the polls (15 Hz) of a flow pulsating at the pump's frequency alias: their scatter widens
     # the tolerance (at 25 Hz after 400 Hz the meter read 17 % above the displacement)
-    scatter = 3 * float(np.std(q)) / math.sqrt(q.size) if q.size > 1 else 0.0
+    scatter = 3 * q_sd / math.sqrt(q.size) if q.size > 1 else 0.0
     q_d, _ = flow_from_displacement(tx, x, t0, t1, d.frequency_hz, area)
     if not math.isfinite(q_d):
         return None
@@ -85,14 +86,16 @@ def _flow(
 
 
 def _pressure(w: Mapping[str, Window], tol: Tolerances) -> Check | None:
-    _, pl = _valid(w, "p_l")
-    _, pa = _valid(w, "p_acc")
-    _, ph = _valid(w, "p_h")
+    tl, pl = _valid(w, "p_l")
+    ta, pa = _valid(w, "p_acc")
+    th, ph = _valid(w, "p_h")
     if not (pl.size and pa.size and ph.size):
         return None
-    gap = float(np.mean(pl) - np.mean(pa))
+    (m_l, rip_l), (m_a, _), (_, rip_h) = (
+        weighted_mean_std(*s) for s in ((tl, pl), (ta, pa), (th, ph))
+    )
+    gap = m_l - m_a
     allowed_gap = tol.rest_pair_pa("p_l", "p_acc")
-    rip_h, rip_l = float(np.std(ph)), float(np.std(pl))
     allowed_rip = tol.pressure_margin_pa  # p_l's ripple (~0.2 kPa in the model) never above p_h's
     ok = abs(gap) <= allowed_gap and rip_l <= rip_h + allowed_rip
     if rip_l > rip_h + allowed_rip:
@@ -112,15 +115,16 @@ def _pressure(w: Mapping[str, Window], tol: Tolerances) -> Check | None:
 
 
 def _current(w: Mapping[str, Window], d: StepDrive) -> Check | None:
-    _, i = _valid(w, "i_coil")
+    ti, i = _valid(w, "i_coil")
     expected = d.conductance_a_per_v * d.gain * d.offset_v
     if not i.size or abs(expected) < 0.1:
         return None
-    g = float(np.mean(i)) / expected
+    i_m = weighted_mean_std(ti, i)[0]
+    g = i_m / expected
     ok = 1 / CURRENT_BAND <= g <= CURRENT_BAND
     sign = " (the sign is reversed)" if g < 0 else ""
     detail = (
-        f"the coil current's mean {float(np.mean(i)):.3g} A where the bias gives {expected:.3g} A: "
+        f"the coil current's mean {i_m:.3g} A where the bias gives {expected:.3g} A: "
         f"gain {g:.3g}{sign} (allowed {1 / CURRENT_BAND:.2g} .. {CURRENT_BAND:.2g})"
     )
     return Check(
@@ -140,11 +144,11 @@ def _current(w: Mapping[str, Window], d: StepDrive) -> Check | None:
 def _velocity(
     w: Mapping[str, Window], t0: float, t1: float, d: StepDrive, tol: Tolerances
 ) -> Check | None:
-    _, v = _valid(w, "v_L")
+    tv, v = _valid(w, "v_L")
     tx, x = _valid(w, "x_L")
     if not v.size or tx.size < 2:
         return None
-    v_m = float(np.mean(v))
+    v_m = weighted_mean_std(tv, v)[0]
     v_d, _ = flow_from_displacement(tx, x, t0, t1, d.frequency_hz, 1.0)
     if not math.isfinite(v_d):
         return None

@@ -34,6 +34,7 @@ from rig.run.commissioning import (
     mean_std,
 )
 from rig.run.flow import flow_from_displacement
+from rig.run.window_stats import weighted_mean_std
 
 __all__ = ["Probe", "probe_checks", "SWAP_FIT"]
 
@@ -79,12 +80,13 @@ def _rise_ripple(p: Probe, ch: str, s: Series) -> tuple[float, float, float, flo
         model_rest = float(p.model["p_acc"][1][0])
     else:
         model_rest = float(p.model[ch][1][0]) if ch in p.model and len(p.model[ch][1]) else math.nan
-    meas_rise = float(np.mean(v[sel])) - r_mean if sel.any() else math.nan
-    ripple = float(np.std(v[sel])) if sel.any() else math.nan
+    # over the time the samples cover, the model at the same instants and weights
+    v_mean, ripple = weighted_mean_std(t[sel], v[sel])
+    meas_rise = v_mean - r_mean
     ripple = math.sqrt(max(ripple**2 - r_sd**2, 0.0)) if math.isfinite(r_sd) else ripple
     ok = np.isfinite(m)
-    mod_rise = float(np.mean(m[ok])) - model_rest if ok.any() else math.nan
-    mod_ripple = float(np.std(m[ok])) if ok.any() else math.nan
+    m_mean, mod_ripple = weighted_mean_std(t[sel][ok], m[ok])
+    mod_rise = m_mean - model_rest
     return meas_rise, ripple, mod_rise, mod_ripple, r_sd if math.isfinite(r_sd) else 0.0
 
 
@@ -240,8 +242,9 @@ def _current(p: Probe, tol: Tolerances) -> Check | None:
     okm = np.isfinite(m)
     if not okm.any():
         return None
-    mm, ms = float(np.mean(m[okm])), float(np.std(m[okm]))
-    vm, vs = float(np.mean(v[sel][okm])), float(np.std(v[sel][okm]))
+    ts = t[sel][okm]  # over the time the samples cover, the model at the same instants
+    mm, ms = weighted_mean_std(ts, m[okm])
+    vm, vs = weighted_mean_std(ts, v[sel][okm])
     # the gain measured/model from the drive's mean (its sign: the bias's) and its swing (the
     # phase between the model and the probe is not known to a fraction of a pump cycle)
     g_mean = vm / mm if mm else math.nan
