@@ -107,6 +107,8 @@ class Tolerances:
     velocity_allowance: float = 0.05  # [A] v_L's own filter against the difference quotient
     gain_band: float = 1.3  # [A] measured/model current gain within [1/band, band]
     still_mps: float = 0.5e-3  # [A] a piston "still" at rest: slower than this
+    can_period_s: float = 1e-3  # the CAN sensors' sample schedule: the SYNC's (can.sync_hz)
+    min_coverage: float = 0.5  # [A] a window is judged if its CAN samples cover this much of it
 
     def span(self, ch: str) -> float:
         return float(self.span_pa.get(ch, 10e6))
@@ -144,7 +146,7 @@ class Check:
 
 
 def mean_std(
-    s: Series | None, t0: float = -math.inf, t1: float = math.inf
+    s: Series | None, t0: float = -math.inf, t1: float = math.inf, period_s: float | None = None
 ) -> tuple[float, float, int]:
     """(mean, standard deviation, samples) of a series' finite values in [t0, t1), over the time
     they cover (rig/run/window_stats.py: a burst of samples crowded together is not weighed as
@@ -156,7 +158,7 @@ def mean_std(
     n = int(np.count_nonzero(sel))
     if n == 0:
         return math.nan, math.nan, 0
-    m, sd = weighted_mean_std(t[sel], v[sel])
+    m, sd = weighted_mean_std(t[sel], v[sel], period_s)
     return m, sd, n
 
 

@@ -25,11 +25,13 @@ import numpy as np
 
 from rig.run.commissioning import CAUSES, WHO, Check, Tolerances, _kpa, _lpm
 from rig.run.flow import flow_from_displacement
-from rig.run.window_stats import weighted_mean_std
+from rig.run.window_stats import thinnest, weighted_mean_std
 
-__all__ = ["StepDrive", "step_checks", "RESULT_COLUMNS", "columns", "NAMES"]
+__all__ = ["StepDrive", "step_checks", "thin_channel", "RESULT_COLUMNS", "columns", "NAMES"]
 
 NAMES = ("flow", "pressure", "current", "velocity")
+#: the CAN channels the checks read (their samples' coverage decides whether a window is judged)
+CAN_READ = ("x_L", "v_L", "p_h", "p_l", "p_acc", "i_coil")
 
 #: the summary's plausibility columns (1 plausible, 0 not, NaN not judged)
 RESULT_COLUMNS: dict[str, str] = {
@@ -92,7 +94,7 @@ def _pressure(w: Mapping[str, Window], tol: Tolerances) -> Check | None:
     if not (pl.size and pa.size and ph.size):
         return None
     (m_l, rip_l), (m_a, _), (_, rip_h) = (
-        weighted_mean_std(*s) for s in ((tl, pl), (ta, pa), (th, ph))
+        weighted_mean_std(t, v, tol.can_period_s) for t, v in ((tl, pl), (ta, pa), (th, ph))
     )
     gap = m_l - m_a
     allowed_gap = tol.rest_pair_pa("p_l", "p_acc")
@@ -114,12 +116,12 @@ def _pressure(w: Mapping[str, Window], tol: Tolerances) -> Check | None:
     return Check("pressure", who, ok, gap, 0.0, allowed_gap, "Pa", detail, causes, "p_l")
 
 
-def _current(w: Mapping[str, Window], d: StepDrive) -> Check | None:
+def _current(w: Mapping[str, Window], d: StepDrive, tol: Tolerances) -> Check | None:
     ti, i = _valid(w, "i_coil")
     expected = d.conductance_a_per_v * d.gain * d.offset_v
     if not i.size or abs(expected) < 0.1:
         return None
-    i_m = weighted_mean_std(ti, i)[0]
+    i_m = weighted_mean_std(ti, i, tol.can_period_s)[0]
     g = i_m / expected
     ok = 1 / CURRENT_BAND <= g <= CURRENT_BAND
     sign = " (the sign is reversed)" if g < 0 else ""
@@ -148,7 +150,7 @@ def _velocity(
     tx, x = _valid(w, "x_L")
     if not v.size or tx.size < 2:
         return None
-    v_m = weighted_mean_std(tv, v)[0]
+    v_m = weighted_mean_std(tv, v, tol.can_period_s)[0]
     v_d, _ = flow_from_displacement(tx, x, t0, t1, d.frequency_hz, 1.0)
     if not math.isfinite(v_d):
         return None
@@ -163,15 +165,30 @@ def _velocity(
     return Check("velocity", who, ok, v_m, v_d, allowed, "m/s", detail, CAUSES["x_L"], "x_L")
 
 
+def thin_channel(
+    w: Mapping[str, Window], t0: float, t1: float, tol: Tolerances
+) -> tuple[str, float] | None:
+    """(channel, the fraction covered) of the CAN channel whose valid samples cover least of
+    [t0, t1), if that is under tol.min_coverage (SYNC slots skipped: a machine short of CPU, a
+    bus that lost frames); None if every one read here covers enough. Its samples are right
+    where they are, but a mean over 0.5 ms of a 0.3 s window (seen at load 16) is no result."""
+    times = {ch: _valid(w, ch)[0] for ch in CAN_READ if ch in w}
+    worst = thinnest(times, t0, t1, tol.can_period_s)
+    return worst if worst is not None and worst[1] < tol.min_coverage else None
+
+
 def step_checks(
     w: Mapping[str, Window], t0: float, t1: float, d: StepDrive, area_m2: float, tol: Tolerances
 ) -> list[Check]:
     """The per-step checks that can be judged on this window (a check without its channels, or
-    a current check at a bias too small to judge, is left out)."""
+    a current check at a bias too small to judge, is left out; none on a window a CAN channel
+    covers too little of: `thin_channel`)."""
+    if thin_channel(w, t0, t1, tol) is not None:
+        return []
     out = (
         _flow(w, t0, t1, d, area_m2, tol),
         _pressure(w, tol),
-        _current(w, d),
+        _current(w, d, tol),
         _velocity(w, t0, t1, d, tol),
     )
     return [c for c in out if c is not None]

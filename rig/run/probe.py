@@ -26,12 +26,14 @@ from rig.run import commissioning as cm
 from rig.run import probe_checks as pc
 from rig.run.acquisition import Acquisition
 from rig.run.drive import RAMP_MIN_VPP, WAIT_SLACK_S, Drive
+from rig.run.results import Trip
 from rig.protocol.limits import LimitsInForce
 
 __all__ = ["Commissioning", "CommissioningResult", "REST_S", "PROBE_S", "JUDGE_S"]
 
 REST_S = 0.4  # drive off, judged over its last 0.3 s
 PROBE_S = 0.6
+PROBE_TRIES = 3  # probes driven at most while their samples cover too little of the window
 JUDGE_S = 0.3
 PROBE_F_HZ = 200.0
 PROBE_COIL_VPP = 3.0
@@ -121,7 +123,7 @@ def tolerances_of(rig: RigLike) -> cm.Tolerances:
         r = rig.config.range_pa_of(ch)
         if r is not None:
             spans[ch] = r[1] - r[0]
-    return cm.Tolerances(span_pa=spans)
+    return cm.Tolerances(span_pa=spans, can_period_s=1.0 / float(rig.config.can.sync_hz))
 
 
 def probe_drive(limits: LimitsInForce, gain: float) -> tuple[float, float, float]:
@@ -133,7 +135,8 @@ def probe_drive(limits: LimitsInForce, gain: float) -> tuple[float, float, float
 
 class Commissioning:
     """Runs the rest window and the probe on the runner's rig (poll(): the runner's poll, every
-    sample checked; verify(): the rig's faults read now, a fault raised as the runner's trip).
+    sample checked; verify(): the rig's faults read now, a fault raised as the runner's trip;
+    note(line): what the operator is told meanwhile, e.g. a probe driven again).
 
     On a virtual clock rig time passes only while the data are waited for (the model's
     prediction of the probe takes no rig time, however long a busy machine takes for it)."""
@@ -149,10 +152,11 @@ class Commissioning:
         poll: Callable[[], int],
         poll_s: float,
         verify: Callable[[], None],
+        note: Callable[[str], None] = lambda line: None,
     ) -> None:
         self.rig, self.drive, self.acq, self.limits = rig, drive, acq, limits
         self.area_m2, self.params_text = area_m2, params_text
-        self.poll, self.poll_s, self.verify = poll, poll_s, verify
+        self.poll, self.poll_s, self.verify, self.on_note = poll, poll_s, verify, note
         self.tol = tolerances_of(rig)
         self.t_rest = 0.0
 
@@ -252,7 +256,7 @@ class Commissioning:
                 break
             vpp, off = vpp / 2, off / 2
             predicted = self._model(f, vpp, off, acc, load)
-        t_on, probe = self._drive_probe(f, vpp, off)
+        t_on, probe = self._judged_probe(f, vpp, off)
         for ch, s in probe.items():
             res.samples[("probe", "measured", ch)] = s
         shifted = {ch: (t + t_on, v) for ch, (t, v) in predicted.items()}
@@ -282,6 +286,29 @@ class Commissioning:
         rest = {ch: (t[t >= t_from], v[t >= t_from]) for ch, (t, v) in rest_all.items()}
         res.rest_zero = {ch: cm.mean_std(s)[0] for ch, s in rest.items()}
         return rest
+
+    def _judged_probe(self, f: float, vpp: float, off: float) -> tuple[float, dict[str, cm.Series]]:
+        """The probe, driven again (up to PROBE_TRIES in all) while a CAN channel's samples
+        cover too little of its judged window to be a verdict on the sensors (SYNC slots skipped
+        by a machine short of CPU: rig/run/window_stats.py); still too little: a trip that says
+        so, never a sensor blamed for it."""
+        for attempt in range(1, PROBE_TRIES + 1):
+            t_on, probe = self._drive_probe(f, vpp, off)
+            t1 = t_on + PROBE_S
+            thin = pc.thin_channel(pc.Probe(probe, {}, {}, t1 - JUDGE_S, t1, f, 1.0), self.tol)
+            if thin is None:
+                return t_on, probe
+            ch, got = thin
+            why = (
+                f"{ch}'s samples covered {100 * got:.0f} % of its {JUDGE_S:g} s window (CAN SYNC "
+                "slots skipped: this machine is short of CPU for the rig)"
+            )
+            line = f"the commissioning probe's {why}"
+            if attempt == PROBE_TRIES:
+                msg = f"the commissioning probe, driven {PROBE_TRIES} times, was no verdict: {why}"
+                raise self.drive.on_trip(Trip("acquisition", msg, channel=ch, t_s=self._now()))
+            self.on_note(f"{line}: driven again ({attempt + 1} of {PROBE_TRIES})")
+        raise AssertionError("unreachable")
 
     def _drive_probe(self, f: float, vpp: float, off: float) -> tuple[float, dict[str, cm.Series]]:
         """On from (almost) zero, the probe's setting, PROBE_S of data, the safe state;

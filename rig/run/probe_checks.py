@@ -34,7 +34,7 @@ from rig.run.commissioning import (
     mean_std,
 )
 from rig.run.flow import flow_from_displacement
-from rig.run.window_stats import weighted_mean_std
+from rig.run.window_stats import thinnest, weighted_mean_std
 
 __all__ = ["Probe", "probe_checks", "SWAP_FIT"]
 
@@ -63,7 +63,9 @@ def _at(model: Series | None, t: np.ndarray) -> np.ndarray:
     return np.interp(t, model[0], model[1], left=np.nan, right=np.nan)
 
 
-def _rise_ripple(p: Probe, ch: str, s: Series) -> tuple[float, float, float, float, float]:
+def _rise_ripple(
+    p: Probe, ch: str, s: Series, tol: Tolerances
+) -> tuple[float, float, float, float, float]:
     """(measured rise, measured ripple, model rise, model ripple, rest noise) of pressure
     `s` (a channel's samples, or another's: a swap is tried that way). The rise is from the
     channel's own rest reading (its zero error cancels); p_h's from the low side's (its rest
@@ -81,11 +83,12 @@ def _rise_ripple(p: Probe, ch: str, s: Series) -> tuple[float, float, float, flo
     else:
         model_rest = float(p.model[ch][1][0]) if ch in p.model and len(p.model[ch][1]) else math.nan
     # over the time the samples cover, the model at the same instants and weights
-    v_mean, ripple = weighted_mean_std(t[sel], v[sel])
+    T = tol.can_period_s
+    v_mean, ripple = weighted_mean_std(t[sel], v[sel], T)
     meas_rise = v_mean - r_mean
     ripple = math.sqrt(max(ripple**2 - r_sd**2, 0.0)) if math.isfinite(r_sd) else ripple
     ok = np.isfinite(m)
-    m_mean, mod_ripple = weighted_mean_std(t[sel][ok], m[ok])
+    m_mean, mod_ripple = weighted_mean_std(t[sel][ok], m[ok], T)
     mod_rise = m_mean - model_rest
     return meas_rise, ripple, mod_rise, mod_ripple, r_sd if math.isfinite(r_sd) else 0.0
 
@@ -94,7 +97,7 @@ def _pressure_check(p: Probe, ch: str, s: Series, tol: Tolerances) -> Check:
     """The ripple against the model's (offset-free: the model's allowance, the noise, the
     margin); the rise against the model's (p_h's against the low side: two transmitters'
     accuracies more, and the load the model was run with may be wrong by the trapped pressure)."""
-    rise, rip, mrise, mrip, noise = _rise_ripple(p, ch, s)
+    rise, rip, mrise, mrip, noise = _rise_ripple(p, ch, s, tol)
     k = tol.model_allowance + tol.pressure_accuracy
     allowed = k * mrip + 3 * noise + tol.pressure_margin_pa
     allowed_rise = k * abs(mrise) + 3 * noise + tol.pressure_margin_pa
@@ -212,7 +215,7 @@ def _flow(p: Probe, tol: Tolerances) -> Check | None:
 def _velocity(p: Probe, tol: Tolerances) -> Check | None:
     if "v_L" not in p.measured or "x_L" not in p.measured:
         return None
-    v_m, _, n = mean_std(p.measured["v_L"], p.t0, p.t1)
+    v_m, _, n = mean_std(p.measured["v_L"], p.t0, p.t1, tol.can_period_s)
     v_d, _ = flow_from_displacement(*p.measured["x_L"], p.t0, p.t1, p.frequency_hz, 1.0)
     v_mod, _, _ = mean_std(p.model.get("v_L"), p.t0, p.t1)
     dur = max(p.t1 - p.t0, 1e-9)
@@ -243,8 +246,8 @@ def _current(p: Probe, tol: Tolerances) -> Check | None:
     if not okm.any():
         return None
     ts = t[sel][okm]  # over the time the samples cover, the model at the same instants
-    mm, ms = weighted_mean_std(ts, m[okm])
-    vm, vs = weighted_mean_std(ts, v[sel][okm])
+    mm, ms = weighted_mean_std(ts, m[okm], tol.can_period_s)
+    vm, vs = weighted_mean_std(ts, v[sel][okm], tol.can_period_s)
     # the gain measured/model from the drive's mean (its sign: the bias's) and its swing (the
     # phase between the model and the probe is not known to a fraction of a pump cycle)
     g_mean = vm / mm if mm else math.nan
@@ -263,8 +266,23 @@ def _current(p: Probe, tol: Tolerances) -> Check | None:
     )
 
 
+#: the CAN channels the probe's checks read (their samples' coverage decides whether it is judged)
+CAN_READ = ("x_L", "v_L", "p_ch", "p_h", "p_l", "p_acc", "i_coil")
+
+
+def thin_channel(p: Probe, tol: Tolerances) -> tuple[str, float] | None:
+    """(channel, fraction) of the CAN channel that covers least of the judged window, if under
+    tol.min_coverage: then the probe is no verdict on the sensors (rig/run/window_stats.py)."""
+    times = {ch: np.asarray(p.measured[ch][0], float) for ch in CAN_READ if ch in p.measured}
+    worst = thinnest(times, p.t0, p.t1, tol.can_period_s)
+    return worst if worst is not None and worst[1] < tol.min_coverage else None
+
+
 def probe_checks(p: Probe, tol: Tolerances) -> list[Check]:
-    """The probe's checks: flow, the pressures, the coil current, the velocity."""
+    """The probe's checks: flow, the pressures, the coil current, the velocity (none if a CAN
+    channel covers too little of the window: `thin_channel`)."""
+    if thin_channel(p, tol) is not None:
+        return []
     out: list[Check] = []
     for c in (_flow(p, tol), *_pressures(p, tol), _current(p, tol), _velocity(p, tol)):
         if c is not None:

@@ -300,6 +300,10 @@ class RunEnds:
         self._commission()
         self.terminal.open()
 
+    def _commissioning_note(self, s: SessionWriter, line: str) -> None:
+        s.event("commissioning", line, t_s=self.calls.now())
+        self.calls.echo("warning: " + line)
+
     def _commission(self) -> None:
         """The commissioning checks (rig.run.probe): recorded; a failed one refuses the run (a
         trip before any step, after the safe state), a warned one is said."""
@@ -316,6 +320,7 @@ class RunEnds:
             self.calls.poll,
             self.poll_s,
             self.monitor.verify,
+            note=lambda line: self._commissioning_note(s, line),
         )
         res = self.commissioned = c.run(effects_of(self.rig))  # (rig time passes in its waits)
         s.commissioning(res.rows(), res.probe, res.samples)

@@ -92,8 +92,18 @@ class StepResults:
             return {}
         f, _, off = step.setpoints.drive()
         d = pl.StepDrive(f, off, float(self.rig.config.amplifier.gain), self._conductance())
-        checks = pl.step_checks(data, t0, t1, d, self.area_m2, self._tolerances())
+        tol = self._tolerances()
+        checks = pl.step_checks(data, t0, t1, d, self.area_m2, tol)
         s, now = self.calls.session(), self.calls.now()
+        thin = pl.thin_channel(data, t0, t1, tol)
+        if thin is not None:  # no verdict: said, on record, the columns NaN (not judged)
+            line = (
+                f"step {step.index + 1}: plausibility not judged: {thin[0]}'s samples cover "
+                f"{100 * thin[1]:.0f} % of the measurement window (CAN SYNC slots skipped: this "
+                "machine is short of CPU for the rig)"
+            )
+            s.event("plausibility", line, t_s=now, step=step.index)
+            self.calls.echo("warning: " + line)
         for c in checks:
             e = eff[c.name]
             if c.ok or e == "off":

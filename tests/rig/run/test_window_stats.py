@@ -10,7 +10,7 @@ import numpy as np
 
 from rig.run import plausibility as pl
 from rig.run.commissioning import Tolerances
-from rig.run.window_stats import GAP_FACTOR, time_weights, weighted_mean_std
+from rig.run.window_stats import GAP_FACTOR, coverage, time_weights, weighted_mean_std
 
 F = 200.0  # the pump's frequency [Hz]
 V = 0.066  # the piston's mean speed [m/s]
@@ -80,3 +80,28 @@ def test_bursts_filling_most_intervals_leave_the_regular_ones_whole():
     t = np.sort(np.concatenate([regular, bursts]))
     w = time_weights(t)
     assert math.isclose(w.sum(), 0.1 - 1e-3 + w[-1], rel_tol=1e-6)  # the span, none cut
+
+
+def test_coverage_of_a_full_schedule_a_burst_and_nothing():
+    t = np.arange(0.0, 0.3, 1e-3)
+    assert math.isclose(coverage(t, 0.0, 0.3, 1e-3), 1.0)
+    burst = 0.215 + 6e-6 * np.arange(88)  # all of a window's samples in 0.5 ms (seen at load 16)
+    got = coverage(burst, 0.0, 0.3, 1e-3)
+    assert got < 0.02 and math.isclose(
+        got, (burst[-1] - burst[0] + 2 * 1.5e-3) / 0.3
+    )  # span, two ends
+    assert coverage(np.empty(0), 0.0, 0.3, 1e-3) == 0.0
+    half = t[t < 0.15]
+    assert math.isclose(coverage(half, 0.0, 0.3, 1e-3), (0.15 + 0.5e-3) / 0.3, rel_tol=1e-3)
+
+
+def test_a_step_window_in_one_burst_is_not_judged_and_names_its_channel():
+    win, t0, t1 = _crowded_window()
+    tol = Tolerances()
+    assert pl.thin_channel(win, t0, t1, tol) is None  # 50 ms missing of 300: judged
+    t, x, ok = win["x_L"]
+    keep = (t > 0.2) & (t < 0.2005)
+    win["x_L"] = (t[keep], x[keep], ok[keep])
+    thin = pl.thin_channel(win, t0, t1, tol)
+    assert thin is not None and thin[0] == "x_L" and thin[1] < 0.05
+    assert pl.step_checks(win, t0, t1, pl.StepDrive(F, 2.0, 1.0, 0.8), 1.9e-4, tol) == []
