@@ -196,8 +196,8 @@ def acquisition_event(
     if skipped or missing:
         total = sent + skipped
         echo(
-            f"warning: acquisition fell behind: {sent} of {total} CAN SYNC slots sent "
-            f"({100.0 * sent / max(total, 1):.1f} %), {missing} sensor samples missing "
+            f"warning: acquisition fell behind: {skipped} of {total} CAN SYNC slots skipped "
+            f"({100.0 * skipped / max(total, 1):.2g} %), {missing} sensor samples missing "
             f"(flagged invalid); this machine is short of CPU for the rig"
         )
     elif sent:

@@ -60,3 +60,22 @@ def test_the_session_gives_every_attempt_as_one_frame(tmp_path):
     assert list(df["when"]) == ["before the run"] * 2 + ["at the end of the run"] * 2
     assert set(df["part"]) == {"generator", "amplifier"} and df["ok"].all()
     assert df.attrs["units"]["t_end_ms"] == "ms"
+
+
+def test_the_acquisition_line_says_how_many_slots_were_skipped():
+    """One skipped SYNC slot of 3127 is said as such (it once read '3126 of 3127 sent (100.0 %)')."""
+    from types import SimpleNamespace
+
+    from rig.run.records import acquisition_event
+
+    stats = {"can_sync_sent": 3126, "can_sync_skipped": 1, "can_missing": 0}
+    rig = SimpleNamespace(acquisition_stats=lambda: stats)
+    events: list[tuple[str, str]] = []
+    s = SimpleNamespace(event=lambda kind, msg, t_s: events.append((kind, msg)))
+    lines: list[str] = []
+    acquisition_event(rig, s, 1.0, lines.append)  # type: ignore[arg-type]
+    assert lines == [
+        "warning: acquisition fell behind: 1 of 3127 CAN SYNC slots skipped (0.032 %), 0 sensor "
+        "samples missing (flagged invalid); this machine is short of CPU for the rig"
+    ]
+    assert events[0][0] == "acquisition"
