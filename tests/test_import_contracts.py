@@ -21,6 +21,8 @@ MUTANTS = {  # module file -> the import it must not have, and the contract that
     "rig/offline/windows.py": ("import drivers.siggen.driver", "through RigLike only"),
     "model/units.py": ("import rig.session", "model imports neither"),
     "rig/protocol/plan.py": ("import drivers.siggen.sim", "simulators are used by"),
+    "drivers/canopen/master.py": ("from model import kernel", "model's vocabulary only"),
+    "drivers/bench/rigfile.py": ("import model.params", "model's vocabulary only"),
 }
 
 
