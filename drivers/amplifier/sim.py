@@ -139,7 +139,7 @@ class SimAmplifier:
         self._buf = bytearray()
         self._t_first = 0.0  # monotonic time of the buffered frame's first byte
         # queued with _lock held, taken in _deliver (under it); delay_next_reply needs `attach`
-        self.reply_faults: ReplyFaults[str] = ReplyFaults()
+        self.reply_faults: ReplyFaults[str] = ReplyFaults(self._lock)
         self._port: ReplyPort | None = None
         self.frames_timed_out = 0
         # power-on [C]: start configuration 0x0C, output off [A]
@@ -245,23 +245,19 @@ class SimAmplifier:
     def corrupt_next_reply(self, kind: str = "command") -> None:
         """ "command": wrong command byte; "address": wrong address; "truncate": last byte lost."""
         assert kind in ("command", "address", "truncate")
-        with self._lock:
-            self.reply_faults.corrupt(kind)
+        self.reply_faults.corrupt(kind)
 
     def drop_replies(self, n: int = 1) -> None:
         """Swallow the next `n` replies (the host times out)."""
-        with self._lock:
-            self.reply_faults.drop(n)
+        self.reply_faults.drop(n)
 
     def delay_next_reply(self, seconds: float) -> None:
         """The next reply goes out `seconds` later, through the attached port."""
-        with self._lock:
-            self.reply_faults.delay(seconds)
+        self.reply_faults.delay(seconds)
 
     def clear_reply_faults(self) -> None:
         """Every queued reply fault dropped: the replies go out as they should again."""
-        with self._lock:
-            self.reply_faults.clear()
+        self.reply_faults.clear()
 
     def inject_scheduled(self, fault: str, value: float | None) -> None:
         """One fault of the rig file's schedule (drivers.bench.rigfile_sim.SIM_FAULTS["amplifier"])."""

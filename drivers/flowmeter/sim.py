@@ -183,7 +183,7 @@ class SimFlowMeter:
         self.replies = 0
         self._lock = threading.Lock()
         self.modbus = ModbusFunctions(self.settings, self._registers, self._lock, self._scan_read)
-        self.reply_faults: ReplyFaults[bool] = ReplyFaults()  # called with _lock held
+        self.reply_faults: ReplyFaults[bool] = ReplyFaults(self._lock)
         self._rx = bytearray()
         self._rx_last = 0.0
         self._rx_broken = False
@@ -257,23 +257,19 @@ class SimFlowMeter:
 
     def corrupt_next_reply(self) -> None:
         """The next reply's CRC is wrong (its last bit flipped)."""
-        with self._lock:
-            self.reply_faults.corrupt(True)
+        self.reply_faults.corrupt(True)
 
     def drop_replies(self, n: int = 1) -> None:
         """Swallow the next `n` replies (the host times out)."""
-        with self._lock:
-            self.reply_faults.drop(n)
+        self.reply_faults.drop(n)
 
     def delay_next_reply(self, seconds: float) -> None:
         """The next reply goes out `seconds` later than it would."""
-        with self._lock:
-            self.reply_faults.delay(seconds)
+        self.reply_faults.delay(seconds)
 
     def clear_reply_faults(self) -> None:
         """Every queued reply fault dropped: the replies go out as they should again."""
-        with self._lock:
-            self.reply_faults.clear()
+        self.reply_faults.clear()
 
     def set_sensor_fault(self, on: bool) -> None:
         with self._lock:

@@ -190,10 +190,10 @@ class SimSignalGenerator:
             apply_turns_output_on=apply_turns_output_on,
         )
         self.arbs = self.commands.arbs  # DATA:ARB volatile memory: name -> -1..1
-        self.reply_faults: ReplyFaults[bytes] = ReplyFaults()  # called with _lock held
         self._buf = b""
         self._port: ReplyPort | None = None
         self._lock = threading.RLock()
+        self.reply_faults: ReplyFaults[bytes] = ReplyFaults(self._lock)
         # the last command lines, for tests (every line grew a run of hours by ~80 kB a minute)
         self.received: deque[str] = deque(maxlen=RECEIVED_KEEP)
         self._push_plant()
@@ -220,23 +220,19 @@ class SimSignalGenerator:
 
     def drop_replies(self, n: int = 1) -> None:
         """Swallow the next `n` replies (the host times out)."""
-        with self._lock:
-            self.reply_faults.drop(n)
+        self.reply_faults.drop(n)
 
     def delay_next_reply(self, seconds: float) -> None:
         """The next reply goes out `seconds` later, through the attached port."""
-        with self._lock:
-            self.reply_faults.delay(seconds)
+        self.reply_faults.delay(seconds)
 
     def garbage_reply(self, data: bytes) -> None:
         """The next reply is `data` instead."""
-        with self._lock:
-            self.reply_faults.corrupt(data)
+        self.reply_faults.corrupt(data)
 
     def clear_reply_faults(self) -> None:
         """Every queued reply fault dropped: the replies go out as they should again."""
-        with self._lock:
-            self.reply_faults.clear()
+        self.reply_faults.clear()
 
     def attach(self, port: ReplyPort) -> None:
         """`port.send(data)` carries late replies (the pty port, or the TCP server)."""
