@@ -26,14 +26,12 @@ from rig.run import commissioning as cm
 from rig.run import probe_checks as pc
 from rig.run.acquisition import Acquisition
 from rig.run.drive import RAMP_MIN_VPP, WAIT_SLACK_S, Drive
-from rig.run.results import Trip
 from rig.protocol.limits import LimitsInForce
 
 __all__ = ["Commissioning", "CommissioningResult", "REST_S", "PROBE_S", "JUDGE_S"]
 
 REST_S = 0.4  # drive off, judged over its last 0.3 s
 PROBE_S = 0.6
-PROBE_TRIES = 3  # probes driven at most while their samples cover too little of the window
 JUDGE_S = 0.3
 PROBE_F_HZ = 200.0
 PROBE_COIL_VPP = 3.0
@@ -136,7 +134,7 @@ def probe_drive(limits: LimitsInForce, gain: float) -> tuple[float, float, float
 class Commissioning:
     """Runs the rest window and the probe on the runner's rig (poll(): the runner's poll, every
     sample checked; verify(): the rig's faults read now, a fault raised as the runner's trip;
-    note(line): what the operator is told meanwhile, e.g. a probe driven again).
+    note(line): what the operator is told meanwhile, e.g. a probe not judged).
 
     On a virtual clock rig time passes only while the data are waited for (the model's
     prediction of the probe takes no rig time, however long a busy machine takes for it)."""
@@ -288,27 +286,24 @@ class Commissioning:
         return rest
 
     def _judged_probe(self, f: float, vpp: float, off: float) -> tuple[float, dict[str, cm.Series]]:
-        """The probe, driven again (up to PROBE_TRIES in all) while a CAN channel's samples
-        cover too little of its judged window to be a verdict on the sensors (SYNC slots skipped
-        by a machine short of CPU: rig/run/window_stats.py); still too little: a trip that says
-        so, never a sensor blamed for it."""
-        for attempt in range(1, PROBE_TRIES + 1):
-            t_on, probe = self._drive_probe(f, vpp, off)
-            t1 = t_on + PROBE_S
-            thin = pc.thin_channel(pc.Probe(probe, {}, {}, t1 - JUDGE_S, t1, f, 1.0), self.tol)
-            if thin is None:
-                return t_on, probe
+        """The probe; if a CAN channel's samples cover too little of its judged window (SYNC slots
+        skipped by a machine short of CPU: rig/run/window_stats.py), its checks are not judged
+        (probe_checks gives none) and the operator is told so, never a sensor blamed for it. It
+        is not driven again: each probe moves the piston ~40 mm, and three of them left a served
+        run at load too little stroke for its last step; the steps' plausibility checks judge
+        what their windows cover."""
+        t_on, probe = self._drive_probe(f, vpp, off)
+        t1 = t_on + PROBE_S
+        thin = pc.thin_channel(pc.Probe(probe, {}, {}, t1 - JUDGE_S, t1, f, 1.0), self.tol)
+        if thin is not None:
             ch, got = thin
-            why = (
-                f"{ch}'s samples covered {100 * got:.0f} % of its {JUDGE_S:g} s window (CAN SYNC "
-                "slots skipped: this machine is short of CPU for the rig)"
+            self.on_note(
+                f"the commissioning probe was not judged: {ch}'s samples covered "
+                f"{100 * got:.0f} % of its {JUDGE_S:g} s window (CAN SYNC slots skipped: this "
+                "machine is short of CPU for the rig); the steps' plausibility checks judge what "
+                "they cover"
             )
-            line = f"the commissioning probe's {why}"
-            if attempt == PROBE_TRIES:
-                msg = f"the commissioning probe, driven {PROBE_TRIES} times, was no verdict: {why}"
-                raise self.drive.on_trip(Trip("acquisition", msg, channel=ch, t_s=self._now()))
-            self.on_note(f"{line}: driven again ({attempt + 1} of {PROBE_TRIES})")
-        raise AssertionError("unreachable")
+        return t_on, probe
 
     def _drive_probe(self, f: float, vpp: float, off: float) -> tuple[float, dict[str, cm.Series]]:
         """On from (almost) zero, the probe's setting, PROBE_S of data, the safe state;

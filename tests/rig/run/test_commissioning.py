@@ -196,28 +196,18 @@ def _probe_samples(t: np.ndarray) -> dict:
     return {ch: (t, np.zeros(t.size)) for ch in ("x_L", "v_L", "p_h", "i_coil")}
 
 
-def test_a_probe_whose_samples_came_in_one_burst_is_driven_again_and_said():
+def test_a_probe_whose_samples_came_in_one_burst_is_not_judged_and_said():
     from rig.run.probe import JUDGE_S, PROBE_S
 
     full = _probe_samples(np.arange(1.0, 1.0 + PROBE_S, 1e-3))
     burst = _probe_samples(1.0 + PROBE_S - JUDGE_S + 0.2 + 6e-6 * np.arange(80))
-    notes: list[str] = []
-    c = _commissioning_with_probes([burst, full], notes)
-    t_on, got = c._judged_probe(200.0, 1.0, 0.5)
-    assert got is full and t_on == 1.0
-    assert len(notes) == 1 and "x_L's samples covered 1 % of its 0.3 s window" in notes[0], notes
-    assert "driven again (2 of 3)" in notes[0]
-
-
-def test_three_probes_too_thin_to_judge_are_a_trip_that_says_why():
-    from rig.run.probe import JUDGE_S, PROBE_S
-    from rig.run.results import Trip
-
-    burst = _probe_samples(1.0 + PROBE_S - JUDGE_S + 0.2 + 6e-6 * np.arange(80))
-    notes: list[str] = []
-    c = _commissioning_with_probes([burst, burst, burst], notes)
-    with pytest.raises(Trip) as got:
-        c._judged_probe(200.0, 1.0, 0.5)
-    assert got.value.kind == "acquisition" and got.value.channel in ("x_L", "v_L", "p_h", "i_coil")
-    assert "driven 3 times, was no verdict: " in str(got.value) and len(notes) == 2
-    assert "covered 1 % of its 0.3 s window" in str(got.value)
+    for probe, said in ((full, 0), (burst, 1)):
+        notes: list[str] = []
+        c = _commissioning_with_probes([probe], notes)
+        t_on, got = c._judged_probe(200.0, 1.0, 0.5)
+        assert got is probe and t_on == 1.0 and len(notes) == said, notes
+    assert "not judged: x_L's samples covered 1 % of its 0.3 s window" in notes[0]
+    assert "short of CPU for the rig" in notes[0]
+    t1 = 1.0 + PROBE_S
+    pr = Probe(burst, {}, {}, t1 - JUDGE_S, t1, 200.0, 1.9e-4)
+    assert probe_checks(pr, cm.Tolerances()) == []  # no verdict on the sensors
