@@ -132,7 +132,9 @@ def bench_of():
         b.close()
 
 
-def check_values(blocks: dict[str, Block], *, t_err_s: float = 0.0) -> None:
+def check_values(blocks: dict[str, Block], *, t_err_s: float = 0.0, min_valid: float = 1.0) -> None:
+    """Every valid sample is the plant's value at its stamp; at least `min_valid` of them are
+    valid (a sample whose TPDO came too late is flagged, never invented)."""
     for ch, b in blocks.items():
         key = PLANT_KEY.get(ch, ch)
         want = np.array([truth(t)[key] for t in b.t_s])
@@ -140,7 +142,7 @@ def check_values(blocks: dict[str, Block], *, t_err_s: float = 0.0) -> None:
         rate = max(abs(v) for v in (truth(0.0)[key], truth(0.25 / F)[key])) * 2 * math.pi * F
         tol = QUANTUM[ch] + rate * t_err_s + 1e-12
         ok = b.valid
-        assert ok.all(), (ch, int((~ok).sum()))
+        assert ok.mean() >= min_valid, (ch, int((~ok).sum()))
         err = np.abs(b.value[ok] - want[ok])
         assert err.max() <= tol, (ch, float(err.max()), tol)
 
@@ -311,8 +313,10 @@ def test_adapter_clock_stamps_mapped_by_the_estimated_offset(bench_of):
     assert hub_bench.master.timebase.offset_s == pytest.approx(1000.0, abs=0.01)
     # the offset is the smallest delay seen: up to ~0.5 ms more than the true one on a busy
     # machine early in the run (1.1 ms on the first samples once, in a fresh-clone CI run: the
-    # estimate's first SYNCs; the error fell below a tenth of it within 20 samples): 2 ms allowed
-    check_values(blocks, t_err_s=2e-3)
+    # estimate's first SYNCs; the error fell below a tenth of it within 20 samples): 2 ms allowed.
+    # In real time a starved node's late answer is flagged: beside two CPU-bound processes (load
+    # 6) one p_ch sample of ~600 was; 90 % valid asked for, far more than a broken mapping gives
+    check_values(blocks, t_err_s=2e-3, min_valid=0.9)
 
 
 def test_sync_on_the_bus_counts_slots_and_lateness():

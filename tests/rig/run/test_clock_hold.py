@@ -55,4 +55,7 @@ def test_the_runners_own_work_costs_no_rig_time(tmp_path, monkeypatch):
     extra = (sm["t_end_s"] - sm["t_start_s"]) - (sm["settle_s"] + sm["measure_s"])
     assert (extra.abs() < 0.02).all(), extra  # was ~1.5 s a step: 0.3 s of wall at ~5x
     gaps = sm["t_start_s"].to_numpy()[1:] - sm["t_end_s"].to_numpy()[:-1]
-    assert (gaps < 0.05).all(), gaps
+    # the end-of-measurement wait lets rig time run on (up to WAIT_SLACK_S) until a starved
+    # runner has polled the data in: beside two CPU-bound processes (load 6) one gap was 0.076 s.
+    # The defect this guards against cost ~1.5 s a step (0.3 s of wall at ~5x)
+    assert (gaps < 0.25).all(), gaps
