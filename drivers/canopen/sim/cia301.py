@@ -102,6 +102,7 @@ from drivers.canopen.sim.od import (
     Value,
 )
 from drivers.canopen.sim.pdo_producer import PdoProducer
+from drivers.canopen.sim.product_part import ProductPart
 from drivers.canopen.sim.sdo_server import SdoServer
 from drivers.canopen.sim.tpdo import INF, NodeStats, Tpdo
 from drivers.simkit.injection import scheduled_count
@@ -137,7 +138,9 @@ class Node:
     (plant sample -> process objects), `check_write` / `after_write` (product write rules),
     `storable`, `starts_operational`, `on_boot`, `on_reset`, `product_deadline` /
     `product_timer` (own timed events), and list their process objects in `process_keys` (an
-    SDO read of one refreshes it from the plant).
+    SDO read of one refreshes it from the plant). A product made of parts adds each to its
+    `parts` (`add_part`): the hooks call the parts' first (their process objects join
+    `process_keys`), so a product overrides a hook only for what it adds (calling super()).
 
     All state is guarded by the node set's lock (one per set); public methods take it.
     """
@@ -162,6 +165,7 @@ class Node:
         self.name = name or f"node 0x{node_id:02X}"
         self.auto_operational = auto_operational
         self.process_keys: frozenset[tuple[int, int]] = frozenset()
+        self.parts: list[ProductPart] = []
         self.state = NmtState.INITIALISING
         self.stats = NodeStats()
         self._lock: threading.RLock = threading.RLock()
@@ -202,14 +206,25 @@ class Node:
         )
 
     # ------------------------------------------------------------------ hooks for products
+    def add_part(self, part: ProductPart) -> None:
+        """A part that takes the hooks (see the class); its process objects are this node's."""
+        self.parts.append(part)
+        self.process_keys = self.process_keys | part.process_keys
+
     def refresh(self, sample: Mapping[str, float]) -> None:
         """Update the process objects from one plant sample (SI units, keys of the plant)."""
+        for part in self.parts:
+            part.refresh(sample)
 
     def check_write(self, entry: OdEntry, value: Value) -> None:
         """Product write rules, checked before the generic CiA 301 ones; raise SdoAbort."""
+        for part in self.parts:
+            part.check_write(entry, value)
 
     def after_write(self, entry: OdEntry, value: Value) -> None:
         """Called after a value was stored by SDO."""
+        for part in self.parts:
+            part.after_write(entry, value)
 
     def storable(self, entry: OdEntry) -> bool:
         """Whether `save` keeps this entry (default: every rw/wo parameter except the
@@ -226,9 +241,13 @@ class Node:
 
     def on_boot(self) -> None:
         """Called after every boot-up (power-on, reset node, reset communication)."""
+        for part in self.parts:
+            part.on_boot()
 
     def on_reset(self, application: bool) -> None:
         """Called after the values were reset (application = reset node / power-on)."""
+        for part in self.parts:
+            part.on_reset(application)
 
     def product_deadline(self) -> float:
         """Next time [s, monotonic] the product wants `product_timer` called (INF: never)."""

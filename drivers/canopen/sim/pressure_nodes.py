@@ -78,7 +78,8 @@ class Cia404Input:
     """The CiA 404 analog input a pressure transmitter owns, on one plant key: PV (0x6130:01
     REAL32 and the integer object `integer_key`) in the 0x6131 unit with 0x6132 decimals, the
     status 0x6150:01 where the product has it, its range flags against `range_pa` and the sensor
-    fault, reported to `errors`. The node calls it from its hooks, under its lock."""
+    fault, reported to `errors`. A part of its node (`Node.add_part`): the node's hooks call it,
+    under the node's lock."""
 
     def __init__(
         self,
@@ -145,9 +146,12 @@ class Cia404Input:
         if entry.key == (0x6131, 1) and value not in PRESSURE_UNITS:
             raise SdoAbort(Abort.VALUE)
 
-    def after_write(self, entry: OdEntry) -> None:
+    def after_write(self, entry: OdEntry, value: Value) -> None:
         if entry.index in (0x6131, 0x6132):
             self.rescale()
+
+    def on_reset(self, application: bool) -> None:
+        self.rescale()
 
     def on_boot(self) -> None:
         """A fault that persists through a reset is reported again."""
@@ -214,23 +218,7 @@ class DanfossDSTP92C(Node):
             integer_key=(0x9130, 1),
             has_status=True,
         )
-        self.process_keys = self._ai.process_keys
-
-    # hooks: the CiA 404 input's
-    def refresh(self, sample: Mapping[str, float]) -> None:
-        self._ai.refresh(sample)
-
-    def check_write(self, entry: OdEntry, value: Value) -> None:
-        self._ai.check_write(entry, value)
-
-    def after_write(self, entry: OdEntry, value: Value) -> None:
-        self._ai.after_write(entry)
-
-    def on_reset(self, application: bool) -> None:
-        self._ai.rescale()
-
-    def on_boot(self) -> None:
-        self._ai.on_boot()
+        self.add_part(self._ai)  # (its hooks: the CiA 404 input's)
 
     def sensor_fault(self, on: bool) -> None:
         """Sensor element faulty: value invalid (status b0), EMCY 0x5000 on, 0x0000 off."""
@@ -282,25 +270,12 @@ class WikaD209(Node):
             integer_key=(0x2090, 0),
             has_status=False,
         )
-        self.process_keys = self._ai.process_keys
-
-    # hooks: the CiA 404 input's
-    def refresh(self, sample: Mapping[str, float]) -> None:
-        self._ai.refresh(sample)
+        self.add_part(self._ai)  # (its hooks: the CiA 404 input's, then the product's own)
 
     def check_write(self, entry: OdEntry, value: Value) -> None:
         if 0x1A00 <= entry.index <= 0x1BFF and self.state is not NmtState.PRE_OPERATIONAL:
             raise SdoAbort(Abort.DEVICE_STATE)
-        self._ai.check_write(entry, value)
-
-    def after_write(self, entry: OdEntry, value: Value) -> None:
-        self._ai.after_write(entry)
-
-    def on_reset(self, application: bool) -> None:
-        self._ai.rescale()
-
-    def on_boot(self) -> None:
-        self._ai.on_boot()
+        super().check_write(entry, value)
 
     def sensor_fault(self, on: bool) -> None:
         """Sensor element faulty: value invalid (read 0), EMCY 0x5000 on, 0x0000 off."""
@@ -355,17 +330,10 @@ class JumoCANtransP(Node):
             integer_key=(0x9130, 1),
             has_status=True,
         )
-        self.process_keys = self._ai.process_keys
-
-    # hooks: the CiA 404 input's
-    def refresh(self, sample: Mapping[str, float]) -> None:
-        self._ai.refresh(sample)
-
-    def check_write(self, entry: OdEntry, value: Value) -> None:
-        self._ai.check_write(entry, value)
+        self.add_part(self._ai)  # (its hooks: the CiA 404 input's, then the EMCY repeat's)
 
     def after_write(self, entry: OdEntry, value: Value) -> None:
-        self._ai.after_write(entry)
+        super().after_write(entry, value)
         if entry.index == 0x2002:
             period = self._repeat_s()
             self._next_repeat = (
@@ -374,11 +342,8 @@ class JumoCANtransP(Node):
             self._plan()
 
     def on_reset(self, application: bool) -> None:
-        self._ai.rescale()
+        super().on_reset(application)
         self._next_repeat = INF
-
-    def on_boot(self) -> None:
-        self._ai.on_boot()
 
     def sensor_fault(self, on: bool) -> None:
         """Sensor element faulty: value invalid (status b0), EMCY 0x5000 on, 0x0000 off."""
