@@ -13,17 +13,10 @@ import math
 import time
 import traceback
 from collections.abc import Callable
-from collections import deque
-from pathlib import Path
 from typing import TYPE_CHECKING
 
-from drivers.bench.riglike import RigLike
-from rig.run.acquisition import Acquisition
-from rig.run.control import Keys, Operator, open_operator
-from rig.run.drive import Drive
+from rig.run.control import Operator, open_operator
 from rig.run import interlock
-from rig.protocol.limits import LimitsInForce
-from rig.run.listener import ListenerLink, RunListener
 from rig.run.prompts import default_confirm
 from rig.run.records import (
     Guard,
@@ -34,19 +27,16 @@ from rig.run.records import (
     session_attrs,
 )
 from rig.run.results import RESULT_UNITS, RESULTS, Interrupted, RunOutcome, Trip, format_step_line
-from rig.run.safety import Monitor, is_instrument_error
-from rig.run.signals import StopSignals
-from rig.run.step_results import RunCalls, StepResults
-from rig.run.steps import StepBook
-from rig.run.suspend import SuspendControl, Suspended
-from rig.run.terminal import Terminal
+from rig.run.safety import is_instrument_error
+from rig.run.run_facts import RunFacts, RunParts
+from rig.run.step_results import RunCalls
+from rig.run.suspend import Suspended
 from rig.run.verdict import agreement, band_of
 
 if TYPE_CHECKING:
     from rig.run.model_u import ModelU
     from rig.run.probe import CommissioningResult
-    from rig.run.prompts import Prompts
-    from rig.protocol.plan import Plan, Step
+    from rig.protocol.plan import Step
     from rig.session import SessionWriter
 
 __all__ = ["RunEnds"]
@@ -54,54 +44,21 @@ __all__ = ["RunEnds"]
 
 class RunEnds:
     """The Runner's set-up and cleanup, a part it owns (`Runner._ends`), given everything it
-    uses: the run's facts (plan, rig, live, out_dir, close_rig, virtual, limits, area_m2,
-    params_text, extra_attrs: the session's extra attributes, keys: the operator's keys), the
-    Runner's other parts (terminal, drive, prompts, acq, monitor, link, book, stop, suspend, the
-    kept `results`, `results_of`: a step's results) and its calls (`RunCalls`). What it finds
-    out is its own: `operator`, `commissioned`, `live_stats`, `results_units` (the session's
-    result columns)."""
+    uses: the run's facts (`RunFacts`), the Runner's other parts (`RunParts`) and its calls
+    (`RunCalls`). What it finds out is its own: `operator`, `commissioned`, `live_stats`,
+    `results_units` (the session's result columns)."""
 
-    def __init__(
-        self,
-        *,
-        plan: Plan,
-        rig: RigLike,
-        live: RunListener | None,
-        out_dir: Path,
-        close_rig: bool,
-        virtual: bool,
-        limits: LimitsInForce,
-        area_m2: float,
-        params_text: str,
-        extra_attrs: dict[str, object],
-        keys: bool | Keys | None,
-        poll_s: float,
-        terminal: Terminal,
-        drive: Drive,
-        prompts: Prompts,
-        acq: Acquisition,
-        monitor: Monitor,
-        link: ListenerLink | None,
-        book: StepBook,
-        stop: StopSignals,
-        suspend: SuspendControl,
-        results: deque[dict[str, float]],  # the last steps' (rig.run.results.kept_results)
-        results_of: StepResults,
-        calls: RunCalls,
-    ) -> None:
-        self.plan, self.rig, self.live, self.out_dir = plan, rig, live, out_dir
-        self.close_rig, self.virtual, self.limits = close_rig, virtual, limits
-        self.area_m2, self.params_text, self.extra_attrs = area_m2, params_text, extra_attrs
-        self.keys, self.poll_s = keys, poll_s
-        self.terminal, self.drive, self.prompts, self.acq = terminal, drive, prompts, acq
-        self.monitor, self.link, self.book, self.stop = monitor, link, book, stop
-        self.suspend, self.results, self.results_of, self.calls = (
-            suspend,
-            results,
-            results_of,
-            calls,
-        )
-        self.results_units = {**RESULTS, **(RESULT_UNITS if live is not None else {})}
+    def __init__(self, facts: RunFacts, parts: RunParts, calls: RunCalls) -> None:
+        f, p = facts, parts
+        self.plan, self.rig, self.live, self.out_dir = f.plan, f.rig, f.live, f.out_dir
+        self.close_rig, self.virtual, self.limits = f.close_rig, f.virtual, f.limits
+        self.area_m2, self.params_text, self.extra_attrs = f.area_m2, f.params_text, f.extra_attrs
+        self.keys, self.poll_s = f.keys, f.poll_s
+        self.terminal, self.drive, self.prompts, self.acq = p.terminal, p.drive, p.prompts, p.acq
+        self.monitor, self.link, self.book, self.stop = p.monitor, p.link, p.book, p.stop
+        self.suspend, self.results, self.results_of = p.suspend, p.results, p.results_of
+        self.calls = calls
+        self.results_units = {**RESULTS, **(RESULT_UNITS if f.live is not None else {})}
         self.operator: Operator | None = None
         self.commissioned: CommissioningResult | None = None
         self.live_stats: dict = {}  # the listener's statistics, once closed

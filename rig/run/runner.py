@@ -76,6 +76,7 @@ from rig.run.results import (
     step_results,
 )
 from rig.run.run_ends import RunEnds
+from rig.run.run_facts import RunFacts, RunParts
 from rig.run.step_results import RunCalls, StepResults
 from rig.run.safety import Monitor, classify, invalid_data
 from rig.run.settle import SettleUsed, watch_and_settle
@@ -229,32 +230,34 @@ class Runner:
         )
         a, p = self.area_m2, self.params_text
         self._results_of = StepResults(self.rig, self.acq, a, p, self.suspend, calls)
-        self._ends = RunEnds(
-            plan=self.plan,
-            rig=self.rig,
-            live=self.live,
-            out_dir=self.out_dir,
-            close_rig=self.close_rig,
-            virtual=self.virtual,
-            limits=self.limits,
-            area_m2=a,
-            params_text=p,
-            extra_attrs=self.extra_attrs,
-            keys=keys,
-            poll_s=self.poll_s,
-            terminal=self.terminal,
-            drive=self.drive,
-            prompts=self.prompts,
-            acq=self.acq,
-            monitor=self.monitor,
-            link=self.link,
-            book=self.book,
-            stop=self.stop,
-            suspend=self.suspend,
-            results=self.results,
-            results_of=self._results_of,
-            calls=calls,
+        facts = RunFacts(
+            self.plan,
+            self.rig,
+            self.live,
+            self.out_dir,
+            self.close_rig,
+            self.virtual,
+            self.limits,
+            a,
+            p,
+            self.extra_attrs,
+            keys,
+            self.poll_s,
         )
+        parts = RunParts(
+            self.terminal,
+            self.drive,
+            self.prompts,
+            self.acq,
+            self.monitor,
+            self.link,
+            self.book,
+            self.stop,
+            self.suspend,
+            self.results,
+            self._results_of,
+        )
+        self._ends = RunEnds(facts, parts, calls)
 
     @property
     def live_stats(self) -> dict:
