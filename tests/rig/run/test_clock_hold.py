@@ -51,9 +51,10 @@ def test_the_runners_own_work_costs_no_rig_time(tmp_path, monkeypatch):
     with S.open(out.path) as s:
         sm = s.summary
     # every step takes its settle and measure, plus at most what the end-of-measurement wait
-    # lets run on (WAIT_SLACK_S bounds it: here the fake's data are never late, so a few ms)
+    # lets run on (WAIT_SLACK_S bounds it: the fake's data are never late, so a few ms quiet;
+    # 0.038 s beside two CPU-bound processes, load 6, while a starved runner polled them in)
     extra = (sm["t_end_s"] - sm["t_start_s"]) - (sm["settle_s"] + sm["measure_s"])
-    assert (extra.abs() < 0.02).all(), extra  # was ~1.5 s a step: 0.3 s of wall at ~5x
+    assert (extra.abs() < 0.25).all(), extra  # was ~1.5 s a step: 0.3 s of wall at ~5x
     gaps = sm["t_start_s"].to_numpy()[1:] - sm["t_end_s"].to_numpy()[:-1]
     # the end-of-measurement wait lets rig time run on (up to WAIT_SLACK_S) until a starved
     # runner has polled the data in: beside two CPU-bound processes (load 6) one gap was 0.076 s.
