@@ -210,11 +210,12 @@ def serve(rig_file, as_json, state_file):
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stopping.append(signum))
     state = Path(state_file) if state_file else default_state_file()
-    workdir = Path(tempfile.mkdtemp(prefix="meha-sim-serve-"))
     from rig.cli.model_compile import ensure_model_compiled
 
     ensure_model_compiled()  # the plant's model, announced
     with contextlib.ExitStack() as stack:
+        # the served rig file's folder goes with the bench (691 were left in /tmp by the suite)
+        workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="meha-sim-serve-")))
         plant, info = _serve_bench(config, path, stack, workdir)
         # what is built lives as long as the process: out of the cyclic collector's reach, as
         # in the simulated rig's own process (drivers/bench/simhost.py). A full collection

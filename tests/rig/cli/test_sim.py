@@ -43,6 +43,7 @@ def served(tmp_path):
                 p.kill()
     assert p.returncode == 0, p.stderr.read()
     assert not state.exists()
+    assert not Path(info["rig_file"]).parent.exists()  # the served rig file's folder with it
 
 
 def _od(device_type: int) -> canopen.ObjectDictionary:
