@@ -59,10 +59,15 @@ def expected_flow_m3s(
     return float(_model().operating_point(cond).flow_lpm) / M3S_TO_LPM
 
 
+def model_area_m2() -> float:
+    """The piston area A_L [m^2] the needs are computed with (the nominal parameters)."""
+    return float(_model().params.A_L)
+
+
 def step_travel(step: Step, factor: float) -> StepTravel:
     sp = step.setpoints
     q = expected_flow_m3s(sp.frequency_hz, sp.vpp_v, sp.bias_v, sp.accumulator_pa, sp.load_kg)
-    need = factor * abs(q) * step.duration_s / float(_model().params.A_L)
+    need = factor * abs(q) * step.duration_s / model_area_m2()
     return StepTravel(step.index, need, int(np.sign(q)), q)
 
 

@@ -2,8 +2,8 @@
 limits, and re-centring before a step that would not fit in what is left (what each step needs:
 rig.protocol.stroke).
 
-The runner (StrokeKeeper) re-centres before any step whose need is more than the room left from
-the measured x_L: on the simulated rig the plant re-centres before every step (as before: the twin
+The runner (StrokeKeeper) re-centres before any step whose need (scaled by how far the last
+steps ran over the model's travel: overrun) is more than the room left from the measured x_L: on the simulated rig the plant re-centres before every step (as before: the twin
 and the fit start each step at x_L = 0); on a real rig the drive goes off and the operator is
 asked; with --yes nobody is there to ask, and the run trips before the step, naming why. After a
 re-centre the measured x_L must leave room for the step. Every x_L sample outside the travel's
@@ -15,12 +15,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from drivers.bench.stroke import Travel, travel_of
-from rig.protocol.stroke import StepTravel, step_travel
+from rig.protocol.stroke import StepTravel, model_area_m2, step_travel
 from rig.run.prompts import ask_in_thread
 from rig.run.results import Interrupted, Trip
 
@@ -32,6 +33,9 @@ if TYPE_CHECKING:
     from rig.run.safety import Monitor
 
 MOVED_M = 1e-3  # a step that moved x_L more than this shows the direction (noise: ~1 um)
+LEARN_M = 5e-3  # a step the model expects to move x_L this far tells how far steps run over
+OVERRUN_STEPS = 4  # the ratio over the last steps that told it: a starved runner or a bench
+# whose flow is larger than the model's (0.355 m of room, ~0.06 m a step: a few steps' memory)
 FRESH_WAIT_S = 2.0  # wall seconds to wait for an x_L sample after a re-centre
 
 
@@ -85,7 +89,9 @@ class StrokeKeeper:
         self.factor = float(rig.config.cylinder.need_factor)
         self.x_m, self.t_x = math.nan, -math.inf  # the newest valid x_L
         self.direction = 1  # x_L's motion under positive flow (learnt from the data)
-        self._last: tuple[float, int] | None = None  # the last step's start x_L, flow sign
+        self.overruns: list[float] = []  # travel / the model's, of the last steps (_learn)
+        self._last: tuple[float, int, float] | None = None  # the last step's start x_L,
+        # flow sign, and the travel the model expects of it [m] (its need / need_factor)
         self._open: int | None = None  # the step the runner has open
         self._waiting = False  # ... and not changed its drive yet (_between)
         self._off_early = False  # the drive went off while waiting (a real rig)
@@ -131,14 +137,31 @@ class StrokeKeeper:
         return None
 
     def _learn(self) -> None:
-        """The direction from the last step: x_L moved more than MOVED_M with its flow's sign
-        (from its drive change to the first poll of the next step)."""
+        """From the last step (its drive change to the first poll of the next step): the
+        direction, if x_L moved more than MOVED_M with its flow's sign; and how far it ran
+        over the model's travel, if the model expects LEARN_M or more (overrun)."""
         if self._last is None or not math.isfinite(self.x_m) or not math.isfinite(self._last[0]):
             return
-        x0, sign = self._last
+        x0, sign, expected_m = self._last
         dx = self.x_m - x0
         if sign and abs(dx) > MOVED_M:
             self.direction = int(np.sign(dx)) * sign
+        if sign and expected_m >= LEARN_M:
+            self.overruns = [*self.overruns, abs(dx) / expected_m][-OVERRUN_STEPS:]
+        self._last = None
+
+    @property
+    def overrun(self) -> float:
+        """How many times the model's travel the last steps moved x_L (at least 1): the
+        drive on for longer than planned (a runner short of CPU waits on with it), or a
+        bench whose flow is larger than the model's."""
+        return max([1.0, *self.overruns])
+
+    def need(self, step: Step) -> StepTravel:
+        """What `step` needs of the stroke: the model's travel x need_factor (rig.protocol.
+        stroke), x the overrun the last steps showed."""
+        st = step_travel(step, self.factor)
+        return replace(st, need_m=st.need_m * self.overrun)
 
     def _fresh(self, after: float, poll: Callable[[], object]) -> float:
         """A valid x_L sample newer than rig time `after` (polling; nan if none came)."""
@@ -168,7 +191,7 @@ class StrokeKeeper:
             return False
         if self._off_early:  # (_between)
             event("drive", "drive off while the runner waited to ask the operator")
-        st = step_travel(step, self.factor)
+        st = self.need(step)
         d = self.direction * (st.direction or 1)
         x = self._fresh(float(self.rig.clock.now()), poll)  # after the prompts: where it is now
         x = x if math.isfinite(x) else self.x_m
@@ -176,7 +199,8 @@ class StrokeKeeper:
         switched, self._off_early = self._off_early, False
         if st.need_m > room:
             switched = self._recentre(step, st, x, room, d, event, poll) or switched
-        self._last = (self.x_m, st.direction)
+        expected_m = abs(st.flow_m3s) * step.duration_s / model_area_m2()
+        self._last = (self.x_m, st.direction, expected_m)
         return switched
 
     def _recentre(
@@ -190,9 +214,12 @@ class StrokeKeeper:
         poll: Callable[[], object],
     ) -> bool:
         tr = self.travel
+        over = self.overrun
+        ran = f" (x {over:.2f}: the last steps ran {over:.2f} times the model's travel)"
         why = (
-            f"step {step.index} needs {st.need_m:.3f} m of stroke, {room:.3f} m left at "
-            f"x_L = {x:.4f} m (trips outside {tr.low_m:.3f} .. {tr.high_m:.3f} m)"
+            f"step {step.index} needs {st.need_m:.3f} m of stroke{ran if over > 1 else ''}, "
+            f"{room:.3f} m left at x_L = {x:.4f} m (trips outside {tr.low_m:.3f} .. "
+            f"{tr.high_m:.3f} m)"
         )
         event("stroke", f"{why}: re-centre")
         switched = self.prompts.drive.switch_off(lambda msg: event("drive", msg))

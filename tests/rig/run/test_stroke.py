@@ -196,6 +196,20 @@ def test_the_direction_is_learnt_from_the_data(tmp_path):
     assert len(asked) == 1 and "x_L now -0.21" in asked[0]
 
 
+def test_steps_that_ran_over_the_models_travel_make_the_next_needs_larger(tmp_path):
+    """A real rig (the fake) whose piston runs ~10x the model's travel at 25 Hz (as a starved
+    runner's drive on for longer, or a bench with more flow than the model, would): from the
+    first step on the runner asks for the needs scaled by that, and re-centres before the
+    step that would run into the end (planned from the model alone, step 3 trips at 0.355 m)."""
+    rig = FakeRig(simulated=False)  # 0.108 m a step; the model's need ~0.01 m
+    asked: list[str] = []
+    proto = protocol(tmp_path, freqs="[25, 25.5, 26, 26.5, 27]")
+    plan, out = run(tmp_path, rig, proto, confirm=operator(rig, asked))
+    assert out.status == "completed", out.reason
+    assert len(asked) == 1 and "x_L now 0.32" in asked[0]  # before step 3, x_L 3 x 0.108 m
+    assert re.search(r"the last steps ran \d+\.\d\d times the model's travel", asked[0])
+
+
 class SlowTwin(WarningListener):
     """A listener whose step results come late: before a step's prompts the runner waits for
     them (up to seconds), the last step's drive still on."""
