@@ -70,6 +70,7 @@ def _devices(rig_file, as_json, check=False):
         verdict = _check(rig) if check else None
         if verdict is not None:
             st["commissioning"] = verdict[1]
+            st["commissioning_notes"] = verdict[3]
         if as_json:
             click.echo(json.dumps(st, default=float))
             return
@@ -110,8 +111,9 @@ def _print_calibrations(config) -> None:
             click.echo(f"warning: {warn}", err=True)
 
 
-def _check(rig) -> tuple[list[str], list[dict], str]:
-    """The commissioning checks (rig.run.probe): (lines, rows, the refusal's line or "")."""
+def _check(rig) -> tuple[list[str], list[dict], str, list[str]]:
+    """The commissioning checks (rig.run.probe): (lines, rows, the refusal's line or "", the
+    notes: a probe not judged)."""
     from drivers.core.errors import InstrumentError
     from rig.run.probe import check_rig, rig_limits
     from rig.run.results import Trip
@@ -129,10 +131,11 @@ def _check(rig) -> tuple[list[str], list[dict], str]:
         for n, e in res.effects.items()
         if e == "off"
     ]
+    lines += [f"note: {line}" for line in res.notes]  # (a probe not judged: no check for it)
     rows = [
         {k: (v.decode() if isinstance(v, bytes) else v) for k, v in r.items()} for r in res.rows()
     ]
-    return lines, rows, res.refusal.line() if res.refusal else ""
+    return lines, rows, res.refusal.line() if res.refusal else "", list(res.notes)
 
 
 def _row_text(value: object, units: str) -> str:

@@ -84,6 +84,7 @@ class CommissioningResult:
     probe: dict[str, float] | None = None
     samples: dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     rest_zero: dict[str, float] = field(default_factory=dict)  # rest mean per channel
+    notes: list[str] = field(default_factory=list)  # what the operator is told (a probe not judged)
 
     def rows(self) -> list[dict[str, object]]:
         out: list[dict[str, object]] = []
@@ -155,6 +156,7 @@ class Commissioning:
         self.rig, self.drive, self.acq, self.limits = rig, drive, acq, limits
         self.area_m2, self.params_text = area_m2, params_text
         self.poll, self.poll_s, self.verify, self.on_note = poll, poll_s, verify, note
+        self.notes: list[str] = []  # every note said, for the result (rig devices --check)
         self.tol = tolerances_of(rig)
         self.t_rest = 0.0
 
@@ -229,7 +231,7 @@ class Commissioning:
         import model
 
         model.warm_up()  # loaded now (a no-op once loaded), not while the probe is waited for
-        res = CommissioningResult(effects=dict(effects))
+        res = CommissioningResult(effects=dict(effects), notes=self.notes)
         want = {k for k, e in effects.items() if e != "off"}
         if not want:  # every check off (the rig file): nothing is driven
             return res
@@ -297,13 +299,17 @@ class Commissioning:
         thin = pc.thin_channel(pc.Probe(probe, {}, {}, t1 - JUDGE_S, t1, f, 1.0), self.tol)
         if thin is not None:
             ch, got = thin
-            self.on_note(
+            self._note(
                 f"the commissioning probe was not judged: {ch}'s samples covered "
                 f"{100 * got:.0f} % of its {JUDGE_S:g} s window (CAN SYNC slots skipped: this "
                 "machine is short of CPU for the rig); the steps' plausibility checks judge what "
                 "they cover"
             )
         return t_on, probe
+
+    def _note(self, line: str) -> None:
+        self.notes.append(line)
+        self.on_note(line)
 
     def _drive_probe(self, f: float, vpp: float, off: float) -> tuple[float, dict[str, cm.Series]]:
         """On from (almost) zero, the probe's setting, PROBE_S of data, the safe state;

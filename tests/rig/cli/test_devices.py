@@ -45,3 +45,21 @@ def test_each_instrument_is_read_once_so_a_later_silence_cannot_break_the_listin
     assert res.exit_code == 0, res.output
     assert "Traceback" not in res.output
     assert calls and set(calls.values()) == {2}
+
+
+def test_a_probe_not_judged_is_said_by_devices_check(monkeypatch):
+    """`rig devices --check` outside a run: a probe whose samples covered too little of its
+    window (a machine short of CPU) gives no check; the command says so (it was dropped)."""
+    import json
+
+    from rig.run import probe_checks
+
+    monkeypatch.setattr(probe_checks, "thin_channel", lambda probe, tol: ("x_L", 0.01))
+    res = CliRunner().invoke(devices, ["--check"])
+    assert res.exit_code == 0, res.output
+    notes = [ln for ln in res.output.splitlines() if ln.startswith("note: ")]
+    assert len(notes) == 1 and "probe was not judged: x_L's samples covered 1 %" in notes[0]
+    res = CliRunner().invoke(devices, ["--check", "--json"])
+    assert res.exit_code == 0, res.output
+    said = json.loads(res.output)["commissioning_notes"]
+    assert len(said) == 1 and "not judged" in said[0]
