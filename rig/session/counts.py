@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Mapping
+from collections.abc import Collection, Mapping
 
 import numpy as np
 
@@ -27,6 +27,10 @@ _LIMIT = float(np.iinfo(np.int32).max)
 EXACT = ":exact"
 #: the root attribute that gives each counted channel's scale and offset (JSON)
 QUANTA_ATTR = "quanta"
+#: the twin's model of a counted channel is stored to 1/MODEL_SUBCOUNTS of a count or finer
+MODEL_SUBCOUNTS = 64
+#: the root attribute that gives each such model's step [its channel's units] (JSON)
+MODEL_STEP_ATTR = "model_step"
 
 
 def check_quanta(
@@ -70,6 +74,22 @@ def values(counts: np.ndarray, exact: np.ndarray, scale: float, offset: float) -
     return v
 
 
+def model_step(scale: float) -> float:
+    """The step the twin's model of a channel counted in `scale` is stored to: the power of two
+    at most |scale| / MODEL_SUBCOUNTS. Its multiples (below 2^24 steps) are float32 numbers
+    with the low mantissa bits zero, which shuffle and deflate to ~20 % fewer bytes than the
+    model's full float32 (docs/sessions.md "The model's step"); the value read back is within
+    half a step (1/128 count or less) plus float32's rounding of the model the twin computed."""
+    return 2.0 ** math.floor(math.log2(abs(scale) / MODEL_SUBCOUNTS))
+
+
+def to_step(v: np.ndarray, step: float) -> np.ndarray:
+    """v rounded to the nearest multiple of `step` (NaN and inf stay as they are)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        r = np.round(v / step) * step
+    return np.where(np.isfinite(r), r, v)
+
+
 def quanta_text(quanta: Mapping[str, tuple[float, float]]) -> str:
     """The root attribute: channel -> {"scale", "offset"} (JSON: floats round-trip exactly)."""
     return json.dumps({f: {"scale": s, "offset": o} for f, (s, o) in quanta.items()})
@@ -79,3 +99,15 @@ def quanta_of(attr: object) -> dict[str, tuple[float, float]]:
     """The attribute back: channel -> (scale, offset)."""
     text = attr.decode() if isinstance(attr, bytes) else str(attr)
     return {f: (float(d["scale"]), float(d["offset"])) for f, d in json.loads(text).items()}
+
+
+def scale_attrs(
+    quanta: Mapping[str, tuple[float, float]], modelled: Collection[str]
+) -> dict[str, str]:
+    """The root attributes of the counted channels: their scales and offsets (QUANTA_ATTR), and
+    the step each one's model is stored to (MODEL_STEP_ATTR, for those `modelled`)."""
+    out = {QUANTA_ATTR: quanta_text(quanta)} if quanta else {}
+    steps = {c: model_step(q[0]) for c, q in quanta.items() if c in modelled}
+    if steps:
+        out[MODEL_STEP_ATTR] = json.dumps(steps)
+    return out

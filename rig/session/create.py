@@ -20,7 +20,7 @@ from typing import Any, Callable, Mapping, Sequence, TypeVar
 import h5py
 import numpy as np
 
-from rig.session.counts import EXACT, MISSING
+from rig.session.counts import EXACT, MISSING, model_step
 from rig.session.layout import (
     DEFAULT_RATE_HZ,
     LAYOUT_VERSION,
@@ -260,6 +260,9 @@ def create_steps(
                     vf + ":valid",
                     np.dtype(sp.dtypes[ch_name]),
                     sp.quanta.get(ch_name) if kind == "channels" else None,
+                    model_step(sp.quanta[ch_name][0])
+                    if kind == "model" and ch_name in sp.quanta
+                    else None,
                 )
                 chans[(i, kind, ch_name)] = ch
                 tb.chans.append(ch)

@@ -9,9 +9,9 @@ the measured sample and the model it was given for that step: where the residual
 DERIVED (2) and 0.0 in place of the value; any other sample (no measured sample of that stamp in
 the step, a model not given first, a different value, an invalid one) is stored as before. The
 reader gives a DERIVED sample as the step's measured value minus the stored model: it differs
-from the twin's float64 residual by the model's float32 rounding (at most 2^-24 of the model's
-value: 0.06 Pa at 1 MPa, far below every sensor's resolution), and by the measured value's where
-that is stored as float32 (a channel not stored as counts: rig.session.counts).
+from the twin's float64 residual by the stored model's rounding (to its step, 1/128 of a count
+at most, rig.session.counts.model_step, and float32's: far below every sensor's resolution),
+and by the measured value's where that is stored as float32 (a channel not stored as counts).
 
 `Witness` is the writer's side (what it was given this step), `residual_values` the reader's.
 """

@@ -161,7 +161,8 @@ class Clock:
 #: INT32 or INT16) and the flow meter's registers are REAL32. float32 holds each exactly (a
 #: REAL32, an INT16) or to 2^-24 of its value (an INT32 count above 2^24, a calibrated value),
 #: below every sensor's resolution; the model and residual series are float32 as well (the model's
-#: own tolerance, >= 1e-6 relative, is far above float32's 6e-8).
+#: own tolerance, >= 1e-6 relative, is far above float32's 6e-8; a counted channel's model is stored
+#: to its step, rig.session.counts.model_step).
 def _rig_channels() -> tuple[dict[str, str], dict[str, str]]:
     from drivers.channels import CAN_CHANNELS, FLOW_CHANNELS
 

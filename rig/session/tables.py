@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from h5py import h5d, h5g, h5p, h5s, h5t
 
-from rig.session.counts import EXACT, encode
+from rig.session.counts import EXACT, encode, to_step
 from rig.session.layout import TABLE_CHUNK_CACHE
 from rig.session.times import REST, TICK, decode, encode as encode_times
 
@@ -90,7 +90,7 @@ class _Table:
             )
         rows[TICK][have:], rows[REST][have:] = encode_times(t[have:], self.tick_s)
         if ch.quantum is None:
-            rows[ch.vfield] = v
+            rows[ch.vfield] = v if ch.step is None else to_step(v, ch.step)
         else:  # the sensor's counts (rig.session.counts)
             rows[ch.vfield], rows[ch.vfield + EXACT] = encode(v, *ch.quantum)
         rows[ch.okfield] = ok
@@ -138,6 +138,7 @@ class _Chan:
     okfield: str
     dtype: np.dtype
     quantum: tuple[float, float] | None = None  # (scale, offset): stored as counts
+    step: float | None = None  # stored to multiples of this (a counted channel's model)
     n: int = 0
 
 

@@ -67,7 +67,7 @@ from rig.session.layout import (
     storage_dtype,
 )
 from rig.session.commissioning import create_commissioning
-from rig.session.counts import QUANTA_ATTR, check_quanta, quanta_text
+from rig.session.counts import check_quanta, scale_attrs
 from rig.session.derived import Witness
 from rig.session.freelists import release_free_lists
 from rig.session.naming import create_part_file, publish
@@ -203,7 +203,7 @@ class SessionWriter:
         /meta, the records, every step's tables, /state); then SWMR on, the file flushed and
         published under its name."""
         # the counted channels' scales, once (rig.session.counts)
-        scales = {QUANTA_ATTR: quanta_text(self.quanta)} if self.quanta else {}
+        scales = scale_attrs(self.quanta, self.kinds.get("model", {}))
         prov = Provenance(
             self.protocol_name,
             self.started,

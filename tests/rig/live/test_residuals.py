@@ -1,5 +1,6 @@
 """rig run with the live twin and the rerun stream (issue 5), on the simulated rig in fast mode."""
 
+import json
 import subprocess
 import sys
 
@@ -84,11 +85,14 @@ def test_run_with_twin_records_model_residuals_and_rrd(tmp_path):
             assert {"p_ch", "p_h", "x_L", "i_coil", "flow"} <= set(model.columns)
             # residual = measured - model, sample by sample, where both exist; the session
             # stores all three as float32 (docs/sessions.md), each rounded by at most 2^-24 of
-            # itself, so they agree to 2^-24 of the sum of their magnitudes (float64: 1e-6)
+            # itself, so they agree to 2^-24 of the sum of their magnitudes (float64: 1e-6),
+            # and a counted channel's model to half its step (docs/sessions.md "The model's
+            # step": 0.5 Pa of p_h's 100 Pa count)
+            half = json.loads(s.file.attrs.get("model_step", "{}")).get("p_h", 0.0) / 2
             j = res.index.intersection(meas.index)
             m, mo, r = meas.loc[j, "p_h"], model.loc[j, "p_h"], res.loc[j, "p_h"]
             d = (m - mo - r).dropna()
-            bound = (2.0**-24 * (m.abs() + mo.abs() + r.abs()) + 1e-6).loc[d.index]
+            bound = (2.0**-24 * (m.abs() + mo.abs() + r.abs()) + 1e-6 + half).loc[d.index]
             assert len(d) > 100 and (np.abs(d) <= bound).all()
             # the piston position is compared from the re-centred start of the drive: the
             # residual stays within 2 mm (the piston travels tens of mm per step; a reference

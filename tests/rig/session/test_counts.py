@@ -4,6 +4,7 @@ counts take fewer bytes than the float32 values did."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import h5py
@@ -147,3 +148,62 @@ def test_a_layout_3_session_reads_as_before(tmp_path):
     assert ch.valid.tolist() == [True, True, False, True, True]
     np.testing.assert_array_equal(res.value, (meas - np.float32(1.5e5)).astype(np.float64))
     assert res.valid.tolist() == [True, True, False, True, True, True]
+
+
+def test_model_step_is_a_power_of_two_at_most_a_64th_of_the_count():
+    assert C.model_step(100.0) == 1.0  # 100/64 = 1.5625: the power of two below it
+    assert C.model_step(1e-6) == 2.0**-26  # 1e-6/64 = 1.56e-8, the power of two below it
+    for k in (K_P, K_X, 1.9073486328125e-05, -0.0001):
+        s = C.model_step(k)
+        assert s <= abs(k) / 64 < 2 * s and math.log2(s) == round(math.log2(s))
+    v = np.array([0.2, 0.8, -0.8, math.nan, math.inf, 1e6 + 0.3])
+    assert C.to_step(v, 0.5)[:3].tolist() == [0.0, 1.0, -1.0]
+    assert math.isnan(C.to_step(v, 0.5)[3]) and C.to_step(v, 0.5)[4] == math.inf
+
+
+def _modelled(tmp_path, quanta):
+    """A step's p_h and its twin model (a smooth wave, float64 as the twin computes it)."""
+    t = np.arange(4000) * 1e-3
+    model = 1e6 + 3e5 * np.sin(2 * np.pi * 200 * t) + 1e3 * np.sin(2 * np.pi * 7 * t)
+    meas = _driver(np.round((model - O_P) / K_P).astype(int), K_P, O_P)
+    w = S.SessionWriter(
+        tmp_path,
+        "modelled",
+        [{"settle_s": 1.0, "measure_s": 3.0}],
+        {"p_h": "Pa"},
+        model={"p_h": "Pa"},
+        residual={"p_h": "Pa"},
+        quanta=quanta,
+        compact=False,
+    )
+    w.begin_step(0, t_s=0.0)
+    w.write_block(0, "channels", "p_h", t, meas)
+    w.write_block(0, "model", "p_h", t, model)
+    w.write_block(0, "residual", "p_h", t, meas - model)
+    w.end_step(0)
+    return w.close(), model, meas
+
+
+def test_a_counted_channels_model_is_stored_to_its_step(tmp_path):
+    a, model, meas = _modelled(tmp_path / "step", {"p_h": (K_P, O_P)})
+    b, *_ = _modelled(tmp_path / "full", None)  # no counts: the model's float32 as computed
+    step = C.model_step(K_P)
+    with h5py.File(a, "r") as fa, h5py.File(b, "r") as fb:
+        assert json.loads(fa.attrs[C.MODEL_STEP_ATTR]) == {"p_h": step}
+        assert C.MODEL_STEP_ATTR not in fb.attrs
+        stored = fa["steps/000/twin.can"]["model.p_h"].astype(np.float64)
+        na = fa["steps/000/twin.can"].id.get_storage_size()
+        nb = fb["steps/000/twin.can"].id.get_storage_size()
+    assert np.all(np.mod(stored, step) == 0)  # multiples of the step, exactly
+    # to half a step, plus float32's rounding (2^-24 of 1.3 MPa: 0.08 Pa)
+    assert np.max(np.abs(stored - model)) <= step / 2 + 1.3e6 * 2.0**-24
+    with S.open(a) as s:
+        res = s.channel(0, "p_h", kind="residual")
+        got = s.channel(0, "p_h", kind="model")
+    np.testing.assert_array_equal(got.value, stored)
+    # the derived residual: measured (exact, counted) minus the stored model
+    np.testing.assert_array_equal(res.value, meas - stored)
+    # the twin's table: 0.92 of the full float32's bytes measured here (2026-12-25: a 1 Pa step
+    # zeroes 4 of the mantissa's bits at 1 MPa; the rig's eight channels gained 0.79); 0.97
+    # leaves room for zlib's versions
+    assert na < 0.97 * nb, (na, nb)
