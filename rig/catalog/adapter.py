@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
@@ -30,8 +30,12 @@ from tiled.structures.core import Spec
 from tiled.utils import path_from_uri
 
 from rig.catalog.meta import SPEC
-from rig.catalog.views import reader_node
+from rig.catalog.views import Adapter, reader_node
 from rig.session.columns import decoded_table
+
+if TYPE_CHECKING:
+    from tiled.catalog.orm import Node
+    from tiled.structures.data_source import DataSource
 
 PARTITION_ROWS = 200_000
 #: the entry's node of the reader's views (rig.catalog.views), beside the file's own objects
@@ -63,7 +67,7 @@ def _texts(group: h5py.Group) -> dict[str, str]:
     return out
 
 
-class _Group(Mapping[str, Any]):
+class _Group(Mapping[str, Adapter]):
     """The adapters of one HDF5 group's members, each made when asked for."""
 
     def __init__(self, path: Path, name: str) -> None:
@@ -77,7 +81,7 @@ class _Group(Mapping[str, Any]):
     def __len__(self) -> int:
         return len(self._keys)
 
-    def __getitem__(self, key: str) -> Any:
+    def __getitem__(self, key: str) -> Adapter:
         if key not in self._keys:
             raise KeyError(key)
         if self._name == "/" and key == READER:
@@ -119,13 +123,17 @@ class SessionAdapter:
     structure_family = "container"
 
     @classmethod
-    def from_catalog(cls, data_source: Any, node: Any, /, **kwargs: Any) -> MapAdapter:
+    def from_catalog(cls, data_source: DataSource, node: Node, /, **kwargs: object) -> MapAdapter:
         uri = data_source.assets[0].data_uri
         return cls.from_uris(uri, metadata=node.metadata_, specs=node.specs)
 
     @classmethod
     def from_uris(
-        cls, data_uri: str, *, metadata: dict[str, Any] | None = None, specs: Any = None
+        cls,
+        data_uri: str,
+        *,
+        metadata: dict[str, Any] | None = None,
+        specs: list[Spec] | None = None,
     ) -> MapAdapter:
         path = Path(path_from_uri(data_uri))
         return MapAdapter(_Group(path, "/"), metadata=metadata or {}, specs=specs or [Spec(SPEC)])

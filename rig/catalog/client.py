@@ -13,9 +13,15 @@ import os
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from rig.catalog.meta import MIMETYPE, SPEC, catalog_key, session_metadata
+
+if TYPE_CHECKING:
+    from tiled.client.container import Container
+    from tiled.structures.data_source import DataSource
+
+    from rig.catalog.remote import CatalogSource
 
 PENDING_SUFFIX = ".catalog-pending"
 #: what the client does when the catalog does not answer: no retries (a run is ending)
@@ -30,7 +36,7 @@ class QueryError(ValueError):
     """A --where expression outside the grammar: one line naming the part."""
 
 
-def connect(url: str, api_key: str | None = None) -> Any:
+def connect(url: str, api_key: str | None = None) -> Container:
     """The catalog's root container (Tiled's client), or CatalogError naming the URL."""
     import httpx
     from tiled.client import from_uri
@@ -59,7 +65,7 @@ def connect(url: str, api_key: str | None = None) -> Any:
         raise CatalogError(f"catalog {url}: not usable ({type(e).__name__}: {first})") from None
 
 
-def _data_source(path: Path) -> Any:
+def _data_source(path: Path) -> DataSource:
     from tiled.structures.core import StructureFamily
     from tiled.structures.data_source import Asset, DataSource, Management
 
@@ -73,7 +79,7 @@ def _data_source(path: Path) -> Any:
     )
 
 
-def register_file(root: Any, path: str | os.PathLike) -> str:
+def register_file(root: Container, path: str | os.PathLike) -> str:
     """Register one session where it lies (the file is neither copied nor changed): its entry
     is `catalog_key`, its metadata `session_metadata`. Returns 'registered', 'updated' (the file
     changed since: e.g. a crashed session recovered) or 'unchanged'."""
@@ -161,7 +167,7 @@ def _name(node: ast.expr) -> str:
     raise QueryError(f"--where: {ast.unparse(node)!r} is not a metadata name (e.g. protocol)")
 
 
-def _term(node: ast.expr) -> tuple[str, str, Any]:
+def _term(node: ast.expr) -> tuple[str, str, object]:
     if not (isinstance(node, ast.Compare) and len(node.ops) == 1 and type(node.ops[0]) in _OPS):
         raise QueryError(
             f"--where: {ast.unparse(node)!r}: allowed NAME OP VALUE joined by 'and', "
@@ -173,7 +179,7 @@ def _term(node: ast.expr) -> tuple[str, str, Any]:
     return _name(node.left), _OPS[type(node.ops[0])], value.value
 
 
-def parse_where(text: str) -> list[tuple[str, str, Any]]:
+def parse_where(text: str) -> list[tuple[str, str, object]]:
     """'protocol == "smoke" and rig == "bench-2"' -> [(name, op, value), ...] (all must hold)."""
     try:
         tree = ast.parse(text.strip(), mode="eval").body
@@ -186,7 +192,7 @@ def parse_where(text: str) -> list[tuple[str, str, Any]]:
     return [_term(tree)]
 
 
-def search(root: Any, where: str | None) -> Any:
+def search(root: Container, where: str | None) -> Container:
     """The catalog's sessions matching `where` (all the sessions without it), a Tiled container."""
     from tiled.queries import Key, SpecsQuery
 
@@ -205,7 +211,7 @@ def search(root: Any, where: str | None) -> Any:
     return node
 
 
-def sources(node: Any, url: str) -> list[Any]:
+def sources(node: Container, url: str) -> list[CatalogSource]:
     """Each session of a search result as a rig.session.SessionSource (rig.catalog.remote): the
     commands read it through Tiled's client, node by node, not as a file."""
     from rig.catalog.remote import CatalogSource

@@ -18,7 +18,7 @@ SPEC = "meha-rig-session"
 MIMETYPE = "application/x-meha-rig-session"
 
 
-def _json(text: Any, default: Any) -> Any:
+def _json(text: object, default: Any) -> Any:  # a JSON value
     if not isinstance(text, str):
         return text if text is not None else default
     try:

@@ -10,7 +10,7 @@ import functools
 import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar, overload
 
 import httpx
 import numpy as np
@@ -23,12 +23,20 @@ from drivers.core.blocks import Block
 
 from rig.session.series import MeasureWindow
 
+if TYPE_CHECKING:
+    import datetime as _dt
+
+    from tiled.client.container import Container
+    from tiled.client.dataframe import DataFrameClient
+
+T = TypeVar("T")
+
 #: the most a channel's read asks for in one request (Tiled's client splits a larger read at
 #: the array's chunks, rig.catalog.views.CHUNK_SAMPLES): a long channel travels piece by piece
 REQUEST_BYTES = 16 * 1024 * 1024
 
 
-def read_frame(node: Any) -> pd.DataFrame:
+def read_frame(node: DataFrameClient) -> pd.DataFrame:
     """A reader's frame served by rig.catalog.views: its index, dtypes and units restored."""
     md = node.metadata
     df = node.read() if md.get("rows", 1) else pd.DataFrame(columns=list(md["dtypes"]))
@@ -55,7 +63,11 @@ class _Rows:
             for r in df.to_dict("records")
         ]
 
-    def __getitem__(self, sel: Any) -> Any:
+    @overload
+    def __getitem__(self, sel: int) -> dict[str, Any]: ...
+    @overload
+    def __getitem__(self, sel: slice) -> list[dict[str, Any]]: ...
+    def __getitem__(self, sel: int | slice) -> dict[str, Any] | list[dict[str, Any]]:
         return self._rows[sel]
 
     def __len__(self) -> int:
@@ -66,14 +78,14 @@ class _File:
     """What the offline tools read of `Session.file`: its root attributes, and the recorded
     commissioning checks."""
 
-    def __init__(self, attrs: dict[str, Any], node: Any, commissioning: bool) -> None:
+    def __init__(self, attrs: dict[str, Any], node: Container, commissioning: bool) -> None:
         self.attrs = attrs
         self._node, self._commissioning = node, commissioning
 
     def __contains__(self, name: str) -> bool:
         return name == "commissioning/checks" and self._commissioning
 
-    def __getitem__(self, name: str) -> Any:
+    def __getitem__(self, name: str) -> _Rows:
         if name not in self:
             raise KeyError(name)
         return _Rows(self._node["commissioning"].read())
@@ -86,7 +98,7 @@ class RemoteSession:
     """A session of the catalog (its entry's `reader` node), read as rig.session.Session reads a
     file. `path`: how outputs name it (the catalog's URL, the entry, the file's name)."""
 
-    def __init__(self, entry: Any, path: str, file_sha256: str = "") -> None:
+    def __init__(self, entry: Container, path: str, file_sha256: str = "") -> None:
         self.path = path
         self.file_sha256 = file_sha256  # the file's, as registered ('' if not recorded)
         self._node = self._ask(lambda: entry["reader"])
@@ -104,9 +116,9 @@ class RemoteSession:
         self.layout_version: int = v["layout_version"]
         self.files: dict[str, str] = v["files"]
         self.file = _File(v["attrs"], self._node, bool(v["has_commissioning"]))
-        self._steps: dict[int, Any] = {}
+        self._steps: dict[int, Container] = {}
 
-    def _ask(self, read: Callable[[], Any]) -> Any:
+    def _ask(self, read: Callable[[], T]) -> T:
         """A read through Tiled's client; the catalog's failure (the file gone from the server,
         the server down) as SessionFileError, one line naming the session."""
         try:
@@ -131,7 +143,7 @@ class RemoteSession:
     def __enter__(self) -> "RemoteSession":
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def close(self) -> None:
@@ -151,11 +163,11 @@ class RemoteSession:
         return dict(self._v["verify"])
 
     @property
-    def started(self) -> Any:
+    def started(self) -> _dt.datetime | None:
         return _parse_iso(self._v["started"] or "")
 
     @property
-    def ended(self) -> Any:
+    def ended(self) -> _dt.datetime | None:
         return _parse_iso(self._v["ended"] or "")
 
     @property
@@ -175,7 +187,7 @@ class RemoteSession:
         ev = self.events if self._v["has_event_text"] else pd.DataFrame(columns=["kind", "message"])
         return residual_windows_frame(ev, self.channels.get("residual", {}))
 
-    def _step_node(self, i: int) -> Any:
+    def _step_node(self, i: int) -> Container:
         if i not in self._steps:
             try:
                 self._steps[i] = self._ask(lambda: self._node["steps"][str(int(i))])
@@ -207,7 +219,7 @@ class CatalogSource:
     """One entry of the catalog as a rig.session.SessionSource: the commands open it where they
     would open a file."""
 
-    def __init__(self, url: str, key: str, entry: Any) -> None:
+    def __init__(self, url: str, key: str, entry: Container) -> None:
         self._url, self._key, self._entry = url.rstrip("/"), key, entry
         self._file = dict(entry.metadata.get("file", {}))
         self.path = f"{self._url}/{key}/{self._file.get('name', key + '.h5')}"

@@ -21,7 +21,7 @@ import json
 import math
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import pandas as pd
@@ -39,8 +39,11 @@ INDEX_COLUMN = "rig.index"
 #: rows per partition of a table
 PARTITION_ROWS = 200_000
 
+#: a node the reader's views serve
+Adapter: TypeAlias = MapAdapter | ArrayAdapter | TableAdapter
 
-def _plain(v: Any) -> Any:
+
+def _plain(v: object) -> object:
     """json.dumps's default: numpy scalars and arrays as Python values, the rest as text."""
     if isinstance(v, np.generic):
         return v.item()
@@ -51,7 +54,7 @@ def _plain(v: Any) -> Any:
     return str(v)
 
 
-def dumps(doc: Any) -> str:
+def dumps(doc: object) -> str:
     """JSON text keeping NaN and infinities (Python's json; Tiled's metadata would not)."""
     return json.dumps(doc, default=_plain)
 
@@ -117,7 +120,7 @@ def _stamp(path: Path) -> tuple[int, int]:
     return st.st_size, st.st_mtime_ns
 
 
-def _window(s: S.Session, i: int) -> list[Any]:
+def _window(s: S.Session, i: int) -> list[float | bool]:
     try:
         w = s.measure_window(i)
     except (KeyError, IndexError, ValueError):
@@ -125,10 +128,10 @@ def _window(s: S.Session, i: int) -> list[Any]:
     return [w.t0_s, w.t1_s, w.recorded]
 
 
-class _Lazy(Mapping[str, Any]):
+class _Lazy(Mapping[str, Adapter]):
     """Named adapters, each made when asked for."""
 
-    def __init__(self, makers: dict[str, Callable[[], Any]]) -> None:
+    def __init__(self, makers: dict[str, Callable[[], Adapter]]) -> None:
         self._makers = makers
 
     def __iter__(self) -> Iterator[str]:
@@ -137,7 +140,7 @@ class _Lazy(Mapping[str, Any]):
     def __len__(self) -> int:
         return len(self._makers)
 
-    def __getitem__(self, key: str) -> Any:
+    def __getitem__(self, key: str) -> Adapter:
         return self._makers[key]()
 
 
@@ -146,7 +149,7 @@ def _step(path: Path, i: int) -> MapAdapter:
         have = s.step_channels(i)
         md = {"channels": have, "window": dumps(_window(s, i))}
 
-    def channel(kind: str, name: str) -> Callable[[], Any]:
+    def channel(kind: str, name: str) -> Callable[[], ArrayAdapter]:
         def make() -> ArrayAdapter:
             arr, units = _channel_array(str(path), _stamp(path), i, kind, name)
             chunks = ((3,), tuple(_chunks(arr.shape[1])))
@@ -155,7 +158,7 @@ def _step(path: Path, i: int) -> MapAdapter:
 
         return make
 
-    def kind_node(kind: str) -> Callable[[], Any]:
+    def kind_node(kind: str) -> Callable[[], MapAdapter]:
         return lambda: MapAdapter(_Lazy({n: channel(kind, n) for n in have[kind]}))
 
     return MapAdapter(_Lazy({kind: kind_node(kind) for kind in have}), metadata=md)
@@ -173,8 +176,8 @@ def reader_node(path: Path) -> MapAdapter:
         steps = [i.index for i in s.steps]
         commissioning = "commissioning/checks" in s.file
 
-    def with_session(f: Callable[[S.Session], Any]) -> Callable[[], Any]:
-        def make() -> Any:
+    def with_session(f: Callable[[S.Session], Adapter]) -> Callable[[], Adapter]:
+        def make() -> Adapter:
             with S.open(path) as s:
                 return f(s)
 
@@ -188,10 +191,10 @@ def reader_node(path: Path) -> MapAdapter:
             damaged = str(e)
         return MapAdapter({}, metadata={"damaged": damaged})
 
-    def step_node(i: int) -> Callable[[], Any]:
+    def step_node(i: int) -> Callable[[], MapAdapter]:
         return lambda: _step(path, i)
 
-    makers: dict[str, Callable[[], Any]] = {
+    makers: dict[str, Callable[[], Adapter]] = {
         "session": with_session(
             lambda s: MapAdapter({}, metadata={"json": dumps(session_view(s))})
         ),
