@@ -35,10 +35,14 @@ import time
 import weakref
 from datetime import timedelta
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping, cast
 
 from drivers.core.blocks import Block
 
+if TYPE_CHECKING:
+    import rerun
+    from rerun.blueprint import Blueprint
 from rig.live.stream_layout import (
     RIG_CHANNELS,
     RIG_TIME,
@@ -217,8 +221,8 @@ class Stream:
         self.max_queue_blocks, self.max_queue_samples = q.max_queue_blocks, q.max_queue_samples
         self.on_full, self.max_queue_events = q.on_full, q.max_queue_events
         self._sweep_n = 0  # the next sweep point's default step
-        self.rr: Any = None
-        self.rec: Any = None
+        self.rr: ModuleType | None = None  # the rerun module, once imported
+        self.rec: rerun.RecordingStream | None = None
         self._render: Renderer | None = None
         self._worker: threading.Thread | None = None
         if self.sink != "off":  # (else the queue is ready and done at once)
@@ -229,7 +233,7 @@ class Stream:
 
         self.rr = rerun
         try:  # < 1 ms; here rather than in the worker (it may run during shutdown)
-            self._blueprint = build_blueprint(self.channels, sweep=self.sweep)
+            self._blueprint: Blueprint | None = build_blueprint(self.channels, sweep=self.sweep)
         except Exception as e:  # noqa: BLE001
             self._blueprint = None
             self._queue.error("blueprint", e)
@@ -365,11 +369,11 @@ class Stream:
     def __enter__(self) -> "Stream":
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     # ------------------------------------------------------------------ worker side
-    def _call(self, what: str, fn: Any, *a: Any, **kw: Any) -> bool:
+    def _call(self, what: str, fn: Callable[..., object], *a: object, **kw: object) -> bool:
         try:
             fn(*a, **kw)
             return True
@@ -378,7 +382,7 @@ class Stream:
             return False
 
     def _setup(self) -> bool:
-        rr = self.rr
+        rr = cast(ModuleType, self.rr)  # (imported by _start, before the worker)
         try:
             batcher = None
             if self.sink == "save":  # its rows (steps, setpoints, events, sweep) in few chunks
@@ -430,12 +434,14 @@ class Stream:
         if taken). A file it wrote before is closed by this (its footer written)."""
         from rig.session.outfiles import library_file
 
+        assert self.rec is not None  # (made by _setup)
         with library_file(path) as tmp:
             self.rec.save(tmp)  # creates the file at once (rerun 0.46)
         self._part_t0 = time.monotonic()
 
     def _announce(self, blueprint: bool = True) -> None:
         """What a file or a viewer needs before the data: the recording's name, the layout."""
+        assert self.rec is not None  # (made by _setup)
         if self.recording_name:
             self._call("recording name", self.rec.send_recording_name, self.recording_name)
         if blueprint and self._blueprint is not None:
@@ -446,7 +452,7 @@ class Stream:
         (the recording's name and the series' styles again). The layout only in the first:
         rerun keeps ~1 MB of every blueprint sent (5-s parts: +13.8 MB in 70 s with it, 0
         without); a viewer given every part takes it from there."""
-        assert self.path is not None and self._render is not None
+        assert self.path is not None and self._render is not None and self.rec is not None
         self._call("pending points", self._render.send_pending)  # (in this part)
         if not self._call("flush", self.rec.flush, timeout_sec=max(1.0, self.close_timeout_s / 2)):
             return

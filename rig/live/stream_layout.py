@@ -7,9 +7,13 @@ from __future__ import annotations
 
 from drivers.channels import CHANNEL_UNITS, GROUP
 
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Mapping, overload
 
 from rig.live.stream_sink import kind_of
+
+if TYPE_CHECKING:
+    import numpy as np
+    import rerun.blueprint as rrb
 
 #: m^3/s -> L/min: model.units.M3S_TO_LPM, not imported (`model` loads numba, +63 MB in the
 #: stream's child process); tests/rig/live/test_stream.py checks the two are equal
@@ -69,7 +73,11 @@ def display_units(units: str) -> tuple[str, float]:
     return (u[1], u[2] / u[3]) if u else (units, 1.0)
 
 
-def to_display(units: str, value: Any) -> Any:
+@overload
+def to_display(units: str, value: float) -> float: ...
+@overload
+def to_display(units: str, value: np.ndarray) -> np.ndarray: ...
+def to_display(units: str, value: float | np.ndarray) -> float | np.ndarray:
     """SI values (float or array) in the display units of `units` (see display_units)."""
     u = _UNITS.get(units)
     if u is None:
@@ -83,7 +91,9 @@ def entity_path(kind: str, channel: str, units: str = "") -> str:
     return f"/{kind_of(kind)}/{group_of(channel, units)}/{channel}"
 
 
-def _series_views(channels: Mapping[str, str]) -> tuple[list[Any], list[Any]]:
+def _series_views(
+    channels: Mapping[str, str],
+) -> tuple[list[rrb.TimeSeriesView], list[rrb.TimeSeriesView]]:
     """(measured-and-model views, residual views): one per quantity (per display unit)."""
     import rerun.blueprint as rrb
 
@@ -109,7 +119,7 @@ def _series_views(channels: Mapping[str, str]) -> tuple[list[Any], list[Any]]:
     return live, resid
 
 
-def build_blueprint(channels: Mapping[str, str] | None = None, sweep: bool = True) -> Any:
+def build_blueprint(channels: Mapping[str, str] | None = None, sweep: bool = True) -> rrb.Blueprint:
     """The layout sent at start: one time-series view per quantity (per display unit) with the
     measured and model series overlaid, the residuals (one view per quantity), the sweep curve,
     the setpoints and the step log."""

@@ -11,14 +11,24 @@ import math
 import os
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Iterable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping
 
 from drivers.core.blocks import Block
 
 from rig.live.cpu_watch import CpuWatch
 from rig.live.stream_sink import StreamStats, check_sink, kind_of
 
+if TYPE_CHECKING:
+    from multiprocessing.connection import Connection
+    from multiprocessing.queues import Queue
+
+    from rig.live.stream import Stream
+
 log = logging.getLogger("rig.live.stream")
+
+#: a message to the child, its fields by its tag: ("open", sink, kw), ("blocks_of", kinds'
+#: blocks), ("call", name, args, kwargs), ("close",)
+_Item = tuple[Any, ...]
 
 #: how long StreamProcess.close waits for the child's answer before stopping it, and how much
 #: longer at most while the child is still working (its CPU time went on in the last second:
@@ -52,7 +62,7 @@ class StreamProcess:
     arguments)` then makes the Stream (the sink is checked here, at once: a bad name or URL
     raises). `StreamProcess(sink, ...)` does both."""
 
-    def __init__(self, sink: str | None = None, *, max_pending: int = 4000, **kw: Any) -> None:
+    def __init__(self, sink: str | None = None, *, max_pending: int = 4000, **kw: object) -> None:
         import multiprocessing as mp
 
         self.sink = "off"
@@ -92,7 +102,7 @@ class StreamProcess:
         if sink is not None:
             self.open(sink, **kw)
 
-    def open(self, sink: str, **kw: Any) -> "StreamProcess":
+    def open(self, sink: str, **kw: object) -> "StreamProcess":
         """Make the child's Stream: sink and arguments as `Stream(sink, **kw)`."""
         if self._opened:
             raise RuntimeError("this StreamProcess is already open")
@@ -300,7 +310,7 @@ class StreamProcess:
     def __enter__(self) -> "StreamProcess":
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 
@@ -320,13 +330,13 @@ class OrphanFlag:
         return self._raised
 
 
-def _on_orphan_handler(orphaned: OrphanFlag) -> Any:
+def _on_orphan_handler(orphaned: OrphanFlag) -> Callable[..., None]:
     """A handler that raises `orphaned` (once) and makes sure the process ends ORPHAN_CLOSE_S
     later, finished or not: SIGALRM, whose default action ends it (no lock taken, no thread
     started: it may run inside a signal handler)."""
     import signal
 
-    def on_orphan(*_: Any) -> None:
+    def on_orphan(*_: object) -> None:
         if not orphaned.is_set():
             orphaned.set()
             signal.alarm(int(math.ceil(ORPHAN_CLOSE_S + 0.5)))
@@ -369,11 +379,11 @@ def _child_setup(parent_pid: int, pdeath: bool) -> OrphanFlag:
 class _Child:
     """The child's state, read by its final answer whatever ended the loop."""
 
-    stream: Any = None  # the Stream, once opened
+    stream: Stream | None = None  # the Stream, once opened
     orphan: bool = False  # the rig's process is gone
 
 
-def _serve(q: Any, reply: Any, orphaned: OrphanFlag, child: _Child) -> None:
+def _serve(q: Queue[_Item], reply: Connection, orphaned: OrphanFlag, child: _Child) -> None:
     """Take items off the queue until "close" (or the rig's process is gone): open the Stream,
     hand it blocks and calls. After a failed set-up (answered here) it returns at once."""
     import queue
@@ -430,7 +440,7 @@ def _joined(gathered: list[tuple[str, list[Block]]]) -> list[tuple[str, list[Blo
     return list(out.items())
 
 
-def _finish(child: _Child, reply: Any) -> None:
+def _finish(child: _Child, reply: Connection) -> None:
     """Close the Stream (an orphan's briefly) and send its stats ({} if it never opened)."""
     s = child.stream
     st = None if s is None else s.close(timeout=ORPHAN_CLOSE_S if child.orphan else None)
@@ -442,7 +452,7 @@ def _finish(child: _Child, reply: Any) -> None:
         reply.send(last)
 
 
-def _stream_main(q: Any, reply: Any, parent_pid: int, pdeath: bool = False) -> None:
+def _stream_main(q: Queue[_Item], reply: Connection, parent_pid: int, pdeath: bool = False) -> None:
     orphaned = _child_setup(parent_pid, pdeath)
     child = _Child()
     try:

@@ -6,11 +6,15 @@ curve). Used by `Stream`'s worker thread only; every call here may raise (the St
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from drivers.core.blocks import Block
+
+if TYPE_CHECKING:
+    from rerun import RecordingStream
 
 from rig.live.stream_envelope import Envelope
 from rig.live.stream_layout import (
@@ -41,8 +45,8 @@ class Renderer:
 
     def __init__(
         self,
-        rr: Any,
-        rec: Any,
+        rr: ModuleType,
+        rec: RecordingStream,
         call: Callable[..., bool],
         count: Callable[..., None],
         max_call_samples: int,
