@@ -22,13 +22,19 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Protocol, Sequence, TypeVar
 
 from model import Conditions, Model, ParameterError, Params
 from model.params import ParameterSet
 
 if TYPE_CHECKING:
+    import pandas as pd
+    from distributed import Client
+
     from rig.session import StepInfo
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 ABLATIONS = ("eddy", "inertance", "bulk", "prestress")  # Figs 8-9, as in `rig model --ablate`
 
@@ -96,11 +102,11 @@ class RecordedSession(Protocol):
     @property
     def path(self) -> Path: ...
     @property
-    def summary(self) -> Any: ...  # pandas DataFrame (indexed by step), or None
+    def summary(self) -> pd.DataFrame | None: ...  # indexed by step
     @property
     def steps(self) -> Sequence[StepInfo]: ...
     @property
-    def file(self) -> Any: ...  # the open h5py.File
+    def file(self) -> Any: ...  # the open h5py.File (a catalog session's: its stand-in)
     @property
     def files(self) -> Mapping[str, str]: ...  # /meta's verbatim files by name
 
@@ -195,7 +201,7 @@ class Executor:
         self.workers = int(workers) if workers else (os.cpu_count() or 1)
         self.progress = progress  # None: tqdm decides (off when stderr is not a tty)
         self._pool: ProcessPoolExecutor | None = None
-        self._client: Any = None
+        self._client: Client | None = None
         if scheduler:
             try:
                 from distributed import Client
@@ -216,7 +222,7 @@ class Executor:
             return f"dask scheduler {self.scheduler} ({n} workers)"
         return "this process" if self._pool is None else f"{self.workers} local processes"
 
-    def map(self, fn: Callable[[Any], Any], items: Sequence[Any], desc: str | None = None) -> list:
+    def map(self, fn: Callable[[T], R], items: Sequence[T], desc: str | None = None) -> list[R]:
         items = list(items)
         if not items:
             return []
@@ -263,7 +269,7 @@ class Executor:
     def __enter__(self) -> "Executor":
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 

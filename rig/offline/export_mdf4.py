@@ -8,9 +8,12 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Literal
 
 from rig.offline.export_data import KIND_LABEL, ExportData, Group, step_comment, step_span
+
+if TYPE_CHECKING:
+    from asammdf import MDF
 
 
 def mdf_channel_name(kind: str, name: str) -> str:
@@ -31,7 +34,7 @@ def _bus_type(bus: str) -> int:
     return bus_types.get(bus, Source.BUS_TYPE_NONE)
 
 
-def _header(mdf: Any, data: ExportData) -> None:
+def _header(mdf: MDF, data: ExportData) -> None:
     if data.started is not None:
         mdf.header.start_time = data.started
     mdf.header.author = str(data.provenance.get("operator", "") or "")
@@ -48,7 +51,7 @@ def _header(mdf: Any, data: ExportData) -> None:
     )
 
 
-def _append_group(mdf: Any, g: Group) -> None:
+def _append_group(mdf: MDF, g: Group) -> None:
     """One channel group: the group's channels on its time base, with their sources."""
     from asammdf import Signal
     from asammdf.blocks.source_utils import Source
@@ -89,7 +92,7 @@ def _append_group(mdf: Any, g: Group) -> None:
     mdf.append(sigs, acq_name=g.name, acq_source=acq_src, comment=g.comment, common_timebase=True)
 
 
-def _step_events(mdf: Any, data: ExportData) -> None:
+def _step_events(mdf: MDF, data: ExportData) -> None:
     """Step boundaries: a range (begin, end) event per step on the rig clock."""
     from asammdf.blocks import v4_constants as v4c
     from asammdf.blocks.v4_blocks import EventBlock
@@ -124,7 +127,7 @@ def _step_events(mdf: Any, data: ExportData) -> None:
             mdf.events.append(end)
 
 
-def _attachments(mdf: Any, data: ExportData) -> None:
+def _attachments(mdf: MDF, data: ExportData) -> None:
     """The protocol, rig file, parameters and provenance, embedded."""
     for name, text in data.files.items():
         mdf.attach(

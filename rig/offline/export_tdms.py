@@ -9,9 +9,12 @@ import datetime as _dt
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from nptdms import ChannelObject, GroupObject
 
 from rig.offline.export_data import (
     KIND_LABEL,
@@ -71,7 +74,7 @@ def _waveform_props(t: np.ndarray, start: _dt.datetime | None) -> dict[str, obje
 
 def _group_channels(
     gname: str, g: Group, kind: str, a: int, e: int, start: _dt.datetime | None
-) -> list[Any]:
+) -> list[ChannelObject]:
     """One acquisition's samples a:e in the TDMS group `gname`: its time channel, then each
     channel (and its "valid" channel where some samples are flagged)."""
     from nptdms import ChannelObject
@@ -117,7 +120,7 @@ def _group_channels(
     return chans
 
 
-def _step_objects(data: ExportData, b: StepBound, kind: str) -> list[Any]:
+def _step_objects(data: ExportData, b: StepBound, kind: str) -> list[GroupObject | ChannelObject]:
     """The TDMS group of one step and kind, and its channels ([] if it has no samples)."""
     from nptdms import GroupObject
 
@@ -138,7 +141,7 @@ def _step_objects(data: ExportData, b: StepBound, kind: str) -> list[Any]:
             [[a, e if math.isfinite(e) else None] for a, e in b.suspended]
         )
     gname = tdms_group_name(b.index, kind)
-    chans: list[Any] = []
+    chans: list[ChannelObject] = []
     for g in (g for g in data.groups if g.kind == kind):
         sl = [(a, e) for (s, a, e) in g.step_slices() if s == b.index]
         if sl:

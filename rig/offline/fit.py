@@ -38,7 +38,7 @@ from __future__ import annotations
 import difflib
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
@@ -46,6 +46,9 @@ from model import Conditions, ModelError, Params
 from model.params import ParameterSet
 
 from rig.offline.executor import Executor, Job, run_job
+
+if TYPE_CHECKING:
+    from scipy.optimize import OptimizeResult
 from rig.offline.fit_data import (
     MAX_WAVE_SAMPLES,
     WAVEFORM_CHANNELS,
@@ -399,7 +402,7 @@ def _start(prob: _Problem, p: int) -> tuple[np.ndarray, np.ndarray]:
     return z0, r0
 
 
-def _solve(prob: _Problem, z0: np.ndarray, options: FitOptions) -> Any:
+def _solve(prob: _Problem, z0: np.ndarray, options: FitOptions) -> OptimizeResult:
     """scipy.optimize.least_squares from z0 (trust region reflective, within the bounds)."""
     from scipy.optimize import least_squares
 

@@ -53,11 +53,11 @@ window.addEventListener('load',markImages);
 """
 
 
-def _e(x: Any) -> str:
+def _e(x: object) -> str:
     return html.escape(str(x))
 
 
-def _f(x: Any, fmt: str = ".4g") -> str:
+def _f(x: Any, fmt: str = ".4g") -> str:  # a number, or anything shown as text
     if x is None:
         return "–"
     try:
@@ -67,7 +67,7 @@ def _f(x: Any, fmt: str = ".4g") -> str:
     return "–" if not math.isfinite(v) else format(v, fmt)
 
 
-def _table(head: Sequence[str], rows: Sequence[Sequence[Any]], left: int = 0) -> str:
+def _table(head: Sequence[str], rows: Sequence[Sequence[object]], left: int = 0) -> str:
     h = "".join(f"<th{' class=l' if j < left else ''}>{_e(c)}</th>" for j, c in enumerate(head))
     body = "".join(
         "<tr>"

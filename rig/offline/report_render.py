@@ -30,7 +30,7 @@ class FigureBatch:
     calls: list[FigureCall] = field(default_factory=list)
     nonce: str = field(default_factory=lambda: secrets.token_hex(8))  # no text can look like one
 
-    def add(self, fn: Callable[..., str], *args: Any, **kwargs: Any) -> str:
+    def add(self, fn: Callable[..., str], *args: object, **kwargs: object) -> str:
         """A placeholder for fn(*args, **kwargs) (a base64 PNG), replaced by `fill`."""
         self.calls.append((fn, args, kwargs))
         return self._token(len(self.calls) - 1)

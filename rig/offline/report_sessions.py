@@ -24,7 +24,14 @@ from rig.offline.report_data import (
 from rig.offline.windows import measure_window_s, recorded_window, step_window
 
 if TYPE_CHECKING:
+    import h5py
+    import pandas as pd
+    from h5py._hl.dataset import FieldsView
+
+    from drivers.core.blocks import Block
+
     from rig.session import Session, SessionSource, StepInfo
+    from rig.session.columns import Column
 
 
 class ReportSession:
@@ -48,11 +55,11 @@ class ReportSession:
         return self._once("steps")
 
     @property
-    def summary(self) -> Any:
+    def summary(self) -> pd.DataFrame:
         return self._once("summary")
 
     @property
-    def events(self) -> Any:
+    def events(self) -> pd.DataFrame:
         return self._once("events")
 
     @property
@@ -252,7 +259,7 @@ def group_label(key: tuple[float, ...], axis: str) -> str:
     return ", ".join(parts)
 
 
-def _series(t: Any, v: Any, valid: Any) -> Series:
+def _series(t: np.ndarray, v: np.ndarray, valid: np.ndarray) -> Series:
     return Series(np.asarray(t, float), np.where(valid, v, np.nan).astype(float))
 
 
@@ -277,7 +284,9 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
     for ds, cols in step_tables(groups[names[i]], s.channels, bool(getattr(s, "_swmr", False))):
         rows = read(ds, np.s_[:], ds.name)
 
-        def once(view: Any, sel: Any, _name: str, rows: np.ndarray = rows) -> np.ndarray:
+        def once(
+            view: h5py.Dataset | FieldsView, sel: slice, _name: str, rows: np.ndarray = rows
+        ) -> np.ndarray:
             fields = getattr(view, "read_dtype", rows.dtype).names or ()
             return rows[list(fields)][sel]
 
@@ -285,7 +294,7 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
             written = np.flatnonzero(rows[c.valid] != NOT_WRITTEN)  # as rows_written counts
             n = int(written[-1]) + 1 if written.size else 0
 
-            def measured(c: Any = c) -> Any:  # a derived residual's measured channel
+            def measured(c: Column = c) -> Block:  # a derived residual's measured channel
                 return s.channel(i, c.channel)
 
             ch = table_channel(ds, c, n, once, measured)

@@ -9,9 +9,10 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence, cast
 
 import numpy as np
 
@@ -20,6 +21,9 @@ from model import Conditions, Params
 from rig.offline.executor import Executor, session_points
 from rig.offline.fit_data import FitError, load_sessions
 from rig.offline.fit import FitOptions, FitResult, fit
+
+if TYPE_CHECKING:
+    from rig.session.source import SessionSource
 
 #: a band's width in sigma
 FLAG_SIGMA = 3.0
@@ -69,7 +73,7 @@ class SessionRecord:
     steps: tuple[StepFeatures, ...]
     sample_rate_hz: float = 1000.0  # the CAN sensors' (the SYNC rate of the session's rig file)
     #: where it was read from if not a file (rig.session.SessionSource: a catalog's session)
-    source: Any = field(default=None, compare=False, repr=False)
+    source: SessionSource | None = field(default=None, compare=False, repr=False)
 
 
 def cond_key(c: Conditions) -> str:
@@ -79,11 +83,11 @@ def cond_key(c: Conditions) -> str:
     )
 
 
-def read_session(path: Any) -> SessionRecord:
+def read_session(path: str | os.PathLike[str] | SessionSource) -> SessionRecord:
     from rig import session as S
 
     source = path if isinstance(path, S.SessionSource) else None  # a catalog's session
-    p = Path(source.path if source else path)
+    p = Path(source.path if source else cast("str | os.PathLike[str]", path))
     s = source.open_session() if source else S.open_or_raise(p, TrendError)
     with s:
         pts = session_points(s)
@@ -133,7 +137,7 @@ class SessionFit:
 
 
 def fit_session(
-    path: Any,
+    path: str | os.PathLike[str] | SessionSource,
     record: SessionRecord,
     names: Sequence[str],
     executor: Executor,
