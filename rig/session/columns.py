@@ -7,7 +7,7 @@ layouts 1 and 2 (`<kind>/<channel>/{time,value,valid}`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import TYPE_CHECKING, Callable, Mapping, TypeAlias
 
 import h5py
 import numpy as np
@@ -17,6 +17,13 @@ from rig.session.derived import DERIVED, residual_values
 from rig.session.layout import NOT_WRITTEN, SessionFileError, _text
 from drivers.core.blocks import Block
 from rig.session.times import REST, TICK, TICKS_ATTR, decode, is_time_field, ticks_of, time_fields
+
+if TYPE_CHECKING:
+    from h5py._hl.dataset import FieldsView
+
+#: a table's checked read (the reader's Session._read): read(the table or a view of some of its
+#: fields, ds.fields(...); the rows; the name its error gives)
+TableRead: TypeAlias = "Callable[[h5py.Dataset | FieldsView, slice, str], np.ndarray]"
 
 
 @dataclass(frozen=True)
@@ -57,9 +64,7 @@ def step_tables(
     return out
 
 
-def rows_written(
-    ds: h5py.Dataset, okfield: str, read: Callable[[Any, Any, str], np.ndarray]
-) -> int:
+def rows_written(ds: h5py.Dataset, okfield: str, read: TableRead) -> int:
     """How many rows of a table a channel has written: up to its last validity byte that is not
     NOT_WRITTEN (channels are written one after another, so only a tail can be unwritten; its
     tail is read, not the whole column). read(ds, selection, name): the reader's checked read."""
@@ -77,11 +82,7 @@ def rows_written(
 
 
 def table_channel(
-    ds: h5py.Dataset,
-    c: Column,
-    n: int,
-    read: Callable[[Any, Any, str], np.ndarray],
-    measured: Callable[[], Block],
+    ds: h5py.Dataset, c: Column, n: int, read: TableRead, measured: Callable[[], Block]
 ) -> Block:
     """Channel c of a step's table (its first n rows) as a Block: t_s, value as float64 (values are
     stored in their source's width: float32 for the rig's sensors), valid. A residual's DERIVED samples
@@ -174,7 +175,8 @@ def decoded_table(ds: h5py.Dataset) -> np.ndarray:
     scope = ds.name.rsplit("/", 1)[-1].split(".", 1)
     cols: dict[str, np.ndarray] = {}
     quanta = quanta_of(ds.file.attrs[QUANTA_ATTR]) if QUANTA_ATTR in ds.file.attrs else {}
-    measured: Any = None  # the step's measured table of the clock, decoded (a structured array)
+    # the step's measured table of the clock, decoded (a structured array)
+    measured: np.ndarray | None = None
     cols["time"] = stamps(ds, arr)
     for n in names:
         col = arr[n]

@@ -212,7 +212,7 @@ def _table_layout(
     return dt, fill, ck.rate_hz if ck else DEFAULT_RATE_HZ
 
 
-def _step_attrs(gid: Any, i: int, sd: Mapping[str, Any]) -> None:
+def _step_attrs(gid: h5py.h5g.GroupID, i: int, sd: Mapping[str, Any]) -> None:
     ga = h5py.AttributeManager(h5py.Group(gid))
     for k, v in sd.items():
         if v is None:

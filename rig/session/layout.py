@@ -334,7 +334,7 @@ def _parse_iso(s: str) -> _dt.datetime | None:
         return None
 
 
-def _fixed(s: Any, n: int) -> bytes:
+def _fixed(s: object, n: int) -> bytes:
     """UTF-8 bytes of s, cut to at most n bytes without splitting a character."""
     b = str(s).encode("utf-8")
     if len(b) <= n:

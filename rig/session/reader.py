@@ -114,7 +114,7 @@ class Session:
         stream checked): SessionFileError names the first damaged one. Commands that read a
         whole session (report, fit, replay) call it first, so a damaged file fails at once."""
 
-        def visit(name: str, obj: Any) -> None:
+        def visit(name: str, obj: h5py.HLObject) -> None:
             if isinstance(obj, h5py.Dataset):
                 if self._swmr:
                     obj.refresh()
@@ -131,7 +131,7 @@ class Session:
     def __enter__(self) -> "Session":
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def __repr__(self) -> str:

@@ -16,7 +16,7 @@ import errno as _errno
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import h5py
 
@@ -256,7 +256,7 @@ def _to_devnull(fd: int) -> bool:
     return True
 
 
-def release_file(f: h5py.File, drop_objects: Any) -> None:
+def release_file(f: h5py.File, drop_objects: Callable[[], None]) -> None:
     """Close a file on a full disk. `drop_objects()` first lets go of every identifier of the
     file the writer holds, then the file is closed: nothing of it is left for h5py to close at
     exit (a file whose flush failed, closed there, crashed the interpreter with SIGSEGV). If HDF5

@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 import h5py
 import numpy as np
 from numpy.typing import ArrayLike
-from h5py import h5d, h5g, h5p, h5s, h5t
+from h5py import h5d, h5f, h5g, h5p, h5s, h5t
 
 from rig.session.counts import EXACT, encode, to_step
 from rig.session.layout import TABLE_CHUNK_CACHE
@@ -158,13 +157,15 @@ class _Maker:
         # they went to a fractal heap and a B-tree of their own, ~1.9 kB a step (h5stat)
         self.gcpl.set_attr_phase_change(64, 48)
         self.space = h5s.create_simple((0,), (h5s.UNLIMITED,))
-        self._types: dict[str, Any] = {}
-        self._dcpl: dict[tuple[str, int], Any] = {}
+        self._types: dict[str, h5t.TypeID] = {}
+        self._dcpl: dict[tuple[str, int], h5p.PropDCID] = {}
 
-    def group(self, parent: Any, name: str) -> Any:
+    def group(self, parent: h5f.FileID | h5g.GroupID, name: str) -> h5g.GroupID:
         return h5g.create(parent, name.encode("ascii"), gcpl=self.gcpl)
 
-    def table(self, parent: Any, name: str, dt: np.dtype, fill: np.ndarray, chunk: int) -> None:
+    def table(
+        self, parent: h5g.GroupID, name: str, dt: np.dtype, fill: np.ndarray, chunk: int
+    ) -> None:
         tid = self._types.get(name)
         if tid is None:  # one committed (named) type a table, /types/<table>: each step's
             # table refers to it instead of holding its ~1 kB description of 25-31 fields
