@@ -9,11 +9,18 @@ import functools
 import signal
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import click
 
 from rig.cli.errors import RigUsageError
+
+if TYPE_CHECKING:
+    from rig.catalog.remote import CatalogSource
+
+#: a command's function, as click's decorators take and give it back
+F = TypeVar("F", bound=Callable[..., object])
+T = TypeVar("T")
 
 #: the catalog's URL and API key, for every command that takes one
 URL_ENV = "RIG_CATALOG"
@@ -24,7 +31,7 @@ QUERY_META = "rig.catalog.query"
 
 def catalog_option(
     required: bool = False, help_text: str = "The catalog's URL."
-) -> Callable[[Any], Any]:
+) -> Callable[[F], F]:
     return click.option(
         "--catalog",
         "catalog",
@@ -36,7 +43,7 @@ def catalog_option(
     )
 
 
-def api_key_option() -> Callable[[Any], Any]:
+def api_key_option() -> Callable[[F], F]:
     return click.option(
         "--api-key",
         "api_key",
@@ -200,7 +207,7 @@ def search_entries(url: str, where: str | None, api_key: str | None) -> list[tup
         raise RigUsageError(str(e)) from None
 
 
-def fetch_from_catalog(url: str, where: str | None, api_key: str | None) -> list[Any]:
+def fetch_from_catalog(url: str, where: str | None, api_key: str | None) -> list[CatalogSource]:
     """The sessions --where finds, as sources read through Tiled (for trend, report, fit,
     export: rig.catalog.remote)."""
     from rig.catalog import client as C
@@ -215,17 +222,17 @@ def fetch_from_catalog(url: str, where: str | None, api_key: str | None) -> list
 
 
 def catalog_query_options(
-    arg: str = "sessions", one: bool = False, as_type: Callable[[str], Any] = str
-) -> Callable[[Any], Any]:
+    arg: str = "sessions", one: bool = False, as_type: Callable[[str], object] = str
+) -> Callable[[Callable[..., T]], Callable[..., T]]:
     """--catalog URL, --where EXPR, --api-key KEY on a command that reads sessions: with
     --catalog, its `arg` (the session files) becomes the sessions --where finds, read through
     Tiled (`one`: the command takes one session, and --where must find exactly one)."""
 
-    def wrap(f: Callable[..., Any]) -> Callable[..., Any]:
+    def wrap(f: Callable[..., T]) -> Callable[..., T]:
         @functools.wraps(f)
         def inner(
-            *a: Any, catalog: str | None, where: str | None, api_key: str | None, **kw: Any
-        ) -> Any:
+            *a: object, catalog: str | None, where: str | None, api_key: str | None, **kw: Any
+        ) -> T:
             given = kw[arg]
             given = ([given] if given else []) if one else list(given)
             found = sessions_or_query(given, catalog, where, api_key)
@@ -255,7 +262,7 @@ def catalog_query_options(
 
 def sessions_or_query(
     sessions: Sequence[str], catalog: str | None, where: str | None, api_key: str | None
-) -> list[Any]:
+) -> list[str] | list[CatalogSource]:
     """The files given, or (--catalog) the sessions --where finds, read through Tiled."""
     if catalog and sessions:
         raise RigUsageError("give session files or --catalog (with --where), not both")

@@ -19,6 +19,8 @@ from rig.cli.errors import RigUsageError
 from rig.cli.rerun_rate import DEFAULT_HZ, rerun_rate_hz, rerun_rate_option
 
 if TYPE_CHECKING:
+    import pandas as pd
+
     from drivers.core.blocks import Block
 
     from rig.live.stream import Stream
@@ -46,7 +48,7 @@ def sweep_axis(steps: Sequence[StepInfo]) -> str | None:
     return best
 
 
-def flow_columns(summary: Any) -> tuple[str | None, str | None]:
+def flow_columns(summary: pd.DataFrame) -> tuple[str | None, str | None]:
     """(measured, model) mean-flow columns of a summary table, or None."""
     cols = list(summary.columns)
     meas = next((c for c in MEASURED_FLOW_COLUMNS if c in cols), None)
@@ -111,7 +113,7 @@ def _step_blocks(
 
 
 def _log_sweep_curve(
-    stream: Stream, steps: Sequence[StepInfo], summary: Any, axis: str | None
+    stream: Stream, steps: Sequence[StepInfo], summary: pd.DataFrame, axis: str | None
 ) -> int:
     """The sweep curve (measured and modelled flow against the swept setpoint, `axis` or the
     steps' own), from the summary, into `stream`; the number of points logged."""

@@ -5,7 +5,7 @@ HDF5 session keeps every sample either way."""
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Callable, TypeVar
 
 import click
 
@@ -13,6 +13,8 @@ import click
 #: load with `rig --help`); tests/rig/cli/test_rerun_rate.py checks they agree
 DEFAULT_HZ = 20.0
 _META = "rig.rerun_rate_hz"
+#: a command's function, as click's decorators take and give it back
+F = TypeVar("F", bound=Callable[..., object])
 
 
 def _parse(ctx: click.Context, param: click.Parameter, value: str) -> float | None:
@@ -32,7 +34,7 @@ def rerun_rate_hz() -> float | None:
     return DEFAULT_HZ if ctx is None else ctx.meta.get(_META, DEFAULT_HZ)
 
 
-def rerun_rate_option(f: Callable[..., Any]) -> Callable[..., Any]:
+def rerun_rate_option(f: F) -> F:
     """The option (not a parameter of the command: read with `rerun_rate_hz()`)."""
     return click.option(
         "--rerun-rate",

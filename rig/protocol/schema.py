@@ -14,12 +14,15 @@ import re
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, Union
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, PrivateAttr, Tag, model_validator
 
 from model import yamlsafe
 from rig.protocol.suspend_schema import Suspend
+
+if TYPE_CHECKING:
+    from yaml.nodes import Node
 
 #: the quantities a sweep can vary (units in the names; the accumulator is in MPa in a protocol)
 AXES = ("frequency_hz", "vpp_v", "bias_v", "accumulator_mpa", "load_kg")
@@ -99,7 +102,17 @@ TolerancePct = Annotated[float, Field(gt=0, le=100)]
 SETTLE_TOLERANCE_PCT = 0.5
 
 
-def _settle_bounds(m: Any) -> Any:
+class _SettleBounds(typing.Protocol):
+    @property
+    def settle_min_s(self) -> float | None: ...
+    @property
+    def settle_max_s(self) -> float | None: ...
+
+
+_M = TypeVar("_M", bound=_SettleBounds)
+
+
+def _settle_bounds(m: _M) -> _M:
     lo, hi = m.settle_min_s, m.settle_max_s
     if lo is not None and hi is not None and lo > hi:
         raise ValueError(f"settle_min_s = {lo:g} s must not be above settle_max_s = {hi:g} s")
@@ -205,7 +218,7 @@ class Defaults(_Strict):
 
     @model_validator(mode="after")
     def _settle(self) -> "Defaults":
-        return typing.cast("Defaults", _settle_bounds(self))
+        return _settle_bounds(self)
 
 
 class Fixed(_Strict):
@@ -274,7 +287,7 @@ class CountRange(_Strict):
         ]
 
 
-def _values_kind(v: Any) -> str | None:
+def _values_kind(v: object) -> str | None:
     if isinstance(v, (list, tuple)):
         return "list"
     if isinstance(v, dict):
@@ -349,7 +362,7 @@ class Sweep(_Strict):
                 raise ValueError(f"fixed.{s.axis} is also the swept axis")
             axes.append(s.axis)
             s = s.inner
-        return typing.cast("Sweep", _settle_bounds(self))
+        return _settle_bounds(self)
 
 
 Sweep.model_rebuild()
@@ -370,7 +383,7 @@ class Protocol(_Strict):
 
     _source: Path | None = PrivateAttr(default=None)
     _text: str | None = PrivateAttr(default=None)
-    _nodes: Any = PrivateAttr(default=None)
+    _nodes: Node | None = PrivateAttr(default=None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -398,14 +411,14 @@ def _field(loc: tuple) -> str:
     return out
 
 
-def _line_for(root: Any, loc: tuple) -> int | None:
+def _line_for(root: Node | None, loc: tuple) -> int | None:
     """The YAML line (1-based) of the deepest node a pydantic/our location reaches."""
     return yamlsafe.line_of(root, loc)
 
 
 def _model_at(loc: tuple) -> type[BaseModel] | None:
     """The schema model a location points into (for listing the allowed keys)."""
-    cls: Any = Protocol
+    cls: object = Protocol
     tag_cls = {"range_step": LinearStep, "range_num": CountRange}
     for item in loc:
         if isinstance(item, int):
@@ -424,7 +437,7 @@ def _model_at(loc: tuple) -> type[BaseModel] | None:
     return cls if isinstance(cls, type) and issubclass(cls, BaseModel) else None
 
 
-def _inner_model(ann: Any) -> Any:
+def _inner_model(ann: object) -> type[BaseModel] | None:
     if isinstance(ann, str):
         ann = {"Sweep | None": Sweep}.get(ann, None)
     if isinstance(ann, type) and issubclass(ann, BaseModel):
@@ -436,7 +449,7 @@ def _inner_model(ann: Any) -> Any:
     return None
 
 
-def _pydantic_item(err: Mapping[str, Any], root: Any, fname: str | None) -> ErrorItem:
+def _pydantic_item(err: Mapping[str, Any], root: Node | None, fname: str | None) -> ErrorItem:
     loc = tuple(err.get("loc", ()))
     kind = err.get("type", "")
     fld = _field(loc)
