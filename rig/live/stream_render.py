@@ -90,7 +90,7 @@ class Renderer:
     ) -> None:
         """A batch of queued items: the data blocks joined per entity (one `series` each),
         then the step, event and sweep items in order; an item's error goes to `error`."""
-        data: dict[str, list[Any]] = {}
+        data: dict[str, list[Block]] = {}
         units: dict[str, tuple[str, str, str]] = {}
         ctl = []
         for what, payload in items:
