@@ -6,11 +6,15 @@ curve). Used by `Stream`'s worker thread only; every call here may raise (the St
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from drivers.core.blocks import Block
+
+if TYPE_CHECKING:
+    from rerun import RecordingStream
 
 from rig.live.stream_envelope import Envelope
 from rig.live.stream_layout import (
@@ -41,8 +45,8 @@ class Renderer:
 
     def __init__(
         self,
-        rr: Any,
-        rec: Any,
+        rr: ModuleType,
+        rec: RecordingStream,
         call: Callable[..., bool],
         count: Callable[..., None],
         max_call_samples: int,
@@ -86,7 +90,7 @@ class Renderer:
     ) -> None:
         """A batch of queued items: the data blocks joined per entity (one `series` each),
         then the step, event and sweep items in order; an item's error goes to `error`."""
-        data: dict[str, list[Any]] = {}
+        data: dict[str, list[Block]] = {}
         units: dict[str, tuple[str, str, str]] = {}
         ctl = []
         for what, payload in items:
