@@ -31,12 +31,14 @@ if TYPE_CHECKING:
 @dataclass(frozen=True)
 class StepTravel:
     """What one step needs of the stroke: need_m [m] in direction (+1: x_L grows under the
-    model's convention, -1, 0: no flow), from the expected flow flow_m3s."""
+    model's convention, -1, 0: no flow), from the expected flow flow_m3s; travel_m [m] the
+    model's travel over the step (need_m without need_factor)."""
 
     index: int
     need_m: float
     direction: int
     flow_m3s: float
+    travel_m: float
 
 
 @functools.lru_cache(maxsize=1)
@@ -59,16 +61,11 @@ def expected_flow_m3s(
     return float(_model().operating_point(cond).flow_lpm) / M3S_TO_LPM
 
 
-def model_area_m2() -> float:
-    """The piston area A_L [m^2] the needs are computed with (the nominal parameters)."""
-    return float(_model().params.A_L)
-
-
 def step_travel(step: Step, factor: float) -> StepTravel:
     sp = step.setpoints
     q = expected_flow_m3s(sp.frequency_hz, sp.vpp_v, sp.bias_v, sp.accumulator_pa, sp.load_kg)
-    need = factor * abs(q) * step.duration_s / model_area_m2()
-    return StepTravel(step.index, need, int(np.sign(q)), q)
+    travel = abs(q) * step.duration_s / float(_model().params.A_L)
+    return StepTravel(step.index, factor * travel, int(np.sign(q)), q, travel)
 
 
 def plan_travel(plan: Plan, config: RigConfig) -> tuple[StepTravel, ...]:

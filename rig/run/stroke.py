@@ -3,8 +3,9 @@ limits, and re-centring before a step that would not fit in what is left (what e
 rig.protocol.stroke).
 
 The runner (StrokeKeeper) re-centres before any step whose need (scaled by how far the last
-steps ran over the model's travel: overrun) is more than the room left from the measured x_L: on the simulated rig the plant re-centres before every step (as before: the twin
-and the fit start each step at x_L = 0); on a real rig the drive goes off and the operator is
+steps ran over the model's travel: overrun) is more than the room left from the measured x_L:
+on the simulated rig the plant re-centres before every step (as before: the twin and the fit
+start each step at x_L = 0); on a real rig the drive goes off and the operator is
 asked; with --yes nobody is there to ask, and the run trips before the step, naming why. After a
 re-centre the measured x_L must leave room for the step. Every x_L sample outside the travel's
 trip limits (an end, or the sensor's range, less the margin) trips at once (check_blocks).
@@ -21,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drivers.bench.stroke import Travel, travel_of
-from rig.protocol.stroke import StepTravel, model_area_m2, step_travel
+from rig.protocol.stroke import StepTravel, step_travel
 from rig.run.prompts import ask_in_thread
 from rig.run.results import Interrupted, Trip
 
@@ -91,7 +92,7 @@ class StrokeKeeper:
         self.direction = 1  # x_L's motion under positive flow (learnt from the data)
         self.overruns: list[float] = []  # travel / the model's, of the last steps (_learn)
         self._last: tuple[float, int, float] | None = None  # the last step's start x_L,
-        # flow sign, and the travel the model expects of it [m] (its need / need_factor)
+        # flow sign, and the travel the model expects of it [m] (StepTravel.travel_m)
         self._open: int | None = None  # the step the runner has open
         self._waiting = False  # ... and not changed its drive yet (_between)
         self._off_early = False  # the drive went off while waiting (a real rig)
@@ -199,8 +200,7 @@ class StrokeKeeper:
         switched, self._off_early = self._off_early, False
         if st.need_m > room:
             switched = self._recentre(step, st, x, room, d, event, poll) or switched
-        expected_m = abs(st.flow_m3s) * step.duration_s / model_area_m2()
-        self._last = (self.x_m, st.direction, expected_m)
+        self._last = (self.x_m, st.direction, st.travel_m)
         return switched
 
     def _recentre(

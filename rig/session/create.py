@@ -240,6 +240,7 @@ def create_steps(
     f.attrs[TICKS_ATTR] = ticks_text(tick_s)
     mk.group(f.id, "types").close()  # the tables' record types, committed (tables._Maker)
     steps_g = mk.group(f.id, "steps")
+    steps_of = {ch: model_step(q[0]) for ch, q in sp.quanta.items()}  # a counted channel's model
     for i, sd in enumerate(sp.steps):
         name = sname(i)
         gid = mk.group(steps_g, name)
@@ -260,9 +261,7 @@ def create_steps(
                     vf + ":valid",
                     np.dtype(sp.dtypes[ch_name]),
                     sp.quanta.get(ch_name) if kind == "channels" else None,
-                    model_step(sp.quanta[ch_name][0])
-                    if kind == "model" and ch_name in sp.quanta
-                    else None,
+                    steps_of.get(ch_name) if kind == "model" else None,
                 )
                 chans[(i, kind, ch_name)] = ch
                 tb.chans.append(ch)
