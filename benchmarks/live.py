@@ -51,6 +51,13 @@ def _by_thread(cpu: dict, wall: float) -> dict:
     return {k: round(v, 3) for k, v in sorted(out.items(), key=lambda kv: -kv[1]) if v >= 0.005}
 
 
+def _children_share(children: dict, wall: float) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for comm, c0, c1 in children.values():
+        out[comm] = round(out.get(comm, 0.0) + (c1 - c0) / wall, 3)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--protocol", default="sweep_200Hz.yaml")
@@ -84,8 +91,32 @@ def main() -> None:
     sim_last = [float("nan")]
     stream_proc = {"pid": None, "cpu": float("nan")}  # the rerun stream's process (rig run's)
 
+    children: dict[int, tuple[str, float, float]] = {}  # child pid -> (comm, first, last CPU s)
+
+    passes = [0]
+
+    def watch_children() -> None:
+        passes[0] += 1
+        for task in os.listdir("/proc/self/task"):
+            try:
+                pids = open(f"/proc/self/task/{task}/children").read().split()
+            except OSError:
+                continue
+            for pid in pids:
+                try:
+                    comm = open(f"/proc/{pid}/comm").read().strip()
+                except OSError:
+                    continue
+                v = _proc_cpu_s(pid)
+                if v == v:
+                    # one started since the first look: its whole life (its start's CPU too)
+                    born = 0.0 if passes[0] > 1 else v
+                    first = children.get(int(pid), (comm, born, v))[1]
+                    children[int(pid)] = (comm, first, v)
+
     def watch():  # every thread's CPU (the stream worker's too), until the end
         while not done.is_set():
+            watch_children()
             if sim_pid:  # (the simulated rig's process ends with the rig)
                 v = _proc_cpu_s(sim_pid)
                 if v == v:
@@ -196,6 +227,11 @@ def main() -> None:
                 if stream_proc["pid"]
                 else None,
                 "cpu_share_twin_process": (twin_end[0] - twin0) / wall,
+                # every child process of the rig's (by its name; CPU from the run's start, or
+                # all of it for one started since; the last half second of each not counted): the twin, the stream, the simulated
+                # rig, U_model's background (a real-time run's)
+                "cpu_share_children": _children_share(children, wall),
+                "cpu_share_pipeline": (cpu + sum(v - c0 for _, c0, v in children.values())) / wall,
                 "stream": stats.get("stream"),
                 "session": str(outcome.path),
                 "targets": {"twin_max_lag_s": "< 1", "twin_lag_grows": False, "frames_lost": 0},

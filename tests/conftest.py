@@ -87,6 +87,8 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         "drivers/canopen/test_master_on_hub.py::test_sync_timer_and_timebase_by_interface",
         "drivers/canopen/test_master_on_hub.py::test_listener_sees_sync_from_another_bus_only",
         "drivers/bench/test_riglike.py::test_instances_conform",  # opens the simulated Rig
+        # U_model's background process (a spawn, no rig)
+        "rig/run/test_model_u.py::test_the_background_process_gives_the_same_numbers_and_ends_when_stopped",
         # the SYNC producer against the wall clock (real-time timing)
         "drivers/canopen/test_master.py::test_sync_real_time_never_waits_and_does_not_drift",
         "drivers/canopen/test_master.py::test_sync_catches_up_after_a_stall_without_skipping_or_bursting",
@@ -172,6 +174,7 @@ NOT_REAL_TIME: frozenset[str] = frozenset(
         "rig/run/test_soak.py",
         "rig/run/test_en_sweep.py",  # the model only, no rig
         "rig/run/test_hangup.py",  # a pty, no rig
+        "rig/run/test_model_u.py",  # U_model's background process, no rig
         "drivers/bench/test_riglike.py::test_a_type_checker_agrees",
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # --fast
         "rig/run/test_interlock.py::test_rig_run_rehearses_the_interlock_reset",  # --fast

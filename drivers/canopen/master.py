@@ -290,6 +290,18 @@ class CanMaster:
     def _heartbeat_consumer_s(self, s: SyncSensor) -> float:
         return max(self._consumer_s(s), self.heartbeat_floor_s)
 
+    def _bus_seen(self, now: float) -> float:
+        """Up to when the bus is known to have carried frames: while the SYNC runs in real time,
+        the latest SYNC's receipt, else now. A heartbeat is lost when it is older than its
+        consumer time at that instant: a node silent while the bus carries the others' frames.
+        A stall of the whole path (this host's receiving, its adapter, a starved simulated
+        bench: every node late at once) is no node's fault; the rig's sensor timeout judges
+        it, on the wall clock."""
+        seen = self.rx.last_sync_wall_s
+        if self.clock.virtual or seen is None or not self.sync.running:
+            return now
+        return min(now, seen)
+
     # ------------------------------------------------------------ running
     def start(self) -> None:
         self._k_start = self.rx.k + 1
@@ -330,13 +342,14 @@ class CanMaster:
                 InstrumentError("CAN bus", "SYNC", f"SYNC producer stopped: {self.sync.error!r}")
             )
         now = time.monotonic()
+        seen = self._bus_seen(now)
         K = self.rx.k
         for tr in self._tracks.values():
             s = tr.sensor
             consumer_s = self._consumer_s(s)
             hb_s = self._heartbeat_consumer_s(s)
             ch = s.channels[0][0]
-            if tr.hb_last is None or now - tr.hb_last > hb_s:
+            if tr.hb_last is None or seen - tr.hb_last > hb_s:
                 age = "never" if tr.hb_last is None else f"{now - tr.hb_last:.3f} s ago"
                 out.append(
                     SensorSilent(

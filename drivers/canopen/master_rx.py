@@ -104,6 +104,11 @@ class MasterReceive:
             self.k = k
             self._k_wall = time.monotonic()
 
+    @property
+    def last_sync_wall_s(self) -> float | None:
+        """time.monotonic() when the latest SYNC was received (None before the first)."""
+        return self._k_wall if self.k >= 0 else None
+
     def _schedule(self, ts: float) -> None:
         """How late this SYNC is against the producer's schedule, as seen on the bus.
 

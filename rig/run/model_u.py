@@ -10,18 +10,23 @@ model/parameters.yaml (a +-tol_pct % bound, rectangular: u = tol/sqrt(3)); a par
 neither counts as exact. The effective area A_L is left out: it scales the measured flow as much
 as the model's, and is in U_meas (drivers.uncertainty.AREA_L).
 
-ModelU computes each step's U_model in a background thread at low priority from the run's start
-(the kernel releases the GIL), in the plan's order; a step asked for before its turn is computed
-at once. The same runs give the U_model of the channels the live interlock judges on E_n
+ModelU computes each step's U_model in the background at low priority from the run's start, in
+the plan's order, once per distinct set-points: in a thread (the kernel releases the GIL), or —
+`start(process=True)`, a run in real time — in a process of its own, so that the acquisition's
+process carries none of the model's work (~0.1 core in a real-time sweep_200Hz; NOTES.md: heavy
+Python work out of the acquisition process). A step asked for before its turn is computed at
+once, here. The same runs give the U_model of the channels the live interlock judges on E_n
 (CHANNELS: `channel_u`, `peek`).
 """
 
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 import os
 import threading
 from collections.abc import Mapping, Sequence
+from multiprocessing.connection import Connection
 
 import yaml
 
@@ -34,6 +39,8 @@ __all__ = ["SETTLE_S", "WINDOW_S", "CHANNELS", "parameter_u", "ModelU"]
 
 #: the perturbed runs' settle and window (s): the sensitivity of the steady flow, not its level
 SETTLE_S, WINDOW_S = 0.2, 0.1
+#: the background's nice value: below acquisition and the twin (both 0)
+NICE = 10
 #: the measured channels whose model value's uncertainty the perturbed runs give (the flow meter's
 #: flow, the load's velocity, the pressures the operating point averages); p_l, i_coil and x_L
 #: have none here (rig.live.window_en does not judge them on E_n)
@@ -80,6 +87,7 @@ class ModelU:
         self._memo: dict[Setpoints, dict[str, float]] = {}
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
+        self._proc: mp.process.BaseProcess | None = None
         self._stop = threading.Event()
 
     def channel_u(self, sp: Setpoints) -> dict[str, float]:
@@ -132,15 +140,30 @@ class ModelU:
                 self._done[i] = self._memo[sp]
             return self._done[i]
 
+    def _offer(self, sp: Setpoints, u: dict[str, float]) -> None:
+        """The background process's result for these set-points, to every step of them (a step
+        computed here meanwhile keeps its own: the same runs, the same numbers)."""
+        with self._lock:
+            got = self._memo.setdefault(sp, u)
+            for i, s in enumerate(self.steps):
+                if s == sp:
+                    self._done.setdefault(i, got)
+
     def peek(self, i: int) -> Mapping[str, float] | None:
         """Step i's U_model of each of CHANNELS if computed already, else None: never waits
         (the live interlock's, rig.live.window_en; a dict read needs no lock)."""
         return self._done.get(i)
 
-    def start(self) -> None:
+    def start(self, process: bool = False) -> None:
+        """Compute every step's in the background: a thread, or (`process`) a process of its
+        own that sends each distinct set-points' result back (a thread here receives them)."""
+        if process:
+            self._start_process()
+            return
+
         def work() -> None:
             try:  # below acquisition, as the twin's process (Linux: nice is per thread)
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), NICE)
             except (AttributeError, OSError):
                 pass
             for i in range(len(self.steps)):
@@ -151,5 +174,62 @@ class ModelU:
         self._thread = threading.Thread(target=work, name="model-u", daemon=True)
         self._thread.start()
 
+    def _start_process(self) -> None:
+        from drivers.core.children import spawning
+
+        ctx = mp.get_context("spawn")
+        todo = list(dict.fromkeys(self.steps))  # distinct set-points, in the plan's order
+        r, w = ctx.Pipe(duplex=False)
+        args = (w, self.params.as_dict(), self.u, todo, self.gain, os.getpid())
+        with spawning() as pdeath:
+            self._proc = ctx.Process(
+                target=_worker, args=(*args, pdeath), name="model-u", daemon=True
+            )
+            self._proc.start()
+        w.close()  # this end's copy: the reader sees the end when the child's goes
+
+        def receive() -> None:
+            with r:
+                while not self._stop.is_set():
+                    try:
+                        j, u = r.recv()
+                    except (EOFError, OSError):
+                        return
+                    self._offer(todo[j], u)
+
+        self._thread = threading.Thread(target=receive, name="model-u-recv", daemon=True)
+        self._thread.start()
+
     def stop(self) -> None:
+        """Stop the background; a process is ended at once (it only computes)."""
         self._stop.set()
+        if self._proc is not None:
+            from drivers.core.children import stop_process
+
+            stop_process(self._proc, join_s=0.0)
+
+
+def _worker(
+    conn: Connection,
+    params: dict[str, float],
+    u: dict[str, float],
+    todo: list[Setpoints],
+    gain: float,
+    parent_pid: int,
+    pdeath: bool,
+) -> None:
+    """The background process: each of `todo`'s U_model, sent as (index, channels)."""
+    from drivers.core.children import child_init
+
+    child_init(parent_pid, pdeath=pdeath, name="meha-model-u")
+    try:
+        os.nice(NICE)
+    except OSError:
+        pass
+    mu = ModelU(Params(**params), u, todo, gain)
+    with conn:
+        for j, sp in enumerate(todo):
+            try:
+                conn.send((j, mu.channel_u(sp)))
+            except (BrokenPipeError, OSError):  # the rig's process is done with us
+                return

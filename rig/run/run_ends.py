@@ -114,7 +114,7 @@ class RunEnds:
         steps = [s.setpoints for s in self.plan.steps]
         gain = float(self.rig.config.amplifier.gain)
         self._mu = mu = ModelU(ps.params(), u, steps, gain)
-        mu.start()
+        mu.start(process=not self.virtual)  # in real time: out of the acquisition's process
         self.link.model_u = mu.get
         self.link.offer_uncertainties(self.results_of.budgets(), mu.peek)  # the windows' E_n
 

@@ -279,3 +279,26 @@ def test_heartbeat_consumer_time_default_3x_producer_or_as_set(consumer_s, lost)
         assert ("p_ch" in master._present()) is not lost
     finally:
         sync_bus.shutdown()
+
+
+@pytest.mark.parametrize("bus_stalled, lost", [(False, True), (True, False)])
+def test_a_heartbeat_is_lost_while_the_bus_carries_frames_not_when_all_of_it_stalls(
+    bus_stalled, lost, monkeypatch
+):
+    """A heartbeat 0.5 s old while the SYNC runs: lost when the latest SYNC came just now (the
+    node alone is silent); not when the latest SYNC is as old (the whole path stalled: this
+    host's receiving, or a starved simulated bench; the rig's sensor timeout judges that)."""
+    net = canopen.Network()
+    sync_bus = can.Bus(interface="virtual", channel=channel())
+    try:
+        sensor = PressureTransducer(net, 0x11, "p_ch", heartbeat_ms=100)
+        master = CanMaster(net, WallClock(), [sensor], sync_bus=sync_bus)
+        monkeypatch.setattr(type(master.sync), "running", property(lambda self: True))
+        now = time.monotonic()
+        tr = master._tracks["p_ch"]
+        tr.hb_last, tr.hb_state = now - 0.5, 5
+        master.rx.k, master.rx._k_wall = 10, now - (0.45 if bus_stalled else 0.0)
+        msgs = [e.detail for e in master.faults()]
+        assert any("heartbeat lost" in m for m in msgs) is lost, msgs
+    finally:
+        sync_bus.shutdown()

@@ -40,3 +40,32 @@ def test_u_model_is_the_law_over_the_perturbed_runs():
     assert u2 > u1 * 1.05
     assert one.get(1) == u1  # the same set-points: computed once
     assert math.isnan(one.get(5))
+
+
+def test_the_background_process_gives_the_same_numbers_and_ends_when_stopped():
+    """A run in real time computes U_model in a process of its own (the acquisition's process
+    carries none of it): every step gets the numbers computed here, and stop() ends it."""
+    import time
+
+    p = ParameterSet().params()
+    u = {"K": 0.01 * p.K}
+    sp2 = Setpoints(200.0, 6.0, 3.0, 4e5, 8.0)
+    mu = ModelU(p, u, [SP, sp2, SP], 1.0)
+    mu.start(process=True)
+    # a budget, not a measurement: a spawn and 4 short runs (~2 s quiet)
+    t_end = time.monotonic() + 60.0
+    while any(mu.peek(i) is None for i in range(3)) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    here = ModelU(p, u, [SP, sp2], 1.0)
+    assert mu.peek(0) == here.get_channels(0)  # the same code and kernel: the same numbers
+    assert mu.peek(1) == here.get_channels(1)
+    assert mu.peek(2) is mu.peek(0)  # the same set-points: one result
+    mu.stop()
+    assert mu._proc is not None and not mu._proc.is_alive()
+
+    many = ModelU(p, u, [Setpoints(200.0, 6.0, 3.0, 4e5, float(k)) for k in range(40)], 1.0)
+    many.start(process=True)
+    t0 = time.monotonic()
+    many.stop()  # mid-way (or before its first result): ended, not waited for
+    assert many._proc is not None and not many._proc.is_alive()
+    assert time.monotonic() - t0 < 30.0  # a budget: stop_process's joins are 1 + 1 s
