@@ -209,6 +209,7 @@ class NodeSet:
             sync_nodes = self._sync_routes.get(cid)
             if sync_nodes is not None:
                 self._on_sync(msg, sync_count, sync_nodes)
+                self._serve_timers(time.monotonic())
                 return
             if cid == NMT_COB_ID:
                 for n in self._nodes:
@@ -259,6 +260,21 @@ class NodeSet:
                 n.count_burst(k, sent)
 
     # ------------------------------------------------------------------ timer thread
+    def _serve_timers(self, now: float) -> None:
+        """The nodes' timers due by `now` (heartbeat, event timers), under the lock: from the
+        timer thread, and after each SYNC from the thread carrying it, so that a timer thread
+        kept from the lock by SYNCs carried back to back (a starved bench catching up) delays
+        no heartbeat: 0.43 s late seen at load 8, a node then lost to the rig."""
+        for n in self._nodes:
+            if n._deadline <= now:
+                try:
+                    n._on_timer(now)
+                except Exception:
+                    self.timer_errors += 1
+                    if _worth_logging(self.timer_errors):
+                        log.exception("%s: timer failed (%d times)", n.name, self.timer_errors)
+                    n._deadline = now + 0.01
+
     def _run(self) -> None:
         name_this_thread("can-nodes")
         with self._cv:
@@ -281,15 +297,5 @@ class NodeSet:
                         self.timer_errors += 1
                         if _worth_logging(self.timer_errors):
                             log.exception("scheduled action failed (%d times)", self.timer_errors)
-                for n in self._nodes:
-                    if n._deadline <= now:
-                        try:
-                            n._on_timer(now)
-                        except Exception:
-                            self.timer_errors += 1
-                            if _worth_logging(self.timer_errors):
-                                log.exception(
-                                    "%s: timer failed (%d times)", n.name, self.timer_errors
-                                )
-                            n._deadline = now + 0.01
+                self._serve_timers(now)
                 self._tick = None

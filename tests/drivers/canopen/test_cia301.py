@@ -622,6 +622,31 @@ def test_heartbeat_write_takes_effect_and_follows_nmt(
     assert bytes(b.rec.wait(hb, since=start)[0].data) == b"\x04"
 
 
+def test_heartbeats_go_out_with_the_syncs_when_the_timer_thread_cannot_serve_them(
+    bench_factory: Callable[..., Bench], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The nodes' timers are served after every SYNC by the thread carrying it too: a timer
+    thread kept from the node set's lock (SYNCs carried back to back by a starved bench) delays
+    no heartbeat. Here the timer thread does nothing at all: the heartbeats come with the
+    SYNCs, one per period."""
+    monkeypatch.setattr(NodeSet, "_run", lambda self: None)
+    probe = Probe()
+    b = bench_factory([probe], microseconds, start=False)
+    node = b.add(PROBE_ID, probe_od())
+    b.start()
+    node.sdo[0x1017].raw = 20  # ms
+    start = b.rec.mark()
+    t_end = time.monotonic() + 0.3
+    while time.monotonic() < t_end:
+        b.net.sync.transmit()
+        time.sleep(0.002)
+    b.barrier(node)
+    beats = b.rec.of(0x700 + PROBE_ID, since=start)
+    # 0.3 s at 20 ms: ~15; a loaded machine may carry the SYNCs late, so a third is asked
+    assert len(beats) >= 5, len(beats)
+    assert {bytes(f.data) for f in beats} == {b"\x7f"}
+
+
 def test_reset_node_restores_stored_values_and_load(
     probe_bench: tuple[Bench, Probe, canopen.RemoteNode],
 ) -> None:
