@@ -186,6 +186,10 @@ class ModelU:
                 target=_worker, args=(*args, pdeath), name="model-u", daemon=True
             )
             self._proc.start()
+        try:  # at once, so that its start (an interpreter, numpy, the model) runs at NICE too
+            os.setpriority(os.PRIO_PROCESS, self._proc.pid or 0, NICE)
+        except (AttributeError, OSError):
+            pass
         w.close()  # this end's copy: the reader sees the end when the child's goes
 
         def receive() -> None:
@@ -222,9 +226,9 @@ def _worker(
     from drivers.core.children import child_init
 
     child_init(parent_pid, pdeath=pdeath, name="meha-model-u")
-    try:
-        os.nice(NICE)
-    except OSError:
+    try:  # (the parent set it already, at our start)
+        os.setpriority(os.PRIO_PROCESS, 0, max(NICE, os.getpriority(os.PRIO_PROCESS, 0)))
+    except (AttributeError, OSError):
         pass
     mu = ModelU(Params(**params), u, todo, gain)
     with conn:
