@@ -20,6 +20,11 @@ windows. For each window:
   it grew as h^4 from its value at the mean step: what the step could be were it bound by
   accuracy alone; steps_per_cycle_if_accuracy_bound sums the windows so (a ceiling for any
   stiffness-aware step with RK4's accuracy per step);
+- rk4_accuracy_step_unseated_us: the same without a seated reed's two states (pressed into its
+  seat a reed is a linear, damped oscillator driven by its pressure difference that moves nothing
+  else: a step could integrate it exactly); steps_per_cycle_if_accuracy_bound_unseated likewise;
+- error_carried_by: the states whose terms make up that error estimate at the mean step (their
+  shares of its square, summed over the sampled instants, largest first);
 - the reed openings x_Ri, x_Ro at the window's start (negative: pressed into the seat).
 """
 
@@ -47,8 +52,9 @@ def jacobian(f, t: float, y, scale, lo: int):
     return J
 
 
-def rk4_error(f, t: float, y, h: float, rtol: float, scale, lo: int) -> float:
-    """The kernel's error norm (RMS over y[lo:]) of one RK4 step with its FSAL estimate."""
+def rk4_error(f, t: float, y, h: float, rtol: float, scale, lo: int):
+    """The squared terms, state by state (y[lo:]), of the kernel's error norm of one RK4 step
+    with its FSAL estimate (the norm: the root of their mean)."""
     import numpy as np
 
     k1 = f(t, y)
@@ -58,7 +64,7 @@ def rk4_error(f, t: float, y, h: float, rtol: float, scale, lo: int) -> float:
     y4 = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     k5 = f(t + h, y4)
     r = (h / 6 * (k4 - k5) / (rtol * (np.maximum(abs(y), abs(y4)) + scale)))[lo:]
-    return float(np.sqrt(np.mean(r * r)))
+    return r * r
 
 
 def modes(J, names: tuple[str, ...], min_abs: float) -> list[dict]:
@@ -118,6 +124,15 @@ def main() -> None:
         return dy
 
     names = kn.STATE_NAMES[kn.XP :]
+
+    def free(y: np.ndarray) -> np.ndarray:
+        """The hydraulic states but a seated reed's (x_R < 0: no flow, nothing else moved by it)."""
+        keep = np.ones(y.size - kn.XP, bool)
+        for x, v in ((kn.XRI, kn.VRI), (kn.XRO, kn.VRO)):
+            if y[x] < 0.0:
+                keep[[x - kn.XP, v - kn.XP]] = False
+        return keep
+
     width = 1.0 / a.frequency_hz / a.windows
     rows = []
     for k in range(a.windows):
@@ -132,7 +147,10 @@ def main() -> None:
             (abs(complex(d["re_per_s"], d["im_per_s"])) for fs in found for d in fs), default=0.0
         )
         h = width / max(steps, 1)
-        e = max(rk4_error(f, float(t), y, h, m.rtol, _SCALE, kn.XP) for t, y in zip(t_w, r.states))
+        sq = [rk4_error(f, float(t), y, h, m.rtol, _SCALE, kn.XP) for t, y in zip(t_w, r.states)]
+        e = max(float(np.sqrt(np.mean(x))) for x in sq)
+        e_free = max(float(np.sqrt(np.mean(x[free(y)]))) for x, y in zip(sq, r.states))
+        share = np.sum(sq, axis=0) / np.sum(sq)
         rows.append(
             {
                 "window": k,
@@ -142,16 +160,21 @@ def main() -> None:
                 "mean_step_us": round(h * 1e6, 2),
                 "h_abs_lambda_max": round(h * lam_max, 2),
                 "rk4_accuracy_step_us": round(h * 1e6 * max(e, 1e-12) ** -0.25, 1),
+                "rk4_accuracy_step_unseated_us": round(h * 1e6 * max(e_free, 1e-12) ** -0.25, 1),
+                "error_carried_by": {
+                    names[q]: round(float(share[q]), 2) for q in np.argsort(-share)[:3]
+                },
                 "modes": found,
             }
         )
         s = s2
     total = sum(r["steps"] for r in rows)
+
     # the steps per cycle were every window's step the smaller of its mean step and its accuracy
     # bound's (an optimistic ceiling for any stiffness-aware step of RK4's accuracy)
-    ceiling = sum(
-        r["steps"] * min(1.0, r["mean_step_us"] / r["rk4_accuracy_step_us"]) for r in rows
-    )
+    def ceiling(key: str) -> int:
+        return round(sum(r["steps"] * min(1.0, r["mean_step_us"] / r[key]) for r in rows))
+
     print(
         json.dumps(
             {
@@ -166,7 +189,10 @@ def main() -> None:
                 "load_average": os.getloadavg()[0],
                 "steps_per_cycle_windowed": total,
                 "steps_per_s_windowed": total * a.frequency_hz,
-                "steps_per_cycle_if_accuracy_bound": round(ceiling),
+                "steps_per_cycle_if_accuracy_bound": ceiling("rk4_accuracy_step_us"),
+                "steps_per_cycle_if_accuracy_bound_unseated": ceiling(
+                    "rk4_accuracy_step_unseated_us"
+                ),
                 "windows": rows,
             },
             indent=1,
