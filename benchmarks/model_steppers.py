@@ -10,6 +10,12 @@ issue 29 (benchmarks/model_stiffness.py says what limits the kernel's step), eac
   any matrix T in the linear solves), T the analytic stiff block of states x_p..p_th (piston on
   the oil spring, the chamber's flow through the reeds, the reeds with their seats, the reed-side
   nodes): a 9x9 LU per step, four right-hand sides per step as RK4;
+- rk4_exact_seats: the kernel's RK4, but a reed pressed into its seat at a step's start (a
+  linear, damped oscillator driven by its pressure difference, moving nothing else) is stepped
+  exactly, its pressure difference quadratic through the step's stages, and left out of the error
+  norm; rk4_copy is the kernel's RK4 compiled as these are, the CPU figure to compare them with
+  (a copy here calls the kernel's right-hand side across compiled modules: it runs slower than the
+  kernel itself);
 - lawson_rk4: RK4 on the integrating-factor form with the linear block of (x_p, v_p, p_ch), the
   inlet reed and the outlet reed (seat included while pressed into it) frozen at each step's
   start and exponentiated (scaling and squaring), the rest explicit.
@@ -488,6 +494,181 @@ def integrate_l(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, sc
     return h, steps, rejected, 0
 
 
+@njit(inline="always")
+def _hold(y, yt, seat_i, seat_o):
+    """A seated reed keeps its step-start state in the stages (it moves nothing else)."""
+    if seat_i:
+        yt[kn.XRI], yt[kn.VRI] = y[kn.XRI], y[kn.VRI]
+    if seat_o:
+        yt[kn.XRO], yt[kn.VRO] = y[kn.XRO], y[kn.VRO]
+
+
+@njit(inline="always")
+def _seated(x0, v0, dpa, dpm, dpb, h, P):
+    """(x, v) after h of a reed on its seat, m x'' + (c_R + c_seat) x' + (k_R + k_seat) x =
+    A_R dp(s) (eq 23/24 with the seat) solved exactly for dp quadratic through dpa, dpm, dpb at
+    s = 0, h/2, h: a polynomial particular solution plus the damped free oscillation."""
+    m, c, k = P[kn.P_MR], P[kn.P_CR] + P[kn.P_CSEAT], P[kn.P_KR] + P[kn.P_KSEAT]
+    AR = P[kn.P_AR]
+    F0 = AR * dpa
+    F1 = AR * (4.0 * dpm - 3.0 * dpa - dpb) / h
+    F2 = AR * (2.0 * dpa + 2.0 * dpb - 4.0 * dpm) / (h * h)
+    q2 = F2 / k
+    q1 = (F1 - 2.0 * c * q2) / k
+    q0 = (F0 - c * q1 - 2.0 * m * q2) / k
+    a = 0.5 * c / m
+    w2 = k / m - a * a
+    u0 = x0 - q0
+    B = v0 - q1 + a * u0
+    z = w2 * h * h
+    if z > 1e-6:
+        wd = math.sqrt(w2)
+        C, S = math.cos(wd * h), math.sin(wd * h) / wd
+    elif z < -1e-6:
+        kap = math.sqrt(-w2)
+        C, S = math.cosh(kap * h), math.sinh(kap * h) / kap
+    else:
+        C, S = 1.0 - 0.5 * z + z * z / 24.0, h * (1.0 - z / 6.0 + z * z / 120.0)
+    e = math.exp(-a * h)
+    u = e * (u0 * C + B * S)
+    du = e * (-a * u - w2 * u0 * S + B * C)
+    return u + q0 + (q1 + q2 * h) * h, du + q1 + 2.0 * q2 * h
+
+
+@njit(inline="always")
+def _rk4(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps, exact):
+    """kernel.integrate's RK4 (the same steps, error norm and step control); with `exact`, a reed
+    seated at a step's start is stepped by `_seated` and left out of the error norm (the step is
+    taken again with it in the RK4 if it leaves its seat in the step)."""
+    n = y.shape[0]
+    k1, k2, k3, k4, k5 = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    yt, y4 = np.zeros(n), np.zeros(n)
+    no_obs = np.empty(0)
+    Kt, Ky, Kf, W5 = (
+        np.empty(N_KNOTS),
+        np.empty((N_KNOTS, EM)),
+        np.empty((N_KNOTS, EM)),
+        np.empty((5, EM)),
+    )
+    h = h0 if h0 > 0.0 else 1e-7
+    ctl_em, ctl = np.array([4.0 * h, LOG_1E_4]), np.array([h, LOG_1E_4])
+    Kt[0] = t0
+    Ky[0, :] = y[:EM]
+    kn.rhs_em(t0, Ky[0], P, flags, dmode, dpar, ts, us, Kf[0])
+    nk = 1
+    kn.rhs_mech(t0, y, P, flags, k1, no_obs)
+    t, j, n_out = t0, 0, t_out.shape[0]
+    while j < n_out and t_out[j] <= t0:
+        if t_out[j] == t0:
+            Y_out[j, :] = y
+        j += 1
+    steps, rejected, em_steps = 0, 0, 0
+    plain = not exact
+    while t < t1:
+        if steps + rejected + em_steps >= max_steps:
+            return h, steps, rejected, 1
+        h = min(h, t1 - t)
+        nk, h, rej, n_em, status = _cover(
+            Kt, Ky, Kf, nk, t, h, t1, P, flags, dmode, dpar, ts, us, rtol, scale, ctl_em, W5
+        )
+        rejected += rej
+        em_steps += n_em
+        if status:
+            return h, steps, rejected, status
+        seat_i = y[kn.XRI] < 0.0 and not plain
+        seat_o = y[kn.XRO] < 0.0 and not plain
+        hh, h6 = 0.5 * h, h / 6.0
+        for q in range(EM, n):
+            yt[q] = y[q] + hh * k1[q]
+        yt[kn.MM] = _knot_value(Kt, Ky, Kf, nk, t + hh, kn.MM)
+        _hold(y, yt, seat_i, seat_o)
+        dpi = 0.5 * (yt[kn.PTL] - yt[kn.PCH])
+        dpo = 0.5 * (yt[kn.PCH] - yt[kn.PTH])
+        kn.rhs_mech(t + hh, yt, P, flags, k2, no_obs)
+        for q in range(EM, n):
+            yt[q] = y[q] + hh * k2[q]
+        _hold(y, yt, seat_i, seat_o)
+        dpi += 0.5 * (yt[kn.PTL] - yt[kn.PCH])
+        dpo += 0.5 * (yt[kn.PCH] - yt[kn.PTH])
+        kn.rhs_mech(t + hh, yt, P, flags, k3, no_obs)
+        for q in range(EM, n):
+            yt[q] = y[q] + h * k3[q]
+        yt[kn.MM] = _knot_value(Kt, Ky, Kf, nk, t + h, kn.MM)
+        _hold(y, yt, seat_i, seat_o)
+        kn.rhs_mech(t + h, yt, P, flags, k4, no_obs)
+        for q in range(EM, n):
+            y4[q] = y[q] + h6 * (k1[q] + 2.0 * (k2[q] + k3[q]) + k4[q])
+        y4[kn.MM] = yt[kn.MM]
+        lift = False
+        if seat_i:
+            dpa, dpb = y[kn.PTL] - y[kn.PCH], y4[kn.PTL] - y4[kn.PCH]
+            y4[kn.XRI], y4[kn.VRI] = _seated(y[kn.XRI], y[kn.VRI], dpa, dpi, dpb, h, P)
+            lift = y4[kn.XRI] >= 0.0
+        if seat_o:
+            dpa, dpb = y[kn.PCH] - y[kn.PTH], y4[kn.PCH] - y4[kn.PTH]
+            y4[kn.XRO], y4[kn.VRO] = _seated(y[kn.XRO], y[kn.VRO], dpa, dpo, dpb, h, P)
+            lift = lift or y4[kn.XRO] >= 0.0
+        if lift:
+            plain = True
+            continue
+        kn.rhs_mech(t + h, y4, P, flags, k5, no_obs)
+        err, cnt = 0.0, 0
+        for q in range(EM, n):
+            if (seat_i and (q == kn.XRI or q == kn.VRI)) or (
+                seat_o and (q == kn.XRO or q == kn.VRO)
+            ):
+                continue
+            r = h6 * (k4[q] - k5[q]) / (rtol * (max(abs(y[q]), abs(y4[q])) + scale[q]))
+            err += r * r
+            cnt += 1
+        err = math.sqrt(err / cnt)
+        if not math.isfinite(err) or err > 1.0:
+            h *= 0.1 if not math.isfinite(err) else max(0.1, 0.9 * err**-0.25)
+            rejected += 1
+            if h < 1e-14:
+                return h, steps, rejected, 2
+            continue
+        while j < n_out and t_out[j] <= t + h:
+            th = (t_out[j] - t) / h
+            for q in range(EM, n):
+                Y_out[j, q] = _hermite(th, h, y[q], k1[q], y4[q], k5[q])
+            for q in range(EM):
+                Y_out[j, q] = _knot_value(Kt, Ky, Kf, nk, t_out[j], q)
+            j += 1
+        for q in range(EM, n):
+            y[q] = y4[q]
+            k1[q] = k5[q]
+        t += h
+        steps += 1
+        plain = not exact
+        h *= _step_factor(err, ctl)
+    if nk >= 2:
+        for q in range(EM):
+            y[q] = _knot_value(Kt, Ky, Kf, nk, t, q)
+    return h, steps, rejected, 0
+
+
+@njit
+def integrate_rk4_copy(
+    y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps
+):
+    """The kernel's RK4 compiled here, as the alternatives are (the CPU figure to compare them
+    with: the kernel's own compile runs faster)."""
+    return _rk4(
+        y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps, False
+    )
+
+
+@njit
+def integrate_rk4_seats(
+    y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps
+):
+    """RK4 with the seated reeds stepped exactly (`_rk4` with exact)."""
+    return _rk4(
+        y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps, True
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rtols", default="1e-3,3e-4", help="comma-separated")
@@ -505,6 +686,8 @@ def main() -> None:
     out: dict[str, dict[str, dict]] = {}
     for name, stepper in (
         ("kernel_rk4", kernel_rk4),
+        ("rk4_copy", integrate_rk4_copy),
+        ("rk4_exact_seats", integrate_rk4_seats),
         ("rosenbrock_w", integrate_w),
         ("lawson_rk4", integrate_l),
     ):
