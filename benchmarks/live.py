@@ -9,7 +9,10 @@ frames lost, and the CPU share (of one core, over the run) of the acquisition pr
 runner, session writer, rerun stream; and the simulated instruments and plant when the rig file
 runs them inline), of the rerun stream's own process (`rig run` puts it there; sampled every
 0.5 s, so its last half second is not counted), of the simulated rig's own process (the default
-in real time) and of the twin's process.
+in real time) and of the twin's process; `cpu_share_children`: every child process of the rig's
+by name (U_model's background too), `cpu_share_pipeline` all together; `steps_only`: the same
+from the first step's start to the listener's close (commissioning, the session's set-up and the
+clean-up left out: a run's fixed costs), the running cost of a test.
 """
 
 from __future__ import annotations
@@ -56,6 +59,27 @@ def _children_share(children: dict, wall: float) -> dict[str, float]:
     for comm, c0, c1 in children.values():
         out[comm] = round(out.get(comm, 0.0) + (c1 - c0) / wall, 3)
     return out
+
+
+def _steps_share(snaps: list, children: dict) -> dict[str, object] | None:
+    """CPU shares from the first step's start to the listener's close (a child started in
+    between: all of its CPU; one gone before the end: up to its last reading)."""
+    if len(snaps) < 2:
+        return None
+    (t0, c0, k0), (t1, c1, k1) = snaps[0], snaps[1]
+    dt = t1 - t0
+    by: dict[str, float] = {}
+    for pid, (comm, _, last) in children.items():
+        end = k1.get(pid, last)
+        end = last if end != end else end
+        by[comm] = by.get(comm, 0.0) + (end - k0.get(pid, 0.0)) / dt
+    acq = (c1 - c0) / dt
+    return {
+        "wall_s": round(dt, 2),
+        "acquisition_process": round(acq, 3),
+        "children": {k: round(v, 3) for k, v in by.items()},
+        "pipeline": round(acq + sum(by.values()), 3),
+    }
 
 
 def main() -> None:
@@ -145,6 +169,30 @@ def main() -> None:
         return orig_close()
 
     live.close = close_and_measure
+    # the steps alone (from the first step's start to the listener's close): commissioning, the
+    # session's set-up and the clean-up are fixed costs of a run, the steps its running cost
+    steps_cpu: list[tuple[float, float, dict[int, float]]] = []
+
+    def snap() -> tuple[float, float, dict[int, float]]:
+        watch_children()
+        return time.perf_counter(), _proc_cpu_s(), {p: _proc_cpu_s(p) for p in children}
+
+    orig_begin = live.begin_step
+
+    def begin_and_measure(*args, **kwargs):
+        if not steps_cpu:
+            steps_cpu.append(snap())
+        return orig_begin(*args, **kwargs)
+
+    live.begin_step = begin_and_measure
+    orig_close2 = live.close
+
+    def close_and_measure_steps():
+        if steps_cpu:
+            steps_cpu.append(snap())
+        return orig_close2()
+
+    live.close = close_and_measure_steps
     runner = Runner(plan, rig, out_dir=out, live=live, progress=False, echo=lambda s: None)
     outcome = runner.run()
     wall = time.perf_counter() - wall0
@@ -232,6 +280,7 @@ def main() -> None:
                 # rig, U_model's background (a real-time run's)
                 "cpu_share_children": _children_share(children, wall),
                 "cpu_share_pipeline": (cpu + sum(v - c0 for _, c0, v in children.values())) / wall,
+                "steps_only": _steps_share(steps_cpu, children),
                 "stream": stats.get("stream"),
                 "session": str(outcome.path),
                 "targets": {"twin_max_lag_s": "< 1", "twin_lag_grows": False, "frames_lost": 0},
