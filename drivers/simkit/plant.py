@@ -120,9 +120,11 @@ class Plant:
         self._stop = threading.Event()
         self.error: BaseException | None = None
         self.revision = 0  # bumped by every change of input: readers' caches go stale
-        # sample()'s per-SYNC path: the last chunk it read, its channels as rows (CHANNELS order)
+        # sample()'s per-SYNC path: the last chunk it read, as Python lists made once per chunk
+        # (its times; its values per time, CHANNELS order): no numpy scalar per SYNC
         self._rows_of: dict[str, np.ndarray] | None = None
-        self._rows = np.zeros((len(CHANNELS), 0))
+        self._times: list[float] = []
+        self._rows: list[list[float]] = []
 
     # ---------------------------------------------------------------- inputs
     def _drive(self) -> SineDrive:
@@ -360,19 +362,25 @@ class Plant:
             k = bisect.bisect_right(self._starts, t) - 1
             if k < 0:
                 raise RuntimeError(f"plant has no data at t = {t:.6f} s any more")
-            _, _, tt, vals = self._chunks[k]
-            if t > tt[-1] and k + 1 < len(self._chunks):
-                k += 1
-                _, _, tt, vals = self._chunks[k]
-            j = min(max(int(tt.searchsorted(t)), 1), len(tt) - 1)
-            w = (t - tt[j - 1]) / (tt[j] - tt[j - 1])
-            if vals is not self._rows_of:  # the chunk's channels as rows, once per chunk
-                self._rows_of, self._rows = vals, np.array([vals[key] for key in CHANNELS])
-            a, b = self._rows[:, j - 1], self._rows[:, j]
-            out = dict(zip(CHANNELS, (a + w * (b - a)).tolist()))
+            times, rows = self._lists(k)
+            if t > times[-1] and k + 1 < len(self._chunks):
+                times, rows = self._lists(k + 1)
+            j = min(max(bisect.bisect_left(times, t), 1), len(times) - 1)  # (searchsorted's j)
+            t0 = times[j - 1]
+            w = (t - t0) / (times[j] - t0)
+            out = {c: a + w * (b - a) for c, a, b in zip(CHANNELS, rows[j - 1], rows[j])}
             for key, add in self._offsets.items():
                 out[key] += add
         return out
+
+    def _lists(self, k: int) -> tuple[list[float], list[list[float]]]:
+        """Chunk k's times and its values per time (CHANNELS order) as Python lists, made once
+        per chunk (the last one asked for is kept)."""
+        _, _, tt, vals = self._chunks[k]
+        if vals is not self._rows_of:
+            self._rows_of, self._times = vals, tt.tolist()
+            self._rows = np.array([vals[key] for key in CHANNELS]).T.tolist()
+        return self._times, self._rows
 
     @property
     def conditions(self) -> Conditions:

@@ -164,3 +164,27 @@ def test_computing_ahead_holds_no_lock_and_drops_a_chunk_an_input_change_overtoo
     assert p._state.t >= 0.12 - 1e-9
     U = p.samples(np.array([0.049, 0.0505, 0.1, 0.119]))["U"]
     assert U[0] != 0.0 and np.all(U[1:] == 0.0)  # the change holds from t = 0.05 on
+
+
+def test_sample_is_the_linear_interpolation_of_its_chunk_bit_for_bit():
+    """sample(t) (the per-SYNC path, on Python lists) gives exactly the floats of interpolating
+    its chunk's arrays as numpy does it (a + w (b - a) between the grid points either side of t,
+    the left one at a grid time): what the CAN nodes encode must not move by one ulp."""
+    c = VirtualClock()
+    p = running(c)
+    c.advance_to(0.1)
+    p.inject_pressure_offset("p_h", 1234.5)
+    rng = np.random.default_rng(7)
+    ts = np.concatenate([rng.uniform(0.001, 0.099, 200), np.arange(1, 990) * 1e-4])
+    for t in map(float, ts):
+        got = p.sample(t)
+        k = max(i for i, ch in enumerate(p._chunks) if ch[0] <= t)
+        _, _, tt, vals = p._chunks[k]
+        if t > tt[-1]:
+            _, _, tt, vals = p._chunks[k + 1]
+        j = min(max(int(np.searchsorted(tt, t)), 1), len(tt) - 1)
+        w = (t - tt[j - 1]) / (tt[j] - tt[j - 1])
+        rows = np.array([vals[key] for key in CHANNELS])
+        want = dict(zip(CHANNELS, (rows[:, j - 1] + w * (rows[:, j] - rows[:, j - 1])).tolist()))
+        want["p_h"] += 1234.5
+        assert got == want, t
