@@ -12,8 +12,10 @@ the plant), so the plant's compute-ahead thread does its real work.
 Reported: SYNCs sent, frames carried per SYNC (the nodes' TPDOs), the CPU microseconds per
 SYNC of the sending thread (it runs the nodes' answers inline: plant sample, TPDO packing, the
 hub's carrying and the socketcand text), of the plant's thread and of the whole process
-(``time.process_time``) per wall second, and the load. ``--profile N``: the N functions of the
-sending thread's largest own time (cProfile) instead of nothing.
+(``time.process_time``) per wall second, and the load; the sending thread's also as the median
+and the best of its windows of 200 SYNCs (less of the machine's other load in them).
+``--profile N``: the N functions of the sending thread's largest own time (cProfile) instead
+of nothing.
 """
 
 from __future__ import annotations
@@ -22,8 +24,11 @@ import argparse
 import contextlib
 import json
 import os
+import statistics
 import threading
 import time
+
+WINDOW = 200  # SYNCs per window of the sending thread's CPU
 
 
 def main() -> None:
@@ -70,6 +75,8 @@ def main() -> None:
         cpu0, th0, pl0 = time.process_time(), time.thread_time(), _tid_cpu_s(plant_tid)
         mono0, wall0 = time.monotonic(), time.time()
         n = int(a.seconds * a.rate)
+        windows: list[float] = []  # the sending thread's CPU [s] per WINDOW SYNCs
+        th_w = th0
         for k in range(n):
             delay = mono0 + k * T - time.monotonic()
             if delay > 0:
@@ -81,6 +88,10 @@ def main() -> None:
                 prof.disable()
             if k % 20 == 0:
                 wire.take_lines(0)  # (the writer thread's part, not measured)
+            if (k + 1) % WINDOW == 0:
+                th_k = time.thread_time()
+                windows.append(th_k - th_w)
+                th_w = time.thread_time()  # (the reading itself not counted)
         wall = time.monotonic() - mono0
         th = time.thread_time() - th0
         cpu = time.process_time() - cpu0
@@ -90,6 +101,10 @@ def main() -> None:
         "syncs": n,
         "frames_per_sync": (carried - n) / n,
         "sync_thread_cpu_us_per_sync": 1e6 * th / n,
+        # per window of WINDOW SYNCs: on a loaded machine the mean carries other processes'
+        # cache and frequency effects; the median and best window show the path's own cost
+        "sync_thread_cpu_us_per_sync_median_window": 1e6 * statistics.median(windows) / WINDOW,
+        "sync_thread_cpu_us_per_sync_best_window": 1e6 * min(windows) / WINDOW,
         "plant_thread_cpu_share": pl / wall,
         "process_cpu_share": cpu / wall,
         "wall_s": wall,
