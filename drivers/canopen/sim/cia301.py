@@ -364,7 +364,7 @@ class Node:
         if not self._silent and self.state in _COMMUNICATING:
             self._sdo.on_sdo(msg, sample)
 
-    def sync_due(self, msg: can.Message) -> list[Tpdo] | None:
+    def sync_due(self, msg: can.Message) -> Sequence[Tpdo] | None:
         """A SYNC arrived: the synchronous TPDOs due (:meth:`PdoProducer.sync_due`)."""
         if self._silent or self.state not in _COMMUNICATING:
             return None

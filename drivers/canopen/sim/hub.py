@@ -76,7 +76,7 @@ from collections.abc import Sequence
 
 import can
 
-from drivers.canopen.sim.socketcand_text import frame_bytes
+from drivers.canopen.sim.socketcand_text import burst_bytes, frame_bytes
 from drivers.canopen.sim.hub_port import _JOIN_S, Deliver, Port
 
 log = logging.getLogger(__name__)
@@ -368,9 +368,13 @@ class CanHub:
         """Port.send_burst: as many `_carry` calls, with one hold of the lock and one queueing per
         wire port. A burst that would be held behind an overdue timed frame, or that holds a
         SYNC, is carried frame by frame instead (the same rules, frame by frame)."""
+        sync_id = self.sync_cob_id
+        has_sync = False
         for arb, data in frames:
             if not 0 <= arb <= 0x7FF or len(data) > 8:
                 raise can.CanOperationError(f"bad frame: id {arb:#x}, {len(data)} data bytes")
+            if arb == sync_id:
+                has_sync = True
         if not frames:
             return True
         tls = self._answering
@@ -380,7 +384,7 @@ class CanHub:
                     f"port {src.name!r} is not attached to canhub {self.name!r}"
                 )
             at = getattr(tls, "at", None)
-            one_by_one = any(arb == self.sync_cob_id for arb, _ in frames) or (
+            one_by_one = has_sync or (
                 at is None
                 and self._due
                 and time.time() > min(self._due.values()) + ARBITRATION_SLACK_S
@@ -391,13 +395,17 @@ class CanHub:
                     return False
                 stamps = []
                 last = self._last_stamp
-                for _ in frames:
-                    if at is not None:
-                        at += 1e-6  # an inline node's answers: a microsecond apart, as in _carry
-                    last = max(time.time() if at is None else at, last)
-                    stamps.append(last)
-                if at is not None:
+                if at is not None:  # an inline node's answers: a microsecond apart, as in _carry
+                    for _ in frames:
+                        at += 1e-6
+                        if at > last:
+                            last = at
+                        stamps.append(last)
                     tls.at = at
+                else:
+                    for _ in frames:
+                        last = max(time.time(), last)
+                        stamps.append(last)
                 self._last_stamp = last
                 self._frames += len(frames)
                 src.sent += len(frames)
@@ -419,16 +427,18 @@ class CanHub:
         """Under the lock: a burst's frames to every other listening port; the inline ones are
         returned (delivered after the lock, in the sending thread)."""
         now: list[Port] = []
-        lines: list[bytes] | None = None
+        block: bytes | None = None
+
+        def lines() -> list[bytes]:  # each frame's own text (a queue near its limit)
+            return [frame_bytes(arb, False, st, data) for (arb, data), st in zip(frames, stamps)]
+
         for p in self._ports:
             if p is src or not p._listening:
                 continue
             if p.wire:
-                if lines is None:
-                    lines = [
-                        frame_bytes(arb, False, st, data) for (arb, data), st in zip(frames, stamps)
-                    ]
-                p._put_lines(lines)
+                if block is None:  # the burst's text, made once for every client
+                    block = burst_bytes(frames, stamps)
+                p._put_burst(block, len(frames), lines)
             elif p.inline:
                 now.append(p)
             else:

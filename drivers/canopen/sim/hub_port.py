@@ -50,7 +50,8 @@ class Port:
         # a wire port (CanHub.attach_wire): frames queue as socketcand text, bounded in bytes
         self.wire = wire_bytes is not None
         self.wire_limit_bytes = int(wire_bytes or 0)
-        self._lines: list[bytes] = []
+        self._lines: list[bytes] = []  # one frame's text each, or a burst's (several frames)
+        self._line_frames = 0  # frames in _lines
         self._line_bytes = 0  # bytes in _lines
         self.queued_bytes_max = 0  # high-water mark of the wire queue (bytes)
         self.dropped = 0  # frames dropped for this port alone: its wire queue was full
@@ -116,13 +117,14 @@ class Port:
             if self._closed:
                 return b"", 0
             lines, self._lines, self._line_bytes = self._lines, [], 0
-            self.delivered += len(lines)
-        return b"".join(lines), len(lines)
+            n, self._line_frames = self._line_frames, 0
+            self.delivered += n
+        return b"".join(lines), n
 
     @property
     def queued(self) -> int:
         """Frames waiting in this port's queue now."""
-        return len(self._lines) if self.wire else len(self._q)
+        return self._line_frames if self.wire else len(self._q)
 
     @property
     def queued_bytes(self) -> int:
@@ -164,18 +166,37 @@ class Port:
         """:meth:`_put_line` for several frames' text, in one hold of the port's lock."""
         with self._cv:
             n = self._line_bytes
+            k = self._line_frames
             for line in lines:
                 if n + len(line) > self.wire_limit_bytes:
                     self.dropped += 1
                     continue
                 n += len(line)
+                k += 1
                 self._lines.append(line)
-            self._line_bytes = n
-            if n > self.queued_bytes_max:
-                self.queued_bytes_max = n
-            if len(self._lines) > self.queued_max:
-                self.queued_max = len(self._lines)
-            self._cv.notify()
+            self._queued(n, k)
+
+    def _put_burst(self, block: bytes, frames: int, lines: Callable[[], Sequence[bytes]]) -> None:
+        """A burst's text (`frames` frames' :meth:`_put_line` text back to back) queued as one
+        block if all of it fits under the limit; else :meth:`_put_lines` of its `lines()`, frame
+        by frame (those that fit). Called by the hub under its lock."""
+        with self._cv:
+            n = self._line_bytes + len(block)
+            if n <= self.wire_limit_bytes:
+                self._lines.append(block)
+                self._queued(n, self._line_frames + frames)
+                return
+        self._put_lines(lines())
+
+    def _queued(self, n_bytes: int, n_frames: int) -> None:
+        """Under the port's lock: the wire queue now holds `n_bytes` bytes of `n_frames` frames."""
+        self._line_bytes = n_bytes
+        self._line_frames = n_frames
+        if n_bytes > self.queued_bytes_max:
+            self.queued_bytes_max = n_bytes
+        if n_frames > self.queued_max:
+            self.queued_max = n_frames
+        self._cv.notify()
 
     def _put_line(self, line: bytes) -> None:
         """Called by the hub under its lock: queue a frame's text, or drop it for this port
@@ -189,13 +210,13 @@ class Port:
             if not on:
                 with self._cv:
                     self._q.clear()
-                    self._lines, self._line_bytes = [], 0
+                    self._lines, self._line_bytes, self._line_frames = [], 0, 0
 
     def _stop(self) -> None:
         with self._cv:
             self._closed = True
             self._q.clear()
-            self._lines, self._line_bytes = [], 0
+            self._lines, self._line_bytes, self._line_frames = [], 0, 0
             self._cv.notify_all()
 
     def _join(self, deadline: float) -> None:

@@ -15,6 +15,7 @@ import can
 
 from drivers.canopen.sim.cia301 import Node
 from drivers.canopen.sim.od import NMT_COB_ID, SDO_RX_BASE
+from drivers.canopen.sim.pdo_producer import PdoProducer
 from drivers.canopen.sim.tpdo import INF, NodeStats
 from drivers.canopen.sim.wire import (
     BurstWire,
@@ -224,7 +225,7 @@ class NodeSet:
         sample: Mapping[str, float] | None = None
         burst = self._burst if not self._closed else None
         frames: list[tuple[int, bytes]] = []
-        counted: list[tuple[Node, int]] = []
+        counted: list[tuple[PdoProducer, int]] = []
         for n in nodes:
             due = n.sync_due(msg)
             if not due:
@@ -245,18 +246,19 @@ class NodeSet:
             if burst is None:
                 n.send_sync(due, sample, msg, sync_count)
                 continue
-            got = n.sync_frames(due, sample, msg, sync_count)
+            pdos = n._pdos  # (the node's own sync_frames / count_burst, one call less each)
+            got = pdos.sync_frames(due, sample, msg, sync_count)
             if got:
                 frames += got
-                counted.append((n, len(got)))
+                counted.append((pdos, len(got)))
         if frames:
             assert burst is not None
             try:
                 sent = burst.send_burst(frames, unless_sync_after=sync_count)
             except can.CanError:
                 sent = False
-            for n, k in counted:
-                n.count_burst(k, sent)
+            for pdos, k in counted:
+                pdos.count_burst(k, sent)
 
     # ------------------------------------------------------------------ timer thread
     def _run(self) -> None:

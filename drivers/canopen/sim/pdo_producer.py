@@ -68,6 +68,10 @@ class PdoProducer:
         self._e1019 = od.get(0x1019)
         self._sync_pdos: tuple[Tpdo, ...] = ()
         self._event_pdos: tuple[Tpdo, ...] = ()
+        # the synchronous TPDOs are all of type 1 (every SYNC): with 0x1019 = 0 each is due at
+        # every SYNC, no countdown to run (decided when the set changes, not per SYNC)
+        self._every_sync = False
+        self._length_error = False  # "sync length" may be active (set here; a reset clears it)
         self._stick_next = False
         self._sticking = False
         self._bad_dlc: int | None = None
@@ -87,6 +91,7 @@ class PdoProducer:
         )
         self._sync_pdos = tuple(p for p in valid if p.synchronous)
         self._event_pdos = tuple(p for p in valid if not p.synchronous)
+        self._every_sync = all(p.ttype == 1 for p in self._sync_pdos)
 
     def restart(self, now: float) -> None:
         """Every TPDO (re)started (the node entered OPERATIONAL)."""
@@ -163,24 +168,32 @@ class PdoProducer:
         return payload
 
     # ------------------------------------------------------------------ SYNC
-    def sync_due(self, msg: can.Message) -> list[Tpdo] | None:
+    def sync_due(self, msg: can.Message) -> Sequence[Tpdo] | None:
         """A SYNC arrived (the node PRE-OPERATIONAL or OPERATIONAL): check its length against
         0x1019 and return the synchronous TPDOs due (None if none). Fast path: every SYNC."""
         self._stats.syncs += 1
         e = self._e1019
-        overflow = e.as_int if e is not None else 0
+        overflow = int(e.value) if e is not None else 0
         dlc = msg.dlc
         if (dlc != 0) if overflow == 0 else (dlc != 1):
             self._stats.sync_errors += 1
+            self._length_error = True
             self._app.set_error("sync length", EMCY_SYNC_LENGTH, ERR_COMMUNICATION, bytes((dlc,)))
             return None
-        if self._app.has_error("sync length"):
-            self._app.clear_error("sync length")
-        if not self._sync_pdos:
+        if self._length_error:
+            self._length_error = False
+            if self._app.has_error("sync length"):
+                self._app.clear_error("sync length")
+        pdos = self._sync_pdos
+        if not pdos:
             return None
+        if self._every_sync and not overflow:  # type 1, no counter: every one, as sync_tick says
+            for p in pdos:
+                p.countdown = 1
+            return pdos
         counter = msg.data[0] if overflow else 0
         due: list[Tpdo] | None = None
-        for p in self._sync_pdos:
+        for p in pdos:
             if p.sync_tick(counter, overflow):
                 if due is None:
                     due = [p]
@@ -196,8 +209,35 @@ class PdoProducer:
         29-bit one is sent here and now, as `send_sync` sends it."""
         if not self._refreshed(sample):
             return []
+        w = self._e1007
+        if self._stick_next or self._sticking or self._bad_dlc is not None or (w and w.value):
+            out: list[tuple[int, bytes]] = []
+            for p, payload in self._in_window(due, sync):
+                if not p.extended:
+                    out.append((p.can_id, payload))
+                elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):
+                    self._stats.tpdo_sent += 1
+                elif not self._app.silent:
+                    self._stats.dropped_late += 1
+            return out
+        return self._packed(due, sync_count)
+
+    def _packed(self, due: Sequence[Tpdo], sync_count: int) -> list[tuple[int, bytes]]:
+        """:meth:`sync_frames` with no window and no fault (the per-SYNC path): the payloads as
+        :meth:`_payload` packs them then, without its layers."""
         out: list[tuple[int, bytes]] = []
-        for p, payload in self._in_window(due, sync):
+        for p in due:
+            packer = p.packer
+            if packer is None:
+                continue
+            try:
+                payload = packer.pack(*[e.value for e in p.objects])
+            except (struct.error, OverflowError):  # a value outside its type
+                self._stats.sample_errors += 1
+                continue
+            if p.ttype == 0 and payload == p.last_payload:
+                continue
+            p.last_payload = payload
             if not p.extended:
                 out.append((p.can_id, payload))
             elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):

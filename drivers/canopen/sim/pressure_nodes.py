@@ -138,7 +138,8 @@ class Cia404Input:
             elif p < lo:
                 status |= STATUS_UNDERRANGE
         self._pv.value = pv
-        self._int.value = _clamp(round(pv * self._ten_pow), INT32_MIN, INT32_MAX)
+        n = round(pv * self._ten_pow)
+        self._int.value = n if INT32_MIN <= n <= INT32_MAX else _clamp(n, INT32_MIN, INT32_MAX)
         if self._status is not None:
             self._status.value = status
 

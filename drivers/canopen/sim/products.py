@@ -73,7 +73,7 @@ seeded with ``[seed, node_id]``.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,21 +104,42 @@ class Sensing:
     gain: float = 1.0  # a % of reading error: 1 + its fraction
 
 
+#: standard normal draws, one per call (a node's noise, shared by its channels)
+Normals = Callable[[], float]
+
+NORMALS_BLOCK = 1024  # draws taken from the generator at once
+
+
+def normals(rng: np.random.Generator) -> Normals:
+    """`rng`'s standard normal draws, one per call, drawn from it in blocks: the same numbers in
+    the same order as one ``rng.standard_normal()`` call each (numpy fills a block draw by
+    draw), at half a scalar call's cost (the per-SYNC path reads eight channels). The generator
+    must be this one's alone (a draw ahead of time would shift anybody else's)."""
+
+    def draws() -> Iterator[float]:
+        while True:
+            yield from rng.standard_normal(NORMALS_BLOCK).tolist()
+
+    return draws().__next__
+
+
 class _Channel:
-    """One plant key read through a :class:`Sensing` with its own rng."""
+    """One plant key read through a :class:`Sensing` with its own noise: a node's
+    :func:`normals` (shared by its channels), or a generator of the caller's (one scalar draw
+    per read)."""
 
-    __slots__ = ("key", "sigma", "offset", "quantum", "gain", "_rng")
+    __slots__ = ("key", "sigma", "offset", "quantum", "gain", "_normal")
 
-    def __init__(self, key: str, sensing: Sensing, rng: np.random.Generator) -> None:
+    def __init__(self, key: str, sensing: Sensing, rng: np.random.Generator | Normals) -> None:
         self.key = key
         self.sigma, self.offset, self.quantum = sensing.sigma, sensing.offset, sensing.quantum
         self.gain = sensing.gain
-        self._rng = rng
+        self._normal = rng.standard_normal if isinstance(rng, np.random.Generator) else rng
 
     def read(self, sample: Mapping[str, float]) -> float:
         x = self.gain * sample[self.key] + self.offset
         if self.sigma:
-            x += self.sigma * self._rng.standard_normal()
+            x += self.sigma * self._normal()
         if self.quantum:
             x = round(x / self.quantum) * self.quantum
         return x
@@ -128,5 +149,6 @@ def _clamp(v: int, lo: int, hi: int) -> int:
     return lo if v < lo else min(v, hi)
 
 
-def _rng(seed: int, node_id: int) -> np.random.Generator:
-    return np.random.default_rng([seed, node_id])
+def _rng(seed: int, node_id: int) -> Normals:
+    """A node's noise: its own generator, seeded with [seed, node_id]."""
+    return normals(np.random.default_rng([seed, node_id]))

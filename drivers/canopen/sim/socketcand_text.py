@@ -4,6 +4,7 @@ parsed."""
 from __future__ import annotations
 
 from binascii import hexlify
+from collections.abc import Sequence
 
 import can
 
@@ -30,6 +31,23 @@ _STD_LINE = b"< frame %03X %d.%06d %s >"
 
 
 _EXT_LINE = b"< frame %08X %d.%06d %s >"
+
+
+_STD_LINES: dict[int, bytes] = {}  # n -> _STD_LINE n times (burst_bytes' format)
+
+
+def burst_bytes(frames: Sequence[tuple[int, bytes]], stamps: Sequence[float]) -> bytes:
+    """Several 11-bit data frames ``(arbitration id, data)`` with their stamps as socketcand
+    prints them: each one's :func:`frame_bytes`, back to back, made in one formatting."""
+    args: list[int | bytes] = []
+    for (arb, data), stamp_s in zip(frames, stamps, strict=True):
+        sec, usec = divmod(round(stamp_s * 1e6), 1_000_000)
+        args += (arb, sec, usec, hexlify(data).upper())
+    n = len(stamps)
+    fmt = _STD_LINES.get(n)
+    if fmt is None:
+        fmt = _STD_LINES.setdefault(n, _STD_LINE * n)
+    return fmt % tuple(args)
 
 
 def frame_line(msg: can.Message) -> str:
