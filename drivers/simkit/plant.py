@@ -263,7 +263,7 @@ class Plant:
             t1 = t_end if exact else t0 + self.chunk_s
             t1 = min(t1, t0 + self.chunk_s)
             n = max(2, int(round((t1 - t0) * self.rate_hz)) + 1)
-            t_out = np.linspace(t0, t1, n)
+            t_out = _grid(t0, t1, n)
             start_state = self._chunk_state(self._state, t0, t1)
             self._state, t_out, vals = self._advance(start_state, t1, t_out)
             vals["volume"] = self._volume_base + self.params.A_L * vals["x_L"]
@@ -298,9 +298,9 @@ class Plant:
             return state, t_out, vals
         lo, hi = self.ends_m
         x = vals["x_L"]
-        beyond = (x > hi) | (x < lo)
-        if not beyond.any():
+        if lo <= x.min() and x.max() <= hi:  # (two reductions, no temporaries)
             return state, t_out, vals
+        beyond = (x > hi) | (x < lo)
         k = max(int(np.argmax(beyond)), 1)
         end = hi if x[k] > hi else lo
         w = (end - x[k - 1]) / (x[k] - x[k - 1]) if x[k] != x[k - 1] else 1.0
@@ -423,7 +423,7 @@ class Plant:
                 return
             t0 = start.t
             t1 = t0 + self.chunk_s
-            t_out = np.linspace(t0, t1, max(2, int(round((t1 - t0) * self.rate_hz)) + 1))
+            t_out = _grid(t0, t1, max(2, int(round((t1 - t0) * self.rate_hz)) + 1))
             run = self._chunk_state(start, t0, t1)
             state, t_out, vals = self._advance(run, t1, t_out)
             vals["volume"] = base + self.params.A_L * vals["x_L"]
@@ -440,6 +440,26 @@ class Plant:
         if self._thread:
             self._thread.join(timeout=2.0)
             self._thread = None
+
+
+_STEPS: dict[int, np.ndarray] = {}  # n -> arange(n) as floats (the chunk grids' steps)
+
+
+def _grid(t0: float, t1: float, n: int) -> np.ndarray:
+    """``np.linspace(t0, t1, n)`` bit for bit (numpy's own steps: arange(n) * step + t0, the
+    last point t1), without its Python layers: once per chunk on the plant's thread."""
+    step = (t1 - t0) / (n - 1)
+    if step == 0.0 or not math.isfinite(step):
+        return np.linspace(t0, t1, n)
+    k = _STEPS.get(n)
+    if k is None:
+        k = np.arange(n, dtype=float)
+        if n <= 4096:  # (a chunk's grid: at most rate_hz x chunk_s + 1 points)
+            _STEPS[n] = k
+    t = k * step
+    t += t0
+    t[-1] = t1
+    return t
 
 
 def _checked_ends(ends_m: tuple[float, float] | None, l_0: float) -> tuple[float, float] | None:

@@ -188,3 +188,17 @@ def test_sample_is_the_linear_interpolation_of_its_chunk_bit_for_bit():
         want = dict(zip(CHANNELS, (rows[:, j - 1] + w * (rows[:, j] - rows[:, j - 1])).tolist()))
         want["p_h"] += 1234.5
         assert got == want, t
+
+
+def test_chunk_grid_is_numpys_linspace_bit_for_bit():
+    """The chunks' output times (the plant thread's own grid) are the floats np.linspace gives,
+    so that the model is integrated to exactly the same times as before."""
+    from drivers.simkit.plant import _grid
+
+    rng = np.random.default_rng(11)
+    for i in range(3000):
+        t0 = float(rng.uniform(0.0, 1e5 if i % 2 else 10.0))
+        t1 = t0 + float(rng.choice([0.02, 1e-3, 1e-9, rng.uniform(0.0, 0.05)]))
+        n = int(rng.integers(2, 5000))
+        assert _grid(t0, t1, n).tobytes() == np.linspace(t0, t1, n).tobytes(), (t0, t1, n)
+    assert _grid(2.0, 2.0, 5).tobytes() == np.linspace(2.0, 2.0, 5).tobytes()
