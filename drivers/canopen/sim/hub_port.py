@@ -39,7 +39,9 @@ class Port:
         self._hub = hub
         self._deliver = deliver
         self.inline = inline and deliver is not None
-        self._cv = threading.Condition(threading.Lock())
+        self._mutex = threading.Lock()  # the condition's lock, held bare on the wire-text path
+        self._cv = threading.Condition(self._mutex)
+        self._text_waiters = 0  # threads waiting in take_lines (nobody: no notify to make)
         self._q: deque[tuple[can.Message, int]] = deque()
         self._closed = False
         self._listening = True  # False: the hub skips this port (socketcand BCM mode)
@@ -113,7 +115,11 @@ class Port:
         waiting up to ``timeout`` s for the first); ``(b"", 0)`` on timeout or once closed."""
         with self._cv:
             if not self._lines and not self._closed:
-                self._cv.wait_for(lambda: self._lines or self._closed, timeout)
+                self._text_waiters += 1
+                try:
+                    self._cv.wait_for(lambda: self._lines or self._closed, timeout)
+                finally:
+                    self._text_waiters -= 1
             if self._closed:
                 return b"", 0
             lines, self._lines, self._line_bytes = self._lines, [], 0
@@ -164,7 +170,7 @@ class Port:
 
     def _put_lines(self, lines: Sequence[bytes]) -> None:
         """:meth:`_put_line` for several frames' text, in one hold of the port's lock."""
-        with self._cv:
+        with self._mutex:
             n = self._line_bytes
             k = self._line_frames
             for line in lines:
@@ -180,7 +186,7 @@ class Port:
         """A burst's text (`frames` frames' :meth:`_put_line` text back to back) queued as one
         block if all of it fits under the limit; else :meth:`_put_lines` of its `lines()`, frame
         by frame (those that fit). Called by the hub under its lock."""
-        with self._cv:
+        with self._mutex:
             n = self._line_bytes + len(block)
             if n <= self.wire_limit_bytes:
                 self._lines.append(block)
@@ -196,7 +202,8 @@ class Port:
             self.queued_bytes_max = n_bytes
         if n_frames > self.queued_max:
             self.queued_max = n_frames
-        self._cv.notify()
+        if self._text_waiters:
+            self._cv.notify()
 
     def _put_line(self, line: bytes) -> None:
         """Called by the hub under its lock: queue a frame's text, or drop it for this port

@@ -207,24 +207,15 @@ class PdoProducer:
         """:meth:`send_sync`'s frames, for the node set to send in one burst with the other nodes'
         (:meth:`count_burst` then counts them): the due 11-bit TPDOs as (COB-ID, payload); a
         29-bit one is sent here and now, as `send_sync` sends it."""
-        if not self._refreshed(sample):
-            return []
         w = self._e1007
         if self._stick_next or self._sticking or self._bad_dlc is not None or (w and w.value):
-            out: list[tuple[int, bytes]] = []
-            for p, payload in self._in_window(due, sync):
-                if not p.extended:
-                    out.append((p.can_id, payload))
-                elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):
-                    self._stats.tpdo_sent += 1
-                elif not self._app.silent:
-                    self._stats.dropped_late += 1
-            return out
-        return self._packed(due, sync_count)
-
-    def _packed(self, due: Sequence[Tpdo], sync_count: int) -> list[tuple[int, bytes]]:
-        """:meth:`sync_frames` with no window and no fault (the per-SYNC path): the payloads as
-        :meth:`_payload` packs them then, without its layers."""
+            return self._faulty_frames(due, sample, sync, sync_count)
+        # no window, no fault (the per-SYNC path): _refreshed, then _payload's packing, inline
+        try:
+            self._app.refresh(sample)
+        except Exception:  # noqa: BLE001 - counted and logged (log.exception) there
+            self._refresh_failed()
+            return []
         out: list[tuple[int, bytes]] = []
         for p in due:
             packer = p.packer
@@ -246,19 +237,37 @@ class PdoProducer:
                 self._stats.dropped_late += 1
         return out
 
+    def _faulty_frames(
+        self, due: Sequence[Tpdo], sample: Mapping[str, float], sync: can.Message, sync_count: int
+    ) -> list[tuple[int, bytes]]:
+        """:meth:`sync_frames` with a fault (stick, bad frames) or the SYNC window set."""
+        if not self._refreshed(sample):
+            return []
+        out: list[tuple[int, bytes]] = []
+        for p, payload in self._in_window(due, sync):
+            if not p.extended:
+                out.append((p.can_id, payload))
+            elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):
+                self._stats.tpdo_sent += 1
+            elif not self._app.silent:
+                self._stats.dropped_late += 1
+        return out
+
     def _refreshed(self, sample: Mapping[str, float]) -> bool:
         """The node's process values refreshed from `sample`; False (counted, logged now and
         then) if that failed: the node sends nothing on this SYNC."""
         try:
             self._app.refresh(sample)
-        except Exception:
-            self._stats.sample_errors += 1
-            if _worth_logging(self._stats.sample_errors):
-                log.exception(
-                    "%s: refresh failed (%d times)", self._name, self._stats.sample_errors
-                )
+        except Exception:  # noqa: BLE001 - counted and logged (log.exception) there
+            self._refresh_failed()
             return False
         return True
+
+    def _refresh_failed(self) -> None:
+        """In the except clause of a failed refresh: counted, logged now and then."""
+        self._stats.sample_errors += 1
+        if _worth_logging(self._stats.sample_errors):
+            log.exception("%s: refresh failed (%d times)", self._name, self._stats.sample_errors)
 
     def _in_window(self, due: Sequence[Tpdo], sync: can.Message) -> Iterator[tuple[Tpdo, bytes]]:
         """The due TPDOs with their payloads, those past the synchronous window (0x1007) after
