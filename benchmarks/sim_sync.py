@@ -13,7 +13,8 @@ Reported: SYNCs sent, frames carried per SYNC (the nodes' TPDOs), the CPU micros
 SYNC of the sending thread (it runs the nodes' answers inline: plant sample, TPDO packing, the
 hub's carrying and the socketcand text), of the plant's thread and of the whole process
 (``time.process_time``) per wall second, and the load; the sending thread's also as the median
-and the best of its windows of 200 SYNCs (less of the machine's other load in them).
+and the best of its windows of 200 SYNCs (less of the machine's other load in them), and the
+CPU per slot of the same paced loop sending nothing (its sleeps: part of every figure).
 ``--profile N``: the N functions of the sending thread's largest own time (cProfile) instead
 of nothing.
 """
@@ -71,6 +72,7 @@ def main() -> None:
             import cProfile
 
             prof = cProfile.Profile(time.thread_time)  # CPU, not wall (a loaded machine)
+        pacing_us = 1e6 * _pacing_only_s(T, min(a.seconds, 1.0) * a.rate)
         frames = hub.frames
         cpu0, th0, pl0 = time.process_time(), time.thread_time(), _tid_cpu_s(plant_tid)
         mono0, wall0 = time.monotonic(), time.time()
@@ -105,6 +107,9 @@ def main() -> None:
         # cache and frequency effects; the median and best window show the path's own cost
         "sync_thread_cpu_us_per_sync_median_window": 1e6 * statistics.median(windows) / WINDOW,
         "sync_thread_cpu_us_per_sync_best_window": 1e6 * min(windows) / WINDOW,
+        # the same loop with no SYNC sent: the sleeps' own CPU, in every figure above (a floor
+        # no simulated node can lower)
+        "pacing_only_cpu_us_per_slot": pacing_us,
         "plant_thread_cpu_share": pl / wall,
         "process_cpu_share": cpu / wall,
         "wall_s": wall,
@@ -119,6 +124,17 @@ def main() -> None:
             f"{f[0].rsplit('/', 2)[-1]}:{f[2]}": round(1e6 * v[2] / n, 2) for f, v in rows
         }
     print(json.dumps(out, indent=1))
+
+
+def _pacing_only_s(period_s: float, slots: float) -> float:
+    """The sending loop's CPU [s] per slot with nothing sent: its sleeps and clock readings."""
+    n = int(slots)
+    mono0, th0 = time.monotonic(), time.thread_time()
+    for k in range(n):
+        delay = mono0 + k * period_s - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    return (time.thread_time() - th0) / n
 
 
 def _tid_cpu_s(tid: int) -> float:
