@@ -358,7 +358,8 @@ class Plant:
         if self.error:
             raise RuntimeError("plant failed") from self.error
         with self._lock:
-            self._ensure(t)
+            if self._state.t < t or not self._chunks:  # (what _ensure would do: anything)
+                self._ensure(t)
             k = bisect.bisect_right(self._starts, t) - 1
             if k < 0:
                 raise RuntimeError(f"plant has no data at t = {t:.6f} s any more")
