@@ -77,9 +77,11 @@ sync_count)`. A :class:`Hub` (drivers/canopen/sim/hub.py's CanHub) gives the set
 
 Threads and cost: frames are handled in the thread that delivers them (the hub port's or the
 notifier's), timers in one thread per set; one lock per set guards every node. Per SYNC a set
-samples the plant once (lazily: only if some TPDO is due) and packs precomputed structs: six
-nodes with seven type-1 TPDOs cost ~40 µs per SYNC through a null wire, ~15-20 % of one core at
-1 kHz over the hub including its delivery (measured on the 2-core development machine).
+samples the plant once (lazily: only if some TPDO is due) and packs precomputed structs: the
+simulated rig's six nodes with seven type-1 TPDOs cost ~40 µs of CPU per SYNC over the hub in a
+tight loop (the SYNC carried, the answers sampled, packed and carried as socketcand text), two
+to three times that at 1 kHz on a loaded machine, each SYNC starting with cold caches
+(benchmarks/sim_sync.py, the 2-core development machine).
 """
 
 from __future__ import annotations
