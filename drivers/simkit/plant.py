@@ -120,9 +120,11 @@ class Plant:
         self._stop = threading.Event()
         self.error: BaseException | None = None
         self.revision = 0  # bumped by every change of input: readers' caches go stale
-        # sample()'s per-SYNC path: the last chunk it read, its channels as rows (CHANNELS order)
+        # sample()'s per-SYNC path: the last chunk it read, as Python lists made once per chunk
+        # (its times; its values per time, CHANNELS order): no numpy scalar per SYNC
         self._rows_of: dict[str, np.ndarray] | None = None
-        self._rows = np.zeros((len(CHANNELS), 0))
+        self._times: list[float] = []
+        self._rows: list[list[float]] = []
 
     # ---------------------------------------------------------------- inputs
     def _drive(self) -> SineDrive:
@@ -261,7 +263,7 @@ class Plant:
             t1 = t_end if exact else t0 + self.chunk_s
             t1 = min(t1, t0 + self.chunk_s)
             n = max(2, int(round((t1 - t0) * self.rate_hz)) + 1)
-            t_out = np.linspace(t0, t1, n)
+            t_out = _grid(t0, t1, n)
             start_state = self._chunk_state(self._state, t0, t1)
             self._state, t_out, vals = self._advance(start_state, t1, t_out)
             vals["volume"] = self._volume_base + self.params.A_L * vals["x_L"]
@@ -296,9 +298,9 @@ class Plant:
             return state, t_out, vals
         lo, hi = self.ends_m
         x = vals["x_L"]
-        beyond = (x > hi) | (x < lo)
-        if not beyond.any():
+        if lo <= x.min() and x.max() <= hi:  # (two reductions, no temporaries)
             return state, t_out, vals
+        beyond = (x > hi) | (x < lo)
         k = max(int(np.argmax(beyond)), 1)
         end = hi if x[k] > hi else lo
         w = (end - x[k - 1]) / (x[k] - x[k - 1]) if x[k] != x[k - 1] else 1.0
@@ -356,23 +358,30 @@ class Plant:
         if self.error:
             raise RuntimeError("plant failed") from self.error
         with self._lock:
-            self._ensure(t)
+            if self._state.t < t or not self._chunks:  # (what _ensure would do: anything)
+                self._ensure(t)
             k = bisect.bisect_right(self._starts, t) - 1
             if k < 0:
                 raise RuntimeError(f"plant has no data at t = {t:.6f} s any more")
-            _, _, tt, vals = self._chunks[k]
-            if t > tt[-1] and k + 1 < len(self._chunks):
-                k += 1
-                _, _, tt, vals = self._chunks[k]
-            j = min(max(int(tt.searchsorted(t)), 1), len(tt) - 1)
-            w = (t - tt[j - 1]) / (tt[j] - tt[j - 1])
-            if vals is not self._rows_of:  # the chunk's channels as rows, once per chunk
-                self._rows_of, self._rows = vals, np.array([vals[key] for key in CHANNELS])
-            a, b = self._rows[:, j - 1], self._rows[:, j]
-            out = dict(zip(CHANNELS, (a + w * (b - a)).tolist()))
+            times, rows = self._lists(k)
+            if t > times[-1] and k + 1 < len(self._chunks):
+                times, rows = self._lists(k + 1)
+            j = min(max(bisect.bisect_left(times, t), 1), len(times) - 1)  # (searchsorted's j)
+            t0 = times[j - 1]
+            w = (t - t0) / (times[j] - t0)
+            out = {c: a + w * (b - a) for c, a, b in zip(CHANNELS, rows[j - 1], rows[j])}
             for key, add in self._offsets.items():
                 out[key] += add
         return out
+
+    def _lists(self, k: int) -> tuple[list[float], list[list[float]]]:
+        """Chunk k's times and its values per time (CHANNELS order) as Python lists, made once
+        per chunk (the last one asked for is kept)."""
+        _, _, tt, vals = self._chunks[k]
+        if vals is not self._rows_of:
+            self._rows_of, self._times = vals, tt.tolist()
+            self._rows = np.array([vals[key] for key in CHANNELS]).T.tolist()
+        return self._times, self._rows
 
     @property
     def conditions(self) -> Conditions:
@@ -415,7 +424,7 @@ class Plant:
                 return
             t0 = start.t
             t1 = t0 + self.chunk_s
-            t_out = np.linspace(t0, t1, max(2, int(round((t1 - t0) * self.rate_hz)) + 1))
+            t_out = _grid(t0, t1, max(2, int(round((t1 - t0) * self.rate_hz)) + 1))
             run = self._chunk_state(start, t0, t1)
             state, t_out, vals = self._advance(run, t1, t_out)
             vals["volume"] = base + self.params.A_L * vals["x_L"]
@@ -432,6 +441,26 @@ class Plant:
         if self._thread:
             self._thread.join(timeout=2.0)
             self._thread = None
+
+
+_STEPS: dict[int, np.ndarray] = {}  # n -> arange(n) as floats (the chunk grids' steps)
+
+
+def _grid(t0: float, t1: float, n: int) -> np.ndarray:
+    """``np.linspace(t0, t1, n)`` bit for bit (numpy's own steps: arange(n) * step + t0, the
+    last point t1), without its Python layers: once per chunk on the plant's thread."""
+    step = (t1 - t0) / (n - 1)
+    if step == 0.0 or not math.isfinite(step):
+        return np.linspace(t0, t1, n)
+    k = _STEPS.get(n)
+    if k is None:
+        k = np.arange(n, dtype=float)
+        if n <= 4096:  # (a chunk's grid: at most rate_hz x chunk_s + 1 points)
+            _STEPS[n] = k
+    t = k * step
+    t += t0
+    t[-1] = t1
+    return t
 
 
 def _checked_ends(ends_m: tuple[float, float] | None, l_0: float) -> tuple[float, float] | None:
