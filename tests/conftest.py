@@ -47,6 +47,13 @@ import pytest
 
 TESTS = Path(__file__).resolve().parent
 
+# The bytecode of what the suite imports after this (the test modules as pytest rewrites their
+# asserts, and rig, drivers, model) is cached in __pycache__/ (ignored by git) even where
+# PYTHONDONTWRITEBYTECODE is set, as it is on the shared machine: every worker re-rewrote and
+# re-compiled ~75 000 lines at each start otherwise, 3.1 of the 7.1 CPU s a worker took to
+# collect the fast lane there (issue 29).
+sys.dont_write_bytecode = False
+
 #: Whole folders and modules (paths relative to tests/) in the system lane.
 SYSTEM_MODULES: frozenset[str] = frozenset(
     {
