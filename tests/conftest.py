@@ -126,6 +126,8 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # the Rig, --fast
         "rig/run/test_interlock.py::test_rig_run_rehearses_the_interlock_reset",  # `rig run --fast`
         "rig/run/test_interlock.py::test_a_latched_interlock_does_not_refuse_connect_and_the_run_asks",
+        # the simulated Rig (--fast) opened, its commissioning probe (and the Runner) on it
+        "rig/run/test_interlock.py::test_an_interlock_opened_in_the_probe_is_the_trip_not_a_sensor_verdict",
         # the calibration rule on `rig check` and on `rig run` over the FakeRig: no clock
         "rig/cli/test_calibration.py::test_rig_check_refuses_one_line_per_channel",
         "rig/cli/test_calibration.py::test_rig_check_allows_and_says_so",
@@ -148,6 +150,7 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         "rig/session/test_store.py::test_kill_9_while_creating_leaves_no_broken_session",
         "rig/session/test_files.py::test_h5dump_and_h5ls_read_a_real_session",
         "rig/session/test_files.py::test_recover_clears_the_flag_of_a_session_killed_with_sigkill",
+        "rig/session/test_files.py::test_recover_moves_a_recorded_end_left_behind_the_chunks_on",
         "rig/session/test_files.py::test_rig_sessions_recovers_crashed_sessions_and_says_so",
         "rig/session/test_files.py::test_rig_sessions_removes_what_killed_writers_left",
         "rig/session/test_files.py::test_untrusted_files_give_one_line_and_exit_2",
@@ -183,6 +186,7 @@ NOT_REAL_TIME: frozenset[str] = frozenset(
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # --fast
         "rig/run/test_interlock.py::test_rig_run_rehearses_the_interlock_reset",  # --fast
         "rig/run/test_interlock.py::test_a_latched_interlock_does_not_refuse_connect_and_the_run_asks",
+        "rig/run/test_interlock.py::test_an_interlock_opened_in_the_probe_is_the_trip_not_a_sensor_verdict",
     }
 )
 
@@ -249,7 +253,8 @@ def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool 
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    _check_tables()
+    if os.environ.get("PYTEST_XDIST_WORKER", "gw0") == "gw0":  # one worker checks for all
+        _check_tables()
     for item in items:
         try:
             module = item.path.resolve().relative_to(TESTS).as_posix()

@@ -5,6 +5,7 @@ only its own names. Read from the sources (ast), nothing imported."""
 from __future__ import annotations
 
 import ast
+import re
 from functools import cache
 from pathlib import Path
 
@@ -45,10 +46,18 @@ def _sources() -> list[Path]:
     )
 
 
+#: a source that imports from a drivers module has this (ast.parse of the other half of the 400
+#: files was half of the test's 1.8 CPU s)
+FROM_DRIVERS = re.compile(r"\bfrom[\s\\]+drivers\.")
+
+
 def test_every_drivers_name_is_imported_from_its_own_module():
     through = []
     for path in _sources():
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        text = path.read_text(encoding="utf-8")
+        if not FROM_DRIVERS.search(text):
+            continue
+        for node in ast.walk(ast.parse(text)):
             if not (
                 isinstance(node, ast.ImportFrom) and (node.module or "").startswith("drivers.")
             ):

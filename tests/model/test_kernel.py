@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy.optimize import brentq
 
 from model import Conditions, Model, load_params
 from model import kernel as kn
@@ -28,6 +27,7 @@ def _series(p_up: float, p_down: float, x_R: float, P: np.ndarray, R: float, K: 
     pressure between them found by Brent's method to 1e-9 Pa."""
     if x_R <= 0.0 or p_up == p_down:
         return 0.0
+    from scipy.optimize import brentq  # (imported at collection: ~0.35 s in every worker)
 
     def pipe(dp: float) -> float:  # R q + K q|q| = dp for q
         a = abs(dp)
