@@ -213,7 +213,9 @@ def _check_tables() -> None:
     """Every entry names a file (or folder) and a test that exist: a test renamed or moved must
     not fall silently into the fast lane's other side."""
     stale = [
-        m for m in SYSTEM_MODULES | NOT_REAL_TIME if "::" not in m and not (TESTS / m).exists()
+        m
+        for m in SYSTEM_MODULES | NOT_REAL_TIME | set(FAST_FIRST)
+        if "::" not in m and not (TESTS / m).exists()
     ]
     for entry in SYSTEM_TESTS | {e for e in NOT_REAL_TIME if "::" in e}:
         module, name = entry.split("::")
@@ -293,7 +295,8 @@ class _RealtimeFirst(OrderedDict[str, dict[str, bool]]):
     """xdist's queue of work units (scopes = groups here), popped in this order: the real-time
     group first (so that the first worker gets it, and nothing more until it is almost done:
     xdist gives a worker more once it has two tests or fewer pending), then the system modules,
-    then the fast lane's, each in the order collected. xdist pops with popitem(last=False)."""
+    then the fast lane's (FAST_FIRST first), each in xdist's order (most tests first). xdist pops
+    with popitem(last=False)."""
 
     def popitem(self, last: bool = True) -> tuple[str, dict[str, bool]]:
         if last:
@@ -302,10 +305,31 @@ class _RealtimeFirst(OrderedDict[str, dict[str, bool]]):
         return key, self.pop(key)
 
 
-def _rank(scope: str) -> int:
+#: The fast lane's longest modules, longest first (wall s at `-n 0`, 2026-12-25 09:00, load 3-4:
+#: 9.3, 9.1, 5.9, 5.2, 3.7, 3.7, 2.9, 2.4, 2.2, 2.0, 1.9): their groups go out before the rest,
+#: which xdist orders by test count, so that no long one starts last and runs alone at the end.
+FAST_FIRST: tuple[str, ...] = (
+    "rig/run/test_stroke.py",
+    "rig/run/test_runner.py",
+    "rig/run/test_suspend.py",
+    "rig/protocol/test_load.py",
+    "drivers/canopen/test_cia301.py",
+    "drivers/canopen/test_master_on_hub.py",
+    "rig/run/test_coverage.py",
+    "drivers/canopen/test_sensors.py",
+    "drivers/test_import_paths.py",
+    "test_reexports.py",
+    "drivers/canopen/test_products.py",
+)
+
+
+def _rank(scope: str) -> tuple[int, int]:
     if scope == REALTIME:
-        return 0
-    return 1 if scope.startswith("system:") else 2
+        return (0, 0)
+    if scope.startswith("system:"):
+        return (1, 0)
+    module = scope.removeprefix("fast:")
+    return (2, FAST_FIRST.index(module)) if module in FAST_FIRST else (3, 0)
 
 
 def pytest_xdist_make_scheduler(config: pytest.Config, log: object) -> object | None:

@@ -95,3 +95,27 @@ def test_the_fast_lane_leaves_out_only_the_modules_that_are_system_throughout() 
     assert c.pytest_ignore_collect(c.TESTS / "rig/catalog/helpers.py", fast) is None
     for expr in ("", "system", "not system and not slow"):
         assert c.pytest_ignore_collect(c.TESTS / "rig/run/test_soak.py", _Config(expr)) is None
+
+
+def test_the_queue_hands_out_realtime_system_then_the_longest_fast_modules_first() -> None:
+    import tests.conftest as c
+
+    q = c._RealtimeFirst()
+    for scope in (
+        "fast:model/test_params.py",
+        f"fast:{c.FAST_FIRST[1]}",
+        "system:rig/session/test_files.py",
+        f"fast:{c.FAST_FIRST[0]}",
+        c.REALTIME,
+        "fast:drivers/core/test_clock.py",
+    ):
+        q[scope] = {}
+    order = [q.popitem(last=False)[0] for _ in range(len(q))]
+    assert order == [
+        c.REALTIME,
+        "system:rig/session/test_files.py",
+        f"fast:{c.FAST_FIRST[0]}",
+        f"fast:{c.FAST_FIRST[1]}",
+        "fast:model/test_params.py",  # the rest as xdist queued them
+        "fast:drivers/core/test_clock.py",
+    ]
