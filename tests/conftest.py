@@ -121,6 +121,11 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         # the master's 1 s wall reply timeout against a silent node: failed in the fast lane at
         # load 6-8 (3 of 3 full runs there), passed alone; real time, so the realtime group
         "drivers/canopen/test_master_on_hub.py::test_silent_node_is_reported_and_does_not_stall_the_virtual_clock",
+        # the master on the simulated bus for 1.0 s / 0.6 s of wall time, counting what arrived
+        # (500 identical frames; over 100 samples): failed in the fast lane at load 5-9, three
+        # of about ten runs on 2026-12-25 (one alone at load 5); real time, so the realtime group
+        "drivers/canopen/test_master_on_hub.py::test_stuck_value_and_bad_frames_are_flagged",
+        "drivers/canopen/test_master_on_hub.py::test_factory_default_products_commissioned_and_every_channel_on_the_sync",
         "drivers/bench/test_riglike.py::test_a_type_checker_agrees",  # mypy in a subprocess
         "drivers/amplifier/test_sim.py::test_interlock_framing_over_the_pty_with_hand_made_frames",
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # the Rig, --fast
