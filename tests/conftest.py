@@ -47,6 +47,13 @@ import pytest
 
 TESTS = Path(__file__).resolve().parent
 
+# The bytecode of what the suite imports after this (the test modules as pytest rewrites their
+# asserts, and rig, drivers, model) is cached in __pycache__/ (ignored by git) even where
+# PYTHONDONTWRITEBYTECODE is set, as it is on the shared machine: every worker re-rewrote and
+# re-compiled ~75 000 lines at each start otherwise, 3.1 of the 7.1 CPU s a worker took to
+# collect the fast lane there (issue 29).
+sys.dont_write_bytecode = False
+
 #: Whole folders and modules (paths relative to tests/) in the system lane.
 SYSTEM_MODULES: frozenset[str] = frozenset(
     {
@@ -116,11 +123,18 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         # the master's 1 s wall reply timeout against a silent node: failed in the fast lane at
         # load 6-8 (3 of 3 full runs there), passed alone; real time, so the realtime group
         "drivers/canopen/test_master_on_hub.py::test_silent_node_is_reported_and_does_not_stall_the_virtual_clock",
+        # the master on the simulated bus for 1.0 s / 0.6 s of wall time, counting what arrived
+        # (500 identical frames; over 100 samples): failed in the fast lane at load 5-9, three
+        # of about ten runs on 2026-12-25 (one alone at load 5); real time, so the realtime group
+        "drivers/canopen/test_master_on_hub.py::test_stuck_value_and_bad_frames_are_flagged",
+        "drivers/canopen/test_master_on_hub.py::test_factory_default_products_commissioned_and_every_channel_on_the_sync",
         "drivers/bench/test_riglike.py::test_a_type_checker_agrees",  # mypy in a subprocess
         "drivers/amplifier/test_sim.py::test_interlock_framing_over_the_pty_with_hand_made_frames",
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # the Rig, --fast
         "rig/run/test_interlock.py::test_rig_run_rehearses_the_interlock_reset",  # `rig run --fast`
         "rig/run/test_interlock.py::test_a_latched_interlock_does_not_refuse_connect_and_the_run_asks",
+        # the simulated Rig (--fast) opened, its commissioning probe (and the Runner) on it
+        "rig/run/test_interlock.py::test_an_interlock_opened_in_the_probe_is_the_trip_not_a_sensor_verdict",
         # the calibration rule on `rig check` and on `rig run` over the FakeRig: no clock
         "rig/cli/test_calibration.py::test_rig_check_refuses_one_line_per_channel",
         "rig/cli/test_calibration.py::test_rig_check_allows_and_says_so",
@@ -143,6 +157,7 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         "rig/session/test_store.py::test_kill_9_while_creating_leaves_no_broken_session",
         "rig/session/test_files.py::test_h5dump_and_h5ls_read_a_real_session",
         "rig/session/test_files.py::test_recover_clears_the_flag_of_a_session_killed_with_sigkill",
+        "rig/session/test_files.py::test_recover_moves_a_recorded_end_left_behind_the_chunks_on",
         "rig/session/test_files.py::test_rig_sessions_recovers_crashed_sessions_and_says_so",
         "rig/session/test_files.py::test_rig_sessions_removes_what_killed_writers_left",
         "rig/session/test_files.py::test_untrusted_files_give_one_line_and_exit_2",
@@ -179,6 +194,7 @@ NOT_REAL_TIME: frozenset[str] = frozenset(
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # --fast
         "rig/run/test_interlock.py::test_rig_run_rehearses_the_interlock_reset",  # --fast
         "rig/run/test_interlock.py::test_a_latched_interlock_does_not_refuse_connect_and_the_run_asks",
+        "rig/run/test_interlock.py::test_an_interlock_opened_in_the_probe_is_the_trip_not_a_sensor_verdict",
     }
 )
 
@@ -205,7 +221,9 @@ def _check_tables() -> None:
     """Every entry names a file (or folder) and a test that exist: a test renamed or moved must
     not fall silently into the fast lane's other side."""
     stale = [
-        m for m in SYSTEM_MODULES | NOT_REAL_TIME if "::" not in m and not (TESTS / m).exists()
+        m
+        for m in SYSTEM_MODULES | NOT_REAL_TIME | set(FAST_FIRST)
+        if "::" not in m and not (TESTS / m).exists()
     ]
     for entry in SYSTEM_TESTS | {e for e in NOT_REAL_TIME if "::" in e}:
         module, name = entry.split("::")
@@ -245,7 +263,8 @@ def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool 
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    _check_tables()
+    if os.environ.get("PYTEST_XDIST_WORKER", "gw0") == "gw0":  # one worker checks for all
+        _check_tables()
     for item in items:
         try:
             module = item.path.resolve().relative_to(TESTS).as_posix()
@@ -284,7 +303,8 @@ class _RealtimeFirst(OrderedDict[str, dict[str, bool]]):
     """xdist's queue of work units (scopes = groups here), popped in this order: the real-time
     group first (so that the first worker gets it, and nothing more until it is almost done:
     xdist gives a worker more once it has two tests or fewer pending), then the system modules,
-    then the fast lane's, each in the order collected. xdist pops with popitem(last=False)."""
+    then the fast lane's (FAST_FIRST first), each in xdist's order (most tests first). xdist pops
+    with popitem(last=False)."""
 
     def popitem(self, last: bool = True) -> tuple[str, dict[str, bool]]:
         if last:
@@ -293,10 +313,31 @@ class _RealtimeFirst(OrderedDict[str, dict[str, bool]]):
         return key, self.pop(key)
 
 
-def _rank(scope: str) -> int:
+#: The fast lane's longest modules, longest first (wall s at `-n 0`, 2026-12-25 09:00, load 3-4:
+#: 9.3, 9.1, 5.9, 5.2, 3.7, 3.7, 2.9, 2.4, 2.2, 2.0, 1.9): their groups go out before the rest,
+#: which xdist orders by test count, so that no long one starts last and runs alone at the end.
+FAST_FIRST: tuple[str, ...] = (
+    "rig/run/test_stroke.py",
+    "rig/run/test_runner.py",
+    "rig/run/test_suspend.py",
+    "rig/protocol/test_load.py",
+    "drivers/canopen/test_cia301.py",
+    "drivers/canopen/test_master_on_hub.py",
+    "rig/run/test_coverage.py",
+    "drivers/canopen/test_sensors.py",
+    "drivers/test_import_paths.py",
+    "test_reexports.py",
+    "drivers/canopen/test_products.py",
+)
+
+
+def _rank(scope: str) -> tuple[int, int]:
     if scope == REALTIME:
-        return 0
-    return 1 if scope.startswith("system:") else 2
+        return (0, 0)
+    if scope.startswith("system:"):
+        return (1, 0)
+    module = scope.removeprefix("fast:")
+    return (2, FAST_FIRST.index(module)) if module in FAST_FIRST else (3, 0)
 
 
 def pytest_xdist_make_scheduler(config: pytest.Config, log: object) -> object | None:
