@@ -388,6 +388,9 @@ def pytest_configure(config: pytest.Config) -> None:
         return
     flags = tempfile.mkdtemp(prefix="meha-rig-tests-")  # 0700, made exclusively
     os.environ[_FLAGS_ENV] = flags
+    # the model-run cache (rig.session.model_runs) of this suite alone: shared by its workers and
+    # `rig` processes, never the user's, gone with the flags
+    os.environ["RIG_MODEL_CACHE"] = str(Path(flags) / "model-runs")
     config.add_cleanup(lambda: shutil.rmtree(flags, ignore_errors=True))
     _start_model_warm_up(config, Path(flags))
 

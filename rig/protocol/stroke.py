@@ -55,10 +55,19 @@ def expected_flow_m3s(
     """The model's steady mean flow [m^3/s] at one setting (nominal parameters)."""
     from model import M3S_TO_LPM, Conditions
 
+    from rig.session import model_runs
+
     if frequency_hz <= 0 or vpp_v <= 0:
         return 0.0
     cond = Conditions(frequency_hz, vpp_v, bias_v, accumulator_pa, load_kg)
-    return float(_model().operating_point(cond).flow_lpm) / M3S_TO_LPM
+    # kept on disk: a protocol run again plans its stroke without the model (rig.session.model_runs)
+    key = model_runs.run_key(repr(("expected_flow_m3s", _model().params, cond)), __file__)
+    hit = model_runs.get(key)
+    if hit is not None and isinstance(hit.get("flow_m3s"), float):
+        return float(hit["flow_m3s"])
+    q = float(_model().operating_point(cond).flow_lpm) / M3S_TO_LPM
+    model_runs.put(key, {"flow_m3s": q})
+    return q
 
 
 def step_travel(step: Step, factor: float) -> StepTravel:

@@ -34,6 +34,7 @@ from model.params import Params, ParameterSet, nominal_path
 from model.simulate import Conditions, Model
 from model.units import M3S_TO_LPM
 from rig.protocol.plan import Setpoints
+from rig.session import model_runs
 
 __all__ = ["SETTLE_S", "WINDOW_S", "CHANNELS", "parameter_u", "ModelU"]
 
@@ -93,7 +94,22 @@ class ModelU:
     def channel_u(self, sp: Setpoints) -> dict[str, float]:
         """U_model (k = 2, SI) at these set-points of each of CHANNELS: the steady flow (m^3/s),
         the load's mean velocity (the flow over A_L, m/s) and the pressures' whole-cycle means
-        (Pa), from the same perturbed runs."""
+        (Pa), from the same perturbed runs; kept on disk (rig.session.model_runs: a protocol
+        run again has its U_model without the model)."""
+        what = (self.params, sorted(self.u.items()), sp, self.gain, SETTLE_S, WINDOW_S)
+        key = model_runs.run_key(repr(("channel_u", *what)), __file__)
+        hit = model_runs.get(key)
+        if (
+            hit is not None
+            and set(hit) == {*CHANNELS}
+            and all(type(v) is float for v in hit.values())
+        ):
+            return {k: float(hit[k]) for k in CHANNELS}
+        out = self._channel_u(sp)
+        model_runs.put(key, out)
+        return out
+
+    def _channel_u(self, sp: Setpoints) -> dict[str, float]:
         c = Conditions(
             sp.frequency_hz, sp.vpp_v * self.gain, sp.bias_v * self.gain, sp.accumulator_pa,
             sp.load_kg,
