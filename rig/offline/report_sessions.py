@@ -268,8 +268,9 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
     (layout 3 and 4: a table holds a clock's channels, or the twin's model and residual series)
     rather than once per channel; the same rows as `Session.channel`, decoded by the reader's
     own `table_channel` (layout 4: counts times their scale, derived residuals measured - model)
-    from the table read once. {} where that cannot be done (older layouts, a step not stored):
-    then the series are read one by one."""
+    from the table read once; a derived residual's measured channel is the one decoded here from
+    the step's measured table, not read from the file again. {} where that cannot be done (older
+    layouts, a step not stored): then the series are read one by one."""
     from rig.session.columns import step_tables, table_channel
     from rig.session.layout import NOT_WRITTEN
 
@@ -281,7 +282,10 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
     if i not in names:
         return {}
     out: dict[tuple[int, str, str], Series] = {}
-    for ds, cols in step_tables(groups[names[i]], s.channels, bool(getattr(s, "_swmr", False))):
+    blocks: dict[str, Block] = {}  # the step's measured channels as decoded here (first wins)
+    tables = step_tables(groups[names[i]], s.channels, bool(getattr(s, "_swmr", False)))
+    tables.sort(key=lambda dc: not dc[0].name.rsplit("/", 1)[-1].startswith("channels."))
+    for ds, cols in tables:  # the measured tables first: a derived residual needs its channel
         rows = read(ds, np.s_[:], ds.name)
 
         def once(
@@ -295,9 +299,12 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
             n = int(written[-1]) + 1 if written.size else 0
 
             def measured(c: Column = c) -> Block:  # a derived residual's measured channel
-                return s.channel(i, c.channel)
+                got = blocks.get(c.channel)  # decoded above: what Session.channel gives
+                return got if got is not None else s.channel(i, c.channel)
 
             ch = table_channel(ds, c, n, once, measured)
+            if c.kind == "channels":
+                blocks.setdefault(c.channel, ch)
             out[(i, c.channel, c.kind)] = _series(ch.t_s, ch.value, ch.valid)
     return out
 
