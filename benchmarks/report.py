@@ -16,11 +16,12 @@
   - cpu_s_all: CPU seconds of each run, the report's process and its workers (on a loaded
     machine wall seconds say more about the others than about the report);
   - breakdown_s: one more cold report made phase by phase in a child process, as the command
-    does: import (rig.offline.report), read (open the session, plan the runs, read the series
+    does but one phase after another (the command assembles the measured side while the model
+    runs): import (rig.offline.report), read (open the session, plan the runs, read the series
     and make the statistics: `plan_tasks` + `build_report`), model (the CLI's `_run_models`),
-    figures (every fig_* call of the HTML), render (the HTML without its figures, the JSON,
-    writing both); and cpu_s, the CPU seconds of each phase (this process and its reaped
-    workers; figures and render together).
+    figures (every fig_* call of the HTML, and the waveform overlays `build_report` draws),
+    render (the HTML without its figures, the JSON, writing both); and cpu_s, the CPU seconds
+    of each phase (this process and its reaped workers; figures and render together).
 - load: the 1-min load average before and after each tree (other engineers share the 2 cores).
 """
 
@@ -57,14 +58,15 @@ from rig.offline import report_html as H
 from rig.cli import report as CLI
 t_import = time.perf_counter() - t0
 cpu_s = {"import": lap()}
-fig_s = [0.0]
+fig_s = [0.0, 0.0]  # wall, CPU seconds of the figures wherever they are drawn
 def timed(f):
     def g(*a, **k):
-        t = time.perf_counter()
+        t, c0 = time.perf_counter(), cpu()
         try:
             return f(*a, **k)
         finally:
             fig_s[0] += time.perf_counter() - t
+            fig_s[1] += cpu() - c0
     return g
 try:  # figures drawn together (on worker processes): time the drawing of them all
     from rig.offline import report_render as RRend
@@ -72,6 +74,11 @@ try:  # figures drawn together (on worker processes): time the drawing of them a
 except ImportError:  # figures drawn one by one as the HTML is written
     for name in [n for n in dir(H) if n.startswith("fig_")]:
         setattr(H, name, timed(getattr(H, name)))
+try:  # the waveform figures drawn with the report's data, while the model runs
+    from rig.offline import report_build as RB
+    RB.draw_waveforms = timed(RB.draw_waveforms)
+except AttributeError:
+    pass
 session, out = sys.argv[1], sys.argv[2]
 opts = R.Options(steps=None, params_file=None, ablations=True)
 t = time.perf_counter()
@@ -86,19 +93,20 @@ cpu_s["model"] = lap()
 t = time.perf_counter()
 rep = R.build_report([s], plan, got[0], opts)
 t_build = time.perf_counter() - t
-cpu_s["read"] += lap()
+fig_built = list(fig_s)  # drawn while the report's data were assembled
+cpu_s["read"] += lap() - fig_built[1]
 t = time.perf_counter()
 R.write_report(rep, out)
 t_write = time.perf_counter() - t
-cpu_s["figures_and_render"] = lap()
+cpu_s["figures_and_render"] = lap() + fig_built[1]
 s.close()
 print(json.dumps({
     "rig_from": rig.__file__,
     "import": t_import,
-    "read": t_plan + t_build,
+    "read": t_plan + t_build - fig_built[0],
     "model": t_model,
     "figures": fig_s[0],
-    "render": t_write - fig_s[0],
+    "render": t_write - (fig_s[0] - fig_built[0]),
     "model_runs": len(plan.tasks),
     "cpu_s": cpu_s,
 }))

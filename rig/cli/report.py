@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from rig.cli.catalog import catalog_query_options
 from rig.cli.errors import RigUsageError
 from rig.cli.offline_opts import executor_options, open_executor
+
+if TYPE_CHECKING:
+    from rig.offline.report_build import Plan
 
 
 def _parse_steps(text: str | None) -> tuple[int, ...] | None:
@@ -100,13 +107,14 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations, 
             plan = R.plan_tasks(opened, opts)
         except (R.ReportError, SessionFileError) as e:
             raise RigUsageError(str(e)) from None
-        results, where, model_s, cached = _run_models(plan, scheduler, workers, not no_cache)
-        try:
-            rep = R.build_report(opened, plan, results, opts)
-        except SessionFileError as e:  # damaged after all (check() read it whole)
-            raise RigUsageError(str(e)) from None
-        rep.executor, rep.model_runs, rep.model_wall_s = where, len(plan.tasks), model_s
-        rep.model_runs_cached = cached
+        with _start_models(plan, scheduler, workers, not no_cache) as runs:
+            try:  # the measured side (and its waveform figures) while the model runs
+                rep = R.build_report(opened, plan, runs.results, opts)
+            except SessionFileError as e:  # damaged after all (check() read it whole)
+                raise RigUsageError(str(e)) from None
+        model_s = runs.wall_s
+        rep.executor, rep.model_runs, rep.model_wall_s = runs.where, len(plan.tasks), model_s
+        rep.model_runs_cached = runs.cached
         html_path, json_path = R.write_report(rep, out)
     finally:
         for s in opened:
@@ -118,11 +126,36 @@ def report(sessions, out, steps, params_file, scheduler, workers, no_ablations, 
     click.echo(f"summary {json_path}")
 
 
-def _run_models(plan, scheduler: str | None, workers: int | None, use_cache: bool = True):
-    """The report's model runs (`plan.tasks`): from the model-run cache where there, the others
-    on local workers or a Dask cluster (none started when every run is cached), said on stderr:
-    (their results, where they ran, their wall seconds, how many came from the cache); a usage
-    error if they cannot run."""
+@dataclass
+class ModelRuns:
+    """A report's model runs under way (`_start_models`): `results()` waits for them."""
+
+    where: str
+    wait: Callable[[], list[dict[str, Any]]]
+    t0: float
+    cached: int = 0
+    wall_s: float = 0.0
+
+    def results(self) -> list[dict[str, Any]]:
+        from rig.offline.executor import OfflineError
+
+        try:
+            got = self.wait()
+        except OfflineError as e:
+            raise RigUsageError(str(e)) from None
+        self.wall_s = time.monotonic() - self.t0
+        return got
+
+
+@contextmanager
+def _start_models(
+    plan: Plan, scheduler: str | None, workers: int | None, use_cache: bool = True
+) -> Iterator[ModelRuns]:
+    """The report's model runs (`plan.tasks`) started: from the model-run cache where there, the
+    others on local workers or a Dask cluster (none started when every run is cached), said on
+    stderr; the caller works while they run and takes them with `results()` inside the block
+    (where they ran, their wall seconds and how many came from the cache then filled in); a
+    usage error if they cannot run."""
     from rig.offline import executor as offline
     from rig.offline import report_cache as C
 
@@ -136,7 +169,9 @@ def _run_models(plan, scheduler: str | None, workers: int | None, use_cache: boo
     found, todo = C.lookup(cache, plan.tasks)
     if not todo:
         click.echo(f"rig report: {what}) all from the model-run cache", err=True)
-        return [r for r in found if r is not None], "the model-run cache", 0.0, len(found)
+        done = [r for r in found if r is not None]
+        yield ModelRuns("the model-run cache", lambda: done, t0, len(found))
+        return
     try:
         with open_executor(scheduler, workers) as ex:
             where = ex.describe()
@@ -147,9 +182,17 @@ def _run_models(plan, scheduler: str | None, workers: int | None, use_cache: boo
                 + f") on {where}",
                 err=True,
             )
-            results, cached = C.cached_map(
-                lambda ts: ex.map(offline.run_task, ts, desc="model"), cache, plan.tasks, found
-            )
-            return results, where, time.monotonic() - t0, cached
+            wait = ex.start_map(offline.run_task, [plan.tasks[i] for i in todo], desc="model")
+            runs = ModelRuns(where, lambda: C.fill(cache, plan.tasks, found, todo, wait()), t0)
+            runs.cached = hits
+            yield runs
     except offline.OfflineError as e:
         raise RigUsageError(str(e)) from None
+
+
+def _run_models(plan, scheduler: str | None, workers: int | None, use_cache: bool = True):
+    """The report's model runs, waited for: (their results, where they ran, their wall seconds,
+    how many came from the cache) (benchmarks/report.py times them apart)."""
+    with _start_models(plan, scheduler, workers, use_cache) as runs:
+        results = runs.results()
+    return results, runs.where, runs.wall_s, runs.cached

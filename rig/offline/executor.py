@@ -18,7 +18,7 @@ from drivers.channels import MODEL_SIGNAL
 import math
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Mapping
@@ -30,6 +30,7 @@ from model.params import ParameterSet
 if TYPE_CHECKING:
     import pandas as pd
     from distributed import Client
+    from distributed import Future as DaskFuture
 
     from rig.session import StepInfo
 
@@ -37,6 +38,12 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 ABLATIONS = ("eddy", "inertance", "bulk", "prestress")  # Figs 8-9, as in `rig model --ablate`
+
+
+class Progress(Protocol):
+    """A progress bar (tqdm's): one tick per result."""
+
+    def update(self, n: int = 1) -> object: ...
 
 
 class OfflineError(RuntimeError):
@@ -223,13 +230,38 @@ class Executor:
         return "this process" if self._pool is None else f"{self.workers} local processes"
 
     def map(self, fn: Callable[[T], R], items: Sequence[T], desc: str | None = None) -> list[R]:
+        return self.start_map(fn, items, desc)()
+
+    def start_map(
+        self, fn: Callable[[T], R], items: Sequence[T], desc: str | None = None
+    ) -> Callable[[], list[R]]:
+        """`map` started now on the workers or the cluster: a function that waits for the
+        results (in input order) and gives them; the caller works meanwhile. In this process
+        (workers=1) the items run when the function is called."""
         items = list(items)
         if not items:
-            return []
+            return lambda: []
+        if self._client is not None:
+            futures = self._client.map(fn, items, pure=False)
+            return lambda: self._wait(lambda bar: self._gather(futures, bar), len(items), desc)
+        if self._pool is None:
+            return lambda: self._wait(lambda bar: _each(fn, items, bar), len(items), desc)
+        pending = [self._pool.submit(fn, it) for it in items]
+        return lambda: self._wait(lambda bar: _each(Future.result, pending, bar), len(items), desc)
+
+    def _gather(self, futures: list[DaskFuture], bar: Progress) -> list[Any]:
+        from distributed import as_completed
+
+        assert self._client is not None
+        for _ in as_completed(futures, loop=self._client.loop):
+            bar.update(1)
+        return self._client.gather(futures)
+
+    def _wait(self, run: Callable[[Progress], list[R]], n: int, desc: str | None) -> list[R]:
         from tqdm import tqdm
 
         bar = tqdm(
-            total=len(items),
+            total=n,
             unit="run",
             desc=desc,
             file=sys.stderr,
@@ -237,24 +269,7 @@ class Executor:
             leave=False,
         )
         try:
-            if self._client is not None:
-                from distributed import as_completed
-
-                futures = self._client.map(fn, items, pure=False)
-                for _ in as_completed(futures, loop=self._client.loop):
-                    bar.update(1)
-                return self._client.gather(futures)
-            if self._pool is None:
-                out = []
-                for it in items:
-                    out.append(fn(it))
-                    bar.update(1)
-                return out
-            out = []
-            for r in self._pool.map(fn, items):  # in input order
-                out.append(r)
-                bar.update(1)
-            return out
+            return run(bar)
         finally:
             bar.close()
 
@@ -271,6 +286,15 @@ class Executor:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _each(fn: Callable[[T], R], items: Sequence[T], bar: Progress) -> list[R]:
+    """fn over items in order, one tick of the progress bar each."""
+    out = []
+    for it in items:
+        out.append(fn(it))
+        bar.update(1)
+    return out
 
 
 # -- waveform jobs (rig report: sessions recorded without the live twin) ----------------------------

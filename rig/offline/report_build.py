@@ -11,7 +11,7 @@ import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -27,6 +27,7 @@ from rig.offline.executor import (
     session_points,
 )
 from rig.offline.report_checks import checks_notes
+from rig.offline.report_figures import draw_waveforms
 from rig.offline.report_data import (
     CHANNEL_UNITS,
     CHANNELS,
@@ -55,6 +56,9 @@ from rig.offline.report_sessions import (
     step_overhead_s,
     swept_axis,
 )
+
+#: the model runs' results in the plan's order, or a function that waits for them
+Results = Sequence[dict[str, Any]] | Callable[[], Sequence[dict[str, Any]]]
 
 # -- model runs ----------------------------------------------------------------------------------------
 
@@ -321,9 +325,35 @@ def _waveform(
     )
 
 
-def _session_report(
-    k: int, s: SessionLike, plan: Plan, by_key: dict[tuple[int, int, str], dict[str, Any]]
-) -> SessionReport:
+class _ByKey:
+    """The model runs' results by (session, step, variant), taken from `results` (a function
+    that waits for them: the runs under way) at the first look-up."""
+
+    def __init__(self, plan: Plan, results: Results) -> None:
+        self.plan = plan
+        self.results = results
+        self._got: dict[tuple[int, int, str], dict[str, Any]] | None = None
+
+    def get(self, key: tuple[int, int, str]) -> dict[str, Any] | None:
+        if self._got is None:
+            got = self.results() if callable(self.results) else self.results
+            self._got = dict(zip(self.plan.keys, got))
+        return self._got.get(key)
+
+
+def _flows(k: int, sr: SessionReport, plan: Plan, by_key: _ByKey) -> None:
+    """Each step's model flow and steadiness per variant."""
+    for st in sr.steps:
+        for v in plan.variants:
+            r = by_key.get((k, st.point.index, v))
+            if r is not None:
+                st.flows_lpm[v] = float(r["flow_lpm"])
+                st.steady[v] = bool(r["steady"])
+
+
+def _session_report(k: int, s: SessionLike, plan: Plan, by_key: _ByKey) -> SessionReport:
+    """Session k's report without its model flows (`_flows`): with the live twin it reads no
+    model run (the stored series are the model), so it is made while they run."""
     prov = provenance(s)
     points = session_points(s)
     axis = swept_axis(points)
@@ -335,13 +365,9 @@ def _session_report(
     for p in points:
         w = plan.windows[(k, p.index)]
         sr = StepReport(point=p, window=w)
-        for v in plan.variants:
-            r = by_key.get((k, p.index, v))
-            if r is not None:
-                sr.flows_lpm[v] = float(r["flow_lpm"])
-                sr.steady[v] = bool(r["steady"])
         cw = cycles_of(w, p.conditions.frequency_hz)
-        pairs = _step_pairs(reader, p, w, twin, by_key.get((k, p.index, "wave")))
+        wave = None if twin else by_key.get((k, p.index, "wave"))
+        pairs = _step_pairs(reader, p, w, twin, wave)
         for ch, (meas, mod) in pairs.items():
             sel = (meas.t >= cw.t0_s) & (meas.t <= cw.t1_s)
             res, m = meas.v[sel] - mod.v[sel], meas.v[sel]
@@ -381,14 +407,17 @@ def _session_report(
     )
 
 
-def build_report(
-    sessions: Sequence[Any], plan: Plan, results: Sequence[dict[str, Any]], options: Options
-) -> Report:
-    """The report of `sessions` from the model runs of `plan` (`results` in its order)."""
+def build_report(sessions: Sequence[Any], plan: Plan, results: Results, options: Options) -> Report:
+    """The report of `sessions` from the model runs of `plan` (`results` in its order, or a
+    function that waits for them: what needs no model run is made first, the waveform figures
+    of the live twin's sessions drawn, while they run)."""
     from rig import session as S
 
-    by_key = dict(zip(plan.keys, results))
+    by_key = _ByKey(plan, results)
     out = [_session_report(k, s, plan, by_key) for k, s in enumerate(sessions)]
+    draw_waveforms(out)
+    for k, sr in enumerate(out):
+        _flows(k, sr, plan, by_key)
     return Report(
         sessions=out,
         variants=list(plan.variants),

@@ -115,15 +115,27 @@ def cached_map(
     the cache)."""
     if found is None:
         found, _ = lookup(cache, tasks)
-    found = list(found)
     todo = [i for i, r in enumerate(found) if r is None]
     fresh = run([tasks[i] for i in todo]) if todo else []
+    return fill(cache, tasks, found, todo, fresh), len(tasks) - len(todo)
+
+
+def fill(
+    cache: ModelCache | None,
+    tasks: Sequence[Job | WaveJob],
+    found: Sequence[dict[str, Any] | None],
+    todo: Sequence[int],
+    fresh: Sequence[dict[str, Any]],
+) -> list[dict[str, Any]]:
+    """Every task's result, in order: `found` (a `lookup`) with the runs of the tasks `todo`
+    (`fresh`, in their order) put in, and stored in the cache."""
+    got = list(found)
     for i, r in zip(todo, fresh):
-        found[i] = r
+        got[i] = r
         t = tasks[i]
         if cache is not None and isinstance(t, Job):
             cache.put(t, r)
-    out = [r for r in found if r is not None]
+    out = [r for r in got if r is not None]
     if len(out) != len(tasks):
         raise RuntimeError("a model run returned no result (a bug)")
-    return out, len(tasks) - len(todo)
+    return out

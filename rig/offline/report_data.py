@@ -107,6 +107,9 @@ class Waveform:
     window: Window
     measured: dict[str, Series] = field(default_factory=dict)
     model: dict[str, Series] = field(default_factory=dict)
+    #: its overlay figure (base64 PNG) once drawn (report_figures.draw_waveforms: while the
+    #: model runs); None: drawn with the page
+    png: str | None = None
 
 
 @dataclass

@@ -269,3 +269,11 @@ def fig_waveform(w: Waveform, frequency_hz: float) -> str:
     axes[0, 0].legend(frameon=False, fontsize=7, loc="upper right")
     fig.tight_layout()
     return _png(fig)
+
+
+def draw_waveforms(sessions: Sequence[SessionReport]) -> None:
+    """Every waveform overlay drawn now, kept as its `png` (they need no model run)."""
+    for sr in sessions:
+        freq = {s.point.index: s.point.conditions.frequency_hz for s in sr.steps}
+        for w in sr.waveforms:
+            w.png = fig_waveform(w, freq[w.index])

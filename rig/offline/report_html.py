@@ -336,7 +336,7 @@ def _session_html(sr: SessionReport, variants: Sequence[str], batch: FigureBatch
         )
         parts.append(
             _img(
-                batch.add(fig_waveform, w, c.frequency_hz),
+                w.png if w.png is not None else batch.add(fig_waveform, w, c.frequency_hz),
                 cap,
                 f"waveform {sr.provenance.name} step {w.index}",
             )

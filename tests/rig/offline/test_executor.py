@@ -152,3 +152,35 @@ def test_lead_time_reads_the_session_timing_rule(tmp_path):
             leads[name] = (p.settle_includes_ramp, p.lead_s)
     assert leads["old"] == (False, pytest.approx(0.5))
     assert leads["new"] == (True, pytest.approx(0.4))
+
+
+def _touch(arg: tuple[str, int]) -> int:
+    """A job that leaves a mark where it ran (picklable: module level)."""
+    from pathlib import Path
+
+    d, k = arg
+    (Path(d) / f"ran-{k}").write_text("")
+    return k * k
+
+
+def test_start_map_runs_while_the_caller_works(tmp_path):
+    """start_map gives the work to the workers at once (rig report assembles the measured side
+    meanwhile) and its results, in input order, when asked; in this process it runs when asked."""
+    import time
+
+    items = [(str(tmp_path / "pool"), k) for k in range(6)]
+    (tmp_path / "pool").mkdir()
+    with Executor(workers=2) as ex:
+        wait = ex.start_map(_touch, items)
+        deadline = time.monotonic() + 120  # a generous budget on a loaded machine, no measure
+        while len(list((tmp_path / "pool").iterdir())) < 6 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(list((tmp_path / "pool").iterdir())) == 6  # all ran before anyone waited
+        assert wait() == [k * k for k in range(6)]
+    (tmp_path / "here").mkdir()
+    with Executor(workers=1) as ex:
+        wait = ex.start_map(_touch, [(str(tmp_path / "here"), k) for k in range(3)])
+        assert not list((tmp_path / "here").iterdir())  # nothing run yet
+        assert wait() == [0, 1, 4]
+        assert len(list((tmp_path / "here").iterdir())) == 3
+        assert ex.start_map(_touch, [])() == []

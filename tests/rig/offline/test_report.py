@@ -151,6 +151,45 @@ def test_recorded_windows_are_the_sessions(sessions):
             s.close()
 
 
+def test_the_measured_side_is_made_while_the_model_runs(sessions, monkeypatch):
+    """build_report given a function that waits for the model runs (rig report starts them
+    before it) makes what needs no model run first: with the live twin, every step's residuals
+    and the waveform figures, then it waits; without the twin the residuals need the runs'
+    waveforms, so it waits first. The report is the one made from the results themselves."""
+    from rig.cli.report import _run_models
+    from rig.offline import report as R
+    from rig.offline import report_build as RB
+
+    draw = RB.draw_waveforms
+    for key, first in (("twin", "drawn"), ("notwin", "waited")):
+        s = R.open_session(sessions[key])
+        try:
+            opts = R.Options(steps=None, params_file=None, ablations=True)
+            plan = R.plan_tasks([s], opts)
+            results = _run_models(plan, None, 1, False)[0]  # the module's cache left empty
+            order: list[str] = []
+
+            def drawn(ss, order=order):
+                draw(ss)
+                order.append("drawn")
+
+            def wait(order=order, results=results):
+                order.append("waited")
+                return results
+
+            monkeypatch.setattr(RB, "draw_waveforms", drawn)
+            late = R.build_report([s], plan, wait, opts)
+            assert order[0] == first and sorted(order) == ["drawn", "waited"], (key, order)
+            now = R.build_report([s], plan, results, opts)
+            a, b = R.report_json(late), R.report_json(now)
+            a["report"].pop("generated_utc"), b["report"].pop("generated_utc")
+            assert a == b
+            pngs = [[w.png for w in sr.waveforms] for sr in (late.sessions[0], now.sessions[0])]
+            assert pngs[0] == pngs[1] and all(pngs[0])
+        finally:
+            s.close()
+
+
 # --------------------------------------------------------------------------------------------
 # one session: the JSON summary against the session file
 
