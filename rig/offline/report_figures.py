@@ -51,9 +51,15 @@ def _style(ax, xlabel: str, ylabel: str) -> None:
     ax.tick_params(direction="in", top=True, right=True)
 
 
-def _png(fig, dpi: int = 90) -> str:
+#: the figures' resolution (dots per inch), as drawn and as laid out: a figure laid out at
+#: matplotlib's default 100 and saved at 90 has its text measured twice (tight_layout's renderer
+#: and the PNG's), ~20 % of its drawing
+DPI = 90
+
+
+def _png(fig) -> str:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
+    fig.savefig(buf, format="png", dpi=DPI)
     _plt().close(fig)
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
@@ -122,7 +128,7 @@ def fig_sweep(
     """Flow against the swept variable: measured (markers) and model (lines), one curve per
     session and group of the other setpoints (Figs 3-7)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=DPI)
     n = 0
     for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
         n += 1
@@ -166,7 +172,7 @@ def fig_error(
 ) -> str:
     """Flow error (measured - model)/model against the swept variable (Fig 9)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=DPI)
     n = 0
     for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
         n += 1
@@ -203,7 +209,7 @@ def fig_ablation(sr: SessionReport, variants: Sequence[str], error: bool) -> str
     curves = _curves(sr)
     ncol = min(3, len(curves))
     nrow = math.ceil(len(curves) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.3 * ncol, 2.7 * nrow), squeeze=False)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.3 * ncol, 2.7 * nrow), squeeze=False, dpi=DPI)
     for ax, (label, ss) in zip(axes.flat, curves):
         x = [_x(s, sr.axis) for s in ss]
         if not error:
@@ -250,7 +256,9 @@ def fig_waveform(w: Waveform, frequency_hz: float) -> str:
     measure window)."""
     plt = _plt()
     panels = [p for p in WAVE_PANELS if p[0] in w.measured]
-    fig, axes = plt.subplots(len(panels), 1, figsize=(6.4, 1.55 * len(panels) + 0.5), squeeze=False)
+    fig, axes = plt.subplots(
+        len(panels), 1, figsize=(6.4, 1.55 * len(panels) + 0.5), squeeze=False, dpi=DPI
+    )
     t1 = w.window.t1_s
     t0 = t1 - WAVE_CYCLES / frequency_hz if frequency_hz > 0 else w.window.t0_s
     for ax, (ch, scale, label) in zip(axes[:, 0], panels):
