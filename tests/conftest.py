@@ -64,6 +64,7 @@ SYSTEM_MODULES: frozenset[str] = frozenset(
         "rig/live/test_residuals_en.py",  # runs with the twin, the interlock on E_n
         "rig/offline/test_report.py",  # renders the report (headless Chromium)
         "rig/offline/test_report_render.py",  # matplotlib figures drawn (seconds)
+        "rig/offline/test_report_figures.py",  # a matplotlib figure drawn (a second)
         "rig/offline/test_export.py",  # runs a session, then `rig export` (and readers)
         "rig/offline/test_fit.py",  # sessions recorded on the simulated rig, fitted
         "rig/offline/test_trend.py",  # several sessions run by the Runner

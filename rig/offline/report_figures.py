@@ -57,6 +57,15 @@ def _style(ax, xlabel: str, ylabel: str) -> None:
 DPI = 90
 
 
+def _laid_out(fig):
+    """The figure's subplots fitted to their labels (tight_layout), once: tight_layout leaves a
+    placeholder layout engine on the figure, for which savefig draws the whole figure once more
+    before it draws the PNG (a third of a figure's drawing; the PNG the same byte for byte)."""
+    fig.tight_layout()
+    fig.set_layout_engine(None)
+    return fig
+
+
 def _png(fig) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI)
@@ -163,8 +172,7 @@ def fig_sweep(
     _style(ax, AXIS_LABELS[axis], "Flow rate (L min$^{-1}$)")
     ax.set_ylim(bottom=0)
     ax.legend(frameon=False, fontsize=6.5, ncol=2 if n > 4 else 1)
-    fig.tight_layout()
-    return _png(fig)
+    return _png(_laid_out(fig))
 
 
 def fig_error(
@@ -199,8 +207,7 @@ def fig_error(
     ax.axhline(0.0, color="0.5", linewidth=0.8)
     _style(ax, AXIS_LABELS[axis], "Flow rate error (%)")
     ax.legend(frameon=False, fontsize=6.5, ncol=2 if n > 4 else 1)
-    fig.tight_layout()
-    return _png(fig)
+    return _png(_laid_out(fig))
 
 
 def fig_ablation(sr: SessionReport, variants: Sequence[str], error: bool) -> str:
@@ -240,8 +247,7 @@ def fig_ablation(sr: SessionReport, variants: Sequence[str], error: bool) -> str
     for ax in list(axes.flat)[len(curves) :]:
         ax.set_visible(False)
     axes.flat[0].legend(frameon=False, fontsize=6)
-    fig.tight_layout()
-    return _png(fig)
+    return _png(_laid_out(fig))
 
 
 def _decimate(t: np.ndarray, v: np.ndarray, n: int = 3000) -> tuple[np.ndarray, np.ndarray]:
@@ -275,8 +281,7 @@ def fig_waveform(w: Waveform, frequency_hz: float) -> str:
         ax.tick_params(direction="in", top=True, right=True, labelsize=7)
     axes[-1, 0].set_xlabel("Time before the end of the measure window (ms)", fontsize=8)
     axes[0, 0].legend(frameon=False, fontsize=7, loc="upper right")
-    fig.tight_layout()
-    return _png(fig)
+    return _png(_laid_out(fig))
 
 
 def draw_waveforms(sessions: Sequence[SessionReport]) -> None:
