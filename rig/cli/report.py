@@ -134,7 +134,8 @@ class ModelRuns:
     wait: Callable[[], list[dict[str, Any]]]
     t0: float
     cached: int = 0
-    wall_s: float = 0.0
+    wall_s: float = 0.0  # from their start to when the report had them all (0: all cached)
+    ran: bool = True  # False: every run from the cache
 
     def results(self) -> list[dict[str, Any]]:
         from rig.offline.executor import OfflineError
@@ -143,7 +144,8 @@ class ModelRuns:
             got = self.wait()
         except OfflineError as e:
             raise RigUsageError(str(e)) from None
-        self.wall_s = time.monotonic() - self.t0
+        if self.ran:
+            self.wall_s = time.monotonic() - self.t0
         return got
 
 
@@ -170,7 +172,7 @@ def _start_models(
     if not todo:
         click.echo(f"rig report: {what}) all from the model-run cache", err=True)
         done = [r for r in found if r is not None]
-        yield ModelRuns("the model-run cache", lambda: done, t0, len(found))
+        yield ModelRuns("the model-run cache", lambda: done, t0, len(found), ran=False)
         return
     try:
         with open_executor(scheduler, workers) as ex:
