@@ -22,7 +22,10 @@
     figures (every fig_* call of the HTML, and the waveform overlays `build_report` draws),
     render (the HTML without its figures, the JSON, writing both); and cpu_s, the CPU seconds
     of each phase (this process and its reaped workers; figures and render together).
-- load: the 1-min load average before and after each tree (other engineers share the 2 cores).
+- the trees' runs are taken in turn (this, old, this, old, ...): a load that drifts meanwhile
+  weighs on both alike;
+- load: the 1-min load average before each cold run and before the breakdown (other engineers
+  share the 2 cores).
 """
 
 from __future__ import annotations
@@ -176,27 +179,37 @@ def breakdown(tree: Path, session: Path, out: Path, cache: Path) -> dict:
     return d
 
 
-def bench_tree(tree: Path, session: Path, d: Path, repeats: int) -> dict:
-    has_cache = (tree / "rig" / "offline" / "report_cache.py").exists()
-    load0 = os.getloadavg()[0]
-    one_report(tree, session, d / "warmup.html", d / "cache-warmup")
-    cold, warm = [], []
+def bench_trees(trees: dict[str, Path], session: Path, d: Path, repeats: int) -> dict:
+    """Each tree's figures; the trees' runs taken in turn (this, old, this, old, ...), so that a
+    load that drifts while they run weighs on each alike."""
+    for name, tree in trees.items():  # warm-up: each tree's numba cache compiled if needed
+        (d / name).mkdir()
+        one_report(tree, session, d / name / "warmup.html", d / name / "cache-warmup")
+    runs: dict[str, dict[str, list[tuple[float, float]]]] = {
+        n: {"": [], "warm_": []} for n in trees
+    }
+    loads: dict[str, list[float]] = {n: [] for n in trees}
     for k in range(repeats):
-        cache = d / f"cache-{k}"
-        cold.append(one_report(tree, session, d / f"cold{k}.html", cache))
-        if has_cache:
-            warm.append(one_report(tree, session, d / f"warm{k}.html", cache))
-    parts = breakdown(tree, session, d / "parts.html", d / "cache-parts")
-    out = {"tree": str(tree)}
-    for key, runs in (("", cold), ("warm_", warm)):
-        if runs:
-            walls = [w for w, _ in runs]
-            out[f"{key}wall_s"] = statistics.median(walls)
-            out[f"{key}wall_s_all"] = walls
-            out[f"{key}cpu_s_all"] = [c for _, c in runs]
-            out[f"{key}met"] = statistics.median(walls) <= TARGET_S
-    out["breakdown_s"] = parts
-    out["load_average_1min"] = [load0, os.getloadavg()[0]]
+        for name, tree in trees.items():
+            dd, cache = d / name, d / name / f"cache-{k}"
+            loads[name].append(os.getloadavg()[0])
+            runs[name][""].append(one_report(tree, session, dd / f"cold{k}.html", cache))
+            if (tree / "rig" / "offline" / "report_cache.py").exists():
+                runs[name]["warm_"].append(one_report(tree, session, dd / f"warm{k}.html", cache))
+    out = {}
+    for name, tree in trees.items():
+        o: dict = {"tree": str(tree)}
+        for key, got in runs[name].items():
+            if got:
+                walls = [w for w, _ in got]
+                o[f"{key}wall_s"] = statistics.median(walls)
+                o[f"{key}wall_s_all"] = walls
+                o[f"{key}cpu_s_all"] = [c for _, c in got]
+                o[f"{key}met"] = statistics.median(walls) <= TARGET_S
+        loads[name].append(os.getloadavg()[0])
+        o["breakdown_s"] = breakdown(tree, session, d / name / "parts.html", d / name / "cache-p")
+        o["load_average_1min"] = loads[name]  # before each cold run, then before the breakdown
+        out[name] = o
     return out
 
 
@@ -211,10 +224,8 @@ def main() -> None:
         d = Path(tmp)
         session = a.session or record(d / "session")
         out["session"] = {"path": str(session), "recorded_here": a.session is None}
-        for name, tree in (("this", REPO), ("old", a.old)):
-            if tree is not None:
-                (d / name).mkdir()
-                out[name] = bench_tree(tree.resolve(), session, d / name, a.repeats)
+        trees = {n: t.resolve() for n, t in (("this", REPO), ("old", a.old)) if t is not None}
+        out.update(bench_trees(trees, session, d, a.repeats))
     if "old" in out:
         out["speedup_cold"] = out["old"]["wall_s"] / out["this"]["wall_s"]
     print(json.dumps(out))
