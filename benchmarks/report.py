@@ -16,12 +16,16 @@
   - cpu_s_all: CPU seconds of each run, the report's process and its workers (on a loaded
     machine wall seconds say more about the others than about the report);
   - breakdown_s: one more cold report made phase by phase in a child process, as the command
-    does: import (rig.offline.report), read (open the session, plan the runs, read the series
+    does but one phase after another (the command assembles the measured side while the model
+    runs): import (rig.offline.report), read (open the session, plan the runs, read the series
     and make the statistics: `plan_tasks` + `build_report`), model (the CLI's `_run_models`),
-    figures (every fig_* call of the HTML), render (the HTML without its figures, the JSON,
-    writing both); and cpu_s, the CPU seconds of each phase (this process and its reaped
-    workers; figures and render together).
-- load: the 1-min load average before and after each tree (other engineers share the 2 cores).
+    figures (every fig_* call of the HTML, and the waveform overlays `build_report` draws),
+    render (the HTML without its figures, the JSON, writing both); and cpu_s, the CPU seconds
+    of each phase (this process and its reaped workers; figures and render together).
+- the trees' runs are taken in turn (this, old, this, old, ...): a load that drifts meanwhile
+  weighs on both alike;
+- load: the 1-min load average before each cold run and before the breakdown (other engineers
+  share the 2 cores).
 """
 
 from __future__ import annotations
@@ -57,14 +61,15 @@ from rig.offline import report_html as H
 from rig.cli import report as CLI
 t_import = time.perf_counter() - t0
 cpu_s = {"import": lap()}
-fig_s = [0.0]
+fig_s = [0.0, 0.0]  # wall, CPU seconds of the figures wherever they are drawn
 def timed(f):
     def g(*a, **k):
-        t = time.perf_counter()
+        t, c0 = time.perf_counter(), cpu()
         try:
             return f(*a, **k)
         finally:
             fig_s[0] += time.perf_counter() - t
+            fig_s[1] += cpu() - c0
     return g
 try:  # figures drawn together (on worker processes): time the drawing of them all
     from rig.offline import report_render as RRend
@@ -72,6 +77,11 @@ try:  # figures drawn together (on worker processes): time the drawing of them a
 except ImportError:  # figures drawn one by one as the HTML is written
     for name in [n for n in dir(H) if n.startswith("fig_")]:
         setattr(H, name, timed(getattr(H, name)))
+try:  # the waveform figures drawn with the report's data, while the model runs
+    from rig.offline import report_build as RB
+    RB.draw_waveforms = timed(RB.draw_waveforms)
+except AttributeError:
+    pass
 session, out = sys.argv[1], sys.argv[2]
 opts = R.Options(steps=None, params_file=None, ablations=True)
 t = time.perf_counter()
@@ -86,19 +96,20 @@ cpu_s["model"] = lap()
 t = time.perf_counter()
 rep = R.build_report([s], plan, got[0], opts)
 t_build = time.perf_counter() - t
-cpu_s["read"] += lap()
+fig_built = list(fig_s)  # drawn while the report's data were assembled
+cpu_s["read"] += lap() - fig_built[1]
 t = time.perf_counter()
 R.write_report(rep, out)
 t_write = time.perf_counter() - t
-cpu_s["figures_and_render"] = lap()
+cpu_s["figures_and_render"] = lap() + fig_built[1]
 s.close()
 print(json.dumps({
     "rig_from": rig.__file__,
     "import": t_import,
-    "read": t_plan + t_build,
+    "read": t_plan + t_build - fig_built[0],
     "model": t_model,
     "figures": fig_s[0],
-    "render": t_write - fig_s[0],
+    "render": t_write - (fig_s[0] - fig_built[0]),
     "model_runs": len(plan.tasks),
     "cpu_s": cpu_s,
 }))
@@ -168,27 +179,37 @@ def breakdown(tree: Path, session: Path, out: Path, cache: Path) -> dict:
     return d
 
 
-def bench_tree(tree: Path, session: Path, d: Path, repeats: int) -> dict:
-    has_cache = (tree / "rig" / "offline" / "report_cache.py").exists()
-    load0 = os.getloadavg()[0]
-    one_report(tree, session, d / "warmup.html", d / "cache-warmup")
-    cold, warm = [], []
+def bench_trees(trees: dict[str, Path], session: Path, d: Path, repeats: int) -> dict:
+    """Each tree's figures; the trees' runs taken in turn (this, old, this, old, ...), so that a
+    load that drifts while they run weighs on each alike."""
+    for name, tree in trees.items():  # warm-up: each tree's numba cache compiled if needed
+        (d / name).mkdir()
+        one_report(tree, session, d / name / "warmup.html", d / name / "cache-warmup")
+    runs: dict[str, dict[str, list[tuple[float, float]]]] = {
+        n: {"": [], "warm_": []} for n in trees
+    }
+    loads: dict[str, list[float]] = {n: [] for n in trees}
     for k in range(repeats):
-        cache = d / f"cache-{k}"
-        cold.append(one_report(tree, session, d / f"cold{k}.html", cache))
-        if has_cache:
-            warm.append(one_report(tree, session, d / f"warm{k}.html", cache))
-    parts = breakdown(tree, session, d / "parts.html", d / "cache-parts")
-    out = {"tree": str(tree)}
-    for key, runs in (("", cold), ("warm_", warm)):
-        if runs:
-            walls = [w for w, _ in runs]
-            out[f"{key}wall_s"] = statistics.median(walls)
-            out[f"{key}wall_s_all"] = walls
-            out[f"{key}cpu_s_all"] = [c for _, c in runs]
-            out[f"{key}met"] = statistics.median(walls) <= TARGET_S
-    out["breakdown_s"] = parts
-    out["load_average_1min"] = [load0, os.getloadavg()[0]]
+        for name, tree in trees.items():
+            dd, cache = d / name, d / name / f"cache-{k}"
+            loads[name].append(os.getloadavg()[0])
+            runs[name][""].append(one_report(tree, session, dd / f"cold{k}.html", cache))
+            if (tree / "rig" / "offline" / "report_cache.py").exists():
+                runs[name]["warm_"].append(one_report(tree, session, dd / f"warm{k}.html", cache))
+    out = {}
+    for name, tree in trees.items():
+        o: dict = {"tree": str(tree)}
+        for key, got in runs[name].items():
+            if got:
+                walls = [w for w, _ in got]
+                o[f"{key}wall_s"] = statistics.median(walls)
+                o[f"{key}wall_s_all"] = walls
+                o[f"{key}cpu_s_all"] = [c for _, c in got]
+                o[f"{key}met"] = statistics.median(walls) <= TARGET_S
+        loads[name].append(os.getloadavg()[0])
+        o["breakdown_s"] = breakdown(tree, session, d / name / "parts.html", d / name / "cache-p")
+        o["load_average_1min"] = loads[name]  # before each cold run, then before the breakdown
+        out[name] = o
     return out
 
 
@@ -203,10 +224,8 @@ def main() -> None:
         d = Path(tmp)
         session = a.session or record(d / "session")
         out["session"] = {"path": str(session), "recorded_here": a.session is None}
-        for name, tree in (("this", REPO), ("old", a.old)):
-            if tree is not None:
-                (d / name).mkdir()
-                out[name] = bench_tree(tree.resolve(), session, d / name, a.repeats)
+        trees = {n: t.resolve() for n, t in (("this", REPO), ("old", a.old)) if t is not None}
+        out.update(bench_trees(trees, session, d, a.repeats))
     if "old" in out:
         out["speedup_cold"] = out["old"]["wall_s"] / out["this"]["wall_s"]
     print(json.dumps(out))

@@ -51,9 +51,24 @@ def _style(ax, xlabel: str, ylabel: str) -> None:
     ax.tick_params(direction="in", top=True, right=True)
 
 
-def _png(fig, dpi: int = 90) -> str:
+#: the figures' resolution (dots per inch), as drawn and as laid out: a figure laid out at
+#: matplotlib's default 100 and saved at 90 has its text measured twice (tight_layout's renderer
+#: and the PNG's), ~20 % of its drawing
+DPI = 90
+
+
+def _laid_out(fig):
+    """The figure's subplots fitted to their labels (tight_layout), once: tight_layout leaves a
+    placeholder layout engine on the figure, for which savefig draws the whole figure once more
+    before it draws the PNG (a third of a figure's drawing; the PNG the same byte for byte)."""
+    fig.tight_layout()
+    fig.set_layout_engine(None)
+    return fig
+
+
+def _png(fig) -> str:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
+    fig.savefig(buf, format="png", dpi=DPI)
     _plt().close(fig)
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
@@ -122,7 +137,7 @@ def fig_sweep(
     """Flow against the swept variable: measured (markers) and model (lines), one curve per
     session and group of the other setpoints (Figs 3-7)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=DPI)
     n = 0
     for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
         n += 1
@@ -157,8 +172,7 @@ def fig_sweep(
     _style(ax, AXIS_LABELS[axis], "Flow rate (L min$^{-1}$)")
     ax.set_ylim(bottom=0)
     ax.legend(frameon=False, fontsize=6.5, ncol=2 if n > 4 else 1)
-    fig.tight_layout()
-    return _png(fig)
+    return _png(_laid_out(fig))
 
 
 def fig_error(
@@ -166,7 +180,7 @@ def fig_error(
 ) -> str:
     """Flow error (measured - model)/model against the swept variable (Fig 9)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=DPI)
     n = 0
     for si, c, lab, ss, x in _each_curve(plt, sessions, axis, multi):
         n += 1
@@ -193,8 +207,7 @@ def fig_error(
     ax.axhline(0.0, color="0.5", linewidth=0.8)
     _style(ax, AXIS_LABELS[axis], "Flow rate error (%)")
     ax.legend(frameon=False, fontsize=6.5, ncol=2 if n > 4 else 1)
-    fig.tight_layout()
-    return _png(fig)
+    return _png(_laid_out(fig))
 
 
 def fig_ablation(sr: SessionReport, variants: Sequence[str], error: bool) -> str:
@@ -203,7 +216,7 @@ def fig_ablation(sr: SessionReport, variants: Sequence[str], error: bool) -> str
     curves = _curves(sr)
     ncol = min(3, len(curves))
     nrow = math.ceil(len(curves) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.3 * ncol, 2.7 * nrow), squeeze=False)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.3 * ncol, 2.7 * nrow), squeeze=False, dpi=DPI)
     for ax, (label, ss) in zip(axes.flat, curves):
         x = [_x(s, sr.axis) for s in ss]
         if not error:
@@ -234,8 +247,7 @@ def fig_ablation(sr: SessionReport, variants: Sequence[str], error: bool) -> str
     for ax in list(axes.flat)[len(curves) :]:
         ax.set_visible(False)
     axes.flat[0].legend(frameon=False, fontsize=6)
-    fig.tight_layout()
-    return _png(fig)
+    return _png(_laid_out(fig))
 
 
 def _decimate(t: np.ndarray, v: np.ndarray, n: int = 3000) -> tuple[np.ndarray, np.ndarray]:
@@ -250,7 +262,9 @@ def fig_waveform(w: Waveform, frequency_hz: float) -> str:
     measure window)."""
     plt = _plt()
     panels = [p for p in WAVE_PANELS if p[0] in w.measured]
-    fig, axes = plt.subplots(len(panels), 1, figsize=(6.4, 1.55 * len(panels) + 0.5), squeeze=False)
+    fig, axes = plt.subplots(
+        len(panels), 1, figsize=(6.4, 1.55 * len(panels) + 0.5), squeeze=False, dpi=DPI
+    )
     t1 = w.window.t1_s
     t0 = t1 - WAVE_CYCLES / frequency_hz if frequency_hz > 0 else w.window.t0_s
     for ax, (ch, scale, label) in zip(axes[:, 0], panels):
@@ -267,5 +281,12 @@ def fig_waveform(w: Waveform, frequency_hz: float) -> str:
         ax.tick_params(direction="in", top=True, right=True, labelsize=7)
     axes[-1, 0].set_xlabel("Time before the end of the measure window (ms)", fontsize=8)
     axes[0, 0].legend(frameon=False, fontsize=7, loc="upper right")
-    fig.tight_layout()
-    return _png(fig)
+    return _png(_laid_out(fig))
+
+
+def draw_waveforms(sessions: Sequence[SessionReport]) -> None:
+    """Every waveform overlay drawn now, kept as its `png` (they need no model run)."""
+    for sr in sessions:
+        freq = {s.point.index: s.point.conditions.frequency_hz for s in sr.steps}
+        for w in sr.waveforms:
+            w.png = fig_waveform(w, freq[w.index])
