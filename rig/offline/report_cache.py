@@ -8,85 +8,40 @@ as their exact repr), the contents of the `model` package's source files, and th
 and numba versions. A change to any of them is a new key, never a stale hit. Waveform jobs
 (sessions without the live twin) are not cached: they are few and large.
 
-Where: $RIG_MODEL_CACHE (a directory; `off` turns the cache off), else
-$XDG_CACHE_HOME/meha-rig/model-runs, else ~/.cache/meha-rig/model-runs. One JSON file per run,
-written atomically; an unreadable or unwritable entry is a miss, never an error.
+Where, and how (rig.session.model_runs, whose store the stroke plan and U_model share):
+$RIG_MODEL_CACHE (a directory; `off` turns the cache off), else $XDG_CACHE_HOME/meha-rig/model-runs,
+else ~/.cache/meha-rig/model-runs. One JSON file per run, written atomically; an unreadable or
+unwritable entry is a miss, never an error.
 """
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
-import os
-import platform
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from rig.offline.executor import Job, WaveJob
-
-CACHE_ENV = "RIG_MODEL_CACHE"
-OFF = "off"
-
-
-def cache_dir() -> Path | None:
-    """The cache directory ($RIG_MODEL_CACHE, the XDG cache, ~/.cache), None when turned off."""
-    env = os.environ.get(CACHE_ENV, "").strip()
-    if env.lower() == OFF:
-        return None
-    if env:
-        return Path(env).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME", "").strip() or str(Path.home() / ".cache")
-    return Path(base) / "meha-rig" / "model-runs"
-
-
-@functools.lru_cache(maxsize=1)
-def model_digest() -> str:
-    """SHA-256 over the model package's sources and the versions its numbers depend on."""
-    import model
-    import numba
-    import numpy
-
-    h = hashlib.sha256()
-    for f in sorted(Path(model.__file__).parent.glob("*.py")):
-        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
-    h.update(f"{platform.python_version()} {numpy.__version__} {numba.__version__}".encode())
-    return h.hexdigest()
+from rig.session import model_runs
+from rig.session.model_runs import cache_dir
 
 
 def task_key(task: Job) -> str:
-    return hashlib.sha256(f"{model_digest()}\n{task!r}".encode()).hexdigest()
+    """The run's key in the store (rig.session.model_runs): its repr with the model's digest."""
+    return model_runs.run_key(repr(task))
 
 
 @dataclass
 class ModelCache:
-    """Operating-point results on disk, by `task_key`."""
+    """Operating-point results on disk, by `task_key` (rig.session.model_runs' store)."""
 
     root: Path
 
-    def _path(self, key: str) -> Path:
-        return self.root / key[:2] / f"{key}.json"
-
     def get(self, task: Job) -> dict[str, Any] | None:
-        try:
-            d = json.loads(self._path(task_key(task)).read_text())
-        except (OSError, ValueError):
-            return None
-        return d if isinstance(d, dict) else None
+        return model_runs.get(task_key(task), self.root)
 
     def put(self, task: Job, result: dict[str, Any]) -> None:
-        p = self._path(task_key(task))
-        try:
-            p.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=".tmp-", suffix=".json")
-            with os.fdopen(fd, "w") as fh:
-                json.dump(result, fh, allow_nan=True)
-            os.replace(tmp, p)
-        except (OSError, TypeError, ValueError):
-            pass  # a read-only or full cache: the report is made all the same
+        model_runs.put(task_key(task), result, self.root)  # unwritable: the report all the same
 
 
 def open_cache(enabled: bool = True) -> ModelCache | None:

@@ -22,7 +22,7 @@ import platform
 import tempfile
 from pathlib import Path
 
-__all__ = ["CACHE_ENV", "OFF", "cache_dir", "model_digest", "run_key", "get", "put"]
+__all__ = ["CACHE_ENV", "OFF", "cache_dir", "model_digest", "run_key", "path", "get", "put"]
 
 CACHE_ENV = "RIG_MODEL_CACHE"
 OFF = "off"
@@ -63,7 +63,8 @@ def run_key(description: str, *sources: str | Path) -> str:
     return h.hexdigest()
 
 
-def _path(root: Path, key: str) -> Path:
+def path(key: str, root: Path) -> Path:
+    """Where run `key` is kept under `root`."""
     return root / key[:2] / f"{key}.json"
 
 
@@ -73,7 +74,7 @@ def get(key: str, root: Path | None = None) -> dict | None:
     if root is None:
         return None
     try:
-        d = json.loads(_path(root, key).read_text())
+        d = json.loads(path(key, root).read_text())
     except (OSError, ValueError):
         return None
     return d if isinstance(d, dict) else None
@@ -84,7 +85,7 @@ def put(key: str, result: dict, root: Path | None = None) -> None:
     root = cache_dir() if root is None else root
     if root is None:
         return
-    p = _path(root, key)
+    p = path(key, root)
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=".tmp-", suffix=".json")

@@ -12,13 +12,14 @@ import pytest
 from model import Conditions, load_params
 from rig.offline import report_cache as C
 from rig.offline.executor import Job, WaveJob, run_task
+from rig.session import model_runs as R
 
 COND = Conditions(frequency_hz=200.0, vpp_v=6.0, bias_v=3.0, accumulator_pa=0.4e6, load_kg=8.0)
 
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv(C.CACHE_ENV, str(tmp_path / "runs"))
+    monkeypatch.setenv(R.CACHE_ENV, str(tmp_path / "runs"))
     c = C.open_cache()
     assert c is not None and c.root == tmp_path / "runs"
     return c
@@ -59,14 +60,14 @@ def test_what_the_result_depends_on_is_in_the_key(cache, monkeypatch):
     keys = {C.task_key(j) for j in [base, *others]}
     assert len(keys) == 1 + len(others)
     k0 = C.task_key(base)
-    monkeypatch.setattr(C, "model_digest", lambda: "another model")
+    monkeypatch.setattr(R, "model_digest", lambda: "another model")
     assert C.task_key(base) != k0  # a changed model source is a new key
 
 
 def test_a_damaged_entry_is_a_miss_and_is_rewritten(cache):
     job = Job(load_params(), COND)
     cache.put(job, {"flow_lpm": 1.0})
-    path = cache._path(C.task_key(job))
+    path = R.path(C.task_key(job), cache.root)
     path.write_text('{"flow_lpm": ')  # cut short
     assert cache.get(job) is None
     run, calls = _counting_run()
@@ -87,11 +88,11 @@ def test_waveform_jobs_always_run(cache):
 
 
 def test_off_and_default_places(monkeypatch, tmp_path):
-    monkeypatch.setenv(C.CACHE_ENV, "off")
-    assert C.cache_dir() is None and C.open_cache() is None
-    monkeypatch.delenv(C.CACHE_ENV)
+    monkeypatch.setenv(R.CACHE_ENV, "off")
+    assert R.cache_dir() is None and C.open_cache() is None
+    monkeypatch.delenv(R.CACHE_ENV)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    assert C.cache_dir() == tmp_path / "meha-rig" / "model-runs"
+    assert R.cache_dir() == tmp_path / "meha-rig" / "model-runs"
     assert C.open_cache(enabled=False) is None
 
 
