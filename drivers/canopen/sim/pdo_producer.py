@@ -229,12 +229,7 @@ class PdoProducer:
             if p.ttype == 0 and payload == p.last_payload:
                 continue
             p.last_payload = payload
-            if not p.extended:
-                out.append((p.can_id, payload))
-            elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):
-                self._stats.tpdo_sent += 1
-            elif not self._app.silent:
-                self._stats.dropped_late += 1
+            self._emit(p, payload, out, sync_count)
         return out
 
     def _faulty_frames(
@@ -245,13 +240,18 @@ class PdoProducer:
             return []
         out: list[tuple[int, bytes]] = []
         for p, payload in self._in_window(due, sync):
-            if not p.extended:
-                out.append((p.can_id, payload))
-            elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):
-                self._stats.tpdo_sent += 1
-            elif not self._app.silent:
-                self._stats.dropped_late += 1
+            self._emit(p, payload, out, sync_count)
         return out
+
+    def _emit(self, p: Tpdo, payload: bytes, out: list[tuple[int, bytes]], sync_count: int) -> None:
+        """A TPDO's frame: an 11-bit one into the SYNC's burst (`out`), an extended one sent on
+        its own (counted sent, or dropped late)."""
+        if not p.extended:
+            out.append((p.can_id, payload))
+        elif self._send(p.can_id, payload, extended=True, unless_sync_after=sync_count):
+            self._stats.tpdo_sent += 1
+        elif not self._app.silent:
+            self._stats.dropped_late += 1
 
     def _refreshed(self, sample: Mapping[str, float]) -> bool:
         """The node's process values refreshed from `sample`; False (counted, logged now and
