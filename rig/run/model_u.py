@@ -202,8 +202,10 @@ class ModelU:
                 target=_worker, args=(*args, pdeath), name="model-u", daemon=True
             )
             self._proc.start()
+        pid = self._proc.pid
         try:  # at once, so that its start (an interpreter, numpy, the model) runs at NICE too
-            os.setpriority(os.PRIO_PROCESS, self._proc.pid or 0, NICE)
+            if pid:  # (never 0: that would be this process)
+                os.setpriority(os.PRIO_PROCESS, pid, NICE)
         except (AttributeError, OSError):
             pass
         w.close()  # this end's copy: the reader sees the end when the child's goes
