@@ -786,12 +786,20 @@ class StubWire:
         return True
 
 
-T_IMPORT = time.time()
+#: the rig time's origin: each test's start (the `microseconds` sampler's INTEGER32 holds
+#: 2147 s of it; since this module's import it overflowed when a slow suite (37 min beside two
+#: spinners) reached these tests after 35.8 min, and every TPDO was a sample error)
+_T0 = [time.time()]
 
 
-def since_import(msg: can.Message) -> float:
-    """Rig time [s] of a frame: its bus stamp since this module was imported."""
-    return msg.timestamp - T_IMPORT
+@pytest.fixture(autouse=True)
+def _rig_time_from_the_tests_start() -> None:
+    _T0[0] = time.time()
+
+
+def since_start(msg: can.Message) -> float:
+    """Rig time [s] of a frame: its bus stamp since this test began."""
+    return msg.timestamp - _T0[0]
 
 
 def std(cob_id: int, data: bytes = b"", timestamp: float | None = None) -> can.Message:
@@ -806,7 +814,7 @@ def std(cob_id: int, data: bytes = b"", timestamp: float | None = None) -> can.M
 def test_late_reply_dropped_and_counted() -> None:
     wire = StubWire()
     probe = Probe(tpdo1=TpdoDefault(cob_id=0x185, transmission_type=1, mapping=(0x60000120,)))
-    with NodeSet(wire, [probe], microseconds, since_import) as ns:
+    with NodeSet(wire, [probe], microseconds, since_start) as ns:
         ns.start()
         ns.on_frame(std(0x000, b"\x01\x00"), 0)
         wire.bus_syncs = 1
@@ -824,7 +832,7 @@ def test_late_reply_dropped_and_counted() -> None:
 def test_sync_window_drops_a_slow_reply() -> None:
     wire = StubWire()
     probe = Probe(tpdo1=TpdoDefault(cob_id=0x185, transmission_type=1, mapping=(0x60000120,)))
-    with NodeSet(wire, [probe], microseconds, since_import) as ns:
+    with NodeSet(wire, [probe], microseconds, since_start) as ns:
         ns.start()
         ns.on_frame(std(0x000, b"\x01\x00"), 0)
         probe.od[(0x1007, 0)].value = 1000  # 1 ms window
@@ -838,7 +846,7 @@ def test_node_set_routing_and_lookup() -> None:
     wire = StubWire()
     a, c = Probe(0x05), Probe(0x06)
     c.name = "other"
-    with NodeSet(wire, [a, c], microseconds, since_import) as ns:
+    with NodeSet(wire, [a, c], microseconds, since_start) as ns:
         assert ns.node(0x06) is c and ns["probe"] is a and ns["x"] is a
         ns.start()
         ids = [m.arbitration_id for m in wire.sent]
@@ -848,7 +856,7 @@ def test_node_set_routing_and_lookup() -> None:
         ns.on_frame(std(0x606, b"\x40\x00\x10\x00\x00\x00\x00\x00"), 0)
         assert wire.sent[-1].arbitration_id == 0x586 and wire.sent[-1].data[0] == 0x43
     with pytest.raises(ValueError):
-        NodeSet(wire, [Probe(0x05), Probe(0x05)], microseconds, since_import)
+        NodeSet(wire, [Probe(0x05), Probe(0x05)], microseconds, since_start)
 
 
 def test_from_canopen_od() -> None:
@@ -868,7 +876,7 @@ def test_canhub_if_present(given: str) -> None:
     hub = canhub.CanHub()
     probe = Probe(tpdo1=TpdoDefault(cob_id=0x185, transmission_type=1, mapping=(0x60000120,)))
     wire = hub if given == "hub" else (lambda sink: hub.attach("sim", sink))
-    ns = NodeSet(wire, [probe], microseconds, since_import, port_name="sim")
+    ns = NodeSet(wire, [probe], microseconds, since_start, port_name="sim")
     bus = hub_bus.HubBus(hub)
     try:
         ns.start()
