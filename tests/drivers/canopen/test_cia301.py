@@ -636,14 +636,14 @@ def test_heartbeats_go_out_with_the_syncs_when_the_timer_thread_cannot_serve_the
     b.start()
     node.sdo[0x1017].raw = 20  # ms
     start = b.rec.mark()
-    t_end = time.monotonic() + 0.3
-    while time.monotonic() < t_end:
+    for _ in range(10):  # each SYNC more than a period after the one before: a heartbeat due
         b.net.sync.transmit()
-        time.sleep(0.002)
+        time.sleep(0.025)  # (a loaded machine only makes the gaps longer)
     b.barrier(node)
     beats = b.rec.of(0x700 + PROBE_ID, since=start)
-    # 0.3 s at 20 ms: ~15; a loaded machine may carry the SYNCs late, so a third is asked
-    assert len(beats) >= 5, len(beats)
+    # one per SYNC carried (the first SYNC may come before the first one is due): no wall-time
+    # bound, so a loaded machine cannot miss it
+    assert len(beats) >= 9, len(beats)
     assert {bytes(f.data) for f in beats} == {b"\x7f"}
 
 
