@@ -222,7 +222,9 @@ class RigOpener:
     def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> CanMaster:
         """The master's network and the bus its SYNC goes out on (drivers/canopen/master.py: the master
         reads its SYNC back in bus order), then the sensors of the rig file and the master."""
-        import can
+        from drivers.core.pycan import import_python_can
+
+        can = import_python_can()  # first, before canopen: python-can without asammdf's import
 
         from drivers.canopen.master import CanMaster
         from drivers.canopen.network import open_network

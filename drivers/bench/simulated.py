@@ -19,8 +19,9 @@ import contextlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
-import can
 import numpy as np
+
+from drivers.core.pycan import import_python_can
 
 if TYPE_CHECKING:
     from drivers.core.clock import RigClock
@@ -29,6 +30,9 @@ if TYPE_CHECKING:
     from drivers.canopen.sim.hub import CanHub
     from drivers.canopen.sim.hub_bus import HubBus
     from drivers.simkit.plant import Plant
+    import can
+
+import_python_can()  # before the simulated nodes import python-can: without asammdf's import
 
 
 @dataclass
