@@ -84,6 +84,7 @@ SYSTEM_MODULES: frozenset[str] = frozenset(
         "rig/run/test_hangup.py",  # the key reader on a pseudo-terminal whose master closes
         "rig/session/test_disk.py",  # a run that fills a small file system
         "rig/catalog/",  # Tiled servers on 127.0.0.1 (and PostgreSQL), `rig run --catalog`
+        "drivers/core/test_pycan.py",  # what a fresh interpreter imports (subprocesses)
     }
 )
 
@@ -191,6 +192,7 @@ NOT_REAL_TIME: frozenset[str] = frozenset(
         "rig/run/test_en_sweep.py",  # the model only, no rig
         "rig/run/test_hangup.py",  # a pty, no rig
         "rig/run/test_model_u.py",  # U_model's background process, no rig
+        "drivers/core/test_pycan.py",  # fresh interpreters, no rig
         "drivers/bench/test_riglike.py::test_a_type_checker_agrees",
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # --fast
         "rig/run/test_interlock.py::test_rig_run_rehearses_the_interlock_reset",  # --fast
