@@ -12,7 +12,7 @@ from typing import Self, TypedDict
 
 from drivers.canopen.sim.hub import CanHub
 from drivers.canopen.sim.hub_port import _JOIN_S
-from drivers.canopen.sim.socketcand_client import _Client
+from drivers.canopen.sim.socketcand_client import TX_COALESCE_S, _Client
 from drivers.core.threads import name_this_thread
 
 log = logging.getLogger(__name__)
@@ -38,7 +38,9 @@ class SocketcandServer:
     own default is 29536). ``handshake_gap`` (s): how long frames are held after a client's
     ``rawmode`` ack, so that none shares a read with that ack. ``client_queue_bytes``: each
     client's send queue (frames as text, ~35 bytes each); a client that reads so slowly that
-    its queue fills has frames dropped, for it alone, counted in ``stats()``."""
+    its queue fills has frames dropped, for it alone, counted in ``stats()``. ``job_batch_s``:
+    a BCM send job faster than this carries its slots in batches of it (see ``_CyclicJob``; 0:
+    one wake-up per slot); the default is the writer's own segment, ``TX_COALESCE_S``."""
 
     def __init__(
         self,
@@ -49,6 +51,7 @@ class SocketcandServer:
         bus_name: str = "meha",
         handshake_gap: float = 0.05,
         client_queue_bytes: int = CLIENT_QUEUE_BYTES,
+        job_batch_s: float = TX_COALESCE_S,
     ) -> None:
         if not 1 <= len(bus_name) <= 16 or any(c.isspace() or c in "<>" for c in bus_name):
             raise ValueError(f"bus name {bus_name!r}: 1-16 characters, no spaces or '<', '>'")
@@ -58,6 +61,9 @@ class SocketcandServer:
         if client_queue_bytes < 64:
             raise ValueError(f"client_queue_bytes {client_queue_bytes}: at least 64 (one frame)")
         self.client_queue_bytes = int(client_queue_bytes)
+        if not 0.0 <= job_batch_s <= 0.1:
+            raise ValueError(f"job_batch_s {job_batch_s}: 0 to 0.1 s")
+        self.job_batch_s = float(job_batch_s)  # BCM jobs faster than this: batched (_CyclicJob)
         self.dropped_by_closed = 0  # frames dropped for clients that have disconnected since
         self._lock = threading.Lock()
         self._clients: set[_Client] = set()

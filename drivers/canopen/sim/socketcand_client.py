@@ -42,13 +42,24 @@ class _CyclicJob:
     (counted: a simulation that far behind is not a bus to be trusted). How late the thread
     carried its frames is kept (``late_hist``) and reported by the server's ``stats()``.
     ``update`` changes the frame, not the timer; ``delete`` or the client's disconnect ends it.
+
+    ``batch_s`` (the server's ``job_batch_s``): a job faster than that wakes once per ``batch_s``
+    and carries the slots passed since, each as above (its slot's stamp, in order, the hub's
+    arbitration against its slots unchanged: ``_set_due`` after each): what a late wake-up does,
+    on purpose. The server's writer sends a client's frames in segments of ``TX_COALESCE_S``
+    anyway, so a client sees the same stamps in the same segments; the bench's process saves a
+    thread wake-up per slot (~40 us of CPU each on this machine: 0.04 of a core at 1 kHz).
     """
 
     MAX_CATCH_UP_S = 0.25
     EDGES_S = (0.0, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
 
-    def __init__(self, port: Port, msg: can.Message, interval_s: float, name: str) -> None:
+    def __init__(
+        self, port: Port, msg: can.Message, interval_s: float, name: str, batch_s: float = 0.0
+    ) -> None:
         self.port, self.msg, self.interval_s = port, msg, interval_s
+        # slots per wake-up: 1 unless the interval is shorter than the batch
+        self.per_wake = max(1, int(batch_s / interval_s + 1e-9)) if interval_s > 0 else 1
         self.sent = self.skipped = 0
         self.late_hist = [0] * len(self.EDGES_S)  # carried late by [edge_i, edge_i+1) s
         self.late_max_s = 0.0
@@ -98,7 +109,8 @@ class _CyclicJob:
                 if not self._carry(k, mono0, wall0):
                     return
                 k += 1
-            if self._stop.wait(mono0 + k * T - time.monotonic()):
+            # wake at the last slot of the next batch (slot k itself when a batch is one slot)
+            if self._stop.wait(mono0 + (k + self.per_wake - 1) * T - time.monotonic()):
                 return
 
     def stats(self) -> dict[str, object]:
@@ -337,7 +349,11 @@ class _Client:
                 if key in self.jobs:
                     self.jobs.pop(key).stop()
                 self.jobs[key] = _CyclicJob(
-                    self.port, msg, secs + usecs * 1e-6, f"{self.name}-job-{msg.arbitration_id:X}"
+                    self.port,
+                    msg,
+                    secs + usecs * 1e-6,
+                    f"{self.name}-job-{msg.arbitration_id:X}",
+                    self.server.job_batch_s,
                 )
             elif cmd == "update":
                 msg = parse_send(["send", *tokens[1:]])

@@ -699,3 +699,41 @@ def test_a_frame_held_behind_a_late_timed_sender_goes_out_once_its_slots_are_car
         hub._set_due(1, None)
     finally:
         hub.close()
+
+
+def test_a_fast_send_job_carries_its_slots_in_batches_each_with_its_slots_stamp():
+    """A BCM job faster than the server's batch (the rig's 1 kHz SYNC) wakes once per batch and
+    carries the slots passed since back to back: each frame still with its own slot's stamp,
+    slot after slot, none carried before its slot."""
+    from drivers.canopen.sim.socketcand_client import _CyclicJob
+
+    hub = CanHub(name="meha")
+    carried: list[tuple[float, float]] = []  # (bus stamp, wall time it was carried)
+    a = hub.attach("a")
+    hub.attach("c", lambda m, _: carried.append((m.timestamp, time.time())), inline=True)
+    T = 0.001
+    try:
+        job = _CyclicJob(a, can.Message(arbitration_id=0x80, data=b""), T, "job", batch_s=0.04)
+        end = time.monotonic() + DEADLINE_S
+        while len(carried) < 150 and time.monotonic() < end:
+            time.sleep(0.01)
+        job.stop()
+    finally:
+        hub.close()
+    got = carried[:150]
+    assert len(got) == 150
+    stamps = [s for s, _ in got]
+    # slot after slot: wall0 + k T, to the rounding of a double near 1.7e9 s (~0.3 us)
+    assert all(abs((b - a_) - T) < 2e-6 for a_, b in zip(stamps, stamps[1:])), stamps[:5]
+    assert all(at >= s - 1e-6 for s, at in got)  # never before its slot (1 us: the rounding)
+    # carried in batches: frames carried within 0.3 ms of the one before (one slot apart would
+    # be 1 ms) form a group; one wake-up per slot makes groups of one
+    groups, n = [], 1
+    for (_, t0), (_, t1) in zip(got, got[1:]):
+        if t1 - t0 < 3e-4:
+            n += 1
+        else:
+            groups.append(n)
+            n = 1
+    groups.append(n)
+    assert sorted(groups)[len(groups) // 2] >= 10, groups
