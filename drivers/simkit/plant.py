@@ -120,11 +120,12 @@ class Plant:
         self._stop = threading.Event()
         self.error: BaseException | None = None
         self.revision = 0  # bumped by every change of input: readers' caches go stale
-        # sample()'s per-SYNC path: the last chunk it read, as Python lists made once per chunk
-        # (its times; its values per time, CHANNELS order): no numpy scalar per SYNC
+        # sample()'s per-SYNC path: the last chunk it read, its times as a Python list and its
+        # values as one (time, CHANNELS) array, made once per chunk; a SYNC converts the two rows
+        # either side of its time (no numpy scalar per SYNC, nor the whole chunk's ~1000 floats)
         self._rows_of: dict[str, np.ndarray] | None = None
         self._times: list[float] = []
-        self._rows: list[list[float]] = []
+        self._rows: np.ndarray = np.empty((0, len(CHANNELS)))
 
     # ---------------------------------------------------------------- inputs
     def _drive(self) -> SineDrive:
@@ -369,18 +370,19 @@ class Plant:
             j = min(max(bisect.bisect_left(times, t), 1), len(times) - 1)  # (searchsorted's j)
             t0 = times[j - 1]
             w = (t - t0) / (times[j] - t0)
-            out = {c: a + w * (b - a) for c, a, b in zip(CHANNELS, rows[j - 1], rows[j])}
+            left, right = rows[j - 1 : j + 1].tolist()
+            out = {c: a + w * (b - a) for c, a, b in zip(CHANNELS, left, right)}
             for key, add in self._offsets.items():
                 out[key] += add
         return out
 
-    def _lists(self, k: int) -> tuple[list[float], list[list[float]]]:
-        """Chunk k's times and its values per time (CHANNELS order) as Python lists, made once
-        per chunk (the last one asked for is kept)."""
+    def _lists(self, k: int) -> tuple[list[float], np.ndarray]:
+        """Chunk k's times as a Python list and its values per time (CHANNELS order) as one
+        array, made once per chunk (the last one asked for is kept)."""
         _, _, tt, vals = self._chunks[k]
         if vals is not self._rows_of:
             self._rows_of, self._times = vals, tt.tolist()
-            self._rows = np.array([vals[key] for key in CHANNELS]).T.tolist()
+            self._rows = np.array([vals[key] for key in CHANNELS]).T
         return self._times, self._rows
 
     @property
