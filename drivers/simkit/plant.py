@@ -54,6 +54,11 @@ _INTERNAL = ("q_out", "p_th")
 #: an end stop holds the piston as static friction no force on this rig reaches would (N): eq 36
 #: with F_s this large is the stop (in the stick band the piston's acceleration is exactly 0)
 HOLD_N = 1.0e5
+#: the compute-ahead lead for CHANGE_HOLD_S after an input change (a ramp's settings come 20 ms
+#: apart): what is computed beyond the next change is thrown away, ~50 ms of model per change
+#: at the full lead_s (a sweep's ramps made the plant compute 1.1-1.3 s of model a second)
+CHANGE_LEAD_S = 0.02
+CHANGE_HOLD_S = 0.1
 XL, VL, PH, PACC = 17, 18, 15, 16  # state indices (model/kernel.py)
 
 
@@ -120,6 +125,7 @@ class Plant:
         self._stop = threading.Event()
         self.error: BaseException | None = None
         self.revision = 0  # bumped by every change of input: readers' caches go stale
+        self._changed_at = -math.inf  # rig time of the latest change of input (_lead)
         # sample()'s per-SYNC path: the last chunk it read, its times as a Python list and its
         # values as one (time, CHANNELS) array, made once per chunk; a SYNC converts the two rows
         # either side of its time (no numpy scalar per SYNC, nor the whole chunk's ~1000 floats)
@@ -246,6 +252,7 @@ class Plant:
         """Discard everything computed beyond t_c and bring the state exactly to t_c (every
         change of input starts here; values read beyond t_c before it are stale: revision)."""
         self.revision += 1
+        self._changed_at = t_c
         if self._state.t <= t_c:
             self._compute_until(t_c, exact=True)
             return
@@ -326,10 +333,15 @@ class Plant:
     def _ensure(self, t: float) -> None:
         with self._lock:
             if self._state.t < t:
-                # only as far as asked (the background thread computes whole chunks ahead): a
-                # reader right after an input change (the CAN nodes at the next SYNC) waits for
-                # a millisecond of plant, not a whole chunk
-                self._compute_until(t, exact=not self.clock.virtual)
+                # in real time up to now, no further (the background thread computes whole
+                # chunks ahead): a reader right after an input change (the CAN nodes at the
+                # next SYNCs, carried in batches up to now) waits for a few milliseconds of
+                # plant, not a whole chunk, and the batch's later SYNCs find theirs computed;
+                # on a virtual clock, whole chunks until t is reached (as before)
+                if self.clock.virtual:
+                    self._compute_until(t)
+                else:
+                    self._compute_until(max(t, self.clock.now()), exact=True)
             elif not self._chunks:  # nothing computed yet (t = the state's own time,
                 self._compute_until(self._state.t + self.chunk_s)  # e.g. at power-on): one chunk
 
@@ -410,9 +422,17 @@ class Plant:
                 os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), PLANT_NICE)
         try:
             while not self._stop.wait(self.chunk_s / 2):
-                self._compute_ahead(self.clock.now() + self.lead_s)
+                now = self.clock.now()
+                self._compute_ahead(now + self._lead(now))
         except BaseException as e:  # noqa: BLE001 - surfaced to readers by samples()
             self.error = e
+
+    def _lead(self, now: float) -> float:
+        """How far ahead of `now` the background thread computes: `lead_s`, or CHANGE_LEAD_S
+        within CHANGE_HOLD_S of an input change (more changes may follow: a ramp)."""
+        if now - self._changed_at < CHANGE_HOLD_S:
+            return min(self.lead_s, CHANGE_LEAD_S)
+        return self.lead_s
 
     def _compute_ahead(self, t_end: float) -> None:
         """The background thread's way forward: each chunk is integrated *outside* the lock (the

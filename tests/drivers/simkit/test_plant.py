@@ -202,3 +202,30 @@ def test_chunk_grid_is_numpys_linspace_bit_for_bit():
         n = int(rng.integers(2, 5000))
         assert _grid(t0, t1, n).tobytes() == np.linspace(t0, t1, n).tobytes(), (t0, t1, n)
     assert _grid(2.0, 2.0, 5).tobytes() == np.linspace(2.0, 2.0, 5).tobytes()
+
+
+def test_after_an_input_change_the_plant_computes_a_short_lead_then_the_full_one_again():
+    """Right after a change of input (a ramp's next setting may come 20 ms later) the
+    compute-ahead thread keeps CHANGE_LEAD_S ahead, not lead_s: what it computes beyond the next
+    change is thrown away; CHANGE_HOLD_S later the full lead again."""
+    from drivers.simkit.plant import CHANGE_HOLD_S, CHANGE_LEAD_S
+
+    w = WallClock()
+    p = running(w)
+    t_c = w.now()
+    p.set_generator(frequency_hz=100.0, vpp_v=2.0, offset_v=1.0, output_on=True)
+    assert p._lead(t_c + 0.01) == CHANGE_LEAD_S < p.lead_s
+    assert p._lead(t_c + CHANGE_HOLD_S + 0.05) == p.lead_s
+
+
+def test_a_real_time_reader_past_the_horizon_computes_up_to_now_in_one_go():
+    """A reader asking for a time the plant has not reached (the first SYNC after an input
+    change) computes up to now, not only to its own time: the SYNCs carried after it in the
+    same batch (up to now) find their values computed."""
+    w = WallClock()
+    p = running(w)  # (no compute-ahead thread: only readers compute)
+    p.set_generator(frequency_hz=100.0, vpp_v=2.0, offset_v=1.0, output_on=True)
+    t_c = p._state.t
+    time.sleep(0.03)
+    p.sample(t_c + 0.001)
+    assert p._state.t >= t_c + 0.03  # up to the reading's now, not to t_c + 1 ms
