@@ -43,7 +43,8 @@ if TYPE_CHECKING:
 
 START_TIMEOUT_S = 120.0
 REQUEST_TIMEOUT_S = 5.0  # a control request's answer (a hung simulation: it has failed)
-SWITCH_INTERVAL_S = 0.0005  # a first run compiles the model (numba, cached afterwards)
+#: the GIL hand-over interval of the simulated rig's process (see _main)
+SWITCH_INTERVAL_S = 0.002
 
 
 class SimHostError(RuntimeError):
@@ -230,8 +231,11 @@ def _main(config, rig_path, origin, conn, parent_pid, pdeath: bool = False) -> N
     # first: no Ctrl-C (the rig's process owns it), and end with the rig's process whatever this
     # one is doing (a first run compiles the plant for tens of seconds)
     child_init(parent_pid, pdeath=pdeath, name="meha-sim")
-    # the simulated instruments answer within a SYNC period only if the thread that answers
-    # gets the GIL soon: hand it over every 0.5 ms rather than Python's default 5 ms
+    # the CAN nodes answer in the thread that carries the SYNC (inline, socketcand_client's
+    # batched job), so no answer waits for a hand-over; the other threads (serial instruments,
+    # a client's commands, the plant between integrations) get the GIL within 2 ms rather than
+    # Python's default 5 ms. 0.5 ms (the choice when each node answered in a thread of its
+    # own) cost 0.025-0.035 of a core more in forced hand-overs (in-process bench, load 6-10)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     from drivers.core.clock import WallClock
     from drivers.bench.simulated import build
