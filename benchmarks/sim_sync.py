@@ -1,12 +1,14 @@
 """The simulated bench's CPU per SYNC. Prints one JSON object.
 
-    python benchmarks/sim_sync.py [--seconds 4] [--rate 1000] [--profile N]
+    python benchmarks/sim_sync.py [--seconds 4] [--rate 1000] [--batch-s 0.005] [--profile N]
 
 Builds the built-in simulated rig's far side in this process (plant in real time, the CAN
 nodes, the flow meter and the serial instruments on their pseudo-terminals), joins its bus with
 a wire port (the queue a socketcand client's writer thread sends from), configures and starts
 every node as the rig's commissioning does (its TPDO on every SYNC; NMT start) and sends SYNC at ``--rate`` Hz as the socketcand server's cyclic job does (each
-carried with its slot's stamp from one thread). The drive is on (225 Hz, 6 Vpp, 3 V bias on
+carried with its slot's stamp from one thread; with ``--batch-s`` (default the server's
+``job_batch_s``, 5 ms) it wakes once per batch and sends the slots passed since back to back, as
+the server's job does; ``--batch-s 0``: one wake-up per slot). The drive is on (225 Hz, 6 Vpp, 3 V bias on
 the plant), so the plant's compute-ahead thread does its real work.
 
 Reported: SYNCs sent, frames carried per SYNC (the nodes' TPDOs), the CPU microseconds per
@@ -37,10 +39,12 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--profile", type=int, default=0)
+    ap.add_argument("--batch-s", type=float, default=None, help="slots per wake-up (s of them)")
     a = ap.parse_args()
     import can
 
     from drivers.bench.rigfile import load_rig
+    from drivers.canopen.sim.socketcand_client import TX_COALESCE_S
     from drivers.bench.simulated import build
     from drivers.core.clock import WallClock
 
@@ -67,12 +71,14 @@ def main() -> None:
         sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
         plant_tid = next(t.native_id for t in threading.enumerate() if t.name == "plant")
         T = 1.0 / a.rate
+        batch_s = TX_COALESCE_S if a.batch_s is None else a.batch_s
+        per_wake = max(1, int(batch_s / T + 1e-9))  # slots per wake-up (as _CyclicJob)
         prof = None
         if a.profile:
             import cProfile
 
             prof = cProfile.Profile(time.thread_time)  # CPU, not wall (a loaded machine)
-        pacing_us = 1e6 * _pacing_only_s(T, min(a.seconds, 1.0) * a.rate)
+        pacing_us = 1e6 * _pacing_only_s(T, min(a.seconds, 1.0) * a.rate, per_wake)
         frames = hub.frames
         cpu0, th0, pl0 = time.process_time(), time.thread_time(), _tid_cpu_s(plant_tid)
         mono0, wall0 = time.monotonic(), time.time()
@@ -80,8 +86,8 @@ def main() -> None:
         windows: list[float] = []  # the sending thread's CPU [s] per WINDOW SYNCs
         th_w = th0
         for k in range(n):
-            delay = mono0 + k * T - time.monotonic()
-            if delay > 0:
+            delay = mono0 + (k + per_wake - 1) * T - time.monotonic()
+            if k % per_wake == 0 and delay > 0:  # the batch's last slot (k itself: one a wake)
                 time.sleep(delay)
             if prof is not None:
                 prof.enable()
@@ -110,6 +116,7 @@ def main() -> None:
         # the same loop with no SYNC sent: the sleeps' own CPU, in every figure above (a floor
         # no simulated node can lower)
         "pacing_only_cpu_us_per_slot": pacing_us,
+        "slots_per_wake": per_wake,
         "plant_thread_cpu_share": pl / wall,
         "process_cpu_share": cpu / wall,
         "wall_s": wall,
@@ -126,13 +133,13 @@ def main() -> None:
     print(json.dumps(out, indent=1))
 
 
-def _pacing_only_s(period_s: float, slots: float) -> float:
+def _pacing_only_s(period_s: float, slots: float, per_wake: int = 1) -> float:
     """The sending loop's CPU [s] per slot with nothing sent: its sleeps and clock readings."""
     n = int(slots)
     mono0, th0 = time.monotonic(), time.thread_time()
     for k in range(n):
-        delay = mono0 + k * period_s - time.monotonic()
-        if delay > 0:
+        delay = mono0 + (k + per_wake - 1) * period_s - time.monotonic()
+        if k % per_wake == 0 and delay > 0:
             time.sleep(delay)
     return (time.thread_time() - th0) / n
 
