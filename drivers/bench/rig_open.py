@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Protocol
 from drivers.bench.rigfile import RigFileError
 from drivers.bench.riglike import RigEvent
 from drivers.core.errors import InstrumentError, InstrumentFault
+from drivers.core.pycan import import_python_can
 
 from drivers.bench.rig_can import NOTHING_FILTER, _opened, _quiet_python_can, can_sensors
 
@@ -222,8 +223,6 @@ class RigOpener:
     def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> CanMaster:
         """The master's network and the bus its SYNC goes out on (drivers/canopen/master.py: the master
         reads its SYNC back in bus order), then the sensors of the rig file and the master."""
-        from drivers.core.pycan import import_python_can
-
         can = import_python_can()  # first, before canopen: python-can without asammdf's import
 
         from drivers.canopen.master import CanMaster
