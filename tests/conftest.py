@@ -390,10 +390,16 @@ def pytest_configure(config: pytest.Config) -> None:
     flags = tempfile.mkdtemp(prefix="meha-rig-tests-")  # 0700, made exclusively
     os.environ[_FLAGS_ENV] = flags
     # the model-run cache (rig.session.model_runs) of this suite alone: shared by its workers and
-    # `rig` processes, never the user's, gone with the flags
-    os.environ["RIG_MODEL_CACHE"] = str(Path(flags) / "model-runs")
+    # `rig` processes, never the user's; kept between runs (a run's key covers the model's sources,
+    # the caller's and the versions: never a stale hit), so that a run again does not recompute
+    # the shipped protocols' stroke plans (~10 CPU s of the fast lane). A cold run: remove it.
+    os.environ["RIG_MODEL_CACHE"] = str(MODEL_RUNS)
     config.add_cleanup(lambda: shutil.rmtree(flags, ignore_errors=True))
     _start_model_warm_up(config, Path(flags))
+
+
+#: the suite's model-run cache, kept between runs (beside pytest's own cache, ignored by git)
+MODEL_RUNS = TESTS.parent / ".pytest_cache" / "model-runs"
 
 
 #: the flag the controller's model warm-up leaves (its exit code in it) once it has ended
