@@ -54,6 +54,23 @@ TESTS = Path(__file__).resolve().parent
 # collect the fast lane there (issue 29).
 sys.dont_write_bytecode = False
 
+
+def _import_can_without_asammdf() -> None:
+    """python-can imports asammdf with `can` (for its own MF4 log reader and writer, can.io.mf4,
+    which nothing here uses: the rig's MDF4 export imports asammdf itself): 1.2 of the 1.5 CPU s
+    `import can` took in each worker (issue 29). Imported here with asammdf held out (python-can
+    then says so if its MF4 I/O is asked for), and asammdf importable again afterwards."""
+    if "can" in sys.modules or "asammdf" in sys.modules:
+        return
+    sys.modules["asammdf"] = None  # type: ignore[assignment]  # an ImportError for python-can
+    try:
+        import can  # noqa: F401
+    finally:
+        del sys.modules["asammdf"]
+
+
+_import_can_without_asammdf()
+
 #: Whole folders and modules (paths relative to tests/) in the system lane.
 SYSTEM_MODULES: frozenset[str] = frozenset(
     {
