@@ -15,7 +15,7 @@ import pytest
 from drivers.bench.calibration import budgets
 from drivers.bench.rigfile import load_rig
 from drivers.bench.simulated import sensings
-from drivers.canopen.sim.products import _Channel
+from drivers.canopen.sim.products import _Channel, normals
 from model.params import load_params
 from model.simulate import Conditions, Model
 from model.units import M3S_TO_LPM
@@ -55,8 +55,11 @@ def _coverage(truth) -> dict[str, tuple[float, float]]:
         sens = sensings(c)
         window = {}
         for n, (name, key) in enumerate(KEYS.items()):
-            ch = _Channel(key, sens[key], np.random.default_rng([seed, 99, n]))
-            v = np.array([ch.read({key: x}) for x in series[key]])
+            # a channel's noise from its own generator, drawn in blocks as a node draws it
+            # (products.normals: the same numbers as one standard_normal() call per read, at a
+            # fraction of the cost); the true series as Python floats, read one sample a SYNC
+            ch = _Channel(key, sens[key], normals(np.random.default_rng([seed, 99, n])))
+            v = np.array([ch.read({key: x}) for x in series[key].tolist()])
             window[name] = (t, v, np.ones(t.size, bool))
         t0, t1 = SETTLE_S, SETTLE_S + MEASURE_S
         r = step_results(window, t0, t1, F_HZ, area)
