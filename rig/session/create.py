@@ -7,6 +7,7 @@ low-level API, with shared property lists: a few thousand objects in ~0.1 s).
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import hashlib
 import json
 import os
@@ -41,7 +42,9 @@ _K = TypeVar("_K", bound=tuple)
 _V = TypeVar("_V")
 
 
+@functools.cache
 def package_version() -> str:
+    """This package's version (once per process: importlib.metadata scans every distribution)."""
     try:
         from importlib.metadata import version
 
@@ -55,8 +58,10 @@ def package_version() -> str:
             return ""
 
 
+@functools.cache
 def git_commit() -> str:
-    """The commit of the source tree this package runs from, if it is a git checkout."""
+    """The commit of the source tree this package runs from, if it is a git checkout (once per
+    process, at its first session: a `git` subprocess each session was ~3 CPU ms of it)."""
     here = Path(__file__).resolve().parent
     try:
         out = subprocess.run(
