@@ -146,6 +146,9 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         # of about ten runs on 2026-12-25 (one alone at load 5); real time, so the realtime group
         "drivers/canopen/test_master_on_hub.py::test_stuck_value_and_bad_frames_are_flagged",
         "drivers/canopen/test_master_on_hub.py::test_factory_default_products_commissioned_and_every_channel_on_the_sync",
+        # the same for 0.3 s of wall time (over 50 samples a channel): failed in the fast lane
+        # at load 10 (1 of 4 runs on 2026-12-25, -n 2)
+        "drivers/canopen/test_master_on_hub.py::test_sync_counter_written_to_every_node",
         "drivers/bench/test_riglike.py::test_a_type_checker_agrees",  # mypy in a subprocess
         "drivers/amplifier/test_sim.py::test_interlock_framing_over_the_pty_with_hand_made_frames",
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # the Rig, --fast
