@@ -119,3 +119,14 @@ def test_the_queue_hands_out_realtime_system_then_the_longest_fast_modules_first
         "fast:model/test_params.py",  # the rest as xdist queued them
         "fast:drivers/core/test_clock.py",
     ]
+
+
+def test_can_is_imported_without_its_asammdf_and_asammdf_still_imports() -> None:
+    """python-can's own MF4 log I/O is held out (its import of asammdf was most of `import can`
+    in each worker); asammdf, which the rig's MDF4 export imports itself, imports as before."""
+    import can.io.mf4
+
+    assert can.io.mf4.asammdf is None
+    import asammdf
+
+    assert asammdf.MDF is not None
