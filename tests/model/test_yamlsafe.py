@@ -3,6 +3,7 @@ raises anything but YamlInputError, and every file the package ships reads as Py
 
 from __future__ import annotations
 
+import inspect
 import os
 from pathlib import Path
 
@@ -196,7 +197,11 @@ def test_every_shipped_file_reads_as_pyyaml_reads_it(path):
 
 
 def test_node_count_bounded():
-    ok = "x: [" + ", ".join(["1"] * (Y.MAX_NODES - 3)) + "]\n"  # the mapping, its key, the list
-    assert len(Y.load_text(ok).data["x"]) == Y.MAX_NODES - 3
-    e = refused("y: 0\nx: [" + ", ".join(["1"] * (Y.MAX_NODES - 3)) + "]\n")
-    assert e.field.startswith("x[") and f"at most {Y.MAX_NODES}" in e.message
+    # the count and its bound with a bound of 300 (the 50 000 of MAX_NODES took 2 CPU s to
+    # parse twice), and MAX_NODES the bound every caller gets
+    n = 300
+    ok = "x: [" + ", ".join(["1"] * (n - 3)) + "]\n"  # the mapping, its key, the list
+    assert len(Y.load_text(ok, max_nodes=n).data["x"]) == n - 3
+    e = refused("y: 0\nx: [" + ", ".join(["1"] * (n - 3)) + "]\n", max_nodes=n)
+    assert e.field.startswith("x[") and f"at most {n}" in e.message
+    assert inspect.signature(Y.load_text).parameters["max_nodes"].default == Y.MAX_NODES
