@@ -54,6 +54,23 @@ TESTS = Path(__file__).resolve().parent
 # collect the fast lane there (issue 29).
 sys.dont_write_bytecode = False
 
+
+def _import_can_without_asammdf() -> None:
+    """python-can imports asammdf with `can` (for its own MF4 log reader and writer, can.io.mf4,
+    which nothing here uses: the rig's MDF4 export imports asammdf itself): 1.2 of the 1.5 CPU s
+    `import can` took in each worker (issue 29). Imported here with asammdf held out (python-can
+    then says so if its MF4 I/O is asked for), and asammdf importable again afterwards."""
+    if "can" in sys.modules or "asammdf" in sys.modules:
+        return
+    sys.modules["asammdf"] = None  # type: ignore[assignment]  # an ImportError for python-can
+    try:
+        import can  # noqa: F401
+    finally:
+        del sys.modules["asammdf"]
+
+
+_import_can_without_asammdf()
+
 #: Whole folders and modules (paths relative to tests/) in the system lane.
 SYSTEM_MODULES: frozenset[str] = frozenset(
     {
@@ -130,6 +147,9 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         # of about ten runs on 2026-12-25 (one alone at load 5); real time, so the realtime group
         "drivers/canopen/test_master_on_hub.py::test_stuck_value_and_bad_frames_are_flagged",
         "drivers/canopen/test_master_on_hub.py::test_factory_default_products_commissioned_and_every_channel_on_the_sync",
+        # the same for 0.3 s of wall time (over 50 samples a channel): failed in the fast lane
+        # at load 10 (1 of 4 runs on 2026-12-25, -n 2)
+        "drivers/canopen/test_master_on_hub.py::test_sync_counter_written_to_every_node",
         "drivers/bench/test_riglike.py::test_a_type_checker_agrees",  # mypy in a subprocess
         "drivers/amplifier/test_sim.py::test_interlock_framing_over_the_pty_with_hand_made_frames",
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # the Rig, --fast
@@ -392,10 +412,16 @@ def pytest_configure(config: pytest.Config) -> None:
     flags = tempfile.mkdtemp(prefix="meha-rig-tests-")  # 0700, made exclusively
     os.environ[_FLAGS_ENV] = flags
     # the model-run cache (rig.session.model_runs) of this suite alone: shared by its workers and
-    # `rig` processes, never the user's, gone with the flags
-    os.environ["RIG_MODEL_CACHE"] = str(Path(flags) / "model-runs")
+    # `rig` processes, never the user's; kept between runs (a run's key covers the model's sources,
+    # the caller's and the versions: never a stale hit), so that a run again does not recompute
+    # the shipped protocols' stroke plans (~10 CPU s of the fast lane). A cold run: remove it.
+    os.environ["RIG_MODEL_CACHE"] = str(MODEL_RUNS)
     config.add_cleanup(lambda: shutil.rmtree(flags, ignore_errors=True))
     _start_model_warm_up(config, Path(flags))
+
+
+#: the suite's model-run cache, kept between runs (beside pytest's own cache, ignored by git)
+MODEL_RUNS = TESTS.parent / ".pytest_cache" / "model-runs"
 
 
 #: the flag the controller's model warm-up leaves (its exit code in it) once it has ended
