@@ -15,7 +15,7 @@ its own CPU seconds (all its threads) as it exits, through a `sitecustomize` put
 PYTHONPATH; printed summed by kind (the process's name, or `rig <command>`, or `pytest worker`)
 with counts, the ten tests whose child processes took the most, and the share of the suite's
 CPU the log accounts for (a process killed by a signal, or one whose test replaced PYTHONPATH,
-is not in it).
+is not in it; one that ends by os._exit is).
 """
 
 from __future__ import annotations
@@ -49,7 +49,19 @@ def _log():
     fd = os.open(os.environ["MEHA_PROC_LOG"], os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
     os.write(fd, (json.dumps(rec) + "\\n").encode())
     os.close(fd)
-atexit.register(_log)
+_done = []
+def _once():
+    if not _done:
+        _done.append(1)
+        _log()
+atexit.register(_once)
+_real_exit = os._exit
+def _exit(code):  # the simulated bench's process ends by os._exit: no atexit there
+    try:
+        _once()
+    finally:
+        _real_exit(code)
+os._exit = _exit
 """
 
 
