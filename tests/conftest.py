@@ -45,6 +45,8 @@ from pathlib import Path
 
 import pytest
 
+from drivers.core.pycan import import_python_can
+
 TESTS = Path(__file__).resolve().parent
 
 # The bytecode of what the suite imports after this (the test modules as pytest rewrites their
@@ -55,21 +57,9 @@ TESTS = Path(__file__).resolve().parent
 sys.dont_write_bytecode = False
 
 
-def _import_can_without_asammdf() -> None:
-    """python-can imports asammdf with `can` (for its own MF4 log reader and writer, can.io.mf4,
-    which nothing here uses: the rig's MDF4 export imports asammdf itself): 1.2 of the 1.5 CPU s
-    `import can` took in each worker (issue 29). Imported here with asammdf held out (python-can
-    then says so if its MF4 I/O is asked for), and asammdf importable again afterwards."""
-    if "can" in sys.modules or "asammdf" in sys.modules:
-        return
-    sys.modules["asammdf"] = None  # type: ignore[assignment]  # an ImportError for python-can
-    try:
-        import can  # noqa: F401
-    finally:
-        del sys.modules["asammdf"]
-
-
-_import_can_without_asammdf()
+# python-can in each worker without its import of asammdf (drivers/core/pycan.py: ~1 of the 1.5
+# CPU s `import can` took in each worker; issue 29)
+import_python_can()
 
 #: Whole folders and modules (paths relative to tests/) in the system lane.
 SYSTEM_MODULES: frozenset[str] = frozenset(
