@@ -219,6 +219,25 @@ class RigOpener:
         else:
             return c.resolved_timer()
 
+    def _network(self, kwargs: dict):
+        """The master's canopen Network on the rig file's bus (closed with the rig): on socketcand
+        received in bulk (drivers/canopen/master_socketcand.py) unless the rig file says
+        ``socketcand_client: python-can``; every other interface python-can's own."""
+        if kwargs.get("interface") == "socketcand" and self.config.can.socketcand_client == "bulk":
+            from drivers.canopen.master_socketcand import open_socketcand_network
+
+            net, dispatch = open_socketcand_network(
+                str(kwargs["channel"]), str(kwargs["host"]), int(kwargs["port"])
+            )
+            self._stack.callback(net.disconnect)
+            self._stack.callback(dispatch.stop)  # (first: the thread stops reading, then the bus)
+            return net
+        from drivers.canopen.network import open_network
+
+        net = open_network(**kwargs)
+        self._stack.callback(net.disconnect)
+        return net
+
     def _open_can(self, kwargs: dict, buses, timebase: str, before_sync) -> CanMaster:
         """The master's network and the bus its SYNC goes out on (drivers/canopen/master.py: the master
         reads its SYNC back in bus order), then the sensors of the rig file and the master."""
@@ -255,8 +274,7 @@ class RigOpener:
             elif timer == "bcm":
                 from drivers.canopen.sync import SocketcandBcm
 
-                net = open_network(**kwargs)
-                self._stack.callback(net.disconnect)
+                net = self._network(kwargs)
                 sync_bus = SocketcandBcm(
                     str(kwargs["host"]), int(kwargs["port"]), str(kwargs["channel"])
                 )
@@ -264,8 +282,7 @@ class RigOpener:
                 net = open_network(**{**kwargs, "receive_own_messages": True})
                 sync_bus = net.bus
             else:
-                net = open_network(**kwargs)
-                self._stack.callback(net.disconnect)
+                net = self._network(kwargs)
                 # the SYNC bus only sends: a filter no frame of an 11-bit CANopen network matches
                 # keeps its receive queue empty (socketcan filters in the kernel)
                 sync_bus = can.Bus(**kwargs, can_filters=NOTHING_FILTER)

@@ -31,6 +31,12 @@ class CanBus(_Strict):
     port: int | None = Field(
         None, ge=1, le=65535, description="socketcand server port (29536 by default)"
     )
+    socketcand_client: Literal["bulk", "python-can"] = Field(
+        "bulk",
+        description="socketcand only: bulk = the rig's client (python-can's Bus API, the stream "
+        "parsed in bulk: drivers/canopen/master_socketcand.py); python-can = python-can's own "
+        "client (its `options` apply)",
+    )
     options: dict[str, str | int | float | bool] = Field(
         default_factory=dict, description="further python-can keyword arguments, passed as they are"
     )

@@ -232,6 +232,28 @@ def test_real_time_simulation_runs_in_its_own_process_and_ends_with_the_rig():
     assert not running(pid)
 
 
+@pytest.mark.parametrize("client", ["bulk", "python-can"])
+def test_real_time_can_through_either_socketcand_client(tmp_path, client):
+    """The simulated bench's socketcand bus read by the rig's bulk client (the default) or, as
+    the rig file may ask, by python-can's own client with canopen's Notifier: every CAN channel
+    delivered either way, the master's bus the one asked for."""
+    f = tmp_path / "rig.yaml"
+    text = builtin_text()
+    old = "can: {interface: socketcand, "
+    assert old in text
+    f.write_text(text.replace(old, f"can: {{socketcand_client: {client}, interface: socketcand, "))
+    with Rig.open(f) as rig:
+        bus = rig.can.network.bus
+        want = "SocketcandBus" if client == "bulk" else "SocketCanDaemonBus"
+        assert type(bus).__name__ == want
+        assert (rig.can.network.notifier is None) is (client == "bulk")
+        rig.start()
+        b = collect(rig, 0.6)
+        rig.check()
+        for ch in ("p_ch", "p_h", "p_l", "p_acc", "x_L", "v_L", "i_coil", "u_coil"):
+            assert b[ch].valid.sum() > 300, ch
+
+
 def test_inline_simulation_when_the_rig_file_asks(tmp_path):
     f = tmp_path / "rig.yaml"
     text = builtin_text()
