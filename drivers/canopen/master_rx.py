@@ -10,6 +10,7 @@ statistics.
 
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 import time
@@ -37,6 +38,9 @@ from drivers.canopen.master_types import (
     _Track,
 )
 from drivers.canopen.sync import _LATE_EDGES_S, ON_TIME_FRACTION, SyncRecord, TimeBase
+
+
+_LATE_EDGES = tuple(float(e) for e in _LATE_EDGES_S)
 
 
 class SyncSide(Protocol):
@@ -137,13 +141,17 @@ class MasterReceive:
         late = rel - self._base
         if late <= ON_TIME_FRACTION * T:
             self.bus_on_time += 1
-        self.late_hist[int(np.searchsorted(_LATE_EDGES_S, late, side="right")) - 1] += 1
+        # (bisect on a tuple: numpy's searchsorted on one number cost ~3 us of each SYNC)
+        self.late_hist[bisect.bisect_right(_LATE_EDGES, late) - 1] += 1
 
     def pdo_cb(self, tr: _Track) -> Callable[[int, bytearray, float], None]:
         mask, sync = self.log.mask, self.sync
         sensor = tr.sensor
         size, stuck_limit, name = sensor.payload_bytes, sensor.stuck_limit, sensor.name
         isfinite, inf = math.isfinite, math.inf
+        # only the virtual clock's lock-step waits for replies (SyncProducer._wait_replies); in
+        # real time telling the producer cost a lock and a set operation of every TPDO
+        replied = sync.replied if self.clock.virtual else None
 
         def cb(can_id: int, data: bytearray, ts: float) -> None:
             with self.lock:
@@ -168,7 +176,8 @@ class MasterReceive:
                         f"DLC {len(data)}, expected {size}",
                         bytes(data),
                     )
-                    sync.replied(k, name)
+                    if replied is not None:
+                        replied(k, name)
                     return
                 raw = bytes(data)
                 if raw == tr.last_raw:
@@ -178,7 +187,7 @@ class MasterReceive:
                     tr.last_raw = raw
                 values = sensor.decode(raw)
                 tr.val[s] = values
-                finite = all(isfinite(v) for v in values)
+                finite = all(map(isfinite, values))
                 if not finite and (inf in values or -inf in values):
                     # out of range (rig/run/overrange.py trips on it): first, whatever an EMCY says
                     tr.flag[s] = OVER_RANGE if inf in values else UNDER_RANGE
@@ -201,7 +210,8 @@ class MasterReceive:
                     )
                 else:
                     tr.flag[s] = OK
-            sync.replied(k, name)
+            if replied is not None:
+                replied(k, name)
 
         return cb
 

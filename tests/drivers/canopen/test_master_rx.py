@@ -76,7 +76,9 @@ def test_frames_fed_by_hand_become_blocks_at_their_sync_times():
         cb(0x191, bytearray(struct.pack("<h", counts)), t0 + k * 1e-3 + 2e-4)
     rx.sync_cb(0x80, bytearray(), t0 + 3e-3)  # SYNC 3, not answered (yet)
     (block,) = rx.read_blocks()
-    assert rx.k == 3 and producer.replies == [(0, "p_x"), (1, "p_x"), (2, "p_x")]
+    # in real time nobody waits for replies: the producer is not told (the virtual clock's
+    # lock-step is: test_replies_are_reported_to_the_producer_on_a_virtual_clock_only)
+    assert rx.k == 3 and producer.replies == []
     assert block.channel == "p_x" and block.units == "Pa"
     assert block.value[:3].tolist() == [5.0, -2.0, 3.5] and block.valid.tolist()[:3] == [True] * 3
     assert not block.valid[3] and math.isnan(block.value[3])
@@ -103,3 +105,32 @@ def test_emcy_flags_until_its_reset_and_heartbeats_are_waited_for():
     assert rx.wait_heartbeats(lambda tr: tr.hb_state == 5, timeout_s=0.01) == [track]
     rx.heartbeat_cb(track)(5)
     assert rx.wait_heartbeats(lambda tr: tr.hb_state == 5, timeout_s=5.0) == []
+
+
+def test_sync_lateness_goes_to_its_bin():
+    """The bus's lateness histogram (bins from 0, 0.1, 0.2, 0.5, 1, 2, 5, 10 ms; a SYNC is
+    less than a period late for the slot it takes). Lateness values sit well inside their bins
+    (no rounding question): 0 (the origin, twice), 0.15, 0.49 and 0.88 ms; one slot passed over."""
+    rx, _, _ = _part()
+    q = rx.sync.period_s  # 1 ms
+    t0 = 1_000_000.0
+    for stamp in (t0, t0 + q, t0 + 2 * q + 0.15e-3, t0 + 3 * q + 0.49e-3, t0 + 5 * q + 0.88e-3):
+        rx.sync_cb(0x80, bytearray(), stamp)
+    assert rx.late_hist.tolist() == [2, 1, 1, 1, 0, 0, 0, 0]
+    assert rx.slots_missed == 1 and rx.bus_on_time == 4  # (on time: within half a period)
+
+
+def test_replies_are_reported_to_the_producer_on_a_virtual_clock_only():
+    """The virtual clock's lock-step waits for every node's reply to a SYNC, so each TPDO (a bad
+    one too) is reported to the producer; on the wall clock nothing waits and none is."""
+    from drivers.core.clock import VirtualClock
+
+    for clock, want in ((VirtualClock(), [(0, "p_x"), (1, "p_x")]), (WallClock(), [])):
+        rx, track, producer = _part()
+        rx.clock = clock  # (before the callback is made: it looks once)
+        cb = rx.pdo_cb(track)
+        for data in (struct.pack("<h", 3), b"\x01"):  # a good frame, a bad DLC
+            rx.sync_cb(0x80, bytearray(), time.time())
+            cb(0x191, bytearray(data), time.time())
+        assert producer.replies == want, clock
+        assert track.received == 2 and track.bad_frames == 1
