@@ -57,6 +57,7 @@ class _Table:
     buf: np.ndarray | None = None
     ds: h5py.Dataset | None = None
     chans: list["_Chan"] = field(default_factory=list)
+    _mtype: h5t.TypeID | None = None  # the rows' memory type (put_rows), made once
 
     def rows_of(self, start: int, end: int) -> np.ndarray:
         """buf for rows [start, end), grown and filled as needed."""
@@ -107,10 +108,18 @@ class _Table:
             dapl = h5p.create(h5p.DATASET_ACCESS)
             dapl.set_chunk_cache(*TABLE_CHUNK_CACHE)  # the file's default is none (layout.py)
             self.ds = h5py.Dataset(h5d.open(f.id, self.path.encode("ascii"), dapl=dapl))
+        # through the dataset's low-level id (what h5py's resize and slice assignment end in,
+        # without their ~0.1-0.2 ms of Python a call: the dataset's dtype, shape and chunks
+        # read back, the selection built; ~20 writes a second in a real-time run, issue 29)
+        did = self.ds.id
         if end > self.extent:
-            self.ds.resize((end,))
+            did.set_extent((end,))
             self.extent = end
-        self.ds[start:end] = self.rows_of(start, end)
+        fspace = did.get_space()
+        fspace.select_hyperslab((start,), (end - start,))
+        if self._mtype is None:
+            self._mtype = h5t.py_create(self.dtype)
+        did.write(h5s.create_simple((end - start,)), fspace, self.rows_of(start, end), self._mtype)
         if min(c.n for c in self.chans) >= end:
             self.done = end
 
