@@ -1,6 +1,6 @@
 """The live twin over a real-time run. Prints one JSON object.
 
-    python benchmarks/live.py [--protocol sweep_200Hz.yaml] [--rerun save|off]
+    python benchmarks/live.py [--protocol sweep_200Hz.yaml] [--rerun save|off] [--rig FILE]
 
 Runs the protocol in real time on the simulated rig with the twin and the rerun stream, and
 reports: the twin's lag (rig seconds between the newest measured sample and what the model has
@@ -87,6 +87,7 @@ def main() -> None:
     ap.add_argument("--protocol", default="sweep_200Hz.yaml")
     ap.add_argument("--rerun", default="save", choices=["save", "off"])
     ap.add_argument("--busy", type=int, default=0, help="other CPU-bound processes meanwhile")
+    ap.add_argument("--rig", default=None, help="a rig file (default: the built-in simulated rig)")
     a = ap.parse_args()
     import multiprocessing as mp
 
@@ -102,7 +103,7 @@ def main() -> None:
     plan = load(a.protocol)
     live = make_live(plan, rerun=a.rerun)
     out = tempfile.mkdtemp(prefix="live-bench-")
-    rig = Rig.open()
+    rig = Rig.open(a.rig)
     cpu0, wall0 = _proc_cpu_s(), time.perf_counter()
     twin_pid = live.twin._proc.pid
     twin0 = _proc_cpu_s(twin_pid)
@@ -230,6 +231,7 @@ def main() -> None:
         json.dumps(
             {
                 "busy_processes": a.busy,
+                "rig_file": a.rig or "built-in",
                 "protocol": plan.name,
                 "status": outcome.status,
                 "steps": len(plan.steps),
