@@ -160,7 +160,7 @@ class MasterReceive:
                     tr.early += 1
                     return
                 s = k & mask
-                if tr.have[s] == k:  # a second frame for the same SYNC
+                if tr.last_k == k:  # a second frame for the same SYNC (k never goes back)
                     tr.conflicts += 1
                     tr.flag[s] = CONFLICT
                     return
@@ -186,12 +186,11 @@ class MasterReceive:
                     tr.run = 0
                     tr.last_raw = raw
                 values = sensor.decode(raw)
-                tr.val[s] = values
                 finite = all(map(isfinite, values))
                 if not finite and (inf in values or -inf in values):
                     # out of range (rig/run/overrange.py trips on it): first, whatever an EMCY says
                     tr.flag[s] = OVER_RANGE if inf in values else UNDER_RANGE
-                    tr.val[s] = sensor.reported(raw)
+                    values = sensor.reported(raw)
                     tr.invalid += 1
                 elif tr.flagged_by is not None:
                     tr.flag[s] = FLAGGED
@@ -210,6 +209,10 @@ class MasterReceive:
                     )
                 else:
                     tr.flag[s] = OK
+                # the values into the ring by read_blocks, all of a call's at once (a numpy row
+                # set from a tuple cost ~0.75 us of every TPDO, a list append ~0.04)
+                tr.pend_s.append(s)
+                tr.pend_v.append(values)
             if replied is not None:
                 replied(k, name)
 
@@ -314,6 +317,10 @@ class MasterReceive:
             slots = ks & self.log.mask
             out = []
             for tr in self.tracks.values():
+                if tr.pend_s:  # the values the callback kept (pdo_cb)
+                    tr.val[tr.pend_s] = tr.pend_v
+                    tr.pend_s.clear()
+                    tr.pend_v.clear()
                 here = tr.have[slots] == ks
                 flag = tr.flag[slots]
                 ok = here & (flag == OK)

@@ -109,6 +109,9 @@ class _Track:
     hb_last: float | None = None  # time.monotonic() of the last heartbeat
     hb_state: int | None = None
     faults: dict[str, InstrumentError] = field(default_factory=dict)
+    # values received, not yet in `val` (slot, values): put there by read_blocks, under the lock
+    pend_s: list[int] = field(default_factory=list)
+    pend_v: list[tuple[float, ...]] = field(default_factory=list)
 
 
 class NodeCounts(TypedDict):
