@@ -62,7 +62,7 @@ class Channel:
         # the SYNC) must never enter it: a one-sample block after one once made every CAN
         # channel look 'slow', and the step ended before its samples had come
         if m >= 3:
-            new = float(np.median(np.diff(t)))  # (a gap inside the block: one diff)
+            new = _median_diff(t)  # (a gap inside the block: one diff)
         elif m == 2 and not math.isfinite(self.dt):
             new = float(t[1] - t[0])
         elif (
@@ -86,6 +86,14 @@ class Channel:
         good = ok & np.isfinite(v)
         if good.any():
             self.last_valid_t = max(self.last_valid_t, float(t[good][-1]))
+
+
+def _median_diff(t: np.ndarray) -> float:
+    """np.median(np.diff(t)), the same number, without np.median's ~15 us of Python on a poll's
+    ~20 samples (called for every channel's block at every poll)."""
+    d = np.sort(np.diff(t))
+    h = d.size // 2
+    return float(d[h]) if d.size % 2 else float(0.5 * (d[h - 1] + d[h]))
 
 
 def _join(blocks: list[Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
