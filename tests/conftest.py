@@ -67,6 +67,7 @@ SYSTEM_MODULES: frozenset[str] = frozenset(
         "rig/cli/",  # `rig` subprocesses and full runs on the simulated rig
         "drivers/bench/test_rig.py",  # the assembled simulated Rig, its process and ptys
         "drivers/canopen/test_hub.py",  # the simulated bus served as socketcand on 127.0.0.1
+        "drivers/canopen/test_master_socketcand.py",  # the bulk client on local sockets, a served hub
         "drivers/flowmeter/test_sim.py",  # the simulated meter on a pty (raw frames, pymodbus)
         "drivers/siggen/test_sim.py",  # the simulated generator over TCP, a VISA client
         "drivers/siggen/test_known_state.py",  # a VISA client, then the driver, over TCP; plant
