@@ -30,6 +30,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import re
 import resource
 import subprocess
 import sys
@@ -100,9 +101,9 @@ def one_run(protocol: str, tree: str | None) -> dict:
     def read() -> None:
         assert p.stdout is not None
         for raw in p.stdout:
-            line = raw.decode(errors="replace").rstrip()
+            line = raw.decode(errors="replace").rstrip().rsplit("\r", 1)[-1]  # past a progress bar
             lines.append(line)
-            if not first_step and line.startswith("[1/"):
+            if not first_step and re.match(r"\[\s*1/\d+\] ", line):  # "[ 1/36] ..."
                 first_step.extend((sum(c for _, c in _tree(p.pid).values()), time.perf_counter()))
 
     reader = threading.Thread(target=read, daemon=True)
