@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import importlib.util
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -100,24 +99,10 @@ def test_virtual_bus_receives_the_sync_echo(mode):
     assert auto_echo("virtual") == "second_bus"
 
 
-@pytest.fixture
-def served() -> Iterator[dict]:
-    from drivers.canopen.sim.hub import CanHub
-    from drivers.canopen.sim.socketcand import SocketcandServer
-
-    hub = CanHub(name="meha")
-    server = SocketcandServer(hub, bus_name="meha")
-    try:
-        yield dict(server.python_can_kwargs())
-    finally:
-        server.close()
-        hub.close()
-
-
-def test_socketcand_auto_receives_the_sync_echo_and_own_would_not(served):
+def test_socketcand_auto_receives_the_sync_echo_and_own_would_not(served_hub):
     """The chosen mode (a second connection) sees the SYNC; one connection with
     receive_own_messages sees nothing, which is why the rig file refuses it."""
     assert auto_echo("socketcand") == "second_bus"
-    got = _echo_of_sync(served, "second_bus")
+    got = _echo_of_sync(served_hub, "second_bus")
     assert got is not None and got.dlc == 0
-    assert _echo_of_sync(served, "own") is None
+    assert _echo_of_sync(served_hub, "own") is None

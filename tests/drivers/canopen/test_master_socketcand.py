@@ -12,7 +12,6 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Iterator
 
 import can
 import pytest
@@ -129,20 +128,6 @@ def test_send_writes_the_protocols_send_command():
     )
 
 
-@pytest.fixture
-def served() -> Iterator[dict]:
-    from drivers.canopen.sim.hub import CanHub
-    from drivers.canopen.sim.socketcand import SocketcandServer
-
-    hub = CanHub(name="meha")
-    server = SocketcandServer(hub, bus_name="meha")
-    try:
-        yield dict(server.python_can_kwargs())
-    finally:
-        server.close()
-        hub.close()
-
-
 def _open(kwargs: dict) -> SocketcandBus:
     return SocketcandBus(str(kwargs["channel"]), str(kwargs["host"]), int(kwargs["port"]))
 
@@ -155,12 +140,12 @@ MESSAGES = [
 ]
 
 
-def test_python_cans_client_and_the_bulk_one_agree_on_a_served_bus(served):
+def test_python_cans_client_and_the_bulk_one_agree_on_a_served_bus(served_hub):
     """python-can's client sends; python-can's client and the bulk one (recv, and recv_frames)
     receive the same ids, data and stamps. Then the bulk one sends, python-can's receives."""
-    sender = can.Bus(**served)
-    theirs = can.Bus(**served)
-    mine, mine_bulk = _open(served), _open(served)
+    sender = can.Bus(**served_hub)
+    theirs = can.Bus(**served_hub)
+    mine, mine_bulk = _open(served_hub), _open(served_hub)
     try:
         time.sleep(0.05)  # (the server binds a new client's port just after "ok")
         for m in MESSAGES:
@@ -186,9 +171,9 @@ def test_python_cans_client_and_the_bulk_one_agree_on_a_served_bus(served):
             b.shutdown()
 
 
-def test_dispatch_hands_every_frame_in_bus_order_and_survives_a_callback_error(served):
-    sender = can.Bus(**served)
-    bus = _open(served)
+def test_dispatch_hands_every_frame_in_bus_order_and_survives_a_callback_error(served_hub):
+    sender = can.Bus(**served_hub)
+    bus = _open(served_hub)
     seen: list[tuple[int, bytes]] = []
 
     def notify(can_id: int, data: bytearray, ts: float) -> None:
