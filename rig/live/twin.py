@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from model import M3S_TO_LPM, State
-from rig.live.twin_stats import cycle_window, fundamental_phase, residual_stats
+from rig.live.twin_stats import cycle_window, first_order_lag, fundamental_phase, residual_stats
 from rig.run.flow import flow_from_displacement
 
 if TYPE_CHECKING:
@@ -156,9 +156,6 @@ class TwinCore:
 
         s = self.model.start(Conditions())
         self.model.advance(s, 1e-3)
-        from scipy.signal import lfilter  # imported on the first step otherwise
-
-        lfilter([0.5], [1.0, -0.5], np.zeros(4), zi=[0.0])
         t = np.linspace(0.0, 0.01, 50)
         fundamental_phase(t, np.sin(2 * math.pi * 225.0 * t), 225.0)
 
@@ -341,15 +338,13 @@ class TwinCore:
     def _meter_filter(self, st: _Step, t: np.ndarray, q: np.ndarray) -> np.ndarray:
         """The flow meter's damping (a first-order lag, tau = flow_meter_tau_s) applied to the
         model's instantaneous flow, so model and meter are compared like for like."""
-        from scipy.signal import lfilter
-
         tau = self.flow_meter_tau_s
         if tau <= 0:
             return q
         dt = float(t[1] - t[0])
         a = math.exp(-dt / tau)
         y0 = q[0] if st.q_filt is None else st.q_filt
-        y, _ = lfilter([1 - a], [1, -a], q, zi=[a * y0])
+        y = first_order_lag(q, a, float(y0))
         st.q_filt = float(y[-1])
         return y
 

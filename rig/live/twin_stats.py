@@ -1,6 +1,6 @@
 """The twin's pure functions: the measure window in whole pump cycles, the phase and amplitude of
-a signal's fundamental, and a channel's residual statistics (rig.live.twin uses them, and the
-offline report)."""
+a signal's fundamental, a channel's residual statistics (rig.live.twin uses them, and the
+offline report), and the flow meter's first-order lag."""
 
 from __future__ import annotations
 
@@ -49,3 +49,17 @@ def residual_stats(res: np.ndarray, measured: np.ndarray) -> dict[str, float]:
         "r2": 1.0 - float(np.mean(r**2)) / var if var > 0 else float("nan"),
         "n": int(ok.sum()),
     }
+
+
+def first_order_lag(x: np.ndarray, a: float, y_prev: float) -> np.ndarray:
+    """y[n] = (1 - a) x[n] + a y[n-1], y[-1] = y_prev: a first-order lag sampled at a fixed step
+    (a = exp(-dt / tau)). The same operations, in the same order, as scipy.signal.lfilter([1 - a],
+    [1, -a], x, zi=[a y_prev]) (its transposed direct form II), so the same numbers to the bit; a
+    loop over the twin's 1 kHz samples costs less than importing scipy.signal in its process."""
+    b0 = 1.0 - a
+    out = np.empty(len(x))
+    y = float(y_prev)
+    for n, v in enumerate(x.tolist()):
+        y = b0 * v + a * y
+        out[n] = y
+    return out
