@@ -359,6 +359,7 @@ class Runner:
         # begin_measure(t_m0) on, samples with t >= t_m0 count; the split at t_m1 ends it)
         s.begin_measure(i, t_s=math.inf)
         self.book.open_step(i)
+        self.stroke.step_opens(i)  # the last step's travel ends before any prompt (stroke.py)
         self._t_end = math.inf
         self.acq.clear_window()
         if step.prompts:  # the previous step's line before the prompts

@@ -103,12 +103,21 @@ class StrokeKeeper:
         trip, x, t = position_trip(blocks, self.travel)
         if t >= self.t_x:
             self.x_m, self.t_x = x, t
-        if step is not None and step != self._open:  # a step opened: the last one is over
-            self._learn()  # (before any prompt moves the piston: an accumulator recharge does)
-            self._open, self._waiting = step, True
+        if step is not None:
+            self.step_opens(step)  # (the runner tells it first: step_opens)
         if trip is None and step is not None and (self._waiting or self.rig.simulated):
             trip = self._between(self.plan.steps[step])
         return trip
+
+    def step_opens(self, index: int) -> None:
+        """Step `index` opens: the last step's motion ends here (_learn), before its prompts.
+        An operator's action moves the piston (an accumulator recharge restarts the
+        hydraulics: x_L back to 0 on the served bench) and may come before the first poll
+        sees the step open: learnt from there, a recharge once counted as 25 times the
+        model's travel and tripped a run on `stroke`."""
+        if index != self._open:
+            self._learn()
+            self._open, self._waiting = index, True
 
     def _between(self, step: Step) -> Trip | None:
         """The runner may wait here (for the twin's result, before a step's prompts: up to
@@ -184,9 +193,8 @@ class StrokeKeeper:
     ) -> bool:
         """Re-centre if the step would not fit; -> whether the drive was switched off for it.
         Raises Trip (cannot re-centre, or the re-centre did not leave room) or Interrupted."""
-        if self._open != step.index:  # no poll since it opened: the last step ends here
-            self._learn()
-        self._open, self._waiting = step.index, False  # (its drive changes now)
+        self.step_opens(step.index)  # (if the runner did not say so: it ends here)
+        self._waiting = False  # (its drive changes now)
         if self.rig.simulated:  # the plant re-centres before every step, as it always has
             self.prompts.drive.call("recentre", self.rig.recentre)
             return False

@@ -49,12 +49,12 @@ def protocol(tmp_path, **kw) -> str:
     return str(p)
 
 
-def run(tmp_path, rig, proto=None, **kw):
+def runner(tmp_path, rig, proto=None, **kw) -> R.Runner:
     plan = P.load(proto or protocol(tmp_path))
     kw.setdefault("echo", lambda line: None)
     if not rig.simulated:  # the accumulator charged as the protocols ask (0.4 MPa): the rig
         rig.acc_pa = 4e5  # checks p_acc after the prompt (rig.run.verify)
-    r = R.Runner(
+    return R.Runner(
         plan,
         rig,
         out_dir=tmp_path / "s",
@@ -64,7 +64,11 @@ def run(tmp_path, rig, proto=None, **kw):
         area_m2=A_L,
         **kw,
     )
-    return plan, r.run()
+
+
+def run(tmp_path, rig, proto=None, **kw):
+    r = runner(tmp_path, rig, proto, **kw)
+    return r.plan, r.run()
 
 
 # ------------------------------------------------------------------------ the rig file
@@ -272,6 +276,37 @@ def test_a_prompt_that_moves_the_piston_teaches_no_direction(tmp_path):
     plan, out = run(tmp_path, rig, str(p), confirm=confirm)
     assert out.status == "completed", out.reason
     assert asked == []  # the recharge left the room the step needs
+
+
+def recharging(rig):
+    """The operator of an accumulator prompt: the recharge restarts the hydraulics (x_L back to
+    0, as on the served bench) and charges as asked; at once, before the runner polls again."""
+
+    def confirm(text):
+        if m := re.search(r"accumulator to ([0-9.]+) MPa", text):
+            rig.recentre()
+            rig.acc_pa = float(m.group(1)) * 1e6
+        return True
+
+    return confirm
+
+
+def test_a_recharge_before_the_steps_first_poll_is_not_the_last_steps_travel(tmp_path):
+    """The last step's travel ends when the next step opens, before its prompts: the operator's
+    recharge (x_L to 0) is not counted in how far the step ran over the model's travel (counted,
+    it made that 0 here; on the served bench 24.78 from a recharge at x_L ~0.15 m, and the
+    sweep tripped on `stroke`)."""
+    rig = FakeRig(simulated=False)  # 0.108 m a step at any frequency; the model's ~0.01 m
+    proto = protocol_text(freqs="[25]").replace("axis: frequency_hz", "axis: accumulator_mpa")
+    proto = proto.replace("accumulator_mpa: 0.4,", "frequency_hz: 25,")
+    p = tmp_path / "acc.yaml"
+    p.write_text(proto.replace("values: [25]", "values: [0.4, 0.6, 0.4]"))
+    r = runner(tmp_path, rig, str(p), confirm=recharging(rig))
+    out = r.run()
+    assert out.status == "completed", out.reason
+    # learnt after steps 0 and 1: 0.108 m against the model's ~0.01 m at 25 Hz, ~10x (the
+    # model's travel is the model's, not the fake's: a wide band around it)
+    assert len(r.stroke.overruns) == 2 and all(5 < o < 20 for o in r.stroke.overruns)
 
 
 def test_the_simulated_operator_keeps_the_piston_off_the_end_while_the_runner_waits(tmp_path):
