@@ -358,7 +358,11 @@ def test_jumo_status_and_emcy_repeat(bench_factory: Callable[..., Bench]) -> Non
     dev.sensor_fault(True)
     frames = b.rec.wait(0xFC, n=4, since=start, pred=lambda m: m.data[:2] == b"\x00\x50")
     gaps = [f2.timestamp - f1.timestamp for f1, f2 in pairwise(frames)]
-    assert all(0.03 < g < 0.07 for g in gaps), gaps
+    # the node repeats on a 40 ms grid (a late wake-up does not shift the next: 28.9 ms once
+    # followed a late one at load), so each gap carries two threads' lateness and the mean of
+    # the three only a third of it: the mean within 35-55 ms, and no gap a burst (< 15 ms) or
+    # a repeat left out (~80 ms)
+    assert 0.035 < sum(gaps) / len(gaps) < 0.055 and all(0.015 < g < 0.075 for g in gaps), gaps
     sends_per_sync(b, node, 0x1FC, [None])
     assert b.rec.of(0x1FC)[-1].data[4] & 0x01  # status b0: sensor faulty
     dev.sensor_fault(False)
