@@ -24,9 +24,7 @@ from rig.offline.report_data import (
 from rig.offline.windows import measure_window_s, recorded_window, step_window
 
 if TYPE_CHECKING:
-    import h5py
     import pandas as pd
-    from h5py._hl.dataset import FieldsView
 
     from drivers.core.blocks import Block
 
@@ -266,12 +264,13 @@ def _series(t: np.ndarray, v: np.ndarray, valid: np.ndarray) -> Series:
 def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
     """Every series of step i, {(i, channel, kind): Series}, each of the step's tables read once
     (layout 3 and 4: a table holds a clock's channels, or the twin's model and residual series)
-    rather than once per channel; the same rows as `Session.channel`, decoded by the reader's
-    own `table_channel` (layout 4: counts times their scale, derived residuals measured - model)
-    from the table read once; a derived residual's measured channel is the one decoded here from
-    the step's measured table, not read from the file again. {} where that cannot be done (older
-    layouts, a step not stored): then the series are read one by one."""
-    from rig.session.columns import step_tables, table_channel
+    rather than once per channel, and its stamps decoded once rather than once per channel; the
+    same rows as `Session.channel`, decoded by the reader's own `rows_channel` (layout 4: counts
+    times their scale, derived residuals measured - model) from the table read once; a derived
+    residual's measured channel is the one decoded here from the step's measured table, not read
+    from the file again. {} where that cannot be done (older layouts, a step not stored): then
+    the series are read one by one."""
+    from rig.session.columns import rows_channel, stamps, step_tables
     from rig.session.layout import NOT_WRITTEN
 
     read = getattr(s, "_read", None)
@@ -287,13 +286,7 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
     tables.sort(key=lambda dc: not dc[0].name.rsplit("/", 1)[-1].startswith("channels."))
     for ds, cols in tables:  # the measured tables first: a derived residual needs its channel
         rows = read(ds, np.s_[:], ds.name)
-
-        def once(
-            view: h5py.Dataset | FieldsView, sel: slice, _name: str, rows: np.ndarray = rows
-        ) -> np.ndarray:
-            fields = getattr(view, "read_dtype", rows.dtype).names or ()
-            return rows[list(fields)][sel]
-
+        t = stamps(ds, rows) if cols else rows[:0]
         for c in cols:
             written = np.flatnonzero(rows[c.valid] != NOT_WRITTEN)  # as rows_written counts
             n = int(written[-1]) + 1 if written.size else 0
@@ -302,7 +295,7 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
                 got = blocks.get(c.channel)  # decoded above: what Session.channel gives
                 return got if got is not None else s.channel(i, c.channel)
 
-            ch = table_channel(ds, c, n, once, measured)
+            ch = rows_channel(ds, c, rows[:n], t[:n], measured)
             if c.kind == "channels":
                 blocks.setdefault(c.channel, ch)
             out[(i, c.channel, c.kind)] = _series(ch.t_s, ch.value, ch.valid)

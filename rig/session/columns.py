@@ -87,15 +87,28 @@ def table_channel(
     """Channel c of a step's table (its first n rows) as a Block: t_s, value as float64 (values are
     stored in their source's width: float32 for the rig's sensors), valid. A residual's DERIVED samples
     (layout 4) are the measured value (measured(): the step's channel) minus the stored model."""
-    fields = [*time_fields(ds.dtype.names or ()), c.value, c.valid]
+    names = ds.dtype.names or ()
+    fields = [*time_fields(names), c.value, c.valid]
     model = f"model.{c.channel}"
-    derive = c.kind == "residual" and model in (ds.dtype.names or ())
+    derive = c.kind == "residual" and model in names
     counted = ds.dtype[c.value].kind == "i"  # the sensor's counts (layout 4)
     more = [model] if derive else [c.value + EXACT] if counted else []
     rows = read(ds.fields(fields + more), np.s_[:n], ds.name)
-    t = stamps(ds, rows)
+    return rows_channel(ds, c, rows, stamps(ds, rows), measured)
+
+
+def rows_channel(
+    ds: h5py.Dataset, c: Column, rows: np.ndarray, t: np.ndarray, measured: Callable[[], Block]
+) -> Block:
+    """Channel c of rows read from a step's table ds (its fields, or those `table_channel` reads),
+    t their stamps (`stamps`): what `table_channel` gives. A reader that decodes every channel of
+    a table from one read of it passes the same rows and stamps to each (ds: for the root
+    attributes and the names in errors)."""
+    names = rows.dtype.names or ()
+    model = f"model.{c.channel}"
+    derive = c.kind == "residual" and model in names
     code = rows[c.valid]
-    if counted:
+    if rows.dtype[c.value].kind == "i":  # the sensor's counts (layout 4)
         try:
             scale, offset = quanta_of(ds.file.attrs[QUANTA_ATTR])[c.channel]
         except (KeyError, ValueError, TypeError, AttributeError, OSError):
