@@ -81,6 +81,16 @@ def rows_written(ds: h5py.Dataset, okfield: str, read: TableRead) -> int:
     return 0
 
 
+def table_rows_written(ds: h5py.Dataset, okfields: list[str], read: TableRead) -> list[int]:
+    """`rows_written` of each of okfields, the table's last row read once for all of them (mostly
+    every channel has written it); the others' tails read as `rows_written` reads them."""
+    rows = ds.shape[0]
+    if not rows or not okfields:
+        return [0] * len(okfields)
+    last = read(ds.fields(okfields), np.s_[rows - 1 : rows], ds.name)
+    return [rows if last[f][-1] != NOT_WRITTEN else rows_written(ds, f, read) for f in okfields]
+
+
 def table_channel(
     ds: h5py.Dataset, c: Column, n: int, read: TableRead, measured: Callable[[], Block]
 ) -> Block:

@@ -42,6 +42,7 @@ from rig.session.columns import (
     legacy_channel,
     legacy_samples,
     rows_written,
+    table_rows_written,
     step_tables,
     table_channel,
 )
@@ -372,10 +373,8 @@ class Session:
     def _n_samples(self, g: h5py.Group, kind: str = "channels") -> int:
         if self.layout_version >= 3:
             return sum(
-                self._written(ds, c.valid)
+                sum(table_rows_written(ds, [c.valid for c in cols if c.kind == kind], self._read))
                 for ds, cols in self._tables(g)
-                for c in cols
-                if c.kind == kind
             )
         return legacy_samples(g, kind, self._swmr)
 
