@@ -24,12 +24,16 @@ from rig.offline.report_data import (
 from rig.offline.windows import measure_window_s, recorded_window, step_window
 
 if TYPE_CHECKING:
+    import h5py
     import pandas as pd
 
     from drivers.core.blocks import Block
 
     from rig.session import Session, SessionSource, StepInfo
     from rig.session.columns import Column
+
+
+TABLE_SCOPES = ("channels.", "twin.")  # a step's tables (rig.session.columns.step_tables)
 
 
 class ReportSession:
@@ -42,6 +46,15 @@ class ReportSession:
         self.session = s
         self._kept: dict[str, Any] = {}
         self._reader: SeriesReader | None = None
+        #: the step tables as the check read them (`keep_table`), each taken by `step_series`
+        self.tables: dict[str, np.ndarray] = {}
+
+    def keep_table(self, ds: h5py.Dataset, rows: np.ndarray) -> None:
+        """Session.check's `keep`: a step's table (`channels.*`, `twin.*`) as read, which
+        `step_series` would read again."""
+        parts = ds.name.split("/")
+        if len(parts) == 4 and parts[1] == "steps" and parts[3].startswith(TABLE_SCOPES):
+            self.tables[ds.name] = rows
 
     def _once(self, name: str) -> Any:
         if name not in self._kept:
@@ -97,8 +110,12 @@ def open_session(path: "str | Path | SessionSource") -> ReportSession:
             s = S.open(p)
         except ValueError as e:
             raise ReportError(str(e)) from None
-    try:
-        s.check()  # a damaged file fails here, before any model runs
+    rs = ReportSession(s)
+    try:  # a damaged file fails here, before any model runs; the step tables kept as read
+        if isinstance(s, S.Session):
+            s.check(rs.keep_table)
+        else:  # a catalog's session: its own check
+            s.check()
     except S.SessionFileError as e:
         s.close()
         raise ReportError(str(e)) from None
@@ -107,7 +124,6 @@ def open_session(path: "str | Path | SessionSource") -> ReportSession:
             f"{p}: not a meha-rig session file (cannot be read as HDF5: "
             f"{str(e).splitlines()[0] if str(e) else type(e).__name__})"
         ) from None
-    rs = ReportSession(s)
     try:
         points = session_points(rs)
     except Exception as e:  # noqa: BLE001 - a broken table, said plainly
@@ -268,8 +284,9 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
     same rows as `Session.channel`, decoded by the reader's own `rows_channel` (layout 4: counts
     times their scale, derived residuals measured - model) from the table read once; a derived
     residual's measured channel is the one decoded here from the step's measured table, not read
-    from the file again. {} where that cannot be done (older layouts, a step not stored): then
-    the series are read one by one."""
+    from the file again; a table the session's check read and the report kept
+    (`ReportSession.tables`) is taken from there, not read again. {} where that cannot be done
+    (older layouts, a step not stored): then the series are read one by one."""
     from rig.session.columns import rows_channel, stamps, step_tables
     from rig.session.layout import NOT_WRITTEN
 
@@ -282,10 +299,12 @@ def step_series(s: SessionLike, i: int) -> dict[tuple[int, str, str], Series]:
         return {}
     out: dict[tuple[int, str, str], Series] = {}
     blocks: dict[str, Block] = {}  # the step's measured channels as decoded here (first wins)
-    tables = step_tables(groups[names[i]], s.channels, bool(getattr(s, "_swmr", False)))
-    tables.sort(key=lambda dc: not dc[0].name.rsplit("/", 1)[-1].startswith("channels."))
-    for ds, cols in tables:  # the measured tables first: a derived residual needs its channel
-        rows = read(ds, np.s_[:], ds.name)
+    tables: dict[str, np.ndarray] = getattr(s, "tables", {})
+    step = step_tables(groups[names[i]], s.channels, bool(getattr(s, "_swmr", False)))
+    step.sort(key=lambda dc: not dc[0].name.rsplit("/", 1)[-1].startswith("channels."))
+    for ds, cols in step:  # the measured tables first: a derived residual needs its channel
+        kept = tables.pop(ds.name, None)  # as the check read it, else read now
+        rows = kept if kept is not None else read(ds, np.s_[:], ds.name)
         t = stamps(ds, rows) if cols else rows[:0]
         for c in cols:
             written = np.flatnonzero(rows[c.valid] != NOT_WRITTEN)  # as rows_written counts

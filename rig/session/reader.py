@@ -18,7 +18,7 @@ import math
 import os
 import socket
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import h5py
 import numpy as np
@@ -110,16 +110,16 @@ class Session:
             raise SessionFileError(f"{self.path}: damaged: {_first_line(e)}") from None
 
     # -- basics
-    def check(self) -> None:
-        """Read every dataset of the file once (each chunk's fletcher32 checksum and deflate
-        stream checked): SessionFileError names the first damaged one. Commands that read a
-        whole session (report, fit, replay) call it first, so a damaged file fails at once."""
+    def check(self, keep: Callable[[h5py.Dataset, np.ndarray], None] = lambda d, r: None) -> None:
+        """Read every dataset once (each chunk's fletcher32 checksum and deflate stream checked),
+        each given to keep(dataset, rows) as read: SessionFileError names the first damaged one.
+        Commands that read a whole session (report, fit, replay) call it first: fails at once."""
 
         def visit(name: str, obj: h5py.HLObject) -> None:
             if isinstance(obj, h5py.Dataset):
                 if self._swmr:
                     obj.refresh()
-                self._read(obj)
+                keep(obj, self._read(obj))
 
         try:
             self._f.visititems(visit)

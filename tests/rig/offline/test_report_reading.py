@@ -78,3 +78,28 @@ def test_a_tables_stamps_are_decoded_once(tmp_path, monkeypatch):
     assert len(got) == 5
     # channels.can, channels.flow, twin.can: once each, not once per channel (5)
     assert sorted(calls) == sorted(tables) and len(tables) == 3
+
+
+def test_the_tables_the_check_read_are_not_read_again(tmp_path, monkeypatch):
+    from rig.offline.report_sessions import ReportSession
+
+    path = _session(tmp_path)
+    with S.open(path) as plain:
+        want = step_series(plain, 0)  # read from the file
+    with S.open(path) as s:
+        rs = ReportSession(s)
+        s.check(rs.keep_table)
+        names = [ds.name for ds, _ in columns.step_tables(s.file["steps/000"], s.channels, False)]
+        assert sorted(rs.tables) == sorted(names)  # the step's tables kept, nothing else
+        reads: list[str] = []
+        read = s._read
+        monkeypatch.setattr(
+            s,
+            "_read",
+            lambda ds, sel=(), name=None: (reads.append(ds.name), read(ds, sel, name))[1],
+        )
+        got = step_series(rs, 0)
+    assert reads == [] and rs.tables == {}  # each taken from what the check read
+    assert got.keys() == want.keys()
+    for k, ser in got.items():
+        assert _bits(ser.t) == _bits(want[k].t) and _bits(ser.v) == _bits(want[k].v)
