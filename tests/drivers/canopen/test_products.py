@@ -391,7 +391,9 @@ def test_temposonics_factory_stream(bench_factory: Callable[..., Bench]) -> None
     pos_step_nm, vel_step = node.sdo[0x6005][1].raw, node.sdo[0x6005][2].raw  # 0.001 µm, 0.01 mm/s
     assert node.sdo[0x1017].raw == 0
     node.nmt.state = "OPERATIONAL"
-    frames = b.rec.wait(0x1A0, n=200, timeout=2.0)
+    # (the timeout only bounds a failure: 200 frames of a 1 ms stream took over 2 s once, in
+    # the fast lane at load 10; the wait returns at the 200th)
+    frames = b.rec.wait(0x1A0, n=200, timeout=10.0)
     assert {f.dlc for f in frames} == {7}
     pos, vel, area = struct.unpack("<ihB", frames[-1].data)
     assert pos * pos_step_nm * 1e-9 == pytest.approx(12.345e-3, abs=pos_step_nm * 0.5e-9)
