@@ -22,10 +22,12 @@ def bulk_modulus(p_abs, beta_f, dV_air, p_atm, p_min):
     With delta = 0 this is beta_f.
     """
     p = p_abs if p_abs > p_min else p_min
-    x = dV_air * p_atm / p  # air volume fraction at pressure p (Boyle)
-    if x > 1.0:
-        x = 1.0
-    return 1.0 / (x / p + (1.0 - x) / beta_f)
+    a = dV_air * p_atm  # the air fraction at pressure p is x = a / p (Boyle), at most 1
+    if a >= p:
+        return p  # all air (x = 1): 1 / (1 / p)
+    # eq 18 with x = a / p over one denominator: 1 / (a / p^2 + (p - a) / (p beta_f)),
+    # one division instead of four (the hot path: four volumes at every evaluation)
+    return p * p * beta_f / (a * beta_f + p * (p - a))
 
 
 @jit
@@ -48,7 +50,8 @@ def orifice_flow(x_R, dp, c_d, w, A_port, rho, p_tr):
     A = w * x_R
     if A > A_port:
         A = A_port
-    return c_d * A * math.sqrt(2.0 / rho) * dp / math.sqrt(math.sqrt(dp * dp + p_tr * p_tr))
+    # sqrt(2/rho) / (dp^2 + p_tr^2)^(1/4) under one root: two roots and a division fewer
+    return c_d * A * dp * math.sqrt(2.0 / (rho * math.sqrt(dp * dp + p_tr * p_tr)))
 
 
 @jit
@@ -103,7 +106,6 @@ def accumulator_rate(p_abs, q_in_net, V_g0, p0_abs, n_poly):
     """Eq 33, corrected (ERRATA): the gas of the accumulator, p V^n = const, gives
     p' = n p q / V_gas, V_gas = V_g0 (p0/p)^(1/n); q_in_net is the oil flowing into the accumulator."""
     if n_poly == 1.0:
-        V = V_g0 * p0_abs / p_abs  # isothermal: no pow on the hot path
-    else:
-        V = V_g0 * (p0_abs / p_abs) ** (1.0 / n_poly)
+        return p_abs * p_abs * q_in_net / (V_g0 * p0_abs)  # isothermal: V = V_g0 p0 / p
+    V = V_g0 * (p0_abs / p_abs) ** (1.0 / n_poly)
     return n_poly * p_abs * q_in_net / V

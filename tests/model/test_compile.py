@@ -109,9 +109,9 @@ def test_cache_is_compiled_again_when_a_stage_source_changes_and_the_cli_says_so
     assert set(compiled.third["sources"].values()) == {"cache"}  # (the cache as first wrote it)
     hyd = root / "model" / "hydraulic.py"
     text = hyd.read_text()
-    old = "return c_d * A * math.sqrt(2.0 / rho)"
+    old = "return c_d * A * dp * math.sqrt("
     assert text.count(old) == 1
-    hyd.write_text(text.replace(old, "return 0.5 * c_d * A * math.sqrt(2.0 / rho)"))
+    hyd.write_text(text.replace(old, "return 0.5 * c_d * A * dp * math.sqrt("))
     # the integrator's own file (kernel.py) is unchanged: numba alone would load its old code
     query = _probe(root, cache, "query")
     assert query["before"]["ready"] is False

@@ -102,3 +102,36 @@ def test_continuity_and_accumulator_gas_law():
     assert accumulator_rate(2 * p0, 1e-6, 1e-4, p0, n) == pytest.approx(
         n * 2 * p0 * 1e-6 / (1e-4 * 0.5 ** (1 / n))
     )
+
+
+def test_one_division_bulk_modulus_is_eq_18_to_rounding():
+    # eq 18 as the paper writes it, against the kernel's form over one denominator; the
+    # tolerance: a few roundings of each form (the two differ in the last bits only)
+    d = P.dV_air
+    for p in (P.p_min, 2e4, 1e5, 4e5, 1e6, 5e6, 3e7):
+        x = min(d * P.p_atm / p, 1.0)
+        eq18 = 1 / (x / p + (1 - x) / P.beta_f)
+        assert bulk_modulus(p, P.beta_f, d, P.p_atm, P.p_min) == pytest.approx(eq18, rel=1e-14)
+    # all air (x capped at 1): beta_e = p
+    assert bulk_modulus(1e4, P.beta_f, 0.5, 1e5, 1e3) == 1e4
+
+
+def test_orifice_under_one_root_is_eqs_21_22_to_rounding():
+    # the smoothed law written out (c_d A sqrt(2/rho) dp / (dp^2 + p_tr^2)^(1/4)); the
+    # tolerance: a few roundings (one root and one division fewer on the kernel's side)
+    A = P.w * 1e-4
+    for dp in (-3e6, -1e5, -50.0, 1.0, 2e3, 7e5, 4e7):
+        direct = P.c_d * A * math.sqrt(2 / P.rho) * dp / (dp * dp + P.p_tr**2) ** 0.25
+        got = orifice_flow(1e-4, dp, P.c_d, P.w, P.A_port, P.rho, P.p_tr)
+        assert got == pytest.approx(direct, rel=1e-14)
+
+
+def test_isothermal_accumulator_is_the_polytropic_law_at_n_1():
+    # the isothermal branch (no gas volume formed) against eq 33's general form at n = 1;
+    # the tolerance: a few roundings
+    p0 = 4e5 + P.p_atm
+    for p in (0.5 * p0, p0, 3.0 * p0):
+        V = 1e-4 * (p0 / p) ** (1.0 / 1.0)
+        assert accumulator_rate(p, 2e-6, 1e-4, p0, 1.0) == pytest.approx(
+            1.0 * p * 2e-6 / V, rel=1e-14
+        )

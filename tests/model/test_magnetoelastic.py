@@ -65,3 +65,16 @@ def test_force_and_piston_equilibrium():
     assert piston_accel(x_eq, 1.0, F_b, 0.4e6, 0.1, 100.0, k, P.A_p) == pytest.approx(
         -100.0 / 0.1, rel=1e-6
     )
+
+
+def test_prestress_factor_by_one_exp_is_the_tanh_of_eq_5():
+    # eq 5's 1 + tanh(2 sigma/sigma_opt)/2 (below sigma_opt), against the exp form the
+    # kernel evaluates; the tolerance: a few roundings, and an absolute floor near sigma = 0
+    s_opt = P.sig_opt
+    for sigma in (0.0, 1e3, 0.05 * s_opt, 0.3 * s_opt, 0.99 * s_opt):
+        want = 1.0 + 0.5 * math.tanh(2.0 * sigma / s_opt)
+        assert prestress_factor(sigma, s_opt, P.sig_max) == pytest.approx(
+            want, rel=1e-14, abs=1e-15
+        )
+    # far above (tanh = 1 exactly): the factor is 1.5 times the reduction
+    assert prestress_factor(1e3 * s_opt, s_opt, 1e9 * s_opt) == pytest.approx(1.5 * (1 - 999e-9))
