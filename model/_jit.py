@@ -45,6 +45,10 @@ from numba.core.types import Type
 #: decorator for every physics function and the kernel
 jit = njit(cache=True, nogil=True)
 jit_inline = njit(cache=True, nogil=True, inline="always")
+#: for the integrators' own loops, whose divisors are positive by construction (step sizes,
+#: error scales): IEEE division without numba's zero check per division, which also kept LLVM
+#: from vectorising the error norm's loop
+jit_ieee = njit(cache=True, nogil=True, error_model="numpy")
 
 Source = Literal["compiled", "cache", "memory", "python"]
 Status = Literal["memory", "cache", "stale", "missing", "python"]

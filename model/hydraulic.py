@@ -55,13 +55,20 @@ def orifice_flow(x_R, dp, c_d, w, A_port, rho, p_tr):
 
 
 @jit
-def reed_accel(x_R, v_R, dp, m_R, c_R, k_R, A_R, k_seat, c_seat):
-    """Eqs 23-24: m x'' + c x' + k x = dp A_R, with the seat at x = 0 as a stiff penalty contact
-    (ERRATA 'Valve seats'): for x < 0 the seat pushes back with k_seat |x| + c_seat (-x')."""
+def reed_force(x_R, v_R, dp, c_R, k_R, A_R, k_seat, c_seat):
+    """Eqs 23-24's right side: m x'' = dp A_R - c x' - k x, with the seat at x = 0 as a stiff
+    penalty contact (ERRATA 'Valve seats'): for x < 0 the seat pushes back with k_seat |x| +
+    c_seat (-x')."""
     F = dp * A_R - c_R * v_R - k_R * x_R
     if x_R < 0.0:
         F -= k_seat * x_R + c_seat * v_R
-    return F / m_R
+    return F
+
+
+@jit
+def reed_accel(x_R, v_R, dp, m_R, c_R, k_R, A_R, k_seat, c_seat):
+    """Eqs 23-24: x'' = `reed_force` / m (the kernel multiplies by the packed 1/m instead)."""
+    return reed_force(x_R, v_R, dp, c_R, k_R, A_R, k_seat, c_seat) / m_R
 
 
 @jit

@@ -32,7 +32,7 @@ import numpy as np
 from numba import types as nt
 
 from . import _jit, electromagnetic, hydraulic, magnetoelastic, mechanical
-from ._jit import Entry, jit, jit_inline
+from ._jit import Entry, jit, jit_ieee, jit_inline
 from .electromagnetic import (
     amplifier_accel,
     amplifier_current,
@@ -41,15 +41,14 @@ from .electromagnetic import (
     eddy_dHdt,
     ja_dMdH,
 )
-from .magnetoelastic import prestress, magnetostriction, magnetostrictive_force, piston_accel
+from .magnetoelastic import prestress, magnetostriction, magnetostrictive_force, piston_force
 from .hydraulic import (
     bulk_modulus,
     orifice_flow,
-    reed_accel,
+    reed_force,
     pressure_rate,
     chamber_volume,
     pipe_drop,
-    pipe_dqdt,
     pipe_flow_static,
     accumulator_rate,
 )
@@ -144,6 +143,12 @@ P_NAMES = (
     "V_g0",
     "p0_acc_abs",
     "n_poly",  # eq 33
+    "inv_m_pe",
+    "inv_m_R",
+    "inv_I_tl",
+    "inv_I_th",
+    "inv_V_tl",
+    "inv_V_th",  # reciprocals of the above: a multiplication on the hot path, not a division
 )
 (
     P_K,
@@ -205,8 +210,14 @@ P_NAMES = (
     P_VG0,
     P_P0ACC,
     P_NPOLY,
-) = range(59)
-N_P = 59
+    P_INV_MPE,
+    P_INV_MR,
+    P_INV_ITL,
+    P_INV_ITH,
+    P_INV_VTL,
+    P_INV_VTH,
+) = range(65)
+N_P = 65
 
 # Derived signals (observe): name, unit
 OBS_NAMES = (
@@ -381,7 +392,8 @@ def _stages234(t, y, P, flags, dy, obs, U, i, H):
     lam = magnetostriction(y[MM], P[P_MS], P[P_LAMS], sigma, P[P_SIGOPT], P[P_SIGMAX])  # eq 5
     F_b = magnetostrictive_force(lam, P[P_AG], P[P_EG])  # eq 6
     dy[XP] = y[VP]
-    dy[VP] = piston_accel(y[XP], y[VP], F_b, p_ch, P[P_MPE], P[P_CPT], P[P_KPT], P[P_AP])  # eq 7
+    F_p = piston_force(y[XP], y[VP], F_b, p_ch, P[P_CPT], P[P_KPT], P[P_AP])
+    dy[VP] = F_p * P[P_INV_MPE]  # eq 7
 
     # ---- stage 3: elastic-hydraulic (eqs 8-34) ----
     p_tl, p_th, p_h, p_acc = y[PTL], y[PTH], y[PH], y[PACC]
@@ -397,10 +409,12 @@ def _stages234(t, y, P, flags, dy, obs, U, i, H):
             x_Ro, p_ch - p_th, P[P_CD], P[P_W], P[P_APORT], P[P_RHO], P[P_PTR]
         )  # eq 22
         q_tl, q_th = y[QTL], y[QTH]
-        dy[QTL] = pipe_dqdt(p_acc - p_tl, q_tl, P[P_ITL], P[P_RTL], P[P_KTL])  # eq 34 (q_in|q_in|)
-        dy[QTH] = pipe_dqdt(p_th - p_h, q_th, P[P_ITH], P[P_RTH], P[P_KTH])  # eq 30
-        dy[PTL] = pressure_rate(_beta(p_tl, P, flags), P[P_VTL], q_tl - q_in)  # inlet node
-        dy[PTH] = pressure_rate(_beta(p_th, P, flags), P[P_VTH], q_out - q_th)  # outlet node
+        # the pipes (eqs 34 and 30, I q' = dp - R q - K q|q|) and the nodes (p' = beta q_net / V)
+        # by the packed 1/I and 1/V: four divisions fewer
+        dy[QTL] = (p_acc - p_tl - pipe_drop(q_tl, P[P_RTL], P[P_KTL])) * P[P_INV_ITL]  # eq 34
+        dy[QTH] = (p_th - p_h - pipe_drop(q_th, P[P_RTH], P[P_KTH])) * P[P_INV_ITH]  # eq 30
+        dy[PTL] = _beta(p_tl, P, flags) * (q_tl - q_in) * P[P_INV_VTL]  # inlet node
+        dy[PTH] = _beta(p_th, P, flags) * (q_out - q_th) * P[P_INV_VTH]  # outlet node
         V_h = P[P_AL] * (P[P_L0] + y[XL])
         q_h = q_th
     else:
@@ -416,13 +430,11 @@ def _stages234(t, y, P, flags, dy, obs, U, i, H):
         V_h = P[P_AL] * (P[P_L0] + y[XL]) + P[P_VTH]
         q_h = q_out
     dy[XRI] = y[VRI]
-    dy[VRI] = reed_accel(
-        x_Ri, y[VRI], p_tl - p_ch, P[P_MR], P[P_CR], P[P_KR], P[P_AR], P[P_KSEAT], P[P_CSEAT]
-    )  # eq 23
+    F_Ri = reed_force(x_Ri, y[VRI], p_tl - p_ch, P[P_CR], P[P_KR], P[P_AR], P[P_KSEAT], P[P_CSEAT])
+    dy[VRI] = F_Ri * P[P_INV_MR]  # eq 23
     dy[XRO] = y[VRO]
-    dy[VRO] = reed_accel(
-        x_Ro, y[VRO], p_ch - p_th, P[P_MR], P[P_CR], P[P_KR], P[P_AR], P[P_KSEAT], P[P_CSEAT]
-    )  # eq 24
+    F_Ro = reed_force(x_Ro, y[VRO], p_ch - p_th, P[P_CR], P[P_KR], P[P_AR], P[P_KSEAT], P[P_CSEAT])
+    dy[VRO] = F_Ro * P[P_INV_MR]  # eq 24
     beta_ch = _beta(p_ch, P, flags)
     V_ch = chamber_volume(P[P_AP], P[P_LP], y[XP])
     dy[PCH] = pressure_rate(beta_ch, V_ch, q_in - q_out + P[P_AP] * y[VP])  # eq 20
@@ -523,7 +535,7 @@ def _knot_value(Kt, Ky, Kf, nk, tau, q):
     return _hermite((tau - Kt[k]) / h, h, Ky[k, q], Kf[k, q], Ky[k + 1, q], Kf[k + 1, q])
 
 
-@jit
+@jit_ieee
 def _em_step(Kt, Ky, Kf, nk, t1, P, flags, dmode, dpar, ts, us, rtol, scale, ctl, W):
     """One accepted step of stage 1 (the integrator of `integrate`, on states 0..MM only) from
     knot nk-1, stored as knot nk. ctl = [h, log err_old] of stage 1's step control (updated); W a
@@ -669,7 +681,7 @@ def _step_factor(err, ctl):
     return fac
 
 
-@jit
+@jit_ieee
 def integrate(y, t0, t1, t_out, Y_out, P, flags, dmode, dpar, ts, us, rtol, scale, h0, max_steps):
     """Advance y (in place) from t0 to t1; write y at each t_out[j] in [t0, t1] into Y_out[j].
 

@@ -57,8 +57,14 @@ def magnetostrictive_force(lam, A_G, E_G):
 
 
 @jit
-def piston_accel(x_p, v_p, F_b, p_ch_gauge, m_eff, c_tot, k_tot, A_p):
-    """Eq 7: (m_p + m_G/3) x_p'' + (c_p + c_G) x_p' + (k_d + k_s + k_G) x_p = F_b - p_ch A_p.
+def piston_force(x_p, v_p, F_b, p_ch_gauge, c_tot, k_tot, A_p):
+    """Eq 7's right side: (m_p + m_G/3) x_p'' = F_b - p_ch A_p - (c_p + c_G) x_p' - (k_d + k_s
+    + k_G) x_p. x_p > 0 compresses the pump chamber; p_ch is gauge (forces use gauge pressure,
+    ERRATA)."""
+    return F_b - p_ch_gauge * A_p - c_tot * v_p - k_tot * x_p
 
-    x_p > 0 compresses the pump chamber; p_ch is gauge (forces use gauge pressure, ERRATA)."""
-    return (F_b - p_ch_gauge * A_p - c_tot * v_p - k_tot * x_p) / m_eff
+
+@jit
+def piston_accel(x_p, v_p, F_b, p_ch_gauge, m_eff, c_tot, k_tot, A_p):
+    """Eq 7: x_p'' = `piston_force` / (m_p + m_G/3) (the kernel multiplies by the packed 1/m)."""
+    return piston_force(x_p, v_p, F_b, p_ch_gauge, c_tot, k_tot, A_p) / m_eff

@@ -327,6 +327,8 @@ def pack_params(p: Params, cond: Conditions) -> np.ndarray:
         p0_acc_abs=p0_abs,
         n_poly=p.n_poly,
     )
+    for name in ("m_pe", "m_R", "I_tl", "I_th", "V_tl", "V_th"):
+        v["inv_" + name] = 1.0 / v[name]
     assert tuple(v) == kn.P_NAMES
     return np.array([v[k] for k in kn.P_NAMES], dtype=float)
 

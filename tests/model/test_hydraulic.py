@@ -135,3 +135,12 @@ def test_isothermal_accumulator_is_the_polytropic_law_at_n_1():
         assert accumulator_rate(p, 2e-6, 1e-4, p0, 1.0) == pytest.approx(
             1.0 * p * 2e-6 / V, rel=1e-14
         )
+
+
+def test_reed_force_is_mass_times_eqs_23_24():
+    from model.hydraulic import reed_force
+
+    args = (P.c_R, P.k_R, P.A_R, P.k_seat, P.c_seat)
+    for x, v, dp in ((2e-5, 0.1, 3e5), (-1e-6, -0.02, -2e5), (0.0, 0.0, 0.0)):
+        F = reed_force(x, v, dp, *args)
+        assert F / P.m_R == reed_accel(x, v, dp, P.m_R, *args)

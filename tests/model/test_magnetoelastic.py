@@ -78,3 +78,12 @@ def test_prestress_factor_by_one_exp_is_the_tanh_of_eq_5():
         )
     # far above (tanh = 1 exactly): the factor is 1.5 times the reduction
     assert prestress_factor(1e3 * s_opt, s_opt, 1e9 * s_opt) == pytest.approx(1.5 * (1 - 999e-9))
+
+
+def test_piston_force_is_mass_times_eq_7():
+    from model.magnetoelastic import piston_force
+
+    m_eff, c_tot, k_tot = P.m_p + P.m_G / 3, P.c_p + P.c_G, P.k_d + P.k_s + P.k_G
+    for x, v, F_b, p in ((1e-6, 0.01, 500.0, 4e5), (-2e-6, -0.03, 0.0, 1e6)):
+        F = piston_force(x, v, F_b, p, c_tot, k_tot, P.A_p)
+        assert F / m_eff == piston_accel(x, v, F_b, p, m_eff, c_tot, k_tot, P.A_p)
