@@ -29,7 +29,12 @@ def prestress(p_ch_gauge, sig0, A_p, A_G, dynamic):
 def prestress_factor(sigma, sig_opt, sig_max):
     """The pre-stress factor of eq 5: (1 + tanh(2 sigma/sigma_opt)/2), reduced by
     (1 - (sigma - sigma_opt)/sigma_max) above sigma_opt (floored at zero)."""
-    f = 1.0 + 0.5 * math.tanh(2.0 * sigma / sig_opt)
+    # tanh(u) = sgn(u) (1 - e) / (1 + e), e = exp(-2|u|) <= 1: one exp, a third of tanh's cost
+    # on the hot path (the same value to rounding)
+    u = 2.0 * sigma / sig_opt
+    e = math.exp(-2.0 * abs(u))
+    th = (1.0 - e) / (1.0 + e)
+    f = 1.0 + 0.5 * (th if u >= 0.0 else -th)
     if sigma > sig_opt:
         r = 1.0 - (sigma - sig_opt) / sig_max
         if r < 0.0:
@@ -52,8 +57,14 @@ def magnetostrictive_force(lam, A_G, E_G):
 
 
 @jit
-def piston_accel(x_p, v_p, F_b, p_ch_gauge, m_eff, c_tot, k_tot, A_p):
-    """Eq 7: (m_p + m_G/3) x_p'' + (c_p + c_G) x_p' + (k_d + k_s + k_G) x_p = F_b - p_ch A_p.
+def piston_force(x_p, v_p, F_b, p_ch_gauge, c_tot, k_tot, A_p):
+    """Eq 7's right side: (m_p + m_G/3) x_p'' = F_b - p_ch A_p - (c_p + c_G) x_p' - (k_d + k_s
+    + k_G) x_p. x_p > 0 compresses the pump chamber; p_ch is gauge (forces use gauge pressure,
+    ERRATA)."""
+    return F_b - p_ch_gauge * A_p - c_tot * v_p - k_tot * x_p
 
-    x_p > 0 compresses the pump chamber; p_ch is gauge (forces use gauge pressure, ERRATA)."""
-    return (F_b - p_ch_gauge * A_p - c_tot * v_p - k_tot * x_p) / m_eff
+
+@jit
+def piston_accel(x_p, v_p, F_b, p_ch_gauge, m_eff, c_tot, k_tot, A_p):
+    """Eq 7: x_p'' = `piston_force` / (m_p + m_G/3) (the kernel multiplies by the packed 1/m)."""
+    return piston_force(x_p, v_p, F_b, p_ch_gauge, c_tot, k_tot, A_p) / m_eff
