@@ -58,9 +58,13 @@ class Prompts:
         simulated: bool,
         yes: bool,
         confirm: Callable[[str], bool],
+        nap_s: float | None = None,
     ) -> None:
         self.drive, self.terminal = drive, terminal
         self.simulated, self.yes, self.confirm = simulated, yes, confirm
+        # the wall nap between polls while p_acc is measured or x_L awaited: the runner's own
+        # (Runner.poll_s; by default 10 ms on a virtual clock, 20 ms in real time)
+        self.nap_s = nap_s if nap_s is not None else (0.01 if drive.rig.clock.virtual else 0.02)
 
     def handle(
         self,
@@ -112,10 +116,9 @@ class Prompts:
         prompt again on a terminal; with `yes` a trip."""
         rig = self.drive.rig
         tol = accumulator_tolerance_pa(rig.config)
-        nap = 0.01 if rig.clock.virtual else 0.02
         while True:
             with self.drive.passing():  # (a virtual clock: rig time must pass to measure)
-                got = measure_mean(acq, "p_acc", self.drive.now, poll, nap)
+                got = measure_mean(acq, "p_acc", self.drive.now, poll, self.nap_s)
             c = AccCheck(p.value, got, tol)
             if c.ok or not c.measured:
                 word = "verified" if c.ok else "NOT VERIFIED"

@@ -174,6 +174,7 @@ class Runner:
             simulated=self.simulated,
             yes=yes,
             confirm=confirm or default_confirm,
+            nap_s=self.poll_s,
         )
         self._init_data_path(check_interval_s, stall_timeout_s)
         self.stroke = StrokeKeeper(plan, rig, self.prompts, self._trip_now, self.monitor)

@@ -170,7 +170,7 @@ class StrokeKeeper:
         with self.prompts.drive.passing():  # (a virtual clock: rig time must pass for one)
             while self.t_x <= after and time.monotonic() < deadline:
                 poll()
-                time.sleep(0.01)
+                time.sleep(min(0.01, self.prompts.nap_s))  # (the runner's nap, at most 10 ms)
         return self.x_m if self.t_x > after else math.nan
 
     def _trip(self, msg: str, x: float, limit: float) -> Trip:

@@ -408,6 +408,36 @@ def test_the_operator_is_asked_again_until_the_accumulator_is_as_asked(tmp_path)
     assert "drive_on" not in rig.names()
 
 
+def test_the_accumulator_check_naps_the_runners_poll_interval(tmp_path, monkeypatch):
+    """p_acc is measured after a prompt polling with the Runner's own nap between polls (its
+    poll_s; here 0, as the other tests run), not a fixed 10 ms of wall time per poll: rig time
+    on a virtual clock passes by polling, so the nap only adds wall time."""
+    from rig.run import prompts
+
+    naps: list[float] = []
+    measure = prompts.measure_mean
+
+    def recording(acq, channel, now, poll, nap_s, *a, **kw):
+        naps.append(nap_s)
+        return measure(acq, channel, now, poll, nap_s, *a, **kw)
+
+    monkeypatch.setattr(prompts, "measure_mean", recording)
+
+    def charged() -> FakeRig:
+        rig = FakeRig(simulated=False)
+        rig.acc_pa = 4e5  # as the protocol asks
+        return rig
+
+    plan, rig, out = run_fake(tmp_path, rig=charged(), yes=True, poll_s=0.0)
+    assert out.status == "completed", out.reason
+    assert naps and set(naps) == {0.0}
+    naps.clear()  # without poll_s: the Runner's default on a virtual clock, 10 ms, as before
+    kw = dict(echo=lambda line: None, progress=False, yes=True)
+    out = R.Runner(plan, charged(), out_dir=tmp_path / "d", params_text="", area_m2=A_L, **kw).run()
+    assert out.status == "completed", out.reason
+    assert naps and set(naps) == {0.01}
+
+
 # --------------------------------------------------------------------------------------------
 # trips
 

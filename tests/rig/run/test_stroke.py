@@ -274,6 +274,22 @@ def test_a_prompt_that_moves_the_piston_teaches_no_direction(tmp_path):
     assert asked == []  # the recharge left the room the step needs
 
 
+def test_the_wait_for_a_fresh_x_l_naps_the_runners_poll_interval(tmp_path, monkeypatch):
+    """After a prompt the keeper polls until an x_L newer than the prompt has come, with the
+    Runner's nap between polls (poll_s, 0 here; at most 10 ms), not a fixed 10 ms of wall
+    time per poll (rig time on a virtual clock passes by polling)."""
+    from types import SimpleNamespace
+
+    from rig.run import stroke
+
+    naps: list[float] = []
+    clock = SimpleNamespace(monotonic=stroke.time.monotonic, sleep=naps.append)
+    monkeypatch.setattr(stroke, "time", clock)
+    rig = FakeRig(simulated=False)
+    plan, out = run(tmp_path, rig, yes=True)  # (it trips at step 2: --yes cannot re-centre)
+    assert naps and set(naps) == {0.0}
+
+
 def test_the_simulated_operator_keeps_the_piston_off_the_end_while_the_runner_waits(tmp_path):
     """Simulated rig (the fake): 4 s of waiting for a late twin before a step's prompts, the
     drive on (0.48 m at 0.12 m/s, past the 0.355 m limit, were it rig time): the run completes,
