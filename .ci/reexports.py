@@ -63,8 +63,50 @@ def _top_level(tree: ast.Module) -> Iterator[ast.stmt]:
                 stack[:0] = h.body
 
 
+#: each file's `from ... import` statements by (its resolved path, its text): read_module
+#: finds them as it parses a file, findings reads them without a second parse of it (half the
+#: check's parses). Only the statements are kept, not the trees: ~400 trees alive made every
+#: later parse slower (the garbage collector walks them)
+_IMPORTS: dict[tuple[str, str], list[ast.ImportFrom]] = {}
+
+
+def parse(path: Path) -> ast.Module:
+    """A file's tree; its imports kept in _IMPORTS."""
+    text = path.read_text(encoding="utf-8")
+    tree = ast.parse(text, filename=str(path))
+    _IMPORTS[(str(path.resolve()), text)] = [
+        n for n in statements(tree) if isinstance(n, ast.ImportFrom)
+    ]
+    return tree
+
+
+def imports_of(path: Path) -> list[ast.ImportFrom]:
+    """The `from ... import` statements of a file (parsed only if parse has not seen this text:
+    a file --fix rewrote is parsed again)."""
+    key = (str(path.resolve()), path.read_text(encoding="utf-8"))
+    if key not in _IMPORTS:
+        parse(path)
+    return _IMPORTS[key]
+
+
+#: the fields of a statement (or of an except handler, a match case) that hold statements
+_BODIES = ("body", "orelse", "finalbody", "handlers", "cases")
+
+
+def statements(tree: ast.Module) -> Iterator[ast.AST]:
+    """Every statement of the tree, nested ones included (with the except handlers and match
+    cases that hold some), never an expression: an import is a statement, and the expressions
+    were most of ast.walk's nodes (most of the check's time: the imports' order is this walk's)."""
+    stack: list[ast.AST] = list(tree.body)
+    while stack:
+        node = stack.pop()
+        yield node
+        for field in _BODIES:
+            stack.extend(getattr(node, field, ()))
+
+
 def read_module(path: Path) -> Module:
-    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    tree = parse(path)
     name = module_name(path)
     is_package = path.name == "__init__.py"
     defined: set[str] = set()
@@ -117,11 +159,8 @@ class Finding:
 def findings(modules: dict[str, Module], files: list[Path]) -> list[Finding]:
     out = []
     for path in files:
-        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
         here = module_name(path) if path.resolve().is_relative_to(ROOT) else ""
-        for node in ast.walk(tree):
-            if not isinstance(node, ast.ImportFrom):
-                continue
+        for node in imports_of(path):
             src = _absolute(node, here, path.name == "__init__.py")
             if not src or src.split(".")[0] not in (*PACKAGES, "tests"):
                 continue

@@ -47,6 +47,20 @@ def test_a_name_through_a_module_that_only_imports_it_is_found_and_fixed(rx, tmp
     assert rx.findings(_modules(rx), [user]) == []
 
 
+def test_an_import_nested_in_functions_and_handlers_is_found(rx, tmp_path: Path):
+    """The check reads every statement (not every node, since issue 29): an import inside a
+    function, an except handler, a match case or a with block is found as one at the top."""
+    user = tmp_path / "nested.py"
+    user.write_text(
+        "def f():\n    try:\n        pass\n    except ImportError:\n        from rig.b import X\n"
+        "    match 1:\n        case 1:\n            with open('x'):\n"
+        "                from rig.c import X as X2\n"
+        "class C:\n    from rig.b import Z\n"
+    )
+    found = rx.findings(_modules(rx), [user])
+    assert sorted((f.node.lineno, f.alias.name) for f in found) == [(5, "X"), (9, "X")]
+
+
 def test_this_repository_has_none(rx):
     """What CI runs (.ci/run): every name of model, drivers, rig, tests, benchmarks imported
     from its own module."""
