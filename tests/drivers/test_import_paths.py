@@ -9,6 +9,13 @@ import re
 from functools import cache
 from pathlib import Path
 
+from tests import ci_script
+
+#: every statement of a tree, nested ones too, never an expression (.ci/reexports.py's walk:
+#: imports, defs and assignments are statements; ast.walk's expressions were most of this
+#: module's 1.8 CPU s)
+statements = ci_script.load("reexports").statements
+
 REPO = Path(__file__).resolve().parents[2]
 IMPORTERS = ("drivers", "rig", "model", "tests", "benchmarks")
 
@@ -16,7 +23,7 @@ IMPORTERS = ("drivers", "rig", "model", "tests", "benchmarks")
 def _targets(node: ast.stmt) -> set[str]:
     """The names a top-level statement binds (assignments, defs, classes; inside if/try too)."""
     found: set[str] = set()
-    for n in ast.walk(node):
+    for n in statements(ast.Module(body=[node], type_ignores=[])):
         if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
             found.add(n.name)
         elif isinstance(n, ast.Assign | ast.AnnAssign | ast.AugAssign):
@@ -57,7 +64,7 @@ def test_every_drivers_name_is_imported_from_its_own_module():
         text = path.read_text(encoding="utf-8")
         if not FROM_DRIVERS.search(text):
             continue
-        for node in ast.walk(ast.parse(text)):
+        for node in statements(ast.parse(text)):
             if not (
                 isinstance(node, ast.ImportFrom) and (node.module or "").startswith("drivers.")
             ):
