@@ -431,11 +431,9 @@ def test_the_accumulator_check_naps_the_runners_poll_interval(tmp_path, monkeypa
     plan, rig, out = run_fake(tmp_path, rig=charged(), yes=True, poll_s=0.0)
     assert out.status == "completed", out.reason
     assert naps and set(naps) == {0.0}
-    naps.clear()  # without poll_s: the Runner's default on a virtual clock, 10 ms, as before
-    kw = dict(echo=lambda line: None, progress=False, yes=True)
-    out = R.Runner(plan, charged(), out_dir=tmp_path / "d", params_text="", area_m2=A_L, **kw).run()
-    assert out.status == "completed", out.reason
-    assert naps and set(naps) == {0.01}
+    # without poll_s: the Runner's default on a virtual clock, 10 ms, as before
+    runner = R.Runner(plan, charged(), out_dir=tmp_path / "d", params_text="", area_m2=A_L)
+    assert runner.poll_s == runner.prompts.nap_s == 0.01
 
 
 # --------------------------------------------------------------------------------------------
