@@ -15,6 +15,7 @@ from drivers.bench.rigfile import RigFileError
 from drivers.bench.riglike import RigEvent
 from drivers.core.errors import InstrumentError, InstrumentFault
 from drivers.core.pycan import import_python_can
+from drivers.core.timings import mark
 
 from drivers.bench.rig_can import NOTHING_FILTER, _opened, _quiet_python_can, can_sensors
 
@@ -98,6 +99,7 @@ class RigOpener:
             except ValueError as e:  # bad simulation parameters
                 raise RigFileError(str(e)) from None
             self._stack.callback(host.close)
+            mark("bench_up")
             names = ("generator", "amplifier", "flowmeter", "can", "faults")
             return SimulatedBench(
                 plant=host.proxy("plant"),

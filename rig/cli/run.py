@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 
 import click
 
+from drivers.core.timings import mark
 from rig.cli.calibration import allow_expired_option, allowed, refuse_expired
 from rig.cli.calibration import session_attrs as calibration_attrs
 from rig.cli.rerun_rate import rerun_rate_hz, rerun_rate_option
@@ -193,6 +194,7 @@ def run(
         code = _run(stop, options)
     finally:
         _signals_after(stop)
+    mark("last_line")
     exit_command(code)
 
 
@@ -204,6 +206,7 @@ def _signals_after(stop: CommandSignals) -> None:
 
 
 def _run(stop: CommandSignals, o: RunOptions) -> int:
+    mark("command")  # the interpreter started, the command's imports done
     hold: list = []  # [live, rig] as they are made
     # the p and r keys from the first moment: cbreak now, so that a key pressed while the rig
     # connects is neither echoed nor lost; the runner takes its keys from here

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 import click
 
+from drivers.core.timings import mark
 from rig.cli.rerun_rate import DEFAULT_HZ
 from rig.cli.protocols import _dur as _fmt_s  # one duration format for check and run
 from rig.cli.stopping import usage
@@ -167,9 +168,11 @@ def start_live(
     if twin or rerun != "off":
         from rig.live.residuals import make_live
 
-        return make_live(
+        live = make_live(
             checked.plan, twin=twin, rerun=rerun, url=rerun_url, rerun_rate_hz=rerun_rate_hz
         )
+        mark("live_started")
+        return live
     return None
 
 
@@ -185,6 +188,7 @@ def connect(
     from drivers.bench.rigfile import RigFileError
 
     t0 = time.monotonic()
+    mark("connect")
     try:
         rig = Rig.open(checked.rig_path, fast=clock_mode == "fast", paced=clock_mode == "paced")
     except RigFileError as e:
@@ -210,6 +214,7 @@ def connect(
             traceback.print_exc()
         return None
     hold.append(rig)
+    mark("connected")
     connect_s = time.monotonic() - t0
     click.echo(
         f"connected in {connect_s:.1f} s: "

@@ -15,6 +15,7 @@ import traceback
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from drivers.core.timings import mark
 from rig.run.control import Operator, open_operator
 from rig.run import interlock
 from rig.run.prompts import default_confirm
@@ -178,6 +179,7 @@ class RunEnds:
         """Each step in turn (a suspended one held, then run again from its settle); -> the wall
         and the rig seconds they took."""
         steps = self.plan.steps
+        mark("steps")
         w1, r1 = time.monotonic(), self.calls.now()
         k = 0
         while k < len(steps):
@@ -188,6 +190,7 @@ class RunEnds:
                 k += 1
             except Suspended:
                 hold(steps[k])
+        mark("steps_done")
         return time.monotonic() - w1, self.calls.now() - r1
 
     def _open_session(self) -> SessionWriter:
@@ -224,7 +227,9 @@ class RunEnds:
         """The session (every step and channel pre-created), the listener ready, the rig in
         its safe state, acquisition started."""
         rig, now = self.rig, self.calls.now
+        mark("setup")
         s = self.book.session = self._open_session()
+        mark("session_open")
         if self.link is not None:
             v = self.plan.protocol.residuals.verdict  # the twin's verdict: the band in force
             self.link.band_pct = band_of(
@@ -233,6 +238,7 @@ class RunEnds:
                 rig.config.twin.flow_error_band_pct,
             )
             self.link.start(s, lambda: self.stop.count, now)  # a Ctrl-C cuts the waits short
+        mark("live_ready")
         if self.stop.count:  # a signal during the set-up: no step is begun
             raise Interrupted(self.stop.reason)
         allowed = bool(self.extra_attrs.get("allow_expired_calibration"))
@@ -254,7 +260,9 @@ class RunEnds:
         self.drive.hold_still()  # virtual time passes only while the runner waits for it
         self.monitor.last_data_wall = time.monotonic()
         self.terminal.on_lost = self.stop.lost_terminal  # (a hangup, as the keys find it)
+        mark("commissioning")
         self._commission()
+        mark("commissioned")
         self.terminal.open()
 
     def _commissioning_note(self, s: SessionWriter, line: str) -> None:
@@ -316,6 +324,7 @@ class RunEnds:
         cleanup_errors: list[str],
     ) -> tuple[str, str]:
         """Safe state, last samples, the open step, the session, the rig: each guarded."""
+        mark("cleanup")
         errs = self.drive.safe_state()  # idempotent; after a trip it ran already, once more
         if self._mu is not None:
             self._mu.stop()
@@ -351,15 +360,18 @@ class RunEnds:
                 )
                 guard("live", lambda: link.close(s, last, self.book.open_results, self.calls.now()))
                 self._keep_live_stats(link.stats)
+            mark("session_close")
             try:
                 s.close(status, reason)
             except Exception as e:  # noqa: BLE001
                 cleanup_errors.append(f"session close: {type(e).__name__}: {e}")
+        mark("rig_close")
         if self.close_rig:
             try:
                 self.rig.close()
             except Exception as e:  # noqa: BLE001
                 cleanup_errors.append(f"rig close: {type(e).__name__}: {e}")
+        mark("cleanup_done")
         return status, reason
 
     def _final_status(self, status: str, reason: str, safe_errors: list[str]) -> tuple[str, str]:
