@@ -454,17 +454,18 @@ class Live:
             self.stream.log_event(f"{state}: {cause}", t_s=t_s, level=level, step=step.index)
 
     def close(self) -> dict[str, object]:
-        """Stop the twin and the stream; returns their statistics."""
+        """Stop the twin and the stream together (the twin ends as the stream closes); stats."""
         stats: dict[str, object] = {}
-        if self.twin is not None:
-            stats["twin_max_lag_s"] = self.twin.max_lag_s
-            # steps with no model: the twin was more than MAX_BEHIND_S of work behind
-            stats["twin_steps_given_up"] = self.twin.given_up_total
-            stats["twin_errors"] = list(self.twin.errors)
-            self.twin.close()
+        twin = self.twin
+        if twin is not None:  # (steps given up: the twin was more than MAX_BEHIND_S of work behind)
+            stats.update(twin_max_lag_s=twin.max_lag_s, twin_steps_given_up=twin.given_up_total)
+            stats["twin_errors"] = list(twin.errors)
+            twin.ask_stop()
         if self.stream is not None:
             s = self.stream.close()
             stats["stream"] = getattr(s, "__dict__", s)
+        if twin is not None:
+            twin.close()
         return stats
 
     # ------------------------------------------- the runner's listener (rig/run/listener.py)

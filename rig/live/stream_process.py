@@ -440,8 +440,9 @@ def _joined(gathered: list[tuple[str, list[Block]]]) -> list[tuple[str, list[Blo
     return list(out.items())
 
 
-def _finish(child: _Child, reply: Connection) -> None:
-    """Close the Stream (an orphan's briefly) and send its stats ({} if it never opened)."""
+def _finish(child: _Child, reply: Connection) -> bool:
+    """Close the Stream (an orphan's briefly) and send its stats ({} if it never opened).
+    True if nothing of it is left running (its sink flushed and closed, or never opened)."""
     s = child.stream
     st = None if s is None else s.close(timeout=ORPHAN_CLOSE_S if child.orphan else None)
     last = {} if st is None else dict(st.__dict__)
@@ -450,6 +451,15 @@ def _finish(child: _Child, reply: Connection) -> None:
         last["cpu_s"] = t.user + t.system
     with contextlib.suppress(Exception):  # nobody left to tell
         reply.send(last)
+    return not _worker_left()
+
+
+def _worker_left() -> bool:
+    """A Stream's worker (rig/live/stream.py's thread "rerun-stream") still running: its close
+    timed out while it wrote."""
+    import threading
+
+    return any(t.name == "rerun-stream" and t.is_alive() for t in threading.enumerate())
 
 
 def _stream_main(q: Queue[_Item], reply: Connection, parent_pid: int, pdeath: bool = False) -> None:
@@ -458,6 +468,10 @@ def _stream_main(q: Queue[_Item], reply: Connection, parent_pid: int, pdeath: bo
     try:
         _serve(q, reply, orphaned, child)
     finally:
-        _finish(child, reply)
-    if child.orphan:
-        os._exit(0)  # (no waiting for the queue's feeder or the viewer's threads)
+        done = _finish(child, reply)
+    # its sink closed and its last word sent (or the rig's process gone): the process ends at
+    # once, without waiting for the queue's feeder or the viewer's threads, nor an interpreter's
+    # teardown with rerun loaded (1.7 s of a smoke run's clean-up at load 12); a worker still
+    # writing (its close timed out) gets the ordinary exit
+    if child.orphan or done:
+        os._exit(0)

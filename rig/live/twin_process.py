@@ -70,7 +70,7 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_be
             if kind == "stop":
                 _send(core, outq, finishing, True)
                 outq.put(("stopped", None, None))
-                return
+                return _exit_now()
             if kind == "step":
                 core.begin_step(arg)
             elif kind == "blocks":
@@ -82,6 +82,13 @@ def _worker(inq, outq, params_dict, drive, parent_pid: int, pdeath: bool, max_be
                 msg = inq.get_nowait()
             except queue.Empty:
                 msg = None
+
+
+def _exit_now() -> None:
+    """The twin's process ends now, once asked to stop: its last blocks and word are for a
+    reader that has stopped reading (close() asks once it has the twin's statistics), and an
+    interpreter's teardown (numba's, llvmlite's) took 0.7-0.8 s at load 9. (A test replaces it.)"""
+    os._exit(0)
 
 
 def _send(core, outq, finishing: set[int], flush: bool) -> bool:
@@ -150,6 +157,7 @@ class TwinProcess:
         self._in.cancel_join_thread()
         self._gone: str | None = None  # why the twin's process ended early
         self._closed: str | None = None  # how close() ended it
+        self._stop_asked = False  # ask_stop() (or close()) has sent the stop
         self._heard = time.monotonic()  # when it last said anything
         self._silent_since: float | None = None  # silent (see `alive`) since, if it is now
         with spawning() as pdeath:
@@ -283,14 +291,22 @@ class TwinProcess:
         got += self.poll()
         return self.results.get(index), got
 
+    def ask_stop(self) -> None:
+        """Ask the twin's process to stop, without waiting (close() waits): so that it ends
+        while its caller closes something else."""
+        if self._closed is None and not self._stop_asked:
+            self._stop_asked = True
+            self._put(("stop", None))
+
     def close(self, timeout_s: float = 3.0) -> str:
-        """Stop the twin's process: asked to stop, then (after `timeout_s`, at once if it never
-        got ready: it has nothing to give) SIGTERM, then SIGKILL. Returns how it ended."""
+        """Stop the twin's process: asked to stop (unless ask_stop() has), then (after
+        `timeout_s`, at once if it never got ready: it has nothing to give) SIGTERM, then
+        SIGKILL. Returns how it ended."""
         from drivers.core.children import stop_process
 
         if self._closed is not None:
             return self._closed
-        self._put(("stop", None))
+        self.ask_stop()
         self._closed = stop_process(self._proc, join_s=timeout_s if self.ready else 0.0)
         self._in.close()
         return self._closed
