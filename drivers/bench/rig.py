@@ -33,7 +33,7 @@ from queue import Empty
 from drivers.core.blocks import Block
 from drivers.core.clock import VirtualClock, WallClock
 from drivers.core.errors import InstrumentError, InstrumentFault
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Callable, Literal
 
 from drivers.channels import CAN_CHANNELS, FLOW_CHANNELS
 from drivers.bench.rigfile import RigConfig, RigFileError, load_rig
@@ -145,6 +145,7 @@ class Rig:
         fast: bool = False,
         paced: bool = False,
         safe_if_failed: bool = True,
+        meanwhile: Callable[[], object] | None = None,
     ) -> "Rig":
         """Build and connect the rig of `rig_file` (None: the built-in simulated rig). A simulated
         rig runs on the wall clock (real time, the simulation in its own process: what a real
@@ -152,11 +153,13 @@ class Rig:
         machine too busy for real time it runs slower and says so: no sample can be lost) or
         `fast` (as fast as the plant computes). A connect that fails (or is interrupted) after
         the generator or the amplifier was opened puts those in their safe state (unless
-        `safe_if_failed` is False: a command that only looks, `rig devices`) and says so."""
+        `safe_if_failed` is False: a command that only looks, `rig devices`) and says so.
+        `meanwhile()`, if given, runs once before the instruments open: while the simulated
+        bench's process starts, if it has one (a caller's own set-up, e.g. the model loaded)."""
         config, text, path = load_rig(rig_file)
         rig = cls(config, text, path, fast=fast, paced=paced)
         try:
-            rig._build()
+            rig._build(meanwhile)
             rig._connect()
         except BaseException as e:  # (a signal's, too): what connected to its safe state
             from drivers.bench.safe_state import after_failed_connect
@@ -179,11 +182,14 @@ class Rig:
         out += [f"{k}: {v}" for k, v in self._identities.items() if not k.startswith("can node")]
         return out
 
-    def _build(self) -> None:
+    def _build(self, meanwhile: Callable[[], object] | None = None) -> None:
         """The instruments opened in order by the opener, each kept here as soon as it is open
-        (a failed connect's safe state needs what had opened), then the reporter given them."""
+        (a failed connect's safe state needs what had opened), then the reporter given them;
+        `meanwhile()` first (on the simulated bench: while its process starts)."""
         o = self._opener
-        bench = o.simulation(self.separate_simulation) if self.simulated else None
+        if not self.simulated and meanwhile is not None:
+            meanwhile()
+        bench = o.simulation(self.separate_simulation, meanwhile) if self.simulated else None
         if bench is not None:
             self._host, self.plant, self.sim = bench.host, bench.plant, bench.instruments
             self._fault_log = bench.faults

@@ -85,8 +85,11 @@ class RigOpener:
         self._progress, self._events, self._identities = progress, events, identities
 
     # ------------------------------------------------------------------ opening
-    def simulation(self, separate: bool) -> SimulatedBench:
-        """The simulated bench: in its own process (drivers/bench/simhost.py) if `separate`."""
+    def simulation(
+        self, separate: bool, meanwhile: Callable[[], object] | None = None
+    ) -> SimulatedBench:
+        """The simulated bench: in its own process (drivers/bench/simhost.py) if `separate`, where
+        `meanwhile()` runs while that process starts; else `meanwhile()` first, then the bench."""
         if separate:
             from drivers.bench.simhost import SimHost
             from drivers.core.clock import WallClock
@@ -95,7 +98,7 @@ class RigOpener:
             assert isinstance(self.clock, WallClock)
 
             try:
-                host = SimHost(self.config, str(self.rig_path), self.clock)
+                host = SimHost(self.config, str(self.rig_path), self.clock, meanwhile)
             except ValueError as e:  # bad simulation parameters
                 raise RigFileError(str(e)) from None
             self._stack.callback(host.close)
@@ -111,6 +114,8 @@ class RigOpener:
             )
         from drivers.bench.simulated import build
 
+        if meanwhile is not None:
+            meanwhile()
         try:
             sim = build(self.config, self.clock, self._stack, rig_path=str(self.rig_path))
         except ValueError as e:

@@ -33,7 +33,7 @@ import sys
 import tempfile
 import threading
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 from drivers.core.children import child_init, spawning, stop_process
 
@@ -54,9 +54,16 @@ class SimHostError(RuntimeError):
 class SimHost:
     """Starts the simulated rig's process and talks to it. `ports`: the pty paths to open;
     `can_kwargs`: python-can's arguments for the simulated bus (socketcand on 127.0.0.1);
-    `call(path, ...)` / `proxy(name)`: control."""
+    `call(path, ...)` / `proxy(name)`: control. `meanwhile()`, if given, runs in this process
+    while the simulated rig's starts (its model loaded, its instruments built), before the wait."""
 
-    def __init__(self, config: RigConfig, rig_path: str, clock: WallClock) -> None:
+    def __init__(
+        self,
+        config: RigConfig,
+        rig_path: str,
+        clock: WallClock,
+        meanwhile: Callable[[], object] | None = None,
+    ) -> None:
         ctx = mp.get_context("spawn")
         self._dir = tempfile.mkdtemp(prefix="meha-sim-")
         self._lock = threading.Lock()
@@ -72,6 +79,8 @@ class SimHost:
                 )
                 self._proc.start()
             child.close()
+            if meanwhile is not None:
+                meanwhile()
             reply = self._recv(START_TIMEOUT_S, "start")
             if reply[0] == "error":
                 raise (ValueError if reply[1] == "ValueError" else SimHostError)(reply[2])

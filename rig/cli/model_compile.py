@@ -16,10 +16,13 @@ import click
 __all__ = ["ensure_model_compiled"]
 
 
-def ensure_model_compiled(echo: Callable[[str], None] | None = None) -> float | None:
+def ensure_model_compiled(
+    echo: Callable[[str], None] | None = None, *, load: bool = True
+) -> float | None:
     """Compile the model's kernel now if it is not compiled (or cached on disk) yet, announcing it
-    on stderr (`echo`: where the lines go instead). Returns the compile's wall seconds, or None if
-    there was nothing to compile (it was loaded, at most a fraction of a second).
+    on stderr (`echo`: where the lines go instead), and load it into this process (unless `load`
+    is False: its caller loads it later, with `model.warm_up()`). Returns the compile's wall
+    seconds, or None if there was nothing to compile (loaded: about a second at load 6).
 
     The compile runs in a child process that writes the disk cache (this process then loads it):
     a Ctrl-C or SIGTERM meanwhile ends the child at once and leaves no half-compiled numba state
@@ -32,7 +35,8 @@ def ensure_model_compiled(echo: Callable[[str], None] | None = None) -> float | 
 
     say = echo or (lambda line: click.echo(line, err=True))
     if model.is_compiled():
-        model.warm_up()  # load it now rather than at the first step
+        if load:
+            model.warm_up()  # load it now rather than at the first step
         return None
     say(f"compiling the model (first run on this machine, ~{model.COLD_COMPILE_S:.0f} s)...")
     t0 = time.monotonic()
@@ -53,7 +57,8 @@ def ensure_model_compiled(echo: Callable[[str], None] | None = None) -> float | 
         raise
     if rc != 0:  # compile here instead, to show what is wrong
         say(f"  (the compiling process ended with code {rc}: compiling here)")
-    model.warm_up()  # from the cache the child wrote
+    if load or rc != 0:
+        model.warm_up()  # from the cache the child wrote
     elapsed = time.monotonic() - t0
     where = model.compile_status().cache_dir
     say(f"model compiled in {elapsed:.1f} s" + (f" (cached in {where})" if where else ""))

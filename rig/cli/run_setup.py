@@ -152,11 +152,12 @@ def start_live(
         usage("--rerun connect needs --rerun-url URL (the viewer's address)")
     # the model's first compile on this machine, announced, before anything waits on it (the
     # twin's process and the simulated plant then load it from the disk cache); every run needs
-    # it: the commissioning checks' probe is judged against it (rig.run.probe)
-    if True:
-        from rig.cli.model_compile import ensure_model_compiled
+    # it: the commissioning checks' probe is judged against it (rig.run.probe). It is loaded
+    # into this process while the simulated bench's process starts (connect: Rig.open's
+    # `meanwhile`), not before: ~1 s of wall time at load 6 that the bench's start had anyway
+    from rig.cli.model_compile import ensure_model_compiled
 
-        ensure_model_compiled()
+    ensure_model_compiled(load=False)
     if rerun == "serve":  # the address to open, said before the run starts
         from rig.live.stream_sink import resolve_sink
 
@@ -184,13 +185,12 @@ def connect(
     anything is printed: a Ctrl-C right after "connected" must find it to put it in its safe
     state (appended after the line, a signal in between left it out: exit 130, no safe state)."""
     from drivers.core.errors import InstrumentError
-    from drivers.bench.rig import Rig
     from drivers.bench.rigfile import RigFileError
 
     t0 = time.monotonic()
     mark("connect")
     try:
-        rig = Rig.open(checked.rig_path, fast=clock_mode == "fast", paced=clock_mode == "paced")
+        rig = _open_rig(checked, clock_mode)
     except RigFileError as e:
         teardown(None, live)
         usage(f"rig file rejected\n{e}")
@@ -235,6 +235,20 @@ def connect(
         if what:
             click.echo(f"starting  {' and '.join(what)} (a few seconds), then the first step")
     return rig
+
+
+def _open_rig(checked: RigPlan, clock_mode: str) -> Rig:
+    """Rig.open on the run's clock, the model loaded into this process meanwhile (from the disk
+    cache start_live made sure of: while the simulated bench's process starts)."""
+    import model
+    from drivers.bench.rig import Rig
+
+    return Rig.open(
+        checked.rig_path,
+        fast=clock_mode == "fast",
+        paced=clock_mode == "paced",
+        meanwhile=model.warm_up,
+    )
 
 
 def record_connect_failure(

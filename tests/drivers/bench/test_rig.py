@@ -404,3 +404,26 @@ def test_flow_poll_hz_out_of_reach_is_said_at_connect(tmp_path):
     with Rig.open(f, fast=True) as rig:
         polling = rig.identities()["flowmeter polling"]
     assert "WARNING: poll_hz 50 is not reachable" in polling and "about 45.1 Hz" in polling
+
+
+def test_meanwhile_runs_once_while_the_simulated_bench_s_process_starts():
+    """Rig.open's `meanwhile` (rig run: the model loaded into the rig's process) runs while the
+    bench's process is starting, before any instrument of the rig is opened."""
+    import multiprocessing as mp
+
+    seen: list[tuple[bool, bool]] = []
+
+    def meanwhile() -> None:
+        bench = [p for p in mp.active_children() if p.name == "meha-sim"]
+        seen.append((len(bench) == 1 and bench[0].is_alive(), bench[0].pid is not None))
+
+    with Rig.open(meanwhile=meanwhile) as rig:
+        assert rig.separate_simulation
+        assert seen == [(True, True)]
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["fast-inline", "paced-inline"])
+def test_meanwhile_runs_once_before_an_inline_bench_is_built(fast):
+    calls: list[int] = []
+    with Rig.open(fast=fast, paced=not fast, meanwhile=lambda: calls.append(1)) as rig:
+        assert not rig.separate_simulation and calls == [1]

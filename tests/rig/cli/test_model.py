@@ -132,3 +132,28 @@ def test_sweep_table_header_names_the_unit_of_its_values():
     assert header.split()[0] == "accumulator_mpa" and "accumulator_pa" not in r.stdout
     values = [float(line.split()[1]) for line in lines[lines.index(header) + 1 :]]
     assert values == [0.2, 0.5, 0.8]
+
+
+def test_a_compiled_model_is_loaded_only_when_asked(monkeypatch):
+    """rig run makes sure of the compile before anything waits on it, but loads the model into
+    its process later, while the simulated bench starts (run_setup's Rig.open `meanwhile`)."""
+    import model
+    from rig.cli.model_compile import ensure_model_compiled
+
+    loads: list[int] = []
+    monkeypatch.setattr(model, "is_compiled", lambda: True)
+    monkeypatch.setattr(model, "warm_up", lambda *a: loads.append(1))
+    assert ensure_model_compiled(load=False) is None and loads == []
+    assert ensure_model_compiled() is None and loads == [1]
+
+
+def test_rig_run_loads_the_model_while_the_rig_opens(monkeypatch):
+    import model
+    from drivers.bench.rig import Rig
+    from rig.cli import run_setup
+
+    asked: dict = {}
+    monkeypatch.setattr(Rig, "open", staticmethod(lambda path, **kw: asked.update(kw) or "rig"))
+    checked = type("Checked", (), {"rig_path": "rig.yaml"})()
+    assert run_setup._open_rig(checked, "wall") == "rig"  # type: ignore[arg-type]
+    assert asked == {"fast": False, "paced": False, "meanwhile": model.warm_up}
