@@ -168,6 +168,8 @@ def run_once(tree: str | None, protocol: str, clock: str) -> dict:
 def _phases(spec, marks: dict[str, float], cpus: dict[str, float]) -> dict[str, dict]:
     out = {}
     for name, a, b in spec:
+        if a == "bench_up" and a not in marks:  # an inline bench (paced): connect from its start
+            a = "connect"
         if a in marks and b in marks:
             out[name] = {
                 "wall_s": round(marks[b] - marks[a], 3),
