@@ -21,6 +21,7 @@ once, here. The same runs give the U_model of the channels the live interlock ju
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing as mp
 import os
@@ -222,12 +223,17 @@ class ModelU:
         self._thread = threading.Thread(target=receive, name="model-u-recv", daemon=True)
         self._thread.start()
 
-    def stop(self) -> None:
-        """Stop the background; a process is ended at once (it only computes)."""
+    def stop(self, wait: bool = True) -> None:
+        """Stop the background; a process is ended at once (it only computes): SIGTERM, then,
+        unless `wait` is False (a later stop() waits: its end meanwhile), waited for."""
         self._stop.set()
         if self._proc is not None:
             from drivers.core.children import stop_process
 
+            if not wait:
+                with contextlib.suppress(OSError, ValueError, AttributeError):
+                    self._proc.terminate()
+                return
             stop_process(self._proc, join_s=0.0)
 
 

@@ -326,8 +326,8 @@ class RunEnds:
         """Safe state, last samples, the open step, the session, the rig: each guarded."""
         mark("cleanup")
         errs = self.drive.safe_state()  # idempotent; after a trip it ran already, once more
-        if self._mu is not None:
-            self._mu.stop()
+        if self._mu is not None:  # ended now, waited for once the session is closed
+            self._mu.stop(wait=False)
         with contextlib.suppress(Exception):
             self.suspend.release()
         if self.operator is not None:  # the terminal's mode back, the control file gone
@@ -365,6 +365,8 @@ class RunEnds:
                 s.close(status, reason)
             except Exception as e:  # noqa: BLE001
                 cleanup_errors.append(f"session close: {type(e).__name__}: {e}")
+        if self._mu is not None:
+            self._mu.stop()
         mark("rig_close")
         if self.close_rig:
             try:

@@ -69,3 +69,19 @@ def test_the_background_process_gives_the_same_numbers_and_ends_when_stopped():
     many.stop()  # mid-way (or before its first result): ended, not waited for
     assert many._proc is not None and not many._proc.is_alive()
     assert time.monotonic() - t0 < 30.0  # a budget: stop_process's joins are 1 + 1 s
+
+
+def test_stop_without_waiting_signals_the_process_and_a_later_stop_reaps_it():
+    """The run's clean-up ends the background process at its start and waits for it once the
+    session is closed (rig/run/run_ends.py): stop(wait=False) only sends the SIGTERM."""
+    import signal
+
+    p = ParameterSet().params()
+    mu = ModelU(
+        p, {"K": 0.01 * p.K}, [Setpoints(200.0, 6.0, 3.0, 4e5, float(k)) for k in range(40)], 1.0
+    )
+    mu.start(process=True)
+    mu.stop(wait=False)
+    assert mu._proc is not None
+    mu.stop()  # (a second stop: waits, once more signalled if it is still there)
+    assert not mu._proc.is_alive() and mu._proc.exitcode == -signal.SIGTERM
