@@ -19,7 +19,6 @@ import signal
 import socket
 import tempfile
 import threading
-import time
 from collections.abc import Callable, Mapping
 from contextlib import ExitStack
 from pathlib import Path
@@ -231,11 +230,42 @@ def serve(rig_file, as_json, state_file):
         stack.callback(lambda: state.unlink(missing_ok=True))
         _announce(info, path, as_json)
         sys.stdout.flush()
+        _serve_until_stopped(stopping, plant)
+    _end_served()
+
+
+def _serve_until_stopped(stopping: list[int], plant: Plant, every_s: float = 0.2) -> None:
+    """Until a signal's handler has appended to `stopping` (woken at once: the signal's byte on
+    a wakeup pipe, so no sleep outlasts it) or the plant has failed (looked at every `every_s`)."""
+    import select
+
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    old = signal.set_wakeup_fd(w)
+    try:
         while not stopping:
-            time.sleep(0.2)
+            select.select([r], [], [], every_s)
             if plant.error is not None:
                 click.echo(f"the simulated plant failed: {plant.error!r}", err=True)
                 break
+    finally:
+        signal.set_wakeup_fd(old)
+        os.close(r)
+        os.close(w)
+
+
+def _end_served() -> None:
+    """The bench closed (its sockets, ptys, threads, state file and folder): as the program,
+    the process ends now, without an interpreter's teardown with numba loaded; invoked by a
+    caller (a test), it returns."""
+    import sys
+
+    from rig.cli.stopping import is_program
+
+    if is_program():
+        for f in (sys.stdout, sys.stderr):
+            f.flush()
+        os._exit(0)
 
 
 def _with_manual_flowmeter_timing(config: RigConfig) -> RigConfig:

@@ -393,3 +393,30 @@ def test_a_served_run_beside_three_listeners_completes_and_each_gets_what_it_was
             t.join(2)
         for b in buses:
             b.shutdown()
+
+
+def test_the_served_bench_wakes_on_its_signal_not_at_its_next_look():
+    """`rig sim serve` waits on a wakeup pipe: a signal ends the wait at once, however long
+    the plant's look (`every_s`) is. A watchdog fails the plant after 30 s (a budget, not a
+    measurement: the test would otherwise wait the hour)."""
+    import os
+    import threading
+
+    from rig.cli.sim import _serve_until_stopped
+
+    class Plant:
+        error: BaseException | None = None
+
+    plant, stopping = Plant(), []
+    old = signal.signal(signal.SIGUSR1, lambda signum, _frame: stopping.append(signum))
+    watchdog = threading.Timer(30.0, lambda: setattr(plant, "error", RuntimeError("watchdog")))
+    sender = threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGUSR1))
+    try:
+        watchdog.start()
+        sender.start()
+        _serve_until_stopped(stopping, plant, every_s=3600.0)  # type: ignore[arg-type]
+    finally:
+        watchdog.cancel()
+        sender.join()
+        signal.signal(signal.SIGUSR1, old)
+    assert stopping == [signal.SIGUSR1] and plant.error is None
