@@ -29,7 +29,9 @@ spans summed where the trace is finer (`coarse` in each run, for both codes).
 
 `--old TREE` runs a second checkout's code (PYTHONPATH=TREE) in turn with this one (old, new,
 old, new); `--warmup` runs of each, not counted, first (a tree's first run compiles the model
-into its own cache). The machine's load average is printed with every run.
+into its own cache). Then `--serves` runs of `rig sim serve --json` each, in turn: to its
+JSON line (the bench up) and from a SIGTERM to its exit. The machine's load average is printed
+with every run.
 """
 
 from __future__ import annotations
@@ -59,6 +61,8 @@ FINE = (
     ("steps", "steps", "steps_done"),
     ("cleanup", "cleanup", "cleanup_done"),
     ("exit", "last_printed", "exit"),
+    ("start_to_steps", "start", "steps"),  # the fixed cost before the first step, all of it
+    ("steps_done_to_exit", "steps_done", "exit"),  # ... and after the last
 )
 #: coarse phases from printed lines, for any code
 COARSE = (
@@ -69,6 +73,8 @@ COARSE = (
     ("steps_lines", "line_first_step", "line_last_step"),
     ("cleanup_lines", "line_last_step", "line_safe_state"),
     ("exit", "last_printed", "exit"),
+    ("start_to_first_step_line", "start", "line_first_step"),
+    ("last_step_line_to_exit", "line_last_step", "exit"),
 )
 
 
@@ -165,6 +171,37 @@ def run_once(tree: str | None, protocol: str, clock: str) -> dict:
     }
 
 
+def serve_once(tree: str | None) -> dict:
+    """`rig sim serve --json`: to its JSON line (the bench up), then SIGTERM to its exit."""
+    import signal
+
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
+    if tree:
+        env["PYTHONPATH"] = tree + os.pathsep + env.get("PYTHONPATH", "")
+    load0 = loadavg()
+    with tempfile.TemporaryDirectory(prefix="startup-serve-") as tmp:
+        cmd = [sys.executable, "-m", "rig", "sim", "serve", "--json", "--state", f"{tmp}/s.json"]
+        t0 = time.monotonic()
+        p = subprocess.Popen(
+            cmd, cwd=tmp, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+        )
+        assert p.stdout is not None
+        p.stdout.readline()
+        t1 = time.monotonic()
+        time.sleep(1.0)
+        t2 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        rc = p.wait()
+        t3 = time.monotonic()
+    return {
+        "code": tree or "this tree",
+        "exit_code": rc,
+        "load_before": load0,
+        "up_s": round(t1 - t0, 3),
+        "sigterm_to_exit_s": round(t3 - t2, 3),
+    }
+
+
 def _phases(spec, marks: dict[str, float], cpus: dict[str, float]) -> dict[str, dict]:
     out = {}
     for name, a, b in spec:
@@ -196,6 +233,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--old", default=None, metavar="TREE")
+    ap.add_argument("--serves", type=int, default=2, help="`rig sim serve` runs of each code")
     a = ap.parse_args()
     codes = ([a.old] if a.old else []) + [None]
     clocks = a.clocks.split(",")
@@ -209,6 +247,9 @@ def main() -> None:
                 r = run_once(code, a.protocol, clock)
                 print(json.dumps(r), file=sys.stderr)
                 runs.append(r)
+    serves = [serve_once(code) for _ in range(a.serves) for code in codes]
+    for r in serves:
+        print(json.dumps(r), file=sys.stderr)
     summary = {
         f"{code or 'this tree'} {clock}": {
             "phases": _median(
@@ -223,7 +264,8 @@ def main() -> None:
         for code in codes
         for clock in clocks
     }
-    print(json.dumps({"protocol": a.protocol, "runs": runs, "median": summary}, indent=1))
+    out = {"protocol": a.protocol, "runs": runs, "median": summary, "serve": serves}
+    print(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":
