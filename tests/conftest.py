@@ -93,6 +93,7 @@ SYSTEM_MODULES: frozenset[str] = frozenset(
         "rig/session/test_disk.py",  # a run that fills a small file system
         "rig/catalog/",  # Tiled servers on 127.0.0.1 (and PostgreSQL), `rig run --catalog`
         "drivers/core/test_pycan.py",  # what a fresh interpreter imports (subprocesses)
+        "rig/session/test_pandas_lazy.py",  # what a fresh interpreter imports (subprocesses)
     }
 )
 
@@ -204,6 +205,8 @@ NOT_REAL_TIME: frozenset[str] = frozenset(
         "rig/run/test_hangup.py",  # a pty, no rig
         "rig/run/test_model_u.py",  # U_model's background process, no rig
         "drivers/core/test_pycan.py",  # fresh interpreters, no rig
+        "model/test_numba_extensions.py",  # fresh interpreters, no rig
+        "rig/session/test_pandas_lazy.py",  # a fresh interpreter, no rig
         "drivers/bench/test_riglike.py::test_a_type_checker_agrees",
         "rig/run/test_interlock.py::test_interlock_trip_on_the_simulated_amplifier",  # --fast
         "rig/run/test_interlock.py::test_rig_run_rehearses_the_interlock_reset",  # --fast

@@ -7,17 +7,21 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
-import pandas as pd
 
 from rig.session.layout import _EVENT_DT, _text, field_names
 from drivers.core.blocks import Block
 
+if TYPE_CHECKING:  # (pandas is imported where a frame is made: a run's writer never needs it)
+    import pandas as pd
+
 
 def summary_frame(arr: np.ndarray, units: Mapping[str, str]) -> pd.DataFrame:
     """/summary's records, indexed by step, texts decoded, units in `df.attrs['units']`."""
+    import pandas as pd
+
     df = (
         pd.DataFrame.from_records(arr)
         if arr.size
@@ -39,6 +43,8 @@ def summary_frame(arr: np.ndarray, units: Mapping[str, str]) -> pd.DataFrame:
 def events_frame(arr: np.ndarray, text: bytes | None) -> pd.DataFrame:
     """/events' records, texts decoded; with /event_text's bytes (layout 2 on) each message in
     full (layout 1 files keep their first 256 bytes only)."""
+    import pandas as pd
+
     names = list(arr.dtype.names or field_names(_EVENT_DT))
     df = pd.DataFrame.from_records(arr) if arr.size else pd.DataFrame(columns=names)
     for c in ("time", "kind", "message"):
@@ -56,6 +62,8 @@ def events_frame(arr: np.ndarray, text: bytes | None) -> pd.DataFrame:
 def residual_windows_frame(events: pd.DataFrame, residual_units: Mapping[str, str]) -> pd.DataFrame:
     """The rows of the `residual_windows` events (a JSON list each), units in
     `df.attrs['units']` (s for t0_s, t1_s; the residual channel's for its columns)."""
+    import pandas as pd
+
     rows: list[dict[str, Any]] = []
     for msg in events.loc[events["kind"] == "residual_windows", "message"]:
         try:
@@ -80,6 +88,8 @@ def channels_frame(chans: Sequence[Block], mask_invalid: bool = True) -> pd.Data
     """A step's channels as one DataFrame: index `time_s`, a column each (units in
     `df.attrs['units']`), invalid samples NaN unless mask_invalid=False; channels on different
     time bases joined on time (NaN where a channel has no sample)."""
+    import pandas as pd
+
     units = {c.channel: c.units for c in chans}
     if not chans:
         df = pd.DataFrame(index=pd.Index([], name="time_s", dtype="f8"))
@@ -111,6 +121,8 @@ def suspensions_frame(events: pd.DataFrame) -> pd.DataFrame:
     """The run's suspensions: the `suspension` events (a JSON record each, written as a
     suspension ends) and, for a `suspended` event with no record (the writer stopped while
     suspended), a row with t1_s NaN and `ended` 'open'. Units: s for the times."""
+    import pandas as pd
+
     rows: list[dict[str, Any]] = []
     for msg in events.loc[events["kind"] == "suspension", "message"]:
         try:
@@ -144,6 +156,8 @@ def safe_attempts_frame(events: pd.DataFrame) -> pd.DataFrame:
     """Every attempt of every safe state of the run: the `safe_state_attempts` events (a JSON
     record per safe state: `when`, its `attempts`), one row per attempt, with the event's rig
     time `t_s`. Units: ms for the times since the safe state began, s for t_s."""
+    import pandas as pd
+
     rows: list[dict[str, Any]] = []
     ev = events.loc[events["kind"] == "safe_state_attempts"]
     for t, msg in zip(ev["t_s"], ev["message"]):

@@ -18,11 +18,10 @@ import math
 import os
 import socket
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import h5py
 import numpy as np
-import pandas as pd
 
 from drivers.core.blocks import Block
 
@@ -57,6 +56,9 @@ from rig.session.frames import (
 from rig.session.series import MeasureWindow, cut, window_of
 from rig.session.stepinfo import StepInfo, step_info
 from rig.session.superblock import _check_superblock
+
+if TYPE_CHECKING:  # (imported where a frame is made: rig.session.frames)
+    import pandas as pd
 
 
 def _pid_alive(pid: int) -> bool:
@@ -321,7 +323,12 @@ class Session:
         channel's SI units (`df.attrs['units']`). Empty without a twin. Read from the
         `residual_windows` events (one JSON list per step; sessions of layout 1 kept only their
         first 256 bytes, so their windows are not read)."""
-        ev = self.events if "event_text" in self._f else pd.DataFrame(columns=["kind", "message"])
+        if "event_text" in self._f:
+            ev = self.events
+        else:
+            import pandas as pd
+
+            ev = pd.DataFrame(columns=["kind", "message"])
         return residual_windows_frame(ev, self.channels.get("residual", {}))
 
     def _step_group(self, i: int) -> h5py.Group:
