@@ -57,6 +57,28 @@ Status = Literal["memory", "cache", "stale", "missing", "python"]
 SOURCES_STAMP = "meha-model-sources.sha256"
 
 
+#: `RIG_NUMBA_EXTENSIONS=off` (the `rig` command sets it for itself and its children): numba's
+#: third-party extensions are not loaded. Before its first compile or cache load numba runs
+#: every installed `numba_extensions` entry point (numba.core.entrypoints.init_all): for other
+#: packages' types (awkward and sparse in the test environment, pulling pyarrow and pandas:
+#: 0.34-0.36 CPU s in each process that loads the model, at load 3). The model uses none.
+EXTENSIONS_ENV = "RIG_NUMBA_EXTENSIONS"
+
+
+def skip_numba_extensions() -> bool:
+    """Mark numba's extensions as loaded if EXTENSIONS_ENV says `off`; -> whether it did."""
+    if os.environ.get(EXTENSIONS_ENV, "").lower() != "off":
+        return False
+    from numba.core import entrypoints
+
+    if getattr(entrypoints, "_already_initialized", None) is False:  # (numba 0.59-0.68)
+        entrypoints._already_initialized = True  # type: ignore[attr-defined]  # numba's own flag
+    return True
+
+
+skip_numba_extensions()  # (a child of the `rig` command: before any compile)
+
+
 def jit_enabled() -> bool:
     """False with NUMBA_DISABLE_JIT=1 (the functions are plain Python: nothing to compile)."""
     return not _numba_config.DISABLE_JIT  # type: ignore[attr-defined]  # set at numba's import
@@ -177,6 +199,7 @@ def compile_entries(
     t0 = time.perf_counter()
     out: list[Source] = []
     n = len(entries)
+    skip_numba_extensions()  # (the `rig` command's own process sets it after importing this)
     with _lock:
         stale = jit_enabled() and not sources_fresh(entries, sources)
         if stale:

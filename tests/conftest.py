@@ -60,6 +60,9 @@ sys.dont_write_bytecode = False
 # python-can in each worker without its import of asammdf (drivers/core/pycan.py: ~1 of the 1.5
 # CPU s `import can` took in each worker; issue 29)
 import_python_can()
+# numba's third-party extensions (awkward and sparse here, with pyarrow and pandas) not loaded
+# by the workers and what they start, as the `rig` command does for itself (model._jit)
+os.environ.setdefault("RIG_NUMBA_EXTENSIONS", "off")
 
 #: Whole folders and modules (paths relative to tests/) in the system lane.
 SYSTEM_MODULES: frozenset[str] = frozenset(
@@ -105,6 +108,8 @@ SYSTEM_TESTS: frozenset[str] = frozenset(
         "drivers/canopen/test_master_on_hub.py::test_sync_timer_and_timebase_by_interface",
         "drivers/canopen/test_master_on_hub.py::test_listener_sees_sync_from_another_bus_only",
         "drivers/bench/test_riglike.py::test_instances_conform",  # opens the simulated Rig
+        # what a fresh interpreter imports as it loads the model (subprocesses)
+        "model/test_numba_extensions.py::test_off_loads_no_extension_and_the_model_computes_the_same",
         # U_model's background process (a spawn, no rig)
         "rig/run/test_model_u.py::test_the_background_process_gives_the_same_numbers_and_ends_when_stopped",
         # the SYNC producer against the wall clock (real-time timing)

@@ -6,11 +6,14 @@ Heavy imports (numba, h5py, rerun, canopen) happen inside the commands, so `rig 
 from __future__ import annotations
 
 import logging
+import os
 
 import click
 
 from rig import __version__
 from rig.cli.errors import RigUsageError  # noqa: F401  (re-exported: commands raise rig.cli.RigUsageError)
+
+NUMBA_EXTENSIONS_ENV = "RIG_NUMBA_EXTENSIONS"  # = model._jit.EXTENSIONS_ENV (tested)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -28,6 +31,10 @@ def main() -> None:
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
     # canopen logs every SDO it gives up on; the rig's own error names the node and the object
     logging.getLogger("canopen.sdo.client").setLevel(logging.ERROR)
+    # numba's third-party extensions (other packages' types) not loaded in this process and its
+    # children: the model uses none (model._jit.EXTENSIONS_ENV, not imported here: numba; a
+    # value set already, e.g. `on`, is kept)
+    os.environ.setdefault(NUMBA_EXTENSIONS_ENV, "off")
 
 
 def _register() -> None:
