@@ -42,6 +42,9 @@ class Simulation:
     ports: dict[str, str]  # generator / amplifier / flowmeter -> the pty path to open
     hub: "CanHub"  # the simulated CAN bus
     faults: "FaultSchedule"  # the rig file's fault schedule (also instruments["faults"])
+    #: a listening bus() delivers inline (on a virtual clock: the clock's lock-step ties every
+    #: thread to this process; a SYNC's replies reach the master in the SYNC's own thread)
+    inline_buses: bool = False
 
     def plant_at(self, t: float) -> dict[str, float]:
         """The plant's true values at rig time t (the CAN master's before_sync in --fast: the
@@ -49,10 +52,11 @@ class Simulation:
         return self.plant.sample(t)
 
     def bus(self, name: str, *, listen: bool = True) -> "HubBus":
-        """An in-process python-can bus on the simulated CAN bus (listen=False: it only sends)."""
+        """An in-process python-can bus on the simulated CAN bus (listen=False: it only sends;
+        a listening one is inline if `inline_buses`: drivers/canopen/sim/hub_bus.py)."""
         from drivers.canopen.sim.hub_bus import HubBus
 
-        return HubBus(self.hub, name, listen=listen)
+        return HubBus(self.hub, name, listen=listen, inline=listen and self.inline_buses)
 
 
 def frame_rig_time(clock: "RigClock") -> Callable[[can.Message], float]:
@@ -119,6 +123,7 @@ def build(
     Raises ValueError (with the rig file's name) for bad simulation parameters."""
     from model import ParameterError, load_params
     from drivers.amplifier.sim import SimAmplifier
+    from drivers.bench.faults import FaultSchedule
     from drivers.canopen.sim.rig_nodes import build_rig_nodes
     from drivers.canopen.sim.hub import CanHub
     from drivers.simkit.plant import Plant
@@ -171,8 +176,6 @@ def build(
     )
     stack.callback(cannodes.close)
     cannodes.start()
-    from drivers.bench.faults import FaultSchedule
-
     faults = FaultSchedule(
         s.faults,
         {
@@ -191,6 +194,7 @@ def build(
         {"generator": gen_port.path, "amplifier": amp_port.path, "flowmeter": flow.path},
         hub,
         faults,
+        clock.virtual,  # inline_buses
     )
 
 

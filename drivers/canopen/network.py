@@ -97,11 +97,15 @@ def open_network(
     """A connected canopen.Network. NOTIFIER_CYCLE is set to 0.1 s on the instance (not the
     class) so that disconnect() takes ~0.1 s instead of ~1 s. ``bus``: an open python-can bus
     to use as it is (e.g. the simulated bus's in-process end); ``kwargs``: further python-can
-    options (host/port for socketcand, receive_own_messages, ...)."""
+    options (host/port for socketcand, receive_own_messages, ...). A bus with a
+    ``deliver_to(notify)`` (the simulated bus's inline end, drivers/canopen/sim/hub_bus.py) hands
+    its frames to ``Network.notify`` itself: no Notifier thread then."""
     net = canopen.Network(bus)
     net.NOTIFIER_CYCLE = 0.1
     if bus is None:
         net.connect(interface=interface, channel=channel, bitrate=bitrate, **kwargs)
+    elif getattr(bus, "inline", False):
+        bus.deliver_to(net.notify)  # type: ignore[attr-defined]
     else:
         net.connect()
     return net

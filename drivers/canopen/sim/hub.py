@@ -125,7 +125,14 @@ class CanHub:
         self.held_frames = 0
         self._closed = False
 
-    def attach(self, name: str, deliver: Deliver | None = None, *, inline: bool = False) -> Port:
+    def attach(
+        self,
+        name: str,
+        deliver: Deliver | None = None,
+        *,
+        inline: bool = False,
+        first: bool = False,
+    ) -> Port:
         """A new port. With ``deliver(msg, sync_count)`` frames are handed to it in bus order from
         the port's own daemon thread; without, they queue for :meth:`Port.recv`.
 
@@ -136,8 +143,12 @@ class CanHub:
         simulation's own delay in computing the answer is not the bus's). The simulated nodes
         attach so: on a busy machine a delivery thread's wake-up alone took up to 3 ms, past the
         next SYNC. Frames from different senders may then reach the port in another order than
-        the hub's; each still carries its own SYNC count."""
-        return self._attach(Port(self, name, deliver, inline))
+        the hub's; each still carries its own SYNC count.
+
+        ``first=True``: the port is handed each frame before the ports attached earlier (an
+        inline listener that does not answer, such as the master's in-process bus: it sees a
+        SYNC before the inline nodes' answers to it, which they send while it is delivered)."""
+        return self._attach(Port(self, name, deliver, inline), first)
 
     def attach_wire(self, name: str, limit_bytes: int) -> Port:
         """A new port whose frames queue as socketcand ``< frame ... >`` text (each frame's text
@@ -150,14 +161,17 @@ class CanHub:
             raise ValueError(f"limit_bytes {limit_bytes}: at least 1")
         return self._attach(Port(self, name, None, wire_bytes=limit_bytes))
 
-    def _attach(self, port: Port) -> Port:
+    def _attach(self, port: Port, first: bool = False) -> Port:
         name = port.name
         with self._lock:
             if self._closed:
                 raise can.CanOperationError(f"canhub {self.name!r} is closed")
             if any(p.name == name for p in self._ports):
                 raise ValueError(f"canhub {self.name!r} already has a port named {name!r}")
-            self._ports.append(port)
+            if first:
+                self._ports.insert(0, port)
+            else:
+                self._ports.append(port)
         if port._thread is not None:
             port._thread.start()
         return port

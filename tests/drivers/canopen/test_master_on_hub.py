@@ -72,13 +72,14 @@ class Bench:
         rig_text: str | None = None,
         sampler=truth,
         master_bus=None,
+        hub: CanHub | None = None,
         **master_kw,
     ) -> None:
         import tempfile
         from pathlib import Path
 
         self.clock = clock
-        self.hub = CanHub()
+        self.hub = hub if hub is not None else CanHub()
         self.nodes = build_rig_nodes(
             self.hub, sampler, frame_rig_time(clock), nodes=nodes, sensing=NO_NOISE
         )
