@@ -3,10 +3,11 @@ between the rig and the session, for measured and model blocks alike.
 
 Blocks stay whole on their way (`drivers.core.blocks.Block`): a block is buffered as it came, joined
 per channel when it is written and cut at a step's end of measurement (the later samples wait
-for the next step). Writes are batched by the runner (every ~0.25 s) so that HDF5 sees blocks,
-not single samples. Per channel it tracks the newest sample, the newest valid one (for the
-silence check), the sample interval (for knowing when the data have reached a rig time) and the
-samples in the measure window (for the step's results).
+for the next step). Writes are batched by the runner (every 0.25 s in real time, 1 s on a
+virtual clock: `write_interval_of`) so that HDF5 sees blocks, not single samples. Per channel it
+tracks the newest sample, the newest valid one (for the silence check), the sample interval
+(for knowing when the data have reached a rig time) and the samples in the measure window (for
+the step's results).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from drivers.core.blocks import Block
 if TYPE_CHECKING:
     from rig.session import SessionWriter
 
-__all__ = ["Channel", "Acquisition", "SessionBuffer", "Window"]
+__all__ = ["Channel", "Acquisition", "SessionBuffer", "Window", "write_interval_of"]
 
 #: a measure window's samples of one channel: (t, value, valid)
 Window = tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -86,6 +87,20 @@ class Channel:
         good = ok & np.isfinite(v)
         if good.any():
             self.last_valid_t = max(self.last_valid_t, float(t[good][-1]))
+
+
+#: the session's writes of buffered blocks, every so much wall time: in real time 0.25 s; on
+#: a virtual clock (the simulated rig, paced or --fast) 1 s: a write costs ~0.2 ms a channel
+#: whatever its length (250 or 1000 samples alike, rig/session/appending.py), and ~30
+#: channel-kinds a write (measured, model, residual) were a quarter of the paced rig's runner
+#: thread (issue 29). The samples are the same; a crash loses what is not yet written either way
+WRITE_INTERVAL_S = 0.25
+VIRTUAL_WRITE_INTERVAL_S = 1.0
+
+
+def write_interval_of(virtual: bool) -> float:
+    """The default interval between the session's writes (s of wall time) on this clock."""
+    return VIRTUAL_WRITE_INTERVAL_S if virtual else WRITE_INTERVAL_S
 
 
 def _median_diff(t: np.ndarray) -> float:

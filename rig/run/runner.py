@@ -54,7 +54,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.bench.riglike import RigLike, SafeStateReport
-from rig.run.acquisition import Acquisition
+from rig.run.acquisition import Acquisition, write_interval_of
 from rig.run.drive import RAMP_DT_S, RAMP_MAX_STEPS, RAMP_MIN_VPP, WAIT_SLACK_S, Drive
 from rig.run.flow import flow_from_displacement
 from rig.protocol.limits import LimitsError, LimitsInForce, check_plan, effective_limits
@@ -143,7 +143,7 @@ class Runner:
         area_m2: float | None = None,
         close_rig: bool = True,
         handle_signals: bool = True,
-        write_interval_s: float = 0.25,
+        write_interval_s: float | None = None,
         check_interval_s: float = 0.1,
         stall_timeout_s: float = 10.0,
         poll_s: float | None = None,
@@ -155,8 +155,10 @@ class Runner:
         self.plan, self.rig, self.live = plan, rig, live
         self.out_dir = Path(out_dir)
         self.close_rig, self.handle_signals = close_rig, handle_signals
-        self.write_interval_s = write_interval_s
         self.virtual = bool(rig.clock.virtual)
+        self.write_interval_s = (
+            write_interval_s if write_interval_s is not None else write_interval_of(self.virtual)
+        )
         self.simulated = bool(rig.simulated)
         # wall nap between polls: 20 ms in real time (a sample is checked at most ~20 ms after it
         # arrives; polling every 5 ms cost the rig's process 0.1 core for nothing); 10 ms in

@@ -766,3 +766,38 @@ def test_trip_in_the_next_ramp_keeps_the_previous_step_completed(tmp_path):
         assert s.channel(0, "p_h").t_s.max() < summ.loc[0, "t_end_s"]
         assert np.nanmax(s.channel(1, "p_h").value) > 4e6
     assert sum(ln.startswith("[1/2]") for ln in lines) == 1
+
+
+def test_writes_come_every_second_on_a_virtual_clock_every_quarter_second_in_real_time():
+    """The session's writes of buffered blocks: 1 s of wall time apart on a virtual clock (the
+    simulated rig: ~0.2 ms a channel-write whatever its length, issue 29), 0.25 s in real time;
+    a given interval is kept."""
+    from drivers.core.clock import WallClock
+
+    plan = plan_of(protocol_text())
+    quiet = dict(out_dir="unused", progress=False, echo=lambda line: None)
+    assert R.Runner(plan, FakeRig(), **quiet).write_interval_s == 1.0
+    assert R.Runner(plan, FakeRig(), write_interval_s=0.1, **quiet).write_interval_s == 0.1
+    wall = FakeRig()
+    wall.clock = WallClock()
+    assert R.Runner(plan, wall, **quiet).write_interval_s == 0.25
+
+
+def test_the_default_write_interval_keeps_every_sample_in_its_step(tmp_path):
+    """Written once a second (a virtual clock's default), every sample is stored once, in order,
+    in the step it was measured in."""
+    plan, rig, out = run_fake(
+        tmp_path, protocol_text(steps="[150, 200, 250]"), rig=FakeRig(dt_read=0.007)
+    )
+    assert out.status == "completed"
+    with S.open(out.path) as s:
+        summ = s.summary
+        for ch in CHANNELS:
+            produced = np.concatenate(rig.produced[ch])
+            stored = np.concatenate([s.channel(i, ch).t_s for i in range(3)])
+            np.testing.assert_array_equal(stored, produced)
+        for i in range(2):  # (t_end is a sum of floats, the samples k/1000: 1e-12 for rounding)
+            t_end = summ.loc[i, "t_end_s"]
+            assert (
+                s.channel(i, "p_h").t_s.max() < t_end <= s.channel(i + 1, "p_h").t_s.min() + 1e-12
+            )
