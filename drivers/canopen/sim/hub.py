@@ -77,7 +77,7 @@ from collections.abc import Sequence
 import can
 
 from drivers.canopen.sim.socketcand_text import burst_bytes, frame_bytes
-from drivers.canopen.sim.hub_port import _JOIN_S, Deliver, Port
+from drivers.canopen.sim.hub_port import _JOIN_S, Deliver, DeliverRaw, Port
 
 log = logging.getLogger(__name__)
 
@@ -132,6 +132,7 @@ class CanHub:
         *,
         inline: bool = False,
         first: bool = False,
+        raw: DeliverRaw | None = None,
     ) -> Port:
         """A new port. With ``deliver(msg, sync_count)`` frames are handed to it in bus order from
         the port's own daemon thread; without, they queue for :meth:`Port.recv`.
@@ -147,8 +148,9 @@ class CanHub:
 
         ``first=True``: the port is handed each frame before the ports attached earlier (an
         inline listener that does not answer, such as the master's in-process bus: it sees a
-        SYNC before the inline nodes' answers to it, which they send while it is delivered)."""
-        return self._attach(Port(self, name, deliver, inline), first)
+        SYNC before the inline nodes' answers to it, which they send while it is delivered).
+        ``raw(arb, data, stamp)``: an inline port's standard data frames, with no can.Message."""
+        return self._attach(Port(self, name, deliver, inline, raw=raw), first)
 
     def attach_wire(self, name: str, limit_bytes: int) -> Port:
         """A new port whose frames queue as socketcand ``< frame ... >`` text (each frame's text
@@ -357,20 +359,7 @@ class CanHub:
                     continue
                 p.delivered += 1
                 try:
-                    p._deliver_now(
-                        can.Message(
-                            timestamp=stamp,
-                            arbitration_id=arb,
-                            is_extended_id=ext,
-                            is_remote_frame=rtr,
-                            dlc=dlc,
-                            data=data,
-                            is_rx=True,
-                            channel=self.name,
-                            check=False,
-                        ),
-                        count,
-                    )
+                    p._deliver_fields(arb, ext, rtr, dlc, data, stamp, count)
                 except Exception:  # a faulty consumer must not stop the bus
                     log.exception("canhub %s: inline deliver of port %r failed", self.name, p.name)
         finally:
@@ -477,7 +466,7 @@ class CanHub:
                         continue
                     p.delivered += 1
                     try:
-                        p._deliver_now(self._message(arb, data, st), count)
+                        p._deliver_fields(arb, False, False, len(data), data, st, count)
                     except Exception:  # a faulty consumer must not stop the bus
                         log.exception(
                             "canhub %s: inline deliver of port %r failed", self.name, p.name

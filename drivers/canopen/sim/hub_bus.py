@@ -48,7 +48,11 @@ class HubBus(can.BusABC):
         self._quiet = threading.Event()  # set at shutdown: an inline bus's recv returns
         if inline:
             self._port = hub.attach(
-                name or f"hubbus-{next(_hubbus_ids)}", self._arrived, inline=True, first=True
+                name or f"hubbus-{next(_hubbus_ids)}",
+                self._arrived,
+                inline=True,
+                first=True,
+                raw=self._arrived_raw,
             )
         else:
             self._port = hub.attach(name or f"hubbus-{next(_hubbus_ids)}")
@@ -88,6 +92,15 @@ class HubBus(can.BusABC):
                     return
         self._hand(notify, msg)
 
+    def _arrived_raw(self, arb: int, data: bytes, stamp: float) -> None:
+        """A standard data frame, without a can.Message (CanHub.attach's `raw`): as `_arrived`
+        gives it, with its data a bytearray as python-can's; with filters, through `_arrived`."""
+        notify = self._notify
+        if notify is None or self._filters is not None:
+            self._arrived(_rx_message(arb, data, stamp, self.channel), 0)
+            return
+        notify(arb, bytearray(data), stamp)
+
     @staticmethod
     def _hand(notify: Notify, msg: can.Message) -> None:
         # as canopen's MessageListener: no error or remote frames
@@ -114,3 +127,17 @@ class HubBus(can.BusABC):
         self._quiet.set()
         super().shutdown()
         self._port.close()
+
+
+def _rx_message(arb: int, data: bytes, stamp: float, channel: str) -> can.Message:
+    """A received standard data frame as python-can gives it."""
+    return can.Message(
+        timestamp=stamp,
+        arbitration_id=arb,
+        is_extended_id=False,
+        dlc=len(data),
+        data=data,
+        is_rx=True,
+        channel=channel,
+        check=False,
+    )

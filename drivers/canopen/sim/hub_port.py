@@ -20,6 +20,9 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 Deliver = Callable[[can.Message, int], None]
+#: an inline port's delivery without a can.Message: (arbitration id, data, bus stamp) of a data
+#: frame (extended and remote frames go to its Deliver)
+DeliverRaw = Callable[[int, bytes, float], None]
 _JOIN_S = 0.5  # how long close() waits for each thread (s); they stop in ~ms
 
 
@@ -34,11 +37,15 @@ class Port:
         deliver: Deliver | None,
         inline: bool = False,
         wire_bytes: int | None = None,
+        raw: DeliverRaw | None = None,
     ) -> None:
         self.name = name
         self._hub = hub
         self._deliver = deliver
         self.inline = inline and deliver is not None
+        #: an inline port's standard data frames, without a can.Message (its user may switch it
+        #: off: None, e.g. when it is given filters)
+        self.raw = raw if self.inline else None
         self._mutex = threading.Lock()  # the condition's lock, held bare on the wire-text path
         self._cv = threading.Condition(self._mutex)
         self._text_waiters = 0  # threads waiting in take_lines (nobody: no notify to make)
@@ -154,11 +161,31 @@ class Port:
         if self.wire:
             raise RuntimeError(f"port {self.name!r} queues text; take_lines() reads it")
 
-    def _deliver_now(self, msg: can.Message, count: int) -> None:
-        """An inline port's delivery, in the hub's sending thread (`inline` means a callback)."""
+    def _deliver_fields(
+        self, arb: int, ext: bool, rtr: bool, dlc: int, data: bytes, stamp: float, count: int
+    ) -> None:
+        """An inline port's delivery, in the hub's sending thread (`inline` means a callback): a
+        standard data frame to `raw` if it has one, else a can.Message to its callback."""
+        raw = self.raw
+        if raw is not None and not (ext or rtr):
+            raw(arb, data, stamp)
+            return
         deliver = self._deliver
         assert deliver is not None, self.name
-        deliver(msg, count)
+        deliver(
+            can.Message(
+                timestamp=stamp,
+                arbitration_id=arb,
+                is_extended_id=ext,
+                is_remote_frame=rtr,
+                dlc=dlc,
+                data=data,
+                is_rx=True,
+                channel=self._hub.name,
+                check=False,
+            ),
+            count,
+        )
 
     def _put(self, item: tuple[can.Message, int]) -> None:
         """Called by the hub under its lock."""

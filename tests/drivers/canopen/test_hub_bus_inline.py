@@ -38,6 +38,11 @@ def test_inline_bus_hands_frames_in_the_senders_thread_and_keeps_the_early_ones(
         other.send(_msg(0x183, remote=True))  # no remote frames (canopen's MessageListener)
         assert got[-1] == (0x182, b"\x03", threading.get_ident())  # at once, in this thread
         assert len(got) == 3
+        kinds: list[type] = []
+        bus._notify = lambda i, d, ts: kinds.append(type(d))
+        other.port.send_burst([(0x184, b"\x01"), (0x185, b"")])  # (a node's answers)
+        other.send(_msg(0x186, b"\x02"))
+        assert kinds == [bytearray] * 3  # data as python-can's Message gives it
         assert bus.recv(0.01) is None  # nothing comes through recv
     finally:
         bus.shutdown()
