@@ -353,6 +353,8 @@ class SyncProducer:
         deadline = time.monotonic() + self.reply_timeout_s
         with self._cv:
             want = self._expected - self._unanswered
+            if want <= self._replied:  # all in (the inline bus: before _send returned): whoever
+                return  # is present among them, nothing to wait for
             if self.present is not None:
                 want &= self.present()
             while not self._stop.is_set() and not want <= self._replied:

@@ -302,3 +302,37 @@ def test_a_heartbeat_is_lost_while_the_bus_carries_frames_not_when_all_of_it_sta
         assert any("heartbeat lost" in m for m in msgs) is lost, msgs
     finally:
         sync_bus.shutdown()
+
+
+def test_virtual_lock_step_asks_who_is_present_only_while_a_reply_is_missing():
+    """On the master's inline bus every reply to a SYNC is in before its send returns: the
+    lock-step then does not ask which nodes' heartbeats are current (the master's _present,
+    ~2 % of the SYNC thread, issue 29); while one is missing it does, and waits for those."""
+    clock = VirtualClock()
+    asked: list[int] = []
+
+    class _Answering:  # a bus whose nodes answer inline, as the hub's
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            for key in replying:
+                sp.replied(sp._waiting_k, key)
+
+    def present() -> set[str]:
+        asked.append(1)
+        return {"a", "b"}
+
+    replying = ["a", "b"]
+    sp = SyncProducer(_Answering(), clock, 1000.0, present=present, reply_timeout_s=0.05)
+    sp.expect(["a", "b"])
+    sp.start()
+    try:
+        deadline = time.monotonic() + 5
+        while sp.sent < 50 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sp.sent >= 50 and asked == [] and sp.reply_timeouts == 0
+        replying[:] = ["a"]  # b stops answering: who is present is asked, b waited for once
+        n = sp.sent
+        while sp.sent < n + 5 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert asked and sp.reply_timeouts == 1
+    finally:
+        sp.stop()
