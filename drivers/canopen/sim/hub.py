@@ -77,7 +77,7 @@ from collections.abc import Sequence
 import can
 
 from drivers.canopen.sim.socketcand_text import burst_bytes, frame_bytes
-from drivers.canopen.sim.hub_port import _JOIN_S, Deliver, Port
+from drivers.canopen.sim.hub_port import _JOIN_S, Deliver, DeliverRaw, Port
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +125,15 @@ class CanHub:
         self.held_frames = 0
         self._closed = False
 
-    def attach(self, name: str, deliver: Deliver | None = None, *, inline: bool = False) -> Port:
+    def attach(
+        self,
+        name: str,
+        deliver: Deliver | None = None,
+        *,
+        inline: bool = False,
+        first: bool = False,
+        raw: DeliverRaw | None = None,
+    ) -> Port:
         """A new port. With ``deliver(msg, sync_count)`` frames are handed to it in bus order from
         the port's own daemon thread; without, they queue for :meth:`Port.recv`.
 
@@ -136,8 +144,13 @@ class CanHub:
         simulation's own delay in computing the answer is not the bus's). The simulated nodes
         attach so: on a busy machine a delivery thread's wake-up alone took up to 3 ms, past the
         next SYNC. Frames from different senders may then reach the port in another order than
-        the hub's; each still carries its own SYNC count."""
-        return self._attach(Port(self, name, deliver, inline))
+        the hub's; each still carries its own SYNC count.
+
+        ``first=True``: the port is handed each frame before the ports attached earlier (an
+        inline listener that does not answer, such as the master's in-process bus: it sees a
+        SYNC before the inline nodes' answers to it, which they send while it is delivered).
+        ``raw(arb, data, stamp)``: an inline port's standard data frames, with no can.Message."""
+        return self._attach(Port(self, name, deliver, inline, raw=raw), first)
 
     def attach_wire(self, name: str, limit_bytes: int) -> Port:
         """A new port whose frames queue as socketcand ``< frame ... >`` text (each frame's text
@@ -150,14 +163,17 @@ class CanHub:
             raise ValueError(f"limit_bytes {limit_bytes}: at least 1")
         return self._attach(Port(self, name, None, wire_bytes=limit_bytes))
 
-    def _attach(self, port: Port) -> Port:
+    def _attach(self, port: Port, first: bool = False) -> Port:
         name = port.name
         with self._lock:
             if self._closed:
                 raise can.CanOperationError(f"canhub {self.name!r} is closed")
             if any(p.name == name for p in self._ports):
                 raise ValueError(f"canhub {self.name!r} already has a port named {name!r}")
-            self._ports.append(port)
+            if first:
+                self._ports.insert(0, port)
+            else:
+                self._ports.append(port)
         if port._thread is not None:
             port._thread.start()
         return port
@@ -343,20 +359,7 @@ class CanHub:
                     continue
                 p.delivered += 1
                 try:
-                    p._deliver_now(
-                        can.Message(
-                            timestamp=stamp,
-                            arbitration_id=arb,
-                            is_extended_id=ext,
-                            is_remote_frame=rtr,
-                            dlc=dlc,
-                            data=data,
-                            is_rx=True,
-                            channel=self.name,
-                            check=False,
-                        ),
-                        count,
-                    )
+                    p._deliver_fields(arb, ext, rtr, dlc, data, stamp, count)
                 except Exception:  # a faulty consumer must not stop the bus
                     log.exception("canhub %s: inline deliver of port %r failed", self.name, p.name)
         finally:
@@ -463,7 +466,7 @@ class CanHub:
                         continue
                     p.delivered += 1
                     try:
-                        p._deliver_now(self._message(arb, data, st), count)
+                        p._deliver_fields(arb, False, False, len(data), data, st, count)
                     except Exception:  # a faulty consumer must not stop the bus
                         log.exception(
                             "canhub %s: inline deliver of port %r failed", self.name, p.name
