@@ -59,13 +59,16 @@ def events_frame(arr: np.ndarray, text: bytes | None) -> pd.DataFrame:
     return df.drop(columns=[c for c in ("text_offset", "text_bytes") if c in df.columns])
 
 
-def residual_windows_frame(events: pd.DataFrame, residual_units: Mapping[str, str]) -> pd.DataFrame:
-    """The rows of the `residual_windows` events (a JSON list each), units in
+def residual_windows_frame(
+    events: pd.DataFrame | None, residual_units: Mapping[str, str]
+) -> pd.DataFrame:
+    """The rows of the `residual_windows` events (a JSON list each; None: no events), units in
     `df.attrs['units']` (s for t0_s, t1_s; the residual channel's for its columns)."""
     import pandas as pd
 
     rows: list[dict[str, Any]] = []
-    for msg in events.loc[events["kind"] == "residual_windows", "message"]:
+    msgs = [] if events is None else events.loc[events["kind"] == "residual_windows", "message"]
+    for msg in msgs:
         try:
             rows.extend(json.loads(msg))
         except ValueError:

@@ -1,6 +1,4 @@
-"""The session reader:
-
-    s = rig.session.open(path)      # also opens files left by a crash
+"""The session reader: s = rig.session.open(path) (also opens files left by a crash);
     s.meta, s.status, s.steps, s.step(3) -> DataFrame, s.summary -> DataFrame, s.events
     s.measure_window(3) -> MeasureWindow, s.series(3, "p_h") -> the channel in that window
 
@@ -323,12 +321,7 @@ class Session:
         channel's SI units (`df.attrs['units']`). Empty without a twin. Read from the
         `residual_windows` events (one JSON list per step; sessions of layout 1 kept only their
         first 256 bytes, so their windows are not read)."""
-        if "event_text" in self._f:
-            ev = self.events
-        else:
-            import pandas as pd
-
-            ev = pd.DataFrame(columns=["kind", "message"])
+        ev = self.events if "event_text" in self._f else None
         return residual_windows_frame(ev, self.channels.get("residual", {}))
 
     def _step_group(self, i: int) -> h5py.Group:

@@ -27,3 +27,11 @@ def test_a_runs_modules_do_not_import_pandas_and_a_frame_does(tmp_path):
         "print('pandas' in sys.modules, type(df).__name__, len(df))\n"
     )
     assert out.splitlines() == ["False", "True DataFrame 0"]
+
+
+def test_no_events_give_an_empty_residual_windows_frame():
+    """(A session without event texts: its residual windows are an empty frame, not an error.)"""
+    from rig.session.frames import residual_windows_frame
+
+    df = residual_windows_frame(None, {"p_ch": "Pa"})
+    assert df.shape == (0, 0) and df.attrs["units"] == {}
