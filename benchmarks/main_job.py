@@ -89,12 +89,21 @@ def one_run(protocol: str, tree: str | None) -> dict:
     env = dict(os.environ, PYTHONUNBUFFERED="1")  # each line as it is printed
     if tree:
         env["PYTHONPATH"] = tree
+    if Path(protocol).exists():  # (a path; a bare name is looked up by `rig run` itself)
+        protocol = str(Path(protocol).resolve())
     cmd = [sys.executable, "-m", "rig", "run", protocol, "--out", out]
     seen: dict[int, tuple[str, float]] = {}
     first_step: list[float] = []  # tree CPU and wall when the first step's line came
     c0, t0 = _children_cpu_s(), time.perf_counter()
+    # run in the output folder: `python -m` puts the working directory first on the path, so a
+    # checkout's own rig would shadow PYTHONPATH's (an `--old` run from a worktree ran the new code)
     p = subprocess.Popen(
-        cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+        cmd,
+        cwd=out,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
     )
     lines: list[str] = []
 
