@@ -49,7 +49,7 @@ def _record(out: Path, protocol: Path | str, *extra: str) -> Path:
             ],
             capture_output=True,
             text=True,
-            # a hang guard: this --fast run takes ~7 s alone, 106 s at nice 15 beside two
+            # a hang guard: this --fast run takes seconds alone, 106 s at nice 15 beside two
             # spinners (the suite's workers sit at nice 15 while the real-time group runs), and
             # went past 240 s in the busy suite of ea72658 beside that group too
             timeout=600,
