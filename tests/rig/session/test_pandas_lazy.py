@@ -1,5 +1,5 @@
 """rig.session without pandas until a frame is made: a run's process (the writer, the runner, the
-stroke plan's model-run store) and `rig check` never import it (~0.4 CPU s quiet, 0.75 at load
+stroke plan's model-run store) and `rig check` never import it (0.75 s of importtime at load
 10); reading a session's tables as frames does. In a fresh interpreter (what a process imports)."""
 
 from __future__ import annotations
